@@ -1,0 +1,32 @@
+//! Real-time kit shared by every service: the same pinning, scheduling, memory locking,
+//! periodic loop, clock, latency recording and budget gate everywhere.
+//!
+//! What it is for:
+//! - [`thread::RtSetup`]: pin the calling thread to a core, give it SCHED_FIFO priority, lock
+//!   memory and pre-fault the stack. Each step that the OS refuses degrades to a single clear
+//!   warning and the process keeps running (a laptop without privileges still works).
+//! - [`periodic::PeriodicLoop`]: wake-ups on absolute deadlines (`clock_nanosleep` with
+//!   `TIMER_ABSTIME`), counting overruns and measuring wake-up jitter.
+//! - [`clock::Clock`]: the monotonic clock, or [`clock::MockClock`] in tests.
+//! - [`latency`]: HDR histograms fed from the real-time thread through a wait-free ring, turned
+//!   into [`shm_types::LatencySnapshot`]s on another thread.
+//! - [`budget`]: a latency budget (stage, percentile, limit) and the gate that judges it.
+//!
+//! What it must never do: allocate, lock or log on the real-time path after start-up.
+//!
+//! ```
+//! use rt::clock::MockClock;
+//! use rt::periodic::PeriodicLoop;
+//!
+//! let clock = MockClock::new(0);
+//! let mut lp = PeriodicLoop::new(clock.clone(), 2_000_000); // 500 Hz
+//! let tick = lp.wait_next();
+//! assert_eq!(tick.deadline_ns, 2_000_000);
+//! assert_eq!(lp.overruns(), 0);
+//! ```
+
+pub mod budget;
+pub mod clock;
+pub mod latency;
+pub mod periodic;
+pub mod thread;

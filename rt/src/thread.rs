@@ -1,0 +1,193 @@
+//! Pinning, real-time priority and memory locking for the calling thread.
+//!
+//! Each step degrades to one clear warning when the OS refuses it (no root, no
+//! `CAP_SYS_NICE`, `RLIMIT_RTPRIO` 0, a core that does not exist): a developer laptop still
+//! runs the process set, only with worse latency, and says so once.
+
+use thread_priority::{
+    RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+};
+
+/// What to ask of the OS for the calling thread.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RtSetup {
+    /// Pin to this core.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO with this priority (1..=99).
+    pub fifo_priority: Option<u8>,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
+    pub lock_memory: bool,
+    /// Touch this many bytes of stack so later use does not page-fault.
+    pub prefault_stack_bytes: usize,
+}
+
+/// What the OS granted.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RtOutcome {
+    /// Pinned to this core.
+    pub pinned_cpu: Option<usize>,
+    /// Running SCHED_FIFO at this priority.
+    pub fifo_priority: Option<u8>,
+    /// Memory is locked.
+    pub memory_locked: bool,
+    /// One line per refused step (already logged as a warning).
+    pub warnings: Vec<String>,
+}
+
+impl RtSetup {
+    /// Applies the setup to the calling thread. Never fails: what is refused becomes a
+    /// warning in the outcome and in the log.
+    pub fn apply(&self) -> RtOutcome {
+        let mut out = RtOutcome::default();
+        if let Some(cpu) = self.cpu {
+            match pin_current_thread(cpu) {
+                Ok(()) => out.pinned_cpu = Some(cpu),
+                Err(e) => out.warnings.push(e),
+            }
+        }
+        if let Some(prio) = self.fifo_priority {
+            match set_fifo_priority(prio) {
+                Ok(()) => out.fifo_priority = Some(prio),
+                Err(e) => out.warnings.push(e),
+            }
+        }
+        if self.lock_memory {
+            match lock_all_memory() {
+                Ok(()) => out.memory_locked = true,
+                Err(e) => out.warnings.push(e),
+            }
+        }
+        if self.prefault_stack_bytes > 0 {
+            prefault_stack(self.prefault_stack_bytes);
+        }
+        for w in &out.warnings {
+            tracing::warn!("{w}; continuing without it (latency will be worse)");
+        }
+        out
+    }
+}
+
+/// Pins the calling thread to `cpu`.
+pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
+    let cores = core_affinity::get_core_ids().unwrap_or_default();
+    let Some(core) = cores.iter().find(|c| c.id == cpu) else {
+        return Err(format!(
+            "cannot pin to CPU {cpu}: this machine has CPUs {:?}",
+            cores.iter().map(|c| c.id).collect::<Vec<_>>()
+        ));
+    };
+    if core_affinity::set_for_current(*core) {
+        Ok(())
+    } else {
+        Err(format!("the OS refused to pin this thread to CPU {cpu}"))
+    }
+}
+
+/// Gives the calling thread SCHED_FIFO at `priority` (1..=99).
+pub fn set_fifo_priority(priority: u8) -> Result<(), String> {
+    let value = ThreadPriorityValue::try_from(priority)
+        .map_err(|e| format!("SCHED_FIFO priority {priority} is invalid: {e}"))?;
+    thread_priority::unix::set_thread_priority_and_policy(
+        thread_priority::unix::thread_native_id(),
+        ThreadPriority::Crossplatform(value),
+        ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+    )
+    .map_err(|e| {
+        format!(
+            "SCHED_FIFO priority {priority} refused ({e:?}): run as root, grant CAP_SYS_NICE, \
+             or raise RLIMIT_RTPRIO (ulimit -r)"
+        )
+    })
+}
+
+/// The calling thread's scheduling policy and priority, as the kernel reports them.
+pub fn current_scheduling() -> (libc::c_int, libc::c_int) {
+    let mut param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: pid 0 is the calling thread; `param` is a valid out-pointer.
+    let policy = unsafe { libc::sched_getscheduler(0) };
+    // SAFETY: as above.
+    unsafe { libc::sched_getparam(0, &mut param) };
+    (policy, param.sched_priority)
+}
+
+/// Locks all current and future pages of the process in RAM.
+pub fn lock_all_memory() -> Result<(), String> {
+    // SAFETY: mlockall has no memory-safety preconditions.
+    let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "mlockall refused ({}): run as root, grant CAP_IPC_LOCK, or raise RLIMIT_MEMLOCK \
+             (ulimit -l)",
+            std::io::Error::last_os_error()
+        ))
+    }
+}
+
+/// Touches `bytes` of stack so the pages are mapped before the real-time loop needs them.
+#[inline(never)]
+pub fn prefault_stack(bytes: usize) {
+    const CHUNK: usize = 16 * 1024;
+    fn touch(remaining: usize) {
+        let mut buf = [0u8; CHUNK];
+        // Keep the write from being optimised away.
+        std::hint::black_box(&mut buf);
+        if remaining > CHUNK {
+            touch(remaining - CHUNK);
+        }
+    }
+    touch(bytes);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_nonexistent_cpu_degrades_to_a_warning() {
+        let out = std::thread::spawn(|| {
+            RtSetup {
+                cpu: Some(100_000),
+                ..Default::default()
+            }
+            .apply()
+        })
+        .join()
+        .unwrap();
+        assert_eq!(out.pinned_cpu, None);
+        assert_eq!(out.warnings.len(), 1);
+        assert!(out.warnings[0].contains("CPU 100000"), "{:?}", out.warnings);
+    }
+
+    #[test]
+    fn fifo_is_granted_or_refused_with_the_kernel_agreeing() {
+        // In a thread of its own so the test runner's threads keep their policy.
+        let (out, sched) = std::thread::spawn(|| {
+            let out = RtSetup {
+                cpu: Some(0),
+                fifo_priority: Some(10),
+                prefault_stack_bytes: 64 * 1024,
+                ..Default::default()
+            }
+            .apply();
+            (out, current_scheduling())
+        })
+        .join()
+        .unwrap();
+        assert_eq!(out.pinned_cpu, Some(0));
+        match out.fifo_priority {
+            Some(p) => assert_eq!(sched, (libc::SCHED_FIFO, p as i32)),
+            None => {
+                assert_ne!(sched.0, libc::SCHED_FIFO);
+                assert!(out.warnings.iter().any(|w| w.contains("SCHED_FIFO")));
+            }
+        }
+    }
+
+    #[test]
+    fn an_invalid_priority_is_refused_with_a_message() {
+        let e = set_fifo_priority(200).unwrap_err();
+        assert!(e.contains("200"), "{e}");
+    }
+}

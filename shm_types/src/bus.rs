@@ -1,0 +1,393 @@
+//! The bus: service names, QoS and the layout-version check, in one place.
+
+use crate::messages::*;
+use crate::{LAYOUT_VERSION, monotonic_ns};
+use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
+use iceoryx2::service::port_factory::PortFactory as _;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+/// Environment variable naming the bus root (default `apf`): every service is `<root>/<topic>`.
+/// Two process sets (two simulated robots, parallel tests) on one machine use different roots.
+pub const BUS_ROOT_ENV: &str = "APF_BUS";
+
+const LAYOUT_KEY: &str = "apf.layout_version";
+
+/// Errors opening the bus or one of its services.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    /// The iceoryx2 node could not be created.
+    #[error("cannot create the iceoryx2 node '{node}': {detail}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// A service name or attribute was not representable.
+    #[error("invalid service name or attribute '{0}'")]
+    InvalidName(String),
+    /// The service exists with another layout version: the processes were built from different
+    /// versions of `shm_types` and must not exchange data.
+    #[error(
+        "service '{service}' was created with message layout version {found}, this process uses \
+         version {ours}: rebuild and restart every process of the set from one version"
+    )]
+    LayoutMismatch {
+        /// Service name.
+        service: String,
+        /// Version found on the existing service.
+        found: String,
+        /// This process's version.
+        ours: u32,
+    },
+    /// Opening or creating the service failed.
+    #[error("cannot open or create service '{service}': {detail}")]
+    Service {
+        /// Service name.
+        service: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// A publisher or subscriber port could not be created.
+    #[error("cannot create a {port} on '{service}': {detail}")]
+    Port {
+        /// "publisher" or "subscriber".
+        port: &'static str,
+        /// Service name.
+        service: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+}
+
+/// Errors on the hot path: small and `Copy`, no strings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PublishError {
+    /// No sample could be loaned (all in use by slow subscribers).
+    #[error("no shared-memory sample could be loaned")]
+    Loan,
+    /// The sample could not be delivered.
+    #[error("the sample could not be sent")]
+    Send,
+    /// Receiving failed (connection corrupted).
+    #[error("the sample could not be received")]
+    Receive,
+}
+
+/// A connection to the process set's shared memory: one iceoryx2 node plus the bus root.
+pub struct Bus {
+    node: Node<ipc::Service>,
+    root: String,
+    layout_version: u32,
+}
+
+impl core::fmt::Debug for Bus {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Bus")
+            .field("root", &self.root)
+            .field("layout_version", &self.layout_version)
+            .finish()
+    }
+}
+
+impl Bus {
+    /// Opens the bus named by `$APF_BUS` (default `apf`) as node `node_name`.
+    pub fn from_env(node_name: &str) -> Result<Bus, BusError> {
+        let root = std::env::var(BUS_ROOT_ENV).unwrap_or_else(|_| "apf".to_string());
+        Bus::new(&root, node_name)
+    }
+
+    /// Opens the bus with root `root` as node `node_name`.
+    pub fn new(root: &str, node_name: &str) -> Result<Bus, BusError> {
+        Bus::with_layout_version(root, node_name, LAYOUT_VERSION)
+    }
+
+    /// Like [`Bus::new`] but claiming another layout version. Only for tests that prove a
+    /// mismatch is refused; real processes always use [`LAYOUT_VERSION`].
+    #[doc(hidden)]
+    pub fn with_layout_version(
+        root: &str,
+        node_name: &str,
+        layout_version: u32,
+    ) -> Result<Bus, BusError> {
+        quiet_iceoryx_logs();
+        let name =
+            NodeName::new(node_name).map_err(|_| BusError::InvalidName(node_name.to_string()))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            // We handle SIGINT/SIGTERM ourselves (orderly stop: damping first).
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| BusError::Node {
+                node: node_name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Bus {
+            node,
+            root: root.to_string(),
+            layout_version,
+        })
+    }
+
+    /// The bus root.
+    pub fn root(&self) -> &str {
+        &self.root
+    }
+
+    /// The underlying iceoryx2 node (for event services, waitsets and dead-node cleanup).
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    /// Full service name of a topic.
+    pub fn service_name(&self, topic: &str) -> String {
+        format!("{}/{}", self.root, topic)
+    }
+
+    /// IMU samples, from sensing.
+    pub fn imu(&self) -> Result<PubSub<ImuSample>, BusError> {
+        self.open()
+    }
+    /// Joystick state, from sensing.
+    pub fn joystick(&self) -> Result<PubSub<JoystickState>, BusError> {
+        self.open()
+    }
+    /// Joint state, from the motor bus.
+    pub fn joint_state(&self) -> Result<PubSub<JointState>, BusError> {
+        self.open()
+    }
+    /// Joint commands, from control.
+    pub fn joint_command(&self) -> Result<PubSub<JointCommand>, BusError> {
+        self.open()
+    }
+    /// Policy actions, from inference.
+    pub fn policy_action(&self) -> Result<PubSub<PolicyAction>, BusError> {
+        self.open()
+    }
+    /// Control status, from control.
+    pub fn control_status(&self) -> Result<PubSub<ControlStatus>, BusError> {
+        self.open()
+    }
+    /// Latency snapshots, from every process that measures a stage.
+    pub fn latency(&self) -> Result<PubSub<LatencySnapshot>, BusError> {
+        self.open()
+    }
+    /// Heartbeats, from every process.
+    pub fn heartbeat(&self) -> Result<PubSub<Heartbeat>, BusError> {
+        self.open()
+    }
+
+    /// Opens or creates the service of message type `M` with its QoS and the layout-version
+    /// attribute. Public so generic code (the logger) can iterate over types; prefer the named
+    /// functions above.
+    pub fn open<M: Message>(&self) -> Result<PubSub<M>, BusError> {
+        let service = self.service_name(M::TOPIC);
+        let name =
+            ServiceName::new(&service).map_err(|_| BusError::InvalidName(service.clone()))?;
+        let key = AttributeKey::try_from(LAYOUT_KEY)
+            .map_err(|_| BusError::InvalidName(LAYOUT_KEY.to_string()))?;
+        let ours = self.layout_version.to_string();
+        let value = AttributeValue::try_from(ours.as_str())
+            .map_err(|_| BusError::InvalidName(ours.clone()))?;
+        let verifier = AttributeVerifier::new()
+            .require(&key, &value)
+            .map_err(|_| BusError::InvalidName(LAYOUT_KEY.to_string()))?;
+        let qos = M::QOS;
+        let builder = || {
+            self.node
+                .service_builder(&name)
+                .publish_subscribe::<M>()
+                .history_size(qos.history_size)
+                .subscriber_max_buffer_size(qos.subscriber_max_buffer_size)
+                .max_publishers(qos.max_publishers)
+                .max_subscribers(qos.max_subscribers)
+                .max_nodes(32)
+                .enable_safe_overflow(true)
+        };
+        match builder().open_or_create_with_attributes(&verifier) {
+            Ok(factory) => Ok(PubSub {
+                factory,
+                service,
+                layout_version: self.layout_version,
+            }),
+            Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                PublishSubscribeOpenError::IncompatibleAttributes,
+            )) => {
+                // Read the version the service was created with, to say what disagrees.
+                let found = builder()
+                    .open()
+                    .ok()
+                    .and_then(|f| {
+                        let attrs = f.attributes();
+                        attrs.key_value(&key, 0).map(|v| v.to_string())
+                    })
+                    .unwrap_or_else(|| "unknown".to_string());
+                Err(BusError::LayoutMismatch {
+                    service,
+                    found,
+                    ours: self.layout_version,
+                })
+            }
+            Err(e) => Err(BusError::Service {
+                service,
+                detail: format!("{e:?}"),
+            }),
+        }
+    }
+}
+
+/// One opened service: makes publishers and subscribers of `M`.
+pub struct PubSub<M: Message> {
+    factory: PortFactory<ipc::Service, M, ()>,
+    service: String,
+    layout_version: u32,
+}
+
+impl<M: Message> core::fmt::Debug for PubSub<M> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("PubSub")
+            .field("service", &self.service)
+            .finish()
+    }
+}
+
+impl<M: Message> PubSub<M> {
+    /// Full service name.
+    pub fn service_name(&self) -> &str {
+        &self.service
+    }
+
+    /// A publisher that stamps headers as `id`.
+    pub fn publisher(&self, id: PublisherId) -> Result<Publisher<M>, BusError> {
+        let inner = self
+            .factory
+            .publisher_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                port: "publisher",
+                service: self.service.clone(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Publisher {
+            inner,
+            seq: 0,
+            id,
+            layout_version: self.layout_version,
+        })
+    }
+
+    /// A subscriber that keeps at most `buffer` unread samples (1 = always the newest; the
+    /// logger asks for the service maximum so it misses nothing). Clamped to the QoS maximum.
+    pub fn subscriber(&self, buffer: usize) -> Result<Subscriber<M>, BusError> {
+        let buffer = buffer.clamp(1, M::QOS.subscriber_max_buffer_size);
+        let inner = self
+            .factory
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| BusError::Port {
+                port: "subscriber",
+                service: self.service.clone(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Subscriber { inner })
+    }
+}
+
+/// Publishes `M`, stamping the header.
+pub struct Publisher<M: Message> {
+    inner: iceoryx2::port::publisher::Publisher<ipc::Service, M, ()>,
+    seq: u64,
+    id: PublisherId,
+    layout_version: u32,
+}
+
+impl<M: Message> core::fmt::Debug for Publisher<M> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Publisher")
+            .field("topic", &M::TOPIC)
+            .field("seq", &self.seq)
+            .finish()
+    }
+}
+
+impl<M: Message> Publisher<M> {
+    /// Publishes `msg` with `sample_time_ns`, stamping sequence number, publish time (now),
+    /// publisher id and layout version. Returns the header as sent. Does not allocate.
+    pub fn publish(&mut self, msg: M, sample_time_ns: u64) -> Result<Header, PublishError> {
+        self.publish_at(msg, sample_time_ns, monotonic_ns())
+    }
+
+    /// Like [`Publisher::publish`] with an explicit publish time (tests with a mock clock).
+    pub fn publish_at(
+        &mut self,
+        mut msg: M,
+        sample_time_ns: u64,
+        publish_time_ns: u64,
+    ) -> Result<Header, PublishError> {
+        self.seq += 1;
+        let header = msg.header_mut();
+        header.seq = self.seq;
+        header.sample_time_ns = sample_time_ns;
+        header.publish_time_ns = publish_time_ns;
+        header.publisher = self.id;
+        header.layout_version = self.layout_version;
+        let header = *header;
+        let sample = self.inner.loan_uninit().map_err(|_| PublishError::Loan)?;
+        sample
+            .write_payload(msg)
+            .send()
+            .map_err(|_| PublishError::Send)?;
+        Ok(header)
+    }
+
+    /// Sequence number of the last published sample.
+    pub fn last_seq(&self) -> u64 {
+        self.seq
+    }
+}
+
+/// Receives `M`.
+pub struct Subscriber<M: Message> {
+    inner: iceoryx2::port::subscriber::Subscriber<ipc::Service, M, ()>,
+}
+
+impl<M: Message> core::fmt::Debug for Subscriber<M> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Subscriber")
+            .field("topic", &M::TOPIC)
+            .finish()
+    }
+}
+
+impl<M: Message> Subscriber<M> {
+    /// The next unread sample, oldest first.
+    pub fn recv(&self) -> Result<Option<M>, PublishError> {
+        match self.inner.receive() {
+            Ok(Some(sample)) => Ok(Some(*sample.payload())),
+            Ok(None) => Ok(None),
+            Err(_) => Err(PublishError::Receive),
+        }
+    }
+
+    /// Drains the buffer and returns the newest sample, if any arrived.
+    pub fn latest(&self) -> Result<Option<M>, PublishError> {
+        let mut newest = None;
+        while let Some(m) = self.recv()? {
+            newest = Some(m);
+        }
+        Ok(newest)
+    }
+}
+
+fn quiet_iceoryx_logs() {
+    // iceoryx2 warns in every process that no config file was loaded; that is expected.
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+    });
+}

@@ -1,0 +1,101 @@
+//! Every message the Agile-PF process set exchanges over iceoryx2 shared memory, and the one
+//! place where service names and quality-of-service settings are defined.
+//!
+//! What this crate is for:
+//! - the wire layout of each message (`#[repr(C)]`, [`ZeroCopySend`], an explicit type name,
+//!   a compile-time size check), all sharing one [`Header`] with the stamps latency is computed
+//!   from: sequence number, the monotonic time the data was *sampled*, the time it was
+//!   *published*, the publisher id and the [`LAYOUT_VERSION`];
+//! - [`Bus`]: one function per service ([`Bus::imu`], [`Bus::joint_state`], ...) that opens or
+//!   creates it with its QoS, so no two processes can disagree on a setting. A process built
+//!   with another layout version is refused with [`BusError::LayoutMismatch`].
+//!
+//! What it must never do: allocate or block on the publish/receive path, or know anything about
+//! the services that use it (it sits at the bottom of the dependency graph).
+//!
+//! ```no_run
+//! use shm_types::{Bus, JointState, monotonic_ns};
+//!
+//! let bus = Bus::from_env("sensing")?;
+//! let mut publisher = bus.joint_state()?.publisher(shm_types::PublisherId::MOTOR_BUS)?;
+//! let sampled = monotonic_ns();
+//! publisher.publish(JointState::default(), sampled)?;
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+mod bus;
+mod messages;
+
+pub use bus::{Bus, BusError, PubSub, PublishError, Publisher, Subscriber};
+pub use messages::*;
+
+/// Layout version of every message in this crate. Bump it on any change to a message's fields,
+/// their order or their meaning: processes with different versions refuse to connect.
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// Number of actuated joints on Agile-PF.
+pub const JOINT_COUNT: usize = 6;
+
+/// Joint names in the order used in every array of six in this crate.
+pub const JOINT_NAMES: [&str; JOINT_COUNT] = [
+    "l_hip_abad",
+    "l_hip_pitch",
+    "l_knee",
+    "r_hip_abad",
+    "r_hip_pitch",
+    "r_knee",
+];
+
+/// The project's one time base: `CLOCK_MONOTONIC` in nanoseconds. Every stamp in every header
+/// is on this clock, so stamps from different processes on one machine compare directly.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC is always supported on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Writes `s` into a fixed, NUL-padded byte array (truncating at a char boundary).
+pub fn fixed_str<const N: usize>(s: &str) -> [u8; N] {
+    let mut out = [0u8; N];
+    let mut end = s.len().min(N);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    out[..end].copy_from_slice(&s.as_bytes()[..end]);
+    out
+}
+
+/// Reads a NUL-padded byte array written by [`fixed_str`].
+pub fn str_from_fixed(bytes: &[u8]) -> &str {
+    let end = bytes.iter().position(|b| *b == 0).unwrap_or(bytes.len());
+    match std::str::from_utf8(&bytes[..end]) {
+        Ok(s) => s,
+        Err(e) => std::str::from_utf8(&bytes[..e.valid_up_to()]).unwrap_or(""),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fixed_strings_round_trip_and_truncate_at_char_boundaries() {
+        let a: [u8; 8] = fixed_str("inference");
+        assert_eq!(str_from_fixed(&a), "inferenc");
+        let b: [u8; 4] = fixed_str("aé");
+        assert_eq!(str_from_fixed(&b), "aé");
+        let c: [u8; 2] = fixed_str("aé");
+        assert_eq!(str_from_fixed(&c), "a");
+    }
+
+    #[test]
+    fn monotonic_clock_does_not_go_back() {
+        let a = monotonic_ns();
+        let b = monotonic_ns();
+        assert!(b >= a);
+    }
+}
