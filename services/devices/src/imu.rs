@@ -1,0 +1,385 @@
+//! The IMU driver trait, the HiPNUC serial driver behind it, and a scripted fake.
+
+use std::collections::VecDeque;
+use std::io::{self, Read};
+use std::time::{Duration, Instant};
+
+use crate::clock::{Clock, MonotonicClock};
+use crate::error::{DeviceError, ErrorKind};
+use crate::hipnuc::{Decoder, Packet};
+use crate::link::{LinkFault, LinkStats, ReadStep, read_step};
+use crate::serial::{SerialOpenError, TTYPort, open_serial};
+
+/// One IMU measurement in SI units.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ImuSample {
+    /// Specific force, m/s².
+    pub accel_mps2: [f32; 3],
+    /// Angular rate, rad/s.
+    pub gyro_radps: [f32; 3],
+    /// Magnetic field, µT.
+    pub mag_ut: [f32; 3],
+    /// Roll, pitch, yaw in radians (the device's Euler convention).
+    pub euler_rad: [f32; 3],
+    /// Orientation quaternion w, x, y, z (body to navigation frame).
+    pub quat_wxyz: [f32; 4],
+    /// Sensor temperature, °C.
+    pub temperature_c: f32,
+    /// Barometric pressure, Pa.
+    pub pressure_pa: f32,
+    /// The device's own clock, ms (wraps after 49.7 days).
+    pub device_time_ms: u32,
+    /// Device status bits, passed through.
+    pub status: u16,
+}
+
+/// A sample and the host time its last byte was read.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuReading {
+    /// The measurement.
+    pub sample: ImuSample,
+    /// `CLOCK_MONOTONIC` ns when the read that completed the frame returned.
+    pub host_time_ns: u64,
+}
+
+/// An inertial measurement unit.
+pub trait Imu {
+    /// The driver's error.
+    type Error: DeviceError;
+    /// Block until the next valid sample, or fail with [`ErrorKind::Timeout`] when none came
+    /// within the driver's timeout. Corrupt input is counted and skipped, never returned.
+    fn read_sample(&mut self) -> Result<ImuReading, Self::Error>;
+    /// Link counters since the driver was created.
+    fn link_stats(&self) -> LinkStats;
+}
+
+/// Error from [`Imu::read_sample`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum ImuReadError {
+    /// No valid frame within the timeout.
+    #[error("no valid IMU sample within {timeout_ms} ms")]
+    Timeout {
+        /// The driver's timeout.
+        timeout_ms: u64,
+    },
+    /// The device went away; reopen it.
+    #[error("IMU link disconnected")]
+    Disconnected,
+    /// Any other transport failure.
+    #[error("IMU link I/O error: {0:?}")]
+    Io(io::ErrorKind),
+}
+
+impl DeviceError for ImuReadError {
+    fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Timeout { .. } => ErrorKind::Timeout,
+            Self::Disconnected => ErrorKind::Disconnected,
+            Self::Io(_) => ErrorKind::Io,
+        }
+    }
+}
+
+/// HiPNUC IMU (HI14M0) on any byte transport: a serial port, a pty, a file.
+///
+/// The transport should return from `read` within its own timeout (serial ports and ptys
+/// opened with [`open_serial`] do); the driver's timeout is checked between reads.
+#[derive(Debug)]
+pub struct HipnucImu<T, C = MonotonicClock> {
+    transport: T,
+    clock: C,
+    decoder: Decoder,
+    timeout: Duration,
+    last_read_ns: u64,
+    disconnected: bool,
+}
+
+/// HI14M0 default baud rate (ignored by USB CDC and ptys).
+pub const HIPNUC_DEFAULT_BAUD: u32 = 921_600;
+
+impl HipnucImu<TTYPort> {
+    /// Open the serial device at `path` (e.g. `/dev/ttyUSB0` or a simulator's pty).
+    pub fn open(path: &str, timeout: Duration) -> Result<Self, SerialOpenError> {
+        let port = open_serial(path, HIPNUC_DEFAULT_BAUD, timeout)?;
+        Ok(Self::new(port, timeout))
+    }
+}
+
+impl<T: Read> HipnucImu<T> {
+    /// A driver that owns `transport` and stamps arrivals on `CLOCK_MONOTONIC`.
+    pub fn new(transport: T, timeout: Duration) -> Self {
+        Self::with_clock(transport, timeout, MonotonicClock)
+    }
+}
+
+impl<T: Read, C: Clock> HipnucImu<T, C> {
+    /// A driver with an injected clock.
+    pub fn with_clock(transport: T, timeout: Duration, clock: C) -> Self {
+        Self {
+            transport,
+            clock,
+            decoder: Decoder::new(),
+            timeout,
+            last_read_ns: 0,
+            disconnected: false,
+        }
+    }
+
+    /// Give the transport back.
+    pub fn release(self) -> T {
+        self.transport
+    }
+
+    fn timeout_error(&self) -> ImuReadError {
+        ImuReadError::Timeout {
+            timeout_ms: self.timeout.as_millis().try_into().unwrap_or(u64::MAX),
+        }
+    }
+}
+
+impl<T: Read, C: Clock> Imu for HipnucImu<T, C> {
+    type Error = ImuReadError;
+
+    fn read_sample(&mut self) -> Result<ImuReading, ImuReadError> {
+        if self.disconnected {
+            return Err(ImuReadError::Disconnected);
+        }
+        let started = Instant::now();
+        // 256 bytes: three frames, well below the 512 the drained decoder always accepts.
+        let mut chunk = [0u8; 256];
+        loop {
+            if let Some(Packet::Hi91(p)) = self.decoder.next_packet() {
+                return Ok(ImuReading {
+                    sample: p.to_sample(),
+                    host_time_ns: self.last_read_ns,
+                });
+            }
+            if started.elapsed() >= self.timeout {
+                return Err(self.timeout_error());
+            }
+            match read_step(&mut self.transport, &mut chunk) {
+                Ok(ReadStep::Data(n)) => {
+                    self.last_read_ns = self.clock.now_ns();
+                    let taken = self.decoder.feed(&chunk[..n]);
+                    debug_assert_eq!(taken, n, "a drained decoder takes 512 bytes");
+                }
+                Ok(ReadStep::NoData) => {}
+                Err(LinkFault::Disconnected) => {
+                    self.disconnected = true;
+                    return Err(ImuReadError::Disconnected);
+                }
+                Err(LinkFault::Io(kind)) => return Err(ImuReadError::Io(kind)),
+            }
+        }
+    }
+
+    fn link_stats(&self) -> LinkStats {
+        let s = self.decoder.stats();
+        LinkStats {
+            frames: s.packets,
+            crc_errors: s.crc_errors,
+            framing_errors: s.framing_errors,
+            unknown: s.unknown_packets,
+            rejected: 0,
+            lost: 0,
+            discarded_bytes: s.discarded_bytes,
+        }
+    }
+}
+
+/// One step of a [`ScriptedImu`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum ImuStep {
+    /// The next read returns this sample.
+    Sample(ImuSample),
+    /// A corrupt frame arrives: counted as a CRC error, skipped.
+    CorruptFrame,
+    /// `n` garbage bytes arrive: counted as discarded, skipped.
+    Garbage(u64),
+    /// The next read times out.
+    Timeout,
+    /// The device goes away; this and every later read fail with `Disconnected`.
+    Disconnect,
+}
+
+/// A scripted IMU peer (embedded-hal-mock style): each read plays the next steps of the
+/// script. A read past the end of the script panics; so does dropping it before
+/// [`ScriptedImu::done`] was called with steps left.
+#[derive(Debug)]
+pub struct ScriptedImu<C = MonotonicClock> {
+    steps: VecDeque<ImuStep>,
+    stats: LinkStats,
+    clock: C,
+    disconnected: bool,
+    done_called: bool,
+}
+
+impl ScriptedImu {
+    /// A fake that plays `steps`, stamping on `CLOCK_MONOTONIC`.
+    pub fn new(steps: impl IntoIterator<Item = ImuStep>) -> Self {
+        Self::with_clock(steps, MonotonicClock)
+    }
+}
+
+impl<C: Clock> ScriptedImu<C> {
+    /// A fake with an injected clock.
+    pub fn with_clock(steps: impl IntoIterator<Item = ImuStep>, clock: C) -> Self {
+        Self {
+            steps: steps.into_iter().collect(),
+            stats: LinkStats::default(),
+            clock,
+            disconnected: false,
+            done_called: false,
+        }
+    }
+
+    /// Assert that the whole script was played.
+    pub fn done(&mut self) {
+        self.done_called = true;
+        assert!(
+            self.steps.is_empty(),
+            "ScriptedImu: {} step(s) not played: {:?}",
+            self.steps.len(),
+            self.steps
+        );
+    }
+}
+
+impl<C> Drop for ScriptedImu<C> {
+    fn drop(&mut self) {
+        if !std::thread::panicking() && !self.done_called {
+            assert!(
+                self.steps.is_empty(),
+                "ScriptedImu dropped with steps left: {:?}",
+                self.steps
+            );
+        }
+    }
+}
+
+impl<C: Clock> Imu for ScriptedImu<C> {
+    type Error = ImuReadError;
+
+    fn read_sample(&mut self) -> Result<ImuReading, ImuReadError> {
+        if self.disconnected {
+            return Err(ImuReadError::Disconnected);
+        }
+        loop {
+            match self.steps.pop_front() {
+                None => panic!("ScriptedImu: read_sample called after the script ended"),
+                Some(ImuStep::Sample(sample)) => {
+                    self.stats.frames += 1;
+                    return Ok(ImuReading {
+                        sample,
+                        host_time_ns: self.clock.now_ns(),
+                    });
+                }
+                Some(ImuStep::CorruptFrame) => self.stats.crc_errors += 1,
+                Some(ImuStep::Garbage(n)) => self.stats.discarded_bytes += n,
+                Some(ImuStep::Timeout) => return Err(ImuReadError::Timeout { timeout_ms: 0 }),
+                Some(ImuStep::Disconnect) => {
+                    self.disconnected = true;
+                    return Err(ImuReadError::Disconnected);
+                }
+            }
+        }
+    }
+
+    fn link_stats(&self) -> LinkStats {
+        self.stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::hipnuc::{Hi91, encode_hi91_frame};
+    use std::cell::Cell;
+
+    /// A mock clock that advances 1 µs per reading.
+    struct StepClock(Cell<u64>);
+    impl Clock for StepClock {
+        fn now_ns(&self) -> u64 {
+            self.0.set(self.0.get() + 1000);
+            self.0.get()
+        }
+    }
+
+    /// A reader that hands out its bytes in fixed pieces, then reports a timeout forever.
+    struct Pieces {
+        data: Vec<u8>,
+        at: usize,
+        piece: usize,
+    }
+    impl Read for Pieces {
+        fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+            if self.at >= self.data.len() {
+                return Err(io::ErrorKind::TimedOut.into());
+            }
+            let n = self.piece.min(buf.len()).min(self.data.len() - self.at);
+            buf[..n].copy_from_slice(&self.data[self.at..self.at + n]);
+            self.at += n;
+            Ok(n)
+        }
+    }
+
+    #[test]
+    fn samples_carry_the_arrival_time_of_their_last_byte() {
+        let mut data = Vec::new();
+        for t in [10u32, 12, 14] {
+            data.extend_from_slice(&encode_hi91_frame(&Hi91 {
+                system_time_ms: t,
+                ..Hi91::default()
+            }));
+        }
+        // 82-byte frames in 50-byte reads: frame 1 completes in read 2, frame 2 in read 4,
+        // frame 3 in read 5 (the last, 46 bytes).
+        let src = Pieces {
+            data,
+            at: 0,
+            piece: 50,
+        };
+        let mut imu =
+            HipnucImu::with_clock(src, Duration::from_millis(20), StepClock(Cell::new(0)));
+        let a = imu.read_sample().unwrap();
+        let b = imu.read_sample().unwrap();
+        let c = imu.read_sample().unwrap();
+        assert_eq!(
+            [
+                a.sample.device_time_ms,
+                b.sample.device_time_ms,
+                c.sample.device_time_ms
+            ],
+            [10, 12, 14]
+        );
+        assert_eq!(
+            [a.host_time_ns, b.host_time_ns, c.host_time_ns],
+            [2000, 4000, 5000]
+        );
+        let err = imu.read_sample().unwrap_err();
+        assert_eq!(err.kind(), ErrorKind::Timeout);
+        assert_eq!(imu.link_stats().frames, 3);
+    }
+
+    #[test]
+    fn eof_is_a_sticky_disconnection() {
+        let mut imu = HipnucImu::new(io::Cursor::new(vec![1u8, 2, 3]), Duration::from_millis(20));
+        assert_eq!(imu.read_sample().unwrap_err(), ImuReadError::Disconnected);
+        assert_eq!(imu.read_sample().unwrap_err(), ImuReadError::Disconnected);
+        assert_eq!(imu.link_stats().discarded_bytes, 3);
+    }
+
+    #[test]
+    #[should_panic(expected = "not played")]
+    fn the_fake_complains_about_unplayed_steps() {
+        let mut imu = ScriptedImu::new([ImuStep::Timeout]);
+        imu.done();
+    }
+
+    #[test]
+    #[should_panic(expected = "after the script ended")]
+    fn the_fake_complains_about_unexpected_reads() {
+        let mut imu = ScriptedImu::new([]);
+        let _ = imu.read_sample();
+    }
+}
