@@ -1,0 +1,369 @@
+//! The `apf gap` subcommands: `diagnose`, `selftest`, `excite`.
+//!
+//! `apf` mounts [`GapCommand`] as its `gap` subcommand and calls [`run`]; the `apf-gap`
+//! binary of this crate runs the same commands on its own.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+
+use crate::data::Recording;
+use crate::diagnose::{DiagnoseOptions, diagnose};
+use crate::effects::Effect;
+use crate::excite::{ExciteConfig, JointRange, excitation, to_csv};
+use crate::plant::{ParamKey, Plant};
+use crate::report::Report;
+use crate::selftest::{SelftestConfig, describe, make_case, score};
+
+/// `apf gap …`
+#[derive(Debug, clap::Subcommand)]
+pub enum GapCommand {
+    /// Say where the sim-to-real gap lies, which effect causes it, and how far it shrinks.
+    Diagnose(DiagnoseArgs),
+    /// Diagnose generated data with a hidden effect, blind, and score the answer.
+    Selftest(SelftestArgs),
+    /// Write an excitation trajectory (sine segments 1–3 Hz, chirp, steps) for the joints.
+    Excite(ExciteArgs),
+}
+
+/// `apf gap diagnose`
+#[derive(Debug, clap::Args)]
+pub struct DiagnoseArgs {
+    /// Plant model (`PLANT.toml`).
+    #[arg(long)]
+    pub plant: PathBuf,
+    /// Fit recording (CSV from `apf log export`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Held-out recording; without it, interleaved blocks of the fit data are held out.
+    #[arg(long)]
+    pub heldout: Option<PathBuf>,
+    /// Where to write the JSON report.
+    #[arg(long)]
+    pub json: PathBuf,
+    /// Where to write the HTML report with plots.
+    #[arg(long)]
+    pub html: Option<PathBuf>,
+    /// Worker threads (default: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+/// `apf gap selftest`
+#[derive(Debug, clap::Args)]
+pub struct SelftestArgs {
+    /// Effects to hide: `all` (every effect and the no-effect case), `none`, or names.
+    #[arg(long, default_value = "all", value_delimiter = ',')]
+    pub effect: Vec<String>,
+    /// Random cases per effect.
+    #[arg(long, default_value_t = 3)]
+    pub cases: u64,
+    /// First seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Fit recording length, s.
+    #[arg(long, default_value_t = 60.0)]
+    pub duration: f64,
+    /// Joints (first n of the robot's six).
+    #[arg(long, default_value_t = 6)]
+    pub joints: usize,
+    /// Write every case's plant, data and answer into this folder.
+    #[arg(long)]
+    pub keep: Option<PathBuf>,
+    /// Write the scores as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `apf gap excite`
+#[derive(Debug, clap::Args)]
+pub struct ExciteArgs {
+    /// Plant model: joints, velocity limits and `q_min`/`q_max` (and optional `q_home`).
+    #[arg(long)]
+    pub plant: PathBuf,
+    /// Where to write the trajectory CSV (`t`, `<joint>.q_des`).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Joints to move (default: all in the plant); the others hold home.
+    #[arg(long, value_delimiter = ',')]
+    pub joints: Vec<String>,
+    /// Largest excursion from home, rad.
+    #[arg(long, default_value_t = 0.25)]
+    pub amplitude: f64,
+    /// Sample rate, Hz.
+    #[arg(long, default_value_t = 200.0)]
+    pub rate_hz: f64,
+    /// Total duration, s (the segments are scaled to fit).
+    #[arg(long, default_value_t = 60.0)]
+    pub duration: f64,
+}
+
+/// A progress bar on stderr, drawn only on a terminal and at most ten times a second.
+#[derive(Debug)]
+pub struct Bar {
+    enabled: bool,
+    last: Mutex<Option<Instant>>,
+}
+
+impl Bar {
+    /// A bar that draws when stderr is a terminal.
+    pub fn new() -> Self {
+        Bar {
+            enabled: std::io::stderr().is_terminal(),
+            last: Mutex::new(None),
+        }
+    }
+
+    /// Draw `fraction` with a note.
+    pub fn update(&self, fraction: f64, note: &str) {
+        if !self.enabled {
+            return;
+        }
+        let mut last = self.last.lock().unwrap_or_else(|e| e.into_inner());
+        let now = Instant::now();
+        if last.is_some_and(|l| now.duration_since(l).as_millis() < 100) && fraction < 1.0 {
+            return;
+        }
+        *last = Some(now);
+        let width = 30;
+        let filled = ((fraction.clamp(0.0, 1.0)) * width as f64).round() as usize;
+        let note: String = note.chars().take(40).collect();
+        eprint!(
+            "\r[{}{}] {:3.0}% {note:<40}",
+            "#".repeat(filled),
+            ".".repeat(width - filled),
+            100.0 * fraction
+        );
+        let _ = std::io::stderr().flush();
+    }
+
+    /// Clear the line.
+    pub fn finish(&self) {
+        if self.enabled {
+            eprint!("\r{:80}\r", "");
+        }
+    }
+}
+
+impl Default for Bar {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn read(path: &Path) -> anyhow::Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
+}
+
+fn write(path: &Path, text: &str) -> anyhow::Result<()> {
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+fn load_plant(path: &Path) -> anyhow::Result<Plant> {
+    let plant = Plant::from_toml_str(&read(path)?)
+        .with_context(|| format!("plant file {}", path.display()))?;
+    for k in &plant.ignored_keys {
+        tracing::warn!(file = %path.display(), key = %k, "key is not part of the plant model; ignored");
+    }
+    Ok(plant)
+}
+
+fn load_csv(path: &Path) -> anyhow::Result<Recording> {
+    Recording::parse_csv(&read(path)?).with_context(|| format!("CSV {}", path.display()))
+}
+
+/// Run one `apf gap` command. `Ok(false)`: it ran but found a failure (a selftest case).
+pub fn run(cmd: GapCommand) -> anyhow::Result<bool> {
+    match cmd {
+        GapCommand::Diagnose(a) => run_diagnose(a).map(|_| true),
+        GapCommand::Selftest(a) => run_selftest(a),
+        GapCommand::Excite(a) => run_excite(a).map(|_| true),
+    }
+}
+
+fn run_diagnose(a: DiagnoseArgs) -> anyhow::Result<()> {
+    let plant = load_plant(&a.plant)?;
+    let fit = load_csv(&a.data)?;
+    let held = a.heldout.as_deref().map(load_csv).transpose()?;
+    for j in &plant.joints {
+        if fit.joint(&j.name).is_none() {
+            tracing::warn!(joint = %j.name, "plant joint has no columns in the data; skipped");
+        }
+    }
+    let opts = DiagnoseOptions {
+        threads: a.threads,
+        ..DiagnoseOptions::default()
+    };
+    let bar = Bar::new();
+    let start = Instant::now();
+    let d = diagnose(&plant, &fit, held.as_ref(), &opts, &|f, w| bar.update(f, w))
+        .with_context(|| format!("diagnosing {}", a.data.display()))?;
+    bar.finish();
+    let report = Report::from_diagnosis(&d);
+    write(&a.json, &report.to_json())?;
+    if let Some(h) = &a.html {
+        write(h, &crate::html::render(&d, &fit, held.as_ref()))?;
+    }
+    eprintln!("{}", d.heldout.describe());
+    eprintln!("{}", d.summary);
+    for e in &d.effects {
+        eprintln!(
+            "  {:<12} {:<40} {} = {:.5}  held-out rms {:.5} -> {:.5} rad",
+            e.effect.name(),
+            e.joints.join(","),
+            e.effect.key().as_str(),
+            e.value,
+            e.heldout_rms.0,
+            e.heldout_rms.1
+        );
+    }
+    eprintln!(
+        "held-out rms: nominal {:.5} rad, corrected {:.5} rad ({:.1} s)",
+        d.heldout_rms.0,
+        d.heldout_rms.1,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn run_selftest(a: SelftestArgs) -> anyhow::Result<bool> {
+    let mut hidden: Vec<Option<Effect>> = Vec::new();
+    for name in &a.effect {
+        match name.as_str() {
+            "all" => {
+                hidden.extend(Effect::ALL.iter().map(|e| Some(*e)));
+                hidden.push(None);
+            }
+            "none" => hidden.push(None),
+            n => hidden.push(Some(
+                Effect::parse(n).with_context(|| format!("--effect: unknown effect `{n}`"))?,
+            )),
+        }
+    }
+    let cfg = SelftestConfig {
+        duration_s: a.duration,
+        joints: a.joints,
+        ..SelftestConfig::default()
+    };
+    if let Some(k) = &a.keep {
+        std::fs::create_dir_all(k).with_context(|| format!("creating {}", k.display()))?;
+    }
+    let opts = DiagnoseOptions::default();
+    let mut rows = Vec::new();
+    let mut failed = 0;
+    println!(
+        "{:<14} {:>4} {:<56} {:>6} {:>6} {:>8} {:>8} {:>6}  found",
+        "hidden", "seed", "truth", "effect", "joints", "param", "gap_red", "secs"
+    );
+    for h in &hidden {
+        for c in 0..a.cases {
+            let seed = a.seed + c;
+            let case = make_case(*h, seed, &cfg);
+            let start = Instant::now();
+            let d = diagnose(&case.plant, &case.fit, case.heldout.as_ref(), &opts, &|_, _| {})
+                .context("selftest diagnosis")?;
+            let secs = start.elapsed().as_secs_f64();
+            let s = score(&case, &d, &opts);
+            if !s.passed {
+                failed += 1;
+            }
+            let name = h.map_or("none", |e| e.name());
+            let truth = describe(&case);
+            println!(
+                "{:<14} {:>4} {:<56} {:>6} {:>6} {:>7.1}% {:>7.0}% {:>6.1}  {}{}",
+                name,
+                seed,
+                truth.chars().take(56).collect::<String>(),
+                if s.effect_ok { "ok" } else { "WRONG" },
+                if s.joints_ok { "ok" } else { "WRONG" },
+                100.0 * s.param_err.min(9.99),
+                100.0 * s.gap_reduction,
+                secs,
+                if s.passed { "" } else { "FAIL " },
+                s.found
+            );
+            if let Some(k) = &a.keep {
+                let dir = k.join(format!("{name}-{seed}"));
+                std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+                write(&dir.join("plant.toml"), &case.plant.to_toml_string(case.control.0, case.control.1))?;
+                write(&dir.join("fit.csv"), &case.fit.to_csv())?;
+                if let Some(hd) = &case.heldout {
+                    write(&dir.join("heldout.csv"), &hd.to_csv())?;
+                }
+                write(&dir.join("answer.txt"), &format!("{truth}\n"))?;
+                write(&dir.join("out.json"), &Report::from_diagnosis(&d).to_json())?;
+                write(
+                    &dir.join("report.html"),
+                    &crate::html::render(&d, &case.fit, case.heldout.as_ref()),
+                )?;
+            }
+            rows.push(serde_json::json!({
+                "hidden": name, "seed": seed, "truth": truth,
+                "effect_ok": s.effect_ok, "joints_ok": s.joints_ok,
+                "param_err": s.param_err, "gap_reduction": s.gap_reduction,
+                "passed": s.passed, "found": s.found, "seconds": secs,
+            }));
+        }
+    }
+    let total = rows.len();
+    println!("selftest: {} passed, {failed} failed", total - failed);
+    if let Some(p) = &a.json {
+        write(p, &serde_json::to_string_pretty(&rows).unwrap_or_default())?;
+    }
+    Ok(failed == 0)
+}
+
+fn run_excite(a: ExciteArgs) -> anyhow::Result<()> {
+    let plant = load_plant(&a.plant)?;
+    let mut ranges = Vec::new();
+    let mut names = Vec::new();
+    for j in &plant.joints {
+        let (lo, hi) = j.limits_rad.with_context(|| {
+            format!(
+                "plant file {}: [joints.{}] needs q_min and q_max to keep the excitation inside \
+                 the joint limits",
+                a.plant.display(),
+                j.name
+            )
+        })?;
+        let home = j.home_rad.unwrap_or(0.5 * (lo + hi));
+        let moving = a.joints.is_empty() || a.joints.contains(&j.name);
+        let vlim = j.nominal_model().get(ParamKey::VelocityLimit);
+        ranges.push(JointRange {
+            home_rad: home,
+            lo_rad: lo,
+            hi_rad: hi,
+            velocity_limit_rad_s: vlim,
+        });
+        names.push((j.name.clone(), moving));
+    }
+    for j in &a.joints {
+        if !names.iter().any(|(n, _)| n == j) {
+            bail!("--joints: `{j}` has no table in {}", a.plant.display());
+        }
+    }
+    let cfg = ExciteConfig {
+        rate_hz: a.rate_hz,
+        amplitude_rad: a.amplitude,
+        ..ExciteConfig::short(a.duration)
+    };
+    let (t, mut cols) = excitation(&cfg, &ranges).context("building the excitation")?;
+    for (i, (_, moving)) in names.iter().enumerate() {
+        if !moving {
+            cols[i].iter_mut().for_each(|q| *q = ranges[i].home_rad);
+        }
+    }
+    let names: Vec<String> = names.into_iter().map(|n| n.0).collect();
+    write(&a.out, &to_csv(&names, &t, &cols))?;
+    eprintln!(
+        "wrote {} ({} samples, {:.1} s, {} joints)",
+        a.out.display(),
+        t.len(),
+        cfg.duration_s(),
+        names.len()
+    );
+    Ok(())
+}

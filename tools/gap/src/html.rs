@@ -1,0 +1,526 @@
+//! The HTML report: one self-contained page with inline SVG plots (no scripts, no network).
+//! Per joint: a time overlay (desired, real, nominal, corrected) where the nominal error is
+//! largest, the error over the whole recording with held-out blocks shaded, Bode-style gain
+//! and phase per band, and the error by regime.
+
+use std::fmt::Write;
+
+use crate::data::Recording;
+use crate::diagnose::{Diagnosis, JointDiagnosis, worst_band, worst_regime};
+
+const REAL: &str = "#111111";
+const NOMINAL: &str = "#d62728";
+const CORRECTED: &str = "#1f77b4";
+const DESIRED: &str = "#999999";
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+}
+
+/// A plot area with linear or log-x axes.
+struct Axes {
+    w: f64,
+    h: f64,
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+    logx: bool,
+    svg: String,
+}
+
+const ML: f64 = 58.0;
+const MR: f64 = 12.0;
+const MT: f64 = 22.0;
+const MB: f64 = 34.0;
+
+fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+    let span = (hi - lo).abs().max(1e-12);
+    let raw = span / n as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|s| span / s <= n as f64)
+        .unwrap_or(10.0 * mag);
+    let mut t = (lo / step).ceil() * step;
+    let mut out = Vec::new();
+    while t <= hi + 1e-9 * span {
+        out.push(if t.abs() < 1e-12 * span { 0.0 } else { t });
+        t += step;
+    }
+    out
+}
+
+fn fmt_tick(v: f64) -> String {
+    let a = v.abs();
+    if a == 0.0 {
+        "0".into()
+    } else if a >= 100.0 {
+        format!("{v:.0}")
+    } else if a >= 1.0 {
+        format!("{v:.1}")
+    } else if a >= 0.01 {
+        format!("{v:.3}")
+    } else {
+        format!("{v:.1e}")
+    }
+}
+
+impl Axes {
+    fn new(w: f64, h: f64, x: (f64, f64), y: (f64, f64), logx: bool, title: &str, xl: &str, yl: &str) -> Self {
+        let (mut y0, mut y1) = y;
+        if (y1 - y0).abs() < 1e-12 {
+            y0 -= 1.0;
+            y1 += 1.0;
+        }
+        let mut a = Axes {
+            w,
+            h,
+            x0: x.0,
+            x1: if x.1 > x.0 { x.1 } else { x.0 + 1.0 },
+            y0,
+            y1,
+            logx,
+            svg: String::new(),
+        };
+        let _ = write!(
+            a.svg,
+            "<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='{h}' viewBox='0 0 {w} {h}' \
+             font-family='sans-serif' font-size='11'><rect width='{w}' height='{h}' fill='white'/>\
+             <text x='{}' y='14' text-anchor='middle' font-size='12' font-weight='bold'>{}</text>",
+            w / 2.0,
+            esc(title)
+        );
+        let (px0, px1, py0, py1) = (ML, w - MR, h - MB, MT);
+        let _ = write!(
+            a.svg,
+            "<rect x='{px0}' y='{py1}' width='{}' height='{}' fill='none' stroke='#444'/>",
+            px1 - px0,
+            py0 - py1
+        );
+        let xt: Vec<f64> = if logx {
+            [0.3, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0]
+                .into_iter()
+                .filter(|v| *v >= a.x0 && *v <= a.x1)
+                .collect()
+        } else {
+            nice_ticks(a.x0, a.x1, 6)
+        };
+        for t in xt {
+            let x = a.px(t);
+            let _ = write!(
+                a.svg,
+                "<line x1='{x:.1}' y1='{py0}' x2='{x:.1}' y2='{py1}' stroke='#eee'/>\
+                 <text x='{x:.1}' y='{}' text-anchor='middle'>{}</text>",
+                py0 + 14.0,
+                fmt_tick(t)
+            );
+        }
+        for t in nice_ticks(a.y0, a.y1, 5) {
+            let y = a.py(t);
+            let _ = write!(
+                a.svg,
+                "<line x1='{px0}' y1='{y:.1}' x2='{px1}' y2='{y:.1}' stroke='#eee'/>\
+                 <text x='{}' y='{:.1}' text-anchor='end'>{}</text>",
+                px0 - 4.0,
+                y + 4.0,
+                fmt_tick(t)
+            );
+        }
+        let _ = write!(
+            a.svg,
+            "<text x='{}' y='{}' text-anchor='middle'>{}</text>\
+             <text x='12' y='{}' text-anchor='middle' transform='rotate(-90 12 {})'>{}</text>",
+            (px0 + px1) / 2.0,
+            h - 4.0,
+            esc(xl),
+            (py0 + py1) / 2.0,
+            (py0 + py1) / 2.0,
+            esc(yl)
+        );
+        a
+    }
+
+    fn px(&self, x: f64) -> f64 {
+        let f = if self.logx {
+            (x.max(1e-9).ln() - self.x0.ln()) / (self.x1.ln() - self.x0.ln())
+        } else {
+            (x - self.x0) / (self.x1 - self.x0)
+        };
+        ML + f * (self.w - ML - MR)
+    }
+
+    fn py(&self, y: f64) -> f64 {
+        let f = (y - self.y0) / (self.y1 - self.y0);
+        (self.h - MB) - f * (self.h - MB - MT)
+    }
+
+    fn line(&mut self, xs: &[f64], ys: &[f64], color: &str, width: f64, dash: bool) {
+        let mut pts = String::new();
+        for (x, y) in xs.iter().zip(ys) {
+            let yc = y.clamp(self.y0, self.y1);
+            let _ = write!(pts, "{:.1},{:.1} ", self.px(*x), self.py(yc));
+        }
+        let _ = write!(
+            self.svg,
+            "<polyline points='{pts}' fill='none' stroke='{color}' stroke-width='{width}'{}/>",
+            if dash { " stroke-dasharray='4 3'" } else { "" }
+        );
+    }
+
+    fn marker(&mut self, x: f64, y: f64, color: &str, shape: u8) {
+        let (cx, cy) = (self.px(x), self.py(y.clamp(self.y0, self.y1)));
+        let _ = match shape {
+            0 => write!(self.svg, "<circle cx='{cx:.1}' cy='{cy:.1}' r='4' fill='{color}'/>"),
+            1 => write!(
+                self.svg,
+                "<rect x='{:.1}' y='{:.1}' width='7' height='7' fill='none' stroke='{color}' stroke-width='1.5'/>",
+                cx - 3.5,
+                cy - 3.5
+            ),
+            _ => write!(
+                self.svg,
+                "<path d='M{:.1},{:.1} l4,7 h-8 z' fill='none' stroke='{color}' stroke-width='1.5'/>",
+                cx,
+                cy - 4.0
+            ),
+        };
+    }
+
+    fn shade(&mut self, x0: f64, x1: f64) {
+        let (a, b) = (self.px(x0), self.px(x1));
+        let _ = write!(
+            self.svg,
+            "<rect x='{a:.1}' y='{MT}' width='{:.1}' height='{:.1}' fill='#f3e9c6'/>",
+            (b - a).max(0.5),
+            self.h - MT - MB
+        );
+    }
+
+    fn legend(&mut self, items: &[(&str, &str)]) {
+        let mut x = ML + 8.0;
+        for (label, color) in items {
+            let _ = write!(
+                self.svg,
+                "<line x1='{x}' y1='{}' x2='{}' y2='{}' stroke='{color}' stroke-width='3'/>\
+                 <text x='{}' y='{}'>{}</text>",
+                MT + 10.0,
+                x + 16.0,
+                MT + 10.0,
+                x + 20.0,
+                MT + 14.0,
+                esc(label)
+            );
+            x += 28.0 + 6.5 * label.len() as f64;
+        }
+    }
+
+    fn finish(mut self) -> String {
+        self.svg.push_str("</svg>");
+        self.svg
+    }
+}
+
+fn range_of(series: &[&[f64]]) -> (f64, f64) {
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    for s in series {
+        for v in s.iter() {
+            lo = lo.min(*v);
+            hi = hi.max(*v);
+        }
+    }
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = 0.06 * (hi - lo).max(1e-6);
+    (lo - pad, hi + pad)
+}
+
+fn overlay(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis) -> String {
+    // Window: 3 s around the largest smoothed nominal error, in the first recording.
+    let r = recs[0];
+    let s = &r.joints[ji];
+    let tr = &j.traces[0];
+    let n = r.t_s.len();
+    let err: Vec<f64> = (0..n).map(|i| (s.q_rad[i] - tr.nominal[i]).abs()).collect();
+    let k = 20.min(n);
+    let mut best = (0, 0.0);
+    let mut acc: f64 = err[..k].iter().sum();
+    for i in k..n {
+        acc += err[i] - err[i - k];
+        if acc > best.1 {
+            best = (i - k / 2, acc);
+        }
+    }
+    let dt = r.duration_s() / (n - 1) as f64;
+    let half = (1.5 / dt) as usize;
+    let a = best.0.saturating_sub(half);
+    let b = (a + 2 * half).min(n);
+    let t = &r.t_s[a..b];
+    let yr = range_of(&[&s.q_des_rad[a..b], &s.q_rad[a..b], &tr.nominal[a..b], &tr.corrected[a..b]]);
+    let held = d
+        .blocks
+        .iter()
+        .any(|(bl, h)| *h && bl.rec == 0 && bl.start <= best.0 && best.0 < bl.end);
+    let mut ax = Axes::new(
+        620.0,
+        260.0,
+        (t[0], t[t.len() - 1]),
+        yr,
+        false,
+        &format!(
+            "{}: time overlay where the nominal error is largest{}",
+            j.name,
+            if held { " (held-out block)" } else { "" }
+        ),
+        "t [s]",
+        "q [rad]",
+    );
+    ax.line(t, &s.q_des_rad[a..b], DESIRED, 1.2, true);
+    ax.line(t, &tr.nominal[a..b], NOMINAL, 1.5, false);
+    ax.line(t, &tr.corrected[a..b], CORRECTED, 1.5, false);
+    ax.line(t, &s.q_rad[a..b], REAL, 1.2, false);
+    ax.legend(&[("desired", DESIRED), ("real", REAL), ("nominal", NOMINAL), ("corrected", CORRECTED)]);
+    ax.finish()
+}
+
+fn error_strip(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis) -> String {
+    let mut out = String::new();
+    for (ri, r) in recs.iter().enumerate() {
+        let s = &r.joints.iter().find(|x| x.name == j.name).unwrap_or(&r.joints[ji]);
+        let tr = &j.traces[ri];
+        let n = r.t_s.len();
+        // Decimate to ~600 points: RMS per bucket.
+        let bucket = (n / 600).max(1);
+        let mut ts = Vec::new();
+        let mut en = Vec::new();
+        let mut ec = Vec::new();
+        let mut i = 0;
+        while i < n {
+            let e = (i + bucket).min(n);
+            let k = (e - i) as f64;
+            ts.push(r.t_s[(i + e) / 2]);
+            en.push(((i..e).map(|x| (s.q_rad[x] - tr.nominal[x]).powi(2)).sum::<f64>() / k).sqrt());
+            ec.push(((i..e).map(|x| (s.q_rad[x] - tr.corrected[x]).powi(2)).sum::<f64>() / k).sqrt());
+            i = e;
+        }
+        let top = en.iter().chain(&ec).cloned().fold(0.0, f64::max) * 1.1;
+        let mut ax = Axes::new(
+            620.0,
+            200.0,
+            (r.t_s[0], r.t_s[n - 1]),
+            (0.0, top.max(1e-6)),
+            false,
+            &format!(
+                "{}: error over the {} recording (shaded: held out)",
+                j.name,
+                if ri == 0 { "fit" } else { "held-out" }
+            ),
+            "t [s]",
+            "|error| [rad]",
+        );
+        for (bl, h) in &d.blocks {
+            if *h && bl.rec == ri {
+                ax.shade(r.t_s[bl.start], r.t_s[bl.end - 1]);
+            }
+        }
+        ax.line(&ts, &en, NOMINAL, 1.2, false);
+        ax.line(&ts, &ec, CORRECTED, 1.2, false);
+        ax.legend(&[("nominal", NOMINAL), ("corrected", CORRECTED)]);
+        out.push_str(&ax.finish());
+    }
+    out
+}
+
+fn bode(j: &JointDiagnosis) -> String {
+    if j.bands.is_empty() {
+        return "<p>No sine or chirp windows found: no frequency response.</p>".into();
+    }
+    let f: Vec<f64> = j.bands.iter().map(|b| b.freq_hz).collect();
+    let fx = (
+        (f.iter().cloned().fold(f64::INFINITY, f64::min) * 0.8).max(0.2),
+        f.iter().cloned().fold(0.0, f64::max) * 1.25,
+    );
+    let series: Vec<(usize, &str, &str)> = vec![(0, "real", REAL), (1, "nominal", NOMINAL), (2, "corrected", CORRECTED)];
+    let gains: Vec<Vec<f64>> = series
+        .iter()
+        .map(|(k, ..)| j.bands.iter().map(|b| b.response[*k].gain_db()).collect())
+        .collect();
+    let phases: Vec<Vec<f64>> = series
+        .iter()
+        .map(|(k, ..)| j.bands.iter().map(|b| b.response[*k].phase_deg()).collect())
+        .collect();
+    let gr = range_of(&gains.iter().map(|v| v.as_slice()).collect::<Vec<_>>());
+    let pr = range_of(&phases.iter().map(|v| v.as_slice()).collect::<Vec<_>>());
+    let mut out = String::new();
+    for (title, yl, data, yr) in [
+        ("gain q/q_des per band", "gain [dB]", &gains, gr),
+        ("phase q/q_des per band", "phase [deg]", &phases, pr),
+    ] {
+        let mut ax = Axes::new(305.0, 230.0, fx, yr, true, &format!("{}: {title}", j.name), "f [Hz]", yl);
+        for (si, (_, _, color)) in series.iter().enumerate() {
+            ax.line(&f, &data[si], color, 1.0, si == 0);
+            for (x, y) in f.iter().zip(&data[si]) {
+                ax.marker(*x, *y, color, si as u8);
+            }
+        }
+        ax.legend(&[("real", REAL), ("nominal", NOMINAL), ("corrected", CORRECTED)]);
+        out.push_str(&ax.finish());
+    }
+    out
+}
+
+fn regimes(j: &JointDiagnosis) -> String {
+    let rows: Vec<(&str, f64, f64, f64)> = j
+        .regimes
+        .iter()
+        .filter(|r| r.1 > 0.0)
+        .map(|r| (r.0.label(), r.1, r.2, r.3))
+        .collect();
+    if rows.is_empty() {
+        return String::new();
+    }
+    let top = rows.iter().map(|r| r.2.max(r.3)).fold(0.0, f64::max) * 1.15;
+    let w = 320.0;
+    let h = 230.0;
+    let mut ax = Axes::new(w, h, (0.0, rows.len() as f64), (0.0, top.max(1e-6)), false, &format!("{}: rms error by regime", j.name), "", "rms [rad]");
+    // Replace numeric x ticks with labels: draw bars and names.
+    for (i, (label, frac, rn, rc)) in rows.iter().enumerate() {
+        let x0 = ax.px(i as f64 + 0.15);
+        let x1 = ax.px(i as f64 + 0.5);
+        let x2 = ax.px(i as f64 + 0.85);
+        let base = ax.py(0.0);
+        let _ = write!(
+            ax.svg,
+            "<rect x='{x0:.1}' y='{:.1}' width='{:.1}' height='{:.1}' fill='{NOMINAL}'/>\
+             <rect x='{x1:.1}' y='{:.1}' width='{:.1}' height='{:.1}' fill='{CORRECTED}'/>\
+             <rect x='{x0:.1}' y='{:.1}' width='{:.1}' height='14' fill='white'/>\
+             <text x='{:.1}' y='{:.1}' text-anchor='middle' font-size='10'>{} ({:.0}%)</text>",
+            ax.py(*rn),
+            x1 - x0,
+            base - ax.py(*rn),
+            ax.py(*rc),
+            x2 - x1,
+            base - ax.py(*rc),
+            base + 1.0,
+            x2 - x0,
+            (x0 + x2) / 2.0,
+            base + 12.0,
+            esc(label),
+            100.0 * frac
+        );
+    }
+    ax.legend(&[("nominal", NOMINAL), ("corrected", CORRECTED)]);
+    ax.finish()
+}
+
+/// Render the whole report.
+pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> String {
+    let recs: Vec<&Recording> = std::iter::once(fit).chain(heldout).collect();
+    let mut h = String::new();
+    h.push_str(
+        "<!doctype html><html><head><meta charset='utf-8'><title>Sim-to-real gap report</title>\
+         <style>body{font-family:sans-serif;max-width:1300px;margin:1em auto;color:#222}\
+         table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:3px 7px;\
+         font-size:13px;text-align:left}th{background:#f4f4f4}svg{margin:4px}\
+         .joint{border-top:2px solid #888;margin-top:1.5em}</style></head><body>",
+    );
+    let _ = write!(
+        h,
+        "<h1>Sim-to-real gap report</h1><p><b>{}</b></p><p>{}. Held-out rms over all joints: \
+         nominal {:.5} rad, corrected {:.5} rad ({:.0}% smaller).</p>",
+        esc(&d.summary),
+        esc(&d.heldout.describe()),
+        d.heldout_rms.0,
+        d.heldout_rms.1,
+        100.0 * (1.0 - d.heldout_rms.1 / d.heldout_rms.0.max(1e-12))
+    );
+    h.push_str("<h2>Effects (main cause first)</h2>");
+    if d.effects.is_empty() {
+        h.push_str("<p>No effect in the library explains the gap meaningfully.</p>");
+    } else {
+        h.push_str("<table><tr><th>effect</th><th>joints</th><th>value</th><th>fit rms before → after [rad]</th><th>held-out rms before → after [rad]</th></tr>");
+        for e in &d.effects {
+            let _ = write!(
+                h,
+                "<tr><td>{}</td><td>{}</td><td>{} = {:.5} {}</td><td>{:.5} → {:.5}</td><td>{:.5} → {:.5}</td></tr>",
+                e.effect.name(),
+                esc(&e.joints.join(", ")),
+                e.effect.key().as_str(),
+                e.value,
+                e.effect.key().unit(),
+                e.fit_rms.0,
+                e.fit_rms.1,
+                e.heldout_rms.0,
+                e.heldout_rms.1
+            );
+        }
+        h.push_str("</table>");
+    }
+    if !d.aligned.is_empty() {
+        h.push_str("<h2>Aligned (parameters given as ranges)</h2><table><tr><th>joint</th><th>parameter</th><th>value</th></tr>");
+        for (j, k, v) in &d.aligned {
+            let _ = write!(h, "<tr><td>{}</td><td>{}</td><td>{v:.5} {}</td></tr>", esc(j), k.as_str(), k.unit());
+        }
+        h.push_str("</table>");
+    }
+    h.push_str("<h2>Joints</h2><table><tr><th>joint</th><th>held-out rms nominal</th><th>aligned</th><th>corrected</th><th>noise</th><th>worst band</th><th>worst regime</th><th>lag</th></tr>");
+    for j in &d.joints {
+        let band = worst_band(&j.bands)
+            .map(|b| format!("{:.2} Hz", b.freq_hz))
+            .unwrap_or_else(|| "–".into());
+        let reg = worst_regime(&j.regimes)
+            .map(|r| r.0.label().to_string())
+            .unwrap_or_else(|| "–".into());
+        let _ = write!(
+            h,
+            "<tr><td>{}</td><td>{:.5}</td><td>{:.5}</td><td>{:.5}</td><td>{:.5}</td><td>{band}</td><td>{reg}</td><td>{:.1} ms</td></tr>",
+            esc(&j.name),
+            j.heldout_rms.0,
+            j.heldout_rms.1,
+            j.heldout_rms.2,
+            j.noise_rad,
+            1000.0 * j.lag_s
+        );
+    }
+    h.push_str("</table>");
+    for (ji, j) in d.joints.iter().enumerate() {
+        let _ = write!(h, "<div class='joint'><h2>{}</h2><p>{}</p>", esc(&j.name), esc(&j.where_text));
+        h.push_str(&overlay(j, ji, &recs, d));
+        h.push_str(&regimes(j));
+        h.push_str("<br>");
+        h.push_str(&bode(j));
+        h.push_str("<br>");
+        h.push_str(&error_strip(j, ji, &recs, d));
+        h.push_str("<h3>Each effect alone (first screening round, fit data)</h3><table><tr><th>effect</th><th>best value</th><th>rms [rad]</th></tr>");
+        for s in &j.screen {
+            let _ = write!(
+                h,
+                "<tr><td>{}</td><td>{} = {:.5}</td><td>{:.5}</td></tr>",
+                s.effect.name(),
+                s.effect.key().as_str(),
+                s.value,
+                s.rms
+            );
+        }
+        h.push_str("</table><h3>Search</h3><table><tr><th>effect</th><th>value</th><th>fit rms</th><th>held-out rms</th><th>kept</th></tr>");
+        for s in &j.steps {
+            let _ = write!(
+                h,
+                "<tr><td>{}</td><td>{:.5}</td><td>{:.5} → {:.5}</td><td>{:.5} → {:.5}</td><td>{}</td></tr>",
+                s.effect.name(),
+                s.value,
+                s.fit_rms.0,
+                s.fit_rms.1,
+                s.heldout_rms.0,
+                s.heldout_rms.1,
+                if s.accepted { "yes" } else { "no: held-out error did not fall enough" }
+            );
+        }
+        h.push_str("</table></div>");
+    }
+    h.push_str("</body></html>");
+    h
+}

@@ -1,0 +1,222 @@
+//! Small bounded optimisers: grid + golden section in one dimension, and a box-projected
+//! Levenberg–Marquardt for a few parameters over a residual vector.
+
+/// Minimise `f` over `grid`, then refine by golden section between the best point's
+/// neighbours. Returns `(x, f(x))`.
+pub fn grid_golden(grid: &[f64], iters: usize, mut f: impl FnMut(f64) -> f64) -> (f64, f64) {
+    let values: Vec<f64> = grid.iter().map(|&x| f(x)).collect();
+    let mut best = 0;
+    for (i, v) in values.iter().enumerate() {
+        if *v < values[best] {
+            best = i;
+        }
+    }
+    if grid.len() < 2 {
+        return (grid.first().copied().unwrap_or(0.0), values.first().copied().unwrap_or(f64::INFINITY));
+    }
+    let a = grid[best.saturating_sub(1)];
+    let b = grid[(best + 1).min(grid.len() - 1)];
+    let (x, fx) = golden(a, b, iters, &mut f);
+    if fx < values[best] {
+        (x, fx)
+    } else {
+        (grid[best], values[best])
+    }
+}
+
+/// Golden-section search on `[a, b]`.
+pub fn golden(mut a: f64, mut b: f64, iters: usize, f: &mut impl FnMut(f64) -> f64) -> (f64, f64) {
+    let r = 0.5 * (5f64.sqrt() - 1.0);
+    let mut c = b - r * (b - a);
+    let mut d = a + r * (b - a);
+    let mut fc = f(c);
+    let mut fd = f(d);
+    for _ in 0..iters {
+        if fc < fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - r * (b - a);
+            fc = f(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + r * (b - a);
+            fd = f(d);
+        }
+    }
+    if fc < fd { (c, fc) } else { (d, fd) }
+}
+
+/// Box bounds and scales for [`levenberg_marquardt`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Boxed {
+    /// Lower bounds.
+    pub lo: Vec<f64>,
+    /// Upper bounds.
+    pub hi: Vec<f64>,
+    /// Typical magnitudes (finite-difference steps are 1e-3 of these).
+    pub scale: Vec<f64>,
+}
+
+fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
+    let n = b.len();
+    for col in 0..n {
+        let piv = (col..n).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[piv][col].abs() < 1e-300 {
+            return None;
+        }
+        a.swap(col, piv);
+        b.swap(col, piv);
+        for row in col + 1..n {
+            let f = a[row][col] / a[col][col];
+            for k in col..n {
+                a[row][k] -= f * a[col][k];
+            }
+            b[row] -= f * b[col];
+        }
+    }
+    let mut x = vec![0.0; n];
+    for row in (0..n).rev() {
+        let s: f64 = (row + 1..n).map(|k| a[row][k] * x[k]).sum();
+        x[row] = (b[row] - s) / a[row][row];
+    }
+    Some(x)
+}
+
+/// Minimise the sum of squares of `residuals(x, out)` inside a box. Returns `(x, sse)`.
+/// `budget` caps the number of residual evaluations.
+pub fn levenberg_marquardt(
+    x0: &[f64],
+    bounds: &Boxed,
+    budget: usize,
+    mut residuals: impl FnMut(&[f64], &mut Vec<f64>),
+) -> (Vec<f64>, f64) {
+    let p = x0.len();
+    let clamp = |x: &mut [f64]| {
+        for i in 0..p {
+            x[i] = x[i].clamp(bounds.lo[i], bounds.hi[i]);
+        }
+    };
+    let mut x = x0.to_vec();
+    clamp(&mut x);
+    let mut r = Vec::new();
+    residuals(&x, &mut r);
+    let mut evals = 1;
+    let mut sse: f64 = r.iter().map(|v| v * v).sum();
+    if p == 0 {
+        return (x, sse);
+    }
+    let mut lambda = 1e-2;
+    let mut cols: Vec<Vec<f64>> = vec![Vec::new(); p];
+    let mut trial = Vec::new();
+    while evals + p < budget {
+        for i in 0..p {
+            let mut h = 1e-3 * bounds.scale[i];
+            let mut xp = x.clone();
+            if xp[i] + h > bounds.hi[i] {
+                h = -h;
+            }
+            xp[i] += h;
+            residuals(&xp, &mut cols[i]);
+            evals += 1;
+            for (c, r0) in cols[i].iter_mut().zip(&r) {
+                *c = (*c - r0) / h;
+            }
+        }
+        let mut jtj = vec![vec![0.0; p]; p];
+        let mut jtr = vec![0.0; p];
+        for i in 0..p {
+            for k in i..p {
+                let s: f64 = cols[i].iter().zip(&cols[k]).map(|(a, b)| a * b).sum();
+                jtj[i][k] = s;
+                jtj[k][i] = s;
+            }
+            jtr[i] = cols[i].iter().zip(&r).map(|(a, b)| a * b).sum();
+        }
+        let mut improved = false;
+        let mut tries = 0;
+        while tries < 6 && evals < budget {
+            tries += 1;
+            let mut a = jtj.clone();
+            for i in 0..p {
+                a[i][i] += lambda * jtj[i][i].max(1e-12) + 1e-15;
+            }
+            let Some(delta) = solve(a, jtr.iter().map(|v| -v).collect()) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let mut xn: Vec<f64> = x.iter().zip(&delta).map(|(a, b)| a + b).collect();
+            clamp(&mut xn);
+            residuals(&xn, &mut trial);
+            evals += 1;
+            let s: f64 = trial.iter().map(|v| v * v).sum();
+            if s < sse {
+                let rel = (sse - s) / sse.max(1e-300);
+                let moved = xn
+                    .iter()
+                    .zip(&x)
+                    .zip(&bounds.scale)
+                    .any(|((a, b), sc)| (a - b).abs() > 1e-5 * sc);
+                x = xn;
+                std::mem::swap(&mut r, &mut trial);
+                sse = s;
+                lambda = (lambda / 4.0).max(1e-9);
+                improved = rel > 1e-7 && moved;
+                break;
+            }
+            lambda *= 8.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    (x, sse)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn golden_finds_a_parabola_minimum() {
+        let (x, fx) = grid_golden(&[0.0, 1.0, 2.0, 3.0, 4.0], 40, |x| (x - 2.7).powi(2) + 1.0);
+        assert!((x - 2.7).abs() < 1e-6, "{x}");
+        assert!((fx - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn grid_escapes_a_local_minimum() {
+        // Local minimum near 0.5, global one near 3.5.
+        let f = |x: f64| ((x - 0.5).powi(2)).min((x - 3.5).powi(2) - 0.5);
+        let grid: Vec<f64> = (0..9).map(|i| i as f64 * 0.5).collect();
+        let (x, _) = grid_golden(&grid, 40, f);
+        assert!((x - 3.5).abs() < 1e-4, "{x}");
+    }
+
+    #[test]
+    fn lm_fits_an_exponential_and_respects_bounds() {
+        let t: Vec<f64> = (0..50).map(|i| i as f64 * 0.1).collect();
+        let y: Vec<f64> = t.iter().map(|t| 2.0 * (-0.7 * t).exp()).collect();
+        let res = |x: &[f64], out: &mut Vec<f64>| {
+            out.clear();
+            out.extend(t.iter().zip(&y).map(|(t, y)| x[0] * (-x[1] * t).exp() - y));
+        };
+        let b = Boxed {
+            lo: vec![0.0, 0.0],
+            hi: vec![10.0, 10.0],
+            scale: vec![1.0, 1.0],
+        };
+        let (x, sse) = levenberg_marquardt(&[1.0, 0.2], &b, 200, res);
+        assert!((x[0] - 2.0).abs() < 1e-4 && (x[1] - 0.7).abs() < 1e-4, "{x:?}");
+        assert!(sse < 1e-8);
+        let tight = Boxed {
+            lo: vec![0.0, 0.0],
+            hi: vec![1.5, 10.0],
+            scale: vec![1.0, 1.0],
+        };
+        let (x, _) = levenberg_marquardt(&[1.0, 0.2], &tight, 200, res);
+        assert!(x[0] <= 1.5 + 1e-12);
+    }
+}

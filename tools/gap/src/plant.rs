@@ -1,0 +1,838 @@
+//! The per-joint plant model and its `PLANT.toml` description.
+//!
+//! Per joint, between PD ticks:
+//!
+//! ```text
+//! J·q̈ = sat(g·τ_cmd, τ_lim) − b·q̇ − f_c·tanh(q̇ / 0.05) − m_gl·sin(q)
+//! τ_cmd = kp·(q_des(t − d) − q) − kd·q̇        (computed at rate_hz, held between ticks)
+//! recorded = play_w(q) + o                      (w: backlash dead band, o: offset)
+//! ```
+//!
+//! `q_des` is linearly interpolated between its samples, `|q̇|` is clamped to the velocity
+//! limit. The PD regulates the actuator angle `q`; what the log records passes through the
+//! backlash play operator (a link that only follows once the actuator has crossed the dead
+//! band) and the calibration offset. Joints are independent: a hung leg has no contact.
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+
+/// Width of the `tanh` Coulomb-friction smoothing, rad/s (fixed by the model definition).
+pub const FRICTION_SMOOTHING_RAD_S: f64 = 0.05;
+
+/// Largest integration step used by default, seconds. Halving it changes a minute-long
+/// response by well under a micro-radian RMS (see the `integration_converges` test).
+pub const DEFAULT_MAX_STEP_S: f64 = 0.0005;
+
+/// Every parameter of one joint's model, as named in `PLANT.toml` and in the report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ParamKey {
+    /// J, kg·m² (link plus reflected rotor inertia, the armature).
+    Inertia,
+    /// b, N·m·s/rad.
+    Damping,
+    /// f_c, N·m.
+    Friction,
+    /// m_gl, N·m.
+    Gravity,
+    /// τ_lim, N·m.
+    TorqueLimit,
+    /// rad/s.
+    VelocityLimit,
+    /// N·m/rad.
+    Kp,
+    /// N·m·s/rad.
+    Kd,
+    /// d, seconds of action delay.
+    Delay,
+    /// g, dimensionless torque gain.
+    Gain,
+    /// o, rad between the regulated and the recorded angle.
+    Offset,
+    /// w, rad of dead band.
+    Backlash,
+}
+
+impl ParamKey {
+    /// All keys, in report order.
+    pub const ALL: [ParamKey; 12] = [
+        ParamKey::Inertia,
+        ParamKey::Damping,
+        ParamKey::Friction,
+        ParamKey::Gravity,
+        ParamKey::TorqueLimit,
+        ParamKey::VelocityLimit,
+        ParamKey::Kp,
+        ParamKey::Kd,
+        ParamKey::Delay,
+        ParamKey::Gain,
+        ParamKey::Offset,
+        ParamKey::Backlash,
+    ];
+
+    /// The key as written in `PLANT.toml` and `OUT.json`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ParamKey::Inertia => "inertia",
+            ParamKey::Damping => "damping",
+            ParamKey::Friction => "friction",
+            ParamKey::Gravity => "gravity",
+            ParamKey::TorqueLimit => "torque_limit",
+            ParamKey::VelocityLimit => "velocity_limit",
+            ParamKey::Kp => "kp",
+            ParamKey::Kd => "kd",
+            ParamKey::Delay => "delay",
+            ParamKey::Gain => "gain",
+            ParamKey::Offset => "offset",
+            ParamKey::Backlash => "backlash",
+        }
+    }
+
+    /// Inverse of [`ParamKey::as_str`].
+    pub fn parse(key: &str) -> Option<Self> {
+        ParamKey::ALL.into_iter().find(|k| k.as_str() == key)
+    }
+
+    /// Unit, for reports.
+    pub fn unit(self) -> &'static str {
+        match self {
+            ParamKey::Inertia => "kg·m²",
+            ParamKey::Damping | ParamKey::Kd => "N·m·s/rad",
+            ParamKey::Friction | ParamKey::Gravity | ParamKey::TorqueLimit => "N·m",
+            ParamKey::VelocityLimit => "rad/s",
+            ParamKey::Kp => "N·m/rad",
+            ParamKey::Delay => "s",
+            ParamKey::Gain => "",
+            ParamKey::Offset | ParamKey::Backlash => "rad",
+        }
+    }
+}
+
+/// Resolved numeric model of one joint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointModel {
+    /// J, kg·m².
+    pub inertia_kgm2: f64,
+    /// b, N·m·s/rad.
+    pub damping_nms_per_rad: f64,
+    /// f_c, N·m.
+    pub friction_nm: f64,
+    /// m_gl, N·m.
+    pub gravity_nm: f64,
+    /// τ_lim, N·m.
+    pub torque_limit_nm: f64,
+    /// rad/s.
+    pub velocity_limit_rad_s: f64,
+    /// N·m/rad.
+    pub kp_nm_per_rad: f64,
+    /// N·m·s/rad.
+    pub kd_nms_per_rad: f64,
+    /// d, s.
+    pub delay_s: f64,
+    /// g.
+    pub gain: f64,
+    /// o, rad.
+    pub offset_rad: f64,
+    /// w, rad.
+    pub backlash_rad: f64,
+}
+
+impl JointModel {
+    /// Value of one parameter.
+    pub fn get(&self, key: ParamKey) -> f64 {
+        match key {
+            ParamKey::Inertia => self.inertia_kgm2,
+            ParamKey::Damping => self.damping_nms_per_rad,
+            ParamKey::Friction => self.friction_nm,
+            ParamKey::Gravity => self.gravity_nm,
+            ParamKey::TorqueLimit => self.torque_limit_nm,
+            ParamKey::VelocityLimit => self.velocity_limit_rad_s,
+            ParamKey::Kp => self.kp_nm_per_rad,
+            ParamKey::Kd => self.kd_nms_per_rad,
+            ParamKey::Delay => self.delay_s,
+            ParamKey::Gain => self.gain,
+            ParamKey::Offset => self.offset_rad,
+            ParamKey::Backlash => self.backlash_rad,
+        }
+    }
+
+    /// Set one parameter.
+    pub fn set(&mut self, key: ParamKey, value: f64) {
+        let slot = match key {
+            ParamKey::Inertia => &mut self.inertia_kgm2,
+            ParamKey::Damping => &mut self.damping_nms_per_rad,
+            ParamKey::Friction => &mut self.friction_nm,
+            ParamKey::Gravity => &mut self.gravity_nm,
+            ParamKey::TorqueLimit => &mut self.torque_limit_nm,
+            ParamKey::VelocityLimit => &mut self.velocity_limit_rad_s,
+            ParamKey::Kp => &mut self.kp_nm_per_rad,
+            ParamKey::Kd => &mut self.kd_nms_per_rad,
+            ParamKey::Delay => &mut self.delay_s,
+            ParamKey::Gain => &mut self.gain,
+            ParamKey::Offset => &mut self.offset_rad,
+            ParamKey::Backlash => &mut self.backlash_rad,
+        };
+        *slot = value;
+    }
+
+    /// Copy with one parameter changed.
+    pub fn with(mut self, key: ParamKey, value: f64) -> Self {
+        self.set(key, value);
+        self
+    }
+
+    /// Integration substeps per PD tick so that the step stays below `max_step_s` and resolves
+    /// the closed-loop oscillation (`h·√(kp/J) ≤ 0.05`).
+    pub fn substeps(&self, rate_hz: f64, max_step_s: f64) -> usize {
+        let tick_s = 1.0 / rate_hz;
+        let omega = (self.kp_nm_per_rad.max(0.0) / self.inertia_kgm2.max(1e-9)).sqrt();
+        let by_step = (tick_s / max_step_s).ceil();
+        let by_omega = (tick_s * omega / 0.05).ceil();
+        // Keep the friction's stiffness near zero speed resolved: h·(b + f_c/ε)/J ≤ 1.
+        let stiff = (self.damping_nms_per_rad.max(0.0)
+            + self.friction_nm.max(0.0) / FRICTION_SMOOTHING_RAD_S)
+            / self.inertia_kgm2.max(1e-9);
+        let by_stiff = (tick_s * stiff).ceil();
+        by_step.max(by_omega).max(by_stiff).clamp(1.0, 10_000.0) as usize
+    }
+}
+
+/// A plant value: a nominal number, or a range to align within.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Spec {
+    /// Nominal value.
+    Fixed(f64),
+    /// `[lo, hi]`: align within; the nominal value is the midpoint.
+    Range {
+        /// Lower bound.
+        lo: f64,
+        /// Upper bound.
+        hi: f64,
+    },
+}
+
+impl Spec {
+    /// The nominal value (a range's midpoint).
+    pub fn nominal(self) -> f64 {
+        match self {
+            Spec::Fixed(v) => v,
+            Spec::Range { lo, hi } => 0.5 * (lo + hi),
+        }
+    }
+}
+
+/// One joint's table in `PLANT.toml`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointSpec {
+    /// Joint name, as in the CSV column prefix.
+    pub name: String,
+    /// Every parameter, resolved against `[control]` and the model defaults.
+    pub params: BTreeMap<ParamKey, Spec>,
+    /// Joint limits for excitation (`q_min`, `q_max`, rad), when given.
+    pub limits_rad: Option<(f64, f64)>,
+    /// Home angle for excitation (`q_home`, rad), when given.
+    pub home_rad: Option<f64>,
+}
+
+impl JointSpec {
+    /// The nominal model (ranges at their midpoint).
+    pub fn nominal_model(&self) -> JointModel {
+        let mut m = JointModel {
+            inertia_kgm2: 0.0,
+            damping_nms_per_rad: 0.0,
+            friction_nm: 0.0,
+            gravity_nm: 0.0,
+            torque_limit_nm: 0.0,
+            velocity_limit_rad_s: 0.0,
+            kp_nm_per_rad: 0.0,
+            kd_nms_per_rad: 0.0,
+            delay_s: 0.0,
+            gain: 1.0,
+            offset_rad: 0.0,
+            backlash_rad: 0.0,
+        };
+        for (&k, s) in &self.params {
+            m.set(k, s.nominal());
+        }
+        m
+    }
+
+    /// Parameters given as ranges, with their bounds.
+    pub fn ranged(&self) -> Vec<(ParamKey, f64, f64)> {
+        self.params
+            .iter()
+            .filter_map(|(&k, s)| match *s {
+                Spec::Range { lo, hi } => Some((k, lo, hi)),
+                Spec::Fixed(_) => None,
+            })
+            .collect()
+    }
+
+    /// The range of a key, if it was given as one.
+    pub fn range_of(&self, key: ParamKey) -> Option<(f64, f64)> {
+        match self.params.get(&key) {
+            Some(Spec::Range { lo, hi }) => Some((*lo, *hi)),
+            _ => None,
+        }
+    }
+}
+
+/// The whole `PLANT.toml`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plant {
+    /// PD update rate, Hz.
+    pub rate_hz: f64,
+    /// Joint tables, in file order.
+    pub joints: Vec<JointSpec>,
+    /// Keys that were present but are not part of the model (reported as warnings).
+    pub ignored_keys: Vec<String>,
+}
+
+/// Why a `PLANT.toml` could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum PlantParseError {
+    /// Not valid TOML.
+    #[error("not valid TOML: {0}")]
+    Toml(#[from] toml::de::Error),
+    /// A required key is missing.
+    #[error("missing key `{0}`")]
+    Missing(String),
+    /// A key has the wrong type or an invalid value.
+    #[error("key `{key}`: {why}")]
+    Invalid {
+        /// Dotted key path.
+        key: String,
+        /// What is wrong.
+        why: String,
+    },
+}
+
+const REQUIRED_JOINT_KEYS: [ParamKey; 6] = [
+    ParamKey::Inertia,
+    ParamKey::Damping,
+    ParamKey::Friction,
+    ParamKey::Gravity,
+    ParamKey::TorqueLimit,
+    ParamKey::VelocityLimit,
+];
+
+fn invalid(key: &str, why: impl Into<String>) -> PlantParseError {
+    PlantParseError::Invalid {
+        key: key.to_string(),
+        why: why.into(),
+    }
+}
+
+fn as_number(v: &toml::Value, key: &str) -> Result<f64, PlantParseError> {
+    let x = match v {
+        toml::Value::Float(f) => *f,
+        toml::Value::Integer(i) => *i as f64,
+        _ => return Err(invalid(key, "expected a number")),
+    };
+    if !x.is_finite() {
+        return Err(invalid(key, "must be finite"));
+    }
+    Ok(x)
+}
+
+fn as_spec(v: &toml::Value, key: &str) -> Result<Spec, PlantParseError> {
+    match v {
+        toml::Value::Array(a) => {
+            if a.len() != 2 {
+                return Err(invalid(key, "a range must be [lo, hi]"));
+            }
+            let lo = as_number(&a[0], key)?;
+            let hi = as_number(&a[1], key)?;
+            if lo > hi {
+                return Err(invalid(key, format!("range [{lo}, {hi}] has lo > hi")));
+            }
+            Ok(Spec::Range { lo, hi })
+        }
+        other => Ok(Spec::Fixed(as_number(other, key)?)),
+    }
+}
+
+fn check_value(key: ParamKey, spec: Spec, path: &str) -> Result<(), PlantParseError> {
+    let (lo, hi) = match spec {
+        Spec::Fixed(v) => (v, v),
+        Spec::Range { lo, hi } => (lo, hi),
+    };
+    let ok = match key {
+        ParamKey::Inertia | ParamKey::TorqueLimit | ParamKey::VelocityLimit => lo > 0.0,
+        ParamKey::Offset => true,
+        ParamKey::Gain => lo > 0.0,
+        _ => lo >= 0.0,
+    };
+    if !ok || !hi.is_finite() {
+        let need = match key {
+            ParamKey::Inertia | ParamKey::TorqueLimit | ParamKey::VelocityLimit | ParamKey::Gain => {
+                "must be > 0"
+            }
+            _ => "must be >= 0",
+        };
+        return Err(invalid(path, need));
+    }
+    Ok(())
+}
+
+impl Plant {
+    /// Parse `PLANT.toml` text.
+    pub fn from_toml_str(text: &str) -> Result<Self, PlantParseError> {
+        let root: toml::Table = toml::from_str(text)?;
+        let mut ignored = Vec::new();
+        let control = root
+            .get("control")
+            .ok_or_else(|| PlantParseError::Missing("control".into()))?
+            .as_table()
+            .ok_or_else(|| invalid("control", "expected a table"))?;
+        let num = |t: &toml::Table, k: &str, path: &str| -> Result<Option<f64>, PlantParseError> {
+            t.get(k).map(|v| as_number(v, path)).transpose()
+        };
+        let kp = num(control, "kp", "control.kp")?
+            .ok_or_else(|| PlantParseError::Missing("control.kp".into()))?;
+        let kd = num(control, "kd", "control.kd")?
+            .ok_or_else(|| PlantParseError::Missing("control.kd".into()))?;
+        let rate_hz = num(control, "rate_hz", "control.rate_hz")?
+            .ok_or_else(|| PlantParseError::Missing("control.rate_hz".into()))?;
+        if rate_hz <= 0.0 {
+            return Err(invalid("control.rate_hz", "must be > 0"));
+        }
+        if kp < 0.0 {
+            return Err(invalid("control.kp", "must be >= 0"));
+        }
+        if kd < 0.0 {
+            return Err(invalid("control.kd", "must be >= 0"));
+        }
+        for k in control.keys() {
+            if !["kp", "kd", "rate_hz"].contains(&k.as_str()) {
+                ignored.push(format!("control.{k}"));
+            }
+        }
+        for k in root.keys() {
+            if k != "control" && k != "joints" {
+                ignored.push(k.clone());
+            }
+        }
+        let joints_table = root
+            .get("joints")
+            .ok_or_else(|| PlantParseError::Missing("joints".into()))?
+            .as_table()
+            .ok_or_else(|| invalid("joints", "expected a table of joint tables"))?;
+        let mut joints = Vec::new();
+        for (name, jt) in joints_table {
+            let jt = jt
+                .as_table()
+                .ok_or_else(|| invalid(&format!("joints.{name}"), "expected a table"))?;
+            let mut params = BTreeMap::new();
+            params.insert(ParamKey::Kp, Spec::Fixed(kp));
+            params.insert(ParamKey::Kd, Spec::Fixed(kd));
+            params.insert(ParamKey::Delay, Spec::Fixed(0.0));
+            params.insert(ParamKey::Gain, Spec::Fixed(1.0));
+            params.insert(ParamKey::Offset, Spec::Fixed(0.0));
+            params.insert(ParamKey::Backlash, Spec::Fixed(0.0));
+            let mut q_min = None;
+            let mut q_max = None;
+            let mut home_rad = None;
+            for (k, v) in jt {
+                let path = format!("joints.{name}.{k}");
+                match k.as_str() {
+                    "q_min" => q_min = Some(as_number(v, &path)?),
+                    "q_max" => q_max = Some(as_number(v, &path)?),
+                    "q_home" => home_rad = Some(as_number(v, &path)?),
+                    _ => {}
+                }
+                if ["q_min", "q_max", "q_home"].contains(&k.as_str()) {
+                    continue;
+                }
+                match ParamKey::parse(k) {
+                    Some(key) => {
+                        let spec = as_spec(v, &path)?;
+                        check_value(key, spec, &path)?;
+                        params.insert(key, spec);
+                    }
+                    None => ignored.push(path),
+                }
+            }
+            for key in REQUIRED_JOINT_KEYS {
+                if !params.contains_key(&key) {
+                    return Err(PlantParseError::Missing(format!(
+                        "joints.{name}.{}",
+                        key.as_str()
+                    )));
+                }
+            }
+            let limits_rad = match (q_min, q_max) {
+                (Some(lo), Some(hi)) if lo < hi => Some((lo, hi)),
+                (None, None) => None,
+                _ => {
+                    return Err(invalid(
+                        &format!("joints.{name}.q_min"),
+                        "q_min and q_max go together, with q_min < q_max",
+                    ));
+                }
+            };
+            joints.push(JointSpec {
+                name: name.clone(),
+                params,
+                limits_rad,
+                home_rad,
+            });
+        }
+        if joints.is_empty() {
+            return Err(invalid("joints", "no joint tables"));
+        }
+        Ok(Plant {
+            rate_hz,
+            joints,
+            ignored_keys: ignored,
+        })
+    }
+
+    /// The joint table with this name.
+    pub fn joint(&self, name: &str) -> Option<&JointSpec> {
+        self.joints.iter().find(|j| j.name == name)
+    }
+
+    /// Write back as `PLANT.toml` (kp/kd per joint; the model defaults are omitted).
+    pub fn to_toml_string(&self, control_kp: f64, control_kd: f64) -> String {
+        let mut s = format!(
+            "[control]\nkp = {control_kp:?}\nkd = {control_kd:?}\nrate_hz = {:?}\n",
+            self.rate_hz
+        );
+        for j in &self.joints {
+            s.push_str(&format!("\n[joints.{}]\n", j.name));
+            for (&k, spec) in &j.params {
+                let default = match k {
+                    ParamKey::Kp => Some(control_kp),
+                    ParamKey::Kd => Some(control_kd),
+                    ParamKey::Delay | ParamKey::Offset | ParamKey::Backlash => Some(0.0),
+                    ParamKey::Gain => Some(1.0),
+                    _ => None,
+                };
+                match *spec {
+                    Spec::Fixed(v) if Some(v) == default => {}
+                    Spec::Fixed(v) => s.push_str(&format!("{} = {v:?}\n", k.as_str())),
+                    Spec::Range { lo, hi } => {
+                        s.push_str(&format!("{} = [{lo:?}, {hi:?}]\n", k.as_str()))
+                    }
+                }
+            }
+            if let Some((lo, hi)) = j.limits_rad {
+                s.push_str(&format!("q_min = {lo:?}\nq_max = {hi:?}\n"));
+            }
+            if let Some(h) = j.home_rad {
+                s.push_str(&format!("q_home = {h:?}\n"));
+            }
+        }
+        s
+    }
+}
+
+/// Where a simulated segment starts: the recorded angle and the velocity at its first sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InitialState {
+    /// Recorded angle at the first sample (offset included), rad.
+    pub recorded_q_rad: f64,
+    /// Velocity at the first sample, rad/s.
+    pub dq_rad_s: f64,
+}
+
+/// Linear interpolation cursor over a monotone time axis.
+struct Interp<'a> {
+    t: &'a [f64],
+    x: &'a [f64],
+    i: usize,
+}
+
+impl Interp<'_> {
+    #[inline]
+    fn at(&mut self, time: f64) -> f64 {
+        let n = self.t.len();
+        if time <= self.t[0] {
+            return self.x[0];
+        }
+        if time >= self.t[n - 1] {
+            return self.x[n - 1];
+        }
+        while self.i + 1 < n && self.t[self.i + 1] < time {
+            self.i += 1;
+        }
+        while self.i > 0 && self.t[self.i] > time {
+            self.i -= 1;
+        }
+        let (t0, t1) = (self.t[self.i], self.t[self.i + 1]);
+        let a = (time - t0) / (t1 - t0);
+        self.x[self.i] + a * (self.x[self.i + 1] - self.x[self.i])
+    }
+}
+
+/// Simulate one joint over the samples `range` of a recording's time axis.
+///
+/// `t_s`/`q_des_rad` are the whole recording (the delayed desired angle may reach back before
+/// the segment). `out_q_rad` receives the recorded angle at each sample of `range`;
+/// `out_tau_nm`, when given, the PD torque command held at each sample. The PD ticks start at
+/// the segment's first sample. Never panics on short input: an empty range writes nothing.
+#[allow(clippy::too_many_arguments)] // one flat call on the fitting hot path
+pub fn simulate(
+    model: &JointModel,
+    rate_hz: f64,
+    max_step_s: f64,
+    t_s: &[f64],
+    q_des_rad: &[f64],
+    range: Range<usize>,
+    init: InitialState,
+    out_q_rad: &mut [f64],
+    mut out_tau_nm: Option<&mut [f64]>,
+) {
+    if range.is_empty() || range.end > t_s.len() || t_s.len() != q_des_rad.len() {
+        return;
+    }
+    let n_out = range.len().min(out_q_rad.len());
+    let m = model;
+    let n_sub = m.substeps(rate_hz, max_step_s);
+    let h = 1.0 / (rate_hz * n_sub as f64);
+    let inv_j = 1.0 / m.inertia_kgm2;
+    let eps = FRICTION_SMOOTHING_RAD_S;
+    let half_w = 0.5 * m.backlash_rad.max(0.0);
+    let vlim = m.velocity_limit_rad_s;
+    let tlim = m.torque_limit_nm;
+    let t0 = t_s[range.start];
+    let mut q = init.recorded_q_rad - m.offset_rad;
+    let mut v = init.dq_rad_s.clamp(-vlim, vlim);
+    let mut y = q;
+    let mut desired = Interp {
+        t: t_s,
+        x: q_des_rad,
+        i: 0,
+    };
+    out_q_rad[0] = y + m.offset_rad;
+    let mut next = 1usize;
+    let mut step: u64 = 0;
+    let mut time = t0;
+    while next < n_out {
+        let qd = desired.at(time - m.delay_s);
+        let tau_cmd = m.kp_nm_per_rad * (qd - q) - m.kd_nms_per_rad * v;
+        if step == 0
+            && let Some(tau) = out_tau_nm.as_deref_mut()
+            && !tau.is_empty()
+        {
+            tau[0] = tau_cmd;
+        }
+        let tau_act = (m.gain * tau_cmd).clamp(-tlim, tlim);
+        for _ in 0..n_sub {
+            let (y_prev, t_prev) = (y, time);
+            let th = (v / eps).tanh();
+            let force = tau_act
+                - m.damping_nms_per_rad * v
+                - m.friction_nm * th
+                - m.gravity_nm * (q + 0.5 * h * v).sin();
+            // Linearised trapezoidal rule in the velocity terms (second order, A-stable): the
+            // tanh friction is stiff near zero speed.
+            let dfdv = m.damping_nms_per_rad + m.friction_nm * (1.0 - th * th) / eps;
+            let v_old = v;
+            v += h * force * inv_j / (1.0 + 0.5 * h * dfdv * inv_j);
+            v = v.clamp(-vlim, vlim);
+            q += 0.5 * h * (v_old + v);
+            if q - y > half_w {
+                y = q - half_w;
+            } else if y - q > half_w {
+                y = q + half_w;
+            }
+            step += 1;
+            time = t0 + step as f64 * h;
+            while next < n_out && t_s[range.start + next] <= time {
+                let a = (t_s[range.start + next] - t_prev) / h;
+                out_q_rad[next] = y_prev + a * (y - y_prev) + m.offset_rad;
+                if let Some(tau) = out_tau_nm.as_deref_mut()
+                    && next < tau.len()
+                {
+                    tau[next] = tau_cmd;
+                }
+                next += 1;
+            }
+            if next >= n_out {
+                break;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PLANT: &str = r#"
+[control]
+kp = 30.0
+kd = 1.5
+rate_hz = 500.0
+[joints.l_knee]
+inertia = [0.065, 0.075]
+damping = 0.1
+friction = 0.3
+gravity = 0.6
+torque_limit = 90
+velocity_limit = 15.0
+kp = 40.0
+q_min = -1.0
+q_max = 0.5
+"#;
+
+    fn knee() -> JointModel {
+        Plant::from_toml_str(PLANT).unwrap().joints[0].nominal_model()
+    }
+
+    #[test]
+    fn parses_numbers_ranges_and_overrides() {
+        let p = Plant::from_toml_str(PLANT).unwrap();
+        assert_eq!(p.rate_hz, 500.0);
+        let j = &p.joints[0];
+        assert_eq!(j.name, "l_knee");
+        assert_eq!(
+            j.params[&ParamKey::Inertia],
+            Spec::Range {
+                lo: 0.065,
+                hi: 0.075
+            }
+        );
+        let m = j.nominal_model();
+        assert!((m.inertia_kgm2 - 0.07).abs() < 1e-12);
+        assert_eq!(m.kp_nm_per_rad, 40.0);
+        assert_eq!(m.kd_nms_per_rad, 1.5);
+        assert_eq!(m.torque_limit_nm, 90.0);
+        assert_eq!(m.gain, 1.0);
+        assert_eq!(j.ranged(), vec![(ParamKey::Inertia, 0.065, 0.075)]);
+        assert_eq!(j.limits_rad, Some((-1.0, 0.5)));
+        assert_eq!(j.home_rad, None);
+    }
+
+    #[test]
+    fn rejects_missing_and_bad_keys_by_name() {
+        let no_inertia = PLANT.replace("inertia = [0.065, 0.075]\n", "");
+        let e = Plant::from_toml_str(&no_inertia).unwrap_err().to_string();
+        assert!(e.contains("joints.l_knee.inertia"), "{e}");
+        let bad_range = PLANT.replace("[0.065, 0.075]", "[0.075, 0.065]");
+        let e = Plant::from_toml_str(&bad_range).unwrap_err().to_string();
+        assert!(e.contains("lo > hi"), "{e}");
+        let neg = PLANT.replace("friction = 0.3", "friction = -1.0");
+        let e = Plant::from_toml_str(&neg).unwrap_err().to_string();
+        assert!(e.contains("joints.l_knee.friction"), "{e}");
+        let text = PLANT.replace("damping = 0.1", "damping = \"high\"");
+        assert!(Plant::from_toml_str(&text).is_err());
+        let no_rate = PLANT.replace("rate_hz = 500.0", "");
+        let e = Plant::from_toml_str(&no_rate).unwrap_err().to_string();
+        assert!(e.contains("control.rate_hz"), "{e}");
+    }
+
+    #[test]
+    fn unknown_keys_are_reported_not_fatal() {
+        let p = Plant::from_toml_str(&PLANT.replace("kp = 40.0", "kp = 40.0\ncolour = 3")).unwrap();
+        assert_eq!(p.ignored_keys, vec!["joints.l_knee.colour".to_string()]);
+    }
+
+    #[test]
+    fn toml_round_trip() {
+        let p = Plant::from_toml_str(PLANT).unwrap();
+        let back = Plant::from_toml_str(&p.to_toml_string(30.0, 1.5)).unwrap();
+        assert_eq!(p.joints, back.joints);
+    }
+
+    fn sine_input(duration_s: f64, freq_hz: f64) -> (Vec<f64>, Vec<f64>) {
+        let n = (duration_s * 200.0) as usize;
+        let t: Vec<f64> = (0..n).map(|i| i as f64 / 200.0).collect();
+        let q = t
+            .iter()
+            .map(|&t| 0.3 * (std::f64::consts::TAU * freq_hz * t).sin() * (t / 0.5).min(1.0))
+            .collect();
+        (t, q)
+    }
+
+    fn run(m: &JointModel, step: f64, t: &[f64], qd: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; t.len()];
+        let init = InitialState {
+            recorded_q_rad: m.offset_rad,
+            dq_rad_s: 0.0,
+        };
+        simulate(m, 500.0, step, t, qd, 0..t.len(), init, &mut out, None);
+        out
+    }
+
+    fn rms_diff(a: &[f64], b: &[f64]) -> f64 {
+        (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn integration_converges() {
+        let (t, qd) = sine_input(10.0, 2.0);
+        let mut m = knee();
+        m.friction_nm = 1.5;
+        m.backlash_rad = 0.02;
+        let coarse = run(&m, DEFAULT_MAX_STEP_S, &t, &qd);
+        let fine = run(&m, DEFAULT_MAX_STEP_S / 8.0, &t, &qd);
+        let d = rms_diff(&coarse, &fine);
+        assert!(d < 2e-5, "step dependence {d} rad");
+    }
+
+    #[test]
+    fn tracks_a_slow_sine_with_gravity_droop() {
+        let (t, qd) = sine_input(6.0, 0.5);
+        let m = knee().with(ParamKey::Friction, 0.0);
+        let q = run(&m, DEFAULT_MAX_STEP_S, &t, &qd);
+        let d = rms_diff(&q[400..], &qd[400..]);
+        // Slow tracking: error of the order of gravity/kp, far below the 0.3 rad amplitude.
+        assert!(d < 0.03, "{d}");
+        assert!(d > 1e-4, "{d}");
+    }
+
+    #[test]
+    fn offset_shifts_and_delay_lags_the_recording() {
+        let (t, qd) = sine_input(6.0, 1.0);
+        let base = run(&knee(), DEFAULT_MAX_STEP_S, &t, &qd);
+        let shifted = run(&knee().with(ParamKey::Offset, 0.05), DEFAULT_MAX_STEP_S, &t, &qd);
+        for (a, b) in base.iter().zip(&shifted) {
+            assert!((b - a - 0.05).abs() < 1e-9);
+        }
+        let delayed = run(&knee().with(ParamKey::Delay, 0.1), DEFAULT_MAX_STEP_S, &t, &qd);
+        // 20 samples = 0.1 s later, the delayed response repeats the undelayed one.
+        let d = rms_diff(&delayed[620..1100], &base[600..1080]);
+        assert!(d < 2e-3, "{d}");
+    }
+
+    #[test]
+    fn torque_and_velocity_limits_bind() {
+        let n = 400;
+        let t: Vec<f64> = (0..n).map(|i| i as f64 / 200.0).collect();
+        let qd: Vec<f64> = t.iter().map(|&t| if t < 0.1 { 0.0 } else { 1.0 }).collect();
+        let m = knee().with(ParamKey::TorqueLimit, 2.0);
+        let mut q = vec![0.0; n];
+        let mut tau = vec![0.0; n];
+        let init = InitialState {
+            recorded_q_rad: 0.0,
+            dq_rad_s: 0.0,
+        };
+        simulate(&m, 500.0, 5e-4, &t, &qd, 0..n, init, &mut q, Some(&mut tau));
+        // kp·1 rad = 40 N·m commanded, 2 N·m applied: the joint accelerates at most 2/J.
+        assert!(tau[21] > 35.0);
+        let a_max = 2.0 / m.inertia_kgm2;
+        let dt: f64 = 0.1;
+        assert!(q[40] <= 0.5 * a_max * dt * dt + 1e-3, "{}", q[40]);
+        let fast = knee().with(ParamKey::VelocityLimit, 1.0);
+        simulate(&fast, 500.0, 5e-4, &t, &qd, 0..n, init, &mut q, None);
+        for w in q.windows(2) {
+            assert!((w[1] - w[0]) * 200.0 <= 1.0 + 1e-9);
+        }
+    }
+
+    #[test]
+    fn backlash_holds_the_recording_at_reversals() {
+        let (t, qd) = sine_input(4.0, 1.0);
+        let w = 0.04;
+        let base = run(&knee(), DEFAULT_MAX_STEP_S, &t, &qd);
+        let bl = run(&knee().with(ParamKey::Backlash, w), DEFAULT_MAX_STEP_S, &t, &qd);
+        let max_dev = base
+            .iter()
+            .zip(&bl)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(max_dev <= 0.5 * w + 1e-9 && max_dev > 0.4 * w, "{max_dev}");
+    }
+}

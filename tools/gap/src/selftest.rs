@@ -1,0 +1,410 @@
+//! Self-check on withheld effects: make "real" data from the nominal model plus one hidden,
+//! randomised effect (which effect, which joints, which value; sensor noise and encoder
+//! quantisation), diagnose it blind, and score the answer.
+
+use crate::data::{JointSeries, Recording, smoothed_derivative};
+use crate::diagnose::{Diagnosis, DiagnoseOptions, heldout_rms_of};
+use crate::effects::Effect;
+use crate::excite::{ExciteConfig, JointRange, excitation};
+use crate::plant::{InitialState, JointModel, JointSpec, ParamKey, Plant, Spec, simulate};
+use crate::rng::Rng;
+
+/// The robot's joints, in the project's order.
+pub const ROBOT_JOINTS: [&str; 6] = [
+    "l_hip_abad",
+    "l_hip_pitch",
+    "l_knee",
+    "r_hip_abad",
+    "r_hip_pitch",
+    "r_knee",
+];
+
+/// Size of the generated data.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SelftestConfig {
+    /// Fit recording length, s.
+    pub duration_s: f64,
+    /// Number of joints (first of [`ROBOT_JOINTS`]).
+    pub joints: usize,
+    /// Sample rate, Hz.
+    pub rate_hz: f64,
+}
+
+impl Default for SelftestConfig {
+    fn default() -> Self {
+        SelftestConfig {
+            duration_s: 60.0,
+            joints: 6,
+            rate_hz: 200.0,
+        }
+    }
+}
+
+/// One generated case, with its answer.
+#[derive(Debug, Clone)]
+pub struct Case {
+    /// The hidden effect (None: the nominal model is right).
+    pub hidden: Option<Effect>,
+    /// Joints that carry it.
+    pub hidden_joints: Vec<String>,
+    /// Whether one value is shared by those joints.
+    pub shared: bool,
+    /// The model that made the data, per joint.
+    pub truth: Vec<JointModel>,
+    /// The plant file the diagnosis is given.
+    pub plant: Plant,
+    /// `kp`, `kd` of `[control]`.
+    pub control: (f64, f64),
+    /// Fit data.
+    pub fit: Recording,
+    /// Held-out data, when the case uses a separate file.
+    pub heldout: Option<Recording>,
+    /// Noise standard deviation, rad, and quantisation step, rad.
+    pub noise: (f64, f64),
+}
+
+/// How a diagnosis did on a case.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Score {
+    /// Effect(s) named right (and nothing else named).
+    pub effect_ok: bool,
+    /// Joints named right.
+    pub joints_ok: bool,
+    /// Largest relative parameter error over the hidden joints.
+    pub param_err: f64,
+    /// Held-out gap reduction: (nominal − corrected) / (nominal − truth), RMS.
+    pub gap_reduction: f64,
+    /// Everything within the bars (parameter ≤ 25 %, reduction ≥ 60 %).
+    pub passed: bool,
+    /// What was found, in words.
+    pub found: String,
+}
+
+fn hidden_value(e: Effect, base: &JointModel, peak_tau: f64, rng: &mut Rng) -> f64 {
+    match e {
+        Effect::Delay => rng.uniform(0.008, 0.04),
+        Effect::Friction => rng.uniform(1.0, 2.5),
+        Effect::Damping => rng.uniform(0.8, 2.0),
+        Effect::Armature => base.inertia_kgm2 * rng.uniform(1.8, 3.0),
+        Effect::TorqueLimit => peak_tau * rng.uniform(0.35, 0.6),
+        Effect::Gain => {
+            if rng.unit() < 0.5 {
+                rng.uniform(0.45, 0.7)
+            } else {
+                rng.uniform(1.4, 1.9)
+            }
+        }
+        Effect::Offset => {
+            let s = if rng.unit() < 0.5 { -1.0 } else { 1.0 };
+            s * rng.uniform(0.02, 0.08)
+        }
+        Effect::Backlash => rng.uniform(0.015, 0.05),
+    }
+}
+
+/// Simulate a model continuously from rest over the desired trajectory, finely.
+fn truth_run(m: &JointModel, rate_hz: f64, t: &[f64], qd: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let mut q = vec![0.0; t.len()];
+    let mut tau = vec![0.0; t.len()];
+    let init = InitialState {
+        recorded_q_rad: qd[0] + m.offset_rad,
+        dq_rad_s: 0.0,
+    };
+    simulate(m, rate_hz, 1e-4, t, qd, 0..t.len(), init, &mut q, Some(&mut tau));
+    (q, tau)
+}
+
+fn record(
+    names: &[String],
+    truth: &[JointModel],
+    rate_hz: f64,
+    t: Vec<f64>,
+    cols: Vec<Vec<f64>>,
+    noise: (f64, f64),
+    with_dq: bool,
+    with_tau: bool,
+    rng: &mut Rng,
+) -> Recording {
+    let joints = names
+        .iter()
+        .zip(truth)
+        .zip(cols)
+        .map(|((name, m), qd)| {
+            let (clean, tau) = truth_run(m, rate_hz, &t, &qd);
+            let dq = with_dq.then(|| {
+                smoothed_derivative(&t, &clean)
+                    .into_iter()
+                    .map(|v| v + 0.01 * rng.normal())
+                    .collect()
+            });
+            let q = clean
+                .iter()
+                .map(|v| ((v + noise.0 * rng.normal()) / noise.1).round() * noise.1)
+                .collect();
+            JointSeries {
+                name: name.clone(),
+                q_des_rad: qd,
+                q_rad: q,
+                dq_rad_s: dq,
+                tau_nm: with_tau.then_some(tau),
+            }
+        })
+        .collect();
+    Recording { t_s: t, joints }
+}
+
+/// Make one case. The same `(hidden, seed, cfg)` always gives the same case.
+pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Case {
+    let tag = hidden.map_or(99, |e| e as u64);
+    let mut rng = Rng::new(seed.wrapping_mul(1_000_003).wrapping_add(tag));
+    let (kp, kd, rate) = (30.0, 1.5, 500.0);
+    let n = cfg.joints.clamp(1, ROBOT_JOINTS.len());
+    let names: Vec<String> = ROBOT_JOINTS[..n].iter().map(|s| s.to_string()).collect();
+    let ranged = rng.unit() < 0.5;
+    let mut specs = Vec::new();
+    let mut base = Vec::new();
+    let mut ranges = Vec::new();
+    for name in &names {
+        let mut params = std::collections::BTreeMap::new();
+        let mut truth = JointModel {
+            inertia_kgm2: rng.uniform(0.04, 0.1),
+            damping_nms_per_rad: rng.uniform(0.05, 0.2),
+            friction_nm: rng.uniform(0.1, 0.4),
+            gravity_nm: rng.uniform(0.2, 1.0),
+            torque_limit_nm: 90.0,
+            velocity_limit_rad_s: 15.0,
+            kp_nm_per_rad: kp,
+            kd_nms_per_rad: kd,
+            delay_s: 0.0,
+            gain: 1.0,
+            offset_rad: 0.0,
+            backlash_rad: 0.0,
+        };
+        for k in [
+            ParamKey::Inertia,
+            ParamKey::Damping,
+            ParamKey::Friction,
+            ParamKey::Gravity,
+            ParamKey::TorqueLimit,
+            ParamKey::VelocityLimit,
+        ] {
+            let c = truth.get(k);
+            let spec = if ranged && matches!(k, ParamKey::Inertia | ParamKey::Damping | ParamKey::Friction) {
+                let (lo, hi) = (0.85 * c, 1.15 * c);
+                // The truth lies somewhere in the range, not at its midpoint.
+                truth.set(k, rng.uniform(lo, hi));
+                Spec::Range { lo, hi }
+            } else {
+                Spec::Fixed(c)
+            };
+            params.insert(k, spec);
+        }
+        params.insert(ParamKey::Kp, Spec::Fixed(kp));
+        params.insert(ParamKey::Kd, Spec::Fixed(kd));
+        params.insert(ParamKey::Delay, Spec::Fixed(0.0));
+        params.insert(ParamKey::Gain, Spec::Fixed(1.0));
+        params.insert(ParamKey::Offset, Spec::Fixed(0.0));
+        params.insert(ParamKey::Backlash, Spec::Fixed(0.0));
+        let home = rng.uniform(-0.4, 0.4);
+        ranges.push(JointRange {
+            home_rad: home,
+            lo_rad: home - 0.6,
+            hi_rad: home + 0.6,
+            velocity_limit_rad_s: 15.0,
+        });
+        specs.push(JointSpec {
+            name: name.clone(),
+            params,
+            limits_rad: Some((home - 0.6, home + 0.6)),
+            home_rad: Some(home),
+        });
+        base.push(truth);
+    }
+    let plant = Plant {
+        rate_hz: rate,
+        joints: specs,
+        ignored_keys: Vec::new(),
+    };
+    let excite = ExciteConfig::short(cfg.duration_s);
+    let excite = ExciteConfig {
+        rate_hz: cfg.rate_hz,
+        ..excite
+    };
+    let (t, cols) = excitation(&excite, &ranges).unwrap_or_default();
+    let mut truth = base.clone();
+    let mut hidden_joints = Vec::new();
+    let mut shared = false;
+    if let Some(e) = hidden {
+        let chosen: Vec<usize> = if rng.unit() < 0.4 {
+            (0..n).collect()
+        } else {
+            let mut c: Vec<usize> = (0..n).filter(|_| rng.unit() < 0.5).collect();
+            if c.is_empty() {
+                c.push(rng.below(n));
+            }
+            c
+        };
+        shared = chosen.len() > 1 && rng.unit() < 0.5;
+        let peaks: Vec<f64> = chosen
+            .iter()
+            .map(|&j| {
+                let (_, tau) = truth_run(&base[j], rate, &t, &cols[j]);
+                tau.iter().map(|x| x.abs()).fold(0.0, f64::max)
+            })
+            .collect();
+        let min_peak = peaks.iter().cloned().fold(f64::INFINITY, f64::min);
+        let shared_value = hidden_value(e, &base[chosen[0]], min_peak, &mut rng);
+        for (i, &j) in chosen.iter().enumerate() {
+            let v = if shared && e != Effect::Armature {
+                shared_value
+            } else {
+                hidden_value(e, &base[j], peaks[i], &mut rng)
+            };
+            truth[j].set(e.key(), v);
+            hidden_joints.push(names[j].clone());
+        }
+    }
+    let noise = (rng.uniform(0.0002, 0.0008), std::f64::consts::TAU / f64::from(1u32 << (14 + rng.below(4))));
+    let with_dq = rng.unit() < 0.5;
+    let with_tau = rng.unit() < 0.5;
+    let separate = rng.unit() < 0.5;
+    let heldout = separate.then(|| {
+        let cfg_h = ExciteConfig {
+            amplitude_rad: 0.8 * excite.amplitude_rad,
+            ..ExciteConfig::short(cfg.duration_s * 0.5)
+        };
+        let cfg_h = ExciteConfig {
+            rate_hz: cfg.rate_hz,
+            ..cfg_h
+        };
+        let (th, ch) = excitation(&cfg_h, &ranges).unwrap_or_default();
+        record(&names, &truth, rate, th, ch, noise, with_dq, with_tau, &mut rng)
+    });
+    let fit = record(&names, &truth, rate, t, cols, noise, with_dq, with_tau, &mut rng);
+    Case {
+        hidden,
+        hidden_joints,
+        shared,
+        truth,
+        plant,
+        control: (kp, kd),
+        fit,
+        heldout,
+        noise,
+    }
+}
+
+/// Score a diagnosis of a case.
+pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
+    let names: Vec<&str> = d.effects.iter().map(|e| e.effect.name()).collect();
+    let found = if d.effects.is_empty() {
+        "no effect".to_string()
+    } else {
+        d.effects
+            .iter()
+            .map(|e| format!("{}={:.4} on [{}]", e.effect.name(), e.value, e.joints.join(",")))
+            .collect::<Vec<_>>()
+            .join("; ")
+    };
+    let truth_rms = heldout_rms_of(&case.plant, &case.fit, case.heldout.as_ref(), opts, &case.truth);
+    let (nom, corr) = d.heldout_rms;
+    let gap_reduction = if nom - truth_rms > 1e-12 {
+        (nom - corr) / (nom - truth_rms)
+    } else {
+        1.0
+    };
+    let Some(e) = case.hidden else {
+        let ok = d.effects.is_empty();
+        return Score {
+            effect_ok: ok,
+            joints_ok: ok,
+            param_err: 0.0,
+            gap_reduction,
+            passed: ok,
+            found,
+        };
+    };
+    let effect_ok = !names.is_empty() && names.iter().all(|n| *n == e.name());
+    let mut named: Vec<String> = d
+        .effects
+        .iter()
+        .filter(|x| x.effect == e)
+        .flat_map(|x| x.joints.clone())
+        .collect();
+    named.sort();
+    let mut want = case.hidden_joints.clone();
+    want.sort();
+    let joints_ok = named == want;
+    let mut param_err: f64 = 0.0;
+    for (j, name) in case.fit.joints.iter().map(|s| &s.name).enumerate() {
+        if !case.hidden_joints.contains(name) {
+            continue;
+        }
+        let truth = case.truth[j].get(e.key());
+        let est = d
+            .effects
+            .iter()
+            .find(|x| x.effect == e && x.joints.contains(name))
+            .map(|x| x.value);
+        let err = est.map_or(f64::INFINITY, |v| (v - truth).abs() / truth.abs().max(1e-12));
+        param_err = param_err.max(err);
+    }
+    let passed = effect_ok && joints_ok && param_err <= 0.25 && gap_reduction >= 0.6;
+    Score {
+        effect_ok,
+        joints_ok,
+        param_err,
+        gap_reduction,
+        passed,
+        found,
+    }
+}
+
+/// Describe the case's answer, for the table.
+pub fn describe(case: &Case) -> String {
+    match case.hidden {
+        None => "none".into(),
+        Some(e) => {
+            let vals: Vec<String> = case
+                .fit
+                .joints
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| case.hidden_joints.contains(&s.name))
+                .map(|(j, s)| format!("{}={:.4}", s.name, case.truth[j].get(e.key())))
+                .collect();
+            format!(
+                "{}{} {}",
+                e.name(),
+                if case.shared { " (shared)" } else { "" },
+                vals.join(",")
+            )
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cases_are_reproducible_and_hide_what_they_say() {
+        let cfg = SelftestConfig {
+            duration_s: 10.0,
+            joints: 3,
+            rate_hz: 200.0,
+        };
+        let a = make_case(Some(Effect::Offset), 5, &cfg);
+        let b = make_case(Some(Effect::Offset), 5, &cfg);
+        assert_eq!(a.fit, b.fit);
+        assert!(!a.hidden_joints.is_empty());
+        for (j, s) in a.fit.joints.iter().enumerate() {
+            let o = a.truth[j].offset_rad;
+            assert_eq!(a.hidden_joints.contains(&s.name), o != 0.0);
+            // The recording starts at the desired angle plus the hidden offset, give or take noise.
+            assert!((s.q_rad[0] - s.q_des_rad[0] - o).abs() < 5e-3);
+        }
+        let none = make_case(None, 5, &cfg);
+        assert!(none.hidden_joints.is_empty());
+    }
+}
