@@ -1,2 +1,97 @@
-//! bench
-fn main() {}
+//! Benchmark: one minute of six joints at 200 Hz, diagnosed end to end (the budget is
+//! 10 s on this machine), and the cost of one simulated joint-minute.
+//!
+//! `cargo bench -p gap --bench diagnose [-- --runs N --threads T]`
+//! Prints p50/p99/p99.9/max over the runs and the machine it ran on.
+
+use std::time::Instant;
+
+use gap::diagnose::{DiagnoseOptions, diagnose};
+use gap::effects::Effect;
+use gap::plant::{DEFAULT_MAX_STEP_S, InitialState, simulate};
+use gap::selftest::{SelftestConfig, make_case};
+
+fn percentiles(mut v: Vec<f64>) -> String {
+    v.sort_by(f64::total_cmp);
+    let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    format!(
+        "p50 {:.3} s  p99 {:.3} s  p99.9 {:.3} s  max {:.3} s  (n={})",
+        at(0.5),
+        at(0.99),
+        at(0.999),
+        v[v.len() - 1],
+        v.len()
+    )
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    format!("{cpu}, {cores} cores, loadavg {}", load.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let arg = |name: &str, default: usize| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
+    };
+    let runs = arg("--runs", 5);
+    let threads = arg("--threads", 0);
+    println!("machine: {}", machine());
+    let cfg = SelftestConfig::default();
+    let case = make_case(Some(Effect::Delay), 3, &cfg);
+    let j = &case.fit.joints[0];
+    let m = case.truth[0];
+    let mut out = vec![0.0; case.fit.t_s.len()];
+    let init = InitialState {
+        recorded_q_rad: j.q_rad[0],
+        dq_rad_s: 0.0,
+    };
+    let mut sims = Vec::new();
+    for _ in 0..30 {
+        let t = Instant::now();
+        simulate(&m, 500.0, DEFAULT_MAX_STEP_S, &case.fit.t_s, &j.q_des_rad, 0..out.len(), init, &mut out, None);
+        sims.push(t.elapsed().as_secs_f64());
+    }
+    println!(
+        "simulate one joint, {:.0} s of data, {} substeps/tick: {}",
+        case.fit.duration_s(),
+        m.substeps(500.0, DEFAULT_MAX_STEP_S),
+        percentiles(sims)
+    );
+    let opts = DiagnoseOptions {
+        threads,
+        ..DiagnoseOptions::default()
+    };
+    for (label, hidden) in [("hidden delay", Some(Effect::Delay)), ("hidden friction", Some(Effect::Friction)), ("no effect", None)] {
+        let case = make_case(hidden, 3, &cfg);
+        let mut times = Vec::new();
+        for _ in 0..runs {
+            let t = Instant::now();
+            let d = diagnose(&case.plant, &case.fit, case.heldout.as_ref(), &opts, &|_, _| {})
+                .expect("diagnosis runs");
+            times.push(t.elapsed().as_secs_f64());
+            std::hint::black_box(d);
+        }
+        println!(
+            "diagnose {} joints x {:.0} s at 200 Hz ({label}, threads {}): {}",
+            case.fit.joints.len(),
+            case.fit.duration_s(),
+            if threads == 0 { "auto".to_string() } else { threads.to_string() },
+            percentiles(times)
+        );
+    }
+}

@@ -261,6 +261,16 @@ impl Regime {
         }
     }
 
+    /// Short name for plot labels.
+    pub fn short_label(self) -> &'static str {
+        match self {
+            Regime::VelocityReversal => "reversal",
+            Regime::HighSpeed => "high speed",
+            Regime::HighTorque => "high torque",
+            Regime::Hold => "hold",
+        }
+    }
+
     fn bit(self) -> u8 {
         1 << (self as u8)
     }

@@ -419,6 +419,10 @@ fn diagnose_joint(
     let mut fit_sse = ctx.sse(&current, sets.fit);
     let rounds = opts.max_effects_per_joint.max(1);
     for round in 0..rounds {
+        // Nothing left above the noise floor: no effect could pass the held-out test.
+        if rms(fit_sse, n_fit) <= noise * (1.0 + 0.2 * opts.min_noise_improvement) {
+            break;
+        }
         let base = ctx.sse(&current, sets.screen);
         let scales = ctx.torque_scales(&current, sets.screen);
         let mut best: Option<(Effect, f64, f64)> = None;
@@ -435,7 +439,7 @@ fn diagnose_joint(
             );
             let key = e.key();
             let space = e.search_space(&current, scales);
-            let (x, s) = grid_golden(&space.grid, 10, |x| {
+            let (x, s) = grid_golden(&space.grid, 8, |x| {
                 ctx.sse(&current.with(key, x), sets.screen)
             });
             if round == 0 {
@@ -625,11 +629,8 @@ pub fn diagnose(
             count(&held_blocks)
         )));
     }
-    let screen_blocks: Vec<Block> = if fit_blocks.len() >= 6 {
-        fit_blocks.iter().copied().step_by(2).collect()
-    } else {
-        fit_blocks.clone()
-    };
+    // Screening sees all fit data: effects such as a torque limit only show in a few blocks.
+    let screen_blocks: Vec<Block> = fit_blocks.clone();
     let recs: Vec<&Recording> = std::iter::once(fit).chain(heldout).collect();
     let ctxs: Vec<JointCtx<'_>> = fit
         .joints

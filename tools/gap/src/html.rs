@@ -31,7 +31,7 @@ struct Axes {
 
 const ML: f64 = 58.0;
 const MR: f64 = 12.0;
-const MT: f64 = 22.0;
+const MT: f64 = 36.0;
 const MB: f64 = 34.0;
 
 fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
@@ -68,6 +68,7 @@ fn fmt_tick(v: f64) -> String {
 }
 
 impl Axes {
+    #[allow(clippy::too_many_arguments)] // a plot has this many parts
     fn new(w: f64, h: f64, x: (f64, f64), y: (f64, f64), logx: bool, title: &str, xl: &str, yl: &str) -> Self {
         let (mut y0, mut y1) = y;
         if (y1 - y0).abs() < 1e-12 {
@@ -99,7 +100,9 @@ impl Axes {
             px1 - px0,
             py0 - py1
         );
-        let xt: Vec<f64> = if logx {
+        let xt: Vec<f64> = if xl.is_empty() {
+            Vec::new()
+        } else if logx {
             [0.3, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0]
                 .into_iter()
                 .filter(|v| *v >= a.x0 && *v <= a.x1)
@@ -205,11 +208,11 @@ impl Axes {
                 self.svg,
                 "<line x1='{x}' y1='{}' x2='{}' y2='{}' stroke='{color}' stroke-width='3'/>\
                  <text x='{}' y='{}'>{}</text>",
-                MT + 10.0,
+                MT - 9.0,
                 x + 16.0,
-                MT + 10.0,
+                MT - 9.0,
                 x + 20.0,
-                MT + 14.0,
+                MT - 5.0,
                 esc(label)
             );
             x += 28.0 + 6.5 * label.len() as f64;
@@ -279,9 +282,9 @@ fn overlay(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis) ->
         "q [rad]",
     );
     ax.line(t, &s.q_des_rad[a..b], DESIRED, 1.2, true);
-    ax.line(t, &tr.nominal[a..b], NOMINAL, 1.5, false);
-    ax.line(t, &tr.corrected[a..b], CORRECTED, 1.5, false);
-    ax.line(t, &s.q_rad[a..b], REAL, 1.2, false);
+    ax.line(t, &s.q_rad[a..b], REAL, 2.6, false);
+    ax.line(t, &tr.nominal[a..b], NOMINAL, 1.4, false);
+    ax.line(t, &tr.corrected[a..b], CORRECTED, 1.4, true);
     ax.legend(&[("desired", DESIRED), ("real", REAL), ("nominal", NOMINAL), ("corrected", CORRECTED)]);
     ax.finish()
 }
@@ -377,7 +380,7 @@ fn regimes(j: &JointDiagnosis) -> String {
         .regimes
         .iter()
         .filter(|r| r.1 > 0.0)
-        .map(|r| (r.0.label(), r.1, r.2, r.3))
+        .map(|r| (r.0.short_label(), r.1, r.2, r.3))
         .collect();
     if rows.is_empty() {
         return String::new();
@@ -385,7 +388,7 @@ fn regimes(j: &JointDiagnosis) -> String {
     let top = rows.iter().map(|r| r.2.max(r.3)).fold(0.0, f64::max) * 1.15;
     let w = 320.0;
     let h = 230.0;
-    let mut ax = Axes::new(w, h, (0.0, rows.len() as f64), (0.0, top.max(1e-6)), false, &format!("{}: rms error by regime", j.name), "", "rms [rad]");
+    let mut ax = Axes::new(w, h, (0.0, rows.len() as f64), (0.0, top.max(1e-6)), false, &format!("{}: rms error by regime (all data)", j.name), "", "rms [rad]");
     // Replace numeric x ticks with labels: draw bars and names.
     for (i, (label, frac, rn, rc)) in rows.iter().enumerate() {
         let x0 = ax.px(i as f64 + 0.15);
@@ -397,7 +400,8 @@ fn regimes(j: &JointDiagnosis) -> String {
             "<rect x='{x0:.1}' y='{:.1}' width='{:.1}' height='{:.1}' fill='{NOMINAL}'/>\
              <rect x='{x1:.1}' y='{:.1}' width='{:.1}' height='{:.1}' fill='{CORRECTED}'/>\
              <rect x='{x0:.1}' y='{:.1}' width='{:.1}' height='14' fill='white'/>\
-             <text x='{:.1}' y='{:.1}' text-anchor='middle' font-size='10'>{} ({:.0}%)</text>",
+             <text x='{:.1}' y='{:.1}' text-anchor='middle' font-size='10'>{}</text>\
+             <text x='{:.1}' y='{:.1}' text-anchor='middle' font-size='9'>{:.0}% of samples</text>",
             ax.py(*rn),
             x1 - x0,
             base - ax.py(*rn),
@@ -409,6 +413,8 @@ fn regimes(j: &JointDiagnosis) -> String {
             (x0 + x2) / 2.0,
             base + 12.0,
             esc(label),
+            (x0 + x2) / 2.0,
+            base + 23.0,
             100.0 * frac
         );
     }

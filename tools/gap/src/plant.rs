@@ -19,9 +19,10 @@ use std::ops::Range;
 /// Width of the `tanh` Coulomb-friction smoothing, rad/s (fixed by the model definition).
 pub const FRICTION_SMOOTHING_RAD_S: f64 = 0.05;
 
-/// Largest integration step used by default, seconds. Halving it changes a minute-long
-/// response by well under a micro-radian RMS (see the `integration_converges` test).
-pub const DEFAULT_MAX_STEP_S: f64 = 0.0005;
+/// Largest integration step used by default, seconds. The integrator is second order:
+/// dividing the step by eight changes a response by a few micro-radians RMS, far below
+/// encoder resolution (see the `integration_converges` test).
+pub const DEFAULT_MAX_STEP_S: f64 = 0.001;
 
 /// Every parameter of one joint's model, as named in `PLANT.toml` and in the report.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
