@@ -59,6 +59,7 @@ fn main() {
     let init = InitialState {
         recorded_q_rad: j.q_rad[0],
         dq_rad_s: 0.0,
+        direction: 0.0,
     };
     let mut sims = Vec::new();
     for _ in 0..30 {

@@ -238,7 +238,47 @@ struct RecView<'a> {
     q_des: &'a [f64],
     q: &'a [f64],
     dq: Vec<f64>,
+    /// Sign of the last clear motion at each sample.
+    dir: Vec<i8>,
     tau: Option<&'a [f64]>,
+}
+
+/// Sign of the most recent velocity clearly above noise, at each sample.
+fn motion_direction(dq: &[f64]) -> Vec<i8> {
+    let mut a: Vec<f64> = dq.iter().map(|v| v.abs()).collect();
+    let mid = a.len() / 2;
+    let typical = if a.is_empty() {
+        0.0
+    } else {
+        *a.select_nth_unstable_by(mid, f64::total_cmp).1
+    };
+    let thr = (0.2 * typical).max(0.05);
+    let mut last = 0i8;
+    dq.iter()
+        .map(|&v| {
+            if v > thr {
+                last = 1;
+            } else if v < -thr {
+                last = -1;
+            }
+            last
+        })
+        .collect()
+}
+
+fn rec_view<'a>(r: &'a Recording, s: &'a crate::data::JointSeries) -> RecView<'a> {
+    let dq = s
+        .dq_rad_s
+        .clone()
+        .unwrap_or_else(|| smoothed_derivative(&r.t_s, &s.q_rad));
+    RecView {
+        t: &r.t_s,
+        q_des: &s.q_des_rad,
+        q: &s.q_rad,
+        dir: motion_direction(&dq),
+        dq,
+        tau: s.tau_nm.as_deref(),
+    }
 }
 
 struct JointCtx<'a> {
@@ -253,6 +293,7 @@ impl JointCtx<'_> {
         let init = InitialState {
             recorded_q_rad: r.q[b.start],
             dq_rad_s: r.dq[b.start],
+            direction: f64::from(r.dir[b.start]),
         };
         simulate(
             m,
@@ -425,7 +466,7 @@ fn diagnose_joint(
         }
         let base = ctx.sse(&current, sets.screen);
         let scales = ctx.torque_scales(&current, sets.screen);
-        let mut best: Option<(Effect, f64, f64)> = None;
+        let mut ranked: Vec<(Effect, f64, f64)> = Vec::new();
         let candidates: Vec<Effect> = opts
             .effects
             .iter()
@@ -452,40 +493,52 @@ fn diagnose_joint(
             if inside_range(spec, key, x) {
                 continue;
             }
-            if e == Effect::TorqueLimit && x >= 0.97 * current.torque_limit_nm.min(scales.peak_torque_nm) {
+            if e == Effect::TorqueLimit
+                && x >= 0.97 * current.torque_limit_nm.min(scales.peak_torque_nm)
+            {
                 continue;
             }
-            if best.is_none_or(|b| s < b.2) {
-                best = Some((e, x, s));
-            }
+            ranked.push((e, x, s));
         }
-        let Some((e, x, s)) = best else { break };
-        let rms_gain = rms(base, n_screen) - rms(s, n_screen);
-        if rms_gain < 0.5 * opts.min_rel_improvement * rms(base, n_screen)
-            || rms_gain < 0.5 * opts.min_noise_improvement * noise
-        {
+        ranked.sort_by(|a, b| a.2.total_cmp(&b.2));
+        let meaningful = |s: f64| {
+            let gain = rms(base, n_screen) - rms(s, n_screen);
+            gain >= 0.5 * opts.min_rel_improvement * rms(base, n_screen)
+                && gain >= 0.5 * opts.min_noise_improvement * noise
+        };
+        ranked.retain(|c| meaningful(c.2));
+        if ranked.is_empty() {
             break;
         }
-        // Refit everything free: ranged parameters within their ranges, the effects found so
-        // far and the new one within their search spaces.
-        let mut free: Free = align_free
+        // Screening holds the aligned parameters fixed, and they may have absorbed part of
+        // the effect: refit the two best candidates fully and keep the better one.
+        let mut refits: Vec<(Effect, JointModel, f64)> = ranked
             .iter()
-            .filter(|f| !effects.iter().any(|e| e.key() == f.0) && f.0 != e.key())
-            .cloned()
+            .take(2)
+            .map(|&(e, x, _)| {
+                let mut free: Free = align_free
+                    .iter()
+                    .filter(|f| !effects.iter().any(|e| e.key() == f.0) && f.0 != e.key())
+                    .cloned()
+                    .collect();
+                let start = current.with(e.key(), x);
+                for &fe in effects.iter().chain(std::iter::once(&e)) {
+                    let sp = fe.search_space(&start, scales);
+                    let (lo, hi) = if fe == Effect::TorqueLimit {
+                        (sp.lo, current.torque_limit_nm)
+                    } else {
+                        (sp.lo, sp.hi)
+                    };
+                    free.push((fe.key(), lo, hi, fe.scale(&start)));
+                }
+                let m = refit(ctx, &start, &free, sets.fit, 40 + 8 * free.len());
+                let sse = ctx.sse(&m, sets.fit);
+                (e, m, sse)
+            })
             .collect();
-        let start = current.with(e.key(), x);
-        for &fe in effects.iter().chain(std::iter::once(&e)) {
-            let sp = fe.search_space(&start, scales);
-            let (lo, hi) = if fe == Effect::TorqueLimit {
-                (sp.lo, current.torque_limit_nm)
-            } else {
-                (sp.lo, sp.hi)
-            };
-            free.push((fe.key(), lo, hi, fe.scale(&start)));
-        }
-        let candidate = refit(ctx, &start, &free, sets.fit, 40 + 8 * free.len());
+        refits.sort_by(|a, b| a.2.total_cmp(&b.2));
+        let (e, candidate, new_fit) = refits.swap_remove(0);
         let value = candidate.get(e.key());
-        let new_fit = ctx.sse(&candidate, sets.fit);
         let new_held = ctx.sse(&candidate, sets.held);
         let (before, after) = (rms(held_sse, n_held), rms(new_held, n_held));
         let accepted = !inside_range(spec, e.key(), value)
@@ -506,6 +559,9 @@ fn diagnose_joint(
         held_sse = new_held;
         fit_sse = new_fit;
     }
+    // A later refit can bring an earlier effect's value back inside its given range: then
+    // it was alignment, not an effect.
+    effects.retain(|e| !inside_range(spec, e.key(), current.get(e.key())));
     progress(1.0, "done");
     Outcome {
         aligned,
@@ -584,16 +640,7 @@ pub fn heldout_rms_of(
                 .iter()
                 .map(|r| {
                     let s = r.joint(&j.name).unwrap_or(j);
-                    RecView {
-                        t: &r.t_s,
-                        q_des: &s.q_des_rad,
-                        q: &s.q_rad,
-                        dq: s
-                            .dq_rad_s
-                            .clone()
-                            .unwrap_or_else(|| smoothed_derivative(&r.t_s, &s.q_rad)),
-                        tau: s.tau_nm.as_deref(),
-                    }
+                    rec_view(r, s)
                 })
                 .collect(),
         };
@@ -642,16 +689,7 @@ pub fn diagnose(
                 .iter()
                 .map(|r| {
                     let s = r.joint(&j.name).unwrap_or(j);
-                    RecView {
-                        t: &r.t_s,
-                        q_des: &s.q_des_rad,
-                        q: &s.q_rad,
-                        dq: s
-                            .dq_rad_s
-                            .clone()
-                            .unwrap_or_else(|| smoothed_derivative(&r.t_s, &s.q_rad)),
-                        tau: s.tau_nm.as_deref(),
-                    }
+                    rec_view(r, s)
                 })
                 .collect(),
         })
@@ -709,8 +747,9 @@ pub fn diagnose(
     Ok(summarise(fit, heldout, &ctxs, specs, outcomes, sets, source))
 }
 
-/// An effect found on several joints with close values is refitted with one shared value; it
-/// is kept shared when that loses at most 3 % of what the per-joint values explained.
+/// An effect found on several joints with values within 5 % of each other is refitted with one
+/// shared value; it is kept shared when that loses at most 2 % of what the per-joint values
+/// explained.
 fn share_values(ctxs: &[JointCtx<'_>], outcomes: &mut [Outcome], sets: &Sets<'_>) {
     for e in Effect::ALL {
         let js: Vec<usize> = (0..outcomes.len())
@@ -723,7 +762,7 @@ fn share_values(ctxs: &[JointCtx<'_>], outcomes: &mut [Outcome], sets: &Sets<'_>
         let vals: Vec<f64> = js.iter().map(|&j| outcomes[j].corrected.get(key)).collect();
         let mean = vals.iter().sum::<f64>() / vals.len() as f64;
         let spread = vals.iter().map(|v| (v - mean).abs()).fold(0.0, f64::max);
-        if spread > 0.15 * mean.abs() {
+        if spread > 0.05 * mean.abs() {
             continue;
         }
         let total = |x: Option<f64>| -> f64 {
@@ -748,7 +787,7 @@ fn share_values(ctxs: &[JointCtx<'_>], outcomes: &mut [Outcome], sets: &Sets<'_>
         let lo = vals.iter().cloned().fold(f64::INFINITY, f64::min);
         let hi = vals.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let (x, shared) = crate::optim::golden(lo, hi, 12, &mut |x| total(Some(x)));
-        if shared - per_joint <= 0.03 * (without - per_joint).max(0.0) {
+        if shared - per_joint <= 0.02 * (without - per_joint).max(0.0) {
             for &j in &js {
                 outcomes[j].corrected.set(key, x);
             }

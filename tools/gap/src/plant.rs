@@ -535,6 +535,9 @@ pub struct InitialState {
     pub recorded_q_rad: f64,
     /// Velocity at the first sample, rad/s.
     pub dq_rad_s: f64,
+    /// Sign of the most recent clear motion (−1, 0 or +1): where inside the backlash dead
+    /// band the recorded angle sits (it trails the actuator by half the band).
+    pub direction: f64,
 }
 
 /// Linear interpolation cursor over a monotone time axis.
@@ -597,9 +600,9 @@ pub fn simulate(
     let vlim = m.velocity_limit_rad_s;
     let tlim = m.torque_limit_nm;
     let t0 = t_s[range.start];
-    let mut q = init.recorded_q_rad - m.offset_rad;
+    let mut y = init.recorded_q_rad - m.offset_rad;
+    let mut q = y + half_w * init.direction.clamp(-1.0, 1.0);
     let mut v = init.dq_rad_s.clamp(-vlim, vlim);
-    let mut y = q;
     let mut desired = Interp {
         t: t_s,
         x: q_des_rad,
@@ -752,6 +755,7 @@ q_max = 0.5
         let init = InitialState {
             recorded_q_rad: m.offset_rad,
             dq_rad_s: 0.0,
+            direction: 0.0,
         };
         simulate(m, 500.0, step, t, qd, 0..t.len(), init, &mut out, None);
         out
@@ -809,6 +813,7 @@ q_max = 0.5
         let init = InitialState {
             recorded_q_rad: 0.0,
             dq_rad_s: 0.0,
+            direction: 0.0,
         };
         simulate(&m, 500.0, 5e-4, &t, &qd, 0..n, init, &mut q, Some(&mut tau));
         // kp·1 rad = 40 N·m commanded, 2 N·m applied: the joint accelerates at most 2/J.

@@ -109,6 +109,7 @@ fn truth_run(m: &JointModel, rate_hz: f64, t: &[f64], qd: &[f64]) -> (Vec<f64>, 
     let init = InitialState {
         recorded_q_rad: qd[0] + m.offset_rad,
         dq_rad_s: 0.0,
+        direction: 0.0,
     };
     simulate(m, rate_hz, 1e-4, t, qd, 0..t.len(), init, &mut q, Some(&mut tau));
     (q, tau)

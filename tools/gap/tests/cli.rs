@@ -1,0 +1,177 @@
+//! End to end through the `apf-gap` binary: generated data with a hidden effect is written to
+//! files, `diagnose` reads them and writes the JSON and HTML reports, which are checked
+//! against the contract and the hidden answer.
+
+use std::path::Path;
+use std::process::Command;
+
+use gap::effects::Effect;
+use gap::selftest::{SelftestConfig, make_case};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_apf-gap"))
+}
+
+fn write_case(dir: &Path, effect: Effect, seed: u64) -> gap::selftest::Case {
+    let cfg = SelftestConfig {
+        duration_s: 24.0,
+        joints: 2,
+        rate_hz: 200.0,
+    };
+    let case = make_case(Some(effect), seed, &cfg);
+    std::fs::write(dir.join("plant.toml"), case.plant.to_toml_string(case.control.0, case.control.1)).unwrap();
+    std::fs::write(dir.join("fit.csv"), case.fit.to_csv()).unwrap();
+    case
+}
+
+#[test]
+fn diagnose_writes_the_contract_json_and_html() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = write_case(dir.path(), Effect::Delay, 11);
+    let out = bin()
+        .args(["diagnose", "--plant"])
+        .arg(dir.path().join("plant.toml"))
+        .arg("--data")
+        .arg(dir.path().join("fit.csv"))
+        .arg("--json")
+        .arg(dir.path().join("out.json"))
+        .arg("--html")
+        .arg(dir.path().join("out.html"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+    let mut top: Vec<&str> = json.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    top.sort();
+    assert_eq!(top, ["aligned", "effects", "heldout", "joints"]);
+    for (name, j) in json["joints"].as_object().unwrap() {
+        assert!(case.fit.joint(name).is_some());
+        let keys: Vec<&str> = j.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        assert_eq!(keys.len(), 3, "{keys:?}");
+        assert!(j["rms_nominal"].as_f64().unwrap() > 0.0);
+        assert!(j["rms_corrected"].as_f64().unwrap() > 0.0);
+        assert!(!j["where"].as_str().unwrap().is_empty());
+    }
+    assert_eq!(json["heldout"]["source"], "split");
+    assert!(
+        json["heldout"]["rms_corrected"].as_f64().unwrap()
+            < 0.5 * json["heldout"]["rms_nominal"].as_f64().unwrap()
+    );
+    let effects = json["effects"].as_array().unwrap();
+    assert!(!effects.is_empty());
+    let mut named = Vec::new();
+    for e in effects {
+        assert_eq!(e["name"], "delay");
+        let keys: Vec<&str> = e.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        for k in [
+            "name",
+            "joints",
+            "params",
+            "fit_rms_before",
+            "fit_rms_after",
+            "heldout_rms_before",
+            "heldout_rms_after",
+        ] {
+            assert!(keys.contains(&k), "{k} missing");
+        }
+        assert_eq!(keys.len(), 7);
+        let d = e["params"]["delay"].as_f64().unwrap();
+        for j in e["joints"].as_array().unwrap() {
+            let name = j.as_str().unwrap().to_string();
+            let idx = case.fit.joints.iter().position(|s| s.name == name).unwrap();
+            let truth = case.truth[idx].delay_s;
+            assert!((d - truth).abs() <= 0.25 * truth, "{d} vs {truth}");
+            named.push(name);
+        }
+        assert!(e["heldout_rms_after"].as_f64() < e["heldout_rms_before"].as_f64());
+    }
+    named.sort();
+    let mut want = case.hidden_joints.clone();
+    want.sort();
+    assert_eq!(named, want);
+    let html = std::fs::read_to_string(dir.path().join("out.html")).unwrap();
+    assert!(html.contains("<svg") && html.contains("time overlay") && html.contains("per band"));
+    assert!(html.contains("by regime"));
+}
+
+#[test]
+fn heldout_file_is_used_and_bad_input_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = write_case(dir.path(), Effect::Offset, 3);
+    // The fit file's second half serves as a held-out file.
+    let csv = case.fit.to_csv();
+    let lines: Vec<&str> = csv.lines().collect();
+    let held = format!("{}\n{}\n", lines[0], lines[lines.len() / 2..].join("\n"));
+    std::fs::write(dir.path().join("held.csv"), held).unwrap();
+    let out = bin()
+        .args(["diagnose", "--plant"])
+        .arg(dir.path().join("plant.toml"))
+        .arg("--data")
+        .arg(dir.path().join("fit.csv"))
+        .arg("--heldout")
+        .arg(dir.path().join("held.csv"))
+        .arg("--json")
+        .arg(dir.path().join("out.json"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+    assert_eq!(json["heldout"]["source"], "file");
+    assert_eq!(json["effects"][0]["name"], "offset");
+
+    std::fs::write(dir.path().join("bad.csv"), "t,x.q_des,x.q\n0,1,1\n0.005,1,oops\n").unwrap();
+    let out = bin()
+        .args(["diagnose", "--plant"])
+        .arg(dir.path().join("plant.toml"))
+        .arg("--data")
+        .arg(dir.path().join("bad.csv"))
+        .arg("--json")
+        .arg(dir.path().join("o.json"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.csv") && err.contains("line 3") && err.contains("x.q"), "{err}");
+}
+
+#[test]
+fn excite_writes_a_trajectory_inside_the_limits() {
+    let dir = tempfile::tempdir().unwrap();
+    let plant = "[control]\nkp = 30.0\nkd = 1.5\nrate_hz = 500.0\n\
+                 [joints.l_knee]\ninertia = 0.08\ndamping = 0.1\nfriction = 0.3\ngravity = 0.6\n\
+                 torque_limit = 90.0\nvelocity_limit = 15.0\nq_min = -1.2\nq_max = 0.2\n";
+    std::fs::write(dir.path().join("plant.toml"), plant).unwrap();
+    let out = bin()
+        .args(["excite", "--plant"])
+        .arg(dir.path().join("plant.toml"))
+        .arg("--out")
+        .arg(dir.path().join("traj.csv"))
+        .args(["--duration", "30"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(dir.path().join("traj.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("t,l_knee.q_des"));
+    let rows: Vec<(f64, f64)> = lines
+        .map(|l| {
+            let mut f = l.split(',').map(|x| x.parse::<f64>().unwrap());
+            (f.next().unwrap(), f.next().unwrap())
+        })
+        .collect();
+    assert!((rows.last().unwrap().0 - 30.0).abs() < 0.01);
+    assert!(rows.iter().all(|r| r.1 > -1.2 && r.1 < 0.2));
+    // Without limits the excitation is refused, naming the joint.
+    std::fs::write(dir.path().join("p2.toml"), plant.replace("q_min = -1.2\nq_max = 0.2\n", "")).unwrap();
+    let out = bin()
+        .args(["excite", "--plant"])
+        .arg(dir.path().join("p2.toml"))
+        .arg("--out")
+        .arg(dir.path().join("t2.csv"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("[joints.l_knee] needs q_min"));
+}
