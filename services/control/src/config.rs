@@ -1,0 +1,290 @@
+//! Control configuration (TOML). Every key has a documented default; unknown keys and values
+//! out of range are refused with the file and key named.
+
+use serde::{Deserialize, Serialize};
+use shm_types::JOINT_COUNT;
+use std::path::Path;
+
+/// How commands reach the actuators.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriveMode {
+    /// Targets and gains go to the actuators, which run the PD at their own rate.
+    ActuatorPd,
+    /// Control computes the PD torque itself and sends torques.
+    Torque,
+}
+
+/// Limits of one joint.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointLimits {
+    /// Lowest position, rad.
+    pub q_min_rad: f32,
+    /// Highest position, rad.
+    pub q_max_rad: f32,
+    /// Largest torque magnitude, N·m.
+    pub torque_nm: f32,
+    /// Largest speed, rad/s.
+    pub velocity_rad_s: f32,
+}
+
+/// The control service's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// How commands reach the actuators.
+    pub drive_mode: DriveMode,
+    /// Position gain, N·m/rad (paper: 30).
+    pub kp: f32,
+    /// Velocity gain, N·m·s/rad (paper: 1.5).
+    pub kd: f32,
+    /// Velocity gain in damping, N·m·s/rad (kp is 0 there).
+    pub damping_kd: f32,
+    /// Stand pose q_stand, rad, in joint order.
+    pub stand_pose_rad: [f32; JOINT_COUNT],
+    /// Duration of the stand-up interpolation, s.
+    pub stand_up_s: f64,
+    /// Per-joint limits, in joint order.
+    pub limits: [JointLimits; JOINT_COUNT],
+    /// The newest action is stale after this long without a new one, ms (default: 2 policy
+    /// periods at 50 Hz).
+    pub stale_action_ms: f64,
+    /// Joint state is stale after this long, ms.
+    pub stale_joint_state_ms: f64,
+    /// IMU is stale after this long, ms.
+    pub stale_imu_ms: f64,
+    /// Largest tilt of the base from upright, degrees.
+    pub tilt_limit_deg: f32,
+    /// A motor that has not answered for this many consecutive feedback frames is faulted.
+    pub motor_silent_frames: u32,
+    /// Budget on the action delay (command written − observation sample time), percentile 100
+    /// (every action), ms. An action older than this at its first use is never applied.
+    pub action_delay_budget_ms: f64,
+    /// Budget on the inference latency at p99, ms.
+    pub inference_budget_ms: f64,
+    /// Budget on the control loop's wake-up lateness at p99, ms.
+    pub control_jitter_budget_ms: f64,
+    /// Leave passive by itself once every input is fresh (the simulator has no operator);
+    /// otherwise the joystick's enable button starts the stand-up.
+    pub auto_enable: bool,
+    /// CPU to pin the control thread to.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority of the control thread.
+    pub priority: Option<u8>,
+}
+
+/// Paper limits: hip ab/ad ±30°, hip flexion ±122°, knee 0–146°; EC-A8112: 90 N·m, 15 rad/s.
+fn paper_limits() -> [JointLimits; JOINT_COUNT] {
+    let deg = |d: f32| d.to_radians();
+    let abad = JointLimits {
+        q_min_rad: deg(-30.0),
+        q_max_rad: deg(30.0),
+        torque_nm: 90.0,
+        velocity_rad_s: 15.0,
+    };
+    let hip = JointLimits {
+        q_min_rad: deg(-122.0),
+        q_max_rad: deg(122.0),
+        ..abad
+    };
+    let knee = JointLimits {
+        q_min_rad: 0.0,
+        q_max_rad: deg(146.0),
+        ..abad
+    };
+    [abad, hip, knee, abad, hip, knee]
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            rate_hz: 500.0,
+            drive_mode: DriveMode::ActuatorPd,
+            kp: 30.0,
+            kd: 1.5,
+            damping_kd: 2.0,
+            // Knee at ~92° with 0.2 m links gives the 0.28 m hip-to-foot distance of a 0.53 m
+            // stance (0.65 m fully extended); the hip pitches half the knee angle so the foot
+            // sits under the hip.
+            stand_pose_rad: [0.0, 0.8, 1.6, 0.0, 0.8, 1.6],
+            stand_up_s: 2.0,
+            limits: paper_limits(),
+            stale_action_ms: 40.0,
+            stale_joint_state_ms: 10.0,
+            stale_imu_ms: 20.0,
+            tilt_limit_deg: 45.0,
+            motor_silent_frames: 5,
+            action_delay_budget_ms: 20.0,
+            inference_budget_ms: 12.0,
+            control_jitter_budget_ms: 0.1,
+            auto_enable: true,
+            cpu: None,
+            priority: None,
+        }
+    }
+}
+
+/// A configuration that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read control config {path}: {source}")]
+    Read {
+        /// File.
+        path: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// The TOML is malformed or has unknown keys.
+    #[error("control config {path}: {message}")]
+    Parse {
+        /// File.
+        path: String,
+        /// The parser's message (names the key and line).
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("control config {path}: key `{key}`: {message}")]
+    Range {
+        /// File.
+        path: String,
+        /// Key.
+        key: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl ControlConfig {
+    /// Loads and validates a TOML file.
+    pub fn load(path: &Path) -> Result<ControlConfig, ConfigError> {
+        let p = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: p.clone(),
+            source,
+        })?;
+        ControlConfig::parse(&text, &p)
+    }
+
+    /// Parses and validates TOML text; `origin` names the source in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<ControlConfig, ConfigError> {
+        let cfg: ControlConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        cfg.validate(origin)?;
+        Ok(cfg)
+    }
+
+    /// Checks every value's range.
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let err = |key: &str, message: String| ConfigError::Range {
+            path: origin.to_string(),
+            key: key.to_string(),
+            message,
+        };
+        let positive = |key: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(err(key, format!("must be a finite number > 0, got {v}")))
+            }
+        };
+        positive("rate_hz", self.rate_hz)?;
+        if self.rate_hz > 10_000.0 {
+            return Err(err(
+                "rate_hz",
+                format!("{} Hz is above 10 kHz", self.rate_hz),
+            ));
+        }
+        positive("kp", self.kp as f64)?;
+        positive("kd", self.kd as f64)?;
+        positive("damping_kd", self.damping_kd as f64)?;
+        positive("stand_up_s", self.stand_up_s)?;
+        positive("stale_action_ms", self.stale_action_ms)?;
+        positive("stale_joint_state_ms", self.stale_joint_state_ms)?;
+        positive("stale_imu_ms", self.stale_imu_ms)?;
+        positive("tilt_limit_deg", self.tilt_limit_deg as f64)?;
+        positive("action_delay_budget_ms", self.action_delay_budget_ms)?;
+        positive("inference_budget_ms", self.inference_budget_ms)?;
+        positive("control_jitter_budget_ms", self.control_jitter_budget_ms)?;
+        if self.motor_silent_frames == 0 {
+            return Err(err("motor_silent_frames", "must be at least 1".into()));
+        }
+        if let Some(p) = self.priority
+            && !(1..=99).contains(&p)
+        {
+            return Err(err(
+                "priority",
+                format!("SCHED_FIFO priority {p} not in 1..=99"),
+            ));
+        }
+        for (j, l) in self.limits.iter().enumerate() {
+            let key = format!("limits[{j}] ({})", shm_types::JOINT_NAMES[j]);
+            if !(l.q_min_rad.is_finite() && l.q_max_rad.is_finite() && l.q_min_rad < l.q_max_rad) {
+                return Err(err(&key, "q_min_rad must be < q_max_rad".into()));
+            }
+            positive(&format!("{key}.torque_nm"), l.torque_nm as f64)?;
+            positive(&format!("{key}.velocity_rad_s"), l.velocity_rad_s as f64)?;
+            let q = self.stand_pose_rad[j];
+            if !(q.is_finite() && q >= l.q_min_rad && q <= l.q_max_rad) {
+                return Err(err(
+                    &format!("stand_pose_rad[{j}]"),
+                    format!(
+                        "{q} rad is outside the joint's limits [{}, {}]",
+                        l.q_min_rad, l.q_max_rad
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Loop period, ns.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_follow_the_paper() {
+        let c = ControlConfig::default();
+        c.validate("default").unwrap();
+        assert_eq!((c.kp, c.kd), (30.0, 1.5));
+        assert_eq!(c.period_ns(), 2_000_000);
+        assert!((c.limits[2].q_max_rad.to_degrees() - 146.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn an_unknown_key_names_the_file_and_key() {
+        let e = ControlConfig::parse("rate_hz = 500\nkpp = 3\n", "cfg/control.toml").unwrap_err();
+        let m = e.to_string();
+        assert!(m.contains("cfg/control.toml") && m.contains("kpp"), "{m}");
+    }
+
+    #[test]
+    fn an_out_of_range_value_names_the_key() {
+        let e = ControlConfig::parse("rate_hz = -5\n", "c.toml").unwrap_err();
+        assert!(e.to_string().contains("`rate_hz`"), "{e}");
+        let e =
+            ControlConfig::parse("stand_pose_rad = [0, 0, -1, 0, 0, 0]\n", "c.toml").unwrap_err();
+        assert!(e.to_string().contains("stand_pose_rad[2]"), "{e}");
+        let e = ControlConfig::parse("priority = 0\n", "c.toml").unwrap_err();
+        assert!(e.to_string().contains("`priority`"), "{e}");
+    }
+
+    #[test]
+    fn partial_files_keep_the_other_defaults() {
+        let c = ControlConfig::parse("kp = 42.0\ndrive_mode = \"torque\"\n", "c.toml").unwrap();
+        assert_eq!(c.kp, 42.0);
+        assert_eq!(c.drive_mode, DriveMode::Torque);
+        assert_eq!(c.kd, 1.5);
+    }
+}

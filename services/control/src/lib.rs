@@ -1,0 +1,23 @@
+//! The control service: the last line between a policy and 13 kg of robot.
+//!
+//! - [`config`]: the TOML configuration (rate, drive mode, gains, limits, watchdogs, budgets).
+//! - [`safety`]: the safety state machine (passive → stand-up → policy; damping from
+//!   anywhere, latched) with its watchdogs.
+//! - [`command`]: the command builder that guarantees nothing non-finite, out of the joint
+//!   limits or beyond the torque limit reaches the bus.
+//!
+//! What it must never do: apply an invalid action, an action older than the action-delay
+//! budget, or allocate / lock / log on the control tick after start-up.
+//!
+//! ```
+//! use control::{command::{build, Demand}, config::ControlConfig};
+//! use shm_types::{CommandMode, JointState};
+//!
+//! let cfg = ControlConfig::default();
+//! let cmd = build(&cfg, Demand::Track([f32::NAN; 6]), &JointState::default());
+//! assert_eq!(cmd.mode(), CommandMode::Damping); // a NaN never reaches a motor
+//! ```
+
+pub mod command;
+pub mod config;
+pub mod safety;

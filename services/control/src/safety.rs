@@ -1,0 +1,657 @@
+//! The safety state machine: passive → stand-up → policy, and damping from anywhere.
+//!
+//! Pure logic, driven once per control tick with what the tick observed ([`Inputs`]); it
+//! returns what to command ([`Demand`]) and records every transition with its reason. Damping
+//! is latched: only an operator reset (joystick mode button) returns to passive, and only once
+//! the fault that caused it has cleared.
+
+use crate::command::Demand;
+use crate::config::ControlConfig;
+use shm_types::{
+    JOINT_COUNT, JointState, PolicyAction, SafetyState, StateReason, buttons, fault_flags,
+    joint_status,
+};
+
+/// What one control tick observed.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Inputs {
+    /// Tick time, ns.
+    pub now_ns: u64,
+    /// Newest joint state and when it arrived (its header sample time), if any ever did.
+    pub joint_state: Option<JointState>,
+    /// Sample time of the newest IMU sample, if any.
+    pub imu_sample_ns: Option<u64>,
+    /// Projected gravity in the body frame of the newest IMU sample ((0, 0, −1) upright).
+    pub gravity_body: [f32; 3],
+    /// Newest policy action, if any (already filtered to the active policy).
+    pub action: Option<PolicyAction>,
+    /// Joystick buttons held now.
+    pub buttons: u32,
+    /// E-stop commanded (by the supervisor / CLI).
+    pub estop_command: bool,
+    /// Orderly shutdown requested.
+    pub shutdown: bool,
+}
+
+/// One recorded state change.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Transition {
+    /// When, ns.
+    pub at_ns: u64,
+    /// Entered state.
+    pub state: SafetyState,
+    /// Why.
+    pub reason: StateReason,
+}
+
+/// Counters the report and the status message carry.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Distinct actions that arrived stale (never applied).
+    pub stale_actions: u64,
+    /// Distinct actions flagged invalid (never applied).
+    pub invalid_actions: u64,
+    /// Distinct actions older than the action-delay budget at first use (never applied).
+    pub too_old_actions: u64,
+    /// Actions applied.
+    pub applied_actions: u64,
+}
+
+/// What the tick should do, and what it applied.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// The command demand.
+    pub demand: Demand,
+    /// The action first applied on this tick (for the action-delay stage), if any.
+    pub new_action: Option<PolicyAction>,
+    /// Faults active this tick ([`fault_flags`]).
+    pub faults: u32,
+}
+
+/// The state machine.
+#[derive(Debug, Clone)]
+pub struct SafetyMachine {
+    cfg: ControlConfig,
+    state: SafetyState,
+    reason: StateReason,
+    since_ns: u64,
+    stand_from: [f32; JOINT_COUNT],
+    held_targets: [f32; JOINT_COUNT],
+    last_action_seq: (u32, u64),
+    last_applied_publish_ns: u64,
+    silent_frames: [u32; JOINT_COUNT],
+    last_joint_seq: u64,
+    prev_buttons: u32,
+    counters: Counters,
+    transitions: Vec<Transition>,
+}
+
+impl SafetyMachine {
+    /// Starts passive at `now_ns`.
+    pub fn new(cfg: ControlConfig, now_ns: u64) -> SafetyMachine {
+        let stand = cfg.stand_pose_rad;
+        SafetyMachine {
+            cfg,
+            state: SafetyState::Passive,
+            reason: StateReason::None,
+            since_ns: now_ns,
+            stand_from: stand,
+            held_targets: stand,
+            last_action_seq: (0, 0),
+            last_applied_publish_ns: 0,
+            silent_frames: [0; JOINT_COUNT],
+            last_joint_seq: 0,
+            prev_buttons: 0,
+            counters: Counters::default(),
+            transitions: vec![Transition {
+                at_ns: now_ns,
+                state: SafetyState::Passive,
+                reason: StateReason::None,
+            }],
+        }
+    }
+
+    /// Current state.
+    pub fn state(&self) -> SafetyState {
+        self.state
+    }
+    /// Reason for the current state.
+    pub fn reason(&self) -> StateReason {
+        self.reason
+    }
+    /// When the current state was entered.
+    pub fn since_ns(&self) -> u64 {
+        self.since_ns
+    }
+    /// Counters.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+    /// Every transition so far (bounded by the number of state changes; not on the hot path
+    /// unless the state changes).
+    pub fn transitions(&self) -> &[Transition] {
+        &self.transitions
+    }
+
+    fn enter(&mut self, state: SafetyState, reason: StateReason, now_ns: u64) {
+        if state == self.state && reason == self.reason {
+            return;
+        }
+        self.state = state;
+        self.reason = reason;
+        self.since_ns = now_ns;
+        self.transitions.push(Transition {
+            at_ns: now_ns,
+            state,
+            reason,
+        });
+    }
+
+    fn age_ms(now_ns: u64, t_ns: u64) -> f64 {
+        now_ns.saturating_sub(t_ns) as f64 / 1e6
+    }
+
+    /// Faults of the sensors and motors this tick, with the reason of the first.
+    fn sensor_faults(&mut self, inp: &Inputs) -> (u32, StateReason) {
+        let mut flags = 0;
+        let mut first = StateReason::None;
+        let mut raise = |flag: u32, reason: StateReason, first: &mut StateReason| {
+            flags |= flag;
+            if *first == StateReason::None {
+                *first = reason;
+            }
+        };
+        match &inp.joint_state {
+            Some(js)
+                if Self::age_ms(inp.now_ns, js.header.sample_time_ns)
+                    <= self.cfg.stale_joint_state_ms =>
+            {
+                if js.header.seq != self.last_joint_seq {
+                    self.last_joint_seq = js.header.seq;
+                    for (j, s) in js.joints.iter().enumerate() {
+                        if s.status & joint_status::ANSWERED != 0 {
+                            self.silent_frames[j] = 0;
+                        } else {
+                            self.silent_frames[j] = self.silent_frames[j].saturating_add(1);
+                        }
+                    }
+                }
+                let faulted = js.joints.iter().enumerate().any(|(j, s)| {
+                    s.status & (joint_status::FAULT | joint_status::TIMEOUT) != 0
+                        || self.silent_frames[j] >= self.cfg.motor_silent_frames
+                        || !s.q_rad.is_finite()
+                        || !s.dq_rad_s.is_finite()
+                });
+                if faulted {
+                    raise(
+                        fault_flags::MOTOR_FAULT,
+                        StateReason::MotorFault,
+                        &mut first,
+                    );
+                }
+            }
+            _ => raise(
+                fault_flags::STALE_JOINT_STATE,
+                StateReason::StaleJointState,
+                &mut first,
+            ),
+        }
+        match inp.imu_sample_ns {
+            Some(t) if Self::age_ms(inp.now_ns, t) <= self.cfg.stale_imu_ms => {
+                let g = inp.gravity_body;
+                let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+                let cos_tilt = if norm > 0.0 { -g[2] / norm } else { f32::NAN };
+                let limit = self.cfg.tilt_limit_deg.to_radians().cos();
+                // NaN (no gravity vector) counts as tilted.
+                if cos_tilt.is_nan() || cos_tilt < limit {
+                    raise(fault_flags::TILT, StateReason::Tilt, &mut first);
+                }
+            }
+            _ => raise(fault_flags::STALE_IMU, StateReason::StaleImu, &mut first),
+        }
+        (flags, first)
+    }
+
+    /// Runs one tick.
+    pub fn step(&mut self, inp: &Inputs) -> Decision {
+        let now = inp.now_ns;
+        let pressed = inp.buttons & !self.prev_buttons;
+        self.prev_buttons = inp.buttons;
+        let (mut faults, sensor_reason) = self.sensor_faults(inp);
+        if inp.buttons & buttons::ESTOP != 0 || inp.estop_command {
+            faults |= fault_flags::ESTOP;
+        }
+
+        // E-stop and shutdown win from every state.
+        if inp.shutdown && self.state != SafetyState::Passive {
+            self.enter(SafetyState::Damping, StateReason::Shutdown, now);
+        } else if inp.buttons & buttons::ESTOP != 0 && self.state != SafetyState::Damping {
+            self.enter(SafetyState::Damping, StateReason::EStopJoystick, now);
+        } else if inp.estop_command && self.state != SafetyState::Damping {
+            self.enter(SafetyState::Damping, StateReason::EStopCommand, now);
+        }
+
+        let mut new_action = None;
+        let demand = match self.state {
+            SafetyState::Passive => {
+                let enable = pressed & buttons::ENABLE != 0 || self.cfg.auto_enable;
+                if enable && faults == 0 && !inp.shutdown {
+                    if let Some(js) = &inp.joint_state {
+                        for j in 0..JOINT_COUNT {
+                            self.stand_from[j] = js.joints[j].q_rad;
+                        }
+                        let reason = if pressed & buttons::ENABLE != 0 {
+                            StateReason::Operator
+                        } else {
+                            StateReason::None
+                        };
+                        self.enter(SafetyState::StandUp, reason, now);
+                        self.stand_up_demand(now)
+                    } else {
+                        Demand::Passive
+                    }
+                } else {
+                    Demand::Passive
+                }
+            }
+            SafetyState::StandUp | SafetyState::Policy => {
+                if faults != 0 {
+                    self.enter(SafetyState::Damping, sensor_reason, now);
+                    Demand::Damping
+                } else if self.state == SafetyState::StandUp {
+                    let demand = self.stand_up_demand(now);
+                    let done = Self::age_ms(now, self.since_ns) >= self.cfg.stand_up_s * 1e3;
+                    if done {
+                        // Enter policy once a fresh, valid action is there; hold the pose
+                        // until then.
+                        match self.judge_action(inp, &mut faults) {
+                            ActionVerdict::Apply(a) => {
+                                self.enter(SafetyState::Policy, StateReason::StandUpDone, now);
+                                new_action = Some(a);
+                                Demand::Track(self.held_targets)
+                            }
+                            _ => demand,
+                        }
+                    } else {
+                        demand
+                    }
+                } else {
+                    match self.judge_action(inp, &mut faults) {
+                        ActionVerdict::Apply(a) => {
+                            new_action = Some(a);
+                            Demand::Track(self.held_targets)
+                        }
+                        ActionVerdict::Hold => Demand::Track(self.held_targets),
+                        ActionVerdict::Fault(reason) => {
+                            self.enter(SafetyState::Damping, reason, now);
+                            Demand::Damping
+                        }
+                    }
+                }
+            }
+            SafetyState::Damping => {
+                // Latched. The mode button resets to passive once nothing is faulted.
+                if pressed & buttons::MODE != 0 && faults == 0 && !inp.shutdown {
+                    self.enter(SafetyState::Passive, StateReason::Operator, now);
+                    Demand::Passive
+                } else {
+                    Demand::Damping
+                }
+            }
+        };
+        Decision {
+            demand,
+            new_action,
+            faults,
+        }
+    }
+
+    fn stand_up_demand(&self, now: u64) -> Demand {
+        let t = (Self::age_ms(now, self.since_ns) / (self.cfg.stand_up_s * 1e3)).clamp(0.0, 1.0);
+        // Smooth start and stop: s(t) = (1 − cos πt) / 2.
+        let s = ((1.0 - (std::f64::consts::PI * t).cos()) / 2.0) as f32;
+        let mut q = [0.0; JOINT_COUNT];
+        for j in 0..JOINT_COUNT {
+            q[j] = self.stand_from[j] + s * (self.cfg.stand_pose_rad[j] - self.stand_from[j]);
+        }
+        Demand::Track(q)
+    }
+
+    fn judge_action(&mut self, inp: &Inputs, faults: &mut u32) -> ActionVerdict {
+        let now = inp.now_ns;
+        let Some(a) = inp.action else {
+            return self.stale_or_hold(now, faults);
+        };
+        let key = (a.policy_id, a.header.seq);
+        let is_new = key != self.last_action_seq;
+        if is_new {
+            self.last_action_seq = key;
+            if !a.is_valid() {
+                self.counters.invalid_actions += 1;
+                *faults |= fault_flags::INVALID_ACTION;
+                return ActionVerdict::Fault(StateReason::InvalidAction);
+            }
+            if Self::age_ms(now, a.header.publish_time_ns) > self.cfg.stale_action_ms {
+                self.counters.stale_actions += 1;
+                return self.stale_or_hold(now, faults);
+            }
+            if Self::age_ms(now, a.header.sample_time_ns) > self.cfg.action_delay_budget_ms {
+                // Never applied: computed from data older than the policy was trained for.
+                self.counters.too_old_actions += 1;
+                return self.stale_or_hold(now, faults);
+            }
+            self.held_targets = a.q_target_rad;
+            self.last_applied_publish_ns = a.header.publish_time_ns;
+            self.counters.applied_actions += 1;
+            return ActionVerdict::Apply(a);
+        }
+        self.stale_or_hold(now, faults)
+    }
+
+    fn stale_or_hold(&mut self, now: u64, faults: &mut u32) -> ActionVerdict {
+        let last = self.last_applied_publish_ns;
+        let since = if last == 0 { self.since_ns } else { last };
+        if Self::age_ms(now, since) > self.cfg.stale_action_ms && self.state == SafetyState::Policy
+        {
+            *faults |= fault_flags::STALE_ACTION;
+            ActionVerdict::Fault(StateReason::StaleAction)
+        } else {
+            ActionVerdict::Hold
+        }
+    }
+}
+
+enum ActionVerdict {
+    Apply(PolicyAction),
+    Hold,
+    Fault(StateReason),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use shm_types::{Header, action_flags};
+
+    const MS: u64 = 1_000_000;
+
+    fn joints(now: u64, seq: u64, q: [f32; 6]) -> JointState {
+        let mut js = JointState {
+            header: Header {
+                seq,
+                sample_time_ns: now,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        for j in 0..6 {
+            js.joints[j].q_rad = q[j];
+            js.joints[j].status = joint_status::ANSWERED;
+        }
+        js
+    }
+
+    fn action(seq: u64, sample: u64, publish: u64, q: [f32; 6]) -> PolicyAction {
+        PolicyAction {
+            header: Header {
+                seq,
+                sample_time_ns: sample,
+                publish_time_ns: publish,
+                ..Default::default()
+            },
+            q_target_rad: q,
+            policy_id: 1,
+            flags: action_flags::VALID,
+            ..Default::default()
+        }
+    }
+
+    struct Sim {
+        m: SafetyMachine,
+        now: u64,
+        seq: u64,
+    }
+
+    impl Sim {
+        fn new() -> Sim {
+            Sim {
+                m: SafetyMachine::new(ControlConfig::default(), 0),
+                now: 0,
+                seq: 0,
+            }
+        }
+        fn inputs(&mut self) -> Inputs {
+            self.seq += 1;
+            Inputs {
+                now_ns: self.now,
+                joint_state: Some(joints(self.now, self.seq, [0.0; 6])),
+                imu_sample_ns: Some(self.now),
+                gravity_body: [0.0, 0.0, -1.0],
+                ..Default::default()
+            }
+        }
+        /// Runs ticks of 2 ms for `ms`, with a fresh action every 20 ms.
+        fn run(&mut self, ms: u64, with_actions: bool, f: impl Fn(&mut Inputs)) -> Decision {
+            let mut last = None;
+            let end = self.now + ms * MS;
+            while self.now < end {
+                self.now += 2 * MS;
+                let mut inp = self.inputs();
+                if with_actions {
+                    let k = self.now / (20 * MS);
+                    let t = k * 20 * MS;
+                    inp.action = Some(action(k, t.saturating_sub(MS), t, [0.1; 6]));
+                }
+                f(&mut inp);
+                last = Some(self.m.step(&inp));
+            }
+            last.unwrap()
+        }
+    }
+
+    #[test]
+    fn starts_passive_stands_up_then_runs_the_policy() {
+        let mut s = Sim::new();
+        assert_eq!(s.m.state(), SafetyState::Passive);
+        let d = s.run(4, false, |_| {});
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        assert!(matches!(d.demand, Demand::Track(_)));
+        // Halfway through the stand-up the target is between start and stand pose.
+        let d = s.run(1000, false, |_| {});
+        if let Demand::Track(q) = d.demand {
+            assert!(q[2] > 0.3 && q[2] < 1.3, "{q:?}");
+        } else {
+            panic!("{d:?}");
+        }
+        // Done, but no action: hold the stand pose.
+        let d = s.run(1100, false, |_| {});
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        assert_eq!(
+            d.demand,
+            Demand::Track(ControlConfig::default().stand_pose_rad)
+        );
+        // Actions arrive: policy.
+        let d = s.run(40, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        assert_eq!(d.demand, Demand::Track([0.1; 6]));
+        let states: Vec<_> = s.m.transitions().iter().map(|t| t.state).collect();
+        assert_eq!(
+            states,
+            [
+                SafetyState::Passive,
+                SafetyState::StandUp,
+                SafetyState::Policy
+            ]
+        );
+    }
+
+    fn to_policy() -> Sim {
+        let mut s = Sim::new();
+        s.run(2200, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        s
+    }
+
+    #[test]
+    fn a_stopped_policy_ends_in_damping_within_the_stale_limit() {
+        let mut s = to_policy();
+        let stop = s.now;
+        s.run(100, false, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        assert_eq!(s.m.reason(), StateReason::StaleAction);
+        let t = s.m.since_ns() - stop;
+        assert!(t <= 42 * MS + 20 * MS, "damping after {} ms", t / MS);
+    }
+
+    #[test]
+    fn stale_inputs_motor_faults_and_tilt_each_damp_with_their_reason() {
+        type Fault = Box<dyn Fn(&mut Inputs)>;
+        let cases: Vec<(StateReason, Fault)> = vec![
+            (
+                StateReason::StaleImu,
+                Box::new(|i| i.imu_sample_ns = Some(0)),
+            ),
+            (
+                StateReason::StaleJointState,
+                Box::new(|i| i.joint_state = None),
+            ),
+            (
+                StateReason::MotorFault,
+                Box::new(|i| {
+                    if let Some(js) = i.joint_state.as_mut() {
+                        js.joints[4].status = 0; // motor 4 stops answering
+                    }
+                }),
+            ),
+            (
+                StateReason::Tilt,
+                Box::new(|i| i.gravity_body = [0.0, -0.8, -0.5]),
+            ),
+            (
+                StateReason::EStopJoystick,
+                Box::new(|i| i.buttons = buttons::ESTOP),
+            ),
+            (
+                StateReason::EStopCommand,
+                Box::new(|i| i.estop_command = true),
+            ),
+            (
+                StateReason::InvalidAction,
+                Box::new(|i| {
+                    if let Some(a) = i.action.as_mut() {
+                        a.flags = action_flags::NON_FINITE;
+                        a.header.seq += 1000;
+                    }
+                }),
+            ),
+        ];
+        for (reason, fault) in cases {
+            let mut s = to_policy();
+            let d = s.run(40, true, &fault);
+            assert_eq!(s.m.state(), SafetyState::Damping, "{reason:?}");
+            assert_eq!(s.m.reason(), reason);
+            assert_eq!(d.demand, Demand::Damping);
+        }
+    }
+
+    #[test]
+    fn an_action_older_than_the_budget_is_never_applied() {
+        let mut s = to_policy();
+        let applied = s.m.counters().applied_actions;
+        // Actions now arrive computed from 25 ms old observations (the next one at +20 ms).
+        let d = s.run(30, true, |i| {
+            if let Some(a) = i.action.as_mut() {
+                a.header.sample_time_ns = a.header.publish_time_ns.saturating_sub(25 * MS);
+                a.q_target_rad = [0.5; 6];
+            }
+        });
+        assert_eq!(s.m.counters().applied_actions, applied);
+        assert!(s.m.counters().too_old_actions >= 1);
+        assert_eq!(
+            d.demand,
+            Demand::Track([0.1; 6]),
+            "held the last good targets"
+        );
+        // Persisting, it ends in damping.
+        s.run(100, true, |i| {
+            if let Some(a) = i.action.as_mut() {
+                a.header.sample_time_ns = a.header.publish_time_ns.saturating_sub(25 * MS);
+            }
+        });
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        assert_eq!(s.m.reason(), StateReason::StaleAction);
+    }
+
+    #[test]
+    fn damping_is_latched_until_reset_with_faults_cleared() {
+        let mut s = to_policy();
+        s.run(10, true, |i| i.estop_command = true);
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        s.run(100, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping, "latched");
+        // Reset while the e-stop is held: refused.
+        s.run(4, true, |i| {
+            i.estop_command = true;
+            i.buttons = buttons::MODE;
+        });
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        s.run(4, true, |_| {});
+        s.run(2, true, |i| i.buttons = buttons::MODE);
+        assert_eq!(s.m.state(), SafetyState::Passive);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(300))]
+        /// Over random input sequences: damping is only left through passive, policy is only
+        /// entered from stand-up, and a track demand never carries a non-finite target.
+        #[test]
+        fn random_inputs_never_break_the_state_rules(
+            steps in proptest::collection::vec((0u8..12, any::<bool>(), -3.0f32..3.0), 1..300)
+        ) {
+            let mut m = SafetyMachine::new(ControlConfig::default(), 0);
+            let mut now = 0u64;
+            let mut seq = 0u64;
+            for (kind, flag, x) in steps {
+                now += 2 * MS;
+                seq += 1;
+                let mut inp = Inputs {
+                    now_ns: now,
+                    joint_state: Some(joints(now, seq, [x; 6])),
+                    imu_sample_ns: Some(now),
+                    gravity_body: [0.0, 0.0, -1.0],
+                    action: Some(action(now / (20 * MS), now - MS, now, [x; 6])),
+                    ..Default::default()
+                };
+                match kind {
+                    0 => inp.joint_state = None,
+                    1 => inp.imu_sample_ns = None,
+                    2 => inp.buttons = buttons::ESTOP,
+                    3 => inp.buttons = buttons::MODE,
+                    4 => inp.buttons = buttons::ENABLE,
+                    5 => if let Some(a) = inp.action.as_mut() { a.q_target_rad[0] = f32::NAN; a.flags = action_flags::NON_FINITE },
+                    6 => inp.action = None,
+                    7 => inp.gravity_body = [1.0, 0.0, 0.0],
+                    8 => if let Some(j) = inp.joint_state.as_mut() { j.joints[0].q_rad = f32::NAN },
+                    9 => inp.estop_command = flag,
+                    _ => {}
+                }
+                let before = m.state();
+                let d = m.step(&inp);
+                let after = m.state();
+                if before == SafetyState::Damping {
+                    prop_assert!(matches!(after, SafetyState::Damping | SafetyState::Passive));
+                }
+                if after == SafetyState::Policy {
+                    prop_assert!(matches!(before, SafetyState::StandUp | SafetyState::Policy));
+                }
+                if let Demand::Track(q) = d.demand {
+                    prop_assert!(q.iter().all(|v| v.is_finite()));
+                    prop_assert!(matches!(after, SafetyState::StandUp | SafetyState::Policy));
+                }
+                if after == SafetyState::Damping {
+                    prop_assert_eq!(d.demand, Demand::Damping);
+                }
+            }
+        }
+    }
+}
