@@ -30,12 +30,15 @@
 //! assert_eq!(decoder.stats().discarded_bytes, 3);
 //! ```
 
+pub mod can_mit;
 pub mod clock;
 pub mod cobs;
 pub mod crc;
 pub mod error;
 pub mod hipnuc;
 pub mod imu;
+pub mod joint_bus;
+pub mod joystick;
 pub mod link;
 pub mod lower_board;
 pub mod serial;

@@ -1,0 +1,518 @@
+//! The joint bus trait (all six joints behind one link), the host driver for the DM-MC02 lower
+//! board, the board side of the same link (for the simulator's board emulation and for tests),
+//! and a scripted fake.
+
+use std::collections::VecDeque;
+use std::io::{self, Read, Write};
+use std::time::{Duration, Instant};
+
+use crate::clock::{Clock, MonotonicClock};
+use crate::error::{DeviceError, ErrorKind};
+use crate::link::{LinkFault, LinkStats, ReadStep, read_step, write_all_step};
+use crate::lower_board::{
+    self, BoardInfo, Decoder, EncodeError, Encoder, Frame, JointCommandFrame, JointFeedbackFrame,
+    MAX_FRAME_LEN, Message, PROTOCOL_VERSION,
+};
+use crate::serial::{SerialOpenError, TTYPort, open_serial};
+
+/// A feedback frame and when it arrived.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeedbackReading {
+    /// The board's sequence number of this frame.
+    pub seq: u16,
+    /// What the board reported.
+    pub feedback: JointFeedbackFrame,
+    /// `CLOCK_MONOTONIC` ns when the read that completed the frame returned.
+    pub host_time_ns: u64,
+}
+
+/// The six joints, commanded and read through one link.
+pub trait JointBus {
+    /// The driver's error.
+    type Error: DeviceError;
+    /// Send setpoints for all joints; returns the frame's sequence number (echoed back in
+    /// [`JointFeedbackFrame::command_seq`]). A command with a non-finite value or a negative
+    /// gain fails with [`ErrorKind::InvalidCommand`] and nothing is sent.
+    fn send_command(&mut self, command: &JointCommandFrame) -> Result<u16, Self::Error>;
+    /// Block until the next valid feedback frame, or fail with [`ErrorKind::Timeout`].
+    fn receive_feedback(&mut self) -> Result<FeedbackReading, Self::Error>;
+    /// Link counters since the driver was created.
+    fn link_stats(&self) -> LinkStats;
+}
+
+/// Error from a [`JointBus`] operation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum JointBusError {
+    /// Nothing valid within the timeout.
+    #[error("no joint feedback within {timeout_ms} ms")]
+    Timeout {
+        /// The driver's timeout.
+        timeout_ms: u64,
+    },
+    /// The board went away; reopen it.
+    #[error("lower-board link disconnected")]
+    Disconnected,
+    /// Refused before sending.
+    #[error("joint command refused: {0}")]
+    InvalidCommand(EncodeError),
+    /// The board speaks another protocol version.
+    #[error("lower board speaks protocol version {board}, this host speaks {PROTOCOL_VERSION}")]
+    VersionMismatch {
+        /// The board's version.
+        board: u8,
+    },
+    /// Any other transport failure.
+    #[error("lower-board link I/O error: {0:?}")]
+    Io(io::ErrorKind),
+}
+
+impl DeviceError for JointBusError {
+    fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Timeout { .. } => ErrorKind::Timeout,
+            Self::Disconnected => ErrorKind::Disconnected,
+            Self::InvalidCommand(_) => ErrorKind::InvalidCommand,
+            // Talking on would be talking past each other: the link is unusable.
+            Self::VersionMismatch { .. } => ErrorKind::Disconnected,
+            Self::Io(_) => ErrorKind::Io,
+        }
+    }
+}
+
+impl From<LinkFault> for JointBusError {
+    fn from(f: LinkFault) -> Self {
+        match f {
+            LinkFault::Disconnected => Self::Disconnected,
+            LinkFault::Io(kind) => Self::Io(kind),
+        }
+    }
+}
+
+/// Bytes read but not yet pushed through the decoder.
+#[derive(Debug)]
+struct RxBuffer {
+    buf: [u8; 256],
+    at: usize,
+    len: usize,
+}
+
+impl RxBuffer {
+    fn new() -> Self {
+        Self {
+            buf: [0; 256],
+            at: 0,
+            len: 0,
+        }
+    }
+
+    /// Push buffered bytes until one completes a frame.
+    fn next_frame(&mut self, decoder: &mut Decoder) -> Option<Frame> {
+        while self.at < self.len {
+            let b = self.buf[self.at];
+            self.at += 1;
+            if let Some(f) = decoder.push(b) {
+                return Some(f);
+            }
+        }
+        None
+    }
+
+    /// Read once into the (empty) buffer.
+    fn fill<T: Read>(&mut self, t: &mut T) -> Result<ReadStep, LinkFault> {
+        let step = read_step(t, &mut self.buf)?;
+        if let ReadStep::Data(n) = step {
+            self.at = 0;
+            self.len = n;
+        }
+        Ok(step)
+    }
+}
+
+fn stats_of(decoder: &Decoder, unexpected: u64) -> LinkStats {
+    let s = decoder.stats();
+    LinkStats {
+        frames: s.frames - unexpected,
+        crc_errors: s.crc_errors,
+        framing_errors: s.framing_errors,
+        unknown: s.unknown_messages + unexpected,
+        rejected: s.version_errors + s.invalid_values,
+        lost: s.lost,
+        discarded_bytes: s.discarded_bytes,
+    }
+}
+
+/// Host side of the lower-board link over any byte transport (USB CDC `/dev/ttyACM0`, a pty).
+#[derive(Debug)]
+pub struct LowerBoardHost<T, C = MonotonicClock> {
+    transport: T,
+    clock: C,
+    encoder: Encoder,
+    decoder: Decoder,
+    rx: RxBuffer,
+    timeout: Duration,
+    last_read_ns: u64,
+    /// Frames that were valid but not for a host (a command echoed back, ...).
+    unexpected: u64,
+    last_info: Option<BoardInfo>,
+    failed: Option<JointBusError>,
+}
+
+impl LowerBoardHost<TTYPort> {
+    /// Open the board's serial device (e.g. `/dev/ttyACM0` or a simulator's pty).
+    pub fn open(path: &str, timeout: Duration) -> Result<Self, SerialOpenError> {
+        // USB CDC ignores the baud rate; 921600 suits a USB-serial adapter in between.
+        let port = open_serial(path, 921_600, timeout)?;
+        Ok(Self::new(port, timeout))
+    }
+}
+
+impl<T: Read + Write> LowerBoardHost<T> {
+    /// A driver that owns `transport`, stamping arrivals on `CLOCK_MONOTONIC`.
+    pub fn new(transport: T, timeout: Duration) -> Self {
+        Self::with_clock(transport, timeout, MonotonicClock)
+    }
+}
+
+impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
+    /// A driver with an injected clock.
+    pub fn with_clock(transport: T, timeout: Duration, clock: C) -> Self {
+        Self {
+            transport,
+            clock,
+            encoder: Encoder::new(),
+            decoder: Decoder::new(),
+            rx: RxBuffer::new(),
+            timeout,
+            last_read_ns: 0,
+            unexpected: 0,
+            last_info: None,
+            failed: None,
+        }
+    }
+
+    /// The last [`BoardInfo`] the board sent, if any.
+    pub fn board_info(&self) -> Option<BoardInfo> {
+        self.last_info
+    }
+
+    /// Ask the board who it is and wait for the answer (feedback frames arriving meanwhile
+    /// are dropped: call this at start-up, before the control loop).
+    pub fn request_info(&mut self) -> Result<BoardInfo, JointBusError> {
+        self.send(&Message::InfoRequest)?;
+        let started = Instant::now();
+        loop {
+            let (frame, _) = self.next_frame(started)?;
+            if let Message::BoardInfo(info) = frame.message {
+                return Ok(info);
+            }
+        }
+    }
+
+    /// Give the transport back.
+    pub fn release(self) -> T {
+        self.transport
+    }
+
+    fn timeout_error(&self) -> JointBusError {
+        JointBusError::Timeout {
+            timeout_ms: self.timeout.as_millis().try_into().unwrap_or(u64::MAX),
+        }
+    }
+
+    fn fail(&mut self, e: JointBusError) -> JointBusError {
+        if e.kind() == ErrorKind::Disconnected {
+            self.failed = Some(e);
+        }
+        e
+    }
+
+    fn send(&mut self, msg: &Message) -> Result<u16, JointBusError> {
+        if let Some(e) = self.failed {
+            return Err(e);
+        }
+        let mut out = [0u8; MAX_FRAME_LEN];
+        let (seq, n) = self
+            .encoder
+            .encode(msg, &mut out)
+            .map_err(JointBusError::InvalidCommand)?;
+        write_all_step(&mut self.transport, &out[..n]).map_err(|f| self.fail(f.into()))?;
+        Ok(seq)
+    }
+
+    /// The next frame meant for a host, with its arrival time.
+    fn next_frame(&mut self, started: Instant) -> Result<(Frame, u64), JointBusError> {
+        if let Some(e) = self.failed {
+            return Err(e);
+        }
+        loop {
+            while let Some(frame) = self.rx.next_frame(&mut self.decoder) {
+                match frame.message {
+                    Message::JointFeedback(_) => return Ok((frame, self.last_read_ns)),
+                    Message::BoardInfo(info) => {
+                        self.last_info = Some(info);
+                        if info.protocol_version != PROTOCOL_VERSION {
+                            return Err(self.fail(JointBusError::VersionMismatch {
+                                board: info.protocol_version,
+                            }));
+                        }
+                        return Ok((frame, self.last_read_ns));
+                    }
+                    Message::JointCommand(_) | Message::InfoRequest => self.unexpected += 1,
+                }
+            }
+            if started.elapsed() >= self.timeout {
+                return Err(self.timeout_error());
+            }
+            match self.rx.fill(&mut self.transport) {
+                Ok(ReadStep::Data(_)) => self.last_read_ns = self.clock.now_ns(),
+                Ok(ReadStep::NoData) => {}
+                Err(f) => return Err(self.fail(f.into())),
+            }
+        }
+    }
+}
+
+impl<T: Read + Write, C: Clock> JointBus for LowerBoardHost<T, C> {
+    type Error = JointBusError;
+
+    fn send_command(&mut self, command: &JointCommandFrame) -> Result<u16, JointBusError> {
+        self.send(&Message::JointCommand(*command))
+    }
+
+    fn receive_feedback(&mut self) -> Result<FeedbackReading, JointBusError> {
+        let started = Instant::now();
+        loop {
+            let (frame, host_time_ns) = self.next_frame(started)?;
+            if let Message::JointFeedback(feedback) = frame.message {
+                return Ok(FeedbackReading {
+                    seq: frame.seq,
+                    feedback,
+                    host_time_ns,
+                });
+            }
+        }
+    }
+
+    fn link_stats(&self) -> LinkStats {
+        stats_of(&self.decoder, self.unexpected)
+    }
+}
+
+/// Board side of the link: what the DM-MC02 firmware does, for the simulator's board
+/// emulation and for tests that play the board.
+#[derive(Debug)]
+pub struct BoardEndpoint<T> {
+    transport: T,
+    encoder: Encoder,
+    decoder: Decoder,
+    rx: RxBuffer,
+}
+
+impl<T: Read + Write> BoardEndpoint<T> {
+    /// A board endpoint owning `transport` (a pty master in the simulator).
+    pub fn new(transport: T) -> Self {
+        Self {
+            transport,
+            encoder: Encoder::new(),
+            decoder: Decoder::new(),
+            rx: RxBuffer::new(),
+        }
+    }
+
+    /// Read at most once from the transport and return the next complete frame from the
+    /// host, if any. Frames meant for a board only (commands, info requests) are returned.
+    pub fn poll(&mut self) -> Result<Option<Frame>, BoardLinkError> {
+        if let Some(f) = self.rx.next_frame(&mut self.decoder) {
+            return Ok(Some(f));
+        }
+        match self.rx.fill(&mut self.transport)? {
+            ReadStep::Data(_) => Ok(self.rx.next_frame(&mut self.decoder)),
+            ReadStep::NoData => Ok(None),
+        }
+    }
+
+    /// Send a message to the host; returns its sequence number.
+    pub fn send(&mut self, msg: &Message) -> Result<u16, BoardLinkError> {
+        let mut out = [0u8; MAX_FRAME_LEN];
+        let (seq, n) = self
+            .encoder
+            .encode(msg, &mut out)
+            .map_err(BoardLinkError::Encode)?;
+        write_all_step(&mut self.transport, &out[..n])?;
+        Ok(seq)
+    }
+
+    /// Write raw bytes (fault injection: corrupt frames, garbage).
+    pub fn send_raw(&mut self, bytes: &[u8]) -> Result<(), BoardLinkError> {
+        Ok(write_all_step(&mut self.transport, bytes)?)
+    }
+
+    /// Counters of what the host sent.
+    pub fn rx_stats(&self) -> lower_board::DecoderStats {
+        self.decoder.stats()
+    }
+
+    /// Give the transport back (drop it to hang up).
+    pub fn release(self) -> T {
+        self.transport
+    }
+}
+
+/// Error from a [`BoardEndpoint`] operation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum BoardLinkError {
+    /// The host side went away.
+    #[error("host side of the lower-board link closed")]
+    Disconnected,
+    /// A feedback frame with a non-finite value.
+    #[error("refused to send: {0}")]
+    Encode(EncodeError),
+    /// Any other transport failure.
+    #[error("lower-board link I/O error: {0:?}")]
+    Io(io::ErrorKind),
+}
+
+impl From<LinkFault> for BoardLinkError {
+    fn from(f: LinkFault) -> Self {
+        match f {
+            LinkFault::Disconnected => Self::Disconnected,
+            LinkFault::Io(kind) => Self::Io(kind),
+        }
+    }
+}
+
+/// One step of a [`ScriptedJointBus`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum JointBusStep {
+    /// The next `send_command` must carry exactly this command.
+    ExpectCommand(JointCommandFrame),
+    /// The next `receive_feedback` returns this feedback; its `command_seq` is replaced by the
+    /// sequence number of the last command sent, as the board does.
+    Feedback(JointFeedbackFrame),
+    /// A corrupt frame arrives (counted as a CRC error, skipped).
+    CorruptFrame,
+    /// The next `receive_feedback` times out.
+    Timeout,
+    /// The board goes away: this and every later call fail with `Disconnected`.
+    Disconnect,
+}
+
+/// A scripted lower board (embedded-hal-mock style): checks every command against the script
+/// and plays feedback. Validates commands exactly like the real driver. Panics on a mismatch,
+/// on a call past the end of the script, and when dropped with steps left unless
+/// [`ScriptedJointBus::done`] was called.
+#[derive(Debug)]
+pub struct ScriptedJointBus<C = MonotonicClock> {
+    steps: VecDeque<JointBusStep>,
+    clock: C,
+    stats: LinkStats,
+    next_seq: u16,
+    board_seq: u16,
+    last_command_seq: u16,
+    disconnected: bool,
+    done_called: bool,
+}
+
+impl ScriptedJointBus {
+    /// A fake board playing `steps`, stamping on `CLOCK_MONOTONIC`.
+    pub fn new(steps: impl IntoIterator<Item = JointBusStep>) -> Self {
+        Self::with_clock(steps, MonotonicClock)
+    }
+}
+
+impl<C: Clock> ScriptedJointBus<C> {
+    /// A fake with an injected clock.
+    pub fn with_clock(steps: impl IntoIterator<Item = JointBusStep>, clock: C) -> Self {
+        Self {
+            steps: steps.into_iter().collect(),
+            clock,
+            stats: LinkStats::default(),
+            next_seq: 0,
+            board_seq: 0,
+            last_command_seq: 0,
+            disconnected: false,
+            done_called: false,
+        }
+    }
+
+    /// Assert that the whole script was played.
+    pub fn done(&mut self) {
+        self.done_called = true;
+        assert!(
+            self.steps.is_empty(),
+            "ScriptedJointBus: steps not played: {:?}",
+            self.steps
+        );
+    }
+}
+
+impl<C> Drop for ScriptedJointBus<C> {
+    fn drop(&mut self) {
+        if !std::thread::panicking() && !self.done_called {
+            assert!(
+                self.steps.is_empty(),
+                "ScriptedJointBus dropped with steps left: {:?}",
+                self.steps
+            );
+        }
+    }
+}
+
+impl<C: Clock> JointBus for ScriptedJointBus<C> {
+    type Error = JointBusError;
+
+    fn send_command(&mut self, command: &JointCommandFrame) -> Result<u16, JointBusError> {
+        if self.disconnected {
+            return Err(JointBusError::Disconnected);
+        }
+        command.validate().map_err(JointBusError::InvalidCommand)?;
+        match self.steps.pop_front() {
+            Some(JointBusStep::ExpectCommand(expected)) => {
+                assert_eq!(*command, expected, "ScriptedJointBus: unexpected command");
+                let seq = self.next_seq;
+                self.next_seq = seq.wrapping_add(1);
+                self.last_command_seq = seq;
+                Ok(seq)
+            }
+            Some(JointBusStep::Disconnect) => {
+                self.disconnected = true;
+                Err(JointBusError::Disconnected)
+            }
+            other => panic!("ScriptedJointBus: send_command({command:?}), script says {other:?}"),
+        }
+    }
+
+    fn receive_feedback(&mut self) -> Result<FeedbackReading, JointBusError> {
+        if self.disconnected {
+            return Err(JointBusError::Disconnected);
+        }
+        loop {
+            match self.steps.pop_front() {
+                Some(JointBusStep::Feedback(mut feedback)) => {
+                    feedback.command_seq = self.last_command_seq;
+                    let seq = self.board_seq;
+                    self.board_seq = seq.wrapping_add(1);
+                    self.stats.frames += 1;
+                    return Ok(FeedbackReading {
+                        seq,
+                        feedback,
+                        host_time_ns: self.clock.now_ns(),
+                    });
+                }
+                Some(JointBusStep::CorruptFrame) => self.stats.crc_errors += 1,
+                Some(JointBusStep::Timeout) => {
+                    return Err(JointBusError::Timeout { timeout_ms: 0 });
+                }
+                Some(JointBusStep::Disconnect) => {
+                    self.disconnected = true;
+                    return Err(JointBusError::Disconnected);
+                }
+                other => panic!("ScriptedJointBus: receive_feedback called, script says {other:?}"),
+            }
+        }
+    }
+
+    fn link_stats(&self) -> LinkStats {
+        self.stats
+    }
+}
