@@ -1,1 +1,17 @@
-//! Shared helpers of the benchmark binaries.
+//! Benchmarks of the Agile-PF runtime. Each prints p50/p99/p99.9/max and the machine it ran on;
+//! none asserts a time limit (speed is measured here, correctness in the tests).
+//!
+//! - [`ipc_latency`]: one-way latency between two pinned processes over iceoryx2 (polled and
+//!   event wake-up), a Unix domain socket and UDP loopback, for the real
+//!   `shm_types::JointState` on the real `shm_types::Bus` and for a 4 KiB payload.
+//!
+//! What this crate must never do: be a dependency of a service or tool (it sits on top of the
+//! layers), or allocate inside a measured loop.
+//!
+//! ```no_run
+//! // The same entry point as `cargo run --release -p apf-benches --bin ipc_latency -- --help`.
+//! let code = apf_benches::ipc_latency::main();
+//! # let _ = code;
+//! ```
+
+pub mod ipc_latency;

@@ -1,0 +1,77 @@
+//! Runs the real `ipc_latency` binary (two processes per case) with tiny counts and checks that
+//! every case ran and received exactly the samples it should. Functional only: no timing is
+//! judged here.
+
+use std::process::Command;
+
+const COUNT: u64 = 200;
+
+#[test]
+fn every_case_receives_every_measured_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("ipc_latency.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_ipc_latency"))
+        .args([
+            "--count",
+            &COUNT.to_string(),
+            "--warmup",
+            "20",
+            "--rate",
+            "2000",
+        ])
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["settings"]["count"], COUNT);
+    assert!(report["machine"]["logical_cpus"].as_u64().unwrap() >= 1);
+    let cases = report["cases"].as_array().unwrap();
+    let mut seen = Vec::new();
+    for c in cases {
+        let name = format!("{} {}", c["transport"], c["payload"]);
+        assert!(c["error"].is_null(), "{name}: {}", c["error"]);
+        assert_eq!(
+            c["count"], COUNT,
+            "{name} received the wrong number of samples"
+        );
+        assert_eq!(c["lost"], 0, "{name}");
+        assert_eq!(c["out_of_order"], 0, "{name}");
+        assert_eq!(c["receive_errors"], 0, "{name}");
+        assert_eq!(
+            c["sender"]["sent"],
+            COUNT + 20,
+            "{name}: sender report missing or short"
+        );
+        assert_eq!(c["sender"]["send_errors"], 0, "{name}");
+        // Latencies come from real stamps: positive and ordered.
+        let p50 = c["p50_ns"].as_u64().unwrap();
+        let p99 = c["p99_ns"].as_u64().unwrap();
+        let max = c["max_ns"].as_u64().unwrap();
+        assert!(
+            0 < p50 && p50 <= p99 && p99 <= max,
+            "{name}: {p50} {p99} {max}"
+        );
+        seen.push(name);
+    }
+    for t in ["iox2-poll", "iox2-event", "uds", "udp"] {
+        for p in ["joint_state", "blob_4k"] {
+            let want = format!("\"{t}\" \"{p}\"");
+            assert!(seen.contains(&want), "case {want} missing from {seen:?}");
+        }
+    }
+    assert_eq!(cases.len(), 8);
+    // Every polled case is the reference of its payload's ratios.
+    for c in cases.iter().filter(|c| c["transport"] == "iox2-poll") {
+        assert_eq!(c["p99_vs_iox2_poll"], 1.0);
+    }
+    assert!(
+        stdout.contains("p99.9_us") && stdout.contains("machine:"),
+        "{stdout}"
+    );
+}
