@@ -285,10 +285,13 @@ struct JointCtx<'a> {
     rate_hz: f64,
     max_step_s: f64,
     recs: Vec<RecView<'a>>,
+    /// Simulated samples so far (for the debug log of where time goes).
+    work: AtomicUsize,
 }
 
 impl JointCtx<'_> {
     fn sim(&self, m: &JointModel, b: &Block, out: &mut [f64], tau: Option<&mut [f64]>) {
+        self.work.fetch_add(b.len(), Ordering::Relaxed);
         let r = &self.recs[b.rec];
         let init = InitialState {
             recorded_q_rad: r.q[b.start],
@@ -466,16 +469,36 @@ fn diagnose_joint(
         }
         let base = ctx.sse(&current, sets.screen);
         let scales = ctx.torque_scales(&current, sets.screen);
-        let mut ranked: Vec<(Effect, f64, f64)> = Vec::new();
+        let mut ranked: Vec<(Effect, JointModel, f64)> = Vec::new();
         let candidates: Vec<Effect> = opts
             .effects
             .iter()
             .copied()
             .filter(|e| !effects.contains(e))
             .collect();
+        // Ranged parameters that are not an effect's key: refitted with each candidate, since
+        // the alignment may have pushed them to their bounds to mimic the effect.
+        let ranged_free = |e: Effect| -> Free {
+            align_free
+                .iter()
+                .filter(|f| !effects.iter().any(|x| x.key() == f.0) && f.0 != e.key())
+                .cloned()
+                .collect()
+        };
+        let effect_bounds = |fe: Effect, m: &JointModel| {
+            let sp = fe.search_space(m, scales);
+            let hi = if fe == Effect::TorqueLimit {
+                current.torque_limit_nm
+            } else {
+                sp.hi
+            };
+            (fe.key(), sp.lo, hi, fe.scale(m))
+        };
+        // Phase 1: each effect alone, everything else held.
+        let mut alone: Vec<(Effect, f64, f64)> = Vec::new();
         for (ci, &e) in candidates.iter().enumerate() {
             progress(
-                (round as f64 + ci as f64 / candidates.len() as f64) / rounds as f64,
+                (round as f64 + 0.7 * ci as f64 / candidates.len() as f64) / rounds as f64,
                 e.name(),
             );
             let key = e.key();
@@ -483,11 +506,31 @@ fn diagnose_joint(
             let (x, s) = grid_golden(&space.grid, 8, |x| {
                 ctx.sse(&current.with(key, x), sets.screen)
             });
+            alone.push((e, x, s));
+        }
+        // Phase 2: the three most promising again, with the ranged parameters refitted too.
+        let mut order: Vec<usize> = (0..alone.len()).collect();
+        order.sort_by(|&a, &b| alone[a].2.total_cmp(&alone[b].2));
+        for (rank, &i) in order.iter().enumerate() {
+            let (e, x, s) = alone[i];
+            let key = e.key();
+            let mut best = (current.with(key, x), s);
+            let mut free = ranged_free(e);
+            if !free.is_empty() && rank < 3 {
+                progress((round as f64 + 0.7 + 0.1 * rank as f64) / rounds as f64, e.name());
+                free.push(effect_bounds(e, &best.0));
+                let m = refit(ctx, &best.0, &free, sets.screen, 24);
+                let sm = ctx.sse(&m, sets.screen);
+                if sm < best.1 {
+                    best = (m, sm);
+                }
+            }
+            let x = best.0.get(key);
             if round == 0 {
                 screen_first.push(Screen {
                     effect: e,
                     value: x,
-                    rms: rms(s, n_screen),
+                    rms: rms(best.1, n_screen),
                 });
             }
             if inside_range(spec, key, x) {
@@ -498,46 +541,26 @@ fn diagnose_joint(
             {
                 continue;
             }
-            ranked.push((e, x, s));
+            ranked.push((e, best.0, best.1));
         }
+        screen_first.sort_by_key(|sc| sc.effect);
         ranked.sort_by(|a, b| a.2.total_cmp(&b.2));
         let meaningful = |s: f64| {
             let gain = rms(base, n_screen) - rms(s, n_screen);
             gain >= 0.5 * opts.min_rel_improvement * rms(base, n_screen)
                 && gain >= 0.5 * opts.min_noise_improvement * noise
         };
-        ranked.retain(|c| meaningful(c.2));
-        if ranked.is_empty() {
+        let Some((e, start, _)) = ranked.first().cloned().filter(|c| meaningful(c.2)) else {
             break;
+        };
+        // Refit everything free: ranged parameters within their ranges, the effects found so
+        // far and the new one within their search spaces.
+        let mut free = ranged_free(e);
+        for &fe in effects.iter().chain(std::iter::once(&e)) {
+            free.push(effect_bounds(fe, &start));
         }
-        // Screening holds the aligned parameters fixed, and they may have absorbed part of
-        // the effect: refit the two best candidates fully and keep the better one.
-        let mut refits: Vec<(Effect, JointModel, f64)> = ranked
-            .iter()
-            .take(2)
-            .map(|&(e, x, _)| {
-                let mut free: Free = align_free
-                    .iter()
-                    .filter(|f| !effects.iter().any(|e| e.key() == f.0) && f.0 != e.key())
-                    .cloned()
-                    .collect();
-                let start = current.with(e.key(), x);
-                for &fe in effects.iter().chain(std::iter::once(&e)) {
-                    let sp = fe.search_space(&start, scales);
-                    let (lo, hi) = if fe == Effect::TorqueLimit {
-                        (sp.lo, current.torque_limit_nm)
-                    } else {
-                        (sp.lo, sp.hi)
-                    };
-                    free.push((fe.key(), lo, hi, fe.scale(&start)));
-                }
-                let m = refit(ctx, &start, &free, sets.fit, 40 + 8 * free.len());
-                let sse = ctx.sse(&m, sets.fit);
-                (e, m, sse)
-            })
-            .collect();
-        refits.sort_by(|a, b| a.2.total_cmp(&b.2));
-        let (e, candidate, new_fit) = refits.swap_remove(0);
+        let candidate = refit(ctx, &start, &free, sets.fit, 40 + 8 * free.len());
+        let new_fit = ctx.sse(&candidate, sets.fit);
         let value = candidate.get(e.key());
         let new_held = ctx.sse(&candidate, sets.held);
         let (before, after) = (rms(held_sse, n_held), rms(new_held, n_held));
@@ -643,6 +666,7 @@ pub fn heldout_rms_of(
                     rec_view(r, s)
                 })
                 .collect(),
+            work: AtomicUsize::new(0),
         };
         sse += ctx.sse(m, &held);
         n += count(&held);
@@ -692,6 +716,7 @@ pub fn diagnose(
                     rec_view(r, s)
                 })
                 .collect(),
+            work: AtomicUsize::new(0),
         })
         .collect();
     let specs: Vec<&JointSpec> = fit
@@ -729,7 +754,16 @@ pub fn diagnose(
                     if j >= nj {
                         break;
                     }
+                    let t0 = std::time::Instant::now();
                     let o = diagnose_joint(&ctxs[j], specs[j], &sets, opts, &|f, w| report(j, f, w));
+                    tracing::debug!(
+                        joint = %specs[j].name,
+                        seconds = t0.elapsed().as_secs_f64(),
+                        simulated_minutes = ctxs[j].work.load(Ordering::Relaxed) as f64
+                            / count(sets.fit).max(1) as f64,
+                        rounds = o.steps.len(),
+                        "joint diagnosed (work in fit-data equivalents)"
+                    );
                     outcomes.lock().unwrap_or_else(|e| e.into_inner())[j] = Some(o);
                 }
             });

@@ -401,7 +401,7 @@ fn regimes(j: &JointDiagnosis) -> String {
              <rect x='{x1:.1}' y='{:.1}' width='{:.1}' height='{:.1}' fill='{CORRECTED}'/>\
              <rect x='{x0:.1}' y='{:.1}' width='{:.1}' height='14' fill='white'/>\
              <text x='{:.1}' y='{:.1}' text-anchor='middle' font-size='10'>{}</text>\
-             <text x='{:.1}' y='{:.1}' text-anchor='middle' font-size='9'>{:.0}% of samples</text>",
+             <text x='{:.1}' y='{:.1}' text-anchor='middle' font-size='9'>{:.0}%</text>",
             ax.py(*rn),
             x1 - x0,
             base - ax.py(*rn),

@@ -245,7 +245,8 @@ pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Cas
             }
             c
         };
-        shared = chosen.len() > 1 && rng.unit() < 0.5;
+        // Extra inertia is a multiple of each joint's own: never one shared value.
+        shared = chosen.len() > 1 && rng.unit() < 0.5 && e != Effect::Armature;
         let peaks: Vec<f64> = chosen
             .iter()
             .map(|&j| {
@@ -256,7 +257,7 @@ pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Cas
         let min_peak = peaks.iter().cloned().fold(f64::INFINITY, f64::min);
         let shared_value = hidden_value(e, &base[chosen[0]], min_peak, &mut rng);
         for (i, &j) in chosen.iter().enumerate() {
-            let v = if shared && e != Effect::Armature {
+            let v = if shared {
                 shared_value
             } else {
                 hidden_value(e, &base[j], peaks[i], &mut rng)
