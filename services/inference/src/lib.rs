@@ -1,0 +1,35 @@
+//! Policy inference for Agile-PF: loads an ONNX policy described by a TOML config, builds its
+//! observation from the bus, runs it on ONNX Runtime (`ort`) or tract, and publishes
+//! [`shm_types::PolicyAction`]s at the policy rate, aligned to control's ticks.
+//!
+//! What it is for:
+//! - [`config`]: the policy config (observation terms and scales, history, model graph,
+//!   action scale / clip / torque-aware clamp), validated key by key;
+//! - [`observation`]: the observation builder, allocation-free after start-up;
+//! - [`backend`]: the [`backend::Backend`] trait with ONNX Runtime and tract behind it;
+//! - [`policy`]: config + models checked against each other, one [`policy::Policy::step`]
+//!   per tick, invalid outputs flagged and counted, never published as valid;
+//! - [`service`]: the process loop (binary `apf-inference`), latency snapshots, heartbeats
+//!   and the 12 ms inference budget gate.
+//!
+//! What it must never do: publish a NaN, infinite or out-of-range action as valid; allocate,
+//! lock or log in the observation builder; guess at a config key it does not know.
+//!
+//! ```no_run
+//! use inference::backend::BackendKind;
+//! use inference::observation::SensorFrame;
+//! use inference::policy::Policy;
+//!
+//! let mut policy = Policy::load("services/inference/policies/agile_pf.toml".as_ref(), BackendKind::Ort)?;
+//! let frame = SensorFrame { quat_wxyz: [1.0, 0.0, 0.0, 0.0], ..Default::default() };
+//! let action = policy.step(&frame);
+//! assert!(action.is_valid());
+//! println!("q targets: {:?}", action.q_target_rad);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+pub mod backend;
+pub mod config;
+pub mod observation;
+pub mod policy;
+pub mod service;

@@ -1,0 +1,469 @@
+//! The inference process: subscribe, build, infer, publish, at the policy rate.
+//!
+//! The loop runs on absolute deadlines `k·period + phase_offset` on `CLOCK_MONOTONIC` (the
+//! same epoch as control's 500 Hz ticks, so control takes the action at its very next tick).
+//! Each tick reads the newest IMU, joint state, joystick and control status, and publishes
+//! one [`PolicyAction`] stamped with the newest sensor sample time. Latency snapshots and
+//! heartbeats go out from a second, non-real-time thread about every 100 ms.
+
+use crate::backend::BackendKind;
+use crate::observation::SensorFrame;
+use crate::policy::{Policy, StepCounters};
+use anyhow::Context as _;
+use rt::budget::{Budget, Verdict, all_ok, gate};
+use rt::clock::MonotonicClock;
+use rt::latency::{LatencyAggregator, snapshot_of};
+use rt::periodic::PeriodicLoop;
+use rt::thread::RtSetup;
+use shm_types::{
+    Bus, Heartbeat, ImuSample, JointState, PolicyAction, PublisherId, SafetyState, action_flags,
+    fixed_str, monotonic_ns,
+};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::time::Duration;
+
+/// The inference budget from the paper: LibTorch on the RDKX5 took 12 ms per inference.
+pub const INFERENCE_BUDGET_NS: u64 = 12_000_000;
+/// Percentile the inference budget is judged at.
+pub const INFERENCE_BUDGET_PERCENTILE: f64 = 99.9;
+
+/// Stage names of the latency snapshots this process publishes.
+pub mod stages {
+    /// Observation building (read of the inputs excluded).
+    pub const OBSERVATION: &str = "observation";
+    /// All models of the graph, inputs copied in and outputs out.
+    pub const INFERENCE: &str = "inference";
+    /// Age of the newest sensor sample when the observation was built.
+    pub const SENSOR_AGE: &str = "sensor_age";
+    /// Wake-up lateness of the policy loop.
+    pub const WAKEUP: &str = "inference_wakeup";
+}
+
+/// Heartbeat `state` codes.
+pub mod heartbeat_state {
+    /// Publishing actions.
+    pub const RUNNING: u32 = 0;
+    /// Waiting for the first fresh IMU and joint state.
+    pub const WAITING_FOR_INPUTS: u32 = 1;
+    /// Inputs went stale: not publishing.
+    pub const STALE_INPUTS: u32 = 2;
+}
+
+/// How to run the service.
+#[derive(Debug, Clone)]
+pub struct ServiceOptions {
+    /// Policy config.
+    pub config: PathBuf,
+    /// Engine.
+    pub backend: BackendKind,
+    /// Instance number (two during a hot-swap).
+    pub instance: u16,
+    /// Mark every action SHADOW (computed, not for control to apply).
+    pub shadow: bool,
+    /// Pin the loop thread to this CPU.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority of the loop thread.
+    pub priority: Option<u8>,
+    /// Offset of the deadlines from multiples of the period, ns.
+    pub phase_offset_ns: u64,
+    /// IMU or joint state older than this at a tick is stale: no action is published.
+    pub max_sensor_age_ns: u64,
+    /// A joystick sample (or control status) older than this is ignored (zero command).
+    pub command_timeout_ns: u64,
+    /// Stop after this long (None: until SIGINT/SIGTERM).
+    pub duration: Option<Duration>,
+}
+
+impl ServiceOptions {
+    /// Defaults for `config`: ONNX Runtime, instance 0, 1 ms phase, 50 ms sensor age limit,
+    /// 500 ms command timeout.
+    pub fn new(config: PathBuf) -> ServiceOptions {
+        ServiceOptions {
+            config,
+            backend: BackendKind::Ort,
+            instance: 0,
+            shadow: false,
+            cpu: None,
+            priority: None,
+            phase_offset_ns: 1_000_000,
+            max_sensor_age_ns: 50_000_000,
+            command_timeout_ns: 500_000_000,
+            duration: None,
+        }
+    }
+}
+
+/// What a run did, and the budget verdicts.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunReport {
+    /// Policy name.
+    pub policy: String,
+    /// Policy id.
+    pub policy_id: u32,
+    /// Engine.
+    pub backend: BackendKind,
+    /// Loop ticks.
+    pub ticks: u64,
+    /// Deadlines missed (the loop was late by whole periods).
+    pub overruns: u64,
+    /// Ticks without an action because IMU or joint state was missing or stale.
+    pub stale_ticks: u64,
+    /// Actions published (valid or not).
+    pub published: u64,
+    /// Publish failures.
+    pub publish_errors: u64,
+    /// What the policy steps produced.
+    pub steps: StepCounters,
+    /// Latency per stage (ns percentiles over the whole run).
+    pub stages: Vec<StageSummary>,
+    /// Budget verdicts.
+    pub budgets: Vec<Verdict>,
+    /// Every budget passed.
+    pub passed: bool,
+}
+
+/// Percentiles of one stage.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StageSummary {
+    /// Stage name.
+    pub stage: String,
+    /// Samples.
+    pub count: u64,
+    /// Median, ns.
+    pub p50_ns: u64,
+    /// 99th percentile, ns.
+    pub p99_ns: u64,
+    /// 99.9th percentile, ns.
+    pub p999_ns: u64,
+    /// Maximum, ns.
+    pub max_ns: u64,
+}
+
+/// The budgets this service is judged by.
+pub fn budgets() -> Vec<Budget> {
+    vec![Budget::new(
+        stages::INFERENCE,
+        INFERENCE_BUDGET_PERCENTILE,
+        INFERENCE_BUDGET_NS,
+    )]
+}
+
+/// First deadline base so that deadlines are `k·period + phase` and the first is in the future.
+pub fn aligned_start(now_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
+    let phase = phase_ns % period_ns;
+    let k = now_ns.saturating_sub(phase) / period_ns;
+    k * period_ns + phase
+}
+
+/// Runs the service until `stop` is set (SIGINT/SIGTERM) or the duration passes.
+pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunReport> {
+    let mut policy = Policy::load(&opts.config, opts.backend)
+        .with_context(|| format!("loading policy {}", opts.config.display()))?;
+    let node = format!("inference-{}", opts.instance);
+    let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
+    let imu_sub = bus
+        .imu()
+        .and_then(|s| s.subscriber(1))
+        .context("subscribing to IMU samples")?;
+    let joint_sub = bus
+        .joint_state()
+        .and_then(|s| s.subscriber(1))
+        .context("subscribing to joint state")?;
+    let joy_sub = bus
+        .joystick()
+        .and_then(|s| s.subscriber(1))
+        .context("subscribing to the joystick")?;
+    let status_sub = bus
+        .control_status()
+        .and_then(|s| s.subscriber(1))
+        .context("subscribing to control status")?;
+    let publisher_id = PublisherId::INFERENCE.instance(opts.instance);
+    let mut action_pub = bus
+        .policy_action()
+        .and_then(|s| s.publisher(publisher_id))
+        .context("creating the policy action publisher")?;
+
+    let mut agg = LatencyAggregator::new();
+    // 100 ms between drains at 50 Hz is 5 samples; the rings hold far more.
+    let mut obs_rec = agg.stage(stages::OBSERVATION, 1024);
+    let mut inf_rec = agg.stage(stages::INFERENCE, 1024);
+    let mut age_rec = agg.stage(stages::SENSOR_AGE, 1024);
+    let mut wake_rec = agg.stage(stages::WAKEUP, 1024);
+
+    let shared = Arc::new(Shared::default());
+    shared
+        .state
+        .store(heartbeat_state::WAITING_FOR_INPUTS, Ordering::Relaxed);
+    let stats = {
+        let shared = shared.clone();
+        let stop = stop.clone();
+        let node = format!("inference-{}-stats", opts.instance);
+        std::thread::Builder::new()
+            .name("inference-stats".into())
+            .spawn(move || stats_thread(agg, &node, publisher_id, &shared, &stop))
+            .context("starting the statistics thread")?
+    };
+
+    let period_ns = policy.period_ns();
+    tracing::info!(
+        policy = %policy.config().config.policy.name,
+        policy_id = format_args!("{:#010x}", policy.id()),
+        backend = %policy.backend(),
+        period_ms = period_ns as f64 / 1e6,
+        phase_offset_ms = opts.phase_offset_ns as f64 / 1e6,
+        shadow = opts.shadow,
+        "inference running; waiting for fresh IMU and joint state"
+    );
+    RtSetup {
+        cpu: opts.cpu,
+        fifo_priority: opts.priority,
+        lock_memory: opts.priority.is_some(),
+        prefault_stack_bytes: 256 * 1024,
+    }
+    .apply();
+
+    let clock = MonotonicClock;
+    let start = aligned_start(monotonic_ns(), period_ns, opts.phase_offset_ns);
+    let mut lp = PeriodicLoop::starting_at(clock, period_ns, start);
+    let end_ns = opts
+        .duration
+        .map(|d| monotonic_ns().saturating_add(d.as_nanos() as u64));
+    let mut imu: Option<ImuSample> = None;
+    let mut joints: Option<JointState> = None;
+    let mut joy = None;
+    let mut status = None;
+    let mut was_fresh = false;
+    let mut counts = LoopCounts::default();
+    let shadow = if opts.shadow { action_flags::SHADOW } else { 0 };
+    let policy_id = policy.id();
+
+    while !stop.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
+        let tick = lp.wait_next();
+        counts.ticks += 1;
+        wake_rec.record(tick.lateness_ns);
+        // Receive errors keep the last good value; staleness handles a dead connection.
+        if let Ok(Some(s)) = imu_sub.latest() {
+            imu = Some(s);
+        }
+        if let Ok(Some(s)) = joint_sub.latest() {
+            joints = Some(s);
+        }
+        if let Ok(Some(s)) = joy_sub.latest() {
+            joy = Some(s);
+        }
+        if let Ok(Some(s)) = status_sub.latest() {
+            status = Some(s);
+        }
+        let now = monotonic_ns();
+        let fresh = |t: u64| now.saturating_sub(t) <= opts.max_sensor_age_ns;
+        let (Some(i), Some(j)) = (imu.as_ref(), joints.as_ref()) else {
+            counts.stale_ticks += 1;
+            continue;
+        };
+        if !(fresh(i.header.sample_time_ns) && fresh(j.header.sample_time_ns)) {
+            counts.stale_ticks += 1;
+            if was_fresh {
+                // The next action after the inputs come back starts a new episode.
+                was_fresh = false;
+                policy.reset();
+                shared
+                    .state
+                    .store(heartbeat_state::STALE_INPUTS, Ordering::Relaxed);
+            }
+            continue;
+        }
+        if !was_fresh {
+            was_fresh = true;
+            shared
+                .state
+                .store(heartbeat_state::RUNNING, Ordering::Relaxed);
+        }
+        // Control not applying policy actions: every tick starts an episode, so the first
+        // action control does apply comes from a freshly initialised history.
+        if let Some(s) = status.as_ref()
+            && now.saturating_sub(s.header.sample_time_ns) <= opts.command_timeout_ns
+            && s.state() != SafetyState::Policy
+        {
+            policy.reset();
+        }
+        let command = match joy.as_ref() {
+            Some(js)
+                if js.connected != 0
+                    && now.saturating_sub(js.header.sample_time_ns) <= opts.command_timeout_ns =>
+            {
+                [js.vx_m_s, js.vy_m_s, js.yaw_rate_rad_s]
+            }
+            _ => [0.0; 3],
+        };
+        let mut frame = SensorFrame {
+            quat_wxyz: i.quat_wxyz,
+            gyro_rad_s: i.gyro_rad_s,
+            command,
+            ..Default::default()
+        };
+        for (k, s) in j.joints.iter().enumerate() {
+            frame.q_rad[k] = s.q_rad;
+            frame.dq_rad_s[k] = s.dq_rad_s;
+        }
+        let sample_time = i.header.sample_time_ns.max(j.header.sample_time_ns);
+        let (out, t) = policy.step_timed(&frame, monotonic_ns);
+        obs_rec.record(t.obs_built_ns.saturating_sub(t.obs_start_ns));
+        inf_rec.record(t.inference_end_ns.saturating_sub(t.inference_start_ns));
+        age_rec.record(t.obs_start_ns.saturating_sub(sample_time));
+        let action = PolicyAction {
+            raw: out.raw,
+            q_target_rad: out.q_target_rad,
+            policy_id,
+            flags: out.flags | shadow,
+            obs_built_ns: t.obs_built_ns,
+            inference_start_ns: t.inference_start_ns,
+            inference_end_ns: t.inference_end_ns,
+            ..Default::default()
+        };
+        match action_pub.publish(action, sample_time) {
+            Ok(_) => counts.published += 1,
+            Err(_) => counts.publish_errors += 1,
+        }
+        shared.published.store(counts.published, Ordering::Relaxed);
+    }
+
+    stop.store(true, Ordering::Relaxed);
+    let mut agg = stats
+        .join()
+        .map_err(|_| anyhow::anyhow!("the statistics thread panicked"))?;
+    agg.drain();
+    let budgets = budgets();
+    let verdicts = gate(&budgets, |s| agg.histogram(s)).context("judging the budgets")?;
+    let stage_summaries = agg
+        .stage_names()
+        .map(|name| {
+            let s = agg
+                .histogram(name)
+                .map(|h| snapshot_of(name, h))
+                .unwrap_or_default();
+            StageSummary {
+                stage: name.to_string(),
+                count: s.count,
+                p50_ns: s.p50_ns,
+                p99_ns: s.p99_ns,
+                p999_ns: s.p999_ns,
+                max_ns: s.max_ns,
+            }
+        })
+        .collect();
+    Ok(RunReport {
+        policy: policy.config().config.policy.name.clone(),
+        policy_id,
+        backend: policy.backend(),
+        ticks: counts.ticks,
+        overruns: lp.overruns(),
+        stale_ticks: counts.stale_ticks,
+        published: counts.published,
+        publish_errors: counts.publish_errors,
+        steps: policy.counters(),
+        stages: stage_summaries,
+        passed: all_ok(&verdicts),
+        budgets: verdicts,
+    })
+}
+
+#[derive(Debug, Default)]
+struct LoopCounts {
+    ticks: u64,
+    stale_ticks: u64,
+    published: u64,
+    publish_errors: u64,
+}
+
+#[derive(Debug, Default)]
+struct Shared {
+    state: AtomicU32,
+    published: AtomicU64,
+}
+
+/// Publishes latency snapshots and heartbeats every 100 ms and logs state changes, so the
+/// loop thread never logs or touches a histogram. Returns the aggregator for the final gate.
+fn stats_thread(
+    mut agg: LatencyAggregator,
+    node: &str,
+    id: PublisherId,
+    shared: &Shared,
+    stop: &AtomicBool,
+) -> LatencyAggregator {
+    let started = monotonic_ns();
+    let bus = match Bus::from_env(node) {
+        Ok(b) => b,
+        Err(e) => {
+            tracing::error!("statistics thread: {e}; no latency snapshots or heartbeats");
+            while !stop.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            return agg;
+        }
+    };
+    let mut lat_pub = bus.latency().and_then(|s| s.publisher(id));
+    let mut hb_pub = bus.heartbeat().and_then(|s| s.publisher(id));
+    if let Err(e) = lat_pub.as_ref().and(hb_pub.as_ref()) {
+        tracing::error!("statistics thread: {e}");
+    }
+    let mut last_state = u32::MAX;
+    let mut publish = |agg: &mut LatencyAggregator, last_state: &mut u32| {
+        let now = monotonic_ns();
+        if let Ok(p) = lat_pub.as_mut() {
+            for snap in agg.snapshots(now) {
+                let _ = p.publish(snap, now);
+            }
+        }
+        let state = shared.state.load(Ordering::Relaxed);
+        if state != *last_state {
+            match state {
+                heartbeat_state::RUNNING => {
+                    tracing::info!("fresh IMU and joint state: publishing actions")
+                }
+                heartbeat_state::STALE_INPUTS => {
+                    tracing::warn!("IMU or joint state went stale: not publishing actions")
+                }
+                _ => {}
+            }
+            *last_state = state;
+        }
+        if let Ok(p) = hb_pub.as_mut() {
+            let hb = Heartbeat {
+                process: fixed_str(node.trim_end_matches("-stats")),
+                pid: std::process::id(),
+                state,
+                started_ns: started,
+                ..Default::default()
+            };
+            let _ = p.publish(hb, now);
+        }
+    };
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(100));
+        publish(&mut agg, &mut last_state);
+    }
+    publish(&mut agg, &mut last_state);
+    agg
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn deadlines_align_to_multiples_of_the_period_plus_the_phase() {
+        let p = 20_000_000;
+        let s = aligned_start(1_234_567_890, p, 1_000_000);
+        assert_eq!((s - 1_000_000) % p, 0);
+        assert!(s <= 1_234_567_890 && s + p > 1_234_567_890);
+        // A phase larger than the period wraps.
+        assert_eq!(
+            aligned_start(100_000_000, p, p + 5),
+            aligned_start(100_000_000, p, 5)
+        );
+        // Before the first phase point the base is the phase itself (deadlines still ahead).
+        assert_eq!(aligned_start(10, p, 1_000), 1_000);
+    }
+}

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# Installs the runtimes the workspace needs beside cargo, into <repo>/.venv:
+#   - ONNX Runtime (the PyPI wheel `onnxruntime` ships libonnxruntime.so, which the inference
+#     service loads at run time; ort's own download of a prebuilt runtime does not work here),
+#   - numpy and onnx, for services/inference/fixtures/make_fixtures.py.
+# With --with-torch (or APF_SETUP_TORCH=1) it also installs PyTorch, for the TorchScript
+# column of `cargo bench -p inference`. That is about 5 GB (the PyPI wheel pulls the CUDA
+# libraries even on a CPU-only machine), so it is opt-in.
+#
+# Idempotent and fast when already done: it only calls pip when an import check fails.
+# Usage: tools/scripts/setup.sh [--with-torch]
+set -euo pipefail
+
+repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+venv="$repo/.venv"
+python="${PYTHON:-python3}"
+with_torch="${APF_SETUP_TORCH:-0}"
+
+for arg in "$@"; do
+    case "$arg" in
+        --with-torch) with_torch=1 ;;
+        -h | --help)
+            sed -n '2,12p' "${BASH_SOURCE[0]}"
+            exit 0
+            ;;
+        *)
+            echo "setup.sh: unknown argument '$arg' (try --help)" >&2
+            exit 2
+            ;;
+    esac
+done
+
+if [[ ! -x "$venv/bin/python" ]]; then
+    echo "setup.sh: creating $venv"
+    "$python" -m venv "$venv"
+fi
+py="$venv/bin/python"
+
+# onnxruntime >= 1.31: ort is built with api-31 and refuses older runtimes.
+if ! "$py" - <<'EOF' 2>/dev/null; then
+from importlib.metadata import version
+version("numpy"), version("onnx")
+major, minor = (int(x) for x in version("onnxruntime").split(".")[:2])
+assert (major, minor) >= (1, 31)
+EOF
+    echo "setup.sh: installing onnxruntime, numpy, onnx into $venv"
+    "$py" -m pip install --quiet --disable-pip-version-check \
+        "onnxruntime>=1.31" "numpy>=1.26" "onnx>=1.16"
+fi
+
+if [[ "$with_torch" == "1" ]] && ! "$py" -c 'from importlib.metadata import version; version("torch")' 2>/dev/null; then
+    echo "setup.sh: installing torch into $venv (large download)"
+    "$py" -m pip install --quiet --disable-pip-version-check torch
+fi
+
+lib="$(ls "$venv"/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so* 2>/dev/null | head -n 1 || true)"
+if [[ -z "$lib" ]]; then
+    echo "setup.sh: onnxruntime installed but libonnxruntime.so not found under $venv" >&2
+    exit 1
+fi
+echo "setup.sh: ready (ONNX Runtime: $lib)"
