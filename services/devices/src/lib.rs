@@ -33,6 +33,7 @@
 pub mod can_mit;
 pub mod clock;
 pub mod cobs;
+pub mod conformance;
 pub mod crc;
 pub mod error;
 pub mod hipnuc;
