@@ -6,6 +6,7 @@
 
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
+use shm_types::LatencySnapshot;
 
 /// One latency budget.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,6 +48,16 @@ impl Budget {
 /// A budget that cannot be judged.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BudgetError {
+    /// Snapshots do not carry this percentile.
+    #[error(
+        "budget '{name}': percentile {percentile} is not published in snapshots (use 50, 90, 99, 99.9 or 100)"
+    )]
+    NotPublished {
+        /// Budget name.
+        name: String,
+        /// The percentile.
+        percentile: f64,
+    },
     /// Percentile outside (0, 100].
     #[error("budget '{name}': percentile {percentile} is outside (0, 100]")]
     Percentile {
@@ -109,6 +120,57 @@ where
         .collect()
 }
 
+/// The value a published [`LatencySnapshot`] holds for `percentile`, if it holds one
+/// (snapshots carry p50, p90, p99, p99.9 and the max).
+pub fn snapshot_value(s: &LatencySnapshot, percentile: f64) -> Option<u64> {
+    const EPS: f64 = 1e-9;
+    let p = percentile;
+    if (p - 50.0).abs() < EPS {
+        Some(s.p50_ns)
+    } else if (p - 90.0).abs() < EPS {
+        Some(s.p90_ns)
+    } else if (p - 99.0).abs() < EPS {
+        Some(s.p99_ns)
+    } else if (p - 99.9).abs() < EPS {
+        Some(s.p999_ns)
+    } else if (p - 100.0).abs() < EPS {
+        Some(s.max_ns)
+    } else {
+        None
+    }
+}
+
+/// Judges budgets against published snapshots (what a supervisor or monitor sees). Only the
+/// percentiles a snapshot carries can be judged; others are refused.
+pub fn gate_snapshots<'s, F>(budgets: &[Budget], mut lookup: F) -> Result<Vec<Verdict>, BudgetError>
+where
+    F: FnMut(&str) -> Option<&'s LatencySnapshot>,
+{
+    budgets
+        .iter()
+        .map(|b| {
+            b.validate()?;
+            let probe = LatencySnapshot::default();
+            if snapshot_value(&probe, b.percentile).is_none() {
+                return Err(BudgetError::NotPublished {
+                    name: b.name.clone(),
+                    percentile: b.percentile,
+                });
+            }
+            let snap = lookup(&b.stage).filter(|s| s.count > 0);
+            let obs = snap.and_then(|s| snapshot_value(s, b.percentile));
+            Ok(Verdict {
+                name: b.name.clone(),
+                percentile: b.percentile,
+                limit_ns: b.limit_ns,
+                observed_ns: obs.unwrap_or(0),
+                samples: snap.map_or(0, |s| s.count),
+                ok: obs.is_some_and(|o| o <= b.limit_ns),
+            })
+        })
+        .collect()
+}
+
 /// True when every verdict passed.
 pub fn all_ok(verdicts: &[Verdict]) -> bool {
     verdicts.iter().all(|v| v.ok)
@@ -162,6 +224,29 @@ mod tests {
         assert!(gate(&bad, |_| None).is_err());
         let bad = [Budget::new("x", 100.5, 1)];
         assert!(gate(&bad, |_| None).is_err());
+    }
+
+    #[test]
+    fn snapshots_are_judged_on_the_percentiles_they_carry() {
+        let mut h = new_histogram();
+        for v in 1..=1000u64 {
+            record_clamped(&mut h, v * 10_000);
+        }
+        let snap = crate::latency::snapshot_of("inference", &h);
+        let b = [
+            Budget::new("inference", 99.0, 12_000_000),
+            Budget::new("inference", 100.0, 9_000_000),
+        ];
+        let v = gate_snapshots(&b, |s| (s == "inference").then_some(&snap)).unwrap();
+        assert!(v[0].ok && !v[1].ok, "{v:?}");
+        assert_eq!(v[0].samples, 1000);
+        let odd = [Budget::new("inference", 95.0, 1)];
+        assert!(matches!(
+            gate_snapshots(&odd, |_| Some(&snap)),
+            Err(BudgetError::NotPublished { .. })
+        ));
+        let none = gate_snapshots(&b, |_| None).unwrap();
+        assert!(none.iter().all(|v| !v.ok && v.samples == 0));
     }
 
     #[test]
