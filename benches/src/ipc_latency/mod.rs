@@ -512,10 +512,15 @@ fn peer(args: &PeerArgs) -> Result<()> {
     let mut lp = PeriodicLoop::new(MonotonicClock, period_ns);
     let total = args.warmup + args.count;
     let mut send_errors = 0;
+    let mut send_call = rt::latency::new_histogram();
     for seq in 1..=total {
         lp.wait_next();
+        let t0 = monotonic_ns();
         if sink.send(seq).is_err() {
             send_errors += 1;
+        }
+        if seq > args.warmup {
+            rt::latency::record_clamped(&mut send_call, monotonic_ns() - t0);
         }
     }
     // Keep the ports open until the receiver has surely drained the last message.
@@ -525,6 +530,8 @@ fn peer(args: &PeerArgs) -> Result<()> {
         sent: total,
         send_errors,
         overruns: lp.overruns(),
+        send_call_p50_ns: send_call.value_at_quantile(0.5),
+        send_call_p99_ns: send_call.value_at_quantile(0.99),
     };
     println!(
         "{}",

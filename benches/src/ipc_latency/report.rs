@@ -52,6 +52,11 @@ pub struct PeerReport {
     pub send_errors: u64,
     /// Periods the send loop missed (it woke too late for a whole period).
     pub overruns: u64,
+    /// Duration of the send call (stamp, copy, send, notify) over the measured messages,
+    /// median, ns: the sender's share of the latency.
+    pub send_call_p50_ns: u64,
+    /// The same, 99th percentile, ns.
+    pub send_call_p99_ns: u64,
 }
 
 /// One case's result.
@@ -245,10 +250,20 @@ fn us(ns: u64) -> String {
 /// The results as an aligned text table.
 pub fn table(results: &[CaseResult]) -> String {
     let header = [
-        "case", "payload", "count", "lost", "p50_us", "p99_us", "p99.9_us", "max_us", "p99/poll",
-        "sender", "receiver",
+        "case",
+        "payload",
+        "count",
+        "lost",
+        "p50_us",
+        "p99_us",
+        "p99.9_us",
+        "max_us",
+        "p99/poll",
+        "send_p50/p99_us",
+        "sender",
+        "receiver",
     ];
-    let rows: Vec<[String; 11]> = results
+    let rows: Vec<[String; 12]> = results
         .iter()
         .map(|r| {
             [
@@ -262,6 +277,11 @@ pub fn table(results: &[CaseResult]) -> String {
                 us(r.max_ns),
                 r.p99_vs_iox2_poll
                     .map_or("-".to_string(), |x| format!("{x:.1}x")),
+                format!(
+                    "{}/{}",
+                    us(r.sender.send_call_p50_ns),
+                    us(r.sender.send_call_p99_ns)
+                ),
                 r.sender.grant.short(),
                 r.receiver.short(),
             ]
@@ -277,7 +297,7 @@ pub fn table(results: &[CaseResult]) -> String {
     let line = |cells: &[&str], out: &mut String| {
         for (i, (c, w)) in cells.iter().zip(widths).enumerate() {
             // Text columns left-aligned, numbers right-aligned.
-            if !(2..9).contains(&i) {
+            if !(2..10).contains(&i) {
                 out.push_str(&format!("{c:<w$}"));
             } else {
                 out.push_str(&format!("{c:>w$}"));
