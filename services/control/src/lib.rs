@@ -21,3 +21,4 @@
 pub mod command;
 pub mod config;
 pub mod safety;
+pub mod service;

@@ -1,1 +1,227 @@
-fn main() {}
+//! `apf`: the Agile-PF command line.
+//!
+//! - `apf up [MANIFEST] [--duration S] [--report FILE.json]`: start the process set (without a
+//!   manifest: the built-in simulated robot), supervise it, print the latency table at the end.
+//! - `apf gap ...`: sim-to-real gap diagnosis.
+//! - `apf doctor`: what this machine grants for real-time work.
+//! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
+//!   starts each child this way, so one `cargo run -p apf` builds everything it needs.
+
+mod manifest;
+mod report;
+mod services;
+mod supervisor;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "apf",
+    version,
+    about = "Run, watch and diagnose the Agile-PF process set"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Start the process set from a deploy manifest and supervise it.
+    Up(UpArgs),
+    /// Sim-to-real gap diagnosis.
+    #[command(subcommand)]
+    Gap(gap::cli::GapCommand),
+    /// Check what this machine grants for real-time work.
+    Doctor,
+    /// Run one service in this process (used by `apf up`).
+    #[command(hide = true)]
+    Service {
+        /// Service name.
+        name: String,
+        /// Its arguments.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct UpArgs {
+    /// Deploy manifest (TOML). Without it: the built-in simulated robot.
+    manifest: Option<PathBuf>,
+    /// Stop after this many seconds (else run until Ctrl-C).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Write the run report (JSON) here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Folder for logs and device links (default: a new folder under /tmp).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Bus root (default: the manifest's, else $APF_BUS, else "apf").
+    #[arg(long)]
+    bus: Option<String>,
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.cmd {
+        Cmd::Up(args) => up(args),
+        Cmd::Gap(cmd) => match gap::cli::run(cmd) {
+            Ok(true) => Ok(true),
+            Ok(false) => return std::process::ExitCode::from(2),
+            Err(e) => Err(e),
+        },
+        Cmd::Doctor => doctor().map(|_| true),
+        Cmd::Service { name, args } => services::run(&name, args).map(|_| true),
+    };
+    match result {
+        Ok(true) => std::process::ExitCode::SUCCESS,
+        Ok(false) => std::process::ExitCode::from(3),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Runs the set; returns whether every budget held.
+fn up(args: UpArgs) -> anyhow::Result<bool> {
+    let (m, origin) = manifest::Manifest::load(args.manifest.as_deref())?;
+    let bus_root = args
+        .bus
+        .or(m.run.bus.clone())
+        .or_else(|| std::env::var("APF_BUS").ok())
+        .unwrap_or_else(|| "apf".to_string());
+    let run_dir = match args.run_dir {
+        Some(d) => d,
+        None => std::env::temp_dir().join(format!("apf-run-{}", std::process::id())),
+    };
+    std::fs::create_dir_all(&run_dir)
+        .with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
+    eprintln!(
+        "apf up: {} ({} processes), bus '{}', logs in {}",
+        origin.name,
+        m.processes.len(),
+        bus_root,
+        run_dir.join("logs").display()
+    );
+
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+
+    let bus = shm_types::Bus::new(&bus_root, "apf-up")?;
+    let start_ns = shm_types::monotonic_ns();
+    let mut collector = report::Collector::new(&bus, start_ns)?;
+    let mut sup = supervisor::Supervisor::new(&run_dir, origin, &bus_root, &m.processes)?;
+    let ready_timeout = Duration::from_secs_f64(m.run.ready_timeout_s.unwrap_or(20.0));
+    let stop_timeout = Duration::from_secs_f64(m.run.stop_timeout_s.unwrap_or(3.0));
+    if let Err(e) = sup.start_all(ready_timeout) {
+        sup.stop_all(stop_timeout);
+        return Err(e);
+    }
+    let started = Instant::now();
+    let deadline = args.duration.map(|d| started + Duration::from_secs_f64(d));
+    while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
+        collector.poll();
+        for name in sup.poll() {
+            eprintln!(
+                "apf up: `{name}` exited; its log: {}",
+                sup.log_path(&name)
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let duration_s = started.elapsed().as_secs_f64();
+    for (t, e) in sup.events_since(started) {
+        if !matches!(e, supervisor::Event::Started { .. }) {
+            eprintln!("apf up: {t:7.2}s {e:?}");
+        }
+    }
+    // Orderly stop: control goes to damping on SIGTERM before it exits; give the others a
+    // moment to publish their final snapshots.
+    sup.terminate("control");
+    let settle = Instant::now() + Duration::from_millis(300);
+    while Instant::now() < settle {
+        collector.poll();
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    sup.stop_all(stop_timeout);
+    collector.poll();
+    let processes = sup
+        .restarts()
+        .into_iter()
+        .map(|(name, restarts)| report::ProcessEntry { name, restarts })
+        .collect();
+    let rep = collector.report(duration_s, &m.budgets, processes)?;
+    println!("{}", report::table(&rep));
+    if let Some(path) = &args.report {
+        let json = serde_json::to_string_pretty(&rep)?;
+        std::fs::write(path, json)
+            .with_context(|| format!("cannot write report {}", path.display()))?;
+        eprintln!("apf up: report written to {}", path.display());
+    }
+    Ok(rep.budgets_ok)
+}
+
+fn doctor() -> anyhow::Result<()> {
+    let cores = core_count();
+    println!("cores: {cores}");
+    let out = std::thread::spawn(|| {
+        rt::thread::RtSetup {
+            cpu: Some(0),
+            fifo_priority: Some(10),
+            lock_memory: false,
+            prefault_stack_bytes: 0,
+        }
+        .apply()
+    })
+    .join()
+    .map_err(|_| anyhow::anyhow!("probe thread panicked"))?;
+    println!(
+        "pin to CPU 0: {}",
+        if out.pinned_cpu.is_some() {
+            "granted"
+        } else {
+            "refused"
+        }
+    );
+    println!(
+        "SCHED_FIFO: {}",
+        if out.fifo_priority.is_some() {
+            "granted"
+        } else {
+            "refused"
+        }
+    );
+    match rt::thread::lock_all_memory() {
+        Ok(()) => println!("mlockall: granted"),
+        Err(e) => println!("mlockall: refused ({e})"),
+    }
+    let rt_runtime =
+        std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us").unwrap_or_default();
+    println!("sched_rt_runtime_us: {}", rt_runtime.trim());
+    for w in out.warnings {
+        println!("warning: {w}");
+    }
+    Ok(())
+}
+
+fn core_count() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}

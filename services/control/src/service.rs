@@ -1,0 +1,334 @@
+//! The control process: a periodic loop on a pinned real-time thread.
+//!
+//! Every tick: read the newest joint state, IMU sample, joystick state and policy action;
+//! step the safety machine; build the command; write it to the actuators; account latency;
+//! publish the control status. Latency samples go through wait-free rings to a reporter thread
+//! that publishes snapshots, so the tick never allocates, locks or logs.
+
+use crate::command::{self, Demand};
+use crate::config::ControlConfig;
+use crate::safety::{Inputs, SafetyMachine};
+use anyhow::Context;
+use clap::Parser;
+use rt::clock::{Clock, MonotonicClock};
+use rt::latency::LatencyAggregator;
+use rt::periodic::PeriodicLoop;
+use shm_types::*;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Command line of `apf-control` (and `apf service control`).
+#[derive(Debug, Parser)]
+#[command(
+    name = "apf-control",
+    about = "PD control with the safety state machine"
+)]
+pub struct Args {
+    /// Control config (TOML); defaults when absent.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// CPU for the control thread (overrides the config).
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority for the control thread (overrides the config).
+    #[arg(long)]
+    pub priority: Option<u8>,
+}
+
+/// Where commands go and feedback comes from.
+pub trait Actuators {
+    /// Writes the command; returns when it was written (ns, monotonic).
+    fn send(&mut self, cmd: &JointCommand) -> Result<u64, PublishError>;
+    /// The newest joint state, if a new one arrived.
+    fn poll(&mut self) -> Option<JointState>;
+}
+
+/// Actuators reached through shared memory: commands to a motor-bus process, joint state
+/// from it.
+pub struct ShmActuators {
+    commands: Publisher<JointCommand>,
+    state: Subscriber<JointState>,
+}
+
+impl core::fmt::Debug for ShmActuators {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("ShmActuators")
+    }
+}
+
+impl ShmActuators {
+    /// Opens the joint command and joint state services.
+    pub fn open(bus: &Bus) -> Result<ShmActuators, BusError> {
+        Ok(ShmActuators {
+            commands: bus.joint_command()?.publisher(PublisherId::CONTROL)?,
+            state: bus.joint_state()?.subscriber(1)?,
+        })
+    }
+}
+
+impl Actuators for ShmActuators {
+    fn send(&mut self, cmd: &JointCommand) -> Result<u64, PublishError> {
+        let h = self.commands.publish(*cmd, cmd.header.sample_time_ns)?;
+        Ok(h.publish_time_ns)
+    }
+    fn poll(&mut self) -> Option<JointState> {
+        self.state.latest().ok().flatten()
+    }
+}
+
+/// Projected gravity in the body frame for an orientation `[w, x, y, z]` (world from body):
+/// the world's (0, 0, −1) rotated into the body.
+pub fn projected_gravity(q_wxyz: [f32; 4]) -> [f32; 3] {
+    let q = glam::Quat::from_xyzw(q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]);
+    if !q.is_finite() || q.length_squared() < 1e-6 {
+        return [f32::NAN; 3];
+    }
+    let g = q.normalize().inverse() * glam::Vec3::new(0.0, 0.0, -1.0);
+    g.to_array()
+}
+
+/// Entry point of the process, from command-line arguments (without the program name).
+pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
+    let args = Args::try_parse_from(std::iter::once("apf-control".to_string()).chain(args))?;
+    let mut cfg = match &args.config {
+        Some(p) => ControlConfig::load(p)?,
+        None => ControlConfig::default(),
+    };
+    if args.cpu.is_some() {
+        cfg.cpu = args.cpu;
+    }
+    if args.priority.is_some() {
+        cfg.priority = args.priority;
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let bus = Bus::from_env("control").context("control cannot open the bus")?;
+    let actuators = ShmActuators::open(&bus)?;
+    run(cfg, &bus, actuators, stop, args.duration)
+}
+
+/// Stage names this process publishes.
+pub mod stages {
+    /// Wake-up lateness of the control tick.
+    pub const CONTROL_JITTER: &str = "control_jitter";
+    /// Command written − sample time of the observation behind the action (first use).
+    pub const ACTION_DELAY: &str = "action_delay";
+    /// Action published → control tick that consumed it.
+    pub const ACTION_TO_TICK: &str = "action_to_tick";
+    /// Work of one tick (wake-up → command written).
+    pub const CONTROL_COMPUTE: &str = "control_compute";
+    /// Age of the joint state at the tick.
+    pub const JOINT_STATE_AGE: &str = "joint_state_age";
+}
+
+/// Runs the loop until `stop` (then damping for a moment) or `duration`.
+pub fn run<A: Actuators>(
+    cfg: ControlConfig,
+    bus: &Bus,
+    mut actuators: A,
+    stop: Arc<AtomicBool>,
+    duration: Option<f64>,
+) -> anyhow::Result<()> {
+    let imu = bus.imu()?.subscriber(1)?;
+    let joystick = bus.joystick()?.subscriber(1)?;
+    let actions = bus.policy_action()?.subscriber(8)?;
+    let mut status_pub = bus.control_status()?.publisher(PublisherId::CONTROL)?;
+
+    let mut agg = LatencyAggregator::new();
+    let mut rec_jitter = agg.stage(stages::CONTROL_JITTER, 4096);
+    let mut rec_delay = agg.stage(stages::ACTION_DELAY, 1024);
+    let mut rec_a2t = agg.stage(stages::ACTION_TO_TICK, 1024);
+    let mut rec_compute = agg.stage(stages::CONTROL_COMPUTE, 4096);
+    let mut rec_js_age = agg.stage(stages::JOINT_STATE_AGE, 4096);
+    let reporter_stop = Arc::new(AtomicBool::new(false));
+    let reporter = spawn_reporter(agg, reporter_stop.clone(), bus.root().to_string())?;
+
+    // The loop thread is this one: real-time setup after the reporter thread was spawned, so
+    // the reporter keeps normal scheduling.
+    let outcome = rt::thread::RtSetup {
+        cpu: cfg.cpu,
+        fifo_priority: cfg.priority,
+        lock_memory: cfg.priority.is_some(),
+        prefault_stack_bytes: 256 * 1024,
+    }
+    .apply();
+    tracing::info!(
+        "control at {} Hz, {:?}, pinned {:?}, FIFO {:?}",
+        cfg.rate_hz,
+        cfg.drive_mode,
+        outcome.pinned_cpu,
+        outcome.fifo_priority
+    );
+
+    let clock = MonotonicClock;
+    let period = cfg.period_ns();
+    // Align ticks to multiples of the period on the monotonic clock, so inference can run on
+    // the same grid and its action is consumed at the very next tick.
+    let now = clock.now_ns();
+    let start = now - now % period;
+    let mut lp = PeriodicLoop::starting_at(clock, period, start);
+    let mut machine = SafetyMachine::new(cfg.clone(), now);
+    let end_ns = duration.map(|d| now + (d * 1e9) as u64);
+
+    let mut joint_state: Option<JointState> = None;
+    let mut imu_sample: Option<ImuSample> = None;
+    let mut joy = JoystickState::default();
+    let mut action: Option<PolicyAction> = None;
+    let mut last_policy: u32 = 0;
+    let mut swaps: u64 = 0;
+    let mut shutdown_since: Option<u64> = None;
+    let mut status = ControlStatus::default();
+
+    loop {
+        let tick = lp.wait_next();
+        rec_jitter.record(tick.lateness_ns);
+        let now = tick.woke_ns;
+
+        if let Some(js) = actuators.poll() {
+            joint_state = Some(js);
+        }
+        if let Ok(Some(s)) = imu.latest() {
+            imu_sample = Some(s);
+        }
+        if let Ok(Some(j)) = joystick.latest() {
+            joy = j;
+        }
+        while let Ok(Some(a)) = actions.recv() {
+            if a.flags & action_flags::SHADOW == 0 {
+                action = Some(a);
+            }
+        }
+        let stopping = stop.load(Ordering::Relaxed) || end_ns.is_some_and(|e| now >= e);
+        if stopping && shutdown_since.is_none() {
+            shutdown_since = Some(now);
+        }
+
+        let inputs = Inputs {
+            now_ns: now,
+            joint_state,
+            imu_sample_ns: imu_sample.map(|s| s.header.sample_time_ns),
+            gravity_body: imu_sample.map_or([f32::NAN; 3], |s| projected_gravity(s.quat_wxyz)),
+            action,
+            buttons: if joy.connected != 0 { joy.buttons } else { 0 },
+            estop_command: false,
+            shutdown: stopping,
+        };
+        let decision = machine.step(&inputs);
+        let state = joint_state.unwrap_or_default();
+        let mut cmd = command::build(&cfg, decision.demand, &state);
+        cmd.tick = tick.index;
+        if let (Demand::Track(_), Some(a)) = (decision.demand, action)
+            && machine.state() == SafetyState::Policy
+        {
+            cmd.policy_id = a.policy_id;
+            cmd.action_seq = a.header.seq;
+            cmd.header.sample_time_ns = a.header.sample_time_ns;
+        } else {
+            cmd.header.sample_time_ns = now;
+        }
+        let written = actuators.send(&cmd).unwrap_or(0);
+        if let Some(a) = decision.new_action {
+            if written > 0 {
+                rec_delay.record(written.saturating_sub(a.header.sample_time_ns));
+            }
+            rec_a2t.record(now.saturating_sub(a.header.publish_time_ns));
+            if last_policy != 0 && a.policy_id != last_policy {
+                swaps += 1;
+            }
+            last_policy = a.policy_id;
+        }
+        if let Some(js) = &joint_state {
+            rec_js_age.record(now.saturating_sub(js.header.sample_time_ns));
+        }
+        rec_compute.record(clock_now().saturating_sub(now));
+
+        let c = machine.counters();
+        status.state = machine.state() as u32;
+        status.reason = machine.reason() as u32;
+        status.fault_flags = decision.faults;
+        status.active_policy_id = last_policy;
+        status.state_since_ns = machine.since_ns();
+        status.ticks = lp.ticks();
+        status.missed_ticks = lp.overruns();
+        status.stale_actions = c.stale_actions + c.too_old_actions;
+        status.invalid_actions = c.invalid_actions;
+        status.policy_swaps = swaps;
+        let _ = status_pub.publish(status, now);
+
+        // After a stop request, keep damping for 100 ms so the motors are safe, then leave.
+        if shutdown_since.is_some_and(|t| now.saturating_sub(t) > 100_000_000) {
+            break;
+        }
+    }
+    reporter_stop.store(true, Ordering::Relaxed);
+    let _ = reporter.join();
+    Ok(())
+}
+
+fn clock_now() -> u64 {
+    monotonic_ns()
+}
+
+/// Publishes the latency snapshots every 100 ms (and once more at exit) from its own thread,
+/// with its own bus node.
+pub fn spawn_reporter(
+    mut agg: LatencyAggregator,
+    stop: Arc<AtomicBool>,
+    root: String,
+) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    let handle = std::thread::Builder::new()
+        .name("latency-reporter".into())
+        .spawn(move || {
+            let bus = match Bus::new(&root, "control-reporter") {
+                Ok(b) => b,
+                Err(e) => {
+                    tracing::error!("latency reporter cannot open the bus: {e}");
+                    return;
+                }
+            };
+            let Ok(mut publisher) = bus
+                .latency()
+                .and_then(|s| s.publisher(PublisherId::CONTROL.instance(1)))
+            else {
+                tracing::error!("latency reporter cannot open the latency service");
+                return;
+            };
+            loop {
+                let done = stop.load(Ordering::Relaxed);
+                let now = monotonic_ns();
+                for s in agg.snapshots(now) {
+                    let _ = publisher.publish(s, now);
+                }
+                if done {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })?;
+    Ok(handle)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upright_and_tilted_orientations_project_gravity_correctly() {
+        let g = projected_gravity([1.0, 0.0, 0.0, 0.0]);
+        assert!((g[2] + 1.0).abs() < 1e-6 && g[0].abs() < 1e-6);
+        // Rolled 90° about x: gravity along the body's −y... or +y depending on direction.
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        let g = projected_gravity([h, h, 0.0, 0.0]);
+        assert!(
+            g[2].abs() < 1e-5 && (g[1].abs() - 1.0).abs() < 1e-5,
+            "{g:?}"
+        );
+        assert!(projected_gravity([f32::NAN, 0.0, 0.0, 0.0])[0].is_nan());
+    }
+}

@@ -1,0 +1,243 @@
+//! Deploy manifests: which processes to start, with what, where, pinned how.
+//!
+//! ```toml
+//! [run]
+//! bus = "apf"                       # bus root (APF_BUS); default: $APF_BUS or "apf"
+//!
+//! [[budget]]
+//! name = "inference"
+//! stage = "inference"
+//! percentile = 99.0
+//! limit_ns = 12_000_000
+//!
+//! [[process]]
+//! name = "sim"
+//! command = "apf:sim"               # "apf:<service>" = built into this binary; else a program
+//! args = ["--pty-dir", "{run_dir}/dev"]
+//! cpu = 1                           # passed as --cpu to the service
+//! priority = 80                     # passed as --priority (SCHED_FIFO) to the service
+//! ready_file = "{run_dir}/dev/ready" # wait for this file before starting the next process
+//! restart = { max = 3, backoff_ms = 200 }
+//! ```
+//!
+//! In strings, `{run_dir}` is this run's directory (logs, device links), `{repo}` the source
+//! tree the binary was built from, `{manifest_dir}` the manifest's folder.
+
+use anyhow::{Context, bail};
+use rt::budget::Budget;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// The built-in manifest: the whole process set against the simulated robot on its gantry.
+pub const BUILTIN_SIM: &str = include_str!("../manifests/sim.toml");
+
+/// A parsed manifest.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Run-wide settings.
+    #[serde(default)]
+    pub run: RunSection,
+    /// Latency budgets judged at the end of the run.
+    #[serde(default, rename = "budget")]
+    pub budgets: Vec<Budget>,
+    /// Processes, started in order, stopped in reverse order.
+    #[serde(rename = "process")]
+    pub processes: Vec<ProcessSpec>,
+}
+
+/// `[run]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Bus root.
+    pub bus: Option<String>,
+    /// Seconds to wait for a process's ready file.
+    pub ready_timeout_s: Option<f64>,
+    /// Seconds from SIGTERM to SIGKILL at stop.
+    pub stop_timeout_s: Option<f64>,
+}
+
+/// Restart policy of one process.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RestartPolicy {
+    /// Restarts allowed in one run.
+    pub max: u32,
+    /// Delay before the first restart, doubled after each.
+    pub backoff_ms: u64,
+}
+
+impl Default for RestartPolicy {
+    fn default() -> Self {
+        RestartPolicy {
+            max: 3,
+            backoff_ms: 200,
+        }
+    }
+}
+
+/// One `[[process]]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessSpec {
+    /// Unique name (logs go to `{run_dir}/logs/<name>.log`).
+    pub name: String,
+    /// `apf:<service>` or a program (path, or name on PATH).
+    pub command: String,
+    /// Arguments.
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// Core for the service's real-time thread.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority for the service's real-time thread.
+    pub priority: Option<u8>,
+    /// Wait for this file to exist before starting the next process.
+    pub ready_file: Option<String>,
+    /// Restart policy.
+    #[serde(default)]
+    pub restart: RestartPolicy,
+}
+
+/// Where a manifest came from, for substitutions and error messages.
+#[derive(Debug, Clone)]
+pub struct Origin {
+    /// File name (or "built-in sim manifest").
+    pub name: String,
+    /// Folder for `{manifest_dir}`.
+    pub dir: PathBuf,
+}
+
+impl Manifest {
+    /// Loads a manifest file, or the built-in one when `path` is `None`.
+    pub fn load(path: Option<&Path>) -> anyhow::Result<(Manifest, Origin)> {
+        let (text, origin) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read manifest {}", p.display()))?,
+                Origin {
+                    name: p.display().to_string(),
+                    dir: p
+                        .parent()
+                        .map(Path::to_path_buf)
+                        .unwrap_or_else(|| PathBuf::from(".")),
+                },
+            ),
+            None => (
+                BUILTIN_SIM.to_string(),
+                Origin {
+                    name: "built-in sim manifest".to_string(),
+                    dir: repo_dir().join("tools/apf/manifests"),
+                },
+            ),
+        };
+        let m = Manifest::parse(&text, &origin.name)?;
+        Ok((m, origin))
+    }
+
+    /// Parses and validates manifest text.
+    pub fn parse(text: &str, origin: &str) -> anyhow::Result<Manifest> {
+        let m: Manifest =
+            toml::from_str(text).with_context(|| format!("manifest {origin} is not valid"))?;
+        if m.processes.is_empty() {
+            bail!("manifest {origin}: no [[process]] entries");
+        }
+        let mut names = std::collections::HashSet::new();
+        for (i, p) in m.processes.iter().enumerate() {
+            if p.name.is_empty()
+                || !p
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_".contains(c))
+            {
+                bail!(
+                    "manifest {origin}: process[{i}].name `{}` must be non-empty [A-Za-z0-9_-]",
+                    p.name
+                );
+            }
+            if !names.insert(p.name.clone()) {
+                bail!(
+                    "manifest {origin}: process[{i}].name `{}` is used twice",
+                    p.name
+                );
+            }
+            if let Some(prio) = p.priority
+                && !(1..=99).contains(&prio)
+            {
+                bail!(
+                    "manifest {origin}: process[{i}] ({}).priority {prio} is not in 1..=99",
+                    p.name
+                );
+            }
+        }
+        for (i, b) in m.budgets.iter().enumerate() {
+            b.validate()
+                .with_context(|| format!("manifest {origin}: budget[{i}]"))?;
+        }
+        Ok(m)
+    }
+}
+
+/// The source tree this binary was built from.
+pub fn repo_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .unwrap_or_else(|_| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../..")))
+}
+
+/// Replaces `{run_dir}`, `{repo}` and `{manifest_dir}` in `s`.
+pub fn substitute(s: &str, run_dir: &Path, origin: &Origin) -> String {
+    s.replace("{run_dir}", &run_dir.display().to_string())
+        .replace("{repo}", &repo_dir().display().to_string())
+        .replace("{manifest_dir}", &origin.dir.display().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_builtin_manifest_parses() {
+        let (m, _) = Manifest::load(None).unwrap();
+        assert!(m.processes.iter().any(|p| p.name == "control"));
+        assert!(
+            m.budgets
+                .iter()
+                .any(|b| b.stage == "action_delay" && b.percentile == 100.0)
+        );
+    }
+
+    #[test]
+    fn errors_name_the_file_and_the_key() {
+        let e = Manifest::parse(
+            "[[process]]\nname = \"a\"\ncommand = \"x\"\ncpuu = 1\n",
+            "m.toml",
+        )
+        .unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(msg.contains("m.toml") && msg.contains("cpuu"), "{msg}");
+        let e = Manifest::parse(
+            "[[process]]\nname = \"a\"\ncommand = \"x\"\n[[process]]\nname = \"a\"\ncommand = \"y\"\n",
+            "m.toml",
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("used twice"));
+        let e = Manifest::parse(
+            "[[process]]\nname = \"a\"\ncommand = \"x\"\npriority = 120\n",
+            "m.toml",
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("priority 120"));
+    }
+
+    #[test]
+    fn substitutions_fill_the_run_dir() {
+        let o = Origin {
+            name: "m".into(),
+            dir: PathBuf::from("/etc/apf"),
+        };
+        let s = substitute("{run_dir}/dev/imu:{manifest_dir}", Path::new("/tmp/r"), &o);
+        assert_eq!(s, "/tmp/r/dev/imu:/etc/apf");
+    }
+}

@@ -1,0 +1,301 @@
+//! The run report (`apf up --report FILE.json`) and the latency table, built from what the
+//! process set publishes on the bus: latency snapshots, control status, sensor counters.
+
+use rt::budget::{Budget, Verdict, gate_snapshots};
+use serde::{Deserialize, Serialize};
+use shm_types::{Bus, ControlStatus, ImuSample, JointState, LatencySnapshot, Subscriber};
+use std::collections::BTreeMap;
+
+/// One stage's latency, ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageStats {
+    /// Samples.
+    pub count: u64,
+    /// Median.
+    pub p50_ns: u64,
+    /// 99th percentile.
+    pub p99_ns: u64,
+    /// 99.9th percentile.
+    pub p999_ns: u64,
+    /// Maximum.
+    pub max_ns: u64,
+}
+
+/// Counters of the run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Control ticks run.
+    pub control_ticks: u64,
+    /// Control deadlines missed.
+    pub missed_ticks: u64,
+    /// Actions dropped as stale.
+    pub stale_actions: u64,
+    /// Actions dropped as invalid.
+    pub invalid_actions: u64,
+    /// Frames dropped for bad CRCs on the device links.
+    pub crc_errors: u64,
+    /// Policy hot-swaps.
+    pub policy_swaps: u64,
+}
+
+/// One safety-state change.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateEntry {
+    /// Seconds since the run started.
+    pub t_s: f64,
+    /// State name.
+    pub state: String,
+    /// Reason name ("" for none).
+    pub reason: String,
+}
+
+/// A process's fate in the run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ProcessEntry {
+    /// Name.
+    pub name: String,
+    /// Restarts.
+    pub restarts: u32,
+}
+
+/// The report (contract of issue 5; extra keys are additions).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Run length, s.
+    pub duration_s: f64,
+    /// Per-stage latency.
+    pub stages: BTreeMap<String, StageStats>,
+    /// Budget verdicts.
+    pub budgets: Vec<Verdict>,
+    /// Counters.
+    pub counters: Counters,
+    /// Safety-state changes.
+    pub states: Vec<StateEntry>,
+    /// Processes and their restarts.
+    pub processes: Vec<ProcessEntry>,
+    /// Every budget held.
+    pub budgets_ok: bool,
+}
+
+/// Watches the bus during a run.
+pub struct Collector {
+    latency: Subscriber<LatencySnapshot>,
+    status: Subscriber<ControlStatus>,
+    imu: Subscriber<ImuSample>,
+    joints: Subscriber<JointState>,
+    start_ns: u64,
+    snapshots: BTreeMap<String, LatencySnapshot>,
+    last_status: Option<ControlStatus>,
+    states: Vec<StateEntry>,
+    imu_crc: u64,
+    joint_crc: u64,
+}
+
+impl core::fmt::Debug for Collector {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Collector")
+            .field("stages", &self.snapshots.len())
+            .finish()
+    }
+}
+
+impl Collector {
+    /// Subscribes to what the report needs.
+    pub fn new(bus: &Bus, start_ns: u64) -> anyhow::Result<Collector> {
+        Ok(Collector {
+            latency: bus.latency()?.subscriber(512)?,
+            status: bus.control_status()?.subscriber(512)?,
+            imu: bus.imu()?.subscriber(1)?,
+            joints: bus.joint_state()?.subscriber(1)?,
+            start_ns,
+            snapshots: BTreeMap::new(),
+            last_status: None,
+            states: Vec::new(),
+            imu_crc: 0,
+            joint_crc: 0,
+        })
+    }
+
+    /// Drains everything that arrived.
+    pub fn poll(&mut self) {
+        while let Ok(Some(s)) = self.latency.recv() {
+            let name = s.stage_name().to_string();
+            // Cumulative snapshots: the one with more samples is the newer of a publisher.
+            // With two publishers of one stage (a hot-swap) the live one keeps counting up.
+            self.snapshots.insert(name, s);
+        }
+        while let Ok(Some(s)) = self.status.recv() {
+            let changed = self.last_status.is_none_or(|l| {
+                l.state != s.state || l.reason != s.reason || l.state_since_ns != s.state_since_ns
+            });
+            if changed {
+                self.states.push(StateEntry {
+                    t_s: s.state_since_ns.saturating_sub(self.start_ns) as f64 / 1e9,
+                    state: s.state().name().to_string(),
+                    reason: s.reason().name().to_string(),
+                });
+            }
+            self.last_status = Some(s);
+        }
+        if let Ok(Some(s)) = self.imu.latest() {
+            self.imu_crc = self.imu_crc.max(s.crc_errors as u64);
+        }
+        if let Ok(Some(s)) = self.joints.latest() {
+            self.joint_crc = self.joint_crc.max(s.crc_errors as u64);
+        }
+    }
+
+    /// Builds the report.
+    pub fn report(
+        &self,
+        duration_s: f64,
+        budgets: &[Budget],
+        processes: Vec<ProcessEntry>,
+    ) -> anyhow::Result<Report> {
+        let stages = self
+            .snapshots
+            .iter()
+            .map(|(k, s)| {
+                (
+                    k.clone(),
+                    StageStats {
+                        count: s.count,
+                        p50_ns: s.p50_ns,
+                        p99_ns: s.p99_ns,
+                        p999_ns: s.p999_ns,
+                        max_ns: s.max_ns,
+                    },
+                )
+            })
+            .collect();
+        let verdicts = gate_snapshots(budgets, |stage| self.snapshots.get(stage))?;
+        let st = self.last_status.unwrap_or_default();
+        Ok(Report {
+            duration_s,
+            stages,
+            budgets_ok: verdicts.iter().all(|v| v.ok),
+            budgets: verdicts,
+            counters: Counters {
+                control_ticks: st.ticks,
+                missed_ticks: st.missed_ticks,
+                stale_actions: st.stale_actions,
+                invalid_actions: st.invalid_actions,
+                crc_errors: self.imu_crc + self.joint_crc,
+                policy_swaps: st.policy_swaps,
+            },
+            states: self.states.clone(),
+            processes,
+        })
+    }
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1e3)
+}
+
+/// The latency table, counters and verdicts, for a terminal.
+pub fn table(r: &Report) -> String {
+    let mut out = String::new();
+    out.push_str(&format!(
+        "{:<22} {:>9} {:>10} {:>10} {:>10} {:>10}\n",
+        "stage", "count", "p50 µs", "p99 µs", "p99.9 µs", "max µs"
+    ));
+    for (name, s) in &r.stages {
+        out.push_str(&format!(
+            "{:<22} {:>9} {:>10} {:>10} {:>10} {:>10}\n",
+            name,
+            s.count,
+            us(s.p50_ns),
+            us(s.p99_ns),
+            us(s.p999_ns),
+            us(s.max_ns)
+        ));
+    }
+    out.push('\n');
+    for v in &r.budgets {
+        let p = if v.percentile >= 100.0 {
+            "max".to_string()
+        } else {
+            format!("p{}", v.percentile)
+        };
+        out.push_str(&format!(
+            "budget {:<16} {:>6} <= {:>9} µs: {:>9} µs  {}\n",
+            v.name,
+            p,
+            us(v.limit_ns),
+            us(v.observed_ns),
+            if v.ok {
+                "PASS"
+            } else if v.samples == 0 {
+                "FAIL (no samples)"
+            } else {
+                "FAIL"
+            }
+        ));
+    }
+    let c = &r.counters;
+    out.push_str(&format!(
+        "\nticks {}  missed {}  stale actions {}  invalid actions {}  crc errors {}  policy swaps {}\n",
+        c.control_ticks, c.missed_ticks, c.stale_actions, c.invalid_actions, c.crc_errors, c.policy_swaps
+    ));
+    let states: Vec<String> = r
+        .states
+        .iter()
+        .map(|s| {
+            if s.reason.is_empty() {
+                format!("{:.2}s {}", s.t_s, s.state)
+            } else {
+                format!("{:.2}s {} ({})", s.t_s, s.state, s.reason)
+            }
+        })
+        .collect();
+    out.push_str(&format!("states: {}\n", states.join(" → ")));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_report_serialises_to_the_contract_keys() {
+        let mut r = Report {
+            duration_s: 30.0,
+            ..Default::default()
+        };
+        r.stages.insert(
+            "inference".into(),
+            StageStats {
+                count: 1,
+                p50_ns: 2,
+                p99_ns: 3,
+                p999_ns: 4,
+                max_ns: 5,
+            },
+        );
+        r.states.push(StateEntry {
+            t_s: 0.0,
+            state: "passive".into(),
+            reason: "".into(),
+        });
+        let v: serde_json::Value = serde_json::to_value(&r).unwrap();
+        for k in ["duration_s", "stages", "budgets", "counters", "states"] {
+            assert!(v.get(k).is_some(), "{k}");
+        }
+        for k in ["count", "p50_ns", "p99_ns", "p999_ns", "max_ns"] {
+            assert!(v["stages"]["inference"].get(k).is_some(), "{k}");
+        }
+        for k in [
+            "control_ticks",
+            "missed_ticks",
+            "stale_actions",
+            "invalid_actions",
+            "crc_errors",
+            "policy_swaps",
+        ] {
+            assert!(v["counters"].get(k).is_some(), "{k}");
+        }
+        assert_eq!(v["states"][0]["state"], "passive");
+        assert!(table(&r).contains("inference"));
+    }
+}

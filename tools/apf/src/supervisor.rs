@@ -1,0 +1,306 @@
+//! Starts, watches, restarts and stops the process set.
+//!
+//! Each child's stdout and stderr go to `{run_dir}/logs/<name>.log` (appended across
+//! restarts, so a crashed process's last words stay readable). A child that exits on its own
+//! is restarted after its backoff, doubling each time, until its restart budget is spent.
+//! Stopping sends SIGTERM in reverse start order and SIGKILL to whatever is still alive after
+//! the stop timeout.
+
+use crate::manifest::{Origin, ProcessSpec, substitute};
+use anyhow::{Context, bail};
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use std::fs::OpenOptions;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Something that happened to a child.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Event {
+    /// Started with this pid.
+    Started { name: String, pid: u32 },
+    /// Exited by itself with this status text.
+    Exited { name: String, status: String },
+    /// Restarted (n-th time).
+    Restarted { name: String, pid: u32, n: u32 },
+    /// Gave up restarting.
+    GaveUp { name: String },
+}
+
+struct Managed {
+    spec: ProcessSpec,
+    child: Option<Child>,
+    restarts: u32,
+    restart_at: Option<Instant>,
+    log: PathBuf,
+}
+
+/// The supervisor of one run.
+pub struct Supervisor {
+    run_dir: PathBuf,
+    origin: Origin,
+    bus: String,
+    children: Vec<Managed>,
+    events: Vec<(Instant, Event)>,
+}
+
+impl core::fmt::Debug for Supervisor {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Supervisor")
+            .field("run_dir", &self.run_dir)
+            .field("bus", &self.bus)
+            .field("children", &self.children.len())
+            .finish()
+    }
+}
+
+impl Supervisor {
+    /// A supervisor for `specs`, writing logs under `run_dir`, children on bus `bus`.
+    pub fn new(
+        run_dir: &Path,
+        origin: Origin,
+        bus: &str,
+        specs: &[ProcessSpec],
+    ) -> anyhow::Result<Supervisor> {
+        let logs = run_dir.join("logs");
+        std::fs::create_dir_all(&logs)
+            .with_context(|| format!("cannot create log folder {}", logs.display()))?;
+        Ok(Supervisor {
+            run_dir: run_dir.to_path_buf(),
+            origin,
+            bus: bus.to_string(),
+            children: specs
+                .iter()
+                .map(|s| Managed {
+                    log: logs.join(format!("{}.log", s.name)),
+                    spec: s.clone(),
+                    child: None,
+                    restarts: 0,
+                    restart_at: None,
+                })
+                .collect(),
+            events: Vec::new(),
+        })
+    }
+
+    /// Log file of a process.
+    pub fn log_path(&self, name: &str) -> Option<&Path> {
+        self.children
+            .iter()
+            .find(|c| c.spec.name == name)
+            .map(|c| c.log.as_path())
+    }
+
+    /// What happened so far, with seconds since `t0`.
+    pub fn events_since(&self, t0: Instant) -> Vec<(f64, Event)> {
+        self.events
+            .iter()
+            .map(|(t, e)| (t.saturating_duration_since(t0).as_secs_f64(), e.clone()))
+            .collect()
+    }
+
+    /// Restarts so far per process.
+    pub fn restarts(&self) -> Vec<(String, u32)> {
+        self.children
+            .iter()
+            .map(|c| (c.spec.name.clone(), c.restarts))
+            .collect()
+    }
+
+    /// Pid of a running process.
+    pub fn pid(&self, name: &str) -> Option<u32> {
+        self.children
+            .iter()
+            .find(|c| c.spec.name == name)
+            .and_then(|c| c.child.as_ref().map(Child::id))
+    }
+
+    fn command_for(&self, spec: &ProcessSpec) -> anyhow::Result<Command> {
+        let args: Vec<String> = spec
+            .args
+            .iter()
+            .map(|a| substitute(a, &self.run_dir, &self.origin))
+            .collect();
+        let mut cmd = if let Some(service) = spec.command.strip_prefix("apf:") {
+            let exe = std::env::current_exe().context("cannot find the apf binary itself")?;
+            let mut c = Command::new(exe);
+            c.arg("service").arg(service);
+            c
+        } else {
+            Command::new(substitute(&spec.command, &self.run_dir, &self.origin))
+        };
+        cmd.args(args);
+        if let Some(cpu) = spec.cpu {
+            cmd.arg("--cpu").arg(cpu.to_string());
+        }
+        if let Some(p) = spec.priority {
+            cmd.arg("--priority").arg(p.to_string());
+        }
+        cmd.env("APF_BUS", &self.bus);
+        cmd.env("APF_RUN_DIR", &self.run_dir);
+        cmd.env("APF_PROCESS", &spec.name);
+        Ok(cmd)
+    }
+
+    fn spawn(&mut self, i: usize) -> anyhow::Result<u32> {
+        let spec = self.children[i].spec.clone();
+        let log = &self.children[i].log;
+        let out = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .with_context(|| format!("cannot open log {}", log.display()))?;
+        let err = out.try_clone()?;
+        let mut cmd = self.command_for(&spec)?;
+        cmd.stdin(Stdio::null()).stdout(out).stderr(err);
+        let child = cmd
+            .spawn()
+            .with_context(|| format!("cannot start process `{}` ({})", spec.name, spec.command))?;
+        let pid = child.id();
+        self.children[i].child = Some(child);
+        Ok(pid)
+    }
+
+    /// Starts every process in order, waiting for each one's ready file.
+    pub fn start_all(&mut self, ready_timeout: Duration) -> anyhow::Result<()> {
+        for i in 0..self.children.len() {
+            let pid = self.spawn(i)?;
+            let name = self.children[i].spec.name.clone();
+            self.events.push((
+                Instant::now(),
+                Event::Started {
+                    name: name.clone(),
+                    pid,
+                },
+            ));
+            if let Some(ready) = self.children[i].spec.ready_file.clone() {
+                let path = PathBuf::from(substitute(&ready, &self.run_dir, &self.origin));
+                let deadline = Instant::now() + ready_timeout;
+                while !path.exists() {
+                    if let Some(status) = self.children[i]
+                        .child
+                        .as_mut()
+                        .and_then(|c| c.try_wait().ok().flatten())
+                    {
+                        bail!(
+                            "process `{name}` exited ({status}) before it was ready; see {}",
+                            self.children[i].log.display()
+                        );
+                    }
+                    if Instant::now() > deadline {
+                        bail!(
+                            "process `{name}` did not create {} within {ready_timeout:?}; see {}",
+                            path.display(),
+                            self.children[i].log.display()
+                        );
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the children: records exits and restarts those whose backoff has passed.
+    /// Returns the names of processes that exited in this call.
+    pub fn poll(&mut self) -> Vec<String> {
+        let mut exited = Vec::new();
+        let now = Instant::now();
+        for i in 0..self.children.len() {
+            let c = &mut self.children[i];
+            if let Some(child) = c.child.as_mut()
+                && let Ok(Some(status)) = child.try_wait()
+            {
+                c.child = None;
+                let name = c.spec.name.clone();
+                self.events.push((
+                    now,
+                    Event::Exited {
+                        name: name.clone(),
+                        status: status.to_string(),
+                    },
+                ));
+                exited.push(name.clone());
+                if c.restarts < c.spec.restart.max {
+                    let backoff = c
+                        .spec
+                        .restart
+                        .backoff_ms
+                        .saturating_mul(1 << c.restarts.min(16));
+                    c.restart_at = Some(now + Duration::from_millis(backoff));
+                } else {
+                    self.events.push((now, Event::GaveUp { name }));
+                }
+            }
+            let c = &mut self.children[i];
+            if c.child.is_none()
+                && let Some(at) = c.restart_at
+                && now >= at
+            {
+                c.restart_at = None;
+                c.restarts += 1;
+                let n = c.restarts;
+                let name = c.spec.name.clone();
+                match self.spawn(i) {
+                    Ok(pid) => self.events.push((now, Event::Restarted { name, pid, n })),
+                    Err(e) => {
+                        tracing::error!("restart of `{name}` failed: {e:#}");
+                        self.events.push((now, Event::GaveUp { name }));
+                    }
+                }
+            }
+        }
+        exited
+    }
+
+    /// Sends SIGTERM to `name` (if running).
+    pub fn terminate(&mut self, name: &str) {
+        if let Some(pid) = self.pid(name) {
+            let _ = kill(Pid::from_raw(pid as i32), Signal::SIGTERM);
+        }
+    }
+
+    /// Stops everything: SIGTERM in reverse start order, each given up to `timeout` to exit,
+    /// then SIGKILL. No process is restarted once stopping began.
+    pub fn stop_all(&mut self, timeout: Duration) {
+        for i in (0..self.children.len()).rev() {
+            let c = &mut self.children[i];
+            c.restart_at = None;
+            let Some(mut child) = c.child.take() else {
+                continue;
+            };
+            let _ = kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
+            let deadline = Instant::now() + timeout;
+            loop {
+                match child.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if Instant::now() < deadline => {
+                        std::thread::sleep(Duration::from_millis(5))
+                    }
+                    _ => {
+                        tracing::warn!(
+                            "`{}` ignored SIGTERM for {timeout:?}: killing it",
+                            c.spec.name
+                        );
+                        let _ = child.kill();
+                        let _ = child.wait();
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        // Never leave children behind, even when the caller bailed out early.
+        for c in &mut self.children {
+            if let Some(mut child) = c.child.take() {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+    }
+}
