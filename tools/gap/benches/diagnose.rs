@@ -36,7 +36,13 @@ fn machine() -> String {
         .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    format!("{cpu}, {cores} cores, loadavg {}", load.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+    format!(
+        "{cpu}, {cores} cores, loadavg {}",
+        load.split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" ")
+    )
 }
 
 fn main() {
@@ -64,7 +70,17 @@ fn main() {
     let mut sims = Vec::new();
     for _ in 0..30 {
         let t = Instant::now();
-        simulate(&m, 500.0, DEFAULT_MAX_STEP_S, &case.fit.t_s, &j.q_des_rad, 0..out.len(), init, &mut out, None);
+        simulate(
+            &m,
+            500.0,
+            DEFAULT_MAX_STEP_S,
+            &case.fit.t_s,
+            &j.q_des_rad,
+            0..out.len(),
+            init,
+            &mut out,
+            None,
+        );
         sims.push(t.elapsed().as_secs_f64());
     }
     println!(
@@ -77,13 +93,23 @@ fn main() {
         threads,
         ..DiagnoseOptions::default()
     };
-    for (label, hidden) in [("hidden delay", Some(Effect::Delay)), ("hidden friction", Some(Effect::Friction)), ("no effect", None)] {
+    for (label, hidden) in [
+        ("hidden delay", Some(Effect::Delay)),
+        ("hidden friction", Some(Effect::Friction)),
+        ("no effect", None),
+    ] {
         let case = make_case(hidden, 3, &cfg);
         let mut times = Vec::new();
         for _ in 0..runs {
             let t = Instant::now();
-            let d = diagnose(&case.plant, &case.fit, case.heldout.as_ref(), &opts, &|_, _| {})
-                .expect("diagnosis runs");
+            let d = diagnose(
+                &case.plant,
+                &case.fit,
+                case.heldout.as_ref(),
+                &opts,
+                &|_, _| {},
+            )
+            .expect("diagnosis runs");
             times.push(t.elapsed().as_secs_f64());
             std::hint::black_box(d);
         }
@@ -91,7 +117,11 @@ fn main() {
             "diagnose {} joints x {:.0} s at 200 Hz ({label}, threads {}): {}",
             case.fit.joints.len(),
             case.fit.duration_s(),
-            if threads == 0 { "auto".to_string() } else { threads.to_string() },
+            if threads == 0 {
+                "auto".to_string()
+            } else {
+                threads.to_string()
+            },
             percentiles(times)
         );
     }

@@ -32,7 +32,7 @@ impl C64 {
         self.im.atan2(self.re).to_degrees()
     }
     /// Difference.
-    pub fn sub(self, o: C64) -> C64 {
+    pub fn minus(self, o: C64) -> C64 {
         C64 {
             re: self.re - o.re,
             im: self.im - o.im,
@@ -75,7 +75,12 @@ pub struct BandResponse {
 }
 
 /// Windows `[start, end)` of about `len_s`, hopping `hop_s`, inside each span.
-pub fn windows_in(t_s: &[f64], spans: &[(usize, usize)], len_s: f64, hop_s: f64) -> Vec<(usize, usize)> {
+pub fn windows_in(
+    t_s: &[f64],
+    spans: &[(usize, usize)],
+    len_s: f64,
+    hop_s: f64,
+) -> Vec<(usize, usize)> {
     let mut out = Vec::new();
     for &(a, b) in spans {
         if b <= a + 2 {
@@ -131,7 +136,11 @@ fn dominant_frequency(x: &[f64], dt: f64) -> Option<f64> {
     }
     let (a, b, c) = (mags[i - 1].1.sqrt(), mags[i].1.sqrt(), mags[i + 1].1.sqrt());
     let den = a - 2.0 * b + c;
-    let shift = if den.abs() > 1e-300 { 0.5 * (a - c) / den } else { 0.0 };
+    let shift = if den.abs() > 1e-300 {
+        0.5 * (a - c) / den
+    } else {
+        0.0
+    };
     Some(best.0 + shift.clamp(-0.5, 0.5) * step)
 }
 
@@ -319,7 +328,11 @@ pub fn classify(t_s: &[f64], dq: &[f64], tau: &[f64]) -> Vec<u8> {
         let (lo, hi, bit) = if reversal {
             // Include a margin around the slow stretch: the transition itself matters.
             let pad = 4;
-            (a.saturating_sub(pad), (b + pad).min(n), Regime::VelocityReversal.bit())
+            (
+                a.saturating_sub(pad),
+                (b + pad).min(n),
+                Regime::VelocityReversal.bit(),
+            )
         } else if dur >= 0.25 {
             (a, b, Regime::Hold.bit())
         } else {
@@ -411,7 +424,10 @@ mod tests {
         // y is x delayed by 20 ms and scaled by 0.5: phase −7.2° per Hz... at 2 Hz −14.4°.
         let t: Vec<f64> = (0..2000).map(|i| i as f64 / 200.0).collect();
         let x: Vec<f64> = t.iter().map(|t| (TAU * 2.0 * t).sin()).collect();
-        let y: Vec<f64> = t.iter().map(|t| 0.5 * (TAU * 2.0 * (t - 0.02)).sin()).collect();
+        let y: Vec<f64> = t
+            .iter()
+            .map(|t| 0.5 * (TAU * 2.0 * (t - 0.02)).sin())
+            .collect();
         let w = windows_in(&t, &[(0, 2000)], 1.5, 0.5);
         let b = band_responses(&t, &x, &[&y], &w);
         assert_eq!(b.len(), 1);
@@ -424,7 +440,10 @@ mod tests {
     #[test]
     fn steps_are_not_taken_for_sines() {
         let t: Vec<f64> = (0..800).map(|i| i as f64 / 200.0).collect();
-        let x: Vec<f64> = t.iter().map(|t| if (t * 2.0) as i64 % 2 == 0 { 0.0 } else { 1.0 }).collect();
+        let x: Vec<f64> = t
+            .iter()
+            .map(|t| if (t * 2.0) as i64 % 2 == 0 { 0.0 } else { 1.0 })
+            .collect();
         let w = windows_in(&t, &[(0, 800)], 1.5, 0.5);
         assert!(band_responses(&t, &x, &[&x], &w).is_empty());
     }
@@ -444,9 +463,21 @@ mod tests {
         assert!(at(0.5) & Regime::HighSpeed.bit() != 0);
         assert!(at(0.5) & Regime::VelocityReversal.bit() == 0);
         assert!(at(4.0) & Regime::Hold.bit() != 0);
-        let err: Vec<f64> = m.iter().map(|b| if b & Regime::Hold.bit() != 0 { 1.0 } else { 0.0 }).collect();
+        let err: Vec<f64> = m
+            .iter()
+            .map(|b| {
+                if b & Regime::Hold.bit() != 0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         let (rms, frac) = regime_rms(&m, &err, Regime::Hold);
-        assert!((rms - 1.0).abs() < 1e-12 && frac > 0.35 && frac < 0.45, "{frac}");
+        assert!(
+            (rms - 1.0).abs() < 1e-12 && frac > 0.35 && frac < 0.45,
+            "{frac}"
+        );
     }
 
     #[test]

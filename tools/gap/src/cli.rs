@@ -263,8 +263,14 @@ fn run_selftest(a: SelftestArgs) -> anyhow::Result<bool> {
             let seed = a.seed + c;
             let case = make_case(*h, seed, &cfg);
             let start = Instant::now();
-            let d = diagnose(&case.plant, &case.fit, case.heldout.as_ref(), &opts, &|_, _| {})
-                .context("selftest diagnosis")?;
+            let d = diagnose(
+                &case.plant,
+                &case.fit,
+                case.heldout.as_ref(),
+                &opts,
+                &|_, _| {},
+            )
+            .context("selftest diagnosis")?;
             let secs = start.elapsed().as_secs_f64();
             let s = score(&case, &d, &opts);
             if !s.passed {
@@ -287,8 +293,12 @@ fn run_selftest(a: SelftestArgs) -> anyhow::Result<bool> {
             );
             if let Some(k) = &a.keep {
                 let dir = k.join(format!("{name}-{seed}"));
-                std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-                write(&dir.join("plant.toml"), &case.plant.to_toml_string(case.control.0, case.control.1))?;
+                std::fs::create_dir_all(&dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+                write(
+                    &dir.join("plant.toml"),
+                    &case.plant.to_toml_string(case.control.0, case.control.1),
+                )?;
                 write(&dir.join("fit.csv"), &case.fit.to_csv())?;
                 if let Some(hd) = &case.heldout {
                     write(&dir.join("heldout.csv"), &hd.to_csv())?;

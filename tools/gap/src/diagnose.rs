@@ -318,7 +318,11 @@ impl JointCtx<'_> {
             buf.resize(b.len(), 0.0);
             self.sim(m, b, &mut buf, None);
             let q = &self.recs[b.rec].q[b.start..b.end];
-            s += buf.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum::<f64>();
+            s += buf
+                .iter()
+                .zip(q)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>();
         }
         s
     }
@@ -346,7 +350,10 @@ impl JointCtx<'_> {
         }
         let peak = all.iter().cloned().fold(0.0, f64::max);
         all.sort_by(f64::total_cmp);
-        let p95 = all.get((all.len() as f64 * 0.95) as usize).copied().unwrap_or(peak);
+        let p95 = all
+            .get((all.len() as f64 * 0.95) as usize)
+            .copied()
+            .unwrap_or(peak);
         Scales {
             peak_torque_nm: peak,
             typical_torque_nm: p95,
@@ -401,7 +408,13 @@ struct Sets<'a> {
 /// The free parameters of a refit: (key, lo, hi, scale).
 type Free = Vec<(ParamKey, f64, f64, f64)>;
 
-fn refit(ctx: &JointCtx<'_>, start: &JointModel, free: &Free, blocks: &[Block], budget: usize) -> JointModel {
+fn refit(
+    ctx: &JointCtx<'_>,
+    start: &JointModel,
+    free: &Free,
+    blocks: &[Block],
+    budget: usize,
+) -> JointModel {
     if free.is_empty() {
         return *start;
     }
@@ -517,7 +530,10 @@ fn diagnose_joint(
             let mut best = (current.with(key, x), s);
             let mut free = ranged_free(e);
             if !free.is_empty() && rank < 3 {
-                progress((round as f64 + 0.7 + 0.1 * rank as f64) / rounds as f64, e.name());
+                progress(
+                    (round as f64 + 0.7 + 0.1 * rank as f64) / rounds as f64,
+                    e.name(),
+                );
                 free.push(effect_bounds(e, &best.0));
                 let m = refit(ctx, &best.0, &free, sets.screen, 24);
                 let sm = ctx.sse(&m, sets.screen);
@@ -600,7 +616,6 @@ fn inside_range(spec: &JointSpec, key: ParamKey, x: f64) -> bool {
     spec.range_of(key)
         .is_some_and(|(lo, hi)| x >= lo - 1e-3 * (hi - lo) && x <= hi + 1e-3 * (hi - lo))
 }
-
 
 /// Fit and held-out blocks, and how the held-out data was chosen.
 fn split(
@@ -736,7 +751,16 @@ pub fn diagnose(
         g[j] = f;
         let total = 0.9 * g.iter().sum::<f64>() / nj as f64;
         drop(g);
-        progress(total, &format!("{}: {what}", ctxs[j].recs.first().map_or("", |_| fit.joints[j].name.as_str())));
+        progress(
+            total,
+            &format!(
+                "{}: {what}",
+                ctxs[j]
+                    .recs
+                    .first()
+                    .map_or("", |_| fit.joints[j].name.as_str())
+            ),
+        );
     };
     let threads = if opts.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -755,7 +779,8 @@ pub fn diagnose(
                         break;
                     }
                     let t0 = std::time::Instant::now();
-                    let o = diagnose_joint(&ctxs[j], specs[j], &sets, opts, &|f, w| report(j, f, w));
+                    let o =
+                        diagnose_joint(&ctxs[j], specs[j], &sets, opts, &|f, w| report(j, f, w));
                     tracing::debug!(
                         joint = %specs[j].name,
                         seconds = t0.elapsed().as_secs_f64(),
@@ -778,7 +803,9 @@ pub fn diagnose(
     progress(0.9, "sharing values across joints");
     share_values(&ctxs, &mut outcomes, &sets);
     progress(0.95, "analysing bands and regimes");
-    Ok(summarise(fit, heldout, &ctxs, specs, outcomes, sets, source))
+    Ok(summarise(
+        fit, heldout, &ctxs, specs, outcomes, sets, source,
+    ))
 }
 
 /// An effect found on several joints with values within 5 % of each other is refitted with one
@@ -814,7 +841,9 @@ fn share_values(ctxs: &[JointCtx<'_>], outcomes: &mut [Outcome], sets: &Sets<'_>
         let without: f64 = js
             .iter()
             .map(|&j| {
-                let m = outcomes[j].corrected.with(key, outcomes[j].aligned.get(key));
+                let m = outcomes[j]
+                    .corrected
+                    .with(key, outcomes[j].aligned.get(key));
                 ctxs[j].sse(&m, sets.fit)
             })
             .sum();
@@ -870,7 +899,12 @@ fn summarise(
             };
             for (b, _) in all_blocks.iter().filter(|(b, _)| b.rec == ri) {
                 let (a, e) = (b.start, b.end);
-                ctx.sim(&nominal, b, &mut tr.nominal[a..e], Some(&mut tr.nominal_tau[a..e]));
+                ctx.sim(
+                    &nominal,
+                    b,
+                    &mut tr.nominal[a..e],
+                    Some(&mut tr.nominal_tau[a..e]),
+                );
                 ctx.sim(&o.corrected, b, &mut tr.corrected[a..e], None);
             }
             traces.push(tr);
@@ -890,12 +924,8 @@ fn summarise(
                 .collect();
             let win = analysis::windows_in(&r.t_s, &spans, 1.5, 0.5);
             let tr = &traces[ri];
-            let b = analysis::band_responses(
-                &r.t_s,
-                v.q_des,
-                &[v.q, &tr.nominal, &tr.corrected],
-                &win,
-            );
+            let b =
+                analysis::band_responses(&r.t_s, v.q_des, &[v.q, &tr.nominal, &tr.corrected], &win);
             merge_bands(&mut bands_all, b);
             let tau = v.tau.unwrap_or(&tr.nominal_tau);
             let mask = analysis::classify(&r.t_s, &v.dq, tau);
@@ -918,8 +948,16 @@ fn summarise(
             })
             .collect();
         let overall = (en.iter().map(|e| e * e).sum::<f64>() / en.len().max(1) as f64).sqrt();
-        let lag = if lag_acc.1 > 0.0 { lag_acc.0 / lag_acc.1 } else { 0.0 };
-        let heldout_rms = (held_rms(&nominal), held_rms(&o.aligned), held_rms(&o.corrected));
+        let lag = if lag_acc.1 > 0.0 {
+            lag_acc.0 / lag_acc.1
+        } else {
+            0.0
+        };
+        let heldout_rms = (
+            held_rms(&nominal),
+            held_rms(&o.aligned),
+            held_rms(&o.corrected),
+        );
         let where_text = where_text(
             &bands_all,
             &regimes,
@@ -940,7 +978,11 @@ fn summarise(
             screen: o.screen.clone(),
             noise_rad: o.noise,
             heldout_rms,
-            fit_rms: (fit_rms(&nominal), fit_rms(&o.aligned), fit_rms(&o.corrected)),
+            fit_rms: (
+                fit_rms(&nominal),
+                fit_rms(&o.aligned),
+                fit_rms(&o.corrected),
+            ),
             heldout_n: n_held,
             traces,
             bands: bands_all,
@@ -997,7 +1039,11 @@ fn summarise(
         for (k, _, _) in spec.ranged() {
             let jd = &joints[j];
             let is_effect = jd.effects.iter().any(|e| e.key() == k);
-            let v = if is_effect { jd.aligned.get(k) } else { jd.corrected.get(k) };
+            let v = if is_effect {
+                jd.aligned.get(k)
+            } else {
+                jd.corrected.get(k)
+            };
             aligned.push((spec.name.clone(), k, v));
         }
     }
@@ -1049,7 +1095,7 @@ pub fn worst_band(bands: &[BandResponse]) -> Option<&BandResponse> {
 }
 
 fn gap_of(b: &BandResponse) -> f64 {
-    b.response[0].sub(b.response[1]).abs()
+    b.response[0].minus(b.response[1]).abs()
 }
 
 /// The regime with the largest nominal RMS (among regimes with at least 3 % of samples).
@@ -1107,7 +1153,11 @@ fn where_text(
             .map(|e| format!("{} = {:.4}", e.key().as_str(), corrected.get(e.key())))
             .collect();
         let ens: Vec<&str> = effects.iter().map(|e| e.name()).collect();
-        parts.push(format!("explained by {} ({})", ens.join(" + "), names.join(", ")));
+        parts.push(format!(
+            "explained by {} ({})",
+            ens.join(" + "),
+            names.join(", ")
+        ));
     }
     parts.join("; ")
 }

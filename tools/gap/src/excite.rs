@@ -48,10 +48,7 @@ impl ExciteConfig {
         ExciteConfig {
             sine_s: d.sine_s * k,
             chirp: (d.chirp.0, d.chirp.1, d.chirp.2 * k),
-            steps: (
-                ((d.steps.0 as f64 * k).round() as usize).max(4),
-                d.steps.1,
-            ),
+            steps: (((d.steps.0 as f64 * k).round() as usize).max(4), d.steps.1),
             rest_s: d.rest_s * k.min(1.0),
             ..d
         }
@@ -103,6 +100,9 @@ pub enum ExciteError {
     Config(&'static str),
 }
 
+/// One segment's offset from home as a function of time since the segment started.
+type Segment<'a> = Box<dyn Fn(f64) -> f64 + 'a>;
+
 fn fade(t: f64, dur: f64, ramp: f64) -> f64 {
     let ramp = ramp.min(0.5 * dur).max(1e-9);
     let x = (t / ramp).min((dur - t) / ramp).clamp(0.0, 1.0);
@@ -118,7 +118,7 @@ fn profile(cfg: &ExciteConfig, r: &JointRange, phase: f64, t_s: &[f64]) -> Vec<f
     let vmax = cfg.velocity_fraction * r.velocity_limit_rad_s;
     let amp_at = |f: f64| a.min(vmax / (TAU * f));
     let ramp = 0.3;
-    let mut segments: Vec<(f64, Box<dyn Fn(f64) -> f64 + '_>)> = Vec::new();
+    let mut segments: Vec<(f64, Segment<'_>)> = Vec::new();
     segments.push((cfg.rest_s, Box::new(|_| 0.0)));
     let slow = 0.4;
     segments.push((
@@ -187,10 +187,14 @@ pub fn excitation(
     joints: &[JointRange],
 ) -> Result<(Vec<f64>, Vec<Vec<f64>>), ExciteError> {
     if !(cfg.rate_hz > 0.0 && cfg.amplitude_rad >= 0.0 && cfg.sine_s > 0.0) {
-        return Err(ExciteError::Config("rate, amplitude and durations must be positive"));
+        return Err(ExciteError::Config(
+            "rate, amplitude and durations must be positive",
+        ));
     }
     if !(cfg.chirp.0 > 0.0 && cfg.chirp.1 > cfg.chirp.0 && cfg.chirp.2 > 0.0) {
-        return Err(ExciteError::Config("chirp needs 0 < f0 < f1 and a duration"));
+        return Err(ExciteError::Config(
+            "chirp needs 0 < f0 < f1 and a duration",
+        ));
     }
     for (index, r) in joints.iter().enumerate() {
         if !(r.lo_rad < r.home_rad && r.home_rad < r.hi_rad) {

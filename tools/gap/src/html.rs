@@ -14,7 +14,9 @@ const CORRECTED: &str = "#1f77b4";
 const DESIRED: &str = "#999999";
 
 fn esc(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }
 
 /// A plot area with linear or log-x axes.
@@ -69,7 +71,16 @@ fn fmt_tick(v: f64) -> String {
 
 impl Axes {
     #[allow(clippy::too_many_arguments)] // a plot has this many parts
-    fn new(w: f64, h: f64, x: (f64, f64), y: (f64, f64), logx: bool, title: &str, xl: &str, yl: &str) -> Self {
+    fn new(
+        w: f64,
+        h: f64,
+        x: (f64, f64),
+        y: (f64, f64),
+        logx: bool,
+        title: &str,
+        xl: &str,
+        yl: &str,
+    ) -> Self {
         let (mut y0, mut y1) = y;
         if (y1 - y0).abs() < 1e-12 {
             y0 -= 1.0;
@@ -175,7 +186,10 @@ impl Axes {
     fn marker(&mut self, x: f64, y: f64, color: &str, shape: u8) {
         let (cx, cy) = (self.px(x), self.py(y.clamp(self.y0, self.y1)));
         let _ = match shape {
-            0 => write!(self.svg, "<circle cx='{cx:.1}' cy='{cy:.1}' r='4' fill='{color}'/>"),
+            0 => write!(
+                self.svg,
+                "<circle cx='{cx:.1}' cy='{cy:.1}' r='4' fill='{color}'/>"
+            ),
             1 => write!(
                 self.svg,
                 "<rect x='{:.1}' y='{:.1}' width='7' height='7' fill='none' stroke='{color}' stroke-width='1.5'/>",
@@ -262,7 +276,12 @@ fn overlay(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis) ->
     let a = best.0.saturating_sub(half);
     let b = (a + 2 * half).min(n);
     let t = &r.t_s[a..b];
-    let yr = range_of(&[&s.q_des_rad[a..b], &s.q_rad[a..b], &tr.nominal[a..b], &tr.corrected[a..b]]);
+    let yr = range_of(&[
+        &s.q_des_rad[a..b],
+        &s.q_rad[a..b],
+        &tr.nominal[a..b],
+        &tr.corrected[a..b],
+    ]);
     let held = d
         .blocks
         .iter()
@@ -285,14 +304,23 @@ fn overlay(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis) ->
     ax.line(t, &s.q_rad[a..b], REAL, 2.6, false);
     ax.line(t, &tr.nominal[a..b], NOMINAL, 1.4, false);
     ax.line(t, &tr.corrected[a..b], CORRECTED, 1.4, true);
-    ax.legend(&[("desired", DESIRED), ("real", REAL), ("nominal", NOMINAL), ("corrected", CORRECTED)]);
+    ax.legend(&[
+        ("desired", DESIRED),
+        ("real", REAL),
+        ("nominal", NOMINAL),
+        ("corrected", CORRECTED),
+    ]);
     ax.finish()
 }
 
 fn error_strip(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis) -> String {
     let mut out = String::new();
     for (ri, r) in recs.iter().enumerate() {
-        let s = &r.joints.iter().find(|x| x.name == j.name).unwrap_or(&r.joints[ji]);
+        let s = &r
+            .joints
+            .iter()
+            .find(|x| x.name == j.name)
+            .unwrap_or(&r.joints[ji]);
         let tr = &j.traces[ri];
         let n = r.t_s.len();
         // Decimate to ~600 points: RMS per bucket.
@@ -305,8 +333,20 @@ fn error_strip(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis
             let e = (i + bucket).min(n);
             let k = (e - i) as f64;
             ts.push(r.t_s[(i + e) / 2]);
-            en.push(((i..e).map(|x| (s.q_rad[x] - tr.nominal[x]).powi(2)).sum::<f64>() / k).sqrt());
-            ec.push(((i..e).map(|x| (s.q_rad[x] - tr.corrected[x]).powi(2)).sum::<f64>() / k).sqrt());
+            en.push(
+                ((i..e)
+                    .map(|x| (s.q_rad[x] - tr.nominal[x]).powi(2))
+                    .sum::<f64>()
+                    / k)
+                    .sqrt(),
+            );
+            ec.push(
+                ((i..e)
+                    .map(|x| (s.q_rad[x] - tr.corrected[x]).powi(2))
+                    .sum::<f64>()
+                    / k)
+                    .sqrt(),
+            );
             i = e;
         }
         let top = en.iter().chain(&ec).cloned().fold(0.0, f64::max) * 1.1;
@@ -346,7 +386,11 @@ fn bode(j: &JointDiagnosis) -> String {
         (f.iter().cloned().fold(f64::INFINITY, f64::min) * 0.8).max(0.2),
         f.iter().cloned().fold(0.0, f64::max) * 1.25,
     );
-    let series: Vec<(usize, &str, &str)> = vec![(0, "real", REAL), (1, "nominal", NOMINAL), (2, "corrected", CORRECTED)];
+    let series: Vec<(usize, &str, &str)> = vec![
+        (0, "real", REAL),
+        (1, "nominal", NOMINAL),
+        (2, "corrected", CORRECTED),
+    ];
     let gains: Vec<Vec<f64>> = series
         .iter()
         .map(|(k, ..)| j.bands.iter().map(|b| b.response[*k].gain_db()).collect())
@@ -362,14 +406,27 @@ fn bode(j: &JointDiagnosis) -> String {
         ("gain q/q_des per band", "gain [dB]", &gains, gr),
         ("phase q/q_des per band", "phase [deg]", &phases, pr),
     ] {
-        let mut ax = Axes::new(305.0, 230.0, fx, yr, true, &format!("{}: {title}", j.name), "f [Hz]", yl);
+        let mut ax = Axes::new(
+            305.0,
+            230.0,
+            fx,
+            yr,
+            true,
+            &format!("{}: {title}", j.name),
+            "f [Hz]",
+            yl,
+        );
         for (si, (_, _, color)) in series.iter().enumerate() {
             ax.line(&f, &data[si], color, 1.0, si == 0);
             for (x, y) in f.iter().zip(&data[si]) {
                 ax.marker(*x, *y, color, si as u8);
             }
         }
-        ax.legend(&[("real", REAL), ("nominal", NOMINAL), ("corrected", CORRECTED)]);
+        ax.legend(&[
+            ("real", REAL),
+            ("nominal", NOMINAL),
+            ("corrected", CORRECTED),
+        ]);
         out.push_str(&ax.finish());
     }
     out
@@ -388,7 +445,16 @@ fn regimes(j: &JointDiagnosis) -> String {
     let top = rows.iter().map(|r| r.2.max(r.3)).fold(0.0, f64::max) * 1.15;
     let w = 320.0;
     let h = 230.0;
-    let mut ax = Axes::new(w, h, (0.0, rows.len() as f64), (0.0, top.max(1e-6)), false, &format!("{}: rms error by regime (all data)", j.name), "", "rms [rad]");
+    let mut ax = Axes::new(
+        w,
+        h,
+        (0.0, rows.len() as f64),
+        (0.0, top.max(1e-6)),
+        false,
+        &format!("{}: rms error by regime (all data)", j.name),
+        "",
+        "rms [rad]",
+    );
     // Replace numeric x ticks with labels: draw bars and names.
     for (i, (label, frac, rn, rc)) in rows.iter().enumerate() {
         let x0 = ax.px(i as f64 + 0.15);
@@ -468,7 +534,13 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
     if !d.aligned.is_empty() {
         h.push_str("<h2>Aligned (parameters given as ranges)</h2><table><tr><th>joint</th><th>parameter</th><th>value</th></tr>");
         for (j, k, v) in &d.aligned {
-            let _ = write!(h, "<tr><td>{}</td><td>{}</td><td>{v:.5} {}</td></tr>", esc(j), k.as_str(), k.unit());
+            let _ = write!(
+                h,
+                "<tr><td>{}</td><td>{}</td><td>{v:.5} {}</td></tr>",
+                esc(j),
+                k.as_str(),
+                k.unit()
+            );
         }
         h.push_str("</table>");
     }
@@ -493,7 +565,12 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
     }
     h.push_str("</table>");
     for (ji, j) in d.joints.iter().enumerate() {
-        let _ = write!(h, "<div class='joint'><h2>{}</h2><p>{}</p>", esc(&j.name), esc(&j.where_text));
+        let _ = write!(
+            h,
+            "<div class='joint'><h2>{}</h2><p>{}</p>",
+            esc(&j.name),
+            esc(&j.where_text)
+        );
         h.push_str(&overlay(j, ji, &recs, d));
         h.push_str(&regimes(j));
         h.push_str("<br>");
@@ -522,7 +599,11 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
                 s.fit_rms.1,
                 s.heldout_rms.0,
                 s.heldout_rms.1,
-                if s.accepted { "yes" } else { "no: held-out error did not fall enough" }
+                if s.accepted {
+                    "yes"
+                } else {
+                    "no: held-out error did not fall enough"
+                }
             );
         }
         h.push_str("</table></div>");

@@ -12,7 +12,10 @@ pub fn grid_golden(grid: &[f64], iters: usize, mut f: impl FnMut(f64) -> f64) ->
         }
     }
     if grid.len() < 2 {
-        return (grid.first().copied().unwrap_or(0.0), values.first().copied().unwrap_or(f64::INFINITY));
+        return (
+            grid.first().copied().unwrap_or(0.0),
+            values.first().copied().unwrap_or(f64::INFINITY),
+        );
     }
     let a = grid[best.saturating_sub(1)];
     let b = grid[(best + 1).min(grid.len() - 1)];
@@ -209,7 +212,10 @@ mod tests {
             scale: vec![1.0, 1.0],
         };
         let (x, sse) = levenberg_marquardt(&[1.0, 0.2], &b, 200, res);
-        assert!((x[0] - 2.0).abs() < 1e-4 && (x[1] - 0.7).abs() < 1e-4, "{x:?}");
+        assert!(
+            (x[0] - 2.0).abs() < 1e-4 && (x[1] - 0.7).abs() < 1e-4,
+            "{x:?}"
+        );
         assert!(sse < 1e-8);
         let tight = Boxed {
             lo: vec![0.0, 0.0],

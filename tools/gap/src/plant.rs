@@ -365,9 +365,10 @@ fn check_value(key: ParamKey, spec: Spec, path: &str) -> Result<(), PlantParseEr
     };
     if !ok || !hi.is_finite() {
         let need = match key {
-            ParamKey::Inertia | ParamKey::TorqueLimit | ParamKey::VelocityLimit | ParamKey::Gain => {
-                "must be > 0"
-            }
+            ParamKey::Inertia
+            | ParamKey::TorqueLimit
+            | ParamKey::VelocityLimit
+            | ParamKey::Gain => "must be > 0",
             _ => "must be >= 0",
         };
         return Err(invalid(path, need));
@@ -792,11 +793,21 @@ q_max = 0.5
     fn offset_shifts_and_delay_lags_the_recording() {
         let (t, qd) = sine_input(6.0, 1.0);
         let base = run(&knee(), DEFAULT_MAX_STEP_S, &t, &qd);
-        let shifted = run(&knee().with(ParamKey::Offset, 0.05), DEFAULT_MAX_STEP_S, &t, &qd);
+        let shifted = run(
+            &knee().with(ParamKey::Offset, 0.05),
+            DEFAULT_MAX_STEP_S,
+            &t,
+            &qd,
+        );
         for (a, b) in base.iter().zip(&shifted) {
             assert!((b - a - 0.05).abs() < 1e-9);
         }
-        let delayed = run(&knee().with(ParamKey::Delay, 0.1), DEFAULT_MAX_STEP_S, &t, &qd);
+        let delayed = run(
+            &knee().with(ParamKey::Delay, 0.1),
+            DEFAULT_MAX_STEP_S,
+            &t,
+            &qd,
+        );
         // 20 samples = 0.1 s later, the delayed response repeats the undelayed one.
         let d = rms_diff(&delayed[620..1100], &base[600..1080]);
         assert!(d < 2e-3, "{d}");
@@ -833,7 +844,12 @@ q_max = 0.5
         let (t, qd) = sine_input(4.0, 1.0);
         let w = 0.04;
         let base = run(&knee(), DEFAULT_MAX_STEP_S, &t, &qd);
-        let bl = run(&knee().with(ParamKey::Backlash, w), DEFAULT_MAX_STEP_S, &t, &qd);
+        let bl = run(
+            &knee().with(ParamKey::Backlash, w),
+            DEFAULT_MAX_STEP_S,
+            &t,
+            &qd,
+        );
         let max_dev = base
             .iter()
             .zip(&bl)

@@ -109,7 +109,9 @@ impl Report {
         for (joint, key, v) in &d.aligned {
             match aligned.iter_mut().find(|(n, _)| n == joint) {
                 Some((_, o)) => o.0.push((key.as_str().to_string(), *v)),
-                None => aligned.push((joint.clone(), Ordered(vec![(key.as_str().to_string(), *v)]))),
+                None => {
+                    aligned.push((joint.clone(), Ordered(vec![(key.as_str().to_string(), *v)])))
+                }
             }
         }
         let effects = d

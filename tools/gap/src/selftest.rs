@@ -3,7 +3,7 @@
 //! quantisation), diagnose it blind, and score the answer.
 
 use crate::data::{JointSeries, Recording, smoothed_derivative};
-use crate::diagnose::{Diagnosis, DiagnoseOptions, heldout_rms_of};
+use crate::diagnose::{DiagnoseOptions, Diagnosis, heldout_rms_of};
 use crate::effects::Effect;
 use crate::excite::{ExciteConfig, JointRange, excitation};
 use crate::plant::{InitialState, JointModel, JointSpec, ParamKey, Plant, Spec, simulate};
@@ -111,10 +111,21 @@ fn truth_run(m: &JointModel, rate_hz: f64, t: &[f64], qd: &[f64]) -> (Vec<f64>, 
         dq_rad_s: 0.0,
         direction: 0.0,
     };
-    simulate(m, rate_hz, 1e-4, t, qd, 0..t.len(), init, &mut q, Some(&mut tau));
+    simulate(
+        m,
+        rate_hz,
+        1e-4,
+        t,
+        qd,
+        0..t.len(),
+        init,
+        &mut q,
+        Some(&mut tau),
+    );
     (q, tau)
 }
 
+#[allow(clippy::too_many_arguments)] // one call site per recording, all sensor options
 fn record(
     names: &[String],
     truth: &[JointModel],
@@ -190,7 +201,11 @@ pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Cas
             ParamKey::VelocityLimit,
         ] {
             let c = truth.get(k);
-            let spec = if ranged && matches!(k, ParamKey::Inertia | ParamKey::Damping | ParamKey::Friction) {
+            let spec = if ranged
+                && matches!(
+                    k,
+                    ParamKey::Inertia | ParamKey::Damping | ParamKey::Friction
+                ) {
                 let (lo, hi) = (0.85 * c, 1.15 * c);
                 // The truth lies somewhere in the range, not at its midpoint.
                 truth.set(k, rng.uniform(lo, hi));
@@ -266,7 +281,10 @@ pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Cas
             hidden_joints.push(names[j].clone());
         }
     }
-    let noise = (rng.uniform(0.0002, 0.0008), std::f64::consts::TAU / f64::from(1u32 << (14 + rng.below(4))));
+    let noise = (
+        rng.uniform(0.0002, 0.0008),
+        std::f64::consts::TAU / f64::from(1u32 << (14 + rng.below(4))),
+    );
     let with_dq = rng.unit() < 0.5;
     let with_tau = rng.unit() < 0.5;
     let separate = rng.unit() < 0.5;
@@ -280,9 +298,13 @@ pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Cas
             ..cfg_h
         };
         let (th, ch) = excitation(&cfg_h, &ranges).unwrap_or_default();
-        record(&names, &truth, rate, th, ch, noise, with_dq, with_tau, &mut rng)
+        record(
+            &names, &truth, rate, th, ch, noise, with_dq, with_tau, &mut rng,
+        )
     });
-    let fit = record(&names, &truth, rate, t, cols, noise, with_dq, with_tau, &mut rng);
+    let fit = record(
+        &names, &truth, rate, t, cols, noise, with_dq, with_tau, &mut rng,
+    );
     Case {
         hidden,
         hidden_joints,
@@ -304,11 +326,24 @@ pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
     } else {
         d.effects
             .iter()
-            .map(|e| format!("{}={:.4} on [{}]", e.effect.name(), e.value, e.joints.join(",")))
+            .map(|e| {
+                format!(
+                    "{}={:.4} on [{}]",
+                    e.effect.name(),
+                    e.value,
+                    e.joints.join(",")
+                )
+            })
             .collect::<Vec<_>>()
             .join("; ")
     };
-    let truth_rms = heldout_rms_of(&case.plant, &case.fit, case.heldout.as_ref(), opts, &case.truth);
+    let truth_rms = heldout_rms_of(
+        &case.plant,
+        &case.fit,
+        case.heldout.as_ref(),
+        opts,
+        &case.truth,
+    );
     let (nom, corr) = d.heldout_rms;
     let gap_reduction = if nom - truth_rms > 1e-12 {
         (nom - corr) / (nom - truth_rms)
@@ -348,7 +383,9 @@ pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
             .iter()
             .find(|x| x.effect == e && x.joints.contains(name))
             .map(|x| x.value);
-        let err = est.map_or(f64::INFINITY, |v| (v - truth).abs() / truth.abs().max(1e-12));
+        let err = est.map_or(f64::INFINITY, |v| {
+            (v - truth).abs() / truth.abs().max(1e-12)
+        });
         param_err = param_err.max(err);
     }
     let passed = effect_ok && joints_ok && param_err <= 0.25 && gap_reduction >= 0.6;

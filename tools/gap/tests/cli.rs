@@ -19,7 +19,11 @@ fn write_case(dir: &Path, effect: Effect, seed: u64) -> gap::selftest::Case {
         rate_hz: 200.0,
     };
     let case = make_case(Some(effect), seed, &cfg);
-    std::fs::write(dir.join("plant.toml"), case.plant.to_toml_string(case.control.0, case.control.1)).unwrap();
+    std::fs::write(
+        dir.join("plant.toml"),
+        case.plant.to_toml_string(case.control.0, case.control.1),
+    )
+    .unwrap();
     std::fs::write(dir.join("fit.csv"), case.fit.to_csv()).unwrap();
     case
 }
@@ -39,10 +43,20 @@ fn diagnose_writes_the_contract_json_and_html() {
         .arg(dir.path().join("out.html"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
-    let mut top: Vec<&str> = json.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap())
+            .unwrap();
+    let mut top: Vec<&str> = json
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(|k| k.as_str())
+        .collect();
     top.sort();
     assert_eq!(top, ["aligned", "effects", "heldout", "joints"]);
     for (name, j) in json["joints"].as_object().unwrap() {
@@ -115,13 +129,22 @@ fn heldout_file_is_used_and_bad_input_is_named() {
         .arg(dir.path().join("out.json"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap())
+            .unwrap();
     assert_eq!(json["heldout"]["source"], "file");
     assert_eq!(json["effects"][0]["name"], "offset");
 
-    std::fs::write(dir.path().join("bad.csv"), "t,x.q_des,x.q\n0,1,1\n0.005,1,oops\n").unwrap();
+    std::fs::write(
+        dir.path().join("bad.csv"),
+        "t,x.q_des,x.q\n0,1,1\n0.005,1,oops\n",
+    )
+    .unwrap();
     let out = bin()
         .args(["diagnose", "--plant"])
         .arg(dir.path().join("plant.toml"))
@@ -133,7 +156,10 @@ fn heldout_file_is_used_and_bad_input_is_named() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("bad.csv") && err.contains("line 3") && err.contains("x.q"), "{err}");
+    assert!(
+        err.contains("bad.csv") && err.contains("line 3") && err.contains("x.q"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -151,7 +177,11 @@ fn excite_writes_a_trajectory_inside_the_limits() {
         .args(["--duration", "30"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = std::fs::read_to_string(dir.path().join("traj.csv")).unwrap();
     let mut lines = text.lines();
     assert_eq!(lines.next(), Some("t,l_knee.q_des"));
@@ -164,7 +194,11 @@ fn excite_writes_a_trajectory_inside_the_limits() {
     assert!((rows.last().unwrap().0 - 30.0).abs() < 0.01);
     assert!(rows.iter().all(|r| r.1 > -1.2 && r.1 < 0.2));
     // Without limits the excitation is refused, naming the joint.
-    std::fs::write(dir.path().join("p2.toml"), plant.replace("q_min = -1.2\nq_max = 0.2\n", "")).unwrap();
+    std::fs::write(
+        dir.path().join("p2.toml"),
+        plant.replace("q_min = -1.2\nq_max = 0.2\n", ""),
+    )
+    .unwrap();
     let out = bin()
         .args(["excite", "--plant"])
         .arg(dir.path().join("p2.toml"))

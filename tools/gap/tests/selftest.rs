@@ -17,10 +17,21 @@ fn check(effect: Option<Effect>, seeds: &[u64]) {
     let mut failures = Vec::new();
     for &seed in seeds {
         let case = make_case(effect, seed, &cfg);
-        let d = diagnose(&case.plant, &case.fit, case.heldout.as_ref(), &opts, &|_, _| {}).unwrap();
+        let d = diagnose(
+            &case.plant,
+            &case.fit,
+            case.heldout.as_ref(),
+            &opts,
+            &|_, _| {},
+        )
+        .unwrap();
         let s = score(&case, &d, &opts);
         if !s.passed {
-            failures.push(format!("seed {seed}: hidden {} -> found {} ({s:?})", describe(&case), s.found));
+            failures.push(format!(
+                "seed {seed}: hidden {} -> found {} ({s:?})",
+                describe(&case),
+                s.found
+            ));
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
