@@ -2,7 +2,8 @@
 # Installs the runtimes the workspace needs beside cargo, into <repo>/.venv:
 #   - ONNX Runtime (the PyPI wheel `onnxruntime` ships libonnxruntime.so, which the inference
 #     service loads at run time; ort's own download of a prebuilt runtime does not work here),
-#   - numpy and onnx, for services/inference/fixtures/make_fixtures.py.
+#   - numpy and onnx, for services/inference/fixtures/make_fixtures.py,
+#   - mcap, the independent MCAP reader the logger's tests check its files with.
 # With --with-torch (or APF_SETUP_TORCH=1) it also installs PyTorch, for the TorchScript
 # column of `cargo bench -p inference`. That is about 5 GB (the PyPI wheel pulls the CUDA
 # libraries even on a CPU-only machine), so it is opt-in.
@@ -39,13 +40,13 @@ py="$venv/bin/python"
 # onnxruntime >= 1.31: ort is built with api-31 and refuses older runtimes.
 if ! "$py" - <<'EOF' 2>/dev/null; then
 from importlib.metadata import version
-version("numpy"), version("onnx")
+version("numpy"), version("onnx"), version("mcap")
 major, minor = (int(x) for x in version("onnxruntime").split(".")[:2])
 assert (major, minor) >= (1, 31)
 EOF
-    echo "setup.sh: installing onnxruntime, numpy, onnx into $venv"
+    echo "setup.sh: installing onnxruntime, numpy, onnx, mcap into $venv"
     "$py" -m pip install --quiet --disable-pip-version-check \
-        "onnxruntime>=1.31" "numpy>=1.26" "onnx>=1.16"
+        "onnxruntime>=1.31" "numpy>=1.26" "onnx>=1.16" "mcap>=1.2"
 fi
 
 if [[ "$with_torch" == "1" ]] && ! "$py" -c 'from importlib.metadata import version; version("torch")' 2>/dev/null; then

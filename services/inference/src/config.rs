@@ -317,12 +317,13 @@ pub struct TorqueLimit {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigLoadError {
     /// The file could not be read.
-    #[error("cannot read policy config {path}: {source}")]
+    // Causes are in the messages, not `#[source]`s, so an anyhow chain prints them once.
+    #[error("cannot read policy config {path}: {error}")]
     Io {
         /// The config file.
         path: PathBuf,
         /// The OS error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// Not valid TOML, an unknown key, or a value of the wrong type.
     #[error("policy config {path}: {message}")]
@@ -343,7 +344,7 @@ pub enum ConfigLoadError {
         reason: String,
     },
     /// A model file named in the config could not be read.
-    #[error("policy config {path}: key '{key}': cannot read model file {file}: {source}")]
+    #[error("policy config {path}: key '{key}': cannot read model file {file}: {error}")]
     ModelFile {
         /// The config file.
         path: PathBuf,
@@ -352,7 +353,7 @@ pub enum ConfigLoadError {
         /// The resolved file.
         file: PathBuf,
         /// The OS error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
 }
 
@@ -396,9 +397,9 @@ impl PolicyConfig {
 
     /// Reads, parses, validates and resolves a config file, and computes its policy id.
     pub fn load(path: &Path) -> Result<LoadedConfig, ConfigLoadError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigLoadError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigLoadError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         let config = PolicyConfig::from_toml(&text).map_err(|message| ConfigLoadError::Parse {
             path: path.to_path_buf(),
@@ -417,11 +418,11 @@ impl PolicyConfig {
         let mut model_files = Vec::new();
         for (i, m) in config.models.iter().enumerate() {
             let file = resolve_file(dir, &m.file);
-            let bytes = std::fs::read(&file).map_err(|source| ConfigLoadError::ModelFile {
+            let bytes = std::fs::read(&file).map_err(|error| ConfigLoadError::ModelFile {
                 path: path.to_path_buf(),
                 key: format!("models[{i}].file"),
                 file: file.clone(),
-                source,
+                error,
             })?;
             hash.write(&bytes);
             model_files.push(file);

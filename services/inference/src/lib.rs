@@ -10,7 +10,8 @@
 //! - [`policy`]: config + models checked against each other, one [`policy::Policy::step`]
 //!   per tick, invalid outputs flagged and counted, never published as valid;
 //! - [`service`]: the process loop (binary `apf-inference`), latency snapshots, heartbeats
-//!   and the 12 ms inference budget gate.
+//!   and the 12 ms inference budget gate;
+//! - [`cli`]: the command line, [`main_from_args`] (also `apf service inference ...`).
 //!
 //! What it must never do: publish a NaN, infinite or out-of-range action as valid; allocate,
 //! lock or log in the observation builder; guess at a config key it does not know.
@@ -29,7 +30,10 @@
 //! ```
 
 pub mod backend;
+pub mod cli;
 pub mod config;
 pub mod observation;
 pub mod policy;
 pub mod service;
+
+pub use cli::main_from_args;

@@ -1,182 +1,19 @@
 //! `apf-inference`: the policy inference process. See the crate docs and the README.
 
-use anyhow::Context as _;
-use clap::Parser;
-use inference::backend::BackendKind;
-use inference::observation::SensorFrame;
-use inference::policy::Policy;
-use inference::service::{self, RunReport, ServiceOptions};
-use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
-use std::time::Duration;
-
-/// Runs an ONNX policy at its rate: IMU + joint state + joystick in, policy actions out.
-#[derive(Debug, Parser)]
-#[command(name = "apf-inference", version)]
-struct Cli {
-    /// Policy config (TOML); model paths in it are relative to it.
-    #[arg(long)]
-    config: PathBuf,
-    /// Inference engine: ort (ONNX Runtime) or tract (pure Rust).
-    #[arg(long, default_value = "ort")]
-    backend: BackendKind,
-    /// Instance number (two inference processes run during a hot-swap).
-    #[arg(long, default_value_t = 0)]
-    instance: u16,
-    /// Mark every action SHADOW: computed and published, not for control to apply.
-    #[arg(long)]
-    shadow: bool,
-    /// Pin the loop thread to this CPU.
-    #[arg(long)]
-    cpu: Option<usize>,
-    /// SCHED_FIFO priority (1..=99) of the loop thread; also locks memory.
-    #[arg(long)]
-    priority: Option<u8>,
-    /// Deadlines are k·period + this offset on CLOCK_MONOTONIC, µs. With control's 500 Hz
-    /// ticks on multiples of 2 ms, 1000 puts inference half-way between two control ticks.
-    #[arg(long, default_value_t = 1000)]
-    phase_offset_us: u64,
-    /// IMU or joint state older than this is stale: no action is published, ms.
-    #[arg(long, default_value_t = 50.0)]
-    max_sensor_age_ms: f64,
-    /// Joystick (and control status) older than this is ignored, ms.
-    #[arg(long, default_value_t = 500.0)]
-    command_timeout_ms: f64,
-    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
-    #[arg(long)]
-    duration: Option<f64>,
-    /// Write the run report (counters, stage percentiles, budget verdicts) as JSON here.
-    #[arg(long)]
-    report: Option<PathBuf>,
-    /// Exit with status 2 when the inference budget fails.
-    #[arg(long)]
-    gate: bool,
-    /// Load and check the config and models, run one step on a neutral frame, and exit.
-    #[arg(long)]
-    check: bool,
-}
-
-fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .init();
-    let cli = Cli::parse();
-    if cli.check {
-        return check(&cli);
-    }
-    let ms = |v: f64, flag: &str| -> anyhow::Result<u64> {
-        anyhow::ensure!(v.is_finite() && v > 0.0, "--{flag} must be > 0 (got {v})");
-        Ok((v * 1e6) as u64)
-    };
-    let opts = ServiceOptions {
-        config: cli.config.clone(),
-        backend: cli.backend,
-        instance: cli.instance,
-        shadow: cli.shadow,
-        cpu: cli.cpu,
-        priority: cli.priority,
-        phase_offset_ns: cli.phase_offset_us * 1000,
-        max_sensor_age_ns: ms(cli.max_sensor_age_ms, "max-sensor-age-ms")?,
-        command_timeout_ns: ms(cli.command_timeout_ms, "command-timeout-ms")?,
-        duration: match cli.duration {
-            Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
-            Some(s) => anyhow::bail!("--duration must be > 0 seconds (got {s})"),
-            None => None,
+fn main() {
+    match inference::cli::main_from_args(std::env::args().collect()) {
+        Ok(()) => {}
+        Err(e) if e.is::<inference::cli::BudgetFailed>() => {
+            eprintln!("apf-inference: {e}");
+            std::process::exit(2);
+        }
+        Err(e) => match e.downcast::<clap::Error>() {
+            // --help, --version and usage errors print themselves with clap's exit codes.
+            Ok(clap_error) => clap_error.exit(),
+            Err(e) => {
+                eprintln!("apf-inference: error: {e:#}");
+                std::process::exit(1);
+            }
         },
-    };
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, stop.clone())
-            .with_context(|| format!("installing the handler for signal {sig}"))?;
-    }
-    let report = service::run(&opts, stop)?;
-    print_report(&report);
-    if let Some(path) = &cli.report {
-        let json = serde_json::to_string_pretty(&report).context("serialising the report")?;
-        std::fs::write(path, json + "\n")
-            .with_context(|| format!("writing the report {}", path.display()))?;
-    }
-    if cli.gate && !report.passed {
-        std::process::exit(2);
-    }
-    Ok(())
-}
-
-fn check(cli: &Cli) -> anyhow::Result<()> {
-    let mut policy = Policy::load(&cli.config, cli.backend)
-        .with_context(|| format!("checking policy {}", cli.config.display()))?;
-    let cfg = &policy.config().config;
-    println!(
-        "policy '{}' id {:#010x}: {} Hz, observation {} elements, history {}, {} model(s), backend {}",
-        cfg.policy.name,
-        policy.id(),
-        cfg.policy.rate_hz,
-        cfg.observation_size(),
-        cfg.history.length,
-        cfg.models.len(),
-        policy.backend()
-    );
-    let mut frame = SensorFrame {
-        quat_wxyz: [1.0, 0.0, 0.0, 0.0],
-        ..Default::default()
-    };
-    frame
-        .q_rad
-        .copy_from_slice(&cfg.robot.default_joint_pos_rad);
-    let out = policy.step(&frame);
-    println!(
-        "one step on the stand pose: flags {:#x}, q_target_rad {:?}",
-        out.flags, out.q_target_rad
-    );
-    anyhow::ensure!(
-        out.is_valid(),
-        "the policy's action on the stand pose is not valid (flags {:#x})",
-        out.flags
-    );
-    Ok(())
-}
-
-fn print_report(r: &RunReport) {
-    println!(
-        "apf-inference: policy '{}' ({:#010x}, {}): {} ticks, {} actions published ({} valid, {} \
-         non-finite, {} out of range, {} run errors), {} stale ticks, {} overruns",
-        r.policy,
-        r.policy_id,
-        r.backend,
-        r.ticks,
-        r.published,
-        r.steps.valid,
-        r.steps.non_finite,
-        r.steps.out_of_range,
-        r.steps.run_errors,
-        r.stale_ticks,
-        r.overruns
-    );
-    for s in &r.stages {
-        println!(
-            "  stage {:<17} n={:<7} p50 {:>9.1} µs  p99 {:>9.1} µs  p99.9 {:>9.1} µs  max {:>9.1} µs",
-            s.stage,
-            s.count,
-            s.p50_ns as f64 / 1e3,
-            s.p99_ns as f64 / 1e3,
-            s.p999_ns as f64 / 1e3,
-            s.max_ns as f64 / 1e3
-        );
-    }
-    for v in &r.budgets {
-        println!(
-            "  budget {} p{} <= {:.3} ms: observed {:.3} ms over {} samples: {}",
-            v.name,
-            v.percentile,
-            v.limit_ns as f64 / 1e6,
-            v.observed_ns as f64 / 1e6,
-            v.samples,
-            if v.ok { "PASSED" } else { "FAILED" }
-        );
     }
 }

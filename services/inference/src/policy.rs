@@ -21,14 +21,16 @@ pub enum PolicyLoadError {
     #[error(transparent)]
     Config(#[from] ConfigLoadError),
     /// A model file could not be loaded by the backend.
-    #[error("policy config {config}: model '{model}': {source}")]
+    // The cause is part of the message and deliberately not a `#[source]`: printed as an
+    // anyhow chain it would otherwise appear twice.
+    #[error("policy config {config}: model '{model}': {error}")]
     Model {
         /// The config file.
         config: PathBuf,
         /// The model's name in the config.
         model: String,
         /// Why.
-        source: Box<ModelLoadError>,
+        error: Box<ModelLoadError>,
     },
     /// The config and the model disagree on input or output names or sizes.
     #[error("policy config {config}: model '{model}' ({file}): {detail}")]
@@ -139,10 +141,10 @@ impl Policy {
         let mut stages: Vec<Stage> = Vec::with_capacity(cfg.models.len());
         for (mi, m) in cfg.models.iter().enumerate() {
             let file = &loaded.model_files[mi];
-            let backend = load_model(kind, file).map_err(|source| PolicyLoadError::Model {
+            let backend = load_model(kind, file).map_err(|error| PolicyLoadError::Model {
                 config: loaded.path.clone(),
                 model: m.name.clone(),
-                source: Box::new(source),
+                error: Box::new(error),
             })?;
             let mismatch = |detail: String| PolicyLoadError::Mismatch {
                 config: loaded.path.clone(),

@@ -22,7 +22,8 @@ pub fn find_onnxruntime() -> Result<PathBuf, String> {
         } else {
             Err(format!(
                 "{RUNTIME_ENV}={} does not name a file: point it at libonnxruntime.so (ONNX \
-                 Runtime >= 1.31), or unset it to use the one tools/scripts/setup.sh installs",
+                 Runtime >= 1.31), unset it to use the one tools/scripts/setup.sh installs, or use \
+                 the tract backend (--backend tract)",
                 p.display()
             ))
         };
@@ -77,8 +78,8 @@ fn environment() -> Result<&'static Environment, ModelLoadError> {
             let path = find_onnxruntime()?;
             let builder = ort::init_from(&path).map_err(|e| {
                 format!(
-                    "cannot load ONNX Runtime from {}: {e} (run tools/scripts/setup.sh, or set \
-                     {RUNTIME_ENV} to an ONNX Runtime >= 1.31)",
+                    "cannot load ONNX Runtime from {}: {e} (run tools/scripts/setup.sh, set \
+                     {RUNTIME_ENV} to an ONNX Runtime >= 1.31, or use --backend tract)",
                     path.display()
                 )
             })?;
