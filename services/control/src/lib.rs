@@ -3,6 +3,8 @@
 //! - [`config`]: the TOML configuration (rate, drive mode, gains, limits, watchdogs, budgets).
 //! - [`safety`]: the safety state machine (passive → stand-up → policy; damping from
 //!   anywhere, latched) with its watchdogs.
+//! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
+//! - [`board`]: the motor bus inside the process: the lower board over USB serial.
 //! - [`command`]: the command builder that guarantees nothing non-finite, out of the joint
 //!   limits or beyond the torque limit reaches the bus.
 //!
@@ -18,6 +20,7 @@
 //! assert_eq!(cmd.mode(), CommandMode::Damping); // a NaN never reaches a motor
 //! ```
 
+pub mod board;
 pub mod command;
 pub mod config;
 pub mod safety;

@@ -38,12 +38,30 @@ pub struct Args {
     /// SCHED_FIFO priority for the control thread (overrides the config).
     #[arg(long)]
     pub priority: Option<u8>,
+    /// The lower board's serial device (`/dev/ttyACM0`, or the simulator's `<dev-dir>/board`).
+    /// Without it, commands go to a motor-bus process over shared memory.
+    #[arg(long)]
+    pub board: Option<PathBuf>,
+    /// How long to wait for the board device to appear, s.
+    #[arg(long, default_value_t = 10.0)]
+    pub board_wait_s: f64,
+}
+
+/// Why a command did not reach the actuators (small and `Copy`: it is made on the hot path).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum ActuatorError {
+    /// Publishing to the motor-bus process failed.
+    #[error("publishing the joint command failed")]
+    Publish,
+    /// The link to the board failed.
+    #[error("lower-board link failed: {0:?}")]
+    Link(devices::ErrorKind),
 }
 
 /// Where commands go and feedback comes from.
 pub trait Actuators {
     /// Writes the command; returns when it was written (ns, monotonic).
-    fn send(&mut self, cmd: &JointCommand) -> Result<u64, PublishError>;
+    fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError>;
     /// The newest joint state, if a new one arrived.
     fn poll(&mut self) -> Option<JointState>;
 }
@@ -72,8 +90,11 @@ impl ShmActuators {
 }
 
 impl Actuators for ShmActuators {
-    fn send(&mut self, cmd: &JointCommand) -> Result<u64, PublishError> {
-        let h = self.commands.publish(*cmd, cmd.header.sample_time_ns)?;
+    fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError> {
+        let h = self
+            .commands
+            .publish(*cmd, cmd.header.sample_time_ns)
+            .map_err(|_| ActuatorError::Publish)?;
         Ok(h.publish_time_ns)
     }
     fn poll(&mut self) -> Option<JointState> {
@@ -109,8 +130,22 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     let bus = Bus::from_env("control").context("control cannot open the bus")?;
-    let actuators = ShmActuators::open(&bus)?;
-    run(cfg, &bus, actuators, stop, args.duration)
+    match &args.board {
+        Some(path) => {
+            anyhow::ensure!(
+                args.board_wait_s.is_finite() && args.board_wait_s >= 0.0,
+                "--board-wait-s must be >= 0 (got {})",
+                args.board_wait_s
+            );
+            let wait = Duration::from_secs_f64(args.board_wait_s);
+            let actuators = crate::board::BoardActuators::open(&bus, path, wait)?;
+            run(cfg, &bus, actuators, stop, args.duration)
+        }
+        None => {
+            let actuators = ShmActuators::open(&bus)?;
+            run(cfg, &bus, actuators, stop, args.duration)
+        }
+    }
 }
 
 /// Stage names this process publishes.

@@ -208,6 +208,47 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
         }
     }
 
+    /// The newest feedback frame among the bytes available now, without waiting: reads until
+    /// the transport has nothing more (so it returns at once only when the transport's reads
+    /// do: a serial port opened with a zero read timeout, a non-blocking pty), decodes
+    /// everything, and keeps the last feedback. `Ok(None)` when no complete feedback frame
+    /// arrived. For a real-time loop that must not block on the link.
+    pub fn poll_feedback(&mut self) -> Result<Option<FeedbackReading>, JointBusError> {
+        if let Some(e) = self.failed {
+            return Err(e);
+        }
+        let mut newest = None;
+        // Bounded: a link that never runs dry (a babbling peer) cannot hold the caller.
+        for _ in 0..64 {
+            while let Some(frame) = self.rx.next_frame(&mut self.decoder) {
+                match frame.message {
+                    Message::JointFeedback(feedback) => {
+                        newest = Some(FeedbackReading {
+                            seq: frame.seq,
+                            feedback,
+                            host_time_ns: self.last_read_ns,
+                        })
+                    }
+                    Message::BoardInfo(info) => {
+                        self.last_info = Some(info);
+                        if info.protocol_version != PROTOCOL_VERSION {
+                            return Err(self.fail(JointBusError::VersionMismatch {
+                                board: info.protocol_version,
+                            }));
+                        }
+                    }
+                    Message::JointCommand(_) | Message::InfoRequest => self.unexpected += 1,
+                }
+            }
+            match self.rx.fill(&mut self.transport) {
+                Ok(ReadStep::Data(_)) => self.last_read_ns = self.clock.now_ns(),
+                Ok(ReadStep::NoData) => break,
+                Err(f) => return Err(self.fail(f.into())),
+            }
+        }
+        Ok(newest)
+    }
+
     /// Give the transport back.
     pub fn release(self) -> T {
         self.transport

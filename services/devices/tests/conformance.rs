@@ -306,6 +306,57 @@ fn board_info_and_version_mismatch_over_a_pty() {
     }
 }
 
+/// `poll_feedback` never waits: nothing → `None` at once; after the board sent two feedback
+/// frames and some garbage, it returns the newer one and counts the garbage.
+#[test]
+fn poll_feedback_returns_the_newest_frame_without_waiting() {
+    use devices::lower_board::{JointFeedbackFrame, Message};
+    let (master, path, slave) = pty_pair().unwrap();
+    let port = devices::serial::open_serial(&path, 921_600, Duration::ZERO).unwrap();
+    drop(slave);
+    let mut host = LowerBoardHost::new(port, Duration::from_millis(200));
+    assert_eq!(host.poll_feedback().unwrap(), None);
+    let mut board = BoardEndpoint::new(master);
+    let a = JointFeedbackFrame {
+        board_time_us: 1_000,
+        ..Default::default()
+    };
+    let b = JointFeedbackFrame {
+        board_time_us: 2_000,
+        ..a
+    };
+    board.send(&Message::JointFeedback(a)).unwrap();
+    board.send_raw(&[0x55, 0x13, 0x00]).unwrap();
+    board.send(&Message::JointFeedback(b)).unwrap();
+    let started = std::time::Instant::now();
+    let newest = loop {
+        if let Some(r) = host.poll_feedback().unwrap() {
+            break r;
+        }
+        assert!(started.elapsed() < WATCHDOG, "no feedback arrived");
+    };
+    // Both frames may arrive in one read or in two; the poll that sees the second returns it.
+    let newest = if newest.feedback.board_time_us == 1_000 {
+        loop {
+            if let Some(r) = host.poll_feedback().unwrap() {
+                break r;
+            }
+            assert!(
+                started.elapsed() < WATCHDOG,
+                "second feedback never arrived"
+            );
+        }
+    } else {
+        newest
+    };
+    assert_eq!(newest.feedback.board_time_us, 2_000);
+    assert!(newest.host_time_ns > 0);
+    let stats = devices::joint_bus::JointBus::link_stats(&host);
+    assert_eq!(stats.frames, 2);
+    assert!(stats.framing_errors + stats.crc_errors + stats.discarded_bytes > 0);
+    assert_eq!(host.poll_feedback().unwrap(), None);
+}
+
 // ---------------------------------------------------------------------------------- joystick
 
 struct ScriptedJoystickRig;
