@@ -1,0 +1,167 @@
+//! The IMU on the base: a fixed base on a gantry, so the quaternion is the configured tilt,
+//! the gyro reads bias plus white noise, and the accelerometer reads gravity's reaction in the
+//! body frame plus white noise. Output as HiPNUC 0x91 packets.
+
+use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
+use devices::imu::ImuSample;
+
+use crate::config::ImuParams;
+use crate::faults::Rng;
+
+/// A static IMU.
+#[derive(Debug, Clone)]
+pub struct ImuModel {
+    params: ImuParams,
+    quat_wxyz: [f64; 4],
+    accel_body_mps2: [f64; 3],
+    mag_body_ut: [f64; 3],
+    rng: Rng,
+}
+
+/// Body → navigation rotation matrix for roll, pitch, yaw (ZYX: `Rz(yaw)·Ry(pitch)·Rx(roll)`).
+pub fn rotation_from_rpy(rpy: [f64; 3]) -> [[f64; 3]; 3] {
+    let (sr, cr) = rpy[0].sin_cos();
+    let (sp, cp) = rpy[1].sin_cos();
+    let (sy, cy) = rpy[2].sin_cos();
+    [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+}
+
+/// The same rotation as a unit quaternion w, x, y, z.
+pub fn quat_from_rpy(rpy: [f64; 3]) -> [f64; 4] {
+    let (sr, cr) = (0.5 * rpy[0]).sin_cos();
+    let (sp, cp) = (0.5 * rpy[1]).sin_cos();
+    let (sy, cy) = (0.5 * rpy[2]).sin_cos();
+    [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+}
+
+/// `Rᵀ·v`: a navigation-frame vector seen in the body frame.
+fn to_body(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|i| r[0][i] * v[0] + r[1][i] * v[1] + r[2][i] * v[2])
+}
+
+impl ImuModel {
+    /// An IMU with `params` under gravity `gravity_mps2` (up is +z in the navigation frame).
+    pub fn new(params: ImuParams, gravity_mps2: f64) -> ImuModel {
+        let r = rotation_from_rpy(params.tilt_rpy_rad);
+        ImuModel {
+            params,
+            quat_wxyz: quat_from_rpy(params.tilt_rpy_rad),
+            // A body at rest feels the support pushing up: specific force +g along nav z.
+            accel_body_mps2: to_body(&r, [0.0, 0.0, gravity_mps2]),
+            mag_body_ut: to_body(&r, params.mag_nav_ut),
+            rng: Rng::new(params.seed),
+        }
+    }
+
+    /// The measurement at device time `device_time_ms`.
+    pub fn sample(&mut self, device_time_ms: u32) -> ImuSample {
+        let p = &self.params;
+        let an = p.accel_noise_mps2;
+        let gn = p.gyro_noise_radps;
+        let accel = self
+            .accel_body_mps2
+            .map(|a| (a + an * self.rng.gaussian()) as f32);
+        let gyro: [f32; 3] =
+            std::array::from_fn(|i| (p.gyro_bias_radps[i] + gn * self.rng.gaussian()) as f32);
+        ImuSample {
+            accel_mps2: accel,
+            gyro_radps: gyro,
+            mag_ut: self.mag_body_ut.map(|m| m as f32),
+            euler_rad: p.tilt_rpy_rad.map(|a| a as f32),
+            quat_wxyz: self.quat_wxyz.map(|q| q as f32),
+            temperature_c: p.temperature_c as f32,
+            pressure_pa: p.pressure_pa as f32,
+            device_time_ms,
+            status: 0,
+        }
+    }
+
+    /// The 0x91 frame carrying the measurement at `device_time_ms`.
+    pub fn frame(&mut self, device_time_ms: u32) -> [u8; HI91_FRAME_LEN] {
+        encode_hi91_frame(&Hi91::from_sample(&self.sample(device_time_ms)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SimConfig;
+
+    #[test]
+    fn level_imu_reads_plus_one_g_on_z_and_identity() {
+        let mut p = SimConfig::shipped().imu;
+        p.accel_noise_mps2 = 0.0;
+        p.gyro_noise_radps = 0.0;
+        p.gyro_bias_radps = [0.0; 3];
+        let mut m = ImuModel::new(p, 9.81);
+        let s = m.sample(5);
+        assert_eq!(s.quat_wxyz, [1.0, 0.0, 0.0, 0.0]);
+        assert_eq!(s.accel_mps2, [0.0, 0.0, 9.81]);
+        assert_eq!(s.gyro_radps, [0.0; 3]);
+        assert_eq!(s.device_time_ms, 5);
+    }
+
+    #[test]
+    fn a_tilted_base_sees_gravity_rotated_and_the_quaternion_agrees() {
+        let mut p = SimConfig::shipped().imu;
+        p.accel_noise_mps2 = 0.0;
+        p.tilt_rpy_rad = [0.1, -0.2, 0.7];
+        let r = rotation_from_rpy(p.tilt_rpy_rad);
+        let q = quat_from_rpy(p.tilt_rpy_rad);
+        // The quaternion's rotation matrix equals the Euler one.
+        let [w, x, y, z] = q;
+        let rq = [
+            [
+                1.0 - 2.0 * (y * y + z * z),
+                2.0 * (x * y - w * z),
+                2.0 * (x * z + w * y),
+            ],
+            [
+                2.0 * (x * y + w * z),
+                1.0 - 2.0 * (x * x + z * z),
+                2.0 * (y * z - w * x),
+            ],
+            [
+                2.0 * (x * z - w * y),
+                2.0 * (y * z + w * x),
+                1.0 - 2.0 * (x * x + y * y),
+            ],
+        ];
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!((r[i][j] - rq[i][j]).abs() < 1e-12);
+            }
+        }
+        let a = ImuModel::new(p, 9.81).sample(0).accel_mps2;
+        // Roll 0.1, pitch −0.2: g_body = g·(−sin p, sin r cos p, cos r cos p).
+        let (sr, cr) = 0.1f64.sin_cos();
+        let (sp, cp) = (-0.2f64).sin_cos();
+        let expected = [-sp, sr * cp, cr * cp].map(|v| (9.81 * v) as f32);
+        for i in 0..3 {
+            assert!((a[i] - expected[i]).abs() < 1e-5, "{a:?} vs {expected:?}");
+        }
+    }
+
+    #[test]
+    fn noise_has_the_configured_spread() {
+        let mut p = SimConfig::shipped().imu;
+        p.gyro_noise_radps = 0.01;
+        p.gyro_bias_radps = [0.0; 3];
+        let mut m = ImuModel::new(p, 9.81);
+        let n = 5000;
+        let var = (0..n)
+            .map(|k| f64::from(m.sample(k).gyro_radps[0]).powi(2))
+            .sum::<f64>()
+            / f64::from(n);
+        assert!((var.sqrt() - 0.01).abs() < 0.001, "{}", var.sqrt());
+    }
+}

@@ -1,0 +1,497 @@
+//! The `apf-sim` process: the robot in real time behind pseudo-terminals that speak the real
+//! device protocols (HiPNUC IMU, lower board, optionally a Linux joystick).
+//!
+//! One thread, a 1 kHz absolute-deadline loop ([`rt::periodic::PeriodicLoop`]). Each tick:
+//! read the board pty and decode commands, apply the command timeout, step the physics (in
+//! substeps; several ticks' worth if the loop was late, so simulated time keeps up with real
+//! time), answer with feedback, emit IMU frames at their rate and due joystick events, pass
+//! every outgoing frame through its link's faults and latency queue, flush the ptys without
+//! blocking. Nothing on this path allocates, locks or logs.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use devices::joystick::{JsEvent, JsEventKind};
+
+use crate::board::Board;
+use crate::config::{EventKind, SimConfig};
+use crate::faults::{DeadMotor, DelayQueue, Dropout, LinkInjector};
+use crate::imu::ImuModel;
+use crate::pty::PtyDevice;
+use crate::robot::Robot;
+
+/// Command line of `apf-sim`.
+#[derive(Debug, Parser)]
+#[command(
+    name = "apf-sim",
+    about = "Simulated Agile-PF on a gantry, behind device ptys"
+)]
+pub struct Args {
+    /// Configuration file (default: the shipped services/sim/sim.toml, compiled in).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Directory for `imu`, `board` (and `joystick`) symlinks to the ptys, and `ready` last.
+    #[arg(long)]
+    pub dev_dir: Option<PathBuf>,
+    /// Stop after this many seconds (default: run until SIGTERM/SIGINT).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Pin the loop to this core.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority of the loop (1..=99).
+    #[arg(long)]
+    pub priority: Option<u8>,
+    /// Create the joystick pty even if the config does not.
+    #[arg(long)]
+    pub joystick: bool,
+    /// IMU link: probability per byte of a flipped bit.
+    #[arg(long)]
+    pub imu_corrupt_rate: Option<f64>,
+    /// IMU link: probability per frame of a drop.
+    #[arg(long)]
+    pub imu_drop_rate: Option<f64>,
+    /// IMU link: added latency, ms.
+    #[arg(long)]
+    pub imu_latency_ms: Option<f64>,
+    /// IMU silent: `FROM` or `FROM:UNTIL`, seconds.
+    #[arg(long, value_parser = parse_dropout)]
+    pub imu_dropout: Option<Dropout>,
+    /// Board link: probability per byte of a flipped bit.
+    #[arg(long)]
+    pub board_corrupt_rate: Option<f64>,
+    /// Board link: probability per frame of a drop.
+    #[arg(long)]
+    pub board_drop_rate: Option<f64>,
+    /// Board link: added latency, ms.
+    #[arg(long)]
+    pub board_latency_ms: Option<f64>,
+    /// A motor stops answering: `JOINT@SECONDS`, e.g. `2@1.5`.
+    #[arg(long, value_parser = parse_dead_motor)]
+    pub dead_motor: Option<DeadMotor>,
+    /// Seed of the fault generator.
+    #[arg(long)]
+    pub fault_seed: Option<u64>,
+}
+
+fn parse_dropout(s: &str) -> Result<Dropout, String> {
+    let num = |x: &str| {
+        x.trim()
+            .parse::<f64>()
+            .map_err(|e| format!("`{x}` is not a number of seconds: {e}"))
+    };
+    match s.split_once(':') {
+        Some((a, b)) => Ok(Dropout {
+            from_s: num(a)?,
+            until_s: Some(num(b)?),
+        }),
+        None => Ok(Dropout {
+            from_s: num(s)?,
+            until_s: None,
+        }),
+    }
+}
+
+fn parse_dead_motor(s: &str) -> Result<DeadMotor, String> {
+    let (j, t) = s
+        .split_once('@')
+        .ok_or_else(|| format!("`{s}`: expected JOINT@SECONDS"))?;
+    Ok(DeadMotor {
+        joint: j.trim().parse().map_err(|e| format!("joint `{j}`: {e}"))?,
+        from_s: t.trim().parse().map_err(|e| format!("time `{t}`: {e}"))?,
+    })
+}
+
+impl Args {
+    /// The configuration with the command line's fault switches applied and checked.
+    pub fn resolve_config(&self) -> anyhow::Result<SimConfig> {
+        let mut c = match &self.config {
+            Some(p) => SimConfig::load(p)?,
+            None => SimConfig::shipped(),
+        };
+        let f = &mut c.faults;
+        let set = |dst: &mut f64, v: Option<f64>| {
+            if let Some(v) = v {
+                *dst = v;
+            }
+        };
+        set(&mut f.imu_link.corrupt_rate, self.imu_corrupt_rate);
+        set(&mut f.imu_link.drop_rate, self.imu_drop_rate);
+        set(&mut f.imu_link.latency_ms, self.imu_latency_ms);
+        set(&mut f.board_link.corrupt_rate, self.board_corrupt_rate);
+        set(&mut f.board_link.drop_rate, self.board_drop_rate);
+        set(&mut f.board_link.latency_ms, self.board_latency_ms);
+        if self.imu_dropout.is_some() {
+            f.imu_dropout = self.imu_dropout;
+        }
+        if self.dead_motor.is_some() {
+            f.dead_motor = self.dead_motor;
+        }
+        if let Some(s) = self.fault_seed {
+            f.seed = s;
+        }
+        if self.joystick {
+            c.joystick.enabled = true;
+        }
+        let name = self
+            .config
+            .as_ref()
+            .map_or(crate::config::SHIPPED_PATH.to_owned(), |p| {
+                p.display().to_string()
+            });
+        c.validate().map_err(|(key, why)| {
+            anyhow::anyhow!("sim config {name} (with command-line overrides): `{key}` {why}")
+        })?;
+        if let Some(d) = self.duration
+            && !(d.is_finite() && d > 0.0)
+        {
+            bail!("--duration must be a positive number of seconds, got {d}");
+        }
+        Ok(c)
+    }
+}
+
+/// `apf-sim ARGS...` (`args[0]` is the program name), as `apf service sim ARGS...` runs it.
+pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
+    let args = Args::try_parse_from(args)?;
+    run(&args)
+}
+
+/// The symlinks and `ready` file of `--dev-dir`, removed on drop.
+#[derive(Debug)]
+struct DevDir {
+    links: Vec<PathBuf>,
+    ready: Option<PathBuf>,
+}
+
+impl DevDir {
+    fn create(dir: &Path, links: &[(&str, &str)]) -> anyhow::Result<DevDir> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create --dev-dir {}", dir.display()))?;
+        let mut made = DevDir {
+            links: Vec::new(),
+            ready: None,
+        };
+        let ready = dir.join("ready");
+        // A stale `ready` from an earlier run must not announce this one early.
+        let _ = std::fs::remove_file(&ready);
+        for (name, target) in links {
+            let link = dir.join(name);
+            let _ = std::fs::remove_file(&link);
+            std::os::unix::fs::symlink(target, &link)
+                .with_context(|| format!("cannot create symlink {} -> {target}", link.display()))?;
+            made.links.push(link);
+        }
+        let tmp = dir.join(".ready.tmp");
+        let body: String = links
+            .iter()
+            .map(|(n, t)| format!("{n}={t}\n"))
+            .chain([format!("pid={}\n", std::process::id())])
+            .collect();
+        std::fs::write(&tmp, body).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &ready)
+            .with_context(|| format!("cannot create {}", ready.display()))?;
+        made.ready = Some(ready);
+        Ok(made)
+    }
+}
+
+impl Drop for DevDir {
+    fn drop(&mut self) {
+        if let Some(r) = &self.ready {
+            let _ = std::fs::remove_file(r);
+        }
+        for l in &self.links {
+            let _ = std::fs::remove_file(l);
+        }
+    }
+}
+
+/// One outgoing link: faults, latency, pty.
+#[derive(Debug)]
+struct Link {
+    pty: PtyDevice,
+    injector: LinkInjector,
+    delay: DelayQueue,
+    latency_ns: u64,
+    scratch: [u8; crate::faults::MAX_DELAYED_FRAME],
+}
+
+impl Link {
+    fn new(pty: PtyDevice, injector: LinkInjector) -> Link {
+        let latency_ns = (injector.faults().latency_ms * 1e6) as u64;
+        Link {
+            pty,
+            injector,
+            // 1 kHz frames for up to a second of latency.
+            delay: DelayQueue::new(if latency_ns > 0 { 1024 } else { 1 }),
+            latency_ns,
+            scratch: [0; crate::faults::MAX_DELAYED_FRAME],
+        }
+    }
+
+    fn send(&mut self, frame: &[u8], now_ns: u64) {
+        let n = frame.len().min(self.scratch.len());
+        self.scratch[..n].copy_from_slice(&frame[..n]);
+        if !self.injector.apply(&mut self.scratch[..n]) {
+            return;
+        }
+        if self.latency_ns == 0 {
+            self.pty.queue(&self.scratch[..n]);
+        } else {
+            self.delay
+                .push(now_ns + self.latency_ns, &self.scratch[..n]);
+        }
+    }
+
+    fn flush(&mut self, now_ns: u64) {
+        let pty = &mut self.pty;
+        self.delay.pop_due(now_ns, |f| {
+            pty.queue(f);
+        });
+        self.pty.flush();
+    }
+
+    fn report(&self, name: &str) {
+        let i = self.injector.stats();
+        let p = self.pty.stats();
+        tracing::info!(
+            "{name}: {} frames, {} dropped by fault, {} corrupted, {} overflowed, {} stale flushes, {} delayed-queue overflows, {} bytes out, {} bytes in",
+            i.frames,
+            i.dropped,
+            i.corrupted_frames,
+            p.frames_overflowed,
+            p.stale_flushes,
+            self.delay.overflowed(),
+            p.bytes_written,
+            p.bytes_read
+        );
+    }
+}
+
+fn run(args: &Args) -> anyhow::Result<()> {
+    let config = args.resolve_config()?;
+    let mut robot = Robot::new(config.robot()).context("robot model")?;
+    let faults = config.faults;
+    let imu_pty = PtyDevice::open().context("cannot create the IMU pty")?;
+    let board_pty = PtyDevice::open().context("cannot create the board pty")?;
+    let pad_pty = if config.joystick.enabled {
+        Some(PtyDevice::open().context("cannot create the joystick pty")?)
+    } else {
+        None
+    };
+    let mut names = vec![
+        ("imu", imu_pty.path().to_owned()),
+        ("board", board_pty.path().to_owned()),
+    ];
+    if let Some(p) = &pad_pty {
+        names.push(("joystick", p.path().to_owned()));
+    }
+    let links: Vec<(&str, &str)> = names.iter().map(|(n, p)| (*n, p.as_str())).collect();
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))
+            .context("cannot install signal handler")?;
+    }
+
+    let mut imu_link = Link::new(imu_pty, LinkInjector::new(faults.imu_link, faults.seed));
+    let mut board_link = Link::new(
+        board_pty,
+        LinkInjector::new(faults.board_link, faults.seed.wrapping_add(1)),
+    );
+    let mut pad = pad_pty;
+    let mut imu = ImuModel::new(config.imu, config.leg.gravity_m_s2);
+
+    let outcome = rt::thread::RtSetup {
+        cpu: args.cpu,
+        fifo_priority: args.priority,
+        lock_memory: args.priority.is_some(),
+        prefault_stack_bytes: 256 * 1024,
+    }
+    .apply();
+    tracing::info!(
+        "apf-sim: imu {} board {}{}; rt: cpu {:?} fifo {:?}",
+        links[0].1,
+        links[1].1,
+        links
+            .get(2)
+            .map_or(String::new(), |l| format!(" joystick {}", l.1)),
+        outcome.pinned_cpu,
+        outcome.fifo_priority
+    );
+    // Machine-readable for scripts and tests: one line, then the dev dir.
+    println!(
+        "apf-sim ready {}",
+        links
+            .iter()
+            .map(|(n, p)| format!("{n}={p}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    let _dev_dir = match &args.dev_dir {
+        Some(d) => Some(DevDir::create(d, &links)?),
+        None => None,
+    };
+
+    let clock = rt::clock::MonotonicClock;
+    let start_ns = rt::clock::Clock::now_ns(&clock);
+    let mut board = Board::new(config.board, config.motor, faults.dead_motor, start_ns);
+    let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
+    let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
+    let mut next_imu_ns = start_ns;
+    let mut next_event = 0usize;
+    let mut pad_init_sent = false;
+    let mut imu_frames = 0u64;
+    let mut imu_silenced = 0u64;
+    let mut sim_ticks = 0u64;
+    let mut rx = [0u8; 512];
+    let limit_ticks = args.duration.map(|d| (d * 1000.0).round() as u64);
+
+    while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
+        let tick = lp.wait_next();
+        let now_ns = tick.woke_ns;
+        let t_s = robot.time_s();
+        // Host → board.
+        loop {
+            match board_link.pty.read(&mut rx) {
+                Ok(0) => break,
+                Ok(n) => board.receive(&rx[..n], now_ns, t_s),
+                // A broken master fd is not recoverable; stop cleanly.
+                Err(_) => {
+                    stop.store(true, Ordering::Relaxed);
+                    break;
+                }
+            }
+        }
+        let commands = board.motor_commands(now_ns, t_s);
+        // Catch up on missed ticks so simulated time follows the wall clock.
+        let ms = 1 + tick.missed;
+        robot.step(ms as f64 * 1e-3, &commands);
+        sim_ticks += ms;
+        let t_s = robot.time_s();
+        let state = robot.state();
+        board.emit(&state, now_ns, t_s, |f| board_link.send(f, now_ns));
+
+        while next_imu_ns <= now_ns {
+            let device_ms = ((next_imu_ns - start_ns) / 1_000_000) as u32;
+            if faults.imu_dropout.is_some_and(|d| d.active(t_s)) {
+                imu_silenced += 1;
+            } else {
+                let frame = imu.frame(device_ms);
+                imu_link.send(&frame, now_ns);
+                imu_frames += 1;
+            }
+            next_imu_ns += imu_period_ns;
+        }
+
+        if let Some(p) = pad.as_mut() {
+            let time_ms = (t_s * 1000.0) as u32;
+            if !pad_init_sent {
+                pad_init_sent = true;
+                for (kind, count) in [
+                    (JsEventKind::Button, config.joystick.buttons),
+                    (JsEventKind::Axis, config.joystick.axes),
+                ] {
+                    for number in 0..count {
+                        let e = JsEvent {
+                            time_ms,
+                            value: 0,
+                            kind,
+                            init: true,
+                            number,
+                        };
+                        p.queue(&e.to_bytes());
+                    }
+                }
+            }
+            while let Some(e) = config.joystick.events.get(next_event)
+                && e.t_s <= t_s
+            {
+                let ev = JsEvent {
+                    time_ms,
+                    value: e.value,
+                    kind: match e.kind {
+                        EventKind::Button => JsEventKind::Button,
+                        EventKind::Axis => JsEventKind::Axis,
+                    },
+                    init: false,
+                    number: e.number,
+                };
+                p.queue(&ev.to_bytes());
+                next_event += 1;
+            }
+            p.flush();
+        }
+        imu_link.flush(now_ns);
+        board_link.flush(now_ns);
+    }
+
+    let b = board.stats();
+    let r = board.rx_stats();
+    tracing::info!(
+        "apf-sim: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback ({} heartbeats), {} timeouts, {} joint commands ignored (dead motor), rx crc {} framing {}",
+        robot.time_s(),
+        lp.overruns(),
+        imu_frames,
+        imu_silenced,
+        b.commands,
+        b.feedback_sent,
+        b.heartbeats,
+        b.timeouts,
+        b.ignored_joint_commands,
+        r.crc_errors,
+        r.framing_errors
+    );
+    imu_link.report("imu link");
+    board_link.report("board link");
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fault_flags_override_the_file_and_are_checked() {
+        let a = Args::try_parse_from([
+            "apf-sim",
+            "--imu-corrupt-rate",
+            "0.01",
+            "--board-latency-ms",
+            "5",
+            "--imu-dropout",
+            "1:2.5",
+            "--dead-motor",
+            "2@1.5",
+        ])
+        .unwrap();
+        let c = a.resolve_config().unwrap();
+        assert_eq!(c.faults.imu_link.corrupt_rate, 0.01);
+        assert_eq!(c.faults.board_link.latency_ms, 5.0);
+        assert_eq!(
+            c.faults.imu_dropout,
+            Some(Dropout {
+                from_s: 1.0,
+                until_s: Some(2.5)
+            })
+        );
+        assert_eq!(
+            c.faults.dead_motor,
+            Some(DeadMotor {
+                joint: 2,
+                from_s: 1.5
+            })
+        );
+        let bad = Args::try_parse_from(["apf-sim", "--imu-drop-rate", "1.5"]).unwrap();
+        let e = bad.resolve_config().unwrap_err().to_string();
+        assert!(e.contains("faults.imu_link.drop_rate"), "{e}");
+        let bad = Args::try_parse_from(["apf-sim", "--dead-motor", "9@1"]).unwrap();
+        let e = bad.resolve_config().unwrap_err().to_string();
+        assert!(e.contains("faults.dead_motor.joint"), "{e}");
+        assert!(Args::try_parse_from(["apf-sim", "--dead-motor", "2"]).is_err());
+    }
+}
