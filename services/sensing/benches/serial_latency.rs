@@ -41,6 +41,7 @@ pub struct Options {
 }
 
 /// Histograms of one run, ns.
+#[derive(Debug)]
 pub struct Results {
     /// Baseline: device write → reader's read returned, raw pty.
     pub pty_baseline: Histogram<u64>,
