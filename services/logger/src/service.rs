@@ -1,0 +1,231 @@
+//! The logger process: a recorder thread drains the bus into a queue, the writer thread turns
+//! it into MCAP files. SIGTERM / SIGINT (or `--duration`) stop it cleanly: the recorder takes
+//! a last drain, the writer empties the queue and finishes the file with its summary.
+
+use crate::recorder::{Counters, Recorder};
+use crate::topics::{BUS_TOPICS, Sample};
+use crate::writer::{self, Output, Rotation, WriterOptions, WriterSummary};
+use anyhow::Context as _;
+use clap::Parser;
+use rt::thread::RtSetup;
+use shm_types::{Bus, Heartbeat, PublisherId, fixed_str, monotonic_ns};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Records every bus topic into MCAP files (JSON channels, zstd chunks).
+#[derive(Debug, Clone, Parser)]
+#[command(name = "apf-logger", version)]
+pub struct Args {
+    /// Output: FILE.mcap (rotated files FILE-001.mcap, ...) or a folder
+    /// (apf-<unix seconds>-000.mcap, ...).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Stop after this many seconds (default: until SIGTERM / SIGINT).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Start a new file when the current one reaches this many MiB (checked at each flush).
+    #[arg(long)]
+    pub rotate_mb: Option<f64>,
+    /// Start a new file after this many seconds.
+    #[arg(long)]
+    pub rotate_s: Option<f64>,
+    /// Close and flush a chunk at least this often, ms: a killed logger loses at most this.
+    #[arg(long, default_value_t = 1000)]
+    pub flush_ms: u64,
+    /// zstd level (0 = zstd's default, 3; 1 is cheaper, 19 smaller).
+    #[arg(long, default_value_t = 0)]
+    pub zstd_level: u32,
+    /// How often the recorder drains the subscribers, ms (each holds 512 samples: 1 s at 500 Hz).
+    #[arg(long, default_value_t = 2)]
+    pub poll_ms: u64,
+    /// Pin both threads to this CPU.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority of the recorder thread (the writer stays SCHED_OTHER).
+    #[arg(long)]
+    pub priority: Option<u8>,
+    /// Instance number (heartbeat publisher id).
+    #[arg(long, default_value_t = 0)]
+    pub instance: u16,
+}
+
+/// Samples the queue between recorder and writer holds (about 8 s of every topic at full rate).
+pub const QUEUE_CAPACITY: usize = 1 << 15;
+
+/// What a run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunSummary {
+    /// Files and bytes.
+    pub writer: WriterSummary,
+    /// Per topic: received, gaps, queue drops, written.
+    pub topics: Vec<(String, [u64; 4])>,
+    /// Gaps + queue drops.
+    pub drops: u64,
+}
+
+/// Runs the logger with parsed arguments until `stop` is set or the duration passes.
+pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
+    let positive = |v: Option<f64>, flag: &str| -> anyhow::Result<Option<f64>> {
+        match v {
+            Some(x) if !(x.is_finite() && x > 0.0) => {
+                anyhow::bail!("--{flag} must be > 0 (got {x})")
+            }
+            v => Ok(v),
+        }
+    };
+    let duration = positive(args.duration, "duration")?.map(Duration::from_secs_f64);
+    let rotation = Rotation {
+        max_bytes: positive(args.rotate_mb, "rotate-mb")?.map(|m| (m * 1024.0 * 1024.0) as u64),
+        max_age: positive(args.rotate_s, "rotate-s")?.map(Duration::from_secs_f64),
+    };
+    anyhow::ensure!(args.flush_ms > 0, "--flush-ms must be > 0");
+    anyhow::ensure!(
+        (1..=1000).contains(&args.poll_ms),
+        "--poll-ms must be in 1..=1000 (got {})",
+        args.poll_ms
+    );
+    let opts = WriterOptions {
+        output: Output::parse(&args.out),
+        rotation,
+        flush_interval: Duration::from_millis(args.flush_ms),
+        zstd_level: args.zstd_level,
+    };
+    let node = format!("logger-{}", args.instance);
+    let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
+    let mut recorder = Recorder::new(&bus).context("subscribing to every topic")?;
+    let id = PublisherId::LOGGER.instance(args.instance);
+    let mut heartbeat = bus
+        .heartbeat()
+        .and_then(|s| s.publisher(id))
+        .context("creating the heartbeat publisher")?;
+    let counters = Arc::new(Counters::default());
+    let (mut producer, consumer) = rtrb::RingBuffer::<Sample>::new(QUEUE_CAPACITY);
+
+    let writer_done = Arc::new(AtomicBool::new(false));
+    let writer = {
+        let counters = counters.clone();
+        let writer_done = writer_done.clone();
+        let stop_writer = Arc::new(AtomicBool::new(false));
+        let flag = stop_writer.clone();
+        let cpu = args.cpu;
+        let handle = std::thread::Builder::new()
+            .name("logger-writer".into())
+            .spawn(move || {
+                if cpu.is_some() {
+                    RtSetup {
+                        cpu,
+                        fifo_priority: None,
+                        lock_memory: false,
+                        prefault_stack_bytes: 0,
+                    }
+                    .apply();
+                }
+                let r = writer::run(&opts, consumer, &counters, &flag);
+                writer_done.store(true, Ordering::Relaxed);
+                r
+            })
+            .context("starting the writer thread")?;
+        (handle, stop_writer)
+    };
+
+    RtSetup {
+        cpu: args.cpu,
+        fifo_priority: args.priority,
+        lock_memory: args.priority.is_some(),
+        prefault_stack_bytes: 64 * 1024,
+    }
+    .apply();
+    let started = monotonic_ns();
+    let end = duration.map(|d| started.saturating_add(d.as_nanos() as u64));
+    let poll = Duration::from_millis(args.poll_ms);
+    let mut next_heartbeat = 0u64;
+    let process = fixed_str("logger");
+    // The writer may stop on its own only by failing (disk full, ...): then stop recording.
+    while !stop.load(Ordering::Relaxed)
+        && !writer_done.load(Ordering::Relaxed)
+        && end.is_none_or(|e| monotonic_ns() < e)
+    {
+        recorder.drain(&mut producer, &counters);
+        let now = monotonic_ns();
+        if now >= next_heartbeat {
+            next_heartbeat = now + 100_000_000;
+            let hb = Heartbeat {
+                process,
+                pid: std::process::id(),
+                state: 0,
+                started_ns: started,
+                ..Default::default()
+            };
+            // A failed heartbeat is not worth stopping the recording for.
+            let _ = heartbeat.publish(hb, now);
+        }
+        std::thread::sleep(poll);
+    }
+    // What arrived up to the stop is still written.
+    recorder.drain(&mut producer, &counters);
+    let (handle, stop_writer) = writer;
+    stop_writer.store(true, Ordering::Relaxed);
+    let summary = handle
+        .join()
+        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))??;
+    let topics = BUS_TOPICS
+        .iter()
+        .zip(&counters.topics)
+        .map(|(t, c)| {
+            (
+                t.to_string(),
+                [
+                    c.received.load(Ordering::Relaxed),
+                    c.gaps.load(Ordering::Relaxed),
+                    c.queue_drops.load(Ordering::Relaxed),
+                    c.written.load(Ordering::Relaxed),
+                ],
+            )
+        })
+        .collect();
+    Ok(RunSummary {
+        writer: summary,
+        topics,
+        drops: counters.drops(),
+    })
+}
+
+/// Runs the logger from its command line (`args[0]` is the program name), as the
+/// `apf-logger` binary and `apf service logger ...` do.
+pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
+    // Err only when the embedding process (apf) already installed a subscriber: keep it.
+    let _ = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .try_init();
+    let args = Args::try_parse_from(args)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, stop.clone())
+            .with_context(|| format!("installing the handler for signal {sig}"))?;
+    }
+    let s = run(&args, stop)?;
+    for (topic, [received, gaps, queue_drops, written]) in &s.topics {
+        tracing::info!(topic, received, gaps, queue_drops, written, "topic summary");
+    }
+    let files: Vec<String> = s
+        .writer
+        .files
+        .iter()
+        .map(|f| f.display().to_string())
+        .collect();
+    tracing::info!(
+        messages = s.writer.messages,
+        drops = s.drops,
+        json_bytes = s.writer.json_bytes,
+        file_bytes = s.writer.file_bytes,
+        files = files.join(", "),
+        "logger stopped; files finished with their summaries"
+    );
+    Ok(())
+}

@@ -1,0 +1,335 @@
+//! The writer side: serialises queued samples to JSON, writes them into MCAP chunks (zstd),
+//! closes a chunk and flushes it to the OS at least every `chunk_ms` (so a SIGKILL loses at most
+//! that much), writes `/apf/logger_stats` at each flush, rotates files by size or age, and
+//! finishes each file with its summary (indexes, statistics) when it rotates or stops.
+
+use crate::recorder::Counters;
+use crate::topics::{
+    self, BUS_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING, STATS_TOPIC, Sample, channel_metadata,
+    channel_topic,
+};
+use anyhow::Context as _;
+use shm_types::monotonic_ns;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Target uncompressed chunk size: a chunk closes at this size or at the flush interval.
+pub const CHUNK_BYTES: u64 = 1024 * 1024;
+
+/// Where files go.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Output {
+    /// `FILE.mcap`; rotated files are `FILE-001.mcap`, `FILE-002.mcap`, ...
+    File(PathBuf),
+    /// A folder: `apf-<unix seconds at start>-000.mcap`, `-001`, ...
+    Dir(PathBuf),
+}
+
+impl Output {
+    /// `--out`: a path ending in `.mcap` is a file, anything else a folder (created if needed).
+    pub fn parse(path: &Path) -> Output {
+        if path.extension().is_some_and(|e| e == "mcap") {
+            Output::File(path.to_path_buf())
+        } else {
+            Output::Dir(path.to_path_buf())
+        }
+    }
+
+    /// The path of file number `index` of a run started at `unix_s`.
+    pub fn path(&self, index: u32, unix_s: u64) -> PathBuf {
+        match self {
+            Output::File(p) if index == 0 => p.clone(),
+            Output::File(p) => {
+                let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned());
+                p.with_file_name(format!("{}-{index:03}.mcap", stem.unwrap_or_default()))
+            }
+            Output::Dir(d) => d.join(format!("apf-{unix_s}-{index:03}.mcap")),
+        }
+    }
+}
+
+/// When to start a new file.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Rotation {
+    /// After this many bytes (checked at each flush).
+    pub max_bytes: Option<u64>,
+    /// After this long.
+    pub max_age: Option<Duration>,
+}
+
+/// Writer settings.
+#[derive(Debug, Clone)]
+pub struct WriterOptions {
+    /// Output.
+    pub output: Output,
+    /// Rotation.
+    pub rotation: Rotation,
+    /// Close and flush the open chunk at least this often.
+    pub flush_interval: Duration,
+    /// zstd level (0 = zstd's default, 3).
+    pub zstd_level: u32,
+}
+
+/// What the writer did.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct WriterSummary {
+    /// Files written, in order.
+    pub files: Vec<PathBuf>,
+    /// Messages written (bus topics; stats records excluded).
+    pub messages: u64,
+    /// Uncompressed JSON bytes written.
+    pub json_bytes: u64,
+    /// Bytes on disk over every file.
+    pub file_bytes: u64,
+}
+
+struct McapFile {
+    writer: mcap::Writer<BufWriter<File>>,
+    path: PathBuf,
+    channels: [u16; BUS_TOPICS.len()],
+    stats_channel: u16,
+    sequence: u32,
+    opened_ns: u64,
+}
+
+impl McapFile {
+    fn create(path: &Path, index: u32, zstd_level: u32) -> anyhow::Result<McapFile> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("creating the log folder {}", dir.display()))?;
+        }
+        let file =
+            File::create(path).with_context(|| format!("creating log file {}", path.display()))?;
+        let ctx = || format!("writing MCAP header records to {}", path.display());
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(zstd_level)
+            // Compress on this thread: the machine has two cores and control owns one.
+            .compression_threads(0)
+            .chunk_size(Some(CHUNK_BYTES))
+            .library(concat!("apf-logger ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::with_capacity(256 * 1024, file))
+            .with_context(ctx)?;
+        let meta = channel_metadata();
+        let mut channels = [0u16; BUS_TOPICS.len()];
+        for (i, topic) in BUS_TOPICS.iter().enumerate() {
+            let (name, schema) = topics::schema(i);
+            let schema_id = writer
+                .add_schema(name, SCHEMA_ENCODING, schema.to_string().as_bytes())
+                .with_context(ctx)?;
+            channels[i] = writer
+                .add_channel(schema_id, &channel_topic(topic), MESSAGE_ENCODING, &meta)
+                .with_context(ctx)?;
+        }
+        let stats_schema = writer
+            .add_schema(
+                "apf.LoggerStats",
+                SCHEMA_ENCODING,
+                topics::stats_schema().to_string().as_bytes(),
+            )
+            .with_context(ctx)?;
+        let stats_channel = writer
+            .add_channel(
+                stats_schema,
+                STATS_TOPIC,
+                MESSAGE_ENCODING,
+                &BTreeMap::new(),
+            )
+            .with_context(ctx)?;
+        let opened_ns = monotonic_ns();
+        let unix_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        let mut md = BTreeMap::new();
+        md.insert("monotonic_ns_at_open".into(), opened_ns.to_string());
+        md.insert("unix_ns_at_open".into(), unix_ns.to_string());
+        md.insert("file_index".into(), index.to_string());
+        md.insert(
+            "clock".into(),
+            "CLOCK_MONOTONIC ns (log and publish times)".into(),
+        );
+        md.insert("logger_pid".into(), std::process::id().to_string());
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "apf".into(),
+                metadata: md,
+            })
+            .with_context(ctx)?;
+        // The header records reach the OS now: even a file killed before its first chunk
+        // opens in a reader.
+        writer.flush().with_context(ctx)?;
+        Ok(McapFile {
+            writer,
+            path: path.to_path_buf(),
+            channels,
+            stats_channel,
+            sequence: 0,
+            opened_ns,
+        })
+    }
+
+    fn write(&mut self, channel: u16, time_ns: u64, data: &[u8]) -> anyhow::Result<()> {
+        self.sequence = self.sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.sequence,
+            log_time: time_ns,
+            publish_time: time_ns,
+        };
+        self.writer
+            .write_to_known_channel(&header, data)
+            .with_context(|| format!("writing to {}", self.path.display()))
+    }
+
+    fn flush(&mut self) -> anyhow::Result<u64> {
+        self.writer
+            .flush()
+            .with_context(|| format!("flushing {}", self.path.display()))?;
+        Ok(std::fs::metadata(&self.path).map_or(0, |m| m.len()))
+    }
+
+    fn finish(mut self) -> anyhow::Result<u64> {
+        self.writer
+            .finish()
+            .with_context(|| format!("finishing {}", self.path.display()))?;
+        drop(self.writer);
+        Ok(std::fs::metadata(&self.path).map_or(0, |m| m.len()))
+    }
+}
+
+fn stats_json(
+    counters: &Counters,
+    file_index: u32,
+    json_bytes: u64,
+    file_bytes: u64,
+    last: bool,
+) -> Vec<u8> {
+    let mut per_topic = serde_json::Map::new();
+    for (i, t) in BUS_TOPICS.iter().enumerate() {
+        let c = &counters.topics[i];
+        per_topic.insert(
+            t.to_string(),
+            serde_json::json!({
+                "received": c.received.load(Ordering::Relaxed),
+                "gaps": c.gaps.load(Ordering::Relaxed),
+                "queue_drops": c.queue_drops.load(Ordering::Relaxed),
+                "written": c.written.load(Ordering::Relaxed),
+            }),
+        );
+    }
+    serde_json::json!({
+        "time_ns": monotonic_ns(),
+        "file_index": file_index,
+        "topics": per_topic,
+        "drops": counters.drops(),
+        "json_bytes": json_bytes,
+        "file_bytes": file_bytes,
+        "final": last,
+    })
+    .to_string()
+    .into_bytes()
+}
+
+/// Runs until `stop` is set and the queue is empty. Returns the files written.
+pub fn run(
+    opts: &WriterOptions,
+    mut queue: rtrb::Consumer<Sample>,
+    counters: &Counters,
+    stop: &AtomicBool,
+) -> anyhow::Result<WriterSummary> {
+    let unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let mut summary = WriterSummary::default();
+    let mut index = 0u32;
+    let first = opts.output.path(index, unix_s);
+    let mut file = McapFile::create(&first, index, opts.zstd_level)?;
+    tracing::info!(file = %first.display(), "recording {} topics", BUS_TOPICS.len());
+    summary.files.push(first);
+    let mut buf = Vec::with_capacity(4096);
+    let mut last_flush = monotonic_ns();
+    let flush_ns = opts.flush_interval.as_nanos() as u64;
+    let mut reported_drops = 0u64;
+    loop {
+        // Read the flag before draining: everything queued before the stop is written.
+        let stopping = stop.load(Ordering::Relaxed);
+        let mut wrote = 0usize;
+        while let Ok(sample) = queue.pop() {
+            buf.clear();
+            sample
+                .write_json(&mut buf)
+                .context("serialising a sample to JSON")?;
+            let i = sample.topic_index();
+            file.write(file.channels[i], sample.header().publish_time_ns, &buf)?;
+            counters.topics[i].written.fetch_add(1, Ordering::Relaxed);
+            summary.messages += 1;
+            summary.json_bytes += buf.len() as u64;
+            wrote += 1;
+            // Keep the flush cadence even under a sustained backlog.
+            if wrote.is_multiple_of(1024) && monotonic_ns().saturating_sub(last_flush) >= flush_ns {
+                break;
+            }
+        }
+        let now = monotonic_ns();
+        if stopping && queue.is_empty() {
+            let stats = stats_json(counters, index, summary.json_bytes, 0, true);
+            file.write(file.stats_channel, now, &stats)?;
+            summary.file_bytes += file.finish()?;
+            break;
+        }
+        if now.saturating_sub(last_flush) >= flush_ns {
+            last_flush = now;
+            let drops = counters.drops();
+            if drops > reported_drops {
+                tracing::warn!(
+                    drops,
+                    new = drops - reported_drops,
+                    "samples lost (sequence gaps or a full writer queue); counted in {STATS_TOPIC}"
+                );
+                reported_drops = drops;
+            }
+            // The stats record goes into the chunk being closed, so a killed file's last
+            // complete chunk carries the counts up to it.
+            let size_before = std::fs::metadata(&file.path).map_or(0, |m| m.len());
+            let stats = stats_json(counters, index, summary.json_bytes, size_before, false);
+            file.write(file.stats_channel, now, &stats)?;
+            let size = file.flush()?;
+            let too_big = opts.rotation.max_bytes.is_some_and(|m| size >= m);
+            let too_old = opts
+                .rotation
+                .max_age
+                .is_some_and(|a| now.saturating_sub(file.opened_ns) >= a.as_nanos() as u64);
+            if too_big || too_old {
+                summary.file_bytes += file.finish()?;
+                index += 1;
+                let next = opts.output.path(index, unix_s);
+                file = McapFile::create(&next, index, opts.zstd_level)?;
+                tracing::info!(file = %next.display(), "rotated");
+                summary.files.push(next);
+            }
+        }
+        if wrote == 0 {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn outputs_name_rotated_files_predictably() {
+        let f = Output::parse(Path::new("/logs/run.mcap"));
+        assert_eq!(f.path(0, 7), PathBuf::from("/logs/run.mcap"));
+        assert_eq!(f.path(2, 7), PathBuf::from("/logs/run-002.mcap"));
+        let d = Output::parse(Path::new("/logs"));
+        assert_eq!(d, Output::Dir(PathBuf::from("/logs")));
+        assert_eq!(d.path(1, 1700), PathBuf::from("/logs/apf-1700-001.mcap"));
+    }
+}
