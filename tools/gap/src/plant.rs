@@ -12,16 +12,27 @@
 //! limit. The PD regulates the actuator angle `q`; what the log records passes through the
 //! backlash play operator (a link that only follows once the actuator has crossed the dead
 //! band) and the calibration offset. Joints are independent: a hung leg has no contact.
+//!
+//! The actuator part is not re-implemented here: [`simulate`] steps the simulator's
+//! [`sim::joint::Joint`] and adds the delayed, interpolated desired angle, the backlash and
+//! the offset around it.
 
 use std::collections::BTreeMap;
 use std::ops::Range;
 
-/// Width of the `tanh` Coulomb-friction smoothing, rad/s (fixed by the model definition).
-pub const FRICTION_SMOOTHING_RAD_S: f64 = 0.05;
+use sim::joint::{ActuatorCommand, Joint, JointParams, JointState};
 
-/// Largest integration step used by default, seconds. The integrator is second order:
-/// dividing the step by eight changes a response by a few micro-radians RMS, far below
-/// encoder resolution (see the `integration_converges` test).
+/// Width of the `tanh` Coulomb-friction smoothing, rad/s (fixed by the model definition).
+pub const FRICTION_SMOOTHING_RAD_S: f64 = sim::joint::FRICTION_SMOOTHING_RAD_S;
+
+/// Largest integration step used by default, seconds. The integrator is second order: on
+/// smooth sines with friction a 1 ms step differs from an eight times finer one by a few
+/// µrad RMS (`integration_converges`); with steps into the torque limit and Coulomb friction
+/// crossing zero speed, by about 40 µrad RMS from the simulator at 0.1 ms
+/// (`is_the_simulators_joint_with_delay_friction_gravity_and_torque_limit`). That is a
+/// fifth of the smallest sensor noise the self-check simulates (0.2 mrad) and below its
+/// finest encoder step; 0.5 ms would cut it to about 10 µrad at twice the fitting time
+/// (measured with the `diagnose` bench: 3.7 s → 8.7 s on a loaded 2-core machine).
 pub const DEFAULT_MAX_STEP_S: f64 = 0.001;
 
 /// Every parameter of one joint's model, as named in `PLANT.toml` and in the report.
@@ -570,12 +581,39 @@ impl Interp<'_> {
     }
 }
 
+/// The simulator's actuator parameters for `model`: no torque-speed falloff, no command delay
+/// (the gap plant's delay acts on the continuous desired angle, see [`simulate`]), the PD at
+/// `rate_hz`, steps of at most `step_s`.
+pub fn actuator_params(model: &JointModel, rate_hz: f64, step_s: f64) -> JointParams {
+    JointParams {
+        armature_kgm2: model.inertia_kgm2,
+        damping_nms_per_rad: model.damping_nms_per_rad,
+        friction_nm: model.friction_nm,
+        gravity_nm: model.gravity_nm,
+        torque_limit_nm: model.torque_limit_nm,
+        full_torque_speed_rad_s: 0.0,
+        no_load_speed_rad_s: f64::INFINITY,
+        velocity_limit_rad_s: model.velocity_limit_rad_s,
+        torque_gain: model.gain,
+        delay_s: 0.0,
+        pd_rate_hz: rate_hz,
+        max_step_s: step_s,
+    }
+}
+
 /// Simulate one joint over the samples `range` of a recording's time axis.
+///
+/// The actuator is the simulator's own ([`sim::joint::Joint`], the model the gantry simulator
+/// runs); this function adds what is particular to the gap plant around it: the desired angle
+/// linearly interpolated and delayed by `d` (any value, not only whole PD ticks), the
+/// backlash play between the regulated and the recorded angle, and the calibration offset.
 ///
 /// `t_s`/`q_des_rad` are the whole recording (the delayed desired angle may reach back before
 /// the segment). `out_q_rad` receives the recorded angle at each sample of `range`;
 /// `out_tau_nm`, when given, the PD torque command held at each sample. The PD ticks start at
-/// the segment's first sample. Never panics on short input: an empty range writes nothing.
+/// the segment's first sample. Never panics on short input: an empty range writes nothing. A
+/// model the actuator refuses (a non-positive inertia, say) writes infinities, so a fit never
+/// prefers it.
 #[allow(clippy::too_many_arguments)] // one flat call on the fitting hot path
 pub fn simulate(
     model: &JointModel,
@@ -595,15 +633,19 @@ pub fn simulate(
     let m = model;
     let n_sub = m.substeps(rate_hz, max_step_s);
     let h = 1.0 / (rate_hz * n_sub as f64);
-    let inv_j = 1.0 / m.inertia_kgm2;
-    let eps = FRICTION_SMOOTHING_RAD_S;
     let half_w = 0.5 * m.backlash_rad.max(0.0);
     let vlim = m.velocity_limit_rad_s;
-    let tlim = m.torque_limit_nm;
     let t0 = t_s[range.start];
     let mut y = init.recorded_q_rad - m.offset_rad;
-    let mut q = y + half_w * init.direction.clamp(-1.0, 1.0);
-    let mut v = init.dq_rad_s.clamp(-vlim, vlim);
+    let start = JointState {
+        q_rad: y + half_w * init.direction.clamp(-1.0, 1.0),
+        dq_rad_s: init.dq_rad_s.clamp(-vlim, vlim),
+        ..JointState::default()
+    };
+    let Ok(mut joint) = Joint::new(actuator_params(m, rate_hz, h), start) else {
+        out_q_rad[..n_out].fill(f64::INFINITY);
+        return;
+    };
     let mut desired = Interp {
         t: t_s,
         x: q_des_rad,
@@ -614,33 +656,27 @@ pub fn simulate(
     let mut step: u64 = 0;
     let mut time = t0;
     while next < n_out {
-        let qd = desired.at(time - m.delay_s);
-        let tau_cmd = m.kp_nm_per_rad * (qd - q) - m.kd_nms_per_rad * v;
-        if step == 0
-            && let Some(tau) = out_tau_nm.as_deref_mut()
-            && !tau.is_empty()
-        {
-            tau[0] = tau_cmd;
-        }
-        let tau_act = (m.gain * tau_cmd).clamp(-tlim, tlim);
+        // The command reaching the actuator at this PD tick; the joint's PD samples it at the
+        // first substep and holds its torque over the tick.
+        let command = ActuatorCommand::pd(
+            desired.at(time - m.delay_s),
+            m.kp_nm_per_rad,
+            m.kd_nms_per_rad,
+        );
         for _ in 0..n_sub {
             let (y_prev, t_prev) = (y, time);
-            let th = (v / eps).tanh();
-            let force = tau_act
-                - m.damping_nms_per_rad * v
-                - m.friction_nm * th
-                - m.gravity_nm * (q + 0.5 * h * v).sin();
-            // Linearised trapezoidal rule in the velocity terms (second order, A-stable): the
-            // tanh friction is stiff near zero speed.
-            let dfdv = m.damping_nms_per_rad + m.friction_nm * (1.0 - th * th) / eps;
-            let v_old = v;
-            v += h * force * inv_j / (1.0 + 0.5 * h * dfdv * inv_j);
-            v = v.clamp(-vlim, vlim);
-            q += 0.5 * h * (v_old + v);
+            joint.step(h, &command);
+            let q = joint.state().q_rad;
             if q - y > half_w {
                 y = q - half_w;
             } else if y - q > half_w {
                 y = q + half_w;
+            }
+            if step == 0
+                && let Some(tau) = out_tau_nm.as_deref_mut()
+                && !tau.is_empty()
+            {
+                tau[0] = joint.state().tau_cmd_nm;
             }
             step += 1;
             time = t0 + step as f64 * h;
@@ -650,7 +686,7 @@ pub fn simulate(
                 if let Some(tau) = out_tau_nm.as_deref_mut()
                     && next < tau.len()
                 {
-                    tau[next] = tau_cmd;
+                    tau[next] = joint.state().tau_cmd_nm;
                 }
                 next += 1;
             }
@@ -856,5 +892,89 @@ q_max = 0.5
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
         assert!(max_dev <= 0.5 * w + 1e-9 && max_dev > 0.4 * w, "{max_dev}");
+    }
+
+    /// Drives the simulator's joint the way the gantry simulator does: the command changes
+    /// at each PD tick and waits out the actuator's own delay line (`delay_s` = whole ticks),
+    /// and the joint is read at the sample times, slicing time however the events fall.
+    fn run_simulator(m: &JointModel, rate_hz: f64, step_s: f64, t: &[f64], qd: &[f64]) -> Vec<f64> {
+        let params = JointParams {
+            delay_s: m.delay_s,
+            ..actuator_params(m, rate_hz, step_s)
+        };
+        let mut joint = Joint::new(params, JointState::at(qd[0])).unwrap();
+        let pd = |x: f64| ActuatorCommand::pd(x, m.kp_nm_per_rad, m.kd_nms_per_rad);
+        // Before the recording the desired angle was its first sample (as `simulate` assumes).
+        joint.reset(JointState::at(qd[0]), pd(qd[0]));
+        let tick = 1.0 / rate_hz;
+        let mut interp = Interp { t, x: qd, i: 0 };
+        let mut out = vec![qd[0]];
+        let (mut now, mut k) = (t[0], 0u64);
+        for &ts in &t[1..] {
+            while now < ts - 1e-12 {
+                let next_tick = t[0] + (k + 1) as f64 * tick;
+                let until = next_tick.min(ts);
+                // The command current since the last tick (sent at that tick's time).
+                let tick_time = t[0] + k as f64 * tick;
+                joint.step(until - now, &pd(interp.at(tick_time)));
+                now = until;
+                if until >= next_tick - 1e-12 {
+                    k += 1;
+                }
+            }
+            out.push(joint.state().q_rad);
+        }
+        out
+    }
+
+    #[test]
+    fn is_the_simulators_joint_with_delay_friction_gravity_and_torque_limit() {
+        // Sine segments and steps: the steps drive the 6 N·m torque limit, the sines cross
+        // zero speed (friction), gravity pulls throughout.
+        let (t, mut qd) = sine_input(6.0, 1.5);
+        for (i, x) in qd.iter_mut().enumerate() {
+            if (400..800).contains(&i) {
+                *x = if (i / 100) % 2 == 0 { 0.4 } else { -0.2 };
+            }
+        }
+        let m = knee()
+            .with(ParamKey::Friction, 0.8)
+            .with(ParamKey::TorqueLimit, 6.0)
+            .with(ParamKey::Delay, 0.012); // six PD ticks at 500 Hz
+        let rate = 500.0;
+        let ours = run(&m, DEFAULT_MAX_STEP_S, &t, &qd);
+        // The same step: the same trajectory up to rounding. With two 1 ms substeps per 2 ms
+        // tick every 5 ms sample falls on a substep boundary, so the simulator, sliced at
+        // ticks and samples, takes exactly the steps `simulate` takes.
+        let n_sub = m.substeps(rate, DEFAULT_MAX_STEP_S);
+        assert_eq!(n_sub, 2);
+        let same = run_simulator(&m, rate, 1.0 / (rate * n_sub as f64), &t, &qd);
+        let worst = ours
+            .iter()
+            .zip(&same)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "same step: {worst} rad apart");
+        // The simulator's own fine step (0.1 ms): within integration tolerance (measured
+        // 40 µrad RMS; see DEFAULT_MAX_STEP_S), below the finest encoder step the self-check
+        // simulates (48 µrad). A finer gap step converges on the simulator.
+        let fine = run_simulator(&m, rate, 1e-4, &t, &qd);
+        let d = rms_diff(&ours, &fine);
+        assert!(d < 6e-5, "simulator at 0.1 ms: {d} rad RMS apart");
+        let d = rms_diff(&run(&m, DEFAULT_MAX_STEP_S / 4.0, &t, &qd), &fine);
+        assert!(
+            d < 6e-6,
+            "gap at 0.25 ms vs simulator at 0.1 ms: {d} rad RMS apart"
+        );
+        // And the comparison has teeth: the torque limit and the delay both matter here.
+        let unlimited = run(
+            &m.with(ParamKey::TorqueLimit, 90.0),
+            DEFAULT_MAX_STEP_S,
+            &t,
+            &qd,
+        );
+        let undelayed = run(&m.with(ParamKey::Delay, 0.0), DEFAULT_MAX_STEP_S, &t, &qd);
+        assert!(rms_diff(&ours, &unlimited) > 1e-3);
+        assert!(rms_diff(&ours, &undelayed) > 1e-3);
     }
 }
