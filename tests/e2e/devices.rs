@@ -33,6 +33,11 @@ struct DeviceSet {
 
 impl DeviceSet {
     fn start(tag: &str) -> DeviceSet {
+        Self::start_with(tag, &[], false)
+    }
+
+    /// With extra arguments for the simulator; sensing also reads `DIR/joystick` if asked.
+    fn start_with(tag: &str, sim_args: &[&str], joystick: bool) -> DeviceSet {
         let root = unique_root(tag);
         let dir = tempfile::tempdir().unwrap();
         let sim = ChildGuard::spawn(
@@ -43,22 +48,24 @@ impl DeviceSet {
                 .arg("--dev-dir")
                 .arg(dir.path())
                 // A safety net should the test die without stopping it.
-                .args(["--duration", "120"]),
+                .args(["--duration", "120"])
+                .args(sim_args),
         )
         .unwrap();
         let ready = dir.path().join("ready");
         wait_for(WATCHDOG, || ready.exists().then_some(()))
             .expect("watchdog: apf-sim never wrote DIR/ready");
-        let sensing = ChildGuard::spawn(
-            Command::new(SERVICE)
-                .env("APF_BUS", &root)
-                .env("RUST_LOG", "warn")
-                .arg("sensing")
-                .arg("--imu")
-                .arg(dir.path().join("imu"))
-                .args(["--duration", "120"]),
-        )
-        .unwrap();
+        let mut cmd = Command::new(SERVICE);
+        cmd.env("APF_BUS", &root)
+            .env("RUST_LOG", "warn")
+            .arg("sensing")
+            .arg("--imu")
+            .arg(dir.path().join("imu"))
+            .args(["--duration", "120"]);
+        if joystick {
+            cmd.arg("--joystick").arg(dir.path().join("joystick"));
+        }
+        let sensing = ChildGuard::spawn(&mut cmd).unwrap();
         DeviceSet {
             root,
             dir,
@@ -85,7 +92,7 @@ impl DeviceSet {
                 String::from_utf8_lossy(&out.stderr)
             );
         }
-        for name in ["imu", "board", "ready"] {
+        for name in ["imu", "board", "joystick", "ready"] {
             assert!(!exists(&self.dir.path().join(name)), "{name} left behind");
         }
     }
@@ -358,5 +365,46 @@ fn a_commanded_knee_step_comes_back_in_the_joint_feedback_with_the_modelled_dyna
         imu_after.header.seq
     );
     drop(board);
+    set.stop();
+}
+
+#[test]
+fn joystick_events_scripted_in_the_simulator_are_published_by_sensing() {
+    // The shipped simulator config with its joystick on: enable pressed at 0.3 s, the left
+    // stick pushed fully forward at 0.4 s (default mapping: button 0, axis 1 inverted).
+    let shipped = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../services/sim/sim.toml"
+    ))
+    .unwrap();
+    let events = "[[joystick.events]]\nt_s = 0.3\nkind = \"button\"\nnumber = 0\nvalue = 1\n\
+                  [[joystick.events]]\nt_s = 0.4\nkind = \"axis\"\nnumber = 1\nvalue = -32767\n\n";
+    let config = shipped
+        .replacen(
+            "[joystick]\nenabled = false",
+            "[joystick]\nenabled = true",
+            1,
+        )
+        .replacen("\n[faults]", &format!("\n{events}[faults]"), 1);
+    assert!(config.contains("enabled = true") && config.contains("t_s = 0.4"));
+    let cfg_dir = tempfile::tempdir().unwrap();
+    let cfg = cfg_dir.path().join("sim.toml");
+    std::fs::write(&cfg, config).unwrap();
+    let set = DeviceSet::start_with("dev-joy", &["--config", cfg.to_str().unwrap()], true);
+    assert!(exists(&set.dev("joystick")), "apf-sim made no DIR/joystick");
+    let bus = Bus::new(&set.root, "e2e-devices").unwrap();
+    let joy = bus.joystick().unwrap().subscriber(512).unwrap();
+    let s = wait_for(WATCHDOG, || {
+        while let Some(s) = joy.recv().unwrap() {
+            if s.connected == 1 && s.buttons & buttons::ENABLE != 0 && s.vx_m_s > 0.9 {
+                return Some(s);
+            }
+        }
+        None
+    })
+    .expect("watchdog: enable held and full forward never published");
+    assert!((s.vx_m_s - 1.0).abs() < 1e-6, "{s:?}");
+    assert_eq!((s.vy_m_s, s.yaw_rate_rad_s), (0.0, 0.0));
+    assert_eq!(s.header.publisher, PublisherId::SENSING);
     set.stop();
 }
