@@ -1144,7 +1144,12 @@ fn where_text(
             100.0 * frac
         ));
     }
-    parts.push(format!("real lags nominal by {:.1} ms", 1000.0 * lag_s));
+    let lag_ms = (10_000.0 * lag_s).round() / 10.0 + 0.0;
+    parts.push(if lag_ms < 0.0 {
+        format!("real leads nominal by {:.1} ms", -lag_ms)
+    } else {
+        format!("real lags nominal by {lag_ms:.1} ms")
+    });
     if effects.is_empty() {
         parts.push("no effect in the library explains it".into());
     } else {

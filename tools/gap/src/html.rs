@@ -54,18 +54,23 @@ fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
     out
 }
 
-fn fmt_tick(v: f64) -> String {
-    let a = v.abs();
-    if a == 0.0 {
-        "0".into()
-    } else if a >= 100.0 {
-        format!("{v:.0}")
-    } else if a >= 1.0 {
-        format!("{v:.1}")
-    } else if a >= 0.01 {
-        format!("{v:.3}")
-    } else {
-        format!("{v:.1e}")
+/// Labels for a row of ticks, all with the same number of decimals (the fewest that show
+/// every tick exactly), so an axis reads 0.0, 0.2, 0.4 rather than 0, 0.200, 0.400.
+fn fmt_ticks(ticks: &[f64]) -> Vec<String> {
+    let scale = ticks.iter().fold(0.0f64, |m, t| m.max(t.abs()));
+    let exact = |d: usize| {
+        let k = 10f64.powi(d as i32);
+        ticks
+            .iter()
+            .all(|t| ((t * k).round() / k - t).abs() <= 1e-9 * scale.max(1e-300))
+    };
+    match (0..=6).find(|&d| exact(d)) {
+        Some(d) => ticks
+            .iter()
+            // `+ 0.0` turns −0 into 0.
+            .map(|t| format!("{:.*}", d, t + 0.0))
+            .collect(),
+        None => ticks.iter().map(|t| format!("{t:.1e}")).collect(),
     }
 }
 
@@ -114,32 +119,39 @@ impl Axes {
         let xt: Vec<f64> = if xl.is_empty() {
             Vec::new()
         } else if logx {
-            [0.3, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0]
+            [0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 7.0, 10.0]
                 .into_iter()
                 .filter(|v| *v >= a.x0 && *v <= a.x1)
                 .collect()
         } else {
             nice_ticks(a.x0, a.x1, 6)
         };
-        for t in xt {
+        let labels = if logx {
+            // Log ticks each take their own fewest decimals: 0.3, 0.5, 1, 2.
+            xt.iter().map(|t| fmt_ticks(&[*t]).remove(0)).collect()
+        } else {
+            fmt_ticks(&xt)
+        };
+        for (t, label) in xt.into_iter().zip(labels) {
             let x = a.px(t);
             let _ = write!(
                 a.svg,
                 "<line x1='{x:.1}' y1='{py0}' x2='{x:.1}' y2='{py1}' stroke='#eee'/>\
                  <text x='{x:.1}' y='{}' text-anchor='middle'>{}</text>",
                 py0 + 14.0,
-                fmt_tick(t)
+                label
             );
         }
-        for t in nice_ticks(a.y0, a.y1, 5) {
-            let y = a.py(t);
+        let yt = nice_ticks(a.y0, a.y1, 5);
+        for (t, label) in yt.iter().zip(fmt_ticks(&yt)) {
+            let y = a.py(*t);
             let _ = write!(
                 a.svg,
                 "<line x1='{px0}' y1='{y:.1}' x2='{px1}' y2='{y:.1}' stroke='#eee'/>\
                  <text x='{}' y='{:.1}' text-anchor='end'>{}</text>",
                 px0 - 4.0,
                 y + 4.0,
-                fmt_tick(t)
+                label
             );
         }
         let _ = write!(
@@ -357,9 +369,15 @@ fn error_strip(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis
             (0.0, top.max(1e-6)),
             false,
             &format!(
-                "{}: error over the {} recording (shaded: held out)",
+                "{}: error over the {}",
                 j.name,
-                if ri == 0 { "fit" } else { "held-out" }
+                if ri > 0 {
+                    "held-out recording"
+                } else if d.blocks.iter().any(|(b, held)| *held && b.rec == ri) {
+                    "fit recording (shaded: held-out blocks)"
+                } else {
+                    "fit recording"
+                }
             ),
             "t [s]",
             "|error| [rad]",
@@ -560,7 +578,8 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
             j.heldout_rms.1,
             j.heldout_rms.2,
             j.noise_rad,
-            1000.0 * j.lag_s
+            // Rounded first, then `+ 0.0`: a lag of −0.01 ms prints as 0.0, not −0.0.
+            (10_000.0 * j.lag_s).round() / 10.0 + 0.0
         );
     }
     h.push_str("</table>");
@@ -605,6 +624,14 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
                     "no: held-out error did not fall enough"
                 }
             );
+        }
+        if j.steps.is_empty() {
+            h.push_str(if j.screen.is_empty() {
+                "<tr><td colspan='5'>none: the fit error is already at the noise floor</td></tr>"
+            } else {
+                "<tr><td colspan='5'>none: no effect alone lowered the fit error meaningfully, \
+                 so none was tried on held-out data</td></tr>"
+            });
         }
         h.push_str("</table></div>");
     }

@@ -9,15 +9,8 @@ use crate::excite::{ExciteConfig, JointRange, excitation};
 use crate::plant::{InitialState, JointModel, JointSpec, ParamKey, Plant, Spec, simulate};
 use crate::rng::Rng;
 
-/// The robot's joints, in the project's order.
-pub const ROBOT_JOINTS: [&str; 6] = [
-    "l_hip_abad",
-    "l_hip_pitch",
-    "l_knee",
-    "r_hip_abad",
-    "r_hip_pitch",
-    "r_knee",
-];
+/// The robot's joints, in the project's order (the names the logger's CSV export uses).
+pub const ROBOT_JOINTS: [&str; 6] = shm_types::JOINT_NAMES;
 
 /// Size of the generated data.
 #[derive(Debug, Clone, PartialEq)]
