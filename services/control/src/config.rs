@@ -63,6 +63,11 @@ pub struct ControlConfig {
     /// Budget on the action delay (command written − observation sample time), percentile 100
     /// (every action), ms. An action older than this at its first use is never applied.
     pub action_delay_budget_ms: f64,
+    /// Time allowed from the tick's wake-up to the command write, ms: an action is judged
+    /// against the action-delay budget as if it were written this much after the tick woke,
+    /// so one that would cross the budget during the tick's own work is not applied either.
+    /// Keep it above the `control_compute` stage's maximum.
+    pub action_write_margin_ms: f64,
     /// Budget on the inference latency at p99, ms.
     pub inference_budget_ms: f64,
     /// Budget on the control loop's wake-up lateness at p99, ms.
@@ -118,6 +123,7 @@ impl Default for ControlConfig {
             tilt_limit_deg: 45.0,
             motor_silent_frames: 5,
             action_delay_budget_ms: 20.0,
+            action_write_margin_ms: 1.0,
             inference_budget_ms: 12.0,
             control_jitter_budget_ms: 0.1,
             auto_enable: true,
@@ -209,6 +215,16 @@ impl ControlConfig {
         positive("stale_imu_ms", self.stale_imu_ms)?;
         positive("tilt_limit_deg", self.tilt_limit_deg as f64)?;
         positive("action_delay_budget_ms", self.action_delay_budget_ms)?;
+        positive("action_write_margin_ms", self.action_write_margin_ms)?;
+        if self.action_write_margin_ms >= self.action_delay_budget_ms {
+            return Err(err(
+                "action_write_margin_ms",
+                format!(
+                    "must be below action_delay_budget_ms ({})",
+                    self.action_delay_budget_ms
+                ),
+            ));
+        }
         positive("inference_budget_ms", self.inference_budget_ms)?;
         positive("control_jitter_budget_ms", self.control_jitter_budget_ms)?;
         if self.motor_silent_frames == 0 {

@@ -263,7 +263,15 @@ impl SafetyMachine {
                     let done = Self::age_ms(now, self.since_ns) >= self.cfg.stand_up_s * 1e3;
                     if done {
                         // Enter policy once a fresh, valid action is there; hold the pose
-                        // until then.
+                        // until then. Actions computed during stand-up and now too old to
+                        // apply are passed over without counting: nobody was waiting on them.
+                        if let Some(a) = inp.action
+                            && Self::age_ms(now, a.header.sample_time_ns)
+                                + self.cfg.action_write_margin_ms
+                                > self.cfg.action_delay_budget_ms
+                        {
+                            self.last_action_seq = (a.policy_id, a.header.seq);
+                        }
                         match self.judge_action(inp, &mut faults) {
                             ActionVerdict::Apply(a) => {
                                 self.enter(SafetyState::Policy, StateReason::StandUpDone, now);
@@ -335,7 +343,9 @@ impl SafetyMachine {
                 self.counters.stale_actions += 1;
                 return self.stale_or_hold(now, faults);
             }
-            if Self::age_ms(now, a.header.sample_time_ns) > self.cfg.action_delay_budget_ms {
+            if Self::age_ms(now, a.header.sample_time_ns) + self.cfg.action_write_margin_ms
+                > self.cfg.action_delay_budget_ms
+            {
                 // Never applied: computed from data older than the policy was trained for.
                 self.counters.too_old_actions += 1;
                 return self.stale_or_hold(now, faults);
@@ -552,6 +562,21 @@ mod tests {
             assert_eq!(s.m.reason(), reason);
             assert_eq!(d.demand, Demand::Damping);
         }
+    }
+
+    #[test]
+    fn an_action_that_would_cross_the_budget_during_the_tick_is_not_applied() {
+        let mut s = to_policy();
+        let applied = s.m.counters().applied_actions;
+        // 19.5 ms old at wake-up: within 20 ms, but not with the 1 ms write margin.
+        s.run(30, true, |i| {
+            if let Some(a) = i.action.as_mut() {
+                a.header.sample_time_ns = i.now_ns - 19_500_000;
+                a.header.publish_time_ns = i.now_ns;
+            }
+        });
+        assert_eq!(s.m.counters().applied_actions, applied);
+        assert!(s.m.counters().too_old_actions >= 1);
     }
 
     #[test]

@@ -113,9 +113,9 @@ pub fn projected_gravity(q_wxyz: [f32; 4]) -> [f32; 3] {
     g.to_array()
 }
 
-/// Entry point of the process, from command-line arguments (without the program name).
+/// Entry point of the process, from its command line (program name first, as `std::env::args`).
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
-    let args = Args::try_parse_from(std::iter::once("apf-control".to_string()).chain(args))?;
+    let args = Args::try_parse_from(args)?;
     let mut cfg = match &args.config {
         Some(p) => ControlConfig::load(p)?,
         None => ControlConfig::default(),
@@ -218,7 +218,15 @@ pub fn run<A: Actuators>(
     let mut last_policy: u32 = 0;
     let mut swaps: u64 = 0;
     let mut shutdown_since: Option<u64> = None;
-    let mut status = ControlStatus::default();
+    // The first status says where the machine starts (passive), before any input arrives.
+    let mut status = ControlStatus {
+        state: machine.state() as u32,
+        reason: machine.reason() as u32,
+        state_since_ns: machine.since_ns(),
+        ..Default::default()
+    };
+
+    let _ = status_pub.publish(status, now);
 
     loop {
         let tick = lp.wait_next();

@@ -40,8 +40,24 @@ pub fn open_serial(
 /// side (the pty master) is what a simulator writes into; `host_side_path` is what a driver
 /// opens as if it were `/dev/ttyUSB0`. Keep `host_side` open until the driver has opened the
 /// path, or drop it right away if the driver uses it directly.
+///
+/// Both ends are close-on-exec: a child process started later must not inherit the master,
+/// or the driver would never see the device hang up when the simulator closes it.
 pub fn pty_pair() -> Result<(TTYPort, String, TTYPort), serialport::Error> {
     let (master, slave) = TTYPort::pair()?;
+    for fd in [
+        std::os::fd::AsRawFd::as_raw_fd(&master),
+        std::os::fd::AsRawFd::as_raw_fd(&slave),
+    ] {
+        // SAFETY: fcntl on descriptors this function owns; F_SETFD takes no pointers.
+        let rc = unsafe { libc::fcntl(fd, libc::F_SETFD, libc::FD_CLOEXEC) };
+        if rc != 0 {
+            return Err(serialport::Error::new(
+                serialport::ErrorKind::Io(std::io::ErrorKind::Other),
+                "cannot set close-on-exec on the pty",
+            ));
+        }
+    }
     let path = serialport::SerialPort::name(&slave).ok_or_else(|| {
         serialport::Error::new(serialport::ErrorKind::Unknown, "pty slave has no name")
     })?;

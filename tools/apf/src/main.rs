@@ -3,6 +3,7 @@
 //! - `apf up [MANIFEST] [--duration S] [--report FILE.json]`: start the process set (without a
 //!   manifest: the built-in simulated robot), supervise it, print the latency table at the end.
 //! - `apf gap ...`: sim-to-real gap diagnosis.
+//! - `apf log check FILE` / `apf log export FILE ...`: verify and export MCAP recordings.
 //! - `apf doctor`: what this machine grants for real-time work.
 //! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
 //!   starts each child this way, so one `cargo run -p apf` builds everything it needs.
@@ -37,6 +38,9 @@ enum Cmd {
     /// Sim-to-real gap diagnosis.
     #[command(subcommand)]
     Gap(gap::cli::GapCommand),
+    /// Check and export MCAP recordings.
+    #[command(subcommand)]
+    Log(logger::cli::LogCommand),
     /// Check what this machine grants for real-time work.
     Doctor,
     /// Run one service in this process (used by `apf up`).
@@ -84,6 +88,7 @@ fn main() -> std::process::ExitCode {
             Ok(false) => return std::process::ExitCode::from(2),
             Err(e) => Err(e),
         },
+        Cmd::Log(cmd) => logger::cli::run(cmd).map(|_| true),
         Cmd::Doctor => doctor().map(|_| true),
         Cmd::Service { name, args } => services::run(&name, args).map(|_| true),
     };

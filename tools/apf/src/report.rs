@@ -3,7 +3,10 @@
 
 use rt::budget::{Budget, Verdict, gate_snapshots};
 use serde::{Deserialize, Serialize};
-use shm_types::{Bus, ControlStatus, ImuSample, JointState, LatencySnapshot, Subscriber};
+use shm_types::{
+    Bus, ControlStatus, ImuSample, JOINT_NAMES, JointState, LatencySnapshot, SafetyState,
+    Subscriber,
+};
 use std::collections::BTreeMap;
 
 /// One stage's latency, ns.
@@ -75,6 +78,10 @@ pub struct Report {
     pub processes: Vec<ProcessEntry>,
     /// Every budget held.
     pub budgets_ok: bool,
+    /// The last joint positions seen while control was standing up, rad, by joint name (empty
+    /// when it never stood up): where stand-up brought the legs before the policy took over.
+    #[serde(default)]
+    pub stand_up_q_rad: BTreeMap<String, f32>,
 }
 
 /// Watches the bus during a run.
@@ -89,6 +96,7 @@ pub struct Collector {
     states: Vec<StateEntry>,
     imu_crc: u64,
     joint_crc: u64,
+    stand_up_joints: Option<JointState>,
 }
 
 impl core::fmt::Debug for Collector {
@@ -113,6 +121,7 @@ impl Collector {
             states: Vec::new(),
             imu_crc: 0,
             joint_crc: 0,
+            stand_up_joints: None,
         })
     }
 
@@ -142,6 +151,12 @@ impl Collector {
         }
         if let Ok(Some(s)) = self.joints.latest() {
             self.joint_crc = self.joint_crc.max(s.crc_errors as u64);
+            if self
+                .last_status
+                .is_some_and(|l| l.state() == SafetyState::StandUp)
+            {
+                self.stand_up_joints = Some(s);
+            }
         }
     }
 
@@ -185,6 +200,16 @@ impl Collector {
             },
             states: self.states.clone(),
             processes,
+            stand_up_q_rad: self
+                .stand_up_joints
+                .map(|js| {
+                    JOINT_NAMES
+                        .iter()
+                        .zip(js.joints.iter())
+                        .map(|(n, j)| (n.to_string(), j.q_rad))
+                        .collect()
+                })
+                .unwrap_or_default(),
         })
     }
 }

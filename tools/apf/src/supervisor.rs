@@ -159,6 +159,11 @@ impl Supervisor {
             .with_context(|| format!("cannot start process `{}` ({})", spec.name, spec.command))?;
         let pid = child.id();
         self.children[i].child = Some(child);
+        // `<run_dir>/pids/<name>.pid`: what `kill -9` drills and status tools read.
+        let pids = self.run_dir.join("pids");
+        if std::fs::create_dir_all(&pids).is_ok() {
+            let _ = std::fs::write(pids.join(format!("{}.pid", spec.name)), format!("{pid}\n"));
+        }
         Ok(pid)
     }
 

@@ -8,5 +8,5 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    control::service::main_from_args(std::env::args().skip(1).collect())
+    control::service::main_from_args(std::env::args().collect())
 }

@@ -1,0 +1,244 @@
+//! `apf up` end to end: the real binary starts the real process set (sim, sensing, inference,
+//! control) on a private bus, and the run report says what happened. With the sim's fault
+//! switches, a dead IMU link, a silent motor and a killed inference process each end in
+//! damping with the reason recorded.
+//!
+//! The runs share two cores and pin control to core 1, so they go one at a time.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+const APF: &str = env!("CARGO_BIN_EXE_apf");
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn unique_bus(tag: &str) -> String {
+    format!("apf-up-{tag}-{}", std::process::id())
+}
+
+/// The built-in manifest with `sim_args` appended to the sim's arguments.
+fn manifest_with_sim_args(dir: &Path, sim_args: &[&str]) -> PathBuf {
+    let text = include_str!("../manifests/sim.toml");
+    let needle = r#"args = ["--dev-dir", "{run_dir}/dev"]"#;
+    assert!(text.contains(needle), "the sim's args line moved");
+    let extra: String = sim_args.iter().map(|a| format!(", \"{a}\"")).collect();
+    let text = text.replace(
+        needle,
+        &format!(r#"args = ["--dev-dir", "{{run_dir}}/dev"{extra}]"#),
+    );
+    let path = dir.join("manifest.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+struct Run {
+    report: Value,
+    run_dir: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+/// Runs `apf up` for `duration_s`; `during` runs (on this thread) while it is up.
+fn up(tag: &str, manifest: Option<&[&str]>, duration_s: f64, during: impl FnOnce(&Path)) -> Run {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let report = dir.path().join("report.json");
+    let mut cmd = Command::new(APF);
+    cmd.arg("up");
+    if let Some(sim_args) = manifest {
+        cmd.arg(manifest_with_sim_args(dir.path(), sim_args));
+    }
+    cmd.args(["--duration", &duration_s.to_string()])
+        .arg("--report")
+        .arg(&report)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .args(["--bus", &unique_bus(tag)]);
+    let mut child = cmd.spawn().expect("apf starts");
+    during(&run_dir);
+    // Watchdog, not a timing assertion: a hung stop is a failure, however slow the machine.
+    let started = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if started.elapsed() > Duration::from_secs(120) {
+            let _ = child.kill();
+            panic!("apf up did not finish");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    // 0: every budget held; 3: a budget failed (judged, reported). Anything else is an error.
+    let logs = logs_of(&run_dir);
+    assert!(
+        matches!(status.code(), Some(0) | Some(3)),
+        "apf up failed: {status}\n{logs}"
+    );
+    let text =
+        std::fs::read_to_string(&report).unwrap_or_else(|e| panic!("no report ({e})\n{logs}"));
+    Run {
+        report: serde_json::from_str(&text).unwrap(),
+        run_dir,
+        _dir: dir,
+    }
+}
+
+fn logs_of(run_dir: &Path) -> String {
+    let mut out = String::new();
+    if let Ok(rd) = std::fs::read_dir(run_dir.join("logs")) {
+        for e in rd.flatten() {
+            let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+            let tail: Vec<&str> = text.lines().rev().take(15).collect();
+            out.push_str(&format!("--- {}\n", e.path().display()));
+            for l in tail.into_iter().rev() {
+                out.push_str(l);
+                out.push('\n');
+            }
+        }
+    }
+    out
+}
+
+fn states(r: &Value) -> Vec<(f64, String, String)> {
+    r["states"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            (
+                s["t_s"].as_f64().unwrap(),
+                s["state"].as_str().unwrap().to_string(),
+                s["reason"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
+/// The first damping entry after the robot reached policy: (t, reason).
+fn damping_after_policy(r: &Value) -> Option<(f64, String)> {
+    let s = states(r);
+    let policy = s.iter().position(|(_, st, _)| st == "policy")?;
+    s[policy..]
+        .iter()
+        .find(|(_, st, _)| st == "damping")
+        .map(|(t, _, reason)| (*t, reason.clone()))
+}
+
+#[test]
+fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let run = up("nominal", None, 6.0, |_| {});
+    let r = &run.report;
+    let seq: Vec<String> = states(r).into_iter().map(|(_, s, _)| s).collect();
+    let pos = |name: &str| seq.iter().position(|s| s == name);
+    let (p, s, pol) = (pos("passive"), pos("stand_up"), pos("policy"));
+    assert!(
+        p.is_some() && s.is_some() && pol.is_some() && p < s && s < pol,
+        "states {seq:?}"
+    );
+    // Nothing else happened before the orderly stop at the end.
+    let after: Vec<&String> = seq[pol.unwrap() + 1..].iter().collect();
+    assert!(
+        after.iter().all(|s| *s == "damping") && after.len() <= 1,
+        "after policy: {after:?}"
+    );
+    assert!(
+        states(r).last().unwrap().2 == "shutdown" || after.is_empty(),
+        "{:?}",
+        states(r)
+    );
+
+    // Stand-up brought the joints to the stand pose before the (untrained) policy took over.
+    let cfg = control::config::ControlConfig::load(&repo().join("services/control/control.toml"))
+        .unwrap();
+    let q = &r["stand_up_q_rad"];
+    for (j, name) in shm_types::JOINT_NAMES.iter().enumerate() {
+        let got = q[name].as_f64().unwrap_or(f64::NAN);
+        let want = f64::from(cfg.stand_pose_rad[j]);
+        assert!(
+            (got - want).abs() < 0.05,
+            "{name}: {got} rad, stand pose {want} rad"
+        );
+    }
+
+    for stage in [
+        "inference",
+        "action_delay",
+        "control_jitter",
+        "imu_publish",
+        "observation",
+    ] {
+        let n = r["stages"][stage]["count"].as_u64().unwrap_or(0);
+        assert!(n > 0, "stage {stage} has no samples: {}", r["stages"]);
+    }
+    let budgets = r["budgets"].as_array().unwrap();
+    let names: Vec<&str> = budgets
+        .iter()
+        .map(|b| b["name"].as_str().unwrap())
+        .collect();
+    for want in ["inference", "action_delay", "control_jitter"] {
+        assert!(names.contains(&want), "budget {want} not judged: {names:?}");
+    }
+    for b in budgets {
+        assert!(b["observed_ns"].as_u64().unwrap() > 0, "{b}");
+        assert!(b["ok"].is_boolean());
+    }
+    let c = &r["counters"];
+    assert!(c["control_ticks"].as_u64().unwrap() > 1000, "{c}");
+    assert_eq!(c["invalid_actions"], 0, "{c}");
+}
+
+#[test]
+fn a_silent_motor_ends_in_damping_with_the_reason() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // Stand-up takes ~2 s after start; the left knee stops answering at 4 s.
+    let run = up("motor", Some(&["--dead-motor", "2@4"]), 7.0, |_| {});
+    let (_, reason) = damping_after_policy(&run.report)
+        .unwrap_or_else(|| panic!("no damping: {:?}", states(&run.report)));
+    assert_eq!(reason, "motor_fault", "{:?}", states(&run.report));
+}
+
+#[test]
+fn a_dead_imu_link_ends_in_damping_with_the_reason() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let run = up("imu", Some(&["--imu-dropout", "4"]), 7.0, |_| {});
+    let (_, reason) = damping_after_policy(&run.report)
+        .unwrap_or_else(|| panic!("no damping: {:?}", states(&run.report)));
+    assert_eq!(reason, "stale_imu", "{:?}", states(&run.report));
+}
+
+#[test]
+fn a_killed_inference_process_ends_in_damping_with_the_reason() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let run = up("kill", None, 8.0, |run_dir| {
+        // Wait for the inference pid, then for the policy to be driving, then kill -9.
+        let pid_file = run_dir.join("pids/inference.pid");
+        let started = Instant::now();
+        let pid = loop {
+            if let Some(pid) = std::fs::read_to_string(&pid_file)
+                .ok()
+                .and_then(|s| s.trim().parse::<i32>().ok())
+            {
+                break pid;
+            }
+            assert!(
+                started.elapsed() < Duration::from_secs(60),
+                "no inference pid"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        std::thread::sleep(Duration::from_secs(4));
+        // SAFETY: kill(2) with a pid we read from our own child's pid file.
+        let rc = unsafe { libc::kill(pid, libc::SIGKILL) };
+        assert_eq!(rc, 0, "kill -9 {pid}");
+    });
+    let (_, reason) = damping_after_policy(&run.report)
+        .unwrap_or_else(|| panic!("no damping: {:?}", states(&run.report)));
+    assert_eq!(reason, "stale_action", "{:?}", states(&run.report));
+    assert!(run.run_dir.join("logs/inference.log").exists());
+}
