@@ -93,12 +93,19 @@ fn main() {
         threads,
         ..DiagnoseOptions::default()
     };
-    for (label, hidden) in [
-        ("hidden delay", Some(Effect::Delay)),
-        ("hidden friction", Some(Effect::Friction)),
-        ("no effect", None),
+    for (label, hidden, seed) in [
+        ("hidden delay", Some(Effect::Delay), 3),
+        ("hidden friction", Some(Effect::Friction), 3),
+        // The slowest case of `apf gap selftest --cases 3`: a different friction on each
+        // of the six joints, every joint searched and refitted.
+        (
+            "hidden friction on all six joints",
+            Some(Effect::Friction),
+            1,
+        ),
+        ("no effect", None, 3),
     ] {
-        let case = make_case(hidden, 3, &cfg);
+        let case = make_case(hidden, seed, &cfg);
         let mut times = Vec::new();
         for _ in 0..runs {
             let t = Instant::now();

@@ -209,3 +209,36 @@ fn excite_writes_a_trajectory_inside_the_limits() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("[joints.l_knee] needs q_min"));
 }
+
+#[test]
+fn selftest_command_scores_cases_and_reports_by_exit_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let scores = dir.path().join("scores.json");
+    let out = bin()
+        .args(["selftest", "--effect", "offset,none", "--cases", "1"])
+        .args(["--duration", "24", "--joints", "2", "--json"])
+        .arg(&scores)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("selftest: 2 passed, 0 failed"), "{stdout}");
+    let rows: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&scores).unwrap()).unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["hidden"], "offset");
+    assert_eq!(rows[1]["hidden"], "none");
+    assert!(rows.iter().all(|r| r["passed"] == true));
+    assert!(rows[0]["gap_reduction"].as_f64().unwrap() >= 0.6);
+    // An unknown effect name is refused, naming it.
+    let out = bin()
+        .args(["selftest", "--effect", "stiction"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stiction"));
+}
