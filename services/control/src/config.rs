@@ -75,6 +75,15 @@ pub struct ControlConfig {
     /// Leave passive by itself once every input is fresh (the simulator has no operator);
     /// otherwise the joystick's enable button starts the stand-up.
     pub auto_enable: bool,
+    /// Leave damping by itself when it was entered because an input went stale (action,
+    /// joint state, IMU, or an action too old to apply) and every input has been fresh again
+    /// for `recover_hold_s`: damping → stand-up → policy, never straight to policy. E-stop,
+    /// motor faults, tilt, invalid actions and shutdown stay latched whatever this says.
+    /// Default false: on the robot an operator resets damping (mode button); the simulator's
+    /// config turns it on, as the supervisor restarts a crashed input there.
+    pub auto_recover: bool,
+    /// How long every input must be fresh before an automatic recovery, s.
+    pub recover_hold_s: f64,
     /// CPU to pin the control thread to.
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority of the control thread.
@@ -127,6 +136,8 @@ impl Default for ControlConfig {
             inference_budget_ms: 12.0,
             control_jitter_budget_ms: 0.1,
             auto_enable: true,
+            auto_recover: false,
+            recover_hold_s: 1.0,
             cpu: None,
             priority: None,
         }
@@ -227,6 +238,7 @@ impl ControlConfig {
         }
         positive("inference_budget_ms", self.inference_budget_ms)?;
         positive("control_jitter_budget_ms", self.control_jitter_budget_ms)?;
+        positive("recover_hold_s", self.recover_hold_s)?;
         if self.motor_silent_frames == 0 {
             return Err(err("motor_silent_frames", "must be at least 1".into()));
         }

@@ -2,7 +2,8 @@
 //!
 //! - [`config`]: the TOML configuration (rate, drive mode, gains, limits, watchdogs, budgets).
 //! - [`safety`]: the safety state machine (passive → stand-up → policy; damping from
-//!   anywhere, latched) with its watchdogs.
+//!   anywhere, latched or, for stale inputs with `auto_recover`, left through stand-up) with
+//!   its watchdogs.
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
 //! - [`board`]: the motor bus inside the process: the lower board over USB serial.
 //! - [`command`]: the command builder that guarantees nothing non-finite, out of the joint

@@ -3,7 +3,11 @@
 //! Pure logic, driven once per control tick with what the tick observed ([`Inputs`]); it
 //! returns what to command ([`Demand`]) and records every transition with its reason. Damping
 //! is latched: only an operator reset (joystick mode button) returns to passive, and only once
-//! the fault that caused it has cleared.
+//! the fault that caused it has cleared. With `auto_recover` (the simulator's config), damping
+//! entered because an input went stale (a crashed process the supervisor restarts) is left by
+//! itself once every input has been fresh for `recover_hold_s`: damping → stand-up (from where
+//! the joints are) → policy. E-stop, motor faults, tilt, invalid actions and shutdown stay
+//! latched.
 
 use crate::command::Demand;
 use crate::config::ControlConfig;
@@ -82,6 +86,7 @@ pub struct SafetyMachine {
     silent_frames: [u32; JOINT_COUNT],
     last_joint_seq: u64,
     prev_buttons: u32,
+    fresh_since_ns: Option<u64>,
     counters: Counters,
     transitions: Vec<Transition>,
 }
@@ -102,6 +107,7 @@ impl SafetyMachine {
             silent_frames: [0; JOINT_COUNT],
             last_joint_seq: 0,
             prev_buttons: 0,
+            fresh_since_ns: None,
             counters: Counters::default(),
             transitions: vec![Transition {
                 at_ns: now_ns,
@@ -140,6 +146,7 @@ impl SafetyMachine {
         self.state = state;
         self.reason = reason;
         self.since_ns = now_ns;
+        self.fresh_since_ns = None;
         self.transitions.push(Transition {
             at_ns: now_ns,
             state,
@@ -302,7 +309,27 @@ impl SafetyMachine {
                 if pressed & buttons::MODE != 0 && faults == 0 && !inp.shutdown {
                     self.enter(SafetyState::Passive, StateReason::Operator, now);
                     Demand::Passive
+                } else if self.cfg.auto_recover
+                    && Self::recoverable(self.reason)
+                    && faults == 0
+                    && !inp.shutdown
+                    && self.action_fresh(inp)
+                    && let Some(js) = &inp.joint_state
+                {
+                    let since = *self.fresh_since_ns.get_or_insert(now);
+                    if Self::age_ms(now, since) >= self.cfg.recover_hold_s * 1e3 {
+                        for j in 0..JOINT_COUNT {
+                            self.stand_from[j] = js.joints[j].q_rad;
+                        }
+                        // The last applied action belongs to the time before the fault.
+                        self.last_applied_publish_ns = 0;
+                        self.enter(SafetyState::StandUp, StateReason::None, now);
+                        self.stand_up_demand(now)
+                    } else {
+                        Demand::Damping
+                    }
                 } else {
+                    self.fresh_since_ns = None;
                     Demand::Damping
                 }
             }
@@ -312,6 +339,27 @@ impl SafetyMachine {
             new_action,
             faults,
         }
+    }
+
+    /// Damping reasons an automatic recovery may clear: inputs that went stale, which a
+    /// restarted process makes fresh again. Everything else needs an operator.
+    pub fn recoverable(reason: StateReason) -> bool {
+        matches!(
+            reason,
+            StateReason::StaleAction
+                | StateReason::StaleJointState
+                | StateReason::StaleImu
+                | StateReason::ActionTooOld
+        )
+    }
+
+    /// A valid action published within the stale limit is there (checked in damping, where
+    /// actions are not applied).
+    fn action_fresh(&self, inp: &Inputs) -> bool {
+        inp.action.is_some_and(|a| {
+            a.is_valid()
+                && Self::age_ms(inp.now_ns, a.header.publish_time_ns) <= self.cfg.stale_action_ms
+        })
     }
 
     fn stand_up_demand(&self, now: u64) -> Demand {
@@ -625,15 +673,126 @@ mod tests {
         assert_eq!(s.m.state(), SafetyState::Passive);
     }
 
+    fn recovering() -> Sim {
+        let cfg = ControlConfig {
+            auto_recover: true,
+            ..Default::default()
+        };
+        let mut s = Sim::new();
+        s.m = SafetyMachine::new(cfg, 0);
+        s.run(2200, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        s
+    }
+
+    #[test]
+    fn a_stale_input_recovers_through_stand_up_after_the_hold_time() {
+        type Gone = Box<dyn Fn(&mut Inputs)>;
+        let cases: Vec<(StateReason, Gone)> = vec![
+            (StateReason::StaleAction, Box::new(|i| i.action = None)),
+            (
+                StateReason::StaleImu,
+                Box::new(|i| i.imu_sample_ns = Some(0)),
+            ),
+            (
+                StateReason::StaleJointState,
+                Box::new(|i| i.joint_state = None),
+            ),
+        ];
+        for (reason, gone) in cases {
+            let mut s = recovering();
+            // The input is gone for half a second (a crashed process and its restart).
+            s.run(500, true, &gone);
+            assert_eq!(s.m.state(), SafetyState::Damping, "{reason:?}");
+            assert_eq!(s.m.reason(), reason);
+            // Back, but not for the hold time yet: still damping.
+            let back = s.now;
+            s.run(900, true, |_| {});
+            assert_eq!(s.m.state(), SafetyState::Damping, "{reason:?}: held");
+            // A blip restarts the hold.
+            s.run(2, true, &gone);
+            s.run(900, true, |_| {});
+            assert_eq!(s.m.state(), SafetyState::Damping, "{reason:?}: blip");
+            s.run(200, true, |_| {});
+            assert_eq!(s.m.state(), SafetyState::StandUp, "{reason:?}");
+            let t = s.m.since_ns() - back;
+            assert!(t >= 1900 * MS, "{reason:?}: recovered after {} ms", t / MS);
+            // Stand-up, then policy again; never straight from damping to policy.
+            s.run(2100, true, |_| {});
+            assert_eq!(s.m.state(), SafetyState::Policy, "{reason:?}");
+            let states: Vec<_> = s.m.transitions().iter().map(|t| t.state).collect();
+            assert_eq!(
+                &states[states.len() - 3..],
+                [
+                    SafetyState::Damping,
+                    SafetyState::StandUp,
+                    SafetyState::Policy
+                ],
+                "{reason:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn e_stop_motor_fault_tilt_and_invalid_actions_stay_latched_with_auto_recover() {
+        type Fault = Box<dyn Fn(&mut Inputs)>;
+        let cases: Vec<(StateReason, Fault)> = vec![
+            (
+                StateReason::EStopCommand,
+                Box::new(|i| i.estop_command = true),
+            ),
+            (
+                StateReason::MotorFault,
+                Box::new(|i| {
+                    if let Some(js) = i.joint_state.as_mut() {
+                        js.joints[1].status |= joint_status::FAULT;
+                    }
+                }),
+            ),
+            (
+                StateReason::Tilt,
+                Box::new(|i| i.gravity_body = [0.0, -0.8, -0.5]),
+            ),
+            (
+                StateReason::InvalidAction,
+                Box::new(|i| {
+                    if let Some(a) = i.action.as_mut() {
+                        a.flags = action_flags::NON_FINITE;
+                        a.header.seq += 1000;
+                    }
+                }),
+            ),
+        ];
+        for (reason, fault) in cases {
+            let mut s = recovering();
+            s.run(40, true, &fault);
+            assert_eq!(s.m.state(), SafetyState::Damping, "{reason:?}");
+            assert_eq!(s.m.reason(), reason);
+            s.run(3000, true, |_| {});
+            assert_eq!(s.m.state(), SafetyState::Damping, "{reason:?} is latched");
+        }
+    }
+
+    #[test]
+    fn without_auto_recover_a_stale_input_stays_latched() {
+        let mut s = to_policy();
+        s.run(200, true, |i| i.action = None);
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        s.run(3000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(300))]
         /// Over random input sequences: damping is only left through passive, policy is only
         /// entered from stand-up, and a track demand never carries a non-finite target.
         #[test]
         fn random_inputs_never_break_the_state_rules(
-            steps in proptest::collection::vec((0u8..12, any::<bool>(), -3.0f32..3.0), 1..300)
+            steps in proptest::collection::vec((0u8..12, any::<bool>(), -3.0f32..3.0), 1..300),
+            auto_recover in any::<bool>(),
         ) {
-            let mut m = SafetyMachine::new(ControlConfig::default(), 0);
+            let cfg = ControlConfig { auto_recover, recover_hold_s: 0.01, ..Default::default() };
+            let mut m = SafetyMachine::new(cfg, 0);
             let mut now = 0u64;
             let mut seq = 0u64;
             for (kind, flag, x) in steps {
@@ -661,10 +820,19 @@ mod tests {
                     _ => {}
                 }
                 let before = m.state();
+                let before_reason = m.reason();
                 let d = m.step(&inp);
                 let after = m.state();
                 if before == SafetyState::Damping {
-                    prop_assert!(matches!(after, SafetyState::Damping | SafetyState::Passive));
+                    // Left through passive, or (auto-recovery) through stand-up from a
+                    // stale input only.
+                    let recovered = auto_recover
+                        && after == SafetyState::StandUp
+                        && SafetyMachine::recoverable(before_reason);
+                    prop_assert!(
+                        matches!(after, SafetyState::Damping | SafetyState::Passive) || recovered,
+                        "{before:?}({before_reason:?}) -> {after:?}"
+                    );
                 }
                 if after == SafetyState::Policy {
                     prop_assert!(matches!(before, SafetyState::StandUp | SafetyState::Policy));
