@@ -5,6 +5,7 @@
 //!   anywhere, latched or, for stale inputs with `auto_recover`, left through stand-up) with
 //!   its watchdogs.
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
+//! - [`swap`]: the policy hot-swap request (which policy control follows) and its protocol.
 //! - [`board`]: the motor bus inside the process: the lower board over USB serial.
 //! - [`command`]: the command builder that guarantees nothing non-finite, out of the joint
 //!   limits or beyond the torque limit reaches the bus.
@@ -26,3 +27,4 @@ pub mod command;
 pub mod config;
 pub mod safety;
 pub mod service;
+pub mod swap;

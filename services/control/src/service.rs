@@ -8,6 +8,7 @@
 use crate::command::{self, Demand};
 use crate::config::ControlConfig;
 use crate::safety::{Inputs, SafetyMachine};
+use crate::swap::{ActionFilter, SwapRequest};
 use anyhow::Context;
 use clap::Parser;
 use rt::clock::{Clock, MonotonicClock};
@@ -173,6 +174,8 @@ pub fn run<A: Actuators>(
     let imu = bus.imu()?.subscriber(1)?;
     let joystick = bus.joystick()?.subscriber(1)?;
     let actions = bus.policy_action()?.subscriber(8)?;
+    let swap_requests = bus.open::<SwapRequest>()?.subscriber(8)?;
+    let mut filter = ActionFilter::default();
     let mut status_pub = bus.control_status()?.publisher(PublisherId::CONTROL)?;
 
     let mut agg = LatencyAggregator::new();
@@ -242,8 +245,14 @@ pub fn run<A: Actuators>(
         if let Ok(Some(j)) = joystick.latest() {
             joy = j;
         }
+        // Swap requests first: the switch happens at this tick boundary (crate::swap).
+        while let Ok(Some(r)) = swap_requests.recv() {
+            if let Some(a) = filter.request(&r) {
+                action = Some(a);
+            }
+        }
         while let Ok(Some(a)) = actions.recv() {
-            if a.flags & action_flags::SHADOW == 0 {
+            if let Some(a) = filter.offer(a) {
                 action = Some(a);
             }
         }
