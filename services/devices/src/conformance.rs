@@ -529,3 +529,112 @@ pub fn motor_bus_suite<R: MotorBusRig>(rig: &mut R) {
     bus.receive_feedback().expect("reply after silence");
     rig.finish(bus);
 }
+
+// ------------------------------------------------------------------------------ live devices
+
+/// What any live IMU must deliver, whatever it measures: the properties the scripted suites
+/// cannot check because a live device (the simulator, the real HI14M0) cannot follow a
+/// script. Reads `n` samples: every value finite, a unit quaternion, specific force of about
+/// one g at rest, device time strictly increasing by about `period_ms`, host arrival times
+/// increasing, no CRC or framing errors on a clean link. Returns the samples read.
+pub fn imu_live_suite<I: Imu>(
+    imu: &mut I,
+    n: usize,
+    period_ms: u32,
+) -> Vec<crate::imu::ImuReading> {
+    let mut got = Vec::with_capacity(n);
+    for k in 0..n {
+        let r = imu
+            .read_sample()
+            .unwrap_or_else(|e| panic!("sample {k}: {e}"));
+        let s = &r.sample;
+        let finite = s
+            .accel_mps2
+            .iter()
+            .chain(&s.gyro_radps)
+            .chain(&s.quat_wxyz)
+            .all(|v| v.is_finite());
+        assert!(finite, "sample {k} not finite: {s:?}");
+        let norm = s.quat_wxyz.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-3, "sample {k}: |q| = {norm}");
+        let g = s.accel_mps2.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((g - 9.81).abs() < 1.5, "sample {k}: |a| = {g} m/s² at rest");
+        got.push(r);
+    }
+    for w in got.windows(2) {
+        let dt = w[1]
+            .sample
+            .device_time_ms
+            .wrapping_sub(w[0].sample.device_time_ms);
+        assert!(
+            dt >= 1 && dt <= 4 * period_ms.max(1),
+            "device time step {dt} ms (period {period_ms} ms)"
+        );
+        assert!(
+            w[1].host_time_ns >= w[0].host_time_ns,
+            "host time went back"
+        );
+    }
+    let s = imu.link_stats();
+    assert_eq!((s.crc_errors, s.framing_errors), (0, 0), "{s:?}");
+    assert!(s.frames >= n as u64, "{s:?}");
+    got
+}
+
+/// What any live lower board must do: answer each command with feedback that echoes its
+/// sequence number, with finite values and an increasing board clock; refuse (host-side)
+/// commands with a NaN, an infinity or a negative gain without using up a sequence number.
+/// Commands damping only (kp 0), so it is safe on a real robot hung on its gantry.
+pub fn joint_bus_live_suite<B: JointBus>(bus: &mut B, rounds: usize) {
+    let damping = JointCommandFrame {
+        joints: [JointCommand {
+            kd_nm_s_per_rad: 1.0,
+            mode: JointMode::Damping,
+            ..Default::default()
+        }; crate::lower_board::JOINT_COUNT],
+    };
+    let mut last_seq = None;
+    let mut last_board_us = None;
+    for k in 0..rounds {
+        if k == rounds / 2 {
+            let mut nan = damping;
+            nan.joints[1].kd_nm_s_per_rad = f32::NAN;
+            expect_kind(bus.send_command(&nan), ErrorKind::InvalidCommand, "NaN kd");
+            let mut neg = damping;
+            neg.joints[3].kp_nm_per_rad = -2.0;
+            expect_kind(
+                bus.send_command(&neg),
+                ErrorKind::InvalidCommand,
+                "negative kp",
+            );
+        }
+        let seq = bus.send_command(&damping).expect("send");
+        if let Some(prev) = last_seq {
+            assert_eq!(
+                seq,
+                u16::wrapping_add(prev, 1),
+                "sequence numbers must be consecutive"
+            );
+        }
+        last_seq = Some(seq);
+        // The board may still send feedback for the previous command; wait for ours.
+        let r = loop {
+            let r = bus.receive_feedback().expect("feedback");
+            if r.feedback.command_seq == seq {
+                break r;
+            }
+        };
+        for (j, f) in r.feedback.joints.iter().enumerate() {
+            assert!(
+                f.q_rad.is_finite() && f.dq_rad_s.is_finite() && f.tau_nm.is_finite(),
+                "joint {j} not finite: {f:?}"
+            );
+        }
+        if let Some(prev) = last_board_us {
+            assert!(r.feedback.board_time_us > prev, "board clock went back");
+        }
+        last_board_us = Some(r.feedback.board_time_us);
+    }
+    let s = bus.link_stats();
+    assert_eq!((s.crc_errors, s.framing_errors), (0, 0), "{s:?}");
+}

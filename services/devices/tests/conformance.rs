@@ -357,6 +357,42 @@ fn poll_feedback_returns_the_newest_frame_without_waiting() {
     assert_eq!(host.poll_feedback().unwrap(), None);
 }
 
+/// The live suites against the scripted fakes, scripted as a healthy device behaves.
+#[test]
+fn live_suites_pass_against_the_scripted_fakes() {
+    use devices::imu::ImuSample;
+    use devices::lower_board::{JointCommand, JointCommandFrame, JointFeedbackFrame, JointMode};
+    let mut imu = ScriptedImu::new((0..50u32).map(|k| {
+        ImuStep::Sample(ImuSample {
+            accel_mps2: [0.0, 0.0, 9.81],
+            quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+            device_time_ms: 1000 + 2 * k,
+            ..Default::default()
+        })
+    }));
+    conformance::imu_live_suite(&mut imu, 50, 2);
+    imu.done();
+
+    let damping = JointCommandFrame {
+        joints: [JointCommand {
+            kd_nm_s_per_rad: 1.0,
+            mode: JointMode::Damping,
+            ..Default::default()
+        }; 6],
+    };
+    let mut bus = ScriptedJointBus::new((0..20u64).flat_map(|k| {
+        [
+            JointBusStep::ExpectCommand(damping),
+            JointBusStep::Feedback(JointFeedbackFrame {
+                board_time_us: 1000 * (k + 1),
+                ..Default::default()
+            }),
+        ]
+    }));
+    conformance::joint_bus_live_suite(&mut bus, 20);
+    bus.done();
+}
+
 // ---------------------------------------------------------------------------------- joystick
 
 struct ScriptedJoystickRig;

@@ -471,3 +471,14 @@ fn the_scripted_joystick_presses_enable_and_sigterm_cleans_up() {
     }
     assert!(seen.is_some(), "no hang-up after the sim exited");
 }
+
+/// The live conformance suites (what any real IMU and lower board must do) against the
+/// sim-backed devices, through the real drivers.
+#[test]
+fn live_conformance_suites_pass_against_the_sim() {
+    let sim = Sim::start(&[]);
+    let mut imu = sim.imu();
+    devices::conformance::imu_live_suite(&mut imu, 200, 2);
+    let mut board = sim.board();
+    devices::conformance::joint_bus_live_suite(&mut board, 40);
+}
