@@ -3,7 +3,8 @@
 #   - ONNX Runtime (the PyPI wheel `onnxruntime` ships libonnxruntime.so, which the inference
 #     service loads at run time; ort's own download of a prebuilt runtime does not work here),
 #   - numpy and onnx, for services/inference/fixtures/make_fixtures.py,
-#   - mcap, the independent MCAP reader the logger's tests check its files with.
+#   - mcap, the independent MCAP reader the logger's tests check its files with,
+#   - mujoco==3.17.0 (its libmujoco.so, linked by services/sim_mujoco through mujoco-rs).
 # With --with-torch (or APF_SETUP_TORCH=1) it also installs PyTorch, for the TorchScript
 # column of `cargo bench -p inference`. That is about 5 GB (the PyPI wheel pulls the CUDA
 # libraries even on a CPU-only machine), so it is opt-in.
@@ -21,7 +22,7 @@ for arg in "$@"; do
     case "$arg" in
         --with-torch) with_torch=1 ;;
         -h | --help)
-            sed -n '2,12p' "${BASH_SOURCE[0]}"
+            sed -n '2,13p' "${BASH_SOURCE[0]}"
             exit 0
             ;;
         *)
@@ -54,9 +55,25 @@ if [[ "$with_torch" == "1" ]] && ! "$py" -c 'from importlib.metadata import vers
     "$py" -m pip install --quiet --disable-pip-version-check torch
 fi
 
+# MuJoCo for services/sim_mujoco (mujoco-rs 7.0.0+mj-3.17.0 wants exactly this version). Its
+# build script links against a file named `libmujoco.so` in MUJOCO_DYNAMIC_LINK_DIR, which
+# .cargo/config.toml points at $venv/mujoco/lib; the wheel ships only libmujoco.so.3.17.0.
+if ! "$py" -c 'from importlib.metadata import version; assert version("mujoco") == "3.17.0"' 2>/dev/null; then
+    echo "setup.sh: installing mujoco==3.17.0 into $venv"
+    "$py" -m pip install --quiet --disable-pip-version-check "mujoco==3.17.0"
+fi
+mj_so="$(ls "$venv"/lib/python3*/site-packages/mujoco/libmujoco.so.3.17.0 2>/dev/null | head -n 1 || true)"
+if [[ -z "$mj_so" ]]; then
+    echo "setup.sh: mujoco installed but libmujoco.so.3.17.0 not found under $venv" >&2
+    exit 1
+fi
+mkdir -p "$venv/mujoco/lib"
+ln -sfn "$mj_so" "$venv/mujoco/lib/libmujoco.so"
+ln -sfn "$mj_so" "$venv/mujoco/lib/libmujoco.so.3.17.0"
+
 lib="$(ls "$venv"/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so* 2>/dev/null | head -n 1 || true)"
 if [[ -z "$lib" ]]; then
     echo "setup.sh: onnxruntime installed but libonnxruntime.so not found under $venv" >&2
     exit 1
 fi
-echo "setup.sh: ready (ONNX Runtime: $lib)"
+echo "setup.sh: ready (ONNX Runtime: $lib; MuJoCo: $venv/mujoco/lib)"

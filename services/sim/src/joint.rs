@@ -166,6 +166,19 @@ impl JointParams {
         self.torque_limit_nm * ((self.no_load_speed_rad_s - w) / span).clamp(0.0, 1.0)
     }
 
+    /// The torque the motor produces for a PD output `tau_cmd_nm` at speed `dq_rad_s`: torque
+    /// gain, peak-torque clamp, and the torque-speed falloff while motoring. Friction, damping
+    /// and armature are not in it (the joint, or another physics engine, adds those).
+    pub fn motor_torque_nm(&self, tau_cmd_nm: f64, dq_rad_s: f64) -> f64 {
+        let mut tau =
+            (self.torque_gain * tau_cmd_nm).clamp(-self.torque_limit_nm, self.torque_limit_nm);
+        if tau * dq_rad_s > 0.0 {
+            let avail = self.available_torque_nm(dq_rad_s);
+            tau = tau.clamp(-avail, avail);
+        }
+        tau
+    }
+
     /// Commanded delay in whole PD ticks.
     pub fn delay_ticks(&self) -> usize {
         (self.delay_s * self.pd_rate_hz).round() as usize
@@ -308,15 +321,17 @@ impl JointState {
     }
 }
 
-/// Commands waiting out the actuator's delay: one slot per PD tick.
+/// Commands waiting out the actuator's delay: one slot per PD tick. Public so other physics
+/// backends (services/sim_mujoco) delay commands exactly as [`Joint`] does.
 #[derive(Debug, Clone)]
-struct DelayLine {
+pub struct DelayLine {
     slots: Vec<ActuatorCommand>,
     next: usize,
 }
 
 impl DelayLine {
-    fn new(ticks: usize, initial: ActuatorCommand) -> Self {
+    /// A line `ticks` PD ticks long, every slot holding `initial`.
+    pub fn new(ticks: usize, initial: ActuatorCommand) -> Self {
         DelayLine {
             slots: vec![initial; ticks + 1],
             next: 0,
@@ -324,13 +339,14 @@ impl DelayLine {
     }
 
     /// Stores `cmd` and returns the command stored `ticks` pushes ago.
-    fn push_pop(&mut self, cmd: ActuatorCommand) -> ActuatorCommand {
+    pub fn push_pop(&mut self, cmd: ActuatorCommand) -> ActuatorCommand {
         self.slots[self.next] = cmd;
         self.next = (self.next + 1) % self.slots.len();
         self.slots[self.next]
     }
 
-    fn fill(&mut self, cmd: ActuatorCommand) {
+    /// Every slot set to `cmd` (as if it had been sent long ago).
+    pub fn fill(&mut self, cmd: ActuatorCommand) {
         self.slots.fill(cmd);
     }
 }
@@ -441,11 +457,7 @@ impl Joint {
         let s = &mut self.state;
         let inertia = p.armature_kgm2 + load.inertia_kgm2.max(0.0);
         let v = s.dq_rad_s;
-        let mut tau = (p.torque_gain * s.tau_cmd_nm).clamp(-p.torque_limit_nm, p.torque_limit_nm);
-        if tau * v > 0.0 {
-            let avail = p.available_torque_nm(v);
-            tau = tau.clamp(-avail, avail);
-        }
+        let tau = p.motor_torque_nm(s.tau_cmd_nm, v);
         let load_torque = if load.torque_nm.is_finite() {
             load.torque_nm
         } else {

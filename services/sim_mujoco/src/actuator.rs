@@ -1,0 +1,107 @@
+//! The six motors layered on MuJoCo's joints: the gantry simulator's actuator model
+//! ([`sim::joint`]) minus the joint integration. Per MuJoCo step: the command that arrived now
+//! goes into the delay line ([`sim::joint::DelayLine`]), the command leaving it runs the
+//! motor's PD on the measured joint state, and [`sim::joint::JointParams::motor_torque_nm`]
+//! applies torque gain, peak torque and the torque–speed falloff. Armature, viscous damping
+//! and Coulomb friction are MuJoCo's (`armature`, `damping`, `frictionloss` in the MJCF, equal
+//! to `sim.toml`'s `[actuator]` values; a test checks). The motor PD runs at the MuJoCo step
+//! rate (2 kHz), not at `pd_rate_hz`; the velocity clamp is not applied.
+
+use sim::joint::{ActuatorCommand, DelayLine, JointParams, JointParamsError};
+
+use crate::JOINT_COUNT;
+
+/// Six motors with one set of parameters.
+#[derive(Debug, Clone)]
+pub struct Actuators {
+    params: JointParams,
+    lines: [DelayLine; JOINT_COUNT],
+    applied: [ActuatorCommand; JOINT_COUNT],
+    delay_steps: usize,
+}
+
+impl Actuators {
+    /// Motors stepped every `dt_s`: `params.delay_s` becomes a whole number of steps.
+    pub fn new(params: JointParams, dt_s: f64) -> Result<Actuators, JointParamsError> {
+        params.validate()?;
+        let delay_steps = if dt_s > 0.0 {
+            (params.delay_s / dt_s).round() as usize
+        } else {
+            0
+        };
+        Ok(Actuators {
+            params,
+            lines: std::array::from_fn(|_| DelayLine::new(delay_steps, ActuatorCommand::default())),
+            applied: [ActuatorCommand::default(); JOINT_COUNT],
+            delay_steps,
+        })
+    }
+
+    /// The delay in steps.
+    pub fn delay_steps(&self) -> usize {
+        self.delay_steps
+    }
+
+    /// The commands the PDs used in the last step (after the delay).
+    pub fn applied(&self) -> &[ActuatorCommand; JOINT_COUNT] {
+        &self.applied
+    }
+
+    /// Motor torques for this step, N·m: `commands` arrive now, the joints are at `q`, `dq`.
+    pub fn torques(
+        &mut self,
+        commands: &[ActuatorCommand; JOINT_COUNT],
+        q: &[f64; JOINT_COUNT],
+        dq: &[f64; JOINT_COUNT],
+    ) -> [f64; JOINT_COUNT] {
+        std::array::from_fn(|i| {
+            let c = self.lines[i].push_pop(commands[i]);
+            self.applied[i] = c;
+            self.params
+                .motor_torque_nm(c.pd_torque_nm(q[i], dq[i]), dq[i])
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params() -> JointParams {
+        sim::config::SimConfig::shipped().actuator
+    }
+
+    #[test]
+    fn commands_take_effect_after_the_delay() {
+        let mut p = params();
+        p.delay_s = 0.002;
+        let mut a = Actuators::new(p, 0.0005).unwrap();
+        assert_eq!(a.delay_steps(), 4);
+        let cmd = [ActuatorCommand::torque(5.0); JOINT_COUNT];
+        let z = [0.0; JOINT_COUNT];
+        for _ in 0..4 {
+            assert_eq!(a.torques(&cmd, &z, &z), [0.0; JOINT_COUNT]);
+        }
+        assert_eq!(a.torques(&cmd, &z, &z), [5.0; JOINT_COUNT]);
+    }
+
+    #[test]
+    fn torque_is_clamped_and_falls_with_speed_while_motoring() {
+        let p = params();
+        let mut a = Actuators::new(JointParams { delay_s: 0.0, ..p }, 0.0005).unwrap();
+        let cmd = [ActuatorCommand::torque(500.0); JOINT_COUNT];
+        let z = [0.0; JOINT_COUNT];
+        assert_eq!(a.torques(&cmd, &z, &z)[0], p.torque_limit_nm);
+        // Half the no-load speed, motoring: half the torque (falloff from 0 rad/s).
+        let half = [0.5 * p.no_load_speed_rad_s; JOINT_COUNT];
+        let t = a.torques(&cmd, &z, &half)[0];
+        assert!((t - 0.5 * p.torque_limit_nm).abs() < 1e-9, "{t}");
+        // Braking (torque against the motion): full torque.
+        let back = half.map(|v| -v);
+        assert_eq!(a.torques(&cmd, &z, &back)[0], p.torque_limit_nm);
+        // The PD uses the measured state.
+        let pd = [ActuatorCommand::pd(0.5, 30.0, 1.5); JOINT_COUNT];
+        let t = a.torques(&pd, &[0.4; JOINT_COUNT], &[0.2; JOINT_COUNT])[0];
+        assert!((t - (30.0 * 0.1 - 1.5 * 0.2)).abs() < 1e-9, "{t}");
+    }
+}
