@@ -1,0 +1,486 @@
+//! `apf monitor`: watch a running set live from another shell or over SSH.
+//!
+//! It finds the set by bus name (the registry entry `apf up` writes), subscribes to the latency
+//! snapshots and the control status on the bus, reads the sensors' error counters, judges the
+//! budgets of the manifest the set runs (`<run_dir>/manifest.toml`) and samples each process's
+//! CPU and memory from `/proc`. The terminal UI redraws ~10 times a second; `q`, Esc or Ctrl-C
+//! quits. `--once --json` collects for about a second and prints one snapshot instead.
+//!
+//! The monitor only watches: it never publishes, never signals a process, and a monitor that
+//! is slow or killed cannot slow the set (subscribers with safe overflow drop the oldest).
+
+use crate::manifest::Manifest;
+use crate::status::{self, ProcSampler, ProcessRow, RunInfo};
+use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
+use ratatui::layout::{Constraint, Layout};
+use ratatui::style::{Color, Modifier, Style};
+use ratatui::text::{Line, Span};
+use ratatui::widgets::{Block, Borders, Paragraph, Row, Table};
+use rt::budget::{Budget, Verdict, gate_snapshots};
+use serde::Serialize;
+use shm_types::{ControlStatus, ImuSample, JointState, LatencySnapshot, Subscriber};
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+/// One stage as the monitor shows it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StageView {
+    /// Samples so far.
+    pub count: u64,
+    /// Median, ns.
+    pub p50_ns: u64,
+    /// 99th percentile, ns.
+    pub p99_ns: u64,
+    /// 99.9th percentile, ns.
+    pub p999_ns: u64,
+    /// Maximum, ns.
+    pub max_ns: u64,
+    /// Samples per second in the publisher's last interval.
+    pub rate_hz: f64,
+}
+
+/// Counters shown under the tables.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct MonitorCounters {
+    /// Control ticks run.
+    pub control_ticks: u64,
+    /// Control deadlines missed.
+    pub missed_ticks: u64,
+    /// Actions dropped as stale.
+    pub stale_actions: u64,
+    /// Actions dropped as invalid.
+    pub invalid_actions: u64,
+    /// Device frames dropped for bad CRCs (IMU + lower board).
+    pub crc_errors: u64,
+    /// Device frames dropped for bad framing (IMU + lower board).
+    pub framing_errors: u64,
+    /// Policy hot-swaps.
+    pub policy_swaps: u64,
+}
+
+/// The safety state.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SafetyView {
+    /// State name.
+    pub state: String,
+    /// Why it was entered ("" for none).
+    pub reason: String,
+    /// Seconds in this state.
+    pub for_s: f64,
+}
+
+/// Everything one screen shows (and `--once --json` prints).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Snapshot {
+    /// Bus root.
+    pub bus: String,
+    /// The run folder.
+    pub run_dir: String,
+    /// `apf up` still runs.
+    pub up_alive: bool,
+    /// Per-stage latency.
+    pub stages: BTreeMap<String, StageView>,
+    /// Budget verdicts (the running manifest's budgets).
+    pub budgets: Vec<Verdict>,
+    /// Counters.
+    pub counters: MonitorCounters,
+    /// Safety state (none before control published).
+    pub safety: Option<SafetyView>,
+    /// Processes.
+    pub processes: Vec<ProcessRow>,
+}
+
+/// Subscriptions and the latest of everything.
+struct Watcher {
+    info: RunInfo,
+    budgets: Vec<Budget>,
+    budget_note: Option<String>,
+    latency: Subscriber<LatencySnapshot>,
+    status: Subscriber<ControlStatus>,
+    imu: Subscriber<ImuSample>,
+    joints: Subscriber<JointState>,
+    snapshots: BTreeMap<String, LatencySnapshot>,
+    last_status: Option<ControlStatus>,
+    imu_errors: (u64, u64),
+    joint_errors: (u64, u64),
+    sampler: ProcSampler,
+    rows: Vec<ProcessRow>,
+    last_proc_sample: Option<Instant>,
+    _bus: shm_types::Bus,
+}
+
+impl core::fmt::Debug for Watcher {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Watcher")
+            .field("bus", &self.info.bus)
+            .finish()
+    }
+}
+
+impl Watcher {
+    fn attach(bus_root: &str) -> anyhow::Result<Watcher> {
+        let info = status::find_run(bus_root)?;
+        let (budgets, budget_note) = match std::fs::read_to_string(&info.manifest) {
+            Ok(text) => match Manifest::parse(&text, &info.manifest.display().to_string()) {
+                Ok(m) => (m.budgets, None),
+                Err(e) => (Vec::new(), Some(format!("{e:#}"))),
+            },
+            Err(e) => (
+                Vec::new(),
+                Some(format!("cannot read {}: {e}", info.manifest.display())),
+            ),
+        };
+        let bus = shm_types::Bus::new(bus_root, &format!("apf-monitor-{}", std::process::id()))?;
+        Ok(Watcher {
+            latency: bus.latency()?.subscriber(512)?,
+            status: bus.control_status()?.subscriber(64)?,
+            imu: bus.imu()?.subscriber(1)?,
+            joints: bus.joint_state()?.subscriber(1)?,
+            info,
+            budgets,
+            budget_note,
+            snapshots: BTreeMap::new(),
+            last_status: None,
+            imu_errors: (0, 0),
+            joint_errors: (0, 0),
+            sampler: ProcSampler::default(),
+            rows: Vec::new(),
+            last_proc_sample: None,
+            _bus: bus,
+        })
+    }
+
+    fn poll(&mut self) {
+        while let Ok(Some(s)) = self.latency.recv() {
+            let name = s.stage_name().to_string();
+            // Cumulative snapshots: keep the newest of each stage.
+            let newer = self
+                .snapshots
+                .get(&name)
+                .is_none_or(|old| s.header.publish_time_ns >= old.header.publish_time_ns);
+            if newer {
+                self.snapshots.insert(name, s);
+            }
+        }
+        while let Ok(Some(s)) = self.status.recv() {
+            self.last_status = Some(s);
+        }
+        if let Ok(Some(s)) = self.imu.latest() {
+            self.imu_errors = (s.crc_errors as u64, s.framing_errors as u64);
+        }
+        if let Ok(Some(s)) = self.joints.latest() {
+            self.joint_errors = (s.crc_errors as u64, s.framing_errors as u64);
+        }
+        // CPU% over ~1 s reads steadier than over one frame.
+        if self
+            .last_proc_sample
+            .is_none_or(|t| t.elapsed() >= Duration::from_millis(500))
+        {
+            self.rows = self.sampler.sample(&status::processes(&self.info.run_dir));
+            self.last_proc_sample = Some(Instant::now());
+        }
+    }
+
+    fn snapshot(&self) -> Snapshot {
+        let stages = self
+            .snapshots
+            .iter()
+            .map(|(k, s)| {
+                (
+                    k.clone(),
+                    StageView {
+                        count: s.count,
+                        p50_ns: s.p50_ns,
+                        p99_ns: s.p99_ns,
+                        p999_ns: s.p999_ns,
+                        max_ns: s.max_ns,
+                        rate_hz: if s.interval_ns > 0 {
+                            s.interval_count as f64 * 1e9 / s.interval_ns as f64
+                        } else {
+                            0.0
+                        },
+                    },
+                )
+            })
+            .collect();
+        let budgets =
+            gate_snapshots(&self.budgets, |stage| self.snapshots.get(stage)).unwrap_or_default();
+        let st = self.last_status;
+        let now = shm_types::monotonic_ns();
+        Snapshot {
+            bus: self.info.bus.clone(),
+            run_dir: self.info.run_dir.display().to_string(),
+            up_alive: status::pid_alive(self.info.pid),
+            stages,
+            budgets,
+            counters: MonitorCounters {
+                control_ticks: st.map_or(0, |s| s.ticks),
+                missed_ticks: st.map_or(0, |s| s.missed_ticks),
+                stale_actions: st.map_or(0, |s| s.stale_actions),
+                invalid_actions: st.map_or(0, |s| s.invalid_actions),
+                crc_errors: self.imu_errors.0 + self.joint_errors.0,
+                framing_errors: self.imu_errors.1 + self.joint_errors.1,
+                policy_swaps: st.map_or(0, |s| s.policy_swaps),
+            },
+            safety: st.map(|s| SafetyView {
+                state: s.state().name().to_string(),
+                reason: s.reason().name().to_string(),
+                for_s: now.saturating_sub(s.state_since_ns) as f64 / 1e9,
+            }),
+            processes: self.rows.clone(),
+        }
+    }
+}
+
+/// `apf monitor --once --json`: collects for `collect`, prints one snapshot.
+pub fn once_json(bus: &str, collect: Duration) -> anyhow::Result<()> {
+    let mut w = Watcher::attach(bus)?;
+    let end = Instant::now() + collect;
+    w.poll();
+    while Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(50));
+        w.poll();
+    }
+    // The last CPU reading is up to ~1 s old: take a fresh one (over >= 0.5 s).
+    w.last_proc_sample = None;
+    w.poll();
+    println!("{}", serde_json::to_string_pretty(&w.snapshot())?);
+    Ok(())
+}
+
+/// `apf monitor`: the live terminal UI.
+pub fn run_tui(bus: &str) -> anyhow::Result<()> {
+    let mut w = Watcher::attach(bus)?;
+    let mut terminal = ratatui::try_init()
+        .map_err(|e| anyhow::anyhow!("cannot open the terminal for the monitor UI: {e}"))?;
+    let result = (|| -> anyhow::Result<()> {
+        loop {
+            w.poll();
+            let snap = w.snapshot();
+            terminal.draw(|f| draw(f, &snap, w.budget_note.as_deref()))?;
+            if event::poll(Duration::from_millis(100))?
+                && let Event::Key(k) = event::read()?
+                && k.kind == KeyEventKind::Press
+                && (matches!(k.code, KeyCode::Char('q') | KeyCode::Esc)
+                    || (k.code == KeyCode::Char('c')
+                        && k.modifiers.contains(KeyModifiers::CONTROL)))
+            {
+                return Ok(());
+            }
+        }
+    })();
+    ratatui::restore();
+    result
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1e3)
+}
+
+fn state_color(state: &str) -> Color {
+    match state {
+        "policy" => Color::Green,
+        "stand_up" => Color::Yellow,
+        "passive" => Color::Cyan,
+        _ => Color::Red,
+    }
+}
+
+fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
+    let n_stages = s.stages.len().max(1) as u16;
+    let n_budgets = s.budgets.len().max(1) as u16;
+    let n_procs = s.processes.len().max(1) as u16;
+    let [head, stages, budgets, counters, procs, foot] = Layout::vertical([
+        Constraint::Length(1),
+        Constraint::Length(n_stages + 3),
+        Constraint::Length(n_budgets + 2),
+        Constraint::Length(3),
+        Constraint::Length(n_procs + 3),
+        Constraint::Min(1),
+    ])
+    .areas(f.area());
+
+    let (state, reason, for_s) = s
+        .safety
+        .as_ref()
+        .map_or(("no control status yet", "", 0.0), |v| {
+            (v.state.as_str(), v.reason.as_str(), v.for_s)
+        });
+    let mut head_spans = vec![
+        Span::styled(
+            format!("apf monitor  bus {}  ", s.bus),
+            Style::default().add_modifier(Modifier::BOLD),
+        ),
+        Span::raw("state "),
+        Span::styled(
+            state.to_string(),
+            Style::default()
+                .fg(state_color(state))
+                .add_modifier(Modifier::BOLD),
+        ),
+    ];
+    if !reason.is_empty() {
+        head_spans.push(Span::raw(format!(" ({reason})")));
+    }
+    head_spans.push(Span::raw(format!(" for {for_s:.1}s")));
+    if !s.up_alive {
+        head_spans.push(Span::styled(
+            "  apf up is gone",
+            Style::default().fg(Color::Red),
+        ));
+    }
+    f.render_widget(Paragraph::new(Line::from(head_spans)), head);
+
+    let header = Row::new([
+        "stage",
+        "count",
+        "rate Hz",
+        "p50 µs",
+        "p99 µs",
+        "p99.9 µs",
+        "max µs",
+    ])
+    .style(Style::default().add_modifier(Modifier::BOLD));
+    let rows = s.stages.iter().map(|(name, v)| {
+        Row::new([
+            name.clone(),
+            v.count.to_string(),
+            format!("{:.0}", v.rate_hz),
+            us(v.p50_ns),
+            us(v.p99_ns),
+            us(v.p999_ns),
+            us(v.max_ns),
+        ])
+    });
+    let widths = [
+        Constraint::Length(18),
+        Constraint::Length(9),
+        Constraint::Length(8),
+        Constraint::Length(9),
+        Constraint::Length(9),
+        Constraint::Length(9),
+        Constraint::Length(9),
+    ];
+    f.render_widget(
+        Table::new(rows, widths)
+            .header(header)
+            .block(Block::default().borders(Borders::ALL).title(" latency ")),
+        stages,
+    );
+
+    let budget_lines: Vec<Line<'_>> = if s.budgets.is_empty() {
+        vec![Line::raw(
+            budget_note.map_or("no budgets in the manifest".to_string(), |n| n.to_string()),
+        )]
+    } else {
+        s.budgets
+            .iter()
+            .map(|v| {
+                let p = if v.percentile >= 100.0 {
+                    "max".to_string()
+                } else {
+                    format!("p{}", v.percentile)
+                };
+                let (verdict, color) = if v.ok {
+                    ("PASS", Color::Green)
+                } else if v.samples == 0 {
+                    ("NO SAMPLES", Color::Yellow)
+                } else {
+                    ("FAIL", Color::Red)
+                };
+                Line::from(vec![
+                    Span::raw(format!(
+                        "{:<16} {:>6} {:>10} µs <= {:>10} µs  ",
+                        v.name,
+                        p,
+                        us(v.observed_ns),
+                        us(v.limit_ns)
+                    )),
+                    Span::styled(
+                        verdict,
+                        Style::default().fg(color).add_modifier(Modifier::BOLD),
+                    ),
+                ])
+            })
+            .collect()
+    };
+    f.render_widget(
+        Paragraph::new(budget_lines)
+            .block(Block::default().borders(Borders::ALL).title(" budgets ")),
+        budgets,
+    );
+
+    let c = &s.counters;
+    let warn = |n: u64| {
+        if n == 0 {
+            Style::default()
+        } else {
+            Style::default().fg(Color::Red)
+        }
+    };
+    let counter_line = Line::from(vec![
+        Span::raw(format!("ticks {}  ", c.control_ticks)),
+        Span::styled(format!("missed {}", c.missed_ticks), warn(c.missed_ticks)),
+        Span::raw("  "),
+        Span::styled(format!("stale {}", c.stale_actions), warn(c.stale_actions)),
+        Span::raw("  "),
+        Span::styled(
+            format!("invalid {}", c.invalid_actions),
+            warn(c.invalid_actions),
+        ),
+        Span::raw("  "),
+        Span::styled(format!("crc {}", c.crc_errors), warn(c.crc_errors)),
+        Span::raw("  "),
+        Span::styled(
+            format!("dropped frames {}", c.framing_errors),
+            warn(c.framing_errors),
+        ),
+        Span::raw(format!("  swaps {}", c.policy_swaps)),
+    ]);
+    f.render_widget(
+        Paragraph::new(counter_line)
+            .block(Block::default().borders(Borders::ALL).title(" counters ")),
+        counters,
+    );
+
+    let header = Row::new([
+        "process", "pid", "alive", "restarts", "cpu %", "rss MiB", "state",
+    ])
+    .style(Style::default().add_modifier(Modifier::BOLD));
+    let rows = s.processes.iter().map(|p| {
+        Row::new([
+            p.name.clone(),
+            p.pid.map_or("-".to_string(), |x| x.to_string()),
+            if p.alive { "yes" } else { "no" }.to_string(),
+            p.restarts.to_string(),
+            format!("{:.1}", p.cpu_percent),
+            format!("{:.1}", p.rss_bytes as f64 / (1024.0 * 1024.0)),
+            p.state.clone(),
+        ])
+        .style(if p.alive {
+            Style::default()
+        } else {
+            Style::default().fg(Color::Red)
+        })
+    });
+    let widths = [
+        Constraint::Length(12),
+        Constraint::Length(8),
+        Constraint::Length(6),
+        Constraint::Length(9),
+        Constraint::Length(7),
+        Constraint::Length(8),
+        Constraint::Length(6),
+    ];
+    f.render_widget(
+        Table::new(rows, widths)
+            .header(header)
+            .block(Block::default().borders(Borders::ALL).title(" processes ")),
+        procs,
+    );
+    f.render_widget(
+        Paragraph::new(format!("q quits · run folder {}", s.run_dir))
+            .style(Style::default().fg(Color::DarkGray)),
+        foot,
+    );
+}
