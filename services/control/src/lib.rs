@@ -25,6 +25,7 @@
 pub mod board;
 pub mod command;
 pub mod config;
+pub mod excite;
 pub mod safety;
 pub mod service;
 pub mod swap;
