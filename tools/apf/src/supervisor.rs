@@ -2,9 +2,13 @@
 //!
 //! Each child's stdout and stderr go to `{run_dir}/logs/<name>.log` (appended across
 //! restarts, so a crashed process's last words stay readable). A child that exits on its own
-//! is restarted after its backoff, doubling each time, until its restart budget is spent.
+//! with a failure (non-zero status or a signal) is restarted after its backoff, doubling each
+//! time, until its restart budget is spent; one that exits with status 0 was asked to (the
+//! old inference after `apf swap-policy`) and is not restarted.
 //! Stopping sends SIGTERM in reverse start order and SIGKILL to whatever is still alive after
-//! the stop timeout.
+//! the stop timeout. Processes another tool started for this run and listed in
+//! `{run_dir}/adopted/*.pid` (the inference promoted by a swap) are stopped first, the same
+//! way; they are not restarted.
 
 use crate::manifest::{Origin, ProcessSpec, substitute};
 use anyhow::{Context, bail};
@@ -227,7 +231,10 @@ impl Supervisor {
                     },
                 ));
                 exited.push(name.clone());
-                if c.restarts < c.spec.restart.max {
+                if status.success() {
+                    // Asked to leave (e.g. replaced by a hot-swap): not a failure.
+                    c.restart_at = None;
+                } else if c.restarts < c.spec.restart.max {
                     let backoff = c
                         .spec
                         .restart
@@ -269,6 +276,7 @@ impl Supervisor {
     /// Stops everything: SIGTERM in reverse start order, each given up to `timeout` to exit,
     /// then SIGKILL. No process is restarted once stopping began.
     pub fn stop_all(&mut self, timeout: Duration) {
+        self.stop_adopted(timeout);
         for i in (0..self.children.len()).rev() {
             let c = &mut self.children[i];
             c.restart_at = None;
@@ -298,9 +306,64 @@ impl Supervisor {
     }
 }
 
+impl Supervisor {
+    /// Pids in `{run_dir}/adopted/*.pid`, with their files.
+    fn adopted(&self) -> Vec<(PathBuf, i32)> {
+        let Ok(rd) = std::fs::read_dir(self.run_dir.join("adopted")) else {
+            return Vec::new();
+        };
+        rd.flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "pid"))
+            .filter_map(|e| {
+                let pid = std::fs::read_to_string(e.path())
+                    .ok()?
+                    .trim()
+                    .parse()
+                    .ok()?;
+                Some((e.path(), pid))
+            })
+            .collect()
+    }
+
+    /// SIGTERM to each adopted process, SIGKILL after `timeout`; removes their pid files.
+    fn stop_adopted(&mut self, timeout: Duration) {
+        for (file, pid) in self.adopted() {
+            if process_alive(pid) {
+                let _ = kill(Pid::from_raw(pid), Signal::SIGTERM);
+                let deadline = Instant::now() + timeout;
+                while process_alive(pid) && Instant::now() < deadline {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                if process_alive(pid) {
+                    tracing::warn!("adopted {} ignored SIGTERM: killing it", file.display());
+                    let _ = kill(Pid::from_raw(pid), Signal::SIGKILL);
+                }
+            }
+            let _ = std::fs::remove_file(&file);
+        }
+    }
+}
+
+/// Alive and not a zombie (an adopted process is not our child: someone else reaps it).
+fn process_alive(pid: i32) -> bool {
+    if kill(Pid::from_raw(pid), None).is_err() {
+        return false;
+    }
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        s.rsplit_once(") ")
+            .is_none_or(|(_, rest)| !rest.starts_with('Z'))
+    })
+}
+
 impl Drop for Supervisor {
     fn drop(&mut self) {
         // Never leave children behind, even when the caller bailed out early.
+        for (file, pid) in self.adopted() {
+            if process_alive(pid) {
+                let _ = kill(Pid::from_raw(pid), Signal::SIGKILL);
+            }
+            let _ = std::fs::remove_file(&file);
+        }
         for c in &mut self.children {
             if let Some(mut child) = c.child.take() {
                 let _ = child.kill();

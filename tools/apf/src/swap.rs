@@ -1,0 +1,486 @@
+//! `apf swap-policy CONFIG`: replace the driving policy without a restart.
+//!
+//! 1. Checks that control is in `policy` and that CONFIG is a different policy (its
+//!    `policy_id`, a hash of the config and model files, differs from the active one).
+//! 2. Starts a candidate `apf service inference --config CONFIG --instance K --shadow` on the
+//!    same bus (log: `<run_dir>/logs/inference-K.log`, pid: `<run_dir>/adopted/inference-K.pid`),
+//!    while the old process keeps driving. It loads, warms up, fills its observation history
+//!    from live data and publishes SHADOW actions, which control ignores.
+//! 3. Judges it: `--valid-actions` shadow actions in a row valid (no NaN, no out-of-range flag)
+//!    and its latency snapshot's `inference` p99 within `--inference-budget-ms`. The first
+//!    invalid action, a latency over budget, an exit of the candidate or the timeout refuses
+//!    the swap: the candidate is stopped, nothing else changes, the reason is printed and the
+//!    exit status is non-zero.
+//! 4. Publishes a `SwapRequest` (see `control::swap`); control switches at a tick boundary and
+//!    reports the new `active_policy_id` at the first applied action of the new policy. The
+//!    time from request to that tick is the switch-over time, printed. If it does not switch
+//!    in time, the old policy is requested back and the candidate stopped.
+//! 5. Sends SIGTERM to the old process (`<run_dir>/pids/inference.pid`); it exits with status
+//!    0, which the supervisor does not restart. `pids/inference.pid` then names the new
+//!    process, so a later swap or a `kill -9` drill finds the one driving.
+//!
+//! The promoted process is adopted, not restarted: `apf up` stops every process listed in
+//! `<run_dir>/adopted/` when it stops, but does not restart it if it crashes (control damps
+//! on its stale actions, like for any dead input).
+//!
+//! Never does: apply anything itself, touch a process it did not start other than the old
+//! inference named by the pid file, or leave a refused candidate running.
+
+use anyhow::{Context, bail};
+use control::swap::SwapRequest;
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use shm_types::{
+    Bus, ControlStatus, LatencySnapshot, PolicyAction, PublisherId, SafetyState, monotonic_ns,
+};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Command line of `apf swap-policy`.
+#[derive(Debug, clap::Args)]
+pub struct SwapArgs {
+    /// Policy config (TOML) of the new policy.
+    pub config: PathBuf,
+    /// Bus root of the running set (default: $APF_BUS, else "apf").
+    #[arg(long)]
+    pub bus: Option<String>,
+    /// Run folder of the set (`apf up --run-dir`); default: from the run registry
+    /// `/tmp/apf-runs/<bus>.json`.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Give up after this long without a verdict, s.
+    #[arg(long, default_value_t = 20.0)]
+    pub timeout_s: f64,
+    /// Shadow actions in a row that must be valid.
+    #[arg(long, default_value_t = 25)]
+    pub valid_actions: u32,
+    /// Budget on the candidate's inference latency at p99, ms.
+    #[arg(long, default_value_t = 12.0)]
+    pub inference_budget_ms: f64,
+    /// CPU for the candidate (the old one's, usually).
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Extra arguments for the candidate inference process (e.g. `--backend tract`).
+    #[arg(long = "inference-arg", allow_hyphen_values = true)]
+    pub inference_args: Vec<String>,
+}
+
+/// What a successful swap measured.
+#[derive(Debug, Clone, Copy)]
+pub struct SwapOutcome {
+    /// Policy driving before.
+    pub from_policy_id: u32,
+    /// Policy driving now.
+    pub to_policy_id: u32,
+    /// Request published → control tick that applied the new policy's first action, ns.
+    pub switch_over_ns: u64,
+    /// Candidate start → verdict, ns.
+    pub judged_after_ns: u64,
+    /// Ticks control missed between the request and the switch.
+    pub missed_ticks: u64,
+}
+
+const PROCESS: &str = "inference";
+
+/// Runs the swap; an `Err` is a refusal (or a broken setup) with its reason.
+pub fn run(args: SwapArgs) -> anyhow::Result<()> {
+    let o = swap(&args)?;
+    println!(
+        "swap-policy: {:#010x} -> {:#010x}; judged in {:.2} s; switch-over {:.3} ms (request -> \
+         first applied action of the new policy); missed ticks during the switch: {}",
+        o.from_policy_id,
+        o.to_policy_id,
+        o.judged_after_ns as f64 / 1e9,
+        o.switch_over_ns as f64 / 1e6,
+        o.missed_ticks
+    );
+    Ok(())
+}
+
+fn find_run_dir(bus: &str, given: Option<&Path>) -> anyhow::Result<PathBuf> {
+    if let Some(d) = given {
+        return Ok(d.to_path_buf());
+    }
+    let entry = Path::new("/tmp/apf-runs").join(format!("{bus}.json"));
+    let text = std::fs::read_to_string(&entry).with_context(|| {
+        format!(
+            "no --run-dir and no run registry entry {} for bus '{bus}'",
+            entry.display()
+        )
+    })?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("run registry entry {} is not JSON", entry.display()))?;
+    let dir = v["run_dir"]
+        .as_str()
+        .with_context(|| format!("run registry entry {}: no `run_dir`", entry.display()))?;
+    Ok(PathBuf::from(dir))
+}
+
+fn read_pid(path: &Path) -> anyhow::Result<i32> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.trim()
+        .parse()
+        .with_context(|| format!("{} does not hold a pid", path.display()))
+}
+
+/// Alive and not a zombie.
+fn alive(pid: i32) -> bool {
+    if kill(Pid::from_raw(pid), None).is_err() {
+        return false;
+    }
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        // The state letter follows the parenthesised command name.
+        Ok(s) => s
+            .rsplit_once(") ")
+            .is_none_or(|(_, rest)| !rest.starts_with('Z')),
+        Err(_) => false,
+    }
+}
+
+fn log_tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let tail: Vec<&str> = text.lines().rev().take(lines).collect();
+    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+}
+
+/// The candidate process; stopped on drop unless promoted.
+struct Candidate {
+    child: Option<Child>,
+    pid_file: PathBuf,
+    log: PathBuf,
+}
+
+impl Candidate {
+    fn stop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = kill(Pid::from_raw(c.id() as i32), Signal::SIGTERM);
+            let deadline = Instant::now() + Duration::from_secs(3);
+            loop {
+                match c.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if Instant::now() < deadline => {
+                        std::thread::sleep(Duration::from_millis(10))
+                    }
+                    _ => {
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break;
+                    }
+                }
+            }
+        }
+        if !self.pid_file.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.pid_file);
+        }
+    }
+
+    /// Leaves it running, adopted by the set.
+    fn promote(mut self) {
+        self.child = None;
+        // Its pid file stays: `apf up` stops it with the set.
+        self.pid_file = PathBuf::new();
+    }
+}
+
+impl Drop for Candidate {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+fn refuse(reason: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("swap refused: {reason}; nothing changed, the old policy keeps driving")
+}
+
+fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
+    anyhow::ensure!(
+        args.timeout_s.is_finite() && args.timeout_s > 0.0,
+        "--timeout-s must be > 0"
+    );
+    let bus_root = args
+        .bus
+        .clone()
+        .or_else(|| std::env::var("APF_BUS").ok())
+        .unwrap_or_else(|| "apf".to_string());
+    let run_dir = find_run_dir(&bus_root, args.run_dir.as_deref())?;
+    let old_pid_file = run_dir.join("pids").join(format!("{PROCESS}.pid"));
+    let old_pid = read_pid(&old_pid_file)?;
+    if !alive(old_pid) {
+        bail!(
+            "the driving {PROCESS} (pid {old_pid} from {}) is not running",
+            old_pid_file.display()
+        );
+    }
+    let loaded = inference::config::PolicyConfig::load(&args.config)
+        .map_err(|e| refuse(format!("the new policy config does not load: {e}")))?;
+    let new_id = loaded.policy_id;
+
+    let bus = Bus::new(&bus_root, "apf-swap-policy")?;
+    let status_sub = bus.control_status()?.subscriber(1)?;
+    let actions = bus.policy_action()?.subscriber(256)?;
+    let latency = bus.latency()?.subscriber(256)?;
+    let mut requests = bus
+        .open::<SwapRequest>()?
+        .publisher(PublisherId::TOOL.instance(1))?;
+
+    let status = wait_status(&status_sub, Duration::from_secs(2))
+        .with_context(|| format!("no control status on bus '{bus_root}': is the set running?"))?;
+    if status.state() != SafetyState::Policy {
+        return Err(refuse(format!(
+            "control is in {:?} ({:?}), a swap needs it driving a policy",
+            status.state(),
+            status.reason()
+        )));
+    }
+    let old_id = status.active_policy_id;
+    if old_id == new_id {
+        return Err(refuse(format!(
+            "policy {new_id:#010x} ({}) is already driving",
+            args.config.display()
+        )));
+    }
+
+    // The candidate.
+    let adopted = run_dir.join("adopted");
+    std::fs::create_dir_all(&adopted)
+        .with_context(|| format!("cannot create {}", adopted.display()))?;
+    let instance = (1u16..)
+        .find(|k| !adopted.join(format!("{PROCESS}-{k}.pid")).exists())
+        .context("no free inference instance number")?;
+    let name = format!("{PROCESS}-{instance}");
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs)?;
+    let log = logs.join(format!("{name}.log"));
+    let out = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+        .with_context(|| format!("cannot open {}", log.display()))?;
+    let exe = std::env::current_exe().context("cannot find the apf binary itself")?;
+    let mut cmd = Command::new(exe);
+    cmd.args(["service", PROCESS, "--config"])
+        .arg(&args.config)
+        .args(["--instance", &instance.to_string(), "--shadow"])
+        .args(&args.inference_args);
+    if let Some(cpu) = args.cpu {
+        cmd.args(["--cpu", &cpu.to_string()]);
+    }
+    cmd.env("APF_BUS", &bus_root)
+        .env("APF_RUN_DIR", &run_dir)
+        .env("APF_PROCESS", &name)
+        .stdin(Stdio::null())
+        .stdout(out.try_clone()?)
+        .stderr(out)
+        // Its own process group: a Ctrl-C meant for this tool does not reach it once adopted.
+        .process_group(0);
+    let started = Instant::now();
+    let child = cmd
+        .spawn()
+        .context("cannot start the candidate inference")?;
+    let pid_file = adopted.join(format!("{name}.pid"));
+    std::fs::write(&pid_file, format!("{}\n", child.id()))
+        .with_context(|| format!("cannot write {}", pid_file.display()))?;
+    let mut cand = Candidate {
+        child: Some(child),
+        pid_file,
+        log,
+    };
+    eprintln!(
+        "swap-policy: candidate {name} (pid {}, policy {new_id:#010x}) started in shadow; log {}",
+        cand.child.as_ref().map_or(0, Child::id),
+        cand.log.display()
+    );
+
+    judge(
+        args, &mut cand, instance, new_id, &actions, &latency, started,
+    )?;
+    let judged_after_ns = started.elapsed().as_nanos() as u64;
+
+    // Ask control to switch, and wait for the first applied action of the new policy.
+    let status = status_sub.latest().ok().flatten().unwrap_or(status);
+    if status.state() != SafetyState::Policy || status.active_policy_id != old_id {
+        return Err(refuse(format!(
+            "control changed while judging: {:?} ({:?}), active policy {:#010x}",
+            status.state(),
+            status.reason(),
+            status.active_policy_id
+        )));
+    }
+    let req = SwapRequest {
+        policy_id: new_id,
+        from_policy_id: old_id,
+        ..Default::default()
+    };
+    let requested = requests.publish(req, monotonic_ns())?.publish_time_ns;
+    let deadline = Instant::now() + Duration::from_secs(2);
+    let switched = loop {
+        if let Ok(Some(s)) = status_sub.latest()
+            && s.header.sample_time_ns >= requested
+        {
+            if s.active_policy_id == new_id {
+                break Some(s);
+            }
+            if s.state() != SafetyState::Policy {
+                break None;
+            }
+        }
+        if Instant::now() > deadline {
+            break None;
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    };
+    let Some(switched) = switched else {
+        let back = SwapRequest {
+            policy_id: old_id,
+            from_policy_id: new_id,
+            ..Default::default()
+        };
+        let _ = requests.publish(back, monotonic_ns());
+        cand.stop();
+        return Err(refuse(
+            "control did not apply an action of the new policy within 2 s; the old one was \
+             requested back",
+        ));
+    };
+    let switch_over_ns = switched.header.sample_time_ns.saturating_sub(requested);
+    let missed_ticks = switched.missed_ticks.saturating_sub(status.missed_ticks);
+
+    // The old process goes; the new one is adopted.
+    let _ = kill(Pid::from_raw(old_pid), Signal::SIGTERM);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while alive(old_pid) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if alive(old_pid) {
+        eprintln!("swap-policy: the old {PROCESS} (pid {old_pid}) ignored SIGTERM: killing it");
+        let _ = kill(Pid::from_raw(old_pid), Signal::SIGKILL);
+    }
+    let new_pid = cand.child.as_ref().map_or(0, Child::id);
+    std::fs::write(&old_pid_file, format!("{new_pid}\n"))
+        .with_context(|| format!("cannot write {}", old_pid_file.display()))?;
+    cand.promote();
+    Ok(SwapOutcome {
+        from_policy_id: old_id,
+        to_policy_id: new_id,
+        switch_over_ns,
+        judged_after_ns,
+        missed_ticks,
+    })
+}
+
+fn wait_status(
+    sub: &shm_types::Subscriber<ControlStatus>,
+    within: Duration,
+) -> anyhow::Result<ControlStatus> {
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(s) = sub.latest()? {
+            return Ok(s);
+        }
+        if Instant::now() > deadline {
+            bail!("no control status within {within:?}");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn flag_names(flags: u32) -> String {
+    use shm_types::action_flags as f;
+    let mut names = Vec::new();
+    if flags & f::VALID == 0 {
+        names.push("not VALID");
+    }
+    if flags & f::NON_FINITE != 0 {
+        names.push("NON_FINITE");
+    }
+    if flags & f::OUT_OF_RANGE != 0 {
+        names.push("OUT_OF_RANGE");
+    }
+    names.join(", ")
+}
+
+/// Watches the candidate until it earns the swap or is refused.
+fn judge(
+    args: &SwapArgs,
+    cand: &mut Candidate,
+    instance: u16,
+    new_id: u32,
+    actions: &shm_types::Subscriber<PolicyAction>,
+    latency: &shm_types::Subscriber<LatencySnapshot>,
+    started: Instant,
+) -> anyhow::Result<()> {
+    let id = PublisherId::INFERENCE.instance(instance);
+    let budget_ns = (args.inference_budget_ms * 1e6) as u64;
+    let deadline = started + Duration::from_secs_f64(args.timeout_s);
+    let mut in_a_row = 0u32;
+    let mut lat: Option<LatencySnapshot> = None;
+    loop {
+        if let Some(status) = cand
+            .child
+            .as_mut()
+            .and_then(|c| c.try_wait().ok().flatten())
+        {
+            let tail = log_tail(&cand.log, 8);
+            cand.child = None;
+            cand.stop();
+            return Err(refuse(format!(
+                "the candidate exited ({status}) before it was judged; its log {}:\n{tail}",
+                cand.log.display()
+            )));
+        }
+        while let Ok(Some(a)) = actions.recv() {
+            if a.header.publisher != id || a.policy_id != new_id {
+                continue;
+            }
+            if !a.is_valid() {
+                cand.stop();
+                return Err(refuse(format!(
+                    "candidate action #{} is invalid ({}) after {in_a_row} valid ones",
+                    a.header.seq,
+                    flag_names(a.flags)
+                )));
+            }
+            in_a_row += 1;
+        }
+        while let Ok(Some(s)) = latency.recv() {
+            if s.header.publisher == id && shm_types::str_from_fixed(&s.stage) == "inference" {
+                lat = Some(s);
+            }
+        }
+        if in_a_row >= args.valid_actions
+            && let Some(s) = lat
+            && s.count >= u64::from(args.valid_actions)
+        {
+            if s.p99_ns > budget_ns {
+                cand.stop();
+                return Err(refuse(format!(
+                    "candidate inference p99 {:.3} ms is over the {:.3} ms budget ({} samples)",
+                    s.p99_ns as f64 / 1e6,
+                    args.inference_budget_ms,
+                    s.count
+                )));
+            }
+            eprintln!(
+                "swap-policy: candidate passed: {in_a_row} valid shadow actions in a row, \
+                 inference p99 {:.3} ms (budget {:.3} ms)",
+                s.p99_ns as f64 / 1e6,
+                args.inference_budget_ms
+            );
+            return Ok(());
+        }
+        if Instant::now() > deadline {
+            cand.stop();
+            return Err(refuse(format!(
+                "no verdict within {} s: {in_a_row} valid shadow actions of {} needed, latency \
+                 snapshot {}",
+                args.timeout_s,
+                args.valid_actions,
+                lat.map_or("none".to_string(), |s| format!("with {} samples", s.count))
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}

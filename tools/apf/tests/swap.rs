@@ -1,0 +1,399 @@
+//! Policy hot-swap and crash recovery end to end: the real `apf up` runs the real set on a
+//! private bus; this test watches control's status over the same bus, runs the real
+//! `apf swap-policy`, sends `kill -9` to real processes, and reads the run report.
+//!
+//! The runs share two cores and pin control to core 1, so they go one at a time. Every wait
+//! is a watchdog (a failure when it expires), never a timing assertion.
+
+use serde_json::Value;
+use shm_types::{Bus, ControlStatus, SafetyState, StateReason, Subscriber};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+const APF: &str = env!("CARGO_BIN_EXE_apf");
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+const WATCHDOG: Duration = Duration::from_secs(60);
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn fixtures() -> PathBuf {
+    repo().join("services/inference/fixtures")
+}
+
+/// A running `apf up` with a watcher on its bus.
+struct Set {
+    child: Option<Child>,
+    bus: String,
+    run_dir: PathBuf,
+    report: PathBuf,
+    status: Subscriber<ControlStatus>,
+    _node: Bus,
+    dir: tempfile::TempDir,
+}
+
+impl Set {
+    fn start(tag: &str) -> Set {
+        let dir = tempfile::tempdir().unwrap();
+        let run_dir = dir.path().join("run");
+        let report = dir.path().join("report.json");
+        let bus = format!("apf-swap-{tag}-{}", std::process::id());
+        let node = Bus::new(&bus, "swap-test").unwrap();
+        let status = node.control_status().unwrap().subscriber(1).unwrap();
+        let child = Command::new(APF)
+            .arg("up")
+            // Ended by SIGINT once the test is done; the duration is only a backstop.
+            .args(["--duration", "120"])
+            .arg("--report")
+            .arg(&report)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .args(["--bus", &bus])
+            .spawn()
+            .expect("apf starts");
+        Set {
+            child: Some(child),
+            bus,
+            run_dir,
+            report,
+            status,
+            _node: node,
+            dir,
+        }
+    }
+
+    fn logs(&self) -> String {
+        let mut out = String::new();
+        if let Ok(rd) = std::fs::read_dir(self.run_dir.join("logs")) {
+            for e in rd.flatten() {
+                let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+                let tail: Vec<&str> = text.lines().rev().take(12).collect();
+                out.push_str(&format!("--- {}\n", e.path().display()));
+                for l in tail.into_iter().rev() {
+                    out.push_str(l);
+                    out.push('\n');
+                }
+            }
+        }
+        out
+    }
+
+    /// Waits (watchdog) for a status that satisfies `pred`.
+    fn wait_for(&self, what: &str, pred: impl Fn(&ControlStatus) -> bool) -> ControlStatus {
+        let started = Instant::now();
+        let mut last = None;
+        loop {
+            if let Ok(Some(s)) = self.status.latest() {
+                if pred(&s) {
+                    return s;
+                }
+                last = Some(s);
+            }
+            if started.elapsed() > WATCHDOG {
+                panic!(
+                    "watchdog: no {what} within {WATCHDOG:?}; last status {:?}\n{}",
+                    last.map(|s| (s.state(), s.reason())),
+                    self.logs()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn wait_policy(&self) -> ControlStatus {
+        self.wait_for("policy state", |s| s.state() == SafetyState::Policy)
+    }
+
+    fn pid(&self, name: &str) -> i32 {
+        let f = self.run_dir.join(format!("pids/{name}.pid"));
+        std::fs::read_to_string(&f)
+            .unwrap_or_else(|e| panic!("{}: {e}", f.display()))
+            .trim()
+            .parse()
+            .unwrap()
+    }
+
+    fn swap(&self, config: &Path) -> Output {
+        Command::new(APF)
+            .arg("swap-policy")
+            .arg(config)
+            .args(["--bus", &self.bus])
+            .arg("--run-dir")
+            .arg(&self.run_dir)
+            .output()
+            .unwrap()
+    }
+
+    /// Orderly stop (SIGINT), then the report.
+    fn finish(mut self) -> Value {
+        let mut child = self.child.take().unwrap();
+        // SAFETY: kill(2) on our own child.
+        unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+        let started = Instant::now();
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break s;
+            }
+            if started.elapsed() > WATCHDOG {
+                let _ = child.kill();
+                panic!("apf up did not stop\n{}", self.logs());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert!(
+            matches!(status.code(), Some(0) | Some(3)),
+            "apf up failed: {status}\n{}",
+            self.logs()
+        );
+        let text = std::fs::read_to_string(&self.report)
+            .unwrap_or_else(|e| panic!("no report ({e})\n{}", self.logs()));
+        serde_json::from_str(&text).unwrap()
+    }
+}
+
+impl Drop for Set {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn alive(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        s.rsplit_once(") ")
+            .is_none_or(|(_, rest)| !rest.starts_with('Z'))
+    })
+}
+
+fn states(r: &Value) -> Vec<(String, String)> {
+    r["states"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            (
+                s["state"].as_str().unwrap().to_string(),
+                s["reason"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
+fn restarts(r: &Value, name: &str) -> u64 {
+    r["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == name)
+        .and_then(|p| p["restarts"].as_u64())
+        .unwrap_or_else(|| panic!("no process {name} in {}", r["processes"]))
+}
+
+/// The shipped policy config, copied with its model paths made absolute and a comment added:
+/// the same networks under another policy id (the id hashes the config text).
+fn same_policy_other_id(dir: &Path) -> PathBuf {
+    let text =
+        std::fs::read_to_string(repo().join("services/inference/policies/agile_pf.toml")).unwrap();
+    let abs = format!("file = \"{}/", fixtures().display());
+    let text = text.replace("file = \"../fixtures/", &abs);
+    assert!(text.contains(&abs), "the config's model paths moved");
+    let path = dir.join("agile_pf_b.toml");
+    std::fs::write(&path, format!("{text}\n# a copy: another policy id\n")).unwrap();
+    path
+}
+
+/// actions = sqrt(q − q0) on the joint positions, with `extra` observation terms.
+fn sqrt_policy(dir: &Path, name: &str, q0: f32, extra_terms: &str) -> PathBuf {
+    let text = format!(
+        r#"
+[policy]
+name = "{name}"
+rate_hz = 50.0
+[robot]
+default_joint_pos_rad = [{q0}, {q0}, {q0}, {q0}, {q0}, {q0}]
+[observation]
+[[observation.terms]]
+kind = "joint_pos"
+{extra_terms}
+[[models]]
+name = "actor"
+file = "{}"
+[[models.inputs]]
+name = "obs"
+parts = ["observation"]
+[[models.outputs]]
+name = "actions"
+size = 6
+[action]
+source = "actor.actions"
+scale = 1.0
+clip = 100.0
+"#,
+        fixtures().join("sqrt_actor.onnx").display()
+    );
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let set = Set::start("ok");
+    let config = same_policy_other_id(set.dir.path());
+    let before = set.wait_policy();
+    let old_pid = set.pid("inference");
+    let out = set.swap(&config);
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        out.status.success(),
+        "swap failed: {stdout}{stderr}\n{}",
+        set.logs()
+    );
+    let after = set.wait_for("a status after the swap", |s| {
+        s.active_policy_id != before.active_policy_id
+    });
+    println!("{}", stdout.trim());
+    println!(
+        "missed ticks: {} before the swap, {} after",
+        before.missed_ticks, after.missed_ticks
+    );
+    assert!(stdout.contains("switch-over"), "{stdout}");
+    assert_eq!(after.state(), SafetyState::Policy, "{stderr}");
+    assert_eq!(after.policy_swaps, before.policy_swaps + 1);
+    // From the request to the switch, control misses no tick. (Over the whole swap, which
+    // includes starting the candidate process on the other core, and over the whole run, a
+    // loaded 2-core machine may make control miss ticks for reasons of its own: printed.)
+    assert!(
+        stdout.contains("missed ticks during the switch: 0"),
+        "control missed a tick during the switch: {stdout}"
+    );
+    let want_id = inference::config::PolicyConfig::load(&config)
+        .unwrap()
+        .policy_id;
+    assert_eq!(after.active_policy_id, want_id);
+    // The old process left (status 0, not restarted); the new one is named by the pid file.
+    let new_pid = set.pid("inference");
+    assert_ne!(new_pid, old_pid);
+    assert!(!alive(old_pid), "the old inference is still running");
+    assert!(alive(new_pid));
+    // It keeps driving: fresh actions of the new policy, no damping.
+    std::thread::sleep(Duration::from_millis(500));
+    let later = set.wait_for("a later status", |s| s.ticks > after.ticks + 100);
+    assert_eq!(later.state(), SafetyState::Policy);
+    assert_eq!(later.active_policy_id, want_id);
+    let run_dir = set.run_dir.clone();
+    let r = set.finish();
+    assert_eq!(r["counters"]["policy_swaps"], 1, "{}", r["counters"]);
+    assert_eq!(
+        restarts(&r, "inference"),
+        0,
+        "the replaced inference was restarted"
+    );
+    // `apf up` stopped the adopted process with the set.
+    assert!(!alive(new_pid), "the promoted inference outlived the set");
+    assert!(
+        std::fs::read_dir(run_dir.join("adopted"))
+            .map(|d| d.count() == 0)
+            .unwrap_or(true)
+    );
+    println!("report counters: {}", r["counters"]);
+}
+
+#[test]
+fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let set = Set::start("broken");
+    let dir = set.dir.path().to_path_buf();
+    // q0 = 5 rad: q − q0 < 0 on every joint, so sqrt gives NaN every step.
+    let nan = sqrt_policy(&dir, "nan", 5.0, "");
+    // 12 observation values into a 6-input model.
+    let wrong_size = sqrt_policy(
+        &dir,
+        "wrong_size",
+        0.0,
+        "[[observation.terms]]\nkind = \"joint_vel\"\n",
+    );
+    let before = set.wait_policy();
+    let old_pid = set.pid("inference");
+    for (config, why) in [(&nan, "NON_FINITE"), (&wrong_size, "exited")] {
+        let out = set.swap(config);
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        println!("{}: {}", config.display(), stderr.trim());
+        assert!(!out.status.success(), "{config:?} was accepted: {stderr}");
+        assert!(
+            stderr.contains("swap refused") && stderr.contains(why),
+            "{config:?}: {stderr}"
+        );
+        let s = set.wait_for("a status after the refusal", |s| s.ticks > before.ticks);
+        assert_eq!(s.state(), SafetyState::Policy, "{stderr}");
+        assert_eq!(s.active_policy_id, before.active_policy_id);
+        assert_eq!(s.policy_swaps, before.policy_swaps);
+        assert_eq!(set.pid("inference"), old_pid);
+        assert!(alive(old_pid));
+    }
+    // No candidate left behind.
+    assert!(
+        std::fs::read_dir(set.run_dir.join("adopted"))
+            .map(|d| d.count() == 0)
+            .unwrap_or(true)
+    );
+    // The same policy as the driving one is refused too.
+    let out = set.swap(&repo().join("services/inference/policies/agile_pf.toml"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("already driving"),
+        "{stderr}"
+    );
+    let r = set.finish();
+    assert_eq!(r["counters"]["policy_swaps"], 0, "{}", r["counters"]);
+    assert_eq!(r["counters"]["invalid_actions"], 0, "{}", r["counters"]);
+}
+
+#[test]
+fn killed_inference_then_sensing_damp_restart_and_return_to_policy() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let set = Set::start("kill");
+    for (name, reason) in [
+        ("inference", StateReason::StaleAction),
+        ("sensing", StateReason::StaleImu),
+    ] {
+        set.wait_policy();
+        let pid = set.pid(name);
+        // SAFETY: kill(2) with a pid from the set's own pid file.
+        assert_eq!(
+            unsafe { libc::kill(pid, libc::SIGKILL) },
+            0,
+            "kill -9 {pid}"
+        );
+        let damped = set.wait_for("damping", |s| s.state() == SafetyState::Damping);
+        assert_eq!(damped.reason(), reason, "after kill -9 {name}");
+        let back = set.wait_policy();
+        println!(
+            "kill -9 {name}: damping ({:?}), back in policy {:.2} s later",
+            damped.reason(),
+            back.header
+                .sample_time_ns
+                .saturating_sub(damped.state_since_ns) as f64
+                / 1e9
+        );
+        assert_ne!(set.pid(name), pid, "{name} was not restarted");
+    }
+    let r = set.finish();
+    let s = states(&r);
+    for reason in ["stale_action", "stale_imu"] {
+        let i = s
+            .iter()
+            .position(|(st, re)| st == "damping" && re == reason)
+            .unwrap_or_else(|| panic!("no damping ({reason}): {s:?}"));
+        assert_eq!(s[i + 1].0, "stand_up", "{s:?}");
+        assert_eq!(s[i + 2], ("policy".into(), "stand_up_done".into()), "{s:?}");
+    }
+    assert!(restarts(&r, "inference") >= 1 && restarts(&r, "sensing") >= 1);
+}
