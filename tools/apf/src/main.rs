@@ -6,12 +6,16 @@
 //! - `apf log check FILE` / `apf log export FILE ...`: verify and export MCAP recordings.
 //! - `apf doctor`: what this machine grants for real-time work.
 //! - `apf swap-policy CONFIG [--bus B] [--run-dir D]`: hot-swap the policy of a running set.
+//! - `apf monitor [--bus B] [--once --json]`: watch a running set live (terminal UI).
+//! - `apf status [--bus B]` / `apf down [--bus B]`: look at / orderly stop a running set.
 //! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
 //!   starts each child this way, so one `cargo run -p apf` builds everything it needs.
 
 mod manifest;
+mod monitor;
 mod report;
 mod services;
+mod status;
 mod supervisor;
 mod swap;
 
@@ -45,6 +49,34 @@ enum Cmd {
     Log(logger::cli::LogCommand),
     /// Check what this machine grants for real-time work.
     Doctor,
+    /// Watch a running set live: latency, budgets, safety state, processes.
+    Monitor {
+        /// Bus root of the set (default: $APF_BUS, else "apf").
+        #[arg(long)]
+        bus: Option<String>,
+        /// Collect for about a second and print one snapshot instead of the UI.
+        #[arg(long)]
+        once: bool,
+        /// With --once: print it as JSON (the only format so far).
+        #[arg(long, requires = "once")]
+        json: bool,
+    },
+    /// One line per process of a running set: pid, alive, restarts, CPU, memory, state.
+    Status {
+        /// Bus root of the set (default: $APF_BUS, else "apf").
+        #[arg(long)]
+        bus: Option<String>,
+    },
+    /// Orderly stop of a running set (damping first, logger last); checks no shared memory
+    /// of the bus is left.
+    Down {
+        /// Bus root of the set (default: $APF_BUS, else "apf").
+        #[arg(long)]
+        bus: Option<String>,
+        /// Seconds to wait for `apf up` to finish stopping.
+        #[arg(long, default_value_t = 60.0)]
+        timeout: f64,
+    },
     /// Replace the driving policy without a restart: start CONFIG in shadow, judge it, switch.
     SwapPolicy(swap::SwapArgs),
     /// Run one service in this process (used by `apf up`).
@@ -94,6 +126,18 @@ fn main() -> std::process::ExitCode {
         },
         Cmd::Log(cmd) => logger::cli::run(cmd).map(|_| true),
         Cmd::Doctor => doctor().map(|_| true),
+        Cmd::Monitor { bus, once, json: _ } => {
+            let bus = bus_or_default(bus);
+            if once {
+                monitor::once_json(&bus, Duration::from_secs(1)).map(|_| true)
+            } else {
+                monitor::run_tui(&bus).map(|_| true)
+            }
+        }
+        Cmd::Status { bus } => status::status(&bus_or_default(bus)).map(|_| true),
+        Cmd::Down { bus, timeout } => {
+            status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
+        }
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Service { name, args } => services::run(&name, args).map(|_| true),
     };
@@ -107,15 +151,27 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// `--bus`, else `$APF_BUS`, else "apf".
+fn bus_or_default(bus: Option<String>) -> String {
+    bus.or_else(|| std::env::var("APF_BUS").ok())
+        .unwrap_or_else(|| "apf".to_string())
+}
+
 /// Runs the set; returns whether every budget held.
 fn up(args: UpArgs) -> anyhow::Result<bool> {
+    let manifest_text = match &args.manifest {
+        Some(p) => std::fs::read_to_string(p)
+            .with_context(|| format!("cannot read manifest {}", p.display()))?,
+        None => manifest::BUILTIN_SIM.to_string(),
+    };
     let (m, origin) = manifest::Manifest::load(args.manifest.as_deref())?;
     let bus_root = args
         .bus
+        .clone()
         .or(m.run.bus.clone())
         .or_else(|| std::env::var("APF_BUS").ok())
         .unwrap_or_else(|| "apf".to_string());
-    let run_dir = match args.run_dir {
+    let run_dir = match args.run_dir.clone() {
         Some(d) => d,
         None => std::env::temp_dir().join(format!("apf-run-{}", std::process::id())),
     };
@@ -133,20 +189,56 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
 
-    let bus = shm_types::Bus::new(&bus_root, "apf-up")?;
+    // Registry entry, run.json and the manifest copy: how monitor/status/down find this set.
+    status::register(&run_dir, &bus_root, &manifest_text, &origin.name)?;
+    let result = run_set(&args, &m, origin, &bus_root, &run_dir, stop);
+    status::unregister(&bus_root);
+    result
+}
+
+fn write_processes(sup: &supervisor::Supervisor, run_dir: &std::path::Path) {
+    let procs: Vec<status::ProcessInfo> = sup
+        .restarts()
+        .into_iter()
+        .map(|(name, restarts)| status::ProcessInfo {
+            pid: sup.pid(&name),
+            name,
+            restarts,
+        })
+        .collect();
+    if let Err(e) = status::write_processes(run_dir, &procs) {
+        tracing::warn!("{e:#}");
+    }
+}
+
+fn run_set(
+    args: &UpArgs,
+    m: &manifest::Manifest,
+    origin: manifest::Origin,
+    bus_root: &str,
+    run_dir: &std::path::Path,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<bool> {
+    let bus = shm_types::Bus::new(bus_root, "apf-up")?;
     let start_ns = shm_types::monotonic_ns();
     let mut collector = report::Collector::new(&bus, start_ns)?;
-    let mut sup = supervisor::Supervisor::new(&run_dir, origin, &bus_root, &m.processes)?;
+    let mut sup = supervisor::Supervisor::new(run_dir, origin, bus_root, &m.processes)?;
     let ready_timeout = Duration::from_secs_f64(m.run.ready_timeout_s.unwrap_or(20.0));
     let stop_timeout = Duration::from_secs_f64(m.run.stop_timeout_s.unwrap_or(3.0));
     if let Err(e) = sup.start_all(ready_timeout) {
         sup.stop_all(stop_timeout);
         return Err(e);
     }
+    write_processes(&sup, run_dir);
+    let mut processes_written = Instant::now();
     let started = Instant::now();
     let deadline = args.duration.map(|d| started + Duration::from_secs_f64(d));
     while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
         collector.poll();
+        if processes_written.elapsed() >= Duration::from_millis(500) {
+            write_processes(&sup, run_dir);
+            processes_written = Instant::now();
+        }
         for name in sup.poll() {
             eprintln!(
                 "apf up: `{name}` exited; its log: {}",
