@@ -8,11 +8,17 @@
 //!
 //! Before the first sample the player ramps from the stand pose to the trajectory's start over
 //! `ramp_s`; after the last one it holds the last sample. A trajectory that leaves the joint
-//! limits or asks for more than the velocity limit is refused at load, with the row and joint.
+//! limits or jumps more than [`MAX_JUMP_RAD`] between rows is refused at load, with the row and
+//! joint. Steps smaller than that are allowed (they are part of an excitation): the command
+//! builder's torque and speed limits shape the motion.
 
 use crate::config::ControlConfig;
 use shm_types::{JOINT_COUNT, JOINT_NAMES};
 use std::path::Path;
+
+/// Largest change of a target between two rows, rad. Steps are part of an excitation (the PD
+/// and the command builder's speed limit shape the motion), but a bigger jump is a broken file.
+pub const MAX_JUMP_RAD: f32 = 0.5;
 
 /// Policy id of actions made by the player (shown in the status and the log).
 pub const EXCITE_POLICY_ID: u32 = 0xE8C1_7E00;
@@ -134,13 +140,13 @@ impl Trajectory {
                     q[j] = v;
                 }
             }
-            if let (Some(&tp), Some(qp)) = (traj.t_s.last(), traj.q_rad.last()) {
+            if let Some(qp) = traj.q_rad.last() {
                 for j in 0..JOINT_COUNT {
-                    let v = f64::from((q[j] - qp[j]).abs()) / (t - tp);
-                    if v > f64::from(limits[j].velocity_rad_s) {
+                    let jump = (q[j] - qp[j]).abs();
+                    if jump > MAX_JUMP_RAD {
                         return Err(format!(
-                            "row {row}: `{}.q_des` moves at {v:.1} rad/s, above the velocity limit {}",
-                            JOINT_NAMES[j], limits[j].velocity_rad_s
+                            "row {row}: `{}.q_des` jumps {jump:.2} rad from the previous row (at most {MAX_JUMP_RAD})",
+                            JOINT_NAMES[j]
                         ));
                     }
                 }
@@ -260,7 +266,8 @@ mod tests {
             "{e}"
         );
         let e = Trajectory::parse("t,l_knee.q_des\n0,0.2\n0.01,1.2\n", &cfg(), STAND).unwrap_err();
-        assert!(e.contains("velocity limit"), "{e}");
+        assert!(e.contains("jumps"), "{e}");
+        assert!(Trajectory::parse("t,l_knee.q_des\n0,0.2\n0.01,0.6\n", &cfg(), STAND).is_ok());
         let e = Trajectory::parse("t,l_knee.q_des\n0,0.2\n0,0.3\n", &cfg(), STAND).unwrap_err();
         assert!(e.contains("does not increase"), "{e}");
         let e = Trajectory::parse("t,l_knee.q_des\n0,NaN\n", &cfg(), STAND).unwrap_err();

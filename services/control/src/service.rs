@@ -46,6 +46,14 @@ pub struct Args {
     /// How long to wait for the board device to appear, s.
     #[arg(long, default_value_t = 10.0)]
     pub board_wait_s: f64,
+    /// Excitation mode: after stand-up, play this joint trajectory (`t`, `<joint>.q_des`
+    /// columns, as `apf gap excite` writes) instead of a policy, under every watchdog and
+    /// clamp. No inference process is needed.
+    #[arg(long)]
+    pub excite: Option<PathBuf>,
+    /// Excitation mode: ramp from the stand pose to the trajectory's start over this long, s.
+    #[arg(long, default_value_t = 2.0)]
+    pub excite_ramp_s: f64,
 }
 
 /// Why a command did not reach the actuators (small and `Copy`: it is made on the hot path).
@@ -130,6 +138,23 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let excite = match &args.excite {
+        Some(path) => {
+            let traj = crate::excite::Trajectory::load(path, &cfg, cfg.stand_pose_rad)?;
+            tracing::info!(
+                "excitation mode: {} ({:.1} s, {} samples) after stand-up",
+                path.display(),
+                traj.duration_s(),
+                traj.t_s.len()
+            );
+            Some(crate::excite::Player::new(
+                traj,
+                cfg.stand_pose_rad,
+                args.excite_ramp_s,
+            ))
+        }
+        None => None,
+    };
     let bus = Bus::from_env("control").context("control cannot open the bus")?;
     match &args.board {
         Some(path) => {
@@ -140,11 +165,11 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
             );
             let wait = Duration::from_secs_f64(args.board_wait_s);
             let actuators = crate::board::BoardActuators::open(&bus, path, wait)?;
-            run(cfg, &bus, actuators, stop, args.duration)
+            run(cfg, &bus, actuators, stop, args.duration, excite)
         }
         None => {
             let actuators = ShmActuators::open(&bus)?;
-            run(cfg, &bus, actuators, stop, args.duration)
+            run(cfg, &bus, actuators, stop, args.duration, excite)
         }
     }
 }
@@ -163,13 +188,15 @@ pub mod stages {
     pub const JOINT_STATE_AGE: &str = "joint_state_age";
 }
 
-/// Runs the loop until `stop` (then damping for a moment) or `duration`.
+/// Runs the loop until `stop` (then damping for a moment) or `duration`. With `excite`, the
+/// trajectory player stands in for the policy (see [`crate::excite`]).
 pub fn run<A: Actuators>(
     cfg: ControlConfig,
     bus: &Bus,
     mut actuators: A,
     stop: Arc<AtomicBool>,
     duration: Option<f64>,
+    mut excite: Option<crate::excite::Player>,
 ) -> anyhow::Result<()> {
     let imu = bus.imu()?.subscriber(1)?;
     let joystick = bus.joystick()?.subscriber(1)?;
@@ -220,6 +247,7 @@ pub fn run<A: Actuators>(
     let mut action: Option<PolicyAction> = None;
     let mut last_policy: u32 = 0;
     let mut swaps: u64 = 0;
+    let mut excite_seq: u64 = 0;
     let mut shutdown_since: Option<u64> = None;
     // The first status says where the machine starts (passive), before any input arrives.
     let mut status = ControlStatus {
@@ -252,7 +280,29 @@ pub fn run<A: Actuators>(
             }
         }
         while let Ok(Some(a)) = actions.recv() {
-            if let Some(a) = filter.offer(a) {
+            if excite.is_none()
+                && let Some(a) = filter.offer(a)
+            {
+                action = Some(a);
+            }
+        }
+        if let Some(player) = excite.as_mut() {
+            // A fresh, valid action each tick once stand-up is done; the machine and the
+            // command builder judge and clamp it like any policy's.
+            let standing = matches!(machine.state(), SafetyState::Policy)
+                || (machine.state() == SafetyState::StandUp
+                    && now.saturating_sub(machine.since_ns()) as f64 / 1e9 >= cfg.stand_up_s);
+            if standing {
+                excite_seq += 1;
+                let mut a = PolicyAction {
+                    policy_id: crate::excite::EXCITE_POLICY_ID,
+                    flags: action_flags::VALID,
+                    q_target_rad: player.targets(now),
+                    ..Default::default()
+                };
+                a.header.seq = excite_seq;
+                a.header.sample_time_ns = now;
+                a.header.publish_time_ns = now;
                 action = Some(a);
             }
         }
