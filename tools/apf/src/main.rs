@@ -8,6 +8,7 @@
 //! - `apf swap-policy CONFIG [--bus B] [--run-dir D]`: hot-swap the policy of a running set.
 //! - `apf monitor [--bus B] [--once --json]`: watch a running set live (terminal UI).
 //! - `apf status [--bus B]` / `apf down [--bus B]`: look at / orderly stop a running set.
+//! - `apf systemd MANIFEST [--out DIR]`: the set as systemd units, for the robot.
 //! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
 //!   starts each child this way, so one `cargo run -p apf` builds everything it needs.
 
@@ -18,6 +19,7 @@ mod services;
 mod status;
 mod supervisor;
 mod swap;
+mod systemd;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -79,6 +81,8 @@ enum Cmd {
     },
     /// Replace the driving policy without a restart: start CONFIG in shadow, judge it, switch.
     SwapPolicy(swap::SwapArgs),
+    /// Write systemd units (one per process, plus apf.target) for a deploy manifest.
+    Systemd(systemd::SystemdArgs),
     /// Run one service in this process (used by `apf up`).
     #[command(hide = true)]
     Service {
@@ -139,6 +143,7 @@ fn main() -> std::process::ExitCode {
             status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
         }
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
+        Cmd::Systemd(args) => systemd::run(args).map(|_| true),
         Cmd::Service { name, args } => services::run(&name, args).map(|_| true),
     };
     match result {

@@ -1,0 +1,155 @@
+//! `apf systemd MANIFEST --out DIR` on the built-in sim manifest: every unit parses, has the
+//! keys the robot needs (pinning, FIFO, memory locking, RemoveIPC=no, restart policy, bus),
+//! is ordered after the previous process, and `systemd-analyze verify` (when installed)
+//! has nothing to say about it.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+const APF: &str = env!("CARGO_BIN_EXE_apf");
+
+/// section -> key -> values (a key may repeat).
+type Unit = BTreeMap<String, BTreeMap<String, Vec<String>>>;
+
+fn parse_unit(path: &Path) -> Unit {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut unit = Unit::new();
+    let mut section = None;
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') || line.starts_with(';') {
+            continue;
+        }
+        if let Some(s) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+            section = Some(s.to_string());
+            unit.entry(s.to_string()).or_default();
+            continue;
+        }
+        let (k, v) = line
+            .split_once('=')
+            .unwrap_or_else(|| panic!("{}:{}: not key=value: {line}", path.display(), n + 1));
+        let s = section
+            .clone()
+            .unwrap_or_else(|| panic!("{}:{}: key outside a section", path.display(), n + 1));
+        unit.get_mut(&s)
+            .unwrap()
+            .entry(k.to_string())
+            .or_default()
+            .push(v.to_string());
+    }
+    unit
+}
+
+fn one<'u>(u: &'u Unit, section: &str, key: &str) -> &'u str {
+    let v = u
+        .get(section)
+        .and_then(|s| s.get(key))
+        .unwrap_or_else(|| panic!("no {section}.{key} in {u:#?}"));
+    assert_eq!(v.len(), 1, "{section}.{key} given {} times", v.len());
+    &v[0]
+}
+
+#[test]
+fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("units");
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/sim.toml");
+    let o = Command::new(APF)
+        .arg("systemd")
+        .arg(&manifest)
+        .arg("--out")
+        .arg(&out)
+        .args(["--run-dir", "/run/apf", "--bus", "robot"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let names = ["logger", "sim", "sensing", "inference", "control"];
+    let apf = Path::new(APF).canonicalize().unwrap();
+
+    for (i, name) in names.iter().enumerate() {
+        let u = parse_unit(&out.join(format!("apf-{name}.service")));
+        let exec = one(&u, "Service", "ExecStart");
+        let words: Vec<&str> = exec.split_whitespace().collect();
+        assert_eq!(Path::new(words[0]), apf, "absolute apf path: {exec}");
+        assert_eq!(words[1..3], ["service", name], "{exec}");
+        assert!(!exec.contains('{'), "unresolved substitution: {exec}");
+        assert_eq!(one(&u, "Service", "LimitMEMLOCK"), "infinity");
+        assert_eq!(one(&u, "Service", "LimitRTPRIO"), "99");
+        assert_eq!(one(&u, "Service", "RemoveIPC"), "no");
+        assert_eq!(one(&u, "Service", "Restart"), "on-failure");
+        assert_eq!(one(&u, "Service", "RestartSec"), "200ms");
+        let env = &u["Service"]["Environment"];
+        assert!(env.contains(&"APF_BUS=robot".to_string()), "{env:?}");
+        assert!(env.contains(&"APF_RUN_DIR=/run/apf".to_string()), "{env:?}");
+        assert_eq!(one(&u, "Install", "WantedBy"), "apf.target");
+        if i == 0 {
+            assert!(!u["Unit"].contains_key("After"));
+        } else {
+            let prev = format!("apf-{}.service", names[i - 1]);
+            assert_eq!(one(&u, "Unit", "After"), prev);
+            assert_eq!(one(&u, "Unit", "Wants"), prev);
+        }
+        // --cpu in the manifest: CPUAffinity= and --cpu on the command line agree.
+        let cpu = one(&u, "Service", "CPUAffinity");
+        assert!(exec.contains(&format!("--cpu {cpu}")), "{exec}");
+        match u["Service"].get("CPUSchedulingPriority") {
+            Some(p) => {
+                assert_eq!(one(&u, "Service", "CPUSchedulingPolicy"), "fifo");
+                assert!(exec.contains(&format!("--priority {}", p[0])), "{exec}");
+            }
+            None => assert!(!exec.contains("--priority"), "{exec}"),
+        }
+    }
+    let control = parse_unit(&out.join("apf-control.service"));
+    assert_eq!(one(&control, "Service", "CPUAffinity"), "1");
+    assert_eq!(one(&control, "Service", "CPUSchedulingPriority"), "80");
+    assert!(
+        one(&control, "Service", "ExecStart").contains("--board /run/apf/dev/board"),
+        "the run folder substitution"
+    );
+    let sim = parse_unit(&out.join("apf-sim.service"));
+    assert!(
+        one(&sim, "Service", "ExecStartPost").contains("/run/apf/dev/ready"),
+        "the sim's ready file gates the next unit"
+    );
+    let inference = parse_unit(&out.join("apf-inference.service"));
+    assert!(!inference["Service"].contains_key("CPUSchedulingPolicy"));
+
+    let target = parse_unit(&out.join("apf.target"));
+    let wants: Vec<&str> = one(&target, "Unit", "Wants").split_whitespace().collect();
+    let expected: Vec<String> = names.iter().map(|n| format!("apf-{n}.service")).collect();
+    assert_eq!(wants, expected);
+
+    // systemd's own parser, when this machine has it: it prints a line naming the file for
+    // every unknown key, bad value or missing executable (its exit code stays 0 for some).
+    match Command::new("systemd-analyze")
+        .arg("verify")
+        .args(
+            std::fs::read_dir(&out)
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .collect::<Vec<_>>(),
+        )
+        .current_dir(&out)
+        .output()
+    {
+        Err(e) => eprintln!("SKIP systemd-analyze verify: not available here ({e})"),
+        Ok(v) => {
+            let text = format!(
+                "{}{}",
+                String::from_utf8_lossy(&v.stdout),
+                String::from_utf8_lossy(&v.stderr)
+            );
+            let about_ours: Vec<&str> = text
+                .lines()
+                .filter(|l| l.contains(&out.display().to_string()) || l.contains("apf-"))
+                .collect();
+            assert!(
+                about_ours.is_empty(),
+                "systemd-analyze verify complains:\n{text}"
+            );
+            eprintln!("systemd-analyze verify: no complaints ({})", v.status);
+        }
+    }
+}
