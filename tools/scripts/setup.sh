@@ -4,7 +4,8 @@
 #     service loads at run time; ort's own download of a prebuilt runtime does not work here),
 #   - numpy and onnx, for services/inference/fixtures/make_fixtures.py,
 #   - mcap, the independent MCAP reader the logger's tests check its files with,
-#   - mujoco==3.17.0 (its libmujoco.so, linked by services/sim_mujoco through mujoco-rs).
+#   - mujoco==3.17.0 (its libmujoco.so, linked by services/sim_mujoco through mujoco-rs),
+#   - tmux (system package, when missing), the terminal the `apf monitor` UI test runs in.
 # With --with-torch (or APF_SETUP_TORCH=1) it also installs PyTorch, for the TorchScript
 # column of `cargo bench -p inference`. That is about 5 GB (the PyPI wheel pulls the CUDA
 # libraries even on a CPU-only machine), so it is opt-in.
@@ -22,7 +23,7 @@ for arg in "$@"; do
     case "$arg" in
         --with-torch) with_torch=1 ;;
         -h | --help)
-            sed -n '2,13p' "${BASH_SOURCE[0]}"
+            sed -n '2,14p' "${BASH_SOURCE[0]}"
             exit 0
             ;;
         *)
@@ -31,6 +32,17 @@ for arg in "$@"; do
             ;;
     esac
 done
+
+# tmux: the terminal `apf monitor`'s UI test (tools/apf/tests/monitor.rs) runs in. Without it
+# that check is skipped with a message, so a failed install is only a warning.
+if ! command -v tmux >/dev/null 2>&1; then
+    echo "setup.sh: installing tmux"
+    if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null 2>&1; then
+        apt-get install -y -qq tmux >/dev/null || echo "setup.sh: warning: apt-get install tmux failed" >&2
+    else
+        echo "setup.sh: warning: tmux missing and not root with apt-get; install it to run the monitor UI test" >&2
+    fi
+fi
 
 if [[ ! -x "$venv/bin/python" ]]; then
     echo "setup.sh: creating $venv"
