@@ -38,7 +38,8 @@ done
 if ! command -v tmux >/dev/null 2>&1; then
     echo "setup.sh: installing tmux"
     if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null 2>&1; then
-        apt-get install -y -qq tmux >/dev/null || echo "setup.sh: warning: apt-get install tmux failed" >&2
+        { apt-get install -y -qq tmux || { apt-get update -qq && apt-get install -y -qq tmux; }; } >/dev/null ||
+            echo "setup.sh: warning: apt-get install tmux failed" >&2
     else
         echo "setup.sh: warning: tmux missing and not root with apt-get; install it to run the monitor UI test" >&2
     fi
