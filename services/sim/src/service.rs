@@ -160,15 +160,17 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     run(&args)
 }
 
-/// The symlinks and `ready` file of `--dev-dir`, removed on drop.
+/// The symlinks and `ready` file of `--dev-dir`, removed on drop. Public for the other
+/// simulator backends (services/sim_mujoco), which announce their ptys the same way.
 #[derive(Debug)]
-struct DevDir {
+pub struct DevDir {
     links: Vec<PathBuf>,
     ready: Option<PathBuf>,
 }
 
 impl DevDir {
-    fn create(dir: &Path, links: &[(&str, &str)]) -> anyhow::Result<DevDir> {
+    /// Symlinks `dir/NAME -> TARGET` for each link, then `dir/ready` (atomically, last).
+    pub fn create(dir: &Path, links: &[(&str, &str)]) -> anyhow::Result<DevDir> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create --dev-dir {}", dir.display()))?;
         let mut made = DevDir {
@@ -210,10 +212,11 @@ impl Drop for DevDir {
     }
 }
 
-/// One outgoing link: faults, latency, pty.
+/// One outgoing link: faults, latency, pty. Public for the other simulator backends.
 #[derive(Debug)]
-struct Link {
-    pty: PtyDevice,
+pub struct Link {
+    /// The device side of the pty (read host bytes through it).
+    pub pty: PtyDevice,
     injector: LinkInjector,
     delay: DelayQueue,
     latency_ns: u64,
@@ -221,7 +224,8 @@ struct Link {
 }
 
 impl Link {
-    fn new(pty: PtyDevice, injector: LinkInjector) -> Link {
+    /// A link writing to `pty` through `injector`'s faults and latency.
+    pub fn new(pty: PtyDevice, injector: LinkInjector) -> Link {
         let latency_ns = (injector.faults().latency_ms * 1e6) as u64;
         Link {
             pty,
@@ -233,7 +237,8 @@ impl Link {
         }
     }
 
-    fn send(&mut self, frame: &[u8], now_ns: u64) {
+    /// Sends one frame at `now_ns` (faults applied; queued for the latency if any).
+    pub fn send(&mut self, frame: &[u8], now_ns: u64) {
         let n = frame.len().min(self.scratch.len());
         self.scratch[..n].copy_from_slice(&frame[..n]);
         if !self.injector.apply(&mut self.scratch[..n]) {
@@ -247,7 +252,8 @@ impl Link {
         }
     }
 
-    fn flush(&mut self, now_ns: u64) {
+    /// Moves due frames to the pty and writes without blocking.
+    pub fn flush(&mut self, now_ns: u64) {
         let pty = &mut self.pty;
         self.delay.pop_due(now_ns, |f| {
             pty.queue(f);
@@ -255,7 +261,8 @@ impl Link {
         self.pty.flush();
     }
 
-    fn report(&self, name: &str) {
+    /// Logs the link's counters.
+    pub fn report(&self, name: &str) {
         let i = self.injector.stats();
         let p = self.pty.stats();
         tracing::info!(

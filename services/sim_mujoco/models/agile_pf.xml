@@ -96,7 +96,7 @@
   <equality>
     <!-- The hoist: holds the base at the anchor's pose until the simulator releases it. -->
     <weld name="hoist" body1="hoist_anchor" body2="base" relpose="0 0 0 1 0 0 0"
-          solref="0.02 1"/>
+          solref="0.005 1"/>
   </equality>
 
   <actuator>

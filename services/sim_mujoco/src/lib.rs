@@ -25,7 +25,11 @@
 //! ```
 
 pub mod actuator;
+pub mod config;
 pub mod model;
+pub mod service;
+
+pub use service::main_from_args;
 
 /// Joints on the robot, in `shm_types::JOINT_NAMES` order.
 pub const JOINT_COUNT: usize = shm_types::JOINT_COUNT;

@@ -1,0 +1,601 @@
+//! The `apf-sim-mujoco` process: the Agile-PF MJCF in MuJoCo in real time, behind the same
+//! pseudo-terminals as `apf-sim` (HiPNUC IMU, lower board, optionally a Linux joystick), built
+//! from the gantry simulator's own parts (`sim::board`, `sim::pty`, `sim::faults`,
+//! `sim::service::{Link, DevDir}`), so the drivers cannot tell the backends apart.
+//!
+//! One thread, a 1 kHz absolute-deadline loop. Each tick: read the board pty and decode
+//! commands, apply the command timeout, run as many MuJoCo steps as real time has advanced
+//! (two per tick at the model's 0.5 ms; more after a late wake-up), each with the actuator
+//! model's torques, the hoist release and the pushes that are due; answer with feedback, emit
+//! IMU frames from MuJoCo's IMU sensors at their rate and due joystick events, pass every
+//! frame through its link's faults, flush without blocking. Nothing on this path allocates,
+//! locks or logs. At the end it logs (and with `--summary FILE` writes) a JSON summary:
+//! whether the robot fell, how far the base travelled after the release.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
+use devices::imu::ImuSample;
+use devices::joystick::{JsEvent, JsEventKind};
+use sim::board::Board;
+use sim::config::{EventKind, ImuParams};
+use sim::faults::{LinkInjector, Rng};
+use sim::joint::JointState;
+use sim::pty::PtyDevice;
+use sim::service::{DevDir, Link};
+
+use crate::JOINT_COUNT;
+use crate::actuator::Actuators;
+use crate::config::{MujocoConfig, Push};
+use crate::model::{ImuReading, MjRobot};
+
+/// Command line of `apf-sim-mujoco`: every `apf-sim` flag, plus the MuJoCo ones.
+#[derive(Debug, Parser)]
+#[command(
+    name = "apf-sim-mujoco",
+    about = "Simulated Agile-PF on a floating base in MuJoCo, behind device ptys"
+)]
+pub struct MujocoArgs {
+    /// The `apf-sim` flags (`--config` is the sim.toml with actuator, IMU, board, faults).
+    #[command(flatten)]
+    pub sim: sim::service::Args,
+    /// The MuJoCo backend's file (default: services/sim_mujoco/sim_mujoco.toml, compiled in).
+    #[arg(long)]
+    pub mujoco_config: Option<PathBuf>,
+    /// MJCF file (overrides `model` in the file).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Release the hoist at this simulated time, s (overrides `hoist.release_s`).
+    #[arg(long, conflicts_with = "no_release")]
+    pub release_at: Option<f64>,
+    /// Never release the hoist.
+    #[arg(long)]
+    pub no_release: bool,
+    /// A velocity kick on the base: `T:DVX,DVY,DVZ` (s, m/s), repeatable; replaces the file's.
+    #[arg(long, value_parser = parse_push)]
+    pub push: Vec<Push>,
+    /// Write the run summary (JSON) here at the end.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
+}
+
+fn parse_push(s: &str) -> Result<Push, String> {
+    let (t, v) = s
+        .split_once(':')
+        .ok_or_else(|| format!("`{s}`: expected T:DVX,DVY,DVZ"))?;
+    let num = |x: &str| {
+        x.trim()
+            .parse::<f64>()
+            .map_err(|e| format!("`{x}` in `{s}`: {e}"))
+    };
+    let parts: Vec<&str> = v.split(',').collect();
+    if parts.len() != 3 {
+        return Err(format!("`{s}`: expected three velocity components"));
+    }
+    Ok(Push {
+        t_s: num(t)?,
+        dv_mps: [num(parts[0])?, num(parts[1])?, num(parts[2])?],
+    })
+}
+
+impl MujocoArgs {
+    /// The MuJoCo configuration with the command line applied and checked.
+    pub fn resolve_mujoco_config(&self) -> anyhow::Result<MujocoConfig> {
+        let (mut c, name) = match &self.mujoco_config {
+            Some(p) => (MujocoConfig::load(p)?, p.display().to_string()),
+            None => (
+                MujocoConfig::shipped(),
+                crate::config::SHIPPED_PATH.to_owned(),
+            ),
+        };
+        if let Some(m) = &self.model {
+            c.model = m.display().to_string();
+        }
+        if let Some(t) = self.release_at {
+            c.hoist.release_s = Some(t);
+        }
+        if self.no_release {
+            c.hoist.release_s = None;
+        }
+        if !self.push.is_empty() {
+            c.pushes = self.push.clone();
+        }
+        c.validate().map_err(|(key, why)| {
+            anyhow::anyhow!("sim_mujoco config {name} (with command-line overrides): `{key}` {why}")
+        })?;
+        Ok(c)
+    }
+}
+
+/// `apf-sim-mujoco ARGS...` (`args[0]` is the program name), as `apf service sim-mujoco`
+/// runs it.
+pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
+    let args = MujocoArgs::try_parse_from(args)?;
+    run(&args)
+}
+
+/// The IMU on the base: MuJoCo's gyro, accelerometer and orientation sensors plus the
+/// configured bias and white noise, as HiPNUC 0x91 frames.
+#[derive(Debug)]
+pub struct MjImu {
+    params: ImuParams,
+    rng: Rng,
+}
+
+/// Roll, pitch, yaw (ZYX) of a unit quaternion w, x, y, z.
+pub fn rpy_from_quat(q: [f64; 4]) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
+    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    [roll, pitch, yaw]
+}
+
+/// `Rᵀ·v` for the rotation of unit quaternion `q`: a world vector seen in the body frame.
+pub fn world_to_body(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    let r = [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ];
+    std::array::from_fn(|i| r[0][i] * v[0] + r[1][i] * v[1] + r[2][i] * v[2])
+}
+
+impl MjImu {
+    /// An IMU with `params`' noise, bias, temperature, pressure and field.
+    pub fn new(params: ImuParams) -> MjImu {
+        MjImu {
+            params,
+            rng: Rng::new(params.seed),
+        }
+    }
+
+    /// The measurement for sensor reading `r` at device time `device_time_ms`.
+    pub fn sample(&mut self, r: &ImuReading, device_time_ms: u32) -> ImuSample {
+        let p = &self.params;
+        let accel: [f32; 3] = std::array::from_fn(|i| {
+            (r.accel_mps2[i] + p.accel_noise_mps2 * self.rng.gaussian()) as f32
+        });
+        let gyro: [f32; 3] = std::array::from_fn(|i| {
+            (r.gyro_radps[i] + p.gyro_bias_radps[i] + p.gyro_noise_radps * self.rng.gaussian())
+                as f32
+        });
+        ImuSample {
+            accel_mps2: accel,
+            gyro_radps: gyro,
+            mag_ut: world_to_body(r.quat_wxyz, p.mag_nav_ut).map(|m| m as f32),
+            euler_rad: rpy_from_quat(r.quat_wxyz).map(|a| a as f32),
+            quat_wxyz: r.quat_wxyz.map(|q| q as f32),
+            temperature_c: p.temperature_c as f32,
+            pressure_pa: p.pressure_pa as f32,
+            device_time_ms,
+            status: 0,
+        }
+    }
+
+    /// The 0x91 frame for reading `r`.
+    pub fn frame(&mut self, r: &ImuReading, device_time_ms: u32) -> [u8; HI91_FRAME_LEN] {
+        encode_hi91_frame(&Hi91::from_sample(&self.sample(r, device_time_ms)))
+    }
+}
+
+/// What a run did, for the walk test's report.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RunSummary {
+    /// Simulated time, s.
+    pub sim_time_s: f64,
+    /// When the hoist let go, s (`None`: it never did).
+    pub released_at_s: Option<f64>,
+    /// Whether the robot fell (base too low or tilted too far) after the release.
+    pub fell: bool,
+    /// When it fell, s.
+    pub fell_at_s: Option<f64>,
+    /// Horizontal distance of the base from where it was at the release, m.
+    pub distance_m: f64,
+    /// Base position at the end, m.
+    pub final_base_m: [f64; 3],
+    /// Pushes applied.
+    pub pushes_applied: usize,
+    /// Loop wake-ups that came a whole period late.
+    pub loop_overruns: u64,
+}
+
+/// Hoist, pushes and fall detection over simulated time.
+#[derive(Debug)]
+struct Script {
+    release_s: Option<f64>,
+    pushes: Vec<Push>,
+    next_push: usize,
+    fall: crate::config::Fall,
+    released_at: Option<(f64, [f64; 3])>,
+    fell_at_s: Option<f64>,
+}
+
+impl Script {
+    /// Before a step at time `t_s`.
+    fn before_step(&mut self, robot: &mut MjRobot, t_s: f64) {
+        if let Some(r) = self.release_s
+            && self.released_at.is_none()
+            && t_s >= r
+        {
+            robot.set_hoist(false);
+            self.released_at = Some((t_s, robot.base_position_m()));
+        }
+        while let Some(p) = self.pushes.get(self.next_push)
+            && p.t_s <= t_s
+        {
+            robot.kick(p.dv_mps);
+            self.next_push += 1;
+        }
+    }
+
+    /// After a step.
+    fn after_step(&mut self, robot: &MjRobot) {
+        if self.released_at.is_none() || self.fell_at_s.is_some() {
+            return;
+        }
+        let p = robot.base_position_m();
+        let [_, x, y, _] = robot.imu().quat_wxyz;
+        let cos_tilt = 1.0 - 2.0 * (x * x + y * y);
+        if p[2] < self.fall.min_base_height_m || cos_tilt < self.fall.max_tilt_rad.cos() {
+            self.fell_at_s = Some(robot.time_s());
+        }
+    }
+
+    fn summary(&self, robot: &MjRobot, loop_overruns: u64) -> RunSummary {
+        let end = robot.base_position_m();
+        let distance_m = self.released_at.map_or(0.0, |(_, p)| {
+            ((end[0] - p[0]).powi(2) + (end[1] - p[1]).powi(2)).sqrt()
+        });
+        RunSummary {
+            sim_time_s: robot.time_s(),
+            released_at_s: self.released_at.map(|(t, _)| t),
+            fell: self.fell_at_s.is_some(),
+            fell_at_s: self.fell_at_s,
+            distance_m,
+            final_base_m: end,
+            pushes_applied: self.next_push,
+            loop_overruns,
+        }
+    }
+}
+
+fn run(args: &MujocoArgs) -> anyhow::Result<()> {
+    let config = args.sim.resolve_config()?;
+    let mj = args.resolve_mujoco_config()?;
+    let mut robot = match mj.model_path() {
+        Some(p) => MjRobot::from_xml_file(&p)?,
+        None => MjRobot::agile_pf()?,
+    };
+    if !robot.is_floating() {
+        bail!("the MJCF has no free joint `root` on the base: apf-sim is the fixed-base simulator");
+    }
+    robot.place(mj.initial.base_m, &mj.initial.q_rad);
+    robot.set_hoist(true);
+    let dt_s = robot.timestep_s();
+    let mut actuators = Actuators::new(config.actuator, dt_s)
+        .map_err(|e| anyhow::anyhow!("sim config: `actuator.{}` {}", e.key, e.why))?;
+    let mut script = Script {
+        release_s: mj.hoist.release_s,
+        pushes: mj.pushes.clone(),
+        next_push: 0,
+        fall: mj.fall,
+        released_at: None,
+        fell_at_s: None,
+    };
+
+    let faults = config.faults;
+    let imu_pty = PtyDevice::open().context("cannot create the IMU pty")?;
+    let board_pty = PtyDevice::open().context("cannot create the board pty")?;
+    let pad_pty = if config.joystick.enabled {
+        Some(PtyDevice::open().context("cannot create the joystick pty")?)
+    } else {
+        None
+    };
+    let mut names = vec![
+        ("imu", imu_pty.path().to_owned()),
+        ("board", board_pty.path().to_owned()),
+    ];
+    if let Some(p) = &pad_pty {
+        names.push(("joystick", p.path().to_owned()));
+    }
+    let links: Vec<(&str, &str)> = names.iter().map(|(n, p)| (*n, p.as_str())).collect();
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))
+            .context("cannot install signal handler")?;
+    }
+    let mut imu_link = Link::new(imu_pty, LinkInjector::new(faults.imu_link, faults.seed));
+    let mut board_link = Link::new(
+        board_pty,
+        LinkInjector::new(faults.board_link, faults.seed.wrapping_add(1)),
+    );
+    let mut pad = pad_pty;
+    let mut imu = MjImu::new(config.imu);
+
+    let outcome = rt::thread::RtSetup {
+        cpu: args.sim.cpu,
+        fifo_priority: args.sim.priority,
+        lock_memory: args.sim.priority.is_some(),
+        prefault_stack_bytes: 256 * 1024,
+    }
+    .apply();
+    tracing::info!(
+        "apf-sim-mujoco: imu {} board {}{}; MuJoCo step {} ms, actuator delay {} steps, hoist release {:?} s, {} pushes; rt: cpu {:?} fifo {:?}",
+        links[0].1,
+        links[1].1,
+        links
+            .get(2)
+            .map_or(String::new(), |l| format!(" joystick {}", l.1)),
+        dt_s * 1e3,
+        actuators.delay_steps(),
+        mj.hoist.release_s,
+        mj.pushes.len(),
+        outcome.pinned_cpu,
+        outcome.fifo_priority
+    );
+    println!(
+        "apf-sim-mujoco ready {}",
+        links
+            .iter()
+            .map(|(n, p)| format!("{n}={p}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    let _dev_dir = match &args.sim.dev_dir {
+        Some(d) => Some(DevDir::create(d, &links)?),
+        None => None,
+    };
+
+    let clock = rt::clock::MonotonicClock;
+    let start_ns = rt::clock::Clock::now_ns(&clock);
+    let mut board = Board::new(config.board, config.motor, faults.dead_motor, start_ns);
+    let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
+    let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
+    let mut next_imu_ns = start_ns;
+    let mut next_event = 0usize;
+    let mut pad_init_sent = false;
+    let mut imu_frames = 0u64;
+    let mut imu_silenced = 0u64;
+    let mut sim_ticks = 0u64;
+    let mut rx = [0u8; 512];
+    let limit_ticks = args.sim.duration.map(|d| (d * 1000.0).round() as u64);
+    let mut tau = [0.0; JOINT_COUNT];
+
+    while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
+        let tick = lp.wait_next();
+        let now_ns = tick.woke_ns;
+        let t_s = robot.time_s();
+        loop {
+            match board_link.pty.read(&mut rx) {
+                Ok(0) => break,
+                Ok(n) => board.receive(&rx[..n], now_ns, t_s),
+                Err(_) => {
+                    stop.store(true, Ordering::Relaxed);
+                    break;
+                }
+            }
+        }
+        let commands = board.motor_commands(now_ns, t_s);
+        // Catch up on missed ticks so simulated time follows the wall clock.
+        let ms = 1 + tick.missed;
+        sim_ticks += ms;
+        let target_s = sim_ticks as f64 * 1e-3;
+        while robot.time_s() + 0.5 * dt_s < target_s {
+            let now_s = robot.time_s();
+            script.before_step(&mut robot, now_s);
+            tau = actuators.torques(&commands, &robot.joint_q(), &robot.joint_dq());
+            robot.step(&tau);
+            script.after_step(&robot);
+        }
+        let t_s = robot.time_s();
+        let (q, dq) = (robot.joint_q(), robot.joint_dq());
+        let state: [JointState; JOINT_COUNT] = std::array::from_fn(|i| JointState {
+            q_rad: q[i],
+            dq_rad_s: dq[i],
+            tau_nm: tau[i],
+            ..JointState::default()
+        });
+        board.emit(&state, now_ns, t_s, |f| board_link.send(f, now_ns));
+
+        let reading = robot.imu();
+        while next_imu_ns <= now_ns {
+            let device_ms = ((next_imu_ns - start_ns) / 1_000_000) as u32;
+            if faults.imu_dropout.is_some_and(|d| d.active(t_s)) {
+                imu_silenced += 1;
+            } else {
+                let frame = imu.frame(&reading, device_ms);
+                imu_link.send(&frame, now_ns);
+                imu_frames += 1;
+            }
+            next_imu_ns += imu_period_ns;
+        }
+
+        if let Some(p) = pad.as_mut() {
+            let time_ms = (t_s * 1000.0) as u32;
+            if !pad_init_sent {
+                pad_init_sent = true;
+                for (kind, count) in [
+                    (JsEventKind::Button, config.joystick.buttons),
+                    (JsEventKind::Axis, config.joystick.axes),
+                ] {
+                    for number in 0..count {
+                        let e = JsEvent {
+                            time_ms,
+                            value: 0,
+                            kind,
+                            init: true,
+                            number,
+                        };
+                        p.queue(&e.to_bytes());
+                    }
+                }
+            }
+            while let Some(e) = config.joystick.events.get(next_event)
+                && e.t_s <= t_s
+            {
+                let ev = JsEvent {
+                    time_ms,
+                    value: e.value,
+                    kind: match e.kind {
+                        EventKind::Button => JsEventKind::Button,
+                        EventKind::Axis => JsEventKind::Axis,
+                    },
+                    init: false,
+                    number: e.number,
+                };
+                p.queue(&ev.to_bytes());
+                next_event += 1;
+            }
+            p.flush();
+        }
+        imu_link.flush(now_ns);
+        board_link.flush(now_ns);
+    }
+
+    let summary = script.summary(&robot, lp.overruns());
+    let b = board.stats();
+    tracing::info!(
+        "apf-sim-mujoco: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback, {} timeouts",
+        robot.time_s(),
+        lp.overruns(),
+        imu_frames,
+        imu_silenced,
+        b.commands,
+        b.feedback_sent,
+        b.timeouts,
+    );
+    imu_link.report("imu link");
+    board_link.report("board link");
+    let json = serde_json::to_string(&summary).context("summary")?;
+    tracing::info!("apf-sim-mujoco summary {json}");
+    if let Some(p) = &args.summary {
+        std::fs::write(p, format!("{json}\n"))
+            .with_context(|| format!("cannot write --summary {}", p.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_command_line_has_apf_sims_flags_and_the_mujoco_ones() {
+        let a = MujocoArgs::try_parse_from([
+            "apf-sim-mujoco",
+            "--imu-drop-rate",
+            "0.1",
+            "--release-at",
+            "2.5",
+            "--push",
+            "4:0,0.5,0",
+            "--push",
+            "6:-0.3,0,0",
+            "--cpu",
+            "1",
+        ])
+        .unwrap();
+        assert_eq!(
+            a.sim.resolve_config().unwrap().faults.imu_link.drop_rate,
+            0.1
+        );
+        let c = a.resolve_mujoco_config().unwrap();
+        assert_eq!(c.hoist.release_s, Some(2.5));
+        assert_eq!(c.pushes.len(), 2);
+        assert_eq!(c.pushes[1].dv_mps, [-0.3, 0.0, 0.0]);
+        let a = MujocoArgs::try_parse_from([
+            "apf-sim-mujoco",
+            "--push",
+            "6:1,2,3",
+            "--push",
+            "4:0,0,0",
+        ])
+        .unwrap();
+        let e = a.resolve_mujoco_config().unwrap_err().to_string();
+        assert!(e.contains("pushes[1].t_s"), "{e}");
+        assert!(MujocoArgs::try_parse_from(["apf-sim-mujoco", "--push", "1:0,1"]).is_err());
+        assert!(
+            MujocoArgs::try_parse_from(["apf-sim-mujoco", "--release-at", "1", "--no-release"])
+                .is_err()
+        );
+    }
+
+    #[test]
+    fn imu_frames_carry_mujocos_sensors_and_decode_with_the_driver_codec() {
+        let mut p = sim::config::SimConfig::shipped().imu;
+        p.accel_noise_mps2 = 0.0;
+        p.gyro_noise_radps = 0.0;
+        p.gyro_bias_radps = [0.0; 3];
+        let mut imu = MjImu::new(p);
+        let mut robot = MjRobot::agile_pf().unwrap();
+        robot.place([0.0, 0.0, 0.296], &[0.0, 0.8, 1.6, 0.0, 0.8, 1.6]);
+        for _ in 0..20 {
+            robot.step(&[0.0; JOINT_COUNT]);
+        }
+        // Mid-fall, so every sensor reads something other than rest.
+        let r = robot.imu();
+        let s = imu.sample(&r, 7);
+        assert_eq!(s.device_time_ms, 7);
+        assert_eq!(s.accel_mps2, r.accel_mps2.map(|a| a as f32));
+        assert_eq!(s.gyro_radps, r.gyro_radps.map(|w| w as f32));
+        assert_eq!(s.quat_wxyz, r.quat_wxyz.map(|q| q as f32));
+        assert!((f64::from(s.accel_mps2[2]) - 9.81).abs() < 1.0, "{s:?}");
+        // Through the driver's decoder: the same values at the wire's resolution.
+        let frame = imu.frame(&r, 7);
+        let mut dec = devices::hipnuc::Decoder::new();
+        let mut got = Vec::new();
+        dec.decode(&frame, |p| match p {
+            devices::hipnuc::Packet::Hi91(h) => got.push(h.to_sample()),
+        });
+        assert_eq!(got.len(), 1);
+        let d = got[0];
+        assert_eq!(d.device_time_ms, 7);
+        for i in 0..3 {
+            assert!(
+                (d.accel_mps2[i] - s.accel_mps2[i]).abs() < 1e-3,
+                "{d:?} vs {s:?}"
+            );
+            assert!(
+                (d.gyro_radps[i] - s.gyro_radps[i]).abs() < 1e-3,
+                "{d:?} vs {s:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn euler_and_body_frame_helpers_agree_with_sims_conventions() {
+        let rpy = [0.1, -0.2, 0.7];
+        let q = sim::imu::quat_from_rpy(rpy);
+        let back = rpy_from_quat(q);
+        for i in 0..3 {
+            assert!((back[i] - rpy[i]).abs() < 1e-12, "{back:?}");
+        }
+        // Gravity's reaction in a body pitched by −0.2, rolled by 0.1 (sim::imu's test).
+        let g = world_to_body(q, [0.0, 0.0, 9.81]);
+        let (sr, cr) = 0.1f64.sin_cos();
+        let (sp, cp) = (-0.2f64).sin_cos();
+        let want = [-sp, sr * cp, cr * cp].map(|v| 9.81 * v);
+        for i in 0..3 {
+            assert!((g[i] - want[i]).abs() < 1e-9, "{g:?} vs {want:?}");
+        }
+    }
+}
