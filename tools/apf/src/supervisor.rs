@@ -158,6 +158,22 @@ impl Supervisor {
         let err = out.try_clone()?;
         let mut cmd = self.command_for(&spec)?;
         cmd.stdin(Stdio::null()).stdout(out).stderr(err);
+        // A child must not outlive its supervisor: if `apf up` dies (even by SIGKILL), the
+        // kernel sends the child SIGTERM, and it stops in order (control damps first).
+        let parent = std::process::id();
+        // SAFETY: between fork and exec only async-signal-safe calls (prctl, getppid) run.
+        unsafe {
+            std::os::unix::process::CommandExt::pre_exec(&mut cmd, move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The supervisor died before the prctl took effect.
+                if libc::getppid() as u32 != parent {
+                    return Err(std::io::Error::other("supervisor exited"));
+                }
+                Ok(())
+            });
+        }
         let child = cmd
             .spawn()
             .with_context(|| format!("cannot start process `{}` ({})", spec.name, spec.command))?;

@@ -242,3 +242,51 @@ fn a_killed_inference_process_ends_in_damping_with_the_reason() {
     assert_eq!(reason, "stale_action", "{:?}", states(&run.report));
     assert!(run.run_dir.join("logs/inference.log").exists());
 }
+
+#[test]
+fn children_do_not_outlive_a_killed_supervisor() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut child = Command::new(APF)
+        .args(["up", "--duration", "60", "--run-dir"])
+        .arg(&run_dir)
+        .args(["--bus", &unique_bus("orphans")])
+        .spawn()
+        .unwrap();
+    // Wait until every process of the set has a pid file.
+    let names = ["logger", "sim", "sensing", "inference", "control"];
+    let started = Instant::now();
+    let pids: Vec<i32> = loop {
+        let pids: Vec<i32> = names
+            .iter()
+            .filter_map(|n| std::fs::read_to_string(run_dir.join(format!("pids/{n}.pid"))).ok())
+            .filter_map(|s| s.trim().parse().ok())
+            .collect();
+        if pids.len() == names.len() {
+            break pids;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "set never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    child.kill().unwrap(); // SIGKILL: no chance to stop anything itself
+    child.wait().unwrap();
+    let alive = |pid: i32| {
+        // A zombie (exited, not reaped by its dead parent yet) counts as gone.
+        std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .map(|s| !s.split(") ").nth(1).is_some_and(|r| r.starts_with('Z')))
+            .unwrap_or(false)
+    };
+    let started = Instant::now();
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "children outlived the supervisor: {:?}",
+            pids.iter().filter(|&&p| alive(p)).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
