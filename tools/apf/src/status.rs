@@ -57,13 +57,24 @@ fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// Called by `apf up`: writes the manifest copy, `run.json` and the registry entry.
+/// Called by `apf up`: writes the manifest copy, `run.json` and the registry entry. Refuses a
+/// bus another live `apf up` runs on (two sets on one bus would drive each other's topics).
 pub fn register(
     run_dir: &Path,
     bus: &str,
     manifest_text: &str,
     manifest_origin: &str,
 ) -> anyhow::Result<RunInfo> {
+    if let Ok(other) = read_json::<RunInfo>(&registry_path(bus))
+        && other.pid != std::process::id()
+        && is_apf_up(other.pid)
+    {
+        bail!(
+            "bus '{bus}' is in use by another set (apf up pid {}, run folder {}): stop it with `apf down --bus {bus}` or pick another --bus",
+            other.pid,
+            other.run_dir.display()
+        );
+    }
     let manifest = run_dir.join("manifest.toml");
     std::fs::write(&manifest, manifest_text)
         .with_context(|| format!("cannot write {}", manifest.display()))?;
@@ -121,7 +132,7 @@ pub fn find_run(bus: &str) -> anyhow::Result<RunInfo> {
         );
     }
     let info: RunInfo = read_json(&path)?;
-    if !pid_alive(info.pid) {
+    if !is_apf_up(info.pid) {
         bail!(
             "the set on bus '{bus}' is gone: `apf up` (pid {}) is not running; stale registry entry {} (its run folder: {})",
             info.pid,
@@ -165,6 +176,13 @@ pub fn pid_alive(pid: u32) -> bool {
         Ok(s) => parse_stat(&s).is_some_and(|st| st.state != 'Z' && st.state != 'X'),
         Err(_) => false,
     }
+}
+
+/// Whether `pid` is a live `apf up` (not another process that reused a dead one's pid).
+pub fn is_apf_up(pid: u32) -> bool {
+    pid_alive(pid)
+        && std::fs::read(format!("/proc/{pid}/cmdline"))
+            .is_ok_and(|c| c.split(|&b| b == 0).any(|arg| arg == b"up"))
 }
 
 /// What `/proc/<pid>/stat` says that we use.
@@ -390,11 +408,50 @@ pub fn status(bus: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Stops processes `apf up` left behind when it died itself (SIGKILL, crash): SIGTERM in
+/// reverse start order, SIGKILL after `timeout`. Returns their names.
+fn stop_orphans(run_dir: &Path, timeout: Duration) -> Vec<String> {
+    use nix::sys::signal::{Signal, kill};
+    let mut stopped = Vec::new();
+    for p in processes(run_dir).into_iter().rev() {
+        let Some(pid) = p.pid.filter(|&pid| pid_alive(pid)) else {
+            continue;
+        };
+        let target = nix::unistd::Pid::from_raw(pid as i32);
+        let _ = kill(target, Signal::SIGTERM);
+        let deadline = Instant::now() + timeout;
+        while pid_alive(pid) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if pid_alive(pid) {
+            let _ = kill(target, Signal::SIGKILL);
+            while pid_alive(pid) && Instant::now() < deadline + Duration::from_secs(5) {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        stopped.push(p.name);
+    }
+    stopped
+}
+
 /// `apf down`: SIGTERM to `apf up` (which stops control first, then the rest in reverse
 /// order, logger last), waits for it to exit, then checks that no shared memory of the bus
-/// is left.
+/// is left. When `apf up` itself died, it stops the processes it left, the same way.
 pub fn down(bus: &str, timeout: Duration) -> anyhow::Result<()> {
     use nix::sys::signal::{Signal, kill};
+    let path = registry_path(bus);
+    if let Ok(info) = read_json::<RunInfo>(&path)
+        && !is_apf_up(info.pid)
+    {
+        let stopped = stop_orphans(&info.run_dir, Duration::from_secs(3));
+        let _ = std::fs::remove_file(&path);
+        eprintln!(
+            "apf down: apf up (pid {}) had died; stopped what it left running: [{}]",
+            info.pid,
+            stopped.join(", ")
+        );
+        return check_no_shm_left(bus, &info);
+    }
     let info = find_run(bus)?;
     kill(nix::unistd::Pid::from_raw(info.pid as i32), Signal::SIGTERM)
         .with_context(|| format!("cannot signal `apf up` (pid {})", info.pid))?;
@@ -425,6 +482,10 @@ pub fn down(bus: &str, timeout: Duration) -> anyhow::Result<()> {
         bail!("still running after apf up stopped: {}", names.join(", "));
     }
     let _ = std::fs::remove_file(registry_path(bus));
+    check_no_shm_left(bus, &info)
+}
+
+fn check_no_shm_left(bus: &str, info: &RunInfo) -> anyhow::Result<()> {
     let mut services = bus_services(bus)?;
     if !services.is_empty() {
         let n = clean_dead_nodes();

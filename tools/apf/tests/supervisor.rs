@@ -51,6 +51,20 @@ fn text(o: &Output) -> String {
     )
 }
 
+/// Runs `apf down` for a bus when a test ends, passed or not, so no set outlives it.
+struct DownOnDrop(String);
+
+impl Drop for DownOnDrop {
+    fn drop(&mut self) {
+        if Path::new("/tmp/apf-runs")
+            .join(format!("{}.json", self.0))
+            .exists()
+        {
+            let _ = Command::new(APF).args(["down", "--bus", &self.0]).output();
+        }
+    }
+}
+
 fn alive(pid: u32) -> bool {
     std::fs::read_to_string(format!("/proc/{pid}/stat"))
         .map(|s| {
@@ -287,4 +301,114 @@ restart = {{ max = 2, backoff_ms = 150 }}
     };
     assert_eq!(restarts_of("crashy"), 2);
     assert_eq!(restarts_of("steady"), 0);
+}
+
+#[test]
+fn a_busy_bus_is_refused_and_apf_down_stops_what_a_killed_apf_up_left() {
+    let dir = tempfile::tempdir().unwrap();
+    let pids = dir.path().join("pids.txt");
+    let m = write_manifest(
+        dir.path(),
+        &format!(
+            r#"
+[[process]]
+name = "first"
+command = "sh"
+args = ["-c", "echo $$ >> {pids}; exec sleep 60"]
+
+[[process]]
+name = "deaf"
+command = "sh"
+args = ["-c", "trap '' TERM; echo $$ >> {pids}; while :; do sleep 0.05; done"]
+"#,
+            pids = pids.display()
+        ),
+    );
+    let bus = format!("apf-sup-orphan-{}", std::process::id());
+    let _cleanup = DownOnDrop(bus.clone());
+    let mut first = Command::new(APF)
+        .arg("up")
+        .arg(&m)
+        .arg("--run-dir")
+        .arg(dir.path().join("run"))
+        .args(["--bus", &bus])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let processes = dir.path().join("run/processes.json");
+    let t = Instant::now();
+    while !(processes.exists() && pids_in(&pids).len() == 2) {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the set never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    // A second set on the same bus is refused, naming the first.
+    let o = Command::new(APF)
+        .arg("up")
+        .arg(&m)
+        .arg("--run-dir")
+        .arg(dir.path().join("second"))
+        .args(["--bus", &bus, "--duration", "1"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!(
+            "bus '{bus}' is in use by another set (apf up pid {}",
+            first.id()
+        )),
+        "{err}"
+    );
+
+    // apf up dies without stopping anything. Its children get SIGTERM from the kernel
+    // (PR_SET_PDEATHSIG): the polite one ends, the deaf one runs on, orphaned.
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let children = pids_in(&pids);
+    let pid_of = |name: &str| -> u32 {
+        std::fs::read_to_string(dir.path().join(format!("run/pids/{name}.pid")))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    };
+    let (polite, deaf) = (pid_of("first"), pid_of("deaf"));
+    let t = Instant::now();
+    while alive(polite) {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "the polite child never got SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        alive(deaf),
+        "the deaf child runs on after its supervisor died"
+    );
+
+    // apf down stops what is left (the deaf one, with SIGKILL) and removes the stale entry.
+    let o = Command::new(APF)
+        .args(["down", "--bus", &bus])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stderr)
+            .contains("had died; stopped what it left running: [deaf]"),
+        "{}",
+        text(&o)
+    );
+    for pid in children {
+        assert!(!alive(pid), "pid {pid} survived apf down");
+    }
+    assert!(
+        !Path::new("/tmp/apf-runs")
+            .join(format!("{bus}.json"))
+            .exists()
+    );
 }
