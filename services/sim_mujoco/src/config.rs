@@ -18,6 +18,9 @@ pub struct MujocoConfig {
     /// MJCF file; empty: the committed Agile-PF model.
     #[serde(default)]
     pub model: String,
+    /// What the simulator drives and reads in `model` (default: the Agile-PF model's names).
+    #[serde(default)]
+    pub names: crate::model::ModelNames,
     /// Start state.
     pub initial: Initial,
     /// The hoist.

@@ -3,7 +3,7 @@
 //! project's order, their motors, the IMU sensors, the base and the hoist.
 
 use mujoco_rs::prelude::*;
-use mujoco_rs::wrappers::{MjData, MjModel};
+use mujoco_rs::wrappers::{MjData, MjModel, MjSpec};
 
 use crate::JOINT_COUNT;
 
@@ -69,34 +69,118 @@ pub struct MjRobot {
     hoist: Option<(usize, usize)>,
 }
 
+/// The names of what the simulator drives and reads in an MJCF, in the project's joint order.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelNames {
+    /// Hinge joints, `shm_types::JOINT_NAMES` order.
+    pub joints: [String; JOINT_COUNT],
+    /// Their torque motors, same order.
+    pub actuators: [String; JOINT_COUNT],
+    /// 3-axis gyro sensor on the IMU site.
+    pub gyro: String,
+    /// 3-axis accelerometer sensor on the IMU site.
+    pub accelerometer: String,
+    /// `framequat` sensor of the IMU site.
+    pub orientation: String,
+}
+
+impl Default for ModelNames {
+    /// The names in `models/agile_pf.xml`.
+    fn default() -> Self {
+        ModelNames {
+            joints: shm_types::JOINT_NAMES.map(str::to_owned),
+            actuators: shm_types::JOINT_NAMES.map(str::to_owned),
+            gyro: "imu_gyro".to_owned(),
+            accelerometer: "imu_accel".to_owned(),
+            orientation: "imu_quat".to_owned(),
+        }
+    }
+}
+
+/// Name of the hoist weld and of its mocap anchor body.
+pub const HOIST_WELD: &str = "hoist";
+/// See [`HOIST_WELD`].
+pub const HOIST_ANCHOR: &str = "hoist_anchor";
+
 impl MjRobot {
     /// The committed Agile-PF model.
     pub fn agile_pf() -> Result<MjRobot, ModelLoadError> {
         MjRobot::from_xml_str(AGILE_PF_XML, AGILE_PF_PATH)
     }
 
-    /// A model from MJCF text (`path` names it in errors). It must have the six joints of
-    /// `shm_types::JOINT_NAMES` with a motor each of the same name, and sensors `imu_gyro`,
-    /// `imu_accel`, `imu_quat`; a free joint `root` on the base and a weld `hoist` to the mocap
-    /// body `hoist_anchor` are optional.
+    /// A model from MJCF text (`path` names it in errors) with the default names.
     pub fn from_xml_str(xml: &str, path: &str) -> Result<MjRobot, ModelLoadError> {
         let model = MjModel::from_xml_string(xml).map_err(|e| ModelLoadError::Parse {
             path: path.to_owned(),
             message: e.to_string(),
         })?;
-        MjRobot::from_model(Box::new(model), path)
+        MjRobot::from_model(Box::new(model), path, &ModelNames::default())
     }
 
-    /// A model from an MJCF file.
-    pub fn from_xml_file(path: &std::path::Path) -> Result<MjRobot, ModelLoadError> {
-        let model = MjModel::from_xml(path).map_err(|e| ModelLoadError::Parse {
-            path: path.display().to_string(),
+    /// A model from an MJCF file (meshes resolve relative to it), driven through `names`.
+    /// A floating model without a [`HOIST_WELD`] gets one: a mocap body [`HOIST_ANCHOR`] at
+    /// the base's start pose and a weld from it to the free joint's body, added through
+    /// MuJoCo's model editing (the file is not changed), active at start.
+    pub fn from_xml_file(
+        path: &std::path::Path,
+        names: &ModelNames,
+    ) -> Result<MjRobot, ModelLoadError> {
+        let name = path.display().to_string();
+        let parse = |e: &dyn std::fmt::Display| ModelLoadError::Parse {
+            path: name.clone(),
             message: e.to_string(),
-        })?;
-        MjRobot::from_model(Box::new(model), &path.display().to_string())
+        };
+        let model = MjModel::from_xml(path).map_err(|e| parse(&e))?;
+        let free_body = (0..model.ffi().njnt as usize)
+            .find(|&j| model.jnt_type()[j] == MjtJoint::mjJNT_FREE)
+            .map(|j| model.jnt_bodyid()[j] as usize);
+        let has_hoist = model
+            .name_to_id(MjtObjBase::mjOBJ_EQUALITY, HOIST_WELD)
+            .is_some();
+        let model = match free_body {
+            Some(body) if !has_hoist => {
+                let base = model
+                    .id_to_name(MjtObjBase::mjOBJ_BODY, body)
+                    .filter(|n| !n.is_empty())
+                    .ok_or_else(|| ModelLoadError::Shape {
+                        path: name.clone(),
+                        what: "the body with the free joint needs a name (for the hoist weld)"
+                            .to_owned(),
+                    })?
+                    .to_owned();
+                let pos = model.body_pos()[body];
+                let mut spec = MjSpec::from_xml(path).map_err(|e| parse(&e))?;
+                spec.world_body_mut()
+                    .add_body()
+                    .with_name(HOIST_ANCHOR)
+                    .with_mocap(true)
+                    .with_pos(pos);
+                // Weld data: anchor (3), relative position (3), relative quaternion (4),
+                // torque scale: the base held exactly at the anchor.
+                let mut data = [0.0; 12];
+                data[6] = 1.0;
+                data[10] = 1.0;
+                spec.add_equality()
+                    .with_name(HOIST_WELD)
+                    .with_type(MjtEq::mjEQ_WELD)
+                    .with_objtype(MjtObjBase::mjOBJ_BODY)
+                    .with_name1(HOIST_ANCHOR)
+                    .with_name2(&base)
+                    .with_data(data)
+                    .with_solref([0.005, 1.0]);
+                spec.compile().map_err(|e| parse(&e))?
+            }
+            _ => model,
+        };
+        MjRobot::from_model(Box::new(model), &name, names)
     }
 
-    fn from_model(model: Box<MjModel>, path: &str) -> Result<MjRobot, ModelLoadError> {
+    fn from_model(
+        model: Box<MjModel>,
+        path: &str,
+        names: &ModelNames,
+    ) -> Result<MjRobot, ModelLoadError> {
         let id = |kind: &'static str, obj: MjtObjBase, name: &str| {
             model
                 .name_to_id(obj, name)
@@ -109,7 +193,8 @@ impl MjRobot {
         let mut qpos_adr = [0; JOINT_COUNT];
         let mut dof_adr = [0; JOINT_COUNT];
         let mut actuator = [0; JOINT_COUNT];
-        for (i, name) in shm_types::JOINT_NAMES.iter().enumerate() {
+        for i in 0..JOINT_COUNT {
+            let name = &names.joints[i];
             let j = id("joint", MjtObjBase::mjOBJ_JOINT, name)?;
             if model.jnt_type()[j] != MjtJoint::mjJNT_HINGE {
                 return Err(ModelLoadError::Shape {
@@ -119,7 +204,7 @@ impl MjRobot {
             }
             qpos_adr[i] = model.jnt_qposadr()[j] as usize;
             dof_adr[i] = model.jnt_dofadr()[j] as usize;
-            actuator[i] = id("actuator", MjtObjBase::mjOBJ_ACTUATOR, name)?;
+            actuator[i] = id("actuator", MjtObjBase::mjOBJ_ACTUATOR, &names.actuators[i])?;
         }
         let sensor = |name: &str, dim: i32| -> Result<usize, ModelLoadError> {
             let s = id("sensor", MjtObjBase::mjOBJ_SENSOR, name)?;
@@ -131,12 +216,11 @@ impl MjRobot {
             }
             Ok(model.sensor_adr()[s] as usize)
         };
-        let gyro_adr = sensor("imu_gyro", 3)?;
-        let accel_adr = sensor("imu_accel", 3)?;
-        let quat_adr = sensor("imu_quat", 4)?;
-        let free = model
-            .name_to_id(MjtObjBase::mjOBJ_JOINT, "root")
-            .filter(|&j| model.jnt_type()[j] == MjtJoint::mjJNT_FREE)
+        let gyro_adr = sensor(&names.gyro, 3)?;
+        let accel_adr = sensor(&names.accelerometer, 3)?;
+        let quat_adr = sensor(&names.orientation, 4)?;
+        let free = (0..model.ffi().njnt as usize)
+            .find(|&j| model.jnt_type()[j] == MjtJoint::mjJNT_FREE)
             .map(|j| {
                 (
                     model.jnt_qposadr()[j] as usize,
@@ -144,15 +228,15 @@ impl MjRobot {
                 )
             });
         let hoist = match (
-            model.name_to_id(MjtObjBase::mjOBJ_EQUALITY, "hoist"),
-            model.name_to_id(MjtObjBase::mjOBJ_BODY, "hoist_anchor"),
+            model.name_to_id(MjtObjBase::mjOBJ_EQUALITY, HOIST_WELD),
+            model.name_to_id(MjtObjBase::mjOBJ_BODY, HOIST_ANCHOR),
         ) {
             (Some(eq), Some(body)) => {
                 let m = model.body_mocapid()[body];
                 if m < 0 {
                     return Err(ModelLoadError::Shape {
                         path: path.to_owned(),
-                        what: "body `hoist_anchor` must be a mocap body".to_owned(),
+                        what: format!("body `{HOIST_ANCHOR}` must be a mocap body"),
                     });
                 }
                 Some((eq, m as usize))
@@ -194,7 +278,7 @@ impl MjRobot {
         self.data.ffi().time
     }
 
-    /// Whether the base is free (has the `root` free joint).
+    /// Whether the base is free (the model has a free joint).
     pub fn is_floating(&self) -> bool {
         self.free.is_some()
     }
@@ -487,6 +571,60 @@ mod tests {
         assert!(imu.accel_mps2[0].abs() < 0.05 && imu.accel_mps2[1].abs() < 0.05);
         assert!((imu.quat_wxyz[0] - 1.0).abs() < 1e-3, "{imu:?}");
         assert!(imu.gyro_radps.iter().all(|w| w.abs() < 0.01));
+    }
+
+    /// The LimX TRON1 model from `../shared` (not ours, never committed), if present.
+    fn tron1_xml() -> Option<std::path::PathBuf> {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(
+            "../../../shared/assets/limx-pf-tron1/limxdynamics-robot-description/PF_TRON1A/xml/robot_nobasemesh.xml",
+        );
+        if p.exists() {
+            Some(p)
+        } else {
+            eprintln!("skipped: {} not found", p.display());
+            None
+        }
+    }
+
+    #[test]
+    fn another_robots_mjcf_loads_through_a_name_map_and_gets_a_hoist() {
+        let Some(path) = tron1_xml() else { return };
+        let j = ["abad_L", "hip_L", "knee_L", "abad_R", "hip_R", "knee_R"];
+        let names = ModelNames {
+            joints: j.map(|n| format!("{n}_Joint")),
+            actuators: j.map(|n| format!("{n}_Joint")),
+            gyro: "gyro".to_owned(),
+            accelerometer: "acc".to_owned(),
+            orientation: "quat".to_owned(),
+        };
+        let mut r = MjRobot::from_xml_file(&path, &names).unwrap();
+        assert!(r.is_floating());
+        assert!(r.hoist_engaged());
+        // Held at its start height with its joints at 0 (the feet just touch, ORIGIN.txt).
+        let start = r.base_position_m();
+        r.place(start, &[0.0; JOINT_COUNT]);
+        for _ in 0..1000 {
+            r.step(&[0.0; JOINT_COUNT]);
+        }
+        let p = r.base_position_m();
+        assert!((p[2] - start[2]).abs() < 0.01, "{start:?} -> {p:?}");
+        let imu = r.imu();
+        assert!((imu.accel_mps2[2] - 9.81).abs() < 0.3, "{imu:?}");
+        // Released, with no torques, it drops.
+        r.set_hoist(false);
+        for _ in 0..1000 {
+            r.step(&[0.0; JOINT_COUNT]);
+        }
+        assert!(
+            r.base_position_m()[2] < start[2] - 0.05,
+            "{:?}",
+            r.base_position_m()
+        );
+        // A name that is not there is named in the error.
+        let mut bad = names.clone();
+        bad.gyro = "nope".to_owned();
+        let e = MjRobot::from_xml_file(&path, &bad).unwrap_err().to_string();
+        assert!(e.contains("sensor named `nope`"), "{e}");
     }
 
     #[test]

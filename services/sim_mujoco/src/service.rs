@@ -281,11 +281,11 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let config = args.sim.resolve_config()?;
     let mj = args.resolve_mujoco_config()?;
     let mut robot = match mj.model_path() {
-        Some(p) => MjRobot::from_xml_file(&p)?,
+        Some(p) => MjRobot::from_xml_file(&p, &mj.names)?,
         None => MjRobot::agile_pf()?,
     };
     if !robot.is_floating() {
-        bail!("the MJCF has no free joint `root` on the base: apf-sim is the fixed-base simulator");
+        bail!("the MJCF has no free joint on the base: apf-sim is the fixed-base simulator");
     }
     robot.place(mj.initial.base_m, &mj.initial.q_rad);
     robot.set_hoist(true);
