@@ -61,6 +61,69 @@ pub struct MujocoArgs {
     /// Write the run summary (JSON) here at the end.
     #[arg(long)]
     pub summary: Option<PathBuf>,
+    /// Write the base's trajectory (CSV, 100 Hz, at most the first 10 min) here at the end.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+}
+
+/// One row of `--trace`: the base at a simulated time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceRow {
+    /// Simulated time, s.
+    pub t_s: f64,
+    /// Base position (world), m.
+    pub pos_m: [f64; 3],
+    /// Base linear velocity (world), m/s.
+    pub vel_mps: [f64; 3],
+    /// Forward and sideways velocity in the heading frame (yaw only), m/s.
+    pub v_heading_mps: [f64; 2],
+    /// Yaw rate (gyro z), rad/s.
+    pub yaw_rate_radps: f64,
+    /// Whether the hoist holds the base.
+    pub hoisted: bool,
+}
+
+/// Rows kept by `--trace` (10 min at 100 Hz), allocated before the loop starts.
+pub const TRACE_CAPACITY: usize = 60_000;
+
+impl TraceRow {
+    /// The base of `robot` now.
+    pub fn of(robot: &MjRobot) -> TraceRow {
+        let imu = robot.imu();
+        let [w, x, y, z] = imu.quat_wxyz;
+        let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+        let v = robot.base_velocity_mps();
+        let (s, c) = yaw.sin_cos();
+        TraceRow {
+            t_s: robot.time_s(),
+            pos_m: robot.base_position_m(),
+            vel_mps: v,
+            v_heading_mps: [c * v[0] + s * v[1], -s * v[0] + c * v[1]],
+            yaw_rate_radps: imu.gyro_radps[2],
+            hoisted: robot.hoist_engaged(),
+        }
+    }
+
+    /// The CSV header of [`TraceRow::csv`].
+    pub const CSV_HEADER: &'static str = "t_s,x_m,y_m,z_m,vx_world_mps,vy_world_mps,vz_world_mps,v_forward_mps,v_left_mps,yaw_rate_radps,hoisted";
+
+    /// One CSV line.
+    pub fn csv(&self) -> String {
+        format!(
+            "{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{}",
+            self.t_s,
+            self.pos_m[0],
+            self.pos_m[1],
+            self.pos_m[2],
+            self.vel_mps[0],
+            self.vel_mps[1],
+            self.vel_mps[2],
+            self.v_heading_mps[0],
+            self.v_heading_mps[1],
+            self.yaw_rate_radps,
+            u8::from(self.hoisted)
+        )
+    }
 }
 
 fn parse_push(s: &str) -> Result<Push, String> {
@@ -379,6 +442,11 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let mut rx = [0u8; 512];
     let limit_ticks = args.sim.duration.map(|d| (d * 1000.0).round() as u64);
     let mut tau = [0.0; JOINT_COUNT];
+    let mut trace: Vec<TraceRow> = if args.trace.is_some() {
+        Vec::with_capacity(TRACE_CAPACITY)
+    } else {
+        Vec::new()
+    };
 
     while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
         let tick = lp.wait_next();
@@ -407,6 +475,9 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
             script.after_step(&robot);
         }
         let t_s = robot.time_s();
+        if args.trace.is_some() && sim_ticks.is_multiple_of(10) && trace.len() < TRACE_CAPACITY {
+            trace.push(TraceRow::of(&robot));
+        }
         let (q, dq) = (robot.joint_q(), robot.joint_dq());
         let state: [JointState; JOINT_COUNT] = std::array::from_fn(|i| JointState {
             q_rad: q[i],
@@ -487,6 +558,16 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     board_link.report("board link");
     let json = serde_json::to_string(&summary).context("summary")?;
     tracing::info!("apf-sim-mujoco summary {json}");
+    if let Some(p) = &args.trace {
+        let mut text = String::with_capacity(trace.len() * 100 + 200);
+        text.push_str(TraceRow::CSV_HEADER);
+        text.push('\n');
+        for r in &trace {
+            text.push_str(&r.csv());
+            text.push('\n');
+        }
+        std::fs::write(p, text).with_context(|| format!("cannot write --trace {}", p.display()))?;
+    }
     if let Some(p) = &args.summary {
         std::fs::write(p, format!("{json}\n"))
             .with_context(|| format!("cannot write --summary {}", p.display()))?;

@@ -187,9 +187,41 @@ fn on_the_hoist_the_drivers_read_a_level_base_and_pd_holds_the_stand_pose() {
 
 #[test]
 fn released_with_nobody_commanding_the_robot_collapses_and_the_summary_says_it_fell() {
-    // No host: the board damps every joint; the hoist lets go at 0.3 s.
-    let mut sim = Sim::start(&["--release-at", "0.3", "--duration", "2"]);
+    // No host: the board damps every joint; the hoist lets go at 0.3 s, a kick at 0.5 s.
+    let trace = tempfile::NamedTempFile::new().unwrap();
+    let mut sim = Sim::start(&[
+        "--release-at",
+        "0.3",
+        "--push",
+        "0.5:0.8,0,0",
+        "--duration",
+        "2",
+        "--trace",
+        trace.path().to_str().unwrap(),
+    ]);
     let summary = sim.finish(false);
+    assert_eq!(summary["pushes_applied"], 1, "{summary}");
+    // The trace: 100 Hz rows, hoisted until the release, the base lower at the end.
+    let text = std::fs::read_to_string(trace.path()).unwrap();
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert!(
+        rows.len() >= 195 && rows.len() <= 201,
+        "{} rows",
+        rows.len()
+    );
+    assert!(rows.iter().all(|r| r.len() == 11));
+    for r in &rows {
+        if r[0] < 0.295 {
+            assert_eq!(r[10], 1.0, "{r:?}");
+        } else if r[0] > 0.305 {
+            assert_eq!(r[10], 0.0, "{r:?}");
+        }
+    }
+    assert!(rows.last().unwrap()[3] < rows[0][3] - 0.05, "did not drop");
     assert_eq!(summary["fell"], true, "{summary}");
     let at = summary["released_at_s"].as_f64().unwrap();
     assert!((at - 0.3).abs() < 0.01, "{summary}");
