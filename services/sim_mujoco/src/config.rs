@@ -108,14 +108,19 @@ impl MujocoConfig {
         MujocoConfig::from_toml(SHIPPED_TOML, SHIPPED_PATH).expect("shipped sim_mujoco.toml")
     }
 
-    /// Reads and checks `path`.
+    /// Reads and checks `path`; a relative `model` is taken relative to the file's folder.
     pub fn load(path: &Path) -> Result<MujocoConfig, MujocoConfigError> {
         let name = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|source| MujocoConfigError::Read {
             path: name.clone(),
             source,
         })?;
-        MujocoConfig::from_toml(&text, &name)
+        let mut c = MujocoConfig::from_toml(&text, &name)?;
+        if !c.model.is_empty() && Path::new(&c.model).is_relative() {
+            let dir = path.parent().unwrap_or(Path::new("."));
+            c.model = dir.join(&c.model).display().to_string();
+        }
+        Ok(c)
     }
 
     /// Parses and checks TOML text (`path` names it in errors).
@@ -185,6 +190,31 @@ mod tests {
         assert_eq!(c.hoist.release_s, Some(5.0));
         assert_eq!(c.initial.q_rad, [0.0, 0.8, 1.6, 0.0, 0.8, 1.6]);
         assert!(c.model_path().is_none());
+    }
+
+    #[test]
+    fn a_relative_model_path_is_relative_to_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("configs");
+        std::fs::create_dir(&sub).unwrap();
+        let text = SHIPPED_TOML.replace("model = \"\"", "model = \"../models/robot.xml\"");
+        std::fs::write(sub.join("m.toml"), text).unwrap();
+        let c = MujocoConfig::load(&sub.join("m.toml")).unwrap();
+        assert_eq!(
+            c.model_path().unwrap(),
+            sub.join("../models/robot.xml"),
+            "{c:?}"
+        );
+    }
+
+    #[test]
+    fn the_tron1_files_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let c = MujocoConfig::load(&dir.join("tron1_mujoco.toml")).unwrap();
+        assert_eq!(c.names.gyro, "gyro");
+        assert!(c.model.ends_with("robot_nobasemesh.xml"));
+        let s = sim::config::SimConfig::load(&dir.join("tron1_sim.toml")).unwrap();
+        assert_eq!(s.actuator.torque_limit_nm, 80.0);
     }
 
     #[test]
