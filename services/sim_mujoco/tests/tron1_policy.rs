@@ -26,6 +26,9 @@ const ACTION_SCALE: f64 = 0.25;
 struct Walk {
     distance_m: f64,
     fell_at_s: Option<f64>,
+    /// RMS of forward (heading-frame) base velocity minus command, from 1 s into the walk to
+    /// its end, sampled at the policy rate, m/s.
+    vx_tracking_rms: f64,
 }
 
 /// The script with `delay_ms` of action delay and a sideways kick of `push_mps` 5 s into the
@@ -63,6 +66,7 @@ fn walk(delay_ms: f64, push_mps: f64) -> anyhow::Result<Option<Walk>> {
     let mut walk_end = [0.0; 3];
     let mut fell_at = None;
     let mut q_des = [0.0; 6];
+    let (mut err2, mut err_n) = (0.0, 0usize);
     for k in 0..n {
         let t = k as f64 * dt;
         let q = robot.joint_q();
@@ -80,6 +84,14 @@ fn walk(delay_ms: f64, push_mps: f64) -> anyhow::Result<Option<Walk>> {
             } else {
                 0.0
             };
+            if t >= blend_s + stand_s + 1.0 && t < blend_s + stand_s + walk_s {
+                let [w, x, y, z] = robot.imu().quat_wxyz;
+                let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+                let v = robot.base_velocity_mps();
+                let forward = yaw.cos() * v[0] + yaw.sin() * v[1];
+                err2 += (forward - cmd_vx).powi(2);
+                err_n += 1;
+            }
             let imu = robot.imu();
             let [w, x, y, z] = imu.quat_wxyz;
             // World (0, 0, -1) in the body frame: third row of R, negated.
@@ -154,14 +166,16 @@ fn walk(delay_ms: f64, push_mps: f64) -> anyhow::Result<Option<Walk>> {
         }
     }
     let d = ((walk_end[0] - walk_start[0]).powi(2) + (walk_end[1] - walk_start[1]).powi(2)).sqrt();
+    let vx_tracking_rms = (err2 / err_n.max(1) as f64).sqrt();
     println!(
-        "TRON1, action delay {delay_ms} ms, sideways kick {push_mps} m/s: walked {d:.2} m in {walk_s} s at 0.5 m/s commanded (mean {:.2} m/s); fell: {}",
+        "TRON1, action delay {delay_ms} ms, sideways kick {push_mps} m/s: walked {d:.2} m in {walk_s} s at 0.5 m/s commanded (mean {:.2} m/s, vx tracking rms {vx_tracking_rms:.3} m/s); fell: {}",
         d / walk_s,
         fell_at.map_or("no".to_owned(), |t| format!("at {t:.2} s"))
     );
     Ok(Some(Walk {
         distance_m: d,
         fell_at_s: fell_at,
+        vx_tracking_rms,
     }))
 }
 
