@@ -358,6 +358,14 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         eprintln!("swap-policy: the old {PROCESS} (pid {old_pid}) ignored SIGTERM: killing it");
         let _ = kill(Pid::from_raw(old_pid), Signal::SIGKILL);
     }
+    // An old process adopted by an earlier swap is gone now: drop its pid file.
+    if let Ok(rd) = std::fs::read_dir(&adopted) {
+        for e in rd.flatten() {
+            if std::fs::read_to_string(e.path()).is_ok_and(|t| t.trim() == old_pid.to_string()) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
     let new_pid = cand.child.as_ref().map_or(0, Child::id);
     std::fs::write(&old_pid_file, format!("{new_pid}\n"))
         .with_context(|| format!("cannot write {}", old_pid_file.display()))?;
