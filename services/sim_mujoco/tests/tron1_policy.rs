@@ -188,6 +188,8 @@ fn check(delay_ms: f64, push_mps: f64) {
         (w.distance_m - 5.0).abs() <= 1.0,
         "{w:?}: not within 20% of 5 m"
     );
+    // Stepping makes the base speed swing within each stride; the mean tracks.
+    assert!(w.vx_tracking_rms < 0.25, "{w:?}");
 }
 
 #[test]
