@@ -9,9 +9,11 @@
 //!   transmits rotation 1:1, so its kinematic equivalent is a revolute knee driven directly,
 //!   and the actuator's armature is reflected 1:1.
 //!
-//! At `q = 0` the leg hangs straight down. Positive pitch and knee angles swing the foot
-//! backwards (right-hand rule about +y), so knee flexion is positive (the paper's range is
-//! 0°..146°). Each link is a slender rod: a point mass at its centre of mass plus an
+//! At `q = 0` the leg hangs straight down. Positive pitch swings the thigh backwards
+//! (right-hand rule about +y); positive knee flexion (the paper's range is 0°..146°) folds the
+//! shank the other way, so the shank's angle from vertical is `pitch − knee`, and the stand pose
+//! `pitch = θ, knee = 2θ` puts the foot right under the hip, `2·0.2·cos θ` below it, as on the
+//! robot (and in the MuJoCo model, `services/sim_mujoco/models/agile_pf.xml`). Each link is a slender rod: a point mass at its centre of mass plus an
 //! inertia about axes perpendicular to it (none about its own axis).
 
 use serde::{Deserialize, Serialize};
@@ -172,7 +174,7 @@ impl Leg {
 
     fn links(&self, q: &[f64; 3]) -> [Link; 2] {
         let p = &self.params;
-        let (a, b) = (q[1], q[1] + q[2]);
+        let (a, b) = (q[1], q[1] - q[2]);
         let (sa, ca, sb, cb) = (a.sin(), a.cos(), b.sin(), b.cos());
         let y = self.side_offset_m;
         let (c1, c2, l1) = (p.thigh_com_m, p.shank_com_m, p.thigh_length_m);
@@ -189,9 +191,10 @@ impl Leg {
                 mass: p.shank_mass_kg,
                 inertia: p.shank_inertia_kgm2,
                 p: [-l1 * sa - c2 * sb, y, -l1 * ca - c2 * cb],
+                // ∂p/∂pitch moves both links; ∂p/∂knee = −∂p/∂b (b = pitch − knee).
                 dp: [
                     [-l1 * ca - c2 * cb, 0.0, l1 * sa + c2 * sb],
-                    [-c2 * cb, 0.0, c2 * sb],
+                    [c2 * cb, 0.0, -c2 * sb],
                 ],
                 cos_angle: cb,
                 moved_by_knee: true,
@@ -211,14 +214,14 @@ impl Leg {
                     m[i][j] += link.mass * dot(&cols[i], &cols[j]);
                 }
             }
-            // Rod inertia: I (|ω|² − (u·ω)²) with ω = ab/ad·e_x + pitch(+knee)·e_y and u
-            // in the x–z plane: I (ab/ad² cos² θ + (pitch + knee)²).
+            // Rod inertia: I (|ω|² − (u·ω)²) with ω = ab/ad·e_x + pitch(−knee)·e_y and u
+            // in the x–z plane: I (ab/ad² cos² θ + (pitch − knee)²).
             let i = link.inertia;
             m[0][0] += i * link.cos_angle * link.cos_angle;
             m[1][1] += i;
             if link.moved_by_knee {
-                m[1][2] += i;
-                m[2][1] += i;
+                m[1][2] -= i;
+                m[2][1] -= i;
                 m[2][2] += i;
             }
         }
@@ -294,7 +297,7 @@ impl Leg {
     /// Foot position in the base frame (ab/ad axis origin), m.
     pub fn foot_position_m(&self, q: &[f64; 3]) -> [f64; 3] {
         let p = &self.params;
-        let (a, b) = (q[1], q[1] + q[2]);
+        let (a, b) = (q[1], q[1] - q[2]);
         let x = -p.thigh_length_m * a.sin() - p.shank_length_m * b.sin();
         let z = -p.thigh_length_m * a.cos() - p.shank_length_m * b.cos();
         let y = self.side_offset_m;
@@ -371,19 +374,21 @@ mod tests {
         let coupling = knee + m2 * l1 * c2 * q[2].cos();
         assert!((m[2][2] - knee).abs() < 1e-12);
         assert!((m[1][1] - pitch).abs() < 1e-12);
-        assert!((m[1][2] - coupling).abs() < 1e-12);
+        // The knee folds against the pitch (shank angle = pitch − knee): negative coupling.
+        assert!((m[1][2] + coupling).abs() < 1e-12);
     }
 
     #[test]
     fn coriolis_terms_match_the_planar_two_link_formulas() {
-        // With ab/ad still: c_pitch = −h (2 q̇1 q̇2 + q̇2²), c_knee = h q̇1², h = m2 l1 c2 sin q2.
+        // With ab/ad still, the planar two-link formulas with the knee angle negated:
+        // c_pitch = h (q̇2² − 2 q̇1 q̇2), c_knee = h q̇1², h = m2 l1 c2 sin q2.
         let p = LegParams::default();
         let q = [0.0, 0.3, 0.8];
         let dq = [0.0, 2.0, -3.0];
         let c = leg().terms(&q, &dq).coriolis_nm;
         let h = p.shank_mass_kg * p.thigh_length_m * p.shank_com_m * q[2].sin();
         assert!(
-            (c[1] + h * (2.0 * dq[1] * dq[2] + dq[2] * dq[2])).abs() < 1e-7,
+            (c[1] - h * (dq[2] * dq[2] - 2.0 * dq[1] * dq[2])).abs() < 1e-7,
             "{c:?}"
         );
         assert!((c[2] - h * dq[1] * dq[1]).abs() < 1e-7, "{c:?}");
@@ -396,6 +401,13 @@ mod tests {
         assert!((f[2] + 0.4).abs() < 1e-12 && (f[1] - 0.05).abs() < 1e-12);
         let f = l.foot_position_m(&[0.0, 0.5, 0.0]);
         assert!(f[0] < 0.0);
+    }
+
+    #[test]
+    fn the_stand_pose_puts_the_foot_under_the_hip() {
+        let f = leg().foot_position_m(&[0.0, 0.8, 1.6]);
+        assert!(f[0].abs() < 1e-12, "foot {f:?}");
+        assert!((f[2] + 0.4 * 0.8f64.cos()).abs() < 1e-12, "foot {f:?}");
     }
 
     #[test]

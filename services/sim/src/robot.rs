@@ -421,7 +421,9 @@ mod tests {
         run(&mut robot, 3.0, &[abad, pitch, knee, abad, pitch, knee]);
         let s = robot.state();
         let g = robot.gravity_torques_nm();
-        assert!(s[1].q_rad < -0.01, "no sag: pitch {}", s[1].q_rad);
+        // The bent knee folds the shank forward (shank angle = pitch − knee), so the weight
+        // pulls the pitch positive.
+        assert!(s[1].q_rad > 0.01, "no sag: pitch {}", s[1].q_rad);
         let residual = kp * (0.0 - s[1].q_rad) - g[1];
         assert!(
             residual.abs() < 1e-3,
