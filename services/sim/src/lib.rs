@@ -34,6 +34,7 @@ pub mod faults;
 pub mod imu;
 pub mod joint;
 pub mod leg;
+pub mod pad;
 pub mod pty;
 pub mod robot;
 pub mod service;

@@ -14,12 +14,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use devices::joystick::{JsEvent, JsEventKind};
 
 use crate::board::Board;
-use crate::config::{EventKind, SimConfig};
+use crate::config::SimConfig;
 use crate::faults::{DeadMotor, DelayQueue, Dropout, LinkInjector};
 use crate::imu::ImuModel;
+use crate::pad::PadScript;
 use crate::pty::PtyDevice;
 use crate::robot::Robot;
 
@@ -350,8 +350,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
     let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
     let mut next_imu_ns = start_ns;
-    let mut next_event = 0usize;
-    let mut pad_init_sent = false;
+    let mut pad_script = PadScript::default();
     let mut imu_frames = 0u64;
     let mut imu_silenced = 0u64;
     let mut sim_ticks = 0u64;
@@ -396,42 +395,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         }
 
         if let Some(p) = pad.as_mut() {
-            let time_ms = (t_s * 1000.0) as u32;
-            if !pad_init_sent {
-                pad_init_sent = true;
-                for (kind, count) in [
-                    (JsEventKind::Button, config.joystick.buttons),
-                    (JsEventKind::Axis, config.joystick.axes),
-                ] {
-                    for number in 0..count {
-                        let e = JsEvent {
-                            time_ms,
-                            value: 0,
-                            kind,
-                            init: true,
-                            number,
-                        };
-                        p.queue(&e.to_bytes());
-                    }
-                }
-            }
-            while let Some(e) = config.joystick.events.get(next_event)
-                && e.t_s <= t_s
-            {
-                let ev = JsEvent {
-                    time_ms,
-                    value: e.value,
-                    kind: match e.kind {
-                        EventKind::Button => JsEventKind::Button,
-                        EventKind::Axis => JsEventKind::Axis,
-                    },
-                    init: false,
-                    number: e.number,
-                };
-                p.queue(&ev.to_bytes());
-                next_event += 1;
-            }
-            p.flush();
+            pad_script.pump(p, &config.joystick, t_s);
         }
         imu_link.flush(now_ns);
         board_link.flush(now_ns);

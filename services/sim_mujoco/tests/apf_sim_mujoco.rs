@@ -208,8 +208,10 @@ fn released_with_nobody_commanding_the_robot_collapses_and_the_summary_says_it_f
         .skip(1)
         .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
         .collect();
+    // At most 2 s of 100 Hz rows; fewer when a loaded machine kept the loop behind real time
+    // (not a timing assertion: enough rows to see the release and the fall).
     assert!(
-        rows.len() >= 195 && rows.len() <= 201,
+        rows.len() >= 100 && rows.len() <= 201,
         "{} rows",
         rows.len()
     );
