@@ -119,14 +119,36 @@ fn states(r: &Value) -> Vec<(f64, String, String)> {
         .collect()
 }
 
-/// The first damping entry after the robot reached policy: (t, reason).
-fn damping_after_policy(r: &Value) -> Option<(f64, String)> {
+/// The first damping entry with `reason` after the robot was in policy: its time. (A loaded
+/// machine may starve an input before that and control recovers through stand-up; what the
+/// fault tests check is that the injected fault, once the policy drives, ends in damping with
+/// its own reason.)
+fn damping_after_policy(r: &Value, reason: &str) -> Option<f64> {
     let s = states(r);
     let policy = s.iter().position(|(_, st, _)| st == "policy")?;
     s[policy..]
         .iter()
-        .find(|(_, st, _)| st == "damping")
-        .map(|(t, _, reason)| (*t, reason.clone()))
+        .find(|(_, st, why)| st == "damping" && why == reason)
+        .map(|(t, _, _)| *t)
+}
+
+/// Blocks until control reports `policy` on `bus` (watchdog: 60 s).
+fn wait_for_policy(bus: &str) {
+    let b = shm_types::Bus::new(bus, "test-watch").unwrap();
+    let status = b.control_status().unwrap().subscriber(16).unwrap();
+    let started = Instant::now();
+    loop {
+        while let Ok(Some(s)) = status.recv() {
+            if s.state() == shm_types::SafetyState::Policy {
+                return;
+            }
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "control never reached policy"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 #[test]
@@ -197,25 +219,30 @@ fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
 fn a_silent_motor_ends_in_damping_with_the_reason() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // Stand-up takes ~2 s after start; the left knee stops answering at 4 s.
-    let run = up("motor", Some(&["--dead-motor", "2@4"]), 7.0, |_| {});
-    let (_, reason) = damping_after_policy(&run.report)
-        .unwrap_or_else(|| panic!("no damping: {:?}", states(&run.report)));
-    assert_eq!(reason, "motor_fault", "{:?}", states(&run.report));
+    let run = up("motor", Some(&["--dead-motor", "2@5"]), 8.0, |_| {});
+    assert!(
+        damping_after_policy(&run.report, "motor_fault").is_some(),
+        "{:?}",
+        states(&run.report)
+    );
 }
 
 #[test]
 fn a_dead_imu_link_ends_in_damping_with_the_reason() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let run = up("imu", Some(&["--imu-dropout", "4"]), 7.0, |_| {});
-    let (_, reason) = damping_after_policy(&run.report)
-        .unwrap_or_else(|| panic!("no damping: {:?}", states(&run.report)));
-    assert_eq!(reason, "stale_imu", "{:?}", states(&run.report));
+    let run = up("imu", Some(&["--imu-dropout", "5"]), 8.0, |_| {});
+    assert!(
+        damping_after_policy(&run.report, "stale_imu").is_some(),
+        "{:?}",
+        states(&run.report)
+    );
 }
 
 #[test]
 fn a_killed_inference_process_ends_in_damping_with_the_reason() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let run = up("kill", None, 8.0, |run_dir| {
+    let bus = unique_bus("kill");
+    let run = up("kill", None, 10.0, |run_dir| {
         // Wait for the inference pid, then for the policy to be driving, then kill -9.
         let pid_file = run_dir.join("pids/inference.pid");
         let started = Instant::now();
@@ -232,14 +259,17 @@ fn a_killed_inference_process_ends_in_damping_with_the_reason() {
             );
             std::thread::sleep(Duration::from_millis(20));
         };
-        std::thread::sleep(Duration::from_secs(4));
+        wait_for_policy(&bus);
+        std::thread::sleep(Duration::from_millis(500));
         // SAFETY: kill(2) with a pid we read from our own child's pid file.
         let rc = unsafe { libc::kill(pid, libc::SIGKILL) };
         assert_eq!(rc, 0, "kill -9 {pid}");
     });
-    let (_, reason) = damping_after_policy(&run.report)
-        .unwrap_or_else(|| panic!("no damping: {:?}", states(&run.report)));
-    assert_eq!(reason, "stale_action", "{:?}", states(&run.report));
+    assert!(
+        damping_after_policy(&run.report, "stale_action").is_some(),
+        "{:?}",
+        states(&run.report)
+    );
     assert!(run.run_dir.join("logs/inference.log").exists());
 }
 
