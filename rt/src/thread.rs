@@ -140,6 +140,30 @@ pub fn prefault_stack(bytes: usize) {
     touch(bytes);
 }
 
+/// Keeps the CPUs out of deep idle states while alive: a PM QoS request through
+/// `/dev/cpu_dma_latency` (what `cyclictest` does). Idle cores then wake from a timer or an
+/// event in microseconds instead of paying the idle-exit latency (large on VMs whose guest
+/// halts its idle vCPUs), at the cost of power: for the robot's computer, not a laptop.
+#[derive(Debug)]
+pub struct CpuLatencyGuard {
+    _file: std::fs::File,
+}
+
+/// Asks for at most `max_us` µs of idle-exit latency until the guard is dropped. Fails (the
+/// caller warns and goes on) without the right to open `/dev/cpu_dma_latency` (root).
+pub fn hold_cpu_latency(max_us: u32) -> Result<CpuLatencyGuard, String> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .map_err(|e| {
+            format!("cannot open /dev/cpu_dma_latency ({e}); idle states stay as they are")
+        })?;
+    f.write_all(&max_us.to_ne_bytes())
+        .map_err(|e| format!("cannot write /dev/cpu_dma_latency ({e})"))?;
+    Ok(CpuLatencyGuard { _file: f })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

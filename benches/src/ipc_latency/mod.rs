@@ -84,6 +84,11 @@ pub struct RunArgs {
     /// `mlockall` in both processes (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK).
     #[arg(long)]
     pub mlock: bool,
+    /// Hold a PM QoS request of at most this idle-exit latency (µs, `/dev/cpu_dma_latency`,
+    /// system-wide) for the whole run, as `cyclictest` does: keeps idle cores out of deep
+    /// idle states (needs root; warns and goes on without).
+    #[arg(long)]
+    pub cpu_latency_us: Option<u32>,
     /// Transports to run, comma-separated.
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = Transport::ALL)]
     pub transports: Vec<Transport>,
@@ -182,6 +187,20 @@ fn validate(args: &RunArgs) -> Result<()> {
 /// Runs every selected case and prints the table; fails if a case could not run.
 pub fn run(args: &RunArgs) -> Result<()> {
     validate(args)?;
+    let _cpu_latency = args
+        .cpu_latency_us
+        .and_then(|us| match rt::thread::hold_cpu_latency(us) {
+            Ok(g) => {
+                println!(
+                    "cpu latency: holding a PM QoS request of <= {us} us (/dev/cpu_dma_latency)"
+                );
+                Some(g)
+            }
+            Err(e) => {
+                eprintln!("warning: {e}");
+                None
+            }
+        });
     let machine = Machine::describe();
     let (cpu_pub, cpu_sub) = args.cpus();
     let cases: Vec<(Transport, PayloadKind)> = args
