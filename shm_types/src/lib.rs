@@ -2,7 +2,7 @@
 //! place where service names and quality-of-service settings are defined.
 //!
 //! What this crate is for:
-//! - the wire layout of each message (`#[repr(C)]`, [`ZeroCopySend`], an explicit type name,
+//! - the wire layout of each message (`#[repr(C)]`, `ZeroCopySend`, an explicit type name,
 //!   a compile-time size check), all sharing one [`Header`] with the stamps latency is computed
 //!   from: sequence number, the monotonic time the data was *sampled*, the time it was
 //!   *published*, the publisher id and the [`LAYOUT_VERSION`];

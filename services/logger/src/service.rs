@@ -19,7 +19,7 @@ use std::time::Duration;
 #[command(name = "apf-logger", version)]
 pub struct Args {
     /// Output: FILE.mcap (rotated files FILE-001.mcap, ...) or a folder
-    /// (apf-<unix seconds>-000.mcap, ...).
+    /// (`apf-<unix seconds>-000.mcap`, ...).
     #[arg(long)]
     pub out: PathBuf,
     /// Stop after this many seconds (default: until SIGTERM / SIGINT).
