@@ -129,6 +129,19 @@ impl AxisMapping {
         let signed = if self.invert { -shaped } else { shaped };
         signed * self.scale
     }
+
+    /// The raw axis value whose [`shape`](Self::shape) is closest to `output` (clamped to
+    /// full deflection): what a scripted pad (the simulator's) sends to command `output`.
+    pub fn raw_for(&self, output: f32) -> i16 {
+        if self.scale == 0.0 || output == 0.0 || !output.is_finite() {
+            return 0;
+        }
+        let signed = (output / self.scale).clamp(-1.0, 1.0);
+        let shaped = if self.invert { -signed } else { signed };
+        let n = shaped.signum() * (shaped.abs() * (1.0 - self.deadzone) + self.deadzone);
+        // Round away from the deadzone's edge so the value lands past it.
+        (n * 32767.0).round().clamp(-32767.0, 32767.0) as i16
+    }
 }
 
 /// Which buttons do what.
@@ -801,6 +814,18 @@ mod tests {
             JoystickReadError::Disconnected
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    proptest! {
+        #[test]
+        fn raw_for_inverts_shape(out in -2.0f32..2.0, scale in 0.1f32..3.0, dz in 0.0f32..0.5, invert: bool) {
+            let m = AxisMapping { axis: 0, scale, invert, deadzone: dz };
+            let want = out.clamp(-scale, scale);
+            let got = m.shape(m.raw_for(out));
+            // One raw step is 1/32767 of full deflection, stretched by the deadzone.
+            prop_assert!((got - want).abs() <= 2.0 * scale / (32767.0 * (1.0 - dz)) + 1e-6,
+                "{out} -> {} -> {got}, want {want}", m.raw_for(out));
+        }
     }
 
     proptest! {

@@ -1,4 +1,5 @@
-//! `sim_mujoco.toml`: start pose, hoist, pushes, fall detection, and the MJCF to load.
+//! `sim_mujoco.toml`: start pose, hoist, pushes, a commanded-velocity script, fall detection,
+//! and the MJCF to load.
 
 use std::path::{Path, PathBuf};
 
@@ -25,11 +26,110 @@ pub struct MujocoConfig {
     pub initial: Initial,
     /// The hoist.
     pub hoist: Hoist,
+    /// What the times of `pushes` and `command.segments` count from.
+    #[serde(default)]
+    pub script_time: ScriptTime,
     /// Velocity kicks, in time order.
     #[serde(default)]
     pub pushes: Vec<Push>,
+    /// Commanded velocities, played on the joystick pty and scored against the base.
+    #[serde(default)]
+    pub command: Option<CommandScript>,
     /// When the robot counts as fallen.
     pub fall: Fall,
+}
+
+/// The clock of the scripted pushes and commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScriptTime {
+    /// Simulated time since the simulator started.
+    #[default]
+    Sim,
+    /// Time since the hoist let go (nothing plays before it).
+    Release,
+}
+
+/// A walk script: velocity commands in time order, each held until the next. The simulator
+/// turns them into stick positions on its joystick pty (the inverse of sensing's mapping, so
+/// sensing publishes these velocities), and the command travels the way a user's does:
+/// pad → sensing → inference (whose policy configuration scales it for the policy). The run
+/// summary scores the base against them.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandScript {
+    /// Sensing's joystick mapping (TOML, `devices::joystick::JoystickMapping`); empty: its
+    /// default (the Xbox layout sensing uses without `--joystick-map`). Relative to this file.
+    #[serde(default)]
+    pub mapping: String,
+    /// After each change of command, this long is left out of the tracking score, s.
+    #[serde(default = "default_settle")]
+    pub settle_s: f64,
+    /// The script ends here (on its clock): distance and tracking are scored up to it, not
+    /// over whatever the run does after it, s. Default: never (the whole run).
+    #[serde(default)]
+    pub end_s: Option<f64>,
+    /// The commands.
+    pub segments: Vec<CommandSegment>,
+}
+
+fn default_settle() -> f64 {
+    1.0
+}
+
+/// One command, held from `t_s` until the next one.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandSegment {
+    /// Start, s (on the [`ScriptTime`] clock).
+    pub t_s: f64,
+    /// Forward velocity (heading frame), m/s.
+    #[serde(default)]
+    pub vx_mps: f64,
+    /// Leftward velocity, m/s.
+    #[serde(default)]
+    pub vy_mps: f64,
+    /// Yaw rate, counter-clockwise, rad/s.
+    #[serde(default)]
+    pub yaw_rate_radps: f64,
+}
+
+impl CommandScript {
+    /// The command in force at script time `t_s` (zero before the first segment).
+    pub fn at(&self, t_s: f64) -> CommandSegment {
+        let mut now = CommandSegment {
+            t_s: 0.0,
+            vx_mps: 0.0,
+            vy_mps: 0.0,
+            yaw_rate_radps: 0.0,
+        };
+        for s in &self.segments {
+            if s.t_s <= t_s {
+                now = *s;
+            } else {
+                break;
+            }
+        }
+        now
+    }
+
+    /// The index of the segment in force at script time `t_s` (`None` before the first).
+    pub fn index_at(&self, t_s: f64) -> Option<usize> {
+        self.segments.iter().rposition(|s| s.t_s <= t_s)
+    }
+
+    /// The horizontal distance the commands ask for from script time 0 to `end_s`, m
+    /// (speed × time; a pure turn asks for none).
+    pub fn distance_m(&self, end_s: f64) -> f64 {
+        let mut d = 0.0;
+        for (i, s) in self.segments.iter().enumerate() {
+            let until = self.segments.get(i + 1).map_or(end_s, |n| n.t_s).min(end_s);
+            if until > s.t_s {
+                d += (until - s.t_s) * s.vx_mps.hypot(s.vy_mps);
+            }
+        }
+        d
+    }
 }
 
 /// Start state.
@@ -46,16 +146,23 @@ pub struct Initial {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Hoist {
-    /// Simulated time it lets go, s; `None`: never.
+    /// Simulated time it lets go, s; `None`: never (unless `release_on_policy`).
     #[serde(default)]
     pub release_s: Option<f64>,
+    /// Let go once the control service reports the policy state on the bus, as an operator
+    /// lowers the real robot once its policy runs.
+    #[serde(default)]
+    pub release_on_policy: bool,
+    /// With `release_on_policy`: how long after the policy state it lets go, s.
+    #[serde(default)]
+    pub release_delay_s: f64,
 }
 
 /// A velocity kick.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Push {
-    /// Simulated time, s.
+    /// When, s (on the [`ScriptTime`] clock).
     pub t_s: f64,
     /// Added to the base's linear velocity (world frame), m/s.
     pub dv_mps: [f64; 3],
@@ -116,9 +223,15 @@ impl MujocoConfig {
             source,
         })?;
         let mut c = MujocoConfig::from_toml(&text, &name)?;
+        let dir = path.parent().unwrap_or(Path::new("."));
         if !c.model.is_empty() && Path::new(&c.model).is_relative() {
-            let dir = path.parent().unwrap_or(Path::new("."));
             c.model = dir.join(&c.model).display().to_string();
+        }
+        if let Some(cmd) = c.command.as_mut()
+            && !cmd.mapping.is_empty()
+            && Path::new(&cmd.mapping).is_relative()
+        {
+            cmd.mapping = dir.join(&cmd.mapping).display().to_string();
         }
         Ok(c)
     }
@@ -151,6 +264,53 @@ impl MujocoConfig {
             && !(t.is_finite() && t >= 0.0)
         {
             return Err(("hoist.release_s".into(), "must be a time >= 0 s"));
+        }
+        if self.hoist.release_on_policy && self.hoist.release_s.is_some() {
+            return Err((
+                "hoist.release_on_policy".into(),
+                "cannot be set together with hoist.release_s (one way to let go)",
+            ));
+        }
+        if !(self.hoist.release_delay_s.is_finite() && self.hoist.release_delay_s >= 0.0) {
+            return Err(("hoist.release_delay_s".into(), "must be >= 0 s"));
+        }
+        if self.script_time == ScriptTime::Release
+            && self.hoist.release_s.is_none()
+            && !self.hoist.release_on_policy
+        {
+            return Err((
+                "script_time".into(),
+                "is \"release\" but the hoist never lets go (set hoist.release_s or release_on_policy)",
+            ));
+        }
+        if let Some(c) = &self.command {
+            if !(c.settle_s.is_finite() && c.settle_s >= 0.0) {
+                return Err(("command.settle_s".into(), "must be >= 0 s"));
+            }
+            if let Some(e) = c.end_s
+                && !(e.is_finite() && c.segments.last().is_none_or(|l| e >= l.t_s))
+            {
+                return Err((
+                    "command.end_s".into(),
+                    "must be finite and not before the last segment",
+                ));
+            }
+            let mut last = 0.0;
+            for (i, s) in c.segments.iter().enumerate() {
+                if !(s.t_s.is_finite() && s.t_s >= last) {
+                    return Err((
+                        format!("command.segments[{i}].t_s"),
+                        "must be finite, >= 0 and in time order",
+                    ));
+                }
+                if !finite(&[s.vx_mps, s.vy_mps, s.yaw_rate_radps]) {
+                    return Err((
+                        format!("command.segments[{i}]"),
+                        "velocities must be finite",
+                    ));
+                }
+                last = s.t_s;
+            }
         }
         let mut last = 0.0;
         for (i, p) in self.pushes.iter().enumerate() {
@@ -218,6 +378,29 @@ mod tests {
     }
 
     #[test]
+    fn the_command_script_holds_each_command_and_adds_up_the_distance() {
+        let text = format!(
+            "{SHIPPED_TOML}\n[command]\n\
+             [[command.segments]]\nt_s = 3.0\nvx_mps = 0.5\n\
+             [[command.segments]]\nt_s = 13.0\nyaw_rate_radps = 0.5\n\
+             [[command.segments]]\nt_s = 16.0\n"
+        );
+        let c = MujocoConfig::from_toml(&text, "x.toml").unwrap();
+        let cmd = c.command.unwrap();
+        assert_eq!(cmd.at(1.0).vx_mps, 0.0);
+        assert_eq!(cmd.at(3.0).vx_mps, 0.5);
+        assert_eq!(cmd.at(12.9).vx_mps, 0.5);
+        assert_eq!(cmd.at(14.0).yaw_rate_radps, 0.5);
+        assert_eq!(cmd.at(14.0).vx_mps, 0.0);
+        assert!((cmd.distance_m(20.0) - 5.0).abs() < 1e-12);
+        assert!((cmd.distance_m(8.0) - 2.5).abs() < 1e-12);
+        assert_eq!(cmd.settle_s, 1.0);
+        assert_eq!(cmd.index_at(2.0), Some(0));
+        assert_eq!(cmd.index_at(13.5), Some(1));
+        assert_eq!(cmd.index_at(99.0), Some(2));
+    }
+
+    #[test]
     fn errors_name_the_file_and_key() {
         let bad = SHIPPED_TOML.replace("release_s = 5.0", "release_s = -1.0");
         let e = MujocoConfig::from_toml(&bad, "x.toml")
@@ -234,5 +417,26 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("height"), "{e}");
+        let bad = SHIPPED_TOML.replace(
+            "release_s = 5.0",
+            "release_s = 5.0\nrelease_on_policy = true",
+        );
+        let e = MujocoConfig::from_toml(&bad, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("hoist.release_on_policy"), "{e}");
+        let bad = SHIPPED_TOML.replace("release_s = 5.0", "");
+        let bad = format!("script_time = \"release\"\n{bad}");
+        let e = MujocoConfig::from_toml(&bad, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("script_time"), "{e}");
+        let bad = format!(
+            "{SHIPPED_TOML}\n[command]\n[[command.segments]]\nt_s = 3.0\n[[command.segments]]\nt_s = 1.0\n"
+        );
+        let e = MujocoConfig::from_toml(&bad, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("command.segments[1].t_s"), "{e}");
     }
 }

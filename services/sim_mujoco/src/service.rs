@@ -30,8 +30,11 @@ use sim::service::{DevDir, Link};
 
 use crate::JOINT_COUNT;
 use crate::actuator::Actuators;
-use crate::config::{MujocoConfig, Push};
+use crate::config::{CommandScript, MujocoConfig, Push, ScriptTime};
 use crate::model::{ImuReading, MjRobot};
+use devices::joystick::JoystickMapping;
+use shm_types::{Bus, ControlStatus, SafetyState, StateReason};
+use sim::config::{EventKind, JoystickParams, ScriptedEvent};
 
 /// Command line of `apf-sim-mujoco`: every `apf-sim` flag, plus the MuJoCo ones.
 #[derive(Debug, Parser)]
@@ -49,9 +52,14 @@ pub struct MujocoArgs {
     /// MJCF file (overrides `model` in the file).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Release the hoist at this simulated time, s (overrides `hoist.release_s`).
+    /// Release the hoist at this simulated time, s (overrides `hoist.release_s` and
+    /// `hoist.release_on_policy`).
     #[arg(long, conflicts_with = "no_release")]
     pub release_at: Option<f64>,
+    /// Delay every motor command by this much before it acts, ms (overrides the sim
+    /// config's `actuator.delay_s`): an injected action delay.
+    #[arg(long)]
+    pub actuator_delay_ms: Option<f64>,
     /// Never release the hoist.
     #[arg(long)]
     pub no_release: bool,
@@ -81,6 +89,8 @@ pub struct TraceRow {
     pub yaw_rate_radps: f64,
     /// Whether the hoist holds the base.
     pub hoisted: bool,
+    /// The scripted command now: forward velocity, m/s, and yaw rate, rad/s.
+    pub cmd: [f64; 2],
 }
 
 /// Rows kept by `--trace` (10 min at 100 Hz), allocated before the loop starts.
@@ -88,7 +98,7 @@ pub const TRACE_CAPACITY: usize = 60_000;
 
 impl TraceRow {
     /// The base of `robot` now.
-    pub fn of(robot: &MjRobot) -> TraceRow {
+    pub fn of(robot: &MjRobot, cmd: [f64; 2]) -> TraceRow {
         let imu = robot.imu();
         let [w, x, y, z] = imu.quat_wxyz;
         let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
@@ -101,16 +111,17 @@ impl TraceRow {
             v_heading_mps: [c * v[0] + s * v[1], -s * v[0] + c * v[1]],
             yaw_rate_radps: imu.gyro_radps[2],
             hoisted: robot.hoist_engaged(),
+            cmd,
         }
     }
 
     /// The CSV header of [`TraceRow::csv`].
-    pub const CSV_HEADER: &'static str = "t_s,x_m,y_m,z_m,vx_world_mps,vy_world_mps,vz_world_mps,v_forward_mps,v_left_mps,yaw_rate_radps,hoisted";
+    pub const CSV_HEADER: &'static str = "t_s,x_m,y_m,z_m,vx_world_mps,vy_world_mps,vz_world_mps,v_forward_mps,v_left_mps,yaw_rate_radps,hoisted,cmd_vx_mps,cmd_yaw_rate_radps";
 
     /// One CSV line.
     pub fn csv(&self) -> String {
         format!(
-            "{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{}",
+            "{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{:.4},{:.4}",
             self.t_s,
             self.pos_m[0],
             self.pos_m[1],
@@ -121,7 +132,9 @@ impl TraceRow {
             self.v_heading_mps[0],
             self.v_heading_mps[1],
             self.yaw_rate_radps,
-            u8::from(self.hoisted)
+            u8::from(self.hoisted),
+            self.cmd[0],
+            self.cmd[1],
         )
     }
 }
@@ -160,9 +173,11 @@ impl MujocoArgs {
         }
         if let Some(t) = self.release_at {
             c.hoist.release_s = Some(t);
+            c.hoist.release_on_policy = false;
         }
         if self.no_release {
             c.hoist.release_s = None;
+            c.hoist.release_on_policy = false;
         }
         if !self.push.is_empty() {
             c.pushes = self.push.clone();
@@ -264,14 +279,34 @@ impl MjImu {
 pub struct RunSummary {
     /// Simulated time, s.
     pub sim_time_s: f64,
+    /// When the control service was first seen in the policy state, s (with
+    /// `hoist.release_on_policy`).
+    pub policy_seen_at_s: Option<f64>,
     /// When the hoist let go, s (`None`: it never did).
     pub released_at_s: Option<f64>,
+    /// When control left the policy state after the release (at the end of a run, control
+    /// goes to damping and the robot sinks), s: scoring stops there.
+    pub policy_ended_at_s: Option<f64>,
+    /// When the command script's `end_s` came, s: distance and tracking stop there.
+    pub script_ended_at_s: Option<f64>,
     /// Whether the robot fell (base too low or tilted too far) after the release.
     pub fell: bool,
     /// When it fell, s.
     pub fell_at_s: Option<f64>,
-    /// Horizontal distance of the base from where it was at the release, m.
+    /// How far the base went while the script asked it to move: the horizontal displacement
+    /// over each segment with a linear velocity command, added up, m. Without a script: from
+    /// the release to the end of scoring.
     pub distance_m: f64,
+    /// What the command script asked for (speed × time over those segments), m.
+    pub commanded_distance_m: Option<f64>,
+    /// Horizontal displacement from the release to the end of scoring (the script's end, or
+    /// the orderly stop), standing phases included, m.
+    pub total_distance_m: f64,
+    /// RMS of forward base velocity (heading frame) minus the commanded one, sampled at
+    /// 50 Hz after the release, leaving out `command.settle_s` after each change, m/s.
+    pub vx_tracking_rms: Option<f64>,
+    /// Samples behind `vx_tracking_rms`.
+    pub tracking_samples: u64,
     /// Base position at the end, m.
     pub final_base_m: [f64; 3],
     /// Pushes applied.
@@ -280,29 +315,110 @@ pub struct RunSummary {
     pub loop_overruns: u64,
 }
 
-/// Hoist, pushes and fall detection over simulated time.
+/// Hoist, pushes, commands, tracking and fall detection over simulated time.
 #[derive(Debug)]
 struct Script {
-    release_s: Option<f64>,
+    hoist: crate::config::Hoist,
+    script_time: ScriptTime,
     pushes: Vec<Push>,
     next_push: usize,
+    command: Option<CommandScript>,
     fall: crate::config::Fall,
+    policy_seen_at_s: Option<f64>,
     released_at: Option<(f64, [f64; 3])>,
+    policy_ended: Option<(f64, [f64; 3])>,
+    script_ended: Option<(f64, [f64; 3])>,
+    /// The segment being scored and where the base was when it began.
+    segment: Option<(usize, [f64; 3])>,
+    moved_m: f64,
     fell_at_s: Option<f64>,
+    next_sample_s: f64,
+    err2: f64,
+    samples: u64,
 }
 
+/// Tracking is sampled at the policy rate.
+const TRACKING_PERIOD_S: f64 = 0.02;
+
 impl Script {
+    fn new(mj: &MujocoConfig) -> Script {
+        Script {
+            hoist: mj.hoist,
+            script_time: mj.script_time,
+            pushes: mj.pushes.clone(),
+            next_push: 0,
+            command: mj.command.clone(),
+            fall: mj.fall,
+            policy_seen_at_s: None,
+            released_at: None,
+            policy_ended: None,
+            script_ended: None,
+            segment: None,
+            moved_m: 0.0,
+            fell_at_s: None,
+            next_sample_s: 0.0,
+            err2: 0.0,
+            samples: 0,
+        }
+    }
+
+    /// Control's safety state at simulated time `t_s` (from the bus): the policy state
+    /// starts the release; the orderly stop at the end of a run (damping, reason shutdown)
+    /// after the release ends the scoring, as the robot then sinks. Any other exit from the
+    /// policy is the run's own doing and stays scored (a fault in damping ends in a fall).
+    fn control_state(&mut self, status: &ControlStatus, robot: &MjRobot, t_s: f64) {
+        if status.state() == SafetyState::Policy {
+            self.policy_seen_at_s.get_or_insert(t_s);
+        } else if self.released_at.is_some()
+            && self.policy_ended.is_none()
+            && status.reason() == StateReason::Shutdown
+        {
+            self.policy_ended = Some((t_s, robot.base_position_m()));
+        }
+    }
+
+    /// Whether falls and tracking are being scored.
+    fn scoring(&self) -> bool {
+        self.released_at.is_some() && self.policy_ended.is_none() && self.fell_at_s.is_none()
+    }
+
+    /// The script's clock at simulated time `t_s` (`None` before the release, on the
+    /// release clock).
+    fn script_now(&self, t_s: f64) -> Option<f64> {
+        match self.script_time {
+            ScriptTime::Sim => Some(t_s),
+            ScriptTime::Release => self.released_at.map(|(r, _)| t_s - r),
+        }
+    }
+
+    /// The command in force at simulated time `t_s`: forward velocity and yaw rate.
+    fn command_now(&self, t_s: f64) -> [f64; 2] {
+        match (&self.command, self.script_now(t_s)) {
+            (Some(c), Some(st)) => {
+                let seg = c.at(st);
+                [seg.vx_mps, seg.yaw_rate_radps]
+            }
+            _ => [0.0; 2],
+        }
+    }
+
     /// Before a step at time `t_s`.
     fn before_step(&mut self, robot: &mut MjRobot, t_s: f64) {
-        if let Some(r) = self.release_s
-            && self.released_at.is_none()
-            && t_s >= r
-        {
+        let due = match (self.hoist.release_s, self.policy_seen_at_s) {
+            (Some(r), _) => t_s >= r,
+            (None, Some(p)) => t_s >= p + self.hoist.release_delay_s,
+            (None, None) => false,
+        };
+        if due && self.released_at.is_none() {
             robot.set_hoist(false);
             self.released_at = Some((t_s, robot.base_position_m()));
+            self.next_sample_s = t_s;
         }
+        let Some(st) = self.script_now(t_s) else {
+            return;
+        };
         while let Some(p) = self.pushes.get(self.next_push)
-            && p.t_s <= t_s
+            && p.t_s <= st
         {
             robot.kick(p.dv_mps);
             self.next_push += 1;
@@ -311,28 +427,95 @@ impl Script {
 
     /// After a step.
     fn after_step(&mut self, robot: &MjRobot) {
-        if self.released_at.is_none() || self.fell_at_s.is_some() {
+        if !self.scoring() {
             return;
         }
         let p = robot.base_position_m();
         let [_, x, y, _] = robot.imu().quat_wxyz;
         let cos_tilt = 1.0 - 2.0 * (x * x + y * y);
+        let t_s = robot.time_s();
         if p[2] < self.fall.min_base_height_m || cos_tilt < self.fall.max_tilt_rad.cos() {
-            self.fell_at_s = Some(robot.time_s());
+            self.fell_at_s = Some(t_s);
+            return;
+        }
+        if self.script_ended.is_some() || t_s < self.next_sample_s {
+            return;
+        }
+        self.next_sample_s += TRACKING_PERIOD_S;
+        if let (Some(c), Some(st)) = (&self.command, self.script_now(t_s)) {
+            let ended = c.end_s.is_some_and(|e| st >= e);
+            let index = c.index_at(st);
+            if ended || index != self.segment.map(|(i, _)| i) {
+                // A segment is over: add what it moved if it asked for motion.
+                if let Some((i, from)) = self.segment {
+                    let seg = c.segments[i];
+                    if seg.vx_mps != 0.0 || seg.vy_mps != 0.0 {
+                        self.moved_m += (p[0] - from[0]).hypot(p[1] - from[1]);
+                    }
+                }
+                self.segment = index.map(|i| (i, p));
+            }
+            if ended {
+                self.script_ended = Some((t_s, p));
+                return;
+            }
+            let seg = c.at(st);
+            if st - seg.t_s >= c.settle_s {
+                let v = TraceRow::of(robot, [0.0; 2]).v_heading_mps[0];
+                self.err2 += (v - seg.vx_mps).powi(2);
+                self.samples += 1;
+            }
         }
     }
 
     fn summary(&self, robot: &MjRobot, loop_overruns: u64) -> RunSummary {
         let end = robot.base_position_m();
-        let distance_m = self.released_at.map_or(0.0, |(_, p)| {
-            ((end[0] - p[0]).powi(2) + (end[1] - p[1]).powi(2)).sqrt()
+        // Scored up to the script's end or the orderly stop, whichever came first.
+        let (scored_until_s, scored_end) = match (self.script_ended, self.policy_ended) {
+            (Some(a), Some(b)) => {
+                if a.0 <= b.0 {
+                    a
+                } else {
+                    b
+                }
+            }
+            (Some(a), None) | (None, Some(a)) => a,
+            (None, None) => (robot.time_s(), end),
+        };
+        let total_distance_m = self.released_at.map_or(0.0, |(_, p)| {
+            ((scored_end[0] - p[0]).powi(2) + (scored_end[1] - p[1]).powi(2)).sqrt()
         });
+        // A segment still running when scoring stopped counts up to there.
+        let mut moved_m = self.moved_m;
+        if let (Some(c), None, Some((i, from))) = (&self.command, self.script_ended, self.segment) {
+            let seg = c.segments[i];
+            if seg.vx_mps != 0.0 || seg.vy_mps != 0.0 {
+                moved_m += (scored_end[0] - from[0]).hypot(scored_end[1] - from[1]);
+            }
+        }
+        let distance_m = if self.command.is_some() {
+            moved_m
+        } else {
+            total_distance_m
+        };
+        let t_s = scored_until_s;
+        let commanded_distance_m = self
+            .command
+            .as_ref()
+            .map(|c| self.script_now(t_s).map_or(0.0, |st| c.distance_m(st)));
         RunSummary {
             sim_time_s: robot.time_s(),
+            policy_seen_at_s: self.policy_seen_at_s,
             released_at_s: self.released_at.map(|(t, _)| t),
+            policy_ended_at_s: self.policy_ended.map(|(t, _)| t),
+            script_ended_at_s: self.script_ended.map(|(t, _)| t),
             fell: self.fell_at_s.is_some(),
             fell_at_s: self.fell_at_s,
             distance_m,
+            commanded_distance_m,
+            total_distance_m,
+            vx_tracking_rms: (self.samples > 0).then(|| (self.err2 / self.samples as f64).sqrt()),
+            tracking_samples: self.samples,
             final_base_m: end,
             pushes_applied: self.next_push,
             loop_overruns,
@@ -340,9 +523,72 @@ impl Script {
     }
 }
 
+/// The joystick events that put the sticks where `cmd` asks (at each segment's start, on
+/// the script's clock), for sensing's `mapping`; an error names the segment that asks for
+/// more than full deflection.
+pub fn command_events(
+    cmd: &CommandScript,
+    mapping: &JoystickMapping,
+) -> anyhow::Result<Vec<ScriptedEvent>> {
+    let mut events = Vec::with_capacity(3 * cmd.segments.len());
+    for (i, seg) in cmd.segments.iter().enumerate() {
+        for (axis, v, key) in [
+            (mapping.vx, seg.vx_mps, "vx_mps"),
+            (mapping.vy, seg.vy_mps, "vy_mps"),
+            (mapping.yaw_rate, seg.yaw_rate_radps, "yaw_rate_radps"),
+        ] {
+            let full = f64::from(axis.scale.abs());
+            if v.abs() > full * (1.0 + 1e-6) {
+                bail!(
+                    "command.segments[{i}].{key}: {v} is beyond full stick ({full} in sensing's mapping)"
+                );
+            }
+            events.push(ScriptedEvent {
+                t_s: seg.t_s,
+                kind: EventKind::Axis,
+                number: axis.axis,
+                value: axis.raw_for(v as f32),
+            });
+        }
+    }
+    Ok(events)
+}
+
 fn run(args: &MujocoArgs) -> anyhow::Result<()> {
-    let config = args.sim.resolve_config()?;
+    let mut config = args.sim.resolve_config()?;
+    if let Some(ms) = args.actuator_delay_ms {
+        if !(ms.is_finite() && ms >= 0.0) {
+            bail!("--actuator-delay-ms {ms}: must be >= 0");
+        }
+        config.actuator.delay_s = ms * 1e-3;
+    }
     let mj = args.resolve_mujoco_config()?;
+    // The walk script's stick events, on the script's clock (no initial-state events: the
+    // sim.toml's joystick sends those).
+    let command_pad = match &mj.command {
+        Some(cmd) => {
+            if !config.joystick.enabled {
+                bail!(
+                    "sim_mujoco config `command` plays on the joystick pty: set [joystick] enabled = true in the sim config"
+                );
+            }
+            let mapping = if cmd.mapping.is_empty() {
+                JoystickMapping::default()
+            } else {
+                let text = std::fs::read_to_string(&cmd.mapping)
+                    .with_context(|| format!("cannot read command.mapping {}", cmd.mapping))?;
+                JoystickMapping::from_toml(&text)
+                    .with_context(|| format!("command.mapping {}", cmd.mapping))?
+            };
+            Some(JoystickParams {
+                enabled: true,
+                buttons: 0,
+                axes: 0,
+                events: command_events(cmd, &mapping)?,
+            })
+        }
+        None => None,
+    };
     let mut robot = match mj.model_path() {
         Some(p) => MjRobot::from_xml_file(&p, &mj.names)?,
         None => MjRobot::agile_pf()?,
@@ -355,13 +601,18 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let dt_s = robot.timestep_s();
     let mut actuators = Actuators::new(config.actuator, dt_s)
         .map_err(|e| anyhow::anyhow!("sim config: `actuator.{}` {}", e.key, e.why))?;
-    let mut script = Script {
-        release_s: mj.hoist.release_s,
-        pushes: mj.pushes.clone(),
-        next_push: 0,
-        fall: mj.fall,
-        released_at: None,
-        fell_at_s: None,
+    let mut script = Script::new(&mj);
+    // With release_on_policy the hoist waits for control's status on the bus.
+    let status = if mj.hoist.release_on_policy {
+        let bus = Bus::from_env("sim-mujoco").context("apf-sim-mujoco cannot open the bus")?;
+        Some(
+            bus.control_status()
+                .context("control_status")?
+                .subscriber(1)
+                .context("control_status subscriber")?,
+        )
+    } else {
+        None
     };
 
     let faults = config.faults;
@@ -435,6 +686,7 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
     let mut next_imu_ns = start_ns;
     let mut pad_script = PadScript::default();
+    let mut command_script = PadScript::default();
     let mut imu_frames = 0u64;
     let mut imu_silenced = 0u64;
     let mut sim_ticks = 0u64;
@@ -462,6 +714,11 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
             }
         }
         let commands = board.motor_commands(now_ns, t_s);
+        if let Some(sub) = &status
+            && let Ok(Some(st)) = sub.latest()
+        {
+            script.control_state(&st, &robot, t_s);
+        }
         // Catch up on missed ticks so simulated time follows the wall clock.
         let ms = 1 + tick.missed;
         sim_ticks += ms;
@@ -475,7 +732,7 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
         }
         let t_s = robot.time_s();
         if args.trace.is_some() && sim_ticks.is_multiple_of(10) && trace.len() < TRACE_CAPACITY {
-            trace.push(TraceRow::of(&robot));
+            trace.push(TraceRow::of(&robot, script.command_now(robot.time_s())));
         }
         let (q, dq) = (robot.joint_q(), robot.joint_dq());
         let state: [JointState; JOINT_COUNT] = std::array::from_fn(|i| JointState {
@@ -501,6 +758,9 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
 
         if let Some(p) = pad.as_mut() {
             pad_script.pump(p, &config.joystick, t_s);
+            if let (Some(cmd), Some(st)) = (&command_pad, script.script_now(t_s)) {
+                command_script.pump(p, cmd, st);
+            }
         }
         imu_link.flush(now_ns);
         board_link.flush(now_ns);
@@ -522,6 +782,14 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     board_link.report("board link");
     let json = serde_json::to_string(&summary).context("summary")?;
     tracing::info!("apf-sim-mujoco summary {json}");
+    for p in [&args.trace, &args.summary].into_iter().flatten() {
+        if let Some(dir) = p.parent()
+            && !dir.as_os_str().is_empty()
+        {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+    }
     if let Some(p) = &args.trace {
         let mut text = String::with_capacity(trace.len() * 100 + 200);
         text.push_str(TraceRow::CSV_HEADER);

@@ -9,11 +9,13 @@
 //! - `apf monitor [--bus B] [--once --json]`: watch a running set live (terminal UI).
 //! - `apf status [--bus B]` / `apf down [--bus B]`: look at / orderly stop a running set.
 //! - `apf systemd MANIFEST [--out DIR]`: the set as systemd units, for the robot.
+//! - `apf plot-walk TRACE.csv --out FILE.svg`: base velocity vs command of a simulated walk.
 //! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
 //!   starts each child this way, so one `cargo run -p apf` builds everything it needs.
 
 mod manifest;
 mod monitor;
+mod plot;
 mod report;
 mod services;
 mod status;
@@ -83,6 +85,8 @@ enum Cmd {
     SwapPolicy(swap::SwapArgs),
     /// Write systemd units (one per process, plus apf.target) for a deploy manifest.
     Systemd(systemd::SystemdArgs),
+    /// Plot base velocity against the command from a simulator's walk trace (SVG).
+    PlotWalk(plot::PlotArgs),
     /// Run one service in this process (used by `apf up`).
     #[command(hide = true)]
     Service {
@@ -144,6 +148,7 @@ fn main() -> std::process::ExitCode {
         }
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
+        Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),
         Cmd::Service { name, args } => services::run(&name, args).map(|_| true),
     };
     match result {
@@ -227,6 +232,16 @@ fn run_set(
     let bus = shm_types::Bus::new(bus_root, "apf-up")?;
     let start_ns = shm_types::monotonic_ns();
     let mut collector = report::Collector::new(&bus, start_ns)?;
+    // The simulator writes its summary when it stops; one left by an earlier run in the same
+    // folder must not stand in for this run's.
+    let sim_summary = m
+        .run
+        .sim_summary
+        .as_ref()
+        .map(|p| std::path::PathBuf::from(manifest::substitute(p, run_dir, &origin)));
+    if let Some(p) = &sim_summary {
+        let _ = std::fs::remove_file(p);
+    }
     let mut sup = supervisor::Supervisor::new(run_dir, origin, bus_root, &m.processes)?;
     let ready_timeout = Duration::from_secs_f64(m.run.ready_timeout_s.unwrap_or(20.0));
     let stop_timeout = Duration::from_secs_f64(m.run.stop_timeout_s.unwrap_or(3.0));
@@ -275,7 +290,13 @@ fn run_set(
         .into_iter()
         .map(|(name, restarts)| report::ProcessEntry { name, restarts })
         .collect();
-    let rep = collector.report(duration_s, &m.budgets, processes)?;
+    let mut rep = collector.report(duration_s, &m.budgets, processes)?;
+    if let Some(path) = &sim_summary {
+        match report::SimOutcome::load(path) {
+            Ok(s) => rep.sim = Some(s),
+            Err(e) => eprintln!("apf up: no `sim` block in the report: {e:#}"),
+        }
+    }
     println!("{}", report::table(&rep));
     if let Some(path) = &args.report {
         let json = serde_json::to_string_pretty(&rep)?;

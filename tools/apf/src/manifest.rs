@@ -56,6 +56,9 @@ pub struct RunSection {
     pub ready_timeout_s: Option<f64>,
     /// Seconds from SIGTERM to SIGKILL at stop.
     pub stop_timeout_s: Option<f64>,
+    /// A simulator's run summary (JSON, written when it stops, e.g. `apf-sim-mujoco
+    /// --summary`), copied into the report's `sim` block. Substitutions apply.
+    pub sim_summary: Option<String>,
 }
 
 /// Restart policy of one process.

@@ -82,6 +82,48 @@ pub struct Report {
     /// when it never stood up): where stand-up brought the legs before the policy took over.
     #[serde(default)]
     pub stand_up_q_rad: BTreeMap<String, f32>,
+    /// What the simulator saw of the robot (manifests with `run.sim_summary`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sim: Option<SimOutcome>,
+}
+
+/// The floating-base simulator's view of the run (from its summary file).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct SimOutcome {
+    /// The robot fell after the hoist let go.
+    pub fell: bool,
+    /// How far the base went while the script asked it to move (the displacement over each
+    /// moving segment, added up; without a script: from the release on), m.
+    pub distance_m: f64,
+    /// Displacement from the release to the end of scoring, standing phases included, m.
+    #[serde(default)]
+    pub total_distance_m: f64,
+    /// RMS of forward base velocity minus the commanded one, m/s (`None`: no command script
+    /// or no sample).
+    pub vx_tracking_rms: Option<f64>,
+    /// The distance the command script asked for, m.
+    #[serde(default)]
+    pub commanded_distance_m: Option<f64>,
+    /// Simulated time the hoist let go, s.
+    #[serde(default)]
+    pub released_at_s: Option<f64>,
+    /// When it fell, s.
+    #[serde(default)]
+    pub fell_at_s: Option<f64>,
+    /// Pushes applied.
+    #[serde(default)]
+    pub pushes_applied: u64,
+}
+
+impl SimOutcome {
+    /// Reads a simulator summary (extra keys are ignored).
+    pub fn load(path: &std::path::Path) -> anyhow::Result<SimOutcome> {
+        use anyhow::Context as _;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the sim summary {}", path.display()))?;
+        serde_json::from_str(&text)
+            .with_context(|| format!("sim summary {} is not a run summary", path.display()))
+    }
 }
 
 /// Watches the bus during a run.
@@ -210,6 +252,7 @@ impl Collector {
                         .collect()
                 })
                 .unwrap_or_default(),
+            sim: None,
         })
     }
 }
@@ -275,6 +318,18 @@ pub fn table(r: &Report) -> String {
         })
         .collect();
     out.push_str(&format!("states: {}\n", states.join(" → ")));
+    if let Some(sim) = &r.sim {
+        let opt =
+            |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.3} {unit}"));
+        out.push_str(&format!(
+            "sim: {}  distance {:.2} m (commanded {})  vx tracking rms {}  pushes {}\n",
+            if sim.fell { "FELL" } else { "stayed up" },
+            sim.distance_m,
+            opt(sim.commanded_distance_m, "m"),
+            opt(sim.vx_tracking_rms, "m/s"),
+            sim.pushes_applied
+        ));
+    }
     out
 }
 

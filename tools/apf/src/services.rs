@@ -1,17 +1,32 @@
 //! The services built into `apf` (`apf service NAME ARGS...`), so `apf up` can start each
 //! process of the set from this one binary. Each service is also its own binary
-//! (`apf-sim`, `apf-sensing`, `apf-inference`, `apf-control`, `apf-logger`).
+//! (`apf-sim`, `apf-sensing`, `apf-inference`, `apf-control`, `apf-logger`, and with the
+//! `mujoco` feature `apf-sim-mujoco`).
 
 use anyhow::bail;
 
 /// Names of the built-in services.
-pub const NAMES: &[&str] = &["sim", "sensing", "inference", "control", "logger"];
+pub const NAMES: &[&str] = &[
+    "sim",
+    #[cfg(feature = "mujoco")]
+    "sim-mujoco",
+    "sensing",
+    "inference",
+    "control",
+    "logger",
+];
 
 /// Runs service `name` with `args` (without a program name) in this process.
 pub fn run(name: &str, args: Vec<String>) -> anyhow::Result<()> {
     let argv = std::iter::once(format!("apf-{name}")).chain(args).collect();
     match name {
         "sim" => sim::service::main_from_args(argv),
+        #[cfg(feature = "mujoco")]
+        "sim-mujoco" => sim_mujoco::main_from_args(argv),
+        #[cfg(not(feature = "mujoco"))]
+        "sim-mujoco" => bail!(
+            "this apf was built without the `mujoco` feature: rebuild with default features (tools/scripts/setup.sh installs MuJoCo)"
+        ),
         "sensing" => sensing::service::main_from_args(argv),
         "inference" => inference::cli::main_from_args(argv),
         "control" => control::service::main_from_args(argv),

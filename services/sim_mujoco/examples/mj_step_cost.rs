@@ -2,7 +2,7 @@
 //! with the actuator model's torques), against a baseline in the same run: the gantry
 //! simulator's 1 ms robot step (`sim::robot::Robot`), the same work `apf-sim` does per tick.
 //!
-//! `cargo run -p sim_mujoco --example step_cost [--release]`; prints p50/p99/p99.9/max in µs.
+//! `cargo run -p sim_mujoco --example mj_step_cost [--release]`; prints p50/p99/p99.9/max in µs.
 //! Standing on the hoist with the paper's PD, then released and kicked, so contacts and the
 //! free base are in the measurement.
 

@@ -1,0 +1,203 @@
+//! Sim-to-sim walk, end to end: `apf up tools/apf/manifests/tron1.toml` runs the LimX TRON1
+//! point-foot policy (the vendor's, read from `../shared`) through the real process set:
+//! `apf-sim-mujoco` (TRON1 in MuJoCo behind the IMU, lower-board and joystick ptys) →
+//! sensing → inference → control → back over the board pty. The simulator holds the robot
+//! on its hoist while control stands it up, lets go when control reports the policy state,
+//! and plays the walk script on its joystick pty: stand 3 s, 0.5 m/s forward for 10 s, turn
+//! on the spot, stop. Each test checks from the run report that the robot did not fall,
+//! travelled within 20% of the commanded 5 m, and that every budget held; once as shipped,
+//! once with a 20 ms action delay, once with a sideways kick.
+//!
+//! The 20 ms is the whole delay from the observation's sample to the motor acting on the
+//! action, as the paper counts its 20 ms: the set's own part (sample → command written,
+//! the report's `action_delay` stage: p50 about 2 ms here, plus the board link and the
+//! 500 Hz tick) and 16 ms injected at the simulated actuators. Injecting the full 20 ms on
+//! top of the set's own (about 23 ms in all) made the TRON1 policy fall in 3 of 4 runs: the
+//! vendor trained it with 0–20 ms (`../shared/assets/limx-pf-tron1/ORIGIN.txt`).
+//!
+//! Skips with a message when the TRON1 files are not under `../shared` or apf was built
+//! without the `mujoco` feature. The runs go one at a time (two cores, control on core 1).
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+const APF: &str = env!("CARGO_BIN_EXE_apf");
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+/// Release, then 18 s of script; start-up and stand-up take a few seconds before it.
+const RUN_S: f64 = 28.0;
+/// What the script asks for: 0.5 m/s for 10 s.
+const COMMANDED_M: f64 = 5.0;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Why the walk cannot run here, if it cannot.
+fn missing() -> Option<String> {
+    if !cfg!(feature = "mujoco") {
+        return Some("apf was built without the `mujoco` feature".into());
+    }
+    let shared = repo().join("../shared/assets/limx-pf-tron1");
+    for f in [
+        "limxdynamics-robot-description/PF_TRON1A/xml/robot_nobasemesh.xml",
+        "limxdynamics-rl-deploy-ros-cpp/PF_TRON1A/policy/encoder.onnx",
+        "limxdynamics-rl-deploy-ros-cpp/PF_TRON1A/policy/policy.onnx",
+    ] {
+        if !shared.join(f).exists() {
+            return Some(format!("{} not found", shared.join(f).display()));
+        }
+    }
+    None
+}
+
+/// The shipped TRON1 manifest with `sim_args` added to the simulator's arguments.
+fn manifest_with_sim_args(dir: &Path, sim_args: &[&str]) -> PathBuf {
+    let text = std::fs::read_to_string(repo().join("tools/apf/manifests/tron1.toml")).unwrap();
+    let needle = r#""--trace", "{run_dir}/sim/trace.csv","#;
+    assert!(text.contains(needle), "the sim's --trace argument moved");
+    let extra: String = sim_args.iter().map(|a| format!(" \"{a}\",")).collect();
+    let text = text.replace(needle, &format!("{needle}{extra}"));
+    let path = dir.join("tron1.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn logs_of(run_dir: &Path) -> String {
+    let mut out = String::new();
+    if let Ok(rd) = std::fs::read_dir(run_dir.join("logs")) {
+        for e in rd.flatten() {
+            let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+            let tail: Vec<&str> = text.lines().rev().take(12).collect();
+            out.push_str(&format!("--- {}\n", e.path().display()));
+            for l in tail.into_iter().rev() {
+                out.push_str(l);
+                out.push('\n');
+            }
+        }
+    }
+    out
+}
+
+/// Runs the walk with `sim_args`; returns the report (`None`: skipped).
+fn walk(tag: &str, sim_args: &[&str]) -> Option<Value> {
+    if let Some(why) = missing() {
+        eprintln!("skipped: {why}");
+        return None;
+    }
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let report = dir.path().join("report.json");
+    let mut child = Command::new(APF)
+        .arg("up")
+        .arg(manifest_with_sim_args(dir.path(), sim_args))
+        .args(["--duration", &RUN_S.to_string()])
+        .arg("--report")
+        .arg(&report)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .args(["--bus", &format!("apf-walk-{tag}-{}", std::process::id())])
+        .spawn()
+        .expect("apf starts");
+    // Watchdog, not a timing assertion.
+    let started = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if started.elapsed() > Duration::from_secs_f64(RUN_S + 90.0) {
+            let _ = child.kill();
+            panic!("apf up did not finish\n{}", logs_of(&run_dir));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let logs = logs_of(&run_dir);
+    assert!(
+        matches!(status.code(), Some(0) | Some(3)),
+        "apf up failed: {status}\n{logs}"
+    );
+    let text =
+        std::fs::read_to_string(&report).unwrap_or_else(|e| panic!("no report ({e})\n{logs}"));
+    let r: Value = serde_json::from_str(&text).unwrap();
+    let trace = run_dir.join("sim/trace.csv");
+    assert!(trace.exists(), "no base trace at {}", trace.display());
+    eprintln!(
+        "walk {tag}: sim {}\n  budgets {}\n  states {}",
+        r["sim"], r["budgets"], r["states"]
+    );
+    Some(r)
+}
+
+/// The checks of issue 8's walk test, on one report.
+fn check(r: &Value) {
+    let sim = &r["sim"];
+    assert!(sim.is_object(), "no sim block in the report: {r}");
+    assert_eq!(sim["fell"], Value::Bool(false), "the robot fell: {sim}");
+    assert!(
+        sim["released_at_s"].is_number(),
+        "the hoist never let go (control never reported policy?): {sim}\n{}",
+        r["states"]
+    );
+    let commanded = sim["commanded_distance_m"].as_f64().unwrap();
+    assert!(
+        (commanded - COMMANDED_M).abs() < 1e-6,
+        "the script did not run to its end: {sim}"
+    );
+    let d = sim["distance_m"].as_f64().unwrap();
+    assert!(
+        (d - COMMANDED_M).abs() <= 0.2 * COMMANDED_M,
+        "travelled {d:.2} m, not within 20% of {COMMANDED_M} m: {sim}"
+    );
+    // Stepping makes the base speed swing within each stride; the mean tracks.
+    let rms = sim["vx_tracking_rms"].as_f64().unwrap();
+    assert!(rms < 0.3, "vx tracking rms {rms:.3} m/s: {sim}");
+    assert_eq!(
+        r["budgets_ok"],
+        Value::Bool(true),
+        "a budget failed: {}",
+        r["budgets"]
+    );
+    // Control drove with the policy from stand-up to the orderly stop, nothing in between.
+    let states: Vec<&str> = r["states"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["state"].as_str().unwrap())
+        .collect();
+    let policy = states
+        .iter()
+        .position(|s| *s == "policy")
+        .unwrap_or_else(|| panic!("never in policy: {states:?}"));
+    assert!(
+        states[policy + 1..].len() <= 1,
+        "left the policy before the end: {}",
+        r["states"]
+    );
+}
+
+#[test]
+fn the_tron1_policy_walks_the_script_through_the_whole_process_set() {
+    if let Some(r) = walk("nominal", &[]) {
+        check(&r);
+    }
+}
+
+#[test]
+fn it_walks_with_a_20_ms_action_delay() {
+    if let Some(r) = walk("delay", &["--actuator-delay-ms", "16"]) {
+        check(&r);
+    }
+}
+
+#[test]
+fn it_walks_on_after_a_sideways_push() {
+    // 8 s after the release: 5 s into the forward walk.
+    if let Some(r) = walk("push", &["--push", "8:0,0.5,0"]) {
+        assert_eq!(r["sim"]["pushes_applied"], 1, "{}", r["sim"]);
+        check(&r);
+    }
+}
