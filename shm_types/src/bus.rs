@@ -168,6 +168,10 @@ impl Bus {
     pub fn policy_action(&self) -> Result<PubSub<PolicyAction>, BusError> {
         self.open()
     }
+    /// Policy swap requests, from `apf swap-policy` to control.
+    pub fn swap_request(&self) -> Result<PubSub<SwapRequest>, BusError> {
+        self.open()
+    }
     /// Control status, from control.
     pub fn control_status(&self) -> Result<PubSub<ControlStatus>, BusError> {
         self.open()
@@ -317,27 +321,38 @@ impl<M: Message> core::fmt::Debug for Publisher<M> {
 
 impl<M: Message> Publisher<M> {
     /// Publishes `msg` with `sample_time_ns`, stamping sequence number, publish time (now),
-    /// publisher id and layout version. Returns the header as sent. Does not allocate.
+    /// publisher id and layout version. Returns the header as sent. Does not allocate. The
+    /// publish time is read after the shared-memory sample is loaned, just before the send,
+    /// so transport latency measured from it is the transfer, not the loan.
     pub fn publish(&mut self, msg: M, sample_time_ns: u64) -> Result<Header, PublishError> {
-        self.publish_at(msg, sample_time_ns, monotonic_ns())
+        self.publish_with(msg, sample_time_ns, monotonic_ns)
     }
 
     /// Like [`Publisher::publish`] with an explicit publish time (tests with a mock clock).
     pub fn publish_at(
         &mut self,
-        mut msg: M,
+        msg: M,
         sample_time_ns: u64,
         publish_time_ns: u64,
     ) -> Result<Header, PublishError> {
+        self.publish_with(msg, sample_time_ns, || publish_time_ns)
+    }
+
+    fn publish_with(
+        &mut self,
+        mut msg: M,
+        sample_time_ns: u64,
+        publish_time: impl FnOnce() -> u64,
+    ) -> Result<Header, PublishError> {
+        let sample = self.inner.loan_uninit().map_err(|_| PublishError::Loan)?;
         self.seq += 1;
         let header = msg.header_mut();
         header.seq = self.seq;
         header.sample_time_ns = sample_time_ns;
-        header.publish_time_ns = publish_time_ns;
         header.publisher = self.id;
         header.layout_version = self.layout_version;
+        header.publish_time_ns = publish_time();
         let header = *header;
-        let sample = self.inner.loan_uninit().map_err(|_| PublishError::Loan)?;
         sample
             .write_payload(msg)
             .send()

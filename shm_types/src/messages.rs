@@ -367,6 +367,34 @@ impl PolicyAction {
     }
 }
 
+// --- Policy hot-swap -------------------------------------------------------------------------
+
+/// "Follow this policy from the next tick on": written by `apf swap-policy`, read by control
+/// (the protocol is in `control::swap`). The topic keeps its last request (history 1), so a
+/// restarted control follows the promoted policy too.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("apf::SwapRequest")]
+pub struct SwapRequest {
+    /// `sample_time_ns` is when the request was made.
+    pub header: Header,
+    /// The policy to follow (0: follow non-shadow actions, the start-up rule).
+    pub policy_id: u32,
+    /// The policy the requester saw driving when it asked (0 if none): for logs.
+    pub from_policy_id: u32,
+}
+message!(
+    SwapRequest,
+    "swap_request",
+    Qos {
+        history_size: 1,
+        subscriber_max_buffer_size: 8,
+        max_publishers: 2,
+        max_subscribers: 8,
+    }
+);
+assert_size!(SwapRequest, 32 + 8);
+
 // --- Control status --------------------------------------------------------------------------
 
 /// The control service's safety state.
@@ -650,6 +678,7 @@ mod tests {
                 <JointState as ZeroCopySend>::type_name(),
                 <JointCommand as ZeroCopySend>::type_name(),
                 <PolicyAction as ZeroCopySend>::type_name(),
+                <SwapRequest as ZeroCopySend>::type_name(),
                 <ControlStatus as ZeroCopySend>::type_name(),
                 <LatencySnapshot as ZeroCopySend>::type_name(),
                 <Heartbeat as ZeroCopySend>::type_name(),

@@ -8,61 +8,155 @@
 //!    snapshot (inference p99 within budget). Only then it publishes a [`SwapRequest`] naming
 //!    the candidate's `policy_id`.
 //! 3. Control reads requests at the start of a tick. From that tick on it follows only the
-//!    requested `policy_id`, *whatever its SHADOW flag says* (the candidate never needs to be
-//!    told it was promoted), and ignores every other policy, so two publishers never mix. The
-//!    newest action of the requested policy already received counts at once; like every
-//!    action it is applied only if it is fresh and younger than the action-delay budget, else
-//!    the last targets are held (and the stale-action watchdog damps if nothing comes).
+//!    requested `policy_id`, *whatever its SHADOW flag says*, and ignores every other policy,
+//!    so two publishers never mix. The newest action of the requested policy already received
+//!    counts at once; like every action it is applied only if it is fresh and younger than the
+//!    action-delay budget, else the last targets are held (and the stale-action watchdog damps
+//!    if nothing comes).
 //! 4. `ControlStatus::active_policy_id` turns to the new id at the first applied action of the
 //!    new policy (`policy_swaps` counts it); the tool then sends SIGTERM to the old process.
-//!    If it never turns, the tool requests the old id back and stops the candidate.
+//!    The promoted process sees the new id in the status and drops its SHADOW flag (it need
+//!    not, for control; it does so its actions read as active everywhere else). If the id
+//!    never turns, the tool requests the old id back and stops the candidate.
 //!
 //! The topic keeps its last request (history 1), so a restarted control follows the promoted
 //! policy too. Without any request, control follows non-shadow actions (the set's own
 //! inference process). A request with `policy_id` 0 returns to that.
 //!
-//! It lives here and not in `shm_types` because control alone reads it and the swap tool
-//! alone writes it; the header carries the layout version like every message.
+//! The message is [`shm_types::SwapRequest`] (in `shm_types` like every message, so the logger
+//! records it); control alone reads it and the swap tool alone writes it.
+//!
+//! Off the tick: the request subscriber lives on a [`Listener`] thread with normal scheduling,
+//! which hands the newest request to the tick through a [`SwapMailbox`] (one atomic word).
+//! iceoryx2 connects ports lazily, inside `receive`: the first receive after the swap tool
+//! creates its publisher maps that publisher's data segment, and the first after it exits
+//! unmaps it. Done on the control tick, that was IPC set-up on the real-time path at every
+//! swap (about 0.1–0.2 ms each time, measured); on the listener it costs the tick nothing.
 
-use iceoryx2::prelude::ZeroCopySend;
-use shm_types::{Header, Message, Qos};
+use anyhow::Context as _;
+pub use shm_types::SwapRequest;
+use shm_types::{Bus, PolicyAction};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
 
-/// "Follow this policy from the next tick on."
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("apf::SwapRequest")]
-pub struct SwapRequest {
-    /// `sample_time_ns` is when the request was made.
-    pub header: Header,
-    /// The policy to follow (0: follow non-shadow actions, the start-up rule).
-    pub policy_id: u32,
-    /// The policy the requester saw driving when it asked (0 if none): for logs.
-    pub from_policy_id: u32,
+/// The newest swap request, from the [`Listener`] thread to the control tick, wait-free: one
+/// word holding a generation (requests posted so far, wrapping) in the high half and the
+/// requested `policy_id` in the low half. One writer (the listener), one reader (the tick).
+#[derive(Debug, Default)]
+pub struct SwapMailbox {
+    word: AtomicU64,
 }
 
-impl Message for SwapRequest {
-    const TOPIC: &'static str = "swap_request";
-    const QOS: Qos = Qos {
-        history_size: 1,
-        subscriber_max_buffer_size: 8,
-        max_publishers: 2,
-        max_subscribers: 8,
-    };
-    fn header(&self) -> &Header {
-        &self.header
+impl SwapMailbox {
+    /// Posts a request (the single writer only).
+    pub fn post(&self, policy_id: u32) {
+        let generation = (self.word.load(Ordering::Relaxed) >> 32).wrapping_add(1) & 0xFFFF_FFFF;
+        self.word
+            .store((generation << 32) | u64::from(policy_id), Ordering::Release);
     }
-    fn header_mut(&mut self) -> &mut Header {
-        &mut self.header
+
+    /// The policy of the newest request, if one was posted since the generation in `seen`
+    /// (updated). Requests posted between two calls collapse into the newest: only the last
+    /// selection matters.
+    pub fn take(&self, seen: &mut u32) -> Option<u32> {
+        let w = self.word.load(Ordering::Acquire);
+        let generation = (w >> 32) as u32;
+        if generation == *seen {
+            return None;
+        }
+        *seen = generation;
+        Some(w as u32)
     }
 }
 
-const _: () = assert!(core::mem::size_of::<SwapRequest>() == 32 + 8);
+/// How often the listener looks for a request. A swap waits at most this long for it, on top
+/// of the tick boundary.
+pub const LISTENER_POLL: Duration = Duration::from_millis(1);
+
+/// The thread that owns the swap request subscriber; stops when dropped.
+#[derive(Debug)]
+pub struct Listener {
+    mailbox: Arc<SwapMailbox>,
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Listener {
+    /// Starts the listener with its own bus node on `root`, off `control_cpu` (see
+    /// [`crate::service::keep_off_cpu`]), and returns once it subscribed and posted the
+    /// request the topic kept (history 1), so the first tick already follows a policy
+    /// promoted before control (re)started. Spawn it before the real-time set-up, so it keeps
+    /// normal scheduling.
+    pub fn spawn(root: &str, control_cpu: Option<usize>) -> anyhow::Result<Listener> {
+        let mailbox = Arc::new(SwapMailbox::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+        let handle = {
+            let (mailbox, stop, root) = (mailbox.clone(), stop.clone(), root.to_string());
+            std::thread::Builder::new()
+                .name("swap-listener".into())
+                .spawn(move || {
+                    crate::service::keep_off_cpu(control_cpu);
+                    let sub = match Bus::new(&root, "control-swap")
+                        .and_then(|bus| Ok((bus.swap_request()?.subscriber(8)?, bus)))
+                    {
+                        Ok(s) => s,
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e.to_string()));
+                            return;
+                        }
+                    };
+                    let (sub, _bus) = sub;
+                    let drain = || {
+                        let mut newest = None;
+                        while let Ok(Some(r)) = sub.recv() {
+                            newest = Some(r.policy_id);
+                        }
+                        if let Some(p) = newest {
+                            mailbox.post(p);
+                        }
+                    };
+                    drain();
+                    let _ = ready_tx.send(Ok(()));
+                    while !stop.load(Ordering::Relaxed) {
+                        std::thread::sleep(LISTENER_POLL);
+                        drain();
+                    }
+                })
+                .context("starting the swap request listener thread")?
+        };
+        ready_rx
+            .recv()
+            .context("the swap request listener thread ended before it subscribed")?
+            .map_err(|e| anyhow::anyhow!("the swap request listener cannot subscribe: {e}"))?;
+        Ok(Listener {
+            mailbox,
+            stop,
+            handle: Some(handle),
+        })
+    }
+
+    /// The mailbox the tick reads.
+    pub fn mailbox(&self) -> &SwapMailbox {
+        &self.mailbox
+    }
+}
+
+impl Drop for Listener {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
 
 /// Which actions control takes: the start-up rule, or the policy a swap request named.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct ActionFilter {
     selected: Option<u32>,
-    newest_other: Option<shm_types::PolicyAction>,
+    newest_other: Option<PolicyAction>,
 }
 
 impl ActionFilter {
@@ -71,10 +165,10 @@ impl ActionFilter {
         self.selected
     }
 
-    /// Applies a request. Returns the newest action already received from the newly
-    /// selected policy, to be taken on this tick.
-    pub fn request(&mut self, r: &SwapRequest) -> Option<shm_types::PolicyAction> {
-        self.selected = (r.policy_id != 0).then_some(r.policy_id);
+    /// Applies a request for `policy_id` (0: the start-up rule). Returns the newest action
+    /// already received from the newly selected policy, to be taken on this tick.
+    pub fn request(&mut self, policy_id: u32) -> Option<PolicyAction> {
+        self.selected = (policy_id != 0).then_some(policy_id);
         let other = self.newest_other.take()?;
         if self.accepts(&other) {
             Some(other)
@@ -84,7 +178,7 @@ impl ActionFilter {
     }
 
     /// Whether control takes this action.
-    pub fn accepts(&self, a: &shm_types::PolicyAction) -> bool {
+    pub fn accepts(&self, a: &PolicyAction) -> bool {
         match self.selected {
             Some(p) => a.policy_id == p,
             None => a.flags & shm_types::action_flags::SHADOW == 0,
@@ -92,7 +186,7 @@ impl ActionFilter {
     }
 
     /// Filters one received action: `Some` if control takes it.
-    pub fn offer(&mut self, a: shm_types::PolicyAction) -> Option<shm_types::PolicyAction> {
+    pub fn offer(&mut self, a: PolicyAction) -> Option<PolicyAction> {
         if self.accepts(&a) {
             Some(a)
         } else {
@@ -105,7 +199,7 @@ impl ActionFilter {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shm_types::{PolicyAction, action_flags};
+    use shm_types::action_flags;
 
     fn act(policy_id: u32, seq: u64, shadow: bool) -> PolicyAction {
         let mut a = PolicyAction {
@@ -125,13 +219,8 @@ mod tests {
         let mut f = ActionFilter::default();
         assert!(f.offer(act(1, 1, false)).is_some());
         assert!(f.offer(act(2, 1, true)).is_none());
-        let req = SwapRequest {
-            policy_id: 2,
-            from_policy_id: 1,
-            ..Default::default()
-        };
         // The candidate's newest action counts at once.
-        assert_eq!(f.request(&req).map(|a| a.policy_id), Some(2));
+        assert_eq!(f.request(2).map(|a| a.policy_id), Some(2));
         assert!(
             f.offer(act(1, 2, false)).is_none(),
             "the old policy is ignored"
@@ -139,11 +228,38 @@ mod tests {
         assert!(f.offer(act(2, 2, true)).is_some(), "SHADOW flag or not");
         assert!(f.offer(act(3, 1, false)).is_none());
         // Back to the start-up rule: the newest non-shadow action seen counts at once.
-        assert_eq!(
-            f.request(&SwapRequest::default()).map(|a| a.policy_id),
-            Some(3)
-        );
+        assert_eq!(f.request(0).map(|a| a.policy_id), Some(3));
         assert!(f.offer(act(1, 3, false)).is_some());
         assert!(f.offer(act(2, 3, true)).is_none());
+    }
+
+    #[test]
+    fn the_mailbox_hands_over_the_newest_request_once() {
+        let m = SwapMailbox::default();
+        let mut seen = 0;
+        assert_eq!(m.take(&mut seen), None, "nothing posted");
+        m.post(7);
+        assert_eq!(m.take(&mut seen), Some(7));
+        assert_eq!(m.take(&mut seen), None, "taken once");
+        // Two requests between ticks: the newest counts.
+        m.post(8);
+        m.post(9);
+        assert_eq!(m.take(&mut seen), Some(9));
+        // The same policy requested again is a new request (a restarted swap).
+        m.post(9);
+        assert_eq!(m.take(&mut seen), Some(9));
+        m.post(0);
+        assert_eq!(m.take(&mut seen), Some(0), "back to the start-up rule");
+    }
+
+    #[test]
+    fn the_mailbox_generation_wraps_without_losing_a_request() {
+        let m = SwapMailbox {
+            word: AtomicU64::new(0xFFFF_FFFF << 32),
+        };
+        let mut seen = u32::MAX;
+        m.post(5);
+        assert_eq!(m.take(&mut seen), Some(5));
+        assert_eq!(seen, 0);
     }
 }

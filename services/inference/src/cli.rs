@@ -24,7 +24,8 @@ struct Cli {
     /// Instance number (two inference processes run during a hot-swap).
     #[arg(long, default_value_t = 0)]
     instance: u16,
-    /// Mark every action SHADOW: computed and published, not for control to apply.
+    /// Start as a hot-swap candidate: actions are marked SHADOW (computed and published, not
+    /// for control to apply) until control reports this policy active, then never again.
     #[arg(long)]
     shadow: bool,
     /// Pin the loop thread to this CPU.

@@ -16,8 +16,8 @@ use rt::latency::{LatencyAggregator, snapshot_of};
 use rt::periodic::PeriodicLoop;
 use rt::thread::RtSetup;
 use shm_types::{
-    Bus, Heartbeat, ImuSample, JointState, PolicyAction, PublisherId, SafetyState, action_flags,
-    fixed_str, monotonic_ns,
+    Bus, Heartbeat, ImuSample, JointState, JoystickState, PolicyAction, PublisherId, SafetyState,
+    action_flags, fixed_str, monotonic_ns,
 };
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -60,7 +60,9 @@ pub struct ServiceOptions {
     pub backend: BackendKind,
     /// Instance number (two during a hot-swap).
     pub instance: u16,
-    /// Mark every action SHADOW (computed, not for control to apply).
+    /// Start as a hot-swap candidate: mark actions SHADOW (computed, not for control to apply)
+    /// until control reports this policy active, i.e. until a swap promoted it (see
+    /// [`ShadowRole`]).
     pub shadow: bool,
     /// Pin the loop thread to this CPU.
     pub cpu: Option<usize>,
@@ -236,8 +238,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
     let mut status = None;
     let mut was_fresh = false;
     let mut counts = LoopCounts::default();
-    let shadow = if opts.shadow { action_flags::SHADOW } else { 0 };
     let policy_id = policy.id();
+    let mut role = ShadowRole::new(opts.shadow, policy_id);
 
     while !stop.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
         let tick = lp.wait_next();
@@ -254,6 +256,9 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             joy = Some(s);
         }
         if let Ok(Some(s)) = status_sub.latest() {
+            if role.observe(&s) {
+                shared.promoted.store(true, Ordering::Relaxed);
+            }
             status = Some(s);
         }
         let now = monotonic_ns();
@@ -288,15 +293,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         {
             policy.reset();
         }
-        let command = match joy.as_ref() {
-            Some(js)
-                if js.connected != 0
-                    && now.saturating_sub(js.header.sample_time_ns) <= opts.command_timeout_ns =>
-            {
-                [js.vx_m_s, js.vy_m_s, js.yaw_rate_rad_s]
-            }
-            _ => [0.0; 3],
-        };
+        let command = joystick_command(joy.as_ref(), now, opts.command_timeout_ns);
         let mut frame = SensorFrame {
             quat_wxyz: i.quat_wxyz,
             gyro_rad_s: i.gyro_rad_s,
@@ -316,7 +313,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             raw: out.raw,
             q_target_rad: out.q_target_rad,
             policy_id,
-            flags: out.flags | shadow,
+            flags: out.flags | role.flags(),
             obs_built_ns: t.obs_built_ns,
             inference_start_ns: t.inference_start_ns,
             inference_end_ns: t.inference_end_ns,
@@ -381,6 +378,51 @@ struct LoopCounts {
 struct Shared {
     state: AtomicU32,
     published: AtomicU64,
+    /// A shadow process was promoted (the statistics thread logs it once).
+    promoted: AtomicBool,
+}
+
+/// Whether this process's actions carry [`action_flags::SHADOW`].
+///
+/// A process started with `--shadow` is a hot-swap candidate. Control ignores its actions
+/// until a swap request names its policy, and from then on follows that policy whatever the
+/// flag says. Once control reports this policy as the active one
+/// ([`shm_types::ControlStatus::active_policy_id`], turned at the first applied action), the
+/// process is the one driving: it drops the flag for good, so its actions read as active in
+/// the log, on the monitor and to a control restarted without the swap request. Only the
+/// policy's own id promotes it; `apf swap-policy` refuses to swap to the policy already
+/// driving, so no other process can be active under the same id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShadowRole {
+    shadow: bool,
+    policy_id: u32,
+}
+
+impl ShadowRole {
+    /// A role for `policy_id`, starting as shadow if `shadow`.
+    pub fn new(shadow: bool, policy_id: u32) -> ShadowRole {
+        ShadowRole { shadow, policy_id }
+    }
+
+    /// Notes a control status. Returns true when this status promoted the process (once).
+    pub fn observe(&mut self, status: &shm_types::ControlStatus) -> bool {
+        let promoted =
+            self.shadow && self.policy_id != 0 && status.active_policy_id == self.policy_id;
+        if promoted {
+            self.shadow = false;
+        }
+        promoted
+    }
+
+    /// Still a candidate: actions are shadow.
+    pub fn is_shadow(&self) -> bool {
+        self.shadow
+    }
+
+    /// The flags to add to every action: [`action_flags::SHADOW`] or nothing.
+    pub fn flags(&self) -> u32 {
+        if self.shadow { action_flags::SHADOW } else { 0 }
+    }
 }
 
 /// Publishes latency snapshots and heartbeats every 100 ms and logs state changes, so the
@@ -416,6 +458,11 @@ fn stats_thread(
                 let _ = p.publish(snap, now);
             }
         }
+        if shared.promoted.swap(false, Ordering::Relaxed) {
+            tracing::info!(
+                "promoted: control applies this policy's actions; they are no longer SHADOW"
+            );
+        }
         let state = shared.state.load(Ordering::Relaxed);
         if state != *last_state {
             match state {
@@ -448,9 +495,79 @@ fn stats_thread(
     agg
 }
 
+/// The velocity command from the newest joystick message at `now`: zero when there is none,
+/// the pad is disconnected, or sensing stopped publishing for `timeout_ns`. Freshness is the
+/// *publish* time: a stick held still sends no events, so its sample time stays at the last
+/// movement while sensing keeps republishing it.
+pub fn joystick_command(joy: Option<&JoystickState>, now_ns: u64, timeout_ns: u64) -> [f32; 3] {
+    match joy {
+        Some(js)
+            if js.connected != 0
+                && now_ns.saturating_sub(js.header.publish_time_ns) <= timeout_ns =>
+        {
+            [js.vx_m_s, js.vy_m_s, js.yaw_rate_rad_s]
+        }
+        _ => [0.0; 3],
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_stick_held_still_keeps_commanding_while_sensing_republishes_it() {
+        let mut js = JoystickState {
+            vx_m_s: 0.33,
+            yaw_rate_rad_s: -0.2,
+            connected: 1,
+            ..Default::default()
+        };
+        // Moved 3 s ago, republished 10 ms ago: still the command.
+        js.header.sample_time_ns = 1_000_000_000;
+        js.header.publish_time_ns = 3_990_000_000;
+        let timeout = 500_000_000;
+        assert_eq!(
+            joystick_command(Some(&js), 4_000_000_000, timeout),
+            [0.33, 0.0, -0.2]
+        );
+        // Sensing went quiet for longer than the timeout: zero.
+        assert_eq!(
+            joystick_command(Some(&js), 4_600_000_000, timeout),
+            [0.0; 3]
+        );
+        js.connected = 0;
+        assert_eq!(
+            joystick_command(Some(&js), 4_000_000_000, timeout),
+            [0.0; 3]
+        );
+        assert_eq!(joystick_command(None, 4_000_000_000, timeout), [0.0; 3]);
+    }
+
+    #[test]
+    fn a_shadow_candidate_turns_active_once_control_applies_its_policy_and_stays_so() {
+        let status = |active: u32| shm_types::ControlStatus {
+            active_policy_id: active,
+            ..Default::default()
+        };
+        let mut role = ShadowRole::new(true, 0x4491_d12e);
+        assert_eq!(role.flags(), action_flags::SHADOW);
+        // Control drives the old policy, or none: still a candidate.
+        assert!(!role.observe(&status(0xced2_40d9)));
+        assert!(!role.observe(&status(0)));
+        assert!(role.is_shadow());
+        // The first applied action of this policy: promoted, once.
+        assert!(role.observe(&status(0x4491_d12e)));
+        assert_eq!(role.flags(), 0);
+        assert!(!role.observe(&status(0x4491_d12e)));
+        // A restarted control reports no active policy until it applies one: still driving.
+        assert!(!role.observe(&status(0)));
+        assert_eq!(role.flags(), 0);
+        // The set's own process is never shadow, whatever control reports.
+        let mut own = ShadowRole::new(false, 0xced2_40d9);
+        assert!(!own.observe(&status(0x4491_d12e)));
+        assert_eq!(own.flags(), 0);
+    }
 
     #[test]
     fn deadlines_align_to_multiples_of_the_period_plus_the_phase() {

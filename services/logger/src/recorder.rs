@@ -6,7 +6,7 @@
 use crate::topics::{BUS_TOPICS, Sample};
 use shm_types::{
     Bus, BusError, ControlStatus, Heartbeat, ImuSample, JointCommand, JointState, JoystickState,
-    LatencySnapshot, Message, PolicyAction, PublisherId, Subscriber,
+    LatencySnapshot, Message, PolicyAction, PublisherId, Subscriber, SwapRequest,
 };
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -77,6 +77,7 @@ pub struct Recorder {
     control_status: Subscriber<ControlStatus>,
     latency: Subscriber<LatencySnapshot>,
     heartbeat: Subscriber<Heartbeat>,
+    swap_request: Subscriber<SwapRequest>,
     seq: [SeqTracker; BUS_TOPICS.len()],
 }
 
@@ -104,6 +105,7 @@ impl Recorder {
             control_status: sub(bus)?,
             latency: sub(bus)?,
             heartbeat: sub(bus)?,
+            swap_request: sub(bus)?,
             seq: Default::default(),
         })
     }
@@ -158,6 +160,13 @@ impl Recorder {
         n += drain_one(
             &self.heartbeat,
             Sample::Heartbeat,
+            &mut self.seq,
+            queue,
+            counters,
+        );
+        n += drain_one(
+            &self.swap_request,
+            Sample::SwapRequest,
             &mut self.seq,
             queue,
             counters,

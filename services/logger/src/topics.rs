@@ -12,7 +12,7 @@ use serde_json::{Value, json};
 use shm_types::{
     CommandMode, ControlStatus, Header, Heartbeat, ImuSample, JOINT_COUNT, JOINT_NAMES,
     JointCommand, JointState, JoystickState, LatencySnapshot, Message, PolicyAction, SafetyState,
-    StateReason,
+    StateReason, SwapRequest,
 };
 
 /// Prefix of every channel topic in the file.
@@ -25,7 +25,7 @@ pub const MESSAGE_ENCODING: &str = "json";
 pub const SCHEMA_ENCODING: &str = "jsonschema";
 
 /// The bus topics, in channel order (`Sample::topic_index`).
-pub const BUS_TOPICS: [&str; 8] = [
+pub const BUS_TOPICS: [&str; 9] = [
     ImuSample::TOPIC,
     JoystickState::TOPIC,
     JointState::TOPIC,
@@ -34,6 +34,7 @@ pub const BUS_TOPICS: [&str; 8] = [
     ControlStatus::TOPIC,
     LatencySnapshot::TOPIC,
     Heartbeat::TOPIC,
+    SwapRequest::TOPIC,
 ];
 
 /// MCAP topic of a bus topic: `/apf/<topic>`.
@@ -60,6 +61,8 @@ pub enum Sample {
     Latency(LatencySnapshot),
     /// `heartbeat`.
     Heartbeat(Heartbeat),
+    /// `swap_request`.
+    SwapRequest(SwapRequest),
 }
 
 impl Sample {
@@ -74,6 +77,7 @@ impl Sample {
             Sample::ControlStatus(_) => 5,
             Sample::Latency(_) => 6,
             Sample::Heartbeat(_) => 7,
+            Sample::SwapRequest(_) => 8,
         }
     }
 
@@ -88,6 +92,7 @@ impl Sample {
             Sample::ControlStatus(m) => m.header(),
             Sample::Latency(m) => m.header(),
             Sample::Heartbeat(m) => m.header(),
+            Sample::SwapRequest(m) => m.header(),
         }
     }
 
@@ -102,6 +107,7 @@ impl Sample {
             Sample::ControlStatus(m) => serde_json::to_writer(out, &ControlStatusJson::from(m)),
             Sample::Latency(m) => serde_json::to_writer(out, &LatencyJson::from(m)),
             Sample::Heartbeat(m) => serde_json::to_writer(out, &HeartbeatJson::from(m)),
+            Sample::SwapRequest(m) => serde_json::to_writer(out, &SwapRequestJson::from(m)),
         }
     }
 }
@@ -217,7 +223,7 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "interval_ns": int("length of that interval, ns"),
             }),
         ),
-        _ => (
+        7 => (
             "apf.Heartbeat",
             json!({
                 "header": header,
@@ -225,6 +231,15 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "pid": int("OS process id"),
                 "state": int("process-specific state (0 = running normally)"),
                 "started_ns": int("when the process started, ns"),
+            }),
+        ),
+        // 8, the last topic.
+        _ => (
+            "apf.SwapRequest",
+            json!({
+                "header": header,
+                "policy_id": int("policy control is asked to follow (0 = the start-up rule)"),
+                "from_policy_id": int("policy the requester saw driving (0 = none)"),
             }),
         ),
     };
@@ -588,6 +603,23 @@ impl<'a> From<&'a Heartbeat> for HeartbeatJson<'a> {
     }
 }
 
+#[derive(Serialize)]
+struct SwapRequestJson {
+    header: HeaderJson,
+    policy_id: u32,
+    from_policy_id: u32,
+}
+
+impl From<&SwapRequest> for SwapRequestJson {
+    fn from(m: &SwapRequest) -> Self {
+        SwapRequestJson {
+            header: (&m.header).into(),
+            policy_id: m.policy_id,
+            from_policy_id: m.from_policy_id,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -608,6 +640,11 @@ mod tests {
                 ..Default::default()
             }),
             Sample::Heartbeat(Heartbeat::default()),
+            Sample::SwapRequest(SwapRequest {
+                policy_id: 0x4491_d12e,
+                from_policy_id: 0xced2_40d9,
+                ..Default::default()
+            }),
         ]
     }
 
@@ -684,6 +721,18 @@ mod tests {
         s[6].write_json(&mut buf).unwrap();
         let v: Value = serde_json::from_slice(&buf).unwrap();
         assert_eq!(v["stage"], "inference");
+        let mut buf = Vec::new();
+        s[8].write_json(&mut buf).unwrap();
+        let v: Value = serde_json::from_slice(&buf).unwrap();
+        assert_eq!(v["policy_id"], 0x4491_d12e_u32);
+        assert_eq!(v["from_policy_id"], 0xced2_40d9_u32);
+    }
+
+    #[test]
+    fn the_swap_requests_are_a_recorded_topic() {
+        let i = BUS_TOPICS.iter().position(|t| *t == "swap_request");
+        assert_eq!(i, Some(8));
+        assert_eq!(schema(8).0, "apf.SwapRequest");
     }
 
     #[test]

@@ -135,6 +135,11 @@ fn full_rate_traffic_is_recorded_completely_and_reads_in_python_check_and_export
             assert_eq!(got, published[i], "{topic}");
         }
     }
+    // Named, so dropping a topic from `BUS_TOPICS` cannot pass unnoticed: the policy swap
+    // requests are recorded like every other topic.
+    let swaps = published[traffic::SWAP_REQUEST];
+    assert!(swaps > 0);
+    assert_eq!(r.count("/apf/swap_request"), swaps);
     assert!(r.count(STATS_TOPIC) >= 1);
     assert_eq!(r.last_stats.as_ref().unwrap()["final"], true);
 
@@ -313,7 +318,7 @@ fn files_rotate_by_age_and_every_rotated_file_is_complete_with_nothing_lost() {
         .collect();
     files.sort();
     assert!(files.len() >= 3, "rotated every 0.5 s: {files:?}");
-    let mut totals = [0u64; 8];
+    let mut totals = [0u64; BUS_TOPICS.len()];
     for (k, f) in files.iter().enumerate() {
         let name = f.file_name().unwrap().to_string_lossy().into_owned();
         assert!(name.ends_with(&format!("-{k:03}.mcap")), "{name}");

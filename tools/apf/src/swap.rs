@@ -4,15 +4,17 @@
 //!    `policy_id`, a hash of the config and model files, differs from the active one).
 //! 2. Starts a candidate `apf service inference --config CONFIG --instance K --shadow` on the
 //!    same bus (log: `<run_dir>/logs/inference-K.log`, pid: `<run_dir>/adopted/inference-K.pid`),
-//!    while the old process keeps driving. It loads, warms up, fills its observation history
+//!    while the old process keeps driving, confined from exec to the old process's CPUs (or
+//!    `--cpu`; in the built-in set, core 0, not the control core). It loads, warms up, fills its observation history
 //!    from live data and publishes SHADOW actions, which control ignores.
 //! 3. Judges it: `--valid-actions` shadow actions in a row valid (no NaN, no out-of-range flag)
 //!    and its latency snapshot's `inference` p99 within `--inference-budget-ms`. The first
 //!    invalid action, a latency over budget, an exit of the candidate or the timeout refuses
 //!    the swap: the candidate is stopped, nothing else changes, the reason is printed and the
 //!    exit status is non-zero.
-//! 4. Publishes a `SwapRequest` (see `control::swap`); control switches at a tick boundary and
-//!    reports the new `active_policy_id` at the first applied action of the new policy. The
+//! 4. Publishes a `SwapRequest` (`shm_types`; the protocol is in `control::swap`); control
+//!    switches at a tick boundary and reports the new `active_policy_id` at the first applied
+//!    action of the new policy. The
 //!    time from request to that tick is the switch-over time, printed. If it does not switch
 //!    in time, the old policy is requested back and the candidate stopped.
 //! 5. Sends SIGTERM to the old process (`<run_dir>/pids/inference.pid`); it exits with status
@@ -27,11 +29,12 @@
 //! inference named by the pid file, or leave a refused candidate running.
 
 use anyhow::{Context, bail};
-use control::swap::SwapRequest;
+use nix::sched::{CpuSet, sched_getaffinity, sched_setaffinity};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 use shm_types::{
-    Bus, ControlStatus, LatencySnapshot, PolicyAction, PublisherId, SafetyState, monotonic_ns,
+    Bus, ControlStatus, LatencySnapshot, PolicyAction, PublisherId, SafetyState, SwapRequest,
+    monotonic_ns,
 };
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -59,7 +62,8 @@ pub struct SwapArgs {
     /// Budget on the candidate's inference latency at p99, ms.
     #[arg(long, default_value_t = 12.0)]
     pub inference_budget_ms: f64,
-    /// CPU for the candidate (the old one's, usually).
+    /// CPU for the candidate: its policy loop is pinned there and the whole process confined
+    /// to it (default: confined to the old process's CPUs).
     #[arg(long)]
     pub cpu: Option<usize>,
     /// Extra arguments for the candidate inference process (e.g. `--backend tract`).
@@ -223,7 +227,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     let actions = bus.policy_action()?.subscriber(256)?;
     let latency = bus.latency()?.subscriber(256)?;
     let mut requests = bus
-        .open::<SwapRequest>()?
+        .swap_request()?
         .publisher(PublisherId::TOOL.instance(1))?;
 
     let status = wait_status(&status_sub, Duration::from_secs(2))
@@ -276,6 +280,20 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         .stderr(out)
         // Its own process group: a Ctrl-C meant for this tool does not reach it once adopted.
         .process_group(0);
+    // The whole candidate (model loading, its runtime's threads, warm-up) runs on the old
+    // one's CPUs from its first instruction. Left to the scheduler it lands on the idle
+    // control core, and on a kernel without full preemption its system calls there delay
+    // control's wake-ups.
+    let cpus = candidate_cpus(old_pid, args.cpu);
+    if let Some(set) = cpus {
+        // SAFETY: the closure runs in the child between fork and exec and only makes the
+        // sched_setaffinity system call, which is async-signal-safe; it allocates nothing.
+        unsafe {
+            cmd.pre_exec(move || {
+                sched_setaffinity(Pid::from_raw(0), &set).map_err(std::io::Error::from)
+            });
+        }
+    }
     let started = Instant::now();
     let child = cmd
         .spawn()
@@ -289,8 +307,10 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         log,
     };
     eprintln!(
-        "swap-policy: candidate {name} (pid {}, policy {new_id:#010x}) started in shadow; log {}",
+        "swap-policy: candidate {name} (pid {}, policy {new_id:#010x}) started in shadow on \
+         CPUs {}; log {}",
         cand.child.as_ref().map_or(0, Child::id),
+        cpus.map_or("any".to_string(), |s| format!("{:?}", cpu_list(&s))),
         cand.log.display()
     );
 
@@ -377,6 +397,25 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         judged_after_ns,
         missed_ticks,
     })
+}
+
+/// The CPUs the candidate may use: `--cpu` if given, else those of the old process (its main
+/// thread, the pinned policy loop). `None` (no restriction) if they cannot be read.
+fn candidate_cpus(old_pid: i32, cpu: Option<usize>) -> Option<CpuSet> {
+    match cpu {
+        Some(c) => {
+            let mut set = CpuSet::new();
+            set.set(c).ok()?;
+            Some(set)
+        }
+        None => sched_getaffinity(Pid::from_raw(old_pid)).ok(),
+    }
+}
+
+fn cpu_list(set: &CpuSet) -> Vec<usize> {
+    (0..CpuSet::count())
+        .filter(|c| set.is_set(*c).unwrap_or(false))
+        .collect()
 }
 
 fn wait_status(

@@ -149,6 +149,26 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
     for topic in ["/apf/control_status", "/apf/latency", "/apf/heartbeat"] {
         assert!(channel(topic)["count"].as_u64().unwrap() > 0, "{topic}");
     }
+    // Every bus topic is subscribed, the policy swap requests too (none are sent in this run;
+    // `tests/swap.rs` finds the one it sends in the log): the logger's own statistics count
+    // each topic it records.
+    let recorded = check["last_stats"]["topics"].as_object().unwrap();
+    for topic in [
+        "imu",
+        "joystick",
+        "joint_state",
+        "joint_command",
+        "policy_action",
+        "control_status",
+        "latency",
+        "heartbeat",
+        "swap_request",
+    ] {
+        assert!(
+            recorded.contains_key(topic),
+            "{topic} not recorded: {recorded:?}"
+        );
+    }
 
     // `apf log check` says the killed file is incomplete, yet it reads up to its last chunk.
     let out = Command::new(APF)

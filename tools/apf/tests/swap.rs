@@ -6,7 +6,9 @@
 //! is a watchdog (a failure when it expires), never a timing assertion.
 
 use serde_json::Value;
-use shm_types::{Bus, ControlStatus, SafetyState, StateReason, Subscriber};
+use shm_types::{
+    Bus, ControlStatus, PolicyAction, SafetyState, StateReason, Subscriber, action_flags,
+};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output};
 use std::sync::Mutex;
@@ -31,8 +33,9 @@ struct Set {
     run_dir: PathBuf,
     report: PathBuf,
     status: Subscriber<ControlStatus>,
-    _node: Bus,
-    dir: tempfile::TempDir,
+    node: Bus,
+    /// Holds the run folder (`None` once [`Set::finish_keeping_files`] handed it out).
+    dir: Option<tempfile::TempDir>,
 }
 
 impl Set {
@@ -60,8 +63,8 @@ impl Set {
             run_dir,
             report,
             status,
-            _node: node,
-            dir,
+            node,
+            dir: Some(dir),
         }
     }
 
@@ -101,6 +104,29 @@ impl Set {
             }
             std::thread::sleep(Duration::from_millis(2));
         }
+    }
+
+    /// Waits (watchdog) for `n` actions of `policy_id` published after `after_ns`; returns them.
+    fn actions_of(&self, policy_id: u32, after_ns: u64, n: usize) -> Vec<PolicyAction> {
+        let sub = self.node.policy_action().unwrap().subscriber(64).unwrap();
+        let started = Instant::now();
+        let mut got = Vec::new();
+        while got.len() < n {
+            while let Ok(Some(a)) = sub.recv() {
+                if a.policy_id == policy_id && a.header.publish_time_ns > after_ns {
+                    got.push(a);
+                }
+            }
+            if started.elapsed() > WATCHDOG {
+                panic!(
+                    "watchdog: {} of {n} actions of policy {policy_id:#010x} within {WATCHDOG:?}\n{}",
+                    got.len(),
+                    self.logs()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        got
     }
 
     fn wait_policy(&self) -> ControlStatus {
@@ -146,8 +172,19 @@ impl Set {
             .unwrap()
     }
 
+    /// The test's temporary folder (configs, the run folder, the report).
+    fn dir(&self) -> &Path {
+        self.dir.as_ref().expect("the set's folder").path()
+    }
+
     /// Orderly stop (SIGINT), then the report.
-    fn finish(mut self) -> Value {
+    fn finish(self) -> Value {
+        self.finish_keeping_files().0
+    }
+
+    /// Like [`Set::finish`], and hands over the temporary folder so the run folder (logs, MCAP
+    /// files, `adopted/`) can be read after the stop; it goes when the folder is dropped.
+    fn finish_keeping_files(mut self) -> (Value, tempfile::TempDir) {
         let mut child = self.child.take().unwrap();
         // SAFETY: kill(2) on our own child.
         unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
@@ -169,7 +206,8 @@ impl Set {
         );
         let text = std::fs::read_to_string(&self.report)
             .unwrap_or_else(|e| panic!("no report ({e})\n{}", self.logs()));
-        serde_json::from_str(&text).unwrap()
+        let report = serde_json::from_str(&text).unwrap();
+        (report, self.dir.take().expect("the set's folder"))
     }
 }
 
@@ -290,7 +328,7 @@ clip = 100.0
 fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let set = Set::start("ok");
-    let config = same_policy_other_id(set.dir.path());
+    let config = same_policy_other_id(set.dir());
     let before = set.wait_policy();
     let old_pid = set.pid("inference");
     let out = set.swap(&config);
@@ -328,13 +366,25 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     assert_ne!(new_pid, old_pid);
     assert!(!alive(old_pid), "the old inference is still running");
     assert!(alive(new_pid));
+    // The promoted process saw control switch to it and publishes as the active policy: no
+    // SHADOW flag on its actions once a few policy ticks passed since the switch.
+    let promoted = set.actions_of(want_id, after.header.sample_time_ns + 100_000_000, 5);
+    for a in &promoted {
+        assert_eq!(
+            a.flags & action_flags::SHADOW,
+            0,
+            "the promoted inference still marks its actions SHADOW: action #{} flags {:#x}",
+            a.header.seq,
+            a.flags
+        );
+    }
     // It keeps driving: fresh actions of the new policy, no damping.
     std::thread::sleep(Duration::from_millis(500));
     let later = set.wait_for("a later status", |s| s.ticks > after.ticks + 100);
     assert_driving(&later, &set);
     assert_eq!(later.active_policy_id, want_id);
     let run_dir = set.run_dir.clone();
-    let r = set.finish();
+    let (r, _files) = set.finish_keeping_files();
     assert_eq!(r["counters"]["policy_swaps"], 1, "{}", r["counters"]);
     assert_eq!(
         restarts(&r, "inference"),
@@ -343,19 +393,52 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     );
     // `apf up` stopped the adopted process with the set.
     assert!(!alive(new_pid), "the promoted inference outlived the set");
-    assert!(
-        std::fs::read_dir(run_dir.join("adopted"))
-            .map(|d| d.count() == 0)
-            .unwrap_or(true)
+    assert_eq!(
+        std::fs::read_dir(run_dir.join("adopted")).map_or(0, |d| d.count()),
+        0,
+        "a pid file is left in adopted/"
     );
     println!("report counters: {}", r["counters"]);
+    // The logger recorded the swap request (shm_types::SwapRequest on `swap_request`).
+    let requested: Vec<f64> = std::fs::read_dir(run_dir.join("log"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .flat_map(|f| {
+            let csv = f.with_extension("swap.csv");
+            match logger::export::export(&f, &["swap_request".into()], &csv) {
+                Ok(_) => read_column(&csv, "swap_request.policy_id"),
+                // A file of a logger life without a request has no rows.
+                Err(_) => Vec::new(),
+            }
+        })
+        .collect();
+    assert!(
+        requested.contains(&f64::from(want_id)),
+        "no swap request for {want_id:#010x} in the MCAP log: {requested:?}"
+    );
+}
+
+/// The values of one column of a CSV written by `apf log export`.
+fn read_column(csv: &Path, column: &str) -> Vec<f64> {
+    let text = std::fs::read_to_string(csv).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let i = header
+        .iter()
+        .position(|c| *c == column)
+        .unwrap_or_else(|| panic!("no column {column} in {}: {header:?}", csv.display()));
+    lines
+        .map(|l| l.split(',').nth(i).unwrap().parse().unwrap())
+        .collect()
 }
 
 #[test]
 fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let set = Set::start("broken");
-    let dir = set.dir.path().to_path_buf();
+    let dir = set.dir().to_path_buf();
     // q0 = 5 rad: q − q0 < 0 on every joint, so sqrt gives NaN every step.
     let nan = sqrt_policy(&dir, "nan", 5.0, "");
     // 12 observation values into a 6-input model.

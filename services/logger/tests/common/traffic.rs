@@ -1,12 +1,13 @@
 //! Full-rate bus traffic for the logger's tests and benchmark, over real shared memory: IMU,
 //! joint state, joint command and control status at 500 Hz, joystick at 100 Hz, policy actions
-//! at 50 Hz, four latency stages and a heartbeat at 10 Hz. Values are deterministic functions
+//! at 50 Hz, four latency stages and a heartbeat at 10 Hz, a policy swap request at 2 Hz (far
+//! more often than a real set sees one). Values are deterministic functions
 //! of the tick, so a reader can check them.
 #![allow(dead_code)]
 
 use shm_types::{
     Bus, ControlStatus, Heartbeat, ImuSample, JointCommand, JointState, JoystickState,
-    LatencySnapshot, PolicyAction, PublisherId, fixed_str, monotonic_ns,
+    LatencySnapshot, PolicyAction, PublisherId, SwapRequest, fixed_str, monotonic_ns,
 };
 use std::time::{Duration, Instant};
 
@@ -35,7 +36,9 @@ pub fn tau_ff(k: u64, j: usize) -> f32 {
 }
 
 /// Published per bus topic, in `logger::topics::BUS_TOPICS` order.
-pub type Counts = [u64; 8];
+pub type Counts = [u64; 9];
+/// Index of `swap_request` in [`Counts`].
+pub const SWAP_REQUEST: usize = 8;
 
 /// Waits until a logger heartbeat (role LOGGER) arrives on `root`: its subscribers exist.
 pub fn wait_for_logger(root: &str, watchdog: Duration) -> Result<(), String> {
@@ -70,7 +73,8 @@ pub fn publish_full_rate(root: &str, duration: Duration) -> Counts {
     let mut status = bus.control_status().unwrap().publisher(tool(6)).unwrap();
     let mut latency = bus.latency().unwrap().publisher(tool(7)).unwrap();
     let mut heartbeat = bus.heartbeat().unwrap().publisher(tool(8)).unwrap();
-    let mut n: Counts = [0; 8];
+    let mut swap = bus.swap_request().unwrap().publisher(tool(9)).unwrap();
+    let mut n: Counts = [0; 9];
     let ticks = duration.as_nanos() as u64 / TICK_NS;
     let start = monotonic_ns();
     for k in 0..ticks {
@@ -186,6 +190,20 @@ pub fn publish_full_rate(root: &str, duration: Duration) -> Counts {
                     t,
                 ),
                 7,
+                &mut n,
+            );
+        }
+        if k % 250 == 0 {
+            ok(
+                swap.publish(
+                    SwapRequest {
+                        policy_id: 7 + (k / 250) as u32,
+                        from_policy_id: 7,
+                        ..Default::default()
+                    },
+                    t,
+                ),
+                SWAP_REQUEST,
                 &mut n,
             );
         }
