@@ -75,3 +75,58 @@ fn every_case_receives_every_measured_sample() {
         "{stdout}"
     );
 }
+
+#[test]
+fn a_spinning_sender_runs_beside_the_sleeping_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("ipc_latency.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_ipc_latency"))
+        .args(["--count", "100", "--warmup", "10", "--rate", "2000"])
+        .args(["--spin-us", "50", "--transports", "iox2-poll,uds"])
+        .args(["--payloads", "joint_state"])
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["settings"]["spin_us"], 50);
+    let cases: Vec<(String, serde_json::Value)> = report["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            assert!(c["error"].is_null(), "{c}");
+            assert_eq!(c["count"], 100, "{c}");
+            (
+                c["transport"].as_str().unwrap().to_string(),
+                c["sender_spin_us"].clone(),
+            )
+        })
+        .collect();
+    // Each spinning case right after its sleeping baseline.
+    let want: Vec<(String, serde_json::Value)> = [
+        ("iox2-poll", serde_json::Value::Null),
+        ("iox2-poll", 50.into()),
+        ("uds", serde_json::Value::Null),
+        ("uds", 50.into()),
+    ]
+    .into_iter()
+    .map(|(t, s)| (t.to_string(), s))
+    .collect();
+    assert_eq!(cases, want);
+    // Each mode's polled case is its own reference.
+    for c in report["cases"].as_array().unwrap() {
+        if c["transport"] == "iox2-poll" {
+            assert_eq!(c["p99_vs_iox2_poll"], 1.0, "{c}");
+        }
+    }
+    assert!(
+        stdout.contains("iox2-poll+spin50") && stdout.contains("goal (sender spins 50 us)"),
+        "{stdout}"
+    );
+}

@@ -10,6 +10,13 @@ pub trait Clock {
     fn now_ns(&self) -> u64;
     /// Sleeps until `deadline_ns` (absolute). Returns immediately if it has passed.
     fn sleep_until(&self, deadline_ns: u64);
+    /// Busy-waits until `deadline_ns` (absolute) without giving up the CPU. Returns
+    /// immediately if it has passed.
+    fn spin_until(&self, deadline_ns: u64) {
+        while self.now_ns() < deadline_ns {
+            core::hint::spin_loop();
+        }
+    }
 }
 
 /// `CLOCK_MONOTONIC`, the time base of every header stamp ([`shm_types::monotonic_ns`]).
@@ -95,6 +102,11 @@ impl Clock for MockClock {
             .unwrap_or(0);
         self.set(deadline_ns.saturating_add(late));
     }
+
+    /// Jumps to the deadline (time only moves when told to, so a real spin would never end).
+    fn spin_until(&self, deadline_ns: u64) {
+        self.set(deadline_ns);
+    }
 }
 
 #[cfg(test)]
@@ -112,6 +124,23 @@ mod tests {
         // A deadline in the past does not move time backwards.
         c.sleep_until(10);
         assert_eq!(c.now_ns(), 2_050);
+    }
+
+    #[test]
+    fn spinning_reaches_the_deadline_on_both_clocks() {
+        let c = MockClock::new(100);
+        c.spin_until(1_000);
+        assert_eq!(c.now_ns(), 1_000);
+        c.spin_until(10);
+        assert_eq!(
+            c.now_ns(),
+            1_000,
+            "a passed deadline does not move time backwards"
+        );
+        let m = MonotonicClock;
+        let deadline = m.now_ns() + 200_000;
+        m.spin_until(deadline);
+        assert!(m.now_ns() >= deadline);
     }
 
     #[test]

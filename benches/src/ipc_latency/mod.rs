@@ -8,6 +8,12 @@
 //! stamps it again once the payload is in its own memory, and records the difference in an
 //! HDR histogram. Warm-up messages are sent first and not measured.
 //!
+//! Sender wake-up: by default the sender sleeps in `clock_nanosleep` until each deadline and
+//! sends straight after waking. With `--spin-us N` every case also runs a second time, right
+//! after the first, with a sender that sleeps until N µs before the deadline and busy-waits the
+//! rest ([`rt::periodic::PeriodicLoop::with_spin_ns`]), so the send runs on a CPU that is
+//! already awake; those cases are marked `+spinN` and compared only with each other.
+//!
 //! Scheduling: with `--priority N` the sender and the *blocking* receivers run SCHED_FIFO N.
 //! The polled receiver stays SCHED_OTHER unless `--fifo-poll` is given, because a thread
 //! spinning at RT priority on a 2-core machine is throttled by the kernel
@@ -89,6 +95,11 @@ pub struct RunArgs {
     /// idle states (needs root; warns and goes on without).
     #[arg(long)]
     pub cpu_latency_us: Option<u32>,
+    /// Also run every case with a sender that sleeps until this many µs before each deadline
+    /// and busy-waits to it before sending (the send then runs on a warm CPU, not straight
+    /// out of `clock_nanosleep`); each such case runs right after its sleeping baseline.
+    #[arg(long)]
+    pub spin_us: Option<u32>,
     /// Transports to run, comma-separated.
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = Transport::ALL)]
     pub transports: Vec<Transport>,
@@ -130,6 +141,9 @@ struct PeerArgs {
     addr: String,
     #[arg(long)]
     linger_ms: u64,
+    /// Spin this long before each deadline instead of sleeping to it, µs (0: sleep only).
+    #[arg(long, default_value_t = 0)]
+    spin_us: u32,
 }
 
 fn parse_cpu_pair(s: &str) -> Result<(usize, usize), String> {
@@ -181,6 +195,15 @@ fn validate(args: &RunArgs) -> Result<()> {
     if args.transports.is_empty() || args.payloads.is_empty() {
         bail!("no case selected (--transports / --payloads)");
     }
+    if let Some(us) = args.spin_us
+        && (us == 0 || u64::from(us) * 1_000 >= args.period_ns())
+    {
+        bail!(
+            "--spin-us {us}: expected 0 < spin < the send period ({} us at {} Hz)",
+            args.period_ns() / 1_000,
+            args.rate
+        );
+    }
     Ok(())
 }
 
@@ -203,10 +226,16 @@ pub fn run(args: &RunArgs) -> Result<()> {
         });
     let machine = Machine::describe();
     let (cpu_pub, cpu_sub) = args.cpus();
-    let cases: Vec<(Transport, PayloadKind)> = args
+    // Sender modes: sleeping (the baseline), then spinning if asked, adjacent per transport so
+    // both see the same machine.
+    let modes: Vec<Option<u32>> = std::iter::once(None)
+        .chain(args.spin_us.map(Some))
+        .collect();
+    let cases: Vec<(Transport, PayloadKind, Option<u32>)> = args
         .payloads
         .iter()
         .flat_map(|p| args.transports.iter().map(move |t| (*t, *p)))
+        .flat_map(|(t, p)| modes.iter().map(move |m| (t, p, *m)))
         .collect();
     let per_case_s = (args.warmup + args.count) as f64 / args.rate;
     println!(
@@ -242,11 +271,22 @@ pub fn run(args: &RunArgs) -> Result<()> {
             (Some(p), true) => format!("SCHED_FIFO {p} for everything, spinning receiver too"),
         }
     );
+    println!(
+        "sender wake-up: clock_nanosleep to each deadline{}",
+        args.spin_us.map_or(String::new(), |us| format!(
+            "; and, in the +spin{us} cases, clock_nanosleep to {us} us before it, then a busy \
+             wait to it"
+        ))
+    );
     let mut results = Vec::with_capacity(cases.len());
-    for (idx, (t, p)) in cases.iter().copied().enumerate() {
-        eprint!("  {:<10} {:<11} ... ", t.name(), p.name());
+    for (idx, (t, p, spin_us)) in cases.iter().copied().enumerate() {
+        eprint!(
+            "  {:<18} {:<11} ... ",
+            report::case_name(t, spin_us),
+            p.name()
+        );
         let started = monotonic_ns();
-        let r = run_case(args, idx, t, p);
+        let r = run_case(args, idx, t, p, spin_us);
         eprintln!(
             "{:.1} s{}",
             (monotonic_ns() - started) as f64 / 1e9,
@@ -270,11 +310,20 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 println!("warning: {w}");
             }
         }
+        if r.sender.spin_late > 0 {
+            println!(
+                "note: {} {}: {} wake-ups came after the deadline, past the {} us spin window",
+                report::case_name(r.transport, r.sender_spin_us),
+                r.payload.name(),
+                r.sender.spin_late,
+                r.sender_spin_us.unwrap_or(0)
+            );
+        }
         if r.sender.overruns > 0 || r.sender.send_errors > 0 || r.out_of_order > 0 {
             println!(
                 "note: {} {}: sender missed {} periods, {} send errors; {} out-of-order, {} \
                  receive errors",
-                r.transport.name(),
+                report::case_name(r.transport, r.sender_spin_us),
                 r.payload.name(),
                 r.sender.overruns,
                 r.sender.send_errors,
@@ -298,6 +347,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 priority: args.priority,
                 fifo_poll: args.fifo_poll,
                 mlock: args.mlock,
+                spin_us: args.spin_us,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
             },
             cases: results.clone(),
@@ -315,21 +365,29 @@ pub fn run(args: &RunArgs) -> Result<()> {
 }
 
 /// Runs one case in a fresh thread (so each case gets exactly the policy it asks for).
-fn run_case(args: &RunArgs, idx: usize, t: Transport, p: PayloadKind) -> CaseResult {
+fn run_case(
+    args: &RunArgs,
+    idx: usize,
+    t: Transport,
+    p: PayloadKind,
+    spin_us: Option<u32>,
+) -> CaseResult {
     let fifo_requested = args.priority.is_some() && (!t.spins() || args.fifo_poll);
     let a = args.clone();
     let joined = std::thread::Builder::new()
         .name(format!("rx-{}", t.name()))
-        .spawn(move || receive_case(&a, idx, t, p, fifo_requested))
+        .spawn(move || receive_case(&a, idx, t, p, spin_us, fifo_requested))
         .map_err(anyhow::Error::from)
         .and_then(|h| {
             h.join()
                 .map_err(|_| anyhow::anyhow!("the receiving thread panicked"))
         });
-    match joined.and_then(|r| r) {
+    let mut r = match joined.and_then(|r| r) {
         Ok(r) => r,
         Err(e) => CaseResult::failed(t, p, args.count, format!("{e:#}")),
-    }
+    };
+    r.sender_spin_us = spin_us;
+    r
 }
 
 /// Stops the receive loop when the sender has exited (and everything is drained) or the
@@ -360,6 +418,7 @@ fn receive_case(
     idx: usize,
     t: Transport,
     p: PayloadKind,
+    spin_us: Option<u32>,
     fifo_requested: bool,
 ) -> Result<CaseResult> {
     let (cpu_pub, cpu_sub) = args.cpus();
@@ -375,7 +434,7 @@ fn receive_case(
     let uds_name = format!("apf-ipc-latency-{pid}-{idx}");
     let (mut source, at) = transport::open_source(t, p, &root, &uds_name)
         .with_context(|| format!("opening the receiving end of {} {}", t.name(), p.name()))?;
-    let mut child = spawn_peer(args, t, p, &at, cpu_pub)?;
+    let mut child = spawn_peer(args, t, p, &at, cpu_pub, spin_us)?;
 
     let mut rec = Recorder::new(args.warmup, args.count);
     let expected_ns = (args.warmup + args.count) * args.period_ns();
@@ -455,6 +514,7 @@ fn spawn_peer(
     p: PayloadKind,
     at: &Rendezvous,
     cpu_pub: Option<usize>,
+    spin_us: Option<u32>,
 ) -> Result<Child> {
     let exe = std::env::current_exe().context("locating this executable to start the sender")?;
     let mut cmd = Command::new(&exe);
@@ -475,6 +535,9 @@ fn spawn_peer(
     }
     if args.mlock {
         cmd.arg("--mlock");
+    }
+    if let Some(us) = spin_us {
+        cmd.args(["--spin-us", &us.to_string()]);
     }
     cmd.stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -528,12 +591,22 @@ fn peer(args: &PeerArgs) -> Result<()> {
         )
     })?;
     let period_ns = (1e9 / args.rate).round() as u64;
-    let mut lp = PeriodicLoop::new(MonotonicClock, period_ns);
+    let spin_ns = u64::from(args.spin_us) * 1_000;
+    anyhow::ensure!(
+        spin_ns < period_ns,
+        "--spin-us {} is not below the period",
+        args.spin_us
+    );
+    let mut lp = PeriodicLoop::new(MonotonicClock, period_ns).with_spin_ns(spin_ns);
     let total = args.warmup + args.count;
     let mut send_errors = 0;
+    let mut spin_late = 0;
     let mut send_call = rt::latency::new_histogram();
     for seq in 1..=total {
-        lp.wait_next();
+        let tick = lp.wait_next();
+        if spin_ns > 0 && tick.spun_ns == 0 && seq > args.warmup {
+            spin_late += 1;
+        }
         let t0 = monotonic_ns();
         if sink.send(seq).is_err() {
             send_errors += 1;
@@ -549,6 +622,7 @@ fn peer(args: &PeerArgs) -> Result<()> {
         sent: total,
         send_errors,
         overruns: lp.overruns(),
+        spin_late,
         send_call_p50_ns: send_call.value_at_quantile(0.5),
         send_call_p99_ns: send_call.value_at_quantile(0.99),
     };
@@ -589,5 +663,17 @@ mod tests {
         assert!(Cli::try_parse_from(["x", "--priority", "0"]).is_err());
         let cli = Cli::try_parse_from(["x", "--rate", "0"]).unwrap();
         assert!(validate(&cli.run).is_err());
+    }
+
+    #[test]
+    fn the_spin_window_must_fit_in_the_period() {
+        let ok = Cli::try_parse_from(["x", "--spin-us", "50"]).unwrap();
+        assert_eq!(ok.run.spin_us, Some(50));
+        validate(&ok.run).unwrap();
+        for bad in [["x", "--spin-us", "0"], ["x", "--spin-us", "1000"]] {
+            let cli = Cli::try_parse_from(bad).unwrap();
+            let e = validate(&cli.run).unwrap_err().to_string();
+            assert!(e.contains("--spin-us"), "{e}");
+        }
     }
 }

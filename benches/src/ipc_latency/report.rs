@@ -52,6 +52,9 @@ pub struct PeerReport {
     pub send_errors: u64,
     /// Periods the send loop missed (it woke too late for a whole period).
     pub overruns: u64,
+    /// With a spin window: measured sends whose early sleep woke after the deadline already,
+    /// so nothing was spun (the window was shorter than that wake-up's latency).
+    pub spin_late: u64,
     /// Duration of the send call (stamp, copy, send, notify) over the measured messages,
     /// median, ns: the sender's share of the latency.
     pub send_call_p50_ns: u64,
@@ -68,6 +71,8 @@ pub struct CaseResult {
     pub payload: PayloadKind,
     /// Payload size, bytes.
     pub payload_bytes: usize,
+    /// The sender's spin window before each deadline, µs (`None`: it only sleeps).
+    pub sender_spin_us: Option<u32>,
     /// Measured samples expected.
     pub expected: u64,
     /// Measured samples received.
@@ -90,7 +95,7 @@ pub struct CaseResult {
     pub max_ns: u64,
     /// Mean.
     pub mean_ns: f64,
-    /// p99 of this case divided by p99 of iox2-poll for the same payload.
+    /// p99 of this case divided by p99 of iox2-poll for the same payload and sender mode.
     pub p99_vs_iox2_poll: Option<f64>,
     /// Receiving process (this one).
     pub receiver: Grant,
@@ -114,6 +119,7 @@ impl CaseResult {
             transport,
             payload,
             payload_bytes: payload.bytes(),
+            sender_spin_us: None,
             expected,
             count: h.len(),
             lost: expected.saturating_sub(h.len()),
@@ -146,19 +152,28 @@ impl CaseResult {
     }
 }
 
-/// Fills `p99_vs_iox2_poll` of every case from the iox2-poll case of the same payload.
+/// A case's name in tables: the transport, plus `+spinN` when the sender spun N µs.
+pub fn case_name(transport: Transport, sender_spin_us: Option<u32>) -> String {
+    match sender_spin_us {
+        None => transport.name().to_string(),
+        Some(us) => format!("{}+spin{us}", transport.name()),
+    }
+}
+
+/// Fills `p99_vs_iox2_poll` of every case from the iox2-poll case of the same payload and
+/// the same sender mode (a spinning sender is never compared with a sleeping one).
 pub fn fill_ratios(results: &mut [CaseResult]) {
-    let base: Vec<(PayloadKind, u64)> = results
+    let base: Vec<(PayloadKind, Option<u32>, u64)> = results
         .iter()
         .filter(|r| r.transport == Transport::Iox2Poll && r.count > 0 && r.p99_ns > 0)
-        .map(|r| (r.payload, r.p99_ns))
+        .map(|r| (r.payload, r.sender_spin_us, r.p99_ns))
         .collect();
     for r in results.iter_mut() {
         r.p99_vs_iox2_poll = base
             .iter()
-            .find(|(p, _)| *p == r.payload)
+            .find(|(p, spin, _)| *p == r.payload && *spin == r.sender_spin_us)
             .filter(|_| r.count > 0)
-            .map(|(_, b)| r.p99_ns as f64 / *b as f64);
+            .map(|(_, _, b)| r.p99_ns as f64 / *b as f64);
     }
 }
 
@@ -228,6 +243,8 @@ pub struct Settings {
     pub fifo_poll: bool,
     /// Whether `mlockall` was asked for.
     pub mlock: bool,
+    /// The sender's spin window of the `+spin` cases, µs (`None`: none were run).
+    pub spin_us: Option<u32>,
     /// The command line.
     pub command: String,
 }
@@ -267,7 +284,7 @@ pub fn table(results: &[CaseResult]) -> String {
         .iter()
         .map(|r| {
             [
-                r.transport.name().to_string(),
+                case_name(r.transport, r.sender_spin_us),
                 format!("{}({}B)", r.payload.name(), r.payload_bytes),
                 r.count.to_string(),
                 r.lost.to_string(),
@@ -314,7 +331,7 @@ pub fn table(results: &[CaseResult]) -> String {
         if let Some(e) = &r.error {
             out.push_str(&format!(
                 "  {} {}: FAILED: {e}\n",
-                r.transport.name(),
+                case_name(r.transport, r.sender_spin_us),
                 r.payload.name()
             ));
         }
@@ -322,31 +339,48 @@ pub fn table(results: &[CaseResult]) -> String {
     out
 }
 
-/// The issue's goal, judged on this run: iox2-poll p99 <= 5 µs for the joint state, and a p99
-/// at least 10x lower than the Unix socket's.
+/// The issue's goal, judged on this run for each sender mode that ran: iox2-poll p99 <= 5 µs
+/// for the joint state, and a p99 at least 10x lower than the Unix socket's with the same
+/// sender mode.
 pub fn goal_lines(results: &[CaseResult]) -> Vec<String> {
-    let find = |t: Transport| {
-        results
-            .iter()
-            .find(|r| r.transport == t && r.payload == PayloadKind::JointState && r.count > 0)
-    };
+    let mut modes: Vec<Option<u32>> = Vec::new();
+    for r in results {
+        if !modes.contains(&r.sender_spin_us) {
+            modes.push(r.sender_spin_us);
+        }
+    }
     let mut lines = Vec::new();
-    if let Some(poll) = find(Transport::Iox2Poll) {
-        let p99_us = poll.p99_ns as f64 / 1000.0;
-        lines.push(format!(
-            "goal: iox2-poll joint_state p99 <= 5 us: {p99_us:.2} us -> {}",
-            if poll.p99_ns <= 5_000 {
-                "MET"
-            } else {
-                "NOT MET"
-            }
-        ));
-        if let Some(uds) = find(Transport::Uds) {
-            let ratio = uds.p99_ns as f64 / poll.p99_ns.max(1) as f64;
+    for mode in modes {
+        let find = |t: Transport| {
+            results.iter().find(|r| {
+                r.transport == t
+                    && r.sender_spin_us == mode
+                    && r.payload == PayloadKind::JointState
+                    && r.count > 0
+            })
+        };
+        let sender = match mode {
+            None => "sender sleeps".to_string(),
+            Some(us) => format!("sender spins {us} us"),
+        };
+        if let Some(poll) = find(Transport::Iox2Poll) {
+            let p99_us = poll.p99_ns as f64 / 1000.0;
             lines.push(format!(
-                "goal: uds p99 / iox2-poll p99 >= 10 for joint_state: {ratio:.1}x -> {}",
-                if ratio >= 10.0 { "MET" } else { "NOT MET" }
+                "goal ({sender}): iox2-poll joint_state p99 <= 5 us: {p99_us:.2} us -> {}",
+                if poll.p99_ns <= 5_000 {
+                    "MET"
+                } else {
+                    "NOT MET"
+                }
             ));
+            if let Some(uds) = find(Transport::Uds) {
+                let ratio = uds.p99_ns as f64 / poll.p99_ns.max(1) as f64;
+                lines.push(format!(
+                    "goal ({sender}): uds p99 / iox2-poll p99 >= 10 for joint_state: \
+                     {ratio:.1}x -> {}",
+                    if ratio >= 10.0 { "MET" } else { "NOT MET" }
+                ));
+            }
         }
     }
     lines
@@ -402,6 +436,48 @@ mod tests {
         let goals = goal_lines(&rs);
         assert!(goals[0].contains("NOT MET"), "{goals:?}");
         assert!(goals[1].contains("NOT MET"), "{goals:?}");
+    }
+
+    #[test]
+    fn spinning_cases_are_compared_only_with_spinning_cases() {
+        let spin = |mut r: CaseResult| {
+            r.sender_spin_us = Some(50);
+            r
+        };
+        let mut rs = vec![
+            case(Transport::Iox2Poll, PayloadKind::JointState, &[10_000; 100]),
+            spin(case(
+                Transport::Iox2Poll,
+                PayloadKind::JointState,
+                &[2_000; 100],
+            )),
+            case(Transport::Uds, PayloadKind::JointState, &[50_000; 100]),
+            spin(case(
+                Transport::Uds,
+                PayloadKind::JointState,
+                &[30_000; 100],
+            )),
+        ];
+        fill_ratios(&mut rs);
+        assert!((rs[2].p99_vs_iox2_poll.unwrap() - 5.0).abs() < 0.05);
+        assert!((rs[3].p99_vs_iox2_poll.unwrap() - 15.0).abs() < 0.05);
+        let goals = goal_lines(&rs);
+        assert_eq!(goals.len(), 4, "{goals:?}");
+        assert!(
+            goals[0].contains("sender sleeps") && goals[0].contains("NOT MET"),
+            "{goals:?}"
+        );
+        assert!(goals[1].contains("5.0x -> NOT MET"), "{goals:?}");
+        assert!(
+            goals[2].contains("sender spins 50 us") && !goals[2].contains("NOT"),
+            "{goals:?}"
+        );
+        assert!(goals[3].contains("15.0x -> MET"), "{goals:?}");
+        let t = table(&rs);
+        assert!(
+            t.contains("iox2-poll+spin50") && t.contains("uds+spin50"),
+            "{t}"
+        );
     }
 
     #[test]

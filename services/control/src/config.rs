@@ -88,6 +88,17 @@ pub struct ControlConfig {
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority of the control thread.
     pub priority: Option<u8>,
+    /// Hold a PM QoS request of at most this idle-exit latency, µs, for the process's lifetime
+    /// (`/dev/cpu_dma_latency`, as `cyclictest` does; system-wide: every core stays out of
+    /// idle states slower to leave than this, at a cost in power). Needs root; without it
+    /// control warns and runs on. Absent (the default): no request. Must be below the loop
+    /// period, as a looser request cannot shorten a tick's wake-up.
+    pub cpu_latency_us: Option<u32>,
+    /// Wake this long before each tick's deadline and busy-wait the rest, µs (0: sleep to
+    /// the deadline). The tick then starts on a running CPU instead of straight out of
+    /// `clock_nanosleep`, which on a VM includes waking the virtual CPU; costs this share of
+    /// the period on the control core (50 µs at 500 Hz: 2.5 %). Must be below the period.
+    pub wake_spin_us: u32,
 }
 
 /// Paper limits: hip ab/ad ±30°, hip flexion ±122°, knee 0–146°; EC-A8112: 90 N·m, 15 rad/s.
@@ -140,6 +151,8 @@ impl Default for ControlConfig {
             recover_hold_s: 1.0,
             cpu: None,
             priority: None,
+            cpu_latency_us: None,
+            wake_spin_us: 0,
         }
     }
 }
@@ -250,6 +263,29 @@ impl ControlConfig {
                 format!("SCHED_FIFO priority {p} not in 1..=99"),
             ));
         }
+        if let Some(us) = self.cpu_latency_us
+            && u64::from(us) * 1_000 >= self.period_ns()
+        {
+            return Err(err(
+                "cpu_latency_us",
+                format!(
+                    "{us} µs is not below the loop period ({} µs at {} Hz)",
+                    self.period_ns() / 1_000,
+                    self.rate_hz
+                ),
+            ));
+        }
+        if u64::from(self.wake_spin_us) * 1_000 >= self.period_ns() {
+            return Err(err(
+                "wake_spin_us",
+                format!(
+                    "{} µs is not below the loop period ({} µs at {} Hz)",
+                    self.wake_spin_us,
+                    self.period_ns() / 1_000,
+                    self.rate_hz
+                ),
+            ));
+        }
         for (j, l) in self.limits.iter().enumerate() {
             let key = format!("limits[{j}] ({})", shm_types::JOINT_NAMES[j]);
             if !(l.q_min_rad.is_finite() && l.q_max_rad.is_finite() && l.q_min_rad < l.q_max_rad) {
@@ -306,6 +342,43 @@ mod tests {
         assert!(e.to_string().contains("stand_pose_rad[2]"), "{e}");
         let e = ControlConfig::parse("priority = 0\n", "c.toml").unwrap_err();
         assert!(e.to_string().contains("`priority`"), "{e}");
+    }
+
+    #[test]
+    fn the_cpu_latency_request_is_off_by_default_and_checked() {
+        assert_eq!(ControlConfig::default().wake_spin_us, 0);
+        let c = ControlConfig::parse("wake_spin_us = 50\n", "c.toml").unwrap();
+        assert_eq!(c.wake_spin_us, 50);
+        let m = ControlConfig::parse("wake_spin_us = 2000\n", "cfg/control.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            m.contains("cfg/control.toml") && m.contains("wake_spin_us"),
+            "{m}"
+        );
+        assert_eq!(ControlConfig::default().cpu_latency_us, None);
+        let c = ControlConfig::parse("cpu_latency_us = 0\n", "c.toml").unwrap();
+        assert_eq!(c.cpu_latency_us, Some(0));
+        let c = ControlConfig::parse("cpu_latency_us = 20\n", "c.toml").unwrap();
+        assert_eq!(c.cpu_latency_us, Some(20));
+        // Not a number of µs: a parse error naming the file and the key.
+        for bad in ["cpu_latency_us = -1\n", "cpu_latency_us = \"off\"\n"] {
+            let m = ControlConfig::parse(bad, "cfg/control.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                m.contains("cfg/control.toml") && m.contains("cpu_latency_us"),
+                "{bad}: {m}"
+            );
+        }
+        // As long as the 2 ms period at 500 Hz: a range error naming the file and the key.
+        let m = ControlConfig::parse("cpu_latency_us = 2000\n", "cfg/control.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            m.contains("cfg/control.toml") && m.contains("`cpu_latency_us`"),
+            "{m}"
+        );
     }
 
     #[test]

@@ -8,7 +8,7 @@
 use crate::command::{self, Demand};
 use crate::config::ControlConfig;
 use crate::safety::{Inputs, SafetyMachine};
-use crate::swap::{ActionFilter, SwapRequest};
+use crate::swap::{ActionFilter, Listener};
 use anyhow::Context;
 use clap::Parser;
 use rt::clock::{Clock, MonotonicClock};
@@ -135,6 +135,8 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     if args.priority.is_some() {
         cfg.priority = args.priority;
     }
+    // Held until this function returns, i.e. for the process's whole life.
+    let _cpu_latency = cfg.cpu_latency_us.and_then(hold_cpu_latency);
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
@@ -174,6 +176,26 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     }
 }
 
+/// Asks for at most `max_us` of idle-exit latency (config `cpu_latency_us`); without the
+/// right to (no root), warns and returns `None`: control runs on, only with slower wake-ups.
+fn hold_cpu_latency(max_us: u32) -> Option<rt::thread::CpuLatencyGuard> {
+    match rt::thread::hold_cpu_latency(max_us) {
+        Ok(guard) => {
+            tracing::info!(
+                "cpu_latency_us = {max_us}: holding a PM QoS request of <= {max_us} µs \
+                 (/dev/cpu_dma_latency) while control runs"
+            );
+            Some(guard)
+        }
+        Err(e) => {
+            tracing::warn!(
+                "cpu_latency_us = {max_us}: {e}; continuing without it (latency will be worse)"
+            );
+            None
+        }
+    }
+}
+
 /// Stage names this process publishes.
 pub mod stages {
     /// Wake-up lateness of the control tick.
@@ -201,7 +223,10 @@ pub fn run<A: Actuators>(
     let imu = bus.imu()?.subscriber(1)?;
     let joystick = bus.joystick()?.subscriber(1)?;
     let actions = bus.policy_action()?.subscriber(8)?;
-    let swap_requests = bus.open::<SwapRequest>()?.subscriber(8)?;
+    // Its own thread owns the swap request subscriber, so the swap tool's coming and going
+    // costs the tick no IPC set-up (crate::swap).
+    let swap_listener = Listener::spawn(bus.root(), cfg.cpu)?;
+    let mut swap_seen = 0u32;
     let mut filter = ActionFilter::default();
     let mut status_pub = bus.control_status()?.publisher(PublisherId::CONTROL)?;
 
@@ -212,7 +237,7 @@ pub fn run<A: Actuators>(
     let mut rec_compute = agg.stage(stages::CONTROL_COMPUTE, 4096);
     let mut rec_js_age = agg.stage(stages::JOINT_STATE_AGE, 4096);
     let reporter_stop = Arc::new(AtomicBool::new(false));
-    let reporter = spawn_reporter(agg, reporter_stop.clone(), bus.root().to_string())?;
+    let reporter = spawn_reporter(agg, reporter_stop.clone(), bus.root().to_string(), cfg.cpu)?;
 
     // The loop thread is this one: real-time setup after the reporter thread was spawned, so
     // the reporter keeps normal scheduling.
@@ -237,7 +262,8 @@ pub fn run<A: Actuators>(
     // the same grid and its action is consumed at the very next tick.
     let now = clock.now_ns();
     let start = now - now % period;
-    let mut lp = PeriodicLoop::starting_at(clock, period, start);
+    let mut lp = PeriodicLoop::starting_at(clock, period, start)
+        .with_spin_ns(u64::from(cfg.wake_spin_us) * 1_000);
     let mut machine = SafetyMachine::new(cfg.clone(), now);
     let end_ns = duration.map(|d| now + (d * 1e9) as u64);
 
@@ -274,10 +300,10 @@ pub fn run<A: Actuators>(
             joy = j;
         }
         // Swap requests first: the switch happens at this tick boundary (crate::swap).
-        while let Ok(Some(r)) = swap_requests.recv() {
-            if let Some(a) = filter.request(&r) {
-                action = Some(a);
-            }
+        if let Some(policy_id) = swap_listener.mailbox().take(&mut swap_seen)
+            && let Some(a) = filter.request(policy_id)
+        {
+            action = Some(a);
         }
         while let Ok(Some(a)) = actions.recv() {
             if excite.is_none()
@@ -377,16 +403,44 @@ fn clock_now() -> u64 {
     monotonic_ns()
 }
 
+/// Moves the calling thread off `control_cpu`, onto the other CPUs it may use; returns whether
+/// it moved. Control's helper threads (latency reporter, swap listener) call it first: on a
+/// kernel without full preemption (`PREEMPT_NONE`, usual on servers and VMs) a system call
+/// of theirs (pages populated under `mlockall`, iceoryx2 mapping a new peer's memory) runs to
+/// its end before the control thread can wake, and an idle control core is just where the
+/// scheduler puts them. Does nothing without a control CPU, or when it is the only one.
+pub fn keep_off_cpu(control_cpu: Option<usize>) -> bool {
+    let Some(cpu) = control_cpu else {
+        return false;
+    };
+    let size = core::mem::size_of::<libc::cpu_set_t>();
+    // SAFETY: `set` is a plain bit set, valid when zeroed; pid 0 is the calling thread; the
+    // CPU_* helpers stay inside it (`cpu` is checked against CPU_SETSIZE first).
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        if libc::sched_getaffinity(0, size, &mut set) != 0
+            || cpu >= libc::CPU_SETSIZE as usize
+            || !libc::CPU_ISSET(cpu, &set)
+        {
+            return false;
+        }
+        libc::CPU_CLR(cpu, &mut set);
+        libc::CPU_COUNT(&set) > 0 && libc::sched_setaffinity(0, size, &set) == 0
+    }
+}
+
 /// Publishes the latency snapshots every 100 ms (and once more at exit) from its own thread,
-/// with its own bus node.
+/// with its own bus node, off `control_cpu` (see [`keep_off_cpu`]).
 pub fn spawn_reporter(
     mut agg: LatencyAggregator,
     stop: Arc<AtomicBool>,
     root: String,
+    control_cpu: Option<usize>,
 ) -> anyhow::Result<std::thread::JoinHandle<()>> {
     let handle = std::thread::Builder::new()
         .name("latency-reporter".into())
         .spawn(move || {
+            keep_off_cpu(control_cpu);
             let bus = match Bus::new(&root, "control-reporter") {
                 Ok(b) => b,
                 Err(e) => {
@@ -419,6 +473,41 @@ pub fn spawn_reporter(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn allowed_cpus() -> Vec<usize> {
+        let size = core::mem::size_of::<libc::cpu_set_t>();
+        // SAFETY: as in keep_off_cpu.
+        unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            assert_eq!(libc::sched_getaffinity(0, size, &mut set), 0);
+            (0..libc::CPU_SETSIZE as usize)
+                .filter(|c| libc::CPU_ISSET(*c, &set))
+                .collect()
+        }
+    }
+
+    #[test]
+    fn a_helper_thread_leaves_the_control_cpu_unless_it_is_the_only_one() {
+        let before = allowed_cpus();
+        let control = before[0];
+        let (moved, after) = std::thread::spawn(move || {
+            let moved = keep_off_cpu(Some(control));
+            (moved, allowed_cpus())
+        })
+        .join()
+        .unwrap();
+        if before.len() > 1 {
+            assert!(moved);
+            assert_eq!(after, before[1..].to_vec());
+        } else {
+            assert!(!moved, "the only CPU is kept");
+            assert_eq!(after, before);
+        }
+        // The spawning thread is untouched; no control CPU, nothing to leave.
+        assert_eq!(allowed_cpus(), before);
+        assert!(!keep_off_cpu(None));
+        assert!(!keep_off_cpu(Some(libc::CPU_SETSIZE as usize)));
+    }
 
     #[test]
     fn upright_and_tilted_orientations_project_gravity_correctly() {

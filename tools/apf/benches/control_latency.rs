@@ -2,7 +2,11 @@
 //! conditions: SCHED_FIFO as the built-in manifest asks vs normal scheduling for every process,
 //! each with and without a CPU hog on the other core (the one the sim, sensing and inference
 //! share: core 0; control has core 1) — and, to show what FIFO buys, a hog on control's own
-//! core.
+//! core. The FIFO cases without a hog and with the hog on core 0 run three times: as the sim
+//! set's `control.toml` says without `cpu_latency_us` and `wake_spin_us`, with
+//! `cpu_latency_us = 0` (control holds idle states off through `/dev/cpu_dma_latency`; "+ qos"
+//! in the table), and with `wake_spin_us = 50` (control wakes 50 µs early and busy-waits to
+//! the deadline; "+ spin").
 //!
 //! `cargo bench -p apf --bench control_latency -- [--seconds S] [--json FILE]`
 //!
@@ -19,14 +23,54 @@ use std::time::Duration;
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
 
+/// The idle-exit latency control asks for in the "+ qos" cases, µs.
+const QOS_US: u32 = 0;
+
+/// The wake-up spin of the "+ spin" cases, µs (control's `wake_spin_us`).
+const SPIN_US: u32 = 50;
+
 struct Case {
     name: &'static str,
     fifo: bool,
     hog_cpu: Option<usize>,
+    /// Control's `cpu_latency_us` (`None`: the key is left out).
+    cpu_latency_us: Option<u32>,
+    /// Control's `wake_spin_us` (`None`: the key is left out).
+    wake_spin_us: Option<u32>,
 }
 
-fn manifest(dir: &Path, fifo: bool) -> std::path::PathBuf {
+/// The sim set's control config with `cpu_latency_us` and `wake_spin_us` set as the case
+/// asks (whatever the file in the tree says).
+fn control_config(dir: &Path, k: usize, c: &Case) -> std::path::PathBuf {
+    let text = include_str!("../../../services/control/control.toml");
+    let mut out = String::new();
+    // At the top, so the keys can never land inside a table of the file.
+    if let Some(us) = c.cpu_latency_us {
+        out.push_str(&format!("cpu_latency_us = {us}\n"));
+    }
+    if let Some(us) = c.wake_spin_us {
+        out.push_str(&format!("wake_spin_us = {us}\n"));
+    }
+    for l in text.lines().filter(|l| {
+        let l = l.trim_start();
+        !l.starts_with("cpu_latency_us") && !l.starts_with("wake_spin_us")
+    }) {
+        out.push_str(l);
+        out.push('\n');
+    }
+    let path = dir.join(format!("control-{k}.toml"));
+    std::fs::write(&path, out).unwrap();
+    path
+}
+
+fn manifest(dir: &Path, k: usize, fifo: bool, control: &Path) -> std::path::PathBuf {
+    const CONTROL_TOML: &str = "{repo}/services/control/control.toml";
     let text = include_str!("../manifests/sim.toml");
+    assert!(
+        text.contains(CONTROL_TOML),
+        "the built-in manifest no longer names {CONTROL_TOML}"
+    );
+    let text = text.replace(CONTROL_TOML, &control.display().to_string());
     let text: String = if fifo {
         text.to_string()
     } else {
@@ -35,7 +79,7 @@ fn manifest(dir: &Path, fifo: bool) -> std::path::PathBuf {
             .map(|l| format!("{l}\n"))
             .collect()
     };
-    let path = dir.join(if fifo { "fifo.toml" } else { "normal.toml" });
+    let path = dir.join(format!("manifest-{k}.toml"));
     std::fs::write(&path, text).unwrap();
     path
 }
@@ -84,43 +128,55 @@ fn main() {
             other => panic!("unknown argument {other} (use --seconds S, --json FILE)"),
         }
     }
+    let case = |name, fifo, hog_cpu, cpu_latency_us, wake_spin_us| Case {
+        name,
+        fifo,
+        hog_cpu,
+        cpu_latency_us,
+        wake_spin_us,
+    };
+    // Each "+ qos" and "+ spin" case runs right after its baseline, so all see the same
+    // machine.
     let cases = [
-        Case {
-            name: "fifo",
-            fifo: true,
-            hog_cpu: None,
-        },
-        Case {
-            name: "fifo + hog core 0",
-            fifo: true,
-            hog_cpu: Some(0),
-        },
-        Case {
-            name: "normal",
-            fifo: false,
-            hog_cpu: None,
-        },
-        Case {
-            name: "normal + hog core 0",
-            fifo: false,
-            hog_cpu: Some(0),
-        },
-        Case {
-            name: "fifo + hog core 1",
-            fifo: true,
-            hog_cpu: Some(1),
-        },
-        Case {
-            name: "normal + hog core 1",
-            fifo: false,
-            hog_cpu: Some(1),
-        },
+        case("fifo", true, None, None, None),
+        case("fifo + qos", true, None, Some(QOS_US), None),
+        case("fifo + spin", true, None, None, Some(SPIN_US)),
+        case("fifo + hog core 0", true, Some(0), None, None),
+        case("fifo + hog core 0 + qos", true, Some(0), Some(QOS_US), None),
+        case(
+            "fifo + hog core 0 + spin",
+            true,
+            Some(0),
+            None,
+            Some(SPIN_US),
+        ),
+        case("normal", false, None, None, None),
+        case("normal + hog core 0", false, Some(0), None, None),
+        case("fifo + hog core 1", true, Some(1), None, None),
+        case("normal + hog core 1", false, Some(1), None, None),
     ];
     let dir = tempfile::tempdir().unwrap();
     let mut results = Vec::new();
     println!(
         "control_latency: {} cases × {seconds} s of `apf up` (built-in sim manifest); hog = 2 busy threads pinned to the core",
         cases.len()
+    );
+    println!(
+        "+ qos: control.toml with cpu_latency_us = {QOS_US}; /dev/cpu_dma_latency {}",
+        // Opening adds a request with no constraint; dropping removes it.
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/cpu_dma_latency")
+        {
+            Ok(_) => "is writable (the request is granted)".to_string(),
+            Err(e) => format!("cannot be opened ({e}): control warns and holds nothing"),
+        }
+    );
+    println!(
+        "load average at start: {}",
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
     );
     for (k, c) in cases.iter().enumerate() {
         let stop = Arc::new(AtomicBool::new(false));
@@ -131,7 +187,12 @@ fn main() {
         let report = dir.path().join(format!("report-{k}.json"));
         let status = Command::new(APF)
             .arg("up")
-            .arg(manifest(dir.path(), c.fifo))
+            .arg(manifest(
+                dir.path(),
+                k,
+                c.fifo,
+                &control_config(dir.path(), k, c),
+            ))
             .args(["--duration", &seconds.to_string()])
             .arg("--report")
             .arg(&report)
@@ -152,7 +213,7 @@ fn main() {
         let text = match std::fs::read_to_string(&report) {
             Ok(t) => t,
             Err(e) => {
-                println!("  {:<22} no report ({e}); apf up: {status}", c.name);
+                println!("  {:<24} no report ({e}); apf up: {status}", c.name);
                 continue;
             }
         };
@@ -161,7 +222,7 @@ fn main() {
         eprintln!("  {} done", c.name);
     }
     println!(
-        "\n{:<22} {:>9} {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9} {:>9} | {:>6} {:>6}",
+        "\n{:<24} {:>9} {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9} {:>9} | {:>6} {:>6}",
         "case",
         "delay p50",
         "p99",
@@ -175,12 +236,12 @@ fn main() {
         "ticks"
     );
     println!(
-        "{:<22} {:>39} | {:>40} |",
+        "{:<24} {:>39} | {:>40} |",
         "", "action delay, µs", "control jitter, µs"
     );
     for (c, r) in &results {
         println!(
-            "{:<22} {:>9.0} {:>9.0} {:>9.0} {:>9.0} | {:>10.1} {:>9.1} {:>9.1} {:>9.1} | {:>6} {:>6}",
+            "{:<24} {:>9.0} {:>9.0} {:>9.0} {:>9.0} | {:>10.1} {:>9.1} {:>9.1} {:>9.1} | {:>6} {:>6}",
             c.name,
             stage(r, "action_delay", "p50_ns"),
             stage(r, "action_delay", "p99_ns"),
@@ -195,14 +256,45 @@ fn main() {
         );
     }
     let get = |name: &str| results.iter().find(|(c, _)| c.name == name).map(|(_, r)| r);
-    if let Some(r) = get("fifo + hog core 0") {
-        let d = stage(r, "action_delay", "p99_ns");
-        let j = stage(r, "control_jitter", "p99_ns");
-        println!(
-            "\ngoal (fifo, hog on the other core): action delay p99 <= 3000 µs: {d:.0} µs -> {}; control jitter p99 <= 100 µs: {j:.1} µs -> {}",
-            if d <= 3000.0 { "met" } else { "NOT MET" },
-            if j <= 100.0 { "met" } else { "NOT MET" }
-        );
+    println!();
+    for name in [
+        "fifo + hog core 0",
+        "fifo + hog core 0 + qos",
+        "fifo + hog core 0 + spin",
+    ] {
+        if let Some(r) = get(name) {
+            let d = stage(r, "action_delay", "p99_ns");
+            let j = stage(r, "control_jitter", "p99_ns");
+            println!(
+                "goal ({name}): action delay p99 <= 3000 µs: {d:.0} µs -> {}; control jitter p99 <= 100 µs: {j:.1} µs -> {}",
+                if d <= 3000.0 { "met" } else { "NOT MET" },
+                if j <= 100.0 { "met" } else { "NOT MET" }
+            );
+        }
+    }
+    for (base, qos) in [
+        ("fifo", "fifo + qos"),
+        ("fifo + hog core 0", "fifo + hog core 0 + qos"),
+    ] {
+        if let (Some(b), Some(q)) = (get(base), get(qos)) {
+            println!(
+                "cpu_latency_us = {QOS_US} ({base}): jitter p99 {:.1} µs -> {:.1} µs",
+                stage(b, "control_jitter", "p99_ns"),
+                stage(q, "control_jitter", "p99_ns")
+            );
+        }
+    }
+    for (base, spin) in [
+        ("fifo", "fifo + spin"),
+        ("fifo + hog core 0", "fifo + hog core 0 + spin"),
+    ] {
+        if let (Some(b), Some(q)) = (get(base), get(spin)) {
+            println!(
+                "wake_spin_us = {SPIN_US} ({base}): jitter p99 {:.1} µs -> {:.1} µs",
+                stage(b, "control_jitter", "p99_ns"),
+                stage(q, "control_jitter", "p99_ns")
+            );
+        }
     }
     if let (Some(f), Some(n)) = (get("fifo + hog core 1"), get("normal + hog core 1")) {
         println!(
@@ -214,7 +306,14 @@ fn main() {
     if let Some(path) = json_out {
         let all: Vec<Value> = results
             .iter()
-            .map(|(c, r)| serde_json::json!({"case": c.name, "report": r}))
+            .map(|(c, r)| {
+                serde_json::json!({
+                    "case": c.name,
+                    "cpu_latency_us": c.cpu_latency_us,
+                    "wake_spin_us": c.wake_spin_us,
+                    "report": r
+                })
+            })
             .collect();
         std::fs::write(&path, serde_json::to_string_pretty(&all).unwrap()).unwrap();
         println!("reports written to {path}");
