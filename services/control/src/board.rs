@@ -13,7 +13,7 @@ use crate::service::{ActuatorError, Actuators};
 use anyhow::Context;
 use devices::joint_bus::{FeedbackReading, JointBus, LowerBoardHost};
 use devices::lower_board::{self, JointMode};
-use devices::serial::{TTYPort, open_serial};
+use devices::serial::{NoWaitReads, TTYPort, open_serial};
 use shm_types::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -79,7 +79,7 @@ pub fn from_feedback(r: &FeedbackReading, crc_errors: u64, framing_errors: u64) 
 
 /// Actuators behind the lower board.
 pub struct BoardActuators {
-    host: LowerBoardHost<TTYPort>,
+    host: LowerBoardHost<NoWaitReads<TTYPort>>,
     joint_state: Publisher<JointState>,
     commands: Publisher<JointCommand>,
     write_errors: u64,
@@ -108,7 +108,11 @@ impl BoardActuators {
             std::thread::sleep(Duration::from_millis(20));
         }
         let name = path.to_string_lossy();
-        let port = open_serial(&name, 921_600, Duration::ZERO)?;
+        // Reads ask FIONREAD first: a tty read that finds nothing waits for the kernel's
+        // normal-priority tty worker, which held this FIFO loop for milliseconds on a loaded
+        // machine (devices::serial::NoWaitReads). One real read per 50 empty ticks (100 ms)
+        // still sees the board hang up.
+        let port = NoWaitReads::new(open_serial(&name, 921_600, Duration::ZERO)?, 50);
         let mut host = LowerBoardHost::new(port, Duration::from_millis(500));
         let info = host
             .request_info()

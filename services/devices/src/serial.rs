@@ -64,6 +64,78 @@ pub fn pty_pair() -> Result<(TTYPort, String, TTYPort), serialport::Error> {
     Ok((master, path, slave))
 }
 
+/// Bytes waiting in the read queue of tty `fd` (`FIONREAD`): what a `read` would return
+/// now. Unlike `read` and `poll`, it never waits for the kernel's tty worker.
+pub fn bytes_waiting(fd: std::os::fd::RawFd) -> std::io::Result<usize> {
+    let mut n: libc::c_int = 0;
+    // SAFETY: FIONREAD writes one c_int through the pointer, which outlives the call.
+    let rc = unsafe { libc::ioctl(fd, libc::FIONREAD, &mut n) };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(usize::try_from(n).unwrap_or(0))
+}
+
+/// Reads that never wait: `WouldBlock` unless [`bytes_waiting`] says bytes are there.
+///
+/// On Linux a tty `read` or `poll` that finds its queue empty first waits for the kernel
+/// worker that moves bytes from the driver (a pty's other side) into that queue
+/// (`tty_buffer_flush_work` in `n_tty_read`/`n_tty_poll`), even with `O_NONBLOCK` or a zero
+/// timeout. That worker runs at normal priority, so on a loaded machine a real-time loop's
+/// "non-blocking" read can stall for milliseconds. Asking `FIONREAD` first skips the wait:
+/// bytes still with the worker are read on the next call. Every `probe_every` empty calls in
+/// a row one real read is made, so a hang-up (EOF, `EIO`) is still seen.
+#[derive(Debug)]
+pub struct NoWaitReads<P> {
+    inner: P,
+    empty_calls: u32,
+    probe_every: u32,
+}
+
+impl<P> NoWaitReads<P> {
+    /// Wraps `inner`; one real read after `probe_every` empty calls in a row (at least 1).
+    pub fn new(inner: P, probe_every: u32) -> Self {
+        NoWaitReads {
+            inner,
+            empty_calls: 0,
+            probe_every: probe_every.max(1),
+        }
+    }
+
+    /// The wrapped port.
+    pub fn get_ref(&self) -> &P {
+        &self.inner
+    }
+
+    /// The wrapped port, mutably.
+    pub fn get_mut(&mut self) -> &mut P {
+        &mut self.inner
+    }
+}
+
+impl<P: std::io::Read + std::os::fd::AsRawFd> std::io::Read for NoWaitReads<P> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        if bytes_waiting(self.inner.as_raw_fd())? == 0 {
+            self.empty_calls += 1;
+            if self.empty_calls < self.probe_every {
+                return Err(std::io::ErrorKind::WouldBlock.into());
+            }
+        }
+        self.empty_calls = 0;
+        self.inner.read(buf)
+    }
+}
+
+impl<P: std::io::Write> std::io::Write for NoWaitReads<P> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.inner.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -85,6 +157,46 @@ mod tests {
         let mut back = [0u8; 3];
         master.read_exact(&mut back).unwrap();
         assert_eq!(back, [0x0A, 0x00, 0x11]);
+    }
+
+    #[test]
+    fn no_wait_reads_return_what_is_queued_and_still_see_a_hang_up() {
+        use std::io::{Read, Write};
+        let (mut master, path, slave) = pty_pair().unwrap();
+        drop(slave);
+        let port = open_serial(&path, 115_200, Duration::ZERO).unwrap();
+        let mut port = NoWaitReads::new(port, 3);
+        let mut buf = [0u8; 16];
+        let e = port.read(&mut buf).unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::WouldBlock);
+        master.write_all(b"abc").unwrap();
+        // The tty worker moves the bytes soon; FIONREAD shows them once it has.
+        let started = std::time::Instant::now();
+        while bytes_waiting(std::os::fd::AsRawFd::as_raw_fd(port.get_ref())).unwrap() < 3 {
+            assert!(
+                started.elapsed() < Duration::from_secs(10),
+                "bytes never arrived"
+            );
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(port.read(&mut buf).unwrap(), 3);
+        assert_eq!(&buf[..3], b"abc");
+        // The device side goes away: the periodic real read reports it.
+        drop(master);
+        let mut hung_up = false;
+        for _ in 0..10 {
+            match port.read(&mut buf) {
+                Ok(0) => hung_up = true,
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => continue,
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
+                Err(_) => hung_up = true,
+                Ok(n) => panic!("read {n} bytes from a closed pty"),
+            }
+            if hung_up {
+                break;
+            }
+        }
+        assert!(hung_up, "a closed device side was never reported");
     }
 
     #[test]

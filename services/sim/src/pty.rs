@@ -111,6 +111,13 @@ impl PtyDevice {
 
     /// Read what the host sent, without blocking; `Ok(0)` when nothing is waiting.
     pub fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        // FIONREAD first: a tty read that finds its queue empty waits for the kernel's
+        // normal-priority tty worker even on a non-blocking fd, which stalled this real-time
+        // loop on a loaded machine (see devices::serial::NoWaitReads). EIO reads as "nothing"
+        // here anyway, so no real read is needed to see a hang-up.
+        if devices::serial::bytes_waiting(self.master.as_raw_fd())? == 0 {
+            return Ok(0);
+        }
         loop {
             return match self.master.read(buf) {
                 Ok(n) => {

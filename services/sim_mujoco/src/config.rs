@@ -395,7 +395,8 @@ mod tests {
         assert!((cmd.distance_m(20.0) - 5.0).abs() < 1e-12);
         assert!((cmd.distance_m(8.0) - 2.5).abs() < 1e-12);
         assert_eq!(cmd.settle_s, 1.0);
-        assert_eq!(cmd.index_at(2.0), Some(0));
+        assert_eq!(cmd.index_at(2.0), None);
+        assert_eq!(cmd.index_at(3.5), Some(0));
         assert_eq!(cmd.index_at(13.5), Some(1));
         assert_eq!(cmd.index_at(99.0), Some(2));
     }

@@ -91,6 +91,9 @@ pub struct TraceRow {
     pub hoisted: bool,
     /// The scripted command now: forward velocity, m/s, and yaw rate, rad/s.
     pub cmd: [f64; 2],
+    /// Released and not yet stopped (control's orderly stop at the end of a run puts the
+    /// robot down): the rows a walk plot shows.
+    pub driving: bool,
 }
 
 /// Rows kept by `--trace` (10 min at 100 Hz), allocated before the loop starts.
@@ -98,7 +101,7 @@ pub const TRACE_CAPACITY: usize = 60_000;
 
 impl TraceRow {
     /// The base of `robot` now.
-    pub fn of(robot: &MjRobot, cmd: [f64; 2]) -> TraceRow {
+    pub fn of(robot: &MjRobot, cmd: [f64; 2], driving: bool) -> TraceRow {
         let imu = robot.imu();
         let [w, x, y, z] = imu.quat_wxyz;
         let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
@@ -112,16 +115,17 @@ impl TraceRow {
             yaw_rate_radps: imu.gyro_radps[2],
             hoisted: robot.hoist_engaged(),
             cmd,
+            driving,
         }
     }
 
     /// The CSV header of [`TraceRow::csv`].
-    pub const CSV_HEADER: &'static str = "t_s,x_m,y_m,z_m,vx_world_mps,vy_world_mps,vz_world_mps,v_forward_mps,v_left_mps,yaw_rate_radps,hoisted,cmd_vx_mps,cmd_yaw_rate_radps";
+    pub const CSV_HEADER: &'static str = "t_s,x_m,y_m,z_m,vx_world_mps,vy_world_mps,vz_world_mps,v_forward_mps,v_left_mps,yaw_rate_radps,hoisted,cmd_vx_mps,cmd_yaw_rate_radps,driving";
 
     /// One CSV line.
     pub fn csv(&self) -> String {
         format!(
-            "{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{:.4},{:.4}",
+            "{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{:.4},{:.4},{}",
             self.t_s,
             self.pos_m[0],
             self.pos_m[1],
@@ -135,6 +139,7 @@ impl TraceRow {
             u8::from(self.hoisted),
             self.cmd[0],
             self.cmd[1],
+            u8::from(self.driving),
         )
     }
 }
@@ -461,7 +466,7 @@ impl Script {
             }
             let seg = c.at(st);
             if st - seg.t_s >= c.settle_s {
-                let v = TraceRow::of(robot, [0.0; 2]).v_heading_mps[0];
+                let v = TraceRow::of(robot, [0.0; 2], true).v_heading_mps[0];
                 self.err2 += (v - seg.vx_mps).powi(2);
                 self.samples += 1;
             }
@@ -732,7 +737,12 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
         }
         let t_s = robot.time_s();
         if args.trace.is_some() && sim_ticks.is_multiple_of(10) && trace.len() < TRACE_CAPACITY {
-            trace.push(TraceRow::of(&robot, script.command_now(robot.time_s())));
+            let driving = script.released_at.is_some() && script.policy_ended.is_none();
+            trace.push(TraceRow::of(
+                &robot,
+                script.command_now(robot.time_s()),
+                driving,
+            ));
         }
         let (q, dq) = (robot.joint_q(), robot.joint_dq());
         let state: [JointState; JOINT_COUNT] = std::array::from_fn(|i| JointState {

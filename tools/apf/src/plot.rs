@@ -38,7 +38,8 @@ pub struct Walk {
 }
 
 impl Walk {
-    /// Parses trace CSV text (`name` in errors); rows while the hoist held the base are left
+    /// Parses trace CSV text (`name` in errors); rows while the hoist held the base, and
+    /// after the run's orderly stop (column `driving` 0, where the trace has it), are left
     /// out.
     pub fn parse(text: &str, name: &str) -> anyhow::Result<Walk> {
         let mut lines = text.lines();
@@ -61,6 +62,7 @@ impl Walk {
             col("cmd_yaw_rate_radps")?,
             col("hoisted")?,
         );
+        let driving = header.iter().position(|h| *h == "driving");
         let mut walk = Walk::default();
         let mut t0 = None;
         for (i, line) in lines.enumerate() {
@@ -76,7 +78,7 @@ impl Walk {
                         )
                     })
             };
-            if num(h)? != 0.0 {
+            if num(h)? != 0.0 || driving.map(num).transpose()? == Some(0.0) {
                 continue;
             }
             let ts = num(t)?;
@@ -182,16 +184,17 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
-    const HEADER: &str = "t_s,x_m,y_m,z_m,vx_world_mps,vy_world_mps,vz_world_mps,v_forward_mps,v_left_mps,yaw_rate_radps,hoisted,cmd_vx_mps,cmd_yaw_rate_radps";
+    const HEADER: &str = "t_s,x_m,y_m,z_m,vx_world_mps,vy_world_mps,vz_world_mps,v_forward_mps,v_left_mps,yaw_rate_radps,hoisted,cmd_vx_mps,cmd_yaw_rate_radps,driving";
 
     fn trace() -> String {
         let mut s = format!("{HEADER}\n");
         for k in 0..200 {
             let t = k as f64 * 0.01;
             let hoisted = u8::from(k < 50);
+            let driving = u8::from(k < 190);
             let cmd = if t >= 1.0 { 0.5 } else { 0.0 };
             s.push_str(&format!(
-                "{t:.4},0,0,0.8,0,0,0,{:.4},0,0.01,{hoisted},{cmd},0\n",
+                "{t:.4},0,0,0.8,0,0,0,{:.4},0,0.01,{hoisted},{cmd},0,{driving}\n",
                 cmd * 0.9
             ));
         }
@@ -201,11 +204,12 @@ mod tests {
     #[test]
     fn the_trace_is_read_from_the_release_on() {
         let w = Walk::parse(&trace(), "t.csv").unwrap();
-        assert_eq!(w.t_s.len(), 150);
+        // Rows 50..190: released, before the stop.
+        assert_eq!(w.t_s.len(), 140);
         assert_eq!(w.t_s[0], 0.0);
-        assert!((w.t_s[149] - 1.49).abs() < 1e-9);
-        assert_eq!(w.cmd_vx_mps[149], 0.5);
-        assert!((w.v_forward_mps[149] - 0.45).abs() < 1e-9);
+        assert!((w.t_s[139] - 1.39).abs() < 1e-9);
+        assert_eq!(w.cmd_vx_mps[139], 0.5);
+        assert!((w.v_forward_mps[139] - 0.45).abs() < 1e-9);
     }
 
     #[test]

@@ -195,14 +195,19 @@ fn monitor_status_and_down_against_a_running_set() {
     assert!(run_dir.join("manifest.toml").exists());
     assert!(run_dir.join("run.json").exists());
 
-    // --once --json, until control drives with the policy.
+    // --once --json, until control drives with the policy and the snapshot has seen every
+    // stage's latency report twice (a rate needs two; the first second of the policy state
+    // may hold only one).
     let mut snap = Value::Null;
     wait_for(
-        "the policy state in the snapshot",
+        "the policy state and every stage's rate in the snapshot",
         Duration::from_secs(90),
         || {
             snap = snapshot(&bus);
             snap["safety"]["state"] == "policy"
+                && ["inference", "action_delay", "control_jitter"]
+                    .iter()
+                    .all(|st| snap["stages"][st]["rate_hz"].as_f64().unwrap_or(0.0) > 0.0)
         },
     );
     for stage in ["inference", "action_delay", "control_jitter"] {
