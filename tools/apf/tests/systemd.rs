@@ -114,7 +114,9 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
         "the sim's ready file gates the next unit"
     );
     let inference = parse_unit(&out.join("apf-inference.service"));
-    assert!(!inference["Service"].contains_key("CPUSchedulingPolicy"));
+    assert_eq!(one(&inference, "Service", "CPUSchedulingPriority"), "50");
+    let logger = parse_unit(&out.join("apf-logger.service"));
+    assert!(!logger["Service"].contains_key("CPUSchedulingPolicy"));
 
     let target = parse_unit(&out.join("apf.target"));
     let wants: Vec<&str> = one(&target, "Unit", "Wants").split_whitespace().collect();
