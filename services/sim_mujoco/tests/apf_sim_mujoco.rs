@@ -215,13 +215,17 @@ fn released_with_nobody_commanding_the_robot_collapses_and_the_summary_says_it_f
         "{} rows",
         rows.len()
     );
-    assert!(rows.iter().all(|r| r.len() == 11));
+    // t, position, world and heading-frame velocity, yaw rate, hoisted, command, driving.
+    assert!(rows.iter().all(|r| r.len() == 14));
     for r in &rows {
         if r[0] < 0.295 {
             assert_eq!(r[10], 1.0, "{r:?}");
         } else if r[0] > 0.305 {
             assert_eq!(r[10], 0.0, "{r:?}");
         }
+        // No command script: zero command; released and never stopped by control: driving.
+        assert_eq!((r[11], r[12]), (0.0, 0.0), "{r:?}");
+        assert_eq!(r[13], 1.0 - r[10], "{r:?}");
     }
     assert!(rows.last().unwrap()[3] < rows[0][3] - 0.05, "did not drop");
     assert_eq!(summary["fell"], true, "{summary}");

@@ -3,6 +3,8 @@
 //! while the logger records, `apf log export` turns the recording into the gap tool's CSV, and
 //! `apf gap diagnose` reads it and reports on the knee.
 
+mod common;
+
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
@@ -161,12 +163,7 @@ fn an_excitation_is_played_logged_exported_and_diagnosed() {
         "apf up: {status}"
     );
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
-    let states: Vec<&str> = r["states"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["state"].as_str().unwrap())
-        .collect();
+    let states = common::state_names(&r);
     assert!(states.contains(&"policy"), "never played: {states:?}");
     // Only a starved input (then recovered through stand-up) may have interrupted it.
     let damped: Vec<&Value> = r["states"]

@@ -5,6 +5,8 @@
 //! The runs share two cores and pin control to core 1, so they go one at a time. Every wait
 //! is a watchdog (a failure when it expires), never a timing assertion.
 
+mod common;
+
 use serde_json::Value;
 use shm_types::{
     Bus, ControlStatus, PolicyAction, SafetyState, StateReason, Subscriber, action_flags,
@@ -69,19 +71,7 @@ impl Set {
     }
 
     fn logs(&self) -> String {
-        let mut out = String::new();
-        if let Ok(rd) = std::fs::read_dir(self.run_dir.join("logs")) {
-            for e in rd.flatten() {
-                let text = std::fs::read_to_string(e.path()).unwrap_or_default();
-                let tail: Vec<&str> = text.lines().rev().take(12).collect();
-                out.push_str(&format!("--- {}\n", e.path().display()));
-                for l in tail.into_iter().rev() {
-                    out.push_str(l);
-                    out.push('\n');
-                }
-            }
-        }
-        out
+        common::logs_of(&self.run_dir)
     }
 
     /// Waits (watchdog) for a status that satisfies `pred`.

@@ -5,6 +5,9 @@
 //!
 //! The runs share two cores and pin control to core 1, so they go one at a time.
 
+mod common;
+
+use common::logs_of;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -86,22 +89,6 @@ fn up(tag: &str, manifest: Option<&[&str]>, duration_s: f64, during: impl FnOnce
         run_dir,
         _dir: dir,
     }
-}
-
-fn logs_of(run_dir: &Path) -> String {
-    let mut out = String::new();
-    if let Ok(rd) = std::fs::read_dir(run_dir.join("logs")) {
-        for e in rd.flatten() {
-            let text = std::fs::read_to_string(e.path()).unwrap_or_default();
-            let tail: Vec<&str> = text.lines().rev().take(15).collect();
-            out.push_str(&format!("--- {}\n", e.path().display()));
-            for l in tail.into_iter().rev() {
-                out.push_str(l);
-                out.push('\n');
-            }
-        }
-    }
-    out
 }
 
 fn states(r: &Value) -> Vec<(f64, String, String)> {

@@ -18,6 +18,9 @@
 //! Skips with a message when the TRON1 files are not under `../shared` or apf was built
 //! without the `mujoco` feature. The runs go one at a time (two cores, control on core 1).
 
+mod common;
+
+use common::{logs_of, state_names};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -64,22 +67,6 @@ fn manifest_with_sim_args(dir: &Path, sim_args: &[&str]) -> PathBuf {
     let path = dir.join("tron1.toml");
     std::fs::write(&path, text).unwrap();
     path
-}
-
-fn logs_of(run_dir: &Path) -> String {
-    let mut out = String::new();
-    if let Ok(rd) = std::fs::read_dir(run_dir.join("logs")) {
-        for e in rd.flatten() {
-            let text = std::fs::read_to_string(e.path()).unwrap_or_default();
-            let tail: Vec<&str> = text.lines().rev().take(12).collect();
-            out.push_str(&format!("--- {}\n", e.path().display()));
-            for l in tail.into_iter().rev() {
-                out.push_str(l);
-                out.push('\n');
-            }
-        }
-    }
-    out
 }
 
 /// Runs the walk with `sim_args`; returns the report (`None`: skipped).
@@ -162,12 +149,7 @@ fn check(r: &Value) {
         r["budgets"]
     );
     // Control drove with the policy from stand-up to the orderly stop, nothing in between.
-    let states: Vec<&str> = r["states"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["state"].as_str().unwrap())
-        .collect();
+    let states = state_names(r);
     let policy = states
         .iter()
         .position(|s| *s == "policy")
