@@ -340,9 +340,8 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     assert!(stdout.contains("switch-over"), "{stdout}");
     assert_driving(&after, &set);
     assert_eq!(after.policy_swaps, before.policy_swaps + 1);
-    // From the request to the switch, control misses no tick. (Over the whole swap, which
-    // includes starting the candidate process on the other core, and over the whole run, a
-    // loaded 2-core machine may make control miss ticks for reasons of its own: printed.)
+    // From the request to the switch, control misses no tick (and, checked from the report
+    // at the end, none over the whole run).
     assert!(
         stdout.contains("missed ticks during the switch: 0"),
         "control missed a tick during the switch: {stdout}"
@@ -376,6 +375,12 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     let run_dir = set.run_dir.clone();
     let (r, _files) = set.finish_keeping_files();
     assert_eq!(r["counters"]["policy_swaps"], 1, "{}", r["counters"]);
+    // Over the whole run, the swap included, control kept every deadline.
+    assert_eq!(
+        r["counters"]["missed_ticks"], 0,
+        "control missed ticks in a run with a hot swap: {}",
+        r["counters"]
+    );
     assert_eq!(
         restarts(&r, "inference"),
         0,
