@@ -52,6 +52,7 @@ fn another_process_publishes_every_message_type_with_correct_stamps() {
     let mut cs = Rx::new(bus.control_status().unwrap());
     let mut lat = Rx::new(bus.latency().unwrap());
     let mut hb = Rx::new(bus.heartbeat().unwrap());
+    let mut sr = Rx::new(bus.swap_request().unwrap());
 
     let start = monotonic_ns();
     let child = ChildGuard::spawn(Command::new(PROBE).env("APF_BUS", &root).args([
@@ -70,6 +71,7 @@ fn another_process_publishes_every_message_type_with_correct_stamps() {
             cs.poll(),
             lat.poll(),
             hb.poll(),
+            sr.poll(),
         ];
         done.iter().all(|d| *d).then_some(())
     });
@@ -90,6 +92,7 @@ fn another_process_publishes_every_message_type_with_correct_stamps() {
     cs.check(from, start, end);
     lat.check(from, start, end);
     hb.check(from, start, end);
+    sr.check(from, start, end);
 }
 
 #[test]
@@ -120,6 +123,7 @@ fn another_process_receives_every_message_type_we_publish() {
     let mut cs = bus.control_status().unwrap().publisher(id).unwrap();
     let mut lat = bus.latency().unwrap().publisher(id).unwrap();
     let mut hb = bus.heartbeat().unwrap().publisher(id).unwrap();
+    let mut sr = bus.swap_request().unwrap().publisher(id).unwrap();
     for i in 0..COUNT {
         let t = monotonic_ns();
         let h = imu.publish(ImuSample::probe(i), t).unwrap();
@@ -132,6 +136,7 @@ fn another_process_receives_every_message_type_we_publish() {
         cs.publish(ControlStatus::probe(i), t).unwrap();
         lat.publish(LatencySnapshot::probe(i), t).unwrap();
         hb.publish(Heartbeat::probe(i), t).unwrap();
+        sr.publish(SwapRequest::probe(i), t).unwrap();
         std::thread::sleep(Duration::from_millis(1));
     }
     let out = child.wait_output(Duration::from_secs(30)).unwrap();
@@ -142,7 +147,7 @@ fn another_process_receives_every_message_type_we_publish() {
     );
     let mut rest = String::new();
     std::io::Read::read_to_string(&mut reader, &mut rest).unwrap();
-    assert!(rest.contains("received 50 of each of 8 types"), "{rest}");
+    assert!(rest.contains("received 50 of each of 9 types"), "{rest}");
 }
 
 #[test]

@@ -100,6 +100,16 @@ impl ProbeMessage for ImuSample {
     }
 }
 
+impl ProbeMessage for SwapRequest {
+    fn probe(i: u64) -> Self {
+        SwapRequest {
+            policy_id: 0x1000 + i as u32,
+            from_policy_id: 0x2000 + 3 * i as u32,
+            ..Default::default()
+        }
+    }
+}
+
 impl ProbeMessage for JoystickState {
     fn probe(i: u64) -> Self {
         JoystickState {

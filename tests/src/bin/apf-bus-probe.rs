@@ -48,6 +48,7 @@ macro_rules! all_types {
         $mac!(ControlStatus, control_status, $($arg),*);
         $mac!(LatencySnapshot, latency, $($arg),*);
         $mac!(Heartbeat, heartbeat, $($arg),*);
+        $mac!(SwapRequest, swap_request, $($arg),*);
     }};
 }
 
@@ -83,6 +84,7 @@ fn main() -> anyhow::Result<()> {
             let mut cs = bus.control_status()?.publisher(PROBE_ID)?;
             let mut lat = bus.latency()?.publisher(PROBE_ID)?;
             let mut hb = bus.heartbeat()?.publisher(PROBE_ID)?;
+            let mut sr = bus.swap_request()?.publisher(PROBE_ID)?;
             for i in 0..count {
                 let sampled = monotonic_ns();
                 imu.publish(ImuSample::probe(i), sampled)?;
@@ -93,6 +95,7 @@ fn main() -> anyhow::Result<()> {
                 cs.publish(ControlStatus::probe(i), sampled)?;
                 lat.publish(LatencySnapshot::probe(i), sampled)?;
                 hb.publish(Heartbeat::probe(i), sampled)?;
+                sr.publish(SwapRequest::probe(i), sampled)?;
                 std::thread::sleep(Duration::from_millis(1));
             }
             // Stay alive until the receiver had time to read (samples live in our memory).
@@ -135,6 +138,10 @@ fn main() -> anyhow::Result<()> {
                     sub: bus.heartbeat()?.subscriber(512)?,
                     next: 0,
                 },
+                Rx::<SwapRequest> {
+                    sub: bus.swap_request()?.subscriber(512)?,
+                    next: 0,
+                },
             );
             println!("ready");
             std::io::stdout().flush()?;
@@ -148,9 +155,10 @@ fn main() -> anyhow::Result<()> {
                 rx.5.poll(from, start)?;
                 rx.6.poll(from, start)?;
                 rx.7.poll(from, start)?;
+                rx.8.poll(from, start)?;
                 let got = [
                     rx.0.next, rx.1.next, rx.2.next, rx.3.next, rx.4.next, rx.5.next, rx.6.next,
-                    rx.7.next,
+                    rx.7.next, rx.8.next,
                 ];
                 if got.iter().all(|n| *n == count) {
                     println!("received {count} of each of {} types", got.len());
