@@ -150,17 +150,30 @@ impl Actuators for BoardActuators {
     }
 
     fn poll(&mut self) -> Option<JointState> {
-        let reading = self.host.poll_feedback().ok().flatten()?;
-        let stats = self.host.link_stats();
-        let js = from_feedback(&reading, stats.crc_errors, stats.framing_errors);
-        match self.joint_state.publish(js, reading.host_time_ns) {
-            Ok(header) => Some(JointState { header, ..js }),
-            Err(_) => {
-                let mut js = js;
-                js.header.sample_time_ns = reading.host_time_ns;
-                Some(js)
-            }
-        }
+        // Every frame is published (the log keeps the board's full rate); the newest is what
+        // the tick uses. Two come together when the previous tick's read came before the
+        // kernel passed a frame on (the reads never wait for it: NoWaitReads).
+        let mut newest: Option<JointState> = None;
+        let publisher = &mut self.joint_state;
+        let (crc, framing) = {
+            let s = self.host.link_stats();
+            (s.crc_errors, s.framing_errors)
+        };
+        self.host
+            .poll_feedback_each(|reading| {
+                let js = from_feedback(reading, crc, framing);
+                newest = Some(match publisher.publish(js, reading.host_time_ns) {
+                    Ok(header) => JointState { header, ..js },
+                    Err(_) => {
+                        let mut js = js;
+                        js.header.sample_time_ns = reading.host_time_ns;
+                        js
+                    }
+                });
+            })
+            .ok()
+            .flatten()?;
+        newest
     }
 }
 

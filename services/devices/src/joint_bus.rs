@@ -214,6 +214,16 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
     /// everything, and keeps the last feedback. `Ok(None)` when no complete feedback frame
     /// arrived. For a real-time loop that must not block on the link.
     pub fn poll_feedback(&mut self) -> Result<Option<FeedbackReading>, JointBusError> {
+        self.poll_feedback_each(|_| {})
+    }
+
+    /// Like [`poll_feedback`](Self::poll_feedback), and calls `each` with every feedback frame
+    /// among those bytes, oldest first (two arrive together when the previous poll came before
+    /// the kernel had passed one on): for a publisher that must not drop any.
+    pub fn poll_feedback_each(
+        &mut self,
+        mut each: impl FnMut(&FeedbackReading),
+    ) -> Result<Option<FeedbackReading>, JointBusError> {
         if let Some(e) = self.failed {
             return Err(e);
         }
@@ -223,11 +233,13 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
             while let Some(frame) = self.rx.next_frame(&mut self.decoder) {
                 match frame.message {
                     Message::JointFeedback(feedback) => {
-                        newest = Some(FeedbackReading {
+                        let reading = FeedbackReading {
                             seq: frame.seq,
                             feedback,
                             host_time_ns: self.last_read_ns,
-                        })
+                        };
+                        each(&reading);
+                        newest = Some(reading);
                     }
                     Message::BoardInfo(info) => {
                         self.last_info = Some(info);
