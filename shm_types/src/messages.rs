@@ -388,7 +388,9 @@ message!(
     "swap_request",
     Qos {
         history_size: 1,
-        subscriber_max_buffer_size: 8,
+        // Requests are rare, but a reader that sleeps must not lose a burst (a test sends
+        // 50 in 50 ms); 64 samples of 40 bytes cost nothing.
+        subscriber_max_buffer_size: 64,
         max_publishers: 2,
         max_subscribers: 8,
     }

@@ -81,7 +81,21 @@ fn another_process_publishes_every_message_type_with_correct_stamps() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(all.is_some(), "not every message type arrived");
+    let counts = [
+        (ImuSample::TOPIC, imu.got.len()),
+        (JoystickState::TOPIC, joy.got.len()),
+        (JointState::TOPIC, js.got.len()),
+        (JointCommand::TOPIC, jc.got.len()),
+        (PolicyAction::TOPIC, pa.got.len()),
+        (ControlStatus::TOPIC, cs.got.len()),
+        (LatencySnapshot::TOPIC, lat.got.len()),
+        (Heartbeat::TOPIC, hb.got.len()),
+        (SwapRequest::TOPIC, sr.got.len()),
+    ];
+    assert!(
+        all.is_some(),
+        "not every message type arrived ({COUNT} each expected): {counts:?}"
+    );
     let end = monotonic_ns();
     let from = PublisherId::TOOL.instance(1);
     imu.check(from, start, end);
