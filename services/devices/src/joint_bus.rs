@@ -141,6 +141,9 @@ fn stats_of(decoder: &Decoder, unexpected: u64) -> LinkStats {
     }
 }
 
+/// Feedback frames one poll stamps together (more in one read are handed out in groups).
+const FEEDBACK_BATCH: usize = 8;
+
 /// Host side of the lower-board link over any byte transport (USB CDC `/dev/ttyACM0`, a pty).
 #[derive(Debug)]
 pub struct LowerBoardHost<T, C = MonotonicClock> {
@@ -151,6 +154,8 @@ pub struct LowerBoardHost<T, C = MonotonicClock> {
     rx: RxBuffer,
     timeout: Duration,
     last_read_ns: u64,
+    /// Host stamp of the last feedback frame handed out by a poll (stamps strictly increase).
+    last_stamp_ns: u64,
     /// Frames that were valid but not for a host (a command echoed back, ...).
     unexpected: u64,
     last_info: Option<BoardInfo>,
@@ -184,6 +189,7 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
             rx: RxBuffer::new(),
             timeout,
             last_read_ns: 0,
+            last_stamp_ns: 0,
             unexpected: 0,
             last_info: None,
             failed: None,
@@ -220,6 +226,10 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
     /// Like [`poll_feedback`](Self::poll_feedback), and calls `each` with every feedback frame
     /// among those bytes, oldest first (two arrive together when the previous poll came before
     /// the kernel had passed one on): for a publisher that must not drop any.
+    ///
+    /// Frames completed by one read all arrived by that read's return; the newest is stamped
+    /// with it, the older ones earlier by the board's own clock (`board_time_us` differences),
+    /// so no two frames share a stamp and stamps strictly increase across polls.
     pub fn poll_feedback_each(
         &mut self,
         mut each: impl FnMut(&FeedbackReading),
@@ -228,18 +238,23 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
             return Err(e);
         }
         let mut newest = None;
+        let mut batch = [None; FEEDBACK_BATCH];
+        let mut n = 0;
         // Bounded: a link that never runs dry (a babbling peer) cannot hold the caller.
         for _ in 0..64 {
             while let Some(frame) = self.rx.next_frame(&mut self.decoder) {
                 match frame.message {
                     Message::JointFeedback(feedback) => {
-                        let reading = FeedbackReading {
+                        if n == FEEDBACK_BATCH {
+                            newest = self.hand_out(&mut batch[..n], &mut each).or(newest);
+                            n = 0;
+                        }
+                        batch[n] = Some(FeedbackReading {
                             seq: frame.seq,
                             feedback,
                             host_time_ns: self.last_read_ns,
-                        };
-                        each(&reading);
-                        newest = Some(reading);
+                        });
+                        n += 1;
                     }
                     Message::BoardInfo(info) => {
                         self.last_info = Some(info);
@@ -252,6 +267,9 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
                     Message::JointCommand(_) | Message::InfoRequest => self.unexpected += 1,
                 }
             }
+            // Everything decoded since the last read was completed by that read.
+            newest = self.hand_out(&mut batch[..n], &mut each).or(newest);
+            n = 0;
             match self.rx.fill(&mut self.transport) {
                 Ok(ReadStep::Data(_)) => self.last_read_ns = self.clock.now_ns(),
                 Ok(ReadStep::NoData) => break,
@@ -259,6 +277,35 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
             }
         }
         Ok(newest)
+    }
+
+    /// Stamps frames completed by one read (see [`poll_feedback_each`](Self::poll_feedback_each))
+    /// and hands them to `each`, oldest first; returns the newest.
+    fn hand_out(
+        &mut self,
+        batch: &mut [Option<FeedbackReading>],
+        each: &mut impl FnMut(&FeedbackReading),
+    ) -> Option<FeedbackReading> {
+        let last = (*batch.last()?)?;
+        let mut newest = None;
+        for slot in batch.iter_mut() {
+            let Some(mut r) = slot.take() else { continue };
+            // Earlier by the board clock, if it is plausible (forward, under a second).
+            let back_us = last
+                .feedback
+                .board_time_us
+                .checked_sub(r.feedback.board_time_us)
+                .filter(|us| *us < 1_000_000)
+                .unwrap_or(0);
+            r.host_time_ns = last
+                .host_time_ns
+                .saturating_sub(back_us * 1_000)
+                .max(self.last_stamp_ns + 1);
+            self.last_stamp_ns = r.host_time_ns;
+            each(&r);
+            newest = Some(r);
+        }
+        newest
     }
 
     /// Give the transport back.
@@ -567,5 +614,108 @@ impl<C: Clock> JointBus for ScriptedJointBus<C> {
 
     fn link_stats(&self) -> LinkStats {
         self.stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lower_board::{MAX_FRAME_LEN, encode_frame};
+    use std::cell::Cell;
+    use std::rc::Rc;
+
+    /// A clock the test sets.
+    #[derive(Clone)]
+    struct SetClock(Rc<Cell<u64>>);
+    impl Clock for SetClock {
+        fn now_ns(&self) -> u64 {
+            self.0.get()
+        }
+    }
+
+    /// Hands out one queued chunk per read, then "no data" (a timeout) until the next chunk.
+    struct Chunks(VecDeque<Vec<u8>>);
+    impl Read for Chunks {
+        fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+            let Some(mut c) = self.0.pop_front() else {
+                return Err(io::ErrorKind::TimedOut.into());
+            };
+            if c.len() > buf.len() {
+                self.0.push_front(c.split_off(buf.len()));
+            }
+            buf[..c.len()].copy_from_slice(&c);
+            Ok(c.len())
+        }
+    }
+    impl Write for Chunks {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    fn feedback_bytes(board_us: &[u64]) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        for (k, us) in board_us.iter().enumerate() {
+            let msg = Message::JointFeedback(JointFeedbackFrame {
+                board_time_us: *us,
+                ..Default::default()
+            });
+            let mut out = [0u8; MAX_FRAME_LEN];
+            let n = encode_frame(k as u16, &msg, &mut out).unwrap();
+            bytes.extend_from_slice(&out[..n]);
+        }
+        bytes
+    }
+
+    #[test]
+    fn frames_read_together_are_stamped_apart_by_the_board_clock() {
+        let now = Rc::new(Cell::new(10_000_000));
+        // Two frames fit one read of the driver's buffer.
+        let chunks = Chunks(VecDeque::from([feedback_bytes(&[2_000, 3_000])]));
+        let mut host =
+            LowerBoardHost::with_clock(chunks, Duration::from_millis(10), SetClock(now.clone()));
+        let mut seen = Vec::new();
+        let newest = host
+            .poll_feedback_each(|r| seen.push((r.feedback.board_time_us, r.host_time_ns)))
+            .unwrap()
+            .unwrap();
+        // The newest frame has the read's stamp; the older ones are earlier by board time.
+        assert_eq!(seen, [(2_000, 9_000_000), (3_000, 10_000_000)]);
+        assert_eq!(newest.host_time_ns, 10_000_000);
+
+        // A later read whose frame claims to be older than the last stamp (the clocks
+        // disagree) still gets a later stamp: stamps never repeat or go back.
+        host.transport
+            .0
+            .push_back(feedback_bytes(&[3_200])[..].to_vec());
+        now.set(9_500_000);
+        let mut seen = Vec::new();
+        host.poll_feedback_each(|r| seen.push(r.host_time_ns))
+            .unwrap()
+            .unwrap();
+        assert_eq!(seen, [10_000_001]);
+
+        // Nothing new: nothing handed out.
+        assert_eq!(
+            host.poll_feedback_each(|_| panic!("no frame")).unwrap(),
+            None
+        );
+    }
+
+    #[test]
+    fn an_implausible_board_clock_falls_back_to_the_read_stamp() {
+        let now = Rc::new(Cell::new(50_000_000));
+        // The board rebooted between the two frames (its clock went back).
+        let chunks = Chunks(VecDeque::from([feedback_bytes(&[9_000_000, 1_000])]));
+        let mut host =
+            LowerBoardHost::with_clock(chunks, Duration::from_millis(10), SetClock(now.clone()));
+        let mut seen = Vec::new();
+        host.poll_feedback_each(|r| seen.push(r.host_time_ns))
+            .unwrap()
+            .unwrap();
+        assert_eq!(seen, [50_000_000, 50_000_001]);
     }
 }
