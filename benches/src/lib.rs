@@ -4,6 +4,8 @@
 //! - [`ipc_latency`]: one-way latency between two pinned processes over iceoryx2 (polled and
 //!   event wake-up), a Unix domain socket and UDP loopback, for the real
 //!   `shm_types::JointState` on the real `shm_types::Bus` and for a 4 KiB payload.
+//! - [`connect_cost`]: what a new iceoryx2 peer costs a running 500 Hz loop (the calls that
+//!   connect to it against steady calls), per memory-locking mode.
 //!
 //! What this crate must never do: be a dependency of a service or tool (it sits on top of the
 //! layers), or allocate inside a measured loop.
@@ -14,4 +16,5 @@
 //! # let _ = code;
 //! ```
 
+pub mod connect_cost;
 pub mod ipc_latency;

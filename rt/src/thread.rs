@@ -15,7 +15,7 @@ pub struct RtSetup {
     pub cpu: Option<usize>,
     /// SCHED_FIFO with this priority (1..=99).
     pub fifo_priority: Option<u8>,
-    /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
+    /// Lock memory: [`lock_all_memory`] (current pages now, later ones as they are touched).
     pub lock_memory: bool,
     /// Touch this many bytes of stack so later use does not page-fault.
     pub prefault_stack_bytes: usize,
@@ -100,6 +100,29 @@ pub fn set_fifo_priority(priority: u8) -> Result<(), String> {
     })
 }
 
+/// Puts the calling thread back on normal scheduling (`SCHED_OTHER`, nice unchanged). Call it
+/// when a real-time loop ends, before tearing down (dropping a model, unmapping shared memory,
+/// exiting): at real-time priority that work holds the core against every thread of the same
+/// or lower priority for as long as it takes. On the test VM an inference process leaving at
+/// FIFO 50 stalled the hot-swap candidate beside it (FIFO 50, same core) for 44 ms.
+/// Does nothing for a thread that is not real-time.
+pub fn leave_real_time() -> Result<(), String> {
+    let (policy, _) = current_scheduling();
+    if policy != libc::SCHED_FIFO && policy != libc::SCHED_RR {
+        return Ok(());
+    }
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: pid 0 is the calling thread; `param` is a valid sched_param.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } == 0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "leaving SCHED_FIFO refused ({})",
+            std::io::Error::last_os_error()
+        ))
+    }
+}
+
 /// The calling thread's scheduling policy and priority, as the kernel reports them.
 pub fn current_scheduling() -> (libc::c_int, libc::c_int) {
     let mut param = libc::sched_param { sched_priority: 0 };
@@ -110,19 +133,55 @@ pub fn current_scheduling() -> (libc::c_int, libc::c_int) {
     (policy, param.sched_priority)
 }
 
-/// Locks all current and future pages of the process in RAM.
-pub fn lock_all_memory() -> Result<(), String> {
-    // SAFETY: mlockall has no memory-safety preconditions.
-    let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
-    if rc == 0 {
-        Ok(())
-    } else {
-        Err(format!(
-            "mlockall refused ({}): run as root, grant CAP_IPC_LOCK, or raise RLIMIT_MEMLOCK \
-             (ulimit -l)",
+/// What `mlockall` does with mappings made after it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FutureMappings {
+    /// Lock each page when it is first touched (`MCL_FUTURE | MCL_ONFAULT`): mapping a new
+    /// shared-memory segment costs one `mmap`, and only the pages used are faulted in, once.
+    OnFault,
+    /// Populate and lock every page at `mmap` time (plain `MCL_FUTURE`): a real-time thread
+    /// that maps a new iceoryx2 peer's segment pays for all of its pages at once (about a
+    /// millisecond per connection on this project's test VM: `connect_cost` benchmark).
+    Populate,
+}
+
+/// Locks all current pages of the process in RAM (populating them now) and every later
+/// mapping the way `future` says. [`FutureMappings::OnFault`] falls back to
+/// [`FutureMappings::Populate`] on kernels without `MCL_ONFAULT` (before 4.4).
+pub fn lock_memory(future: FutureMappings) -> Result<(), String> {
+    let refused = |what: &str| {
+        format!(
+            "mlockall({what}) refused ({}): run as root, grant CAP_IPC_LOCK, or raise \
+             RLIMIT_MEMLOCK (ulimit -l)",
             std::io::Error::last_os_error()
-        ))
+        )
+    };
+    // SAFETY: mlockall has no memory-safety preconditions.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT) } != 0 {
+        return Err(refused("MCL_CURRENT"));
     }
+    // A call with MCL_FUTURE but without MCL_CURRENT leaves the current mappings as the first
+    // call locked them and only sets how new ones are treated.
+    if future == FutureMappings::OnFault {
+        // SAFETY: as above.
+        if unsafe { libc::mlockall(libc::MCL_FUTURE | libc::MCL_ONFAULT) } == 0 {
+            return Ok(());
+        }
+        if std::io::Error::last_os_error().raw_os_error() != Some(libc::EINVAL) {
+            return Err(refused("MCL_FUTURE | MCL_ONFAULT"));
+        }
+    }
+    // SAFETY: as above.
+    if unsafe { libc::mlockall(libc::MCL_FUTURE) } != 0 {
+        return Err(refused("MCL_FUTURE"));
+    }
+    Ok(())
+}
+
+/// Locks all current and future pages of the process in RAM; later mappings are locked as
+/// they are touched ([`FutureMappings::OnFault`]).
+pub fn lock_all_memory() -> Result<(), String> {
+    lock_memory(FutureMappings::OnFault)
 }
 
 /// Touches `bytes` of stack so the pages are mapped before the real-time loop needs them.
@@ -182,6 +241,24 @@ mod tests {
         assert_eq!(out.pinned_cpu, None);
         assert_eq!(out.warnings.len(), 1);
         assert!(out.warnings[0].contains("CPU 100000"), "{:?}", out.warnings);
+    }
+
+    #[test]
+    fn a_real_time_thread_can_leave_real_time() {
+        let (granted, after) = std::thread::spawn(|| {
+            let out = RtSetup {
+                fifo_priority: Some(10),
+                ..Default::default()
+            }
+            .apply();
+            leave_real_time().unwrap();
+            (out.fifo_priority.is_some(), current_scheduling())
+        })
+        .join()
+        .unwrap();
+        // Granted or not (no root), the thread ends on normal scheduling.
+        println!("FIFO granted first: {granted}");
+        assert_eq!(after, (libc::SCHED_OTHER, 0));
     }
 
     #[test]
