@@ -285,10 +285,23 @@ pub fn run<A: Actuators>(
 
     let _ = status_pub.publish(status, now);
 
+    let mut last_work_ns = 0u64;
     loop {
         let tick = lp.wait_next();
         rec_jitter.record(tick.lateness_ns);
         let now = tick.woke_ns;
+        if tick.missed > 0 {
+            // Off the hot path only when it happens; says where to look.
+            tracing::warn!(
+                "missed {} tick(s) before tick {} ({:.3} s after start): the previous tick's \
+                 work took {} µs, this wake-up came {} µs after its deadline",
+                tick.missed,
+                tick.index,
+                now.saturating_sub(start) as f64 / 1e9,
+                last_work_ns / 1_000,
+                tick.lateness_ns / 1_000
+            );
+        }
 
         if let Some(js) = actuators.poll() {
             joint_state = Some(js);
@@ -374,7 +387,8 @@ pub fn run<A: Actuators>(
         if let Some(js) = &joint_state {
             rec_js_age.record(now.saturating_sub(js.header.sample_time_ns));
         }
-        rec_compute.record(clock_now().saturating_sub(now));
+        let work_ns = clock_now().saturating_sub(now);
+        rec_compute.record(work_ns);
 
         let c = machine.counters();
         status.state = machine.state() as u32;
@@ -388,12 +402,15 @@ pub fn run<A: Actuators>(
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = swaps;
         let _ = status_pub.publish(status, now);
+        last_work_ns = clock_now().saturating_sub(now);
 
         // After a stop request, keep damping for 100 ms so the motors are safe, then leave.
         if shutdown_since.is_some_and(|t| now.saturating_sub(t) > 100_000_000) {
             break;
         }
     }
+    // Teardown at normal priority (rt::thread::leave_real_time).
+    let _ = rt::thread::leave_real_time();
     reporter_stop.store(true, Ordering::Relaxed);
     let _ = reporter.join();
     Ok(())

@@ -325,6 +325,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         }
         shared.published.store(counts.published, Ordering::Relaxed);
     }
+    // Teardown at normal priority (rt::thread::leave_real_time).
+    let _ = rt::thread::leave_real_time();
 
     stop.store(true, Ordering::Relaxed);
     let mut agg = stats

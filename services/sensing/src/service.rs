@@ -153,6 +153,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
                     &status,
                     &stop,
                 );
+                let _ = rt::thread::leave_real_time();
                 Ok(())
             })
             .context("cannot spawn the IMU thread")?

@@ -400,6 +400,8 @@ fn run(args: &Args) -> anyhow::Result<()> {
         imu_link.flush(now_ns);
         board_link.flush(now_ns);
     }
+    // Teardown at normal priority (rt::thread::leave_real_time).
+    let _ = rt::thread::leave_real_time();
 
     let b = board.stats();
     let r = board.rx_stats();

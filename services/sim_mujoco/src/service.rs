@@ -775,6 +775,8 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
         imu_link.flush(now_ns);
         board_link.flush(now_ns);
     }
+    // Teardown at normal priority (rt::thread::leave_real_time).
+    let _ = rt::thread::leave_real_time();
 
     let summary = script.summary(&robot, lp.overruns());
     let b = board.stats();

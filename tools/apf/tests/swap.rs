@@ -375,12 +375,15 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     let run_dir = set.run_dir.clone();
     let (r, _files) = set.finish_keeping_files();
     assert_eq!(r["counters"]["policy_swaps"], 1, "{}", r["counters"]);
-    // Over the whole run, the swap included: printed, not asserted. Quiet runs here showed 0,
-    // but a clean-clone CI run saw 1 (a late wake-up of this 2-vCPU VM), so it stays a
-    // measurement (issue 6 keeps it open).
-    println!(
-        "missed ticks over the whole run: {}",
-        r["counters"]["missed_ticks"]
+    // Over the whole run, the swap included: no missed tick. (A candidate's new ports cost
+    // control's thread one connection each; with memory locked on fault that is ~0.1 ms,
+    // not the ~1 ms of populating every page: `connect_cost` benchmark.)
+    assert_eq!(
+        r["counters"]["missed_ticks"],
+        0,
+        "control missed ticks over a run with a hot swap: {}\n{}",
+        r["counters"],
+        std::fs::read_to_string(run_dir.join("logs/control.log")).unwrap_or_default()
     );
     assert_eq!(
         restarts(&r, "inference"),
