@@ -279,38 +279,94 @@ impl Link {
     }
 }
 
+/// The device side every simulator backend sets up the same way: a pty per device (IMU,
+/// lower board, and the joystick if enabled) behind fault-injecting [`Link`]s, SIGINT/SIGTERM
+/// turned into a stop flag, and, once the backend is ready, the one-line announcement and
+/// the `--dev-dir` symlinks. Public for services/sim_mujoco.
+#[derive(Debug)]
+pub struct SimDevices {
+    /// The IMU's link.
+    pub imu_link: Link,
+    /// The lower board's link.
+    pub board_link: Link,
+    /// The joystick's pty, when the joystick is enabled.
+    pub pad: Option<PtyDevice>,
+    /// Set by SIGINT or SIGTERM.
+    pub stop: Arc<AtomicBool>,
+    names: Vec<(&'static str, String)>,
+    dev_dir: Option<DevDir>,
+}
+
+impl SimDevices {
+    /// Creates the ptys and links (`faults` per link, seeded from `faults.seed`) and installs
+    /// the signal handlers.
+    pub fn open(faults: &crate::faults::FaultParams, joystick: bool) -> anyhow::Result<Self> {
+        let imu_pty = PtyDevice::open().context("cannot create the IMU pty")?;
+        let board_pty = PtyDevice::open().context("cannot create the board pty")?;
+        let pad = if joystick {
+            Some(PtyDevice::open().context("cannot create the joystick pty")?)
+        } else {
+            None
+        };
+        let mut names = vec![
+            ("imu", imu_pty.path().to_owned()),
+            ("board", board_pty.path().to_owned()),
+        ];
+        if let Some(p) = &pad {
+            names.push(("joystick", p.path().to_owned()));
+        }
+        let stop = Arc::new(AtomicBool::new(false));
+        for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+            signal_hook::flag::register(sig, Arc::clone(&stop))
+                .context("cannot install signal handler")?;
+        }
+        Ok(SimDevices {
+            imu_link: Link::new(imu_pty, LinkInjector::new(faults.imu_link, faults.seed)),
+            board_link: Link::new(
+                board_pty,
+                LinkInjector::new(faults.board_link, faults.seed.wrapping_add(1)),
+            ),
+            pad,
+            stop,
+            names,
+            dev_dir: None,
+        })
+    }
+
+    /// "imu PATH board PATH[ joystick PATH]", for the start-up log line.
+    pub fn describe(&self) -> String {
+        self.names
+            .iter()
+            .map(|(n, p)| format!("{n} {p}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    }
+
+    /// Announces the ptys: `PROGRAM ready imu=PATH board=PATH[ joystick=PATH]` on stdout
+    /// (for scripts and tests), then the `dev_dir` symlinks and its `ready` file (removed
+    /// when `self` is dropped).
+    pub fn announce(&mut self, program: &str, dev_dir: Option<&Path>) -> anyhow::Result<()> {
+        let links: Vec<(&str, &str)> = self.names.iter().map(|(n, p)| (*n, p.as_str())).collect();
+        println!(
+            "{program} ready {}",
+            links
+                .iter()
+                .map(|(n, p)| format!("{n}={p}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+        if let Some(d) = dev_dir {
+            self.dev_dir = Some(DevDir::create(d, &links)?);
+        }
+        Ok(())
+    }
+}
+
 fn run(args: &Args) -> anyhow::Result<()> {
     let config = args.resolve_config()?;
     let mut robot = Robot::new(config.robot()).context("robot model")?;
     let faults = config.faults;
-    let imu_pty = PtyDevice::open().context("cannot create the IMU pty")?;
-    let board_pty = PtyDevice::open().context("cannot create the board pty")?;
-    let pad_pty = if config.joystick.enabled {
-        Some(PtyDevice::open().context("cannot create the joystick pty")?)
-    } else {
-        None
-    };
-    let mut names = vec![
-        ("imu", imu_pty.path().to_owned()),
-        ("board", board_pty.path().to_owned()),
-    ];
-    if let Some(p) = &pad_pty {
-        names.push(("joystick", p.path().to_owned()));
-    }
-    let links: Vec<(&str, &str)> = names.iter().map(|(n, p)| (*n, p.as_str())).collect();
-
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))
-            .context("cannot install signal handler")?;
-    }
-
-    let mut imu_link = Link::new(imu_pty, LinkInjector::new(faults.imu_link, faults.seed));
-    let mut board_link = Link::new(
-        board_pty,
-        LinkInjector::new(faults.board_link, faults.seed.wrapping_add(1)),
-    );
-    let mut pad = pad_pty;
+    let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
     let mut imu = ImuModel::new(config.imu, config.leg.gravity_m_s2);
 
     let outcome = rt::thread::RtSetup {
@@ -321,28 +377,19 @@ fn run(args: &Args) -> anyhow::Result<()> {
     }
     .apply();
     tracing::info!(
-        "apf-sim: imu {} board {}{}; rt: cpu {:?} fifo {:?}",
-        links[0].1,
-        links[1].1,
-        links
-            .get(2)
-            .map_or(String::new(), |l| format!(" joystick {}", l.1)),
+        "apf-sim: {}; rt: cpu {:?} fifo {:?}",
+        dev.describe(),
         outcome.pinned_cpu,
         outcome.fifo_priority
     );
-    // Machine-readable for scripts and tests: one line, then the dev dir.
-    println!(
-        "apf-sim ready {}",
-        links
-            .iter()
-            .map(|(n, p)| format!("{n}={p}"))
-            .collect::<Vec<_>>()
-            .join(" ")
-    );
-    let _dev_dir = match &args.dev_dir {
-        Some(d) => Some(DevDir::create(d, &links)?),
-        None => None,
-    };
+    dev.announce("apf-sim", args.dev_dir.as_deref())?;
+    let SimDevices {
+        ref mut imu_link,
+        ref mut board_link,
+        ref mut pad,
+        ref stop,
+        ..
+    } = dev;
 
     let clock = rt::clock::MonotonicClock;
     let start_ns = rt::clock::Clock::now_ns(&clock);

@@ -13,8 +13,7 @@
 //! whether the robot fell, how far the base travelled after the release.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 
 use anyhow::{Context, bail};
 use clap::Parser;
@@ -22,11 +21,10 @@ use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
 use devices::imu::ImuSample;
 use sim::board::Board;
 use sim::config::ImuParams;
-use sim::faults::{LinkInjector, Rng};
+use sim::faults::Rng;
 use sim::joint::JointState;
 use sim::pad::PadScript;
-use sim::pty::PtyDevice;
-use sim::service::{DevDir, Link};
+use sim::service::SimDevices;
 
 use crate::JOINT_COUNT;
 use crate::actuator::Actuators;
@@ -621,33 +619,7 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     };
 
     let faults = config.faults;
-    let imu_pty = PtyDevice::open().context("cannot create the IMU pty")?;
-    let board_pty = PtyDevice::open().context("cannot create the board pty")?;
-    let pad_pty = if config.joystick.enabled {
-        Some(PtyDevice::open().context("cannot create the joystick pty")?)
-    } else {
-        None
-    };
-    let mut names = vec![
-        ("imu", imu_pty.path().to_owned()),
-        ("board", board_pty.path().to_owned()),
-    ];
-    if let Some(p) = &pad_pty {
-        names.push(("joystick", p.path().to_owned()));
-    }
-    let links: Vec<(&str, &str)> = names.iter().map(|(n, p)| (*n, p.as_str())).collect();
-
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))
-            .context("cannot install signal handler")?;
-    }
-    let mut imu_link = Link::new(imu_pty, LinkInjector::new(faults.imu_link, faults.seed));
-    let mut board_link = Link::new(
-        board_pty,
-        LinkInjector::new(faults.board_link, faults.seed.wrapping_add(1)),
-    );
-    let mut pad = pad_pty;
+    let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
     let mut imu = MjImu::new(config.imu);
 
     let outcome = rt::thread::RtSetup {
@@ -658,12 +630,8 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     }
     .apply();
     tracing::info!(
-        "apf-sim-mujoco: imu {} board {}{}; MuJoCo step {} ms, actuator delay {} steps, hoist release {:?} s, {} pushes; rt: cpu {:?} fifo {:?}",
-        links[0].1,
-        links[1].1,
-        links
-            .get(2)
-            .map_or(String::new(), |l| format!(" joystick {}", l.1)),
+        "apf-sim-mujoco: {}; MuJoCo step {} ms, actuator delay {} steps, hoist release {:?} s, {} pushes; rt: cpu {:?} fifo {:?}",
+        dev.describe(),
         dt_s * 1e3,
         actuators.delay_steps(),
         mj.hoist.release_s,
@@ -671,18 +639,14 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
         outcome.pinned_cpu,
         outcome.fifo_priority
     );
-    println!(
-        "apf-sim-mujoco ready {}",
-        links
-            .iter()
-            .map(|(n, p)| format!("{n}={p}"))
-            .collect::<Vec<_>>()
-            .join(" ")
-    );
-    let _dev_dir = match &args.sim.dev_dir {
-        Some(d) => Some(DevDir::create(d, &links)?),
-        None => None,
-    };
+    dev.announce("apf-sim-mujoco", args.sim.dev_dir.as_deref())?;
+    let SimDevices {
+        ref mut imu_link,
+        ref mut board_link,
+        ref mut pad,
+        ref stop,
+        ..
+    } = dev;
 
     let clock = rt::clock::MonotonicClock;
     let start_ns = rt::clock::Clock::now_ns(&clock);
