@@ -71,6 +71,9 @@ pub struct Args {
     /// Busy-wait the last microseconds before each tick (like control's `wake_spin_us`).
     #[arg(long, global = true, default_value_t = 50)]
     spin_us: u64,
+    /// Also write the results as JSON here.
+    #[arg(long, global = true)]
+    json: Option<std::path::PathBuf>,
     /// Passed by `cargo bench` to harness-less benches; ignored.
     #[arg(long, global = true, hide = true)]
     bench: bool,
@@ -195,6 +198,10 @@ fn drive(args: &Args) -> Result<()> {
         results.push(r);
     }
     print!("{}", table(&results));
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&results)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     Ok(())
 }
 
@@ -270,14 +277,18 @@ fn measure(args: &Args, mode: &str, root: &str) -> Result<()> {
     let actions = bus.policy_action()?.subscriber(8)?;
     let mut status_pub = bus.control_status()?.publisher(PublisherId::CONTROL)?;
     let out = setup.apply();
+    let lock = |future| match rt::thread::lock_memory(future) {
+        Ok(()) => true,
+        Err(e) => {
+            // Measured unlocked then, and the table says so (locked false).
+            eprintln!("connect_cost: mode {mode}: {e}");
+            false
+        }
+    };
     let locked = match mode {
         "unlocked" => false,
-        "populate" => rt::thread::lock_memory(rt::thread::FutureMappings::Populate)
-            .map(|()| true)
-            .map_err(anyhow::Error::msg)?,
-        "onfault" => rt::thread::lock_memory(rt::thread::FutureMappings::OnFault)
-            .map(|()| true)
-            .map_err(anyhow::Error::msg)?,
+        "populate" => lock(rt::thread::FutureMappings::Populate),
+        "onfault" => lock(rt::thread::FutureMappings::OnFault),
         other => bail!("unknown mode {other:?} (unlocked, populate, onfault)"),
     };
 
