@@ -13,7 +13,7 @@ use crate::service::{ActuatorError, Actuators};
 use anyhow::Context;
 use devices::joint_bus::{FeedbackReading, JointBus, LowerBoardHost};
 use devices::lower_board::{self, JointMode};
-use devices::serial::{NoWaitReads, TTYPort, open_serial};
+use devices::serial::{NoWaitTty, TTYPort, open_serial};
 use shm_types::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -79,7 +79,7 @@ pub fn from_feedback(r: &FeedbackReading, crc_errors: u64, framing_errors: u64) 
 
 /// Actuators behind the lower board.
 pub struct BoardActuators {
-    host: LowerBoardHost<NoWaitReads<TTYPort>>,
+    host: LowerBoardHost<NoWaitTty<TTYPort>>,
     joint_state: Publisher<JointState>,
     commands: Publisher<JointCommand>,
     write_errors: u64,
@@ -108,11 +108,10 @@ impl BoardActuators {
             std::thread::sleep(Duration::from_millis(20));
         }
         let name = path.to_string_lossy();
-        // Reads ask FIONREAD first: a tty read that finds nothing waits for the kernel's
-        // normal-priority tty worker, which held this FIFO loop for milliseconds on a loaded
-        // machine (devices::serial::NoWaitReads). One real read per 50 empty ticks (100 ms)
-        // still sees the board hang up.
-        let port = NoWaitReads::new(open_serial(&name, 921_600, Duration::ZERO)?, 50);
+        // Neither reads nor writes may wait for the kernel's normal-priority tty worker, which
+        // held this FIFO loop for milliseconds (devices::serial::NoWaitTty).
+        let port = NoWaitTty::new(open_serial(&name, 921_600, Duration::ZERO)?)
+            .with_context(|| format!("lower board {}: non-blocking mode", path.display()))?;
         let mut host = LowerBoardHost::new(port, Duration::from_millis(500));
         let info = host
             .request_info()
@@ -152,7 +151,7 @@ impl Actuators for BoardActuators {
     fn poll(&mut self) -> Option<JointState> {
         // Every frame is published (the log keeps the board's full rate); the newest is what
         // the tick uses. Two come together when the previous tick's read came before the
-        // kernel passed a frame on (the reads never wait for it: NoWaitReads).
+        // kernel passed a frame on (the reads never wait for it: NoWaitTty).
         let mut newest: Option<JointState> = None;
         let publisher = &mut self.joint_state;
         let (crc, framing) = {

@@ -286,6 +286,9 @@ pub fn run<A: Actuators>(
     let _ = status_pub.publish(status, now);
 
     let mut last_work_ns = 0u64;
+    // Where the previous tick's time went, for the missed-tick warning (see `TickPhases`).
+    let mut last_phases = TickPhases::default();
+    let mut phases = TickPhases::default();
     loop {
         let tick = lp.wait_next();
         rec_jitter.record(tick.lateness_ns);
@@ -294,24 +297,28 @@ pub fn run<A: Actuators>(
             // Off the hot path only when it happens; says where to look.
             tracing::warn!(
                 "missed {} tick(s) before tick {} ({:.3} s after start): the previous tick's \
-                 work took {} µs, this wake-up came {} µs after its deadline",
+                 work took {} µs ({}), this wake-up came {} µs after its deadline",
                 tick.missed,
                 tick.index,
                 now.saturating_sub(start) as f64 / 1e9,
                 last_work_ns / 1_000,
+                last_phases,
                 tick.lateness_ns / 1_000
             );
         }
+        phases.start(now);
 
         if let Some(js) = actuators.poll() {
             joint_state = Some(js);
         }
+        phases.mark(Phase::Feedback);
         if let Ok(Some(s)) = imu.latest() {
             imu_sample = Some(s);
         }
         if let Ok(Some(j)) = joystick.latest() {
             joy = j;
         }
+        phases.mark(Phase::Sensors);
         // Swap requests first: the switch happens at this tick boundary (crate::swap).
         if let Some(policy_id) = swap_listener.mailbox().take(&mut swap_seen)
             && let Some(a) = filter.request(policy_id)
@@ -345,6 +352,7 @@ pub fn run<A: Actuators>(
                 action = Some(a);
             }
         }
+        phases.mark(Phase::Actions);
         let stopping = stop.load(Ordering::Relaxed) || end_ns.is_some_and(|e| now >= e);
         if stopping && shutdown_since.is_none() {
             shutdown_since = Some(now);
@@ -373,7 +381,9 @@ pub fn run<A: Actuators>(
         } else {
             cmd.header.sample_time_ns = now;
         }
+        phases.mark(Phase::Decide);
         let written = actuators.send(&cmd).unwrap_or(0);
+        phases.mark(Phase::Send);
         if let Some(a) = decision.new_action {
             if written > 0 {
                 rec_delay.record(written.saturating_sub(a.header.sample_time_ns));
@@ -402,7 +412,9 @@ pub fn run<A: Actuators>(
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = swaps;
         let _ = status_pub.publish(status, now);
+        phases.mark(Phase::Status);
         last_work_ns = clock_now().saturating_sub(now);
+        last_phases = phases;
 
         // After a stop request, keep damping for 100 ms so the motors are safe, then leave.
         if shutdown_since.is_some_and(|t| now.saturating_sub(t) > 100_000_000) {
@@ -418,6 +430,76 @@ pub fn run<A: Actuators>(
 
 fn clock_now() -> u64 {
     monotonic_ns()
+}
+
+/// The parts of a tick, in order, each ending where the next begins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Reading the actuators' feedback (the board link or the motor-bus process).
+    Feedback,
+    /// The newest IMU sample and joystick state.
+    Sensors,
+    /// Swap requests and policy actions.
+    Actions,
+    /// Safety machine step and command build.
+    Decide,
+    /// Writing the command to the actuators.
+    Send,
+    /// Publishing the control status.
+    Status,
+}
+
+impl Phase {
+    const ALL: [Phase; 6] = [
+        Phase::Feedback,
+        Phase::Sensors,
+        Phase::Actions,
+        Phase::Decide,
+        Phase::Send,
+        Phase::Status,
+    ];
+    fn name(self) -> &'static str {
+        match self {
+            Phase::Feedback => "feedback",
+            Phase::Sensors => "sensors",
+            Phase::Actions => "actions",
+            Phase::Decide => "decide",
+            Phase::Send => "send",
+            Phase::Status => "status",
+        }
+    }
+}
+
+/// How long each [`Phase`] of one tick took: a clock read per phase on the hot path, printed
+/// only when a tick is missed, so the warning names the slow part.
+#[derive(Debug, Clone, Copy, Default)]
+struct TickPhases {
+    last_ns: u64,
+    took_ns: [u64; Phase::ALL.len()],
+}
+
+impl TickPhases {
+    fn start(&mut self, now_ns: u64) {
+        self.last_ns = now_ns;
+        self.took_ns = [0; Phase::ALL.len()];
+    }
+    fn mark(&mut self, phase: Phase) {
+        let now = clock_now();
+        self.took_ns[phase as usize] = now.saturating_sub(self.last_ns);
+        self.last_ns = now;
+    }
+}
+
+impl core::fmt::Display for TickPhases {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        for (i, phase) in Phase::ALL.iter().enumerate() {
+            if i > 0 {
+                f.write_str(", ")?;
+            }
+            write!(f, "{} {} µs", phase.name(), self.took_ns[i] / 1_000)?;
+        }
+        Ok(())
+    }
 }
 
 /// Moves the calling thread off `control_cpu`, onto the other CPUs it may use; returns whether
@@ -538,5 +620,29 @@ mod tests {
             "{g:?}"
         );
         assert!(projected_gravity([f32::NAN, 0.0, 0.0, 0.0])[0].is_nan());
+    }
+
+    #[test]
+    fn tick_phases_name_each_part_with_the_time_since_the_previous_mark() {
+        let mut p = TickPhases::default();
+        let t0 = clock_now();
+        p.start(t0);
+        p.mark(Phase::Feedback);
+        std::thread::sleep(std::time::Duration::from_millis(3));
+        p.mark(Phase::Sensors);
+        for phase in &Phase::ALL[2..] {
+            p.mark(*phase);
+        }
+        let total: u64 = p.took_ns.iter().sum();
+        assert!(total <= clock_now() - t0);
+        assert!(p.took_ns[Phase::Sensors as usize] >= 3_000_000, "{p}");
+        let text = p.to_string();
+        assert!(text.starts_with("feedback "), "{text}");
+        for name in ["sensors", "actions", "decide", "send", "status"] {
+            assert!(text.contains(&format!(", {name} ")), "{text}");
+        }
+        // A new tick starts from zero.
+        p.start(clock_now());
+        assert_eq!(p.took_ns, [0; 6]);
     }
 }

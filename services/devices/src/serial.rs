@@ -76,32 +76,42 @@ pub fn bytes_waiting(fd: std::os::fd::RawFd) -> std::io::Result<usize> {
     Ok(usize::try_from(n).unwrap_or(0))
 }
 
-/// Reads that never wait: `WouldBlock` unless [`bytes_waiting`] says bytes are there.
+/// Tty I/O that never waits: reads return `WouldBlock` unless [`bytes_waiting`] says bytes
+/// are there, writes go straight to `write(2)` on a non-blocking descriptor, `flush` is a
+/// no-op. For a real-time loop that owns a serial port.
 ///
-/// On Linux a tty `read` or `poll` that finds its queue empty first waits for the kernel
-/// worker that moves bytes from the driver (a pty's other side) into that queue
+/// On Linux a tty `read` or `poll` that finds its input queue empty first waits for the
+/// kernel worker that moves bytes from the driver (a pty's other side) into that queue
 /// (`tty_buffer_flush_work` in `n_tty_read`/`n_tty_poll`), even with `O_NONBLOCK` or a zero
-/// timeout. That worker runs at normal priority, so on a loaded machine a real-time loop's
-/// "non-blocking" read can stall for milliseconds. Asking `FIONREAD` first skips the wait:
-/// bytes still with the worker are read on the next call. Every `probe_every` empty calls in
-/// a row one real read is made, so a hang-up (EOF, `EIO`) is still seen.
+/// timeout. That worker runs at normal priority, so on a loaded machine such a call can
+/// stall the loop for milliseconds. `serialport`'s own `write` polls for writability first
+/// (the same wait: control's tick was held 4 to 6.5 ms in that `ppoll` at start-up, kernel
+/// stack `n_tty_poll` → `__flush_work`) and its `flush` is `tcdrain`, which waits until the
+/// bytes have left. So this wrapper bypasses both: `FIONREAD` and `read(2)` for input,
+/// `write(2)` for output. A write the kernel cannot take now (the other side stopped
+/// reading and the queue is full) returns `WouldBlock` instead of waiting.
+///
+/// A hang-up (the pty master closed, a USB device unplugged) is still seen: the kernel hangs
+/// the tty up and `FIONREAD`, `read` and `write` then fail with `EIO`.
 #[derive(Debug)]
-pub struct NoWaitReads<P> {
+pub struct NoWaitTty<P> {
     inner: P,
-    empty_calls: u32,
-    probe_every: u32,
 }
 
-impl<P> NoWaitReads<P> {
-    /// Wraps `inner`; one real read after `probe_every` empty calls in a row (at least 1).
-    pub fn new(inner: P, probe_every: u32) -> Self {
-        NoWaitReads {
-            inner,
-            empty_calls: 0,
-            probe_every: probe_every.max(1),
+impl<P: std::os::fd::AsRawFd> NoWaitTty<P> {
+    /// Wraps `inner`, switching its descriptor to non-blocking.
+    pub fn new(inner: P) -> std::io::Result<Self> {
+        let fd = inner.as_raw_fd();
+        // SAFETY: fcntl on a descriptor `inner` owns; F_GETFL/F_SETFL take no pointers.
+        let flags = unsafe { libc::fcntl(fd, libc::F_GETFL) };
+        if flags < 0 || unsafe { libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK) } != 0 {
+            return Err(std::io::Error::last_os_error());
         }
+        Ok(NoWaitTty { inner })
     }
+}
 
+impl<P> NoWaitTty<P> {
     /// The wrapped port.
     pub fn get_ref(&self) -> &P {
         &self.inner
@@ -113,26 +123,36 @@ impl<P> NoWaitReads<P> {
     }
 }
 
-impl<P: std::io::Read + std::os::fd::AsRawFd> std::io::Read for NoWaitReads<P> {
-    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        if bytes_waiting(self.inner.as_raw_fd())? == 0 {
-            self.empty_calls += 1;
-            if self.empty_calls < self.probe_every {
-                return Err(std::io::ErrorKind::WouldBlock.into());
-            }
-        }
-        self.empty_calls = 0;
-        self.inner.read(buf)
+/// `read(2)`/`write(2)`'s return value as io: `EAGAIN` is `WouldBlock`.
+fn syscall_len(rc: isize) -> std::io::Result<usize> {
+    if rc < 0 {
+        Err(std::io::Error::last_os_error())
+    } else {
+        Ok(rc as usize)
     }
 }
 
-impl<P: std::io::Write> std::io::Write for NoWaitReads<P> {
+impl<P: std::os::fd::AsRawFd> std::io::Read for NoWaitTty<P> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let fd = self.inner.as_raw_fd();
+        if bytes_waiting(fd)? == 0 {
+            return Err(std::io::ErrorKind::WouldBlock.into());
+        }
+        // SAFETY: `buf` is valid for `buf.len()` bytes of writes for the whole call.
+        syscall_len(unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) })
+    }
+}
+
+impl<P: std::os::fd::AsRawFd> std::io::Write for NoWaitTty<P> {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.inner.write(buf)
+        // SAFETY: `buf` is valid for `buf.len()` bytes of reads for the whole call.
+        syscall_len(unsafe { libc::write(self.inner.as_raw_fd(), buf.as_ptr().cast(), buf.len()) })
     }
 
+    /// Nothing to do: the kernel sends what `write` handed it on its own, and waiting until
+    /// it has (`tcdrain`) is what a real-time loop must not do.
     fn flush(&mut self) -> std::io::Result<()> {
-        self.inner.flush()
+        Ok(())
     }
 }
 
@@ -160,12 +180,12 @@ mod tests {
     }
 
     #[test]
-    fn no_wait_reads_return_what_is_queued_and_still_see_a_hang_up() {
-        use std::io::{Read, Write};
+    fn no_wait_reads_return_what_is_queued_and_see_a_hang_up() {
         let (mut master, path, slave) = pty_pair().unwrap();
         drop(slave);
-        let port = open_serial(&path, 115_200, Duration::ZERO).unwrap();
-        let mut port = NoWaitReads::new(port, 3);
+        // A port opened with a long timeout: the wrapper must not use it.
+        let port = open_serial(&path, 115_200, Duration::from_secs(30)).unwrap();
+        let mut port = NoWaitTty::new(port).unwrap();
         let mut buf = [0u8; 16];
         let e = port.read(&mut buf).unwrap_err();
         assert_eq!(e.kind(), std::io::ErrorKind::WouldBlock);
@@ -181,22 +201,41 @@ mod tests {
         }
         assert_eq!(port.read(&mut buf).unwrap(), 3);
         assert_eq!(&buf[..3], b"abc");
-        // The device side goes away: the periodic real read reports it.
+        // The device side goes away: the next read reports it (EIO), not "no data".
         drop(master);
-        let mut hung_up = false;
-        for _ in 0..10 {
-            match port.read(&mut buf) {
-                Ok(0) => hung_up = true,
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => continue,
-                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
-                Err(_) => hung_up = true,
-                Ok(n) => panic!("read {n} bytes from a closed pty"),
+        let e = port.read(&mut buf).unwrap_err();
+        assert_ne!(e.kind(), std::io::ErrorKind::WouldBlock, "{e}");
+        let e = port.write(b"x").unwrap_err();
+        assert_ne!(e.kind(), std::io::ErrorKind::WouldBlock, "{e}");
+    }
+
+    #[test]
+    fn no_wait_writes_reach_the_other_side_and_refuse_instead_of_waiting_when_it_stops_reading() {
+        let (mut master, path, slave) = pty_pair().unwrap();
+        drop(slave);
+        let port = open_serial(&path, 921_600, Duration::from_secs(30)).unwrap();
+        let mut port = NoWaitTty::new(port).unwrap();
+        port.write_all(b"hello").unwrap();
+        port.flush().unwrap();
+        let mut got = [0u8; 5];
+        master.read_exact(&mut got).unwrap();
+        assert_eq!(&got, b"hello");
+        // Nobody reads the master now: the kernel's queue fills, then writes are refused
+        // (a blocking write would hang here).
+        let chunk = [0x55u8; 1024];
+        let mut taken = 0usize;
+        let refused = loop {
+            match port.write(&chunk) {
+                Ok(n) => taken += n,
+                Err(e) => break e,
             }
-            if hung_up {
-                break;
-            }
-        }
-        assert!(hung_up, "a closed device side was never reported");
+            assert!(
+                taken < 64 << 20,
+                "the pty took {taken} bytes without a reader"
+            );
+        };
+        assert_eq!(refused.kind(), std::io::ErrorKind::WouldBlock, "{refused}");
+        assert!(taken > 0);
     }
 
     #[test]

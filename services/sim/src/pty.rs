@@ -113,7 +113,7 @@ impl PtyDevice {
     pub fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
         // FIONREAD first: a tty read that finds its queue empty waits for the kernel's
         // normal-priority tty worker even on a non-blocking fd, which stalled this real-time
-        // loop on a loaded machine (see devices::serial::NoWaitReads). EIO reads as "nothing"
+        // loop on a loaded machine (see devices::serial::NoWaitTty). EIO reads as "nothing"
         // here anyway, so no real read is needed to see a hang-up.
         if devices::serial::bytes_waiting(self.master.as_raw_fd())? == 0 {
             return Ok(0);
