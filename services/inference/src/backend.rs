@@ -1,5 +1,6 @@
-//! The inference backends behind one trait: ONNX Runtime (through `ort`, loaded at run time)
-//! and tract (pure Rust, for machines where no runtime can be installed).
+//! The inference backends behind one trait: ONNX Runtime (through `ort`, loaded at run time),
+//! tract (pure Rust, for machines where no runtime can be installed) and mlp (a built-in engine
+//! for multi-layer-perceptron graphs, the fastest at batch 1: [`MlpBackend`]).
 //!
 //! A backend owns its input and output buffers: the caller writes inputs in place, calls
 //! [`Backend::run`], and reads outputs in place. Every input and output is `f32`; dynamic
@@ -7,9 +8,11 @@
 
 use std::path::{Path, PathBuf};
 
+mod mlp;
 mod onnx_runtime;
 mod tract;
 
+pub use mlp::{Kernel, MlpBackend};
 pub use onnx_runtime::{OrtBackend, RUNTIME_ENV, find_onnxruntime, onnxruntime_library};
 pub use tract::TractBackend;
 
@@ -21,17 +24,20 @@ pub enum BackendKind {
     Ort,
     /// tract.
     Tract,
+    /// The built-in MLP engine.
+    Mlp,
 }
 
 impl BackendKind {
-    /// Both kinds.
-    pub const ALL: [BackendKind; 2] = [BackendKind::Ort, BackendKind::Tract];
+    /// Every kind.
+    pub const ALL: [BackendKind; 3] = [BackendKind::Ort, BackendKind::Tract, BackendKind::Mlp];
 
     /// Name used on the command line and in reports.
     pub fn name(self) -> &'static str {
         match self {
             BackendKind::Ort => "ort",
             BackendKind::Tract => "tract",
+            BackendKind::Mlp => "mlp",
         }
     }
 }
@@ -42,7 +48,10 @@ impl std::str::FromStr for BackendKind {
         match s {
             "ort" | "onnxruntime" => Ok(BackendKind::Ort),
             "tract" => Ok(BackendKind::Tract),
-            _ => Err(format!("unknown backend '{s}': use 'ort' or 'tract'")),
+            "mlp" => Ok(BackendKind::Mlp),
+            _ => Err(format!(
+                "unknown backend '{s}': use 'ort', 'tract' or 'mlp'"
+            )),
         }
     }
 }
@@ -151,5 +160,6 @@ pub fn load_model(kind: BackendKind, file: &Path) -> Result<Box<dyn Backend>, Mo
     Ok(match kind {
         BackendKind::Ort => Box::new(OrtBackend::load(file)?),
         BackendKind::Tract => Box::new(TractBackend::load(file)?),
+        BackendKind::Mlp => Box::new(MlpBackend::load(file)?),
     })
 }

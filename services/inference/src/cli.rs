@@ -18,7 +18,8 @@ struct Cli {
     /// Policy config (TOML); model paths in it are relative to it.
     #[arg(long)]
     config: PathBuf,
-    /// Inference engine: ort (ONNX Runtime) or tract (pure Rust).
+    /// Inference engine: ort (ONNX Runtime), tract (pure Rust) or mlp (built-in engine for
+    /// multi-layer-perceptron graphs, the fastest at batch 1).
     #[arg(long, default_value = "ort")]
     backend: BackendKind,
     /// Instance number (two inference processes run during a hot-swap).

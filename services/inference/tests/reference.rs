@@ -183,7 +183,7 @@ fn history_check(config: &Path, reference: &Value, order_newest_first: bool) {
 }
 
 #[test]
-fn agile_pf_reference_models_match_the_numpy_reference_on_both_backends() {
+fn agile_pf_reference_models_match_the_numpy_reference_on_every_backend() {
     let config = policies().join("agile_pf.toml");
     let reference = load_reference("reference_agile_pf.json");
     for kind in BackendKind::ALL {
@@ -193,7 +193,7 @@ fn agile_pf_reference_models_match_the_numpy_reference_on_both_backends() {
 }
 
 #[test]
-fn tron1_layout_with_stand_in_models_matches_the_numpy_reference_on_both_backends() {
+fn tron1_layout_with_stand_in_models_matches_the_numpy_reference_on_every_backend() {
     let dir = tempfile::tempdir().unwrap();
     let config = tron1_layout_config(dir.path());
     let reference = load_reference("reference_tron1_layout.json");
@@ -204,7 +204,7 @@ fn tron1_layout_with_stand_in_models_matches_the_numpy_reference_on_both_backend
 }
 
 #[test]
-fn the_vendor_tron1_policy_matches_its_reference_on_both_backends() {
+fn the_vendor_tron1_policy_matches_its_reference_on_every_backend() {
     let Some(_) = vendor_policy_dir("the_vendor_tron1_policy_matches_its_reference") else {
         return;
     };

@@ -90,7 +90,7 @@ fn out_of_range_values_are_refused_naming_the_key() {
 }
 
 #[test]
-fn model_inputs_and_outputs_that_disagree_with_the_config_are_refused_on_both_backends() {
+fn model_inputs_and_outputs_that_disagree_with_the_config_are_refused_on_every_backend() {
     // (edit, what the error must name)
     let cases: [(&str, &str, &[&str]); 4] = [
         // History of 4 instead of 5: the encoder input gets 108 elements, the model wants 135.
@@ -223,7 +223,7 @@ clip = 1.0
 }
 
 #[test]
-fn nan_inf_and_out_of_range_actions_are_flagged_counted_and_never_valid_on_both_backends() {
+fn nan_inf_and_out_of_range_actions_are_flagged_counted_and_never_valid_on_every_backend() {
     let dir = tempfile::tempdir().unwrap();
     let config = sqrt_config(dir.path());
     for kind in BackendKind::ALL {
