@@ -35,6 +35,18 @@ pub struct RtOutcome {
 }
 
 impl RtSetup {
+    /// What a service's periodic loop asks for: pinned to `cpu` and SCHED_FIFO at
+    /// `fifo_priority` when given; with FIFO, memory locked (a real-time loop must not wait
+    /// for a page) and 256 KiB of stack touched up front.
+    pub fn loop_thread(cpu: Option<usize>, fifo_priority: Option<u8>) -> RtSetup {
+        RtSetup {
+            cpu,
+            fifo_priority,
+            lock_memory: fifo_priority.is_some(),
+            prefault_stack_bytes: 256 * 1024,
+        }
+    }
+
     /// Applies the setup to the calling thread. Never fails: what is refused becomes a
     /// warning in the outcome and in the log.
     pub fn apply(&self) -> RtOutcome {
@@ -226,6 +238,21 @@ pub fn hold_cpu_latency(max_us: u32) -> Result<CpuLatencyGuard, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_loop_thread_locks_memory_only_when_it_runs_fifo() {
+        let fifo = RtSetup::loop_thread(Some(1), Some(80));
+        assert_eq!(
+            (fifo.cpu, fifo.fifo_priority, fifo.lock_memory),
+            (Some(1), Some(80), true)
+        );
+        assert!(fifo.prefault_stack_bytes > 0);
+        let normal = RtSetup::loop_thread(None, None);
+        assert_eq!(
+            (normal.cpu, normal.fifo_priority, normal.lock_memory),
+            (None, None, false)
+        );
+    }
 
     #[test]
     fn a_nonexistent_cpu_degrades_to_a_warning() {

@@ -241,13 +241,7 @@ pub fn run<A: Actuators>(
 
     // The loop thread is this one: real-time setup after the reporter thread was spawned, so
     // the reporter keeps normal scheduling.
-    let outcome = rt::thread::RtSetup {
-        cpu: cfg.cpu,
-        fifo_priority: cfg.priority,
-        lock_memory: cfg.priority.is_some(),
-        prefault_stack_bytes: 256 * 1024,
-    }
-    .apply();
+    let outcome = rt::thread::RtSetup::loop_thread(cfg.cpu, cfg.priority).apply();
     tracing::info!(
         "control at {} Hz, {:?}, pinned {:?}, FIFO {:?}",
         cfg.rate_hz,

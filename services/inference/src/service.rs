@@ -218,13 +218,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         shadow = opts.shadow,
         "inference running; waiting for fresh IMU and joint state"
     );
-    RtSetup {
-        cpu: opts.cpu,
-        fifo_priority: opts.priority,
-        lock_memory: opts.priority.is_some(),
-        prefault_stack_bytes: 256 * 1024,
-    }
-    .apply();
+    RtSetup::loop_thread(opts.cpu, opts.priority).apply();
 
     let clock = MonotonicClock;
     let start = aligned_start(monotonic_ns(), period_ns, opts.phase_offset_ns);

@@ -125,12 +125,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
             imu_opts.clone(),
             root.clone(),
         );
-        let rt_setup = rt::thread::RtSetup {
-            cpu: args.cpu,
-            fifo_priority: args.priority,
-            lock_memory: args.priority.is_some(),
-            prefault_stack_bytes: 256 * 1024,
-        };
+        let rt_setup = rt::thread::RtSetup::loop_thread(args.cpu, args.priority);
         std::thread::Builder::new()
             .name("imu".into())
             .spawn(move || -> anyhow::Result<()> {

@@ -369,13 +369,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
     let mut imu = ImuModel::new(config.imu, config.leg.gravity_m_s2);
 
-    let outcome = rt::thread::RtSetup {
-        cpu: args.cpu,
-        fifo_priority: args.priority,
-        lock_memory: args.priority.is_some(),
-        prefault_stack_bytes: 256 * 1024,
-    }
-    .apply();
+    let outcome = rt::thread::RtSetup::loop_thread(args.cpu, args.priority).apply();
     tracing::info!(
         "apf-sim: {}; rt: cpu {:?} fifo {:?}",
         dev.describe(),

@@ -622,13 +622,7 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
     let mut imu = MjImu::new(config.imu);
 
-    let outcome = rt::thread::RtSetup {
-        cpu: args.sim.cpu,
-        fifo_priority: args.sim.priority,
-        lock_memory: args.sim.priority.is_some(),
-        prefault_stack_bytes: 256 * 1024,
-    }
-    .apply();
+    let outcome = rt::thread::RtSetup::loop_thread(args.sim.cpu, args.sim.priority).apply();
     tracing::info!(
         "apf-sim-mujoco: {}; MuJoCo step {} ms, actuator delay {} steps, hoist release {:?} s, {} pushes; rt: cpu {:?} fifo {:?}",
         dev.describe(),
