@@ -72,9 +72,11 @@ fn expect_kind<T: std::fmt::Debug, E: DeviceError>(r: Result<T, E>, kind: ErrorK
     }
 }
 
-/// Every [`Imu`] must: deliver samples in order converted to SI units, stamp each with a host
-/// time taken during the call, skip and count corrupt frames and garbage, time out when the
-/// device is silent and recover when it speaks again, and report a hang-up as a sticky
+/// Every [`Imu`] must: deliver samples in order converted to SI units, stamp each with its
+/// host arrival time (never later than the call's end, never going back; frames that one
+/// read completed together may be back-dated by the device clock, by under a second, see
+/// [`crate::imu::ImuReading::host_time_ns`]), skip and count corrupt frames and garbage, time out when
+/// the device is silent and recover when it speaks again, and report a hang-up as a sticky
 /// disconnection.
 pub fn imu_suite<R: ImuRig>(rig: &mut R) {
     // 1. In order, converted, stamped.
@@ -88,11 +90,9 @@ pub fn imu_suite<R: ImuRig>(rig: &mut R) {
         assert_eq!(r.sample, p.to_sample(), "sample {}", p.system_time_ms);
         assert!(r.host_time_ns >= last_host, "host time went back");
         assert!(r.host_time_ns <= after, "host time from the future");
-        // A sample already buffered by an earlier read carries that read's time.
-        assert!(
-            r.host_time_ns >= before || r.host_time_ns == last_host,
-            "stale host time"
-        );
+        // A sample buffered by an earlier read carries that read's time, or earlier by the
+        // device clock: never by a second or more.
+        assert!(r.host_time_ns + 1_000_000_000 >= before, "stale host time");
         last_host = r.host_time_ns;
     }
     assert_eq!(imu.link_stats().frames, 10);

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use crate::clock::{Clock, MonotonicClock};
 use crate::error::{DeviceError, ErrorKind};
 use crate::hipnuc::{Decoder, Packet};
-use crate::link::{LinkFault, LinkStats, ReadStep, read_step};
+use crate::link::{BurstStamps, LinkFault, LinkStats, ReadStep, read_step};
 use crate::serial::{SerialOpenError, TTYPort, open_serial};
 
 /// One IMU measurement in SI units.
@@ -33,12 +33,15 @@ pub struct ImuSample {
     pub status: u16,
 }
 
-/// A sample and the host time its last byte was read.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// A sample and the host time it arrived.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ImuReading {
     /// The measurement.
     pub sample: ImuSample,
-    /// `CLOCK_MONOTONIC` ns when the read that completed the frame returned.
+    /// `CLOCK_MONOTONIC` ns: when the read that completed the frame returned; for a frame
+    /// that read completed together with later ones, earlier by the device clock's difference
+    /// to the newest of them (the frames arrived spaced, only the read saw them at once).
+    /// Never repeats, never goes back.
     pub host_time_ns: u64,
 }
 
@@ -91,8 +94,17 @@ pub struct HipnucImu<T, C = MonotonicClock> {
     decoder: Decoder,
     timeout: Duration,
     last_read_ns: u64,
+    stamps: BurstStamps,
+    /// Frames decoded and stamped, not yet returned: `ready[ready_at..ready_len]`.
+    ready: [ImuReading; IMU_BURST],
+    ready_at: usize,
+    ready_len: usize,
     disconnected: bool,
 }
+
+/// Frames stamped together at most (a 256-byte read completes at most three 82-byte frames;
+/// more left in the decoder form the next burst).
+const IMU_BURST: usize = 8;
 
 /// HI14M0 default baud rate (ignored by USB CDC and ptys).
 pub const HIPNUC_DEFAULT_BAUD: u32 = 921_600;
@@ -121,8 +133,39 @@ impl<T: Read, C: Clock> HipnucImu<T, C> {
             decoder: Decoder::new(),
             timeout,
             last_read_ns: 0,
+            stamps: BurstStamps::default(),
+            ready: [ImuReading::default(); IMU_BURST],
+            ready_at: 0,
+            ready_len: 0,
             disconnected: false,
         }
+    }
+
+    /// Decodes the frames waiting in the decoder (all arrived by the last read) and stamps
+    /// them as one burst; `false` when there were none.
+    fn stamp_decoded(&mut self) -> bool {
+        let mut n = 0;
+        while n < IMU_BURST {
+            let Some(Packet::Hi91(p)) = self.decoder.next_packet() else {
+                break;
+            };
+            self.ready[n].sample = p.to_sample();
+            n += 1;
+        }
+        if n == 0 {
+            return false;
+        }
+        let newest_us = u64::from(self.ready[n - 1].sample.device_time_ms) * 1_000;
+        for r in &mut self.ready[..n] {
+            r.host_time_ns = self.stamps.stamp(
+                self.last_read_ns,
+                newest_us,
+                u64::from(r.sample.device_time_ms) * 1_000,
+            );
+        }
+        self.ready_at = 0;
+        self.ready_len = n;
+        true
     }
 
     /// Give the transport back.
@@ -148,11 +191,12 @@ impl<T: Read, C: Clock> Imu for HipnucImu<T, C> {
         // 256 bytes: three frames, well below the 512 the drained decoder always accepts.
         let mut chunk = [0u8; 256];
         loop {
-            if let Some(Packet::Hi91(p)) = self.decoder.next_packet() {
-                return Ok(ImuReading {
-                    sample: p.to_sample(),
-                    host_time_ns: self.last_read_ns,
-                });
+            if self.ready_at < self.ready_len {
+                self.ready_at += 1;
+                return Ok(self.ready[self.ready_at - 1]);
+            }
+            if self.stamp_decoded() {
+                continue;
             }
             if started.elapsed() >= self.timeout {
                 return Err(self.timeout_error());
@@ -359,6 +403,69 @@ mod tests {
         let err = imu.read_sample().unwrap_err();
         assert_eq!(err.kind(), ErrorKind::Timeout);
         assert_eq!(imu.link_stats().frames, 3);
+    }
+
+    /// A clock the test sets.
+    struct SetClock(std::rc::Rc<Cell<u64>>);
+    impl Clock for SetClock {
+        fn now_ns(&self) -> u64 {
+            self.0.get()
+        }
+    }
+
+    /// A reader that hands out one scripted chunk per call, then reports a timeout.
+    struct Chunks(VecDeque<Vec<u8>>);
+    impl Read for Chunks {
+        fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+            let Some(c) = self.0.pop_front() else {
+                return Err(io::ErrorKind::TimedOut.into());
+            };
+            buf[..c.len()].copy_from_slice(&c);
+            Ok(c.len())
+        }
+    }
+
+    fn frames(times_ms: &[u32]) -> Vec<u8> {
+        times_ms
+            .iter()
+            .flat_map(|t| {
+                encode_hi91_frame(&Hi91 {
+                    system_time_ms: *t,
+                    ..Hi91::default()
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn frames_one_read_completes_keep_their_device_spacing_and_never_share_a_stamp() {
+        let now = std::rc::Rc::new(Cell::new(0));
+        // Three frames 2 ms apart in one read; then one frame whose device clock went back
+        // (a reset) alone; then two frames a whole second apart (implausible) in one read.
+        let src = Chunks(VecDeque::from([
+            frames(&[10, 12, 14]),
+            frames(&[3]),
+            frames(&[5000, 6000]),
+        ]));
+        let mut imu = HipnucImu::with_clock(src, Duration::from_millis(20), SetClock(now.clone()));
+        now.set(1_000_000_000);
+        let burst: Vec<u64> = (0..3)
+            .map(|_| imu.read_sample().unwrap().host_time_ns)
+            .collect();
+        assert_eq!(burst, [996_000_000, 998_000_000, 1_000_000_000]);
+        // The next read returns at the same instant: still a later stamp.
+        let reset = imu.read_sample().unwrap();
+        assert_eq!(reset.sample.device_time_ms, 3);
+        assert_eq!(reset.host_time_ns, 1_000_000_001);
+        now.set(2_000_000_000);
+        let a = imu.read_sample().unwrap();
+        let b = imu.read_sample().unwrap();
+        assert_eq!(
+            (a.host_time_ns, b.host_time_ns),
+            (2_000_000_000, 2_000_000_001)
+        );
+        assert_eq!(imu.read_sample().unwrap_err().kind(), ErrorKind::Timeout);
+        assert_eq!(imu.link_stats().frames, 6);
     }
 
     #[test]

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use crate::clock::{Clock, MonotonicClock};
 use crate::error::{DeviceError, ErrorKind};
-use crate::link::{LinkFault, LinkStats, ReadStep, read_step, write_all_step};
+use crate::link::{BurstStamps, LinkFault, LinkStats, ReadStep, read_step, write_all_step};
 use crate::lower_board::{
     self, BoardInfo, Decoder, EncodeError, Encoder, Frame, JointCommandFrame, JointFeedbackFrame,
     MAX_FRAME_LEN, Message, PROTOCOL_VERSION,
@@ -154,8 +154,8 @@ pub struct LowerBoardHost<T, C = MonotonicClock> {
     rx: RxBuffer,
     timeout: Duration,
     last_read_ns: u64,
-    /// Host stamp of the last feedback frame handed out by a poll (stamps strictly increase).
-    last_stamp_ns: u64,
+    /// Stamps of the feedback frames polls hand out (see `poll_feedback_each`).
+    stamps: BurstStamps,
     /// Frames that were valid but not for a host (a command echoed back, ...).
     unexpected: u64,
     last_info: Option<BoardInfo>,
@@ -189,7 +189,7 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
             rx: RxBuffer::new(),
             timeout,
             last_read_ns: 0,
-            last_stamp_ns: 0,
+            stamps: BurstStamps::default(),
             unexpected: 0,
             last_info: None,
             failed: None,
@@ -290,18 +290,11 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
         let mut newest = None;
         for slot in batch.iter_mut() {
             let Some(mut r) = slot.take() else { continue };
-            // Earlier by the board clock, if it is plausible (forward, under a second).
-            let back_us = last
-                .feedback
-                .board_time_us
-                .checked_sub(r.feedback.board_time_us)
-                .filter(|us| *us < 1_000_000)
-                .unwrap_or(0);
-            r.host_time_ns = last
-                .host_time_ns
-                .saturating_sub(back_us * 1_000)
-                .max(self.last_stamp_ns + 1);
-            self.last_stamp_ns = r.host_time_ns;
+            r.host_time_ns = self.stamps.stamp(
+                last.host_time_ns,
+                last.feedback.board_time_us,
+                r.feedback.board_time_us,
+            );
             each(&r);
             newest = Some(r);
         }

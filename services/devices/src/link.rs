@@ -90,3 +90,52 @@ pub(crate) fn write_all_step<T: io::Write + ?Sized>(
         };
     }
 }
+
+/// Host stamps for frames that arrive in bursts: every frame one read completed arrived by
+/// that read's return, so the newest is stamped with it and the older ones earlier by the
+/// device's own clock, as far as that clock is plausible (forward, under a second; else the
+/// read's time). Stamps strictly increase across bursts, so no two frames share one.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct BurstStamps {
+    last_ns: u64,
+}
+
+impl BurstStamps {
+    /// The stamp of a frame whose device clock reads `device_us`, in a burst whose newest
+    /// frame reads `newest_device_us` and whose read returned at `read_ns`. Call oldest first.
+    pub(crate) fn stamp(&mut self, read_ns: u64, newest_device_us: u64, device_us: u64) -> u64 {
+        let back_us = newest_device_us
+            .checked_sub(device_us)
+            .filter(|us| *us < 1_000_000)
+            .unwrap_or(0);
+        let t = read_ns
+            .saturating_sub(back_us * 1_000)
+            .max(self.last_ns + 1);
+        self.last_ns = t;
+        t
+    }
+}
+
+#[cfg(test)]
+mod burst_tests {
+    use super::BurstStamps;
+
+    #[test]
+    fn a_burst_keeps_the_device_spacing_and_stamps_never_repeat() {
+        let mut s = BurstStamps::default();
+        // Three frames 2 ms apart on the device, one read at 1 s.
+        let read = 1_000_000_000;
+        let got: Vec<u64> = [10_000, 12_000, 14_000]
+            .iter()
+            .map(|d| s.stamp(read, 14_000, *d))
+            .collect();
+        assert_eq!(got, [read - 4_000_000, read - 2_000_000, read]);
+        // The next read came back at the same instant (a coarse clock): still later.
+        assert_eq!(s.stamp(read, 16_000, 16_000), read + 1);
+        // An implausible device clock (backwards, or a second apart): the read's time, kept
+        // increasing.
+        let read2 = 2_000_000_000;
+        assert_eq!(s.stamp(read2, 5_000, 9_000), read2);
+        assert_eq!(s.stamp(read2, 5_000_000, 1_000), read2 + 1);
+    }
+}
