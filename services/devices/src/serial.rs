@@ -99,12 +99,22 @@ pub struct NoWaitTty<P> {
 }
 
 impl<P: std::os::fd::AsRawFd> NoWaitTty<P> {
-    /// Wraps `inner`, switching its descriptor to non-blocking.
+    /// Wraps `inner`, switching its open file (and so every descriptor sharing it, `inner`'s
+    /// own reads and writes included) to non-blocking for good.
+    ///
+    /// A write the kernel takes only part of before its queue is full returns that part; the
+    /// caller's `write_all` then fails with the rest unsent. The frame protocols on top
+    /// (COBS for the lower board) resynchronise at the next delimiter, and the other side
+    /// drops the torn frame as corrupt (its CRC fails).
     pub fn new(inner: P) -> std::io::Result<Self> {
         let fd = inner.as_raw_fd();
-        // SAFETY: fcntl on a descriptor `inner` owns; F_GETFL/F_SETFL take no pointers.
+        // SAFETY: fcntl on a descriptor `inner` owns; F_GETFL takes no pointer.
         let flags = unsafe { libc::fcntl(fd, libc::F_GETFL) };
-        if flags < 0 || unsafe { libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK) } != 0 {
+        if flags < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        // SAFETY: as above; F_SETFL takes an int.
+        if unsafe { libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK) } != 0 {
             return Err(std::io::Error::last_os_error());
         }
         Ok(NoWaitTty { inner })

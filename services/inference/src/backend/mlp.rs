@@ -70,7 +70,14 @@ impl Act {
     fn scalar(self, x: f32) -> f32 {
         match self {
             Act::Identity => x,
-            Act::Relu => x.max(0.0),
+            // Not `x.max(0.0)`: that turns NaN into 0, and a NaN must reach the output.
+            Act::Relu => {
+                if x < 0.0 {
+                    0.0
+                } else {
+                    x
+                }
+            }
             Act::Elu(a) => {
                 if x > 0.0 {
                     x
@@ -270,7 +277,8 @@ mod avx2 {
                 match act {
                     Act::Identity => _mm256_storeu_ps(out.add(r * LANES), s),
                     Act::Relu => {
-                        _mm256_storeu_ps(out.add(r * LANES), _mm256_max_ps(s, _mm256_setzero_ps()))
+                        // maxps returns its second operand when either is NaN: NaN stays NaN.
+                        _mm256_storeu_ps(out.add(r * LANES), _mm256_max_ps(_mm256_setzero_ps(), s))
                     }
                     Act::Elu(alpha) => _mm256_storeu_ps(out.add(r * LANES), elu(s, alpha)),
                     other => {
@@ -285,14 +293,16 @@ mod avx2 {
         }
     }
 
-    /// ELU on 8 lanes: `x` where `x > 0`, else `alpha (e^x - 1)`.
+    /// ELU on 8 lanes: `x` where `x > 0` or NaN (a NaN must reach the output), else
+    /// `alpha (e^x - 1)`.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     fn elu(x: __m256, alpha: f32) -> __m256 {
         let zero = _mm256_setzero_ps();
         let neg = _mm256_min_ps(x, zero);
         let em1 = _mm256_sub_ps(exp(neg), _mm256_set1_ps(1.0));
-        let positive = _mm256_cmp_ps::<_CMP_GT_OQ>(x, zero);
+        // "Not <= 0", unordered: true for NaN lanes, which then keep `x`.
+        let positive = _mm256_cmp_ps::<_CMP_NLE_UQ>(x, zero);
         _mm256_blendv_ps(_mm256_mul_ps(_mm256_set1_ps(alpha), em1), x, positive)
     }
 
@@ -409,6 +419,14 @@ fn constant(t: &pb::TensorProto) -> Result<Constant, String> {
     }
     let dims: Vec<usize> = t.dims.iter().map(|d| (*d).max(0) as usize).collect();
     let n: usize = dims.iter().product();
+    if !t.raw_data.is_empty() && t.raw_data.len() != 4 * n {
+        return Err(format!(
+            "initializer '{}' holds {} bytes for shape {dims:?} ({} float32s)",
+            t.name,
+            t.raw_data.len(),
+            n
+        ));
+    }
     let data: Vec<f32> = if !t.raw_data.is_empty() {
         t.raw_data
             .chunks_exact(4)
@@ -439,6 +457,19 @@ fn attr_i(node: &pb::NodeProto, name: &str, default: i64) -> i64 {
         .iter()
         .find(|a| a.name == name)
         .map_or(default, |a| a.i)
+}
+
+/// The broadcast shape of `a` and `b` when they are the same but for leading 1s (the longer
+/// of the two), else `None`.
+fn same_but_leading_ones(a: &[usize], b: &[usize]) -> Option<Vec<usize>> {
+    let strip = |s: &[usize]| -> Vec<usize> { s.iter().copied().skip_while(|d| *d == 1).collect() };
+    (strip(a) == strip(b)).then(|| {
+        if a.len() >= b.len() {
+            a.to_vec()
+        } else {
+            b.to_vec()
+        }
+    })
 }
 
 /// What the graph builder knows of a runtime value.
@@ -645,6 +676,9 @@ impl<'a> Builder<'a> {
         w: &[f32],
         bias: Option<&[f32]>,
     ) -> Result<(), ModelLoadError> {
+        if n_in == 0 || n_out == 0 {
+            return Err(self.refuse(node, &format!("weights of shape [{n_in}, {n_out}]")));
+        }
         if x.slot.len != n_in || x.shape.last() != Some(&n_in) {
             return Err(self.refuse(
                 node,
@@ -735,23 +769,24 @@ impl<'a> Builder<'a> {
             }
             "Add" => {
                 let (x, c, name) = self.split(node)?;
-                if c.data.len() != x.slot.len {
+                // Broadcasting only where it is element-wise: the shapes agree once leading
+                // 1s are dropped (a bias [N] or [1, N] on a [1, N] value).
+                let Some(shape) = same_but_leading_ones(&x.shape, &c.dims) else {
                     return Err(self.refuse(
                         node,
                         &format!(
-                            "adds {} constants to a value of {}",
-                            c.data.len(),
-                            x.slot.len
+                            "adds a constant of shape {:?} to a value of shape {:?}",
+                            c.dims, x.shape
                         ),
                     ));
-                }
+                };
                 let c = c.data.clone();
                 if let Some(i) = self.fusable(name, &x)
                     && let Op::Dense(d) = &mut self.steps[i].op
                     && d.act == Act::Identity
                 {
                     d.add_bias(&c);
-                    return self.output(node, x);
+                    return self.output(node, Value { shape, ..x });
                 }
                 let dst = self.alloc(x.slot.len);
                 self.steps.push(Step {
@@ -763,7 +798,7 @@ impl<'a> Builder<'a> {
                     node,
                     Value {
                         slot: dst,
-                        shape: x.shape,
+                        shape,
                         dense_step: None,
                     },
                 )
@@ -980,6 +1015,38 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn a_nan_input_reaches_every_output_through_every_activation_on_both_kernels() {
+        let mut kernels = vec![Kernel::Portable];
+        if Kernel::detect() == Kernel::Avx2Fma {
+            kernels.push(Kernel::Avx2Fma);
+        }
+        let (n_in, n_out) = (9, 40);
+        let w = values(n_in * n_out, 4);
+        let mut x = values(n_in, 5);
+        x[3] = f32::NAN;
+        for act in [
+            Act::Identity,
+            Act::Relu,
+            Act::Elu(1.0),
+            Act::LeakyRelu(0.1),
+            Act::Tanh,
+            Act::Sigmoid,
+        ] {
+            assert!(act.scalar(f32::NAN).is_nan(), "{act:?} (scalar)");
+            for kernel in &kernels {
+                let mut d = Dense::new(n_in, n_out, &w, None);
+                d.act = act;
+                let mut y = vec![0.0; n_out.div_ceil(LANES) * LANES];
+                d.run(*kernel, &x, &mut y);
+                assert!(
+                    y[..n_out].iter().all(|v| v.is_nan()),
+                    "{kernel:?} {act:?}: {y:?}"
+                );
             }
         }
     }
@@ -1234,5 +1301,29 @@ mod tests {
         );
         let m = msg(&bad);
         assert!(m.contains("MatMul_y") && m.contains("5 rows"), "{m}");
+        // A constant that would broadcast to another shape, not element-wise.
+        let col = onnx::write(
+            dir.path(),
+            "col",
+            vec![onnx::node("Add", &["x", "c"], "y", &[])],
+            vec![onnx::tensor("c", &[4, 1], &values(4, 1))],
+            vec![onnx::value("x", &[1, 4])],
+            vec![onnx::value("y", &[4, 4])],
+        );
+        let m = msg(&col);
+        assert!(m.contains("Add_y") && m.contains("[4, 1]"), "{m}");
+        // An initializer whose bytes do not match its shape.
+        let mut short = onnx::tensor("w", &[4, 3], &values(12, 1));
+        short.raw_data.truncate(45);
+        let torn = onnx::write(
+            dir.path(),
+            "torn",
+            vec![onnx::node("MatMul", &["x", "w"], "y", &[])],
+            vec![short],
+            vec![onnx::value("x", &[1, 4])],
+            vec![onnx::value("y", &[1, 3])],
+        );
+        let m = msg(&torn);
+        assert!(m.contains("'w'") && m.contains("45 bytes"), "{m}");
     }
 }
