@@ -10,7 +10,7 @@
 //! benchmark, not a test. The TorchScript column needs `tools/scripts/setup.sh --with-torch`;
 //! without it the column says why it is missing.
 
-use inference::backend::{BackendKind, onnxruntime_library};
+use inference::backend::{BackendKind, KERNEL_ENV, Kernel, onnxruntime_library};
 use inference::config::{LoadedConfig, PartRef, PolicyConfig};
 use inference::observation::SensorFrame;
 use inference::policy::Policy;
@@ -279,6 +279,25 @@ fn main() {
                     }
                 }
                 Err(e) => println!("  {:<12} cannot run: {e}", kind.name()),
+            }
+        }
+        // The portable mlp kernel too, where the CPU check picks AVX2: what a CPU without
+        // it (or the compiler's vectorisation on another architecture) gets.
+        if Kernel::detect() == Kernel::Avx2Fma && std::env::var_os(KERNEL_ENV).is_none() {
+            // SAFETY: this thread is the only one (TorchScript ran in a child process that
+            // has exited); the variable is removed again before anything else runs.
+            unsafe { std::env::set_var(KERNEL_ENV, Kernel::Portable.name()) };
+            let portable = bench_rust(config, BackendKind::Mlp, iterations);
+            // SAFETY: as above.
+            unsafe { std::env::remove_var(KERNEL_ENV) };
+            match portable {
+                Ok(p) => {
+                    let vs = torch.as_ref().ok().map_or("n/a".to_string(), |t| {
+                        format!("{:.1}x faster", t.p50 as f64 / p.p50 as f64)
+                    });
+                    row("mlp-portable", &p, &vs);
+                }
+                Err(e) => println!("  {:<12} cannot run: {e}", "mlp-portable"),
             }
         }
         match &torch {

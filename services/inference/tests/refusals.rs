@@ -188,6 +188,33 @@ fn a_missing_or_broken_onnx_runtime_is_a_clear_error_not_a_crash() {
     );
 }
 
+#[test]
+fn the_mlp_backend_needs_no_runtime_and_names_a_bad_kernel_choice() {
+    let check = |kernel: Option<&str>| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_apf-inference"));
+        cmd.args(["--check", "--backend", "mlp", "--config"])
+            .arg(policies().join("agile_pf.toml"))
+            .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so");
+        match kernel {
+            Some(k) => cmd.env(inference::backend::KERNEL_ENV, k),
+            None => cmd.env_remove(inference::backend::KERNEL_ENV),
+        };
+        cmd.output().unwrap()
+    };
+    for kernel in [None, Some("portable")] {
+        let out = check(kernel);
+        assert!(
+            out.status.success(),
+            "mlp --check ({kernel:?}): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let out = check(Some("sse9"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
+    assert_mentions(&stderr, &["APF_MLP_KERNEL", "sse9", "portable", "avx2"]);
+}
+
 /// actions = sqrt(q − q0): a negative joint angle gives NaN, a large one an out-of-range action.
 fn sqrt_config(dir: &Path) -> PathBuf {
     let model = fixtures().join("sqrt_actor.onnx");

@@ -37,7 +37,31 @@ pub enum Kernel {
     Portable,
 }
 
+/// Environment variable that picks the kernel instead of the CPU check: `portable` or `avx2`
+/// (to compare them, or to rule the SIMD path out when chasing a numerical difference).
+pub const KERNEL_ENV: &str = "APF_MLP_KERNEL";
+
 impl Kernel {
+    /// Name, as [`KERNEL_ENV`] takes it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Avx2Fma => "avx2",
+            Kernel::Portable => "portable",
+        }
+    }
+
+    /// [`KERNEL_ENV`]'s choice when set, else [`Kernel::detect`].
+    pub fn chosen() -> Result<Kernel, String> {
+        match std::env::var(KERNEL_ENV) {
+            Err(_) => Ok(Kernel::detect()),
+            Ok(v) if v == "portable" => Ok(Kernel::Portable),
+            Ok(v) if v == "avx2" => Ok(Kernel::Avx2Fma),
+            Ok(v) => Err(format!(
+                "{KERNEL_ENV}={v:?} is not a kernel: use 'portable' or 'avx2' (or unset it)"
+            )),
+        }
+    }
+
     /// The fastest kernel this CPU runs.
     pub fn detect() -> Kernel {
         #[cfg(target_arch = "x86_64")]
@@ -482,9 +506,9 @@ struct Value {
 }
 
 impl MlpBackend {
-    /// Loads `file` for the fastest kernel this CPU runs.
+    /// Loads `file` for the fastest kernel this CPU runs, or the one [`KERNEL_ENV`] names.
     pub fn load(file: &Path) -> Result<MlpBackend, ModelLoadError> {
-        MlpBackend::load_with(file, Kernel::detect())
+        MlpBackend::load_with(file, Kernel::chosen().map_err(|e| engine_error(file, e))?)
     }
 
     /// Loads `file` for `kernel` (the portable one always works; AVX2 + FMA is refused on a
