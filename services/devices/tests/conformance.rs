@@ -158,9 +158,34 @@ impl conformance::JointBusRig for ScriptedJointBusRig {
     }
 }
 
-#[derive(Default)]
-struct PtyJointBusRig {
+/// The lower-board driver over a pty, on the port `open` makes of the pty's path.
+struct PtyJointBusRig<B> {
+    open: fn(&str) -> B,
     device: Option<Device>,
+}
+
+impl PtyJointBusRig<LowerBoardHost<TTYPort>> {
+    /// The driver's own `open` (a port with a read timeout).
+    fn plain() -> Self {
+        PtyJointBusRig {
+            open: |path| LowerBoardHost::open(path, Duration::from_millis(60)).unwrap(),
+            device: None,
+        }
+    }
+}
+
+impl PtyJointBusRig<LowerBoardHost<devices::serial::NoWaitTty<TTYPort>>> {
+    /// The port control uses: non-blocking, never waiting for the tty worker.
+    fn no_wait() -> Self {
+        PtyJointBusRig {
+            open: |path| {
+                let port = devices::serial::open_serial(path, 921_600, Duration::ZERO).unwrap();
+                let port = devices::serial::NoWaitTty::new(port).unwrap();
+                LowerBoardHost::new(port, Duration::from_millis(60))
+            },
+            device: None,
+        }
+    }
 }
 
 /// Play the board: expect commands exactly, answer with the command's sequence number echoed.
@@ -221,11 +246,11 @@ fn play_board(script: Vec<BoardStep>, master: TTYPort, rx: mpsc::Receiver<()>) {
     );
 }
 
-impl conformance::JointBusRig for PtyJointBusRig {
-    type Bus = LowerBoardHost<TTYPort>;
+impl<B: devices::joint_bus::JointBus> conformance::JointBusRig for PtyJointBusRig<B> {
+    type Bus = B;
     fn start(&mut self, script: Vec<BoardStep>) -> Self::Bus {
         let (master, path, slave) = pty_pair().unwrap();
-        let bus = LowerBoardHost::open(&path, Duration::from_millis(60)).unwrap();
+        let bus = (self.open)(&path);
         drop(slave);
         self.device = Some(Device::spawn(
             move |m, rx| play_board(script, m, rx),
@@ -249,7 +274,12 @@ fn joint_bus_suite_scripted_fake() {
 
 #[test]
 fn joint_bus_suite_lower_board_driver_over_a_pty() {
-    conformance::joint_bus_suite(&mut PtyJointBusRig::default());
+    conformance::joint_bus_suite(&mut PtyJointBusRig::plain());
+}
+
+#[test]
+fn joint_bus_suite_lower_board_driver_over_a_non_blocking_pty_as_control_opens_it() {
+    conformance::joint_bus_suite(&mut PtyJointBusRig::no_wait());
 }
 
 /// The host learns the board's version, and refuses a board of another version clearly.
