@@ -347,6 +347,26 @@ fn doctor() -> anyhow::Result<()> {
     for w in out.warnings {
         println!("warning: {w}");
     }
+    // The inference engines this machine can run.
+    match inference::backend::find_onnxruntime() {
+        Ok(p) => println!("inference ort: ONNX Runtime {}", p.display()),
+        Err(e) => println!("inference ort: not available ({e})"),
+    }
+    println!("inference tract: built in");
+    match inference::backend::Kernel::chosen() {
+        Ok(k) => println!(
+            "inference mlp: built in, {} kernel{}",
+            k.name(),
+            match (k, inference::backend::Kernel::detect()) {
+                (inference::backend::Kernel::Avx2Fma, _) => " (AVX2 + FMA)",
+                (_, inference::backend::Kernel::Avx2Fma) => {
+                    " (chosen by APF_MLP_KERNEL; this CPU has AVX2 + FMA)"
+                }
+                _ => " (compiler-vectorised; no AVX2 + FMA on this CPU)",
+            }
+        ),
+        Err(e) => println!("inference mlp: {e}"),
+    }
     Ok(())
 }
 
