@@ -405,25 +405,7 @@ mod tests {
         assert_eq!(imu.link_stats().frames, 3);
     }
 
-    /// A clock the test sets.
-    struct SetClock(std::rc::Rc<Cell<u64>>);
-    impl Clock for SetClock {
-        fn now_ns(&self) -> u64 {
-            self.0.get()
-        }
-    }
-
-    /// A reader that hands out one scripted chunk per call, then reports a timeout.
-    struct Chunks(VecDeque<Vec<u8>>);
-    impl Read for Chunks {
-        fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-            let Some(c) = self.0.pop_front() else {
-                return Err(io::ErrorKind::TimedOut.into());
-            };
-            buf[..c.len()].copy_from_slice(&c);
-            Ok(c.len())
-        }
-    }
+    use crate::test_support::{Chunks, SetClock};
 
     fn frames(times_ms: &[u32]) -> Vec<u8> {
         times_ms

@@ -617,29 +617,7 @@ mod tests {
     use std::cell::Cell;
     use std::rc::Rc;
 
-    /// A clock the test sets.
-    #[derive(Clone)]
-    struct SetClock(Rc<Cell<u64>>);
-    impl Clock for SetClock {
-        fn now_ns(&self) -> u64 {
-            self.0.get()
-        }
-    }
-
-    /// Hands out one queued chunk per read, then "no data" (a timeout) until the next chunk.
-    struct Chunks(VecDeque<Vec<u8>>);
-    impl Read for Chunks {
-        fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-            let Some(mut c) = self.0.pop_front() else {
-                return Err(io::ErrorKind::TimedOut.into());
-            };
-            if c.len() > buf.len() {
-                self.0.push_front(c.split_off(buf.len()));
-            }
-            buf[..c.len()].copy_from_slice(&c);
-            Ok(c.len())
-        }
-    }
+    use crate::test_support::{Chunks, SetClock};
     impl Write for Chunks {
         fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
             Ok(buf.len())

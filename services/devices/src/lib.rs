@@ -43,6 +43,8 @@ pub mod joystick;
 pub mod link;
 pub mod lower_board;
 pub mod serial;
+#[cfg(test)]
+mod test_support;
 
 pub use clock::{Clock, MonotonicClock};
 pub use error::{DeviceError, ErrorKind};
