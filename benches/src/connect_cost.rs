@@ -20,8 +20,13 @@
 //! - `onfault`: `MCL_CURRENT`, then `MCL_FUTURE | MCL_ONFAULT` (what the services use:
 //!   `rt::thread::lock_all_memory`).
 //!
+//! Each mode's result carries how contended the machine was over that mode's measuring process
+//! (steal and CPU outside it and its peers, [`rt::host::Contention`]), printed beside its rows
+//! and stored in the JSON.
+//!
 //! `cargo bench -p apf-benches --bench connect_cost -- [--peers 30] [--cpu 1] [--priority 80]`
 
+use crate::contention;
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use hdrhistogram::Histogram;
@@ -150,6 +155,10 @@ pub struct ModeResult {
     pub missed_ticks: u64,
     /// Ticks run.
     pub ticks: u64,
+    /// How contended the machine was while the mode ran (its measuring process and its peers
+    /// are the measured work); `None` when `/proc` could not be read.
+    #[serde(default)]
+    pub contention: Option<rt::host::Contention>,
 }
 
 /// Entry point of the bench and the binary.
@@ -182,10 +191,15 @@ fn drive(args: &Args) -> Result<()> {
         if let Some(p) = args.priority {
             cmd.args(["--priority", &p.to_string()]);
         }
+        // The mode's window: its measuring process's whole life, peers included (it reaps
+        // them, this process reaps it). Measured here, not in that process, whose pinned
+        // thread would see one core only.
+        let meter = contention::start(&format!("mode {mode}"));
         let out = cmd
             .stderr(Stdio::inherit())
             .output()
             .with_context(|| format!("running mode {mode}"))?;
+        let contention = contention::finish(meter, &format!("mode {mode}"));
         if !out.status.success() {
             bail!(
                 "mode {mode}: the measuring process ended with {}",
@@ -193,11 +207,15 @@ fn drive(args: &Args) -> Result<()> {
             );
         }
         let line = String::from_utf8_lossy(&out.stdout);
-        let r: ModeResult = serde_json::from_str(line.trim())
+        let mut r: ModeResult = serde_json::from_str(line.trim())
             .with_context(|| format!("mode {mode}: reading its result {line:?}"))?;
+        r.contention = contention;
         results.push(r);
     }
     print!("{}", table(&results));
+    if contention::any_contended(results.iter().map(|r| r.contention.as_ref())) {
+        println!("{}", contention::CONTENDED_NOTE);
+    }
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&results)?)
             .with_context(|| format!("writing {}", path.display()))?;
@@ -227,6 +245,11 @@ pub fn table(results: &[ModeResult]) -> String {
         s.push_str(&format!(
             "{:<9} missed ticks: {} of {} (FIFO {})\n",
             r.mode, r.missed_ticks, r.ticks, r.fifo
+        ));
+        s.push_str(&format!(
+            "{:<9} {}\n",
+            r.mode,
+            contention::line(r.contention.as_ref())
         ));
     }
     s
@@ -355,8 +378,10 @@ fn measure(args: &Args, mode: &str, root: &str) -> Result<()> {
         recv_connect: Stats::of(&recv_connect),
         publish_steady: Stats::of(&pub_steady),
         publish_connect: Stats::of(&pub_connect),
-        missed_ticks: lp.overruns(),
+        missed_ticks: lp.missed(),
         ticks: lp.ticks(),
+        // Filled in by the driver, which measures the whole process.
+        contention: None,
     };
     println!("{}", serde_json::to_string(&r)?);
     Ok(())

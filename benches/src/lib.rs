@@ -1,5 +1,6 @@
-//! Benchmarks of the Agile-PF runtime. Each prints p50/p99/p99.9/max and the machine it ran on;
-//! none asserts a time limit (speed is measured here, correctness in the tests).
+//! Benchmarks of the Agile-PF runtime. Each prints p50/p99/p99.9/max, the machine it ran on
+//! and how contended that machine was while each result was measured ([`contention`]); none
+//! asserts a time limit (speed is measured here, correctness in the tests).
 //!
 //! - [`ipc_latency`]: one-way latency between two pinned processes over iceoryx2 (polled and
 //!   event wake-up), a Unix domain socket and UDP loopback, for the real
@@ -17,4 +18,5 @@
 //! ```
 
 pub mod connect_cost;
+pub mod contention;
 pub mod ipc_latency;

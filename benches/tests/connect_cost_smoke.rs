@@ -20,6 +20,7 @@ fn every_peer_is_measured_in_every_mode() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
     assert!(stdout.contains("recv new peer"), "{stdout}");
+    assert!(stdout.contains("contention: steal "), "{stdout}");
 
     let results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
@@ -33,6 +34,19 @@ fn every_peer_is_measured_in_every_mode() {
     for r in results.as_array().unwrap() {
         let mode = r["mode"].as_str().unwrap();
         assert_eq!(r["peers"], PEERS, "{mode}");
+        // The mode's contention figures are there (whether the machine was quiet is not
+        // judged).
+        let c = &r["contention"];
+        for key in ["steal_pct", "outside_cpu_pct", "own_cpu_pct"] {
+            let v = c[key].as_f64();
+            assert!(
+                v.is_some_and(|v| v >= 0.0),
+                "{mode}: contention.{key} = {}",
+                c[key]
+            );
+        }
+        assert!(c["window_s"].as_f64().unwrap() > 0.0, "{mode}: {c}");
+        assert!(c["contended"].is_boolean(), "{mode}: {c}");
         if mode == "unlocked" {
             assert_eq!(r["locked"], false);
         }

@@ -57,6 +57,7 @@ fn every_case_receives_every_measured_sample() {
             0 < p50 && p50 <= p99 && p99 <= max,
             "{name}: {p50} {p99} {max}"
         );
+        assert_contention(&c["contention"], &name);
         seen.push(name);
     }
     for t in ["iox2-poll", "iox2-event", "uds", "udp"] {
@@ -74,6 +75,26 @@ fn every_case_receives_every_measured_sample() {
         stdout.contains("p99.9_us") && stdout.contains("machine:"),
         "{stdout}"
     );
+    assert!(
+        stdout.contains("steal%") && stdout.contains("outside%"),
+        "{stdout}"
+    );
+}
+
+/// A case's contention figures are there and are shares (whether the machine was quiet is
+/// not judged).
+fn assert_contention(c: &serde_json::Value, name: &str) {
+    for key in ["steal_pct", "outside_cpu_pct", "own_cpu_pct"] {
+        let v = c[key].as_f64();
+        assert!(
+            v.is_some_and(|v| (0.0..=100.0).contains(&v)),
+            "{name}: contention.{key} = {}",
+            c[key]
+        );
+    }
+    assert!(c["window_s"].as_f64().unwrap() > 0.0, "{name}: {c}");
+    assert!(c["cores"].as_u64().unwrap() >= 1, "{name}: {c}");
+    assert!(c["contended"].is_boolean(), "{name}: {c}");
 }
 
 #[test]
@@ -102,6 +123,7 @@ fn a_spinning_sender_runs_beside_the_sleeping_one() {
         .map(|c| {
             assert!(c["error"].is_null(), "{c}");
             assert_eq!(c["count"], 100, "{c}");
+            assert_contention(&c["contention"], &c["transport"].to_string());
             (
                 c["transport"].as_str().unwrap().to_string(),
                 c["sender_spin_us"].clone(),

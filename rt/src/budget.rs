@@ -273,6 +273,6 @@ mod tests {
         let v = gate(&budgets, |s| (s == "control_jitter").then_some(&h)).unwrap();
         assert!(v[0].ok, "98 % of wake-ups were 20 µs late: {v:?}");
         assert!(!v[1].ok, "the 300 µs outliers break a max budget: {v:?}");
-        assert_eq!(lp.overruns(), 0);
+        assert_eq!(lp.missed(), 0);
     }
 }

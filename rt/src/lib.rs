@@ -6,11 +6,14 @@
 //!   memory and pre-fault the stack. Each step that the OS refuses degrades to a single clear
 //!   warning and the process keeps running (a laptop without privileges still works).
 //! - [`periodic::PeriodicLoop`]: wake-ups on absolute deadlines (`clock_nanosleep` with
-//!   `TIMER_ABSTIME`), counting overruns and measuring wake-up jitter.
+//!   `TIMER_ABSTIME`), counting missed deadlines by cause (overrun or late wake-up) and
+//!   measuring wake-up jitter.
 //! - [`clock::Clock`]: the monotonic clock, or [`clock::MockClock`] in tests.
 //! - [`latency`]: HDR histograms fed from the real-time thread through a wait-free ring, turned
 //!   into [`shm_types::LatencySnapshot`]s on another thread.
 //! - [`budget`]: a latency budget (stage, percentile, limit) and the gate that judges it.
+//! - [`host`]: the machine a figure was measured on and how contended it was (steal, CPU
+//!   time outside the measured processes).
 //!
 //! What it must never do: allocate, lock or log on the real-time path after start-up.
 //!
@@ -22,11 +25,12 @@
 //! let mut lp = PeriodicLoop::new(clock.clone(), 2_000_000); // 500 Hz
 //! let tick = lp.wait_next();
 //! assert_eq!(tick.deadline_ns, 2_000_000);
-//! assert_eq!(lp.overruns(), 0);
+//! assert_eq!(lp.missed(), 0);
 //! ```
 
 pub mod budget;
 pub mod clock;
+pub mod host;
 pub mod latency;
 pub mod periodic;
 pub mod thread;

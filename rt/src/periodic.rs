@@ -2,7 +2,15 @@
 //!
 //! Deadlines are `start + k·period`, never "now + period", so lateness does not accumulate.
 //! When a wake-up comes so late that whole periods passed, those ticks are counted as missed
-//! (overruns) and the loop realigns to the next deadline still ahead, keeping its phase.
+//! and the loop realigns to the next deadline still ahead, keeping its phase.
+//!
+//! Each miss is put down to one of two causes ([`MissCause`]): an **overrun** (the previous
+//! tick's own work, or something it blocked on, ran past the work budget) or a **late
+//! wake-up** (the work was well inside its budget: the thread was woken or run late by the
+//! scheduler or the host). The loop judges by the [`WorkCost`] the caller reports for each
+//! tick ([`PeriodicLoop::report_work`]; [`crate::thread::WorkMeter`] measures it); without a
+//! report it takes the wall time from the wake-up to the next `wait_next` as the work, which
+//! puts preemption down as an overrun.
 //!
 //! Optionally ([`PeriodicLoop::with_spin_ns`]) the loop sleeps only until shortly before each
 //! deadline and busy-waits the rest, so the work after the deadline starts on a CPU that is
@@ -26,6 +34,44 @@ pub struct Tick {
     /// How long the loop busy-waited before the deadline: 0 without spinning, and 0 when the
     /// early sleep itself woke after the deadline (the spin window was too short).
     pub spun_ns: u64,
+    /// Whose fault the `missed` deadlines were (`None` when none was missed).
+    pub cause: Option<MissCause>,
+}
+
+/// Why deadlines were missed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MissCause {
+    /// The previous tick's own work (CPU time, or time it chose to block) passed the work
+    /// budget: ours to fix.
+    Overrun,
+    /// The previous tick's own work was inside the work budget: the time went to a late
+    /// wake-up or to preemption (another thread, the hypervisor), not to the tick.
+    LateWakeup,
+}
+
+/// What one tick's work cost, from its wake-up to its end.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WorkCost {
+    /// Wall time from the wake-up to the end of the work.
+    pub wall_ns: u64,
+    /// CPU time the thread used in it.
+    pub cpu_ns: u64,
+    /// The thread gave up the CPU of its own accord during the work (a blocking call, a
+    /// lock, a page fault waiting for I/O, a stop signal): the whole wall time is then the
+    /// tick's, since nothing tells waiting on a call from waiting for the CPU afterwards.
+    pub blocked: bool,
+}
+
+impl WorkCost {
+    /// The part of the wall time that was the tick's own: all of it when the thread
+    /// blocked, else its CPU time (preemption by others is not the tick's).
+    pub fn own_ns(&self) -> u64 {
+        if self.blocked {
+            self.wall_ns
+        } else {
+            self.cpu_ns.min(self.wall_ns)
+        }
+    }
 }
 
 /// A loop that wakes every `period_ns` on absolute deadlines.
@@ -35,9 +81,13 @@ pub struct PeriodicLoop<C: Clock> {
     period_ns: u64,
     start_ns: u64,
     next_index: u64,
-    overruns: u64,
+    overrun_misses: u64,
+    late_wakeup_misses: u64,
     ticks: u64,
     spin_ns: u64,
+    work_budget_ns: u64,
+    last_woke_ns: Option<u64>,
+    reported: Option<WorkCost>,
 }
 
 impl<C: Clock> PeriodicLoop<C> {
@@ -56,10 +106,33 @@ impl<C: Clock> PeriodicLoop<C> {
             period_ns,
             start_ns,
             next_index: 1,
-            overruns: 0,
+            overrun_misses: 0,
+            late_wakeup_misses: 0,
             ticks: 0,
             spin_ns: 0,
+            work_budget_ns: period_ns / 2,
+            last_woke_ns: None,
+            reported: None,
         }
+    }
+
+    /// Sets the work budget: a miss after a tick whose own work took longer is an
+    /// [`MissCause::Overrun`], after a shorter one a [`MissCause::LateWakeup`]. The default
+    /// is half the period ("well inside" leaves the other half to wake-up jitter).
+    pub fn with_work_budget_ns(mut self, budget_ns: u64) -> PeriodicLoop<C> {
+        self.work_budget_ns = budget_ns;
+        self
+    }
+
+    /// The work budget ([`PeriodicLoop::with_work_budget_ns`]).
+    pub fn work_budget_ns(&self) -> u64 {
+        self.work_budget_ns
+    }
+
+    /// Reports what the tick just run cost; the next [`PeriodicLoop::wait_next`] judges a
+    /// miss by it. Call once per tick, after its work.
+    pub fn report_work(&mut self, cost: WorkCost) {
+        self.reported = Some(cost);
     }
 
     /// Sleeps only until `spin_ns` before each deadline and busy-waits from there to the
@@ -107,12 +180,28 @@ impl<C: Clock> PeriodicLoop<C> {
         let mut deadline = self.next_deadline_ns();
         let mut missed = 0;
         let mut spun = 0;
+        let mut cause = None;
         if now > deadline {
             // Deadlines in (deadline, now] are passed as well: skip all but the newest.
             let behind = (now - deadline) / self.period_ns;
             missed = behind;
             self.next_index += behind;
             deadline = self.next_deadline_ns();
+            if behind > 0 {
+                let own = match (self.reported, self.last_woke_ns) {
+                    (Some(c), _) => c.own_ns(),
+                    (None, Some(w)) => now.saturating_sub(w),
+                    (None, None) => 0,
+                };
+                let c = if own > self.work_budget_ns {
+                    self.overrun_misses += behind;
+                    MissCause::Overrun
+                } else {
+                    self.late_wakeup_misses += behind;
+                    MissCause::LateWakeup
+                };
+                cause = Some(c);
+            }
         } else if self.spin_ns == 0 {
             self.clock.sleep_until(deadline);
         } else {
@@ -122,7 +211,8 @@ impl<C: Clock> PeriodicLoop<C> {
             self.clock.spin_until(deadline);
         }
         let woke = self.clock.now_ns();
-        self.overruns += missed;
+        self.last_woke_ns = Some(woke);
+        self.reported = None;
         self.ticks += 1;
         let tick = Tick {
             index: self.next_index,
@@ -131,14 +221,25 @@ impl<C: Clock> PeriodicLoop<C> {
             lateness_ns: woke.saturating_sub(deadline),
             missed,
             spun_ns: spun,
+            cause,
         };
         self.next_index += 1;
         tick
     }
 
-    /// Deadlines missed so far.
-    pub fn overruns(&self) -> u64 {
-        self.overruns
+    /// Deadlines missed so far, whatever the cause.
+    pub fn missed(&self) -> u64 {
+        self.overrun_misses + self.late_wakeup_misses
+    }
+
+    /// Deadlines missed so far because a tick's own work ran past the work budget.
+    pub fn overrun_misses(&self) -> u64 {
+        self.overrun_misses
+    }
+
+    /// Deadlines missed so far with the tick's own work inside its budget (late wake-ups).
+    pub fn late_wakeup_misses(&self) -> u64 {
+        self.late_wakeup_misses
     }
 
     /// Ticks run so far.
@@ -166,7 +267,7 @@ mod tests {
             // Work that takes less than a period does not shift the phase.
             c.advance(P / 3);
         }
-        assert_eq!(lp.overruns(), 0);
+        assert_eq!(lp.missed(), 0);
         assert_eq!(lp.ticks(), 5);
     }
 
@@ -198,10 +299,106 @@ mod tests {
         assert_eq!(t.deadline_ns, 8_000_000);
         assert_eq!(t.lateness_ns, 1_500_000);
         assert_eq!(t.index, 4);
+        // No work reported: the wall time since the wake-up (7.5 ms) was the work.
+        assert_eq!(t.cause, Some(MissCause::Overrun));
         let t = lp.wait_next();
         assert_eq!(t.deadline_ns, 10_000_000);
         assert_eq!(t.missed, 0);
-        assert_eq!(lp.overruns(), 2);
+        assert_eq!(t.cause, None);
+        assert_eq!(lp.missed(), 2);
+        assert_eq!(lp.overrun_misses(), 2);
+        assert_eq!(lp.late_wakeup_misses(), 0);
+    }
+
+    #[test]
+    fn a_miss_after_work_inside_its_budget_is_a_late_wakeup() {
+        let c = MockClock::new(0);
+        let mut lp = PeriodicLoop::new(c.clone(), P);
+        assert_eq!(lp.work_budget_ns(), P / 2);
+        lp.wait_next(); // tick 1 at 2 ms
+        // 5.1 ms pass before the next wait, but the thread ran only 80 µs of it: it was
+        // preempted (never blocked).
+        c.advance(5_100_000);
+        lp.report_work(WorkCost {
+            wall_ns: 5_100_000,
+            cpu_ns: 80_000,
+            blocked: false,
+        });
+        let t = lp.wait_next();
+        assert_eq!(t.missed, 1, "4 ms skipped, 6 ms run late");
+        assert_eq!(t.cause, Some(MissCause::LateWakeup));
+        assert_eq!((lp.overrun_misses(), lp.late_wakeup_misses()), (0, 1));
+        // The sleep itself comes back 4.5 ms late, then 60 µs of work: the next deadline
+        // (10 ms) has passed too. Still the host's, not the tick's.
+        c.push_lateness(4_500_000);
+        let t = lp.wait_next();
+        assert_eq!(t.deadline_ns, 8_000_000);
+        c.advance(60_000);
+        lp.report_work(WorkCost {
+            wall_ns: 60_000,
+            cpu_ns: 55_000,
+            blocked: false,
+        });
+        let t = lp.wait_next();
+        assert_eq!(t.missed, 1);
+        assert_eq!(t.cause, Some(MissCause::LateWakeup));
+        assert_eq!((lp.overrun_misses(), lp.late_wakeup_misses()), (0, 2));
+        assert_eq!(lp.missed(), 2);
+    }
+
+    #[test]
+    fn a_miss_after_heavy_or_blocking_work_is_an_overrun() {
+        let c = MockClock::new(0);
+        let mut lp = PeriodicLoop::new(c.clone(), P);
+        lp.wait_next();
+        // 5 ms of CPU: past the 1 ms budget (the 4 ms deadline is skipped).
+        c.advance(5_000_000);
+        lp.report_work(WorkCost {
+            wall_ns: 5_000_000,
+            cpu_ns: 5_000_000,
+            blocked: false,
+        });
+        assert_eq!(lp.wait_next().cause, Some(MissCause::Overrun));
+        // 40 µs of CPU, but the tick blocked in a call for 4 ms: ours too.
+        c.advance(4_040_000);
+        lp.report_work(WorkCost {
+            wall_ns: 4_040_000,
+            cpu_ns: 40_000,
+            blocked: true,
+        });
+        let t = lp.wait_next();
+        assert_eq!(t.cause, Some(MissCause::Overrun));
+        assert_eq!(lp.late_wakeup_misses(), 0);
+        assert_eq!(lp.overrun_misses(), 1 + t.missed);
+        // A report is for one tick only: the next miss without one falls back to wall time.
+        c.advance(100_000);
+        let t = lp.wait_next();
+        assert_eq!(t.missed, 0);
+    }
+
+    #[test]
+    fn own_work_is_cpu_time_unless_the_thread_blocked() {
+        let preempted = WorkCost {
+            wall_ns: 900,
+            cpu_ns: 100,
+            blocked: false,
+        };
+        assert_eq!(preempted.own_ns(), 100);
+        assert_eq!(
+            WorkCost {
+                blocked: true,
+                ..preempted
+            }
+            .own_ns(),
+            900
+        );
+        // CPU time read at a coarser grain than the wall clock never exceeds it.
+        let coarse = WorkCost {
+            wall_ns: 90,
+            cpu_ns: 1000,
+            blocked: false,
+        };
+        assert_eq!(coarse.own_ns(), 90);
     }
 
     #[test]
@@ -221,7 +418,7 @@ mod tests {
         let t = lp.wait_next();
         assert_eq!((t.lateness_ns, t.spun_ns), (30_000, 0));
         assert_eq!(t.deadline_ns, 3 * P, "spinning keeps the phase");
-        assert_eq!(lp.overruns(), 0);
+        assert_eq!(lp.missed(), 0);
     }
 
     #[test]
@@ -245,6 +442,6 @@ mod tests {
         c.advance(P);
         let t = lp.wait_next();
         assert_eq!(t.missed, 0);
-        assert_eq!(lp.overruns(), 0);
+        assert_eq!(lp.missed(), 0);
     }
 }

@@ -235,6 +235,84 @@ pub fn hold_cpu_latency(max_us: u32) -> Result<CpuLatencyGuard, String> {
     Ok(CpuLatencyGuard { _file: f })
 }
 
+/// The calling thread's CPU time and voluntary context switches so far
+/// (`getrusage(RUSAGE_THREAD)`: one system call, no allocation).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ThreadUsage {
+    /// User plus system CPU time.
+    pub cpu_ns: u64,
+    /// Times the thread gave up the CPU of its own accord (blocked).
+    pub voluntary_switches: u64,
+    /// Times it was preempted.
+    pub involuntary_switches: u64,
+}
+
+impl ThreadUsage {
+    /// Reads the calling thread's usage; `None` where the kernel refuses. Two system calls:
+    /// the CPU time from `clock_gettime(CLOCK_THREAD_CPUTIME_ID)`, which includes the running
+    /// slice up to now (getrusage's times lag by up to a scheduler tick), the context
+    /// switches from `getrusage(RUSAGE_THREAD)`.
+    pub fn now() -> Option<ThreadUsage> {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: `ts` is a valid, writable timespec.
+        if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } != 0 {
+            return None;
+        }
+        let mut ru = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+        // SAFETY: `ru` is a valid, writable rusage.
+        let rc = unsafe { libc::getrusage(libc::RUSAGE_THREAD, ru.as_mut_ptr()) };
+        if rc != 0 {
+            return None;
+        }
+        // SAFETY: getrusage succeeded and filled it.
+        let ru = unsafe { ru.assume_init() };
+        Some(ThreadUsage {
+            cpu_ns: ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64,
+            voluntary_switches: ru.ru_nvcsw as u64,
+            involuntary_switches: ru.ru_nivcsw as u64,
+        })
+    }
+}
+
+/// Measures one tick's [`WorkCost`](crate::periodic::WorkCost) on the calling thread: wall
+/// time from [`WorkMeter::begin`] to [`WorkMeter::end`], the thread's CPU time in between and
+/// whether it blocked. Four system calls per tick, no allocation. Where the kernel refuses
+/// `getrusage`, the cost is the wall time, counted as blocked (so a miss reads as an overrun,
+/// never excused).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct WorkMeter {
+    wall_start_ns: u64,
+    usage_start: Option<ThreadUsage>,
+}
+
+impl WorkMeter {
+    /// The tick's work starts (pass the tick's wake-up time).
+    pub fn begin(&mut self, now_ns: u64) {
+        self.wall_start_ns = now_ns;
+        self.usage_start = ThreadUsage::now();
+    }
+
+    /// The tick's work ended at `now_ns`: what it cost.
+    pub fn end(&self, now_ns: u64) -> crate::periodic::WorkCost {
+        let wall_ns = now_ns.saturating_sub(self.wall_start_ns);
+        match (self.usage_start, ThreadUsage::now()) {
+            (Some(a), Some(b)) => crate::periodic::WorkCost {
+                wall_ns,
+                cpu_ns: b.cpu_ns.saturating_sub(a.cpu_ns),
+                blocked: b.voluntary_switches > a.voluntary_switches,
+            },
+            _ => crate::periodic::WorkCost {
+                wall_ns,
+                cpu_ns: wall_ns,
+                blocked: true,
+            },
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -317,5 +395,34 @@ mod tests {
     fn an_invalid_priority_is_refused_with_a_message() {
         let e = set_fifo_priority(200).unwrap_err();
         assert!(e.contains("200"), "{e}");
+    }
+
+    #[test]
+    fn the_work_meter_tells_computing_from_blocking() {
+        use crate::periodic::WorkCost;
+        let now = shm_types::monotonic_ns;
+        let mut m = WorkMeter::default();
+        // 30 ms of computing: CPU time close to the wall time, no blocking.
+        m.begin(now());
+        let t = std::time::Instant::now();
+        let mut x = 1u64;
+        while t.elapsed().as_millis() < 30 {
+            x = std::hint::black_box(x.wrapping_mul(3));
+        }
+        let busy: WorkCost = m.end(now());
+        assert!(
+            !busy.blocked,
+            "a compute loop makes no blocking call: {busy:?}"
+        );
+        assert!(busy.wall_ns >= 30_000_000, "{busy:?}");
+        // On a loaded machine this thread may be preempted, so only a share is judged.
+        assert!(busy.cpu_ns > 0, "{busy:?}");
+        // 30 ms asleep: blocked, almost no CPU.
+        m.begin(now());
+        std::thread::sleep(std::time::Duration::from_millis(30));
+        let slept = m.end(now());
+        assert!(slept.blocked, "{slept:?}");
+        assert!(slept.cpu_ns < slept.wall_ns, "{slept:?}");
+        assert_eq!(slept.own_ns(), slept.wall_ns);
     }
 }

@@ -517,8 +517,15 @@ pub struct ControlStatus {
     pub state_since_ns: u64,
     /// Control ticks so far.
     pub ticks: u64,
-    /// Ticks whose deadline passed before the loop ran them.
+    /// Ticks whose deadline passed before the loop ran them (`overrun_ticks +
+    /// late_wakeup_ticks`).
     pub missed_ticks: u64,
+    /// Missed ticks whose previous tick's own work (CPU time, or time it blocked) ran past the
+    /// work budget: control's own fault.
+    pub overrun_ticks: u64,
+    /// Missed ticks after a tick whose own work was inside its budget: the thread was woken
+    /// or run late (the scheduler, the host).
+    pub late_wakeup_ticks: u64,
     /// Actions dropped as stale.
     pub stale_actions: u64,
     /// Actions dropped as invalid.
@@ -576,7 +583,7 @@ impl StateReason {
             .unwrap_or(StateReason::None)
     }
 }
-assert_size!(ControlStatus, 32 + 16 + 48);
+assert_size!(ControlStatus, 32 + 16 + 64);
 
 // --- Latency ---------------------------------------------------------------------------------
 

@@ -18,6 +18,10 @@
 //! The polled receiver stays SCHED_OTHER unless `--fifo-poll` is given, because a thread
 //! spinning at RT priority on a 2-core machine is throttled by the kernel
 //! (`sched_rt_runtime_us`), which shows up as lost or multi-millisecond samples.
+//!
+//! Contention: every case records how contended the machine was while it ran (steal, and CPU
+//! used outside this process and its sender, [`rt::host::Contention`]); the table shows it
+//! per row and the JSON stores it per case.
 
 pub mod message;
 pub mod report;
@@ -286,7 +290,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
             p.name()
         );
         let started = monotonic_ns();
-        let r = run_case(args, idx, t, p, spin_us);
+        // The case's window: its receiving thread and its sender, reaped inside run_case.
+        let meter = crate::contention::start(&format!("case {}", t.name()));
+        let mut r = run_case(args, idx, t, p, spin_us);
+        r.contention = crate::contention::finish(meter, &format!("case {}", t.name()));
         eprintln!(
             "{:.1} s{}",
             (monotonic_ns() - started) as f64 / 1e9,
@@ -301,7 +308,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
     print!("{}", report::table(&results));
     println!(
         "latency = receive time (payload in the receiver's memory) - send time (stamped just \
-         before the send call), CLOCK_MONOTONIC; sender/receiver = core and policy granted"
+         before the send call), CLOCK_MONOTONIC; sender/receiver = core and policy granted; \
+         steal%/outside% = CPU stolen by the hypervisor / used outside the case's two \
+         processes, % of all {} cores over the case",
+        machine.logical_cpus
     );
     let mut warned = std::collections::BTreeSet::new();
     for r in &results {
@@ -334,6 +344,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     for g in report::goal_lines(&results) {
         println!("{g}");
+    }
+    if crate::contention::any_contended(results.iter().map(|r| r.contention.as_ref())) {
+        println!("{}", crate::contention::CONTENDED_NOTE);
     }
     if let Some(path) = &args.json {
         let report = Report {
@@ -621,7 +634,7 @@ fn peer(args: &PeerArgs) -> Result<()> {
         grant: Grant::from_outcome(&outcome, args.priority.is_some()),
         sent: total,
         send_errors,
-        overruns: lp.overruns(),
+        overruns: lp.missed(),
         spin_late,
         send_call_p50_ns: send_call.value_at_quantile(0.5),
         send_call_p99_ns: send_call.value_at_quantile(0.99),

@@ -1,7 +1,11 @@
 //! The machine description, the results table and the JSON file.
 
 use super::transport::{PayloadKind, Transport};
+use crate::contention;
 use serde::{Deserialize, Serialize};
+
+/// The machine the run happened on (the description every report and benchmark shares).
+pub use rt::host::Machine;
 
 /// What the kernel granted one process of a case.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -103,6 +107,9 @@ pub struct CaseResult {
     pub sender: PeerReport,
     /// Why the case did not complete, if it did not.
     pub error: Option<String>,
+    /// How contended the machine was while this case ran (receiver, sender and everything
+    /// between them are the measured work); `None` when `/proc` could not be read.
+    pub contention: Option<rt::host::Contention>,
 }
 
 impl CaseResult {
@@ -135,6 +142,7 @@ impl CaseResult {
             receiver: Grant::default(),
             sender: PeerReport::default(),
             error: None,
+            contention: None,
         }
     }
 
@@ -174,53 +182,6 @@ pub fn fill_ratios(results: &mut [CaseResult]) {
             .find(|(p, spin, _)| *p == r.payload && *spin == r.sender_spin_us)
             .filter(|_| r.count > 0)
             .map(|(_, _, b)| r.p99_ns as f64 / *b as f64);
-    }
-}
-
-/// The machine the run happened on.
-#[derive(Debug, Clone, Serialize)]
-pub struct Machine {
-    /// `model name` from /proc/cpuinfo.
-    pub cpu_model: String,
-    /// Logical CPUs online.
-    pub logical_cpus: usize,
-    /// Kernel release.
-    pub kernel: String,
-    /// Current clocksource (tsc is read in user space; others may need a syscall).
-    pub clocksource: String,
-    /// `/proc/sys/kernel/sched_rt_runtime_us` (950000 = RT throttling at 95 %).
-    pub sched_rt_runtime_us: String,
-    /// `/proc/loadavg` when the run started (other work on the machine shows here).
-    pub loadavg_at_start: String,
-}
-
-fn read_trim(path: &str) -> String {
-    std::fs::read_to_string(path)
-        .map(|s| s.trim().to_string())
-        .unwrap_or_else(|_| "unknown".to_string())
-}
-
-impl Machine {
-    /// Reads /proc and /sys.
-    pub fn describe() -> Machine {
-        let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-        let cpu_model = cpuinfo
-            .lines()
-            .find_map(|l| {
-                let (k, v) = l.split_once(':')?;
-                (k.trim() == "model name").then(|| v.trim().to_string())
-            })
-            .unwrap_or_else(|| "unknown".to_string());
-        Machine {
-            cpu_model,
-            logical_cpus: std::thread::available_parallelism().map_or(0, |n| n.get()),
-            kernel: read_trim("/proc/sys/kernel/osrelease"),
-            clocksource: read_trim(
-                "/sys/devices/system/clocksource/clocksource0/current_clocksource",
-            ),
-            sched_rt_runtime_us: read_trim("/proc/sys/kernel/sched_rt_runtime_us"),
-            loadavg_at_start: read_trim("/proc/loadavg"),
-        }
     }
 }
 
@@ -279,10 +240,14 @@ pub fn table(results: &[CaseResult]) -> String {
         "send_p50/p99_us",
         "sender",
         "receiver",
+        contention::HEADERS[0],
+        contention::HEADERS[1],
+        contention::HEADERS[2],
     ];
-    let rows: Vec<[String; 12]> = results
+    let rows: Vec<[String; 15]> = results
         .iter()
         .map(|r| {
+            let [steal, outside, verdict] = contention::cells(r.contention.as_ref());
             [
                 case_name(r.transport, r.sender_spin_us),
                 format!("{}({}B)", r.payload.name(), r.payload_bytes),
@@ -301,6 +266,9 @@ pub fn table(results: &[CaseResult]) -> String {
                 ),
                 r.sender.grant.short(),
                 r.receiver.short(),
+                steal,
+                outside,
+                verdict,
             ]
         })
         .collect();
@@ -314,7 +282,7 @@ pub fn table(results: &[CaseResult]) -> String {
     let line = |cells: &[&str], out: &mut String| {
         for (i, (c, w)) in cells.iter().zip(widths).enumerate() {
             // Text columns left-aligned, numbers right-aligned.
-            if !(2..10).contains(&i) {
+            if !(2..10).contains(&i) && !(12..14).contains(&i) {
                 out.push_str(&format!("{c:<w$}"));
             } else {
                 out.push_str(&format!("{c:>w$}"));
@@ -478,6 +446,35 @@ mod tests {
             t.contains("iox2-poll+spin50") && t.contains("uds+spin50"),
             "{t}"
         );
+    }
+
+    #[test]
+    fn each_row_shows_its_own_contention() {
+        let mut rs = vec![
+            case(Transport::Iox2Poll, PayloadKind::JointState, &[2_000; 100]),
+            case(Transport::Uds, PayloadKind::JointState, &[30_000; 100]),
+        ];
+        let busy = rt::host::CpuTimes {
+            user: 300,
+            idle: 670,
+            steal: 30,
+            ..Default::default()
+        };
+        rs[1].contention = Some(rt::host::Contention::between(
+            &rt::host::CpuTimes::default(),
+            &busy,
+            100,
+            1.0,
+        ));
+        let t = table(&rs);
+        let lines: Vec<&str> = t.lines().collect();
+        assert!(
+            lines[0].contains("steal%") && lines[0].contains("outside%"),
+            "{t}"
+        );
+        assert!(lines[1].trim_end().ends_with("unknown"), "{t}");
+        assert!(lines[2].trim_end().ends_with("CONTENDED"), "{t}");
+        assert!(lines[2].contains(" 20.0 "), "{t}");
     }
 
     #[test]

@@ -54,6 +54,42 @@ pub struct Args {
     /// Excitation mode: ramp from the stand pose to the trajectory's start over this long, s.
     #[arg(long, default_value_t = 2.0)]
     pub excite_ramp_s: f64,
+    /// Fault injection, for tests: `EVERY:MICROS` makes every EVERY-th tick busy-wait MICROS
+    /// µs after it has sent its command and published its status, so the next deadlines pass
+    /// through the tick's own fault (they count as overruns, `control_status.overrun_ticks`).
+    /// The commands themselves are unchanged.
+    #[arg(long, value_parser = parse_injection)]
+    pub inject_overrun: Option<OverrunInjection>,
+}
+
+/// `--inject-overrun EVERY:MICROS`: a deliberately slow tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OverrunInjection {
+    /// Every this many ticks (>= 1).
+    pub every_ticks: u64,
+    /// Busy-wait this long, µs (1..=1 000 000).
+    pub busy_us: u64,
+}
+
+fn parse_injection(s: &str) -> Result<OverrunInjection, String> {
+    let (every, us) = s
+        .split_once(':')
+        .ok_or_else(|| format!("'{s}': expected EVERY:MICROS, e.g. 500:5000"))?;
+    let every_ticks: u64 = every
+        .parse()
+        .map_err(|_| format!("'{every}' is not a tick count"))?;
+    let busy_us: u64 = us
+        .parse()
+        .map_err(|_| format!("'{us}' is not a number of microseconds"))?;
+    if every_ticks == 0 || busy_us == 0 || busy_us > 1_000_000 {
+        return Err(format!(
+            "'{s}': EVERY must be >= 1 and MICROS within 1..=1000000"
+        ));
+    }
+    Ok(OverrunInjection {
+        every_ticks,
+        busy_us,
+    })
 }
 
 /// Why a command did not reach the actuators (small and `Copy`: it is made on the hot path).
@@ -167,11 +203,27 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
             );
             let wait = Duration::from_secs_f64(args.board_wait_s);
             let actuators = crate::board::BoardActuators::open(&bus, path, wait)?;
-            run(cfg, &bus, actuators, stop, args.duration, excite)
+            run(
+                cfg,
+                &bus,
+                actuators,
+                stop,
+                args.duration,
+                excite,
+                args.inject_overrun,
+            )
         }
         None => {
             let actuators = ShmActuators::open(&bus)?;
-            run(cfg, &bus, actuators, stop, args.duration, excite)
+            run(
+                cfg,
+                &bus,
+                actuators,
+                stop,
+                args.duration,
+                excite,
+                args.inject_overrun,
+            )
         }
     }
 }
@@ -211,7 +263,8 @@ pub mod stages {
 }
 
 /// Runs the loop until `stop` (then damping for a moment) or `duration`. With `excite`, the
-/// trajectory player stands in for the policy (see [`crate::excite`]).
+/// trajectory player stands in for the policy (see [`crate::excite`]); with `inject`, some
+/// ticks are made slow on purpose (see [`Args::inject_overrun`]).
 pub fn run<A: Actuators>(
     cfg: ControlConfig,
     bus: &Bus,
@@ -219,6 +272,7 @@ pub fn run<A: Actuators>(
     stop: Arc<AtomicBool>,
     duration: Option<f64>,
     mut excite: Option<crate::excite::Player>,
+    inject: Option<OverrunInjection>,
 ) -> anyhow::Result<()> {
     let imu = bus.imu()?.subscriber(1)?;
     let joystick = bus.joystick()?.subscriber(1)?;
@@ -279,23 +333,33 @@ pub fn run<A: Actuators>(
 
     let _ = status_pub.publish(status, now);
 
-    let mut last_work_ns = 0u64;
+    let mut last_work = rt::periodic::WorkCost::default();
     // Where the previous tick's time went, for the missed-tick warning (see `TickPhases`).
     let mut last_phases = TickPhases::default();
     let mut phases = TickPhases::default();
+    let mut meter = rt::thread::WorkMeter::default();
     loop {
         let tick = lp.wait_next();
         rec_jitter.record(tick.lateness_ns);
         let now = tick.woke_ns;
-        if tick.missed > 0 {
+        meter.begin(now);
+        if let Some(cause) = tick.cause {
             // Off the hot path only when it happens; says where to look.
             tracing::warn!(
-                "missed {} tick(s) before tick {} ({:.3} s after start): the previous tick's \
-                 work took {} µs ({}), this wake-up came {} µs after its deadline",
+                "missed {} tick(s) before tick {} ({:.3} s after start), {}: the previous \
+                 tick's work took {} µs wall, {} µs CPU{} ({}), this wake-up came {} µs after \
+                 its deadline",
                 tick.missed,
                 tick.index,
                 now.saturating_sub(start) as f64 / 1e9,
-                last_work_ns / 1_000,
+                match cause {
+                    rt::periodic::MissCause::Overrun => "an overrun (the tick's own work)",
+                    rt::periodic::MissCause::LateWakeup =>
+                        "a late wake-up (the tick's work was inside its budget)",
+                },
+                last_work.wall_ns / 1_000,
+                last_work.cpu_ns / 1_000,
+                if last_work.blocked { ", blocked" } else { "" },
                 last_phases,
                 tick.lateness_ns / 1_000
             );
@@ -401,13 +465,24 @@ pub fn run<A: Actuators>(
         status.active_policy_id = last_policy;
         status.state_since_ns = machine.since_ns();
         status.ticks = lp.ticks();
-        status.missed_ticks = lp.overruns();
+        status.missed_ticks = lp.missed();
+        status.overrun_ticks = lp.overrun_misses();
+        status.late_wakeup_ticks = lp.late_wakeup_misses();
         status.stale_actions = c.stale_actions + c.too_old_actions;
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = swaps;
         let _ = status_pub.publish(status, now);
         phases.mark(Phase::Status);
-        last_work_ns = clock_now().saturating_sub(now);
+        if let Some(inj) = inject
+            && tick.index.is_multiple_of(inj.every_ticks)
+        {
+            let until = clock_now() + inj.busy_us * 1_000;
+            while clock_now() < until {
+                core::hint::spin_loop();
+            }
+        }
+        last_work = meter.end(clock_now());
+        lp.report_work(last_work);
         last_phases = phases;
 
         // After a stop request, keep damping for 100 ms so the motors are safe, then leave.

@@ -9,11 +9,16 @@
 //! at least 5× faster than TorchScript. The verdicts are printed, not asserted: speed is a
 //! benchmark, not a test. The TorchScript column needs `tools/scripts/setup.sh --with-torch`;
 //! without it the column says why it is missing.
+//!
+//! Every row also shows how contended the machine was while it was measured (steal, and CPU
+//! used outside this process and its TorchScript child: `steal%`, `outside%`,
+//! [`rt::host::Contention`]); a run with a contended row says so at the end.
 
 use inference::backend::{BackendKind, KERNEL_ENV, Kernel, onnxruntime_library};
 use inference::config::{LoadedConfig, PartRef, PolicyConfig};
 use inference::observation::SensorFrame;
 use inference::policy::Policy;
+use rt::host::{Contention, ContentionMeter, Machine};
 use rt::latency::new_histogram;
 use serde_json::json;
 use shm_types::monotonic_ns;
@@ -180,18 +185,26 @@ fn bench_torchscript(loaded: &LoadedConfig, iterations: usize) -> Result<Percent
     Ok(percentiles(samples))
 }
 
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let n = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{cpu}, {n} CPUs")
+/// Runs `f` inside a contention window (this process and the children it reaps); the
+/// figures are `None`, after a warning, when `/proc` cannot be read.
+fn measured<T>(f: impl FnOnce() -> T) -> (T, Option<Contention>) {
+    let warn = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
+    let meter = ContentionMeter::start().map_err(warn).ok();
+    let out = f();
+    (out, meter.and_then(|m| m.finish().map_err(warn).ok()))
+}
+
+/// The `steal%`, `outside%` and verdict cells of a row.
+fn contention_cells(c: Option<&Contention>) -> String {
+    match c {
+        Some(c) => format!(
+            "{:>6.1} {:>8.1}  {}",
+            c.steal_pct,
+            c.outside_cpu_pct,
+            c.verdict()
+        ),
+        None => format!("{:>6} {:>8}  unknown", "-", "-"),
+    }
 }
 
 fn vendor_config() -> Option<PathBuf> {
@@ -213,13 +226,14 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .and_then(|v| v.parse().ok())
         .unwrap_or(20_000usize);
-    println!(
-        "inference_latency: {iterations} steps per row on {}",
-        machine()
-    );
+    let machine = Machine::describe();
+    println!("inference_latency: {iterations} steps per row on {machine}");
     println!(
         "rows: one policy step (observation + all models + action) on one thread; TorchScript: \
-         the models only (torch.jit, 1 thread, from Python)"
+         the models only (torch.jit, 1 thread, from Python); steal%/outside%: CPU stolen by the \
+         hypervisor / used outside this process (and TorchScript's), % of all {} cores over \
+         the row",
+        machine.logical_cpus
     );
     let agile = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/agile_pf.toml");
     let mut cases = vec![("agile-pf (untrained) encoder+actor", agile, true)];
@@ -227,29 +241,39 @@ fn main() {
         cases.push(("limx tron1a encoder+policy", v, false));
     }
     let mut verdicts: Vec<String> = Vec::new();
+    let mut contended = false;
     for (name, config, judged) in &cases {
         let loaded = PolicyConfig::load(config).expect("shipped config loads");
         println!("\n{name} ({})", config.display());
         println!(
-            "  {:<12} {:>10} {:>10} {:>10} {:>10}  {:>14}",
-            "backend", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "vs TorchScript"
+            "  {:<12} {:>10} {:>10} {:>10} {:>10}  {:>14}  {:>6} {:>8}  machine",
+            "backend",
+            "p50 µs",
+            "p99 µs",
+            "p99.9 µs",
+            "max µs",
+            "vs TorchScript",
+            "steal%",
+            "outside%"
         );
-        let torch = bench_torchscript(&loaded, iterations);
-        let row = |label: &str, p: &Percentiles, vs: &str| {
+        let (torch, torch_contention) = measured(|| bench_torchscript(&loaded, iterations));
+        let mut row = |label: &str, p: &Percentiles, vs: &str, c: Option<Contention>| {
+            contended |= c.is_some_and(|c| c.contended);
             println!(
-                "  {label:<12} {:>10.1} {:>10.1} {:>10.1} {:>10.1}  {vs:>14}",
+                "  {label:<12} {:>10.1} {:>10.1} {:>10.1} {:>10.1}  {vs:>14}  {}",
                 us(p.p50),
                 us(p.p99),
                 us(p.p999),
-                us(p.max)
+                us(p.max),
+                contention_cells(c.as_ref())
             );
         };
         for kind in BackendKind::ALL {
-            match bench_rust(config, kind, iterations) {
-                Ok(p) => {
+            match measured(|| bench_rust(config, kind, iterations)) {
+                (Ok(p), c) => {
                     let speedup = torch.as_ref().ok().map(|t| t.p50 as f64 / p.p50 as f64);
                     let vs = speedup.map_or("n/a".to_string(), |s| format!("{s:.1}x faster"));
-                    row(kind.name(), &p, &vs);
+                    row(kind.name(), &p, &vs, c);
                     if *judged {
                         let p99_ok = p.p99 <= GOAL_P99_NS;
                         let speed_ok = speedup.is_some_and(|s| s >= GOAL_SPEEDUP);
@@ -278,7 +302,7 @@ fn main() {
                         );
                     }
                 }
-                Err(e) => println!("  {:<12} cannot run: {e}", kind.name()),
+                (Err(e), _) => println!("  {:<12} cannot run: {e}", kind.name()),
             }
         }
         // The portable mlp kernel too, where the CPU check picks AVX2: what a CPU without
@@ -287,7 +311,7 @@ fn main() {
             // SAFETY: this thread is the only one (TorchScript ran in a child process that
             // has exited); the variable is removed again before anything else runs.
             unsafe { std::env::set_var(KERNEL_ENV, Kernel::Portable.name()) };
-            let portable = bench_rust(config, BackendKind::Mlp, iterations);
+            let (portable, c) = measured(|| bench_rust(config, BackendKind::Mlp, iterations));
             // SAFETY: as above.
             unsafe { std::env::remove_var(KERNEL_ENV) };
             match portable {
@@ -295,13 +319,13 @@ fn main() {
                     let vs = torch.as_ref().ok().map_or("n/a".to_string(), |t| {
                         format!("{:.1}x faster", t.p50 as f64 / p.p50 as f64)
                     });
-                    row("mlp-portable", &p, &vs);
+                    row("mlp-portable", &p, &vs, c);
                 }
                 Err(e) => println!("  {:<12} cannot run: {e}", "mlp-portable"),
             }
         }
         match &torch {
-            Ok(p) => row("torchscript", p, "baseline"),
+            Ok(p) => row("torchscript", p, "baseline", torch_contention),
             Err(e) => println!("  {:<12} not measured: {e}", "torchscript"),
         }
     }
@@ -313,4 +337,10 @@ fn main() {
         GOAL_P99_NS / 1000,
         verdicts.join("; ")
     );
+    if contended {
+        println!(
+            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
+             compare against the baseline of the same run only"
+        );
+    }
 }

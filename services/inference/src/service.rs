@@ -351,7 +351,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         policy_id,
         backend: policy.backend(),
         ticks: counts.ticks,
-        overruns: lp.overruns(),
+        overruns: lp.missed(),
         stale_ticks: counts.stale_ticks,
         published: counts.published,
         publish_errors: counts.publish_errors,

@@ -4,13 +4,15 @@
 //! seconds. Prints the logger's CPU use (from /proc/<pid>/stat: the whole run, and per-second
 //! p50/p99/max), bytes per minute on disk against the uncompressed JSON it wrote (the
 //! baseline: what the same messages cost without zstd), the publisher's own CPU for scale, and
-//! the drops the logger counted.
+//! the drops the logger counted, and how contended the machine was over the publishing window
+//! (steal, and CPU used outside this process and the logger, [`rt::host::Contention`]).
 //!
 //! `cargo bench -p logger --bench logger_load [-- --seconds N] [--zstd-level L]`
 
 #[path = "../tests/common/traffic.rs"]
 mod traffic;
 
+use rt::host::{ContentionMeter, Machine};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -84,6 +86,12 @@ fn main() {
             per_s
         })
     };
+    // The measured window is the publishing; the logger is a live child then (not yet
+    // reaped), so its CPU over the window is added to the measured work by hand.
+    let no_figures = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
+    let logger_ticks = || rt::host::process_cpu_ticks(Some(child.id()), false);
+    let meter = ContentionMeter::start().map_err(no_figures).ok();
+    let logger_ticks_before = logger_ticks().map_err(no_figures).ok();
     let self_before = cpu_s("self");
     let logger_before = cpu_s(&pid);
     let t0 = Instant::now();
@@ -91,6 +99,13 @@ fn main() {
     let wall = t0.elapsed().as_secs_f64();
     let logger_cpu = cpu_s(&pid) - logger_before;
     let self_cpu = cpu_s("self") - self_before;
+    let contention = match (meter, logger_ticks_before) {
+        (Some(m), Some(before)) => logger_ticks()
+            .and_then(|after| m.finish_with(after.saturating_sub(before)))
+            .map_err(no_figures)
+            .ok(),
+        _ => None,
+    };
     let mut per_s = sampler.join().expect("sampler");
     std::thread::sleep(Duration::from_millis(100));
     // SAFETY: kill(2) on our own child.
@@ -108,18 +123,9 @@ fn main() {
     let total_published: u64 = published.iter().sum();
     per_s.sort_by(f64::total_cmp);
     let per_min = |b: u64| b as f64 / wall * 60.0 / 1e6;
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_default();
     println!(
-        "logger_load: {seconds} s of full-rate traffic on {cpu}, {} CPUs, zstd level {}",
-        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        "logger_load: {seconds} s of full-rate traffic on {}, zstd level {}",
+        Machine::describe(),
         if level == 0 {
             "default (3)".into()
         } else {
@@ -163,4 +169,14 @@ fn main() {
         r.complete,
         r.drops.map_or("unknown".into(), |d| d.to_string())
     );
+    match &contention {
+        Some(c) => println!("  contention: {c}"),
+        None => println!("  contention: unknown (/proc/stat unreadable)"),
+    }
+    if contention.is_some_and(|c| c.contended) {
+        println!(
+            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
+             compare against the baseline of the same run only"
+        );
+    }
 }

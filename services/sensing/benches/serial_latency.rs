@@ -12,6 +12,9 @@
 //! like the driver opens a device (raw, blocking read with a timeout), no decoder, no shared
 //! memory: the kernel's pty write → read latency on this machine right now.
 //!
+//! Each path also records how contended the machine was while it ran (steal, and CPU used
+//! outside this process and apf-sensing, [`rt::host::Contention`]), printed under the table.
+//!
 //! `cargo bench -p sensing --bench serial_latency -- [--frames N] [--cpu C] [--priority P]`
 //! (`--cpu`/`--priority` go to apf-sensing's IMU thread).
 
@@ -19,6 +22,7 @@ use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
 use devices::serial::{TTYPort, open_serial, pty_pair};
 use hdrhistogram::Histogram;
 use rt::clock::MonotonicClock;
+use rt::host::{Contention, ContentionMeter, Machine};
 use rt::periodic::PeriodicLoop;
 use serialport::SerialPort as _;
 use shm_types::{Bus, monotonic_ns};
@@ -53,6 +57,20 @@ pub struct Results {
     pub received: Histogram<u64>,
     /// Frames written but never received on the sensing path.
     pub missing: usize,
+    /// How contended the machine was during the baseline (`None`: `/proc` unreadable).
+    pub baseline_contention: Option<Contention>,
+    /// How contended the machine was during the sensing path, apf-sensing's start to its
+    /// exit (`None`: `/proc` unreadable).
+    pub sensing_contention: Option<Contention>,
+}
+
+/// Runs `f` inside a contention window (this process and the children it reaps); the
+/// figures are `None`, after a warning, when `/proc` cannot be read.
+fn measured<T>(f: impl FnOnce() -> T) -> (T, Option<Contention>) {
+    let warn = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
+    let meter = ContentionMeter::start().map_err(warn).ok();
+    let out = f();
+    (out, meter.and_then(|m| m.finish().map_err(warn).ok()))
 }
 
 const PERIOD_NS: u64 = 2_000_000;
@@ -223,14 +241,18 @@ fn sensing_path(
 
 /// Runs the baseline, then the sensing path, with the apf-sensing binary at `binary`.
 pub fn run(opts: &Options, binary: &str) -> Results {
-    let pty_baseline = baseline(opts.frames);
-    let (arrival, published, received, missing) = sensing_path(opts, binary);
+    let (pty_baseline, baseline_contention) = measured(|| baseline(opts.frames));
+    // apf-sensing is started and reaped inside, so the window holds its whole life.
+    let ((arrival, published, received, missing), sensing_contention) =
+        measured(|| sensing_path(opts, binary));
     Results {
         pty_baseline,
         arrival,
         published,
         received,
         missing,
+        baseline_contention,
+        sensing_contention,
     }
 }
 
@@ -247,7 +269,7 @@ pub fn report(opts: &Options, r: &Results) -> String {
         opts.frames,
         opts.cpu,
         opts.priority,
-        machine(),
+        Machine::describe(),
         "stage (from the device's write)",
         "count",
         "p50 µs",
@@ -272,22 +294,24 @@ pub fn report(opts: &Options, r: &Results) -> String {
         );
     }
     out += &format!("frames lost on the sensing path: {}\n", r.missing);
+    for (path, c) in [
+        ("baseline", &r.baseline_contention),
+        ("sensing path", &r.sensing_contention),
+    ] {
+        out += &match c {
+            Some(c) => format!("contention ({path}): {c}\n"),
+            None => format!("contention ({path}): unknown (/proc/stat unreadable)\n"),
+        };
+    }
+    if [&r.baseline_contention, &r.sensing_contention]
+        .into_iter()
+        .flatten()
+        .any(|c| c.contended)
+    {
+        out += "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
+                compare against the baseline of the same run only\n";
+    }
     out
-}
-
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
-    format!("{cpu}, {cores} cores, Linux {}", kernel.trim())
 }
 
 fn parse_args() -> Options {

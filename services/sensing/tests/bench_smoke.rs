@@ -20,9 +20,20 @@ fn the_serial_latency_bench_runs_and_accounts_for_every_frame() {
     // Each later stamp is taken after the earlier one, so the distributions are ordered.
     assert!(r.arrival.min() <= r.published.min());
     assert!(r.published.max() <= r.received.max());
+    // Both paths carry their contention figures (whether the machine was quiet is not judged).
+    for c in [&r.baseline_contention, &r.sensing_contention] {
+        let c = c.expect("contention figures (/proc/stat readable)");
+        assert!(c.steal_pct >= 0.0 && c.outside_cpu_pct >= 0.0, "{c:?}");
+        assert!(c.window_s > 0.0, "{c:?}");
+    }
     let text = bench::report(&opts, &r);
     assert!(
         text.contains("p99.9") && text.contains("baseline"),
+        "{text}"
+    );
+    assert!(
+        text.contains("contention (baseline): steal ")
+            && text.contains("contention (sensing path): steal "),
         "{text}"
     );
     println!("{text}");

@@ -449,7 +449,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     tracing::info!(
         "apf-sim: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback ({} heartbeats), {} timeouts, {} joint commands ignored (dead motor), rx crc {} framing {}",
         robot.time_s(),
-        lp.overruns(),
+        lp.missed(),
         imu_frames,
         imu_silenced,
         b.commands,

@@ -736,12 +736,12 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     // Teardown at normal priority (rt::thread::leave_real_time).
     let _ = rt::thread::leave_real_time();
 
-    let summary = script.summary(&robot, lp.overruns());
+    let summary = script.summary(&robot, lp.missed());
     let b = board.stats();
     tracing::info!(
         "apf-sim-mujoco: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback, {} timeouts",
         robot.time_s(),
-        lp.overruns(),
+        lp.missed(),
         imu_frames,
         imu_silenced,
         b.commands,

@@ -13,7 +13,14 @@
 //! Each case is a real `apf up` of the built-in manifest for S seconds (default 10); the numbers
 //! come from its report. Goal on this machine (issue 5): action delay p99 ≤ 3 ms, control
 //! jitter p99 ≤ 100 µs under load.
+//!
+//! Each case also records how contended the machine was over it (steal, and CPU used outside
+//! this process, its hog threads and its `apf up` with the whole set: `steal%`, `outside%`,
+//! [`rt::host::Contention`]); the JSON carries it per case as `contention`, beside the `apf up`
+//! report's own (`report.contention`: over the set's run only, and with the hog counted as
+//! outside work, so a hog case reads as contended there).
 
+use rt::host::{Contention, ContentionMeter, Machine};
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
@@ -107,6 +114,19 @@ fn hog(cpu: usize, stop: Arc<AtomicBool>) -> Vec<std::thread::JoinHandle<()>> {
         .collect()
 }
 
+/// The `steal%`, `outside%` and verdict cells of a row.
+fn contention_cells(c: Option<&Contention>) -> String {
+    match c {
+        Some(c) => format!(
+            "{:>6.1} {:>8.1}  {}",
+            c.steal_pct,
+            c.outside_cpu_pct,
+            c.verdict()
+        ),
+        None => format!("{:>6} {:>8}  unknown", "-", "-"),
+    }
+}
+
 fn stage(r: &Value, name: &str, key: &str) -> f64 {
     r["stages"][name][key].as_f64().unwrap_or(f64::NAN) / 1e3
 }
@@ -172,13 +192,13 @@ fn main() {
             Err(e) => format!("cannot be opened ({e}): control warns and holds nothing"),
         }
     );
-    println!(
-        "load average at start: {}",
-        std::fs::read_to_string("/proc/loadavg")
-            .unwrap_or_default()
-            .trim()
-    );
+    let machine = Machine::describe();
+    println!("machine: {machine}");
+    println!("load average at start: {}", machine.loadavg_at_start);
+    let no_figures = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
     for (k, c) in cases.iter().enumerate() {
+        // The case's window: its hogs and its `apf up` (reaped by `status()`), whole.
+        let meter = ContentionMeter::start().map_err(no_figures).ok();
         let stop = Arc::new(AtomicBool::new(false));
         let hogs = c
             .hog_cpu
@@ -209,6 +229,7 @@ fn main() {
         for h in hogs {
             let _ = h.join();
         }
+        let contention = meter.and_then(|m| m.finish().map_err(no_figures).ok());
         std::thread::sleep(Duration::from_millis(300));
         let text = match std::fs::read_to_string(&report) {
             Ok(t) => t,
@@ -218,11 +239,11 @@ fn main() {
             }
         };
         let r: Value = serde_json::from_str(&text).unwrap();
-        results.push((c, r));
+        results.push((c, r, contention));
         eprintln!("  {} done", c.name);
     }
     println!(
-        "\n{:<24} {:>9} {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9} {:>9} | {:>6} {:>6}",
+        "\n{:<24} {:>9} {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9} {:>9} | {:>6} {:>6} | {:>6} {:>8}  machine",
         "case",
         "delay p50",
         "p99",
@@ -232,16 +253,18 @@ fn main() {
         "p99",
         "p99.9",
         "max",
-        "missed",
-        "ticks"
+        "own/late",
+        "ticks",
+        "steal%",
+        "outside%"
     );
     println!(
-        "{:<24} {:>39} | {:>40} |",
-        "", "action delay, µs", "control jitter, µs"
+        "{:<24} {:>39} | {:>40} | {:>13} | {:>15}",
+        "", "action delay, µs", "control jitter, µs", "missed ticks", "contention, %"
     );
-    for (c, r) in &results {
+    for (c, r, contention) in &results {
         println!(
-            "{:<24} {:>9.0} {:>9.0} {:>9.0} {:>9.0} | {:>10.1} {:>9.1} {:>9.1} {:>9.1} | {:>6} {:>6}",
+            "{:<24} {:>9.0} {:>9.0} {:>9.0} {:>9.0} | {:>10.1} {:>9.1} {:>9.1} {:>9.1} | {:>6} {:>6} | {}",
             c.name,
             stage(r, "action_delay", "p50_ns"),
             stage(r, "action_delay", "p99_ns"),
@@ -251,11 +274,20 @@ fn main() {
             stage(r, "control_jitter", "p99_ns"),
             stage(r, "control_jitter", "p999_ns"),
             stage(r, "control_jitter", "max_ns"),
-            r["counters"]["missed_ticks"],
+            format!(
+                "{}/{}",
+                r["counters"]["overrun_ticks"], r["counters"]["late_wakeup_ticks"]
+            ),
             r["counters"]["control_ticks"],
+            contention_cells(contention.as_ref()),
         );
     }
-    let get = |name: &str| results.iter().find(|(c, _)| c.name == name).map(|(_, r)| r);
+    let get = |name: &str| {
+        results
+            .iter()
+            .find(|(c, _, _)| c.name == name)
+            .map(|(_, r, _)| r)
+    };
     println!();
     for name in [
         "fifo + hog core 0",
@@ -303,14 +335,24 @@ fn main() {
             stage(n, "control_jitter", "p99_ns")
         );
     }
+    if results
+        .iter()
+        .any(|(_, _, c)| c.is_some_and(|c| c.contended))
+    {
+        println!(
+            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
+             compare against the baseline of the same run only"
+        );
+    }
     if let Some(path) = json_out {
         let all: Vec<Value> = results
             .iter()
-            .map(|(c, r)| {
+            .map(|(c, r, contention)| {
                 serde_json::json!({
                     "case": c.name,
                     "cpu_latency_us": c.cpu_latency_us,
                     "wake_spin_us": c.wake_spin_us,
+                    "contention": contention,
                     "report": r
                 })
             })

@@ -7,8 +7,11 @@
 //!
 //! The set is the built-in manifest; the swaps alternate between two copies of the shipped
 //! policy config (same networks, another policy id). Also counts the ticks control missed
-//! during each switch (the goal: none).
+//! during each switch (the goal: none), and how contended the machine was over the run (steal,
+//! and CPU used outside this process and its `apf up` / `apf swap-policy` children,
+//! [`rt::host::Contention`]).
 
+use rt::host::{ContentionMeter, Machine};
 use shm_types::{Bus, PublisherId, SafetyState};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -49,6 +52,10 @@ fn main() {
     let node = Bus::new(&bus, "swap-bench").unwrap();
     let status = node.control_status().unwrap().subscriber(1).unwrap();
     let latency = node.latency().unwrap().subscriber(256).unwrap();
+    let machine = Machine::describe();
+    // The measured window: `apf up`'s whole life (it and every swap-policy are reaped inside).
+    let no_figures = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
+    let meter = ContentionMeter::start().map_err(no_figures).ok();
     let mut up = Command::new(APF)
         .args(["up", "--duration", "600", "--bus", &bus])
         .arg("--run-dir")
@@ -87,7 +94,7 @@ fn main() {
         match (
             out.status.success(),
             parse("switch-over", "ms"),
-            parse("missed ticks during the switch:", "\n"),
+            parse("missed ticks during the switch:", "("),
         ) {
             (true, Some(ms), Some(m)) => {
                 switch_ms.push(ms);
@@ -115,6 +122,7 @@ fn main() {
     // SAFETY: kill(2) on our own child.
     unsafe { libc::kill(up.id() as i32, libc::SIGINT) };
     let _ = up.wait();
+    let contention = meter.and_then(|m| m.finish().map_err(no_figures).ok());
 
     assert!(
         !switch_ms.is_empty(),
@@ -123,11 +131,8 @@ fn main() {
     let mut sorted = switch_ms.clone();
     sorted.sort_by(f64::total_cmp);
     println!(
-        "machine: {} cores, {}",
-        std::thread::available_parallelism().map_or(1, |n| n.get()),
-        std::fs::read_to_string("/proc/loadavg")
-            .unwrap_or_default()
-            .trim()
+        "machine: {machine}, loadavg at start {}",
+        machine.loadavg_at_start
     );
     println!(
         "swap switch-over (request -> first applied action of the new policy), {} swaps ({} refused):",
@@ -152,5 +157,15 @@ fn main() {
             b.max_ns as f64 / 1e6
         ),
         None => println!("baseline: no action_to_tick snapshot received"),
+    }
+    match &contention {
+        Some(c) => println!("contention: {c}"),
+        None => println!("contention: unknown (/proc/stat unreadable)"),
+    }
+    if contention.is_some_and(|c| c.contended) {
+        println!(
+            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
+             compare against the baseline of the same run only"
+        );
     }
 }

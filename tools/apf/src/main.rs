@@ -242,6 +242,11 @@ fn run_set(
     if let Some(p) = &sim_summary {
         let _ = std::fs::remove_file(p);
     }
+    // Contention over the whole run: the set is this process and its children (the
+    // supervisor reaps them); adopted processes are added before they stop.
+    let contention = rt::host::ContentionMeter::start()
+        .map_err(|e| eprintln!("apf up: cannot measure contention: {e}"))
+        .ok();
     let mut sup = supervisor::Supervisor::new(run_dir, origin, bus_root, &m.processes)?;
     let ready_timeout = Duration::from_secs_f64(m.run.ready_timeout_s.unwrap_or(20.0));
     let stop_timeout = Duration::from_secs_f64(m.run.stop_timeout_s.unwrap_or(3.0));
@@ -283,6 +288,7 @@ fn run_set(
         collector.poll();
         std::thread::sleep(Duration::from_millis(10));
     }
+    let adopted_ticks = sup.adopted_cpu_ticks();
     sup.stop_all(stop_timeout);
     collector.poll();
     let processes = sup
@@ -291,6 +297,7 @@ fn run_set(
         .map(|(name, restarts)| report::ProcessEntry { name, restarts })
         .collect();
     let mut rep = collector.report(duration_s, &m.budgets, processes)?;
+    rep.contention = contention.and_then(|c| c.finish_with(adopted_ticks).ok());
     if let Some(path) = &sim_summary {
         match report::SimOutcome::load(path) {
             Ok(s) => rep.sim = Some(s),

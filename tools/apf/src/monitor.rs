@@ -44,8 +44,12 @@ pub struct StageView {
 pub struct MonitorCounters {
     /// Control ticks run.
     pub control_ticks: u64,
-    /// Control deadlines missed.
+    /// Control deadlines missed (`overrun_ticks + late_wakeup_ticks`).
     pub missed_ticks: u64,
+    /// Missed through control's own work.
+    pub overrun_ticks: u64,
+    /// Missed with control's work inside its budget (woken late by the scheduler or host).
+    pub late_wakeup_ticks: u64,
     /// Actions dropped as stale.
     pub stale_actions: u64,
     /// Actions dropped as invalid.
@@ -88,6 +92,9 @@ pub struct Snapshot {
     pub safety: Option<SafetyView>,
     /// Processes.
     pub processes: Vec<ProcessRow>,
+    /// How contended the machine is, over the last process sample's interval (~0.5 s):
+    /// steal and CPU time used outside the set's processes.
+    pub contention: Option<rt::host::Contention>,
 }
 
 /// Subscriptions and the latest of everything.
@@ -106,6 +113,8 @@ struct Watcher {
     sampler: ProcSampler,
     rows: Vec<ProcessRow>,
     last_proc_sample: Option<Instant>,
+    host_base: Option<(rt::host::CpuTimes, Instant)>,
+    contention: Option<rt::host::Contention>,
     _bus: shm_types::Bus,
 }
 
@@ -146,6 +155,8 @@ impl Watcher {
             sampler: ProcSampler::default(),
             rows: Vec::new(),
             last_proc_sample: None,
+            host_base: None,
+            contention: None,
             _bus: bus,
         })
     }
@@ -178,7 +189,30 @@ impl Watcher {
         {
             self.rows = self.sampler.sample(&status::processes(&self.info.run_dir));
             self.last_proc_sample = Some(Instant::now());
+            self.sample_host();
         }
+    }
+
+    /// Contention since the previous call: the machine's counters against the set's CPU
+    /// time, which the process rows give as percent of one core over about the same interval.
+    fn sample_host(&mut self) {
+        let Ok(now) = rt::host::CpuTimes::read() else {
+            return;
+        };
+        if let Some((base, at)) = self.host_base {
+            let window_s = at.elapsed().as_secs_f64();
+            // Tick accounting is 10 ms coarse: a shorter window than the rows' would be noise.
+            if window_s < 0.4 {
+                return;
+            }
+            let own_core_s: f64 =
+                self.rows.iter().map(|r| r.cpu_percent / 100.0).sum::<f64>() * window_s;
+            let own_ticks = (own_core_s * rt::host::clock_ticks_per_s() as f64).round() as u64;
+            self.contention = Some(rt::host::Contention::between(
+                &base, &now, own_ticks, window_s,
+            ));
+        }
+        self.host_base = Some((now, Instant::now()));
     }
 
     fn snapshot(&self) -> Snapshot {
@@ -216,6 +250,8 @@ impl Watcher {
             counters: MonitorCounters {
                 control_ticks: st.map_or(0, |s| s.ticks),
                 missed_ticks: st.map_or(0, |s| s.missed_ticks),
+                overrun_ticks: st.map_or(0, |s| s.overrun_ticks),
+                late_wakeup_ticks: st.map_or(0, |s| s.late_wakeup_ticks),
                 stale_actions: st.map_or(0, |s| s.stale_actions),
                 invalid_actions: st.map_or(0, |s| s.invalid_actions),
                 crc_errors: self.imu_errors.0 + self.joint_errors.0,
@@ -228,6 +264,7 @@ impl Watcher {
                 for_s: now.saturating_sub(s.state_since_ns) as f64 / 1e9,
             }),
             processes: self.rows.clone(),
+            contention: self.contention,
         }
     }
 }
@@ -294,7 +331,7 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         Constraint::Length(1),
         Constraint::Length(n_stages + 3),
         Constraint::Length(n_budgets + 2),
-        Constraint::Length(3),
+        Constraint::Length(4),
         Constraint::Length(n_procs + 3),
         Constraint::Min(1),
     ])
@@ -420,7 +457,13 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
     };
     let counter_line = Line::from(vec![
         Span::raw(format!("ticks {}  ", c.control_ticks)),
-        Span::styled(format!("missed {}", c.missed_ticks), warn(c.missed_ticks)),
+        Span::styled(
+            format!(
+                "missed {} (overrun {}, late {})",
+                c.missed_ticks, c.overrun_ticks, c.late_wakeup_ticks
+            ),
+            warn(c.overrun_ticks),
+        ),
         Span::raw("  "),
         Span::styled(format!("stale {}", c.stale_actions), warn(c.stale_actions)),
         Span::raw("  "),
@@ -437,8 +480,24 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         ),
         Span::raw(format!("  swaps {}", c.policy_swaps)),
     ]);
+    let host_line = Line::from(vec![match &s.contention {
+        Some(h) => Span::styled(
+            format!(
+                "host: steal {:.1} % outside {:.1} % ({})",
+                h.steal_pct,
+                h.outside_cpu_pct,
+                h.verdict()
+            ),
+            if h.contended {
+                Style::default().fg(Color::Yellow)
+            } else {
+                Style::default()
+            },
+        ),
+        None => Span::raw("host: contention unknown"),
+    }]);
     f.render_widget(
-        Paragraph::new(counter_line)
+        Paragraph::new(vec![counter_line, host_line])
             .block(Block::default().borders(Borders::ALL).title(" counters ")),
         counters,
     );

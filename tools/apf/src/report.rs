@@ -29,8 +29,14 @@ pub struct StageStats {
 pub struct Counters {
     /// Control ticks run.
     pub control_ticks: u64,
-    /// Control deadlines missed.
+    /// Control deadlines missed (`overrun_ticks + late_wakeup_ticks`).
     pub missed_ticks: u64,
+    /// Missed through control's own work (overruns).
+    #[serde(default)]
+    pub overrun_ticks: u64,
+    /// Missed with control's work inside its budget (woken late by the scheduler or host).
+    #[serde(default)]
+    pub late_wakeup_ticks: u64,
     /// Actions dropped as stale.
     pub stale_actions: u64,
     /// Actions dropped as invalid.
@@ -85,6 +91,10 @@ pub struct Report {
     /// What the simulator saw of the robot (manifests with `run.sim_summary`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sim: Option<SimOutcome>,
+    /// How contended the machine was over the run (steal, CPU time outside the set): every
+    /// latency above was measured under these conditions. `None` where /proc is unreadable.
+    #[serde(default)]
+    pub contention: Option<rt::host::Contention>,
 }
 
 /// The floating-base simulator's view of the run (from its summary file).
@@ -235,6 +245,8 @@ impl Collector {
             counters: Counters {
                 control_ticks: st.ticks,
                 missed_ticks: st.missed_ticks,
+                overrun_ticks: st.overrun_ticks,
+                late_wakeup_ticks: st.late_wakeup_ticks,
                 stale_actions: st.stale_actions,
                 invalid_actions: st.invalid_actions,
                 crc_errors: self.imu_crc + self.joint_crc,
@@ -253,6 +265,7 @@ impl Collector {
                 })
                 .unwrap_or_default(),
             sim: None,
+            contention: None,
         })
     }
 }
@@ -303,9 +316,29 @@ pub fn table(r: &Report) -> String {
     }
     let c = &r.counters;
     out.push_str(&format!(
-        "\nticks {}  missed {}  stale actions {}  invalid actions {}  crc errors {}  policy swaps {}\n",
-        c.control_ticks, c.missed_ticks, c.stale_actions, c.invalid_actions, c.crc_errors, c.policy_swaps
+        "\nticks {}  missed {} (overrun {}, late wake-up {})  stale actions {}  invalid actions {}  \
+         crc errors {}  policy swaps {}\n",
+        c.control_ticks,
+        c.missed_ticks,
+        c.overrun_ticks,
+        c.late_wakeup_ticks,
+        c.stale_actions,
+        c.invalid_actions,
+        c.crc_errors,
+        c.policy_swaps
     ));
+    match &r.contention {
+        Some(h) => {
+            out.push_str(&format!("machine: {h}\n"));
+            if h.contended {
+                out.push_str(
+                    "note: measured on a CONTENDED machine: the latencies and late wake-ups \
+                     above include time other work took\n",
+                );
+            }
+        }
+        None => out.push_str("machine: contention unknown (/proc/stat unreadable)\n"),
+    }
     let states: Vec<String> = r
         .states
         .iter()
@@ -368,6 +401,8 @@ mod tests {
         for k in [
             "control_ticks",
             "missed_ticks",
+            "overrun_ticks",
+            "late_wakeup_ticks",
             "stale_actions",
             "invalid_actions",
             "crc_errors",
@@ -377,5 +412,21 @@ mod tests {
         }
         assert_eq!(v["states"][0]["state"], "passive");
         assert!(table(&r).contains("inference"));
+        assert!(table(&r).contains("contention unknown"));
+        // A contended run says so beside its figures.
+        let before = rt::host::CpuTimes::default();
+        let after = rt::host::CpuTimes {
+            user: 600,
+            idle: 300,
+            steal: 100,
+            ..Default::default()
+        };
+        r.contention = Some(rt::host::Contention::between(&before, &after, 100, 30.0));
+        let t = table(&r);
+        assert!(t.contains("steal 10.0 %, outside CPU 50.0 %"), "{t}");
+        assert!(t.contains("CONTENDED machine"), "{t}");
+        let v: serde_json::Value = serde_json::to_value(&r).unwrap();
+        assert_eq!(v["contention"]["contended"], true);
+        assert_eq!(v["contention"]["steal_pct"], 10.0);
     }
 }

@@ -323,6 +323,16 @@ impl Supervisor {
 }
 
 impl Supervisor {
+    /// CPU time so far (clock ticks) of the live adopted processes: not our children, so it
+    /// would otherwise count as work outside the set ([`rt::host`]).
+    pub fn adopted_cpu_ticks(&self) -> u64 {
+        self.adopted()
+            .into_iter()
+            .filter_map(|(_, pid)| u32::try_from(pid).ok())
+            .filter_map(|pid| rt::host::process_cpu_ticks(Some(pid), false).ok())
+            .sum()
+    }
+
     /// Pids in `{run_dir}/adopted/*.pid`, with their files.
     fn adopted(&self) -> Vec<(PathBuf, i32)> {
         let Ok(rd) = std::fs::read_dir(self.run_dir.join("adopted")) else {

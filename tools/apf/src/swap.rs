@@ -84,6 +84,8 @@ pub struct SwapOutcome {
     pub judged_after_ns: u64,
     /// Ticks control missed between the request and the switch.
     pub missed_ticks: u64,
+    /// Of those, missed through control's own work (the swap's fault if any is).
+    pub overrun_ticks: u64,
 }
 
 const PROCESS: &str = "inference";
@@ -93,12 +95,15 @@ pub fn run(args: SwapArgs) -> anyhow::Result<()> {
     let o = swap(&args)?;
     println!(
         "swap-policy: {:#010x} -> {:#010x}; judged in {:.2} s; switch-over {:.3} ms (request -> \
-         first applied action of the new policy); missed ticks during the switch: {}",
+         first applied action of the new policy); missed ticks during the switch: {} (overrun \
+         {}, late wake-up {})",
         o.from_policy_id,
         o.to_policy_id,
         o.judged_after_ns as f64 / 1e9,
         o.switch_over_ns as f64 / 1e6,
-        o.missed_ticks
+        o.missed_ticks,
+        o.overrun_ticks,
+        o.missed_ticks - o.overrun_ticks
     );
     Ok(())
 }
@@ -367,6 +372,10 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     };
     let switch_over_ns = switched.header.sample_time_ns.saturating_sub(requested);
     let missed_ticks = switched.missed_ticks.saturating_sub(status.missed_ticks);
+    let overrun_ticks = switched
+        .overrun_ticks
+        .saturating_sub(status.overrun_ticks)
+        .min(missed_ticks);
 
     // The old process goes; the new one is adopted.
     let _ = kill(Pid::from_raw(old_pid), Signal::SIGTERM);
@@ -396,6 +405,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         switch_over_ns,
         judged_after_ns,
         missed_ticks,
+        overrun_ticks,
     })
 }
 

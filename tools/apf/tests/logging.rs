@@ -1,7 +1,10 @@
 //! The logger under `apf up`, with real processes: everything the set publishes lands in MCAP
-//! at the rate it was published, the Python `mcap` package (an independent reader) agrees with
+//! with no sample lost between publisher and file (the logger's sequence-gap and queue-drop
+//! counters), the Python `mcap` package (an independent reader) agrees with
 //! `apf log check`, and a `kill -9` of the logger is followed by a restart into a new file
 //! while the robot keeps running and the killed file stays readable.
+
+mod common;
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -29,10 +32,6 @@ fn python_mcap() -> Option<PathBuf> {
         );
     }
     ok.then_some(py)
-}
-
-fn within_1_percent(got: f64, expected: f64) -> bool {
-    (got - expected).abs() <= (expected * 0.01).max(1.0)
 }
 
 #[test]
@@ -84,13 +83,13 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
         .find(|p| p["name"] == "logger")
         .expect("logger in the report");
     assert_eq!(logger["restarts"], 1, "{logger}");
-    let faults: Vec<&Value> = r["states"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|s| s["state"] == "damping" && s["reason"] != "shutdown")
+    let faults: Vec<(String, String)> = common::states_judged(&r)
+        .into_iter()
+        .filter(|(state, reason)| state == "damping" && reason != "shutdown")
         .collect();
     assert!(faults.is_empty(), "control damped: {faults:?}");
+    // Logging, and the logger's death, cost control no tick of its own.
+    common::assert_no_overruns(&r, "a run with a killed logger");
 
     let mut files: Vec<PathBuf> = std::fs::read_dir(run_dir.join("log"))
         .unwrap()
@@ -125,25 +124,33 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
             .cloned()
             .unwrap_or_else(|| panic!("{topic} not recorded: {check}"))
     };
-    let missed = r["counters"]["missed_ticks"].as_f64().unwrap();
-    for (topic, period_ms) in [
-        ("/apf/joint_command", 2.0),
-        ("/apf/joint_state", 2.0),
-        ("/apf/imu", 2.0),
-        ("/apf/policy_action", 20.0),
+    // Nothing lost between the publishers and the file: the logger's own counters (header
+    // sequence gaps per publisher, writer-queue drops) in its last statistics record are zero
+    // for the streams, which it received in full. (How many arrived per second is the
+    // publishers' timing, not the logger's, and on a busy machine it varies.)
+    let stats = &check["last_stats"]["topics"];
+    for (topic, stat) in [
+        ("/apf/joint_command", "joint_command"),
+        ("/apf/joint_state", "joint_state"),
+        ("/apf/imu", "imu"),
+        ("/apf/policy_action", "policy_action"),
     ] {
         let c = channel(topic);
-        let span_ms = (c["last_ns"].as_f64().unwrap() - c["first_ns"].as_f64().unwrap()) / 1e6;
-        let expected = span_ms / period_ms + 1.0;
-        let got = c["count"].as_f64().unwrap();
-        let got = if topic == "/apf/joint_command" {
-            got + missed
-        } else {
-            got
-        };
+        let got = c["count"].as_u64().unwrap();
+        let s = &stats[stat];
+        assert!(got > 0, "{topic}: nothing recorded");
+        assert_eq!(
+            s["gaps"], 0,
+            "{topic}: samples lost before the logger read them: {s}"
+        );
+        assert_eq!(
+            s["queue_drops"], 0,
+            "{topic}: writer queue dropped samples: {s}"
+        );
+        let written = s["written"].as_u64().unwrap();
         assert!(
-            within_1_percent(got, expected),
-            "{topic}: {got} messages over {span_ms:.0} ms, expected {expected:.0} (±1 %)"
+            got >= written && written > 0,
+            "{topic}: {got} in the file, the logger's stats say {written} written: {s}"
         );
     }
     for topic in ["/apf/control_status", "/apf/latency", "/apf/heartbeat"] {

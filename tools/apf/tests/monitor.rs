@@ -120,6 +120,7 @@ fn check_tui_in_tmux(bus: &str, procs: &[&str]) {
         screen = capture();
         if screen.contains("state policy")
             && screen.contains("action_delay")
+            && screen.contains("host: steal")
             && procs.iter().all(|p| screen.contains(&format!("│{p} ")))
         {
             break;
@@ -220,6 +221,17 @@ fn monitor_status_and_down_against_a_running_set() {
     assert_eq!(budgets.len(), 3, "the manifest's three budgets: {snap:#}");
     assert!(budgets.iter().all(|b| b["samples"].as_u64().unwrap() > 0));
     assert!(snap["counters"]["control_ticks"].as_u64().unwrap() > 0);
+    // Missed ticks by cause, and how contended the machine is, beside the figures.
+    for k in ["missed_ticks", "overrun_ticks", "late_wakeup_ticks"] {
+        assert!(snap["counters"][k].is_u64(), "{k}: {snap:#}");
+    }
+    let h = &snap["contention"];
+    assert!(
+        h["steal_pct"].as_f64().is_some_and(|v| v >= 0.0)
+            && h["outside_cpu_pct"].as_f64().is_some_and(|v| v >= 0.0)
+            && h["contended"].is_boolean(),
+        "no contention figures in the snapshot: {snap:#}"
+    );
     let rows = snap["processes"].as_array().unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r["name"].as_str().unwrap()).collect();
     assert_eq!(names, procs);

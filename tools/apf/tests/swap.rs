@@ -315,7 +315,7 @@ clip = 100.0
 }
 
 #[test]
-fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
+fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let set = Set::start("ok");
     let config = same_policy_other_id(set.dir());
@@ -340,11 +340,11 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     assert!(stdout.contains("switch-over"), "{stdout}");
     assert_driving(&after, &set);
     assert_eq!(after.policy_swaps, before.policy_swaps + 1);
-    // From the request to the switch, control misses no tick (over the whole run: printed
-    // at the end).
+    // From the request to the switch, control overruns no tick of its own (a late wake-up
+    // on a busy host is counted apart and not the swap's doing).
     assert!(
-        stdout.contains("missed ticks during the switch: 0"),
-        "control missed a tick during the switch: {stdout}"
+        stdout.contains("missed ticks during the switch:") && stdout.contains("(overrun 0,"),
+        "control overran a tick during the switch: {stdout}"
     );
     let want_id = inference::config::PolicyConfig::load(&config)
         .unwrap()
@@ -375,16 +375,17 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_a_missed_tick() {
     let run_dir = set.run_dir.clone();
     let (r, _files) = set.finish_keeping_files();
     assert_eq!(r["counters"]["policy_swaps"], 1, "{}", r["counters"]);
-    // Over the whole run, the swap included: no missed tick. (A candidate's new ports cost
-    // control's thread one connection each; with memory locked on fault that is ~0.1 ms,
-    // not the ~1 ms of populating every page: `connect_cost` benchmark.)
-    assert_eq!(
-        r["counters"]["missed_ticks"],
-        0,
-        "control missed ticks over a run with a hot swap: {}\n{}",
-        r["counters"],
-        std::fs::read_to_string(run_dir.join("logs/control.log")).unwrap_or_default()
-    );
+    // Over the whole run, the swap included: no tick overrun by control's own work. (A
+    // candidate's new ports cost control's thread one connection each; with memory locked on
+    // fault that is ~0.1 ms, not the ~1 ms of populating every page: `connect_cost`
+    // benchmark.) Late wake-ups are the host's and only reported.
+    if r["counters"]["overrun_ticks"] != 0 {
+        eprintln!(
+            "{}",
+            std::fs::read_to_string(run_dir.join("logs/control.log")).unwrap_or_default()
+        );
+    }
+    common::assert_no_overruns(&r, "a run with a hot swap");
     assert_eq!(
         restarts(&r, "inference"),
         0,

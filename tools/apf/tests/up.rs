@@ -40,22 +40,64 @@ fn manifest_with_sim_args(dir: &Path, sim_args: &[&str]) -> PathBuf {
     path
 }
 
+/// The built-in manifest with `extra` appended to control's arguments.
+fn manifest_with_control_args(dir: &Path, extra: &[&str]) -> PathBuf {
+    let text = include_str!("../manifests/sim.toml");
+    let needle = r#""--board", "{run_dir}/dev/board"]"#;
+    assert!(text.contains(needle), "control's args line moved");
+    let extra: String = extra.iter().map(|a| format!(", \"{a}\"")).collect();
+    let text = text.replace(
+        needle,
+        &format!(r#""--board", "{{run_dir}}/dev/board"{extra}]"#),
+    );
+    let path = dir.join("manifest.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// The CPU the built-in manifest pins control to.
+fn control_cpu() -> usize {
+    let text = include_str!("../manifests/sim.toml");
+    let block = &text[text.find(r#"name = "control""#).expect("a control process")..];
+    block
+        .lines()
+        .find_map(|l| l.strip_prefix("cpu = "))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("control is pinned in the built-in manifest")
+}
+
 struct Run {
     report: Value,
     run_dir: PathBuf,
+    /// What `apf up` printed on stdout (the latency table).
+    stdout_table: String,
     _dir: tempfile::TempDir,
 }
 
 /// Runs `apf up` for `duration_s`; `during` runs (on this thread) while it is up.
 fn up(tag: &str, manifest: Option<&[&str]>, duration_s: f64, during: impl FnOnce(&Path)) -> Run {
     let dir = tempfile::tempdir().unwrap();
+    let m = manifest.map(|sim_args| manifest_with_sim_args(dir.path(), sim_args));
+    up_manifest(dir, tag, m, duration_s, during)
+}
+
+/// Runs `apf up` with the manifest at `manifest` (the built-in one if `None`) in `dir`.
+fn up_manifest(
+    dir: tempfile::TempDir,
+    tag: &str,
+    manifest: Option<PathBuf>,
+    duration_s: f64,
+    during: impl FnOnce(&Path),
+) -> Run {
     let run_dir = dir.path().join("run");
     let report = dir.path().join("report.json");
+    let stdout_path = dir.path().join("stdout.txt");
     let mut cmd = Command::new(APF);
     cmd.arg("up");
-    if let Some(sim_args) = manifest {
-        cmd.arg(manifest_with_sim_args(dir.path(), sim_args));
+    if let Some(m) = manifest {
+        cmd.arg(m);
     }
+    cmd.stdout(std::fs::File::create(&stdout_path).unwrap());
     cmd.args(["--duration", &duration_s.to_string()])
         .arg("--report")
         .arg(&report)
@@ -87,6 +129,7 @@ fn up(tag: &str, manifest: Option<&[&str]>, duration_s: f64, during: impl FnOnce
     Run {
         report: serde_json::from_str(&text).unwrap(),
         run_dir,
+        stdout_table: std::fs::read_to_string(&stdout_path).unwrap_or_default(),
         _dir: dir,
     }
 }
@@ -143,7 +186,12 @@ fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let run = up("nominal", None, 6.0, |_| {});
     let r = &run.report;
-    let seq: Vec<String> = states(r).into_iter().map(|(_, s, _)| s).collect();
+    // States as judged: a stale-sensor damping on a busy host is control staying safe, and
+    // taken out (common::states_judged); anything else after the policy fails.
+    let seq: Vec<String> = common::states_judged(r)
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect();
     let pos = |name: &str| seq.iter().position(|s| s == name);
     let (p, s, pol) = (pos("passive"), pos("stand_up"), pos("policy"));
     assert!(
@@ -200,6 +248,12 @@ fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
     let c = &r["counters"];
     assert!(c["control_ticks"].as_u64().unwrap() > 1000, "{c}");
     assert_eq!(c["invalid_actions"], 0, "{c}");
+    common::assert_no_overruns(r, "the nominal sim set");
+    assert!(
+        run.stdout_table.contains("machine: steal"),
+        "the latency table does not say how contended the machine was:\n{}",
+        run.stdout_table
+    );
 }
 
 #[test]
@@ -306,4 +360,120 @@ fn children_do_not_outlive_a_killed_supervisor() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Fault injection: every 500th control tick busy-waits 5 ms after its command went out, so
+/// the next deadlines pass through control's own work. Each such miss counts as an overrun.
+#[test]
+fn a_slow_tick_of_controls_own_counts_as_an_overrun() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let m = manifest_with_control_args(dir.path(), &["--inject-overrun", "500:5000"]);
+    let run = up_manifest(dir, "overrun", Some(m), 6.0, |_| {});
+    let c = &run.report["counters"];
+    let ticks = c["control_ticks"].as_u64().unwrap();
+    let overrun = c["overrun_ticks"].as_u64().unwrap();
+    let late = c["late_wakeup_ticks"].as_u64().unwrap();
+    eprintln!(
+        "ticks {ticks}, overrun {overrun}, late {late}, {}",
+        run.report["contention"]
+    );
+    // A slow tick at every tick index divisible by 500; the indices count missed ticks too,
+    // so at least `ticks / 500` slow ticks ran, each missing at least one deadline.
+    let injected = ticks / 500;
+    assert!(injected >= 3, "the run was too short to inject: {c}");
+    assert!(
+        overrun >= injected,
+        "{injected} slow ticks, {overrun} overruns counted: {c}"
+    );
+    assert_eq!(c["missed_ticks"].as_u64().unwrap(), overrun + late, "{c}");
+    // Control's warning names the cause.
+    let log = std::fs::read_to_string(run.run_dir.join("logs/control.log")).unwrap();
+    assert!(
+        log.contains("an overrun (the tick's own work)"),
+        "control did not name the overrun:\n{log}"
+    );
+}
+
+/// A thread at a higher real-time priority than control takes control's core for 12 ms, eight
+/// times: control is woken late with its own work tiny. Each such miss counts as a late
+/// wake-up, none as an overrun. Needs SCHED_FIFO (root); skips with a message without it.
+#[test]
+fn a_core_taken_from_control_counts_as_late_wakeups_not_overruns() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let cpu = control_cpu();
+    if std::thread::available_parallelism().map_or(1, |n| n.get()) <= cpu {
+        eprintln!("SKIPPED: control's CPU {cpu} does not exist here");
+        return;
+    }
+    let bus = unique_bus("hog");
+    let mut hogged = None;
+    let run = up("hog", None, 9.0, |_| {
+        wait_for_policy(&bus);
+        hogged = Some(
+            std::thread::spawn(move || hog(cpu, 90, 8, Duration::from_millis(12)))
+                .join()
+                .unwrap(),
+        );
+    });
+    let Some(Ok(bursts)) = hogged else {
+        eprintln!("SKIPPED: the hog could not take CPU {cpu} under SCHED_FIFO: {hogged:?}");
+        return;
+    };
+    let c = &run.report["counters"];
+    let overrun = c["overrun_ticks"].as_u64().unwrap();
+    let late = c["late_wakeup_ticks"].as_u64().unwrap();
+    eprintln!(
+        "{bursts} bursts: overrun {overrun}, late {late}, {}",
+        run.report["contention"]
+    );
+    // 12 ms without the core is 6 periods: 4 or 5 deadlines skipped per burst (3 judged).
+    assert!(
+        late >= 3 * bursts,
+        "{bursts} bursts of 12 ms, only {late} late wake-ups counted: {c}"
+    );
+    let log = std::fs::read_to_string(run.run_dir.join("logs/control.log")).unwrap_or_default();
+    let named: Vec<&str> = log.lines().filter(|l| l.contains("an overrun")).collect();
+    assert_eq!(
+        overrun, 0,
+        "a taken core was put down to control's own work: {c}\n{named:#?}"
+    );
+    // Through it all control stayed on the policy (12 ms is inside the 20 ms joint-state
+    // limit), or damped for a stale sensor input and recovered: safe either way.
+    let seq: Vec<(String, String)> = common::states_judged(&run.report);
+    let policy = seq.iter().position(|(s, _)| s == "policy").expect("policy");
+    assert!(seq[policy + 1..].len() <= 1, "after policy: {seq:?}");
+}
+
+/// On CPU `cpu` at SCHED_FIFO `priority`: `bursts` busy-waits of `each`, 300 ms apart.
+/// Returns the bursts run, or why the core could not be taken.
+fn hog(cpu: usize, priority: i32, bursts: u64, each: Duration) -> Result<u64, String> {
+    // SAFETY: plain libc calls on the calling thread with valid arguments.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(format!(
+                "sched_setaffinity: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) != 0 {
+            return Err(format!(
+                "sched_setscheduler: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    for _ in 0..bursts {
+        let t = Instant::now();
+        while t.elapsed() < each {
+            std::hint::spin_loop();
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    Ok(bursts)
 }

@@ -2,7 +2,9 @@
 //! 10 s on this machine), and the cost of one simulated joint-minute.
 //!
 //! `cargo bench -p gap --bench diagnose [-- --runs N --threads T]`
-//! Prints p50/p99/p99.9/max over the runs and the machine it ran on.
+//! Prints p50/p99/p99.9/max over the runs, the machine it ran on and, under each row, how
+//! contended the machine was while that row was measured (steal, and CPU used outside this
+//! process, [`rt::host::Contention`]).
 
 use std::time::Instant;
 
@@ -10,6 +12,7 @@ use gap::diagnose::{DiagnoseOptions, diagnose};
 use gap::effects::Effect;
 use gap::plant::{DEFAULT_MAX_STEP_S, InitialState, simulate};
 use gap::selftest::{SelftestConfig, make_case};
+use rt::host::{Contention, ContentionMeter, Machine};
 
 fn percentiles(mut v: Vec<f64>) -> String {
     v.sort_by(f64::total_cmp);
@@ -24,25 +27,27 @@ fn percentiles(mut v: Vec<f64>) -> String {
     )
 }
 
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    format!(
-        "{cpu}, {cores} cores, loadavg {}",
-        load.split_whitespace()
-            .take(3)
-            .collect::<Vec<_>>()
-            .join(" ")
-    )
+/// Runs `f` inside a contention window; the figures are `None`, after a warning, when `/proc`
+/// cannot be read.
+fn measured<T>(f: impl FnOnce() -> T) -> (T, Option<Contention>) {
+    let warn = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
+    let meter = ContentionMeter::start().map_err(warn).ok();
+    let out = f();
+    (out, meter.and_then(|m| m.finish().map_err(warn).ok()))
+}
+
+/// The line under a row; true when the row was measured on a contended machine.
+fn print_contention(c: Option<Contention>) -> bool {
+    match c {
+        Some(c) => {
+            println!("  contention: {c}");
+            c.contended
+        }
+        None => {
+            println!("  contention: unknown (/proc/stat unreadable)");
+            false
+        }
+    }
 }
 
 fn main() {
@@ -56,7 +61,17 @@ fn main() {
     };
     let runs = arg("--runs", 5);
     let threads = arg("--threads", 0);
-    println!("machine: {}", machine());
+    let machine = Machine::describe();
+    println!(
+        "machine: {machine}, loadavg {}",
+        machine
+            .loadavg_at_start
+            .split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    let mut contended = false;
     let cfg = SelftestConfig::default();
     let case = make_case(Some(Effect::Delay), 3, &cfg);
     let j = &case.fit.joints[0];
@@ -67,28 +82,32 @@ fn main() {
         dq_rad_s: 0.0,
         direction: 0.0,
     };
-    let mut sims = Vec::new();
-    for _ in 0..30 {
-        let t = Instant::now();
-        simulate(
-            &m,
-            500.0,
-            DEFAULT_MAX_STEP_S,
-            &case.fit.t_s,
-            &j.q_des_rad,
-            0..out.len(),
-            init,
-            &mut out,
-            None,
-        );
-        sims.push(t.elapsed().as_secs_f64());
-    }
+    let (sims, sim_contention) = measured(|| {
+        let mut sims = Vec::new();
+        for _ in 0..30 {
+            let t = Instant::now();
+            simulate(
+                &m,
+                500.0,
+                DEFAULT_MAX_STEP_S,
+                &case.fit.t_s,
+                &j.q_des_rad,
+                0..out.len(),
+                init,
+                &mut out,
+                None,
+            );
+            sims.push(t.elapsed().as_secs_f64());
+        }
+        sims
+    });
     println!(
         "simulate one joint, {:.0} s of data, {} substeps/tick: {}",
         case.fit.duration_s(),
         m.substeps(500.0, DEFAULT_MAX_STEP_S),
         percentiles(sims)
     );
+    contended |= print_contention(sim_contention);
     let opts = DiagnoseOptions {
         threads,
         ..DiagnoseOptions::default()
@@ -106,20 +125,23 @@ fn main() {
         ("no effect", None, 3),
     ] {
         let case = make_case(hidden, seed, &cfg);
-        let mut times = Vec::new();
-        for _ in 0..runs {
-            let t = Instant::now();
-            let d = diagnose(
-                &case.plant,
-                &case.fit,
-                case.heldout.as_ref(),
-                &opts,
-                &|_, _| {},
-            )
-            .expect("diagnosis runs");
-            times.push(t.elapsed().as_secs_f64());
-            std::hint::black_box(d);
-        }
+        let (times, c) = measured(|| {
+            let mut times = Vec::new();
+            for _ in 0..runs {
+                let t = Instant::now();
+                let d = diagnose(
+                    &case.plant,
+                    &case.fit,
+                    case.heldout.as_ref(),
+                    &opts,
+                    &|_, _| {},
+                )
+                .expect("diagnosis runs");
+                times.push(t.elapsed().as_secs_f64());
+                std::hint::black_box(d);
+            }
+            times
+        });
         println!(
             "diagnose {} joints x {:.0} s at 200 Hz ({label}, threads {}): {}",
             case.fit.joints.len(),
@@ -130,6 +152,13 @@ fn main() {
                 threads.to_string()
             },
             percentiles(times)
+        );
+        contended |= print_contention(c);
+    }
+    if contended {
+        println!(
+            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
+             compare against the baseline of the same run only"
         );
     }
 }

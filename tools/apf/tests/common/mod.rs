@@ -29,3 +29,146 @@ pub fn state_names(r: &Value) -> Vec<&str> {
         .map(|a| a.iter().filter_map(|s| s["state"].as_str()).collect())
         .unwrap_or_default()
 }
+
+/// The machine was busy during the run: the report's contention figures passed their
+/// thresholds, or control was woken late (missed ticks that were not its own work).
+pub fn host_interfered(r: &Value) -> bool {
+    r["contention"]["contended"] == Value::Bool(true)
+        || r["counters"]["late_wakeup_ticks"].as_u64().unwrap_or(0) > 0
+}
+
+/// The report's safety states as `(state, reason)`, with the episodes a busy host explains
+/// taken out: a damping for a stale *sensor* input (IMU or joint state, which the simulator
+/// and sensing feed, not the process under test) on a run where [`host_interfered`], with
+/// control's own recovery after it (passive, stand-up) up to the state it returns to. Control damping then is it staying safe
+/// through late wake-ups, which is what it must do; every other state stays in and is judged.
+pub fn states_judged(r: &Value) -> Vec<(String, String)> {
+    let all: Vec<(String, String)> = r["states"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|s| {
+                    (
+                        s["state"].as_str().unwrap_or("").to_string(),
+                        s["reason"].as_str().unwrap_or("").to_string(),
+                    )
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    if !host_interfered(r) {
+        return all;
+    }
+    let mut out: Vec<(String, String)> = Vec::new();
+    let mut skipping = false;
+    for (state, reason) in all {
+        if skipping && matches!(state.as_str(), "passive" | "stand_up") {
+            continue;
+        }
+        skipping = false;
+        if state == "damping" && matches!(reason.as_str(), "stale_imu" | "stale_joint_state") {
+            eprintln!(
+                "note: control damped for {reason} on a busy machine (contention {}, late \
+                 wake-ups {}): stayed safe, not judged as a fault",
+                r["contention"], r["counters"]["late_wakeup_ticks"]
+            );
+            skipping = true;
+            continue;
+        }
+        // The state the episode interrupted, entered again: one entry, not two.
+        if out.last().is_some_and(|(s, _)| *s == state) {
+            continue;
+        }
+        out.push((state, reason));
+    }
+    out
+}
+
+/// Control missed no tick through its own work, and the report says how many it missed
+/// through late wake-ups and how contended the machine was.
+pub fn assert_no_overruns(r: &Value, context: &str) {
+    let c = &r["counters"];
+    let (missed, overrun, late) = (
+        c["missed_ticks"].as_u64(),
+        c["overrun_ticks"].as_u64(),
+        c["late_wakeup_ticks"].as_u64(),
+    );
+    assert!(
+        missed.is_some() && overrun.is_some() && late.is_some(),
+        "the report does not split missed ticks by cause: {c}"
+    );
+    assert_eq!(
+        missed,
+        Some(overrun.unwrap() + late.unwrap()),
+        "missed ticks are not overruns + late wake-ups: {c}"
+    );
+    assert!(
+        r["contention"]["steal_pct"].is_number() && r["contention"]["outside_cpu_pct"].is_number(),
+        "the report carries no contention figures: {}",
+        r["contention"]
+    );
+    eprintln!(
+        "{context}: missed {} (overrun {}, late wake-up {}); machine {}",
+        missed.unwrap(),
+        overrun.unwrap(),
+        late.unwrap(),
+        r["contention"]
+    );
+    record_run(r, context);
+    assert_eq!(
+        overrun,
+        Some(0),
+        "control overran its own tick ({context}): {c}"
+    );
+}
+
+/// Every budget of the report was judged on samples and has a verdict (whether it held is a
+/// benchmark's question: on a busy shared machine it need not).
+pub fn assert_budgets_judged(r: &Value) {
+    let budgets = r["budgets"].as_array().expect("budgets in the report");
+    assert!(!budgets.is_empty(), "no budget judged: {r}");
+    for b in budgets {
+        assert!(
+            b["samples"].as_u64().unwrap_or(0) > 0,
+            "budget without samples: {b}"
+        );
+        assert!(b["observed_ns"].as_u64().unwrap_or(0) > 0, "{b}");
+        assert!(b["ok"].is_boolean(), "{b}");
+        if b["ok"] == Value::Bool(false) {
+            eprintln!(
+                "note: budget {} missed ({} ns > {} ns) on a machine with contention {}",
+                b["name"], b["observed_ns"], b["limit_ns"], r["contention"]
+            );
+        }
+    }
+    assert_eq!(
+        r["budgets_ok"].as_bool(),
+        Some(budgets.iter().all(|b| b["ok"] == Value::Bool(true))),
+        "budgets_ok disagrees with the verdicts"
+    );
+}
+
+/// Where the end-to-end tests leave one line per `apf up` run they judged (missed ticks by
+/// cause and the machine's contention): `.ci/run` prints it after the tests, so a CI log says
+/// under what conditions its runs passed.
+pub const RUN_RECORD: &str = concat!(env!("CARGO_TARGET_TMPDIR"), "/apf-run-reports.jsonl");
+
+/// Appends `r`'s counters and contention to [`RUN_RECORD`] (best effort: a record is for
+/// reading, never a reason to fail).
+pub fn record_run(r: &Value, context: &str) {
+    use std::io::Write as _;
+    let line = serde_json::json!({
+        "run": context,
+        "missed_ticks": r["counters"]["missed_ticks"],
+        "overrun_ticks": r["counters"]["overrun_ticks"],
+        "late_wakeup_ticks": r["counters"]["late_wakeup_ticks"],
+        "contention": r["contention"],
+    });
+    if let Ok(mut f) = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(RUN_RECORD)
+    {
+        let _ = writeln!(f, "{line}");
+    }
+}

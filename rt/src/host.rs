@@ -1,0 +1,409 @@
+//! The machine a figure was measured on, and how contended it was while it was measured.
+//!
+//! A latency measured on a shared virtual machine means little without its conditions: the
+//! same build gave control-jitter p99 24 µs on a quiet host and 2.7 ms while a neighbour was
+//! busy. Every report and benchmark therefore records, over its own window:
+//!
+//! - **steal**: CPU time the hypervisor gave to someone else while this machine wanted it
+//!   (`/proc/stat`'s `steal` column);
+//! - **outside CPU**: CPU time used on this machine by processes that are not the measured
+//!   ones (the machine's busy time minus the measured process tree's own);
+//!
+//! both as a percentage of the machine's capacity over the window (all cores), and marks the
+//! result [`Contention::contended`] when either passes a threshold
+//! ([`STEAL_CONTENDED_PCT`], [`OUTSIDE_CONTENDED_PCT`]).
+//!
+//! The figures come from the kernel's tick accounting (`USER_HZ`, 10 ms on Linux), so a
+//! window of a few seconds has a resolution of a few tenths of a percent.
+//!
+//! ```no_run
+//! let meter = rt::host::ContentionMeter::start().unwrap();
+//! // ... the measured work, in this process and its children ...
+//! let c = meter.finish().unwrap();
+//! println!("{c}"); // "steal 0.1 %, outside CPU 0.8 % of 2 cores over 10.0 s (quiet)"
+//! ```
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::io;
+use std::time::Instant;
+
+/// Steal time (percent of the machine's capacity) from which a run counts as contended.
+pub const STEAL_CONTENDED_PCT: f64 = 2.0;
+/// CPU time used outside the measured processes (percent of the machine's capacity) from
+/// which a run counts as contended. A quiet machine's daemons and kernel threads stay well
+/// below it; one busy loop on a 2-core machine is 50 %.
+pub const OUTSIDE_CONTENDED_PCT: f64 = 5.0;
+
+/// The machine-wide CPU time counters of `/proc/stat`'s first line, in clock ticks.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CpuTimes {
+    /// Time in user mode (includes guest time).
+    pub user: u64,
+    /// Time in user mode at low priority.
+    pub nice: u64,
+    /// Time in kernel mode.
+    pub system: u64,
+    /// Idle time.
+    pub idle: u64,
+    /// Idle while waiting for I/O.
+    pub iowait: u64,
+    /// Servicing interrupts.
+    pub irq: u64,
+    /// Servicing soft interrupts.
+    pub softirq: u64,
+    /// Stolen by the hypervisor.
+    pub steal: u64,
+}
+
+impl CpuTimes {
+    /// Reads `/proc/stat`.
+    pub fn read() -> io::Result<CpuTimes> {
+        let text = std::fs::read_to_string("/proc/stat")?;
+        CpuTimes::parse(&text).ok_or_else(|| {
+            io::Error::new(io::ErrorKind::InvalidData, "/proc/stat has no `cpu` line")
+        })
+    }
+
+    /// Parses the aggregate `cpu` line of `/proc/stat` text (missing trailing columns, as on
+    /// old kernels, read as 0).
+    pub fn parse(text: &str) -> Option<CpuTimes> {
+        let line = text.lines().find(|l| l.starts_with("cpu "))?;
+        let mut f = line.split_whitespace().skip(1).map(|v| v.parse::<u64>());
+        let mut next = || f.next().unwrap_or(Ok(0)).ok();
+        Some(CpuTimes {
+            user: next()?,
+            nice: next()?,
+            system: next()?,
+            idle: next()?,
+            iowait: next()?,
+            irq: next()?,
+            softirq: next()?,
+            steal: next()?,
+        })
+    }
+
+    /// Time spent running something (user, nice, system, interrupts).
+    pub fn busy(&self) -> u64 {
+        self.user + self.nice + self.system + self.irq + self.softirq
+    }
+
+    /// All time accounted, stolen and idle included.
+    pub fn total(&self) -> u64 {
+        self.busy() + self.idle + self.iowait + self.steal
+    }
+
+    /// Counters accumulated since `earlier` (saturating: a counter never goes backwards, but a
+    /// hot-plugged CPU can make the sum dip).
+    pub fn since(&self, earlier: &CpuTimes) -> CpuTimes {
+        CpuTimes {
+            user: self.user.saturating_sub(earlier.user),
+            nice: self.nice.saturating_sub(earlier.nice),
+            system: self.system.saturating_sub(earlier.system),
+            idle: self.idle.saturating_sub(earlier.idle),
+            iowait: self.iowait.saturating_sub(earlier.iowait),
+            irq: self.irq.saturating_sub(earlier.irq),
+            softirq: self.softirq.saturating_sub(earlier.softirq),
+            steal: self.steal.saturating_sub(earlier.steal),
+        }
+    }
+}
+
+/// CPU time, in clock ticks, of a process: its own user and system time, plus (with
+/// `with_children`) that of its children it has waited for (`/proc/<pid>/stat` fields 14–17).
+/// `None` for this process.
+pub fn process_cpu_ticks(pid: Option<u32>, with_children: bool) -> io::Result<u64> {
+    let path = match pid {
+        Some(p) => format!("/proc/{p}/stat"),
+        None => "/proc/self/stat".to_string(),
+    };
+    let text = std::fs::read_to_string(&path)?;
+    parse_stat_cpu_ticks(&text, with_children)
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, format!("{path}: unreadable")))
+}
+
+/// Fields 14–17 (utime, stime, cutime, cstime) of a `/proc/<pid>/stat` line. The command
+/// name (field 2) may hold spaces and parentheses, so fields are counted from its last `)`.
+pub fn parse_stat_cpu_ticks(text: &str, with_children: bool) -> Option<u64> {
+    let rest = &text[text.rfind(')')? + 1..];
+    // After ")": field 3 (state) is the first.
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let field = |n: usize| f.get(n - 3)?.parse::<i64>().ok();
+    let own = field(14)? + field(15)?;
+    let children = if with_children {
+        field(16)? + field(17)?
+    } else {
+        0
+    };
+    u64::try_from(own + children).ok()
+}
+
+/// Clock ticks per second of the `/proc` CPU counters (`sysconf(_SC_CLK_TCK)`).
+pub fn clock_ticks_per_s() -> u64 {
+    // SAFETY: sysconf has no preconditions.
+    let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if t > 0 { t as u64 } else { 100 }
+}
+
+/// CPUs online on the machine (`sysconf(_SC_NPROCESSORS_ONLN)`), which `/proc/stat`'s sums
+/// cover; not the calling thread's affinity, which a pinned thread would report as 1.
+pub fn online_cpus() -> u32 {
+    // SAFETY: sysconf has no preconditions.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    if n > 0 { n as u32 } else { 1 }
+}
+
+/// How contended the machine was over a window.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Contention {
+    /// The window's length.
+    pub window_s: f64,
+    /// CPUs the percentages are shares of.
+    pub cores: u32,
+    /// Time stolen by the hypervisor, percent of the machine's capacity.
+    pub steal_pct: f64,
+    /// CPU time used outside the measured processes, percent of the machine's capacity.
+    pub outside_cpu_pct: f64,
+    /// CPU time the measured processes used, percent of the machine's capacity.
+    pub own_cpu_pct: f64,
+    /// Steal or outside CPU passed its threshold: read the figures measured in this window
+    /// as taken on a busy machine.
+    pub contended: bool,
+}
+
+impl Contention {
+    /// The contention between two `/proc/stat` readings, `own_ticks` of whose busy time was
+    /// the measured processes'.
+    pub fn between(before: &CpuTimes, after: &CpuTimes, own_ticks: u64, window_s: f64) -> Self {
+        let d = after.since(before);
+        let total = d.total().max(1) as f64;
+        let pct = |t: u64| 100.0 * t as f64 / total;
+        let steal_pct = pct(d.steal);
+        let outside_cpu_pct = pct(d.busy().saturating_sub(own_ticks));
+        let own_cpu_pct = pct(own_ticks.min(d.busy()));
+        Contention {
+            window_s,
+            cores: online_cpus(),
+            steal_pct,
+            outside_cpu_pct,
+            own_cpu_pct,
+            contended: steal_pct >= STEAL_CONTENDED_PCT || outside_cpu_pct >= OUTSIDE_CONTENDED_PCT,
+        }
+    }
+
+    /// `quiet` or `CONTENDED`.
+    pub fn verdict(&self) -> &'static str {
+        if self.contended { "CONTENDED" } else { "quiet" }
+    }
+}
+
+impl fmt::Display for Contention {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "steal {:.1} %, outside CPU {:.1} % of {} cores over {:.1} s ({})",
+            self.steal_pct,
+            self.outside_cpu_pct,
+            self.cores,
+            self.window_s,
+            self.verdict()
+        )
+    }
+}
+
+/// Measures [`Contention`] over a window, counting this process and the children it waits
+/// for as the measured work.
+#[derive(Debug, Clone)]
+pub struct ContentionMeter {
+    host: CpuTimes,
+    own_ticks: u64,
+    started: Instant,
+}
+
+impl ContentionMeter {
+    /// Starts the window now.
+    pub fn start() -> io::Result<ContentionMeter> {
+        Ok(ContentionMeter {
+            host: CpuTimes::read()?,
+            own_ticks: process_cpu_ticks(None, true)?,
+            started: Instant::now(),
+        })
+    }
+
+    /// Ends the window: the measured work is this process plus the children it has waited
+    /// for (reap them first) plus `extra_own_ticks` (live processes of the measured set that
+    /// are not waited-for children, e.g. adopted ones).
+    pub fn finish_with(&self, extra_own_ticks: u64) -> io::Result<Contention> {
+        let host = CpuTimes::read()?;
+        let own = process_cpu_ticks(None, true)?.saturating_sub(self.own_ticks) + extra_own_ticks;
+        Ok(Contention::between(
+            &self.host,
+            &host,
+            own,
+            self.started.elapsed().as_secs_f64(),
+        ))
+    }
+
+    /// Ends the window: [`ContentionMeter::finish_with`] with nothing extra.
+    pub fn finish(&self) -> io::Result<Contention> {
+        self.finish_with(0)
+    }
+}
+
+/// The machine a figure was measured on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Machine {
+    /// `model name` from /proc/cpuinfo.
+    pub cpu_model: String,
+    /// Logical CPUs online.
+    pub logical_cpus: usize,
+    /// Kernel release.
+    pub kernel: String,
+    /// Current clocksource (tsc is read in user space; others may need a syscall).
+    pub clocksource: String,
+    /// `/proc/sys/kernel/sched_rt_runtime_us` (950000 = RT throttling at 95 %).
+    pub sched_rt_runtime_us: String,
+    /// `/proc/loadavg` when the run started (other work on the machine shows here).
+    pub loadavg_at_start: String,
+}
+
+fn read_trim(path: &str) -> String {
+    std::fs::read_to_string(path)
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|_| "unknown".to_string())
+}
+
+impl Machine {
+    /// Reads /proc and /sys.
+    pub fn describe() -> Machine {
+        let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let cpu_model = cpuinfo
+            .lines()
+            .find_map(|l| {
+                let (k, v) = l.split_once(':')?;
+                (k.trim() == "model name").then(|| v.trim().to_string())
+            })
+            .unwrap_or_else(|| "unknown".to_string());
+        Machine {
+            cpu_model,
+            logical_cpus: std::thread::available_parallelism().map_or(0, |n| n.get()),
+            kernel: read_trim("/proc/sys/kernel/osrelease"),
+            clocksource: read_trim(
+                "/sys/devices/system/clocksource/clocksource0/current_clocksource",
+            ),
+            sched_rt_runtime_us: read_trim("/proc/sys/kernel/sched_rt_runtime_us"),
+            loadavg_at_start: read_trim("/proc/loadavg"),
+        }
+    }
+}
+
+impl fmt::Display for Machine {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{}, {} CPUs, kernel {}, clocksource {}",
+            self.cpu_model, self.logical_cpus, self.kernel, self.clocksource
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const STAT: &str = "cpu  6725 0 1272 31540 133 0 41 6 0 0\n\
+                        cpu0 2477 0 407 16925 13 0 22 3 0 0\nintr 1 2 3\n";
+
+    #[test]
+    fn the_aggregate_cpu_line_is_parsed() {
+        let t = CpuTimes::parse(STAT).unwrap();
+        assert_eq!(t.user, 6725);
+        assert_eq!(t.system, 1272);
+        assert_eq!(t.idle, 31540);
+        assert_eq!(t.steal, 6);
+        assert_eq!(t.busy(), 6725 + 1272 + 41);
+        assert_eq!(t.total(), 6725 + 1272 + 41 + 31540 + 133 + 6);
+        // An old kernel without the steal column.
+        let old = CpuTimes::parse("cpu 1 2 3 4\n").unwrap();
+        assert_eq!((old.idle, old.steal), (4, 0));
+        assert!(CpuTimes::parse("intr 1\n").is_none());
+        assert!(CpuTimes::parse("cpu x 1 2\n").is_none());
+    }
+
+    #[test]
+    fn stat_cpu_fields_are_counted_from_the_last_parenthesis() {
+        // A command name with spaces and a ')' inside.
+        let line = "42 (a b) c) S 1 42 42 0 -1 4194560 100 0 0 0 7 3 5 2 20 0 1 0 99 0 0";
+        assert_eq!(parse_stat_cpu_ticks(line, false), Some(10));
+        assert_eq!(parse_stat_cpu_ticks(line, true), Some(17));
+        assert_eq!(parse_stat_cpu_ticks("42 (x) S 1", false), None);
+    }
+
+    #[test]
+    fn steal_and_outside_cpu_are_shares_of_the_machine() {
+        let before = CpuTimes::default();
+        // 1000 ticks of capacity: 300 busy (100 of them ours), 30 stolen, 670 idle.
+        let after = CpuTimes {
+            user: 250,
+            system: 50,
+            idle: 670,
+            steal: 30,
+            ..Default::default()
+        };
+        let c = Contention::between(&before, &after, 100, 5.0);
+        assert!((c.steal_pct - 3.0).abs() < 1e-9);
+        assert!((c.outside_cpu_pct - 20.0).abs() < 1e-9);
+        assert!((c.own_cpu_pct - 10.0).abs() < 1e-9);
+        assert!(c.contended);
+        assert!(c.to_string().contains("CONTENDED"), "{c}");
+
+        // Only our own work and a little noise: quiet.
+        let quiet = CpuTimes {
+            user: 110,
+            idle: 890,
+            ..Default::default()
+        };
+        let c = Contention::between(&before, &quiet, 100, 5.0);
+        assert!(!c.contended, "{c}");
+        assert!((c.outside_cpu_pct - 1.0).abs() < 1e-9);
+        // Own time above the machine's busy time (tick rounding) is clamped, never negative.
+        let c = Contention::between(&before, &quiet, 500, 5.0);
+        assert_eq!(c.outside_cpu_pct, 0.0);
+        assert!((c.own_cpu_pct - 11.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn cores_are_the_machines_even_on_a_pinned_thread() {
+        let all = online_cpus();
+        let pinned = std::thread::spawn(|| {
+            // SAFETY: plain libc calls on the calling thread with a valid set.
+            unsafe {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                libc::CPU_SET(0, &mut set);
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+            }
+            Contention::between(&CpuTimes::default(), &CpuTimes::default(), 0, 1.0).cores
+        })
+        .join()
+        .unwrap();
+        assert_eq!(pinned, all);
+        assert!(all >= 1);
+    }
+
+    #[test]
+    fn a_meter_counts_its_own_busy_loop_as_its_own() {
+        let meter = ContentionMeter::start().unwrap();
+        let t = Instant::now();
+        let mut x = 0u64;
+        while t.elapsed().as_millis() < 300 {
+            x = x.wrapping_mul(31).wrapping_add(1);
+            std::hint::black_box(x);
+        }
+        let c = meter.finish().unwrap();
+        // 300 ms of one core: the own share is positive (tick accounting is coarse, and the
+        // test harness runs other tests beside this one, so no upper bound is judged).
+        assert!(c.own_cpu_pct > 0.0, "{c:?}");
+        assert!(c.window_s >= 0.3);
+        assert!(c.steal_pct >= 0.0 && c.outside_cpu_pct >= 0.0);
+    }
+}
