@@ -58,6 +58,35 @@ pub fn monotonic_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// How far a stamp may lie ahead of the reader's clock and still be believed: a sample
+/// published just after the reader took its `now` (the same clock, read a little later), 1 ms.
+pub const FUTURE_STAMP_TOLERANCE_NS: u64 = 1_000_000;
+
+/// The age at `now_ns` of something stamped `stamp_ns` on [`monotonic_ns`]'s clock, or `None`
+/// when the stamp lies further in the future than [`FUTURE_STAMP_TOLERANCE_NS`]: such a sample
+/// is invalid, never young (an age clamped at 0 would keep a stale-input watchdog quiet for as
+/// long as the false stamp is ahead). A stamp within the tolerance ahead reads as age 0.
+///
+/// ```
+/// use shm_types::stamp_age_ns;
+/// assert_eq!(stamp_age_ns(10_000_000, 4_000_000), Some(6_000_000));
+/// assert_eq!(stamp_age_ns(10_000_000, 10_500_000), Some(0));
+/// assert_eq!(stamp_age_ns(10_000_000, 3_600_000_000_000), None);
+/// ```
+pub fn stamp_age_ns(now_ns: u64, stamp_ns: u64) -> Option<u64> {
+    if stamp_ns > now_ns.saturating_add(FUTURE_STAMP_TOLERANCE_NS) {
+        None
+    } else {
+        Some(now_ns.saturating_sub(stamp_ns))
+    }
+}
+
+/// Whether something stamped `stamp_ns` is at most `max_age_ns` old at `now_ns`
+/// ([`stamp_age_ns`]: a stamp from the future is never fresh).
+pub fn stamp_fresh(now_ns: u64, stamp_ns: u64, max_age_ns: u64) -> bool {
+    stamp_age_ns(now_ns, stamp_ns).is_some_and(|age| age <= max_age_ns)
+}
+
 /// Writes `s` into a fixed, NUL-padded byte array (truncating at a char boundary).
 pub fn fixed_str<const N: usize>(s: &str) -> [u8; N] {
     let mut out = [0u8; N];

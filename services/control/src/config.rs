@@ -73,7 +73,9 @@ pub struct ControlConfig {
     /// Budget on the control loop's wake-up lateness at p99, ms.
     pub control_jitter_budget_ms: f64,
     /// Leave passive by itself once every input is fresh (the simulator has no operator);
-    /// otherwise the joystick's enable button starts the stand-up.
+    /// otherwise the joystick's enable button starts the stand-up. Off by default: a robot
+    /// never moves without an operator's enable. The simulator manifests turn it on with
+    /// control's `--auto-enable`; a restarted control ignores it (see `service::Args`).
     pub auto_enable: bool,
     /// Leave damping by itself when it was entered because an input went stale (action,
     /// joint state, IMU, or an action too old to apply) and every input has been fresh again
@@ -146,7 +148,7 @@ impl Default for ControlConfig {
             action_write_margin_ms: 1.0,
             inference_budget_ms: 12.0,
             control_jitter_budget_ms: 0.1,
-            auto_enable: true,
+            auto_enable: false,
             auto_recover: false,
             recover_hold_s: 1.0,
             cpu: None,

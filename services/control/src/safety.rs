@@ -19,8 +19,13 @@ use shm_types::{
 /// What one control tick observed.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Inputs {
-    /// Tick time, ns.
+    /// Tick time, ns: ages are measured from it.
     pub now_ns: u64,
+    /// When the inputs had all been read (>= `now_ns`; 0 reads as `now_ns`). A sample read
+    /// during the tick may be stamped after `now_ns` (the tick's own feedback read is); only a
+    /// stamp past `read_ns` by more than [`shm_types::FUTURE_STAMP_TOLERANCE_NS`] is from the
+    /// future, which makes it stale, never young.
+    pub read_ns: u64,
     /// Newest joint state and when it arrived (its header sample time), if any ever did.
     pub joint_state: Option<JointState>,
     /// Sample time of the newest IMU sample, if any.
@@ -154,8 +159,20 @@ impl SafetyMachine {
         });
     }
 
+    /// Time from `t_ns` to `now_ns`, ms (0 if `t_ns` is later): the machine's own times.
     fn age_ms(now_ns: u64, t_ns: u64) -> f64 {
         now_ns.saturating_sub(t_ns) as f64 / 1e6
+    }
+
+    /// Age of an input's stamp at the tick, ms: infinite (stale, whatever the limit) for a
+    /// stamp further in the future than [`shm_types::FUTURE_STAMP_TOLERANCE_NS`] past the time
+    /// the inputs were read, so a false stamp can never make a sample young.
+    fn input_age_ms(inp: &Inputs, t_ns: u64) -> f64 {
+        let read = inp.read_ns.max(inp.now_ns);
+        match shm_types::stamp_age_ns(read, t_ns) {
+            Some(_) => Self::age_ms(inp.now_ns, t_ns),
+            None => f64::INFINITY,
+        }
     }
 
     /// Faults of the sensors and motors this tick, with the reason of the first.
@@ -170,7 +187,7 @@ impl SafetyMachine {
         };
         match &inp.joint_state {
             Some(js)
-                if Self::age_ms(inp.now_ns, js.header.sample_time_ns)
+                if Self::input_age_ms(inp, js.header.sample_time_ns)
                     <= self.cfg.stale_joint_state_ms =>
             {
                 if js.header.seq != self.last_joint_seq {
@@ -204,7 +221,7 @@ impl SafetyMachine {
             ),
         }
         match inp.imu_sample_ns {
-            Some(t) if Self::age_ms(inp.now_ns, t) <= self.cfg.stale_imu_ms => {
+            Some(t) if Self::input_age_ms(inp, t) <= self.cfg.stale_imu_ms => {
                 let g = inp.gravity_body;
                 let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
                 let cos_tilt = if norm > 0.0 { -g[2] / norm } else { f32::NAN };
@@ -273,7 +290,7 @@ impl SafetyMachine {
                         // until then. Actions computed during stand-up and now too old to
                         // apply are passed over without counting: nobody was waiting on them.
                         if let Some(a) = inp.action
-                            && Self::age_ms(now, a.header.sample_time_ns)
+                            && Self::input_age_ms(inp, a.header.sample_time_ns)
                                 + self.cfg.action_write_margin_ms
                                 > self.cfg.action_delay_budget_ms
                         {
@@ -358,7 +375,7 @@ impl SafetyMachine {
     fn action_fresh(&self, inp: &Inputs) -> bool {
         inp.action.is_some_and(|a| {
             a.is_valid()
-                && Self::age_ms(inp.now_ns, a.header.publish_time_ns) <= self.cfg.stale_action_ms
+                && Self::input_age_ms(inp, a.header.publish_time_ns) <= self.cfg.stale_action_ms
         })
     }
 
@@ -387,11 +404,11 @@ impl SafetyMachine {
                 *faults |= fault_flags::INVALID_ACTION;
                 return ActionVerdict::Fault(StateReason::InvalidAction);
             }
-            if Self::age_ms(now, a.header.publish_time_ns) > self.cfg.stale_action_ms {
+            if Self::input_age_ms(inp, a.header.publish_time_ns) > self.cfg.stale_action_ms {
                 self.counters.stale_actions += 1;
                 return self.stale_or_hold(now, faults);
             }
-            if Self::age_ms(now, a.header.sample_time_ns) + self.cfg.action_write_margin_ms
+            if Self::input_age_ms(inp, a.header.sample_time_ns) + self.cfg.action_write_margin_ms
                 > self.cfg.action_delay_budget_ms
             {
                 // Never applied: computed from data older than the policy was trained for.
@@ -470,10 +487,18 @@ mod tests {
         seq: u64,
     }
 
+    /// The simulator's setting: enabled without an operator (most tests start from there).
+    fn sim_config() -> ControlConfig {
+        ControlConfig {
+            auto_enable: true,
+            ..Default::default()
+        }
+    }
+
     impl Sim {
         fn new() -> Sim {
             Sim {
-                m: SafetyMachine::new(ControlConfig::default(), 0),
+                m: SafetyMachine::new(sim_config(), 0),
                 now: 0,
                 seq: 0,
             }
@@ -559,6 +584,91 @@ mod tests {
         assert_eq!(s.m.reason(), StateReason::StaleAction);
         let t = s.m.since_ns() - stop;
         assert!(t <= 42 * MS + 20 * MS, "damping after {} ms", t / MS);
+    }
+
+    const HOUR: u64 = 3_600_000_000_000;
+
+    #[test]
+    fn by_default_only_the_operators_enable_leaves_passive() {
+        let mut s = Sim::new();
+        s.m = SafetyMachine::new(ControlConfig::default(), 0);
+        // Every input fresh, actions flowing, for 3 s: no operator, no motion.
+        let d = s.run(3000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Passive);
+        assert_eq!(d.demand, Demand::Passive);
+        // The operator presses enable (an edge of the button): stand-up.
+        s.run(4, true, |i| i.buttons = buttons::ENABLE);
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::StandUp, StateReason::Operator)
+        );
+    }
+
+    #[test]
+    fn an_action_stamped_in_the_future_is_stale_not_young_and_the_policy_still_times_out() {
+        let mut s = to_policy();
+        let last_good = s.now;
+        let stale_before = s.m.counters().stale_actions;
+        // One action stamped an hour ahead (sample and publish), then no more: an age clamped
+        // at 0 would hold it as fresh for an hour.
+        let t = s.now + 2 * MS;
+        let future = action(999, t + HOUR, t + HOUR, [0.7; 6]);
+        let d = s.run(100, false, |i| i.action = Some(future));
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        assert_eq!(s.m.reason(), StateReason::StaleAction);
+        assert_eq!(d.demand, Demand::Damping);
+        assert_eq!(
+            s.m.counters().stale_actions,
+            stale_before + 1,
+            "counted once"
+        );
+        // Never applied, and the stale limit ran from the last good action.
+        assert_ne!(s.m.held_targets, [0.7; 6]);
+        let t = s.m.since_ns() - last_good;
+        assert!(t <= 42 * MS + 20 * MS, "damping after {} ms", t / MS);
+    }
+
+    #[test]
+    fn sensor_samples_stamped_in_the_future_are_stale() {
+        // IMU an hour ahead.
+        let mut s = to_policy();
+        s.run(10, true, |i| i.imu_sample_ns = Some(i.now_ns + HOUR));
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::Damping, StateReason::StaleImu)
+        );
+        // Joint state an hour ahead.
+        let mut s = to_policy();
+        s.run(10, true, |i| {
+            if let Some(js) = i.joint_state.as_mut() {
+                js.header.sample_time_ns = i.now_ns + HOUR;
+            }
+        });
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::Damping, StateReason::StaleJointState)
+        );
+        // Read 4 ms into a slow tick, a sample stamped 3 ms after the tick's start is not
+        // from the future (the tick's own feedback read stamps so).
+        let mut s = to_policy();
+        s.run(100, true, |i| {
+            i.read_ns = i.now_ns + 4 * MS;
+            if let Some(js) = i.joint_state.as_mut() {
+                js.header.sample_time_ns = i.now_ns + 3 * MS;
+            }
+        });
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        // Within the tolerance ahead (a sample published after the tick read its clock):
+        // fresh, nothing happens.
+        let mut s = to_policy();
+        s.run(100, true, |i| {
+            let ahead = i.now_ns + shm_types::FUTURE_STAMP_TOLERANCE_NS;
+            i.imu_sample_ns = Some(ahead);
+            if let Some(js) = i.joint_state.as_mut() {
+                js.header.sample_time_ns = ahead;
+            }
+        });
+        assert_eq!(s.m.state(), SafetyState::Policy);
     }
 
     #[test]
@@ -676,7 +786,7 @@ mod tests {
     fn recovering() -> Sim {
         let cfg = ControlConfig {
             auto_recover: true,
-            ..Default::default()
+            ..sim_config()
         };
         let mut s = Sim::new();
         s.m = SafetyMachine::new(cfg, 0);
@@ -791,7 +901,7 @@ mod tests {
             steps in proptest::collection::vec((0u8..12, any::<bool>(), -3.0f32..3.0), 1..300),
             auto_recover in any::<bool>(),
         ) {
-            let cfg = ControlConfig { auto_recover, recover_hold_s: 0.01, ..Default::default() };
+            let cfg = ControlConfig { auto_recover, recover_hold_s: 0.01, ..sim_config() };
             let mut m = SafetyMachine::new(cfg, 0);
             let mut now = 0u64;
             let mut seq = 0u64;

@@ -54,6 +54,11 @@ pub struct Args {
     /// Excitation mode: ramp from the stand pose to the trajectory's start over this long, s.
     #[arg(long, default_value_t = 2.0)]
     pub excite_ramp_s: f64,
+    /// Leave passive without an operator's enable once every input is fresh (the simulator
+    /// has no operator; never on a robot). Ignored by a control that was restarted
+    /// (`APF_RESTARTS` > 0, set by `apf up`): it stays passive until an operator enables it.
+    #[arg(long)]
+    pub auto_enable: bool,
     /// Fault injection, for tests: `EVERY:MICROS` makes every EVERY-th tick busy-wait MICROS
     /// µs after it has sent its command and published its status, so the next deadlines pass
     /// through the tick's own fault (they count as overruns, `control_status.overrun_ticks`).
@@ -171,6 +176,14 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     if args.priority.is_some() {
         cfg.priority = args.priority;
     }
+    if args.auto_enable {
+        cfg.auto_enable = true;
+    }
+    let restarts = std::env::var("APF_RESTARTS")
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok())
+        .unwrap_or(0);
+    cfg.auto_enable = auto_enable_after(cfg.auto_enable, restarts);
     // Held until this function returns, i.e. for the process's whole life.
     let _cpu_latency = cfg.cpu_latency_us.and_then(hold_cpu_latency);
     let stop = Arc::new(AtomicBool::new(false));
@@ -224,6 +237,29 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
                 excite,
                 args.inject_overrun,
             )
+        }
+    }
+}
+
+/// Whether control may enable itself, given what it was asked (`--auto-enable` or the config)
+/// and how often `apf up` restarted it: a restarted control never does (it may have died in a
+/// fault; an operator decides whether the robot stands up again). Says which, once.
+pub fn auto_enable_after(asked: bool, restarts: u32) -> bool {
+    match (asked, restarts) {
+        (false, _) => false,
+        (true, 0) => {
+            tracing::warn!(
+                "auto-enable is on: control stands the robot up without an operator's enable \
+                 (a simulator setting; never on a robot)"
+            );
+            true
+        }
+        (true, n) => {
+            tracing::warn!(
+                "restarted ({n}): auto-enable ignored; control stays passive until an operator \
+                 enables it (joystick enable)"
+            );
+            false
         }
     }
 }
@@ -291,7 +327,16 @@ pub fn run<A: Actuators>(
     let mut rec_compute = agg.stage(stages::CONTROL_COMPUTE, 4096);
     let mut rec_js_age = agg.stage(stages::JOINT_STATE_AGE, 4096);
     let reporter_stop = Arc::new(AtomicBool::new(false));
-    let reporter = spawn_reporter(agg, reporter_stop.clone(), bus.root().to_string(), cfg.cpu)?;
+    // Missed-tick reports leave the tick through a wait-free ring; the reporter thread logs
+    // them (a log write can block, and a blocked tick would overrun the next one).
+    let (mut miss_tx, miss_rx) = rtrb::RingBuffer::<MissReport>::new(64);
+    let reporter = spawn_reporter(
+        agg,
+        miss_rx,
+        reporter_stop.clone(),
+        bus.root().to_string(),
+        cfg.cpu,
+    )?;
 
     // The loop thread is this one: real-time setup after the reporter thread was spawned, so
     // the reporter keeps normal scheduling.
@@ -344,25 +389,16 @@ pub fn run<A: Actuators>(
         let now = tick.woke_ns;
         meter.begin(now);
         if let Some(cause) = tick.cause {
-            // Off the hot path only when it happens; says where to look.
-            tracing::warn!(
-                "missed {} tick(s) before tick {} ({:.3} s after start), {}: the previous \
-                 tick's work took {} µs wall, {} µs CPU{} ({}), this wake-up came {} µs after \
-                 its deadline",
-                tick.missed,
-                tick.index,
-                now.saturating_sub(start) as f64 / 1e9,
-                match cause {
-                    rt::periodic::MissCause::Overrun => "an overrun (the tick's own work)",
-                    rt::periodic::MissCause::LateWakeup =>
-                        "a late wake-up (the tick's work was inside its budget)",
-                },
-                last_work.wall_ns / 1_000,
-                last_work.cpu_ns / 1_000,
-                if last_work.blocked { ", blocked" } else { "" },
+            // Logged by the reporter thread; a full ring drops the report, not the tick.
+            let _ = miss_tx.push(MissReport {
+                missed: tick.missed,
+                index: tick.index,
+                since_start_ns: now.saturating_sub(start),
+                cause,
+                last_work,
                 last_phases,
-                tick.lateness_ns / 1_000
-            );
+                lateness_ns: tick.lateness_ns,
+            });
         }
         phases.start(now);
 
@@ -418,6 +454,7 @@ pub fn run<A: Actuators>(
 
         let inputs = Inputs {
             now_ns: now,
+            read_ns: clock_now(),
             joint_state,
             imu_sample_ns: imu_sample.map(|s| s.header.sample_time_ns),
             gravity_body: imu_sample.map_or([f32::NAN; 3], |s| projected_gravity(s.quat_wxyz)),
@@ -499,6 +536,52 @@ pub fn run<A: Actuators>(
 
 fn clock_now() -> u64 {
     monotonic_ns()
+}
+
+/// One missed-tick event, from the tick to the reporter thread (plain `Copy` data).
+#[derive(Debug, Clone, Copy)]
+pub struct MissReport {
+    /// Deadlines skipped.
+    missed: u64,
+    /// The tick that ran after them.
+    index: u64,
+    /// Its wake-up, since the loop started.
+    since_start_ns: u64,
+    /// Whose fault.
+    cause: rt::periodic::MissCause,
+    /// What the previous tick's work cost.
+    last_work: rt::periodic::WorkCost,
+    /// Where the previous tick's time went.
+    last_phases: TickPhases,
+    /// How late this wake-up came.
+    lateness_ns: u64,
+}
+
+impl core::fmt::Display for MissReport {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "missed {} tick(s) before tick {} ({:.3} s after start), {}: the previous tick's \
+             work took {} µs wall, {} µs CPU{} ({}), this wake-up came {} µs after its deadline",
+            self.missed,
+            self.index,
+            self.since_start_ns as f64 / 1e9,
+            match self.cause {
+                rt::periodic::MissCause::Overrun => "an overrun (the tick's own work)",
+                rt::periodic::MissCause::LateWakeup =>
+                    "a late wake-up (the tick's work was inside its budget)",
+            },
+            self.last_work.wall_ns / 1_000,
+            self.last_work.cpu_ns / 1_000,
+            if self.last_work.blocked {
+                ", blocked"
+            } else {
+                ""
+            },
+            self.last_phases,
+            self.lateness_ns / 1_000
+        )
+    }
 }
 
 /// The parts of a tick, in order, each ending where the next begins.
@@ -597,10 +680,12 @@ pub fn keep_off_cpu(control_cpu: Option<usize>) -> bool {
     }
 }
 
-/// Publishes the latency snapshots every 100 ms (and once more at exit) from its own thread,
-/// with its own bus node, off `control_cpu` (see [`keep_off_cpu`]).
+/// Publishes the latency snapshots and logs the missed-tick reports every 100 ms (and once
+/// more at exit) from its own thread, with its own bus node, off `control_cpu` (see
+/// [`keep_off_cpu`]).
 pub fn spawn_reporter(
     mut agg: LatencyAggregator,
+    mut misses: rtrb::Consumer<MissReport>,
     stop: Arc<AtomicBool>,
     root: String,
     control_cpu: Option<usize>,
@@ -625,6 +710,9 @@ pub fn spawn_reporter(
             };
             loop {
                 let done = stop.load(Ordering::Relaxed);
+                while let Ok(m) = misses.pop() {
+                    tracing::warn!("{m}");
+                }
                 let now = monotonic_ns();
                 for s in agg.snapshots(now) {
                     let _ = publisher.publish(s, now);
@@ -675,6 +763,19 @@ mod tests {
         assert_eq!(allowed_cpus(), before);
         assert!(!keep_off_cpu(None));
         assert!(!keep_off_cpu(Some(libc::CPU_SETSIZE as usize)));
+    }
+
+    #[test]
+    fn only_a_first_start_may_enable_itself() {
+        assert!(!auto_enable_after(false, 0));
+        assert!(auto_enable_after(true, 0));
+        assert!(!auto_enable_after(true, 1));
+        assert!(!auto_enable_after(false, 3));
+        // The code default is off: a robot never moves without an operator.
+        assert!(!ControlConfig::default().auto_enable);
+        let args = Args::try_parse_from(["apf-control", "--auto-enable"]).unwrap();
+        assert!(args.auto_enable);
+        assert!(!Args::try_parse_from(["apf-control"]).unwrap().auto_enable);
     }
 
     #[test]

@@ -256,7 +256,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             status = Some(s);
         }
         let now = monotonic_ns();
-        let fresh = |t: u64| now.saturating_sub(t) <= opts.max_sensor_age_ns;
+        // A stamp from the future is never fresh (shm_types::stamp_age_ns).
+        let fresh = |t: u64| shm_types::stamp_fresh(now, t, opts.max_sensor_age_ns);
         let (Some(i), Some(j)) = (imu.as_ref(), joints.as_ref()) else {
             counts.stale_ticks += 1;
             continue;
@@ -282,7 +283,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         // Control not applying policy actions: every tick starts an episode, so the first
         // action control does apply comes from a freshly initialised history.
         if let Some(s) = status.as_ref()
-            && now.saturating_sub(s.header.sample_time_ns) <= opts.command_timeout_ns
+            && shm_types::stamp_fresh(now, s.header.sample_time_ns, opts.command_timeout_ns)
             && s.state() != SafetyState::Policy
         {
             policy.reset();
@@ -499,7 +500,7 @@ pub fn joystick_command(joy: Option<&JoystickState>, now_ns: u64, timeout_ns: u6
     match joy {
         Some(js)
             if js.connected != 0
-                && now_ns.saturating_sub(js.header.publish_time_ns) <= timeout_ns =>
+                && shm_types::stamp_fresh(now_ns, js.header.publish_time_ns, timeout_ns) =>
         {
             [js.vx_m_s, js.vy_m_s, js.yaw_rate_rad_s]
         }
@@ -532,6 +533,13 @@ mod tests {
             joystick_command(Some(&js), 4_600_000_000, timeout),
             [0.0; 3]
         );
+        // Published "an hour from now": invalid, not fresh, so no command.
+        js.header.publish_time_ns = 4_000_000_000 + 3_600_000_000_000;
+        assert_eq!(
+            joystick_command(Some(&js), 4_000_000_000, timeout),
+            [0.0; 3]
+        );
+        js.header.publish_time_ns = 3_990_000_000;
         js.connected = 0;
         assert_eq!(
             joystick_command(Some(&js), 4_000_000_000, timeout),

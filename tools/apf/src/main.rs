@@ -194,6 +194,17 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         bus_root,
         run_dir.join("logs").display()
     );
+    for p in m
+        .processes
+        .iter()
+        .filter(|p| p.args.iter().any(|a| a == "--auto-enable"))
+    {
+        eprintln!(
+            "apf up: `{}` runs with --auto-enable: it stands the robot up without an operator's \
+             enable (a simulator setting; a restarted `{}` stays passive until enabled)",
+            p.name, p.name
+        );
+    }
 
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;

@@ -157,6 +157,8 @@ impl Supervisor {
             .with_context(|| format!("cannot open log {}", log.display()))?;
         let err = out.try_clone()?;
         let mut cmd = self.command_for(&spec)?;
+        // How often this process was restarted: a restarted control does not enable itself.
+        cmd.env("APF_RESTARTS", self.children[i].restarts.to_string());
         cmd.stdin(Stdio::null()).stdout(out).stderr(err);
         // A child must not outlive its supervisor: if `apf up` dies (even by SIGKILL), the
         // kernel sends the child SIGTERM, and it stops in order (control damps first).

@@ -89,6 +89,7 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
         .collect();
     assert!(faults.is_empty(), "control damped: {faults:?}");
     // Logging, and the logger's death, cost control no tick of its own.
+    common::record_run(&r, "a run with a killed logger");
     common::assert_no_overruns(&r, "a run with a killed logger");
 
     let mut files: Vec<PathBuf> = std::fs::read_dir(run_dir.join("log"))

@@ -385,6 +385,7 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
             std::fs::read_to_string(run_dir.join("logs/control.log")).unwrap_or_default()
         );
     }
+    common::record_run(&r, "a run with a hot swap");
     common::assert_no_overruns(&r, "a run with a hot swap");
     assert_eq!(
         restarts(&r, "inference"),

@@ -126,8 +126,10 @@ fn up_manifest(
     );
     let text =
         std::fs::read_to_string(&report).unwrap_or_else(|e| panic!("no report ({e})\n{logs}"));
+    let report: Value = serde_json::from_str(&text).unwrap();
+    common::record_run(&report, &format!("apf up ({tag})"));
     Run {
-        report: serde_json::from_str(&text).unwrap(),
+        report,
         run_dir,
         stdout_table: std::fs::read_to_string(&stdout_path).unwrap_or_default(),
         _dir: dir,
@@ -476,4 +478,74 @@ fn hog(cpu: usize, priority: i32, bursts: u64, each: Duration) -> Result<u64, St
         std::thread::sleep(Duration::from_millis(300));
     }
     Ok(bursts)
+}
+
+/// `kill -9` control in a set whose manifest restarts it and asks for `--auto-enable`: the
+/// restarted control comes up passive and stays there. No stand-up without an operator.
+#[test]
+fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let text = include_str!("../manifests/sim.toml");
+    let needle = "cpu = 1\npriority = 80";
+    assert!(
+        text.ends_with(&format!("{needle}\n")),
+        "control's block moved"
+    );
+    let path = dir.path().join("manifest.toml");
+    std::fs::write(
+        &path,
+        format!("{text}restart = {{ max = 3, backoff_ms = 200 }}\n"),
+    )
+    .unwrap();
+    let bus = unique_bus("restart");
+    let mut killed_at = None;
+    let run = up_manifest(dir, "restart", Some(path), 9.0, |run_dir| {
+        wait_for_policy(&bus);
+        let pid: i32 = std::fs::read_to_string(run_dir.join("pids/control.pid"))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
+        // SAFETY: kill(2) with a pid our child wrote for its own child.
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+        killed_at = Some(Instant::now());
+    });
+    assert!(killed_at.is_some());
+    let r = &run.report;
+    let control = r["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "control")
+        .unwrap();
+    assert_eq!(control["restarts"], 1, "{control}");
+    // The report's states: the first life up to policy, then the restarted one, which starts
+    // passive and never stands up (the orderly stop at the end may damp nothing: passive
+    // stays passive).
+    let seq = states(r);
+    let policy = seq
+        .iter()
+        .position(|(_, s, _)| s == "policy")
+        .unwrap_or_else(|| panic!("never in policy: {seq:?}"));
+    let after: Vec<&str> = seq[policy + 1..]
+        .iter()
+        .map(|(_, s, _)| s.as_str())
+        .collect();
+    assert!(
+        after.contains(&"passive"),
+        "the restarted control never reported passive: {seq:?}"
+    );
+    let restarted = after.iter().position(|s| *s == "passive").unwrap();
+    assert!(
+        after[restarted..]
+            .iter()
+            .all(|s| *s == "passive" || *s == "damping"),
+        "the restarted control moved the robot without an operator: {seq:?}"
+    );
+    let log = std::fs::read_to_string(run.run_dir.join("logs/control.log")).unwrap();
+    assert!(
+        log.contains("restarted (1): auto-enable ignored"),
+        "control did not say why it stays passive:\n{log}"
+    );
 }

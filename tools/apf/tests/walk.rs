@@ -113,6 +113,7 @@ fn walk(tag: &str, sim_args: &[&str]) -> Option<Value> {
     let text =
         std::fs::read_to_string(&report).unwrap_or_else(|e| panic!("no report ({e})\n{logs}"));
     let r: Value = serde_json::from_str(&text).unwrap();
+    common::record_run(&r, &format!("walk ({tag})"));
     let trace = run_dir.join("sim/trace.csv");
     assert!(trace.exists(), "no base trace at {}", trace.display());
     eprintln!(

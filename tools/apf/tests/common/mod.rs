@@ -114,7 +114,6 @@ pub fn assert_no_overruns(r: &Value, context: &str) {
         late.unwrap(),
         r["contention"]
     );
-    record_run(r, context);
     assert_eq!(
         overrun,
         Some(0),
