@@ -1,6 +1,8 @@
 //! Runs the real `ipc_latency` binary (two processes per case) with tiny counts and checks that
-//! every case ran and received exactly the samples it should. Functional only: no timing is
-//! judged here.
+//! every case ran and accounted for every measured sample: received, or counted lost. Loss is
+//! only judged on a quiet machine (a polling receiver that shares its core with other work
+//! can fall a buffer behind: that is a measurement of the machine, and the case says how
+//! contended it was). Functional only: no timing is judged here.
 
 use std::process::Command;
 
@@ -36,13 +38,7 @@ fn every_case_receives_every_measured_sample() {
     for c in cases {
         let name = format!("{} {}", c["transport"], c["payload"]);
         assert!(c["error"].is_null(), "{name}: {}", c["error"]);
-        assert_eq!(
-            c["count"], COUNT,
-            "{name} received the wrong number of samples"
-        );
-        assert_eq!(c["lost"], 0, "{name}");
-        assert_eq!(c["out_of_order"], 0, "{name}");
-        assert_eq!(c["receive_errors"], 0, "{name}");
+        assert_accounted(c, COUNT, &name);
         assert_eq!(
             c["sender"]["sent"],
             COUNT + 20,
@@ -122,7 +118,7 @@ fn a_spinning_sender_runs_beside_the_sleeping_one() {
         .iter()
         .map(|c| {
             assert!(c["error"].is_null(), "{c}");
-            assert_eq!(c["count"], 100, "{c}");
+            assert_accounted(c, 100, &c["transport"].to_string());
             assert_contention(&c["contention"], &c["transport"].to_string());
             (
                 c["transport"].as_str().unwrap().to_string(),
@@ -151,4 +147,27 @@ fn a_spinning_sender_runs_beside_the_sleeping_one() {
         stdout.contains("iox2-poll+spin50") && stdout.contains("goal (sender spins 50 us)"),
         "{stdout}"
     );
+}
+
+/// Every measured sample of case `c` was received or counted lost, none out of order or in
+/// error, some received; none lost unless the case ran on a contended machine.
+fn assert_accounted(c: &serde_json::Value, expected: u64, name: &str) {
+    let count = c["count"].as_u64().unwrap();
+    let lost = c["lost"].as_u64().unwrap();
+    assert_eq!(
+        count + lost,
+        expected,
+        "{name}: {count} received + {lost} lost is not the {expected} measured: {c}"
+    );
+    assert!(count > 0, "{name}: nothing received: {c}");
+    assert_eq!(c["out_of_order"], 0, "{name}");
+    assert_eq!(c["receive_errors"], 0, "{name}");
+    if c["contention"]["contended"] == serde_json::Value::Bool(false) {
+        assert_eq!(lost, 0, "{name}: lost samples on a quiet machine: {c}");
+    } else if lost > 0 {
+        eprintln!(
+            "note: {name}: {lost} of {expected} lost on a contended machine ({})",
+            c["contention"]
+        );
+    }
 }

@@ -250,6 +250,63 @@ impl ContentionMeter {
     }
 }
 
+/// The line a report prints after its results when any was measured on a contended machine.
+pub const CONTENDED_NOTE: &str = "note: measured on a CONTENDED machine (steal or outside CPU \
+                                  above threshold): compare against the baseline of the same \
+                                  run only";
+
+/// Starts a window over this process and the children it will wait for; `None` (after a
+/// warning naming `what`) when `/proc` cannot be read, so a benchmark never stops over it.
+pub fn start_meter(what: &str) -> Option<ContentionMeter> {
+    ContentionMeter::start()
+        .map_err(|e| eprintln!("warning: {what}: no contention figures ({e})"))
+        .ok()
+}
+
+/// Ends a window of [`start_meter`] (reap the measured children first); `None` when it never
+/// started or `/proc` cannot be read at the end.
+pub fn finish_meter(meter: Option<ContentionMeter>, what: &str) -> Option<Contention> {
+    meter?
+        .finish()
+        .map_err(|e| eprintln!("warning: {what}: no contention figures ({e})"))
+        .ok()
+}
+
+/// `contention: ...` for a result's report, `contention: unknown ...` without figures.
+pub fn contention_line(c: Option<&Contention>) -> String {
+    match c {
+        Some(c) => format!("contention: {c}"),
+        None => "contention: unknown (/proc/stat unreadable)".to_string(),
+    }
+}
+
+/// Headers of [`contention_cells`].
+pub const CELL_HEADERS: [&str; 3] = ["steal%", "outside%", "machine"];
+
+/// Table cells: steal %, outside CPU %, `quiet` / `CONTENDED` (`-`, `-`, `unknown` without
+/// figures).
+pub fn contention_cells(c: Option<&Contention>) -> [String; 3] {
+    match c {
+        Some(c) => [
+            format!("{:.1}", c.steal_pct),
+            format!("{:.1}", c.outside_cpu_pct),
+            c.verdict().to_string(),
+        ],
+        None => ["-".to_string(), "-".to_string(), "unknown".to_string()],
+    }
+}
+
+/// [`contention_cells`] as right-aligned columns under `steal%  outside%  machine`.
+pub fn contention_columns(c: Option<&Contention>) -> String {
+    let [steal, outside, verdict] = contention_cells(c);
+    format!("{steal:>6} {outside:>8}  {verdict}")
+}
+
+/// Whether any of the results was measured on a contended machine.
+pub fn any_contended<'a>(cs: impl IntoIterator<Item = Option<&'a Contention>>) -> bool {
+    cs.into_iter().flatten().any(|c| c.contended)
+}
+
 /// The machine a figure was measured on.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Machine {
@@ -370,6 +427,24 @@ mod tests {
         let c = Contention::between(&before, &quiet, 500, 5.0);
         assert_eq!(c.outside_cpu_pct, 0.0);
         assert!((c.own_cpu_pct - 11.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn cells_and_lines_show_the_figures_or_say_they_are_unknown() {
+        let after = CpuTimes {
+            user: 300,
+            idle: 670,
+            steal: 30,
+            ..Default::default()
+        };
+        let c = Contention::between(&CpuTimes::default(), &after, 100, 5.0);
+        assert_eq!(contention_cells(Some(&c)), ["3.0", "20.0", "CONTENDED"]);
+        assert_eq!(contention_columns(Some(&c)), "   3.0     20.0  CONTENDED");
+        assert!(contention_line(Some(&c)).starts_with("contention: steal 3.0 %"));
+        assert_eq!(contention_cells(None)[2], "unknown");
+        assert!(contention_line(None).contains("unknown"));
+        assert!(any_contended([None, Some(&c)]));
+        assert!(!any_contended([None]));
     }
 
     #[test]

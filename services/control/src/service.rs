@@ -206,6 +206,11 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         }
         None => None,
     };
+    let opts = RunOptions {
+        duration: args.duration,
+        excite,
+        inject: args.inject_overrun,
+    };
     let bus = Bus::from_env("control").context("control cannot open the bus")?;
     match &args.board {
         Some(path) => {
@@ -216,28 +221,9 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
             );
             let wait = Duration::from_secs_f64(args.board_wait_s);
             let actuators = crate::board::BoardActuators::open(&bus, path, wait)?;
-            run(
-                cfg,
-                &bus,
-                actuators,
-                stop,
-                args.duration,
-                excite,
-                args.inject_overrun,
-            )
+            run(cfg, &bus, actuators, stop, opts)
         }
-        None => {
-            let actuators = ShmActuators::open(&bus)?;
-            run(
-                cfg,
-                &bus,
-                actuators,
-                stop,
-                args.duration,
-                excite,
-                args.inject_overrun,
-            )
-        }
+        None => run(cfg, &bus, ShmActuators::open(&bus)?, stop, opts),
     }
 }
 
@@ -298,18 +284,30 @@ pub mod stages {
     pub const JOINT_STATE_AGE: &str = "joint_state_age";
 }
 
-/// Runs the loop until `stop` (then damping for a moment) or `duration`. With `excite`, the
-/// trajectory player stands in for the policy (see [`crate::excite`]); with `inject`, some
-/// ticks are made slow on purpose (see [`Args::inject_overrun`]).
+/// How a [`run`] goes besides its config.
+#[derive(Debug)]
+pub struct RunOptions {
+    /// Stop after this many seconds (`None`: at `stop`).
+    pub duration: Option<f64>,
+    /// The trajectory player that stands in for the policy (see [`crate::excite`]).
+    pub excite: Option<crate::excite::Player>,
+    /// Ticks made slow on purpose (see [`Args::inject_overrun`]).
+    pub inject: Option<OverrunInjection>,
+}
+
+/// Runs the loop until `stop` (then damping for a moment) or `opts.duration`.
 pub fn run<A: Actuators>(
     cfg: ControlConfig,
     bus: &Bus,
     mut actuators: A,
     stop: Arc<AtomicBool>,
-    duration: Option<f64>,
-    mut excite: Option<crate::excite::Player>,
-    inject: Option<OverrunInjection>,
+    opts: RunOptions,
 ) -> anyhow::Result<()> {
+    let RunOptions {
+        duration,
+        mut excite,
+        inject,
+    } = opts;
     let imu = bus.imu()?.subscriber(1)?;
     let joystick = bus.joystick()?.subscriber(1)?;
     let actions = bus.policy_action()?.subscriber(8)?;

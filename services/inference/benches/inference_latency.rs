@@ -194,19 +194,6 @@ fn measured<T>(f: impl FnOnce() -> T) -> (T, Option<Contention>) {
     (out, meter.and_then(|m| m.finish().map_err(warn).ok()))
 }
 
-/// The `steal%`, `outside%` and verdict cells of a row.
-fn contention_cells(c: Option<&Contention>) -> String {
-    match c {
-        Some(c) => format!(
-            "{:>6.1} {:>8.1}  {}",
-            c.steal_pct,
-            c.outside_cpu_pct,
-            c.verdict()
-        ),
-        None => format!("{:>6} {:>8}  unknown", "-", "-"),
-    }
-}
-
 fn vendor_config() -> Option<PathBuf> {
     let c = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/tron1.toml");
     match PolicyConfig::load(&c) {
@@ -265,7 +252,7 @@ fn main() {
                 us(p.p99),
                 us(p.p999),
                 us(p.max),
-                contention_cells(c.as_ref())
+                rt::host::contention_columns(c.as_ref())
             );
         };
         for kind in BackendKind::ALL {
@@ -338,9 +325,6 @@ fn main() {
         verdicts.join("; ")
     );
     if contended {
-        println!(
-            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
-             compare against the baseline of the same run only"
-        );
+        println!("{}", rt::host::CONTENDED_NOTE);
     }
 }

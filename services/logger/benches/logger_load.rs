@@ -169,14 +169,8 @@ fn main() {
         r.complete,
         r.drops.map_or("unknown".into(), |d| d.to_string())
     );
-    match &contention {
-        Some(c) => println!("  contention: {c}"),
-        None => println!("  contention: unknown (/proc/stat unreadable)"),
-    }
+    println!("  {}", rt::host::contention_line(contention.as_ref()));
     if contention.is_some_and(|c| c.contended) {
-        println!(
-            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
-             compare against the baseline of the same run only"
-        );
+        println!("{}", rt::host::CONTENDED_NOTE);
     }
 }

@@ -308,8 +308,8 @@ pub fn report(opts: &Options, r: &Results) -> String {
         .flatten()
         .any(|c| c.contended)
     {
-        out += "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
-                compare against the baseline of the same run only\n";
+        out += rt::host::CONTENDED_NOTE;
+        out.push('\n');
     }
     out
 }

@@ -20,7 +20,7 @@
 //! report's own (`report.contention`: over the set's run only, and with the hog counted as
 //! outside work, so a hog case reads as contended there).
 
-use rt::host::{Contention, ContentionMeter, Machine};
+use rt::host::{ContentionMeter, Machine};
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
@@ -112,19 +112,6 @@ fn hog(cpu: usize, stop: Arc<AtomicBool>) -> Vec<std::thread::JoinHandle<()>> {
             })
         })
         .collect()
-}
-
-/// The `steal%`, `outside%` and verdict cells of a row.
-fn contention_cells(c: Option<&Contention>) -> String {
-    match c {
-        Some(c) => format!(
-            "{:>6.1} {:>8.1}  {}",
-            c.steal_pct,
-            c.outside_cpu_pct,
-            c.verdict()
-        ),
-        None => format!("{:>6} {:>8}  unknown", "-", "-"),
-    }
 }
 
 fn stage(r: &Value, name: &str, key: &str) -> f64 {
@@ -279,7 +266,7 @@ fn main() {
                 r["counters"]["overrun_ticks"], r["counters"]["late_wakeup_ticks"]
             ),
             r["counters"]["control_ticks"],
-            contention_cells(contention.as_ref()),
+            rt::host::contention_columns(contention.as_ref()),
         );
     }
     let get = |name: &str| {
@@ -339,10 +326,7 @@ fn main() {
         .iter()
         .any(|(_, _, c)| c.is_some_and(|c| c.contended))
     {
-        println!(
-            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
-             compare against the baseline of the same run only"
-        );
+        println!("{}", rt::host::CONTENDED_NOTE);
     }
     if let Some(path) = json_out {
         let all: Vec<Value> = results

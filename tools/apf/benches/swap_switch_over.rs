@@ -158,14 +158,8 @@ fn main() {
         ),
         None => println!("baseline: no action_to_tick snapshot received"),
     }
-    match &contention {
-        Some(c) => println!("contention: {c}"),
-        None => println!("contention: unknown (/proc/stat unreadable)"),
-    }
+    println!("{}", rt::host::contention_line(contention.as_ref()));
     if contention.is_some_and(|c| c.contended) {
-        println!(
-            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
-             compare against the baseline of the same run only"
-        );
+        println!("{}", rt::host::CONTENDED_NOTE);
     }
 }

@@ -156,9 +156,6 @@ fn main() {
         contended |= print_contention(c);
     }
     if contended {
-        println!(
-            "note: measured on a CONTENDED machine (steal or outside CPU above threshold): \
-             compare against the baseline of the same run only"
-        );
+        println!("{}", rt::host::CONTENDED_NOTE);
     }
 }
