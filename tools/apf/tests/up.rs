@@ -435,10 +435,11 @@ fn a_core_taken_from_control_counts_as_late_wakeups_not_overruns() {
         late >= 3 * bursts,
         "{bursts} bursts of 12 ms, only {late} late wake-ups counted: {c}"
     );
-    // At most one overrun per burst, none beyond: this kernel charges interrupt and softirq
-    // time to the task it interrupts (no CONFIG_IRQ_TIME_ACCOUNTING), and the kernel work that
-    // waited on the taken core runs in control's context right after a burst, so the tick
-    // after one may read as over its budget. Everything else the burst did is a late wake-up.
+    // At most one overrun per burst, none beyond. CI saw 2 in 8 bursts: ticks right after a
+    // burst with 2-4.5 ms of CPU time in a tty read or write. Likely (not proven) cause: this
+    // kernel charges interrupt and softirq time to the task it interrupts (no
+    // CONFIG_IRQ_TIME_ACCOUNTING), so kernel work held back by the burst lands on control's
+    // thread. Everything else the burst did is a late wake-up.
     let log = std::fs::read_to_string(run.run_dir.join("logs/control.log")).unwrap_or_default();
     let named: Vec<&str> = log.lines().filter(|l| l.contains("an overrun")).collect();
     assert!(
