@@ -7,11 +7,20 @@
 //! - **steal**: CPU time the hypervisor gave to someone else while this machine wanted it
 //!   (`/proc/stat`'s `steal` column);
 //! - **outside CPU**: CPU time used on this machine by processes that are not the measured
-//!   ones (the machine's busy time minus the measured process tree's own);
+//!   ones: the growth of every task's CPU time (`/proc/<pid>/stat`, with the children each has
+//!   reaped, so a process that ran and exited inside the window still counts) minus the
+//!   measured process tree's own;
+//! - **unattributed**: the machine's busy time (`/proc/stat`) that no task's CPU time accounts
+//!   for. On a virtual machine each wake-up from idle costs the guest time it sees as busy but
+//!   charges to no task; a set of processes waking at 500 Hz makes this 15–20 % of a 2-core
+//!   guest here while nothing else runs. It is reported, never judged: it is mostly the
+//!   measured set's own wake-ups, not a neighbour;
 //!
-//! both as a percentage of the machine's capacity over the window (all cores), and marks the
-//! result [`Contention::contended`] when either passes a threshold
-//! ([`STEAL_CONTENDED_PCT`], [`OUTSIDE_CONTENDED_PCT`]).
+//! all as percentages of the machine's capacity over the window (all cores), and marks the
+//! result [`Contention::contended`] when steal or outside CPU passes its threshold
+//! ([`STEAL_CONTENDED_PCT`], [`OUTSIDE_CONTENDED_PCT`]). Where the task table cannot be read,
+//! outside CPU falls back to busy time minus the measured tree's own (which then holds the
+//! unattributed share too).
 //!
 //! The figures come from the kernel's tick accounting (`USER_HZ`, 10 ms on Linux), so a
 //! window of a few seconds has a resolution of a few tenths of a percent.
@@ -20,7 +29,8 @@
 //! let meter = rt::host::ContentionMeter::start().unwrap();
 //! // ... the measured work, in this process and its children ...
 //! let c = meter.finish().unwrap();
-//! println!("{c}"); // "steal 0.1 %, outside CPU 0.8 % of 2 cores over 10.0 s (quiet)"
+//! // "steal 0.1 %, outside CPU 0.8 % (unattributed busy 2.0 %) of 2 cores over 10.0 s (quiet)"
+//! println!("{c}");
 //! ```
 
 use serde::{Deserialize, Serialize};
@@ -138,6 +148,26 @@ pub fn parse_stat_cpu_ticks(text: &str, with_children: bool) -> Option<u64> {
     u64::try_from(own + children).ok()
 }
 
+/// CPU time, in clock ticks, of every task on the machine: the sum over `/proc/<pid>/stat` of
+/// each process's own time and that of the children it has reaped. Between two readings the
+/// growth is the CPU time processes used in between, including those that started and ended
+/// inside it (their time moves to the parent that reaps them). Processes that vanish between
+/// listing `/proc` and reading their file are skipped.
+pub fn all_tasks_cpu_ticks() -> io::Result<u64> {
+    let mut sum = 0u64;
+    for entry in std::fs::read_dir("/proc")? {
+        let Ok(entry) = entry else { continue };
+        let name = entry.file_name();
+        let Some(pid) = name.to_str().and_then(|n| n.parse::<u32>().ok()) else {
+            continue;
+        };
+        if let Ok(t) = process_cpu_ticks(Some(pid), true) {
+            sum += t;
+        }
+    }
+    Ok(sum)
+}
+
 /// Clock ticks per second of the `/proc` CPU counters (`sysconf(_SC_CLK_TCK)`).
 pub fn clock_ticks_per_s() -> u64 {
     // SAFETY: sysconf has no preconditions.
@@ -166,6 +196,11 @@ pub struct Contention {
     pub outside_cpu_pct: f64,
     /// CPU time the measured processes used, percent of the machine's capacity.
     pub own_cpu_pct: f64,
+    /// Busy time no task's CPU time accounts for (idle exits, interrupt entry on a virtual
+    /// machine), percent of the machine's capacity; reported, not judged. Zero where the task
+    /// table could not be read (then it is inside `outside_cpu_pct`).
+    #[serde(default)]
+    pub unattributed_pct: f64,
     /// Steal or outside CPU passed its threshold: read the figures measured in this window
     /// as taken on a busy machine.
     pub contended: bool,
@@ -174,19 +209,53 @@ pub struct Contention {
 impl Contention {
     /// The contention between two `/proc/stat` readings, `own_ticks` of whose busy time was
     /// the measured processes'.
+    /// Outside CPU is the busy time minus the own (the fallback without a task table).
     pub fn between(before: &CpuTimes, after: &CpuTimes, own_ticks: u64, window_s: f64) -> Self {
+        Self::judge(before, after, own_ticks, None, window_s)
+    }
+
+    /// The contention between two `/proc/stat` readings over which every task on the machine
+    /// used `tasks_ticks` of CPU time ([`all_tasks_cpu_ticks`]' growth), `own_ticks` of it the
+    /// measured processes'.
+    pub fn between_tasks(
+        before: &CpuTimes,
+        after: &CpuTimes,
+        own_ticks: u64,
+        tasks_ticks: u64,
+        window_s: f64,
+    ) -> Self {
+        Self::judge(before, after, own_ticks, Some(tasks_ticks), window_s)
+    }
+
+    fn judge(
+        before: &CpuTimes,
+        after: &CpuTimes,
+        own_ticks: u64,
+        tasks_ticks: Option<u64>,
+        window_s: f64,
+    ) -> Self {
         let d = after.since(before);
         let total = d.total().max(1) as f64;
         let pct = |t: u64| 100.0 * t as f64 / total;
+        let busy = d.busy();
         let steal_pct = pct(d.steal);
-        let outside_cpu_pct = pct(d.busy().saturating_sub(own_ticks));
-        let own_cpu_pct = pct(own_ticks.min(d.busy()));
+        let own = own_ticks.min(busy);
+        let (outside, unattributed) = match tasks_ticks {
+            // Tick rounding can put the tasks' sum a little above the machine's busy time.
+            Some(tasks) => {
+                let tasks = tasks.clamp(own, busy.max(own));
+                (tasks - own, busy.saturating_sub(tasks))
+            }
+            None => (busy - own, 0),
+        };
+        let outside_cpu_pct = pct(outside);
         Contention {
             window_s,
             cores: online_cpus(),
             steal_pct,
             outside_cpu_pct,
-            own_cpu_pct,
+            own_cpu_pct: pct(own),
+            unattributed_pct: pct(unattributed),
             contended: steal_pct >= STEAL_CONTENDED_PCT || outside_cpu_pct >= OUTSIDE_CONTENDED_PCT,
         }
     }
@@ -201,9 +270,11 @@ impl fmt::Display for Contention {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "steal {:.1} %, outside CPU {:.1} % of {} cores over {:.1} s ({})",
+            "steal {:.1} %, outside CPU {:.1} % (unattributed busy {:.1} %) of {} cores over \
+             {:.1} s ({})",
             self.steal_pct,
             self.outside_cpu_pct,
+            self.unattributed_pct,
             self.cores,
             self.window_s,
             self.verdict()
@@ -217,6 +288,7 @@ impl fmt::Display for Contention {
 pub struct ContentionMeter {
     host: CpuTimes,
     own_ticks: u64,
+    tasks_ticks: Option<u64>,
     started: Instant,
 }
 
@@ -226,6 +298,7 @@ impl ContentionMeter {
         Ok(ContentionMeter {
             host: CpuTimes::read()?,
             own_ticks: process_cpu_ticks(None, true)?,
+            tasks_ticks: all_tasks_cpu_ticks().ok(),
             started: Instant::now(),
         })
     }
@@ -236,10 +309,15 @@ impl ContentionMeter {
     pub fn finish_with(&self, extra_own_ticks: u64) -> io::Result<Contention> {
         let host = CpuTimes::read()?;
         let own = process_cpu_ticks(None, true)?.saturating_sub(self.own_ticks) + extra_own_ticks;
-        Ok(Contention::between(
+        let tasks = match (self.tasks_ticks, all_tasks_cpu_ticks()) {
+            (Some(a), Ok(b)) => Some(b.saturating_sub(a)),
+            _ => None,
+        };
+        Ok(Contention::judge(
             &self.host,
             &host,
             own,
+            tasks,
             self.started.elapsed().as_secs_f64(),
         ))
     }
@@ -427,6 +505,47 @@ mod tests {
         let c = Contention::between(&before, &quiet, 500, 5.0);
         assert_eq!(c.outside_cpu_pct, 0.0);
         assert!((c.own_cpu_pct - 11.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn busy_time_no_task_accounts_for_is_unattributed_not_outside() {
+        // 1000 ticks: 300 busy; the tasks used 120 of them (100 ours), 180 no task accounts for.
+        let after = CpuTimes {
+            user: 300,
+            idle: 700,
+            ..Default::default()
+        };
+        let c = Contention::between_tasks(&CpuTimes::default(), &after, 100, 120, 5.0);
+        assert!((c.outside_cpu_pct - 2.0).abs() < 1e-9, "{c:?}");
+        assert!((c.unattributed_pct - 18.0).abs() < 1e-9, "{c:?}");
+        assert!(!c.contended, "{c}");
+        // Rounding: tasks above busy, or below own, never make a share negative.
+        let c = Contention::between_tasks(&CpuTimes::default(), &after, 100, 400, 5.0);
+        assert!((c.outside_cpu_pct - 20.0).abs() < 1e-9 && c.unattributed_pct == 0.0);
+        let c = Contention::between_tasks(&CpuTimes::default(), &after, 100, 50, 5.0);
+        assert!(c.outside_cpu_pct == 0.0 && (c.unattributed_pct - 20.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_child_that_ran_and_exited_inside_the_window_counts_in_the_task_table() {
+        let own_before = process_cpu_ticks(None, true).unwrap();
+        let before = all_tasks_cpu_ticks().unwrap();
+        // A child that computes for a few hundred ms and is reaped: its time moves to our
+        // cutime, and the table's sum keeps it.
+        let status = std::process::Command::new("sh")
+            .args(["-c", "i=0; while [ $i -lt 300000 ]; do i=$((i+1)); done"])
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let after = all_tasks_cpu_ticks().unwrap();
+        let child = process_cpu_ticks(None, true).unwrap() - own_before;
+        assert!(child >= 5, "the child ran {child} ticks");
+        // Other tasks only add to the sum (tick rounding aside).
+        assert!(
+            after.saturating_sub(before) + 2 >= child,
+            "tasks grew {} ticks, the child alone ran {child}",
+            after.saturating_sub(before)
+        );
     }
 
     #[test]

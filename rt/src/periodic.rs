@@ -5,9 +5,9 @@
 //! and the loop realigns to the next deadline still ahead, keeping its phase.
 //!
 //! Each miss is put down to one of two causes ([`MissCause`]): an **overrun** (the previous
-//! tick's own work, or something it blocked on, ran past the work budget) or a **late
-//! wake-up** (the work was well inside its budget: the thread was woken or run late by the
-//! scheduler or the host). The loop judges by the [`WorkCost`] the caller reports for each
+//! tick's own work, or something it blocked on, ran past the work budget, by default the
+//! period) or a **late wake-up** (the work was inside its budget: the thread was woken or run
+//! late by the scheduler or the host). The loop judges by the [`WorkCost`] the caller reports for each
 //! tick ([`PeriodicLoop::report_work`]; [`crate::thread::WorkMeter`] measures it); without a
 //! report it takes the wall time from the wake-up to the next `wait_next` as the work, which
 //! puts preemption down as an overrun.
@@ -110,7 +110,7 @@ impl<C: Clock> PeriodicLoop<C> {
             late_wakeup_misses: 0,
             ticks: 0,
             spin_ns: 0,
-            work_budget_ns: period_ns / 2,
+            work_budget_ns: period_ns,
             last_woke_ns: None,
             reported: None,
         }
@@ -118,7 +118,16 @@ impl<C: Clock> PeriodicLoop<C> {
 
     /// Sets the work budget: a miss after a tick whose own work took longer is an
     /// [`MissCause::Overrun`], after a shorter one a [`MissCause::LateWakeup`]. The default
-    /// is half the period ("well inside" leaves the other half to wake-up jitter).
+    /// is the period: an overrun is a tick whose own work alone ran past the next deadline.
+    ///
+    /// A thread's CPU time is not all its own work: without `CONFIG_IRQ_TIME_ACCOUNTING` the
+    /// interrupts and soft interrupts that land while it runs are charged to it, and on a
+    /// virtual machine so is the host's handling of the exits its system calls cause. On this
+    /// project's 2-core test VM a fixed 150 µs compute loop at 500 Hz read up to 676 µs of
+    /// CPU while an `apf up` set ran beside it, and control's costliest tick read 1.3–1.5 ms
+    /// of CPU inside a 50 µs serial write. A budget of half the period counted such ticks,
+    /// followed by a late wake-up, as overruns; one of the period does not, and still counts
+    /// every tick whose work took the whole period.
     pub fn with_work_budget_ns(mut self, budget_ns: u64) -> PeriodicLoop<C> {
         self.work_budget_ns = budget_ns;
         self
@@ -314,14 +323,14 @@ mod tests {
     fn a_miss_after_work_inside_its_budget_is_a_late_wakeup() {
         let c = MockClock::new(0);
         let mut lp = PeriodicLoop::new(c.clone(), P);
-        assert_eq!(lp.work_budget_ns(), P / 2);
+        assert_eq!(lp.work_budget_ns(), P);
         lp.wait_next(); // tick 1 at 2 ms
-        // 5.1 ms pass before the next wait, but the thread ran only 80 µs of it: it was
-        // preempted (never blocked).
+        // 5.1 ms pass before the next wait, but the thread ran only 1.5 ms of it: it was
+        // preempted (never blocked), and its work alone would have made the 4 ms deadline.
         c.advance(5_100_000);
         lp.report_work(WorkCost {
             wall_ns: 5_100_000,
-            cpu_ns: 80_000,
+            cpu_ns: 1_500_000,
             blocked: false,
         });
         let t = lp.wait_next();
@@ -351,7 +360,7 @@ mod tests {
         let c = MockClock::new(0);
         let mut lp = PeriodicLoop::new(c.clone(), P);
         lp.wait_next();
-        // 5 ms of CPU: past the 1 ms budget (the 4 ms deadline is skipped).
+        // 5 ms of CPU: past the 2 ms budget (the 4 ms deadline is skipped).
         c.advance(5_000_000);
         lp.report_work(WorkCost {
             wall_ns: 5_000_000,

@@ -381,6 +381,9 @@ pub fn run<A: Actuators>(
     let mut last_phases = TickPhases::default();
     let mut phases = TickPhases::default();
     let mut meter = rt::thread::WorkMeter::default();
+    // For the end-of-run line: ticks that blocked, and the costliest tick with its phases.
+    let mut blocked_ticks = 0u64;
+    let mut worst: Option<(u64, rt::periodic::WorkCost, TickPhases)> = None;
     loop {
         let tick = lp.wait_next();
         rec_jitter.record(tick.lateness_ns);
@@ -519,6 +522,10 @@ pub fn run<A: Actuators>(
         last_work = meter.end(clock_now());
         lp.report_work(last_work);
         last_phases = phases;
+        blocked_ticks += u64::from(last_work.blocked);
+        if worst.is_none_or(|(_, w, _)| last_work.own_ns() > w.own_ns()) {
+            worst = Some((tick.index, last_work, phases));
+        }
 
         // After a stop request, keep damping for 100 ms so the motors are safe, then leave.
         if shutdown_since.is_some_and(|t| now.saturating_sub(t) > 100_000_000) {
@@ -527,6 +534,17 @@ pub fn run<A: Actuators>(
     }
     // Teardown at normal priority (rt::thread::leave_real_time).
     let _ = rt::thread::leave_real_time();
+    if let Some((index, w, p)) = worst {
+        tracing::info!(
+            "{} ticks, {} of them blocked in a system call; the costliest was tick {index}: \
+             {} µs wall, {} µs CPU{} ({p})",
+            lp.ticks(),
+            blocked_ticks,
+            w.wall_ns / 1_000,
+            w.cpu_ns / 1_000,
+            if w.blocked { ", blocked" } else { "" },
+        );
+    }
     reporter_stop.store(true, Ordering::Relaxed);
     let _ = reporter.join();
     Ok(())

@@ -309,6 +309,7 @@ fn run_set(
         .collect();
     let mut rep = collector.report(duration_s, &m.budgets, processes)?;
     rep.contention = contention.and_then(|c| c.finish_with(adopted_ticks).ok());
+    rep.run_dir = Some(run_dir.display().to_string());
     if let Some(path) = &sim_summary {
         match report::SimOutcome::load(path) {
             Ok(s) => rep.sim = Some(s),

@@ -113,7 +113,7 @@ struct Watcher {
     sampler: ProcSampler,
     rows: Vec<ProcessRow>,
     last_proc_sample: Option<Instant>,
-    host_base: Option<(rt::host::CpuTimes, Instant)>,
+    host_base: Option<(rt::host::CpuTimes, Option<u64>, Instant)>,
     contention: Option<rt::host::Contention>,
     _bus: shm_types::Bus,
 }
@@ -199,7 +199,8 @@ impl Watcher {
         let Ok(now) = rt::host::CpuTimes::read() else {
             return;
         };
-        if let Some((base, at)) = self.host_base {
+        let tasks = rt::host::all_tasks_cpu_ticks().ok();
+        if let Some((base, base_tasks, at)) = self.host_base {
             let window_s = at.elapsed().as_secs_f64();
             // Tick accounting is 10 ms coarse: a shorter window than the rows' would be noise.
             if window_s < 0.4 {
@@ -208,11 +209,18 @@ impl Watcher {
             let own_core_s: f64 =
                 self.rows.iter().map(|r| r.cpu_percent / 100.0).sum::<f64>() * window_s;
             let own_ticks = (own_core_s * rt::host::clock_ticks_per_s() as f64).round() as u64;
-            self.contention = Some(rt::host::Contention::between(
-                &base, &now, own_ticks, window_s,
-            ));
+            self.contention = Some(match (base_tasks, tasks) {
+                (Some(a), Some(b)) => rt::host::Contention::between_tasks(
+                    &base,
+                    &now,
+                    own_ticks,
+                    b.saturating_sub(a),
+                    window_s,
+                ),
+                _ => rt::host::Contention::between(&base, &now, own_ticks, window_s),
+            });
         }
-        self.host_base = Some((now, Instant::now()));
+        self.host_base = Some((now, tasks, Instant::now()));
     }
 
     fn snapshot(&self) -> Snapshot {

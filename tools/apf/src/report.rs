@@ -95,6 +95,10 @@ pub struct Report {
     /// latency above was measured under these conditions. `None` where /proc is unreadable.
     #[serde(default)]
     pub contention: Option<rt::host::Contention>,
+    /// The run folder (`logs/` holds each process's log, control's missed-tick reports among
+    /// them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run_dir: Option<String>,
 }
 
 /// The floating-base simulator's view of the run (from its summary file).
@@ -266,6 +270,7 @@ impl Collector {
                 .unwrap_or_default(),
             sim: None,
             contention: None,
+            run_dir: None,
         })
     }
 }

@@ -117,7 +117,8 @@ pub fn assert_no_overruns(r: &Value, context: &str) {
     assert_eq!(
         overrun,
         Some(0),
-        "control overran its own tick ({context}): {c}"
+        "control overran its own tick ({context}): {c}\ncontrol's log on its ticks:\n{}",
+        control_tick_lines(r)
     );
 }
 
@@ -169,5 +170,22 @@ pub fn record_run(r: &Value, context: &str) {
         .open(RUN_RECORD)
     {
         let _ = writeln!(f, "{line}");
+    }
+}
+
+/// Control's own words on its missed ticks and its costliest tick (from `logs/control.log` of
+/// the report's run folder), for a failure message.
+pub fn control_tick_lines(r: &Value) -> String {
+    let Some(dir) = r["run_dir"].as_str() else {
+        return "(the report names no run folder)".to_string();
+    };
+    let path = Path::new(dir).join("logs/control.log");
+    match std::fs::read_to_string(&path) {
+        Ok(text) => text
+            .lines()
+            .filter(|l| l.contains("missed") || l.contains("costliest"))
+            .collect::<Vec<_>>()
+            .join("\n"),
+        Err(e) => format!("({}: {e})", path.display()),
     }
 }
