@@ -172,6 +172,10 @@ impl Bus {
     pub fn swap_request(&self) -> Result<PubSub<SwapRequest>, BusError> {
         self.open()
     }
+    /// Operator commands (enable, e-stop), from `apf enable` / `apf estop` to control.
+    pub fn operator_command(&self) -> Result<PubSub<OperatorCommand>, BusError> {
+        self.open()
+    }
     /// Control status, from control.
     pub fn control_status(&self) -> Result<PubSub<ControlStatus>, BusError> {
         self.open()

@@ -397,6 +397,59 @@ message!(
 );
 assert_size!(SwapRequest, 32 + 8);
 
+// --- Operator commands -----------------------------------------------------------------------
+
+/// Codes of [`OperatorCommand::command`].
+pub mod operator_commands {
+    /// The operator enables the robot: passive (or damping whose fault has cleared, with no
+    /// e-stop latched) → stand-up → policy. The software twin of the joystick's enable button.
+    pub const ENABLE: u32 = 1;
+    /// Software e-stop: the motors go to the configured safe mode at once and stay there,
+    /// latched, until [`ESTOP_RELEASE`] and then a fresh [`ENABLE`].
+    pub const ESTOP: u32 = 2;
+    /// Releases a latched software e-stop. The robot stays in its safe mode until an enable.
+    pub const ESTOP_RELEASE: u32 = 3;
+}
+
+/// An operator's command to control, from `apf enable` / `apf estop`.
+///
+/// The topic keeps no history: a control that starts (or restarts) never receives a command
+/// given before it subscribed, so an old enable cannot stand the robot up.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("apf::OperatorCommand")]
+pub struct OperatorCommand {
+    /// `sample_time_ns` is when the operator gave the command.
+    pub header: Header,
+    /// One of [`operator_commands`].
+    pub command: u32,
+    /// Padding kept explicit so the layout has no hidden bytes.
+    pub _reserved: u32,
+}
+message!(
+    OperatorCommand,
+    "operator_command",
+    Qos {
+        history_size: 0,
+        subscriber_max_buffer_size: 16,
+        max_publishers: 4,
+        max_subscribers: 8,
+    }
+);
+assert_size!(OperatorCommand, 32 + 8);
+
+/// Where control's enable came from ([`ControlStatus::enable_source`]).
+pub mod enable_sources {
+    /// Not enabled since it started (or since the last fault).
+    pub const NONE: u32 = 0;
+    /// The joystick's enable button: losing the joystick is then a fault.
+    pub const JOYSTICK: u32 = 1;
+    /// An `apf enable` command.
+    pub const COMMAND: u32 = 2;
+    /// `--auto-enable` (simulator manifests only).
+    pub const AUTO: u32 = 3;
+}
+
 // --- Control status --------------------------------------------------------------------------
 
 /// The control service's safety state.
@@ -457,6 +510,8 @@ pub enum StateReason {
     ActionTooOld = 11,
     /// Orderly shutdown.
     Shutdown = 12,
+    /// The joystick, the enable source, disconnected or went silent.
+    JoystickLost = 13,
 }
 
 impl StateReason {
@@ -476,6 +531,7 @@ impl StateReason {
             StateReason::InvalidAction => "invalid_action",
             StateReason::ActionTooOld => "action_too_old",
             StateReason::Shutdown => "shutdown",
+            StateReason::JoystickLost => "joystick_lost",
         }
     }
 }
@@ -494,8 +550,10 @@ pub mod fault_flags {
     pub const TILT: u32 = 1 << 4;
     /// Invalid action received.
     pub const INVALID_ACTION: u32 = 1 << 5;
-    /// E-stop held.
+    /// E-stop held (joystick) or latched (command).
     pub const ESTOP: u32 = 1 << 6;
+    /// The joystick is the enable source and is gone.
+    pub const JOYSTICK_LOST: u32 = 1 << 7;
 }
 
 /// State of the control service, published every tick.
@@ -532,6 +590,15 @@ pub struct ControlStatus {
     pub invalid_actions: u64,
     /// Policy switches at a tick boundary.
     pub policy_swaps: u64,
+    /// 1 while a software e-stop is latched (released only by an e-stop release).
+    pub estop_latched: u32,
+    /// Where the current enable came from: one of [`enable_sources`].
+    pub enable_source: u32,
+    /// Operator commands accepted so far (an `apf` command waits for this to grow).
+    pub operator_commands: u64,
+    /// Operator commands refused: another layout version, an unknown code, a stamp from the
+    /// future or older than the command age limit.
+    pub rejected_commands: u64,
 }
 message!(ControlStatus, "control_status");
 
@@ -560,7 +627,7 @@ impl SafetyState {
 
 impl StateReason {
     /// Every reason, in code order.
-    pub const ALL: [StateReason; 13] = [
+    pub const ALL: [StateReason; 14] = [
         StateReason::None,
         StateReason::Operator,
         StateReason::StandUpDone,
@@ -574,6 +641,7 @@ impl StateReason {
         StateReason::InvalidAction,
         StateReason::ActionTooOld,
         StateReason::Shutdown,
+        StateReason::JoystickLost,
     ];
     /// Decodes a wire code; unknown codes decode to [`StateReason::None`].
     pub fn from_u32(code: u32) -> StateReason {
@@ -583,7 +651,7 @@ impl StateReason {
             .unwrap_or(StateReason::None)
     }
 }
-assert_size!(ControlStatus, 32 + 16 + 64);
+assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 16);
 
 // --- Latency ---------------------------------------------------------------------------------
 

@@ -15,6 +15,17 @@ pub enum DriveMode {
     Torque,
 }
 
+/// What the motors do while an e-stop (software or joystick) holds control in damping.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EstopMode {
+    /// kp = 0, kd = `damping_kd`: the legs sink slowly (the default; a biped that loses all
+    /// torque at once drops).
+    Damping,
+    /// No torque at all (the motors disabled).
+    ZeroTorque,
+}
+
 /// Limits of one joint.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -86,6 +97,18 @@ pub struct ControlConfig {
     pub auto_recover: bool,
     /// How long every input must be fresh before an automatic recovery, s.
     pub recover_hold_s: f64,
+    /// The safe mode of an e-stop.
+    pub estop_mode: EstopMode,
+    /// While the joystick is the enable source (its enable button stood the robot up), the
+    /// joystick disconnecting or going silent (no joystick sample, connected, published for
+    /// this long) is a fault: damping, reason `joystick_lost`, ms. Sensing republishes a
+    /// quiet pad every read timeout (100 ms by default), so the default 300 ms is three
+    /// missed keep-alives.
+    pub joystick_timeout_ms: f64,
+    /// An operator command (enable, e-stop) stamped longer ago than this when control reads it
+    /// is refused (counted in `rejected_commands`), ms: a command queued for a control that
+    /// was not reading is not acted on later. E-stops are never refused for age.
+    pub command_max_age_ms: f64,
     /// CPU to pin the control thread to.
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority of the control thread.
@@ -151,6 +174,9 @@ impl Default for ControlConfig {
             auto_enable: false,
             auto_recover: false,
             recover_hold_s: 1.0,
+            estop_mode: EstopMode::Damping,
+            joystick_timeout_ms: 300.0,
+            command_max_age_ms: 500.0,
             cpu: None,
             priority: None,
             cpu_latency_us: None,
@@ -254,6 +280,8 @@ impl ControlConfig {
         positive("inference_budget_ms", self.inference_budget_ms)?;
         positive("control_jitter_budget_ms", self.control_jitter_budget_ms)?;
         positive("recover_hold_s", self.recover_hold_s)?;
+        positive("joystick_timeout_ms", self.joystick_timeout_ms)?;
+        positive("command_max_age_ms", self.command_max_age_ms)?;
         if self.motor_silent_frames == 0 {
             return Err(err("motor_silent_frames", "must be at least 1".into()));
         }

@@ -205,6 +205,12 @@ impl Player {
         }
     }
 
+    /// The next [`Player::targets`] call starts over: ramp from the stand pose, then the
+    /// trajectory from its beginning (after a damping, which ends in a fresh stand-up).
+    pub fn restart(&mut self) {
+        self.start_ns = None;
+    }
+
     /// Targets for `now_ns`; the first call starts the clock.
     pub fn targets(&mut self, now_ns: u64) -> [f32; JOINT_COUNT] {
         let start = *self.start_ns.get_or_insert(now_ns);

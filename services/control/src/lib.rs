@@ -5,6 +5,7 @@
 //!   anywhere, latched or, for stale inputs with `auto_recover`, left through stand-up) with
 //!   its watchdogs.
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
+//! - [`operator`]: operator commands (enable, e-stop) off the tick, and the e-stop latch file.
 //! - [`swap`]: the policy hot-swap request (which policy control follows) and its protocol.
 //! - [`board`]: the motor bus inside the process: the lower board over USB serial.
 //! - [`command`]: the command builder that guarantees nothing non-finite, out of the joint
@@ -26,6 +27,7 @@ pub mod board;
 pub mod command;
 pub mod config;
 pub mod excite;
+pub mod operator;
 pub mod safety;
 pub mod service;
 pub mod swap;

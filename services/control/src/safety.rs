@@ -8,12 +8,19 @@
 //! itself once every input has been fresh for `recover_hold_s`: damping → stand-up (from where
 //! the joints are) → policy. E-stop, motor faults, tilt, invalid actions and shutdown stay
 //! latched.
+//!
+//! The operator is in the loop: the robot leaves passive only on an enable (the joystick's
+//! enable button, an `apf enable` command, or `auto_enable` in the simulator), and a software
+//! e-stop (`apf estop`) is latched: it holds damping (or zero torque, `estop_mode`) from the
+//! tick it arrives on, blocks every way out of damping, and after its release the robot stays
+//! in its safe mode until a fresh enable. While the joystick is the enable source, losing it is
+//! a fault (`joystick_timeout_ms`).
 
 use crate::command::Demand;
-use crate::config::ControlConfig;
+use crate::config::{ControlConfig, EstopMode};
 use shm_types::{
-    JOINT_COUNT, JointState, PolicyAction, SafetyState, StateReason, buttons, fault_flags,
-    joint_status,
+    JOINT_COUNT, JointState, PolicyAction, SafetyState, StateReason, buttons, enable_sources,
+    fault_flags, joint_status,
 };
 
 /// What one control tick observed.
@@ -36,8 +43,14 @@ pub struct Inputs {
     pub action: Option<PolicyAction>,
     /// Joystick buttons held now.
     pub buttons: u32,
-    /// E-stop commanded (by the supervisor / CLI).
+    /// A software e-stop command arrived this tick (`apf estop`); the machine latches it.
     pub estop_command: bool,
+    /// A software e-stop release arrived this tick (`apf estop --release`).
+    pub estop_release: bool,
+    /// An operator's enable command arrived this tick (`apf enable`).
+    pub enable_command: bool,
+    /// Publish time of the newest joystick sample that said the pad was connected, if any.
+    pub joystick_seen_ns: Option<u64>,
     /// Orderly shutdown requested.
     pub shutdown: bool,
 }
@@ -92,6 +105,8 @@ pub struct SafetyMachine {
     last_joint_seq: u64,
     prev_buttons: u32,
     fresh_since_ns: Option<u64>,
+    estop_latched: bool,
+    enable_source: u32,
     counters: Counters,
     transitions: Vec<Transition>,
 }
@@ -113,6 +128,8 @@ impl SafetyMachine {
             last_joint_seq: 0,
             prev_buttons: 0,
             fresh_since_ns: None,
+            estop_latched: false,
+            enable_source: enable_sources::NONE,
             counters: Counters::default(),
             transitions: vec![Transition {
                 at_ns: now_ns,
@@ -120,6 +137,24 @@ impl SafetyMachine {
                 reason: StateReason::None,
             }],
         }
+    }
+
+    /// Starts with a software e-stop latched (one that was latched when an earlier control
+    /// process stopped): the first tick enters damping, and only a release and an enable
+    /// leave it.
+    pub fn with_estop_latched(mut self, latched: bool) -> SafetyMachine {
+        self.estop_latched = latched;
+        self
+    }
+
+    /// A software e-stop is latched.
+    pub fn estop_latched(&self) -> bool {
+        self.estop_latched
+    }
+
+    /// Where the current enable came from ([`enable_sources`]); cleared in passive.
+    pub fn enable_source(&self) -> u32 {
+        self.enable_source
     }
 
     /// Current state.
@@ -152,6 +187,9 @@ impl SafetyMachine {
         self.reason = reason;
         self.since_ns = now_ns;
         self.fresh_since_ns = None;
+        if state == SafetyState::Passive {
+            self.enable_source = enable_sources::NONE;
+        }
         self.transitions.push(Transition {
             at_ns: now_ns,
             state,
@@ -241,9 +279,27 @@ impl SafetyMachine {
         let now = inp.now_ns;
         let pressed = inp.buttons & !self.prev_buttons;
         self.prev_buttons = inp.buttons;
-        let (mut faults, sensor_reason) = self.sensor_faults(inp);
-        if inp.buttons & buttons::ESTOP != 0 || inp.estop_command {
+        let (mut faults, mut sensor_reason) = self.sensor_faults(inp);
+        // A release and an e-stop on one tick: the e-stop wins.
+        if inp.estop_release {
+            self.estop_latched = false;
+        }
+        if inp.estop_command {
+            self.estop_latched = true;
+        }
+        if inp.buttons & buttons::ESTOP != 0 || self.estop_latched {
             faults |= fault_flags::ESTOP;
+        }
+        if self.enable_source == enable_sources::JOYSTICK
+            && matches!(self.state, SafetyState::StandUp | SafetyState::Policy)
+            && inp
+                .joystick_seen_ns
+                .is_none_or(|t| Self::input_age_ms(inp, t) > self.cfg.joystick_timeout_ms)
+        {
+            faults |= fault_flags::JOYSTICK_LOST;
+            if sensor_reason == StateReason::None {
+                sensor_reason = StateReason::JoystickLost;
+            }
         }
 
         // E-stop and shutdown win from every state.
@@ -251,25 +307,42 @@ impl SafetyMachine {
             self.enter(SafetyState::Damping, StateReason::Shutdown, now);
         } else if inp.buttons & buttons::ESTOP != 0 && self.state != SafetyState::Damping {
             self.enter(SafetyState::Damping, StateReason::EStopJoystick, now);
-        } else if inp.estop_command && self.state != SafetyState::Damping {
+        } else if self.estop_latched
+            && !(self.state == SafetyState::Damping
+                && matches!(
+                    self.reason,
+                    StateReason::EStopCommand | StateReason::Shutdown
+                ))
+        {
+            // Also over a damping of another reason: an automatic recovery from it must not
+            // stand the robot up under a latched e-stop.
             self.enter(SafetyState::Damping, StateReason::EStopCommand, now);
         }
 
         let mut new_action = None;
         let demand = match self.state {
             SafetyState::Passive => {
-                let enable = pressed & buttons::ENABLE != 0 || self.cfg.auto_enable;
-                if enable && faults == 0 && !inp.shutdown {
+                let source = if pressed & buttons::ENABLE != 0 {
+                    enable_sources::JOYSTICK
+                } else if inp.enable_command {
+                    enable_sources::COMMAND
+                } else if self.cfg.auto_enable {
+                    enable_sources::AUTO
+                } else {
+                    enable_sources::NONE
+                };
+                if source != enable_sources::NONE && faults == 0 && !inp.shutdown {
                     if let Some(js) = &inp.joint_state {
                         for j in 0..JOINT_COUNT {
                             self.stand_from[j] = js.joints[j].q_rad;
                         }
-                        let reason = if pressed & buttons::ENABLE != 0 {
-                            StateReason::Operator
-                        } else {
+                        let reason = if source == enable_sources::AUTO {
                             StateReason::None
+                        } else {
+                            StateReason::Operator
                         };
                         self.enter(SafetyState::StandUp, reason, now);
+                        self.enable_source = source;
                         self.stand_up_demand(now)
                     } else {
                         Demand::Passive
@@ -322,10 +395,24 @@ impl SafetyMachine {
                 }
             }
             SafetyState::Damping => {
-                // Latched. The mode button resets to passive once nothing is faulted.
+                // Latched. The mode button resets to passive once nothing is faulted; an enable
+                // command stands up from where the joints are (the reset and the enable in one
+                // operator act).
                 if pressed & buttons::MODE != 0 && faults == 0 && !inp.shutdown {
                     self.enter(SafetyState::Passive, StateReason::Operator, now);
                     Demand::Passive
+                } else if inp.enable_command
+                    && faults == 0
+                    && !inp.shutdown
+                    && let Some(js) = &inp.joint_state
+                {
+                    for j in 0..JOINT_COUNT {
+                        self.stand_from[j] = js.joints[j].q_rad;
+                    }
+                    self.last_applied_publish_ns = 0;
+                    self.enter(SafetyState::StandUp, StateReason::Operator, now);
+                    self.enable_source = enable_sources::COMMAND;
+                    self.stand_up_demand(now)
                 } else if self.cfg.auto_recover
                     && Self::recoverable(self.reason)
                     && faults == 0
@@ -350,6 +437,19 @@ impl SafetyMachine {
                     Demand::Damping
                 }
             }
+        };
+        // An e-stop holds the motors in the configured safe mode (also after its release,
+        // until the enable).
+        let demand = if self.state == SafetyState::Damping
+            && matches!(
+                self.reason,
+                StateReason::EStopCommand | StateReason::EStopJoystick
+            )
+            && self.cfg.estop_mode == EstopMode::ZeroTorque
+        {
+            Demand::Passive
+        } else {
+            demand
         };
         Decision {
             demand,
@@ -597,7 +697,10 @@ mod tests {
         assert_eq!(s.m.state(), SafetyState::Passive);
         assert_eq!(d.demand, Demand::Passive);
         // The operator presses enable (an edge of the button): stand-up.
-        s.run(4, true, |i| i.buttons = buttons::ENABLE);
+        s.run(4, true, |i| {
+            i.buttons = buttons::ENABLE;
+            i.joystick_seen_ns = Some(i.now_ns);
+        });
         assert_eq!(
             (s.m.state(), s.m.reason()),
             (SafetyState::StandUp, StateReason::Operator)
@@ -778,9 +881,151 @@ mod tests {
             i.buttons = buttons::MODE;
         });
         assert_eq!(s.m.state(), SafetyState::Damping);
+        // A software e-stop stays latched after the command: still refused.
         s.run(4, true, |_| {});
         s.run(2, true, |i| i.buttons = buttons::MODE);
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        s.run(4, true, |i| i.estop_release = true);
+        s.run(2, true, |i| i.buttons = buttons::MODE);
         assert_eq!(s.m.state(), SafetyState::Passive);
+    }
+
+    fn operator_config() -> ControlConfig {
+        ControlConfig::default()
+    }
+
+    /// A robot standing under the policy after an operator's `apf enable`.
+    fn enabled_by_command() -> Sim {
+        let mut s = Sim::new();
+        s.m = SafetyMachine::new(operator_config(), 0);
+        s.run(100, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Passive);
+        s.run(2, true, |i| i.enable_command = true);
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        assert_eq!(s.m.reason(), StateReason::Operator);
+        assert_eq!(s.m.enable_source(), enable_sources::COMMAND);
+        s.run(2100, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        s
+    }
+
+    #[test]
+    fn a_software_estop_damps_on_its_tick_and_needs_a_release_and_a_fresh_enable() {
+        let mut s = enabled_by_command();
+        // The tick the e-stop arrives on already commands damping.
+        let d = s.run(2, true, |i| i.estop_command = true);
+        assert_eq!(d.demand, Demand::Damping);
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::Damping, StateReason::EStopCommand)
+        );
+        assert!(s.m.estop_latched());
+        assert_ne!(d.faults & fault_flags::ESTOP, 0);
+        // Neither an enable, the mode button, nor time leaves it while latched.
+        s.run(100, true, |i| i.enable_command = true);
+        s.run(4, true, |i| i.buttons = buttons::MODE);
+        s.run(3000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        // Released: still in the safe mode, no motion by itself.
+        let d = s.run(2, true, |i| i.estop_release = true);
+        assert!(!s.m.estop_latched());
+        assert_eq!(d.demand, Demand::Damping);
+        s.run(2000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        // The fresh enable stands up from where the joints are.
+        let d = s.run(2, true, |i| i.enable_command = true);
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::StandUp, StateReason::Operator)
+        );
+        assert!(matches!(d.demand, Demand::Track(_)));
+        // A release and an e-stop on one tick: latched.
+        s.run(2, true, |i| {
+            i.estop_release = true;
+            i.estop_command = true;
+        });
+        assert!(s.m.estop_latched());
+    }
+
+    #[test]
+    fn a_latched_estop_overrides_a_recoverable_damping_and_a_restart() {
+        // Damping for a stale input with auto-recover, then an e-stop: the recovery must not
+        // stand the robot up under it.
+        let mut s = recovering();
+        s.run(200, true, |i| i.imu_sample_ns = Some(0));
+        assert_eq!(s.m.reason(), StateReason::StaleImu);
+        s.run(2, true, |i| i.estop_command = true);
+        assert_eq!(s.m.reason(), StateReason::EStopCommand);
+        s.run(3000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        // A control started latched (the latch file): damping from the first tick, whatever
+        // auto_enable says, until release and enable.
+        let mut s = Sim::new();
+        s.m = SafetyMachine::new(sim_config(), 0).with_estop_latched(true);
+        let d = s.run(2, true, |_| {});
+        assert_eq!(
+            (s.m.state(), s.m.reason(), d.demand),
+            (
+                SafetyState::Damping,
+                StateReason::EStopCommand,
+                Demand::Damping
+            )
+        );
+        s.run(3000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+    }
+
+    #[test]
+    fn an_estop_can_be_set_to_zero_torque() {
+        let mut s = enabled_by_command();
+        s.m.cfg.estop_mode = crate::config::EstopMode::ZeroTorque;
+        let d = s.run(2, true, |i| i.estop_command = true);
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        assert_eq!(d.demand, Demand::Passive, "no torque at all");
+        // A damping of another cause keeps its damping.
+        let mut s = enabled_by_command();
+        s.m.cfg.estop_mode = crate::config::EstopMode::ZeroTorque;
+        let d = s.run(100, true, |i| i.imu_sample_ns = Some(0));
+        assert_eq!(d.demand, Demand::Damping);
+    }
+
+    #[test]
+    fn losing_the_joystick_that_enabled_the_robot_damps_after_the_timeout() {
+        let joy = |i: &mut Inputs| i.joystick_seen_ns = Some(i.now_ns);
+        let mut s = Sim::new();
+        s.m = SafetyMachine::new(operator_config(), 0);
+        s.run(20, true, joy);
+        s.run(2, true, |i| {
+            joy(i);
+            i.buttons = buttons::ENABLE;
+        });
+        assert_eq!(s.m.enable_source(), enable_sources::JOYSTICK);
+        s.run(2200, true, joy);
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        // The pad goes quiet (disconnected, or sensing died): nothing for 300 ms is still
+        // inside the timeout ...
+        let gone = s.now;
+        s.run(296, true, |i| i.joystick_seen_ns = Some(gone));
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        // ... past it, damping.
+        let d = s.run(10, true, |i| i.joystick_seen_ns = Some(gone));
+        assert_eq!(
+            (s.m.state(), s.m.reason(), d.demand),
+            (
+                SafetyState::Damping,
+                StateReason::JoystickLost,
+                Demand::Damping
+            )
+        );
+        // Enabled by command, the joystick's absence is no fault.
+        let mut s = enabled_by_command();
+        s.run(1000, true, |i| i.joystick_seen_ns = None);
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        // Nor with auto-enable (the simulator).
+        let mut s = to_policy();
+        s.run(1000, true, |_| {});
+        assert_eq!(s.m.enable_source(), enable_sources::AUTO);
+        assert_eq!(s.m.state(), SafetyState::Policy);
     }
 
     fn recovering() -> Sim {
@@ -898,7 +1143,7 @@ mod tests {
         /// entered from stand-up, and a track demand never carries a non-finite target.
         #[test]
         fn random_inputs_never_break_the_state_rules(
-            steps in proptest::collection::vec((0u8..12, any::<bool>(), -3.0f32..3.0), 1..300),
+            steps in proptest::collection::vec((0u8..15, any::<bool>(), -3.0f32..3.0), 1..300),
             auto_recover in any::<bool>(),
         ) {
             let cfg = ControlConfig { auto_recover, recover_hold_s: 0.01, ..sim_config() };
@@ -927,22 +1172,37 @@ mod tests {
                     7 => inp.gravity_body = [1.0, 0.0, 0.0],
                     8 => if let Some(j) = inp.joint_state.as_mut() { j.joints[0].q_rad = f32::NAN },
                     9 => inp.estop_command = flag,
+                    10 => inp.estop_release = flag,
+                    11 => inp.enable_command = flag,
+                    12 => inp.joystick_seen_ns = flag.then_some(now),
                     _ => {}
                 }
+                let latched_before = m.estop_latched();
                 let before = m.state();
                 let before_reason = m.reason();
                 let d = m.step(&inp);
                 let after = m.state();
                 if before == SafetyState::Damping {
-                    // Left through passive, or (auto-recovery) through stand-up from a
-                    // stale input only.
+                    // Left through passive, through stand-up on an operator's enable command,
+                    // or (auto-recovery) through stand-up from a stale input only.
                     let recovered = auto_recover
                         && after == SafetyState::StandUp
                         && SafetyMachine::recoverable(before_reason);
+                    let enabled = inp.enable_command && after == SafetyState::StandUp;
                     prop_assert!(
-                        matches!(after, SafetyState::Damping | SafetyState::Passive) || recovered,
+                        matches!(after, SafetyState::Damping | SafetyState::Passive)
+                            || recovered
+                            || enabled,
                         "{before:?}({before_reason:?}) -> {after:?}"
                     );
+                }
+                // A latched e-stop (one not released on this tick) never lets the robot move.
+                if m.estop_latched() {
+                    prop_assert_eq!(after, SafetyState::Damping);
+                    prop_assert_eq!(d.demand, Demand::Damping);
+                }
+                if latched_before && !inp.estop_release {
+                    prop_assert!(m.estop_latched(), "only a release clears the latch");
                 }
                 if after == SafetyState::Policy {
                     prop_assert!(matches!(before, SafetyState::StandUp | SafetyState::Policy));

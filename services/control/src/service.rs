@@ -65,6 +65,11 @@ pub struct Args {
     /// The commands themselves are unchanged.
     #[arg(long, value_parser = parse_injection)]
     pub inject_overrun: Option<OverrunInjection>,
+    /// The software e-stop's latch file (the manifests put it in the run folder): control
+    /// starts latched while it exists, and keeps it while an e-stop is latched, so a control
+    /// restarted under an e-stop still holds it (see `control::operator`).
+    #[arg(long)]
+    pub estop_file: Option<PathBuf>,
 }
 
 /// `--inject-overrun EVERY:MICROS`: a deliberately slow tick.
@@ -206,10 +211,23 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         }
         None => None,
     };
+    let estop_latched = args
+        .estop_file
+        .as_deref()
+        .is_some_and(crate::operator::latch_file_set);
+    if let Some(path) = args.estop_file.as_deref().filter(|_| estop_latched) {
+        tracing::warn!(
+            "a software e-stop is latched ({}): control holds the safe mode until `apf estop \
+             --release` and a fresh enable",
+            path.display()
+        );
+    }
     let opts = RunOptions {
         duration: args.duration,
         excite,
         inject: args.inject_overrun,
+        estop_file: args.estop_file.clone(),
+        estop_latched,
     };
     let bus = Bus::from_env("control").context("control cannot open the bus")?;
     match &args.board {
@@ -243,7 +261,7 @@ pub fn auto_enable_after(asked: bool, restarts: u32) -> bool {
         (true, n) => {
             tracing::warn!(
                 "restarted ({n}): auto-enable ignored; control stays passive until an operator \
-                 enables it (joystick enable)"
+                 enables it (joystick enable or `apf enable`)"
             );
             false
         }
@@ -293,6 +311,10 @@ pub struct RunOptions {
     pub excite: Option<crate::excite::Player>,
     /// Ticks made slow on purpose (see [`Args::inject_overrun`]).
     pub inject: Option<OverrunInjection>,
+    /// The e-stop latch file (see [`Args::estop_file`]).
+    pub estop_file: Option<PathBuf>,
+    /// Start with a software e-stop latched.
+    pub estop_latched: bool,
 }
 
 /// Runs the loop until `stop` (then damping for a moment) or `opts.duration`.
@@ -307,6 +329,8 @@ pub fn run<A: Actuators>(
         duration,
         mut excite,
         inject,
+        estop_file,
+        estop_latched,
     } = opts;
     let imu = bus.imu()?.subscriber(1)?;
     let joystick = bus.joystick()?.subscriber(1)?;
@@ -315,6 +339,14 @@ pub fn run<A: Actuators>(
     // costs the tick no IPC set-up (crate::swap).
     let swap_listener = Listener::spawn(bus.root(), cfg.cpu)?;
     let mut swap_seen = 0u32;
+    // Operator commands, checked off the tick (crate::operator).
+    let (operator, mut operator_rx) = crate::operator::Listener::spawn(
+        bus.root(),
+        cfg.cpu,
+        (cfg.command_max_age_ms * 1e6) as u64,
+        estop_file,
+        estop_latched,
+    )?;
     let mut filter = ActionFilter::default();
     let mut status_pub = bus.control_status()?.publisher(PublisherId::CONTROL)?;
 
@@ -355,12 +387,13 @@ pub fn run<A: Actuators>(
     let start = now - now % period;
     let mut lp = PeriodicLoop::starting_at(clock, period, start)
         .with_spin_ns(u64::from(cfg.wake_spin_us) * 1_000);
-    let mut machine = SafetyMachine::new(cfg.clone(), now);
+    let mut machine = SafetyMachine::new(cfg.clone(), now).with_estop_latched(estop_latched);
     let end_ns = duration.map(|d| now + (d * 1e9) as u64);
 
     let mut joint_state: Option<JointState> = None;
     let mut imu_sample: Option<ImuSample> = None;
     let mut joy = JoystickState::default();
+    let mut joystick_seen_ns: Option<u64> = None;
     let mut action: Option<PolicyAction> = None;
     let mut last_policy: u32 = 0;
     let mut swaps: u64 = 0;
@@ -412,6 +445,19 @@ pub fn run<A: Actuators>(
         }
         if let Ok(Some(j)) = joystick.latest() {
             joy = j;
+            if j.connected != 0 {
+                joystick_seen_ns = Some(j.header.publish_time_ns);
+            }
+        }
+        let (mut enable_command, mut estop_command, mut estop_release) = (false, false, false);
+        while let Ok(code) = operator_rx.pop() {
+            match code {
+                operator_commands::ENABLE => enable_command = true,
+                operator_commands::ESTOP => estop_command = true,
+                operator_commands::ESTOP_RELEASE => estop_release = true,
+                _ => continue,
+            }
+            status.operator_commands += 1;
         }
         phases.mark(Phase::Sensors);
         // Swap requests first: the switch happens at this tick boundary (crate::swap).
@@ -429,8 +475,16 @@ pub fn run<A: Actuators>(
         }
         if let Some(player) = excite.as_mut() {
             // A fresh, valid action each tick once stand-up is done; the machine and the
-            // command builder judge and clamp it like any policy's.
-            let standing = matches!(machine.state(), SafetyState::Policy)
+            // command builder judge and clamp it like any policy's. In damping too, with the
+            // stand pose (never applied there): the player is always ready, and an automatic
+            // recovery from a starved input waits for a fresh action, as it would for a
+            // policy's. The recovery stands up again and the player starts over, ramp first.
+            let damping = machine.state() == SafetyState::Damping;
+            if damping {
+                player.restart();
+            }
+            let standing = damping
+                || machine.state() == SafetyState::Policy
                 || (machine.state() == SafetyState::StandUp
                     && now.saturating_sub(machine.since_ns()) as f64 / 1e9 >= cfg.stand_up_s);
             if standing {
@@ -438,7 +492,11 @@ pub fn run<A: Actuators>(
                 let mut a = PolicyAction {
                     policy_id: crate::excite::EXCITE_POLICY_ID,
                     flags: action_flags::VALID,
-                    q_target_rad: player.targets(now),
+                    q_target_rad: if damping {
+                        cfg.stand_pose_rad
+                    } else {
+                        player.targets(now)
+                    },
                     ..Default::default()
                 };
                 a.header.seq = excite_seq;
@@ -461,10 +519,17 @@ pub fn run<A: Actuators>(
             gravity_body: imu_sample.map_or([f32::NAN; 3], |s| projected_gravity(s.quat_wxyz)),
             action,
             buttons: if joy.connected != 0 { joy.buttons } else { 0 },
-            estop_command: false,
+            estop_command,
+            estop_release,
+            enable_command,
+            joystick_seen_ns,
             shutdown: stopping,
         };
         let decision = machine.step(&inputs);
+        operator
+            .shared()
+            .latched
+            .store(machine.estop_latched(), Ordering::Relaxed);
         let state = joint_state.unwrap_or_default();
         let mut cmd = command::build(&cfg, decision.demand, &state);
         cmd.tick = tick.index;
@@ -506,6 +571,9 @@ pub fn run<A: Actuators>(
         status.missed_ticks = lp.missed();
         status.overrun_ticks = lp.overrun_misses();
         status.late_wakeup_ticks = lp.late_wakeup_misses();
+        status.estop_latched = u32::from(machine.estop_latched());
+        status.enable_source = machine.enable_source();
+        status.rejected_commands = operator.shared().rejected.load(Ordering::Relaxed);
         status.stale_actions = c.stale_actions + c.too_old_actions;
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = swaps;

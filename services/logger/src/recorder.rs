@@ -6,7 +6,7 @@
 use crate::topics::{BUS_TOPICS, Sample};
 use shm_types::{
     Bus, BusError, ControlStatus, Heartbeat, ImuSample, JointCommand, JointState, JoystickState,
-    LatencySnapshot, Message, PolicyAction, PublisherId, Subscriber, SwapRequest,
+    LatencySnapshot, Message, OperatorCommand, PolicyAction, PublisherId, Subscriber, SwapRequest,
 };
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -78,6 +78,7 @@ pub struct Recorder {
     latency: Subscriber<LatencySnapshot>,
     heartbeat: Subscriber<Heartbeat>,
     swap_request: Subscriber<SwapRequest>,
+    operator_command: Subscriber<OperatorCommand>,
     seq: [SeqTracker; BUS_TOPICS.len()],
 }
 
@@ -106,6 +107,7 @@ impl Recorder {
             latency: sub(bus)?,
             heartbeat: sub(bus)?,
             swap_request: sub(bus)?,
+            operator_command: sub(bus)?,
             seq: Default::default(),
         })
     }
@@ -167,6 +169,13 @@ impl Recorder {
         n += drain_one(
             &self.swap_request,
             Sample::SwapRequest,
+            &mut self.seq,
+            queue,
+            counters,
+        );
+        n += drain_one(
+            &self.operator_command,
+            Sample::OperatorCommand,
             &mut self.seq,
             queue,
             counters,

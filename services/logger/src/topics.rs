@@ -11,8 +11,8 @@ use serde::Serialize;
 use serde_json::{Value, json};
 use shm_types::{
     CommandMode, ControlStatus, Header, Heartbeat, ImuSample, JOINT_COUNT, JOINT_NAMES,
-    JointCommand, JointState, JoystickState, LatencySnapshot, Message, PolicyAction, SafetyState,
-    StateReason, SwapRequest,
+    JointCommand, JointState, JoystickState, LatencySnapshot, Message, OperatorCommand,
+    PolicyAction, SafetyState, StateReason, SwapRequest, operator_commands,
 };
 
 /// Prefix of every channel topic in the file.
@@ -25,7 +25,7 @@ pub const MESSAGE_ENCODING: &str = "json";
 pub const SCHEMA_ENCODING: &str = "jsonschema";
 
 /// The bus topics, in channel order (`Sample::topic_index`).
-pub const BUS_TOPICS: [&str; 9] = [
+pub const BUS_TOPICS: [&str; 10] = [
     ImuSample::TOPIC,
     JoystickState::TOPIC,
     JointState::TOPIC,
@@ -35,6 +35,7 @@ pub const BUS_TOPICS: [&str; 9] = [
     LatencySnapshot::TOPIC,
     Heartbeat::TOPIC,
     SwapRequest::TOPIC,
+    OperatorCommand::TOPIC,
 ];
 
 /// MCAP topic of a bus topic: `/apf/<topic>`.
@@ -63,6 +64,8 @@ pub enum Sample {
     Heartbeat(Heartbeat),
     /// `swap_request`.
     SwapRequest(SwapRequest),
+    /// `operator_command`.
+    OperatorCommand(OperatorCommand),
 }
 
 impl Sample {
@@ -78,6 +81,7 @@ impl Sample {
             Sample::Latency(_) => 6,
             Sample::Heartbeat(_) => 7,
             Sample::SwapRequest(_) => 8,
+            Sample::OperatorCommand(_) => 9,
         }
     }
 
@@ -93,6 +97,7 @@ impl Sample {
             Sample::Latency(m) => m.header(),
             Sample::Heartbeat(m) => m.header(),
             Sample::SwapRequest(m) => m.header(),
+            Sample::OperatorCommand(m) => m.header(),
         }
     }
 
@@ -108,6 +113,7 @@ impl Sample {
             Sample::Latency(m) => serde_json::to_writer(out, &LatencyJson::from(m)),
             Sample::Heartbeat(m) => serde_json::to_writer(out, &HeartbeatJson::from(m)),
             Sample::SwapRequest(m) => serde_json::to_writer(out, &SwapRequestJson::from(m)),
+            Sample::OperatorCommand(m) => serde_json::to_writer(out, &OperatorCommandJson::from(m)),
         }
     }
 }
@@ -206,6 +212,10 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "stale_actions": int("actions dropped as stale"),
                 "invalid_actions": int("actions dropped as invalid"),
                 "policy_swaps": int("policy switches at a tick boundary"),
+                "estop_latched": int("1 while a software e-stop is latched"),
+                "enable_source": int("shm_types::enable_sources code: 0 none, 1 joystick, 2 command, 3 auto"),
+                "operator_commands": int("operator commands accepted"),
+                "rejected_commands": int("operator commands refused"),
             }),
         ),
         6 => (
@@ -235,13 +245,21 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "started_ns": int("when the process started, ns"),
             }),
         ),
-        // 8, the last topic.
-        _ => (
+        8 => (
             "apf.SwapRequest",
             json!({
                 "header": header,
                 "policy_id": int("policy control is asked to follow (0 = the start-up rule)"),
                 "from_policy_id": int("policy the requester saw driving (0 = none)"),
+            }),
+        ),
+        // 9, the last topic.
+        _ => (
+            "apf.OperatorCommand",
+            json!({
+                "header": header,
+                "command": int("shm_types::operator_commands code: 1 enable, 2 e-stop, 3 e-stop release"),
+                "command_name": string("enable, estop or estop_release"),
             }),
         ),
     };
@@ -529,6 +547,10 @@ struct ControlStatusJson {
     stale_actions: u64,
     invalid_actions: u64,
     policy_swaps: u64,
+    estop_latched: u32,
+    enable_source: u32,
+    operator_commands: u64,
+    rejected_commands: u64,
 }
 
 impl From<&ControlStatus> for ControlStatusJson {
@@ -549,6 +571,10 @@ impl From<&ControlStatus> for ControlStatusJson {
             stale_actions: m.stale_actions,
             invalid_actions: m.invalid_actions,
             policy_swaps: m.policy_swaps,
+            estop_latched: m.estop_latched,
+            enable_source: m.enable_source,
+            operator_commands: m.operator_commands,
+            rejected_commands: m.rejected_commands,
         }
     }
 }
@@ -626,6 +652,28 @@ impl From<&SwapRequest> for SwapRequestJson {
     }
 }
 
+#[derive(Serialize)]
+struct OperatorCommandJson {
+    header: HeaderJson,
+    command: u32,
+    command_name: &'static str,
+}
+
+impl From<&OperatorCommand> for OperatorCommandJson {
+    fn from(m: &OperatorCommand) -> Self {
+        OperatorCommandJson {
+            header: (&m.header).into(),
+            command: m.command,
+            command_name: match m.command {
+                operator_commands::ENABLE => "enable",
+                operator_commands::ESTOP => "estop",
+                operator_commands::ESTOP_RELEASE => "estop_release",
+                _ => "unknown",
+            },
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -649,6 +697,10 @@ mod tests {
             Sample::SwapRequest(SwapRequest {
                 policy_id: 0x4491_d12e,
                 from_policy_id: 0xced2_40d9,
+                ..Default::default()
+            }),
+            Sample::OperatorCommand(OperatorCommand {
+                command: operator_commands::ESTOP,
                 ..Default::default()
             }),
         ]

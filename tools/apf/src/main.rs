@@ -8,6 +8,8 @@
 //! - `apf swap-policy CONFIG [--bus B] [--run-dir D]`: hot-swap the policy of a running set.
 //! - `apf monitor [--bus B] [--once --json]`: watch a running set live (terminal UI).
 //! - `apf status [--bus B]` / `apf down [--bus B]`: look at / orderly stop a running set.
+//! - `apf enable [--bus B]`: the operator's enable (passive → stand-up → policy).
+//! - `apf estop [--bus B] [--release]`: latch (or release) the software e-stop.
 //! - `apf systemd MANIFEST [--out DIR]`: the set as systemd units, for the robot.
 //! - `apf plot-walk TRACE.csv --out FILE.svg`: base velocity vs command of a simulated walk.
 //! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
@@ -15,6 +17,7 @@
 
 mod manifest;
 mod monitor;
+mod operator;
 mod plot;
 mod report;
 mod services;
@@ -79,6 +82,30 @@ enum Cmd {
         bus: Option<String>,
         /// Seconds to wait for `apf up` to finish stopping.
         #[arg(long, default_value_t = 60.0)]
+        timeout: f64,
+    },
+    /// The operator's enable: control leaves passive (or a damping whose fault has cleared,
+    /// with no e-stop latched) and stands the robot up, then the policy drives.
+    Enable {
+        /// Bus root of the set (default: $APF_BUS, else "apf").
+        #[arg(long)]
+        bus: Option<String>,
+        /// Seconds to wait for control to act on it.
+        #[arg(long, default_value_t = 2.0)]
+        timeout: f64,
+    },
+    /// Software e-stop: the motors go to the safe mode (damping, or zero torque per
+    /// `estop_mode`) on control's next tick and stay there, latched, also across a control
+    /// restart. `--release` clears the latch; the robot then stays safe until `apf enable`.
+    Estop {
+        /// Bus root of the set (default: $APF_BUS, else "apf").
+        #[arg(long)]
+        bus: Option<String>,
+        /// Release a latched e-stop instead.
+        #[arg(long)]
+        release: bool,
+        /// Seconds to wait for control to act on it.
+        #[arg(long, default_value_t = 2.0)]
         timeout: f64,
     },
     /// Replace the driving policy without a restart: start CONFIG in shadow, judge it, switch.
@@ -146,6 +173,20 @@ fn main() -> std::process::ExitCode {
         Cmd::Down { bus, timeout } => {
             status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
         }
+        Cmd::Enable { bus, timeout } => operator_command(bus, operator::Command::Enable, timeout),
+        Cmd::Estop {
+            bus,
+            release,
+            timeout,
+        } => operator_command(
+            bus,
+            if release {
+                operator::Command::Release
+            } else {
+                operator::Command::Estop
+            },
+            timeout,
+        ),
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
         Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),
@@ -159,6 +200,19 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// `apf enable` / `apf estop`: `timeout` is checked here, so a bad one is a usage error.
+fn operator_command(
+    bus: Option<String>,
+    cmd: operator::Command,
+    timeout: f64,
+) -> anyhow::Result<bool> {
+    anyhow::ensure!(
+        timeout.is_finite() && timeout > 0.0 && timeout <= 600.0,
+        "--timeout must be within (0, 600] s, got {timeout}"
+    );
+    operator::send(&bus_or_default(bus), cmd, Duration::from_secs_f64(timeout)).map(|_| true)
 }
 
 /// `--bus`, else `$APF_BUS`, else "apf".

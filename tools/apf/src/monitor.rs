@@ -71,6 +71,14 @@ pub struct SafetyView {
     pub reason: String,
     /// Seconds in this state.
     pub for_s: f64,
+    /// A software e-stop is latched (`apf estop`; `apf estop --release` clears it).
+    pub estop_latched: bool,
+    /// Where the enable came from: "none", "joystick", "command", "auto".
+    pub enable_source: String,
+    /// Operator commands control accepted / refused.
+    pub operator_commands: u64,
+    /// Operator commands control refused (stale, from the future, another layout).
+    pub rejected_commands: u64,
 }
 
 /// Everything one screen shows (and `--once --json` prints).
@@ -270,6 +278,10 @@ impl Watcher {
                 state: s.state().name().to_string(),
                 reason: s.reason().name().to_string(),
                 for_s: now.saturating_sub(s.state_since_ns) as f64 / 1e9,
+                estop_latched: s.estop_latched != 0,
+                enable_source: crate::operator::enable_source_name(s.enable_source).to_string(),
+                operator_commands: s.operator_commands,
+                rejected_commands: s.rejected_commands,
             }),
             processes: self.rows.clone(),
             contention: self.contention,
@@ -368,6 +380,21 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         head_spans.push(Span::raw(format!(" ({reason})")));
     }
     head_spans.push(Span::raw(format!(" for {for_s:.1}s")));
+    if let Some(v) = &s.safety {
+        if v.estop_latched {
+            head_spans.push(Span::styled(
+                "  E-STOP LATCHED (apf estop --release, then apf enable)",
+                Style::default().fg(Color::Red).add_modifier(Modifier::BOLD),
+            ));
+        }
+        head_spans.push(Span::raw(format!("  enabled by {}", v.enable_source)));
+        if v.rejected_commands > 0 {
+            head_spans.push(Span::styled(
+                format!("  refused commands {}", v.rejected_commands),
+                Style::default().fg(Color::Red),
+            ));
+        }
+    }
     if !s.up_alive {
         head_spans.push(Span::styled(
             "  apf up is gone",

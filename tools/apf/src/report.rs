@@ -45,6 +45,15 @@ pub struct Counters {
     pub crc_errors: u64,
     /// Policy hot-swaps.
     pub policy_swaps: u64,
+    /// Operator commands (enable, e-stop) control accepted.
+    #[serde(default)]
+    pub operator_commands: u64,
+    /// Operator commands control refused (stale, stamped in the future, another layout).
+    #[serde(default)]
+    pub rejected_commands: u64,
+    /// A software e-stop was latched when the run ended.
+    #[serde(default)]
+    pub estop_latched: bool,
 }
 
 /// One safety-state change.
@@ -255,6 +264,9 @@ impl Collector {
                 invalid_actions: st.invalid_actions,
                 crc_errors: self.imu_crc + self.joint_crc,
                 policy_swaps: st.policy_swaps,
+                operator_commands: st.operator_commands,
+                rejected_commands: st.rejected_commands,
+                estop_latched: st.estop_latched != 0,
             },
             states: self.states.clone(),
             processes,
@@ -332,6 +344,18 @@ pub fn table(r: &Report) -> String {
         c.crc_errors,
         c.policy_swaps
     ));
+    if c.operator_commands + c.rejected_commands > 0 || c.estop_latched {
+        out.push_str(&format!(
+            "operator commands {} (refused {}){}\n",
+            c.operator_commands,
+            c.rejected_commands,
+            if c.estop_latched {
+                "  E-STOP LATCHED at the end"
+            } else {
+                ""
+            }
+        ));
+    }
     match &r.contention {
         Some(h) => {
             out.push_str(&format!("machine: {h}\n"));

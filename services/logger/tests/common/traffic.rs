@@ -1,13 +1,14 @@
 //! Full-rate bus traffic for the logger's tests and benchmark, over real shared memory: IMU,
 //! joint state, joint command and control status at 500 Hz, joystick at 100 Hz, policy actions
-//! at 50 Hz, four latency stages and a heartbeat at 10 Hz, a policy swap request at 2 Hz (far
-//! more often than a real set sees one). Values are deterministic functions
+//! at 50 Hz, four latency stages and a heartbeat at 10 Hz, a policy swap request and an operator
+//! command at 2 Hz (far more often than a real set sees either). Values are deterministic functions
 //! of the tick, so a reader can check them.
 #![allow(dead_code)]
 
 use shm_types::{
     Bus, ControlStatus, Heartbeat, ImuSample, JointCommand, JointState, JoystickState,
-    LatencySnapshot, PolicyAction, PublisherId, SwapRequest, fixed_str, monotonic_ns,
+    LatencySnapshot, OperatorCommand, PolicyAction, PublisherId, SwapRequest, fixed_str,
+    monotonic_ns, operator_commands,
 };
 use std::time::{Duration, Instant};
 
@@ -36,9 +37,11 @@ pub fn tau_ff(k: u64, j: usize) -> f32 {
 }
 
 /// Published per bus topic, in `logger::topics::BUS_TOPICS` order.
-pub type Counts = [u64; 9];
+pub type Counts = [u64; 10];
 /// Index of `swap_request` in [`Counts`].
 pub const SWAP_REQUEST: usize = 8;
+/// Index of `operator_command` in [`Counts`].
+pub const OPERATOR_COMMAND: usize = 9;
 
 /// Waits until a logger heartbeat (role LOGGER) arrives on `root`: its subscribers exist.
 pub fn wait_for_logger(root: &str, watchdog: Duration) -> Result<(), String> {
@@ -74,7 +77,8 @@ pub fn publish_full_rate(root: &str, duration: Duration) -> Counts {
     let mut latency = bus.latency().unwrap().publisher(tool(7)).unwrap();
     let mut heartbeat = bus.heartbeat().unwrap().publisher(tool(8)).unwrap();
     let mut swap = bus.swap_request().unwrap().publisher(tool(9)).unwrap();
-    let mut n: Counts = [0; 9];
+    let mut operator = bus.operator_command().unwrap().publisher(tool(10)).unwrap();
+    let mut n: Counts = [0; 10];
     let ticks = duration.as_nanos() as u64 / TICK_NS;
     let start = monotonic_ns();
     for k in 0..ticks {
@@ -204,6 +208,17 @@ pub fn publish_full_rate(root: &str, duration: Duration) -> Counts {
                     t,
                 ),
                 SWAP_REQUEST,
+                &mut n,
+            );
+            ok(
+                operator.publish(
+                    OperatorCommand {
+                        command: operator_commands::ESTOP,
+                        ..Default::default()
+                    },
+                    t,
+                ),
+                OPERATOR_COMMAND,
                 &mut n,
             );
         }

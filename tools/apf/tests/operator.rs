@@ -1,0 +1,262 @@
+//! The operator in the loop, end to end: the real `apf up` runs the built-in simulated set on a
+//! private bus; this test runs the real `apf estop` and `apf enable`, watches control's status
+//! and joint commands over the bus, `kill -9`s control, and reads the run report.
+//!
+//! Every wait is a watchdog (a failure when it expires), never a timing assertion.
+
+mod common;
+
+use serde_json::Value;
+use shm_types::{
+    Bus, CommandMode, ControlStatus, JointCommand, SafetyState, StateReason, Subscriber,
+};
+use std::path::PathBuf;
+use std::process::{Child, Command, Output};
+use std::time::{Duration, Instant};
+
+const APF: &str = env!("CARGO_BIN_EXE_apf");
+const WATCHDOG: Duration = Duration::from_secs(60);
+
+struct Set {
+    child: Child,
+    bus: String,
+    run_dir: PathBuf,
+    report: PathBuf,
+    status: Subscriber<ControlStatus>,
+    commands: Subscriber<JointCommand>,
+    _node: Bus,
+    _dir: tempfile::TempDir,
+}
+
+impl Set {
+    fn start() -> Set {
+        let dir = tempfile::tempdir().unwrap();
+        let run_dir = dir.path().join("run");
+        let report = dir.path().join("report.json");
+        let bus = format!("apf-operator-{}", std::process::id());
+        let node = Bus::new(&bus, "operator-test").unwrap();
+        let status = node.control_status().unwrap().subscriber(1).unwrap();
+        let commands = node.joint_command().unwrap().subscriber(256).unwrap();
+        let child = Command::new(APF)
+            .arg("up")
+            // Ended by SIGINT once the test is done; the duration is only a backstop.
+            .args(["--duration", "120"])
+            .arg("--report")
+            .arg(&report)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .args(["--bus", &bus])
+            .spawn()
+            .expect("apf starts");
+        Set {
+            child,
+            bus,
+            run_dir,
+            report,
+            status,
+            commands,
+            _node: node,
+            _dir: dir,
+        }
+    }
+
+    fn logs(&self) -> String {
+        common::logs_of(&self.run_dir)
+    }
+
+    fn wait_for(&self, what: &str, pred: impl Fn(&ControlStatus) -> bool) -> ControlStatus {
+        let started = Instant::now();
+        let mut last = None;
+        loop {
+            if let Ok(Some(s)) = self.status.latest() {
+                if pred(&s) {
+                    return s;
+                }
+                last = Some(s);
+            }
+            if started.elapsed() > WATCHDOG {
+                panic!(
+                    "watchdog: no {what} within {WATCHDOG:?}; last status {:?}\n{}",
+                    last.map(|s| (s.state(), s.reason(), s.estop_latched)),
+                    self.logs()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn apf(&self, args: &[&str]) -> Output {
+        let out = Command::new(APF)
+            .args(args)
+            .args(["--bus", &self.bus])
+            .output()
+            .unwrap();
+        println!(
+            "apf {}: {}\n{}{}",
+            args.join(" "),
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out
+    }
+
+    /// `apf enable`, retried (up to 5 times) when control took it but a sensor input starved
+    /// at that moment on a loaded machine (it then recovers by itself, or takes the next one).
+    fn enable(&self) -> Output {
+        for _ in 0..5 {
+            let out = self.apf(&["enable"]);
+            let err = String::from_utf8_lossy(&out.stderr);
+            if out.status.success() || !(err.contains("stale_imu") || err.contains("stale_joint")) {
+                return out;
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        panic!("control never took an enable\n{}", self.logs());
+    }
+
+    fn control_pid(&self) -> i32 {
+        let f = self.run_dir.join("pids/control.pid");
+        std::fs::read_to_string(&f)
+            .unwrap_or_else(|e| panic!("{}: {e}", f.display()))
+            .trim()
+            .parse()
+            .unwrap()
+    }
+
+    fn finish(mut self) -> Value {
+        // SAFETY: kill(2) on our own child.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGINT) };
+        let started = Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            if started.elapsed() > WATCHDOG {
+                let _ = self.child.kill();
+                panic!("apf up did not stop\n{}", self.logs());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert!(
+            matches!(status.code(), Some(0) | Some(3)),
+            "apf up failed: {status}\n{}",
+            self.logs()
+        );
+        let text = std::fs::read_to_string(&self.report)
+            .unwrap_or_else(|e| panic!("no report ({e})\n{}", self.logs()));
+        serde_json::from_str(&text).unwrap()
+    }
+}
+
+impl Drop for Set {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn latched(s: &ControlStatus) -> bool {
+    s.estop_latched == 1
+        && s.state() == SafetyState::Damping
+        && s.reason() == StateReason::EStopCommand
+}
+
+#[test]
+fn a_software_estop_is_latched_across_a_control_restart_and_needs_a_release_and_an_enable() {
+    let set = Set::start();
+    set.wait_for("policy (auto-enabled simulator)", |s| {
+        s.state() == SafetyState::Policy
+    });
+    while set.commands.recv().ok().flatten().is_some() {}
+
+    // The e-stop: control's tick that takes it commands damping.
+    let out = set.apf(&["estop"]);
+    assert!(out.status.success(), "apf estop failed\n{}", set.logs());
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("e-stop latched"),
+        "apf estop does not say the e-stop is latched"
+    );
+    let s = set.wait_for("the latched e-stop", latched);
+    let stopped_at = s.state_since_ns;
+    let mut after = 0;
+    let started = Instant::now();
+    while after < 50 {
+        match set.commands.recv() {
+            Ok(Some(c)) if c.header.sample_time_ns >= stopped_at => {
+                assert_eq!(
+                    c.mode(),
+                    CommandMode::Damping,
+                    "a command of tick {} after the e-stop's tick is not damping",
+                    c.tick
+                );
+                after += 1;
+            }
+            Ok(Some(_)) => {}
+            _ => std::thread::sleep(Duration::from_millis(2)),
+        }
+        assert!(
+            started.elapsed() < WATCHDOG,
+            "no joint commands after the e-stop"
+        );
+    }
+
+    // An enable under the latch is taken and changes nothing.
+    let out = set.apf(&["enable"]);
+    assert!(
+        !out.status.success(),
+        "an enable under a latched e-stop succeeded"
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("e-stop latched"),
+        "apf enable does not say why it was refused"
+    );
+    assert!(latched(&set.status.latest().unwrap().unwrap_or(s)));
+
+    // kill -9 control: the restarted control comes up with the e-stop still latched.
+    let before = set.status.latest().unwrap().unwrap_or(s);
+    let pid = set.control_pid();
+    // SAFETY: kill(2) on a pid our child wrote for its own child.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    set.wait_for("the restarted control, latched", |s| {
+        s.ticks < before.ticks && latched(s)
+    });
+    assert_ne!(set.control_pid(), pid, "control was not restarted");
+    // It stays there: no automatic recovery, no auto-enable.
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(latched(&set.status.latest().unwrap().unwrap()));
+
+    // Released: still damping, until the fresh enable.
+    let out = set.apf(&["estop", "--release"]);
+    assert!(
+        out.status.success(),
+        "apf estop --release failed\n{}",
+        set.logs()
+    );
+    let s = set.wait_for("the release", |s| s.estop_latched == 0);
+    assert_eq!(
+        (s.state(), s.reason()),
+        (SafetyState::Damping, StateReason::EStopCommand)
+    );
+    std::thread::sleep(Duration::from_secs(1));
+    let s = set.status.latest().unwrap().unwrap_or(s);
+    assert_eq!(s.state(), SafetyState::Damping, "moved without an enable");
+    assert!(
+        !set.run_dir.join("estop").exists(),
+        "the latch file outlived the release"
+    );
+
+    let out = set.enable();
+    assert!(out.status.success(), "apf enable failed\n{}", set.logs());
+    set.wait_for("policy after the enable", |s| {
+        s.state() == SafetyState::Policy
+    });
+
+    let r = set.finish();
+    let c = &r["counters"];
+    assert_eq!(c["estop_latched"], false, "{c}");
+    assert!(c["operator_commands"].as_u64().unwrap() >= 2, "{c}");
+    assert_eq!(c["rejected_commands"], 0, "{c}");
+    let states = common::state_names(&r);
+    assert!(states.contains(&"policy"), "{states:?}");
+}
