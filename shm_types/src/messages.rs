@@ -512,6 +512,8 @@ pub enum StateReason {
     Shutdown = 12,
     /// The joystick, the enable source, disconnected or went silent.
     JoystickLost = 13,
+    /// Writing commands to the actuators failed `max_send_failures` ticks in a row.
+    ActuatorLink = 14,
 }
 
 impl StateReason {
@@ -532,6 +534,7 @@ impl StateReason {
             StateReason::ActionTooOld => "action_too_old",
             StateReason::Shutdown => "shutdown",
             StateReason::JoystickLost => "joystick_lost",
+            StateReason::ActuatorLink => "actuator_link",
         }
     }
 }
@@ -554,6 +557,8 @@ pub mod fault_flags {
     pub const ESTOP: u32 = 1 << 6;
     /// The joystick is the enable source and is gone.
     pub const JOYSTICK_LOST: u32 = 1 << 7;
+    /// Command writes to the actuators keep failing.
+    pub const ACTUATOR_LINK: u32 = 1 << 8;
 }
 
 /// State of the control service, published every tick.
@@ -599,6 +604,8 @@ pub struct ControlStatus {
     /// Operator commands refused: another layout version, an unknown code, a stamp from the
     /// future or older than the command age limit.
     pub rejected_commands: u64,
+    /// Command writes to the actuators that failed (the board link, or the motor-bus topic).
+    pub send_failures: u64,
 }
 message!(ControlStatus, "control_status");
 
@@ -627,7 +634,7 @@ impl SafetyState {
 
 impl StateReason {
     /// Every reason, in code order.
-    pub const ALL: [StateReason; 14] = [
+    pub const ALL: [StateReason; 15] = [
         StateReason::None,
         StateReason::Operator,
         StateReason::StandUpDone,
@@ -642,6 +649,7 @@ impl StateReason {
         StateReason::ActionTooOld,
         StateReason::Shutdown,
         StateReason::JoystickLost,
+        StateReason::ActuatorLink,
     ];
     /// Decodes a wire code; unknown codes decode to [`StateReason::None`].
     pub fn from_u32(code: u32) -> StateReason {
@@ -651,7 +659,7 @@ impl StateReason {
             .unwrap_or(StateReason::None)
     }
 }
-assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 16);
+assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 24);
 
 // --- Latency ---------------------------------------------------------------------------------
 

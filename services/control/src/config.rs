@@ -109,6 +109,10 @@ pub struct ControlConfig {
     /// is refused (counted in `rejected_commands`), ms: a command queued for a control that
     /// was not reading is not acted on later. E-stops are never refused for age.
     pub command_max_age_ms: f64,
+    /// Command writes to the actuators failing this many ticks in a row are a fault
+    /// (damping, reason `actuator_link`, latched until an operator's enable): 10 ticks at
+    /// 500 Hz are the lower board's own 20 ms command timeout.
+    pub max_send_failures: u32,
     /// CPU to pin the control thread to.
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority of the control thread.
@@ -177,6 +181,7 @@ impl Default for ControlConfig {
             estop_mode: EstopMode::Damping,
             joystick_timeout_ms: 300.0,
             command_max_age_ms: 500.0,
+            max_send_failures: 10,
             cpu: None,
             priority: None,
             cpu_latency_us: None,
@@ -285,6 +290,74 @@ impl ControlConfig {
         if self.motor_silent_frames == 0 {
             return Err(err("motor_silent_frames", "must be at least 1".into()));
         }
+        if !(1..=1_000).contains(&self.max_send_failures) {
+            return Err(err("max_send_failures", "must be within 1..=1000".into()));
+        }
+        // Upper bounds: a value past them is a typo or a unit mistake that would disarm a
+        // watchdog or make a command violent, never a tuning choice.
+        let at_most = |key: &str, v: f64, max: f64, why: &str| {
+            if v <= max {
+                Ok(())
+            } else {
+                Err(err(key, format!("{v} is above {max}: {why}")))
+            }
+        };
+        let budget = self.action_delay_budget_ms;
+        at_most(
+            "action_delay_budget_ms",
+            budget,
+            1_000.0,
+            "a policy acting on data a second old is not controlling the robot",
+        )?;
+        // Not above 2.5 action-delay budgets (50 ms with the paper's 20 ms): an input older
+        // than that is no use to any action. (The simulator's TRON1 config uses 50 ms for the
+        // sensors, for the stalls of a shared 2-core VM; the robot's control.toml 10/20 ms.)
+        let stale_max = 2.5 * budget;
+        for (key, v) in [
+            ("stale_joint_state_ms", self.stale_joint_state_ms),
+            ("stale_imu_ms", self.stale_imu_ms),
+            ("stale_action_ms", self.stale_action_ms),
+        ] {
+            at_most(
+                key,
+                v,
+                stale_max,
+                "a stale limit is at most 2.5 action-delay budgets (action_delay_budget_ms)",
+            )?;
+        }
+        at_most(
+            "tilt_limit_deg",
+            self.tilt_limit_deg as f64,
+            90.0,
+            "a base tilted past 90° is lying down",
+        )?;
+        at_most("kp", self.kp as f64, 500.0, "N·m/rad; the paper uses 30")?;
+        at_most("kd", self.kd as f64, 50.0, "N·m·s/rad; the paper uses 1.5")?;
+        at_most(
+            "damping_kd",
+            self.damping_kd as f64,
+            50.0,
+            "N·m·s/rad; damping needs a few",
+        )?;
+        at_most(
+            "stand_up_s",
+            self.stand_up_s,
+            30.0,
+            "s; a stand-up takes a few seconds",
+        )?;
+        at_most("recover_hold_s", self.recover_hold_s, 60.0, "s")?;
+        at_most(
+            "joystick_timeout_ms",
+            self.joystick_timeout_ms,
+            5_000.0,
+            "a robot that keeps walking five seconds after its operator's joystick died",
+        )?;
+        at_most(
+            "command_max_age_ms",
+            self.command_max_age_ms,
+            10_000.0,
+            "an enable ten seconds old is not the operator's intent now",
+        )?;
         if let Some(p) = self.priority
             && !(1..=99).contains(&p)
         {
@@ -321,14 +394,39 @@ impl ControlConfig {
             if !(l.q_min_rad.is_finite() && l.q_max_rad.is_finite() && l.q_min_rad < l.q_max_rad) {
                 return Err(err(&key, "q_min_rad must be < q_max_rad".into()));
             }
+            for (name, v) in [("q_min_rad", l.q_min_rad), ("q_max_rad", l.q_max_rad)] {
+                if v.abs() > std::f32::consts::TAU {
+                    return Err(err(
+                        &format!("{key}.{name}"),
+                        format!("{v} looks like degrees: joint angles are in radians"),
+                    ));
+                }
+            }
             positive(&format!("{key}.torque_nm"), l.torque_nm as f64)?;
             positive(&format!("{key}.velocity_rad_s"), l.velocity_rad_s as f64)?;
+            at_most(
+                &format!("{key}.torque_nm"),
+                l.torque_nm as f64,
+                500.0,
+                "N·m; the EC-A8112 gives 90",
+            )?;
+            at_most(
+                &format!("{key}.velocity_rad_s"),
+                l.velocity_rad_s as f64,
+                100.0,
+                "rad/s; the EC-A8112 gives 15",
+            )?;
             let q = self.stand_pose_rad[j];
             if !(q.is_finite() && q >= l.q_min_rad && q <= l.q_max_rad) {
+                let hint = if q.abs() > std::f32::consts::TAU {
+                    " (it looks like degrees: the pose is in radians)"
+                } else {
+                    ""
+                };
                 return Err(err(
                     &format!("stand_pose_rad[{j}]"),
                     format!(
-                        "{q} rad is outside the joint's limits [{}, {}]",
+                        "{q} rad is outside the joint's limits [{}, {}]{hint}",
                         l.q_min_rad, l.q_max_rad
                     ),
                 ));
@@ -372,6 +470,71 @@ mod tests {
         assert!(e.to_string().contains("stand_pose_rad[2]"), "{e}");
         let e = ControlConfig::parse("priority = 0\n", "c.toml").unwrap_err();
         assert!(e.to_string().contains("`priority`"), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_configs_pass_their_own_bounds() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+        for name in ["control.toml", "control_tron1.toml"] {
+            ControlConfig::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
+
+    #[test]
+    fn values_that_would_disarm_a_watchdog_or_are_in_the_wrong_unit_are_refused() {
+        let refused = |text: &str, key: &str, says: &str| {
+            let e = ControlConfig::parse(text, "robot.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("robot.toml") && e.contains(&format!("`{key}`")) && e.contains(says),
+                "{text:?}: {e}"
+            );
+        };
+        refused(
+            "stale_joint_state_ms = 40000\n",
+            "stale_joint_state_ms",
+            "40000",
+        );
+        refused("stale_imu_ms = 1000\n", "stale_imu_ms", "above 50");
+        refused("stale_action_ms = 51\n", "stale_action_ms", "above 50");
+        refused("tilt_limit_deg = 400\n", "tilt_limit_deg", "above 90");
+        refused("kp = 3000\n", "kp", "above 500");
+        refused(
+            "action_delay_budget_ms = 5000\n",
+            "action_delay_budget_ms",
+            "above",
+        );
+        refused(
+            "joystick_timeout_ms = 60000\n",
+            "joystick_timeout_ms",
+            "above",
+        );
+        refused(
+            "stand_pose_rad = [0, 45, 90, 0, 45, 90]\n",
+            "stand_pose_rad[1]",
+            "looks like degrees",
+        );
+        // Six joints' limits, the first written in degrees.
+        let mut limits = String::new();
+        for j in 0..JOINT_COUNT {
+            let (lo, hi) = if j == 0 { (-30.0, 30.0) } else { (-0.5, 2.5) };
+            limits.push_str(&format!(
+                "[[limits]]\nq_min_rad = {lo}\nq_max_rad = {hi}\ntorque_nm = 90\n\
+                 velocity_rad_s = 15\n"
+            ));
+        }
+        refused(
+            &format!("stand_pose_rad = [0, 0.8, 1.6, 0, 0.8, 1.6]\n{limits}"),
+            "limits[0] (l_hip_abad).q_min_rad",
+            "looks like degrees",
+        );
+        // At the bounds: fine.
+        ControlConfig::parse(
+            "stale_joint_state_ms = 50\nstale_action_ms = 50\ntilt_limit_deg = 90\n",
+            "robot.toml",
+        )
+        .unwrap();
     }
 
     #[test]

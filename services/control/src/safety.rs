@@ -51,6 +51,8 @@ pub struct Inputs {
     pub enable_command: bool,
     /// Publish time of the newest joystick sample that said the pad was connected, if any.
     pub joystick_seen_ns: Option<u64>,
+    /// Command writes that failed in a row, up to the previous tick.
+    pub send_failures_in_row: u32,
     /// Orderly shutdown requested.
     pub shutdown: bool,
 }
@@ -108,7 +110,42 @@ pub struct SafetyMachine {
     estop_latched: bool,
     enable_source: u32,
     counters: Counters,
-    transitions: Vec<Transition>,
+    transitions: TransitionLog,
+}
+
+/// The newest [`TransitionLog::CAPACITY`] transitions in a fixed ring: recording one on the
+/// tick never allocates, however long control runs or however often the state flaps.
+#[derive(Debug, Clone)]
+struct TransitionLog {
+    ring: [Transition; TransitionLog::CAPACITY],
+    /// Transitions recorded so far (the newest is at `(total - 1) % CAPACITY`).
+    total: u64,
+}
+
+impl TransitionLog {
+    const CAPACITY: usize = 64;
+
+    fn new(first: Transition) -> TransitionLog {
+        let mut log = TransitionLog {
+            ring: [first; Self::CAPACITY],
+            total: 0,
+        };
+        log.push(first);
+        log
+    }
+
+    fn push(&mut self, t: Transition) {
+        self.ring[(self.total % Self::CAPACITY as u64) as usize] = t;
+        self.total += 1;
+    }
+
+    /// Oldest first.
+    fn to_vec(&self) -> Vec<Transition> {
+        let n = self.total.min(Self::CAPACITY as u64);
+        (self.total - n..self.total)
+            .map(|i| self.ring[(i % Self::CAPACITY as u64) as usize])
+            .collect()
+    }
 }
 
 impl SafetyMachine {
@@ -131,11 +168,11 @@ impl SafetyMachine {
             estop_latched: false,
             enable_source: enable_sources::NONE,
             counters: Counters::default(),
-            transitions: vec![Transition {
+            transitions: TransitionLog::new(Transition {
                 at_ns: now_ns,
                 state: SafetyState::Passive,
                 reason: StateReason::None,
-            }],
+            }),
         }
     }
 
@@ -173,10 +210,14 @@ impl SafetyMachine {
     pub fn counters(&self) -> Counters {
         self.counters
     }
-    /// Every transition so far (bounded by the number of state changes; not on the hot path
-    /// unless the state changes).
-    pub fn transitions(&self) -> &[Transition] {
-        &self.transitions
+    /// The newest transitions (up to 64), oldest first. Copies: call it off the tick.
+    pub fn transitions(&self) -> Vec<Transition> {
+        self.transitions.to_vec()
+    }
+
+    /// Transitions recorded since the start (also those the ring no longer holds).
+    pub fn transition_count(&self) -> u64 {
+        self.transitions.total
     }
 
     fn enter(&mut self, state: SafetyState, reason: StateReason, now_ns: u64) {
@@ -289,6 +330,12 @@ impl SafetyMachine {
         }
         if inp.buttons & buttons::ESTOP != 0 || self.estop_latched {
             faults |= fault_flags::ESTOP;
+        }
+        if inp.send_failures_in_row >= self.cfg.max_send_failures {
+            faults |= fault_flags::ACTUATOR_LINK;
+            if sensor_reason == StateReason::None {
+                sensor_reason = StateReason::ActuatorLink;
+            }
         }
         if self.enable_source == enable_sources::JOYSTICK
             && matches!(self.state, SafetyState::StandUp | SafetyState::Policy)
@@ -907,6 +954,56 @@ mod tests {
         s.run(2100, true, |_| {});
         assert_eq!(s.m.state(), SafetyState::Policy);
         s
+    }
+
+    #[test]
+    fn command_writes_failing_in_a_row_damp_and_stay_latched() {
+        let mut s = recovering();
+        s.run(1000, true, |_| {});
+        // Nine in a row: still driving.
+        s.run(20, true, |i| i.send_failures_in_row = 9);
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        let d = s.run(2, true, |i| i.send_failures_in_row = 10);
+        assert_eq!(
+            (s.m.state(), s.m.reason(), d.demand),
+            (
+                SafetyState::Damping,
+                StateReason::ActuatorLink,
+                Demand::Damping
+            )
+        );
+        // The link comes back: no automatic recovery, an operator's enable is needed.
+        s.run(3000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        s.run(2, true, |i| i.enable_command = true);
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        // Passive with a dead link: it cannot be enabled.
+        let mut s = Sim::new();
+        s.m = SafetyMachine::new(operator_config(), 0);
+        s.run(20, true, |i| {
+            i.send_failures_in_row = 50;
+            i.enable_command = true;
+        });
+        assert_eq!(s.m.state(), SafetyState::Passive);
+    }
+
+    #[test]
+    fn the_transition_log_keeps_the_newest_64_without_growing() {
+        let mut s = to_policy();
+        // 100 e-stop / release / enable cycles: 2 transitions each (damping, stand-up).
+        for _ in 0..100 {
+            s.run(2, true, |i| i.estop_command = true);
+            s.run(2, true, |i| i.estop_release = true);
+            s.run(2, true, |i| i.enable_command = true);
+        }
+        let t = s.m.transitions();
+        assert_eq!(t.len(), 64);
+        assert_eq!(s.m.transition_count(), 3 + 200);
+        assert_eq!(t.last().unwrap().state, SafetyState::StandUp);
+        assert!(
+            t.windows(2).all(|w| w[0].at_ns <= w[1].at_ns),
+            "oldest first"
+        );
     }
 
     #[test]

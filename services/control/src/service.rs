@@ -394,6 +394,7 @@ pub fn run<A: Actuators>(
     let mut imu_sample: Option<ImuSample> = None;
     let mut joy = JoystickState::default();
     let mut joystick_seen_ns: Option<u64> = None;
+    let mut send_failures_in_row: u32 = 0;
     let mut action: Option<PolicyAction> = None;
     let mut last_policy: u32 = 0;
     let mut swaps: u64 = 0;
@@ -523,6 +524,7 @@ pub fn run<A: Actuators>(
             estop_release,
             enable_command,
             joystick_seen_ns,
+            send_failures_in_row,
             shutdown: stopping,
         };
         let decision = machine.step(&inputs);
@@ -543,7 +545,18 @@ pub fn run<A: Actuators>(
             cmd.header.sample_time_ns = now;
         }
         phases.mark(Phase::Decide);
-        let written = actuators.send(&cmd).unwrap_or(0);
+        let written = match actuators.send(&cmd) {
+            Ok(t) => {
+                send_failures_in_row = 0;
+                t
+            }
+            Err(_) => {
+                // Counted and published; a run of them is a fault on the next tick.
+                send_failures_in_row = send_failures_in_row.saturating_add(1);
+                status.send_failures += 1;
+                0
+            }
+        };
         phases.mark(Phase::Send);
         if let Some(a) = decision.new_action {
             if written > 0 {

@@ -216,6 +216,7 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "enable_source": int("shm_types::enable_sources code: 0 none, 1 joystick, 2 command, 3 auto"),
                 "operator_commands": int("operator commands accepted"),
                 "rejected_commands": int("operator commands refused"),
+                "send_failures": int("command writes to the actuators that failed"),
             }),
         ),
         6 => (
@@ -551,6 +552,7 @@ struct ControlStatusJson {
     enable_source: u32,
     operator_commands: u64,
     rejected_commands: u64,
+    send_failures: u64,
 }
 
 impl From<&ControlStatus> for ControlStatusJson {
@@ -575,6 +577,7 @@ impl From<&ControlStatus> for ControlStatusJson {
             enable_source: m.enable_source,
             operator_commands: m.operator_commands,
             rejected_commands: m.rejected_commands,
+            send_failures: m.send_failures,
         }
     }
 }

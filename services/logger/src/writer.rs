@@ -97,13 +97,45 @@ struct McapFile {
 }
 
 impl McapFile {
+    /// Creates file number `index` or, when that name is taken (an earlier recording, a
+    /// logger restarted in the same second), the next free number: an earlier recording is
+    /// never truncated, and a symlink planted at the name is never followed (`O_EXCL`).
+    fn create_free(
+        output: &Output,
+        index: u32,
+        unix_s: u64,
+        zstd_level: u32,
+    ) -> anyhow::Result<(McapFile, PathBuf, u32)> {
+        for i in index..index.saturating_add(10_000) {
+            let path = output.path(i, unix_s);
+            match McapFile::create(&path, i, zstd_level) {
+                Ok(f) => return Ok((f, path, i)),
+                Err(e)
+                    if e.downcast_ref::<std::io::Error>()
+                        .is_some_and(|e| e.kind() == std::io::ErrorKind::AlreadyExists) =>
+                {
+                    tracing::info!(file = %path.display(), "exists: kept, trying the next name");
+                }
+                Err(e) => return Err(e.context(format!("creating log file {}", path.display()))),
+            }
+        }
+        anyhow::bail!(
+            "10000 log file names after {} are taken",
+            output.path(index, unix_s).display()
+        )
+    }
+
     fn create(path: &Path, index: u32, zstd_level: u32) -> anyhow::Result<McapFile> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("creating the log folder {}", dir.display()))?;
         }
-        let file =
-            File::create(path).with_context(|| format!("creating log file {}", path.display()))?;
+        // The io::Error stays the error itself (no context), so create_free can see
+        // AlreadyExists.
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)?;
         let ctx = || format!("writing MCAP header records to {}", path.display());
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
@@ -245,9 +277,9 @@ pub fn run(
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
     let mut summary = WriterSummary::default();
-    let mut index = 0u32;
-    let first = opts.output.path(index, unix_s);
-    let mut file = McapFile::create(&first, index, opts.zstd_level)?;
+    let (mut file, first, mut index) =
+        McapFile::create_free(&opts.output, 0, unix_s, opts.zstd_level)
+            .with_context(|| "creating the first log file".to_string())?;
     tracing::info!(file = %first.display(), "recording {} topics", BUS_TOPICS.len());
     summary.files.push(first);
     let mut buf = Vec::with_capacity(4096);
@@ -305,9 +337,10 @@ pub fn run(
                 .is_some_and(|a| now.saturating_sub(file.opened_ns) >= a.as_nanos() as u64);
             if too_big || too_old {
                 summary.file_bytes += file.finish()?;
-                index += 1;
-                let next = opts.output.path(index, unix_s);
-                file = McapFile::create(&next, index, opts.zstd_level)?;
+                let (f, next, i) =
+                    McapFile::create_free(&opts.output, index + 1, unix_s, opts.zstd_level)?;
+                file = f;
+                index = i;
                 tracing::info!(file = %next.display(), "rotated");
                 summary.files.push(next);
             }
@@ -331,5 +364,25 @@ mod tests {
         let d = Output::parse(Path::new("/logs"));
         assert_eq!(d, Output::Dir(PathBuf::from("/logs")));
         assert_eq!(d.path(1, 1700), PathBuf::from("/logs/apf-1700-001.mcap"));
+    }
+
+    #[test]
+    fn an_earlier_recording_is_never_truncated_nor_a_symlink_followed() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = Output::parse(&dir.path().join("run.mcap"));
+        // An earlier recording at the name, and a symlink planted at the next one.
+        std::fs::write(dir.path().join("run.mcap"), b"earlier recording").unwrap();
+        let target = dir.path().join("precious");
+        std::fs::write(&target, b"keep").unwrap();
+        std::os::unix::fs::symlink(&target, dir.path().join("run-001.mcap")).unwrap();
+        let (file, path, index) = McapFile::create_free(&out, 0, 7, 0).unwrap();
+        assert_eq!((path.clone(), index), (dir.path().join("run-002.mcap"), 2));
+        file.finish().unwrap();
+        assert_eq!(
+            std::fs::read(dir.path().join("run.mcap")).unwrap(),
+            b"earlier recording"
+        );
+        assert_eq!(std::fs::read(&target).unwrap(), b"keep");
+        assert!(std::fs::metadata(&path).unwrap().len() > 0);
     }
 }

@@ -141,6 +141,10 @@ struct UpArgs {
     /// Bus root (default: the manifest's, else $APF_BUS, else "apf").
     #[arg(long)]
     bus: Option<String>,
+    /// Fault injection, for tests: panic this many seconds after the set started (the
+    /// supervisor must still stop it in order, control damping first).
+    #[arg(long, hide = true)]
+    inject_panic_after_s: Option<f64>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -171,7 +175,11 @@ fn main() -> std::process::ExitCode {
         }
         Cmd::Status { bus } => status::status(&bus_or_default(bus)).map(|_| true),
         Cmd::Down { bus, timeout } => {
-            status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
+            if timeout.is_finite() && timeout > 0.0 && timeout <= 3600.0 {
+                status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
+            } else {
+                Err(UsageError(format!("--timeout {timeout} must be within (0, 3600] s")).into())
+            }
         }
         Cmd::Enable { bus, timeout } => operator_command(bus, operator::Command::Enable, timeout),
         Cmd::Estop {
@@ -195,6 +203,10 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(true) => std::process::ExitCode::SUCCESS,
         Ok(false) => std::process::ExitCode::from(3),
+        Err(e) if e.downcast_ref::<UsageError>().is_some() => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
@@ -202,16 +214,24 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// A bad argument or manifest value, found before anything started: exit status 2 (as clap's
+/// own usage errors).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct UsageError(String);
+
 /// `apf enable` / `apf estop`: `timeout` is checked here, so a bad one is a usage error.
 fn operator_command(
     bus: Option<String>,
     cmd: operator::Command,
     timeout: f64,
 ) -> anyhow::Result<bool> {
-    anyhow::ensure!(
-        timeout.is_finite() && timeout > 0.0 && timeout <= 600.0,
-        "--timeout must be within (0, 600] s, got {timeout}"
-    );
+    if !(timeout.is_finite() && timeout > 0.0 && timeout <= 600.0) {
+        return Err(UsageError(format!(
+            "--timeout must be within (0, 600] s, got {timeout}"
+        ))
+        .into());
+    }
     operator::send(&bus_or_default(bus), cmd, Duration::from_secs_f64(timeout)).map(|_| true)
 }
 
@@ -228,7 +248,30 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
             .with_context(|| format!("cannot read manifest {}", p.display()))?,
         None => manifest::BUILTIN_SIM.to_string(),
     };
-    let (m, origin) = manifest::Manifest::load(args.manifest.as_deref())?;
+    // Everything is checked before any child starts: a bad value is a usage error (exit 2).
+    let (m, origin) = manifest::Manifest::load(args.manifest.as_deref())
+        .map_err(|e| UsageError(format!("{e:#}")))?;
+    if let Some(d) = args.duration
+        && !(d.is_finite() && d > 0.0 && d <= 1e7)
+    {
+        return Err(UsageError(format!("--duration {d} must be within (0, 10^7] s")).into());
+    }
+    let run_dir_for_check = args.run_dir.clone().unwrap_or_default();
+    for p in &m.processes {
+        if let Some(service) = p.command.strip_prefix("apf:") {
+            let process_args: Vec<String> = p
+                .args
+                .iter()
+                .map(|a| manifest::substitute(a, &run_dir_for_check, &origin))
+                .collect();
+            services::check_config(service, &process_args).map_err(|e| {
+                UsageError(format!(
+                    "manifest {}: process `{}`: {e:#}",
+                    origin.name, p.name
+                ))
+            })?;
+        }
+    }
     let bus_root = args
         .bus
         .clone()
@@ -266,9 +309,15 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
 
     // Registry entry, run.json and the manifest copy: how monitor/status/down find this set.
     status::register(&run_dir, &bus_root, &manifest_text, &origin.name)?;
-    let result = run_set(&args, &m, origin, &bus_root, &run_dir, stop);
-    status::unregister(&bus_root);
-    result
+    // Unregistered on every way out, a panic's unwinding included.
+    struct Registered<'a>(&'a str);
+    impl Drop for Registered<'_> {
+        fn drop(&mut self) {
+            status::unregister(self.0);
+        }
+    }
+    let _registered = Registered(&bus_root);
+    run_set(&args, &m, origin, &bus_root, &run_dir, stop)
 }
 
 fn write_processes(sup: &supervisor::Supervisor, run_dir: &std::path::Path) {
@@ -312,9 +361,11 @@ fn run_set(
     let contention = rt::host::ContentionMeter::start()
         .map_err(|e| eprintln!("apf up: cannot measure contention: {e}"))
         .ok();
-    let mut sup = supervisor::Supervisor::new(run_dir, origin, bus_root, &m.processes)?;
+    // Checked in Manifest::parse: finite, positive, bounded.
     let ready_timeout = Duration::from_secs_f64(m.run.ready_timeout_s.unwrap_or(20.0));
     let stop_timeout = Duration::from_secs_f64(m.run.stop_timeout_s.unwrap_or(3.0));
+    let mut sup = supervisor::Supervisor::new(run_dir, origin, bus_root, &m.processes)?
+        .with_stop_timeout(stop_timeout);
     if let Err(e) = sup.start_all(ready_timeout) {
         sup.stop_all(stop_timeout);
         return Err(e);
@@ -323,7 +374,13 @@ fn run_set(
     let mut processes_written = Instant::now();
     let started = Instant::now();
     let deadline = args.duration.map(|d| started + Duration::from_secs_f64(d));
+    let panic_at = args
+        .inject_panic_after_s
+        .map(|s| started + Duration::from_secs_f64(s.clamp(0.0, 1e6)));
     while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
+        if panic_at.is_some_and(|t| Instant::now() >= t) {
+            panic!("--inject-panic-after-s: the supervisor panics on purpose");
+        }
         collector.poll();
         if processes_written.elapsed() >= Duration::from_millis(500) {
             write_processes(&sup, run_dir);

@@ -17,8 +17,12 @@
 //! cpu = 1                           # passed as --cpu to the service
 //! priority = 80                     # passed as --priority (SCHED_FIFO) to the service
 //! ready_file = "{run_dir}/dev/ready" # wait for this file before starting the next process
-//! restart = { max = 3, backoff_ms = 200 }
+//! restart = { max = 3, backoff_ms = 200, window_s = 600 } # 3 restarts per 10 minutes
 //! ```
+//!
+//! Every value is checked before any child starts (timeouts within (0, 600] s, restart
+//! limits bounded), and so are the configs of the built-in `control` and `inference` services
+//! (`--config`): `apf up` refuses a bad one with exit status 2, naming the file and key.
 //!
 //! In strings, `{run_dir}` is this run's directory (logs, device links), `{repo}` the source
 //! tree the binary was built from, `{manifest_dir}` the manifest's folder.
@@ -65,10 +69,18 @@ pub struct RunSection {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RestartPolicy {
-    /// Restarts allowed in one run.
+    /// Restarts allowed within any `window_s`; past them the supervisor gives up on the
+    /// process. A crash last week does not count against one today.
     pub max: u32,
-    /// Delay before the first restart, doubled after each.
+    /// Delay before the first restart, doubled after each (within the window).
     pub backoff_ms: u64,
+    /// The window restarts are counted in, s (default 600: `max` restarts per 10 minutes).
+    #[serde(default = "default_restart_window_s")]
+    pub window_s: f64,
+}
+
+fn default_restart_window_s() -> f64 {
+    600.0
 }
 
 impl Default for RestartPolicy {
@@ -76,6 +88,7 @@ impl Default for RestartPolicy {
         RestartPolicy {
             max: 3,
             backoff_ms: 200,
+            window_s: default_restart_window_s(),
         }
     }
 }
@@ -170,6 +183,37 @@ impl Manifest {
                 bail!(
                     "manifest {origin}: process[{i}] ({}).priority {prio} is not in 1..=99",
                     p.name
+                );
+            }
+        }
+        // Every value a run will turn into a duration is checked here, before any child starts.
+        let seconds = |key: &str, v: Option<f64>, max: f64| -> anyhow::Result<()> {
+            match v {
+                Some(v) if !(v.is_finite() && v > 0.0 && v <= max) => {
+                    bail!("manifest {origin}: {key} = {v} must be within (0, {max}] s")
+                }
+                _ => Ok(()),
+            }
+        };
+        seconds("run.ready_timeout_s", m.run.ready_timeout_s, 600.0)?;
+        seconds("run.stop_timeout_s", m.run.stop_timeout_s, 600.0)?;
+        for (i, p) in m.processes.iter().enumerate() {
+            let key = format!("process[{i}] ({}).restart", p.name);
+            seconds(
+                &format!("{key}.window_s"),
+                Some(p.restart.window_s),
+                86_400.0,
+            )?;
+            if p.restart.backoff_ms > 600_000 {
+                bail!(
+                    "manifest {origin}: {key}.backoff_ms = {} must be at most 600000 (10 min)",
+                    p.restart.backoff_ms
+                );
+            }
+            if p.restart.max > 1_000 {
+                bail!(
+                    "manifest {origin}: {key}.max = {} must be at most 1000",
+                    p.restart.max
                 );
             }
         }

@@ -79,6 +79,8 @@ pub struct SafetyView {
     pub operator_commands: u64,
     /// Operator commands control refused (stale, from the future, another layout).
     pub rejected_commands: u64,
+    /// Command writes to the actuators that failed.
+    pub send_failures: u64,
 }
 
 /// Everything one screen shows (and `--once --json` prints).
@@ -282,6 +284,7 @@ impl Watcher {
                 enable_source: crate::operator::enable_source_name(s.enable_source).to_string(),
                 operator_commands: s.operator_commands,
                 rejected_commands: s.rejected_commands,
+                send_failures: s.send_failures,
             }),
             processes: self.rows.clone(),
             contention: self.contention,
@@ -388,6 +391,12 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
             ));
         }
         head_spans.push(Span::raw(format!("  enabled by {}", v.enable_source)));
+        if v.send_failures > 0 {
+            head_spans.push(Span::styled(
+                format!("  failed writes {}", v.send_failures),
+                Style::default().fg(Color::Red),
+            ));
+        }
         if v.rejected_commands > 0 {
             head_spans.push(Span::styled(
                 format!("  refused commands {}", v.rejected_commands),

@@ -63,6 +63,7 @@ fn fault_names(flags: u32) -> String {
         (fault_flags::INVALID_ACTION, "invalid_action"),
         (fault_flags::ESTOP, "estop"),
         (fault_flags::JOYSTICK_LOST, "joystick_lost"),
+        (fault_flags::ACTUATOR_LINK, "actuator_link"),
     ];
     let set: Vec<&str> = names
         .iter()

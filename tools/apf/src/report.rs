@@ -54,6 +54,9 @@ pub struct Counters {
     /// A software e-stop was latched when the run ended.
     #[serde(default)]
     pub estop_latched: bool,
+    /// Command writes to the actuators that failed.
+    #[serde(default)]
+    pub send_failures: u64,
 }
 
 /// One safety-state change.
@@ -93,8 +96,10 @@ pub struct Report {
     pub processes: Vec<ProcessEntry>,
     /// Every budget held.
     pub budgets_ok: bool,
-    /// The last joint positions seen while control was standing up, rad, by joint name (empty
-    /// when it never stood up): where stand-up brought the legs before the policy took over.
+    /// The joint positions at the end of the last stand-up that handed over to the policy
+    /// (else the last seen while standing up), rad, by joint name (empty when it never stood
+    /// up): where stand-up brought the legs before the policy took over. A stand-up that a
+    /// fault cut short does not count when a finished one exists.
     #[serde(default)]
     pub stand_up_q_rad: BTreeMap<String, f32>,
     /// What the simulator saw of the robot (manifests with `run.sim_summary`).
@@ -162,6 +167,7 @@ pub struct Collector {
     imu_crc: u64,
     joint_crc: u64,
     stand_up_joints: Option<JointState>,
+    standing_joints: Option<JointState>,
 }
 
 impl core::fmt::Debug for Collector {
@@ -187,6 +193,7 @@ impl Collector {
             imu_crc: 0,
             joint_crc: 0,
             stand_up_joints: None,
+            standing_joints: None,
         })
     }
 
@@ -202,6 +209,15 @@ impl Collector {
             let changed = self.last_status.is_none_or(|l| {
                 l.state != s.state || l.reason != s.reason || l.state_since_ns != s.state_since_ns
             });
+            if changed
+                && s.state() == SafetyState::Policy
+                && self
+                    .last_status
+                    .is_some_and(|l| l.state() == SafetyState::StandUp)
+                && self.standing_joints.is_some()
+            {
+                self.stand_up_joints = self.standing_joints;
+            }
             if changed {
                 self.states.push(StateEntry {
                     t_s: s.state_since_ns.saturating_sub(self.start_ns) as f64 / 1e9,
@@ -220,7 +236,7 @@ impl Collector {
                 .last_status
                 .is_some_and(|l| l.state() == SafetyState::StandUp)
             {
-                self.stand_up_joints = Some(s);
+                self.standing_joints = Some(s);
             }
         }
     }
@@ -267,11 +283,13 @@ impl Collector {
                 operator_commands: st.operator_commands,
                 rejected_commands: st.rejected_commands,
                 estop_latched: st.estop_latched != 0,
+                send_failures: st.send_failures,
             },
             states: self.states.clone(),
             processes,
             stand_up_q_rad: self
                 .stand_up_joints
+                .or(self.standing_joints)
                 .map(|js| {
                     JOINT_NAMES
                         .iter()
@@ -344,6 +362,9 @@ pub fn table(r: &Report) -> String {
         c.crc_errors,
         c.policy_swaps
     ));
+    if c.send_failures > 0 {
+        out.push_str(&format!("command writes failed {}\n", c.send_failures));
+    }
     if c.operator_commands + c.rejected_commands > 0 || c.estop_latched {
         out.push_str(&format!(
             "operator commands {} (refused {}){}\n",

@@ -16,6 +16,30 @@ pub const NAMES: &[&str] = &[
     "logger",
 ];
 
+/// Checks the config files the set's built-in services will load (`apf:control`'s and
+/// `apf:inference`'s `--config`), so a bad value is refused, naming its file and key, before
+/// any child starts. `args` are a process's arguments after substitution.
+pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
+    let Some(path) = args
+        .iter()
+        .position(|a| a == "--config")
+        .and_then(|i| args.get(i + 1))
+        .map(std::path::Path::new)
+    else {
+        return Ok(());
+    };
+    match service {
+        "control" => {
+            control::config::ControlConfig::load(path)?;
+        }
+        "inference" => {
+            inference::config::PolicyConfig::load(path)?;
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
 /// Runs service `name` with `args` (without a program name) in this process.
 pub fn run(name: &str, args: Vec<String>) -> anyhow::Result<()> {
     let argv = std::iter::once(format!("apf-{name}")).chain(args).collect();

@@ -3,12 +3,17 @@
 //! Each child's stdout and stderr go to `{run_dir}/logs/<name>.log` (appended across
 //! restarts, so a crashed process's last words stay readable). A child that exits on its own
 //! with a failure (non-zero status or a signal) is restarted after its backoff, doubling each
-//! time, until its restart budget is spent; one that exits with status 0 was asked to (the
-//! old inference after `apf swap-policy`) and is not restarted.
+//! time, until its restart budget is spent (`restart.max` restarts within `restart.window_s`:
+//! a crash long ago does not count against one now); one that exits with status 0 was asked
+//! to (the old inference after `apf swap-policy`) and is not restarted.
 //! Stopping sends SIGTERM in reverse start order and SIGKILL to whatever is still alive after
 //! the stop timeout. Processes another tool started for this run and listed in
 //! `{run_dir}/adopted/*.pid` (the inference promoted by a swap) are stopped first, the same
 //! way; they are not restarted.
+//!
+//! A supervisor dropped with children alive (an early error, a panic unwinding out of the
+//! run) stops them the same orderly way: control, last started, is asked first and given the
+//! stop timeout to damp before anything else goes.
 
 use crate::manifest::{Origin, ProcessSpec, substitute};
 use anyhow::{Context, bail};
@@ -36,8 +41,25 @@ struct Managed {
     spec: ProcessSpec,
     child: Option<Child>,
     restarts: u32,
+    /// When the restarts inside the current window happened.
+    recent_restarts: std::collections::VecDeque<Instant>,
     restart_at: Option<Instant>,
     log: PathBuf,
+}
+
+impl Managed {
+    /// Restarts within the window ending `now` (older ones are forgotten).
+    fn restarts_in_window(&mut self, now: Instant) -> u32 {
+        let window = Duration::from_secs_f64(self.spec.restart.window_s);
+        while self
+            .recent_restarts
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > window)
+        {
+            self.recent_restarts.pop_front();
+        }
+        self.recent_restarts.len() as u32
+    }
 }
 
 /// The supervisor of one run.
@@ -47,6 +69,9 @@ pub struct Supervisor {
     bus: String,
     children: Vec<Managed>,
     events: Vec<(Instant, Event)>,
+    /// How long each process is given between SIGTERM and SIGKILL when the supervisor is
+    /// dropped with children alive.
+    stop_timeout: Duration,
 }
 
 impl core::fmt::Debug for Supervisor {
@@ -81,11 +106,19 @@ impl Supervisor {
                     spec: s.clone(),
                     child: None,
                     restarts: 0,
+                    recent_restarts: Default::default(),
                     restart_at: None,
                 })
                 .collect(),
             events: Vec::new(),
+            stop_timeout: Duration::from_secs(3),
         })
+    }
+
+    /// The stop timeout used when the supervisor is dropped with children alive.
+    pub fn with_stop_timeout(mut self, timeout: Duration) -> Supervisor {
+        self.stop_timeout = timeout;
+        self
     }
 
     /// Log file of a process.
@@ -252,12 +285,13 @@ impl Supervisor {
                 if status.success() {
                     // Asked to leave (e.g. replaced by a hot-swap): not a failure.
                     c.restart_at = None;
-                } else if c.restarts < c.spec.restart.max {
+                } else if c.restarts_in_window(now) < c.spec.restart.max {
+                    let in_window = c.restarts_in_window(now);
                     let backoff = c
                         .spec
                         .restart
                         .backoff_ms
-                        .saturating_mul(1 << c.restarts.min(16));
+                        .saturating_mul(1 << in_window.min(16));
                     c.restart_at = Some(now + Duration::from_millis(backoff));
                 } else {
                     self.events.push((now, Event::GaveUp { name }));
@@ -270,6 +304,7 @@ impl Supervisor {
             {
                 c.restart_at = None;
                 c.restarts += 1;
+                c.recent_restarts.push_back(now);
                 let n = c.restarts;
                 let name = c.spec.name.clone();
                 match self.spawn(i) {
@@ -385,18 +420,14 @@ fn process_alive(pid: i32) -> bool {
 
 impl Drop for Supervisor {
     fn drop(&mut self) {
-        // Never leave children behind, even when the caller bailed out early.
-        for (file, pid) in self.adopted() {
-            if process_alive(pid) {
-                let _ = kill(Pid::from_raw(pid), Signal::SIGKILL);
+        // Never leave children behind, even when the caller bailed out early or panicked; and
+        // never kill control before it damped: the orderly stop (control first, its stop
+        // timeout, then SIGKILL for whatever ignored SIGTERM).
+        if self.children.iter().any(|c| c.child.is_some()) || !self.adopted().is_empty() {
+            if std::thread::panicking() {
+                eprintln!("apf up: stopping the set in order after a panic (control first)");
             }
-            let _ = std::fs::remove_file(&file);
-        }
-        for c in &mut self.children {
-            if let Some(mut child) = c.child.take() {
-                let _ = child.kill();
-                let _ = child.wait();
-            }
+            self.stop_all(self.stop_timeout);
         }
     }
 }

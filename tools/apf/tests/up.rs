@@ -164,23 +164,32 @@ fn damping_after_policy(r: &Value, reason: &str) -> Option<f64> {
         .map(|(t, _, _)| *t)
 }
 
-/// Blocks until control reports `policy` on `bus` (watchdog: 60 s).
-fn wait_for_policy(bus: &str) {
+/// Blocks until control's newest status on `bus` satisfies `pred` (watchdog: 60 s).
+fn wait_for_status(bus: &str, what: &str, pred: impl Fn(&shm_types::ControlStatus) -> bool) {
     let b = shm_types::Bus::new(bus, "test-watch").unwrap();
     let status = b.control_status().unwrap().subscriber(16).unwrap();
     let started = Instant::now();
     loop {
-        while let Ok(Some(s)) = status.recv() {
-            if s.state() == shm_types::SafetyState::Policy {
-                return;
-            }
+        if let Ok(Some(s)) = status.latest()
+            && pred(&s)
+        {
+            return;
         }
         assert!(
             started.elapsed() < Duration::from_secs(60),
-            "control never reached policy"
+            "control never reached {what}"
         );
-        std::thread::sleep(Duration::from_millis(10));
+        std::thread::sleep(Duration::from_millis(2));
     }
+}
+
+/// Blocks until control has been driving the policy for half a second without a break (on
+/// a loaded machine a starved sensor input may damp it in between; it then recovers).
+fn wait_for_steady_policy(bus: &str) {
+    wait_for_status(bus, "a steady policy", |s| {
+        s.state() == shm_types::SafetyState::Policy
+            && shm_types::monotonic_ns().saturating_sub(s.state_since_ns) >= 500_000_000
+    });
 }
 
 #[test]
@@ -302,8 +311,8 @@ fn a_killed_inference_process_ends_in_damping_with_the_reason() {
             );
             std::thread::sleep(Duration::from_millis(20));
         };
-        wait_for_policy(&bus);
-        std::thread::sleep(Duration::from_millis(500));
+        // Killed while the policy drives: the stale-action damping is what is judged.
+        wait_for_steady_policy(&bus);
         // SAFETY: kill(2) with a pid we read from our own child's pid file.
         let rc = unsafe { libc::kill(pid, libc::SIGKILL) };
         assert_eq!(rc, 0, "kill -9 {pid}");
@@ -412,7 +421,8 @@ fn a_core_taken_from_control_counts_as_late_wakeups_not_overruns() {
     let bus = unique_bus("hog");
     let mut hogged = None;
     let run = up("hog", None, 9.0, |_| {
-        wait_for_policy(&bus);
+        // Control ticking is all the hog needs (in whatever state the load left it).
+        wait_for_status(&bus, "control ticking", |s| s.ticks > 100);
         hogged = Some(
             std::thread::spawn(move || hog(cpu, 90, 8, Duration::from_millis(12)))
                 .join()
@@ -508,7 +518,11 @@ fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
     let bus = unique_bus("restart");
     let mut killed_at = None;
     let run = up_manifest(dir, "restart", Some(path), 9.0, |run_dir| {
-        wait_for_policy(&bus);
+        // The first life enabled itself (auto-enable): it left passive. (Whether it got as
+        // far as the policy is the machine's load, not this test's subject.)
+        wait_for_status(&bus, "a stand-up", |s| {
+            s.state() != shm_types::SafetyState::Passive
+        });
         let pid: i32 = std::fs::read_to_string(run_dir.join("pids/control.pid"))
             .unwrap()
             .trim()
@@ -527,15 +541,15 @@ fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
         .find(|p| p["name"] == "control")
         .unwrap();
     assert_eq!(control["restarts"], 1, "{control}");
-    // The report's states: the first life up to policy, then the restarted one, which starts
-    // passive and never stands up (the orderly stop at the end may damp nothing: passive
-    // stays passive).
+    // The report's states: the first life from its stand-up, then the restarted one, which
+    // starts passive and never stands up (the orderly stop at the end may damp nothing:
+    // passive stays passive).
     let seq = states(r);
-    let policy = seq
+    let active = seq
         .iter()
-        .position(|(_, s, _)| s == "policy")
-        .unwrap_or_else(|| panic!("never in policy: {seq:?}"));
-    let after: Vec<&str> = seq[policy + 1..]
+        .position(|(_, s, _)| s != "passive")
+        .unwrap_or_else(|| panic!("never left passive: {seq:?}"));
+    let after: Vec<&str> = seq[active + 1..]
         .iter()
         .map(|(_, s, _)| s.as_str())
         .collect();

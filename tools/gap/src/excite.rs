@@ -191,6 +191,17 @@ pub fn excitation(
             "rate, amplitude and durations must be positive",
         ));
     }
+    if cfg.rate_hz > crate::plant::MAX_RATE_HZ {
+        return Err(ExciteError::Config(
+            "the rate must be at most 10000 Hz (--rate-hz is in Hz)",
+        ));
+    }
+    let samples = cfg.duration_s() * cfg.rate_hz;
+    if samples.is_nan() || samples > 1e8 {
+        return Err(ExciteError::Config(
+            "duration × rate is above 10^8 samples: shorten --duration",
+        ));
+    }
     if !(cfg.chirp.0 > 0.0 && cfg.chirp.1 > cfg.chirp.0 && cfg.chirp.2 > 0.0) {
         return Err(ExciteError::Config(
             "chirp needs 0 < f0 < f1 and a duration",
@@ -236,6 +247,22 @@ pub fn to_csv(names: &[String], t_s: &[f64], cols: &[Vec<f64>]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_rate_past_10_khz_or_a_run_past_10e8_samples_is_refused_not_allocated() {
+        for rate_hz in [20_000.0, 1e12, f64::NAN, f64::INFINITY] {
+            let cfg = ExciteConfig {
+                rate_hz,
+                ..Default::default()
+            };
+            assert!(excitation(&cfg, &[range()]).is_err(), "{rate_hz}");
+        }
+        let ok = ExciteConfig {
+            rate_hz: 10_000.0,
+            ..Default::default()
+        };
+        assert!(ok.duration_s() * ok.rate_hz <= 1e8);
+    }
 
     fn range() -> JointRange {
         JointRange {

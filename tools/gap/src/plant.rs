@@ -22,6 +22,10 @@ use std::ops::Range;
 
 use sim::joint::{ActuatorCommand, Joint, JointParams, JointState};
 
+/// The highest PD rate a plant or an excitation may ask for, Hz (10 kHz: above any control
+/// rate; the integration substeps and the samples grow with it).
+pub const MAX_RATE_HZ: f64 = 10_000.0;
+
 /// Width of the `tanh` Coulomb-friction smoothing, rad/s (fixed by the model definition).
 pub const FRICTION_SMOOTHING_RAD_S: f64 = sim::joint::FRICTION_SMOOTHING_RAD_S;
 
@@ -406,8 +410,12 @@ impl Plant {
             .ok_or_else(|| PlantParseError::Missing("control.kd".into()))?;
         let rate_hz = num(control, "rate_hz", "control.rate_hz")?
             .ok_or_else(|| PlantParseError::Missing("control.rate_hz".into()))?;
-        if rate_hz <= 0.0 {
-            return Err(invalid("control.rate_hz", "must be > 0"));
+        if !(rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ) {
+            return Err(invalid(
+                "control.rate_hz",
+                "must be within (0, 10000] Hz: a PD rate above that is a unit mistake, and \
+                 the simulation's substeps and memory grow with it",
+            ));
         }
         if kp < 0.0 {
             return Err(invalid("control.kp", "must be >= 0"));

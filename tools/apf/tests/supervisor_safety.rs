@@ -1,0 +1,266 @@
+//! The supervisor's safety guarantees with real processes: a bad argument or value is refused before
+//! any child starts (exit 2, naming the key), a supervisor that panics still stops the set in
+//! order with control damping first, and restart budgets count within their window.
+
+mod common;
+
+use serde_json::Value;
+use shm_types::{Bus, SafetyState, StateReason};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+const APF: &str = env!("CARGO_BIN_EXE_apf");
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The built-in manifest with `from` replaced by `to` (which must be there).
+fn sim_manifest_with(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
+    let text = include_str!("../manifests/sim.toml");
+    assert!(text.contains(from), "the manifest no longer has {from:?}");
+    let path = dir.join(name);
+    std::fs::write(&path, text.replace(from, to)).unwrap();
+    path
+}
+
+/// The set's control config with `from` replaced by `to`, and a manifest using it.
+fn manifest_with_control_config(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
+    let text = std::fs::read_to_string(repo().join("services/control/control.toml")).unwrap();
+    assert!(text.contains(from), "control.toml no longer has {from:?}");
+    let cfg = dir.join(format!("{name}.control.toml"));
+    std::fs::write(&cfg, text.replace(from, to)).unwrap();
+    sim_manifest_with(
+        dir,
+        name,
+        "{repo}/services/control/control.toml",
+        &cfg.display().to_string(),
+    )
+}
+
+#[test]
+fn bad_arguments_and_values_are_refused_before_any_child_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cases: Vec<(&str, Vec<String>, &str)> = vec![
+        (
+            "a negative duration",
+            // (`--duration -1` is refused by the argument parser itself, also with 2.)
+            vec!["--duration=-1".into()],
+            "--duration -1",
+        ),
+        (
+            "a negative ready timeout",
+            vec![
+                sim_manifest_with(
+                    d,
+                    "ready.toml",
+                    "ready_timeout_s = 20.0",
+                    "ready_timeout_s = -5.0",
+                )
+                .display()
+                .to_string(),
+            ],
+            "run.ready_timeout_s",
+        ),
+        (
+            "a stale limit of 40 s",
+            vec![
+                manifest_with_control_config(
+                    d,
+                    "stale.toml",
+                    "stale_joint_state_ms = 20.0",
+                    "stale_joint_state_ms = 40000.0",
+                )
+                .display()
+                .to_string(),
+            ],
+            "stale_joint_state_ms",
+        ),
+        (
+            "a stand pose in degrees",
+            vec![
+                manifest_with_control_config(
+                    d,
+                    "degrees.toml",
+                    "stand_pose_rad = [0.0, 0.8, 1.6, 0.0, 0.8, 1.6]",
+                    "stand_pose_rad = [0.0, 45.0, 92.0, 0.0, 45.0, 92.0]",
+                )
+                .display()
+                .to_string(),
+            ],
+            "looks like degrees",
+        ),
+    ];
+    for (what, args, says) in cases {
+        let run_dir = d.join(format!("run-{}", what.replace(' ', "-")));
+        let out = Command::new(APF)
+            .arg("up")
+            .args(&args)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .args(["--bus", &format!("apf-refused-{}", std::process::id())])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{what}: {}\n{err}", out.status);
+        assert!(
+            err.contains(says),
+            "{what}: the error does not name {says:?}:\n{err}"
+        );
+        assert!(
+            !run_dir.join("logs").exists(),
+            "{what}: children were started ({} exists)",
+            run_dir.join("logs").display()
+        );
+    }
+}
+
+/// Pids of the set's processes once each has written one.
+fn wait_for_pids(run_dir: &Path) -> Vec<i32> {
+    let names = ["logger", "sim", "sensing", "inference", "control"];
+    let started = Instant::now();
+    loop {
+        let pids: Vec<i32> = names
+            .iter()
+            .filter_map(|n| std::fs::read_to_string(run_dir.join(format!("pids/{n}.pid"))).ok())
+            .filter_map(|s| s.trim().parse().ok())
+            .collect();
+        if pids.len() == names.len() {
+            return pids;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "set never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn alive(pid: i32) -> bool {
+    // A zombie (exited, not reaped yet) counts as gone.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| !s.split(") ").nth(1).is_some_and(|r| r.starts_with('Z')))
+        .unwrap_or(false)
+}
+
+#[test]
+fn a_supervisor_that_panics_stops_the_set_in_order_with_control_damping_first() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let bus = format!("apf-panic-{}", std::process::id());
+    let node = Bus::new(&bus, "panic-test").unwrap();
+    let status = node.control_status().unwrap().subscriber(64).unwrap();
+    let mut child = Command::new(APF)
+        .args(["up", "--duration", "60", "--inject-panic-after-s", "5"])
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .args(["--bus", &bus])
+        .spawn()
+        .unwrap();
+    let pids = wait_for_pids(&run_dir);
+    let started = Instant::now();
+    let mut seen: Vec<(SafetyState, StateReason)> = Vec::new();
+    let exit = loop {
+        while let Ok(Some(s)) = status.recv() {
+            let now = (s.state(), s.reason());
+            if seen.last() != Some(&now) {
+                seen.push(now);
+            }
+        }
+        if let Some(e) = child.try_wait().unwrap() {
+            break e;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "apf up neither panicked nor stopped"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    while let Ok(Some(s)) = status.recv() {
+        let now = (s.state(), s.reason());
+        if seen.last() != Some(&now) {
+            seen.push(now);
+        }
+    }
+    assert_eq!(exit.code(), Some(101), "a panic exits 101: {exit}");
+    // Control ran, and its last word was the orderly stop's damping.
+    assert!(
+        seen.iter().any(|(s, _)| *s != SafetyState::Passive),
+        "control never left passive: {seen:?}\n{}",
+        common::logs_of(&run_dir)
+    );
+    assert_eq!(
+        seen.last(),
+        Some(&(SafetyState::Damping, StateReason::Shutdown)),
+        "control was not stopped through damping: {seen:?}\n{}",
+        common::logs_of(&run_dir)
+    );
+    let log = std::fs::read_to_string(run_dir.join("logs/control.log")).unwrap();
+    assert!(
+        !log.contains("signal: 9"),
+        "control was killed, not stopped"
+    );
+    let started = Instant::now();
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "children outlived the panicking supervisor"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Runs a one-process manifest (a program that fails after `life_s`) for `run_s`; the
+/// report's restart count of it.
+fn restarts_of_a_failing_process(dir: &Path, window_s: f64, run_s: f64) -> u64 {
+    let manifest = dir.join(format!("fail-{window_s}.toml"));
+    std::fs::write(
+        &manifest,
+        format!(
+            r#"[[process]]
+name = "failing"
+command = "sh"
+args = ["-c", "sleep 0.3; exit 1"]
+restart = {{ max = 1, backoff_ms = 10, window_s = {window_s} }}
+"#
+        ),
+    )
+    .unwrap();
+    let report = dir.join(format!("report-{window_s}.json"));
+    let out = Command::new(APF)
+        .arg("up")
+        .arg(&manifest)
+        .args(["--duration", &run_s.to_string()])
+        .arg("--report")
+        .arg(&report)
+        .arg("--run-dir")
+        .arg(dir.join(format!("run-{window_s}")))
+        .args(["--bus", &format!("apf-restart-{}", std::process::id())])
+        .output()
+        .unwrap();
+    assert!(
+        matches!(out.status.code(), Some(0) | Some(3)),
+        "{}: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    r["processes"][0]["restarts"].as_u64().unwrap()
+}
+
+#[test]
+fn a_restart_budget_counts_within_its_window() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    // One restart per 10 minutes: the second failure is the last.
+    assert_eq!(restarts_of_a_failing_process(dir.path(), 600.0, 3.0), 1);
+    // One restart per 0.2 s, failures 0.3 s apart: each one's window holds no other, so the
+    // process is restarted every time (about 3 s / 0.3 s).
+    let n = restarts_of_a_failing_process(dir.path(), 0.2, 3.0);
+    assert!(n >= 4, "restarted {n} times");
+}
