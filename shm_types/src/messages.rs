@@ -409,6 +409,16 @@ pub mod operator_commands {
     pub const ESTOP: u32 = 2;
     /// Releases a latched software e-stop. The robot stays in its safe mode until an enable.
     pub const ESTOP_RELEASE: u32 = 3;
+
+    /// A code's name, for logs, tools and recordings ("unknown" for any other code).
+    pub fn name(code: u32) -> &'static str {
+        match code {
+            ENABLE => "enable",
+            ESTOP => "estop",
+            ESTOP_RELEASE => "estop_release",
+            _ => "unknown",
+        }
+    }
 }
 
 /// An operator's command to control, from `apf enable` / `apf estop`.

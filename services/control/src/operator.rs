@@ -163,7 +163,7 @@ impl Listener {
                                     } else {
                                         tracing::info!(
                                             "operator command {} from publisher {:#x}",
-                                            name(code),
+                                            operator_commands::name(code),
                                             cmd.header.publisher.0
                                         );
                                     }
@@ -228,16 +228,6 @@ impl Drop for Listener {
         if let Some(h) = self.handle.take() {
             let _ = h.join();
         }
-    }
-}
-
-/// A command code's name, for logs and tools.
-pub fn name(code: u32) -> &'static str {
-    match code {
-        operator_commands::ENABLE => "enable",
-        operator_commands::ESTOP => "estop",
-        operator_commands::ESTOP_RELEASE => "estop_release",
-        _ => "unknown",
     }
 }
 

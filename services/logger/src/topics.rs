@@ -667,12 +667,7 @@ impl From<&OperatorCommand> for OperatorCommandJson {
         OperatorCommandJson {
             header: (&m.header).into(),
             command: m.command,
-            command_name: match m.command {
-                operator_commands::ENABLE => "enable",
-                operator_commands::ESTOP => "estop",
-                operator_commands::ESTOP_RELEASE => "estop_release",
-                _ => "unknown",
-            },
+            command_name: operator_commands::name(m.command),
         }
     }
 }

@@ -282,11 +282,11 @@ impl Supervisor {
                     },
                 ));
                 exited.push(name.clone());
+                let in_window = c.restarts_in_window(now);
                 if status.success() {
                     // Asked to leave (e.g. replaced by a hot-swap): not a failure.
                     c.restart_at = None;
-                } else if c.restarts_in_window(now) < c.spec.restart.max {
-                    let in_window = c.restarts_in_window(now);
+                } else if in_window < c.spec.restart.max {
                     let backoff = c
                         .spec
                         .restart

@@ -140,13 +140,6 @@ fn wait_for_pids(run_dir: &Path) -> Vec<i32> {
     }
 }
 
-fn alive(pid: i32) -> bool {
-    // A zombie (exited, not reaped yet) counts as gone.
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|s| !s.split(") ").nth(1).is_some_and(|r| r.starts_with('Z')))
-        .unwrap_or(false)
-}
-
 #[test]
 fn a_supervisor_that_panics_stops_the_set_in_order_with_control_damping_first() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
@@ -206,7 +199,7 @@ fn a_supervisor_that_panics_stops_the_set_in_order_with_control_damping_first() 
         "control was killed, not stopped"
     );
     let started = Instant::now();
-    while pids.iter().any(|&p| alive(p)) {
+    while pids.iter().any(|&p| common::alive(p)) {
         assert!(
             started.elapsed() < Duration::from_secs(30),
             "children outlived the panicking supervisor"

@@ -236,13 +236,6 @@ fn assert_driving(s: &ControlStatus, set: &Set) {
     );
 }
 
-fn alive(pid: i32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
-        s.rsplit_once(") ")
-            .is_none_or(|(_, rest)| !rest.starts_with('Z'))
-    })
-}
-
 fn states(r: &Value) -> Vec<(String, String)> {
     r["states"]
         .as_array()
@@ -353,8 +346,11 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
     // The old process left (status 0, not restarted); the new one is named by the pid file.
     let new_pid = set.pid("inference");
     assert_ne!(new_pid, old_pid);
-    assert!(!alive(old_pid), "the old inference is still running");
-    assert!(alive(new_pid));
+    assert!(
+        !common::alive(old_pid),
+        "the old inference is still running"
+    );
+    assert!(common::alive(new_pid));
     // The promoted process saw control switch to it and publishes as the active policy: no
     // SHADOW flag on its actions once a few policy ticks passed since the switch.
     let promoted = set.actions_of(want_id, after.header.sample_time_ns + 100_000_000, 5);
@@ -393,7 +389,10 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
         "the replaced inference was restarted"
     );
     // `apf up` stopped the adopted process with the set.
-    assert!(!alive(new_pid), "the promoted inference outlived the set");
+    assert!(
+        !common::alive(new_pid),
+        "the promoted inference outlived the set"
+    );
     assert_eq!(
         std::fs::read_dir(run_dir.join("adopted")).map_or(0, |d| d.count()),
         0,
@@ -465,7 +464,7 @@ fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
         assert_eq!(s.active_policy_id, before.active_policy_id);
         assert_eq!(s.policy_swaps, before.policy_swaps);
         assert_eq!(set.pid("inference"), old_pid);
-        assert!(alive(old_pid));
+        assert!(common::alive(old_pid));
     }
     // No candidate left behind.
     assert!(

@@ -356,18 +356,14 @@ fn children_do_not_outlive_a_killed_supervisor() {
     };
     child.kill().unwrap(); // SIGKILL: no chance to stop anything itself
     child.wait().unwrap();
-    let alive = |pid: i32| {
-        // A zombie (exited, not reaped by its dead parent yet) counts as gone.
-        std::fs::read_to_string(format!("/proc/{pid}/stat"))
-            .map(|s| !s.split(") ").nth(1).is_some_and(|r| r.starts_with('Z')))
-            .unwrap_or(false)
-    };
     let started = Instant::now();
-    while pids.iter().any(|&p| alive(p)) {
+    while pids.iter().any(|&p| common::alive(p)) {
         assert!(
             started.elapsed() < Duration::from_secs(30),
             "children outlived the supervisor: {:?}",
-            pids.iter().filter(|&&p| alive(p)).collect::<Vec<_>>()
+            pids.iter()
+                .filter(|&&p| common::alive(p))
+                .collect::<Vec<_>>()
         );
         std::thread::sleep(Duration::from_millis(20));
     }

@@ -213,3 +213,11 @@ pub fn control_tick_lines(r: &Value) -> String {
         Err(e) => format!("({}: {e})", path.display()),
     }
 }
+
+/// Whether process `pid` runs: a zombie (exited, not reaped yet) counts as gone.
+pub fn alive(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        s.rsplit_once(") ")
+            .is_none_or(|(_, rest)| !rest.starts_with('Z'))
+    })
+}
