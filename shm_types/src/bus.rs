@@ -76,6 +76,9 @@ pub enum PublishError {
     /// Receiving failed (connection corrupted).
     #[error("the sample could not be received")]
     Receive,
+    /// A connection to a peer could not be made (its memory could not be opened in time).
+    #[error("a connection to a peer port could not be established")]
+    Connect,
 }
 
 /// A connection to the process set's shared memory: one iceoryx2 node plus the bus root.
@@ -368,6 +371,16 @@ impl<M: Message> Publisher<M> {
     pub fn last_seq(&self) -> u64 {
         self.seq
     }
+
+    /// Connects to every subscriber there is now, without publishing. A publish does this
+    /// itself; a real-time loop calls it once before its first tick, so that mapping its
+    /// peers' memory (and waiting on a peer still setting up) is not paid inside a tick.
+    pub fn connect(&self) -> Result<(), PublishError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.inner
+            .update_connections()
+            .map_err(|_| PublishError::Connect)
+    }
 }
 
 /// Receives `M`.
@@ -391,6 +404,15 @@ impl<M: Message> Subscriber<M> {
             Ok(None) => Ok(None),
             Err(_) => Err(PublishError::Receive),
         }
+    }
+
+    /// Connects to every publisher there is now, without taking a sample (see
+    /// [`Publisher::connect`]). A receive does this itself.
+    pub fn connect(&self) -> Result<(), PublishError> {
+        self.inner
+            .has_samples()
+            .map(|_| ())
+            .map_err(|_| PublishError::Connect)
     }
 
     /// Drains the buffer and returns the newest sample, if any arrived.

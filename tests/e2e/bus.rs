@@ -213,3 +213,48 @@ fn a_process_with_another_layout_version_is_refused_clearly() {
         "{err}"
     );
 }
+
+/// Shared-memory mappings of this process (iceoryx2 keeps its segments in /dev/shm).
+fn shm_mappings() -> usize {
+    std::fs::read_to_string("/proc/self/maps")
+        .unwrap()
+        .lines()
+        .filter(|l| l.contains("/dev/shm/"))
+        .count()
+}
+
+#[test]
+fn connect_maps_the_peers_before_the_first_receive_or_publish() {
+    // Control connects its ports before its first tick, so that no tick pays for mapping a
+    // peer's memory (or waits for a peer still setting it up). What connect does is visible:
+    // the peer's segments are mapped by it, and the receive and publish after it map nothing.
+    let root = unique_root("connect");
+    let bus = Bus::new(&root, "test-connect").unwrap();
+    let imu = bus.imu().unwrap();
+    let sub = imu.subscriber(1).unwrap();
+    let mut publisher = imu.publisher(PublisherId::SENSING).unwrap();
+
+    let before = shm_mappings();
+    sub.connect().unwrap();
+    let after_sub = shm_mappings();
+    assert!(
+        after_sub > before,
+        "the subscriber's connect mapped nothing ({before} shm mappings before and after)"
+    );
+    publisher.connect().unwrap();
+    let after_pub = shm_mappings();
+    publisher.publish(ImuSample::default(), 7).unwrap();
+    let got = sub
+        .recv()
+        .unwrap()
+        .expect("the sample published after connect");
+    assert_eq!(got.header.sample_time_ns, 7);
+    assert_eq!(
+        shm_mappings(),
+        after_pub,
+        "the publish or receive after connect mapped more memory"
+    );
+    // With nobody on the other side, connect is a no-op that succeeds.
+    let lonely = bus.joystick().unwrap().subscriber(1).unwrap();
+    lonely.connect().unwrap();
+}

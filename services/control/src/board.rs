@@ -136,6 +136,10 @@ impl BoardActuators {
 }
 
 impl Actuators for BoardActuators {
+    fn connect(&mut self) -> Result<(), PublishError> {
+        self.joint_state.connect()?;
+        self.commands.connect()
+    }
     fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError> {
         let frame = to_board_frame(cmd);
         if let Err(e) = self.host.send_command(&frame) {

@@ -119,6 +119,11 @@ pub trait Actuators {
     fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError>;
     /// The newest joint state, if a new one arrived.
     fn poll(&mut self) -> Option<JointState>;
+    /// Connects the ports behind it to the peers there are now, before the first tick (see
+    /// `shm_types::bus::Publisher::connect`).
+    fn connect(&mut self) -> Result<(), PublishError> {
+        Ok(())
+    }
 }
 
 /// Actuators reached through shared memory: commands to a motor-bus process, joint state
@@ -154,6 +159,10 @@ impl Actuators for ShmActuators {
     }
     fn poll(&mut self) -> Option<JointState> {
         self.state.latest().ok().flatten()
+    }
+    fn connect(&mut self) -> Result<(), PublishError> {
+        self.commands.connect()?;
+        self.state.connect()
     }
 }
 
@@ -378,6 +387,23 @@ pub fn run<A: Actuators>(
         outcome.pinned_cpu,
         outcome.fifo_priority
     );
+
+    // Connect to every peer there is now, off the clock: the first receive or publish of a
+    // port maps the peers' memory, and may wait for a peer still setting up its own (a
+    // clean-clone CI run had a first tick blocked 16 ms in this, 7 ticks missed). Peers that
+    // come later (a restarted or swapped policy) are connected by the tick that meets them.
+    let connected = [
+        ("imu", imu.connect()),
+        ("joystick", joystick.connect()),
+        ("policy_action", actions.connect()),
+        ("control_status", status_pub.connect()),
+        ("the actuators' ports", actuators.connect()),
+    ];
+    for (topic, r) in connected {
+        if let Err(e) = r {
+            tracing::warn!("{topic}: {e}; the first ticks will try again");
+        }
+    }
 
     let clock = MonotonicClock;
     let period = cfg.period_ns();
@@ -787,6 +813,10 @@ pub fn spawn_reporter(
     root: String,
     control_cpu: Option<usize>,
 ) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    // The thread says when its node and publisher exist: their set-up maps memory, and done
+    // beside the first ticks it could hold the process's memory map lock while the other
+    // CPU's real-time services starve it, blocking the control thread's own first mappings.
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<()>();
     let handle = std::thread::Builder::new()
         .name("latency-reporter".into())
         .spawn(move || {
@@ -805,6 +835,7 @@ pub fn spawn_reporter(
                 tracing::error!("latency reporter cannot open the latency service");
                 return;
             };
+            let _ = ready_tx.send(());
             loop {
                 let done = stop.load(Ordering::Relaxed);
                 while let Ok(m) = misses.pop() {
@@ -820,6 +851,8 @@ pub fn spawn_reporter(
                 std::thread::sleep(Duration::from_millis(100));
             }
         })?;
+    // An error was logged by the thread; control runs on without latency snapshots.
+    let _ = ready_rx.recv();
     Ok(handle)
 }
 
