@@ -23,7 +23,7 @@
 
 mod common;
 
-use common::{assert_budgets_judged, assert_no_overruns, logs_of, state_names};
+use common::{assert_budgets_judged, assert_no_overruns, logs_of, state_names, warnings_of};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -114,6 +114,11 @@ fn walk(tag: &str, sim_args: &[&str]) -> Option<Value> {
         std::fs::read_to_string(&report).unwrap_or_else(|e| panic!("no report ({e})\n{logs}"));
     let r: Value = serde_json::from_str(&text).unwrap();
     common::record_run(&r, &format!("walk ({tag})"));
+    if r["sim"]["fell"] != Value::Bool(false) || state_names(&r).len() > 4 {
+        // For the failure that follows: every warning the processes logged (missed ticks
+        // with their causes, stale inputs, the simulator's overruns).
+        eprintln!("walk {tag}: the run's warnings\n{}", warnings_of(&run_dir));
+    }
     let trace = run_dir.join("sim/trace.csv");
     assert!(trace.exists(), "no base trace at {}", trace.display());
     eprintln!(

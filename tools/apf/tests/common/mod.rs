@@ -22,6 +22,27 @@ pub fn logs_of(run_dir: &Path) -> String {
     out
 }
 
+/// Every WARN and ERROR line of every process log of a run, and each log's last line.
+#[allow(dead_code)] // not every test binary prints them
+pub fn warnings_of(run_dir: &Path) -> String {
+    let mut out = String::new();
+    if let Ok(rd) = std::fs::read_dir(run_dir.join("logs")) {
+        for e in rd.flatten() {
+            let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+            out.push_str(&format!("--- {}\n", e.path().display()));
+            for l in text
+                .lines()
+                .filter(|l| l.contains("WARN") || l.contains("ERROR"))
+                .chain(text.lines().last())
+            {
+                out.push_str(l);
+                out.push('\n');
+            }
+        }
+    }
+    out
+}
+
 /// The safety states a run report lists, in order.
 pub fn state_names(r: &Value) -> Vec<&str> {
     r["states"]
