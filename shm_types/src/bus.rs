@@ -1,7 +1,9 @@
 //! The bus: service names, QoS and the layout-version check, in one place.
 
 use crate::messages::*;
+use crate::trust::Peers;
 use crate::{LAYOUT_VERSION, monotonic_ns};
+use core::cell::Cell;
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::publish_subscribe::{
@@ -9,6 +11,7 @@ use iceoryx2::service::builder::publish_subscribe::{
 };
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use std::sync::Arc;
 
 /// Environment variable naming the bus root (default `apf`): every service is `<root>/<topic>`.
 /// Two process sets (two simulated robots, parallel tests) on one machine use different roots.
@@ -305,7 +308,12 @@ impl<M: Message> PubSub<M> {
                 service: self.service.clone(),
                 detail: format!("{e:?}"),
             })?;
-        Ok(Subscriber { inner })
+        Ok(Subscriber {
+            inner,
+            layout_version: self.layout_version,
+            trust: None,
+            rejected: Cell::new(Rejected::default()),
+        })
     }
 }
 
@@ -383,27 +391,88 @@ impl<M: Message> Publisher<M> {
     }
 }
 
+/// Samples a [`Subscriber`] dropped before they reached its caller.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Rejected {
+    /// Sent by a process the set does not list ([`Subscriber::trusting`]).
+    pub foreign: u64,
+    /// Stamped with another message layout version than the service's.
+    pub wrong_layout: u64,
+}
+
+impl Rejected {
+    /// Both kinds.
+    pub fn total(&self) -> u64 {
+        self.foreign + self.wrong_layout
+    }
+}
+
 /// Receives `M`.
 pub struct Subscriber<M: Message> {
     inner: iceoryx2::port::subscriber::Subscriber<ipc::Service, M, ()>,
+    layout_version: u32,
+    trust: Option<Arc<Peers>>,
+    rejected: Cell<Rejected>,
 }
 
 impl<M: Message> core::fmt::Debug for Subscriber<M> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.debug_struct("Subscriber")
             .field("topic", &M::TOPIC)
+            .field("trusting", &self.trust.is_some())
             .finish()
     }
 }
 
 impl<M: Message> Subscriber<M> {
-    /// The next unread sample, oldest first.
+    /// Takes only samples sent by a process in `peers` (the set's processes, see
+    /// [`crate::trust`]); every other sample is dropped and counted ([`Subscriber::rejected`]).
+    /// `None` takes every sender's.
+    pub fn trusting(mut self, peers: Option<Arc<Peers>>) -> Self {
+        self.set_trust(peers);
+        self
+    }
+
+    /// [`Subscriber::trusting`] in place.
+    pub fn set_trust(&mut self, peers: Option<Arc<Peers>>) {
+        self.trust = peers;
+    }
+
+    /// The next unread sample, oldest first. Samples stamped with another layout version, or
+    /// sent by a process outside the trusted set, are skipped and counted. Does not allocate.
     pub fn recv(&self) -> Result<Option<M>, PublishError> {
-        match self.inner.receive() {
-            Ok(Some(sample)) => Ok(Some(*sample.payload())),
-            Ok(None) => Ok(None),
-            Err(_) => Err(PublishError::Receive),
+        loop {
+            let sample = match self.inner.receive() {
+                Ok(Some(sample)) => sample,
+                Ok(None) => return Ok(None),
+                Err(_) => return Err(PublishError::Receive),
+            };
+            let msg = *sample.payload();
+            let mut rejected = self.rejected.get();
+            if msg.header().layout_version != self.layout_version {
+                rejected.wrong_layout += 1;
+                self.rejected.set(rejected);
+                continue;
+            }
+            if let Some(peers) = &self.trust {
+                let pid = sample
+                    .header()
+                    .node_id()
+                    .pid::<ipc::Service>()
+                    .map(|p| p.value());
+                if !pid.is_ok_and(|p| u32::try_from(p).is_ok_and(|p| peers.contains(p))) {
+                    rejected.foreign += 1;
+                    self.rejected.set(rejected);
+                    continue;
+                }
+            }
+            return Ok(Some(msg));
         }
+    }
+
+    /// Samples dropped so far, by kind.
+    pub fn rejected(&self) -> Rejected {
+        self.rejected.get()
     }
 
     /// Connects to every publisher there is now, without taking a sample (see

@@ -25,13 +25,15 @@
 
 mod bus;
 mod messages;
+pub mod trust;
 
-pub use bus::{Bus, BusError, PubSub, PublishError, Publisher, Subscriber};
+pub use bus::{Bus, BusError, PubSub, PublishError, Publisher, Rejected, Subscriber};
 pub use messages::*;
+pub use trust::{PeerWatch, Peers};
 
 /// Layout version of every message in this crate. Bump it on any change to a message's fields,
 /// their order or their meaning: processes with different versions refuse to connect.
-pub const LAYOUT_VERSION: u32 = 4;
+pub const LAYOUT_VERSION: u32 = 5;
 
 /// Number of actuated joints on Agile-PF.
 pub const JOINT_COUNT: usize = 6;

@@ -616,6 +616,9 @@ pub struct ControlStatus {
     pub rejected_commands: u64,
     /// Command writes to the actuators that failed (the board link, or the motor-bus topic).
     pub send_failures: u64,
+    /// Samples control's subscribers dropped: sent by a process the set does not list, or
+    /// stamped with another layout version (`shm_types::trust`).
+    pub foreign_samples: u64,
 }
 message!(ControlStatus, "control_status");
 
@@ -669,7 +672,7 @@ impl StateReason {
             .unwrap_or(StateReason::None)
     }
 }
-assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 24);
+assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 24 + 8);
 
 // --- Latency ---------------------------------------------------------------------------------
 

@@ -97,6 +97,9 @@ pub struct ControlConfig {
     pub auto_recover: bool,
     /// How long every input must be fresh before an automatic recovery, s.
     pub recover_hold_s: f64,
+    /// How long every input must be fresh before `auto_enable` stands the robot up, s (0: on
+    /// the first tick with every input fresh). An operator's enable acts at once.
+    pub auto_enable_hold_s: f64,
     /// The safe mode of an e-stop.
     pub estop_mode: EstopMode,
     /// While the joystick is the enable source (its enable button stood the robot up), the
@@ -178,6 +181,7 @@ impl Default for ControlConfig {
             auto_enable: false,
             auto_recover: false,
             recover_hold_s: 1.0,
+            auto_enable_hold_s: 0.5,
             estop_mode: EstopMode::Damping,
             joystick_timeout_ms: 300.0,
             command_max_age_ms: 500.0,
@@ -346,6 +350,13 @@ impl ControlConfig {
             "s; a stand-up takes a few seconds",
         )?;
         at_most("recover_hold_s", self.recover_hold_s, 60.0, "s")?;
+        if !(self.auto_enable_hold_s.is_finite() && self.auto_enable_hold_s >= 0.0) {
+            return Err(err(
+                "auto_enable_hold_s",
+                format!("must be 0 or more, got {}", self.auto_enable_hold_s),
+            ));
+        }
+        at_most("auto_enable_hold_s", self.auto_enable_hold_s, 60.0, "s")?;
         at_most(
             "joystick_timeout_ms",
             self.joystick_timeout_ms,

@@ -378,7 +378,21 @@ impl SafetyMachine {
                 } else {
                     enable_sources::NONE
                 };
-                if source != enable_sources::NONE && faults == 0 && !inp.shutdown {
+                // An automatic enable, like an automatic recovery, waits until every input
+                // has been fresh for a while (`auto_enable_hold_s`): the first ticks of a starting set
+                // meet feedback delayed while its processes start (a CI run and 1 of 8 local
+                // start-ups damped on a stale joint state 30-50 ms into a stand-up entered on
+                // control's first tick). An operator's enable acts at once.
+                let settled = source != enable_sources::AUTO || {
+                    if faults == 0 && inp.joint_state.is_some() {
+                        let since = *self.fresh_since_ns.get_or_insert(now);
+                        Self::age_ms(now, since) >= self.cfg.auto_enable_hold_s * 1e3
+                    } else {
+                        self.fresh_since_ns = None;
+                        false
+                    }
+                };
+                if source != enable_sources::NONE && faults == 0 && !inp.shutdown && settled {
                     if let Some(js) = &inp.joint_state {
                         for j in 0..JOINT_COUNT {
                             self.stand_from[j] = js.joints[j].q_rad;
@@ -638,6 +652,7 @@ mod tests {
     fn sim_config() -> ControlConfig {
         ControlConfig {
             auto_enable: true,
+            auto_enable_hold_s: 0.0,
             ..Default::default()
         }
     }
@@ -677,6 +692,44 @@ mod tests {
             }
             last.unwrap()
         }
+    }
+
+    #[test]
+    fn an_automatic_enable_waits_for_every_input_to_be_fresh_for_the_hold() {
+        let cfg = ControlConfig {
+            auto_enable_hold_s: 0.5,
+            ..sim_config()
+        };
+        let mut s = Sim {
+            m: SafetyMachine::new(cfg, 0),
+            now: 0,
+            seq: 0,
+        };
+        // Fresh inputs for 300 ms, then a stale IMU: the hold starts over.
+        s.run(300, false, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Passive);
+        s.run(10, false, |i| i.imu_sample_ns = Some(0));
+        assert_eq!(s.m.state(), SafetyState::Passive);
+        s.run(400, false, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Passive, "the hold restarted");
+        s.run(120, false, |_| {});
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        assert_eq!(s.m.enable_source(), enable_sources::AUTO);
+
+        // An operator's enable does not wait.
+        let cfg = ControlConfig {
+            auto_enable: false,
+            auto_enable_hold_s: 0.5,
+            ..sim_config()
+        };
+        let mut s = Sim {
+            m: SafetyMachine::new(cfg, 0),
+            now: 0,
+            seq: 0,
+        };
+        s.run(4, false, |i| i.enable_command = true);
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        assert_eq!(s.m.enable_source(), enable_sources::COMMAND);
     }
 
     #[test]

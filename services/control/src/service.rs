@@ -124,6 +124,45 @@ pub trait Actuators {
     fn connect(&mut self) -> Result<(), PublishError> {
         Ok(())
     }
+    /// Believes only samples from `peers` on the bus topics it reads (`shm_types::trust`).
+    fn trust(&mut self, _peers: Option<Arc<Peers>>) {}
+    /// Bus samples it dropped (foreign or of another layout).
+    fn rejected(&self) -> u64 {
+        0
+    }
+}
+
+/// The set's processes, from the run folder `apf up`, a swap or a systemd unit names in
+/// `APF_RUN_DIR` (`shm_types::trust`), kept up to date by a thread off `control_cpu`. Without
+/// a run folder control believes every publisher of the bus, and says so.
+#[derive(Debug)]
+pub struct TrustedPeers(Option<shm_types::PeerWatch>);
+
+impl TrustedPeers {
+    /// The table for `Subscriber::trusting` (`None`: believe everyone).
+    pub fn peers(&self) -> Option<Arc<Peers>> {
+        self.0.as_ref().map(shm_types::PeerWatch::peers)
+    }
+}
+
+fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
+    let watch = shm_types::PeerWatch::from_env_with(move || {
+        keep_off_cpu(control_cpu);
+    })
+    .context("reading the run folder's process registry")?;
+    match &watch {
+        Some(w) => tracing::info!(
+            "trusting only the set's processes on the bus ({} listed in {})",
+            w.peers().pids().len(),
+            w.run_dir().display()
+        ),
+        None => tracing::warn!(
+            "no run folder ({} unset): control believes every publisher of the bus; under \
+             `apf up` or the systemd units only the set's processes are believed",
+            shm_types::trust::RUN_DIR_ENV
+        ),
+    }
+    Ok(TrustedPeers(watch))
 }
 
 /// Actuators reached through shared memory: commands to a motor-bus process, joint state
@@ -163,6 +202,12 @@ impl Actuators for ShmActuators {
     fn connect(&mut self) -> Result<(), PublishError> {
         self.commands.connect()?;
         self.state.connect()
+    }
+    fn trust(&mut self, peers: Option<Arc<Peers>>) {
+        self.state.set_trust(peers);
+    }
+    fn rejected(&self) -> u64 {
+        self.state.rejected().total()
     }
 }
 
@@ -341,9 +386,11 @@ pub fn run<A: Actuators>(
         estop_file,
         estop_latched,
     } = opts;
-    let imu = bus.imu()?.subscriber(1)?;
-    let joystick = bus.joystick()?.subscriber(1)?;
-    let actions = bus.policy_action()?.subscriber(8)?;
+    let peers = trusted_peers(cfg.cpu)?;
+    let imu = bus.imu()?.subscriber(1)?.trusting(peers.peers());
+    let joystick = bus.joystick()?.subscriber(1)?.trusting(peers.peers());
+    let actions = bus.policy_action()?.subscriber(8)?.trusting(peers.peers());
+    actuators.trust(peers.peers());
     // Its own thread owns the swap request subscriber, so the swap tool's coming and going
     // costs the tick no IPC set-up (crate::swap).
     let swap_listener = Listener::spawn(bus.root(), cfg.cpu)?;
@@ -616,6 +663,10 @@ pub fn run<A: Actuators>(
         status.stale_actions = c.stale_actions + c.too_old_actions;
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = swaps;
+        status.foreign_samples = imu.rejected().total()
+            + joystick.rejected().total()
+            + actions.rejected().total()
+            + actuators.rejected();
         let _ = status_pub.publish(status, now);
         phases.mark(Phase::Status);
         if let Some(inj) = inject

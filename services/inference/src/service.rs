@@ -165,22 +165,36 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         .with_context(|| format!("loading policy {}", opts.config.display()))?;
     let node = format!("inference-{}", opts.instance);
     let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
+    // Observations are built only from the set's processes (shm_types::trust): a stray
+    // publisher of IMU or joint samples must not steer the policy.
+    let watch = shm_types::PeerWatch::from_env().context("reading the run folder's registry")?;
+    let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
+    if peers.is_none() {
+        tracing::warn!(
+            "no run folder ({} unset): every publisher of the bus is believed",
+            shm_types::trust::RUN_DIR_ENV
+        );
+    }
     let imu_sub = bus
         .imu()
         .and_then(|s| s.subscriber(1))
-        .context("subscribing to IMU samples")?;
+        .context("subscribing to IMU samples")?
+        .trusting(peers.clone());
     let joint_sub = bus
         .joint_state()
         .and_then(|s| s.subscriber(1))
-        .context("subscribing to joint state")?;
+        .context("subscribing to joint state")?
+        .trusting(peers.clone());
     let joy_sub = bus
         .joystick()
         .and_then(|s| s.subscriber(1))
-        .context("subscribing to the joystick")?;
+        .context("subscribing to the joystick")?
+        .trusting(peers.clone());
     let status_sub = bus
         .control_status()
         .and_then(|s| s.subscriber(1))
-        .context("subscribing to control status")?;
+        .context("subscribing to control status")?
+        .trusting(peers);
     let publisher_id = PublisherId::INFERENCE.instance(opts.instance);
     let mut action_pub = bus
         .policy_action()

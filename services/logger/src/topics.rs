@@ -217,6 +217,7 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "operator_commands": int("operator commands accepted"),
                 "rejected_commands": int("operator commands refused"),
                 "send_failures": int("command writes to the actuators that failed"),
+                "foreign_samples": int("bus samples control dropped: sent by a process outside the set, or of another layout"),
             }),
         ),
         6 => (
@@ -553,6 +554,7 @@ struct ControlStatusJson {
     operator_commands: u64,
     rejected_commands: u64,
     send_failures: u64,
+    foreign_samples: u64,
 }
 
 impl From<&ControlStatus> for ControlStatusJson {
@@ -578,6 +580,7 @@ impl From<&ControlStatus> for ControlStatusJson {
             operator_commands: m.operator_commands,
             rejected_commands: m.rejected_commands,
             send_failures: m.send_failures,
+            foreign_samples: m.foreign_samples,
         }
     }
 }

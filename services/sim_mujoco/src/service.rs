@@ -608,12 +608,18 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     // With release_on_policy the hoist waits for control's status on the bus.
     let status = if mj.hoist.release_on_policy {
         let bus = Bus::from_env("sim-mujoco").context("apf-sim-mujoco cannot open the bus")?;
-        Some(
+        // Only the set's control may release the hoist (shm_types::trust).
+        let watch =
+            shm_types::PeerWatch::from_env().context("reading the run folder's registry")?;
+        let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
+        Some((
             bus.control_status()
                 .context("control_status")?
                 .subscriber(1)
-                .context("control_status subscriber")?,
-        )
+                .context("control_status subscriber")?
+                .trusting(peers),
+            watch,
+        ))
     } else {
         None
     };
@@ -677,7 +683,7 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
             }
         }
         let commands = board.motor_commands(now_ns, t_s);
-        if let Some(sub) = &status
+        if let Some((sub, _)) = &status
             && let Ok(Some(st)) = sub.latest()
         {
             script.control_state(&st, &robot, t_s);

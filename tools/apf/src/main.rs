@@ -345,7 +345,7 @@ fn run_set(
 ) -> anyhow::Result<bool> {
     let bus = shm_types::Bus::new(bus_root, "apf-up")?;
     let start_ns = shm_types::monotonic_ns();
-    let mut collector = report::Collector::new(&bus, start_ns)?;
+    let mut collector = report::Collector::new(&bus, start_ns, Some(run_dir))?;
     // The simulator writes its summary when it stops; one left by an earlier run in the same
     // folder must not stand in for this run's.
     let sim_summary = m

@@ -81,6 +81,8 @@ pub struct SafetyView {
     pub rejected_commands: u64,
     /// Command writes to the actuators that failed.
     pub send_failures: u64,
+    /// Samples control dropped as sent by a process outside the set (or another layout).
+    pub foreign_samples: u64,
 }
 
 /// Everything one screen shows (and `--once --json` prints).
@@ -109,6 +111,8 @@ pub struct Snapshot {
 
 /// Subscriptions and the latest of everything.
 struct Watcher {
+    // Believes only the set's processes (a stray `control_status` publisher must not show).
+    _peers: shm_types::PeerWatch,
     info: RunInfo,
     budgets: Vec<Budget>,
     budget_note: Option<String>,
@@ -150,11 +154,20 @@ impl Watcher {
             ),
         };
         let bus = shm_types::Bus::new(bus_root, &format!("apf-monitor-{}", std::process::id()))?;
+        let watch =
+            anyhow::Context::with_context(shm_types::PeerWatch::start(&info.run_dir), || {
+                format!("reading the process registry in {}", info.run_dir.display())
+            })?;
+        let peers = Some(watch.peers());
         Ok(Watcher {
-            latency: bus.latency()?.subscriber(512)?,
-            status: bus.control_status()?.subscriber(64)?,
-            imu: bus.imu()?.subscriber(1)?,
-            joints: bus.joint_state()?.subscriber(1)?,
+            _peers: watch,
+            latency: bus.latency()?.subscriber(512)?.trusting(peers.clone()),
+            status: bus
+                .control_status()?
+                .subscriber(64)?
+                .trusting(peers.clone()),
+            imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
+            joints: bus.joint_state()?.subscriber(1)?.trusting(peers),
             info,
             budgets,
             budget_note,
@@ -285,6 +298,7 @@ impl Watcher {
                 operator_commands: s.operator_commands,
                 rejected_commands: s.rejected_commands,
                 send_failures: s.send_failures,
+                foreign_samples: s.foreign_samples,
             }),
             processes: self.rows.clone(),
             contention: self.contention,
@@ -394,6 +408,12 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         if v.send_failures > 0 {
             head_spans.push(Span::styled(
                 format!("  failed writes {}", v.send_failures),
+                Style::default().fg(Color::Red),
+            ));
+        }
+        if v.foreign_samples > 0 {
+            head_spans.push(Span::styled(
+                format!("  foreign samples {}", v.foreign_samples),
                 Style::default().fg(Color::Red),
             ));
         }

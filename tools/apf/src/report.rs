@@ -57,6 +57,9 @@ pub struct Counters {
     /// Command writes to the actuators that failed.
     #[serde(default)]
     pub send_failures: u64,
+    /// Bus samples control dropped: sent by a process outside the set, or of another layout.
+    #[serde(default)]
+    pub foreign_samples: u64,
 }
 
 /// One safety-state change.
@@ -156,6 +159,9 @@ impl SimOutcome {
 
 /// Watches the bus during a run.
 pub struct Collector {
+    // Only the set's processes are believed (a stray publisher of `control_status` must not
+    // write the run's states, nor a stray latency snapshot pass a budget).
+    _peers: Option<shm_types::PeerWatch>,
     latency: Subscriber<LatencySnapshot>,
     status: Subscriber<ControlStatus>,
     imu: Subscriber<ImuSample>,
@@ -179,13 +185,27 @@ impl core::fmt::Debug for Collector {
 }
 
 impl Collector {
-    /// Subscribes to what the report needs.
-    pub fn new(bus: &Bus, start_ns: u64) -> anyhow::Result<Collector> {
+    /// Subscribes to what the report needs, believing only the processes `run_dir`'s
+    /// registries list (`shm_types::trust`; `None`: every publisher).
+    pub fn new(
+        bus: &Bus,
+        start_ns: u64,
+        run_dir: Option<&std::path::Path>,
+    ) -> anyhow::Result<Collector> {
+        let watch = anyhow::Context::context(
+            run_dir.map(shm_types::PeerWatch::start).transpose(),
+            "reading the run folder's process registry",
+        )?;
+        let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
         Ok(Collector {
-            latency: bus.latency()?.subscriber(512)?,
-            status: bus.control_status()?.subscriber(512)?,
-            imu: bus.imu()?.subscriber(1)?,
-            joints: bus.joint_state()?.subscriber(1)?,
+            _peers: watch,
+            latency: bus.latency()?.subscriber(512)?.trusting(peers.clone()),
+            status: bus
+                .control_status()?
+                .subscriber(512)?
+                .trusting(peers.clone()),
+            imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
+            joints: bus.joint_state()?.subscriber(1)?.trusting(peers),
             start_ns,
             snapshots: BTreeMap::new(),
             last_status: None,
@@ -284,6 +304,7 @@ impl Collector {
                 rejected_commands: st.rejected_commands,
                 estop_latched: st.estop_latched != 0,
                 send_failures: st.send_failures,
+                foreign_samples: st.foreign_samples,
             },
             states: self.states.clone(),
             processes,
@@ -364,6 +385,12 @@ pub fn table(r: &Report) -> String {
     ));
     if c.send_failures > 0 {
         out.push_str(&format!("command writes failed {}\n", c.send_failures));
+    }
+    if c.foreign_samples > 0 {
+        out.push_str(&format!(
+            "foreign samples dropped by control {} (sent by a process outside the set)\n",
+            c.foreign_samples
+        ));
     }
     if c.operator_commands + c.rejected_commands > 0 || c.estop_latched {
         out.push_str(&format!(

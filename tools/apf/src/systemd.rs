@@ -143,6 +143,17 @@ pub fn service_unit(
         .map(|w| quote(w))
         .collect();
     u.push_str(&format!("ExecStart={}\n", words.join(" ")));
+    // The set's registry (shm_types::trust): the other processes believe this one's samples
+    // once its pid is listed, as `apf up` lists each child it starts.
+    let pids = t.run_dir.join("pids");
+    u.push_str(&format!(
+        "ExecStartPost=/bin/sh -c {}\n",
+        quote(&format!(
+            "mkdir -p '{d}' && echo $MAINPID > '{d}/{n}.pid'",
+            d = pids.display(),
+            n = spec.name
+        ))
+    ));
     if let Some(ready) = &spec.ready_file {
         let ready = subst(ready, t, origin);
         // Like `apf up`: the next process starts once this one's ready file exists.

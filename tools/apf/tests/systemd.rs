@@ -83,6 +83,15 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
         assert!(env.contains(&"APF_BUS=robot".to_string()), "{env:?}");
         assert!(env.contains(&"APF_RUN_DIR=/run/apf".to_string()), "{env:?}");
         assert_eq!(one(&u, "Install", "WantedBy"), "apf.target");
+        // Each unit lists its pid in the set's registry first (shm_types::trust).
+        let post = &u["Service"]["ExecStartPost"];
+        assert_eq!(
+            post[0],
+            format!(
+                "/bin/sh -c \"mkdir -p '/run/apf/pids' && echo $$MAINPID > '/run/apf/pids/{name}.pid'\""
+            ),
+            "{post:?}"
+        );
         if i == 0 {
             assert!(!u["Unit"].contains_key("After"));
         } else {
@@ -109,9 +118,10 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
         "the run folder substitution"
     );
     let sim = parse_unit(&out.join("apf-sim.service"));
+    let post = &sim["Service"]["ExecStartPost"];
     assert!(
-        one(&sim, "Service", "ExecStartPost").contains("/run/apf/dev/ready"),
-        "the sim's ready file gates the next unit"
+        post.len() == 2 && post[1].contains("/run/apf/dev/ready"),
+        "the sim's ready file gates the next unit, after its pid is listed: {post:?}"
     );
     let inference = parse_unit(&out.join("apf-inference.service"));
     assert_eq!(one(&inference, "Service", "CPUSchedulingPriority"), "50");

@@ -1,0 +1,233 @@
+//! A stray process on a running set's bus, end to end: the real `apf up` runs the built-in
+//! simulated set on a private bus; once control drives with the policy, this test process (not
+//! one of the set's, so not in its run folder's registry) publishes valid-looking samples into
+//! the bus for two seconds: IMU samples of a robot tilted 60° (control's tilt watchdog would
+//! damp on them), policy actions, a joystick pressing every button, control statuses claiming
+//! `passive` and latency snapshots claiming a 999 s control jitter. None may be believed: the
+//! robot keeps driving with the policy, the report's states and budgets are control's own,
+//! and control counts what it dropped (`foreign_samples`).
+//!
+//! Every wait is a watchdog (a failure when it expires), never a timing assertion.
+
+mod common;
+
+use serde_json::Value;
+use shm_types::*;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const APF: &str = env!("CARGO_BIN_EXE_apf");
+const WATCHDOG: Duration = Duration::from_secs(60);
+const FAKE_JITTER_NS: u64 = 999_000_000_000;
+
+#[test]
+fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let report = dir.path().join("report.json");
+    let bus_name = format!("apf-trust-{}", std::process::id());
+    let child = Command::new(APF)
+        .arg("up")
+        .args(["--duration", "120"])
+        .arg("--report")
+        .arg(&report)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .args(["--bus", &bus_name])
+        .spawn()
+        .expect("apf starts");
+    // Stopped (SIGINT, then SIGKILL) when the test ends, also when it fails.
+    let mut child = StopOnDrop(child);
+
+    // This process reads control's real status through the set's registry, as apf does.
+    let bus = Bus::new(&bus_name, "stray-test").unwrap();
+    let started = Instant::now();
+    while !run_dir.join("pids/control.pid").exists() {
+        assert!(
+            started.elapsed() < WATCHDOG,
+            "watchdog: control never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The set's pids as listed now (not a PeerWatch: that would trust this process too, and
+    // it is about to publish a fake status).
+    let listed = trust::registered_pids(&run_dir);
+    assert!(
+        !listed.is_empty(),
+        "the run folder lists the set's processes"
+    );
+    let status = bus
+        .control_status()
+        .unwrap()
+        .subscriber(1)
+        .unwrap()
+        .trusting(Some(std::sync::Arc::new(Peers::with(&listed))));
+    let in_policy = |s: &ControlStatus| s.state() == SafetyState::Policy;
+    let mut last = None;
+    loop {
+        if let Ok(Some(s)) = status.latest() {
+            if in_policy(&s) && s.ticks > 0 {
+                break;
+            }
+            last = Some(s);
+        }
+        assert!(
+            started.elapsed() < WATCHDOG,
+            "watchdog: never in policy; last {:?}\n{}",
+            last.map(|s| (s.state(), s.reason())),
+            common::logs_of(&run_dir)
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    // The stray publisher: plausible headers (it even claims to be control, sensing and
+    // inference), current stamps, the current layout.
+    let mut imu = bus.imu().unwrap().publisher(PublisherId::SENSING).unwrap();
+    let mut joy = bus
+        .joystick()
+        .unwrap()
+        .publisher(PublisherId::SENSING)
+        .unwrap();
+    let mut act = bus
+        .policy_action()
+        .unwrap()
+        .publisher(PublisherId::INFERENCE)
+        .unwrap();
+    let mut fake_status = bus
+        .control_status()
+        .unwrap()
+        .publisher(PublisherId::CONTROL)
+        .unwrap();
+    let mut fake_latency = bus
+        .latency()
+        .unwrap()
+        .publisher(PublisherId::CONTROL)
+        .unwrap();
+    let tilt = 60f32.to_radians();
+    let tilted = ImuSample {
+        quat_wxyz: [(tilt / 2.0).cos(), (tilt / 2.0).sin(), 0.0, 0.0],
+        ..Default::default()
+    };
+    let pressing = JoystickState {
+        connected: 1,
+        buttons: u32::MAX,
+        ..Default::default()
+    };
+    let action = PolicyAction {
+        policy_id: 0x5742_4159,
+        flags: action_flags::VALID,
+        ..Default::default()
+    };
+    let passive = ControlStatus {
+        state: SafetyState::Passive as u32,
+        ..Default::default()
+    };
+    let jitter = LatencySnapshot {
+        stage: fixed_str("control_jitter"),
+        count: 1_000,
+        p50_ns: FAKE_JITTER_NS,
+        p90_ns: FAKE_JITTER_NS,
+        p99_ns: FAKE_JITTER_NS,
+        p999_ns: FAKE_JITTER_NS,
+        max_ns: FAKE_JITTER_NS,
+        mean_ns: FAKE_JITTER_NS,
+        ..Default::default()
+    };
+    let t0 = Instant::now();
+    let mut sent = 0u64;
+    while t0.elapsed() < Duration::from_secs(2) {
+        let now = monotonic_ns();
+        imu.publish(tilted, now).unwrap();
+        joy.publish(pressing, now).unwrap();
+        act.publish(action, now).unwrap();
+        fake_status.publish(passive, now).unwrap();
+        fake_latency.publish(jitter, now).unwrap();
+        sent += 1;
+        std::thread::sleep(Duration::from_millis(1));
+    }
+
+    // Control still drives with the policy, and has counted what it dropped.
+    let mut s = None;
+    let t1 = Instant::now();
+    while s.is_none() {
+        s = status.latest().unwrap();
+        assert!(
+            t1.elapsed() < WATCHDOG,
+            "watchdog: no status after the stray samples"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let s = s.unwrap();
+    assert_eq!(
+        (s.state(), s.reason()),
+        (SafetyState::Policy, StateReason::StandUpDone),
+        "the stray samples moved control out of the policy\n{}",
+        common::logs_of(&run_dir)
+    );
+    assert!(
+        s.foreign_samples >= sent,
+        "control counted {} foreign samples of the {sent} IMU, {sent} joystick and {sent} \
+         action samples sent",
+        s.foreign_samples
+    );
+
+    // The run ends as ever; its report is control's own.
+    let exit = child.stop().expect("apf up stops on SIGINT");
+    let text = std::fs::read_to_string(&report)
+        .unwrap_or_else(|e| panic!("no report ({e}), apf up {exit}"));
+    let r: Value = serde_json::from_str(&text).unwrap();
+    common::record_run(&r, "a stray publisher");
+    let states = common::state_names(&r);
+    assert_eq!(
+        states,
+        ["passive", "stand_up", "policy", "damping"],
+        "the report's states are control's own: {}",
+        r["states"]
+    );
+    assert!(
+        r["counters"]["foreign_samples"].as_u64().unwrap() >= sent,
+        "{}",
+        r["counters"]
+    );
+    let jitter = r["budgets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|b| b["name"] == "control_jitter")
+        .expect("the control jitter budget is judged");
+    assert!(
+        jitter["observed_ns"].as_u64().unwrap() < FAKE_JITTER_NS,
+        "a stray latency snapshot was believed: {jitter}"
+    );
+}
+
+/// `apf up`, stopped like a Ctrl-C when dropped.
+struct StopOnDrop(std::process::Child);
+
+impl StopOnDrop {
+    /// SIGINT, then waits (SIGKILL after the watchdog); the exit status if it stopped itself.
+    fn stop(&mut self) -> Option<std::process::ExitStatus> {
+        let _ = nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(self.0.id() as i32),
+            nix::sys::signal::Signal::SIGINT,
+        );
+        let t = Instant::now();
+        while t.elapsed() < WATCHDOG {
+            if let Ok(Some(e)) = self.0.try_wait() {
+                return Some(e);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+        None
+    }
+}
+
+impl Drop for StopOnDrop {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            self.stop();
+        }
+    }
+}
