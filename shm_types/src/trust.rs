@@ -30,21 +30,33 @@ pub const MAX_PEERS: usize = 64;
 pub const REFRESH: Duration = Duration::from_millis(20);
 
 /// The set's pids, shared between the thread that reads the registries and the real-time
-/// threads that check samples against them. Reading never blocks and never allocates (a
-/// sequence lock: a reader that overlapped a write reads again).
+/// threads that check samples against them.
+///
+/// A reader never waits for the writer. A sequence lock would make it: the writer runs at
+/// normal priority, and a real-time reader on its CPU that spins while a write is half done
+/// holds off the very writer it waits for (every process on the simulator's core stalled
+/// 80-130 ms that way in walks here, until the kernel let the writer run). So there are two
+/// tables: the writer fills the one readers do not use, then makes it the one they use. A
+/// reader scans the table in use and checks that no write began meanwhile (a second write
+/// would refill the table it scanned); if one did, it scans the table now in use, which is
+/// complete. Writes happen only when the set changes.
 #[derive(Debug)]
 pub struct Peers {
-    seq: AtomicU64,
-    len: AtomicU32,
-    pids: [AtomicU32; MAX_PEERS],
+    /// Writes begun so far.
+    writes: AtomicU64,
+    /// The table readers use (0 or 1).
+    active: AtomicU32,
+    lens: [AtomicU32; 2],
+    tables: [[AtomicU32; MAX_PEERS]; 2],
 }
 
 impl Default for Peers {
     fn default() -> Self {
         Peers {
-            seq: AtomicU64::new(0),
-            len: AtomicU32::new(0),
-            pids: std::array::from_fn(|_| AtomicU32::new(0)),
+            writes: AtomicU64::new(0),
+            active: AtomicU32::new(0),
+            lens: [AtomicU32::new(0), AtomicU32::new(0)],
+            tables: std::array::from_fn(|_| std::array::from_fn(|_| AtomicU32::new(0))),
         }
     }
 }
@@ -57,15 +69,20 @@ impl Peers {
         p
     }
 
-    /// Replaces the table. One writer at a time (the [`PeerWatch`] thread).
+    /// Replaces the set (a no-op when it is the same). One writer at a time (the
+    /// [`PeerWatch`] thread); never blocks a reader.
     pub fn set(&self, pids: &[u32]) {
         let n = pids.len().min(MAX_PEERS);
-        self.seq.fetch_add(1, Ordering::AcqRel); // odd: a write is under way
-        for (slot, pid) in self.pids.iter().zip(&pids[..n]) {
+        if self.pids() == pids[..n] {
+            return;
+        }
+        let w = 1 - (self.active.load(Ordering::Acquire) as usize & 1);
+        self.writes.fetch_add(1, Ordering::AcqRel);
+        for (slot, pid) in self.tables[w].iter().zip(&pids[..n]) {
             slot.store(*pid, Ordering::Relaxed);
         }
-        self.len.store(n as u32, Ordering::Relaxed);
-        self.seq.fetch_add(1, Ordering::AcqRel);
+        self.lens[w].store(n as u32, Ordering::Relaxed);
+        self.active.store(w as u32, Ordering::Release);
     }
 
     /// Whether `pid` is one of the set's processes.
@@ -78,18 +95,15 @@ impl Peers {
         self.read(|slots| slots.iter().map(|p| p.load(Ordering::Relaxed)).collect())
     }
 
-    /// `f` over the filled slots, as of one complete write.
+    /// `f` over the table in use, as one complete write left it.
     fn read<R>(&self, f: impl Fn(&[AtomicU32]) -> R) -> R {
         loop {
-            let before = self.seq.load(Ordering::Acquire);
-            if !before.is_multiple_of(2) {
-                core::hint::spin_loop();
-                continue;
-            }
-            let n = (self.len.load(Ordering::Relaxed) as usize).min(MAX_PEERS);
-            let r = f(&self.pids[..n]);
+            let before = self.writes.load(Ordering::Acquire);
+            let a = self.active.load(Ordering::Acquire) as usize & 1;
+            let n = (self.lens[a].load(Ordering::Relaxed) as usize).min(MAX_PEERS);
+            let r = f(&self.tables[a][..n]);
             core::sync::atomic::fence(Ordering::Acquire);
-            if self.seq.load(Ordering::Relaxed) == before {
+            if self.writes.load(Ordering::Relaxed) == before {
                 return r;
             }
         }
@@ -234,6 +248,30 @@ mod tests {
         let many: Vec<u32> = (1..=100).collect();
         p.set(&many);
         assert_eq!(p.pids().len(), MAX_PEERS);
+    }
+
+    #[test]
+    fn a_reader_does_not_wait_for_a_writer_stalled_halfway() {
+        // The writer (normal priority) is preempted in the middle of a write, here for good:
+        // a real-time reader must still answer at once, from the complete table.
+        let p = Peers::with(&[10, 20]);
+        let w = 1 - p.active.load(Ordering::Acquire) as usize;
+        p.writes.fetch_add(1, Ordering::AcqRel);
+        p.tables[w][0].store(99, Ordering::Relaxed);
+        p.lens[w].store(1, Ordering::Relaxed);
+        let (tx, rx) = std::sync::mpsc::channel();
+        let p = Arc::new(p);
+        let reader = {
+            let p = p.clone();
+            std::thread::spawn(move || {
+                let _ = tx.send((p.contains(10), p.contains(99), p.pids()));
+            })
+        };
+        let got = rx
+            .recv_timeout(Duration::from_secs(10))
+            .expect("the reader waited for the stalled writer");
+        assert_eq!(got, (true, false, vec![10, 20]));
+        reader.join().unwrap();
     }
 
     #[test]
