@@ -16,11 +16,12 @@
 //! stage: p50 about 2 ms on a quiet host, plus the board link and the 500 Hz tick) and the
 //! injected part. The vendor trained the TRON1 policy with 0–20 ms
 //! (`../shared/assets/limx-pf-tron1/ORIGIN.txt`); injecting the full 20 ms on top of the
-//! set's own (about 23 ms in all) made it fall in 3 of 4 runs. With 16 ms injected (about
-//! 20 ms in all on a quiet host) a CI run at 3.2 % host steal fell: its own part reached
-//! p99 5.3 ms, max 15.8 ms, so the whole delay left the trained range. 12 ms keeps the whole
-//! delay inside it under such a host: the test asks whether the runtime drives a policy
-//! through a delay it was trained for, not how the policy does outside its training.
+//! set's own (about 23 ms in all) made it fall in 3 of 4 runs. With 16 ms injected the whole
+//! delay is about 20 ms on a quiet host, the edge of the trained range, so any delay the host
+//! adds takes it outside: a CI run at 3.2 % host steal fell, its own part at p99 5.3 ms and
+//! max 15.8 ms (that run also had the trust table's since-fixed stall). 12 ms leaves a margin
+//! for the host: the test asks whether the runtime drives a policy through a delay it was
+//! trained for, not how the policy does at or past the edge of its training.
 //!
 //! Skips with a message when the TRON1 files are not under `../shared` or apf was built
 //! without the `mujoco` feature. The runs go one at a time (two cores, control on core 1).
