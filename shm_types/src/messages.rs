@@ -611,8 +611,9 @@ pub struct ControlStatus {
     pub enable_source: u32,
     /// Operator commands accepted so far (an `apf` command waits for this to grow).
     pub operator_commands: u64,
-    /// Operator commands refused: another layout version, an unknown code, a stamp from the
-    /// future or older than the command age limit.
+    /// Operator commands refused (another layout version, an unknown code, a stamp from the
+    /// future or older than the command age limit) and swap requests refused (naming a
+    /// policy control is not receiving).
     pub rejected_commands: u64,
     /// Command writes to the actuators that failed (the board link, or the motor-bus topic).
     pub send_failures: u64,

@@ -395,6 +395,10 @@ pub fn run<A: Actuators>(
     // costs the tick no IPC set-up (crate::swap).
     let swap_listener = Listener::spawn(bus.root(), cfg.cpu)?;
     let mut swap_seen = 0u32;
+    // Swap requests naming a policy control is not receiving (counted with the refused
+    // operator commands); a swap follows only a policy whose actions are arriving.
+    let mut refused_swaps = 0u64;
+    let stale_action_ns = (cfg.stale_action_ms * 1e6) as u64;
     // Operator commands, checked off the tick (crate::operator).
     let (operator, mut operator_rx) = crate::operator::Listener::spawn(
         bus.root(),
@@ -535,10 +539,12 @@ pub fn run<A: Actuators>(
         }
         phases.mark(Phase::Sensors);
         // Swap requests first: the switch happens at this tick boundary (crate::swap).
-        if let Some(policy_id) = swap_listener.mailbox().take(&mut swap_seen)
-            && let Some(a) = filter.request(policy_id)
-        {
-            action = Some(a);
+        if let Some(policy_id) = swap_listener.mailbox().take(&mut swap_seen) {
+            match filter.request(policy_id, now, stale_action_ns) {
+                crate::swap::Requested::Switched(Some(a)) => action = Some(a),
+                crate::swap::Requested::Switched(None) => {}
+                crate::swap::Requested::Refused => refused_swaps += 1,
+            }
         }
         while let Ok(Some(a)) = actions.recv() {
             if excite.is_none()
@@ -659,7 +665,8 @@ pub fn run<A: Actuators>(
         status.late_wakeup_ticks = lp.late_wakeup_misses();
         status.estop_latched = u32::from(machine.estop_latched());
         status.enable_source = machine.enable_source();
-        status.rejected_commands = operator.shared().rejected.load(Ordering::Relaxed);
+        status.rejected_commands =
+            operator.shared().rejected.load(Ordering::Relaxed) + refused_swaps;
         status.stale_actions = c.stale_actions + c.too_old_actions;
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = swaps;

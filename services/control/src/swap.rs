@@ -152,6 +152,16 @@ impl Drop for Listener {
     }
 }
 
+/// What [`ActionFilter::request`] did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Requested {
+    /// The policy is followed from this tick; with the newest action already received from
+    /// it, to be taken on this tick.
+    Switched(Option<PolicyAction>),
+    /// Nothing changed: the named policy is not being received.
+    Refused,
+}
+
 /// Which actions control takes: the start-up rule, or the policy a swap request named.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct ActionFilter {
@@ -165,15 +175,31 @@ impl ActionFilter {
         self.selected
     }
 
-    /// Applies a request for `policy_id` (0: the start-up rule). Returns the newest action
-    /// already received from the newly selected policy, to be taken on this tick.
-    pub fn request(&mut self, policy_id: u32) -> Option<PolicyAction> {
-        self.selected = (policy_id != 0).then_some(policy_id);
-        let other = self.newest_other.take()?;
-        if self.accepts(&other) {
-            Some(other)
-        } else {
-            None
+    /// Applies a request for `policy_id` (0: the start-up rule). A policy is selected only
+    /// when control is receiving it: its newest action is here and at most `max_age_ns` old
+    /// at `now_ns` (no more than 1 ms ahead), as a judged candidate's shadow actions are. A
+    /// request naming a policy nobody publishes, or one that stopped, is refused and changes
+    /// nothing: following it would drop the driving policy's actions and damp.
+    pub fn request(&mut self, policy_id: u32, now_ns: u64, max_age_ns: u64) -> Requested {
+        if policy_id == 0 {
+            self.selected = None;
+            let other = self.newest_other.take();
+            return Requested::Switched(other.filter(|a| self.accepts(a)));
+        }
+        if self.selected == Some(policy_id) {
+            return Requested::Switched(None);
+        }
+        match self.newest_other {
+            Some(a)
+                if a.policy_id == policy_id
+                    && a.header.publish_time_ns <= now_ns.saturating_add(1_000_000)
+                    && now_ns.saturating_sub(a.header.publish_time_ns) <= max_age_ns =>
+            {
+                self.selected = Some(policy_id);
+                self.newest_other = None;
+                Requested::Switched(Some(a))
+            }
+            _ => Requested::Refused,
         }
     }
 
@@ -220,7 +246,10 @@ mod tests {
         assert!(f.offer(act(1, 1, false)).is_some());
         assert!(f.offer(act(2, 1, true)).is_none());
         // The candidate's newest action counts at once.
-        assert_eq!(f.request(2).map(|a| a.policy_id), Some(2));
+        assert_eq!(
+            f.request(2, 0, MS),
+            Requested::Switched(Some(act(2, 1, true)))
+        );
         assert!(
             f.offer(act(1, 2, false)).is_none(),
             "the old policy is ignored"
@@ -228,9 +257,45 @@ mod tests {
         assert!(f.offer(act(2, 2, true)).is_some(), "SHADOW flag or not");
         assert!(f.offer(act(3, 1, false)).is_none());
         // Back to the start-up rule: the newest non-shadow action seen counts at once.
-        assert_eq!(f.request(0).map(|a| a.policy_id), Some(3));
+        assert_eq!(
+            f.request(0, 0, MS),
+            Requested::Switched(Some(act(3, 1, false)))
+        );
         assert!(f.offer(act(1, 3, false)).is_some());
         assert!(f.offer(act(2, 3, true)).is_none());
+    }
+
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn a_request_for_a_policy_control_is_not_receiving_changes_nothing() {
+        let mut f = ActionFilter::default();
+        assert!(f.offer(act(1, 1, false)).is_some());
+        // Nobody publishes policy 7: refused, and the driving policy still counts.
+        assert_eq!(f.request(7, 10 * MS, 40 * MS), Requested::Refused);
+        assert_eq!(f.selected(), None);
+        assert!(f.offer(act(1, 2, false)).is_some());
+        // A candidate that stopped 50 ms ago is not followed either.
+        let mut old = act(2, 1, true);
+        old.header.publish_time_ns = 10 * MS;
+        assert!(f.offer(old).is_none());
+        assert_eq!(f.request(2, 60 * MS, 40 * MS), Requested::Refused);
+        assert!(f.offer(act(1, 3, false)).is_some());
+        // Nor one whose stamp is from the future.
+        let mut ahead = act(2, 2, true);
+        ahead.header.publish_time_ns = 100 * MS;
+        assert!(f.offer(ahead).is_none());
+        assert_eq!(f.request(2, 60 * MS, 40 * MS), Requested::Refused);
+        // A live candidate is; asking again for the followed policy is a no-op.
+        let mut live = act(2, 3, true);
+        live.header.publish_time_ns = 70 * MS;
+        assert!(f.offer(live).is_none());
+        assert_eq!(
+            f.request(2, 75 * MS, 40 * MS),
+            Requested::Switched(Some(live))
+        );
+        assert_eq!(f.request(2, 80 * MS, 40 * MS), Requested::Switched(None));
+        assert_eq!(f.selected(), Some(2));
     }
 
     #[test]

@@ -3,7 +3,8 @@
 //! one of the set's, so not in its run folder's registry) publishes valid-looking samples into
 //! the bus for two seconds: IMU samples of a robot tilted 60° (control's tilt watchdog would
 //! damp on them), policy actions, a joystick pressing every button, control statuses claiming
-//! `passive` and latency snapshots claiming a 999 s control jitter. None may be believed: the
+//! `passive`, latency snapshots claiming a 999 s control jitter, and a swap request naming a
+//! policy nobody publishes. None may be believed or followed: the
 //! robot keeps driving with the policy, the report's states and budgets are control's own,
 //! and control counts what it dropped (`foreign_samples`).
 //!
@@ -98,6 +99,13 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         .unwrap()
         .publisher(PublisherId::CONTROL)
         .unwrap();
+    // A swap request is the user's own command, so it is not filtered by sender; naming a
+    // policy nobody publishes, it must be refused and change nothing.
+    let mut swap = bus
+        .swap_request()
+        .unwrap()
+        .publisher(PublisherId::TOOL)
+        .unwrap();
     let mut fake_latency = bus
         .latency()
         .unwrap()
@@ -133,6 +141,14 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         mean_ns: FAKE_JITTER_NS,
         ..Default::default()
     };
+    swap.publish(
+        SwapRequest {
+            policy_id: 0x0BAD_F00D,
+            ..Default::default()
+        },
+        monotonic_ns(),
+    )
+    .unwrap();
     let t0 = Instant::now();
     let mut sent = 0u64;
     while t0.elapsed() < Duration::from_secs(2) {
@@ -163,6 +179,10 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         (SafetyState::Policy, StateReason::StandUpDone),
         "the stray samples moved control out of the policy\n{}",
         common::logs_of(&run_dir)
+    );
+    assert!(
+        s.rejected_commands >= 1,
+        "the swap request for an unknown policy was not refused: {s:?}"
     );
     assert!(
         s.foreign_samples >= sent,
