@@ -313,6 +313,8 @@ impl<M: Message> PubSub<M> {
             layout_version: self.layout_version,
             trust: None,
             rejected: Cell::new(Rejected::default()),
+            last_seq: Default::default(),
+            next_slot: Cell::new(0),
         })
     }
 }
@@ -398,14 +400,21 @@ pub struct Rejected {
     pub foreign: u64,
     /// Stamped with another message layout version than the service's.
     pub wrong_layout: u64,
+    /// A sequence number its publisher had already sent, or one below it (a replay or a
+    /// duplicate).
+    pub replayed: u64,
 }
 
 impl Rejected {
-    /// Both kinds.
+    /// Every kind.
     pub fn total(&self) -> u64 {
-        self.foreign + self.wrong_layout
+        self.foreign + self.wrong_layout + self.replayed
     }
 }
+
+/// Publishers a [`Subscriber`] tracks sequence numbers of at once (a topic has one or two
+/// live publishers; a restarted process is a new publisher and takes the oldest slot).
+const SEQ_SLOTS: usize = 8;
 
 /// Receives `M`.
 pub struct Subscriber<M: Message> {
@@ -413,6 +422,9 @@ pub struct Subscriber<M: Message> {
     layout_version: u32,
     trust: Option<Arc<Peers>>,
     rejected: Cell<Rejected>,
+    /// (iceoryx2 publisher id, newest sequence number taken from it).
+    last_seq: [Cell<(u128, u64)>; SEQ_SLOTS],
+    next_slot: Cell<usize>,
 }
 
 impl<M: Message> core::fmt::Debug for Subscriber<M> {
@@ -438,8 +450,9 @@ impl<M: Message> Subscriber<M> {
         self.trust = peers;
     }
 
-    /// The next unread sample, oldest first. Samples stamped with another layout version, or
-    /// sent by a process outside the trusted set, are skipped and counted. Does not allocate.
+    /// The next unread sample, oldest first. Samples stamped with another layout version,
+    /// sent by a process outside the trusted set, or repeating or going back on their
+    /// publisher's sequence number, are skipped and counted. Does not allocate.
     pub fn recv(&self) -> Result<Option<M>, PublishError> {
         loop {
             let sample = match self.inner.receive() {
@@ -466,8 +479,31 @@ impl<M: Message> Subscriber<M> {
                     continue;
                 }
             }
+            if !self.sequence_advances(sample.header().publisher_id().value(), msg.header().seq) {
+                rejected.replayed += 1;
+                self.rejected.set(rejected);
+                continue;
+            }
             return Ok(Some(msg));
         }
+    }
+
+    /// Whether `seq` is above the newest taken from `publisher` (and then records it).
+    fn sequence_advances(&self, publisher: u128, seq: u64) -> bool {
+        for slot in &self.last_seq {
+            let (id, last) = slot.get();
+            if id == publisher && last != 0 {
+                if seq <= last {
+                    return false;
+                }
+                slot.set((id, seq));
+                return true;
+            }
+        }
+        let k = self.next_slot.get();
+        self.last_seq[k].set((publisher, seq));
+        self.next_slot.set((k + 1) % SEQ_SLOTS);
+        true
     }
 
     /// Samples dropped so far, by kind.
@@ -500,4 +536,40 @@ fn quiet_iceoryx_logs() {
     ONCE.call_once(|| {
         iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_repeated_or_regressed_sequence_number_is_dropped_and_counted() {
+        let root = format!("apf-test-seq-{}", std::process::id());
+        let bus = Bus::new(&root, "seq-test").unwrap();
+        let imu = bus.imu().unwrap();
+        let sub = imu.subscriber(16).unwrap();
+        let mut publisher = imu.publisher(PublisherId::SENSING).unwrap();
+        for t in 1..=3 {
+            publisher.publish(ImuSample::default(), t).unwrap();
+        }
+        let got: Vec<u64> = std::iter::from_fn(|| sub.recv().unwrap())
+            .map(|m| m.header.seq)
+            .collect();
+        assert_eq!(got, [1, 2, 3]);
+        // The same publisher replays 2 and 3 (a bug, or samples copied back in), then goes on.
+        publisher.seq = 1;
+        publisher.publish(ImuSample::default(), 4).unwrap();
+        publisher.publish(ImuSample::default(), 5).unwrap();
+        publisher.publish(ImuSample::default(), 6).unwrap();
+        let got: Vec<u64> = std::iter::from_fn(|| sub.recv().unwrap())
+            .map(|m| m.header.seq)
+            .collect();
+        assert_eq!(got, [4], "2 and 3 again are dropped, 4 is new");
+        assert_eq!(sub.rejected().replayed, 2);
+        assert_eq!(sub.rejected().total(), 2);
+        // Another publisher's numbers are its own.
+        let mut other = imu.publisher(PublisherId::SIM).unwrap();
+        other.publish(ImuSample::default(), 7).unwrap();
+        assert_eq!(sub.recv().unwrap().map(|m| m.header.seq), Some(1));
+    }
 }

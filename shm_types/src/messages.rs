@@ -617,8 +617,9 @@ pub struct ControlStatus {
     pub rejected_commands: u64,
     /// Command writes to the actuators that failed (the board link, or the motor-bus topic).
     pub send_failures: u64,
-    /// Samples control's subscribers dropped: sent by a process the set does not list, or
-    /// stamped with another layout version (`shm_types::trust`).
+    /// Samples control's subscribers dropped: sent by a process the set does not list,
+    /// stamped with another layout version, or repeating or going back on their publisher's
+    /// sequence number (`shm_types::trust`, `Subscriber::recv`).
     pub foreign_samples: u64,
 }
 message!(ControlStatus, "control_status");
