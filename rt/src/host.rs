@@ -168,6 +168,36 @@ pub fn all_tasks_cpu_ticks() -> io::Result<u64> {
     Ok(sum)
 }
 
+/// When process `pid` started, as wall-clock time: `/proc/<pid>/stat` field 22 (clock ticks
+/// after boot) on the boot time that `CLOCK_BOOTTIME` and the wall clock imply now. Good to
+/// a clock tick (10 ms at the usual 100 Hz).
+pub fn process_started_at(pid: u32) -> io::Result<std::time::SystemTime> {
+    let path = format!("/proc/{pid}/stat");
+    let text = std::fs::read_to_string(&path)?;
+    let ticks = parse_stat_start_ticks(&text)
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, format!("{path}: unreadable")))?;
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec.
+    if unsafe { libc::clock_gettime(libc::CLOCK_BOOTTIME, &mut ts) } != 0 {
+        return Err(io::Error::last_os_error());
+    }
+    let since_boot = std::time::Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32);
+    let boot = std::time::SystemTime::now()
+        .checked_sub(since_boot)
+        .ok_or_else(|| io::Error::other("boot time before the epoch"))?;
+    let hz = clock_ticks_per_s();
+    Ok(boot + std::time::Duration::from_nanos(ticks.saturating_mul(1_000_000_000) / hz))
+}
+
+/// Field 22 (starttime, clock ticks after boot) of a `/proc/<pid>/stat` line.
+pub fn parse_stat_start_ticks(text: &str) -> Option<u64> {
+    let rest = &text[text.rfind(')')? + 1..];
+    rest.split_whitespace().nth(22 - 3)?.parse().ok()
+}
+
 /// Clock ticks per second of the `/proc` CPU counters (`sysconf(_SC_CLK_TCK)`).
 pub fn clock_ticks_per_s() -> u64 {
     // SAFETY: sysconf has no preconditions.
@@ -472,6 +502,30 @@ mod tests {
         assert_eq!(parse_stat_cpu_ticks(line, false), Some(10));
         assert_eq!(parse_stat_cpu_ticks(line, true), Some(17));
         assert_eq!(parse_stat_cpu_ticks("42 (x) S 1", false), None);
+        // Field 22, the start time, is the 99 above.
+        assert_eq!(parse_stat_start_ticks(line), Some(99));
+        assert_eq!(parse_stat_start_ticks("42 (x) S 1"), None);
+    }
+
+    #[test]
+    fn a_process_started_before_now_and_after_boot() {
+        let me = process_started_at(std::process::id()).unwrap();
+        let now = std::time::SystemTime::now();
+        assert!(me <= now, "this process started in the future");
+        let child = std::process::Command::new("sleep")
+            .arg("5")
+            .spawn()
+            .unwrap();
+        let started = process_started_at(child.id()).unwrap();
+        let mut child = child;
+        let _ = child.kill();
+        let _ = child.wait();
+        // The child started after this process, within a clock tick or two of `now`.
+        assert!(started + std::time::Duration::from_millis(20) >= me);
+        assert!(
+            started + std::time::Duration::from_millis(20) >= now,
+            "{started:?} vs {now:?}"
+        );
     }
 
     #[test]

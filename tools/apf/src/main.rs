@@ -18,6 +18,7 @@
 mod manifest;
 mod monitor;
 mod operator;
+mod pidfile;
 mod plot;
 mod report;
 mod services;
@@ -282,8 +283,7 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         Some(d) => d,
         None => std::env::temp_dir().join(format!("apf-run-{}", std::process::id())),
     };
-    std::fs::create_dir_all(&run_dir)
-        .with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
+    status::create_run_dir(&run_dir).map_err(|e| UsageError(format!("{e:#}")))?;
     eprintln!(
         "apf up: {} ({} processes), bus '{}', logs in {}",
         origin.name,

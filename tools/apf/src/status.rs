@@ -57,6 +57,51 @@ fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// Creates `apf up`'s run folder fresh and private (mode 0700). An existing path is taken
+/// only when it is an empty directory of this user (not a symlink): a folder someone else
+/// prepared, or one with files in it, could hand the set's logs, pid files and e-stop latch
+/// to another user or mix two runs.
+pub fn create_run_dir(dir: &Path) -> anyhow::Result<()> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let refuse = |why: String| anyhow::anyhow!("run folder {}: {why}", dir.display());
+    if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create {}", parent.display()))?;
+    }
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => return Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(refuse(format!("cannot create it: {e}"))),
+    }
+    let meta = std::fs::symlink_metadata(dir).map_err(|e| refuse(e.to_string()))?;
+    if meta.file_type().is_symlink() {
+        return Err(refuse("is a symbolic link; give a new folder".into()));
+    }
+    if !meta.is_dir() {
+        return Err(refuse("exists and is not a folder".into()));
+    }
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    if meta.uid() != me {
+        return Err(refuse(format!(
+            "belongs to uid {}, not to this user (uid {me}); give a new folder",
+            meta.uid()
+        )));
+    }
+    let mut entries = std::fs::read_dir(dir).map_err(|e| refuse(e.to_string()))?;
+    if let Some(first) = entries.next() {
+        let name = first.map_or_else(
+            |_| "?".into(),
+            |e| e.file_name().to_string_lossy().into_owned(),
+        );
+        return Err(refuse(format!(
+            "exists and is not empty (holds {name:?}); give a new folder, or remove it"
+        )));
+    }
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+        .map_err(|e| refuse(format!("cannot make it private: {e}")))
+}
+
 /// Called by `apf up`: writes the manifest copy, `run.json` and the registry entry. Refuses a
 /// bus another live `apf up` runs on (two sets on one bus would drive each other's topics).
 pub fn register(
@@ -413,10 +458,21 @@ pub fn status(bus: &str) -> anyhow::Result<()> {
 fn stop_orphans(run_dir: &Path, timeout: Duration) -> Vec<String> {
     use nix::sys::signal::{Signal, kill};
     let mut stopped = Vec::new();
+    let listing = run_dir.join("processes.json");
     for p in processes(run_dir).into_iter().rev() {
         let Some(pid) = p.pid.filter(|&pid| pid_alive(pid)) else {
             continue;
         };
+        // Where the pid was read from: a reused pid is another process, never signalled.
+        let file = if listing.exists() {
+            listing.clone()
+        } else {
+            run_dir.join("pids").join(format!("{}.pid", p.name))
+        };
+        if let Err(why) = crate::pidfile::check(pid as i32, &file) {
+            eprintln!("apf down: {}: {why}: left alone", p.name);
+            continue;
+        }
         let target = nix::unistd::Pid::from_raw(pid as i32);
         let _ = kill(target, Signal::SIGTERM);
         let deadline = Instant::now() + timeout;

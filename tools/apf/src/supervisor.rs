@@ -391,6 +391,13 @@ impl Supervisor {
     /// SIGTERM to each adopted process, SIGKILL after `timeout`; removes their pid files.
     fn stop_adopted(&mut self, timeout: Duration) {
         for (file, pid) in self.adopted() {
+            if let Err(why) = crate::pidfile::check(pid, &file) {
+                if process_alive(pid) {
+                    tracing::warn!("{why}: left alone");
+                }
+                let _ = std::fs::remove_file(&file);
+                continue;
+            }
             if process_alive(pid) {
                 let _ = kill(Pid::from_raw(pid), Signal::SIGTERM);
                 let deadline = Instant::now() + timeout;

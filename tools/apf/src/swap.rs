@@ -223,6 +223,10 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
             old_pid_file.display()
         );
     }
+    // The tool signals this pid at the end: it must still be the set's process.
+    if let Err(why) = crate::pidfile::check(old_pid, &old_pid_file) {
+        bail!("the driving {PROCESS} cannot be identified: {why}");
+    }
     let loaded = inference::config::PolicyConfig::load(&args.config)
         .map_err(|e| refuse(format!("the new policy config does not load: {e}")))?;
     let new_id = loaded.policy_id;

@@ -257,3 +257,121 @@ fn a_restart_budget_counts_within_its_window() {
     let n = restarts_of_a_failing_process(dir.path(), 0.2, 3.0);
     assert!(n >= 4, "restarted {n} times");
 }
+
+/// A run left behind by an `apf up` that died: a registry entry naming a dead `apf up` and a
+/// `processes.json` naming `pid` as its "sim", written `age` ago.
+fn orphaned_run(dir: &Path, bus: &str, pid: u32, age: Duration) {
+    let run_dir = dir.join("run");
+    std::fs::create_dir_all(&run_dir).unwrap();
+    let listing = run_dir.join("processes.json");
+    std::fs::write(
+        &listing,
+        format!(r#"[{{"name": "sim", "pid": {pid}, "restarts": 0}}]"#),
+    )
+    .unwrap();
+    std::fs::File::options()
+        .write(true)
+        .open(&listing)
+        .unwrap()
+        .set_modified(std::time::SystemTime::now() - age)
+        .unwrap();
+    // A pid that is surely not an `apf up`: a process that has exited.
+    let mut gone = Command::new("true").spawn().unwrap();
+    let dead = gone.id();
+    gone.wait().unwrap();
+    std::fs::create_dir_all("/tmp/apf-runs").unwrap();
+    let entry = serde_json::json!({
+        "bus": bus,
+        "pid": dead,
+        "run_dir": run_dir,
+        "manifest": run_dir.join("manifest.toml"),
+        "manifest_origin": "test",
+        "started": 0.0,
+    });
+    std::fs::write(format!("/tmp/apf-runs/{bus}.json"), entry.to_string()).unwrap();
+}
+
+#[test]
+fn apf_down_never_signals_a_pid_that_was_reused_after_its_file_was_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let bus = format!("apf-reused-pid-{}", std::process::id());
+    // An unrelated process that took the pid of the dead set's "sim" after the set wrote
+    // its processes.json (here: the file is a minute older than the process).
+    let mut unrelated = Command::new("sleep").arg("60").spawn().unwrap();
+    orphaned_run(dir.path(), &bus, unrelated.id(), Duration::from_secs(60));
+    let out = Command::new(APF)
+        .args(["down", "--bus", &bus])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("left alone"), "{err}");
+    assert!(
+        unrelated.try_wait().unwrap().is_none(),
+        "apf down signalled an unrelated process: {err}"
+    );
+    let _ = unrelated.kill();
+    let _ = unrelated.wait();
+
+    // The set's own leftover (started before the file was written) is stopped.
+    let dir = tempfile::tempdir().unwrap();
+    let mut leftover = Command::new("sleep").arg("60").spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    orphaned_run(dir.path(), &bus, leftover.id(), Duration::ZERO);
+    let out = Command::new(APF)
+        .args(["down", "--bus", &bus])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = leftover.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the set's leftover was not stopped: {err}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(!status.success(), "stopped by a signal: {status}");
+}
+
+#[test]
+fn a_run_folder_that_exists_with_files_is_a_symlink_or_is_not_ours_is_refused() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let full = dir.path().join("full");
+    std::fs::create_dir(&full).unwrap();
+    std::fs::write(full.join("estop"), "").unwrap();
+    let link = dir.path().join("link");
+    std::os::unix::fs::symlink(&full, &link).unwrap();
+    for (run_dir, why) in [(&full, "is not empty"), (&link, "symbolic link")] {
+        let o = Command::new(APF)
+            .args(["up", "--duration", "1"])
+            .arg("--run-dir")
+            .arg(run_dir)
+            .args(["--bus", &format!("apf-rundir-{}", std::process::id())])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(why) && err.contains("run folder"), "{err}");
+        assert!(!full.join("logs").exists(), "a child started: {err}");
+    }
+    // A new one is made private.
+    let fresh = dir.path().join("fresh");
+    let o = Command::new(APF)
+        .args(["up", "--duration", "1"])
+        .arg("--run-dir")
+        .arg(&fresh)
+        .args(["--bus", &format!("apf-rundir-ok-{}", std::process::id())])
+        .output()
+        .unwrap();
+    assert!(
+        matches!(o.status.code(), Some(0) | Some(3)),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let mode = std::fs::metadata(&fresh).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o700, "run folder mode {mode:o}");
+}
