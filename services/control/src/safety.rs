@@ -659,8 +659,11 @@ mod tests {
 
     impl Sim {
         fn new() -> Sim {
+            Sim::with(sim_config())
+        }
+        fn with(cfg: ControlConfig) -> Sim {
             Sim {
-                m: SafetyMachine::new(sim_config(), 0),
+                m: SafetyMachine::new(cfg, 0),
                 now: 0,
                 seq: 0,
             }
@@ -700,11 +703,7 @@ mod tests {
             auto_enable_hold_s: 0.5,
             ..sim_config()
         };
-        let mut s = Sim {
-            m: SafetyMachine::new(cfg, 0),
-            now: 0,
-            seq: 0,
-        };
+        let mut s = Sim::with(cfg);
         // Fresh inputs for 300 ms, then a stale IMU: the hold starts over.
         s.run(300, false, |_| {});
         assert_eq!(s.m.state(), SafetyState::Passive);
@@ -722,11 +721,7 @@ mod tests {
             auto_enable_hold_s: 0.5,
             ..sim_config()
         };
-        let mut s = Sim {
-            m: SafetyMachine::new(cfg, 0),
-            now: 0,
-            seq: 0,
-        };
+        let mut s = Sim::with(cfg);
         s.run(4, false, |i| i.enable_command = true);
         assert_eq!(s.m.state(), SafetyState::StandUp);
         assert_eq!(s.m.enable_source(), enable_sources::COMMAND);
