@@ -1,6 +1,7 @@
 //! The bus: service names, QoS and the layout-version check, in one place.
 
 use crate::messages::*;
+use crate::place::BusPlace;
 use crate::trust::Peers;
 use crate::{LAYOUT_VERSION, monotonic_ns};
 use core::cell::Cell;
@@ -30,9 +31,33 @@ pub enum BusError {
         /// iceoryx2's error.
         detail: String,
     },
-    /// A service name or attribute was not representable.
-    #[error("invalid service name or attribute '{0}'")]
+    /// A bus or service name or an attribute was not representable.
+    #[error("invalid bus or service name or attribute {0}")]
     InvalidName(String),
+    /// A folder of the bus is not a private folder of this user (see [`crate::place`]).
+    #[error(
+        "refusing the bus folder {path}: it {problem}. Remove it, or set APF_RUNTIME_DIR to a \
+         folder of your own"
+    )]
+    UnsafeFolder {
+        /// The folder.
+        path: std::path::PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// Files or folders of the bus belong to another user: someone made them before this set.
+    #[error(
+        "refusing bus '{bus}': {count} of its resources belong to another user: {resources}. \
+         Ask their owner or an administrator to remove them, or use another bus name"
+    )]
+    Squatted {
+        /// The bus name.
+        bus: String,
+        /// The first few, with their owner's uid.
+        resources: String,
+        /// How many there are.
+        count: usize,
+    },
     /// The service exists with another layout version: the processes were built from different
     /// versions of `shm_types` and must not exchange data.
     #[error(
@@ -86,8 +111,10 @@ pub enum PublishError {
 
 /// A connection to the process set's shared memory: one iceoryx2 node plus the bus root.
 pub struct Bus {
-    node: Node<ipc::Service>,
+    // `Option` only so that `Drop` can drop the node before it tidies the bus's folder.
+    node: Option<Node<ipc::Service>>,
     root: String,
+    place: BusPlace,
     layout_version: u32,
 }
 
@@ -97,6 +124,15 @@ impl core::fmt::Debug for Bus {
             .field("root", &self.root)
             .field("layout_version", &self.layout_version)
             .finish()
+    }
+}
+
+impl Drop for Bus {
+    fn drop(&mut self) {
+        // Services and ports made from this bus hold their own handles; the node's record
+        // goes now, and with it (when it was the last) the bus's folder.
+        drop(self.node.take());
+        self.place.remove_if_unused();
     }
 }
 
@@ -121,10 +157,14 @@ impl Bus {
         layout_version: u32,
     ) -> Result<Bus, BusError> {
         quiet_iceoryx_logs();
+        let place = BusPlace::of(root)?;
+        place.prepare()?;
+        let config = place.config()?;
         let name =
             NodeName::new(node_name).map_err(|_| BusError::InvalidName(node_name.to_string()))?;
         let node = NodeBuilder::new()
             .name(&name)
+            .config(&config)
             // We handle SIGINT/SIGTERM ourselves (orderly stop: damping first).
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
@@ -132,9 +172,11 @@ impl Bus {
                 node: node_name.to_string(),
                 detail: format!("{e:?}"),
             })?;
+        place.restrict_shared_memory();
         Ok(Bus {
-            node,
+            node: Some(node),
             root: root.to_string(),
+            place,
             layout_version,
         })
     }
@@ -144,9 +186,16 @@ impl Bus {
         &self.root
     }
 
+    /// Where the bus's resources live (its iceoryx2 root and shared-memory prefix).
+    pub fn place(&self) -> &BusPlace {
+        &self.place
+    }
+
     /// The underlying iceoryx2 node (for event services, waitsets and dead-node cleanup).
     pub fn node(&self) -> &Node<ipc::Service> {
-        &self.node
+        self.node
+            .as_ref()
+            .expect("the node lives until the bus is dropped")
     }
 
     /// Full service name of a topic.
@@ -212,7 +261,7 @@ impl Bus {
             .map_err(|_| BusError::InvalidName(LAYOUT_KEY.to_string()))?;
         let qos = M::QOS;
         let builder = || {
-            self.node
+            self.node()
                 .service_builder(&name)
                 .publish_subscribe::<M>()
                 .history_size(qos.history_size)

@@ -25,15 +25,17 @@
 
 mod bus;
 mod messages;
+pub mod place;
 pub mod trust;
 
 pub use bus::{Bus, BusError, PubSub, PublishError, Publisher, Rejected, Subscriber};
 pub use messages::*;
+pub use place::BusPlace;
 pub use trust::{PeerWatch, Peers};
 
 /// Layout version of every message in this crate. Bump it on any change to a message's fields,
 /// their order or their meaning: processes with different versions refuse to connect.
-pub const LAYOUT_VERSION: u32 = 5;
+pub const LAYOUT_VERSION: u32 = 6;
 
 /// Number of actuated joints on Agile-PF.
 pub const JOINT_COUNT: usize = 6;

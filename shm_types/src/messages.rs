@@ -729,6 +729,15 @@ impl LatencySnapshot {
 
 // --- Heartbeat -------------------------------------------------------------------------------
 
+/// Codes of [`Heartbeat::state`].
+pub mod heartbeat_states {
+    /// Running normally.
+    pub const RUNNING: u32 = 0;
+    /// Running but failing at its job: the logger cannot write its files (a full disk, a write
+    /// error). An alarm: the report, `apf status` and the monitor show it; the set runs on.
+    pub const FAILING: u32 = 1;
+}
+
 /// A process's sign of life, about 10 Hz.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -740,10 +749,13 @@ pub struct Heartbeat {
     pub process: [u8; 32],
     /// OS process id.
     pub pid: u32,
-    /// Process-specific state code (0 = running normally).
+    /// [`heartbeat_states`] code.
     pub state: u32,
     /// When the process started.
     pub started_ns: u64,
+    /// Errors the process counted against its own job since it started (the logger: failed
+    /// writes and file creations); 0 for most.
+    pub errors: u64,
 }
 message!(
     Heartbeat,
@@ -755,7 +767,7 @@ message!(
         max_subscribers: 16,
     }
 );
-assert_size!(Heartbeat, 32 + 32 + 16);
+assert_size!(Heartbeat, 32 + 32 + 24);
 
 impl Heartbeat {
     /// The process name.

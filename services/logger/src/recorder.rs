@@ -8,7 +8,7 @@ use shm_types::{
     Bus, BusError, ControlStatus, Heartbeat, ImuSample, JointCommand, JointState, JoystickState,
     LatencySnapshot, Message, OperatorCommand, PolicyAction, PublisherId, Subscriber, SwapRequest,
 };
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 /// Counters shared between the recorder and the writer (relaxed atomics: they are statistics).
 #[derive(Debug, Default)]
@@ -28,6 +28,10 @@ pub struct TopicCounters {
 pub struct Counters {
     /// Per topic, [`BUS_TOPICS`] order.
     pub topics: [TopicCounters; BUS_TOPICS.len()],
+    /// Failed file creations, writes, flushes and finishes (a full disk, an I/O error).
+    pub write_errors: AtomicU64,
+    /// The last attempt to write failed and no file is open: the logger's alarm.
+    pub failing: AtomicBool,
 }
 
 impl Counters {

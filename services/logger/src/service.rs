@@ -8,7 +8,7 @@ use crate::writer::{self, Output, Rotation, WriterOptions, WriterSummary};
 use anyhow::Context as _;
 use clap::Parser;
 use rt::thread::RtSetup;
-use shm_types::{Bus, Heartbeat, PublisherId, fixed_str, monotonic_ns};
+use shm_types::{Bus, Heartbeat, PublisherId, fixed_str, heartbeat_states, monotonic_ns};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -103,10 +103,8 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
     let counters = Arc::new(Counters::default());
     let (mut producer, consumer) = rtrb::RingBuffer::<Sample>::new(QUEUE_CAPACITY);
 
-    let writer_done = Arc::new(AtomicBool::new(false));
     let writer = {
         let counters = counters.clone();
-        let writer_done = writer_done.clone();
         let stop_writer = Arc::new(AtomicBool::new(false));
         let flag = stop_writer.clone();
         let cpu = args.cpu;
@@ -122,9 +120,7 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
                     }
                     .apply();
                 }
-                let r = writer::run(&opts, consumer, &counters, &flag);
-                writer_done.store(true, Ordering::Relaxed);
-                r
+                writer::run(&opts, consumer, &counters, &flag)
             })
             .context("starting the writer thread")?;
         (handle, stop_writer)
@@ -142,20 +138,28 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
     let poll = Duration::from_millis(args.poll_ms);
     let mut next_heartbeat = 0u64;
     let process = fixed_str("logger");
-    // The writer may stop on its own only by failing (disk full, ...): then stop recording.
+    // The writer never stops on its own (a write error is an alarm it recovers from); if it
+    // died (a panic), stop recording.
     while !stop.load(Ordering::Relaxed)
-        && !writer_done.load(Ordering::Relaxed)
+        && !writer.0.is_finished()
         && end.is_none_or(|e| monotonic_ns() < e)
     {
         recorder.drain(&mut producer, &counters);
         let now = monotonic_ns();
         if now >= next_heartbeat {
             next_heartbeat = now + 100_000_000;
+            // The alarm: no file takes writes now. The error count stays after a recovery.
+            let failing = counters.failing.load(Ordering::Relaxed);
             let hb = Heartbeat {
                 process,
                 pid: std::process::id(),
-                state: 0,
+                state: if failing {
+                    heartbeat_states::FAILING
+                } else {
+                    heartbeat_states::RUNNING
+                },
                 started_ns: started,
+                errors: counters.write_errors.load(Ordering::Relaxed),
                 ..Default::default()
             };
             // A failed heartbeat is not worth stopping the recording for.
@@ -169,7 +173,7 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
     stop_writer.store(true, Ordering::Relaxed);
     let summary = handle
         .join()
-        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))??;
+        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
     let topics = BUS_TOPICS
         .iter()
         .zip(&counters.topics)
@@ -222,6 +226,7 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     tracing::info!(
         messages = s.writer.messages,
         drops = s.drops,
+        write_errors = s.writer.write_errors,
         json_bytes = s.writer.json_bytes,
         file_bytes = s.writer.file_bytes,
         files = files.join(", "),

@@ -243,8 +243,9 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "header": header,
                 "process": string("process name"),
                 "pid": int("OS process id"),
-                "state": int("process-specific state (0 = running normally)"),
+                "state": int("0 = running normally, 1 = failing at its job (the logger cannot write)"),
                 "started_ns": int("when the process started, ns"),
+                "errors": int("errors the process counted against its own job (the logger: failed writes)"),
             }),
         ),
         8 => (
@@ -627,6 +628,7 @@ struct HeartbeatJson<'a> {
     pid: u32,
     state: u32,
     started_ns: u64,
+    errors: u64,
 }
 
 impl<'a> From<&'a Heartbeat> for HeartbeatJson<'a> {
@@ -637,6 +639,7 @@ impl<'a> From<&'a Heartbeat> for HeartbeatJson<'a> {
             pid: m.pid,
             state: m.state,
             started_ns: m.started_ns,
+            errors: m.errors,
         }
     }
 }

@@ -85,6 +85,8 @@ pub struct WriterSummary {
     pub json_bytes: u64,
     /// Bytes on disk over every file.
     pub file_bytes: u64,
+    /// Failed creations, writes, flushes and finishes (see [`run`]).
+    pub write_errors: u64,
 }
 
 struct McapFile {
@@ -136,6 +138,14 @@ impl McapFile {
             .write(true)
             .create_new(true)
             .open(path)?;
+        // The file is ours (create_new): if its header cannot be written (a full disk), it
+        // is removed rather than left as an empty file per retry.
+        Self::init(file, path, index, zstd_level).inspect_err(|_| {
+            let _ = std::fs::remove_file(path);
+        })
+    }
+
+    fn init(file: File, path: &Path, index: u32, zstd_level: u32) -> anyhow::Result<McapFile> {
         let ctx = || format!("writing MCAP header records to {}", path.display());
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
@@ -266,22 +276,107 @@ fn stats_json(
     .into_bytes()
 }
 
-/// Runs until `stop` is set and the queue is empty. Returns the files written.
+/// How long the writer waits after a failure before it tries a new file.
+pub const RETRY_AFTER: Duration = Duration::from_secs(1);
+
+/// The writer's state between failures: the open file, or when to try the next one.
+struct Sink<'a> {
+    opts: &'a WriterOptions,
+    counters: &'a Counters,
+    unix_s: u64,
+    file: Option<McapFile>,
+    /// Number of the next file to create.
+    next_index: u32,
+    /// No new file before this time (after a failure).
+    retry_at_ns: u64,
+    /// Errors in the current failing episode (0: not failing).
+    episode_errors: u64,
+}
+
+impl Sink<'_> {
+    /// Opens a file if none is open and the retry time has come. Whether one is open.
+    fn ensure_open(&mut self, now: u64, summary: &mut WriterSummary) -> bool {
+        if self.file.is_some() {
+            return true;
+        }
+        if now < self.retry_at_ns {
+            return false;
+        }
+        match McapFile::create_free(
+            &self.opts.output,
+            self.next_index,
+            self.unix_s,
+            self.opts.zstd_level,
+        ) {
+            Ok((f, path, i)) => {
+                if self.episode_errors > 0 {
+                    tracing::info!(
+                        file = %path.display(),
+                        errors = self.episode_errors,
+                        "recording again after the write errors"
+                    );
+                } else {
+                    tracing::info!(file = %path.display(), "recording {} topics", BUS_TOPICS.len());
+                }
+                self.episode_errors = 0;
+                self.counters.failing.store(false, Ordering::Relaxed);
+                self.next_index = i + 1;
+                summary.files.push(path);
+                self.file = Some(f);
+                true
+            }
+            Err(e) => {
+                self.failed(now, &e);
+                false
+            }
+        }
+    }
+
+    /// Counts a failure, raises the alarm, abandons the open file (it keeps every chunk
+    /// flushed before the failure) and waits [`RETRY_AFTER`] before the next file.
+    fn failed(&mut self, now: u64, e: &anyhow::Error) {
+        self.counters.write_errors.fetch_add(1, Ordering::Relaxed);
+        self.counters.failing.store(true, Ordering::Relaxed);
+        if self.episode_errors == 0 {
+            tracing::error!(
+                "ALARM: the log cannot be written ({e:#}); samples are queued, then dropped and \
+                 counted, and a new file is tried every {} s; the set keeps running",
+                RETRY_AFTER.as_secs_f64()
+            );
+        } else {
+            tracing::debug!("still failing: {e:#}");
+        }
+        self.episode_errors += 1;
+        if let Some(f) = self.file.take() {
+            // Dropping finishes what it can; on a full disk that fails too, and the file ends
+            // at its last flushed chunk.
+            drop(f);
+        }
+        self.retry_at_ns = now + RETRY_AFTER.as_nanos() as u64;
+    }
+}
+
+/// Runs until `stop` is set and the queue is empty (or, with no file writable, until `stop`).
+/// Never gives up on an I/O error: each is counted ([`Counters::write_errors`]) and raises the
+/// alarm ([`Counters::failing`]) until a new file takes writes again. Returns the files written.
 pub fn run(
     opts: &WriterOptions,
     mut queue: rtrb::Consumer<Sample>,
     counters: &Counters,
     stop: &AtomicBool,
-) -> anyhow::Result<WriterSummary> {
-    let unix_s = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
+) -> WriterSummary {
+    let mut sink = Sink {
+        opts,
+        counters,
+        unix_s: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs()),
+        file: None,
+        next_index: 0,
+        retry_at_ns: 0,
+        episode_errors: 0,
+    };
     let mut summary = WriterSummary::default();
-    let (mut file, first, mut index) =
-        McapFile::create_free(&opts.output, 0, unix_s, opts.zstd_level)
-            .with_context(|| "creating the first log file".to_string())?;
-    tracing::info!(file = %first.display(), "recording {} topics", BUS_TOPICS.len());
-    summary.files.push(first);
     let mut buf = Vec::with_capacity(4096);
     let mut last_flush = monotonic_ns();
     let flush_ns = opts.flush_interval.as_nanos() as u64;
@@ -289,14 +384,24 @@ pub fn run(
     loop {
         // Read the flag before draining: everything queued before the stop is written.
         let stopping = stop.load(Ordering::Relaxed);
+        let now = monotonic_ns();
+        let open = sink.ensure_open(now, &mut summary);
         let mut wrote = 0usize;
-        while let Ok(sample) = queue.pop() {
+        // Without a file the samples wait in the queue; when it is full the recorder drops and
+        // counts them (queue_drops).
+        while let Some(f) = sink.file.as_mut()
+            && let Ok(sample) = queue.pop()
+        {
             buf.clear();
-            sample
-                .write_json(&mut buf)
-                .context("serialising a sample to JSON")?;
+            if let Err(e) = sample.write_json(&mut buf) {
+                tracing::warn!("a sample could not be serialised, skipped: {e}");
+                continue;
+            }
             let i = sample.topic_index();
-            file.write(file.channels[i], sample.header().publish_time_ns, &buf)?;
+            if let Err(e) = f.write(f.channels[i], sample.header().publish_time_ns, &buf) {
+                sink.failed(monotonic_ns(), &e);
+                break;
+            }
             counters.topics[i].written.fetch_add(1, Ordering::Relaxed);
             summary.messages += 1;
             summary.json_bytes += buf.len() as u64;
@@ -307,10 +412,17 @@ pub fn run(
             }
         }
         let now = monotonic_ns();
-        if stopping && queue.is_empty() {
-            let stats = stats_json(counters, index, summary.json_bytes, 0, true);
-            file.write(file.stats_channel, now, &stats)?;
-            summary.file_bytes += file.finish()?;
+        if stopping && (queue.is_empty() || !open) {
+            if let Some(mut f) = sink.file.take() {
+                let stats = stats_json(counters, sink.next_index - 1, summary.json_bytes, 0, true);
+                match f
+                    .write(f.stats_channel, now, &stats)
+                    .and_then(|()| f.finish())
+                {
+                    Ok(bytes) => summary.file_bytes += bytes,
+                    Err(e) => sink.failed(now, &e),
+                }
+            }
             break;
         }
         if now.saturating_sub(last_flush) >= flush_ns {
@@ -324,32 +436,40 @@ pub fn run(
                 );
                 reported_drops = drops;
             }
-            // The stats record goes into the chunk being closed, so a killed file's last
-            // complete chunk carries the counts up to it.
-            let size_before = std::fs::metadata(&file.path).map_or(0, |m| m.len());
-            let stats = stats_json(counters, index, summary.json_bytes, size_before, false);
-            file.write(file.stats_channel, now, &stats)?;
-            let size = file.flush()?;
-            let too_big = opts.rotation.max_bytes.is_some_and(|m| size >= m);
-            let too_old = opts
-                .rotation
-                .max_age
-                .is_some_and(|a| now.saturating_sub(file.opened_ns) >= a.as_nanos() as u64);
-            if too_big || too_old {
-                summary.file_bytes += file.finish()?;
-                let (f, next, i) =
-                    McapFile::create_free(&opts.output, index + 1, unix_s, opts.zstd_level)?;
-                file = f;
-                index = i;
-                tracing::info!(file = %next.display(), "rotated");
-                summary.files.push(next);
+            if let Some(f) = sink.file.as_mut() {
+                // The stats record goes into the chunk being closed, so a killed file's last
+                // complete chunk carries the counts up to it.
+                let size_before = std::fs::metadata(&f.path).map_or(0, |m| m.len());
+                let index = sink.next_index - 1;
+                let stats = stats_json(counters, index, summary.json_bytes, size_before, false);
+                match f
+                    .write(f.stats_channel, now, &stats)
+                    .and_then(|()| f.flush())
+                {
+                    Err(e) => sink.failed(now, &e),
+                    Ok(size) => {
+                        let too_big = opts.rotation.max_bytes.is_some_and(|m| size >= m);
+                        let too_old = opts.rotation.max_age.is_some_and(|a| {
+                            now.saturating_sub(f.opened_ns) >= a.as_nanos() as u64
+                        });
+                        if too_big || too_old {
+                            let f = sink.file.take().expect("open");
+                            match f.finish() {
+                                Ok(bytes) => summary.file_bytes += bytes,
+                                Err(e) => sink.failed(now, &e),
+                            }
+                            tracing::info!("rotating");
+                        }
+                    }
+                }
             }
         }
         if wrote == 0 {
             std::thread::sleep(Duration::from_millis(2));
         }
     }
-    Ok(summary)
+    summary.write_errors = counters.write_errors.load(Ordering::Relaxed);
+    summary
 }
 
 #[cfg(test)]

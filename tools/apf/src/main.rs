@@ -279,6 +279,10 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         .or(m.run.bus.clone())
         .or_else(|| std::env::var("APF_BUS").ok())
         .unwrap_or_else(|| "apf".to_string());
+    // The bus's private folder, refused when it or any of its files is someone else's.
+    shm_types::BusPlace::of(&bus_root)
+        .and_then(|p| p.prepare())
+        .map_err(|e| UsageError(format!("{e}")))?;
     let run_dir = match args.run_dir.clone() {
         Some(d) => d,
         None => std::env::temp_dir().join(format!("apf-run-{}", std::process::id())),

@@ -18,7 +18,9 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Borders, Paragraph, Row, Table};
 use rt::budget::{Budget, Verdict, gate_snapshots};
 use serde::Serialize;
-use shm_types::{ControlStatus, ImuSample, JointState, LatencySnapshot, Subscriber};
+use shm_types::{
+    ControlStatus, Heartbeat, ImuSample, JointState, LatencySnapshot, Subscriber, heartbeat_states,
+};
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -60,6 +62,10 @@ pub struct MonitorCounters {
     pub framing_errors: u64,
     /// Policy hot-swaps.
     pub policy_swaps: u64,
+    /// The logger's failed writes (an alarm: a full disk, an I/O error).
+    pub log_errors: u64,
+    /// The logger cannot write now.
+    pub log_failing: bool,
 }
 
 /// The safety state.
@@ -120,6 +126,9 @@ struct Watcher {
     status: Subscriber<ControlStatus>,
     imu: Subscriber<ImuSample>,
     joints: Subscriber<JointState>,
+    heartbeats: Subscriber<Heartbeat>,
+    /// The logger's last heartbeat: (errors, failing).
+    log: (u64, bool),
     snapshots: BTreeMap<String, LatencySnapshot>,
     last_status: Option<ControlStatus>,
     imu_errors: (u64, u64),
@@ -167,7 +176,9 @@ impl Watcher {
                 .subscriber(64)?
                 .trusting(peers.clone()),
             imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
-            joints: bus.joint_state()?.subscriber(1)?.trusting(peers),
+            joints: bus.joint_state()?.subscriber(1)?.trusting(peers.clone()),
+            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers),
+            log: (0, false),
             info,
             budgets,
             budget_note,
@@ -198,6 +209,11 @@ impl Watcher {
         }
         while let Ok(Some(s)) = self.status.recv() {
             self.last_status = Some(s);
+        }
+        while let Ok(Some(h)) = self.heartbeats.recv() {
+            if h.process_name() == "logger" {
+                self.log = (h.errors, h.state == heartbeat_states::FAILING);
+            }
         }
         if let Ok(Some(s)) = self.imu.latest() {
             self.imu_errors = (s.crc_errors as u64, s.framing_errors as u64);
@@ -288,6 +304,8 @@ impl Watcher {
                 crc_errors: self.imu_errors.0 + self.joint_errors.0,
                 framing_errors: self.imu_errors.1 + self.joint_errors.1,
                 policy_swaps: st.map_or(0, |s| s.policy_swaps),
+                log_errors: self.log.0,
+                log_failing: self.log.1,
             },
             safety: st.map(|s| SafetyView {
                 state: s.state().name().to_string(),
@@ -423,6 +441,20 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
                 Style::default().fg(Color::Red),
             ));
         }
+    }
+    if s.counters.log_errors > 0 {
+        head_spans.push(Span::styled(
+            format!(
+                "  LOG {} ({} failed writes)",
+                if s.counters.log_failing {
+                    "NOT WRITTEN"
+                } else {
+                    "recovered"
+                },
+                s.counters.log_errors
+            ),
+            Style::default().fg(Color::Red).add_modifier(Modifier::BOLD),
+        ));
     }
     if !s.up_alive {
         head_spans.push(Span::styled(

@@ -4,8 +4,8 @@
 use rt::budget::{Budget, Verdict, gate_snapshots};
 use serde::{Deserialize, Serialize};
 use shm_types::{
-    Bus, ControlStatus, ImuSample, JOINT_NAMES, JointState, LatencySnapshot, SafetyState,
-    Subscriber,
+    Bus, ControlStatus, Heartbeat, ImuSample, JOINT_NAMES, JointState, LatencySnapshot,
+    SafetyState, Subscriber, heartbeat_states,
 };
 use std::collections::BTreeMap;
 
@@ -60,6 +60,12 @@ pub struct Counters {
     /// Bus samples control dropped: sent by a process outside the set, or of another layout.
     #[serde(default)]
     pub foreign_samples: u64,
+    /// The logger's failed file creations and writes (a full disk, an I/O error): an alarm.
+    #[serde(default)]
+    pub log_errors: u64,
+    /// The logger could not write when the run ended (its last heartbeat said so).
+    #[serde(default)]
+    pub log_failing: bool,
 }
 
 /// One safety-state change.
@@ -166,6 +172,9 @@ pub struct Collector {
     status: Subscriber<ControlStatus>,
     imu: Subscriber<ImuSample>,
     joints: Subscriber<JointState>,
+    heartbeats: Subscriber<Heartbeat>,
+    log_errors: u64,
+    log_failing: bool,
     start_ns: u64,
     snapshots: BTreeMap<String, LatencySnapshot>,
     last_status: Option<ControlStatus>,
@@ -205,7 +214,10 @@ impl Collector {
                 .subscriber(512)?
                 .trusting(peers.clone()),
             imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
-            joints: bus.joint_state()?.subscriber(1)?.trusting(peers),
+            joints: bus.joint_state()?.subscriber(1)?.trusting(peers.clone()),
+            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers),
+            log_errors: 0,
+            log_failing: false,
             start_ns,
             snapshots: BTreeMap::new(),
             last_status: None,
@@ -246,6 +258,12 @@ impl Collector {
                 });
             }
             self.last_status = Some(s);
+        }
+        while let Ok(Some(h)) = self.heartbeats.recv() {
+            if h.process_name() == "logger" {
+                self.log_errors = self.log_errors.max(h.errors);
+                self.log_failing = h.state == heartbeat_states::FAILING;
+            }
         }
         if let Ok(Some(s)) = self.imu.latest() {
             self.imu_crc = self.imu_crc.max(s.crc_errors as u64);
@@ -305,6 +323,8 @@ impl Collector {
                 estop_latched: st.estop_latched != 0,
                 send_failures: st.send_failures,
                 foreign_samples: st.foreign_samples,
+                log_errors: self.log_errors,
+                log_failing: self.log_failing,
             },
             states: self.states.clone(),
             processes,
@@ -390,6 +410,17 @@ pub fn table(r: &Report) -> String {
         out.push_str(&format!(
             "foreign samples dropped by control {} (sent by a process outside the set)\n",
             c.foreign_samples
+        ));
+    }
+    if c.log_errors > 0 {
+        out.push_str(&format!(
+            "ALARM: the logger failed {} writes (a full disk?){}; see logs/logger.log\n",
+            c.log_errors,
+            if c.log_failing {
+                ", and could not write at the end"
+            } else {
+                ", then wrote again"
+            }
         ));
     }
     if c.operator_commands + c.rejected_commands > 0 || c.estop_latched {

@@ -4,7 +4,8 @@
 //! `apf up` writes `<run_dir>/run.json` (bus, its own pid, manifest copy, start time),
 //! `<run_dir>/manifest.toml` (the manifest it runs, so watchers judge the same budgets),
 //! `<run_dir>/processes.json` (pid and restarts per process, refreshed ~1 Hz) and the registry
-//! entry `/tmp/apf-runs/<bus>.json` (a copy of `run.json` naming the run folder), so `apf
+//! entry `<runtime>/runs/<bus>.json` (`/run/apf/runs` as root, see
+//! [`shm_types::place::runtime_dir`]; a copy of `run.json` naming the run folder), so `apf
 //! monitor`, `apf status` and `apf down` find a set by its bus name alone.
 //!
 //! These tools only read and signal: they never touch a child directly (the supervisor owns
@@ -14,9 +15,6 @@ use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
-
-/// Folder of registry entries, one `<bus>.json` per running set.
-pub const REGISTRY_DIR: &str = "/tmp/apf-runs";
 
 /// `run.json` and the registry entry.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,7 +46,12 @@ pub struct ProcessInfo {
 
 /// Registry entry path for `bus`.
 pub fn registry_path(bus: &str) -> PathBuf {
-    Path::new(REGISTRY_DIR).join(format!("{bus}.json"))
+    registry_dir().join(format!("{bus}.json"))
+}
+
+/// The registry folder: `runs/` in this user's private runtime folder.
+pub fn registry_dir() -> PathBuf {
+    shm_types::place::runtime_dir().join("runs")
 }
 
 fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
@@ -137,8 +140,10 @@ pub fn register(
     };
     let json = serde_json::to_string_pretty(&info)?;
     write_atomic(&run_dir.join("run.json"), &json)?;
-    std::fs::create_dir_all(REGISTRY_DIR)
-        .with_context(|| format!("cannot create registry folder {REGISTRY_DIR}"))?;
+    let uid = shm_types::place::euid();
+    let runtime = shm_types::place::runtime_dir();
+    shm_types::place::private_dir(&runtime, uid)?;
+    shm_types::place::private_dir(&registry_dir(), uid)?;
     write_atomic(&registry_path(bus), &json)?;
     Ok(info)
 }
@@ -344,8 +349,9 @@ pub fn bus_services(root: &str) -> anyhow::Result<Vec<String>> {
     use iceoryx2::prelude::*;
     quiet_iceoryx_logs();
     let prefix = format!("{root}/");
+    let config = shm_types::BusPlace::of(root)?.config()?;
     let mut names = Vec::new();
-    ipc::Service::list(Config::global_config(), |s| {
+    ipc::Service::list(&config, |s| {
         let n = s.static_details.name().as_str();
         if n.starts_with(&prefix) {
             names.push(n.to_string());
@@ -358,13 +364,14 @@ pub fn bus_services(root: &str) -> anyhow::Result<Vec<String>> {
     Ok(names)
 }
 
-/// Removes what dead iceoryx2 nodes left behind (any bus: a dead node is nobody's).
-pub fn clean_dead_nodes() -> usize {
+/// Removes what dead iceoryx2 nodes of bus `root` left behind.
+pub fn clean_dead_nodes(root: &str) -> anyhow::Result<usize> {
     use iceoryx2::node::NodeState;
     use iceoryx2::prelude::*;
     quiet_iceoryx_logs();
+    let config = shm_types::BusPlace::of(root)?.config()?;
     let mut cleaned = 0;
-    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+    let _ = Node::<ipc::Service>::list(&config, |state| {
         if let NodeState::Dead(view) = state
             && view.try_remove_stale_resources().is_ok()
         {
@@ -372,7 +379,7 @@ pub fn clean_dead_nodes() -> usize {
         }
         CallbackProgression::Continue
     });
-    cleaned
+    Ok(cleaned)
 }
 
 fn quiet_iceoryx_logs() {
@@ -544,7 +551,7 @@ pub fn down(bus: &str, timeout: Duration) -> anyhow::Result<()> {
 fn check_no_shm_left(bus: &str, info: &RunInfo) -> anyhow::Result<()> {
     let mut services = bus_services(bus)?;
     if !services.is_empty() {
-        let n = clean_dead_nodes();
+        let n = clean_dead_nodes(bus)?;
         services = bus_services(bus)?;
         eprintln!("apf down: cleaned the resources of {n} dead iceoryx2 node(s)");
     }
@@ -554,6 +561,8 @@ fn check_no_shm_left(bus: &str, info: &RunInfo) -> anyhow::Result<()> {
             services.join(", ")
         );
     }
+    // The bus's folder and node counter, once no node of it is left.
+    shm_types::BusPlace::of(bus)?.remove_if_unused();
     println!(
         "apf down: the set on bus '{bus}' stopped; no shared memory of the bus is left (logs in {})",
         info.run_dir.join("logs").display()

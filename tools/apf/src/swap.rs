@@ -50,7 +50,7 @@ pub struct SwapArgs {
     #[arg(long)]
     pub bus: Option<String>,
     /// Run folder of the set (`apf up --run-dir`); default: from the run registry
-    /// `/tmp/apf-runs/<bus>.json`.
+    /// `<runtime>/runs/<bus>.json`.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// Give up after this long without a verdict, s.
@@ -112,7 +112,7 @@ fn find_run_dir(bus: &str, given: Option<&Path>) -> anyhow::Result<PathBuf> {
     if let Some(d) = given {
         return Ok(d.to_path_buf());
     }
-    let entry = Path::new("/tmp/apf-runs").join(format!("{bus}.json"));
+    let entry = crate::status::registry_path(bus);
     let text = std::fs::read_to_string(&entry).with_context(|| {
         format!(
             "no --run-dir and no run registry entry {} for bus '{bus}'",

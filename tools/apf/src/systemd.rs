@@ -2,11 +2,12 @@
 //!
 //! One `apf-<name>.service` per `[[process]]` plus `apf.target` that wants them all. Each unit
 //! runs the same command line `apf up` would (`<apf> service <name> ARGS --cpu N --priority
-//! P`, substitutions resolved for a fixed run folder, `/run/apf` by default), pinned with
+//! P`, substitutions resolved for a fixed run folder, `/run/apf/run` by default), pinned with
 //! `CPUAffinity=`, under `SCHED_FIFO` when the manifest gives a priority, with the memory
 //! locking and real-time limits the services ask for, `RemoveIPC=no` (iceoryx2 keeps its
 //! shared memory between processes of one user; systemd must not remove it when a unit
-//! stops), `Restart=on-failure` with the manifest's backoff, and `APF_BUS` set. Units are
+//! stops), `Restart=on-failure` with the manifest's backoff, and `APF_BUS` and
+//! `APF_RUNTIME_DIR` (the private folder of the bus, `/run/apf` by default) set. Units are
 //! ordered in manifest order (`After=`/`Wants=` on the previous one), so systemd starts
 //! them in that order and stops them in reverse: control first (it goes to damping on
 //! SIGTERM), the logger last. A ready file becomes an `ExecStartPost=` wait, so the next
@@ -29,6 +30,8 @@ pub struct Target {
     pub repo: PathBuf,
     /// Bus root.
     pub bus: String,
+    /// The runtime folder holding the bus (`APF_RUNTIME_DIR`, see `shm_types::place`).
+    pub runtime_dir: PathBuf,
 }
 
 /// Unit file name of a process.
@@ -168,6 +171,10 @@ pub fn service_unit(
     }
     u.push_str(&format!("Environment=APF_BUS={}\n", quote(&t.bus)));
     u.push_str(&format!(
+        "Environment=APF_RUNTIME_DIR={}\n",
+        quote(&t.runtime_dir.display().to_string())
+    ));
+    u.push_str(&format!(
         "Environment=APF_RUN_DIR={}\n",
         quote(&t.run_dir.display().to_string())
     ));
@@ -239,8 +246,12 @@ pub struct SystemdArgs {
     #[arg(long, default_value = ".")]
     pub out: PathBuf,
     /// Run folder on the robot (`{run_dir}`).
-    #[arg(long, default_value = "/run/apf")]
+    #[arg(long, default_value = "/run/apf/run")]
     pub run_dir: PathBuf,
+    /// Private runtime folder holding the bus on the robot (`APF_RUNTIME_DIR`); the `apf`
+    /// commands of the operator must see the same one (the default is root's).
+    #[arg(long, default_value = "/run/apf")]
+    pub runtime_dir: PathBuf,
     /// apf binary on the robot (default: this binary's absolute path).
     #[arg(long)]
     pub apf: Option<PathBuf>,
@@ -274,6 +285,7 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
             .bus
             .or(m.run.bus.clone())
             .unwrap_or_else(|| "apf".to_string()),
+        runtime_dir: args.runtime_dir,
     };
     let written = write_units(&m, &origin, &t, &args.out)?;
     for p in &written {
@@ -307,9 +319,10 @@ mod tests {
         let (m, origin) = Manifest::load(None).unwrap();
         let t = Target {
             apf: PathBuf::from("/usr/local/bin/apf"),
-            run_dir: PathBuf::from("/run/apf"),
+            run_dir: PathBuf::from("/run/apf/run"),
             repo: PathBuf::from("/opt/apf"),
             bus: "apf".into(),
+            runtime_dir: PathBuf::from("/run/apf"),
         };
         let i = m
             .processes
@@ -317,7 +330,7 @@ mod tests {
             .position(|p| p.name == "control")
             .unwrap();
         let u = service_unit(&m, i, &t, &origin, "sim.toml");
-        assert!(u.contains("ExecStart=/usr/local/bin/apf service control --config /opt/apf/services/control/control.toml --auto-enable --estop-file /run/apf/estop --board /run/apf/dev/board --cpu 1 --priority 80\n"), "{u}");
+        assert!(u.contains("ExecStart=/usr/local/bin/apf service control --config /opt/apf/services/control/control.toml --auto-enable --estop-file /run/apf/run/estop --board /run/apf/run/dev/board --cpu 1 --priority 80\n"), "{u}");
         assert!(u.contains("# WARNING: --auto-enable"), "{u}");
         assert!(u.contains("CPUAffinity=1\n"));
         assert!(u.contains("CPUSchedulingPolicy=fifo\nCPUSchedulingPriority=80\n"));
@@ -325,7 +338,7 @@ mod tests {
         let sim = m.processes.iter().position(|p| p.name == "sim").unwrap();
         let u = service_unit(&m, sim, &t, &origin, "sim.toml");
         assert!(
-            u.contains("ExecStartPost=/bin/sh -c \"while [ ! -e '/run/apf/dev/ready' ]"),
+            u.contains("ExecStartPost=/bin/sh -c \"while [ ! -e '/run/apf/run/dev/ready' ]"),
             "{u}"
         );
         let u = service_unit(&m, 0, &t, &origin, "sim.toml");

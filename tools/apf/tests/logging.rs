@@ -252,3 +252,186 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
         );
     }
 }
+
+/// A small tmpfs mounted for one test, unmounted when dropped.
+struct SmallFs(PathBuf);
+
+impl SmallFs {
+    /// Mounts a tmpfs of `kib` KiB at `dir`, or None (with the reason printed) where mounting
+    /// is not allowed.
+    fn mount(dir: &Path, kib: u32) -> Option<SmallFs> {
+        std::fs::create_dir_all(dir).unwrap();
+        let o = Command::new("mount")
+            .args([
+                "-t",
+                "tmpfs",
+                "-o",
+                &format!("size={kib}k,mode=0700"),
+                "tmpfs",
+            ])
+            .arg(dir)
+            .output();
+        match o {
+            Ok(o) if o.status.success() => Some(SmallFs(dir.to_path_buf())),
+            Ok(o) => {
+                println!(
+                    "SKIPPED the full-disk test: cannot mount a tmpfs here (needs root): {}",
+                    String::from_utf8_lossy(&o.stderr).trim()
+                );
+                None
+            }
+            Err(e) => {
+                println!("SKIPPED the full-disk test: no mount command ({e})");
+                None
+            }
+        }
+    }
+}
+
+impl Drop for SmallFs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// The logger's newest heartbeat on `bus`: (state, errors).
+fn logger_heartbeat(sub: &shm_types::Subscriber<shm_types::Heartbeat>) -> Option<(u32, u64)> {
+    let mut last = None;
+    while let Ok(Some(h)) = sub.recv() {
+        if h.process_name() == "logger" {
+            last = Some((h.state, h.errors));
+        }
+    }
+    last
+}
+
+#[test]
+fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recovers() {
+    use shm_types::heartbeat_states::{FAILING, RUNNING};
+    let dir = tempfile::tempdir().unwrap();
+    let Some(fs) = SmallFs::mount(&dir.path().join("small"), 1024) else {
+        return;
+    };
+    // Most of the space taken by a file the test removes once the alarm is up.
+    let ballast = fs.0.join("ballast");
+    std::fs::write(&ballast, vec![0u8; 900 * 1024]).unwrap();
+    let log_dir = fs.0.join("log");
+    let text = include_str!("../manifests/sim.toml");
+    assert!(text.contains("\"{run_dir}/log\""));
+    let manifest = dir.path().join("small-disk.toml");
+    std::fs::write(
+        &manifest,
+        text.replace(
+            "\"{run_dir}/log\"",
+            &format!("{:?}", log_dir.display().to_string()),
+        ),
+    )
+    .unwrap();
+    let run_dir = dir.path().join("run");
+    let report = dir.path().join("report.json");
+    let bus_name = format!("apf-fulldisk-{}", std::process::id());
+    let mut child = Command::new(APF)
+        .arg("up")
+        .arg(&manifest)
+        .args(["--duration", "120", "--report"])
+        .arg(&report)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .args(["--bus", &bus_name])
+        .spawn()
+        .unwrap();
+    let bus = shm_types::Bus::new(&bus_name, "fulldisk-test").unwrap();
+    let beats = bus.heartbeat().unwrap().subscriber(512).unwrap();
+    let wait = |what: &str, want: &dyn Fn(u32, u64) -> bool, child: &mut std::process::Child| {
+        let t = Instant::now();
+        loop {
+            if let Some((state, errors)) = logger_heartbeat(&beats)
+                && want(state, errors)
+            {
+                return errors;
+            }
+            if t.elapsed() > Duration::from_secs(90) || !matches!(child.try_wait(), Ok(None)) {
+                let _ = child.kill();
+                panic!("watchdog: {what}\n{}", common::logs_of(&run_dir));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    // The disk fills: the logger raises its alarm and keeps running.
+    let errors = wait(
+        "the logger never raised its alarm",
+        &|s, e| s == FAILING && e > 0,
+        &mut child,
+    );
+    assert!(errors > 0);
+    // Space comes back: the logger writes a new file and clears the alarm (the count stays).
+    std::fs::remove_file(&ballast).unwrap();
+    wait(
+        "the logger never recovered",
+        &|s, e| s == RUNNING && e > 0,
+        &mut child,
+    );
+    // Give the recovered file a flush or two, then stop like a Ctrl-C.
+    std::thread::sleep(Duration::from_millis(2500));
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        nix::sys::signal::Signal::SIGINT,
+    );
+    let exit = child.wait().unwrap();
+    let r: Value = serde_json::from_str(
+        &std::fs::read_to_string(&report)
+            .unwrap_or_else(|e| panic!("no report ({e}), apf up {exit}")),
+    )
+    .unwrap();
+    common::record_run(&r, "a full disk under the logger");
+    assert!(
+        r["counters"]["log_errors"].as_u64().unwrap() > 0,
+        "{}",
+        r["counters"]
+    );
+    assert_eq!(r["counters"]["log_failing"], false, "{}", r["counters"]);
+    // The set kept running: control drove the policy to the end, and nobody restarted.
+    assert_eq!(
+        common::state_names(&r),
+        ["passive", "stand_up", "policy", "damping"],
+        "{}",
+        r["states"]
+    );
+    for p in r["processes"].as_array().unwrap() {
+        assert_eq!(p["restarts"], 0, "{p}");
+    }
+    // The file written after the recovery is a finished MCAP file an independent reader opens.
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&log_dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    files.sort();
+    let last = files.last().expect("a file after the recovery").clone();
+    let o = Command::new(APF)
+        .args(["log", "check"])
+        .arg(&last)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{}: {}{}",
+        last.display(),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    if let Some(py) = python_mcap() {
+        let o = Command::new(py)
+            .args([
+                "-c",
+                "import sys\nfrom mcap.reader import make_reader\n\
+                 n = sum(1 for _ in make_reader(open(sys.argv[1], 'rb')).iter_messages())\n\
+                 assert n > 0, n\nprint(n)",
+            ])
+            .arg(&last)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    drop(fs);
+}

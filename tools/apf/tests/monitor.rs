@@ -6,7 +6,6 @@
 //! One set serves every check (starting one costs seconds on two cores).
 
 use serde_json::Value;
-use std::path::Path;
 use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
 
@@ -68,7 +67,8 @@ fn services_of(bus: &str) -> Vec<String> {
     use iceoryx2::prelude::*;
     set_log_level_from_env_or(LogLevel::Error);
     let mut out = Vec::new();
-    ipc::Service::list(Config::global_config(), |s| {
+    let config = shm_types::BusPlace::of(bus).unwrap().config().unwrap();
+    ipc::Service::list(&config, |s| {
         let n = s.static_details.name().as_str();
         if n.starts_with(&format!("{bus}/")) {
             out.push(n.to_string());
@@ -186,7 +186,9 @@ fn monitor_status_and_down_against_a_running_set() {
     let procs = ["logger", "sim", "sensing", "inference", "control"];
 
     // The registry entry names the run; run.json and the manifest copy are in the run folder.
-    let reg = Path::new("/tmp/apf-runs").join(format!("{bus}.json"));
+    let reg = shm_types::place::runtime_dir()
+        .join("runs")
+        .join(format!("{bus}.json"));
     wait_for("the registry entry", Duration::from_secs(60), || {
         reg.exists()
     });

@@ -56,7 +56,8 @@ struct DownOnDrop(String);
 
 impl Drop for DownOnDrop {
     fn drop(&mut self) {
-        if Path::new("/tmp/apf-runs")
+        if shm_types::place::runtime_dir()
+            .join("runs")
             .join(format!("{}.json", self.0))
             .exists()
         {
@@ -407,7 +408,8 @@ args = ["-c", "trap '' TERM; echo $$ >> {pids}; while :; do sleep 0.05; done"]
         assert!(!alive(pid), "pid {pid} survived apf down");
     }
     assert!(
-        !Path::new("/tmp/apf-runs")
+        !shm_types::place::runtime_dir()
+            .join("runs")
             .join(format!("{bus}.json"))
             .exists()
     );

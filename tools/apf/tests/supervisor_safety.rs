@@ -279,7 +279,8 @@ fn orphaned_run(dir: &Path, bus: &str, pid: u32, age: Duration) {
     let mut gone = Command::new("true").spawn().unwrap();
     let dead = gone.id();
     gone.wait().unwrap();
-    std::fs::create_dir_all("/tmp/apf-runs").unwrap();
+    let registry = shm_types::place::runtime_dir().join("runs");
+    std::fs::create_dir_all(&registry).unwrap();
     let entry = serde_json::json!({
         "bus": bus,
         "pid": dead,
@@ -288,7 +289,7 @@ fn orphaned_run(dir: &Path, bus: &str, pid: u32, age: Duration) {
         "manifest_origin": "test",
         "started": 0.0,
     });
-    std::fs::write(format!("/tmp/apf-runs/{bus}.json"), entry.to_string()).unwrap();
+    std::fs::write(registry.join(format!("{bus}.json")), entry.to_string()).unwrap();
 }
 
 #[test]
@@ -374,4 +375,40 @@ fn a_run_folder_that_exists_with_files_is_a_symlink_or_is_not_ours_is_refused() 
     );
     let mode = std::fs::metadata(&fresh).unwrap().permissions().mode() & 0o777;
     assert_eq!(mode, 0o700, "run folder mode {mode:o}");
+}
+
+#[test]
+fn a_bus_with_a_file_of_another_user_is_refused_naming_it() {
+    // Another user (nobody) squats a shared-memory name of the bus before the set starts.
+    if shm_types::place::euid() != 0 {
+        eprintln!("SKIP: planting a file of another user needs root");
+        return;
+    }
+    let bus = format!("apf-squat-{}", std::process::id());
+    let place = shm_types::BusPlace::of(&bus).unwrap();
+    let planted = Path::new(shm_types::place::SHM_DIR).join(format!("{}planted", place.prefix));
+    std::fs::write(&planted, "").unwrap();
+    std::os::unix::fs::chown(&planted, Some(65534), Some(65534)).unwrap();
+    struct Remove<'a>(&'a Path);
+    impl Drop for Remove<'_> {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(self.0);
+        }
+    }
+    let _remove = Remove(&planted);
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let o = Command::new(APF)
+        .args(["up", "--duration", "1", "--bus", &bus])
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(&planted.display().to_string()) && err.contains("uid 65534"),
+        "{err}"
+    );
+    assert!(!run_dir.exists(), "the set started: {err}");
 }

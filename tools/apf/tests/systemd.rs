@@ -60,7 +60,7 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
         .arg(&manifest)
         .arg("--out")
         .arg(&out)
-        .args(["--run-dir", "/run/apf", "--bus", "robot"])
+        .args(["--run-dir", "/run/apf/run", "--bus", "robot"])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -81,14 +81,22 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
         assert_eq!(one(&u, "Service", "RestartSec"), "200ms");
         let env = &u["Service"]["Environment"];
         assert!(env.contains(&"APF_BUS=robot".to_string()), "{env:?}");
-        assert!(env.contains(&"APF_RUN_DIR=/run/apf".to_string()), "{env:?}");
+        assert!(
+            env.contains(&"APF_RUN_DIR=/run/apf/run".to_string()),
+            "{env:?}"
+        );
+        // The bus's private folder, the one root's `apf` commands use too.
+        assert!(
+            env.contains(&"APF_RUNTIME_DIR=/run/apf".to_string()),
+            "{env:?}"
+        );
         assert_eq!(one(&u, "Install", "WantedBy"), "apf.target");
         // Each unit lists its pid in the set's registry first (shm_types::trust).
         let post = &u["Service"]["ExecStartPost"];
         assert_eq!(
             post[0],
             format!(
-                "/bin/sh -c \"mkdir -p '/run/apf/pids' && echo $$MAINPID > '/run/apf/pids/{name}.pid'\""
+                "/bin/sh -c \"mkdir -p '/run/apf/run/pids' && echo $$MAINPID > '/run/apf/run/pids/{name}.pid'\""
             ),
             "{post:?}"
         );
@@ -114,13 +122,13 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
     assert_eq!(one(&control, "Service", "CPUAffinity"), "1");
     assert_eq!(one(&control, "Service", "CPUSchedulingPriority"), "80");
     assert!(
-        one(&control, "Service", "ExecStart").contains("--board /run/apf/dev/board"),
+        one(&control, "Service", "ExecStart").contains("--board /run/apf/run/dev/board"),
         "the run folder substitution"
     );
     let sim = parse_unit(&out.join("apf-sim.service"));
     let post = &sim["Service"]["ExecStartPost"];
     assert!(
-        post.len() == 2 && post[1].contains("/run/apf/dev/ready"),
+        post.len() == 2 && post[1].contains("/run/apf/run/dev/ready"),
         "the sim's ready file gates the next unit, after its pid is listed: {post:?}"
     );
     let inference = parse_unit(&out.join("apf-inference.service"));

@@ -6,7 +6,8 @@
 //! `passive`, latency snapshots claiming a 999 s control jitter, and a swap request naming a
 //! policy nobody publishes. None may be believed or followed: the
 //! robot keeps driving with the policy, the report's states and budgets are control's own,
-//! and control counts what it dropped (`foreign_samples`).
+//! and control counts what it dropped (`foreign_samples`). Before that, another user of the
+//! machine (`nobody`) tries the bus and is kept out by the operating system.
 //!
 //! Every wait is a watchdog (a failure when it expires), never a timing assertion.
 
@@ -14,6 +15,8 @@ mod common;
 
 use serde_json::Value;
 use shm_types::*;
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -79,6 +82,13 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
             common::logs_of(&run_dir)
         );
         std::thread::sleep(Duration::from_millis(20));
+    }
+
+    // Another user of the machine first: the OS keeps them out.
+    if shm_types::place::euid() == 0 {
+        another_user_is_kept_out(&bus_name, dir.path());
+    } else {
+        eprintln!("SKIP the other-user row: becoming another user (nobody) needs root");
     }
 
     // The stray publisher: plausible headers (it even claims to be control, sensing and
@@ -218,6 +228,113 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
     assert!(
         jitter["observed_ns"].as_u64().unwrap() < FAKE_JITTER_NS,
         "a stray latency snapshot was believed: {jitter}"
+    );
+}
+
+/// The uid and gid of `nobody`, the other user of these tests.
+const NOBODY: u32 = 65534;
+
+/// `program args` run as `nobody`, with no runtime folder of their own in the environment.
+fn as_nobody(program: &Path, args: &[&str], envs: &[(&str, &Path)]) -> std::process::Output {
+    use std::os::unix::process::CommandExt;
+    let mut c = Command::new(program);
+    c.args(args)
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove(shm_types::place::RUNTIME_DIR_ENV)
+        .uid(NOBODY)
+        .gid(NOBODY);
+    for (k, v) in envs {
+        c.env(k, v);
+    }
+    c.output().expect("a command runs as nobody")
+}
+
+/// The row "another user tries to open or create the bus": `nobody` can neither list the bus's
+/// folder, read or write its shared memory, nor plant a file in it (the OS refuses); `apf`
+/// pointed at the set's runtime folder refuses to use a folder that is not theirs; and an
+/// `apf estop` on the same bus name in their own runtime folder reaches their own empty bus,
+/// not this set. The caller then checks the set drove on unaffected.
+fn another_user_is_kept_out(bus_name: &str, scratch: &Path) {
+    let place = BusPlace::of(bus_name).unwrap();
+    let sh = Path::new("/bin/sh");
+    let denied = |o: &std::process::Output, what: &str| {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("Permission denied"),
+            "nobody could {what}: {} {err}",
+            o.status
+        );
+    };
+    let root = place.root.display().to_string();
+    denied(
+        &as_nobody(Path::new("/bin/ls"), &[&root], &[]),
+        "list the bus folder",
+    );
+    denied(
+        &as_nobody(sh, &["-c", &format!(": > '{root}/services/planted'")], &[]),
+        "plant a file in the bus folder",
+    );
+    let segments: Vec<PathBuf> = std::fs::read_dir(shm_types::place::SHM_DIR)
+        .unwrap()
+        .flatten()
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with(place.prefix.as_str())
+        })
+        .map(|e| e.path())
+        .collect();
+    assert!(
+        segments.len() > 5,
+        "the set's shared memory is named {}*: {segments:?}",
+        place.prefix
+    );
+    for seg in &segments {
+        let seg = seg.display().to_string();
+        denied(
+            &as_nobody(sh, &["-c", &format!("cat '{seg}' > /dev/null")], &[]),
+            &format!("read {seg}"),
+        );
+        denied(
+            &as_nobody(sh, &["-c", &format!(": >> '{seg}'")], &[]),
+            &format!("write {seg}"),
+        );
+    }
+
+    // nobody runs apf (a copy they may execute: the build folder may be private).
+    let bin = scratch.join("nobody-bin");
+    std::fs::create_dir(&bin).unwrap();
+    let apf = bin.join("apf");
+    std::fs::copy(APF, &apf).unwrap();
+    let own = scratch.join("rt");
+    std::fs::create_dir(&own).unwrap();
+    for p in [scratch, bin.as_path(), own.as_path()] {
+        std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+    std::os::unix::fs::chown(&own, Some(NOBODY), Some(NOBODY)).unwrap();
+    std::fs::set_permissions(&own, std::fs::Permissions::from_mode(0o700)).unwrap();
+    let estop = ["estop", "--bus", bus_name, "--timeout", "1"];
+    let o = as_nobody(
+        &apf,
+        &estop,
+        &[(shm_types::place::RUNTIME_DIR_ENV, place.runtime.as_path())],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("belongs to uid 0"),
+        "apf as nobody used root's runtime folder: {} {err}",
+        o.status
+    );
+    let o = as_nobody(
+        &apf,
+        &estop,
+        &[(shm_types::place::RUNTIME_DIR_ENV, own.as_path())],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("no control status"),
+        "apf estop as nobody on their own bus '{bus_name}': {} {err}",
+        o.status
     );
 }
 
