@@ -621,6 +621,9 @@ pub struct ControlStatus {
     /// stamped with another layout version, or repeating or going back on their publisher's
     /// sequence number (`shm_types::trust`, `Subscriber::recv`).
     pub foreign_samples: u64,
+    /// Times the actuator link (the lower board's serial device) was reopened after it
+    /// dropped. Driving resumes only through an operator's enable.
+    pub link_reopens: u64,
 }
 message!(ControlStatus, "control_status");
 
@@ -674,7 +677,7 @@ impl StateReason {
             .unwrap_or(StateReason::None)
     }
 }
-assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 24 + 8);
+assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 24 + 16);
 
 // --- Latency ---------------------------------------------------------------------------------
 

@@ -8,6 +8,14 @@
 //!
 //! Never blocks the loop: the serial port is opened with a zero read timeout and
 //! [`LowerBoardHost::poll_feedback`] only takes what has arrived.
+//!
+//! A link that drops (the USB cable pulled, the board reset: a write fails as disconnected)
+//! is reopened off the real-time thread: the tick hands the dead port to a reopen thread and
+//! carries on without one (every send fails and is counted, so control damps on
+//! `actuator_link`); the thread retries the device with backoff (50 ms doubling to 1 s),
+//! checks the board answers, and hands the new port back, which the tick takes on its next
+//! send. Driving resumes only through an operator's enable (the `actuator_link` damping is
+//! latched).
 
 use crate::service::{ActuatorError, Actuators};
 use anyhow::Context;
@@ -15,8 +23,18 @@ use devices::joint_bus::{FeedbackReading, JointBus, LowerBoardHost};
 use devices::lower_board::{self, JointMode};
 use devices::serial::{NoWaitTty, TTYPort, open_serial};
 use shm_types::*;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
 use std::time::{Duration, Instant};
+
+type Host = LowerBoardHost<NoWaitTty<TTYPort>>;
+
+/// First wait between reopen attempts; it doubles up to [`REOPEN_BACKOFF_MAX`].
+pub const REOPEN_BACKOFF_MIN: Duration = Duration::from_millis(50);
+/// Longest wait between reopen attempts.
+pub const REOPEN_BACKOFF_MAX: Duration = Duration::from_secs(1);
 
 /// Converts a bus command to the lower board's frame. Unknown modes are `Disabled`.
 pub fn to_board_frame(cmd: &JointCommand) -> lower_board::JointCommandFrame {
@@ -79,23 +97,143 @@ pub fn from_feedback(r: &FeedbackReading, crc_errors: u64, framing_errors: u64) 
 
 /// Actuators behind the lower board.
 pub struct BoardActuators {
-    host: LowerBoardHost<NoWaitTty<TTYPort>>,
+    /// `None` while the link is down (the reopen thread has the dead port or is looking for
+    /// the device).
+    host: Option<Host>,
     joint_state: Publisher<JointState>,
     commands: Publisher<JointCommand>,
     write_errors: u64,
+    reopens: u64,
+    /// Link counters of the ports before the current one (each port counts from zero).
+    crc_before: u64,
+    framing_before: u64,
+    reopen: Reopener,
 }
 
 impl core::fmt::Debug for BoardActuators {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.debug_struct("BoardActuators")
             .field("write_errors", &self.write_errors)
+            .field("reopens", &self.reopens)
             .finish_non_exhaustive()
+    }
+}
+
+/// Opens the board at `path` once: the serial port, non-blocking, and the info handshake.
+fn open_host(path: &Path) -> anyhow::Result<Host> {
+    let name = path.to_string_lossy();
+    // Neither reads nor writes may wait for the kernel's normal-priority tty worker, which
+    // held this FIFO loop for milliseconds (devices::serial::NoWaitTty).
+    let port = NoWaitTty::new(open_serial(&name, 921_600, Duration::ZERO)?)
+        .with_context(|| format!("lower board {}: non-blocking mode", path.display()))?;
+    let mut host = LowerBoardHost::new(port, Duration::from_millis(500));
+    let info = host
+        .request_info()
+        .with_context(|| format!("lower board {} does not answer", path.display()))?;
+    tracing::info!(
+        "lower board {}: protocol {}, firmware {}.{}.{}, {} joints, command timeout {} ms",
+        path.display(),
+        info.protocol_version,
+        info.firmware_version[0],
+        info.firmware_version[1],
+        info.firmware_version[2],
+        info.joint_count,
+        info.command_timeout_ms
+    );
+    Ok(host)
+}
+
+/// The reopen thread and its two one-slot hand-offs (wait-free on the tick's side:
+/// `try_send` / `try_recv` on a bounded channel with nobody blocked on the other end).
+struct Reopener {
+    dead: SyncSender<Host>,
+    fresh: Receiver<Host>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Reopener {
+    fn start(path: PathBuf) -> anyhow::Result<Reopener> {
+        let (dead, dead_rx) = sync_channel::<Host>(1);
+        let (fresh_tx, fresh) = sync_channel::<Host>(1);
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("board-reopen".into())
+            .spawn(move || reopen_loop(&path, &dead_rx, &fresh_tx, &flag))
+            .context("starting the board reopen thread")?;
+        Ok(Reopener {
+            dead,
+            fresh,
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for Reopener {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Waits for a dead port, drops it (the close and the free happen here, not on the tick), and
+/// looks for the device until it answers again.
+fn reopen_loop(path: &Path, dead: &Receiver<Host>, fresh: &SyncSender<Host>, stop: &AtomicBool) {
+    while !stop.load(Ordering::Relaxed) {
+        match dead.recv_timeout(Duration::from_millis(100)) {
+            Ok(port) => drop(port),
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => return,
+        }
+        tracing::warn!(
+            "lower board {}: link lost; damping, reopening with backoff",
+            path.display()
+        );
+        let started = Instant::now();
+        let mut wait = REOPEN_BACKOFF_MIN;
+        let mut attempts = 0u64;
+        let mut last_error = String::new();
+        while !stop.load(Ordering::Relaxed) {
+            attempts += 1;
+            let result = if path.exists() {
+                open_host(path)
+            } else {
+                Err(anyhow::anyhow!("{} does not exist", path.display()))
+            };
+            match result {
+                Ok(host) => {
+                    tracing::info!(
+                        "lower board {}: reopened after {attempts} attempt(s), {:.2} s; driving \
+                         again needs an operator's enable",
+                        path.display(),
+                        started.elapsed().as_secs_f64()
+                    );
+                    // The slot is empty: the tick took the previous port before it could lose it.
+                    let _ = fresh.try_send(host);
+                    break;
+                }
+                Err(e) => {
+                    let e = format!("{e:#}");
+                    if e != last_error {
+                        tracing::info!("lower board reopen attempt {attempts}: {e}");
+                        last_error = e;
+                    }
+                    std::thread::sleep(wait);
+                    wait = (wait * 2).min(REOPEN_BACKOFF_MAX);
+                }
+            }
+        }
     }
 }
 
 impl BoardActuators {
     /// Opens the board at `path`, waiting up to `wait` for the device to appear (a simulator
-    /// or a USB device that is still enumerating), and checks its protocol version.
+    /// or a USB device that is still enumerating), and checks its protocol version; starts the
+    /// thread that reopens it if the link drops later.
     pub fn open(bus: &Bus, path: &Path, wait: Duration) -> anyhow::Result<BoardActuators> {
         let started = Instant::now();
         while !path.exists() {
@@ -107,31 +245,39 @@ impl BoardActuators {
             );
             std::thread::sleep(Duration::from_millis(20));
         }
-        let name = path.to_string_lossy();
-        // Neither reads nor writes may wait for the kernel's normal-priority tty worker, which
-        // held this FIFO loop for milliseconds (devices::serial::NoWaitTty).
-        let port = NoWaitTty::new(open_serial(&name, 921_600, Duration::ZERO)?)
-            .with_context(|| format!("lower board {}: non-blocking mode", path.display()))?;
-        let mut host = LowerBoardHost::new(port, Duration::from_millis(500));
-        let info = host
-            .request_info()
-            .with_context(|| format!("lower board {} does not answer", path.display()))?;
-        tracing::info!(
-            "lower board {}: protocol {}, firmware {}.{}.{}, {} joints, command timeout {} ms",
-            path.display(),
-            info.protocol_version,
-            info.firmware_version[0],
-            info.firmware_version[1],
-            info.firmware_version[2],
-            info.joint_count,
-            info.command_timeout_ms
-        );
+        let host = open_host(path)?;
         Ok(BoardActuators {
-            host,
+            host: Some(host),
             joint_state: bus.joint_state()?.publisher(PublisherId::CONTROL)?,
             commands: bus.joint_command()?.publisher(PublisherId::CONTROL)?,
             write_errors: 0,
+            reopens: 0,
+            crc_before: 0,
+            framing_before: 0,
+            reopen: Reopener::start(path.to_path_buf())?,
         })
+    }
+
+    /// Takes a reopened port if the reopen thread has one. Whether a port is there.
+    fn take_reopened(&mut self) -> bool {
+        if self.host.is_none()
+            && let Ok(host) = self.reopen.fresh.try_recv()
+        {
+            self.host = Some(host);
+            self.reopens += 1;
+        }
+        self.host.is_some()
+    }
+
+    /// Gives the dead port to the reopen thread.
+    fn lose_link(&mut self) {
+        if let Some(host) = self.host.take() {
+            let s = host.link_stats();
+            self.crc_before += s.crc_errors;
+            self.framing_before += s.framing_errors;
+            // Empty slot: a port is only handed over after the previous one came back.
+            let _ = self.reopen.dead.try_send(host);
+        }
     }
 }
 
@@ -141,10 +287,19 @@ impl Actuators for BoardActuators {
         self.commands.connect()
     }
     fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError> {
-        let frame = to_board_frame(cmd);
-        if let Err(e) = self.host.send_command(&frame) {
+        if !self.take_reopened() {
             self.write_errors += 1;
-            return Err(ActuatorError::Link(devices::DeviceError::kind(&e)));
+            return Err(ActuatorError::Link(devices::ErrorKind::Disconnected));
+        }
+        let frame = to_board_frame(cmd);
+        let host = self.host.as_mut().expect("checked above");
+        if let Err(e) = host.send_command(&frame) {
+            self.write_errors += 1;
+            let kind = devices::DeviceError::kind(&e);
+            if kind == devices::ErrorKind::Disconnected {
+                self.lose_link();
+            }
+            return Err(ActuatorError::Link(kind));
         }
         let written = monotonic_ns();
         // Telemetry only: the motors already have the command.
@@ -158,25 +313,36 @@ impl Actuators for BoardActuators {
         // kernel passed a frame on (the reads never wait for it: NoWaitTty).
         let mut newest: Option<JointState> = None;
         let publisher = &mut self.joint_state;
+        let host = self.host.as_mut()?;
         let (crc, framing) = {
-            let s = self.host.link_stats();
-            (s.crc_errors, s.framing_errors)
+            let s = host.link_stats();
+            (
+                self.crc_before + s.crc_errors,
+                self.framing_before + s.framing_errors,
+            )
         };
-        self.host
-            .poll_feedback_each(|reading| {
-                let js = from_feedback(reading, crc, framing);
-                newest = Some(match publisher.publish(js, reading.host_time_ns) {
-                    Ok(header) => JointState { header, ..js },
-                    Err(_) => {
-                        let mut js = js;
-                        js.header.sample_time_ns = reading.host_time_ns;
-                        js
-                    }
-                });
-            })
-            .ok()
-            .flatten()?;
+        let polled = host.poll_feedback_each(|reading| {
+            let js = from_feedback(reading, crc, framing);
+            newest = Some(match publisher.publish(js, reading.host_time_ns) {
+                Ok(header) => JointState { header, ..js },
+                Err(_) => {
+                    let mut js = js;
+                    js.header.sample_time_ns = reading.host_time_ns;
+                    js
+                }
+            });
+        });
+        if let Err(e) = &polled
+            && devices::DeviceError::kind(e) == devices::ErrorKind::Disconnected
+        {
+            self.lose_link();
+        }
+        polled.ok().flatten()?;
         newest
+    }
+
+    fn link_reopens(&self) -> u64 {
+        self.reopens
     }
 }
 

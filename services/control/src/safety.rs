@@ -366,6 +366,16 @@ impl SafetyMachine {
             self.enter(SafetyState::Damping, StateReason::EStopCommand, now);
         }
 
+        // A damping entered on a stale input (the joint state goes stale first when the board
+        // link drops) becomes a lost link once the writes keep failing: no automatic
+        // recovery may stand the robot up when the link comes back; an operator must.
+        if faults & fault_flags::ACTUATOR_LINK != 0
+            && self.state == SafetyState::Damping
+            && Self::recoverable(self.reason)
+        {
+            self.enter(SafetyState::Damping, StateReason::ActuatorLink, now);
+        }
+
         let mut new_action = None;
         let demand = match self.state {
             SafetyState::Passive => {
@@ -1033,6 +1043,34 @@ mod tests {
             i.enable_command = true;
         });
         assert_eq!(s.m.state(), SafetyState::Passive);
+    }
+
+    #[test]
+    fn a_stale_joint_state_damping_becomes_a_lost_link_when_writes_keep_failing() {
+        let mut s = recovering();
+        s.run(1000, true, |_| {});
+        // The board goes: no feedback first (a recoverable damping), then the writes fail.
+        s.run(30, true, |i| i.joint_state = None);
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::Damping, StateReason::StaleJointState)
+        );
+        s.run(20, true, |i| {
+            i.joint_state = None;
+            i.send_failures_in_row = 10;
+        });
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::Damping, StateReason::ActuatorLink)
+        );
+        // The link is back and every input fresh: it stays damping until an operator enables.
+        s.run(5000, true, |_| {});
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::Damping, StateReason::ActuatorLink)
+        );
+        s.run(2, true, |i| i.enable_command = true);
+        assert_eq!(s.m.state(), SafetyState::StandUp);
     }
 
     #[test]

@@ -126,6 +126,10 @@ pub trait Actuators {
     }
     /// Believes only samples from `peers` on the bus topics it reads (`shm_types::trust`).
     fn trust(&mut self, _peers: Option<Arc<Peers>>) {}
+    /// Times the link was reopened after it dropped.
+    fn link_reopens(&self) -> u64 {
+        0
+    }
     /// Bus samples it dropped (foreign or of another layout).
     fn rejected(&self) -> u64 {
         0
@@ -670,6 +674,7 @@ pub fn run<A: Actuators>(
         status.stale_actions = c.stale_actions + c.too_old_actions;
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = swaps;
+        status.link_reopens = actuators.link_reopens();
         status.foreign_samples = imu.rejected().total()
             + joystick.rejected().total()
             + actions.rejected().total()

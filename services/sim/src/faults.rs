@@ -87,6 +87,12 @@ pub struct FaultParams {
     /// A motor that stops answering.
     #[serde(default)]
     pub dead_motor: Option<DeadMotor>,
+    /// The lower board's USB link unplugged from `from_s` until `until_s`: its pty closes
+    /// (the host's reads and writes fail), the `board` symlink goes, and on the replug a new
+    /// pty appears under the same symlink. The board itself runs on (its command timeout
+    /// damps the motors).
+    #[serde(default)]
+    pub board_unplug: Option<Dropout>,
     /// Seed of the fault generator.
     #[serde(default)]
     pub seed: u64,
@@ -107,6 +113,14 @@ impl FaultParams {
             }
             if d.until_s.is_some_and(|u| !(u.is_finite() && u > d.from_s)) {
                 return Err(("imu_dropout.until_s".into(), "must be finite and > from_s"));
+            }
+        }
+        if let Some(d) = self.board_unplug {
+            if !(d.from_s.is_finite() && d.from_s >= 0.0) {
+                return Err(("board_unplug.from_s".into(), "must be finite and >= 0"));
+            }
+            if d.until_s.is_some_and(|u| !(u.is_finite() && u > d.from_s)) {
+                return Err(("board_unplug.until_s".into(), "must be finite and > from_s"));
             }
         }
         if let Some(m) = self.dead_motor {

@@ -69,6 +69,10 @@ pub struct Args {
     /// Board link: added latency, ms.
     #[arg(long)]
     pub board_latency_ms: Option<f64>,
+    /// The board's USB link unplugged: `FROM` or `FROM:UNTIL`, seconds (its pty closes; a new
+    /// one appears under the `board` symlink at UNTIL).
+    #[arg(long, value_parser = parse_dropout)]
+    pub board_unplug: Option<Dropout>,
     /// A motor stops answering: `JOINT@SECONDS`, e.g. `2@1.5`.
     #[arg(long, value_parser = parse_dead_motor)]
     pub dead_motor: Option<DeadMotor>,
@@ -129,6 +133,9 @@ impl Args {
         }
         if self.dead_motor.is_some() {
             f.dead_motor = self.dead_motor;
+        }
+        if self.board_unplug.is_some() {
+            f.board_unplug = self.board_unplug;
         }
         if let Some(s) = self.fault_seed {
             f.seed = s;
@@ -212,6 +219,59 @@ impl Drop for DevDir {
     }
 }
 
+/// The board's unplug fault (`[faults.board_unplug]`): closes its pty at `from_s` and, at
+/// `until_s`, points the `--dev-dir` `board` symlink at a new one, as a USB serial device that
+/// is pulled and plugged back appears under the same udev name.
+#[derive(Debug)]
+struct BoardPlug {
+    unplug: Option<Dropout>,
+    link: Option<PathBuf>,
+    unplugged: bool,
+    unplugs: u64,
+}
+
+impl BoardPlug {
+    fn new(unplug: Option<Dropout>, dev_dir: Option<&Path>) -> BoardPlug {
+        BoardPlug {
+            unplug,
+            link: dev_dir.map(|d| d.join("board")),
+            unplugged: false,
+            unplugs: 0,
+        }
+    }
+
+    /// Whether the board is plugged in at `t_s`; unplugs and replugs `link` as the fault says.
+    /// Runs off the hot path only on the two edges (a pty open and a symlink change).
+    fn plugged(&mut self, t_s: f64, link: &mut Link) -> bool {
+        let out = self.unplug.is_some_and(|d| d.active(t_s));
+        if out && !self.unplugged {
+            self.unplugged = true;
+            self.unplugs += 1;
+            match PtyDevice::open() {
+                Ok(pty) => link.replace_pty(pty),
+                Err(e) => tracing::error!("board unplug: cannot create the next pty: {e}"),
+            }
+            if let Some(l) = &self.link {
+                let _ = std::fs::remove_file(l);
+            }
+            tracing::info!("board unplugged at {t_s:.3} s (fault injection)");
+        } else if !out && self.unplugged {
+            self.unplugged = false;
+            if let Some(l) = &self.link {
+                let _ = std::fs::remove_file(l);
+                if let Err(e) = std::os::unix::fs::symlink(link.pty.path(), l) {
+                    tracing::error!("board replug: cannot link {}: {e}", l.display());
+                }
+            }
+            tracing::info!(
+                "board plugged back at {t_s:.3} s as {} (fault injection)",
+                link.pty.path()
+            );
+        }
+        !self.unplugged
+    }
+}
+
 /// One outgoing link: faults, latency, pty. Public for the other simulator backends.
 #[derive(Debug)]
 pub struct Link {
@@ -250,6 +310,13 @@ impl Link {
             self.delay
                 .push(now_ns + self.latency_ns, &self.scratch[..n]);
         }
+    }
+
+    /// Replaces the pty (an unplugged device: the old one closes, so its host side reads and
+    /// writes fail) and forgets the frames still delayed for the old one.
+    pub fn replace_pty(&mut self, pty: PtyDevice) {
+        self.pty = pty;
+        self.delay = DelayQueue::new(if self.latency_ns > 0 { 1024 } else { 1 });
     }
 
     /// Moves due frames to the pty and writes without blocking.
@@ -397,20 +464,24 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut sim_ticks = 0u64;
     let mut rx = [0u8; 512];
     let limit_ticks = args.duration.map(|d| (d * 1000.0).round() as u64);
+    let mut plug = BoardPlug::new(faults.board_unplug, args.dev_dir.as_deref());
 
     while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
         let tick = lp.wait_next();
         let now_ns = tick.woke_ns;
         let t_s = robot.time_s();
-        // Host → board.
-        loop {
-            match board_link.pty.read(&mut rx) {
-                Ok(0) => break,
-                Ok(n) => board.receive(&rx[..n], now_ns, t_s),
-                // A broken master fd is not recoverable; stop cleanly.
-                Err(_) => {
-                    stop.store(true, Ordering::Relaxed);
-                    break;
+        let plugged = plug.plugged(t_s, board_link);
+        // Host → board (nothing while unplugged).
+        if plugged {
+            loop {
+                match board_link.pty.read(&mut rx) {
+                    Ok(0) => break,
+                    Ok(n) => board.receive(&rx[..n], now_ns, t_s),
+                    // A broken master fd is not recoverable; stop cleanly.
+                    Err(_) => {
+                        stop.store(true, Ordering::Relaxed);
+                        break;
+                    }
                 }
             }
         }
@@ -421,7 +492,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
         sim_ticks += ms;
         let t_s = robot.time_s();
         let state = robot.state();
-        board.emit(&state, now_ns, t_s, |f| board_link.send(f, now_ns));
+        board.emit(&state, now_ns, t_s, |f| {
+            if plugged {
+                board_link.send(f, now_ns)
+            }
+        });
 
         while next_imu_ns <= now_ns {
             let device_ms = ((next_imu_ns - start_ns) / 1_000_000) as u32;
@@ -439,7 +514,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
             pad_script.pump(p, &config.joystick, t_s);
         }
         imu_link.flush(now_ns);
-        board_link.flush(now_ns);
+        if plugged {
+            board_link.flush(now_ns);
+        }
     }
     // Teardown at normal priority (rt::thread::leave_real_time).
     let _ = rt::thread::leave_real_time();
@@ -462,6 +539,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
     );
     imu_link.report("imu link");
     board_link.report("board link");
+    if plug.unplugs > 0 {
+        tracing::info!("board unplugged {} time(s)", plug.unplugs);
+    }
     Ok(())
 }
 

@@ -89,6 +89,8 @@ pub struct SafetyView {
     pub send_failures: u64,
     /// Samples control dropped as sent by a process outside the set (or another layout).
     pub foreign_samples: u64,
+    /// Times control reopened the actuator link after it dropped.
+    pub link_reopens: u64,
 }
 
 /// Everything one screen shows (and `--once --json` prints).
@@ -317,6 +319,7 @@ impl Watcher {
                 rejected_commands: s.rejected_commands,
                 send_failures: s.send_failures,
                 foreign_samples: s.foreign_samples,
+                link_reopens: s.link_reopens,
             }),
             processes: self.rows.clone(),
             contention: self.contention,
@@ -427,6 +430,12 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
             head_spans.push(Span::styled(
                 format!("  failed writes {}", v.send_failures),
                 Style::default().fg(Color::Red),
+            ));
+        }
+        if v.link_reopens > 0 {
+            head_spans.push(Span::styled(
+                format!("  link reopened {}", v.link_reopens),
+                Style::default().fg(Color::Yellow),
             ));
         }
         if v.foreign_samples > 0 {

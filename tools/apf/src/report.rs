@@ -60,6 +60,9 @@ pub struct Counters {
     /// Bus samples control dropped: sent by a process outside the set, or of another layout.
     #[serde(default)]
     pub foreign_samples: u64,
+    /// Times control reopened the actuator link after it dropped.
+    #[serde(default)]
+    pub link_reopens: u64,
     /// The logger's failed file creations and writes (a full disk, an I/O error): an alarm.
     #[serde(default)]
     pub log_errors: u64,
@@ -323,6 +326,7 @@ impl Collector {
                 estop_latched: st.estop_latched != 0,
                 send_failures: st.send_failures,
                 foreign_samples: st.foreign_samples,
+                link_reopens: st.link_reopens,
                 log_errors: self.log_errors,
                 log_failing: self.log_failing,
             },
@@ -403,8 +407,11 @@ pub fn table(r: &Report) -> String {
         c.crc_errors,
         c.policy_swaps
     ));
-    if c.send_failures > 0 {
-        out.push_str(&format!("command writes failed {}\n", c.send_failures));
+    if c.send_failures > 0 || c.link_reopens > 0 {
+        out.push_str(&format!(
+            "command writes failed {}  actuator link reopened {} time(s)\n",
+            c.send_failures, c.link_reopens
+        ));
     }
     if c.foreign_samples > 0 {
         out.push_str(&format!(

@@ -496,6 +496,69 @@ fn hog(cpu: usize, priority: i32, bursts: u64, each: Duration) -> Result<u64, St
 /// `kill -9` control in a set whose manifest restarts it and asks for `--auto-enable`: the
 /// restarted control comes up passive and stays there. No stand-up without an operator.
 #[test]
+fn an_unplugged_board_damps_is_reopened_and_drives_again_only_after_an_enable() {
+    use shm_types::{SafetyState, StateReason};
+    let bus = unique_bus("unplug");
+    let apf_enable = |bus: &str| {
+        Command::new(APF)
+            .args(["enable", "--bus", bus, "--timeout", "10"])
+            .output()
+            .unwrap()
+    };
+    let run = up("unplug", Some(&["--board-unplug", "10:11"]), 25.0, |_| {
+        // The board's pty closes at 10 s of simulated time: damping, for a lost link.
+        wait_for_status(&bus, "a damping for the lost board link", |s| {
+            s.state() == SafetyState::Damping && s.reason() == StateReason::ActuatorLink
+        });
+        // It is plugged back at 11 s: control reopens it, and stays damping (a simulator
+        // manifest auto-enables only from passive, never out of a fault).
+        wait_for_status(&bus, "the board link reopened", |s| s.link_reopens >= 1);
+        let b = shm_types::Bus::new(&bus, "test-unplug").unwrap();
+        let status = b.control_status().unwrap().subscriber(64).unwrap();
+        let watch = Instant::now();
+        let mut seen = 0u64;
+        while watch.elapsed() < Duration::from_millis(1500) {
+            while let Ok(Some(s)) = status.recv() {
+                seen += 1;
+                assert_eq!(
+                    (s.state(), s.reason()),
+                    (SafetyState::Damping, StateReason::ActuatorLink),
+                    "control left the lost-link damping without an operator"
+                );
+                assert!(s.send_failures > 0, "the failed writes were not counted");
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(seen > 0, "no control status while watching");
+        let o = apf_enable(&bus);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        wait_for_status(&bus, "driving again after the enable", |s| {
+            matches!(s.state(), SafetyState::StandUp | SafetyState::Policy)
+        });
+    });
+    let r = &run.report;
+    assert_eq!(r["counters"]["link_reopens"], 1, "{}", r["counters"]);
+    assert!(r["counters"]["send_failures"].as_u64().unwrap() > 0);
+    for p in r["processes"].as_array().unwrap() {
+        assert_eq!(p["restarts"], 0, "{p}");
+    }
+    // In the report: the lost link, then the operator's stand-up.
+    let seq = states(r);
+    let lost = seq
+        .iter()
+        .position(|(_, s, why)| s == "damping" && why == "actuator_link")
+        .unwrap_or_else(|| panic!("{seq:?}"));
+    assert_eq!(
+        seq.get(lost + 1)
+            .map(|(_, s, why)| (s.as_str(), why.as_str())),
+        Some(("stand_up", "operator")),
+        "{seq:?}"
+    );
+    let log = std::fs::read_to_string(run.run_dir.join("logs/control.log")).unwrap();
+    assert!(log.contains("reopened after"), "{log}");
+}
+
+#[test]
 fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
