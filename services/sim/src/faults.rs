@@ -93,6 +93,9 @@ pub struct FaultParams {
     /// damps the motors).
     #[serde(default)]
     pub board_unplug: Option<Dropout>,
+    /// The joystick's USB receiver unplugged from `from_s` until `until_s`, like the board.
+    #[serde(default)]
+    pub joystick_unplug: Option<Dropout>,
     /// Seed of the fault generator.
     #[serde(default)]
     pub seed: u64,
@@ -115,12 +118,17 @@ impl FaultParams {
                 return Err(("imu_dropout.until_s".into(), "must be finite and > from_s"));
             }
         }
-        if let Some(d) = self.board_unplug {
-            if !(d.from_s.is_finite() && d.from_s >= 0.0) {
-                return Err(("board_unplug.from_s".into(), "must be finite and >= 0"));
-            }
-            if d.until_s.is_some_and(|u| !(u.is_finite() && u > d.from_s)) {
-                return Err(("board_unplug.until_s".into(), "must be finite and > from_s"));
+        for (name, d) in [
+            ("board_unplug", self.board_unplug),
+            ("joystick_unplug", self.joystick_unplug),
+        ] {
+            if let Some(d) = d {
+                if !(d.from_s.is_finite() && d.from_s >= 0.0) {
+                    return Err((format!("{name}.from_s"), "must be finite and >= 0"));
+                }
+                if d.until_s.is_some_and(|u| !(u.is_finite() && u > d.from_s)) {
+                    return Err((format!("{name}.until_s"), "must be finite and > from_s"));
+                }
             }
         }
         if let Some(m) = self.dead_motor {

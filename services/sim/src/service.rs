@@ -73,6 +73,9 @@ pub struct Args {
     /// one appears under the `board` symlink at UNTIL).
     #[arg(long, value_parser = parse_dropout)]
     pub board_unplug: Option<Dropout>,
+    /// The joystick unplugged: `FROM` or `FROM:UNTIL`, seconds (like `--board-unplug`).
+    #[arg(long, value_parser = parse_dropout)]
+    pub joystick_unplug: Option<Dropout>,
     /// A motor stops answering: `JOINT@SECONDS`, e.g. `2@1.5`.
     #[arg(long, value_parser = parse_dead_motor)]
     pub dead_motor: Option<DeadMotor>,
@@ -136,6 +139,9 @@ impl Args {
         }
         if self.board_unplug.is_some() {
             f.board_unplug = self.board_unplug;
+        }
+        if self.joystick_unplug.is_some() {
+            f.joystick_unplug = self.joystick_unplug;
         }
         if let Some(s) = self.fault_seed {
             f.seed = s;
@@ -219,53 +225,80 @@ impl Drop for DevDir {
     }
 }
 
-/// The board's unplug fault (`[faults.board_unplug]`): closes its pty at `from_s` and, at
-/// `until_s`, points the `--dev-dir` `board` symlink at a new one, as a USB serial device that
-/// is pulled and plugged back appears under the same udev name.
+/// A device's unplug fault (`[faults.board_unplug]`, `[faults.joystick_unplug]`): closes its
+/// pty at `from_s` and, at `until_s`, points the `--dev-dir` symlink at a new one, as a USB
+/// device that is pulled and plugged back appears under the same udev name.
 #[derive(Debug)]
-struct BoardPlug {
+struct DevicePlug {
+    name: &'static str,
     unplug: Option<Dropout>,
     link: Option<PathBuf>,
     unplugged: bool,
     unplugs: u64,
 }
 
-impl BoardPlug {
-    fn new(unplug: Option<Dropout>, dev_dir: Option<&Path>) -> BoardPlug {
-        BoardPlug {
+/// What a [`DevicePlug`] swaps: a bare pty, or a link's (which also forgets delayed frames).
+trait HasPty {
+    fn pty(&self) -> &PtyDevice;
+    fn replace(&mut self, pty: PtyDevice);
+}
+
+impl HasPty for PtyDevice {
+    fn pty(&self) -> &PtyDevice {
+        self
+    }
+    fn replace(&mut self, pty: PtyDevice) {
+        *self = pty;
+    }
+}
+
+impl HasPty for Link {
+    fn pty(&self) -> &PtyDevice {
+        &self.pty
+    }
+    fn replace(&mut self, pty: PtyDevice) {
+        self.replace_pty(pty);
+    }
+}
+
+impl DevicePlug {
+    fn new(name: &'static str, unplug: Option<Dropout>, dev_dir: Option<&Path>) -> DevicePlug {
+        DevicePlug {
+            name,
             unplug,
-            link: dev_dir.map(|d| d.join("board")),
+            link: dev_dir.map(|d| d.join(name)),
             unplugged: false,
             unplugs: 0,
         }
     }
 
-    /// Whether the board is plugged in at `t_s`; unplugs and replugs `link` as the fault says.
-    /// Runs off the hot path only on the two edges (a pty open and a symlink change).
-    fn plugged(&mut self, t_s: f64, link: &mut Link) -> bool {
+    /// Whether the device is plugged in at `t_s`; unplugs and replugs `dev` as the fault says.
+    /// Work (a pty open, a symlink change) happens only on the two edges.
+    fn plugged(&mut self, t_s: f64, dev: &mut impl HasPty) -> bool {
         let out = self.unplug.is_some_and(|d| d.active(t_s));
         if out && !self.unplugged {
             self.unplugged = true;
             self.unplugs += 1;
             match PtyDevice::open() {
-                Ok(pty) => link.replace_pty(pty),
-                Err(e) => tracing::error!("board unplug: cannot create the next pty: {e}"),
+                Ok(pty) => dev.replace(pty),
+                Err(e) => tracing::error!("{} unplug: cannot create the next pty: {e}", self.name),
             }
             if let Some(l) = &self.link {
                 let _ = std::fs::remove_file(l);
             }
-            tracing::info!("board unplugged at {t_s:.3} s (fault injection)");
+            tracing::info!("{} unplugged at {t_s:.3} s (fault injection)", self.name);
         } else if !out && self.unplugged {
             self.unplugged = false;
             if let Some(l) = &self.link {
                 let _ = std::fs::remove_file(l);
-                if let Err(e) = std::os::unix::fs::symlink(link.pty.path(), l) {
-                    tracing::error!("board replug: cannot link {}: {e}", l.display());
+                if let Err(e) = std::os::unix::fs::symlink(dev.pty().path(), l) {
+                    tracing::error!("{} replug: cannot link {}: {e}", self.name, l.display());
                 }
             }
             tracing::info!(
-                "board plugged back at {t_s:.3} s as {} (fault injection)",
-                link.pty.path()
+                "{} plugged back at {t_s:.3} s as {} (fault injection)",
+                self.name,
+                dev.pty().path()
             );
         }
         !self.unplugged
@@ -464,7 +497,8 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut sim_ticks = 0u64;
     let mut rx = [0u8; 512];
     let limit_ticks = args.duration.map(|d| (d * 1000.0).round() as u64);
-    let mut plug = BoardPlug::new(faults.board_unplug, args.dev_dir.as_deref());
+    let mut plug = DevicePlug::new("board", faults.board_unplug, args.dev_dir.as_deref());
+    let mut pad_plug = DevicePlug::new("joystick", faults.joystick_unplug, args.dev_dir.as_deref());
 
     while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
         let tick = lp.wait_next();
@@ -510,7 +544,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
             next_imu_ns += imu_period_ns;
         }
 
-        if let Some(p) = pad.as_mut() {
+        if let Some(p) = pad.as_mut()
+            && pad_plug.plugged(t_s, p)
+        {
             pad_script.pump(p, &config.joystick, t_s);
         }
         imu_link.flush(now_ns);
@@ -539,8 +575,10 @@ fn run(args: &Args) -> anyhow::Result<()> {
     );
     imu_link.report("imu link");
     board_link.report("board link");
-    if plug.unplugs > 0 {
-        tracing::info!("board unplugged {} time(s)", plug.unplugs);
+    for p in [&plug, &pad_plug] {
+        if p.unplugs > 0 {
+            tracing::info!("{} unplugged {} time(s)", p.name, p.unplugs);
+        }
     }
     Ok(())
 }

@@ -559,6 +559,84 @@ fn an_unplugged_board_damps_is_reopened_and_drives_again_only_after_an_enable() 
 }
 
 #[test]
+fn a_joystick_that_enabled_the_robot_and_is_unplugged_damps_it_after_its_timeout() {
+    use shm_types::{SafetyState, StateReason, enable_sources};
+    let dir = tempfile::tempdir().unwrap();
+    // The sim plays a joystick whose enable button (0 on the default mapping) is pressed at
+    // 3 s, and pulls its receiver at 9 s for good.
+    let sim = include_str!("../../../services/sim/sim.toml");
+    let (head, tail) = sim
+        .split_once("enabled = false\n")
+        .expect("the sim config's joystick block moved");
+    let marker = "# Fault injection (all off).";
+    assert!(tail.contains(marker), "the sim config's faults block moved");
+    let events = "[[joystick.events]]\nt_s = 3.0\nkind = \"button\"\nnumber = 0\nvalue = 1\n\n\
+                  [[joystick.events]]\nt_s = 3.2\nkind = \"button\"\nnumber = 0\nvalue = 0\n\n";
+    let sim_cfg = dir.path().join("sim-joystick.toml");
+    std::fs::write(
+        &sim_cfg,
+        format!(
+            "{head}enabled = true\n{}",
+            tail.replacen(marker, &format!("{events}{marker}"), 1)
+        ),
+    )
+    .unwrap();
+    // The set: the joystick read by sensing, no auto-enable.
+    let text = include_str!("../manifests/sim.toml");
+    let edits = [
+        (
+            r#"args = ["--dev-dir", "{run_dir}/dev"]"#.to_string(),
+            format!(
+                r#"args = ["--dev-dir", "{{run_dir}}/dev", "--config", {:?}, "--joystick-unplug", "9"]"#,
+                sim_cfg.display().to_string()
+            ),
+        ),
+        (
+            r#"args = ["--imu", "{run_dir}/dev/imu"]"#.to_string(),
+            r#"args = ["--imu", "{run_dir}/dev/imu", "--joystick", "{run_dir}/dev/joystick"]"#
+                .to_string(),
+        ),
+        (r#""--auto-enable", "#.to_string(), String::new()),
+    ];
+    let mut text = text.to_string();
+    for (from, to) in &edits {
+        assert!(text.contains(from.as_str()), "the manifest moved: {from}");
+        text = text.replace(from.as_str(), to);
+    }
+    let manifest = dir.path().join("manifest.toml");
+    std::fs::write(&manifest, text).unwrap();
+    let bus = unique_bus("joystick");
+    let run = up_manifest(dir, "joystick", Some(manifest), 16.0, |_| {
+        wait_for_status(&bus, "a stand-up enabled by the joystick", |s| {
+            s.state() != SafetyState::Passive && s.enable_source == enable_sources::JOYSTICK
+        });
+        wait_for_status(&bus, "a damping for the lost joystick", |s| {
+            s.state() == SafetyState::Damping && s.reason() == StateReason::JoystickLost
+        });
+    });
+    let seq = states(&run.report);
+    let stood = seq
+        .iter()
+        .position(|(_, s, _)| s == "stand_up")
+        .unwrap_or_else(|| panic!("never stood up: {seq:?}"));
+    assert_eq!(seq[stood].2, "operator", "{seq:?}");
+    let lost = seq
+        .iter()
+        .position(|(_, s, why)| s == "damping" && why == "joystick_lost")
+        .unwrap_or_else(|| panic!("{seq:?}"));
+    // Nothing stood it up again: only the orderly stop's damping may follow.
+    assert!(
+        seq[lost + 1..].iter().all(|(_, s, _)| s == "damping"),
+        "{seq:?}"
+    );
+    let log = std::fs::read_to_string(run.run_dir.join("logs/control.log")).unwrap();
+    assert!(
+        !log.contains("auto-enable"),
+        "control ran with auto-enable: {log}"
+    );
+}
+
+#[test]
 fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
