@@ -36,6 +36,7 @@ pub mod cobs;
 pub mod conformance;
 pub mod crc;
 pub mod error;
+pub mod fuzz;
 pub mod hipnuc;
 pub mod imu;
 pub mod joint_bus;
