@@ -206,6 +206,15 @@ pub mod joint_status {
     pub const ENABLED: u32 = 1 << 2;
     /// The motor did not answer for longer than the bus timeout.
     pub const TIMEOUT: u32 = 1 << 3;
+    /// The lower board reports its command timeout: it had no valid command for its timeout
+    /// and damps every joint on its own (set on every joint of the frame).
+    pub const BOARD_TIMEOUT: u32 = 1 << 4;
+    /// The lower board's CAN controller reported an error since its previous frame (every
+    /// joint of the frame).
+    pub const BOARD_CAN_ERROR: u32 = 1 << 5;
+    /// The lower board dropped a corrupt or invalid host frame since its previous frame
+    /// (every joint of the frame).
+    pub const BOARD_RX_ERROR: u32 = 1 << 6;
 }
 
 /// Measured state of one joint.

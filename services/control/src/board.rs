@@ -69,8 +69,29 @@ pub fn to_board_frame(cmd: &JointCommand) -> lower_board::JointCommandFrame {
 /// Converts the board's feedback to the bus's joint state (header left for the publisher).
 pub fn from_feedback(r: &FeedbackReading, crc_errors: u64, framing_errors: u64) -> JointState {
     let mut js = JointState::default();
+    // The board's own status, on every joint: it concerns them all.
+    let board = r.feedback.status;
+    let mut board_bits = 0;
+    for (bit, joint_bit) in [
+        (
+            lower_board::board_status::COMMAND_TIMEOUT,
+            joint_status::BOARD_TIMEOUT,
+        ),
+        (
+            lower_board::board_status::CAN_ERROR,
+            joint_status::BOARD_CAN_ERROR,
+        ),
+        (
+            lower_board::board_status::RX_ERROR,
+            joint_status::BOARD_RX_ERROR,
+        ),
+    ] {
+        if board & bit != 0 {
+            board_bits |= joint_bit;
+        }
+    }
     for (out, f) in js.joints.iter_mut().zip(r.feedback.joints.iter()) {
-        let mut status = 0;
+        let mut status = board_bits;
         if f.answered() {
             status |= joint_status::ANSWERED;
         }
@@ -409,5 +430,14 @@ mod tests {
         assert_eq!(js.joints[1].error_code, 9);
         assert_eq!(js.joints[2].q_rad, 1.25);
         assert_eq!((js.crc_errors, js.framing_errors), (4, 5));
+        // The board's status bits land on every joint.
+        r.feedback.status =
+            lower_board::board_status::COMMAND_TIMEOUT | lower_board::board_status::RX_ERROR;
+        let js = from_feedback(&r, 4, 5);
+        for j in &js.joints {
+            assert_ne!(j.status & joint_status::BOARD_TIMEOUT, 0);
+            assert_ne!(j.status & joint_status::BOARD_RX_ERROR, 0);
+            assert_eq!(j.status & joint_status::BOARD_CAN_ERROR, 0);
+        }
     }
 }

@@ -331,7 +331,16 @@ impl SafetyMachine {
         if inp.buttons & buttons::ESTOP != 0 || self.estop_latched {
             faults |= fault_flags::ESTOP;
         }
-        if inp.send_failures_in_row >= self.cfg.max_send_failures {
+        // The board says it timed out our commands and damps on its own while we think we
+        // drive: what it applies is not what we send.
+        let board_timed_out = matches!(self.state, SafetyState::StandUp | SafetyState::Policy)
+            && faults & fault_flags::STALE_JOINT_STATE == 0
+            && inp.joint_state.as_ref().is_some_and(|js| {
+                js.joints
+                    .iter()
+                    .any(|j| j.status & joint_status::BOARD_TIMEOUT != 0)
+            });
+        if inp.send_failures_in_row >= self.cfg.max_send_failures || board_timed_out {
             faults |= fault_flags::ACTUATOR_LINK;
             if sensor_reason == StateReason::None {
                 sensor_reason = StateReason::ActuatorLink;
@@ -1043,6 +1052,36 @@ mod tests {
             i.enable_command = true;
         });
         assert_eq!(s.m.state(), SafetyState::Passive);
+    }
+
+    #[test]
+    fn the_boards_command_timeout_while_driving_damps_for_the_link() {
+        let mut s = recovering();
+        s.run(1000, true, |_| {});
+        let timed_out = |i: &mut Inputs| {
+            if let Some(js) = i.joint_state.as_mut() {
+                for j in js.joints.iter_mut() {
+                    j.status |= joint_status::BOARD_TIMEOUT;
+                }
+            }
+        };
+        s.run(1, true, timed_out);
+        assert_eq!(
+            (s.m.state(), s.m.reason()),
+            (SafetyState::Damping, StateReason::ActuatorLink)
+        );
+        // Latched: fresh inputs without the bit do not stand it up; an operator does.
+        s.run(5000, true, |_| {});
+        assert_eq!(s.m.state(), SafetyState::Damping);
+        s.run(2, true, |i| i.enable_command = true);
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        // In passive (a board that timed out while nobody commanded it) it is no fault.
+        let mut s = Sim::new();
+        s.m = SafetyMachine::new(operator_config(), 0);
+        s.run(20, true, timed_out);
+        assert_eq!(s.m.state(), SafetyState::Passive);
+        s.run(2, true, |i| i.enable_command = true);
+        assert_eq!(s.m.state(), SafetyState::StandUp);
     }
 
     #[test]

@@ -7,7 +7,7 @@
 
 use crate::command::{self, Demand};
 use crate::config::ControlConfig;
-use crate::safety::{Inputs, SafetyMachine};
+use crate::safety::{Decision, Inputs, SafetyMachine};
 use crate::swap::{ActionFilter, Listener};
 use anyhow::Context;
 use clap::Parser;
@@ -398,10 +398,6 @@ pub fn run<A: Actuators>(
     // Its own thread owns the swap request subscriber, so the swap tool's coming and going
     // costs the tick no IPC set-up (crate::swap).
     let swap_listener = Listener::spawn(bus.root(), cfg.cpu)?;
-    let mut swap_seen = 0u32;
-    // Swap requests naming a policy control is not receiving (counted with the refused
-    // operator commands); a swap follows only a policy whose actions are arriving.
-    let mut refused_swaps = 0u64;
     let stale_action_ns = (cfg.stale_action_ms * 1e6) as u64;
     // Operator commands, checked off the tick (crate::operator).
     let (operator, mut operator_rx) = crate::operator::Listener::spawn(
@@ -471,25 +467,48 @@ pub fn run<A: Actuators>(
     let mut machine = SafetyMachine::new(cfg.clone(), now).with_estop_latched(estop_latched);
     let end_ns = duration.map(|d| now + (d * 1e9) as u64);
 
-    let mut joint_state: Option<JointState> = None;
-    let mut imu_sample: Option<ImuSample> = None;
-    let mut joy = JoystickState::default();
-    let mut joystick_seen_ns: Option<u64> = None;
-    let mut send_failures_in_row: u32 = 0;
-    let mut action: Option<PolicyAction> = None;
-    let mut last_policy: u32 = 0;
-    let mut swaps: u64 = 0;
-    let mut excite_seq: u64 = 0;
-    let mut shutdown_since: Option<u64> = None;
     // The first status says where the machine starts (passive), before any input arrives.
-    let mut status = ControlStatus {
+    let status = ControlStatus {
         state: machine.state() as u32,
         reason: machine.reason() as u32,
         state_since_ns: machine.since_ns(),
         ..Default::default()
     };
-
     let _ = status_pub.publish(status, now);
+    let mut tick_state = TickState {
+        cfg: &cfg,
+        imu: &imu,
+        joystick: &joystick,
+        actions: &actions,
+        actuators: &mut actuators,
+        swap_listener: &swap_listener,
+        operator: &operator,
+        operator_rx: &mut operator_rx,
+        status_pub: &mut status_pub,
+        filter: &mut filter,
+        excite: excite.as_mut(),
+        machine: &mut machine,
+        rec: Recorders {
+            delay: &mut rec_delay,
+            a2t: &mut rec_a2t,
+            compute: &mut rec_compute,
+            js_age: &mut rec_js_age,
+        },
+        stale_action_ns,
+        swap_seen: 0,
+        refused_swaps: 0,
+        joint_state: None,
+        imu_sample: None,
+        joy: JoystickState::default(),
+        joystick_seen_ns: None,
+        send_failures_in_row: 0,
+        action: None,
+        last_policy: 0,
+        swaps: 0,
+        excite_seq: 0,
+        status,
+    };
+    let mut shutdown_since: Option<u64> = None;
 
     let mut last_work = rt::periodic::WorkCost::default();
     // Where the previous tick's time went, for the missed-tick warning (see `TickPhases`).
@@ -517,170 +536,16 @@ pub fn run<A: Actuators>(
             });
         }
         phases.start(now);
-
-        if let Some(js) = actuators.poll() {
-            joint_state = Some(js);
-        }
-        phases.mark(Phase::Feedback);
-        if let Ok(Some(s)) = imu.latest() {
-            imu_sample = Some(s);
-        }
-        if let Ok(Some(j)) = joystick.latest() {
-            joy = j;
-            if j.connected != 0 {
-                joystick_seen_ns = Some(j.header.publish_time_ns);
-            }
-        }
-        let (mut enable_command, mut estop_command, mut estop_release) = (false, false, false);
-        while let Ok(code) = operator_rx.pop() {
-            match code {
-                operator_commands::ENABLE => enable_command = true,
-                operator_commands::ESTOP => estop_command = true,
-                operator_commands::ESTOP_RELEASE => estop_release = true,
-                _ => continue,
-            }
-            status.operator_commands += 1;
-        }
-        phases.mark(Phase::Sensors);
-        // Swap requests first: the switch happens at this tick boundary (crate::swap).
-        if let Some(policy_id) = swap_listener.mailbox().take(&mut swap_seen) {
-            match filter.request(policy_id, now, stale_action_ns) {
-                crate::swap::Requested::Switched(Some(a)) => action = Some(a),
-                crate::swap::Requested::Switched(None) => {}
-                crate::swap::Requested::Refused => refused_swaps += 1,
-            }
-        }
-        while let Ok(Some(a)) = actions.recv() {
-            if excite.is_none()
-                && let Some(a) = filter.offer(a)
-            {
-                action = Some(a);
-            }
-        }
-        if let Some(player) = excite.as_mut() {
-            // A fresh, valid action each tick once stand-up is done; the machine and the
-            // command builder judge and clamp it like any policy's. In damping too, with the
-            // stand pose (never applied there): the player is always ready, and an automatic
-            // recovery from a starved input waits for a fresh action, as it would for a
-            // policy's. The recovery stands up again and the player starts over, ramp first.
-            let damping = machine.state() == SafetyState::Damping;
-            if damping {
-                player.restart();
-            }
-            let standing = damping
-                || machine.state() == SafetyState::Policy
-                || (machine.state() == SafetyState::StandUp
-                    && now.saturating_sub(machine.since_ns()) as f64 / 1e9 >= cfg.stand_up_s);
-            if standing {
-                excite_seq += 1;
-                let mut a = PolicyAction {
-                    policy_id: crate::excite::EXCITE_POLICY_ID,
-                    flags: action_flags::VALID,
-                    q_target_rad: if damping {
-                        cfg.stand_pose_rad
-                    } else {
-                        player.targets(now)
-                    },
-                    ..Default::default()
-                };
-                a.header.seq = excite_seq;
-                a.header.sample_time_ns = now;
-                a.header.publish_time_ns = now;
-                action = Some(a);
-            }
-        }
-        phases.mark(Phase::Actions);
         let stopping = stop.load(Ordering::Relaxed) || end_ns.is_some_and(|e| now >= e);
         if stopping && shutdown_since.is_none() {
             shutdown_since = Some(now);
         }
-
-        let inputs = Inputs {
-            now_ns: now,
-            read_ns: clock_now(),
-            joint_state,
-            imu_sample_ns: imu_sample.map(|s| s.header.sample_time_ns),
-            gravity_body: imu_sample.map_or([f32::NAN; 3], |s| projected_gravity(s.quat_wxyz)),
-            action,
-            buttons: if joy.connected != 0 { joy.buttons } else { 0 },
-            estop_command,
-            estop_release,
-            enable_command,
-            joystick_seen_ns,
-            send_failures_in_row,
-            shutdown: stopping,
-        };
-        let decision = machine.step(&inputs);
-        operator
-            .shared()
-            .latched
-            .store(machine.estop_latched(), Ordering::Relaxed);
-        let state = joint_state.unwrap_or_default();
-        let mut cmd = command::build(&cfg, decision.demand, &state);
-        cmd.tick = tick.index;
-        if let (Demand::Track(_), Some(a)) = (decision.demand, action)
-            && machine.state() == SafetyState::Policy
-        {
-            cmd.policy_id = a.policy_id;
-            cmd.action_seq = a.header.seq;
-            cmd.header.sample_time_ns = a.header.sample_time_ns;
-        } else {
-            cmd.header.sample_time_ns = now;
-        }
+        // The four stages of a tick: inputs, safety, command, output.
+        let inputs = tick_state.gather_inputs(now, stopping, &mut phases);
+        let decision = tick_state.machine.step(&inputs);
+        let cmd = tick_state.build_command(now, tick.index, &decision);
         phases.mark(Phase::Decide);
-        let written = match actuators.send(&cmd) {
-            Ok(t) => {
-                send_failures_in_row = 0;
-                t
-            }
-            Err(_) => {
-                // Counted and published; a run of them is a fault on the next tick.
-                send_failures_in_row = send_failures_in_row.saturating_add(1);
-                status.send_failures += 1;
-                0
-            }
-        };
-        phases.mark(Phase::Send);
-        if let Some(a) = decision.new_action {
-            if written > 0 {
-                rec_delay.record(written.saturating_sub(a.header.sample_time_ns));
-            }
-            rec_a2t.record(now.saturating_sub(a.header.publish_time_ns));
-            if last_policy != 0 && a.policy_id != last_policy {
-                swaps += 1;
-            }
-            last_policy = a.policy_id;
-        }
-        if let Some(js) = &joint_state {
-            rec_js_age.record(now.saturating_sub(js.header.sample_time_ns));
-        }
-        let work_ns = clock_now().saturating_sub(now);
-        rec_compute.record(work_ns);
-
-        let c = machine.counters();
-        status.state = machine.state() as u32;
-        status.reason = machine.reason() as u32;
-        status.fault_flags = decision.faults;
-        status.active_policy_id = last_policy;
-        status.state_since_ns = machine.since_ns();
-        status.ticks = lp.ticks();
-        status.missed_ticks = lp.missed();
-        status.overrun_ticks = lp.overrun_misses();
-        status.late_wakeup_ticks = lp.late_wakeup_misses();
-        status.estop_latched = u32::from(machine.estop_latched());
-        status.enable_source = machine.enable_source();
-        status.rejected_commands =
-            operator.shared().rejected.load(Ordering::Relaxed) + refused_swaps;
-        status.stale_actions = c.stale_actions + c.too_old_actions;
-        status.invalid_actions = c.invalid_actions;
-        status.policy_swaps = swaps;
-        status.link_reopens = actuators.link_reopens();
-        status.foreign_samples = imu.rejected().total()
-            + joystick.rejected().total()
-            + actions.rejected().total()
-            + actuators.rejected();
-        let _ = status_pub.publish(status, now);
-        phases.mark(Phase::Status);
+        tick_state.emit(now, &cmd, &decision, &lp, &mut phases);
         if let Some(inj) = inject
             && tick.index.is_multiple_of(inj.every_ticks)
         {
@@ -718,6 +583,250 @@ pub fn run<A: Actuators>(
     reporter_stop.store(true, Ordering::Relaxed);
     let _ = reporter.join();
     Ok(())
+}
+
+/// The latency stages the tick records (besides the jitter, recorded at the wake-up).
+struct Recorders<'a> {
+    delay: &'a mut rt::latency::StageRecorder,
+    a2t: &'a mut rt::latency::StageRecorder,
+    compute: &'a mut rt::latency::StageRecorder,
+    js_age: &'a mut rt::latency::StageRecorder,
+}
+
+/// What one tick reads and writes, and what it carries to the next: the ports, the safety
+/// machine, the newest inputs and the status. [`run`] calls the stages in order on every tick:
+/// [`TickState::gather_inputs`] → [`SafetyMachine::step`] → [`TickState::build_command`] →
+/// [`TickState::emit`]. None of them logs, allocates or takes a lock.
+struct TickState<'a, A: Actuators> {
+    cfg: &'a ControlConfig,
+    imu: &'a Subscriber<ImuSample>,
+    joystick: &'a Subscriber<JoystickState>,
+    actions: &'a Subscriber<PolicyAction>,
+    actuators: &'a mut A,
+    swap_listener: &'a Listener,
+    operator: &'a crate::operator::Listener,
+    operator_rx: &'a mut rtrb::Consumer<u32>,
+    status_pub: &'a mut Publisher<ControlStatus>,
+    filter: &'a mut ActionFilter,
+    excite: Option<&'a mut crate::excite::Player>,
+    machine: &'a mut SafetyMachine,
+    rec: Recorders<'a>,
+    stale_action_ns: u64,
+    swap_seen: u32,
+    /// Swap requests naming a policy control is not receiving (counted with the refused
+    /// operator commands); a swap follows only a policy whose actions are arriving.
+    refused_swaps: u64,
+    joint_state: Option<JointState>,
+    imu_sample: Option<ImuSample>,
+    joy: JoystickState,
+    joystick_seen_ns: Option<u64>,
+    send_failures_in_row: u32,
+    action: Option<PolicyAction>,
+    last_policy: u32,
+    swaps: u64,
+    excite_seq: u64,
+    status: ControlStatus,
+}
+
+impl<A: Actuators> TickState<'_, A> {
+    /// Stage 1: the newest of every input (feedback, IMU, joystick, operator commands, a swap
+    /// request, policy actions or the excitation player), as the safety machine's inputs.
+    fn gather_inputs(&mut self, now: u64, stopping: bool, phases: &mut TickPhases) -> Inputs {
+        if let Some(js) = self.actuators.poll() {
+            self.joint_state = Some(js);
+        }
+        phases.mark(Phase::Feedback);
+        if let Ok(Some(s)) = self.imu.latest() {
+            self.imu_sample = Some(s);
+        }
+        if let Ok(Some(j)) = self.joystick.latest() {
+            self.joy = j;
+            if j.connected != 0 {
+                self.joystick_seen_ns = Some(j.header.publish_time_ns);
+            }
+        }
+        let (mut enable_command, mut estop_command, mut estop_release) = (false, false, false);
+        while let Ok(code) = self.operator_rx.pop() {
+            match code {
+                operator_commands::ENABLE => enable_command = true,
+                operator_commands::ESTOP => estop_command = true,
+                operator_commands::ESTOP_RELEASE => estop_release = true,
+                _ => continue,
+            }
+            self.status.operator_commands += 1;
+        }
+        phases.mark(Phase::Sensors);
+        // Swap requests first: the switch happens at this tick boundary (crate::swap).
+        if let Some(policy_id) = self.swap_listener.mailbox().take(&mut self.swap_seen) {
+            match self.filter.request(policy_id, now, self.stale_action_ns) {
+                crate::swap::Requested::Switched(Some(a)) => self.action = Some(a),
+                crate::swap::Requested::Switched(None) => {}
+                crate::swap::Requested::Refused => self.refused_swaps += 1,
+            }
+        }
+        while let Ok(Some(a)) = self.actions.recv() {
+            if self.excite.is_none()
+                && let Some(a) = self.filter.offer(a)
+            {
+                self.action = Some(a);
+            }
+        }
+        self.excite_action(now);
+        phases.mark(Phase::Actions);
+        Inputs {
+            now_ns: now,
+            read_ns: clock_now(),
+            joint_state: self.joint_state,
+            imu_sample_ns: self.imu_sample.map(|s| s.header.sample_time_ns),
+            gravity_body: self
+                .imu_sample
+                .map_or([f32::NAN; 3], |s| projected_gravity(s.quat_wxyz)),
+            action: self.action,
+            buttons: if self.joy.connected != 0 {
+                self.joy.buttons
+            } else {
+                0
+            },
+            estop_command,
+            estop_release,
+            enable_command,
+            joystick_seen_ns: self.joystick_seen_ns,
+            send_failures_in_row: self.send_failures_in_row,
+            shutdown: stopping,
+        }
+    }
+
+    /// The excitation player's action in place of a policy's (see `crate::excite`).
+    fn excite_action(&mut self, now: u64) {
+        let Some(player) = self.excite.as_mut() else {
+            return;
+        };
+        // A fresh, valid action each tick once stand-up is done; the machine and the
+        // command builder judge and clamp it like any policy's. In damping too, with the
+        // stand pose (never applied there): the player is always ready, and an automatic
+        // recovery from a starved input waits for a fresh action, as it would for a
+        // policy's. The recovery stands up again and the player starts over, ramp first.
+        let machine = &self.machine;
+        let damping = machine.state() == SafetyState::Damping;
+        if damping {
+            player.restart();
+        }
+        let standing = damping
+            || machine.state() == SafetyState::Policy
+            || (machine.state() == SafetyState::StandUp
+                && now.saturating_sub(machine.since_ns()) as f64 / 1e9 >= self.cfg.stand_up_s);
+        if standing {
+            self.excite_seq += 1;
+            let mut a = PolicyAction {
+                policy_id: crate::excite::EXCITE_POLICY_ID,
+                flags: action_flags::VALID,
+                q_target_rad: if damping {
+                    self.cfg.stand_pose_rad
+                } else {
+                    player.targets(now)
+                },
+                ..Default::default()
+            };
+            a.header.seq = self.excite_seq;
+            a.header.sample_time_ns = now;
+            a.header.publish_time_ns = now;
+            self.action = Some(a);
+        }
+    }
+
+    /// Stage 3: the joint command for the machine's decision, stamped with the action it
+    /// carries out (or the tick).
+    fn build_command(&mut self, now: u64, index: u64, decision: &Decision) -> JointCommand {
+        self.operator
+            .shared()
+            .latched
+            .store(self.machine.estop_latched(), Ordering::Relaxed);
+        let state = self.joint_state.unwrap_or_default();
+        let mut cmd = command::build(self.cfg, decision.demand, &state);
+        cmd.tick = index;
+        if let (Demand::Track(_), Some(a)) = (decision.demand, self.action)
+            && self.machine.state() == SafetyState::Policy
+        {
+            cmd.policy_id = a.policy_id;
+            cmd.action_seq = a.header.seq;
+            cmd.header.sample_time_ns = a.header.sample_time_ns;
+        } else {
+            cmd.header.sample_time_ns = now;
+        }
+        cmd
+    }
+
+    /// Stage 4: the command to the actuators, the latency records, the status.
+    fn emit(
+        &mut self,
+        now: u64,
+        cmd: &JointCommand,
+        decision: &Decision,
+        lp: &PeriodicLoop<MonotonicClock>,
+        phases: &mut TickPhases,
+    ) {
+        let written = match self.actuators.send(cmd) {
+            Ok(t) => {
+                self.send_failures_in_row = 0;
+                t
+            }
+            Err(_) => {
+                // Counted and published; a run of them is a fault on the next tick.
+                self.send_failures_in_row = self.send_failures_in_row.saturating_add(1);
+                self.status.send_failures += 1;
+                0
+            }
+        };
+        phases.mark(Phase::Send);
+        if let Some(a) = decision.new_action {
+            if written > 0 {
+                self.rec
+                    .delay
+                    .record(written.saturating_sub(a.header.sample_time_ns));
+            }
+            self.rec
+                .a2t
+                .record(now.saturating_sub(a.header.publish_time_ns));
+            if self.last_policy != 0 && a.policy_id != self.last_policy {
+                self.swaps += 1;
+            }
+            self.last_policy = a.policy_id;
+        }
+        if let Some(js) = &self.joint_state {
+            self.rec
+                .js_age
+                .record(now.saturating_sub(js.header.sample_time_ns));
+        }
+        let work_ns = clock_now().saturating_sub(now);
+        self.rec.compute.record(work_ns);
+
+        let machine = &self.machine;
+        let c = machine.counters();
+        let status = &mut self.status;
+        status.state = machine.state() as u32;
+        status.reason = machine.reason() as u32;
+        status.fault_flags = decision.faults;
+        status.active_policy_id = self.last_policy;
+        status.state_since_ns = machine.since_ns();
+        status.ticks = lp.ticks();
+        status.missed_ticks = lp.missed();
+        status.overrun_ticks = lp.overrun_misses();
+        status.late_wakeup_ticks = lp.late_wakeup_misses();
+        status.estop_latched = u32::from(machine.estop_latched());
+        status.enable_source = machine.enable_source();
+        status.rejected_commands =
+            self.operator.shared().rejected.load(Ordering::Relaxed) + self.refused_swaps;
+        status.stale_actions = c.stale_actions + c.too_old_actions;
+        status.invalid_actions = c.invalid_actions;
+        status.policy_swaps = self.swaps;
+        status.link_reopens = self.actuators.link_reopens();
+        status.foreign_samples = self.imu.rejected().total()
+            + self.joystick.rejected().total()
+            + self.actions.rejected().total()
+            + self.actuators.rejected();
+        let _ = self.status_pub.publish(*status, now);
+        phases.mark(Phase::Status);
+    }
 }
 
 fn clock_now() -> u64 {
