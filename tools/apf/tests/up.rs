@@ -497,6 +497,7 @@ fn hog(cpu: usize, priority: i32, bursts: u64, each: Duration) -> Result<u64, St
 /// restarted control comes up passive and stays there. No stand-up without an operator.
 #[test]
 fn an_unplugged_board_damps_is_reopened_and_drives_again_only_after_an_enable() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     use shm_types::{SafetyState, StateReason};
     let bus = unique_bus("unplug");
     let apf_enable = |bus: &str| {
@@ -560,6 +561,7 @@ fn an_unplugged_board_damps_is_reopened_and_drives_again_only_after_an_enable() 
 
 #[test]
 fn a_joystick_that_enabled_the_robot_and_is_unplugged_damps_it_after_its_timeout() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     use shm_types::{SafetyState, StateReason, enable_sources};
     let dir = tempfile::tempdir().unwrap();
     // The sim plays a joystick whose enable button (0 on the default mapping) is pressed at
