@@ -121,6 +121,7 @@ fn manifest(dir: &Path, traj: &Path) -> std::path::PathBuf {
 
 #[test]
 fn an_excitation_is_played_logged_exported_and_diagnosed() {
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let plant = d.join("plant.toml");

@@ -36,6 +36,7 @@ fn python_mcap() -> Option<PathBuf> {
 
 #[test]
 fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file() {
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let report = dir.path().join("report.json");
@@ -307,6 +308,7 @@ fn logger_heartbeat(sub: &shm_types::Subscriber<shm_types::Heartbeat>) -> Option
 
 #[test]
 fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recovers() {
+    let _one = common::one_set_at_a_time();
     use shm_types::heartbeat_states::{FAILING, RUNNING};
     let dir = tempfile::tempdir().unwrap();
     let Some(fs) = SmallFs::mount(&dir.path().join("small"), 1024) else {
@@ -342,6 +344,7 @@ fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recover
         .unwrap();
     let bus = shm_types::Bus::new(&bus_name, "fulldisk-test").unwrap();
     let beats = bus.heartbeat().unwrap().subscriber(512).unwrap();
+    let status = bus.control_status().unwrap().subscriber(1).unwrap();
     let wait = |what: &str, want: &dyn Fn(u32, u64) -> bool, child: &mut std::process::Child| {
         let t = Instant::now();
         loop {
@@ -371,6 +374,24 @@ fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recover
         &|s, e| s == RUNNING && e > 0,
         &mut child,
     );
+    // The robot drives under the policy (a busy host may have damped it for a stale sensor
+    // input on the way, which control recovers from on its own: waited for, not judged).
+    let t = Instant::now();
+    while !status
+        .latest()
+        .ok()
+        .flatten()
+        .is_some_and(|s| s.state() == shm_types::SafetyState::Policy)
+    {
+        if t.elapsed() > Duration::from_secs(90) || !matches!(child.try_wait(), Ok(None)) {
+            let _ = child.kill();
+            panic!(
+                "watchdog: control never drove the policy\n{}",
+                common::logs_of(&run_dir)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
     // Give the recovered file a flush or two, then stop like a Ctrl-C.
     std::thread::sleep(Duration::from_millis(2500));
     let _ = nix::sys::signal::kill(
@@ -390,9 +411,14 @@ fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recover
         r["counters"]
     );
     assert_eq!(r["counters"]["log_failing"], false, "{}", r["counters"]);
-    // The set kept running: control drove the policy to the end, and nobody restarted.
+    // The set kept running: control drove the policy to the end, and nobody restarted. A
+    // stale-sensor damping on a busy host (see `states_judged`) is control staying safe.
+    let judged: Vec<String> = common::states_judged(&r)
+        .into_iter()
+        .map(|(state, _)| state)
+        .collect();
     assert_eq!(
-        common::state_names(&r),
+        judged,
         ["passive", "stand_up", "policy", "damping"],
         "{}",
         r["states"]

@@ -164,6 +164,7 @@ fn latched(s: &ControlStatus) -> bool {
 
 #[test]
 fn a_software_estop_is_latched_across_a_control_restart_and_needs_a_release_and_an_enable() {
+    let _one = common::one_set_at_a_time();
     let set = Set::start();
     set.wait_for("policy (auto-enabled simulator)", |s| {
         s.state() == SafetyState::Policy

@@ -8,11 +8,9 @@ use serde_json::Value;
 use shm_types::{Bus, SafetyState, StateReason};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -142,7 +140,7 @@ fn wait_for_pids(run_dir: &Path) -> Vec<i32> {
 
 #[test]
 fn a_supervisor_that_panics_stops_the_set_in_order_with_control_damping_first() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let bus = format!("apf-panic-{}", std::process::id());
@@ -248,7 +246,7 @@ restart = {{ max = 1, backoff_ms = 10, window_s = {window_s} }}
 
 #[test]
 fn a_restart_budget_counts_within_its_window() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     // One restart per 10 minutes: the second failure is the last.
     assert_eq!(restarts_of_a_failing_process(dir.path(), 600.0, 3.0), 1);

@@ -13,11 +13,9 @@ use shm_types::{
 };
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output};
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 const WATCHDOG: Duration = Duration::from_secs(60);
 
 fn repo() -> PathBuf {
@@ -309,7 +307,7 @@ clip = 100.0
 
 #[test]
 fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let set = Set::start("ok");
     let config = same_policy_other_id(set.dir());
     let before = set.wait_policy();
@@ -436,7 +434,7 @@ fn read_column(csv: &Path, column: &str) -> Vec<f64> {
 
 #[test]
 fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let set = Set::start("broken");
     let dir = set.dir().to_path_buf();
     // q0 = 5 rad: q − q0 < 0 on every joint, so sqrt gives NaN every step.
@@ -486,7 +484,7 @@ fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
 
 #[test]
 fn killed_inference_then_sensing_damp_restart_and_return_to_policy() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let set = Set::start("kill");
     let mut seen = Vec::new();
     for (name, reason) in [

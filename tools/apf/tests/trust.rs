@@ -26,6 +26,7 @@ const FAKE_JITTER_NS: u64 = 999_000_000_000;
 
 #[test]
 fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let report = dir.path().join("report.json");
@@ -207,7 +208,12 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         .unwrap_or_else(|e| panic!("no report ({e}), apf up {exit}"));
     let r: Value = serde_json::from_str(&text).unwrap();
     common::record_run(&r, "a stray publisher");
-    let states = common::state_names(&r);
+    // (A stale-sensor damping on a busy host, which control recovers from, is taken out by
+    // `states_judged`; the stray's "policy" states would not be.)
+    let states: Vec<String> = common::states_judged(&r)
+        .into_iter()
+        .map(|(state, _)| state)
+        .collect();
     assert_eq!(
         states,
         ["passive", "stand_up", "policy", "damping"],

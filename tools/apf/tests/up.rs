@@ -11,11 +11,9 @@ use common::logs_of;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -194,7 +192,7 @@ fn wait_for_steady_policy(bus: &str) {
 
 #[test]
 fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let run = up("nominal", None, 6.0, |_| {});
     let r = &run.report;
     // States as judged: a stale-sensor damping on a busy host is control staying safe, and
@@ -269,7 +267,7 @@ fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
 
 #[test]
 fn a_silent_motor_ends_in_damping_with_the_reason() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     // Stand-up takes ~2 s after start; the left knee stops answering at 4 s.
     let run = up("motor", Some(&["--dead-motor", "2@5"]), 8.0, |_| {});
     assert!(
@@ -281,7 +279,7 @@ fn a_silent_motor_ends_in_damping_with_the_reason() {
 
 #[test]
 fn a_dead_imu_link_ends_in_damping_with_the_reason() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let run = up("imu", Some(&["--imu-dropout", "5"]), 8.0, |_| {});
     assert!(
         damping_after_policy(&run.report, "stale_imu").is_some(),
@@ -292,7 +290,7 @@ fn a_dead_imu_link_ends_in_damping_with_the_reason() {
 
 #[test]
 fn a_killed_inference_process_ends_in_damping_with_the_reason() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let bus = unique_bus("kill");
     let run = up("kill", None, 10.0, |run_dir| {
         // Wait for the inference pid, then for the policy to be driving, then kill -9.
@@ -327,7 +325,7 @@ fn a_killed_inference_process_ends_in_damping_with_the_reason() {
 
 #[test]
 fn children_do_not_outlive_a_killed_supervisor() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let mut child = Command::new(APF)
@@ -373,7 +371,7 @@ fn children_do_not_outlive_a_killed_supervisor() {
 /// the next deadlines pass through control's own work. Each such miss counts as an overrun.
 #[test]
 fn a_slow_tick_of_controls_own_counts_as_an_overrun() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let m = manifest_with_control_args(dir.path(), &["--inject-overrun", "500:5000"]);
     let run = up_manifest(dir, "overrun", Some(m), 6.0, |_| {});
@@ -408,7 +406,7 @@ fn a_slow_tick_of_controls_own_counts_as_an_overrun() {
 /// message without it.
 #[test]
 fn a_core_taken_from_control_counts_as_late_wakeups_not_overruns() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let cpu = control_cpu();
     if std::thread::available_parallelism().map_or(1, |n| n.get()) <= cpu {
         eprintln!("SKIPPED: control's CPU {cpu} does not exist here");
@@ -497,7 +495,7 @@ fn hog(cpu: usize, priority: i32, bursts: u64, each: Duration) -> Result<u64, St
 /// restarted control comes up passive and stays there. No stand-up without an operator.
 #[test]
 fn an_unplugged_board_damps_is_reopened_and_drives_again_only_after_an_enable() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     use shm_types::{SafetyState, StateReason};
     let bus = unique_bus("unplug");
     let apf_enable = |bus: &str| {
@@ -561,7 +559,7 @@ fn an_unplugged_board_damps_is_reopened_and_drives_again_only_after_an_enable() 
 
 #[test]
 fn a_joystick_that_enabled_the_robot_and_is_unplugged_damps_it_after_its_timeout() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     use shm_types::{SafetyState, StateReason, enable_sources};
     let dir = tempfile::tempdir().unwrap();
     // The sim plays a joystick whose enable button (0 on the default mapping) is pressed at
@@ -640,7 +638,7 @@ fn a_joystick_that_enabled_the_robot_and_is_unplugged_damps_it_after_its_timeout
 
 #[test]
 fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let text = include_str!("../manifests/sim.toml");
     let needle = "cpu = 1\npriority = 80";

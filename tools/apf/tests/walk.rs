@@ -32,11 +32,9 @@ use common::{assert_budgets_judged, assert_no_overruns, logs_of, state_names, wa
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 /// Release, then 18 s of script; start-up and stand-up take a few seconds before it.
 const RUN_S: f64 = 28.0;
@@ -83,7 +81,7 @@ fn walk(tag: &str, sim_args: &[&str]) -> Option<Value> {
         eprintln!("skipped: {why}");
         return None;
     }
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let report = dir.path().join("report.json");
