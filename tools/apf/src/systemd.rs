@@ -13,6 +13,13 @@
 //! SIGTERM), the logger last. A ready file becomes an `ExecStartPost=` wait, so the next
 //! unit starts only once it exists, as under `apf up`.
 //!
+//! With `--user NAME` the units run as that unprivileged user (`User=`, `NoNewPrivileges=`,
+//! the device groups as `SupplementaryGroups=`): `LimitRTPRIO=` and `LimitMEMLOCK=` let it
+//! take SCHED_FIFO and lock its memory without any capability, and an `ExecStartPre=+` (run
+//! as root) makes the bus's runtime folder and the run folder the user's, mode 0700, which is
+//! what `shm_types::place` asks of a private folder. Without `--user` they run as root, and
+//! say so.
+//!
 //! This module only writes text files; it never calls systemctl or touches /etc.
 
 use crate::manifest::{Manifest, Origin, ProcessSpec};
@@ -32,6 +39,31 @@ pub struct Target {
     pub bus: String,
     /// The runtime folder holding the bus (`APF_RUNTIME_DIR`, see `shm_types::place`).
     pub runtime_dir: PathBuf,
+    /// Unprivileged user the units run as (`None`: root).
+    pub user: Option<String>,
+    /// Supplementary groups of `user` for its devices (serial ports, joystick).
+    pub device_groups: Vec<String>,
+}
+
+/// A user or group name as systemd and `useradd` accept it: `[a-z_][a-z0-9_-]*`, at most 31
+/// characters (it lands unquoted in unit files and on an `install -o` line).
+pub fn check_account_name(what: &str, name: &str) -> anyhow::Result<()> {
+    let mut chars = name.chars();
+    let first_ok = chars
+        .next()
+        .is_some_and(|c| c.is_ascii_lowercase() || c == '_');
+    let rest_ok =
+        chars.all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-');
+    anyhow::ensure!(
+        first_ok && rest_ok && name.len() <= 31,
+        "{what} '{name}' is not a user or group name (a lowercase letter or '_', then lowercase \
+         letters, digits, '_' or '-', at most 31 characters)"
+    );
+    anyhow::ensure!(
+        name != "root",
+        "{what} 'root': leave out --user to run as root; --user is for an unprivileged user"
+    );
+    Ok(())
 }
 
 /// Unit file name of a process.
@@ -137,10 +169,35 @@ pub fn service_unit(
         (backoff_total_ms / 1000 + 60)
     ));
     u.push_str("\n[Service]\nType=simple\n");
-    u.push_str(&format!(
-        "ExecStartPre=/bin/mkdir -p {}\n",
-        quote(&t.run_dir.display().to_string())
-    ));
+    match &t.user {
+        Some(user) => {
+            u.push_str(&format!("User={user}\n"));
+            if !t.device_groups.is_empty() {
+                u.push_str(&format!(
+                    "SupplementaryGroups={}\n",
+                    t.device_groups.join(" ")
+                ));
+            }
+            u.push_str("NoNewPrivileges=yes\n");
+            // `+`: as root, so the folders can be made the user's (private, as
+            // shm_types::place requires) even under /run.
+            for dir in [&t.runtime_dir, &t.run_dir] {
+                u.push_str(&format!(
+                    "ExecStartPre=+/usr/bin/install -d -m 0700 -o {user} {}\n",
+                    quote(&dir.display().to_string())
+                ));
+            }
+        }
+        None => {
+            u.push_str(
+                "# Runs as root: `apf systemd --user NAME` makes units for an unprivileged user.\n",
+            );
+            u.push_str(&format!(
+                "ExecStartPre=/bin/mkdir -p {}\n",
+                quote(&t.run_dir.display().to_string())
+            ));
+        }
+    }
     let words: Vec<String> = command_words(spec, t, origin)
         .iter()
         .map(|w| quote(w))
@@ -261,6 +318,15 @@ pub struct SystemdArgs {
     /// Bus root (default: the manifest's, else "apf").
     #[arg(long)]
     pub bus: Option<String>,
+    /// Unprivileged user to run the set as (recommended on a robot). SCHED_FIFO and memory
+    /// locking come from the units' LimitRTPRIO/LimitMEMLOCK, no capability needed. Without
+    /// it the units run as root.
+    #[arg(long)]
+    pub user: Option<String>,
+    /// With --user: the groups it joins for its devices (serial ports: dialout; joystick:
+    /// input), comma-separated; "" for none.
+    #[arg(long, value_delimiter = ',', default_value = "dialout,input")]
+    pub device_groups: Vec<String>,
 }
 
 /// `apf systemd`.
@@ -277,6 +343,27 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
         "--apf {} must be an absolute path (systemd runs it from /)",
         apf.display()
     );
+    if let Some(user) = &args.user {
+        check_account_name("--user", user)?;
+    }
+    let device_groups: Vec<String> = args
+        .device_groups
+        .into_iter()
+        .filter(|g| !g.is_empty())
+        .collect();
+    for g in &device_groups {
+        check_account_name("--device-groups", g)?;
+    }
+    for (flag, dir) in [
+        ("--run-dir", &args.run_dir),
+        ("--runtime-dir", &args.runtime_dir),
+    ] {
+        anyhow::ensure!(
+            dir.is_absolute(),
+            "{flag} {} must be an absolute path",
+            dir.display()
+        );
+    }
     let t = Target {
         apf,
         run_dir: args.run_dir,
@@ -286,10 +373,24 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
             .or(m.run.bus.clone())
             .unwrap_or_else(|| "apf".to_string()),
         runtime_dir: args.runtime_dir,
+        user: args.user,
+        device_groups,
     };
     let written = write_units(&m, &origin, &t, &args.out)?;
     for p in &written {
         println!("{}", p.display());
+    }
+    match &t.user {
+        Some(user) => eprintln!(
+            "apf systemd: the units run as '{user}'; the operator's commands must too, on the \
+             same folder: sudo -u {user} env APF_RUNTIME_DIR={} apf estop --bus {}",
+            t.runtime_dir.display(),
+            t.bus
+        ),
+        None => eprintln!(
+            "apf systemd: WARNING: the units run as root (pass --user NAME for an unprivileged \
+             user)"
+        ),
     }
     eprintln!(
         "apf systemd: {} units for bus '{}'; install with: sudo cp {}/apf*.service {}/{TARGET} /etc/systemd/system/ && sudo systemctl daemon-reload && sudo systemctl start {TARGET}",
@@ -323,6 +424,8 @@ mod tests {
             repo: PathBuf::from("/opt/apf"),
             bus: "apf".into(),
             runtime_dir: PathBuf::from("/run/apf"),
+            user: None,
+            device_groups: Vec::new(),
         };
         let i = m
             .processes
@@ -347,5 +450,60 @@ mod tests {
             "the first unit waits for nothing:\n{u}"
         );
         assert!(!u.contains("CPUScheduling"), "no priority, no FIFO:\n{u}");
+        assert!(u.contains("# Runs as root"), "{u}");
+        assert!(!u.contains("User="), "{u}");
+    }
+
+    #[test]
+    fn with_a_user_the_units_drop_root_and_make_the_bus_folders_theirs() {
+        let (m, origin) = Manifest::load(None).unwrap();
+        let t = Target {
+            apf: PathBuf::from("/usr/local/bin/apf"),
+            run_dir: PathBuf::from("/run/apf/run"),
+            repo: PathBuf::from("/opt/apf"),
+            bus: "apf".into(),
+            runtime_dir: PathBuf::from("/run/apf"),
+            user: Some("robot".into()),
+            device_groups: vec!["dialout".into(), "input".into()],
+        };
+        for i in 0..m.processes.len() {
+            let u = service_unit(&m, i, &t, &origin, "sim.toml");
+            assert!(u.contains("\nUser=robot\n"), "{u}");
+            assert!(u.contains("\nSupplementaryGroups=dialout input\n"), "{u}");
+            assert!(u.contains("\nNoNewPrivileges=yes\n"), "{u}");
+            // The runtime folder before the run folder inside it, both as root, both 0700.
+            let rt = u
+                .find("ExecStartPre=+/usr/bin/install -d -m 0700 -o robot /run/apf\n")
+                .unwrap_or_else(|| panic!("{u}"));
+            let run = u
+                .find("ExecStartPre=+/usr/bin/install -d -m 0700 -o robot /run/apf/run\n")
+                .unwrap_or_else(|| panic!("{u}"));
+            assert!(rt < run, "{u}");
+            assert!(!u.contains("/bin/mkdir"), "{u}");
+            assert!(!u.contains("# Runs as root"), "{u}");
+            // Real-time without a capability: the limits stay.
+            assert!(u.contains("LimitRTPRIO=99\n") && u.contains("LimitMEMLOCK=infinity\n"));
+        }
+    }
+
+    #[test]
+    fn account_names_that_could_break_a_unit_are_refused() {
+        for ok in ["robot", "_apf", "apf-ops", "a1"] {
+            check_account_name("--user", ok).unwrap();
+        }
+        for bad in [
+            "",
+            "Robot",
+            "1abc",
+            "a b",
+            "a\nUser=root",
+            "a;b",
+            "root",
+            "$USER",
+            "averyveryveryveryverylongname_32",
+        ] {
+            let e = check_account_name("--user", bad).unwrap_err().to_string();
+            assert!(e.contains("--user"), "{bad:?}: {e}");
+        }
     }
 }

@@ -143,33 +143,102 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
 
     // systemd's own parser, when this machine has it: it prints a line naming the file for
     // every unknown key, bad value or missing executable (its exit code stays 0 for some).
-    match Command::new("systemd-analyze")
+    if let Some(complaints) = verify_complaints(&out) {
+        assert!(
+            complaints.is_empty(),
+            "systemd-analyze verify complains: {complaints:?}"
+        );
+        eprintln!("systemd-analyze verify: no complaints");
+    }
+}
+
+/// `systemd-analyze verify` on the units in `out`: every line it prints about them, or None
+/// when this machine has no systemd-analyze.
+fn verify_complaints(out: &Path) -> Option<Vec<String>> {
+    let files: Vec<_> = std::fs::read_dir(out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    let v = match Command::new("systemd-analyze")
         .arg("verify")
-        .args(
-            std::fs::read_dir(&out)
-                .unwrap()
-                .map(|e| e.unwrap().path())
-                .collect::<Vec<_>>(),
-        )
-        .current_dir(&out)
+        .args(&files)
+        .current_dir(out)
         .output()
     {
-        Err(e) => eprintln!("SKIP systemd-analyze verify: not available here ({e})"),
-        Ok(v) => {
-            let text = format!(
-                "{}{}",
-                String::from_utf8_lossy(&v.stdout),
-                String::from_utf8_lossy(&v.stderr)
-            );
-            let about_ours: Vec<&str> = text
-                .lines()
-                .filter(|l| l.contains(&out.display().to_string()) || l.contains("apf-"))
-                .collect();
-            assert!(
-                about_ours.is_empty(),
-                "systemd-analyze verify complains:\n{text}"
-            );
-            eprintln!("systemd-analyze verify: no complaints ({})", v.status);
+        Ok(v) => v,
+        Err(e) => {
+            eprintln!("SKIP systemd-analyze verify: not available here ({e})");
+            return None;
         }
+    };
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&v.stdout),
+        String::from_utf8_lossy(&v.stderr)
+    );
+    Some(
+        text.lines()
+            .filter(|l| l.contains(&out.display().to_string()) || l.contains("apf-"))
+            .map(str::to_string)
+            .collect(),
+    )
+}
+
+#[test]
+fn units_for_an_unprivileged_user_drop_root_and_own_the_bus_folders() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("units");
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/sim.toml");
+    let o = Command::new(APF)
+        .arg("systemd")
+        .arg(&manifest)
+        .arg("--out")
+        .arg(&out)
+        .args(["--bus", "robot", "--user", "apfrobot"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("sudo -u apfrobot env APF_RUNTIME_DIR=/run/apf apf estop --bus robot"),
+        "the operator is told how to reach the bus: {stderr}"
+    );
+    for name in ["logger", "sim", "sensing", "inference", "control"] {
+        let u = parse_unit(&out.join(format!("apf-{name}.service")));
+        assert_eq!(one(&u, "Service", "User"), "apfrobot");
+        assert_eq!(one(&u, "Service", "SupplementaryGroups"), "dialout input");
+        assert_eq!(one(&u, "Service", "NoNewPrivileges"), "yes");
+        assert_eq!(
+            u["Service"]["ExecStartPre"],
+            [
+                "+/usr/bin/install -d -m 0700 -o apfrobot /run/apf",
+                "+/usr/bin/install -d -m 0700 -o apfrobot /run/apf/run"
+            ]
+        );
+    }
+    if let Some(complaints) = verify_complaints(&out) {
+        assert!(
+            complaints.is_empty(),
+            "systemd-analyze verify: {complaints:?}"
+        );
+    }
+    // A name that is not one, and root by name, are refused before any file is written.
+    for bad in ["Robot\nUser=root", "root"] {
+        let out = dir.path().join("refused");
+        let o = Command::new(APF)
+            .arg("systemd")
+            .arg(&manifest)
+            .arg("--out")
+            .arg(&out)
+            .args(["--user", bad])
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{bad:?} accepted");
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains("--user"),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(!out.exists(), "{bad:?}: units written anyway");
     }
 }
