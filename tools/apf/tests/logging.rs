@@ -311,12 +311,16 @@ fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recover
     let _one = common::one_set_at_a_time();
     use shm_types::heartbeat_states::{FAILING, RUNNING};
     let dir = tempfile::tempdir().unwrap();
-    let Some(fs) = SmallFs::mount(&dir.path().join("small"), 1024) else {
+    // 32 MiB, all but 128 KiB taken by a file the test removes once the alarm is up: the
+    // logger (about 128 KB/s at full rate) fills what is left within a second or two, and once
+    // the ballast is gone it has minutes of room, however long a busy host makes the rest of
+    // the test (ci39: a 1 MiB disk filled again while the test waited for the policy).
+    const DISK_KIB: u32 = 32 * 1024;
+    let Some(fs) = SmallFs::mount(&dir.path().join("small"), DISK_KIB) else {
         return;
     };
-    // Most of the space taken by a file the test removes once the alarm is up.
     let ballast = fs.0.join("ballast");
-    std::fs::write(&ballast, vec![0u8; 900 * 1024]).unwrap();
+    std::fs::write(&ballast, vec![0u8; (DISK_KIB as usize - 128) * 1024]).unwrap();
     let log_dir = fs.0.join("log");
     let text = include_str!("../manifests/sim.toml");
     assert!(text.contains("\"{run_dir}/log\""));
