@@ -313,9 +313,71 @@ impl WorkMeter {
     }
 }
 
+/// Moves the calling thread off `cpu` (a real-time thread's core), onto the other CPUs it may
+/// use; returns whether it moved. A real-time service's helper threads (latency reporter, swap
+/// listener, operator-command reader) call it first: on a kernel without full preemption
+/// (`PREEMPT_NONE`, usual on servers and VMs) a system call of theirs (pages populated under
+/// `mlockall`, iceoryx2 mapping a new peer's memory) runs to its end before the real-time
+/// thread can wake, and an idle real-time core is just where the scheduler puts them. Does
+/// nothing without a CPU, or when it is the only one the thread may use.
+pub fn keep_off_cpu(cpu: Option<usize>) -> bool {
+    let Some(cpu) = cpu else {
+        return false;
+    };
+    let size = core::mem::size_of::<libc::cpu_set_t>();
+    // SAFETY: `set` is a plain bit set, valid when zeroed; pid 0 is the calling thread; the
+    // CPU_* helpers stay inside it (`cpu` is checked against CPU_SETSIZE first).
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        if libc::sched_getaffinity(0, size, &mut set) != 0
+            || cpu >= libc::CPU_SETSIZE as usize
+            || !libc::CPU_ISSET(cpu, &set)
+        {
+            return false;
+        }
+        libc::CPU_CLR(cpu, &mut set);
+        libc::CPU_COUNT(&set) > 0 && libc::sched_setaffinity(0, size, &set) == 0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn allowed_cpus() -> Vec<usize> {
+        let size = core::mem::size_of::<libc::cpu_set_t>();
+        // SAFETY: as in keep_off_cpu.
+        unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            assert_eq!(libc::sched_getaffinity(0, size, &mut set), 0);
+            (0..libc::CPU_SETSIZE as usize)
+                .filter(|c| libc::CPU_ISSET(*c, &set))
+                .collect()
+        }
+    }
+
+    #[test]
+    fn a_helper_thread_leaves_the_real_time_cpu_unless_it_is_the_only_one() {
+        let before = allowed_cpus();
+        let rt_cpu = before[0];
+        let (moved, after) = std::thread::spawn(move || {
+            let moved = keep_off_cpu(Some(rt_cpu));
+            (moved, allowed_cpus())
+        })
+        .join()
+        .unwrap();
+        if before.len() > 1 {
+            assert!(moved);
+            assert_eq!(after, before[1..].to_vec());
+        } else {
+            assert!(!moved, "the only CPU is kept");
+            assert_eq!(after, before);
+        }
+        // The spawning thread is untouched; no CPU, nothing to leave.
+        assert_eq!(allowed_cpus(), before);
+        assert!(!keep_off_cpu(None));
+        assert!(!keep_off_cpu(Some(libc::CPU_SETSIZE as usize)));
+    }
 
     #[test]
     fn a_loop_thread_locks_memory_only_when_it_runs_fifo() {

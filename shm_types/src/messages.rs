@@ -159,6 +159,33 @@ pub struct ImuSample {
 message!(ImuSample, "imu");
 assert_size!(ImuSample, 88);
 
+impl ImuSample {
+    /// Gravity's direction in the body frame for this sample's orientation (see
+    /// [`projected_gravity`]).
+    pub fn projected_gravity(&self) -> [f32; 3] {
+        projected_gravity(self.quat_wxyz)
+    }
+}
+
+/// Projected gravity: the world's down (0, 0, −1) seen in the body frame, for an orientation
+/// `[w, x, y, z]` (world from body, as [`ImuSample::quat_wxyz`]); upright is (0, 0, −1). The
+/// quaternion need not be normalised. One that cannot be an orientation (a component not
+/// finite, or a norm below 1e-3, e.g. the all-zero quaternion of a device that has not
+/// converged) gives NaN, which control's tilt watchdog and every observation check treat as
+/// invalid, never as upright.
+pub fn projected_gravity(quat_wxyz: [f32; 4]) -> [f32; 3] {
+    let [w, x, y, z] = quat_wxyz.map(f64::from);
+    let n2 = w * w + x * x + y * y + z * z;
+    if !(n2.is_finite() && n2 >= 1e-6) {
+        return [f32::NAN; 3];
+    }
+    // Rᵀ·(0, 0, −1) is minus the third row of R; dividing by |q|² normalises.
+    let gx = -2.0 * (x * z - w * y) / n2;
+    let gy = -2.0 * (y * z + w * x) / n2;
+    let gz = -(1.0 - 2.0 * (x * x + y * y) / n2);
+    [gx as f32, gy as f32, gz as f32]
+}
+
 // --- Joystick --------------------------------------------------------------------------------
 
 /// Bit flags of [`JoystickState::buttons`].
@@ -791,6 +818,45 @@ impl Heartbeat {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn close(a: [f32; 3], b: [f32; 3]) -> bool {
+        a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-6)
+    }
+
+    #[test]
+    fn projected_gravity_follows_the_body_tilt_and_refuses_what_is_no_orientation() {
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        assert!(close(
+            projected_gravity([1.0, 0.0, 0.0, 0.0]),
+            [0.0, 0.0, -1.0]
+        ));
+        // Pitched nose-down 90° about y: R·(1,0,0) = (0,0,−1), so Rᵀ·(0,0,−1) = (1,0,0).
+        assert!(close(projected_gravity([h, 0.0, h, 0.0]), [1.0, 0.0, 0.0]));
+        // Rolled 90° about x: R·(0,1,0) = (0,0,1), so Rᵀ·(0,0,−1) = (0,−1,0).
+        assert!(close(projected_gravity([h, h, 0.0, 0.0]), [0.0, -1.0, 0.0]));
+        // Yaw changes nothing.
+        assert!(close(projected_gravity([h, 0.0, 0.0, h]), [0.0, 0.0, -1.0]));
+        // Not normalised: the same answer.
+        assert!(close(
+            projected_gravity([2.0 * h, 2.0 * h, 0.0, 0.0]),
+            [0.0, -1.0, 0.0]
+        ));
+        // A quaternion that is no orientation is NaN, never upright: zero (a device that has
+        // not converged), nearly zero, not finite.
+        for bad in [
+            [0.0; 4],
+            [1e-4, 0.0, 0.0, 0.0],
+            [f32::NAN, 0.0, 0.0, 0.0],
+            [f32::INFINITY, 0.0, 0.0, 0.0],
+        ] {
+            assert!(projected_gravity(bad).iter().all(|g| g.is_nan()), "{bad:?}");
+        }
+        let s = ImuSample {
+            quat_wxyz: [h, h, 0.0, 0.0],
+            ..ImuSample::default()
+        };
+        assert!(close(s.projected_gravity(), [0.0, -1.0, 0.0]));
+    }
 
     #[test]
     fn type_names_are_explicit_and_unique() {

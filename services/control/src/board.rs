@@ -17,7 +17,7 @@
 //! send. Driving resumes only through an operator's enable (the `actuator_link` damping is
 //! latched).
 
-use crate::service::{ActuatorError, Actuators};
+use crate::actuators::{ActuatorError, Actuators};
 use anyhow::Context;
 use devices::joint_bus::{FeedbackReading, JointBus, LowerBoardHost};
 use devices::lower_board::{self, JointMode};

@@ -7,6 +7,7 @@
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
 //! - [`operator`]: operator commands (enable, e-stop) off the tick, and the e-stop latch file.
 //! - [`swap`]: the policy hot-swap request (which policy control follows) and its protocol.
+//! - [`actuators`]: what the tick drives (commands out, joint state in).
 //! - [`board`]: the motor bus inside the process: the lower board over USB serial.
 //! - [`command`]: the command builder that guarantees nothing non-finite, out of the joint
 //!   limits or beyond the torque limit reaches the bus.
@@ -23,6 +24,7 @@
 //! assert_eq!(cmd.mode(), CommandMode::Damping); // a NaN never reaches a motor
 //! ```
 
+pub mod actuators;
 pub mod board;
 pub mod command;
 pub mod config;

@@ -136,7 +136,7 @@ impl Listener {
             std::thread::Builder::new()
                 .name("operator-listener".into())
                 .spawn(move || {
-                    crate::service::keep_off_cpu(control_cpu);
+                    rt::thread::keep_off_cpu(control_cpu);
                     let (sub, _bus) = match Bus::new(&root, "control-operator")
                         .and_then(|bus| Ok((bus.operator_command()?.subscriber(16)?, bus)))
                     {

@@ -5,6 +5,7 @@
 //! publish the control status. Latency samples go through wait-free rings to a reporter thread
 //! that publishes snapshots, so the tick never allocates, locks or logs.
 
+use crate::actuators::Actuators;
 use crate::command::{self, Demand};
 use crate::config::ControlConfig;
 use crate::safety::{Decision, Inputs, SafetyMachine};
@@ -39,10 +40,10 @@ pub struct Args {
     /// SCHED_FIFO priority for the control thread (overrides the config).
     #[arg(long)]
     pub priority: Option<u8>,
-    /// The lower board's serial device (`/dev/ttyACM0`, or the simulator's `<dev-dir>/board`).
-    /// Without it, commands go to a motor-bus process over shared memory.
+    /// The lower board's serial device (`/dev/ttyACM0`, or the simulator's `<dev-dir>/board`):
+    /// where the commands go and the joint state comes from.
     #[arg(long)]
-    pub board: Option<PathBuf>,
+    pub board: PathBuf,
     /// How long to wait for the board device to appear, s.
     #[arg(long, default_value_t = 10.0)]
     pub board_wait_s: f64,
@@ -102,40 +103,6 @@ fn parse_injection(s: &str) -> Result<OverrunInjection, String> {
     })
 }
 
-/// Why a command did not reach the actuators (small and `Copy`: it is made on the hot path).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-pub enum ActuatorError {
-    /// Publishing to the motor-bus process failed.
-    #[error("publishing the joint command failed")]
-    Publish,
-    /// The link to the board failed.
-    #[error("lower-board link failed: {0:?}")]
-    Link(devices::ErrorKind),
-}
-
-/// Where commands go and feedback comes from.
-pub trait Actuators {
-    /// Writes the command; returns when it was written (ns, monotonic).
-    fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError>;
-    /// The newest joint state, if a new one arrived.
-    fn poll(&mut self) -> Option<JointState>;
-    /// Connects the ports behind it to the peers there are now, before the first tick (see
-    /// `shm_types::bus::Publisher::connect`).
-    fn connect(&mut self) -> Result<(), PublishError> {
-        Ok(())
-    }
-    /// Believes only samples from `peers` on the bus topics it reads (`shm_types::trust`).
-    fn trust(&mut self, _peers: Option<Arc<Peers>>) {}
-    /// Times the link was reopened after it dropped.
-    fn link_reopens(&self) -> u64 {
-        0
-    }
-    /// Bus samples it dropped (foreign or of another layout).
-    fn rejected(&self) -> u64 {
-        0
-    }
-}
-
 /// The set's processes, from the run folder `apf up`, a swap or a systemd unit names in
 /// `APF_RUN_DIR` (`shm_types::trust`), kept up to date by a thread off `control_cpu`. Without
 /// a run folder control believes every publisher of the bus, and says so.
@@ -151,7 +118,7 @@ impl TrustedPeers {
 
 fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
     let watch = shm_types::PeerWatch::from_env_with(move || {
-        keep_off_cpu(control_cpu);
+        rt::thread::keep_off_cpu(control_cpu);
     })
     .context("reading the run folder's process registry")?;
     match &watch {
@@ -167,63 +134,6 @@ fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
         ),
     }
     Ok(TrustedPeers(watch))
-}
-
-/// Actuators reached through shared memory: commands to a motor-bus process, joint state
-/// from it.
-pub struct ShmActuators {
-    commands: Publisher<JointCommand>,
-    state: Subscriber<JointState>,
-}
-
-impl core::fmt::Debug for ShmActuators {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.write_str("ShmActuators")
-    }
-}
-
-impl ShmActuators {
-    /// Opens the joint command and joint state services.
-    pub fn open(bus: &Bus) -> Result<ShmActuators, BusError> {
-        Ok(ShmActuators {
-            commands: bus.joint_command()?.publisher(PublisherId::CONTROL)?,
-            state: bus.joint_state()?.subscriber(1)?,
-        })
-    }
-}
-
-impl Actuators for ShmActuators {
-    fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError> {
-        let h = self
-            .commands
-            .publish(*cmd, cmd.header.sample_time_ns)
-            .map_err(|_| ActuatorError::Publish)?;
-        Ok(h.publish_time_ns)
-    }
-    fn poll(&mut self) -> Option<JointState> {
-        self.state.latest().ok().flatten()
-    }
-    fn connect(&mut self) -> Result<(), PublishError> {
-        self.commands.connect()?;
-        self.state.connect()
-    }
-    fn trust(&mut self, peers: Option<Arc<Peers>>) {
-        self.state.set_trust(peers);
-    }
-    fn rejected(&self) -> u64 {
-        self.state.rejected().total()
-    }
-}
-
-/// Projected gravity in the body frame for an orientation `[w, x, y, z]` (world from body):
-/// the world's (0, 0, −1) rotated into the body.
-pub fn projected_gravity(q_wxyz: [f32; 4]) -> [f32; 3] {
-    let q = glam::Quat::from_xyzw(q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]);
-    if !q.is_finite() || q.length_squared() < 1e-6 {
-        return [f32::NAN; 3];
-    }
-    let g = q.normalize().inverse() * glam::Vec3::new(0.0, 0.0, -1.0);
-    g.to_array()
 }
 
 /// Entry point of the process, from its command line (program name first, as `std::env::args`).
@@ -288,19 +198,14 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         estop_latched,
     };
     let bus = Bus::from_env("control").context("control cannot open the bus")?;
-    match &args.board {
-        Some(path) => {
-            anyhow::ensure!(
-                args.board_wait_s.is_finite() && args.board_wait_s >= 0.0,
-                "--board-wait-s must be >= 0 (got {})",
-                args.board_wait_s
-            );
-            let wait = Duration::from_secs_f64(args.board_wait_s);
-            let actuators = crate::board::BoardActuators::open(&bus, path, wait)?;
-            run(cfg, &bus, actuators, stop, opts)
-        }
-        None => run(cfg, &bus, ShmActuators::open(&bus)?, stop, opts),
-    }
+    anyhow::ensure!(
+        args.board_wait_s.is_finite() && args.board_wait_s >= 0.0,
+        "--board-wait-s must be >= 0 (got {})",
+        args.board_wait_s
+    );
+    let wait = Duration::from_secs_f64(args.board_wait_s);
+    let actuators = crate::board::BoardActuators::open(&bus, &args.board, wait)?;
+    run(cfg, &bus, actuators, stop, opts)
 }
 
 /// Whether control may enable itself, given what it was asked (`--auto-enable` or the config)
@@ -680,7 +585,7 @@ impl<A: Actuators> TickState<'_, A> {
             imu_sample_ns: self.imu_sample.map(|s| s.header.sample_time_ns),
             gravity_body: self
                 .imu_sample
-                .map_or([f32::NAN; 3], |s| projected_gravity(s.quat_wxyz)),
+                .map_or([f32::NAN; 3], |s| s.projected_gravity()),
             action: self.action,
             buttons: if self.joy.connected != 0 {
                 self.joy.buttons
@@ -882,7 +787,7 @@ impl core::fmt::Display for MissReport {
 /// The parts of a tick, in order, each ending where the next begins.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Phase {
-    /// Reading the actuators' feedback (the board link or the motor-bus process).
+    /// Reading the actuators' feedback (the board link).
     Feedback,
     /// The newest IMU sample and joystick state.
     Sensors,
@@ -949,35 +854,9 @@ impl core::fmt::Display for TickPhases {
     }
 }
 
-/// Moves the calling thread off `control_cpu`, onto the other CPUs it may use; returns whether
-/// it moved. Control's helper threads (latency reporter, swap listener) call it first: on a
-/// kernel without full preemption (`PREEMPT_NONE`, usual on servers and VMs) a system call
-/// of theirs (pages populated under `mlockall`, iceoryx2 mapping a new peer's memory) runs to
-/// its end before the control thread can wake, and an idle control core is just where the
-/// scheduler puts them. Does nothing without a control CPU, or when it is the only one.
-pub fn keep_off_cpu(control_cpu: Option<usize>) -> bool {
-    let Some(cpu) = control_cpu else {
-        return false;
-    };
-    let size = core::mem::size_of::<libc::cpu_set_t>();
-    // SAFETY: `set` is a plain bit set, valid when zeroed; pid 0 is the calling thread; the
-    // CPU_* helpers stay inside it (`cpu` is checked against CPU_SETSIZE first).
-    unsafe {
-        let mut set: libc::cpu_set_t = core::mem::zeroed();
-        if libc::sched_getaffinity(0, size, &mut set) != 0
-            || cpu >= libc::CPU_SETSIZE as usize
-            || !libc::CPU_ISSET(cpu, &set)
-        {
-            return false;
-        }
-        libc::CPU_CLR(cpu, &mut set);
-        libc::CPU_COUNT(&set) > 0 && libc::sched_setaffinity(0, size, &set) == 0
-    }
-}
-
 /// Publishes the latency snapshots and logs the missed-tick reports every 100 ms (and once
 /// more at exit) from its own thread, with its own bus node, off `control_cpu` (see
-/// [`keep_off_cpu`]).
+/// [`rt::thread::keep_off_cpu`]).
 pub fn spawn_reporter(
     mut agg: LatencyAggregator,
     mut misses: rtrb::Consumer<MissReport>,
@@ -992,7 +871,7 @@ pub fn spawn_reporter(
     let handle = std::thread::Builder::new()
         .name("latency-reporter".into())
         .spawn(move || {
-            keep_off_cpu(control_cpu);
+            rt::thread::keep_off_cpu(control_cpu);
             let bus = match Bus::new(&root, "control-reporter") {
                 Ok(b) => b,
                 Err(e) => {
@@ -1032,41 +911,6 @@ pub fn spawn_reporter(
 mod tests {
     use super::*;
 
-    fn allowed_cpus() -> Vec<usize> {
-        let size = core::mem::size_of::<libc::cpu_set_t>();
-        // SAFETY: as in keep_off_cpu.
-        unsafe {
-            let mut set: libc::cpu_set_t = core::mem::zeroed();
-            assert_eq!(libc::sched_getaffinity(0, size, &mut set), 0);
-            (0..libc::CPU_SETSIZE as usize)
-                .filter(|c| libc::CPU_ISSET(*c, &set))
-                .collect()
-        }
-    }
-
-    #[test]
-    fn a_helper_thread_leaves_the_control_cpu_unless_it_is_the_only_one() {
-        let before = allowed_cpus();
-        let control = before[0];
-        let (moved, after) = std::thread::spawn(move || {
-            let moved = keep_off_cpu(Some(control));
-            (moved, allowed_cpus())
-        })
-        .join()
-        .unwrap();
-        if before.len() > 1 {
-            assert!(moved);
-            assert_eq!(after, before[1..].to_vec());
-        } else {
-            assert!(!moved, "the only CPU is kept");
-            assert_eq!(after, before);
-        }
-        // The spawning thread is untouched; no control CPU, nothing to leave.
-        assert_eq!(allowed_cpus(), before);
-        assert!(!keep_off_cpu(None));
-        assert!(!keep_off_cpu(Some(libc::CPU_SETSIZE as usize)));
-    }
-
     #[test]
     fn only_a_first_start_may_enable_itself() {
         assert!(!auto_enable_after(false, 0));
@@ -1075,23 +919,15 @@ mod tests {
         assert!(!auto_enable_after(false, 3));
         // The code default is off: a robot never moves without an operator.
         assert!(!ControlConfig::default().auto_enable);
-        let args = Args::try_parse_from(["apf-control", "--auto-enable"]).unwrap();
+        let args = Args::try_parse_from(["apf-control", "--board", "b", "--auto-enable"]).unwrap();
         assert!(args.auto_enable);
-        assert!(!Args::try_parse_from(["apf-control"]).unwrap().auto_enable);
-    }
-
-    #[test]
-    fn upright_and_tilted_orientations_project_gravity_correctly() {
-        let g = projected_gravity([1.0, 0.0, 0.0, 0.0]);
-        assert!((g[2] + 1.0).abs() < 1e-6 && g[0].abs() < 1e-6);
-        // Rolled 90° about x: gravity along the body's −y... or +y depending on direction.
-        let h = std::f32::consts::FRAC_1_SQRT_2;
-        let g = projected_gravity([h, h, 0.0, 0.0]);
         assert!(
-            g[2].abs() < 1e-5 && (g[1].abs() - 1.0).abs() < 1e-5,
-            "{g:?}"
+            !Args::try_parse_from(["apf-control", "--board", "b"])
+                .unwrap()
+                .auto_enable
         );
-        assert!(projected_gravity([f32::NAN, 0.0, 0.0, 0.0])[0].is_nan());
+        // The board is where commands go: there is no control without one.
+        assert!(Args::try_parse_from(["apf-control"]).is_err());
     }
 
     #[test]

@@ -84,7 +84,7 @@ pub struct Listener {
 
 impl Listener {
     /// Starts the listener with its own bus node on `root`, off `control_cpu` (see
-    /// [`crate::service::keep_off_cpu`]), and returns once it subscribed and posted the
+    /// [`rt::thread::keep_off_cpu`]), and returns once it subscribed and posted the
     /// request the topic kept (history 1), so the first tick already follows a policy
     /// promoted before control (re)started. Spawn it before the real-time set-up, so it keeps
     /// normal scheduling.
@@ -97,7 +97,7 @@ impl Listener {
             std::thread::Builder::new()
                 .name("swap-listener".into())
                 .spawn(move || {
-                    crate::service::keep_off_cpu(control_cpu);
+                    rt::thread::keep_off_cpu(control_cpu);
                     let sub = match Bus::new(&root, "control-swap")
                         .and_then(|bus| Ok((bus.swap_request()?.subscriber(8)?, bus)))
                     {

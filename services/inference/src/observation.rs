@@ -99,7 +99,7 @@ impl Group {
             match t.kind {
                 TermKind::BaseAngVel => dst.copy_from_slice(&frame.gyro_rad_s),
                 TermKind::ProjectedGravity => {
-                    dst.copy_from_slice(&projected_gravity(frame.quat_wxyz));
+                    dst.copy_from_slice(&shm_types::projected_gravity(frame.quat_wxyz));
                 }
                 TermKind::JointPos => {
                     for (d, (q, q0)) in dst.iter_mut().zip(frame.q_rad.iter().zip(default_q)) {
@@ -142,22 +142,6 @@ impl Group {
             }
         }
     }
-}
-
-/// World gravity direction (0, 0, −1) expressed in the body frame: Rᵀ·(0, 0, −1) for the
-/// world-from-body rotation R of the (normalised) quaternion. Upright gives (0, 0, −1).
-/// A zero or non-finite quaternion gives NaN, which the caller refuses.
-pub fn projected_gravity(quat_wxyz: [f32; 4]) -> [f32; 3] {
-    let [w, x, y, z] = quat_wxyz.map(f64::from);
-    let n2 = w * w + x * x + y * y + z * z;
-    if !(n2.is_finite() && n2 > 0.0) {
-        return [f32::NAN; 3];
-    }
-    // Third row of R, divided by |q|² instead of normalising first.
-    let gx = -2.0 * (x * z - w * y) / n2;
-    let gy = -2.0 * (y * z + w * x) / n2;
-    let gz = -(1.0 - 2.0 * (x * x + y * y) / n2);
-    [gx as f32, gy as f32, gz as f32]
 }
 
 /// Builds o_t, the extra groups and the history, into buffers sized at start-up.
@@ -435,28 +419,6 @@ clip = 100.0
         f.gyro_rad_s = [100.0, -100.0, 1.0];
         b.build(&f, &[0.0; 6]).unwrap();
         assert_eq!(&b.observation()[0..3], &[10.0, -10.0, 0.25]);
-    }
-
-    #[test]
-    fn projected_gravity_follows_the_body_tilt() {
-        // Pitched nose-down by 90° about y: world −z seen in the body is +x... check sign by
-        // rotating the body +x axis down (−z): R·(1,0,0) = (0,0,−1), so Rᵀ·(0,0,−1) = (1,0,0).
-        let h = std::f32::consts::FRAC_1_SQRT_2;
-        let g = projected_gravity([h, 0.0, h, 0.0]);
-        assert!(
-            (g[0] - 1.0).abs() < 1e-6 && g[1].abs() < 1e-6 && g[2].abs() < 1e-6,
-            "{g:?}"
-        );
-        // Rolled 90° about x: R·(0,1,0) = (0,0,1), Rᵀ·(0,0,−1) = (0,−1,0).
-        let g = projected_gravity([h, h, 0.0, 0.0]);
-        assert!(
-            g[0].abs() < 1e-6 && (g[1] + 1.0).abs() < 1e-6 && g[2].abs() < 1e-6,
-            "{g:?}"
-        );
-        // Not normalised: same answer.
-        let g2 = projected_gravity([2.0 * h, 2.0 * h, 0.0, 0.0]);
-        assert!((g2[1] - g[1]).abs() < 1e-6);
-        assert!(projected_gravity([0.0; 4])[0].is_nan());
     }
 
     #[test]
