@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Fails when a workspace crate depends on a crate of a higher layer.
 
-Layers, bottom up: shm_types (0), rt (1), services/* (2), tools/* (3), benches and tests (4).
+Layers, bottom up: the time base rt/clock and shm_types (0), rt (1), services/* (2), tools/* (3),
+benches and tests (4).
 A crate may depend on crates of its own layer or below, never above: the folder picture in
 the README stays true.
 """
@@ -20,6 +21,8 @@ root = meta["workspace_root"]
 
 def layer(manifest_path):
     rel = os.path.relpath(os.path.dirname(manifest_path), root)
+    if rel == os.path.join("rt", "clock"):
+        return 0  # apf-clock: the one time base, below everything
     top = rel.split(os.sep)[0]
     return {"shm_types": 0, "rt": 1, "services": 2, "tools": 3, "benches": 4, "tests": 4}.get(top)
 

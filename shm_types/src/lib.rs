@@ -24,6 +24,7 @@
 //! ```
 
 mod bus;
+mod error;
 mod messages;
 pub mod place;
 pub mod trust;
@@ -50,17 +51,10 @@ pub const JOINT_NAMES: [&str; JOINT_COUNT] = [
     "r_knee",
 ];
 
-/// The project's one time base: `CLOCK_MONOTONIC` in nanoseconds. Every stamp in every header
-/// is on this clock, so stamps from different processes on one machine compare directly.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC is always supported on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+/// The project's one time base: `CLOCK_MONOTONIC` in nanoseconds (from `apf-clock`). Every
+/// stamp in every header is on this clock, so stamps from different processes on one machine
+/// compare directly.
+pub use apf_clock::monotonic_ns;
 
 /// How far a stamp may lie ahead of the reader's clock and still be believed: a sample
 /// published just after the reader took its `now` (the same clock, read a little later), 1 ms.

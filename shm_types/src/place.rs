@@ -19,7 +19,7 @@
 //! Within one user the boundary is the trusted pid set ([`crate::trust`]): the OS cannot tell
 //! two processes of one user apart.
 
-use crate::bus::BusError;
+use crate::error::BusError;
 use std::os::unix::fs::{DirBuilderExt, MetadataExt};
 use std::path::{Path, PathBuf};
 

@@ -9,7 +9,6 @@
 //! test.
 
 use crate::can_mit::{MitCommand, MitFeedback, MotorBus, MotorCommand, MotorLimits};
-use crate::clock::monotonic_ns;
 use crate::error::{DeviceError, ErrorKind};
 use crate::hipnuc::Hi91;
 use crate::imu::Imu;
@@ -19,6 +18,7 @@ use crate::lower_board::{
     JointCommand, JointCommandFrame, JointFeedback, JointFeedbackFrame, JointMode, board_status,
     joint_flags,
 };
+use crate::monotonic_ns;
 
 /// What the IMU device does, in order.
 #[derive(Debug, Clone, PartialEq)]

@@ -19,7 +19,7 @@
 //! buffered bytes and recovers them.
 
 use crate::crc::crc16_xmodem;
-use crate::imu::ImuSample;
+use crate::measurement::ImuMeasurement;
 
 /// First sync byte.
 pub const SYNC1: u8 = 0x5A;
@@ -116,9 +116,9 @@ impl Hi91 {
     }
 
     /// Convert to SI units (the vendor's `hipnuc_sample_from_hi91`).
-    pub fn to_sample(&self) -> ImuSample {
+    pub fn to_sample(&self) -> ImuMeasurement {
         let rad = |deg: f32| deg.to_radians();
-        ImuSample {
+        ImuMeasurement {
             accel_mps2: self.acc_g.map(|g| g * GRAVITY_MPS2),
             gyro_radps: self.gyr_dps.map(rad),
             mag_ut: self.mag_ut,
@@ -133,7 +133,7 @@ impl Hi91 {
 
     /// The packet a device measuring `s` would send (the simulator's encoder). Temperature is
     /// rounded and saturated to the wire's whole degrees.
-    pub fn from_sample(s: &ImuSample) -> Self {
+    pub fn from_sample(s: &ImuMeasurement) -> Self {
         let deg = |r: f32| r.to_degrees();
         Self {
             main_status: s.status,

@@ -4,40 +4,18 @@ use std::collections::VecDeque;
 use std::io::{self, Read};
 use std::time::{Duration, Instant};
 
-use crate::clock::{Clock, MonotonicClock};
 use crate::error::{DeviceError, ErrorKind};
 use crate::hipnuc::{Decoder, Packet};
 use crate::link::{BurstStamps, LinkFault, LinkStats, ReadStep, read_step};
+pub use crate::measurement::ImuMeasurement;
 use crate::serial::{SerialOpenError, TTYPort, open_serial};
-
-/// One IMU measurement in SI units.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct ImuSample {
-    /// Specific force, m/s².
-    pub accel_mps2: [f32; 3],
-    /// Angular rate, rad/s.
-    pub gyro_radps: [f32; 3],
-    /// Magnetic field, µT.
-    pub mag_ut: [f32; 3],
-    /// Roll, pitch, yaw in radians (the device's Euler convention).
-    pub euler_rad: [f32; 3],
-    /// Orientation quaternion w, x, y, z (body to navigation frame).
-    pub quat_wxyz: [f32; 4],
-    /// Sensor temperature, °C.
-    pub temperature_c: f32,
-    /// Barometric pressure, Pa.
-    pub pressure_pa: f32,
-    /// The device's own clock, ms (wraps after 49.7 days).
-    pub device_time_ms: u32,
-    /// Device status bits, passed through.
-    pub status: u16,
-}
+use crate::{Clock, MonotonicClock};
 
 /// A sample and the host time it arrived.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ImuReading {
     /// The measurement.
-    pub sample: ImuSample,
+    pub sample: ImuMeasurement,
     /// `CLOCK_MONOTONIC` ns: when the read that completed the frame returned; for a frame
     /// that read completed together with later ones, earlier by the device clock's difference
     /// to the newest of them (the frames arrived spaced, only the read saw them at once).
@@ -235,7 +213,7 @@ impl<T: Read, C: Clock> Imu for HipnucImu<T, C> {
 #[derive(Debug, Clone, PartialEq)]
 pub enum ImuStep {
     /// The next read returns this sample.
-    Sample(ImuSample),
+    Sample(ImuMeasurement),
     /// A corrupt frame arrives: counted as a CRC error, skipped.
     CorruptFrame,
     /// `n` garbage bytes arrive: counted as discarded, skipped.
@@ -346,6 +324,9 @@ mod tests {
         fn now_ns(&self) -> u64 {
             self.0.set(self.0.get() + 1000);
             self.0.get()
+        }
+        fn sleep_until(&self, deadline_ns: u64) {
+            self.0.set(self.0.get().max(deadline_ns));
         }
     }
 

@@ -6,7 +6,6 @@ use std::collections::VecDeque;
 use std::io::{self, Read, Write};
 use std::time::{Duration, Instant};
 
-use crate::clock::{Clock, MonotonicClock};
 use crate::error::{DeviceError, ErrorKind};
 use crate::link::{BurstStamps, LinkFault, LinkStats, ReadStep, read_step, write_all_step};
 use crate::lower_board::{
@@ -14,6 +13,7 @@ use crate::lower_board::{
     MAX_FRAME_LEN, Message, PROTOCOL_VERSION,
 };
 use crate::serial::{SerialOpenError, TTYPort, open_serial};
+use crate::{Clock, MonotonicClock};
 
 /// A feedback frame and when it arrived.
 #[derive(Debug, Clone, Copy, PartialEq)]

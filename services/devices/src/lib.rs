@@ -5,6 +5,7 @@
 //! | module | device | what |
 //! | --- | --- | --- |
 //! | [`hipnuc`] | HiPNUC HI14M0 IMU | frame codec, 0x91 IMUSOL packet, streaming decoder |
+//! | [`measurement`] | any IMU | [`measurement::ImuMeasurement`]: what an IMU reports, in SI units |
 //! | [`imu`] | any IMU | [`imu::Imu`] trait, [`imu::HipnucImu`] serial driver, [`imu::ScriptedImu`] |
 //! | [`lower_board`] | DM-MC02 lower board | our USB CDC protocol (see `LOWER_BOARD_PROTOCOL.md`) |
 //! | [`joint_bus`] | the joints behind the lower board | [`joint_bus::JointBus`] trait, host driver, fake |
@@ -14,7 +15,8 @@
 //!
 //! What this crate must never do: panic on bytes from a device, turn a corrupt frame or a
 //! non-finite value into a command, allocate per frame, or know about shared memory or the
-//! processes that use it (it depends on no other crate of the project).
+//! processes that use it (of the project's crates it depends only on `apf-clock`, the time
+//! base).
 //!
 //! ```
 //! use devices::hipnuc::{Decoder, Hi91, Packet, encode_hi91_frame};
@@ -31,7 +33,6 @@
 //! ```
 
 pub mod can_mit;
-pub mod clock;
 pub mod cobs;
 pub mod conformance;
 pub mod crc;
@@ -43,10 +44,13 @@ pub mod joint_bus;
 pub mod joystick;
 pub mod link;
 pub mod lower_board;
+pub mod measurement;
 pub mod serial;
 #[cfg(test)]
 mod test_support;
 
-pub use clock::{Clock, MonotonicClock};
+/// The project's time base (`apf-clock`): drivers stamp arrivals on it and take a [`Clock`]
+/// so tests can set the time.
+pub use apf_clock::{Clock, MonotonicClock, monotonic_ns};
 pub use error::{DeviceError, ErrorKind};
 pub use link::LinkStats;

@@ -1,7 +1,7 @@
 //! Test doubles the drivers' unit tests share: a clock the test sets and a transport that
 //! hands out scripted chunks.
 
-use crate::clock::Clock;
+use crate::Clock;
 use std::cell::Cell;
 use std::collections::VecDeque;
 use std::io::{self, Read};
@@ -14,6 +14,10 @@ pub(crate) struct SetClock(pub(crate) Rc<Cell<u64>>);
 impl Clock for SetClock {
     fn now_ns(&self) -> u64 {
         self.0.get()
+    }
+    /// Jumps to the deadline (the drivers never sleep on their clock; a test might).
+    fn sleep_until(&self, deadline_ns: u64) {
+        self.0.set(self.0.get().max(deadline_ns));
     }
 }
 

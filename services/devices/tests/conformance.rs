@@ -390,10 +390,10 @@ fn poll_feedback_returns_the_newest_frame_without_waiting() {
 /// The live suites against the scripted fakes, scripted as a healthy device behaves.
 #[test]
 fn live_suites_pass_against_the_scripted_fakes() {
-    use devices::imu::ImuSample;
+    use devices::imu::ImuMeasurement;
     use devices::lower_board::{JointCommand, JointCommandFrame, JointFeedbackFrame, JointMode};
     let mut imu = ScriptedImu::new((0..50u32).map(|k| {
-        ImuStep::Sample(ImuSample {
+        ImuStep::Sample(ImuMeasurement {
             accel_mps2: [0.0, 0.0, 9.81],
             quat_wxyz: [1.0, 0.0, 0.0, 0.0],
             device_time_ms: 1000 + 2 * k,

@@ -350,7 +350,7 @@ mod tests {
     #[test]
     fn non_finite_readings_are_refused_and_units_pass_through() {
         let mut r = ImuReading {
-            sample: devices::imu::ImuSample {
+            sample: devices::imu::ImuMeasurement {
                 accel_mps2: [0.0, 0.0, 9.8],
                 gyro_radps: [0.1, -0.2, 0.3],
                 quat_wxyz: [1.0, 0.0, 0.0, 0.0],
@@ -379,8 +379,8 @@ mod tests {
         assert!(to_message(&r, 0, &stats).is_none());
     }
 
-    fn sample(ms: u32) -> devices::imu::ImuSample {
-        devices::imu::ImuSample {
+    fn sample(ms: u32) -> devices::imu::ImuMeasurement {
+        devices::imu::ImuMeasurement {
             device_time_ms: ms,
             quat_wxyz: [1.0, 0.0, 0.0, 0.0],
             ..Default::default()

@@ -233,7 +233,7 @@ impl Rx {
     }
 }
 
-fn expected(ms: u32) -> devices::imu::ImuSample {
+fn expected(ms: u32) -> devices::imu::ImuMeasurement {
     frame(ms).to_sample()
 }
 

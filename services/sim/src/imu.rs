@@ -3,7 +3,7 @@
 //! body frame plus white noise. Output as HiPNUC 0x91 packets.
 
 use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
-use devices::imu::ImuSample;
+use devices::imu::ImuMeasurement;
 
 use crate::config::ImuParams;
 use crate::faults::Rng;
@@ -63,7 +63,7 @@ impl ImuModel {
     }
 
     /// The measurement at device time `device_time_ms`.
-    pub fn sample(&mut self, device_time_ms: u32) -> ImuSample {
+    pub fn sample(&mut self, device_time_ms: u32) -> ImuMeasurement {
         let p = &self.params;
         let an = p.accel_noise_mps2;
         let gn = p.gyro_noise_radps;
@@ -72,7 +72,7 @@ impl ImuModel {
             .map(|a| (a + an * self.rng.gaussian()) as f32);
         let gyro: [f32; 3] =
             std::array::from_fn(|i| (p.gyro_bias_radps[i] + gn * self.rng.gaussian()) as f32);
-        ImuSample {
+        ImuMeasurement {
             accel_mps2: accel,
             gyro_radps: gyro,
             mag_ut: self.mag_body_ut.map(|m| m as f32),

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use devices::imu::{HipnucImu, Imu, ImuSample};
+use devices::imu::{HipnucImu, Imu, ImuMeasurement};
 use devices::joint_bus::{FeedbackReading, JointBus, LowerBoardHost};
 use devices::joystick::{Joystick, JsEventKind, LinuxJoystick};
 use devices::lower_board::{
@@ -88,7 +88,7 @@ impl Drop for Sim {
     }
 }
 
-fn sane(s: &ImuSample) {
+fn sane(s: &ImuMeasurement) {
     let a = s.accel_mps2;
     let norm = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
     assert!((norm - 9.81).abs() < 0.2, "accel {a:?}");
@@ -104,7 +104,7 @@ fn sane(s: &ImuSample) {
     );
 }
 
-fn read_samples(imu: &mut impl Imu, n: usize) -> Vec<ImuSample> {
+fn read_samples(imu: &mut impl Imu, n: usize) -> Vec<ImuMeasurement> {
     let mut out = Vec::with_capacity(n);
     let started = Instant::now();
     while out.len() < n {

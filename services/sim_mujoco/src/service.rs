@@ -18,7 +18,7 @@ use std::sync::atomic::Ordering;
 use anyhow::{Context, bail};
 use clap::Parser;
 use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
-use devices::imu::ImuSample;
+use devices::imu::ImuMeasurement;
 use sim::board::Board;
 use sim::config::ImuParams;
 use sim::faults::Rng;
@@ -249,7 +249,7 @@ impl MjImu {
     }
 
     /// The measurement for sensor reading `r` at device time `device_time_ms`.
-    pub fn sample(&mut self, r: &ImuReading, device_time_ms: u32) -> ImuSample {
+    pub fn sample(&mut self, r: &ImuReading, device_time_ms: u32) -> ImuMeasurement {
         let p = &self.params;
         let accel: [f32; 3] = std::array::from_fn(|i| {
             (r.accel_mps2[i] + p.accel_noise_mps2 * self.rng.gaussian()) as f32
@@ -258,7 +258,7 @@ impl MjImu {
             (r.gyro_radps[i] + p.gyro_bias_radps[i] + p.gyro_noise_radps * self.rng.gaussian())
                 as f32
         });
-        ImuSample {
+        ImuMeasurement {
             accel_mps2: accel,
             gyro_radps: gyro,
             mag_ut: world_to_body(r.quat_wxyz, p.mag_nav_ut).map(|m| m as f32),

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use devices::imu::{HipnucImu, Imu, ImuSample};
+use devices::imu::{HipnucImu, Imu, ImuMeasurement};
 use devices::joint_bus::{FeedbackReading, JointBus, LowerBoardHost};
 use devices::lower_board::{JointCommand, JointCommandFrame, JointMode, PROTOCOL_VERSION};
 use devices::{DeviceError, ErrorKind};
@@ -85,7 +85,7 @@ impl Drop for Sim {
     }
 }
 
-fn read_samples(imu: &mut impl Imu, n: usize) -> Vec<ImuSample> {
+fn read_samples(imu: &mut impl Imu, n: usize) -> Vec<ImuMeasurement> {
     let mut out = Vec::with_capacity(n);
     let started = Instant::now();
     while out.len() < n {
