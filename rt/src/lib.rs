@@ -5,6 +5,8 @@
 //! - [`thread::RtSetup`]: pin the calling thread to a core, give it SCHED_FIFO priority, lock
 //!   memory and pre-fault the stack. Each step that the OS refuses degrades to a single clear
 //!   warning and the process keeps running (a laptop without privileges still works).
+//! - [`node`]: the harness every service binary's `main` is: logging, the common flags,
+//!   signals to a stop flag, real-time set-up left on drop, exit statuses.
 //! - [`periodic::PeriodicLoop`]: wake-ups on absolute deadlines (`clock_nanosleep` with
 //!   `TIMER_ABSTIME`), counting missed deadlines by cause (overrun or late wake-up) and
 //!   measuring wake-up jitter.
@@ -32,5 +34,6 @@ pub mod budget;
 pub mod clock;
 pub mod host;
 pub mod latency;
+pub mod node;
 pub mod periodic;
 pub mod thread;

@@ -28,18 +28,12 @@ use std::time::Duration;
     about = "PD control with the safety state machine"
 )]
 pub struct Args {
+    /// `--cpu`, `--priority`, `--duration` (rt::node).
+    #[command(flatten)]
+    pub common: rt::node::CommonArgs,
     /// Control config (TOML); defaults when absent.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Stop after this many seconds.
-    #[arg(long)]
-    pub duration: Option<f64>,
-    /// CPU for the control thread (overrides the config).
-    #[arg(long)]
-    pub cpu: Option<usize>,
-    /// SCHED_FIFO priority for the control thread (overrides the config).
-    #[arg(long)]
-    pub priority: Option<u8>,
     /// The lower board's serial device (`/dev/ttyACM0`, or the simulator's `<dev-dir>/board`):
     /// where the commands go and the joint state comes from.
     #[arg(long)]
@@ -139,15 +133,16 @@ fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
 /// Entry point of the process, from its command line (program name first, as `std::env::args`).
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     let args = Args::try_parse_from(args)?;
+    args.common.duration()?;
     let mut cfg = match &args.config {
         Some(p) => ControlConfig::load(p)?,
         None => ControlConfig::default(),
     };
-    if args.cpu.is_some() {
-        cfg.cpu = args.cpu;
+    if args.common.cpu.is_some() {
+        cfg.cpu = args.common.cpu;
     }
-    if args.priority.is_some() {
-        cfg.priority = args.priority;
+    if args.common.priority.is_some() {
+        cfg.priority = args.common.priority;
     }
     if args.auto_enable {
         cfg.auto_enable = true;
@@ -159,9 +154,7 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     cfg.auto_enable = auto_enable_after(cfg.auto_enable, restarts);
     // Held until this function returns, i.e. for the process's whole life.
     let _cpu_latency = cfg.cpu_latency_us.and_then(hold_cpu_latency);
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let stop = rt::node::stop_flag()?;
     let excite = match &args.excite {
         Some(path) => {
             let traj = crate::excite::Trajectory::load(path, &cfg, cfg.stand_pose_rad)?;
@@ -191,7 +184,7 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         );
     }
     let opts = RunOptions {
-        duration: args.duration,
+        duration: args.common.duration,
         excite,
         inject: args.inject_overrun,
         estop_file: args.estop_file.clone(),
@@ -335,7 +328,9 @@ pub fn run<A: Actuators>(
 
     // The loop thread is this one: real-time setup after the reporter thread was spawned, so
     // the reporter keeps normal scheduling.
-    let outcome = rt::thread::RtSetup::loop_thread(cfg.cpu, cfg.priority).apply();
+    let real_time =
+        rt::node::RealTime::enter(&rt::thread::RtSetup::loop_thread(cfg.cpu, cfg.priority));
+    let outcome = real_time.outcome();
     tracing::info!(
         "control at {} Hz, {:?}, pinned {:?}, FIFO {:?}",
         cfg.rate_hz,
@@ -472,8 +467,8 @@ pub fn run<A: Actuators>(
             break;
         }
     }
-    // Teardown at normal priority (rt::thread::leave_real_time).
-    let _ = rt::thread::leave_real_time();
+    // Teardown at normal priority (an early return leaves it the same way).
+    drop(real_time);
     if let Some((index, w, p)) = worst {
         tracing::info!(
             "{} ticks, {} of them blocked in a system call; the costliest was tick {index}: \

@@ -7,14 +7,15 @@ use crate::service::{self, RunReport, ServiceOptions};
 use anyhow::Context as _;
 use clap::Parser;
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 /// Runs an ONNX policy at its rate: IMU + joint state + joystick in, policy actions out.
 #[derive(Debug, Parser)]
 #[command(name = "apf-inference", version)]
 struct Cli {
+    /// `--cpu`, `--priority`, `--duration` (rt::node).
+    #[command(flatten)]
+    common: rt::node::CommonArgs,
     /// Policy config (TOML); model paths in it are relative to it.
     #[arg(long)]
     config: PathBuf,
@@ -29,12 +30,6 @@ struct Cli {
     /// for control to apply) until control reports this policy active, then never again.
     #[arg(long)]
     shadow: bool,
-    /// Pin the loop thread to this CPU.
-    #[arg(long)]
-    cpu: Option<usize>,
-    /// SCHED_FIFO priority (1..=99) of the loop thread; also locks memory.
-    #[arg(long)]
-    priority: Option<u8>,
     /// Deadlines are k·period + this offset on CLOCK_MONOTONIC, µs. With control's 500 Hz
     /// ticks on multiples of 2 ms, 1000 puts inference half-way between two control ticks.
     #[arg(long, default_value_t = 1000)]
@@ -45,9 +40,6 @@ struct Cli {
     /// Joystick (and control status) older than this is ignored, ms.
     #[arg(long, default_value_t = 500.0)]
     command_timeout_ms: f64,
-    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
-    #[arg(long)]
-    duration: Option<f64>,
     /// Write the run report (counters, stage percentiles, budget verdicts) as JSON here.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -63,14 +55,6 @@ struct Cli {
 /// `apf-inference` binary and `apf service inference ...` do. Installs a `tracing` subscriber
 /// unless one is already set.
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
-    // Err only when the embedding process (apf) already installed one: keep that one.
-    let _ = tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .try_init();
     let cli = Cli::try_parse_from(args)?;
     if cli.check {
         return check(&cli);
@@ -84,23 +68,18 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         backend: cli.backend,
         instance: cli.instance,
         shadow: cli.shadow,
-        cpu: cli.cpu,
-        priority: cli.priority,
+        cpu: cli.common.cpu,
+        priority: cli.common.priority,
         phase_offset_ns: cli.phase_offset_us * 1000,
         max_sensor_age_ns: ms(cli.max_sensor_age_ms, "max-sensor-age-ms")?,
         command_timeout_ns: ms(cli.command_timeout_ms, "command-timeout-ms")?,
-        duration: match cli.duration {
+        duration: match cli.common.duration {
             Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
             Some(s) => anyhow::bail!("--duration must be > 0 seconds (got {s})"),
             None => None,
         },
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, stop.clone())
-            .with_context(|| format!("installing the handler for signal {sig}"))?;
-    }
-    let report = service::run(&opts, stop)?;
+    let report = service::run(&opts, rt::node::stop_flag()?)?;
     print_report(&report);
     if let Some(path) = &cli.report {
         let json = serde_json::to_string_pretty(&report).context("serialising the report")?;
@@ -108,12 +87,13 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
             .with_context(|| format!("writing the report {}", path.display()))?;
     }
     if cli.gate && !report.passed {
-        return Err(BudgetFailed.into());
+        return Err(rt::node::Exit::new(2, BudgetFailed.to_string()).into());
     }
     Ok(())
 }
 
-/// `--gate` was given and a budget failed (the binary exits with status 2 on it).
+/// `--gate` was given and a budget failed (the process exits with status 2 on it, through
+/// [`rt::node::Exit`]).
 #[derive(Debug, Clone, Copy, thiserror::Error)]
 #[error("the inference budget failed (see the report above)")]
 pub struct BudgetFailed;

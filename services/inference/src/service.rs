@@ -232,7 +232,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         shadow = opts.shadow,
         "inference running; waiting for fresh IMU and joint state"
     );
-    RtSetup::loop_thread(opts.cpu, opts.priority).apply();
+    let real_time = rt::node::RealTime::enter(&RtSetup::loop_thread(opts.cpu, opts.priority));
 
     let clock = MonotonicClock;
     let start = aligned_start(monotonic_ns(), period_ns, opts.phase_offset_ns);
@@ -334,8 +334,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         }
         shared.published.store(counts.published, Ordering::Relaxed);
     }
-    // Teardown at normal priority (rt::thread::leave_real_time).
-    let _ = rt::thread::leave_real_time();
+    // Teardown at normal priority (an early return leaves it the same way).
+    drop(real_time);
 
     stop.store(true, Ordering::Relaxed);
     let mut agg = stats

@@ -18,13 +18,13 @@ use std::time::Duration;
 #[derive(Debug, Clone, Parser)]
 #[command(name = "apf-logger", version)]
 pub struct Args {
+    /// `--cpu`, `--priority`, `--duration` (rt::node).
+    #[command(flatten)]
+    pub common: rt::node::CommonArgs,
     /// Output: FILE.mcap (rotated files FILE-001.mcap, ...) or a folder
     /// (`apf-<unix seconds>-000.mcap`, ...).
     #[arg(long)]
     pub out: PathBuf,
-    /// Stop after this many seconds (default: until SIGTERM / SIGINT).
-    #[arg(long)]
-    pub duration: Option<f64>,
     /// Start a new file when the current one reaches this many MiB (checked at each flush).
     #[arg(long)]
     pub rotate_mb: Option<f64>,
@@ -40,12 +40,6 @@ pub struct Args {
     /// How often the recorder drains the subscribers, ms (each holds 512 samples: 1 s at 500 Hz).
     #[arg(long, default_value_t = 2)]
     pub poll_ms: u64,
-    /// Pin both threads to this CPU.
-    #[arg(long)]
-    pub cpu: Option<usize>,
-    /// SCHED_FIFO priority of the recorder thread (the writer stays SCHED_OTHER).
-    #[arg(long)]
-    pub priority: Option<u8>,
     /// Instance number (heartbeat publisher id).
     #[arg(long, default_value_t = 0)]
     pub instance: u16,
@@ -75,7 +69,7 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
             v => Ok(v),
         }
     };
-    let duration = positive(args.duration, "duration")?.map(Duration::from_secs_f64);
+    let duration = positive(args.common.duration, "duration")?.map(Duration::from_secs_f64);
     let rotation = Rotation {
         max_bytes: positive(args.rotate_mb, "rotate-mb")?.map(|m| (m * 1024.0 * 1024.0) as u64),
         max_age: positive(args.rotate_s, "rotate-s")?.map(Duration::from_secs_f64),
@@ -107,7 +101,7 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
         let counters = counters.clone();
         let stop_writer = Arc::new(AtomicBool::new(false));
         let flag = stop_writer.clone();
-        let cpu = args.cpu;
+        let cpu = args.common.cpu;
         let handle = std::thread::Builder::new()
             .name("logger-writer".into())
             .spawn(move || {
@@ -127,9 +121,9 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
     };
 
     RtSetup {
-        cpu: args.cpu,
-        fifo_priority: args.priority,
-        lock_memory: args.priority.is_some(),
+        cpu: args.common.cpu,
+        fifo_priority: args.common.priority,
+        lock_memory: args.common.priority.is_some(),
         prefault_stack_bytes: 64 * 1024,
     }
     .apply();
@@ -199,21 +193,8 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
 /// Runs the logger from its command line (`args[0]` is the program name), as the
 /// `apf-logger` binary and `apf service logger ...` do.
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
-    // Err only when the embedding process (apf) already installed a subscriber: keep it.
-    let _ = tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .try_init();
     let args = Args::try_parse_from(args)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, stop.clone())
-            .with_context(|| format!("installing the handler for signal {sig}"))?;
-    }
-    let s = run(&args, stop)?;
+    let s = run(&args, rt::node::stop_flag()?)?;
     for (topic, [received, gaps, queue_drops, written]) in &s.topics {
         tracing::info!(topic, received, gaps, queue_drops, written, "topic summary");
     }

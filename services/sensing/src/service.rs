@@ -27,6 +27,9 @@ use std::time::Duration;
     about = "Reads the IMU (and a joystick) with the real drivers and publishes them on the bus"
 )]
 pub struct Args {
+    /// `--cpu`, `--priority`, `--duration` (rt::node).
+    #[command(flatten)]
+    pub common: rt::node::CommonArgs,
     /// IMU serial device: /dev/ttyUSB0, or the simulator's DIR/imu.
     #[arg(long)]
     pub imu: PathBuf,
@@ -45,15 +48,6 @@ pub struct Args {
     /// Joystick mapping (TOML, see devices::joystick::JoystickMapping); default: Xbox layout.
     #[arg(long, requires = "joystick")]
     pub joystick_map: Option<PathBuf>,
-    /// Stop after this many seconds.
-    #[arg(long)]
-    pub duration: Option<f64>,
-    /// CPU for the IMU thread.
-    #[arg(long)]
-    pub cpu: Option<usize>,
-    /// SCHED_FIFO priority for the IMU thread.
-    #[arg(long)]
-    pub priority: Option<u8>,
 }
 
 /// Entry point of the process. `args` may start with the program name (argv\[0\]) or not:
@@ -61,12 +55,7 @@ pub struct Args {
 /// taken as the program name.
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     let args = parse(args)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())
-        .context("cannot install the SIGINT handler")?;
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())
-        .context("cannot install the SIGTERM handler")?;
-    run(args, stop)
+    run(args, rt::node::stop_flag()?)
 }
 
 fn parse(args: Vec<String>) -> Result<Args, clap::Error> {
@@ -99,7 +88,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
     imu_opts.baud = args.imu_baud;
     imu_opts.stale_after = Duration::from_secs_f64(args.stale_ms.max(0.0) / 1e3);
     let wait = seconds("imu-wait", args.imu_wait)?;
-    let end_ns = match args.duration {
+    let end_ns = match args.common.duration {
         Some(d) => Some(started + seconds("duration", d)?.as_nanos() as u64),
         None => None,
     };
@@ -125,14 +114,15 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
             imu_opts.clone(),
             root.clone(),
         );
-        let rt_setup = rt::thread::RtSetup::loop_thread(args.cpu, args.priority);
+        let rt_setup = rt::thread::RtSetup::loop_thread(args.common.cpu, args.common.priority);
         std::thread::Builder::new()
             .name("imu".into())
             .spawn(move || -> anyhow::Result<()> {
                 let bus =
                     Bus::new(&root, "sensing-imu").context("IMU thread cannot open the bus")?;
                 let mut publisher = bus.imu()?.publisher(PublisherId::SENSING)?;
-                let outcome = rt_setup.apply();
+                let real_time = rt::node::RealTime::enter(&rt_setup);
+                let outcome = real_time.outcome();
                 tracing::info!(
                     "IMU thread pinned {:?}, FIFO {:?}",
                     outcome.pinned_cpu,
@@ -148,7 +138,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
                     &status,
                     &stop,
                 );
-                let _ = rt::thread::leave_real_time();
+                drop(real_time);
                 Ok(())
             })
             .context("cannot spawn the IMU thread")?
@@ -303,7 +293,10 @@ mod tests {
         ])
         .unwrap();
         let b = parse(vec!["apf-sensing".into(), "--imu".into(), "/dev/x".into()]).unwrap();
-        assert_eq!((a.imu.clone(), a.cpu), (PathBuf::from("/dev/x"), Some(1)));
+        assert_eq!(
+            (a.imu.clone(), a.common.cpu),
+            (PathBuf::from("/dev/x"), Some(1))
+        );
         assert_eq!(b.imu, a.imu);
         assert!(
             parse(vec![

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Parser;
 
 use crate::board::Board;
@@ -30,21 +30,15 @@ use crate::robot::Robot;
     about = "Simulated Agile-PF on a gantry, behind device ptys"
 )]
 pub struct Args {
+    /// `--cpu`, `--priority`, `--duration` (rt::node).
+    #[command(flatten)]
+    pub common: rt::node::CommonArgs,
     /// Configuration file (default: the shipped services/sim/sim.toml, compiled in).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Directory for `imu`, `board` (and `joystick`) symlinks to the ptys, and `ready` last.
     #[arg(long)]
     pub dev_dir: Option<PathBuf>,
-    /// Stop after this many seconds (default: run until SIGTERM/SIGINT).
-    #[arg(long)]
-    pub duration: Option<f64>,
-    /// Pin the loop to this core.
-    #[arg(long)]
-    pub cpu: Option<usize>,
-    /// SCHED_FIFO priority of the loop (1..=99).
-    #[arg(long)]
-    pub priority: Option<u8>,
     /// Create the joystick pty even if the config does not.
     #[arg(long)]
     pub joystick: bool,
@@ -158,11 +152,7 @@ impl Args {
         c.validate().map_err(|(key, why)| {
             anyhow::anyhow!("sim config {name} (with command-line overrides): `{key}` {why}")
         })?;
-        if let Some(d) = self.duration
-            && !(d.is_finite() && d > 0.0)
-        {
-            bail!("--duration must be a positive number of seconds, got {d}");
-        }
+        self.common.duration()?;
         Ok(c)
     }
 }
@@ -415,11 +405,7 @@ impl SimDevices {
         if let Some(p) = &pad {
             names.push(("joystick", p.path().to_owned()));
         }
-        let stop = Arc::new(AtomicBool::new(false));
-        for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-            signal_hook::flag::register(sig, Arc::clone(&stop))
-                .context("cannot install signal handler")?;
-        }
+        let stop = rt::node::stop_flag()?;
         Ok(SimDevices {
             imu_link: Link::new(imu_pty, LinkInjector::new(faults.imu_link, faults.seed)),
             board_link: Link::new(
@@ -469,7 +455,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
     let mut imu = ImuModel::new(config.imu, config.leg.gravity_m_s2);
 
-    let outcome = rt::thread::RtSetup::loop_thread(args.cpu, args.priority).apply();
+    let real_time = rt::node::RealTime::enter(&rt::thread::RtSetup::loop_thread(
+        args.common.cpu,
+        args.common.priority,
+    ));
+    let outcome = real_time.outcome();
     tracing::info!(
         "apf-sim: {}; rt: cpu {:?} fifo {:?}",
         dev.describe(),
@@ -496,7 +486,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut imu_silenced = 0u64;
     let mut sim_ticks = 0u64;
     let mut rx = [0u8; 512];
-    let limit_ticks = args.duration.map(|d| (d * 1000.0).round() as u64);
+    let limit_ticks = args.common.duration.map(|d| (d * 1000.0).round() as u64);
     let mut plug = DevicePlug::new("board", faults.board_unplug, args.dev_dir.as_deref());
     let mut pad_plug = DevicePlug::new("joystick", faults.joystick_unplug, args.dev_dir.as_deref());
 
@@ -554,8 +544,8 @@ fn run(args: &Args) -> anyhow::Result<()> {
             board_link.flush(now_ns);
         }
     }
-    // Teardown at normal priority (rt::thread::leave_real_time).
-    let _ = rt::thread::leave_real_time();
+    // Teardown at normal priority (an early return leaves it the same way).
+    drop(real_time);
 
     let b = board.stats();
     let r = board.rx_stats();

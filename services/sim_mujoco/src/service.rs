@@ -628,7 +628,11 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
     let mut imu = MjImu::new(config.imu);
 
-    let outcome = rt::thread::RtSetup::loop_thread(args.sim.cpu, args.sim.priority).apply();
+    let real_time = rt::node::RealTime::enter(&rt::thread::RtSetup::loop_thread(
+        args.sim.common.cpu,
+        args.sim.common.priority,
+    ));
+    let outcome = real_time.outcome();
     tracing::info!(
         "apf-sim-mujoco: {}; MuJoCo step {} ms, actuator delay {} steps, hoist release {:?} s, {} pushes; rt: cpu {:?} fifo {:?}",
         dev.describe(),
@@ -660,7 +664,11 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let mut imu_silenced = 0u64;
     let mut sim_ticks = 0u64;
     let mut rx = [0u8; 512];
-    let limit_ticks = args.sim.duration.map(|d| (d * 1000.0).round() as u64);
+    let limit_ticks = args
+        .sim
+        .common
+        .duration
+        .map(|d| (d * 1000.0).round() as u64);
     let mut tau = [0.0; JOINT_COUNT];
     let mut trace: Vec<TraceRow> = if args.trace.is_some() {
         Vec::with_capacity(TRACE_CAPACITY)
@@ -739,8 +747,8 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
         imu_link.flush(now_ns);
         board_link.flush(now_ns);
     }
-    // Teardown at normal priority (rt::thread::leave_real_time).
-    let _ = rt::thread::leave_real_time();
+    // Teardown at normal priority (an early return leaves it the same way).
+    drop(real_time);
 
     let summary = script.summary(&robot, lp.missed());
     let b = board.stats();

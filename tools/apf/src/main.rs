@@ -149,13 +149,7 @@ struct UpArgs {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    rt::node::init_logging();
     let cli = Cli::parse();
     let result = match cli.cmd {
         Cmd::Up(args) => up(args),
@@ -199,7 +193,10 @@ fn main() -> std::process::ExitCode {
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
         Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),
-        Cmd::Service { name, args } => services::run(&name, args).map(|_| true),
+        // A built-in service exits as its own binary would (rt::node).
+        Cmd::Service { name, args } => {
+            return rt::node::exit_status(&format!("apf-{name}"), services::run(&name, args));
+        }
     };
     match result {
         Ok(true) => std::process::ExitCode::SUCCESS,
@@ -307,9 +304,7 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         );
     }
 
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let stop = rt::node::stop_flag()?;
 
     // Registry entry, run.json and the manifest copy: how monitor/status/down find this set.
     status::register(&run_dir, &bus_root, &manifest_text, &origin.name)?;

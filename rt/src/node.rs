@@ -1,0 +1,245 @@
+//! The node harness: what every process of the set does the same way, written once.
+//!
+//! - [`main`]: a service binary's whole `main` (logging set up, the service's entry point
+//!   called with the command line, its result turned into an exit status: clap's own for
+//!   `--help` and usage errors, an [`Exit`]'s code, 1 for any other error, printed once with
+//!   the program's name).
+//! - [`CommonArgs`]: the flags every real-time service takes (`--cpu`, `--priority`,
+//!   `--duration`), flattened into its clap arguments.
+//! - [`stop_flag`]: SIGINT and SIGTERM turned into a flag the service's loop polls, so every
+//!   stop is an orderly one (control damps first).
+//! - [`RealTime`]: a [`RtSetup`] applied to the calling thread that leaves SCHED_FIFO again
+//!   when dropped, so teardown (and an error's early return) never runs at real-time priority.
+//!
+//! ```no_run
+//! fn entry(args: Vec<String>) -> anyhow::Result<()> {
+//!     # let _ = args;
+//!     let stop = rt::node::stop_flag()?;
+//!     while !stop.load(std::sync::atomic::Ordering::Relaxed) { /* the service */ }
+//!     Ok(())
+//! }
+//! fn main() -> std::process::ExitCode {
+//!     rt::node::main("apf-example", entry)
+//! }
+//! ```
+
+use crate::thread::{RtOutcome, RtSetup, leave_real_time};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+/// An error that ends the process with its own exit status (e.g. inference's failed budget
+/// gate, 2), printed as `PROGRAM: MESSAGE`.
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct Exit {
+    /// The process's exit status.
+    pub code: u8,
+    /// What is printed.
+    pub message: String,
+}
+
+impl Exit {
+    /// An exit with `code` saying `message`.
+    pub fn new(code: u8, message: impl Into<String>) -> Exit {
+        Exit {
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+/// Logging to stderr, filtered by `RUST_LOG` (default `info`). Does nothing when the process
+/// already has a logger (a service run inside `apf service NAME` shares apf's).
+pub fn init_logging() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// The exit status for a service's `result`, having said why on stderr: success; clap's own
+/// status for `--help` or a usage error (clap prints them); an [`Exit`]'s code; else 1.
+pub fn exit_status(program: &str, result: anyhow::Result<()>) -> ExitCode {
+    let e = match result {
+        Ok(()) => return ExitCode::SUCCESS,
+        Err(e) => e,
+    };
+    if let Some(c) = e.downcast_ref::<clap::Error>() {
+        // Prints to stdout (help) or stderr (usage) and ends the process with clap's code.
+        c.exit();
+    }
+    if let Some(x) = e.downcast_ref::<Exit>() {
+        eprintln!("{program}: {x}");
+        return ExitCode::from(x.code);
+    }
+    eprintln!("{program}: error: {e:#}");
+    ExitCode::FAILURE
+}
+
+/// A service binary's `main`: [`init_logging`], then `entry` with the command line (program
+/// name first, as `std::env::args`), then [`exit_status`].
+pub fn main(program: &str, entry: impl FnOnce(Vec<String>) -> anyhow::Result<()>) -> ExitCode {
+    init_logging();
+    exit_status(program, entry(std::env::args().collect()))
+}
+
+/// A flag set by SIGINT or SIGTERM (registered now; every later signal sets it again).
+pub fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))
+            .map_err(|e| anyhow::anyhow!("cannot install the handler for signal {sig}: {e}"))?;
+    }
+    Ok(stop)
+}
+
+/// The flags every real-time service takes. Flatten it into the service's arguments
+/// (`#[command(flatten)] common: CommonArgs`).
+#[derive(Debug, Clone, Default, PartialEq, clap::Args)]
+pub struct CommonArgs {
+    /// CPU to pin the service's real-time thread to.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (1-99) of the service's real-time thread.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub priority: Option<u8>,
+    /// Stop after this many seconds (default: run until SIGINT / SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+}
+
+impl CommonArgs {
+    /// `--duration` as a duration, refused unless finite and > 0.
+    pub fn duration(&self) -> anyhow::Result<Option<Duration>> {
+        match self.duration {
+            None => Ok(None),
+            Some(s) if s.is_finite() && s > 0.0 && s <= 1e9 => Ok(Some(Duration::from_secs_f64(s))),
+            Some(s) => anyhow::bail!("--duration must be > 0 seconds (got {s})"),
+        }
+    }
+
+    /// What the service's periodic loop thread asks of the OS ([`RtSetup::loop_thread`]).
+    pub fn loop_thread(&self) -> RtSetup {
+        RtSetup::loop_thread(self.cpu, self.priority)
+    }
+}
+
+/// The calling thread under a [`RtSetup`]: pinned and SCHED_FIFO as far as the OS allowed.
+/// Dropping it puts the thread back to SCHED_OTHER (it stays pinned), so whatever runs after
+/// (teardown, writing a report, an error's way out) cannot starve the machine. Drop it where
+/// the real-time work ends; a guard kept to the end of a function leaves at its end.
+#[derive(Debug)]
+#[must_use = "dropping it at once leaves real-time priority again"]
+pub struct RealTime {
+    outcome: RtOutcome,
+}
+
+impl RealTime {
+    /// Applies `setup` to the calling thread (see [`RtSetup::apply`]: what the OS refuses is
+    /// one warning, never an error).
+    pub fn enter(setup: &RtSetup) -> RealTime {
+        RealTime {
+            outcome: setup.apply(),
+        }
+    }
+
+    /// What the OS granted.
+    pub fn outcome(&self) -> &RtOutcome {
+        &self.outcome
+    }
+}
+
+impl Drop for RealTime {
+    fn drop(&mut self) {
+        if self.outcome.fifo_priority.is_some() {
+            let _ = leave_real_time();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Args {
+        #[command(flatten)]
+        common: CommonArgs,
+        #[arg(long)]
+        other: bool,
+    }
+
+    #[test]
+    fn the_common_flags_parse_and_refuse_what_cannot_be_meant() {
+        let a = Args::try_parse_from(["x", "--cpu", "1", "--priority", "80", "--duration", "2.5"])
+            .unwrap();
+        assert_eq!(a.common.cpu, Some(1));
+        assert_eq!(a.common.priority, Some(80));
+        assert_eq!(
+            a.common.duration().unwrap(),
+            Some(Duration::from_millis(2500))
+        );
+        assert_eq!(
+            a.common.loop_thread(),
+            RtSetup::loop_thread(Some(1), Some(80))
+        );
+        assert!(!a.other);
+        assert_eq!(
+            Args::try_parse_from(["x"])
+                .unwrap()
+                .common
+                .duration()
+                .unwrap(),
+            None
+        );
+        for bad in ["0", "-1", "nan", "inf"] {
+            let a = Args::try_parse_from(["x".to_string(), format!("--duration={bad}")]).unwrap();
+            let e = a.common.duration().unwrap_err().to_string();
+            assert!(e.contains("--duration"), "{bad}: {e}");
+        }
+        for bad in ["0", "100", "-5"] {
+            assert!(
+                Args::try_parse_from(["x", "--priority", bad]).is_err(),
+                "{bad}"
+            );
+        }
+    }
+
+    #[test]
+    fn errors_become_exit_statuses() {
+        assert_eq!(exit_status("t", Ok(())), ExitCode::SUCCESS);
+        assert_eq!(
+            exit_status("t", Err(Exit::new(2, "budget failed").into())),
+            ExitCode::from(2)
+        );
+        assert_eq!(
+            exit_status("t", Err(anyhow::anyhow!("no bus"))),
+            ExitCode::FAILURE
+        );
+    }
+
+    #[test]
+    fn leaving_the_guard_leaves_real_time_priority() {
+        std::thread::spawn(|| {
+            let guard = RealTime::enter(&RtSetup {
+                fifo_priority: Some(10),
+                ..RtSetup::default()
+            });
+            if guard.outcome().fifo_priority.is_none() {
+                eprintln!("SKIPPED: SCHED_FIFO refused here; nothing to leave");
+                return;
+            }
+            assert_eq!(crate::thread::current_scheduling().0, libc::SCHED_FIFO);
+            drop(guard);
+            assert_eq!(crate::thread::current_scheduling().0, libc::SCHED_OTHER);
+        })
+        .join()
+        .unwrap();
+    }
+}
