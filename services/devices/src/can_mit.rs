@@ -19,7 +19,6 @@
 //! current position to zero. An MIT command that would pack to one of them (every field at its
 //! maximum) is moved by at most 2 LSB of torque so it can never be mistaken for one.
 
-use std::collections::VecDeque;
 use std::io;
 use std::time::Duration;
 
@@ -546,6 +545,7 @@ impl MotorBus for SocketCanBus {
 }
 
 /// One step of a [`ScriptedMotorBus`].
+#[cfg(any(test, feature = "test-support"))]
 #[derive(Debug, Clone, PartialEq)]
 pub enum MotorBusStep {
     /// The next `send` must address this motor with this command. MIT commands are compared
@@ -561,107 +561,95 @@ pub enum MotorBusStep {
     Disconnect,
 }
 
-/// A scripted motor bus peer (embedded-hal-mock style): checks every `send` against the
-/// script, plays replies. Panics on a mismatch, on a call past the end of the script, and when
-/// dropped with steps left unless [`ScriptedMotorBus::done`] was called.
+#[cfg(any(test, feature = "test-support"))]
+impl crate::script::Step for MotorBusStep {
+    fn is_disconnect(&self) -> bool {
+        *self == MotorBusStep::Disconnect
+    }
+}
+
+/// A scripted motor bus peer on [`crate::script`]: checks every `send` against the script,
+/// plays replies; panics on a mismatch.
+#[cfg(any(test, feature = "test-support"))]
 #[derive(Debug)]
 pub struct ScriptedMotorBus {
     table: MotorTable,
-    steps: VecDeque<MotorBusStep>,
-    stats: LinkStats,
-    disconnected: bool,
-    done_called: bool,
+    script: crate::script::Script<MotorBusStep>,
 }
 
+#[cfg(any(test, feature = "test-support"))]
 impl ScriptedMotorBus {
     /// A fake bus with the motors in `table`.
     pub fn new(table: MotorTable, steps: impl IntoIterator<Item = MotorBusStep>) -> Self {
         Self {
             table,
-            steps: steps.into_iter().collect(),
-            stats: LinkStats::default(),
-            disconnected: false,
-            done_called: false,
+            script: crate::script::Script::new("ScriptedMotorBus", steps),
         }
     }
 
     /// Assert that the whole script was played.
     pub fn done(&mut self) {
-        self.done_called = true;
-        assert!(
-            self.steps.is_empty(),
-            "ScriptedMotorBus: steps not played: {:?}",
-            self.steps
-        );
+        self.script.done();
     }
 }
 
-impl Drop for ScriptedMotorBus {
-    fn drop(&mut self) {
-        if !std::thread::panicking() && !self.done_called {
-            assert!(
-                self.steps.is_empty(),
-                "ScriptedMotorBus dropped with steps left: {:?}",
-                self.steps
-            );
-        }
-    }
-}
-
+#[cfg(any(test, feature = "test-support"))]
 impl MotorBus for ScriptedMotorBus {
     type Error = MotorBusError;
 
     fn send(&mut self, motor_id: u8, command: &MotorCommand) -> Result<(), MotorBusError> {
-        if self.disconnected {
+        use crate::script::Play;
+        // Like the real bus: gone first, then a command the codec refuses, before any step.
+        if self.script.disconnected() {
             return Err(MotorBusError::Disconnected);
         }
         let sent = encode_for(&self.table, motor_id, command)?;
-        match self.steps.pop_front() {
-            Some(MotorBusStep::ExpectSend(id, expected)) => {
-                // The table knows `motor_id`, so it has limits for the expected command too
-                // when the ids agree; compare the frames that would be on the wire.
-                let want = self.table.limits(id).map(|l| encode_command(&expected, l));
-                assert!(
-                    id == motor_id && want == Some(Ok(sent)),
-                    "ScriptedMotorBus: sent {command:?} to motor {motor_id}, expected {expected:?} to motor {id}"
-                );
-                Ok(())
-            }
-            Some(MotorBusStep::Disconnect) => {
-                self.disconnected = true;
-                Err(MotorBusError::Disconnected)
-            }
-            other => panic!(
-                "ScriptedMotorBus: sent {command:?} to motor {motor_id}, script says {other:?}"
-            ),
-        }
+        let table = &self.table;
+        self.script.call(
+            "send",
+            || MotorBusError::Disconnected,
+            |step, _| match step {
+                MotorBusStep::ExpectSend(id, expected) => {
+                    // The table knows `motor_id`, so it has limits for the expected command
+                    // too when the ids agree; compare the frames that would be on the wire.
+                    let want = table.limits(id).map(|l| encode_command(&expected, l));
+                    assert!(
+                        id == motor_id && want == Some(Ok(sent)),
+                        "ScriptedMotorBus: sent {command:?} to motor {motor_id}, expected {expected:?} to motor {id}"
+                    );
+                    Play::Return(Ok(()))
+                }
+                other => panic!(
+                    "ScriptedMotorBus: sent {command:?} to motor {motor_id}, script says {other:?}"
+                ),
+            },
+        )
     }
 
     fn receive_feedback(&mut self) -> Result<MitFeedback, MotorBusError> {
-        if self.disconnected {
-            return Err(MotorBusError::Disconnected);
-        }
-        loop {
-            match self.steps.pop_front() {
-                Some(MotorBusStep::Reply(fb)) => {
-                    self.stats.frames += 1;
-                    return Ok(fb);
+        use crate::script::Play;
+        self.script.call(
+            "receive_feedback",
+            || MotorBusError::Disconnected,
+            |step, stats| match step {
+                MotorBusStep::Reply(fb) => {
+                    stats.frames += 1;
+                    Play::Return(Ok(fb))
                 }
-                Some(MotorBusStep::Stray) => self.stats.unknown += 1,
-                Some(MotorBusStep::Timeout) => {
-                    return Err(MotorBusError::Timeout { timeout_ms: 0 });
+                MotorBusStep::Stray => {
+                    stats.unknown += 1;
+                    Play::Skip
                 }
-                Some(MotorBusStep::Disconnect) => {
-                    self.disconnected = true;
-                    return Err(MotorBusError::Disconnected);
+                MotorBusStep::Timeout => {
+                    Play::Return(Err(MotorBusError::Timeout { timeout_ms: 0 }))
                 }
                 other => panic!("ScriptedMotorBus: receive_feedback called, script says {other:?}"),
-            }
-        }
+            },
+        )
     }
 
     fn link_stats(&self) -> LinkStats {
-        self.stats
+        self.script.stats()
     }
 }
 

@@ -1,6 +1,5 @@
 //! The IMU driver trait, the HiPNUC serial driver behind it, and a scripted fake.
 
-use std::collections::VecDeque;
 use std::io::{self, Read};
 use std::time::{Duration, Instant};
 
@@ -210,6 +209,7 @@ impl<T: Read, C: Clock> Imu for HipnucImu<T, C> {
 }
 
 /// One step of a [`ScriptedImu`].
+#[cfg(any(test, feature = "test-support"))]
 #[derive(Debug, Clone, PartialEq)]
 pub enum ImuStep {
     /// The next read returns this sample.
@@ -224,18 +224,22 @@ pub enum ImuStep {
     Disconnect,
 }
 
-/// A scripted IMU peer (embedded-hal-mock style): each read plays the next steps of the
-/// script. A read past the end of the script panics; so does dropping it before
-/// [`ScriptedImu::done`] was called with steps left.
-#[derive(Debug)]
-pub struct ScriptedImu<C = MonotonicClock> {
-    steps: VecDeque<ImuStep>,
-    stats: LinkStats,
-    clock: C,
-    disconnected: bool,
-    done_called: bool,
+#[cfg(any(test, feature = "test-support"))]
+impl crate::script::Step for ImuStep {
+    fn is_disconnect(&self) -> bool {
+        *self == ImuStep::Disconnect
+    }
 }
 
+/// A scripted IMU peer on [`crate::script`]: each read plays the next steps of the script.
+#[cfg(any(test, feature = "test-support"))]
+#[derive(Debug)]
+pub struct ScriptedImu<C = MonotonicClock> {
+    script: crate::script::Script<ImuStep>,
+    clock: C,
+}
+
+#[cfg(any(test, feature = "test-support"))]
 impl ScriptedImu {
     /// A fake that plays `steps`, stamping on `CLOCK_MONOTONIC`.
     pub fn new(steps: impl IntoIterator<Item = ImuStep>) -> Self {
@@ -243,72 +247,56 @@ impl ScriptedImu {
     }
 }
 
+#[cfg(any(test, feature = "test-support"))]
 impl<C: Clock> ScriptedImu<C> {
     /// A fake with an injected clock.
     pub fn with_clock(steps: impl IntoIterator<Item = ImuStep>, clock: C) -> Self {
         Self {
-            steps: steps.into_iter().collect(),
-            stats: LinkStats::default(),
+            script: crate::script::Script::new("ScriptedImu", steps),
             clock,
-            disconnected: false,
-            done_called: false,
         }
     }
 
     /// Assert that the whole script was played.
     pub fn done(&mut self) {
-        self.done_called = true;
-        assert!(
-            self.steps.is_empty(),
-            "ScriptedImu: {} step(s) not played: {:?}",
-            self.steps.len(),
-            self.steps
-        );
+        self.script.done();
     }
 }
 
-impl<C> Drop for ScriptedImu<C> {
-    fn drop(&mut self) {
-        if !std::thread::panicking() && !self.done_called {
-            assert!(
-                self.steps.is_empty(),
-                "ScriptedImu dropped with steps left: {:?}",
-                self.steps
-            );
-        }
-    }
-}
-
+#[cfg(any(test, feature = "test-support"))]
 impl<C: Clock> Imu for ScriptedImu<C> {
     type Error = ImuReadError;
 
     fn read_sample(&mut self) -> Result<ImuReading, ImuReadError> {
-        if self.disconnected {
-            return Err(ImuReadError::Disconnected);
-        }
-        loop {
-            match self.steps.pop_front() {
-                None => panic!("ScriptedImu: read_sample called after the script ended"),
-                Some(ImuStep::Sample(sample)) => {
-                    self.stats.frames += 1;
-                    return Ok(ImuReading {
+        use crate::script::Play;
+        let clock = &self.clock;
+        self.script.call(
+            "read_sample",
+            || ImuReadError::Disconnected,
+            |step, stats| match step {
+                ImuStep::Sample(sample) => {
+                    stats.frames += 1;
+                    Play::Return(Ok(ImuReading {
                         sample,
-                        host_time_ns: self.clock.now_ns(),
-                    });
+                        host_time_ns: clock.now_ns(),
+                    }))
                 }
-                Some(ImuStep::CorruptFrame) => self.stats.crc_errors += 1,
-                Some(ImuStep::Garbage(n)) => self.stats.discarded_bytes += n,
-                Some(ImuStep::Timeout) => return Err(ImuReadError::Timeout { timeout_ms: 0 }),
-                Some(ImuStep::Disconnect) => {
-                    self.disconnected = true;
-                    return Err(ImuReadError::Disconnected);
+                ImuStep::CorruptFrame => {
+                    stats.crc_errors += 1;
+                    Play::Skip
                 }
-            }
-        }
+                ImuStep::Garbage(n) => {
+                    stats.discarded_bytes += n;
+                    Play::Skip
+                }
+                ImuStep::Timeout => Play::Return(Err(ImuReadError::Timeout { timeout_ms: 0 })),
+                ImuStep::Disconnect => unreachable!("the script plays Disconnect itself"),
+            },
+        )
     }
 
     fn link_stats(&self) -> LinkStats {
-        self.stats
+        self.script.stats()
     }
 }
 
@@ -317,6 +305,7 @@ mod tests {
     use super::*;
     use crate::hipnuc::{Hi91, encode_hi91_frame};
     use std::cell::Cell;
+    use std::collections::VecDeque;
 
     /// A mock clock that advances 1 µs per reading.
     struct StepClock(Cell<u64>);

@@ -2,7 +2,6 @@
 //! board, the board side of the same link (for the simulator's board emulation and for tests),
 //! and a scripted fake.
 
-use std::collections::VecDeque;
 use std::io::{self, Read, Write};
 use std::time::{Duration, Instant};
 
@@ -475,6 +474,7 @@ impl From<LinkFault> for BoardLinkError {
 }
 
 /// One step of a [`ScriptedJointBus`].
+#[cfg(any(test, feature = "test-support"))]
 #[derive(Debug, Clone, PartialEq)]
 pub enum JointBusStep {
     /// The next `send_command` must carry exactly this command.
@@ -490,22 +490,26 @@ pub enum JointBusStep {
     Disconnect,
 }
 
-/// A scripted lower board (embedded-hal-mock style): checks every command against the script
-/// and plays feedback. Validates commands exactly like the real driver. Panics on a mismatch,
-/// on a call past the end of the script, and when dropped with steps left unless
-/// [`ScriptedJointBus::done`] was called.
+#[cfg(any(test, feature = "test-support"))]
+impl crate::script::Step for JointBusStep {
+    fn is_disconnect(&self) -> bool {
+        *self == JointBusStep::Disconnect
+    }
+}
+
+/// A scripted lower board on [`crate::script`]: checks every command against the script and
+/// plays feedback. Validates commands exactly like the real driver; panics on a mismatch.
+#[cfg(any(test, feature = "test-support"))]
 #[derive(Debug)]
 pub struct ScriptedJointBus<C = MonotonicClock> {
-    steps: VecDeque<JointBusStep>,
+    script: crate::script::Script<JointBusStep>,
     clock: C,
-    stats: LinkStats,
     next_seq: u16,
     board_seq: u16,
     last_command_seq: u16,
-    disconnected: bool,
-    done_called: bool,
 }
 
+#[cfg(any(test, feature = "test-support"))]
 impl ScriptedJointBus {
     /// A fake board playing `steps`, stamping on `CLOCK_MONOTONIC`.
     pub fn new(steps: impl IntoIterator<Item = JointBusStep>) -> Self {
@@ -513,100 +517,90 @@ impl ScriptedJointBus {
     }
 }
 
+#[cfg(any(test, feature = "test-support"))]
 impl<C: Clock> ScriptedJointBus<C> {
     /// A fake with an injected clock.
     pub fn with_clock(steps: impl IntoIterator<Item = JointBusStep>, clock: C) -> Self {
         Self {
-            steps: steps.into_iter().collect(),
+            script: crate::script::Script::new("ScriptedJointBus", steps),
             clock,
-            stats: LinkStats::default(),
             next_seq: 0,
             board_seq: 0,
             last_command_seq: 0,
-            disconnected: false,
-            done_called: false,
         }
     }
 
     /// Assert that the whole script was played.
     pub fn done(&mut self) {
-        self.done_called = true;
-        assert!(
-            self.steps.is_empty(),
-            "ScriptedJointBus: steps not played: {:?}",
-            self.steps
-        );
+        self.script.done();
     }
 }
 
-impl<C> Drop for ScriptedJointBus<C> {
-    fn drop(&mut self) {
-        if !std::thread::panicking() && !self.done_called {
-            assert!(
-                self.steps.is_empty(),
-                "ScriptedJointBus dropped with steps left: {:?}",
-                self.steps
-            );
-        }
-    }
-}
-
+#[cfg(any(test, feature = "test-support"))]
 impl<C: Clock> JointBus for ScriptedJointBus<C> {
     type Error = JointBusError;
 
     fn send_command(&mut self, command: &JointCommandFrame) -> Result<u16, JointBusError> {
-        if self.disconnected {
+        use crate::script::Play;
+        // Like the real driver: a gone board says so first, an invalid command is refused
+        // without reaching the board (no step played).
+        if self.script.disconnected() {
             return Err(JointBusError::Disconnected);
         }
         command.validate().map_err(JointBusError::InvalidCommand)?;
-        match self.steps.pop_front() {
-            Some(JointBusStep::ExpectCommand(expected)) => {
-                assert_eq!(*command, expected, "ScriptedJointBus: unexpected command");
-                let seq = self.next_seq;
-                self.next_seq = seq.wrapping_add(1);
-                self.last_command_seq = seq;
-                Ok(seq)
-            }
-            Some(JointBusStep::Disconnect) => {
-                self.disconnected = true;
-                Err(JointBusError::Disconnected)
-            }
-            other => panic!("ScriptedJointBus: send_command({command:?}), script says {other:?}"),
-        }
+        let (next_seq, last_command_seq) = (&mut self.next_seq, &mut self.last_command_seq);
+        self.script.call(
+            "send_command",
+            || JointBusError::Disconnected,
+            |step, _| match step {
+                JointBusStep::ExpectCommand(expected) => {
+                    assert_eq!(*command, expected, "ScriptedJointBus: unexpected command");
+                    let seq = *next_seq;
+                    *next_seq = seq.wrapping_add(1);
+                    *last_command_seq = seq;
+                    Play::Return(Ok(seq))
+                }
+                other => {
+                    panic!("ScriptedJointBus: send_command({command:?}), script says {other:?}")
+                }
+            },
+        )
     }
 
     fn receive_feedback(&mut self) -> Result<FeedbackReading, JointBusError> {
-        if self.disconnected {
-            return Err(JointBusError::Disconnected);
-        }
-        loop {
-            match self.steps.pop_front() {
-                Some(JointBusStep::Feedback(mut feedback)) => {
-                    feedback.command_seq = self.last_command_seq;
-                    let seq = self.board_seq;
-                    self.board_seq = seq.wrapping_add(1);
-                    self.stats.frames += 1;
-                    return Ok(FeedbackReading {
+        use crate::script::Play;
+        let (clock, board_seq, last) = (&self.clock, &mut self.board_seq, self.last_command_seq);
+        self.script.call(
+            "receive_feedback",
+            || JointBusError::Disconnected,
+            |step, stats| match step {
+                JointBusStep::Feedback(mut feedback) => {
+                    feedback.command_seq = last;
+                    let seq = *board_seq;
+                    *board_seq = seq.wrapping_add(1);
+                    stats.frames += 1;
+                    Play::Return(Ok(FeedbackReading {
                         seq,
                         feedback,
-                        host_time_ns: self.clock.now_ns(),
-                    });
+                        host_time_ns: clock.now_ns(),
+                    }))
                 }
-                Some(JointBusStep::CorruptFrame) => self.stats.crc_errors += 1,
-                Some(JointBusStep::Timeout) => {
-                    return Err(JointBusError::Timeout { timeout_ms: 0 });
+                JointBusStep::CorruptFrame => {
+                    stats.crc_errors += 1;
+                    Play::Skip
                 }
-                Some(JointBusStep::Disconnect) => {
-                    self.disconnected = true;
-                    return Err(JointBusError::Disconnected);
+                JointBusStep::Timeout => {
+                    Play::Return(Err(JointBusError::Timeout { timeout_ms: 0 }))
                 }
-                other => panic!("ScriptedJointBus: receive_feedback called, script says {other:?}"),
-            }
-        }
+                other => {
+                    panic!("ScriptedJointBus: receive_feedback called, script says {other:?}")
+                }
+            },
+        )
     }
 
     fn link_stats(&self) -> LinkStats {
-        self.stats
+        self.script.stats()
     }
 }
 
@@ -615,6 +609,7 @@ mod tests {
     use super::*;
     use crate::lower_board::{MAX_FRAME_LEN, encode_frame};
     use std::cell::Cell;
+    use std::collections::VecDeque;
     use std::rc::Rc;
 
     use crate::test_support::{Chunks, SetClock};

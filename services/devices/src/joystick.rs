@@ -6,7 +6,6 @@
 //! `u8 type` (0x01 button, 0x02 axis, | 0x80 for the synthetic events that report the initial
 //! state right after open), `u8 number`.
 
-use std::collections::VecDeque;
 use std::fs::File;
 use std::io::{self, Read};
 use std::os::fd::AsRawFd;
@@ -530,6 +529,7 @@ impl<R: Read> Joystick for LinuxJoystick<R> {
 }
 
 /// One step of a [`ScriptedJoystick`].
+#[cfg(any(test, feature = "test-support"))]
 #[derive(Debug, Clone, PartialEq)]
 pub enum JoystickStep {
     /// The next read returns this event.
@@ -542,78 +542,63 @@ pub enum JoystickStep {
     Disconnect,
 }
 
-/// A scripted joystick (embedded-hal-mock style). Panics on a read past the end of the script
-/// and when dropped with steps left unless [`ScriptedJoystick::done`] was called.
-#[derive(Debug)]
-pub struct ScriptedJoystick {
-    steps: VecDeque<JoystickStep>,
-    stats: LinkStats,
-    disconnected: bool,
-    done_called: bool,
+#[cfg(any(test, feature = "test-support"))]
+impl crate::script::Step for JoystickStep {
+    fn is_disconnect(&self) -> bool {
+        *self == JoystickStep::Disconnect
+    }
 }
 
+/// A scripted joystick on [`crate::script`].
+#[cfg(any(test, feature = "test-support"))]
+#[derive(Debug)]
+pub struct ScriptedJoystick {
+    script: crate::script::Script<JoystickStep>,
+}
+
+#[cfg(any(test, feature = "test-support"))]
 impl ScriptedJoystick {
     /// A fake pad playing `steps`.
     pub fn new(steps: impl IntoIterator<Item = JoystickStep>) -> Self {
         Self {
-            steps: steps.into_iter().collect(),
-            stats: LinkStats::default(),
-            disconnected: false,
-            done_called: false,
+            script: crate::script::Script::new("ScriptedJoystick", steps),
         }
     }
 
     /// Assert that the whole script was played.
     pub fn done(&mut self) {
-        self.done_called = true;
-        assert!(
-            self.steps.is_empty(),
-            "ScriptedJoystick: steps not played: {:?}",
-            self.steps
-        );
+        self.script.done();
     }
 }
 
-impl Drop for ScriptedJoystick {
-    fn drop(&mut self) {
-        if !std::thread::panicking() && !self.done_called {
-            assert!(
-                self.steps.is_empty(),
-                "ScriptedJoystick dropped with steps left: {:?}",
-                self.steps
-            );
-        }
-    }
-}
-
+#[cfg(any(test, feature = "test-support"))]
 impl Joystick for ScriptedJoystick {
     type Error = JoystickReadError;
 
     fn read_event(&mut self) -> Result<JsEvent, JoystickReadError> {
-        if self.disconnected {
-            return Err(JoystickReadError::Disconnected);
-        }
-        loop {
-            match self.steps.pop_front() {
-                None => panic!("ScriptedJoystick: read_event called after the script ended"),
-                Some(JoystickStep::Event(ev)) => {
-                    self.stats.frames += 1;
-                    return Ok(ev);
+        use crate::script::Play;
+        self.script.call(
+            "read_event",
+            || JoystickReadError::Disconnected,
+            |step, stats| match step {
+                JoystickStep::Event(ev) => {
+                    stats.frames += 1;
+                    Play::Return(Ok(ev))
                 }
-                Some(JoystickStep::BadEvent) => self.stats.rejected += 1,
-                Some(JoystickStep::Timeout) => {
-                    return Err(JoystickReadError::Timeout { timeout_ms: 0 });
+                JoystickStep::BadEvent => {
+                    stats.rejected += 1;
+                    Play::Skip
                 }
-                Some(JoystickStep::Disconnect) => {
-                    self.disconnected = true;
-                    return Err(JoystickReadError::Disconnected);
+                JoystickStep::Timeout => {
+                    Play::Return(Err(JoystickReadError::Timeout { timeout_ms: 0 }))
                 }
-            }
-        }
+                JoystickStep::Disconnect => unreachable!("the script plays Disconnect itself"),
+            },
+        )
     }
 
     fn link_stats(&self) -> LinkStats {
-        self.stats
+        self.script.stats()
     }
 }
 

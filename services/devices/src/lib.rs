@@ -1,12 +1,13 @@
 //! Device-level code of the Agile-PF runtime: the byte protocols of the robot's devices, the
 //! driver traits the services program against, serial drivers over any byte transport, and
-//! scripted fakes.
+//! scripted fakes (for tests only: `cfg(test)` or the `test-support` feature, on one engine,
+//! `script`).
 //!
 //! | module | device | what |
 //! | --- | --- | --- |
 //! | [`hipnuc`] | HiPNUC HI14M0 IMU | frame codec, 0x91 IMUSOL packet, streaming decoder |
 //! | [`measurement`] | any IMU | [`measurement::ImuMeasurement`]: what an IMU reports, in SI units |
-//! | [`imu`] | any IMU | [`imu::Imu`] trait, [`imu::HipnucImu`] serial driver, [`imu::ScriptedImu`] |
+//! | [`imu`] | any IMU | [`imu::Imu`] trait, [`imu::HipnucImu`] serial driver, `ScriptedImu` |
 //! | [`lower_board`] | DM-MC02 lower board | our USB CDC protocol (see `LOWER_BOARD_PROTOCOL.md`) |
 //! | [`joint_bus`] | the joints behind the lower board | [`joint_bus::JointBus`] trait, host driver, fake |
 //! | [`can_mit`] | EC-A8112 actuators | MIT-style CAN codec, [`can_mit::MotorBus`] trait, socketcan bus, fake |
@@ -45,6 +46,8 @@ pub mod joystick;
 pub mod link;
 pub mod lower_board;
 pub mod measurement;
+#[cfg(any(test, feature = "test-support"))]
+pub mod script;
 pub mod serial;
 #[cfg(test)]
 mod test_support;
