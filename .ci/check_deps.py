@@ -5,6 +5,11 @@ Layers, bottom up: the time base rt/clock and shm_types (0), rt (1), services/* 
 benches and tests (4).
 A crate may depend on crates of its own layer or below, never above: the folder picture in
 the README stays true.
+
+Within the services layer, a service depends on another only through the library crates named
+in SERVICE_LIBRARIES (the drivers, the simulator's device emulation and plant), or through a
+pair listed in SERVICE_EXCEPTIONS with its reason; a service process's crate is never a
+library of another service.
 """
 import json
 import os
@@ -27,8 +32,20 @@ def layer(manifest_path):
     return {"shm_types": 0, "rt": 1, "services": 2, "tools": 3, "benches": 4, "tests": 4}.get(top)
 
 
+# Service crates other services may depend on: they are libraries as much as services.
+SERVICE_LIBRARIES = {
+    "devices": "the drivers, codecs and conformance suites every device user shares",
+    "sim": "the simulator's device emulation (ptys, IMU and board protocols, faults) and plant",
+}
+# (service, service it depends on, dependency kind) -> why.
+SERVICE_EXCEPTIONS = {
+    ("sim_mujoco", "inference", "dev"): "its TRON1 walk test runs the vendor policy through "
+    "inference's engine in-process",
+}
+
 members = {p["name"]: p for p in meta["packages"]}
 bad = []
+services_bad = []
 for pkg in meta["packages"]:
     own = layer(pkg["manifest_path"])
     if own is None:
@@ -38,15 +55,34 @@ for pkg in meta["packages"]:
         if dep["name"] not in members or dep.get("path") is None:
             continue
         theirs = layer(members[dep["name"]]["manifest_path"])
+        kind = dep.get("kind") or "normal"
         if theirs is not None and theirs > own:
-            kind = dep.get("kind") or "normal"
             bad.append(
                 f"{pkg['name']} (layer {own}) depends on {dep['name']} (layer {theirs}) [{kind}]"
             )
+        if (
+            own == 2
+            and theirs == 2
+            and dep["name"] != pkg["name"]
+            and dep["name"] not in SERVICE_LIBRARIES
+            and (pkg["name"], dep["name"], kind) not in SERVICE_EXCEPTIONS
+        ):
+            services_bad.append(f"{pkg['name']} depends on the service {dep['name']} [{kind}]")
 
 if bad:
     print("upward dependencies (shm_types, rt <- services <- tools <- benches/tests):")
     for b in bad:
         print("  " + b)
+if services_bad:
+    print(
+        "service-to-service dependencies outside the libraries "
+        f"({', '.join(sorted(SERVICE_LIBRARIES))}) and the listed exceptions:"
+    )
+    for b in services_bad:
+        print("  " + b)
+if bad or services_bad:
     sys.exit(1)
-print(f"dependency direction: ok ({len(members)} crates)")
+print(
+    f"dependency direction: ok ({len(members)} crates); services depend on each other only "
+    f"through {', '.join(sorted(SERVICE_LIBRARIES))} and {len(SERVICE_EXCEPTIONS)} listed exception(s)"
+)
