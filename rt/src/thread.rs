@@ -8,6 +8,93 @@ use thread_priority::{
     RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
 };
 
+/// Why the OS did not give a thread what was asked. Every one of them is a degradation the
+/// caller warns about and runs on (see [`RtSetup::apply`]), never a reason to stop.
+#[derive(Debug, thiserror::Error)]
+pub enum RtError {
+    /// The CPU does not exist (or is not in this process's set).
+    #[error("cannot pin to CPU {cpu}: this machine has CPUs {available:?}")]
+    NoSuchCpu {
+        /// The CPU asked for.
+        cpu: usize,
+        /// The ones there are.
+        available: Vec<usize>,
+    },
+    /// The OS refused the affinity.
+    #[error("the OS refused to pin this thread to CPU {cpu}")]
+    PinRefused {
+        /// The CPU asked for.
+        cpu: usize,
+    },
+    /// The priority is outside 1..=99.
+    #[error("SCHED_FIFO priority {priority} is invalid: {detail}")]
+    InvalidPriority {
+        /// The priority asked for.
+        priority: u8,
+        /// Why.
+        detail: String,
+    },
+    /// SCHED_FIFO was refused (no privilege).
+    #[error(
+        "SCHED_FIFO priority {priority} refused ({detail}): run as root, grant CAP_SYS_NICE, \
+         or raise RLIMIT_RTPRIO (ulimit -r)"
+    )]
+    FifoRefused {
+        /// The priority asked for.
+        priority: u8,
+        /// The OS's answer.
+        detail: String,
+    },
+    /// Going back to SCHED_OTHER was refused.
+    #[error("leaving SCHED_FIFO refused ({0})")]
+    LeaveRefused(std::io::Error),
+    /// `mlockall` was refused (no privilege, or over RLIMIT_MEMLOCK).
+    #[error(
+        "mlockall({what}) refused ({source}): run as root, grant CAP_IPC_LOCK, or raise \
+         RLIMIT_MEMLOCK (ulimit -l)"
+    )]
+    LockRefused {
+        /// The flags of the refused call.
+        what: &'static str,
+        /// The OS's answer.
+        source: std::io::Error,
+    },
+    /// `/dev/cpu_dma_latency` could not be opened (not root, or no such device).
+    #[error("cannot open /dev/cpu_dma_latency ({0}); idle states stay as they are")]
+    CpuLatencyUnavailable(std::io::Error),
+    /// `/dev/cpu_dma_latency` could not be written.
+    #[error("cannot write /dev/cpu_dma_latency ({0})")]
+    CpuLatencyWrite(std::io::Error),
+}
+
+/// What a caller can do about an [`RtError`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RtErrorKind {
+    /// A privilege is missing (root, a capability, an rlimit): grant it for real-time.
+    Refused,
+    /// What was asked does not exist here (a CPU, the latency device).
+    Unavailable,
+    /// The request itself was wrong (a priority outside 1..=99).
+    Invalid,
+}
+
+impl RtError {
+    /// What kind of failure it is.
+    pub fn kind(&self) -> RtErrorKind {
+        match self {
+            RtError::NoSuchCpu { .. } | RtError::CpuLatencyUnavailable(_) => {
+                RtErrorKind::Unavailable
+            }
+            RtError::InvalidPriority { .. } => RtErrorKind::Invalid,
+            RtError::PinRefused { .. }
+            | RtError::FifoRefused { .. }
+            | RtError::LeaveRefused(_)
+            | RtError::LockRefused { .. }
+            | RtError::CpuLatencyWrite(_) => RtErrorKind::Refused,
+        }
+    }
+}
+
 /// What to ask of the OS for the calling thread.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RtSetup {
@@ -54,19 +141,19 @@ impl RtSetup {
         if let Some(cpu) = self.cpu {
             match pin_current_thread(cpu) {
                 Ok(()) => out.pinned_cpu = Some(cpu),
-                Err(e) => out.warnings.push(e),
+                Err(e) => out.warnings.push(e.to_string()),
             }
         }
         if let Some(prio) = self.fifo_priority {
             match set_fifo_priority(prio) {
                 Ok(()) => out.fifo_priority = Some(prio),
-                Err(e) => out.warnings.push(e),
+                Err(e) => out.warnings.push(e.to_string()),
             }
         }
         if self.lock_memory {
             match lock_all_memory() {
                 Ok(()) => out.memory_locked = true,
-                Err(e) => out.warnings.push(e),
+                Err(e) => out.warnings.push(e.to_string()),
             }
         }
         if self.prefault_stack_bytes > 0 {
@@ -80,35 +167,35 @@ impl RtSetup {
 }
 
 /// Pins the calling thread to `cpu`.
-pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
+pub fn pin_current_thread(cpu: usize) -> Result<(), RtError> {
     let cores = core_affinity::get_core_ids().unwrap_or_default();
     let Some(core) = cores.iter().find(|c| c.id == cpu) else {
-        return Err(format!(
-            "cannot pin to CPU {cpu}: this machine has CPUs {:?}",
-            cores.iter().map(|c| c.id).collect::<Vec<_>>()
-        ));
+        return Err(RtError::NoSuchCpu {
+            cpu,
+            available: cores.iter().map(|c| c.id).collect(),
+        });
     };
     if core_affinity::set_for_current(*core) {
         Ok(())
     } else {
-        Err(format!("the OS refused to pin this thread to CPU {cpu}"))
+        Err(RtError::PinRefused { cpu })
     }
 }
 
 /// Gives the calling thread SCHED_FIFO at `priority` (1..=99).
-pub fn set_fifo_priority(priority: u8) -> Result<(), String> {
-    let value = ThreadPriorityValue::try_from(priority)
-        .map_err(|e| format!("SCHED_FIFO priority {priority} is invalid: {e}"))?;
+pub fn set_fifo_priority(priority: u8) -> Result<(), RtError> {
+    let value = ThreadPriorityValue::try_from(priority).map_err(|e| RtError::InvalidPriority {
+        priority,
+        detail: e.to_string(),
+    })?;
     thread_priority::unix::set_thread_priority_and_policy(
         thread_priority::unix::thread_native_id(),
         ThreadPriority::Crossplatform(value),
         ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
     )
-    .map_err(|e| {
-        format!(
-            "SCHED_FIFO priority {priority} refused ({e:?}): run as root, grant CAP_SYS_NICE, \
-             or raise RLIMIT_RTPRIO (ulimit -r)"
-        )
+    .map_err(|e| RtError::FifoRefused {
+        priority,
+        detail: format!("{e:?}"),
     })
 }
 
@@ -118,7 +205,7 @@ pub fn set_fifo_priority(priority: u8) -> Result<(), String> {
 /// or lower priority for as long as it takes. On the test VM an inference process leaving at
 /// FIFO 50 stalled the hot-swap candidate beside it (FIFO 50, same core) for 44 ms.
 /// Does nothing for a thread that is not real-time.
-pub fn leave_real_time() -> Result<(), String> {
+pub fn leave_real_time() -> Result<(), RtError> {
     let (policy, _) = current_scheduling();
     if policy != libc::SCHED_FIFO && policy != libc::SCHED_RR {
         return Ok(());
@@ -128,10 +215,7 @@ pub fn leave_real_time() -> Result<(), String> {
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } == 0 {
         Ok(())
     } else {
-        Err(format!(
-            "leaving SCHED_FIFO refused ({})",
-            std::io::Error::last_os_error()
-        ))
+        Err(RtError::LeaveRefused(std::io::Error::last_os_error()))
     }
 }
 
@@ -160,13 +244,10 @@ pub enum FutureMappings {
 /// Locks all current pages of the process in RAM (populating them now) and every later
 /// mapping the way `future` says. [`FutureMappings::OnFault`] falls back to
 /// [`FutureMappings::Populate`] on kernels without `MCL_ONFAULT` (before 4.4).
-pub fn lock_memory(future: FutureMappings) -> Result<(), String> {
-    let refused = |what: &str| {
-        format!(
-            "mlockall({what}) refused ({}): run as root, grant CAP_IPC_LOCK, or raise \
-             RLIMIT_MEMLOCK (ulimit -l)",
-            std::io::Error::last_os_error()
-        )
+pub fn lock_memory(future: FutureMappings) -> Result<(), RtError> {
+    let refused = |what: &'static str| RtError::LockRefused {
+        what,
+        source: std::io::Error::last_os_error(),
     };
     // SAFETY: mlockall has no memory-safety preconditions.
     if unsafe { libc::mlockall(libc::MCL_CURRENT) } != 0 {
@@ -192,7 +273,7 @@ pub fn lock_memory(future: FutureMappings) -> Result<(), String> {
 
 /// Locks all current and future pages of the process in RAM; later mappings are locked as
 /// they are touched ([`FutureMappings::OnFault`]).
-pub fn lock_all_memory() -> Result<(), String> {
+pub fn lock_all_memory() -> Result<(), RtError> {
     lock_memory(FutureMappings::OnFault)
 }
 
@@ -222,16 +303,14 @@ pub struct CpuLatencyGuard {
 
 /// Asks for at most `max_us` µs of idle-exit latency until the guard is dropped. Fails (the
 /// caller warns and goes on) without the right to open `/dev/cpu_dma_latency` (root).
-pub fn hold_cpu_latency(max_us: u32) -> Result<CpuLatencyGuard, String> {
+pub fn hold_cpu_latency(max_us: u32) -> Result<CpuLatencyGuard, RtError> {
     use std::io::Write;
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .open("/dev/cpu_dma_latency")
-        .map_err(|e| {
-            format!("cannot open /dev/cpu_dma_latency ({e}); idle states stay as they are")
-        })?;
+        .map_err(RtError::CpuLatencyUnavailable)?;
     f.write_all(&max_us.to_ne_bytes())
-        .map_err(|e| format!("cannot write /dev/cpu_dma_latency ({e})"))?;
+        .map_err(RtError::CpuLatencyWrite)?;
     Ok(CpuLatencyGuard { _file: f })
 }
 
@@ -456,7 +535,11 @@ mod tests {
     #[test]
     fn an_invalid_priority_is_refused_with_a_message() {
         let e = set_fifo_priority(200).unwrap_err();
-        assert!(e.contains("200"), "{e}");
+        assert_eq!(e.kind(), RtErrorKind::Invalid);
+        assert!(e.to_string().contains("200"), "{e}");
+        let e = pin_current_thread(100_000).unwrap_err();
+        assert_eq!(e.kind(), RtErrorKind::Unavailable);
+        assert!(e.to_string().contains("CPU 100000"), "{e}");
     }
 
     #[test]

@@ -12,7 +12,7 @@ mod mlp;
 mod onnx_runtime;
 mod tract;
 
-pub use mlp::{KERNEL_ENV, Kernel, MlpBackend};
+pub use mlp::{KERNEL_ENV, Kernel, MlpBackend, UnknownKernel};
 pub use onnx_runtime::{OrtBackend, RUNTIME_ENV, find_onnxruntime, onnxruntime_library};
 pub use tract::TractBackend;
 

@@ -41,6 +41,11 @@ pub enum Kernel {
 /// (to compare them, or to rule the SIMD path out when chasing a numerical difference).
 pub const KERNEL_ENV: &str = "APF_MLP_KERNEL";
 
+/// [`KERNEL_ENV`] names no kernel.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{KERNEL_ENV}={0:?} is not a kernel: use 'portable' or 'avx2' (or unset it)")]
+pub struct UnknownKernel(pub String);
+
 impl Kernel {
     /// Name, as [`KERNEL_ENV`] takes it.
     pub fn name(self) -> &'static str {
@@ -51,14 +56,12 @@ impl Kernel {
     }
 
     /// [`KERNEL_ENV`]'s choice when set, else [`Kernel::detect`].
-    pub fn chosen() -> Result<Kernel, String> {
+    pub fn chosen() -> Result<Kernel, UnknownKernel> {
         match std::env::var(KERNEL_ENV) {
             Err(_) => Ok(Kernel::detect()),
             Ok(v) if v == "portable" => Ok(Kernel::Portable),
             Ok(v) if v == "avx2" => Ok(Kernel::Avx2Fma),
-            Ok(v) => Err(format!(
-                "{KERNEL_ENV}={v:?} is not a kernel: use 'portable' or 'avx2' (or unset it)"
-            )),
+            Ok(v) => Err(UnknownKernel(v)),
         }
     }
 
@@ -428,27 +431,36 @@ struct Constant {
     data: Vec<f32>,
 }
 
-fn constant(t: &pb::TensorProto) -> Result<Constant, String> {
+fn constant(file: &Path, t: &pb::TensorProto) -> Result<Constant, ModelLoadError> {
     if t.data_type != ONNX_FLOAT {
-        return Err(format!(
-            "initializer '{}' has ONNX type {}; only float32 is supported",
-            t.name, t.data_type
+        return Err(engine_error(
+            file,
+            format!(
+                "initializer '{}' has ONNX type {}; only float32 is supported",
+                t.name, t.data_type
+            ),
         ));
     }
     if t.data_location == Some(pb::tensor_proto::DataLocation::External as i32) {
-        return Err(format!(
-            "initializer '{}' keeps its data in an external file",
-            t.name
+        return Err(engine_error(
+            file,
+            format!(
+                "initializer '{}' keeps its data in an external file",
+                t.name
+            ),
         ));
     }
     let dims: Vec<usize> = t.dims.iter().map(|d| (*d).max(0) as usize).collect();
     let n: usize = dims.iter().product();
     if !t.raw_data.is_empty() && t.raw_data.len() != 4 * n {
-        return Err(format!(
-            "initializer '{}' holds {} bytes for shape {dims:?} ({} float32s)",
-            t.name,
-            t.raw_data.len(),
-            n
+        return Err(engine_error(
+            file,
+            format!(
+                "initializer '{}' holds {} bytes for shape {dims:?} ({} float32s)",
+                t.name,
+                t.raw_data.len(),
+                n
+            ),
         ));
     }
     let data: Vec<f32> = if !t.raw_data.is_empty() {
@@ -460,10 +472,13 @@ fn constant(t: &pb::TensorProto) -> Result<Constant, String> {
         t.float_data.clone()
     };
     if data.len() != n {
-        return Err(format!(
-            "initializer '{}' holds {} values for shape {dims:?}",
-            t.name,
-            data.len()
+        return Err(engine_error(
+            file,
+            format!(
+                "initializer '{}' holds {} values for shape {dims:?}",
+                t.name,
+                data.len()
+            ),
         ));
     }
     Ok(Constant { dims, data })
@@ -508,7 +523,10 @@ struct Value {
 impl MlpBackend {
     /// Loads `file` for the fastest kernel this CPU runs, or the one [`KERNEL_ENV`] names.
     pub fn load(file: &Path) -> Result<MlpBackend, ModelLoadError> {
-        MlpBackend::load_with(file, Kernel::chosen().map_err(|e| engine_error(file, e))?)
+        MlpBackend::load_with(
+            file,
+            Kernel::chosen().map_err(|e| engine_error(file, e.to_string()))?,
+        )
     }
 
     /// Loads `file` for `kernel` (the portable one always works; AVX2 + FMA is refused on a
@@ -554,10 +572,7 @@ impl<'a> Builder<'a> {
     fn new(file: &'a Path, graph: &'a pb::GraphProto) -> Result<Builder<'a>, ModelLoadError> {
         let mut constants = HashMap::new();
         for t in &graph.initializer {
-            constants.insert(
-                t.name.as_str(),
-                constant(t).map_err(|e| engine_error(file, e))?,
-            );
+            constants.insert(t.name.as_str(), constant(file, t)?);
         }
         let mut consumers: HashMap<&str, usize> = HashMap::new();
         for node in &graph.node {
