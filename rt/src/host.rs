@@ -380,6 +380,15 @@ pub fn finish_meter(meter: Option<ContentionMeter>, what: &str) -> Option<Conten
         .ok()
 }
 
+/// Runs `f` inside a contention window over this process and the children it reaps
+/// ([`start_meter`] .. [`finish_meter`]); the figures are `None`, after a warning naming
+/// `what`, when `/proc` cannot be read.
+pub fn measured<T>(what: &str, f: impl FnOnce() -> T) -> (T, Option<Contention>) {
+    let meter = start_meter(what);
+    let out = f();
+    (out, finish_meter(meter, what))
+}
+
 /// `contention: ...` for a result's report, `contention: unknown ...` without figures.
 pub fn contention_line(c: Option<&Contention>) -> String {
     match c {

@@ -18,7 +18,7 @@ use inference::backend::{BackendKind, KERNEL_ENV, Kernel, onnxruntime_library};
 use inference::config::{LoadedConfig, PartRef, PolicyConfig};
 use inference::observation::SensorFrame;
 use inference::policy::Policy;
-use rt::host::{Contention, ContentionMeter, Machine};
+use rt::host::{Contention, Machine};
 use rt::latency::new_histogram;
 use serde_json::json;
 use shm_types::monotonic_ns;
@@ -185,15 +185,6 @@ fn bench_torchscript(loaded: &LoadedConfig, iterations: usize) -> Result<Percent
     Ok(percentiles(samples))
 }
 
-/// Runs `f` inside a contention window (this process and the children it reaps); the
-/// figures are `None`, after a warning, when `/proc` cannot be read.
-fn measured<T>(f: impl FnOnce() -> T) -> (T, Option<Contention>) {
-    let warn = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
-    let meter = ContentionMeter::start().map_err(warn).ok();
-    let out = f();
-    (out, meter.and_then(|m| m.finish().map_err(warn).ok()))
-}
-
 fn vendor_config() -> Option<PathBuf> {
     let c = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/tron1.toml");
     match PolicyConfig::load(&c) {
@@ -243,7 +234,9 @@ fn main() {
             "steal%",
             "outside%"
         );
-        let (torch, torch_contention) = measured(|| bench_torchscript(&loaded, iterations));
+        let (torch, torch_contention) = rt::host::measured("inference_latency", || {
+            bench_torchscript(&loaded, iterations)
+        });
         let mut row = |label: &str, p: &Percentiles, vs: &str, c: Option<Contention>| {
             contended |= c.is_some_and(|c| c.contended);
             println!(
@@ -256,7 +249,7 @@ fn main() {
             );
         };
         for kind in BackendKind::ALL {
-            match measured(|| bench_rust(config, kind, iterations)) {
+            match rt::host::measured("inference_latency", || bench_rust(config, kind, iterations)) {
                 (Ok(p), c) => {
                     let speedup = torch.as_ref().ok().map(|t| t.p50 as f64 / p.p50 as f64);
                     let vs = speedup.map_or("n/a".to_string(), |s| format!("{s:.1}x faster"));
@@ -298,7 +291,9 @@ fn main() {
             // SAFETY: this thread is the only one (TorchScript ran in a child process that
             // has exited); the variable is removed again before anything else runs.
             unsafe { std::env::set_var(KERNEL_ENV, Kernel::Portable.name()) };
-            let (portable, c) = measured(|| bench_rust(config, BackendKind::Mlp, iterations));
+            let (portable, c) = rt::host::measured("inference_latency", || {
+                bench_rust(config, BackendKind::Mlp, iterations)
+            });
             // SAFETY: as above.
             unsafe { std::env::remove_var(KERNEL_ENV) };
             match portable {

@@ -22,7 +22,7 @@ use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
 use devices::serial::{TTYPort, open_serial, pty_pair};
 use hdrhistogram::Histogram;
 use rt::clock::MonotonicClock;
-use rt::host::{Contention, ContentionMeter, Machine};
+use rt::host::{Contention, Machine};
 use rt::periodic::PeriodicLoop;
 use serialport::SerialPort as _;
 use shm_types::{Bus, monotonic_ns};
@@ -62,15 +62,6 @@ pub struct Results {
     /// How contended the machine was during the sensing path, apf-sensing's start to its
     /// exit (`None`: `/proc` unreadable).
     pub sensing_contention: Option<Contention>,
-}
-
-/// Runs `f` inside a contention window (this process and the children it reaps); the
-/// figures are `None`, after a warning, when `/proc` cannot be read.
-fn measured<T>(f: impl FnOnce() -> T) -> (T, Option<Contention>) {
-    let warn = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
-    let meter = ContentionMeter::start().map_err(warn).ok();
-    let out = f();
-    (out, meter.and_then(|m| m.finish().map_err(warn).ok()))
 }
 
 const PERIOD_NS: u64 = 2_000_000;
@@ -241,10 +232,11 @@ fn sensing_path(
 
 /// Runs the baseline, then the sensing path, with the apf-sensing binary at `binary`.
 pub fn run(opts: &Options, binary: &str) -> Results {
-    let (pty_baseline, baseline_contention) = measured(|| baseline(opts.frames));
+    let (pty_baseline, baseline_contention) =
+        rt::host::measured("serial_latency", || baseline(opts.frames));
     // apf-sensing is started and reaped inside, so the window holds its whole life.
     let ((arrival, published, received, missing), sensing_contention) =
-        measured(|| sensing_path(opts, binary));
+        rt::host::measured("serial_latency", || sensing_path(opts, binary));
     Results {
         pty_baseline,
         arrival,
