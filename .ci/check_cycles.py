@@ -9,12 +9,15 @@ board, service -> operator -> service, service -> swap -> service, devices' hipn
 hipnuc and shm_types' bus -> place -> bus.
 """
 import os,re,sys,glob
-root=sys.argv[1] if len(sys.argv)>1 else os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')
+root=os.path.realpath(sys.argv[1] if len(sys.argv)>1 else os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 bad=[]
+crates=0
 for cargo in sorted(glob.glob(f'{root}/**/Cargo.toml',recursive=True)):
-    if '/target/' in cargo or '/.' in cargo: continue
+    rel=os.path.relpath(cargo,root)
+    if rel.startswith('target') or any(part.startswith('.') for part in rel.split(os.sep)): continue
     src=os.path.join(os.path.dirname(cargo),'src')
     if not os.path.isdir(src): continue
+    crates+=1
     files={}
     for f in glob.glob(f'{src}/**/*.rs',recursive=True):
         parts=os.path.relpath(f,src)[:-3].split(os.sep)
@@ -45,5 +48,5 @@ for cargo in sorted(glob.glob(f'{root}/**/Cargo.toml',recursive=True)):
                 dfs(d,stack+[d])
     for n in sorted(graph): dfs(n,[n])
 for c,cyc in bad: print(f'{c}: '+' -> '.join(cyc))
-print(f'import circles: {len(bad)}')
+print(f'import circles: {len(bad)} ({crates} crates read)')
 sys.exit(1 if bad else 0)

@@ -1,6 +1,9 @@
-//! The IMU on the base: a fixed base on a gantry, so the quaternion is the configured tilt,
-//! the gyro reads bias plus white noise, and the accelerometer reads gravity's reaction in the
-//! body frame plus white noise. Output as HiPNUC 0x91 packets.
+//! The IMU on the base, for every simulator: [`ImuSensor`] turns a true state (orientation,
+//! angular rate, specific force) into what the HI14M0 reports (bias and white noise added,
+//! magnetic field and Euler angles from the orientation) and into HiPNUC 0x91 frames;
+//! [`ImuModel`] is the gantry's fixed base (the quaternion is the configured tilt, the gyro
+//! reads only bias and noise, the accelerometer gravity's reaction). The rotation helpers are
+//! the one copy of the simulators' quaternion conventions (w, x, y, z; body → navigation).
 
 use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
 use devices::imu::ImuMeasurement;
@@ -8,14 +11,72 @@ use devices::imu::ImuMeasurement;
 use crate::config::ImuParams;
 use crate::faults::Rng;
 
+/// The sensor's own errors and outputs: bias and white noise from [`ImuParams`], the rest of a
+/// HI14M0's report (field, Euler angles, temperature, pressure) from the true state.
+#[derive(Debug, Clone)]
+pub struct ImuSensor {
+    params: ImuParams,
+    rng: Rng,
+}
+
+impl ImuSensor {
+    /// A sensor with `params`' noise, bias, temperature, pressure and field.
+    pub fn new(params: ImuParams) -> ImuSensor {
+        ImuSensor {
+            params,
+            rng: Rng::new(params.seed),
+        }
+    }
+
+    /// What the sensor reports at device time `device_time_ms` for a body with orientation
+    /// `quat_wxyz` (unit, body → navigation), angular rate `gyro_radps` and specific force
+    /// `accel_mps2` (both in the body frame).
+    pub fn measure(
+        &mut self,
+        quat_wxyz: [f64; 4],
+        gyro_radps: [f64; 3],
+        accel_mps2: [f64; 3],
+        device_time_ms: u32,
+    ) -> ImuMeasurement {
+        let p = &self.params;
+        let accel: [f32; 3] = std::array::from_fn(|i| {
+            (accel_mps2[i] + p.accel_noise_mps2 * self.rng.gaussian()) as f32
+        });
+        let gyro: [f32; 3] = std::array::from_fn(|i| {
+            (gyro_radps[i] + p.gyro_bias_radps[i] + p.gyro_noise_radps * self.rng.gaussian()) as f32
+        });
+        ImuMeasurement {
+            accel_mps2: accel,
+            gyro_radps: gyro,
+            mag_ut: world_to_body(quat_wxyz, p.mag_nav_ut).map(|m| m as f32),
+            euler_rad: rpy_from_quat(quat_wxyz).map(|a| a as f32),
+            quat_wxyz: quat_wxyz.map(|q| q as f32),
+            temperature_c: p.temperature_c as f32,
+            pressure_pa: p.pressure_pa as f32,
+            device_time_ms,
+            status: 0,
+        }
+    }
+
+    /// [`ImuSensor::measure`] as the 0x91 frame on the wire.
+    pub fn frame(
+        &mut self,
+        quat_wxyz: [f64; 4],
+        gyro_radps: [f64; 3],
+        accel_mps2: [f64; 3],
+        device_time_ms: u32,
+    ) -> [u8; HI91_FRAME_LEN] {
+        let m = self.measure(quat_wxyz, gyro_radps, accel_mps2, device_time_ms);
+        encode_hi91_frame(&Hi91::from_sample(&m))
+    }
+}
+
 /// A static IMU.
 #[derive(Debug, Clone)]
 pub struct ImuModel {
-    params: ImuParams,
+    sensor: ImuSensor,
     quat_wxyz: [f64; 4],
     accel_body_mps2: [f64; 3],
-    mag_body_ut: [f64; 3],
-    rng: Rng,
 }
 
 /// Body → navigation rotation matrix for roll, pitch, yaw (ZYX: `Rz(yaw)·Ry(pitch)·Rx(roll)`).
@@ -43,9 +104,45 @@ pub fn quat_from_rpy(rpy: [f64; 3]) -> [f64; 4] {
     ]
 }
 
+/// Roll, pitch, yaw (ZYX) of a unit quaternion w, x, y, z: the inverse of [`quat_from_rpy`].
+pub fn rpy_from_quat(q: [f64; 4]) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
+    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    [roll, pitch, yaw]
+}
+
+/// The rotation matrix of unit quaternion w, x, y, z (body → navigation).
+pub fn rotation_from_quat(q: [f64; 4]) -> [[f64; 3]; 3] {
+    let [w, x, y, z] = q;
+    [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ]
+}
+
 /// `Rᵀ·v`: a navigation-frame vector seen in the body frame.
 fn to_body(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
     std::array::from_fn(|i| r[0][i] * v[0] + r[1][i] * v[1] + r[2][i] * v[2])
+}
+
+/// `Rᵀ·v` for the rotation of unit quaternion `q`: a world vector seen in the body frame.
+pub fn world_to_body(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    to_body(&rotation_from_quat(q), v)
 }
 
 impl ImuModel {
@@ -53,41 +150,31 @@ impl ImuModel {
     pub fn new(params: ImuParams, gravity_mps2: f64) -> ImuModel {
         let r = rotation_from_rpy(params.tilt_rpy_rad);
         ImuModel {
-            params,
+            sensor: ImuSensor::new(params),
             quat_wxyz: quat_from_rpy(params.tilt_rpy_rad),
             // A body at rest feels the support pushing up: specific force +g along nav z.
             accel_body_mps2: to_body(&r, [0.0, 0.0, gravity_mps2]),
-            mag_body_ut: to_body(&r, params.mag_nav_ut),
-            rng: Rng::new(params.seed),
         }
     }
 
-    /// The measurement at device time `device_time_ms`.
+    /// The measurement at device time `device_time_ms` (at rest: no angular rate).
     pub fn sample(&mut self, device_time_ms: u32) -> ImuMeasurement {
-        let p = &self.params;
-        let an = p.accel_noise_mps2;
-        let gn = p.gyro_noise_radps;
-        let accel = self
-            .accel_body_mps2
-            .map(|a| (a + an * self.rng.gaussian()) as f32);
-        let gyro: [f32; 3] =
-            std::array::from_fn(|i| (p.gyro_bias_radps[i] + gn * self.rng.gaussian()) as f32);
-        ImuMeasurement {
-            accel_mps2: accel,
-            gyro_radps: gyro,
-            mag_ut: self.mag_body_ut.map(|m| m as f32),
-            euler_rad: p.tilt_rpy_rad.map(|a| a as f32),
-            quat_wxyz: self.quat_wxyz.map(|q| q as f32),
-            temperature_c: p.temperature_c as f32,
-            pressure_pa: p.pressure_pa as f32,
+        self.sensor.measure(
+            self.quat_wxyz,
+            [0.0; 3],
+            self.accel_body_mps2,
             device_time_ms,
-            status: 0,
-        }
+        )
     }
 
     /// The 0x91 frame carrying the measurement at `device_time_ms`.
     pub fn frame(&mut self, device_time_ms: u32) -> [u8; HI91_FRAME_LEN] {
-        encode_hi91_frame(&Hi91::from_sample(&self.sample(device_time_ms)))
+        self.sensor.frame(
+            self.quat_wxyz,
+            [0.0; 3],
+            self.accel_body_mps2,
+            device_time_ms,
+        )
     }
 }
 
@@ -117,29 +204,17 @@ mod tests {
         p.tilt_rpy_rad = [0.1, -0.2, 0.7];
         let r = rotation_from_rpy(p.tilt_rpy_rad);
         let q = quat_from_rpy(p.tilt_rpy_rad);
-        // The quaternion's rotation matrix equals the Euler one.
-        let [w, x, y, z] = q;
-        let rq = [
-            [
-                1.0 - 2.0 * (y * y + z * z),
-                2.0 * (x * y - w * z),
-                2.0 * (x * z + w * y),
-            ],
-            [
-                2.0 * (x * y + w * z),
-                1.0 - 2.0 * (x * x + z * z),
-                2.0 * (y * z - w * x),
-            ],
-            [
-                2.0 * (x * z - w * y),
-                2.0 * (y * z + w * x),
-                1.0 - 2.0 * (x * x + y * y),
-            ],
-        ];
+        // The quaternion's rotation matrix equals the Euler one, and the Euler angles come
+        // back from the quaternion.
+        let rq = rotation_from_quat(q);
         for i in 0..3 {
             for j in 0..3 {
                 assert!((r[i][j] - rq[i][j]).abs() < 1e-12);
             }
+        }
+        let back = rpy_from_quat(q);
+        for i in 0..3 {
+            assert!((back[i] - p.tilt_rpy_rad[i]).abs() < 1e-12, "{back:?}");
         }
         let a = ImuModel::new(p, 9.81).sample(0).accel_mps2;
         // Roll 0.1, pitch −0.2: g_body = g·(−sin p, sin r cos p, cos r cos p).

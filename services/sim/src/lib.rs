@@ -9,7 +9,12 @@
 //! - [`imu`], [`board`]: what the HI14M0 and the DM-MC02 lower board send (the board through
 //!   the MIT CAN codec, so quantisation is real).
 //! - [`faults`]: corruption, drops, latency, IMU dropout, a dead motor.
-//! - [`pty`], [`service`]: the `apf-sim` process and its pseudo-terminals.
+//! - [`plant`]: the [`plant::Plant`] trait (the physics behind the devices; the gantry
+//!   [`plant::GantryPlant`] here, MuJoCo in `sim_mujoco`) and the device loop every
+//!   simulator runs.
+//! - [`pty`], [`ports`]: the pseudo-terminals and the device ports on them (fault-injecting
+//!   links, `--dev-dir`, unplugging).
+//! - [`service`]: the `apf-sim` process.
 //!
 //! What it must never do: block physics on a slow reader, allocate or log in its loop, or
 //! bypass the real wire protocols (the drivers under test must parse every byte).
@@ -35,6 +40,8 @@ pub mod imu;
 pub mod joint;
 pub mod leg;
 pub mod pad;
+pub mod plant;
+pub mod ports;
 pub mod pty;
 pub mod robot;
 pub mod service;

@@ -1,35 +1,30 @@
-//! The `apf-sim-mujoco` process: the Agile-PF MJCF in MuJoCo in real time, behind the same
-//! pseudo-terminals as `apf-sim` (HiPNUC IMU, lower board, optionally a Linux joystick), built
-//! from the gantry simulator's own parts (`sim::board`, `sim::pty`, `sim::faults`,
-//! `sim::service::{Link, DevDir}`), so the drivers cannot tell the backends apart.
+//! The `apf-sim-mujoco` process: the Agile-PF MJCF in MuJoCo in real time as a
+//! [`sim::plant::Plant`], run by the gantry simulator's own device loop
+//! ([`sim::plant::run`]: the same ptys, board firmware, IMU framing, faults and unplugging),
+//! so the drivers cannot tell the backends apart.
 //!
-//! One thread, a 1 kHz absolute-deadline loop. Each tick: read the board pty and decode
-//! commands, apply the command timeout, run as many MuJoCo steps as real time has advanced
-//! (two per tick at the model's 0.5 ms; more after a late wake-up), each with the actuator
-//! model's torques, the hoist release and the pushes that are due; answer with feedback, emit
-//! IMU frames from MuJoCo's IMU sensors at their rate and due joystick events, pass every
-//! frame through its link's faults, flush without blocking. Nothing on this path allocates,
-//! locks or logs. At the end it logs (and with `--summary FILE` writes) a JSON summary:
+//! Each tick the plant runs as many MuJoCo steps as real time has advanced (two per tick at
+//! the model's 0.5 ms; more after a late wake-up), each with the actuator model's torques,
+//! the hoist release and the pushes that are due, and plays the walk script's stick events on
+//! the joystick. Nothing on this path allocates, locks or logs. At the end it logs (and with `--summary FILE` writes) a JSON summary:
 //! whether the robot fell, how far the base travelled after the release.
 
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
-use devices::imu::ImuMeasurement;
-use sim::board::Board;
-use sim::config::ImuParams;
-use sim::faults::Rng;
+use devices::hipnuc::HI91_FRAME_LEN;
+use sim::imu::ImuSensor;
+use sim::joint::ActuatorCommand;
 use sim::joint::JointState;
 use sim::pad::PadScript;
-use sim::service::SimDevices;
+use sim::plant::Plant;
+use sim::pty::PtyDevice;
 
 use crate::JOINT_COUNT;
 use crate::actuator::Actuators;
 use crate::config::{CommandScript, MujocoConfig, Push, ScriptTime};
-use crate::model::{ImuReading, MjRobot};
+use crate::model::MjRobot;
 use devices::joystick::JoystickMapping;
 use shm_types::{Bus, ControlStatus, SafetyState, StateReason};
 use sim::config::{EventKind, JoystickParams, ScriptedEvent};
@@ -197,84 +192,6 @@ impl MujocoArgs {
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     let args = MujocoArgs::try_parse_from(args)?;
     run(&args)
-}
-
-/// The IMU on the base: MuJoCo's gyro, accelerometer and orientation sensors plus the
-/// configured bias and white noise, as HiPNUC 0x91 frames.
-#[derive(Debug)]
-pub struct MjImu {
-    params: ImuParams,
-    rng: Rng,
-}
-
-/// Roll, pitch, yaw (ZYX) of a unit quaternion w, x, y, z.
-pub fn rpy_from_quat(q: [f64; 4]) -> [f64; 3] {
-    let [w, x, y, z] = q;
-    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
-    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
-    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
-    [roll, pitch, yaw]
-}
-
-/// `Rᵀ·v` for the rotation of unit quaternion `q`: a world vector seen in the body frame.
-pub fn world_to_body(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
-    let [w, x, y, z] = q;
-    let r = [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - w * z),
-            2.0 * (x * z + w * y),
-        ],
-        [
-            2.0 * (x * y + w * z),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - w * x),
-        ],
-        [
-            2.0 * (x * z - w * y),
-            2.0 * (y * z + w * x),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ];
-    std::array::from_fn(|i| r[0][i] * v[0] + r[1][i] * v[1] + r[2][i] * v[2])
-}
-
-impl MjImu {
-    /// An IMU with `params`' noise, bias, temperature, pressure and field.
-    pub fn new(params: ImuParams) -> MjImu {
-        MjImu {
-            params,
-            rng: Rng::new(params.seed),
-        }
-    }
-
-    /// The measurement for sensor reading `r` at device time `device_time_ms`.
-    pub fn sample(&mut self, r: &ImuReading, device_time_ms: u32) -> ImuMeasurement {
-        let p = &self.params;
-        let accel: [f32; 3] = std::array::from_fn(|i| {
-            (r.accel_mps2[i] + p.accel_noise_mps2 * self.rng.gaussian()) as f32
-        });
-        let gyro: [f32; 3] = std::array::from_fn(|i| {
-            (r.gyro_radps[i] + p.gyro_bias_radps[i] + p.gyro_noise_radps * self.rng.gaussian())
-                as f32
-        });
-        ImuMeasurement {
-            accel_mps2: accel,
-            gyro_radps: gyro,
-            mag_ut: world_to_body(r.quat_wxyz, p.mag_nav_ut).map(|m| m as f32),
-            euler_rad: rpy_from_quat(r.quat_wxyz).map(|a| a as f32),
-            quat_wxyz: r.quat_wxyz.map(|q| q as f32),
-            temperature_c: p.temperature_c as f32,
-            pressure_pa: p.pressure_pa as f32,
-            device_time_ms,
-            status: 0,
-        }
-    }
-
-    /// The 0x91 frame for reading `r`.
-    pub fn frame(&mut self, r: &ImuReading, device_time_ms: u32) -> [u8; HI91_FRAME_LEN] {
-        encode_hi91_frame(&Hi91::from_sample(&self.sample(r, device_time_ms)))
-    }
 }
 
 /// What a run did, for the walk test's report.
@@ -557,6 +474,85 @@ pub fn command_events(
     Ok(events)
 }
 
+/// The Agile-PF in MuJoCo as the device loop's [`Plant`]: the model, the actuator model
+/// between the board's commands and MuJoCo's joint torques, its IMU, the run's script (hoist,
+/// pushes, commands, scoring, fed control's state from the bus) and the trace.
+struct MjPlant {
+    robot: MjRobot,
+    actuators: Actuators,
+    dt_s: f64,
+    tau: [f64; JOINT_COUNT],
+    imu: ImuSensor,
+    script: Script,
+    status: Option<shm_types::Subscriber<ControlStatus>>,
+    command_pad: Option<JoystickParams>,
+    command_script: PadScript,
+    ticks: u64,
+    trace: Option<Vec<TraceRow>>,
+}
+
+impl Plant for MjPlant {
+    fn time_s(&self) -> f64 {
+        self.robot.time_s()
+    }
+
+    fn before_tick(&mut self, t_s: f64) {
+        if let Some(sub) = &self.status
+            && let Ok(Some(st)) = sub.latest()
+        {
+            self.script.control_state(&st, &self.robot, t_s);
+        }
+    }
+
+    fn advance(&mut self, until_s: f64, commands: &[ActuatorCommand; JOINT_COUNT]) {
+        while self.robot.time_s() + 0.5 * self.dt_s < until_s {
+            let now_s = self.robot.time_s();
+            self.script.before_step(&mut self.robot, now_s);
+            self.tau =
+                self.actuators
+                    .torques(commands, &self.robot.joint_q(), &self.robot.joint_dq());
+            self.robot.step(&self.tau);
+            self.script.after_step(&self.robot);
+        }
+    }
+
+    fn joint_state(&self) -> [JointState; JOINT_COUNT] {
+        let (q, dq) = (self.robot.joint_q(), self.robot.joint_dq());
+        std::array::from_fn(|i| JointState {
+            q_rad: q[i],
+            dq_rad_s: dq[i],
+            tau_nm: self.tau[i],
+            ..JointState::default()
+        })
+    }
+
+    fn imu_frame(&mut self, device_ms: u32) -> [u8; HI91_FRAME_LEN] {
+        let r = self.robot.imu();
+        self.imu
+            .frame(r.quat_wxyz, r.gyro_radps, r.accel_mps2, device_ms)
+    }
+
+    fn after_tick(&mut self, t_s: f64, pad: Option<&mut PtyDevice>) {
+        self.ticks += 1;
+        if let Some(trace) = &mut self.trace
+            && self.ticks.is_multiple_of(10)
+            && trace.len() < TRACE_CAPACITY
+        {
+            let driving = self.script.released_at.is_some() && self.script.policy_ended.is_none();
+            trace.push(TraceRow::of(
+                &self.robot,
+                self.script.command_now(self.robot.time_s()),
+                driving,
+            ));
+        }
+        if let (Some(p), Some(cmd), Some(st)) =
+            (pad, &self.command_pad, self.script.script_now(t_s))
+        {
+            self.command_script.pump(p, cmd, st);
+        }
+    }
+}
+
 fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     let mut config = args.sim.resolve_config()?;
     if let Some(ms) = args.actuator_delay_ms {
@@ -602,168 +598,61 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     robot.place(mj.initial.base_m, &mj.initial.q_rad);
     robot.set_hoist(true);
     let dt_s = robot.timestep_s();
-    let mut actuators = Actuators::new(config.actuator, dt_s)
-        .map_err(|e| anyhow::anyhow!("sim config: `actuator.{}` {}", e.key, e.why))?;
-    let mut script = Script::new(&mj);
     // With release_on_policy the hoist waits for control's status on the bus.
-    let status = if mj.hoist.release_on_policy {
+    let (status, watch) = if mj.hoist.release_on_policy {
         let bus = Bus::from_env("sim-mujoco").context("apf-sim-mujoco cannot open the bus")?;
         // Only the set's control may release the hoist (shm_types::trust).
         let watch =
             shm_types::PeerWatch::from_env().context("reading the run folder's registry")?;
         let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
-        Some((
-            bus.control_status()
-                .context("control_status")?
-                .subscriber(1)
-                .context("control_status subscriber")?
-                .trusting(peers),
-            watch,
-        ))
+        let sub = bus
+            .control_status()
+            .context("control_status")?
+            .subscriber(1)
+            .context("control_status subscriber")?
+            .trusting(peers);
+        (Some(sub), watch)
     } else {
-        None
+        (None, None)
     };
 
-    let faults = config.faults;
-    let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
-    let mut imu = MjImu::new(config.imu);
-
-    let real_time = rt::node::RealTime::enter(&rt::thread::RtSetup::loop_thread(
-        args.sim.common.cpu,
-        args.sim.common.priority,
-    ));
-    let outcome = real_time.outcome();
-    tracing::info!(
-        "apf-sim-mujoco: {}; MuJoCo step {} ms, actuator delay {} steps, hoist release {:?} s, {} pushes; rt: cpu {:?} fifo {:?}",
-        dev.describe(),
+    let actuators = Actuators::new(config.actuator, dt_s)
+        .map_err(|e| anyhow::anyhow!("sim config: `actuator.{}` {}", e.key, e.why))?;
+    let describe = format!(
+        "; MuJoCo step {} ms, actuator delay {} steps, hoist release {:?} s, {} pushes",
         dt_s * 1e3,
         actuators.delay_steps(),
         mj.hoist.release_s,
-        mj.pushes.len(),
-        outcome.pinned_cpu,
-        outcome.fifo_priority
+        mj.pushes.len()
     );
-    dev.announce("apf-sim-mujoco", args.sim.dev_dir.as_deref())?;
-    let SimDevices {
-        ref mut imu_link,
-        ref mut board_link,
-        ref mut pad,
-        ref stop,
-        ..
-    } = dev;
-
-    let clock = rt::clock::MonotonicClock;
-    let start_ns = rt::clock::Clock::now_ns(&clock);
-    let mut board = Board::new(config.board, config.motor, faults.dead_motor, start_ns);
-    let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
-    let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
-    let mut next_imu_ns = start_ns;
-    let mut pad_script = PadScript::default();
-    let mut command_script = PadScript::default();
-    let mut imu_frames = 0u64;
-    let mut imu_silenced = 0u64;
-    let mut sim_ticks = 0u64;
-    let mut rx = [0u8; 512];
-    let limit_ticks = args
-        .sim
-        .common
-        .duration
-        .map(|d| (d * 1000.0).round() as u64);
-    let mut tau = [0.0; JOINT_COUNT];
-    let mut trace: Vec<TraceRow> = if args.trace.is_some() {
-        Vec::with_capacity(TRACE_CAPACITY)
-    } else {
-        Vec::new()
+    let mut plant = MjPlant {
+        robot,
+        actuators,
+        dt_s,
+        tau: [0.0; JOINT_COUNT],
+        imu: ImuSensor::new(config.imu),
+        script: Script::new(&mj),
+        status,
+        command_pad,
+        command_script: PadScript::default(),
+        ticks: 0,
+        trace: args
+            .trace
+            .is_some()
+            .then(|| Vec::with_capacity(TRACE_CAPACITY)),
     };
+    let stats = sim::plant::run(
+        "apf-sim-mujoco",
+        &config,
+        &args.sim.common,
+        args.sim.dev_dir.as_deref(),
+        &mut plant,
+        &describe,
+    )?;
+    // Kept to the end: the registry watch behind the status subscriber.
+    drop(watch);
 
-    while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
-        let tick = lp.wait_next();
-        let now_ns = tick.woke_ns;
-        let t_s = robot.time_s();
-        loop {
-            match board_link.pty.read(&mut rx) {
-                Ok(0) => break,
-                Ok(n) => board.receive(&rx[..n], now_ns, t_s),
-                Err(_) => {
-                    stop.store(true, Ordering::Relaxed);
-                    break;
-                }
-            }
-        }
-        let commands = board.motor_commands(now_ns, t_s);
-        if let Some((sub, _)) = &status
-            && let Ok(Some(st)) = sub.latest()
-        {
-            script.control_state(&st, &robot, t_s);
-        }
-        // Catch up on missed ticks so simulated time follows the wall clock.
-        let ms = 1 + tick.missed;
-        sim_ticks += ms;
-        let target_s = sim_ticks as f64 * 1e-3;
-        while robot.time_s() + 0.5 * dt_s < target_s {
-            let now_s = robot.time_s();
-            script.before_step(&mut robot, now_s);
-            tau = actuators.torques(&commands, &robot.joint_q(), &robot.joint_dq());
-            robot.step(&tau);
-            script.after_step(&robot);
-        }
-        let t_s = robot.time_s();
-        if args.trace.is_some() && sim_ticks.is_multiple_of(10) && trace.len() < TRACE_CAPACITY {
-            let driving = script.released_at.is_some() && script.policy_ended.is_none();
-            trace.push(TraceRow::of(
-                &robot,
-                script.command_now(robot.time_s()),
-                driving,
-            ));
-        }
-        let (q, dq) = (robot.joint_q(), robot.joint_dq());
-        let state: [JointState; JOINT_COUNT] = std::array::from_fn(|i| JointState {
-            q_rad: q[i],
-            dq_rad_s: dq[i],
-            tau_nm: tau[i],
-            ..JointState::default()
-        });
-        board.emit(&state, now_ns, t_s, |f| board_link.send(f, now_ns));
-
-        let reading = robot.imu();
-        while next_imu_ns <= now_ns {
-            let device_ms = ((next_imu_ns - start_ns) / 1_000_000) as u32;
-            if faults.imu_dropout.is_some_and(|d| d.active(t_s)) {
-                imu_silenced += 1;
-            } else {
-                let frame = imu.frame(&reading, device_ms);
-                imu_link.send(&frame, now_ns);
-                imu_frames += 1;
-            }
-            next_imu_ns += imu_period_ns;
-        }
-
-        if let Some(p) = pad.as_mut() {
-            pad_script.pump(p, &config.joystick, t_s);
-            if let (Some(cmd), Some(st)) = (&command_pad, script.script_now(t_s)) {
-                command_script.pump(p, cmd, st);
-            }
-        }
-        imu_link.flush(now_ns);
-        board_link.flush(now_ns);
-    }
-    // Teardown at normal priority (an early return leaves it the same way).
-    drop(real_time);
-
-    let summary = script.summary(&robot, lp.missed());
-    let b = board.stats();
-    tracing::info!(
-        "apf-sim-mujoco: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback, {} timeouts",
-        robot.time_s(),
-        lp.missed(),
-        imu_frames,
-        imu_silenced,
-        b.commands,
-        b.feedback_sent,
-        b.timeouts,
-    );
-    imu_link.report("imu link");
-    board_link.report("board link");
+    let summary = plant.script.summary(&plant.robot, stats.overruns);
     let json = serde_json::to_string(&summary).context("summary")?;
     tracing::info!("apf-sim-mujoco summary {json}");
     for p in [&args.trace, &args.summary].into_iter().flatten() {
@@ -774,11 +663,11 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("cannot create {}", dir.display()))?;
         }
     }
-    if let Some(p) = &args.trace {
+    if let (Some(p), Some(trace)) = (&args.trace, &plant.trace) {
         let mut text = String::with_capacity(trace.len() * 100 + 200);
         text.push_str(TraceRow::CSV_HEADER);
         text.push('\n');
-        for r in &trace {
+        for r in trace {
             text.push_str(&r.csv());
             text.push('\n');
         }
@@ -842,7 +731,7 @@ mod tests {
         p.accel_noise_mps2 = 0.0;
         p.gyro_noise_radps = 0.0;
         p.gyro_bias_radps = [0.0; 3];
-        let mut imu = MjImu::new(p);
+        let mut imu = ImuSensor::new(p);
         let mut robot = MjRobot::agile_pf().unwrap();
         robot.place([0.0, 0.0, 0.296], &[0.0, 0.8, 1.6, 0.0, 0.8, 1.6]);
         for _ in 0..20 {
@@ -850,14 +739,14 @@ mod tests {
         }
         // Mid-fall, so every sensor reads something other than rest.
         let r = robot.imu();
-        let s = imu.sample(&r, 7);
+        let s = imu.measure(r.quat_wxyz, r.gyro_radps, r.accel_mps2, 7);
         assert_eq!(s.device_time_ms, 7);
         assert_eq!(s.accel_mps2, r.accel_mps2.map(|a| a as f32));
         assert_eq!(s.gyro_radps, r.gyro_radps.map(|w| w as f32));
         assert_eq!(s.quat_wxyz, r.quat_wxyz.map(|q| q as f32));
         assert!((f64::from(s.accel_mps2[2]) - 9.81).abs() < 1.0, "{s:?}");
         // Through the driver's decoder: the same values at the wire's resolution.
-        let frame = imu.frame(&r, 7);
+        let frame = imu.frame(r.quat_wxyz, r.gyro_radps, r.accel_mps2, 7);
         let mut dec = devices::hipnuc::Decoder::new();
         let mut got = Vec::new();
         dec.decode(&frame, |p| match p {
@@ -875,24 +764,6 @@ mod tests {
                 (d.gyro_radps[i] - s.gyro_radps[i]).abs() < 1e-3,
                 "{d:?} vs {s:?}"
             );
-        }
-    }
-
-    #[test]
-    fn euler_and_body_frame_helpers_agree_with_sims_conventions() {
-        let rpy = [0.1, -0.2, 0.7];
-        let q = sim::imu::quat_from_rpy(rpy);
-        let back = rpy_from_quat(q);
-        for i in 0..3 {
-            assert!((back[i] - rpy[i]).abs() < 1e-12, "{back:?}");
-        }
-        // Gravity's reaction in a body pitched by −0.2, rolled by 0.1 (sim::imu's test).
-        let g = world_to_body(q, [0.0, 0.0, 9.81]);
-        let (sr, cr) = 0.1f64.sin_cos();
-        let (sp, cp) = (-0.2f64).sin_cos();
-        let want = [-sp, sr * cp, cr * cp].map(|v| 9.81 * v);
-        for i in 0..3 {
-            assert!((g[i] - want[i]).abs() < 1e-9, "{g:?} vs {want:?}");
         }
     }
 }

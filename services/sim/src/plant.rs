@@ -1,0 +1,261 @@
+//! The physics behind the simulator's devices. A [`Plant`] is what the device loop
+//! ([`run`]) steps between the board's commands and the IMU's frames: the gantry model
+//! ([`GantryPlant`], the built-in robot) and the floating-base MuJoCo model
+//! (`sim_mujoco`) are two. Everything device-side is the loop's, once, for every plant: the
+//! ptys and their fault-injecting links, the lower board's firmware behaviour, IMU frames at
+//! their rate and dropouts, the joystick script, unplugging the board or the joystick, the
+//! real-time set-up and the announcement.
+//!
+//! One thread, a 1 kHz absolute-deadline loop ([`rt::periodic::PeriodicLoop`]). Each tick:
+//! read the board pty and decode commands, apply the command timeout, advance the plant to
+//! the simulated time real time has reached (several ticks' worth if the loop was late),
+//! answer with feedback, emit IMU frames and due joystick events, pass every outgoing frame
+//! through its link's faults and latency queue, flush the ptys without blocking. Nothing on
+//! this path allocates, locks or logs.
+
+use std::path::Path;
+use std::sync::atomic::Ordering;
+
+use devices::hipnuc::HI91_FRAME_LEN;
+use rt::node::CommonArgs;
+
+use crate::board::{Board, BoardStats};
+use crate::config::SimConfig;
+use crate::imu::ImuModel;
+use crate::joint::{ActuatorCommand, JointState};
+use crate::pad::PadScript;
+use crate::ports::{DevicePlug, SimDevices};
+use crate::pty::PtyDevice;
+use crate::robot::Robot;
+
+/// Joints of the robot.
+pub const JOINT_COUNT: usize = shm_types::JOINT_COUNT;
+
+/// The physics of a simulated robot, as the device loop drives it.
+pub trait Plant {
+    /// Simulated time, s.
+    fn time_s(&self) -> f64;
+    /// Runs the physics up to simulated time `until_s` (in its own steps) with the motors
+    /// executing `commands` (what the board passes on, after its command timeout).
+    fn advance(&mut self, until_s: f64, commands: &[ActuatorCommand; JOINT_COUNT]);
+    /// What the motors measure now (the board reports it through the MIT CAN codec).
+    fn joint_state(&self) -> [JointState; JOINT_COUNT];
+    /// The IMU's HI91 frame for the state now, stamped `device_ms` on the IMU's clock.
+    fn imu_frame(&mut self, device_ms: u32) -> [u8; HI91_FRAME_LEN];
+    /// Once a tick, before the board's commands reach the motors (e.g. read the bus).
+    fn before_tick(&mut self, _t_s: f64) {}
+    /// Once a tick, after the physics and the frames, with the joystick's pty when it is
+    /// plugged in (a plant may play a script of its own on it).
+    fn after_tick(&mut self, _t_s: f64, _pad: Option<&mut PtyDevice>) {}
+}
+
+/// The gantry-hung robot ([`Robot`]) and its IMU on the fixed base ([`ImuModel`]).
+#[derive(Debug)]
+pub struct GantryPlant {
+    /// The legs.
+    pub robot: Robot,
+    imu: ImuModel,
+}
+
+impl GantryPlant {
+    /// The robot and IMU of `config`.
+    pub fn new(config: &SimConfig) -> Result<GantryPlant, crate::robot::RobotParamsError> {
+        Ok(GantryPlant {
+            robot: Robot::new(config.robot())?,
+            imu: ImuModel::new(config.imu, config.leg.gravity_m_s2),
+        })
+    }
+}
+
+impl Plant for GantryPlant {
+    fn time_s(&self) -> f64 {
+        self.robot.time_s()
+    }
+    fn advance(&mut self, until_s: f64, commands: &[ActuatorCommand; JOINT_COUNT]) {
+        let dt_s = until_s - self.robot.time_s();
+        if dt_s > 0.0 {
+            self.robot.step(dt_s, commands);
+        }
+    }
+    fn joint_state(&self) -> [JointState; JOINT_COUNT] {
+        self.robot.state()
+    }
+    fn imu_frame(&mut self, device_ms: u32) -> [u8; HI91_FRAME_LEN] {
+        self.imu.frame(device_ms)
+    }
+}
+
+/// What a run of [`run`] did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopStats {
+    /// Loop ticks that missed their deadline.
+    pub overruns: u64,
+    /// IMU frames sent.
+    pub imu_frames: u64,
+    /// IMU frames withheld by an injected dropout.
+    pub imu_silenced: u64,
+    /// The board's counters.
+    pub board: BoardStats,
+    /// Host frames the board could not decode: CRC and framing errors.
+    pub board_rx_errors: (u64, u64),
+}
+
+/// Runs `plant` behind the device ptys until SIGINT/SIGTERM or `common.duration` of simulated
+/// time: `program` names the process in its announcement (`PROGRAM ready imu=... board=...`)
+/// and log, `describe` adds the plant's own words to the start-up line.
+pub fn run(
+    program: &str,
+    config: &SimConfig,
+    common: &CommonArgs,
+    dev_dir: Option<&Path>,
+    plant: &mut impl Plant,
+    describe: &str,
+) -> anyhow::Result<LoopStats> {
+    let faults = config.faults;
+    let mut dev = SimDevices::open(&faults, config.joystick.enabled)?;
+    let limit_ticks = common
+        .duration()?
+        .map(|d| (d.as_secs_f64() * 1000.0).round() as u64);
+
+    let real_time = rt::node::RealTime::enter(&common.loop_thread());
+    let outcome = real_time.outcome();
+    tracing::info!(
+        "{program}: {}{describe}; rt: cpu {:?} fifo {:?}",
+        dev.describe(),
+        outcome.pinned_cpu,
+        outcome.fifo_priority
+    );
+    dev.announce(program, dev_dir)?;
+    let SimDevices {
+        ref mut imu_link,
+        ref mut board_link,
+        ref mut pad,
+        ref stop,
+        ..
+    } = dev;
+
+    let clock = rt::clock::MonotonicClock;
+    let start_ns = rt::clock::Clock::now_ns(&clock);
+    let mut board = Board::new(config.board, config.motor, faults.dead_motor, start_ns);
+    let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
+    let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
+    let mut next_imu_ns = start_ns;
+    let mut pad_script = PadScript::default();
+    let mut imu_frames = 0u64;
+    let mut imu_silenced = 0u64;
+    let mut sim_ticks = 0u64;
+    let mut rx = [0u8; 512];
+    let mut plug = DevicePlug::new("board", faults.board_unplug, dev_dir);
+    let mut pad_plug = DevicePlug::new("joystick", faults.joystick_unplug, dev_dir);
+
+    while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
+        let tick = lp.wait_next();
+        let now_ns = tick.woke_ns;
+        let t_s = plant.time_s();
+        let plugged = plug.plugged(t_s, board_link);
+        // Host → board (nothing while unplugged).
+        if plugged {
+            loop {
+                match board_link.pty.read(&mut rx) {
+                    Ok(0) => break,
+                    Ok(n) => board.receive(&rx[..n], now_ns, t_s),
+                    // A broken master fd is not recoverable; stop cleanly.
+                    Err(_) => {
+                        stop.store(true, Ordering::Relaxed);
+                        break;
+                    }
+                }
+            }
+        }
+        let commands = board.motor_commands(now_ns, t_s);
+        plant.before_tick(t_s);
+        // Catch up on missed ticks so simulated time follows the wall clock.
+        sim_ticks += 1 + tick.missed;
+        plant.advance(sim_ticks as f64 * 1e-3, &commands);
+        let t_s = plant.time_s();
+        let state = plant.joint_state();
+        board.emit(&state, now_ns, t_s, |f| {
+            if plugged {
+                board_link.send(f, now_ns)
+            }
+        });
+
+        while next_imu_ns <= now_ns {
+            let device_ms = ((next_imu_ns - start_ns) / 1_000_000) as u32;
+            if faults.imu_dropout.is_some_and(|d| d.active(t_s)) {
+                imu_silenced += 1;
+            } else {
+                let frame = plant.imu_frame(device_ms);
+                imu_link.send(&frame, now_ns);
+                imu_frames += 1;
+            }
+            next_imu_ns += imu_period_ns;
+        }
+
+        let mut pad_now = match pad.as_mut() {
+            Some(p) => pad_plug.plugged(t_s, p).then_some(p),
+            None => None,
+        };
+        if let Some(p) = pad_now.as_deref_mut() {
+            pad_script.pump(p, &config.joystick, t_s);
+        }
+        plant.after_tick(t_s, pad_now);
+        imu_link.flush(now_ns);
+        if plugged {
+            board_link.flush(now_ns);
+        }
+    }
+    // Teardown at normal priority (an early return leaves it the same way).
+    drop(real_time);
+
+    let stats = LoopStats {
+        overruns: lp.missed(),
+        imu_frames,
+        imu_silenced,
+        board: board.stats(),
+        board_rx_errors: (board.rx_stats().crc_errors, board.rx_stats().framing_errors),
+    };
+    let b = stats.board;
+    tracing::info!(
+        "{program}: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback ({} heartbeats), {} timeouts, {} joint commands ignored (dead motor), rx crc {} framing {}",
+        plant.time_s(),
+        stats.overruns,
+        imu_frames,
+        imu_silenced,
+        b.commands,
+        b.feedback_sent,
+        b.heartbeats,
+        b.timeouts,
+        b.ignored_joint_commands,
+        stats.board_rx_errors.0,
+        stats.board_rx_errors.1
+    );
+    imu_link.report("imu link");
+    board_link.report("board link");
+    for p in [&plug, &pad_plug] {
+        if p.unplugs > 0 {
+            tracing::info!("{} unplugged {} time(s)", p.name, p.unplugs);
+        }
+    }
+    Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_gantry_plant_advances_to_the_time_asked_and_never_back() {
+        let config = SimConfig::shipped();
+        let mut p = GantryPlant::new(&config).unwrap();
+        let hold = ActuatorCommand::pd(0.0, 100.0, 2.0);
+        p.advance(0.003, &[hold; JOINT_COUNT]);
+        assert!((p.time_s() - 0.003).abs() < 1e-9, "{}", p.time_s());
+        // Asked for a time already past: nothing happens.
+        p.advance(0.001, &[hold; JOINT_COUNT]);
+        assert!((p.time_s() - 0.003).abs() < 1e-9);
+        assert_eq!(p.joint_state().len(), JOINT_COUNT);
+        let f = p.imu_frame(7);
+        assert_eq!(f.len(), HI91_FRAME_LEN);
+    }
+}
