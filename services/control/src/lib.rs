@@ -5,6 +5,7 @@
 //!   anywhere, latched or, for stale inputs with `auto_recover`, left through stand-up) with
 //!   its watchdogs.
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
+//! - [`report`]: missed-tick reports and latency snapshots, published off the tick.
 //! - [`operator`]: operator commands (enable, e-stop) off the tick, and the e-stop latch file.
 //! - [`swap`]: the policy hot-swap request (which policy control follows) and its protocol.
 //! - [`actuators`]: what the tick drives (commands out, joint state in).
@@ -30,6 +31,7 @@ pub mod command;
 pub mod config;
 pub mod excite;
 pub mod operator;
+pub mod report;
 pub mod safety;
 pub mod service;
 pub mod swap;
