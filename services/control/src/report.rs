@@ -1,5 +1,5 @@
 //! What the control tick reports off its own thread: each missed tick with its cause and
-//! where the previous tick's time went ([`MissReport`], [`TickPhases`]), handed over through
+//! where the previous tick's time went ([`MissReport`], `TickPhases`), handed over through
 //! a wait-free ring, and the reporter thread ([`spawn_reporter`]) that logs them and publishes
 //! the latency snapshots, off the control CPU.
 
