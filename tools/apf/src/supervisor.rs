@@ -350,7 +350,7 @@ impl Supervisor {
                             c.spec.name
                         );
                         let _ = child.kill();
-                        let _ = child.wait();
+                        reap_or_report(&c.spec.name, &mut child, timeout);
                         break;
                     }
                 }
@@ -412,6 +412,33 @@ impl Supervisor {
             let _ = std::fs::remove_file(&file);
         }
     }
+}
+
+/// Waits up to `timeout` for a child that was sent SIGKILL. One that still has not exited
+/// (a thread stuck in the kernel, state D) is named with its kernel state and wait channel
+/// and left to init, so `apf up` never hangs on it (ci49: a run whose `apf up` never
+/// returned after killing an `inference` that ignored SIGTERM on a saturated machine).
+fn reap_or_report(name: &str, child: &mut std::process::Child, timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        match child.try_wait() {
+            Ok(Some(_)) | Err(_) => return,
+            Ok(None) => std::thread::sleep(Duration::from_millis(5)),
+        }
+    }
+    let pid = child.id();
+    let state = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            s.rsplit_once(") ")
+                .and_then(|(_, rest)| rest.split(' ').next().map(str::to_string))
+        })
+        .unwrap_or_else(|| "?".into());
+    let wchan = std::fs::read_to_string(format!("/proc/{pid}/wchan")).unwrap_or_default();
+    tracing::error!(
+        "`{name}` (pid {pid}) has not exited {timeout:?} after SIGKILL (state {state}, waiting \
+         in {wchan:?}): left behind, the stop goes on"
+    );
 }
 
 /// Alive and not a zombie (an adopted process is not our child: someone else reaps it).

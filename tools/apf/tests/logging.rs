@@ -69,7 +69,21 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
         if let Some(s) = child.try_wait().unwrap() {
             break s;
         }
-        assert!(started.elapsed() < Duration::from_secs(180), "apf up hung");
+        if started.elapsed() > Duration::from_secs(180) {
+            // Where everything was, for the failure: each process of the run and its state.
+            let ps = Command::new("ps")
+                .args(["-eo", "pid,stat,wchan:32,etime,args"])
+                .output()
+                .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+                .unwrap_or_default();
+            let ours: Vec<&str> = ps.lines().filter(|l| l.contains("apf")).collect();
+            let _ = child.kill();
+            panic!(
+                "apf up hung\n{}\nprocesses:\n{}",
+                common::logs_of(&run_dir),
+                ours.join("\n")
+            );
+        }
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(
