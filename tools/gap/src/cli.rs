@@ -208,7 +208,7 @@ fn run_diagnose(a: DiagnoseArgs) -> anyhow::Result<()> {
         write(h, &crate::html::render(&d, &fit, held.as_ref()))?;
     }
     eprintln!("{}", d.heldout.describe());
-    eprintln!("{}", d.summary);
+    eprintln!("{}", d.summary());
     for e in &d.effects {
         eprintln!(
             "  {:<12} {:<40} {} = {:.5}  held-out rms {:.5} -> {:.5} rad",
@@ -216,14 +216,14 @@ fn run_diagnose(a: DiagnoseArgs) -> anyhow::Result<()> {
             e.joints.join(","),
             e.effect.key().as_str(),
             e.value,
-            e.heldout_rms.0,
-            e.heldout_rms.1
+            e.heldout_rms.before,
+            e.heldout_rms.after
         );
     }
     eprintln!(
         "held-out rms: nominal {:.5} rad, corrected {:.5} rad ({:.1} s)",
-        d.heldout_rms.0,
-        d.heldout_rms.1,
+        d.heldout_rms.before,
+        d.heldout_rms.after,
         start.elapsed().as_secs_f64()
     );
     Ok(())

@@ -297,7 +297,7 @@ fn overlay(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis) ->
     let held = d
         .blocks
         .iter()
-        .any(|(bl, h)| *h && bl.rec == 0 && bl.start <= best.0 && best.0 < bl.end);
+        .any(|u| u.heldout && u.block.rec == 0 && u.block.start <= best.0 && best.0 < u.block.end);
     let mut ax = Axes::new(
         620.0,
         260.0,
@@ -373,7 +373,7 @@ fn error_strip(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis
                 j.name,
                 if ri > 0 {
                     "held-out recording"
-                } else if d.blocks.iter().any(|(b, held)| *held && b.rec == ri) {
+                } else if d.blocks.iter().any(|u| u.heldout && u.block.rec == ri) {
                     "fit recording (shaded: held-out blocks)"
                 } else {
                     "fit recording"
@@ -382,8 +382,8 @@ fn error_strip(j: &JointDiagnosis, ji: usize, recs: &[&Recording], d: &Diagnosis
             "t [s]",
             "|error| [rad]",
         );
-        for (bl, h) in &d.blocks {
-            if *h && bl.rec == ri {
+        for bl in d.blocks.iter().filter(|u| u.heldout).map(|u| &u.block) {
+            if bl.rec == ri {
                 ax.shade(r.t_s[bl.start], r.t_s[bl.end - 1]);
             }
         }
@@ -454,8 +454,8 @@ fn regimes(j: &JointDiagnosis) -> String {
     let rows: Vec<(&str, f64, f64, f64)> = j
         .regimes
         .iter()
-        .filter(|r| r.1 > 0.0)
-        .map(|r| (r.0.short_label(), r.1, r.2, r.3))
+        .filter(|r| r.fraction > 0.0)
+        .map(|r| (r.regime.short_label(), r.fraction, r.nominal, r.corrected))
         .collect();
     if rows.is_empty() {
         return String::new();
@@ -521,11 +521,11 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
         h,
         "<h1>Sim-to-real gap report</h1><p><b>{}</b></p><p>{}. Held-out rms over all joints: \
          nominal {:.5} rad, corrected {:.5} rad ({:.0}% smaller).</p>",
-        esc(&d.summary),
+        esc(&d.summary()),
         esc(&d.heldout.describe()),
-        d.heldout_rms.0,
-        d.heldout_rms.1,
-        100.0 * (1.0 - d.heldout_rms.1 / d.heldout_rms.0.max(1e-12))
+        d.heldout_rms.before,
+        d.heldout_rms.after,
+        100.0 * d.heldout_rms.reduction()
     );
     h.push_str("<h2>Effects (main cause first)</h2>");
     if d.effects.is_empty() {
@@ -541,23 +541,24 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
                 e.effect.key().as_str(),
                 e.value,
                 e.effect.key().unit(),
-                e.fit_rms.0,
-                e.fit_rms.1,
-                e.heldout_rms.0,
-                e.heldout_rms.1
+                e.fit_rms.before,
+                e.fit_rms.after,
+                e.heldout_rms.before,
+                e.heldout_rms.after
             );
         }
         h.push_str("</table>");
     }
     if !d.aligned.is_empty() {
         h.push_str("<h2>Aligned (parameters given as ranges)</h2><table><tr><th>joint</th><th>parameter</th><th>value</th></tr>");
-        for (j, k, v) in &d.aligned {
+        for a in &d.aligned {
             let _ = write!(
                 h,
-                "<tr><td>{}</td><td>{}</td><td>{v:.5} {}</td></tr>",
-                esc(j),
-                k.as_str(),
-                k.unit()
+                "<tr><td>{}</td><td>{}</td><td>{:.5} {}</td></tr>",
+                esc(&a.joint),
+                a.key.as_str(),
+                a.value,
+                a.key.unit()
             );
         }
         h.push_str("</table>");
@@ -568,15 +569,15 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
             .map(|b| format!("{:.2} Hz", b.freq_hz))
             .unwrap_or_else(|| "–".into());
         let reg = worst_regime(&j.regimes)
-            .map(|r| r.0.label().to_string())
+            .map(|r| r.regime.label().to_string())
             .unwrap_or_else(|| "–".into());
         let _ = write!(
             h,
             "<tr><td>{}</td><td>{:.5}</td><td>{:.5}</td><td>{:.5}</td><td>{:.5}</td><td>{band}</td><td>{reg}</td><td>{:.1} ms</td></tr>",
             esc(&j.name),
-            j.heldout_rms.0,
-            j.heldout_rms.1,
-            j.heldout_rms.2,
+            j.heldout_rms.nominal,
+            j.heldout_rms.aligned,
+            j.heldout_rms.corrected,
             j.noise_rad,
             // Rounded first, then `+ 0.0`: a lag of −0.01 ms prints as 0.0, not −0.0.
             (10_000.0 * j.lag_s).round() / 10.0 + 0.0
@@ -588,7 +589,7 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
             h,
             "<div class='joint'><h2>{}</h2><p>{}</p>",
             esc(&j.name),
-            esc(&j.where_text)
+            esc(&j.where_text())
         );
         h.push_str(&overlay(j, ji, &recs, d));
         h.push_str(&regimes(j));
@@ -614,10 +615,10 @@ pub fn render(d: &Diagnosis, fit: &Recording, heldout: Option<&Recording>) -> St
                 "<tr><td>{}</td><td>{:.5}</td><td>{:.5} → {:.5}</td><td>{:.5} → {:.5}</td><td>{}</td></tr>",
                 s.effect.name(),
                 s.value,
-                s.fit_rms.0,
-                s.fit_rms.1,
-                s.heldout_rms.0,
-                s.heldout_rms.1,
+                s.fit_rms.before,
+                s.fit_rms.after,
+                s.heldout_rms.before,
+                s.heldout_rms.after,
                 if s.accepted {
                     "yes"
                 } else {

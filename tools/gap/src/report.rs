@@ -97,21 +97,20 @@ impl Report {
                     (
                         j.name.clone(),
                         JointReport {
-                            rms_nominal: j.heldout_rms.0,
-                            rms_corrected: j.heldout_rms.2,
-                            where_: j.where_text.clone(),
+                            rms_nominal: j.heldout_rms.nominal,
+                            rms_corrected: j.heldout_rms.corrected,
+                            where_: j.where_text(),
                         },
                     )
                 })
                 .collect(),
         );
         let mut aligned: Vec<(String, Ordered<f64>)> = Vec::new();
-        for (joint, key, v) in &d.aligned {
-            match aligned.iter_mut().find(|(n, _)| n == joint) {
-                Some((_, o)) => o.0.push((key.as_str().to_string(), *v)),
-                None => {
-                    aligned.push((joint.clone(), Ordered(vec![(key.as_str().to_string(), *v)])))
-                }
+        for a in &d.aligned {
+            let entry = (a.key.as_str().to_string(), a.value);
+            match aligned.iter_mut().find(|(n, _)| *n == a.joint) {
+                Some((_, o)) => o.0.push(entry),
+                None => aligned.push((a.joint.clone(), Ordered(vec![entry]))),
             }
         }
         let effects = d
@@ -121,10 +120,10 @@ impl Report {
                 name: e.effect.name().to_string(),
                 joints: e.joints.clone(),
                 params: Ordered(vec![(e.effect.key().as_str().to_string(), e.value)]),
-                fit_rms_before: e.fit_rms.0,
-                fit_rms_after: e.fit_rms.1,
-                heldout_rms_before: e.heldout_rms.0,
-                heldout_rms_after: e.heldout_rms.1,
+                fit_rms_before: e.fit_rms.before,
+                fit_rms_after: e.fit_rms.after,
+                heldout_rms_before: e.heldout_rms.before,
+                heldout_rms_after: e.heldout_rms.after,
             })
             .collect();
         Report {
@@ -136,8 +135,8 @@ impl Report {
                     HeldoutSource::File => "file".into(),
                     HeldoutSource::Split { .. } => "split".into(),
                 },
-                rms_nominal: d.heldout_rms.0,
-                rms_corrected: d.heldout_rms.1,
+                rms_nominal: d.heldout_rms.before,
+                rms_corrected: d.heldout_rms.after,
             },
         }
     }

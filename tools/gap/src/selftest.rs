@@ -337,7 +337,7 @@ pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
         opts,
         &case.truth,
     );
-    let (nom, corr) = d.heldout_rms;
+    let (nom, corr) = (d.heldout_rms.before, d.heldout_rms.after);
     let gap_reduction = if nom - truth_rms > 1e-12 {
         (nom - corr) / (nom - truth_rms)
     } else {

@@ -1,0 +1,254 @@
+//! From the fitted models to the typed results: traces, band responses, regimes, lag and the
+//! effect list, all numbers; `prose` turns them into sentences.
+
+use super::fit::{JointCtx, Outcome, Sets, count, rms};
+use super::{
+    AlignedValue, Change, Diagnosis, EffectEntry, HeldoutSource, JointDiagnosis, ModelRms,
+    RegimeRms, Traces, UsedBlock,
+};
+use crate::analysis::{self, BandResponse, Regime};
+use crate::data::Recording;
+use crate::effects::Effect;
+use crate::plant::{JointModel, JointSpec};
+
+fn mean_sq_rms(items: &[(f64, usize)]) -> f64 {
+    let s: f64 = items.iter().map(|x| x.0).sum();
+    let n: usize = items.iter().map(|x| x.1).sum();
+    rms(s, n)
+}
+
+/// The typed results of a finished search.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn summarise(
+    fit: &Recording,
+    heldout: Option<&Recording>,
+    ctxs: &[JointCtx<'_>],
+    specs: Vec<&JointSpec>,
+    outcomes: Vec<Outcome>,
+    sets: Sets<'_>,
+    source: HeldoutSource,
+) -> Diagnosis {
+    let recs: Vec<&Recording> = std::iter::once(fit).chain(heldout).collect();
+    let mut all_blocks: Vec<UsedBlock> = sets
+        .fit
+        .iter()
+        .map(|&block| UsedBlock {
+            block,
+            heldout: false,
+        })
+        .chain(sets.held.iter().map(|&block| UsedBlock {
+            block,
+            heldout: true,
+        }))
+        .collect();
+    all_blocks.sort_by_key(|u| (u.block.rec, u.block.start));
+    let n_fit = count(sets.fit);
+    let n_held = count(sets.held);
+    let mut joints = Vec::new();
+    for (j, o) in outcomes.iter().enumerate() {
+        let ctx = &ctxs[j];
+        let spec = specs[j];
+        let nominal = spec.nominal_model();
+        let mut traces = Vec::new();
+        for (ri, r) in recs.iter().enumerate() {
+            let n = r.t_s.len();
+            let mut tr = Traces {
+                nominal: vec![0.0; n],
+                corrected: vec![0.0; n],
+                nominal_tau: vec![0.0; n],
+            };
+            for b in all_blocks.iter().map(|u| &u.block).filter(|b| b.rec == ri) {
+                let (a, e) = (b.start, b.end);
+                ctx.sim(
+                    &nominal,
+                    b,
+                    &mut tr.nominal[a..e],
+                    Some(&mut tr.nominal_tau[a..e]),
+                );
+                ctx.sim(&o.corrected, b, &mut tr.corrected[a..e], None);
+            }
+            traces.push(tr);
+        }
+        let held_rms = |m: &JointModel| rms(ctx.sse(m, sets.held), n_held);
+        let fit_rms = |m: &JointModel| rms(ctx.sse(m, sets.fit), n_fit);
+        // Bands, regimes and lag over every block of every recording.
+        let mut bands_all: Vec<BandResponse> = Vec::new();
+        let mut masks_err: Vec<(u8, f64, f64)> = Vec::new();
+        let mut lag_acc = (0.0, 0.0);
+        for (ri, r) in recs.iter().enumerate() {
+            let v = &ctx.recs[ri];
+            let spans: Vec<(usize, usize)> = all_blocks
+                .iter()
+                .map(|u| u.block)
+                .filter(|b| b.rec == ri)
+                .map(|b| (b.start, b.end))
+                .collect();
+            let win = analysis::windows_in(&r.t_s, &spans, 1.5, 0.5);
+            let tr = &traces[ri];
+            let b =
+                analysis::band_responses(&r.t_s, v.q_des, &[v.q, &tr.nominal, &tr.corrected], &win);
+            merge_bands(&mut bands_all, b);
+            let tau = v.tau.unwrap_or(&tr.nominal_tau);
+            let mask = analysis::classify(&r.t_s, &v.dq, tau);
+            for i in 0..r.t_s.len() {
+                masks_err.push((mask[i], v.q[i] - tr.nominal[i], v.q[i] - tr.corrected[i]));
+            }
+            let l = analysis::lag_s(&r.t_s, v.q, &tr.nominal, &spans, 0.1);
+            let w = r.t_s.len() as f64;
+            lag_acc = (lag_acc.0 + l * w, lag_acc.1 + w);
+        }
+        let mask: Vec<u8> = masks_err.iter().map(|x| x.0).collect();
+        let en: Vec<f64> = masks_err.iter().map(|x| x.1).collect();
+        let ec: Vec<f64> = masks_err.iter().map(|x| x.2).collect();
+        let regimes: Vec<RegimeRms> = Regime::ALL
+            .iter()
+            .map(|&regime| {
+                let (nominal, fraction) = analysis::regime_rms(&mask, &en, regime);
+                let (corrected, _) = analysis::regime_rms(&mask, &ec, regime);
+                RegimeRms {
+                    regime,
+                    fraction,
+                    nominal,
+                    corrected,
+                }
+            })
+            .collect();
+        let overall_rms = (en.iter().map(|e| e * e).sum::<f64>() / en.len().max(1) as f64).sqrt();
+        let lag = if lag_acc.1 > 0.0 {
+            lag_acc.0 / lag_acc.1
+        } else {
+            0.0
+        };
+        let heldout_rms = ModelRms {
+            nominal: held_rms(&nominal),
+            aligned: held_rms(&o.aligned),
+            corrected: held_rms(&o.corrected),
+        };
+        joints.push(JointDiagnosis {
+            name: spec.name.clone(),
+            nominal,
+            aligned: o.aligned,
+            corrected: o.corrected,
+            effects: o.effects.clone(),
+            steps: o.steps.clone(),
+            screen: o.screen.clone(),
+            noise_rad: o.noise,
+            heldout_rms,
+            fit_rms: ModelRms {
+                nominal: fit_rms(&nominal),
+                aligned: fit_rms(&o.aligned),
+                corrected: fit_rms(&o.corrected),
+            },
+            heldout_n: n_held,
+            overall_rms,
+            traces,
+            bands: bands_all,
+            regimes,
+            lag_s: lag,
+        });
+    }
+    // Effect entries: one per shared value, else one per joint.
+    let mut entries: Vec<(EffectEntry, f64)> = Vec::new();
+    for e in Effect::ALL {
+        let key = e.key();
+        let js: Vec<usize> = (0..joints.len())
+            .filter(|&j| joints[j].effects.contains(&e))
+            .collect();
+        let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
+        for &j in &js {
+            let v = joints[j].corrected.get(key);
+            match groups.iter_mut().find(|g| g.0 == v) {
+                Some(g) => g.1.push(j),
+                None => groups.push((v, vec![j])),
+            }
+        }
+        for (value, members) in groups {
+            let mut fit_b = Vec::new();
+            let mut fit_a = Vec::new();
+            let mut held_b = Vec::new();
+            let mut held_a = Vec::new();
+            for &j in &members {
+                let jd = &joints[j];
+                let without = jd.corrected.with(key, jd.aligned.get(key));
+                fit_b.push((ctxs[j].sse(&without, sets.fit), n_fit));
+                fit_a.push((ctxs[j].sse(&jd.corrected, sets.fit), n_fit));
+                held_b.push((ctxs[j].sse(&without, sets.held), n_held));
+                held_a.push((ctxs[j].sse(&jd.corrected, sets.held), n_held));
+            }
+            let explained: f64 = fit_b.iter().zip(&fit_a).map(|(b, a)| b.0 - a.0).sum();
+            entries.push((
+                EffectEntry {
+                    effect: e,
+                    joints: members.iter().map(|&j| joints[j].name.clone()).collect(),
+                    value,
+                    fit_rms: Change {
+                        before: mean_sq_rms(&fit_b),
+                        after: mean_sq_rms(&fit_a),
+                    },
+                    heldout_rms: Change {
+                        before: mean_sq_rms(&held_b),
+                        after: mean_sq_rms(&held_a),
+                    },
+                },
+                explained,
+            ));
+        }
+    }
+    entries.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let effects: Vec<EffectEntry> = entries.into_iter().map(|e| e.0).collect();
+    let mut aligned = Vec::new();
+    for (j, spec) in specs.iter().enumerate() {
+        for (k, _, _) in spec.ranged() {
+            let jd = &joints[j];
+            let is_effect = jd.effects.iter().any(|e| e.key() == k);
+            let v = if is_effect {
+                jd.aligned.get(k)
+            } else {
+                jd.corrected.get(k)
+            };
+            aligned.push(AlignedValue {
+                joint: spec.name.clone(),
+                key: k,
+                value: v,
+            });
+        }
+    }
+    let hn: Vec<(f64, usize)> = joints
+        .iter()
+        .map(|j| (j.heldout_rms.nominal.powi(2) * n_held as f64, n_held))
+        .collect();
+    let hc: Vec<(f64, usize)> = joints
+        .iter()
+        .map(|j| (j.heldout_rms.corrected.powi(2) * n_held as f64, n_held))
+        .collect();
+    Diagnosis {
+        joints,
+        effects,
+        aligned,
+        heldout: source,
+        heldout_rms: Change {
+            before: mean_sq_rms(&hn),
+            after: mean_sq_rms(&hc),
+        },
+        blocks: all_blocks,
+    }
+}
+
+fn merge_bands(acc: &mut Vec<BandResponse>, new: Vec<BandResponse>) {
+    for b in new {
+        match acc.iter_mut().find(|a| a.lo_hz == b.lo_hz) {
+            Some(a) => {
+                let (wa, wb) = (a.windows as f64, b.windows as f64);
+                let w = wa + wb;
+                a.freq_hz = (a.freq_hz * wa + b.freq_hz * wb) / w;
+                for (x, y) in a.response.iter_mut().zip(&b.response) {
+                    x.re = (x.re * wa + y.re * wb) / w;
+                    x.im = (x.im * wa + y.im * wb) / w;
+                }
+                a.windows += b.windows;
+            }
+            None => acc.push(b),
+        }
+    }
+    acc.sort_by(|a, b| a.lo_hz.total_cmp(&b.lo_hz));
+}
