@@ -10,7 +10,14 @@ Within the services layer, a service depends on another only through the library
 in SERVICE_LIBRARIES (the drivers, the simulator's device emulation and plant), or through a
 pair listed in SERVICE_EXCEPTIONS with its reason; a service process's crate is never a
 library of another service.
+
+Code outside a service process's crate (the tools, benches, tests, other services) reaches it
+only through its face, the names its lib.rs exports at the root (`control::ControlConfig`,
+`inference::main_from_args`): never through one of its file modules (`control::config::...`),
+which stay free to move. The libraries in SERVICE_LIBRARIES are exempt: their modules are
+their interface.
 """
+import re
 import json
 import os
 import subprocess
@@ -80,9 +87,60 @@ if services_bad:
     )
     for b in services_bad:
         print("  " + b)
-if bad or services_bad:
+
+def file_modules(lib_rs):
+    """The `pub mod x;` of a lib.rs: modules in their own files (inline `pub mod x {` is face)."""
+    with open(lib_rs, encoding="utf-8") as f:
+        return set(re.findall(r"^\s*pub\s+mod\s+([a-z_][a-z0-9_]*)\s*;", f.read(), re.M))
+
+
+def rust_files(top):
+    for dirpath, dirnames, filenames in os.walk(top):
+        dirnames[:] = [d for d in dirnames if d not in ("target", ".git", ".venv")]
+        for fn in filenames:
+            if fn.endswith(".rs"):
+                yield os.path.join(dirpath, fn)
+
+
+face_bad = []
+for pkg in meta["packages"]:
+    crate_dir = os.path.dirname(pkg["manifest_path"])
+    if layer(pkg["manifest_path"]) != 2 or pkg["name"] in SERVICE_LIBRARIES:
+        continue
+    lib = [t for t in pkg["targets"] if "lib" in t["kind"]]
+    if not lib:
+        continue
+    name = lib[0]["name"].replace("-", "_")
+    mods = file_modules(lib[0]["src_path"])
+    deep = re.compile(r"\b" + name + r"::(?:\{[^}]*?\b)?(" + "|".join(sorted(mods)) + r")::")
+    if not mods:
+        continue
+    for path in rust_files(root):
+        if os.path.commonpath([path, crate_dir]) == crate_dir:
+            continue
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+        code = "\n".join(line.split("//", 1)[0] for line in text.split("\n"))
+        hits = [(m.start(), m.group(1)) for m in deep.finditer(code)]
+        # `use name::{a, b::c}` over several lines: any `module::` inside the braces.
+        for u in re.finditer(r"\buse\s+" + name + r"::\{(.*?)\};", code, re.S):
+            for m in re.finditer(r"(?<![\w:])(" + "|".join(sorted(mods)) + r")::", u.group(1)):
+                hits.append((u.start(1) + m.start(), m.group(1)))
+        for at, module in sorted(set(hits)):
+            n = code.count("\n", 0, at) + 1
+            face_bad.append(
+                f"{os.path.relpath(path, root)}:{n}: `{name}::{module}::…` "
+                f"(export what it needs at {name}'s root)"
+            )
+
+if face_bad:
+    print("code reaching into a service's file modules instead of its root:")
+    for b in face_bad:
+        print("  " + b)
+if bad or services_bad or face_bad:
     sys.exit(1)
 print(
     f"dependency direction: ok ({len(members)} crates); services depend on each other only "
-    f"through {', '.join(sorted(SERVICE_LIBRARIES))} and {len(SERVICE_EXCEPTIONS)} listed exception(s)"
+    f"through {', '.join(sorted(SERVICE_LIBRARIES))} and {len(SERVICE_EXCEPTIONS)} listed exception(s); "
+    "other code reaches a service only through its root"
 )

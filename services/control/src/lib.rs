@@ -35,3 +35,7 @@ pub mod report;
 pub mod safety;
 pub mod service;
 pub mod swap;
+
+// The face other crates use (the tools): the process entry and the config it loads.
+pub use config::ControlConfig;
+pub use service::main_from_args;

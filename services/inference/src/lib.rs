@@ -36,4 +36,8 @@ pub mod observation;
 pub mod policy;
 pub mod service;
 
+// The face other crates use (the tools, the MuJoCo walk test): the process entry, the
+// config it loads, and the engines.
+pub use backend::{Backend, Kernel, TractBackend, find_onnxruntime};
 pub use cli::main_from_args;
+pub use config::PolicyConfig;

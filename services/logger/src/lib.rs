@@ -35,4 +35,7 @@ pub mod service;
 pub mod topics;
 pub mod writer;
 
+// The face other crates use (`apf log`, tests reading the files back).
+pub use cli::{LogCommand, run as run_log_command};
+pub use export::export;
 pub use service::main_from_args;

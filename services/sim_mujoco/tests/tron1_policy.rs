@@ -12,7 +12,7 @@
 
 use std::path::Path;
 
-use inference::backend::{Backend, TractBackend};
+use inference::{Backend, TractBackend};
 use sim_mujoco::config::MujocoConfig;
 use sim_mujoco::model::MjRobot;
 

@@ -54,7 +54,7 @@ enum Cmd {
     Gap(gap::cli::GapCommand),
     /// Check and export MCAP recordings.
     #[command(subcommand)]
-    Log(logger::cli::LogCommand),
+    Log(logger::LogCommand),
     /// Check what this machine grants for real-time work.
     Doctor,
     /// Watch a running set live: latency, budgets, safety state, processes.
@@ -158,7 +158,7 @@ fn main() -> std::process::ExitCode {
             Ok(false) => return std::process::ExitCode::from(2),
             Err(e) => Err(e),
         },
-        Cmd::Log(cmd) => logger::cli::run(cmd).map(|_| true),
+        Cmd::Log(cmd) => logger::run_log_command(cmd).map(|_| true),
         Cmd::Doctor => doctor().map(|_| true),
         Cmd::Monitor { bus, once, json: _ } => {
             let bus = bus_or_default(bus);
@@ -477,21 +477,22 @@ fn doctor() -> anyhow::Result<()> {
         println!("warning: {w}");
     }
     // The inference engines this machine can run.
-    match inference::backend::find_onnxruntime() {
+    match inference::find_onnxruntime() {
         Ok(p) => println!("inference ort: ONNX Runtime {}", p.display()),
         Err(e) => println!("inference ort: not available ({e})"),
     }
     println!("inference tract: built in");
-    match inference::backend::Kernel::chosen() {
+    match inference::Kernel::chosen() {
         Ok(k) => println!(
             "inference mlp: built in, {} kernel{}",
             k.name(),
-            match (k, inference::backend::Kernel::detect()) {
-                (inference::backend::Kernel::Avx2Fma, _) => " (AVX2 + FMA)",
-                (_, inference::backend::Kernel::Avx2Fma) => {
-                    " (chosen by APF_MLP_KERNEL; this CPU has AVX2 + FMA)"
+            match (k, inference::Kernel::detect()) {
+                (inference::Kernel::Avx2Fma, _) => " (AVX2 + FMA)".to_string(),
+                (inference::Kernel::Neon, _) => " (NEON)".to_string(),
+                (_, inference::Kernel::Portable) => {
+                    " (compiler-vectorised; no AVX2 + FMA on this CPU)".to_string()
                 }
-                _ => " (compiler-vectorised; no AVX2 + FMA on this CPU)",
+                (_, best) => format!(" (chosen by APF_MLP_KERNEL; this CPU runs {})", best.name()),
             }
         ),
         Err(e) => println!("inference mlp: {e}"),

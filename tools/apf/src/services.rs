@@ -30,10 +30,10 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
     };
     match service {
         "control" => {
-            control::config::ControlConfig::load(path)?;
+            control::ControlConfig::load(path)?;
         }
         "inference" => {
-            inference::config::PolicyConfig::load(path)?;
+            inference::PolicyConfig::load(path)?;
         }
         _ => {}
     }
@@ -44,16 +44,16 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
 pub fn run(name: &str, args: Vec<String>) -> anyhow::Result<()> {
     let argv = std::iter::once(format!("apf-{name}")).chain(args).collect();
     match name {
-        "sim" => sim::service::main_from_args(argv),
+        "sim" => sim::main_from_args(argv),
         #[cfg(feature = "mujoco")]
         "sim-mujoco" => sim_mujoco::main_from_args(argv),
         #[cfg(not(feature = "mujoco"))]
         "sim-mujoco" => bail!(
             "this apf was built without the `mujoco` feature: rebuild with default features (tools/scripts/setup.sh installs MuJoCo)"
         ),
-        "sensing" => sensing::service::main_from_args(argv),
-        "inference" => inference::cli::main_from_args(argv),
-        "control" => control::service::main_from_args(argv),
+        "sensing" => sensing::main_from_args(argv),
+        "inference" => inference::main_from_args(argv),
+        "control" => control::main_from_args(argv),
         "logger" => logger::main_from_args(argv),
         other => bail!(
             "unknown service `{other}`; built-in services: {}",

@@ -227,7 +227,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     if let Err(why) = crate::pidfile::check(old_pid, &old_pid_file) {
         bail!("the driving {PROCESS} cannot be identified: {why}");
     }
-    let loaded = inference::config::PolicyConfig::load(&args.config)
+    let loaded = inference::PolicyConfig::load(&args.config)
         .map_err(|e| refuse(format!("the new policy config does not load: {e}")))?;
     let new_id = loaded.policy_id;
 

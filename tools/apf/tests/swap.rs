@@ -337,9 +337,7 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
         stdout.contains("missed ticks during the switch:") && stdout.contains("(overrun 0,"),
         "control overran a tick during the switch: {stdout}"
     );
-    let want_id = inference::config::PolicyConfig::load(&config)
-        .unwrap()
-        .policy_id;
+    let want_id = inference::PolicyConfig::load(&config).unwrap().policy_id;
     assert_eq!(after.active_policy_id, want_id);
     // The old process left (status 0, not restarted); the new one is named by the pid file.
     let new_pid = set.pid("inference");
@@ -405,7 +403,7 @@ fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
         .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
         .flat_map(|f| {
             let csv = f.with_extension("swap.csv");
-            match logger::export::export(&f, &["swap_request".into()], &csv) {
+            match logger::export(&f, &["swap_request".into()], &csv) {
                 Ok(_) => read_column(&csv, "swap_request.policy_id"),
                 // A file of a logger life without a request has no rows.
                 Err(_) => Vec::new(),
