@@ -122,7 +122,14 @@ impl CpuTimes {
 /// CPU time, in clock ticks, of a process: its own user and system time, plus (with
 /// `with_children`) that of its children it has waited for (`/proc/<pid>/stat` fields 14–17).
 /// `None` for this process.
+///
+/// This process's own figures come from `getrusage` rather than `/proc/self/stat`: the same
+/// counters, but user-mode emulators (`qemu-aarch64`, where the aarch64 build is tried)
+/// answer reads of their own `/proc/self/stat` with a file of their making whose times are 0.
 pub fn process_cpu_ticks(pid: Option<u32>, with_children: bool) -> io::Result<u64> {
+    if pid.is_none_or(|p| p == std::process::id()) {
+        return own_cpu_ticks(with_children);
+    }
     let path = match pid {
         Some(p) => format!("/proc/{p}/stat"),
         None => "/proc/self/stat".to_string(),
@@ -130,6 +137,24 @@ pub fn process_cpu_ticks(pid: Option<u32>, with_children: bool) -> io::Result<u6
     let text = std::fs::read_to_string(&path)?;
     parse_stat_cpu_ticks(&text, with_children)
         .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, format!("{path}: unreadable")))
+}
+
+/// This process's user and system time (and its waited-for children's), in clock ticks.
+fn own_cpu_ticks(with_children: bool) -> io::Result<u64> {
+    let usage = |who| {
+        // SAFETY: getrusage writes one rusage through the pointer, which outlives the call.
+        let mut r: libc::rusage = unsafe { std::mem::zeroed() };
+        if unsafe { libc::getrusage(who, &mut r) } != 0 {
+            return Err(io::Error::last_os_error());
+        }
+        let us = |t: libc::timeval| t.tv_sec as u64 * 1_000_000 + t.tv_usec as u64;
+        Ok(us(r.ru_utime) + us(r.ru_stime))
+    };
+    let mut us = usage(libc::RUSAGE_SELF)?;
+    if with_children {
+        us += usage(libc::RUSAGE_CHILDREN)?;
+    }
+    Ok(us * clock_ticks_per_s() / 1_000_000)
 }
 
 /// Fields 14–17 (utime, stime, cutime, cstime) of a `/proc/<pid>/stat` line. The command
@@ -591,8 +616,10 @@ mod tests {
 
     #[test]
     fn a_child_that_ran_and_exited_inside_the_window_counts_in_the_task_table() {
-        let own_before = process_cpu_ticks(None, true).unwrap();
+        // Our own time is read inside the window the two sums make (other tests run beside
+        // this one in this process and add to it), so the sums' growth holds all of it.
         let before = all_tasks_cpu_ticks().unwrap();
+        let own_before = process_cpu_ticks(None, true).unwrap();
         // A child that computes for a few hundred ms and is reaped: its time moves to our
         // cutime, and the table's sum keeps it.
         let status = std::process::Command::new("sh")
@@ -600,8 +627,8 @@ mod tests {
             .status()
             .unwrap();
         assert!(status.success());
-        let after = all_tasks_cpu_ticks().unwrap();
         let child = process_cpu_ticks(None, true).unwrap() - own_before;
+        let after = all_tasks_cpu_ticks().unwrap();
         assert!(child >= 5, "the child ran {child} ticks");
         // Other tasks only add to the sum (tick rounding aside).
         assert!(
@@ -645,6 +672,39 @@ mod tests {
         .unwrap();
         assert_eq!(pinned, all);
         assert!(all >= 1);
+    }
+
+    #[test]
+    fn this_process_s_time_from_getrusage_is_what_its_proc_stat_says() {
+        let t = Instant::now();
+        let mut x = 0u64;
+        while t.elapsed().as_millis() < 200 {
+            x = x.wrapping_mul(31).wrapping_add(1);
+            std::hint::black_box(x);
+        }
+        let from_proc = |children| {
+            let text = std::fs::read_to_string("/proc/self/stat").unwrap();
+            parse_stat_cpu_ticks(&text, children).unwrap()
+        };
+        for children in [false, true] {
+            let before = from_proc(children);
+            let ours = process_cpu_ticks(None, children).unwrap();
+            let after = from_proc(children);
+            assert!(ours >= 10, "200 ms of work read as {ours} ticks");
+            if after == 0 {
+                // qemu-user makes up its own /proc/self/stat, with zero times: the reason
+                // getrusage is read instead.
+                eprintln!(
+                    "/proc/self/stat reports no CPU time here (an emulator): compared nothing"
+                );
+                continue;
+            }
+            // Tick rounding per thread on one side, microseconds on the other.
+            assert!(
+                ours + 3 >= before && ours <= after + 3,
+                "getrusage {ours} ticks, /proc/self/stat {before}..{after}"
+            );
+        }
     }
 
     #[test]

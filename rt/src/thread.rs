@@ -547,17 +547,27 @@ mod tests {
         use crate::periodic::WorkCost;
         let now = shm_types::monotonic_ns;
         let mut m = WorkMeter::default();
-        // 30 ms of computing: CPU time close to the wall time, no blocking.
-        m.begin(now());
-        let t = std::time::Instant::now();
-        let mut x = 1u64;
-        while t.elapsed().as_millis() < 30 {
-            x = std::hint::black_box(x.wrapping_mul(3));
-        }
-        let busy: WorkCost = m.end(now());
+        // 30 ms of computing: CPU time close to the wall time, no blocking. A compute loop
+        // can still be made to wait by something outside it (under qemu-user, another
+        // thread's code translation stops every thread on a futex), so one unblocked
+        // measurement in five is what is judged: a meter that always says "blocked" fails.
+        let mut tries = Vec::new();
+        let busy: WorkCost = loop {
+            m.begin(now());
+            let t = std::time::Instant::now();
+            let mut x = 1u64;
+            while t.elapsed().as_millis() < 30 {
+                x = std::hint::black_box(x.wrapping_mul(3));
+            }
+            let cost = m.end(now());
+            tries.push(cost);
+            if !cost.blocked || tries.len() == 5 {
+                break cost;
+            }
+        };
         assert!(
             !busy.blocked,
-            "a compute loop makes no blocking call: {busy:?}"
+            "a compute loop makes no blocking call: {tries:?}"
         );
         assert!(busy.wall_ns >= 30_000_000, "{busy:?}");
         // On a loaded machine this thread may be preempted, so only a share is judged.

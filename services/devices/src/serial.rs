@@ -1,6 +1,8 @@
 //! Opening a serial device (a USB CDC port, a USB-serial adapter or a simulator's pty) the same
 //! way for every driver: raw 8N1, no flow control, exclusive, with a read timeout.
 
+use std::os::fd::{AsRawFd, FromRawFd, IntoRawFd};
+use std::os::unix::fs::OpenOptionsExt;
 use std::time::Duration;
 
 pub use serialport::TTYPort;
@@ -18,22 +20,153 @@ pub struct SerialOpenError {
 
 /// Open `path` raw at `baud` (ignored by USB CDC and ptys), reads returning
 /// `io::ErrorKind::TimedOut` after `read_timeout` without data.
+///
+/// `serialport` sets the line through Linux's `termios2` ioctls (`TCGETS2`/`TCSETS2`, for any
+/// baud rate). Where those are missing but the device is a tty (user-mode emulation:
+/// `qemu-aarch64` up to at least 10.0 answers them `ENOTTY`, so an aarch64 build tried on an
+/// x86 machine could open no device), the same settings are made with the classic termios
+/// calls instead ([`open_serial_classic`]; standard baud rates only) and a warning says so.
 pub fn open_serial(
     path: &str,
     baud: u32,
     read_timeout: Duration,
 ) -> Result<TTYPort, SerialOpenError> {
-    serialport::new(path, baud)
+    let opened = serialport::new(path, baud)
         .data_bits(serialport::DataBits::Eight)
         .parity(serialport::Parity::None)
         .stop_bits(serialport::StopBits::One)
         .flow_control(serialport::FlowControl::None)
         .timeout(read_timeout)
-        .open_native()
-        .map_err(|source| SerialOpenError {
+        .open_native();
+    match opened {
+        Ok(port) => Ok(port),
+        Err(source) if lacks_termios2(path) => {
+            tracing::warn!(
+                "{path}: this kernel (or emulator) refuses the termios2 ioctls serialport uses \
+                 ({source}); setting the line with classic termios instead"
+            );
+            open_serial_classic(path, baud, read_timeout)
+        }
+        Err(source) => Err(SerialOpenError {
             path: path.to_owned(),
             source,
-        })
+        }),
+    }
+}
+
+/// `path` is a tty that answers the classic `TCGETS` but refuses `TCGETS2`.
+fn lacks_termios2(path: &str) -> bool {
+    let Ok(file) = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK)
+        .open(path)
+    else {
+        return false;
+    };
+    let fd = file.as_raw_fd();
+    // SAFETY: both ioctls write at most one struct of the named type through the pointer,
+    // which outlives the calls; `fd` stays open for both.
+    unsafe {
+        let mut t: libc::termios = std::mem::zeroed();
+        let mut t2: libc::termios2 = std::mem::zeroed();
+        libc::ioctl(fd, libc::TCGETS, &mut t) == 0
+            && libc::ioctl(fd, libc::TCGETS2, &mut t2) != 0
+            && std::io::Error::last_os_error().raw_os_error() == Some(libc::ENOTTY)
+    }
+}
+
+/// [`open_serial`] through the classic termios calls (`tcgetattr`/`cfmakeraw`/`cfsetspeed`/
+/// `tcsetattr`): raw 8N1, no flow control, the modem lines ignored, exclusive (`flock` and
+/// `TIOCEXCL`; a port another process holds is refused). `baud` must be a standard rate.
+pub fn open_serial_classic(
+    path: &str,
+    baud: u32,
+    read_timeout: Duration,
+) -> Result<TTYPort, SerialOpenError> {
+    let err = |kind, what: String| SerialOpenError {
+        path: path.to_owned(),
+        source: serialport::Error::new(kind, what),
+    };
+    let os = |what: &str| {
+        let e = std::io::Error::last_os_error();
+        err(serialport::ErrorKind::Io(e.kind()), format!("{what}: {e}"))
+    };
+    let speed = standard_speed(baud).ok_or_else(|| {
+        err(
+            serialport::ErrorKind::InvalidInput,
+            format!("{baud} baud is not a standard rate (classic termios sets only those)"),
+        )
+    })?;
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .open(path)
+        .map_err(|e| err(serialport::ErrorKind::Io(e.kind()), e.to_string()))?;
+    let fd = file.as_raw_fd();
+    // SAFETY: flock takes no pointers; `fd` is open.
+    if unsafe { libc::flock(fd, libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        return Err(os("the port is in use (flock)"));
+    }
+    // SAFETY: tcgetattr/tcsetattr read and write one termios through pointers to a local
+    // that outlives the calls; cfmakeraw and cfsetspeed only write that local; fcntl takes
+    // an int.
+    unsafe {
+        let mut t: libc::termios = std::mem::zeroed();
+        if libc::tcgetattr(fd, &mut t) != 0 {
+            return Err(os("tcgetattr"));
+        }
+        libc::cfmakeraw(&mut t);
+        t.c_cflag &= !(libc::CSTOPB | libc::PARENB | libc::CRTSCTS | libc::CSIZE);
+        t.c_cflag |= libc::CS8 | libc::CLOCAL | libc::CREAD;
+        t.c_iflag &= !(libc::IXON | libc::IXOFF | libc::IXANY);
+        if libc::cfsetspeed(&mut t, speed) != 0 {
+            return Err(os("cfsetspeed"));
+        }
+        if libc::tcsetattr(fd, libc::TCSANOW, &t) != 0 {
+            return Err(os("tcsetattr"));
+        }
+        // Blocking from here on, as serialport leaves its ports (reads wait up to the
+        // timeout in `poll`).
+        let flags = libc::fcntl(fd, libc::F_GETFL);
+        if flags < 0 || libc::fcntl(fd, libc::F_SETFL, flags & !libc::O_NONBLOCK) != 0 {
+            return Err(os("fcntl"));
+        }
+    }
+    // SAFETY: the descriptor is open and owned by nothing else once `into_raw_fd` gives it
+    // up; TTYPort takes it over (TIOCEXCL, the flock again on the same open file, close on
+    // drop).
+    let mut port = unsafe { TTYPort::from_raw_fd(file.into_raw_fd()) };
+    serialport::SerialPort::set_timeout(&mut port, read_timeout).map_err(|source| {
+        SerialOpenError {
+            path: path.to_owned(),
+            source,
+        }
+    })?;
+    Ok(port)
+}
+
+/// The termios speed constant of a standard baud rate.
+fn standard_speed(baud: u32) -> Option<libc::speed_t> {
+    Some(match baud {
+        9_600 => libc::B9600,
+        19_200 => libc::B19200,
+        38_400 => libc::B38400,
+        57_600 => libc::B57600,
+        115_200 => libc::B115200,
+        230_400 => libc::B230400,
+        460_800 => libc::B460800,
+        500_000 => libc::B500000,
+        576_000 => libc::B576000,
+        921_600 => libc::B921600,
+        1_000_000 => libc::B1000000,
+        1_500_000 => libc::B1500000,
+        2_000_000 => libc::B2000000,
+        3_000_000 => libc::B3000000,
+        4_000_000 => libc::B4000000,
+        _ => return None,
+    })
 }
 
 /// A connected pseudo-terminal pair: `(device_side, host_side_path, host_side)`. The device
@@ -187,6 +320,37 @@ mod tests {
         let mut back = [0u8; 3];
         master.read_exact(&mut back).unwrap();
         assert_eq!(back, [0x0A, 0x00, 0x11]);
+    }
+
+    #[test]
+    fn the_classic_termios_path_opens_raw_exclusive_and_refuses_a_rate_it_cannot_set() {
+        let (mut master, path, slave) = pty_pair().unwrap();
+        let mut port = open_serial_classic(&path, 921_600, Duration::from_millis(500)).unwrap();
+        drop(slave);
+        master
+            .write_all(&[0x00, 0x5A, 0xA5, 0x0A, 0x0D, 0xFF, 0x11, 0x13])
+            .unwrap();
+        let mut got = [0u8; 8];
+        port.read_exact(&mut got).unwrap();
+        // Raw: no CR/LF translation, no dropped NUL, XON/XOFF bytes are data.
+        assert_eq!(got, [0x00, 0x5A, 0xA5, 0x0A, 0x0D, 0xFF, 0x11, 0x13]);
+        port.write_all(&[0x0A, 0x00, 0x11]).unwrap();
+        let mut back = [0u8; 3];
+        master.read_exact(&mut back).unwrap();
+        assert_eq!(back, [0x0A, 0x00, 0x11]);
+        // Reads time out as configured rather than blocking.
+        let t0 = std::time::Instant::now();
+        let e = port.read(&mut back).unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::TimedOut, "{e}");
+        assert!(t0.elapsed() >= Duration::from_millis(400));
+        // Exclusive: a second open of the same port is refused, by either path.
+        let e = open_serial_classic(&path, 921_600, Duration::from_millis(10)).unwrap_err();
+        assert!(e.to_string().contains(&path), "{e}");
+        assert!(open_serial(&path, 921_600, Duration::from_millis(10)).is_err());
+        drop(port);
+        // A rate classic termios has no constant for.
+        let e = open_serial_classic(&path, 1_234_567, Duration::from_millis(10)).unwrap_err();
+        assert!(e.to_string().contains("1234567 baud"), "{e}");
     }
 
     #[test]
