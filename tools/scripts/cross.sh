@@ -16,8 +16,10 @@
 #   eval "$(tools/scripts/cross.sh --env)"   # ORT_DYLIB_PATH for the aarch64 tests
 #   cargo test --target aarch64-unknown-linux-gnu -p shm_types -p rt ...   # under qemu-aarch64
 #
-# Usage: tools/scripts/cross.sh [--env]
-#   --env   print the environment the aarch64 tests and runs need (after setting up), for eval
+# Usage: tools/scripts/cross.sh [--env] [--binfmt]
+#   --env     print the environment the aarch64 tests and runs need (after setting up), for eval
+#   --binfmt  also register qemu-aarch64 with the kernel (binfmt_misc, root) so that aarch64
+#             binaries run when exec'd, as `apf up` does with its children
 # Fails, naming what is missing, when the target, the cross compiler or qemu cannot be installed.
 set -euo pipefail
 
@@ -26,12 +28,14 @@ target=aarch64-unknown-linux-gnu
 ort_dir="$repo/.venv-aarch64/onnxruntime"
 python="${PYTHON:-python3}"
 print_env=0
+binfmt=0
 
 for arg in "$@"; do
     case "$arg" in
         --env) print_env=1 ;;
+        --binfmt) binfmt=1 ;;
         -h | --help)
-            sed -n '2,21p' "${BASH_SOURCE[0]}"
+            sed -n '2,23p' "${BASH_SOURCE[0]}"
             exit 0
             ;;
         *)
@@ -131,6 +135,23 @@ EOF
 fi
 lib="$(ort_lib)"
 [[ -n "$lib" ]] || fail "no libonnxruntime.so.1.* in $ort_dir"
+
+# With --binfmt: the kernel hands every aarch64 ELF it is asked to exec to qemu-aarch64, so an
+# emulated `apf up` can start its aarch64 children (cargo's runner covers only the first
+# process). Flag F: the kernel opens qemu now, so it works in any mount namespace later. The
+# magic and mask are qemu's own (scripts/qemu-binfmt-conf.sh).
+if ((binfmt)); then
+    bm=/proc/sys/fs/binfmt_misc
+    if [[ ! -e "$bm/qemu-aarch64" ]]; then
+        [[ "$(id -u)" == "0" ]] || fail "--binfmt needs root (it registers qemu-aarch64 in $bm)"
+        if [[ ! -e "$bm/register" ]]; then
+            mount -t binfmt_misc binfmt_misc "$bm" || fail "cannot mount binfmt_misc on $bm"
+        fi
+        say "registering qemu-aarch64 for aarch64 binaries in $bm"
+        printf '%s' ':qemu-aarch64:M::\x7fELF\x02\x01\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00\x02\x00\xb7\x00:\xff\xff\xff\xff\xff\xff\xff\x00\xff\xff\xff\xff\xff\xff\xff\xff\xfe\xff\xff\xff:'"$(command -v qemu-aarch64)"':F' >"$bm/register" ||
+            fail "registering qemu-aarch64 in $bm/register failed"
+    fi
+fi
 
 if ((print_env)); then
     echo "export ORT_DYLIB_PATH='$lib'"

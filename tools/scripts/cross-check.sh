@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# The aarch64 (RDKX5) checks, run on this x86 machine under qemu-aarch64:
+#   build  the release build of `apf` for aarch64-unknown-linux-gnu, what the robot runs
+#          (no MuJoCo: --no-default-features),
+#   test   the unit and integration tests of shm_types, rt, devices, inference (every engine's
+#          reference outputs, the NEON kernel's included), control and gap, built for aarch64,
+#   up     `apf up --duration 10` on the built-in simulator set with every process an aarch64
+#          binary: it must reach the policy state, stop in order with control damping, and
+#          leave an MCAP log that the native `apf log check` accepts.
+# Timing under emulation means nothing (each process runs many times slower than on a board):
+# `up` checks function only and judges no budget; missed ticks are printed, not gated.
+#
+# Sets itself up with tools/scripts/cross.sh --binfmt (root: `up` needs the kernel to hand the
+# children's aarch64 binaries to qemu). Usage: tools/scripts/cross-check.sh [build|test|up]...
+# (default: all three, in that order).
+set -euo pipefail
+
+repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+cd "$repo"
+target=aarch64-unknown-linux-gnu
+steps=("$@")
+((${#steps[@]})) || steps=(build test up)
+
+say() { echo "cross-check.sh: $*" >&2; }
+fail() {
+    echo "cross-check.sh: error: $*" >&2
+    exit 1
+}
+
+tools/scripts/cross.sh --binfmt
+eval "$(tools/scripts/cross.sh --env)"
+target_dir="${CARGO_TARGET_DIR:-$repo/target}"
+apf_a64="$target_dir/$target/release/apf"
+
+for step in "${steps[@]}"; do
+    t0=$(date +%s)
+    case "$step" in
+        build)
+            say "release build of apf for $target"
+            cargo build --release -p apf --no-default-features --target "$target"
+            # ELF header: class 64-bit, e_machine 0xB7 (AArch64).
+            python3 -c 'import sys; h = open(sys.argv[1], "rb").read(20); sys.exit(not (h[:4] == b"\x7fELF" and h[4] == 2 and h[18:20] == b"\xb7\x00"))' "$apf_a64" ||
+                fail "$apf_a64 is not an aarch64 executable"
+            ;;
+        test)
+            say "tests of shm_types, rt, devices, inference, control and gap for $target (under qemu-aarch64)"
+            cargo test --target "$target" -p shm_types -p rt -p devices -p inference -p control -p gap
+            ;;
+        up)
+            [[ -x "$apf_a64" ]] || fail "no $apf_a64: run the build step first"
+            work="$(mktemp -d)"
+            trap 'rm -rf "$work"' EXIT
+            say "apf up --duration 10 on the built-in simulator set, every process aarch64 (under qemu)"
+            # Judged nowhere: under emulation the budgets fail by construction.
+            "$apf_a64" up --duration 10 --run-dir "$work/run" --report "$work/report.json" \
+                --bus "apf-a64-$$" >"$work/up.txt" 2>&1 || true
+            cat "$work/up.txt"
+            mcap="$(ls "$work"/run/log/*.mcap 2>/dev/null | head -n 1 || true)"
+            [[ -n "$mcap" ]] || fail "the emulated run left no MCAP log in $work/run/log"
+            say "native apf log check $mcap"
+            cargo run --quiet -p apf -- log check "$mcap" ||
+                fail "the native apf log check refused the aarch64 set's log"
+            python3 - "$work/report.json" <<'EOF' || fail "the emulated run did not do what the set does"
+import json, sys
+rep = json.load(open(sys.argv[1]))
+states = [s["state"] for s in rep["states"]]
+c = rep["counters"]
+print(f"cross-check.sh: states {' -> '.join(states)}; control ticks {c['control_ticks']}, "
+      f"missed {c['missed_ticks']} (overrun {c['overrun_ticks']}, late wake-up "
+      f"{c['late_wakeup_ticks']}), invalid actions {c['invalid_actions']}, crc errors {c['crc_errors']}",
+      file=sys.stderr)
+problems = []
+if "policy" not in states:
+    problems.append("control never reached the policy state")
+if not states or states[-1] != "damping":
+    problems.append(f"the run did not end damping (last state: {states[-1] if states else 'none'})")
+if c["control_ticks"] == 0:
+    problems.append("control ran no tick")
+if c["invalid_actions"] or c["crc_errors"]:
+    problems.append("invalid actions or CRC errors on an emulated bus that loses nothing")
+crashed = [p["name"] for p in rep["processes"] if p.get("restarts", 0) > 0]
+if crashed:
+    problems.append(f"restarted: {', '.join(crashed)}")
+for p in problems:
+    print(f"cross-check.sh: {p}", file=sys.stderr)
+sys.exit(1 if problems else 0)
+EOF
+            ;;
+        *) fail "unknown step '$step' (build, test, up)" ;;
+    esac
+    say "$step: done in $(($(date +%s) - t0)) s"
+done
