@@ -1,6 +1,6 @@
 //! The AVX2 + FMA dense kernel and a vectorised ELU.
 
-use super::kernel::{Act, BLOCK, Dense, LANES};
+use super::kernel::{Act, Dense, LANES};
 use std::arch::x86_64::*;
 
 /// # Safety
@@ -8,15 +8,14 @@ use std::arch::x86_64::*;
 /// rounded up to 8.
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn dense(d: &Dense, x: &[f32], y: &mut [f32]) {
-    let mut start = 0;
-    let mut at = 0;
-    while start < d.n_out {
-        let width = (d.n_out - start).min(BLOCK).div_ceil(LANES);
-        let w = d.packed[at..at + d.n_in * width].as_ptr().cast::<f32>();
-        let b = d.bias[start / LANES..].as_ptr().cast::<f32>();
-        let out = y[start..start + width * LANES].as_mut_ptr();
-        // SAFETY: `w` covers `n_in * width` lanes, `b` and `out` `width` lanes (the
-        // bias and `y` are padded to whole lanes); the caller guarantees the features.
+    d.blocks(y, |w, b, out, width| {
+        let (w, b, out) = (
+            w.as_ptr().cast::<f32>(),
+            b.as_ptr().cast::<f32>(),
+            out.as_mut_ptr(),
+        );
+        // SAFETY: `w` covers `n_in * width` lanes, `b` and `out` `width` lanes (the bias and
+        // `y` are padded to whole lanes); the caller guarantees the features.
         unsafe {
             match width {
                 4 => block::<4>(w, x, b, out, d.act),
@@ -25,9 +24,7 @@ pub(super) unsafe fn dense(d: &Dense, x: &[f32], y: &mut [f32]) {
                 _ => block::<1>(w, x, b, out, d.act),
             }
         }
-        at += d.n_in * width;
-        start += BLOCK;
-    }
+    });
 }
 
 /// One block of `R` lanes: for each input, broadcast it and multiply-add the block's

@@ -203,12 +203,8 @@ impl Dense {
     }
 
     fn run_portable(&self, x: &[f32], y: &mut [f32]) {
-        let mut start = 0;
-        let mut at = 0;
-        while start < self.n_out {
-            let width = (self.n_out - start).min(BLOCK).div_ceil(LANES);
+        self.blocks(y, |w, bias, out, width| {
             let mut acc = [0f32; BLOCK];
-            let w = &self.packed[at..at + self.n_in * width];
             for (k, &xk) in x.iter().enumerate() {
                 for l in 0..width {
                     let lane = &w[k * width + l].0;
@@ -218,10 +214,32 @@ impl Dense {
                     }
                 }
             }
-            for i in 0..width * LANES {
-                let b = self.bias[(start + i) / LANES].0[i % LANES];
-                y[start + i] = self.act.scalar(acc[i] + b);
+            for (i, y) in out.iter_mut().enumerate() {
+                *y = self.act.scalar(acc[i] + bias[i / LANES].0[i % LANES]);
             }
+        });
+    }
+
+    /// Calls `f(weights, bias, out, width)` for each block of up to [`BLOCK`] outputs, in
+    /// order: the block's packed weights (`n_in * width` lanes), its bias and its outputs
+    /// (`width` lanes each; `y` holds `n_out` rounded up to [`LANES`]). Every kernel walks
+    /// the layer this way.
+    #[inline(always)]
+    pub(super) fn blocks(
+        &self,
+        y: &mut [f32],
+        mut f: impl FnMut(&[Lane], &[Lane], &mut [f32], usize),
+    ) {
+        let mut start = 0;
+        let mut at = 0;
+        while start < self.n_out {
+            let width = (self.n_out - start).min(BLOCK).div_ceil(LANES);
+            f(
+                &self.packed[at..at + self.n_in * width],
+                &self.bias[start / LANES..start / LANES + width],
+                &mut y[start..start + width * LANES],
+                width,
+            );
             at += self.n_in * width;
             start += BLOCK;
         }

@@ -5,7 +5,7 @@
 //! accumulators, added at the end, then the bias), in 4-lane registers: a [`LANES`]-wide lane
 //! of the packed weights is two of them.
 
-use super::kernel::{Act, BLOCK, Dense, LANES};
+use super::kernel::{Act, Dense, LANES};
 use std::arch::aarch64::*;
 
 /// f32 values per NEON register.
@@ -16,17 +16,14 @@ const QUAD: usize = 4;
 #[target_feature(enable = "neon")]
 pub(super) fn dense(d: &Dense, x: &[f32], y: &mut [f32]) {
     assert!(x.len() == d.n_in && y.len() >= d.n_out.div_ceil(LANES) * LANES);
-    let mut start = 0;
-    let mut at = 0;
-    while start < d.n_out {
-        let width = (d.n_out - start).min(BLOCK).div_ceil(LANES);
-        let w = d.packed[at..at + d.n_in * width].as_ptr().cast::<f32>();
-        let b = d.bias[start / LANES..start / LANES + width]
-            .as_ptr()
-            .cast::<f32>();
-        let out = y[start..start + width * LANES].as_mut_ptr();
+    d.blocks(y, |w, b, out, width| {
+        let (w, b, out) = (
+            w.as_ptr().cast::<f32>(),
+            b.as_ptr().cast::<f32>(),
+            out.as_mut_ptr(),
+        );
         // SAFETY: `w` covers `n_in * width` lanes, `b` and `out` `width` lanes (the bias and
-        // `y` are padded to whole lanes, as sliced above): `2 * width` registers each.
+        // `y` are padded to whole lanes): `2 * width` registers each.
         unsafe {
             match width {
                 4 => block::<8>(w, x, b, out, d.act),
@@ -35,9 +32,7 @@ pub(super) fn dense(d: &Dense, x: &[f32], y: &mut [f32]) {
                 _ => block::<2>(w, x, b, out, d.act),
             }
         }
-        at += d.n_in * width;
-        start += BLOCK;
-    }
+    });
 }
 
 /// One block of `Q` registers: for each input, broadcast it and multiply-add the block's
