@@ -37,8 +37,10 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
     let latency = bus.latency().unwrap().subscriber(512).unwrap();
 
     // tract: runs without the ONNX Runtime library, so the test does not depend on setup.sh.
+    // No --duration: the phases below are counted in actions, not time (a slow start, as
+    // under qemu, must not eat the sane phase), and the test stops the child with SIGTERM.
     let mut child = Command::new(env!("CARGO_BIN_EXE_apf-inference"))
-        .args(["--backend", "tract", "--duration", "2.0", "--config"])
+        .args(["--backend", "tract", "--config"])
         .arg(policies().join("agile_pf.toml"))
         .arg("--report")
         .arg(&report_path)
@@ -48,8 +50,10 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
         .spawn()
         .unwrap();
 
-    // Sensors at 500 Hz until the child exits: sane for a while, then NaN joint angles.
-    let nan_from = Instant::now() + Duration::from_millis(1200);
+    // Sensors at 500 Hz until the child exits: sane until 20 valid actions came back, then
+    // NaN joint angles until 10 actions flagged NON_FINITE did; then SIGTERM.
+    let mut nan_phase = false;
+    let mut terminated = false;
     let mut received: Vec<PolicyAction> = Vec::new();
     let mut snapshots: Vec<LatencySnapshot> = Vec::new();
     let watchdog = Instant::now() + Duration::from_secs(60);
@@ -65,11 +69,7 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
             )
             .unwrap();
         let mut js = JointState::default();
-        let q = if Instant::now() >= nan_from {
-            f32::NAN
-        } else {
-            0.3
-        };
+        let q = if nan_phase { f32::NAN } else { 0.3 };
         for j in &mut js.joints {
             j.q_rad = q;
         }
@@ -79,6 +79,16 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
         }
         while let Some(s) = latency.recv().unwrap() {
             snapshots.push(s);
+        }
+        nan_phase |= received.iter().filter(|a| a.is_valid()).count() >= 20;
+        let flagged = received
+            .iter()
+            .filter(|a| a.flags & action_flags::NON_FINITE != 0)
+            .count();
+        if flagged >= 10 && !terminated {
+            // SAFETY: kill with a pid of our own child and a valid signal number.
+            assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+            terminated = true;
         }
         if let Some(status) = child.try_wait().unwrap() {
             break status;
@@ -98,8 +108,9 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
         .iter()
         .filter(|a| a.flags & action_flags::NON_FINITE != 0)
         .count();
-    assert!(valid >= 10, "{valid} valid actions of {}", received.len());
-    assert!(nan >= 5, "{nan} NaN-flagged actions of {}", received.len());
+    assert!(terminated, "stopped only by SIGTERM after both phases");
+    assert!(valid >= 20, "{valid} valid actions of {}", received.len());
+    assert!(nan >= 10, "{nan} NaN-flagged actions of {}", received.len());
     for a in &received {
         assert_eq!(a.header.publisher.role(), PublisherId::INFERENCE.role());
         assert!(a.policy_id != 0);
