@@ -256,6 +256,52 @@ mod tests {
     }
 
     #[test]
+    fn the_robot_manifest_runs_no_simulator_never_enables_itself_and_keeps_off_the_usb_cores() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/agile_pf_rdkx5.toml");
+        let (m, origin) = Manifest::load(Some(&path)).unwrap();
+        let names: Vec<&str> = m.processes.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(names, ["logger", "sensing", "inference", "control"]);
+        assert!(!m.processes.iter().any(|p| p.command.contains("sim")));
+        let get = |n: &str| m.processes.iter().find(|p| p.name == n).unwrap();
+        let control = get("control");
+        assert!(
+            !control.args.iter().any(|a| a == "--auto-enable"),
+            "a robot's control waits for the operator: {:?}",
+            control.args
+        );
+        let after = |p: &ProcessSpec, flag: &str| {
+            let i = p.args.iter().position(|a| a == flag).unwrap();
+            p.args[i + 1].clone()
+        };
+        assert!(after(control, "--board").starts_with("/dev/"));
+        assert!(after(get("sensing"), "--imu").starts_with("/dev/"));
+        assert!(after(control, "--estop-file").contains("{run_dir}"));
+        // 8 cores; USB interrupts and the system on 0-1; each real-time process alone.
+        let rt: Vec<usize> = ["sensing", "inference", "control"]
+            .iter()
+            .map(|n| get(n).cpu.unwrap())
+            .collect();
+        assert!(rt.iter().all(|&c| (2..8).contains(&c)), "{rt:?}");
+        let mut unique = rt.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), rt.len(), "{rt:?}");
+        assert!(get("control").priority > get("sensing").priority);
+        assert!(get("sensing").priority > get("inference").priority);
+        // The configs it names load (after substitution, from this tree).
+        for p in &m.processes {
+            let args: Vec<String> = p
+                .args
+                .iter()
+                .map(|a| substitute(a, Path::new("/tmp/run"), &origin))
+                .collect();
+            if let Some(service) = p.command.strip_prefix("apf:") {
+                crate::services::check_config(service, &args).unwrap();
+            }
+        }
+    }
+
+    #[test]
     fn errors_name_the_file_and_the_key() {
         let e = Manifest::parse(
             "[[process]]\nname = \"a\"\ncommand = \"x\"\ncpuu = 1\n",
