@@ -3,7 +3,8 @@
 #   build  the release build of `apf` for aarch64-unknown-linux-gnu, what the robot runs
 #          (no MuJoCo: --no-default-features),
 #   test   the unit and integration tests of shm_types, rt, devices, inference (every engine's
-#          reference outputs, the NEON kernel's included), control and gap, built for aarch64,
+#          reference outputs, the NEON kernel's included) and control, gap's unit and CLI
+#          tests, built for aarch64,
 #   up     `apf up --duration 10` on the built-in simulator set with every process an aarch64
 #          binary: it must reach the policy state, stop in order with control damping, and
 #          leave an MCAP log that the native `apf log check` accepts.
@@ -44,7 +45,11 @@ for step in "${steps[@]}"; do
             ;;
         test)
             say "tests of shm_types, rt, devices, inference, control and gap for $target (under qemu-aarch64)"
-            cargo test --target "$target" -p shm_types -p rt -p devices -p inference -p control -p gap
+            cargo test --no-fail-fast --target "$target" -p shm_types -p rt -p devices -p inference -p control
+            # gap: its unit tests and the CLI's. Its selftest (tests/selftest.rs: whole
+            # diagnoses of synthetic cases, f64 arithmetic that is the same here) takes over
+            # 10 minutes under emulation and runs natively in the workspace tests.
+            cargo test --no-fail-fast --target "$target" -p gap --lib --test cli
             ;;
         up)
             [[ -x "$apf_a64" ]] || fail "no $apf_a64: run the build step first"
