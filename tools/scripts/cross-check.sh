@@ -63,7 +63,13 @@ for step in "${steps[@]}"; do
             mcap="$(ls "$work"/run/log/*.mcap 2>/dev/null | head -n 1 || true)"
             [[ -n "$mcap" ]] || fail "the emulated run left no MCAP log in $work/run/log"
             say "native apf log check $mcap"
-            cargo run --quiet -p apf -- log check "$mcap" ||
+            # The native apf the workspace tests built (.ci/run runs them first); a build of
+            # its own would resolve other features and rebuild half the dependencies.
+            apf_native="$target_dir/debug/apf"
+            if [[ ! -x "$apf_native" ]]; then
+                cargo build --quiet -p apf
+            fi
+            "$apf_native" log check "$mcap" ||
                 fail "the native apf log check refused the aarch64 set's log"
             python3 - "$work/report.json" <<'EOF' || fail "the emulated run did not do what the set does"
 import json, sys

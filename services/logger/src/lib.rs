@@ -10,7 +10,7 @@
 //!   logger leaves a file readable up to its last complete chunk), `/apf/logger_stats`,
 //!   rotation by size or age, a summary when each file is finished;
 //! - [`service`]: the process (`apf-logger`, [`main_from_args`]);
-//! - [`cli`], [`check`], [`export`]: `apf log check FILE` and `apf log export FILE --topics ...
+//! - [`cli`], [`check`], [`mod@export`]: `apf log check FILE` and `apf log export FILE --topics ...
 //!   --out X.csv` (the CSV format of `apf gap diagnose`).
 //!
 //! What it must never do: serialise, compress or touch a file on the subscriber thread; drop a
