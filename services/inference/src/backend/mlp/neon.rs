@@ -3,7 +3,10 @@
 //!
 //! The same sums in the same order as the AVX2 kernel (even and odd inputs in two sets of
 //! accumulators, added at the end, then the bias), in 4-lane registers: a [`LANES`]-wide lane
-//! of the packed weights is two of them.
+//! of the packed weights is two of them. It mirrors `avx2.rs` line for line on purpose (the
+//! block walk itself is shared, `Dense::blocks`): a kernel generic over an instruction-set
+//! trait would hide which instruction runs in the hot loop, which is the one thing a reader
+//! of a kernel needs to see, and each file stays checkable against its ISA's manual.
 
 use super::kernel::{Act, Dense, LANES};
 use std::arch::aarch64::*;
