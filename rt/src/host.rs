@@ -127,13 +127,11 @@ impl CpuTimes {
 /// counters, but user-mode emulators (`qemu-aarch64`, where the aarch64 build is tried)
 /// answer reads of their own `/proc/self/stat` with a file of their making whose times are 0.
 pub fn process_cpu_ticks(pid: Option<u32>, with_children: bool) -> io::Result<u64> {
-    if pid.is_none_or(|p| p == std::process::id()) {
-        return own_cpu_ticks(with_children);
-    }
-    let path = match pid {
-        Some(p) => format!("/proc/{p}/stat"),
-        None => "/proc/self/stat".to_string(),
+    let pid = match pid {
+        Some(p) if p != std::process::id() => p,
+        _ => return own_cpu_ticks(with_children),
     };
+    let path = format!("/proc/{pid}/stat");
     let text = std::fs::read_to_string(&path)?;
     parse_stat_cpu_ticks(&text, with_children)
         .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, format!("{path}: unreadable")))
