@@ -7,20 +7,25 @@
 #          tests, built for aarch64,
 #   up     `apf up --duration 10` on the built-in simulator set with every process an aarch64
 #          binary: it must reach the policy state, stop in order with control damping, and
-#          leave an MCAP log that the native `apf log check` accepts.
+#          leave an MCAP log that the native `apf log check` accepts,
+#   bundle `apf bundle` of the robot manifest with the aarch64 apf and ONNX Runtime: unpacked by
+#          the system's tar, installed by its install.sh into a temporary root where every
+#          path of its units and manifest must exist, and the bundled apf's `doctor
+#          --manifest` (under qemu) must load the configs and run the policy for a step
+#          (tools/apf/tests/bundle.rs, natively, pointed at the aarch64 apf).
 # Timing under emulation means nothing (each process runs many times slower than on a board):
 # `up` checks function only and judges no budget; missed ticks are printed, not gated.
 #
-# Sets itself up with tools/scripts/cross.sh --binfmt (root: `up` needs the kernel to hand the
-# children's aarch64 binaries to qemu). Usage: tools/scripts/cross-check.sh [build|test|up]...
-# (default: all three, in that order).
+# Sets itself up with tools/scripts/cross.sh --binfmt (root: `up` and `bundle` need the kernel
+# to hand aarch64 binaries to qemu when they are exec'd). Usage:
+# tools/scripts/cross-check.sh [build|test|up|bundle]... (default: all four, in that order).
 set -euo pipefail
 
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$repo"
 target=aarch64-unknown-linux-gnu
 steps=("$@")
-((${#steps[@]})) || steps=(build test up)
+((${#steps[@]})) || steps=(build test up bundle)
 
 say() { echo "cross-check.sh: $*" >&2; }
 fail() {
@@ -127,7 +132,17 @@ for p in problems:
 sys.exit(1 if problems else 0)
 EOF
             ;;
-        *) fail "unknown step '$step' (build, test, up)" ;;
+        bundle)
+            [[ -x "$apf_a64" ]] || fail "no $apf_a64: run the build step first"
+            say "apf bundle for $target: unpack, install.sh into a temporary root, the bundled doctor under qemu"
+            # The native test binary the workspace tests built (--workspace: the same feature
+            # resolution, so nothing is rebuilt), the bundle made for aarch64. The aarch64
+            # ORT_DYLIB_PATH of cross.sh --env is not for native processes.
+            env -u ORT_DYLIB_PATH APF_BUNDLE_TARGET="$target" APF_BUNDLE_APF="$apf_a64" \
+                cargo test --workspace --test bundle -- --test-threads 1 ||
+                fail "the aarch64 bundle did not install, or its doctor refused the set"
+            ;;
+        *) fail "unknown step '$step' (build, test, up, bundle)" ;;
     esac
     say "$step: done in $(($(date +%s) - t0)) s"
 done

@@ -13,7 +13,9 @@ mod onnx_runtime;
 mod tract;
 
 pub use mlp::{KERNEL_ENV, Kernel, MlpBackend, UnknownKernel};
-pub use onnx_runtime::{OrtBackend, RUNTIME_ENV, find_onnxruntime, onnxruntime_library};
+pub use onnx_runtime::{
+    OrtBackend, RUNTIME_ENV, find_onnxruntime, onnxruntime_libraries_in, onnxruntime_library,
+};
 pub use tract::TractBackend;
 
 /// Which engine runs a model.

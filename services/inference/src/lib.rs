@@ -38,6 +38,6 @@ pub mod service;
 
 // The face other crates use (the tools, the MuJoCo walk test): the process entry, the
 // config it loads, and the engines.
-pub use backend::{Backend, Kernel, TractBackend, find_onnxruntime};
+pub use backend::{Backend, Kernel, TractBackend, find_onnxruntime, onnxruntime_libraries_in};
 pub use cli::main_from_args;
 pub use config::PolicyConfig;

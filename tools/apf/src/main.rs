@@ -4,17 +4,22 @@
 //!   manifest: the built-in simulated robot), supervise it, print the latency table at the end.
 //! - `apf gap ...`: sim-to-real gap diagnosis.
 //! - `apf log check FILE` / `apf log export FILE ...`: verify and export MCAP recordings.
-//! - `apf doctor`: what this machine grants for real-time work.
+//! - `apf doctor [--manifest M]`: what this machine grants for real-time work; with a manifest,
+//!   whether the set's files, configs, policies and devices are in place.
 //! - `apf swap-policy CONFIG [--bus B] [--run-dir D]`: hot-swap the policy of a running set.
 //! - `apf monitor [--bus B] [--once --json]`: watch a running set live (terminal UI).
 //! - `apf status [--bus B]` / `apf down [--bus B]`: look at / orderly stop a running set.
 //! - `apf enable [--bus B]`: the operator's enable (passive → stand-up → policy).
 //! - `apf estop [--bus B] [--release]`: latch (or release) the software e-stop.
 //! - `apf systemd MANIFEST [--out DIR]`: the set as systemd units, for the robot.
+//! - `apf bundle --manifest M --out F.tar.gz`: the robot's install bundle.
 //! - `apf plot-walk TRACE.csv --out FILE.svg`: base velocity vs command of a simulated walk.
 //! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
 //!   starts each child this way, so one `cargo run -p apf` builds everything it needs.
 
+mod bundle;
+mod doctor;
+mod inputs;
 mod manifest;
 mod monitor;
 mod operator;
@@ -55,8 +60,9 @@ enum Cmd {
     /// Check and export MCAP recordings.
     #[command(subcommand)]
     Log(logger::LogCommand),
-    /// Check what this machine grants for real-time work.
-    Doctor,
+    /// Check what this machine grants for real-time work, and with --manifest that the set's
+    /// files, configs, policies and devices are in place.
+    Doctor(doctor::DoctorArgs),
     /// Watch a running set live: latency, budgets, safety state, processes.
     Monitor {
         /// Bus root of the set (default: $APF_BUS, else "apf").
@@ -113,6 +119,9 @@ enum Cmd {
     SwapPolicy(swap::SwapArgs),
     /// Write systemd units (one per process, plus apf.target) for a deploy manifest.
     Systemd(systemd::SystemdArgs),
+    /// Pack the robot's install bundle: binary, manifest, configs, models, ONNX Runtime,
+    /// systemd units and install.sh.
+    Bundle(bundle::BundleArgs),
     /// Plot base velocity against the command from a simulator's walk trace (SVG).
     PlotWalk(plot::PlotArgs),
     /// Run one service in this process (used by `apf up`).
@@ -159,7 +168,7 @@ fn main() -> std::process::ExitCode {
             Err(e) => Err(e),
         },
         Cmd::Log(cmd) => logger::run_log_command(cmd).map(|_| true),
-        Cmd::Doctor => doctor().map(|_| true),
+        Cmd::Doctor(args) => doctor::run(&args),
         Cmd::Monitor { bus, once, json: _ } => {
             let bus = bus_or_default(bus);
             if once {
@@ -192,6 +201,7 @@ fn main() -> std::process::ExitCode {
         ),
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
+        Cmd::Bundle(args) => bundle::run(args).map(|_| true),
         Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),
         // A built-in service exits as its own binary would (rt::node).
         Cmd::Service { name, args } => {
@@ -434,72 +444,4 @@ fn run_set(
         eprintln!("apf up: report written to {}", path.display());
     }
     Ok(rep.budgets_ok)
-}
-
-fn doctor() -> anyhow::Result<()> {
-    let cores = core_count();
-    println!("cores: {cores}");
-    let out = std::thread::spawn(|| {
-        rt::thread::RtSetup {
-            cpu: Some(0),
-            fifo_priority: Some(10),
-            lock_memory: false,
-            prefault_stack_bytes: 0,
-        }
-        .apply()
-    })
-    .join()
-    .map_err(|_| anyhow::anyhow!("probe thread panicked"))?;
-    println!(
-        "pin to CPU 0: {}",
-        if out.pinned_cpu.is_some() {
-            "granted"
-        } else {
-            "refused"
-        }
-    );
-    println!(
-        "SCHED_FIFO: {}",
-        if out.fifo_priority.is_some() {
-            "granted"
-        } else {
-            "refused"
-        }
-    );
-    match rt::thread::lock_all_memory() {
-        Ok(()) => println!("mlockall: granted"),
-        Err(e) => println!("mlockall: refused ({e})"),
-    }
-    let rt_runtime =
-        std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us").unwrap_or_default();
-    println!("sched_rt_runtime_us: {}", rt_runtime.trim());
-    for w in out.warnings {
-        println!("warning: {w}");
-    }
-    // The inference engines this machine can run.
-    match inference::find_onnxruntime() {
-        Ok(p) => println!("inference ort: ONNX Runtime {}", p.display()),
-        Err(e) => println!("inference ort: not available ({e})"),
-    }
-    println!("inference tract: built in");
-    match inference::Kernel::chosen() {
-        Ok(k) => println!(
-            "inference mlp: built in, {} kernel{}",
-            k.name(),
-            match (k, inference::Kernel::detect()) {
-                (inference::Kernel::Avx2Fma, _) => " (AVX2 + FMA)".to_string(),
-                (inference::Kernel::Neon, _) => " (NEON)".to_string(),
-                (_, inference::Kernel::Portable) => {
-                    " (compiler-vectorised; no AVX2 + FMA on this CPU)".to_string()
-                }
-                (_, best) => format!(" (chosen by APF_MLP_KERNEL; this CPU runs {})", best.name()),
-            }
-        ),
-        Err(e) => println!("inference mlp: {e}"),
-    }
-    Ok(())
-}
-
-fn core_count() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
 }

@@ -43,6 +43,28 @@ pub struct Target {
     pub user: Option<String>,
     /// Supplementary groups of `user` for its devices (serial ports, joystick).
     pub device_groups: Vec<String>,
+    /// More environment for every unit (`KEY`, `VALUE`), e.g. `ORT_DYLIB_PATH`.
+    pub env: Vec<(String, String)>,
+}
+
+/// Parses `KEY=VALUE` (`KEY`: a letter or `_`, then letters, digits or `_`).
+pub fn parse_env(word: &str) -> anyhow::Result<(String, String)> {
+    let (key, value) = word
+        .split_once('=')
+        .with_context(|| format!("--env '{word}' is not KEY=VALUE"))?;
+    let mut chars = key.chars();
+    anyhow::ensure!(
+        chars
+            .next()
+            .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
+            && chars.all(|c| c.is_ascii_alphanumeric() || c == '_'),
+        "--env '{word}': '{key}' is not an environment variable name"
+    );
+    anyhow::ensure!(
+        !key.starts_with("APF_"),
+        "--env '{word}': APF_* variables are the units' own (bus, run folder, process)"
+    );
+    Ok((key.to_string(), value.to_string()))
 }
 
 /// A user or group name as systemd and `useradd` accept it: `[a-z_][a-z0-9_-]*`, at most 31
@@ -236,6 +258,12 @@ pub fn service_unit(
         quote(&t.run_dir.display().to_string())
     ));
     u.push_str(&format!("Environment=APF_PROCESS={}\n", quote(&spec.name)));
+    for (key, value) in &t.env {
+        u.push_str(&format!(
+            "Environment={}\n",
+            quote(&format!("{key}={value}"))
+        ));
+    }
     if let Some(cpu) = spec.cpu {
         u.push_str(&format!("CPUAffinity={cpu}\n"));
     }
@@ -327,6 +355,10 @@ pub struct SystemdArgs {
     /// input), comma-separated; "" for none.
     #[arg(long, value_delimiter = ',', default_value = "dialout,input")]
     pub device_groups: Vec<String>,
+    /// More environment for every unit, KEY=VALUE (repeatable), e.g.
+    /// ORT_DYLIB_PATH=/opt/apf/lib/libonnxruntime.so.1.32.0.
+    #[arg(long = "env", value_name = "KEY=VALUE")]
+    pub env: Vec<String>,
 }
 
 /// `apf systemd`.
@@ -375,6 +407,11 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
         runtime_dir: args.runtime_dir,
         user: args.user,
         device_groups,
+        env: args
+            .env
+            .iter()
+            .map(|w| parse_env(w))
+            .collect::<anyhow::Result<_>>()?,
     };
     let written = write_units(&m, &origin, &t, &args.out)?;
     for p in &written {
@@ -426,6 +463,7 @@ mod tests {
             runtime_dir: PathBuf::from("/run/apf"),
             user: None,
             device_groups: Vec::new(),
+            env: Vec::new(),
         };
         let i = m
             .processes
@@ -465,6 +503,10 @@ mod tests {
             runtime_dir: PathBuf::from("/run/apf"),
             user: Some("robot".into()),
             device_groups: vec!["dialout".into(), "input".into()],
+            env: vec![(
+                "ORT_DYLIB_PATH".into(),
+                "/opt/apf/lib/libonnxruntime.so.1.32.0".into(),
+            )],
         };
         for i in 0..m.processes.len() {
             let u = service_unit(&m, i, &t, &origin, "sim.toml");
@@ -483,7 +525,24 @@ mod tests {
             assert!(!u.contains("# Runs as root"), "{u}");
             // Real-time without a capability: the limits stay.
             assert!(u.contains("LimitRTPRIO=99\n") && u.contains("LimitMEMLOCK=infinity\n"));
+            assert!(
+                u.contains("\nEnvironment=ORT_DYLIB_PATH=/opt/apf/lib/libonnxruntime.so.1.32.0\n"),
+                "{u}"
+            );
         }
+    }
+
+    #[test]
+    fn extra_environment_is_a_variable_name_and_never_the_units_own() {
+        assert_eq!(
+            parse_env("ORT_DYLIB_PATH=/a b/c=d").unwrap(),
+            ("ORT_DYLIB_PATH".to_string(), "/a b/c=d".to_string())
+        );
+        for bad in ["NOEQUALS", "=x", "1A=x", "A B=x", "A\nB=x", "APF_BUS=other"] {
+            assert!(parse_env(bad).is_err(), "{bad:?} accepted");
+        }
+        // A value with a space is quoted as one assignment.
+        assert_eq!(quote("A=b c"), "\"A=b c\"");
     }
 
     #[test]

@@ -66,3 +66,78 @@ fn doctor_reports_the_real_time_grants_and_every_inference_engine() {
         "{mlp}"
     );
 }
+
+/// `apf doctor --manifest`: exit status and output.
+fn doctor_manifest(manifest: &std::path::Path, env: &[(&str, &str)]) -> (bool, String) {
+    let mut cmd = Command::new(APF);
+    cmd.arg("doctor").arg("--manifest").arg(manifest);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().unwrap();
+    (
+        out.status.success(),
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ),
+    )
+}
+
+#[test]
+fn with_a_manifest_doctor_checks_each_file_policy_device_and_core_of_the_set() {
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let robot = repo.join("tools/apf/manifests/agile_pf_rdkx5.toml");
+    let (ok, r) = doctor_manifest(&robot, &[]);
+    assert!(ok, "{r}");
+    for l in [
+        "manifest ",
+        "  inference check: ok: policy 'agile-pf-reference'",
+        "  control config: ok",
+        "  control device /dev/ttyACM0: ",
+        "  sensing device /dev/ttyUSB0: ",
+        "  control cpu 6: ",
+        "manifest: ok",
+    ] {
+        line(&r, l);
+    }
+
+    // The policy's engine fails to load (no ONNX Runtime): the service's own check says so
+    // and the doctor fails with it.
+    let (ok, r) = doctor_manifest(&robot, &[("ORT_DYLIB_PATH", "/nonexistent/libort.so")]);
+    assert!(!ok, "{r}");
+    assert!(
+        line(&r, "  inference check: FAILED").contains("libort.so"),
+        "{r}"
+    );
+    line(&r, "manifest: FAILED");
+
+    // A model that is not there: named with its config key.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = std::fs::read_to_string(repo.join("services/inference/policies/agile_pf.toml"))
+        .unwrap()
+        .replace(
+            "../fixtures/agile_pf_encoder.onnx",
+            &repo
+                .join("services/inference/fixtures/agile_pf_encoder.onnx")
+                .display()
+                .to_string(),
+        )
+        .replace("../fixtures/agile_pf_actor.onnx", "/nonexistent/actor.onnx");
+    std::fs::write(dir.path().join("p.toml"), cfg).unwrap();
+    let m = std::fs::read_to_string(&robot).unwrap().replace(
+        "{repo}/services/inference/policies/agile_pf.toml",
+        "{manifest_dir}/p.toml",
+    );
+    std::fs::write(dir.path().join("m.toml"), m).unwrap();
+    let (ok, r) = doctor_manifest(&dir.path().join("m.toml"), &[]);
+    assert!(!ok, "{r}");
+    let l = line(&r, "manifest files: FAILED");
+    assert!(
+        l.contains("process[2] (inference)")
+            && l.contains("models[1].file")
+            && l.contains("/nonexistent/actor.onnx"),
+        "{l}"
+    );
+}

@@ -12,8 +12,10 @@ use std::sync::OnceLock;
 /// Environment variable naming the ONNX Runtime library (`libonnxruntime.so.1.xx`).
 pub const RUNTIME_ENV: &str = "ORT_DYLIB_PATH";
 
-/// Finds the ONNX Runtime library: `$ORT_DYLIB_PATH` if set, else the one the PyPI wheel put
-/// into `<workspace>/.venv` (installed by `tools/scripts/setup.sh`).
+/// Finds the ONNX Runtime library: `$ORT_DYLIB_PATH` if set, else one beside the running
+/// binary in `../lib/` (an install from `apf bundle`: `<prefix>/bin/apf`,
+/// `<prefix>/lib/libonnxruntime.so.*`), else the one the PyPI wheel put into `<workspace>/.venv`
+/// (installed by `tools/scripts/setup.sh`).
 pub fn find_onnxruntime() -> Result<PathBuf, String> {
     if let Some(p) = std::env::var_os(RUNTIME_ENV) {
         let p = PathBuf::from(p);
@@ -27,6 +29,13 @@ pub fn find_onnxruntime() -> Result<PathBuf, String> {
                 p.display()
             ))
         };
+    }
+    if let Some(lib) = std::env::current_exe()
+        .ok()
+        .and_then(|exe| Some(exe.parent()?.parent()?.join("lib")))
+        && let Some(found) = onnxruntime_libraries_in(&lib).into_iter().next_back()
+    {
+        return Ok(found);
     }
     let venv = crate::config::workspace_root().join(".venv");
     let found = venv_libraries(&venv);
@@ -48,22 +57,31 @@ fn venv_libraries(venv: &Path) -> Vec<PathBuf> {
         return out;
     };
     for py in lib.flatten() {
-        if !py.file_name().to_string_lossy().starts_with("python3") {
-            continue;
-        }
-        let capi = py.path().join("site-packages/onnxruntime/capi");
-        let Ok(entries) = std::fs::read_dir(&capi) else {
-            continue;
-        };
-        for e in entries.flatten() {
-            if e.file_name()
-                .to_string_lossy()
-                .starts_with("libonnxruntime.so")
-            {
-                out.push(e.path());
-            }
+        if py.file_name().to_string_lossy().starts_with("python3") {
+            out.extend(onnxruntime_libraries_in(
+                &py.path().join("site-packages/onnxruntime/capi"),
+            ));
         }
     }
+    out.sort();
+    out
+}
+
+/// Every `libonnxruntime.so*` file in `dir`, sorted by name (the last is the newest version);
+/// none when `dir` cannot be read.
+pub fn onnxruntime_libraries_in(dir: &Path) -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with("libonnxruntime.so")
+        })
+        .map(|e| e.path())
+        .filter(|p| p.is_file())
+        .collect();
     out.sort();
     out
 }

@@ -1,0 +1,177 @@
+//! `apf doctor [--manifest M]`: what this machine grants for real-time work (pinning,
+//! SCHED_FIFO, memory locking), which inference engines it can run, and, given the set's
+//! manifest, whether everything the set needs is in place: every file it names, each
+//! `apf:control` config and `apf:inference` policy (loaded and run for one step on the stand
+//! pose, by the service's own `--check`, with the manifest's arguments: its engine, its
+//! models), and every device node. Exit status 3 when something the manifest needs is
+//! missing or refused; an absent device is reported, not failed (a board may be unplugged
+//! while the set is checked; on the robot each must be there).
+
+use crate::inputs::{InputKind, manifest_inputs};
+use crate::manifest::{Manifest, substitute};
+use std::path::PathBuf;
+
+/// `apf doctor` arguments.
+#[derive(Debug, clap::Args)]
+pub struct DoctorArgs {
+    /// Also check this manifest's files, configs, policies and devices.
+    #[arg(long)]
+    pub manifest: Option<PathBuf>,
+}
+
+/// `apf doctor`: `Ok(false)` when the manifest check found a problem.
+pub fn run(args: &DoctorArgs) -> anyhow::Result<bool> {
+    grants()?;
+    match &args.manifest {
+        Some(m) => check_manifest(m),
+        None => Ok(true),
+    }
+}
+
+/// The manifest's part: one line per thing checked, `ok`, `absent` or `FAILED: why`.
+fn check_manifest(path: &std::path::Path) -> anyhow::Result<bool> {
+    let (m, origin) = Manifest::load(Some(path))?;
+    println!("manifest {}: {} processes", origin.name, m.processes.len());
+    let inputs = match manifest_inputs(&m, &origin) {
+        Ok(i) => i,
+        Err(e) => {
+            println!("manifest files: FAILED: {e:#}");
+            return Ok(false);
+        }
+    };
+    let mut ok = true;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // `--check` loads nothing of the run folder; a placeholder keeps {run_dir} words whole.
+    let run_dir = std::env::temp_dir().join("apf-doctor-run");
+    for (i, p) in m.processes.iter().enumerate() {
+        for input in inputs.iter().filter(|x| x.process == i) {
+            let what = match input.kind {
+                InputKind::Device => "device",
+                InputKind::PolicyConfig { .. } => "policy",
+                InputKind::File => "file",
+            };
+            let state = match input.kind {
+                InputKind::Device if input.path.exists() => "ok".to_string(),
+                InputKind::Device => "absent (it must exist on the robot)".to_string(),
+                _ => "ok".to_string(),
+            };
+            println!("  {} {what} {}: {state}", p.name, input.path.display());
+        }
+        if let Some(cpu) = p.cpu {
+            let state = if cpu < cores {
+                "ok".to_string()
+            } else {
+                format!("not on this machine ({cores} cores; the robot must have it)")
+            };
+            println!("  {} cpu {cpu}: {state}", p.name);
+        }
+        let Some(service) = p.command.strip_prefix("apf:") else {
+            continue;
+        };
+        let args: Vec<String> = p
+            .args
+            .iter()
+            .map(|a| substitute(a, &run_dir, &origin))
+            .collect();
+        match service {
+            "control" => match crate::services::check_config("control", &args) {
+                Ok(()) => println!("  {} config: ok", p.name),
+                Err(e) => {
+                    println!("  {} config: FAILED: {e:#}", p.name);
+                    ok = false;
+                }
+            },
+            // The service's own check, in a child: ONNX Runtime is one per process, and a
+            // crash in it is the service's, not the doctor's.
+            "inference" => {
+                let out = std::process::Command::new(std::env::current_exe()?)
+                    .args(["service", "inference"])
+                    .args(&args)
+                    .arg("--check")
+                    .output()?;
+                let text = String::from_utf8_lossy(&out.stdout);
+                let first = text.lines().next().unwrap_or("").to_string();
+                if out.status.success() {
+                    println!("  {} check: ok: {first}", p.name);
+                } else {
+                    let err = String::from_utf8_lossy(&out.stderr);
+                    println!(
+                        "  {} check: FAILED ({}): {}",
+                        p.name,
+                        out.status,
+                        err.trim().lines().last().unwrap_or(first.as_str())
+                    );
+                    ok = false;
+                }
+            }
+            _ => {}
+        }
+    }
+    println!("manifest: {}", if ok { "ok" } else { "FAILED" });
+    Ok(ok)
+}
+
+/// What this machine grants for real-time work, and the engines inference can run.
+fn grants() -> anyhow::Result<()> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    println!("cores: {cores}");
+    let out = std::thread::spawn(|| {
+        rt::thread::RtSetup {
+            cpu: Some(0),
+            fifo_priority: Some(10),
+            lock_memory: false,
+            prefault_stack_bytes: 0,
+        }
+        .apply()
+    })
+    .join()
+    .map_err(|_| anyhow::anyhow!("probe thread panicked"))?;
+    println!(
+        "pin to CPU 0: {}",
+        if out.pinned_cpu.is_some() {
+            "granted"
+        } else {
+            "refused"
+        }
+    );
+    println!(
+        "SCHED_FIFO: {}",
+        if out.fifo_priority.is_some() {
+            "granted"
+        } else {
+            "refused"
+        }
+    );
+    match rt::thread::lock_all_memory() {
+        Ok(()) => println!("mlockall: granted"),
+        Err(e) => println!("mlockall: refused ({e})"),
+    }
+    let rt_runtime =
+        std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us").unwrap_or_default();
+    println!("sched_rt_runtime_us: {}", rt_runtime.trim());
+    for w in out.warnings {
+        println!("warning: {w}");
+    }
+    // The inference engines this machine can run.
+    match inference::find_onnxruntime() {
+        Ok(p) => println!("inference ort: ONNX Runtime {}", p.display()),
+        Err(e) => println!("inference ort: not available ({e})"),
+    }
+    println!("inference tract: built in");
+    match inference::Kernel::chosen() {
+        Ok(k) => println!(
+            "inference mlp: built in, {} kernel{}",
+            k.name(),
+            match (k, inference::Kernel::detect()) {
+                (inference::Kernel::Avx2Fma, _) => " (AVX2 + FMA)".to_string(),
+                (inference::Kernel::Neon, _) => " (NEON)".to_string(),
+                (_, inference::Kernel::Portable) => {
+                    " (compiler-vectorised; no AVX2 + FMA on this CPU)".to_string()
+                }
+                (_, best) => format!(" (chosen by APF_MLP_KERNEL; this CPU runs {})", best.name()),
+            }
+        ),
+        Err(e) => println!("inference mlp: {e}"),
+    }
+    Ok(())
+}
