@@ -674,9 +674,19 @@ mod tests {
 
     #[test]
     fn this_process_s_time_from_getrusage_is_what_its_proc_stat_says() {
-        let t = Instant::now();
+        // 200 ms of this thread's CPU time (not of the wall clock: a busy machine gives less).
+        let thread_cpu_ms = || {
+            let mut ts = libc::timespec {
+                tv_sec: 0,
+                tv_nsec: 0,
+            };
+            // SAFETY: a valid timespec for the call to fill.
+            unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+            ts.tv_sec as u64 * 1000 + ts.tv_nsec as u64 / 1_000_000
+        };
+        let start = thread_cpu_ms();
         let mut x = 0u64;
-        while t.elapsed().as_millis() < 200 {
+        while thread_cpu_ms() - start < 200 {
             x = x.wrapping_mul(31).wrapping_add(1);
             std::hint::black_box(x);
         }

@@ -167,6 +167,34 @@ pub fn snapshot_of(stage: &str, h: &Histogram<u64>) -> LatencySnapshot {
     }
 }
 
+/// What a run report keeps of one stage's [`LatencySnapshot`] (inference's and `apf up`'s
+/// reports), ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct StageStats {
+    /// Samples.
+    pub count: u64,
+    /// Median.
+    pub p50_ns: u64,
+    /// 99th percentile.
+    pub p99_ns: u64,
+    /// 99.9th percentile.
+    pub p999_ns: u64,
+    /// Maximum.
+    pub max_ns: u64,
+}
+
+impl From<&LatencySnapshot> for StageStats {
+    fn from(s: &LatencySnapshot) -> StageStats {
+        StageStats {
+            count: s.count,
+            p50_ns: s.p50_ns,
+            p99_ns: s.p99_ns,
+            p999_ns: s.p999_ns,
+            max_ns: s.max_ns,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

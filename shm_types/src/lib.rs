@@ -23,12 +23,14 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod background;
 mod bus;
 mod error;
 mod messages;
 pub mod place;
 pub mod trust;
 
+pub use background::Background;
 pub use bus::{Bus, BusError, PubSub, PublishError, Publisher, Rejected, Subscriber};
 pub use messages::*;
 pub use place::BusPlace;

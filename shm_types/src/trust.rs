@@ -14,9 +14,10 @@
 //! Operator commands and swap requests come from the user's own `apf` commands, so their
 //! subscribers do not use it.
 
+use crate::Background;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::Duration;
 
 /// Environment variable naming the set's run folder (set by `apf up`, `apf swap-policy` and
@@ -144,8 +145,7 @@ pub fn registered_pids(run_dir: &Path) -> Vec<u32> {
 pub struct PeerWatch {
     peers: Arc<Peers>,
     run_dir: PathBuf,
-    stop: Arc<AtomicBool>,
-    handle: Option<std::thread::JoinHandle<()>>,
+    _thread: Background,
 }
 
 impl PeerWatch {
@@ -173,24 +173,17 @@ impl PeerWatch {
             }
         };
         refresh();
-        let stop = Arc::new(AtomicBool::new(false));
-        let handle = {
-            let stop = stop.clone();
-            std::thread::Builder::new()
-                .name("peer-watch".into())
-                .spawn(move || {
-                    on_start();
-                    while !stop.load(Ordering::Relaxed) {
-                        std::thread::sleep(REFRESH);
-                        refresh();
-                    }
-                })?
-        };
+        let thread = Background::spawn("peer-watch", move |stop| {
+            on_start();
+            while !Background::stopping(stop) {
+                std::thread::sleep(REFRESH);
+                refresh();
+            }
+        })?;
         Ok(PeerWatch {
             peers,
             run_dir: run_dir.to_path_buf(),
-            stop,
-            handle: Some(handle),
+            _thread: thread,
         })
     }
 
@@ -223,18 +216,10 @@ impl PeerWatch {
     }
 }
 
-impl Drop for PeerWatch {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::atomic::AtomicBool;
 
     #[test]
     fn the_table_holds_what_was_set_and_nothing_else() {

@@ -17,7 +17,9 @@
 //! be lost; the restarted control is then passive (no stand-up without an enable) anyway.
 
 use anyhow::Context as _;
-use shm_types::{Bus, LAYOUT_VERSION, OperatorCommand, monotonic_ns, operator_commands};
+use shm_types::{
+    Background, Bus, LAYOUT_VERSION, OperatorCommand, monotonic_ns, operator_commands,
+};
 use std::io::Write as _;
 use std::os::unix::fs::OpenOptionsExt as _;
 use std::path::{Path, PathBuf};
@@ -110,8 +112,7 @@ pub fn write_latch_file(path: &Path, latched: bool) -> std::io::Result<()> {
 #[derive(Debug)]
 pub struct Listener {
     shared: Arc<Shared>,
-    stop: Arc<AtomicBool>,
-    handle: Option<std::thread::JoinHandle<()>>,
+    _thread: Background,
 }
 
 impl Listener {
@@ -128,79 +129,76 @@ impl Listener {
     ) -> anyhow::Result<(Listener, rtrb::Consumer<u32>)> {
         let shared = Arc::new(Shared::default());
         shared.latched.store(latched_at_start, Ordering::Relaxed);
-        let stop = Arc::new(AtomicBool::new(false));
         let (mut tx, rx) = rtrb::RingBuffer::<u32>::new(64);
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
-        let handle = {
-            let (shared, stop, root) = (shared.clone(), stop.clone(), root.to_string());
-            std::thread::Builder::new()
-                .name("operator-listener".into())
-                .spawn(move || {
-                    rt::thread::keep_off_cpu(control_cpu);
-                    let (sub, _bus) = match Bus::new(&root, "control-operator")
-                        .and_then(|bus| Ok((bus.operator_command()?.subscriber(16)?, bus)))
-                    {
-                        Ok(s) => s,
-                        Err(e) => {
-                            let _ = ready_tx.send(Err(e.to_string()));
-                            return;
-                        }
-                    };
-                    let _ = ready_tx.send(Ok(()));
-                    let mut file_latched = latched_at_start;
-                    while !stop.load(Ordering::Relaxed) {
-                        while let Ok(Some(cmd)) = sub.recv() {
-                            match judge(&cmd, monotonic_ns(), max_age_ns) {
-                                Ok(code) => {
-                                    if tx.push(code).is_err() {
-                                        // The tick drains every 2 ms; 64 queued means it is
-                                        // not running. Counted and logged.
-                                        shared.rejected.fetch_add(1, Ordering::Relaxed);
-                                        tracing::error!(
-                                            "operator command {code} dropped: the tick is not \
-                                             draining its queue"
-                                        );
-                                    } else {
-                                        tracing::info!(
-                                            "operator command {} from publisher {:#x}",
-                                            operator_commands::name(code),
-                                            cmd.header.publisher.0
-                                        );
-                                    }
-                                }
-                                Err(why) => {
+        let thread = {
+            let (shared, root) = (shared.clone(), root.to_string());
+            Background::spawn("operator-listener", move |stop| {
+                rt::thread::keep_off_cpu(control_cpu);
+                let (sub, _bus) = match Bus::new(&root, "control-operator")
+                    .and_then(|bus| Ok((bus.operator_command()?.subscriber(16)?, bus)))
+                {
+                    Ok(s) => s,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e.to_string()));
+                        return;
+                    }
+                };
+                let _ = ready_tx.send(Ok(()));
+                let mut file_latched = latched_at_start;
+                while !Background::stopping(stop) {
+                    while let Ok(Some(cmd)) = sub.recv() {
+                        match judge(&cmd, monotonic_ns(), max_age_ns) {
+                            Ok(code) => {
+                                if tx.push(code).is_err() {
+                                    // The tick drains every 2 ms; 64 queued means it is
+                                    // not running. Counted and logged.
                                     shared.rejected.fetch_add(1, Ordering::Relaxed);
-                                    tracing::warn!(
-                                        "operator command refused ({why:?}) from publisher \
-                                         {:#x}",
+                                    tracing::error!(
+                                        "operator command {code} dropped: the tick is not \
+                                             draining its queue"
+                                    );
+                                } else {
+                                    tracing::info!(
+                                        "operator command {} from publisher {:#x}",
+                                        operator_commands::name(code),
                                         cmd.header.publisher.0
                                     );
                                 }
                             }
-                        }
-                        let latched = shared.latched.load(Ordering::Relaxed);
-                        if let Some(path) = &latch_file
-                            && latched != file_latched
-                        {
-                            match write_latch_file(path, latched) {
-                                Ok(()) => {
-                                    file_latched = latched;
-                                    tracing::info!(
-                                        "e-stop {} ({})",
-                                        if latched { "latched" } else { "released" },
-                                        path.display()
-                                    );
-                                }
-                                Err(e) => tracing::error!(
-                                    "e-stop latch file {}: {e} (retrying)",
-                                    path.display()
-                                ),
+                            Err(why) => {
+                                shared.rejected.fetch_add(1, Ordering::Relaxed);
+                                tracing::warn!(
+                                    "operator command refused ({why:?}) from publisher \
+                                         {:#x}",
+                                    cmd.header.publisher.0
+                                );
                             }
                         }
-                        std::thread::sleep(LISTENER_POLL);
                     }
-                })
-                .context("starting the operator command listener thread")?
+                    let latched = shared.latched.load(Ordering::Relaxed);
+                    if let Some(path) = &latch_file
+                        && latched != file_latched
+                    {
+                        match write_latch_file(path, latched) {
+                            Ok(()) => {
+                                file_latched = latched;
+                                tracing::info!(
+                                    "e-stop {} ({})",
+                                    if latched { "latched" } else { "released" },
+                                    path.display()
+                                );
+                            }
+                            Err(e) => tracing::error!(
+                                "e-stop latch file {}: {e} (retrying)",
+                                path.display()
+                            ),
+                        }
+                    }
+                    std::thread::sleep(LISTENER_POLL);
+                }
+            })
+            .context("starting the operator command listener thread")?
         };
         ready_rx
             .recv()
@@ -209,8 +207,7 @@ impl Listener {
         Ok((
             Listener {
                 shared,
-                stop,
-                handle: Some(handle),
+                _thread: thread,
             },
             rx,
         ))
@@ -219,15 +216,6 @@ impl Listener {
     /// What the tick shares with the thread.
     pub fn shared(&self) -> &Shared {
         &self.shared
-    }
-}
-
-impl Drop for Listener {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
     }
 }
 

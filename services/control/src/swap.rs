@@ -35,9 +35,9 @@
 
 use anyhow::Context as _;
 pub use shm_types::SwapRequest;
-use shm_types::{Bus, PolicyAction};
+use shm_types::{Background, Bus, PolicyAction};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 /// The newest swap request, from the [`Listener`] thread to the control tick, wait-free: one
@@ -78,8 +78,7 @@ pub const LISTENER_POLL: Duration = Duration::from_millis(1);
 #[derive(Debug)]
 pub struct Listener {
     mailbox: Arc<SwapMailbox>,
-    stop: Arc<AtomicBool>,
-    handle: Option<std::thread::JoinHandle<()>>,
+    _thread: Background,
 }
 
 impl Listener {
@@ -90,41 +89,38 @@ impl Listener {
     /// normal scheduling.
     pub fn spawn(root: &str, control_cpu: Option<usize>) -> anyhow::Result<Listener> {
         let mailbox = Arc::new(SwapMailbox::default());
-        let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
-        let handle = {
-            let (mailbox, stop, root) = (mailbox.clone(), stop.clone(), root.to_string());
-            std::thread::Builder::new()
-                .name("swap-listener".into())
-                .spawn(move || {
-                    rt::thread::keep_off_cpu(control_cpu);
-                    let sub = match Bus::new(&root, "control-swap")
-                        .and_then(|bus| Ok((bus.swap_request()?.subscriber(8)?, bus)))
-                    {
-                        Ok(s) => s,
-                        Err(e) => {
-                            let _ = ready_tx.send(Err(e.to_string()));
-                            return;
-                        }
-                    };
-                    let (sub, _bus) = sub;
-                    let drain = || {
-                        let mut newest = None;
-                        while let Ok(Some(r)) = sub.recv() {
-                            newest = Some(r.policy_id);
-                        }
-                        if let Some(p) = newest {
-                            mailbox.post(p);
-                        }
-                    };
-                    drain();
-                    let _ = ready_tx.send(Ok(()));
-                    while !stop.load(Ordering::Relaxed) {
-                        std::thread::sleep(LISTENER_POLL);
-                        drain();
+        let thread = {
+            let (mailbox, root) = (mailbox.clone(), root.to_string());
+            Background::spawn("swap-listener", move |stop| {
+                rt::thread::keep_off_cpu(control_cpu);
+                let sub = match Bus::new(&root, "control-swap")
+                    .and_then(|bus| Ok((bus.swap_request()?.subscriber(8)?, bus)))
+                {
+                    Ok(s) => s,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e.to_string()));
+                        return;
                     }
-                })
-                .context("starting the swap request listener thread")?
+                };
+                let (sub, _bus) = sub;
+                let drain = || {
+                    let mut newest = None;
+                    while let Ok(Some(r)) = sub.recv() {
+                        newest = Some(r.policy_id);
+                    }
+                    if let Some(p) = newest {
+                        mailbox.post(p);
+                    }
+                };
+                drain();
+                let _ = ready_tx.send(Ok(()));
+                while !Background::stopping(stop) {
+                    std::thread::sleep(LISTENER_POLL);
+                    drain();
+                }
+            })
+            .context("starting the swap request listener thread")?
         };
         ready_rx
             .recv()
@@ -132,23 +128,13 @@ impl Listener {
             .map_err(|e| anyhow::anyhow!("the swap request listener cannot subscribe: {e}"))?;
         Ok(Listener {
             mailbox,
-            stop,
-            handle: Some(handle),
+            _thread: thread,
         })
     }
 
     /// The mailbox the tick reads.
     pub fn mailbox(&self) -> &SwapMailbox {
         &self.mailbox
-    }
-}
-
-impl Drop for Listener {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
     }
 }
 

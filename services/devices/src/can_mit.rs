@@ -182,6 +182,28 @@ pub enum MitDecodeError {
     Length(usize),
 }
 
+/// Position (16 bits) and velocity (12 bits), packed alike in commands and replies.
+fn pack_position_velocity(
+    q_rad: f32,
+    dq_rad_s: f32,
+    l: &MotorLimits,
+) -> Result<(u16, u16), MitEncodeError> {
+    Ok((
+        to_uint(
+            check(q_rad, MitField::Position)?,
+            -l.p_max_rad,
+            l.p_max_rad,
+            P_SPAN,
+        ),
+        to_uint(
+            check(dq_rad_s, MitField::Velocity)?,
+            -l.v_max_rad_s,
+            l.v_max_rad_s,
+            V_SPAN,
+        ),
+    ))
+}
+
 fn check(v: f32, field: MitField) -> Result<f32, MitEncodeError> {
     if v.is_finite() {
         Ok(v)
@@ -199,18 +221,7 @@ pub fn encode_command(cmd: &MotorCommand, limits: &MotorLimits) -> Result<[u8; 8
         MotorCommand::Mit(c) => c,
     };
     let l = limits;
-    let p = to_uint(
-        check(c.q_des_rad, MitField::Position)?,
-        -l.p_max_rad,
-        l.p_max_rad,
-        P_SPAN,
-    );
-    let v = to_uint(
-        check(c.dq_des_rad_s, MitField::Velocity)?,
-        -l.v_max_rad_s,
-        l.v_max_rad_s,
-        V_SPAN,
-    );
+    let (p, v) = pack_position_velocity(c.q_des_rad, c.dq_des_rad_s, l)?;
     let kp = to_uint(
         check(c.kp_nm_per_rad, MitField::Kp)?,
         0.0,
@@ -295,18 +306,7 @@ pub struct MitFeedback {
 /// Pack a reply (the simulator's motor model, and tests).
 pub fn encode_feedback(fb: &MitFeedback, limits: &MotorLimits) -> Result<[u8; 8], MitEncodeError> {
     let l = limits;
-    let p = to_uint(
-        check(fb.q_rad, MitField::Position)?,
-        -l.p_max_rad,
-        l.p_max_rad,
-        P_SPAN,
-    );
-    let v = to_uint(
-        check(fb.dq_rad_s, MitField::Velocity)?,
-        -l.v_max_rad_s,
-        l.v_max_rad_s,
-        V_SPAN,
-    );
+    let (p, v) = pack_position_velocity(fb.q_rad, fb.dq_rad_s, l)?;
     let t = to_uint(
         check(fb.tau_nm, MitField::Torque)?,
         -l.t_max_nm,

@@ -34,6 +34,10 @@ pub trait Imu {
 }
 
 /// Error from [`Imu::read_sample`].
+///
+/// The same shape as `JoystickReadError` on purpose: each driver owns its error type, whose
+/// messages name its device and which its callers match alone; what the two share, the
+/// meaning of each variant, is [`DeviceError::kind`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ImuReadError {
     /// No valid frame within the timeout.

@@ -384,7 +384,8 @@ pub trait Joystick {
     fn link_stats(&self) -> LinkStats;
 }
 
-/// Error from [`Joystick::read_event`].
+/// Error from [`Joystick::read_event`]: the same shape as `ImuReadError` on purpose (see
+/// there).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum JoystickReadError {
     /// No event within the timeout.

@@ -152,11 +152,11 @@ fn print_report(r: &RunReport) {
         println!(
             "  stage {:<17} n={:<7} p50 {:>9.1} µs  p99 {:>9.1} µs  p99.9 {:>9.1} µs  max {:>9.1} µs",
             s.stage,
-            s.count,
-            s.p50_ns as f64 / 1e3,
-            s.p99_ns as f64 / 1e3,
-            s.p999_ns as f64 / 1e3,
-            s.max_ns as f64 / 1e3
+            s.stats.count,
+            s.stats.p50_ns as f64 / 1e3,
+            s.stats.p99_ns as f64 / 1e3,
+            s.stats.p999_ns as f64 / 1e3,
+            s.stats.max_ns as f64 / 1e3
         );
     }
     for v in &r.budgets {

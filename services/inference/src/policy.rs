@@ -67,6 +67,18 @@ struct Stage {
     feeds: Vec<Vec<(Source, Range<usize>)>>,
 }
 
+/// Which of model `model`'s engine outputs is the config's output `output` (every config
+/// output was matched to one when that model was loaded).
+fn backend_output(stages: &[Stage], cfg: &PolicyConfig, model: usize, output: usize) -> usize {
+    let name = &cfg.models[model].outputs[output].name;
+    stages[model]
+        .backend
+        .outputs()
+        .iter()
+        .position(|s| &s.name == name)
+        .expect("matched when that model was loaded")
+}
+
 #[derive(Debug)]
 struct ActionPlan {
     model: usize,
@@ -187,16 +199,10 @@ impl Policy {
                         PartRef::Group(g) => Source::Group(
                             builder.group_index(&g).expect("validated group reference"),
                         ),
-                        PartRef::ModelOutput { model, output } => {
-                            let name = &cfg.models[model].outputs[output].name;
-                            let idx = stages[model]
-                                .backend
-                                .outputs()
-                                .iter()
-                                .position(|s| &s.name == name)
-                                .expect("checked when that model was loaded");
-                            Source::ModelOutput { model, output: idx }
-                        }
+                        PartRef::ModelOutput { model, output } => Source::ModelOutput {
+                            model,
+                            output: backend_output(&stages, cfg, model, output),
+                        },
                     };
                     feeds[bi].push((source, offset..offset + n));
                     offset += n;
@@ -241,14 +247,7 @@ impl Policy {
         let a = &cfg.action;
         let (model, output) = match cfg.resolve_part_before(&a.source, cfg.models.len()) {
             Ok(PartRef::ModelOutput { model, output }) => {
-                let name = &cfg.models[model].outputs[output].name;
-                let idx = stages[model]
-                    .backend
-                    .outputs()
-                    .iter()
-                    .position(|s| &s.name == name)
-                    .expect("checked above");
-                (model, idx)
+                (model, backend_output(&stages, cfg, model, output))
             }
             _ => unreachable!("validated: action.source names a model output"),
         };

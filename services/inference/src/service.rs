@@ -131,16 +131,9 @@ pub struct RunReport {
 pub struct StageSummary {
     /// Stage name.
     pub stage: String,
-    /// Samples.
-    pub count: u64,
-    /// Median, ns.
-    pub p50_ns: u64,
-    /// 99th percentile, ns.
-    pub p99_ns: u64,
-    /// 99.9th percentile, ns.
-    pub p999_ns: u64,
-    /// Maximum, ns.
-    pub max_ns: u64,
+    /// Its percentiles.
+    #[serde(flatten)]
+    pub stats: rt::latency::StageStats,
 }
 
 /// The budgets this service is judged by.
@@ -353,11 +346,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
                 .unwrap_or_default();
             StageSummary {
                 stage: name.to_string(),
-                count: s.count,
-                p50_ns: s.p50_ns,
-                p99_ns: s.p99_ns,
-                p999_ns: s.p999_ns,
-                max_ns: s.max_ns,
+                stats: (&s).into(),
             }
         })
         .collect();

@@ -59,22 +59,9 @@ pub struct BundleArgs {
     /// Bundle the binary as built, with its debug info (larger; line numbers in backtraces).
     #[arg(long)]
     pub keep_debug: bool,
-    /// Run folder on the robot (`{run_dir}` in the units).
-    #[arg(long, default_value = "/run/apf/run")]
-    pub run_dir: PathBuf,
-    /// Private runtime folder of the bus on the robot (`APF_RUNTIME_DIR`).
-    #[arg(long, default_value = "/run/apf")]
-    pub runtime_dir: PathBuf,
-    /// Bus root (default: the manifest's, else "apf").
-    #[arg(long)]
-    pub bus: Option<String>,
-    /// Unprivileged user the units run as (see `apf systemd --user`); install.sh checks that it
-    /// exists. Without it the units run as root.
-    #[arg(long)]
-    pub user: Option<String>,
-    /// With --user: its device groups, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "dialout,input")]
-    pub device_groups: Vec<String>,
+    /// How the units run (install.sh checks that --user exists on the robot).
+    #[command(flatten)]
+    pub units: systemd::UnitOptions,
     /// Bundle a manifest whose processes pass --auto-enable (a simulator setting: the robot
     /// would stand up without an operator's enable).
     #[arg(long)]
@@ -270,18 +257,6 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
         args.prefix.display()
     );
     let prefix = normalize(&args.prefix).unwrap_or_else(|| args.prefix.clone());
-    if let Some(user) = &args.user {
-        systemd::check_account_name("--user", user)?;
-    }
-    let device_groups: Vec<String> = args
-        .device_groups
-        .iter()
-        .filter(|g| !g.is_empty())
-        .cloned()
-        .collect();
-    for g in &device_groups {
-        systemd::check_account_name("--device-groups", g)?;
-    }
     let out_name = args
         .out
         .file_name()
@@ -316,6 +291,10 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
         }
     }
     let inputs = manifest_inputs(&m, &origin)?;
+    // The units' settings, checked before anything is staged.
+    let mut target = args
+        .units
+        .target(prefix.join("bin/apf"), prefix.clone(), &m, Vec::new())?;
 
     // The binary and the runtime library, for the target.
     let apf = match &args.apf {
@@ -481,23 +460,10 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
         name: manifest_file.display().to_string(),
         dir: prefix.clone(),
     };
-    let target = systemd::Target {
-        apf: prefix.join("bin/apf"),
-        run_dir: args.run_dir.clone(),
-        repo: prefix.clone(),
-        bus: args
-            .bus
-            .clone()
-            .or(staged.run.bus.clone())
-            .unwrap_or_else(|| "apf".to_string()),
-        runtime_dir: args.runtime_dir.clone(),
-        user: args.user.clone(),
-        device_groups,
-        env: vec![(
-            "ORT_DYLIB_PATH".to_string(),
-            prefix.join("lib").join(&ort_name).display().to_string(),
-        )],
-    };
+    target.env.push((
+        "ORT_DYLIB_PATH".to_string(),
+        prefix.join("lib").join(&ort_name).display().to_string(),
+    ));
     let units = systemd::write_units(&staged, &installed_origin, &target, &root.join("systemd"))?;
     for u in &units {
         set_mode(u, 0o644)?;

@@ -9,20 +9,7 @@ use shm_types::{
 };
 use std::collections::BTreeMap;
 
-/// One stage's latency, ns.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct StageStats {
-    /// Samples.
-    pub count: u64,
-    /// Median.
-    pub p50_ns: u64,
-    /// 99th percentile.
-    pub p99_ns: u64,
-    /// 99.9th percentile.
-    pub p999_ns: u64,
-    /// Maximum.
-    pub max_ns: u64,
-}
+pub use rt::latency::StageStats;
 
 /// Counters of the run.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -292,18 +279,7 @@ impl Collector {
         let stages = self
             .snapshots
             .iter()
-            .map(|(k, s)| {
-                (
-                    k.clone(),
-                    StageStats {
-                        count: s.count,
-                        p50_ns: s.p50_ns,
-                        p99_ns: s.p99_ns,
-                        p999_ns: s.p999_ns,
-                        max_ns: s.max_ns,
-                    },
-                )
-            })
+            .map(|(k, s)| (k.clone(), StageStats::from(s)))
             .collect();
         let verdicts = gate_snapshots(budgets, |stage| self.snapshots.get(stage))?;
         let st = self.last_status.unwrap_or_default();

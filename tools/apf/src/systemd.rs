@@ -322,14 +322,9 @@ pub fn write_units(
     Ok(written)
 }
 
-/// `apf systemd` arguments.
+/// How the units run on the robot: the options `apf systemd` and `apf bundle` share.
 #[derive(Debug, clap::Args)]
-pub struct SystemdArgs {
-    /// Deploy manifest (TOML).
-    pub manifest: PathBuf,
-    /// Folder to write the units into.
-    #[arg(long, default_value = ".")]
-    pub out: PathBuf,
+pub struct UnitOptions {
     /// Run folder on the robot (`{run_dir}`).
     #[arg(long, default_value = "/run/apf/run")]
     pub run_dir: PathBuf,
@@ -337,12 +332,6 @@ pub struct SystemdArgs {
     /// commands of the operator must see the same one (the default is root's).
     #[arg(long, default_value = "/run/apf")]
     pub runtime_dir: PathBuf,
-    /// apf binary on the robot (default: this binary's absolute path).
-    #[arg(long)]
-    pub apf: Option<PathBuf>,
-    /// Source tree / install folder on the robot (`{repo}`; default: this binary's).
-    #[arg(long)]
-    pub repo: Option<PathBuf>,
     /// Bus root (default: the manifest's, else "apf").
     #[arg(long)]
     pub bus: Option<String>,
@@ -355,6 +344,79 @@ pub struct SystemdArgs {
     /// input), comma-separated; "" for none.
     #[arg(long, value_delimiter = ',', default_value = "dialout,input")]
     pub device_groups: Vec<String>,
+}
+
+impl UnitOptions {
+    /// The checked [`Target`] for binary `apf` and install folder `repo`, on the bus the
+    /// options or else the manifest name.
+    pub fn target(
+        &self,
+        apf: PathBuf,
+        repo: PathBuf,
+        m: &Manifest,
+        env: Vec<(String, String)>,
+    ) -> anyhow::Result<Target> {
+        anyhow::ensure!(
+            apf.is_absolute(),
+            "--apf {} must be an absolute path (systemd runs it from /)",
+            apf.display()
+        );
+        if let Some(user) = &self.user {
+            check_account_name("--user", user)?;
+        }
+        let device_groups: Vec<String> = self
+            .device_groups
+            .iter()
+            .filter(|g| !g.is_empty())
+            .cloned()
+            .collect();
+        for g in &device_groups {
+            check_account_name("--device-groups", g)?;
+        }
+        for (flag, dir) in [
+            ("--run-dir", &self.run_dir),
+            ("--runtime-dir", &self.runtime_dir),
+        ] {
+            anyhow::ensure!(
+                dir.is_absolute(),
+                "{flag} {} must be an absolute path",
+                dir.display()
+            );
+        }
+        Ok(Target {
+            apf,
+            run_dir: self.run_dir.clone(),
+            repo,
+            bus: self
+                .bus
+                .clone()
+                .or(m.run.bus.clone())
+                .unwrap_or_else(|| "apf".to_string()),
+            runtime_dir: self.runtime_dir.clone(),
+            user: self.user.clone(),
+            device_groups,
+            env,
+        })
+    }
+}
+
+/// `apf systemd` arguments.
+#[derive(Debug, clap::Args)]
+pub struct SystemdArgs {
+    /// Deploy manifest (TOML).
+    pub manifest: PathBuf,
+    /// Folder to write the units into.
+    #[arg(long, default_value = ".")]
+    pub out: PathBuf,
+    /// apf binary on the robot (default: this binary's absolute path).
+    #[arg(long)]
+    pub apf: Option<PathBuf>,
+    /// Source tree / install folder on the robot (`{repo}`; default: this binary's).
+    #[arg(long)]
+    pub repo: Option<PathBuf>,
+    /// How the units run.
+    #[command(flatten)]
+    pub units: UnitOptions,
     /// More environment for every unit, KEY=VALUE (repeatable), e.g.
     /// ORT_DYLIB_PATH=/opt/apf/lib/libonnxruntime.so.1.32.0.
     #[arg(long = "env", value_name = "KEY=VALUE")]
@@ -370,49 +432,13 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
             .and_then(|p| p.canonicalize())
             .context("cannot find the apf binary itself; pass --apf")?,
     };
-    anyhow::ensure!(
-        apf.is_absolute(),
-        "--apf {} must be an absolute path (systemd runs it from /)",
-        apf.display()
-    );
-    if let Some(user) = &args.user {
-        check_account_name("--user", user)?;
-    }
-    let device_groups: Vec<String> = args
-        .device_groups
-        .into_iter()
-        .filter(|g| !g.is_empty())
-        .collect();
-    for g in &device_groups {
-        check_account_name("--device-groups", g)?;
-    }
-    for (flag, dir) in [
-        ("--run-dir", &args.run_dir),
-        ("--runtime-dir", &args.runtime_dir),
-    ] {
-        anyhow::ensure!(
-            dir.is_absolute(),
-            "{flag} {} must be an absolute path",
-            dir.display()
-        );
-    }
-    let t = Target {
-        apf,
-        run_dir: args.run_dir,
-        repo: args.repo.unwrap_or_else(crate::manifest::repo_dir),
-        bus: args
-            .bus
-            .or(m.run.bus.clone())
-            .unwrap_or_else(|| "apf".to_string()),
-        runtime_dir: args.runtime_dir,
-        user: args.user,
-        device_groups,
-        env: args
-            .env
-            .iter()
-            .map(|w| parse_env(w))
-            .collect::<anyhow::Result<_>>()?,
-    };
+    let env = args
+        .env
+        .iter()
+        .map(|w| parse_env(w))
+        .collect::<anyhow::Result<_>>()?;
+    let repo = args.repo.unwrap_or_else(crate::manifest::repo_dir);
+    let t = args.units.target(apf, repo, &m, env)?;
     let written = write_units(&m, &origin, &t, &args.out)?;
     for p in &written {
         println!("{}", p.display());

@@ -34,7 +34,7 @@ fn target_and_apf() -> (String, PathBuf) {
     }
 }
 
-fn bundle(manifest: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+fn bundle(manifest: &Path, out: &Path) -> std::process::Output {
     let (target, apf) = target_and_apf();
     Command::new(APF)
         .arg("bundle")
@@ -45,7 +45,6 @@ fn bundle(manifest: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
         .args(["--target", &target])
         .arg("--apf")
         .arg(&apf)
-        .args(extra)
         .output()
         .unwrap()
 }
@@ -75,6 +74,15 @@ fn unpack(archive: &Path, into: &Path) -> PathBuf {
         .trim_end_matches(".tar.gz")
         .to_string();
     into.join(name)
+}
+
+/// Bundles `manifest` as `dir/NAME.tar.gz` (it must succeed) and unpacks it into `dir`;
+/// returns the bundle folder and what `apf bundle` printed.
+fn bundled(manifest: &Path, dir: &Path, name: &str) -> (PathBuf, String) {
+    let archive = dir.join(format!("{name}.tar.gz"));
+    let out = bundle(manifest, &archive);
+    assert!(out.status.success(), "apf bundle failed:\n{}", text(&out));
+    (unpack(&archive, dir), text(&out))
 }
 
 fn install(bundle_dir: &Path, root: &Path) -> std::process::Output {
@@ -217,14 +225,8 @@ fn installed_doctor(root: &Path, manifest_name: &str) -> String {
 #[test]
 fn the_robot_bundle_installs_into_a_root_where_every_path_exists_and_its_doctor_passes() {
     let dir = tempfile::tempdir().unwrap();
-    let archive = dir.path().join("apf-robot.tar.gz");
-    let out = bundle(
-        &repo().join("tools/apf/manifests/agile_pf_rdkx5.toml"),
-        &archive,
-        &[],
-    );
-    assert!(out.status.success(), "apf bundle failed:\n{}", text(&out));
-    let b = unpack(&archive, dir.path());
+    let robot = repo().join("tools/apf/manifests/agile_pf_rdkx5.toml");
+    let (b, _) = bundled(&robot, dir.path(), "apf-robot");
     let info = std::fs::read_to_string(b.join("bundle.toml")).unwrap();
     assert!(
         info.contains(&format!("target = \"{}\"", target_and_apf().0)),
@@ -264,15 +266,8 @@ fn the_robot_bundle_installs_into_a_root_where_every_path_exists_and_its_doctor_
 fn a_policy_from_outside_the_tree_is_carried_and_its_model_paths_point_inside() {
     let dir = tempfile::tempdir().unwrap();
     let manifest = outside_policy_manifest(&dir.path().join("src"));
-    let archive = dir.path().join("apf-mine.tar.gz");
-    let out = bundle(&manifest, &archive, &[]);
-    assert!(out.status.success(), "apf bundle failed:\n{}", text(&out));
-    assert!(
-        text(&out).contains("model paths rewritten"),
-        "{}",
-        text(&out)
-    );
-    let b = unpack(&archive, dir.path());
+    let (b, said) = bundled(&manifest, dir.path(), "apf-mine");
+    assert!(said.contains("model paths rewritten"), "{said}");
     let root = dir.path().join("root");
     let inst = install(&b, &root);
     assert!(inst.status.success(), "install.sh failed:\n{}", text(&inst));
@@ -300,14 +295,8 @@ fn a_policy_from_outside_the_tree_is_carried_and_its_model_paths_point_inside() 
 #[test]
 fn a_damaged_bundle_installs_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let archive = dir.path().join("apf-robot.tar.gz");
-    let out = bundle(
-        &repo().join("tools/apf/manifests/agile_pf_rdkx5.toml"),
-        &archive,
-        &[],
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    let b = unpack(&archive, dir.path());
+    let robot = repo().join("tools/apf/manifests/agile_pf_rdkx5.toml");
+    let (b, _) = bundled(&robot, dir.path(), "apf-robot");
     // One changed gain in the control config.
     let cfg = b.join("prefix/services/control/control.toml");
     let mut t = std::fs::read_to_string(&cfg).unwrap();
@@ -346,7 +335,7 @@ fn a_binary_for_another_machine_or_a_set_that_stands_up_alone_is_refused() {
         text(&out)
     );
     // The simulator's manifest passes --auto-enable to control.
-    let out = bundle(&repo().join("tools/apf/manifests/sim.toml"), &archive, &[]);
+    let out = bundle(&repo().join("tools/apf/manifests/sim.toml"), &archive);
     assert!(!out.status.success());
     let t = text(&out);
     assert!(

@@ -34,6 +34,19 @@ pub struct SearchSpace {
     pub hi: f64,
 }
 
+impl SearchSpace {
+    /// Zero (the effect is absent) or geometrically up to `top`; the fit may go to 3 × `top`.
+    fn none_or_up_to(top: f64) -> SearchSpace {
+        let mut grid = vec![0.0];
+        grid.extend(geom(top / 64.0, top, 9));
+        SearchSpace {
+            grid,
+            lo: 0.0,
+            hi: 3.0 * top,
+        }
+    }
+}
+
 /// What the search space of an effect is scaled from.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scales {
@@ -104,26 +117,10 @@ impl Effect {
                 lo: 0.0,
                 hi: 0.25,
             },
-            Effect::Friction => {
-                let top = (8.0 * m.friction_nm).max(0.8 * tau);
-                let mut grid = vec![0.0];
-                grid.extend(geom(top / 64.0, top, 9));
-                SearchSpace {
-                    grid,
-                    lo: 0.0,
-                    hi: 3.0 * top,
-                }
-            }
-            Effect::Damping => {
-                let top = (10.0 * m.damping_nms_per_rad).max(3.0 * m.kd_nms_per_rad);
-                let mut grid = vec![0.0];
-                grid.extend(geom(top / 64.0, top, 9));
-                SearchSpace {
-                    grid,
-                    lo: 0.0,
-                    hi: 3.0 * top,
-                }
-            }
+            Effect::Friction => SearchSpace::none_or_up_to((8.0 * m.friction_nm).max(0.8 * tau)),
+            Effect::Damping => SearchSpace::none_or_up_to(
+                (10.0 * m.damping_nms_per_rad).max(3.0 * m.kd_nms_per_rad),
+            ),
             Effect::Armature => {
                 let j = m.inertia_kgm2;
                 SearchSpace {

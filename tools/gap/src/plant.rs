@@ -85,6 +85,12 @@ impl ParamKey {
         ParamKey::Backlash,
     ];
 
+    /// The joint's physical parameters, which every joint of a plant states: the first six
+    /// of [`ParamKey::ALL`] (the others are effects, absent unless found).
+    pub fn physical() -> &'static [ParamKey] {
+        &Self::ALL[..6]
+    }
+
     /// The key as written in `PLANT.toml` and `OUT.json`.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -322,15 +328,6 @@ pub enum PlantParseError {
     },
 }
 
-const REQUIRED_JOINT_KEYS: [ParamKey; 6] = [
-    ParamKey::Inertia,
-    ParamKey::Damping,
-    ParamKey::Friction,
-    ParamKey::Gravity,
-    ParamKey::TorqueLimit,
-    ParamKey::VelocityLimit,
-];
-
 fn invalid(key: &str, why: impl Into<String>) -> PlantParseError {
     PlantParseError::Invalid {
         key: key.to_string(),
@@ -473,7 +470,7 @@ impl Plant {
                     None => ignored.push(path),
                 }
             }
-            for key in REQUIRED_JOINT_KEYS {
+            for &key in ParamKey::physical() {
                 if !params.contains_key(&key) {
                     return Err(PlantParseError::Missing(format!(
                         "joints.{name}.{}",

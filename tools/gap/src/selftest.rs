@@ -185,14 +185,7 @@ pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Cas
             offset_rad: 0.0,
             backlash_rad: 0.0,
         };
-        for k in [
-            ParamKey::Inertia,
-            ParamKey::Damping,
-            ParamKey::Friction,
-            ParamKey::Gravity,
-            ParamKey::TorqueLimit,
-            ParamKey::VelocityLimit,
-        ] {
+        for &k in ParamKey::physical() {
             let c = truth.get(k);
             let spec = if ranged
                 && matches!(

@@ -124,6 +124,8 @@ fn src_dst(arena: &mut [f32], src: Slot, dst: Slot) -> (&[f32], &mut [f32]) {
     }
 }
 
+// The accessors read alike in the three engines (mlp.rs, onnx_runtime.rs, tract.rs): each keeps
+// its tensors in its own type (ONNX Runtime's tensors, plain vectors), only the slices match.
 impl Backend for MlpBackend {
     fn kind(&self) -> BackendKind {
         BackendKind::Mlp

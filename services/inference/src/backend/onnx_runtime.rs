@@ -238,6 +238,8 @@ impl OrtBackend {
     }
 }
 
+// The accessors read alike in the three engines (mlp.rs, onnx_runtime.rs, tract.rs): each keeps
+// its tensors in its own type (ONNX Runtime's tensors, plain vectors), only the slices match.
 impl Backend for OrtBackend {
     fn kind(&self) -> BackendKind {
         BackendKind::Ort

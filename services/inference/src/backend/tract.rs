@@ -124,6 +124,8 @@ impl TractBackend {
     }
 }
 
+// The accessors read alike in the three engines (mlp.rs, onnx_runtime.rs, tract.rs): each keeps
+// its tensors in its own type (ONNX Runtime's tensors, plain vectors), only the slices match.
 impl Backend for TractBackend {
     fn kind(&self) -> BackendKind {
         BackendKind::Tract
