@@ -49,7 +49,7 @@ pub struct BundleArgs {
     #[arg(long, default_value = "/opt/apf")]
     pub prefix: PathBuf,
     /// The apf binary to bundle (default: the release build for the target,
-    /// <target dir>/<target>/release/apf).
+    /// `TARGET_DIR/TARGET/release/apf`).
     #[arg(long)]
     pub apf: Option<PathBuf>,
     /// ONNX Runtime library for the target (default: aarch64, the one tools/scripts/cross.sh

@@ -56,7 +56,7 @@ pub struct Input {
 }
 
 impl Input {
-    /// "process[2] (inference) args[1]", for messages.
+    /// `process[2] (inference).args[1]`, for messages.
     pub fn place(&self, m: &Manifest) -> String {
         let p = &m.processes[self.process];
         match self.slot {
