@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The aarch64 (RDKX5) checks, run on this x86 machine under qemu-aarch64:
-#   build  the release build of `apf` for aarch64-unknown-linux-gnu, what the robot runs
-#          (no MuJoCo: --no-default-features),
+#   build  `apf` for aarch64-unknown-linux-gnu in the robot profile (release without debug
+#          info; no MuJoCo: --no-default-features), what the robot runs, and in the same
+#          cargo invocation the aarch64 test binaries,
 #   test   the unit and integration tests of shm_types, rt, devices, inference (every engine's
 #          reference outputs, the NEON kernel's included) and control, gap's unit and CLI
-#          tests, built for aarch64,
+#          tests and apf's unit tests, under qemu,
 #   up     `apf up --duration 10` on the built-in simulator set with every process an aarch64
 #          binary: it must reach the policy state, stop in order with control damping, and
 #          leave an MCAP log that the native `apf log check` accepts,
@@ -36,25 +37,69 @@ fail() {
 tools/scripts/cross.sh --binfmt
 eval "$(tools/scripts/cross.sh --env)"
 target_dir="${CARGO_TARGET_DIR:-$repo/target}"
-apf_a64="$target_dir/$target/release/apf"
+apf_a64="$target_dir/$target/robot/apf"
+tests_json="$target_dir/$target/robot/cross-check-tests.json"
+tests_list="$target_dir/$target/robot/cross-check-tests.txt"
 
 for step in "${steps[@]}"; do
     t0=$(date +%s)
     case "$step" in
         build)
-            say "release build of apf for $target"
-            cargo build --release -p apf --no-default-features --target "$target"
+            # One cargo invocation builds the robot's apf (the robot profile: release without
+            # debug info) and the aarch64 test binaries of shm_types, rt, inference, control,
+            # gap and apf's own unit tests, so every dependency is compiled once: a separate
+            # `cargo build` of apf resolves other features (no dev-dependencies) and compiled
+            # nearly everything a second time. The test binaries' list is kept for `test`.
+            say "robot-profile build of apf and the aarch64 test binaries for $target"
+            mkdir -p "$(dirname "$tests_json")"
+            cargo test --no-run --profile robot --target "$target" --no-default-features \
+                -p shm_types -p rt -p inference -p control -p gap -p apf \
+                --message-format=json-render-diagnostics >"$tests_json"
+            python3 - "$tests_json" "$repo" "$tests_list" <<'PY'
+import json, os, sys
+messages, repo, out = sys.argv[1:4]
+# Every test binary of these folders; of gap only its unit tests and the CLI's (its selftest,
+# whole diagnoses of synthetic cases, takes over 10 minutes under emulation and runs natively
+# in the workspace tests); of apf only the binary's unit tests (its integration tests run
+# the set natively).
+wanted = {"shm_types": None, "rt": None, "services/inference": None, "services/control": None,
+          "tools/gap": {("lib", "gap"), ("test", "cli")}, "tools/apf": {("bin", "apf")}}
+rows = []
+for line in open(messages):
+    m = json.loads(line)
+    if m.get("reason") != "compiler-artifact" or not m.get("profile", {}).get("test"):
+        continue
+    d = os.path.relpath(os.path.dirname(m["manifest_path"]), repo)
+    if d not in wanted or not m.get("executable"):
+        continue
+    kind, name = m["target"]["kind"][0], m["target"]["name"]
+    if wanted[d] is not None and (kind, name) not in wanted[d]:
+        continue
+    rows.append(f"{d}\t{kind}:{name}\t{m['executable']}")
+if not rows:
+    sys.exit("no test binaries in cargo's output")
+open(out, "w").write("\n".join(sorted(rows)) + "\n")
+print(f"cross-check.sh: {len(rows)} test binaries", file=sys.stderr)
+PY
             # ELF header: class 64-bit, e_machine 0xB7 (AArch64).
             python3 -c 'import sys; h = open(sys.argv[1], "rb").read(20); sys.exit(not (h[:4] == b"\x7fELF" and h[4] == 2 and h[18:20] == b"\xb7\x00"))' "$apf_a64" ||
                 fail "$apf_a64 is not an aarch64 executable"
             ;;
         test)
-            say "tests of shm_types, rt, devices, inference, control and gap for $target (under qemu-aarch64)"
-            cargo test --no-fail-fast --target "$target" -p shm_types -p rt -p devices -p inference -p control
-            # gap: its unit tests and the CLI's. Its selftest (tests/selftest.rs: whole
-            # diagnoses of synthetic cases, f64 arithmetic that is the same here) takes over
-            # 10 minutes under emulation and runs natively in the workspace tests.
-            cargo test --no-fail-fast --target "$target" -p gap --lib --test cli
+            [[ -s "$tests_list" ]] || fail "no $tests_list: run the build step first"
+            say "tests of shm_types, rt, devices, inference, control, gap and apf for $target (under qemu-aarch64)"
+            failed=()
+            while IFS=$'\t' read -r dir what exe; do
+                say "$dir $what"
+                # As cargo test runs them: from the package's folder (binfmt hands the aarch64
+                # binary to qemu-aarch64).
+                (cd "$repo/$dir" && "$exe") || failed+=("$dir $what")
+            done <"$tests_list"
+            # devices on its own: its tests turn on its test-support feature (the scripted
+            # fakes), which the robot's binary must not have.
+            cargo test --no-fail-fast --profile robot --target "$target" -p devices ||
+                failed+=("services/devices")
+            ((${#failed[@]} == 0)) || fail "aarch64 tests failed: ${failed[*]}"
             ;;
         up)
             [[ -x "$apf_a64" ]] || fail "no $apf_a64: run the build step first"

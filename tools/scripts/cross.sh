@@ -12,7 +12,7 @@
 # [target.aarch64-unknown-linux-gnu], which a native build never reads.
 #
 # Then, from the repository:
-#   cargo build --release -p apf --no-default-features --target aarch64-unknown-linux-gnu
+#   cargo build --profile robot -p apf --no-default-features --target aarch64-unknown-linux-gnu
 #   eval "$(tools/scripts/cross.sh --env)"   # ORT_DYLIB_PATH for the aarch64 tests
 #   cargo test --target aarch64-unknown-linux-gnu -p shm_types -p rt ...   # under qemu-aarch64
 #

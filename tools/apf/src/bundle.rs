@@ -49,7 +49,7 @@ pub struct BundleArgs {
     #[arg(long, default_value = "/opt/apf")]
     pub prefix: PathBuf,
     /// The apf binary to bundle (default: the release build for the target,
-    /// `TARGET_DIR/TARGET/release/apf`).
+    /// `TARGET_DIR/TARGET/robot/apf`).
     #[arg(long)]
     pub apf: Option<PathBuf>,
     /// ONNX Runtime library for the target (default: aarch64, the one tools/scripts/cross.sh
@@ -303,10 +303,10 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
             let target_dir = std::env::var_os("CARGO_TARGET_DIR")
                 .map(PathBuf::from)
                 .unwrap_or_else(|| repo_dir().join("target"));
-            let p = target_dir.join(&args.target).join("release/apf");
+            let p = target_dir.join(&args.target).join("robot/apf");
             ensure!(
                 p.is_file(),
-                "no {}: build it first with `cargo build --release -p apf --no-default-features \
+                "no {}: build it first with `cargo build --profile robot -p apf --no-default-features \
                  --target {}` (tools/scripts/cross.sh sets the aarch64 build up), or pass --apf",
                 p.display(),
                 args.target
