@@ -584,22 +584,27 @@ mod tests {
     }
 
     #[test]
-    fn this_process_is_alive_and_measured() {
-        let me = ProcessInfo {
-            name: "me".into(),
-            pid: Some(std::process::id()),
+    fn a_busy_process_is_alive_and_measured() {
+        // Another process, as `apf status` measures the set's (its own /proc/self/stat is made
+        // up by qemu-user, with zero times, when these tests run emulated).
+        let mut busy = std::process::Command::new("sh")
+            .args(["-c", "while :; do :; done"])
+            .spawn()
+            .unwrap();
+        let it = ProcessInfo {
+            name: "busy".into(),
+            pid: Some(busy.id()),
             restarts: 0,
         };
         let mut s = ProcSampler::default();
-        s.sample(std::slice::from_ref(&me));
-        let t = Instant::now();
-        while t.elapsed() < ProcSampler::MIN_INTERVAL {
-            std::hint::black_box(0u64);
-        }
-        let rows = s.sample(&[me]);
+        s.sample(std::slice::from_ref(&it));
+        std::thread::sleep(ProcSampler::MIN_INTERVAL * 2);
+        let rows = s.sample(&[it]);
+        busy.kill().unwrap();
+        busy.wait().unwrap();
         assert!(rows[0].alive);
         assert!(rows[0].rss_bytes > 0);
-        // Busy for the whole interval: well above zero (not a timing limit, a sign check).
+        // Busy for the whole interval: above zero (not a timing limit, a sign check).
         assert!(rows[0].cpu_percent > 0.0, "{}", rows[0].cpu_percent);
     }
 }
