@@ -330,6 +330,20 @@ fn scripted_bus_panics_on_a_wrong_command() {
     let _ = bus.send(1, &mit(0.4, 0.0, 30.0, 1.5, 0.0));
 }
 
+#[test]
+fn a_value_near_half_a_step_goes_to_the_nearer_code() {
+    // ci63, aarch64: in f32 arithmetic this position was sent as the farther of its two
+    // codes, 0.502 of a step away.
+    let q = -0.274_663_3_f32;
+    let m = round_trip(&mit(q, 0.0, 0.0, 0.0, 0.0));
+    assert!(
+        (m.q_des_rad - q).abs() <= L.resolution()[0] * 0.5 + 1e-6,
+        "{} -> {}",
+        q,
+        m.q_des_rad
+    );
+}
+
 proptest! {
     /// In-range values come back within half an LSB (plus float rounding).
     #[test]
