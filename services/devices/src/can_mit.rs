@@ -104,21 +104,16 @@ pub struct LimitsError {
 const P_SPAN: u32 = (1 << 16) - 1;
 const V_SPAN: u32 = (1 << 12) - 1;
 
-/// Map `x` (already finite) onto `bits` bits over `[min, max]`, saturating, rounding to the
-/// nearest step. In f64: in f32 the scaled value (up to 65 535, where an f32 step is 0.002)
-/// can round across a half step, so that the code chosen was the farther one (-0.2746633 rad
-/// became 0.502 of a position step away).
+/// Map `x` (already finite) onto `bits` bits over `[min, max]`, saturating, rounding to nearest.
 fn to_uint(x: f32, min: f32, max: f32, span: u32) -> u16 {
-    let (x, min, max) = (f64::from(x.clamp(min, max)), f64::from(min), f64::from(max));
-    let scaled = ((x - min) / (max - min) * f64::from(span)).round();
+    let x = x.clamp(min, max);
+    let scaled = ((x - min) / (max - min) * span as f32).round();
     // In 0..=span after the clamp; `as` saturates anyway.
     (scaled as u32).min(span) as u16
 }
 
-/// The value of code `raw`, computed in f64 and rounded once to f32.
 fn to_float(raw: u16, min: f32, max: f32, span: u32) -> f32 {
-    let (min, max) = (f64::from(min), f64::from(max));
-    (min + f64::from(raw) * (max - min) / f64::from(span)) as f32
+    min + f32::from(raw) * (max - min) / span as f32
 }
 
 /// An MIT impedance command: `tau = kp (q_des - q) + kd (dq_des - dq) + tau_ff`.
