@@ -14,6 +14,8 @@
 //! - [`latency`]: HDR histograms fed from the real-time thread through a wait-free ring, turned
 //!   into [`shm_types::LatencySnapshot`]s on another thread.
 //! - [`budget`]: a latency budget (stage, percentile, limit) and the gate that judges it.
+//! - [`profile`]: the robot profile (every fact about one robot, once) and the policy
+//!   contract checked against it.
 //! - [`host`]: the machine a figure was measured on and how contended it was (steal, CPU
 //!   time outside the measured processes).
 //!
@@ -36,4 +38,5 @@ pub mod host;
 pub mod latency;
 pub mod node;
 pub mod periodic;
+pub mod profile;
 pub mod thread;

@@ -135,6 +135,10 @@ impl Bus {
     pub fn policy_action(&self) -> Result<PubSub<PolicyAction>, BusError> {
         self.open()
     }
+    /// Policy contracts, from inference (one per policy process, kept for late readers).
+    pub fn policy_contract(&self) -> Result<PubSub<PolicyContract>, BusError> {
+        self.open()
+    }
     /// Policy swap requests, from `apf swap-policy` to control.
     pub fn swap_request(&self) -> Result<PubSub<SwapRequest>, BusError> {
         self.open()

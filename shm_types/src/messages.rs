@@ -433,6 +433,73 @@ message!(
 );
 assert_size!(SwapRequest, 32 + 8);
 
+// --- Policy contract -------------------------------------------------------------------------
+
+/// Bits of [`PolicyContract::stated`]: which optional facts the policy config states.
+pub mod contract_stated {
+    /// `joint_names` holds the policy's joint order.
+    pub const JOINTS: u32 = 1 << 0;
+    /// `kp` holds the position gains it was trained with.
+    pub const KP: u32 = 1 << 1;
+    /// `kd` holds the velocity gains it was trained with.
+    pub const KD: u32 = 1 << 2;
+    /// `action_delay_min_ms`/`action_delay_max_ms` hold the trained delay range.
+    pub const ACTION_DELAY: u32 = 1 << 3;
+}
+
+/// What a policy was trained with, published by its inference process at start (history: a
+/// control that starts later reads it) and checked by control against the robot profile before
+/// it follows the policy's actions (`rt::profile::check`; `control::contract`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("apf::PolicyContract")]
+pub struct PolicyContract {
+    /// `sample_time_ns` is when the policy was loaded.
+    pub header: Header,
+    /// The policy these facts are of (its actions carry the same id).
+    pub policy_id: u32,
+    /// [`contract_stated`] bits.
+    pub stated: u32,
+    /// Digest of the values (`rt::profile::Contract::digest`).
+    pub digest: u64,
+    /// Joint names, NUL-padded UTF-8, in the policy's order.
+    pub joint_names: [[u8; 24]; JOINT_COUNT],
+    /// Joint angles for a zero action, rad.
+    pub default_joint_pos_rad: [f32; JOINT_COUNT],
+    /// Trained PD position gains, N·m/rad.
+    pub kp: [f32; JOINT_COUNT],
+    /// Trained PD velocity gains, N·m·s/rad.
+    pub kd: [f32; JOINT_COUNT],
+    /// q_des = scale · action + default.
+    pub action_scale: f32,
+    /// Actions are clipped to ±clip.
+    pub action_clip: f32,
+    /// Policy rate, Hz.
+    pub policy_rate_hz: f64,
+    /// Shortest action delay it was trained with, ms.
+    pub action_delay_min_ms: f64,
+    /// Longest action delay it was trained with, ms.
+    pub action_delay_max_ms: f64,
+    /// Contract keys whose difference the policy config allows, one bit each in
+    /// `rt::profile::CONTRACT_KEYS` order.
+    pub allowed: u32,
+    /// Zero.
+    pub reserved: u32,
+}
+message!(
+    PolicyContract,
+    "policy_contract",
+    Qos {
+        history_size: 1,
+        subscriber_max_buffer_size: 16,
+        // The driving policy and a candidate, and one more for a swap started while a
+        // previous candidate's process is still ending.
+        max_publishers: 4,
+        max_subscribers: 8,
+    }
+);
+assert_size!(PolicyContract, 32 + 16 + 144 + 72 + 8 + 24 + 8);
+
 // --- Operator commands -----------------------------------------------------------------------
 
 /// Codes of [`OperatorCommand::command`].
@@ -660,6 +727,9 @@ pub struct ControlStatus {
     /// Times the actuator link (the lower board's serial device) was reopened after it
     /// dropped. Driving resumes only through an operator's enable.
     pub link_reopens: u64,
+    /// Actions dropped because their policy's contract was not checked against the robot
+    /// profile (none received yet) or was refused (`control::contract`).
+    pub unchecked_actions: u64,
 }
 message!(ControlStatus, "control_status");
 
@@ -713,7 +783,7 @@ impl StateReason {
             .unwrap_or(StateReason::None)
     }
 }
-assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 24 + 16);
+assert_size!(ControlStatus, 32 + 16 + 64 + 8 + 24 + 16 + 8);
 
 // --- Latency ---------------------------------------------------------------------------------
 

@@ -110,32 +110,68 @@ PY
             # every process runs tens of times slower, and core 0 cannot hold the simulator,
             # sensing and inference at once (sensing starved behind the simulator's FIFO
             # priority, the IMU went stale for up to 0.2 s and control never left stand-up).
-            # Control keeps its core's top priority. Its staleness limits are ten times the
-            # simulated set's (stale action 400 ms, joint state 200 ms, IMU 500 ms, and the
-            # action-delay budget they are bounded by, 200 ms), and so is sensing's: emulation
-            # stalls a process for up to 0.2 s, and what is checked here is function, the
-            # watchdogs' timing being what only native runs (and the robot) can judge. Judged
-            # nowhere: under emulation the budgets fail by construction.
-            python3 - tools/apf/manifests/sim.toml services/control/control.toml "$work" <<'EOF'
+            # Control keeps its core's top priority. The robot profile is the simulator's with
+            # its stale limits ten times longer (stale action 400 ms, joint state 200 ms, IMU
+            # 500 ms, and the action-delay budget they are bounded by, 200 ms), and so is
+            # sensing's; control's board writes may fail for 100 ticks in a row (0.2 s) before
+            # it calls the link lost (ci65: the emulated simulator fell 77 writes behind in one
+            # stall): emulation stalls a process for up to 0.2 s, and what is checked here is
+            # function, the watchdogs' timing being what only native runs (and the robot) can
+            # judge. The policy config is the built-in one with that longer delay allowed (its
+            # contract says it was trained with 0-20 ms). Judged nowhere: under emulation the
+            # budgets fail by construction.
+            python3 - "$repo" "$work" <<'EOF'
 import os, re, sys
-manifest, control, work = sys.argv[1:4]
-text = open(manifest).read()
+repo, work = sys.argv[1:3]
+text = open(os.path.join(repo, "tools/apf/manifests/sim.toml")).read()
 block = re.search(r'\[\[process\]\]\nname = "inference"\n.*?(?=\n\[\[process\]\]|\Z)', text, re.S)
 moved = re.sub(r"^cpu = 0$", "cpu = 1", block.group(0), count=1, flags=re.M)
 assert moved != block.group(0), "no 'cpu = 0' in the inference process"
 text = text[: block.start()] + moved + text[block.end() :]
-relaxed = os.path.join(work, "control_emulated.toml")
-assert "{repo}/services/control/control.toml" in text
-text = text.replace("{repo}/services/control/control.toml", relaxed)
+
+
+def swap(text, old, new):
+    assert old in text, old
+    return text.replace(old, new)
+
+
+sim_profile = os.path.join(repo, "tools/apf/robots/agile_pf_sim.toml")
+profile = os.path.join(work, "profile_emulated.toml")
+stale = {}
+for f in (os.path.join(repo, "tools/apf/robots/agile_pf.toml"), sim_profile):
+    section = None
+    for line in open(f):
+        m = re.match(r"^\[+([\w.]+)\]+", line)
+        if m:
+            section = m.group(1)
+        m = re.match(r"^(\w+) = ([0-9.]+)", line)
+        if m and section == "stale":
+            stale[m.group(1)] = float(m.group(2))
+assert set(stale) == {"action_ms", "joint_state_ms", "imu_ms"}, stale
+with open(profile, "w") as out:
+    out.write(f'base = "{sim_profile}"\n[robot]\nname = "agile_pf_emulated"\n')
+    out.write("[budgets]\naction_delay_ms = 200.0\n[stale]\n")
+    for k, v in stale.items():
+        out.write(f"{k} = {10 * v}\n")
+text = swap(text, "{repo}/tools/apf/robots/agile_pf_sim.toml", profile)
+
+control = os.path.join(work, "control_emulated.toml")
+cfg = open(os.path.join(repo, "services/control/control.toml")).read()
+assert "max_send_failures" not in cfg
+open(control, "w").write(cfg + "max_send_failures = 100\n")
+text = swap(text, "{repo}/services/control/control.toml", control)
+
+policy_dir = os.path.join(repo, "services/inference/policies")
+policy = os.path.join(work, "policy_emulated.toml")
+cfg = open(os.path.join(policy_dir, "agile_pf.toml")).read()
+cfg = re.sub(r'^file = "([^"/][^"]*)"', lambda m: f'file = "{os.path.join(policy_dir, m.group(1))}"', cfg, flags=re.M)
+cfg += '\n[[allowed_difference]]\nkey = "action_delay_ms"\nreason = "emulation: the stale limits and the delay budget are ten times longer"\n'
+open(policy, "w").write(cfg)
+text = swap(text, "{repo}/services/inference/policies/agile_pf.toml", policy)
+
 # Sensing's own IMU staleness limit (its heartbeat), likewise ten times its default.
-assert '"--imu", "{run_dir}/dev/imu"' in text
-text = text.replace('"--imu", "{run_dir}/dev/imu"', '"--imu", "{run_dir}/dev/imu", "--stale-ms", "500"')
+text = swap(text, '"--imu", "{run_dir}/dev/imu"', '"--imu", "{run_dir}/dev/imu", "--stale-ms", "500"')
 open(os.path.join(work, "sim_emulated.toml"), "w").write(text)
-cfg = open(control).read()
-for key in ("stale_action_ms", "stale_joint_state_ms", "stale_imu_ms", "action_delay_budget_ms"):
-    cfg, n = re.subn(rf"^{key} = ([0-9.]+)", lambda m: f"{key} = {10 * float(m.group(1))}", cfg, flags=re.M)
-    assert n == 1, key
-open(relaxed, "w").write(cfg)
 EOF
             "$apf_a64" up "$work/sim_emulated.toml" --duration 10 --run-dir "$work/run" \
                 --report "$work/report.json" --bus "apf-a64-$$" >"$work/up.txt" 2>&1 || true

@@ -71,7 +71,7 @@ fn track_joint(
     if !(q_target.is_finite() && q.is_finite() && dq.is_finite()) {
         return None;
     }
-    let (kp, kd) = (cfg.kp, cfg.kd);
+    let (kp, kd) = (cfg.kp.values()[j], cfg.kd.values()[j]);
     let tau_max = lim.torque_nm;
     // Torque window: kp·(q_des − q) − kd·dq inside ±tau_max.
     let mut lo = q + (-tau_max + kd * dq) / kp;

@@ -26,19 +26,24 @@ pub enum EstopMode {
     ZeroTorque,
 }
 
-/// Limits of one joint.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JointLimits {
-    /// Lowest position, rad.
-    pub q_min_rad: f32,
-    /// Highest position, rad.
-    pub q_max_rad: f32,
-    /// Largest torque magnitude, N·m.
-    pub torque_nm: f32,
-    /// Largest speed, rad/s.
-    pub velocity_rad_s: f32,
-}
+/// Limits of one joint (the robot profile's type: a profile's `[[limits]]` are control's).
+pub use rt::profile::JointLimit as JointLimits;
+pub use rt::profile::PerJoint;
+
+/// Control keys a robot profile states, with the profile's key: given a profile, control takes
+/// them from it, and a control config that states one too is refused (a robot fact is written
+/// once).
+pub const PROFILE_KEYS: [(&str, &str); 9] = [
+    ("rate_hz", "rates.control_hz"),
+    ("kp", "gains.kp"),
+    ("kd", "gains.kd"),
+    ("stand_pose_rad", "robot.stand_pose_rad"),
+    ("limits", "limits"),
+    ("stale_action_ms", "stale.action_ms"),
+    ("stale_joint_state_ms", "stale.joint_state_ms"),
+    ("stale_imu_ms", "stale.imu_ms"),
+    ("action_delay_budget_ms", "budgets.action_delay_ms"),
+];
 
 /// The control service's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,10 +53,10 @@ pub struct ControlConfig {
     pub rate_hz: f64,
     /// How commands reach the actuators.
     pub drive_mode: DriveMode,
-    /// Position gain, N·m/rad (paper: 30).
-    pub kp: f32,
-    /// Velocity gain, N·m·s/rad (paper: 1.5).
-    pub kd: f32,
+    /// Position gain, N·m/rad: one, or one per joint (paper: 30).
+    pub kp: PerJoint,
+    /// Velocity gain, N·m·s/rad: one, or one per joint (paper: 1.5).
+    pub kd: PerJoint,
     /// Velocity gain in damping, N·m·s/rad (kp is 0 there).
     pub damping_kd: f32,
     /// Stand pose q_stand, rad, in joint order.
@@ -79,10 +84,6 @@ pub struct ControlConfig {
     /// so one that would cross the budget during the tick's own work is not applied either.
     /// Keep it above the `control_compute` stage's maximum.
     pub action_write_margin_ms: f64,
-    /// Budget on the inference latency at p99, ms.
-    pub inference_budget_ms: f64,
-    /// Budget on the control loop's wake-up lateness at p99, ms.
-    pub control_jitter_budget_ms: f64,
     /// Leave passive by itself once every input is fresh (the simulator has no operator);
     /// otherwise the joystick's enable button starts the stand-up. Off by default: a robot
     /// never moves without an operator's enable. The simulator manifests turn it on with
@@ -160,8 +161,8 @@ impl Default for ControlConfig {
         ControlConfig {
             rate_hz: 500.0,
             drive_mode: DriveMode::ActuatorPd,
-            kp: 30.0,
-            kd: 1.5,
+            kp: PerJoint::All(30.0),
+            kd: PerJoint::All(1.5),
             damping_kd: 2.0,
             // Knee at ~92° with 0.2 m links gives the 0.28 m hip-to-foot distance of a 0.53 m
             // stance (0.65 m fully extended); the hip pitches half the knee angle so the foot
@@ -176,8 +177,6 @@ impl Default for ControlConfig {
             motor_silent_frames: 5,
             action_delay_budget_ms: 20.0,
             action_write_margin_ms: 1.0,
-            inference_budget_ms: 12.0,
-            control_jitter_budget_ms: 0.1,
             auto_enable: false,
             auto_recover: false,
             recover_hold_s: 1.0,
@@ -213,6 +212,21 @@ pub enum ConfigError {
         /// The parser's message (names the key and line).
         message: String,
     },
+    /// A key the robot profile states is stated in the control config too.
+    #[error(
+        "control config {path}: key `{key}` is a robot fact that robot profile {profile} states \
+         (`{profile_key}`): state it once, in the profile, and remove it here"
+    )]
+    Twice {
+        /// File.
+        path: String,
+        /// Key in the control config.
+        key: String,
+        /// The profile (and its bases).
+        profile: String,
+        /// Key in the profile.
+        profile_key: String,
+    },
     /// A value is out of range.
     #[error("control config {path}: key `{key}`: {message}")]
     Range {
@@ -238,12 +252,74 @@ impl ControlConfig {
 
     /// Parses and validates TOML text; `origin` names the source in errors.
     pub fn parse(text: &str, origin: &str) -> Result<ControlConfig, ConfigError> {
-        let cfg: ControlConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        Self::parse_with_profile(text, origin, None)
+    }
+
+    /// Loads a TOML file (or the defaults, without one) and takes the robot keys
+    /// ([`PROFILE_KEYS`]) from `profile`; a key stated in both is refused, naming both files.
+    pub fn load_with_profile(
+        path: Option<&Path>,
+        profile: Option<&rt::profile::RobotProfile>,
+    ) -> Result<ControlConfig, ConfigError> {
+        match path {
+            Some(path) => {
+                let p = path.display().to_string();
+                let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+                    path: p.clone(),
+                    source,
+                })?;
+                Self::parse_with_profile(&text, &p, profile)
+            }
+            None => Self::parse_with_profile("", "(defaults)", profile),
+        }
+    }
+
+    /// [`ControlConfig::parse`] with the robot keys from `profile`.
+    pub fn parse_with_profile(
+        text: &str,
+        origin: &str,
+        profile: Option<&rt::profile::RobotProfile>,
+    ) -> Result<ControlConfig, ConfigError> {
+        let parse_error = |e: toml::de::Error| ConfigError::Parse {
             path: origin.to_string(),
             message: e.to_string(),
-        })?;
-        cfg.validate(origin)?;
+        };
+        if let Some(p) = profile {
+            // Before the values are read: a robot key here is refused whatever its value.
+            let table: toml::Table = toml::from_str(text).map_err(parse_error)?;
+            if let Some((key, profile_key)) =
+                PROFILE_KEYS.iter().find(|(k, _)| table.contains_key(*k))
+            {
+                return Err(ConfigError::Twice {
+                    path: origin.to_string(),
+                    key: (*key).to_string(),
+                    profile: p.origin(),
+                    profile_key: (*profile_key).to_string(),
+                });
+            }
+        }
+        let mut cfg: ControlConfig = toml::from_str(text).map_err(parse_error)?;
+        if let Some(p) = profile {
+            cfg.apply_profile(p);
+            let with = format!("{origin} with robot profile {}", p.origin());
+            cfg.validate(&with)?;
+        } else {
+            cfg.validate(origin)?;
+        }
         Ok(cfg)
+    }
+
+    /// Takes every key of [`PROFILE_KEYS`] from the profile.
+    pub fn apply_profile(&mut self, p: &rt::profile::RobotProfile) {
+        self.rate_hz = p.control_rate_hz;
+        self.kp = PerJoint::Each(p.kp);
+        self.kd = PerJoint::Each(p.kd);
+        self.stand_pose_rad = p.stand_pose_rad;
+        self.limits = p.limits;
+        self.stale_action_ms = p.stale_action_ms;
+        self.stale_joint_state_ms = p.stale_joint_state_ms;
+        self.stale_imu_ms = p.stale_imu_ms;
+        self.action_delay_budget_ms = p.action_delay_budget_ms;
     }
 
     /// Checks every value's range.
@@ -267,8 +343,11 @@ impl ControlConfig {
                 format!("{} Hz is above 10 kHz", self.rate_hz),
             ));
         }
-        positive("kp", self.kp as f64)?;
-        positive("kd", self.kd as f64)?;
+        for (key, gains) in [("kp", self.kp.values()), ("kd", self.kd.values())] {
+            for g in gains {
+                positive(key, f64::from(g))?;
+            }
+        }
         positive("damping_kd", self.damping_kd as f64)?;
         positive("stand_up_s", self.stand_up_s)?;
         positive("stale_action_ms", self.stale_action_ms)?;
@@ -286,8 +365,6 @@ impl ControlConfig {
                 ),
             ));
         }
-        positive("inference_budget_ms", self.inference_budget_ms)?;
-        positive("control_jitter_budget_ms", self.control_jitter_budget_ms)?;
         positive("recover_hold_s", self.recover_hold_s)?;
         positive("joystick_timeout_ms", self.joystick_timeout_ms)?;
         positive("command_max_age_ms", self.command_max_age_ms)?;
@@ -335,8 +412,12 @@ impl ControlConfig {
             90.0,
             "a base tilted past 90° is lying down",
         )?;
-        at_most("kp", self.kp as f64, 500.0, "N·m/rad; the paper uses 30")?;
-        at_most("kd", self.kd as f64, 50.0, "N·m·s/rad; the paper uses 1.5")?;
+        for g in self.kp.values() {
+            at_most("kp", f64::from(g), 500.0, "N·m/rad; the paper uses 30")?;
+        }
+        for g in self.kd.values() {
+            at_most("kd", f64::from(g), 50.0, "N·m·s/rad; the paper uses 1.5")?;
+        }
         at_most(
             "damping_kd",
             self.damping_kd as f64,
@@ -460,7 +541,7 @@ mod tests {
     fn defaults_are_valid_and_follow_the_paper() {
         let c = ControlConfig::default();
         c.validate("default").unwrap();
-        assert_eq!((c.kp, c.kd), (30.0, 1.5));
+        assert_eq!((c.kp, c.kd), (PerJoint::All(30.0), PerJoint::All(1.5)));
         assert_eq!(c.period_ns(), 2_000_000);
         assert!((c.limits[2].q_max_rad.to_degrees() - 146.0).abs() < 1e-3);
     }
@@ -588,8 +669,72 @@ mod tests {
     #[test]
     fn partial_files_keep_the_other_defaults() {
         let c = ControlConfig::parse("kp = 42.0\ndrive_mode = \"torque\"\n", "c.toml").unwrap();
-        assert_eq!(c.kp, 42.0);
+        assert_eq!(c.kp, PerJoint::All(42.0));
         assert_eq!(c.drive_mode, DriveMode::Torque);
-        assert_eq!(c.kd, 1.5);
+        assert_eq!(c.kd, PerJoint::All(1.5));
+        let c = ControlConfig::parse(
+            "kp = [1, 2, 3, 4, 5, 6]
+",
+            "c.toml",
+        )
+        .unwrap();
+        assert_eq!(c.kp.values()[5], 6.0);
+    }
+
+    fn profile(name: &str) -> rt::profile::RobotProfile {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/apf/robots");
+        rt::profile::RobotProfile::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    #[test]
+    fn a_profile_gives_the_robot_keys_and_a_key_in_both_is_refused_naming_both_files() {
+        let p = profile("tron1.toml");
+        let c = ControlConfig::parse_with_profile(
+            "damping_kd = 3.0
+",
+            "cfg/c.toml",
+            Some(&p),
+        )
+        .unwrap();
+        assert_eq!(c.kp.values(), [42.0; 6]);
+        assert_eq!(c.stand_pose_rad, [0.0; 6]);
+        assert_eq!(c.stale_joint_state_ms, 50.0);
+        assert_eq!(c.limits[0].q_min_rad, -0.38397);
+        assert_eq!(c.damping_kd, 3.0);
+        for (key, profile_key) in PROFILE_KEYS {
+            let text = match key {
+                "stand_pose_rad" => "stand_pose_rad = [0, 0, 0, 0, 0, 0]\n".to_string(),
+                "limits" => {
+                    "[[limits]]\nq_min_rad = -1\nq_max_rad = 1\ntorque_nm = 1\nvelocity_rad_s = 1\n"
+                        .to_string()
+                }
+                _ => format!("{key} = 30\n"),
+            };
+            let e = ControlConfig::parse_with_profile(&text, "cfg/c.toml", Some(&p))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("cfg/c.toml")
+                    && e.contains(&format!("`{key}`"))
+                    && e.contains("robots/tron1.toml")
+                    && e.contains(&format!("`{profile_key}`")),
+                "{key}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_shipped_configs_load_with_their_profiles() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+        for (config, robot) in [
+            ("control.toml", "agile_pf_sim.toml"),
+            ("control.toml", "agile_pf.toml"),
+            ("control_tron1.toml", "tron1.toml"),
+        ] {
+            let p = profile(robot);
+            let c = ControlConfig::load_with_profile(Some(&dir.join(config)), Some(&p))
+                .unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(c.stale_imu_ms, p.stale_imu_ms);
+        }
     }
 }

@@ -7,6 +7,8 @@
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
 //! - [`report`]: missed-tick reports and latency snapshots, published off the tick.
 //! - [`operator`]: operator commands (enable, e-stop) off the tick, and the e-stop latch file.
+//! - [`contract`]: which policies control follows: those whose published contract matches the
+//!   robot profile.
 //! - [`swap`]: the policy hot-swap request (which policy control follows) and its protocol.
 //! - [`actuators`]: what the tick drives (commands out, joint state in).
 //! - [`board`]: the motor bus inside the process: the lower board over USB serial.
@@ -29,6 +31,7 @@ pub mod actuators;
 pub mod board;
 pub mod command;
 pub mod config;
+pub mod contract;
 pub mod excite;
 pub mod operator;
 pub mod report;

@@ -35,6 +35,11 @@ pub struct Args {
     /// Control config (TOML); defaults when absent.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Robot profile (TOML): control's robot keys (rate, gains, stand pose, limits, stale
+    /// limits, action-delay budget) come from it, and control follows only a policy whose
+    /// published contract matches it (`control::contract`).
+    #[arg(long)]
+    pub profile: Option<PathBuf>,
     /// The lower board's serial device (`/dev/ttyACM0`, or the simulator's `<dev-dir>/board`):
     /// where the commands go and the joint state comes from.
     #[arg(long)]
@@ -135,10 +140,15 @@ fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     let args = Args::try_parse_from(args)?;
     args.common.duration()?;
-    let mut cfg = match &args.config {
-        Some(p) => ControlConfig::load(p)?,
-        None => ControlConfig::default(),
-    };
+    let profile = args
+        .profile
+        .as_deref()
+        .map(rt::profile::RobotProfile::load)
+        .transpose()?;
+    let mut cfg = ControlConfig::load_with_profile(args.config.as_deref(), profile.as_ref())?;
+    if let Some(p) = &profile {
+        tracing::info!("robot profile '{}' ({})", p.name, p.origin());
+    }
     if args.common.cpu.is_some() {
         cfg.cpu = args.common.cpu;
     }
@@ -190,6 +200,7 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         inject: args.inject_overrun,
         estop_file: args.estop_file.clone(),
         estop_latched,
+        profile,
     };
     let bus = Bus::from_env("control").context("control cannot open the bus")?;
     anyhow::ensure!(
@@ -272,6 +283,9 @@ pub struct RunOptions {
     pub estop_file: Option<PathBuf>,
     /// Start with a software e-stop latched.
     pub estop_latched: bool,
+    /// The robot profile: given one, control follows only policies whose contract matches
+    /// it ([`crate::contract`]); `None`: every policy's actions count.
+    pub profile: Option<rt::profile::RobotProfile>,
 }
 
 /// Runs the loop until `stop` (then damping for a moment) or `opts.duration`.
@@ -288,8 +302,23 @@ pub fn run<A: Actuators>(
         inject,
         estop_file,
         estop_latched,
+        profile,
     } = opts;
     let peers = trusted_peers(cfg.cpu)?;
+    let contracts = match profile {
+        Some(p) => Some(crate::contract::Listener::spawn(
+            bus.root(),
+            cfg.cpu,
+            p,
+            peers.peers(),
+        )?),
+        None => {
+            tracing::warn!(
+                "no robot profile: control follows every policy without checking its contract"
+            );
+            None
+        }
+    };
     let imu = bus.imu()?.subscriber(1)?.trusting(peers.peers());
     let joystick = bus.joystick()?.subscriber(1)?.trusting(peers.peers());
     let actions = bus.policy_action()?.subscriber(8)?.trusting(peers.peers());
@@ -383,6 +412,7 @@ pub fn run<A: Actuators>(
         actions: &actions,
         actuators: &mut actuators,
         swap_listener: &swap_listener,
+        contracts: contracts.as_ref().map(crate::contract::Listener::book),
         operator: &operator,
         operator_rx: &mut operator_rx,
         status_pub: &mut status_pub,
@@ -505,6 +535,8 @@ struct TickState<'a, A: Actuators> {
     actions: &'a Subscriber<PolicyAction>,
     actuators: &'a mut A,
     swap_listener: &'a Listener,
+    /// The contract verdicts (`None`: no profile, every policy counts).
+    contracts: Option<&'a crate::contract::ContractBook>,
     operator: &'a crate::operator::Listener,
     operator_rx: &'a mut rtrb::Consumer<u32>,
     status_pub: &'a mut Publisher<ControlStatus>,
@@ -530,6 +562,13 @@ struct TickState<'a, A: Actuators> {
 }
 
 impl<A: Actuators> TickState<'_, A> {
+    /// Whether control may follow `policy_id`: its contract matches the robot profile, or
+    /// there is no profile.
+    fn contract_ok(&self, policy_id: u32) -> bool {
+        self.contracts
+            .is_none_or(|b| b.verdict(policy_id) == crate::contract::Verdict::Matches)
+    }
+
     /// Stage 1: the newest of every input (feedback, IMU, joystick, operator commands, a swap
     /// request, policy actions or the excitation player), as the safety machine's inputs.
     fn gather_inputs(&mut self, now: u64, stopping: bool, phases: &mut TickPhases) -> Inputs {
@@ -559,17 +598,26 @@ impl<A: Actuators> TickState<'_, A> {
         phases.mark(Phase::Sensors);
         // Swap requests first: the switch happens at this tick boundary (crate::swap).
         if let Some(policy_id) = self.swap_listener.mailbox().take(&mut self.swap_seen) {
-            match self.filter.request(policy_id, now, self.stale_action_ns) {
-                crate::swap::Requested::Switched(Some(a)) => self.action = Some(a),
-                crate::swap::Requested::Switched(None) => {}
-                crate::swap::Requested::Refused => self.refused_swaps += 1,
+            if policy_id != 0 && !self.contract_ok(policy_id) {
+                // Never switch to a policy whose contract was not checked or was refused.
+                self.refused_swaps += 1;
+            } else {
+                match self.filter.request(policy_id, now, self.stale_action_ns) {
+                    crate::swap::Requested::Switched(Some(a)) => self.action = Some(a),
+                    crate::swap::Requested::Switched(None) => {}
+                    crate::swap::Requested::Refused => self.refused_swaps += 1,
+                }
             }
         }
         while let Ok(Some(a)) = self.actions.recv() {
             if self.excite.is_none()
                 && let Some(a) = self.filter.offer(a)
             {
-                self.action = Some(a);
+                if self.contract_ok(a.policy_id) {
+                    self.action = Some(a);
+                } else {
+                    self.status.unchecked_actions += 1;
+                }
             }
         }
         self.excite_action(now);

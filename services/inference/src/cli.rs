@@ -19,6 +19,12 @@ struct Cli {
     /// Policy config (TOML); model paths in it are relative to it.
     #[arg(long)]
     config: PathBuf,
+    /// Robot profile (TOML) the policy's contract is checked against before it runs: any
+    /// refused difference (joint order, default pose, gains, action scale or clip, rate,
+    /// trained delay range) is a start-up error naming the key and both values. It also sets
+    /// the inference budget.
+    #[arg(long)]
+    profile: Option<PathBuf>,
     /// Inference engine: ort (ONNX Runtime), tract (pure Rust) or mlp (built-in engine for
     /// multi-layer-perceptron graphs, the fastest at batch 1).
     #[arg(long, default_value = "ort")]
@@ -65,6 +71,7 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     };
     let opts = ServiceOptions {
         config: cli.config.clone(),
+        profile: cli.profile.clone(),
         backend: cli.backend,
         instance: cli.instance,
         shadow: cli.shadow,
@@ -124,6 +131,24 @@ fn check(cli: &Cli) -> anyhow::Result<()> {
         "one step on the stand pose: flags {:#x}, q_target_rad {:?}",
         out.flags, out.q_target_rad
     );
+    if let Some(path) = &cli.profile {
+        let profile = rt::profile::RobotProfile::load(path)?;
+        let verdict = service::check_contract(&policy.config().config, &profile)?;
+        println!(
+            "contract {:#018x}: matches robot profile '{}' ({}){}",
+            policy.config().config.contract().digest(),
+            profile.name,
+            profile.origin(),
+            if verdict.allowed().next().is_some() {
+                ", with allowed differences:"
+            } else {
+                ""
+            }
+        );
+        for d in verdict.allowed() {
+            println!("  {d}");
+        }
+    }
     anyhow::ensure!(
         out.is_valid(),
         "the policy's action on the stand pose is not valid (flags {:#x})",

@@ -40,6 +40,10 @@ pub struct PolicyConfig {
     pub models: Vec<ModelSection>,
     /// How the model output becomes joint targets.
     pub action: ActionSection,
+    /// Differences from the robot profile the policy is allowed on purpose (each reported at
+    /// every contract check): `[[allowed_difference]] key = "..." reason = "..."`.
+    #[serde(default, rename = "allowed_difference")]
+    pub allowed_differences: Vec<rt::profile::AllowedDifference>,
 }
 
 /// `[policy]`.
@@ -59,8 +63,22 @@ pub struct PolicySection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RobotSection {
-    /// Joint angles for a zero action, rad, in `shm_types::JOINT_NAMES` order.
+    /// Joint names in the order of the policy's joint arrays (the training config's
+    /// `joint_names`). Checked against the robot profile's order.
+    #[serde(default)]
+    pub joints: Option<Vec<String>>,
+    /// Joint angles for a zero action, rad, in the policy's joint order.
     pub default_joint_pos_rad: Vec<f32>,
+    /// PD position gain it was trained with, N·m/rad: one, or one per joint.
+    #[serde(default)]
+    pub kp_nm_rad: Option<Scale>,
+    /// PD velocity gain it was trained with, N·m·s/rad: one, or one per joint.
+    #[serde(default)]
+    pub kd_nm_s_rad: Option<Scale>,
+    /// The range of action delays (observation sampled → command written) it was trained
+    /// with, ms: `[min, max]`.
+    #[serde(default)]
+    pub trained_action_delay_ms: Option<[f64; 2]>,
 }
 
 /// A group of observation terms, concatenated in order, then clipped.
@@ -305,12 +323,25 @@ pub enum LastActionSource {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TorqueLimit {
-    /// Position gain, N·m/rad: one, or one per joint.
-    pub kp_nm_rad: Scale,
-    /// Velocity gain, N·m·s/rad: one, or one per joint.
-    pub kd_nm_s_rad: Scale,
+    /// Position gain, N·m/rad: one, or one per joint. Absent: `robot.kp_nm_rad`.
+    #[serde(default)]
+    pub kp_nm_rad: Option<Scale>,
+    /// Velocity gain, N·m·s/rad: one, or one per joint. Absent: `robot.kd_nm_s_rad`.
+    #[serde(default)]
+    pub kd_nm_s_rad: Option<Scale>,
     /// Torque limit, N·m: one, or one per joint.
     pub max_torque_nm: Scale,
+}
+
+/// The torque-aware clamp, per joint (see [`PolicyConfig::torque_limit`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TorqueClamp {
+    /// Position gain, N·m/rad.
+    pub kp: [f32; JOINT_COUNT],
+    /// Velocity gain, N·m·s/rad.
+    pub kd: [f32; JOINT_COUNT],
+    /// Torque limit, N·m.
+    pub max_torque_nm: [f32; JOINT_COUNT],
 }
 
 /// A config that cannot be used.
@@ -436,6 +467,48 @@ impl PolicyConfig {
         })
     }
 
+    /// The facts the policy was trained with, as the robot it drives must match them
+    /// (`rt::profile::check`): joint order, default pose, gains, action scale and clip, rate,
+    /// trained delay range, and the differences allowed on purpose.
+    pub fn contract(&self) -> rt::profile::Contract {
+        let six = |v: &[f32]| -> [f32; JOINT_COUNT] {
+            let mut out = [f32::NAN; JOINT_COUNT];
+            for (o, x) in out.iter_mut().zip(v) {
+                *o = *x;
+            }
+            out
+        };
+        let gain = |g: &Option<Scale>| g.as_ref().map(|g| six(&expand_scale(Some(g), JOINT_COUNT)));
+        rt::profile::Contract {
+            joints: self.robot.joints.clone(),
+            default_joint_pos_rad: six(&self.robot.default_joint_pos_rad),
+            kp: gain(&self.robot.kp_nm_rad),
+            kd: gain(&self.robot.kd_nm_s_rad),
+            action_scale: self.action.scale,
+            action_clip: self.action.clip,
+            policy_rate_hz: self.policy.rate_hz,
+            action_delay_ms: self.robot.trained_action_delay_ms,
+            allowed: self.allowed_differences.clone(),
+        }
+    }
+
+    /// The torque-aware clamp's gains and limit per joint, if the config has the clamp.
+    pub fn torque_limit(&self) -> Option<TorqueClamp> {
+        let t = self.action.torque_limit.as_ref()?;
+        let six = |g: &Scale| -> [f32; JOINT_COUNT] {
+            let mut out = [0.0; JOINT_COUNT];
+            out.copy_from_slice(&expand_scale(Some(g), JOINT_COUNT));
+            out
+        };
+        let kp = t.kp_nm_rad.as_ref().or(self.robot.kp_nm_rad.as_ref())?;
+        let kd = t.kd_nm_s_rad.as_ref().or(self.robot.kd_nm_s_rad.as_ref())?;
+        Some(TorqueClamp {
+            kp: six(kp),
+            kd: six(kd),
+            max_torque_nm: six(&t.max_torque_nm),
+        })
+    }
+
     /// Checks every range and cross-reference. On error returns (dotted key, reason).
     pub fn validate(&self) -> Result<(), (String, String)> {
         let err = |key: &str, reason: String| Err((key.to_string(), reason));
@@ -454,6 +527,7 @@ impl PolicyConfig {
             &self.robot.default_joint_pos_rad,
             JOINT_COUNT,
         )?;
+        self.contract().validate()?;
         self.validate_group("observation", &self.observation)?;
         for (name, g) in &self.groups {
             if !is_identifier(name) {
@@ -557,9 +631,37 @@ impl PolicyConfig {
         if !(a.clip.is_finite() && a.clip > 0.0) {
             return err("action.clip", format!("{} must be finite and > 0", a.clip));
         }
+        for (key, gain, zero_ok) in [
+            ("robot.kp_nm_rad", &self.robot.kp_nm_rad, false),
+            ("robot.kd_nm_s_rad", &self.robot.kd_nm_s_rad, true),
+        ] {
+            if let Some(g) = gain {
+                check_positive_scale(key, g, zero_ok)?;
+            }
+        }
         if let Some(t) = &a.torque_limit {
-            check_positive_scale("action.torque_limit.kp_nm_rad", &t.kp_nm_rad, false)?;
-            check_positive_scale("action.torque_limit.kd_nm_s_rad", &t.kd_nm_s_rad, true)?;
+            for (key, own, robot, zero_ok) in [
+                ("kp_nm_rad", &t.kp_nm_rad, &self.robot.kp_nm_rad, false),
+                ("kd_nm_s_rad", &t.kd_nm_s_rad, &self.robot.kd_nm_s_rad, true),
+            ] {
+                let full = format!("action.torque_limit.{key}");
+                match (own, robot) {
+                    (Some(_), Some(_)) => {
+                        return err(
+                            &full,
+                            format!(
+                                "given twice: here and as robot.{key}; keep robot.{key} (the \
+                                 gains the policy was trained with)"
+                            ),
+                        );
+                    }
+                    (None, None) => {
+                        return err(&full, format!("missing: give robot.{key}"));
+                    }
+                    (Some(g), None) => check_positive_scale(&full, g, zero_ok)?,
+                    (None, Some(_)) => {}
+                }
+            }
             check_positive_scale("action.torque_limit.max_torque_nm", &t.max_torque_nm, false)?;
         } else if a.last_action == LastActionSource::Applied {
             // Harmless, but almost certainly a mistake: "applied" only differs with a clamp.

@@ -6,9 +6,7 @@
 //! without saying so in its flags.
 
 use crate::backend::{Backend, BackendKind, ModelLoadError, RunError, load_model};
-use crate::config::{
-    ConfigLoadError, LastActionSource, LoadedConfig, PartRef, PolicyConfig, expand_scale,
-};
+use crate::config::{ConfigLoadError, LastActionSource, LoadedConfig, PartRef, PolicyConfig};
 use crate::observation::{NonFiniteObservation, ObservationBuilder, SensorFrame};
 use shm_types::{JOINT_COUNT, action_flags};
 use std::ops::Range;
@@ -253,18 +251,7 @@ impl Policy {
         };
         let mut default_q = [0.0; JOINT_COUNT];
         default_q.copy_from_slice(&cfg.robot.default_joint_pos_rad);
-        let arr = |v: Vec<f32>| -> [f32; JOINT_COUNT] {
-            let mut out = [0.0; JOINT_COUNT];
-            out.copy_from_slice(&v);
-            out
-        };
-        let torque = a.torque_limit.as_ref().map(|t| {
-            (
-                arr(expand_scale(Some(&t.kp_nm_rad), JOINT_COUNT)),
-                arr(expand_scale(Some(&t.kd_nm_s_rad), JOINT_COUNT)),
-                arr(expand_scale(Some(&t.max_torque_nm), JOINT_COUNT)),
-            )
-        });
+        let torque = cfg.torque_limit().map(|t| (t.kp, t.kd, t.max_torque_nm));
         let action = ActionPlan {
             model,
             output,

@@ -16,8 +16,8 @@ use rt::latency::{LatencyAggregator, snapshot_of};
 use rt::periodic::PeriodicLoop;
 use rt::thread::RtSetup;
 use shm_types::{
-    Bus, Heartbeat, ImuSample, JointState, JoystickState, PolicyAction, PublisherId, SafetyState,
-    action_flags, fixed_str, monotonic_ns,
+    Bus, Heartbeat, ImuSample, JointState, JoystickState, PolicyAction, PolicyContract,
+    PublisherId, SafetyState, action_flags, fixed_str, monotonic_ns,
 };
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -28,6 +28,9 @@ use std::time::Duration;
 pub const INFERENCE_BUDGET_NS: u64 = 12_000_000;
 /// Percentile the inference budget is judged at.
 pub const INFERENCE_BUDGET_PERCENTILE: f64 = 99.9;
+
+/// How often the policy contract is published again, ns.
+pub const CONTRACT_EVERY_NS: u64 = 1_000_000_000;
 
 /// Stage names of the latency snapshots this process publishes.
 pub mod stages {
@@ -56,6 +59,9 @@ pub mod heartbeat_state {
 pub struct ServiceOptions {
     /// Policy config.
     pub config: PathBuf,
+    /// Robot profile the policy's contract is checked against at start (refused: no start);
+    /// its inference budget replaces [`INFERENCE_BUDGET_NS`].
+    pub profile: Option<PathBuf>,
     /// Engine.
     pub backend: BackendKind,
     /// Instance number (two during a hot-swap).
@@ -84,6 +90,7 @@ impl ServiceOptions {
     pub fn new(config: PathBuf) -> ServiceOptions {
         ServiceOptions {
             config,
+            profile: None,
             backend: BackendKind::Ort,
             instance: 0,
             shadow: false,
@@ -136,13 +143,56 @@ pub struct StageSummary {
     pub stats: rt::latency::StageStats,
 }
 
-/// The budgets this service is judged by.
-pub fn budgets() -> Vec<Budget> {
-    vec![Budget::new(
-        stages::INFERENCE,
-        INFERENCE_BUDGET_PERCENTILE,
-        INFERENCE_BUDGET_NS,
-    )]
+/// The budgets this service is judged by: the profile's inference budget at p99, or without a
+/// profile the paper's ([`INFERENCE_BUDGET_NS`] at [`INFERENCE_BUDGET_PERCENTILE`]).
+pub fn budgets(profile: Option<&rt::profile::RobotProfile>) -> Vec<Budget> {
+    match profile {
+        Some(p) => p
+            .budgets()
+            .into_iter()
+            .filter(|b| b.stage == stages::INFERENCE)
+            .collect(),
+        None => vec![Budget::new(
+            stages::INFERENCE,
+            INFERENCE_BUDGET_PERCENTILE,
+            INFERENCE_BUDGET_NS,
+        )],
+    }
+}
+
+/// A policy's contract refused by a robot profile: start-up stops with this (the message
+/// names every refused key with both values).
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("policy '{policy}': {refusal}")]
+pub struct ContractRefused {
+    /// The policy's name.
+    pub policy: String,
+    /// [`rt::profile::ContractCheck::refusal`].
+    pub refusal: String,
+}
+
+/// Checks a policy's contract against a robot profile: every allowed difference is logged as
+/// a warning; any other difference is a [`ContractRefused`] error.
+pub fn check_contract(
+    config: &crate::config::PolicyConfig,
+    profile: &rt::profile::RobotProfile,
+) -> Result<rt::profile::ContractCheck, ContractRefused> {
+    let verdict = rt::profile::check(&config.contract(), profile);
+    for d in verdict.allowed() {
+        tracing::warn!(
+            "policy '{}' differs from robot profile '{}' on purpose: {d}",
+            config.policy.name,
+            profile.name
+        );
+    }
+    if verdict.passed() {
+        Ok(verdict)
+    } else {
+        Err(ContractRefused {
+            policy: config.policy.name.clone(),
+            refusal: verdict.refusal(),
+        })
+    }
 }
 
 /// First deadline base so that deadlines are `k·period + phase` and the first is in the future.
@@ -156,6 +206,20 @@ pub fn aligned_start(now_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
 pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunReport> {
     let mut policy = Policy::load(&opts.config, opts.backend)
         .with_context(|| format!("loading policy {}", opts.config.display()))?;
+    let profile = opts
+        .profile
+        .as_deref()
+        .map(rt::profile::RobotProfile::load)
+        .transpose()?;
+    if let Some(p) = &profile {
+        check_contract(&policy.config().config, p)?;
+        tracing::info!(
+            "policy '{}' matches robot profile '{}' ({})",
+            policy.config().config.policy.name,
+            p.name,
+            p.origin()
+        );
+    }
     let node = format!("inference-{}", opts.instance);
     let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
     // Observations are built only from the set's processes (shm_types::trust): a stray
@@ -193,6 +257,12 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         .policy_action()
         .and_then(|s| s.publisher(publisher_id))
         .context("creating the policy action publisher")?;
+    // The contract, published off the loop by the statistics thread: control follows no
+    // policy whose contract it has not checked.
+    let contract = policy.config().config.contract();
+    let mut contract_msg = contract.to_wire();
+    contract_msg.policy_id = policy.id();
+    contract_msg.digest = contract.digest();
 
     let mut agg = LatencyAggregator::new();
     // 100 ms between drains at 50 Hz is 5 samples; the rings hold far more.
@@ -211,7 +281,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         let node = format!("inference-{}-stats", opts.instance);
         std::thread::Builder::new()
             .name("inference-stats".into())
-            .spawn(move || stats_thread(agg, &node, publisher_id, &shared, &stop))
+            .spawn(move || stats_thread(agg, &node, publisher_id, contract_msg, &shared, &stop))
             .context("starting the statistics thread")?
     };
 
@@ -335,7 +405,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         .join()
         .map_err(|_| anyhow::anyhow!("the statistics thread panicked"))?;
     agg.drain();
-    let budgets = budgets();
+    let budgets = budgets(profile.as_ref());
     let verdicts = gate(&budgets, |s| agg.histogram(s)).context("judging the budgets")?;
     let stage_summaries = agg
         .stage_names()
@@ -431,6 +501,7 @@ fn stats_thread(
     mut agg: LatencyAggregator,
     node: &str,
     id: PublisherId,
+    contract: PolicyContract,
     shared: &Shared,
     stop: &AtomicBool,
 ) -> LatencyAggregator {
@@ -447,12 +518,30 @@ fn stats_thread(
     };
     let mut lat_pub = bus.latency().and_then(|s| s.publisher(id));
     let mut hb_pub = bus.heartbeat().and_then(|s| s.publisher(id));
-    if let Err(e) = lat_pub.as_ref().and(hb_pub.as_ref()) {
+    let mut contract_pub = bus.policy_contract().and_then(|s| s.publisher(id));
+    if let Err(e) = lat_pub
+        .as_ref()
+        .and(hb_pub.as_ref())
+        .and(contract_pub.as_ref())
+    {
         tracing::error!("statistics thread: {e}");
     }
     let mut last_state = u32::MAX;
+    let mut last_contract_ns = 0;
     let mut publish = |agg: &mut LatencyAggregator, last_state: &mut u32| {
         let now = monotonic_ns();
+        // Kept by the topic for a control that starts later, and sent again every second.
+        if let Ok(p) = contract_pub.as_mut() {
+            if (last_contract_ns == 0 || now.saturating_sub(last_contract_ns) >= CONTRACT_EVERY_NS)
+                && p.publish(contract, now).is_ok()
+            {
+                last_contract_ns = now;
+            } else {
+                // A subscriber that came since gets the kept contract now, not at the next
+                // publish (iceoryx2 hands history over when the publisher connects).
+                let _ = p.connect();
+            }
+        }
         if let Ok(p) = lat_pub.as_mut() {
             for snap in agg.snapshots(now) {
                 let _ = p.publish(snap, now);

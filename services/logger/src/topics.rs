@@ -218,6 +218,8 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "rejected_commands": int("operator commands refused"),
                 "send_failures": int("command writes to the actuators that failed"),
                 "foreign_samples": int("bus samples control dropped: sent by a process outside the set, or of another layout"),
+                "link_reopens": int("times the actuator link was reopened after it dropped"),
+                "unchecked_actions": int("actions dropped because their policy's contract was not checked against the robot profile or was refused"),
             }),
         ),
         6 => (
@@ -556,6 +558,8 @@ struct ControlStatusJson {
     rejected_commands: u64,
     send_failures: u64,
     foreign_samples: u64,
+    link_reopens: u64,
+    unchecked_actions: u64,
 }
 
 impl From<&ControlStatus> for ControlStatusJson {
@@ -582,6 +586,8 @@ impl From<&ControlStatus> for ControlStatusJson {
             rejected_commands: m.rejected_commands,
             send_failures: m.send_failures,
             foreign_samples: m.foreign_samples,
+            link_reopens: m.link_reopens,
+            unchecked_actions: m.unchecked_actions,
         }
     }
 }

@@ -373,6 +373,12 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
             input.slot,
             format!("{}{{manifest_dir}}/{}", input.flag_prefix, place.display()),
         ));
+        if let InputKind::Profile { bases } = &input.kind {
+            // At their source-tree places, so the relative `base` paths hold.
+            for b in bases {
+                placed.add(b, &repo)?;
+            }
+        }
         if let InputKind::PolicyConfig { models } = &input.kind {
             let (text, rewritten) =
                 placed_policy_config(&input.path, &place, models, &mut placed, &repo)?;
@@ -443,6 +449,7 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
         match &input.kind {
             InputKind::Device => continue,
             InputKind::PolicyConfig { models } => files.extend(models.iter().cloned()),
+            InputKind::Profile { bases } => files.extend(bases.iter().cloned()),
             InputKind::File => {}
         }
         for f in files {

@@ -48,6 +48,7 @@ fn check_manifest(path: &std::path::Path) -> anyhow::Result<bool> {
             let what = match input.kind {
                 InputKind::Device => "device",
                 InputKind::PolicyConfig { .. } => "policy",
+                InputKind::Profile { .. } => "profile",
                 InputKind::File => "file",
             };
             let state = match input.kind {

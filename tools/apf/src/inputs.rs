@@ -11,7 +11,8 @@
 //! - anything else (numbers, flags, names) is not a path.
 //!
 //! The `--config` of `apf:inference` is a policy config: its model files are inputs too,
-//! resolved as the service resolves them (relative to the config).
+//! resolved as the service resolves them (relative to the config). The `--profile` of a
+//! built-in service is a robot profile: the base profiles it names are inputs too.
 
 use crate::manifest::{Manifest, Origin, repo_dir};
 use anyhow::{Context, bail};
@@ -35,6 +36,12 @@ pub enum InputKind {
     PolicyConfig {
         /// Its model files, in `models` order.
         models: Vec<PathBuf>,
+    },
+    /// `--profile` of a built-in service: a robot profile, with the base profiles it is laid
+    /// over (resolved, nearest first).
+    Profile {
+        /// Its bases.
+        bases: Vec<PathBuf>,
     },
     /// A device node (`/dev/...`): on the robot, not in a bundle.
     Device,
@@ -149,6 +156,20 @@ pub fn manifest_inputs(m: &Manifest, origin: &Origin) -> anyhow::Result<Vec<Inpu
                     }
                     Slot::Command => false,
                 };
+            let after = |flag: &str| match slot {
+                Slot::Arg(j) => {
+                    flag_prefix == format!("{flag}=")
+                        || (flag_prefix.is_empty() && j > 0 && p.args[j - 1] == flag)
+                }
+                Slot::Command => false,
+            };
+            if service.is_some() && after("--profile") {
+                let profile = rt::profile::RobotProfile::load(&path)
+                    .with_context(|| format!("manifest {}: {}", origin.name, input.place(m)))?;
+                input.kind = InputKind::Profile {
+                    bases: profile.bases,
+                };
+            }
             if is_policy {
                 let loaded = inference::PolicyConfig::load(&path)
                     .with_context(|| format!("manifest {}: {}", origin.name, input.place(m)))?;

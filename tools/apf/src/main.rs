@@ -302,6 +302,20 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         bus_root,
         run_dir.join("logs").display()
     );
+    match &m.profile {
+        Some(p) => eprintln!(
+            "apf up: robot profile '{}' ({}): budgets inference p99 <= {} ms, action delay <= {} \
+             ms, control jitter p99 <= {} ms",
+            p.name,
+            p.origin(),
+            p.inference_budget_ms,
+            p.action_delay_budget_ms,
+            p.control_jitter_budget_ms
+        ),
+        None => eprintln!(
+            "apf up: no robot profile (no process has --profile): no policy contract is checked"
+        ),
+    }
     for p in m
         .processes
         .iter()

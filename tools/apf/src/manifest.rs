@@ -4,11 +4,11 @@
 //! [run]
 //! bus = "apf"                       # bus root (APF_BUS); default: $APF_BUS or "apf"
 //!
-//! [[budget]]
-//! name = "inference"
-//! stage = "inference"
+//! [[budget]]                        # budgets beyond the robot profile's (see below)
+//! name = "observation"
+//! stage = "observation"
 //! percentile = 99.0
-//! limit_ns = 12_000_000
+//! limit_ns = 1_000_000
 //!
 //! [[process]]
 //! name = "sim"
@@ -19,6 +19,11 @@
 //! ready_file = "{run_dir}/dev/ready" # wait for this file before starting the next process
 //! restart = { max = 3, backoff_ms = 200, window_s = 600 } # 3 restarts per 10 minutes
 //! ```
+//!
+//! The robot profile (`tools/apf/robots/*.toml`) is the file the built-in services are given
+//! with `--profile`; every process that names one names the same. Its budgets (inference,
+//! action delay, control jitter) are judged at the end of the run before the manifest's own;
+//! a `[[budget]]` on one of those stages is refused. `apf up` prints which profile it runs.
 //!
 //! Every value is checked before any child starts (timeouts within (0, 600] s, restart
 //! limits bounded), and so are the configs of the built-in `control` and `inference` services
@@ -48,6 +53,10 @@ pub struct Manifest {
     /// Processes, started in order, stopped in reverse order.
     #[serde(rename = "process")]
     pub processes: Vec<ProcessSpec>,
+    /// The robot profile the set's processes name with `--profile` (one for the whole set);
+    /// its budgets are at the head of `budgets` (see [`Manifest::load`]).
+    #[serde(skip)]
+    pub profile: Option<rt::profile::RobotProfile>,
 }
 
 /// `[run]`.
@@ -147,8 +156,75 @@ impl Manifest {
                 },
             ),
         };
-        let m = Manifest::parse(&text, &origin.name)?;
+        let mut m = Manifest::parse(&text, &origin.name)?;
+        m.take_profile(&origin)?;
         Ok((m, origin))
+    }
+
+    /// Finds the robot profile the processes name (`--profile PATH` or `--profile=PATH` of the
+    /// built-in services; every process that names one must name the same file), loads it,
+    /// and puts its budgets before the manifest's own: a manifest `[[budget]]` on a stage the
+    /// profile budgets is refused, naming both (a budget is stated once, in the profile).
+    pub fn take_profile(&mut self, origin: &Origin) -> anyhow::Result<()> {
+        let mut named: Option<(String, PathBuf)> = None;
+        for (i, p) in self.processes.iter().enumerate() {
+            if !p.command.starts_with("apf:") {
+                continue;
+            }
+            for (j, a) in p.args.iter().enumerate() {
+                let value = if a == "--profile" {
+                    p.args.get(j + 1)
+                } else {
+                    a.strip_prefix("--profile=").map(|_| a)
+                };
+                let Some(value) = value else { continue };
+                let value = value.strip_prefix("--profile=").unwrap_or(value);
+                if value.contains("{run_dir}") {
+                    bail!(
+                        "manifest {}: process[{i}] ({}) names a robot profile in the run folder \
+                         ({value}); a profile is a file of the set, not of a run",
+                        origin.name,
+                        p.name
+                    );
+                }
+                let path = PathBuf::from(substitute(value, Path::new("/nonexistent"), origin));
+                let place = format!("process[{i}] ({})", p.name);
+                match &named {
+                    Some((first, prev)) if *prev != path => bail!(
+                        "manifest {}: {first} runs with robot profile {} and {place} with {}: a \
+                         set runs one robot",
+                        origin.name,
+                        prev.display(),
+                        path.display()
+                    ),
+                    Some(_) => {}
+                    None => named = Some((place, path)),
+                }
+            }
+        }
+        let Some((_, path)) = named else {
+            return Ok(());
+        };
+        let profile = rt::profile::RobotProfile::load(&path)
+            .with_context(|| format!("manifest {}", origin.name))?;
+        let from_profile = profile.budgets();
+        for b in &self.budgets {
+            if let Some(p) = from_profile.iter().find(|p| p.stage == b.stage) {
+                bail!(
+                    "manifest {}: [[budget]] '{}' on stage '{}' is also robot profile {}'s \
+                     (`budgets.{}_ms`): state it once, in the profile",
+                    origin.name,
+                    b.name,
+                    b.stage,
+                    profile.origin(),
+                    p.name
+                );
+            }
+        }
+        let own = std::mem::take(&mut self.budgets);
+        self.budgets = from_profile.into_iter().chain(own).collect();
+        self.profile = Some(profile);
+        Ok(())
     }
 
     /// Parses and validates manifest text.
@@ -322,6 +398,45 @@ mod tests {
         )
         .unwrap_err();
         assert!(format!("{e:#}").contains("priority 120"));
+    }
+
+    #[test]
+    fn the_profile_gives_the_budgets_once_and_a_set_runs_one_robot() {
+        let (m, _) = Manifest::load(None).unwrap();
+        let p = m
+            .profile
+            .as_ref()
+            .expect("the built-in set names a profile");
+        assert_eq!(p.name, "agile_pf_sim");
+        assert_eq!(m.budgets.len(), 3);
+        let origin = Origin {
+            name: "t.toml".into(),
+            dir: repo_dir().join("tools/apf/robots"),
+        };
+        let with = |extra: &str, second: &str| {
+            format!(
+                "{extra}[[process]]\nname = \"a\"\ncommand = \"apf:control\"\nargs = \
+                 [\"--profile\", \"{{manifest_dir}}/tron1.toml\"]\n[[process]]\nname = \"b\"\n\
+                 command = \"apf:inference\"\nargs = [\"--profile={{manifest_dir}}/{second}\"]\n"
+            )
+        };
+        let mut m = Manifest::parse(&with("", "tron1.toml"), "t.toml").unwrap();
+        m.take_profile(&origin).unwrap();
+        assert_eq!(m.profile.as_ref().unwrap().name, "tron1_sim");
+        let mut m = Manifest::parse(&with("", "agile_pf.toml"), "t.toml").unwrap();
+        let e = format!("{:#}", m.take_profile(&origin).unwrap_err());
+        assert!(
+            e.contains("one robot") && e.contains("process[1] (b)"),
+            "{e}"
+        );
+        let extra = "[[budget]]\nname = \"ad\"\nstage = \"action_delay\"\npercentile = 99.0\n\
+                     limit_ns = 1000\n";
+        let mut m = Manifest::parse(&with(extra, "tron1.toml"), "t.toml").unwrap();
+        let e = format!("{:#}", m.take_profile(&origin).unwrap_err());
+        assert!(
+            e.contains("'ad'") && e.contains("budgets.action_delay_ms"),
+            "{e}"
+        );
     }
 
     #[test]

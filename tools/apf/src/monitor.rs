@@ -154,15 +154,10 @@ impl core::fmt::Debug for Watcher {
 impl Watcher {
     fn attach(bus_root: &str) -> anyhow::Result<Watcher> {
         let info = status::find_run(bus_root)?;
-        let (budgets, budget_note) = match std::fs::read_to_string(&info.manifest) {
-            Ok(text) => match Manifest::parse(&text, &info.manifest.display().to_string()) {
-                Ok(m) => (m.budgets, None),
-                Err(e) => (Vec::new(), Some(format!("{e:#}"))),
-            },
-            Err(e) => (
-                Vec::new(),
-                Some(format!("cannot read {}: {e}", info.manifest.display())),
-            ),
+        // The manifest's budgets, with its robot profile's at their head.
+        let (budgets, budget_note) = match Manifest::load(Some(&info.manifest)) {
+            Ok((m, _)) => (m.budgets, None),
+            Err(e) => (Vec::new(), Some(format!("{e:#}"))),
         };
         let bus = shm_types::Bus::new(bus_root, &format!("apf-monitor-{}", std::process::id()))?;
         let watch =

@@ -50,6 +50,10 @@ pub struct Counters {
     /// Times control reopened the actuator link after it dropped.
     #[serde(default)]
     pub link_reopens: u64,
+    /// Actions control dropped because their policy's contract was not checked against the
+    /// robot profile or was refused (`control::contract`).
+    #[serde(default)]
+    pub unchecked_actions: u64,
     /// The logger's failed file creations and writes (a full disk, an I/O error): an alarm.
     #[serde(default)]
     pub log_errors: u64,
@@ -303,6 +307,7 @@ impl Collector {
                 send_failures: st.send_failures,
                 foreign_samples: st.foreign_samples,
                 link_reopens: st.link_reopens,
+                unchecked_actions: st.unchecked_actions,
                 log_errors: self.log_errors,
                 log_failing: self.log_failing,
             },
@@ -393,6 +398,14 @@ pub fn table(r: &Report) -> String {
         out.push_str(&format!(
             "foreign samples dropped by control {} (sent by a process outside the set)\n",
             c.foreign_samples
+        ));
+    }
+    if c.unchecked_actions > 0 {
+        out.push_str(&format!(
+            "actions control did not use for their policy's contract {} (not yet checked \
+             against the robot profile: a few at start, before the contract arrives; or \
+             refused: see logs/control.log)\n",
+            c.unchecked_actions
         ));
     }
     if c.log_errors > 0 {

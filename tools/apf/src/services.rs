@@ -17,23 +17,42 @@ pub const NAMES: &[&str] = &[
 ];
 
 /// Checks the config files the set's built-in services will load (`apf:control`'s and
-/// `apf:inference`'s `--config`), so a bad value is refused, naming its file and key, before
-/// any child starts. `args` are a process's arguments after substitution.
+/// `apf:inference`'s `--config`, with the robot profile of `--profile`: control's config with
+/// the profile's keys, the policy's contract against the profile), so a bad value or a policy
+/// the robot refuses is reported, naming its file and key, before any child starts. `args`
+/// are a process's arguments after substitution.
 pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
-    let Some(path) = args
-        .iter()
-        .position(|a| a == "--config")
-        .and_then(|i| args.get(i + 1))
-        .map(std::path::Path::new)
-    else {
-        return Ok(());
+    let value_of = |flag: &str| {
+        let eq = format!("{flag}=");
+        args.iter().enumerate().find_map(|(i, a)| {
+            if a == flag {
+                args.get(i + 1).map(std::path::PathBuf::from)
+            } else {
+                a.strip_prefix(&eq).map(std::path::PathBuf::from)
+            }
+        })
     };
+    let config = value_of("--config");
+    let profile = value_of("--profile")
+        .map(|p| rt::profile::RobotProfile::load(&p))
+        .transpose()?;
     match service {
         "control" => {
-            control::ControlConfig::load(path)?;
+            control::ControlConfig::load_with_profile(config.as_deref(), profile.as_ref())?;
         }
         "inference" => {
-            inference::PolicyConfig::load(path)?;
+            if let Some(path) = &config {
+                let loaded = inference::PolicyConfig::load(path)?;
+                if let Some(p) = &profile {
+                    let verdict = rt::profile::check(&loaded.config.contract(), p);
+                    anyhow::ensure!(
+                        verdict.passed(),
+                        "policy {}: {}",
+                        path.display(),
+                        verdict.refusal()
+                    );
+                }
+            }
         }
         _ => {}
     }

@@ -59,9 +59,15 @@ pub struct SwapArgs {
     /// Shadow actions in a row that must be valid.
     #[arg(long, default_value_t = 25)]
     pub valid_actions: u32,
-    /// Budget on the candidate's inference latency at p99, ms.
-    #[arg(long, default_value_t = 12.0)]
-    pub inference_budget_ms: f64,
+    /// Budget on the candidate's inference latency at p99, ms (default: the robot profile's,
+    /// else 12).
+    #[arg(long)]
+    pub inference_budget_ms: Option<f64>,
+    /// Robot profile the candidate's contract is checked against before it starts (default:
+    /// the one the driving inference process runs with, from its command line). The
+    /// candidate runs with it too, and control checks the contract again before it switches.
+    #[arg(long)]
+    pub profile: Option<PathBuf>,
     /// CPU for the candidate: its policy loop is pinned there and the whole process confined
     /// to it (default: confined to the old process's CPUs).
     #[arg(long)]
@@ -125,6 +131,22 @@ fn find_run_dir(bus: &str, given: Option<&Path>) -> anyhow::Result<PathBuf> {
         .as_str()
         .with_context(|| format!("run registry entry {}: no `run_dir`", entry.display()))?;
     Ok(PathBuf::from(dir))
+}
+
+/// The `--profile` a running process was started with (from `/proc/<pid>/cmdline`).
+fn profile_of(pid: i32) -> Option<PathBuf> {
+    let raw = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+    let words: Vec<String> = raw
+        .split(|b| *b == 0)
+        .map(|w| String::from_utf8_lossy(w).into_owned())
+        .collect();
+    words.iter().enumerate().find_map(|(i, w)| {
+        if w == "--profile" {
+            words.get(i + 1).map(PathBuf::from)
+        } else {
+            w.strip_prefix("--profile=").map(PathBuf::from)
+        }
+    })
 }
 
 fn read_pid(path: &Path) -> anyhow::Result<i32> {
@@ -230,6 +252,40 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     let loaded = inference::PolicyConfig::load(&args.config)
         .map_err(|e| refuse(format!("the new policy config does not load: {e}")))?;
     let new_id = loaded.policy_id;
+    // The candidate's contract against the robot: refused here, before anything starts.
+    let profile_path = match &args.profile {
+        Some(p) => Some(p.clone()),
+        None => profile_of(old_pid),
+    };
+    let profile = profile_path
+        .as_deref()
+        .map(rt::profile::RobotProfile::load)
+        .transpose()
+        .map_err(|e| refuse(format!("the robot profile does not load: {e}")))?;
+    match &profile {
+        Some(p) => {
+            let verdict = rt::profile::check(&loaded.config.contract(), p);
+            if !verdict.passed() {
+                return Err(refuse(verdict.refusal()));
+            }
+            eprintln!(
+                "swap-policy: the candidate's contract matches robot profile '{}' ({})",
+                p.name,
+                p.origin()
+            );
+            for d in verdict.allowed() {
+                eprintln!("swap-policy: differs on purpose: {d}");
+            }
+        }
+        None => eprintln!(
+            "swap-policy: no robot profile (the driving inference runs without --profile): the \
+             candidate's contract is not checked"
+        ),
+    }
+    let inference_budget_ms = args
+        .inference_budget_ms
+        .or(profile.as_ref().map(|p| p.inference_budget_ms))
+        .unwrap_or(12.0);
 
     let bus = Bus::new(&bus_root, "apf-swap-policy")?;
     let status_sub = bus.control_status()?.subscriber(1)?;
@@ -278,6 +334,9 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         .arg(&args.config)
         .args(["--instance", &instance.to_string(), "--shadow"])
         .args(&args.inference_args);
+    if let Some(p) = &profile_path {
+        cmd.arg("--profile").arg(p);
+    }
     if let Some(cpu) = args.cpu {
         cmd.args(["--cpu", &cpu.to_string()]);
     }
@@ -324,7 +383,12 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     );
 
     judge(
-        args, &mut cand, instance, new_id, &actions, &latency, started,
+        args,
+        inference_budget_ms,
+        &mut cand,
+        (instance, new_id),
+        (&actions, &latency),
+        started,
     )?;
     let judged_after_ns = started.elapsed().as_nanos() as u64;
 
@@ -350,29 +414,39 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
             && s.header.sample_time_ns >= requested
         {
             if s.active_policy_id == new_id {
-                break Some(s);
+                break Ok(s);
+            }
+            if s.rejected_commands > status.rejected_commands {
+                break Err(
+                    "control refused the request: it follows no policy whose contract it has \
+                     not checked against its robot profile (control's log says which key \
+                     differs), nor one it is not receiving; the old one was requested back",
+                );
             }
             if s.state() != SafetyState::Policy {
-                break None;
+                break Err("control left the policy state; the old one was requested back");
             }
         }
         if Instant::now() > deadline {
-            break None;
+            break Err(
+                "control did not apply an action of the new policy within 2 s; the old one was \
+                 requested back",
+            );
         }
         std::thread::sleep(Duration::from_micros(500));
     };
-    let Some(switched) = switched else {
-        let back = SwapRequest {
-            policy_id: old_id,
-            from_policy_id: new_id,
-            ..Default::default()
-        };
-        let _ = requests.publish(back, monotonic_ns());
-        cand.stop();
-        return Err(refuse(
-            "control did not apply an action of the new policy within 2 s; the old one was \
-             requested back",
-        ));
+    let switched = match switched {
+        Ok(s) => s,
+        Err(why) => {
+            let back = SwapRequest {
+                policy_id: old_id,
+                from_policy_id: new_id,
+                ..Default::default()
+            };
+            let _ = requests.publish(back, monotonic_ns());
+            cand.stop();
+            return Err(refuse(why));
+        }
     };
     let switch_over_ns = switched.header.sample_time_ns.saturating_sub(requested);
     let missed_ticks = switched.missed_ticks.saturating_sub(status.missed_ticks);
@@ -466,15 +540,17 @@ fn flag_names(flags: u32) -> String {
 /// Watches the candidate until it earns the swap or is refused.
 fn judge(
     args: &SwapArgs,
+    inference_budget_ms: f64,
     cand: &mut Candidate,
-    instance: u16,
-    new_id: u32,
-    actions: &shm_types::Subscriber<PolicyAction>,
-    latency: &shm_types::Subscriber<LatencySnapshot>,
+    (instance, new_id): (u16, u32),
+    (actions, latency): (
+        &shm_types::Subscriber<PolicyAction>,
+        &shm_types::Subscriber<LatencySnapshot>,
+    ),
     started: Instant,
 ) -> anyhow::Result<()> {
     let id = PublisherId::INFERENCE.instance(instance);
-    let budget_ns = (args.inference_budget_ms * 1e6) as u64;
+    let budget_ns = (inference_budget_ms * 1e6) as u64;
     let deadline = started + Duration::from_secs_f64(args.timeout_s);
     let mut in_a_row = 0u32;
     let mut lat: Option<LatencySnapshot> = None;
@@ -520,7 +596,7 @@ fn judge(
                 return Err(refuse(format!(
                     "candidate inference p99 {:.3} ms is over the {:.3} ms budget ({} samples)",
                     s.p99_ns as f64 / 1e6,
-                    args.inference_budget_ms,
+                    inference_budget_ms,
                     s.count
                 )));
             }
@@ -528,7 +604,7 @@ fn judge(
                 "swap-policy: candidate passed: {in_a_row} valid shadow actions in a row, \
                  inference p99 {:.3} ms (budget {:.3} ms)",
                 s.p99_ns as f64 / 1e6,
-                args.inference_budget_ms
+                inference_budget_ms
             );
             return Ok(());
         }

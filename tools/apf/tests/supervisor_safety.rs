@@ -39,6 +39,23 @@ fn manifest_with_control_config(dir: &Path, name: &str, from: &str, to: &str) ->
     )
 }
 
+/// A robot profile over the set's with `overrides` (TOML), and a manifest using it.
+fn manifest_with_profile(dir: &Path, name: &str, overrides: &str) -> PathBuf {
+    let profile = dir.join(format!("{name}.profile.toml"));
+    let base = repo().join("tools/apf/robots/agile_pf_sim.toml");
+    std::fs::write(
+        &profile,
+        format!("base = \"{}\"\n{overrides}", base.display()),
+    )
+    .unwrap();
+    sim_manifest_with(
+        dir,
+        name,
+        "{repo}/tools/apf/robots/agile_pf_sim.toml",
+        &profile.display().to_string(),
+    )
+}
+
 #[test]
 fn bad_arguments_and_values_are_refused_before_any_child_starts() {
     let dir = tempfile::tempdir().unwrap();
@@ -67,30 +84,47 @@ fn bad_arguments_and_values_are_refused_before_any_child_starts() {
         (
             "a stale limit of 40 s",
             vec![
-                manifest_with_control_config(
-                    d,
-                    "stale.toml",
-                    "stale_joint_state_ms = 20.0",
-                    "stale_joint_state_ms = 40000.0",
-                )
-                .display()
-                .to_string(),
+                manifest_with_profile(d, "stale.toml", "[stale]\njoint_state_ms = 40000.0\n")
+                    .display()
+                    .to_string(),
             ],
-            "stale_joint_state_ms",
+            "stale.joint_state_ms",
         ),
         (
             "a stand pose in degrees",
             vec![
-                manifest_with_control_config(
+                manifest_with_profile(
                     d,
                     "degrees.toml",
-                    "stand_pose_rad = [0.0, 0.8, 1.6, 0.0, 0.8, 1.6]",
-                    "stand_pose_rad = [0.0, 45.0, 92.0, 0.0, 45.0, 92.0]",
+                    "[robot]\nstand_pose_rad = [0.0, 45.0, 92.0, 0.0, 45.0, 92.0]\n",
                 )
                 .display()
                 .to_string(),
             ],
             "looks like degrees",
+        ),
+        (
+            "a robot fact in control's config too",
+            vec![
+                manifest_with_control_config(
+                    d,
+                    "twice.toml",
+                    "damping_kd = 2.0",
+                    "damping_kd = 2.0\nkp = 30.0",
+                )
+                .display()
+                .to_string(),
+            ],
+            "`kp` is a robot fact",
+        ),
+        (
+            "a policy the robot refuses",
+            vec![
+                manifest_with_profile(d, "gains.toml", "[gains]\nkd = 3.5\n")
+                    .display()
+                    .to_string(),
+            ],
+            "kd: policy [1.5",
         ),
     ];
     for (what, args, says) in cases {

@@ -271,15 +271,26 @@ fn same_policy_other_id(dir: &Path) -> PathBuf {
     path
 }
 
-/// actions = sqrt(q − q0) on the joint positions, with `extra` observation terms.
+/// actions = sqrt(q − q0) on the joint positions, with `extra` observation terms. Its contract
+/// is the robot's but for the pose and the action scale, which it allows.
 fn sqrt_policy(dir: &Path, name: &str, q0: f32, extra_terms: &str) -> PathBuf {
     let text = format!(
         r#"
+[[allowed_difference]]
+key = "default_joint_pos_rad"
+reason = "a test policy"
+[[allowed_difference]]
+key = "action_scale"
+reason = "a test policy"
 [policy]
 name = "{name}"
 rate_hz = 50.0
 [robot]
+joints = ["l_hip_abad", "l_hip_pitch", "l_knee", "r_hip_abad", "r_hip_pitch", "r_knee"]
 default_joint_pos_rad = [{q0}, {q0}, {q0}, {q0}, {q0}, {q0}]
+kp_nm_rad = 30.0
+kd_nm_s_rad = 1.5
+trained_action_delay_ms = [0.0, 20.0]
 [observation]
 [[observation.terms]]
 kind = "joint_pos"
@@ -428,6 +439,80 @@ fn read_column(csv: &Path, column: &str) -> Vec<f64> {
     lines
         .map(|l| l.split(',').nth(i).unwrap().parse().unwrap())
         .collect()
+}
+
+#[test]
+fn a_policy_the_robot_profile_refuses_never_drives_whoever_checks_it() {
+    let _one = common::one_set_at_a_time();
+    let set = Set::start("contract");
+    let dir = set.dir().to_path_buf();
+    // The shipped policy with other gains: another id, and a contract the robot refuses.
+    let text = std::fs::read_to_string(same_policy_other_id(&dir)).unwrap();
+    let retuned = dir.join("retuned.toml");
+    std::fs::write(
+        &retuned,
+        text.replace("kp_nm_rad = 30.0", "kp_nm_rad = 42.0"),
+    )
+    .unwrap();
+    let before = set.wait_policy();
+    let old_pid = set.pid("inference");
+    // 1. The tool checks it against the driving process's profile and starts nothing.
+    let out = set.swap(&retuned);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    println!("{}", stderr.trim());
+    assert!(!out.status.success(), "accepted: {stderr}");
+    assert!(
+        stderr.contains("swap refused")
+            && stderr.contains("agile_pf_sim")
+            && stderr.contains("kp: policy [42")
+            && stderr.contains("robot [30"),
+        "{stderr}"
+    );
+    assert!(
+        !stderr.contains("candidate"),
+        "a candidate was started: {stderr}"
+    );
+    // 2. Told a profile that fits the candidate, the tool and the candidate accept it, and
+    //    control, which checks the contract against its own profile, refuses the switch.
+    let loose = dir.join("loose.toml");
+    std::fs::write(
+        &loose,
+        format!(
+            "base = \"{}\"\n[robot]\nname = \"loose\"\n[gains]\nkp = 42.0\n",
+            repo().join("tools/apf/robots/agile_pf_sim.toml").display()
+        ),
+    )
+    .unwrap();
+    let out = Command::new(APF)
+        .arg("swap-policy")
+        .arg(&retuned)
+        .args(["--bus", &set.bus])
+        .arg("--run-dir")
+        .arg(&set.run_dir)
+        .arg("--profile")
+        .arg(&loose)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    println!("{}", stderr.trim());
+    assert!(!out.status.success(), "accepted: {stderr}");
+    assert!(
+        stderr.contains("swap refused") && stderr.contains("control refused"),
+        "{stderr}"
+    );
+    let s = set.wait_for("a status after the refusal", |s| s.ticks > before.ticks);
+    assert_driving(&s, &set);
+    assert_eq!(s.active_policy_id, before.active_policy_id);
+    assert_eq!(s.policy_swaps, before.policy_swaps);
+    assert!(s.rejected_commands > before.rejected_commands, "{s:?}");
+    assert_eq!(set.pid("inference"), old_pid);
+    let logs = set.logs();
+    assert!(
+        logs.contains("is not followed") && logs.contains("kp: policy [42"),
+        "control's log names the refusal:\n{logs}"
+    );
+    let r = set.finish();
+    assert_eq!(r["counters"]["policy_swaps"], 0, "{}", r["counters"]);
 }
 
 #[test]
