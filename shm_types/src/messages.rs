@@ -390,9 +390,20 @@ pub struct PolicyAction {
     pub inference_start_ns: u64,
     /// Inference end.
     pub inference_end_ns: u64,
+    /// `header.seq` of the IMU sample the observation was built from (`apf replay` finds it
+    /// in a recording by this).
+    pub imu_seq: u64,
+    /// `header.seq` of the joint state the observation was built from.
+    pub joint_seq: u64,
+    /// The velocity command the observation used (the joystick's, or zero when it was absent
+    /// or stale): forward m/s, sideways m/s, yaw rate rad/s.
+    pub command: [f32; 3],
+    /// Policy steps since the episode began: 0 when this step started one (history
+    /// initialised, gait phase 0, last action 0).
+    pub episode_step: u32,
 }
 message!(PolicyAction, "policy_action");
-assert_size!(PolicyAction, 32 + 48 + 8 + 24);
+assert_size!(PolicyAction, 32 + 48 + 8 + 24 + 16 + 16);
 
 impl PolicyAction {
     /// True when control may apply it.

@@ -311,6 +311,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
     let mut counts = LoopCounts::default();
     let policy_id = policy.id();
     let mut role = ShadowRole::new(opts.shadow, policy_id);
+    // Steps since the episode began (0: the next step starts one).
+    let mut episode_step: u32 = 0;
 
     while !stop.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
         let tick = lp.wait_next();
@@ -345,6 +347,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
                 // The next action after the inputs come back starts a new episode.
                 was_fresh = false;
                 policy.reset();
+                episode_step = 0;
                 shared
                     .state
                     .store(heartbeat_state::STALE_INPUTS, Ordering::Relaxed);
@@ -364,6 +367,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             && s.state() != SafetyState::Policy
         {
             policy.reset();
+            episode_step = 0;
         }
         let command = joystick_command(joy.as_ref(), now, opts.command_timeout_ns);
         let mut frame = SensorFrame {
@@ -389,8 +393,13 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             obs_built_ns: t.obs_built_ns,
             inference_start_ns: t.inference_start_ns,
             inference_end_ns: t.inference_end_ns,
+            imu_seq: i.header.seq,
+            joint_seq: j.header.seq,
+            command,
+            episode_step,
             ..Default::default()
         };
+        episode_step = episode_step.saturating_add(1);
         match action_pub.publish(action, sample_time) {
             Ok(_) => counts.published += 1,
             Err(_) => counts.publish_errors += 1,

@@ -192,6 +192,10 @@ pub fn schema(topic_index: usize) -> (&'static str, Value) {
                 "obs_built_ns": int("observation built, ns"),
                 "inference_start_ns": int("inference start, ns"),
                 "inference_end_ns": int("inference end, ns"),
+                "imu_seq": int("header.seq of the IMU sample the observation was built from"),
+                "joint_seq": int("header.seq of the joint state the observation was built from"),
+                "command": floats(3, "velocity command the observation used: vx m/s, vy m/s, yaw rate rad/s"),
+                "episode_step": int("policy steps since the episode began (0: this step started one)"),
             }),
         ),
         5 => (
@@ -517,6 +521,10 @@ struct PolicyActionJson {
     obs_built_ns: u64,
     inference_start_ns: u64,
     inference_end_ns: u64,
+    imu_seq: u64,
+    joint_seq: u64,
+    command: [f32; 3],
+    episode_step: u32,
 }
 
 impl From<&PolicyAction> for PolicyActionJson {
@@ -531,6 +539,10 @@ impl From<&PolicyAction> for PolicyActionJson {
             obs_built_ns: m.obs_built_ns,
             inference_start_ns: m.inference_start_ns,
             inference_end_ns: m.inference_end_ns,
+            imu_seq: m.imu_seq,
+            joint_seq: m.joint_seq,
+            command: m.command,
+            episode_step: m.episode_step,
         }
     }
 }

@@ -6,7 +6,10 @@
 //! - `apf log check FILE` / `apf log export FILE ...`: verify and export MCAP recordings.
 //! - `apf doctor [--manifest M]`: what this machine grants for real-time work; with a manifest,
 //!   whether the set's files, configs, policies and devices are in place.
-//! - `apf swap-policy CONFIG [--bus B] [--run-dir D]`: hot-swap the policy of a running set.
+//! - `apf swap-policy CONFIG [--bus B] [--run-dir D] [--replay RUN.mcap]`: hot-swap the policy
+//!   of a running set.
+//! - `apf replay RUN.mcap... [--policy CONFIG]`: a policy run offline on a recording's
+//!   observations (the recorded one reproduces its actions; a candidate is compared).
 //! - `apf monitor [--bus B] [--once --json]`: watch a running set live (terminal UI).
 //! - `apf status [--bus B]` / `apf down [--bus B]`: look at / orderly stop a running set.
 //! - `apf enable [--bus B]`: the operator's enable (passive → stand-up → policy).
@@ -25,6 +28,7 @@ mod monitor;
 mod operator;
 mod pidfile;
 mod plot;
+mod replay;
 mod report;
 mod services;
 mod status;
@@ -117,6 +121,10 @@ enum Cmd {
     },
     /// Replace the driving policy without a restart: start CONFIG in shadow, judge it, switch.
     SwapPolicy(swap::SwapArgs),
+    /// Run a policy offline on the observations of a recorded run: the recorded policy must
+    /// reproduce every recorded action; a candidate is compared with them (exit 3: not
+    /// reproduced, or the candidate fails its limits).
+    Replay(replay::ReplayArgs),
     /// Write systemd units (one per process, plus apf.target) for a deploy manifest.
     Systemd(systemd::SystemdArgs),
     /// Pack the robot's install bundle: binary, manifest, configs, models, ONNX Runtime,
@@ -200,6 +208,7 @@ fn main() -> std::process::ExitCode {
             timeout,
         ),
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
+        Cmd::Replay(args) => replay::run(&args),
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
         Cmd::Bundle(args) => bundle::run(args).map(|_| true),
         Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),
@@ -331,7 +340,13 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
     let stop = rt::node::stop_flag()?;
 
     // Registry entry, run.json and the manifest copy: how monitor/status/down find this set.
-    status::register(&run_dir, &bus_root, &manifest_text, &origin.name)?;
+    // The source as an absolute path: a watcher resolves `{manifest_dir}` against its folder.
+    let source = args
+        .manifest
+        .as_deref()
+        .and_then(|p| p.canonicalize().ok())
+        .map_or_else(|| origin.name.clone(), |p| p.display().to_string());
+    status::register(&run_dir, &bus_root, &manifest_text, &source)?;
     // Unregistered on every way out, a panic's unwinding included.
     struct Registered<'a>(&'a str);
     impl Drop for Registered<'_> {
@@ -387,6 +402,11 @@ fn run_set(
     // Checked in Manifest::parse: finite, positive, bounded.
     let ready_timeout = Duration::from_secs_f64(m.run.ready_timeout_s.unwrap_or(20.0));
     let stop_timeout = Duration::from_secs_f64(m.run.stop_timeout_s.unwrap_or(3.0));
+    // The policy the set starts with: its trained delay range is compared with the measured.
+    let policy = m
+        .policy_config(run_dir, &origin)
+        .and_then(|p| inference::PolicyConfig::load(&p).ok())
+        .map(|l| l.config);
     let mut sup = supervisor::Supervisor::new(run_dir, origin, bus_root, &m.processes)?
         .with_stop_timeout(stop_timeout);
     if let Err(e) = sup.start_all(ready_timeout) {
@@ -444,6 +464,12 @@ fn run_set(
     let mut rep = collector.report(duration_s, &m.budgets, processes)?;
     rep.contention = contention.and_then(|c| c.finish_with(adopted_ticks).ok());
     rep.run_dir = Some(run_dir.display().to_string());
+    rep.profile = m.profile.as_ref().map(|p| p.name.clone());
+    if let Some(policy) = &policy {
+        let c = policy.contract();
+        rep.trained_delay =
+            report::TrainedDelay::judge(&rep, &policy.policy.name, c.action_delay_ms);
+    }
     if let Some(path) = &sim_summary {
         match report::SimOutcome::load(path) {
             Ok(s) => rep.sim = Some(s),

@@ -161,6 +161,45 @@ impl Manifest {
         Ok((m, origin))
     }
 
+    /// The policy config of the set's `apf:inference` process (its `--config`), substituted.
+    pub fn policy_config(&self, run_dir: &Path, origin: &Origin) -> Option<PathBuf> {
+        let p = self
+            .processes
+            .iter()
+            .find(|p| p.command == "apf:inference")?;
+        let i = p.args.iter().position(|a| a == "--config")?;
+        Some(PathBuf::from(substitute(
+            p.args.get(i + 1)?,
+            run_dir,
+            origin,
+        )))
+    }
+
+    /// Loads the copy of a manifest `apf up` keeps in its run folder (`run_dir/manifest.toml`),
+    /// resolving `{manifest_dir}` (and so its robot profile) against the folder of the manifest
+    /// it was copied from, `origin_name` as `run.json` records it.
+    pub fn load_copy(copy: &Path, origin_name: &str) -> anyhow::Result<(Manifest, Origin)> {
+        let text = std::fs::read_to_string(copy)
+            .with_context(|| format!("cannot read manifest {}", copy.display()))?;
+        let source = Path::new(origin_name);
+        let dir = if source.is_file() {
+            source
+                .parent()
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| PathBuf::from("."))
+        } else {
+            // The built-in manifest.
+            repo_dir().join("tools/apf/manifests")
+        };
+        let origin = Origin {
+            name: origin_name.to_string(),
+            dir,
+        };
+        let mut m = Manifest::parse(&text, &origin.name)?;
+        m.take_profile(&origin)?;
+        Ok((m, origin))
+    }
+
     /// Finds the robot profile the processes name (`--profile PATH` or `--profile=PATH` of the
     /// built-in services; every process that names one must name the same file), loads it,
     /// and puts its budgets before the manifest's own: a manifest `[[budget]]` on a stage the

@@ -155,10 +155,11 @@ impl Watcher {
     fn attach(bus_root: &str) -> anyhow::Result<Watcher> {
         let info = status::find_run(bus_root)?;
         // The manifest's budgets, with its robot profile's at their head.
-        let (budgets, budget_note) = match Manifest::load(Some(&info.manifest)) {
-            Ok((m, _)) => (m.budgets, None),
-            Err(e) => (Vec::new(), Some(format!("{e:#}"))),
-        };
+        let (budgets, budget_note) =
+            match Manifest::load_copy(&info.manifest, &info.manifest_origin) {
+                Ok((m, _)) => (m.budgets, None),
+                Err(e) => (Vec::new(), Some(format!("{e:#}"))),
+            };
         let bus = shm_types::Bus::new(bus_root, &format!("apf-monitor-{}", std::process::id()))?;
         let watch =
             anyhow::Context::with_context(shm_types::PeerWatch::start(&info.run_dir), || {

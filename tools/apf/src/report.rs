@@ -116,6 +116,68 @@ pub struct Report {
     /// them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub run_dir: Option<String>,
+    /// The robot profile the set ran with (its name).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub profile: Option<String>,
+    /// The measured action delay against the range the set's policy was trained with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trained_delay: Option<TrainedDelay>,
+}
+
+/// The measured action delay against the trained one (`robot.trained_action_delay_ms` of the
+/// manifest's policy config): a policy that sees delays it was never trained with behaves in
+/// ways nobody tested.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainedDelay {
+    /// The policy's name.
+    pub policy: String,
+    /// The trained range, ms (`None`: the config does not state it).
+    pub trained_ms: Option<[f64; 2]>,
+    /// Measured `action_delay` p99, ms.
+    pub p99_ms: f64,
+    /// Measured `action_delay` maximum, ms.
+    pub max_ms: f64,
+    /// p99 and max inside the trained range.
+    pub inside: bool,
+}
+
+impl TrainedDelay {
+    /// Compares the report's `action_delay` stage with `trained_ms`; `None` without samples.
+    pub fn judge(r: &Report, policy: &str, trained_ms: Option<[f64; 2]>) -> Option<TrainedDelay> {
+        let s = r.stages.get("action_delay").filter(|s| s.count > 0)?;
+        let (p99_ms, max_ms) = (s.p99_ns as f64 / 1e6, s.max_ns as f64 / 1e6);
+        let inside = trained_ms.is_some_and(|[lo, hi]| {
+            // The histogram's p99 is at its resolution (0.1 %): a p99 at the low end of the
+            // range counts as inside.
+            p99_ms >= lo * 0.999 && max_ms <= hi
+        });
+        Some(TrainedDelay {
+            policy: policy.to_string(),
+            trained_ms,
+            p99_ms,
+            max_ms,
+            inside,
+        })
+    }
+
+    /// One line for the table.
+    pub fn line(&self) -> String {
+        match self.trained_ms {
+            Some([lo, hi]) => format!(
+                "action delay p99 {:.2} ms, max {:.2} ms: {} the range policy '{}' was trained \
+                 with, [{lo}, {hi}] ms",
+                self.p99_ms,
+                self.max_ms,
+                if self.inside { "inside" } else { "OUTSIDE" },
+                self.policy
+            ),
+            None => format!(
+                "action delay p99 {:.2} ms, max {:.2} ms: policy '{}' states no trained delay \
+                 range",
+                self.p99_ms, self.max_ms, self.policy
+            ),
+        }
+    }
 }
 
 /// The floating-base simulator's view of the run (from its summary file).
@@ -290,6 +352,8 @@ impl Collector {
         Ok(Report {
             duration_s,
             stages,
+            profile: None,
+            trained_delay: None,
             budgets_ok: verdicts.iter().all(|v| v.ok),
             budgets: verdicts,
             counters: Counters {
@@ -374,6 +438,10 @@ pub fn table(r: &Report) -> String {
                 "FAIL"
             }
         ));
+    }
+    if let Some(t) = &r.trained_delay {
+        out.push_str(&t.line());
+        out.push('\n');
     }
     let c = &r.counters;
     out.push_str(&format!(
@@ -515,6 +583,30 @@ mod tests {
             assert!(v["counters"].get(k).is_some(), "{k}");
         }
         assert_eq!(v["states"][0]["state"], "passive");
+        // The delay against the trained range: inside, outside, unstated.
+        r.stages.insert(
+            "action_delay".into(),
+            StageStats {
+                count: 10,
+                p50_ns: 1_000_000,
+                p99_ns: 1_300_000,
+                p999_ns: 1_400_000,
+                max_ns: 1_500_000,
+            },
+        );
+        let t = TrainedDelay::judge(&r, "p", Some([0.0, 20.0])).unwrap();
+        assert!(t.inside && t.line().contains("inside"), "{}", t.line());
+        let t = TrainedDelay::judge(&r, "p", Some([0.0, 1.0])).unwrap();
+        assert!(!t.inside && t.line().contains("OUTSIDE"), "{}", t.line());
+        let t = TrainedDelay::judge(&r, "p", Some([5.0, 20.0])).unwrap();
+        assert!(
+            !t.inside,
+            "a delay shorter than any trained one is outside too"
+        );
+        let t = TrainedDelay::judge(&r, "p", None).unwrap();
+        assert!(!t.inside && t.line().contains("states no"), "{}", t.line());
+        r.trained_delay = Some(t);
+        assert!(table(&r).contains("states no trained delay range"));
         assert!(table(&r).contains("inference"));
         assert!(table(&r).contains("contention unknown"));
         // A contended run says so beside its figures.

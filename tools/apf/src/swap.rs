@@ -72,6 +72,12 @@ pub struct SwapArgs {
     /// to it (default: confined to the old process's CPUs).
     #[arg(long)]
     pub cpu: Option<usize>,
+    /// Before anything starts, replay the candidate on this recording of the set (`apf
+    /// replay`, e.g. `<run_dir>/log/*.mcap`; repeat for several files) and refuse the swap
+    /// unless it passes the replay limits (no invalid action, targets and PD torques within
+    /// the robot profile's limits; `apf replay --help`).
+    #[arg(long)]
+    pub replay: Vec<PathBuf>,
     /// Extra arguments for the candidate inference process (e.g. `--backend tract`).
     #[arg(long = "inference-arg", allow_hyphen_values = true)]
     pub inference_args: Vec<String>,
@@ -131,6 +137,24 @@ fn find_run_dir(bus: &str, given: Option<&Path>) -> anyhow::Result<PathBuf> {
         .as_str()
         .with_context(|| format!("run registry entry {}: no `run_dir`", entry.display()))?;
     Ok(PathBuf::from(dir))
+}
+
+/// The engine the candidate will run (`--inference-arg --backend X`; the service's default,
+/// ort, otherwise), so a replay runs the same.
+fn candidate_backend(inference_args: &[String]) -> anyhow::Result<inference::backend::BackendKind> {
+    let value = inference_args.iter().enumerate().find_map(|(i, a)| {
+        if a == "--backend" {
+            inference_args.get(i + 1).cloned()
+        } else {
+            a.strip_prefix("--backend=").map(str::to_string)
+        }
+    });
+    match value {
+        Some(v) => v
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--inference-arg --backend {v}: {e}")),
+        None => Ok(inference::backend::BackendKind::Ort),
+    }
 }
 
 /// The `--profile` a running process was started with (from `/proc/<pid>/cmdline`).
@@ -312,6 +336,25 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         )));
     }
 
+    // The candidate on the recorded run, before it starts.
+    if !args.replay.is_empty() {
+        let r = crate::replay::replay(&crate::replay::ReplayArgs {
+            files: args.replay.clone(),
+            policy: Some(args.config.clone()),
+            backend: candidate_backend(&args.inference_args)?,
+            recorded: Some(old_id),
+            profile: profile_path.clone(),
+            tolerance_rad: 1e-5,
+            json: None,
+            max_outside_limits: 0.01,
+            max_saturated: 0.10,
+        })
+        .map_err(|e| refuse(format!("the replay failed: {e:#}")))?;
+        crate::replay::print(&r);
+        if !r.passed {
+            return Err(refuse(format!("the replay: {}", r.verdict)));
+        }
+    }
     // The candidate.
     let adopted = run_dir.join("adopted");
     std::fs::create_dir_all(&adopted)

@@ -547,6 +547,40 @@ fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
         assert_eq!(set.pid("inference"), old_pid);
         assert!(common::alive(old_pid));
     }
+    // With --replay, the NaN policy is refused on the set's own recording before anything
+    // starts.
+    let recording: Vec<PathBuf> = std::fs::read_dir(set.run_dir.join("log"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    assert!(!recording.is_empty(), "the set records");
+    set.wait_policy();
+    let out = Command::new(APF)
+        .arg("swap-policy")
+        .arg(&nan)
+        .args(["--bus", &set.bus])
+        .arg("--run-dir")
+        .arg(&set.run_dir)
+        .args(
+            recording
+                .iter()
+                .flat_map(|r| [PathBuf::from("--replay"), r.clone()]),
+        )
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    println!("{stdout}{stderr}");
+    assert!(!out.status.success(), "accepted: {stderr}");
+    assert!(
+        stderr.contains("swap refused: the replay") && stderr.contains("invalid actions"),
+        "{stderr}"
+    );
+    assert!(
+        !stderr.contains("candidate inference-"),
+        "a candidate was started: {stderr}"
+    );
     // No candidate left behind.
     assert!(
         std::fs::read_dir(set.run_dir.join("adopted"))

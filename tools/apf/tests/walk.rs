@@ -124,6 +124,27 @@ fn walk(tag: &str, sim_args: &[&str]) -> Option<Value> {
     }
     let trace = run_dir.join("sim/trace.csv");
     assert!(trace.exists(), "no base trace at {}", trace.display());
+    if tag == "nominal" {
+        // The vendor's policy, run offline on the walk's recording, acts as it did.
+        let logs: Vec<PathBuf> = std::fs::read_dir(run_dir.join("log"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect();
+        let out = Command::new(APF)
+            .arg("replay")
+            .args(&logs)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        eprintln!("walk {tag}: {}", stdout.trim());
+        assert!(
+            out.status.success() && stdout.contains("REPRODUCED"),
+            "the walk's replay: {}\n{stdout}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     eprintln!(
         "walk {tag}: sim {}\n  budgets {}\n  states {}",
         r["sim"], r["budgets"], r["states"]
