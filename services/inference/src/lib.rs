@@ -38,6 +38,10 @@ pub mod service;
 
 // The face other crates use (the tools, the MuJoCo walk test): the process entry, the
 // config it loads, and the engines.
-pub use backend::{Backend, Kernel, TractBackend, find_onnxruntime, onnxruntime_libraries_in};
+pub use backend::{
+    Backend, BackendKind, Kernel, TractBackend, find_onnxruntime, onnxruntime_libraries_in,
+};
 pub use cli::main_from_args;
-pub use config::PolicyConfig;
+pub use config::{PolicyConfig, expand_scale};
+pub use observation::SensorFrame;
+pub use policy::Policy;

@@ -8,6 +8,8 @@
 //!   whether the set's files, configs, policies and devices are in place.
 //! - `apf swap-policy CONFIG [--bus B] [--run-dir D] [--replay RUN.mcap]`: hot-swap the policy
 //!   of a running set.
+//! - `apf policy import PARAMS.yaml [--config C] [--profile P]`: a policy contract from its
+//!   training config.
 //! - `apf replay RUN.mcap... [--policy CONFIG]`: a policy run offline on a recording's
 //!   observations (the recorded one reproduces its actions; a candidate is compared).
 //! - `apf monitor [--bus B] [--once --json]`: watch a running set live (terminal UI).
@@ -28,6 +30,7 @@ mod monitor;
 mod operator;
 mod pidfile;
 mod plot;
+mod policy_import;
 mod replay;
 mod report;
 mod services;
@@ -121,6 +124,10 @@ enum Cmd {
     },
     /// Replace the driving policy without a restart: start CONFIG in shadow, judge it, switch.
     SwapPolicy(swap::SwapArgs),
+    /// Policy configs: `import` a contract from a training config (legged_gym / IsaacLab
+    /// `params.yaml`; exit 3 when it differs from `--config` or `--profile`).
+    #[command(subcommand)]
+    Policy(policy_import::PolicyCommand),
     /// Run a policy offline on the observations of a recorded run: the recorded policy must
     /// reproduce every recorded action; a candidate is compared with them (exit 3: not
     /// reproduced, or the candidate fails its limits).
@@ -209,6 +216,7 @@ fn main() -> std::process::ExitCode {
         ),
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Replay(args) => replay::run(&args),
+        Cmd::Policy(cmd) => policy_import::run(&cmd),
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
         Cmd::Bundle(args) => bundle::run(args).map(|_| true),
         Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),

@@ -25,9 +25,7 @@
 //! in the middle of an episode.
 
 use anyhow::{Context, bail};
-use inference::backend::BackendKind;
-use inference::observation::SensorFrame;
-use inference::policy::Policy;
+use inference::{BackendKind, Policy, SensorFrame};
 use serde::{Deserialize, Serialize};
 use shm_types::JOINT_COUNT;
 use std::collections::HashMap;

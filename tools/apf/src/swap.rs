@@ -141,7 +141,7 @@ fn find_run_dir(bus: &str, given: Option<&Path>) -> anyhow::Result<PathBuf> {
 
 /// The engine the candidate will run (`--inference-arg --backend X`; the service's default,
 /// ort, otherwise), so a replay runs the same.
-fn candidate_backend(inference_args: &[String]) -> anyhow::Result<inference::backend::BackendKind> {
+fn candidate_backend(inference_args: &[String]) -> anyhow::Result<inference::BackendKind> {
     let value = inference_args.iter().enumerate().find_map(|(i, a)| {
         if a == "--backend" {
             inference_args.get(i + 1).cloned()
@@ -153,7 +153,7 @@ fn candidate_backend(inference_args: &[String]) -> anyhow::Result<inference::bac
         Some(v) => v
             .parse()
             .map_err(|e| anyhow::anyhow!("--inference-arg --backend {v}: {e}")),
-        None => Ok(inference::backend::BackendKind::Ort),
+        None => Ok(inference::BackendKind::Ort),
     }
 }
 
