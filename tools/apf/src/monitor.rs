@@ -115,6 +115,8 @@ pub struct Snapshot {
     /// How contended the machine is, over the last process sample's interval (~0.5 s):
     /// steal and CPU time used outside the set's processes.
     pub contention: Option<rt::host::Contention>,
+    /// The measured action delay against the range the set's policy was trained with.
+    pub trained_delay: Option<crate::report::TrainedDelay>,
 }
 
 /// Subscriptions and the latest of everything.
@@ -124,6 +126,8 @@ struct Watcher {
     info: RunInfo,
     budgets: Vec<Budget>,
     budget_note: Option<String>,
+    /// The set's policy (its name) and the action delays it was trained with.
+    trained: Option<(String, Option<[f64; 2]>)>,
     latency: Subscriber<LatencySnapshot>,
     status: Subscriber<ControlStatus>,
     imu: Subscriber<ImuSample>,
@@ -155,10 +159,19 @@ impl Watcher {
     fn attach(bus_root: &str) -> anyhow::Result<Watcher> {
         let info = status::find_run(bus_root)?;
         // The manifest's budgets, with its robot profile's at their head.
-        let (budgets, budget_note) =
+        let (budgets, budget_note, trained) =
             match Manifest::load_copy(&info.manifest, &info.manifest_origin) {
-                Ok((m, _)) => (m.budgets, None),
-                Err(e) => (Vec::new(), Some(format!("{e:#}"))),
+                Ok((m, origin)) => {
+                    let trained = m
+                        .policy_config(&info.run_dir, &origin)
+                        .and_then(|p| inference::PolicyConfig::load(&p).ok())
+                        .map(|l| {
+                            let c = l.config.contract();
+                            (l.config.policy.name.clone(), c.action_delay_ms)
+                        });
+                    (m.budgets, None, trained)
+                }
+                Err(e) => (Vec::new(), Some(format!("{e:#}")), None),
             };
         let bus = shm_types::Bus::new(bus_root, &format!("apf-monitor-{}", std::process::id()))?;
         let watch =
@@ -180,6 +193,7 @@ impl Watcher {
             info,
             budgets,
             budget_note,
+            trained,
             snapshots: BTreeMap::new(),
             last_status: None,
             imu_errors: (0, 0),
@@ -319,6 +333,10 @@ impl Watcher {
             }),
             processes: self.rows.clone(),
             contention: self.contention,
+            trained_delay: self.trained.as_ref().and_then(|(policy, range)| {
+                let s = self.snapshots.get("action_delay")?;
+                crate::report::TrainedDelay::of(s.count, s.p99_ns, s.max_ns, policy, *range)
+            }),
         }
     }
 }
@@ -379,7 +397,7 @@ fn state_color(state: &str) -> Color {
 
 fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
     let n_stages = s.stages.len().max(1) as u16;
-    let n_budgets = s.budgets.len().max(1) as u16;
+    let n_budgets = s.budgets.len().max(1) as u16 + u16::from(s.trained_delay.is_some());
     let n_procs = s.processes.len().max(1) as u16;
     let [head, stages, budgets, counters, procs, foot] = Layout::vertical([
         Constraint::Length(1),
@@ -542,6 +560,11 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
             })
             .collect()
     };
+    let mut budget_lines = budget_lines;
+    if let Some(t) = &s.trained_delay {
+        let color = if t.inside { Color::Green } else { Color::Red };
+        budget_lines.push(Line::styled(t.line(), Style::default().fg(color)));
+    }
     f.render_widget(
         Paragraph::new(budget_lines)
             .block(Block::default().borders(Borders::ALL).title(" budgets ")),

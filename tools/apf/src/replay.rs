@@ -59,6 +59,10 @@ pub struct ReplayArgs {
     /// Write the result as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Write the result as a page here: the verdict, the per-joint table and each joint's
+    /// recorded and replayed targets over the run (inline SVG, no scripts).
+    #[arg(long)]
+    pub html: Option<PathBuf>,
     /// Candidate limits (see `Limits`): the share of targets outside the joint limits, and
     /// of PD torques beyond the torque limits, that a candidate may have.
     #[arg(long, default_value_t = 0.01)]
@@ -291,6 +295,12 @@ pub struct ReplayReport {
     pub passed: bool,
     /// One line saying so.
     pub verdict: String,
+    /// Per replayed tick: (s after the first, recorded targets, replayed targets), for the page.
+    #[serde(skip)]
+    pub series: Vec<(f64, [f32; JOINT_COUNT], [f32; JOINT_COUNT])>,
+    /// The joint names, in order.
+    #[serde(skip)]
+    pub joint_names: Vec<String>,
 }
 
 /// The run folder of a recording: `<run_dir>/log/x.mcap`.
@@ -393,6 +403,8 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
         contract_refusal: None,
         passed: false,
         verdict: String::new(),
+        series: Vec::new(),
+        joint_names: names.clone(),
     };
     let mut sq = [0.0f64; JOINT_COUNT];
     let mut max = [(0.0f64, 0.0f64); JOINT_COUNT];
@@ -429,6 +441,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
         let out = policy.step(&frame);
         report.replayed += 1;
         let t_s = a.header.publish_time_ns.saturating_sub(t0) as f64 / 1e9;
+        report.series.push((t_s, a.q_target_rad, out.q_target_rad));
         if reproduce {
             let (k, d) = (0..JOINT_COUNT)
                 .map(|k| {
@@ -617,12 +630,140 @@ pub fn print(r: &ReplayReport) {
     println!("{}", r.verdict);
 }
 
-/// `apf replay`: the report printed (and written with `--json`); `false` when it did not pass.
+/// Each joint's recorded and replayed targets over the run, one panel per joint (SVG).
+fn plot(r: &ReplayReport) -> anyhow::Result<String> {
+    use plotters::prelude::*;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (1100, 900)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let t_max = r.series.last().map_or(1.0, |s| s.0).max(1e-3);
+        for (k, panel) in root.split_evenly((3, 2)).iter().enumerate() {
+            let finite = |v: f32| v.is_finite().then_some(f64::from(v));
+            let values = r
+                .series
+                .iter()
+                .flat_map(|(_, a, b)| [finite(a[k]), finite(b[k])])
+                .flatten();
+            let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+                (lo.min(v), hi.max(v))
+            });
+            let (lo, hi) = if lo.is_finite() {
+                (lo, hi)
+            } else {
+                (-1.0, 1.0)
+            };
+            let pad = 0.1 * (hi - lo).max(0.01);
+            let name = r.joint_names.get(k).map_or("", String::as_str);
+            let mut chart = ChartBuilder::on(panel)
+                .caption(format!("{name} target, rad"), ("sans-serif", 16))
+                .margin(10)
+                .x_label_area_size(30)
+                .y_label_area_size(56)
+                .build_cartesian_2d(0.0..t_max, (lo - pad)..(hi + pad))?;
+            chart.configure_mesh().x_desc("s").draw()?;
+            // Side 0: recorded, 1: replayed.
+            let line = |side: usize| {
+                r.series
+                    .iter()
+                    .filter_map(|s| {
+                        let v = if side == 0 { s.1[k] } else { s.2[k] };
+                        finite(v).map(|v| (s.0, v))
+                    })
+                    .collect::<Vec<_>>()
+            };
+            chart
+                .draw_series(LineSeries::new(line(0), BLUE.stroke_width(2)))?
+                .label("recorded")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+            chart
+                .draw_series(LineSeries::new(line(1), RED.stroke_width(1)))?
+                .label(if r.mode == "reproduce" {
+                    "replayed"
+                } else {
+                    "candidate"
+                })
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()?;
+        }
+        root.present()?;
+    }
+    Ok(svg)
+}
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// The page: verdict, the figures, the plot.
+pub fn html(r: &ReplayReport) -> anyhow::Result<String> {
+    let mut page = String::from(
+        "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>apf replay</title>\n\
+         <style>body{font-family:sans-serif;margin:2em}td,th{padding:2px 10px;text-align:right}\
+         th:first-child,td:first-child{text-align:left}</style></head><body>\n",
+    );
+    page.push_str(&format!(
+        "<h1>apf replay: {}</h1>\n<p><b>{}</b></p>\n<p>{} recorded actions of policy \
+         {:#010x}; run with '{}' ({:#010x}, {}), {} replayed in {} episode(s), {} skipped. \
+         Recordings: {}.</p>\n",
+        escape(&r.mode),
+        escape(&r.verdict),
+        r.recorded_actions,
+        r.recorded_policy_id,
+        escape(&r.policy),
+        r.policy_id,
+        escape(&r.backend),
+        r.replayed,
+        r.episodes,
+        r.skipped,
+        escape(&r.files.join(", "))
+    ));
+    if !r.joints.is_empty() {
+        page.push_str(
+            "<table><tr><th>joint</th><th>RMS rad</th><th>max rad</th><th>at s</th>\
+             <th>outside limits</th><th>saturated</th></tr>\n",
+        );
+        for j in &r.joints {
+            page.push_str(&format!(
+                "<tr><td>{}</td><td>{:.4}</td><td>{:.4}</td><td>{:.2}</td><td>{}</td><td>{}</td></tr>\n",
+                escape(&j.joint),
+                j.rms_rad,
+                j.max_rad,
+                j.max_at_s,
+                j.outside_limits,
+                j.saturated
+            ));
+        }
+        page.push_str("</table>\n");
+    }
+    if r.mode == "reproduce" {
+        page.push_str(&format!(
+            "<p>Largest difference {:.3e} rad; {} action(s) not reproduced.</p>\n",
+            r.max_difference_rad, r.mismatch_count
+        ));
+    }
+    page.push_str(&plot(r)?);
+    page.push_str("\n</body></html>\n");
+    Ok(page)
+}
+
+/// `apf replay`: the report printed (and written with `--json`, `--html`); `false` when it
+/// did not pass.
 pub fn run(args: &ReplayArgs) -> anyhow::Result<bool> {
     let r = replay(args)?;
     print(&r);
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&r)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(path) = &args.html {
+        std::fs::write(path, html(&r)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(r.passed)

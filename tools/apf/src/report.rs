@@ -144,8 +144,23 @@ pub struct TrainedDelay {
 impl TrainedDelay {
     /// Compares the report's `action_delay` stage with `trained_ms`; `None` without samples.
     pub fn judge(r: &Report, policy: &str, trained_ms: Option<[f64; 2]>) -> Option<TrainedDelay> {
-        let s = r.stages.get("action_delay").filter(|s| s.count > 0)?;
-        let (p99_ms, max_ms) = (s.p99_ns as f64 / 1e6, s.max_ns as f64 / 1e6);
+        let s = r.stages.get("action_delay")?;
+        Self::of(s.count, s.p99_ns, s.max_ns, policy, trained_ms)
+    }
+
+    /// The comparison from the `action_delay` stage's count, p99 and maximum; `None` without
+    /// samples.
+    pub fn of(
+        count: u64,
+        p99_ns: u64,
+        max_ns: u64,
+        policy: &str,
+        trained_ms: Option<[f64; 2]>,
+    ) -> Option<TrainedDelay> {
+        if count == 0 {
+            return None;
+        }
+        let (p99_ms, max_ms) = (p99_ns as f64 / 1e6, max_ns as f64 / 1e6);
         let inside = trained_ms.is_some_and(|[lo, hi]| {
             // The histogram's p99 is at its resolution (0.1 %): a p99 at the low end of the
             // range counts as inside.

@@ -346,6 +346,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
             profile: profile_path.clone(),
             tolerance_rad: 1e-5,
             json: None,
+            html: None,
             max_outside_limits: 0.01,
             max_saturated: 0.10,
         })

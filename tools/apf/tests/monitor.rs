@@ -222,6 +222,11 @@ fn monitor_status_and_down_against_a_running_set() {
     let budgets = snap["budgets"].as_array().unwrap();
     assert_eq!(budgets.len(), 3, "the manifest's three budgets: {snap:#}");
     assert!(budgets.iter().all(|b| b["samples"].as_u64().unwrap() > 0));
+    // The measured delay beside the range the built-in policy was trained with ([0, 20] ms).
+    let t = &snap["trained_delay"];
+    assert_eq!(t["trained_ms"], serde_json::json!([0.0, 20.0]), "{snap:#}");
+    assert!(t["max_ms"].as_f64().unwrap() > 0.0, "{snap:#}");
+    assert!(t["inside"].is_boolean(), "{snap:#}");
     assert!(snap["counters"]["control_ticks"].as_u64().unwrap() > 0);
     // Missed ticks by cause, and how contended the machine is, beside the figures.
     for k in ["missed_ticks", "overrun_ticks", "late_wakeup_ticks"] {

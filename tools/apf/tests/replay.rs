@@ -94,9 +94,24 @@ fn a_recorded_run_replays_to_the_same_actions_and_a_candidate_is_compared_with_i
         "kind = \"base_ang_vel\"\nscale = 0.25",
         "kind = \"base_ang_vel\"\nscale = 0.5",
     );
-    let (code, stdout, r) = replay(&mcap, &["--policy", candidate.to_str().unwrap()], &json);
+    let page = dir.path().join("replay.html");
+    let (code, stdout, r) = replay(
+        &mcap,
+        &[
+            "--policy",
+            candidate.to_str().unwrap(),
+            "--html",
+            page.to_str().unwrap(),
+        ],
+        &json,
+    );
     println!("{stdout}");
     assert_eq!(r["mode"], "candidate");
+    let html = std::fs::read_to_string(&page).unwrap();
+    assert!(
+        html.contains("<svg") && html.contains("l_knee target") && html.contains("PASS"),
+        "the page has the verdict and the plot"
+    );
     assert_eq!(code, 0, "{stdout}");
     let joints = r["joints"].as_array().unwrap();
     assert_eq!(joints.len(), 6);
