@@ -20,6 +20,7 @@
 
 use serde::{Deserialize, Serialize};
 use shm_types::JOINT_COUNT;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Longest chain of `base` profiles (a profile over a profile over ...).
@@ -100,6 +101,13 @@ pub struct RobotProfile {
     pub stale_imu_ms: f64,
     /// Per-joint limits, in joint order.
     pub limits: [JointLimit; JOINT_COUNT],
+    /// The robot's devices by name (`imu`, `board`, `joystick`): what a manifest's
+    /// `{devices.NAME}` stands for. A value may use the manifest's `{run_dir}` (a simulator's
+    /// ptys).
+    pub devices: BTreeMap<String, String>,
+    /// The CPU layout: the core each process of the set runs on, by process name (a manifest
+    /// process without `cpu` takes it from here).
+    pub cpus: BTreeMap<String, usize>,
 }
 
 /// A profile that cannot be used.
@@ -151,6 +159,10 @@ struct ProfileFile {
     #[serde(default)]
     stale: StalePart,
     limits: Option<Vec<JointLimit>>,
+    #[serde(default)]
+    devices: BTreeMap<String, String>,
+    #[serde(default)]
+    cpus: BTreeMap<String, usize>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -226,6 +238,13 @@ fn lay_over(mut over: ProfileFile, base: ProfileFile) -> ProfileFile {
     );
     if over.limits.is_none() {
         over.limits = base.limits;
+    }
+    // Key by key: a profile over a base names only the devices and cores that differ.
+    for (k, v) in base.devices {
+        over.devices.entry(k).or_insert(v);
+    }
+    for (k, v) in base.cpus {
+        over.cpus.entry(k).or_insert(v);
     }
     over
 }
@@ -353,6 +372,8 @@ impl RobotProfile {
                 .ok_or_else(|| missing("stale.joint_state_ms"))?,
             stale_imu_ms: f.stale.imu_ms.ok_or_else(|| missing("stale.imu_ms"))?,
             limits,
+            devices: f.devices,
+            cpus: f.cpus,
             bases,
         };
         p.validate()
@@ -419,6 +440,27 @@ impl RobotProfile {
                 "stale.joint_state_ms",
                 format!("shorter than one control period ({period_ms} ms)"),
             ));
+        }
+        let name_ok = |n: &str| {
+            !n.is_empty()
+                && n.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "_-".contains(c))
+        };
+        for (name, path) in &self.devices {
+            if !name_ok(name) || path.trim().is_empty() {
+                return Err((
+                    "devices",
+                    format!("{name:?} = {path:?}: a name of [A-Za-z0-9_-] and a path"),
+                ));
+            }
+        }
+        for (name, cpu) in &self.cpus {
+            if !name_ok(name) || *cpu >= 4096 {
+                return Err((
+                    "cpus",
+                    format!("{name:?} = {cpu}: a process name and a core below 4096"),
+                ));
+            }
         }
         for (i, l) in self.limits.iter().enumerate() {
             let ok = l.q_min_rad.is_finite()
@@ -1073,11 +1115,20 @@ velocity_rad_s = 15.0
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("robot.toml"), AGILE).unwrap();
         std::fs::write(
+            dir.path().join("robot.toml"),
+            format!("{AGILE}[devices]\nimu = \"/dev/ttyUSB0\"\nboard = \"/dev/ttyACM0\"\n[cpus]\ncontrol = 6\n"),
+        )
+        .unwrap();
+        std::fs::write(
             dir.path().join("sim.toml"),
-            "base = \"robot.toml\"\n[robot]\nname = \"sim\"\n[stale]\nimu_ms = 80.0\n",
+            "base = \"robot.toml\"\n[robot]\nname = \"sim\"\n[stale]\nimu_ms = 80.0\n\
+             [devices]\nimu = \"{run_dir}/dev/imu\"\n[cpus]\nsim = 0\n",
         )
         .unwrap();
         let p = RobotProfile::load(&dir.path().join("sim.toml")).unwrap();
+        assert_eq!(p.devices["imu"], "{run_dir}/dev/imu");
+        assert_eq!(p.devices["board"], "/dev/ttyACM0");
+        assert_eq!((p.cpus["control"], p.cpus["sim"]), (6, 0));
         assert_eq!(p.name, "sim");
         assert_eq!(p.stale_imu_ms, 80.0);
         assert_eq!(p.stale_joint_state_ms, 20.0);

@@ -106,7 +106,7 @@ PY
             work="$(mktemp -d)"
             trap 'rm -rf "$work"' EXIT
             say "apf up --duration 10 on the built-in simulator set, every process aarch64 (under qemu)"
-            # The built-in manifest with inference moved beside control on core 1: emulated,
+            # The built-in set with inference moved beside control on core 1: emulated,
             # every process runs tens of times slower, and core 0 cannot hold the simulator,
             # sensing and inference at once (sensing starved behind the simulator's FIFO
             # priority, the IMU went stale for up to 0.2 s and control never left stand-up).
@@ -124,10 +124,6 @@ PY
 import os, re, sys
 repo, work = sys.argv[1:3]
 text = open(os.path.join(repo, "tools/apf/manifests/sim.toml")).read()
-block = re.search(r'\[\[process\]\]\nname = "inference"\n.*?(?=\n\[\[process\]\]|\Z)', text, re.S)
-moved = re.sub(r"^cpu = 0$", "cpu = 1", block.group(0), count=1, flags=re.M)
-assert moved != block.group(0), "no 'cpu = 0' in the inference process"
-text = text[: block.start()] + moved + text[block.end() :]
 
 
 def swap(text, old, new):
@@ -150,7 +146,7 @@ for f in (os.path.join(repo, "tools/apf/robots/agile_pf.toml"), sim_profile):
 assert set(stale) == {"action_ms", "joint_state_ms", "imu_ms"}, stale
 with open(profile, "w") as out:
     out.write(f'base = "{sim_profile}"\n[robot]\nname = "agile_pf_emulated"\n')
-    out.write("[budgets]\naction_delay_ms = 200.0\n[stale]\n")
+    out.write("[budgets]\naction_delay_ms = 200.0\n[cpus]\ninference = 1\n[stale]\n")
     for k, v in stale.items():
         out.write(f"{k} = {10 * v}\n")
 text = swap(text, "{repo}/tools/apf/robots/agile_pf_sim.toml", profile)
@@ -170,7 +166,7 @@ open(policy, "w").write(cfg)
 text = swap(text, "{repo}/services/inference/policies/agile_pf.toml", policy)
 
 # Sensing's own IMU staleness limit (its heartbeat), likewise ten times its default.
-text = swap(text, '"--imu", "{run_dir}/dev/imu"', '"--imu", "{run_dir}/dev/imu", "--stale-ms", "500"')
+text = swap(text, '"--imu", "{devices.imu}"', '"--imu", "{devices.imu}", "--stale-ms", "500"')
 open(os.path.join(work, "sim_emulated.toml"), "w").write(text)
 EOF
             "$apf_a64" up "$work/sim_emulated.toml" --duration 10 --run-dir "$work/run" \

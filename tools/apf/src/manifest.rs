@@ -23,7 +23,9 @@
 //! The robot profile (`tools/apf/robots/*.toml`) is the file the built-in services are given
 //! with `--profile`; every process that names one names the same. Its budgets (inference,
 //! action delay, control jitter) are judged at the end of the run before the manifest's own;
-//! a `[[budget]]` on one of those stages is refused. `apf up` prints which profile it runs.
+//! a `[[budget]]` on one of those stages is refused. Its `[cpus]` give each process without a
+//! `cpu` its core (both is refused), and `{devices.NAME}` in an argument is its `[devices]`
+//! entry. `apf up` prints which profile it runs.
 //!
 //! Every value is checked before any child starts (timeouts within (0, 600] s, restart
 //! limits bounded), and so are the configs of the built-in `control` and `inference` services
@@ -242,10 +244,66 @@ impl Manifest {
             }
         }
         let Some((_, path)) = named else {
+            if let Some((i, p)) = self
+                .processes
+                .iter()
+                .enumerate()
+                .find(|(_, p)| p.args.iter().any(|a| a.contains("{devices.")))
+            {
+                bail!(
+                    "manifest {}: process[{i}] ({}) names a {{devices.…}} device, and no process \
+                     names the robot profile (--profile) that says which",
+                    origin.name,
+                    p.name
+                );
+            }
             return Ok(());
         };
         let profile = rt::profile::RobotProfile::load(&path)
             .with_context(|| format!("manifest {}", origin.name))?;
+        // The profile's CPU layout and devices.
+        for (i, p) in self.processes.iter_mut().enumerate() {
+            if let Some(&cpu) = profile.cpus.get(&p.name) {
+                if p.cpu.is_some() {
+                    bail!(
+                        "manifest {}: process[{i}] ({}).cpu is also robot profile {}'s \
+                         `cpus.{}`: state it once, in the profile",
+                        origin.name,
+                        p.name,
+                        profile.origin(),
+                        p.name
+                    );
+                }
+                p.cpu = Some(cpu);
+            }
+            for (j, a) in p.args.iter_mut().enumerate() {
+                while let Some(start) = a.find("{devices.") {
+                    let end = a[start..].find('}').map(|e| start + e).with_context(|| {
+                        format!(
+                            "manifest {}: process[{i}] ({}).args[{j}]: an unclosed {{devices.",
+                            origin.name, p.name
+                        )
+                    })?;
+                    let name = a[start + "{devices.".len()..end].to_string();
+                    let Some(device) = profile.devices.get(&name) else {
+                        bail!(
+                            "manifest {}: process[{i}] ({}).args[{j}] names device `{name}`, \
+                             which robot profile {} does not list (it has: {})",
+                            origin.name,
+                            p.name,
+                            profile.origin(),
+                            profile
+                                .devices
+                                .keys()
+                                .cloned()
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        );
+                    };
+                    a.replace_range(start..=end, device);
+                }
+            }
+        }
         let from_profile = profile.budgets();
         for b in &self.budgets {
             if let Some(p) = from_profile.iter().find(|p| p.stage == b.stage) {
@@ -476,6 +534,52 @@ mod tests {
             e.contains("'ad'") && e.contains("budgets.action_delay_ms"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_profile_gives_devices_and_cores_and_a_core_stated_twice_is_refused() {
+        let (m, _) = Manifest::load(None).unwrap();
+        let get = |n: &str| m.processes.iter().find(|p| p.name == n).unwrap();
+        assert_eq!(get("control").cpu, Some(1));
+        assert_eq!(get("sim").cpu, Some(0));
+        assert!(
+            get("control")
+                .args
+                .contains(&"{run_dir}/dev/board".to_string())
+        );
+        assert!(
+            get("sensing")
+                .args
+                .contains(&"{run_dir}/dev/imu".to_string())
+        );
+        let origin = Origin {
+            name: "t.toml".into(),
+            dir: repo_dir().join("tools/apf/robots"),
+        };
+        let text = |cpu: &str, device: &str| {
+            format!(
+                "[[process]]\nname = \"control\"\ncommand = \"apf:control\"\n{cpu}args = \
+                 [\"--profile\", \"{{manifest_dir}}/tron1.toml\", \"--board\", \"{device}\"]\n"
+            )
+        };
+        let mut m = Manifest::parse(&text("cpu = 1\n", "{devices.board}"), "t.toml").unwrap();
+        let e = format!("{:#}", m.take_profile(&origin).unwrap_err());
+        assert!(
+            e.contains("process[0] (control).cpu") && e.contains("`cpus.control`"),
+            "{e}"
+        );
+        let mut m = Manifest::parse(&text("", "{devices.boards}"), "t.toml").unwrap();
+        let e = format!("{:#}", m.take_profile(&origin).unwrap_err());
+        assert!(
+            e.contains("device `boards`") && e.contains("board, imu, joystick"),
+            "{e}"
+        );
+        let m = Manifest::parse(
+            "[[process]]\nname = \"a\"\ncommand = \"apf:sensing\"\nargs = [\"{devices.imu}\"]\n",
+            "t.toml",
+        );
+        let e = format!("{:#}", m.unwrap().take_profile(&origin).unwrap_err());
+        assert!(e.contains("no process names the robot profile"), "{e}");
     }
 
     #[test]

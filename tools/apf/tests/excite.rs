@@ -105,12 +105,12 @@ fn manifest(dir: &Path, traj: &Path) -> std::path::PathBuf {
     let start = text.find("[[process]]\nname = \"inference\"").unwrap();
     let end = start + text[start..].find("\n\n").unwrap();
     let mut text = format!("{}{}", &text[..start], &text[end..]);
-    let needle = r#""--board", "{run_dir}/dev/board"]"#;
+    let needle = r#""--board", "{devices.board}"]"#;
     assert!(text.contains(needle), "control's args line moved");
     text = text.replace(
         needle,
         &format!(
-            r#""--board", "{{run_dir}}/dev/board", "--excite", "{}", "--excite-ramp-s", "1.0"]"#,
+            r#""--board", "{{devices.board}}", "--excite", "{}", "--excite-ramp-s", "1.0"]"#,
             traj.display()
         ),
     );

@@ -41,27 +41,25 @@ fn manifest_with_sim_args(dir: &Path, sim_args: &[&str]) -> PathBuf {
 /// The built-in manifest with `extra` appended to control's arguments.
 fn manifest_with_control_args(dir: &Path, extra: &[&str]) -> PathBuf {
     let text = include_str!("../manifests/sim.toml");
-    let needle = r#""--board", "{run_dir}/dev/board"]"#;
+    let needle = r#""--board", "{devices.board}"]"#;
     assert!(text.contains(needle), "control's args line moved");
     let extra: String = extra.iter().map(|a| format!(", \"{a}\"")).collect();
     let text = text.replace(
         needle,
-        &format!(r#""--board", "{{run_dir}}/dev/board"{extra}]"#),
+        &format!(r#""--board", "{{devices.board}}"{extra}]"#),
     );
     let path = dir.join("manifest.toml");
     std::fs::write(&path, text).unwrap();
     path
 }
 
-/// The CPU the built-in manifest pins control to.
+/// The CPU the built-in set pins control to (its robot profile's CPU layout).
 fn control_cpu() -> usize {
-    let text = include_str!("../manifests/sim.toml");
-    let block = &text[text.find(r#"name = "control""#).expect("a control process")..];
-    block
-        .lines()
-        .find_map(|l| l.strip_prefix("cpu = "))
-        .and_then(|v| v.trim().parse().ok())
-        .expect("control is pinned in the built-in manifest")
+    let profile = Path::new(env!("CARGO_MANIFEST_DIR")).join("robots/agile_pf_sim.toml");
+    let p = rt::profile::RobotProfile::load(&profile).unwrap();
+    *p.cpus
+        .get("control")
+        .expect("control is pinned in the built-in set's profile")
 }
 
 struct Run {
@@ -591,9 +589,8 @@ fn a_joystick_that_enabled_the_robot_and_is_unplugged_damps_it_after_its_timeout
             ),
         ),
         (
-            r#"args = ["--imu", "{run_dir}/dev/imu"]"#.to_string(),
-            r#"args = ["--imu", "{run_dir}/dev/imu", "--joystick", "{run_dir}/dev/joystick"]"#
-                .to_string(),
+            r#"args = ["--imu", "{devices.imu}"]"#.to_string(),
+            r#"args = ["--imu", "{devices.imu}", "--joystick", "{devices.joystick}"]"#.to_string(),
         ),
         (r#""--auto-enable", "#.to_string(), String::new()),
     ];
@@ -640,7 +637,7 @@ fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
     let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let text = include_str!("../manifests/sim.toml");
-    let needle = "cpu = 1\npriority = 80";
+    let needle = "\npriority = 80";
     assert!(
         text.ends_with(&format!("{needle}\n")),
         "control's block moved"
