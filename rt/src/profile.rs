@@ -833,6 +833,22 @@ pub fn check(contract: &Contract, robot: &RobotProfile) -> ContractCheck {
 }
 
 impl Contract {
+    /// The contract of a policy trained on exactly this robot, with the action delays
+    /// `delay_ms` (a template for a new policy config, and what the checks compare against).
+    pub fn of_robot(robot: &RobotProfile, delay_ms: [f64; 2]) -> Contract {
+        Contract {
+            joints: Some(robot.joints.to_vec()),
+            default_joint_pos_rad: robot.stand_pose_rad,
+            kp: Some(robot.kp),
+            kd: Some(robot.kd),
+            action_scale: robot.action_scale,
+            action_clip: robot.action_clip,
+            policy_rate_hz: robot.policy_rate_hz,
+            action_delay_ms: Some(delay_ms),
+            allowed: Vec::new(),
+        }
+    }
+
     /// A key in `allowed` that is not a contract key, or empty reasons.
     pub fn validate(&self) -> Result<(), (String, String)> {
         for (i, a) in self.allowed.iter().enumerate() {
@@ -993,7 +1009,10 @@ impl Contract {
 mod tests {
     use super::*;
 
-    pub(crate) const AGILE: &str = r#"
+    /// A complete profile (joints a-f; abad, hip, knee limits for each leg).
+    fn agile() -> String {
+        let mut text = String::from(
+            r#"
 [robot]
 name = "test"
 joints = ["a", "b", "c", "d", "e", "f"]
@@ -1015,54 +1034,23 @@ control_jitter_ms = 1.0
 action_ms = 40.0
 joint_state_ms = 20.0
 imu_ms = 50.0
-[[limits]]
-q_min_rad = -0.5
-q_max_rad = 0.5
-torque_nm = 90.0
-velocity_rad_s = 15.0
-[[limits]]
-q_min_rad = -2.1
-q_max_rad = 2.1
-torque_nm = 90.0
-velocity_rad_s = 15.0
-[[limits]]
-q_min_rad = 0.0
-q_max_rad = 2.5
-torque_nm = 90.0
-velocity_rad_s = 15.0
-[[limits]]
-q_min_rad = -0.5
-q_max_rad = 0.5
-torque_nm = 90.0
-velocity_rad_s = 15.0
-[[limits]]
-q_min_rad = -2.1
-q_max_rad = 2.1
-torque_nm = 90.0
-velocity_rad_s = 15.0
-[[limits]]
-q_min_rad = 0.0
-q_max_rad = 2.5
-torque_nm = 90.0
-velocity_rad_s = 15.0
-"#;
+"#,
+        );
+        for (lo, hi) in [(-0.5, 0.5), (-2.1, 2.1), (0.0, 2.5)].repeat(2) {
+            text.push_str(&format!(
+                "[[limits]]\nq_min_rad = {lo:?}\nq_max_rad = {hi:?}\ntorque_nm = 90.0\n\
+                 velocity_rad_s = 15.0\n"
+            ));
+        }
+        text
+    }
 
     fn profile() -> RobotProfile {
-        RobotProfile::parse(AGILE, Path::new("robots/test.toml")).unwrap()
+        RobotProfile::parse(&agile(), Path::new("robots/test.toml")).unwrap()
     }
 
     fn matching(p: &RobotProfile) -> Contract {
-        Contract {
-            joints: Some(p.joints.to_vec()),
-            default_joint_pos_rad: p.stand_pose_rad,
-            kp: Some(p.kp),
-            kd: Some(p.kd),
-            action_scale: p.action_scale,
-            action_clip: p.action_clip,
-            policy_rate_hz: p.policy_rate_hz,
-            action_delay_ms: Some([0.0, 25.0]),
-            allowed: Vec::new(),
-        }
+        Contract::of_robot(p, [0.0, 25.0])
     }
 
     #[test]
@@ -1079,23 +1067,23 @@ velocity_rad_s = 15.0
     #[test]
     fn unknown_missing_and_out_of_range_keys_name_the_file_and_key() {
         let origin = Path::new("robots/x.toml");
-        let e = RobotProfile::parse(&AGILE.replace("kp = 30.0", "kpp = 30.0"), origin)
+        let e = RobotProfile::parse(&agile().replace("kp = 30.0", "kpp = 30.0"), origin)
             .unwrap_err()
             .to_string();
         assert!(e.contains("robots/x.toml") && e.contains("kpp"), "{e}");
-        let e = RobotProfile::parse(&AGILE.replace("imu_ms = 50.0", ""), origin)
+        let e = RobotProfile::parse(&agile().replace("imu_ms = 50.0", ""), origin)
             .unwrap_err()
             .to_string();
         assert!(
             e.contains("robots/x.toml") && e.contains("stale.imu_ms") && e.contains("missing"),
             "{e}"
         );
-        let e = RobotProfile::parse(&AGILE.replace("kp = 30.0", "kp = -1.0"), origin)
+        let e = RobotProfile::parse(&agile().replace("kp = 30.0", "kp = -1.0"), origin)
             .unwrap_err()
             .to_string();
         assert!(e.contains("'gains.kp'"), "{e}");
         let e = RobotProfile::parse(
-            &AGILE.replace("stand_pose_rad = [0.0, 0.8", "stand_pose_rad = [0.9, 0.8"),
+            &agile().replace("stand_pose_rad = [0.0, 0.8", "stand_pose_rad = [0.9, 0.8"),
             origin,
         )
         .unwrap_err()
@@ -1104,7 +1092,7 @@ velocity_rad_s = 15.0
             e.contains("'robot.stand_pose_rad'") && e.contains("joint 0 (a)"),
             "{e}"
         );
-        let e = RobotProfile::parse(&AGILE.replace("\"f\"]", "\"a\"]"), origin)
+        let e = RobotProfile::parse(&agile().replace("\"f\"]", "\"a\"]"), origin)
             .unwrap_err()
             .to_string();
         assert!(e.contains("'robot.joints'") && e.contains("twice"), "{e}");
@@ -1113,10 +1101,9 @@ velocity_rad_s = 15.0
     #[test]
     fn a_profile_over_a_base_takes_what_it_does_not_state_from_the_base() {
         let dir = tempfile::tempdir().unwrap();
-        std::fs::write(dir.path().join("robot.toml"), AGILE).unwrap();
         std::fs::write(
             dir.path().join("robot.toml"),
-            format!("{AGILE}[devices]\nimu = \"/dev/ttyUSB0\"\nboard = \"/dev/ttyACM0\"\n[cpus]\ncontrol = 6\n"),
+            format!("{}[devices]\nimu = \"/dev/ttyUSB0\"\nboard = \"/dev/ttyACM0\"\n[cpus]\ncontrol = 6\n", agile()),
         )
         .unwrap();
         std::fs::write(
@@ -1144,7 +1131,7 @@ velocity_rad_s = 15.0
         // A key missing everywhere says so.
         std::fs::write(
             dir.path().join("bare.toml"),
-            AGILE.replace("imu_ms = 50.0", ""),
+            agile().replace("imu_ms = 50.0", ""),
         )
         .unwrap();
         std::fs::write(dir.path().join("over.toml"), "base = \"bare.toml\"\n").unwrap();

@@ -214,17 +214,7 @@ mod tests {
     #[test]
     fn a_contract_from_the_bus_is_judged_against_the_profile_and_a_forged_one_is_refused() {
         let p = profile();
-        let good = Contract {
-            joints: Some(p.joints.to_vec()),
-            default_joint_pos_rad: p.stand_pose_rad,
-            kp: Some(p.kp),
-            kd: Some(p.kd),
-            action_scale: p.action_scale,
-            action_clip: p.action_clip,
-            policy_rate_hz: p.policy_rate_hz,
-            action_delay_ms: Some([0.0, 20.0]),
-            allowed: Vec::new(),
-        };
+        let good = Contract::of_robot(&p, [0.0, 20.0]);
         let (v, line) = judge(&wire(&good), &p);
         assert_eq!(v, Verdict::Matches, "{line}");
         assert!(

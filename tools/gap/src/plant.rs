@@ -232,6 +232,21 @@ pub enum Spec {
     },
 }
 
+/// Sets a joint's PD gains as given and every effect off (no delay, unit gain, no offset, no
+/// backlash): where a joint's parameters start before a search moves any of them.
+pub fn gains_without_effects(params: &mut BTreeMap<ParamKey, Spec>, kp: f64, kd: f64) {
+    for (k, v) in [
+        (ParamKey::Kp, kp),
+        (ParamKey::Kd, kd),
+        (ParamKey::Delay, 0.0),
+        (ParamKey::Gain, 1.0),
+        (ParamKey::Offset, 0.0),
+        (ParamKey::Backlash, 0.0),
+    ] {
+        params.insert(k, Spec::Fixed(v));
+    }
+}
+
 impl Spec {
     /// The nominal value (a range's midpoint).
     pub fn nominal(self) -> f64 {
@@ -441,12 +456,7 @@ impl Plant {
                 .as_table()
                 .ok_or_else(|| invalid(&format!("joints.{name}"), "expected a table"))?;
             let mut params = BTreeMap::new();
-            params.insert(ParamKey::Kp, Spec::Fixed(kp));
-            params.insert(ParamKey::Kd, Spec::Fixed(kd));
-            params.insert(ParamKey::Delay, Spec::Fixed(0.0));
-            params.insert(ParamKey::Gain, Spec::Fixed(1.0));
-            params.insert(ParamKey::Offset, Spec::Fixed(0.0));
-            params.insert(ParamKey::Backlash, Spec::Fixed(0.0));
+            gains_without_effects(&mut params, kp, kd);
             let mut q_min = None;
             let mut q_max = None;
             let mut home_rad = None;

@@ -201,12 +201,7 @@ pub fn make_case(hidden: Option<Effect>, seed: u64, cfg: &SelftestConfig) -> Cas
             };
             params.insert(k, spec);
         }
-        params.insert(ParamKey::Kp, Spec::Fixed(kp));
-        params.insert(ParamKey::Kd, Spec::Fixed(kd));
-        params.insert(ParamKey::Delay, Spec::Fixed(0.0));
-        params.insert(ParamKey::Gain, Spec::Fixed(1.0));
-        params.insert(ParamKey::Offset, Spec::Fixed(0.0));
-        params.insert(ParamKey::Backlash, Spec::Fixed(0.0));
+        crate::plant::gains_without_effects(&mut params, kp, kd);
         let home = rng.uniform(-0.4, 0.4);
         ranges.push(JointRange {
             home_rad: home,
