@@ -42,6 +42,7 @@ def layer(manifest_path):
 # Service crates other services may depend on: they are libraries as much as services.
 SERVICE_LIBRARIES = {
     "devices": "the drivers, codecs and conformance suites every device user shares",
+    "lower_board": "the board logic (protocol, MIT codec, state machine) host, simulator and firmware share",
     "sim": "the simulator's device emulation (ptys, IMU and board protocols, faults) and plant",
 }
 # (service, service it depends on, dependency kind) -> why.

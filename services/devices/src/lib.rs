@@ -8,7 +8,7 @@
 //! | [`hipnuc`] | HiPNUC HI14M0 IMU | frame codec, 0x91 IMUSOL packet, streaming decoder |
 //! | [`measurement`] | any IMU | [`measurement::ImuMeasurement`]: what an IMU reports, in SI units |
 //! | [`imu`] | any IMU | [`imu::Imu`] trait, [`imu::HipnucImu`] serial driver, `ScriptedImu` |
-//! | [`lower_board`] | DM-MC02 lower board | our USB CDC protocol (see `LOWER_BOARD_PROTOCOL.md`) |
+//! | [`lower_board`] | DM-MC02 lower board | our USB CDC protocol (the `lower_board` crate, `services/lower_board/PROTOCOL.md`) |
 //! | [`joint_bus`] | the joints behind the lower board | [`joint_bus::JointBus`] trait, host driver, fake |
 //! | [`can_mit`] | EC-A8112 actuators | MIT-style CAN codec, [`can_mit::MotorBus`] trait, socketcan bus, fake |
 //! | [`joystick`] | Linux joystick | `js_event` parser, TOML mapping to a command, reader, fake |
@@ -34,7 +34,6 @@
 //! ```
 
 pub mod can_mit;
-pub mod cobs;
 pub mod conformance;
 pub mod crc;
 pub mod error;
@@ -45,6 +44,8 @@ pub mod joint_bus;
 pub mod joystick;
 pub mod link;
 pub mod lower_board;
+/// COBS framing, shared with the firmware (the `lower_board` crate).
+pub use ::lower_board::cobs;
 pub mod measurement;
 #[cfg(any(test, feature = "test-support"))]
 pub mod script;
