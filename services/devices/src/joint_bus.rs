@@ -263,7 +263,9 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
                             }));
                         }
                     }
-                    Message::JointCommand(_) | Message::InfoRequest => self.unexpected += 1,
+                    Message::JointCommand(_) | Message::InfoRequest | Message::ZeroRequest(_) => {
+                        self.unexpected += 1
+                    }
                 }
             }
             // Everything decoded since the last read was completed by that read.
@@ -349,7 +351,9 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
                         }
                         return Ok((frame, self.last_read_ns));
                     }
-                    Message::JointCommand(_) | Message::InfoRequest => self.unexpected += 1,
+                    Message::JointCommand(_) | Message::InfoRequest | Message::ZeroRequest(_) => {
+                        self.unexpected += 1
+                    }
                 }
             }
             if started.elapsed() >= self.timeout {

@@ -11,7 +11,7 @@ use crate::cobs;
 use crate::crc::crc32c;
 
 /// Protocol version carried in every frame. Bumped on any change of layout or meaning.
-pub const PROTOCOL_VERSION: u8 = 1;
+pub const PROTOCOL_VERSION: u8 = 2;
 /// Joints per frame, in the project's joint order.
 pub const JOINT_COUNT: usize = 6;
 /// version + type + seq.
@@ -31,6 +31,8 @@ pub const JOINT_FEEDBACK_LEN: usize =
     JOINT_FEEDBACK_HEAD_LEN + JOINT_COUNT * JOINT_FEEDBACK_RECORD_LEN;
 /// Payload of a board info; this layout is frozen across protocol versions.
 pub const BOARD_INFO_LEN: usize = 16;
+/// Payload of a zero request (joint mask and three reserved bytes).
+pub const ZERO_REQUEST_LEN: usize = 4;
 /// Longest body (header + payload + CRC).
 pub const MAX_BODY_LEN: usize = HEADER_LEN + JOINT_COMMAND_LEN + CRC_LEN;
 /// Longest frame on the wire, delimiter included.
@@ -41,6 +43,8 @@ pub const COMMAND_TIMEOUT_MS: u16 = 20;
 pub const TIMEOUT_DAMPING_KD: f32 = 1.0;
 /// Without commands, the board still sends feedback this often (its heartbeat).
 pub const HEARTBEAT_PERIOD_MS: u32 = 100;
+/// A motor that has not answered for this long is flagged [`joint_flags::SILENT`].
+pub const MOTOR_SILENCE_MS: u32 = 10;
 
 /// Message type byte.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,6 +54,8 @@ pub enum MessageType {
     JointCommand = 0x01,
     /// Host → board: ask for a [`BoardInfo`].
     InfoRequest = 0x02,
+    /// Host → board: declare the current position of some disabled joints their zero.
+    ZeroRequest = 0x03,
     /// Board → host: per-joint state.
     JointFeedback = 0x81,
     /// Board → host: versions and counters.
@@ -62,6 +68,7 @@ impl MessageType {
         match b {
             0x01 => Some(Self::JointCommand),
             0x02 => Some(Self::InfoRequest),
+            0x03 => Some(Self::ZeroRequest),
             0x81 => Some(Self::JointFeedback),
             0x82 => Some(Self::BoardInfo),
             _ => None,
@@ -72,6 +79,7 @@ impl MessageType {
         match self {
             Self::JointCommand => JOINT_COMMAND_LEN,
             Self::InfoRequest => 0,
+            Self::ZeroRequest => ZERO_REQUEST_LEN,
             Self::JointFeedback => JOINT_FEEDBACK_LEN,
             Self::BoardInfo => BOARD_INFO_LEN,
         }
@@ -132,6 +140,14 @@ pub mod joint_flags {
     /// The motor answered on CAN since the previous feedback frame; if clear, q/dq/tau are the
     /// last values it sent.
     pub const ANSWERED: u8 = 1 << 0;
+    /// The motor has not answered for [`super::MOTOR_SILENCE_MS`] or more (or never since
+    /// boot): its values are old. The board keeps commanding it.
+    pub const SILENT: u8 = 1 << 1;
+    /// The board sent this motor the MIT set-zero frame since the previous feedback frame (a
+    /// [`super::Message::ZeroRequest`] it accepted): its position now counts from here.
+    pub const ZEROED: u8 = 1 << 2;
+    /// Every bit a board of this version may set.
+    pub const ALL: u8 = ANSWERED | SILENT | ZEROED;
 }
 
 /// Board status bits.
@@ -142,6 +158,10 @@ pub mod board_status {
     pub const CAN_ERROR: u16 = 1 << 1;
     /// The board dropped at least one corrupt or invalid host frame since the last feedback.
     pub const RX_ERROR: u16 = 1 << 2;
+    /// Some motor is [`super::joint_flags::SILENT`] or reports a non-zero error code.
+    pub const MOTOR_FAULT: u16 = 1 << 3;
+    /// Every bit a board of this version may set.
+    pub const ALL: u16 = COMMAND_TIMEOUT | CAN_ERROR | RX_ERROR | MOTOR_FAULT;
 }
 
 /// One joint's state as the board last heard it from the motor.
@@ -200,6 +220,25 @@ pub struct BoardInfo {
     pub rx_framing_errors: u32,
 }
 
+/// Host → board: set the zero of the joints in `joints` (bit `i` = joint `i`) at their
+/// current position, with the MIT set-zero frame. The board does it only for joints the host
+/// holds Disabled (motor mode off, not a command timeout); for the others it does nothing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ZeroRequest {
+    /// Joint mask; bits 6 and 7 must be clear.
+    pub joints: u8,
+}
+
+impl ZeroRequest {
+    /// Mask of every joint of the frame.
+    pub const ALL_JOINTS: u8 = (1 << JOINT_COUNT) - 1;
+
+    /// Whether joint `j` is asked for.
+    pub fn includes(&self, j: usize) -> bool {
+        j < JOINT_COUNT && self.joints & (1 << j) != 0
+    }
+}
+
 /// Any message of the protocol.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Message {
@@ -207,6 +246,8 @@ pub enum Message {
     JointCommand(JointCommandFrame),
     /// Host → board.
     InfoRequest,
+    /// Host → board.
+    ZeroRequest(ZeroRequest),
     /// Board → host.
     JointFeedback(JointFeedbackFrame),
     /// Board → host.
@@ -219,6 +260,7 @@ impl Message {
         match self {
             Self::JointCommand(_) => MessageType::JointCommand,
             Self::InfoRequest => MessageType::InfoRequest,
+            Self::ZeroRequest(_) => MessageType::ZeroRequest,
             Self::JointFeedback(_) => MessageType::JointFeedback,
             Self::BoardInfo(_) => MessageType::BoardInfo,
         }
@@ -265,6 +307,12 @@ pub enum EncodeError {
         joint: u8,
         /// The field.
         field: Field,
+    },
+    /// A zero request names a joint the frame does not have.
+    #[error("zero request mask {mask:#04x} names joints beyond {JOINT_COUNT}")]
+    NoSuchJoint {
+        /// The mask.
+        mask: u8,
     },
     /// A negative stiffness or damping would push the joint away from its setpoint.
     #[error("joint {joint}: {field:?} is negative")]
@@ -373,6 +421,13 @@ fn write_payload(msg: &Message, out: &mut [u8]) -> Result<(), EncodeError> {
             }
         }
         Message::InfoRequest => {}
+        Message::ZeroRequest(z) => {
+            if z.joints & !ZeroRequest::ALL_JOINTS != 0 {
+                return Err(EncodeError::NoSuchJoint { mask: z.joints });
+            }
+            out[0] = z.joints;
+            out[1..4].fill(0);
+        }
         Message::JointFeedback(f) => {
             f.validate()?;
             out[0..8].copy_from_slice(&f.board_time_us.to_le_bytes());
@@ -609,8 +664,9 @@ impl Decoder {
         let seq = get_u16(covered, 2);
         let payload = &covered[HEADER_LEN..];
         let ty = MessageType::from_u8(covered[1]);
-        // BoardInfo's layout is frozen so a host can always learn what a board speaks.
-        let version_free = ty == Some(MessageType::BoardInfo);
+        // The handshake is frozen (an empty InfoRequest, BoardInfo's layout) so a host can
+        // always learn what a board speaks.
+        let version_free = matches!(ty, Some(MessageType::BoardInfo | MessageType::InfoRequest));
         if version != PROTOCOL_VERSION && !version_free {
             return Err(Reject::Version);
         }
@@ -621,6 +677,12 @@ impl Decoder {
         let message = match ty {
             MessageType::JointCommand => Message::JointCommand(parse_command(payload)?),
             MessageType::InfoRequest => Message::InfoRequest,
+            MessageType::ZeroRequest => {
+                if payload[0] & !ZeroRequest::ALL_JOINTS != 0 || payload[1..4] != [0, 0, 0] {
+                    return Err(Reject::Invalid);
+                }
+                Message::ZeroRequest(ZeroRequest { joints: payload[0] })
+            }
             MessageType::JointFeedback => Message::JointFeedback(parse_feedback(payload)?),
             MessageType::BoardInfo => Message::BoardInfo(BoardInfo {
                 protocol_version: payload[0],

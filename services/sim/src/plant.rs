@@ -19,7 +19,7 @@ use std::sync::atomic::Ordering;
 use devices::hipnuc::HI91_FRAME_LEN;
 use rt::node::CommonArgs;
 
-use crate::board::{Board, BoardStats};
+use crate::board::{MotorStats, SimBoard};
 use crate::config::SimConfig;
 use crate::imu::ImuModel;
 use crate::joint::{ActuatorCommand, JointState};
@@ -27,6 +27,7 @@ use crate::pad::PadScript;
 use crate::ports::{DevicePlug, SimDevices};
 use crate::pty::PtyDevice;
 use crate::robot::Robot;
+use lower_board::board::BoardStats;
 
 /// Joints of the robot.
 pub const JOINT_COUNT: usize = shm_types::JOINT_COUNT;
@@ -96,6 +97,8 @@ pub struct LoopStats {
     pub imu_silenced: u64,
     /// The board's counters.
     pub board: BoardStats,
+    /// The simulated motors' counters.
+    pub motors: MotorStats,
     /// Host frames the board could not decode: CRC and framing errors.
     pub board_rx_errors: (u64, u64),
 }
@@ -136,7 +139,7 @@ pub fn run(
 
     let clock = rt::clock::MonotonicClock;
     let start_ns = rt::clock::Clock::now_ns(&clock);
-    let mut board = Board::new(config.board, config.motor, faults.dead_motor, start_ns);
+    let mut board = SimBoard::new(config.board, config.motor, faults.dead_motor, start_ns)?;
     let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
     let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
     let mut next_imu_ns = start_ns;
@@ -158,7 +161,7 @@ pub fn run(
             loop {
                 match board_link.pty.read(&mut rx) {
                     Ok(0) => break,
-                    Ok(n) => board.receive(&rx[..n], now_ns, t_s),
+                    Ok(n) => board.receive(&rx[..n], now_ns),
                     // A broken master fd is not recoverable; stop cleanly.
                     Err(_) => {
                         stop.store(true, Ordering::Relaxed);
@@ -167,14 +170,19 @@ pub fn run(
                 }
             }
         }
-        let commands = board.motor_commands(now_ns, t_s);
+        board.command(now_ns, t_s, |f| {
+            if plugged {
+                board_link.send(f, now_ns)
+            }
+        });
+        let commands = board.motor_commands();
         plant.before_tick(t_s);
         // Catch up on missed ticks so simulated time follows the wall clock.
         sim_ticks += 1 + tick.missed;
         plant.advance(sim_ticks as f64 * 1e-3, &commands);
         let t_s = plant.time_s();
         let state = plant.joint_state();
-        board.emit(&state, now_ns, t_s, |f| {
+        board.answer(&state, now_ns, t_s, |f| {
             if plugged {
                 board_link.send(f, now_ns)
             }
@@ -213,11 +221,12 @@ pub fn run(
         imu_frames,
         imu_silenced,
         board: board.stats(),
+        motors: board.motor_stats(),
         board_rx_errors: (board.rx_stats().crc_errors, board.rx_stats().framing_errors),
     };
     let b = stats.board;
     tracing::info!(
-        "{program}: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback ({} heartbeats), {} timeouts, {} joint commands ignored (dead motor), rx crc {} framing {}",
+        "{program}: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback ({} heartbeats), {} timeouts, {} cycles ({} incomplete), {} CAN frames ({} ignored by a dead motor), rx crc {} framing {}",
         plant.time_s(),
         stats.overruns,
         imu_frames,
@@ -226,7 +235,10 @@ pub fn run(
         b.feedback_sent,
         b.heartbeats,
         b.timeouts,
-        b.ignored_joint_commands,
+        b.cycles,
+        b.incomplete_cycles,
+        b.can_sent,
+        stats.motors.ignored_frames,
         stats.board_rx_errors.0,
         stats.board_rx_errors.1
     );

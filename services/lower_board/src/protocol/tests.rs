@@ -78,33 +78,31 @@ fn sizes_are_the_documented_ones() {
     }
 }
 
-/// The examples printed in LOWER_BOARD_PROTOCOL.md, byte for byte.
-#[test]
-fn document_examples() {
+/// The examples of PROTOCOL.md section 10, by the name the document's check markers give
+/// them (a line `<!-- check: NAME -->` before a fenced block of hex bytes).
+fn document_examples() -> Vec<(&'static str, String)> {
+    let mut out = Vec::new();
+    let mut body = [0u8; MAX_BODY_LEN];
     // Example 1: InfoRequest, seq 0x1234.
-    assert_eq!(
+    out.push((
+        "info_request_frame",
         hex(&frame_bytes(0x1234, &Message::InfoRequest)),
-        "09 01 02 34 12 B5 77 EC 25 00"
-    );
+    ));
     // Example 2: BoardInfo.
     let info = BoardInfo {
-        protocol_version: 1,
+        protocol_version: PROTOCOL_VERSION,
         joint_count: 6,
-        firmware_version: [0, 3, 1],
+        firmware_version: [0, 4, 0],
         command_timeout_ms: 20,
         rx_crc_errors: 2,
         rx_framing_errors: 0,
     };
-    let mut body = [0u8; MAX_BODY_LEN];
     let n = encode_body(PROTOCOL_VERSION, 5, &Message::BoardInfo(info), &mut body).unwrap();
-    assert_eq!(
-        hex(&body[..n]),
-        "01 82 05 00 01 06 00 03 01 00 14 00 02 00 00 00 00 00 00 00 15 4E F2 B1"
-    );
-    assert_eq!(
+    out.push(("board_info_body", hex(&body[..n])));
+    out.push((
+        "board_info_frame",
         hex(&frame_bytes(5, &Message::BoardInfo(info))),
-        "04 01 82 05 03 01 06 03 03 01 02 14 02 02 01 01 01 01 01 01 05 15 4E F2 B1 00"
-    );
+    ));
     // Example 3: a joint command, every joint disabled except joint 0.
     let mut c = JointCommandFrame::all(JointMode::Disabled);
     c.joints[0] = JointCommand {
@@ -116,16 +114,17 @@ fn document_examples() {
         mode: JointMode::Enabled,
     };
     let n = encode_body(PROTOCOL_VERSION, 1, &Message::JointCommand(c), &mut body).unwrap();
-    assert_eq!(
-        hex(&body[..28]),
-        "01 01 01 00 00 00 80 3F 00 00 00 00 00 00 F0 41 00 00 C0 3F 00 00 00 C0 02 00 00 00"
-    );
-    assert_eq!(hex(&body[n - 4..n]), "98 44 EC 70");
-    // Example 4: feedback, joint 0 answered and enabled, the others default.
+    out.push(("joint_command_body_head", hex(&body[..28])));
+    out.push(("joint_command_crc", hex(&body[n - 4..n])));
+    out.push((
+        "joint_command_frame",
+        hex(&frame_bytes(1, &Message::JointCommand(c))),
+    ));
+    // Example 4: feedback, joint 0 answered and enabled, joint 1 silent, the others default.
     let mut f = JointFeedbackFrame {
         board_time_us: 1_000_000,
         command_seq: 1,
-        status: 0,
+        status: board_status::MOTOR_FAULT,
         ..Default::default()
     };
     f.joints[0] = JointFeedback {
@@ -137,73 +136,62 @@ fn document_examples() {
         flags: joint_flags::ANSWERED,
         mode: JointMode::Enabled,
     };
+    f.joints[1].flags = joint_flags::SILENT;
     let n = encode_body(PROTOCOL_VERSION, 9, &Message::JointFeedback(f), &mut body).unwrap();
-    assert_eq!(
-        hex(&body[..32]),
-        "01 81 09 00 40 42 0F 00 00 00 00 00 01 00 00 00 00 00 00 3F 00 00 80 BF 00 00 00 40 23 00 01 02"
-    );
-    assert_eq!(hex(&body[n - 4..n]), "0F 3A 42 B5");
+    out.push(("joint_feedback_body_head", hex(&body[..48])));
+    out.push(("joint_feedback_crc", hex(&body[n - 4..n])));
+    // Example 5: zero joints 2 and 5.
+    let z = Message::ZeroRequest(ZeroRequest { joints: 0b10_0100 });
+    let n = encode_body(PROTOCOL_VERSION, 3, &z, &mut body).unwrap();
+    out.push(("zero_request_body", hex(&body[..n])));
+    out.push(("zero_request_frame", hex(&frame_bytes(3, &z))));
+    out
+}
+
+/// Every example the document prints, byte for byte, and every example printed: the bytes
+/// in PROTOCOL.md are read from the file, so a stale document fails here.
+#[test]
+fn the_document_examples_are_what_the_codec_sends() {
+    const DOC: &str = include_str!("../../PROTOCOL.md");
+    let mut printed = Vec::new();
+    let mut rest = DOC;
+    while let Some(at) = rest.find("\n<!-- check: ") {
+        rest = &rest[at + "\n<!-- check: ".len()..];
+        let name = &rest[..rest.find(" -->").expect("unterminated check marker")];
+        let open = rest.find("```").expect("no block after a check marker");
+        let block = &rest[open + 3..];
+        let block = &block[block.find('\n').unwrap() + 1..];
+        let close = block.find("```").expect("unterminated block");
+        let bytes = block[..close]
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ");
+        printed.push((name.to_string(), bytes));
+        rest = &block[close + 3..];
+    }
+    let expected = document_examples();
+    for (name, bytes) in &expected {
+        let doc = printed.iter().find(|(n, _)| n == name);
+        let Some((_, doc)) = doc else {
+            panic!("PROTOCOL.md has no example `{name}`; it should print:\n{bytes}")
+        };
+        assert_eq!(doc, bytes, "PROTOCOL.md example `{name}`");
+    }
+    for (name, _) in &printed {
+        assert!(
+            expected.iter().any(|(n, _)| n == name),
+            "PROTOCOL.md checks `{name}`, which no test computes"
+        );
+    }
 }
 
 #[test]
 fn print_examples_for_the_document() {
-    // Not an assertion: `cargo test -p devices print_examples -- --nocapture` prints the
-    // frames quoted in LOWER_BOARD_PROTOCOL.md.
-    let mut body = [0u8; MAX_BODY_LEN];
-    let mut c = JointCommandFrame::all(JointMode::Disabled);
-    c.joints[0] = JointCommand {
-        q_des_rad: 1.0,
-        dq_des_rad_s: 0.0,
-        kp_nm_per_rad: 30.0,
-        kd_nm_s_per_rad: 1.5,
-        tau_ff_nm: -2.0,
-        mode: JointMode::Enabled,
-    };
-    let n = encode_body(PROTOCOL_VERSION, 1, &Message::JointCommand(c), &mut body).unwrap();
-    println!("command body: {}", hex(&body[..n]));
-    println!(
-        "command frame: {}",
-        hex(&frame_bytes(1, &Message::JointCommand(c)))
-    );
-    let mut f = JointFeedbackFrame {
-        board_time_us: 1_000_000,
-        command_seq: 1,
-        status: 0,
-        ..Default::default()
-    };
-    f.joints[0] = JointFeedback {
-        q_rad: 0.5,
-        dq_rad_s: -1.0,
-        tau_nm: 2.0,
-        temperature_c: 35,
-        motor_error: 0,
-        flags: joint_flags::ANSWERED,
-        mode: JointMode::Enabled,
-    };
-    let n = encode_body(PROTOCOL_VERSION, 9, &Message::JointFeedback(f), &mut body).unwrap();
-    println!("feedback body: {}", hex(&body[..n]));
-    println!(
-        "feedback frame: {}",
-        hex(&frame_bytes(9, &Message::JointFeedback(f)))
-    );
-    let info = BoardInfo {
-        protocol_version: 1,
-        joint_count: 6,
-        firmware_version: [0, 3, 1],
-        command_timeout_ms: 20,
-        rx_crc_errors: 2,
-        rx_framing_errors: 0,
-    };
-    let n = encode_body(PROTOCOL_VERSION, 5, &Message::BoardInfo(info), &mut body).unwrap();
-    println!("info body: {}", hex(&body[..n]));
-    println!(
-        "info frame: {}",
-        hex(&frame_bytes(5, &Message::BoardInfo(info)))
-    );
-    println!(
-        "info request frame: {}",
-        hex(&frame_bytes(0x1234, &Message::InfoRequest))
-    );
+    // Not an assertion: `cargo test -p lower_board print_examples -- --nocapture` prints the
+    // frames of PROTOCOL.md section 10 (the test above checks them).
+    for (name, bytes) in document_examples() {
+        println!("{name}: {bytes}");
+    }
 }
 
 #[test]
@@ -323,16 +311,32 @@ fn other_versions_are_refused_except_board_info() {
     let mut body = [0u8; MAX_BODY_LEN];
     let mut out = [0u8; MAX_FRAME_LEN];
     let mut d = Decoder::new();
-    let n = encode_body(2, 0, &Message::JointFeedback(feedback(5)), &mut body).unwrap();
+    // Version 1 (before zero requests and the fault bits) is refused like any other.
+    let n = encode_body(1, 0, &Message::JointFeedback(feedback(5)), &mut body).unwrap();
     let len = stuff(&body[..n], &mut out);
     assert!(decode_all(&mut d, &out[..len]).is_empty());
-    assert_eq!(d.stats().version_errors, 1);
+    let n = encode_body(
+        PROTOCOL_VERSION + 1,
+        0,
+        &Message::JointFeedback(feedback(5)),
+        &mut body,
+    )
+    .unwrap();
+    let len = stuff(&body[..n], &mut out);
+    assert!(decode_all(&mut d, &out[..len]).is_empty());
+    assert_eq!(d.stats().version_errors, 2);
     let info = BoardInfo {
-        protocol_version: 2,
+        protocol_version: PROTOCOL_VERSION + 1,
         joint_count: 6,
         ..BoardInfo::default()
     };
-    let n = encode_body(2, 1, &Message::BoardInfo(info), &mut body).unwrap();
+    let n = encode_body(
+        PROTOCOL_VERSION + 1,
+        1,
+        &Message::BoardInfo(info),
+        &mut body,
+    )
+    .unwrap();
     let len = stuff(&body[..n], &mut out);
     let got = decode_all(&mut d, &out[..len]);
     assert_eq!(
@@ -342,6 +346,27 @@ fn other_versions_are_refused_except_board_info() {
             message: Message::BoardInfo(info)
         }]
     );
+}
+
+#[test]
+fn an_info_request_of_any_version_is_answered() {
+    let mut body = [0u8; MAX_BODY_LEN];
+    let mut out = [0u8; MAX_FRAME_LEN];
+    let mut d = Decoder::new();
+    for version in [0u8, 1, PROTOCOL_VERSION, 200] {
+        let n = encode_body(version, 4, &Message::InfoRequest, &mut body).unwrap();
+        let len = stuff(&body[..n], &mut out);
+        let got = decode_all(&mut d, &out[..len]);
+        assert_eq!(
+            got,
+            vec![Frame {
+                seq: 4,
+                message: Message::InfoRequest
+            }],
+            "version {version}"
+        );
+    }
+    assert_eq!(d.stats().version_errors, 0);
 }
 
 #[test]
