@@ -200,6 +200,15 @@ impl<T: Read + Write, C: Clock> LowerBoardHost<T, C> {
         self.last_info
     }
 
+    /// Ask the board to zero the joints of `joints` (bit `i` = joint `i`) at their current
+    /// position (PROTOCOL.md section 6.5: only joints it holds Disabled; its next feedback
+    /// flags each zeroed joint `ZEROED`). Returns the frame's `seq`.
+    pub fn request_zero(&mut self, joints: u8) -> Result<u16, JointBusError> {
+        self.send(&Message::ZeroRequest(crate::lower_board::ZeroRequest {
+            joints,
+        }))
+    }
+
     /// Ask the board who it is and wait for the answer (feedback frames arriving meanwhile
     /// are dropped: call this at start-up, before the control loop).
     pub fn request_info(&mut self) -> Result<BoardInfo, JointBusError> {

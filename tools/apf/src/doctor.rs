@@ -3,7 +3,8 @@
 //! manifest, whether everything the set needs is in place: every file it names, each
 //! `apf:control` config and `apf:inference` policy (loaded and run for one step on the stand
 //! pose, by the service's own `--check`, with the manifest's arguments: its engine, its
-//! models), and every device node. Exit status 3 when something the manifest needs is
+//! models), every device node, and the lower board itself when it is plugged in (its
+//! BoardInfo: protocol and firmware versions, `apf board info`). Exit status 3 when something the manifest needs is
 //! missing or refused; an absent device is reported, not failed (a board may be unplugged
 //! while the set is checked; on the robot each must be there).
 
@@ -75,13 +76,16 @@ fn check_manifest(path: &std::path::Path) -> anyhow::Result<bool> {
             .map(|a| substitute(a, &run_dir, &origin))
             .collect();
         match service {
-            "control" => match crate::services::check_config("control", &args) {
-                Ok(()) => println!("  {} config: ok", p.name),
-                Err(e) => {
-                    println!("  {} config: FAILED: {e:#}", p.name);
-                    ok = false;
+            "control" => {
+                match crate::services::check_config("control", &args) {
+                    Ok(()) => println!("  {} config: ok", p.name),
+                    Err(e) => {
+                        println!("  {} config: FAILED: {e:#}", p.name);
+                        ok = false;
+                    }
                 }
-            },
+                ok &= check_board(&p.name, &args);
+            }
             // The service's own check, in a child: ONNX Runtime is one per process, and a
             // crash in it is the service's, not the doctor's.
             "inference" => {
@@ -110,6 +114,41 @@ fn check_manifest(path: &std::path::Path) -> anyhow::Result<bool> {
     }
     println!("manifest: {}", if ok { "ok" } else { "FAILED" });
     Ok(ok)
+}
+
+/// The lower board of control's `--board`, when that device is plugged in: its BoardInfo
+/// (protocol and firmware versions, receive counters). A board that does not answer, or
+/// speaks another protocol, fails the check; an absent one was reported with the devices.
+fn check_board(process: &str, args: &[String]) -> bool {
+    let device = args.iter().enumerate().find_map(|(i, a)| {
+        a.strip_prefix("--board=")
+            .map(str::to_string)
+            .or_else(|| (a == "--board").then(|| args.get(i + 1).cloned()).flatten())
+    });
+    let Some(device) = device.filter(|d| std::path::Path::new(d).exists()) else {
+        return true;
+    };
+    match crate::board::info(&device) {
+        Ok((info, _)) if info.protocol_version == devices::lower_board::PROTOCOL_VERSION => {
+            println!(
+                "  {process} board {device}: ok: {}",
+                crate::board::describe(&info)
+            );
+            true
+        }
+        Ok((info, _)) => {
+            println!(
+                "  {process} board {device}: FAILED: {} (this host speaks protocol {})",
+                crate::board::describe(&info),
+                devices::lower_board::PROTOCOL_VERSION
+            );
+            false
+        }
+        Err(e) => {
+            println!("  {process} board {device}: FAILED: {e:#}");
+            false
+        }
+    }
 }
 
 /// What this machine grants for real-time work, and the engines inference can run.

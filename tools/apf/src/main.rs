@@ -4,6 +4,7 @@
 //!   manifest: the built-in simulated robot), supervise it, print the latency table at the end.
 //! - `apf gap ...`: sim-to-real gap diagnosis.
 //! - `apf log check FILE` / `apf log export FILE ...`: verify and export MCAP recordings.
+//! - `apf board info|hold|zero DEVICE`: the lower board on its own, for bring-up.
 //! - `apf doctor [--manifest M]`: what this machine grants for real-time work; with a manifest,
 //!   whether the set's files, configs, policies and devices are in place.
 //! - `apf swap-policy CONFIG [--bus B] [--run-dir D] [--replay RUN.mcap]`: hot-swap the policy
@@ -22,6 +23,7 @@
 //! - `apf service NAME ...` (hidden): run one service of the set in this process; `apf up`
 //!   starts each child this way, so one `cargo run -p apf` builds everything it needs.
 
+mod board;
 mod bundle;
 mod doctor;
 mod inputs;
@@ -67,6 +69,9 @@ enum Cmd {
     /// Check and export MCAP recordings.
     #[command(subcommand)]
     Log(logger::LogCommand),
+    /// The lower board on its own (bring-up): `info`, `hold` one joint, `zero` joints.
+    #[command(subcommand)]
+    Board(board::BoardCommand),
     /// Check what this machine grants for real-time work, and with --manifest that the set's
     /// files, configs, policies and devices are in place.
     Doctor(doctor::DoctorArgs),
@@ -184,6 +189,7 @@ fn main() -> std::process::ExitCode {
         },
         Cmd::Log(cmd) => logger::run_log_command(cmd).map(|_| true),
         Cmd::Doctor(args) => doctor::run(&args),
+        Cmd::Board(cmd) => board::run(&cmd),
         Cmd::Monitor { bus, once, json: _ } => {
             let bus = bus_or_default(bus);
             if once {
