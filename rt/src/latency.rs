@@ -181,6 +181,9 @@ pub struct StageStats {
     pub p999_ns: u64,
     /// Maximum.
     pub max_ns: u64,
+    /// Mean (reports before it was kept read 0).
+    #[serde(default)]
+    pub mean_ns: u64,
 }
 
 impl From<&LatencySnapshot> for StageStats {
@@ -191,6 +194,7 @@ impl From<&LatencySnapshot> for StageStats {
             p99_ns: s.p99_ns,
             p999_ns: s.p999_ns,
             max_ns: s.max_ns,
+            mean_ns: s.mean_ns,
         }
     }
 }

@@ -384,6 +384,8 @@ pub struct PolicyAction {
     pub policy_id: u32,
     /// [`action_flags`].
     pub flags: u32,
+    /// When the policy step began building the observation (its inputs already read).
+    pub obs_start_ns: u64,
     /// When the observation was built.
     pub obs_built_ns: u64,
     /// Inference start.
@@ -403,7 +405,7 @@ pub struct PolicyAction {
     pub episode_step: u32,
 }
 message!(PolicyAction, "policy_action");
-assert_size!(PolicyAction, 32 + 48 + 8 + 24 + 16 + 16);
+assert_size!(PolicyAction, 32 + 48 + 8 + 32 + 16 + 16);
 
 impl PolicyAction {
     /// True when control may apply it.

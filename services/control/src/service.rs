@@ -264,6 +264,27 @@ pub mod stages {
     pub const ACTION_DELAY: &str = "action_delay";
     /// Action published → control tick that consumed it.
     pub const ACTION_TO_TICK: &str = "action_to_tick";
+    /// Action delay, part 1: the newest sensor sample → the policy step began.
+    pub const DELAY_SENSOR_AGE: &str = "delay_sensor_age";
+    /// Part 2: building the observation.
+    pub const DELAY_OBSERVATION: &str = "delay_observation";
+    /// Part 3: the models.
+    pub const DELAY_INFERENCE: &str = "delay_inference";
+    /// Part 4: inference end → the action published.
+    pub const DELAY_PUBLISH: &str = "delay_publish";
+    /// Part 6 (part 5 is [`ACTION_TO_TICK`]): the consuming tick's wake-up → its command
+    /// written.
+    pub const TICK_TO_WRITE: &str = "tick_to_write";
+    /// The parts of [`ACTION_DELAY`] in order: for every applied action they add up to it
+    /// exactly (each from the action's own stamps and the tick's).
+    pub const ACTION_DELAY_PARTS: [&str; 6] = [
+        DELAY_SENSOR_AGE,
+        DELAY_OBSERVATION,
+        DELAY_INFERENCE,
+        DELAY_PUBLISH,
+        ACTION_TO_TICK,
+        TICK_TO_WRITE,
+    ];
     /// Work of one tick (wake-up → command written).
     pub const CONTROL_COMPUTE: &str = "control_compute";
     /// Age of the joint state at the tick.
@@ -342,6 +363,14 @@ pub fn run<A: Actuators>(
     let mut rec_jitter = agg.stage(stages::CONTROL_JITTER, 4096);
     let mut rec_delay = agg.stage(stages::ACTION_DELAY, 1024);
     let mut rec_a2t = agg.stage(stages::ACTION_TO_TICK, 1024);
+    let mut rec_parts = [
+        stages::DELAY_SENSOR_AGE,
+        stages::DELAY_OBSERVATION,
+        stages::DELAY_INFERENCE,
+        stages::DELAY_PUBLISH,
+        stages::TICK_TO_WRITE,
+    ]
+    .map(|name| agg.stage(name, 1024));
     let mut rec_compute = agg.stage(stages::CONTROL_COMPUTE, 4096);
     let mut rec_js_age = agg.stage(stages::JOINT_STATE_AGE, 4096);
     let reporter_stop = Arc::new(AtomicBool::new(false));
@@ -422,6 +451,7 @@ pub fn run<A: Actuators>(
         rec: Recorders {
             delay: &mut rec_delay,
             a2t: &mut rec_a2t,
+            parts: &mut rec_parts,
             compute: &mut rec_compute,
             js_age: &mut rec_js_age,
         },
@@ -520,6 +550,9 @@ pub fn run<A: Actuators>(
 struct Recorders<'a> {
     delay: &'a mut rt::latency::StageRecorder,
     a2t: &'a mut rt::latency::StageRecorder,
+    /// The action delay's own parts besides `a2t`: sensor age, observation, inference,
+    /// publish, tick → write.
+    parts: &'a mut [rt::latency::StageRecorder; 5],
     compute: &'a mut rt::latency::StageRecorder,
     js_age: &'a mut rt::latency::StageRecorder,
 }
@@ -732,6 +765,21 @@ impl<A: Actuators> TickState<'_, A> {
                 self.rec
                     .delay
                     .record(written.saturating_sub(a.header.sample_time_ns));
+                // The parts, from the action's own stamps (an action from an older policy
+                // process without them, or with stamps out of order, is left out).
+                let stamps = [
+                    a.header.sample_time_ns,
+                    a.obs_start_ns,
+                    a.obs_built_ns,
+                    a.inference_end_ns,
+                    a.header.publish_time_ns,
+                ];
+                if stamps[0] > 0 && stamps.windows(2).all(|w| w[0] <= w[1]) {
+                    for k in 0..4 {
+                        self.rec.parts[k].record(stamps[k + 1] - stamps[k]);
+                    }
+                    self.rec.parts[4].record(written.saturating_sub(now));
+                }
             }
             self.rec
                 .a2t

@@ -3,6 +3,7 @@
 use crate::backend::BackendKind;
 use crate::observation::SensorFrame;
 use crate::policy::Policy;
+use crate::schedule::{Schedule, Timing};
 use crate::service::{self, RunReport, ServiceOptions};
 use anyhow::Context as _;
 use clap::Parser;
@@ -36,10 +37,30 @@ struct Cli {
     /// for control to apply) until control reports this policy active, then never again.
     #[arg(long)]
     shadow: bool,
-    /// Deadlines are k·period + this offset on CLOCK_MONOTONIC, µs. With control's 500 Hz
-    /// ticks on multiples of 2 ms, 1000 puts inference half-way between two control ticks.
+    /// When the policy steps: `grid` (deadlines k·period + --phase-offset-us), `before-tick`
+    /// (a lead before the control tick that applies the action: --lead-us, or --margin-us
+    /// plus the longest recent step), `on-imu` / `on-joints` (as before-tick, but started by
+    /// the arrival of a new IMU sample / joint state within --window-us before that).
+    #[arg(long, value_enum, default_value_t = Schedule::Grid)]
+    schedule: Schedule,
+    /// `grid`: deadlines are k·period + this offset on CLOCK_MONOTONIC, µs. With control's
+    /// 500 Hz ticks on multiples of 2 ms, 1000 puts inference half-way between two control
+    /// ticks.
     #[arg(long, default_value_t = 1000)]
     phase_offset_us: u64,
+    /// Aligned schedules: the least time between an action's publication and the control
+    /// tick that applies it, µs.
+    #[arg(long, default_value_t = 50)]
+    margin_us: u64,
+    /// Aligned schedules: a fixed lead before the control tick, µs (default: adapted, the
+    /// margin plus the longest of the last 50 steps).
+    #[arg(long)]
+    lead_us: Option<u64>,
+    /// `on-imu` / `on-joints`: how long before the step's start the trigger sample is
+    /// awaited, µs: shorter than the trigger's period (2000 for a 500 Hz IMU), or an older
+    /// sample can start the step.
+    #[arg(long, default_value_t = 1000)]
+    window_us: u64,
     /// IMU or joint state older than this is stale: no action is published, ms.
     #[arg(long, default_value_t = 50.0)]
     max_sensor_age_ms: f64,
@@ -77,7 +98,13 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         shadow: cli.shadow,
         cpu: cli.common.cpu,
         priority: cli.common.priority,
-        phase_offset_ns: cli.phase_offset_us * 1000,
+        timing: Timing {
+            schedule: cli.schedule,
+            phase_offset_ns: cli.phase_offset_us * 1000,
+            margin_ns: cli.margin_us * 1000,
+            lead_ns: cli.lead_us.map(|us| us * 1000),
+            window_ns: cli.window_us * 1000,
+        },
         max_sensor_age_ns: ms(cli.max_sensor_age_ms, "max-sensor-age-ms")?,
         command_timeout_ns: ms(cli.command_timeout_ms, "command-timeout-ms")?,
         duration: match cli.common.duration {
@@ -172,6 +199,15 @@ fn print_report(r: &RunReport) {
         r.steps.run_errors,
         r.stale_ticks,
         r.overruns
+    );
+    let c = r.schedule_counters;
+    println!(
+        "  schedule {:?}: lead {:.0} µs at the end, {} late steps (applied a tick later), {} started by a fresh sample, {} at the deadline without one",
+        r.schedule.schedule,
+        r.lead_ns as f64 / 1e3,
+        c.late_steps,
+        c.triggered,
+        c.untriggered
     );
     for s in &r.stages {
         println!(

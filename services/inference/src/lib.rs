@@ -34,6 +34,7 @@ pub mod cli;
 pub mod config;
 pub mod observation;
 pub mod policy;
+pub mod schedule;
 pub mod service;
 
 // The face other crates use (the tools, the MuJoCo walk test): the process entry, the

@@ -1,19 +1,21 @@
 //! The inference process: subscribe, build, infer, publish, at the policy rate.
 //!
-//! The loop runs on absolute deadlines `k·period + phase_offset` on `CLOCK_MONOTONIC` (the
-//! same epoch as control's 500 Hz ticks, so control takes the action at its very next tick).
-//! Each tick reads the newest IMU, joint state, joystick and control status, and publishes
-//! one [`PolicyAction`] stamped with the newest sensor sample time. Latency snapshots and
+//! The loop runs on `CLOCK_MONOTONIC`, the epoch of control's 500 Hz ticks, by a
+//! [`crate::schedule::Schedule`]: fixed deadlines `k·period + phase_offset`, or aligned to the
+//! control tick that will apply the action (optionally started by the arrival of the IMU
+//! sample or joint state it needs). Each step reads the newest IMU, joint state, joystick and
+//! control status, and publishes one [`PolicyAction`] stamped with the newest sensor sample
+//! time. Latency snapshots and
 //! heartbeats go out from a second, non-real-time thread about every 100 ms.
 
 use crate::backend::BackendKind;
 use crate::observation::SensorFrame;
 use crate::policy::{Policy, StepCounters};
+use crate::schedule::{Schedule, Scheduler};
 use anyhow::Context as _;
 use rt::budget::{Budget, Verdict, all_ok, gate};
 use rt::clock::MonotonicClock;
 use rt::latency::{LatencyAggregator, snapshot_of};
-use rt::periodic::PeriodicLoop;
 use rt::thread::RtSetup;
 use shm_types::{
     Bus, Heartbeat, ImuSample, JointState, JoystickState, PolicyAction, PolicyContract,
@@ -74,8 +76,8 @@ pub struct ServiceOptions {
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority of the loop thread.
     pub priority: Option<u8>,
-    /// Offset of the deadlines from multiples of the period, ns.
-    pub phase_offset_ns: u64,
+    /// When the loop steps.
+    pub timing: crate::schedule::Timing,
     /// IMU or joint state older than this at a tick is stale: no action is published.
     pub max_sensor_age_ns: u64,
     /// A joystick sample (or control status) older than this is ignored (zero command).
@@ -96,7 +98,7 @@ impl ServiceOptions {
             shadow: false,
             cpu: None,
             priority: None,
-            phase_offset_ns: 1_000_000,
+            timing: crate::schedule::Timing::default(),
             max_sensor_age_ns: 50_000_000,
             command_timeout_ns: 500_000_000,
             duration: None,
@@ -115,8 +117,15 @@ pub struct RunReport {
     pub backend: BackendKind,
     /// Loop ticks.
     pub ticks: u64,
-    /// Deadlines missed (the loop was late by whole periods).
+    /// Deadlines missed (the loop was late by whole periods; aligned schedules: targets
+    /// skipped).
     pub overruns: u64,
+    /// The schedule and what it counted (late steps, triggered starts).
+    pub schedule: crate::schedule::Timing,
+    /// The scheduler's counters.
+    pub schedule_counters: crate::schedule::Counters,
+    /// The lead an aligned schedule ended with, ns.
+    pub lead_ns: u64,
     /// Ticks without an action because IMU or joint state was missing or stale.
     pub stale_ticks: u64,
     /// Actions published (valid or not).
@@ -193,13 +202,6 @@ pub fn check_contract(
             refusal: verdict.refusal(),
         })
     }
-}
-
-/// First deadline base so that deadlines are `k·period + phase` and the first is in the future.
-pub fn aligned_start(now_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
-    let phase = phase_ns % period_ns;
-    let k = now_ns.saturating_sub(phase) / period_ns;
-    k * period_ns + phase
 }
 
 /// Runs the service until `stop` is set (SIGINT/SIGTERM) or the duration passes.
@@ -291,15 +293,14 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         policy_id = format_args!("{:#010x}", policy.id()),
         backend = %policy.backend(),
         period_ms = period_ns as f64 / 1e6,
-        phase_offset_ms = opts.phase_offset_ns as f64 / 1e6,
+        schedule = ?opts.timing.schedule,
+        phase_offset_ms = opts.timing.phase_offset_ns as f64 / 1e6,
         shadow = opts.shadow,
         "inference running; waiting for fresh IMU and joint state"
     );
     let real_time = rt::node::RealTime::enter(&RtSetup::loop_thread(opts.cpu, opts.priority));
 
-    let clock = MonotonicClock;
-    let start = aligned_start(monotonic_ns(), period_ns, opts.phase_offset_ns);
-    let mut lp = PeriodicLoop::starting_at(clock, period_ns, start);
+    let mut sched = Scheduler::new(MonotonicClock, opts.timing, period_ns);
     let end_ns = opts
         .duration
         .map(|d| monotonic_ns().saturating_add(d.as_nanos() as u64));
@@ -315,9 +316,28 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
     let mut episode_step: u32 = 0;
 
     while !stop.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
-        let tick = lp.wait_next();
+        let wake = match opts.timing.schedule {
+            Schedule::OnImu => sched.wait(|| match imu_sub.latest() {
+                Ok(Some(s)) => {
+                    let new = imu.is_none_or(|o| o.header.seq != s.header.seq);
+                    imu = Some(s);
+                    new
+                }
+                _ => false,
+            }),
+            Schedule::OnJoints => sched.wait(|| match joint_sub.latest() {
+                Ok(Some(s)) => {
+                    let new = joints.is_none_or(|o| o.header.seq != s.header.seq);
+                    joints = Some(s);
+                    new
+                }
+                _ => false,
+            }),
+            Schedule::Grid | Schedule::BeforeTick => sched.wait(|| false),
+        };
+        let began = monotonic_ns();
         counts.ticks += 1;
-        wake_rec.record(tick.lateness_ns);
+        wake_rec.record(wake.lateness_ns);
         // Receive errors keep the last good value; staleness handles a dead connection.
         if let Ok(Some(s)) = imu_sub.latest() {
             imu = Some(s);
@@ -390,6 +410,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             q_target_rad: out.q_target_rad,
             policy_id,
             flags: out.flags | role.flags(),
+            obs_start_ns: t.obs_start_ns,
             obs_built_ns: t.obs_built_ns,
             inference_start_ns: t.inference_start_ns,
             inference_end_ns: t.inference_end_ns,
@@ -404,6 +425,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             Ok(_) => counts.published += 1,
             Err(_) => counts.publish_errors += 1,
         }
+        sched.finished(&wake, began, monotonic_ns());
         shared.published.store(counts.published, Ordering::Relaxed);
     }
     // Teardown at normal priority (an early return leaves it the same way).
@@ -434,7 +456,10 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         policy_id,
         backend: policy.backend(),
         ticks: counts.ticks,
-        overruns: lp.missed(),
+        overruns: sched.counters().skipped_targets,
+        schedule: sched.timing(),
+        schedule_counters: sched.counters(),
+        lead_ns: sched.lead_ns(),
         stale_ticks: counts.stale_ticks,
         published: counts.published,
         publish_errors: counts.publish_errors,
@@ -672,20 +697,5 @@ mod tests {
         let mut own = ShadowRole::new(false, 0xced2_40d9);
         assert!(!own.observe(&status(0x4491_d12e)));
         assert_eq!(own.flags(), 0);
-    }
-
-    #[test]
-    fn deadlines_align_to_multiples_of_the_period_plus_the_phase() {
-        let p = 20_000_000;
-        let s = aligned_start(1_234_567_890, p, 1_000_000);
-        assert_eq!((s - 1_000_000) % p, 0);
-        assert!(s <= 1_234_567_890 && s + p > 1_234_567_890);
-        // A phase larger than the period wraps.
-        assert_eq!(
-            aligned_start(100_000_000, p, p + 5),
-            aligned_start(100_000_000, p, 5)
-        );
-        // Before the first phase point the base is the phase itself (deadlines still ahead).
-        assert_eq!(aligned_start(10, p, 1_000), 1_000);
     }
 }

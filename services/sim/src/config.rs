@@ -67,6 +67,12 @@ pub struct ImuParams {
     pub mag_nav_ut: [f64; 3],
     /// Noise generator seed.
     pub seed: u64,
+    /// Emit the frames at `k·(1/rate_hz) + phase_us` on `CLOCK_MONOTONIC`, the clock grid
+    /// control ticks on: an IMU synchronised to control (as one with a sync input driven by
+    /// the control computer would be). Absent: free-running from the simulator's start, at
+    /// whatever phase that gives (the HI14M0 runs on its own clock).
+    #[serde(default)]
+    pub phase_us: Option<f64>,
 }
 
 /// The lower board and its motors.
@@ -213,6 +219,14 @@ impl SimConfig {
         let i = &self.imu;
         if !(i.rate_hz.is_finite() && i.rate_hz > 0.0 && i.rate_hz <= 1000.0) {
             return Err(("imu.rate_hz".into(), "must be in (0, 1000]".into()));
+        }
+        if let Some(p) = i.phase_us
+            && !(p.is_finite() && p >= 0.0 && p < 1e6 / i.rate_hz)
+        {
+            return Err((
+                "imu.phase_us".into(),
+                format!("must be in [0, {}) (one period)", 1e6 / i.rate_hz),
+            ));
         }
         for (key, v) in [
             ("accel_noise_mps2", i.accel_noise_mps2),

@@ -138,11 +138,21 @@ pub fn run(
     } = dev;
 
     let clock = rt::clock::MonotonicClock;
-    let start_ns = rt::clock::Clock::now_ns(&clock);
+    let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
+    let now_ns = rt::clock::Clock::now_ns(&clock);
+    // A synchronised IMU: its frames, and the 1 ms loop that sends them, on the monotonic
+    // clock's grid at the configured phase.
+    let (start_ns, mut next_imu_ns) = match config.imu.phase_us {
+        Some(p) => {
+            let phase = (p * 1e3) as u64;
+            let loop_start = (now_ns / 1_000_000 + 1) * 1_000_000 + phase % 1_000_000;
+            let k = loop_start.saturating_sub(phase).div_ceil(imu_period_ns);
+            (loop_start, k * imu_period_ns + phase)
+        }
+        None => (now_ns, now_ns),
+    };
     let mut board = SimBoard::new(config.board, config.motor, faults.dead_motor, start_ns)?;
     let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
-    let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
-    let mut next_imu_ns = start_ns;
     let mut pad_script = PadScript::default();
     let mut imu_frames = 0u64;
     let mut imu_silenced = 0u64;

@@ -8,7 +8,14 @@
 //! in the table), and with `wake_spin_us = 50` (control wakes 50 µs early and busy-waits to
 //! the deadline; "+ spin").
 //!
-//! `cargo bench -p apf --bench control_latency -- [--seconds S] [--json FILE]`
+//! The last cases are issue 18's phase alignment: inference with the mlp and ort engines on
+//! today's fixed grid (half-way between control ticks), then `--schedule on-imu` (the step
+//! starts on the arrival of the IMU sample, a lead before the control tick that applies its
+//! action) with the simulated IMU synchronised to control's grid (`[imu] phase_us`), and mlp
+//! `before-tick` with a free-running IMU. A table splits each one's action delay into its
+//! parts.
+//!
+//! `cargo bench -p apf --bench control_latency -- [--seconds S] [--json FILE] [--cases A,B]`
 //!
 //! Each case is a real `apf up` of the built-in manifest for S seconds (default 10); the numbers
 //! come from its report. Goal on this machine (issue 5): action delay p99 ≤ 3 ms, control
@@ -44,6 +51,40 @@ struct Case {
     cpu_latency_us: Option<u32>,
     /// Control's `wake_spin_us` (`None`: the key is left out).
     wake_spin_us: Option<u32>,
+    /// How inference runs (`None`: as the manifest says: ort on the fixed grid).
+    policy: Option<PolicyTiming>,
+}
+
+/// Inference's engine and schedule, and the simulated IMU's phase, for the phase-alignment
+/// cases (issue 18).
+#[derive(Clone, Copy)]
+struct PolicyTiming {
+    backend: &'static str,
+    schedule: &'static str,
+    /// The sim's `[imu] phase_us` (`None`: free-running).
+    imu_phase_us: Option<u32>,
+}
+
+/// The simulated IMU's phase in the aligned cases, per engine: its frames leave the sim this
+/// long after each multiple of 2 ms (control's ticks), so one arrives a little before the
+/// step must start (a lead before the tick: 50 µs of margin plus the longest recent step,
+/// about 110 µs with mlp and up to 700 µs with ort here). What a user with a synchronised IMU
+/// would set: `phase = control period - lead - transfer`.
+const MLP_IMU_PHASE_US: u32 = 1_600;
+const ORT_IMU_PHASE_US: u32 = 1_250;
+
+/// The shipped sim.toml with `[imu] phase_us` set.
+fn sim_config(dir: &Path, k: usize, phase_us: u32) -> std::path::PathBuf {
+    let text = include_str!("../../../services/sim/sim.toml");
+    assert!(text.contains("\n[imu]\n"), "sim.toml has no [imu] table");
+    let text = text.replacen(
+        "\n[imu]\n",
+        &format!("\n[imu]\nphase_us = {phase_us}.0\n"),
+        1,
+    );
+    let path = dir.join(format!("sim-{k}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
 }
 
 /// The sim set's control config with `cpu_latency_us` and `wake_spin_us` set as the case
@@ -70,14 +111,43 @@ fn control_config(dir: &Path, k: usize, c: &Case) -> std::path::PathBuf {
     path
 }
 
-fn manifest(dir: &Path, k: usize, fifo: bool, control: &Path) -> std::path::PathBuf {
+fn manifest(
+    dir: &Path,
+    k: usize,
+    fifo: bool,
+    control: &Path,
+    policy: Option<PolicyTiming>,
+) -> std::path::PathBuf {
     const CONTROL_TOML: &str = "{repo}/services/control/control.toml";
+    const SIM_ARGS: &str = r#"args = ["--dev-dir", "{run_dir}/dev""#;
+    const INFERENCE_ARGS: &str =
+        r#"args = ["--config", "{repo}/services/inference/policies/agile_pf.toml""#;
     let text = include_str!("../manifests/sim.toml");
-    assert!(
-        text.contains(CONTROL_TOML),
-        "the built-in manifest no longer names {CONTROL_TOML}"
-    );
-    let text = text.replace(CONTROL_TOML, &control.display().to_string());
+    for needle in [CONTROL_TOML, SIM_ARGS, INFERENCE_ARGS] {
+        assert!(
+            text.contains(needle),
+            "the built-in manifest no longer has {needle}"
+        );
+    }
+    let mut text = text.replace(CONTROL_TOML, &control.display().to_string());
+    if let Some(p) = policy {
+        text = text.replacen(
+            INFERENCE_ARGS,
+            &format!(
+                r#"{INFERENCE_ARGS}, "--backend", "{}", "--schedule", "{}""#,
+                p.backend, p.schedule
+            ),
+            1,
+        );
+        if let Some(phase) = p.imu_phase_us {
+            let sim = sim_config(dir, k, phase);
+            text = text.replacen(
+                SIM_ARGS,
+                &format!(r#"{SIM_ARGS}, "--config", "{}""#, sim.display()),
+                1,
+            );
+        }
+    }
     let text: String = if fifo {
         text.to_string()
     } else {
@@ -121,6 +191,7 @@ fn stage(r: &Value, name: &str, key: &str) -> f64 {
 fn main() {
     let mut seconds = 10.0;
     let mut json_out = None;
+    let mut only: Option<Vec<String>> = None;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -131,8 +202,19 @@ fn main() {
                     .expect("--seconds S")
             }
             "--json" => json_out = args.next(),
+            "--cases" => {
+                only = Some(
+                    args.next()
+                        .expect("--cases NAME[,NAME...]")
+                        .split(',')
+                        .map(str::to_string)
+                        .collect::<Vec<_>>(),
+                )
+            }
             "--bench" => {}
-            other => panic!("unknown argument {other} (use --seconds S, --json FILE)"),
+            other => {
+                panic!("unknown argument {other} (use --seconds S, --json FILE, --cases NAME,...)")
+            }
         }
     }
     let case = |name, fifo, hog_cpu, cpu_latency_us, wake_spin_us| Case {
@@ -141,6 +223,15 @@ fn main() {
         hog_cpu,
         cpu_latency_us,
         wake_spin_us,
+        policy: None,
+    };
+    let timed = |name, backend, schedule, imu_phase_us| Case {
+        policy: Some(PolicyTiming {
+            backend,
+            schedule,
+            imu_phase_us,
+        }),
+        ..case(name, true, None, None, None)
     };
     // Each "+ qos" and "+ spin" case runs right after its baseline, so all see the same
     // machine.
@@ -161,7 +252,18 @@ fn main() {
         case("normal + hog core 0", false, Some(0), None, None),
         case("fifo + hog core 1", true, Some(1), None, None),
         case("normal + hog core 1", false, Some(1), None, None),
+        // Phase alignment (issue 18): each engine on today's grid, then started by the IMU
+        // sample of a simulated IMU synchronised to control's grid, back to back.
+        timed("mlp grid", "mlp", "grid", None),
+        timed("mlp on-imu", "mlp", "on-imu", Some(MLP_IMU_PHASE_US)),
+        timed("mlp before-tick", "mlp", "before-tick", None),
+        timed("ort grid", "ort", "grid", None),
+        timed("ort on-imu", "ort", "on-imu", Some(ORT_IMU_PHASE_US)),
     ];
+    let cases: Vec<Case> = cases
+        .into_iter()
+        .filter(|c| only.as_ref().is_none_or(|o| o.iter().any(|n| n == c.name)))
+        .collect();
     let dir = tempfile::tempdir().unwrap();
     let mut results = Vec::new();
     println!(
@@ -199,6 +301,7 @@ fn main() {
                 k,
                 c.fifo,
                 &control_config(dir.path(), k, c),
+                c.policy,
             ))
             .args(["--duration", &seconds.to_string()])
             .arg("--report")
@@ -312,6 +415,53 @@ fn main() {
                 "wake_spin_us = {SPIN_US} ({base}): jitter p99 {:.1} µs -> {:.1} µs",
                 stage(b, "control_jitter", "p99_ns"),
                 stage(q, "control_jitter", "p99_ns")
+            );
+        }
+    }
+    // Where the delay goes in the phase-alignment cases, and the goal of issue 18.
+    let timed: Vec<_> = results
+        .iter()
+        .filter(|(c, _, _)| c.policy.is_some())
+        .collect();
+    if !timed.is_empty() {
+        println!(
+            "\naction delay parts, mean µs (they add up to the delay's mean; control::ACTION_DELAY_PARTS):"
+        );
+        println!(
+            "{:<18} {:>7} = {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
+            "case", "delay", "sensor", "obs", "infer", "publish", "a->tick", "t->write"
+        );
+        for (c, r, _) in &timed {
+            let mean = |n: &str| stage(r, n, "mean_ns");
+            println!(
+                "{:<18} {:>7.0} = {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.0}",
+                c.name,
+                mean("action_delay"),
+                mean("delay_sensor_age"),
+                mean("delay_observation"),
+                mean("delay_inference"),
+                mean("delay_publish"),
+                mean("action_to_tick"),
+                mean("tick_to_write"),
+            );
+        }
+    }
+    for (base, aligned) in [("mlp grid", "mlp on-imu"), ("ort grid", "ort on-imu")] {
+        if let (Some(b), Some(a)) = (get(base), get(aligned)) {
+            let d = stage(a, "action_delay", "p99_ns");
+            let (jb, ja) = (
+                stage(b, "control_jitter", "p99_ns"),
+                stage(a, "control_jitter", "p99_ns"),
+            );
+            println!(
+                "phase alignment ({aligned} vs {base}): action delay p99 {:.0} -> {d:.0} µs (goal <= 500 µs: {}); control jitter p99 {jb:.1} -> {ja:.1} µs ({})",
+                stage(b, "action_delay", "p99_ns"),
+                if d <= 500.0 { "met" } else { "NOT MET" },
+                if ja <= jb * 1.2 + 5.0 {
+                    "not worse beyond noise"
+                } else {
+                    "WORSE"
+                }
             );
         }
     }

@@ -117,6 +117,8 @@ pub struct Snapshot {
     pub contention: Option<rt::host::Contention>,
     /// The measured action delay against the range the set's policy was trained with.
     pub trained_delay: Option<crate::report::TrainedDelay>,
+    /// Where the action delay goes (its parts' means).
+    pub delay_parts: Option<crate::report::DelayParts>,
 }
 
 /// Subscriptions and the latest of everything.
@@ -337,6 +339,13 @@ impl Watcher {
                 let s = self.snapshots.get("action_delay")?;
                 crate::report::TrainedDelay::of(s.count, s.p99_ns, s.max_ns, policy, *range)
             }),
+            delay_parts: crate::report::DelayParts::of(
+                &self
+                    .snapshots
+                    .iter()
+                    .map(|(k, v)| (k.clone(), rt::latency::StageStats::from(v)))
+                    .collect(),
+            ),
         }
     }
 }
@@ -397,7 +406,9 @@ fn state_color(state: &str) -> Color {
 
 fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
     let n_stages = s.stages.len().max(1) as u16;
-    let n_budgets = s.budgets.len().max(1) as u16 + u16::from(s.trained_delay.is_some());
+    let n_budgets = s.budgets.len().max(1) as u16
+        + u16::from(s.trained_delay.is_some())
+        + u16::from(s.delay_parts.is_some());
     let n_procs = s.processes.len().max(1) as u16;
     let [head, stages, budgets, counters, procs, foot] = Layout::vertical([
         Constraint::Length(1),
@@ -564,6 +575,9 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
     if let Some(t) = &s.trained_delay {
         let color = if t.inside { Color::Green } else { Color::Red };
         budget_lines.push(Line::styled(t.line(), Style::default().fg(color)));
+    }
+    if let Some(d) = &s.delay_parts {
+        budget_lines.push(Line::raw(d.line()));
     }
     f.render_widget(
         Paragraph::new(budget_lines)

@@ -122,6 +122,90 @@ pub struct Report {
     /// The measured action delay against the range the set's policy was trained with.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trained_delay: Option<TrainedDelay>,
+    /// Where the action delay goes: its parts' means.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delay_parts: Option<DelayParts>,
+}
+
+/// The action delay split into its parts (control's `control::stages::ACTION_DELAY_PARTS`),
+/// by their means: for every applied action the parts add up to its delay exactly, so their
+/// means add up to the delay's mean (up to the histograms' 0.1 % resolution and the few
+/// actions a part leaves out). Tells what dominates: waiting (sensor age, action → tick) or
+/// work (observation, inference, write).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DelayParts {
+    /// `action_delay`'s mean, µs.
+    pub mean_us: f64,
+    /// Each part: stage name, mean µs, share of the parts' sum.
+    pub parts: Vec<DelayPart>,
+    /// Sum of the parts' means, µs.
+    pub sum_us: f64,
+}
+
+/// One part of [`DelayParts`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DelayPart {
+    /// Stage name.
+    pub stage: String,
+    /// Mean, µs.
+    pub mean_us: f64,
+    /// p99, µs.
+    pub p99_us: f64,
+    /// Share of the parts' sum.
+    pub share: f64,
+}
+
+impl DelayParts {
+    /// From `stages` (a report's or a monitor snapshot's); `None` unless the action delay and
+    /// every part have samples.
+    pub fn of(stages: &BTreeMap<String, StageStats>) -> Option<DelayParts> {
+        let delay = stages.get("action_delay").filter(|s| s.count > 0)?;
+        let mut parts = Vec::new();
+        for name in control::ACTION_DELAY_PARTS {
+            let s = stages.get(name).filter(|s| s.count > 0)?;
+            parts.push(DelayPart {
+                stage: name.to_string(),
+                mean_us: s.mean_ns as f64 / 1e3,
+                p99_us: s.p99_ns as f64 / 1e3,
+                share: 0.0,
+            });
+        }
+        let sum_us: f64 = parts.iter().map(|p| p.mean_us).sum();
+        for p in &mut parts {
+            p.share = if sum_us > 0.0 {
+                p.mean_us / sum_us
+            } else {
+                0.0
+            };
+        }
+        Some(DelayParts {
+            mean_us: delay.mean_ns as f64 / 1e3,
+            parts,
+            sum_us,
+        })
+    }
+
+    /// One line: `action delay mean 1251 µs = sensor age 259 (21 %) + ...`.
+    pub fn line(&self) -> String {
+        let parts: Vec<String> = self
+            .parts
+            .iter()
+            .map(|p| {
+                format!(
+                    "{} {:.0} ({:.0} %)",
+                    p.stage.trim_start_matches("delay_").replace('_', " "),
+                    p.mean_us,
+                    p.share * 100.0
+                )
+            })
+            .collect();
+        format!(
+            "action delay mean {:.0} µs = {} = {:.0} µs",
+            self.mean_us,
+            parts.join(" + "),
+            self.sum_us
+        )
+    }
 }
 
 /// The measured action delay against the trained one (`robot.trained_action_delay_ms` of the
@@ -357,7 +441,7 @@ impl Collector {
         budgets: &[Budget],
         processes: Vec<ProcessEntry>,
     ) -> anyhow::Result<Report> {
-        let stages = self
+        let stages: BTreeMap<String, StageStats> = self
             .snapshots
             .iter()
             .map(|(k, s)| (k.clone(), StageStats::from(s)))
@@ -366,6 +450,7 @@ impl Collector {
         let st = self.last_status.unwrap_or_default();
         Ok(Report {
             duration_s,
+            delay_parts: DelayParts::of(&stages),
             stages,
             profile: None,
             trained_delay: None,
@@ -456,6 +541,10 @@ pub fn table(r: &Report) -> String {
     }
     if let Some(t) = &r.trained_delay {
         out.push_str(&t.line());
+        out.push('\n');
+    }
+    if let Some(d) = &r.delay_parts {
+        out.push_str(&d.line());
         out.push('\n');
     }
     let c = &r.counters;
@@ -571,6 +660,7 @@ mod tests {
                 p99_ns: 3,
                 p999_ns: 4,
                 max_ns: 5,
+                mean_ns: 3,
             },
         );
         r.states.push(StateEntry {
@@ -607,6 +697,7 @@ mod tests {
                 p99_ns: 1_300_000,
                 p999_ns: 1_400_000,
                 max_ns: 1_500_000,
+                mean_ns: 1_100_000,
             },
         );
         let t = TrainedDelay::judge(&r, "p", Some([0.0, 20.0])).unwrap();
