@@ -309,6 +309,24 @@ mod tests {
     }
 
     #[test]
+    fn an_imu_phase_is_within_one_period() {
+        let with =
+            |p: &str| SHIPPED_TOML.replacen("\n[imu]\n", &format!("\n[imu]\nphase_us = {p}\n"), 1);
+        let c = SimConfig::from_toml(&with("1600.0"), "s.toml").unwrap();
+        assert_eq!(c.imu.phase_us, Some(1600.0));
+        assert_eq!(SimConfig::shipped().imu.phase_us, None);
+        for bad in ["2000.0", "-1.0", "nan"] {
+            let e = SimConfig::from_toml(&with(bad), "s.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("s.toml") && e.contains("imu.phase_us"),
+                "{bad}: {e}"
+            );
+        }
+    }
+
+    #[test]
     fn a_bad_value_names_file_and_key() {
         let text = SHIPPED_TOML.replace("rate_hz = 500.0", "rate_hz = -5.0");
         let e = SimConfig::from_toml(&text, "y.toml")

@@ -255,11 +255,92 @@ fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
     assert!(c["control_ticks"].as_u64().unwrap() > 1000, "{c}");
     assert_eq!(c["invalid_actions"], 0, "{c}");
     common::assert_no_overruns(r, "the nominal sim set");
+    assert_delay_parts_add_up(r);
     assert!(
         run.stdout_table.contains("machine: steal"),
         "the latency table does not say how contended the machine was:\n{}",
         run.stdout_table
     );
+}
+
+/// The action delay's parts (control::ACTION_DELAY_PARTS) are in the report, each with
+/// samples, and their means add up to the delay's mean (each action's parts add up to its
+/// delay exactly; the histograms keep means to their 0.1 % resolution).
+fn assert_delay_parts_add_up(r: &Value) {
+    let d = &r["delay_parts"];
+    let parts = d["parts"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no delay parts: {r}"));
+    let names: Vec<&str> = parts.iter().map(|p| p["stage"].as_str().unwrap()).collect();
+    assert_eq!(names, control::ACTION_DELAY_PARTS);
+    let (mean, sum) = (
+        d["mean_us"].as_f64().unwrap(),
+        d["sum_us"].as_f64().unwrap(),
+    );
+    assert!(
+        (sum - mean).abs() <= 0.01 * mean + 2.0,
+        "parts sum to {sum} µs, the delay's mean is {mean} µs: {d}"
+    );
+    let shares: f64 = parts.iter().map(|p| p["share"].as_f64().unwrap()).sum();
+    assert!((shares - 1.0).abs() < 1e-6, "{d}");
+}
+
+/// `--schedule on-imu` with the simulated IMU synchronised to control's grid: the steps start
+/// on the IMU sample's arrival, the report's delay parts add up. The IMU's frames leave 1.5 ms
+/// before each control tick and the window is 1.9 ms: whatever the lead this build's step
+/// needs (a debug build's is over 1 ms, a release build's 0.1 ms), one sample lands in it.
+#[test]
+fn a_policy_started_by_the_imu_sample_serves_the_next_control_tick() {
+    let _one = common::one_set_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let sim = std::fs::read_to_string(repo().join("services/sim/sim.toml"))
+        .unwrap()
+        .replacen("\n[imu]\n", "\n[imu]\nphase_us = 500.0\n", 1);
+    let sim_path = dir.path().join("sim.toml");
+    std::fs::write(&sim_path, sim).unwrap();
+    let text = include_str!("../manifests/sim.toml");
+    let sim_args = r#"args = ["--dev-dir", "{run_dir}/dev""#;
+    let inference_args =
+        r#"args = ["--config", "{repo}/services/inference/policies/agile_pf.toml""#;
+    assert!(text.contains(sim_args) && text.contains(inference_args));
+    let text = text
+        .replacen(
+            sim_args,
+            &format!(r#"{sim_args}, "--config", "{}""#, sim_path.display()),
+            1,
+        )
+        .replacen(
+            inference_args,
+            &format!(
+                r#"{inference_args}, "--backend", "mlp", "--schedule", "on-imu", "--window-us", "1900""#
+            ),
+            1,
+        );
+    let manifest = dir.path().join("manifest.toml");
+    std::fs::write(&manifest, text).unwrap();
+    let run = up_manifest(dir, "on-imu", Some(manifest), 5.0, |_| {});
+    let r = &run.report;
+    assert_delay_parts_add_up(r);
+    // The inference process's own account of its schedule.
+    let log = std::fs::read_to_string(run.run_dir.join("logs/inference.log")).unwrap();
+    let line = log
+        .lines()
+        .find(|l| l.contains("schedule OnImu"))
+        .unwrap_or_else(|| panic!("no schedule line in inference.log:\n{log}"));
+    let number_before = |what: &str| -> u64 {
+        let head = &line[..line.find(what).unwrap_or_else(|| panic!("{what}: {line}"))];
+        head.split_whitespace().last().unwrap().parse().unwrap()
+    };
+    let triggered = number_before("started by a fresh sample");
+    let untriggered = number_before("at the deadline without one");
+    // A busy machine may hold sensing past a step's start now and then; the mechanism is
+    // what is tested: the steps start on the sample.
+    assert!(
+        triggered > 100 && triggered > 10 * untriggered,
+        "{line}\n{}",
+        common::warnings_of(&run.run_dir)
+    );
+    common::assert_no_overruns(r, "the on-imu set");
 }
 
 #[test]
