@@ -39,7 +39,7 @@ struct Cli {
     shadow: bool,
     /// When the policy steps: `grid` (deadlines k·period + --phase-offset-us), `before-tick`
     /// (a lead before the control tick that applies the action: --lead-us, or --margin-us
-    /// plus the longest recent step), `on-imu` / `on-joints` (as before-tick, but started by
+    /// plus the recent steps' 90th percentile), `on-imu` / `on-joints` (as before-tick, but started by
     /// the arrival of a new IMU sample / joint state within --window-us before that).
     #[arg(long, value_enum, default_value_t = Schedule::Grid)]
     schedule: Schedule,
@@ -53,7 +53,7 @@ struct Cli {
     #[arg(long, default_value_t = 50)]
     margin_us: u64,
     /// Aligned schedules: a fixed lead before the control tick, µs (default: adapted, the
-    /// margin plus the longest of the last 50 steps).
+    /// margin plus the 90th percentile of the last 50 steps).
     #[arg(long)]
     lead_us: Option<u64>,
     /// `on-imu` / `on-joints`: how long before the step's start the trigger sample is

@@ -8,8 +8,8 @@
 //! - [`Schedule::Grid`]: deadlines `k·period + phase_offset` (a fixed phase, the old default:
 //!   half-way between two control ticks).
 //! - [`Schedule::BeforeTick`]: the step starts `lead` before its target, `lead = margin + the
-//!   longest step of the last [`COST_WINDOW`]` (read, observation, models, publish), or a fixed
-//!   lead. The action is published a margin before the tick that applies it, and the
+//!   90th percentile of the last [`COST_WINDOW`] steps` (read, observation, models, publish;
+//!   a rare preempted step does not push every later start earlier), or a fixed lead. The action is published a margin before the tick that applies it, and the
 //!   observation is built from the samples newest at that moment.
 //! - [`Schedule::OnImu`] / [`Schedule::OnJoints`]: as `BeforeTick`, but from `window` before
 //!   that start the loop watches for a new IMU sample (or joint state) and starts the step on
@@ -54,7 +54,7 @@ pub struct Timing {
     /// The least time between an action's publication and its target tick, ns (covers the
     /// IPC and control's read).
     pub margin_ns: u64,
-    /// A fixed lead, ns (`None`: margin + the longest recent step).
+    /// A fixed lead, ns (`None`: margin + the recent steps' 90th percentile).
     pub lead_ns: Option<u64>,
     /// How long before the start a sample trigger watches, ns. Keep it shorter than the
     /// trigger's period (2 ms for a 500 Hz IMU), or an older sample can start the step, and
@@ -162,7 +162,7 @@ impl<C: Clock> Scheduler<C> {
     }
 
     /// How long before its target a step starts now, ns: the fixed lead, or the margin plus
-    /// the longest of the last [`COST_WINDOW`] steps (half the period at most).
+    /// the 90th percentile of the last [`COST_WINDOW`] steps (half the period at most).
     pub fn lead_ns(&self) -> u64 {
         if let Some(l) = self.timing.lead_ns {
             return l;
@@ -170,11 +170,11 @@ impl<C: Clock> Scheduler<C> {
         let cost = if self.n_costs < COST_WINDOW / 5 {
             INITIAL_COST_NS
         } else {
-            self.costs[..self.n_costs.min(COST_WINDOW)]
-                .iter()
-                .copied()
-                .max()
-                .unwrap_or(INITIAL_COST_NS)
+            let n = self.n_costs.min(COST_WINDOW);
+            let mut recent = self.costs;
+            let recent = &mut recent[..n];
+            recent.sort_unstable();
+            recent[(n * 9 / 10).min(n - 1)]
         };
         (self.timing.margin_ns + cost).min(self.period_ns / 2)
     }
@@ -304,7 +304,7 @@ mod tests {
     }
 
     #[test]
-    fn the_adapted_lead_is_the_margin_plus_the_longest_recent_step() {
+    fn the_adapted_lead_is_the_margin_plus_the_recent_steps_90th_percentile() {
         let clock = MockClock::new(0);
         let t = Timing {
             schedule: Schedule::BeforeTick,
@@ -312,13 +312,19 @@ mod tests {
         };
         let mut s = Scheduler::new(clock.clone(), t, 20 * MS);
         assert_eq!(s.lead_ns(), t.margin_ns + INITIAL_COST_NS);
+        // Two steps in fifty preempted (400 µs): the lead ignores them; ten slow ones
+        // (90 µs) set it.
         for k in 0..COST_WINDOW as u64 {
             let w = s.wait(|| false);
-            let cost = if k == 7 { 90_000 } else { 30_000 };
+            let cost = match k {
+                7 | 30 => 400_000,
+                10..20 => 90_000,
+                _ => 30_000,
+            };
             s.finished(&w, w.deadline_ns, w.deadline_ns + cost);
         }
         assert_eq!(s.lead_ns(), t.margin_ns + 90_000);
-        // The long step leaves the window.
+        // The slow steps leave the window.
         for _ in 0..COST_WINDOW {
             let w = s.wait(|| false);
             s.finished(&w, w.deadline_ns, w.deadline_ns + 30_000);

@@ -67,7 +67,7 @@ struct PolicyTiming {
 
 /// The simulated IMU's phase in the aligned cases, per engine: its frames leave the sim this
 /// long after each multiple of 2 ms (control's ticks), so one arrives a little before the
-/// step must start (a lead before the tick: 50 µs of margin plus the longest recent step,
+/// step must start (a lead before the tick: 50 µs of margin plus the recent steps' p90,
 /// about 110 µs with mlp and up to 700 µs with ort here). What a user with a synchronised IMU
 /// would set: `phase = control period - lead - transfer`.
 const MLP_IMU_PHASE_US: u32 = 1_600;
