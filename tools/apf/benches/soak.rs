@@ -114,6 +114,24 @@ fn swap(bus: &str, run_dir: &Path, config: &Path) -> (bool, f64, String) {
     (false, started.elapsed().as_secs_f64(), last)
 }
 
+/// `line` without its terminal colour sequences (`ESC [ ... m`).
+fn strip_ansi(line: &str) -> String {
+    let mut out = String::new();
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d == 'm' {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 struct Sample {
     t_s: f64,
     missed: u64,
@@ -266,11 +284,12 @@ fn main() {
     let control_log = std::fs::read_to_string(run_dir.join("logs/control.log")).unwrap_or_default();
     let misses: Vec<String> = control_log
         .lines()
+        .map(strip_ansi)
         .filter(|l| l.contains("missed"))
-        .map(str::to_string)
         .collect();
     let logger_log = std::fs::read_to_string(run_dir.join("logs/logger.log")).unwrap_or_default();
     let logger_drops = logger_log.lines().rev().find_map(|l| {
+        let l = strip_ansi(l);
         let at = l.find("drops=")?;
         l[at + 6..]
             .split(|c: char| !c.is_ascii_digit())

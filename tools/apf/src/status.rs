@@ -193,9 +193,23 @@ pub fn find_run(bus: &str) -> anyhow::Result<RunInfo> {
     Ok(info)
 }
 
-/// The processes of a run: from `processes.json`, else from the pid files.
+/// The processes of a run: from `processes.json`, else from the pid files. A process the
+/// supervisor no longer runs whose pid file names a live process is the one a policy swap
+/// promoted (`apf swap-policy` writes its pid there; the supervisor adopted it, it is not its
+/// child): that pid is shown.
 pub fn processes(run_dir: &Path) -> Vec<ProcessInfo> {
-    if let Ok(p) = read_json::<Vec<ProcessInfo>>(&run_dir.join("processes.json")) {
+    if let Ok(mut p) = read_json::<Vec<ProcessInfo>>(&run_dir.join("processes.json")) {
+        for info in p.iter_mut().filter(|i| i.pid.is_none()) {
+            let file = run_dir.join("pids").join(format!("{}.pid", info.name));
+            let pid = std::fs::read_to_string(&file)
+                .ok()
+                .and_then(|t| t.trim().parse::<i32>().ok());
+            if let Some(pid) = pid
+                && crate::pidfile::check(pid, &file).is_ok()
+            {
+                info.pid = u32::try_from(pid).ok();
+            }
+        }
         return p;
     }
     let mut out: Vec<ProcessInfo> = std::fs::read_dir(run_dir.join("pids"))
