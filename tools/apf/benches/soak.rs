@@ -114,6 +114,73 @@ fn swap(bus: &str, run_dir: &Path, config: &Path) -> (bool, f64, String) {
     (false, started.elapsed().as_secs_f64(), last)
 }
 
+/// Seconds since the Unix epoch of a log line's leading `2026-12-18T10:34:37.097009Z`.
+fn log_time_s(line: &str) -> Option<f64> {
+    let stamp = line.split_whitespace().next()?;
+    let (date, time) = stamp.strip_suffix('Z')?.split_once('T')?;
+    let mut d = date.split('-').map(|x| x.parse::<i64>().ok());
+    let (y, m, day) = (d.next()??, d.next()??, d.next()??);
+    let mut t = time.split(':');
+    let (h, min, sec) = (
+        t.next()?.parse::<f64>().ok()?,
+        t.next()?.parse::<f64>().ok()?,
+        t.next()?.parse::<f64>().ok()?,
+    );
+    // Days from the civil date (Howard Hinnant's days_from_civil).
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let doy = (153 * (if m > 2 { m - 3 } else { m + 9 }) + 2) / 5 + day - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    let days = era * 146_097 + doe - 719_468;
+    Some(days as f64 * 86_400.0 + h * 3600.0 + min * 60.0 + sec)
+}
+
+/// `/proc/stat` steal every 100 ms, with the wall time: what the hypervisor took around each
+/// missed tick.
+struct StealTrace {
+    samples: std::sync::Arc<std::sync::Mutex<Vec<(f64, u64)>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl StealTrace {
+    fn start() -> StealTrace {
+        let samples = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (s, st) = (samples.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            while !st.load(std::sync::atomic::Ordering::Relaxed) {
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0.0, |d| d.as_secs_f64());
+                s.lock().unwrap().push((now, cpu_ticks().0));
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        });
+        StealTrace {
+            samples,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Steal ticks (1/100 s of one CPU) from `from_s` to `to_s`, by the samples around them.
+    fn steal_between(&self, from_s: f64, to_s: f64) -> Option<u64> {
+        let s = self.samples.lock().unwrap();
+        let before = s.iter().rev().find(|(t, _)| *t <= from_s)?;
+        let after = s.iter().find(|(t, _)| *t >= to_s)?;
+        Some(after.1.saturating_sub(before.1))
+    }
+
+    fn finish(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 /// `line` without its terminal colour sequences (`ESC [ ... m`).
 fn strip_ansi(line: &str) -> String {
     let mut out = String::new();
@@ -185,6 +252,7 @@ fn main() {
     println!("machine: {machine}");
     let shm_before = shm();
     let (steal0, total0) = cpu_ticks();
+    let mut trace = StealTrace::start();
     let mut up = Command::new(APF)
         .arg("up")
         .args(["--duration", &format!("{}", minutes * 60.0 + 20.0)])
@@ -275,6 +343,7 @@ fn main() {
     }
     // `apf up` stops at its duration; wait for it and its report.
     let status = up.wait().expect("apf up ends");
+    trace.finish();
     let shm_after = shm();
     let (steal1, total1) = cpu_ticks();
     let report: Value = std::fs::read_to_string(&report_path)
@@ -408,9 +477,21 @@ fn main() {
         }
         prev = s.missed;
     }
+    let mut explained = 0;
     for l in &misses {
-        println!("  {l}");
+        let steal = log_time_s(l).and_then(|t| trace.steal_between(t - 1.0, t + 0.2));
+        if steal.is_some_and(|s| s > 0) {
+            explained += 1;
+        }
+        println!(
+            "  {l}\n    steal in the 1.2 s around it: {}",
+            steal.map_or("?".into(), |s| format!("{s} tick(s) of 10 ms"))
+        );
     }
+    println!(
+        "{explained} of {} missed-tick reports fell in a second in which the hypervisor took CPU time (steal > 0)",
+        misses.len()
+    );
     if let Some(path) = json_out {
         let out = json!({
             "minutes": minutes,
