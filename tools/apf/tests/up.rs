@@ -287,8 +287,9 @@ fn assert_delay_parts_add_up(r: &Value) {
 
 /// `--schedule on-imu` with the simulated IMU synchronised to control's grid: the steps start
 /// on the IMU sample's arrival, the report's delay parts add up. The IMU's frames leave 1.5 ms
-/// before each control tick and the window is 1.9 ms: whatever the lead this build's step
-/// needs (a debug build's is over 1 ms, a release build's 0.1 ms), one sample lands in it.
+/// before each control tick; with a fixed 0.2 ms lead and a 1.9 ms window one sample lands in
+/// every window, however slow this build's steps are (a debug build's can take over 1 ms:
+/// those steps are late, counted, not failed; an adapted lead would move the window).
 #[test]
 fn a_policy_started_by_the_imu_sample_serves_the_next_control_tick() {
     let _one = common::one_set_at_a_time();
@@ -312,7 +313,7 @@ fn a_policy_started_by_the_imu_sample_serves_the_next_control_tick() {
         .replacen(
             inference_args,
             &format!(
-                r#"{inference_args}, "--backend", "mlp", "--schedule", "on-imu", "--window-us", "1900""#
+                r#"{inference_args}, "--backend", "mlp", "--schedule", "on-imu", "--lead-us", "200", "--window-us", "1900""#
             ),
             1,
         );
