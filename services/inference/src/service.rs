@@ -204,6 +204,20 @@ pub fn check_contract(
     }
 }
 
+/// Reads `sub`'s newest sample into `slot`; whether it is a new one (another `seq`).
+fn take_newer<M: shm_types::Message>(sub: &shm_types::Subscriber<M>, slot: &mut Option<M>) -> bool {
+    match sub.latest() {
+        Ok(Some(s)) => {
+            let new = slot
+                .as_ref()
+                .is_none_or(|o| o.header().seq != s.header().seq);
+            *slot = Some(s);
+            new
+        }
+        _ => false,
+    }
+}
+
 /// Runs the service until `stop` is set (SIGINT/SIGTERM) or the duration passes.
 pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunReport> {
     let mut policy = Policy::load(&opts.config, opts.backend)
@@ -317,22 +331,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
 
     while !stop.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
         let wake = match opts.timing.schedule {
-            Schedule::OnImu => sched.wait(|| match imu_sub.latest() {
-                Ok(Some(s)) => {
-                    let new = imu.is_none_or(|o| o.header.seq != s.header.seq);
-                    imu = Some(s);
-                    new
-                }
-                _ => false,
-            }),
-            Schedule::OnJoints => sched.wait(|| match joint_sub.latest() {
-                Ok(Some(s)) => {
-                    let new = joints.is_none_or(|o| o.header.seq != s.header.seq);
-                    joints = Some(s);
-                    new
-                }
-                _ => false,
-            }),
+            Schedule::OnImu => sched.wait(|| take_newer(&imu_sub, &mut imu)),
+            Schedule::OnJoints => sched.wait(|| take_newer(&joint_sub, &mut joints)),
             Schedule::Grid | Schedule::BeforeTick => sched.wait(|| false),
         };
         let began = monotonic_ns();
