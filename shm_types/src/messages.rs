@@ -757,6 +757,21 @@ impl ControlStatus {
     pub fn reason(&self) -> StateReason {
         StateReason::from_u32(self.reason)
     }
+    /// Whether this status shows operator command `code` carried out: an e-stop latched with
+    /// the motors damping, a release with no latch left, an enable standing up or walking.
+    /// (Whether control *took* the command is its `operator_commands` counter.)
+    pub fn shows(&self, code: u32) -> bool {
+        match code {
+            operator_commands::ESTOP => {
+                self.estop_latched != 0 && self.state() == SafetyState::Damping
+            }
+            operator_commands::ESTOP_RELEASE => self.estop_latched == 0,
+            operator_commands::ENABLE => {
+                matches!(self.state(), SafetyState::StandUp | SafetyState::Policy)
+            }
+            _ => false,
+        }
+    }
 }
 
 impl SafetyState {

@@ -20,9 +20,14 @@
 //! loop (it runs at normal priority on a housekeeping core), or forward actions or joint
 //! targets.
 
+pub mod commands;
 pub mod service;
 
 /// The Zenoh the bridge speaks, for clients and tests (one version for both sides).
 pub use zenoh;
 
-pub use service::{Args, BridgeSummary, TopicRate, default_topics, key_expr, main_from_args, run};
+pub use commands::{COMMAND_NAMES, CommandCount, parse_remote_commands};
+pub use service::{
+    Args, BridgeInfo, BridgeSummary, TopicRate, check_args, default_topics, key_expr,
+    main_from_args, run,
+};

@@ -7,11 +7,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use crate::commands::{CommandCount, Commands};
 use anyhow::{Context as _, bail};
 use clap::Parser;
 use logger::{BUS_TOPICS, Counters, Recorder, Sample};
 use rt::thread::RtSetup;
-use shm_types::{Bus, Heartbeat, PublisherId, fixed_str, heartbeat_states, monotonic_ns};
+use shm_types::{
+    Bus, ControlStatus, Heartbeat, PublisherId, fixed_str, heartbeat_states, monotonic_ns,
+};
 use zenoh::Wait as _;
 
 /// Publishes allow-listed bus topics on Zenoh (read-only, loopback by default).
@@ -43,6 +46,11 @@ pub struct Args {
     /// How often the bus is drained, ms.
     #[arg(long, default_value_t = 2)]
     pub poll_ms: u64,
+    /// Operator commands a remote operator may send (`estop`, `estop_release`, `enable`),
+    /// comma-separated; the list must hold `estop`. Default: none, the bridge is read-only.
+    /// See [`crate::commands`].
+    #[arg(long, value_delimiter = ',')]
+    pub remote_commands: Vec<String>,
 }
 
 /// One allow-listed topic and its rate.
@@ -139,6 +147,27 @@ pub struct BridgeSummary {
     pub bus_drops: u64,
     /// JSON bytes put on Zenoh.
     pub bytes: u64,
+    /// Remote command requests.
+    pub commands: CommandCount,
+}
+
+/// What a `get` on `apf/<robot>/<bus>/bridge` answers (and the bridge puts there each
+/// second): who it is and what it did.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct BridgeInfo<'a> {
+    /// `--robot`.
+    pub robot: &'a str,
+    /// The bus root.
+    pub bus: &'a str,
+    /// Seconds since the bridge started.
+    pub uptime_s: f64,
+    /// The allow-listed topics and their rates (`null`: every sample).
+    pub rates: BTreeMap<&'static str, Option<f64>>,
+    /// The remote commands it forwards (empty: read-only).
+    pub remote_commands: Vec<&'static str>,
+    /// Its counters.
+    #[serde(flatten)]
+    pub summary: BridgeSummary,
 }
 
 /// Samples the queue between the bus and the publisher holds.
@@ -180,8 +209,9 @@ fn zenoh_config(args: &Args) -> anyhow::Result<zenoh::Config> {
     Ok(config)
 }
 
-/// Runs the bridge until `stop` is set or the duration passes.
-pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> {
+/// What the arguments mean, checked: the topics with their rates, the remote commands, the
+/// duration. Every bad value is an error naming its flag.
+pub fn check_args(args: &Args) -> anyhow::Result<(Vec<TopicRate>, Vec<u32>, Option<Duration>)> {
     check_chunk("--robot", &args.robot)?;
     anyhow::ensure!(
         (1..=1000).contains(&args.poll_ms),
@@ -193,10 +223,18 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
     } else {
         parse_topics(&args.topics)?
     };
+    let allowed = crate::commands::parse_remote_commands(&args.remote_commands)?;
     let duration = match args.common.duration {
         Some(d) if !(d.is_finite() && d > 0.0) => bail!("--duration must be > 0 (got {d})"),
         d => d.map(Duration::from_secs_f64),
     };
+    zenoh_config(args)?;
+    Ok((topics, allowed, duration))
+}
+
+/// Runs the bridge until `stop` is set or the duration passes.
+pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> {
+    let (topics, allowed, duration) = check_args(args)?;
     // Pinned before Zenoh starts its threads: they inherit the core.
     RtSetup {
         cpu: args.common.cpu,
@@ -231,6 +269,17 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         .heartbeat()
         .and_then(|s| s.publisher(PublisherId::BRIDGE))
         .context("creating the heartbeat publisher")?;
+    // The operator command publisher exists only when remote commands are on.
+    let command_publisher = if allowed.is_empty() {
+        None
+    } else {
+        Some(
+            bus.operator_command()
+                .and_then(|s| s.publisher(PublisherId::BRIDGE))
+                .context("creating the operator command publisher (--remote-commands)")?,
+        )
+    };
+    let mut commands = Commands::new(allowed, command_publisher);
     let session = zenoh::open(zenoh_config(args)?)
         .wait()
         .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
@@ -285,7 +334,37 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the schema queryable: {e}"))?;
+    // What the set is (budgets, policy), as `apf up` wrote it in the run folder: for a remote
+    // `apf monitor`. Read at each request.
+    let set_file = watch.as_ref().map(|w| w.run_dir().join("set.json"));
+    let _set_queryable = session
+        .declare_queryable(key_expr(&args.robot, &bus_name, "set"))
+        .callback(move |query| {
+            let reply = match &set_file {
+                None => Err("the bridge runs outside a set (no run folder)".to_string()),
+                Some(p) => std::fs::read(p).map_err(|e| format!("{}: {e}", p.display())),
+            };
+            let _ = match reply {
+                Ok(bytes) => query
+                    .reply(query.key_expr().clone(), bytes)
+                    .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                    .wait(),
+                Err(why) => query.reply_err(why).wait(),
+            };
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the set queryable: {e}"))?;
+    // Remote commands and the bridge's own state: answered in the loop below, which holds
+    // control's status and the counters.
+    let command_queryable = session
+        .declare_queryable(key_expr(&args.robot, &bus_name, "command/*"))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the command queryable: {e}"))?;
     let stats_key = key_expr(&args.robot, &bus_name, "bridge");
+    let info_queryable = session
+        .declare_queryable(stats_key.clone())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring {stats_key}: {e}"))?;
     let stats_publisher = session
         .declare_publisher(stats_key.clone())
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
@@ -297,6 +376,11 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         bus = %bus_name,
         listen = ?args.listen,
         connect = ?args.connect,
+        remote_commands = %if commands.allowed_names().is_empty() {
+            "off (read-only)".to_string()
+        } else {
+            commands.allowed_names().join(",")
+        },
         topics = %topics
             .iter()
             .map(|t| match t.max_hz {
@@ -321,9 +405,26 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
     let mut bytes = 0u64;
     let mut json = Vec::with_capacity(4096);
     let process = fixed_str("bridge");
+    let rates: BTreeMap<&'static str, Option<f64>> =
+        channels.iter().map(|c| (c.name, c.max_hz)).collect();
+    let info = |channels: &[Channel], commands: &Commands, bytes: u64| {
+        let i = BridgeInfo {
+            robot: &args.robot,
+            bus: &bus_name,
+            uptime_s: monotonic_ns().saturating_sub(started) as f64 / 1e9,
+            rates: rates.clone(),
+            remote_commands: commands.allowed_names(),
+            summary: summary(channels, &counters, bytes, commands),
+        };
+        serde_json::to_string(&i).unwrap_or_default()
+    };
+    let mut last_status: Option<ControlStatus> = None;
     while !stop.load(Ordering::Relaxed) && end.is_none_or(|e| monotonic_ns() < e) {
         recorder.drain(&mut producer, &counters);
         while let Ok(sample) = consumer.pop() {
+            if let Sample::ControlStatus(s) = &sample {
+                last_status = Some(*s);
+            }
             let Some(c) = by_index[sample.topic_index()] else {
                 continue;
             };
@@ -351,6 +452,16 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
                 };
             }
         }
+        while let Ok(Some(query)) = command_queryable.try_recv() {
+            commands.request(query, last_status.as_ref());
+        }
+        commands.settle(last_status.as_ref(), now);
+        while let Ok(Some(query)) = info_queryable.try_recv() {
+            let _ = query
+                .reply(stats_key.as_str(), info(&channels, &commands, bytes))
+                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                .wait();
+        }
         if now >= next_heartbeat {
             next_heartbeat = now + 100_000_000;
             let hb = Heartbeat {
@@ -364,14 +475,13 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         }
         if now >= next_stats {
             next_stats = now + 1_000_000_000;
-            let s = summary(&channels, &counters, bytes);
-            if let Ok(text) = serde_json::to_string(&s) {
-                let _ = stats_publisher.put(text).wait();
-            }
+            let _ = stats_publisher
+                .put(info(&channels, &commands, bytes))
+                .wait();
         }
         std::thread::sleep(poll);
     }
-    let s = summary(&channels, &counters, bytes);
+    let s = summary(&channels, &counters, bytes, &commands);
     drop(channels);
     let _ = session.close().wait();
     Ok(s)
@@ -399,7 +509,12 @@ fn put(ch: &mut Channel, json: &mut Vec<u8>) -> u64 {
     }
 }
 
-fn summary(channels: &[Channel], counters: &Counters, bytes: u64) -> BridgeSummary {
+fn summary(
+    channels: &[Channel],
+    counters: &Counters,
+    bytes: u64,
+    commands: &Commands,
+) -> BridgeSummary {
     BridgeSummary {
         topics: channels
             .iter()
@@ -407,6 +522,7 @@ fn summary(channels: &[Channel], counters: &Counters, bytes: u64) -> BridgeSumma
             .collect(),
         bus_drops: counters.drops(),
         bytes,
+        commands: commands.count,
     }
 }
 
@@ -424,7 +540,13 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
             "topic summary"
         );
     }
-    tracing::info!(bus_drops = s.bus_drops, bytes = s.bytes, "bridge stopped");
+    tracing::info!(
+        bus_drops = s.bus_drops,
+        bytes = s.bytes,
+        commands_forwarded = s.commands.forwarded,
+        commands_refused = s.commands.refused,
+        "bridge stopped"
+    );
     Ok(())
 }
 

@@ -33,6 +33,8 @@ mod operator;
 mod pidfile;
 mod plot;
 mod policy_import;
+#[cfg(feature = "bridge")]
+mod remote;
 mod replay;
 mod report;
 mod services;
@@ -86,12 +88,23 @@ enum Cmd {
         /// With --once: print it as JSON (the only format so far).
         #[arg(long, requires = "once")]
         json: bool,
+        #[command(flatten)]
+        remote: RemoteArgs,
     },
-    /// One line per process of a running set: pid, alive, restarts, CPU, memory, state.
+    /// One line per process of a running set: pid, alive, restarts, CPU, memory, state. With
+    /// --remote: every robot and bus a bridge there shows.
     Status {
-        /// Bus root of the set (default: $APF_BUS, else "apf").
+        /// Bus root of the set (default: $APF_BUS, else "apf"; with --remote: every bus).
         #[arg(long)]
         bus: Option<String>,
+        #[command(flatten)]
+        remote: RemoteArgs,
+        /// With --remote: also listen this many seconds and print each topic's rate.
+        #[arg(long, requires = "remote", value_name = "SECONDS")]
+        window: Option<f64>,
+        /// With --remote: print JSON.
+        #[arg(long, requires = "remote")]
+        json: bool,
     },
     /// Orderly stop of a running set (damping first, logger last); checks no shared memory
     /// of the bus is left.
@@ -112,6 +125,8 @@ enum Cmd {
         /// Seconds to wait for control to act on it.
         #[arg(long, default_value_t = 2.0)]
         timeout: f64,
+        #[command(flatten)]
+        remote: RemoteArgs,
     },
     /// Software e-stop: the motors go to the safe mode (damping, or zero torque per
     /// `estop_mode`) on control's next tick and stay there, latched, also across a control
@@ -126,6 +141,8 @@ enum Cmd {
         /// Seconds to wait for control to act on it.
         #[arg(long, default_value_t = 2.0)]
         timeout: f64,
+        #[command(flatten)]
+        remote: RemoteArgs,
     },
     /// Replace the driving policy without a restart: start CONFIG in shadow, judge it, switch.
     SwapPolicy(swap::SwapArgs),
@@ -180,6 +197,16 @@ struct UpArgs {
     /// with a Zenoh subscriber on `apf/<robot>/<bus>/**`.
     #[arg(long, num_args = 0..=1, default_missing_value = "tcp/127.0.0.1:7447", value_name = "ENDPOINT")]
     bridge: Option<String>,
+    /// With `--bridge`: the operator commands a remote operator may send through it
+    /// (`estop`, `estop_release`, `enable`, comma-separated; the list must hold `estop`).
+    /// Default: none, the bridge is read-only.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        requires = "bridge",
+        value_name = "COMMANDS"
+    )]
+    bridge_commands: Vec<String>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -195,7 +222,18 @@ fn main() -> std::process::ExitCode {
         Cmd::Log(cmd) => logger::run_log_command(cmd).map(|_| true),
         Cmd::Doctor(args) => doctor::run(&args),
         Cmd::Board(cmd) => board::run(&cmd),
-        Cmd::Monitor { bus, once, json: _ } => {
+        Cmd::Monitor {
+            bus,
+            once,
+            json: _,
+            remote,
+        } if remote.remote.is_some() => remote_monitor(&remote, bus.as_deref(), once),
+        Cmd::Monitor {
+            bus,
+            once,
+            json: _,
+            remote: _,
+        } => {
             let bus = bus_or_default(bus);
             if once {
                 monitor::once_json(&bus, Duration::from_secs(1)).map(|_| true)
@@ -203,7 +241,15 @@ fn main() -> std::process::ExitCode {
                 monitor::run_tui(&bus).map(|_| true)
             }
         }
-        Cmd::Status { bus } => status::status(&bus_or_default(bus)).map(|_| true),
+        Cmd::Status {
+            bus,
+            remote,
+            window,
+            json,
+        } => match remote.remote {
+            Some(_) => remote_status(&remote, bus.as_deref(), window, json),
+            None => status::status(&bus_or_default(bus)).map(|_| true),
+        },
         Cmd::Down { bus, timeout } => {
             if timeout.is_finite() && timeout > 0.0 && timeout <= 3600.0 {
                 status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
@@ -211,11 +257,16 @@ fn main() -> std::process::ExitCode {
                 Err(UsageError(format!("--timeout {timeout} must be within (0, 3600] s")).into())
             }
         }
-        Cmd::Enable { bus, timeout } => operator_command(bus, operator::Command::Enable, timeout),
+        Cmd::Enable {
+            bus,
+            timeout,
+            remote,
+        } => operator_command(bus, operator::Command::Enable, timeout, &remote),
         Cmd::Estop {
             bus,
             release,
             timeout,
+            remote,
         } => operator_command(
             bus,
             if release {
@@ -224,6 +275,7 @@ fn main() -> std::process::ExitCode {
                 operator::Command::Estop
             },
             timeout,
+            &remote,
         ),
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Replay(args) => replay::run(&args),
@@ -250,6 +302,22 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// Where the bridge is, and which set behind it.
+#[derive(Debug, Clone, clap::Args)]
+struct RemoteArgs {
+    /// Watch over Zenoh through a telemetry bridge: the endpoint it listens on (or a router),
+    /// e.g. `tcp/192.168.1.20:7447`.
+    #[arg(long, value_name = "ENDPOINT")]
+    remote: Option<String>,
+    /// With --remote: the robot's name (default: the only one the endpoint shows).
+    #[arg(long, requires = "remote")]
+    robot: Option<String>,
+    /// With --remote: a Zenoh config file (JSON5) for TLS or user/password; --remote
+    /// replaces its connect endpoints.
+    #[arg(long, requires = "remote", value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
+}
+
 /// A bad argument or manifest value, found before anything started: exit status 2 (as clap's
 /// own usage errors).
 #[derive(Debug, thiserror::Error)]
@@ -261,6 +329,7 @@ fn operator_command(
     bus: Option<String>,
     cmd: operator::Command,
     timeout: f64,
+    remote: &RemoteArgs,
 ) -> anyhow::Result<bool> {
     if !(timeout.is_finite() && timeout > 0.0 && timeout <= 600.0) {
         return Err(UsageError(format!(
@@ -268,7 +337,61 @@ fn operator_command(
         ))
         .into());
     }
-    operator::send(&bus_or_default(bus), cmd, Duration::from_secs_f64(timeout)).map(|_| true)
+    let timeout = Duration::from_secs_f64(timeout);
+    if remote.remote.is_some() {
+        #[cfg(feature = "bridge")]
+        return remote::command(remote, bus.as_deref(), cmd, timeout).map(|_| true);
+        #[cfg(not(feature = "bridge"))]
+        return Err(no_bridge_feature());
+    }
+    operator::send(&bus_or_default(bus), cmd, timeout).map(|_| true)
+}
+
+#[cfg(not(feature = "bridge"))]
+fn no_bridge_feature() -> anyhow::Error {
+    UsageError(
+        "--remote needs the `bridge` feature: this apf was built without it (rebuild with \
+         default features, or --features bridge)"
+            .into(),
+    )
+    .into()
+}
+
+/// `apf monitor --remote`.
+fn remote_monitor(remote: &RemoteArgs, bus: Option<&str>, once: bool) -> anyhow::Result<bool> {
+    #[cfg(feature = "bridge")]
+    return if once {
+        remote::monitor_once_json(remote, bus, Duration::from_secs(1)).map(|_| true)
+    } else {
+        remote::monitor_tui(remote, bus).map(|_| true)
+    };
+    #[cfg(not(feature = "bridge"))]
+    {
+        let _ = (remote, bus, once);
+        Err(no_bridge_feature())
+    }
+}
+
+/// `apf status --remote`.
+fn remote_status(
+    remote: &RemoteArgs,
+    bus: Option<&str>,
+    window: Option<f64>,
+    json: bool,
+) -> anyhow::Result<bool> {
+    let window = match window {
+        Some(w) if !(w.is_finite() && w > 0.0 && w <= 3600.0) => {
+            return Err(UsageError(format!("--window {w} must be within (0, 3600] s")).into());
+        }
+        w => w.map(Duration::from_secs_f64),
+    };
+    #[cfg(feature = "bridge")]
+    return remote::status(remote, bus, window, json).map(|_| true);
+    #[cfg(not(feature = "bridge"))]
+    {
+        let _ = (remote, bus, window, json);
+        Err(no_bridge_feature())
+    }
 }
 
 /// `--bus`, else `$APF_BUS`, else "apf".
@@ -299,7 +422,14 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         m.processes.push(manifest::ProcessSpec {
             name: "bridge".into(),
             command: "apf:bridge".into(),
-            args: vec!["--listen".into(), endpoint.clone()],
+            args: {
+                let mut a = vec!["--listen".to_string(), endpoint.clone()];
+                if !args.bridge_commands.is_empty() {
+                    a.push("--remote-commands".into());
+                    a.push(args.bridge_commands.join(","));
+                }
+                a
+            },
             cpu: None,
             priority: None,
             ready_file: None,
@@ -388,7 +518,11 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         .as_deref()
         .and_then(|p| p.canonicalize().ok())
         .map_or_else(|| origin.name.clone(), |p| p.display().to_string());
-    status::register(&run_dir, &bus_root, &manifest_text, &source)?;
+    let info = status::register(&run_dir, &bus_root, &manifest_text, &source)?;
+    // For watchers that cannot read the run folder (a remote `apf monitor`, via the bridge).
+    if let Err(e) = monitor::SetView::of(&info).write(&run_dir) {
+        tracing::warn!("{e:#}: a remote monitor will show no budgets");
+    }
     // Unregistered on every way out, a panic's unwinding included.
     struct Registered<'a>(&'a str);
     impl Drop for Registered<'_> {

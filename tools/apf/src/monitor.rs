@@ -11,13 +11,14 @@
 
 use crate::manifest::Manifest;
 use crate::status::{self, ProcSampler, ProcessRow, RunInfo};
+use anyhow::Context as _;
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
 use ratatui::layout::{Constraint, Layout};
 use ratatui::style::{Color, Modifier, Style};
 use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Borders, Paragraph, Row, Table};
 use rt::budget::{Budget, Verdict, gate_snapshots};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use shm_types::{
     ControlStatus, Heartbeat, ImuSample, JointState, LatencySnapshot, Subscriber, heartbeat_states,
 };
@@ -77,6 +78,9 @@ pub struct SafetyView {
     pub reason: String,
     /// Seconds in this state.
     pub for_s: f64,
+    /// When it was entered, on the set's monotonic clock (ns): the same value in two
+    /// snapshots means no state change between them.
+    pub since_ns: u64,
     /// A software e-stop is latched (`apf estop`; `apf estop --release` clears it).
     pub estop_latched: bool,
     /// Where the enable came from: "none", "joystick", "command", "auto".
@@ -121,46 +125,28 @@ pub struct Snapshot {
     pub delay_parts: Option<crate::report::DelayParts>,
 }
 
-/// Subscriptions and the latest of everything.
-struct Watcher {
-    // Believes only the set's processes (a stray `control_status` publisher must not show).
-    _peers: shm_types::PeerWatch,
-    info: RunInfo,
-    budgets: Vec<Budget>,
-    budget_note: Option<String>,
-    /// The set's policy (its name) and the action delays it was trained with.
-    trained: Option<(String, Option<[f64; 2]>)>,
-    latency: Subscriber<LatencySnapshot>,
-    status: Subscriber<ControlStatus>,
-    imu: Subscriber<ImuSample>,
-    joints: Subscriber<JointState>,
-    heartbeats: Subscriber<Heartbeat>,
-    /// The logger's last heartbeat: (errors, failing).
-    log: (u64, bool),
-    snapshots: BTreeMap<String, LatencySnapshot>,
-    last_status: Option<ControlStatus>,
-    imu_errors: (u64, u64),
-    joint_errors: (u64, u64),
-    sampler: ProcSampler,
-    rows: Vec<ProcessRow>,
-    last_proc_sample: Option<Instant>,
-    host_base: Option<(rt::host::CpuTimes, Option<u64>, Instant)>,
-    contention: Option<rt::host::Contention>,
-    _bus: shm_types::Bus,
+/// What a watcher knows of the set besides the bus: the budgets it judges and the action
+/// delays its policy was trained with. `apf up` writes it to `<run_dir>/set.json`, which the
+/// telemetry bridge hands to a remote `apf monitor`; a local monitor computes it the same way.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SetView {
+    /// The bus root.
+    pub bus: String,
+    /// The run folder (on the robot).
+    pub run_dir: String,
+    /// The manifest's budgets, its robot profile's first.
+    pub budgets: Vec<Budget>,
+    /// Why there are none (the manifest copy failed to load).
+    pub budget_note: Option<String>,
+    /// The set's policy, by name.
+    pub policy: Option<String>,
+    /// The action delays (ms) it was trained with.
+    pub trained_action_delay_ms: Option<[f64; 2]>,
 }
 
-impl core::fmt::Debug for Watcher {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("Watcher")
-            .field("bus", &self.info.bus)
-            .finish()
-    }
-}
-
-impl Watcher {
-    fn attach(bus_root: &str) -> anyhow::Result<Watcher> {
-        let info = status::find_run(bus_root)?;
-        // The manifest's budgets, with its robot profile's at their head.
+impl SetView {
+    /// From a running set's registry entry: its manifest copy and the policy config it names.
+    pub fn of(info: &RunInfo) -> SetView {
         let (budgets, budget_note, trained) =
             match Manifest::load_copy(&info.manifest, &info.manifest_origin) {
                 Ok((m, origin)) => {
@@ -175,108 +161,68 @@ impl Watcher {
                 }
                 Err(e) => (Vec::new(), Some(format!("{e:#}")), None),
             };
-        let bus = shm_types::Bus::new(bus_root, &format!("apf-monitor-{}", std::process::id()))?;
-        let watch =
-            anyhow::Context::with_context(shm_types::PeerWatch::start(&info.run_dir), || {
-                format!("reading the process registry in {}", info.run_dir.display())
-            })?;
-        let peers = Some(watch.peers());
-        Ok(Watcher {
-            _peers: watch,
-            latency: bus.latency()?.subscriber(512)?.trusting(peers.clone()),
-            status: bus
-                .control_status()?
-                .subscriber(64)?
-                .trusting(peers.clone()),
-            imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
-            joints: bus.joint_state()?.subscriber(1)?.trusting(peers.clone()),
-            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers),
-            log: (0, false),
-            info,
+        SetView {
+            bus: info.bus.clone(),
+            run_dir: info.run_dir.display().to_string(),
             budgets,
             budget_note,
-            trained,
-            snapshots: BTreeMap::new(),
-            last_status: None,
-            imu_errors: (0, 0),
-            joint_errors: (0, 0),
-            sampler: ProcSampler::default(),
-            rows: Vec::new(),
-            last_proc_sample: None,
-            host_base: None,
-            contention: None,
-            _bus: bus,
-        })
-    }
-
-    fn poll(&mut self) {
-        while let Ok(Some(s)) = self.latency.recv() {
-            let name = s.stage_name().to_string();
-            // Cumulative snapshots: keep the newest of each stage.
-            let newer = self
-                .snapshots
-                .get(&name)
-                .is_none_or(|old| s.header.publish_time_ns >= old.header.publish_time_ns);
-            if newer {
-                self.snapshots.insert(name, s);
-            }
-        }
-        while let Ok(Some(s)) = self.status.recv() {
-            self.last_status = Some(s);
-        }
-        while let Ok(Some(h)) = self.heartbeats.recv() {
-            if h.process_name() == "logger" {
-                self.log = (h.errors, h.state == heartbeat_states::FAILING);
-            }
-        }
-        if let Ok(Some(s)) = self.imu.latest() {
-            self.imu_errors = (s.crc_errors as u64, s.framing_errors as u64);
-        }
-        if let Ok(Some(s)) = self.joints.latest() {
-            self.joint_errors = (s.crc_errors as u64, s.framing_errors as u64);
-        }
-        // CPU% over ~1 s reads steadier than over one frame.
-        if self
-            .last_proc_sample
-            .is_none_or(|t| t.elapsed() >= Duration::from_millis(500))
-        {
-            self.rows = self.sampler.sample(&status::processes(&self.info.run_dir));
-            self.last_proc_sample = Some(Instant::now());
-            self.sample_host();
+            trained_action_delay_ms: trained.as_ref().and_then(|t| t.1),
+            policy: trained.map(|t| t.0),
         }
     }
 
-    /// Contention since the previous call: the machine's counters against the set's CPU
-    /// time, which the process rows give as percent of one core over about the same interval.
-    fn sample_host(&mut self) {
-        let Ok(now) = rt::host::CpuTimes::read() else {
-            return;
-        };
-        let tasks = rt::host::all_tasks_cpu_ticks().ok();
-        if let Some((base, base_tasks, at)) = self.host_base {
-            let window_s = at.elapsed().as_secs_f64();
-            // Tick accounting is 10 ms coarse: a shorter window than the rows' would be noise.
-            if window_s < 0.4 {
-                return;
-            }
-            let own_core_s: f64 =
-                self.rows.iter().map(|r| r.cpu_percent / 100.0).sum::<f64>() * window_s;
-            let own_ticks = (own_core_s * rt::host::clock_ticks_per_s() as f64).round() as u64;
-            self.contention = Some(match (base_tasks, tasks) {
-                (Some(a), Some(b)) => rt::host::Contention::between_tasks(
-                    &base,
-                    &now,
-                    own_ticks,
-                    b.saturating_sub(a),
-                    window_s,
-                ),
-                _ => rt::host::Contention::between(&base, &now, own_ticks, window_s),
-            });
+    /// Writes `<run_dir>/set.json` (by `apf up`, once the set is registered).
+    pub fn write(&self, run_dir: &std::path::Path) -> anyhow::Result<()> {
+        let path = run_dir.join("set.json");
+        std::fs::write(&path, serde_json::to_string_pretty(self)?)
+            .with_context(|| format!("cannot write {}", path.display()))
+    }
+}
+
+/// The latest of everything a monitor shows, wherever it came from (the bus here, or Zenoh
+/// for `apf monitor --remote`).
+#[derive(Debug, Default)]
+pub struct View {
+    /// The set.
+    pub set: SetView,
+    /// The newest snapshot of each stage.
+    pub snapshots: BTreeMap<String, LatencySnapshot>,
+    /// Control's last status.
+    pub last_status: Option<ControlStatus>,
+    /// The logger's last heartbeat: (errors, failing).
+    pub log: (u64, bool),
+    /// The IMU's (crc, framing) error counters.
+    pub imu_errors: (u64, u64),
+    /// The lower board's (crc, framing) error counters.
+    pub joint_errors: (u64, u64),
+    /// Processes.
+    pub rows: Vec<ProcessRow>,
+    /// Machine contention (a local monitor only).
+    pub contention: Option<rt::host::Contention>,
+}
+
+impl View {
+    /// Takes a latency snapshot (cumulative: the newest of each stage is kept).
+    pub fn latency(&mut self, s: LatencySnapshot) {
+        let name = s.stage_name().to_string();
+        let newer = self
+            .snapshots
+            .get(&name)
+            .is_none_or(|old| s.header.publish_time_ns >= old.header.publish_time_ns);
+        if newer {
+            self.snapshots.insert(name, s);
         }
-        self.host_base = Some((now, tasks, Instant::now()));
     }
 
-    fn snapshot(&self) -> Snapshot {
+    /// Takes a heartbeat.
+    pub fn heartbeat(&mut self, h: &Heartbeat) {
+        if h.process_name() == "logger" {
+            self.log = (h.errors, h.state == heartbeat_states::FAILING);
+        }
+    }
+
+    /// The screen, at `now_ns` on the set's clock; `up_alive`: whether the set still runs.
+    pub fn snapshot(&self, now_ns: u64, up_alive: bool) -> Snapshot {
         let stages = self
             .snapshots
             .iter()
@@ -298,14 +244,13 @@ impl Watcher {
                 )
             })
             .collect();
-        let budgets =
-            gate_snapshots(&self.budgets, |stage| self.snapshots.get(stage)).unwrap_or_default();
+        let budgets = gate_snapshots(&self.set.budgets, |stage| self.snapshots.get(stage))
+            .unwrap_or_default();
         let st = self.last_status;
-        let now = shm_types::monotonic_ns();
         Snapshot {
-            bus: self.info.bus.clone(),
-            run_dir: self.info.run_dir.display().to_string(),
-            up_alive: status::pid_alive(self.info.pid),
+            bus: self.set.bus.clone(),
+            run_dir: self.set.run_dir.clone(),
+            up_alive,
             stages,
             budgets,
             counters: MonitorCounters {
@@ -324,7 +269,8 @@ impl Watcher {
             safety: st.map(|s| SafetyView {
                 state: s.state().name().to_string(),
                 reason: s.reason().name().to_string(),
-                for_s: now.saturating_sub(s.state_since_ns) as f64 / 1e9,
+                for_s: now_ns.saturating_sub(s.state_since_ns) as f64 / 1e9,
+                since_ns: s.state_since_ns,
                 estop_latched: s.estop_latched != 0,
                 enable_source: crate::operator::enable_source_name(s.enable_source).to_string(),
                 operator_commands: s.operator_commands,
@@ -335,9 +281,15 @@ impl Watcher {
             }),
             processes: self.rows.clone(),
             contention: self.contention,
-            trained_delay: self.trained.as_ref().and_then(|(policy, range)| {
+            trained_delay: self.set.policy.as_ref().and_then(|policy| {
                 let s = self.snapshots.get("action_delay")?;
-                crate::report::TrainedDelay::of(s.count, s.p99_ns, s.max_ns, policy, *range)
+                crate::report::TrainedDelay::of(
+                    s.count,
+                    s.p99_ns,
+                    s.max_ns,
+                    policy,
+                    self.set.trained_action_delay_ms,
+                )
             }),
             delay_parts: crate::report::DelayParts::of(
                 &self
@@ -347,6 +299,131 @@ impl Watcher {
                     .collect(),
             ),
         }
+    }
+}
+
+/// Subscriptions on the bus and the view they feed.
+struct Watcher {
+    // Believes only the set's processes (a stray `control_status` publisher must not show).
+    _peers: shm_types::PeerWatch,
+    info: RunInfo,
+    view: View,
+    latency: Subscriber<LatencySnapshot>,
+    status: Subscriber<ControlStatus>,
+    imu: Subscriber<ImuSample>,
+    joints: Subscriber<JointState>,
+    heartbeats: Subscriber<Heartbeat>,
+    sampler: ProcSampler,
+    last_proc_sample: Option<Instant>,
+    host_base: Option<(rt::host::CpuTimes, Option<u64>, Instant)>,
+    _bus: shm_types::Bus,
+}
+
+impl core::fmt::Debug for Watcher {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Watcher")
+            .field("bus", &self.info.bus)
+            .finish()
+    }
+}
+
+impl Watcher {
+    fn attach(bus_root: &str) -> anyhow::Result<Watcher> {
+        let info = status::find_run(bus_root)?;
+        let set = SetView::of(&info);
+        let bus = shm_types::Bus::new(bus_root, &format!("apf-monitor-{}", std::process::id()))?;
+        let watch =
+            anyhow::Context::with_context(shm_types::PeerWatch::start(&info.run_dir), || {
+                format!("reading the process registry in {}", info.run_dir.display())
+            })?;
+        let peers = Some(watch.peers());
+        Ok(Watcher {
+            _peers: watch,
+            latency: bus.latency()?.subscriber(512)?.trusting(peers.clone()),
+            status: bus
+                .control_status()?
+                .subscriber(64)?
+                .trusting(peers.clone()),
+            imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
+            joints: bus.joint_state()?.subscriber(1)?.trusting(peers.clone()),
+            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers),
+            info,
+            view: View {
+                set,
+                ..View::default()
+            },
+            sampler: ProcSampler::default(),
+            last_proc_sample: None,
+            host_base: None,
+            _bus: bus,
+        })
+    }
+
+    fn poll(&mut self) {
+        while let Ok(Some(s)) = self.latency.recv() {
+            self.view.latency(s);
+        }
+        while let Ok(Some(s)) = self.status.recv() {
+            self.view.last_status = Some(s);
+        }
+        while let Ok(Some(h)) = self.heartbeats.recv() {
+            self.view.heartbeat(&h);
+        }
+        if let Ok(Some(s)) = self.imu.latest() {
+            self.view.imu_errors = (s.crc_errors as u64, s.framing_errors as u64);
+        }
+        if let Ok(Some(s)) = self.joints.latest() {
+            self.view.joint_errors = (s.crc_errors as u64, s.framing_errors as u64);
+        }
+        // CPU% over ~1 s reads steadier than over one frame.
+        if self
+            .last_proc_sample
+            .is_none_or(|t| t.elapsed() >= Duration::from_millis(500))
+        {
+            self.view.rows = self.sampler.sample(&status::processes(&self.info.run_dir));
+            self.last_proc_sample = Some(Instant::now());
+            self.sample_host();
+        }
+    }
+
+    /// Contention since the previous call: the machine's counters against the set's CPU
+    /// time, which the process rows give as percent of one core over about the same interval.
+    fn sample_host(&mut self) {
+        let Ok(now) = rt::host::CpuTimes::read() else {
+            return;
+        };
+        let tasks = rt::host::all_tasks_cpu_ticks().ok();
+        if let Some((base, base_tasks, at)) = self.host_base {
+            let window_s = at.elapsed().as_secs_f64();
+            // Tick accounting is 10 ms coarse: a shorter window than the rows' would be noise.
+            if window_s < 0.4 {
+                return;
+            }
+            let own_core_s: f64 = self
+                .view
+                .rows
+                .iter()
+                .map(|r| r.cpu_percent / 100.0)
+                .sum::<f64>()
+                * window_s;
+            let own_ticks = (own_core_s * rt::host::clock_ticks_per_s() as f64).round() as u64;
+            self.view.contention = Some(match (base_tasks, tasks) {
+                (Some(a), Some(b)) => rt::host::Contention::between_tasks(
+                    &base,
+                    &now,
+                    own_ticks,
+                    b.saturating_sub(a),
+                    window_s,
+                ),
+                _ => rt::host::Contention::between(&base, &now, own_ticks, window_s),
+            });
+        }
+        self.host_base = Some((now, tasks, Instant::now()));
+    }
+
+    fn snapshot(&self) -> Snapshot {
+        self.view
+            .snapshot(shm_types::monotonic_ns(), status::pid_alive(self.info.pid))
     }
 }
 
@@ -366,16 +443,42 @@ pub fn once_json(bus: &str, collect: Duration) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// What the terminal UI draws from: the bus here, or a bridge over Zenoh.
+pub trait Source {
+    /// Takes everything that arrived.
+    fn poll(&mut self);
+    /// The screen.
+    fn snapshot(&self) -> Snapshot;
+    /// Why there are no budgets, if so.
+    fn budget_note(&self) -> Option<&str>;
+}
+
+impl Source for Watcher {
+    fn poll(&mut self) {
+        Watcher::poll(self)
+    }
+    fn snapshot(&self) -> Snapshot {
+        Watcher::snapshot(self)
+    }
+    fn budget_note(&self) -> Option<&str> {
+        self.view.set.budget_note.as_deref()
+    }
+}
+
 /// `apf monitor`: the live terminal UI.
 pub fn run_tui(bus: &str) -> anyhow::Result<()> {
-    let mut w = Watcher::attach(bus)?;
+    tui(Watcher::attach(bus)?)
+}
+
+/// The live terminal UI on any source.
+pub fn tui(mut w: impl Source) -> anyhow::Result<()> {
     let mut terminal = ratatui::try_init()
         .map_err(|e| anyhow::anyhow!("cannot open the terminal for the monitor UI: {e}"))?;
     let result = (|| -> anyhow::Result<()> {
         loop {
             w.poll();
             let snap = w.snapshot();
-            terminal.draw(|f| draw(f, &snap, w.budget_note.as_deref()))?;
+            terminal.draw(|f| draw(f, &snap, w.budget_note()))?;
             if event::poll(Duration::from_millis(100))?
                 && let Event::Key(k) = event::read()?
                 && k.kind == KeyEventKind::Press
@@ -650,8 +753,17 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
             p.pid.map_or("-".to_string(), |x| x.to_string()),
             if p.alive { "yes" } else { "no" }.to_string(),
             p.restarts.to_string(),
-            format!("{:.1}", p.cpu_percent),
-            format!("{:.1}", p.rss_bytes as f64 / (1024.0 * 1024.0)),
+            // Not measured (a remote monitor): "-".
+            if p.cpu_percent.is_nan() {
+                "-".to_string()
+            } else {
+                format!("{:.1}", p.cpu_percent)
+            },
+            if p.cpu_percent.is_nan() {
+                "-".to_string()
+            } else {
+                format!("{:.1}", p.rss_bytes as f64 / (1024.0 * 1024.0))
+            },
             p.state.clone(),
         ])
         .style(if p.alive {

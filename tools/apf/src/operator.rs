@@ -9,8 +9,8 @@
 
 use anyhow::{Context as _, bail};
 use shm_types::{
-    Bus, ControlStatus, OperatorCommand, PublisherId, SafetyState, enable_sources, fault_flags,
-    monotonic_ns, operator_commands,
+    Bus, ControlStatus, OperatorCommand, PublisherId, enable_sources, fault_flags, monotonic_ns,
+    operator_commands,
 };
 use std::time::{Duration, Instant};
 
@@ -26,14 +26,16 @@ pub enum Command {
 }
 
 impl Command {
-    fn code(self) -> u32 {
+    /// Its [`operator_commands`] code.
+    pub fn code(self) -> u32 {
         match self {
             Command::Enable => operator_commands::ENABLE,
             Command::Estop => operator_commands::ESTOP,
             Command::Release => operator_commands::ESTOP_RELEASE,
         }
     }
-    fn name(self) -> &'static str {
+    /// Its name in messages.
+    pub fn name(self) -> &'static str {
         match self {
             Command::Enable => "enable",
             Command::Estop => "e-stop",
@@ -77,7 +79,8 @@ fn fault_names(flags: u32) -> String {
     }
 }
 
-fn describe(s: &ControlStatus) -> String {
+/// A status in a line: state, reason, e-stop latch.
+pub fn describe(s: &ControlStatus) -> String {
     let reason = s.reason().name();
     format!(
         "{}{}{}",
@@ -96,12 +99,8 @@ fn describe(s: &ControlStatus) -> String {
 }
 
 /// Did control do what `cmd` asked, given its status after taking it?
-fn done(cmd: Command, s: &ControlStatus) -> bool {
-    match cmd {
-        Command::Estop => s.estop_latched != 0 && s.state() == SafetyState::Damping,
-        Command::Release => s.estop_latched == 0,
-        Command::Enable => matches!(s.state(), SafetyState::StandUp | SafetyState::Policy),
-    }
+pub fn done(cmd: Command, s: &ControlStatus) -> bool {
+    s.shows(cmd.code())
 }
 
 /// Sends `cmd` to the control of bus `root` and waits up to `timeout` for it to act.
@@ -192,7 +191,7 @@ mod tests {
             "tilt, estop"
         );
         let s = ControlStatus {
-            state: SafetyState::Damping as u32,
+            state: shm_types::SafetyState::Damping as u32,
             reason: shm_types::StateReason::EStopCommand as u32,
             estop_latched: 1,
             ..Default::default()

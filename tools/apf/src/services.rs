@@ -56,6 +56,11 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
                 }
             }
         }
+        #[cfg(feature = "bridge")]
+        "bridge" => {
+            let argv = std::iter::once("apf-bridge".to_string()).chain(args.iter().cloned());
+            bridge::check_args(&<bridge::Args as clap::Parser>::try_parse_from(argv)?)?;
+        }
         _ => {}
     }
     Ok(())

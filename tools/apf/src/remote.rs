@@ -1,0 +1,688 @@
+//! Watching and commanding a set from another machine, through its telemetry bridge over
+//! Zenoh (`apf status --remote`, `apf monitor --remote`, `apf estop --remote`, `apf enable
+//! --remote`).
+//!
+//! These tools connect to an endpoint the bridge listens on (or a Zenoh router it connects
+//! to) and find bridges by a `get` on `apf/<robot>/<bus>/bridge`. What they show comes only
+//! from what the bridge publishes: the logger's JSON, decoded here by field name (a Zenoh user
+//! without our code can do the same), and the set's budgets from the `set.json` `apf up`
+//! wrote. Nothing of the robot's machine is read: processes come from their heartbeats (no CPU
+//! or memory figures), and there is no contention reading.
+
+use crate::RemoteArgs;
+use crate::monitor::{SetView, Snapshot, View};
+use crate::status::ProcessRow;
+use anyhow::{Context as _, bail};
+use bridge::zenoh;
+use serde::Serialize;
+use serde_json::Value;
+use shm_types::{ControlStatus, Heartbeat, LatencySnapshot, fixed_str, heartbeat_states};
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+use zenoh::Wait as _;
+
+/// How long a `get` waits for replies.
+const GET_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// A Zenoh session connected to `endpoint` (client mode: it fails at once when nothing
+/// answers there; no multicast scouting, no listening).
+pub fn open(
+    endpoint: &str,
+    config_file: Option<&std::path::Path>,
+) -> anyhow::Result<zenoh::Session> {
+    let mut config = match config_file {
+        Some(p) => zenoh::Config::from_file(p)
+            .map_err(|e| anyhow::anyhow!("zenoh config {}: {e}", p.display()))?,
+        None => zenoh::Config::default(),
+    };
+    let set = |c: &mut zenoh::Config, key: &str, value: &str| {
+        c.insert_json5(key, value)
+            .map_err(|e| anyhow::anyhow!("zenoh config {key}: {e}"))
+    };
+    set(&mut config, "mode", "\"client\"")?;
+    set(&mut config, "scouting/multicast/enabled", "false")?;
+    set(
+        &mut config,
+        "connect/endpoints",
+        &serde_json::to_string(&[endpoint]).expect("a string serialises"),
+    )?;
+    zenoh::open(config).wait().map_err(|e| {
+        anyhow::anyhow!(
+            "cannot reach a bridge at {endpoint}: {e} (is `apf up --bridge {endpoint}` running \
+             there, listening on an address this machine reaches?)"
+        )
+    })
+}
+
+/// One bridge as `apf status --remote` lists it: its own `bridge` reply.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BridgeRow {
+    /// The robot's name.
+    pub robot: String,
+    /// The bus root.
+    pub bus: String,
+    /// What the bridge said of itself (its `BridgeInfo` JSON).
+    pub info: Value,
+    /// With `--window`: samples a second per topic, as they arrived here.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub rates_hz: BTreeMap<String, f64>,
+    /// With `--window`: samples a second per topic the bridge put on Zenoh over about the
+    /// same window (its `published` counters); fewer arriving here is loss on the way.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub published_hz: BTreeMap<String, f64>,
+}
+
+/// Per topic, samples a second the bridge published between two of its `bridge` replies.
+fn published_rates(before: &Value, after: &Value) -> BTreeMap<String, f64> {
+    let up = |v: &Value| v.get("uptime_s").and_then(Value::as_f64).unwrap_or(0.0);
+    let span = up(after) - up(before);
+    let Some(topics) = after.get("topics").and_then(Value::as_object) else {
+        return BTreeMap::new();
+    };
+    topics
+        .iter()
+        .filter(|_| span > 0.0)
+        .map(|(t, c)| {
+            let n = |v: &Value| v.get("published").and_then(Value::as_u64).unwrap_or(0);
+            let was = before.get("topics").and_then(|ts| ts.get(t)).map_or(0, n);
+            (t.clone(), n(c).saturating_sub(was) as f64 / span)
+        })
+        .collect()
+}
+
+/// Every bridge the session reaches, optionally only `robot`'s and `bus`'s.
+pub fn bridges(
+    session: &zenoh::Session,
+    robot: Option<&str>,
+    bus: Option<&str>,
+) -> anyhow::Result<Vec<BridgeRow>> {
+    let key = format!("apf/{}/{}/bridge", robot.unwrap_or("*"), bus.unwrap_or("*"));
+    let replies = session
+        .get(&key)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(GET_TIMEOUT)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        let Ok(sample) = reply.result() else { continue };
+        let parts: Vec<&str> = sample.key_expr().as_str().split('/').collect();
+        let (Some(robot), Some(bus)) = (parts.get(1), parts.get(2)) else {
+            continue;
+        };
+        let info: Value = serde_json::from_slice(&sample.payload().to_bytes())
+            .unwrap_or_else(|e| Value::String(format!("not JSON: {e}")));
+        out.push(BridgeRow {
+            robot: robot.to_string(),
+            bus: bus.to_string(),
+            info,
+            rates_hz: BTreeMap::new(),
+            published_hz: BTreeMap::new(),
+        });
+    }
+    out.sort_by(|a, b| (&a.robot, &a.bus).cmp(&(&b.robot, &b.bus)));
+    out.dedup_by(|a, b| a.robot == b.robot && a.bus == b.bus);
+    Ok(out)
+}
+
+/// The one bridge `robot` and `bus` name (either may be left out when only one matches).
+pub fn pick(
+    session: &zenoh::Session,
+    robot: Option<&str>,
+    bus: Option<&str>,
+) -> anyhow::Result<(String, String)> {
+    let rows = bridges(session, robot, bus)?;
+    match rows.as_slice() {
+        [one] => Ok((one.robot.clone(), one.bus.clone())),
+        [] => bail!(
+            "no bridge answers for robot {} bus {} (a get on apf/{}/{}/bridge had no reply)",
+            robot.unwrap_or("*"),
+            bus.unwrap_or("*"),
+            robot.unwrap_or("*"),
+            bus.unwrap_or("*"),
+        ),
+        many => bail!(
+            "{} sets answer: {}; pick one with --robot and --bus",
+            many.len(),
+            many.iter()
+                .map(|r| format!("{}/{}", r.robot, r.bus))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+/// `apf status --remote`: every robot and bus the endpoint reaches; with `window`, also how
+/// many samples a second of each topic arrive here.
+pub fn status(
+    args: &RemoteArgs,
+    bus: Option<&str>,
+    window: Option<Duration>,
+    json: bool,
+) -> anyhow::Result<()> {
+    let endpoint = args
+        .remote
+        .as_deref()
+        .context("--remote is required here")?;
+    let session = open(endpoint, args.zenoh_config.as_deref())?;
+    let mut rows = bridges(&session, args.robot.as_deref(), bus)?;
+    if let Some(window) = window {
+        let rates = topic_rates(&session, args.robot.as_deref(), bus, window)?;
+        let after = bridges(&session, args.robot.as_deref(), bus)?;
+        for r in &mut rows {
+            if let Some(a) = after.iter().find(|a| a.robot == r.robot && a.bus == r.bus) {
+                r.published_hz = published_rates(&r.info, &a.info);
+                r.info = a.info.clone();
+            }
+            let prefix = format!("apf/{}/{}/", r.robot, r.bus);
+            r.rates_hz = rates
+                .iter()
+                .filter_map(|(k, hz)| Some((k.strip_prefix(&prefix)?.to_string(), *hz)))
+                .collect();
+        }
+    }
+    let _ = session.close().wait();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else if rows.is_empty() {
+        println!("no bridge answers at {endpoint}");
+    } else {
+        for r in &rows {
+            let up = r
+                .info
+                .get("uptime_s")
+                .and_then(Value::as_f64)
+                .unwrap_or(0.0);
+            let commands = r
+                .info
+                .get("remote_commands")
+                .and_then(Value::as_array)
+                .map(|a| {
+                    a.iter()
+                        .filter_map(Value::as_str)
+                        .collect::<Vec<_>>()
+                        .join(",")
+                })
+                .filter(|s| !s.is_empty())
+                .unwrap_or_else(|| "off".into());
+            println!(
+                "robot {}  bus {}  bridge up {up:.0} s  remote commands {commands}",
+                r.robot, r.bus
+            );
+            if !r.rates_hz.is_empty() {
+                println!("  {:<16} {:>10} {:>12}", "topic", "arrived", "published");
+            }
+            for (topic, hz) in &r.rates_hz {
+                let published = r
+                    .published_hz
+                    .get(topic)
+                    .map_or_else(|| "-".to_string(), |p| format!("{p:.2} Hz"));
+                println!(
+                    "  {topic:<16} {:>10} {published:>12}",
+                    format!("{hz:.2} Hz")
+                );
+            }
+        }
+    }
+    if rows.is_empty() {
+        bail!("no bridge answers at {endpoint}");
+    }
+    Ok(())
+}
+
+/// Samples a second per key under `apf/<robot>/<bus>/<topic>`, measured over `window`:
+/// (arrivals − 1) over the time between the first and the last.
+pub fn topic_rates(
+    session: &zenoh::Session,
+    robot: Option<&str>,
+    bus: Option<&str>,
+    window: Duration,
+) -> anyhow::Result<BTreeMap<String, f64>> {
+    let key = format!("apf/{}/{}/*", robot.unwrap_or("*"), bus.unwrap_or("*"));
+    let sub = session
+        .declare_subscriber(&key)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribe {key}: {e}"))?;
+    let mut seen: BTreeMap<String, (u64, Instant, Instant)> = BTreeMap::new();
+    let end = Instant::now() + window;
+    while let Some(left) = end.checked_duration_since(Instant::now()) {
+        let Ok(Some(sample)) = sub.recv_timeout(left) else {
+            continue;
+        };
+        let now = Instant::now();
+        let e = seen
+            .entry(sample.key_expr().as_str().to_string())
+            .or_insert((0, now, now));
+        e.0 += 1;
+        e.2 = now;
+    }
+    Ok(seen
+        .into_iter()
+        .filter(|(k, _)| !k.ends_with("/bridge"))
+        .map(|(k, (n, first, last))| {
+            let span = last.duration_since(first).as_secs_f64();
+            (
+                k,
+                if n > 1 && span > 0.0 {
+                    (n - 1) as f64 / span
+                } else {
+                    0.0
+                },
+            )
+        })
+        .collect())
+}
+
+// --- Decoding the logger's JSON -----------------------------------------------------------
+
+fn u(v: &Value, key: &str) -> u64 {
+    v.get(key).and_then(Value::as_u64).unwrap_or(0)
+}
+
+fn header(v: &Value) -> shm_types::Header {
+    let h = v.get("header").cloned().unwrap_or(Value::Null);
+    shm_types::Header {
+        seq: u(&h, "seq"),
+        sample_time_ns: u(&h, "sample_time_ns"),
+        publish_time_ns: u(&h, "publish_time_ns"),
+        publisher: shm_types::PublisherId(u(&h, "publisher") as u32),
+        layout_version: u(&h, "layout_version") as u32,
+    }
+}
+
+/// A `latency` sample from its JSON.
+pub fn decode_latency(v: &Value) -> Option<LatencySnapshot> {
+    Some(LatencySnapshot {
+        header: header(v),
+        stage: fixed_str(v.get("stage")?.as_str()?),
+        count: u(v, "count"),
+        min_ns: u(v, "min_ns"),
+        p50_ns: u(v, "p50_ns"),
+        p90_ns: u(v, "p90_ns"),
+        p99_ns: u(v, "p99_ns"),
+        p999_ns: u(v, "p999_ns"),
+        max_ns: u(v, "max_ns"),
+        mean_ns: u(v, "mean_ns"),
+        interval_count: u(v, "interval_count"),
+        interval_ns: u(v, "interval_ns"),
+    })
+}
+
+/// A `control_status` sample from its JSON.
+pub fn decode_status(v: &Value) -> Option<ControlStatus> {
+    v.get("state")?.as_u64()?;
+    Some(ControlStatus {
+        header: header(v),
+        state: u(v, "state") as u32,
+        reason: u(v, "reason") as u32,
+        fault_flags: u(v, "fault_flags") as u32,
+        active_policy_id: u(v, "active_policy_id") as u32,
+        state_since_ns: u(v, "state_since_ns"),
+        ticks: u(v, "ticks"),
+        missed_ticks: u(v, "missed_ticks"),
+        overrun_ticks: u(v, "overrun_ticks"),
+        late_wakeup_ticks: u(v, "late_wakeup_ticks"),
+        stale_actions: u(v, "stale_actions"),
+        invalid_actions: u(v, "invalid_actions"),
+        policy_swaps: u(v, "policy_swaps"),
+        estop_latched: u(v, "estop_latched") as u32,
+        enable_source: u(v, "enable_source") as u32,
+        operator_commands: u(v, "operator_commands"),
+        rejected_commands: u(v, "rejected_commands"),
+        send_failures: u(v, "send_failures"),
+        foreign_samples: u(v, "foreign_samples"),
+        link_reopens: u(v, "link_reopens"),
+        unchecked_actions: u(v, "unchecked_actions"),
+    })
+}
+
+/// A `heartbeat` sample from its JSON.
+pub fn decode_heartbeat(v: &Value) -> Option<Heartbeat> {
+    Some(Heartbeat {
+        header: header(v),
+        process: fixed_str(v.get("process")?.as_str()?),
+        pid: u(v, "pid") as u32,
+        state: u(v, "state") as u32,
+        started_ns: u(v, "started_ns"),
+        errors: u(v, "errors"),
+    })
+}
+
+// --- apf monitor --remote -------------------------------------------------------------------
+
+/// A process is shown alive while its heartbeats (10 a second) arrive within this.
+const HEARTBEAT_FRESH: Duration = Duration::from_secs(1);
+
+/// The monitor's view fed over Zenoh.
+pub struct RemoteWatcher {
+    session: zenoh::Session,
+    robot: String,
+    view: View,
+    subs: Vec<(
+        &'static str,
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    )>,
+    /// Control's last status, and when it arrived here: the robot's clock then.
+    status_at: Option<(u64, Instant)>,
+    /// Per process: its last heartbeat and when it arrived (control's status stands for
+    /// control's).
+    heartbeats: BTreeMap<String, (Heartbeat, Instant)>,
+    last_arrival: Option<Instant>,
+}
+
+impl core::fmt::Debug for RemoteWatcher {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("RemoteWatcher")
+            .field("robot", &self.robot)
+            .field("bus", &self.view.set.bus)
+            .finish()
+    }
+}
+
+impl RemoteWatcher {
+    /// Connects, finds the set and subscribes to what the monitor shows.
+    pub fn attach(args: &RemoteArgs, bus: Option<&str>) -> anyhow::Result<RemoteWatcher> {
+        let endpoint = args
+            .remote
+            .as_deref()
+            .context("--remote is required here")?;
+        let session = open(endpoint, args.zenoh_config.as_deref())?;
+        let (robot, bus) = pick(&session, args.robot.as_deref(), bus)?;
+        let set_key = format!("apf/{robot}/{bus}/set");
+        let mut set = SetView {
+            bus: bus.clone(),
+            run_dir: format!("(on {robot}, via {endpoint})"),
+            budget_note: Some(format!("no reply to a get on {set_key}")),
+            ..SetView::default()
+        };
+        let replies = session
+            .get(&set_key)
+            .timeout(GET_TIMEOUT)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("get {set_key}: {e}"))?;
+        if let Ok(reply) = replies.recv() {
+            match reply.result() {
+                Ok(sample) => match serde_json::from_slice::<SetView>(&sample.payload().to_bytes())
+                {
+                    Ok(s) => {
+                        set = SetView {
+                            run_dir: format!("{} on {robot}", s.run_dir),
+                            ..s
+                        }
+                    }
+                    Err(e) => set.budget_note = Some(format!("{set_key}: not a set view: {e}")),
+                },
+                Err(e) => {
+                    set.budget_note = Some(format!(
+                        "{set_key}: {}",
+                        String::from_utf8_lossy(&e.payload().to_bytes())
+                    ))
+                }
+            }
+        }
+        let mut subs = Vec::new();
+        for topic in [
+            "latency",
+            "control_status",
+            "heartbeat",
+            "imu",
+            "joint_state",
+        ] {
+            let key = format!("apf/{robot}/{bus}/{topic}");
+            let sub = session
+                .declare_subscriber(&key)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("subscribe {key}: {e}"))?;
+            subs.push((topic, sub));
+        }
+        Ok(RemoteWatcher {
+            session,
+            robot,
+            view: View {
+                set,
+                ..View::default()
+            },
+            subs,
+            status_at: None,
+            heartbeats: BTreeMap::new(),
+            last_arrival: None,
+        })
+    }
+
+    /// Takes everything that arrived.
+    pub fn poll(&mut self) {
+        for (topic, sub) in &self.subs {
+            while let Ok(Some(sample)) = sub.try_recv() {
+                let Ok(v) = serde_json::from_slice::<Value>(&sample.payload().to_bytes()) else {
+                    continue;
+                };
+                let now = Instant::now();
+                self.last_arrival = Some(now);
+                match *topic {
+                    "latency" => {
+                        if let Some(s) = decode_latency(&v) {
+                            self.view.latency(s);
+                        }
+                    }
+                    "control_status" => {
+                        if let Some(s) = decode_status(&v) {
+                            self.status_at = Some((s.header.publish_time_ns, now));
+                            let control = Heartbeat {
+                                process: fixed_str("control"),
+                                pid: 0,
+                                ..Default::default()
+                            };
+                            self.heartbeats.insert("control".into(), (control, now));
+                            self.view.last_status = Some(s);
+                        }
+                    }
+                    "heartbeat" => {
+                        if let Some(h) = decode_heartbeat(&v) {
+                            self.view.heartbeat(&h);
+                            self.heartbeats
+                                .insert(h.process_name().to_string(), (h, now));
+                        }
+                    }
+                    "imu" => self.view.imu_errors = (u(&v, "crc_errors"), u(&v, "framing_errors")),
+                    "joint_state" => {
+                        self.view.joint_errors = (u(&v, "crc_errors"), u(&v, "framing_errors"))
+                    }
+                    _ => {}
+                }
+            }
+        }
+        self.view.rows = self
+            .heartbeats
+            .iter()
+            .map(|(name, (h, at))| {
+                let alive = at.elapsed() < HEARTBEAT_FRESH;
+                ProcessRow {
+                    name: name.clone(),
+                    pid: (h.pid != 0).then_some(h.pid),
+                    alive,
+                    restarts: 0,
+                    // Not measured from here: null in the JSON, "-" on screen.
+                    cpu_percent: f64::NAN,
+                    rss_bytes: 0,
+                    state: if !alive {
+                        "-".into()
+                    } else if h.state == heartbeat_states::FAILING {
+                        "failing".into()
+                    } else {
+                        "running".into()
+                    },
+                }
+            })
+            .collect();
+    }
+
+    /// The screen: "now" on the robot's clock is control's last status time plus the time
+    /// since it arrived here.
+    pub fn snapshot(&self) -> Snapshot {
+        let now = self.status_at.map_or(0, |(t, at)| {
+            t.saturating_add(at.elapsed().as_nanos() as u64)
+        });
+        let alive = self
+            .last_arrival
+            .is_some_and(|t| t.elapsed() < Duration::from_secs(2));
+        self.view.snapshot(now, alive)
+    }
+
+    /// The budgets' note, for the screen.
+    pub fn budget_note(&self) -> Option<&str> {
+        self.view.set.budget_note.as_deref()
+    }
+
+    /// Closes the session.
+    pub fn close(self) {
+        let _ = self.session.close().wait();
+    }
+}
+
+/// `apf monitor --remote --once --json`: collects for `collect`, prints one snapshot.
+pub fn monitor_once_json(
+    args: &RemoteArgs,
+    bus: Option<&str>,
+    collect: Duration,
+) -> anyhow::Result<()> {
+    let mut w = RemoteWatcher::attach(args, bus)?;
+    let end = Instant::now() + collect;
+    while Instant::now() < end {
+        w.poll();
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    w.poll();
+    println!("{}", serde_json::to_string_pretty(&w.snapshot())?);
+    w.close();
+    Ok(())
+}
+
+impl crate::monitor::Source for RemoteWatcher {
+    fn poll(&mut self) {
+        RemoteWatcher::poll(self)
+    }
+    fn snapshot(&self) -> Snapshot {
+        RemoteWatcher::snapshot(self)
+    }
+    fn budget_note(&self) -> Option<&str> {
+        RemoteWatcher::budget_note(self)
+    }
+}
+
+/// `apf monitor --remote`: the terminal UI over Zenoh.
+pub fn monitor_tui(args: &RemoteArgs, bus: Option<&str>) -> anyhow::Result<()> {
+    crate::monitor::tui(RemoteWatcher::attach(args, bus)?)
+}
+
+// --- apf estop / enable --remote ------------------------------------------------------------
+
+/// Sends `cmd` through the bridge and reports what control did, as the local command does.
+pub fn command(
+    args: &RemoteArgs,
+    bus: Option<&str>,
+    cmd: crate::operator::Command,
+    timeout: Duration,
+) -> anyhow::Result<()> {
+    let endpoint = args
+        .remote
+        .as_deref()
+        .context("--remote is required here")?;
+    let session = open(endpoint, args.zenoh_config.as_deref())?;
+    let (robot, bus) = pick(&session, args.robot.as_deref(), bus)?;
+    let name = bridge::commands::command_name(cmd.code()).expect("every command has a name");
+    let key = format!("apf/{robot}/{bus}/command/{name}");
+    let replies = session
+        .get(&key)
+        .timeout(timeout.max(bridge::commands::COMMAND_WAIT + Duration::from_secs(1)))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    let reply = replies.recv().map_err(|_| {
+        anyhow::anyhow!(
+            "no reply from the bridge of {robot}/{bus} to the {}",
+            cmd.name()
+        )
+    });
+    let _ = session.close().wait();
+    let reply = reply?;
+    let body = match reply.result() {
+        Ok(s) => s.payload().to_bytes().into_owned(),
+        Err(e) => {
+            let body: Value = serde_json::from_slice(&e.payload().to_bytes()).unwrap_or_default();
+            bail!(
+                "the bridge of {robot}/{bus} refused the {}: {}",
+                cmd.name(),
+                body.get("reason")
+                    .and_then(Value::as_str)
+                    .unwrap_or("(no reason given)")
+            );
+        }
+    };
+    let v: Value = serde_json::from_slice(&body).context("the bridge's reply is not JSON")?;
+    let status = v.get("status").and_then(decode_status);
+    let taken = v.get("taken").and_then(Value::as_bool).unwrap_or(false);
+    match status {
+        Some(s) if taken && crate::operator::done(cmd, &s) => {
+            println!(
+                "apf {} (remote, {robot}/{bus}): control took it: {}",
+                cmd.name(),
+                crate::operator::describe(&s)
+            );
+            Ok(())
+        }
+        Some(s) if taken => bail!(
+            "control on {robot}/{bus} took the {} but is {}",
+            cmd.name(),
+            crate::operator::describe(&s)
+        ),
+        Some(s) => bail!(
+            "the bridge of {robot}/{bus} published the {} but control did not take it within {:?} (it is {})",
+            cmd.name(),
+            bridge::commands::COMMAND_WAIT,
+            crate::operator::describe(&s)
+        ),
+        None => bail!(
+            "the bridge of {robot}/{bus} published the {} but has seen no control status",
+            cmd.name()
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_loggers_json_decodes_back_to_the_bus_types() {
+        let s = ControlStatus {
+            state: 2,
+            ticks: 1234,
+            missed_ticks: 3,
+            estop_latched: 1,
+            operator_commands: 7,
+            state_since_ns: 99,
+            ..Default::default()
+        };
+        let mut json = Vec::new();
+        logger::Sample::ControlStatus(s)
+            .write_json(&mut json)
+            .unwrap();
+        let v: Value = serde_json::from_slice(&json).unwrap();
+        assert_eq!(decode_status(&v), Some(s));
+        let l = LatencySnapshot {
+            stage: fixed_str("action_delay"),
+            count: 10,
+            p50_ns: 5,
+            p99_ns: 6,
+            p999_ns: 7,
+            max_ns: 8,
+            interval_count: 2,
+            interval_ns: 40,
+            ..Default::default()
+        };
+        json.clear();
+        logger::Sample::Latency(l).write_json(&mut json).unwrap();
+        let v: Value = serde_json::from_slice(&json).unwrap();
+        assert_eq!(decode_latency(&v), Some(l));
+        assert_eq!(decode_latency(&Value::Null), None);
+    }
+}
