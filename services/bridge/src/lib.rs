@@ -26,7 +26,9 @@ pub mod service;
 /// The Zenoh the bridge speaks, for clients and tests (one version for both sides).
 pub use zenoh;
 
-pub use commands::{COMMAND_NAMES, CommandCount, parse_remote_commands};
+pub use commands::{
+    COMMAND_NAMES, COMMAND_WAIT, CommandCount, command_name, parse_remote_commands,
+};
 pub use service::{
     Args, BridgeInfo, BridgeSummary, TopicRate, check_args, default_topics, key_expr,
     main_from_args, run,

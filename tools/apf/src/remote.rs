@@ -589,11 +589,11 @@ pub fn command(
         .context("--remote is required here")?;
     let session = open(endpoint, args.zenoh_config.as_deref())?;
     let (robot, bus) = pick(&session, args.robot.as_deref(), bus)?;
-    let name = bridge::commands::command_name(cmd.code()).expect("every command has a name");
+    let name = bridge::command_name(cmd.code()).expect("every command has a name");
     let key = format!("apf/{robot}/{bus}/command/{name}");
     let replies = session
         .get(&key)
-        .timeout(timeout.max(bridge::commands::COMMAND_WAIT + Duration::from_secs(1)))
+        .timeout(timeout.max(bridge::COMMAND_WAIT + Duration::from_secs(1)))
         .wait()
         .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
     let reply = replies.recv().map_err(|_| {
@@ -637,7 +637,7 @@ pub fn command(
         Some(s) => bail!(
             "the bridge of {robot}/{bus} published the {} but control did not take it within {:?} (it is {})",
             cmd.name(),
-            bridge::commands::COMMAND_WAIT,
+            bridge::COMMAND_WAIT,
             crate::operator::describe(&s)
         ),
         None => bail!(
