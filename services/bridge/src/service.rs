@@ -51,6 +51,12 @@ pub struct Args {
     /// See [`crate::commands`].
     #[arg(long, value_delimiter = ',')]
     pub remote_commands: Vec<String>,
+    /// Also serve the topics to the Foxglove app over its WebSocket protocol on HOST:PORT
+    /// (`127.0.0.1:8765`; the app connects to `ws://HOST:PORT`), the channels and schemas the
+    /// MCAP logger writes. Plain WebSocket, no authentication: keep it on loopback and reach
+    /// it through an SSH tunnel.
+    #[arg(long, value_name = "HOST:PORT")]
+    pub foxglove: Option<String>,
 }
 
 /// One allow-listed topic and its rate.
@@ -177,6 +183,8 @@ struct Channel {
     name: &'static str,
     max_hz: Option<f64>,
     publisher: zenoh::pubsub::Publisher<'static>,
+    /// The same samples to Foxglove clients (`--foxglove`).
+    foxglove: Option<Arc<foxglove::RawChannel>>,
     pending: Option<Sample>,
     /// When a rate-limited topic may put next: deadlines a period apart (not "a period after
     /// the last put", which the poll's lateness would stretch: 46.8 Hz for 50 in a test).
@@ -229,12 +237,47 @@ pub fn check_args(args: &Args) -> anyhow::Result<(Vec<TopicRate>, Vec<u32>, Opti
         d => d.map(Duration::from_secs_f64),
     };
     zenoh_config(args)?;
+    if let Some(a) = &args.foxglove {
+        parse_host_port(a)?;
+    }
     Ok((topics, allowed, duration))
+}
+
+/// `--foxglove HOST:PORT` (`[::1]:8765` for IPv6).
+fn parse_host_port(s: &str) -> anyhow::Result<(String, u16)> {
+    let bad = || anyhow::anyhow!("--foxglove {s}: give HOST:PORT, e.g. 127.0.0.1:8765");
+    let (host, port) = s.rsplit_once(':').ok_or_else(bad)?;
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    let port: u16 = port.parse().map_err(|_| bad())?;
+    if host.is_empty() {
+        return Err(bad());
+    }
+    Ok((host.to_string(), port))
+}
+
+/// A topic's Foxglove channel: the MCAP logger's topic name, JSON with its JSON schema.
+fn foxglove_channel(
+    ctx: &Arc<foxglove::Context>,
+    topic_index: usize,
+) -> anyhow::Result<Arc<foxglove::RawChannel>> {
+    let (name, schema) = logger::schema(topic_index);
+    let topic = logger::channel_topic(BUS_TOPICS[topic_index]);
+    foxglove::ChannelBuilder::new(topic.clone())
+        .message_encoding(logger::MESSAGE_ENCODING)
+        .schema(foxglove::Schema::new(
+            name,
+            logger::SCHEMA_ENCODING,
+            schema.to_string().into_bytes(),
+        ))
+        .context(ctx)
+        .build_raw()
+        .map_err(|e| anyhow::anyhow!("Foxglove channel {topic}: {e}"))
 }
 
 /// Runs the bridge until `stop` is set or the duration passes.
 pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> {
     let (topics, allowed, duration) = check_args(args)?;
+    let foxglove_addr = args.foxglove.as_deref().map(parse_host_port).transpose()?;
     // Pinned before Zenoh starts its threads: they inherit the core.
     RtSetup {
         cpu: args.common.cpu,
@@ -283,6 +326,24 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
     let session = zenoh::open(zenoh_config(args)?)
         .wait()
         .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
+    // The Foxglove live view: its own context, so only the bridge's channels are served.
+    let live = match &foxglove_addr {
+        Some((host, port)) => {
+            let ctx = foxglove::Context::new();
+            let server = foxglove::WebSocketServer::new()
+                .name(format!("apf bridge {}/{bus_name}", args.robot))
+                .bind(host.clone(), *port)
+                .context(&ctx)
+                .start_blocking()
+                .map_err(|e| anyhow::anyhow!("--foxglove {host}:{port}: {e}"))?;
+            tracing::info!(
+                "Foxglove live view on ws://{host}:{} (the app: Open connection, Foxglove WebSocket)",
+                server.port()
+            );
+            Some((ctx, server))
+        }
+        None => None,
+    };
     let mut channels = Vec::new();
     for t in &topics {
         let name = BUS_TOPICS[t.index];
@@ -297,6 +358,10 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
             name,
             max_hz: t.max_hz,
             publisher,
+            foxglove: match &live {
+                Some((ctx, _)) => Some(foxglove_channel(ctx, t.index)?),
+                None => None,
+            },
             pending: None,
             next_put_ns: 0,
             count: TopicCount::default(),
@@ -483,6 +548,9 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
     }
     let s = summary(&channels, &counters, bytes, &commands);
     drop(channels);
+    if let Some((_, server)) = live {
+        server.stop().wait_blocking();
+    }
     let _ = session.close().wait();
     Ok(s)
 }
@@ -496,6 +564,15 @@ fn put(ch: &mut Channel, json: &mut Vec<u8>) -> u64 {
     if sample.write_json(json).is_err() {
         ch.count.failed += 1;
         return 0;
+    }
+    if let Some(f) = &ch.foxglove {
+        // The recording's log time (the logger's): the sample's publish time.
+        f.log_with_meta(
+            json,
+            foxglove::PartialMetadata {
+                log_time: Some(sample.header().publish_time_ns),
+            },
+        );
     }
     match ch.publisher.put(json.as_slice()).wait() {
         Ok(()) => {

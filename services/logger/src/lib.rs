@@ -40,7 +40,7 @@ pub use cli::{LogCommand, run as run_log_command};
 pub use export::{export, export_csv};
 pub use recorder::{Counters, Recorder};
 pub use service::main_from_args;
-pub use topics::{BUS_TOPICS, Sample, schema};
+pub use topics::{BUS_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING, Sample, channel_topic, schema};
 
 /// Writes `samples` into the MCAP file `path` as the logger service writes a recording (its
 /// channels, schemas, chunks and summary, by the same writer), without a bus: for tools and

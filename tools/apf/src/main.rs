@@ -26,6 +26,8 @@
 mod board;
 mod bundle;
 mod doctor;
+#[cfg(feature = "bridge")]
+mod foxglove_plot;
 mod inputs;
 mod manifest;
 mod monitor;
@@ -161,6 +163,10 @@ enum Cmd {
     Bundle(bundle::BundleArgs),
     /// Plot base velocity against the command from a simulator's walk trace (SVG).
     PlotWalk(plot::PlotArgs),
+    /// Plot fields of one channel of a live Foxglove view (`apf up --bridge
+    /// --bridge-foxglove`), headless, over the Foxglove WebSocket protocol (SVG).
+    #[cfg(feature = "bridge")]
+    FoxglovePlot(foxglove_plot::FoxglovePlotArgs),
     /// Run one service in this process (used by `apf up`).
     #[command(hide = true)]
     Service {
@@ -207,6 +213,10 @@ struct UpArgs {
         value_name = "COMMANDS"
     )]
     bridge_commands: Vec<String>,
+    /// With `--bridge`: also serve the Foxglove app's WebSocket protocol on HOST:PORT
+    /// (`127.0.0.1:8765`; keep it on loopback, it has no authentication).
+    #[arg(long, requires = "bridge", value_name = "HOST:PORT")]
+    bridge_foxglove: Option<String>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -283,6 +293,8 @@ fn main() -> std::process::ExitCode {
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
         Cmd::Bundle(args) => bundle::run(args).map(|_| true),
         Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),
+        #[cfg(feature = "bridge")]
+        Cmd::FoxglovePlot(args) => foxglove_plot::run(&args).map(|_| true),
         // A built-in service exits as its own binary would (rt::node).
         Cmd::Service { name, args } => {
             return rt::node::exit_status(&format!("apf-{name}"), services::run(&name, args));
@@ -427,6 +439,10 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
                 if !args.bridge_commands.is_empty() {
                     a.push("--remote-commands".into());
                     a.push(args.bridge_commands.join(","));
+                }
+                if let Some(f) = &args.bridge_foxglove {
+                    a.push("--foxglove".into());
+                    a.push(f.clone());
                 }
                 a
             },
