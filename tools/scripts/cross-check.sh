@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The aarch64 (RDKX5) checks, run on this x86 machine under qemu-aarch64:
 #   build  `apf` for aarch64-unknown-linux-gnu in the robot profile (release without debug
-#          info; no MuJoCo: --no-default-features), what the robot runs, and in the same
+#          info; no MuJoCo: --no-default-features; the telemetry bridge: --features
+#          apf/bridge), what the robot runs, and in the same
 #          cargo invocation the aarch64 test binaries,
 #   test   the unit and integration tests of shm_types, rt, devices, inference (every engine's
-#          reference outputs, the NEON kernel's included) and control, gap's unit and CLI
+#          reference outputs, the NEON kernel's included), control and bridge, gap's unit and CLI
 #          tests and apf's unit tests, under qemu,
 #   up     `apf up --duration 20` on the built-in simulator set with every process of the robot
 #          an aarch64 binary (the simulator, the robot's hardware, native): it must reach the
@@ -53,8 +54,10 @@ for step in "${steps[@]}"; do
             # nearly everything a second time. The test binaries' list is kept for `test`.
             say "robot-profile build of apf and the aarch64 test binaries for $target"
             mkdir -p "$(dirname "$tests_json")"
+            # The telemetry bridge (Zenoh, Foxglove) is in the robot's apf: it runs on the robot.
             cargo test --no-run --profile robot --target "$target" --no-default-features \
-                -p shm_types -p rt -p inference -p control -p gap -p apf \
+                --features apf/bridge \
+                -p shm_types -p rt -p inference -p control -p gap -p bridge -p apf \
                 --message-format=json-render-diagnostics >"$tests_json"
             python3 - "$tests_json" "$repo" "$tests_list" <<'PY'
 import json, os, sys
@@ -64,6 +67,7 @@ messages, repo, out = sys.argv[1:4]
 # in the workspace tests); of apf only the binary's unit tests (its integration tests run
 # the set natively).
 wanted = {"shm_types": None, "rt": None, "services/inference": None, "services/control": None,
+          "services/bridge": None,
           "tools/gap": {("lib", "gap"), ("test", "cli")}, "tools/apf": {("bin", "apf")}}
 rows = []
 for line in open(messages):

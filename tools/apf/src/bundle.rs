@@ -307,7 +307,7 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
             ensure!(
                 p.is_file(),
                 "no {}: build it first with `cargo build --profile robot -p apf --no-default-features \
-                 --target {}` (tools/scripts/cross.sh sets the aarch64 build up), or pass --apf",
+                 --features bridge --target {}` (tools/scripts/cross.sh sets the aarch64 build up), or pass --apf",
                 p.display(),
                 args.target
             );
