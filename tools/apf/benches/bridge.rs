@@ -196,6 +196,20 @@ fn cpu_ticks(pid: u32) -> Option<u64> {
     Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
 }
 
+/// The CPU `pid` used since `(pid, ticks, when)`, percent of one core (null when unreadable).
+fn cpu_pct_since(before: Option<(u32, u64, Instant)>) -> Value {
+    let Some((pid, t0, i0)) = before else {
+        return Value::Null;
+    };
+    cpu_ticks(pid).map_or(Value::Null, |t1| {
+        json!(
+            100.0 * (t1 - t0) as f64
+                / rt::host::clock_ticks_per_s() as f64
+                / i0.elapsed().as_secs_f64()
+        )
+    })
+}
+
 fn bridge_pid(run_dir: &Path) -> Option<u32> {
     let procs: Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("processes.json")).ok()?)
@@ -264,14 +278,7 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
             std::thread::sleep(Duration::from_secs(3));
             let before = pid_and_ticks(true);
             let r = laptop(&endpoint, seconds);
-            let after = before.and_then(|(p, _, _)| cpu_ticks(p).map(|t| (t, Instant::now())));
-            if let (Some((_, t0, i0)), Some((t1, i1))) = (before, after) {
-                bridge_cpu_pct = json!(
-                    100.0 * (t1 - t0) as f64
-                        / rt::host::clock_ticks_per_s() as f64
-                        / i1.duration_since(i0).as_secs_f64()
-                );
-            }
+            bridge_cpu_pct = cpu_pct_since(before);
             received = received_json(&r);
         }
         Place::Netns(n) => {
@@ -288,14 +295,7 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
                 .status()
                 .unwrap();
             assert!(status.success(), "the laptop subscriber failed: {status}");
-            let after = before.and_then(|(p, _, _)| cpu_ticks(p).map(|t| (t, Instant::now())));
-            if let (Some((_, t0, i0)), Some((t1, i1))) = (before, after) {
-                bridge_cpu_pct = json!(
-                    100.0 * (t1 - t0) as f64
-                        / rt::host::clock_ticks_per_s() as f64
-                        / i1.duration_since(i0).as_secs_f64()
-                );
-            }
+            bridge_cpu_pct = cpu_pct_since(before);
             received = serde_json::from_str(&std::fs::read_to_string(&out_file).unwrap()).unwrap();
         }
     }
