@@ -3,6 +3,11 @@
 //! Header row; column `t` (seconds), then per joint `<joint>.q_des` and `<joint>.q` (rad),
 //! optional `<joint>.dq` (rad/s) and `<joint>.tau` (N·m, commanded). Any joint names, any
 //! column order; other columns are ignored.
+//!
+//! A drive commanded in MIT (impedance) mode, `τ = kp·(q_des − q) + kd·(dq_des − q̇) + τ_ff`,
+//! also has its desired velocity `<joint>.dq_des` (rad/s) and feed-forward torque
+//! `<joint>.tau_ff` (N·m): the other two fields of the command. A recording of a drive run on
+//! torque alone has `tau_ff` with `kp = kd = 0` in its plant.
 
 /// One joint's columns.
 #[derive(Debug, Clone, PartialEq)]
@@ -17,6 +22,10 @@ pub struct JointSeries {
     pub dq_rad_s: Option<Vec<f64>>,
     /// Commanded torque, N·m, when logged.
     pub tau_nm: Option<Vec<f64>>,
+    /// Desired velocity of an MIT-mode command, rad/s, when logged (else 0).
+    pub dq_des_rad_s: Option<Vec<f64>>,
+    /// Feed-forward torque of an MIT-mode command, N·m, when logged (else 0).
+    pub tau_ff_nm: Option<Vec<f64>>,
 }
 
 impl JointSeries {
@@ -121,6 +130,8 @@ impl Recording {
             q: usize,
             dq: Option<usize>,
             tau: Option<usize>,
+            dq_des: Option<usize>,
+            tau_ff: Option<usize>,
         }
         let mut jcols = Vec::new();
         for c in &cols {
@@ -137,6 +148,8 @@ impl Recording {
                     q,
                     dq: find(&format!("{name}.dq")),
                     tau: find(&format!("{name}.tau")),
+                    dq_des: find(&format!("{name}.dq_des")),
+                    tau_ff: find(&format!("{name}.tau_ff")),
                 });
             }
         }
@@ -152,6 +165,8 @@ impl Recording {
                 q_rad: Vec::new(),
                 dq_rad_s: c.dq.map(|_| Vec::new()),
                 tau_nm: c.tau.map(|_| Vec::new()),
+                dq_des_rad_s: c.dq_des.map(|_| Vec::new()),
+                tau_ff_nm: c.tau_ff.map(|_| Vec::new()),
             })
             .collect();
         let mut fields: Vec<&str> = Vec::with_capacity(cols.len());
@@ -190,8 +205,14 @@ impl Recording {
                 if let (Some(i), Some(v)) = (c.dq, j.dq_rad_s.as_mut()) {
                     v.push(num(i)?);
                 }
-                if let (Some(i), Some(v)) = (c.tau, j.tau_nm.as_mut()) {
-                    v.push(num(i)?);
+                for (col, v) in [
+                    (c.tau, j.tau_nm.as_mut()),
+                    (c.dq_des, j.dq_des_rad_s.as_mut()),
+                    (c.tau_ff, j.tau_ff_nm.as_mut()),
+                ] {
+                    if let (Some(i), Some(v)) = (col, v) {
+                        v.push(num(i)?);
+                    }
                 }
             }
         }
@@ -212,6 +233,12 @@ impl Recording {
             if j.tau_nm.is_some() {
                 s.push_str(&format!(",{}.tau", j.name));
             }
+            if j.dq_des_rad_s.is_some() {
+                s.push_str(&format!(",{}.dq_des", j.name));
+            }
+            if j.tau_ff_nm.is_some() {
+                s.push_str(&format!(",{}.tau_ff", j.name));
+            }
         }
         s.push('\n');
         for i in 0..self.t_s.len() {
@@ -221,7 +248,10 @@ impl Recording {
                 if let Some(v) = &j.dq_rad_s {
                     s.push_str(&format!(",{:.5}", v[i]));
                 }
-                if let Some(v) = &j.tau_nm {
+                for v in [&j.tau_nm, &j.dq_des_rad_s, &j.tau_ff_nm]
+                    .into_iter()
+                    .flatten()
+                {
                     s.push_str(&format!(",{:.5}", v[i]));
                 }
             }
@@ -272,9 +302,9 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    const CSV: &str = "t,l_knee.q_des,extra,l_knee.q,r_knee.q,r_knee.q_des,r_knee.tau\n\
-                       0.0,0.1,x,0.0,0.5,0.6,1.0\n\
-                       0.005,0.2,y,0.1,0.55,0.65,2.0\n";
+    const CSV: &str = "t,l_knee.q_des,extra,l_knee.q,r_knee.q,r_knee.q_des,r_knee.tau,r_knee.tau_ff,r_knee.dq_des\n\
+         0.0,0.1,x,0.0,0.5,0.6,1.0,0.25,-1.5\n\
+         0.005,0.2,y,0.1,0.55,0.65,2.0,0.5,1.5\n";
 
     #[test]
     fn reads_any_order_and_optional_columns() {
@@ -288,6 +318,9 @@ mod tests {
         let rk = r.joint("r_knee").unwrap();
         assert_eq!(rk.q_des_rad, vec![0.6, 0.65]);
         assert_eq!(rk.tau_nm.as_deref(), Some(&[1.0, 2.0][..]));
+        assert_eq!(rk.tau_ff_nm.as_deref(), Some(&[0.25, 0.5][..]));
+        assert_eq!(rk.dq_des_rad_s.as_deref(), Some(&[-1.5, 1.5][..]));
+        assert!(k.tau_ff_nm.is_none() && k.dq_des_rad_s.is_none());
     }
 
     #[test]

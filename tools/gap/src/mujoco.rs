@@ -66,6 +66,17 @@ pub fn replay(
             .iter()
             .map(|(n, _)| r.joint(n).expect("checked by simulate_models"))
             .collect();
+        if let Some(s) = series
+            .iter()
+            .find(|s| s.dq_des_rad_s.is_some() || s.tau_ff_nm.is_some())
+        {
+            bail!(
+                "joint `{}`: the recording commands a desired velocity or a feed-forward torque \
+                 (`{0}.dq_des`, `{0}.tau_ff`); the MuJoCo replay drives the position PD alone: \
+                 compare in the gap tool's own plant (`apf gap simulate` without --mjcf)",
+                s.name
+            );
+        }
         let dq: Vec<Vec<f64>> = series.iter().map(|s| s.velocity(&r.t_s)).collect();
         let joints: Vec<sim_mujoco::ReplayJoint<'_>> = series
             .iter()

@@ -7,7 +7,8 @@
 //! f     = f_c + f_s·exp(−(q̇ / v_s)²) + μ·|τ_act|        (Coulomb, Stribeck, load-dependent)
 //! τ_act = sat(g·τ_cmd, −τ_lim − k_e·q̇, τ_lim − k_e·q̇)   (k_e: a supply-bound band)
 //!         then, while motoring, |τ_act| ≤ τ_lim·(1 − k_ω·|q̇|)⁺   (torque-speed falloff)
-//! τ_cmd = kp·(q_des(t − d) − q) − kd·q̇        (computed at rate_hz, held between ticks)
+//! τ_cmd = kp·(q_des(t − d) − q) + kd·(dq_des(t − d) − q̇) + τ_ff(t − d)
+//!                                              (computed at rate_hz, held between ticks)
 //! recorded = play_w(q) + o                      (w: backlash dead band, o: offset)
 //! ```
 //!
@@ -15,7 +16,9 @@
 //! are effects, zero unless found or given; `v_s` (`stribeck_velocity`) is 0.1 rad/s unless
 //! given.
 //!
-//! `q_des` is linearly interpolated between its samples, `|q̇|` is clamped to the velocity
+//! `dq_des` and `τ_ff` (an MIT-mode command's other fields, [`Setpoints`]) are zero unless the
+//! recording has them. `q_des` and `dq_des` are linearly interpolated between their samples,
+//! `τ_ff` is held from its sample on (a torque command is a step), `|q̇|` is clamped to the velocity
 //! limit. The PD regulates the actuator angle `q`; what the log records passes through the
 //! backlash play operator (a link that only follows once the actuator has crossed the dead
 //! band) and the calibration offset. Joints are independent: a hung leg has no contact.
@@ -586,6 +589,66 @@ impl Interp<'_> {
     }
 }
 
+/// The last sample at or before a time on a monotone time axis (zero-order hold).
+struct Hold<'a> {
+    t: &'a [f64],
+    x: &'a [f64],
+    i: usize,
+}
+
+impl Hold<'_> {
+    #[inline]
+    fn at(&mut self, time: f64) -> f64 {
+        let n = self.t.len();
+        while self.i + 1 < n && self.t[self.i + 1] <= time {
+            self.i += 1;
+        }
+        while self.i > 0 && self.t[self.i] > time {
+            self.i -= 1;
+        }
+        self.x[self.i]
+    }
+}
+
+/// What a recording commanded one joint, sample by sample on its time axis: the desired
+/// angle, and for a drive in MIT (impedance) mode the desired velocity and the feed-forward
+/// torque (`None`: zero), so `τ_cmd = kp·(q_des − q) + kd·(dq_des − q̇) + τ_ff`.
+#[derive(Debug, Clone, Copy)]
+pub struct Setpoints<'a> {
+    /// Desired angle, rad.
+    pub q_des_rad: &'a [f64],
+    /// Desired velocity, rad/s.
+    pub dq_des_rad_s: Option<&'a [f64]>,
+    /// Feed-forward torque, N·m.
+    pub tau_ff_nm: Option<&'a [f64]>,
+}
+
+impl<'a> Setpoints<'a> {
+    /// A position command alone (`dq_des = τ_ff = 0`: the PD of a position-controlled joint).
+    pub fn position(q_des_rad: &'a [f64]) -> Self {
+        Setpoints {
+            q_des_rad,
+            dq_des_rad_s: None,
+            tau_ff_nm: None,
+        }
+    }
+
+    /// A joint's setpoints as its recording has them.
+    pub fn of(series: &'a crate::data::JointSeries) -> Self {
+        Setpoints {
+            q_des_rad: &series.q_des_rad,
+            dq_des_rad_s: series.dq_des_rad_s.as_deref(),
+            tau_ff_nm: series.tau_ff_nm.as_deref(),
+        }
+    }
+
+    fn len_ok(&self, n: usize) -> bool {
+        self.q_des_rad.len() == n
+            && self.dq_des_rad_s.is_none_or(|v| v.len() == n)
+            && self.tau_ff_nm.is_none_or(|v| v.len() == n)
+    }
+}
+
 /// The simulator's actuator parameters for `model`: the torque-speed falloff from `k_ω` (a
 /// no-load speed of 1/k_ω, full torque only at standstill), no command delay
 /// (the gap plant's delay acts on the continuous desired angle, see [`simulate`]), the PD at
@@ -622,8 +685,9 @@ pub fn actuator_params(model: &JointModel, rate_hz: f64, step_s: f64) -> JointPa
 /// linearly interpolated and delayed by `d` (any value, not only whole PD ticks), the
 /// backlash play between the regulated and the recorded angle, and the calibration offset.
 ///
-/// `t_s`/`q_des_rad` are the whole recording (the delayed desired angle may reach back before
-/// the segment). `out_q_rad` receives the recorded angle at each sample of `range`;
+/// `t_s`/`setpoints` are the whole recording (the delayed command may reach back before
+/// the segment); the desired velocity and the feed-forward torque, when there, are delayed
+/// by `d` as the angle is. `out_q_rad` receives the recorded angle at each sample of `range`;
 /// `out_tau_nm`, when given, the PD torque command held at each sample. The PD ticks start at
 /// the segment's first sample. Never panics on short input: an empty range writes nothing. A
 /// model the actuator refuses (a non-positive inertia, say) writes infinities, so a fit never
@@ -634,13 +698,13 @@ pub fn simulate(
     rate_hz: f64,
     max_step_s: f64,
     t_s: &[f64],
-    q_des_rad: &[f64],
+    setpoints: Setpoints<'_>,
     range: Range<usize>,
     init: InitialState,
     out_q_rad: &mut [f64],
     mut out_tau_nm: Option<&mut [f64]>,
 ) {
-    if range.is_empty() || range.end > t_s.len() || t_s.len() != q_des_rad.len() {
+    if range.is_empty() || range.end > t_s.len() || !setpoints.len_ok(t_s.len()) {
         return;
     }
     let n_out = range.len().min(out_q_rad.len());
@@ -662,9 +726,11 @@ pub fn simulate(
     };
     let mut desired = Interp {
         t: t_s,
-        x: q_des_rad,
+        x: setpoints.q_des_rad,
         i: 0,
     };
+    let mut desired_velocity = setpoints.dq_des_rad_s.map(|x| Interp { t: t_s, x, i: 0 });
+    let mut feed_forward = setpoints.tau_ff_nm.map(|x| Hold { t: t_s, x, i: 0 });
     out_q_rad[0] = y + m.offset_rad;
     let mut next = 1usize;
     let mut step: u64 = 0;
@@ -672,11 +738,12 @@ pub fn simulate(
     while next < n_out {
         // The command reaching the actuator at this PD tick; the joint's PD samples it at the
         // first substep and holds its torque over the tick.
-        let command = ActuatorCommand::pd(
-            desired.at(time - m.delay_s),
-            m.kp_nm_per_rad,
-            m.kd_nms_per_rad,
-        );
+        let at = time - m.delay_s;
+        let command = ActuatorCommand {
+            dq_des_rad_s: desired_velocity.as_mut().map_or(0.0, |d| d.at(at)),
+            tau_ff_nm: feed_forward.as_mut().map_or(0.0, |f| f.at(at)),
+            ..ActuatorCommand::pd(desired.at(at), m.kp_nm_per_rad, m.kd_nms_per_rad)
+        };
         for _ in 0..n_sub {
             let (y_prev, t_prev) = (y, time);
             joint.step(h, &command);
@@ -871,7 +938,17 @@ q_max = 0.5
             dq_rad_s: 0.0,
             direction: 0.0,
         };
-        simulate(m, 500.0, step, t, qd, 0..t.len(), init, &mut out, None);
+        simulate(
+            m,
+            500.0,
+            step,
+            t,
+            Setpoints::position(qd),
+            0..t.len(),
+            init,
+            &mut out,
+            None,
+        );
         out
     }
 
@@ -939,14 +1016,34 @@ q_max = 0.5
             dq_rad_s: 0.0,
             direction: 0.0,
         };
-        simulate(&m, 500.0, 5e-4, &t, &qd, 0..n, init, &mut q, Some(&mut tau));
+        simulate(
+            &m,
+            500.0,
+            5e-4,
+            &t,
+            Setpoints::position(&qd),
+            0..n,
+            init,
+            &mut q,
+            Some(&mut tau),
+        );
         // kp·1 rad = 40 N·m commanded, 2 N·m applied: the joint accelerates at most 2/J.
         assert!(tau[21] > 35.0);
         let a_max = 2.0 / m.inertia_kgm2;
         let dt: f64 = 0.1;
         assert!(q[40] <= 0.5 * a_max * dt * dt + 1e-3, "{}", q[40]);
         let fast = knee().with(ParamKey::VelocityLimit, 1.0);
-        simulate(&fast, 500.0, 5e-4, &t, &qd, 0..n, init, &mut q, None);
+        simulate(
+            &fast,
+            500.0,
+            5e-4,
+            &t,
+            Setpoints::position(&qd),
+            0..n,
+            init,
+            &mut q,
+            None,
+        );
         for w in q.windows(2) {
             assert!((w[1] - w[0]) * 200.0 <= 1.0 + 1e-9);
         }
@@ -1053,5 +1150,137 @@ q_max = 0.5
         let undelayed = run(&m.with(ParamKey::Delay, 0.0), DEFAULT_MAX_STEP_S, &t, &qd);
         assert!(rms_diff(&ours, &unlimited) > 1e-3);
         assert!(rms_diff(&ours, &undelayed) > 1e-3);
+    }
+
+    /// The simulator's joint driven tick by tick with a full MIT command: `q_des` and `dq_des`
+    /// interpolated, `τ_ff` held from its sample, all at the tick's time less `d` (found here
+    /// with a search of its own, not `simulate`'s cursors).
+    fn run_simulator_mit(
+        m: &JointModel,
+        rate_hz: f64,
+        step_s: f64,
+        t: &[f64],
+        sp: Setpoints<'_>,
+    ) -> Vec<f64> {
+        let mut joint = Joint::new(
+            actuator_params(m, rate_hz, step_s),
+            JointState::at(sp.q_des_rad[0]),
+        )
+        .unwrap();
+        let lerp = |x: &[f64], at: f64| {
+            let i = t.partition_point(|&ts| ts <= at).clamp(1, t.len() - 1);
+            let a = ((at - t[i - 1]) / (t[i] - t[i - 1])).clamp(0.0, 1.0);
+            x[i - 1] + a * (x[i] - x[i - 1])
+        };
+        let hold = |x: &[f64], at: f64| x[t.partition_point(|&ts| ts <= at).saturating_sub(1)];
+        let command = |at: f64| ActuatorCommand {
+            dq_des_rad_s: sp.dq_des_rad_s.map_or(0.0, |x| lerp(x, at)),
+            tau_ff_nm: sp.tau_ff_nm.map_or(0.0, |x| hold(x, at)),
+            ..ActuatorCommand::pd(lerp(sp.q_des_rad, at), m.kp_nm_per_rad, m.kd_nms_per_rad)
+        };
+        let tick = 1.0 / rate_hz;
+        let mut out = vec![sp.q_des_rad[0]];
+        let (mut now, mut k) = (t[0], 0u64);
+        for &ts in &t[1..] {
+            while now < ts - 1e-12 {
+                let next_tick = t[0] + (k + 1) as f64 * tick;
+                let until = next_tick.min(ts);
+                let tick_time = t[0] + k as f64 * tick;
+                joint.step(until - now, &command(tick_time - m.delay_s));
+                now = until;
+                if until >= next_tick - 1e-12 {
+                    k += 1;
+                }
+            }
+            out.push(joint.state().q_rad);
+        }
+        out
+    }
+
+    #[test]
+    fn an_mit_command_is_the_simulators_impedance_law_with_velocity_and_feed_forward() {
+        // A tracked sine with its velocity and a feed-forward torque that steps every 50 ms,
+        // delayed by 3.3 ms (never on a sample boundary at these rates), through friction,
+        // gravity and the torque limit.
+        let (t, qd) = sine_input(4.0, 1.0);
+        let dqd = crate::data::smoothed_derivative(&t, &qd);
+        let ff: Vec<f64> = (0..t.len())
+            .map(|i| if (i / 10) % 3 == 0 { 2.5 } else { -1.0 })
+            .collect();
+        let m = knee()
+            .with(ParamKey::Friction, 0.5)
+            .with(ParamKey::TorqueLimit, 8.0)
+            .with(ParamKey::Delay, 0.0033);
+        let sp = Setpoints {
+            q_des_rad: &qd,
+            dq_des_rad_s: Some(&dqd),
+            tau_ff_nm: Some(&ff),
+        };
+        let sim = |m: &JointModel, sp: Setpoints<'_>| {
+            let mut out = vec![0.0; t.len()];
+            let init = InitialState {
+                recorded_q_rad: qd[0],
+                dq_rad_s: 0.0,
+                direction: 0.0,
+            };
+            simulate(
+                m,
+                500.0,
+                DEFAULT_MAX_STEP_S,
+                &t,
+                sp,
+                0..t.len(),
+                init,
+                &mut out,
+                None,
+            );
+            out
+        };
+        let ours = sim(&m, sp);
+        assert_eq!(m.substeps(500.0, DEFAULT_MAX_STEP_S), 2);
+        let reference = run_simulator_mit(&m, 500.0, 1e-3, &t, sp);
+        let worst = ours
+            .iter()
+            .zip(&reference)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "same step: {worst} rad apart");
+        // Each field matters here, and a drive on torque alone (kp = kd = 0) follows it.
+        let position_only = sim(&m, Setpoints::position(&qd));
+        let no_ff = sim(
+            &m,
+            Setpoints {
+                tau_ff_nm: None,
+                ..sp
+            },
+        );
+        let no_dq = sim(
+            &m,
+            Setpoints {
+                dq_des_rad_s: None,
+                ..sp
+            },
+        );
+        for (what, other) in [
+            ("position only", &position_only),
+            ("no feed-forward", &no_ff),
+            ("no dq_des", &no_dq),
+        ] {
+            assert!(
+                rms_diff(&ours, other) > 1e-3,
+                "{what}: {} rad",
+                rms_diff(&ours, other)
+            );
+        }
+        let torque_only = m.with(ParamKey::Kp, 0.0).with(ParamKey::Kd, 0.0);
+        let driven = sim(&torque_only, sp);
+        let reference = run_simulator_mit(&torque_only, 500.0, 1e-3, &t, sp);
+        let worst = driven
+            .iter()
+            .zip(&reference)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "torque only: {worst} rad apart");
+        assert!(rms_diff(&driven, &sim(&torque_only, Setpoints::position(&qd))) > 1e-2);
     }
 }

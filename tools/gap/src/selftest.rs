@@ -6,7 +6,9 @@ use crate::data::{JointSeries, Recording, smoothed_derivative};
 use crate::diagnose::{Change, DiagnoseOptions, Diagnosis, heldout_rms_of, heldout_rms_per_joint};
 use crate::effects::Effect;
 use crate::excite::{ExciteConfig, JointRange, excitation};
-use crate::plant::{InitialState, JointModel, JointSpec, ParamKey, Plant, Spec, simulate};
+use crate::plant::{
+    InitialState, JointModel, JointSpec, ParamKey, Plant, Setpoints, Spec, simulate,
+};
 use crate::rng::Rng;
 
 /// The robot's joints, in the project's order (the names the logger's CSV export uses).
@@ -255,7 +257,7 @@ fn truth_run(m: &JointModel, rate_hz: f64, t: &[f64], qd: &[f64]) -> (Vec<f64>, 
         rate_hz,
         1e-4,
         t,
-        qd,
+        Setpoints::position(qd),
         0..t.len(),
         init,
         &mut q,
@@ -299,6 +301,8 @@ fn record(
                 q_rad: q,
                 dq_rad_s: dq,
                 tau_nm: with_tau.then_some(tau),
+                dq_des_rad_s: None,
+                tau_ff_nm: None,
             }
         })
         .collect();

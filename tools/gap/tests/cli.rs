@@ -452,7 +452,7 @@ fn rerun_with_kp(case: &gap::selftest::Case, kp: f64) -> gap::data::Recording {
                 case.plant.rate_hz,
                 1e-4,
                 &like.t_s,
-                &s.q_des_rad,
+                gap::plant::Setpoints::position(&s.q_des_rad),
                 0..like.t_s.len(),
                 init,
                 &mut q,
@@ -464,6 +464,8 @@ fn rerun_with_kp(case: &gap::selftest::Case, kp: f64) -> gap::data::Recording {
                 q_rad: q.iter().map(|x| x + noise()).collect(),
                 dq_rad_s: None,
                 tau_nm: None,
+                dq_des_rad_s: None,
+                tau_ff_nm: None,
             }
         })
         .collect();

@@ -139,6 +139,8 @@ fn recording(dir: &Path) -> Recording {
                     .collect(),
                 dq_rad_s: None,
                 tau_nm: None,
+                dq_des_rad_s: None,
+                tau_ff_nm: None,
             })
             .collect(),
         t_s: t,

@@ -9,7 +9,7 @@ use crate::analysis;
 use crate::data::Recording;
 use crate::effects::{Effect, Scales};
 use crate::optim::{Boxed, grid_golden_unless, levenberg_marquardt};
-use crate::plant::{InitialState, JointModel, JointSpec, ParamKey, simulate};
+use crate::plant::{InitialState, JointModel, JointSpec, ParamKey, Setpoints, simulate};
 use crate::tolerance::Tolerances;
 
 /// One joint's samples in one recording, with what the block simulation starts from and the
@@ -21,6 +21,8 @@ pub(super) struct RecView<'a> {
     gains: Option<(f64, f64)>,
     t: &'a [f64],
     pub(super) q_des: &'a [f64],
+    /// The whole command (with an MIT-mode drive's desired velocity and feed-forward).
+    setpoints: Setpoints<'a>,
     pub(super) q: &'a [f64],
     pub(super) dq: Vec<f64>,
     /// Sign of the last clear motion at each sample.
@@ -63,6 +65,7 @@ pub(super) fn rec_view<'a>(
         gains,
         t: &r.t_s,
         q_des: &s.q_des_rad,
+        setpoints: Setpoints::of(s),
         q: &s.q_rad,
         dir: motion_direction(&dq),
         dq,
@@ -102,7 +105,7 @@ impl JointCtx<'_> {
             r.rate_hz,
             self.max_step_s,
             r.t,
-            r.q_des,
+            r.setpoints,
             b.start..b.end,
             init,
             out,
