@@ -1071,6 +1071,35 @@ q_max = 0.5
     /// Drives the simulator's joint the way the gantry simulator does: the command changes
     /// at each PD tick and waits out the actuator's own delay line (`delay_s` = whole ticks),
     /// and the joint is read at the sample times, slicing time however the events fall.
+    /// Steps `joint` over the sample times `t`, sliced at PD ticks (every 1/`rate_hz` from
+    /// `t[0]`) and samples, with `command(tick_time)` over each tick: the recorded angle at
+    /// every sample, the first the joint's start.
+    fn drive_ticks(
+        joint: &mut Joint,
+        rate_hz: f64,
+        t: &[f64],
+        mut command: impl FnMut(f64) -> ActuatorCommand,
+    ) -> Vec<f64> {
+        let tick = 1.0 / rate_hz;
+        let mut out = vec![joint.state().q_rad];
+        let (mut now, mut k) = (t[0], 0u64);
+        for &ts in &t[1..] {
+            while now < ts - 1e-12 {
+                let next_tick = t[0] + (k + 1) as f64 * tick;
+                let until = next_tick.min(ts);
+                // The command current since the last tick (sent at that tick's time).
+                let tick_time = t[0] + k as f64 * tick;
+                joint.step(until - now, &command(tick_time));
+                now = until;
+                if until >= next_tick - 1e-12 {
+                    k += 1;
+                }
+            }
+            out.push(joint.state().q_rad);
+        }
+        out
+    }
+
     fn run_simulator(m: &JointModel, rate_hz: f64, step_s: f64, t: &[f64], qd: &[f64]) -> Vec<f64> {
         let params = JointParams {
             delay_s: m.delay_s,
@@ -1080,25 +1109,8 @@ q_max = 0.5
         let pd = |x: f64| ActuatorCommand::pd(x, m.kp_nm_per_rad, m.kd_nms_per_rad);
         // Before the recording the desired angle was its first sample (as `simulate` assumes).
         joint.reset(JointState::at(qd[0]), pd(qd[0]));
-        let tick = 1.0 / rate_hz;
         let mut interp = Interp { t, x: qd, i: 0 };
-        let mut out = vec![qd[0]];
-        let (mut now, mut k) = (t[0], 0u64);
-        for &ts in &t[1..] {
-            while now < ts - 1e-12 {
-                let next_tick = t[0] + (k + 1) as f64 * tick;
-                let until = next_tick.min(ts);
-                // The command current since the last tick (sent at that tick's time).
-                let tick_time = t[0] + k as f64 * tick;
-                joint.step(until - now, &pd(interp.at(tick_time)));
-                now = until;
-                if until >= next_tick - 1e-12 {
-                    k += 1;
-                }
-            }
-            out.push(joint.state().q_rad);
-        }
-        out
+        drive_ticks(&mut joint, rate_hz, t, |tick_time| pd(interp.at(tick_time)))
     }
 
     #[test]
@@ -1178,23 +1190,9 @@ q_max = 0.5
             tau_ff_nm: sp.tau_ff_nm.map_or(0.0, |x| hold(x, at)),
             ..ActuatorCommand::pd(lerp(sp.q_des_rad, at), m.kp_nm_per_rad, m.kd_nms_per_rad)
         };
-        let tick = 1.0 / rate_hz;
-        let mut out = vec![sp.q_des_rad[0]];
-        let (mut now, mut k) = (t[0], 0u64);
-        for &ts in &t[1..] {
-            while now < ts - 1e-12 {
-                let next_tick = t[0] + (k + 1) as f64 * tick;
-                let until = next_tick.min(ts);
-                let tick_time = t[0] + k as f64 * tick;
-                joint.step(until - now, &command(tick_time - m.delay_s));
-                now = until;
-                if until >= next_tick - 1e-12 {
-                    k += 1;
-                }
-            }
-            out.push(joint.state().q_rad);
-        }
-        out
+        drive_ticks(&mut joint, rate_hz, t, |tick_time| {
+            command(tick_time - m.delay_s)
+        })
     }
 
     #[test]

@@ -3,14 +3,12 @@
 //! against the contract and the hidden answer.
 
 use std::path::Path;
-use std::process::Command;
 
 use gap::effects::Effect;
 use gap::selftest::{SelftestConfig, make_case};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_apf-gap"))
-}
+mod common;
+use common::{assert_reproduces, bin};
 
 fn write_case(dir: &Path, effect: Effect, seed: u64) -> gap::selftest::Case {
     let cfg = SelftestConfig {
@@ -332,39 +330,6 @@ fn selftest_command_scores_cases_and_reports_by_exit_status() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("stiction"));
-}
-
-/// Held-out RMS per joint and model over the rows of a `simulate` CSV marked held out, against
-/// the report's figures (`suffix`: "" block-wise, "_free_run").
-fn assert_reproduces(report: &serde_json::Value, csv: &Path, suffix: &str) {
-    let text = std::fs::read_to_string(csv).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(header[..4], ["recording", "t", "block", "heldout"]);
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
-    let held: Vec<&Vec<&str>> = rows.iter().filter(|r| r[3] == "1").collect();
-    assert!(!held.is_empty());
-    let joints = report["joints"].as_object().unwrap();
-    for (name, j) in joints {
-        let q = col(&format!("{name}.q"));
-        for model in ["nominal", "aligned", "corrected"] {
-            let m = col(&format!("{name}.{model}"));
-            let sse: f64 = held
-                .iter()
-                .map(|r| {
-                    let (a, b): (f64, f64) = (r[m].parse().unwrap(), r[q].parse().unwrap());
-                    (a - b) * (a - b)
-                })
-                .sum();
-            let rms = (sse / held.len() as f64).sqrt();
-            let want = j[format!("rms_{model}{suffix}")].as_f64().unwrap();
-            assert!(
-                (rms - want).abs() <= 1e-6,
-                "{name} {model}{suffix}: {rms} from the CSV, {want} in the report"
-            );
-        }
-    }
 }
 
 #[test]

@@ -4,11 +4,9 @@
 //! gains, another rate), as `tools/gap/README.md` shows it.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_apf-gap"))
-}
+mod common;
+use common::{assert_reproduces, bin};
 
 fn data(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -96,24 +94,5 @@ fn real_pendulum_gap_is_found_where_it_is_and_the_report_reproduces() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let text = std::fs::read_to_string(p("sim.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = |name: &str| header.iter().position(|c| *c == name).unwrap();
-    let rows: Vec<Vec<f64>> = lines
-        .map(|l| {
-            l.split(',')
-                .map(|x| x.parse().unwrap_or(f64::NAN))
-                .collect()
-        })
-        .collect();
-    let held: Vec<&Vec<f64>> = rows.iter().filter(|r| r[col("heldout")] == 1.0).collect();
-    assert!(!held.is_empty());
-    for model in ["nominal", "aligned", "corrected"] {
-        let (m, q) = (col(&format!("pendulum.{model}")), col("pendulum.q"));
-        let rms =
-            (held.iter().map(|r| (r[m] - r[q]).powi(2)).sum::<f64>() / held.len() as f64).sqrt();
-        let want = f(&joint[format!("rms_{model}")]);
-        assert!((rms - want).abs() <= 1e-6, "{model}: {rms} vs {want}");
-    }
+    assert_reproduces(&json, &p("sim.csv"), "");
 }
