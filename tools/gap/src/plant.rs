@@ -560,6 +560,18 @@ pub struct InitialState {
     pub direction: f64,
 }
 
+/// Moves the cursor `i` on the monotone time axis `t` to the last sample at or before `time`
+/// (the first, before it). Cheap for the slowly advancing times of a simulation.
+#[inline]
+fn seek(t: &[f64], i: &mut usize, time: f64) {
+    while *i + 1 < t.len() && t[*i + 1] <= time {
+        *i += 1;
+    }
+    while *i > 0 && t[*i] > time {
+        *i -= 1;
+    }
+}
+
 /// Linear interpolation cursor over a monotone time axis.
 struct Interp<'a> {
     t: &'a [f64],
@@ -577,12 +589,7 @@ impl Interp<'_> {
         if time >= self.t[n - 1] {
             return self.x[n - 1];
         }
-        while self.i + 1 < n && self.t[self.i + 1] < time {
-            self.i += 1;
-        }
-        while self.i > 0 && self.t[self.i] > time {
-            self.i -= 1;
-        }
+        seek(self.t, &mut self.i, time);
         let (t0, t1) = (self.t[self.i], self.t[self.i + 1]);
         let a = (time - t0) / (t1 - t0);
         self.x[self.i] + a * (self.x[self.i + 1] - self.x[self.i])
@@ -599,13 +606,7 @@ struct Hold<'a> {
 impl Hold<'_> {
     #[inline]
     fn at(&mut self, time: f64) -> f64 {
-        let n = self.t.len();
-        while self.i + 1 < n && self.t[self.i + 1] <= time {
-            self.i += 1;
-        }
-        while self.i > 0 && self.t[self.i] > time {
-            self.i -= 1;
-        }
+        seek(self.t, &mut self.i, time);
         self.x[self.i]
     }
 }
