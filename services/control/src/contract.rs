@@ -13,9 +13,8 @@
 //!
 //! A contract whose digest does not match its values is refused as corrupt.
 
-use anyhow::Context as _;
 use rt::profile::{Contract, RobotProfile};
-use shm_types::{Background, Bus, Peers, PolicyContract};
+use shm_types::{Background, Peers, PolicyContract};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
@@ -137,51 +136,35 @@ impl Listener {
         peers: Option<Arc<Peers>>,
     ) -> anyhow::Result<Listener> {
         let book = Arc::new(ContractBook::default());
-        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
-        let thread = {
-            let (book, root) = (book.clone(), root.to_string());
-            Background::spawn("contract-listener", move |stop| {
-                rt::thread::keep_off_cpu(control_cpu);
-                let sub = match Bus::new(&root, "control-contract").and_then(|bus| {
-                    Ok((bus.policy_contract()?.subscriber(16)?.trusting(peers), bus))
-                }) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(e.to_string()));
-                        return;
+        let posted = book.clone();
+        // (policy id, digest) pairs already judged: each verdict is logged once.
+        let mut judged: Vec<(u32, u64)> = Vec::new();
+        let thread = crate::listener::spawn(
+            crate::listener::Spec {
+                thread: "contract-listener",
+                node: "control-contract",
+                what: "the policy contract listener",
+                poll: LISTENER_POLL,
+            },
+            root,
+            control_cpu,
+            move |bus| Ok(bus.policy_contract()?.subscriber(16)?.trusting(peers)),
+            move |sub| {
+                while let Ok(Some(msg)) = sub.recv() {
+                    if judged.contains(&(msg.policy_id, msg.digest)) {
+                        continue;
                     }
-                };
-                let (sub, _bus) = sub;
-                // (policy id, digest) pairs already judged: each verdict is logged once.
-                let mut judged: Vec<(u32, u64)> = Vec::new();
-                let mut drain = || {
-                    while let Ok(Some(msg)) = sub.recv() {
-                        if judged.contains(&(msg.policy_id, msg.digest)) {
-                            continue;
-                        }
-                        let (verdict, line) = judge(&msg, &profile);
-                        match verdict {
-                            Verdict::Matches => tracing::info!("{line}"),
-                            _ => tracing::error!("{line}"),
-                        }
-                        book.post(msg.policy_id, verdict);
-                        judged.retain(|(p, _)| *p != msg.policy_id);
-                        judged.push((msg.policy_id, msg.digest));
+                    let (verdict, line) = judge(&msg, &profile);
+                    match verdict {
+                        Verdict::Matches => tracing::info!("{line}"),
+                        _ => tracing::error!("{line}"),
                     }
-                };
-                drain();
-                let _ = ready_tx.send(Ok(()));
-                while !Background::stopping(stop) {
-                    std::thread::sleep(LISTENER_POLL);
-                    drain();
+                    posted.post(msg.policy_id, verdict);
+                    judged.retain(|(p, _)| *p != msg.policy_id);
+                    judged.push((msg.policy_id, msg.digest));
                 }
-            })
-            .context("starting the policy contract listener thread")?
-        };
-        ready_rx
-            .recv()
-            .context("the policy contract listener thread ended before it subscribed")?
-            .map_err(|e| anyhow::anyhow!("the policy contract listener cannot subscribe: {e}"))?;
+            },
+        )?;
         Ok(Listener {
             book,
             _thread: thread,

@@ -33,6 +33,7 @@ pub mod command;
 pub mod config;
 pub mod contract;
 pub mod excite;
+mod listener;
 pub mod operator;
 pub mod report;
 pub mod safety;

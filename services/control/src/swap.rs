@@ -33,9 +33,8 @@
 //! unmaps it. Done on the control tick, that was IPC set-up on the real-time path at every
 //! swap (about 0.1–0.2 ms each time, measured); on the listener it costs the tick nothing.
 
-use anyhow::Context as _;
 pub use shm_types::SwapRequest;
-use shm_types::{Background, Bus, PolicyAction};
+use shm_types::{Background, PolicyAction};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
@@ -89,43 +88,27 @@ impl Listener {
     /// normal scheduling.
     pub fn spawn(root: &str, control_cpu: Option<usize>) -> anyhow::Result<Listener> {
         let mailbox = Arc::new(SwapMailbox::default());
-        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
-        let thread = {
-            let (mailbox, root) = (mailbox.clone(), root.to_string());
-            Background::spawn("swap-listener", move |stop| {
-                rt::thread::keep_off_cpu(control_cpu);
-                let sub = match Bus::new(&root, "control-swap")
-                    .and_then(|bus| Ok((bus.swap_request()?.subscriber(8)?, bus)))
-                {
-                    Ok(s) => s,
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(e.to_string()));
-                        return;
-                    }
-                };
-                let (sub, _bus) = sub;
-                let drain = || {
-                    let mut newest = None;
-                    while let Ok(Some(r)) = sub.recv() {
-                        newest = Some(r.policy_id);
-                    }
-                    if let Some(p) = newest {
-                        mailbox.post(p);
-                    }
-                };
-                drain();
-                let _ = ready_tx.send(Ok(()));
-                while !Background::stopping(stop) {
-                    std::thread::sleep(LISTENER_POLL);
-                    drain();
+        let posted = mailbox.clone();
+        let thread = crate::listener::spawn(
+            crate::listener::Spec {
+                thread: "swap-listener",
+                node: "control-swap",
+                what: "the swap request listener",
+                poll: LISTENER_POLL,
+            },
+            root,
+            control_cpu,
+            |bus| Ok(bus.swap_request()?.subscriber(8)?),
+            move |sub| {
+                let mut newest = None;
+                while let Ok(Some(r)) = sub.recv() {
+                    newest = Some(r.policy_id);
                 }
-            })
-            .context("starting the swap request listener thread")?
-        };
-        ready_rx
-            .recv()
-            .context("the swap request listener thread ended before it subscribed")?
-            .map_err(|e| anyhow::anyhow!("the swap request listener cannot subscribe: {e}"))?;
+                if let Some(p) = newest {
+                    posted.post(p);
+                }
+            },
+        )?;
         Ok(Listener {
             mailbox,
             _thread: thread,
