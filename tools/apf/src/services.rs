@@ -3,7 +3,7 @@
 //! (`apf-sim`, `apf-sensing`, `apf-inference`, `apf-control`, `apf-logger`, and with the
 //! `mujoco` feature `apf-sim-mujoco`, and `apf-bridge`).
 
-use anyhow::bail;
+use anyhow::{Context as _, bail};
 
 /// Names of the built-in services.
 pub const NAMES: &[&str] = &[
@@ -46,13 +46,10 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
             if let Some(path) = &config {
                 let loaded = inference::PolicyConfig::load(path)?;
                 if let Some(p) = &profile {
-                    let verdict = rt::profile::check(&loaded.config.contract(), p);
-                    anyhow::ensure!(
-                        verdict.passed(),
-                        "policy {}: {}",
-                        path.display(),
-                        verdict.refusal()
-                    );
+                    // The check the inference service makes at start, so `apf up` refuses
+                    // what inference would.
+                    inference::service::check_contract(&loaded.config, p)
+                        .with_context(|| format!("policy config {}", path.display()))?;
                 }
             }
         }
