@@ -25,7 +25,13 @@ fn record(dir: &Path) -> (PathBuf, PathBuf) {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "apf up: {}\n{err}", out.status);
+    // Exit 3 is a budget the host's load missed (as every set test here judges it): the
+    // recording is what this test needs.
+    assert!(
+        matches!(out.status.code(), Some(0) | Some(3)),
+        "apf up: {}\n{err}",
+        out.status
+    );
     let mcap = std::fs::read_dir(run_dir.join("log"))
         .unwrap()
         .map(|e| e.unwrap().path())
