@@ -46,3 +46,4 @@ pub use cli::main_from_args;
 pub use config::{PolicyConfig, expand_scale};
 pub use observation::SensorFrame;
 pub use policy::Policy;
+pub use service::{ContractRefused, check_contract};

@@ -48,7 +48,7 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
                 if let Some(p) = &profile {
                     // The check the inference service makes at start, so `apf up` refuses
                     // what inference would.
-                    inference::service::check_contract(&loaded.config, p)
+                    inference::check_contract(&loaded.config, p)
                         .with_context(|| format!("policy config {}", path.display()))?;
                 }
             }
