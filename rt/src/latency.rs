@@ -173,6 +173,9 @@ pub fn snapshot_of(stage: &str, h: &Histogram<u64>) -> LatencySnapshot {
 pub struct StageStats {
     /// Samples.
     pub count: u64,
+    /// Minimum (reports before it was kept read 0).
+    #[serde(default)]
+    pub min_ns: u64,
     /// Median.
     pub p50_ns: u64,
     /// 99th percentile.
@@ -190,6 +193,7 @@ impl From<&LatencySnapshot> for StageStats {
     fn from(s: &LatencySnapshot) -> StageStats {
         StageStats {
             count: s.count,
+            min_ns: s.min_ns,
             p50_ns: s.p50_ns,
             p99_ns: s.p99_ns,
             p999_ns: s.p999_ns,

@@ -284,9 +284,7 @@ impl View {
             trained_delay: self.set.policy.as_ref().and_then(|policy| {
                 let s = self.snapshots.get("action_delay")?;
                 crate::report::TrainedDelay::of(
-                    s.count,
-                    s.p99_ns,
-                    s.max_ns,
+                    &rt::latency::StageStats::from(s),
                     policy,
                     self.set.trained_action_delay_ms,
                 )

@@ -217,11 +217,15 @@ pub struct TrainedDelay {
     pub policy: String,
     /// The trained range, ms (`None`: the config does not state it).
     pub trained_ms: Option<[f64; 2]>,
+    /// Measured `action_delay` minimum, ms (reports before it was kept read 0).
+    #[serde(default)]
+    pub min_ms: f64,
     /// Measured `action_delay` p99, ms.
     pub p99_ms: f64,
     /// Measured `action_delay` maximum, ms.
     pub max_ms: f64,
-    /// p99 and max inside the trained range.
+    /// Every measured delay inside the trained range: the minimum at or above its low end,
+    /// the maximum at or below its high end.
     pub inside: bool,
 }
 
@@ -229,30 +233,28 @@ impl TrainedDelay {
     /// Compares the report's `action_delay` stage with `trained_ms`; `None` without samples.
     pub fn judge(r: &Report, policy: &str, trained_ms: Option<[f64; 2]>) -> Option<TrainedDelay> {
         let s = r.stages.get("action_delay")?;
-        Self::of(s.count, s.p99_ns, s.max_ns, policy, trained_ms)
+        Self::of(s, policy, trained_ms)
     }
 
-    /// The comparison from the `action_delay` stage's count, p99 and maximum; `None` without
-    /// samples.
+    /// The comparison from the `action_delay` stage's statistics; `None` without samples.
     pub fn of(
-        count: u64,
-        p99_ns: u64,
-        max_ns: u64,
+        s: &rt::latency::StageStats,
         policy: &str,
         trained_ms: Option<[f64; 2]>,
     ) -> Option<TrainedDelay> {
-        if count == 0 {
+        if s.count == 0 {
             return None;
         }
-        let (p99_ms, max_ms) = (p99_ns as f64 / 1e6, max_ns as f64 / 1e6);
-        let inside = trained_ms.is_some_and(|[lo, hi]| {
-            // The histogram's p99 is at its resolution (0.1 %): a p99 at the low end of the
-            // range counts as inside.
-            p99_ms >= lo * 0.999 && max_ms <= hi
-        });
+        let ms = |ns: u64| ns as f64 / 1e6;
+        let (min_ms, p99_ms, max_ms) = (ms(s.min_ns), ms(s.p99_ns), ms(s.max_ns));
+        // A policy trained on delays in [lo, hi] has seen none outside: every sample must lie
+        // within, so the low end is judged on the minimum as the high end on the maximum. The
+        // histogram keeps values to 0.1 %: a minimum that rounds onto the low end is inside.
+        let inside = trained_ms.is_some_and(|[lo, hi]| min_ms >= lo * 0.999 && max_ms <= hi);
         Some(TrainedDelay {
             policy: policy.to_string(),
             trained_ms,
+            min_ms,
             p99_ms,
             max_ms,
             inside,
@@ -263,17 +265,18 @@ impl TrainedDelay {
     pub fn line(&self) -> String {
         match self.trained_ms {
             Some([lo, hi]) => format!(
-                "action delay p99 {:.2} ms, max {:.2} ms: {} the range policy '{}' was trained \
-                 with, [{lo}, {hi}] ms",
+                "action delay min {:.2} ms, p99 {:.2} ms, max {:.2} ms: {} the range policy '{}' \
+                 was trained with, [{lo}, {hi}] ms",
+                self.min_ms,
                 self.p99_ms,
                 self.max_ms,
                 if self.inside { "inside" } else { "OUTSIDE" },
                 self.policy
             ),
             None => format!(
-                "action delay p99 {:.2} ms, max {:.2} ms: policy '{}' states no trained delay \
-                 range",
-                self.p99_ms, self.max_ms, self.policy
+                "action delay min {:.2} ms, p99 {:.2} ms, max {:.2} ms: policy '{}' states no \
+                 trained delay range",
+                self.min_ms, self.p99_ms, self.max_ms, self.policy
             ),
         }
     }
@@ -656,6 +659,7 @@ mod tests {
             "inference".into(),
             StageStats {
                 count: 1,
+                min_ns: 1,
                 p50_ns: 2,
                 p99_ns: 3,
                 p999_ns: 4,
@@ -693,6 +697,7 @@ mod tests {
             "action_delay".into(),
             StageStats {
                 count: 10,
+                min_ns: 800_000,
                 p50_ns: 1_000_000,
                 p99_ns: 1_300_000,
                 p999_ns: 1_400_000,
@@ -709,6 +714,16 @@ mod tests {
             !t.inside,
             "a delay shorter than any trained one is outside too"
         );
+        // The low end is judged on every sample: a p99 above it does not make the shortest
+        // delays (0.8 ms here) ones the policy was trained with.
+        let t = TrainedDelay::judge(&r, "p", Some([1.0, 20.0])).unwrap();
+        assert!(
+            !t.inside && t.line().contains("min 0.80 ms"),
+            "{}",
+            t.line()
+        );
+        let t = TrainedDelay::judge(&r, "p", Some([0.8, 20.0])).unwrap();
+        assert!(t.inside, "a minimum on the low end is inside: {}", t.line());
         let t = TrainedDelay::judge(&r, "p", None).unwrap();
         assert!(!t.inside && t.line().contains("states no"), "{}", t.line());
         r.trained_delay = Some(t);
