@@ -163,6 +163,25 @@ impl BusPlace {
         Ok(config)
     }
 
+    /// Removes what dead iceoryx2 nodes of this bus left behind (a process killed before it
+    /// dropped its node: SIGKILL, a crash); the number of nodes cleaned. Live nodes are not
+    /// touched.
+    pub fn remove_dead_nodes(&self) -> Result<usize, BusError> {
+        use iceoryx2::node::NodeState;
+        use iceoryx2::prelude::*;
+        let config = self.config()?;
+        let mut cleaned = 0;
+        let _ = Node::<ipc::Service>::list(&config, |state| {
+            if let NodeState::Dead(view) = state
+                && view.try_remove_stale_resources().is_ok()
+            {
+                cleaned += 1;
+            }
+            CallbackProgression::Continue
+        });
+        Ok(cleaned)
+    }
+
     /// Makes this user's files of the bus in `/dev/shm` owner-only. iceoryx2 creates its
     /// node-counter segment (`*.global_mgmt`) world-writable for domains shared between users;
     /// this domain is one user's.

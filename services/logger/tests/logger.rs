@@ -239,6 +239,14 @@ fn a_sigkilled_logger_leaves_a_file_readable_up_to_its_last_complete_chunk() {
     logger.signal(libc::SIGKILL);
     let (status, _) = logger.wait();
     assert!(!status.success());
+    // What the killed logger's node left in /dev/shm goes, as `apf down` removes it.
+    let place = shm_types::BusPlace::of(&root).unwrap();
+    assert_eq!(
+        place.remove_dead_nodes().unwrap(),
+        1,
+        "the killed logger's node is the one dead node of its bus"
+    );
+    assert!(place.remove_if_unused(), "something of the bus is left");
 
     let r = logger::check::check(&file).unwrap();
     assert!(!r.complete, "a killed file is reported incomplete");

@@ -380,20 +380,8 @@ pub fn bus_services(root: &str) -> anyhow::Result<Vec<String>> {
 
 /// Removes what dead iceoryx2 nodes of bus `root` left behind.
 pub fn clean_dead_nodes(root: &str) -> anyhow::Result<usize> {
-    use iceoryx2::node::NodeState;
-    use iceoryx2::prelude::*;
     quiet_iceoryx_logs();
-    let config = shm_types::BusPlace::of(root)?.config()?;
-    let mut cleaned = 0;
-    let _ = Node::<ipc::Service>::list(&config, |state| {
-        if let NodeState::Dead(view) = state
-            && view.try_remove_stale_resources().is_ok()
-        {
-            cleaned += 1;
-        }
-        CallbackProgression::Continue
-    });
-    Ok(cleaned)
+    Ok(shm_types::BusPlace::of(root)?.remove_dead_nodes()?)
 }
 
 fn quiet_iceoryx_logs() {

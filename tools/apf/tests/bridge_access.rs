@@ -195,6 +195,24 @@ fn only_a_listed_user_with_the_ca_reaches_a_tls_bridge() {
     }
     // The listed user still gets in.
     assert!(status(&endpoint, Some(&good)).status.success());
+    stop(&mut bridge);
+}
+
+/// Stops the bridge as a supervisor does, SIGTERM then a wait, so it drops its bus node and
+/// leaves nothing in /dev/shm (a SIGKILL left the bus's 13 segments behind); SIGKILL only
+/// after 10 s.
+fn stop(bridge: &mut std::process::Child) {
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(bridge.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(10) {
+        if let Ok(Some(_)) = bridge.try_wait() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let _ = bridge.kill();
     let _ = bridge.wait();
 }
