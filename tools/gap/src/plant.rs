@@ -560,28 +560,33 @@ pub struct InitialState {
     pub direction: f64,
 }
 
-/// Moves the cursor `i` on the monotone time axis `t` to the last sample at or before `time`
-/// (the first, before it). Cheap for the slowly advancing times of a simulation.
-#[inline]
-fn seek(t: &[f64], i: &mut usize, time: f64) {
-    while *i + 1 < t.len() && t[*i + 1] <= time {
-        *i += 1;
-    }
-    while *i > 0 && t[*i] > time {
-        *i -= 1;
-    }
-}
-
-/// Linear interpolation cursor over a monotone time axis.
-struct Interp<'a> {
+/// A cursor over samples `x` on a monotone time axis `t`, for the slowly advancing times of a
+/// simulation: [`Cursor::lerp`] interpolates linearly (the first and last sample beyond the
+/// ends), [`Cursor::hold`] gives the last sample at or before the time (zero-order hold).
+struct Cursor<'a> {
     t: &'a [f64],
     x: &'a [f64],
     i: usize,
 }
 
-impl Interp<'_> {
+impl<'a> Cursor<'a> {
+    fn new(t: &'a [f64], x: &'a [f64]) -> Self {
+        Cursor { t, x, i: 0 }
+    }
+
+    /// Moves to the last sample at or before `time` (the first, before it).
     #[inline]
-    fn at(&mut self, time: f64) -> f64 {
+    fn seek(&mut self, time: f64) {
+        while self.i + 1 < self.t.len() && self.t[self.i + 1] <= time {
+            self.i += 1;
+        }
+        while self.i > 0 && self.t[self.i] > time {
+            self.i -= 1;
+        }
+    }
+
+    #[inline]
+    fn lerp(&mut self, time: f64) -> f64 {
         let n = self.t.len();
         if time <= self.t[0] {
             return self.x[0];
@@ -589,24 +594,15 @@ impl Interp<'_> {
         if time >= self.t[n - 1] {
             return self.x[n - 1];
         }
-        seek(self.t, &mut self.i, time);
+        self.seek(time);
         let (t0, t1) = (self.t[self.i], self.t[self.i + 1]);
         let a = (time - t0) / (t1 - t0);
         self.x[self.i] + a * (self.x[self.i + 1] - self.x[self.i])
     }
-}
 
-/// The last sample at or before a time on a monotone time axis (zero-order hold).
-struct Hold<'a> {
-    t: &'a [f64],
-    x: &'a [f64],
-    i: usize,
-}
-
-impl Hold<'_> {
     #[inline]
-    fn at(&mut self, time: f64) -> f64 {
-        seek(self.t, &mut self.i, time);
+    fn hold(&mut self, time: f64) -> f64 {
+        self.seek(time);
         self.x[self.i]
     }
 }
@@ -725,13 +721,9 @@ pub fn simulate(
         out_q_rad[..n_out].fill(f64::INFINITY);
         return;
     };
-    let mut desired = Interp {
-        t: t_s,
-        x: setpoints.q_des_rad,
-        i: 0,
-    };
-    let mut desired_velocity = setpoints.dq_des_rad_s.map(|x| Interp { t: t_s, x, i: 0 });
-    let mut feed_forward = setpoints.tau_ff_nm.map(|x| Hold { t: t_s, x, i: 0 });
+    let mut desired = Cursor::new(t_s, setpoints.q_des_rad);
+    let mut desired_velocity = setpoints.dq_des_rad_s.map(|x| Cursor::new(t_s, x));
+    let mut feed_forward = setpoints.tau_ff_nm.map(|x| Cursor::new(t_s, x));
     out_q_rad[0] = y + m.offset_rad;
     let mut next = 1usize;
     let mut step: u64 = 0;
@@ -741,9 +733,9 @@ pub fn simulate(
         // first substep and holds its torque over the tick.
         let at = time - m.delay_s;
         let command = ActuatorCommand {
-            dq_des_rad_s: desired_velocity.as_mut().map_or(0.0, |d| d.at(at)),
-            tau_ff_nm: feed_forward.as_mut().map_or(0.0, |f| f.at(at)),
-            ..ActuatorCommand::pd(desired.at(at), m.kp_nm_per_rad, m.kd_nms_per_rad)
+            dq_des_rad_s: desired_velocity.as_mut().map_or(0.0, |d| d.lerp(at)),
+            tau_ff_nm: feed_forward.as_mut().map_or(0.0, |f| f.hold(at)),
+            ..ActuatorCommand::pd(desired.lerp(at), m.kp_nm_per_rad, m.kd_nms_per_rad)
         };
         for _ in 0..n_sub {
             let (y_prev, t_prev) = (y, time);
@@ -1110,8 +1102,10 @@ q_max = 0.5
         let pd = |x: f64| ActuatorCommand::pd(x, m.kp_nm_per_rad, m.kd_nms_per_rad);
         // Before the recording the desired angle was its first sample (as `simulate` assumes).
         joint.reset(JointState::at(qd[0]), pd(qd[0]));
-        let mut interp = Interp { t, x: qd, i: 0 };
-        drive_ticks(&mut joint, rate_hz, t, |tick_time| pd(interp.at(tick_time)))
+        let mut interp = Cursor::new(t, qd);
+        drive_ticks(&mut joint, rate_hz, t, |tick_time| {
+            pd(interp.lerp(tick_time))
+        })
     }
 
     #[test]

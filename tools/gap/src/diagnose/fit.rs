@@ -20,9 +20,9 @@ pub(super) struct RecView<'a> {
     /// This recording's `kp`, `kd` when its plant file differs from the main one.
     gains: Option<(f64, f64)>,
     t: &'a [f64],
-    pub(super) q_des: &'a [f64],
-    /// The whole command (with an MIT-mode drive's desired velocity and feed-forward).
-    setpoints: Setpoints<'a>,
+    /// The command (the desired angle, and an MIT-mode drive's desired velocity and
+    /// feed-forward).
+    pub(super) setpoints: Setpoints<'a>,
     pub(super) q: &'a [f64],
     pub(super) dq: Vec<f64>,
     /// Sign of the last clear motion at each sample.
@@ -64,7 +64,6 @@ pub(super) fn rec_view<'a>(
         rate_hz,
         gains,
         t: &r.t_s,
-        q_des: &s.q_des_rad,
         setpoints: Setpoints::of(s),
         q: &s.q_rad,
         dir: motion_direction(&dq),

@@ -87,8 +87,12 @@ pub(super) fn summarise(
                 .collect();
             let win = analysis::windows_in(&r.t_s, &spans, 1.5, 0.5);
             let tr = &traces[ri];
-            let b =
-                analysis::band_responses(&r.t_s, v.q_des, &[v.q, &tr.nominal, &tr.corrected], &win);
+            let b = analysis::band_responses(
+                &r.t_s,
+                v.setpoints.q_des_rad,
+                &[v.q, &tr.nominal, &tr.corrected],
+                &win,
+            );
             merge_bands(&mut bands_all, b);
             let tau = v.tau.unwrap_or(&tr.nominal_tau);
             let mask = analysis::classify(&r.t_s, &v.dq, tau);
