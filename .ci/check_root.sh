@@ -3,7 +3,7 @@
 # (a shell redirect's leftovers like `{` or `1,` were once committed there).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-allowed=(.cargo .ci .gitignore Cargo.lock Cargo.toml README.md benches rt services shm_types tests tools)
+allowed=(.cargo .ci .gitignore ARCHITECTURE.md Cargo.lock Cargo.toml LICENSE README.md benches rt services shm_types tests tools)
 stray=()
 while IFS= read -r name; do
     ok=0
