@@ -13,13 +13,16 @@
 //!   publishers drop under congestion (`CongestionControl::Drop`); every drop is counted.
 //! - Loopback by default: it listens on `tcp/127.0.0.1:7447` with multicast scouting off. Other
 //!   endpoints, TLS and user/password authentication come from `--listen`/`--connect` and a
-//!   Zenoh config file (`--zenoh-config`, Zenoh's JSON5 format).
+//!   Zenoh config file (`--zenoh-config`, Zenoh's JSON5 format); an endpoint off loopback
+//!   without TLS and authentication is refused, and the bridge writes a deny-by-default access
+//!   control itself ([`access`]).
 //!
 //! What it must never do: forward a sample from a process outside the set (the run folder's
 //! registry, as control checks it), publish on the bus anything but its heartbeat, block a real-time
 //! loop (it runs at normal priority on a housekeeping core), or forward actions or joint
 //! targets.
 
+pub mod access;
 pub mod commands;
 pub mod service;
 
@@ -27,7 +30,8 @@ pub mod service;
 pub use zenoh;
 
 pub use commands::{
-    COMMAND_NAMES, COMMAND_WAIT, CommandCount, command_name, parse_remote_commands,
+    COMMAND_NAMES, COMMAND_WAIT, CommandCount, DEADMAN_MS, HOLD_KEY, Identity, command_name,
+    parse_remote_commands,
 };
 pub use service::{
     Args, BridgeInfo, BridgeSummary, TopicRate, check_args, default_topics, key_expr,

@@ -29,14 +29,16 @@ pub struct Args {
     /// digits, `_` and `-`.
     #[arg(long, default_value = "agile_pf")]
     pub robot: String,
-    /// Zenoh endpoints to listen on. Default: loopback only.
+    /// Zenoh endpoints to listen on. Default: loopback only. One off loopback must be `tls/`
+    /// with a certificate and client authentication in `--zenoh-config` (see
+    /// [`crate::access`]).
     #[arg(long, num_args = 1.., default_values_t = [String::from("tcp/127.0.0.1:7447")])]
     pub listen: Vec<String>,
     /// Zenoh endpoints to connect to (a router, or a laptop's listening session).
     #[arg(long, num_args = 1..)]
     pub connect: Vec<String>,
     /// A Zenoh config file (JSON5): TLS, user/password, scouting. `--listen` and `--connect`
-    /// replace its endpoints.
+    /// replace its endpoints; the bridge writes its `access_control` section.
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
     /// Topics to publish, `TOPIC` (every sample) or `TOPIC=HZ` (at most HZ, the newest
@@ -51,10 +53,19 @@ pub struct Args {
     /// See [`crate::commands`].
     #[arg(long, value_delimiter = ',')]
     pub remote_commands: Vec<String>,
+    /// Who may send them, comma-separated: users of the usrpwd dictionary, or the common
+    /// names of their mTLS certificates. Required with `--remote-commands`; every other
+    /// session's command is dropped by Zenoh's access control.
+    #[arg(long, value_delimiter = ',', value_name = "NAMES")]
+    pub remote_operators: Vec<String>,
+    /// A remote `enable` holds while its operator's deadman (`command/hold`, 10 a second from
+    /// `apf enable --remote`) arrives; this long without one, the bridge publishes an e-stop.
+    #[arg(long, default_value_t = crate::commands::DEADMAN_MS, value_name = "MS")]
+    pub deadman_ms: u64,
     /// Also serve the topics to the Foxglove app over its WebSocket protocol on HOST:PORT
     /// (`127.0.0.1:8765`; the app connects to `ws://HOST:PORT`), the channels and schemas the
-    /// MCAP logger writes. Plain WebSocket, no authentication: keep it on loopback and reach
-    /// it through an SSH tunnel.
+    /// MCAP logger writes. Plain WebSocket, no authentication: loopback only (reach it
+    /// through an SSH tunnel).
     #[arg(long, value_name = "HOST:PORT")]
     pub foxglove: Option<String>,
 }
@@ -192,8 +203,10 @@ struct Channel {
     count: TopicCount,
 }
 
-/// The Zenoh session's configuration from the arguments.
-fn zenoh_config(args: &Args) -> anyhow::Result<zenoh::Config> {
+/// The Zenoh session's configuration from the arguments, checked for access (endpoints off
+/// loopback need TLS and authentication, remote commands named operators), with the
+/// generated `access_control` section; and the operators.
+fn zenoh_config(args: &Args) -> anyhow::Result<(zenoh::Config, Vec<String>)> {
     let mut config = match &args.zenoh_config {
         Some(p) => zenoh::Config::from_file(p)
             .map_err(|e| anyhow::anyhow!("zenoh config {}: {e}", p.display()))?,
@@ -214,7 +227,21 @@ fn zenoh_config(args: &Args) -> anyhow::Result<zenoh::Config> {
             .insert_json5("connect/endpoints", &list(&args.connect))
             .map_err(|e| anyhow::anyhow!("--connect {:?}: {e}", args.connect))?;
     }
-    Ok(config)
+    let security = crate::access::Security::of(&config);
+    crate::access::check_endpoints("--listen", &args.listen, true, &security)?;
+    crate::access::check_endpoints("--connect", &args.connect, false, &security)?;
+    let operators = crate::access::check_operators(
+        &args.remote_operators,
+        args.remote_commands.iter().any(|c| !c.trim().is_empty()),
+        &security,
+    )?;
+    config
+        .insert_json5(
+            "access_control",
+            &crate::access::access_control(&operators, &security).to_string(),
+        )
+        .map_err(|e| anyhow::anyhow!("zenoh config access_control: {e}"))?;
+    Ok((config, operators))
 }
 
 /// What the arguments mean, checked: the topics with their rates, the remote commands, the
@@ -236,9 +263,15 @@ pub fn check_args(args: &Args) -> anyhow::Result<(Vec<TopicRate>, Vec<u32>, Opti
         Some(d) if !(d.is_finite() && d > 0.0) => bail!("--duration must be > 0 (got {d})"),
         d => d.map(Duration::from_secs_f64),
     };
+    anyhow::ensure!(
+        (50..=1000).contains(&args.deadman_ms),
+        "--deadman-ms must be in 50..=1000 (got {})",
+        args.deadman_ms
+    );
     zenoh_config(args)?;
     if let Some(a) = &args.foxglove {
-        parse_host_port(a)?;
+        let (host, port) = parse_host_port(a)?;
+        crate::access::check_foxglove_host(a, &host, port)?;
     }
     Ok((topics, allowed, duration))
 }
@@ -322,8 +355,22 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
                 .context("creating the operator command publisher (--remote-commands)")?,
         )
     };
-    let mut commands = Commands::new(allowed, command_publisher);
-    let session = zenoh::open(zenoh_config(args)?)
+    let (config, operators) = zenoh_config(args)?;
+    let mut commands = Commands::new(
+        allowed,
+        command_publisher,
+        crate::commands::Identity {
+            robot: args.robot.clone(),
+            bus: bus_name.clone(),
+        },
+        Duration::from_millis(args.deadman_ms),
+        watch
+            .as_ref()
+            .map(|w| w.run_dir().join(crate::commands::HOLD_FILE)),
+    );
+    // A bridge that died while a remote enable was held: nobody holds it now.
+    commands.damp_orphaned_hold();
+    let session = zenoh::open(config)
         .wait()
         .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
     // The Foxglove live view: its own context, so only the bridge's channels are served.
@@ -425,6 +472,12 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         .declare_queryable(key_expr(&args.robot, &bus_name, "command/*"))
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the command queryable: {e}"))?;
+    // The operators' deadman for a remote enable.
+    let hold_key = key_expr(&args.robot, &bus_name, "command/hold");
+    let hold_subscriber = session
+        .declare_subscriber(hold_key.clone())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring {hold_key}: {e}"))?;
     let stats_key = key_expr(&args.robot, &bus_name, "bridge");
     let info_queryable = session
         .declare_queryable(stats_key.clone())
@@ -444,7 +497,12 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         remote_commands = %if commands.allowed_names().is_empty() {
             "off (read-only)".to_string()
         } else {
-            commands.allowed_names().join(",")
+            format!(
+                "{} from {} (deadman {} ms)",
+                commands.allowed_names().join(","),
+                operators.join(","),
+                args.deadman_ms
+            )
         },
         topics = %topics
             .iter()
@@ -517,6 +575,10 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
                 };
             }
         }
+        while let Ok(Some(sample)) = hold_subscriber.try_recv() {
+            commands.hold_beat(&sample.payload().to_bytes(), now);
+        }
+        commands.check_deadman(now);
         while let Ok(Some(query)) = command_queryable.try_recv() {
             commands.request(query, last_status.as_ref());
         }
@@ -546,6 +608,8 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         }
         std::thread::sleep(poll);
     }
+    // Nobody watches a held remote enable once the bridge has gone.
+    commands.damp_held(monotonic_ns(), "the bridge stops");
     let s = summary(&channels, &counters, bytes, &commands);
     drop(channels);
     if let Some((_, server)) = live {
