@@ -10,6 +10,11 @@
 //!   stop is an orderly one (control damps first).
 //! - [`RealTime`]: a [`RtSetup`] applied to the calling thread that leaves SCHED_FIFO again
 //!   when dropped, so teardown (and an error's early return) never runs at real-time priority.
+//! - [`exit_on_panic`] (installed by [`main`]): a panic in any thread of the process, a helper
+//!   thread's included, ends the whole process with [`PANIC_EXIT_CODE`] after running the
+//!   actions registered with [`on_panic`] (control's: the damping frame to the board) and
+//!   saying which thread panicked where, so a supervisor (`apf up`, systemd) sees the failure
+//!   and restarts the process instead of it living on without the thread.
 //!
 //! ```no_run
 //! fn entry(args: Vec<String>) -> anyhow::Result<()> {
@@ -25,8 +30,8 @@
 
 use crate::thread::{RtOutcome, RtSetup, leave_real_time};
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock, TryLockError};
 use std::time::Duration;
 
 /// An error that ends the process with its own exit status (e.g. inference's failed budget
@@ -82,11 +87,134 @@ pub fn exit_status(program: &str, result: anyhow::Result<()>) -> ExitCode {
     ExitCode::FAILURE
 }
 
-/// A service binary's `main`: [`init_logging`], then `entry` with the command line (program
-/// name first, as `std::env::args`), then [`exit_status`].
+/// A service binary's `main`: [`init_logging`], [`exit_on_panic`], then `entry` with the
+/// command line (program name first, as `std::env::args`), then [`exit_status`].
 pub fn main(program: &str, entry: impl FnOnce(Vec<String>) -> anyhow::Result<()>) -> ExitCode {
     init_logging();
+    exit_on_panic(program);
     exit_status(program, entry(std::env::args().collect()))
+}
+
+/// The exit status of a process that panicked under [`exit_on_panic`] (Rust's own for a
+/// panicking `main`).
+pub const PANIC_EXIT_CODE: i32 = 101;
+
+type PanicFn = Arc<dyn Fn() + Send + Sync>;
+
+/// The actions [`on_panic`] registered, by id.
+static PANIC_ACTIONS: Mutex<Vec<(u64, PanicFn)>> = Mutex::new(Vec::new());
+static NEXT_PANIC_ACTION: AtomicU64 = AtomicU64::new(0);
+static PANIC_PROGRAM: OnceLock<String> = OnceLock::new();
+
+/// Installs the process's panic hook (once; later calls do nothing): whichever thread panics,
+/// the hook runs the [`on_panic`] actions first (and once more just before the exit), then
+/// writes `PROGRAM: thread 'NAME' panicked
+/// at FILE:LINE:COL: MESSAGE` (and the backtrace when `RUST_BACKTRACE` asks for one) straight
+/// to stderr, then ends the process at once with [`PANIC_EXIT_CODE`] (`_exit`: no unwinding,
+/// no destructors or `atexit` handlers of other threads' libraries run in a half-dead
+/// process). A helper thread's panic would otherwise end only that thread, unnoticed until
+/// its join, if ever.
+///
+/// For services only: a process that relies on unwinding (`apf up` stops its children in
+/// order while a panic unwinds) does not install it.
+pub fn exit_on_panic(program: &str) {
+    if PANIC_PROGRAM.set(program.to_string()).is_err() {
+        return;
+    }
+    std::panic::set_hook(Box::new(|info| {
+        run_panic_actions();
+        let program = PANIC_PROGRAM.get().map_or("apf", String::as_str);
+        let thread = std::thread::current();
+        let name = thread.name().unwrap_or("<unnamed>");
+        let location = info
+            .location()
+            .map_or_else(|| "an unknown place".to_string(), ToString::to_string);
+        let message = info.payload_as_str().unwrap_or("(no message)");
+        let backtrace = std::backtrace::Backtrace::capture();
+        let backtrace = match backtrace.status() {
+            std::backtrace::BacktraceStatus::Captured => format!("\n{backtrace}"),
+            _ => String::new(),
+        };
+        write_stderr_unlocked(&format!(
+            "{program}: thread '{name}' panicked at {location}: {message}; the process ends \
+             (exit {PANIC_EXIT_CODE}){backtrace}\n"
+        ));
+        // Once more: another thread may have acted (control's tick: written a command) while
+        // the message was made.
+        run_panic_actions();
+        // SAFETY: `_exit` ends the process without running anything else; always sound.
+        unsafe { libc::_exit(PANIC_EXIT_CODE) }
+    }));
+}
+
+/// Writes `text` to file descriptor 2 without `std::io::stderr`'s lock, which a thread
+/// stopped in the middle of a log line may hold.
+fn write_stderr_unlocked(text: &str) {
+    let mut rest = text.as_bytes();
+    while !rest.is_empty() {
+        // SAFETY: `rest` is valid for `rest.len()` bytes of reads for the whole call.
+        let n = unsafe { libc::write(2, rest.as_ptr().cast(), rest.len()) };
+        if n <= 0 {
+            return;
+        }
+        rest = &rest[n as usize..];
+    }
+}
+
+/// Runs every registered action. Never waits for long on the registry's lock: a thread can
+/// only hold it while (un)registering, which does not panic; after a bounded number of tries
+/// the actions are skipped rather than the process hung.
+fn run_panic_actions() {
+    for _ in 0..1_000 {
+        let actions = match PANIC_ACTIONS.try_lock() {
+            Ok(g) => g,
+            Err(TryLockError::Poisoned(p)) => p.into_inner(),
+            Err(TryLockError::WouldBlock) => {
+                std::thread::yield_now();
+                continue;
+            }
+        };
+        for (_, action) in actions.iter() {
+            action();
+        }
+        return;
+    }
+}
+
+/// An action of [`on_panic`]'s; dropping it unregisters the action.
+#[must_use = "dropping it at once unregisters the action"]
+pub struct PanicAction {
+    id: u64,
+}
+
+impl core::fmt::Debug for PanicAction {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("PanicAction").field("id", &self.id).finish()
+    }
+}
+
+impl Drop for PanicAction {
+    fn drop(&mut self) {
+        let mut actions = PANIC_ACTIONS
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        actions.retain(|(id, _)| *id != self.id);
+    }
+}
+
+/// Registers `action` to run first when any thread of the process panics (under
+/// [`exit_on_panic`]), and again just before the process ends, until the returned guard is
+/// dropped. It runs inside the panic hook,
+/// possibly on a thread stopped anywhere: it must not panic, take a lock another thread may
+/// hold, or block; what it needs is prepared beforehand (control writes a pre-encoded
+/// damping frame with one system call).
+pub fn on_panic(action: impl Fn() + Send + Sync + 'static) -> PanicAction {
+    let id = NEXT_PANIC_ACTION.fetch_add(1, Ordering::Relaxed);
+    PANIC_ACTIONS
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .push((id, Arc::new(action)));
+    PanicAction { id }
 }
 
 /// A flag set by SIGINT or SIGTERM (registered now; every later signal sets it again).
@@ -222,6 +350,26 @@ mod tests {
         assert_eq!(
             exit_status("t", Err(anyhow::anyhow!("no bus"))),
             ExitCode::FAILURE
+        );
+    }
+
+    #[test]
+    fn panic_actions_run_until_their_guard_is_dropped() {
+        let runs = Arc::new(AtomicU64::new(0));
+        let guard = {
+            let runs = runs.clone();
+            on_panic(move || {
+                runs.fetch_add(1, Ordering::Relaxed);
+            })
+        };
+        run_panic_actions();
+        assert_eq!(runs.load(Ordering::Relaxed), 1);
+        drop(guard);
+        run_panic_actions();
+        assert_eq!(
+            runs.load(Ordering::Relaxed),
+            1,
+            "ran after its guard was dropped"
         );
     }
 

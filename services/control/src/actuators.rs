@@ -30,4 +30,11 @@ pub trait Actuators {
     fn rejected(&self) -> u64 {
         0
     }
+    /// Registers `damping` (the command builder's damping command) to be written to the
+    /// actuators by the process's panic hook (`rt::node::on_panic`), from whichever thread
+    /// panics, until the returned registration is dropped. An implementation with no way to
+    /// do that without a lock says so (an error, which control logs once).
+    fn damp_on_panic(&mut self, _damping: &JointCommand) -> anyhow::Result<rt::node::PanicAction> {
+        anyhow::bail!("these actuators cannot be damped from a panic")
+    }
 }

@@ -16,6 +16,12 @@
 //! checks the board answers, and hands the new port back, which the tick takes on its next
 //! send. Driving resumes only through an operator's enable (the `actuator_link` damping is
 //! latched).
+//!
+//! A panic anywhere in the process still reaches the board: [`Actuators::damp_on_panic`]
+//! registers, with the node harness's panic hook (`rt::node::on_panic`), a damping frame
+//! encoded beforehand and a duplicate of the current port's descriptor ([`LastResortPort`],
+//! which the reopen thread points at each new port); the hook writes it with plain `write(2)`
+//! calls, no lock and no allocation, before the process ends.
 
 use crate::actuators::{ActuatorError, Actuators};
 use anyhow::Context;
@@ -23,9 +29,10 @@ use devices::joint_bus::{FeedbackReading, JointBus, LowerBoardHost};
 use devices::lower_board::{self, JointMode};
 use devices::serial::{NoWaitTty, TTYPort, open_serial};
 use shm_types::*;
+use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
 use std::time::{Duration, Instant};
 
@@ -134,6 +141,8 @@ pub struct BoardActuators {
     crc_before: u64,
     framing_before: u64,
     reopen: Reopener,
+    /// Where the panic hook writes its damping frame.
+    last_resort: Arc<LastResortPort>,
 }
 
 impl core::fmt::Debug for BoardActuators {
@@ -145,13 +154,110 @@ impl core::fmt::Debug for BoardActuators {
     }
 }
 
-/// Opens the board at `path` once: the serial port, non-blocking, and the info handshake.
-fn open_host(path: &Path) -> anyhow::Result<Host> {
+/// A duplicate of the current board port's descriptor, for the panic hook's damping frame
+/// (see [`Actuators::damp_on_panic`]): the hook may run on any thread, the tick's in the
+/// middle of a write included, so it neither locks nor takes the port from the host; it
+/// writes to this descriptor of the same open file.
+#[derive(Debug)]
+pub struct LastResortPort {
+    /// -1 while there is none.
+    fd: AtomicI32,
+    /// Set by the panic hook's first write: from then on the tick sends nothing (a command
+    /// of a tick still running on another thread would follow the damping frame).
+    fired: AtomicBool,
+}
+
+impl LastResortPort {
+    fn new() -> LastResortPort {
+        LastResortPort {
+            fd: AtomicI32::new(-1),
+            fired: AtomicBool::new(false),
+        }
+    }
+
+    /// Whether the panic hook has written (the process is ending).
+    pub fn fired(&self) -> bool {
+        self.fired.load(Ordering::Acquire)
+    }
+
+    /// Points at a duplicate of `fd` (a port that just answered), closing the previous one.
+    fn point_at(&self, fd: std::os::fd::RawFd) {
+        // SAFETY: dup takes any integer; it fails with EBADF for one that is not open.
+        let new = unsafe { libc::dup(fd) };
+        let old = self.fd.swap(new.max(-1), Ordering::AcqRel);
+        if old >= 0 {
+            // SAFETY: `old` came from dup above and nothing else closes it.
+            unsafe { libc::close(old) };
+        }
+    }
+
+    /// Writes `bytes` whole: a few tries while the tty's queue is full, then gives up (the
+    /// board's own command timeout damps in the end). Whether all of it went out.
+    pub fn write(&self, bytes: &[u8]) -> bool {
+        self.fired.store(true, Ordering::Release);
+        let fd = self.fd.load(Ordering::Acquire);
+        if fd < 0 {
+            return false;
+        }
+        let mut rest = bytes;
+        for _ in 0..50 {
+            if rest.is_empty() {
+                return true;
+            }
+            // SAFETY: `rest` is valid for `rest.len()` bytes of reads for the whole call.
+            let n = unsafe { libc::write(fd, rest.as_ptr().cast(), rest.len()) };
+            if n > 0 {
+                rest = &rest[n as usize..];
+            } else if n < 0
+                && std::io::Error::last_os_error().kind() == std::io::ErrorKind::WouldBlock
+            {
+                std::thread::sleep(Duration::from_millis(1));
+            } else {
+                return false;
+            }
+        }
+        rest.is_empty()
+    }
+}
+
+impl Drop for LastResortPort {
+    fn drop(&mut self) {
+        let fd = self.fd.swap(-1, Ordering::AcqRel);
+        if fd >= 0 {
+            // SAFETY: `fd` came from `point_at`'s dup and nothing else closes it.
+            unsafe { libc::close(fd) };
+        }
+    }
+}
+
+/// `cmd` as the bytes the panic hook writes: a delimiter first (it ends whatever frame a
+/// write the panic interrupted left torn, which the board drops as corrupt; an idle delimiter
+/// is no error, PROTOCOL.md section 3.2), then the frame with sequence number 0 (the board
+/// accepts any).
+fn last_resort_bytes(
+    cmd: &JointCommand,
+) -> anyhow::Result<([u8; lower_board::MAX_FRAME_LEN + 1], usize)> {
+    let mut frame = [0u8; lower_board::MAX_FRAME_LEN];
+    let n = lower_board::encode_frame(
+        0,
+        &lower_board::Message::JointCommand(to_board_frame(cmd)),
+        &mut frame,
+    )
+    .map_err(|e| anyhow::anyhow!("the damping frame cannot be encoded: {e:?}"))?;
+    let mut bytes = [0u8; lower_board::MAX_FRAME_LEN + 1];
+    bytes[1..=n].copy_from_slice(&frame[..n]);
+    Ok((bytes, n + 1))
+}
+
+/// Opens the board at `path` once: the serial port, non-blocking, and the info handshake;
+/// then points `last_resort` at it.
+fn open_host(path: &Path, last_resort: &LastResortPort) -> anyhow::Result<Host> {
     let name = path.to_string_lossy();
     // Neither reads nor writes may wait for the kernel's normal-priority tty worker, which
     // held this FIFO loop for milliseconds (devices::serial::NoWaitTty).
     let port = NoWaitTty::new(open_serial(&name, 921_600, Duration::ZERO)?)
         .with_context(|| format!("lower board {}: non-blocking mode", path.display()))?;
+    let fd = port.get_ref().as_raw_fd();
     let mut host = LowerBoardHost::new(port, Duration::from_millis(500));
     let info = host
         .request_info()
@@ -166,6 +272,8 @@ fn open_host(path: &Path) -> anyhow::Result<Host> {
         info.joint_count,
         info.command_timeout_ms
     );
+    // `fd` stays open while `host` owns the port; the duplicate outlives it.
+    last_resort.point_at(fd);
     Ok(host)
 }
 
@@ -179,14 +287,14 @@ struct Reopener {
 }
 
 impl Reopener {
-    fn start(path: PathBuf) -> anyhow::Result<Reopener> {
+    fn start(path: PathBuf, last_resort: Arc<LastResortPort>) -> anyhow::Result<Reopener> {
         let (dead, dead_rx) = sync_channel::<Host>(1);
         let (fresh_tx, fresh) = sync_channel::<Host>(1);
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
         let thread = std::thread::Builder::new()
             .name("board-reopen".into())
-            .spawn(move || reopen_loop(&path, &dead_rx, &fresh_tx, &flag))
+            .spawn(move || reopen_loop(&path, &dead_rx, &fresh_tx, &flag, &last_resort))
             .context("starting the board reopen thread")?;
         Ok(Reopener {
             dead,
@@ -208,7 +316,13 @@ impl Drop for Reopener {
 
 /// Waits for a dead port, drops it (the close and the free happen here, not on the tick), and
 /// looks for the device until it answers again.
-fn reopen_loop(path: &Path, dead: &Receiver<Host>, fresh: &SyncSender<Host>, stop: &AtomicBool) {
+fn reopen_loop(
+    path: &Path,
+    dead: &Receiver<Host>,
+    fresh: &SyncSender<Host>,
+    stop: &AtomicBool,
+    last_resort: &LastResortPort,
+) {
     while !stop.load(Ordering::Relaxed) {
         match dead.recv_timeout(Duration::from_millis(100)) {
             Ok(port) => drop(port),
@@ -226,7 +340,7 @@ fn reopen_loop(path: &Path, dead: &Receiver<Host>, fresh: &SyncSender<Host>, sto
         while !stop.load(Ordering::Relaxed) {
             attempts += 1;
             let result = if path.exists() {
-                open_host(path)
+                open_host(path, last_resort)
             } else {
                 Err(anyhow::anyhow!("{} does not exist", path.display()))
             };
@@ -275,7 +389,8 @@ impl BoardActuators {
             );
             std::thread::sleep(Duration::from_millis(20));
         }
-        let host = open_host(path)?;
+        let last_resort = Arc::new(LastResortPort::new());
+        let host = open_host(path, &last_resort)?;
         Ok(BoardActuators {
             host: Some(host),
             joint_state: outbox.topic(PublisherId::CONTROL, OUTBOX_CAPACITY, |bus, id| {
@@ -288,7 +403,8 @@ impl BoardActuators {
             reopens: 0,
             crc_before: 0,
             framing_before: 0,
-            reopen: Reopener::start(path.to_path_buf())?,
+            reopen: Reopener::start(path.to_path_buf(), last_resort.clone())?,
+            last_resort,
         })
     }
 
@@ -317,6 +433,10 @@ impl BoardActuators {
 
 impl Actuators for BoardActuators {
     fn send(&mut self, cmd: &JointCommand) -> Result<u64, ActuatorError> {
+        if self.last_resort.fired() {
+            // The panic hook's damping frame is the board's last word.
+            return Err(ActuatorError::Link(devices::ErrorKind::Disconnected));
+        }
         if !self.take_reopened() {
             self.write_errors += 1;
             return Err(ActuatorError::Link(devices::ErrorKind::Disconnected));
@@ -369,6 +489,14 @@ impl Actuators for BoardActuators {
 
     fn link_reopens(&self) -> u64 {
         self.reopens
+    }
+
+    fn damp_on_panic(&mut self, damping: &JointCommand) -> anyhow::Result<rt::node::PanicAction> {
+        let (bytes, n) = last_resort_bytes(damping)?;
+        let port = self.last_resort.clone();
+        Ok(rt::node::on_panic(move || {
+            port.write(&bytes[..n]);
+        }))
     }
 }
 

@@ -66,6 +66,11 @@ pub struct Args {
     /// The commands themselves are unchanged.
     #[arg(long, value_parser = parse_injection)]
     pub inject_overrun: Option<OverrunInjection>,
+    /// Fault injection, for tests only (hidden from `--help`): `tick:N` panics in the tick
+    /// with index N; `helper:MS` panics in a helper thread MS ms after the loop started. Either
+    /// way the process's panic hook damps the board and ends the process (exit 101).
+    #[arg(long, hide = true, value_parser = parse_panic_injection)]
+    pub inject_panic: Option<PanicInjection>,
     /// The software e-stop's latch file (the manifests put it in the run folder): control
     /// starts latched while it exists, and keeps it while an e-stop is latched, so a control
     /// restarted under an e-stop still holds it (see `control::operator`).
@@ -101,6 +106,27 @@ fn parse_injection(s: &str) -> Result<OverrunInjection, String> {
         every_ticks,
         busy_us,
     })
+}
+
+/// `--inject-panic`: a deliberate panic, for the tests of the panic path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PanicInjection {
+    /// The tick with this index panics.
+    Tick(u64),
+    /// A helper thread panics this many ms after the loop started.
+    Helper(u64),
+}
+
+fn parse_panic_injection(s: &str) -> Result<PanicInjection, String> {
+    let (place, n) = s
+        .split_once(':')
+        .ok_or_else(|| format!("'{s}': expected tick:N or helper:MS"))?;
+    let n: u64 = n.parse().map_err(|_| format!("'{n}' is not a count"))?;
+    match place {
+        "tick" => Ok(PanicInjection::Tick(n)),
+        "helper" => Ok(PanicInjection::Helper(n)),
+        _ => Err(format!("'{place}': expected tick or helper")),
+    }
 }
 
 /// The set's processes, from the run folder `apf up`, a swap or a systemd unit names in
@@ -198,6 +224,7 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         duration: args.common.duration,
         excite,
         inject: args.inject_overrun,
+        inject_panic: args.inject_panic,
         estop_file: args.estop_file.clone(),
         estop_latched,
         profile,
@@ -301,6 +328,8 @@ pub struct RunOptions {
     pub excite: Option<crate::excite::Player>,
     /// Ticks made slow on purpose (see [`Args::inject_overrun`]).
     pub inject: Option<OverrunInjection>,
+    /// A panic on purpose (see [`Args::inject_panic`]).
+    pub inject_panic: Option<PanicInjection>,
     /// The e-stop latch file (see [`Args::estop_file`]).
     pub estop_file: Option<PathBuf>,
     /// Start with a software e-stop latched.
@@ -324,10 +353,21 @@ pub fn run<A: Actuators>(
         duration,
         mut excite,
         inject,
+        inject_panic,
         estop_file,
         estop_latched,
         profile,
     } = opts;
+    // From here on a panic in any thread (the tick's included) first sends the board what
+    // damping mode sends, through the node harness's panic hook (rt::node::exit_on_panic).
+    let damping = command::build(&cfg, Demand::Damping, &JointState::default());
+    let _damp_on_panic = match actuators.damp_on_panic(&damping) {
+        Ok(action) => Some(action),
+        Err(e) => {
+            tracing::warn!("{e:#}; a panic leaves the damping to the board's command timeout");
+            None
+        }
+    };
     let peers = trusted_peers(cfg.cpu)?;
     let contracts = match profile {
         Some(p) => Some(crate::contract::Listener::spawn(
@@ -488,8 +528,19 @@ pub fn run<A: Actuators>(
     // For the end-of-run line: ticks that blocked, and the costliest tick with its phases.
     let mut blocked_ticks = 0u64;
     let mut worst: Option<(u64, rt::periodic::WorkCost, TickPhases)> = None;
+    let panic_tick = match inject_panic {
+        Some(PanicInjection::Tick(n)) => Some(n),
+        _ => None,
+    };
+    let _panicking_helper = match inject_panic {
+        Some(PanicInjection::Helper(ms)) => Some(spawn_panicking_helper(ms)?),
+        _ => None,
+    };
     loop {
         let tick = lp.wait_next();
+        if panic_tick == Some(tick.index) {
+            panic!("--inject-panic: tick {} panics on purpose", tick.index);
+        }
         rec_jitter.record(tick.lateness_ns);
         let now = tick.woke_ns;
         meter.begin(now);
@@ -564,6 +615,20 @@ pub fn run<A: Actuators>(
         );
     }
     Ok(())
+}
+
+/// `--inject-panic helper:MS`: a helper thread that panics after `ms` (unless stopped first).
+fn spawn_panicking_helper(ms: u64) -> anyhow::Result<Background> {
+    Background::spawn("control-inject-panic", move |stop| {
+        let until = std::time::Instant::now() + Duration::from_millis(ms);
+        while !Background::stopping(stop) {
+            if std::time::Instant::now() >= until {
+                panic!("--inject-panic: a helper thread panics on purpose");
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    })
+    .context("starting the --inject-panic helper")
 }
 
 /// The latency stages the tick records (besides the jitter, recorded at the wake-up).
@@ -867,5 +932,21 @@ mod tests {
         );
         // The board is where commands go: there is no control without one.
         assert!(Args::try_parse_from(["apf-control"]).is_err());
+    }
+
+    #[test]
+    fn panic_injection_parses_its_two_places_and_refuses_others() {
+        let parse = |v: &str| {
+            Args::try_parse_from(["apf-control", "--board", "b", "--inject-panic", v])
+                .map(|a| a.inject_panic)
+        };
+        assert_eq!(parse("tick:250").unwrap(), Some(PanicInjection::Tick(250)));
+        assert_eq!(
+            parse("helper:40").unwrap(),
+            Some(PanicInjection::Helper(40))
+        );
+        for bad in ["tick", "tick:x", "reporter:3", ""] {
+            assert!(parse(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -295,9 +295,12 @@ fn main() -> std::process::ExitCode {
         Cmd::PlotWalk(args) => plot::run(&args).map(|_| true),
         #[cfg(feature = "bridge")]
         Cmd::FoxglovePlot(args) => foxglove_plot::run(&args).map(|_| true),
-        // A built-in service exits as its own binary would (rt::node).
+        // A built-in service exits as its own binary would (rt::node), a panic in any of its
+        // threads included.
         Cmd::Service { name, args } => {
-            return rt::node::exit_status(&format!("apf-{name}"), services::run(&name, args));
+            let program = format!("apf-{name}");
+            rt::node::exit_on_panic(&program);
+            return rt::node::exit_status(&program, services::run(&name, args));
         }
     };
     match result {
