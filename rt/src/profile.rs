@@ -71,6 +71,11 @@ pub struct RobotProfile {
     pub name: String,
     /// Free text: which robot, what differs from its base.
     pub note: String,
+    /// The profile stands for a simulated robot (`[robot] simulated = true`): only then may
+    /// control stand it up without an operator (`auto_enable`, `auto_recover`). A profile
+    /// that does not say so is a robot's (the safe default); a profile over a base takes it
+    /// from the base when it does not state it.
+    pub simulated: bool,
     /// Joint names in the order every joint array of the bus uses.
     pub joints: [String; JOINT_COUNT],
     /// The pose the stand-up goes to and a zero action means, rad.
@@ -170,6 +175,7 @@ struct ProfileFile {
 struct RobotPart {
     name: Option<String>,
     note: Option<String>,
+    simulated: Option<bool>,
     joints: Option<Vec<String>>,
     stand_pose_rad: Option<Vec<f32>>,
 }
@@ -221,6 +227,7 @@ fn lay_over(mut over: ProfileFile, base: ProfileFile) -> ProfileFile {
     take!(
         robot.name,
         robot.note,
+        robot.simulated,
         robot.joints,
         robot.stand_pose_rad,
         rates.control_hz,
@@ -336,6 +343,7 @@ impl RobotProfile {
             path: path.to_path_buf(),
             name: f.robot.name.ok_or_else(|| missing("robot.name"))?,
             note: f.robot.note.unwrap_or_default(),
+            simulated: f.robot.simulated.unwrap_or(false),
             joints,
             stand_pose_rad,
             control_rate_hz: f

@@ -227,6 +227,21 @@ pub enum ConfigError {
         /// Key in the profile.
         profile_key: String,
     },
+    /// A setting that stands the robot up without an operator, on a robot's profile.
+    #[error(
+        "{path}: `{key}` stands the robot up without an operator, and {profile} is a \
+         robot's: a robot never stands up without an operator's enable (`apf enable` or the \
+         joystick). `auto_enable` and `auto_recover` are for simulated robots only (a profile \
+         with `[robot] simulated = true`); remove `{key}`"
+    )]
+    NeedsOperator {
+        /// File (or the command line) that asks for it.
+        path: String,
+        /// The key or flag.
+        key: String,
+        /// The robot profile it was refused for.
+        profile: String,
+    },
     /// A value is out of range.
     #[error("control config {path}: key `{key}`: {message}")]
     Range {
@@ -237,6 +252,27 @@ pub enum ConfigError {
         /// What is wrong.
         message: String,
     },
+}
+
+/// The operator rule: `key` (from `path`, a config file or the command line), which stands
+/// the robot up without an operator, is allowed only with a simulated robot's `profile`.
+/// Control without a profile is judged as a robot: the safe side.
+pub fn check_operator_rule(
+    profile: Option<&rt::profile::RobotProfile>,
+    path: &str,
+    key: &str,
+) -> Result<(), ConfigError> {
+    match profile {
+        Some(p) if p.simulated => Ok(()),
+        _ => Err(ConfigError::NeedsOperator {
+            path: path.to_string(),
+            key: key.to_string(),
+            profile: profile.map_or_else(
+                || "control without --profile".to_string(),
+                |p| format!("robot profile '{}' ({})", p.name, p.origin()),
+            ),
+        }),
+    }
 }
 
 impl ControlConfig {
@@ -305,6 +341,11 @@ impl ControlConfig {
             cfg.validate(&with)?;
         } else {
             cfg.validate(origin)?;
+        }
+        for (key, on) in [("auto_enable", cfg.auto_enable), ("auto_recover", cfg.auto_recover)] {
+            if on {
+                check_operator_rule(profile, &format!("control config {origin}"), key)?;
+            }
         }
         Ok(cfg)
     }
@@ -735,6 +776,48 @@ mod tests {
             let c = ControlConfig::load_with_profile(Some(&dir.join(config)), Some(&p))
                 .unwrap_or_else(|e| panic!("{e}"));
             assert_eq!(c.stale_imu_ms, p.stale_imu_ms);
+            // As shipped, nothing stands any robot up without an operator.
+            assert!(!c.auto_enable && !c.auto_recover, "{config}");
+        }
+    }
+
+    #[test]
+    fn standing_up_without_an_operator_is_refused_on_a_robot_naming_the_file_and_key() {
+        let robot = profile("agile_pf.toml");
+        assert!(!robot.simulated, "the robot's profile is a robot's");
+        let sim = profile("agile_pf_sim.toml");
+        assert!(sim.simulated && profile("tron1.toml").simulated);
+        for key in ["auto_enable", "auto_recover"] {
+            let text = format!("{key} = true\n");
+            for p in [Some(&robot), None] {
+                let e = ControlConfig::parse_with_profile(&text, "cfg/robot.toml", p)
+                    .unwrap_err();
+                assert!(matches!(e, ConfigError::NeedsOperator { .. }), "{e}");
+                let m = e.to_string();
+                assert!(
+                    m.contains("cfg/robot.toml") && m.contains(&format!("`{key}`")),
+                    "{m}"
+                );
+                assert!(
+                    p.is_none() || m.contains("robots/agile_pf.toml"),
+                    "names the profile: {m}"
+                );
+            }
+            // A simulated robot may, and off is fine anywhere.
+            let c = ControlConfig::parse_with_profile(&text, "cfg/sim.toml", Some(&sim)).unwrap();
+            assert!(c.auto_enable || c.auto_recover);
+            ControlConfig::parse_with_profile(&format!("{key} = false\n"), "c", Some(&robot))
+                .unwrap();
+        }
+        // A profile over a simulated base is simulated; one over the robot's is not.
+        let dir = tempfile::tempdir().unwrap();
+        let robots = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/apf/robots");
+        for (base, simulated) in [("agile_pf_sim.toml", true), ("agile_pf.toml", false)] {
+            let over = dir.path().join(format!("over_{base}"));
+            let text = format!("base = \"{}\"\n", robots.join(base).display());
+            std::fs::write(&over, text).unwrap();
+            let p = rt::profile::RobotProfile::load(&over).unwrap();
+            assert_eq!(p.simulated, simulated, "{base}");
         }
     }
 }

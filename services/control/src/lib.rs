@@ -42,7 +42,7 @@ pub mod swap;
 
 // The face other crates use (the tools): the process entry and the config it loads.
 pub use config::ControlConfig;
-pub use service::main_from_args;
+pub use service::{check_args, main_from_args};
 /// The parts the action delay splits into, in order (stage names; `apf up` and `apf monitor`
 /// show their means).
 pub use service::stages::ACTION_DELAY_PARTS;

@@ -60,6 +60,10 @@ pub struct Args {
     /// (`APF_RESTARTS` > 0, set by `apf up`): it stays passive until an operator enables it.
     #[arg(long)]
     pub auto_enable: bool,
+    /// Leave damping by itself once a stale input is fresh again (config `auto_recover`: the
+    /// simulator restarts a crashed input and has no operator; never on a robot).
+    #[arg(long)]
+    pub auto_recover: bool,
     /// Fault injection, for tests: `EVERY:MICROS` makes every EVERY-th tick busy-wait MICROS
     /// µs after it has sent its command and published its status, so the next deadlines pass
     /// through the tick's own fault (they count as overruns, `control_status.overrun_ticks`).
@@ -165,24 +169,9 @@ fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
 /// Entry point of the process, from its command line (program name first, as `std::env::args`).
 pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     let args = Args::try_parse_from(args)?;
-    args.common.duration()?;
-    let profile = args
-        .profile
-        .as_deref()
-        .map(rt::profile::RobotProfile::load)
-        .transpose()?;
-    let mut cfg = ControlConfig::load_with_profile(args.config.as_deref(), profile.as_ref())?;
+    let (mut cfg, profile) = configure(&args)?;
     if let Some(p) = &profile {
         tracing::info!("robot profile '{}' ({})", p.name, p.origin());
-    }
-    if args.common.cpu.is_some() {
-        cfg.cpu = args.common.cpu;
-    }
-    if args.common.priority.is_some() {
-        cfg.priority = args.common.priority;
-    }
-    if args.auto_enable {
-        cfg.auto_enable = true;
     }
     let restarts = std::env::var("APF_RESTARTS")
         .ok()
@@ -239,6 +228,45 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
     let mut outbox = rt::outbox::OutboxBuilder::new();
     let actuators = crate::board::BoardActuators::open(&mut outbox, &args.board, wait)?;
     run(cfg, &bus, actuators, outbox, stop, opts)
+}
+
+/// The configuration control runs with: its config file over the robot profile, then the
+/// command line. Everything control refuses before it touches the bus or the board is
+/// refused here: a bad file or key, and a robot that would stand up without an operator.
+pub fn configure(
+    args: &Args,
+) -> anyhow::Result<(ControlConfig, Option<rt::profile::RobotProfile>)> {
+    args.common.duration()?;
+    let profile = args
+        .profile
+        .as_deref()
+        .map(rt::profile::RobotProfile::load)
+        .transpose()?;
+    let mut cfg = ControlConfig::load_with_profile(args.config.as_deref(), profile.as_ref())?;
+    for (flag, on) in [
+        ("--auto-enable", args.auto_enable),
+        ("--auto-recover", args.auto_recover),
+    ] {
+        if on {
+            crate::config::check_operator_rule(profile.as_ref(), "control's command line", flag)?;
+        }
+    }
+    if args.common.cpu.is_some() {
+        cfg.cpu = args.common.cpu;
+    }
+    if args.common.priority.is_some() {
+        cfg.priority = args.common.priority;
+    }
+    cfg.auto_enable |= args.auto_enable;
+    cfg.auto_recover |= args.auto_recover;
+    Ok((cfg, profile))
+}
+
+/// What `apf up`, `apf systemd` and `apf bundle` ask before anything starts: whether control
+/// would start with these arguments (program name not included), by [`configure`].
+pub fn check_args(args: &[String]) -> anyhow::Result<()> {
+    let argv = std::iter::once("apf-control".to_string()).chain(args.iter().cloned());
+    configure(&Args::try_parse_from(argv)?).map(|_| ())
 }
 
 /// Whether control may enable itself, given what it was asked (`--auto-enable` or the config)
@@ -948,5 +976,51 @@ mod tests {
         for bad in ["tick", "tick:x", "reporter:3", ""] {
             assert!(parse(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn the_flags_that_skip_the_operator_are_refused_unless_the_profile_is_simulated() {
+        let robots =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/apf/robots");
+        let args = |profile: Option<&str>, flag: &str| {
+            let mut a = vec!["--board".to_string(), "/dev/null".into(), flag.into()];
+            if let Some(p) = profile {
+                a.extend([
+                    "--profile".to_string(),
+                    robots.join(p).display().to_string(),
+                ]);
+            }
+            a
+        };
+        for flag in ["--auto-enable", "--auto-recover"] {
+            for profile in [Some("agile_pf.toml"), None] {
+                let e = format!("{:#}", check_args(&args(profile, flag)).unwrap_err());
+                assert!(e.contains(flag) && e.contains("without an operator"), "{e}");
+            }
+            check_args(&args(Some("agile_pf_sim.toml"), flag)).unwrap();
+            let parsed = Args::try_parse_from(
+                std::iter::once("apf-control".to_string())
+                    .chain(args(Some("agile_pf_sim.toml"), flag)),
+            )
+            .unwrap();
+            let (cfg, _) = configure(&parsed).unwrap();
+            assert_eq!(
+                (cfg.auto_enable, cfg.auto_recover),
+                (flag == "--auto-enable", flag == "--auto-recover")
+            );
+        }
+        // Without either, the robot's own files start.
+        check_args(&[
+            "--board".into(),
+            "/dev/null".into(),
+            "--config".into(),
+            robots
+                .join("../../../services/control/control.toml")
+                .display()
+                .to_string(),
+            "--profile".into(),
+            robots.join("agile_pf.toml").display().to_string(),
+        ])
+        .unwrap();
     }
 }

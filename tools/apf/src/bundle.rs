@@ -290,6 +290,9 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
             );
         }
     }
+    // What the services would refuse at start (a robot that would stand up without an
+    // operator among it), refused before anything is staged.
+    crate::manifest::check_services(&m, &origin, Path::new("/run/apf/run"), &repo_dir())?;
     let inputs = manifest_inputs(&m, &origin)?;
     // The units' settings, checked before anything is staged.
     let mut target = args

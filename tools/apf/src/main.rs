@@ -465,21 +465,8 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         return Err(UsageError(format!("--duration {d} must be within (0, 10^7] s")).into());
     }
     let run_dir_for_check = args.run_dir.clone().unwrap_or_default();
-    for p in &m.processes {
-        if let Some(service) = p.command.strip_prefix("apf:") {
-            let process_args: Vec<String> = p
-                .args
-                .iter()
-                .map(|a| manifest::substitute(a, &run_dir_for_check, &origin))
-                .collect();
-            services::check_config(service, &process_args).map_err(|e| {
-                UsageError(format!(
-                    "manifest {}: process `{}`: {e:#}",
-                    origin.name, p.name
-                ))
-            })?;
-        }
-    }
+    manifest::check_services(&m, &origin, &run_dir_for_check, &manifest::repo_dir())
+        .map_err(|e| UsageError(format!("{e:#}")))?;
     let bus_root = args
         .bus
         .clone()
@@ -519,11 +506,11 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
     for p in m
         .processes
         .iter()
-        .filter(|p| p.args.iter().any(|a| a == "--auto-enable"))
+        .filter(|p| p.args.iter().any(|a| a == "--auto-enable" || a == "--auto-recover"))
     {
         eprintln!(
-            "apf up: `{}` runs with --auto-enable: it stands the robot up without an operator's \
-             enable (a simulator setting; a restarted `{}` stays passive until enabled)",
+            "apf up: `{}` runs with --auto-enable/--auto-recover: it stands the simulated robot \
+             up without an operator's enable (a restarted `{}` stays passive until enabled)",
             p.name, p.name
         );
     }

@@ -408,9 +408,40 @@ pub fn repo_dir() -> PathBuf {
 
 /// Replaces `{run_dir}`, `{repo}` and `{manifest_dir}` in `s`.
 pub fn substitute(s: &str, run_dir: &Path, origin: &Origin) -> String {
+    substitute_in(s, run_dir, &repo_dir(), origin)
+}
+
+/// [`substitute`] with `repo` for `{repo}`.
+pub fn substitute_in(s: &str, run_dir: &Path, repo: &Path, origin: &Origin) -> String {
     s.replace("{run_dir}", &run_dir.display().to_string())
-        .replace("{repo}", &repo_dir().display().to_string())
+        .replace("{repo}", &repo.display().to_string())
         .replace("{manifest_dir}", &origin.dir.display().to_string())
+}
+
+/// Refuses what the set's built-in services would refuse at start
+/// ([`crate::services::check_config`]: their files and keys, a policy the robot does not
+/// take, and a robot that would stand up without an operator: `auto_enable`/`auto_recover` on
+/// a robot's profile), before anything starts. `apf up`, `apf systemd` and `apf bundle` ask
+/// it; `repo` stands for `{repo}`. The error names the manifest and the process.
+pub fn check_services(
+    m: &Manifest,
+    origin: &Origin,
+    run_dir: &Path,
+    repo: &Path,
+) -> anyhow::Result<()> {
+    for p in &m.processes {
+        if let Some(service) = p.command.strip_prefix("apf:") {
+            let args: Vec<String> = p
+                .args
+                .iter()
+                .map(|a| substitute_in(a, run_dir, repo, origin))
+                .collect();
+            crate::services::check_config(service, &args).with_context(|| {
+                format!("manifest {}: process `{}`", origin.name, p.name)
+            })?;
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

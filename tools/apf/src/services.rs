@@ -39,9 +39,9 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
         .map(|p| rt::profile::RobotProfile::load(&p))
         .transpose()?;
     match service {
-        "control" => {
-            control::ControlConfig::load_with_profile(config.as_deref(), profile.as_ref())?;
-        }
+        // Control's own start-time check: its files, and a robot that would stand up
+        // without an operator (`auto_enable`/`auto_recover` on a robot's profile).
+        "control" => control::check_args(args)?,
         "inference" => {
             if let Some(path) = &config {
                 let loaded = inference::PolicyConfig::load(path)?;

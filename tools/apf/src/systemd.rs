@@ -438,6 +438,10 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
         .map(|w| parse_env(w))
         .collect::<anyhow::Result<_>>()?;
     let repo = args.repo.unwrap_or_else(crate::manifest::repo_dir);
+    // What the services would refuse at start, refused before a unit is written: the files
+    // at `--repo` when they are here, else this source tree's (the bundle's case).
+    let files = if repo.is_dir() { repo.clone() } else { crate::manifest::repo_dir() };
+    crate::manifest::check_services(&m, &origin, Path::new("/run/apf/run"), &files)?;
     let t = args.units.target(apf, repo, &m, env)?;
     let written = write_units(&m, &origin, &t, &args.out)?;
     for p in &written {
