@@ -531,8 +531,8 @@ mod tests {
         assert_eq!(out.stats().dropped, 2);
         let _thread = builder.spawn(bus.root(), "outbox-test-full", None).unwrap();
         // `spawn` returns once the thread is ready, before its first drain: the four queued
-        // messages must be out before 7 can find room (ci79, ci82, ci84: 7 was published into
-        // the still-full ring and dropped, `sent: 4, dropped: 3`; the test, not the outbox).
+        // messages must be out before 7 can find room (three CI runs saw 7 published into
+        // the still-full ring and dropped, `sent: 4, dropped: 3`: the test, not the outbox).
         let until = Instant::now() + Duration::from_secs(10);
         let mut seqs = Vec::new();
         let receive = |seqs: &mut Vec<u64>, n: usize, out: &Outbox<ControlStatus>| {

@@ -122,7 +122,7 @@ PY
             [[ -d "$mujoco_lib" ]] || fail "no $mujoco_lib for the native apf: run tools/scripts/setup.sh"
             # The simulator runs natively: it stands in for the robot's hardware (the IMU and
             # the lower board), which is not the computer's code and keeps its own time. Emulated
-            # it could not hold its 1 kHz loop (ci81: 28985 loop overruns in 30 s, busy at FIFO
+            # it could not hold its 1 kHz loop (28985 loop overruns in 30 s, busy at FIFO
             # 70 on core 0, so sensing and the logger there got the 5 % the kernel leaves to
             # normal tasks, the lower board first answered after 500 ms and control exited,
             # then board writes failed and control never left passive, three runs out of three
@@ -136,7 +136,7 @@ PY
             # its stale limits ten times longer (stale action 400 ms, joint state 200 ms, IMU
             # 500 ms, and the action-delay budget they are bounded by, 200 ms), and so is
             # sensing's; control's board writes may fail for 100 ticks in a row (0.2 s) before
-            # it calls the link lost (ci65: the emulated simulator fell 77 writes behind in one
+            # it calls the link lost (once the emulated simulator fell 77 writes behind in one
             # stall): emulation stalls a process for up to 0.2 s, and what is checked here is
             # function, the watchdogs' timing being what only native runs (and the robot) can
             # judge. The policy config is the built-in one with that longer delay allowed (its
@@ -196,10 +196,10 @@ text = swap(text, '"--imu", "{devices.imu}"', '"--imu", "{devices.imu}", "--stal
 open(os.path.join(work, "sim_emulated.toml"), "w").write(text)
 EOF
             # 20 s: emulated, start-up alone takes about 6 s and stand-up 2 s; a stall on a busy
-            # host can damp the stand-up once (ci77: joint state 232 ms old against 200 ms, 23 %
+            # host can damp the stand-up once (seen: joint state 232 ms old against 200 ms, 23 %
             # of the CPU taken by other work), and the set recovers through stand-up after the
             # hold time, which a 10 s run left no room for. Up to three runs: emulation stalls
-            # a process even on a quiet host (ci80: the IMU went stale in the stand-up, then
+            # a process even on a quiet host (seen: the IMU went stale in the stand-up, then
             # the board link was called lost and latched), and what is judged here is
             # function, not timing; a set that does not work fails all three.
             emulated_run() {

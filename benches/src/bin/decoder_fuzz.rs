@@ -1,5 +1,5 @@
-//! Every wire decoder under 10^7 random, mutated and valid frames (issue 12's harness; the
-//! checks are in `devices::fuzz`): `cargo run --release -p apf-benches --bin decoder_fuzz`.
+//! Every wire decoder under 10^7 random, mutated and valid frames (the checks are in
+//! `devices::fuzz`): `cargo run --release -p apf-benches --bin decoder_fuzz`.
 //! Prints one row per decoder and exits 1 at the first broken invariant (a panic aborts it).
 
 use clap::Parser;

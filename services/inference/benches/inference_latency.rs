@@ -5,7 +5,7 @@
 //!
 //! `cargo bench -p inference --bench inference_latency [-- --iterations N]`
 //!
-//! Goal (issue 4) for the encoder + actor pair, observation building included: p99 ≤ 50 µs and
+//! Goal for the encoder + actor pair, observation building included: p99 ≤ 50 µs and
 //! at least 5× faster than TorchScript. The verdicts are printed, not asserted: speed is a
 //! benchmark, not a test. The TorchScript column needs `tools/scripts/setup.sh --with-torch`;
 //! without it the column says why it is missing.

@@ -1,4 +1,4 @@
-//! Logger load at full rate (issue 6): the real `apf-logger` process records full-rate traffic
+//! Logger load at full rate: the real `apf-logger` process records full-rate traffic
 //! (IMU, joint state, joint command, control status at 500 Hz; joystick 100 Hz; actions 50 Hz;
 //! latency and heartbeats 10 Hz) published by this process over real shared memory for N
 //! seconds. Prints the logger's CPU use (from /proc/<pid>/stat: the whole run, and per-second

@@ -1,5 +1,5 @@
 //! `apf log export FILE --topics ... --out X.csv`: selected topics as one CSV table, in the
-//! format the gap-diagnosis tool reads (issue 7): column `t` (seconds from the first row),
+//! format the gap-diagnosis tool reads (`tools/gap/README.md`): column `t` (seconds from the first row),
 //! then per joint `<joint>.q_des`, `<joint>.q`, `<joint>.dq`, `<joint>.tau` (commanded),
 //! joint names from `shm_types::JOINT_NAMES`.
 //!

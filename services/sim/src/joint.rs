@@ -33,7 +33,7 @@
 //!
 //! With `no_load_speed_rad_s = inf`, `delay_s = d`, `pd_rate_hz = rate_hz` and a command whose
 //! `dq_des` and `τ_ff` are zero, this is exactly the plant of the gap-diagnosis tool
-//! (`tools/gap`, issue 7 §2).
+//! (`tools/gap`, its README's plant table).
 
 use serde::{Deserialize, Serialize};
 

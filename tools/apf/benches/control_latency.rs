@@ -8,7 +8,7 @@
 //! in the table), and with `wake_spin_us = 50` (control wakes 50 µs early and busy-waits to
 //! the deadline; "+ spin").
 //!
-//! The last cases are issue 18's phase alignment: inference with the mlp and ort engines on
+//! The last cases are the phase alignment: inference with the mlp and ort engines on
 //! today's fixed grid (half-way between control ticks), then `--schedule on-imu` (the step
 //! starts on the arrival of the IMU sample, a lead before the control tick that applies its
 //! action) with the simulated IMU synchronised to control's grid (`[imu] phase_us`), and mlp
@@ -18,7 +18,7 @@
 //! `cargo bench -p apf --bench control_latency -- [--seconds S] [--json FILE] [--cases A,B]`
 //!
 //! Each case is a real `apf up` of the built-in manifest for S seconds (default 10); the numbers
-//! come from its report. Goal on this machine (issue 5): action delay p99 ≤ 3 ms, control
+//! come from its report. Goal on this machine: action delay p99 ≤ 3 ms, control
 //! jitter p99 ≤ 100 µs under load.
 //!
 //! Each case also records how contended the machine was over it (steal, and CPU used outside
@@ -56,7 +56,7 @@ struct Case {
 }
 
 /// Inference's engine and schedule, and the simulated IMU's phase, for the phase-alignment
-/// cases (issue 18).
+/// cases.
 #[derive(Clone, Copy)]
 struct PolicyTiming {
     backend: &'static str,
@@ -252,7 +252,7 @@ fn main() {
         case("normal + hog core 0", false, Some(0), None, None),
         case("fifo + hog core 1", true, Some(1), None, None),
         case("normal + hog core 1", false, Some(1), None, None),
-        // Phase alignment (issue 18): each engine on today's grid, then started by the IMU
+        // Phase alignment: each engine on today's grid, then started by the IMU
         // sample of a simulated IMU synchronised to control's grid, back to back.
         timed("mlp grid", "mlp", "grid", None),
         timed("mlp on-imu", "mlp", "on-imu", Some(MLP_IMU_PHASE_US)),
@@ -418,7 +418,7 @@ fn main() {
             );
         }
     }
-    // Where the delay goes in the phase-alignment cases, and the goal of issue 18.
+    // Where the delay goes in the phase-alignment cases, and their goal.
     let timed: Vec<_> = results
         .iter()
         .filter(|(c, _, _)| c.policy.is_some())

@@ -82,7 +82,7 @@ pub struct ProcessEntry {
     pub restarts: u32,
 }
 
-/// The report (contract of issue 5; extra keys are additions).
+/// The report (its keys are a contract: `tools/apf/README.md`; new keys are additions).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Report {
     /// Run length, s.

@@ -416,7 +416,7 @@ impl Supervisor {
 
 /// Waits up to `timeout` for a child that was sent SIGKILL. One that still has not exited
 /// (a thread stuck in the kernel, state D) is named with its kernel state and wait channel
-/// and left to init, so `apf up` never hangs on it (ci49: a run whose `apf up` never
+/// and left to init, so `apf up` never hangs on it (a CI run's `apf up` once never
 /// returned after killing an `inference` that ignored SIGTERM on a saturated machine).
 fn reap_or_report(name: &str, child: &mut std::process::Child, timeout: Duration) {
     let deadline = Instant::now() + timeout;

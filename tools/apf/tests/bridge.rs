@@ -286,7 +286,7 @@ fn a_laptop_on_loopback_receives_every_allow_listed_topic_at_its_rate() {
     let intruder_sent = intruder.join().unwrap();
     let got = received.lock().unwrap().clone();
     drop(session);
-    // 3: a budget failed (a busy host: ci91 had control jitter p99 1010.7 µs of 1000 at
+    // 3: a budget failed (a busy host: a CI run had control jitter p99 1010.7 µs of 1000 at
     // 4.1 % steal); budgets are the benchmarks' to judge, the run's function is judged here.
     assert!(
         matches!(status.code(), Some(0) | Some(3)),

@@ -262,8 +262,8 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
             .as_u64()
             .unwrap_or(0);
         // About 2 000 were published before the kill. How many the logger had written by
-        // then depends on the CPU it got: on a busy machine (ci43: two busy loops and two
-        // builds) it may have written only a chunk or two, which must still be readable.
+        // then depends on the CPU it got: on a busy machine (a CI run beside two busy loops
+        // and two builds) it may have written only a chunk or two, which must still be readable.
         let want = if common::host_interfered(&r) { 1 } else { 500 };
         assert!(
             n >= want,
@@ -334,7 +334,7 @@ fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recover
     // 32 MiB, all but 128 KiB taken by a file the test removes once the alarm is up: the
     // logger (about 128 KB/s at full rate) fills what is left within a second or two, and once
     // the ballast is gone it has minutes of room, however long a busy host makes the rest of
-    // the test (ci39: a 1 MiB disk filled again while the test waited for the policy).
+    // the test (a CI run: a 1 MiB disk filled again while the test waited for the policy).
     const DISK_KIB: u32 = 32 * 1024;
     let Some(fs) = SmallFs::mount(&dir.path().join("small"), DISK_KIB) else {
         return;
@@ -448,7 +448,7 @@ fn a_full_disk_raises_the_log_alarm_the_set_keeps_running_and_the_logger_recover
         );
     } else {
         // So busy a machine that stand-up never finished between stale sensor inputs
-        // (ci43): control stayed safe throughout, and nothing else happened to it.
+        // (seen in CI): control stayed safe throughout, and nothing else happened to it.
         eprintln!(
             "note: control never reached the policy on a machine with contention {}: {}",
             r["contention"], r["states"]

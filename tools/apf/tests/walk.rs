@@ -156,7 +156,7 @@ fn walk(tag: &str, sim_args: &[&str]) -> Option<Value> {
 /// (SCHED_FIFO, which no normal-priority load on this machine can delay) was woken late,
 /// none of its misses were its own work, and it left the policy for damping on a stale
 /// input. That damping is control staying safe through the stall, as it must; a point-foot
-/// biped then falls. ci23 (two busy loops, 0.7 % steal over the run): 67 late wake-ups in
+/// biped then falls. A CI run (two busy loops, 0.7 % steal over the run): 67 late wake-ups in
 /// bursts of 11-14 ticks every 100 ms, actions stale, damping, fall 1.4 s after release.
 /// A fall without that (control in policy, or damping for tilt) is judged.
 fn host_stalled_the_walk(r: &Value) -> Option<String> {
@@ -183,7 +183,7 @@ fn host_stalled_the_walk(r: &Value) -> Option<String> {
     })
 }
 
-/// The checks of issue 8's walk test, on one report.
+/// The walk test's checks, on one report.
 fn check(r: &Value) {
     let sim = &r["sim"];
     assert!(sim.is_object(), "no sim block in the report: {r}");

@@ -277,7 +277,7 @@ proptest! {
         let r = L.resolution();
         // Half a step, plus f32 rounding at the scale of the range (scaled values reach
         // 65 535, where an f32 step is 0.002: a value that close to a half step can go to
-        // either code; ci63 found -0.2746633 rad, 0.502 of a step away).
+        // either code; a CI run found -0.2746633 rad, 0.502 of a step away).
         let tol = |i: usize, x: f32| r[i] * 0.5 + (x.abs() + 12.5) * 8.0 * f32::EPSILON + 1e-6;
         prop_assert!((m.q_des_rad - q).abs() <= tol(0, q));
         prop_assert!((m.dq_des_rad_s - dq).abs() <= tol(1, dq));

@@ -10,8 +10,8 @@ use std::sync::{Mutex, MutexGuard};
 /// with a SCHED_FIFO control): one such set at a time per test binary (cargo runs the binaries
 /// themselves one after another). Two sets at once on this 2-core machine put two controls at
 /// FIFO 80 on one core, and each starves the other's sensor inputs into a stale-input damping
-/// no test asked for (ci34: the dead-IMU test; the landing run of 7d6f9ff: the full-disk test
-/// beside the killed-logger test). Take it first thing in the test: `let _one =
+/// no test asked for (seen in CI: the dead-IMU test; the full-disk test beside the
+/// killed-logger test). Take it first thing in the test: `let _one =
 /// common::one_set_at_a_time();`. A test that panicked while holding it does not poison it.
 pub fn one_set_at_a_time() -> MutexGuard<'static, ()> {
     static ONE: Mutex<()> = Mutex::new(());
