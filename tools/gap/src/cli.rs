@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 
-use crate::data::Recording;
+use crate::data::{DEFAULT_MAX_FILE_BYTES, DEFAULT_MAX_ROWS, Recording, read_text_capped};
 use crate::diagnose::{DiagnoseOptions, diagnose};
 use crate::effects::Effect;
 use crate::excite::{ExciteConfig, JointRange, excitation, to_csv};
@@ -34,6 +34,27 @@ pub enum GapCommand {
     Selftest(SelftestArgs),
     /// Write an excitation trajectory (sine segments 1–3 Hz, chirp, steps) for the joints.
     Excite(ExciteArgs),
+}
+
+/// The caps on what `diagnose` and `simulate` read: a file beyond them is refused, naming the
+/// cap and its flag, not read without end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
+pub struct InputCaps {
+    /// Refuse a file (recording, plant, report) larger than this many bytes.
+    #[arg(long, default_value_t = DEFAULT_MAX_FILE_BYTES)]
+    pub max_file_bytes: u64,
+    /// Refuse a recording of more data rows than this.
+    #[arg(long, default_value_t = DEFAULT_MAX_ROWS)]
+    pub max_rows: usize,
+}
+
+impl Default for InputCaps {
+    fn default() -> Self {
+        InputCaps {
+            max_file_bytes: DEFAULT_MAX_FILE_BYTES,
+            max_rows: DEFAULT_MAX_ROWS,
+        }
+    }
 }
 
 /// `apf gap diagnose`
@@ -61,6 +82,9 @@ pub struct DiagnoseArgs {
     /// Worker threads (default: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// `--max-file-bytes`, `--max-rows`.
+    #[command(flatten)]
+    pub caps: InputCaps,
 }
 
 /// `apf gap simulate`
@@ -86,6 +110,9 @@ pub struct SimulateArgs {
     /// One simulation per recording from its first sample instead of block by block.
     #[arg(long)]
     pub free_run: bool,
+    /// `--max-file-bytes`, `--max-rows`.
+    #[command(flatten)]
+    pub caps: InputCaps,
     /// Also replay the recordings in this MuJoCo model (fixed base, joints by the robot's
     /// names; e.g. `apf gap export`'s output): a `<joint>.mujoco` column, and its held-out
     /// RMS beside the report's corrected one.
@@ -225,16 +252,22 @@ impl Default for Bar {
     }
 }
 
+/// A text file, refused beyond `max_bytes` (see [`read_text_capped`]).
+fn read_capped(path: &Path, max_bytes: u64) -> anyhow::Result<String> {
+    read_text_capped(path, max_bytes, "--max-file-bytes")
+}
+
+/// A text file of a command without `--max-file-bytes`: refused beyond the default cap.
 fn read(path: &Path) -> anyhow::Result<String> {
-    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
+    read_capped(path, DEFAULT_MAX_FILE_BYTES)
 }
 
 fn write(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
-fn load_plant(path: &Path) -> anyhow::Result<Plant> {
-    let plant = Plant::from_toml_str(&read(path)?)
+fn load_plant(path: &Path, max_bytes: u64) -> anyhow::Result<Plant> {
+    let plant = Plant::from_toml_str(&read_capped(path, max_bytes)?)
         .with_context(|| format!("plant file {}", path.display()))?;
     for k in &plant.ignored_keys {
         tracing::warn!(file = %path.display(), key = %k, "key is not part of the plant model; ignored");
@@ -244,23 +277,35 @@ fn load_plant(path: &Path) -> anyhow::Result<Plant> {
 
 /// A recording file: the logger's MCAP (by its magic bytes), exported as `apf log export`
 /// does, or a CSV.
-fn load_recording(path: &Path) -> anyhow::Result<Recording> {
+fn load_recording(path: &Path, caps: InputCaps) -> anyhow::Result<Recording> {
     const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
     let mut head = [0u8; 8];
     let is_mcap = std::fs::File::open(path)
         .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
         .is_ok_and(|_| head == MCAP_MAGIC);
     if is_mcap {
+        // The logger's reader reads the file itself: its length is checked first.
+        let len = std::fs::metadata(path)
+            .with_context(|| format!("reading {}", path.display()))?
+            .len();
+        if len > caps.max_file_bytes {
+            bail!(
+                "{}: {len} bytes, larger than the {}-byte cap (--max-file-bytes raises it)",
+                path.display(),
+                caps.max_file_bytes
+            );
+        }
         let (text, summary) = logger::export_csv(path, &[])
             .with_context(|| format!("reading the joints of {}", path.display()))?;
         if summary.truncated {
             tracing::warn!(file = %path.display(), rows = summary.rows,
                 "the MCAP file ends in a truncated tail: read up to it");
         }
-        return Recording::parse_csv(&text)
+        return Recording::parse_csv_capped(&text, caps.max_rows)
             .with_context(|| format!("{} (as apf log export writes it)", path.display()));
     }
-    Recording::parse_csv(&read(path)?).with_context(|| format!("CSV {}", path.display()))
+    Recording::parse_csv_capped(&read_capped(path, caps.max_file_bytes)?, caps.max_rows)
+        .with_context(|| format!("CSV {}", path.display()))
 }
 
 /// The recordings and plants of a `diagnose` or `simulate` command: the main plant, every
@@ -273,7 +318,12 @@ struct Loaded {
 }
 
 impl Loaded {
-    fn load(plants: &[PathBuf], data: &[PathBuf], heldout: &[PathBuf]) -> anyhow::Result<Loaded> {
+    fn load(
+        plants: &[PathBuf],
+        data: &[PathBuf],
+        heldout: &[PathBuf],
+        caps: InputCaps,
+    ) -> anyhow::Result<Loaded> {
         let files = data.len() + heldout.len();
         if plants.len() != 1 && plants.len() != files {
             bail!(
@@ -282,11 +332,11 @@ impl Loaded {
                 plants.len()
             );
         }
-        let plant = load_plant(&plants[0])?;
+        let plant = load_plant(&plants[0], caps.max_file_bytes)?;
         let pds = if plants.len() > 1 {
             plants
                 .iter()
-                .map(|p| load_plant(p))
+                .map(|p| load_plant(p, caps.max_file_bytes))
                 .collect::<anyhow::Result<_>>()?
         } else {
             Vec::new()
@@ -296,13 +346,24 @@ impl Loaded {
             pds,
             fit: data
                 .iter()
-                .map(|p| load_recording(p))
+                .map(|p| load_recording(p, caps))
                 .collect::<anyhow::Result<_>>()?,
             heldout: heldout
                 .iter()
-                .map(|p| load_recording(p))
+                .map(|p| load_recording(p, caps))
                 .collect::<anyhow::Result<_>>()?,
         };
+        // Every simulation steps over its recording's whole span at its plant's rate: a span
+        // its rows cannot justify (a jump of the time column) is refused here.
+        let recordings = loaded.fit.iter().chain(loaded.heldout.iter());
+        for (i, (r, path)) in recordings.zip(data.iter().chain(heldout)).enumerate() {
+            let rate_hz = loaded
+                .pds
+                .get(i)
+                .map_or(loaded.plant.rate_hz, |p| p.rate_hz);
+            r.check_ticks(rate_hz, crate::plant::MAX_TICKS_PER_ROW)
+                .with_context(|| format!("recording {}", path.display()))?;
+        }
         // A logger file carries every joint of the robot; the plant names the ones to study.
         let mut skipped: Vec<String> = Vec::new();
         let plant = &loaded.plant;
@@ -364,7 +425,7 @@ pub fn run(cmd: GapCommand) -> anyhow::Result<bool> {
 }
 
 fn run_diagnose(a: DiagnoseArgs) -> anyhow::Result<()> {
-    let loaded = Loaded::load(&a.plant, &a.data, &a.heldout)?;
+    let loaded = Loaded::load(&a.plant, &a.data, &a.heldout, a.caps)?;
     let plant = &loaded.plant;
     let fit = &loaded.fit[0];
     for j in &plant.joints {
@@ -473,9 +534,10 @@ fn run_export(a: ExportArgs) -> anyhow::Result<()> {
 }
 
 fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
-    let loaded = Loaded::load(&a.plant, &a.data, &a.heldout)?;
-    let report: serde_json::Value = serde_json::from_str(&read(&a.report)?)
-        .with_context(|| format!("report {}: not JSON", a.report.display()))?;
+    let loaded = Loaded::load(&a.plant, &a.data, &a.heldout, a.caps)?;
+    let report: serde_json::Value =
+        serde_json::from_str(&read_capped(&a.report, a.caps.max_file_bytes)?)
+            .with_context(|| format!("report {}: not JSON", a.report.display()))?;
     let models = crate::report::models_from_json(&report)
         .with_context(|| format!("report {}", a.report.display()))?;
     let h = &report["heldout"];
@@ -754,7 +816,7 @@ fn run_selftest(a: SelftestArgs) -> anyhow::Result<bool> {
 }
 
 fn run_excite(a: ExciteArgs) -> anyhow::Result<()> {
-    let plant = load_plant(&a.plant)?;
+    let plant = load_plant(&a.plant, DEFAULT_MAX_FILE_BYTES)?;
     let mut ranges = Vec::new();
     let mut names = Vec::new();
     for j in &plant.joints {

@@ -8,6 +8,60 @@
 //! also has its desired velocity `<joint>.dq_des` (rad/s) and feed-forward torque
 //! `<joint>.tau_ff` (N·m): the other two fields of the command. A recording of a drive run on
 //! torque alone has `tau_ff` with `kp = kd = 0` in its plant.
+//!
+//! A bad file is refused, never read without end: [`read_capped`] refuses a file larger than
+//! its cap (checked on the file's length first, and again while reading, so a file that
+//! grows meanwhile is still bounded), [`Recording::parse_csv_capped`] refuses more data rows
+//! than its cap, and a time column that is not finite, outside ±[`MAX_TIME_S`] or not
+//! strictly increasing is refused naming the line and the column; [`Recording::check_ticks`]
+//! refuses a recording whose time span needs more PD ticks than its rows can justify (a jump
+//! of the time column), which would otherwise keep a simulation stepping for ever.
+
+use std::io::Read as _;
+use std::path::Path;
+
+/// Default cap on the size of a file the gap tool reads (`--max-file-bytes`): 1 GiB.
+pub const DEFAULT_MAX_FILE_BYTES: u64 = 1 << 30;
+/// Default cap on a recording's data rows (`--max-rows`): 5 million (2.8 h at 500 Hz).
+pub const DEFAULT_MAX_ROWS: usize = 5_000_000;
+/// Largest time value read, s (≈ 31 700 years): beyond it differences of times could overflow.
+pub const MAX_TIME_S: f64 = 1e12;
+
+/// `path` read whole, refused when larger than `max_bytes`: its length is checked before the
+/// read, and the read itself stops after `max_bytes + 1` bytes (`Read::take`), so a file that
+/// grows while it is read is still refused. `flag` is the option that raises the cap, named
+/// in the error.
+pub fn read_capped(path: &Path, max_bytes: u64, flag: &str) -> anyhow::Result<Vec<u8>> {
+    use anyhow::Context as _;
+    let too_big = |len: u64| {
+        anyhow::anyhow!(
+            "{}: {len} bytes or more, larger than the {max_bytes}-byte cap ({flag} raises it)",
+            path.display()
+        )
+    };
+    let file = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let len = file
+        .metadata()
+        .with_context(|| format!("reading {}", path.display()))?
+        .len();
+    if len > max_bytes {
+        return Err(too_big(len));
+    }
+    let mut buf = Vec::with_capacity(usize::try_from(len).unwrap_or(0));
+    file.take(max_bytes.saturating_add(1))
+        .read_to_end(&mut buf)
+        .with_context(|| format!("reading {}", path.display()))?;
+    if buf.len() as u64 > max_bytes {
+        return Err(too_big(buf.len() as u64));
+    }
+    Ok(buf)
+}
+
+/// [`read_capped`] as UTF-8 text.
+pub fn read_text_capped(path: &Path, max_bytes: u64, flag: &str) -> anyhow::Result<String> {
+    String::from_utf8(read_capped(path, max_bytes, flag)?)
+        .map_err(|e| anyhow::anyhow!("{}: not UTF-8 text ({e})", path.display()))
+}
 
 /// One joint's columns.
 #[derive(Debug, Clone, PartialEq)]
@@ -91,14 +145,61 @@ pub enum CsvReadError {
         text: String,
     },
     /// Time does not increase.
-    #[error("line {line}: t does not increase")]
+    #[error(
+        "line {line}, column `t`: {t:?} s is not after the previous row's {previous:?} s (time must increase)"
+    )]
     TimeNotIncreasing {
         /// Line number.
         line: usize,
+        /// The time on this line, s.
+        t: f64,
+        /// The time on the row before, s.
+        previous: f64,
+    },
+    /// A time beyond ±[`MAX_TIME_S`].
+    #[error("line {line}, column `t`: {t:?} s is outside ±1e12 s")]
+    TimeOutOfRange {
+        /// Line number.
+        line: usize,
+        /// The time, s.
+        t: f64,
+    },
+    /// More data rows than the cap.
+    #[error("line {line}: more than {max_rows} data rows, the cap (--max-rows raises it)")]
+    TooManyRows {
+        /// The line of the first row beyond the cap.
+        line: usize,
+        /// The cap.
+        max_rows: usize,
     },
     /// Fewer than two data rows.
     #[error("fewer than two data rows")]
     TooShort,
+}
+
+/// A recording whose time span needs more PD ticks than its rows justify.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "data row {row}, column `t`: t jumps from {from_s:?} s to {to_s:?} s; the {rows} rows span {span_s:?} s, \
+     {ticks:.3e} PD ticks at {rate_hz} Hz, more than {max_ticks_per_row} per row: is the time column corrupt?"
+)]
+pub struct TimeSpanError {
+    /// The data row after the largest jump (1-based: the first row after the header is 1).
+    pub row: usize,
+    /// Time before the jump, s.
+    pub from_s: f64,
+    /// Time after it, s.
+    pub to_s: f64,
+    /// Data rows.
+    pub rows: usize,
+    /// First to last sample, s.
+    pub span_s: f64,
+    /// Ticks the span needs.
+    pub ticks: f64,
+    /// The PD rate, Hz.
+    pub rate_hz: f64,
+    /// The bound per row.
+    pub max_ticks_per_row: u64,
 }
 
 fn unquote(s: &str) -> &str {
@@ -109,8 +210,13 @@ fn unquote(s: &str) -> &str {
 }
 
 impl Recording {
-    /// Parse CSV text. Never panics.
+    /// Parse CSV text, at most [`DEFAULT_MAX_ROWS`] data rows. Never panics.
     pub fn parse_csv(text: &str) -> Result<Self, CsvReadError> {
+        Self::parse_csv_capped(text, DEFAULT_MAX_ROWS)
+    }
+
+    /// Parse CSV text of at most `max_rows` data rows. Never panics.
+    pub fn parse_csv_capped(text: &str, max_rows: usize) -> Result<Self, CsvReadError> {
         let mut lines = text
             .lines()
             .enumerate()
@@ -172,6 +278,12 @@ impl Recording {
         let mut fields: Vec<&str> = Vec::with_capacity(cols.len());
         for (idx, line) in lines {
             let line_no = idx + 1;
+            if t_s.len() >= max_rows {
+                return Err(CsvReadError::TooManyRows {
+                    line: line_no,
+                    max_rows,
+                });
+            }
             fields.clear();
             fields.extend(line.split(',').map(unquote));
             if fields.len() != cols.len() {
@@ -193,10 +305,17 @@ impl Recording {
                     })
             };
             let t = num(t_col)?;
+            if t.abs() > MAX_TIME_S {
+                return Err(CsvReadError::TimeOutOfRange { line: line_no, t });
+            }
             if let Some(&last) = t_s.last()
                 && t <= last
             {
-                return Err(CsvReadError::TimeNotIncreasing { line: line_no });
+                return Err(CsvReadError::TimeNotIncreasing {
+                    line: line_no,
+                    t,
+                    previous: last,
+                });
             }
             t_s.push(t);
             for (c, j) in jcols.iter().zip(joints.iter_mut()) {
@@ -220,6 +339,39 @@ impl Recording {
             return Err(CsvReadError::TooShort);
         }
         Ok(Recording { t_s, joints })
+    }
+
+    /// Refuses a recording whose span, simulated at `rate_hz`, needs more than
+    /// `max_ticks_per_row` PD ticks per data row: a simulation steps over the whole span, so a
+    /// time column that jumps (a corrupt row, 1e300 s) would keep it stepping without end.
+    /// Names the row of the largest jump.
+    pub fn check_ticks(&self, rate_hz: f64, max_ticks_per_row: u64) -> Result<(), TimeSpanError> {
+        let rows = self.t_s.len();
+        let span_s = self.duration_s();
+        let ticks = span_s * rate_hz;
+        let bound = rows as f64 * max_ticks_per_row as f64;
+        if ticks.is_finite() && ticks <= bound {
+            return Ok(());
+        }
+        let (k, _) = self
+            .t_s
+            .windows(2)
+            .enumerate()
+            .map(|(k, w)| (k + 1, w[1] - w[0]))
+            .fold(
+                (1, f64::NEG_INFINITY),
+                |best, x| if x.1 > best.1 { x } else { best },
+            );
+        Err(TimeSpanError {
+            row: k + 1,
+            from_s: self.t_s[k.saturating_sub(1)],
+            to_s: self.t_s[k.min(rows - 1)],
+            rows,
+            span_s,
+            ticks,
+            rate_hz,
+            max_ticks_per_row,
+        })
     }
 
     /// Write as CSV in the same format.
@@ -343,12 +495,82 @@ mod tests {
         let e = Recording::parse_csv("t,a.q_des,a.q\n0,1,2\n0.1,nan,2\n").unwrap_err();
         assert!(e.to_string().contains("line 3, column `a.q_des`"), "{e}");
         let e = Recording::parse_csv("t,a.q_des,a.q\n0,1,2\n0,1,2\n").unwrap_err();
-        assert_eq!(e, CsvReadError::TimeNotIncreasing { line: 3 });
+        assert_eq!(
+            e,
+            CsvReadError::TimeNotIncreasing {
+                line: 3,
+                t: 0.0,
+                previous: 0.0
+            }
+        );
         let e = Recording::parse_csv("t,a.q_des,a.q\n0,1\n").unwrap_err();
         assert!(matches!(e, CsvReadError::FieldCount { line: 2, .. }));
         assert_eq!(
             Recording::parse_csv("x,a.q\n").unwrap_err(),
             CsvReadError::MissingTime
+        );
+    }
+
+    #[test]
+    fn bad_time_is_refused_naming_the_line_and_the_column() {
+        for (t, says) in [
+            ("nan", "line 3, column `t`: `nan` is not a finite number"),
+            ("inf", "line 3, column `t`: `inf` is not a finite number"),
+            ("1e300", "line 3, column `t`: 1e300 s is outside"),
+            (
+                "-0.5",
+                "line 3, column `t`: -0.5 s is not after the previous row's 0.0 s",
+            ),
+        ] {
+            let e = Recording::parse_csv(&format!("t,a.q_des,a.q\n0,1,2\n{t},1,2\n0.2,1,2\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(says), "{t}: {e}");
+        }
+    }
+
+    #[test]
+    fn rows_beyond_the_cap_are_refused() {
+        let csv = "t,a.q_des,a.q\n0,1,2\n0.1,1,2\n0.2,1,2\n";
+        assert!(Recording::parse_csv_capped(csv, 3).is_ok());
+        let e = Recording::parse_csv_capped(csv, 2).unwrap_err();
+        assert_eq!(
+            e,
+            CsvReadError::TooManyRows {
+                line: 4,
+                max_rows: 2
+            }
+        );
+        assert!(e.to_string().contains("--max-rows"), "{e}");
+    }
+
+    #[test]
+    fn a_time_jump_beyond_the_ticks_its_rows_justify_is_refused_naming_the_row() {
+        let r = Recording::parse_csv("t,a.q_des,a.q\n0,1,2\n0.002,1,2\n1e6,1,2\n1000000.002,1,2\n")
+            .unwrap();
+        let e = r.check_ticks(500.0, 1000).unwrap_err();
+        assert_eq!((e.row, e.from_s, e.to_s, e.rows), (3, 0.002, 1e6, 4));
+        assert!(e.to_string().contains("data row 3, column `t`"), "{e}");
+        // A steady recording passes, as does a gap its rows can carry.
+        let ok = Recording::parse_csv("t,a.q_des,a.q\n0,1,2\n0.002,1,2\n1.0,1,2\n").unwrap();
+        assert!(ok.check_ticks(500.0, 1000).is_ok());
+    }
+
+    #[test]
+    fn files_beyond_the_cap_are_refused_naming_the_cap_and_its_flag() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("big.csv");
+        std::fs::write(&path, vec![b'x'; 2000]).unwrap();
+        assert_eq!(
+            read_capped(&path, 2000, "--max-file-bytes").unwrap().len(),
+            2000
+        );
+        let e = read_capped(&path, 1999, "--max-file-bytes")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("big.csv") && e.contains("1999-byte cap") && e.contains("--max-file-bytes"),
+            "{e}"
         );
     }
 

@@ -37,6 +37,10 @@ pub use crate::param::ParamKey;
 /// The highest PD rate a plant or an excitation may ask for, Hz (10 kHz: above any control
 /// rate; the integration substeps and the samples grow with it).
 pub const MAX_RATE_HZ: f64 = 10_000.0;
+/// Most PD ticks a simulation takes per recorded sample (on average over the segment): a
+/// 500 Hz controller may span 2 s per row. More means a corrupt time column (`simulate`,
+/// `Recording::check_ticks`).
+pub const MAX_TICKS_PER_ROW: u64 = 1000;
 
 /// Width of the `tanh` Coulomb-friction smoothing, rad/s (fixed by the model definition).
 pub const FRICTION_SMOOTHING_RAD_S: f64 = sim::joint::FRICTION_SMOOTHING_RAD_S;
@@ -689,6 +693,11 @@ pub fn actuator_params(model: &JointModel, rate_hz: f64, step_s: f64) -> JointPa
 /// the segment's first sample. Never panics on short input: an empty range writes nothing. A
 /// model the actuator refuses (a non-positive inertia, say) writes infinities, so a fit never
 /// prefers it.
+///
+/// Bounded by the data's length: at most [`MAX_TICKS_PER_ROW`] PD ticks per output sample
+/// (a time column that jumps would otherwise keep it stepping for ever); the samples it does
+/// not reach within them are written as infinities too. The CLI refuses such a recording
+/// before (`Recording::check_ticks`).
 #[allow(clippy::too_many_arguments)] // one flat call on the fitting hot path
 pub fn simulate(
     model: &JointModel,
@@ -728,7 +737,14 @@ pub fn simulate(
     let mut next = 1usize;
     let mut step: u64 = 0;
     let mut time = t0;
+    let max_steps = (n_out as u64)
+        .saturating_mul(MAX_TICKS_PER_ROW)
+        .saturating_mul(n_sub as u64);
     while next < n_out {
+        if step >= max_steps {
+            out_q_rad[next..n_out].fill(f64::INFINITY);
+            return;
+        }
         // The command reaching the actuator at this PD tick; the joint's PD samples it at the
         // first substep and holds its torque over the tick.
         let at = time - m.delay_s;
@@ -994,6 +1010,32 @@ q_max = 0.5
         // 20 samples = 0.1 s later, the delayed response repeats the undelayed one.
         let d = rms_diff(&delayed[620..1100], &base[600..1080]);
         assert!(d < 2e-3, "{d}");
+    }
+
+    #[test]
+    fn a_time_jump_ends_the_simulation_within_the_ticks_its_rows_allow() {
+        // Without the bound this would step 500 Hz ticks over 1e9 s.
+        let t = [0.0, 0.002, 0.004, 1e9];
+        let qd = [0.0, 0.1, 0.1, 0.1];
+        let mut q = [0.0; 4];
+        let init = InitialState {
+            recorded_q_rad: 0.0,
+            dq_rad_s: 0.0,
+            direction: 0.0,
+        };
+        simulate(
+            &knee(),
+            500.0,
+            5e-4,
+            &t,
+            Setpoints::position(&qd),
+            0..4,
+            init,
+            &mut q,
+            None,
+        );
+        assert!(q[..3].iter().all(|x| x.is_finite()), "{q:?}");
+        assert_eq!(q[3], f64::INFINITY);
     }
 
     #[test]
