@@ -215,10 +215,10 @@ pub fn process_started_at(pid: u32) -> io::Result<std::time::SystemTime> {
     Ok(boot + std::time::Duration::from_nanos(ticks.saturating_mul(1_000_000_000) / hz))
 }
 
-/// Field 22 (starttime, clock ticks after boot) of a `/proc/<pid>/stat` line.
+/// Field 22 (starttime, clock ticks after boot) of a `/proc/<pid>/stat` line
+/// ([`shm_types::trust::stat_start_ticks`], which the set's registry checks with).
 pub fn parse_stat_start_ticks(text: &str) -> Option<u64> {
-    let rest = &text[text.rfind(')')? + 1..];
-    rest.split_whitespace().nth(22 - 3)?.parse().ok()
+    shm_types::trust::stat_start_ticks(text)
 }
 
 /// Clock ticks per second of the `/proc` CPU counters (`sysconf(_SC_CLK_TCK)`).

@@ -4,15 +4,23 @@
 //! carries that process's pid; a process cannot change it through the API. A set's processes
 //! are listed in its run folder: `apf up` writes `{run_dir}/pids/<name>.pid` for each child it
 //! starts, a hot-swap writes `{run_dir}/adopted/<name>.pid` for its candidate, and a systemd
-//! unit written by `apf systemd` writes its own pid file after start. [`Peers`] holds those
-//! pids; a [`crate::Subscriber`] given them ([`crate::Subscriber::trusting`]) drops and counts
-//! every sample sent by any other process, whatever its header says about its publisher.
+//! unit written by `apf systemd` writes its own pid file after start. Each file names its
+//! process by pid *and* start time ([`Registered`], `PID start=TICKS`), and goes when the
+//! process exits (the supervisor on a child's exit, the swap tool for a candidate it stops or
+//! an old process it replaced, a unit's `ExecStopPost=`). [`Peers`] holds the pids of the
+//! entries whose process still runs with the recorded start time ([`registered_pids`]): a pid
+//! reused by a later process is not the set's. A [`crate::Subscriber`] given them
+//! ([`crate::Subscriber::trusting`]) drops and counts every sample sent by any other process,
+//! whatever its header says about its publisher. Sensor inputs, actions, contracts, operator
+//! commands and swap requests are all read that way; an operator's `apf enable`, `apf estop`
+//! and the swap's request reach control through its operator socket, not the bus (see
+//! `control::operator_socket`).
 //!
 //! This guards against a stray process of the bus's user (a probe, a second inference started
-//! by hand, a test left running): it is not a boundary against a malicious one, which can
-//! write the shared memory directly, nor against other users (the OS must keep them out).
-//! Operator commands and swap requests come from the user's own `apf` commands, so their
-//! subscribers do not use it.
+//! by hand, a test left running, a script publishing an enable): it is not a boundary against
+//! a malicious one, which can write the shared memory directly, nor against other users (the
+//! OS must keep them out). What a same-user process can still do, and what the OS enforces,
+//! is written down in `services/control/README.md` ("Who may command the robot").
 
 use crate::Background;
 use std::path::{Path, PathBuf};
@@ -111,9 +119,109 @@ impl Peers {
     }
 }
 
-/// The pids a run folder's registries list (`pids/*.pid`, `adopted/*.pid`), sorted, without
-/// duplicates. Files that do not hold a pid are skipped; missing folders list nothing.
-pub fn registered_pids(run_dir: &Path) -> Vec<u32> {
+/// Field 22 of a `/proc/<pid>/stat` line: the process's start time, clock ticks after boot.
+/// The second field (the command name) is in parentheses and may itself hold spaces and
+/// parentheses, so the fields are counted from the text after the *last* `)`, which starts at
+/// field 3 (the state). `None` for anything else.
+pub fn stat_start_ticks(stat: &str) -> Option<u64> {
+    let rest = &stat[stat.rfind(')')? + 1..];
+    rest.split_whitespace().nth(22 - 3)?.parse().ok()
+}
+
+/// The start time of process `pid` now (see [`stat_start_ticks`]); `None` when there is no
+/// such process or its stat cannot be read.
+pub fn process_start_ticks(pid: u32) -> Option<u64> {
+    if pid == 0 {
+        return None;
+    }
+    stat_start_ticks(&std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?)
+}
+
+/// One entry of a set's registry: a process, named by its pid and its start time (a pid is
+/// reused once its process is gone; the pair is not, until the machine reboots).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Registered {
+    /// Its pid.
+    pub pid: u32,
+    /// Its start time ([`stat_start_ticks`]), as read when it was registered.
+    pub start_ticks: u64,
+}
+
+impl Registered {
+    /// The entry for the live process `pid` (`None` if there is none).
+    pub fn of(pid: u32) -> Option<Registered> {
+        Some(Registered {
+            pid,
+            start_ticks: process_start_ticks(pid)?,
+        })
+    }
+
+    /// The pid file's text: `PID start=TICKS` and a newline. The start time is a `key=value`
+    /// word, not a bare number, so a `kill $(cat x.pid)` by hand never signals it as a pid.
+    pub fn to_text(self) -> String {
+        format!("{} start={}\n", self.pid, self.start_ticks)
+    }
+
+    /// Reads [`Registered::to_text`]'s form back; `None` for anything else, a file with a
+    /// bare pid included (it says nothing about which process held the pid).
+    pub fn parse(text: &str) -> Option<Registered> {
+        let mut words = text.split_whitespace();
+        let pid = words.next()?.parse::<u32>().ok().filter(|p| *p > 0)?;
+        let start_ticks = words.next()?.strip_prefix("start=")?.parse().ok()?;
+        if words.next().is_some() {
+            return None;
+        }
+        Some(Registered { pid, start_ticks })
+    }
+
+    /// Whether this process is still the one running under its pid (it lives and started
+    /// when the entry says).
+    pub fn is_live(self) -> bool {
+        process_start_ticks(self.pid) == Some(self.start_ticks)
+    }
+}
+
+/// The pid a pid file names, whether or not it records a start time (for tools that read a
+/// pid to show or signal it; they check it themselves).
+pub fn pid_in_file(text: &str) -> Option<u32> {
+    text.split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+        .filter(|p| *p > 0)
+}
+
+/// Registers the live process `pid` at `path` (`PID start=TICKS`, see [`Registered`]): the
+/// file is written beside and renamed into place, so a reader never sees half of it.
+pub fn write_pid_file(path: &Path, pid: u32) -> std::io::Result<Registered> {
+    let entry = Registered::of(pid).ok_or_else(|| {
+        std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            format!("no process {pid} to register"),
+        )
+    })?;
+    let tmp = path.with_extension(format!("pid.{}.tmp", std::process::id()));
+    std::fs::write(&tmp, entry.to_text())?;
+    std::fs::rename(&tmp, path).inspect_err(|_| {
+        let _ = std::fs::remove_file(&tmp);
+    })?;
+    Ok(entry)
+}
+
+/// Removes the pid file at `path` if it still names `pid` (a process that exited: its entry
+/// goes; one that someone else rewrote meanwhile, a restart or a swap, stays). Whether it was
+/// removed.
+pub fn remove_pid_file_of(path: &Path, pid: u32) -> bool {
+    let names_it = std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| pid_in_file(&t))
+        == Some(pid);
+    names_it && std::fs::remove_file(path).is_ok()
+}
+
+/// The entries a run folder's registries list (`pids/*.pid`, `adopted/*.pid`), as written.
+/// Files that do not hold an entry are skipped; missing folders list nothing.
+pub fn registered(run_dir: &Path) -> Vec<Registered> {
     let mut out = Vec::new();
     for sub in ["pids", "adopted"] {
         let Ok(rd) = std::fs::read_dir(run_dir.join(sub)) else {
@@ -124,23 +232,36 @@ pub fn registered_pids(run_dir: &Path) -> Vec<u32> {
             if path.extension().is_none_or(|x| x != "pid") {
                 continue;
             }
-            if let Some(pid) = std::fs::read_to_string(&path)
+            if let Some(r) = std::fs::read_to_string(&path)
                 .ok()
-                .and_then(|s| s.trim().parse::<u32>().ok())
-                .filter(|p| *p > 0)
+                .and_then(|s| Registered::parse(&s))
             {
-                out.push(pid);
+                out.push(r);
             }
         }
     }
+    out
+}
+
+/// The pids of the run folder's registered processes that are still the processes they were
+/// registered as ([`Registered::is_live`]: a pid now held by another process, one that
+/// started later, is left out), sorted, without duplicates.
+pub fn registered_pids(run_dir: &Path) -> Vec<u32> {
+    let mut out: Vec<u32> = registered(run_dir)
+        .into_iter()
+        .filter(|r| r.is_live())
+        .map(|r| r.pid)
+        .collect();
     out.sort_unstable();
     out.dedup();
     out
 }
 
 /// Keeps a [`Peers`] table up to date with a run folder, from a thread of its own (normal
-/// priority: reading the folder can block), every [`REFRESH`]. The calling process is always
-/// in it. Stops with the value.
+/// priority: reading the folder and `/proc` can block), every [`REFRESH`]: the table holds
+/// [`registered_pids`], so an entry's start time is checked here, off every real-time path,
+/// and a reader only compares pids. The calling process is always in it. Stops with the
+/// value.
 #[derive(Debug)]
 pub struct PeerWatch {
     peers: Arc<Peers>,
@@ -286,43 +407,174 @@ mod tests {
         writer.join().unwrap();
     }
 
+    /// A child that lives until killed, and its registry entry.
+    fn sleeper() -> (std::process::Child, Registered) {
+        let child = std::process::Command::new("sleep")
+            .arg("60")
+            .spawn()
+            .unwrap();
+        let r = Registered::of(child.id()).expect("a live child has a start time");
+        (child, r)
+    }
+
+    fn end(mut child: std::process::Child) {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+
+    #[test]
+    fn the_start_time_is_field_22_whatever_the_command_name_holds() {
+        let tail = "S 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 424242 19 20 21";
+        assert_eq!(
+            stat_start_ticks(&format!("77 (sleep) {tail}")),
+            Some(424242)
+        );
+        // A name with spaces and parentheses, even one that looks like the fields after it.
+        assert_eq!(
+            stat_start_ticks(&format!("77 (a) b (c d) S 1 2 3) {tail}\n")),
+            Some(424242)
+        );
+        assert_eq!(stat_start_ticks(&format!("77 () {tail}")), Some(424242));
+        assert_eq!(stat_start_ticks("77 (x) S 1 2"), None, "too short");
+        assert_eq!(stat_start_ticks(&format!("77 x {tail}")), None, "no ')'");
+        assert_eq!(stat_start_ticks(""), None);
+        let junk = tail.replace("424242", "-5");
+        assert_eq!(stat_start_ticks(&format!("77 (x) {junk}")), None);
+        // The real thing: this process, and the same answer twice.
+        let me = process_start_ticks(std::process::id()).expect("our own stat");
+        assert_eq!(process_start_ticks(std::process::id()), Some(me));
+        assert_eq!(process_start_ticks(0), None);
+    }
+
+    #[test]
+    fn a_pid_file_records_the_start_time_and_only_that_form_is_an_entry() {
+        let r = Registered {
+            pid: 1234,
+            start_ticks: 98765,
+        };
+        assert_eq!(r.to_text(), "1234 start=98765\n");
+        assert_eq!(Registered::parse(&r.to_text()), Some(r));
+        assert_eq!(Registered::parse("1234 start=98765"), Some(r));
+        for junk in [
+            "1234\n",
+            "1234 98765",
+            "0 start=5",
+            "x start=5",
+            "1234 start=",
+            "1234 start=5 more",
+            "",
+        ] {
+            assert_eq!(Registered::parse(junk), None, "{junk:?}");
+        }
+        assert_eq!(pid_in_file("1234 start=98765\n"), Some(1234));
+        assert_eq!(pid_in_file("1234\n"), Some(1234));
+        assert_eq!(pid_in_file("0"), None);
+    }
+
+    #[test]
+    fn a_registered_pid_whose_start_time_differs_is_not_trusted() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("pids")).unwrap();
+        let (child, r) = sleeper();
+        let file = dir.path().join("pids/inference.pid");
+        assert_eq!(write_pid_file(&file, child.id()).unwrap(), r);
+        assert_eq!(registered_pids(dir.path()), vec![r.pid]);
+        // The same pid, as if another process had held it when the file was written (or the
+        // pid was reused since): not the set's.
+        let other = Registered {
+            start_ticks: r.start_ticks + 1,
+            ..r
+        };
+        std::fs::write(&file, other.to_text()).unwrap();
+        assert!(!other.is_live());
+        assert_eq!(registered_pids(dir.path()), Vec::<u32>::new());
+        // A bare pid says nothing about which process held it: not trusted either.
+        std::fs::write(&file, format!("{}\n", r.pid)).unwrap();
+        assert_eq!(registered_pids(dir.path()), Vec::<u32>::new());
+        // Registered again: trusted again; and once it exits, no longer.
+        write_pid_file(&file, child.id()).unwrap();
+        assert_eq!(registered_pids(dir.path()), vec![r.pid]);
+        end(child);
+        assert!(!r.is_live());
+        assert_eq!(registered_pids(dir.path()), Vec::<u32>::new());
+        assert!(write_pid_file(&file, r.pid).is_err(), "no such process");
+    }
+
+    #[test]
+    fn an_exited_process_entry_is_removed_and_a_rewritten_one_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("control.pid");
+        let (a, ra) = sleeper();
+        let (b, rb) = sleeper();
+        write_pid_file(&file, ra.pid).unwrap();
+        // Someone else's pid is not this entry's: left alone.
+        assert!(!remove_pid_file_of(&file, rb.pid));
+        assert!(file.exists());
+        // A restart rewrote it for b before a's exit was noticed: b's entry stays.
+        write_pid_file(&file, rb.pid).unwrap();
+        assert!(!remove_pid_file_of(&file, ra.pid));
+        assert!(remove_pid_file_of(&file, rb.pid));
+        assert!(!file.exists());
+        assert!(!remove_pid_file_of(&file, rb.pid), "already gone");
+        // No temporary file is left beside it.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        end(a);
+        end(b);
+    }
+
     #[test]
     fn the_registries_of_a_run_folder_are_read_and_junk_is_skipped() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(dir.path().join("pids")).unwrap();
         std::fs::create_dir_all(dir.path().join("adopted")).unwrap();
-        std::fs::write(dir.path().join("pids/control.pid"), "1234\n").unwrap();
-        std::fs::write(dir.path().join("pids/sim.pid"), "77").unwrap();
+        let (control, rc) = sleeper();
+        let (sim, rs) = sleeper();
+        let (cand, rn) = sleeper();
+        let (later, rl) = sleeper();
+        write_pid_file(&dir.path().join("pids/control.pid"), rc.pid).unwrap();
+        std::fs::write(dir.path().join("pids/sim.pid"), rs.to_text()).unwrap();
         std::fs::write(dir.path().join("pids/junk.pid"), "not a pid").unwrap();
-        std::fs::write(dir.path().join("pids/zero.pid"), "0").unwrap();
-        std::fs::write(dir.path().join("pids/notes.txt"), "999").unwrap();
-        std::fs::write(dir.path().join("adopted/inference-1.pid"), "555\n").unwrap();
-        assert_eq!(registered_pids(dir.path()), vec![77, 555, 1234]);
+        std::fs::write(dir.path().join("pids/zero.pid"), "0 start=1").unwrap();
+        std::fs::write(dir.path().join("pids/notes.txt"), rl.to_text()).unwrap();
+        write_pid_file(&dir.path().join("adopted/inference-1.pid"), rn.pid).unwrap();
+        let mut want = vec![rc.pid, rs.pid, rn.pid];
+        want.sort_unstable();
+        assert_eq!(registered_pids(dir.path()), want);
         assert!(registered_pids(&dir.path().join("missing")).is_empty());
 
         let watch = PeerWatch::start(dir.path()).unwrap();
         let peers = watch.peers();
-        assert!(peers.contains(1234) && peers.contains(555));
+        assert!(peers.contains(rc.pid) && peers.contains(rn.pid));
         assert!(
             peers.contains(std::process::id()),
             "a process trusts itself"
         );
-        assert!(!peers.contains(999));
+        assert!(!peers.contains(rl.pid));
         // A candidate registered later is in the table after the next refresh.
-        std::fs::write(dir.path().join("adopted/inference-2.pid"), "999\n").unwrap();
+        write_pid_file(&dir.path().join("adopted/inference-2.pid"), rl.pid).unwrap();
         let t0 = std::time::Instant::now();
-        while !peers.contains(999) {
+        while !peers.contains(rl.pid) {
             assert!(
                 t0.elapsed() < Duration::from_secs(10),
                 "the new pid file was never read"
             );
             std::thread::sleep(Duration::from_millis(5));
         }
-        // And one that left is dropped.
+        // One whose file went is dropped.
         std::fs::remove_file(dir.path().join("pids/control.pid")).unwrap();
-        while peers.contains(1234) {
+        while peers.contains(rc.pid) {
             assert!(t0.elapsed() < Duration::from_secs(10));
             std::thread::sleep(Duration::from_millis(5));
+        }
+        // And one that exited while its file stayed is dropped too (its pid may be reused).
+        end(sim);
+        while peers.contains(rs.pid) {
+            assert!(t0.elapsed() < Duration::from_secs(10));
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(peers.contains(rn.pid), "the others stay");
+        for c in [control, cand, later] {
+            end(c);
         }
     }
 }

@@ -35,6 +35,7 @@ pub mod contract;
 pub mod excite;
 mod listener;
 pub mod operator;
+pub mod operator_socket;
 pub mod report;
 pub mod safety;
 pub mod service;

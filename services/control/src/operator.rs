@@ -6,7 +6,11 @@
 //! map and unmap its segment inside `receive`, which must not happen on the tick. The thread
 //! checks each command ([`judge`]) and hands the accepted ones to the tick through a
 //! wait-free ring (no command is collapsed or lost: an e-stop behind an enable still arrives);
-//! the refused ones are counted (`control_status.rejected_commands`). It polls every
+//! the refused ones are counted (`control_status.rejected_commands`). Only the set's processes
+//! are believed ([`shm_types::Subscriber::trusting`], the set's registry): a command any other
+//! process publishes on the bus is dropped and counted with the refused ones. The operator's
+//! own commands come through control's operator socket ([`crate::operator_socket`]), which
+//! checks who is asking and publishes them from control's process. It polls every
 //! [`LISTENER_POLL`], so a command reaches the tick at most that long after it was published,
 //! and takes effect on that tick.
 //!
@@ -18,7 +22,7 @@
 
 use anyhow::Context as _;
 use shm_types::{
-    Background, Bus, LAYOUT_VERSION, OperatorCommand, monotonic_ns, operator_commands,
+    Background, Bus, LAYOUT_VERSION, OperatorCommand, Peers, monotonic_ns, operator_commands,
 };
 use std::io::Write as _;
 use std::os::unix::fs::OpenOptionsExt as _;
@@ -71,6 +75,9 @@ pub fn judge(cmd: &OperatorCommand, now_ns: u64, max_age_ns: u64) -> Result<u32,
 pub struct Shared {
     /// Commands refused so far.
     pub rejected: AtomicU64,
+    /// Commands dropped unread so far: published by a process outside the set, or in another
+    /// layout, or replayed (the subscriber's [`shm_types::Rejected`] total).
+    pub dropped: AtomicU64,
     /// The tick's latch, mirrored every tick for the latch file.
     pub latched: AtomicBool,
 }
@@ -118,7 +125,8 @@ pub struct Listener {
 impl Listener {
     /// Starts the listener with its own bus node on `root`, off `control_cpu`, and returns
     /// with the consumer end the tick drains once it has subscribed. `max_age_ns` is the
-    /// command age limit; `latch_file` the e-stop latch file, if any. Spawn it before the
+    /// command age limit; `latch_file` the e-stop latch file, if any; `peers` the processes
+    /// whose commands are believed (`None`: every publisher's). Spawn it before the
     /// real-time set-up, so it keeps normal scheduling.
     pub fn spawn(
         root: &str,
@@ -126,6 +134,7 @@ impl Listener {
         max_age_ns: u64,
         latch_file: Option<PathBuf>,
         latched_at_start: bool,
+        peers: Option<Arc<Peers>>,
     ) -> anyhow::Result<(Listener, rtrb::Consumer<u32>)> {
         let shared = Arc::new(Shared::default());
         shared.latched.store(latched_at_start, Ordering::Relaxed);
@@ -135,9 +144,9 @@ impl Listener {
             let (shared, root) = (shared.clone(), root.to_string());
             Background::spawn("operator-listener", move |stop| {
                 rt::thread::keep_off_cpu(control_cpu);
-                let (sub, _bus) = match Bus::new(&root, "control-operator")
-                    .and_then(|bus| Ok((bus.operator_command()?.subscriber(16)?, bus)))
-                {
+                let (sub, _bus) = match Bus::new(&root, "control-operator").and_then(|bus| {
+                    Ok((bus.operator_command()?.subscriber(16)?.trusting(peers), bus))
+                }) {
                     Ok(s) => s,
                     Err(e) => {
                         let _ = ready_tx.send(Err(e.to_string()));
@@ -175,6 +184,13 @@ impl Listener {
                                 );
                             }
                         }
+                    }
+                    let dropped = sub.rejected().total();
+                    if dropped != shared.dropped.swap(dropped, Ordering::Relaxed) {
+                        tracing::warn!(
+                            "operator commands dropped unread so far: {dropped} (from a process \
+                             outside the set, in another layout, or replayed)"
+                        );
                     }
                     let latched = shared.latched.load(Ordering::Relaxed);
                     if let Some(path) = &latch_file
@@ -216,6 +232,11 @@ impl Listener {
     /// What the tick shares with the thread.
     pub fn shared(&self) -> &Shared {
         &self.shared
+    }
+
+    /// The same, for another thread that refuses commands (the operator socket's).
+    pub fn counts(&self) -> Arc<Shared> {
+        self.shared.clone()
     }
 }
 

@@ -144,6 +144,11 @@ impl TrustedPeers {
     pub fn peers(&self) -> Option<Arc<Peers>> {
         self.0.as_ref().map(shm_types::PeerWatch::peers)
     }
+
+    /// The set's run folder, if there is one.
+    pub fn run_dir(&self) -> Option<&std::path::Path> {
+        self.0.as_ref().map(shm_types::PeerWatch::run_dir)
+    }
 }
 
 fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
@@ -417,7 +422,7 @@ pub fn run<A: Actuators>(
     actuators.trust(peers.peers());
     // Its own thread owns the swap request subscriber, so the swap tool's coming and going
     // costs the tick no IPC set-up (crate::swap).
-    let swap_listener = Listener::spawn(bus.root(), cfg.cpu)?;
+    let swap_listener = Listener::spawn(bus.root(), cfg.cpu, peers.peers())?;
     let stale_action_ns = (cfg.stale_action_ms * 1e6) as u64;
     // Operator commands, checked off the tick (crate::operator).
     let (operator, mut operator_rx) = crate::operator::Listener::spawn(
@@ -426,7 +431,20 @@ pub fn run<A: Actuators>(
         (cfg.command_max_age_ms * 1e6) as u64,
         estop_file,
         estop_latched,
+        peers.peers(),
     )?;
+    // The operator's commands and swap requests come through the run folder's socket, which
+    // checks who asks (crate::operator_socket); without a run folder there is none, and the
+    // bus believes every publisher anyway.
+    let _operator_socket = match peers.run_dir() {
+        Some(dir) => Some(crate::operator_socket::Server::spawn(
+            dir,
+            bus.root(),
+            cfg.cpu,
+            operator.counts(),
+        )?),
+        None => None,
+    };
     let mut filter = ActionFilter::default();
     // Every topic the tick publishes goes out through one outbox thread (rt::outbox): a
     // subscriber that arrives later (`apf monitor`, a swapped policy, an operator tool) is
@@ -924,8 +942,11 @@ impl<A: Actuators> TickState<'_, A> {
         status.late_wakeup_ticks = lp.late_wakeup_misses();
         status.estop_latched = u32::from(machine.estop_latched());
         status.enable_source = machine.enable_source();
-        status.rejected_commands =
-            self.operator.shared().rejected.load(Ordering::Relaxed) + self.refused_swaps;
+        let commands = self.operator.shared();
+        status.rejected_commands = commands.rejected.load(Ordering::Relaxed)
+            + commands.dropped.load(Ordering::Relaxed)
+            + self.swap_listener.dropped()
+            + self.refused_swaps;
         status.stale_actions = c.stale_actions + c.too_old_actions;
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = self.swaps;

@@ -24,7 +24,11 @@
 //! inference process). A request with `policy_id` 0 returns to that.
 //!
 //! The message is [`shm_types::SwapRequest`] (in `shm_types` like every message, so the logger
-//! records it); control alone reads it and the swap tool alone writes it.
+//! records it); control alone reads it. Only the set's processes are believed (the set's
+//! registry, [`shm_types::Subscriber::trusting`]): a request any other process publishes is
+//! dropped and counted (`control_status.rejected_commands`). The swap tool asks through
+//! control's operator socket ([`crate::operator_socket`]), which publishes the request from
+//! control's own process.
 //!
 //! Off the tick: the request subscriber lives on a [`Listener`] thread with normal scheduling,
 //! which hands the newest request to the tick through a [`SwapMailbox`] (one atomic word).
@@ -34,7 +38,7 @@
 //! swap (about 0.1–0.2 ms each time, measured); on the listener it costs the tick nothing.
 
 pub use shm_types::SwapRequest;
-use shm_types::{Background, PolicyAction};
+use shm_types::{Background, Peers, PolicyAction};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
@@ -77,6 +81,7 @@ pub const LISTENER_POLL: Duration = Duration::from_millis(1);
 #[derive(Debug)]
 pub struct Listener {
     mailbox: Arc<SwapMailbox>,
+    dropped: Arc<AtomicU64>,
     _thread: Background,
 }
 
@@ -85,10 +90,17 @@ impl Listener {
     /// [`rt::thread::keep_off_cpu`]), and returns once it subscribed and posted the
     /// request the topic kept (history 1), so the first tick already follows a policy
     /// promoted before control (re)started. Spawn it before the real-time set-up, so it keeps
-    /// normal scheduling.
-    pub fn spawn(root: &str, control_cpu: Option<usize>) -> anyhow::Result<Listener> {
+    /// normal scheduling. `peers`: the processes whose requests are believed (`None`: every
+    /// publisher's).
+    pub fn spawn(
+        root: &str,
+        control_cpu: Option<usize>,
+        peers: Option<Arc<Peers>>,
+    ) -> anyhow::Result<Listener> {
         let mailbox = Arc::new(SwapMailbox::default());
         let posted = mailbox.clone();
+        let dropped = Arc::new(AtomicU64::new(0));
+        let counted = dropped.clone();
         let thread = crate::listener::spawn(
             crate::listener::Spec {
                 thread: "swap-listener",
@@ -98,11 +110,18 @@ impl Listener {
             },
             root,
             control_cpu,
-            |bus| Ok(bus.swap_request()?.subscriber(8)?),
+            |bus| Ok(bus.swap_request()?.subscriber(8)?.trusting(peers)),
             move |sub| {
                 let mut newest = None;
                 while let Ok(Some(r)) = sub.recv() {
                     newest = Some(r.policy_id);
+                }
+                let n = sub.rejected().total();
+                if n != counted.swap(n, Ordering::Relaxed) {
+                    tracing::warn!(
+                        "swap requests dropped unread so far: {n} (from a process outside the \
+                         set, in another layout, or replayed)"
+                    );
                 }
                 if let Some(p) = newest {
                     posted.post(p);
@@ -111,8 +130,14 @@ impl Listener {
         )?;
         Ok(Listener {
             mailbox,
+            dropped,
             _thread: thread,
         })
+    }
+
+    /// Requests dropped unread so far (a sender outside the set, another layout, a replay).
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
     }
 
     /// The mailbox the tick reads.

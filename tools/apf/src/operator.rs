@@ -1,18 +1,20 @@
 //! `apf enable` and `apf estop [--release]`: the operator's commands to a running set's
 //! control, and the wait for control to show it acted on them.
 //!
-//! Each command is one [`OperatorCommand`] sample (see `control::operator` for how control
-//! checks it). The tool keeps its publisher until control's status shows the command was
-//! taken (its `operator_commands` counter grew) and what followed, then says so; it exits 1
-//! when control did not take it in time, or took it and did not do what was asked (an enable
-//! under a latched e-stop or an active fault).
+//! Each command is one request to control's operator socket in the set's run folder
+//! (`control::operator_socket`: control checks who asks, from the kernel's peer credentials,
+//! publishes it from its own process and answers once its status shows the command taken, its
+//! `operator_commands` counter grown, and what followed). The tool says so; it exits 1 when
+//! control refused it, did not take it in time, or took it and did not do what was asked (an
+//! enable under a latched e-stop or an active fault). Without a socket (no set of this user on
+//! that bus) it fails saying so: a command published on the bus by any other process is
+//! dropped by control.
 
 use anyhow::{Context as _, bail};
-use shm_types::{
-    Bus, ControlStatus, OperatorCommand, PublisherId, enable_sources, fault_flags, monotonic_ns,
-    operator_commands,
-};
-use std::time::{Duration, Instant};
+use control::operator_socket::{Reply, Request, Verdict, socket_path};
+use shm_types::{ControlStatus, enable_sources, fault_flags, operator_commands};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 /// Which command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -103,73 +105,105 @@ pub fn done(cmd: Command, s: &ControlStatus) -> bool {
     s.shows(cmd.code())
 }
 
-/// Sends `cmd` to the control of bus `root` and waits up to `timeout` for it to act.
-pub fn send(root: &str, cmd: Command, timeout: Duration) -> anyhow::Result<()> {
-    let bus =
-        Bus::new(root, "apf-operator").with_context(|| format!("cannot open bus '{root}'"))?;
-    let status = bus.control_status()?.subscriber(1)?;
-    let mut publisher = bus
-        .operator_command()?
-        .publisher(PublisherId::SUPERVISOR.instance(1))?;
-    // The status before: what "taken" is judged against (history 1 gives the newest at once
-    // when control runs).
-    let before = status.latest().ok().flatten();
-    if before.is_none() && cmd != Command::Estop {
-        // Give a control that is there one status period to show itself.
-        std::thread::sleep(Duration::from_millis(20));
+/// The operator socket of the set on bus `root`: `$APF_OPERATOR_SOCKET` when set (an operator
+/// on another account, who cannot read the set's registry), else `operator.sock` in the run
+/// folder the run registry names for `root` (`apf up`), else in `$APF_RUN_DIR` (a shell of a
+/// systemd set).
+pub fn socket_of(root: &str) -> anyhow::Result<PathBuf> {
+    if let Some(p) = std::env::var_os(SOCKET_ENV).filter(|p| !p.is_empty()) {
+        return Ok(PathBuf::from(p));
     }
-    let before = before.or_else(|| status.latest().ok().flatten());
-    let taken_before = before.map_or(0, |s| s.operator_commands);
-    let issued = monotonic_ns();
-    publisher
-        .publish(
-            OperatorCommand {
-                command: cmd.code(),
-                ..Default::default()
-            },
-            issued,
-        )
-        .map_err(|e| anyhow::anyhow!("cannot publish the {}: {e:?}", cmd.name()))?;
-    let started = Instant::now();
-    let mut last = before;
-    while started.elapsed() < timeout {
-        if let Ok(Some(s)) = status.latest() {
-            last = Some(s);
-            if s.operator_commands > taken_before && done(cmd, &s) {
-                let after_ms = s.state_since_ns.saturating_sub(issued) as f64 / 1e6;
-                let when = if s.state_since_ns >= issued {
-                    format!(", entered {after_ms:.2} ms after the command")
-                } else {
-                    String::new()
-                };
-                println!(
-                    "apf {}: control took it: {}{when}{}",
-                    cmd.name(),
-                    describe(&s),
-                    match cmd {
-                        Command::Release => "; the robot stays in its safe mode until `apf enable`",
-                        Command::Estop => "; release: `apf estop --release`, then `apf enable`",
-                        Command::Enable => "",
-                    }
-                );
-                return Ok(());
-            }
+    let entry = crate::status::registry_path(root);
+    if let Ok(text) = std::fs::read_to_string(&entry) {
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("run registry entry {} is not JSON", entry.display()))?;
+        if let Some(dir) = v["run_dir"].as_str() {
+            return Ok(socket_path(Path::new(dir)));
         }
-        std::thread::sleep(Duration::from_millis(2));
     }
-    match last {
-        None => bail!(
-            "no control status on bus '{root}': is a set running there (`apf status --bus \
-             {root}`)? The {} was published but nobody acknowledged it",
+    if let Some(dir) = std::env::var_os(shm_types::trust::RUN_DIR_ENV).filter(|d| !d.is_empty()) {
+        return Ok(socket_path(Path::new(&dir)));
+    }
+    bail!(
+        "no set of yours runs on bus '{root}' (no run registry entry {}, no ${}), so there is no \
+         operator socket to send the command to; an operator on another account names it with \
+         {SOCKET_ENV}=<the set's run folder>/{}",
+        entry.display(),
+        shm_types::trust::RUN_DIR_ENV,
+        control::operator_socket::SOCKET_FILE
+    )
+}
+
+/// Environment variable naming the operator socket outright.
+pub const SOCKET_ENV: &str = "APF_OPERATOR_SOCKET";
+
+/// Sends `req` to the operator socket at `path`; a connection error says what it means.
+pub fn ask(path: &Path, req: Request, slack: Duration) -> anyhow::Result<Reply> {
+    control::operator_socket::request(path, req, slack).map_err(|e| {
+        use std::io::ErrorKind::*;
+        let what = match e.kind() {
+            NotFound => "it does not exist: is control running in that set?".to_string(),
+            ConnectionRefused => "nobody listens on it: control is not running".to_string(),
+            PermissionDenied => format!(
+                "permission denied: only the set's own user, root and members of group {} may \
+                 command the robot, and the run folder must let them reach the socket",
+                control::operator_socket::OPERATORS_GROUP
+            ),
+            WouldBlock | TimedOut => "control did not answer in time".to_string(),
+            _ => e.to_string(),
+        };
+        anyhow::anyhow!("operator socket {}: {what}", path.display())
+    })
+}
+
+/// Sends `cmd` to the control of bus `root` through its operator socket and waits up to
+/// `timeout` for it to act.
+pub fn send(root: &str, cmd: Command, timeout: Duration) -> anyhow::Result<()> {
+    let path = socket_of(root)?;
+    let req = Request::Command {
+        code: cmd.code(),
+        wait: timeout,
+    };
+    let reply = ask(&path, req, Duration::from_secs(2))?;
+    let (verdict, issued, s) = match reply {
+        Reply::Refused(why) => bail!("control refused the {}: {why}", cmd.name()),
+        Reply::Answer {
+            verdict,
+            issued_ns,
+            status,
+        } => (verdict, issued_ns, status.map(|s| s.status())),
+    };
+    match (verdict, s) {
+        (Verdict::Done, Some(s)) => {
+            let after_ms = s.state_since_ns.saturating_sub(issued) as f64 / 1e6;
+            let when = if s.state_since_ns >= issued {
+                format!(", entered {after_ms:.2} ms after the command")
+            } else {
+                String::new()
+            };
+            println!(
+                "apf {}: control took it: {}{when}{}",
+                cmd.name(),
+                describe(&s),
+                match cmd {
+                    Command::Release => "; the robot stays in its safe mode until `apf enable`",
+                    Command::Estop => "; release: `apf estop --release`, then `apf enable`",
+                    Command::Enable => "",
+                }
+            );
+            Ok(())
+        }
+        (_, None) => bail!(
+            "no control status on bus '{root}' yet: the {} was sent but nobody acknowledged it",
             cmd.name()
         ),
-        Some(s) if s.operator_commands > taken_before => bail!(
+        (Verdict::TakenNotDone, Some(s)) => bail!(
             "control took the {} but is {} (active faults: {})",
             cmd.name(),
             describe(&s),
             fault_names(s.fault_flags)
         ),
-        Some(s) => bail!(
+        (_, Some(s)) => bail!(
             "control did not take the {} within {:.1} s (it is {}; commands refused so far: {})",
             cmd.name(),
             timeout.as_secs_f64(),

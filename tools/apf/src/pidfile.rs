@@ -1,8 +1,9 @@
 //! Pids read back from files are checked before they are signalled: a pid is reused once its
-//! process is gone, and a file may outlive the process it names. A pid is the file's process
-//! only if that process started before the file was last written: whoever wrote the file
-//! (the supervisor at a spawn, the swap tool, `apf up`'s `processes.json`) knew the process
-//! then; a process that took the pid later started after the write.
+//! process is gone, and a file may outlive the process it names. A registry pid file
+//! (`pids/*.pid`, `adopted/*.pid`) records its process's start time (`shm_types::trust::
+//! Registered`): the pid is the file's process only if it still started then. A file without
+//! one (`apf up`'s `processes.json`) is judged by when it was written: whoever wrote it knew
+//! the process then; a process that took the pid later started after the write.
 
 use std::path::Path;
 use std::time::Duration;
@@ -13,6 +14,25 @@ const SLACK: Duration = Duration::from_millis(30);
 /// `Ok` when `pid` is the process `file` names; otherwise why not, for the log.
 pub fn check(pid: i32, file: &Path) -> Result<(), String> {
     let pid_u = u32::try_from(pid).map_err(|_| format!("{pid} is not a pid"))?;
+    if let Some(entry) = std::fs::read_to_string(file)
+        .ok()
+        .and_then(|t| shm_types::trust::Registered::parse(&t))
+        .filter(|e| e.pid == pid_u)
+    {
+        return match shm_types::trust::process_start_ticks(pid_u) {
+            None => Err(format!(
+                "pid {pid} from {}: no such process",
+                file.display()
+            )),
+            Some(t) if t != entry.start_ticks => Err(format!(
+                "pid {pid} from {} is another process: it started at tick {t}, the file's at \
+                 {} (the pid was reused)",
+                file.display(),
+                entry.start_ticks
+            )),
+            Some(_) => Ok(()),
+        };
+    }
     let written = std::fs::metadata(file)
         .and_then(|m| m.modified())
         .map_err(|e| format!("cannot read when {} was written: {e}", file.display()))?;
@@ -59,9 +79,20 @@ mod tests {
         age(&file, Duration::from_secs(60));
         let err = check(pid, &file).unwrap_err();
         assert!(err.contains("another process"), "{err}");
+        // A registry entry is judged on its start time, whatever the file's age.
+        shm_types::trust::write_pid_file(&file, child.id()).unwrap();
+        age(&file, Duration::from_secs(60));
+        assert_eq!(check(pid, &file), Ok(()));
+        let mut other = shm_types::trust::Registered::of(child.id()).unwrap();
+        other.start_ticks += 1;
+        std::fs::write(&file, other.to_text()).unwrap();
+        let err = check(pid, &file).unwrap_err();
+        assert!(err.contains("another process"), "{err}");
         let _ = child.kill();
         let _ = child.wait();
         // Gone: not signalled either.
+        assert!(check(pid, &file).is_err());
+        std::fs::write(&file, format!("{pid}\n")).unwrap();
         assert!(check(pid, &file).is_err());
         assert!(check(-5, &file).is_err());
     }

@@ -203,7 +203,8 @@ pub fn processes(run_dir: &Path) -> Vec<ProcessInfo> {
             let file = run_dir.join("pids").join(format!("{}.pid", info.name));
             let pid = std::fs::read_to_string(&file)
                 .ok()
-                .and_then(|t| t.trim().parse::<i32>().ok());
+                .and_then(|t| shm_types::trust::pid_in_file(&t))
+                .and_then(|p| i32::try_from(p).ok());
             if let Some(pid) = pid
                 && crate::pidfile::check(pid, &file).is_ok()
             {
@@ -222,7 +223,7 @@ pub fn processes(run_dir: &Path) -> Vec<ProcessInfo> {
                 .to_string_lossy()
                 .strip_suffix(".pid")?
                 .to_string();
-            let pid = std::fs::read_to_string(e.path()).ok()?.trim().parse().ok();
+            let pid = shm_types::trust::pid_in_file(&std::fs::read_to_string(e.path()).ok()?);
             Some(ProcessInfo {
                 name,
                 pid,

@@ -180,6 +180,19 @@ impl Supervisor {
         Ok(cmd)
     }
 
+    /// `<run_dir>/pids/<name>.pid` of child `i`.
+    fn pid_file(&self, i: usize) -> PathBuf {
+        self.run_dir
+            .join("pids")
+            .join(format!("{}.pid", self.children[i].spec.name))
+    }
+
+    /// Takes an exited child's entry out of the registry, unless someone rewrote it since (a
+    /// swap names its promoted process there).
+    fn unregister(&self, i: usize, pid: u32) {
+        shm_types::trust::remove_pid_file_of(&self.pid_file(i), pid);
+    }
+
     fn spawn(&mut self, i: usize) -> anyhow::Result<u32> {
         let spec = self.children[i].spec.clone();
         let log = &self.children[i].log;
@@ -214,10 +227,19 @@ impl Supervisor {
             .with_context(|| format!("cannot start process `{}` ({})", spec.name, spec.command))?;
         let pid = child.id();
         self.children[i].child = Some(child);
-        // `<run_dir>/pids/<name>.pid`: what `kill -9` drills and status tools read.
+        // `<run_dir>/pids/<name>.pid`: the set's registry (pid and start time, which the
+        // other processes check before they believe its samples, shm_types::trust), and what
+        // `kill -9` drills and status tools read. The child is not reaped before this, so the
+        // pid is still its own.
         let pids = self.run_dir.join("pids");
-        if std::fs::create_dir_all(&pids).is_ok() {
-            let _ = std::fs::write(pids.join(format!("{}.pid", spec.name)), format!("{pid}\n"));
+        if let Err(e) = std::fs::create_dir_all(&pids)
+            .and_then(|()| shm_types::trust::write_pid_file(&self.pid_file(i), pid).map(drop))
+        {
+            tracing::warn!(
+                "cannot register `{}` in {}: {e}; the set will not believe its samples",
+                spec.name,
+                pids.display()
+            );
         }
         Ok(pid)
     }
@@ -272,7 +294,10 @@ impl Supervisor {
             if let Some(child) = c.child.as_mut()
                 && let Ok(Some(status)) = child.try_wait()
             {
+                let pid = child.id();
                 c.child = None;
+                self.unregister(i, pid);
+                let c = &mut self.children[i];
                 let name = c.spec.name.clone();
                 self.events.push((
                     now,
@@ -336,7 +361,8 @@ impl Supervisor {
             let Some(mut child) = c.child.take() else {
                 continue;
             };
-            let _ = kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
+            let pid = child.id();
+            let _ = kill(Pid::from_raw(pid as i32), Signal::SIGTERM);
             let deadline = Instant::now() + timeout;
             loop {
                 match child.try_wait() {
@@ -355,6 +381,7 @@ impl Supervisor {
                     }
                 }
             }
+            self.unregister(i, pid);
         }
     }
 }
@@ -378,12 +405,9 @@ impl Supervisor {
         rd.flatten()
             .filter(|e| e.path().extension().is_some_and(|x| x == "pid"))
             .filter_map(|e| {
-                let pid = std::fs::read_to_string(e.path())
-                    .ok()?
-                    .trim()
-                    .parse()
-                    .ok()?;
-                Some((e.path(), pid))
+                let text = std::fs::read_to_string(e.path()).ok()?;
+                let pid = shm_types::trust::pid_in_file(&text)?;
+                Some((e.path(), i32::try_from(pid).ok()?))
             })
             .collect()
     }

@@ -12,7 +12,8 @@
 //!    invalid action, a latency over budget, an exit of the candidate or the timeout refuses
 //!    the swap: the candidate is stopped, nothing else changes, the reason is printed and the
 //!    exit status is non-zero.
-//! 4. Publishes a `SwapRequest` (`shm_types`; the protocol is in `control::swap`); control
+//! 4. Asks control for the switch through its operator socket in the run folder, which
+//!    publishes the `SwapRequest` (`shm_types`; the protocol is in `control::swap`); control
 //!    switches at a tick boundary and reports the new `active_policy_id` at the first applied
 //!    action of the new policy. The
 //!    time from request to that tick is the switch-over time, printed. If it does not switch
@@ -32,10 +33,7 @@ use anyhow::{Context, bail};
 use nix::sched::{CpuSet, sched_getaffinity, sched_setaffinity};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
-use shm_types::{
-    Bus, ControlStatus, LatencySnapshot, PolicyAction, PublisherId, SafetyState, SwapRequest,
-    monotonic_ns,
-};
+use shm_types::{Bus, ControlStatus, LatencySnapshot, PolicyAction, PublisherId, SafetyState};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -176,8 +174,8 @@ fn profile_of(pid: i32) -> Option<PathBuf> {
 fn read_pid(path: &Path) -> anyhow::Result<i32> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    text.trim()
-        .parse()
+    shm_types::trust::pid_in_file(&text)
+        .and_then(|p| i32::try_from(p).ok())
         .with_context(|| format!("{} does not hold a pid", path.display()))
 }
 
@@ -315,9 +313,6 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     let status_sub = bus.control_status()?.subscriber(1)?;
     let actions = bus.policy_action()?.subscriber(256)?;
     let latency = bus.latency()?.subscriber(256)?;
-    let mut requests = bus
-        .swap_request()?
-        .publisher(PublisherId::TOOL.instance(1))?;
 
     let status = wait_status(&status_sub, Duration::from_secs(2))
         .with_context(|| format!("no control status on bus '{bus_root}': is the set running?"))?;
@@ -349,6 +344,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
             html: None,
             max_outside_limits: 0.01,
             max_saturated: 0.10,
+            caps: crate::replay::ReplayCaps::default(),
         })
         .map_err(|e| refuse(format!("the replay failed: {e:#}")))?;
         crate::replay::print(&r);
@@ -411,13 +407,17 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         .spawn()
         .context("cannot start the candidate inference")?;
     let pid_file = adopted.join(format!("{name}.pid"));
-    std::fs::write(&pid_file, format!("{}\n", child.id()))
-        .with_context(|| format!("cannot write {}", pid_file.display()))?;
+    // Held before the write: a candidate that cannot be registered is stopped on the error.
     let mut cand = Candidate {
         child: Some(child),
-        pid_file,
+        pid_file: pid_file.clone(),
         log,
     };
+    // The set's registry (pid and start time, shm_types::trust): control believes the
+    // candidate's actions only once this is written. The child is not reaped yet, so the pid
+    // is its own.
+    shm_types::trust::write_pid_file(&pid_file, cand.child.as_ref().map_or(0, Child::id))
+        .with_context(|| format!("cannot write {}", pid_file.display()))?;
     eprintln!(
         "swap-policy: candidate {name} (pid {}, policy {new_id:#010x}) started in shadow on \
          CPUs {}; log {}",
@@ -446,12 +446,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
             status.active_policy_id
         )));
     }
-    let req = SwapRequest {
-        policy_id: new_id,
-        from_policy_id: old_id,
-        ..Default::default()
-    };
-    let requested = requests.publish(req, monotonic_ns())?.publish_time_ns;
+    let requested = request_swap(&run_dir, new_id, old_id)?;
     let deadline = Instant::now() + Duration::from_secs(2);
     let switched = loop {
         if let Ok(Some(s)) = status_sub.latest()
@@ -482,12 +477,9 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     let switched = match switched {
         Ok(s) => s,
         Err(why) => {
-            let back = SwapRequest {
-                policy_id: old_id,
-                from_policy_id: new_id,
-                ..Default::default()
-            };
-            let _ = requests.publish(back, monotonic_ns());
+            if let Err(e) = request_swap(&run_dir, old_id, new_id) {
+                eprintln!("swap-policy: requesting the old policy back: {e:#}");
+            }
             cand.stop();
             return Err(refuse(why));
         }
@@ -512,13 +504,15 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     // An old process adopted by an earlier swap is gone now: drop its pid file.
     if let Ok(rd) = std::fs::read_dir(&adopted) {
         for e in rd.flatten() {
-            if std::fs::read_to_string(e.path()).is_ok_and(|t| t.trim() == old_pid.to_string()) {
+            if std::fs::read_to_string(e.path())
+                .is_ok_and(|t| shm_types::trust::pid_in_file(&t) == u32::try_from(old_pid).ok())
+            {
                 let _ = std::fs::remove_file(e.path());
             }
         }
     }
     let new_pid = cand.child.as_ref().map_or(0, Child::id);
-    std::fs::write(&old_pid_file, format!("{new_pid}\n"))
+    shm_types::trust::write_pid_file(&old_pid_file, new_pid)
         .with_context(|| format!("cannot write {}", old_pid_file.display()))?;
     cand.promote();
     Ok(SwapOutcome {
@@ -529,6 +523,28 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         missed_ticks,
         overrun_ticks,
     })
+}
+
+/// Asks control, through its operator socket in `run_dir` (`control::operator_socket`: the
+/// only way a swap request reaches it), to follow `policy_id`; when the request went out,
+/// monotonic ns.
+fn request_swap(run_dir: &Path, policy_id: u32, from_policy_id: u32) -> anyhow::Result<u64> {
+    use control::operator_socket::{Reply, Request, Verdict, socket_path};
+    let req = Request::Swap {
+        policy_id,
+        from_policy_id,
+    };
+    match crate::operator::ask(&socket_path(run_dir), req, Duration::from_secs(2))? {
+        Reply::Answer {
+            verdict: Verdict::Sent,
+            issued_ns,
+            ..
+        } => Ok(issued_ns),
+        Reply::Answer { verdict, .. } => {
+            bail!("control answered the swap request with {verdict:?}")
+        }
+        Reply::Refused(why) => Err(refuse(format!("control refused the request: {why}"))),
+    }
 }
 
 /// The CPUs the candidate may use: `--cpu` if given, else those of the old process (its main

@@ -226,15 +226,29 @@ pub fn service_unit(
         .collect();
     u.push_str(&format!("ExecStart={}\n", words.join(" ")));
     // The set's registry (shm_types::trust): the other processes believe this one's samples
-    // once its pid is listed, as `apf up` lists each child it starts.
+    // once it is listed, pid and start time (field 22 of its stat, counted after the last
+    // ')': the command name may hold spaces and parentheses), as `apf up` lists each child
+    // it starts; written beside and renamed, so no reader sees half of it. Unlisted when it
+    // stops, so its pid, once reused, is nobody's.
     let pids = t.run_dir.join("pids");
     u.push_str(&format!(
         "ExecStartPost=/bin/sh -c {}\n",
         quote(&format!(
-            "mkdir -p '{d}' && echo $MAINPID > '{d}/{n}.pid'",
+            "mkdir -p '{d}' && s=$(cat /proc/$MAINPID/stat) && s=${{s##*)}} && set -- $s && \
+             echo \"$MAINPID start=${{20}}\" > '{d}/{n}.pid.tmp' && mv '{d}/{n}.pid.tmp' \
+             '{d}/{n}.pid'",
             d = pids.display(),
             n = spec.name
         ))
+    ));
+    u.push_str(&format!(
+        "ExecStopPost=/bin/rm -f {}\n",
+        quote(
+            &pids
+                .join(format!("{}.pid", spec.name))
+                .display()
+                .to_string()
+        )
     ));
     if let Some(ready) = &spec.ready_file {
         let ready = subst(ready, t, origin);

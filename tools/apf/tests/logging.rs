@@ -53,9 +53,9 @@ fn the_set_is_recorded_at_full_rate_and_a_killed_logger_restarts_into_a_new_file
     let pid: i32 = loop {
         if let Some(p) = std::fs::read_to_string(&pid_file)
             .ok()
-            .and_then(|s| s.trim().parse().ok())
+            .and_then(|s| shm_types::trust::pid_in_file(&s))
         {
-            break p;
+            break p as i32;
         }
         assert!(started.elapsed() < Duration::from_secs(60), "no logger pid");
         std::thread::sleep(Duration::from_millis(20));

@@ -119,7 +119,9 @@ impl Set {
         let f = self.run_dir.join("pids/control.pid");
         std::fs::read_to_string(&f)
             .unwrap_or_else(|e| panic!("{}: {e}", f.display()))
-            .trim()
+            .split_whitespace()
+            .next()
+            .unwrap()
             .parse()
             .unwrap()
     }

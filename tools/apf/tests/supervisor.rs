@@ -374,7 +374,9 @@ args = ["-c", "trap '' TERM; echo $$ >> {pids}; while :; do sleep 0.05; done"]
     let pid_of = |name: &str| -> u32 {
         std::fs::read_to_string(dir.path().join(format!("run/pids/{name}.pid")))
             .unwrap()
-            .trim()
+            .split_whitespace()
+            .next()
+            .unwrap()
             .parse()
             .unwrap()
     };

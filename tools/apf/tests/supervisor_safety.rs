@@ -159,7 +159,7 @@ fn wait_for_pids(run_dir: &Path) -> Vec<i32> {
         let pids: Vec<i32> = names
             .iter()
             .filter_map(|n| std::fs::read_to_string(run_dir.join(format!("pids/{n}.pid"))).ok())
-            .filter_map(|s| s.trim().parse().ok())
+            .filter_map(|s| shm_types::trust::pid_in_file(&s).map(|p| p as _))
             .collect();
         if pids.len() == names.len() {
             return pids;

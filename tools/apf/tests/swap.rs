@@ -125,7 +125,9 @@ impl Set {
         let f = self.run_dir.join(format!("pids/{name}.pid"));
         std::fs::read_to_string(&f)
             .unwrap_or_else(|e| panic!("{}: {e}", f.display()))
-            .trim()
+            .split_whitespace()
+            .next()
+            .unwrap()
             .parse()
             .unwrap()
     }

@@ -91,15 +91,19 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
             "{env:?}"
         );
         assert_eq!(one(&u, "Install", "WantedBy"), "apf.target");
-        // Each unit lists its pid in the set's registry first (shm_types::trust).
+        // Each unit lists itself in the set's registry first, pid and start time, and takes
+        // itself out when it stops (shm_types::trust; the script is run below).
         let post = &u["Service"]["ExecStartPost"];
-        assert_eq!(
-            post[0],
-            format!(
-                "/bin/sh -c \"mkdir -p '/run/apf/run/pids' && echo $$MAINPID > '/run/apf/run/pids/{name}.pid'\""
-            ),
+        assert!(
+            post[0].starts_with("/bin/sh -c \"mkdir -p '/run/apf/run/pids' && ")
+                && post[0].ends_with(&format!("'/run/apf/run/pids/{name}.pid'\"")),
             "{post:?}"
         );
+        assert_eq!(
+            one(&u, "Service", "ExecStopPost"),
+            format!("/bin/rm -f /run/apf/run/pids/{name}.pid")
+        );
+        registers_like_apf_up(&post[0], "/run/apf/run/pids", name);
         if i == 0 {
             assert!(!u["Unit"].contains_key("After"));
         } else {
@@ -154,6 +158,49 @@ fn units_for_the_sim_manifest_parse_and_carry_the_robot_settings() {
 
 /// `systemd-analyze verify` on the units in `out`: every line it prints about them, or None
 /// when this machine has no systemd-analyze.
+/// Runs a unit's registering `ExecStartPost=` line (as systemd would hand it to the shell,
+/// `$MAINPID` set) for a live process whose command name holds spaces and parentheses, with
+/// its folder `pids` moved to a scratch one: the file it leaves must be the entry `apf up`
+/// writes for that process (`shm_types::trust::Registered`), and nothing else beside it.
+fn registers_like_apf_up(line: &str, pids: &str, name: &str) {
+    let script = line
+        .strip_prefix("/bin/sh -c \"")
+        .and_then(|l| l.strip_suffix('"'))
+        .unwrap_or_else(|| panic!("not one quoted sh -c word: {line}"));
+    // systemd's unquoting of the word: \" and \\ inside it, $$ and %% for a $ and a %.
+    let script = script
+        .replace("\\\"", "\"")
+        .replace("\\\\", "\\")
+        .replace("$$", "$")
+        .replace("%%", "%");
+    let scratch = tempfile::tempdir().unwrap();
+    let dir = scratch.path().join("pids");
+    let script = script.replace(pids, &dir.display().to_string());
+    assert!(!script.contains(pids), "{script}");
+    // `sleep` under a name that looks like the stat fields after it.
+    let odd = scratch.path().join("a) b (c");
+    std::fs::copy("/bin/sleep", &odd).unwrap();
+    let mut child = Command::new(&odd).arg("30").spawn().unwrap();
+    let o = Command::new("/bin/sh")
+        .args(["-c", &script])
+        .env("MAINPID", child.id().to_string())
+        .output()
+        .unwrap();
+    let text = std::fs::read_to_string(dir.join(format!("{name}.pid")));
+    let want = shm_types::trust::Registered::of(child.id());
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(o.status.success(), "{script}: {o:?}");
+    let got = shm_types::trust::Registered::parse(&text.unwrap());
+    assert!(want.is_some());
+    assert_eq!(got, want, "{script}");
+    assert_eq!(
+        std::fs::read_dir(&dir).unwrap().count(),
+        1,
+        "a temporary file is left"
+    );
+}
+
 fn verify_complaints(out: &Path) -> Option<Vec<String>> {
     let files: Vec<_> = std::fs::read_dir(out)
         .unwrap()

@@ -378,7 +378,8 @@ fn a_killed_inference_process_ends_in_damping_with_the_reason() {
         let pid = loop {
             if let Some(pid) = std::fs::read_to_string(&pid_file)
                 .ok()
-                .and_then(|s| s.trim().parse::<i32>().ok())
+                .and_then(|s| shm_types::trust::pid_in_file(&s))
+                .map(|p| p as i32)
             {
                 break pid;
             }
@@ -420,7 +421,7 @@ fn children_do_not_outlive_a_killed_supervisor() {
         let pids: Vec<i32> = names
             .iter()
             .filter_map(|n| std::fs::read_to_string(run_dir.join(format!("pids/{n}.pid"))).ok())
-            .filter_map(|s| s.trim().parse().ok())
+            .filter_map(|s| shm_types::trust::pid_in_file(&s).map(|p| p as _))
             .collect();
         if pids.len() == names.len() {
             break pids;
@@ -738,11 +739,10 @@ fn a_restarted_control_stays_passive_until_an_operator_enables_it() {
         wait_for_status(&bus, "a stand-up", |s| {
             s.state() != shm_types::SafetyState::Passive
         });
-        let pid: i32 = std::fs::read_to_string(run_dir.join("pids/control.pid"))
-            .unwrap()
-            .trim()
-            .parse()
-            .unwrap();
+        let pid = shm_types::trust::pid_in_file(
+            &std::fs::read_to_string(run_dir.join("pids/control.pid")).unwrap(),
+        )
+        .unwrap() as i32;
         // SAFETY: kill(2) with a pid our child wrote for its own child.
         assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
         killed_at = Some(Instant::now());
