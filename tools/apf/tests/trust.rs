@@ -6,8 +6,14 @@
 //! `passive`, latency snapshots claiming a 999 s control jitter, and a swap request naming a
 //! policy nobody publishes. None may be believed or followed: the
 //! robot keeps driving with the policy, the report's states and budgets are control's own,
-//! and control counts what it dropped (`foreign_samples`). Before that, another user of the
-//! machine (`nobody`) tries the bus and is kept out by the operating system.
+//! and control counts what it dropped (`foreign_samples`). Then the owner's `apf estop` (over
+//! control's operator socket) latches an e-stop, and the stray process publishes an e-stop
+//! release, an enable and a swap request back to the start-up policy, one at a time: each is
+//! dropped and counted (`rejected_commands`), and the robot stays down; the owner's `apf estop
+//! --release` and `apf enable` then stand it up again. Before all that, another user of the
+//! machine (`nobody`) tries the bus and the operator socket and is kept out: by the operating
+//! system, and, when the folder's permissions are loosened, by control's check of the socket
+//! peer's credentials.
 //!
 //! Every wait is a watchdog (a failure when it expires), never a timing assertion.
 
@@ -21,6 +27,8 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
+/// What another account runs: needs nothing from the checkout (see the binary's docs).
+const PROBE: &str = env!("CARGO_BIN_EXE_apf-peer-probe");
 const WATCHDOG: Duration = Duration::from_secs(60);
 const FAKE_JITTER_NS: u64 = 999_000_000_000;
 
@@ -87,7 +95,7 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
 
     // Another user of the machine first: the OS keeps them out.
     if shm_types::place::euid() == 0 {
-        another_user_is_kept_out(&bus_name, dir.path());
+        another_user_is_kept_out(&bus_name, &run_dir, &status);
     } else {
         eprintln!("SKIP the other-user row: becoming another user (nobody) needs root");
     }
@@ -110,8 +118,7 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         .unwrap()
         .publisher(PublisherId::CONTROL)
         .unwrap();
-    // A swap request is the user's own command, so it is not filtered by sender; naming a
-    // policy nobody publishes, it must be refused and change nothing.
+    // A swap request from outside the set: dropped (and it names a policy nobody publishes).
     let mut swap = bus
         .swap_request()
         .unwrap()
@@ -202,6 +209,10 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         s.foreign_samples
     );
 
+    // The topic has two publisher slots; the next stray takes this one's.
+    drop(swap);
+    stray_commands_are_dropped_and_the_owners_pass(&bus, &bus_name, &status, &run_dir);
+
     // The run ends as ever; its report is control's own.
     let exit = child.stop().expect("apf up stops on SIGINT");
     let text = std::fs::read_to_string(&report)
@@ -216,8 +227,10 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         .collect();
     assert_eq!(
         states,
-        ["passive", "stand_up", "policy", "damping"],
-        "the report's states are control's own: {}",
+        [
+            "passive", "stand_up", "policy", "damping", "stand_up", "policy", "damping"
+        ],
+        "the report's states are control's own (the second damping is the owner's e-stop): {}",
         r["states"]
     );
     assert!(
@@ -235,6 +248,150 @@ fn samples_from_a_process_outside_the_set_are_dropped_and_counted() {
         jitter["observed_ns"].as_u64().unwrap() < FAKE_JITTER_NS,
         "a stray latency snapshot was believed: {jitter}"
     );
+}
+
+/// The newest status (watchdog: one must come).
+fn newest(status: &Subscriber<ControlStatus>) -> ControlStatus {
+    let t = Instant::now();
+    loop {
+        if let Ok(Some(s)) = status.latest() {
+            return s;
+        }
+        assert!(t.elapsed() < WATCHDOG, "watchdog: no control status");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Waits for a status that `pred` accepts, published after `after_ns`; the last one seen
+/// otherwise, for the failure.
+fn wait_status(
+    status: &Subscriber<ControlStatus>,
+    after_ns: u64,
+    what: &str,
+    run_dir: &Path,
+    pred: impl Fn(&ControlStatus) -> bool,
+) -> ControlStatus {
+    let t = Instant::now();
+    let mut last = None;
+    loop {
+        if let Ok(Some(s)) = status.latest() {
+            if s.header.sample_time_ns > after_ns && pred(&s) {
+                return s;
+            }
+            last = Some(s);
+        }
+        assert!(
+            t.elapsed() < WATCHDOG,
+            "watchdog: {what}; last status {last:?}\n{}",
+            common::logs_of(run_dir)
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// `apf ARGS --bus BUS` as this (the set's) user.
+fn apf(args: &[&str], bus: &str) -> std::process::Output {
+    let o = Command::new(APF)
+        .args(args)
+        .args(["--bus", bus])
+        .output()
+        .unwrap();
+    println!(
+        "apf {}: {}\n{}{}",
+        args.join(" "),
+        o.status,
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+/// The owner latches an e-stop over the socket; then this process, outside the set, publishes
+/// a release, an enable and a swap request back to the start-up rule on the bus, one at a
+/// time, each only once control counted the one before: all dropped, the robot stays down.
+/// Then the owner's release and enable stand it up.
+fn stray_commands_are_dropped_and_the_owners_pass(
+    bus: &Bus,
+    bus_name: &str,
+    status: &Subscriber<ControlStatus>,
+    run_dir: &Path,
+) {
+    let latched = |s: &ControlStatus| s.estop_latched != 0 && s.state() == SafetyState::Damping;
+    let o = apf(&["estop"], bus_name);
+    assert!(o.status.success(), "the owner's apf estop failed");
+    let before = wait_status(status, 0, "the owner's e-stop", run_dir, latched);
+
+    let mut commands = bus
+        .operator_command()
+        .unwrap()
+        .publisher(PublisherId::SUPERVISOR.instance(1))
+        .unwrap();
+    let mut swaps = bus
+        .swap_request()
+        .unwrap()
+        .publisher(PublisherId::TOOL.instance(2))
+        .unwrap();
+    let mut rejected = before.rejected_commands;
+    let mut last_ns = 0;
+    for what in ["estop release", "enable", "swap request"] {
+        let now = monotonic_ns();
+        match what {
+            "estop release" => commands.publish(
+                OperatorCommand {
+                    command: operator_commands::ESTOP_RELEASE,
+                    ..Default::default()
+                },
+                now,
+            ),
+            "enable" => commands.publish(
+                OperatorCommand {
+                    command: operator_commands::ENABLE,
+                    ..Default::default()
+                },
+                now,
+            ),
+            // Policy 0, the start-up rule, is a request control would follow from anyone it
+            // believes: counted only because it is dropped.
+            _ => swaps.publish(SwapRequest::default(), now),
+        }
+        .unwrap();
+        let s = wait_status(
+            status,
+            now,
+            &format!("the stray {what} counted as rejected"),
+            run_dir,
+            |s| s.rejected_commands > rejected,
+        );
+        assert!(
+            latched(&s) && s.operator_commands == before.operator_commands,
+            "control took the stray {what}: {s:?}\n{}",
+            common::logs_of(run_dir)
+        );
+        rejected = s.rejected_commands;
+        last_ns = s.header.sample_time_ns;
+    }
+    // Half a second more (well past the listener's poll and the command age limit): still down.
+    std::thread::sleep(Duration::from_millis(500));
+    let s = newest(status);
+    assert!(s.header.sample_time_ns > last_ns);
+    assert!(
+        latched(&s) && s.operator_commands == before.operator_commands,
+        "the robot moved on stray commands: {s:?}"
+    );
+    assert_eq!(s.policy_swaps, before.policy_swaps);
+
+    // The owner's commands still pass.
+    let o = apf(&["estop", "--release"], bus_name);
+    assert!(o.status.success(), "the owner's release failed");
+    let o = apf(&["enable"], bus_name);
+    assert!(o.status.success(), "the owner's enable failed");
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("control took it"),
+        "{o:?}"
+    );
+    wait_status(status, 0, "policy after the owner's enable", run_dir, |s| {
+        s.state() == SafetyState::Policy && s.estop_latched == 0
+    });
 }
 
 /// The uid and gid of `nobody`, the other user of these tests.
@@ -255,12 +412,18 @@ fn as_nobody(program: &Path, args: &[&str], envs: &[(&str, &Path)]) -> std::proc
     c.output().expect("a command runs as nobody")
 }
 
-/// The row "another user tries to open or create the bus": `nobody` can neither list the bus's
-/// folder, read or write its shared memory, nor plant a file in it (the OS refuses); `apf`
-/// pointed at the set's runtime folder refuses to use a folder that is not theirs; and an
-/// `apf estop` on the same bus name in their own runtime folder reaches their own empty bus,
-/// not this set. The caller then checks the set drove on unaffected.
-fn another_user_is_kept_out(bus_name: &str, scratch: &Path) {
+/// The row "another user tries to open or create the bus, or to command the robot": `nobody`
+/// can neither list the bus's folder, read or write its shared memory, nor plant a file in it
+/// (the OS refuses); a bus client pointed at the set's runtime folder refuses to use a folder
+/// that is not theirs, and one on the same bus name in their own runtime folder reaches their
+/// own empty bus, not this set; the operator socket is out of their reach (the OS refuses),
+/// and when the run folder and the socket are opened up to everyone, control itself refuses
+/// them (the peer's uid is neither the set's nor root, nor in the operators' group) and
+/// counts it. The caller then checks the set drove on unaffected.
+///
+/// What `nobody` runs is a copy of the probe in a fresh folder under `/tmp`: it loads nothing
+/// from the checkout, which may sit in a folder other users cannot enter.
+fn another_user_is_kept_out(bus_name: &str, run_dir: &Path, status: &Subscriber<ControlStatus>) {
     let place = BusPlace::of(bus_name).unwrap();
     let sh = Path::new("/bin/sh");
     let denied = |o: &std::process::Output, what: &str| {
@@ -307,40 +470,105 @@ fn another_user_is_kept_out(bus_name: &str, scratch: &Path) {
         );
     }
 
-    // nobody runs apf (a copy they may execute: the build folder may be private).
-    let bin = scratch.join("nobody-bin");
-    std::fs::create_dir(&bin).unwrap();
-    let apf = bin.join("apf");
-    std::fs::copy(APF, &apf).unwrap();
-    let own = scratch.join("rt");
+    // nobody's own folder and their copy of the probe.
+    let scratch = tempfile::Builder::new()
+        .prefix("apf-nobody-")
+        .tempdir_in("/tmp")
+        .unwrap();
+    let probe = scratch.path().join("apf-peer-probe");
+    std::fs::copy(PROBE, &probe).unwrap();
+    let own = scratch.path().join("rt");
     std::fs::create_dir(&own).unwrap();
-    for p in [scratch, bin.as_path(), own.as_path()] {
+    for p in [scratch.path(), own.as_path()] {
         std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755)).unwrap();
     }
+    std::fs::set_permissions(&probe, std::fs::Permissions::from_mode(0o755)).unwrap();
     std::os::unix::fs::chown(&own, Some(NOBODY), Some(NOBODY)).unwrap();
     std::fs::set_permissions(&own, std::fs::Permissions::from_mode(0o700)).unwrap();
-    let estop = ["estop", "--bus", bus_name, "--timeout", "1"];
+    let ran = |o: &std::process::Output| {
+        // 127/126: the copy did not even start; that proves nothing.
+        assert!(
+            matches!(o.status.code(), Some(0..=2)),
+            "the probe did not run as nobody: {o:?}"
+        );
+    };
     let o = as_nobody(
-        &apf,
-        &estop,
+        &probe,
+        &["bus", bus_name],
         &[(shm_types::place::RUNTIME_DIR_ENV, place.runtime.as_path())],
     );
+    ran(&o);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && err.contains("belongs to uid 0"),
-        "apf as nobody used root's runtime folder: {} {err}",
+        "nobody used root's runtime folder: {} {err}",
         o.status
     );
     let o = as_nobody(
-        &apf,
-        &estop,
+        &probe,
+        &["bus", bus_name],
         &[(shm_types::place::RUNTIME_DIR_ENV, own.as_path())],
     );
+    ran(&o);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && err.contains("no control status"),
-        "apf estop as nobody on their own bus '{bus_name}': {} {err}",
+        "nobody on their own bus '{bus_name}' saw a control: {} {err}",
         o.status
+    );
+
+    // The operator socket: the run folder (0700) keeps nobody from reaching it.
+    let socket = run_dir.join("operator.sock");
+    let socket_arg = socket.display().to_string();
+    assert!(socket.exists(), "control serves {}", socket.display());
+    let before = newest(status);
+    for line in ["enable 1000", "estop-release 1000", "estop 1000"] {
+        let o = as_nobody(&probe, &["ask", &socket_arg, line], &[]);
+        ran(&o);
+        denied(&o, &format!("reach the operator socket ('{line}')"));
+    }
+    // Opened up to everyone (a folder and socket left world-writable by mistake): control
+    // refuses the peer itself, and counts it.
+    let mode = |p: &Path, m: u32| {
+        std::fs::set_permissions(p, std::fs::Permissions::from_mode(m)).unwrap();
+    };
+    let test_dir = run_dir.parent().unwrap();
+    let test_dir_mode = std::fs::metadata(test_dir).unwrap().permissions().mode() & 0o7777;
+    mode(test_dir, 0o711);
+    mode(run_dir, 0o711);
+    mode(&socket, 0o666);
+    let blocked: Vec<&Path> = socket
+        .ancestors()
+        .skip(1)
+        .filter(|d| std::fs::metadata(d).is_ok_and(|m| m.permissions().mode() & 0o001 == 0))
+        .collect();
+    if !blocked.is_empty() {
+        mode(&socket, 0o660);
+        mode(run_dir, 0o700);
+        mode(test_dir, test_dir_mode);
+        eprintln!(
+            "SKIP the socket peer check: other users cannot enter {blocked:?} above the test's \
+             folder, so the socket cannot be opened up to them (the OS refusal above stands)"
+        );
+        return;
+    }
+    let asked = monotonic_ns();
+    let o = as_nobody(&probe, &["ask", &socket_arg, "enable 1000"], &[]);
+    mode(&socket, 0o660);
+    mode(run_dir, 0o700);
+    mode(test_dir, test_dir_mode);
+    ran(&o);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.code() == Some(2) && out.contains("refused") && out.contains("uid 65534"),
+        "control did not refuse nobody's enable: {o:?}"
+    );
+    let s = wait_status(status, asked, "nobody's enable counted", run_dir, |s| {
+        s.rejected_commands > before.rejected_commands
+    });
+    assert_eq!(
+        s.operator_commands, before.operator_commands,
+        "control took a command from nobody"
     );
 }
 
