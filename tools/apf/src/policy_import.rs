@@ -14,6 +14,9 @@
 //! config (contract keys, observation scales and clip, history length), and with `--profile`
 //! the imported contract, with the config's allowed differences, is checked against the robot
 //! profile. Any difference: exit 3.
+//!
+//! A file larger than `--max-file-bytes` (default 16 MiB) or of more than `--max-lines` lines
+//! (default 100 000) is refused naming the cap, before it is parsed.
 
 use anyhow::{Context, bail};
 use serde::Deserialize;
@@ -45,7 +48,18 @@ pub struct ImportArgs {
     /// Write the contract's policy-config keys (TOML) here.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Refuse a config file larger than this many bytes.
+    #[arg(long, default_value_t = DEFAULT_MAX_FILE_BYTES)]
+    pub max_file_bytes: u64,
+    /// Refuse a config file of more lines than this.
+    #[arg(long, default_value_t = DEFAULT_MAX_LINES)]
+    pub max_lines: usize,
 }
+
+/// Default `--max-file-bytes`: 16 MiB, far above any training config.
+pub const DEFAULT_MAX_FILE_BYTES: u64 = 16 << 20;
+/// Default `--max-lines`.
+pub const DEFAULT_MAX_LINES: usize = 100_000;
 
 /// A number, or numbers by joint name (or a part of one).
 #[derive(Debug, Clone, Deserialize)]
@@ -196,7 +210,9 @@ pub fn import(text: &str, origin: &str, sim_dt_s: Option<f64>) -> anyhow::Result
         .clip_actions
         .with_context(|| format!("{origin}: no normalization.clip_scales.clip_actions"))?;
     let policy_rate_hz = match (sim_dt_s, p.control.decimation) {
-        (Some(dt), Some(dec)) if dt > 0.0 && dec > 0 => 1.0 / (dt * f64::from(dec)),
+        (Some(dt), Some(dec)) if dt.is_finite() && dt > 0.0 && dec > 0 => {
+            1.0 / (dt * f64::from(dec))
+        }
         (None, Some(dec)) => bail!(
             "{origin}: control.decimation is {dec}; give --sim-dt-s (the simulation step it \
              was trained with) for the policy rate"
@@ -204,6 +220,9 @@ pub fn import(text: &str, origin: &str, sim_dt_s: Option<f64>) -> anyhow::Result
         (_, None) => bail!("{origin}: no control.decimation"),
         (Some(dt), Some(dec)) => bail!("--sim-dt-s {dt} and decimation {dec} give no rate"),
     };
+    if !(policy_rate_hz.is_finite() && policy_rate_hz > 0.0) {
+        bail!("{origin}: --sim-dt-s and control.decimation give no finite policy rate");
+    }
     let mut obs_scales = Vec::new();
     for (kind, v) in [
         ("base_ang_vel", p.normalization.obs_scales.ang_vel),
@@ -361,11 +380,24 @@ pub fn compare(i: &Imported, config: &inference::PolicyConfig) -> Vec<(String, S
     out
 }
 
+/// The config at `path`, refused beyond `max_bytes` or `max_lines` (naming the cap and its
+/// flag) before anything parses it.
+fn read_params(path: &std::path::Path, max_bytes: u64, max_lines: usize) -> anyhow::Result<String> {
+    let text = gap::data::read_text_capped(path, max_bytes, "--max-file-bytes")?;
+    let lines = text.lines().count();
+    if lines > max_lines {
+        bail!(
+            "{}: {lines} lines, more than the {max_lines}-line cap (--max-lines raises it)",
+            path.display()
+        );
+    }
+    Ok(text)
+}
+
 /// `apf policy ...`; `false` when something differs.
 pub fn run(cmd: &PolicyCommand) -> anyhow::Result<bool> {
     let PolicyCommand::Import(args) = cmd;
-    let text = std::fs::read_to_string(&args.params)
-        .with_context(|| format!("cannot read {}", args.params.display()))?;
+    let text = read_params(&args.params, args.max_file_bytes, args.max_lines)?;
     let mut imported = import(&text, &args.params.display().to_string(), args.sim_dt_s)?;
     let toml = as_toml(&imported);
     println!("# contract imported from {}\n{toml}", args.params.display());
@@ -449,5 +481,27 @@ mod tests {
         assert!((i.contract.policy_rate_hz - 50.0).abs() < 1e-9);
         assert_eq!(i.contract.kp, Some([20.0; 6]));
         assert!(as_toml(&i).contains("rate_hz = 50.0"));
+        for dt in [f64::INFINITY, f64::NAN, 0.0, -0.005, 1e-320] {
+            let e = import(text, "p.yaml", Some(dt)).unwrap_err().to_string();
+            assert!(e.contains("rate"), "{dt}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_config_beyond_its_caps_is_refused_naming_the_cap() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("params.yaml");
+        std::fs::write(&path, "a: 1\nb: 2\nc: 3\n").unwrap();
+        let len = std::fs::metadata(&path).unwrap().len();
+        assert!(read_params(&path, len, 3).is_ok());
+        let e = read_params(&path, len - 1, 3).unwrap_err().to_string();
+        assert!(
+            e.contains("params.yaml")
+                && e.contains(&format!("{}-byte cap", len - 1))
+                && e.contains("--max-file-bytes"),
+            "{e}"
+        );
+        let e = read_params(&path, len, 2).unwrap_err().to_string();
+        assert!(e.contains("2-line cap") && e.contains("--max-lines"), "{e}");
     }
 }

@@ -23,6 +23,13 @@
 //! Ticks whose input the recording lacks (a logger drop, a file that starts mid-episode) and
 //! the rest of their episode are skipped and counted: a policy with memory cannot be started
 //! in the middle of an episode.
+//!
+//! Bad files are refused, not read without end: a file larger than `--max-file-bytes`
+//! (default 4 GiB; its length is checked before the read, and the read stops one byte past
+//! the cap) and recordings of more than `--max-messages` messages in all (default 50 million)
+//! are refused naming the file and the cap; so is a policy action published before the
+//! previous action of the same policy (`header.publish_time_ns` going back: files given out of
+//! order, or a corrupt one), naming the file and the message.
 
 use anyhow::{Context, bail};
 use inference::{BackendKind, Policy, SensorFrame};
@@ -70,6 +77,29 @@ pub struct ReplayArgs {
     /// See `--max-outside-limits`.
     #[arg(long, default_value_t = 0.10)]
     pub max_saturated: f64,
+    /// `--max-file-bytes`, `--max-messages`.
+    #[command(flatten)]
+    pub caps: ReplayCaps,
+}
+
+/// The caps on what `apf replay` reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
+pub struct ReplayCaps {
+    /// Refuse a recording file larger than this many bytes.
+    #[arg(long, default_value_t = 4 << 30)]
+    pub max_file_bytes: u64,
+    /// Refuse recordings of more messages than this, all files together.
+    #[arg(long, default_value_t = 50_000_000)]
+    pub max_messages: u64,
+}
+
+impl Default for ReplayCaps {
+    fn default() -> Self {
+        ReplayCaps {
+            max_file_bytes: 4 << 30,
+            max_messages: 50_000_000,
+        }
+    }
 }
 
 fn parse_id(s: &str) -> Result<u32, String> {
@@ -163,7 +193,7 @@ struct Recording {
     truncated: bool,
 }
 
-fn read(files: &[PathBuf]) -> anyhow::Result<Recording> {
+fn read(files: &[PathBuf], caps: ReplayCaps) -> anyhow::Result<Recording> {
     let mut rec = Recording {
         imu: Vec::new(),
         imu_by_seq: BySeq::default(),
@@ -172,16 +202,29 @@ fn read(files: &[PathBuf]) -> anyhow::Result<Recording> {
         actions: Vec::new(),
         truncated: false,
     };
+    let mut messages = 0u64;
+    // The newest publish time of each policy's actions so far.
+    let mut last_action_ns: HashMap<u32, u64> = HashMap::new();
     for file in files {
-        let buf = std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
+        let buf = gap::data::read_capped(file, caps.max_file_bytes, "--max-file-bytes")?;
         let stream =
             mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
                 .with_context(|| format!("{} is not an MCAP file", file.display()))?;
-        for m in stream {
+        for (index, m) in stream.enumerate() {
             let Ok(m) = m else {
                 rec.truncated = true;
                 break;
             };
+            messages += 1;
+            if messages > caps.max_messages {
+                bail!(
+                    "{}: message {}: more than {} messages in all, the cap (--max-messages \
+                     raises it)",
+                    file.display(),
+                    index + 1,
+                    caps.max_messages
+                );
+            }
             let what = || format!("{}: a message on {}", file.display(), m.channel.topic);
             match m.channel.topic.as_str() {
                 "/apf/imu" => {
@@ -204,6 +247,21 @@ fn read(files: &[PathBuf]) -> anyhow::Result<Recording> {
                             what()
                         )
                     })?;
+                    let last = last_action_ns.entry(a.policy_id).or_default();
+                    if a.header.publish_time_ns < *last {
+                        bail!(
+                            "{}: message {} ({}), header.publish_time_ns: {} is before the \
+                             previous action of policy {:#010x} ({}): time goes back (files out \
+                             of order, or a corrupt file)",
+                            file.display(),
+                            index + 1,
+                            m.channel.topic,
+                            a.header.publish_time_ns,
+                            a.policy_id,
+                            *last
+                        );
+                    }
+                    *last = a.header.publish_time_ns;
                     rec.actions.push(a);
                 }
                 _ => {}
@@ -324,7 +382,7 @@ fn run_manifest(
 
 /// Runs the replay.
 pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
-    let rec = read(&args.files)?;
+    let rec = read(&args.files, args.caps)?;
     let run = run_manifest(&args.files[0]);
     let policy_path = match (&args.policy, &run) {
         (Some(p), _) => p.clone(),
@@ -767,4 +825,78 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<bool> {
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(r.passed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An MCAP file of policy actions of policy 7 published at `times_ns`.
+    fn recording(path: &Path, times_ns: &[u64]) {
+        let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+        let mut w = mcap::Writer::new(file).unwrap();
+        let channel = w
+            .add_channel(0, "/apf/policy_action", "json", &Default::default())
+            .unwrap();
+        for (k, &t) in times_ns.iter().enumerate() {
+            let (zeros, command) = ([0.0f32; JOINT_COUNT], [0.0f32; 3]);
+            let a = serde_json::json!({
+                "header": {"seq": k, "publish_time_ns": t},
+                "q_target_rad": zeros, "policy_id": 7, "flags": 1, "valid": true,
+                "obs_built_ns": t, "imu_seq": k, "joint_seq": k, "command": command,
+                "episode_step": k,
+            });
+            let header = mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: k as u32,
+                log_time: t,
+                publish_time: t,
+            };
+            w.write_to_known_channel(&header, a.to_string().as_bytes())
+                .unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn recordings_beyond_their_caps_or_going_back_in_time_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join("good.mcap");
+        recording(&good, &[1_000, 2_000, 3_000]);
+        let caps = ReplayCaps::default();
+        assert_eq!(read(&[good.clone()], caps).unwrap().actions.len(), 3);
+
+        let len = std::fs::metadata(&good).unwrap().len();
+        let small = ReplayCaps {
+            max_file_bytes: len - 1,
+            ..caps
+        };
+        let e = format!("{:#}", read(&[good.clone()], small).err().unwrap());
+        assert!(
+            e.contains("good.mcap") && e.contains(&format!("{}-byte cap", len - 1)),
+            "{e}"
+        );
+        let few = ReplayCaps {
+            max_messages: 2,
+            ..caps
+        };
+        let e = format!("{:#}", read(&[good.clone()], few).err().unwrap());
+        assert!(
+            e.contains("good.mcap: message 3") && e.contains("--max-messages"),
+            "{e}"
+        );
+
+        let back = dir.path().join("back.mcap");
+        recording(&back, &[1_000, 3_000, 2_000]);
+        let e = format!("{:#}", read(&[back], caps).err().unwrap());
+        assert!(
+            e.contains("back.mcap: message 3") && e.contains("header.publish_time_ns: 2000"),
+            "{e}"
+        );
+        // Files given out of order go back in time too.
+        let later = dir.path().join("later.mcap");
+        recording(&later, &[5_000]);
+        let e = format!("{:#}", read(&[later, good], caps).err().unwrap());
+        assert!(e.contains("good.mcap: message 1"), "{e}");
+    }
 }
