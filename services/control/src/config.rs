@@ -342,7 +342,10 @@ impl ControlConfig {
         } else {
             cfg.validate(origin)?;
         }
-        for (key, on) in [("auto_enable", cfg.auto_enable), ("auto_recover", cfg.auto_recover)] {
+        for (key, on) in [
+            ("auto_enable", cfg.auto_enable),
+            ("auto_recover", cfg.auto_recover),
+        ] {
             if on {
                 check_operator_rule(profile, &format!("control config {origin}"), key)?;
             }
@@ -790,8 +793,7 @@ mod tests {
         for key in ["auto_enable", "auto_recover"] {
             let text = format!("{key} = true\n");
             for p in [Some(&robot), None] {
-                let e = ControlConfig::parse_with_profile(&text, "cfg/robot.toml", p)
-                    .unwrap_err();
+                let e = ControlConfig::parse_with_profile(&text, "cfg/robot.toml", p).unwrap_err();
                 assert!(matches!(e, ConfigError::NeedsOperator { .. }), "{e}");
                 let m = e.to_string();
                 assert!(

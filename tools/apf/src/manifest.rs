@@ -436,9 +436,8 @@ pub fn check_services(
                 .iter()
                 .map(|a| substitute_in(a, run_dir, repo, origin))
                 .collect();
-            crate::services::check_config(service, &args).with_context(|| {
-                format!("manifest {}: process `{}`", origin.name, p.name)
-            })?;
+            crate::services::check_config(service, &args)
+                .with_context(|| format!("manifest {}: process `{}`", origin.name, p.name))?;
         }
     }
     Ok(())

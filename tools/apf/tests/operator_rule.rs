@@ -23,7 +23,10 @@ fn text(out: &Output) -> String {
 /// The robot manifest with `from` replaced by `to`, written into `dir`.
 fn robot_manifest_with(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
     let text = include_str!("../manifests/agile_pf_rdkx5.toml");
-    assert!(text.contains(from), "the robot manifest no longer has {from:?}");
+    assert!(
+        text.contains(from),
+        "the robot manifest no longer has {from:?}"
+    );
     let path = dir.join(format!("{name}.toml"));
     std::fs::write(&path, text.replace(from, to)).unwrap();
     path
@@ -34,15 +37,28 @@ fn variants(dir: &Path) -> Vec<(PathBuf, &'static str)> {
     let estop = r#""--estop-file""#;
     let config = dir.join("control_auto_recover.toml");
     let shipped = std::fs::read_to_string(repo().join("services/control/control.toml")).unwrap();
-    assert!(!shipped.contains("\nauto_recover"), "the robot's control.toml recovers by itself");
+    assert!(
+        !shipped.contains("\nauto_recover"),
+        "the robot's control.toml recovers by itself"
+    );
     std::fs::write(&config, format!("{shipped}auto_recover = true\n")).unwrap();
     vec![
         (
-            robot_manifest_with(dir, "flag_enable", estop, &format!(r#""--auto-enable", {estop}"#)),
+            robot_manifest_with(
+                dir,
+                "flag_enable",
+                estop,
+                &format!(r#""--auto-enable", {estop}"#),
+            ),
             "--auto-enable",
         ),
         (
-            robot_manifest_with(dir, "flag_recover", estop, &format!(r#""--auto-recover", {estop}"#)),
+            robot_manifest_with(
+                dir,
+                "flag_recover",
+                estop,
+                &format!(r#""--auto-recover", {estop}"#),
+            ),
             "--auto-recover",
         ),
         (
@@ -59,7 +75,10 @@ fn variants(dir: &Path) -> Vec<(PathBuf, &'static str)> {
 
 fn assert_refused(what: &str, out: &Output, key: &str) {
     let t = text(out);
-    assert!(!out.status.success(), "{what} accepted a robot that stands up by itself:\n{t}");
+    assert!(
+        !out.status.success(),
+        "{what} accepted a robot that stands up by itself:\n{t}"
+    );
     assert!(
         t.contains(&format!("`{key}`"))
             && t.contains("without an operator")
@@ -77,14 +96,23 @@ fn apf_up_refuses_a_robot_that_would_stand_up_by_itself_before_any_child_starts(
         let out = Command::new(APF)
             .arg("up")
             .arg(&manifest)
-            .args(["--duration", "5", "--bus", &format!("rule{}", std::process::id())])
+            .args([
+                "--duration",
+                "5",
+                "--bus",
+                &format!("rule{}", std::process::id()),
+            ])
             .arg("--run-dir")
             .arg(&run_dir)
             .output()
             .unwrap();
         assert_refused("apf up", &out, key);
         assert_eq!(out.status.code(), Some(2), "a usage error:\n{}", text(&out));
-        assert!(!run_dir.join("logs").exists(), "a child started: {}", run_dir.display());
+        assert!(
+            !run_dir.join("logs").exists(),
+            "a child started: {}",
+            run_dir.display()
+        );
     }
 }
 
@@ -123,7 +151,9 @@ fn apf_bundle_refuses_it_even_when_auto_enable_is_allowed() {
     let dir = tempfile::tempdir().unwrap();
     let target = format!("{}-unknown-linux-gnu", std::env::consts::ARCH);
     for (manifest, key) in variants(dir.path()) {
-        let archive = dir.path().join(format!("bundle-{}.tar.gz", key.trim_start_matches('-')));
+        let archive = dir
+            .path()
+            .join(format!("bundle-{}.tar.gz", key.trim_start_matches('-')));
         let out = Command::new(APF)
             .arg("bundle")
             .arg("--manifest")
@@ -134,6 +164,10 @@ fn apf_bundle_refuses_it_even_when_auto_enable_is_allowed() {
             .output()
             .unwrap();
         assert_refused("apf bundle", &out, key);
-        assert!(!archive.exists(), "a refused bundle left {}", archive.display());
+        assert!(
+            !archive.exists(),
+            "a refused bundle left {}",
+            archive.display()
+        );
     }
 }

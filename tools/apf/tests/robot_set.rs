@@ -8,11 +8,17 @@
 //! The robot must stand up only on an operator's enable and, after every fault, stay damped
 //! (or passive) until the next one: it is enabled, faulted (`kill -9` sensing, inference,
 //! control), watched for longer than the simulator's automatic recovery takes, and enabled
-//! again. Every wait is a watchdog, never a timing assertion.
+//! again. This test's own process, outside the set, is the stray: its enable (to a passive
+//! robot and to a damped one), its swap request and its e-stop release (of the owner's
+//! e-stop) on the bus are each dropped and counted, and the robot stays down until the
+//! owner's `apf` commands. Every wait is a watchdog, never a timing assertion.
 
 mod common;
 
-use shm_types::{Bus, ControlStatus, SafetyState, Subscriber};
+use shm_types::{
+    Bus, ControlStatus, OperatorCommand, PublisherId, SafetyState, Subscriber, SwapRequest,
+    monotonic_ns, operator_commands,
+};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
@@ -59,7 +65,10 @@ control = 1
     .unwrap();
     let text = include_str!("../manifests/agile_pf_rdkx5.toml");
     let anchor = "\n# The HI14M0";
-    assert!(text.contains(anchor), "the robot manifest changed its layout");
+    assert!(
+        text.contains(anchor),
+        "the robot manifest changed its layout"
+    );
     let sim = r#"
 [[process]]
 name = "sim"
@@ -73,7 +82,10 @@ ready_file = "{run_dir}/dev/ready"
     let text = text
         .replacen(anchor, &format!("{sim}{anchor}"), 1)
         .replace(robot_profile, &profile.display().to_string());
-    assert!(!text.contains("\"--auto-"), "the robot manifest stands up by itself");
+    assert!(
+        !text.contains("\"--auto-"),
+        "the robot manifest stands up by itself"
+    );
     let manifest = dir.join("robot_on_sim.toml");
     std::fs::write(&manifest, text).unwrap();
     manifest
@@ -84,7 +96,7 @@ struct Set {
     bus: String,
     run_dir: PathBuf,
     status: Subscriber<ControlStatus>,
-    _node: Bus,
+    node: Bus,
     _dir: tempfile::TempDir,
 }
 
@@ -110,7 +122,7 @@ impl Set {
             bus,
             run_dir,
             status,
-            _node: node,
+            node,
             _dir: dir,
         }
     }
@@ -143,12 +155,12 @@ impl Set {
         }
     }
 
-    /// Watches control for [`WATCH`]: every state it shows must be damping or passive, and it
+    /// Watches control for `watch`: every state it shows must be damping or passive, and it
     /// must be one of those at the end. Returns the last status.
-    fn stays_down(&self, after: &str) -> ControlStatus {
+    fn stays_down(&self, after: &str, watch: Duration) -> ControlStatus {
         let started = Instant::now();
         let mut last = None;
-        while started.elapsed() < WATCH {
+        while started.elapsed() < watch {
             if let Some(s) = self.latest() {
                 assert!(
                     matches!(s.state(), SafetyState::Damping | SafetyState::Passive),
@@ -188,7 +200,11 @@ impl Set {
             if self.apf(&["enable"]).status.success() {
                 break;
             }
-            assert!(started.elapsed() < WATCHDOG, "control never took an enable\n{}", self.logs());
+            assert!(
+                started.elapsed() < WATCHDOG,
+                "control never took an enable\n{}",
+                self.logs()
+            );
             std::thread::sleep(Duration::from_millis(500));
         }
         self.wait_for("the policy after the operator's enable", |s| {
@@ -196,13 +212,52 @@ impl Set {
         });
     }
 
+    /// Publishes `what` from this process (outside the set) on the bus, waits until control
+    /// counted it rejected, and checks that it changed nothing: the robot stays down.
+    fn stray(&self, what: &str) {
+        let before = self.wait_for("a status", |_| true);
+        let now = monotonic_ns();
+        let command = |code| OperatorCommand {
+            command: code,
+            ..Default::default()
+        };
+        let op = self.node.operator_command().unwrap();
+        let mut commands = op.publisher(PublisherId::SUPERVISOR.instance(7)).unwrap();
+        let sw = self.node.swap_request().unwrap();
+        let mut swaps = sw.publisher(PublisherId::TOOL.instance(7)).unwrap();
+        match what {
+            "enable" => commands.publish(command(operator_commands::ENABLE), now),
+            "estop release" => commands.publish(command(operator_commands::ESTOP_RELEASE), now),
+            // Policy 0, the start-up rule: a request control would follow from the set.
+            "swap request" => swaps.publish(SwapRequest::default(), now),
+            other => panic!("no stray {other}"),
+        }
+        .unwrap();
+        let s = self.wait_for(&format!("the stray {what} counted as rejected"), |s| {
+            s.rejected_commands > before.rejected_commands
+        });
+        assert_eq!(
+            (s.operator_commands, s.policy_swaps, s.estop_latched),
+            (
+                before.operator_commands,
+                before.policy_swaps,
+                before.estop_latched
+            ),
+            "control took the stray {what}\n{}",
+            self.logs()
+        );
+        // A command control took would act on its next tick: a second is ample.
+        self.stays_down(&format!("a stray {what}"), Duration::from_secs(1));
+    }
+
     /// The pid `apf up` registered for `name` (its first word: the registry may add more).
     fn pid(&self, name: &str) -> i32 {
         let f = self.run_dir.join(format!("pids/{name}.pid"));
         let text = std::fs::read_to_string(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-        text.split_whitespace().next().and_then(|w| w.parse().ok()).unwrap_or_else(|| {
-            panic!("{}: no pid in {text:?}", f.display())
-        })
+        text.split_whitespace()
+            .next()
+            .and_then(|w| w.parse().ok())
+            .unwrap_or_else(|| panic!("{}: no pid in {text:?}", f.display()))
     }
 
     /// `kill -9` the process `name`, then waits until the supervisor has started another.
@@ -213,10 +268,18 @@ impl Set {
         let started = Instant::now();
         while std::fs::read_to_string(self.run_dir.join(format!("pids/{name}.pid")))
             .ok()
-            .and_then(|t| t.split_whitespace().next().and_then(|w| w.parse::<i32>().ok()))
+            .and_then(|t| {
+                t.split_whitespace()
+                    .next()
+                    .and_then(|w| w.parse::<i32>().ok())
+            })
             .is_none_or(|p| p == pid || !common::alive(p))
         {
-            assert!(started.elapsed() < WATCHDOG, "{name} was not restarted\n{}", self.logs());
+            assert!(
+                started.elapsed() < WATCHDOG,
+                "{name} was not restarted\n{}",
+                self.logs()
+            );
             std::thread::sleep(Duration::from_millis(10));
         }
     }
@@ -257,7 +320,7 @@ fn the_robot_set_stands_up_only_on_an_operators_enable_also_after_every_fault() 
     let set = Set::start();
     set.wait_for("control's first status", |_| true);
     // Up and running, the robot waits for its operator.
-    let s = set.stays_down("start-up");
+    let s = set.stays_down("start-up", WATCH);
     assert_eq!(s.state(), SafetyState::Passive, "{}", set.logs());
     set.enable();
 
@@ -272,9 +335,31 @@ fn the_robot_set_stands_up_only_on_an_operators_enable_also_after_every_fault() 
         set.wait_for(&format!("the safe state after {after}"), |s| {
             s.state() != SafetyState::Policy || s.ticks < before.ticks
         });
-        let s = set.stays_down(after);
+        let s = set.stays_down(after, WATCH);
         println!("after {after}: {:?} ({:?})", s.state(), s.reason());
+        if process == "control" {
+            // A passive robot: a stray enable does not stand it up.
+            set.stray("enable");
+        }
         set.enable();
     }
+
+    // The owner's e-stop; a stray's release, enable and swap request change nothing.
+    assert!(set.apf(&["estop"]).status.success(), "{}", set.logs());
+    set.wait_for("the owner's e-stop", |s| {
+        s.estop_latched != 0 && s.state() == SafetyState::Damping
+    });
+    for what in ["estop release", "enable", "swap request"] {
+        set.stray(what);
+    }
+    // Released by the owner: still damped, and a stray's enable does not stand it up.
+    assert!(
+        set.apf(&["estop", "--release"]).status.success(),
+        "{}",
+        set.logs()
+    );
+    set.wait_for("the owner's release", |s| s.estop_latched == 0);
+    set.stray("enable");
+    set.enable();
     set.finish();
 }
