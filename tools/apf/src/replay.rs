@@ -864,14 +864,23 @@ mod tests {
         let good = dir.path().join("good.mcap");
         recording(&good, &[1_000, 2_000, 3_000]);
         let caps = ReplayCaps::default();
-        assert_eq!(read(&[good.clone()], caps).unwrap().actions.len(), 3);
+        assert_eq!(
+            read(std::slice::from_ref(&good), caps)
+                .unwrap()
+                .actions
+                .len(),
+            3
+        );
 
         let len = std::fs::metadata(&good).unwrap().len();
         let small = ReplayCaps {
             max_file_bytes: len - 1,
             ..caps
         };
-        let e = format!("{:#}", read(&[good.clone()], small).err().unwrap());
+        let e = format!(
+            "{:#}",
+            read(std::slice::from_ref(&good), small).err().unwrap()
+        );
         assert!(
             e.contains("good.mcap") && e.contains(&format!("{}-byte cap", len - 1)),
             "{e}"
@@ -880,7 +889,10 @@ mod tests {
             max_messages: 2,
             ..caps
         };
-        let e = format!("{:#}", read(&[good.clone()], few).err().unwrap());
+        let e = format!(
+            "{:#}",
+            read(std::slice::from_ref(&good), few).err().unwrap()
+        );
         assert!(
             e.contains("good.mcap: message 3") && e.contains("--max-messages"),
             "{e}"
