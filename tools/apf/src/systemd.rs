@@ -6,19 +6,22 @@
 //! `CPUAffinity=`, under `SCHED_FIFO` when the manifest gives a priority, with the memory
 //! locking and real-time limits the services ask for, `RemoveIPC=no` (iceoryx2 keeps its
 //! shared memory between processes of one user; systemd must not remove it when a unit
-//! stops), `Restart=on-failure` with the manifest's backoff, and `APF_BUS` and
-//! `APF_RUNTIME_DIR` (the private folder of the bus, `/run/apf` by default) set. Units are
-//! ordered in manifest order (`After=`/`Wants=` on the previous one), so systemd starts
-//! them in that order and stops them in reverse: control first (it goes to damping on
-//! SIGTERM), the logger last. A ready file becomes an `ExecStartPost=` wait, so the next
-//! unit starts only once it exists, as under `apf up`.
+//! stops), `Restart=on-failure` with the manifest's backoff, its output in the journal
+//! (`journalctl -u apf-<name>`), and `APF_BUS` and `APF_RUNTIME_DIR` (the private folder of
+//! the bus, `/run/apf` by default) set. Units are ordered in manifest order (`After=`/`Wants=`
+//! on the previous one), so systemd starts them in that order and stops them in reverse:
+//! control first (it goes to damping on SIGTERM), the logger last. A ready file becomes an
+//! `ExecStartPost=` wait, so the next unit starts only once it exists, as under `apf up`.
 //!
-//! With `--user NAME` the units run as that unprivileged user (`User=`, `NoNewPrivileges=`,
-//! the device groups as `SupplementaryGroups=`): `LimitRTPRIO=` and `LimitMEMLOCK=` let it
-//! take SCHED_FIFO and lock its memory without any capability, and an `ExecStartPre=+` (run
-//! as root) makes the bus's runtime folder and the run folder the user's, mode 0700, which is
-//! what `shm_types::place` asks of a private folder. Without `--user` they run as root, and
-//! say so.
+//! The units run as an unprivileged user, `apf` unless `--user` names another (`--user root`
+//! runs them as root, with a warning): `User=`, `NoNewPrivileges=`, the device groups as
+//! `SupplementaryGroups=`; `LimitRTPRIO=` and `LimitMEMLOCK=` let it take SCHED_FIFO and
+//! lock its memory without any capability. systemd makes the bus's runtime folder and the
+//! run folder for it (`RuntimeDirectory=` under `/run`, `StateDirectory=` under `/var/lib`),
+//! the user's and mode 0700, which is what `shm_types::place` asks of a private folder. Every
+//! unit names the same folders and keeps them when it stops (`RuntimeDirectoryPreserve=yes`):
+//! systemd would otherwise remove a runtime folder the other units of the set still use, and
+//! the run folder's recordings with it.
 //!
 //! This module only writes text files; it never calls systemctl or touches /etc.
 
@@ -39,7 +42,7 @@ pub struct Target {
     pub bus: String,
     /// The runtime folder holding the bus (`APF_RUNTIME_DIR`, see `shm_types::place`).
     pub runtime_dir: PathBuf,
-    /// Unprivileged user the units run as (`None`: root).
+    /// Unprivileged user the units run as (`None`: root, asked for by name).
     pub user: Option<String>,
     /// Supplementary groups of `user` for its devices (serial ports, joystick).
     pub device_groups: Vec<String>,
@@ -83,9 +86,69 @@ pub fn check_account_name(what: &str, name: &str) -> anyhow::Result<()> {
     );
     anyhow::ensure!(
         name != "root",
-        "{what} 'root': leave out --user to run as root; --user is for an unprivileged user"
+        "{what} 'root' is not a name for an unprivileged account"
     );
     Ok(())
+}
+
+/// The user the units run as when `--user` names none.
+pub const DEFAULT_USER: &str = "apf";
+
+/// Which of systemd's per-unit folders a path is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DirKind {
+    /// `RuntimeDirectory=`: under `/run`, gone at reboot.
+    Runtime,
+    /// `StateDirectory=`: under `/var/lib`, kept across reboots.
+    State,
+}
+
+impl DirKind {
+    /// The directive's name without `Directory=` (`Runtime`, `State`).
+    fn key(self) -> &'static str {
+        match self {
+            DirKind::Runtime => "Runtime",
+            DirKind::State => "State",
+        }
+    }
+}
+
+/// The folder `dir` as one of systemd's per-unit folders: its kind and its path relative to
+/// `/run` or `/var/lib`. Refused elsewhere (systemd makes no other folder a unit's, owned by
+/// its user, with a mode), and when `dir` is the base itself or has `.`/`..` in it.
+pub fn unit_dir(flag: &str, dir: &Path) -> anyhow::Result<(DirKind, String)> {
+    use std::path::Component;
+    for (kind, base) in [(DirKind::Runtime, "/run"), (DirKind::State, "/var/lib")] {
+        let Ok(rel) = dir.strip_prefix(base) else {
+            continue;
+        };
+        let mut words = Vec::new();
+        for c in rel.components() {
+            match c {
+                Component::Normal(w) => words.push(w.to_string_lossy().into_owned()),
+                _ => anyhow::bail!("{flag} {}: '..' is not allowed in it", dir.display()),
+            }
+        }
+        anyhow::ensure!(
+            !words.is_empty(),
+            "{flag} {}: a folder under {base}, not {base} itself",
+            dir.display()
+        );
+        let rel = words.join("/");
+        anyhow::ensure!(
+            !rel.contains(|c: char| c.is_whitespace() || "\\\"'%$".contains(c)),
+            "{flag} {}: a folder name without spaces, quotes, '\\', '%' or '$' (it is one word \
+             of a unit's {}Directory= line)",
+            dir.display(),
+            kind.key()
+        );
+        return Ok((kind, rel));
+    }
+    anyhow::bail!(
+        "{flag} {}: the units' folders are made by systemd (RuntimeDirectory=, StateDirectory=), \
+         so they must be under /run (gone at reboot) or /var/lib (kept)",
+        dir.display()
+    )
 }
 
 /// Unit file name of a process.
@@ -150,6 +213,41 @@ pub fn command_words(spec: &ProcessSpec, t: &Target, origin: &Origin) -> Vec<Str
     words
 }
 
+/// The folders' directives: the bus's runtime folder and the run folder, made by systemd
+/// before the unit starts, the user's, mode 0700. Checked in [`UnitOptions::target`]; a
+/// folder outside `/run` and `/var/lib` (a hand-made [`Target`]) is left out.
+fn unit_dirs_text(t: &Target) -> String {
+    let mut runtime: Vec<String> = Vec::new();
+    let mut state: Vec<String> = Vec::new();
+    for dir in [&t.runtime_dir, &t.run_dir] {
+        match unit_dir("", dir) {
+            Ok((DirKind::Runtime, rel)) if !runtime.contains(&rel) => runtime.push(rel),
+            Ok((DirKind::State, rel)) if !state.contains(&rel) => state.push(rel),
+            _ => {}
+        }
+    }
+    let mut u = String::new();
+    if !runtime.is_empty() {
+        u.push_str(&format!(
+            "RuntimeDirectory={}\nRuntimeDirectoryMode=0700\n",
+            runtime.join(" ")
+        ));
+        u.push_str(
+            "# Every unit of the set shares these: keep them when one stops (systemd removes a\n\
+             # unit's runtime folders at its stop otherwise, under the others' feet); a reboot\n\
+             # clears them.\n\
+             RuntimeDirectoryPreserve=yes\n",
+        );
+    }
+    if !state.is_empty() {
+        u.push_str(&format!(
+            "StateDirectory={}\nStateDirectoryMode=0700\n",
+            state.join(" ")
+        ));
+    }
+    u
+}
+
 /// One unit file's text.
 pub fn service_unit(
     m: &Manifest,
@@ -201,25 +299,15 @@ pub fn service_unit(
                 ));
             }
             u.push_str("NoNewPrivileges=yes\n");
-            // `+`: as root, so the folders can be made the user's (private, as
-            // shm_types::place requires) even under /run.
-            for dir in [&t.runtime_dir, &t.run_dir] {
-                u.push_str(&format!(
-                    "ExecStartPre=+/usr/bin/install -d -m 0700 -o {user} {}\n",
-                    quote(&dir.display().to_string())
-                ));
-            }
         }
         None => {
             u.push_str(
-                "# Runs as root: `apf systemd --user NAME` makes units for an unprivileged user.\n",
+                "# Runs as root (asked for with --user root): without it the units run as an\n\
+                 # unprivileged user.\n",
             );
-            u.push_str(&format!(
-                "ExecStartPre=/bin/mkdir -p {}\n",
-                quote(&t.run_dir.display().to_string())
-            ));
         }
     }
+    u.push_str(&unit_dirs_text(t));
     let words: Vec<String> = command_words(spec, t, origin)
         .iter()
         .map(|w| quote(w))
@@ -262,6 +350,10 @@ pub fn service_unit(
             m.run.ready_timeout_s.unwrap_or(20.0).ceil() as u64
         ));
     }
+    u.push_str(&format!(
+        "StandardOutput=journal\nStandardError=journal\nSyslogIdentifier={}\n",
+        unit_name(&spec.name).trim_end_matches(".service")
+    ));
     u.push_str(&format!("Environment=APF_BUS={}\n", quote(&t.bus)));
     u.push_str(&format!(
         "Environment=APF_RUNTIME_DIR={}\n",
@@ -339,23 +431,23 @@ pub fn write_units(
 /// How the units run on the robot: the options `apf systemd` and `apf bundle` share.
 #[derive(Debug, clap::Args)]
 pub struct UnitOptions {
-    /// Run folder on the robot (`{run_dir}`).
+    /// Run folder on the robot (`{run_dir}`), under /run or /var/lib (systemd makes it).
     #[arg(long, default_value = "/run/apf/run")]
     pub run_dir: PathBuf,
     /// Private runtime folder holding the bus on the robot (`APF_RUNTIME_DIR`); the `apf`
-    /// commands of the operator must see the same one (the default is root's).
+    /// commands of the operator must see the same one. Under /run (systemd makes it).
     #[arg(long, default_value = "/run/apf")]
     pub runtime_dir: PathBuf,
     /// Bus root (default: the manifest's, else "apf").
     #[arg(long)]
     pub bus: Option<String>,
-    /// Unprivileged user to run the set as (recommended on a robot). SCHED_FIFO and memory
-    /// locking come from the units' LimitRTPRIO/LimitMEMLOCK, no capability needed. Without
-    /// it the units run as root.
-    #[arg(long)]
-    pub user: Option<String>,
-    /// With --user: the groups it joins for its devices (serial ports: dialout; joystick:
-    /// input), comma-separated; "" for none.
+    /// The unprivileged user the set runs as; SCHED_FIFO and memory locking come from the
+    /// units' LimitRTPRIO/LimitMEMLOCK, no capability needed. "root" runs it as root (not
+    /// recommended: a warning says so).
+    #[arg(long, default_value = DEFAULT_USER)]
+    pub user: String,
+    /// The groups the user joins for its devices (serial ports: dialout; joystick: input),
+    /// comma-separated; "" for none (and with --user root).
     #[arg(long, value_delimiter = ',', default_value = "dialout,input")]
     pub device_groups: Vec<String>,
 }
@@ -375,13 +467,17 @@ impl UnitOptions {
             "--apf {} must be an absolute path (systemd runs it from /)",
             apf.display()
         );
-        if let Some(user) = &self.user {
-            check_account_name("--user", user)?;
-        }
+        let user = match self.user.as_str() {
+            "root" => None,
+            name => {
+                check_account_name("--user", name)?;
+                Some(name.to_string())
+            }
+        };
         let device_groups: Vec<String> = self
             .device_groups
             .iter()
-            .filter(|g| !g.is_empty())
+            .filter(|g| !g.is_empty() && user.is_some())
             .cloned()
             .collect();
         for g in &device_groups {
@@ -397,6 +493,14 @@ impl UnitOptions {
                 dir.display()
             );
         }
+        let (kind, _) = unit_dir("--runtime-dir", &self.runtime_dir)?;
+        anyhow::ensure!(
+            kind == DirKind::Runtime,
+            "--runtime-dir {}: the bus's folder must be under /run (its sockets and records \
+             must not outlive a reboot)",
+            self.runtime_dir.display()
+        );
+        unit_dir("--run-dir", &self.run_dir)?;
         Ok(Target {
             apf,
             run_dir: self.run_dir.clone(),
@@ -407,7 +511,7 @@ impl UnitOptions {
                 .or(m.run.bus.clone())
                 .unwrap_or_else(|| "apf".to_string()),
             runtime_dir: self.runtime_dir.clone(),
-            user: self.user.clone(),
+            user,
             device_groups,
             env,
         })
@@ -454,7 +558,11 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
     let repo = args.repo.unwrap_or_else(crate::manifest::repo_dir);
     // What the services would refuse at start, refused before a unit is written: the files
     // at `--repo` when they are here, else this source tree's (the bundle's case).
-    let files = if repo.is_dir() { repo.clone() } else { crate::manifest::repo_dir() };
+    let files = if repo.is_dir() {
+        repo.clone()
+    } else {
+        crate::manifest::repo_dir()
+    };
     crate::manifest::check_services(&m, &origin, Path::new("/run/apf/run"), &files)?;
     let t = args.units.target(apf, repo, &m, env)?;
     let written = write_units(&m, &origin, &t, &args.out)?;
@@ -464,13 +572,14 @@ pub fn run(args: SystemdArgs) -> anyhow::Result<()> {
     match &t.user {
         Some(user) => eprintln!(
             "apf systemd: the units run as '{user}'; the operator's commands must too, on the \
-             same folder: sudo -u {user} env APF_RUNTIME_DIR={} apf estop --bus {}",
+             same folders: sudo -u {user} env APF_RUNTIME_DIR={} APF_RUN_DIR={} apf estop --bus {}",
             t.runtime_dir.display(),
+            t.run_dir.display(),
             t.bus
         ),
         None => eprintln!(
-            "apf systemd: WARNING: the units run as root (pass --user NAME for an unprivileged \
-             user)"
+            "apf systemd: WARNING: --user root: the units run as root, every process of the set \
+             with root's rights (leave --user out to run them as '{DEFAULT_USER}')"
         ),
     }
     eprintln!(
@@ -515,7 +624,7 @@ mod tests {
             .position(|p| p.name == "control")
             .unwrap();
         let u = service_unit(&m, i, &t, &origin, "sim.toml");
-        assert!(u.contains("ExecStart=/usr/local/bin/apf service control --config /opt/apf/services/control/control.toml --profile /opt/apf/tools/apf/robots/agile_pf_sim.toml --auto-enable --estop-file /run/apf/run/estop --board /run/apf/run/dev/board --cpu 1 --priority 80\n"), "{u}");
+        assert!(u.contains("ExecStart=/usr/local/bin/apf service control --config /opt/apf/services/control/control.toml --profile /opt/apf/tools/apf/robots/agile_pf_sim.toml --auto-enable --auto-recover --estop-file /run/apf/run/estop --board /run/apf/run/dev/board --cpu 1 --priority 80\n"), "{u}");
         assert!(u.contains("# WARNING: --auto-enable"), "{u}");
         assert!(u.contains("CPUAffinity=1\n"));
         assert!(u.contains("CPUSchedulingPolicy=fifo\nCPUSchedulingPriority=80\n"));
@@ -534,10 +643,15 @@ mod tests {
         assert!(!u.contains("CPUScheduling"), "no priority, no FIFO:\n{u}");
         assert!(u.contains("# Runs as root"), "{u}");
         assert!(!u.contains("User="), "{u}");
+        // As root too, systemd makes the folders private (a 0755 one is refused by the bus).
+        assert!(
+            u.contains("\nRuntimeDirectory=apf apf/run\nRuntimeDirectoryMode=0700\n"),
+            "{u}"
+        );
     }
 
     #[test]
-    fn with_a_user_the_units_drop_root_and_make_the_bus_folders_theirs() {
+    fn with_a_user_the_units_drop_root_and_systemd_makes_the_bus_folders_theirs() {
         let (m, origin) = Manifest::load(None).unwrap();
         let t = Target {
             apf: PathBuf::from("/usr/local/bin/apf"),
@@ -557,21 +671,110 @@ mod tests {
             assert!(u.contains("\nUser=robot\n"), "{u}");
             assert!(u.contains("\nSupplementaryGroups=dialout input\n"), "{u}");
             assert!(u.contains("\nNoNewPrivileges=yes\n"), "{u}");
-            // The runtime folder before the run folder inside it, both as root, both 0700.
-            let rt = u
-                .find("ExecStartPre=+/usr/bin/install -d -m 0700 -o robot /run/apf\n")
-                .unwrap_or_else(|| panic!("{u}"));
-            let run = u
-                .find("ExecStartPre=+/usr/bin/install -d -m 0700 -o robot /run/apf/run\n")
-                .unwrap_or_else(|| panic!("{u}"));
-            assert!(rt < run, "{u}");
-            assert!(!u.contains("/bin/mkdir"), "{u}");
+            // systemd makes both folders, the runtime folder first, the user's and private;
+            // a stopping unit leaves them to the others.
+            assert!(
+                u.contains("\nRuntimeDirectory=apf apf/run\nRuntimeDirectoryMode=0700\n"),
+                "{u}"
+            );
+            assert!(u.contains("\nRuntimeDirectoryPreserve=yes\n"), "{u}");
+            assert!(!u.contains("StateDirectory"), "{u}");
+            assert!(
+                !u.contains("mkdir -p /") && !u.contains("ExecStartPre"),
+                "{u}"
+            );
             assert!(!u.contains("# Runs as root"), "{u}");
+            // Its output goes to the journal under the unit's name.
+            let name = &m.processes[i].name;
+            assert!(
+                u.contains(&format!(
+                    "\nStandardOutput=journal\nStandardError=journal\nSyslogIdentifier=apf-{name}\n"
+                )),
+                "{u}"
+            );
             // Real-time without a capability: the limits stay.
             assert!(u.contains("LimitRTPRIO=99\n") && u.contains("LimitMEMLOCK=infinity\n"));
             assert!(
                 u.contains("\nEnvironment=ORT_DYLIB_PATH=/opt/apf/lib/libonnxruntime.so.1.32.0\n"),
                 "{u}"
+            );
+        }
+        // A run folder under /var/lib is a state folder: kept across reboots.
+        let t = Target {
+            run_dir: PathBuf::from("/var/lib/apf/run"),
+            ..t
+        };
+        let u = service_unit(&m, 0, &t, &origin, "sim.toml");
+        assert!(
+            u.contains("\nRuntimeDirectory=apf\nRuntimeDirectoryMode=0700\n"),
+            "{u}"
+        );
+        assert!(
+            u.contains("\nStateDirectory=apf/run\nStateDirectoryMode=0700\n"),
+            "{u}"
+        );
+    }
+
+    #[test]
+    fn the_units_folders_are_systemds_own_under_run_or_var_lib() {
+        assert_eq!(
+            unit_dir("--run-dir", Path::new("/run/apf/run")).unwrap(),
+            (DirKind::Runtime, "apf/run".to_string())
+        );
+        assert_eq!(
+            unit_dir("--run-dir", Path::new("/var/lib/apf/run/")).unwrap(),
+            (DirKind::State, "apf/run".to_string())
+        );
+        for bad in [
+            "/tmp/apf",
+            "/run",
+            "/var/lib",
+            "/run/../etc",
+            "/run/a b",
+            "/run/50%",
+            "/runx/apf",
+            "/home/robot/run",
+        ] {
+            let e = unit_dir("--run-dir", Path::new(bad))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("--run-dir") && e.contains(bad), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_default_user_is_unprivileged_and_root_must_be_named() {
+        let (m, _) = Manifest::load(None).unwrap();
+        let opts = |user: &str, runtime: &str, run: &str| UnitOptions {
+            run_dir: PathBuf::from(run),
+            runtime_dir: PathBuf::from(runtime),
+            bus: None,
+            user: user.to_string(),
+            device_groups: vec!["dialout".into(), "input".into()],
+        };
+        let target = |o: UnitOptions| {
+            o.target(
+                PathBuf::from("/usr/bin/apf"),
+                PathBuf::from("/opt/apf"),
+                &m,
+                Vec::new(),
+            )
+        };
+        let t = target(opts(DEFAULT_USER, "/run/apf", "/run/apf/run")).unwrap();
+        assert_eq!(t.user.as_deref(), Some("apf"));
+        assert_eq!(t.device_groups, ["dialout", "input"]);
+        let t = target(opts("root", "/run/apf", "/run/apf/run")).unwrap();
+        assert_eq!(t.user, None);
+        assert!(t.device_groups.is_empty(), "root needs no device groups");
+        // The bus's folder must not outlive a reboot; neither folder may be outside systemd's.
+        for (runtime, run) in [
+            ("/var/lib/apf", "/run/apf/run"),
+            ("/tmp/apf", "/run/apf/run"),
+            ("/run/apf", "/tmp/run"),
+        ] {
+            assert!(
+                target(opts("apf", runtime, run)).is_err(),
+                "{runtime} {run}"
             );
         }
     }
@@ -602,6 +805,7 @@ mod tests {
             "a\nUser=root",
             "a;b",
             "root",
+            "..",
             "$USER",
             "averyveryveryveryverylongname_32",
         ] {
