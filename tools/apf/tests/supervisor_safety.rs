@@ -240,6 +240,84 @@ fn a_supervisor_that_panics_stops_the_set_in_order_with_control_damping_first() 
     }
 }
 
+/// Under `apf up` control runs as `apf service control`: a helper thread's panic there must
+/// end the process too (exit 101, saying where), and the supervisor restarts it, passive.
+#[test]
+fn a_control_whose_helper_thread_panics_under_apf_up_exits_101_and_comes_back_passive() {
+    let _one = common::one_set_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let estop = r#""--estop-file""#;
+    let manifest = sim_manifest_with(
+        dir.path(),
+        "helper-panic.toml",
+        estop,
+        &format!(r#""--inject-panic", "helper:6000", {estop}"#),
+    );
+    let run_dir = dir.path().join("run");
+    let bus = format!("apf-helper-panic-{}", std::process::id());
+    let node = Bus::new(&bus, "helper-panic-test").unwrap();
+    let status = node.control_status().unwrap().subscriber(64).unwrap();
+    let child = Command::new(APF)
+        .arg("up")
+        .arg(&manifest)
+        .args(["--duration", "10", "--bus", &bus])
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut seen: Vec<(u64, SafetyState)> = Vec::new();
+    let started = Instant::now();
+    let mut child = child;
+    loop {
+        while let Ok(Some(s)) = status.recv() {
+            if seen
+                .last()
+                .is_none_or(|l| l.1 != s.state() || s.ticks < l.0)
+            {
+                seen.push((s.ticks, s.state()));
+            }
+        }
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "apf up did not stop"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    let log = std::fs::read_to_string(run_dir.join("logs/control.log")).unwrap();
+    assert!(
+        log.contains("panicked at") && log.contains("--inject-panic"),
+        "control's log does not say which thread panicked where:\n{log}"
+    );
+    assert!(
+        err.contains(r#"Exited { name: "control", status: "exit status: 101" }"#)
+            && err.contains(r#"Restarted { name: "control""#),
+        "the supervisor did not see control exit 101 and restart it:\n{err}"
+    );
+    // The first life reached the policy; a restarted control never stands up by itself.
+    let restart = seen
+        .windows(2)
+        .position(|w| w[1].0 < w[0].0)
+        .unwrap_or_else(|| panic!("no restarted control on the bus: {seen:?}\n{err}"));
+    assert!(
+        seen[..=restart]
+            .iter()
+            .any(|(_, s)| *s == SafetyState::Policy),
+        "{seen:?}"
+    );
+    assert!(
+        seen[restart + 1..]
+            .iter()
+            .all(|(_, s)| matches!(s, SafetyState::Passive | SafetyState::Damping)),
+        "a restarted control left passive by itself: {seen:?}"
+    );
+}
+
 /// Runs a one-process manifest (a program that fails after `life_s`) for `run_s`; the
 /// report's restart count of it.
 fn restarts_of_a_failing_process(dir: &Path, window_s: f64, run_s: f64) -> u64 {
