@@ -202,6 +202,97 @@ fn check_installed(root: &Path, manifest_name: &str) {
     }
 }
 
+/// The set's user `apf` (no login, in its group and the device groups), the operators' group
+/// and its sudoers rule, and the udev rules for the robot's devices, in an install root.
+fn check_accounts_and_devices(root: &Path, said: &str) {
+    let read = |p: &str| {
+        std::fs::read_to_string(root.join(p)).unwrap_or_else(|e| panic!("{p}: {e}\n{said}"))
+    };
+    let passwd = read("etc/passwd");
+    let users: Vec<&str> = passwd.lines().filter(|l| l.starts_with("apf:")).collect();
+    assert_eq!(users.len(), 1, "{passwd}");
+    let f: Vec<&str> = users[0].split(':').collect();
+    assert_eq!(f[6], "/usr/sbin/nologin", "{passwd}");
+    let group = read("etc/group");
+    let line = |name: &str| {
+        let found: Vec<&str> = group
+            .lines()
+            .filter(|l| l.starts_with(&format!("{name}:")))
+            .collect();
+        assert_eq!(found.len(), 1, "group {name}: {group}");
+        found[0].to_string()
+    };
+    // Its own group is its primary one; it is a member of the device groups.
+    assert_eq!(line("apf").split(':').nth(2), Some(f[3]), "{passwd}{group}");
+    line("apf-operators");
+    for g in ["dialout", "input"] {
+        let members = line(g);
+        assert!(
+            members
+                .rsplit(':')
+                .next()
+                .unwrap()
+                .split(',')
+                .any(|m| m == "apf"),
+            "{members}"
+        );
+    }
+    let sudo = read("etc/sudoers.d/apf-operators");
+    assert!(
+        sudo.contains(&format!(
+            "%apf-operators ALL=(apf) NOPASSWD: {PREFIX}/bin/apf\n"
+        )),
+        "{sudo}"
+    );
+    // Only the set's own variables pass through sudo.
+    assert!(
+        sudo.contains(&format!(
+            "Defaults!{PREFIX}/bin/apf env_keep += \"APF_RUNTIME_DIR APF_RUN_DIR APF_BUS\"\n"
+        )),
+        "{sudo}"
+    );
+    // The udev rules: a stable name for each device, read-write for the set's group; the
+    // board's ids are the ones this repository's firmware announces.
+    let rules = read("etc/udev/rules.d/60-apf.rules");
+    let active: Vec<&str> = rules
+        .lines()
+        .filter(|l| !l.trim_start().starts_with('#') && !l.trim().is_empty())
+        .collect();
+    for name in ["apf-imu", "apf-board", "apf-joystick"] {
+        let rule: Vec<&&str> = active
+            .iter()
+            .filter(|l| l.contains(&format!("SYMLINK+=\"{name}\"")))
+            .collect();
+        assert_eq!(rule.len(), 1, "{name}: {rules}");
+        assert!(
+            rule[0].contains("GROUP=\"apf\"") && rule[0].contains("MODE=\"0660\""),
+            "{}",
+            rule[0]
+        );
+    }
+    let firmware =
+        std::fs::read_to_string(repo().join("services/lower_board/firmware/src/main.rs")).unwrap();
+    let board = active.iter().find(|l| l.contains("apf-board")).unwrap();
+    let vid_pid = |l: &str| {
+        let id = |key: &str| {
+            let rest = &l[l.find(key).unwrap() + key.len()..];
+            u16::from_str_radix(&rest[..4], 16).unwrap()
+        };
+        (id("ATTRS{idVendor}==\""), id("ATTRS{idProduct}==\""))
+    };
+    let (vid, pid) = vid_pid(board);
+    assert!(
+        firmware.contains(&format!("embassy_usb::Config::new({vid:#06x}, {pid:#06x})")),
+        "the board's rule matches {vid:04x}:{pid:04x}, which the firmware does not announce"
+    );
+    let product = board.split("ATTRS{product}==\"").nth(1).unwrap();
+    let product = &product[..product.find('"').unwrap()];
+    assert!(
+        firmware.contains(&format!("device.product = Some(\"{product}\")")),
+        "the board's rule matches product {product:?}, which the firmware does not announce"
+    );
+}
+
 /// The bundled apf's doctor on the installed manifest (the bundled ONNX Runtime found beside
 /// it, as on the robot).
 fn installed_doctor(root: &Path, manifest_name: &str) -> String {
@@ -233,9 +324,14 @@ fn the_robot_bundle_installs_into_a_root_where_every_path_exists_and_its_doctor_
         "{info}"
     );
     let root = dir.path().join("root");
+    // An image's account files: install.sh adds the set's user and groups to them.
+    std::fs::create_dir_all(root.join("etc")).unwrap();
+    std::fs::write(root.join("etc/passwd"), "root:x:0:0:root:/root:/bin/sh\n").unwrap();
+    std::fs::write(root.join("etc/group"), "root:x:0:\ndialout:x:20:\n").unwrap();
     let inst = install(&b, &root);
     assert!(inst.status.success(), "install.sh failed:\n{}", text(&inst));
     check_installed(&root, "agile_pf_rdkx5.toml");
+    check_accounts_and_devices(&root, &text(&inst));
     let d = installed_doctor(&root, "agile_pf_rdkx5.toml");
     let prefix = root.join(PREFIX.trim_start_matches('/'));
     assert!(
@@ -252,9 +348,10 @@ fn the_robot_bundle_installs_into_a_root_where_every_path_exists_and_its_doctor_
     ] {
         assert!(d.contains(line), "no '{line}' in:\n{d}");
     }
-    // A second install keeps the first as .previous.
+    // A second install keeps the first as .previous, and makes no account twice.
     let again = install(&b, &root);
     assert!(again.status.success(), "{}", text(&again));
+    check_accounts_and_devices(&root, &text(&again));
     assert!(
         root.join("opt/apf.previous/bin/apf").is_file(),
         "{}",
