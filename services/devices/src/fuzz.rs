@@ -21,6 +21,8 @@ use crate::hipnuc::{self, Hi91};
 use crate::joystick::{JS_EVENT_LEN, Joystick};
 use crate::joystick::{JoystickMapping, JoystickState, JsEvent, JsEventKind, LinuxJoystick};
 use crate::lower_board::{self, MAX_FRAME_LEN, Message};
+use rand::{Rng as _, SeedableRng as _};
+use rand_xoshiro::SplitMix64;
 use std::time::Duration;
 
 /// A decoder the harness drives.
@@ -84,17 +86,19 @@ pub struct Report {
     pub max_resync_bytes: u64,
 }
 
-/// SplitMix64: small, fast, deterministic.
+/// `rand_xoshiro`'s SplitMix64: small, fast, deterministic. Drawn as the hand-written
+/// generator it replaced (one 64-bit draw per byte, per `below`, per `unit`), so a seed gives
+/// the same cases as before; `rand`'s `random_range` and `fill` would give others.
 #[derive(Debug, Clone)]
-struct Rng(u64);
+struct Rng(SplitMix64);
 
 impl Rng {
+    /// A generator whose SplitMix64 state is `state`.
+    fn new(state: u64) -> Rng {
+        Rng(SplitMix64::seed_from_u64(state))
+    }
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     fn below(&mut self, n: u64) -> u64 {
         self.next() % n.max(1)
@@ -148,7 +152,7 @@ fn mutate(rng: &mut Rng, frame: &mut Vec<u8>) {
 
 /// Runs `frames` cases against `target` from `seed`. `Err` names the first broken invariant.
 pub fn run(target: Target, frames: u64, seed: u64) -> Result<Report, String> {
-    let mut rng = Rng(seed ^ 0xD1CE_F00D_0000_0000 ^ target as u64);
+    let mut rng = Rng::new(seed ^ 0xD1CE_F00D_0000_0000 ^ target as u64);
     match target {
         Target::Hipnuc => hipnuc_run(&mut rng, frames),
         Target::LowerBoard => lower_board_run(&mut rng, frames),
@@ -616,6 +620,22 @@ fn joystick_run(rng: &mut Rng, frames: u64) -> Result<Report, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The stream is the hand-written SplitMix64's this replaced (state as given, add φ, mix),
+    /// so a seed's cases are unchanged.
+    #[test]
+    fn the_stream_is_the_one_seeds_always_gave() {
+        for mut state in [0u64, 1, 0xD1CE_F00D_0000_0002, u64::MAX] {
+            let mut got = Rng::new(state);
+            for _ in 0..1000 {
+                state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = state;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                assert_eq!(got.next(), z ^ (z >> 31));
+            }
+        }
+    }
 
     #[test]
     fn every_decoder_survives_a_short_fuzz_run_and_counts_what_it_drops() {

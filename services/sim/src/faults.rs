@@ -2,6 +2,7 @@
 //! latency, IMU dropout, a motor that stops answering. All per run, from the `[faults]` table
 //! or the command line; deterministic for a given seed.
 
+use rand::{Rng as _, RngExt as _, SeedableRng as _};
 use serde::Deserialize;
 
 /// Faults on one device → host link. Applied to every frame the simulated device sends.
@@ -143,31 +144,31 @@ impl FaultParams {
     }
 }
 
-/// SplitMix64: small, fast, good enough for noise and fault dice; no allocation.
+/// `rand_xoshiro`'s SplitMix64: small, fast, good enough for noise and fault dice; no
+/// allocation. Seeded and drawn as the hand-written generator it replaced, so a seed gives the
+/// same noise and fault schedule as before.
 #[derive(Debug, Clone)]
-pub struct Rng(u64);
+pub struct Rng(rand_xoshiro::SplitMix64);
 
 impl Rng {
     /// A generator from `seed`.
     pub fn new(seed: u64) -> Rng {
-        Rng(seed ^ 0x9E37_79B9_7F4A_7C15)
+        Rng(rand_xoshiro::SplitMix64::seed_from_u64(
+            seed ^ 0x9E37_79B9_7F4A_7C15,
+        ))
     }
 
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
-    /// Uniform in `[0, 1)`.
+    /// Uniform in `[0, 1)`: the top 53 bits of one draw.
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        self.0.random::<f64>()
     }
 
-    /// Standard normal (Box–Muller).
+    /// Standard normal (Box–Muller; `rand_distr`'s ziggurat would change every seed's noise).
     pub fn gaussian(&mut self) -> f64 {
         let u1 = 1.0 - self.uniform();
         let u2 = self.uniform();
@@ -389,6 +390,30 @@ mod tests {
             until_s: None,
         };
         assert!(forever.active(1e9));
+    }
+
+    /// The stream is the hand-written SplitMix64's this replaced (state `seed ^ φ`, add φ,
+    /// mix), so a seed's noise and fault schedule are unchanged.
+    #[test]
+    fn the_stream_is_the_one_seeds_always_gave() {
+        for seed in [0, 3, 42, u64::MAX] {
+            let (mut got, mut state) = (Rng::new(seed), seed ^ 0x9E37_79B9_7F4A_7C15);
+            let mut want = || {
+                state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = state;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                z ^ (z >> 31)
+            };
+            for _ in 0..1000 {
+                assert_eq!(got.next_u64(), want());
+                let bits = want();
+                assert_eq!(
+                    got.uniform(),
+                    (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+                );
+            }
+        }
     }
 
     #[test]
