@@ -8,8 +8,8 @@
 //!   ([`access_control`]): every authenticated session may subscribe to the telemetry and ask
 //!   the bridge's own queryables; only the named operators (`--remote-operators`: usernames
 //!   of the usrpwd dictionary, or the common names of their mTLS certificates) may send the
-//!   command keys. No session may declare a queryable or a subscriber-facing put through it,
-//!   so one client can neither answer another's command nor see an operator's deadman.
+//!   command keys. No session may declare a queryable through it, so one client cannot
+//!   answer another's command, and none receives another's queries.
 //! - Remote commands need named operators and an authentication that names them.
 //! - The Foxglove WebSocket (no TLS in this build, no authentication) binds loopback only.
 
@@ -190,7 +190,7 @@ pub fn check_operators(
 /// The Zenoh `access_control` section (deny by default): everyone who got in may subscribe
 /// to `apf/*/*/<topic>` and ask `bridge`, `set` and the schemas; `operators` (matched by
 /// username with a usrpwd dictionary, by certificate common name with mTLS, by both when the
-/// config has both) may also ask `command/<name>` and put the deadman on `command/hold`.
+/// config has both) may also ask `command/<name>` (the deadman, `command/hold`, included).
 pub fn access_control(operators: &[String], s: &Security) -> serde_json::Value {
     let mut rules = vec![
         json!({
@@ -209,12 +209,12 @@ pub fn access_control(operators: &[String], s: &Security) -> serde_json::Value {
     if !operators.is_empty() {
         rules.push(json!({
             "id": "command", "permission": "allow", "flows": ["ingress"],
-            "messages": ["query", "put"],
+            "messages": ["query"],
             "key_exprs": ["apf/*/*/command/*"],
         }));
         rules.push(json!({
             "id": "command_reply", "permission": "allow", "flows": ["egress"],
-            "messages": ["reply", "declare_queryable", "declare_subscriber"],
+            "messages": ["reply", "declare_queryable"],
             "key_exprs": ["apf/*/*/command/*"],
         }));
         let mut subject = json!({"id": "operators"});

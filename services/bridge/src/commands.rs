@@ -17,9 +17,11 @@
 //!   [`COMMAND_WAIT`]: `{"robot", "bus", "nonce", "command", "accepted": true, "taken",
 //!   "done", "status"}`, `status` being control's last status as the logger's JSON.
 //!
-//! A remote `enable` holds only while its operator keeps a deadman: puts on
+//! A remote `enable` holds only while its operator keeps a deadman: `get`s on
 //! `apf/<robot>/<bus>/command/hold` ([`HOLD_KEY`]) carrying the enable's nonce, which `apf
-//! enable --remote` sends 10 times a second until it is stopped. When none has arrived for
+//! enable --remote` sends 10 times a second until it is stopped (each answered `{"robot",
+//! "bus", "nonce", "command": "hold", "held"}`; through the same access control as the
+//! commands, so only an operator's count). When none has arrived for
 //! `--deadman-ms` ([`DEADMAN_MS`] by default), the bridge publishes an e-stop on the bus (the
 //! same path as a remote `estop`), so control damps and latches. The last remote enable's
 //! operator holds; an enable replaces the hold of the one before. The bridge also publishes
@@ -39,8 +41,9 @@ use zenoh::Wait as _;
 /// robot.
 pub const DEADMAN_MS: u64 = 200;
 
-/// The deadman's key-expression chunks under `apf/<robot>/<bus>/`.
+/// The deadman's key-expression chunks under `apf/<robot>/<bus>/`: a `get`, like a command.
 pub const HOLD_KEY: &str = "command/hold";
+const HOLD_NAME: &str = "hold";
 
 /// In the run folder while a remote enable is held: a bridge that starts and finds it e-stops.
 pub const HOLD_FILE: &str = "bridge-remote-hold";
@@ -143,6 +146,8 @@ pub struct Commands {
     deadman_ns: u64,
     /// The held remote enable: its nonce and when its deadman last arrived.
     hold: Option<(String, u64)>,
+    /// Deadman requests since the hold began: all, and those with its nonce (for the log).
+    beats: (u64, u64),
     hold_file: Option<PathBuf>,
     /// Counters.
     pub count: CommandCount,
@@ -177,6 +182,7 @@ impl Commands {
             me,
             deadman_ns: deadman.as_nanos() as u64,
             hold: None,
+            beats: (0, 0),
             hold_file,
             count: CommandCount::default(),
         }
@@ -198,12 +204,16 @@ impl Commands {
         }
     }
 
-    /// A deadman put (`{"nonce"}`): refreshes the hold whose enable carried that nonce.
-    pub fn hold_beat(&mut self, payload: &[u8], now_ns: u64) {
-        if let (Some((nonce, last)), Some(n)) = (self.hold.as_mut(), parse_nonce(payload))
-            && *nonce == n
-        {
-            *last = now_ns;
+    /// A deadman with `nonce`: refreshes the hold whose enable carried it; whether it did.
+    pub fn hold_beat(&mut self, nonce: &str, now_ns: u64) -> bool {
+        self.beats.0 += 1;
+        match self.hold.as_mut() {
+            Some((n, last)) if n == nonce => {
+                self.beats.1 += 1;
+                *last = now_ns;
+                true
+            }
+            _ => false,
         }
     }
 
@@ -213,9 +223,13 @@ impl Commands {
             && now_ns.saturating_sub(last) > self.deadman_ns
         {
             let silent_ms = now_ns.saturating_sub(last) / 1_000_000;
+            let (all, ours) = self.beats;
             self.damp_held(
                 now_ns,
-                &format!("no deadman from the operator for {silent_ms} ms"),
+                &format!(
+                    "no deadman from the operator for {silent_ms} ms; {ours} of {all} deadman \
+                     requests since the enable carried its nonce"
+                ),
             );
         }
     }
@@ -249,6 +263,7 @@ impl Commands {
 
     fn start_hold(&mut self, nonce: &str, now_ns: u64) {
         self.hold = Some((nonce.to_string(), now_ns));
+        self.beats = (0, 0);
         if let Some(path) = &self.hold_file
             && let Err(e) = std::fs::write(path, format!("{nonce}\n"))
         {
@@ -279,6 +294,22 @@ impl Commands {
             });
             let _ = query.reply_err(body.to_string()).wait();
         };
+        if name == HOLD_NAME {
+            let now = monotonic_ns();
+            let held = match &nonce {
+                Some(n) => self.hold_beat(n, now),
+                None => false,
+            };
+            let body = serde_json::json!({
+                "robot": me.robot, "bus": me.bus, "nonce": nonce,
+                "command": HOLD_NAME, "held": held,
+            });
+            let _ = query
+                .reply(query.key_expr().clone(), body.to_string())
+                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                .wait();
+            return;
+        }
         let code = COMMAND_NAMES
             .iter()
             .find(|(n, _)| *n == name)
@@ -440,7 +471,7 @@ mod tests {
         assert!(c.held() && file.exists());
         // Beats 150 ms apart hold it past several limits' worth of time.
         for i in 1..=5 {
-            c.hold_beat(br#"{"nonce": "n1"}"#, t0 + i * 150 * ms);
+            assert!(c.hold_beat("n1", t0 + i * 150 * ms));
             c.check_deadman(t0 + i * 150 * ms + 199 * ms);
         }
         assert!(c.held());
@@ -451,7 +482,7 @@ mod tests {
         );
         // Another request's nonce does not hold it.
         let last = t0 + 750 * ms;
-        c.hold_beat(br#"{"nonce": "n2"}"#, last + 100 * ms);
+        assert!(!c.hold_beat("n2", last + 100 * ms));
         c.check_deadman(last + 200 * ms);
         assert!(c.held(), "at the limit: still held");
         c.check_deadman(last + 201 * ms);

@@ -472,12 +472,6 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         .declare_queryable(key_expr(&args.robot, &bus_name, "command/*"))
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the command queryable: {e}"))?;
-    // The operators' deadman for a remote enable.
-    let hold_key = key_expr(&args.robot, &bus_name, "command/hold");
-    let hold_subscriber = session
-        .declare_subscriber(hold_key.clone())
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring {hold_key}: {e}"))?;
     let stats_key = key_expr(&args.robot, &bus_name, "bridge");
     let info_queryable = session
         .declare_queryable(stats_key.clone())
@@ -574,9 +568,6 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
                     ch.next_put_ns + period
                 };
             }
-        }
-        while let Ok(Some(sample)) = hold_subscriber.try_recv() {
-            commands.hold_beat(&sample.payload().to_bytes(), now);
         }
         commands.check_deadman(now);
         while let Ok(Some(query)) = command_queryable.try_recv() {

@@ -119,7 +119,10 @@ enum Cmd {
         timeout: f64,
     },
     /// The operator's enable: control leaves passive (or a damping whose fault has cleared,
-    /// with no e-stop latched) and stands the robot up, then the policy drives.
+    /// with no e-stop latched) and stands the robot up, then the policy drives. With
+    /// --remote it keeps running and sends the bridge a deadman 10 times a second until
+    /// Ctrl-C: when the deadman stops (Ctrl-C, this tool or its network gone), the bridge
+    /// e-stops the robot.
     Enable {
         /// Bus root of the set (default: $APF_BUS, else "apf").
         #[arg(long)]
@@ -200,7 +203,8 @@ struct UpArgs {
     inject_panic_after_s: Option<f64>,
     /// Add the telemetry bridge (`apf:bridge`, read-only) as the set's last process, listening
     /// on this Zenoh endpoint (default: loopback, tcp/127.0.0.1:7447); a laptop then watches
-    /// with a Zenoh subscriber on `apf/<robot>/<bus>/**`.
+    /// with a Zenoh subscriber on `apf/<robot>/<bus>/**`. An endpoint off loopback must be
+    /// `tls/` with TLS and authentication in `--bridge-zenoh-config`.
     #[arg(long, num_args = 0..=1, default_missing_value = "tcp/127.0.0.1:7447", value_name = "ENDPOINT")]
     bridge: Option<String>,
     /// With `--bridge`: the operator commands a remote operator may send through it
@@ -213,6 +217,13 @@ struct UpArgs {
         value_name = "COMMANDS"
     )]
     bridge_commands: Vec<String>,
+    /// With `--bridge-commands`: who may send them (users of the usrpwd dictionary, or mTLS
+    /// certificate common names), comma-separated; required.
+    #[arg(long, value_delimiter = ',', requires = "bridge", value_name = "NAMES")]
+    bridge_operators: Vec<String>,
+    /// With `--bridge`: the bridge's Zenoh config file (JSON5: TLS, user/password).
+    #[arg(long, requires = "bridge", value_name = "FILE")]
+    bridge_zenoh_config: Option<PathBuf>,
     /// With `--bridge`: also serve the Foxglove app's WebSocket protocol on HOST:PORT
     /// (`127.0.0.1:8765`; keep it on loopback, it has no authentication).
     #[arg(long, requires = "bridge", value_name = "HOST:PORT")]
@@ -443,6 +454,20 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
                     a.push("--remote-commands".into());
                     a.push(args.bridge_commands.join(","));
                 }
+                if !args.bridge_operators.is_empty() {
+                    a.push("--remote-operators".into());
+                    a.push(args.bridge_operators.join(","));
+                }
+                if let Some(f) = &args.bridge_zenoh_config {
+                    // The child may run elsewhere: the path as seen from here.
+                    a.push("--zenoh-config".into());
+                    a.push(
+                        std::path::absolute(f)
+                            .unwrap_or(f.clone())
+                            .display()
+                            .to_string(),
+                    );
+                }
                 if let Some(f) = &args.bridge_foxglove {
                     a.push("--foxglove".into());
                     a.push(f.clone());
@@ -503,11 +528,11 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
             "apf up: no robot profile (no process has --profile): no policy contract is checked"
         ),
     }
-    for p in m
-        .processes
-        .iter()
-        .filter(|p| p.args.iter().any(|a| a == "--auto-enable" || a == "--auto-recover"))
-    {
+    for p in m.processes.iter().filter(|p| {
+        p.args
+            .iter()
+            .any(|a| a == "--auto-enable" || a == "--auto-recover")
+    }) {
         eprintln!(
             "apf up: `{}` runs with --auto-enable/--auto-recover: it stands the simulated robot \
              up without an operator's enable (a restarted `{}` stays passive until enabled)",

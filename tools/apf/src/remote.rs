@@ -576,7 +576,76 @@ pub fn monitor_tui(args: &RemoteArgs, bus: Option<&str>) -> anyhow::Result<()> {
 
 // --- apf estop / enable --remote ------------------------------------------------------------
 
-/// Sends `cmd` through the bridge and reports what control did, as the local command does.
+/// A fresh request nonce: 16 random bytes from the kernel, in hex.
+fn new_nonce() -> anyhow::Result<String> {
+    use std::io::Read as _;
+    let mut b = [0u8; 16];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut b))
+        .context("reading /dev/urandom for the request's nonce")?;
+    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
+}
+
+/// A command reply's body (an error reply's too), if it is JSON from `robot`/`bus` answering
+/// `nonce`; else why it is not ours.
+fn our_reply(body: &[u8], robot: &str, bus: &str, nonce: &str) -> Result<Value, String> {
+    let v: Value = serde_json::from_slice(body).map_err(|e| format!("not JSON: {e}"))?;
+    let field = |k: &str| {
+        v.get(k)
+            .and_then(Value::as_str)
+            .unwrap_or("(none)")
+            .to_string()
+    };
+    if field("robot") != robot || field("bus") != bus {
+        return Err(format!(
+            "from robot {} bus {}, not {robot}/{bus}",
+            field("robot"),
+            field("bus")
+        ));
+    }
+    if field("nonce") != nonce {
+        return Err(format!("for another request (nonce {})", field("nonce")));
+    }
+    Ok(v)
+}
+
+/// The deadman of a remote enable: a `get` of `apf/<robot>/<bus>/command/hold` with
+/// `{"nonce"}` every [`DEADMAN_PERIOD`] until `stop` is set (a query, as the commands: the
+/// path the bridge's access control lets an operator use).
+fn deadman(
+    session: &zenoh::Session,
+    key: String,
+    nonce: &str,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    let session = session.clone();
+    let body = serde_json::json!({ "nonce": nonce }).to_string();
+    std::thread::Builder::new()
+        .name("deadman".into())
+        .spawn(move || {
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                // Sent on `wait`; the answer is not waited for (the status says the rest).
+                let _ = session
+                    .get(&key)
+                    .payload(body.as_str())
+                    .timeout(Duration::from_secs(1))
+                    .wait();
+                std::thread::sleep(DEADMAN_PERIOD);
+            }
+        })
+        .context("starting the deadman thread")
+}
+
+/// How often `apf enable --remote` sends its deadman (the bridge damps after
+/// `bridge::DEADMAN_MS` without one).
+pub const DEADMAN_PERIOD: Duration = Duration::from_millis(100);
+
+/// Sends `cmd` through the bridge and reports what control did, as the local command does:
+/// the request carries a fresh nonce, and only a reply from the robot and bus picked that
+/// echoes it counts (others are reported and ignored); when the reply does not yet show the
+/// command carried out, control's status is watched until it does or `timeout` passes. An
+/// enable keeps its deadman going until Ctrl-C (SIGINT or SIGTERM); the robot damps when it
+/// stops.
 pub fn command(
     args: &RemoteArgs,
     bus: Option<&str>,
@@ -588,63 +657,182 @@ pub fn command(
         .as_deref()
         .context("--remote is required here")?;
     let session = open(endpoint, args.zenoh_config.as_deref())?;
-    let (robot, bus) = pick(&session, args.robot.as_deref(), bus)?;
+    let result = command_on(&session, args, bus, cmd, timeout);
+    let _ = session.close().wait();
+    result
+}
+
+fn command_on(
+    session: &zenoh::Session,
+    args: &RemoteArgs,
+    bus: Option<&str>,
+    cmd: crate::operator::Command,
+    timeout: Duration,
+) -> anyhow::Result<()> {
+    let (robot, bus) = pick(session, args.robot.as_deref(), bus)?;
     let name = bridge::command_name(cmd.code()).expect("every command has a name");
     let key = format!("apf/{robot}/{bus}/command/{name}");
-    let replies = session
-        .get(&key)
-        .timeout(timeout.max(bridge::COMMAND_WAIT + Duration::from_secs(1)))
+    let nonce = new_nonce()?;
+    let status_key = format!("apf/{robot}/{bus}/control_status");
+    let statuses = session
+        .declare_subscriber(&status_key)
         .wait()
-        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
-    let reply = replies.recv().map_err(|_| {
-        anyhow::anyhow!(
-            "no reply from the bridge of {robot}/{bus} to the {}",
-            cmd.name()
-        )
-    });
-    let _ = session.close().wait();
-    let reply = reply?;
-    let body = match reply.result() {
-        Ok(s) => s.payload().to_bytes().into_owned(),
-        Err(e) => {
-            let body: Value = serde_json::from_slice(&e.payload().to_bytes()).unwrap_or_default();
-            bail!(
-                "the bridge of {robot}/{bus} refused the {}: {}",
-                cmd.name(),
-                body.get("reason")
-                    .and_then(Value::as_str)
-                    .unwrap_or("(no reason given)")
-            );
+        .map_err(|e| anyhow::anyhow!("subscribe {status_key}: {e}"))?;
+    // An enable's deadman starts before the request: the bridge's hold begins when it
+    // forwards the enable, and must hear from us within its limit whatever the reply waits.
+    let enable = cmd == crate::operator::Command::Enable;
+    let stop = if enable {
+        rt::node::stop_flag()?
+    } else {
+        std::sync::Arc::default()
+    };
+    let hold = if enable {
+        Some(deadman(
+            session,
+            format!("apf/{robot}/{bus}/{}", bridge::HOLD_KEY),
+            &nonce,
+            stop.clone(),
+        )?)
+    } else {
+        None
+    };
+    let release = |hold: Option<std::thread::JoinHandle<()>>| {
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(h) = hold {
+            let _ = h.join();
         }
     };
-    let v: Value = serde_json::from_slice(&body).context("the bridge's reply is not JSON")?;
-    let status = v.get("status").and_then(decode_status);
-    let taken = v.get("taken").and_then(Value::as_bool).unwrap_or(false);
-    match status {
-        Some(s) if taken && crate::operator::done(cmd, &s) => {
-            println!(
-                "apf {} (remote, {robot}/{bus}): control took it: {}",
-                cmd.name(),
-                crate::operator::describe(&s)
-            );
-            Ok(())
+    let wait = timeout.max(bridge::COMMAND_WAIT + Duration::from_secs(1));
+    let deadline = Instant::now() + wait;
+    let replies = match session
+        .get(&key)
+        .payload(serde_json::json!({ "nonce": nonce }).to_string())
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(wait)
+        .wait()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            release(hold);
+            bail!("get {key}: {e}");
         }
-        Some(s) if taken => bail!(
+    };
+    let mut reply = None;
+    while let Some(left) = deadline.checked_duration_since(Instant::now()) {
+        let Ok(Some(r)) = replies.recv_timeout(left) else {
+            break;
+        };
+        let (ok, body) = match r.result() {
+            Ok(s) => (true, s.payload().to_bytes().into_owned()),
+            Err(e) => (false, e.payload().to_bytes().into_owned()),
+        };
+        match our_reply(&body, &robot, &bus, &nonce) {
+            Ok(v) => {
+                reply = Some((ok, v));
+                break;
+            }
+            Err(why) => eprintln!("apf {}: ignored a reply {why}", cmd.name()),
+        }
+    }
+    let Some((ok, v)) = reply else {
+        release(hold);
+        bail!(
+            "no reply from the bridge of {robot}/{bus} to the {} (not an operator it lets              through, or it is gone)",
+            cmd.name()
+        );
+    };
+    if !ok {
+        release(hold);
+        bail!(
+            "the bridge of {robot}/{bus} refused the {}: {}",
+            cmd.name(),
+            v.get("reason")
+                .and_then(Value::as_str)
+                .unwrap_or("(no reason given)")
+        );
+    }
+    let taken = v.get("taken").and_then(Value::as_bool).unwrap_or(false);
+    let mut status = v.get("status").and_then(decode_status);
+    // Not shown carried out yet: control's status says when it is.
+    while taken && !status.is_some_and(|s| crate::operator::done(cmd, &s)) {
+        let Some(left) = deadline.checked_duration_since(Instant::now()) else {
+            break;
+        };
+        if let Ok(Some(sample)) = statuses.recv_timeout(left)
+            && let Some(s) = serde_json::from_slice::<Value>(&sample.payload().to_bytes())
+                .ok()
+                .as_ref()
+                .and_then(decode_status)
+        {
+            status = Some(s);
+        }
+    }
+    let outcome = match status {
+        Some(s) if taken && crate::operator::done(cmd, &s) => Ok(s),
+        Some(s) if taken => Err(anyhow::anyhow!(
             "control on {robot}/{bus} took the {} but is {}",
             cmd.name(),
             crate::operator::describe(&s)
-        ),
-        Some(s) => bail!(
-            "the bridge of {robot}/{bus} published the {} but control did not take it within {:?} (it is {})",
+        )),
+        Some(s) => Err(anyhow::anyhow!(
+            "the bridge of {robot}/{bus} published the {} but control did not take it within \
+             {:?} (it is {})",
             cmd.name(),
             bridge::COMMAND_WAIT,
             crate::operator::describe(&s)
-        ),
-        None => bail!(
+        )),
+        None => Err(anyhow::anyhow!(
             "the bridge of {robot}/{bus} published the {} but has seen no control status",
             cmd.name()
-        ),
+        )),
+    };
+    let s = match outcome {
+        Ok(s) => s,
+        Err(e) => {
+            release(hold);
+            return Err(e);
+        }
+    };
+    println!(
+        "apf {} (remote): robot {robot} bus {bus} answered: control took it: {}",
+        cmd.name(),
+        crate::operator::describe(&s)
+    );
+    if !enable {
+        return Ok(());
     }
+    println!(
+        "holding: the deadman goes to {robot}/{bus} every {} ms until Ctrl-C; the robot \
+         damps when it stops",
+        DEADMAN_PERIOD.as_millis()
+    );
+    // Until Ctrl-C, or until control leaves the enabled states on its own.
+    let mut last = s;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        if let Ok(Some(sample)) = statuses.recv_timeout(DEADMAN_PERIOD)
+            && let Some(s) = serde_json::from_slice::<Value>(&sample.payload().to_bytes())
+                .ok()
+                .as_ref()
+                .and_then(decode_status)
+            // Queued before the reply's: not news.
+            && s.header.publish_time_ns > last.header.publish_time_ns
+        {
+            last = s;
+            if !s.shows(shm_types::operator_commands::ENABLE) {
+                release(hold);
+                bail!(
+                    "control on {robot}/{bus} is {}: the enable no longer holds",
+                    crate::operator::describe(&s)
+                );
+            }
+        }
+    }
+    release(hold);
+    println!(
+        "deadman released: the bridge of {robot}/{bus} e-stops the robot (it was {})",
+        crate::operator::describe(&last)
+    );
+    Ok(())
 }
 
 #[cfg(test)]

@@ -1,10 +1,15 @@
 //! Issue 19, access control: a bridge that listens on TLS only and admits only the users of
 //! its password file (Zenoh's own `transport/link/tls` and `transport/auth/usrpwd`, as the
 //! bridge README shows them). A laptop with the CA and a listed user and password reaches it;
-//! a wrong password, no credentials, no CA, or plain TCP does not.
+//! a wrong password, no credentials, no CA, or plain TCP does not. And `apf up` refuses, before
+//! anything starts, a bridge reachable from the network without TLS and authentication,
+//! remote commands without named operators, and a Foxglove view off loopback.
 #![cfg(feature = "bridge")]
 
-use std::path::{Path, PathBuf};
+#[path = "common/tls.rs"]
+mod tls;
+
+use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
@@ -16,42 +21,6 @@ fn free_port() -> u16 {
         .local_addr()
         .unwrap()
         .port()
-}
-
-/// A CA, and a certificate for `localhost` it signed, with its key: (ca, cert, key) files.
-fn certificates(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    let mut ca_params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
-    ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
-    ca_params
-        .distinguished_name
-        .push(rcgen::DnType::CommonName, "apf test CA");
-    ca_params.key_usages = vec![
-        rcgen::KeyUsagePurpose::KeyCertSign,
-        rcgen::KeyUsagePurpose::DigitalSignature,
-    ];
-    let ca_key = rcgen::KeyPair::generate().unwrap();
-    let ca = ca_params.self_signed(&ca_key).unwrap();
-    let issuer = rcgen::Issuer::new(ca_params, ca_key);
-    let mut params = rcgen::CertificateParams::new(vec!["localhost".to_string()]).unwrap();
-    params
-        .distinguished_name
-        .push(rcgen::DnType::CommonName, "robot");
-    let key = rcgen::KeyPair::generate().unwrap();
-    let cert = params.signed_by(&key, &issuer).unwrap();
-    let paths = (
-        dir.join("ca.pem"),
-        dir.join("robot.pem"),
-        dir.join("robot.key"),
-    );
-    std::fs::write(&paths.0, ca.pem()).unwrap();
-    std::fs::write(&paths.1, cert.pem()).unwrap();
-    std::fs::write(&paths.2, key.serialize_pem()).unwrap();
-    paths
-}
-
-fn write(path: PathBuf, text: &str) -> PathBuf {
-    std::fs::write(&path, text).unwrap();
-    path
 }
 
 /// `apf status --remote ENDPOINT [--zenoh-config FILE] --json`.
@@ -76,37 +45,13 @@ fn text(out: &Output) -> String {
 #[test]
 fn only_a_listed_user_with_the_ca_reaches_a_tls_bridge() {
     let dir = tempfile::tempdir().unwrap();
-    let (ca, cert, key) = certificates(dir.path());
-    let users = write(dir.path().join("users.txt"), "laptop:correct-horse\n");
-    let robot = write(
-        dir.path().join("robot.json5"),
-        &format!(
-            r#"{{
-  scouting: {{ multicast: {{ enabled: false }} }},
-  transport: {{
-    link: {{ tls: {{ listen_certificate: "{}", listen_private_key: "{}" }} }},
-    auth: {{ usrpwd: {{ dictionary_file: "{}" }} }},
-  }},
-}}"#,
-            cert.display(),
-            key.display(),
-            users.display()
-        ),
-    );
+    let f = tls::files(dir.path(), &["localhost"], &[("laptop", "correct-horse")]);
+    let robot = tls::robot_config(dir.path(), &f);
+    let ca = f.ca.clone();
     let laptop = |user: Option<(&str, &str)>, with_ca: bool| {
-        let auth = user.map_or(String::new(), |(u, p)| {
-            format!(r#"auth: {{ usrpwd: {{ user: "{u}", password: "{p}" }} }},"#)
-        });
-        let tls = if with_ca {
-            format!(
-                r#"link: {{ tls: {{ root_ca_certificate: "{}" }} }},"#,
-                ca.display()
-            )
-        } else {
-            String::new()
-        };
-        format!("{{ transport: {{ {tls} {auth} }} }}")
+        tls::laptop_text(with_ca.then_some(ca.as_path()), user)
     };
+    let write = tls::write;
     let good = write(
         dir.path().join("laptop.json5"),
         &laptop(Some(("laptop", "correct-horse")), true),
@@ -215,4 +160,78 @@ fn stop(bridge: &mut std::process::Child) {
     }
     let _ = bridge.kill();
     let _ = bridge.wait();
+}
+
+/// `apf up ARGS` for a second: (exit code, stderr).
+fn up(args: &[&str]) -> (Option<i32>, String) {
+    let out = Command::new(APF)
+        .args(["up", "--duration", "1"])
+        .args(args)
+        .env("APF_BUS", format!("apf-access-up-{}", std::process::id()))
+        .output()
+        .unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn apf_up_refuses_a_bridge_open_to_the_network_before_anything_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    // Plain TCP on every address: exit 2, saying what to add.
+    let (code, err) = up(&["--bridge", "tcp/0.0.0.0:7447"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("tcp/0.0.0.0:7447")
+            && err.contains("tls/0.0.0.0")
+            && err.contains("listen_certificate")
+            && err.contains("usrpwd"),
+        "{err}"
+    );
+    // The same with remote commands on, as the manifest opted in before.
+    let (code, err) = up(&[
+        "--bridge",
+        "tcp/0.0.0.0:7447",
+        "--bridge-commands",
+        "estop,enable",
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("tls/0.0.0.0"), "{err}");
+    // TLS with a certificate but nobody authenticated.
+    let f = tls::files(dir.path(), &["localhost"], &[("alice", "pw")]);
+    let tls_only = tls::write(
+        dir.path().join("tls-only.json5"),
+        &format!(
+            r#"{{ transport: {{ link: {{ tls: {{ listen_certificate: "{}", listen_private_key: "{}" }} }} }} }}"#,
+            f.cert.display(),
+            f.key.display()
+        ),
+    );
+    let tls_only = tls_only.to_str().unwrap();
+    let (code, err) = up(&[
+        "--bridge",
+        "tls/0.0.0.0:7447",
+        "--bridge-zenoh-config",
+        tls_only,
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("no client authentication"), "{err}");
+    // Remote commands on loopback, but no operator named; or named with nobody authenticated.
+    let (code, err) = up(&["--bridge", "--bridge-commands", "estop"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("--remote-operators"), "{err}");
+    let (code, err) = up(&[
+        "--bridge",
+        "--bridge-commands",
+        "estop",
+        "--bridge-operators",
+        "alice",
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("authenticates nobody"), "{err}");
+    // The Foxglove view off loopback: the SSH tunnel instead.
+    let (code, err) = up(&["--bridge", "--bridge-foxglove", "0.0.0.0:8765"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("ssh -L 8765:127.0.0.1:8765 robot"), "{err}");
 }

@@ -1,10 +1,14 @@
-//! Issue 19, off the robot: a "robot" and a "laptop" network namespace joined by a veth pair
-//! (on this machine only). The simulated set runs with the bridge in the robot namespace; from
-//! the laptop namespace `apf status --remote --window` receives every allow-listed topic at
-//! its rate, `apf monitor --remote --once --json` shows the stages and budgets the local
-//! monitor shows, a remote e-stop is refused while remote commands are off and changes
-//! nothing, killing the bridge and cutting the link changes nothing for control, and with
-//! remote commands on the remote e-stop damps the robot.
+//! Off the robot: a "robot" and a "laptop" network namespace joined by a veth pair (on this
+//! machine only). The simulated set runs with the bridge in the robot namespace, on TLS with
+//! user/password (a bridge off loopback without both is refused); from the laptop namespace
+//! `apf status --remote --window` receives every allow-listed topic at its rate, `apf monitor
+//! --remote --once --json` shows the stages and budgets the local monitor shows, a remote
+//! e-stop is dropped while remote commands are off and changes nothing, killing the bridge and
+//! cutting the link changes nothing for control. With remote commands on for one named
+//! operator, another user's e-stop and enable are dropped and the operator's obeyed; the
+//! operator's remote enable holds while its deadman runs and the robot damps within the
+//! deadman's limit (plus a quarter) of it stopping; a bridge killed while holding one e-stops
+//! the robot when it is restarted.
 //!
 //! Where network namespaces cannot be made (not root, no `ip`), the same test runs on
 //! loopback without the link cut, and says so.
@@ -16,6 +20,9 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
+
+#[path = "common/tls.rs"]
+mod tls;
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
 
@@ -108,9 +115,13 @@ impl Drop for Net {
     }
 }
 
-/// Where the two sides run.
+/// Where the two sides run, and the TLS files: the robot's Zenoh config, and one laptop
+/// config per user (`laptop`, who only watches; `alice`, the operator; `mallory`, a listed
+/// user who is no operator).
 struct Place {
     net: Option<Net>,
+    robot_config: PathBuf,
+    laptops: std::collections::BTreeMap<&'static str, PathBuf>,
 }
 
 impl Place {
@@ -118,9 +129,13 @@ impl Place {
     fn robot(&self) -> Command {
         self.side(self.net.as_ref().map(|n| n.robot.as_str()))
     }
-    /// `apf` on the laptop side.
-    fn laptop(&self) -> Command {
-        self.side(self.net.as_ref().map(|n| n.laptop.as_str()))
+    /// `apf ARGS --remote ENDPOINT --zenoh-config USER.json5` on the laptop side.
+    fn remote(&self, user: &str, args: &[&str], endpoint: &str) -> Command {
+        let mut c = self.side(self.net.as_ref().map(|n| n.laptop.as_str()));
+        c.args(args)
+            .args(["--remote", endpoint, "--zenoh-config"])
+            .arg(&self.laptops[user]);
+        c
     }
     fn side(&self, ns: Option<&str>) -> Command {
         let mut c = match ns {
@@ -137,8 +152,8 @@ impl Place {
     /// The endpoint the bridge listens on and the laptop connects to.
     fn endpoint(&self, port: u16) -> String {
         match &self.net {
-            Some(n) => format!("tcp/{}:{port}", n.robot_ip),
-            None => format!("tcp/127.0.0.1:{port}"),
+            Some(n) => format!("tls/{}:{port}", n.robot_ip),
+            None => format!("tls/localhost:{port}"),
         }
     }
 }
@@ -194,7 +209,7 @@ struct Set {
     report: PathBuf,
 }
 
-fn start_set(place: &Place, dir: &Path, name: &str, commands: Option<&str>) -> Set {
+fn start_set(place: &Place, dir: &Path, name: &str, commands: Option<(&str, &str)>) -> Set {
     let port = free_port();
     let endpoint = place.endpoint(port);
     let bus = format!("apf-remote-{name}-{}", std::process::id());
@@ -213,9 +228,11 @@ fn start_set(place: &Place, dir: &Path, name: &str, commands: Option<&str>) -> S
     .arg("--run-dir")
     .arg(&run_dir)
     .arg("--report")
-    .arg(&report);
-    if let Some(c) = commands {
-        up.args(["--bridge-commands", c]);
+    .arg(&report)
+    .arg("--bridge-zenoh-config")
+    .arg(&place.robot_config);
+    if let Some((c, operators)) = commands {
+        up.args(["--bridge-commands", c, "--bridge-operators", operators]);
     }
     let child = up.spawn().unwrap();
     let set = Set {
@@ -235,9 +252,7 @@ fn start_set(place: &Place, dir: &Path, name: &str, commands: Option<&str>) -> S
 }
 
 fn monitor_remote(place: &Place, set: &Set) -> Command {
-    let mut c = place.laptop();
-    c.args(["monitor", "--once", "--json", "--remote", &set.endpoint]);
-    c
+    place.remote("laptop", &["monitor", "--once", "--json"], &set.endpoint)
 }
 
 fn monitor_local(place: &Place, set: &Set) -> Value {
@@ -304,20 +319,44 @@ fn stages_and_budgets(v: &Value) -> (Vec<String>, Vec<(String, String, u64)>) {
     (stages, budgets)
 }
 
-#[test]
-fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manifest() {
-    let _one = common::one_set_at_a_time();
-    let place = match Net::create() {
-        Ok(net) => Place { net: Some(net) },
+/// The namespaces (or loopback), the TLS files and the users' configs, in a temporary folder.
+fn setup() -> (Place, tempfile::TempDir) {
+    let net = match Net::create() {
+        Ok(net) => Some(net),
         Err(why) => {
             eprintln!(
                 "note: no network namespaces here ({why}): the robot and the laptop both run \
                  on loopback, and the link is not cut"
             );
-            Place { net: None }
+            None
         }
     };
     let dir = tempfile::tempdir().unwrap();
+    let mut names = vec!["localhost"];
+    if let Some(n) = &net {
+        names.push(n.robot_ip.as_str());
+    }
+    let users = [
+        ("laptop", "watch-only"),
+        ("alice", "operator-pw"),
+        ("mallory", "listed-pw"),
+    ];
+    let files = tls::files(dir.path(), &names, &users);
+    let place = Place {
+        robot_config: tls::robot_config(dir.path(), &files),
+        laptops: users
+            .iter()
+            .map(|(u, p)| (*u, tls::laptop_config(dir.path(), &files, u, p)))
+            .collect(),
+        net,
+    };
+    (place, dir)
+}
+
+#[test]
+fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manifest() {
+    let _one = common::one_set_at_a_time();
+    let (place, dir) = setup();
 
     // 1. Remote commands off (the default).
     let set = start_set(&place, dir.path(), "ro", None);
@@ -325,16 +364,11 @@ fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manife
         Duration::from_secs(20),
         "apf status --remote --window",
         || {
-            let mut c = place.laptop();
-            c.args([
-                "status",
-                "--remote",
+            place.remote(
+                "laptop",
+                &["status", "--window", "5", "--json"],
                 &set.endpoint,
-                "--window",
-                "5",
-                "--json",
-            ]);
-            c
+            )
         },
         |_| true,
     );
@@ -394,8 +428,7 @@ fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manife
     // A remote e-stop while remote commands are off: refused, nothing changes.
     let before = remote["safety"].clone();
     let out = place
-        .laptop()
-        .args(["estop", "--remote", &set.endpoint])
+        .remote("laptop", &["estop"], &set.endpoint)
         .output()
         .unwrap();
     assert!(
@@ -403,8 +436,9 @@ fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manife
         "the e-stop went through: {}",
         text(&out)
     );
+    // Zenoh's access control drops it before the bridge: nobody is an operator here.
     assert!(
-        String::from_utf8_lossy(&out.stderr).contains("remote commands are off"),
+        String::from_utf8_lossy(&out.stderr).contains("no reply from the bridge"),
         "{}",
         text(&out)
     );
@@ -413,15 +447,11 @@ fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manife
     // link), then kill the bridge (the supervisor restarts it).
     if let Some(net) = &place.net {
         let mut listening = place
-            .laptop()
-            .args([
-                "status",
-                "--remote",
+            .remote(
+                "laptop",
+                &["status", "--window", "7", "--json"],
                 &set.endpoint,
-                "--window",
-                "7",
-                "--json",
-            ])
+            )
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .spawn()
@@ -466,43 +496,169 @@ fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manife
         "control took an operator command: {}",
         r["counters"]
     );
+}
 
-    // 2. Remote commands on: the e-stop damps the robot.
-    let set = start_set(&place, dir.path(), "cmd", Some("estop"));
-    let out = place
-        .laptop()
-        .args(["estop", "--remote", &set.endpoint])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "remote e-stop: {}", text(&out));
+#[test]
+fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadman() {
+    let _one = common::one_set_at_a_time();
+    let (place, dir) = setup();
+    // Remote commands on, for the operator alice only (mallory is a listed user, no
+    // operator).
+    let set = start_set(
+        &place,
+        dir.path(),
+        "cmd",
+        Some(("estop,estop_release,enable", "alice")),
+    );
+    let safety = || monitor_local(&place, &set)["safety"].clone();
+    let wait_state = |state: &str, within: Duration| {
+        let start = Instant::now();
+        loop {
+            let s = safety();
+            if s["state"] == state {
+                return s;
+            }
+            assert!(
+                start.elapsed() < within,
+                "not {state} within {within:?}: {s}\n{}",
+                common::logs_of(&set.run_dir)
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    let dropped = |args: &[&str]| {
+        let out = place
+            .remote("mallory", args, &set.endpoint)
+            .output()
+            .unwrap();
+        assert!(
+            !out.status.success(),
+            "mallory's {args:?} went through: {}",
+            text(&out)
+        );
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains("no reply from the bridge"),
+            "mallory's {args:?}: {}",
+            text(&out)
+        );
+    };
+    let obeyed = |args: &[&str], says: &str| {
+        let out = place.remote("alice", args, &set.endpoint).output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "alice's {args:?}: {}", text(&out));
+        assert!(
+            stdout.contains(&format!("robot agile_pf bus {} answered", set.bus))
+                && stdout.contains(says),
+            "alice's {args:?}: {}",
+            text(&out)
+        );
+    };
+    let before = safety();
+    assert_eq!(before["state"], "policy", "{before}");
+    dropped(&["estop"]);
+    dropped(&["enable"]);
+    // (Not the state: on a loaded machine a stale action may damp and recover meanwhile.)
+    let after = safety();
+    for key in ["estop_latched", "operator_commands", "rejected_commands"] {
+        assert_eq!(
+            after[key], before[key],
+            "{key}: mallory's commands reached control"
+        );
+    }
+    // The operator's e-stop damps and latches; its release clears the latch.
+    obeyed(&["estop"], "e-stop latched");
+    let s = safety();
+    assert_eq!(s["state"], "damping", "{s}");
+    assert_eq!(s["estop_latched"], true, "{s}");
+    obeyed(&["estop", "--release"], "damping");
+    dropped(&["enable"]);
+    assert_eq!(safety()["state"], "damping");
+
+    // Until control is in policy, while `apf enable --remote` still runs (else what it said).
+    let held_until_policy = |holding: &mut std::process::Child| {
+        let start = Instant::now();
+        while safety()["state"] != "policy" {
+            if holding.try_wait().unwrap().is_some() {
+                let mut err = String::new();
+                use std::io::Read as _;
+                let _ = holding.stderr.take().unwrap().read_to_string(&mut err);
+                let _ = holding.stdout.take().unwrap().read_to_string(&mut err);
+                panic!("apf enable --remote ended: {err}\nnow: {}", safety());
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "not policy within 20 s: {}\n{}",
+                safety(),
+                common::logs_of(&set.run_dir)
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    // The operator's enable holds while its deadman runs.
+    let hold = |place: &Place| {
+        place
+            .remote("alice", &["enable"], &set.endpoint)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let mut holding = hold(&place);
+    held_until_policy(&mut holding);
+    // Held past many deadman limits.
+    std::thread::sleep(Duration::from_secs(1));
+    assert_eq!(safety()["state"], "policy");
     assert!(
-        String::from_utf8_lossy(&out.stdout).contains("e-stop latched"),
+        holding.try_wait().unwrap().is_none(),
+        "apf enable --remote ended while holding"
+    );
+    // Ctrl-C: the deadman stops; the bridge e-stops the robot within the deadman's limit.
+    let t0 = shm_types::monotonic_ns();
+    // SAFETY: kill has no memory preconditions; the pid is our child's.
+    assert_eq!(unsafe { libc::kill(holding.id() as i32, libc::SIGINT) }, 0);
+    let out = holding.wait_with_output().unwrap();
+    assert!(out.status.success(), "apf enable --remote: {}", text(&out));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("deadman released"),
         "{}",
         text(&out)
     );
-    let local = monitor_local(&place, &set);
-    assert_eq!(local["safety"]["state"], "damping", "{}", local["safety"]);
-    assert_eq!(
-        local["safety"]["estop_latched"], true,
-        "{}",
-        local["safety"]
+    let s = wait_state("damping", Duration::from_secs(10));
+    assert_eq!(s["reason"], "estop_command", "{s}");
+    assert_eq!(s["estop_latched"], true, "{s}");
+    let deadman_ms = bridge::DEADMAN_MS as f64;
+    let damped_ms = (s["since_ns"].as_u64().unwrap() as f64 - t0 as f64) / 1e6;
+    eprintln!(
+        "deadman loss to damping: {damped_ms:.1} ms after Ctrl-C (deadman {deadman_ms} ms, \
+         sent every 100 ms)"
     );
-    // Only the listed commands: a release is refused.
-    let out = place
-        .laptop()
-        .args(["estop", "--release", "--remote", &set.endpoint])
-        .output()
-        .unwrap();
+    // The last deadman left at most one period before Ctrl-C; the bridge waits the limit
+    // after it, control takes the e-stop within a few ms: between the limit less a period
+    // and the limit plus a quarter.
     assert!(
-        !out.status.success(),
-        "the release went through: {}",
-        text(&out)
+        damped_ms >= deadman_ms - 100.0 && damped_ms <= deadman_ms * 1.25,
+        "damped {damped_ms:.1} ms after the deadman stopped; the limit is {deadman_ms} ms"
     );
-    assert!(
-        String::from_utf8_lossy(&out.stderr).contains("not allowed"),
-        "{}",
-        text(&out)
+
+    // A bridge killed while holding a remote enable: its restart e-stops the robot.
+    obeyed(&["estop", "--release"], "damping");
+    let mut holding = hold(&place);
+    held_until_policy(&mut holding);
+    let (pid, _) = bridge_pid(&set.run_dir).expect("the bridge in processes.json");
+    let t0 = shm_types::monotonic_ns();
+    // SAFETY: kill has no memory preconditions; the pid is the set's bridge.
+    assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGKILL) }, 0);
+    let s = wait_state("damping", Duration::from_secs(15));
+    assert_eq!(s["reason"], "estop_command", "{s}");
+    eprintln!(
+        "bridge killed while holding to damping (by its restart): {:.1} ms",
+        (s["since_ns"].as_u64().unwrap() as f64 - t0 as f64) / 1e6
     );
+    assert!(bridge_pid(&set.run_dir).is_some_and(|(p, _)| p != pid));
+    // SAFETY: as above; our child.
+    unsafe { libc::kill(holding.id() as i32, libc::SIGINT) };
+    let _ = holding.wait();
+
     let r = stop_set(&place, set);
     let states = r["states"].as_array().cloned().unwrap_or_default();
     assert!(
@@ -511,9 +667,11 @@ fn a_laptop_in_another_namespace_watches_the_set_and_its_e_stop_needs_the_manife
             .any(|s| s["state"] == "damping" && s["reason"] == "estop_command"),
         "no damping for the e-stop command in {states:?}"
     );
+    // alice's e-stop, release, enable, the deadman's e-stop, release, enable, the restarted
+    // bridge's e-stop; none of mallory's.
     assert_eq!(
         r["counters"]["operator_commands"].as_u64(),
-        Some(1),
+        Some(7),
         "{}",
         r["counters"]
     );
