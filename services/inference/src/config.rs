@@ -9,6 +9,7 @@
 
 use serde::{Deserialize, Serialize};
 use shm_types::JOINT_COUNT;
+use std::hash::Hasher as _;
 use std::path::{Path, PathBuf};
 
 /// Largest history length accepted (a typo like 500 would silently cost memory and time).
@@ -887,23 +888,21 @@ pub fn expand_scale(s: Option<&Scale>, n: usize) -> Vec<f32> {
     }
 }
 
-/// 32-bit FNV-1a (folded from 64 bits): stable across machines, builds and Rust versions,
-/// unlike `std`'s hasher.
-#[derive(Debug, Clone, Copy)]
-struct Fnv1a(u64);
+/// 32-bit FNV-1a (the `fnv` crate's 64-bit FNV-1a, folded): stable across machines, builds
+/// and Rust versions, unlike `std`'s hasher.
+#[derive(Default)]
+struct Fnv1a(fnv::FnvHasher);
 
 impl Fnv1a {
     fn new() -> Fnv1a {
-        Fnv1a(0xcbf2_9ce4_8422_2325)
+        Fnv1a::default()
     }
     fn write(&mut self, bytes: &[u8]) {
-        for b in bytes {
-            self.0 ^= u64::from(*b);
-            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
-        }
+        self.0.write(bytes);
     }
     fn finish32(self) -> u32 {
-        (self.0 ^ (self.0 >> 32)) as u32
+        let h = self.0.finish();
+        (h ^ (h >> 32)) as u32
     }
 }
 
@@ -915,10 +914,30 @@ mod tests {
     fn fnv1a_matches_the_published_test_vectors() {
         // 64-bit FNV-1a of "" and "a" (from the FNV reference), folded.
         let mut h = Fnv1a::new();
-        assert_eq!(h.0, 0xcbf2_9ce4_8422_2325);
+        assert_eq!(h.0.finish(), 0xcbf2_9ce4_8422_2325);
         h.write(b"a");
-        assert_eq!(h.0, 0xaf63_dc4c_8601_ec8c);
+        assert_eq!(h.0.finish(), 0xaf63_dc4c_8601_ec8c);
         assert_eq!(h.finish32(), 0xaf63_dc4c ^ 0x8601_ec8c);
+    }
+
+    /// A shipped policy keeps the id the hand-written FNV-1a this replaced gave it: the same
+    /// bytes (config text, then each model file) through that loop, folded the same way.
+    #[test]
+    fn a_shipped_policy_keeps_its_id() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/agile_pf.toml");
+        let loaded = PolicyConfig::load(&path).unwrap();
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        let mut write = |bytes: &[u8]| {
+            for &b in bytes {
+                h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        };
+        write(&std::fs::read(&path).unwrap());
+        for file in &loaded.model_files {
+            write(&std::fs::read(file).unwrap());
+        }
+        let want = (h ^ (h >> 32)) as u32;
+        assert_eq!(loaded.policy_id, if want == 0 { 1 } else { want });
     }
 
     #[test]
