@@ -43,7 +43,12 @@ pub mod swap;
 
 // The face other crates use (the tools): the process entry and the config it loads.
 pub use config::ControlConfig;
-pub use service::{check_args, main_from_args};
+/// The operator socket's client side (`apf enable`, `apf estop`, `apf swap-policy`).
+pub use operator_socket::{
+    OPERATORS_GROUP, Reply as OperatorReply, Request as OperatorRequest, SOCKET_FILE,
+    Verdict as OperatorVerdict, request as operator_request, socket_path as operator_socket_path,
+};
 /// The parts the action delay splits into, in order (stage names; `apf up` and `apf monitor`
 /// show their means).
 pub use service::stages::ACTION_DELAY_PARTS;
+pub use service::{check_args, main_from_args};

@@ -11,7 +11,10 @@
 //! dropped by control.
 
 use anyhow::{Context as _, bail};
-use control::operator_socket::{Reply, Request, Verdict, socket_path};
+use control::{
+    OperatorReply as Reply, OperatorRequest as Request, OperatorVerdict as Verdict,
+    operator_socket_path as socket_path,
+};
 use shm_types::{ControlStatus, enable_sources, fault_flags, operator_commands};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -130,7 +133,7 @@ pub fn socket_of(root: &str) -> anyhow::Result<PathBuf> {
          {SOCKET_ENV}=<the set's run folder>/{}",
         entry.display(),
         shm_types::trust::RUN_DIR_ENV,
-        control::operator_socket::SOCKET_FILE
+        control::SOCKET_FILE
     )
 }
 
@@ -139,7 +142,7 @@ pub const SOCKET_ENV: &str = "APF_OPERATOR_SOCKET";
 
 /// Sends `req` to the operator socket at `path`; a connection error says what it means.
 pub fn ask(path: &Path, req: Request, slack: Duration) -> anyhow::Result<Reply> {
-    control::operator_socket::request(path, req, slack).map_err(|e| {
+    control::operator_request(path, req, slack).map_err(|e| {
         use std::io::ErrorKind::*;
         let what = match e.kind() {
             NotFound => "it does not exist: is control running in that set?".to_string(),
@@ -147,7 +150,7 @@ pub fn ask(path: &Path, req: Request, slack: Duration) -> anyhow::Result<Reply> 
             PermissionDenied => format!(
                 "permission denied: only the set's own user, root and members of group {} may \
                  command the robot, and the run folder must let them reach the socket",
-                control::operator_socket::OPERATORS_GROUP
+                control::OPERATORS_GROUP
             ),
             WouldBlock | TimedOut => "control did not answer in time".to_string(),
             _ => e.to_string(),

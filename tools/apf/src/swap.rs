@@ -529,7 +529,10 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
 /// only way a swap request reaches it), to follow `policy_id`; when the request went out,
 /// monotonic ns.
 fn request_swap(run_dir: &Path, policy_id: u32, from_policy_id: u32) -> anyhow::Result<u64> {
-    use control::operator_socket::{Reply, Request, Verdict, socket_path};
+    use control::{
+        OperatorReply as Reply, OperatorRequest as Request, OperatorVerdict as Verdict,
+        operator_socket_path as socket_path,
+    };
     let req = Request::Swap {
         policy_id,
         from_policy_id,

@@ -53,7 +53,7 @@ fn bus(name: &str) -> ExitCode {
 }
 
 fn ask(socket: &str, line: &str) -> ExitCode {
-    use control::operator_socket::{Reply, Request};
+    use control::{OperatorReply as Reply, OperatorRequest as Request};
     let req = match Request::parse(line) {
         Ok(r) => r,
         Err(e) => {
@@ -61,7 +61,7 @@ fn ask(socket: &str, line: &str) -> ExitCode {
             return ExitCode::from(64);
         }
     };
-    match control::operator_socket::request(socket.as_ref(), req, Duration::from_secs(5)) {
+    match control::operator_request(socket.as_ref(), req, Duration::from_secs(5)) {
         Ok(r @ Reply::Refused(_)) => {
             println!("{}", r.to_line());
             ExitCode::from(2)
