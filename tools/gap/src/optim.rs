@@ -76,31 +76,16 @@ pub struct Boxed {
     pub scale: Vec<f64>,
 }
 
-/// Solves `a·x = b` by Gaussian elimination with partial pivoting; `None` when `a` is
-/// singular.
-pub fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
+/// Solves `a·x = b` by nalgebra's LU decomposition with partial pivoting (the Gaussian
+/// elimination this was first written as); `None` when `a` is singular or the solution is not
+/// finite.
+pub fn solve(a: Vec<Vec<f64>>, b: Vec<f64>) -> Option<Vec<f64>> {
     let n = b.len();
-    for col in 0..n {
-        let piv = (col..n).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
-        if a[piv][col].abs() < 1e-300 {
-            return None;
-        }
-        a.swap(col, piv);
-        b.swap(col, piv);
-        for row in col + 1..n {
-            let f = a[row][col] / a[col][col];
-            for k in col..n {
-                a[row][k] -= f * a[col][k];
-            }
-            b[row] -= f * b[col];
-        }
-    }
-    let mut x = vec![0.0; n];
-    for row in (0..n).rev() {
-        let s: f64 = (row + 1..n).map(|k| a[row][k] * x[k]).sum();
-        x[row] = (b[row] - s) / a[row][row];
-    }
-    Some(x)
+    let a = nalgebra::DMatrix::from_fn(n, n, |i, j| a[i][j]);
+    let x = a.lu().solve(&nalgebra::DVector::from_vec(b))?;
+    x.iter()
+        .all(|v| v.is_finite())
+        .then(|| x.as_slice().to_vec())
 }
 
 /// Minimise the sum of squares of `residuals(x, out)` inside a box. Returns `(x, sse)`.
@@ -227,6 +212,74 @@ mod tests {
         let grid: Vec<f64> = (0..9).map(|i| i as f64 * 0.5).collect();
         let (x, _) = grid_golden(&grid, 40, f);
         assert!((x - 3.5).abs() < 1e-4, "{x}");
+    }
+
+    /// The Gaussian elimination with partial pivoting `solve` was before nalgebra.
+    fn reference_solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
+        let n = b.len();
+        for col in 0..n {
+            let piv = (col..n).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+            if a[piv][col].abs() < 1e-300 {
+                return None;
+            }
+            a.swap(col, piv);
+            b.swap(col, piv);
+            for row in col + 1..n {
+                let f = a[row][col] / a[col][col];
+                for k in col..n {
+                    a[row][k] -= f * a[col][k];
+                }
+                b[row] -= f * b[col];
+            }
+        }
+        let mut x = vec![0.0; n];
+        for row in (0..n).rev() {
+            let s: f64 = (row + 1..n).map(|k| a[row][k] * x[k]).sum();
+            x[row] = (b[row] - s) / a[row][row];
+        }
+        Some(x)
+    }
+
+    /// Damped normal equations as Levenberg–Marquardt makes them (columns of very different
+    /// scales, damping from 1e-9 to 1e2): the same solution as the hand-written elimination to
+    /// 1e-9 relative; a singular matrix has none.
+    #[test]
+    fn solve_agrees_with_gaussian_elimination() {
+        let mut rng = crate::rng::Rng::new(11);
+        let mut worst: f64 = 0.0;
+        for case in 0..400 {
+            let p = 1 + case % 8;
+            let rows = p + rng.below(40);
+            let scale: Vec<f64> = (0..p).map(|_| 10f64.powf(rng.uniform(-3.0, 3.0))).collect();
+            let j: Vec<Vec<f64>> = (0..rows)
+                .map(|_| (0..p).map(|k| scale[k] * rng.normal()).collect())
+                .collect();
+            let lambda = 10f64.powf(rng.uniform(-9.0, 2.0));
+            let mut a = vec![vec![0.0; p]; p];
+            for i in 0..p {
+                for k in 0..p {
+                    a[i][k] = j.iter().map(|r| r[i] * r[k]).sum();
+                }
+            }
+            for i in 0..p {
+                a[i][i] += lambda * a[i][i].max(1e-12) + 1e-15;
+            }
+            let b: Vec<f64> = (0..p).map(|_| rng.normal()).collect();
+            let want = reference_solve(a.clone(), b.clone()).unwrap();
+            let got = solve(a, b).unwrap();
+            let norm = want.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let diff = got
+                .iter()
+                .zip(&want)
+                .map(|(g, w)| (g - w).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            worst = worst.max(diff / norm);
+        }
+        assert!(worst < 1e-9, "worst relative difference {worst:e}");
+        let singular = vec![vec![1.0, 2.0], vec![2.0, 4.0]];
+        assert_eq!(solve(singular.clone(), vec![1.0, 1.0]), None);
+        assert_eq!(reference_solve(singular, vec![1.0, 1.0]), None);
     }
 
     #[test]
