@@ -218,6 +218,9 @@ pub struct AlignedValue {
     /// The parameter is also the key of an effect found on the joint: its value there (the
     /// effect takes it beyond what alignment within the range reached).
     pub effect_value: Option<f64>,
+    /// Its value in the corrected model: refitted together with the effects, so it may differ
+    /// from `value` (the alignment alone, the model `aligned` scores).
+    pub corrected_value: f64,
 }
 
 /// Which end of its range an aligned value ended at.
@@ -303,6 +306,10 @@ pub struct JointDiagnosis {
     pub aligned: JointModel,
     /// Final model.
     pub corrected: JointModel,
+    /// Every other model a figure of the report is scored on, by name: the corrected model
+    /// with some of its effects taken out ("corrected without friction"), each effect's key
+    /// back at its aligned value and everything else as corrected.
+    pub variants: Vec<(String, JointModel)>,
     /// Effects kept, in the order they were added.
     pub effects: Vec<Effect>,
     /// The search, including the last rejected attempt.
@@ -339,6 +346,47 @@ pub struct JointDiagnosis {
 }
 
 impl JointDiagnosis {
+    /// The model a figure names: `nominal`, `aligned`, `corrected` or one of
+    /// [`JointDiagnosis::variants`].
+    pub fn model(&self, name: &str) -> Option<JointModel> {
+        match name {
+            "nominal" => Some(self.nominal),
+            "aligned" => Some(self.aligned),
+            "corrected" => Some(self.corrected),
+            _ => self
+                .variants
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, m)| *m),
+        }
+    }
+
+    /// The corrected model with `removed` taken out (each key back at its aligned value),
+    /// recorded in [`JointDiagnosis::variants`] under its name, which is returned
+    /// (`corrected` when nothing is removed).
+    pub(crate) fn without(&mut self, removed: &[Effect]) -> String {
+        let mut removed: Vec<Effect> = removed
+            .iter()
+            .copied()
+            .filter(|e| self.effects.contains(e))
+            .collect();
+        removed.sort();
+        removed.dedup();
+        if removed.is_empty() {
+            return "corrected".into();
+        }
+        let names: Vec<&str> = removed.iter().map(|e| e.name()).collect();
+        let name = format!("corrected without {}", names.join(", "));
+        if !self.variants.iter().any(|(n, _)| *n == name) {
+            let mut m = self.corrected;
+            for e in &removed {
+                m.set(e.key(), self.aligned.get(e.key()));
+            }
+            self.variants.push((name.clone(), m));
+        }
+        name
+    }
+
     /// The sentence for the report: where the gap lies on this joint (band, regime, lag) and
     /// what explains it.
     pub fn where_text(&self) -> String {
@@ -383,6 +431,9 @@ pub struct EffectEntry {
     pub gap_share: f64,
     /// Effects that fit the data of these joints about as well when it was chosen.
     pub alternatives: Vec<Effect>,
+    /// Per joint, the model `*_rms.before` is scored on (a name of
+    /// [`JointDiagnosis::model`]); `*_rms.after` is the corrected model.
+    pub model_before: Vec<(String, String)>,
 }
 
 /// The full result.
@@ -414,8 +465,11 @@ pub struct Diagnosis {
 /// One row of [`Diagnosis::progression`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Stage {
-    /// `nominal`, `aligned`, or `+ <effect>` (the effects above it stay in).
+    /// `nominal`, `aligned`, `aligned (refit)` (the ranged parameters as refitted with the
+    /// effects, no effect), or `+ <effect>` (the effects above it stay in).
     pub label: String,
+    /// Per joint, the model this stage scores (a name of [`JointDiagnosis::model`]).
+    pub models: Vec<(String, String)>,
     /// The effect this stage adds (`None` for nominal and aligned).
     pub effect: Option<Effect>,
     /// Joints it adds the effect on.

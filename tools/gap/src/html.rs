@@ -543,8 +543,10 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
     h.push_str(
         "</table><p>Block-wise: each block simulated from its own first recorded sample, as \
          the fit is scored. Free-run: each recording simulated once from its first sample, as \
-         a training simulator runs. A row with an effect is the corrected model with the \
-         effects below it taken out.</p>",
+         a training simulator runs. <i>aligned (refit)</i>: the ranged parameters as the \
+         effects' refit left them, every effect out. A row with an effect is the corrected \
+         model with the effects below it taken out. The report's <code>models</code> lists \
+         every model a row scores.</p>",
     );
     h.push_str("<h2>Effects (main cause first)</h2>");
     if d.effects.is_empty() {

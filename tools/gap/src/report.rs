@@ -197,6 +197,8 @@ pub struct StageReport {
     pub heldout_rms: f64,
     /// The same, free-run.
     pub heldout_rms_free_run: f64,
+    /// Per joint, the model scored (a key of `models.<joint>`).
+    pub models: Ordered<String>,
 }
 
 /// An effect's tolerance: values inside `interval` would not have been named.
@@ -215,8 +217,10 @@ pub struct AlignmentReport {
     pub joint: String,
     /// Parameter.
     pub param: String,
-    /// Aligned value.
+    /// Aligned value (the model `aligned`).
     pub value: f64,
+    /// Its value in the corrected model (refitted with the effects).
+    pub value_corrected: f64,
     /// The range the plant file gave, `[lo, hi]`.
     pub range: [f64; 2],
     /// Within 1 % of the range's width from a bound.
@@ -256,6 +260,10 @@ pub struct EffectReport {
     pub why: String,
     /// Effects that fit this data about as well: it cannot tell them apart.
     pub alternatives: Vec<String>,
+    /// Per joint, the model `*_rms_before` is scored on (a key of `models.<joint>`).
+    pub model_before: Ordered<String>,
+    /// Per joint, the model `*_rms_after` is scored on (`corrected`).
+    pub model_after: Ordered<String>,
 }
 
 /// `heldout`.
@@ -300,7 +308,8 @@ pub struct Report {
     pub remaining: Option<RemainingReport>,
     /// Nominal → aligned → each effect.
     pub progression: Vec<StageReport>,
-    /// Per joint, per model (`nominal`, `aligned`, `corrected`): every parameter.
+    /// Per joint, per model (`nominal`, `aligned`, `corrected`, and every other model a
+    /// figure is scored on, as `corrected without <effects>`): every parameter.
     pub models: Ordered<Ordered<Ordered<f64>>>,
 }
 
@@ -359,6 +368,13 @@ impl Report {
                     .iter()
                     .map(|a| a.name().to_string())
                     .collect(),
+                model_before: Ordered(e.model_before.clone()),
+                model_after: Ordered(
+                    e.joints
+                        .iter()
+                        .map(|j| (j.clone(), "corrected".to_string()))
+                        .collect(),
+                ),
             })
             .collect();
         let alignment = d
@@ -368,6 +384,7 @@ impl Report {
                 joint: a.joint.clone(),
                 param: a.key.as_str().to_string(),
                 value: a.value,
+                value_corrected: a.corrected_value,
                 range: [a.range.0, a.range.1],
                 at_bound: a.at_bound.is_some(),
                 bound: a.at_bound.map(|b| b.name().to_string()),
@@ -418,6 +435,7 @@ impl Report {
                     joints: s.joints.clone(),
                     heldout_rms: s.heldout_rms,
                     heldout_rms_free_run: s.heldout_rms_free_run,
+                    models: Ordered(s.models.clone()),
                 })
                 .collect(),
             models: Ordered(
@@ -429,7 +447,11 @@ impl Report {
                             aligned: j.aligned,
                             corrected: j.corrected,
                         };
-                        (j.name.clone(), models_table(&set))
+                        let mut table = models_table(&set);
+                        for (name, m) in &j.variants {
+                            table.0.push((name.clone(), model_table(m)));
+                        }
+                        (j.name.clone(), table)
                     })
                     .collect(),
             ),

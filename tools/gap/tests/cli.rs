@@ -91,8 +91,25 @@ fn diagnose_writes_the_contract_json_and_html() {
         .map(|s| s["model"].as_str().unwrap())
         .collect();
     assert_eq!(models[..2], ["nominal", "aligned"]);
-    assert_eq!(models.len(), 2 + json["effects"].as_array().unwrap().len());
-    assert!(models[2..].iter().all(|m| *m == "+ delay"), "{models:?}");
+    // The ranged parameters as the effects' refit left them, when that differs.
+    let refit = usize::from(models[2] == "aligned (refit)");
+    assert_eq!(
+        models.len(),
+        2 + refit + json["effects"].as_array().unwrap().len()
+    );
+    assert!(
+        models[2 + refit..].iter().all(|m| *m == "+ delay"),
+        "{models:?}"
+    );
+    // Each row names the model it scores on each joint, and the report lists it.
+    for st in stages {
+        for (j, m) in st["models"].as_object().unwrap() {
+            assert!(
+                json["models"][j][m.as_str().unwrap()].is_object(),
+                "{j}: {m}"
+            );
+        }
+    }
     let last = stages.last().unwrap();
     let close = |a: &serde_json::Value, b: &serde_json::Value| {
         (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-12
@@ -148,10 +165,12 @@ fn diagnose_writes_the_contract_json_and_html() {
             "heldout_gap_share",
             "why",
             "alternatives",
+            "model_before",
+            "model_after",
         ] {
             assert!(keys.contains(&k), "{k} missing");
         }
-        assert_eq!(keys.len(), 12);
+        assert_eq!(keys.len(), 14);
         let d = e["params"]["delay"].as_f64().unwrap();
         let ci = e["ci95"].as_array().unwrap();
         let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());

@@ -135,6 +135,7 @@ pub(super) fn summarise(
             nominal,
             aligned: o.aligned,
             corrected: o.corrected,
+            variants: Vec::new(),
             effects: o.effects.clone(),
             steps: o.steps.clone(),
             screen: o.screen.clone(),
@@ -180,9 +181,15 @@ pub(super) fn summarise(
             let mut fit_a = Vec::new();
             let mut held_b = Vec::new();
             let mut held_a = Vec::new();
-            for &j in &members {
+            // Before: the corrected model with this effect taken out, a model the report
+            // lists (`models.<joint>."corrected without <effect>"`).
+            let model_before: Vec<(String, String)> = members
+                .iter()
+                .map(|&j| (joints[j].name.clone(), joints[j].without(&[e])))
+                .collect();
+            for (&j, (_, before)) in members.iter().zip(&model_before) {
                 let jd = &joints[j];
-                let without = jd.corrected.with(key, jd.aligned.get(key));
+                let without = jd.model(before).expect("variant just recorded");
                 fit_b.push((ctxs[j].sse(&without, sets.fit), n_fit));
                 fit_a.push((ctxs[j].sse(&jd.corrected, sets.fit), n_fit));
                 held_b.push((ctxs[j].sse(&without, sets.held), n_held));
@@ -247,6 +254,7 @@ pub(super) fn summarise(
                     tolerance_rule: tol.describe(key),
                     gap_share: (held.before - held.after) / (held.before - noise).max(1e-12),
                     alternatives,
+                    model_before,
                 },
                 explained,
             ));
@@ -259,11 +267,9 @@ pub(super) fn summarise(
         for (k, lo, hi) in spec.ranged() {
             let jd = &joints[j];
             let is_effect = jd.effects.iter().any(|e| e.key() == k);
-            let v = if is_effect {
-                jd.aligned.get(k)
-            } else {
-                jd.corrected.get(k)
-            };
+            // The value of the model `aligned` scores (`rms_aligned`, `models.aligned`); the
+            // refit with the effects is `corrected_value`.
+            let v = jd.aligned.get(k);
             aligned.push(AlignedValue {
                 joint: spec.name.clone(),
                 key: k,
@@ -271,6 +277,7 @@ pub(super) fn summarise(
                 range: (lo, hi),
                 at_bound: Bound::of(v, lo, hi),
                 effect_value: is_effect.then(|| jd.corrected.get(k)),
+                corrected_value: jd.corrected.get(k),
             });
         }
     }
@@ -283,7 +290,7 @@ pub(super) fn summarise(
     };
     let hn: Vec<f64> = joints.iter().map(|j| j.heldout_rms.nominal).collect();
     let hc: Vec<f64> = joints.iter().map(|j| j.heldout_rms.corrected).collect();
-    let progression = progression(ctxs, &joints, &effects, &sets, n_held, &over_joints);
+    let progression = progression(ctxs, &mut joints, &effects, &sets, n_held, &over_joints);
     let remaining = remaining(&joints, opts);
     let block_s = match source {
         HeldoutSource::Split { block_s, .. } => block_s,
@@ -306,82 +313,113 @@ pub(super) fn summarise(
     }
 }
 
-/// A joint's block-wise and free-run held-out RMS of one model.
-type Pick = fn(&JointDiagnosis) -> (f64, f64);
-
-/// Nominal → aligned → each effect added in turn, main cause first. A stage with effects
-/// is the corrected model with the effects not yet added set back to their aligned values
-/// (the ranged parameters as refitted with the effects), so the last stage is the corrected
-/// model.
+/// Nominal → aligned → the ranged parameters as refitted with the effects (when that differs
+/// from the alignment) → each effect added in turn, main cause first. A stage with effects
+/// is the corrected model with the effects not yet added set back to their aligned values,
+/// so the last stage is the corrected model. Each stage names, per joint, the model it
+/// scores (recorded in the joint's variants).
 fn progression(
     ctxs: &[JointCtx<'_>],
-    joints: &[JointDiagnosis],
+    joints: &mut [JointDiagnosis],
     effects: &[EffectEntry],
     sets: &Sets<'_>,
     n_held: usize,
     over_joints: &dyn Fn(&[f64]) -> f64,
 ) -> Vec<Stage> {
-    // Held-out RMS over all joints of one model per joint, block-wise or free-run.
-    let over = |ms: &[JointModel], free_run: bool| -> f64 {
-        let per: Vec<f64> = ms
-            .iter()
-            .zip(ctxs)
-            .map(|(m, c)| {
-                let sse = if free_run {
-                    c.free_run_sse(m, sets.held)
-                } else {
-                    c.sse(m, sets.held)
-                };
-                rms(sse, n_held)
-            })
-            .collect();
-        over_joints(&per)
-    };
-    // Nominal and aligned: each joint's figures are already computed.
-    let of = |pick: Pick| {
-        let (block, free): (Vec<f64>, Vec<f64>) = joints.iter().map(pick).unzip();
-        (over_joints(&block), over_joints(&free))
-    };
     let mut out = Vec::new();
-    let stages: [(&str, Pick); 2] = [
-        ("nominal", |j| {
-            (j.heldout_rms.nominal, j.heldout_free_run.nominal)
-        }),
-        ("aligned", |j| {
-            (j.heldout_rms.aligned, j.heldout_free_run.aligned)
-        }),
-    ];
-    for (label, pick) in stages {
-        let (heldout_rms, heldout_rms_free_run) = of(pick);
+    // One stage: each joint's named model, scored block-wise and free-run.
+    let mut push = |joints: &[JointDiagnosis],
+                    label: String,
+                    effect: Option<Effect>,
+                    on: Vec<String>,
+                    models: Vec<(String, String)>| {
+        let (mut block, mut free) = (Vec::new(), Vec::new());
+        for ((j, c), (_, name)) in joints.iter().zip(ctxs).zip(&models) {
+            let m = j.model(name).expect("stage models are recorded");
+            let (b, f) = match name.as_str() {
+                // Already computed for the joint's own figures.
+                "nominal" => (j.heldout_rms.nominal, j.heldout_free_run.nominal),
+                "aligned" => (j.heldout_rms.aligned, j.heldout_free_run.aligned),
+                "corrected" => (j.heldout_rms.corrected, j.heldout_free_run.corrected),
+                _ => (
+                    rms(c.sse(&m, sets.held), n_held),
+                    rms(c.free_run_sse(&m, sets.held), n_held),
+                ),
+            };
+            block.push(b);
+            free.push(f);
+        }
         out.push(Stage {
-            label: label.to_string(),
-            effect: None,
-            joints: Vec::new(),
-            heldout_rms,
-            heldout_rms_free_run,
+            label,
+            effect,
+            joints: on,
+            models,
+            heldout_rms: over_joints(&block),
+            heldout_rms_free_run: over_joints(&free),
         });
+    };
+    let every = |joints: &[JointDiagnosis], name: &str| -> Vec<(String, String)> {
+        joints
+            .iter()
+            .map(|j| (j.name.clone(), name.to_string()))
+            .collect()
+    };
+    push(
+        joints,
+        "nominal".into(),
+        None,
+        Vec::new(),
+        every(joints, "nominal"),
+    );
+    push(
+        joints,
+        "aligned".into(),
+        None,
+        Vec::new(),
+        every(joints, "aligned"),
+    );
+    // The ranged parameters as the effects' refit left them, every effect out: what the
+    // alignment would have been worth had it landed there; the effect rows below then show
+    // what the effects alone buy.
+    let refit: Vec<(String, String)> = joints
+        .iter_mut()
+        .map(|j| {
+            let all = j.effects.clone();
+            let name = if all.is_empty() {
+                "aligned".to_string()
+            } else {
+                j.without(&all)
+            };
+            (j.name.clone(), name)
+        })
+        .collect();
+    let differs = joints
+        .iter()
+        .zip(&refit)
+        .any(|(j, (_, n))| j.model(n) != Some(j.aligned));
+    if differs {
+        push(joints, "aligned (refit)".into(), None, Vec::new(), refit);
     }
     for k in 0..effects.len() {
-        let ms: Vec<JointModel> = joints
-            .iter()
+        let models: Vec<(String, String)> = joints
+            .iter_mut()
             .map(|j| {
-                let mut m = j.corrected;
-                for later in &effects[k + 1..] {
-                    if later.joints.contains(&j.name) {
-                        m.set(later.effect.key(), j.aligned.get(later.effect.key()));
-                    }
-                }
-                m
+                let later: Vec<Effect> = effects[k + 1..]
+                    .iter()
+                    .filter(|l| l.joints.contains(&j.name))
+                    .map(|l| l.effect)
+                    .collect();
+                (j.name.clone(), j.without(&later))
             })
             .collect();
         let e = &effects[k];
-        out.push(Stage {
-            label: format!("+ {}", e.effect.name()),
-            effect: Some(e.effect),
-            joints: e.joints.clone(),
-            heldout_rms: over(&ms, false),
-            heldout_rms_free_run: over(&ms, true),
-        });
+        push(
+            joints,
+            format!("+ {}", e.effect.name()),
+            Some(e.effect),
+            e.joints.clone(),
+            models,
+        );
     }
     out
 }
