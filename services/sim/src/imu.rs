@@ -3,10 +3,12 @@
 //! magnetic field and Euler angles from the orientation) and into HiPNUC 0x91 frames;
 //! [`ImuModel`] is the gantry's fixed base (the quaternion is the configured tilt, the gyro
 //! reads only bias and noise, the accelerometer gravity's reaction). The rotation helpers are
-//! the one copy of the simulators' quaternion conventions (w, x, y, z; body → navigation).
+//! the one copy of the simulators' quaternion conventions (w, x, y, z; body → navigation), on
+//! glam's `DQuat`.
 
 use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
 use devices::imu::ImuMeasurement;
+use glam::{DMat3, DQuat, DVec3, EulerRot};
 
 use crate::config::ImuParams;
 use crate::faults::Rng;
@@ -79,81 +81,54 @@ pub struct ImuModel {
     accel_body_mps2: [f64; 3],
 }
 
-/// Body → navigation rotation matrix for roll, pitch, yaw (ZYX: `Rz(yaw)·Ry(pitch)·Rx(roll)`).
+/// Body → navigation rotation matrix for roll, pitch, yaw (ZYX: `Rz(yaw)·Ry(pitch)·Rx(roll)`),
+/// row by row.
 pub fn rotation_from_rpy(rpy: [f64; 3]) -> [[f64; 3]; 3] {
-    let (sr, cr) = rpy[0].sin_cos();
-    let (sp, cp) = rpy[1].sin_cos();
-    let (sy, cy) = rpy[2].sin_cos();
-    [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ]
+    rows(DMat3::from_euler(EulerRot::ZYX, rpy[2], rpy[1], rpy[0]))
 }
 
 /// The same rotation as a unit quaternion w, x, y, z.
 pub fn quat_from_rpy(rpy: [f64; 3]) -> [f64; 4] {
-    let (sr, cr) = (0.5 * rpy[0]).sin_cos();
-    let (sp, cp) = (0.5 * rpy[1]).sin_cos();
-    let (sy, cy) = (0.5 * rpy[2]).sin_cos();
-    [
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ]
+    wxyz(DQuat::from_euler(EulerRot::ZYX, rpy[2], rpy[1], rpy[0]))
 }
 
 /// Roll, pitch, yaw (ZYX) of a unit quaternion w, x, y, z: the inverse of [`quat_from_rpy`].
 pub fn rpy_from_quat(q: [f64; 4]) -> [f64; 3] {
-    let [w, x, y, z] = q;
-    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
-    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
-    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    let (yaw, pitch, roll) = quat(q).to_euler(EulerRot::ZYX);
     [roll, pitch, yaw]
 }
 
-/// The rotation matrix of unit quaternion w, x, y, z (body → navigation).
+/// The rotation matrix of unit quaternion w, x, y, z (body → navigation), row by row.
 pub fn rotation_from_quat(q: [f64; 4]) -> [[f64; 3]; 3] {
-    let [w, x, y, z] = q;
-    [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - w * z),
-            2.0 * (x * z + w * y),
-        ],
-        [
-            2.0 * (x * y + w * z),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - w * x),
-        ],
-        [
-            2.0 * (x * z - w * y),
-            2.0 * (y * z + w * x),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ]
-}
-
-/// `Rᵀ·v`: a navigation-frame vector seen in the body frame.
-fn to_body(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|i| r[0][i] * v[0] + r[1][i] * v[1] + r[2][i] * v[2])
+    rows(DMat3::from_quat(quat(q)))
 }
 
 /// `Rᵀ·v` for the rotation of unit quaternion `q`: a world vector seen in the body frame.
 pub fn world_to_body(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
-    to_body(&rotation_from_quat(q), v)
+    (quat(q).inverse() * DVec3::from_array(v)).to_array()
+}
+
+fn quat([w, x, y, z]: [f64; 4]) -> DQuat {
+    DQuat::from_xyzw(x, y, z, w)
+}
+
+fn wxyz(q: DQuat) -> [f64; 4] {
+    [q.w, q.x, q.y, q.z]
+}
+
+fn rows(m: DMat3) -> [[f64; 3]; 3] {
+    m.transpose().to_cols_array_2d()
 }
 
 impl ImuModel {
     /// An IMU with `params` under gravity `gravity_mps2` (up is +z in the navigation frame).
     pub fn new(params: ImuParams, gravity_mps2: f64) -> ImuModel {
-        let r = rotation_from_rpy(params.tilt_rpy_rad);
+        let quat_wxyz = quat_from_rpy(params.tilt_rpy_rad);
         ImuModel {
             sensor: ImuSensor::new(params),
-            quat_wxyz: quat_from_rpy(params.tilt_rpy_rad),
+            quat_wxyz,
             // A body at rest feels the support pushing up: specific force +g along nav z.
-            accel_body_mps2: to_body(&r, [0.0, 0.0, gravity_mps2]),
+            accel_body_mps2: world_to_body(quat_wxyz, [0.0, 0.0, gravity_mps2]),
         }
     }
 
@@ -223,6 +198,46 @@ mod tests {
         let expected = [-sp, sr * cp, cr * cp].map(|v| (9.81 * v) as f32);
         for i in 0..3 {
             assert!((a[i] - expected[i]).abs() < 1e-5, "{a:?} vs {expected:?}");
+        }
+    }
+
+    /// glam's rotations are the hand-written formulas this module had, to 1e-12.
+    #[test]
+    fn the_rotations_are_the_hand_written_formulas() {
+        let mut rng = Rng::new(5);
+        let mut angle = |range: f64| range * (2.0 * rng.uniform() - 1.0);
+        for _ in 0..2000 {
+            let rpy = [angle(3.1), angle(1.5), angle(3.1)];
+            let (sr, cr) = rpy[0].sin_cos();
+            let (sp, cp) = rpy[1].sin_cos();
+            let (sy, cy) = rpy[2].sin_cos();
+            let r = [
+                [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                [-sp, cp * sr, cp * cr],
+            ];
+            let (sr, cr) = (0.5 * rpy[0]).sin_cos();
+            let (sp, cp) = (0.5 * rpy[1]).sin_cos();
+            let (sy, cy) = (0.5 * rpy[2]).sin_cos();
+            let q = [
+                cr * cp * cy + sr * sp * sy,
+                sr * cp * cy - cr * sp * sy,
+                cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy,
+            ];
+            let v = [angle(10.0), angle(10.0), angle(10.0)];
+            let body: [f64; 3] =
+                std::array::from_fn(|i| r[0][i] * v[0] + r[1][i] * v[1] + r[2][i] * v[2]);
+            let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-12);
+            assert!(close(&quat_from_rpy(rpy), &q), "{rpy:?}");
+            assert!(close(&rpy_from_quat(q), &rpy), "{rpy:?}");
+            assert!(close(&world_to_body(q, v), &body), "{rpy:?}");
+            for (got, want) in [rotation_from_rpy(rpy), rotation_from_quat(q)]
+                .iter()
+                .zip([r, r])
+            {
+                assert!(close(got.as_flattened(), want.as_flattened()), "{rpy:?}");
+            }
         }
     }
 
