@@ -20,6 +20,7 @@
 //! two processes of one user apart.
 
 use crate::error::BusError;
+use std::hash::Hasher as _;
 use std::os::unix::fs::{DirBuilderExt, MetadataExt};
 use std::path::{Path, PathBuf};
 
@@ -274,11 +275,11 @@ impl BusPlace {
     }
 }
 
-/// 64-bit FNV-1a: a stable hash (the same in every process and build).
+/// 64-bit FNV-1a (the `fnv` crate's): a stable hash (the same in every process and build).
 fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+    let mut h = fnv::FnvHasher::default();
+    h.write(bytes);
+    h.finish()
 }
 
 /// Bus names are one path component of letters, digits, `_` and `-`: no `.` (the prefix's
@@ -389,6 +390,8 @@ mod tests {
         assert_eq!(p.key, format!("{:08x}", fnv1a(uid_b1.as_bytes()) as u32));
         assert_eq!(fnv1a(b""), 0xcbf2_9ce4_8422_2325);
         assert_eq!(fnv1a(b"a"), 0xaf63_dc4c_8601_ec8c);
+        // Root's "apf" bus keeps the folder it had before the `fnv` crate.
+        assert_eq!(fnv1a(b"0/apf"), 0x025c_a8ab_57b3_f2ad);
         assert_ne!(
             p.key,
             BusPlace::in_runtime("b2", runtime.clone()).unwrap().key
