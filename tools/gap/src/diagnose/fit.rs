@@ -622,11 +622,6 @@ pub(super) fn diagnose_joint(
     for e in dropped {
         current.set(e.key(), aligned.get(e.key()));
     }
-    // No effect left: the model is the alignment, not the ranged parameters as some refit
-    // with a dropped effect left them (a model no figure would otherwise name).
-    if effects.is_empty() {
-        current = aligned;
-    }
     progress(1.0, "done");
     Outcome {
         aligned,
@@ -767,11 +762,7 @@ pub(super) fn prune_unhelpful(
                 accepted: false,
             });
             o.effects.retain(|x| *x != e);
-            o.corrected = if o.effects.is_empty() {
-                o.aligned
-            } else {
-                without
-            };
+            o.corrected = without;
         }
     }
 }
