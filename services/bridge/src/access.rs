@@ -193,9 +193,17 @@ pub fn check_operators(
 /// config has both) may also ask `command/<name>` (the deadman, `command/hold`, included).
 pub fn access_control(operators: &[String], s: &Security) -> serde_json::Value {
     let mut rules = vec![
+        // A subscription may name any part of the tree (`apf/<robot>/<bus>/**`, as a laptop's
+        // Zenoh tools do): what goes out is filtered per sample by the egress rule below, and
+        // nothing under `command/` is ever put.
+        json!({
+            "id": "subscribe", "permission": "allow", "flows": ["ingress"],
+            "messages": ["declare_subscriber"],
+            "key_exprs": ["apf/**"],
+        }),
         json!({
             "id": "watch", "permission": "allow", "flows": ["ingress"],
-            "messages": ["declare_subscriber", "query"],
+            "messages": ["query"],
             "key_exprs": ["apf/*/*/*", "apf/*/*/*/schema"],
         }),
         json!({
@@ -204,7 +212,10 @@ pub fn access_control(operators: &[String], s: &Security) -> serde_json::Value {
             "key_exprs": ["apf/*/*/*", "apf/*/*/*/schema"],
         }),
     ];
-    let mut policies = vec![json!({"rules": ["watch", "telemetry"], "subjects": ["everyone"]})];
+    let mut policies = vec![json!({
+        "rules": ["subscribe", "watch", "telemetry"],
+        "subjects": ["everyone"],
+    })];
     let mut subjects = vec![json!({"id": "everyone"})];
     if !operators.is_empty() {
         rules.push(json!({

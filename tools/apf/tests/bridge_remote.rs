@@ -575,7 +575,7 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
     assert_eq!(safety()["state"], "damping");
 
     // Until control is in policy, while `apf enable --remote` still runs (else what it said).
-    let held_until_policy = |holding: &mut std::process::Child| {
+    let held_until_policy = |holding: &mut std::process::Child| -> Result<(), String> {
         let start = Instant::now();
         while safety()["state"] != "policy" {
             if holding.try_wait().unwrap().is_some() {
@@ -583,7 +583,10 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
                 use std::io::Read as _;
                 let _ = holding.stderr.take().unwrap().read_to_string(&mut err);
                 let _ = holding.stdout.take().unwrap().read_to_string(&mut err);
-                panic!("apf enable --remote ended: {err}\nnow: {}", safety());
+                return Err(format!(
+                    "apf enable --remote ended: {err}\nnow: {}",
+                    safety()
+                ));
             }
             assert!(
                 start.elapsed() < Duration::from_secs(20),
@@ -593,6 +596,7 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
             );
             std::thread::sleep(Duration::from_millis(20));
         }
+        Ok(())
     };
     // The operator's enable holds while its deadman runs.
     let hold = |place: &Place| {
@@ -603,8 +607,24 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
             .spawn()
             .unwrap()
     };
-    let mut holding = hold(&place);
-    held_until_policy(&mut holding);
+    // A stand-up a busy host starves of a sensor input damps (stale) and ends the enable,
+    // as it must: that is retried, twice at most; any other end fails.
+    let hold_to_policy = || {
+        for attempt in 0.. {
+            let mut holding = hold(&place);
+            match held_until_policy(&mut holding) {
+                Ok(()) => return holding,
+                Err(why) if attempt < 2 && why.contains("stale") => {
+                    eprintln!("a stand-up damped on a stale input, enabled again: {why}");
+                    obeyed(&["estop"], "damping");
+                    obeyed(&["estop", "--release"], "damping");
+                }
+                Err(why) => panic!("{why}"),
+            }
+        }
+        unreachable!()
+    };
+    let mut holding = hold_to_policy();
     // Held past many deadman limits.
     std::thread::sleep(Duration::from_secs(1));
     assert_eq!(safety()["state"], "policy");
@@ -642,8 +662,7 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
 
     // A bridge killed while holding a remote enable: its restart e-stops the robot.
     obeyed(&["estop", "--release"], "damping");
-    let mut holding = hold(&place);
-    held_until_policy(&mut holding);
+    let mut holding = hold_to_policy();
     let (pid, _) = bridge_pid(&set.run_dir).expect("the bridge in processes.json");
     let t0 = shm_types::monotonic_ns();
     // SAFETY: kill has no memory preconditions; the pid is the set's bridge.

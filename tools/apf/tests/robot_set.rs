@@ -285,25 +285,7 @@ impl Set {
     }
 
     fn finish(mut self) {
-        // SAFETY: kill(2) on our own child.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGINT) };
-        let started = Instant::now();
-        let status = loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                break s;
-            }
-            if started.elapsed() > WATCHDOG {
-                let _ = self.child.kill();
-                panic!("apf up did not stop\n{}", self.logs());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        };
-        // 3: a budget the busy host missed; the run is still judged on its states here.
-        assert!(
-            matches!(status.code(), Some(0) | Some(3)),
-            "apf up failed: {status}\n{}",
-            self.logs()
-        );
+        common::interrupt_set(&mut self.child, &self.run_dir, WATCHDOG);
     }
 }
 

@@ -176,24 +176,7 @@ impl Set {
     /// files, `adopted/`) can be read after the stop; it goes when the folder is dropped.
     fn finish_keeping_files(mut self) -> (Value, tempfile::TempDir) {
         let mut child = self.child.take().unwrap();
-        // SAFETY: kill(2) on our own child.
-        unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-        let started = Instant::now();
-        let status = loop {
-            if let Some(s) = child.try_wait().unwrap() {
-                break s;
-            }
-            if started.elapsed() > WATCHDOG {
-                let _ = child.kill();
-                panic!("apf up did not stop\n{}", self.logs());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        };
-        assert!(
-            matches!(status.code(), Some(0) | Some(3)),
-            "apf up failed: {status}\n{}",
-            self.logs()
-        );
+        common::interrupt_set(&mut child, &self.run_dir, WATCHDOG);
         let text = std::fs::read_to_string(&self.report)
             .unwrap_or_else(|e| panic!("no report ({e})\n{}", self.logs()));
         let report = serde_json::from_str(&text).unwrap();

@@ -5,6 +5,7 @@
 use serde_json::Value;
 use std::path::Path;
 use std::sync::{Mutex, MutexGuard};
+use std::time::Duration;
 
 /// Held by every test that runs a real-time set (`apf up` of the simulated robot, or any set
 /// with a SCHED_FIFO control): one such set at a time per test binary (cargo runs the binaries
@@ -254,4 +255,28 @@ pub fn alive(pid: i32) -> bool {
         s.rsplit_once(") ")
             .is_none_or(|(_, rest)| !rest.starts_with('Z'))
     })
+}
+
+/// Stops a set the test started with `apf up` (`child`): SIGINT, then waits up to `watchdog`
+/// (a failure, with the set's logs, when it does not stop); `apf up` must exit 0, or 3 (a
+/// budget a busy host missed: the run is still judged on its function).
+pub fn interrupt_set(child: &mut std::process::Child, run_dir: &Path, watchdog: Duration) {
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let started = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if started.elapsed() > watchdog {
+            let _ = child.kill();
+            panic!("apf up did not stop\n{}", logs_of(run_dir));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(
+        matches!(status.code(), Some(0) | Some(3)),
+        "apf up failed: {status}\n{}",
+        logs_of(run_dir)
+    );
 }
