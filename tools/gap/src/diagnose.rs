@@ -321,8 +321,9 @@ pub struct JointDiagnosis {
     /// After alignment the held-out error was within
     /// [`DiagnoseOptions::no_gap_noise_multiple`] of the noise: no effect was searched for.
     pub no_meaningful_gap: bool,
-    /// Standard deviation of each kept effect's value.
-    pub effect_sd: Vec<(Effect, f64)>,
+    /// Standard deviation and 95 % interval (from the fit's profile, clipped to the physical
+    /// range) of each kept effect's value.
+    pub effect_sd: Vec<(Effect, f64, (f64, f64))>,
     /// Held-out RMS of each model, rad (block-wise: each block simulated from its first
     /// recorded sample).
     pub heldout_rms: ModelRms,
@@ -418,9 +419,10 @@ pub struct EffectEntry {
     pub fit_rms: Change,
     /// Held-out RMS without and with it, rad.
     pub heldout_rms: Change,
-    /// 95 % confidence interval of `value` (from the fit's Jacobian, widened by the
-    /// residuals' autocorrelation; see `fit::effect_sd`).
-    pub ci95: (f64, f64),
+    /// 95 % interval of `value`: the fit's profile, each side where the fit error has grown by
+    /// `1.96²·σ²·τ` (the residuals' autocorrelation time `τ`), asymmetric where the fit is,
+    /// clipped to the parameter's physical range (see `fit::effect_sd`).
+    pub interval95: (f64, f64),
     /// Values within this interval would not have been named: the nominal (or the given
     /// range) widened by the tolerance ([`crate::tolerance`]); for a torque limit, the
     /// commanded reach less the tolerance up to infinity.

@@ -13,8 +13,8 @@
 //! `*_before` is the corrected model with that one effect taken out again, `*_after` the
 //! corrected model. Errors in rad.
 //!
-//! Beyond the contract (issue 17): per joint `noise_rad`, `rms_aligned` and
-//! `no_meaningful_gap`; per effect `ci95` (`[lo, hi]`), `tolerance` (`interval`: values in it
+//! Beyond the contract: per joint `noise_rad`, `rms_aligned` and
+//! `no_meaningful_gap`; per effect `interval95` (`[lo, hi]`), `tolerance` (`interval`: values in it
 //! would not have been named, `rule`), `heldout_gap_share` (the share of the held-out error
 //! above the noise floor it removes) and `why` (the reason in words); `alignment`, one entry
 //! per ranged parameter with its range and `at_bound` (`true` within 1 % of the range's width
@@ -250,8 +250,8 @@ pub struct EffectReport {
     pub heldout_rms_before: f64,
     /// Held-out RMS with it, rad.
     pub heldout_rms_after: f64,
-    /// 95 % confidence interval of the value, `[lo, hi]`.
-    pub ci95: [f64; 2],
+    /// 95 % interval of the value from the fit's profile, clipped to the physical range, `[lo, hi]`.
+    pub interval95: [f64; 2],
     /// The tolerance it lies outside.
     pub tolerance: ToleranceReport,
     /// Share of the held-out error above the noise floor it removes.
@@ -356,7 +356,7 @@ impl Report {
                 fit_rms_after: e.fit_rms.after,
                 heldout_rms_before: e.heldout_rms.before,
                 heldout_rms_after: e.heldout_rms.after,
-                ci95: [e.ci95.0, e.ci95.1],
+                interval95: [e.interval95.0, e.interval95.1],
                 tolerance: ToleranceReport {
                     interval: [e.tolerance_interval.0, e.tolerance_interval.1],
                     rule: e.tolerance_rule.clone(),
@@ -475,8 +475,8 @@ pub fn why_text(e: &crate::diagnose::EffectEntry) -> String {
         key.as_str(),
         e.value,
         key.unit(),
-        e.ci95.0,
-        e.ci95.1,
+        e.interval95.0,
+        e.interval95.1,
         e.tolerance_interval.0,
         e.tolerance_interval.1,
         e.tolerance_rule,

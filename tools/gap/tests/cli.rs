@@ -160,7 +160,7 @@ fn diagnose_writes_the_contract_json_and_html() {
             "fit_rms_after",
             "heldout_rms_before",
             "heldout_rms_after",
-            "ci95",
+            "interval95",
             "tolerance",
             "heldout_gap_share",
             "why",
@@ -172,7 +172,7 @@ fn diagnose_writes_the_contract_json_and_html() {
         }
         assert_eq!(keys.len(), 14);
         let d = e["params"]["delay"].as_f64().unwrap();
-        let ci = e["ci95"].as_array().unwrap();
+        let ci = e["interval95"].as_array().unwrap();
         let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
         assert!(lo < d && d < hi, "{d} outside its interval {lo}..{hi}");
         let tol = e["tolerance"]["interval"].as_array().unwrap();
@@ -183,6 +183,9 @@ fn diagnose_writes_the_contract_json_and_html() {
             let idx = case.fit.joints.iter().position(|s| s.name == name).unwrap();
             let truth = case.truth[idx].delay_s;
             assert!((d - truth).abs() <= 0.25 * truth, "{d} vs {truth}");
+            // The interval holds the hidden value, and no negative delay.
+            assert!(lo <= truth && truth <= hi, "{truth} outside {lo}..{hi}");
+            assert!(lo >= 0.0, "{lo}");
             named.push(name);
         }
         assert!(e["heldout_rms_after"].as_f64() < e["heldout_rms_before"].as_f64());

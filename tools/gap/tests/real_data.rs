@@ -68,11 +68,21 @@ fn real_pendulum_gap_is_found_where_it_is_and_the_report_reproduces() {
             "{e}"
         );
         let key = e["params"].as_object().unwrap().values().next().unwrap();
-        let ci = e["ci95"].as_array().unwrap();
+        let ci = e["interval95"].as_array().unwrap();
         assert!(f(&ci[0]) <= f(key) && f(key) <= f(&ci[1]), "{e}");
+        // Friction and damping cannot be negative: the interval stops at zero (a symmetric
+        // one reached −0.119 N·m here).
+        assert!(f(&ci[0]) >= 0.0 && f(&ci[1]).is_finite(), "{e}");
     }
+    // The damping range is cornered at its lower bound: the headline says the alignment is
+    // not to be trusted and names what could stand in for it.
     let summary = json["summary"].as_str().unwrap();
-    assert!(summary.starts_with("What remains"), "{summary}");
+    assert!(
+        summary.starts_with("Alignment at its bound: widen the range or add the effect"),
+        "{summary}"
+    );
+    assert!(summary.contains("damping on pendulum at its lower bound 0.1 (effects that could be standing in for it: damping"), "{summary}");
+    assert!(summary.contains("What remains"), "{summary}");
     // The report's trajectories, with the recorded feed-forward and desired velocity, give its
     // held-out figures back.
     let out = bin()

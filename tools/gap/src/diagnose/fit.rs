@@ -251,8 +251,8 @@ pub(super) struct Outcome {
     /// The aligned model's held-out error was within [`DiagnoseOptions::no_gap_noise_multiple`]
     /// of the noise: no effect was searched for.
     pub(super) no_gap: bool,
-    /// Standard deviation of each kept effect's value (see [`effect_sd`]).
-    pub(super) sd: Vec<(Effect, f64)>,
+    /// Standard deviation and 95 % interval of each kept effect's value (see [`effect_sd`]).
+    pub(super) sd: Vec<(Effect, f64, (f64, f64))>,
 }
 
 /// The blocks each part of the search reads.
@@ -767,17 +767,34 @@ pub(super) fn prune_unhelpful(
     }
 }
 
-/// Standard deviation of each kept effect's value from the fit's Jacobian: every kept
-/// effect and every ranged parameter that is not one free, `σ²·τ·(JᵀJ)⁻¹` with `σ²` the fit
-/// residual variance and `τ` the residuals' integrated autocorrelation time in samples (a
-/// trajectory's errors are far from independent: without `τ` the interval would be several
-/// times too narrow).
+/// Where a parameter can physically lie: `[lo, hi]` (an interval is clipped to it).
+pub(super) fn physical_range(key: ParamKey) -> (f64, f64) {
+    match key {
+        ParamKey::Offset => (f64::NEG_INFINITY, f64::INFINITY),
+        ParamKey::LoadFriction => (0.0, 1.0),
+        _ => (0.0, f64::INFINITY),
+    }
+}
+
+/// Standard deviation and 95 % interval of each kept effect's value.
+///
+/// The standard deviation is the fit's Jacobian's: every kept effect and every ranged
+/// parameter that is not one free, `σ²·τ·(JᵀJ)⁻¹` with `σ²` the fit residual variance and `τ`
+/// the residuals' integrated autocorrelation time in samples (a trajectory's errors are far
+/// from independent: without `τ` the interval would be several times too narrow).
+///
+/// The interval is the fit's profile, not `value ± 1.96·sd`: along the path on which the other
+/// free parameters follow the effect's value as the fit would move them (`(JᵀJ)⁻¹·e_i`, the
+/// profile's direction at the optimum), each side ends where the fit's squared error has grown
+/// by `1.96²·σ²·τ` on the real simulation, so a side where the error rises faster is shorter.
+/// Each side is clipped to the parameter's physical range ([`physical_range`]): friction does
+/// not go below zero.
 pub(super) fn effect_sd(
     ctx: &JointCtx<'_>,
     spec: &JointSpec,
     o: &Outcome,
     sets: &Sets<'_>,
-) -> Vec<(Effect, f64)> {
+) -> Vec<(Effect, f64, (f64, f64))> {
     if o.effects.is_empty() {
         return Vec::new();
     }
@@ -822,16 +839,69 @@ pub(super) fn effect_sd(
     let sse: f64 = r0.iter().map(|v| v * v).sum();
     let sigma2 = sse / (n - p) as f64;
     let tau = integrated_autocorrelation(&r0, sets.fit);
+    let rise = 1.96 * 1.96 * sigma2 * tau;
     let mut out = Vec::new();
     for (i, e) in o.effects.iter().enumerate() {
         let mut unit = vec![0.0; p];
         unit[i] = 1.0;
-        if let Some(col) = crate::optim::solve(jtj.clone(), unit) {
-            let var = sigma2 * tau * col[i];
-            if var.is_finite() && var >= 0.0 {
-                out.push((*e, var.sqrt()));
-            }
+        let Some(col) = crate::optim::solve(jtj.clone(), unit) else {
+            continue;
+        };
+        let var = sigma2 * tau * col[i];
+        if !(var.is_finite() && var > 0.0) {
+            continue;
         }
+        let sd = var.sqrt();
+        // The model at `t` along the profile direction (the effect's value moved by `t`), the
+        // others clipped to their physical ranges.
+        let at = |t: f64| {
+            let mut x = m;
+            for (k, &(key, _)) in keys.iter().enumerate() {
+                let (lo, hi) = physical_range(key);
+                x.set(key, (m.get(key) + t * col[k] / col[i]).clamp(lo, hi));
+            }
+            x
+        };
+        let grown = |t: f64| ctx.sse(&at(t), sets.fit) - sse >= rise;
+        let (lo, hi) = physical_range(e.key());
+        let v = m.get(e.key());
+        let side = |dir: f64| -> f64 {
+            // Room to the physical bound on this side.
+            let room = if dir > 0.0 { hi - v } else { v - lo };
+            if room <= 0.0 {
+                return v;
+            }
+            let (mut inside, mut t) = (0.0, (1.96 * sd).min(room));
+            // Widen until the error has grown by the threshold, or the bound is reached.
+            let mut reached = false;
+            for _ in 0..8 {
+                if grown(dir * t) {
+                    reached = true;
+                    break;
+                }
+                inside = t;
+                if t >= room {
+                    break;
+                }
+                t = (2.0 * t).min(room);
+            }
+            if !reached {
+                return v + dir * inside;
+            }
+            // Bisect between the last point inside and the first beyond.
+            let mut outside = t;
+            for _ in 0..6 {
+                let mid = 0.5 * (inside + outside);
+                if grown(dir * mid) {
+                    outside = mid;
+                } else {
+                    inside = mid;
+                }
+            }
+            v + dir * 0.5 * (inside + outside)
+        };
+        let interval = (side(-1.0), side(1.0));
+        out.push((*e, sd, interval));
     }
     out
 }

@@ -142,8 +142,85 @@ pub(super) fn summary_text(
     if cornered.is_empty() {
         head
     } else {
-        format!("{head} {}.", cornered.join("; "))
+        format!(
+            "{} {head} {}.",
+            at_bound_verdict(joints, aligned).unwrap_or_default(),
+            cornered.join("; ")
+        )
     }
+}
+
+/// The verdict when an aligned value ended at a bound of its range: the alignment is not to be
+/// trusted as it stands, and which effects could be standing in for each cornered value: the
+/// effect of the same parameter, the effects found on that joint, then the two that screened
+/// best there.
+pub fn at_bound_verdict(joints: &[JointDiagnosis], aligned: &[AlignedValue]) -> Option<String> {
+    let parts: Vec<String> = aligned
+        .iter()
+        .filter_map(|a| {
+            let b = a.at_bound?;
+            let edge = match b {
+                super::Bound::Lower => a.range.0,
+                super::Bound::Upper => a.range.1,
+            };
+            let ins = stand_ins(joints, a);
+            let names: Vec<&str> = ins.iter().map(|e| e.name()).collect();
+            Some(format!(
+                "{} on {} at its {} bound {}{}",
+                a.key.as_str(),
+                a.joint,
+                b.name(),
+                sig4(edge),
+                if names.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        " (effects that could be standing in for it: {})",
+                        names.join(", ")
+                    )
+                }
+            ))
+        })
+        .collect();
+    (!parts.is_empty()).then(|| {
+        format!(
+            "Alignment at its bound: widen the range or add the effect; the aligned figures \
+             are not to be trusted until then: {}.",
+            parts.join("; ")
+        )
+    })
+}
+
+/// Effects that could be imitated by a cornered aligned value (see [`at_bound_verdict`]).
+pub fn stand_ins(joints: &[JointDiagnosis], a: &AlignedValue) -> Vec<crate::effects::Effect> {
+    use crate::effects::Effect;
+    let mut out: Vec<Effect> = Effect::ALL
+        .iter()
+        .copied()
+        .filter(|e| e.key() == a.key)
+        .collect();
+    if let Some(j) = joints.iter().find(|j| j.name == a.joint) {
+        out.extend(j.effects.iter().copied());
+        let mut screened: Vec<&super::Screen> = j.screen.iter().collect();
+        screened.sort_by(|x, y| x.rms.total_cmp(&y.rms));
+        let mut added = 0;
+        for sc in screened {
+            if added == 2 {
+                break;
+            }
+            if !out.contains(&sc.effect) {
+                out.push(sc.effect);
+                added += 1;
+            }
+        }
+    }
+    let mut seen = Vec::new();
+    out.retain(|e| {
+        let new = !seen.contains(e);
+        seen.push(*e);
+        new
+    });
+    out
 }
 
 /// The remaining gap, in one sentence.

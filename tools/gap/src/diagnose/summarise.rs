@@ -196,21 +196,32 @@ pub(super) fn summarise(
                 held_a.push((ctxs[j].sse(&jd.corrected, sets.held), n_held));
             }
             let explained: f64 = fit_b.iter().zip(&fit_a).map(|(b, a)| b.0 - a.0).sum();
-            // One value over several joints: their information adds (1/var = Σ 1/var_j).
-            let info: f64 = members
+            // One joint: its profile interval. One value over several joints: their
+            // information adds, side by side (each half-width read as 1.96 sd of that side:
+            // 1/w² = Σ 1/w_j²), so the interval stays asymmetric where each joint's is.
+            let sides: Vec<(f64, f64)> = members
                 .iter()
                 .filter_map(|&j| {
-                    joints[j]
-                        .effect_sd
-                        .iter()
-                        .find(|(x, _)| *x == e)
-                        .map(|(_, sd)| 1.0 / sd.powi(2).max(1e-300))
+                    let (_, _, (lo, hi)) = joints[j].effect_sd.iter().find(|x| x.0 == e)?;
+                    let v = joints[j].corrected.get(key);
+                    Some(((v - lo).max(0.0), (hi - v).max(0.0)))
                 })
-                .sum();
-            let sd = if info > 0.0 {
-                info.recip().sqrt()
+                .collect();
+            let combine = |w: &mut dyn Iterator<Item = f64>| -> f64 {
+                let info: f64 = w.map(|w| 1.0 / (w * w).max(1e-300)).sum();
+                if info > 0.0 {
+                    info.recip().sqrt()
+                } else {
+                    f64::NAN
+                }
+            };
+            let interval95 = if sides.len() == members.len() {
+                let below = combine(&mut sides.iter().map(|s| s.0));
+                let above = combine(&mut sides.iter().map(|s| s.1));
+                let (lo, hi) = super::fit::physical_range(key);
+                ((value - below).max(lo), (value + above).min(hi))
             } else {
-                f64::NAN
+                (f64::NAN, f64::NAN)
             };
             let first = members[0];
             let noise =
@@ -249,7 +260,7 @@ pub(super) fn summarise(
                         after: mean_sq_rms(&fit_a),
                     },
                     heldout_rms: held,
-                    ci95: (value - 1.96 * sd, value + 1.96 * sd),
+                    interval95,
                     tolerance_interval,
                     tolerance_rule: tol.describe(key),
                     gap_share: (held.before - held.after) / (held.before - noise).max(1e-12),
