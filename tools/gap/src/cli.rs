@@ -103,7 +103,7 @@ pub struct SimulateArgs {
     #[arg(long, num_args = 1..)]
     pub heldout: Vec<PathBuf>,
     /// Where to write the trajectories (CSV: `recording` (0.. over `--data`, then
-    /// `--heldout`), `t`, `block`, `heldout`, then per joint `<joint>.q`, `.q_des`,
+    /// `--heldout`), `t`, `block`, `heldout`, `validation`, then per joint `<joint>.q`, `.q_des`,
     /// `.nominal`, `.aligned`, `.corrected`, and with `--mjcf` `.mujoco`).
     #[arg(long)]
     pub out: PathBuf,
@@ -450,6 +450,7 @@ fn run_diagnose(a: DiagnoseArgs) -> anyhow::Result<()> {
         write(h, &crate::html::render(&d, &recordings.data()))?;
     }
     eprintln!("{}", d.heldout.describe());
+    eprintln!("{}", crate::diagnose::roles_text(&d.blocks));
     eprintln!("{}", d.summary());
     for e in &d.effects {
         eprintln!(
@@ -658,7 +659,7 @@ fn simulated_csv(
     mujoco: Option<&[Vec<Vec<f64>>]>,
 ) -> String {
     use std::fmt::Write as _;
-    let mut s = String::from("recording,t,block,heldout");
+    let mut s = String::from("recording,t,block,heldout,validation");
     for (name, _) in models {
         for col in ["q", "q_des", "nominal", "aligned", "corrected"] {
             let _ = write!(s, ",{name}.{col}");
@@ -676,12 +677,14 @@ fn simulated_csv(
         for i in 0..r.t_s.len() {
             let block = sim.block_of[ri][i];
             let held = block.is_some_and(|b| sim.blocks[b].heldout);
+            let valid = block.is_some_and(|b| sim.blocks[b].validation);
             let _ = write!(
                 s,
-                "{ri},{},{},{}",
+                "{ri},{},{},{},{}",
                 r.t_s[i],
                 block.map_or(String::new(), |b| b.to_string()),
-                u8::from(held)
+                u8::from(held),
+                u8::from(valid)
             );
             for (j, js) in series.iter().enumerate() {
                 let q = &sim.q[ri][j];

@@ -142,6 +142,23 @@ pub enum HeldoutSource {
     },
 }
 
+/// Which data did what: sample and block counts of each role.
+pub fn roles_text(blocks: &[UsedBlock]) -> String {
+    let of = |f: &dyn Fn(&UsedBlock) -> bool| {
+        let bs: Vec<&UsedBlock> = blocks.iter().filter(|u| f(u)).collect();
+        (bs.iter().map(|u| u.block.len()).sum::<usize>(), bs.len())
+    };
+    let (nf, bf) = of(&|u| !u.heldout && !u.validation);
+    let (nv, bv) = of(&|u| u.validation);
+    let (nh, bh) = of(&|u| u.heldout);
+    format!(
+        "fit: {nf} samples in {bf} blocks (the parameters are fitted on them); validation: {nv} \
+         samples in {bv} blocks of the fit recordings, never fitted (they choose: the keep \
+         rule, the no-gap check, the pruning); held-out: {nh} samples in {bh} blocks, scored \
+         once after every choice (the report's held-out figures)"
+    )
+}
+
 impl HeldoutSource {
     /// Sentence for the report.
     pub fn describe(&self) -> String {
@@ -223,6 +240,24 @@ pub struct AlignedValue {
     pub corrected_value: f64,
 }
 
+/// Every block with its role, in recording and time order.
+pub(crate) fn used_blocks(fit: &[Block], valid: &[Block], held: &[Block]) -> Vec<UsedBlock> {
+    let role = |bs: &[Block], heldout: bool, validation: bool| -> Vec<UsedBlock> {
+        bs.iter()
+            .map(|&block| UsedBlock {
+                block,
+                heldout,
+                validation,
+            })
+            .collect()
+    };
+    let mut all = role(fit, false, false);
+    all.extend(role(valid, false, true));
+    all.extend(role(held, true, false));
+    all.sort_by_key(|u| (u.block.rec, u.block.start));
+    all
+}
+
 /// Which end of its range an aligned value ended at.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Bound {
@@ -261,8 +296,10 @@ impl Bound {
 pub struct UsedBlock {
     /// The samples.
     pub block: Block,
-    /// Held out (judged, never fitted) rather than fitted.
+    /// Held out: scored once, after every choice; never fitted, never chosen on.
     pub heldout: bool,
+    /// Validation: chose the effects (the keep rule), never fitted.
+    pub validation: bool,
 }
 
 /// One effect addition on one joint, as the greedy search made it.
@@ -274,9 +311,10 @@ pub struct Step {
     pub value: f64,
     /// Fit RMS without and with it, rad.
     pub fit_rms: Change,
-    /// Held-out RMS without and with it, rad.
-    pub heldout_rms: Change,
-    /// Whether the held-out check accepted it.
+    /// Validation RMS without and with it, rad (the blocks that choose, neither fitted nor
+    /// held out).
+    pub validation_rms: Change,
+    /// Whether the keep rule on the validation blocks accepted it.
     pub accepted: bool,
     /// Other effects that fit the screening data about as well (the chosen one does not
     /// improve on them meaningfully by the keep rule's margins): this data cannot tell them
@@ -723,24 +761,18 @@ pub fn simulate_models(
     }
     let names: Vec<String> = models.iter().map(|(n, _)| n.clone()).collect();
     recordings.check(plant, &names)?;
-    let fit::Split { fit: fb, held, .. } = recordings.split(opts);
+    let fit::Split {
+        fit: fb,
+        valid,
+        held,
+        ..
+    } = recordings.split(opts);
     if held.is_empty() {
         return Err(DiagnoseError::TooShort(
             "too little data: no held-out block".into(),
         ));
     }
-    let mut blocks: Vec<UsedBlock> = fb
-        .iter()
-        .map(|&block| UsedBlock {
-            block,
-            heldout: false,
-        })
-        .chain(held.iter().map(|&block| UsedBlock {
-            block,
-            heldout: true,
-        }))
-        .collect();
-    blocks.sort_by_key(|u| (u.block.rec, u.block.start));
+    let blocks = used_blocks(&fb, &valid, &held);
     let recs = recordings.data();
     let mut block_of: Vec<Vec<Option<usize>>> =
         recs.iter().map(|r| vec![None; r.t_s.len()]).collect();
@@ -827,13 +859,19 @@ pub fn diagnose_recordings(
     recordings.check(plant, &names)?;
     let fit::Split {
         fit: fit_blocks,
+        valid: valid_blocks,
         held: held_blocks,
         source,
     } = recordings.split(opts);
-    if fit_blocks.is_empty() || held_blocks.is_empty() || count(&fit_blocks) < 50 {
+    if fit_blocks.is_empty()
+        || valid_blocks.is_empty()
+        || held_blocks.is_empty()
+        || count(&fit_blocks) < 50
+    {
         return Err(DiagnoseError::TooShort(format!(
-            "too little data: {} fit and {} held-out samples",
+            "too little data: {} fit, {} validation and {} held-out samples",
             count(&fit_blocks),
+            count(&valid_blocks),
             count(&held_blocks)
         )));
     }
@@ -851,6 +889,7 @@ pub fn diagnose_recordings(
     let sets = Sets {
         fit: &fit_blocks,
         screen: &screen_blocks,
+        valid: &valid_blocks,
         held: &held_blocks,
     };
     let nj = ctxs.len();

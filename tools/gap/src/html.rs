@@ -518,10 +518,11 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
     );
     let _ = write!(
         h,
-        "<h1>Sim-to-real gap report</h1><p><b>{}</b></p><p>{}. Held-out rms over all joints: \
-         nominal {:.5} rad, corrected {:.5} rad ({:.0}% smaller).</p>",
+        "<h1>Sim-to-real gap report</h1><p><b>{}</b></p><p>{}. Data roles: {}. Held-out rms \
+         over all joints: nominal {:.5} rad, corrected {:.5} rad ({:.0}% smaller).</p>",
         esc(&d.summary()),
         esc(&d.heldout.describe()),
+        esc(&crate::diagnose::roles_text(&d.blocks)),
         d.heldout_rms.before,
         d.heldout_rms.after,
         100.0 * d.heldout_rms.reduction()
@@ -647,7 +648,7 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
                 s.rms
             );
         }
-        h.push_str("</table><h3>Search</h3><table><tr><th>effect</th><th>value</th><th>fit rms</th><th>held-out rms</th><th>kept</th></tr>");
+        h.push_str("</table><h3>Search</h3><table><tr><th>effect</th><th>value</th><th>fit rms</th><th>validation rms</th><th>kept</th></tr>");
         for s in &j.steps {
             let _ = write!(
                 h,
@@ -656,12 +657,12 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
                 s.value,
                 s.fit_rms.before,
                 s.fit_rms.after,
-                s.heldout_rms.before,
-                s.heldout_rms.after,
+                s.validation_rms.before,
+                s.validation_rms.after,
                 if s.accepted {
                     "yes"
                 } else {
-                    "no: held-out error did not fall enough"
+                    "no: validation error did not fall enough"
                 }
             );
         }

@@ -42,6 +42,15 @@ fn stage(d: &Diagnosis, i: usize) -> (f64, f64) {
     })
 }
 
+/// Samples in the blocks of one role.
+fn samples(d: &Diagnosis, role: fn(&crate::diagnose::UsedBlock) -> bool) -> usize {
+    d.blocks
+        .iter()
+        .filter(|u| role(u))
+        .map(|u| u.block.end - u.block.start)
+        .sum()
+}
+
 fn model_table(m: &JointModel) -> Ordered<f64> {
     Ordered(
         ParamKey::ALL
@@ -287,6 +296,14 @@ pub struct HeldoutReport {
     pub block_s: f64,
     /// Without a held-out file: every `every`-th block from the third on is held out.
     pub every: Option<usize>,
+    /// Samples the parameters were fitted on.
+    pub fit_samples: usize,
+    /// Samples that chose the effects (of the fit recordings, never fitted).
+    pub validation_samples: usize,
+    /// Samples scored once, after every choice.
+    pub heldout_samples: usize,
+    /// Which data did what, in words.
+    pub roles: String,
 }
 
 /// The whole `OUT.json`.
@@ -415,6 +432,10 @@ impl Report {
                     HeldoutSource::File => None,
                     HeldoutSource::Split { every, .. } => Some(every),
                 },
+                fit_samples: samples(d, |u| !u.heldout && !u.validation),
+                validation_samples: samples(d, |u| u.validation),
+                heldout_samples: samples(d, |u| u.heldout),
+                roles: crate::diagnose::roles_text(&d.blocks),
             },
             summary: d.summary(),
             remaining: d.remaining.as_ref().map(|r| RemainingReport {

@@ -22,8 +22,9 @@ The recorded angle between steps is interpolated linearly.
     check REPORT.json SIM.csv OUT.json --data FIT.csv... [--heldout HELD.csv...] --rate-hz R
                                      every model a report lists, re-simulated over the
                                      report's blocks (the `block`/`heldout` columns of
-                                     `apf gap simulate`'s CSV): held-out RMS block-wise and
-                                     free-run, fit RMS block-wise
+                                     `apf gap simulate`'s CSV, with its `validation`
+                                     column): held-out RMS block-wise and free-run, fit and
+                                     validation RMS block-wise
 
 Nothing of the gap tool's code is used; only its file formats.
 """
@@ -215,13 +216,14 @@ def check(args):
     params = [models[j][name] for j, name in entries]
     plant = Plant(params)
     # Blocks and held-out flags per recording, from the simulate CSV.
-    sse = {e: {"heldout": 0.0, "fit": 0.0, "heldout_free_run": 0.0} for e in entries}
-    counts = {"heldout": 0, "fit": 0}
+    sse = {e: {"heldout": 0.0, "fit": 0.0, "validation": 0.0, "heldout_free_run": 0.0} for e in entries}
+    counts = {"heldout": 0, "fit": 0, "validation": 0}
     for ri, r in enumerate(recs):
         t = r["t"]
         sel = sim["recording"] == ri
         block = sim["block"][sel]
         held = sim["heldout"][sel] == 1
+        valid = sim["validation"][sel] == 1
         if len(block) != len(t):
             sys.exit(f"recording {ri}: {len(t)} rows, the simulate CSV has {len(block)}")
         for name in models:
@@ -238,7 +240,7 @@ def check(args):
                 e += 1
             out = plant.run(t, cmds, s, e, q_real[:, s], dq_real[:, s], rates[ri])
             err2 = ((out - q_real[:, s:e]) ** 2).sum(axis=1)
-            which = "heldout" if held[s] else "fit"
+            which = "heldout" if held[s] else "validation" if valid[s] else "fit"
             counts[which] += e - s
             for k, ent in enumerate(entries):
                 sse[ent][which] += err2[k]
@@ -253,6 +255,7 @@ def check(args):
             "heldout": math.sqrt(s["heldout"] / max(counts["heldout"], 1)),
             "heldout_free_run": math.sqrt(s["heldout_free_run"] / max(counts["heldout"], 1)),
             "fit": math.sqrt(s["fit"] / max(counts["fit"], 1)),
+            "validation": math.sqrt(s["validation"] / max(counts["validation"], 1)),
         }
     json.dump(result, open(args.out, "w"), indent=1)
 

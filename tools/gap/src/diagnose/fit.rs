@@ -257,8 +257,14 @@ pub(super) struct Outcome {
 
 /// The blocks each part of the search reads.
 pub(super) struct Sets<'a> {
+    /// What the parameters are fitted on.
     pub(super) fit: &'a [Block],
+    /// What the effects are screened on (the fit blocks).
     pub(super) screen: &'a [Block],
+    /// What chooses: the keep rule, the no-gap decision and the pruning (neither fitted nor
+    /// held out).
+    pub(super) valid: &'a [Block],
+    /// Scored once, after every choice: the report's figures.
     pub(super) held: &'a [Block],
 }
 
@@ -371,23 +377,28 @@ pub(super) fn diagnose_joint(
     // clips or friction sticks, and the gradient fit alone can stop on a slope.
     let scanned = scan_ranges(ctx, &nominal, &align_free, sets.fit);
     let aligned = refit(ctx, &scanned, &align_free, sets.fit, 60);
+    // The noise sets the keep rule's margins: estimated from the recordings that are fitted or
+    // chosen on, never from a held-out file.
     let noise = ctx
         .recs
         .iter()
-        .map(|r| analysis::noise_sigma(r.q))
+        .enumerate()
+        .filter(|(ri, _)| sets.fit.iter().chain(sets.valid).any(|b| b.rec == *ri))
+        .map(|(_, r)| analysis::noise_sigma(r.q))
         .fold(0.0, f64::max);
     let n_fit = count(sets.fit);
-    let n_held = count(sets.held);
+    let n_valid = count(sets.valid);
     let n_screen = count(sets.screen);
     let mut current = aligned;
     let mut effects: Vec<Effect> = Vec::new();
     let mut steps = Vec::new();
     let mut screen_first = Vec::new();
-    let mut held_sse = ctx.sse(&current, sets.held);
+    let mut valid_sse = ctx.sse(&current, sets.valid);
     let mut fit_sse = ctx.sse(&current, sets.fit);
-    // After alignment the held-out error is within a small multiple of the noise floor: two
+    // After alignment the validation error is within a small multiple of the noise floor: two
     // correct simulators differ by that much (integrator, step), so no effect is searched.
-    let no_gap = rms(held_sse, n_held) <= opts.no_gap_noise_multiple * noise;
+    // Every choice is made on the validation blocks: the held-out ones are scored once, after.
+    let no_gap = rms(valid_sse, n_valid) <= opts.no_gap_noise_multiple * noise;
     let rounds = opts.max_effects_per_joint.max(1);
     // The re-centred screening (below) is a fallback: tried once, when the first round found
     // nothing from the aligned start while the alignment was cornered.
@@ -568,8 +579,8 @@ pub(super) fn diagnose_joint(
         let candidate = refit(ctx, &start, &free, sets.fit, 40 + 8 * free.len());
         let new_fit = ctx.sse(&candidate, sets.fit);
         let value = candidate.get(e.key());
-        let new_held = ctx.sse(&candidate, sets.held);
-        let (before, after) = (rms(held_sse, n_held), rms(new_held, n_held));
+        let new_valid = ctx.sse(&candidate, sets.valid);
+        let (before, after) = (rms(valid_sse, n_valid), rms(new_valid, n_valid));
         let accepted = material(spec, tol, &aligned, scales, noise, e, value)
             && keeps(opts, noise, Change { before, after });
         // Effects that fit as well: the chosen one does not improve on them meaningfully.
@@ -591,7 +602,7 @@ pub(super) fn diagnose_joint(
                 before: rms(fit_sse, n_fit),
                 after: rms(new_fit, n_fit),
             },
-            heldout_rms: Change { before, after },
+            validation_rms: Change { before, after },
             accepted,
         });
         if !accepted {
@@ -603,7 +614,7 @@ pub(super) fn diagnose_joint(
         }
         effects.push(e);
         current = candidate;
-        held_sse = new_held;
+        valid_sse = new_valid;
         fit_sse = new_fit;
         use_centre = false;
         round += 1;
@@ -715,7 +726,7 @@ pub(super) fn tolerance_interval(
     tol.interval(key, lo, hi, noise).unwrap_or((lo, hi))
 }
 
-/// Drops, per joint, a kept effect whose removal does not make the held-out error worse by
+/// Drops, per joint, a kept effect whose removal does not make the validation error worse by
 /// the keep rule ([`keeps`]): a later refit or a shared value can take away what an effect
 /// bought when it was added. The weakest goes first, then the rest are judged again. Each
 /// drop is recorded as a rejected step.
@@ -725,17 +736,17 @@ pub(super) fn prune_unhelpful(
     sets: &Sets<'_>,
     opts: &DiagnoseOptions,
 ) {
-    let n_held = count(sets.held);
+    let n_valid = count(sets.valid);
     let n_fit = count(sets.fit);
     for (ctx, o) in ctxs.iter().zip(outcomes.iter_mut()) {
         loop {
-            let with = rms(ctx.sse(&o.corrected, sets.held), n_held);
+            let with = rms(ctx.sse(&o.corrected, sets.valid), n_valid);
             let weakest = o
                 .effects
                 .iter()
                 .map(|&e| {
                     let without = o.corrected.with(e.key(), o.aligned.get(e.key()));
-                    let before = rms(ctx.sse(&without, sets.held), n_held);
+                    let before = rms(ctx.sse(&without, sets.valid), n_valid);
                     (
                         e,
                         without,
@@ -747,7 +758,7 @@ pub(super) fn prune_unhelpful(
                 })
                 .filter(|(_, _, c)| !keeps(opts, o.noise, *c))
                 .min_by(|a, b| (a.2.before - a.2.after).total_cmp(&(b.2.before - b.2.after)));
-            let Some((e, without, held)) = weakest else {
+            let Some((e, without, valid)) = weakest else {
                 break;
             };
             o.steps.push(Step {
@@ -758,7 +769,7 @@ pub(super) fn prune_unhelpful(
                     before: rms(ctx.sse(&without, sets.fit), n_fit),
                     after: rms(ctx.sse(&o.corrected, sets.fit), n_fit),
                 },
-                heldout_rms: held,
+                validation_rms: valid,
                 accepted: false,
             });
             o.effects.retain(|x| *x != e);
@@ -944,8 +955,38 @@ fn integrated_autocorrelation(r: &[f64], blocks: &[Block]) -> f64 {
 /// Fit and held-out blocks, and how the held-out data was chosen.
 pub(super) struct Split {
     pub(super) fit: Vec<Block>,
+    /// Blocks of the fit recordings kept out of the fit to choose on ([`validation`]).
+    pub(super) valid: Vec<Block>,
     pub(super) held: Vec<Block>,
     pub(super) source: HeldoutSource,
+}
+
+/// Takes the validation blocks out of the fit blocks: per recording, every third block from
+/// the second on; a recording with fewer than three fit blocks gives the second half of each
+/// (each half simulated from its own first sample, as every block is).
+fn validation(fit: Vec<Block>) -> (Vec<Block>, Vec<Block>) {
+    let (mut f, mut v) = (Vec::new(), Vec::new());
+    let mut recs: Vec<usize> = fit.iter().map(|b| b.rec).collect();
+    recs.dedup();
+    for rec in recs {
+        let mine: Vec<Block> = fit.iter().filter(|b| b.rec == rec).copied().collect();
+        if mine.len() >= 3 {
+            for (i, b) in mine.into_iter().enumerate() {
+                if i % 3 == 1 { v.push(b) } else { f.push(b) }
+            }
+        } else {
+            for b in mine {
+                let mid = b.start + b.len() / 2;
+                if mid > b.start + 1 && b.end > mid + 1 {
+                    f.push(Block { end: mid, ..b });
+                    v.push(Block { start: mid, ..b });
+                } else {
+                    f.push(b);
+                }
+            }
+        }
+    }
+    (f, v)
 }
 
 /// Cuts the recordings into fit and held-out blocks: `recs` are the fit recordings, then
@@ -966,8 +1007,10 @@ pub(super) fn split(recs: &[&Recording], n_heldout: usize, opts: &DiagnoseOption
                 hb.extend(blocks);
             }
         }
+        let (f, v) = validation(f);
         return Split {
             fit: f,
+            valid: v,
             held: hb,
             source: HeldoutSource::File,
         };
@@ -993,8 +1036,10 @@ pub(super) fn split(recs: &[&Recording], n_heldout: usize, opts: &DiagnoseOption
         }
     }
     let fraction = count(&hb) as f64 / samples.max(1) as f64;
+    let (f, v) = validation(f);
     Split {
         fit: f,
+        valid: v,
         held: hb,
         source: HeldoutSource::Split {
             block_s: shortest_block,

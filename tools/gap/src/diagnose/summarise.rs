@@ -30,19 +30,7 @@ pub(super) fn summarise(
     sets: Sets<'_>,
     source: HeldoutSource,
 ) -> Diagnosis {
-    let mut all_blocks: Vec<UsedBlock> = sets
-        .fit
-        .iter()
-        .map(|&block| UsedBlock {
-            block,
-            heldout: false,
-        })
-        .chain(sets.held.iter().map(|&block| UsedBlock {
-            block,
-            heldout: true,
-        }))
-        .collect();
-    all_blocks.sort_by_key(|u| (u.block.rec, u.block.start));
+    let all_blocks: Vec<UsedBlock> = super::used_blocks(sets.fit, sets.valid, sets.held);
     let n_fit = count(sets.fit);
     let n_held = count(sets.held);
     let mut joints = Vec::new();
