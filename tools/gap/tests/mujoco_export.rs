@@ -1,4 +1,4 @@
-//! Scope 7 of issue 17: what `apf gap diagnose` finds, exported by `apf gap export`, holds in
+//! What `apf gap diagnose` finds, exported by `apf gap export`, holds in
 //! MuJoCo. The "real" joints are MuJoCo's own (a hung rig of pendulum hinges with a heavier
 //! rotor and a 12 ms delay the nominal lacks); the gap tool diagnoses them against its nominal
 //! plant, the export writes its findings into the nominal MJCF and sim config, and the

@@ -110,7 +110,7 @@ fn finds_nothing_when_nothing_is_hidden() {
     check(None, &[1, 2, 3]);
 }
 
-/// Clean data from a correct simulator that is not the tool's (issue 17): another
+/// Clean data from a correct simulator that is not the tool's: another
 /// integrator and step, realistic noise. The integrator's own error is a gap no effect may
 /// claim.
 #[test]
