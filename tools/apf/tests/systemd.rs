@@ -685,6 +685,32 @@ fn systemd_starts_the_units_restarts_a_killed_inference_and_stops_them_damped() 
     let test_exe = std::env::current_exe().unwrap();
     let apf = Path::new(APF).canonicalize().unwrap();
     let q = |p: &Path| format!("'{}'", p.display());
+    // A checkout in a folder the set's user cannot enter (a clone under a 0700 `mktemp -d`):
+    // inside the namespaces, the topmost such folder is covered by an open tmpfs on which the
+    // path down to the checkout is made again, with the checkout bound back in place, so the
+    // units read the same paths (configs, models, the .venv's libraries) as the user `apf`.
+    let closed = repo
+        .ancestors()
+        .skip(1)
+        .filter(|a| std::fs::metadata(a).is_ok_and(|m| m.permissions().mode() & 0o001 == 0))
+        .last()
+        .map(Path::to_path_buf);
+    let reopen = match &closed {
+        Some(top) => {
+            std::fs::create_dir_all(d.join("closed")).unwrap();
+            format!(
+                "mount --bind {top} {keep}\n\
+                 mount -t tmpfs -o mode=0755 tmpfs {top}\n\
+                 mkdir -p {repo}\n\
+                 mount --bind {kept_repo} {repo}\n",
+                top = q(top),
+                keep = q(&d.join("closed")),
+                repo = q(&repo),
+                kept_repo = q(&d.join("closed").join(repo.strip_prefix(top).unwrap())),
+            )
+        }
+        None => String::new(),
+    };
     let script = format!(
         "set -e\n\
          mount -t tmpfs -o mode=0755 tmpfs /run\n\
@@ -698,6 +724,7 @@ fn systemd_starts_the_units_restarts_a_killed_inference_and_stops_them_damped() 
          mount --bind {console} /dev/console\n\
          mount --bind {apf} {apf_inside}\n\
          mount --bind {test} {test_inside}\n\
+         {reopen}\
          mount --bind /proc/sys /proc/sys\n\
          mount -o remount,bind,ro /proc/sys\n\
          exec env -i container=apf-test SYSTEMD_UNIT_PATH={units} \
