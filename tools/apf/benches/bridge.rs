@@ -1,4 +1,4 @@
-//! Issue 19's benchmarks of the telemetry bridge, in one run: the built-in simulated set for S
+//! Benchmarks of the telemetry bridge, in one run: the built-in simulated set for S
 //! seconds (default 10) three times:
 //!
 //! 1. **no bridge**: the baseline;

@@ -1,4 +1,4 @@
-//! Issue 19, the bridge: the simulated set with `apf:bridge` in its manifest, watched from
+//! The bridge: the simulated set with `apf:bridge` in its manifest, watched from
 //! this test process over Zenoh on loopback, as a laptop would watch the robot: every
 //! allow-listed topic arrives (the decimated ones at their rate ±5 %, the full-rate ones with
 //! no sequence gap over the steady part of the run), the JSON decodes with the logger's field

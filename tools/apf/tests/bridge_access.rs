@@ -1,4 +1,4 @@
-//! Issue 19, access control: a bridge that listens on TLS only and admits only the users of
+//! The bridge's access control: a bridge that listens on TLS only and admits only the users of
 //! its password file (Zenoh's own `transport/link/tls` and `transport/auth/usrpwd`, as the
 //! bridge README shows them). A laptop with the CA and a listed user and password reaches it;
 //! a wrong password, no credentials, no CA, or plain TCP does not. And `apf up` refuses, before
