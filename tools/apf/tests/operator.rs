@@ -86,19 +86,7 @@ impl Set {
     }
 
     fn apf(&self, args: &[&str]) -> Output {
-        let out = Command::new(APF)
-            .args(args)
-            .args(["--bus", &self.bus])
-            .output()
-            .unwrap();
-        println!(
-            "apf {}: {}\n{}{}",
-            args.join(" "),
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        out
+        common::apf_on_bus(&self.bus, args)
     }
 
     /// `apf enable`, retried (up to 5 times) when control took it but a sensor input starved

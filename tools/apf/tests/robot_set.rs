@@ -177,19 +177,7 @@ impl Set {
     }
 
     fn apf(&self, args: &[&str]) -> Output {
-        let out = Command::new(APF)
-            .args(args)
-            .args(["--bus", &self.bus])
-            .output()
-            .unwrap();
-        println!(
-            "apf {}: {}\n{}{}",
-            args.join(" "),
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        out
+        common::apf_on_bus(&self.bus, args)
     }
 
     /// The operator's `apf enable`, until control takes it (a restarted input may still be

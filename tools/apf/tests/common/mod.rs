@@ -280,3 +280,20 @@ pub fn interrupt_set(child: &mut std::process::Child, run_dir: &Path, watchdog: 
         logs_of(run_dir)
     );
 }
+
+/// Runs `apf ARGS --bus BUS` (the binary under test) and prints what it said.
+pub fn apf_on_bus(bus: &str, args: &[&str]) -> std::process::Output {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_apf"))
+        .args(args)
+        .args(["--bus", bus])
+        .output()
+        .unwrap();
+    println!(
+        "apf {}: {}\n{}{}",
+        args.join(" "),
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
