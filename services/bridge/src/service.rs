@@ -569,10 +569,12 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
                 };
             }
         }
-        commands.check_deadman(now);
+        // Requests first: a deadman queued while this loop was held up (a busy host) is the
+        // operator's, and counts before the limit is checked.
         while let Ok(Some(query)) = command_queryable.try_recv() {
             commands.request(query, last_status.as_ref());
         }
+        commands.check_deadman(monotonic_ns());
         commands.settle(last_status.as_ref(), now);
         while let Ok(Some(query)) = info_queryable.try_recv() {
             let _ = query

@@ -624,10 +624,11 @@ fn deadman(
         .name("deadman".into())
         .spawn(move || {
             while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                // Sent on `wait`; the answer is not waited for (the status says the rest).
+                // Sent on `wait`; the answer is dropped unread (the status says the rest).
                 let _ = session
                     .get(&key)
                     .payload(body.as_str())
+                    .callback(|_| ())
                     .timeout(Duration::from_secs(1))
                     .wait();
                 std::thread::sleep(DEADMAN_PERIOD);

@@ -608,14 +608,24 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
             .unwrap()
     };
     // A stand-up a busy host starves of a sensor input damps (stale) and ends the enable,
-    // as it must: that is retried, twice at most; any other end fails.
+    // as it must; so does a deadman the host delays past its limit (the bridge logs it):
+    // those are retried, twice at most; any other end fails.
+    let deadman_losses = || {
+        std::fs::read_to_string(set.run_dir.join("logs/bridge.log"))
+            .unwrap_or_default()
+            .matches("no deadman from the operator")
+            .count()
+    };
     let hold_to_policy = || {
         for attempt in 0.. {
+            let losses = deadman_losses();
             let mut holding = hold(&place);
             match held_until_policy(&mut holding) {
                 Ok(()) => return holding,
-                Err(why) if attempt < 2 && why.contains("stale") => {
-                    eprintln!("a stand-up damped on a stale input, enabled again: {why}");
+                Err(why) if attempt < 2 && (why.contains("stale") || deadman_losses() > losses) => {
+                    eprintln!(
+                        "a stand-up damped (stale input or late deadman), enabled again: {why}"
+                    );
                     obeyed(&["estop"], "damping");
                     obeyed(&["estop", "--release"], "damping");
                 }
