@@ -1,21 +1,24 @@
 #!/usr/bin/env python3
 """Fails when a workspace crate depends on a crate of a higher layer.
 
-Layers, bottom up: the time base rt/clock and shm_types (0), rt (1), services/* (2), tools/* (3),
-benches and tests (4).
-A crate may depend on crates of its own layer or below, never above: the folder picture in
-the README stays true.
+Layers, bottom up (ARCHITECTURE.md draws them):
+  0  the contracts: rt/clock (the time base), shm_types (the bus), rt/robots (the robot profile)
+  1  rt: the real-time kit
+  2  services/hardware/*: the libraries that talk to the robot's hardware (drivers, board logic)
+  3  services/<process>: the processes on the robot
+  4  tools/*: the launcher, the gap tool and the simulators that stand in for the robot
+  5  benches, tests
+A crate may depend on crates of its own layer or below, never above, so the folders say what
+a crate is.
 
-Within the services layer, a service depends on another only through the library crates named
-in SERVICE_LIBRARIES (the drivers, the simulator's device emulation and plant), or through a
-pair listed in SERVICE_EXCEPTIONS with its reason; a service process's crate is never a
-library of another service.
+A process does not depend on another process, but through a pair listed in SERVICE_EXCEPTIONS
+with its reason.
 
-Code outside a service process's crate (the tools, benches, tests, other services) reaches it
-only through its face, the names its lib.rs exports at the root (`control::ControlConfig`,
+Code outside a process's crate (the tools, benches, tests, other processes) reaches it only
+through its face, the names its lib.rs exports at the root (`control::ControlConfig`,
 `inference::main_from_args`): never through one of its file modules (`control::config::...`),
-which stay free to move. The libraries in SERVICE_LIBRARIES are exempt: their modules are
-their interface.
+which stay free to move. Libraries (layers 0 to 2) are exempt: their modules are their
+interface.
 """
 import re
 import json
@@ -31,26 +34,25 @@ meta = json.loads(
 root = meta["workspace_root"]
 
 
+PROCESSES = 3
+
+
 def layer(manifest_path):
     rel = os.path.relpath(os.path.dirname(manifest_path), root)
-    if rel == os.path.join("rt", "clock"):
-        return 0  # apf-clock: the one time base, below everything
-    top = rel.split(os.sep)[0]
-    return {"shm_types": 0, "rt": 1, "services": 2, "tools": 3, "benches": 4, "tests": 4}.get(top)
+    parts = rel.split(os.sep)
+    if parts[:2] in (["rt", "clock"], ["rt", "robots"]):
+        return 0
+    if parts[:2] == ["services", "hardware"]:
+        return 2
+    return {"shm_types": 0, "rt": 1, "services": PROCESSES, "tools": 4, "benches": 5, "tests": 5}.get(
+        parts[0]
+    )
 
 
-# Service crates other services may depend on: they are libraries as much as services.
-SERVICE_LIBRARIES = {
-    "devices": "the drivers, codecs and conformance suites every device user shares",
-    "lower_board": "the board logic (protocol, MIT codec, state machine) host, simulator and firmware share",
-    "sim": "the simulator's device emulation (ptys, IMU and board protocols, faults) and plant",
-}
-# (service, service it depends on, dependency kind) -> why.
+# (process, process it depends on, dependency kind) -> why.
 SERVICE_EXCEPTIONS = {
     ("bridge", "logger", "normal"): "the bridge publishes the logger's JSON encoding and schemas "
     "through its recorder, so a live view and a recording look the same",
-    ("sim_mujoco", "inference", "dev"): "its TRON1 walk test runs the vendor policy through "
-    "inference's engine in-process",
 }
 
 members = {p["name"]: p for p in meta["packages"]}
@@ -71,23 +73,22 @@ for pkg in meta["packages"]:
                 f"{pkg['name']} (layer {own}) depends on {dep['name']} (layer {theirs}) [{kind}]"
             )
         if (
-            own == 2
-            and theirs == 2
+            own == PROCESSES
+            and theirs == PROCESSES
             and dep["name"] != pkg["name"]
-            and dep["name"] not in SERVICE_LIBRARIES
             and (pkg["name"], dep["name"], kind) not in SERVICE_EXCEPTIONS
         ):
-            services_bad.append(f"{pkg['name']} depends on the service {dep['name']} [{kind}]")
+            services_bad.append(f"{pkg['name']} depends on the process {dep['name']} [{kind}]")
 
 if bad:
-    print("upward dependencies (shm_types, rt <- services <- tools <- benches/tests):")
+    print(
+        "upward dependencies (contracts <- rt <- services/hardware <- services <- tools "
+        "<- benches/tests):"
+    )
     for b in bad:
         print("  " + b)
 if services_bad:
-    print(
-        "service-to-service dependencies outside the libraries "
-        f"({', '.join(sorted(SERVICE_LIBRARIES))}) and the listed exceptions:"
-    )
+    print("process-to-process dependencies outside the listed exceptions:")
     for b in services_bad:
         print("  " + b)
 
@@ -108,7 +109,7 @@ def rust_files(top):
 face_bad = []
 for pkg in meta["packages"]:
     crate_dir = os.path.dirname(pkg["manifest_path"])
-    if layer(pkg["manifest_path"]) != 2 or pkg["name"] in SERVICE_LIBRARIES:
+    if layer(pkg["manifest_path"]) != PROCESSES:
         continue
     lib = [t for t in pkg["targets"] if "lib" in t["kind"]]
     if not lib:
@@ -143,7 +144,7 @@ if face_bad:
 if bad or services_bad or face_bad:
     sys.exit(1)
 print(
-    f"dependency direction: ok ({len(members)} crates); services depend on each other only "
-    f"through {', '.join(sorted(SERVICE_LIBRARIES))} and {len(SERVICE_EXCEPTIONS)} listed exception(s); "
-    "other code reaches a service only through its root"
+    f"dependency direction: ok ({len(members)} crates); processes depend on each other only "
+    f"through {len(SERVICE_EXCEPTIONS)} listed exception(s); other code reaches a process only "
+    "through its root"
 )

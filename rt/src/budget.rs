@@ -85,6 +85,32 @@ pub struct Verdict {
     pub ok: bool,
 }
 
+/// The latency budgets `apf up` judges for a robot: inference p99, action delay max, control
+/// jitter p99, from its profile.
+pub fn of_profile(p: &robots::RobotProfile) -> Vec<Budget> {
+    let ns = |ms: f64| (ms * 1e6).round() as u64;
+    vec![
+        Budget {
+            name: "inference".into(),
+            stage: "inference".into(),
+            percentile: 99.0,
+            limit_ns: ns(p.inference_budget_ms),
+        },
+        Budget {
+            name: "action_delay".into(),
+            stage: "action_delay".into(),
+            percentile: 100.0,
+            limit_ns: ns(p.action_delay_budget_ms),
+        },
+        Budget {
+            name: "control_jitter".into(),
+            stage: "control_jitter".into(),
+            percentile: 99.0,
+            limit_ns: ns(p.control_jitter_budget_ms),
+        },
+    ]
+}
+
 /// The value of `h` at `percentile` (100 → max), or `None` when empty.
 pub fn observed(h: &Histogram<u64>, percentile: f64) -> Option<u64> {
     if h.is_empty() {

@@ -14,8 +14,8 @@
 //! - [`latency`]: HDR histograms fed from the real-time thread through a wait-free ring, turned
 //!   into [`shm_types::LatencySnapshot`]s on another thread.
 //! - [`budget`]: a latency budget (stage, percentile, limit) and the gate that judges it.
-//! - [`profile`]: the robot profile (every fact about one robot, once) and the policy
-//!   contract checked against it.
+//! - [`budget::of_profile`]: a robot's budgets, from its profile (the `robots` crate: every
+//!   fact about one robot, once, and the policy contract checked against it).
 //! - [`outbox`]: publishing from a real-time loop while another thread pays for new
 //!   subscribers' connections.
 //! - [`host`]: the machine a figure was measured on and how contended it was (steal, CPU
@@ -41,5 +41,4 @@ pub mod latency;
 pub mod node;
 pub mod outbox;
 pub mod periodic;
-pub mod profile;
 pub mod thread;

@@ -466,7 +466,7 @@ pub mod contract_stated {
 
 /// What a policy was trained with, published by its inference process at start (history: a
 /// control that starts later reads it) and checked by control against the robot profile before
-/// it follows the policy's actions (`rt::profile::check`; `control::contract`).
+/// it follows the policy's actions (`robots::check`; `control::contract`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("apf::PolicyContract")]
@@ -477,7 +477,7 @@ pub struct PolicyContract {
     pub policy_id: u32,
     /// [`contract_stated`] bits.
     pub stated: u32,
-    /// Digest of the values (`rt::profile::Contract::digest`).
+    /// Digest of the values (`robots::Contract::digest`).
     pub digest: u64,
     /// Joint names, NUL-padded UTF-8, in the policy's order.
     pub joint_names: [[u8; 24]; JOINT_COUNT],
@@ -498,7 +498,7 @@ pub struct PolicyContract {
     /// Longest action delay it was trained with, ms.
     pub action_delay_max_ms: f64,
     /// Contract keys whose difference the policy config allows, one bit each in
-    /// `rt::profile::CONTRACT_KEYS` order.
+    /// `robots::CONTRACT_KEYS` order.
     pub allowed: u32,
     /// Zero.
     pub reserved: u32,

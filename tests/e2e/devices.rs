@@ -374,7 +374,7 @@ fn joystick_events_scripted_in_the_simulator_are_published_by_sensing() {
     // stick pushed fully forward at 0.4 s (default mapping: button 0, axis 1 inverted).
     let shipped = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../services/sim/sim.toml"
+        "/../tools/sim/sim.toml"
     ))
     .unwrap();
     let events = "[[joystick.events]]\nt_s = 0.3\nkind = \"button\"\nnumber = 0\nvalue = 1\n\

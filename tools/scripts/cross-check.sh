@@ -103,7 +103,7 @@ PY
             # devices on its own: its tests turn on its test-support feature (the scripted
             # fakes), which the robot's binary must not have.
             cargo test --no-fail-fast --profile robot --target "$target" -p devices ||
-                failed+=("services/devices")
+                failed+=("services/hardware/devices")
             ((${#failed[@]} == 0)) || fail "aarch64 tests failed: ${failed[*]}"
             ;;
         up)
@@ -157,10 +157,10 @@ text = swap(text, 'command = "apf:sim"\nargs = ["--dev-dir"',
             f'command = "env"\nargs = ["LD_LIBRARY_PATH={mujoco_lib}", "{apf_native}", "service", "sim", "--dev-dir"')
 
 
-sim_profile = os.path.join(repo, "tools/apf/robots/agile_pf_sim.toml")
+sim_profile = os.path.join(repo, "rt/robots/agile_pf_sim.toml")
 profile = os.path.join(work, "profile_emulated.toml")
 stale = {}
-for f in (os.path.join(repo, "tools/apf/robots/agile_pf.toml"), sim_profile):
+for f in (os.path.join(repo, "rt/robots/agile_pf.toml"), sim_profile):
     section = None
     for line in open(f):
         m = re.match(r"^\[+([\w.]+)\]+", line)
@@ -175,7 +175,7 @@ with open(profile, "w") as out:
     out.write("[budgets]\naction_delay_ms = 200.0\n[cpus]\ninference = 1\n[stale]\n")
     for k, v in stale.items():
         out.write(f"{k} = {10 * v}\n")
-text = swap(text, "{repo}/tools/apf/robots/agile_pf_sim.toml", profile)
+text = swap(text, "{repo}/rt/robots/agile_pf_sim.toml", profile)
 
 control = os.path.join(work, "control_emulated.toml")
 cfg = open(os.path.join(repo, "services/control/control.toml")).read()

@@ -4,7 +4,7 @@
 #     service loads at run time; ort's own download of a prebuilt runtime does not work here),
 #   - numpy and onnx, for services/inference/fixtures/make_fixtures.py,
 #   - mcap, the independent MCAP reader the logger's tests check its files with,
-#   - mujoco==3.17.0 (its libmujoco.so, linked by services/sim_mujoco through mujoco-rs),
+#   - mujoco==3.17.0 (its libmujoco.so, linked by tools/sim_mujoco through mujoco-rs),
 #   - tmux (system package, when missing), the terminal the `apf monitor` UI test runs in.
 # With --with-torch (or APF_SETUP_TORCH=1) it also installs PyTorch, for the TorchScript
 # column of `cargo bench -p inference`. That is about 5 GB (the PyPI wheel pulls the CUDA
@@ -68,7 +68,7 @@ if [[ "$with_torch" == "1" ]] && ! "$py" -c 'from importlib.metadata import vers
     "$py" -m pip install --quiet --disable-pip-version-check torch
 fi
 
-# MuJoCo for services/sim_mujoco (mujoco-rs 7.0.0+mj-3.17.0 wants exactly this version). Its
+# MuJoCo for tools/sim_mujoco (mujoco-rs 7.0.0+mj-3.17.0 wants exactly this version). Its
 # build script links against a file named `libmujoco.so` in MUJOCO_DYNAMIC_LINK_DIR, which
 # .cargo/config.toml points at $venv/mujoco/lib; the wheel ships only libmujoco.so.3.17.0.
 if ! "$py" -c 'from importlib.metadata import version; assert version("mujoco") == "3.17.0"' 2>/dev/null; then

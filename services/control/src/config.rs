@@ -27,8 +27,8 @@ pub enum EstopMode {
 }
 
 /// Limits of one joint (the robot profile's type: a profile's `[[limits]]` are control's).
-pub use rt::profile::JointLimit as JointLimits;
-pub use rt::profile::PerJoint;
+pub use robots::JointLimit as JointLimits;
+pub use robots::PerJoint;
 
 /// Control keys a robot profile states, with the profile's key: given a profile, control takes
 /// them from it, and a control config that states one too is refused (a robot fact is written
@@ -258,7 +258,7 @@ pub enum ConfigError {
 /// the robot up without an operator, is allowed only with a simulated robot's `profile`.
 /// Control without a profile is judged as a robot: the safe side.
 pub fn check_operator_rule(
-    profile: Option<&rt::profile::RobotProfile>,
+    profile: Option<&robots::RobotProfile>,
     path: &str,
     key: &str,
 ) -> Result<(), ConfigError> {
@@ -295,7 +295,7 @@ impl ControlConfig {
     /// ([`PROFILE_KEYS`]) from `profile`; a key stated in both is refused, naming both files.
     pub fn load_with_profile(
         path: Option<&Path>,
-        profile: Option<&rt::profile::RobotProfile>,
+        profile: Option<&robots::RobotProfile>,
     ) -> Result<ControlConfig, ConfigError> {
         match path {
             Some(path) => {
@@ -314,7 +314,7 @@ impl ControlConfig {
     pub fn parse_with_profile(
         text: &str,
         origin: &str,
-        profile: Option<&rt::profile::RobotProfile>,
+        profile: Option<&robots::RobotProfile>,
     ) -> Result<ControlConfig, ConfigError> {
         let parse_error = |e: toml::de::Error| ConfigError::Parse {
             path: origin.to_string(),
@@ -354,7 +354,7 @@ impl ControlConfig {
     }
 
     /// Takes every key of [`PROFILE_KEYS`] from the profile.
-    pub fn apply_profile(&mut self, p: &rt::profile::RobotProfile) {
+    pub fn apply_profile(&mut self, p: &robots::RobotProfile) {
         self.rate_hz = p.control_rate_hz;
         self.kp = PerJoint::Each(p.kp);
         self.kd = PerJoint::Each(p.kd);
@@ -725,9 +725,9 @@ mod tests {
         assert_eq!(c.kp.values()[5], 6.0);
     }
 
-    fn profile(name: &str) -> rt::profile::RobotProfile {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/apf/robots");
-        rt::profile::RobotProfile::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"))
+    fn profile(name: &str) -> robots::RobotProfile {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots");
+        robots::RobotProfile::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"))
     }
 
     #[test]
@@ -813,12 +813,12 @@ mod tests {
         }
         // A profile over a simulated base is simulated; one over the robot's is not.
         let dir = tempfile::tempdir().unwrap();
-        let robots = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/apf/robots");
+        let robots = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots");
         for (base, simulated) in [("agile_pf_sim.toml", true), ("agile_pf.toml", false)] {
             let over = dir.path().join(format!("over_{base}"));
             let text = format!("base = \"{}\"\n", robots.join(base).display());
             std::fs::write(&over, text).unwrap();
-            let p = rt::profile::RobotProfile::load(&over).unwrap();
+            let p = robots::RobotProfile::load(&over).unwrap();
             assert_eq!(p.simulated, simulated, "{base}");
         }
     }

@@ -2,7 +2,7 @@
 //! contract (`shm_types::PolicyContract`, from each inference process) matches it.
 //!
 //! A listener thread (normal scheduling, off the control core) subscribes to the contracts of
-//! the set's processes, checks each against the profile with [`rt::profile::check`] (the
+//! the set's processes, checks each against the profile with [`robots::check`] (the
 //! same check inference makes at load and `apf swap-policy` before a swap), logs the verdict
 //! once per policy and contract, and posts it in a [`ContractBook`] the tick reads without
 //! waiting. The tick then takes a policy's actions only when its verdict is
@@ -13,7 +13,7 @@
 //!
 //! A contract whose digest does not match its values is refused as corrupt.
 
-use rt::profile::{Contract, RobotProfile};
+use robots::{Contract, RobotProfile};
 use shm_types::{Background, Peers, PolicyContract};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -96,7 +96,7 @@ pub fn judge(msg: &PolicyContract, profile: &RobotProfile) -> (Verdict, String) 
             ),
         );
     }
-    let check = rt::profile::check(&contract, profile);
+    let check = robots::check(&contract, profile);
     if check.passed() {
         let mut line = format!(
             "policy {:#010x}: contract {:#018x} matches robot profile '{}'",
@@ -183,7 +183,7 @@ mod tests {
 
     fn profile() -> RobotProfile {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../tools/apf/robots/agile_pf_sim.toml");
+            .join("../../rt/robots/agile_pf_sim.toml");
         RobotProfile::load(&path).unwrap()
     }
 
@@ -220,7 +220,7 @@ mod tests {
             "{line}"
         );
         // Allowed on purpose: followed, and the log says so.
-        other.allowed.push(rt::profile::AllowedDifference {
+        other.allowed.push(robots::AllowedDifference {
             key: "kp".into(),
             reason: "x".into(),
         });

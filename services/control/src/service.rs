@@ -238,14 +238,12 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
 /// The configuration control runs with: its config file over the robot profile, then the
 /// command line. Everything control refuses before it touches the bus or the board is
 /// refused here: a bad file or key, and a robot that would stand up without an operator.
-pub fn configure(
-    args: &Args,
-) -> anyhow::Result<(ControlConfig, Option<rt::profile::RobotProfile>)> {
+pub fn configure(args: &Args) -> anyhow::Result<(ControlConfig, Option<robots::RobotProfile>)> {
     args.common.duration()?;
     let profile = args
         .profile
         .as_deref()
-        .map(rt::profile::RobotProfile::load)
+        .map(robots::RobotProfile::load)
         .transpose()?;
     let mut cfg = ControlConfig::load_with_profile(args.config.as_deref(), profile.as_ref())?;
     for (flag, on) in [
@@ -369,7 +367,7 @@ pub struct RunOptions {
     pub estop_latched: bool,
     /// The robot profile: given one, control follows only policies whose contract matches
     /// it ([`crate::contract`]); `None`: every policy's actions count.
-    pub profile: Option<rt::profile::RobotProfile>,
+    pub profile: Option<robots::RobotProfile>,
 }
 
 /// Runs the loop until `stop` (then damping for a moment) or `opts.duration`. `outbox` holds
@@ -1001,8 +999,7 @@ mod tests {
 
     #[test]
     fn the_flags_that_skip_the_operator_are_refused_unless_the_profile_is_simulated() {
-        let robots =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/apf/robots");
+        let robots = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots");
         let args = |profile: Option<&str>, flag: &str| {
             let mut a = vec!["--board".to_string(), "/dev/null".into(), flag.into()];
             if let Some(p) = profile {

@@ -159,7 +159,7 @@ fn check(cli: &Cli) -> anyhow::Result<()> {
         out.flags, out.q_target_rad
     );
     if let Some(path) = &cli.profile {
-        let profile = rt::profile::RobotProfile::load(path)?;
+        let profile = robots::RobotProfile::load(path)?;
         let verdict = service::check_contract(&policy.config().config, &profile)?;
         println!(
             "contract {:#018x}: matches robot profile '{}' ({}){}",

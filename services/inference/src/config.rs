@@ -44,7 +44,7 @@ pub struct PolicyConfig {
     /// Differences from the robot profile the policy is allowed on purpose (each reported at
     /// every contract check): `[[allowed_difference]] key = "..." reason = "..."`.
     #[serde(default, rename = "allowed_difference")]
-    pub allowed_differences: Vec<rt::profile::AllowedDifference>,
+    pub allowed_differences: Vec<robots::AllowedDifference>,
 }
 
 /// `[policy]`.
@@ -469,9 +469,9 @@ impl PolicyConfig {
     }
 
     /// The facts the policy was trained with, as the robot it drives must match them
-    /// (`rt::profile::check`): joint order, default pose, gains, action scale and clip, rate,
+    /// (`robots::check`): joint order, default pose, gains, action scale and clip, rate,
     /// trained delay range, and the differences allowed on purpose.
-    pub fn contract(&self) -> rt::profile::Contract {
+    pub fn contract(&self) -> robots::Contract {
         let six = |v: &[f32]| -> [f32; JOINT_COUNT] {
             let mut out = [f32::NAN; JOINT_COUNT];
             for (o, x) in out.iter_mut().zip(v) {
@@ -480,7 +480,7 @@ impl PolicyConfig {
             out
         };
         let gain = |g: &Option<Scale>| g.as_ref().map(|g| six(&expand_scale(Some(g), JOINT_COUNT)));
-        rt::profile::Contract {
+        robots::Contract {
             joints: self.robot.joints.clone(),
             default_joint_pos_rad: six(&self.robot.default_joint_pos_rad),
             kp: gain(&self.robot.kp_nm_rad),

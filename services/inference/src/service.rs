@@ -154,10 +154,9 @@ pub struct StageSummary {
 
 /// The budgets this service is judged by: the profile's inference budget at p99, or without a
 /// profile the paper's ([`INFERENCE_BUDGET_NS`] at [`INFERENCE_BUDGET_PERCENTILE`]).
-pub fn budgets(profile: Option<&rt::profile::RobotProfile>) -> Vec<Budget> {
+pub fn budgets(profile: Option<&robots::RobotProfile>) -> Vec<Budget> {
     match profile {
-        Some(p) => p
-            .budgets()
+        Some(p) => rt::budget::of_profile(p)
             .into_iter()
             .filter(|b| b.stage == stages::INFERENCE)
             .collect(),
@@ -176,7 +175,7 @@ pub fn budgets(profile: Option<&rt::profile::RobotProfile>) -> Vec<Budget> {
 pub struct ContractRefused {
     /// The policy's name.
     pub policy: String,
-    /// [`rt::profile::ContractCheck::refusal`].
+    /// [`robots::ContractCheck::refusal`].
     pub refusal: String,
 }
 
@@ -184,9 +183,9 @@ pub struct ContractRefused {
 /// a warning; any other difference is a [`ContractRefused`] error.
 pub fn check_contract(
     config: &crate::config::PolicyConfig,
-    profile: &rt::profile::RobotProfile,
-) -> Result<rt::profile::ContractCheck, ContractRefused> {
-    let verdict = rt::profile::check(&config.contract(), profile);
+    profile: &robots::RobotProfile,
+) -> Result<robots::ContractCheck, ContractRefused> {
+    let verdict = robots::check(&config.contract(), profile);
     for d in verdict.allowed() {
         tracing::warn!(
             "policy '{}' differs from robot profile '{}' on purpose: {d}",
@@ -225,7 +224,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
     let profile = opts
         .profile
         .as_deref()
-        .map(rt::profile::RobotProfile::load)
+        .map(robots::RobotProfile::load)
         .transpose()?;
     if let Some(p) = &profile {
         check_contract(&policy.config().config, p)?;

@@ -8,7 +8,7 @@ use common::*;
 use std::path::{Path, PathBuf};
 
 fn robots() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/apf/robots")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots")
 }
 
 /// The shipped Agile-PF config, edited by `edit`, written into `dir` with absolute model paths.
@@ -59,8 +59,8 @@ fn the_shipped_policies_pass_their_robots_profiles() {
         &std::fs::read_to_string(policies().join("tron1.toml")).unwrap(),
     )
     .unwrap();
-    let profile = rt::profile::RobotProfile::load(&robots().join("tron1.toml")).unwrap();
-    let verdict = rt::profile::check(&tron1.contract(), &profile);
+    let profile = robots::RobotProfile::load(&robots().join("tron1.toml")).unwrap();
+    let verdict = robots::check(&tron1.contract(), &profile);
     assert!(verdict.passed(), "{}", verdict.refusal());
     assert_eq!(
         verdict.allowed().map(|d| d.key).collect::<Vec<_>>(),
@@ -145,7 +145,7 @@ fn an_allowed_difference_passes_and_is_reported() {
             + "\n[[allowed_difference]]\nkey = \"kp\"\nreason = \"retuned on purpose\"\n"
     });
     let loaded = inference::PolicyConfig::load(&config).unwrap();
-    let profile = rt::profile::RobotProfile::load(&robots().join("agile_pf_sim.toml")).unwrap();
+    let profile = robots::RobotProfile::load(&robots().join("agile_pf_sim.toml")).unwrap();
     let verdict = inference::service::check_contract(&loaded.config, &profile).unwrap();
     let allowed: Vec<String> = verdict.allowed().map(|d| d.to_string()).collect();
     assert_eq!(allowed.len(), 2, "{allowed:?}");

@@ -75,7 +75,7 @@ const ORT_IMU_PHASE_US: u32 = 1_250;
 
 /// The shipped sim.toml with `[imu] phase_us` set.
 fn sim_config(dir: &Path, k: usize, phase_us: u32) -> std::path::PathBuf {
-    let text = include_str!("../../../services/sim/sim.toml");
+    let text = include_str!("../../../tools/sim/sim.toml");
     assert!(text.contains("\n[imu]\n"), "sim.toml has no [imu] table");
     let text = text.replacen(
         "\n[imu]\n",

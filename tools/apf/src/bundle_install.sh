@@ -152,7 +152,7 @@ cat >"$root/etc/udev/rules.d/60-apf.rules" <<RULES
 # a WCH CH340/CH341 (1a86:7523) instead: change the ids if yours has.
 SUBSYSTEM=="tty", ATTRS{idVendor}=="10c4", ATTRS{idProduct}=="ea60", SYMLINK+="apf-imu", GROUP="$tty_group", MODE="0660"
 
-# DM-MC02 lower board with this repository's firmware (services/lower_board/firmware): USB CDC
+# DM-MC02 lower board with this repository's firmware (services/hardware/lower_board/firmware): USB CDC
 # ACM 1209:0001, product "DM-MC02 apf lower board", the firmware's own descriptor.
 SUBSYSTEM=="tty", ATTRS{idVendor}=="1209", ATTRS{idProduct}=="0001", ATTRS{product}=="DM-MC02 apf lower board", SYMLINK+="apf-board", GROUP="$tty_group", MODE="0660"
 # ASSUMPTION: a board on firmware that enumerates as STM32's default virtual COM port

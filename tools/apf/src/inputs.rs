@@ -164,7 +164,7 @@ pub fn manifest_inputs(m: &Manifest, origin: &Origin) -> anyhow::Result<Vec<Inpu
                 Slot::Command => false,
             };
             if service.is_some() && after("--profile") {
-                let profile = rt::profile::RobotProfile::load(&path)
+                let profile = robots::RobotProfile::load(&path)
                     .with_context(|| format!("manifest {}: {}", origin.name, input.place(m)))?;
                 input.kind = InputKind::Profile {
                     bases: profile.bases,

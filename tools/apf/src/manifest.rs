@@ -20,7 +20,7 @@
 //! restart = { max = 3, backoff_ms = 200, window_s = 600 } # 3 restarts per 10 minutes
 //! ```
 //!
-//! The robot profile (`tools/apf/robots/*.toml`) is the file the built-in services are given
+//! The robot profile (`rt/robots/*.toml`) is the file the built-in services are given
 //! with `--profile`; every process that names one names the same. Its budgets (inference,
 //! action delay, control jitter) are judged at the end of the run before the manifest's own;
 //! a `[[budget]]` on one of those stages is refused. Its `[cpus]` give each process without a
@@ -58,7 +58,7 @@ pub struct Manifest {
     /// The robot profile the set's processes name with `--profile` (one for the whole set);
     /// its budgets are at the head of `budgets` (see [`Manifest::load`]).
     #[serde(skip)]
-    pub profile: Option<rt::profile::RobotProfile>,
+    pub profile: Option<robots::RobotProfile>,
 }
 
 /// `[run]`.
@@ -259,7 +259,7 @@ impl Manifest {
             }
             return Ok(());
         };
-        let profile = rt::profile::RobotProfile::load(&path)
+        let profile = robots::RobotProfile::load(&path)
             .with_context(|| format!("manifest {}", origin.name))?;
         // The profile's CPU layout and devices.
         for (i, p) in self.processes.iter_mut().enumerate() {
@@ -304,7 +304,7 @@ impl Manifest {
                 }
             }
         }
-        let from_profile = profile.budgets();
+        let from_profile = rt::budget::of_profile(&profile);
         for b in &self.budgets {
             if let Some(p) = from_profile.iter().find(|p| p.stage == b.stage) {
                 bail!(
@@ -538,7 +538,7 @@ mod tests {
         assert_eq!(m.budgets.len(), 3);
         let origin = Origin {
             name: "t.toml".into(),
-            dir: repo_dir().join("tools/apf/robots"),
+            dir: repo_dir().join("rt/robots"),
         };
         let with = |extra: &str, second: &str| {
             format!(
@@ -584,7 +584,7 @@ mod tests {
         );
         let origin = Origin {
             name: "t.toml".into(),
-            dir: repo_dir().join("tools/apf/robots"),
+            dir: repo_dir().join("rt/robots"),
         };
         let text = |cpu: &str, device: &str| {
             format!(

@@ -152,7 +152,7 @@ struct Params {
 #[derive(Debug, Clone)]
 pub struct Imported {
     /// The contract.
-    pub contract: rt::profile::Contract,
+    pub contract: robots::Contract,
     /// Observation scales: (term kind, scale).
     pub obs_scales: Vec<(&'static str, f32)>,
     /// Observation clip.
@@ -234,7 +234,7 @@ pub fn import(text: &str, origin: &str, sim_dt_s: Option<f64>) -> anyhow::Result
         }
     }
     Ok(Imported {
-        contract: rt::profile::Contract {
+        contract: robots::Contract {
             joints: Some(joints),
             default_joint_pos_rad: pose,
             kp,
@@ -425,8 +425,8 @@ pub fn run(cmd: &PolicyCommand) -> anyhow::Result<bool> {
         imported.contract.allowed = loaded.config.allowed_differences.clone();
     }
     if let Some(path) = &args.profile {
-        let profile = rt::profile::RobotProfile::load(path)?;
-        let verdict = rt::profile::check(&imported.contract, &profile);
+        let profile = robots::RobotProfile::load(path)?;
+        let verdict = robots::check(&imported.contract, &profile);
         if verdict.passed() {
             println!(
                 "robot profile '{}': the imported contract matches",

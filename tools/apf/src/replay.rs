@@ -424,7 +424,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
     );
     let reproduce = policy.id() == recorded_id;
     let profile = match (&args.profile, &run) {
-        (Some(p), _) => Some(rt::profile::RobotProfile::load(p)?),
+        (Some(p), _) => Some(robots::RobotProfile::load(p)?),
         (None, Some((m, _, _))) => m.profile.clone(),
         (None, None) => None,
     };
@@ -596,7 +596,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
         let sat_share = saturated.iter().sum::<u64>() as f64 / total;
         let mut why = Vec::new();
         let p = profile.as_ref().expect("checked above");
-        let contract = rt::profile::check(&policy.config().config.contract(), p);
+        let contract = robots::check(&policy.config().config.contract(), p);
         if !contract.passed() {
             report.contract_refusal = Some(contract.refusal());
             why.push(contract.refusal());

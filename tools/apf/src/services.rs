@@ -36,7 +36,7 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
     };
     let config = value_of("--config");
     let profile = value_of("--profile")
-        .map(|p| rt::profile::RobotProfile::load(&p))
+        .map(|p| robots::RobotProfile::load(&p))
         .transpose()?;
     match service {
         // Control's own start-time check: its files, and a robot that would stand up

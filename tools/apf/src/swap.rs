@@ -281,12 +281,12 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     };
     let profile = profile_path
         .as_deref()
-        .map(rt::profile::RobotProfile::load)
+        .map(robots::RobotProfile::load)
         .transpose()
         .map_err(|e| refuse(format!("the robot profile does not load: {e}")))?;
     match &profile {
         Some(p) => {
-            let verdict = rt::profile::check(&loaded.config.contract(), p);
+            let verdict = robots::check(&loaded.config.contract(), p);
             if !verdict.passed() {
                 return Err(refuse(verdict.refusal()));
             }

@@ -624,7 +624,7 @@ mod tests {
             .position(|p| p.name == "control")
             .unwrap();
         let u = service_unit(&m, i, &t, &origin, "sim.toml");
-        assert!(u.contains("ExecStart=/usr/local/bin/apf service control --config /opt/apf/services/control/control.toml --profile /opt/apf/tools/apf/robots/agile_pf_sim.toml --auto-enable --auto-recover --estop-file /run/apf/run/estop --board /run/apf/run/dev/board --cpu 1 --priority 80\n"), "{u}");
+        assert!(u.contains("ExecStart=/usr/local/bin/apf service control --config /opt/apf/services/control/control.toml --profile /opt/apf/rt/robots/agile_pf_sim.toml --auto-enable --auto-recover --estop-file /run/apf/run/estop --board /run/apf/run/dev/board --cpu 1 --priority 80\n"), "{u}");
         assert!(u.contains("# WARNING: --auto-enable"), "{u}");
         assert!(u.contains("CPUAffinity=1\n"));
         assert!(u.contains("CPUSchedulingPolicy=fifo\nCPUSchedulingPriority=80\n"));

@@ -1,6 +1,6 @@
 //! `apf board info|hold|zero` against the simulator's board (the firmware's logic behind a
 //! pty, simulated MIT motors on its CAN bus): what the bring-up checklist of
-//! `services/lower_board/firmware/README.md` does on a real board.
+//! `services/hardware/lower_board/firmware/README.md` does on a real board.
 
 use serde_json::Value;
 use std::path::Path;

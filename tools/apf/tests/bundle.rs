@@ -271,7 +271,8 @@ fn check_accounts_and_devices(root: &Path, said: &str) {
         );
     }
     let firmware =
-        std::fs::read_to_string(repo().join("services/lower_board/firmware/src/main.rs")).unwrap();
+        std::fs::read_to_string(repo().join("services/hardware/lower_board/firmware/src/main.rs"))
+            .unwrap();
     let board = active.iter().find(|l| l.contains("apf-board")).unwrap();
     let vid_pid = |l: &str| {
         let id = |key: &str| {

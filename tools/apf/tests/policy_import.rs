@@ -27,7 +27,7 @@ fn import(config: &Path) -> (i32, String) {
         .args(["--sim-dt-s", "0.002", "--config"])
         .arg(config)
         .arg("--profile")
-        .arg(repo().join("tools/apf/robots/tron1.toml"))
+        .arg(repo().join("rt/robots/tron1.toml"))
         .output()
         .unwrap();
     let text =

@@ -36,7 +36,7 @@ fn repo() -> PathBuf {
 /// The robot manifest with the simulator in front of it and the robot's profile laid under
 /// one with the simulator's devices, in `dir`.
 fn robot_manifest_on_sim_devices(dir: &Path) -> PathBuf {
-    let robots = repo().join("tools/apf/robots");
+    let robots = repo().join("rt/robots");
     let profile = dir.join("agile_pf_on_sim_devices.toml");
     std::fs::write(
         &profile,
@@ -77,7 +77,7 @@ args = ["--dev-dir", "{run_dir}/dev"]
 priority = 70
 ready_file = "{run_dir}/dev/ready"
 "#;
-    let robot_profile = "{repo}/tools/apf/robots/agile_pf.toml";
+    let robot_profile = "{repo}/rt/robots/agile_pf.toml";
     assert!(text.contains(robot_profile));
     let text = text
         .replacen(anchor, &format!("{sim}{anchor}"), 1)

@@ -42,7 +42,7 @@ fn manifest_with_control_config(dir: &Path, name: &str, from: &str, to: &str) ->
 /// A robot profile over the set's with `overrides` (TOML), and a manifest using it.
 fn manifest_with_profile(dir: &Path, name: &str, overrides: &str) -> PathBuf {
     let profile = dir.join(format!("{name}.profile.toml"));
-    let base = repo().join("tools/apf/robots/agile_pf_sim.toml");
+    let base = repo().join("rt/robots/agile_pf_sim.toml");
     std::fs::write(
         &profile,
         format!("base = \"{}\"\n{overrides}", base.display()),
@@ -51,7 +51,7 @@ fn manifest_with_profile(dir: &Path, name: &str, overrides: &str) -> PathBuf {
     sim_manifest_with(
         dir,
         name,
-        "{repo}/tools/apf/robots/agile_pf_sim.toml",
+        "{repo}/rt/robots/agile_pf_sim.toml",
         &profile.display().to_string(),
     )
 }

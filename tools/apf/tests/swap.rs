@@ -464,7 +464,7 @@ fn a_policy_the_robot_profile_refuses_never_drives_whoever_checks_it() {
         &loose,
         format!(
             "base = \"{}\"\n[robot]\nname = \"loose\"\n[gains]\nkp = 42.0\n",
-            repo().join("tools/apf/robots/agile_pf_sim.toml").display()
+            repo().join("rt/robots/agile_pf_sim.toml").display()
         ),
     )
     .unwrap();

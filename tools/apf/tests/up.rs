@@ -55,8 +55,8 @@ fn manifest_with_control_args(dir: &Path, extra: &[&str]) -> PathBuf {
 
 /// The CPU the built-in set pins control to (its robot profile's CPU layout).
 fn control_cpu() -> usize {
-    let profile = Path::new(env!("CARGO_MANIFEST_DIR")).join("robots/agile_pf_sim.toml");
-    let p = rt::profile::RobotProfile::load(&profile).unwrap();
+    let profile = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots/agile_pf_sim.toml");
+    let p = robots::RobotProfile::load(&profile).unwrap();
     *p.cpus
         .get("control")
         .expect("control is pinned in the built-in set's profile")
@@ -294,7 +294,7 @@ fn assert_delay_parts_add_up(r: &Value) {
 fn a_policy_started_by_the_imu_sample_serves_the_next_control_tick() {
     let _one = common::one_set_at_a_time();
     let dir = tempfile::tempdir().unwrap();
-    let sim = std::fs::read_to_string(repo().join("services/sim/sim.toml"))
+    let sim = std::fs::read_to_string(repo().join("tools/sim/sim.toml"))
         .unwrap()
         .replacen("\n[imu]\n", "\n[imu]\nphase_us = 500.0\n", 1);
     let sim_path = dir.path().join("sim.toml");
@@ -644,7 +644,7 @@ fn a_joystick_that_enabled_the_robot_and_is_unplugged_damps_it_after_its_timeout
     let dir = tempfile::tempdir().unwrap();
     // The sim plays a joystick whose enable button (0 on the default mapping) is pressed at
     // 3 s, and pulls its receiver at 9 s for good.
-    let sim = include_str!("../../../services/sim/sim.toml");
+    let sim = include_str!("../../../tools/sim/sim.toml");
     let (head, tail) = sim
         .split_once("enabled = false\n")
         .expect("the sim config's joystick block moved");

@@ -120,7 +120,7 @@ pub struct SimulateArgs {
     #[arg(long)]
     pub mjcf: Option<PathBuf>,
     /// The simulator config that drives the MuJoCo replay (actuators, delays, encoder
-    /// offsets: `apf gap export --sim-out`); default the shipped services/sim/sim.toml.
+    /// offsets: `apf gap export --sim-out`); default the shipped tools/sim/sim.toml.
     #[cfg(feature = "mujoco")]
     #[arg(long, requires = "mjcf")]
     pub sim_config: Option<PathBuf>,
@@ -139,7 +139,7 @@ pub struct ExportArgs {
     #[arg(long, requires = "mjcf")]
     pub out: Option<PathBuf>,
     /// The simulator config the nominal describes (default: the shipped
-    /// services/sim/sim.toml).
+    /// tools/sim/sim.toml).
     #[arg(long)]
     pub sim_config: Option<PathBuf>,
     /// Where to write the simulator config with a `[joints.<name>]` table per corrected joint

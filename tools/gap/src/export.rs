@@ -10,7 +10,7 @@
 //!   the torque limit. What MJCF cannot say (delay, offset, the servo effects) goes in a
 //!   comment block at the top of the model and in the simulator config.
 //! - **The simulators' config** (`--sim-out ALIGNED_SIM.toml`, over `--sim-config SIM.toml` or
-//!   the shipped `services/sim/sim.toml`): a `[joints.<name>]` table per changed joint with
+//!   the shipped `tools/sim/sim.toml`): a `[joints.<name>]` table per changed joint with
 //!   every `[actuator]` key that differs, and the encoder `offset_rad`; `apf-sim` (the gantry)
 //!   and `apf-sim-mujoco` both read it.
 //!
@@ -668,7 +668,7 @@ mod tests {
         ]
     }
 
-    const MJCF: &str = include_str!("../../../services/sim_mujoco/models/agile_pf.xml");
+    const MJCF: &str = include_str!("../../../tools/sim_mujoco/models/agile_pf.xml");
 
     #[test]
     fn numbers_are_short_and_exact_enough() {

@@ -642,7 +642,7 @@ fn export_writes_the_findings_and_names_what_it_cannot_use() {
     // Into the shipped MJCF and sim config.
     let mjcf = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../services/sim_mujoco/models/agile_pf.xml"
+        "/../../tools/sim_mujoco/models/agile_pf.xml"
     );
     let (xml, toml) = (p("aligned.xml"), p("aligned.toml"));
     let out = export(&[
