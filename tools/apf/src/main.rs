@@ -376,8 +376,8 @@ fn operator_command(
 #[cfg(not(feature = "bridge"))]
 fn no_bridge_feature() -> anyhow::Error {
     UsageError(
-        "--remote needs the `bridge` feature: this apf was built without it (rebuild with \
-         default features, or --features bridge)"
+        "--remote needs the `bridge` feature: this apf was built without it (build it with \
+         --features bridge)"
             .into(),
     )
     .into()

@@ -72,7 +72,7 @@ pub fn run(name: &str, args: Vec<String>) -> anyhow::Result<()> {
         "sim-mujoco" => sim_mujoco::main_from_args(argv),
         #[cfg(not(feature = "mujoco"))]
         "sim-mujoco" => bail!(
-            "this apf was built without the `mujoco` feature: rebuild with default features (tools/scripts/setup.sh installs MuJoCo)"
+            "this apf was built without the `mujoco` feature: build it with `--features mujoco` (tools/scripts/setup.sh installs MuJoCo)"
         ),
         "sensing" => sensing::main_from_args(argv),
         "inference" => inference::main_from_args(argv),
@@ -82,7 +82,7 @@ pub fn run(name: &str, args: Vec<String>) -> anyhow::Result<()> {
         "bridge" => bridge::main_from_args(argv),
         #[cfg(not(feature = "bridge"))]
         "bridge" => bail!(
-            "this apf was built without the `bridge` feature: rebuild with default features (or --features bridge)"
+            "this apf was built without the `bridge` feature: build it with `--features bridge`"
         ),
         other => bail!(
             "unknown service `{other}`; built-in services: {}",
