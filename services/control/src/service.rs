@@ -1033,7 +1033,7 @@ mod tests {
             "/dev/null".into(),
             "--config".into(),
             robots
-                .join("../../../services/control/control.toml")
+                .join("../../services/control/control.toml")
                 .display()
                 .to_string(),
             "--profile".into(),
