@@ -17,7 +17,8 @@ pub enum LogCommand {
         json: bool,
     },
     /// Write selected topics to CSV (the format `apf gap diagnose` reads): `t`, then per joint
-    /// `<joint>.q_des`, `<joint>.q`, `<joint>.dq`, `<joint>.tau`.
+    /// `<joint>.q_des`, `<joint>.q`, `<joint>.dq`, `<joint>.tau`. Or, with `--ros2 DIR`, the
+    /// recording as a rosbag2 bag (MCAP, CDR messages, `metadata.yaml`) that `ros2 bag` opens.
     Export {
         /// The MCAP file.
         file: PathBuf,
@@ -25,8 +26,12 @@ pub enum LogCommand {
         #[arg(long, num_args = 1..)]
         topics: Vec<String>,
         /// The CSV file to write.
-        #[arg(long)]
-        out: PathBuf,
+        #[arg(long, required_unless_present = "ros2")]
+        out: Option<PathBuf>,
+        /// Write a rosbag2 bag into this new folder instead: every topic with a ROS 2 type,
+        /// stamps on the wall clock (written by `apf`, which has the bridge's ROS 2 types).
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["out", "topics"])]
+        ros2: Option<PathBuf>,
     },
 }
 
@@ -64,7 +69,20 @@ pub fn run(cmd: LogCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        LogCommand::Export { file, topics, out } => {
+        LogCommand::Export {
+            file,
+            ros2: Some(dir),
+            ..
+        } => anyhow::bail!(
+            "{}: --ros2 {}: the rosbag2 export is `apf log export --ros2`, built with the \
+             bridge (its ROS 2 message types)",
+            file.display(),
+            dir.display()
+        ),
+        LogCommand::Export {
+            file, topics, out, ..
+        } => {
+            let out = out.ok_or_else(|| anyhow::anyhow!("apf log export: give --out FILE.csv"))?;
             let s = crate::export::export(&file, &topics, &out)?;
             println!(
                 "{}: {} rows, {} columns{}",

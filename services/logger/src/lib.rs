@@ -29,6 +29,7 @@
 
 pub mod check;
 pub mod cli;
+pub mod decode;
 pub mod export;
 pub mod recorder;
 pub mod service;
@@ -37,10 +38,14 @@ pub mod writer;
 
 // The face other crates use (`apf log`, tests reading the files back).
 pub use cli::{LogCommand, run as run_log_command};
+pub use decode::JsonDecodeError;
 pub use export::{export, export_csv};
 pub use recorder::{Counters, Recorder};
 pub use service::main_from_args;
-pub use topics::{BUS_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING, Sample, channel_topic, schema};
+pub use topics::{
+    BUS_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING, Sample, TOPIC_PREFIX, channel_topic, schema,
+};
+pub use writer::{METADATA_NAME, MONOTONIC_AT_OPEN_KEY, UNIX_AT_OPEN_KEY};
 
 /// Writes `samples` into the MCAP file `path` as the logger service writes a recording (its
 /// channels, schemas, chunks and summary, by the same writer), without a bus: for tools and

@@ -17,6 +17,14 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+/// Name of the metadata record each file opens with: the clocks at open, the file's index,
+/// the logger's pid.
+pub const METADATA_NAME: &str = "apf";
+/// Its key for `CLOCK_MONOTONIC` at open, ns (the clock of every log and publish time).
+pub const MONOTONIC_AT_OPEN_KEY: &str = "monotonic_ns_at_open";
+/// Its key for the wall clock (`CLOCK_REALTIME`, ns since the UNIX epoch) read just after.
+pub const UNIX_AT_OPEN_KEY: &str = "unix_ns_at_open";
+
 /// Target uncompressed chunk size: a chunk closes at this size or at the flush interval.
 pub const CHUNK_BYTES: u64 = 1024 * 1024;
 
@@ -187,8 +195,8 @@ impl McapFile {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64);
         let mut md = BTreeMap::new();
-        md.insert("monotonic_ns_at_open".into(), opened_ns.to_string());
-        md.insert("unix_ns_at_open".into(), unix_ns.to_string());
+        md.insert(MONOTONIC_AT_OPEN_KEY.into(), opened_ns.to_string());
+        md.insert(UNIX_AT_OPEN_KEY.into(), unix_ns.to_string());
         md.insert("file_index".into(), index.to_string());
         md.insert(
             "clock".into(),
@@ -197,7 +205,7 @@ impl McapFile {
         md.insert("logger_pid".into(), std::process::id().to_string());
         writer
             .write_metadata(&mcap::records::Metadata {
-                name: "apf".into(),
+                name: METADATA_NAME.into(),
                 metadata: md,
             })
             .with_context(ctx)?;
