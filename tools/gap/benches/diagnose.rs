@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use gap::diagnose::{DiagnoseOptions, diagnose};
 use gap::effects::Effect;
-use gap::plant::{DEFAULT_MAX_STEP_S, InitialState, Setpoints, simulate};
+use gap::plant::{DEFAULT_MAX_STEP_S, InitialState, Input, Setpoints, simulate};
 use gap::selftest::{SelftestConfig, make_case};
 use rt::host::{Contention, ContentionMeter, Machine};
 
@@ -91,7 +91,7 @@ fn main() {
                 500.0,
                 DEFAULT_MAX_STEP_S,
                 &case.fit.t_s,
-                Setpoints::of(j),
+                Setpoints::of(j, Input::Position),
                 0..out.len(),
                 init,
                 &mut out,

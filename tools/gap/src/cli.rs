@@ -10,11 +10,13 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 
-use crate::data::{DEFAULT_MAX_FILE_BYTES, DEFAULT_MAX_ROWS, Recording, read_text_capped};
+use crate::data::{
+    DEFAULT_MAX_FILE_BYTES, DEFAULT_MAX_ROWS, JointColumns, Recording, read_text_capped,
+};
 use crate::diagnose::{DiagnoseOptions, diagnose};
 use crate::effects::Effect;
 use crate::excite::{ExciteConfig, JointRange, excitation, to_csv};
-use crate::plant::{ParamKey, Plant};
+use crate::plant::{Input, ParamKey, Plant};
 use crate::report::Report;
 use crate::selftest::{Integrator, SelftestConfig, describe, make_case_with, score};
 
@@ -277,7 +279,9 @@ fn load_plant(path: &Path, max_bytes: u64) -> anyhow::Result<Plant> {
 
 /// A recording file: the logger's MCAP (by its magic bytes), exported as `apf log export`
 /// does, or a CSV.
-fn load_recording(path: &Path, caps: InputCaps) -> anyhow::Result<Recording> {
+/// The joints are those with a desired angle, or under a torque-input plant those with a
+/// commanded torque (`by`).
+fn load_recording(path: &Path, caps: InputCaps, by: JointColumns) -> anyhow::Result<Recording> {
     const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
     let mut head = [0u8; 8];
     let is_mcap = std::fs::File::open(path)
@@ -301,10 +305,10 @@ fn load_recording(path: &Path, caps: InputCaps) -> anyhow::Result<Recording> {
             tracing::warn!(file = %path.display(), rows = summary.rows,
                 "the MCAP file ends in a truncated tail: read up to it");
         }
-        return Recording::parse_csv_capped(&text, caps.max_rows)
+        return Recording::parse_csv_with(&text, caps.max_rows, by)
             .with_context(|| format!("{} (as apf log export writes it)", path.display()));
     }
-    Recording::parse_csv_capped(&read_capped(path, caps.max_file_bytes)?, caps.max_rows)
+    Recording::parse_csv_with(&read_capped(path, caps.max_file_bytes)?, caps.max_rows, by)
         .with_context(|| format!("CSV {}", path.display()))
 }
 
@@ -341,16 +345,20 @@ impl Loaded {
         } else {
             Vec::new()
         };
+        let by = match plant.input {
+            Input::Position => JointColumns::Desired,
+            Input::Torque => JointColumns::Torque,
+        };
         let mut loaded = Loaded {
             plant,
             pds,
             fit: data
                 .iter()
-                .map(|p| load_recording(p, caps))
+                .map(|p| load_recording(p, caps, by))
                 .collect::<anyhow::Result<_>>()?,
             heldout: heldout
                 .iter()
-                .map(|p| load_recording(p, caps))
+                .map(|p| load_recording(p, caps, by))
                 .collect::<anyhow::Result<_>>()?,
         };
         // Every simulation steps over its recording's whole span at its plant's rate: a span
@@ -579,6 +587,12 @@ fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
             .with_context(|| format!("simulating {}", names(&a.data)))?;
     #[cfg(feature = "mujoco")]
     let mujoco = match &a.mjcf {
+        Some(_) if loaded.plant.input == Input::Torque => bail!(
+            "--mjcf: the plant {} is driven by the logged torque (control.input = \"torque\"); \
+             the MuJoCo replay drives the position PD alone: compare in the gap tool's own \
+             plant (`apf gap simulate` without --mjcf)",
+            a.plant[0].display()
+        ),
         Some(mjcf) => {
             let config = match &a.sim_config {
                 Some(p) => sim::config::SimConfig::load(p)?,

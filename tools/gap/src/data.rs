@@ -113,13 +113,28 @@ pub enum CsvReadError {
     /// No `<joint>.q_des` column.
     #[error("no `<joint>.q_des` column in the header")]
     NoJoints,
-    /// A joint has `q_des` but not `q`.
-    #[error("joint `{joint}` has a `{joint}.q_des` column but no `{joint}.{column}`")]
+    /// No `<joint>.tau` column where the joints are found by their commanded torque.
+    #[error(
+        "no `<joint>.tau` column in the header (a torque-input plant reads the commanded torque)"
+    )]
+    NoTorqueJoints,
+    /// A joint has `q_des` (or, torque input, `tau`) but not `q`.
+    #[error("joint `{joint}` has a `{joint}.{by}` column but no `{joint}.{column}`")]
     MissingColumn {
         /// Joint name.
         joint: String,
         /// Missing column suffix.
         column: String,
+        /// The column suffix that made it a joint (`q_des` or `tau`).
+        by: String,
+    },
+    /// Not CSV the reader can read (a quote left open, say).
+    #[error("line {line}: not valid CSV ({why})")]
+    Malformed {
+        /// Line number.
+        line: usize,
+        /// What the CSV reader said.
+        why: String,
     },
     /// Same column twice.
     #[error("column `{0}` appears twice")]
@@ -202,11 +217,122 @@ pub struct TimeSpanError {
     pub max_ticks_per_row: u64,
 }
 
-fn unquote(s: &str) -> &str {
-    let s = s.trim();
-    s.strip_prefix('"')
-        .and_then(|x| x.strip_suffix('"'))
-        .unwrap_or(s)
+/// Which columns make a joint: its desired angle (a position-commanded recording), or its
+/// commanded torque (a torque-input recording, whose desired angle is optional).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JointColumns {
+    /// Every `<joint>.q_des` column is a joint (and needs `<joint>.q`).
+    Desired,
+    /// Every `<joint>.tau` column is a joint (and needs `<joint>.q`); a joint without
+    /// `<joint>.q_des` gets its recorded angle there (not an input of a torque-input plant).
+    Torque,
+}
+
+/// The column indices of one joint.
+struct Cols {
+    name: String,
+    q_des: Option<usize>,
+    q: usize,
+    dq: Option<usize>,
+    tau: Option<usize>,
+    dq_des: Option<usize>,
+    tau_ff: Option<usize>,
+}
+
+/// The joints of a header: per [`JointColumns`], each with its columns.
+fn joint_columns(cols: &[String], by: JointColumns) -> Result<Vec<Cols>, CsvReadError> {
+    let find = |name: &str| cols.iter().position(|c| c == name);
+    let suffix = match by {
+        JointColumns::Desired => ".q_des",
+        JointColumns::Torque => ".tau",
+    };
+    let mut jcols = Vec::new();
+    for c in cols {
+        if let Some(name) = c.strip_suffix(suffix)
+            && !name.is_empty()
+        {
+            let q = find(&format!("{name}.q")).ok_or_else(|| CsvReadError::MissingColumn {
+                joint: name.to_string(),
+                column: "q".into(),
+                by: suffix[1..].to_string(),
+            })?;
+            jcols.push(Cols {
+                name: name.to_string(),
+                q_des: find(&format!("{name}.q_des")),
+                q,
+                dq: find(&format!("{name}.dq")),
+                tau: find(&format!("{name}.tau")),
+                dq_des: find(&format!("{name}.dq_des")),
+                tau_ff: find(&format!("{name}.tau_ff")),
+            });
+        }
+    }
+    if jcols.is_empty() {
+        return Err(match by {
+            JointColumns::Desired => CsvReadError::NoJoints,
+            JointColumns::Torque => CsvReadError::NoTorqueJoints,
+        });
+    }
+    Ok(jcols)
+}
+
+/// Empty series for the joints of `jcols`.
+fn empty_series(jcols: &[Cols]) -> Vec<JointSeries> {
+    jcols
+        .iter()
+        .map(|c| JointSeries {
+            name: c.name.clone(),
+            q_des_rad: Vec::new(),
+            q_rad: Vec::new(),
+            dq_rad_s: c.dq.map(|_| Vec::new()),
+            tau_nm: c.tau.map(|_| Vec::new()),
+            dq_des_rad_s: c.dq_des.map(|_| Vec::new()),
+            tau_ff_nm: c.tau_ff.map(|_| Vec::new()),
+        })
+        .collect()
+}
+
+/// The rows of a CSV text, as the `csv` crate reads them (quoted fields may hold commas,
+/// fields are trimmed, blank lines skipped), each with its 1-based line.
+struct Rows<'a> {
+    reader: csv::Reader<&'a [u8]>,
+    record: csv::StringRecord,
+}
+
+impl<'a> Rows<'a> {
+    fn new(text: &'a str) -> Self {
+        let reader = csv::ReaderBuilder::new()
+            .has_headers(false)
+            .flexible(true)
+            .trim(csv::Trim::All)
+            .from_reader(text.as_bytes());
+        Rows {
+            reader,
+            record: csv::StringRecord::new(),
+        }
+    }
+
+    /// The next row that is not blank, with its line; `None` at the end.
+    fn next_row(&mut self) -> Result<Option<(usize, &csv::StringRecord)>, CsvReadError> {
+        loop {
+            let line = self.reader.position().line() as usize;
+            match self.reader.read_record(&mut self.record) {
+                Ok(false) => return Ok(None),
+                Ok(true) => {}
+                Err(e) => {
+                    let line = e.position().map_or(line, |p| p.line() as usize);
+                    return Err(CsvReadError::Malformed {
+                        line,
+                        why: e.to_string(),
+                    });
+                }
+            }
+            if self.record.iter().any(|f| !f.is_empty()) {
+                let line = self.record.position().map_or(line, |p| p.line() as usize);
+                return Ok(Some((line, &self.record)));
+            }
+        }
+    }
 }
 
 impl Recording {
@@ -215,77 +341,43 @@ impl Recording {
         Self::parse_csv_capped(text, DEFAULT_MAX_ROWS)
     }
 
-    /// Parse CSV text of at most `max_rows` data rows. Never panics.
+    /// Parse CSV text of at most `max_rows` data rows, a joint per `<joint>.q_des` column.
+    /// Never panics.
     pub fn parse_csv_capped(text: &str, max_rows: usize) -> Result<Self, CsvReadError> {
-        let mut lines = text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty());
-        let (_, header) = lines.next().ok_or(CsvReadError::Empty)?;
-        let cols: Vec<&str> = header.split(',').map(unquote).collect();
+        Self::parse_csv_with(text, max_rows, JointColumns::Desired)
+    }
+
+    /// Parse CSV text of at most `max_rows` data rows, the joints found `by` their desired
+    /// angle or their commanded torque. Never panics.
+    pub fn parse_csv_with(
+        text: &str,
+        max_rows: usize,
+        by: JointColumns,
+    ) -> Result<Self, CsvReadError> {
+        let mut rows = Rows::new(text);
+        let cols: Vec<String> = match rows.next_row()? {
+            Some((_, header)) => header.iter().map(str::to_string).collect(),
+            None => return Err(CsvReadError::Empty),
+        };
         for (i, c) in cols.iter().enumerate() {
             if cols[..i].contains(c) {
-                return Err(CsvReadError::DuplicateColumn((*c).to_string()));
+                return Err(CsvReadError::DuplicateColumn(c.clone()));
             }
         }
-        let find = |name: &str| cols.iter().position(|c| *c == name);
-        let t_col = find("t").ok_or(CsvReadError::MissingTime)?;
-        struct Cols {
-            name: String,
-            q_des: usize,
-            q: usize,
-            dq: Option<usize>,
-            tau: Option<usize>,
-            dq_des: Option<usize>,
-            tau_ff: Option<usize>,
-        }
-        let mut jcols = Vec::new();
-        for c in &cols {
-            if let Some(name) = c.strip_suffix(".q_des")
-                && !name.is_empty()
-            {
-                let q = find(&format!("{name}.q")).ok_or_else(|| CsvReadError::MissingColumn {
-                    joint: name.to_string(),
-                    column: "q".into(),
-                })?;
-                jcols.push(Cols {
-                    name: name.to_string(),
-                    q_des: find(c).unwrap_or(0),
-                    q,
-                    dq: find(&format!("{name}.dq")),
-                    tau: find(&format!("{name}.tau")),
-                    dq_des: find(&format!("{name}.dq_des")),
-                    tau_ff: find(&format!("{name}.tau_ff")),
-                });
-            }
-        }
-        if jcols.is_empty() {
-            return Err(CsvReadError::NoJoints);
-        }
-        let mut t_s = Vec::new();
-        let mut joints: Vec<JointSeries> = jcols
+        let t_col = cols
             .iter()
-            .map(|c| JointSeries {
-                name: c.name.clone(),
-                q_des_rad: Vec::new(),
-                q_rad: Vec::new(),
-                dq_rad_s: c.dq.map(|_| Vec::new()),
-                tau_nm: c.tau.map(|_| Vec::new()),
-                dq_des_rad_s: c.dq_des.map(|_| Vec::new()),
-                tau_ff_nm: c.tau_ff.map(|_| Vec::new()),
-            })
-            .collect();
-        let mut fields: Vec<&str> = Vec::with_capacity(cols.len());
-        for (idx, line) in lines {
-            let line_no = idx + 1;
+            .position(|c| c == "t")
+            .ok_or(CsvReadError::MissingTime)?;
+        let jcols = joint_columns(&cols, by)?;
+        let mut t_s = Vec::new();
+        let mut joints = empty_series(&jcols);
+        while let Some((line_no, fields)) = rows.next_row()? {
             if t_s.len() >= max_rows {
                 return Err(CsvReadError::TooManyRows {
                     line: line_no,
                     max_rows,
                 });
             }
-            fields.clear();
-            fields.extend(line.split(',').map(unquote));
             if fields.len() != cols.len() {
                 return Err(CsvReadError::FieldCount {
                     line: line_no,
@@ -294,14 +386,14 @@ impl Recording {
                 });
             }
             let num = |i: usize| -> Result<f64, CsvReadError> {
-                fields[i]
-                    .parse::<f64>()
+                let text = &fields[i];
+                text.parse::<f64>()
                     .ok()
                     .filter(|x| x.is_finite())
                     .ok_or_else(|| CsvReadError::BadNumber {
                         line: line_no,
-                        column: cols[i].to_string(),
-                        text: fields[i].chars().take(40).collect(),
+                        column: cols[i].clone(),
+                        text: text.chars().take(40).collect(),
                     })
             };
             let t = num(t_col)?;
@@ -319,12 +411,11 @@ impl Recording {
             }
             t_s.push(t);
             for (c, j) in jcols.iter().zip(joints.iter_mut()) {
-                j.q_des_rad.push(num(c.q_des)?);
-                j.q_rad.push(num(c.q)?);
-                if let (Some(i), Some(v)) = (c.dq, j.dq_rad_s.as_mut()) {
-                    v.push(num(i)?);
-                }
+                let q = num(c.q)?;
+                j.q_des_rad.push(c.q_des.map_or(Ok(q), num)?);
+                j.q_rad.push(q);
                 for (col, v) in [
+                    (c.dq, j.dq_rad_s.as_mut()),
                     (c.tau, j.tau_nm.as_mut()),
                     (c.dq_des, j.dq_des_rad_s.as_mut()),
                     (c.tau_ff, j.tau_ff_nm.as_mut()),
@@ -476,6 +567,51 @@ mod tests {
     }
 
     #[test]
+    fn quoted_fields_may_hold_commas() {
+        // A quoted header naming a column with a comma in it, and quoted numbers.
+        let csv = "t,\"note, free text\",a.q_des,\"a.q\"\n\
+                   0.0,\"x, y\",1.5,\" 2.5 \"\n\
+                   0.1,\"\",1.0,\"3.0\"\n";
+        let r = Recording::parse_csv(csv).unwrap();
+        assert_eq!(r.t_s, vec![0.0, 0.1]);
+        let a = r.joint("a").unwrap();
+        assert_eq!(
+            (a.q_des_rad.clone(), a.q_rad.clone()),
+            (vec![1.5, 1.0], vec![2.5, 3.0])
+        );
+        // Split on every comma, the quoted one would shift the fields.
+        let e = Recording::parse_csv("t,a.q_des,a.q\n0,\"1,5\",2\n0.1,1,2\n").unwrap_err();
+        assert!(
+            e.to_string().contains("line 2, column `a.q_des`: `1,5`"),
+            "{e}"
+        );
+        let e = Recording::parse_csv("t,a.q_des,a.q\n0,1,2\n\n0.1,\"1,2\n").unwrap_err();
+        assert!(matches!(e, CsvReadError::FieldCount { line: 4, .. }), "{e}");
+    }
+
+    #[test]
+    fn torque_input_joints_are_found_by_their_torque_column() {
+        let csv = "t,s.q,s.dq,s.tau,e.q,e.tau,other.q\n0,0.1,0.0,0.5,0.2,-0.5,9\n0.01,0.11,1.0,0.6,0.21,-0.4,9\n";
+        let r = Recording::parse_csv_with(csv, 10, JointColumns::Torque).unwrap();
+        let names: Vec<&str> = r.joints.iter().map(|j| j.name.as_str()).collect();
+        assert_eq!(names, ["s", "e"]);
+        let s = r.joint("s").unwrap();
+        assert_eq!(s.tau_nm.as_deref(), Some(&[0.5, 0.6][..]));
+        // No desired angle: the recorded one stands in (a torque-input plant does not read it).
+        assert_eq!(s.q_des_rad, s.q_rad);
+        assert_eq!(
+            Recording::parse_csv(csv).unwrap_err(),
+            CsvReadError::NoJoints
+        );
+        let e = Recording::parse_csv_with("t,a.tau\n0,1\n0.1,1\n", 10, JointColumns::Torque)
+            .unwrap_err();
+        assert!(e.to_string().contains("`a.tau` column but no `a.q`"), "{e}");
+        let e =
+            Recording::parse_csv_with("t,a.q\n0,1\n0.1,1\n", 10, JointColumns::Torque).unwrap_err();
+        assert_eq!(e, CsvReadError::NoTorqueJoints);
+    }
+
+    #[test]
     fn round_trips() {
         let r = Recording::parse_csv(CSV).unwrap();
         let back = Recording::parse_csv(&r.to_csv()).unwrap();
@@ -489,7 +625,8 @@ mod tests {
             e,
             CsvReadError::MissingColumn {
                 joint: "a".into(),
-                column: "q".into()
+                column: "q".into(),
+                by: "q_des".into()
             }
         );
         let e = Recording::parse_csv("t,a.q_des,a.q\n0,1,2\n0.1,nan,2\n").unwrap_err();

@@ -14,6 +14,7 @@
 
 mod fit;
 mod prose;
+pub mod regime;
 mod summarise;
 
 use std::sync::Mutex;
@@ -22,7 +23,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use crate::analysis::{BandResponse, Regime};
 use crate::data::Recording;
 use crate::effects::Effect;
-use crate::plant::{DEFAULT_MAX_STEP_S, JointModel, JointSpec, ParamKey, Plant};
+use crate::plant::{DEFAULT_MAX_STEP_S, Input, JointModel, JointSpec, ParamKey, Plant};
 use fit::{
     JointCtx, Outcome, Sets, count, diagnose_joint, effect_sd, prune_unhelpful, rec_view, rms,
     share_values, split,
@@ -103,6 +104,30 @@ pub enum DiagnoseError {
         joint: String,
         /// Which recording (fit recordings first, then held-out ones).
         index: usize,
+    },
+    /// A torque-input plant, and a joint of a recording without its commanded torque.
+    #[error(
+        "joint `{joint}` has no `{joint}.tau` column in recording {index}: a torque-input plant \
+         drives it with the logged torque"
+    )]
+    NoTorque {
+        /// The joint.
+        joint: String,
+        /// Which recording (fit recordings first, then held-out ones).
+        index: usize,
+    },
+    /// A recording's own plant file is driven otherwise than the model's.
+    #[error(
+        "the plant file of recording {index} has control.input = \"{found}\", the model's \
+         \"{model}\": every recording is driven one way"
+    )]
+    InputDiffers {
+        /// Which recording.
+        index: usize,
+        /// Its plant's input.
+        found: &'static str,
+        /// The model plant's input.
+        model: &'static str,
     },
     /// A joint to simulate has no columns in the data.
     #[error("joint `{0}` has models in the report but no columns in the data")]
@@ -302,6 +327,30 @@ pub struct UsedBlock {
     pub validation: bool,
 }
 
+/// An effect that explains a joint's fit data while the held-out data never reaches the
+/// regime where it acts: the held-out figures can neither confirm nor refute it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Unexercised {
+    /// The effect.
+    pub effect: Effect,
+    /// Its value (in the corrected model when named, else in its last step's model).
+    pub value: f64,
+    /// Whether it is named (kept in the corrected model).
+    pub named: bool,
+    /// Where it acts, in words ([`regime::criterion`]).
+    pub criterion: &'static str,
+    /// Fit RMS without and with it at its last step, rad.
+    pub fit_rms: Change,
+    /// Validation RMS without and with it at its last step, rad.
+    pub validation_rms: Change,
+    /// Fraction of the fit samples in its regime.
+    pub fraction_fit: f64,
+    /// Fraction of the validation samples in its regime.
+    pub fraction_validation: f64,
+    /// Fraction of the held-out samples in its regime.
+    pub fraction_heldout: f64,
+}
+
 /// One effect addition on one joint, as the greedy search made it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Step {
@@ -309,6 +358,8 @@ pub struct Step {
     pub effect: Effect,
     /// Value after the joint refit.
     pub value: f64,
+    /// The joint's model with it, after that refit.
+    pub model: JointModel,
     /// Fit RMS without and with it, rad.
     pub fit_rms: Change,
     /// Validation RMS without and with it, rad (the blocks that choose, neither fitted nor
@@ -380,6 +431,9 @@ pub struct JointDiagnosis {
     pub bands: Vec<BandResponse>,
     /// The error in each motion regime.
     pub regimes: Vec<RegimeRms>,
+    /// Effects that explain the fit data but act in a regime the held-out data never reaches
+    /// ([`regime`]).
+    pub unexercised: Vec<Unexercised>,
     /// Lag of the real recording behind the nominal model, s.
     pub lag_s: f64,
 }
@@ -479,6 +533,8 @@ pub struct EffectEntry {
 /// The full result.
 #[derive(Debug, Clone)]
 pub struct Diagnosis {
+    /// What drove the joints (the plant's `[control] input`).
+    pub input: Input,
     /// Per joint, in data order.
     pub joints: Vec<JointDiagnosis>,
     /// Effects, main cause first.
@@ -628,6 +684,24 @@ impl<'a> Recordings<'a> {
                         index: i,
                     });
                 }
+                let torque = r.data.joint(name).and_then(|s| s.tau_nm.as_ref());
+                if plant.input == Input::Torque && torque.is_none() {
+                    return Err(DiagnoseError::NoTorque {
+                        joint: name.clone(),
+                        index: i,
+                    });
+                }
+            }
+        }
+        for (i, r) in self.all().iter().enumerate() {
+            if let Some(p) = r.pd
+                && p.input != plant.input
+            {
+                return Err(DiagnoseError::InputDiffers {
+                    index: i,
+                    found: p.input.as_str(),
+                    model: plant.input.as_str(),
+                });
             }
         }
         Ok(())
@@ -666,7 +740,7 @@ fn joint_ctx<'a>(
                     ),
                     None => (plant.rate_hz, None),
                 };
-                rec_view(r.data, s, rate, gains)
+                rec_view(r.data, s, rate, gains, plant.input)
             })
             .collect(),
         work: AtomicUsize::new(0),
@@ -964,7 +1038,7 @@ pub fn diagnose_recordings(
         o.sd = effect_sd(&ctxs[j], specs[j], o, &sets);
     }
     progress(0.95, "analysing bands and regimes");
-    Ok(summarise::summarise(
+    let mut d = summarise::summarise(
         &recordings.data(),
         &ctxs,
         specs,
@@ -973,5 +1047,7 @@ pub fn diagnose_recordings(
         outcomes,
         sets,
         source,
-    ))
+    );
+    d.input = plant.input;
+    Ok(d)
 }

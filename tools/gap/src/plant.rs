@@ -294,10 +294,34 @@ impl JointSpec {
     }
 }
 
+/// What drives the joints: the PD on a desired angle (`[control] input = "position"`, the
+/// default), or the commanded torque of the recording itself (`input = "torque"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Input {
+    /// `τ_cmd = kp·(q_des − q) + kd·(dq_des − q̇) + τ_ff`: the drive's PD.
+    #[default]
+    Position,
+    /// `τ_cmd = tau` of the recording (`<joint>.tau`), held from its sample on: a drive
+    /// commanded in torque, whose controller (if any) ran outside it. No PD: `kp = kd = 0`.
+    Torque,
+}
+
+impl Input {
+    /// The `[control] input` value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Input::Position => "position",
+            Input::Torque => "torque",
+        }
+    }
+}
+
 /// The whole `PLANT.toml`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plant {
-    /// PD update rate, Hz.
+    /// What drives the joints (`[control] input`).
+    pub input: Input,
+    /// PD update rate, Hz (under torque input: the rate the drive applies the torque at).
     pub rate_hz: f64,
     /// Joint tables, in file order.
     pub joints: Vec<JointSpec>,
@@ -392,6 +416,52 @@ fn check_value(key: ParamKey, spec: Spec, path: &str) -> Result<(), PlantParseEr
     Ok(())
 }
 
+/// `[control] input`: `"position"` (the default) or `"torque"`.
+fn parse_input(control: &toml::Table) -> Result<Input, PlantParseError> {
+    match control.get("input") {
+        None => Ok(Input::Position),
+        Some(toml::Value::String(s)) if s == "position" => Ok(Input::Position),
+        Some(toml::Value::String(s)) if s == "torque" => Ok(Input::Torque),
+        Some(_) => Err(invalid(
+            "control.input",
+            "expected \"position\" (the drive's PD on q_des) or \"torque\" (the logged tau)",
+        )),
+    }
+}
+
+/// `[control]`'s `kp` and `kd`: required, ≥ 0, under position input; under torque input
+/// zero, and refused when given otherwise (there is no PD to apply them).
+fn control_gains(control: &toml::Table, input: Input) -> Result<(f64, f64), PlantParseError> {
+    let mut gains = [0.0; 2];
+    for (slot, k) in gains.iter_mut().zip(["kp", "kd"]) {
+        let path = format!("control.{k}");
+        let v = control.get(k).map(|v| as_number(v, &path)).transpose()?;
+        *slot = match (input, v) {
+            (Input::Position, None) => return Err(PlantParseError::Missing(path)),
+            (Input::Position, Some(x)) if x < 0.0 => return Err(invalid(&path, "must be >= 0")),
+            (Input::Torque, Some(x)) if x != 0.0 => return Err(no_pd(&path)),
+            (_, v) => v.unwrap_or(0.0),
+        };
+    }
+    Ok((gains[0], gains[1]))
+}
+
+fn no_pd(path: &str) -> PlantParseError {
+    invalid(
+        path,
+        "a torque-input plant (control.input = \"torque\") has no PD: leave kp and kd out or 0",
+    )
+}
+
+/// A joint's `kp`/`kd` under torque input must be zero.
+fn check_no_pd(input: Input, key: ParamKey, spec: Spec, path: &str) -> Result<(), PlantParseError> {
+    let gain = matches!(key, ParamKey::Kp | ParamKey::Kd);
+    if input == Input::Torque && gain && spec != Spec::Fixed(0.0) {
+        return Err(no_pd(path));
+    }
+    Ok(())
+}
+
 impl Plant {
     /// Parse `PLANT.toml` text.
     pub fn from_toml_str(text: &str) -> Result<Self, PlantParseError> {
@@ -405,10 +475,8 @@ impl Plant {
         let num = |t: &toml::Table, k: &str, path: &str| -> Result<Option<f64>, PlantParseError> {
             t.get(k).map(|v| as_number(v, path)).transpose()
         };
-        let kp = num(control, "kp", "control.kp")?
-            .ok_or_else(|| PlantParseError::Missing("control.kp".into()))?;
-        let kd = num(control, "kd", "control.kd")?
-            .ok_or_else(|| PlantParseError::Missing("control.kd".into()))?;
+        let input = parse_input(control)?;
+        let (kp, kd) = control_gains(control, input)?;
         let rate_hz = num(control, "rate_hz", "control.rate_hz")?
             .ok_or_else(|| PlantParseError::Missing("control.rate_hz".into()))?;
         if !(rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ) {
@@ -418,14 +486,8 @@ impl Plant {
                  the simulation's substeps and memory grow with it",
             ));
         }
-        if kp < 0.0 {
-            return Err(invalid("control.kp", "must be >= 0"));
-        }
-        if kd < 0.0 {
-            return Err(invalid("control.kd", "must be >= 0"));
-        }
         for k in control.keys() {
-            if !["kp", "kd", "rate_hz"].contains(&k.as_str()) {
+            if !["kp", "kd", "rate_hz", "input"].contains(&k.as_str()) {
                 ignored.push(format!("control.{k}"));
             }
         }
@@ -471,6 +533,7 @@ impl Plant {
                     Some(key) => {
                         let spec = as_spec(v, &path)?;
                         check_value(key, spec, &path)?;
+                        check_no_pd(input, key, spec, &path)?;
                         params.insert(key, spec);
                     }
                     None => ignored.push(path),
@@ -505,6 +568,7 @@ impl Plant {
             return Err(invalid("joints", "no joint tables"));
         }
         Ok(Plant {
+            input,
             rate_hz,
             joints,
             ignored_keys: ignored,
@@ -523,6 +587,9 @@ impl Plant {
             "[control]\nkp = {control_kp:?}\nkd = {control_kd:?}\nrate_hz = {:?}\n",
             self.rate_hz
         );
+        if self.input != Input::Position {
+            s.push_str(&format!("input = \"{}\"\n", self.input.as_str()));
+        }
         for j in &self.joints {
             s.push_str(&format!("\n[joints.{}]\n", j.name));
             for (&k, spec) in &j.params {
@@ -634,12 +701,21 @@ impl<'a> Setpoints<'a> {
         }
     }
 
-    /// A joint's setpoints as its recording has them.
-    pub fn of(series: &'a crate::data::JointSeries) -> Self {
-        Setpoints {
-            q_des_rad: &series.q_des_rad,
-            dq_des_rad_s: series.dq_des_rad_s.as_deref(),
-            tau_ff_nm: series.tau_ff_nm.as_deref(),
+    /// A joint's setpoints as its recording has them, for a plant driven by `input`: under
+    /// position input the desired angle, velocity and feed-forward torque; under torque
+    /// input the logged torque `tau` as the whole command (none logged: zero).
+    pub fn of(series: &'a crate::data::JointSeries, input: Input) -> Self {
+        match input {
+            Input::Position => Setpoints {
+                q_des_rad: &series.q_des_rad,
+                dq_des_rad_s: series.dq_des_rad_s.as_deref(),
+                tau_ff_nm: series.tau_ff_nm.as_deref(),
+            },
+            Input::Torque => Setpoints {
+                q_des_rad: &series.q_des_rad,
+                dq_des_rad_s: None,
+                tau_ff_nm: series.tau_nm.as_deref(),
+            },
         }
     }
 

@@ -172,6 +172,47 @@ pub struct JointReport {
     pub rms_aligned_free_run: f64,
     /// Free-run held-out RMS of the corrected model, rad.
     pub rms_corrected_free_run: f64,
+    /// Effects that explain the fit data in a regime the held-out data never reaches.
+    pub unexercised: Vec<UnexercisedReport>,
+}
+
+/// One `joints.<name>.unexercised` entry: an effect the held-out data cannot test.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UnexercisedReport {
+    /// Effect name.
+    pub effect: String,
+    /// Its value.
+    pub value: f64,
+    /// Whether it is named in `effects`.
+    pub named: bool,
+    /// Where it acts.
+    pub regime: String,
+    /// Fit RMS `[without, with]`, rad.
+    pub fit_rms: [f64; 2],
+    /// Validation RMS `[without, with]`, rad.
+    pub validation_rms: [f64; 2],
+    /// Fraction of fit, validation and held-out samples in its regime.
+    pub fraction_fit: f64,
+    /// See `fraction_fit`.
+    pub fraction_validation: f64,
+    /// See `fraction_fit`.
+    pub fraction_heldout: f64,
+}
+
+impl UnexercisedReport {
+    fn of(u: &crate::diagnose::Unexercised) -> Self {
+        UnexercisedReport {
+            effect: u.effect.name().to_string(),
+            value: u.value,
+            named: u.named,
+            regime: u.criterion.to_string(),
+            fit_rms: [u.fit_rms.before, u.fit_rms.after],
+            validation_rms: [u.validation_rms.before, u.validation_rms.after],
+            fraction_fit: u.fraction_fit,
+            fraction_validation: u.fraction_validation,
+            fraction_heldout: u.fraction_heldout,
+        }
+    }
 }
 
 /// `remaining`: where the corrected model still fits worst.
@@ -309,6 +350,8 @@ pub struct HeldoutReport {
 /// The whole `OUT.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Report {
+    /// What drove the joints: `position` (the PD on `q_des`) or `torque` (the logged `tau`).
+    pub input: String,
     /// Per joint.
     pub joints: Ordered<JointReport>,
     /// Values found for ranged parameters.
@@ -349,6 +392,7 @@ impl Report {
                             rms_nominal_free_run: j.heldout_free_run.nominal,
                             rms_aligned_free_run: j.heldout_free_run.aligned,
                             rms_corrected_free_run: j.heldout_free_run.corrected,
+                            unexercised: j.unexercised.iter().map(UnexercisedReport::of).collect(),
                         },
                     )
                 })
@@ -409,6 +453,7 @@ impl Report {
             })
             .collect();
         Report {
+            input: d.input.as_str().to_string(),
             joints,
             aligned: Ordered(aligned),
             effects,

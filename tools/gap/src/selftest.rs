@@ -389,6 +389,7 @@ pub fn make_case_with(
         base.push(truth);
     }
     let mut plant = Plant {
+        input: crate::plant::Input::Position,
         rate_hz: rate,
         joints: specs,
         ignored_keys: Vec::new(),

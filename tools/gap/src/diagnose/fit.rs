@@ -58,13 +58,14 @@ pub(super) fn rec_view<'a>(
     s: &'a crate::data::JointSeries,
     rate_hz: f64,
     gains: Option<(f64, f64)>,
+    input: crate::plant::Input,
 ) -> RecView<'a> {
     let dq = s.velocity(&r.t_s);
     RecView {
         rate_hz,
         gains,
         t: &r.t_s,
-        setpoints: Setpoints::of(s),
+        setpoints: Setpoints::of(s, input),
         q: &s.q_rad,
         dir: motion_direction(&dq),
         dq,
@@ -351,7 +352,7 @@ fn range_scale(key: ParamKey, lo: f64, hi: f64) -> f64 {
     }
 }
 
-/// Aligns the ranged parameters, then adds effects one at a time while the held-out error
+/// Aligns the ranged parameters, then adds effects one at a time while the validation error
 /// falls meaningfully.
 pub(super) fn diagnose_joint(
     ctx: &JointCtx<'_>,
@@ -361,10 +362,10 @@ pub(super) fn diagnose_joint(
     opts: &DiagnoseOptions,
     progress: &dyn Fn(f64, &str),
 ) -> Outcome {
-    let nominal = spec.nominal_model();
-    let ranged = spec.ranged();
     progress(0.0, "aligning ranged parameters");
-    let align_free: Free = ranged
+    let nominal = spec.nominal_model();
+    let align_free: Free = spec
+        .ranged()
         .iter()
         .map(|&(key, lo, hi)| FreeParam {
             key,
@@ -377,126 +378,256 @@ pub(super) fn diagnose_joint(
     // clips or friction sticks, and the gradient fit alone can stop on a slope.
     let scanned = scan_ranges(ctx, &nominal, &align_free, sets.fit);
     let aligned = refit(ctx, &scanned, &align_free, sets.fit, 60);
-    // The noise sets the keep rule's margins: estimated from the recordings that are fitted or
-    // chosen on, never from a held-out file.
-    let noise = ctx
-        .recs
+    let mut search = Search::new(ctx, spec, tol, sets, opts, aligned, align_free);
+    search.run(progress);
+    search.finish(progress)
+}
+
+/// The noise σ that sets the keep rule's margins: estimated from the recordings that are
+/// fitted or chosen on, never from a held-out file.
+fn choosing_noise(ctx: &JointCtx<'_>, sets: &Sets<'_>) -> f64 {
+    ctx.recs
         .iter()
         .enumerate()
         .filter(|(ri, _)| sets.fit.iter().chain(sets.valid).any(|b| b.rec == *ri))
         .map(|(_, r)| analysis::noise_sigma(r.q))
-        .fold(0.0, f64::max);
-    let n_fit = count(sets.fit);
-    let n_valid = count(sets.valid);
-    let n_screen = count(sets.screen);
-    let mut current = aligned;
-    let mut effects: Vec<Effect> = Vec::new();
-    let mut steps = Vec::new();
-    let mut screen_first = Vec::new();
-    let mut valid_sse = ctx.sse(&current, sets.valid);
-    let mut fit_sse = ctx.sse(&current, sets.fit);
-    // After alignment the validation error is within a small multiple of the noise floor: two
-    // correct simulators differ by that much (integrator, step), so no effect is searched.
-    // Every choice is made on the validation blocks: the held-out ones are scored once, after.
-    let no_gap = rms(valid_sse, n_valid) <= opts.no_gap_noise_multiple * noise;
-    let rounds = opts.max_effects_per_joint.max(1);
-    // The re-centred screening (below) is a fallback: tried once, when the first round found
-    // nothing from the aligned start while the alignment was cornered.
-    let mut use_centre = false;
-    let mut centre_tried = false;
-    // The first round's screening RMS without any effect.
-    let mut first_base = f64::INFINITY;
-    let mut round = 0;
-    while round < rounds {
-        // Nothing left above the noise floor: an effect must lower the error by
-        // `min_noise_improvement` noise σ, and no model fits better than the noise.
-        if no_gap || rms(fit_sse, n_fit) <= noise * (1.0 + opts.min_noise_improvement) {
-            break;
+        .fold(0.0, f64::max)
+}
+
+/// How a round of the search ended.
+enum RoundEnd {
+    /// An effect was kept: on to the next round.
+    Kept,
+    /// Nothing kept; the same round again from the re-centred start.
+    Retry,
+    /// Nothing kept: the search is over.
+    Stop,
+}
+
+/// The greedy effect search of one joint: its state between rounds.
+struct Search<'s, 'c> {
+    ctx: &'s JointCtx<'c>,
+    spec: &'s JointSpec,
+    tol: &'s Tolerances,
+    sets: &'s Sets<'s>,
+    opts: &'s DiagnoseOptions,
+    nominal: JointModel,
+    aligned: JointModel,
+    align_free: Free,
+    noise: f64,
+    n_fit: usize,
+    n_valid: usize,
+    n_screen: usize,
+    current: JointModel,
+    effects: Vec<Effect>,
+    steps: Vec<Step>,
+    screen_first: Vec<Screen>,
+    valid_sse: f64,
+    fit_sse: f64,
+    /// After alignment the validation error is within a small multiple of the noise floor:
+    /// two correct simulators differ by that much (integrator, step), so no effect is
+    /// searched. Every choice is made on the validation blocks: the held-out ones are scored
+    /// once, after.
+    no_gap: bool,
+    /// The re-centred screening is a fallback: tried once, when the first round found nothing
+    /// from the aligned start while the alignment was cornered.
+    use_centre: bool,
+    centre_tried: bool,
+    /// The first round's screening RMS without any effect.
+    first_base: f64,
+}
+
+impl<'s, 'c> Search<'s, 'c> {
+    fn new(
+        ctx: &'s JointCtx<'c>,
+        spec: &'s JointSpec,
+        tol: &'s Tolerances,
+        sets: &'s Sets<'s>,
+        opts: &'s DiagnoseOptions,
+        aligned: JointModel,
+        align_free: Free,
+    ) -> Self {
+        let noise = choosing_noise(ctx, sets);
+        let n_valid = count(sets.valid);
+        let valid_sse = ctx.sse(&aligned, sets.valid);
+        Search {
+            ctx,
+            spec,
+            tol,
+            sets,
+            opts,
+            nominal: spec.nominal_model(),
+            aligned,
+            align_free,
+            noise,
+            n_fit: count(sets.fit),
+            n_valid,
+            n_screen: count(sets.screen),
+            current: aligned,
+            effects: Vec::new(),
+            steps: Vec::new(),
+            screen_first: Vec::new(),
+            valid_sse,
+            fit_sse: ctx.sse(&aligned, sets.fit),
+            no_gap: rms(valid_sse, n_valid) <= opts.no_gap_noise_multiple * noise,
+            use_centre: false,
+            centre_tried: false,
+            first_base: f64::INFINITY,
         }
-        let base = ctx.sse(&current, sets.screen);
+    }
+
+    fn run(&mut self, progress: &dyn Fn(f64, &str)) {
+        let rounds = self.opts.max_effects_per_joint.max(1);
+        let mut round = 0;
+        while round < rounds {
+            // Nothing left above the noise floor: an effect must lower the error by
+            // `min_noise_improvement` noise σ, and no model fits better than the noise.
+            let floor = self.noise * (1.0 + self.opts.min_noise_improvement);
+            if self.no_gap || rms(self.fit_sse, self.n_fit) <= floor {
+                break;
+            }
+            match self.round(round, rounds, progress) {
+                RoundEnd::Kept => round += 1,
+                RoundEnd::Retry => {}
+                RoundEnd::Stop => break,
+            }
+        }
+    }
+
+    /// One round: screen every candidate, refit the most promising, try the best.
+    fn round(&mut self, round: usize, rounds: usize, progress: &dyn Fn(f64, &str)) -> RoundEnd {
+        let (ctx, screen) = (self.ctx, self.sets.screen);
+        let base = ctx.sse(&self.current, screen);
         if round == 0 {
-            first_base = rms(base, n_screen);
+            self.first_base = rms(base, self.n_screen);
         }
-        let scales = ctx.torque_scales(&current, sets.screen);
-        let mut ranked: Vec<Candidate> = Vec::new();
-        // After the first round, only the effects that helped alone then: one that did not
-        // lower the error at all by itself does not start to once another is kept.
+        let scales = ctx.torque_scales(&self.current, screen);
+        let candidates = self.candidates(round);
+        let cornered = self.cornered();
+        let recentred = cornered.filter(|_| self.use_centre);
+        // After a first round that found nothing: once more, from the re-centred start too
+        // (once an effect is kept, the cornering it explained is refitted with it).
+        let can_retry = round == 0 && cornered.is_some() && !self.centre_tried;
+        let at = Progress {
+            round,
+            rounds,
+            report: progress,
+        };
+        let (alone, from_centre) = self.screen_alone(&candidates, recentred, scales, &at);
+        let ranked = self.rank(&alone, &from_centre, scales, &at);
+        let base_rms = rms(base, self.n_screen);
+        let meaningful = |s: f64| {
+            let gain = base_rms - rms(s, self.n_screen);
+            gain >= 0.5 * self.opts.min_rel_improvement * base_rms
+                && gain >= 0.5 * self.opts.min_noise_improvement * self.noise
+        };
+        let Some(best) = ranked.first().copied().filter(|c| meaningful(c.sse)) else {
+            return self.retry_or_stop(can_retry);
+        };
+        if !self.try_step(best, &ranked, scales) {
+            return self.retry_or_stop(can_retry);
+        }
+        self.use_centre = false;
+        RoundEnd::Kept
+    }
+
+    fn retry_or_stop(&mut self, can_retry: bool) -> RoundEnd {
+        if can_retry {
+            (self.centre_tried, self.use_centre) = (true, true);
+            RoundEnd::Retry
+        } else {
+            RoundEnd::Stop
+        }
+    }
+
+    /// The effects this round tries. After the first round, only the effects that helped
+    /// alone then: one that did not lower the error at all by itself does not start to once
+    /// another is kept.
+    fn candidates(&self, round: usize) -> Vec<Effect> {
+        let margin = 0.25 * self.opts.min_noise_improvement * self.noise;
         let helped_alone = |e: &Effect| {
             round == 0
-                || screen_first.iter().any(|sc: &Screen| {
-                    sc.effect == *e
-                        && first_base - sc.rms >= 0.25 * opts.min_noise_improvement * noise
-                })
+                || self
+                    .screen_first
+                    .iter()
+                    .any(|sc| sc.effect == *e && self.first_base - sc.rms >= margin)
         };
-        let candidates: Vec<Effect> = opts
+        self.opts
             .effects
             .iter()
             .copied()
-            .filter(|e| !effects.contains(e) && helped_alone(e))
-            .collect();
-        // Ranged parameters that are not an effect's key: refitted with each candidate, since
-        // the alignment may have pushed them to their bounds to mimic the effect.
-        let ranged_free = |e: Effect| -> Free {
-            align_free
-                .iter()
-                .filter(|f| !effects.iter().any(|x| x.key() == f.key) && f.key != e.key())
-                .cloned()
-                .collect()
+            .filter(|e| !self.effects.contains(e) && helped_alone(e))
+            .collect()
+    }
+
+    /// Ranged parameters that are not an effect's key: refitted with each candidate, since
+    /// the alignment may have pushed them to their bounds to mimic the effect.
+    fn ranged_free(&self, e: Effect) -> Free {
+        self.align_free
+            .iter()
+            .filter(|f| !self.effects.iter().any(|x| x.key() == f.key) && f.key != e.key())
+            .cloned()
+            .collect()
+    }
+
+    /// The free parameter of effect `fe` in a refit from `m`.
+    fn effect_bounds(&self, fe: Effect, m: &JointModel, scales: Scales) -> FreeParam {
+        let sp = fe.search_space(m, scales);
+        let hi = if fe == Effect::TorqueLimit {
+            self.current.torque_limit_nm
+        } else {
+            sp.hi
         };
-        let effect_bounds = |fe: Effect, m: &JointModel| {
-            let sp = fe.search_space(m, scales);
-            let hi = if fe == Effect::TorqueLimit {
-                current.torque_limit_nm
-            } else {
-                sp.hi
-            };
-            FreeParam {
-                key: fe.key(),
-                lo: sp.lo,
-                hi,
-                scale: fe.scale(m),
+        FreeParam {
+            key: fe.key(),
+            lo: sp.lo,
+            hi,
+            scale: fe.scale(m),
+        }
+    }
+
+    /// When the alignment left a ranged parameter at a bound it may be imitating a missing
+    /// effect there, and the effect alone cannot show from that start: the start with those
+    /// parameters back at their midpoints, if any is cornered.
+    fn cornered(&self) -> Option<JointModel> {
+        let mut m = self.current;
+        let mut moved = false;
+        for f in &self.align_free {
+            if self.effects.iter().any(|x| x.key() == f.key) {
+                continue;
             }
-        };
-        // Phase 1: each effect alone, everything else held. When the alignment left a ranged
-        // parameter at a bound it may be imitating a missing effect there, and the effect
-        // alone cannot show from that start: each effect is screened from the re-centred
-        // start too (those parameters back at their midpoints), and the better one kept.
-        let cornered = {
-            let mut m = current;
-            let mut moved = false;
-            for f in &align_free {
-                if effects.iter().any(|x| x.key() == f.key) {
-                    continue;
-                }
-                if super::Bound::of(current.get(f.key), f.lo, f.hi).is_some() {
-                    m.set(f.key, nominal.get(f.key));
-                    moved = true;
-                }
+            if super::Bound::of(self.current.get(f.key), f.lo, f.hi).is_some() {
+                m.set(f.key, self.nominal.get(f.key));
+                moved = true;
             }
-            moved.then_some(m)
-        };
-        let recentred = cornered.filter(|_| use_centre);
-        // After a first round that found nothing: once more, from the re-centred start too
-        // (once an effect is kept, the cornering it explained is refitted with it).
-        let can_retry = round == 0 && cornered.is_some() && !centre_tried;
+        }
+        moved.then_some(m)
+    }
+
+    /// Phase 1: each effect alone, everything else held, from the current start and (when
+    /// given) the re-centred one; the better kept. Also the screening SSE of each candidate
+    /// from the re-centred start.
+    fn screen_alone(
+        &self,
+        candidates: &[Effect],
+        recentred: Option<JointModel>,
+        scales: Scales,
+        at: &Progress<'_>,
+    ) -> (Vec<Candidate>, Vec<f64>) {
         let mut alone: Vec<Candidate> = Vec::new();
-        // Screening SSE of each candidate from the re-centred start (when there is one).
         let mut from_centre: Vec<f64> = Vec::new();
         for (ci, &e) in candidates.iter().enumerate() {
-            progress(
-                (round as f64 + 0.7 * ci as f64 / candidates.len() as f64) / rounds as f64,
-                e.name(),
-            );
+            at.show(0.7 * ci as f64 / candidates.len() as f64, e.name());
             let key = e.key();
             let mut best: Option<Candidate> = None;
-            for start in std::iter::once(current).chain(recentred) {
+            for start in std::iter::once(self.current).chain(recentred) {
                 let space = e.search_space(&start, scales);
                 // An effect whose best grid point is where the model already is (absent, for
                 // most) does not help alone: no refinement.
                 let (x, sse) = grid_golden_unless(&space.grid, 8, Some(start.get(key)), |x| {
-                    ctx.sse(&start.with(key, x), sets.screen)
+                    self.ctx.sse(&start.with(key, x), self.sets.screen)
                 });
-                if recentred.is_some() && from_centre.len() == ci && start != current {
+                if recentred.is_some() && from_centre.len() == ci && start != self.current {
                     from_centre.push(sse);
                 }
                 if best.is_none_or(|b| sse < b.sse) {
@@ -509,26 +640,34 @@ pub(super) fn diagnose_joint(
             }
             alone.extend(best);
         }
-        // Phase 2: the three most promising again, with the ranged parameters refitted too
-        // (and, after a cornered alignment, the three most promising from the re-centred
-        // start).
+        (alone, from_centre)
+    }
+
+    /// Phase 2: the three most promising again, with the ranged parameters refitted too (and,
+    /// after a cornered alignment, the three most promising from the re-centred start). The
+    /// material candidates, best first; the first round's screening recorded.
+    fn rank(
+        &mut self,
+        alone: &[Candidate],
+        from_centre: &[f64],
+        scales: Scales,
+        at: &Progress<'_>,
+    ) -> Vec<Candidate> {
         let mut order: Vec<usize> = (0..alone.len()).collect();
         order.sort_by(|&a, &b| alone[a].sse.total_cmp(&alone[b].sse));
         let mut centre_order: Vec<usize> = (0..from_centre.len()).collect();
         centre_order.sort_by(|&a, &b| from_centre[a].total_cmp(&from_centre[b]));
         centre_order.truncate(3);
+        let mut ranked: Vec<Candidate> = Vec::new();
         for (rank, &i) in order.iter().enumerate() {
             let mut best = alone[i];
             let (e, key) = (best.effect, best.effect.key());
-            let mut free = ranged_free(e);
+            let mut free = self.ranged_free(e);
             if !free.is_empty() && (rank < 3 || centre_order.contains(&i)) {
-                progress(
-                    (round as f64 + 0.7 + 0.1 * rank as f64) / rounds as f64,
-                    e.name(),
-                );
-                free.push(effect_bounds(e, &best.model));
-                let model = refit(ctx, &best.model, &free, sets.screen, 24);
-                let sse = ctx.sse(&model, sets.screen);
+                at.show(0.7 + 0.1 * rank as f64, e.name());
+                free.push(self.effect_bounds(e, &best.model, scales));
+                let model = refit(self.ctx, &best.model, &free, self.sets.screen, 24);
+                let sse = self.ctx.sse(&model, self.sets.screen);
                 if sse < best.sse {
                     best = Candidate {
                         effect: e,
@@ -538,111 +677,117 @@ pub(super) fn diagnose_joint(
                 }
             }
             let x = best.model.get(key);
-            if round == 0 && !use_centre {
-                screen_first.push(Screen {
+            if at.round == 0 && !self.use_centre {
+                self.screen_first.push(Screen {
                     effect: e,
                     value: x,
-                    rms: rms(best.sse, n_screen),
+                    rms: rms(best.sse, self.n_screen),
                 });
             }
             // Within the tolerance of the nominal (or of the given range): not an effect.
-            if !material(spec, tol, &aligned, scales, noise, e, x) {
-                continue;
+            if material(self.spec, self.tol, &self.aligned, scales, self.noise, e, x) {
+                ranked.push(best);
             }
-            ranked.push(best);
         }
-        screen_first.sort_by_key(|sc| sc.effect);
+        self.screen_first.sort_by_key(|sc| sc.effect);
         ranked.sort_by(|a, b| a.sse.total_cmp(&b.sse));
-        let meaningful = |s: f64| {
-            let gain = rms(base, n_screen) - rms(s, n_screen);
-            gain >= 0.5 * opts.min_rel_improvement * rms(base, n_screen)
-                && gain >= 0.5 * opts.min_noise_improvement * noise
-        };
-        let Some(Candidate {
-            effect: e,
-            model: start,
-            ..
-        }) = ranked.first().copied().filter(|c| meaningful(c.sse))
-        else {
-            if can_retry {
-                (centre_tried, use_centre) = (true, true);
-                continue;
-            }
-            break;
-        };
-        // Refit everything free: ranged parameters within their ranges, the effects found so
-        // far and the new one within their search spaces.
-        let mut free = ranged_free(e);
-        for &fe in effects.iter().chain(std::iter::once(&e)) {
-            free.push(effect_bounds(fe, &start));
+        ranked
+    }
+
+    /// Refits everything free with the best candidate (ranged parameters within their
+    /// ranges, the effects found so far and the new one within their search spaces), records
+    /// the step and keeps it when the keep rule on the validation blocks accepts it.
+    fn try_step(&mut self, best: Candidate, ranked: &[Candidate], scales: Scales) -> bool {
+        let (ctx, sets, opts, noise) = (self.ctx, self.sets, self.opts, self.noise);
+        let e = best.effect;
+        let mut free = self.ranged_free(e);
+        for &fe in self.effects.iter().chain(std::iter::once(&e)) {
+            free.push(self.effect_bounds(fe, &best.model, scales));
         }
-        let candidate = refit(ctx, &start, &free, sets.fit, 40 + 8 * free.len());
+        let candidate = refit(ctx, &best.model, &free, sets.fit, 40 + 8 * free.len());
         let new_fit = ctx.sse(&candidate, sets.fit);
         let value = candidate.get(e.key());
         let new_valid = ctx.sse(&candidate, sets.valid);
-        let (before, after) = (rms(valid_sse, n_valid), rms(new_valid, n_valid));
-        let accepted = material(spec, tol, &aligned, scales, noise, e, value)
+        let (before, after) = (
+            rms(self.valid_sse, self.n_valid),
+            rms(new_valid, self.n_valid),
+        );
+        let accepted = material(self.spec, self.tol, &self.aligned, scales, noise, e, value)
             && keeps(opts, noise, Change { before, after });
         // Effects that fit as well: the chosen one does not improve on them meaningfully.
-        let best_rms = rms(ranked[0].sse, n_screen);
+        let best_rms = rms(ranked[0].sse, self.n_screen);
         let alternatives: Vec<Effect> = ranked[1..]
             .iter()
             .filter(|c| {
-                let alt = rms(c.sse, n_screen);
+                let alt = rms(c.sse, self.n_screen);
                 alt - best_rms
                     < (opts.min_rel_improvement * alt).max(opts.min_noise_improvement * noise)
             })
             .map(|c| c.effect)
             .collect();
-        steps.push(Step {
+        self.steps.push(Step {
             alternatives,
             effect: e,
             value,
+            model: candidate,
             fit_rms: Change {
-                before: rms(fit_sse, n_fit),
-                after: rms(new_fit, n_fit),
+                before: rms(self.fit_sse, self.n_fit),
+                after: rms(new_fit, self.n_fit),
             },
             validation_rms: Change { before, after },
             accepted,
         });
-        if !accepted {
-            if can_retry {
-                (centre_tried, use_centre) = (true, true);
-                continue;
+        if accepted {
+            self.effects.push(e);
+            self.current = candidate;
+            self.valid_sse = new_valid;
+            self.fit_sse = new_fit;
+        }
+        accepted
+    }
+
+    /// The outcome. A later refit can bring an earlier effect's value back inside its
+    /// tolerance (or its given range): then it was alignment, or nothing, not an effect.
+    fn finish(mut self, progress: &dyn Fn(f64, &str)) -> Outcome {
+        let scales = self.ctx.torque_scales(&self.current, self.sets.screen);
+        let mut dropped = Vec::new();
+        let current = self.current;
+        self.effects.retain(|&e| {
+            let v = current.get(e.key());
+            let keep = material(self.spec, self.tol, &self.aligned, scales, self.noise, e, v);
+            if !keep {
+                dropped.push(e);
             }
-            break;
+            keep
+        });
+        for e in dropped {
+            self.current.set(e.key(), self.aligned.get(e.key()));
         }
-        effects.push(e);
-        current = candidate;
-        valid_sse = new_valid;
-        fit_sse = new_fit;
-        use_centre = false;
-        round += 1;
-    }
-    // A later refit can bring an earlier effect's value back inside its tolerance (or its
-    // given range): then it was alignment, or nothing, not an effect.
-    let scales = ctx.torque_scales(&current, sets.screen);
-    let mut dropped = Vec::new();
-    effects.retain(|&e| {
-        let keep = material(spec, tol, &aligned, scales, noise, e, current.get(e.key()));
-        if !keep {
-            dropped.push(e);
+        progress(1.0, "done");
+        Outcome {
+            aligned: self.aligned,
+            corrected: self.current,
+            effects: self.effects,
+            steps: self.steps,
+            screen: self.screen_first,
+            noise: self.noise,
+            no_gap: self.no_gap,
+            sd: Vec::new(),
         }
-        keep
-    });
-    for e in dropped {
-        current.set(e.key(), aligned.get(e.key()));
     }
-    progress(1.0, "done");
-    Outcome {
-        aligned,
-        corrected: current,
-        effects,
-        steps,
-        screen: screen_first,
-        noise,
-        no_gap,
-        sd: Vec::new(),
+}
+
+/// Where a round stands, for the progress bar.
+struct Progress<'a> {
+    round: usize,
+    rounds: usize,
+    report: &'a dyn Fn(f64, &str),
+}
+
+impl Progress<'_> {
+    /// `within` of the way through this round.
+    fn show(&self, within: f64, what: &str) {
+        (self.report)((self.round as f64 + within) / self.rounds as f64, what);
     }
 }
 
@@ -765,6 +910,7 @@ pub(super) fn prune_unhelpful(
                 alternatives: Vec::new(),
                 effect: e,
                 value: o.corrected.get(e.key()),
+                model: o.corrected,
                 fit_rms: Change {
                     before: rms(ctx.sse(&without, sets.fit), n_fit),
                     after: rms(ctx.sse(&o.corrected, sets.fit), n_fit),

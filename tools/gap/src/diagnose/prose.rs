@@ -70,7 +70,13 @@ pub(super) fn where_text(j: &JointDiagnosis) -> String {
     } else {
         format!("real lags nominal by {lag_ms:.1} ms")
     });
-    if effects.is_empty() {
+    let untested: Vec<String> = j.unexercised.iter().map(unexercised_text).collect();
+    if effects.is_empty() && !untested.is_empty() {
+        parts.push(format!(
+            "no effect explains the held-out gap, and none can be judged on it: {}",
+            untested.join("; ")
+        ));
+    } else if effects.is_empty() {
         parts.push("no effect in the library explains it".into());
     } else {
         let names: Vec<String> = effects
@@ -83,8 +89,28 @@ pub(super) fn where_text(j: &JointDiagnosis) -> String {
             ens.join(" + "),
             names.join(", ")
         ));
+        parts.extend(untested);
     }
     parts.join("; ")
+}
+
+/// An effect that explains the fit data in a regime the held-out data never reaches, in words.
+pub fn unexercised_text(u: &super::Unexercised) -> String {
+    let (name, key) = (u.effect.name(), u.effect.key().as_str());
+    let pct = |x: f64| format!("{:.1} %", 100.0 * x);
+    format!(
+        "{name} ({key} = {}{}) explains the fit data (fit rms {:.5} → {:.5} rad) but the \
+         held-out data never reaches where it acts: {} on {} of the held-out samples against \
+         {} of the fit samples ({} of validation), so the held-out figures cannot test it",
+        sig4(u.value),
+        if u.named { ", named" } else { ", not named" },
+        u.fit_rms.before,
+        u.fit_rms.after,
+        u.criterion,
+        pct(u.fraction_heldout),
+        pct(u.fraction_fit),
+        pct(u.fraction_validation),
+    )
 }
 
 /// What an aligned value at the end of its range means, for the report.
@@ -292,10 +318,31 @@ fn head_text(joints: &[JointDiagnosis], effects: &[EffectEntry]) -> String {
     else {
         return String::new();
     };
-    let main = effects
-        .first()
-        .map(|e| format!("Main cause: {} on {}", e.effect.name(), e.joints.join(", ")))
-        .unwrap_or_else(|| "No effect explains the gap meaningfully".into());
+    let untested: Vec<String> = joints
+        .iter()
+        .flat_map(|j| {
+            j.unexercised
+                .iter()
+                .map(move |u| format!("{} on {}", u.effect.name(), j.name))
+        })
+        .collect();
+    let main = match effects.first() {
+        Some(e) => format!("Main cause: {} on {}", e.effect.name(), e.joints.join(", ")),
+        None if !untested.is_empty() => format!(
+            "No effect explains the held-out gap meaningfully, but {} explains the fit data in \
+             a regime the held-out data never reaches: held-out data that reaches it would test it",
+            untested.join(", ")
+        ),
+        None => "No effect explains the gap meaningfully".into(),
+    };
+    let main = if effects.is_empty() || untested.is_empty() {
+        main
+    } else {
+        format!(
+            "{main}. Not exercised by the held-out data (its figures cannot test them): {}",
+            untested.join(", ")
+        )
+    };
     format!(
         "Before alignment the largest gap was on {} (held-out rms {:.4} rad nominal, {:.4} \
          corrected): {}. {main}.",
