@@ -24,6 +24,7 @@
 
 pub mod access;
 pub mod commands;
+pub mod ros2;
 pub mod service;
 
 /// The Zenoh the bridge speaks, for clients and tests (one version for both sides).
@@ -32,6 +33,9 @@ pub use zenoh;
 pub use commands::{
     COMMAND_NAMES, COMMAND_WAIT, CommandCount, DEADMAN_MS, HOLD_KEY, Identity, command_name,
     parse_remote_commands,
+};
+pub use ros2::{
+    CDR_LE_HEADER, EncodeError, RosType, WallClock, apf_msgs, encode, ros_type, std_types,
 };
 pub use service::{
     Args, BridgeInfo, BridgeSummary, TopicRate, check_args, default_topics, key_expr,

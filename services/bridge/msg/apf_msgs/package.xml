@@ -1,0 +1,16 @@
+<?xml version="1.0"?>
+<package format="3">
+  <name>apf_msgs</name>
+  <version>0.1.0</version>
+  <description>Messages of the Agile-PF runtime that have no standard ROS 2 type, as its bridge publishes them over rmw_zenoh.</description>
+  <maintainer email="apf@example.invalid">Agile-PF</maintainer>
+  <license>Apache-2.0</license>
+  <buildtool_depend>ament_cmake</buildtool_depend>
+  <buildtool_depend>rosidl_default_generators</buildtool_depend>
+  <depend>std_msgs</depend>
+  <exec_depend>rosidl_default_runtime</exec_depend>
+  <member_of_group>rosidl_interface_packages</member_of_group>
+  <export>
+    <build_type>ament_cmake</build_type>
+  </export>
+</package>
