@@ -5,7 +5,11 @@
 #   - numpy and onnx, for services/inference/fixtures/make_fixtures.py,
 #   - mcap, the independent MCAP reader the logger's tests check its files with,
 #   - mujoco==3.17.0 (its libmujoco.so, linked by tools/sim_mujoco through mujoco-rs),
-#   - tmux (system package, when missing), the terminal the `apf monitor` UI test runs in.
+#   - tmux (system package, when missing), the terminal the `apf monitor` UI test runs in,
+#   - rosbags==0.11.9 (ROS 2's message definitions, CDR, RIHS01 type hashes and rosbag2
+#     reader in pure Python), which the ROS 2 bag test opens `apf log export --ros2` with,
+#   - the npm client of the Foxglove WebSocket protocol (tools/scripts/foxglove-client, from
+#     its package-lock.json) that the bridge's live-view test joins with, when node is here.
 # With --with-torch (or APF_SETUP_TORCH=1) it also installs PyTorch, for the TorchScript
 # column of `cargo bench -p inference`. That is about 5 GB (the PyPI wheel pulls the CUDA
 # libraries even on a CPU-only machine), so it is opt-in.
@@ -23,7 +27,7 @@ for arg in "$@"; do
     case "$arg" in
         --with-torch) with_torch=1 ;;
         -h | --help)
-            sed -n '2,14p' "${BASH_SOURCE[0]}"
+            sed -n '2,18p' "${BASH_SOURCE[0]}"
             exit 0
             ;;
         *)
@@ -61,6 +65,23 @@ EOF
     echo "setup.sh: installing onnxruntime, numpy, onnx, mcap into $venv"
     "$py" -m pip install --quiet --disable-pip-version-check \
         "onnxruntime>=1.31" "numpy>=1.26" "onnx>=1.16" "mcap>=1.2"
+fi
+
+# rosbags: a ROS 2 implementation other than ours, for tools/apf/tests/ros2_bag.rs.
+if ! "$py" -c 'from importlib.metadata import version; assert version("rosbags") == "0.11.9"' 2>/dev/null; then
+    echo "setup.sh: installing rosbags==0.11.9 into $venv"
+    "$py" -m pip install --quiet --disable-pip-version-check "rosbags==0.11.9"
+fi
+
+# The published Foxglove client (@foxglove/ws-protocol, ws, ajv) for
+# tools/apf/tests/foxglove_clients.rs, which skips without node. Offline, a warning.
+fox="$repo/tools/scripts/foxglove-client"
+if command -v npm >/dev/null 2>&1 && [[ ! -d "$fox/node_modules/@foxglove/ws-protocol" ]]; then
+    echo "setup.sh: installing the Foxglove npm client into $fox/node_modules"
+    (cd "$fox" && npm ci --no-audit --no-fund --loglevel=error) ||
+        echo "setup.sh: warning: npm ci in $fox failed (is the npm registry reachable?); the Foxglove client test will fail until it is installed" >&2
+elif ! command -v npm >/dev/null 2>&1; then
+    echo "setup.sh: note: no node/npm; the Foxglove npm client test is skipped" >&2
 fi
 
 if [[ "$with_torch" == "1" ]] && ! "$py" -c 'from importlib.metadata import version; version("torch")' 2>/dev/null; then

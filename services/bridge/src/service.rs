@@ -377,17 +377,22 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
     let live = match &foxglove_addr {
         Some((host, port)) => {
             let ctx = foxglove::Context::new();
+            // The SDK's server on an ephemeral loopback port behind the front, which also
+            // takes the protocol's older subprotocol name (crate::foxglove_front).
             let server = foxglove::WebSocketServer::new()
                 .name(format!("apf bridge {}/{bus_name}", args.robot))
-                .bind(host.clone(), *port)
+                .bind("127.0.0.1", 0)
                 .context(&ctx)
                 .start_blocking()
                 .map_err(|e| anyhow::anyhow!("--foxglove {host}:{port}: {e}"))?;
+            let backend = std::net::SocketAddr::from(([127, 0, 0, 1], server.port()));
+            let front = crate::foxglove_front::FoxgloveFront::start(host, *port, backend)
+                .with_context(|| format!("--foxglove {host}:{port}"))?;
             tracing::info!(
                 "Foxglove live view on ws://{host}:{} (the app: Open connection, Foxglove WebSocket)",
-                server.port()
+                front.port()
             );
-            Some((ctx, server))
+            Some((ctx, (server, front)))
         }
         None => None,
     };
@@ -605,7 +610,8 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
     commands.damp_held(monotonic_ns(), "the bridge stops");
     let s = summary(&channels, &counters, bytes, &commands);
     drop(channels);
-    if let Some((_, server)) = live {
+    if let Some((_, (server, front))) = live {
+        drop(front);
         server.stop().wait_blocking();
     }
     let _ = session.close().wait();
