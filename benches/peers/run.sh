@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The same sensor → policy → control loop through this project's bus, bare iceoryx2, dora-rs and
+# copper-rs, quiet and beside a CPU hog, in one run; prints the table (also in the results folder).
+#
+#   benches/peers/run.sh --seconds 60 [--impls ours,bare,dora,copper]
+#
+# Builds into $CARGO_TARGET_DIR (default ~/.cache/apf-peers/target, apart from the main build);
+# the dora CLI comes from crates.io (`cargo install dora-cli`) into benches/peers/.tools. A peer
+# that does not build gets a row saying what failed.
+set -euo pipefail
+here=$(cd "$(dirname "$0")" && pwd)
+seconds=60
+impls=ours,bare,dora,copper
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --seconds) seconds=$2; shift 2 ;;
+        --impls) impls=$2; shift 2 ;;
+        *) echo "usage: $0 [--seconds N] [--impls ours,bare,dora,copper]" >&2; exit 2 ;;
+    esac
+done
+export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$HOME/.cache/apf-peers/target}
+bin=$CARGO_TARGET_DIR/release
+out=${PEERS_RESULTS:-$here/results/$(date -u +%Y%m%dT%H%M%SZ)}
+mkdir -p "$out" "$bin"
+rm -f "$bin"/*.unavailable
+
+cargo build --release --manifest-path "$here/Cargo.toml" -p peers-harness -p peers-bare -p peers-ours
+
+# A peer that fails to build: its row says why (the last lines of the build's errors).
+try_build() {
+    local name=$1; shift
+    if ! "$@" > "$out/build-$name.log" 2>&1; then
+        { echo "build failed: $*:"; grep -E '^error' "$out/build-$name.log" | head -3; } \
+            | tr '\n' ' ' > "$bin/$name.unavailable"
+        echo "peers: $name did not build (see $out/build-$name.log)" >&2
+    fi
+}
+case ",$impls," in *,dora,*)
+    try_build dora cargo build --release --manifest-path "$here/Cargo.toml" -p peers-dora
+    if [ ! -x "$here/.tools/bin/dora" ]; then
+        try_build dora cargo install dora-cli --version 1.1.0 --locked --root "$here/.tools"
+    fi
+    [ -x "$here/.tools/bin/dora" ] && ln -sf "$here/.tools/bin/dora" "$bin/dora"
+esac
+case ",$impls," in *,copper,*)
+    if [ -f "$here/copper/Cargo.toml" ]; then
+        try_build copper cargo build --release --manifest-path "$here/Cargo.toml" -p peers-copper
+    else
+        echo "no copper task graph in benches/peers yet: cu29 1.3.1 resolves from crates.io beside dora-node-api 1.1 (cargo add cu29@1.3 in a scratch crate), the graph (tasks, copperconfig.ron, its logger) is not written" > "$bin/copper.unavailable"
+    fi
+esac
+
+for load in quiet hog; do
+    "$bin/peers" run --seconds "$seconds" --load "$load" --out "$out" --bin "$bin" --impls "$impls"
+done
+"$bin/peers" table "$out" | tee "$out/table.md"
+echo "peers: results in $out" >&2
