@@ -247,6 +247,34 @@ pub fn access_control(operators: &[String], s: &Security) -> serde_json::Value {
     })
 }
 
+/// With `--ros2`: adds to [`access_control`] what a ROS 2 laptop on rmw_zenoh needs and no
+/// more, for every session: subscribing to the domain's data keys and its liveliness graph
+/// (`@ros2_lv/<domain>/**`: a subscription and the initial query), and the bridge's own puts
+/// under `<domain>/**` and tokens there. A laptop's tokens and puts are not let in: the bridge
+/// is publish-only for ROS 2 as for the rest.
+pub fn allow_ros2(acl: &mut serde_json::Value, domain: u32) {
+    let graph = format!("@ros2_lv/{domain}/**");
+    let data = format!("{domain}/**");
+    let rules = acl["rules"].as_array_mut().expect("rules");
+    rules.push(json!({
+        "id": "ros2_subscribe", "permission": "allow", "flows": ["ingress"],
+        "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+        "key_exprs": [data.clone(), graph.clone()],
+    }));
+    rules.push(json!({
+        "id": "ros2_publish", "permission": "allow", "flows": ["egress"],
+        "messages": ["put", "liveliness_token", "reply"],
+        "key_exprs": [data, graph],
+    }));
+    for p in acl["policies"].as_array_mut().expect("policies") {
+        if p["subjects"] == json!(["everyone"]) {
+            let r = p["rules"].as_array_mut().expect("policy rules");
+            r.push(json!("ros2_subscribe"));
+            r.push(json!("ros2_publish"));
+        }
+    }
+}
+
 /// `--foxglove HOST:PORT`: loopback only (the SDK's server runs here without TLS and has no
 /// authentication).
 pub fn check_foxglove_host(addr: &str, host: &str, port: u16) -> anyhow::Result<()> {

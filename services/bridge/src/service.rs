@@ -68,6 +68,14 @@ pub struct Args {
     /// through an SSH tunnel).
     #[arg(long, value_name = "HOST:PORT")]
     pub foxglove: Option<String>,
+    /// Also publish the topics to ROS 2 the way its Zenoh middleware does (rmw_zenoh, Jazzy
+    /// and later): node `/<robot>/apf_bridge`, topics `/<robot>/<topic>`, CDR, best effort
+    /// (see [`crate::ros2::rmw`]). Publish only, at the same rates.
+    #[arg(long)]
+    pub ros2: bool,
+    /// With `--ros2`: the ROS domain id (`ROS_DOMAIN_ID` on the laptop).
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub ros2_domain: u32,
 }
 
 /// One allow-listed topic and its rate.
@@ -164,6 +172,8 @@ pub struct BridgeSummary {
     pub bus_drops: u64,
     /// JSON bytes put on Zenoh.
     pub bytes: u64,
+    /// CDR bytes put on Zenoh for ROS 2 (`--ros2`).
+    pub ros2_bytes: u64,
     /// Remote command requests.
     pub commands: CommandCount,
 }
@@ -196,6 +206,8 @@ struct Channel {
     publisher: zenoh::pubsub::Publisher<'static>,
     /// The same samples to Foxglove clients (`--foxglove`).
     foxglove: Option<Arc<foxglove::RawChannel>>,
+    /// The same samples to ROS 2 (`--ros2`), for topics that have a ROS 2 type.
+    ros2: Option<crate::ros2::rmw::Ros2Topic>,
     pending: Option<Sample>,
     /// When a rate-limited topic may put next: deadlines a period apart (not "a period after
     /// the last put", which the poll's lateness would stretch: 46.8 Hz for 50 in a test).
@@ -235,11 +247,12 @@ fn zenoh_config(args: &Args) -> anyhow::Result<(zenoh::Config, Vec<String>)> {
         args.remote_commands.iter().any(|c| !c.trim().is_empty()),
         &security,
     )?;
+    let mut acl = crate::access::access_control(&operators, &security);
+    if args.ros2 {
+        crate::access::allow_ros2(&mut acl, args.ros2_domain);
+    }
     config
-        .insert_json5(
-            "access_control",
-            &crate::access::access_control(&operators, &security).to_string(),
-        )
+        .insert_json5("access_control", &acl.to_string())
         .map_err(|e| anyhow::anyhow!("zenoh config access_control: {e}"))?;
     Ok((config, operators))
 }
@@ -269,6 +282,14 @@ pub fn check_args(args: &Args) -> anyhow::Result<(Vec<TopicRate>, Vec<u32>, Opti
         args.deadman_ms
     );
     zenoh_config(args)?;
+    if args.ros2 {
+        crate::ros2::rmw::check_ros_name("--robot", &args.robot)?;
+        anyhow::ensure!(
+            args.ros2_domain <= 232,
+            "--ros2-domain must be in 0..=232 (got {})",
+            args.ros2_domain
+        );
+    }
     if let Some(a) = &args.foxglove {
         let (host, port) = parse_host_port(a)?;
         crate::access::check_foxglove_host(a, &host, port)?;
@@ -396,6 +417,10 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         }
         None => None,
     };
+    let ros2_node = args
+        .ros2
+        .then(|| crate::ros2::rmw::Ros2Node::declare(&session, args.ros2_domain, &args.robot))
+        .transpose()?;
     let mut channels = Vec::new();
     for t in &topics {
         let name = BUS_TOPICS[t.index];
@@ -412,6 +437,10 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
             publisher,
             foxglove: match &live {
                 Some((ctx, _)) => Some(foxglove_channel(ctx, t.index)?),
+                None => None,
+            },
+            ros2: match &ros2_node {
+                Some(node) => node.topic(&session, t.index, channels.len())?,
                 None => None,
             },
             pending: None,
@@ -637,6 +666,10 @@ fn put(ch: &mut Channel, json: &mut Vec<u8>) -> u64 {
             },
         );
     }
+    if let Some(r) = &mut ch.ros2 {
+        // Its own buffer: the JSON is still needed below.
+        r.put(&sample);
+    }
     match ch.publisher.put(json.as_slice()).wait() {
         Ok(()) => {
             ch.count.published += 1;
@@ -662,6 +695,11 @@ fn summary(
             .collect(),
         bus_drops: counters.drops(),
         bytes,
+        ros2_bytes: channels
+            .iter()
+            .filter_map(|c| c.ros2.as_ref())
+            .map(|r| r.bytes)
+            .sum(),
         commands: commands.count,
     }
 }

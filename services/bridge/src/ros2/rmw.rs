@@ -124,6 +124,57 @@ pub fn attachment(seq: i64, source_time_ns: i64, gid: &[u8; 16]) -> [u8; 33] {
     out
 }
 
+/// The bridge's ROS 2 node: its graph token and the wall clock its stamps use.
+#[derive(Debug)]
+pub struct Ros2Node {
+    info: NodeInfo,
+    robot: String,
+    clock: WallClock,
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+impl Ros2Node {
+    /// Declares the node `/<robot>/apf_bridge` in `domain`.
+    pub fn declare(session: &zenoh::Session, domain: u32, robot: &str) -> anyhow::Result<Self> {
+        use zenoh::Wait as _;
+        let info = NodeInfo {
+            domain,
+            zid: zid_string(&session.zid()),
+            namespace: format!("/{robot}"),
+        };
+        let key = info.node_token();
+        let token = session
+            .liveliness()
+            .declare_token(key.clone())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("declaring the ROS 2 node token {key}: {e}"))?;
+        tracing::info!(
+            "ROS 2 (rmw_zenoh) node /{robot}/{NODE_NAME} in domain {domain}, topics /{robot}/<topic>"
+        );
+        Ok(Ros2Node {
+            info,
+            robot: robot.to_string(),
+            clock: WallClock::now(),
+            _token: token,
+        })
+    }
+
+    /// The publisher of a bus topic (an index into `BUS_TOPICS`), entity id `1 + n`; `None`
+    /// for a topic without a ROS 2 type.
+    pub fn topic(
+        &self,
+        session: &zenoh::Session,
+        topic_index: usize,
+        n: usize,
+    ) -> anyhow::Result<Option<Ros2Topic>> {
+        let Some(ty) = super::ros_type(topic_index) else {
+            return Ok(None);
+        };
+        let topic = format!("/{}/{}", self.robot, logger::BUS_TOPICS[topic_index]);
+        Ros2Topic::declare(session, &self.info, 1 + n as u32, &topic, ty, self.clock).map(Some)
+    }
+}
+
 /// One topic's ROS 2 publisher: its Zenoh publisher, its graph token, its GID and count.
 #[derive(Debug)]
 pub struct Ros2Topic {
@@ -132,6 +183,7 @@ pub struct Ros2Topic {
     gid: [u8; 16],
     seq: i64,
     clock: WallClock,
+    buf: Vec<u8>,
     /// Payload bytes put.
     pub bytes: u64,
     /// Samples refused (an encoding error or a failed put).
@@ -167,14 +219,16 @@ impl Ros2Topic {
             gid: gid(&token_key),
             seq: 0,
             clock,
+            buf: Vec::with_capacity(1024),
             bytes: 0,
             failed: 0,
         })
     }
 
-    /// Encodes and puts one sample (the buffer is reused); the payload bytes put.
-    pub fn put(&mut self, sample: &Sample, buf: &mut Vec<u8>) -> u64 {
+    /// Encodes and puts one sample; the payload bytes put.
+    pub fn put(&mut self, sample: &Sample) -> u64 {
         use zenoh::Wait as _;
+        let buf = &mut self.buf;
         if super::encode(sample, &self.clock, buf).is_err() {
             self.failed += 1;
             return 0;
