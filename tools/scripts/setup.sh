@@ -67,6 +67,13 @@ EOF
         "onnxruntime>=1.31" "numpy>=1.26" "onnx>=1.16" "mcap>=1.2"
 fi
 
+# The Zenoh Python client (the bridge's Zenoh version) and xxhash: a ROS 2 laptop on rmw_zenoh,
+# for tools/apf/tests/ros2_zenoh.rs (which also uses rosbags, below).
+if ! "$py" -c 'from importlib.metadata import version; assert version("eclipse-zenoh") == "1.10.2"; version("xxhash")' 2>/dev/null; then
+    echo "setup.sh: installing eclipse-zenoh==1.10.2, xxhash into $venv"
+    "$py" -m pip install --quiet --disable-pip-version-check "eclipse-zenoh==1.10.2" "xxhash>=3.4"
+fi
+
 # rosbags: a ROS 2 implementation other than ours, for tools/apf/tests/ros2_bag.rs.
 if ! "$py" -c 'from importlib.metadata import version; assert version("rosbags") == "0.11.9"' 2>/dev/null; then
     echo "setup.sh: installing rosbags==0.11.9 into $venv"
