@@ -295,6 +295,7 @@ fn empty_series(jcols: &[Cols]) -> Vec<JointSeries> {
 /// The rows of a CSV text, as the `csv` crate reads them (quoted fields may hold commas,
 /// fields are trimmed, blank lines skipped), each with its 1-based line.
 struct Rows<'a> {
+    text: &'a str,
     reader: csv::Reader<&'a [u8]>,
     record: csv::StringRecord,
 }
@@ -307,9 +308,22 @@ impl<'a> Rows<'a> {
             .trim(csv::Trim::All)
             .from_reader(text.as_bytes());
         Rows {
+            text,
             reader,
             record: csv::StringRecord::new(),
         }
+    }
+
+    /// The editor line of a record at `p`: the reader counts from where it started looking,
+    /// before the blank lines it skipped.
+    fn line_of(&self, p: &csv::Position) -> usize {
+        let rest = self.text.as_bytes().get(p.byte() as usize..).unwrap_or(&[]);
+        let blank = rest
+            .iter()
+            .take_while(|b| b.is_ascii_whitespace())
+            .filter(|b| **b == b'\n')
+            .count();
+        p.line() as usize + blank
     }
 
     /// The next row that is not blank, with its line; `None` at the end.
@@ -328,7 +342,7 @@ impl<'a> Rows<'a> {
                 }
             }
             if self.record.iter().any(|f| !f.is_empty()) {
-                let line = self.record.position().map_or(line, |p| p.line() as usize);
+                let line = self.record.position().map_or(line, |p| self.line_of(p));
                 return Ok(Some((line, &self.record)));
             }
         }

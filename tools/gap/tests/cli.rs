@@ -63,6 +63,7 @@ fn diagnose_writes_the_contract_json_and_html() {
             "alignment",
             "effects",
             "heldout",
+            "input",
             "joints",
             "models",
             "progression",
@@ -70,6 +71,7 @@ fn diagnose_writes_the_contract_json_and_html() {
             "summary"
         ]
     );
+    assert_eq!(json["input"], "position");
     // What remains is named, and the progression runs nominal → aligned → each effect, its
     // last row the corrected model.
     assert!(

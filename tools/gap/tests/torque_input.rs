@@ -13,7 +13,7 @@ const PLANT: &str = "[control]\ninput = \"torque\"\nrate_hz = 1000.0\n\n[joints.
     inertia = 0.05\ndamping = 0.02\nfriction = 0.05\ngravity = 1.2\ntorque_limit = 8.0\n\
     velocity_limit = 30.0\n";
 
-/// A torque chirp 0.2 → 4 Hz of ±1.5 N·m (about the gravity torque: the arm swings, with
+/// A torque chirp 0.2 → 4 Hz of ±0.9 N·m (three quarters of the gravity torque: the arm swings, with
 /// reversals) on the truth model, sampled at 500 Hz with 0.2 mrad noise.
 fn recording(truth: &gap::plant::JointModel, seconds: f64, phase: f64) -> Recording {
     let n = (seconds * 500.0) as usize;
@@ -22,7 +22,7 @@ fn recording(truth: &gap::plant::JointModel, seconds: f64, phase: f64) -> Record
     let k = (f1 / f0).ln() / seconds;
     let tau: Vec<f64> = t
         .iter()
-        .map(|&t| 1.5 * (phase + 2.0 * std::f64::consts::PI * f0 * ((k * t).exp() - 1.0) / k).sin())
+        .map(|&t| 0.9 * (phase + 2.0 * std::f64::consts::PI * f0 * ((k * t).exp() - 1.0) / k).sin())
         .collect();
     let mut q = vec![0.0; n];
     let setpoints = Setpoints {
@@ -113,9 +113,9 @@ fn a_torque_driven_joint_is_diagnosed_from_its_logged_torque() {
     let effects = json["effects"].as_array().unwrap();
     let friction = effects
         .iter()
-        .find(|e| e["effect"] == "friction")
+        .find(|e| e["name"] == "friction")
         .unwrap_or_else(|| panic!("friction not named: {err}"));
-    let v = friction["value"].as_f64().unwrap();
+    let v = friction["params"]["friction"].as_f64().unwrap();
     assert!((v - 0.35).abs() < 0.25 * 0.35, "friction {v}: {err}");
     let h = &json["heldout"];
     let (nominal, corrected) = (
