@@ -173,6 +173,20 @@ impl<C: Clock> PeriodicLoop<C> {
         &self.clock
     }
 
+    /// Moves every deadline from the next one on by `delta_ns` (negative: earlier), keeping
+    /// the period: a phase-locked loop's correction. The next interval becomes
+    /// `period + delta_ns`; a deadline moved into the past runs at once, so keep the steps
+    /// small beside the time left to the next deadline. Panics unless `|delta_ns|` is below
+    /// half the period.
+    pub fn shift_ns(&mut self, delta_ns: i64) {
+        assert!(
+            delta_ns.unsigned_abs() < self.period_ns / 2,
+            "a shift of {delta_ns} ns needs a period above twice it ({} ns)",
+            self.period_ns
+        );
+        self.start_ns = self.start_ns.saturating_add_signed(delta_ns);
+    }
+
     /// Deadline of the next tick.
     pub fn next_deadline_ns(&self) -> u64 {
         self.start_ns + self.next_index * self.period_ns
@@ -452,5 +466,28 @@ mod tests {
         let t = lp.wait_next();
         assert_eq!(t.missed, 0);
         assert_eq!(lp.missed(), 0);
+    }
+
+    #[test]
+    fn a_shift_moves_every_later_deadline_and_keeps_the_period() {
+        let c = MockClock::new(10 * P);
+        let mut lp = PeriodicLoop::new(c.clone(), P);
+        assert_eq!(lp.wait_next().deadline_ns, 11 * P);
+        lp.shift_ns(-30_000);
+        lp.shift_ns(10_000);
+        let t = lp.wait_next();
+        assert_eq!(
+            (t.deadline_ns, t.lateness_ns, t.missed),
+            (12 * P - 20_000, 0, 0)
+        );
+        assert_eq!(lp.wait_next().deadline_ns, 13 * P - 20_000);
+        lp.shift_ns(5_000);
+        assert_eq!(lp.next_deadline_ns(), 14 * P - 15_000);
+    }
+
+    #[test]
+    #[should_panic(expected = "needs a period above twice it")]
+    fn a_shift_of_half_a_period_is_refused() {
+        PeriodicLoop::new(MockClock::new(0), P).shift_ns(-(P as i64) / 2);
     }
 }

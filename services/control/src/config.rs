@@ -132,6 +132,18 @@ pub struct ControlConfig {
     /// `clock_nanosleep`, which on a VM includes waking the virtual CPU; costs this share of
     /// the period on the control core (50 µs at 500 Hz: 2.5 %). Must be below the period.
     pub wake_spin_us: u32,
+    /// Lock the tick grid to the IMU's own clock (`control::lock`): each tick comes the
+    /// measured sample → action cost plus `lock_margin_us` after an IMU sample's arrival,
+    /// whatever the sensor's phase and drift, so the action of a policy step started on that
+    /// sample is applied at once. Off: the ticks stay on multiples of the period on
+    /// `CLOCK_MONOTONIC` (the free grid). Without IMU samples the grid is free either way.
+    pub lock_to_imu: bool,
+    /// The locked grid's least time between an action's publication and the tick that
+    /// applies it, µs (covers control's wake-up and its read of the action).
+    pub lock_margin_us: u32,
+    /// The largest step the lock moves the grid by in one tick while slewing to the IMU's
+    /// phase, µs (one tick's interval is the period ± this; 20 µs at 500 Hz: 1 %).
+    pub lock_max_step_us: u32,
 }
 
 /// Paper limits: hip ab/ad ±30°, hip flexion ±122°, knee 0–146°; EC-A8112: 90 N·m, 15 rad/s.
@@ -189,6 +201,9 @@ impl Default for ControlConfig {
             priority: None,
             cpu_latency_us: None,
             wake_spin_us: 0,
+            lock_to_imu: true,
+            lock_margin_us: 50,
+            lock_max_step_us: 20,
         }
     }
 }
@@ -525,6 +540,7 @@ impl ControlConfig {
                 ),
             ));
         }
+        self.validate_lock(origin)?;
         for (j, l) in self.limits.iter().enumerate() {
             let key = format!("limits[{j}] ({})", shm_types::JOINT_NAMES[j]);
             if !(l.q_min_rad.is_finite() && l.q_max_rad.is_finite() && l.q_min_rad < l.q_max_rad) {
@@ -569,6 +585,42 @@ impl ControlConfig {
             }
         }
         Ok(())
+    }
+
+    /// The lock's keys: a margin below half the period, a step within 1 µs..period/20.
+    fn validate_lock(&self, origin: &str) -> Result<(), ConfigError> {
+        let period_us = self.period_ns() / 1_000;
+        let bad = |key: &str, what: String| ConfigError::Range {
+            path: origin.to_string(),
+            key: key.to_string(),
+            message: format!("{what} ({period_us} µs at {} Hz)", self.rate_hz),
+        };
+        if u64::from(self.lock_margin_us) * 2 >= period_us {
+            return Err(bad(
+                "lock_margin_us",
+                format!(
+                    "{} µs is not below half the loop period",
+                    self.lock_margin_us
+                ),
+            ));
+        }
+        let step = u64::from(self.lock_max_step_us);
+        if step == 0 || step * 20 > period_us {
+            return Err(bad(
+                "lock_max_step_us",
+                format!("{step} µs is not within 1 µs and a twentieth of the loop period"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The tick lock's settings (see `control::lock`).
+    pub fn lock(&self) -> crate::lock::LockConfig {
+        crate::lock::LockConfig {
+            enabled: self.lock_to_imu,
+            margin_ns: u64::from(self.lock_margin_us) * 1_000,
+            max_step_ns: u64::from(self.lock_max_step_us) * 1_000,
+        }
     }
 
     /// Loop period, ns.
@@ -671,6 +723,44 @@ mod tests {
             "robot.toml",
         )
         .unwrap();
+    }
+
+    #[test]
+    fn the_tick_lock_is_on_by_default_and_its_keys_are_checked() {
+        let d = ControlConfig::default();
+        assert!(d.lock_to_imu);
+        assert_eq!(d.lock().margin_ns, 50_000);
+        let c = ControlConfig::parse(
+            "lock_to_imu = false
+lock_margin_us = 80
+",
+            "c.toml",
+        )
+        .unwrap();
+        assert!(!c.lock().enabled);
+        assert_eq!(c.lock().margin_ns, 80_000);
+        for (bad, key) in [
+            (
+                "lock_margin_us = 1000
+",
+                "lock_margin_us",
+            ),
+            (
+                "lock_max_step_us = 0
+",
+                "lock_max_step_us",
+            ),
+            (
+                "lock_max_step_us = 150
+",
+                "lock_max_step_us",
+            ),
+        ] {
+            let m = ControlConfig::parse(bad, "cfg/control.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(m.contains("cfg/control.toml") && m.contains(key), "{m}");
+        }
     }
 
     #[test]

@@ -5,6 +5,7 @@
 //!   anywhere, latched or, for stale inputs with `auto_recover`, left through stand-up) with
 //!   its watchdogs.
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
+//! - [`lock`]: the tick grid's phase-locked loop to the IMU's own clock.
 //! - [`report`]: missed-tick reports and latency snapshots, published off the tick.
 //! - [`operator`]: operator commands (enable, e-stop) off the tick, and the e-stop latch file.
 //! - [`contract`]: which policies control follows: those whose published contract matches the
@@ -34,6 +35,7 @@ pub mod config;
 pub mod contract;
 pub mod excite;
 mod listener;
+pub mod lock;
 pub mod operator;
 pub mod operator_socket;
 pub mod report;

@@ -346,6 +346,8 @@ pub mod stages {
     ];
     /// Work of one tick (wake-up → command written).
     pub const CONTROL_COMPUTE: &str = "control_compute";
+    /// The tick lock's phase error, absolute, per IMU sample while locked (`crate::lock`).
+    pub const TICK_LOCK_ERROR: &str = "tick_lock_error";
     /// Age of the joint state at the tick.
     pub const JOINT_STATE_AGE: &str = "joint_state_age";
 }
@@ -467,6 +469,7 @@ pub fn run<A: Actuators>(
     .map(|name| agg.stage(name, 1024));
     let mut rec_compute = agg.stage(stages::CONTROL_COMPUTE, 4096);
     let mut rec_js_age = agg.stage(stages::JOINT_STATE_AGE, 4096);
+    let mut rec_lock = agg.stage(stages::TICK_LOCK_ERROR, 4096);
     let reporter_stop = Arc::new(AtomicBool::new(false));
     // Missed-tick reports leave the tick through a wait-free ring; the reporter thread logs
     // them (a log write can block, and a blocked tick would overrun the next one).
@@ -547,7 +550,9 @@ pub fn run<A: Actuators>(
             parts: &mut rec_parts,
             compute: &mut rec_compute,
             js_age: &mut rec_js_age,
+            lock: &mut rec_lock,
         },
+        lock: crate::lock::TickLock::new(cfg.lock(), period),
         stale_action_ns,
         swap_seen: 0,
         refused_swaps: 0,
@@ -607,6 +612,7 @@ pub fn run<A: Actuators>(
         }
         // The four stages of a tick: inputs, safety, command, output.
         let inputs = tick_state.gather_inputs(now, stopping, &mut phases);
+        lp.shift_ns(tick_state.follow_imu(tick.deadline_ns));
         let decision = tick_state.machine.step(&inputs);
         let cmd = tick_state.build_command(now, tick.index, &decision);
         phases.mark(Phase::Decide);
@@ -645,6 +651,15 @@ pub fn run<A: Actuators>(
             if w.blocked { ", blocked" } else { "" },
         );
     }
+    let lock = &tick_state.lock;
+    tracing::info!(
+        "tick lock {}: {}, phase error {} µs, lead {} µs, {} losses of the IMU",
+        if cfg.lock_to_imu { "on" } else { "off" },
+        lock_states::name(lock.state().code()),
+        lock.phase_error_ns() / 1_000,
+        lock.lead_ns() / 1_000,
+        lock.losses()
+    );
     reporter_stop.store(true, Ordering::Relaxed);
     let _ = reporter.join();
     // Sends what is still queued (the last status: damping at the shutdown), then joins.
@@ -684,6 +699,7 @@ struct Recorders<'a> {
     parts: &'a mut [rt::latency::StageRecorder; 5],
     compute: &'a mut rt::latency::StageRecorder,
     js_age: &'a mut rt::latency::StageRecorder,
+    lock: &'a mut rt::latency::StageRecorder,
 }
 
 /// What one tick reads and writes, and what it carries to the next: the ports, the safety
@@ -706,6 +722,8 @@ struct TickState<'a, A: Actuators> {
     excite: Option<&'a mut crate::excite::Player>,
     machine: &'a mut SafetyMachine,
     rec: Recorders<'a>,
+    /// The tick grid's lock to the IMU.
+    lock: crate::lock::TickLock,
     stale_action_ns: u64,
     swap_seen: u32,
     /// Swap requests naming a policy control is not receiving (counted with the refused
@@ -776,6 +794,11 @@ impl<A: Actuators> TickState<'_, A> {
                 && let Some(a) = self.filter.offer(a)
             {
                 if self.contract_ok(a.policy_id) {
+                    // Its sample → publish cost places the locked tick.
+                    let (sampled, published) = (a.header.sample_time_ns, a.header.publish_time_ns);
+                    if sampled > 0 && published >= sampled {
+                        self.lock.action_cost(published - sampled);
+                    }
                     self.action = Some(a);
                 } else {
                     self.status.unchecked_actions += 1;
@@ -805,6 +828,21 @@ impl<A: Actuators> TickState<'_, A> {
             send_failures_in_row: self.send_failures_in_row,
             shutdown: stopping,
         }
+    }
+
+    /// The lock's step for the IMU sample this tick read (see `crate::lock`): how far to move
+    /// the next deadlines.
+    fn follow_imu(&mut self, deadline_ns: u64) -> i64 {
+        let sample = self
+            .imu_sample
+            .map(|s| (s.header.seq, s.header.sample_time_ns));
+        let shift = self.lock.on_tick(deadline_ns, sample);
+        if self.lock.tracked() {
+            self.rec
+                .lock
+                .record(self.lock.phase_error_ns().unsigned_abs());
+        }
+        shift
     }
 
     /// The excitation player's action in place of a policy's (see `crate::excite`).
@@ -949,6 +987,13 @@ impl<A: Actuators> TickState<'_, A> {
         status.invalid_actions = c.invalid_actions;
         status.policy_swaps = self.swaps;
         status.link_reopens = self.actuators.link_reopens();
+        status.lock_state = self.lock.state().code();
+        status.lock_phase_error_ns =
+            self.lock
+                .phase_error_ns()
+                .clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32;
+        status.lock_lead_ns = self.lock.lead_ns();
+        status.lock_losses = self.lock.losses();
         status.foreign_samples = self.imu.rejected().total()
             + self.joystick.rejected().total()
             + self.actions.rejected().total()
