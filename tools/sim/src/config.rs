@@ -78,6 +78,27 @@ pub struct ImuParams {
     /// whatever phase that gives (the HI14M0 runs on its own clock).
     #[serde(default)]
     pub phase_us: Option<f64>,
+    /// The sensor's crystal against the host's, ppm (positive: its samples come faster than
+    /// `rate_hz` on `CLOCK_MONOTONIC`). The HI14M0 runs on its own clock; tens of ppm are
+    /// usual.
+    #[serde(default = "default_rate_error_ppm")]
+    pub rate_error_ppm: f64,
+    /// The rate error's wander, standard deviation, ppm (a random walk that forgets itself
+    /// over `imu::WANDER_TAU_S`).
+    #[serde(default = "default_rate_wander_ppm")]
+    pub rate_wander_ppm: f64,
+    /// Seed of the sensor clock's start phase and wander. Absent: the simulator's start time
+    /// (a different phase every run; the log names the seed to repeat one).
+    #[serde(default)]
+    pub clock_seed: Option<u64>,
+}
+
+fn default_rate_error_ppm() -> f64 {
+    40.0
+}
+
+fn default_rate_wander_ppm() -> f64 {
+    3.0
 }
 
 /// The lower board and its motors.
@@ -266,6 +287,12 @@ impl SimConfig {
                 "imu.phase_us".into(),
                 format!("must be in [0, {}) (one period)", 1e6 / i.rate_hz),
             ));
+        }
+        if !(i.rate_error_ppm.is_finite() && i.rate_error_ppm.abs() <= 1000.0) {
+            return Err(("imu.rate_error_ppm".into(), "must be within ±1000".into()));
+        }
+        if !(i.rate_wander_ppm.is_finite() && (0.0..=100.0).contains(&i.rate_wander_ppm)) {
+            return Err(("imu.rate_wander_ppm".into(), "must be in [0, 100]".into()));
         }
         for (key, v) in [
             ("accel_noise_mps2", i.accel_noise_mps2),

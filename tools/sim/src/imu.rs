@@ -4,7 +4,8 @@
 //! [`ImuModel`] is the gantry's fixed base (the quaternion is the configured tilt, the gyro
 //! reads only bias and noise, the accelerometer gravity's reaction). The rotation helpers are
 //! the one copy of the simulators' quaternion conventions (w, x, y, z; body → navigation), on
-//! glam's `DQuat`.
+//! glam's `DQuat`. [`ImuClock`] is the sensor's own crystal: when its samples leave, on the
+//! host's `CLOCK_MONOTONIC`.
 
 use devices::hipnuc::{HI91_FRAME_LEN, Hi91, encode_hi91_frame};
 use devices::imu::ImuMeasurement;
@@ -70,6 +71,84 @@ impl ImuSensor {
     ) -> [u8; HI91_FRAME_LEN] {
         let m = self.measure(quat_wxyz, gyro_radps, accel_mps2, device_time_ms);
         encode_hi91_frame(&Hi91::from_sample(&m))
+    }
+}
+
+/// How long the rate's wander takes to forget itself, s (an Ornstein–Uhlenbeck process: a
+/// crystal's frequency wanders with temperature over tens of seconds).
+pub const WANDER_TAU_S: f64 = 30.0;
+
+/// The HI14M0's own clock, as the host sees it: sample `k` leaves at `first + Σ period·(1 −
+/// ε_j)`, where `ε = rate_error_ppm + wander` (positive: the sensor runs fast) and the wander
+/// is an Ornstein–Uhlenbeck process of standard deviation `rate_wander_ppm` and time constant
+/// [`WANDER_TAU_S`], stepped every sample. The first sample comes at a phase drawn from the
+/// clock's seed (`imu.clock_seed`, or the start time when absent: a different phase every
+/// run), or at `imu.phase_us` on the monotonic grid (experiments only).
+#[derive(Debug, Clone)]
+pub struct ImuClock {
+    period_ns: f64,
+    rate_error_ppm: f64,
+    wander_sigma_ppm: f64,
+    wander_ppm: f64,
+    next_ns: f64,
+    index: u64,
+    seed: u64,
+    rng: Rng,
+}
+
+impl ImuClock {
+    /// The clock of an IMU with `params` powered up at host time `start_ns`.
+    pub fn new(params: &ImuParams, start_ns: u64) -> ImuClock {
+        let period_ns = 1e9 / params.rate_hz;
+        let seed = params.clock_seed.unwrap_or(start_ns);
+        let mut rng = Rng::new(seed);
+        let first_ns = match params.phase_us {
+            Some(p) => {
+                let phase = p * 1e3;
+                let k = ((start_ns as f64 - phase) / period_ns).floor() + 1.0;
+                k * period_ns + phase
+            }
+            None => start_ns as f64 + rng.uniform() * period_ns,
+        };
+        ImuClock {
+            period_ns,
+            rate_error_ppm: params.rate_error_ppm,
+            wander_sigma_ppm: params.rate_wander_ppm,
+            wander_ppm: 0.0,
+            next_ns: first_ns,
+            index: 0,
+            seed,
+            rng,
+        }
+    }
+
+    /// When the next sample leaves, host ns.
+    pub fn next_ns(&self) -> u64 {
+        self.next_ns as u64
+    }
+
+    /// The next sample's stamp on the sensor's own clock, ms since it powered up.
+    pub fn device_ms(&self) -> u32 {
+        (self.index as f64 * self.period_ns / 1e6) as u32
+    }
+
+    /// The rate error now (offset and wander), ppm.
+    pub fn rate_error_ppm(&self) -> f64 {
+        self.rate_error_ppm + self.wander_ppm
+    }
+
+    /// The seed its phase and wander come from (logged, so a run can be repeated).
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// On to the next sample.
+    pub fn advance(&mut self) {
+        let dt = self.period_ns / 1e9 / WANDER_TAU_S;
+        self.wander_ppm +=
+            -self.wander_ppm * dt + self.wander_sigma_ppm * (2.0 * dt).sqrt() * self.rng.gaussian();
+        self.next_ns += self.period_ns * (1.0 - self.rate_error_ppm() * 1e-6);
+        self.index += 1;
     }
 }
 
@@ -253,5 +332,71 @@ mod tests {
             .sum::<f64>()
             / f64::from(n);
         assert!((var.sqrt() - 0.01).abs() < 0.001, "{}", var.sqrt());
+    }
+
+    fn clock_params(ppm: f64, wander: f64, seed: Option<u64>) -> ImuParams {
+        let mut p = SimConfig::shipped().imu;
+        p.rate_error_ppm = ppm;
+        p.rate_wander_ppm = wander;
+        p.clock_seed = seed;
+        p
+    }
+
+    #[test]
+    fn the_imu_clock_runs_at_its_rate_error_from_a_seeded_phase() {
+        let shipped = SimConfig::shipped().imu;
+        assert_eq!(
+            (shipped.rate_error_ppm, shipped.rate_wander_ppm),
+            (40.0, 3.0)
+        );
+        for ppm in [0.0, 40.0, -100.0] {
+            let mut c = ImuClock::new(&clock_params(ppm, 0.0, Some(9)), 1_000_000_000);
+            let first = c.next_ns();
+            assert!((1_000_000_000..1_002_000_000).contains(&first), "{first}");
+            // 50 000 samples, 100 s nominal: a fast clock is early by ppm·100 s.
+            for _ in 0..50_000 {
+                c.advance();
+            }
+            let span = (c.next_ns() - first) as f64;
+            let expected = 100e9 * (1.0 - ppm * 1e-6);
+            assert!((span - expected).abs() < 10.0, "{ppm} ppm: {span}");
+            assert_eq!(c.device_ms(), 100_000);
+        }
+        // The same seed, the same phase; another seed (or the start time), another.
+        let a = ImuClock::new(&clock_params(40.0, 3.0, Some(5)), 0).next_ns();
+        assert_eq!(
+            a,
+            ImuClock::new(&clock_params(40.0, 3.0, Some(5)), 0).next_ns()
+        );
+        assert_ne!(
+            a,
+            ImuClock::new(&clock_params(40.0, 3.0, Some(6)), 0).next_ns()
+        );
+        let unseeded = clock_params(40.0, 3.0, None);
+        assert_ne!(
+            ImuClock::new(&unseeded, 1_000_000_000).next_ns() - 1_000_000_000,
+            ImuClock::new(&unseeded, 2_000_000_000).next_ns() - 2_000_000_000
+        );
+    }
+
+    #[test]
+    fn the_wander_stays_within_a_few_ppm_and_a_set_phase_is_on_the_grid() {
+        let mut c = ImuClock::new(&clock_params(40.0, 3.0, Some(1)), 0);
+        let mut worst: f64 = 0.0;
+        let mut sum = 0.0;
+        let n = 500_000; // 1000 s
+        for _ in 0..n {
+            c.advance();
+            let w = c.rate_error_ppm() - 40.0;
+            worst = worst.max(w.abs());
+            sum += w * w;
+        }
+        let sd = (sum / f64::from(n)).sqrt();
+        assert!(sd > 1.0 && sd < 6.0, "{sd}");
+        assert!(worst < 20.0, "{worst}");
+        let mut p = clock_params(0.0, 0.0, Some(1));
+        p.phase_us = Some(1600.0);
+        let c = ImuClock::new(&p, 7_000_123);
+        assert_eq!(c.next_ns(), 7_600_000);
     }
 }

@@ -9,9 +9,13 @@
 //! One thread, a 1 kHz absolute-deadline loop ([`rt::periodic::PeriodicLoop`]). Each tick:
 //! read the board pty and decode commands, apply the command timeout, advance the plant to
 //! the simulated time real time has reached (several ticks' worth if the loop was late),
-//! answer with feedback, emit IMU frames and due joystick events, pass every outgoing frame
-//! through its link's faults and latency queue, flush the ptys without blocking. Nothing on
-//! this path allocates, locks or logs.
+//! answer with feedback, emit due joystick events, pass every outgoing frame through its
+//! link's faults and latency queue, flush the ptys without blocking. The IMU keeps its own
+//! clock ([`crate::imu::ImuClock`]: a start phase of its own, a rate error with wander): the
+//! loop sleeps to each of its samples' instants that fall before the next tick (or within
+//! [`IMU_AHEAD_NS`] after a wake-up) and sends the frame then, spinning the last
+//! [`IMU_SPIN_NS`], so a frame leaves at its sensor's time, not at the loop's. Nothing on this
+//! path allocates, locks or logs.
 
 use std::path::Path;
 use std::sync::atomic::Ordering;
@@ -21,7 +25,7 @@ use rt::node::CommonArgs;
 
 use crate::board::{MotorStats, SimBoard};
 use crate::config::SimConfig;
-use crate::imu::ImuModel;
+use crate::imu::{ImuClock, ImuModel};
 use crate::joint::{ActuatorCommand, JointState};
 use crate::pad::PadScript;
 use crate::ports::{DevicePlug, SimDevices};
@@ -31,6 +35,10 @@ use lower_board::board::BoardStats;
 
 /// Joints of the robot.
 pub const JOINT_COUNT: usize = shm_types::JOINT_COUNT;
+/// IMU samples due this soon after a loop wake-up are sent before the board's work.
+pub const IMU_AHEAD_NS: u64 = 100_000;
+/// The loop busy-waits this last part of the time to an IMU sample.
+pub const IMU_SPIN_NS: u64 = 30_000;
 
 /// The physics of a simulated robot, as the device loop drives it.
 pub trait Plant {
@@ -86,6 +94,45 @@ impl Plant for GantryPlant {
     }
 }
 
+/// The IMU's frames at its own clock's instants.
+struct ImuEmitter {
+    clock: ImuClock,
+    frames: u64,
+    silenced: u64,
+}
+
+impl ImuEmitter {
+    /// Sends every sample due by `until_ns`, each at its instant (sleeping, then spinning the
+    /// last [`IMU_SPIN_NS`], to it; one already past goes at once), unless a dropout silences
+    /// it.
+    fn emit_due(
+        &mut self,
+        until_ns: u64,
+        t_s: f64,
+        faults: &crate::faults::FaultParams,
+        plant: &mut impl Plant,
+        link: &mut crate::ports::Link,
+    ) {
+        let clock = rt::clock::MonotonicClock;
+        while self.clock.next_ns() <= until_ns {
+            let due = self.clock.next_ns();
+            rt::clock::Clock::sleep_until(&clock, due.saturating_sub(IMU_SPIN_NS));
+            rt::clock::Clock::spin_until(&clock, due);
+            let device_ms = self.clock.device_ms();
+            self.clock.advance();
+            if faults.imu_dropout.is_some_and(|d| d.active(t_s)) {
+                self.silenced += 1;
+                continue;
+            }
+            let frame = plant.imu_frame(device_ms);
+            let now = rt::clock::Clock::now_ns(&clock);
+            link.send(&frame, now);
+            link.flush(now);
+            self.frames += 1;
+        }
+    }
+}
+
 /// What a run of [`run`] did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopStats {
@@ -138,25 +185,24 @@ pub fn run(
     } = dev;
 
     let clock = rt::clock::MonotonicClock;
-    let imu_period_ns = (1e9 / config.imu.rate_hz) as u64;
-    let now_ns = rt::clock::Clock::now_ns(&clock);
-    // A synchronised IMU: its frames, and the 1 ms loop that sends them, on the monotonic
-    // clock's grid at the configured phase.
-    let (start_ns, mut next_imu_ns) = match config.imu.phase_us {
-        Some(p) => {
-            let phase = (p * 1e3) as u64;
-            let loop_start = (now_ns / 1_000_000 + 1) * 1_000_000 + phase % 1_000_000;
-            let k = loop_start.saturating_sub(phase).div_ceil(imu_period_ns);
-            (loop_start, k * imu_period_ns + phase)
-        }
-        None => (now_ns, now_ns),
+    let start_ns = rt::clock::Clock::now_ns(&clock);
+    let mut imu = ImuEmitter {
+        clock: ImuClock::new(&config.imu, start_ns),
+        frames: 0,
+        silenced: 0,
     };
+    tracing::info!(
+        "{program}: IMU clock {:+.1} ppm (wander {} ppm), first sample {} µs after the start \
+         (imu.clock_seed = {})",
+        config.imu.rate_error_ppm,
+        config.imu.rate_wander_ppm,
+        (imu.clock.next_ns() - start_ns) / 1_000,
+        imu.clock.seed()
+    );
     let mut board = SimBoard::new(config.board, config.motor, faults.dead_motor, start_ns)?
         .with_encoder_offsets(config.encoder_offsets_rad());
     let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
     let mut pad_script = PadScript::default();
-    let mut imu_frames = 0u64;
-    let mut imu_silenced = 0u64;
     let mut sim_ticks = 0u64;
     let mut rx = [0u8; 512];
     let mut plug = DevicePlug::new("board", faults.board_unplug, dev_dir);
@@ -164,8 +210,9 @@ pub fn run(
 
     while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
         let tick = lp.wait_next();
-        let now_ns = tick.woke_ns;
         let t_s = plant.time_s();
+        imu.emit_due(tick.woke_ns + IMU_AHEAD_NS, t_s, &faults, plant, imu_link);
+        let now_ns = rt::clock::Clock::now_ns(&clock);
         let plugged = plug.plugged(t_s, board_link);
         // Host → board (nothing while unplugged).
         if plugged {
@@ -199,18 +246,6 @@ pub fn run(
             }
         });
 
-        while next_imu_ns <= now_ns {
-            let device_ms = ((next_imu_ns - start_ns) / 1_000_000) as u32;
-            if faults.imu_dropout.is_some_and(|d| d.active(t_s)) {
-                imu_silenced += 1;
-            } else {
-                let frame = plant.imu_frame(device_ms);
-                imu_link.send(&frame, now_ns);
-                imu_frames += 1;
-            }
-            next_imu_ns += imu_period_ns;
-        }
-
         let mut pad_now = match pad.as_mut() {
             Some(p) => pad_plug.plugged(t_s, p).then_some(p),
             None => None,
@@ -223,10 +258,12 @@ pub fn run(
         if plugged {
             board_link.flush(now_ns);
         }
+        imu.emit_due(lp.next_deadline_ns(), t_s, &faults, plant, imu_link);
     }
     // Teardown at normal priority (an early return leaves it the same way).
     drop(real_time);
 
+    let (imu_frames, imu_silenced) = (imu.frames, imu.silenced);
     let stats = LoopStats {
         overruns: lp.missed(),
         imu_frames,
