@@ -83,8 +83,9 @@ fn newest<T: ZeroCopySend + std::fmt::Debug + Copy>(
     Ok(out)
 }
 
-/// Waits for a wake-up; false once nothing came for this long after the first sample (the
-/// producer has stopped) or before any sample at all.
+/// Waits for a wake-up; false once nothing came for 2 s after the first sample (the producer
+/// has stopped), or for 60 s before any. A wait that returns without a notification (a
+/// spurious wake-up) waits again for the rest of the time.
 struct Idle {
     seen: bool,
 }
@@ -96,11 +97,17 @@ impl Idle {
         } else {
             Duration::from_secs(60)
         };
-        let n = l
-            .timed_wait(|_| {}, limit)
-            .map_err(|e| anyhow::anyhow!("wait: {e:?}"))?;
-        self.seen |= n > 0;
-        Ok(n > 0)
+        let start = std::time::Instant::now();
+        while let Some(left) = limit.checked_sub(start.elapsed()) {
+            let n = l
+                .timed_wait(|_| {}, left)
+                .map_err(|e| anyhow::anyhow!("wait: {e:?}"))?;
+            if n > 0 {
+                self.seen = true;
+                return Ok(true);
+            }
+        }
+        Ok(false)
     }
 }
 

@@ -1,7 +1,10 @@
 //! Pinning and priority with plain libc calls, for the implementations that use nothing of
-//! this project's runtime (bare iceoryx2, dora, copper). It asks for what
-//! `rt::thread::RtSetup::loop_thread` asks for (the project's own implementation uses that):
-//! the core, `SCHED_FIFO`, memory locked as it is touched, 256 KiB of stack touched.
+//! this project's runtime (bare iceoryx2, dora, copper): the core, `SCHED_FIFO`, memory locked
+//! as it is touched, 256 KiB of stack touched. The one difference from
+//! `rt::thread::RtSetup::loop_thread` (which the project's own implementation uses): rt first
+//! populates and locks every page mapped at the call (`MCL_CURRENT` alone), only later mappings
+//! on touch; here every mapping, current ones too, is locked on touch (`MCL_ONFAULT`), the least
+//! a peer would be given. That difference is most of the RSS gap in the table.
 
 use crate::StageSettings;
 

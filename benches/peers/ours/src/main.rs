@@ -52,18 +52,26 @@ fn setup(kind: StageKind) -> Vec<String> {
         .warnings
 }
 
-/// Waits for a wake-up; false once nothing came for 2 s after the first (the producer stopped).
+/// Waits for a wake-up; false once nothing came for 2 s after the first (the producer stopped),
+/// or for 60 s before any. A wait that returns without a notification (a spurious wake-up)
+/// waits again for the rest of the time.
 fn wake(l: &Listener<ipc::Service>, seen: &mut bool) -> anyhow::Result<bool> {
     let limit = if *seen {
         Duration::from_secs(2)
     } else {
         Duration::from_secs(60)
     };
-    let n = l
-        .timed_wait(|_| {}, limit)
-        .map_err(|e| anyhow::anyhow!("wait: {e:?}"))?;
-    *seen |= n > 0;
-    Ok(n > 0)
+    let start = std::time::Instant::now();
+    while let Some(left) = limit.checked_sub(start.elapsed()) {
+        let n = l
+            .timed_wait(|_| {}, left)
+            .map_err(|e| anyhow::anyhow!("wait: {e:?}"))?;
+        if n > 0 {
+            *seen = true;
+            return Ok(true);
+        }
+    }
+    Ok(false)
 }
 
 fn sensor(bus: &Bus, window: Window) -> anyhow::Result<()> {
