@@ -38,7 +38,7 @@ pub use trust::{PeerWatch, Peers};
 
 /// Layout version of every message in this crate. Bump it on any change to a message's fields,
 /// their order or their meaning: processes with different versions refuse to connect.
-pub const LAYOUT_VERSION: u32 = 12;
+pub const LAYOUT_VERSION: u32 = 13;
 
 /// Number of actuated joints on Agile-PF.
 pub const JOINT_COUNT: usize = 6;

@@ -500,8 +500,69 @@ pub struct PolicyContract {
     /// Contract keys whose difference the policy config allows, one bit each in
     /// `robots::CONTRACT_KEYS` order.
     pub allowed: u32,
+    /// Not part of the contract (nor of its digest): the engine the publishing process runs
+    /// the policy on ([`policy_engines`]), for reports and the monitor.
+    pub engine: u32,
+    /// Why that engine ([`engine_reasons`]).
+    pub engine_reason: u32,
+    /// The largest |Δaction| between the built-in MLP engine and the reference engine over
+    /// the load-time check (read only when `engine_check_frames` > 0).
+    pub engine_max_delta: f32,
+    /// Sensor frames that check ran on (0: none).
+    pub engine_check_frames: u32,
+    /// Not part of the contract either: the schedule the publishing process steps on (its
+    /// `--schedule` name), NUL-padded UTF-8.
+    pub schedule: [u8; 16],
     /// Zero.
     pub reserved: u32,
+}
+
+/// Codes of [`PolicyContract::engine`].
+pub mod policy_engines {
+    /// Not stated.
+    pub const UNKNOWN: u32 = 0;
+    /// ONNX Runtime.
+    pub const ORT: u32 = 1;
+    /// tract.
+    pub const TRACT: u32 = 2;
+    /// The built-in MLP engine.
+    pub const MLP: u32 = 3;
+
+    /// A code's name ("unknown" for any other code).
+    pub fn name(code: u32) -> &'static str {
+        match code {
+            ORT => "ort",
+            TRACT => "tract",
+            MLP => "mlp",
+            _ => "unknown",
+        }
+    }
+}
+
+/// Codes of [`PolicyContract::engine_reason`].
+pub mod engine_reasons {
+    /// Not stated.
+    pub const UNKNOWN: u32 = 0;
+    /// Named by the process's `--backend`.
+    pub const FORCED: u32 = 1;
+    /// The built-in MLP engine runs the graph and matched the reference engine.
+    pub const MLP_MATCHES: u32 = 2;
+    /// The built-in MLP engine cannot run the graph (an op or layout it does not know).
+    pub const MLP_CANNOT_RUN: u32 = 3;
+    /// The built-in MLP engine runs the graph but its actions differ from the reference
+    /// engine's by more than the tolerance.
+    pub const MLP_DIFFERS: u32 = 4;
+
+    /// A code's name ("unknown" for any other code).
+    pub fn name(code: u32) -> &'static str {
+        match code {
+            FORCED => "forced",
+            MLP_MATCHES => "mlp_matches",
+            MLP_CANNOT_RUN => "mlp_cannot_run",
+            MLP_DIFFERS => "mlp_differs",
+            _ => "unknown",
+        }
+    }
 }
 message!(
     PolicyContract,
@@ -515,7 +576,14 @@ message!(
         max_subscribers: 8,
     }
 );
-assert_size!(PolicyContract, 32 + 16 + 144 + 72 + 8 + 24 + 8);
+assert_size!(PolicyContract, 32 + 16 + 144 + 72 + 8 + 24 + 40);
+
+impl PolicyContract {
+    /// [`PolicyContract::schedule`] as text ("" when not stated).
+    pub fn schedule_name(&self) -> &str {
+        crate::str_from_fixed(&self.schedule)
+    }
+}
 
 // --- Operator commands -----------------------------------------------------------------------
 

@@ -1,8 +1,7 @@
 //! The `apf-inference` command line, shared by the binary and `apf service inference`.
 
-use crate::backend::BackendKind;
+use crate::backend::BackendRequest;
 use crate::observation::SensorFrame;
-use crate::policy::Policy;
 use crate::schedule::{Schedule, Timing};
 use crate::service::{self, RunReport, ServiceOptions};
 use anyhow::Context as _;
@@ -26,10 +25,12 @@ struct Cli {
     /// the inference budget.
     #[arg(long)]
     profile: Option<PathBuf>,
-    /// Inference engine: ort (ONNX Runtime), tract (pure Rust) or mlp (built-in engine for
-    /// multi-layer-perceptron graphs, the fastest at batch 1).
-    #[arg(long, default_value = "ort")]
-    backend: BackendKind,
+    /// Inference engine: auto (mlp where it runs the graph and its actions match ONNX
+    /// Runtime's to 1e-5 on the check frames, else ort), ort (ONNX Runtime), tract (pure Rust)
+    /// or mlp (built-in engine for multi-layer-perceptron graphs, the fastest at batch 1;
+    /// refused unless it passes the same check).
+    #[arg(long, default_value = "auto")]
+    backend: BackendRequest,
     /// Instance number (two inference processes run during a hot-swap).
     #[arg(long, default_value_t = 0)]
     instance: u16,
@@ -133,8 +134,9 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
 pub struct BudgetFailed;
 
 fn check(cli: &Cli) -> anyhow::Result<()> {
-    let mut policy = Policy::load(&cli.config, cli.backend)
-        .with_context(|| format!("checking policy {}", cli.config.display()))?;
+    let (mut policy, profile, choice) =
+        service::load_policy(&cli.config, cli.profile.as_deref(), cli.backend)
+            .with_context(|| format!("checking policy {}", cli.config.display()))?;
     let cfg = &policy.config().config;
     println!(
         "policy '{}' id {:#010x}: {} Hz, observation {} elements, history {}, {} model(s), backend {}",
@@ -146,6 +148,7 @@ fn check(cli: &Cli) -> anyhow::Result<()> {
         cfg.models.len(),
         policy.backend()
     );
+    println!("{}", choice.line());
     let mut frame = SensorFrame {
         quat_wxyz: [1.0, 0.0, 0.0, 0.0],
         ..Default::default()
@@ -158,9 +161,8 @@ fn check(cli: &Cli) -> anyhow::Result<()> {
         "one step on the stand pose: flags {:#x}, q_target_rad {:?}",
         out.flags, out.q_target_rad
     );
-    if let Some(path) = &cli.profile {
-        let profile = robots::RobotProfile::load(path)?;
-        let verdict = service::check_contract(&policy.config().config, &profile)?;
+    if let Some(profile) = &profile {
+        let verdict = service::check_contract(&policy.config().config, profile)?;
         println!(
             "contract {:#018x}: matches robot profile '{}' ({}){}",
             policy.config().config.contract().digest(),
@@ -200,6 +202,7 @@ fn print_report(r: &RunReport) {
         r.stale_ticks,
         r.overruns
     );
+    println!("  {}", r.backend_choice.line());
     let c = r.schedule_counters;
     println!(
         "  schedule {:?}: lead {:.0} µs at the end, {} late steps (applied a tick later), {} started by a fresh sample, {} at the deadline without one",

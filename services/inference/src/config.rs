@@ -45,6 +45,20 @@ pub struct PolicyConfig {
     /// every contract check): `[[allowed_difference]] key = "..." reason = "..."`.
     #[serde(default, rename = "allowed_difference")]
     pub allowed_differences: Vec<robots::AllowedDifference>,
+    /// How the engine is chosen (`[backend]`).
+    #[serde(default)]
+    pub backend: BackendSection,
+}
+
+/// `[backend]`: what the choice of engine is checked on.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BackendSection {
+    /// Recorded sensor frames (JSON: `{"steps": [{"reset_before": false, "frame": {...}}]}`,
+    /// the layout of `fixtures/reference_*.json`) the built-in MLP engine is checked on against
+    /// the reference engine at load. Absent: frames drawn from the robot profile's ranges.
+    #[serde(default)]
+    pub check_frames: Option<PathBuf>,
 }
 
 /// `[policy]`.
@@ -419,6 +433,8 @@ pub struct LoadedConfig {
     /// Stable id of this policy: FNV-1a over the config text and every model file's bytes,
     /// never 0 (0 means "no policy" on the bus).
     pub policy_id: u32,
+    /// `backend.check_frames`, resolved against the config's folder.
+    pub check_frames: Option<PathBuf>,
 }
 
 impl PolicyConfig {
@@ -461,10 +477,15 @@ impl PolicyConfig {
         }
         let id = hash.finish32();
         Ok(LoadedConfig {
-            config,
             path: path.to_path_buf(),
             model_files,
             policy_id: if id == 0 { 1 } else { id },
+            check_frames: config
+                .backend
+                .check_frames
+                .as_ref()
+                .map(|f| resolve_file(dir, f)),
+            config,
         })
     }
 

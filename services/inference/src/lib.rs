@@ -6,7 +6,8 @@
 //! - [`config`]: the policy config (observation terms and scales, history, model graph,
 //!   action scale / clip / torque-aware clamp), validated key by key;
 //! - [`observation`]: the observation builder, allocation-free after start-up;
-//! - [`backend`]: the [`backend::Backend`] trait with ONNX Runtime and tract behind it;
+//! - [`backend`]: the [`backend::Backend`] trait with ONNX Runtime, tract and the built-in MLP
+//!   engine behind it, and [`backend::select`], which of them runs a policy;
 //! - [`policy`]: config + models checked against each other, one [`policy::Policy::step`]
 //!   per tick, invalid outputs flagged and counted, never published as valid;
 //! - [`service`]: the process loop (binary `apf-inference`), latency snapshots, heartbeats
@@ -40,7 +41,8 @@ pub mod service;
 // The face other crates use (the tools, the MuJoCo walk test): the process entry, the
 // config it loads, and the engines.
 pub use backend::{
-    Backend, BackendKind, Kernel, TractBackend, find_onnxruntime, onnxruntime_libraries_in,
+    Backend, BackendChoice, BackendKind, BackendRequest, Kernel, TractBackend, find_onnxruntime,
+    onnxruntime_libraries_in,
 };
 pub use cli::main_from_args;
 pub use config::{PolicyConfig, expand_scale};

@@ -312,6 +312,21 @@ impl Policy {
         Some(s.backend.output(i))
     }
 
+    /// The action model's output from the last run, before the clip: what the engines are
+    /// compared on ([`crate::backend::select`]).
+    pub fn action_model_output(&self) -> &[f32] {
+        self.stages[self.action.model]
+            .backend
+            .output(self.action.output)
+    }
+
+    /// Forgets the steps run so far (the load-time engine check's): counters zeroed, the next
+    /// step starts an episode.
+    pub(crate) fn forget_steps(&mut self) {
+        self.counters = StepCounters::default();
+        self.reset_pending = true;
+    }
+
     /// The action the `last_action` term will see next step.
     pub fn last_action(&self) -> &[f32; JOINT_COUNT] {
         &self.last_action

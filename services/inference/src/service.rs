@@ -8,7 +8,7 @@
 //! time. Latency snapshots and
 //! heartbeats go out from a second, non-real-time thread about every 100 ms.
 
-use crate::backend::BackendKind;
+use crate::backend::{BackendChoice, BackendKind, BackendRequest};
 use crate::observation::SensorFrame;
 use crate::policy::{Policy, StepCounters};
 use crate::schedule::{Schedule, Scheduler};
@@ -64,8 +64,8 @@ pub struct ServiceOptions {
     /// Robot profile the policy's contract is checked against at start (refused: no start);
     /// its inference budget replaces [`INFERENCE_BUDGET_NS`].
     pub profile: Option<PathBuf>,
-    /// Engine.
-    pub backend: BackendKind,
+    /// Engine: chosen per policy, or forced ([`crate::backend::select`]).
+    pub backend: BackendRequest,
     /// Instance number (two during a hot-swap).
     pub instance: u16,
     /// Start as a hot-swap candidate: mark actions SHADOW (computed, not for control to apply)
@@ -87,13 +87,13 @@ pub struct ServiceOptions {
 }
 
 impl ServiceOptions {
-    /// Defaults for `config`: ONNX Runtime, instance 0, 1 ms phase, 50 ms sensor age limit,
-    /// 500 ms command timeout.
+    /// Defaults for `config`: the engine chosen per policy, instance 0, the default schedule,
+    /// 50 ms sensor age limit, 500 ms command timeout.
     pub fn new(config: PathBuf) -> ServiceOptions {
         ServiceOptions {
             config,
             profile: None,
-            backend: BackendKind::Ort,
+            backend: BackendRequest::Auto,
             instance: 0,
             shadow: false,
             cpu: None,
@@ -115,6 +115,8 @@ pub struct RunReport {
     pub policy_id: u32,
     /// Engine.
     pub backend: BackendKind,
+    /// Why that engine (and the MLP engine's check, when one ran).
+    pub backend_choice: BackendChoice,
     /// Loop ticks.
     pub ticks: u64,
     /// Deadlines missed (the loop was late by whole periods; aligned schedules: targets
@@ -217,24 +219,40 @@ fn take_newer<M: shm_types::Message>(sub: &shm_types::Subscriber<M>, slot: &mut 
     }
 }
 
-/// Runs the service until `stop` is set (SIGINT/SIGTERM) or the duration passes.
-pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunReport> {
-    let mut policy = Policy::load(&opts.config, opts.backend)
-        .with_context(|| format!("loading policy {}", opts.config.display()))?;
-    let profile = opts
-        .profile
-        .as_deref()
-        .map(robots::RobotProfile::load)
-        .transpose()?;
+/// Loads the robot profile and the policy config, checks the contract, and loads the policy on
+/// the engine `request` asks for (chosen per policy for [`BackendRequest::Auto`]), logging the
+/// choice and why.
+pub fn load_policy(
+    config: &std::path::Path,
+    profile: Option<&std::path::Path>,
+    request: BackendRequest,
+) -> anyhow::Result<(Policy, Option<robots::RobotProfile>, BackendChoice)> {
+    let profile = profile.map(robots::RobotProfile::load).transpose()?;
+    let loaded = crate::config::PolicyConfig::load(config)
+        .map_err(crate::policy::PolicyLoadError::from)
+        .with_context(|| format!("loading policy {}", config.display()))?;
     if let Some(p) = &profile {
-        check_contract(&policy.config().config, p)?;
+        check_contract(&loaded.config, p)?;
         tracing::info!(
             "policy '{}' matches robot profile '{}' ({})",
-            policy.config().config.policy.name,
+            loaded.config.policy.name,
             p.name,
             p.origin()
         );
     }
+    let (policy, choice) = crate::backend::select::choose(&loaded, request, profile.as_ref())
+        .with_context(|| format!("loading policy {}", config.display()))?;
+    match choice.reason {
+        crate::backend::ChoiceReason::MlpDiffers => tracing::warn!("{}", choice.line()),
+        _ => tracing::info!("{}", choice.line()),
+    }
+    Ok((policy, profile, choice))
+}
+
+/// Runs the service until `stop` is set (SIGINT/SIGTERM) or the duration passes.
+pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunReport> {
+    let (mut policy, profile, backend_choice) =
+        load_policy(&opts.config, opts.profile.as_deref(), opts.backend)?;
     let node = format!("inference-{}", opts.instance);
     let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
     // Observations are built only from the set's processes (shm_types::trust): a stray
@@ -278,6 +296,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
     let mut contract_msg = contract.to_wire();
     contract_msg.policy_id = policy.id();
     contract_msg.digest = contract.digest();
+    backend_choice.write_wire(&mut contract_msg);
+    contract_msg.schedule = fixed_str(&schedule_name(opts.timing.schedule));
 
     let mut agg = LatencyAggregator::new();
     // 100 ms between drains at 50 Hz is 5 samples; the rings hold far more.
@@ -454,6 +474,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         policy: policy.config().config.policy.name.clone(),
         policy_id,
         backend: policy.backend(),
+        backend_choice,
         ticks: counts.ticks,
         overruns: sched.counters().skipped_targets,
         schedule: sched.timing(),
@@ -467,6 +488,13 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         passed: all_ok(&verdicts),
         budgets: verdicts,
     })
+}
+
+/// A schedule's `--schedule` name.
+fn schedule_name(s: Schedule) -> String {
+    use clap::ValueEnum as _;
+    s.to_possible_value()
+        .map_or_else(|| format!("{s:?}"), |v| v.get_name().to_string())
 }
 
 #[derive(Debug, Default)]
