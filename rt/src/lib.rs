@@ -7,6 +7,13 @@
 //!   warning and the process keeps running (a laptop without privileges still works).
 //! - [`node`]: the harness every service binary's `main` is: logging, the common flags,
 //!   signals to a stop flag, real-time set-up left on drop, exit statuses.
+//! - [`stage`]: a service's loop as its steps. A [`stage::Stage`] is `start`, `process(tick)`,
+//!   `stop`; a [`stage::Driver`] ticks it on absolute deadlines or back to back, on any
+//!   [`clock::Clock`] (a test drives it with a [`clock::MockClock`], no thread needed);
+//!   [`node::spawn_stage`] runs it on its own thread under the `--cpu` / `--priority` flags.
+//!   Helper threads come from [`thread::spawn_helper`]: normal priority, off every core a
+//!   real-time thread of the process was pinned to (the [`thread::RtSetup`] that pinned it
+//!   recorded the core), so no caller passes a CPU number.
 //! - [`periodic::PeriodicLoop`]: wake-ups on absolute deadlines (`clock_nanosleep` with
 //!   `TIMER_ABSTIME`), counting missed deadlines by cause (overrun or late wake-up) and
 //!   measuring wake-up jitter.
@@ -41,4 +48,5 @@ pub mod latency;
 pub mod node;
 pub mod outbox;
 pub mod periodic;
+pub mod stage;
 pub mod thread;

@@ -10,6 +10,9 @@
 //!   stop is an orderly one (control damps first).
 //! - [`RealTime`]: a [`RtSetup`] applied to the calling thread that leaves SCHED_FIFO again
 //!   when dropped, so teardown (and an error's early return) never runs at real-time priority.
+//! - [`spawn_stage`]: a [`Stage`] on a thread of its own under the flags' [`RtSetup`]
+//!   ([`CommonArgs::loop_thread`]), ticked by a [`Driver`]; helper threads come from
+//!   [`crate::thread::spawn_helper`], which keeps them off the cores such threads took.
 //! - [`exit_on_panic`] (installed by [`main`]): a panic in any thread of the process, a helper
 //!   thread's included, ends the whole process with [`PANIC_EXIT_CODE`] after running the
 //!   actions registered with [`on_panic`] (control's: the damping frame to the board) and
@@ -28,6 +31,8 @@
 //! }
 //! ```
 
+use crate::clock::Clock;
+use crate::stage::{Driver, Stage, StageReport};
 use crate::thread::{RtOutcome, RtSetup, leave_real_time};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -288,6 +293,102 @@ impl Drop for RealTime {
         if self.outcome.fifo_priority.is_some() {
             let _ = leave_real_time();
         }
+    }
+}
+
+/// A stage running on a thread of its own ([`spawn_stage`]).
+#[derive(Debug)]
+pub struct StageThread {
+    name: String,
+    outcome: RtOutcome,
+    handle: std::thread::JoinHandle<StageReport>,
+}
+
+impl StageThread {
+    /// What the OS granted the stage's thread.
+    pub fn outcome(&self) -> &RtOutcome {
+        &self.outcome
+    }
+
+    /// The stage has ended (answered [`crate::stage::Flow::Stop`]).
+    pub fn is_finished(&self) -> bool {
+        self.handle.is_finished()
+    }
+
+    /// Waits for the stage to end: what its driver counted.
+    pub fn join(self) -> anyhow::Result<StageReport> {
+        self.handle
+            .join()
+            .map_err(|_| anyhow::anyhow!("the {} thread panicked", self.name))
+    }
+}
+
+/// Runs a stage on a new thread named `name`: builds it there with `build` (at normal
+/// priority: a port that must be made on its own thread is), applies `setup` ([`RealTime`]:
+/// pinned and SCHED_FIFO as far as the OS allows, the core recorded so that
+/// [`crate::thread::spawn_helper`] keeps helpers off it), calls [`Stage::start`], and ticks
+/// it with `driver` until it answers [`crate::stage::Flow::Stop`] (each tick saying whether
+/// `stop` is set). Then [`Stage::stop`], back to normal priority, and the stage is dropped.
+///
+/// Returns once the stage has started, so helpers spawned after it know its core; an error
+/// of `build` or `start` is returned here, naming the thread.
+pub fn spawn_stage<C, S, B>(
+    name: &str,
+    setup: RtSetup,
+    mut driver: Driver<C>,
+    stop: Arc<AtomicBool>,
+    build: B,
+) -> anyhow::Result<StageThread>
+where
+    C: Clock + Send + 'static,
+    S: Stage<C>,
+    B: FnOnce() -> anyhow::Result<S> + Send + 'static,
+{
+    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<anyhow::Result<RtOutcome>>(1);
+    let thread_name = name.to_string();
+    let handle = std::thread::Builder::new()
+        .name(name.to_string())
+        .spawn(move || {
+            let mut stage = match build() {
+                Ok(s) => s,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return StageReport::default();
+                }
+            };
+            let real_time = RealTime::enter(&setup);
+            let outcome = real_time.outcome().clone();
+            tracing::info!(
+                "{thread_name} thread pinned {:?}, FIFO {:?}",
+                outcome.pinned_cpu,
+                outcome.fifo_priority
+            );
+            if let Err(e) = stage.start(driver.clock()) {
+                let _ = ready_tx.send(Err(e));
+                return StageReport::default();
+            }
+            let _ = ready_tx.send(Ok(outcome));
+            let report = driver.run_started(&mut stage, &stop);
+            // Teardown at normal priority.
+            drop(real_time);
+            drop(stage);
+            report
+        })
+        .map_err(|e| anyhow::anyhow!("cannot spawn the {name} thread: {e}"))?;
+    let thread = |outcome| StageThread {
+        name: name.to_string(),
+        outcome,
+        handle,
+    };
+    match ready_rx.recv() {
+        Ok(Ok(outcome)) => Ok(thread(outcome)),
+        Ok(Err(e)) => {
+            let _ = thread(RtOutcome::default()).join();
+            Err(e.context(format!("the {name} thread could not start")))
+        }
+        Err(_) => thread(RtOutcome::default())
+            .join()
+            .and_then(|_| anyhow::bail!("the {name} thread ended before it started")),
     }
 }
 

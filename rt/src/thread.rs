@@ -4,6 +4,7 @@
 //! `CAP_SYS_NICE`, `RLIMIT_RTPRIO` 0, a core that does not exist): a developer laptop still
 //! runs the process set, only with worse latency, and says so once.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use thread_priority::{
     RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
 };
@@ -136,11 +137,19 @@ impl RtSetup {
 
     /// Applies the setup to the calling thread. Never fails: what is refused becomes a
     /// warning in the outcome and in the log.
+    /// A core it pins the thread to is recorded for the process ([`real_time_cpus`]), so
+    /// helpers ([`spawn_helper`]) keep off it.
     pub fn apply(&self) -> RtOutcome {
         let mut out = RtOutcome::default();
         if let Some(cpu) = self.cpu {
+            // The cores this thread could use before: a helper spawned from it later may use
+            // them, its own (pinned) affinity would leave it none.
+            let before = allowed_cpus();
             match pin_current_thread(cpu) {
-                Ok(()) => out.pinned_cpu = Some(cpu),
+                Ok(()) => {
+                    out.pinned_cpu = Some(cpu);
+                    record_real_time_cpu(cpu, &before);
+                }
                 Err(e) => out.warnings.push(e.to_string()),
             }
         }
@@ -393,7 +402,8 @@ impl WorkMeter {
 }
 
 /// Moves the calling thread off `cpu` (a real-time thread's core), onto the other CPUs it may
-/// use; returns whether it moved. A real-time service's helper threads (latency reporter, swap
+/// use; returns whether it moved. For a caller that knows the core; [`spawn_helper`] finds
+/// every real-time core of the process by itself. A real-time service's helper threads (latency reporter, swap
 /// listener, operator-command reader) call it first: on a kernel without full preemption
 /// (`PREEMPT_NONE`, usual on servers and VMs) a system call of theirs (pages populated under
 /// `mlockall`, iceoryx2 mapping a new peer's memory) runs to its end before the real-time
@@ -419,20 +429,155 @@ pub fn keep_off_cpu(cpu: Option<usize>) -> bool {
     }
 }
 
+/// Cores as bits, for the process-wide records below (1024 cores, glibc's `CPU_SETSIZE`),
+/// written without a lock.
+struct CpuBits([AtomicU64; 16]);
+
+impl CpuBits {
+    const fn new() -> CpuBits {
+        CpuBits([const { AtomicU64::new(0) }; 16])
+    }
+
+    fn insert(&self, cpu: usize) {
+        if let Some(word) = self.0.get(cpu / 64) {
+            word.fetch_or(1 << (cpu % 64), Ordering::Relaxed);
+        }
+    }
+
+    fn list(&self) -> Vec<usize> {
+        let mut out = Vec::new();
+        for (i, word) in self.0.iter().enumerate() {
+            let bits = word.load(Ordering::Relaxed);
+            out.extend((0..64).filter(|b| bits & (1 << b) != 0).map(|b| i * 64 + b));
+        }
+        out
+    }
+}
+
+/// The cores [`RtSetup::apply`] pinned a thread of this process to.
+static REAL_TIME_CPUS: CpuBits = CpuBits::new();
+/// The cores those threads could use before they were pinned.
+static CPUS_BEFORE_PINNING: CpuBits = CpuBits::new();
+
+fn record_real_time_cpu(cpu: usize, before: &[usize]) {
+    for c in before {
+        CPUS_BEFORE_PINNING.insert(*c);
+    }
+    REAL_TIME_CPUS.insert(cpu);
+}
+
+/// The cores a real-time thread of this process has been pinned to (by [`RtSetup::apply`]),
+/// ascending. A core stays on the list after its thread ends.
+pub fn real_time_cpus() -> Vec<usize> {
+    REAL_TIME_CPUS.list()
+}
+
+/// The cores the calling thread may run on (`sched_getaffinity`), ascending; empty where the
+/// kernel does not say.
+pub fn allowed_cpus() -> Vec<usize> {
+    use nix::sched::{CpuSet, sched_getaffinity};
+    let Ok(set) = sched_getaffinity(nix::unistd::Pid::from_raw(0)) else {
+        return Vec::new();
+    };
+    (0..CpuSet::count())
+        .filter(|c| set.is_set(*c).unwrap_or(false))
+        .collect()
+}
+
+/// The cores a helper thread gets: those the calling thread, or a real-time thread before it
+/// was pinned, could use, less every real-time core of the process. When that leaves none
+/// (a one-core machine, every core real-time) the calling thread's own.
+fn helper_cpus(allowed: &[usize], before_pinning: &[usize], real_time: &[usize]) -> Vec<usize> {
+    let mut cpus: Vec<usize> = allowed
+        .iter()
+        .chain(before_pinning)
+        .copied()
+        .filter(|c| !real_time.contains(c))
+        .collect();
+    cpus.sort_unstable();
+    cpus.dedup();
+    if cpus.is_empty() {
+        allowed.to_vec()
+    } else {
+        cpus
+    }
+}
+
+/// Makes the calling thread a helper: normal scheduling (`SCHED_OTHER`, left if the thread
+/// was real-time) on every core of the process but the real-time ones ([`real_time_cpus`]).
+/// Returns the cores it may now use. What the OS refuses leaves the thread where it was,
+/// with a warning: a helper on a real-time core costs latency, not correctness.
+///
+/// Why off the real-time cores: on a kernel without full preemption (`PREEMPT_NONE`, usual
+/// on servers and VMs) a helper's system call (pages populated under `mlockall`, iceoryx2
+/// mapping a new peer's memory) runs to its end before the real-time thread can wake, and
+/// an idle real-time core is just where the scheduler puts a helper.
+pub fn become_helper() -> Vec<usize> {
+    if let Err(e) = leave_real_time() {
+        tracing::warn!("helper thread: {e}; it keeps real-time priority");
+    }
+    let allowed = allowed_cpus();
+    let cpus = helper_cpus(&allowed, &CPUS_BEFORE_PINNING.list(), &real_time_cpus());
+    if cpus == allowed {
+        return allowed;
+    }
+    let mut set = nix::sched::CpuSet::new();
+    for c in &cpus {
+        let _ = set.set(*c);
+    }
+    match nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set) {
+        Ok(()) => allowed_cpus(),
+        Err(e) => {
+            tracing::warn!(
+                "helper thread: cannot move it to CPUs {cpus:?} ({e}); it stays on {allowed:?}"
+            );
+            allowed
+        }
+    }
+}
+
+/// Spawns a helper thread named `name` running `f` after [`become_helper`]: off every core a
+/// real-time thread of this process has been pinned to, at normal priority, whichever thread
+/// spawns it. No caller passes a CPU number: [`RtSetup::apply`] recorded them. A helper
+/// spawned before the real-time thread pinned itself cannot know its core, so spawn the
+/// real-time thread first ([`crate::node::spawn_stage`] returns once it is set up).
+pub fn spawn_helper<T, F>(name: &str, f: F) -> std::io::Result<std::thread::JoinHandle<T>>
+where
+    T: Send + 'static,
+    F: FnOnce() -> T + Send + 'static,
+{
+    std::thread::Builder::new()
+        .name(name.to_string())
+        .spawn(move || {
+            become_helper();
+            f()
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn allowed_cpus() -> Vec<usize> {
-        let size = core::mem::size_of::<libc::cpu_set_t>();
-        // SAFETY: as in keep_off_cpu.
-        unsafe {
-            let mut set: libc::cpu_set_t = core::mem::zeroed();
-            assert_eq!(libc::sched_getaffinity(0, size, &mut set), 0);
-            (0..libc::CPU_SETSIZE as usize)
-                .filter(|c| libc::CPU_ISSET(*c, &set))
-                .collect()
+    #[test]
+    fn a_helper_gets_the_cores_the_real_time_threads_left() {
+        // Spawned from an unpinned thread, with core 1 real-time.
+        assert_eq!(helper_cpus(&[0, 1, 2, 3], &[], &[1]), [0, 2, 3]);
+        // Spawned from the real-time thread itself (pinned to 1): the cores it had before.
+        assert_eq!(helper_cpus(&[1], &[0, 1, 2, 3], &[1]), [0, 2, 3]);
+        // Two real-time cores.
+        assert_eq!(helper_cpus(&[0, 1, 2, 3], &[0, 1, 2, 3], &[3, 1]), [0, 2]);
+        // Nothing left: the thread's own cores rather than none.
+        assert_eq!(helper_cpus(&[0], &[0], &[0]), [0]);
+        assert_eq!(helper_cpus(&[0, 1], &[], &[]), [0, 1]);
+    }
+
+    #[test]
+    fn cpu_bits_hold_any_core_up_to_the_set_size() {
+        let bits = CpuBits::new();
+        for c in [0, 63, 64, 1023, 1024, 5000] {
+            bits.insert(c);
         }
+        assert_eq!(bits.list(), [0, 63, 64, 1023]);
     }
 
     #[test]
