@@ -38,11 +38,13 @@ struct Cli {
     /// for control to apply) until control reports this policy active, then never again.
     #[arg(long)]
     shadow: bool,
-    /// When the policy steps: `grid` (deadlines k·period + --phase-offset-us), `before-tick`
-    /// (a lead before the control tick that applies the action: --lead-us, or --margin-us
-    /// plus the recent steps' 90th percentile), `on-imu` / `on-joints` (as before-tick, but started by
-    /// the arrival of a new IMU sample / joint state within --window-us before that).
-    #[arg(long, value_enum, default_value_t = Schedule::Grid)]
+    /// When the policy steps: `locked` (the default: on the arrival of every period-th IMU
+    /// sample, awaited in a --window-us window; control locks its ticks to the same samples),
+    /// `grid` (deadlines k·period + --phase-offset-us), `before-tick` (a lead before the
+    /// control tick that applies the action: --lead-us, or --margin-us plus the recent steps'
+    /// 90th percentile), `on-imu` / `on-joints` (as before-tick, but started by the arrival of
+    /// a new IMU sample / joint state within --window-us before that).
+    #[arg(long, value_enum, default_value_t = Schedule::Locked)]
     schedule: Schedule,
     /// `grid`: deadlines are k·period + this offset on CLOCK_MONOTONIC, µs. With control's
     /// 500 Hz ticks on multiples of 2 ms, 1000 puts inference half-way between two control
@@ -59,7 +61,7 @@ struct Cli {
     lead_us: Option<u64>,
     /// `on-imu` / `on-joints`: how long before the step's start the trigger sample is
     /// awaited, µs: shorter than the trigger's period (2000 for a 500 Hz IMU), or an older
-    /// sample can start the step.
+    /// sample can start the step. `locked`: the window around the sample's due time.
     #[arg(long, default_value_t = 1000)]
     window_us: u64,
     /// IMU or joint state older than this is stale: no action is published, ms.

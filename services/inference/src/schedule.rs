@@ -15,6 +15,15 @@
 //!   that start the loop watches for a new IMU sample (or joint state) and starts the step on
 //!   its arrival, so the sample's age is its transfer time, not a wait. Without one by the
 //!   start, the step runs on time with what there is (counted).
+//! - [`Schedule::Locked`] (the default): the step starts on the arrival of every
+//!   `period`-th IMU sample, whatever the sensor's phase and drift, and control's tick grid
+//!   locks to the same samples (`control::lock`: the tick comes the measured sample → action
+//!   cost plus a margin after the sample), so nothing here aims at a tick. The sample is
+//!   awaited in a window centred on the previous trigger plus one period (the IMU's own
+//!   clock, tens of ppm off, moves it < 1 µs a step), polled by sleeping until
+//!   [`SPIN_NS`] before it is due and spinning from there. Without one in the window the
+//!   step runs at the window's end with what there is (counted), and the next window keeps
+//!   the period.
 //!
 //! A step whose action is published after its target tick was late: control applies it at the
 //! next tick (its stale checks unchanged); [`Counters::late_steps`] counts them. A wake-up so
@@ -28,13 +37,21 @@ pub const COST_WINDOW: usize = 50;
 pub const INITIAL_COST_NS: u64 = 1_000_000;
 /// How often the sample trigger polls while waiting, ns.
 pub const POLL_NS: u64 = 20_000;
+/// [`Schedule::Locked`]: how long before the sample is due the trigger stops sleeping and
+/// spins (a wake-up from `clock_nanosleep` costs tens of µs on a VM; the spin costs about
+/// this share of a policy period, 0.5 % at 50 Hz).
+pub const SPIN_NS: u64 = 100_000;
+/// [`Schedule::Locked`]: the spinning trigger's poll interval, ns.
+pub const SPIN_POLL_NS: u64 = 1_000;
 
 /// How the policy loop is scheduled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Schedule {
-    /// Fixed deadlines `k·period + phase_offset`.
+    /// Started by every `period`-th IMU sample; control's ticks lock to the same samples.
     #[default]
+    Locked,
+    /// Fixed deadlines `k·period + phase_offset`.
     Grid,
     /// Start `lead` before the control tick that applies the action.
     BeforeTick,
@@ -59,13 +76,14 @@ pub struct Timing {
     /// How long before the start a sample trigger watches, ns. Keep it shorter than the
     /// trigger's period (2 ms for a 500 Hz IMU), or an older sample can start the step, and
     /// shorter than the control period minus the lead, or the step serves an earlier tick.
+    /// [`Schedule::Locked`]: the window is centred on when the sample is due.
     pub window_ns: u64,
 }
 
 impl Default for Timing {
     fn default() -> Self {
         Timing {
-            schedule: Schedule::Grid,
+            schedule: Schedule::Locked,
             phase_offset_ns: 1_000_000,
             margin_ns: 50_000,
             lead_ns: None,
@@ -110,6 +128,8 @@ pub struct Scheduler<C: Clock> {
     costs: [u64; COST_WINDOW],
     n_costs: usize,
     counters: Counters,
+    /// [`Schedule::Locked`]: when the next trigger sample is due (`None`: before the first).
+    due_ns: Option<u64>,
 }
 
 impl<C: Clock> Scheduler<C> {
@@ -126,6 +146,7 @@ impl<C: Clock> Scheduler<C> {
             costs: [0; COST_WINDOW],
             n_costs: 0,
             counters: Counters::default(),
+            due_ns: None,
         };
         s.target_ns = match timing.schedule {
             Schedule::Grid => {
@@ -146,7 +167,7 @@ impl<C: Clock> Scheduler<C> {
 
     fn window_ns(&self) -> u64 {
         match self.timing.schedule {
-            Schedule::OnImu | Schedule::OnJoints => self.timing.window_ns,
+            Schedule::OnImu | Schedule::OnJoints | Schedule::Locked => self.timing.window_ns,
             _ => 0,
         }
     }
@@ -183,6 +204,9 @@ impl<C: Clock> Scheduler<C> {
     /// window's opening on: it reads the trigger's subscription and says whether a new sample
     /// arrived; the step starts on the first `true`.
     pub fn wait(&mut self, mut fresh: impl FnMut() -> bool) -> Wake {
+        if self.timing.schedule == Schedule::Locked {
+            return self.wait_locked(fresh);
+        }
         if self.timing.schedule == Schedule::Grid {
             let deadline = self.target_ns;
             self.clock.sleep_until(deadline);
@@ -239,12 +263,65 @@ impl<C: Clock> Scheduler<C> {
         }
     }
 
+    /// [`Schedule::Locked`]'s wait: for the first sample (at most a period), or in the
+    /// window around the next one due. The wake's target is the window's end (the tick that
+    /// applies the action is control's to place).
+    fn wait_locked(&mut self, mut fresh: impl FnMut() -> bool) -> Wake {
+        let half = self.timing.window_ns / 2;
+        let now = self.clock.now_ns();
+        let (opens, due, closes) = match self.due_ns {
+            None => (now, now + self.period_ns, now + self.period_ns),
+            Some(mut due) => {
+                if due + half < now {
+                    // The last step ran past this window: the next one still ahead.
+                    let behind = (now - due - half).div_ceil(self.period_ns);
+                    self.counters.skipped_targets += behind;
+                    due += behind * self.period_ns;
+                }
+                (due.saturating_sub(half), due, due + half)
+            }
+        };
+        self.clock.sleep_until(opens);
+        let woke = self.clock.now_ns();
+        // Samples that arrived before the window opened are old news.
+        fresh();
+        let mut now = woke;
+        let mut triggered = false;
+        while now < closes {
+            if fresh() {
+                triggered = true;
+                break;
+            }
+            if now + SPIN_NS < due {
+                self.clock
+                    .sleep_until((now + POLL_NS).min(due - SPIN_NS).min(closes));
+            } else {
+                self.clock.spin_until((now + SPIN_POLL_NS).min(closes));
+            }
+            now = self.clock.now_ns();
+        }
+        let start = now.min(closes);
+        if triggered {
+            self.counters.triggered += 1;
+            self.due_ns = Some(start + self.period_ns);
+        } else {
+            self.counters.untriggered += 1;
+            self.due_ns = Some(due + self.period_ns);
+        }
+        Wake {
+            deadline_ns: start,
+            lateness_ns: woke.saturating_sub(opens),
+            target_ns: closes,
+        }
+    }
+
     /// The step that woke at `wake` began at `began_ns` and published at `published_ns`:
     /// its cost feeds the lead; published after its target, it was late.
     pub fn finished(&mut self, wake: &Wake, began_ns: u64, published_ns: u64) {
         self.costs[self.n_costs % COST_WINDOW] = published_ns.saturating_sub(began_ns);
         self.n_costs += 1;
-        if self.timing.schedule != Schedule::Grid && published_ns > wake.target_ns {
+        let aimed = !matches!(self.timing.schedule, Schedule::Grid | Schedule::Locked);
+        if aimed && published_ns > wake.target_ns {
             self.counters.late_steps += 1;
         }
     }
@@ -272,7 +349,11 @@ mod tests {
     #[test]
     fn grid_deadlines_keep_their_phase_and_skip_what_passed() {
         let clock = MockClock::new(5 * MS + 3);
-        let mut s = Scheduler::new(clock.clone(), Timing::default(), 20 * MS);
+        let grid = Timing {
+            schedule: Schedule::Grid,
+            ..Timing::default()
+        };
+        let mut s = Scheduler::new(clock.clone(), grid, 20 * MS);
         let w = s.wait(|| false);
         assert_eq!(w.deadline_ns, 21 * MS);
         assert_eq!(clock.now_ns(), 21 * MS);
@@ -353,5 +434,76 @@ mod tests {
         assert_eq!(clock.now_ns(), w.deadline_ns);
         assert_eq!(w.deadline_ns, 40 * MS - 300_000);
         assert_eq!(s.counters().untriggered, 1);
+    }
+
+    /// A 500 Hz IMU on its own clock (−100 ppm), first sample at `phase`: sample k arrives at
+    /// `phase + k·period`.
+    fn imu_arrival(phase: u64, k: u64) -> u64 {
+        phase + k * (2 * MS + 200)
+    }
+
+    #[test]
+    fn the_locked_schedule_follows_every_tenth_sample_of_a_drifting_imu() {
+        let clock = MockClock::new(5 * MS);
+        let t = Timing::default();
+        assert_eq!(t.schedule, Schedule::Locked);
+        let mut s = Scheduler::new(clock.clone(), t, 20 * MS);
+        let phase = 5 * MS + 1_234_567;
+        let mut seen = 0;
+        let mut fresh = |c: &MockClock| {
+            let now = c.now_ns();
+            let newest = (0..).take_while(|&k| imu_arrival(phase, k) <= now).last();
+            match newest {
+                Some(k) if k + 1 > seen => {
+                    seen = k + 1;
+                    true
+                }
+                _ => false,
+            }
+        };
+        for step in 0..200u64 {
+            let c = clock.clone();
+            let w = s.wait(|| fresh(&c));
+            // Started on the arrival of sample 10·step (to the spinning poll's µs), the
+            // first one on the first sample after the start.
+            let k = 10 * step;
+            let at = imu_arrival(phase, k);
+            let poll = if step == 0 { POLL_NS } else { SPIN_POLL_NS };
+            assert!(
+                w.deadline_ns >= at && w.deadline_ns <= at + poll,
+                "step {step}: started {} against the sample at {at}",
+                w.deadline_ns
+            );
+            s.finished(&w, w.deadline_ns, w.deadline_ns + 30_000);
+            clock.advance(30_000);
+        }
+        // 200 steps, 400 ms: the −100 ppm IMU drifted 40 µs, and every step still started on
+        // its sample.
+        assert_eq!(s.counters().triggered, 200);
+        assert_eq!(s.counters().untriggered, 0);
+        assert_eq!(s.counters().late_steps, 0);
+    }
+
+    #[test]
+    fn a_locked_step_without_its_sample_runs_at_the_window_end_and_keeps_the_period() {
+        let clock = MockClock::new(0);
+        let mut s = Scheduler::new(clock.clone(), Timing::default(), 20 * MS);
+        // The first sample arrives at 3 ms.
+        let c = clock.clone();
+        let w = s.wait(|| c.now_ns() >= 3 * MS);
+        assert!(w.deadline_ns >= 3 * MS && w.deadline_ns < 3 * MS + POLL_NS);
+        let started = w.deadline_ns;
+        // The IMU goes quiet: the step starts half a window after it was due, and the next
+        // window stays on the period.
+        let w = s.wait(|| false);
+        assert_eq!(w.deadline_ns, started + 20 * MS + MS / 2);
+        let w = s.wait(|| false);
+        assert_eq!(w.deadline_ns, started + 40 * MS + MS / 2);
+        assert_eq!(s.counters().untriggered, 2);
+        // A step that ran past the next window: that one is skipped.
+        clock.set(started + 61 * MS);
+        let w = s.wait(|| false);
+        assert_eq!(w.deadline_ns, started + 80 * MS + MS / 2);
+        assert_eq!(s.counters().skipped_targets, 1);
     }
 }

@@ -350,7 +350,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
 
     while !stop.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
         let wake = match opts.timing.schedule {
-            Schedule::OnImu => sched.wait(|| take_newer(&imu_sub, &mut imu)),
+            Schedule::OnImu | Schedule::Locked => sched.wait(|| take_newer(&imu_sub, &mut imu)),
             Schedule::OnJoints => sched.wait(|| take_newer(&joint_sub, &mut joints)),
             Schedule::Grid | Schedule::BeforeTick => sched.wait(|| false),
         };

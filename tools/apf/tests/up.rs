@@ -285,7 +285,8 @@ fn assert_delay_parts_add_up(r: &Value) {
     assert!((shares - 1.0).abs() < 1e-6, "{d}");
 }
 
-/// `--schedule on-imu` with the simulated IMU synchronised to control's grid: the steps start
+/// `--schedule on-imu` with the simulated IMU synchronised to control's grid (at a set phase,
+/// without the rate error it has by default): the steps start
 /// on the IMU sample's arrival, the report's delay parts add up. The IMU's frames leave 1.5 ms
 /// before each control tick; with a fixed 0.2 ms lead and a 1.9 ms window one sample lands in
 /// every window, however slow this build's steps are (a debug build's can take over 1 ms:
@@ -296,15 +297,19 @@ fn a_policy_started_by_the_imu_sample_serves_the_next_control_tick() {
     let dir = tempfile::tempdir().unwrap();
     let sim = std::fs::read_to_string(repo().join("tools/sim/sim.toml"))
         .unwrap()
-        .replacen("\n[imu]\n", "\n[imu]\nphase_us = 500.0\n", 1);
+        .replacen("\n[imu]\n", "\n[imu]\nphase_us = 500.0\n", 1)
+        .replacen("rate_error_ppm = 40.0", "rate_error_ppm = 0.0", 1)
+        .replacen("rate_wander_ppm = 3.0", "rate_wander_ppm = 0.0", 1);
     let sim_path = dir.path().join("sim.toml");
     std::fs::write(&sim_path, sim).unwrap();
     let text = include_str!("../manifests/sim.toml");
     let sim_args = r#"args = ["--dev-dir", "{run_dir}/dev""#;
     let inference_args =
         r#"args = ["--config", "{repo}/services/inference/policies/agile_pf.toml""#;
-    assert!(text.contains(sim_args) && text.contains(inference_args));
+    let locked = r#", "--schedule", "locked"]"#;
+    assert!(text.contains(sim_args) && text.contains(inference_args) && text.contains(locked));
     let text = text
+        .replacen(locked, "]", 1)
         .replacen(
             sim_args,
             &format!(r#"{sim_args}, "--config", "{}""#, sim_path.display()),
