@@ -103,12 +103,13 @@ function finish() {
   if (done) return;
   done = true;
   process.stdout.write(JSON.stringify(seen) + "\n");
+  // A closing handshake, so the server sees a client leave, not a reset connection.
   try {
-    ws.terminate();
+    ws.close(1000);
   } catch {
-    // already closed
+    // never opened
   }
-  process.exit(0);
+  setTimeout(() => process.exit(0), 300);
 }
 client.on("close", () => {
   if (seen.protocol === null && seen.refused === null) seen.errors.push("closed before open");
