@@ -24,7 +24,7 @@
 //! every path of the rewritten manifest resolves inside it. A manifest that stands the robot up
 //! without an operator (`--auto-enable`) is refused unless `--allow-auto-enable`.
 
-use crate::inputs::{InputKind, Slot, manifest_inputs};
+use crate::inputs::{Input, InputKind, Slot, manifest_inputs};
 use crate::manifest::{Manifest, Origin, repo_dir};
 use crate::systemd;
 use anyhow::{Context, bail, ensure};
@@ -251,14 +251,90 @@ fn placed_policy_config(
 /// `apf bundle`.
 pub fn run(args: BundleArgs) -> anyhow::Result<()> {
     let arch = arch_of(&args.target)?;
+    let prefix = checked_prefix(&args.prefix)?;
+    let (out_name, name) = bundle_name(&args.out)?;
+
+    // The manifest and every file it names, as apf up would read them.
+    let (m, origin) = Manifest::load(Some(&args.manifest))?;
+    check_bundleable(&m, &origin, args.allow_auto_enable)?;
+    // What the services would refuse at start (a robot that would stand up without an
+    // operator among it), refused before anything is staged.
+    crate::manifest::check_services(&m, &origin, Path::new("/run/apf/run"), &repo_dir())?;
+    let inputs = manifest_inputs(&m, &origin)?;
+    // The units' settings, checked before anything is staged.
+    let mut target = args
+        .units
+        .target(prefix.join("bin/apf"), prefix.clone(), &m, Vec::new())?;
+
+    // The binary and the runtime library, for the target.
+    let apf = apf_binary(&args, arch)?;
+    let (onnxruntime, ort_name) = onnxruntime_library(&args, arch)?;
+
+    // Stage the tree beside the archive, so a failure leaves nothing half-written.
+    let out_dir = match args.out.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let staging = tempfile::Builder::new()
+        .prefix(".apf-bundle-")
+        .tempdir_in(&out_dir)
+        .with_context(|| format!("cannot make a staging folder in {}", out_dir.display()))?;
+    let root = staging.path().join(&name);
+    let pre = root.join("prefix");
+
+    let (manifest_file, staged_manifest) = stage_manifest(&args, &inputs, &origin, &prefix, &pre)?;
+    let (staged_apf, staged_ort) =
+        stage_binaries(&args, arch, &pre, &apf, &onnxruntime, &ort_name)?;
+    let staged = check_self_contained(&staged_manifest, &pre)?;
+
+    // The units, for the installed manifest.
+    let installed_origin = Origin {
+        name: manifest_file.display().to_string(),
+        dir: prefix.clone(),
+    };
+    target.env.push((
+        "ORT_DYLIB_PATH".to_string(),
+        prefix.join("lib").join(&ort_name).display().to_string(),
+    ));
+    let units = systemd::write_units(&staged, &installed_origin, &target, &root.join("systemd"))?;
+    for u in &units {
+        set_mode(u, 0o644)?;
+    }
+    write_install_files(&args, &root, &name, &prefix, arch, &manifest_file, &target)?;
+
+    // SHA256SUMS of everything else, then the archive.
+    let files = write_sums(&root)?;
+    let partial = out_dir.join(format!(".{out_name}.partial"));
+    write_archive(staging.path(), &name, &partial)?;
+    std::fs::rename(&partial, &args.out)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+
+    let summary = Summary {
+        files: files.len() + 1,
+        staged_apf: &staged_apf,
+        staged_ort: &staged_ort,
+        prefix: &prefix,
+        manifest_file: &manifest_file,
+        out_name: &out_name,
+        name: &name,
+    };
+    print_summary(&args, &summary);
+    Ok(())
+}
+
+/// The normalized `--prefix`: an absolute folder other than /.
+fn checked_prefix(prefix: &Path) -> anyhow::Result<PathBuf> {
     ensure!(
-        args.prefix.is_absolute() && normalize(&args.prefix).is_some_and(|p| p != Path::new("/")),
+        prefix.is_absolute() && normalize(prefix).is_some_and(|p| p != Path::new("/")),
         "--prefix {} must be an absolute folder other than /",
-        args.prefix.display()
+        prefix.display()
     );
-    let prefix = normalize(&args.prefix).unwrap_or_else(|| args.prefix.clone());
-    let out_name = args
-        .out
+    Ok(normalize(prefix).unwrap_or_else(|| prefix.to_path_buf()))
+}
+
+/// The archive's file name and the bundle's folder name (the file name without .tar.gz/.tgz).
+fn bundle_name(out: &Path) -> anyhow::Result<(String, String)> {
+    let out_name = out
         .file_name()
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_default();
@@ -266,13 +342,16 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
         .strip_suffix(".tar.gz")
         .or_else(|| out_name.strip_suffix(".tgz"))
         .filter(|n| !n.is_empty() && !n.starts_with('.'))
-        .with_context(|| format!("--out {}: name it NAME.tar.gz", args.out.display()))?
+        .with_context(|| format!("--out {}: name it NAME.tar.gz", out.display()))?
         .to_string();
+    Ok((out_name, name))
+}
 
-    // The manifest and every file it names, as apf up would read them.
-    let (m, origin) = Manifest::load(Some(&args.manifest))?;
+/// Refuses a manifest a robot must not run: a process passing --auto-enable (unless allowed)
+/// or one running the MuJoCo simulator, which a bundle does not carry.
+fn check_bundleable(m: &Manifest, origin: &Origin, allow_auto_enable: bool) -> anyhow::Result<()> {
     for (i, p) in m.processes.iter().enumerate() {
-        if !args.allow_auto_enable && p.args.iter().any(|a| a == "--auto-enable") {
+        if !allow_auto_enable && p.args.iter().any(|a| a == "--auto-enable") {
             bail!(
                 "manifest {}: process[{i}] ({}) passes --auto-enable: on a robot the set must wait \
                  for an operator's `apf enable`. Remove it (or, for a simulator bundle, pass \
@@ -290,16 +369,12 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
             );
         }
     }
-    // What the services would refuse at start (a robot that would stand up without an
-    // operator among it), refused before anything is staged.
-    crate::manifest::check_services(&m, &origin, Path::new("/run/apf/run"), &repo_dir())?;
-    let inputs = manifest_inputs(&m, &origin)?;
-    // The units' settings, checked before anything is staged.
-    let mut target = args
-        .units
-        .target(prefix.join("bin/apf"), prefix.clone(), &m, Vec::new())?;
+    Ok(())
+}
 
-    // The binary and the runtime library, for the target.
+/// The apf binary to bundle (`--apf`, else the robot build for the target), checked for its
+/// machine.
+fn apf_binary(args: &BundleArgs, arch: Arch) -> anyhow::Result<PathBuf> {
     let apf = match &args.apf {
         Some(p) => p.clone(),
         None => {
@@ -318,6 +393,11 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
         }
     };
     check_machine("--apf", &apf, arch)?;
+    Ok(apf)
+}
+
+/// The ONNX Runtime library to bundle and its file name, checked for its machine and name.
+fn onnxruntime_library(args: &BundleArgs, arch: Arch) -> anyhow::Result<(PathBuf, String)> {
     let onnxruntime = match &args.onnxruntime {
         Some(p) => p.clone(),
         None if arch.name == std::env::consts::ARCH => inference::find_onnxruntime()
@@ -348,30 +428,31 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
                 onnxruntime.display()
             )
         })?;
+    Ok((onnxruntime, ort_name))
+}
 
-    // Stage the tree beside the archive, so a failure leaves nothing half-written.
-    let out_dir = match args.out.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let staging = tempfile::Builder::new()
-        .prefix(".apf-bundle-")
-        .tempdir_in(&out_dir)
-        .with_context(|| format!("cannot make a staging folder in {}", out_dir.display()))?;
-    let root = staging.path().join(&name);
-    let pre = root.join("prefix");
-    let repo = repo_dir();
+/// Where the manifest's files go in the prefix, and what changes in the manifest and the
+/// policy configs for it.
+#[derive(Default)]
+struct Placement {
+    /// The prefix's files.
+    placed: Placed,
+    /// (process, slot, new argument) for each file the manifest names.
+    rewrites: Vec<(usize, Slot, String)>,
+    /// The text of each placed policy config, by its place.
+    policy_texts: BTreeMap<PathBuf, String>,
+}
 
-    // The manifest's files and the models of its policies.
-    let mut placed = Placed::default();
-    let mut rewrites: Vec<(usize, Slot, String)> = Vec::new();
-    let mut policy_texts: BTreeMap<PathBuf, String> = BTreeMap::new();
-    for input in &inputs {
+/// Places the manifest's files (and the bases of its profiles and the models of its policies)
+/// in the prefix.
+fn place_inputs(inputs: &[Input], repo: &Path) -> anyhow::Result<Placement> {
+    let mut out = Placement::default();
+    for input in inputs {
         if input.kind == InputKind::Device {
             continue;
         }
-        let place = placed.add(&input.path, &repo)?;
-        rewrites.push((
+        let place = out.placed.add(&input.path, repo)?;
+        out.rewrites.push((
             input.process,
             input.slot,
             format!("{}{{manifest_dir}}/{}", input.flag_prefix, place.display()),
@@ -379,12 +460,12 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
         if let InputKind::Profile { bases } = &input.kind {
             // At their source-tree places, so the relative `base` paths hold.
             for b in bases {
-                placed.add(b, &repo)?;
+                out.placed.add(b, repo)?;
             }
         }
         if let InputKind::PolicyConfig { models } = &input.kind {
             let (text, rewritten) =
-                placed_policy_config(&input.path, &place, models, &mut placed, &repo)?;
+                placed_policy_config(&input.path, &place, models, &mut out.placed, repo)?;
             if rewritten {
                 eprintln!(
                     "apf bundle: {}: model paths rewritten to their installed places (its policy \
@@ -392,23 +473,19 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
                     input.path.display()
                 );
             }
-            policy_texts.insert(place, text);
+            out.policy_texts.insert(place, text);
         }
     }
-    let manifest_file = args
-        .manifest
-        .file_name()
-        .map(PathBuf::from)
-        .context("--manifest has no file name")?;
-    ensure!(
-        !placed.by_place.contains_key(&manifest_file),
-        "the manifest's name {} is also a file it names",
-        manifest_file.display()
-    );
-    for (place, source) in &placed.by_place {
+    Ok(out)
+}
+
+/// Copies the placed files into the staged prefix (policy configs as rewritten), keeping
+/// whether each is executable.
+fn copy_placed(placement: &Placement, pre: &Path) -> anyhow::Result<()> {
+    for (place, source) in &placement.placed.by_place {
         let dest = pre.join(place);
-        std::fs::create_dir_all(dest.parent().unwrap_or(&pre))?;
-        match policy_texts.get(place) {
+        std::fs::create_dir_all(dest.parent().unwrap_or(pre))?;
+        match placement.policy_texts.get(place) {
             Some(text) => std::fs::write(&dest, text)?,
             None => {
                 std::fs::copy(source, &dest)
@@ -421,29 +498,73 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
                 != 0;
         set_mode(&dest, if executable { 0o755 } else { 0o644 })?;
     }
-    let manifest_text =
-        rewritten_manifest(&args.manifest, &rewrites, &origin, &args.target, &prefix)?;
+    Ok(())
+}
+
+/// Stages the manifest's files and the rewritten manifest in the prefix; returns the
+/// manifest's file name and its staged path.
+fn stage_manifest(
+    args: &BundleArgs,
+    inputs: &[Input],
+    origin: &Origin,
+    prefix: &Path,
+    pre: &Path,
+) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let placement = place_inputs(inputs, &repo_dir())?;
+    let manifest_file = args
+        .manifest
+        .file_name()
+        .map(PathBuf::from)
+        .context("--manifest has no file name")?;
+    ensure!(
+        !placement.placed.by_place.contains_key(&manifest_file),
+        "the manifest's name {} is also a file it names",
+        manifest_file.display()
+    );
+    copy_placed(&placement, pre)?;
+    let manifest_text = rewritten_manifest(
+        &args.manifest,
+        &placement.rewrites,
+        origin,
+        &args.target,
+        prefix,
+    )?;
     let staged_manifest = pre.join(&manifest_file);
     std::fs::write(&staged_manifest, &manifest_text)?;
     set_mode(&staged_manifest, 0o644)?;
+    Ok((manifest_file, staged_manifest))
+}
 
-    // bin/ and lib/.
+/// Stages bin/apf (stripped unless --keep-debug) and lib/ORT_NAME in the prefix; returns
+/// their staged paths.
+fn stage_binaries(
+    args: &BundleArgs,
+    arch: Arch,
+    pre: &Path,
+    apf: &Path,
+    onnxruntime: &Path,
+    ort_name: &str,
+) -> anyhow::Result<(PathBuf, PathBuf)> {
     std::fs::create_dir_all(pre.join("bin"))?;
     std::fs::create_dir_all(pre.join("lib"))?;
     let staged_apf = pre.join("bin/apf");
     if args.keep_debug {
-        std::fs::copy(&apf, &staged_apf)?;
+        std::fs::copy(apf, &staged_apf)?;
     } else {
-        strip_debug(&apf, &staged_apf, arch)?;
+        strip_debug(apf, &staged_apf, arch)?;
     }
     set_mode(&staged_apf, 0o755)?;
-    let staged_ort = pre.join("lib").join(&ort_name);
-    std::fs::copy(&onnxruntime, &staged_ort)?;
+    let staged_ort = pre.join("lib").join(ort_name);
+    std::fs::copy(onnxruntime, &staged_ort)?;
     set_mode(&staged_ort, 0o644)?;
+    Ok((staged_apf, staged_ort))
+}
 
-    // The staged manifest must stand on its own: every file it names inside the tree.
-    let (staged, staged_origin) = Manifest::load(Some(&staged_manifest))
-        .context("the bundle's own manifest does not load")?;
+/// Loads the staged manifest and checks that it stands on its own: every file it names
+/// resolves inside the staged prefix.
+fn check_self_contained(staged_manifest: &Path, pre: &Path) -> anyhow::Result<Manifest> {
+    let (staged, staged_origin) =
+        Manifest::load(Some(staged_manifest)).context("the bundle's own manifest does not load")?;
     let staged_pre = pre.canonicalize()?;
     for input in manifest_inputs(&staged, &staged_origin)
         .context("the bundle's own manifest names a file it lacks")?
@@ -464,25 +585,23 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
             );
         }
     }
+    Ok(staged)
+}
 
-    // The units, for the installed manifest.
-    let installed_origin = Origin {
-        name: manifest_file.display().to_string(),
-        dir: prefix.clone(),
-    };
-    target.env.push((
-        "ORT_DYLIB_PATH".to_string(),
-        prefix.join("lib").join(&ort_name).display().to_string(),
-    ));
-    let units = systemd::write_units(&staged, &installed_origin, &target, &root.join("systemd"))?;
-    for u in &units {
-        set_mode(u, 0o644)?;
-    }
-
+/// Writes install.sh and bundle.toml at the bundle's root.
+fn write_install_files(
+    args: &BundleArgs,
+    root: &Path,
+    name: &str,
+    prefix: &Path,
+    arch: Arch,
+    manifest_file: &Path,
+    target: &systemd::Target,
+) -> anyhow::Result<()> {
     let install = root.join("install.sh");
     std::fs::write(
         &install,
-        install_script(&name, &prefix, arch, &manifest_file, &target),
+        install_script(name, prefix, arch, manifest_file, target),
     )?;
     set_mode(&install, 0o755)?;
     let info = root.join("bundle.toml");
@@ -494,27 +613,47 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
              manifest = {:?}\nsource_manifest = {:?}\nmade_by = \"apf {}\"\n",
             args.target,
             prefix.display().to_string(),
-            prefix.join(&manifest_file).display().to_string(),
+            prefix.join(manifest_file).display().to_string(),
             args.manifest.display().to_string(),
             env!("CARGO_PKG_VERSION"),
         ),
     )?;
-    set_mode(&info, 0o644)?;
+    set_mode(&info, 0o644)
+}
 
-    // SHA256SUMS of everything else, then the archive.
-    let files = walk(&root)?;
+/// Writes SHA256SUMS of every file under the root; returns the files it lists.
+fn write_sums(root: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let files = walk(root)?;
     let mut sums = String::new();
     for f in &files {
-        let rel = f.strip_prefix(&root)?;
+        let rel = f.strip_prefix(root)?;
         sums.push_str(&format!("{}  {}\n", sha256_hex(f)?, rel.display()));
     }
     std::fs::write(root.join("SHA256SUMS"), sums)?;
     set_mode(&root.join("SHA256SUMS"), 0o644)?;
-    let partial = out_dir.join(format!(".{out_name}.partial"));
-    write_archive(staging.path(), &name, &partial)?;
-    std::fs::rename(&partial, &args.out)
-        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    Ok(files)
+}
 
+/// What the finished bundle holds, for the closing lines.
+struct Summary<'a> {
+    /// Files in the bundle, SHA256SUMS included.
+    files: usize,
+    /// The staged apf binary.
+    staged_apf: &'a Path,
+    /// The staged ONNX Runtime library.
+    staged_ort: &'a Path,
+    /// The install prefix.
+    prefix: &'a Path,
+    /// The manifest's file name in the prefix.
+    manifest_file: &'a Path,
+    /// The archive's file name.
+    out_name: &'a str,
+    /// The bundle's folder name.
+    name: &'a str,
+}
+
+/// Prints the archive's path on stdout and, on stderr, what it holds and how to install it.
+fn print_summary(args: &BundleArgs, s: &Summary<'_>) {
     let size = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
     println!("{}", args.out.display());
     eprintln!(
@@ -522,20 +661,21 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
          prefix {}, manifest {}",
         args.out.display(),
         args.target,
-        files.len() + 1,
+        s.files,
         size(&args.out) as f64 / 1e6,
-        size(&staged_apf) as f64 / 1e6,
-        size(&staged_ort) as f64 / 1e6,
-        prefix.display(),
-        prefix.join(&manifest_file).display()
+        size(s.staged_apf) as f64 / 1e6,
+        size(s.staged_ort) as f64 / 1e6,
+        s.prefix.display(),
+        s.prefix.join(s.manifest_file).display()
     );
     eprintln!(
-        "apf bundle: on the robot: tar xzf {out_name} && sudo {name}/install.sh, then \
+        "apf bundle: on the robot: tar xzf {} && sudo {}/install.sh, then \
          {}/bin/apf doctor --manifest {}",
-        prefix.display(),
-        prefix.join(&manifest_file).display()
+        s.out_name,
+        s.name,
+        s.prefix.display(),
+        s.prefix.join(s.manifest_file).display()
     );
-    Ok(())
 }
 
 fn set_mode(path: &Path, mode: u32) -> anyhow::Result<()> {
