@@ -380,11 +380,12 @@ fn run_manifest(
     Some((m, origin, run_dir))
 }
 
-/// Runs the replay.
-pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
-    let rec = read(&args.files, args.caps)?;
-    let run = run_manifest(&args.files[0]);
-    let policy_path = match (&args.policy, &run) {
+/// The policy config to replay: `--policy`, else the recorded run's.
+fn policy_path(
+    args: &ReplayArgs,
+    run: Option<&(crate::manifest::Manifest, crate::manifest::Origin, PathBuf)>,
+) -> anyhow::Result<PathBuf> {
+    Ok(match (&args.policy, run) {
         (Some(p), _) => p.clone(),
         (None, Some((m, origin, run_dir))) => m
             .policy_config(run_dir, origin)
@@ -393,26 +394,268 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
             "{} is not in a run folder of `apf up` (<run_dir>/log/): give --policy",
             args.files[0].display()
         ),
+    })
+}
+
+/// The recorded policy whose ticks are replayed: `--recorded`, else the one with the most
+/// non-shadow actions.
+fn recorded_policy(args: &ReplayArgs, rec: &Recording) -> anyhow::Result<u32> {
+    if let Some(id) = args.recorded {
+        return Ok(id);
+    }
+    let mut counts: HashMap<u32, usize> = HashMap::new();
+    for a in &rec.actions {
+        if a.flags & shm_types::action_flags::SHADOW == 0 {
+            *counts.entry(a.policy_id).or_default() += 1;
+        }
+    }
+    counts
+        .into_iter()
+        .max_by_key(|(id, n)| (*n, *id))
+        .map(|(id, _)| id)
+        .context("the recording holds no policy action")
+}
+
+/// An empty report of replaying `policy` on `recorded_actions` actions of `recorded_id`.
+fn empty_report(
+    args: &ReplayArgs,
+    policy: &Policy,
+    (recorded_id, recorded_actions): (u32, usize),
+    truncated: bool,
+    joint_names: Vec<String>,
+) -> ReplayReport {
+    let reproduce = policy.id() == recorded_id;
+    ReplayReport {
+        files: args.files.iter().map(|f| f.display().to_string()).collect(),
+        recorded_policy_id: recorded_id,
+        policy: policy.config().config.policy.name.clone(),
+        policy_id: policy.id(),
+        backend: policy.backend().to_string(),
+        mode: if reproduce { "reproduce" } else { "candidate" }.into(),
+        recorded_actions,
+        replayed: 0,
+        skipped: 0,
+        episodes: 0,
+        truncated,
+        max_difference_rad: 0.0,
+        mismatches: Vec::new(),
+        mismatch_count: 0,
+        joints: Vec::new(),
+        invalid: 0,
+        limits: None,
+        contract_refusal: None,
+        passed: false,
+        verdict: String::new(),
+        series: Vec::new(),
+        joint_names,
+    }
+}
+
+/// The sensor frame an action was computed from, if its IMU and joint samples are in the
+/// recording.
+fn frame_of(rec: &Recording, a: &Action) -> Option<SensorFrame> {
+    let i = rec.imu_by_seq.find(a.imu_seq, a.obs_built_ns)?;
+    let j = rec.joints_by_seq.find(a.joint_seq, a.obs_built_ns)?;
+    let (imu, js) = (&rec.imu[i], &rec.joints[j]);
+    let mut frame = SensorFrame {
+        quat_wxyz: imu.quat_wxyz,
+        gyro_rad_s: imu.gyro_rad_s,
+        command: a.command,
+        ..Default::default()
     };
+    for (k, s) in js.joints.iter().enumerate() {
+        frame.q_rad[k] = s.q_rad;
+        frame.dq_rad_s[k] = s.dq_rad_s;
+    }
+    Some(frame)
+}
+
+/// Reproduce: compares a replayed action with the recorded one and counts a mismatch.
+fn compare_reproduced(
+    report: &mut ReplayReport,
+    (tick, t_s): (usize, f64),
+    a: &Action,
+    out: &inference::policy::ActionOutput,
+    tolerance_rad: f64,
+) {
+    let (k, d) = (0..JOINT_COUNT)
+        .map(|k| {
+            let d = f64::from(out.q_target_rad[k]) - f64::from(a.q_target_rad[k]);
+            (k, if d.is_nan() { f64::INFINITY } else { d.abs() })
+        })
+        .fold((0, 0.0), |best, x| if x.1 > best.1 { x } else { best });
+    let both_nan = out.q_target_rad[k].is_nan() && a.q_target_rad[k].is_nan();
+    let d = if both_nan { 0.0 } else { d };
+    report.max_difference_rad = report.max_difference_rad.max(d);
+    if d > tolerance_rad || out.is_valid() != a.valid {
+        report.mismatch_count += 1;
+        if report.mismatches.len() < 20 {
+            report.mismatches.push(Mismatch {
+                tick,
+                t_s,
+                joint: report.joint_names[k].clone(),
+                replayed_rad: out.q_target_rad[k],
+                recorded_rad: a.q_target_rad[k],
+                valid: [a.valid, out.is_valid()],
+            });
+        }
+    }
+}
+
+/// Candidate: per joint, its squared differences from the recorded targets, its largest
+/// difference (and when), its targets outside the joint limits and its saturated torques.
+#[derive(Default)]
+struct CandidateTally {
+    /// Sum of squared differences, rad².
+    sq: [f64; JOINT_COUNT],
+    /// (largest |difference|, rad; when, s).
+    max: [(f64, f64); JOINT_COUNT],
+    /// Targets outside the joint limits.
+    outside: [u64; JOINT_COUNT],
+    /// PD torques beyond the torque limits.
+    saturated: [u64; JOINT_COUNT],
+}
+
+impl CandidateTally {
+    /// Adds one replayed action at `t_s`, against the recorded one, the frame and the profile.
+    fn add(
+        &mut self,
+        t_s: f64,
+        a: &Action,
+        (out, frame): (&inference::policy::ActionOutput, &SensorFrame),
+        p: &robots::RobotProfile,
+    ) {
+        for k in 0..JOINT_COUNT {
+            let (q_c, q_r) = (out.q_target_rad[k], a.q_target_rad[k]);
+            let d = f64::from(q_c) - f64::from(q_r);
+            let d = if d.is_finite() { d } else { f64::INFINITY };
+            self.sq[k] += d * d;
+            if d.abs() > self.max[k].0 {
+                self.max[k] = (d.abs(), t_s);
+            }
+            let lim = p.limits[k];
+            if !(q_c >= lim.q_min_rad && q_c <= lim.q_max_rad) {
+                self.outside[k] += 1;
+            }
+            let (q, dq) = (frame.q_rad[k], frame.dq_rad_s[k]);
+            let tau = p.kp[k] * (q_c - q) - p.kd[k] * dq;
+            // A NaN torque counts as beyond the limit.
+            if tau.is_nan() || tau.abs() > lim.torque_nm {
+                self.saturated[k] += 1;
+            }
+        }
+    }
+}
+
+/// Reproduce: the verdict on the replayed actions.
+fn reproduce_verdict(report: &mut ReplayReport, tolerance_rad: f64) {
+    report.passed = report.mismatch_count == 0 && report.replayed > 0;
+    report.verdict = if report.replayed == 0 {
+        "FAILED: no action could be replayed (are the inputs in the recording?)".into()
+    } else if report.passed {
+        format!(
+            "REPRODUCED: {} of {} recorded actions, max difference {:.2e} rad (tolerance \
+             {:.0e}), {} skipped",
+            report.replayed,
+            report.recorded_actions,
+            report.max_difference_rad,
+            tolerance_rad,
+            report.skipped
+        )
+    } else {
+        format!(
+            "NOT REPRODUCED: {} of {} replayed actions differ by more than {:.0e} rad or in \
+             validity (max {:.2e} rad): the observation path is not deterministic or the \
+             recording is incomplete",
+            report.mismatch_count, report.replayed, tolerance_rad, report.max_difference_rad
+        )
+    };
+}
+
+/// Candidate: the per-joint table, the contract check and the verdict against the limits.
+fn candidate_verdict(
+    report: &mut ReplayReport,
+    args: &ReplayArgs,
+    tally: &CandidateTally,
+    policy: &Policy,
+    p: &robots::RobotProfile,
+) {
+    let n = report.replayed.max(1) as f64;
+    report.joints = (0..JOINT_COUNT)
+        .map(|k| JointDifference {
+            joint: report.joint_names[k].clone(),
+            rms_rad: (tally.sq[k] / n).sqrt(),
+            max_rad: tally.max[k].0,
+            max_at_s: tally.max[k].1,
+            outside_limits: tally.outside[k],
+            saturated: tally.saturated[k],
+        })
+        .collect();
+    let limits = Limits {
+        max_outside_limits: args.max_outside_limits,
+        max_saturated: args.max_saturated,
+    };
+    report.limits = Some(limits);
+    let total = n * JOINT_COUNT as f64;
+    let out_share = tally.outside.iter().sum::<u64>() as f64 / total;
+    let sat_share = tally.saturated.iter().sum::<u64>() as f64 / total;
+    let mut why = Vec::new();
+    let contract = robots::check(&policy.config().config.contract(), p);
+    if !contract.passed() {
+        report.contract_refusal = Some(contract.refusal());
+        why.push(contract.refusal());
+    }
+    if report.replayed == 0 {
+        why.push("no action could be replayed".to_string());
+    }
+    if report.invalid > 0 {
+        why.push(format!(
+            "{} invalid actions (NaN or beyond the clip)",
+            report.invalid
+        ));
+    }
+    if out_share > limits.max_outside_limits {
+        why.push(format!(
+            "{:.1} % of its targets outside the joint limits (limit {:.1} %)",
+            100.0 * out_share,
+            100.0 * limits.max_outside_limits
+        ));
+    }
+    if sat_share > limits.max_saturated {
+        why.push(format!(
+            "{:.1} % of its PD torques beyond the torque limits (limit {:.1} %)",
+            100.0 * sat_share,
+            100.0 * limits.max_saturated
+        ));
+    }
+    report.passed = why.is_empty();
+    let worst = report
+        .joints
+        .iter()
+        .max_by(|a, b| a.rms_rad.total_cmp(&b.rms_rad))
+        .map(|j| format!("{} (RMS {:.4} rad)", j.joint, j.rms_rad))
+        .unwrap_or_default();
+    report.verdict = if report.passed {
+        format!(
+            "PASS: {} ticks replayed, no invalid action, {:.1} % of targets outside the \
+             joint limits, {:.1} % of torques saturated; it differs most on {worst}",
+            report.replayed,
+            100.0 * out_share,
+            100.0 * sat_share
+        )
+    } else {
+        format!("FAIL: {}", why.join("; "))
+    };
+}
+
+/// Runs the replay.
+pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
+    let rec = read(&args.files, args.caps)?;
+    let run = run_manifest(&args.files[0]);
+    let policy_path = policy_path(args, run.as_ref())?;
     let mut policy = Policy::load(&policy_path, args.backend)
         .with_context(|| format!("loading policy {}", policy_path.display()))?;
-    // The recorded policy: the one with the most non-shadow actions.
-    let recorded_id = match args.recorded {
-        Some(id) => id,
-        None => {
-            let mut counts: HashMap<u32, usize> = HashMap::new();
-            for a in &rec.actions {
-                if a.flags & shm_types::action_flags::SHADOW == 0 {
-                    *counts.entry(a.policy_id).or_default() += 1;
-                }
-            }
-            counts
-                .into_iter()
-                .max_by_key(|(id, n)| (*n, *id))
-                .map(|(id, _)| id)
-                .context("the recording holds no policy action")?
-        }
-    };
+    let recorded_id = recorded_policy(args, &rec)?;
     let actions: Vec<&Action> = rec
         .actions
         .iter()
@@ -440,34 +683,14 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
             .collect(),
     };
 
-    let mut report = ReplayReport {
-        files: args.files.iter().map(|f| f.display().to_string()).collect(),
-        recorded_policy_id: recorded_id,
-        policy: policy.config().config.policy.name.clone(),
-        policy_id: policy.id(),
-        backend: policy.backend().to_string(),
-        mode: if reproduce { "reproduce" } else { "candidate" }.into(),
-        recorded_actions: actions.len(),
-        replayed: 0,
-        skipped: 0,
-        episodes: 0,
-        truncated: rec.truncated,
-        max_difference_rad: 0.0,
-        mismatches: Vec::new(),
-        mismatch_count: 0,
-        joints: Vec::new(),
-        invalid: 0,
-        limits: None,
-        contract_refusal: None,
-        passed: false,
-        verdict: String::new(),
-        series: Vec::new(),
-        joint_names: names.clone(),
-    };
-    let mut sq = [0.0f64; JOINT_COUNT];
-    let mut max = [(0.0f64, 0.0f64); JOINT_COUNT];
-    let mut outside = [0u64; JOINT_COUNT];
-    let mut saturated = [0u64; JOINT_COUNT];
+    let mut report = empty_report(
+        args,
+        &policy,
+        (recorded_id, actions.len()),
+        rec.truncated,
+        names,
+    );
+    let mut tally = CandidateTally::default();
     let mut in_episode = false;
     for (tick, a) in actions.iter().enumerate() {
         if a.episode_step == 0 {
@@ -475,173 +698,32 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
             in_episode = true;
             report.episodes += 1;
         }
-        let inputs = (
-            rec.imu_by_seq.find(a.imu_seq, a.obs_built_ns),
-            rec.joints_by_seq.find(a.joint_seq, a.obs_built_ns),
-        );
-        let (Some(i), Some(j), true) = (inputs.0, inputs.1, in_episode) else {
+        let frame = if in_episode { frame_of(&rec, a) } else { None };
+        let Some(frame) = frame else {
             // The rest of this episode cannot be replayed: the policy's memory lacks a step.
             in_episode = false;
             report.skipped += 1;
             continue;
         };
-        let (imu, js) = (&rec.imu[i], &rec.joints[j]);
-        let mut frame = SensorFrame {
-            quat_wxyz: imu.quat_wxyz,
-            gyro_rad_s: imu.gyro_rad_s,
-            command: a.command,
-            ..Default::default()
-        };
-        for (k, s) in js.joints.iter().enumerate() {
-            frame.q_rad[k] = s.q_rad;
-            frame.dq_rad_s[k] = s.dq_rad_s;
-        }
         let out = policy.step(&frame);
         report.replayed += 1;
         let t_s = a.header.publish_time_ns.saturating_sub(t0) as f64 / 1e9;
         report.series.push((t_s, a.q_target_rad, out.q_target_rad));
         if reproduce {
-            let (k, d) = (0..JOINT_COUNT)
-                .map(|k| {
-                    let d = f64::from(out.q_target_rad[k]) - f64::from(a.q_target_rad[k]);
-                    (k, if d.is_nan() { f64::INFINITY } else { d.abs() })
-                })
-                .fold((0, 0.0), |best, x| if x.1 > best.1 { x } else { best });
-            let both_nan = out.q_target_rad[k].is_nan() && a.q_target_rad[k].is_nan();
-            let d = if both_nan { 0.0 } else { d };
-            report.max_difference_rad = report.max_difference_rad.max(d);
-            if d > args.tolerance_rad || out.is_valid() != a.valid {
-                report.mismatch_count += 1;
-                if report.mismatches.len() < 20 {
-                    report.mismatches.push(Mismatch {
-                        tick,
-                        t_s,
-                        joint: names[k].clone(),
-                        replayed_rad: out.q_target_rad[k],
-                        recorded_rad: a.q_target_rad[k],
-                        valid: [a.valid, out.is_valid()],
-                    });
-                }
-            }
+            compare_reproduced(&mut report, (tick, t_s), a, &out, args.tolerance_rad);
         } else {
             let p = profile.as_ref().expect("checked above");
             if !out.is_valid() {
                 report.invalid += 1;
             }
-            for k in 0..JOINT_COUNT {
-                let (q_c, q_r) = (out.q_target_rad[k], a.q_target_rad[k]);
-                let d = f64::from(q_c) - f64::from(q_r);
-                let d = if d.is_finite() { d } else { f64::INFINITY };
-                sq[k] += d * d;
-                if d.abs() > max[k].0 {
-                    max[k] = (d.abs(), t_s);
-                }
-                let lim = p.limits[k];
-                if !(q_c >= lim.q_min_rad && q_c <= lim.q_max_rad) {
-                    outside[k] += 1;
-                }
-                let (q, dq) = (frame.q_rad[k], frame.dq_rad_s[k]);
-                let tau = p.kp[k] * (q_c - q) - p.kd[k] * dq;
-                // A NaN torque counts as beyond the limit.
-                if tau.is_nan() || tau.abs() > lim.torque_nm {
-                    saturated[k] += 1;
-                }
-            }
+            tally.add(t_s, a, (&out, &frame), p);
         }
     }
     if reproduce {
-        report.passed = report.mismatch_count == 0 && report.replayed > 0;
-        report.verdict = if report.replayed == 0 {
-            "FAILED: no action could be replayed (are the inputs in the recording?)".into()
-        } else if report.passed {
-            format!(
-                "REPRODUCED: {} of {} recorded actions, max difference {:.2e} rad (tolerance \
-                 {:.0e}), {} skipped",
-                report.replayed,
-                report.recorded_actions,
-                report.max_difference_rad,
-                args.tolerance_rad,
-                report.skipped
-            )
-        } else {
-            format!(
-                "NOT REPRODUCED: {} of {} replayed actions differ by more than {:.0e} rad or in \
-                 validity (max {:.2e} rad): the observation path is not deterministic or the \
-                 recording is incomplete",
-                report.mismatch_count,
-                report.replayed,
-                args.tolerance_rad,
-                report.max_difference_rad
-            )
-        };
+        reproduce_verdict(&mut report, args.tolerance_rad);
     } else {
-        let n = report.replayed.max(1) as f64;
-        report.joints = (0..JOINT_COUNT)
-            .map(|k| JointDifference {
-                joint: names[k].clone(),
-                rms_rad: (sq[k] / n).sqrt(),
-                max_rad: max[k].0,
-                max_at_s: max[k].1,
-                outside_limits: outside[k],
-                saturated: saturated[k],
-            })
-            .collect();
-        let limits = Limits {
-            max_outside_limits: args.max_outside_limits,
-            max_saturated: args.max_saturated,
-        };
-        report.limits = Some(limits);
-        let total = n * JOINT_COUNT as f64;
-        let out_share = outside.iter().sum::<u64>() as f64 / total;
-        let sat_share = saturated.iter().sum::<u64>() as f64 / total;
-        let mut why = Vec::new();
         let p = profile.as_ref().expect("checked above");
-        let contract = robots::check(&policy.config().config.contract(), p);
-        if !contract.passed() {
-            report.contract_refusal = Some(contract.refusal());
-            why.push(contract.refusal());
-        }
-        if report.replayed == 0 {
-            why.push("no action could be replayed".to_string());
-        }
-        if report.invalid > 0 {
-            why.push(format!(
-                "{} invalid actions (NaN or beyond the clip)",
-                report.invalid
-            ));
-        }
-        if out_share > limits.max_outside_limits {
-            why.push(format!(
-                "{:.1} % of its targets outside the joint limits (limit {:.1} %)",
-                100.0 * out_share,
-                100.0 * limits.max_outside_limits
-            ));
-        }
-        if sat_share > limits.max_saturated {
-            why.push(format!(
-                "{:.1} % of its PD torques beyond the torque limits (limit {:.1} %)",
-                100.0 * sat_share,
-                100.0 * limits.max_saturated
-            ));
-        }
-        report.passed = why.is_empty();
-        let worst = report
-            .joints
-            .iter()
-            .max_by(|a, b| a.rms_rad.total_cmp(&b.rms_rad))
-            .map(|j| format!("{} (RMS {:.4} rad)", j.joint, j.rms_rad))
-            .unwrap_or_default();
-        report.verdict = if report.passed {
-            format!(
-                "PASS: {} ticks replayed, no invalid action, {:.1} % of targets outside the \
-                 joint limits, {:.1} % of torques saturated; it differs most on {worst}",
-                report.replayed,
-                100.0 * out_share,
-                100.0 * sat_share
-            )
-        } else {
-            format!("FAIL: {}", why.join("; "))
-        };
+        candidate_verdict(&mut report, args, &tally, &policy, p);
     }
     Ok(report)
 }
