@@ -161,8 +161,8 @@ pub struct Imported {
     pub history: Option<usize>,
 }
 
-/// Reads a legged_gym / IsaacLab-style config.
-pub fn import(text: &str, origin: &str, sim_dt_s: Option<f64>) -> anyhow::Result<Imported> {
+/// The config's keys: under its one top-level section (`PointfootCfg:`), or at the top.
+fn read_keys(text: &str, origin: &str) -> anyhow::Result<Params> {
     let doc: yaml_serde::Value =
         yaml_serde::from_str(text).with_context(|| format!("{origin} is not YAML"))?;
     // One top-level section (`PointfootCfg:`) holding the keys, or the keys at the top.
@@ -172,8 +172,35 @@ pub fn import(text: &str, origin: &str, sim_dt_s: Option<f64>) -> anyhow::Result
         }
         other => other.clone(),
     };
-    let p: Params =
-        yaml_serde::from_value(root).with_context(|| format!("{origin}: reading its keys"))?;
+    yaml_serde::from_value(root).with_context(|| format!("{origin}: reading its keys"))
+}
+
+/// The policy rate, `1 / (sim dt · decimation)`, Hz; refused without both or when not finite.
+fn policy_rate(
+    origin: &str,
+    sim_dt_s: Option<f64>,
+    decimation: Option<u32>,
+) -> anyhow::Result<f64> {
+    let policy_rate_hz = match (sim_dt_s, decimation) {
+        (Some(dt), Some(dec)) if dt.is_finite() && dt > 0.0 && dec > 0 => {
+            1.0 / (dt * f64::from(dec))
+        }
+        (None, Some(dec)) => bail!(
+            "{origin}: control.decimation is {dec}; give --sim-dt-s (the simulation step it \
+             was trained with) for the policy rate"
+        ),
+        (_, None) => bail!("{origin}: no control.decimation"),
+        (Some(dt), Some(dec)) => bail!("--sim-dt-s {dt} and decimation {dec} give no rate"),
+    };
+    if !(policy_rate_hz.is_finite() && policy_rate_hz > 0.0) {
+        bail!("{origin}: --sim-dt-s and control.decimation give no finite policy rate");
+    }
+    Ok(policy_rate_hz)
+}
+
+/// Reads a legged_gym / IsaacLab-style config.
+pub fn import(text: &str, origin: &str, sim_dt_s: Option<f64>) -> anyhow::Result<Imported> {
+    let p = read_keys(text, origin)?;
     let joints = p
         .joint_names
         .with_context(|| format!("{origin}: no joint_names"))?;
@@ -209,20 +236,7 @@ pub fn import(text: &str, origin: &str, sim_dt_s: Option<f64>) -> anyhow::Result
         .clip_scales
         .clip_actions
         .with_context(|| format!("{origin}: no normalization.clip_scales.clip_actions"))?;
-    let policy_rate_hz = match (sim_dt_s, p.control.decimation) {
-        (Some(dt), Some(dec)) if dt.is_finite() && dt > 0.0 && dec > 0 => {
-            1.0 / (dt * f64::from(dec))
-        }
-        (None, Some(dec)) => bail!(
-            "{origin}: control.decimation is {dec}; give --sim-dt-s (the simulation step it \
-             was trained with) for the policy rate"
-        ),
-        (_, None) => bail!("{origin}: no control.decimation"),
-        (Some(dt), Some(dec)) => bail!("--sim-dt-s {dt} and decimation {dec} give no rate"),
-    };
-    if !(policy_rate_hz.is_finite() && policy_rate_hz > 0.0) {
-        bail!("{origin}: --sim-dt-s and control.decimation give no finite policy rate");
-    }
+    let policy_rate_hz = policy_rate(origin, sim_dt_s, p.control.decimation)?;
     let mut obs_scales = Vec::new();
     for (kind, v) in [
         ("base_ang_vel", p.normalization.obs_scales.ang_vel),
@@ -291,16 +305,34 @@ pub fn as_toml(i: &Imported) -> String {
 
 /// Where the imported facts and a policy config differ: (key, imported, config).
 pub fn compare(i: &Imported, config: &inference::PolicyConfig) -> Vec<(String, String, String)> {
+    let mut out = compare_contract(&i.contract, &config.contract());
+    out.extend(compare_observation(i, config));
+    out
+}
+
+/// A difference: (key, imported, config).
+type Difference = (String, String, String);
+
+/// Debug text of a value, as the differences show it.
+fn fmt(v: &dyn std::fmt::Debug) -> String {
+    format!("{v:?}")
+}
+
+/// Equal within a relative 1e-6.
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-9)
+}
+
+/// Every joint's values [`close`].
+fn close6(a: &[f32; JOINT_COUNT], b: &[f32; JOINT_COUNT]) -> bool {
+    a.iter()
+        .zip(b)
+        .all(|(x, y)| close(f64::from(*x), f64::from(*y)))
+}
+
+/// Where the imported contract and the config's differ: joints, pose, gains, action, rate.
+fn compare_contract(c: &robots::Contract, mine: &robots::Contract) -> Vec<Difference> {
     let mut out = Vec::new();
-    let mine = config.contract();
-    let fmt = |v: &dyn std::fmt::Debug| format!("{v:?}");
-    let c = &i.contract;
-    let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-9);
-    let close6 = |a: &[f32; JOINT_COUNT], b: &[f32; JOINT_COUNT]| {
-        a.iter()
-            .zip(b)
-            .all(|(x, y)| close(f64::from(*x), f64::from(*y)))
-    };
     if c.joints != mine.joints {
         out.push(("robot.joints".into(), fmt(&c.joints), fmt(&mine.joints)));
     }
@@ -340,6 +372,12 @@ pub fn compare(i: &Imported, config: &inference::PolicyConfig) -> Vec<(String, S
             fmt(&mine.policy_rate_hz),
         ));
     }
+    out
+}
+
+/// Where the imported observation (scales, clip, history) and the config's differ.
+fn compare_observation(i: &Imported, config: &inference::PolicyConfig) -> Vec<Difference> {
+    let mut out = Vec::new();
     for (kind, scale) in &i.obs_scales {
         let term = config
             .observation
