@@ -207,6 +207,33 @@ impl Manifest {
     /// and puts its budgets before the manifest's own: a manifest `[[budget]]` on a stage the
     /// profile budgets is refused, naming both (a budget is stated once, in the profile).
     pub fn take_profile(&mut self, origin: &Origin) -> anyhow::Result<()> {
+        let Some(path) = self.named_profile(origin)? else {
+            if let Some((i, p)) = self
+                .processes
+                .iter()
+                .enumerate()
+                .find(|(_, p)| p.args.iter().any(|a| a.contains("{devices.")))
+            {
+                bail!(
+                    "manifest {}: process[{i}] ({}) names a {{devices.…}} device, and no process \
+                     names the robot profile (--profile) that says which",
+                    origin.name,
+                    p.name
+                );
+            }
+            return Ok(());
+        };
+        let profile = robots::RobotProfile::load(&path)
+            .with_context(|| format!("manifest {}", origin.name))?;
+        self.apply_layout(&profile, origin)?;
+        self.merge_budgets(&profile, origin)?;
+        self.profile = Some(profile);
+        Ok(())
+    }
+
+    /// The robot profile the built-in services name (`--profile PATH`/`--profile=PATH`), if
+    /// any; refused when two name different files or one names a file in the run folder.
+    fn named_profile(&self, origin: &Origin) -> anyhow::Result<Option<PathBuf>> {
         let mut named: Option<(String, PathBuf)> = None;
         for (i, p) in self.processes.iter().enumerate() {
             if !p.command.starts_with("apf:") {
@@ -243,25 +270,16 @@ impl Manifest {
                 }
             }
         }
-        let Some((_, path)) = named else {
-            if let Some((i, p)) = self
-                .processes
-                .iter()
-                .enumerate()
-                .find(|(_, p)| p.args.iter().any(|a| a.contains("{devices.")))
-            {
-                bail!(
-                    "manifest {}: process[{i}] ({}) names a {{devices.…}} device, and no process \
-                     names the robot profile (--profile) that says which",
-                    origin.name,
-                    p.name
-                );
-            }
-            return Ok(());
-        };
-        let profile = robots::RobotProfile::load(&path)
-            .with_context(|| format!("manifest {}", origin.name))?;
-        // The profile's CPU layout and devices.
+        Ok(named.map(|(_, path)| path))
+    }
+
+    /// The profile's CPU layout and devices: each process's CPU from `cpus` (refused when the
+    /// manifest states it too), each `{devices.NAME}` in its arguments replaced.
+    fn apply_layout(
+        &mut self,
+        profile: &robots::RobotProfile,
+        origin: &Origin,
+    ) -> anyhow::Result<()> {
         for (i, p) in self.processes.iter_mut().enumerate() {
             if let Some(&cpu) = profile.cpus.get(&p.name) {
                 if p.cpu.is_some() {
@@ -277,34 +295,21 @@ impl Manifest {
                 p.cpu = Some(cpu);
             }
             for (j, a) in p.args.iter_mut().enumerate() {
-                while let Some(start) = a.find("{devices.") {
-                    let end = a[start..].find('}').map(|e| start + e).with_context(|| {
-                        format!(
-                            "manifest {}: process[{i}] ({}).args[{j}]: an unclosed {{devices.",
-                            origin.name, p.name
-                        )
-                    })?;
-                    let name = a[start + "{devices.".len()..end].to_string();
-                    let Some(device) = profile.devices.get(&name) else {
-                        bail!(
-                            "manifest {}: process[{i}] ({}).args[{j}] names device `{name}`, \
-                             which robot profile {} does not list (it has: {})",
-                            origin.name,
-                            p.name,
-                            profile.origin(),
-                            profile
-                                .devices
-                                .keys()
-                                .cloned()
-                                .collect::<Vec<_>>()
-                                .join(", ")
-                        );
-                    };
-                    a.replace_range(start..=end, device);
-                }
+                let place = format!("process[{i}] ({}).args[{j}]", p.name);
+                substitute_devices(a, &place, profile, origin)?;
             }
         }
-        let from_profile = rt::budget::of_profile(&profile);
+        Ok(())
+    }
+
+    /// Puts the profile's budgets before the manifest's own; a manifest budget on a stage the
+    /// profile budgets is refused.
+    fn merge_budgets(
+        &mut self,
+        profile: &robots::RobotProfile,
+        origin: &Origin,
+    ) -> anyhow::Result<()> {
+        let from_profile = rt::budget::of_profile(profile);
         for b in &self.budgets {
             if let Some(p) = from_profile.iter().find(|p| p.stage == b.stage) {
                 bail!(
@@ -320,7 +325,6 @@ impl Manifest {
         }
         let own = std::mem::take(&mut self.budgets);
         self.budgets = from_profile.into_iter().chain(own).collect();
-        self.profile = Some(profile);
         Ok(())
     }
 
@@ -416,6 +420,38 @@ pub fn substitute_in(s: &str, run_dir: &Path, repo: &Path, origin: &Origin) -> S
     s.replace("{run_dir}", &run_dir.display().to_string())
         .replace("{repo}", &repo.display().to_string())
         .replace("{manifest_dir}", &origin.dir.display().to_string())
+}
+
+/// Replaces each `{devices.NAME}` in one argument (at `place`, e.g. `process[0] (x).args[1]`)
+/// with the profile's device NAME; an unclosed one or a device the profile lacks is refused.
+fn substitute_devices(
+    a: &mut String,
+    place: &str,
+    profile: &robots::RobotProfile,
+    origin: &Origin,
+) -> anyhow::Result<()> {
+    while let Some(start) = a.find("{devices.") {
+        let end = a[start..].find('}').map(|e| start + e).with_context(|| {
+            format!("manifest {}: {place}: an unclosed {{devices.", origin.name)
+        })?;
+        let name = a[start + "{devices.".len()..end].to_string();
+        let Some(device) = profile.devices.get(&name) else {
+            bail!(
+                "manifest {}: {place} names device `{name}`, which robot profile {} does not \
+                 list (it has: {})",
+                origin.name,
+                profile.origin(),
+                profile
+                    .devices
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        };
+        a.replace_range(start..=end, device);
+    }
+    Ok(())
 }
 
 /// Refuses what the set's built-in services would refuse at start
