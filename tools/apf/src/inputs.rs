@@ -14,7 +14,7 @@
 //! resolved as the service resolves them (relative to the config). The `--profile` of a
 //! built-in service is a robot profile: the base profiles it names are inputs too.
 
-use crate::manifest::{Manifest, Origin, repo_dir};
+use crate::manifest::{Manifest, Origin, ProcessSpec, repo_dir};
 use anyhow::{Context, bail};
 use std::path::PathBuf;
 
@@ -98,18 +98,7 @@ fn substitute_static(word: &str, origin: &Origin) -> Option<String> {
 pub fn manifest_inputs(m: &Manifest, origin: &Origin) -> anyhow::Result<Vec<Input>> {
     let mut out = Vec::new();
     for (i, p) in m.processes.iter().enumerate() {
-        let service = p.command.strip_prefix("apf:");
-        let mut words: Vec<(Slot, &str)> = Vec::new();
-        if service.is_none() {
-            words.push((Slot::Command, p.command.as_str()));
-        }
-        words.extend(
-            p.args
-                .iter()
-                .enumerate()
-                .map(|(j, a)| (Slot::Arg(j), a.as_str())),
-        );
-        for (slot, word) in words {
+        for (slot, word) in process_words(p) {
             let (flag_prefix, value) = split_flag(word);
             let Some(resolved) = substitute_static(value, origin) else {
                 continue;
@@ -129,58 +118,87 @@ pub fn manifest_inputs(m: &Manifest, origin: &Origin) -> anyhow::Result<Vec<Inpu
                 continue;
             }
             if templated {
-                let meta = std::fs::metadata(&path).with_context(|| {
-                    format!(
-                        "manifest {}: {} names {}, which cannot be read",
-                        origin.name,
-                        input.place(m),
-                        path.display()
-                    )
-                })?;
-                if !meta.is_file() {
-                    bail!(
-                        "manifest {}: {} names {}, which is not a regular file",
-                        origin.name,
-                        input.place(m),
-                        path.display()
-                    );
-                }
+                check_regular_file(&input, m, origin)?;
             } else if !(path.is_absolute() && path.is_file()) {
                 continue;
             }
-            let is_policy = service == Some("inference")
-                && match slot {
-                    Slot::Arg(j) => {
-                        flag_prefix == "--config="
-                            || (flag_prefix.is_empty() && j > 0 && p.args[j - 1] == "--config")
-                    }
-                    Slot::Command => false,
-                };
-            let after = |flag: &str| match slot {
-                Slot::Arg(j) => {
-                    flag_prefix == format!("{flag}=")
-                        || (flag_prefix.is_empty() && j > 0 && p.args[j - 1] == flag)
-                }
-                Slot::Command => false,
-            };
-            if service.is_some() && after("--profile") {
-                let profile = robots::RobotProfile::load(&path)
-                    .with_context(|| format!("manifest {}: {}", origin.name, input.place(m)))?;
-                input.kind = InputKind::Profile {
-                    bases: profile.bases,
-                };
-            }
-            if is_policy {
-                let loaded = inference::PolicyConfig::load(&path)
-                    .with_context(|| format!("manifest {}: {}", origin.name, input.place(m)))?;
-                input.kind = InputKind::PolicyConfig {
-                    models: loaded.model_files,
-                };
-            }
+            input.kind = file_kind(&input, p, m, origin)?;
             out.push(input);
         }
     }
     Ok(out)
+}
+
+/// The words of a process that may name a path: its program (unless a built-in service)
+/// and each argument.
+fn process_words(p: &ProcessSpec) -> Vec<(Slot, &str)> {
+    let mut words: Vec<(Slot, &str)> = Vec::new();
+    if !p.command.starts_with("apf:") {
+        words.push((Slot::Command, p.command.as_str()));
+    }
+    words.extend(
+        p.args
+            .iter()
+            .enumerate()
+            .map(|(j, a)| (Slot::Arg(j), a.as_str())),
+    );
+    words
+}
+
+/// Refuses an input path that cannot be read or is not a regular file.
+fn check_regular_file(input: &Input, m: &Manifest, origin: &Origin) -> anyhow::Result<()> {
+    let path = &input.path;
+    let meta = std::fs::metadata(path).with_context(|| {
+        format!(
+            "manifest {}: {} names {}, which cannot be read",
+            origin.name,
+            input.place(m),
+            path.display()
+        )
+    })?;
+    if !meta.is_file() {
+        bail!(
+            "manifest {}: {} names {}, which is not a regular file",
+            origin.name,
+            input.place(m),
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// What a file input of process `p` is: a built-in service's `--profile` (with its bases),
+/// `apf:inference --config` (with its models), else a plain file.
+fn file_kind(
+    input: &Input,
+    p: &ProcessSpec,
+    m: &Manifest,
+    origin: &Origin,
+) -> anyhow::Result<InputKind> {
+    let service = p.command.strip_prefix("apf:");
+    let after = |flag: &str| match input.slot {
+        Slot::Arg(j) => {
+            input.flag_prefix == format!("{flag}=")
+                || (input.flag_prefix.is_empty() && j > 0 && p.args[j - 1] == flag)
+        }
+        Slot::Command => false,
+    };
+    let mut kind = InputKind::File;
+    if service.is_some() && after("--profile") {
+        let profile = robots::RobotProfile::load(&input.path)
+            .with_context(|| format!("manifest {}: {}", origin.name, input.place(m)))?;
+        kind = InputKind::Profile {
+            bases: profile.bases,
+        };
+    }
+    if service == Some("inference") && after("--config") {
+        let loaded = inference::PolicyConfig::load(&input.path)
+            .with_context(|| format!("manifest {}: {}", origin.name, input.place(m)))?;
+        kind = InputKind::PolicyConfig {
+            models: loaded.model_files,
+        };
+    }
+    Ok(kind)
 }
 
 #[cfg(test)]
