@@ -8,7 +8,7 @@
 //! missing or refused; an absent device is reported, not failed (a board may be unplugged
 //! while the set is checked; on the robot each must be there).
 
-use crate::inputs::{InputKind, manifest_inputs};
+use crate::inputs::{Input, InputKind, manifest_inputs};
 use crate::manifest::{Manifest, substitute};
 use std::path::PathBuf;
 
@@ -45,20 +45,7 @@ fn check_manifest(path: &std::path::Path) -> anyhow::Result<bool> {
     // `--check` loads nothing of the run folder; a placeholder keeps {run_dir} words whole.
     let run_dir = std::env::temp_dir().join("apf-doctor-run");
     for (i, p) in m.processes.iter().enumerate() {
-        for input in inputs.iter().filter(|x| x.process == i) {
-            let what = match input.kind {
-                InputKind::Device => "device",
-                InputKind::PolicyConfig { .. } => "policy",
-                InputKind::Profile { .. } => "profile",
-                InputKind::File => "file",
-            };
-            let state = match input.kind {
-                InputKind::Device if input.path.exists() => "ok".to_string(),
-                InputKind::Device => "absent (it must exist on the robot)".to_string(),
-                _ => "ok".to_string(),
-            };
-            println!("  {} {what} {}: {state}", p.name, input.path.display());
-        }
+        print_inputs(&p.name, inputs.iter().filter(|x| x.process == i));
         if let Some(cpu) = p.cpu {
             let state = if cpu < cores {
                 "ok".to_string()
@@ -76,44 +63,67 @@ fn check_manifest(path: &std::path::Path) -> anyhow::Result<bool> {
             .map(|a| substitute(a, &run_dir, &origin))
             .collect();
         match service {
-            "control" => {
-                match crate::services::check_config("control", &args) {
-                    Ok(()) => println!("  {} config: ok", p.name),
-                    Err(e) => {
-                        println!("  {} config: FAILED: {e:#}", p.name);
-                        ok = false;
-                    }
-                }
-                ok &= check_board(&p.name, &args);
-            }
-            // The service's own check, in a child: ONNX Runtime is one per process, and a
-            // crash in it is the service's, not the doctor's.
-            "inference" => {
-                let out = std::process::Command::new(std::env::current_exe()?)
-                    .args(["service", "inference"])
-                    .args(&args)
-                    .arg("--check")
-                    .output()?;
-                let text = String::from_utf8_lossy(&out.stdout);
-                let first = text.lines().next().unwrap_or("").to_string();
-                if out.status.success() {
-                    println!("  {} check: ok: {first}", p.name);
-                } else {
-                    let err = String::from_utf8_lossy(&out.stderr);
-                    println!(
-                        "  {} check: FAILED ({}): {}",
-                        p.name,
-                        out.status,
-                        err.trim().lines().last().unwrap_or(first.as_str())
-                    );
-                    ok = false;
-                }
-            }
+            "control" => ok &= check_control(&p.name, &args),
+            "inference" => ok &= check_inference(&p.name, &args)?,
             _ => {}
         }
     }
     println!("manifest: {}", if ok { "ok" } else { "FAILED" });
     Ok(ok)
+}
+
+/// One line per file and device a process names: what it is and whether it is there.
+fn print_inputs<'a>(process: &str, inputs: impl Iterator<Item = &'a Input>) {
+    for input in inputs {
+        let what = match input.kind {
+            InputKind::Device => "device",
+            InputKind::PolicyConfig { .. } => "policy",
+            InputKind::Profile { .. } => "profile",
+            InputKind::File => "file",
+        };
+        let state = match input.kind {
+            InputKind::Device if input.path.exists() => "ok".to_string(),
+            InputKind::Device => "absent (it must exist on the robot)".to_string(),
+            _ => "ok".to_string(),
+        };
+        println!("  {process} {what} {}: {state}", input.path.display());
+    }
+}
+
+/// An `apf:control` process: its config, as the service loads it, and its lower board.
+fn check_control(process: &str, args: &[String]) -> bool {
+    let mut ok = true;
+    match crate::services::check_config("control", args) {
+        Ok(()) => println!("  {process} config: ok"),
+        Err(e) => {
+            println!("  {process} config: FAILED: {e:#}");
+            ok = false;
+        }
+    }
+    ok & check_board(process, args)
+}
+
+/// An `apf:inference` process: the service's own `--check`, in a child: ONNX Runtime is one
+/// per process, and a crash in it is the service's, not the doctor's.
+fn check_inference(process: &str, args: &[String]) -> anyhow::Result<bool> {
+    let out = std::process::Command::new(std::env::current_exe()?)
+        .args(["service", "inference"])
+        .args(args)
+        .arg("--check")
+        .output()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let first = text.lines().next().unwrap_or("").to_string();
+    if out.status.success() {
+        println!("  {process} check: ok: {first}");
+        return Ok(true);
+    }
+    let err = String::from_utf8_lossy(&out.stderr);
+    println!(
+        "  {process} check: FAILED ({}): {}",
+        out.status,
+        err.trim().lines().last().unwrap_or(first.as_str())
+    );
+    Ok(false)
 }
 
 /// The lower board of control's `--board`, when that device is plugged in: its BoardInfo
