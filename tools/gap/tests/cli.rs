@@ -136,7 +136,9 @@ fn diagnose_writes_the_contract_json_and_html() {
     for (name, j) in json["joints"].as_object().unwrap() {
         assert!(case.fit.joint(name).is_some());
         let keys: Vec<&str> = j.as_object().unwrap().keys().map(|k| k.as_str()).collect();
-        assert_eq!(keys.len(), 9, "{keys:?}");
+        assert_eq!(keys.len(), 10, "{keys:?}");
+        // A hidden delay acts everywhere: nothing the held-out data cannot test.
+        assert_eq!(j["unexercised"], serde_json::json!([]), "{name}");
         assert!(j["noise_rad"].as_f64().unwrap() > 0.0);
         assert_eq!(j["no_meaningful_gap"], false, "a hidden delay is a gap");
         assert!(j["rms_nominal"].as_f64().unwrap() > 0.0);
