@@ -126,7 +126,7 @@ fn sensor(node: &Node<ipc::Service>, window: Window) -> anyhow::Result<()> {
     loop {
         let late = ticker.wait();
         stage.woke(late);
-        let Some(imu) = stage.next() else { break };
+        let Some(imu) = stage.sample() else { break };
         let sample = publisher
             .loan_uninit()
             .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;

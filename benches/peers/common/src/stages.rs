@@ -42,7 +42,7 @@ impl SensorStage {
     }
 
     /// The next sample, stamped now; `None` once the window's samples are all sent.
-    pub fn next(&mut self) -> Option<ImuSample> {
+    pub fn sample(&mut self) -> Option<ImuSample> {
         if self.seq >= self.window.total_samples {
             return None;
         }

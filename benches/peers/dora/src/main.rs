@@ -44,7 +44,7 @@ fn run(kind: StageKind, window: Window) -> anyhow::Result<()> {
         let now = monotonic_ns();
         match (kind, id.as_str()) {
             (StageKind::Sensor, _) => {
-                let Some(imu) = sensor.next() else { break };
+                let Some(imu) = sensor.sample() else { break };
                 send(&mut node, "imu", &imu)?;
                 if SensorStage::for_policy(&imu) {
                     send(&mut node, "imu_policy", &imu)?;

@@ -84,7 +84,7 @@ fn sensor(bus: &Bus, window: Window) -> anyhow::Result<()> {
     loop {
         let tick = lp.wait_next();
         stage.woke(tick.lateness_ns);
-        let Some(imu) = stage.next() else { break };
+        let Some(imu) = stage.sample() else { break };
         publisher.publish(imu, imu.header.sample_time_ns)?;
         to_control
             .notify()
