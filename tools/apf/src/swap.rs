@@ -248,11 +248,20 @@ fn refuse(reason: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("swap refused: {reason}; nothing changed, the old policy keeps driving")
 }
 
-fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
-    anyhow::ensure!(
-        args.timeout_s.is_finite() && args.timeout_s > 0.0,
-        "--timeout-s must be > 0"
-    );
+/// The running set a swap works on: its bus, its run folder and the driving process.
+struct Set {
+    /// Bus root.
+    bus_root: String,
+    /// Run folder (`apf up --run-dir`).
+    run_dir: PathBuf,
+    /// The driving inference's pid file.
+    old_pid_file: PathBuf,
+    /// The driving inference's pid.
+    old_pid: i32,
+}
+
+/// Finds the running set and its driving inference, which must be alive and identifiable.
+fn find_set(args: &SwapArgs) -> anyhow::Result<Set> {
     let bus_root = args
         .bus
         .clone()
@@ -271,10 +280,21 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
     if let Err(why) = crate::pidfile::check(old_pid, &old_pid_file) {
         bail!("the driving {PROCESS} cannot be identified: {why}");
     }
-    let loaded = inference::PolicyConfig::load(&args.config)
-        .map_err(|e| refuse(format!("the new policy config does not load: {e}")))?;
-    let new_id = loaded.policy_id;
-    // The candidate's contract against the robot: refused here, before anything starts.
+    Ok(Set {
+        bus_root,
+        run_dir,
+        old_pid_file,
+        old_pid,
+    })
+}
+
+/// Loads the robot profile (`--profile`, else the driving inference's) and checks the
+/// candidate's contract against it; returns the profile's path and the profile.
+fn checked_profile(
+    args: &SwapArgs,
+    old_pid: i32,
+    loaded: &inference::config::LoadedConfig,
+) -> anyhow::Result<(Option<PathBuf>, Option<robots::RobotProfile>)> {
     let profile_path = match &args.profile {
         Some(p) => Some(p.clone()),
         None => profile_of(old_pid),
@@ -304,17 +324,17 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
              candidate's contract is not checked"
         ),
     }
-    let inference_budget_ms = args
-        .inference_budget_ms
-        .or(profile.as_ref().map(|p| p.inference_budget_ms))
-        .unwrap_or(12.0);
+    Ok((profile_path, profile))
+}
 
-    let bus = Bus::new(&bus_root, "apf-swap-policy")?;
-    let status_sub = bus.control_status()?.subscriber(1)?;
-    let actions = bus.policy_action()?.subscriber(256)?;
-    let latency = bus.latency()?.subscriber(256)?;
-
-    let status = wait_status(&status_sub, Duration::from_secs(2))
+/// Control's status now, which must be driving a policy other than `new_id`.
+fn driving_status(
+    args: &SwapArgs,
+    bus_root: &str,
+    status_sub: &shm_types::Subscriber<ControlStatus>,
+    new_id: u32,
+) -> anyhow::Result<ControlStatus> {
+    let status = wait_status(status_sub, Duration::from_secs(2))
         .with_context(|| format!("no control status on bus '{bus_root}': is the set running?"))?;
     if status.state() != SafetyState::Policy {
         return Err(refuse(format!(
@@ -323,44 +343,103 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
             status.reason()
         )));
     }
-    let old_id = status.active_policy_id;
-    if old_id == new_id {
+    if status.active_policy_id == new_id {
         return Err(refuse(format!(
             "policy {new_id:#010x} ({}) is already driving",
             args.config.display()
         )));
     }
+    Ok(status)
+}
 
-    // The candidate on the recorded run, before it starts.
-    if !args.replay.is_empty() {
-        let r = crate::replay::replay(&crate::replay::ReplayArgs {
-            files: args.replay.clone(),
-            policy: Some(args.config.clone()),
-            backend: candidate_backend(&args.inference_args)?,
-            recorded: Some(old_id),
-            profile: profile_path.clone(),
-            tolerance_rad: 1e-5,
-            json: None,
-            html: None,
-            max_outside_limits: 0.01,
-            max_saturated: 0.10,
-            caps: crate::replay::ReplayCaps::default(),
-        })
-        .map_err(|e| refuse(format!("the replay failed: {e:#}")))?;
-        crate::replay::print(&r);
-        if !r.passed {
-            return Err(refuse(format!("the replay: {}", r.verdict)));
-        }
+/// Replays the candidate on the `--replay` recordings (if any); refuses unless it passes.
+fn replay_candidate(
+    args: &SwapArgs,
+    old_id: u32,
+    profile_path: Option<&Path>,
+) -> anyhow::Result<()> {
+    if args.replay.is_empty() {
+        return Ok(());
     }
-    // The candidate.
-    let adopted = run_dir.join("adopted");
+    let r = crate::replay::replay(&crate::replay::ReplayArgs {
+        files: args.replay.clone(),
+        policy: Some(args.config.clone()),
+        backend: candidate_backend(&args.inference_args)?,
+        recorded: Some(old_id),
+        profile: profile_path.map(Path::to_path_buf),
+        tolerance_rad: 1e-5,
+        json: None,
+        html: None,
+        max_outside_limits: 0.01,
+        max_saturated: 0.10,
+        caps: crate::replay::ReplayCaps::default(),
+    })
+    .map_err(|e| refuse(format!("the replay failed: {e:#}")))?;
+    crate::replay::print(&r);
+    if !r.passed {
+        return Err(refuse(format!("the replay: {}", r.verdict)));
+    }
+    Ok(())
+}
+
+/// A started candidate: the process, its instance number and when it started.
+struct Started {
+    /// The candidate process.
+    cand: Candidate,
+    /// Its inference instance number.
+    instance: u16,
+    /// When it was spawned.
+    started: Instant,
+}
+
+/// The command that runs the candidate inference in shadow as instance `name`, its output
+/// appended to `out`.
+fn candidate_command(
+    args: &SwapArgs,
+    set: &Set,
+    profile_path: Option<&Path>,
+    (instance, name): (u16, &str),
+    out: std::fs::File,
+) -> anyhow::Result<Command> {
+    let exe = std::env::current_exe().context("cannot find the apf binary itself")?;
+    let mut cmd = Command::new(exe);
+    cmd.args(["service", PROCESS, "--config"])
+        .arg(&args.config)
+        .args(["--instance", &instance.to_string(), "--shadow"])
+        .args(&args.inference_args);
+    if let Some(p) = profile_path {
+        cmd.arg("--profile").arg(p);
+    }
+    if let Some(cpu) = args.cpu {
+        cmd.args(["--cpu", &cpu.to_string()]);
+    }
+    cmd.env("APF_BUS", &set.bus_root)
+        .env("APF_RUN_DIR", &set.run_dir)
+        .env("APF_PROCESS", name)
+        .stdin(Stdio::null())
+        .stdout(out.try_clone()?)
+        .stderr(out)
+        // Its own process group: a Ctrl-C meant for this tool does not reach it once adopted.
+        .process_group(0);
+    Ok(cmd)
+}
+
+/// Starts the candidate in shadow, confined to the old process's CPUs (or `--cpu`), and
+/// registers it in the set's `adopted` folder.
+fn start_candidate(
+    args: &SwapArgs,
+    set: &Set,
+    profile_path: Option<&Path>,
+    new_id: u32,
+) -> anyhow::Result<Started> {
+    let adopted = set.run_dir.join("adopted");
     std::fs::create_dir_all(&adopted)
         .with_context(|| format!("cannot create {}", adopted.display()))?;
     let instance = (1u16..)
         .find(|k| !adopted.join(format!("{PROCESS}-{k}.pid")).exists())
         .context("no free inference instance number")?;
     let name = format!("{PROCESS}-{instance}");
-    let logs = run_dir.join("logs");
+    let logs = set.run_dir.join("logs");
     std::fs::create_dir_all(&logs)?;
     let log = logs.join(format!("{name}.log"));
     let out = std::fs::OpenOptions::new()
@@ -368,37 +447,18 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         .append(true)
         .open(&log)
         .with_context(|| format!("cannot open {}", log.display()))?;
-    let exe = std::env::current_exe().context("cannot find the apf binary itself")?;
-    let mut cmd = Command::new(exe);
-    cmd.args(["service", PROCESS, "--config"])
-        .arg(&args.config)
-        .args(["--instance", &instance.to_string(), "--shadow"])
-        .args(&args.inference_args);
-    if let Some(p) = &profile_path {
-        cmd.arg("--profile").arg(p);
-    }
-    if let Some(cpu) = args.cpu {
-        cmd.args(["--cpu", &cpu.to_string()]);
-    }
-    cmd.env("APF_BUS", &bus_root)
-        .env("APF_RUN_DIR", &run_dir)
-        .env("APF_PROCESS", &name)
-        .stdin(Stdio::null())
-        .stdout(out.try_clone()?)
-        .stderr(out)
-        // Its own process group: a Ctrl-C meant for this tool does not reach it once adopted.
-        .process_group(0);
+    let mut cmd = candidate_command(args, set, profile_path, (instance, &name), out)?;
     // The whole candidate (model loading, its runtime's threads, warm-up) runs on the old
     // one's CPUs from its first instruction. Left to the scheduler it lands on the idle
     // control core, and on a kernel without full preemption its system calls there delay
     // control's wake-ups.
-    let cpus = candidate_cpus(old_pid, args.cpu);
-    if let Some(set) = cpus {
+    let cpus = candidate_cpus(set.old_pid, args.cpu);
+    if let Some(cpu_set) = cpus {
         // SAFETY: the closure runs in the child between fork and exec and only makes the
         // sched_setaffinity system call, which is async-signal-safe; it allocates nothing.
         unsafe {
             cmd.pre_exec(move || {
-                sched_setaffinity(Pid::from_raw(0), &set).map_err(std::io::Error::from)
+                sched_setaffinity(Pid::from_raw(0), &cpu_set).map_err(std::io::Error::from)
             });
         }
     }
@@ -408,7 +468,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         .context("cannot start the candidate inference")?;
     let pid_file = adopted.join(format!("{name}.pid"));
     // Held before the write: a candidate that cannot be registered is stopped on the error.
-    let mut cand = Candidate {
+    let cand = Candidate {
         child: Some(child),
         pid_file: pid_file.clone(),
         log,
@@ -425,7 +485,143 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         cpus.map_or("any".to_string(), |s| format!("{:?}", cpu_list(&s))),
         cand.log.display()
     );
+    Ok(Started {
+        cand,
+        instance,
+        started,
+    })
+}
 
+/// Waits up to 2 s for control to apply the new policy's first action after the request
+/// sent at `requested`; the reason otherwise.
+fn wait_switched(
+    status_sub: &shm_types::Subscriber<ControlStatus>,
+    status: &ControlStatus,
+    requested: u64,
+    new_id: u32,
+) -> Result<ControlStatus, &'static str> {
+    let deadline = Instant::now() + Duration::from_secs(2);
+    loop {
+        if let Ok(Some(s)) = status_sub.latest()
+            && s.header.sample_time_ns >= requested
+        {
+            if s.active_policy_id == new_id {
+                return Ok(s);
+            }
+            if s.rejected_commands > status.rejected_commands {
+                return Err(
+                    "control refused the request: it follows no policy whose contract it has \
+                     not checked against its robot profile (control's log says which key \
+                     differs), nor one it is not receiving; the old one was requested back",
+                );
+            }
+            if s.state() != SafetyState::Policy {
+                return Err("control left the policy state; the old one was requested back");
+            }
+        }
+        if Instant::now() > deadline {
+            return Err(
+                "control did not apply an action of the new policy within 2 s; the old one was \
+                 requested back",
+            );
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+}
+
+/// Asks control to switch from `old_id` to `new_id` and waits for the first applied action
+/// of the new policy; on failure requests the old one back and stops the candidate. Returns
+/// the request's time and the status that showed the switch.
+fn switch_over(
+    set: &Set,
+    status_sub: &shm_types::Subscriber<ControlStatus>,
+    status: &ControlStatus,
+    (old_id, new_id): (u32, u32),
+    cand: &mut Candidate,
+) -> anyhow::Result<(u64, ControlStatus)> {
+    if status.state() != SafetyState::Policy || status.active_policy_id != old_id {
+        return Err(refuse(format!(
+            "control changed while judging: {:?} ({:?}), active policy {:#010x}",
+            status.state(),
+            status.reason(),
+            status.active_policy_id
+        )));
+    }
+    let requested = request_swap(&set.run_dir, new_id, old_id)?;
+    match wait_switched(status_sub, status, requested, new_id) {
+        Ok(s) => Ok((requested, s)),
+        Err(why) => {
+            if let Err(e) = request_swap(&set.run_dir, old_id, new_id) {
+                eprintln!("swap-policy: requesting the old policy back: {e:#}");
+            }
+            cand.stop();
+            Err(refuse(why))
+        }
+    }
+}
+
+/// Stops the old inference (SIGTERM, SIGKILL after 5 s), drops its pid file if an earlier
+/// swap adopted it, and registers the candidate in its place.
+fn retire_old(set: &Set, cand: Candidate) -> anyhow::Result<()> {
+    let old_pid = set.old_pid;
+    let _ = kill(Pid::from_raw(old_pid), Signal::SIGTERM);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while alive(old_pid) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if alive(old_pid) {
+        eprintln!("swap-policy: the old {PROCESS} (pid {old_pid}) ignored SIGTERM: killing it");
+        let _ = kill(Pid::from_raw(old_pid), Signal::SIGKILL);
+    }
+    // An old process adopted by an earlier swap is gone now: drop its pid file.
+    if let Ok(rd) = std::fs::read_dir(set.run_dir.join("adopted")) {
+        for e in rd.flatten() {
+            if std::fs::read_to_string(e.path())
+                .is_ok_and(|t| shm_types::trust::pid_in_file(&t) == u32::try_from(old_pid).ok())
+            {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+    let new_pid = cand.child.as_ref().map_or(0, Child::id);
+    shm_types::trust::write_pid_file(&set.old_pid_file, new_pid)
+        .with_context(|| format!("cannot write {}", set.old_pid_file.display()))?;
+    cand.promote();
+    Ok(())
+}
+
+/// The swap: checks the candidate, starts it in shadow, judges it, switches control over
+/// and retires the old process.
+fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
+    anyhow::ensure!(
+        args.timeout_s.is_finite() && args.timeout_s > 0.0,
+        "--timeout-s must be > 0"
+    );
+    let set = find_set(args)?;
+    let loaded = inference::PolicyConfig::load(&args.config)
+        .map_err(|e| refuse(format!("the new policy config does not load: {e}")))?;
+    let new_id = loaded.policy_id;
+    // The candidate's contract against the robot: refused here, before anything starts.
+    let (profile_path, profile) = checked_profile(args, set.old_pid, &loaded)?;
+    let inference_budget_ms = args
+        .inference_budget_ms
+        .or(profile.as_ref().map(|p| p.inference_budget_ms))
+        .unwrap_or(12.0);
+
+    let bus = Bus::new(&set.bus_root, "apf-swap-policy")?;
+    let status_sub = bus.control_status()?.subscriber(1)?;
+    let actions = bus.policy_action()?.subscriber(256)?;
+    let latency = bus.latency()?.subscriber(256)?;
+    let status = driving_status(args, &set.bus_root, &status_sub, new_id)?;
+    let old_id = status.active_policy_id;
+
+    // The candidate on the recorded run, before it starts.
+    replay_candidate(args, old_id, profile_path.as_deref())?;
+    let Started {
+        mut cand,
+        instance,
+        started,
+    } = start_candidate(args, &set, profile_path.as_deref(), new_id)?;
     judge(
         args,
         inference_budget_ms,
@@ -438,52 +634,8 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
 
     // Ask control to switch, and wait for the first applied action of the new policy.
     let status = status_sub.latest().ok().flatten().unwrap_or(status);
-    if status.state() != SafetyState::Policy || status.active_policy_id != old_id {
-        return Err(refuse(format!(
-            "control changed while judging: {:?} ({:?}), active policy {:#010x}",
-            status.state(),
-            status.reason(),
-            status.active_policy_id
-        )));
-    }
-    let requested = request_swap(&run_dir, new_id, old_id)?;
-    let deadline = Instant::now() + Duration::from_secs(2);
-    let switched = loop {
-        if let Ok(Some(s)) = status_sub.latest()
-            && s.header.sample_time_ns >= requested
-        {
-            if s.active_policy_id == new_id {
-                break Ok(s);
-            }
-            if s.rejected_commands > status.rejected_commands {
-                break Err(
-                    "control refused the request: it follows no policy whose contract it has \
-                     not checked against its robot profile (control's log says which key \
-                     differs), nor one it is not receiving; the old one was requested back",
-                );
-            }
-            if s.state() != SafetyState::Policy {
-                break Err("control left the policy state; the old one was requested back");
-            }
-        }
-        if Instant::now() > deadline {
-            break Err(
-                "control did not apply an action of the new policy within 2 s; the old one was \
-                 requested back",
-            );
-        }
-        std::thread::sleep(Duration::from_micros(500));
-    };
-    let switched = match switched {
-        Ok(s) => s,
-        Err(why) => {
-            if let Err(e) = request_swap(&run_dir, old_id, new_id) {
-                eprintln!("swap-policy: requesting the old policy back: {e:#}");
-            }
-            cand.stop();
-            return Err(refuse(why));
-        }
-    };
+    let (requested, switched) =
+        switch_over(&set, &status_sub, &status, (old_id, new_id), &mut cand)?;
     let switch_over_ns = switched.header.sample_time_ns.saturating_sub(requested);
     let missed_ticks = switched.missed_ticks.saturating_sub(status.missed_ticks);
     let overrun_ticks = switched
@@ -492,29 +644,7 @@ fn swap(args: &SwapArgs) -> anyhow::Result<SwapOutcome> {
         .min(missed_ticks);
 
     // The old process goes; the new one is adopted.
-    let _ = kill(Pid::from_raw(old_pid), Signal::SIGTERM);
-    let deadline = Instant::now() + Duration::from_secs(5);
-    while alive(old_pid) && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    if alive(old_pid) {
-        eprintln!("swap-policy: the old {PROCESS} (pid {old_pid}) ignored SIGTERM: killing it");
-        let _ = kill(Pid::from_raw(old_pid), Signal::SIGKILL);
-    }
-    // An old process adopted by an earlier swap is gone now: drop its pid file.
-    if let Ok(rd) = std::fs::read_dir(&adopted) {
-        for e in rd.flatten() {
-            if std::fs::read_to_string(e.path())
-                .is_ok_and(|t| shm_types::trust::pid_in_file(&t) == u32::try_from(old_pid).ok())
-            {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
-    let new_pid = cand.child.as_ref().map_or(0, Child::id);
-    shm_types::trust::write_pid_file(&old_pid_file, new_pid)
-        .with_context(|| format!("cannot write {}", old_pid_file.display()))?;
-    cand.promote();
+    retire_old(&set, cand)?;
     Ok(SwapOutcome {
         from_policy_id: old_id,
         to_policy_id: new_id,
@@ -600,6 +730,50 @@ fn flag_names(flags: u32) -> String {
     names.join(", ")
 }
 
+/// Refuses (with the tail of its log) if the candidate exited before it was judged.
+fn check_running(cand: &mut Candidate) -> anyhow::Result<()> {
+    if let Some(status) = cand
+        .child
+        .as_mut()
+        .and_then(|c| c.try_wait().ok().flatten())
+    {
+        let tail = log_tail(&cand.log, 8);
+        cand.child = None;
+        cand.stop();
+        return Err(refuse(format!(
+            "the candidate exited ({status}) before it was judged; its log {}:\n{tail}",
+            cand.log.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Counts the candidate's new actions (publisher `id`, policy `new_id`) into `in_a_row`;
+/// stops it and refuses on an invalid one.
+fn count_valid_actions(
+    actions: &shm_types::Subscriber<PolicyAction>,
+    (id, new_id): (PublisherId, u32),
+    in_a_row: &mut u32,
+    cand: &mut Candidate,
+) -> anyhow::Result<()> {
+    while let Ok(Some(a)) = actions.recv() {
+        if a.header.publisher != id || a.policy_id != new_id {
+            continue;
+        }
+        if !a.is_valid() {
+            cand.stop();
+            return Err(refuse(format!(
+                "candidate action #{} is invalid ({}) after {} valid ones",
+                a.header.seq,
+                flag_names(a.flags),
+                in_a_row
+            )));
+        }
+        *in_a_row += 1;
+    }
+    Ok(())
+}
+
 /// Watches the candidate until it earns the swap or is refused.
 fn judge(
     args: &SwapArgs,
@@ -618,33 +792,8 @@ fn judge(
     let mut in_a_row = 0u32;
     let mut lat: Option<LatencySnapshot> = None;
     loop {
-        if let Some(status) = cand
-            .child
-            .as_mut()
-            .and_then(|c| c.try_wait().ok().flatten())
-        {
-            let tail = log_tail(&cand.log, 8);
-            cand.child = None;
-            cand.stop();
-            return Err(refuse(format!(
-                "the candidate exited ({status}) before it was judged; its log {}:\n{tail}",
-                cand.log.display()
-            )));
-        }
-        while let Ok(Some(a)) = actions.recv() {
-            if a.header.publisher != id || a.policy_id != new_id {
-                continue;
-            }
-            if !a.is_valid() {
-                cand.stop();
-                return Err(refuse(format!(
-                    "candidate action #{} is invalid ({}) after {in_a_row} valid ones",
-                    a.header.seq,
-                    flag_names(a.flags)
-                )));
-            }
-            in_a_row += 1;
-        }
+        check_running(cand)?;
+        count_valid_actions(actions, (id, new_id), &mut in_a_row, cand)?;
         while let Ok(Some(s)) = latency.recv() {
             if s.header.publisher == id && shm_types::str_from_fixed(&s.stage) == "inference" {
                 lat = Some(s);
