@@ -20,7 +20,8 @@ use ratatui::widgets::{Block, Borders, Paragraph, Row, Table};
 use rt::budget::{Budget, Verdict, gate_snapshots};
 use serde::{Deserialize, Serialize};
 use shm_types::{
-    ControlStatus, Heartbeat, ImuSample, JointState, LatencySnapshot, Subscriber, heartbeat_states,
+    ControlStatus, Heartbeat, ImuSample, JointState, LatencySnapshot, PolicyContract, Subscriber,
+    heartbeat_states,
 };
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -121,8 +122,27 @@ pub struct Snapshot {
     pub contention: Option<rt::host::Contention>,
     /// The measured action delay against the range the set's policy was trained with.
     pub trained_delay: Option<crate::report::TrainedDelay>,
-    /// Where the action delay goes (its parts' means).
+    /// Where the action delay goes (its parts' means and p99s).
     pub delay_parts: Option<crate::report::DelayParts>,
+    /// The action delay itself (mean and p99), beside its parts.
+    pub action_delay: Option<rt::latency::StageStats>,
+    /// The schedule and engine of the policy control drives, and why that engine.
+    pub policy_engine: Option<crate::report::PolicyEngine>,
+    /// Control's lock of its ticks to the IMU (none before control published).
+    pub lock: Option<LockView>,
+}
+
+/// Control's tick lock to the IMU, from its status.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LockView {
+    /// "locked", "slewing" or "free".
+    pub state: String,
+    /// Phase error, µs (positive: the tick comes later than the lock wants it).
+    pub phase_error_us: f64,
+    /// How long after an IMU sample the lock places the tick, µs.
+    pub lead_us: f64,
+    /// Times the lock fell back to the free grid.
+    pub losses: u64,
 }
 
 /// What a watcher knows of the set besides the bus: the budgets it judges and the action
@@ -199,6 +219,8 @@ pub struct View {
     pub rows: Vec<ProcessRow>,
     /// Machine contention (a local monitor only).
     pub contention: Option<rt::host::Contention>,
+    /// The newest policy contract of each policy id, with when it arrived.
+    pub contracts: BTreeMap<u32, (u64, PolicyContract)>,
 }
 
 impl View {
@@ -212,6 +234,12 @@ impl View {
         if newer {
             self.snapshots.insert(name, s);
         }
+    }
+
+    /// Takes a policy contract (its inference process's schedule and engine).
+    pub fn contract(&mut self, c: PolicyContract) {
+        self.contracts
+            .insert(c.policy_id, (c.header.publish_time_ns, c));
     }
 
     /// Takes a heartbeat.
@@ -296,6 +324,20 @@ impl View {
                     .map(|(k, v)| (k.clone(), rt::latency::StageStats::from(v)))
                     .collect(),
             ),
+            action_delay: self
+                .snapshots
+                .get("action_delay")
+                .map(rt::latency::StageStats::from),
+            lock: st.map(|s| LockView {
+                state: shm_types::lock_states::name(s.lock_state).to_string(),
+                phase_error_us: s.lock_phase_error_ns as f64 / 1e3,
+                lead_us: s.lock_lead_ns as f64 / 1e3,
+                losses: s.lock_losses,
+            }),
+            policy_engine: crate::report::PolicyEngine::pick(
+                &self.contracts,
+                st.map(|s| s.active_policy_id).filter(|id| *id != 0),
+            ),
         }
     }
 }
@@ -311,6 +353,7 @@ struct Watcher {
     imu: Subscriber<ImuSample>,
     joints: Subscriber<JointState>,
     heartbeats: Subscriber<Heartbeat>,
+    contracts: Subscriber<PolicyContract>,
     sampler: ProcSampler,
     last_proc_sample: Option<Instant>,
     host_base: Option<(rt::host::CpuTimes, Option<u64>, Instant)>,
@@ -344,7 +387,8 @@ impl Watcher {
                 .trusting(peers.clone()),
             imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
             joints: bus.joint_state()?.subscriber(1)?.trusting(peers.clone()),
-            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers),
+            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers.clone()),
+            contracts: bus.policy_contract()?.subscriber(16)?.trusting(peers),
             info,
             view: View {
                 set,
@@ -366,6 +410,9 @@ impl Watcher {
         }
         while let Ok(Some(h)) = self.heartbeats.recv() {
             self.view.heartbeat(&h);
+        }
+        while let Ok(Some(c)) = self.contracts.recv() {
+            self.view.contract(c);
         }
         if let Ok(Some(s)) = self.imu.latest() {
             self.view.imu_errors = (s.crc_errors as u64, s.framing_errors as u64);
@@ -507,27 +554,56 @@ fn state_color(state: &str) -> Color {
 
 fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
     let n_stages = s.stages.len().max(1) as u16;
-    let n_budgets = s.budgets.len().max(1) as u16
-        + u16::from(s.trained_delay.is_some())
-        + u16::from(s.delay_parts.is_some());
+    let n_budgets = s.budgets.len().max(1) as u16 + u16::from(s.trained_delay.is_some());
+    let n_delay = delay_lines(s).len() as u16;
     let n_procs = s.processes.len().max(1) as u16;
-    let [head, stages, budgets, counters, procs, foot] = Layout::vertical([
+    let [head, stages, budgets, delay, counters, procs, foot] = Layout::vertical([
         Constraint::Length(1),
         Constraint::Length(n_stages + 3),
         Constraint::Length(n_budgets + 2),
+        Constraint::Length(n_delay + 2),
         Constraint::Length(4),
         Constraint::Length(n_procs + 3),
         Constraint::Min(1),
     ])
     .areas(f.area());
+    f.render_widget(Paragraph::new(head_line(s)), head);
+    f.render_widget(stage_table(s), stages);
+    f.render_widget(
+        Paragraph::new(budget_lines(s, budget_note))
+            .block(Block::default().borders(Borders::ALL).title(" budgets ")),
+        budgets,
+    );
+    f.render_widget(
+        Paragraph::new(delay_lines(s)).block(
+            Block::default()
+                .borders(Borders::ALL)
+                .title(" action delay "),
+        ),
+        delay,
+    );
+    f.render_widget(
+        Paragraph::new(counter_lines(s))
+            .block(Block::default().borders(Borders::ALL).title(" counters ")),
+        counters,
+    );
+    f.render_widget(process_table(s), procs);
+    f.render_widget(
+        Paragraph::new(format!("q quits · run folder {}", s.run_dir))
+            .style(Style::default().fg(Color::DarkGray)),
+        foot,
+    );
+}
 
+/// The top line: bus, safety state and what needs an operator's eye.
+fn head_line(s: &Snapshot) -> Line<'static> {
     let (state, reason, for_s) = s
         .safety
         .as_ref()
         .map_or(("no control status yet", "", 0.0), |v| {
             (v.state.as_str(), v.reason.as_str(), v.for_s)
         });
-    let mut head_spans = vec![
+    let mut spans = vec![
         Span::styled(
             format!("apf monitor  bus {}  ", s.bus),
             Style::default().add_modifier(Modifier::BOLD),
@@ -541,44 +617,14 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         ),
     ];
     if !reason.is_empty() {
-        head_spans.push(Span::raw(format!(" ({reason})")));
+        spans.push(Span::raw(format!(" ({reason})")));
     }
-    head_spans.push(Span::raw(format!(" for {for_s:.1}s")));
+    spans.push(Span::raw(format!(" for {for_s:.1}s")));
     if let Some(v) = &s.safety {
-        if v.estop_latched {
-            head_spans.push(Span::styled(
-                "  E-STOP LATCHED (apf estop --release, then apf enable)",
-                Style::default().fg(Color::Red).add_modifier(Modifier::BOLD),
-            ));
-        }
-        head_spans.push(Span::raw(format!("  enabled by {}", v.enable_source)));
-        if v.send_failures > 0 {
-            head_spans.push(Span::styled(
-                format!("  failed writes {}", v.send_failures),
-                Style::default().fg(Color::Red),
-            ));
-        }
-        if v.link_reopens > 0 {
-            head_spans.push(Span::styled(
-                format!("  link reopened {}", v.link_reopens),
-                Style::default().fg(Color::Yellow),
-            ));
-        }
-        if v.foreign_samples > 0 {
-            head_spans.push(Span::styled(
-                format!("  foreign samples {}", v.foreign_samples),
-                Style::default().fg(Color::Red),
-            ));
-        }
-        if v.rejected_commands > 0 {
-            head_spans.push(Span::styled(
-                format!("  refused commands {}", v.rejected_commands),
-                Style::default().fg(Color::Red),
-            ));
-        }
+        spans.extend(safety_spans(v));
     }
     if s.counters.log_errors > 0 {
-        head_spans.push(Span::styled(
+        spans.push(Span::styled(
             format!(
                 "  LOG {} ({} failed writes)",
                 if s.counters.log_failing {
@@ -592,13 +638,45 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         ));
     }
     if !s.up_alive {
-        head_spans.push(Span::styled(
+        spans.push(Span::styled(
             "  apf up is gone",
             Style::default().fg(Color::Red),
         ));
     }
-    f.render_widget(Paragraph::new(Line::from(head_spans)), head);
+    Line::from(spans)
+}
 
+/// The safety view's alarms: a latched e-stop, the enable's source, link and command trouble.
+fn safety_spans(v: &SafetyView) -> Vec<Span<'static>> {
+    let red = Style::default().fg(Color::Red);
+    let mut spans = Vec::new();
+    if v.estop_latched {
+        spans.push(Span::styled(
+            "  E-STOP LATCHED (apf estop --release, then apf enable)",
+            red.add_modifier(Modifier::BOLD),
+        ));
+    }
+    spans.push(Span::raw(format!("  enabled by {}", v.enable_source)));
+    let counted = [
+        (v.send_failures, "failed writes", red),
+        (
+            v.link_reopens,
+            "link reopened",
+            Style::default().fg(Color::Yellow),
+        ),
+        (v.foreign_samples, "foreign samples", red),
+        (v.rejected_commands, "refused commands", red),
+    ];
+    for (n, what, style) in counted {
+        if n > 0 {
+            spans.push(Span::styled(format!("  {what} {n}"), style));
+        }
+    }
+    spans
+}
+
+/// Every stage's percentiles and rate.
+fn stage_table(s: &Snapshot) -> Table<'static> {
     let header = Row::new([
         "stage",
         "count",
@@ -609,17 +687,21 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         "max µs",
     ])
     .style(Style::default().add_modifier(Modifier::BOLD));
-    let rows = s.stages.iter().map(|(name, v)| {
-        Row::new([
-            name.clone(),
-            v.count.to_string(),
-            format!("{:.0}", v.rate_hz),
-            us(v.p50_ns),
-            us(v.p99_ns),
-            us(v.p999_ns),
-            us(v.max_ns),
-        ])
-    });
+    let rows: Vec<Row<'static>> = s
+        .stages
+        .iter()
+        .map(|(name, v)| {
+            Row::new([
+                name.clone(),
+                v.count.to_string(),
+                format!("{:.0}", v.rate_hz),
+                us(v.p50_ns),
+                us(v.p99_ns),
+                us(v.p999_ns),
+                us(v.max_ns),
+            ])
+        })
+        .collect();
     let widths = [
         Constraint::Length(18),
         Constraint::Length(9),
@@ -629,63 +711,117 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         Constraint::Length(9),
         Constraint::Length(9),
     ];
-    f.render_widget(
-        Table::new(rows, widths)
-            .header(header)
-            .block(Block::default().borders(Borders::ALL).title(" latency ")),
-        stages,
-    );
+    Table::new(rows, widths)
+        .header(header)
+        .block(Block::default().borders(Borders::ALL).title(" latency "))
+}
 
-    let budget_lines: Vec<Line<'_>> = if s.budgets.is_empty() {
+/// The budget verdicts and the measured delay against the trained range.
+fn budget_lines(s: &Snapshot, budget_note: Option<&str>) -> Vec<Line<'static>> {
+    let mut lines: Vec<Line<'static>> = if s.budgets.is_empty() {
         vec![Line::raw(
             budget_note.map_or("no budgets in the manifest".to_string(), |n| n.to_string()),
         )]
     } else {
-        s.budgets
-            .iter()
-            .map(|v| {
-                let p = if v.percentile >= 100.0 {
-                    "max".to_string()
-                } else {
-                    format!("p{}", v.percentile)
-                };
-                let (verdict, color) = if v.ok {
-                    ("PASS", Color::Green)
-                } else if v.samples == 0 {
-                    ("NO SAMPLES", Color::Yellow)
-                } else {
-                    ("FAIL", Color::Red)
-                };
-                Line::from(vec![
-                    Span::raw(format!(
-                        "{:<16} {:>6} {:>10} µs <= {:>10} µs  ",
-                        v.name,
-                        p,
-                        us(v.observed_ns),
-                        us(v.limit_ns)
-                    )),
-                    Span::styled(
-                        verdict,
-                        Style::default().fg(color).add_modifier(Modifier::BOLD),
-                    ),
-                ])
-            })
-            .collect()
+        s.budgets.iter().map(budget_line).collect()
     };
-    let mut budget_lines = budget_lines;
     if let Some(t) = &s.trained_delay {
         let color = if t.inside { Color::Green } else { Color::Red };
-        budget_lines.push(Line::styled(t.line(), Style::default().fg(color)));
+        lines.push(Line::styled(t.line(), Style::default().fg(color)));
     }
-    if let Some(d) = &s.delay_parts {
-        budget_lines.push(Line::raw(d.line()));
-    }
-    f.render_widget(
-        Paragraph::new(budget_lines)
-            .block(Block::default().borders(Borders::ALL).title(" budgets ")),
-        budgets,
-    );
+    lines
+}
 
+fn budget_line(v: &Verdict) -> Line<'static> {
+    let p = if v.percentile >= 100.0 {
+        "max".to_string()
+    } else {
+        format!("p{}", v.percentile)
+    };
+    let (verdict, color) = if v.ok {
+        ("PASS", Color::Green)
+    } else if v.samples == 0 {
+        ("NO SAMPLES", Color::Yellow)
+    } else {
+        ("FAIL", Color::Red)
+    };
+    Line::from(vec![
+        Span::raw(format!(
+            "{:<16} {:>6} {:>10} µs <= {:>10} µs  ",
+            v.name,
+            p,
+            us(v.observed_ns),
+            us(v.limit_ns)
+        )),
+        Span::styled(
+            verdict,
+            Style::default().fg(color).add_modifier(Modifier::BOLD),
+        ),
+    ])
+}
+
+/// Where the action delay goes, part by part (mean, p99, share of the mean with a bar), its
+/// total, and the schedule and engine the policy runs on.
+fn delay_lines(s: &Snapshot) -> Vec<Line<'static>> {
+    let bold = Style::default().add_modifier(Modifier::BOLD);
+    let mut lines = Vec::new();
+    match &s.delay_parts {
+        Some(d) => {
+            lines.push(Line::styled(
+                format!(
+                    "{:<16} {:>9} {:>9} {:>6}",
+                    "part", "mean µs", "p99 µs", "share"
+                ),
+                bold,
+            ));
+            for p in &d.parts {
+                let name = p.stage.trim_start_matches("delay_").replace('_', " ");
+                let bar = "█".repeat((p.share * 30.0).round() as usize);
+                lines.push(Line::raw(format!(
+                    "{name:<16} {:>9.1} {:>9.1} {:>5.0} % {bar}",
+                    p.mean_us,
+                    p.p99_us,
+                    p.share * 100.0
+                )));
+            }
+            let p99 = s.action_delay.map_or(0.0, |a| a.p99_ns as f64 / 1e3);
+            lines.push(Line::styled(
+                format!(
+                    "{:<16} {:>9.1} {:>9.1}   (parts' means add up to {:.1})",
+                    "action delay", d.mean_us, p99, d.sum_us
+                ),
+                bold,
+            ));
+        }
+        None => lines.push(Line::raw("no applied actions yet: no delay parts")),
+    }
+    lines.push(match &s.policy_engine {
+        Some(e) => Line::raw(e.line()),
+        None => Line::raw("schedule and backend: no policy contract seen yet"),
+    });
+    if let Some(l) = &s.lock {
+        let color = match l.state.as_str() {
+            "locked" => Color::Green,
+            "slewing" => Color::Yellow,
+            _ => Color::Cyan,
+        };
+        lines.push(Line::from(vec![
+            Span::raw("tick lock to the IMU: "),
+            Span::styled(
+                l.state.clone(),
+                Style::default().fg(color).add_modifier(Modifier::BOLD),
+            ),
+            Span::raw(format!(
+                ", phase error {:+.1} µs, lead {:.0} µs, lost {} time(s)",
+                l.phase_error_us, l.lead_us, l.losses
+            )),
+        ]));
+    }
+    lines
+}
+
+/// Control's counters and how contended the host is.
+fn counter_lines(s: &Snapshot) -> Vec<Line<'static>> {
     let c = &s.counters;
     let warn = |n: u64| {
         if n == 0 {
@@ -735,41 +871,43 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         ),
         None => Span::raw("host: contention unknown"),
     }]);
-    f.render_widget(
-        Paragraph::new(vec![counter_line, host_line])
-            .block(Block::default().borders(Borders::ALL).title(" counters ")),
-        counters,
-    );
+    vec![counter_line, host_line]
+}
 
+/// Each process: pid, alive, restarts, CPU, memory, state.
+fn process_table(s: &Snapshot) -> Table<'static> {
     let header = Row::new([
         "process", "pid", "alive", "restarts", "cpu %", "rss MiB", "state",
     ])
     .style(Style::default().add_modifier(Modifier::BOLD));
-    let rows = s.processes.iter().map(|p| {
-        Row::new([
-            p.name.clone(),
-            p.pid.map_or("-".to_string(), |x| x.to_string()),
-            if p.alive { "yes" } else { "no" }.to_string(),
-            p.restarts.to_string(),
-            // Not measured (a remote monitor): "-".
-            if p.cpu_percent.is_nan() {
-                "-".to_string()
-            } else {
-                format!("{:.1}", p.cpu_percent)
-            },
-            if p.cpu_percent.is_nan() {
-                "-".to_string()
-            } else {
-                format!("{:.1}", p.rss_bytes as f64 / (1024.0 * 1024.0))
-            },
-            p.state.clone(),
-        ])
-        .style(if p.alive {
-            Style::default()
+    // Not measured (a remote monitor): "-".
+    let measured = |p: &ProcessRow, v: f64| {
+        if p.cpu_percent.is_nan() {
+            "-".to_string()
         } else {
-            Style::default().fg(Color::Red)
+            format!("{v:.1}")
+        }
+    };
+    let rows: Vec<Row<'static>> = s
+        .processes
+        .iter()
+        .map(|p| {
+            Row::new([
+                p.name.clone(),
+                p.pid.map_or("-".to_string(), |x| x.to_string()),
+                if p.alive { "yes" } else { "no" }.to_string(),
+                p.restarts.to_string(),
+                measured(p, p.cpu_percent),
+                measured(p, p.rss_bytes as f64 / (1024.0 * 1024.0)),
+                p.state.clone(),
+            ])
+            .style(if p.alive {
+                Style::default()
+            } else {
+                Style::default().fg(Color::Red)
+            })
         })
-    });
+        .collect();
     let widths = [
         Constraint::Length(12),
         Constraint::Length(8),
@@ -779,15 +917,112 @@ fn draw(f: &mut ratatui::Frame<'_>, s: &Snapshot, budget_note: Option<&str>) {
         Constraint::Length(8),
         Constraint::Length(6),
     ];
-    f.render_widget(
-        Table::new(rows, widths)
-            .header(header)
-            .block(Block::default().borders(Borders::ALL).title(" processes ")),
-        procs,
-    );
-    f.render_widget(
-        Paragraph::new(format!("q quits · run folder {}", s.run_dir))
-            .style(Style::default().fg(Color::DarkGray)),
-        foot,
-    );
+    Table::new(rows, widths)
+        .header(header)
+        .block(Block::default().borders(Borders::ALL).title(" processes "))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ratatui::backend::TestBackend;
+
+    fn stage(name: &str, mean_us: u64, p99_us: u64) -> LatencySnapshot {
+        LatencySnapshot {
+            stage: shm_types::fixed_str(name),
+            count: 500,
+            p50_ns: mean_us * 1000,
+            p99_ns: p99_us * 1000,
+            p999_ns: p99_us * 1000,
+            max_ns: p99_us * 1000,
+            mean_ns: mean_us * 1000,
+            interval_count: 5,
+            interval_ns: 100_000_000,
+            ..Default::default()
+        }
+    }
+
+    /// The screen as text, drawn into a test terminal.
+    fn screen(s: &Snapshot) -> String {
+        let mut t = ratatui::Terminal::new(TestBackend::new(120, 60)).unwrap();
+        t.draw(|f| draw(f, s, None)).unwrap();
+        let buf = t.backend().buffer();
+        (0..buf.area.height)
+            .map(|y| {
+                (0..buf.area.width)
+                    .map(|x| buf[(x, y)].symbol())
+                    .collect::<String>()
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+
+    #[test]
+    fn the_screen_shows_each_delay_part_the_total_and_the_policys_schedule_and_engine() {
+        let mut v = View::default();
+        // Parts adding up to a 1000 µs mean: sensor age 400, observation 10, inference 20,
+        // publish 30, action → tick 500, tick → write 40.
+        let means = [400, 10, 20, 30, 500, 40];
+        for (name, mean) in control::ACTION_DELAY_PARTS.iter().zip(means) {
+            v.latency(stage(name, mean, mean * 2));
+        }
+        v.latency(stage("action_delay", 1000, 1900));
+        let mut c = PolicyContract {
+            policy_id: 0x6604_f588,
+            engine: shm_types::policy_engines::MLP,
+            engine_reason: shm_types::engine_reasons::MLP_MATCHES,
+            engine_max_delta: 2.5e-7,
+            engine_check_frames: 256,
+            schedule: shm_types::fixed_str("grid"),
+            ..Default::default()
+        };
+        v.contract(c);
+        // Another policy's contract (a swap's candidate) while control drives the first.
+        c.policy_id = 0x1234_5678;
+        c.engine = shm_types::policy_engines::ORT;
+        c.header.publish_time_ns = 5;
+        v.contract(c);
+        v.last_status = Some(ControlStatus {
+            active_policy_id: 0x6604_f588,
+            lock_state: shm_types::lock_states::LOCKED,
+            lock_phase_error_ns: -12_300,
+            lock_lead_ns: 310_000,
+            lock_losses: 1,
+            ..Default::default()
+        });
+        let snap = v.snapshot(0, true);
+        let d = snap.delay_parts.as_ref().expect("every part has samples");
+        assert_eq!(d.parts.len(), control::ACTION_DELAY_PARTS.len());
+        assert!(
+            (d.sum_us - 1000.0).abs() < 1e-9 && d.mean_us == 1000.0,
+            "{d:?}"
+        );
+        let e = snap.policy_engine.as_ref().unwrap();
+        assert_eq!((e.backend.as_str(), e.schedule.as_str()), ("mlp", "grid"));
+        let text = screen(&snap);
+        for want in [
+            "action delay",
+            "sensor age",
+            "observation",
+            "inference",
+            "action to tick",
+            "tick to write",
+            "1900.0",
+            "policy 0x6604f588: schedule grid, backend mlp",
+            "max |Δaction| 2.5e-7 <= 1e-5",
+            "tick lock to the IMU: locked, phase error -12.3 µs, lead 310 µs, lost 1 time(s)",
+        ] {
+            assert!(text.contains(want), "`{want}` missing:\n{text}");
+        }
+        // Shares: action → tick is half the mean, drawn as the longest bar.
+        let row = text.lines().find(|l| l.contains("action to tick")).unwrap();
+        assert!(
+            row.contains(" 50 %") && row.contains(&"█".repeat(15)),
+            "{row}"
+        );
+        // Without applied actions or a contract, the panel says so.
+        let text = screen(&View::default().snapshot(0, true));
+        assert!(text.contains("no applied actions yet"), "{text}");
+        assert!(text.contains("no policy contract seen yet"), "{text}");
+    }
 }

@@ -5,7 +5,7 @@ use rt::budget::{Budget, Verdict, gate_snapshots};
 use serde::{Deserialize, Serialize};
 use shm_types::{
     Bus, ControlStatus, Heartbeat, ImuSample, JOINT_NAMES, JointState, LatencySnapshot,
-    SafetyState, Subscriber, heartbeat_states,
+    PolicyContract, SafetyState, Subscriber, heartbeat_states,
 };
 use std::collections::BTreeMap;
 
@@ -125,6 +125,89 @@ pub struct Report {
     /// Where the action delay goes: its parts' means.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub delay_parts: Option<DelayParts>,
+    /// The schedule and engine the policy ran on, and why that engine, as its inference
+    /// process stated them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_engine: Option<PolicyEngine>,
+}
+
+/// The schedule and engine a policy runs on, from the contract its inference process
+/// publishes (`shm_types::PolicyContract`'s engine fields).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyEngine {
+    /// The policy's id.
+    pub policy_id: u32,
+    /// The schedule's `--schedule` name ("" when not stated).
+    pub schedule: String,
+    /// The engine: "mlp", "ort", "tract" or "unknown".
+    pub backend: String,
+    /// Why: "forced", "mlp_matches", "mlp_cannot_run", "mlp_differs" or "unknown".
+    pub reason: String,
+    /// The MLP engine's largest |Δaction| against the reference engine at load, when checked.
+    pub max_abs_delta: Option<f64>,
+    /// Sensor frames that check ran on (0: none ran).
+    pub check_frames: u32,
+}
+
+impl PolicyEngine {
+    /// From a contract on the bus.
+    pub fn of(c: &PolicyContract) -> PolicyEngine {
+        PolicyEngine {
+            policy_id: c.policy_id,
+            schedule: c.schedule_name().to_string(),
+            backend: shm_types::policy_engines::name(c.engine).to_string(),
+            reason: shm_types::engine_reasons::name(c.engine_reason).to_string(),
+            max_abs_delta: (c.engine_check_frames > 0).then_some(c.engine_max_delta as f64),
+            check_frames: c.engine_check_frames,
+        }
+    }
+
+    /// One line: `schedule grid, backend mlp: the built-in MLP engine runs the graph (...)`.
+    pub fn line(&self) -> String {
+        let check = match self.max_abs_delta {
+            Some(d) => format!(
+                "max |Δaction| {d:.1e} {} {:.0e} against the reference engine over {} frames",
+                if d <= inference::backend::MLP_TOLERANCE as f64 {
+                    "<="
+                } else {
+                    ">"
+                },
+                inference::backend::MLP_TOLERANCE,
+                self.check_frames
+            ),
+            None => "not checked".to_string(),
+        };
+        let why = match self.reason.as_str() {
+            "forced" if self.max_abs_delta.is_some() => format!("named by --backend ({check})"),
+            "forced" => "named by --backend".to_string(),
+            "mlp_matches" => format!("the built-in MLP engine runs the graph ({check})"),
+            "mlp_cannot_run" => "the built-in MLP engine cannot run the graph (logs/inference.log \
+                                 names the node)"
+                .to_string(),
+            "mlp_differs" => format!("the built-in MLP engine's actions differ ({check})"),
+            _ => "not stated".to_string(),
+        };
+        let schedule = if self.schedule.is_empty() {
+            "not stated"
+        } else {
+            &self.schedule
+        };
+        format!(
+            "policy {:#010x}: schedule {schedule}, backend {}: {why}",
+            self.policy_id, self.backend
+        )
+    }
+
+    /// The engine of the policy control drives (`active`), else of the newest contract seen.
+    pub fn pick(
+        contracts: &BTreeMap<u32, (u64, PolicyContract)>,
+        active: Option<u32>,
+    ) -> Option<PolicyEngine> {
+        let c = active
+            .and_then(|id| contracts.get(&id))
+            .or_else(|| contracts.values().max_by_key(|(at, _)| *at))?;
+        Some(PolicyEngine::of(&c.1))
+    }
 }
 
 /// The action delay split into its parts (control's `control::stages::ACTION_DELAY_PARTS`),
@@ -331,6 +414,9 @@ pub struct Collector {
     imu: Subscriber<ImuSample>,
     joints: Subscriber<JointState>,
     heartbeats: Subscriber<Heartbeat>,
+    contracts_sub: Subscriber<PolicyContract>,
+    /// The newest contract of each policy, with when it arrived.
+    contracts: BTreeMap<u32, (u64, PolicyContract)>,
     log_errors: u64,
     log_failing: bool,
     start_ns: u64,
@@ -373,7 +459,9 @@ impl Collector {
                 .trusting(peers.clone()),
             imu: bus.imu()?.subscriber(1)?.trusting(peers.clone()),
             joints: bus.joint_state()?.subscriber(1)?.trusting(peers.clone()),
-            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers),
+            heartbeats: bus.heartbeat()?.subscriber(512)?.trusting(peers.clone()),
+            contracts_sub: bus.policy_contract()?.subscriber(16)?.trusting(peers),
+            contracts: BTreeMap::new(),
             log_errors: 0,
             log_failing: false,
             start_ns,
@@ -423,6 +511,10 @@ impl Collector {
                 self.log_failing = h.state == heartbeat_states::FAILING;
             }
         }
+        while let Ok(Some(c)) = self.contracts_sub.recv() {
+            self.contracts
+                .insert(c.policy_id, (shm_types::monotonic_ns(), c));
+        }
         if let Ok(Some(s)) = self.imu.latest() {
             self.imu_crc = self.imu_crc.max(s.crc_errors as u64);
         }
@@ -435,6 +527,15 @@ impl Collector {
                 self.standing_joints = Some(s);
             }
         }
+    }
+
+    /// The schedule and engine of the policy control drives (or of the newest contract).
+    pub fn policy_engine(&self) -> Option<PolicyEngine> {
+        let active = self
+            .last_status
+            .map(|s| s.active_policy_id)
+            .filter(|id| *id != 0);
+        PolicyEngine::pick(&self.contracts, active)
     }
 
     /// Builds the report.
@@ -454,6 +555,7 @@ impl Collector {
         Ok(Report {
             duration_s,
             delay_parts: DelayParts::of(&stages),
+            policy_engine: self.policy_engine(),
             stages,
             profile: None,
             trained_delay: None,
@@ -550,6 +652,11 @@ pub fn table(r: &Report) -> String {
         out.push_str(&d.line());
         out.push('\n');
     }
+    match &r.policy_engine {
+        Some(e) => out.push_str(&e.line()),
+        None => out.push_str("policy schedule and backend: not stated (no policy contract seen)"),
+    }
+    out.push('\n');
     let c = &r.counters;
     out.push_str(&format!(
         "\nticks {}  missed {} (overrun {}, late wake-up {})  stale actions {}  invalid actions {}  \
