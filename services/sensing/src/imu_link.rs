@@ -2,7 +2,7 @@
 //! driver, turn each valid one into a [`shm_types::ImuSample`] and publish it; on link loss
 //! stop publishing and keep reopening.
 //!
-//! The loop ([`run_loop`]) runs on the real-time thread: after start-up it does not allocate,
+//! The link ([`ImuStage`], a stage of the `rt` harness) runs on the real-time thread: after start-up it does not allocate,
 //! lock or log. What happens is reported through the atomics of [`ImuStatus`], which the main
 //! thread reads, logs and publishes.
 
@@ -10,9 +10,12 @@ use anyhow::Context as _;
 use devices::imu::{HipnucImu, Imu, ImuReading};
 use devices::serial::{TTYPort, open_serial};
 use devices::{DeviceError as _, ErrorKind, LinkStats};
+use rt::clock::Clock;
 use rt::latency::StageRecorder;
-use shm_types::{ImuSample, Publisher, monotonic_ns};
+use rt::stage::{Flow, Stage, Tick};
+use shm_types::{ImuSample, Publisher};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -225,89 +228,153 @@ fn saturate(v: u64) -> u32 {
     u32::try_from(v).unwrap_or(u32::MAX)
 }
 
-/// Runs the IMU link until `stop`: reads with `imu`, publishes every valid sample, records
-/// frame arrival → publish into `latency`; when the link is lost, calls `reopen` every
-/// `opts.reopen_every` until it returns a driver again. Never allocates, locks or logs (as
-/// long as `reopen` does not while the link is up, which it is not called for).
-pub fn run_loop<I: Imu>(
-    opts: &ImuLinkOptions,
-    mut imu: Option<I>,
-    mut reopen: impl FnMut() -> Option<I>,
-    publisher: &mut Publisher<ImuSample>,
-    latency: &mut StageRecorder,
-    status: &ImuStatus,
-    stop: &AtomicBool,
-) {
-    let mut totals = LinkTotals::default();
-    let mut clock = DeviceClock::default();
-    let mut last_valid_ns = monotonic_ns();
-    let stale_ns = opts.stale_after.as_nanos().min(u128::from(u64::MAX)) as u64;
-    status.state.store(
-        if imu.is_some() {
+/// The IMU link as a [`Stage`]: each tick one read with the driver (blocking up to the read
+/// timeout), a valid sample published at once with frame arrival → publish recorded into the
+/// latency stage; when the link is lost, each tick one pause of `opts.reopen_every` and one
+/// call of `reopen`, until it returns a driver again. Run it free-running
+/// ([`rt::stage::Driver::free_running`]): the device paces it. It ends at the first tick
+/// after a stop request. Never allocates, locks or logs (as long as `reopen` does not while
+/// the link is up, which it is not called for).
+pub struct ImuStage<I, R> {
+    opts: ImuLinkOptions,
+    imu: Option<I>,
+    reopen: R,
+    publisher: Publisher<ImuSample>,
+    latency: StageRecorder,
+    status: Arc<ImuStatus>,
+    totals: LinkTotals,
+    clock: DeviceClock,
+    last_valid_ns: u64,
+    stale_ns: u64,
+}
+
+impl<I, R> core::fmt::Debug for ImuStage<I, R> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("ImuStage")
+            .field("path", &self.opts.path)
+            .field("open", &self.imu.is_some())
+            .field("totals", &self.totals)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<I: Imu, R: FnMut() -> Option<I>> ImuStage<I, R> {
+    /// The stage over the open driver `imu` (`None`: the link is down, reopen first),
+    /// publishing with `publisher`, reporting through `status`.
+    pub fn new(
+        opts: ImuLinkOptions,
+        imu: Option<I>,
+        reopen: R,
+        publisher: Publisher<ImuSample>,
+        latency: StageRecorder,
+        status: Arc<ImuStatus>,
+    ) -> Self {
+        let stale_ns = opts.stale_after.as_nanos().min(u128::from(u64::MAX)) as u64;
+        ImuStage {
+            opts,
+            imu,
+            reopen,
+            publisher,
+            latency,
+            status,
+            totals: LinkTotals::default(),
+            clock: DeviceClock::default(),
+            last_valid_ns: 0,
+            stale_ns,
+        }
+    }
+
+    fn set_state(&self, state: u32) {
+        self.status.state.store(state, Ordering::Relaxed);
+    }
+
+    /// The link is down: wait, try once to reopen.
+    fn reopen_step<C: Clock>(&mut self, clock: &C) {
+        let pause = self.opts.reopen_every.as_nanos().min(u128::from(u64::MAX)) as u64;
+        clock.sleep_until(clock.now_ns().saturating_add(pause));
+        if let Some(d) = (self.reopen)() {
+            self.imu = Some(d);
+            self.clock.reset();
+            self.last_valid_ns = clock.now_ns();
+            self.set_state(heartbeat_state::WAITING_FOR_IMU);
+        }
+    }
+
+    /// One valid reading: published unless a value is not finite.
+    fn publish(&mut self, reading: &ImuReading, stats: &LinkStats, now_ns: u64) {
+        let device_us = self.clock.extend(reading.sample.device_time_ms);
+        let Some(msg) = to_message(reading, device_us, stats) else {
+            self.status.non_finite.fetch_add(1, Ordering::Relaxed);
+            return;
+        };
+        match self.publisher.publish(msg, reading.host_time_ns) {
+            Ok(h) => {
+                self.latency
+                    .record(h.publish_time_ns.saturating_sub(reading.host_time_ns));
+                self.status.published.fetch_add(1, Ordering::Relaxed);
+                self.last_valid_ns = now_ns;
+                self.set_state(heartbeat_state::RUNNING);
+            }
+            Err(_) => {
+                self.status.publish_errors.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// A read that failed: a quiet link may turn stale, a lost one is dropped.
+    fn read_failed(&mut self, kind: ErrorKind, stats: LinkStats, now_ns: u64) {
+        match kind {
+            ErrorKind::Timeout | ErrorKind::InvalidCommand => {
+                self.status.set_counters(&self.totals.with(stats));
+                if now_ns.saturating_sub(self.last_valid_ns) > self.stale_ns
+                    && self.status.state() == heartbeat_state::RUNNING
+                {
+                    self.set_state(heartbeat_state::IMU_STALE);
+                }
+            }
+            ErrorKind::Disconnected | ErrorKind::Io => {
+                self.totals.absorb(stats);
+                self.status
+                    .set_counters(&self.totals.with(LinkStats::default()));
+                self.status.link_losses.fetch_add(1, Ordering::Relaxed);
+                self.set_state(heartbeat_state::IMU_LINK_LOST);
+                self.imu = None;
+            }
+        }
+    }
+}
+
+impl<I: Imu, R: FnMut() -> Option<I>, C: Clock> Stage<C> for ImuStage<I, R> {
+    fn start(&mut self, clock: &C) -> anyhow::Result<()> {
+        self.last_valid_ns = clock.now_ns();
+        self.set_state(if self.imu.is_some() {
             heartbeat_state::WAITING_FOR_IMU
         } else {
             heartbeat_state::IMU_LINK_LOST
-        },
-        Ordering::Relaxed,
-    );
-    while !stop.load(Ordering::Relaxed) {
-        let Some(driver) = imu.as_mut() else {
-            std::thread::sleep(opts.reopen_every);
-            if let Some(d) = reopen() {
-                imu = Some(d);
-                clock.reset();
-                last_valid_ns = monotonic_ns();
-                status
-                    .state
-                    .store(heartbeat_state::WAITING_FOR_IMU, Ordering::Relaxed);
-            }
-            continue;
-        };
-        match driver.read_sample() {
-            Ok(reading) => {
-                let stats = totals.with(driver.link_stats());
-                status.set_counters(&stats);
-                let device_us = clock.extend(reading.sample.device_time_ms);
-                let Some(msg) = to_message(&reading, device_us, &stats) else {
-                    status.non_finite.fetch_add(1, Ordering::Relaxed);
-                    continue;
-                };
-                match publisher.publish(msg, reading.host_time_ns) {
-                    Ok(h) => {
-                        latency.record(h.publish_time_ns.saturating_sub(reading.host_time_ns));
-                        status.published.fetch_add(1, Ordering::Relaxed);
-                        last_valid_ns = h.publish_time_ns;
-                        status
-                            .state
-                            .store(heartbeat_state::RUNNING, Ordering::Relaxed);
-                    }
-                    Err(_) => {
-                        status.publish_errors.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
-            }
-            Err(e) => match e.kind() {
-                ErrorKind::Timeout | ErrorKind::InvalidCommand => {
-                    status.set_counters(&totals.with(driver.link_stats()));
-                    if monotonic_ns().saturating_sub(last_valid_ns) > stale_ns
-                        && status.state() == heartbeat_state::RUNNING
-                    {
-                        status
-                            .state
-                            .store(heartbeat_state::IMU_STALE, Ordering::Relaxed);
-                    }
-                }
-                ErrorKind::Disconnected | ErrorKind::Io => {
-                    totals.absorb(driver.link_stats());
-                    status.set_counters(&totals.with(LinkStats::default()));
-                    status.link_losses.fetch_add(1, Ordering::Relaxed);
-                    status
-                        .state
-                        .store(heartbeat_state::IMU_LINK_LOST, Ordering::Relaxed);
-                    imu = None;
-                }
-            },
+        });
+        Ok(())
+    }
+
+    fn process(&mut self, tick: &Tick<'_, C>) -> Flow {
+        if tick.stop_requested {
+            return Flow::Stop;
         }
+        let Some(driver) = self.imu.as_mut() else {
+            self.reopen_step(tick.clock);
+            return Flow::Continue;
+        };
+        let read = driver.read_sample();
+        let stats = driver.link_stats();
+        let now_ns = tick.clock.now_ns();
+        match read {
+            Ok(reading) => {
+                let stats = self.totals.with(stats);
+                self.status.set_counters(&stats);
+                self.publish(&reading, &stats, now_ns);
+            }
+            Err(e) => self.read_failed(e.kind(), stats, now_ns),
+        }
+        Flow::Continue
     }
 }
 
@@ -315,6 +382,9 @@ pub fn run_loop<I: Imu>(
 mod tests {
     use super::*;
     use devices::imu::{ImuStep, ScriptedImu};
+    use rt::clock::MockClock;
+    use rt::stage::Driver;
+    use shm_types::Subscriber;
 
     #[test]
     fn device_time_keeps_counting_across_the_32_bit_wrap() {
@@ -388,17 +458,20 @@ mod tests {
     }
 
     /// The scripted fake, ending the loop after its last read (the fake panics on a read
-    /// past its script).
+    /// past its script); each read takes `read_ns` on the mock clock.
     struct Ending<'a> {
         inner: ScriptedImu,
         reads_left: usize,
         stop: &'a AtomicBool,
+        clock: MockClock,
+        read_ns: u64,
     }
 
     impl Imu for Ending<'_> {
         type Error = devices::imu::ImuReadError;
         fn read_sample(&mut self) -> Result<ImuReading, Self::Error> {
             let r = self.inner.read_sample();
+            self.clock.advance(self.read_ns);
             self.reads_left -= 1;
             if self.reads_left == 0 {
                 self.inner.done();
@@ -411,19 +484,27 @@ mod tests {
         }
     }
 
-    /// The loop over the scripted fake and a real bus: corrupt input is counted, never
-    /// published; a lost link stops publishing, is reopened, and the counters keep growing.
-    #[test]
-    fn the_loop_publishes_valid_samples_only_and_survives_a_reopen() {
-        let root = format!("apf-sensing-unit-{}", std::process::id());
+    /// A bus of its own, with the IMU topic's publisher and a subscriber to it.
+    fn bus(name: &str) -> (shm_types::Bus, Publisher<ImuSample>, Subscriber<ImuSample>) {
+        let root = format!("apf-sensing-unit-{name}-{}", std::process::id());
         let bus = shm_types::Bus::new(&root, "sensing-unit").unwrap();
         let service = bus.imu().unwrap();
         let sub = service.subscriber(64).unwrap();
-        let mut publisher = service.publisher(shm_types::PublisherId::SENSING).unwrap();
+        let publisher = service.publisher(shm_types::PublisherId::SENSING).unwrap();
+        (bus, publisher, sub)
+    }
+
+    /// The stage over the scripted fake and a real bus, driven under a mock clock: corrupt
+    /// input is counted, never published; a lost link stops publishing, is reopened, and the
+    /// counters keep growing.
+    #[test]
+    fn the_stage_publishes_valid_samples_only_and_survives_a_reopen() {
+        let (_bus, publisher, sub) = bus("reopen");
         let mut agg = rt::latency::LatencyAggregator::new();
-        let mut rec = agg.stage(crate::stages::IMU_PUBLISH, 64);
-        let status = ImuStatus::default();
+        let rec = agg.stage(crate::stages::IMU_PUBLISH, 64);
+        let status = Arc::new(ImuStatus::default());
         let stop = AtomicBool::new(false);
+        let clock = MockClock::new(0);
 
         let first = ScriptedImu::new([
             ImuStep::Sample(sample(10)),
@@ -437,23 +518,28 @@ mod tests {
             inner: first,
             reads_left: usize::MAX,
             stop: &stop,
+            clock: clock.clone(),
+            read_ns: 0,
         };
         let mut second = Some(Ending {
             inner: ScriptedImu::new([ImuStep::CorruptFrame, ImuStep::Sample(sample(3))]),
             reads_left: 1,
             stop: &stop,
+            clock: clock.clone(),
+            read_ns: 0,
         });
-        let mut opts = ImuLinkOptions::new("/dev/null");
-        opts.reopen_every = Duration::from_millis(1);
-        run_loop(
-            &opts,
+        let opts = ImuLinkOptions::new("/dev/null");
+        let mut stage = ImuStage::new(
+            opts,
             Some(first),
             || second.take(),
-            &mut publisher,
-            &mut rec,
-            &status,
-            &stop,
+            publisher,
+            rec,
+            status.clone(),
         );
+        let report = Driver::free_running(clock.clone())
+            .run(&mut stage, &stop)
+            .unwrap();
         let mut got = Vec::new();
         while let Some(m) = sub.recv().unwrap() {
             got.push(m);
@@ -472,5 +558,68 @@ mod tests {
         assert_eq!(status.discarded_bytes.load(Ordering::Relaxed), 5);
         assert_eq!(status.state(), heartbeat_state::RUNNING);
         assert_eq!(agg.snapshots(1)[0].count, 3);
+        // Ticks: 4 reads on the first link (two samples, a timeout, the disconnect), one
+        // pause of 100 ms with the reopen, one read on the second, then the one that stops.
+        assert_eq!(report.ticks, 7);
+        assert_eq!(
+            clock.now_ns(),
+            100_000_000,
+            "the reopen pause, on the mock clock"
+        );
+    }
+
+    /// Quiet reads past the stale limit turn a running link stale; the next sample makes it
+    /// run again. Time is the mock clock's: 20 ms a read, stale after 50 ms.
+    #[test]
+    fn a_link_without_valid_frames_past_the_limit_is_stale() {
+        let (_bus, publisher, _sub) = bus("stale");
+        let mut agg = rt::latency::LatencyAggregator::new();
+        let status = Arc::new(ImuStatus::default());
+        let stop = AtomicBool::new(false);
+        let clock = MockClock::new(0);
+        let imu = Ending {
+            inner: ScriptedImu::new([
+                ImuStep::Sample(sample(1)),
+                ImuStep::Timeout,
+                ImuStep::Timeout,
+                ImuStep::Timeout,
+                ImuStep::Sample(sample(2)),
+            ]),
+            reads_left: 5,
+            stop: &stop,
+            clock: clock.clone(),
+            read_ns: 20_000_000,
+        };
+        let mut stage = ImuStage::new(
+            ImuLinkOptions::new("/dev/null"),
+            Some(imu),
+            || None,
+            publisher,
+            agg.stage(crate::stages::IMU_PUBLISH, 64),
+            status.clone(),
+        );
+        let mut driver = Driver::free_running(clock.clone());
+        Stage::<MockClock>::start(&mut stage, driver.clock()).unwrap();
+        assert_eq!(status.state(), heartbeat_state::WAITING_FOR_IMU);
+        let mut states = Vec::new();
+        let never = AtomicBool::new(false);
+        for _ in 0..5 {
+            let mut one = OneTick(&mut stage);
+            driver.run_started(&mut one, &never);
+            states.push(status.state());
+        }
+        use heartbeat_state::{IMU_STALE, RUNNING};
+        // Last valid at 20 ms: 40 ms quiet at 60 ms, 60 ms at 80 ms (stale), then a sample.
+        assert_eq!(states, [RUNNING, RUNNING, RUNNING, IMU_STALE, RUNNING]);
+    }
+
+    /// Runs the inner stage for one tick.
+    struct OneTick<'a, S>(&'a mut S);
+
+    impl<C: Clock, S: Stage<C>> Stage<C> for OneTick<'_, S> {
+        fn process(&mut self, tick: &Tick<'_, C>) -> Flow {
+            self.0.process(tick);
+            Flow::Stop
+        }
     }
 }

@@ -1,20 +1,25 @@
 //! The process: command line, threads, reporting.
 //!
-//! - the IMU thread (pinned, SCHED_FIFO when granted) runs [`imu_link::run_loop`];
-//! - the joystick thread (normal scheduling) runs [`joystick_link::run_loop`] when
-//!   `--joystick` is given;
-//! - the main thread publishes the latency snapshots and the heartbeat every 100 ms, logs
-//!   state changes and link errors once per change, and on SIGTERM / SIGINT / end of
-//!   `--duration` stops the threads and publishes a last snapshot.
+//! - the IMU thread (pinned, SCHED_FIFO when granted) runs the [`ImuStage`] free-running
+//!   ([`rt::node::spawn_stage`]: the `--cpu` / `--priority` flags apply to it);
+//! - the joystick thread, a helper ([`rt::thread::spawn_helper`]: normal scheduling, off
+//!   the IMU thread's core), runs [`joystick_link::run_loop`] when `--joystick` is given;
+//! - the main thread, a helper too, is a stage every 100 ms: it publishes the latency
+//!   snapshots and the heartbeat, logs state changes and link errors once per change, and
+//!   on SIGTERM / SIGINT / end of `--duration` stops the threads and publishes a last
+//!   snapshot.
 
-use crate::imu_link::{self, ImuLinkOptions, ImuStatus};
+use crate::imu_link::{ImuLinkOptions, ImuStage, ImuStatus};
 use crate::joystick_link::{self, JoystickOptions};
 use crate::{heartbeat_state, stages};
 use anyhow::Context as _;
 use clap::Parser;
 use devices::joystick::JoystickMapping;
+use rt::clock::{Clock, MonotonicClock};
 use rt::latency::LatencyAggregator;
-use shm_types::{Bus, Heartbeat, PublisherId, fixed_str, monotonic_ns};
+use rt::periodic::PeriodicLoop;
+use rt::stage::{Driver, Flow, Stage, Tick};
+use shm_types::{Bus, Heartbeat, LatencySnapshot, Publisher, PublisherId, fixed_str, monotonic_ns};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -72,143 +77,106 @@ fn seconds(name: &str, s: f64) -> anyhow::Result<Duration> {
     Duration::try_from_secs_f64(s).map_err(|_| anyhow::anyhow!("--{name} {s}: must be ≥ 0 s"))
 }
 
-/// Runs the process until `stop` is set or `--duration` passed.
-pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
-    let started = monotonic_ns();
-    let mapping = match &args.joystick_map {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read joystick mapping {}", p.display()))?;
-            JoystickMapping::from_toml(&text)
-                .with_context(|| format!("joystick mapping {}", p.display()))?
-        }
-        None => JoystickMapping::default(),
-    };
-    let mut imu_opts = ImuLinkOptions::new(&args.imu);
-    imu_opts.baud = args.imu_baud;
-    imu_opts.stale_after = Duration::from_secs_f64(args.stale_ms.max(0.0) / 1e3);
-    let wait = seconds("imu-wait", args.imu_wait)?;
-    let end_ns = match args.common.duration {
-        Some(d) => Some(started + seconds("duration", d)?.as_nanos() as u64),
-        None => None,
-    };
+/// What the command line asks for, checked.
+struct Settings {
+    imu: ImuLinkOptions,
+    imu_wait: Duration,
+    joystick: Option<JoystickOptions>,
+    end_ns: Option<u64>,
+}
 
-    let bus = Bus::from_env("sensing").context("sensing cannot open the bus")?;
-    let root = bus.root().to_string();
-    let mut latency_pub = bus.latency()?.publisher(PublisherId::SENSING)?;
-    let mut heartbeat_pub = bus.heartbeat()?.publisher(PublisherId::SENSING)?;
-
-    let imu = imu_opts.open_waiting(wait, &stop)?;
-    tracing::info!("IMU {} open", args.imu.display());
-
-    let mut agg = LatencyAggregator::new();
-    // 1 s of samples at 500 Hz between two 100 ms drains: room for a stalled reporter.
-    let mut rec = agg.stage(stages::IMU_PUBLISH, 512);
-    let status = Arc::new(ImuStatus::default());
-    let threads_stop = Arc::new(AtomicBool::new(false));
-
-    let imu_thread = {
-        let (status, stop, opts, root) = (
-            status.clone(),
-            threads_stop.clone(),
-            imu_opts.clone(),
-            root.clone(),
-        );
-        let rt_setup = rt::thread::RtSetup::loop_thread(args.common.cpu, args.common.priority);
-        std::thread::Builder::new()
-            .name("imu".into())
-            .spawn(move || -> anyhow::Result<()> {
-                let bus =
-                    Bus::new(&root, "sensing-imu").context("IMU thread cannot open the bus")?;
-                let mut publisher = bus.imu()?.publisher(PublisherId::SENSING)?;
-                let real_time = rt::node::RealTime::enter(&rt_setup);
-                let outcome = real_time.outcome();
-                tracing::info!(
-                    "IMU thread pinned {:?}, FIFO {:?}",
-                    outcome.pinned_cpu,
-                    outcome.fifo_priority
-                );
-                let reopen_opts = opts.clone();
-                imu_link::run_loop(
-                    &opts,
-                    Some(imu),
-                    || reopen_opts.open().ok(),
-                    &mut publisher,
-                    &mut rec,
-                    &status,
-                    &stop,
-                );
-                drop(real_time);
-                Ok(())
-            })
-            .context("cannot spawn the IMU thread")?
-    };
-
-    let joystick_thread = match &args.joystick {
-        Some(path) => {
-            let opts = JoystickOptions {
+impl Settings {
+    fn from_args(args: &Args, started_ns: u64) -> anyhow::Result<Settings> {
+        let mapping = match &args.joystick_map {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read joystick mapping {}", p.display()))?;
+                JoystickMapping::from_toml(&text)
+                    .with_context(|| format!("joystick mapping {}", p.display()))?
+            }
+            None => JoystickMapping::default(),
+        };
+        let mut imu = ImuLinkOptions::new(&args.imu);
+        imu.baud = args.imu_baud;
+        imu.stale_after = Duration::from_secs_f64(args.stale_ms.max(0.0) / 1e3);
+        let end_ns = match args.common.duration {
+            Some(d) => Some(started_ns + seconds("duration", d)?.as_nanos() as u64),
+            None => None,
+        };
+        Ok(Settings {
+            imu,
+            imu_wait: seconds("imu-wait", args.imu_wait)?,
+            joystick: args.joystick.as_ref().map(|path| JoystickOptions {
                 path: path.clone(),
                 mapping,
                 read_timeout: Duration::from_millis(50),
                 reopen_every: Duration::from_millis(200),
-            };
-            let (stop, root) = (threads_stop.clone(), root.clone());
-            Some(
-                std::thread::Builder::new()
-                    .name("joystick".into())
-                    .spawn(move || -> anyhow::Result<()> {
-                        let bus = Bus::new(&root, "sensing-joystick")
-                            .context("joystick thread cannot open the bus")?;
-                        let mut publisher = bus.joystick()?.publisher(PublisherId::SENSING)?;
-                        joystick_link::run_loop(&opts, &mut publisher, &stop);
-                        Ok(())
-                    })
-                    .context("cannot spawn the joystick thread")?,
-            )
-        }
+            }),
+            end_ns,
+        })
+    }
+}
+
+/// Runs the process until `stop` is set or `--duration` passed: the IMU stage on its
+/// real-time thread, the joystick on a helper, the reports from this thread (a helper too).
+pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    let started = monotonic_ns();
+    let settings = Settings::from_args(&args, started)?;
+    let bus = Bus::from_env("sensing").context("sensing cannot open the bus")?;
+    let root = bus.root().to_string();
+    let status = Arc::new(ImuStatus::default());
+    let mut reports = Reports::new(&bus, started, &args.imu, status.clone())?;
+
+    let imu = settings.imu.open_waiting(settings.imu_wait, &stop)?;
+    tracing::info!("IMU {} open", args.imu.display());
+    // 1 s of samples at 500 Hz between two 100 ms drains: room for a stalled reporter.
+    let rec = reports.latency.stage(stages::IMU_PUBLISH, 512);
+    let threads_stop = Arc::new(AtomicBool::new(false));
+    let imu_thread = rt::node::spawn_stage(
+        "imu",
+        args.common.loop_thread(),
+        Driver::free_running(MonotonicClock),
+        threads_stop.clone(),
+        {
+            let (opts, root, status) = (settings.imu.clone(), root.clone(), status.clone());
+            move || {
+                let bus =
+                    Bus::new(&root, "sensing-imu").context("IMU thread cannot open the bus")?;
+                let publisher = bus.imu()?.publisher(PublisherId::SENSING)?;
+                let reopen_opts = opts.clone();
+                let reopen = move || reopen_opts.open().ok();
+                let stage = ImuStage::new(opts, Some(imu), reopen, publisher, rec, status);
+                Ok(OnBus { stage, _bus: bus })
+            }
+        },
+    )?;
+    let joystick_thread = match settings.joystick {
+        Some(opts) => Some(spawn_joystick(opts, root, threads_stop.clone())?),
         None => None,
     };
+    // Spawned after the IMU thread was pinned, so off its core, as this thread now is.
+    rt::thread::become_helper();
 
-    let mut reporter = Reporter::new(&args.imu);
-    let mut report = |agg: &mut LatencyAggregator, state: u32| {
-        let now = monotonic_ns();
-        for s in agg.snapshots(now) {
-            let _ = latency_pub.publish(s, now);
-        }
-        let hb = Heartbeat {
-            process: fixed_str("sensing"),
-            pid: std::process::id(),
-            state,
-            started_ns: started,
-            ..Default::default()
-        };
-        let _ = heartbeat_pub.publish(hb, now);
+    let mut main_stage = MainStage {
+        reports: &mut reports,
+        end_ns: settings.end_ns,
+        imu: &imu_thread,
+        joystick: joystick_thread.as_ref(),
     };
-    loop {
-        std::thread::sleep(Duration::from_millis(100));
-        let done = stop.load(Ordering::Relaxed)
-            || end_ns.is_some_and(|e| monotonic_ns() >= e)
-            || imu_thread.is_finished()
-            || joystick_thread.as_ref().is_some_and(|t| t.is_finished());
-        if done {
-            break;
-        }
-        reporter.log_changes(&status);
-        report(&mut agg, status.state());
-    }
-    report(&mut agg, heartbeat_state::STOPPING);
+    let period = Duration::from_millis(100).as_nanos() as u64;
+    Driver::periodic(PeriodicLoop::new(MonotonicClock, period)).run(&mut main_stage, &stop)?;
+
+    reports.publish(heartbeat_state::STOPPING);
     threads_stop.store(true, Ordering::Relaxed);
-    let imu_result = imu_thread
-        .join()
-        .map_err(|_| anyhow::anyhow!("the IMU thread panicked"))?;
+    let imu_result = imu_thread.join();
     let joy_result = match joystick_thread {
         Some(t) => t
             .join()
             .map_err(|_| anyhow::anyhow!("the joystick thread panicked"))?,
         None => Ok(()),
     };
-    reporter.log_changes(&status);
-    report(&mut agg, heartbeat_state::STOPPING);
+    reports.log.log_changes(&status);
+    reports.publish(heartbeat_state::STOPPING);
     imu_result?;
     joy_result?;
     tracing::info!(
@@ -218,6 +186,113 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
         status.framing_errors.load(Ordering::Relaxed)
     );
     Ok(())
+}
+
+/// A stage with the bus its ports came from, which lives as long as they do (fields drop
+/// in order: the stage's ports first).
+struct OnBus<S> {
+    stage: S,
+    _bus: Bus,
+}
+
+impl<C: Clock, S: Stage<C>> Stage<C> for OnBus<S> {
+    fn start(&mut self, clock: &C) -> anyhow::Result<()> {
+        self.stage.start(clock)
+    }
+
+    fn process(&mut self, tick: &Tick<'_, C>) -> Flow {
+        self.stage.process(tick)
+    }
+
+    fn stop(&mut self, report: &rt::stage::StageReport) {
+        self.stage.stop(report);
+    }
+}
+
+/// The joystick link on a helper thread (normal scheduling, off the real-time cores).
+fn spawn_joystick(
+    opts: JoystickOptions,
+    root: String,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<()>>> {
+    rt::thread::spawn_helper("joystick", move || -> anyhow::Result<()> {
+        let bus =
+            Bus::new(&root, "sensing-joystick").context("joystick thread cannot open the bus")?;
+        let mut publisher = bus.joystick()?.publisher(PublisherId::SENSING)?;
+        joystick_link::run_loop(&opts, &mut publisher, &stop);
+        Ok(())
+    })
+    .context("cannot spawn the joystick thread")
+}
+
+/// What the main thread publishes: the latency snapshots and the heartbeat, and the log of
+/// the IMU thread's changes.
+struct Reports {
+    started_ns: u64,
+    latency: LatencyAggregator,
+    latency_pub: Publisher<LatencySnapshot>,
+    heartbeat_pub: Publisher<Heartbeat>,
+    log: Reporter,
+    status: Arc<ImuStatus>,
+}
+
+impl Reports {
+    fn new(
+        bus: &Bus,
+        started_ns: u64,
+        device: &std::path::Path,
+        status: Arc<ImuStatus>,
+    ) -> anyhow::Result<Reports> {
+        Ok(Reports {
+            started_ns,
+            latency: LatencyAggregator::new(),
+            latency_pub: bus.latency()?.publisher(PublisherId::SENSING)?,
+            heartbeat_pub: bus.heartbeat()?.publisher(PublisherId::SENSING)?,
+            log: Reporter::new(device),
+            status,
+        })
+    }
+
+    /// The latency snapshots, and a heartbeat in `state`.
+    fn publish(&mut self, state: u32) {
+        let now = monotonic_ns();
+        for s in self.latency.snapshots(now) {
+            let _ = self.latency_pub.publish(s, now);
+        }
+        let hb = Heartbeat {
+            process: fixed_str("sensing"),
+            pid: std::process::id(),
+            state,
+            started_ns: self.started_ns,
+            ..Default::default()
+        };
+        let _ = self.heartbeat_pub.publish(hb, now);
+    }
+}
+
+/// The main thread's stage, every 100 ms: log what changed, publish the reports; it ends
+/// on a stop request, at the end of `--duration`, or when a link thread ended.
+struct MainStage<'a> {
+    reports: &'a mut Reports,
+    end_ns: Option<u64>,
+    imu: &'a rt::node::StageThread,
+    joystick: Option<&'a std::thread::JoinHandle<anyhow::Result<()>>>,
+}
+
+impl<C: Clock> Stage<C> for MainStage<'_> {
+    fn process(&mut self, tick: &Tick<'_, C>) -> Flow {
+        let done = tick.stop_requested
+            || self.end_ns.is_some_and(|e| tick.woke_ns >= e)
+            || self.imu.is_finished()
+            || self.joystick.is_some_and(|t| t.is_finished());
+        if done {
+            return Flow::Stop;
+        }
+        let status = self.reports.status.clone();
+        self.reports.log.log_changes(&status);
+        self.reports.publish(status.state());
+        Flow::Continue
+    }
 }
 
 /// Logs what the IMU thread reports, once per change.
