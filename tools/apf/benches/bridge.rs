@@ -1,12 +1,14 @@
 //! Benchmarks of the telemetry bridge, in one run: the built-in simulated set for S
-//! seconds (default 10) three times:
+//! seconds (default 10) four times:
 //!
 //! 1. **no bridge**: the baseline;
 //! 2. **bridge, loopback**: `apf up --bridge` at the default rates, a "laptop" Zenoh subscriber
 //!    in this process on `apf/<robot>/<bus>/**`;
 //! 3. **bridge, netns**: the set in a "robot" network namespace, the subscriber (this bench
 //!    re-run as `--laptop`) in a "laptop" namespace joined by a veth pair (skipped, with the
-//!    reason, where namespaces cannot be made).
+//!    reason, where namespaces cannot be made);
+//! 4. **ros2**: as 2, the bridge also publishing every topic to ROS 2 (`--bridge-ros2`: CDR
+//!    on rmw_zenoh's keys beside the JSON; its CDR bytes a second in their own column).
 //!
 //! For each: control jitter p50/p99/p99.9/max and missed ticks from the `apf up` report, the
 //! bridge's CPU (its `/proc/<pid>/stat` time over the run, percent of one core), its bytes a
@@ -223,6 +225,8 @@ enum Place<'a> {
     None,
     Loopback,
     Netns(&'a Net),
+    /// Loopback, the bridge also publishing to ROS 2 (`--bridge-ros2`, rmw_zenoh's keys).
+    LoopbackRos2,
 }
 
 fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
@@ -254,6 +258,9 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
     if !matches!(place, Place::None) {
         up.args(["--bridge", &endpoint]);
     }
+    if matches!(place, Place::LoopbackRos2) {
+        up.arg("--bridge-ros2");
+    }
     let mut child = up.spawn().unwrap();
     // The bridge's CPU over the subscriber's window.
     let pid_and_ticks = |wait: bool| {
@@ -274,7 +281,7 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
     let mut bridge_cpu_pct = Value::Null;
     match &place {
         Place::None => {}
-        Place::Loopback => {
+        Place::Loopback | Place::LoopbackRos2 => {
             std::thread::sleep(Duration::from_secs(3));
             let before = pid_and_ticks(true);
             let r = laptop(&endpoint, seconds);
@@ -315,8 +322,13 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
         (Some(b), Some(u)) if u > 0.0 => json!(b / u),
         _ => Value::Null,
     };
+    let ros2_bytes_per_s = match (info["ros2_bytes"].as_f64(), info["uptime_s"].as_f64()) {
+        (Some(b), Some(u)) if u > 0.0 => json!(b / u),
+        _ => Value::Null,
+    };
     json!({
         "case": name,
+        "bridge_ros2_bytes_per_s": ros2_bytes_per_s,
         "control_jitter": jitter,
         "missed_ticks": r["counters"]["missed_ticks"],
         "late_wakeup_ticks": r["counters"]["late_wakeup_ticks"],
@@ -360,6 +372,7 @@ fn main() {
     let mut cases = vec![
         run_case(Place::None, seconds, dir.path(), "no-bridge"),
         run_case(Place::Loopback, seconds, dir.path(), "loopback"),
+        run_case(Place::LoopbackRos2, seconds, dir.path(), "ros2"),
     ];
     match Net::create() {
         Ok(net) => cases.push(run_case(Place::Netns(&net), seconds, dir.path(), "netns")),
@@ -367,13 +380,21 @@ fn main() {
     }
     println!();
     println!(
-        "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10}",
-        "case", "jitter p50", "p99", "p99.9", "max µs", "missed", "bridge %", "kB/s"
+        "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10} {:>10}",
+        "case",
+        "jitter p50",
+        "p99",
+        "p99.9",
+        "max µs",
+        "missed",
+        "bridge %",
+        "JSON kB/s",
+        "CDR kB/s"
     );
     for c in &cases {
         let j = &c["control_jitter"];
         println!(
-            "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10}",
+            "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10} {:>10}",
             c["case"].as_str().unwrap_or(""),
             ns_us(j, "p50_ns"),
             ns_us(j, "p99_ns"),
@@ -385,6 +406,10 @@ fn main() {
                 .map_or("-".into(), |x| format!("{x:.1}")),
             c["bridge_bytes_per_s"]
                 .as_f64()
+                .map_or("-".into(), |x| format!("{:.1}", x / 1e3)),
+            c["bridge_ros2_bytes_per_s"]
+                .as_f64()
+                .filter(|x| *x > 0.0)
                 .map_or("-".into(), |x| format!("{:.1}", x / 1e3)),
         );
     }
