@@ -105,7 +105,7 @@ fn check_tui_in_tmux(bus: &str, procs: &[&str]) {
         "-x",
         "110",
         "-y",
-        "48",
+        "64",
         &format!("{APF} monitor --bus {bus}; sleep 30"),
     ]);
     assert!(o.status.success(), "tmux: {}", text(&o));
