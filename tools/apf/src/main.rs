@@ -258,20 +258,7 @@ fn main() -> std::process::ExitCode {
             once,
             json: _,
             remote,
-        } if remote.remote.is_some() => remote_monitor(&remote, bus.as_deref(), once),
-        Cmd::Monitor {
-            bus,
-            once,
-            json: _,
-            remote: _,
-        } => {
-            let bus = bus_or_default(bus);
-            if once {
-                monitor::once_json(&bus, Duration::from_secs(1)).map(|_| true)
-            } else {
-                monitor::run_tui(&bus).map(|_| true)
-            }
-        }
+        } => monitor_command(bus, once, &remote),
         Cmd::Status {
             bus,
             remote,
@@ -281,13 +268,7 @@ fn main() -> std::process::ExitCode {
             Some(_) => remote_status(&remote, bus.as_deref(), window, json),
             None => status::status(&bus_or_default(bus)).map(|_| true),
         },
-        Cmd::Down { bus, timeout } => {
-            if timeout.is_finite() && timeout > 0.0 && timeout <= 3600.0 {
-                status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
-            } else {
-                Err(UsageError(format!("--timeout {timeout} must be within (0, 3600] s")).into())
-            }
-        }
+        Cmd::Down { bus, timeout } => down_command(bus, timeout),
         Cmd::Enable {
             bus,
             timeout,
@@ -324,6 +305,12 @@ fn main() -> std::process::ExitCode {
             return rt::node::exit_status(&program, services::run(&name, args));
         }
     };
+    exit_code(result)
+}
+
+/// The exit status of a command's result: 0 passed, 3 failed its check, 2 a usage error,
+/// 1 any other error (printed).
+fn exit_code(result: anyhow::Result<bool>) -> std::process::ExitCode {
     match result {
         Ok(true) => std::process::ExitCode::SUCCESS,
         Ok(false) => std::process::ExitCode::from(3),
@@ -335,6 +322,29 @@ fn main() -> std::process::ExitCode {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// `apf monitor`: over the bridge with --remote, else on this machine's bus (once as JSON,
+/// or the terminal view).
+fn monitor_command(bus: Option<String>, once: bool, remote: &RemoteArgs) -> anyhow::Result<bool> {
+    if remote.remote.is_some() {
+        return remote_monitor(remote, bus.as_deref(), once);
+    }
+    let bus = bus_or_default(bus);
+    if once {
+        monitor::once_json(&bus, Duration::from_secs(1)).map(|_| true)
+    } else {
+        monitor::run_tui(&bus).map(|_| true)
+    }
+}
+
+/// `apf down`: `timeout` is checked here, so a bad one is a usage error.
+fn down_command(bus: Option<String>, timeout: f64) -> anyhow::Result<bool> {
+    if timeout.is_finite() && timeout > 0.0 && timeout <= 3600.0 {
+        status::down(&bus_or_default(bus), Duration::from_secs_f64(timeout)).map(|_| true)
+    } else {
+        Err(UsageError(format!("--timeout {timeout} must be within (0, 3600] s")).into())
     }
 }
 
@@ -455,49 +465,7 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
             .into());
         }
         // Last: started after the others, stopped first (the stop runs in reverse).
-        m.processes.push(manifest::ProcessSpec {
-            name: "bridge".into(),
-            command: "apf:bridge".into(),
-            args: {
-                let mut a = vec!["--listen".to_string(), endpoint.clone()];
-                if !args.bridge_commands.is_empty() {
-                    a.push("--remote-commands".into());
-                    a.push(args.bridge_commands.join(","));
-                }
-                if !args.bridge_operators.is_empty() {
-                    a.push("--remote-operators".into());
-                    a.push(args.bridge_operators.join(","));
-                }
-                if let Some(f) = &args.bridge_zenoh_config {
-                    // The child may run elsewhere: the path as seen from here.
-                    a.push("--zenoh-config".into());
-                    a.push(
-                        std::path::absolute(f)
-                            .unwrap_or(f.clone())
-                            .display()
-                            .to_string(),
-                    );
-                }
-                if let Some(f) = &args.bridge_foxglove {
-                    a.push("--foxglove".into());
-                    a.push(f.clone());
-                }
-                if let Some(domain) = args.bridge_ros2 {
-                    a.push("--ros2".into());
-                    a.push("--ros2-domain".into());
-                    a.push(domain.to_string());
-                }
-                a
-            },
-            cpu: None,
-            priority: None,
-            ready_file: None,
-            restart: manifest::RestartPolicy {
-                max: 5,
-                backoff_ms: 200,
-                window_s: 600.0,
-            },
-        });
+        m.processes.push(bridge_process(&args, endpoint));
     }
     if let Some(d) = args.duration
         && !(d.is_finite() && d > 0.0 && d <= 1e7)
@@ -522,6 +490,90 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
         None => std::env::temp_dir().join(format!("apf-run-{}", std::process::id())),
     };
     status::create_run_dir(&run_dir).map_err(|e| UsageError(format!("{e:#}")))?;
+    announce(&m, &origin, &bus_root, &run_dir);
+
+    let stop = rt::node::stop_flag()?;
+
+    // Registry entry, run.json and the manifest copy: how monitor/status/down find this set.
+    // The source as an absolute path: a watcher resolves `{manifest_dir}` against its folder.
+    let source = args
+        .manifest
+        .as_deref()
+        .and_then(|p| p.canonicalize().ok())
+        .map_or_else(|| origin.name.clone(), |p| p.display().to_string());
+    let info = status::register(&run_dir, &bus_root, &manifest_text, &source)?;
+    // For watchers that cannot read the run folder (a remote `apf monitor`, via the bridge).
+    if let Err(e) = monitor::SetView::of(&info).write(&run_dir) {
+        tracing::warn!("{e:#}: a remote monitor will show no budgets");
+    }
+    let _registered = Registered(&bus_root);
+    run_set(&args, &m, origin, &bus_root, &run_dir, stop)
+}
+
+/// The set's registry entry; unregistered on every way out, a panic's unwinding included.
+struct Registered<'a>(&'a str);
+
+impl Drop for Registered<'_> {
+    /// Removes the set from the registry.
+    fn drop(&mut self) {
+        status::unregister(self.0);
+    }
+}
+
+/// The process `apf up --bridge ENDPOINT` adds: the telemetry bridge, with its --bridge-*
+/// options.
+fn bridge_process(args: &UpArgs, endpoint: &str) -> manifest::ProcessSpec {
+    let mut a = vec!["--listen".to_string(), endpoint.to_string()];
+    if !args.bridge_commands.is_empty() {
+        a.push("--remote-commands".into());
+        a.push(args.bridge_commands.join(","));
+    }
+    if !args.bridge_operators.is_empty() {
+        a.push("--remote-operators".into());
+        a.push(args.bridge_operators.join(","));
+    }
+    if let Some(f) = &args.bridge_zenoh_config {
+        // The child may run elsewhere: the path as seen from here.
+        a.push("--zenoh-config".into());
+        a.push(
+            std::path::absolute(f)
+                .unwrap_or(f.clone())
+                .display()
+                .to_string(),
+        );
+    }
+    if let Some(f) = &args.bridge_foxglove {
+        a.push("--foxglove".into());
+        a.push(f.clone());
+    }
+    if let Some(domain) = args.bridge_ros2 {
+        a.push("--ros2".into());
+        a.push("--ros2-domain".into());
+        a.push(domain.to_string());
+    }
+    manifest::ProcessSpec {
+        name: "bridge".into(),
+        command: "apf:bridge".into(),
+        args: a,
+        cpu: None,
+        priority: None,
+        ready_file: None,
+        restart: manifest::RestartPolicy {
+            max: 5,
+            backoff_ms: 200,
+            window_s: 600.0,
+        },
+    }
+}
+
+/// Says what is starting: the manifest, the bus and the logs, the robot profile's budgets,
+/// and which processes stand the robot up without an operator.
+fn announce(
+    m: &manifest::Manifest,
+    origin: &manifest::Origin,
+    bus_root: &str,
+    run_dir: &std::path::Path,
+) {
     eprintln!(
         "apf up: {} ({} processes), bus '{}', logs in {}",
         origin.name,
@@ -554,32 +606,9 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
             p.name, p.name
         );
     }
-
-    let stop = rt::node::stop_flag()?;
-
-    // Registry entry, run.json and the manifest copy: how monitor/status/down find this set.
-    // The source as an absolute path: a watcher resolves `{manifest_dir}` against its folder.
-    let source = args
-        .manifest
-        .as_deref()
-        .and_then(|p| p.canonicalize().ok())
-        .map_or_else(|| origin.name.clone(), |p| p.display().to_string());
-    let info = status::register(&run_dir, &bus_root, &manifest_text, &source)?;
-    // For watchers that cannot read the run folder (a remote `apf monitor`, via the bridge).
-    if let Err(e) = monitor::SetView::of(&info).write(&run_dir) {
-        tracing::warn!("{e:#}: a remote monitor will show no budgets");
-    }
-    // Unregistered on every way out, a panic's unwinding included.
-    struct Registered<'a>(&'a str);
-    impl Drop for Registered<'_> {
-        fn drop(&mut self) {
-            status::unregister(self.0);
-        }
-    }
-    let _registered = Registered(&bus_root);
-    run_set(&args, &m, origin, &bus_root, &run_dir, stop)
 }
 
+/// Writes the processes' pids and restarts into the run folder, for `apf status`.
 fn write_processes(sup: &supervisor::Supervisor, run_dir: &std::path::Path) {
     let procs: Vec<status::ProcessInfo> = sup
         .restarts()
@@ -595,6 +624,8 @@ fn write_processes(sup: &supervisor::Supervisor, run_dir: &std::path::Path) {
     }
 }
 
+/// Starts the set, supervises it until it is stopped or its time is up, stops it and writes
+/// the report; returns whether every budget held.
 fn run_set(
     args: &UpArgs,
     m: &manifest::Manifest,
@@ -636,48 +667,10 @@ fn run_set(
         return Err(e);
     }
     write_processes(&sup, run_dir);
-    let mut processes_written = Instant::now();
     let started = Instant::now();
-    let deadline = args.duration.map(|d| started + Duration::from_secs_f64(d));
-    let panic_at = args
-        .inject_panic_after_s
-        .map(|s| started + Duration::from_secs_f64(s.clamp(0.0, 1e6)));
-    while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
-        if panic_at.is_some_and(|t| Instant::now() >= t) {
-            panic!("--inject-panic-after-s: the supervisor panics on purpose");
-        }
-        collector.poll();
-        if processes_written.elapsed() >= Duration::from_millis(500) {
-            write_processes(&sup, run_dir);
-            processes_written = Instant::now();
-        }
-        for name in sup.poll() {
-            eprintln!(
-                "apf up: `{name}` exited; its log: {}",
-                sup.log_path(&name)
-                    .map(|p| p.display().to_string())
-                    .unwrap_or_default()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    supervise(args, &mut sup, &mut collector, run_dir, &stop, started);
     let duration_s = started.elapsed().as_secs_f64();
-    for (t, e) in sup.events_since(started) {
-        if !matches!(e, supervisor::Event::Started { .. }) {
-            eprintln!("apf up: {t:7.2}s {e:?}");
-        }
-    }
-    // Orderly stop: control goes to damping on SIGTERM before it exits; give the others a
-    // moment to publish their final snapshots.
-    sup.terminate("control");
-    let settle = Instant::now() + Duration::from_millis(300);
-    while Instant::now() < settle {
-        collector.poll();
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let adopted_ticks = sup.adopted_cpu_ticks();
-    sup.stop_all(stop_timeout);
-    collector.poll();
+    let adopted_ticks = stop_set(&mut sup, &mut collector, started, stop_timeout);
     let processes = sup
         .restarts()
         .into_iter()
@@ -706,4 +699,68 @@ fn run_set(
         eprintln!("apf up: report written to {}", path.display());
     }
     Ok(rep.budgets_ok)
+}
+
+/// The supervisor's loop, from `started` (the process list just written) until `stop` is
+/// set or --duration is up: collects the bus's reports, restarts what exits and keeps the run
+/// folder's process list current.
+fn supervise(
+    args: &UpArgs,
+    sup: &mut supervisor::Supervisor,
+    collector: &mut report::Collector,
+    run_dir: &std::path::Path,
+    stop: &AtomicBool,
+    started: Instant,
+) {
+    let mut processes_written = Instant::now();
+    let deadline = args.duration.map(|d| started + Duration::from_secs_f64(d));
+    let panic_at = args
+        .inject_panic_after_s
+        .map(|s| started + Duration::from_secs_f64(s.clamp(0.0, 1e6)));
+    while !stop.load(Ordering::Relaxed) && deadline.is_none_or(|d| Instant::now() < d) {
+        if panic_at.is_some_and(|t| Instant::now() >= t) {
+            panic!("--inject-panic-after-s: the supervisor panics on purpose");
+        }
+        collector.poll();
+        if processes_written.elapsed() >= Duration::from_millis(500) {
+            write_processes(sup, run_dir);
+            processes_written = Instant::now();
+        }
+        for name in sup.poll() {
+            eprintln!(
+                "apf up: `{name}` exited; its log: {}",
+                sup.log_path(&name)
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Prints the run's events and stops the set in order (control first, then the rest);
+/// returns the CPU ticks of the processes a swap adopted.
+fn stop_set(
+    sup: &mut supervisor::Supervisor,
+    collector: &mut report::Collector,
+    started: Instant,
+    stop_timeout: Duration,
+) -> u64 {
+    for (t, e) in sup.events_since(started) {
+        if !matches!(e, supervisor::Event::Started { .. }) {
+            eprintln!("apf up: {t:7.2}s {e:?}");
+        }
+    }
+    // Orderly stop: control goes to damping on SIGTERM before it exits; give the others a
+    // moment to publish their final snapshots.
+    sup.terminate("control");
+    let settle = Instant::now() + Duration::from_millis(300);
+    while Instant::now() < settle {
+        collector.poll();
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let adopted_ticks = sup.adopted_cpu_ticks();
+    sup.stop_all(stop_timeout);
+    collector.poll();
+    adopted_ticks
 }
