@@ -8,12 +8,14 @@
 //! in the table), and with `wake_spin_us = 50` (control wakes 50 µs early and busy-waits to
 //! the deadline; "+ spin").
 //!
-//! The last cases are the phase alignment: inference with the mlp and ort engines on
-//! today's fixed grid (half-way between control ticks), then `--schedule on-imu` (the step
-//! starts on the arrival of the IMU sample, a lead before the control tick that applies its
-//! action) with the simulated IMU synchronised to control's grid (`[imu] phase_us`), and mlp
-//! `before-tick` with a free-running IMU. A table splits each one's action delay into its
-//! parts.
+//! The last cases are the schedules, side by side on a simulated IMU that keeps its own
+//! clock (`[imu] rate_error_ppm` 0, +40 and −100, wander 3 ppm), all on the mlp engine:
+//! `grid` (inference on a fixed grid half-way between control ticks, control's ticks free),
+//! `fixed-phase` (`--schedule on-imu` with the IMU's first sample set by hand, `[imu]
+//! phase_us` 1600, where it suits this machine at 0 ppm: the way the fast figure used to be
+//! had; the drift walks it away), and `locked`, the default (inference started by the IMU
+//! sample, control's ticks locked to the same samples, `control::lock`). A table splits each
+//! one's action delay into its parts and gives the lock's state at the end.
 //!
 //! `cargo bench -p apf --bench control_latency -- [--seconds S] [--json FILE] [--cases A,B]`
 //!
@@ -44,7 +46,7 @@ const QOS_US: u32 = 0;
 const SPIN_US: u32 = 50;
 
 struct Case {
-    name: &'static str,
+    name: String,
     fifo: bool,
     hog_cpu: Option<usize>,
     /// Control's `cpu_latency_us` (`None`: the key is left out).
@@ -55,31 +57,47 @@ struct Case {
     policy: Option<PolicyTiming>,
 }
 
-/// Inference's engine and schedule, and the simulated IMU's phase, for the phase-alignment
-/// cases.
+/// Inference's engine and schedule, control's lock and the simulated IMU's clock, for the
+/// schedule cases.
 #[derive(Clone, Copy)]
 struct PolicyTiming {
     backend: &'static str,
     schedule: &'static str,
-    /// The sim's `[imu] phase_us` (`None`: free-running).
+    /// Control's `lock_to_imu`.
+    lock: bool,
+    /// The sim's `[imu] phase_us` (`None`: a phase of its own).
     imu_phase_us: Option<u32>,
+    /// The sim's `[imu] rate_error_ppm`.
+    imu_ppm: i32,
 }
 
-/// The simulated IMU's phase in the aligned cases, per engine: its frames leave the sim this
-/// long after each multiple of 2 ms (control's ticks), so one arrives a little before the
-/// step must start (a lead before the tick: 50 µs of margin plus the recent steps' p90,
-/// about 110 µs with mlp and up to 700 µs with ort here). What a user with a synchronised IMU
-/// would set: `phase = control period - lead - transfer`.
+/// The simulated IMU's hand-set phase in the fixed-phase cases: its first frame leaves the
+/// sim this long after a multiple of 2 ms (control's free ticks), so one arrives a little
+/// before the step must start (a lead before the tick: 50 µs of margin plus the recent
+/// steps' p90, about 110 µs with mlp here). What a user with a synchronised IMU would set:
+/// `phase = control period - lead - transfer`; an IMU on its own clock does not keep it.
 const MLP_IMU_PHASE_US: u32 = 1_600;
-const ORT_IMU_PHASE_US: u32 = 1_250;
 
-/// The shipped sim.toml with `[imu] phase_us` set.
-fn sim_config(dir: &Path, k: usize, phase_us: u32) -> std::path::PathBuf {
+/// The IMU rate errors the schedule cases run on, ppm.
+const IMU_PPM: [i32; 3] = [0, 40, -100];
+
+/// The shipped sim.toml with the IMU's rate error and, if given, its phase set.
+fn sim_config(dir: &Path, k: usize, phase_us: Option<u32>, ppm: i32) -> std::path::PathBuf {
     let text = include_str!("../../../tools/sim/sim.toml");
     assert!(text.contains("\n[imu]\n"), "sim.toml has no [imu] table");
+    assert!(
+        text.contains("\nrate_error_ppm = "),
+        "sim.toml has no rate_error_ppm"
+    );
+    let phase = phase_us.map_or(String::new(), |p| format!("phase_us = {p}.0\n"));
+    let text: String = text
+        .lines()
+        .filter(|l| !l.starts_with("rate_error_ppm"))
+        .map(|l| format!("{l}\n"))
+        .collect();
     let text = text.replacen(
         "\n[imu]\n",
-        &format!("\n[imu]\nphase_us = {phase_us}.0\n"),
+        &format!("\n[imu]\n{phase}rate_error_ppm = {ppm}.0\n"),
         1,
     );
     let path = dir.join(format!("sim-{k}.toml"));
@@ -99,9 +117,13 @@ fn control_config(dir: &Path, k: usize, c: &Case) -> std::path::PathBuf {
     if let Some(us) = c.wake_spin_us {
         out.push_str(&format!("wake_spin_us = {us}\n"));
     }
+    let lock = c.policy.is_none_or(|p| p.lock);
+    out.push_str(&format!("lock_to_imu = {lock}\n"));
     for l in text.lines().filter(|l| {
         let l = l.trim_start();
-        !l.starts_with("cpu_latency_us") && !l.starts_with("wake_spin_us")
+        !l.starts_with("cpu_latency_us")
+            && !l.starts_with("wake_spin_us")
+            && !l.starts_with("lock_to_imu")
     }) {
         out.push_str(l);
         out.push('\n');
@@ -131,22 +153,23 @@ fn manifest(
     }
     let mut text = text.replace(CONTROL_TOML, &control.display().to_string());
     if let Some(p) = policy {
+        const SCHEDULE: &str = r#""--schedule", "locked"]"#;
+        assert!(
+            text.contains(SCHEDULE),
+            "the built-in manifest no longer has {SCHEDULE}"
+        );
         text = text.replacen(
             INFERENCE_ARGS,
-            &format!(
-                r#"{INFERENCE_ARGS}, "--backend", "{}", "--schedule", "{}""#,
-                p.backend, p.schedule
-            ),
+            &format!(r#"{INFERENCE_ARGS}, "--backend", "{}""#, p.backend),
             1,
         );
-        if let Some(phase) = p.imu_phase_us {
-            let sim = sim_config(dir, k, phase);
-            text = text.replacen(
-                SIM_ARGS,
-                &format!(r#"{SIM_ARGS}, "--config", "{}""#, sim.display()),
-                1,
-            );
-        }
+        text = text.replace(SCHEDULE, &format!(r#""--schedule", "{}"]"#, p.schedule));
+        let sim = sim_config(dir, k, p.imu_phase_us, p.imu_ppm);
+        text = text.replacen(
+            SIM_ARGS,
+            &format!(r#"{SIM_ARGS}, "--config", "{}""#, sim.display()),
+            1,
+        );
     }
     let text: String = if fifo {
         text.to_string()
@@ -217,22 +240,29 @@ fn main() {
             }
         }
     }
-    let case = |name, fifo, hog_cpu, cpu_latency_us, wake_spin_us| Case {
-        name,
+    let case = |name: &str, fifo, hog_cpu, cpu_latency_us, wake_spin_us| Case {
+        name: name.to_string(),
         fifo,
         hog_cpu,
         cpu_latency_us,
         wake_spin_us,
         policy: None,
     };
-    let timed = |name, backend, schedule, imu_phase_us| Case {
+    let names: Vec<[String; 3]> = IMU_PPM
+        .iter()
+        .map(|ppm| ["grid", "fixed-phase", "locked"].map(|s| format!("{s} {ppm:+} ppm")))
+        .collect();
+    let timed = |name: &str, schedule, lock, imu_phase_us, imu_ppm| Case {
         policy: Some(PolicyTiming {
-            backend,
+            backend: "mlp",
             schedule,
+            lock,
             imu_phase_us,
+            imu_ppm,
         }),
         ..case(name, true, None, None, None)
     };
+
     // Each "+ qos" and "+ spin" case runs right after its baseline, so all see the same
     // machine.
     let cases = [
@@ -252,17 +282,19 @@ fn main() {
         case("normal + hog core 0", false, Some(0), None, None),
         case("fifo + hog core 1", true, Some(1), None, None),
         case("normal + hog core 1", false, Some(1), None, None),
-        // Phase alignment: each engine on today's grid, then started by the IMU
-        // sample of a simulated IMU synchronised to control's grid, back to back.
-        timed("mlp grid", "mlp", "grid", None),
-        timed("mlp on-imu", "mlp", "on-imu", Some(MLP_IMU_PHASE_US)),
-        timed("mlp before-tick", "mlp", "before-tick", None),
-        timed("ort grid", "ort", "grid", None),
-        timed("ort on-imu", "ort", "on-imu", Some(ORT_IMU_PHASE_US)),
     ];
+    // The schedules, side by side per IMU rate error.
+    let schedules = IMU_PPM.iter().zip(&names).flat_map(|(&ppm, n)| {
+        [
+            timed(&n[0], "grid", false, None, ppm),
+            timed(&n[1], "on-imu", false, Some(MLP_IMU_PHASE_US), ppm),
+            timed(&n[2], "locked", true, None, ppm),
+        ]
+    });
     let cases: Vec<Case> = cases
         .into_iter()
-        .filter(|c| only.as_ref().is_none_or(|o| o.iter().any(|n| n == c.name)))
+        .chain(schedules)
+        .filter(|c| only.as_ref().is_none_or(|o| o.iter().any(|n| *n == c.name)))
         .collect();
     let dir = tempfile::tempdir().unwrap();
     let mut results = Vec::new();
@@ -428,13 +460,21 @@ fn main() {
             "\naction delay parts, mean µs (they add up to the delay's mean; control::ACTION_DELAY_PARTS):"
         );
         println!(
-            "{:<18} {:>7} = {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
-            "case", "delay", "sensor", "obs", "infer", "publish", "a->tick", "t->write"
+            "{:<22} {:>7} = {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} | {:>9}",
+            "case",
+            "delay",
+            "sensor",
+            "obs",
+            "infer",
+            "publish",
+            "a->tick",
+            "t->write",
+            "lock err p99"
         );
         for (c, r, _) in &timed {
             let mean = |n: &str| stage(r, n, "mean_ns");
             println!(
-                "{:<18} {:>7.0} = {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.0}",
+                "{:<22} {:>7.0} = {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.0} | {:>9.1}",
                 c.name,
                 mean("action_delay"),
                 mean("delay_sensor_age"),
@@ -443,10 +483,12 @@ fn main() {
                 mean("delay_publish"),
                 mean("action_to_tick"),
                 mean("tick_to_write"),
+                stage(r, "tick_lock_error", "p99_ns"),
             );
         }
     }
-    for (base, aligned) in [("mlp grid", "mlp on-imu"), ("ort grid", "ort on-imu")] {
+    for n in &names {
+        let (base, aligned) = (n[0].as_str(), n[2].as_str());
         if let (Some(b), Some(a)) = (get(base), get(aligned)) {
             let d = stage(a, "action_delay", "p99_ns");
             let (jb, ja) = (
@@ -454,9 +496,9 @@ fn main() {
                 stage(a, "control_jitter", "p99_ns"),
             );
             println!(
-                "phase alignment ({aligned} vs {base}): action delay p99 {:.0} -> {d:.0} µs (goal <= 500 µs: {}); control jitter p99 {jb:.1} -> {ja:.1} µs ({})",
+                "{aligned} vs {base}: action delay p99 {:.0} -> {d:.0} µs (goal <= 300 µs: {}); control jitter p99 {jb:.1} -> {ja:.1} µs ({})",
                 stage(b, "action_delay", "p99_ns"),
-                if d <= 500.0 { "met" } else { "NOT MET" },
+                if d <= 300.0 { "met" } else { "NOT MET" },
                 if ja <= jb * 1.2 + 5.0 {
                     "not worse beyond noise"
                 } else {
