@@ -6,89 +6,17 @@
 
 mod common;
 
-use serde_json::Value;
-use shm_types::{
-    Bus, CommandMode, ControlStatus, JointCommand, SafetyState, StateReason, Subscriber,
-};
-use std::path::PathBuf;
-use std::process::{Child, Command, Output};
+use common::set::{Set, WATCHDOG};
+use shm_types::{CommandMode, ControlStatus, SafetyState, StateReason};
+use std::process::Output;
 use std::time::{Duration, Instant};
 
-const APF: &str = env!("CARGO_BIN_EXE_apf");
-const WATCHDOG: Duration = Duration::from_secs(60);
-
-struct Set {
-    child: Child,
-    bus: String,
-    run_dir: PathBuf,
-    report: PathBuf,
-    status: Subscriber<ControlStatus>,
-    commands: Subscriber<JointCommand>,
-    _node: Bus,
-    _dir: tempfile::TempDir,
+/// What the operator test asks of a set beyond [`Set`]'s.
+trait OperatorSet {
+    fn enable(&self) -> Output;
 }
 
-impl Set {
-    fn start() -> Set {
-        let dir = tempfile::tempdir().unwrap();
-        let run_dir = dir.path().join("run");
-        let report = dir.path().join("report.json");
-        let bus = format!("apf-operator-{}", std::process::id());
-        let node = Bus::new(&bus, "operator-test").unwrap();
-        let status = node.control_status().unwrap().subscriber(1).unwrap();
-        let commands = node.joint_command().unwrap().subscriber(256).unwrap();
-        let child = Command::new(APF)
-            .arg("up")
-            // Ended by SIGINT once the test is done; the duration is only a backstop.
-            .args(["--duration", "120"])
-            .arg("--report")
-            .arg(&report)
-            .arg("--run-dir")
-            .arg(&run_dir)
-            .args(["--bus", &bus])
-            .spawn()
-            .expect("apf starts");
-        Set {
-            child,
-            bus,
-            run_dir,
-            report,
-            status,
-            commands,
-            _node: node,
-            _dir: dir,
-        }
-    }
-
-    fn logs(&self) -> String {
-        common::logs_of(&self.run_dir)
-    }
-
-    fn wait_for(&self, what: &str, pred: impl Fn(&ControlStatus) -> bool) -> ControlStatus {
-        let started = Instant::now();
-        let mut last = None;
-        loop {
-            if let Ok(Some(s)) = self.status.latest() {
-                if pred(&s) {
-                    return s;
-                }
-                last = Some(s);
-            }
-            if started.elapsed() > WATCHDOG {
-                panic!(
-                    "watchdog: no {what} within {WATCHDOG:?}; last status {:?}\n{}",
-                    last.map(|s| (s.state(), s.reason(), s.estop_latched)),
-                    self.logs()
-                );
-            }
-            std::thread::sleep(Duration::from_millis(2));
-        }
-    }
-
-    fn apf(&self, args: &[&str]) -> Output {
-        common::apf_on_bus(&self.bus, args)
-    }
-
+impl OperatorSet for Set {
     /// `apf enable`, retried (up to 5 times) when control took it but a sensor input starved
     /// at that moment on a loaded machine (it then recovers by itself, or takes the next one).
     fn enable(&self) -> Output {
@@ -102,31 +30,6 @@ impl Set {
         }
         panic!("control never took an enable\n{}", self.logs());
     }
-
-    fn control_pid(&self) -> i32 {
-        let f = self.run_dir.join("pids/control.pid");
-        std::fs::read_to_string(&f)
-            .unwrap_or_else(|e| panic!("{}: {e}", f.display()))
-            .split_whitespace()
-            .next()
-            .unwrap()
-            .parse()
-            .unwrap()
-    }
-
-    fn finish(mut self) -> Value {
-        common::interrupt_set(&mut self.child, &self.run_dir, WATCHDOG);
-        let text = std::fs::read_to_string(&self.report)
-            .unwrap_or_else(|e| panic!("no report ({e})\n{}", self.logs()));
-        serde_json::from_str(&text).unwrap()
-    }
-}
-
-impl Drop for Set {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 fn latched(s: &ControlStatus) -> bool {
@@ -138,11 +41,12 @@ fn latched(s: &ControlStatus) -> bool {
 #[test]
 fn a_software_estop_is_latched_across_a_control_restart_and_needs_a_release_and_an_enable() {
     let _one = common::one_set_at_a_time();
-    let set = Set::start();
+    let set = Set::start("operator");
+    let commands = set.node.joint_command().unwrap().subscriber(256).unwrap();
     set.wait_for("policy (auto-enabled simulator)", |s| {
         s.state() == SafetyState::Policy
     });
-    while set.commands.recv().ok().flatten().is_some() {}
+    while commands.recv().ok().flatten().is_some() {}
 
     // The e-stop: control's tick that takes it commands damping.
     let out = set.apf(&["estop"]);
@@ -156,7 +60,7 @@ fn a_software_estop_is_latched_across_a_control_restart_and_needs_a_release_and_
     let mut after = 0;
     let started = Instant::now();
     while after < 50 {
-        match set.commands.recv() {
+        match commands.recv() {
             Ok(Some(c)) if c.header.sample_time_ns >= stopped_at => {
                 assert_eq!(
                     c.mode(),
@@ -189,13 +93,13 @@ fn a_software_estop_is_latched_across_a_control_restart_and_needs_a_release_and_
 
     // kill -9 control: the restarted control comes up with the e-stop still latched.
     let before = set.status.latest().unwrap().unwrap_or(s);
-    let pid = set.control_pid();
+    let pid = set.pid("control");
     // SAFETY: kill(2) on a pid our child wrote for its own child.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
     set.wait_for("the restarted control, latched", |s| {
         s.ticks < before.ticks && latched(s)
     });
-    assert_ne!(set.control_pid(), pid, "control was not restarted");
+    assert_ne!(set.pid("control"), pid, "control was not restarted");
     // It stays there: no automatic recovery, no auto-enable.
     std::thread::sleep(Duration::from_secs(1));
     assert!(latched(&set.status.latest().unwrap().unwrap()));

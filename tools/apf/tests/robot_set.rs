@@ -15,16 +15,13 @@
 
 mod common;
 
+use common::set::{Set, WATCHDOG};
 use shm_types::{
-    Bus, ControlStatus, OperatorCommand, PublisherId, SafetyState, Subscriber, SwapRequest,
-    monotonic_ns, operator_commands,
+    ControlStatus, OperatorCommand, PublisherId, SafetyState, SwapRequest, monotonic_ns,
+    operator_commands,
 };
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
-
-const APF: &str = env!("CARGO_BIN_EXE_apf");
-const WATCHDOG: Duration = Duration::from_secs(60);
 /// How long a faulted robot is watched: longer than a restart (200 ms backoff, start-up), the
 /// simulator's recovery hold (1 s) and a stand-up (2 s) together.
 const WATCH: Duration = Duration::from_secs(5);
@@ -91,70 +88,14 @@ ready_file = "{run_dir}/dev/ready"
     manifest
 }
 
-struct Set {
-    child: Child,
-    bus: String,
-    run_dir: PathBuf,
-    status: Subscriber<ControlStatus>,
-    node: Bus,
-    _dir: tempfile::TempDir,
+/// What the robot-set test asks of a set beyond [`Set`]'s.
+trait RobotSet {
+    fn stays_down(&self, after: &str, watch: Duration) -> ControlStatus;
+    fn enable(&self);
+    fn stray(&self, what: &str);
 }
 
-impl Set {
-    fn start() -> Set {
-        let dir = tempfile::tempdir().unwrap();
-        let manifest = robot_manifest_on_sim_devices(dir.path());
-        let run_dir = dir.path().join("run");
-        let bus = format!("apf-robot-set-{}", std::process::id());
-        let node = Bus::new(&bus, "robot-set-test").unwrap();
-        let status = node.control_status().unwrap().subscriber(1).unwrap();
-        let child = Command::new(APF)
-            .arg("up")
-            .arg(&manifest)
-            // Ended by SIGINT once the test is done; the duration is only a backstop.
-            .args(["--duration", "300", "--bus", &bus])
-            .arg("--run-dir")
-            .arg(&run_dir)
-            .spawn()
-            .expect("apf starts");
-        Set {
-            child,
-            bus,
-            run_dir,
-            status,
-            node,
-            _dir: dir,
-        }
-    }
-
-    fn logs(&self) -> String {
-        common::logs_of(&self.run_dir)
-    }
-
-    fn latest(&self) -> Option<ControlStatus> {
-        self.status.latest().ok().flatten()
-    }
-
-    fn wait_for(&self, what: &str, pred: impl Fn(&ControlStatus) -> bool) -> ControlStatus {
-        let started = Instant::now();
-        let mut last = None;
-        loop {
-            if let Some(s) = self.latest() {
-                if pred(&s) {
-                    return s;
-                }
-                last = Some(s);
-            }
-            assert!(
-                started.elapsed() < WATCHDOG,
-                "watchdog: no {what} within {WATCHDOG:?}; last status {:?}\n{}",
-                last.map(|s| (s.state(), s.reason())),
-                self.logs()
-            );
-            std::thread::sleep(Duration::from_millis(2));
-        }
-    }
-
+impl RobotSet for Set {
     /// Watches control for `watch`: every state it shows must be damping or passive, and it
     /// must be one of those at the end. Returns the last status.
     fn stays_down(&self, after: &str, watch: Duration) -> ControlStatus {
@@ -174,10 +115,6 @@ impl Set {
             std::thread::sleep(Duration::from_millis(2));
         }
         last.unwrap_or_else(|| panic!("no control status after {after}\n{}", self.logs()))
-    }
-
-    fn apf(&self, args: &[&str]) -> Output {
-        common::apf_on_bus(&self.bus, args)
     }
 
     /// The operator's `apf enable`, until control takes it (a restarted input may still be
@@ -237,57 +174,16 @@ impl Set {
         // A command control took would act on its next tick: a second is ample.
         self.stays_down(&format!("a stray {what}"), Duration::from_secs(1));
     }
-
-    /// The pid `apf up` registered for `name` (its first word: the registry may add more).
-    fn pid(&self, name: &str) -> i32 {
-        let f = self.run_dir.join(format!("pids/{name}.pid"));
-        let text = std::fs::read_to_string(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-        text.split_whitespace()
-            .next()
-            .and_then(|w| w.parse().ok())
-            .unwrap_or_else(|| panic!("{}: no pid in {text:?}", f.display()))
-    }
-
-    /// `kill -9` the process `name`, then waits until the supervisor has started another.
-    fn kill(&self, name: &str) {
-        let pid = self.pid(name);
-        // SAFETY: kill(2) on a pid our child registered for its own child.
-        assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {name}");
-        let started = Instant::now();
-        while std::fs::read_to_string(self.run_dir.join(format!("pids/{name}.pid")))
-            .ok()
-            .and_then(|t| {
-                t.split_whitespace()
-                    .next()
-                    .and_then(|w| w.parse::<i32>().ok())
-            })
-            .is_none_or(|p| p == pid || !common::alive(p))
-        {
-            assert!(
-                started.elapsed() < WATCHDOG,
-                "{name} was not restarted\n{}",
-                self.logs()
-            );
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    }
-
-    fn finish(mut self) {
-        common::interrupt_set(&mut self.child, &self.run_dir, WATCHDOG);
-    }
-}
-
-impl Drop for Set {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 #[test]
 fn the_robot_set_stands_up_only_on_an_operators_enable_also_after_every_fault() {
     let _one = common::one_set_at_a_time();
-    let set = Set::start();
+    let set = Set::start_with(
+        "robot-set",
+        |dir| Some(robot_manifest_on_sim_devices(dir)),
+        300,
+    );
     set.wait_for("control's first status", |_| true);
     // Up and running, the robot waits for its operator.
     let s = set.stays_down("start-up", WATCH);

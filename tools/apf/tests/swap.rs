@@ -7,16 +7,12 @@
 
 mod common;
 
+use common::set::{APF, Set, WATCHDOG};
 use serde_json::Value;
-use shm_types::{
-    Bus, ControlStatus, PolicyAction, SafetyState, StateReason, Subscriber, action_flags,
-};
+use shm_types::{ControlStatus, PolicyAction, SafetyState, StateReason, action_flags};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output};
+use std::process::{Command, Output};
 use std::time::{Duration, Instant};
-
-const APF: &str = env!("CARGO_BIN_EXE_apf");
-const WATCHDOG: Duration = Duration::from_secs(60);
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -26,74 +22,15 @@ fn fixtures() -> PathBuf {
     repo().join("services/inference/fixtures")
 }
 
-/// A running `apf up` with a watcher on its bus.
-struct Set {
-    child: Option<Child>,
-    bus: String,
-    run_dir: PathBuf,
-    report: PathBuf,
-    status: Subscriber<ControlStatus>,
-    node: Bus,
-    /// Holds the run folder (`None` once [`Set::finish_keeping_files`] handed it out).
-    dir: Option<tempfile::TempDir>,
+/// What the swap tests ask of a set beyond [`Set`]'s.
+trait SwapSet {
+    fn actions_of(&self, policy_id: u32, after_ns: u64, n: usize) -> Vec<PolicyAction>;
+    fn wait_policy(&self) -> ControlStatus;
+    fn swap(&self, config: &Path) -> Output;
+    fn swap_once(&self, config: &Path) -> Output;
 }
 
-impl Set {
-    fn start(tag: &str) -> Set {
-        let dir = tempfile::tempdir().unwrap();
-        let run_dir = dir.path().join("run");
-        let report = dir.path().join("report.json");
-        let bus = format!("apf-swap-{tag}-{}", std::process::id());
-        let node = Bus::new(&bus, "swap-test").unwrap();
-        let status = node.control_status().unwrap().subscriber(1).unwrap();
-        let child = Command::new(APF)
-            .arg("up")
-            // Ended by SIGINT once the test is done; the duration is only a backstop.
-            .args(["--duration", "120"])
-            .arg("--report")
-            .arg(&report)
-            .arg("--run-dir")
-            .arg(&run_dir)
-            .args(["--bus", &bus])
-            .spawn()
-            .expect("apf starts");
-        Set {
-            child: Some(child),
-            bus,
-            run_dir,
-            report,
-            status,
-            node,
-            dir: Some(dir),
-        }
-    }
-
-    fn logs(&self) -> String {
-        common::logs_of(&self.run_dir)
-    }
-
-    /// Waits (watchdog) for a status that satisfies `pred`.
-    fn wait_for(&self, what: &str, pred: impl Fn(&ControlStatus) -> bool) -> ControlStatus {
-        let started = Instant::now();
-        let mut last = None;
-        loop {
-            if let Ok(Some(s)) = self.status.latest() {
-                if pred(&s) {
-                    return s;
-                }
-                last = Some(s);
-            }
-            if started.elapsed() > WATCHDOG {
-                panic!(
-                    "watchdog: no {what} within {WATCHDOG:?}; last status {:?}\n{}",
-                    last.map(|s| (s.state(), s.reason())),
-                    self.logs()
-                );
-            }
-            std::thread::sleep(Duration::from_millis(2));
-        }
-    }
-
+impl SwapSet for Set {
     /// Waits (watchdog) for `n` actions of `policy_id` published after `after_ns`; returns them.
     fn actions_of(&self, policy_id: u32, after_ns: u64, n: usize) -> Vec<PolicyAction> {
         let sub = self.node.policy_action().unwrap().subscriber(64).unwrap();
@@ -119,17 +56,6 @@ impl Set {
 
     fn wait_policy(&self) -> ControlStatus {
         self.wait_for("policy state", |s| s.state() == SafetyState::Policy)
-    }
-
-    fn pid(&self, name: &str) -> i32 {
-        let f = self.run_dir.join(format!("pids/{name}.pid"));
-        std::fs::read_to_string(&f)
-            .unwrap_or_else(|e| panic!("{}: {e}", f.display()))
-            .split_whitespace()
-            .next()
-            .unwrap()
-            .parse()
-            .unwrap()
     }
 
     /// `apf swap-policy`, retried (up to 5 times, once control drives again) when refused only
@@ -160,36 +86,6 @@ impl Set {
             .arg(&self.run_dir)
             .output()
             .unwrap()
-    }
-
-    /// The test's temporary folder (configs, the run folder, the report).
-    fn dir(&self) -> &Path {
-        self.dir.as_ref().expect("the set's folder").path()
-    }
-
-    /// Orderly stop (SIGINT), then the report.
-    fn finish(self) -> Value {
-        self.finish_keeping_files().0
-    }
-
-    /// Like [`Set::finish`], and hands over the temporary folder so the run folder (logs, MCAP
-    /// files, `adopted/`) can be read after the stop; it goes when the folder is dropped.
-    fn finish_keeping_files(mut self) -> (Value, tempfile::TempDir) {
-        let mut child = self.child.take().unwrap();
-        common::interrupt_set(&mut child, &self.run_dir, WATCHDOG);
-        let text = std::fs::read_to_string(&self.report)
-            .unwrap_or_else(|e| panic!("no report ({e})\n{}", self.logs()));
-        let report = serde_json::from_str(&text).unwrap();
-        (report, self.dir.take().expect("the set's folder"))
-    }
-}
-
-impl Drop for Set {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
     }
 }
 
@@ -304,7 +200,7 @@ clip = 100.0
 #[test]
 fn a_hot_swap_switches_policy_at_a_tick_boundary_without_an_overrun() {
     let _one = common::one_set_at_a_time();
-    let set = Set::start("ok");
+    let set = Set::start("swap-ok");
     let config = same_policy_other_id(set.dir());
     let before = set.wait_policy();
     let old_pid = set.pid("inference");
@@ -429,7 +325,7 @@ fn read_column(csv: &Path, column: &str) -> Vec<f64> {
 #[test]
 fn a_policy_the_robot_profile_refuses_never_drives_whoever_checks_it() {
     let _one = common::one_set_at_a_time();
-    let set = Set::start("contract");
+    let set = Set::start("swap-contract");
     let dir = set.dir().to_path_buf();
     // The shipped policy with other gains: another id, and a contract the robot refuses.
     let text = std::fs::read_to_string(same_policy_other_id(&dir)).unwrap();
@@ -503,7 +399,7 @@ fn a_policy_the_robot_profile_refuses_never_drives_whoever_checks_it() {
 #[test]
 fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
     let _one = common::one_set_at_a_time();
-    let set = Set::start("broken");
+    let set = Set::start("swap-broken");
     let dir = set.dir().to_path_buf();
     // q0 = 5 rad: q − q0 < 0 on every joint, so sqrt gives NaN every step.
     let nan = sqrt_policy(&dir, "nan", 5.0, "");
@@ -587,7 +483,7 @@ fn a_broken_policy_is_refused_with_the_reason_and_the_old_one_keeps_driving() {
 #[test]
 fn killed_inference_then_sensing_damp_restart_and_return_to_policy() {
     let _one = common::one_set_at_a_time();
-    let set = Set::start("kill");
+    let set = Set::start("swap-kill");
     let mut seen = Vec::new();
     for (name, reason) in [
         ("inference", StateReason::StaleAction),

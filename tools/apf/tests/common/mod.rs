@@ -2,6 +2,8 @@
 //! states of a run report. Each test binary uses some of them.
 #![allow(dead_code)]
 
+pub mod set;
+
 use serde_json::Value;
 use std::path::Path;
 use std::sync::{Mutex, MutexGuard};
