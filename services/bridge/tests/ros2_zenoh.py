@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
 """The bridge's ROS 2 output checked with ROS 2's own message code (rosbags), not ours.
 
-    ros2_zenoh.py collect ENDPOINT SECONDS OUT.json   # a laptop on rmw_zenoh's keys
+    ros2_zenoh.py collect ENDPOINT DOMAIN SECONDS OUT.json   # a laptop on rmw_zenoh's keys
     ros2_zenoh.py check OUT.json MCAP DOMAIN ROBOT    # after the run
 
 collect: a Zenoh client (eclipse-zenoh) subscribes to every data key of the domain and to the
-liveliness graph (`@ros2_lv/**`, with the initial query), and stores key, payload, attachment.
+liveliness graph (`@ros2_lv/<domain>/**`, as rmw_zenoh does, with the initial query), and stores key, payload, attachment.
 check: every data key names a type rosbags knows (sensor_msgs from its Jazzy store, apf_msgs
 registered from the repo's .msg files) with the RIHS01 hash rosbags computes for it (an
 unknown type or another hash fails); the graph holds the node and one publisher token per
@@ -26,7 +26,7 @@ from pathlib import Path
 MSG_DIR = Path(__file__).resolve().parents[1] / "msg" / "apf_msgs" / "msg"
 
 
-def collect(endpoint, seconds, out_path):
+def collect(endpoint, domain, seconds, out_path):
     import zenoh
 
     conf = zenoh.Config()
@@ -53,13 +53,13 @@ def collect(endpoint, seconds, out_path):
         if s.kind == zenoh.SampleKind.PUT:
             tokens.add(str(s.key_expr))
 
-    sub = session.declare_subscriber("*/**", on_data)
-    lsub = session.liveliness().declare_subscriber("@ros2_lv/**", on_token, history=True)
+    sub = session.declare_subscriber(f"{domain}/**", on_data)
+    lsub = session.liveliness().declare_subscriber(f"@ros2_lv/{domain}/**", on_token, history=True)
     end = time.time() + seconds
     while time.time() < end:
         time.sleep(0.2)
         if not tokens:
-            for r in session.liveliness().get("@ros2_lv/**", timeout=1.0):
+            for r in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=1.0):
                 if r.ok is not None:
                     tokens.add(str(r.ok.key_expr))
     sub.undeclare()
@@ -299,6 +299,6 @@ def _xxh3_128(text):
 
 if __name__ == "__main__":
     if sys.argv[1] == "collect":
-        collect(sys.argv[2], float(sys.argv[3]), sys.argv[4])
+        collect(sys.argv[2], sys.argv[3], float(sys.argv[4]), sys.argv[5])
     else:
         sys.exit(main_check(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]))

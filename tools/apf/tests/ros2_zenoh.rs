@@ -60,7 +60,7 @@ fn a_ros2_laptop_on_rmw_zenoh_decodes_every_topic_as_the_log_has_it() {
     let dump = dir.path().join("ros2.json");
     let collected = Command::new(&py)
         .arg(&script)
-        .args(["collect", &endpoint, "8"])
+        .args(["collect", &endpoint, domain, "8"])
         .arg(&dump)
         .output()
         .unwrap();
