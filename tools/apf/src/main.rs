@@ -39,6 +39,8 @@ mod policy_import;
 mod remote;
 mod replay;
 mod report;
+#[cfg(feature = "bridge")]
+mod ros2_bag;
 mod services;
 mod status;
 mod supervisor;
@@ -250,6 +252,12 @@ fn main() -> std::process::ExitCode {
             Ok(false) => return std::process::ExitCode::from(2),
             Err(e) => Err(e),
         },
+        #[cfg(feature = "bridge")]
+        Cmd::Log(logger::LogCommand::Export {
+            file,
+            ros2: Some(dir),
+            ..
+        }) => ros2_bag::run(&file, &dir).map(|_| true),
         Cmd::Log(cmd) => logger::run_log_command(cmd).map(|_| true),
         Cmd::Doctor(args) => doctor::run(&args),
         Cmd::Board(cmd) => board::run(&cmd),
