@@ -848,7 +848,6 @@ pub mod lock_states {
     }
 }
 
-
 impl ControlStatus {
     /// The safety state; an unknown code reads as [`SafetyState::Damping`].
     pub fn state(&self) -> SafetyState {

@@ -269,7 +269,6 @@ fn policy_action(o: &Obj<'_>) -> R<PolicyAction> {
         joint_seq: o.u64("joint_seq")?,
         command: o.f32s("command")?,
         episode_step: o.u32("episode_step")?,
-        ..Default::default()
     })
 }
 
@@ -391,7 +390,6 @@ mod tests {
                 joint_seq: 60,
                 command: [0.3, 0.0, -0.1],
                 episode_step: 17,
-                ..Default::default()
             }),
             Sample::ControlStatus(ControlStatus {
                 header: h(5),

@@ -294,7 +294,7 @@ fn main() {
     let cases: Vec<Case> = cases
         .into_iter()
         .chain(schedules)
-        .filter(|c| only.as_ref().is_none_or(|o| o.iter().any(|n| *n == c.name)))
+        .filter(|c| only.as_ref().is_none_or(|o| o.contains(&c.name)))
         .collect();
     let dir = tempfile::tempdir().unwrap();
     let mut results = Vec::new();

@@ -333,6 +333,13 @@ pub fn decode_status(v: &Value) -> Option<ControlStatus> {
         foreign_samples: u(v, "foreign_samples"),
         link_reopens: u(v, "link_reopens"),
         unchecked_actions: u(v, "unchecked_actions"),
+        lock_state: u(v, "lock_state") as u32,
+        lock_phase_error_ns: v
+            .get("lock_phase_error_ns")
+            .and_then(Value::as_i64)
+            .unwrap_or(0) as i32,
+        lock_lead_ns: u(v, "lock_lead_ns"),
+        lock_losses: u(v, "lock_losses"),
     })
 }
 
