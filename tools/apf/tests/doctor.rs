@@ -103,9 +103,19 @@ fn with_a_manifest_doctor_checks_each_file_policy_device_and_core_of_the_set() {
         line(&r, l);
     }
 
-    // The policy's engine fails to load (no ONNX Runtime): the service's own check says so
-    // and the doctor fails with it.
-    let (ok, r) = doctor_manifest(&robot, &[("ORT_DYLIB_PATH", "/nonexistent/libort.so")]);
+    // The policy's engine, forced to ONNX Runtime, fails to load (none there): the service's
+    // own check says so and the doctor fails with it. (Unforced, the built-in engine is
+    // checked against tract instead, and the check passes.)
+    let forced = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(&robot).unwrap();
+    let with_ort = text.replace(
+        r#""--schedule", "locked"]"#,
+        r#""--schedule", "locked", "--backend", "ort"]"#,
+    );
+    assert_ne!(text, with_ort, "the robot manifest's inference arguments moved");
+    let robot_ort = forced.path().join("agile_pf_rdkx5.toml");
+    std::fs::write(&robot_ort, with_ort).unwrap();
+    let (ok, r) = doctor_manifest(&robot_ort, &[("ORT_DYLIB_PATH", "/nonexistent/libort.so")]);
     assert!(!ok, "{r}");
     assert!(
         line(&r, "  inference check: FAILED").contains("libort.so"),
