@@ -107,7 +107,12 @@ def check_values(topic, msgtype, msg, rec):
         # apf_msgs: the bus header as recorded, and every field the JSON also has.
         for k in ("seq", "sample_time_ns", "publish_time_ns", "publisher"):
             same(topic, f"bus.{k}", getattr(msg.bus, k), h[k])
-        fields = [f for f in msg.__dataclass_fields__ if f not in ("header", "bus")]
+        # rosbags' classes also list their type name (`__msgtype__`) among the fields.
+        fields = [
+            f
+            for f in msg.__dataclass_fields__
+            if f not in ("header", "bus") and not f.startswith("__")
+        ]
         assert fields, f"{topic}: no fields"
         for f in fields:
             if f in rec:
