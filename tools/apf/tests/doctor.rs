@@ -112,7 +112,10 @@ fn with_a_manifest_doctor_checks_each_file_policy_device_and_core_of_the_set() {
         r#""--schedule", "locked"]"#,
         r#""--schedule", "locked", "--backend", "ort"]"#,
     );
-    assert_ne!(text, with_ort, "the robot manifest's inference arguments moved");
+    assert_ne!(
+        text, with_ort,
+        "the robot manifest's inference arguments moved"
+    );
     let robot_ort = forced.path().join("agile_pf_rdkx5.toml");
     std::fs::write(&robot_ort, with_ort).unwrap();
     let (ok, r) = doctor_manifest(&robot_ort, &[("ORT_DYLIB_PATH", "/nonexistent/libort.so")]);

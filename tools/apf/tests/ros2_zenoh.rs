@@ -34,7 +34,6 @@ fn python() -> PathBuf {
 }
 
 #[test]
-#[ignore = "not yet run to a pass: run it with --ignored, then drop this line"]
 fn a_ros2_laptop_on_rmw_zenoh_decodes_every_topic_as_the_log_has_it() {
     let py = python();
     let script = repo().join("services/bridge/tests/ros2_zenoh.py");
