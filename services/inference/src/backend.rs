@@ -1,7 +1,7 @@
 //! The inference backends behind one trait: ONNX Runtime (through `ort`, loaded at run time),
 //! tract (pure Rust, for machines where no runtime can be installed) and mlp (a built-in engine
 //! for multi-layer-perceptron graphs, the fastest at batch 1: [`MlpBackend`]). Which one runs
-//! a policy: [`select`].
+//! a policy: [`crate::select`].
 //!
 //! A backend owns its input and output buffers: the caller writes inputs in place, calls
 //! [`Backend::run`], and reads outputs in place. Every input and output is `f32`; dynamic
@@ -11,14 +11,12 @@ use std::path::{Path, PathBuf};
 
 mod mlp;
 mod onnx_runtime;
-pub mod select;
 mod tract;
 
 pub use mlp::{KERNEL_ENV, Kernel, MlpBackend, UnknownKernel};
 pub use onnx_runtime::{
     OrtBackend, RUNTIME_ENV, find_onnxruntime, onnxruntime_libraries_in, onnxruntime_library,
 };
-pub use select::{BackendChoice, BackendRequest, ChoiceReason, MLP_TOLERANCE};
 pub use tract::TractBackend;
 
 /// Which engine runs a model.

@@ -1,8 +1,8 @@
 //! The `apf-inference` command line, shared by the binary and `apf service inference`.
 
-use crate::backend::BackendRequest;
 use crate::observation::SensorFrame;
 use crate::schedule::{Schedule, Timing};
+use crate::select::BackendRequest;
 use crate::service::{self, RunReport, ServiceOptions};
 use anyhow::Context as _;
 use clap::Parser;

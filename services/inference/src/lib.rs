@@ -7,7 +7,7 @@
 //!   action scale / clip / torque-aware clamp), validated key by key;
 //! - [`observation`]: the observation builder, allocation-free after start-up;
 //! - [`backend`]: the [`backend::Backend`] trait with ONNX Runtime, tract and the built-in MLP
-//!   engine behind it, and [`backend::select`], which of them runs a policy;
+//!   engine behind it, and [`select`], which of them runs a policy;
 //! - [`policy`]: config + models checked against each other, one [`policy::Policy::step`]
 //!   per tick, invalid outputs flagged and counted, never published as valid;
 //! - [`service`]: the process loop (binary `apf-inference`), latency snapshots, heartbeats
@@ -36,16 +36,18 @@ pub mod config;
 pub mod observation;
 pub mod policy;
 pub mod schedule;
+pub mod select;
 pub mod service;
 
 // The face other crates use (the tools, the MuJoCo walk test): the process entry, the
 // config it loads, and the engines.
 pub use backend::{
-    Backend, BackendChoice, BackendKind, BackendRequest, Kernel, TractBackend, find_onnxruntime,
+    Backend, BackendKind, Kernel, MlpBackend, TractBackend, find_onnxruntime,
     onnxruntime_libraries_in,
 };
 pub use cli::main_from_args;
-pub use config::{PolicyConfig, expand_scale};
+pub use config::{LoadedConfig, PolicyConfig, expand_scale};
 pub use observation::SensorFrame;
-pub use policy::Policy;
+pub use policy::{ActionOutput, Policy};
+pub use select::{BackendChoice, BackendRequest, ChoiceReason, MLP_TOLERANCE};
 pub use service::{ContractRefused, check_contract};

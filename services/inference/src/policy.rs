@@ -313,7 +313,7 @@ impl Policy {
     }
 
     /// The action model's output from the last run, before the clip: what the engines are
-    /// compared on ([`crate::backend::select`]).
+    /// compared on ([`crate::select`]).
     pub fn action_model_output(&self) -> &[f32] {
         self.stages[self.action.model]
             .backend

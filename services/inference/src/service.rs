@@ -8,10 +8,11 @@
 //! time. Latency snapshots and
 //! heartbeats go out from a second, non-real-time thread about every 100 ms.
 
-use crate::backend::{BackendChoice, BackendKind, BackendRequest};
+use crate::backend::BackendKind;
 use crate::observation::SensorFrame;
 use crate::policy::{Policy, StepCounters};
 use crate::schedule::{Schedule, Scheduler};
+use crate::select::{BackendChoice, BackendRequest};
 use anyhow::Context as _;
 use rt::budget::{Budget, Verdict, all_ok, gate};
 use rt::clock::MonotonicClock;
@@ -64,7 +65,7 @@ pub struct ServiceOptions {
     /// Robot profile the policy's contract is checked against at start (refused: no start);
     /// its inference budget replaces [`INFERENCE_BUDGET_NS`].
     pub profile: Option<PathBuf>,
-    /// Engine: chosen per policy, or forced ([`crate::backend::select`]).
+    /// Engine: chosen per policy, or forced ([`crate::select`]).
     pub backend: BackendRequest,
     /// Instance number (two during a hot-swap).
     pub instance: u16,
@@ -240,10 +241,10 @@ pub fn load_policy(
             p.origin()
         );
     }
-    let (policy, choice) = crate::backend::select::choose(&loaded, request, profile.as_ref())
+    let (policy, choice) = crate::select::choose(&loaded, request, profile.as_ref())
         .with_context(|| format!("loading policy {}", config.display()))?;
     match choice.reason {
-        crate::backend::ChoiceReason::MlpDiffers => tracing::warn!("{}", choice.line()),
+        crate::select::ChoiceReason::MlpDiffers => tracing::warn!("{}", choice.line()),
         _ => tracing::info!("{}", choice.line()),
     }
     Ok((policy, profile, choice))

@@ -6,9 +6,9 @@
 mod common;
 
 use common::*;
-use inference::backend::select::{self, FrameSource};
-use inference::backend::{BackendKind, BackendRequest, ChoiceReason, MLP_TOLERANCE};
+use inference::backend::BackendKind;
 use inference::config::PolicyConfig;
+use inference::select::{self, BackendRequest, ChoiceReason, FrameSource, MLP_TOLERANCE};
 use prost::Message as _;
 use std::path::{Path, PathBuf};
 use tract_onnx::pb;

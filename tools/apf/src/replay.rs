@@ -475,7 +475,7 @@ fn compare_reproduced(
     report: &mut ReplayReport,
     (tick, t_s): (usize, f64),
     a: &Action,
-    out: &inference::policy::ActionOutput,
+    out: &inference::ActionOutput,
     tolerance_rad: f64,
 ) {
     let (k, d) = (0..JOINT_COUNT)
@@ -522,7 +522,7 @@ impl CandidateTally {
         &mut self,
         t_s: f64,
         a: &Action,
-        (out, frame): (&inference::policy::ActionOutput, &SensorFrame),
+        (out, frame): (&inference::ActionOutput, &SensorFrame),
         p: &robots::RobotProfile,
     ) {
         for k in 0..JOINT_COUNT {

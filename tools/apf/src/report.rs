@@ -167,12 +167,12 @@ impl PolicyEngine {
         let check = match self.max_abs_delta {
             Some(d) => format!(
                 "max |Δaction| {d:.1e} {} {:.0e} against the reference engine over {} frames",
-                if d <= inference::backend::MLP_TOLERANCE as f64 {
+                if d <= inference::MLP_TOLERANCE as f64 {
                     "<="
                 } else {
                     ">"
                 },
-                inference::backend::MLP_TOLERANCE,
+                inference::MLP_TOLERANCE,
                 self.check_frames
             ),
             None => "not checked".to_string(),

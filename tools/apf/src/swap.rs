@@ -293,7 +293,7 @@ fn find_set(args: &SwapArgs) -> anyhow::Result<Set> {
 fn checked_profile(
     args: &SwapArgs,
     old_pid: i32,
-    loaded: &inference::config::LoadedConfig,
+    loaded: &inference::LoadedConfig,
 ) -> anyhow::Result<(Option<PathBuf>, Option<robots::RobotProfile>)> {
     let profile_path = match &args.profile {
         Some(p) => Some(p.clone()),

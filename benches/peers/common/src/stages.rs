@@ -9,7 +9,7 @@
 use crate::record::Results;
 use crate::timing::monotonic_ns;
 use crate::{ImuSample, JointCommand, POLICY_DIVIDER, PolicyAction, SENSOR_PERIOD_NS, Window};
-use inference::backend::{Backend, MlpBackend};
+use inference::{Backend, MlpBackend};
 use shm_types::{JOINT_COUNT, JointTarget, action_flags};
 use std::path::PathBuf;
 

@@ -9,7 +9,7 @@
 //! engines step the whole policy (observation, history, every model, last action) through the
 //! same frames; the check compares the action model's raw output.
 
-use super::BackendKind;
+use crate::backend::BackendKind;
 use crate::config::{LoadedConfig, PolicyConfig};
 use crate::observation::SensorFrame;
 use crate::policy::{Policy, PolicyLoadError};
