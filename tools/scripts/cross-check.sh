@@ -254,11 +254,11 @@ EOF
         bundle)
             [[ -x "$apf_a64" ]] || fail "no $apf_a64: run the build step first"
             say "apf bundle for $target: unpack, install.sh into a temporary root, the bundled doctor under qemu"
-            # The native test binary the workspace tests built (--workspace: the same feature
+            # The native test binary the workspace tests built (--workspace --all-features: the same feature
             # resolution, so nothing is rebuilt), the bundle made for aarch64. The aarch64
             # ORT_DYLIB_PATH of cross.sh --env is not for native processes.
             env -u ORT_DYLIB_PATH APF_BUNDLE_TARGET="$target" APF_BUNDLE_APF="$apf_a64" \
-                cargo test --workspace --test bundle -- --test-threads 1 ||
+                cargo test --workspace --all-features --test bundle -- --test-threads 1 ||
                 fail "the aarch64 bundle did not install, or its doctor refused the set"
             ;;
         *) fail "unknown step '$step' (build, test, up, bundle)" ;;
