@@ -289,7 +289,7 @@ pub fn service_unit(
     u
 }
 
-/// The unit file's head: the generated-by line, the --auto-enable warning and the [Unit]
+/// The unit file's head: the generated-by line, the --auto-enable warning and the `[Unit]`
 /// section (order after the previous process, start limits for the restart backoff).
 fn unit_section_text(m: &Manifest, i: usize, manifest_name: &str) -> String {
     let spec = &m.processes[i];
