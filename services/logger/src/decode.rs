@@ -90,6 +90,14 @@ impl<'a> Obj<'a> {
         }
     }
 
+    fn i32(&self, key: &str) -> R<i32> {
+        match self.get(key)?.as_i64().map(i32::try_from) {
+            Some(Ok(n)) => Ok(n),
+            Some(Err(_)) => self.err(key, "beyond 32 bits"),
+            None => self.err(key, "not an integer"),
+        }
+    }
+
     fn float(&self, key: &str, v: &Value) -> R<f32> {
         match v {
             Value::Null => Ok(f32::NAN),
@@ -295,7 +303,10 @@ fn control_status(o: &Obj<'_>) -> R<ControlStatus> {
         foreign_samples: o.u64("foreign_samples")?,
         link_reopens: o.u64("link_reopens")?,
         unchecked_actions: o.u64("unchecked_actions")?,
-        ..Default::default()
+        lock_state: o.u32("lock_state")?,
+        lock_phase_error_ns: o.i32("lock_phase_error_ns")?,
+        lock_lead_ns: o.u64("lock_lead_ns")?,
+        lock_losses: o.u64("lock_losses")?,
     })
 }
 
@@ -391,17 +402,7 @@ mod tests {
                 command: [0.3, 0.0, -0.1],
                 episode_step: 17,
             }),
-            Sample::ControlStatus(ControlStatus {
-                header: h(5),
-                state: 2,
-                reason: 3,
-                ticks: 5000,
-                missed_ticks: 2,
-                late_wakeup_ticks: 2,
-                enable_source: 3,
-                unchecked_actions: 9,
-                ..Default::default()
-            }),
+            Sample::ControlStatus(every_status_field(h(5))),
             Sample::Latency(LatencySnapshot {
                 header: h(6),
                 stage: fixed_str("control_tick"),
@@ -435,6 +436,125 @@ mod tests {
                 ..Default::default()
             }),
         ]
+    }
+
+    /// A control status with every field set to a value of its own, none the default. Written
+    /// without `..Default::default()`, so a field added to `ControlStatus` must be given one
+    /// here before the tests compile.
+    fn every_status_field(header: Header) -> ControlStatus {
+        ControlStatus {
+            header,
+            state: 2,
+            reason: 3,
+            fault_flags: 0x41,
+            active_policy_id: 0x6604_f588,
+            state_since_ns: 1_000_000_001,
+            ticks: 5000,
+            missed_ticks: 5,
+            overrun_ticks: 2,
+            late_wakeup_ticks: 3,
+            stale_actions: 11,
+            invalid_actions: 12,
+            policy_swaps: 13,
+            estop_latched: 1,
+            enable_source: 3,
+            operator_commands: 14,
+            rejected_commands: 15,
+            send_failures: 16,
+            foreign_samples: 17,
+            link_reopens: 18,
+            unchecked_actions: 9,
+            lock_state: shm_types::lock_states::LOCKED,
+            lock_phase_error_ns: -1234,
+            lock_lead_ns: 180_000,
+            lock_losses: 19,
+        }
+    }
+
+    /// The field names of a struct, as written in its definition: the list compiles only
+    /// while it names every field (a pattern without `..`), so it cannot fall behind.
+    macro_rules! field_names {
+        ($ty:ident { $($f:ident),* $(,)? }) => {{
+            #[allow(dead_code)]
+            fn every_field_named(m: $ty) {
+                let $ty { $($f: _),* } = m;
+            }
+            [$(stringify!($f)),*]
+        }};
+    }
+
+    #[test]
+    fn the_control_status_json_carries_every_field_under_its_own_name() {
+        let names = field_names!(ControlStatus {
+            header,
+            state,
+            reason,
+            fault_flags,
+            active_policy_id,
+            state_since_ns,
+            ticks,
+            missed_ticks,
+            overrun_ticks,
+            late_wakeup_ticks,
+            stale_actions,
+            invalid_actions,
+            policy_swaps,
+            estop_latched,
+            enable_source,
+            operator_commands,
+            rejected_commands,
+            send_failures,
+            foreign_samples,
+            link_reopens,
+            unchecked_actions,
+            lock_state,
+            lock_phase_error_ns,
+            lock_lead_ns,
+            lock_losses,
+        });
+        let header_names = field_names!(Header {
+            seq,
+            sample_time_ns,
+            publish_time_ns,
+            publisher,
+            layout_version,
+        });
+        let h = |k: u64| Header {
+            seq: 7 + k,
+            sample_time_ns: 1_000_000_123 + k,
+            publish_time_ns: 1_000_000_456 + k,
+            publisher: PublisherId(0x0003_0001),
+            layout_version: shm_types::LAYOUT_VERSION,
+        };
+        let s = every_status_field(h(5));
+        let v: Value = serde_json::from_slice(&json(&Sample::ControlStatus(s))).unwrap();
+        for n in names {
+            let x = &v[n];
+            assert!(
+                x.is_number() || x.is_object(),
+                "control_status JSON lacks {n}: {v}"
+            );
+            // Every value is set (not 0), so a key written from another field shows.
+            assert_ne!(x, &Value::from(0), "control_status.{n}: {v}");
+        }
+        for n in header_names {
+            assert!(v["header"][n].is_number(), "header.{n} missing: {v}");
+        }
+        // Each key reads back into its own field: the message comes back equal.
+        let back = Sample::from_json(5, &v).unwrap();
+        let Sample::ControlStatus(back) = back else {
+            panic!("not a control status")
+        };
+        assert_eq!(back, s);
+        // Keys beyond the fields are only the names derived from codes.
+        let obj = v.as_object().unwrap();
+        let mut extra: Vec<&str> = obj
+            .keys()
+            .map(String::as_str)
+            .filter(|k| !names.contains(k))
+            .collect();
+        extra.sort_unstable();
+        assert_eq!(extra, ["lock_state_name", "reason_name", "state_name"]);
     }
 
     fn json(s: &Sample) -> Vec<u8> {
@@ -488,5 +608,16 @@ mod tests {
         assert_eq!(e.to_string(), "imu: (message): not a JSON object");
         v["state"] = Value::from(1u64 << 40);
         assert!(Sample::from_json(5, &v).is_err());
+        let mut v: Value = serde_json::from_slice(&json(&busy_samples()[5])).unwrap();
+        v["lock_phase_error_ns"] = Value::from(1i64 << 40);
+        let e = Sample::from_json(5, &v).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "control_status: lock_phase_error_ns: beyond 32 bits"
+        );
+        v["lock_phase_error_ns"] = Value::from(-5);
+        v.as_object_mut().unwrap().remove("lock_losses");
+        let e = Sample::from_json(5, &v).unwrap_err();
+        assert_eq!(e.to_string(), "control_status: lock_losses: missing");
     }
 }
