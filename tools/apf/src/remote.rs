@@ -16,7 +16,7 @@ use anyhow::{Context as _, bail};
 use bridge::zenoh;
 use serde::Serialize;
 use serde_json::Value;
-use shm_types::{ControlStatus, Heartbeat, LatencySnapshot, fixed_str, heartbeat_states};
+use shm_types::{ControlStatus, Heartbeat, LatencySnapshot, Message, fixed_str, heartbeat_states};
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 use zenoh::Wait as _;
@@ -279,80 +279,35 @@ fn u(v: &Value, key: &str) -> u64 {
     v.get(key).and_then(Value::as_u64).unwrap_or(0)
 }
 
-fn header(v: &Value) -> shm_types::Header {
-    let h = v.get("header").cloned().unwrap_or(Value::Null);
-    shm_types::Header {
-        seq: u(&h, "seq"),
-        sample_time_ns: u(&h, "sample_time_ns"),
-        publish_time_ns: u(&h, "publish_time_ns"),
-        publisher: shm_types::PublisherId(u(&h, "publisher") as u32),
-        layout_version: u(&h, "layout_version") as u32,
-    }
+/// A bus sample of `topic` from the JSON the bridge forwards (the logger's encoding), read by
+/// the logger's own decoder: every field, checked; `None` if it is not that topic's JSON.
+fn decode(topic: &str, v: &Value) -> Option<logger::Sample> {
+    let i = logger::BUS_TOPICS.iter().position(|t| *t == topic)?;
+    logger::Sample::from_json(i, v).ok()
 }
 
 /// A `latency` sample from its JSON.
 pub fn decode_latency(v: &Value) -> Option<LatencySnapshot> {
-    Some(LatencySnapshot {
-        header: header(v),
-        stage: fixed_str(v.get("stage")?.as_str()?),
-        count: u(v, "count"),
-        min_ns: u(v, "min_ns"),
-        p50_ns: u(v, "p50_ns"),
-        p90_ns: u(v, "p90_ns"),
-        p99_ns: u(v, "p99_ns"),
-        p999_ns: u(v, "p999_ns"),
-        max_ns: u(v, "max_ns"),
-        mean_ns: u(v, "mean_ns"),
-        interval_count: u(v, "interval_count"),
-        interval_ns: u(v, "interval_ns"),
-    })
+    match decode(LatencySnapshot::TOPIC, v)? {
+        logger::Sample::Latency(s) => Some(s),
+        _ => None,
+    }
 }
 
 /// A `control_status` sample from its JSON.
 pub fn decode_status(v: &Value) -> Option<ControlStatus> {
-    v.get("state")?.as_u64()?;
-    Some(ControlStatus {
-        header: header(v),
-        state: u(v, "state") as u32,
-        reason: u(v, "reason") as u32,
-        fault_flags: u(v, "fault_flags") as u32,
-        active_policy_id: u(v, "active_policy_id") as u32,
-        state_since_ns: u(v, "state_since_ns"),
-        ticks: u(v, "ticks"),
-        missed_ticks: u(v, "missed_ticks"),
-        overrun_ticks: u(v, "overrun_ticks"),
-        late_wakeup_ticks: u(v, "late_wakeup_ticks"),
-        stale_actions: u(v, "stale_actions"),
-        invalid_actions: u(v, "invalid_actions"),
-        policy_swaps: u(v, "policy_swaps"),
-        estop_latched: u(v, "estop_latched") as u32,
-        enable_source: u(v, "enable_source") as u32,
-        operator_commands: u(v, "operator_commands"),
-        rejected_commands: u(v, "rejected_commands"),
-        send_failures: u(v, "send_failures"),
-        foreign_samples: u(v, "foreign_samples"),
-        link_reopens: u(v, "link_reopens"),
-        unchecked_actions: u(v, "unchecked_actions"),
-        lock_state: u(v, "lock_state") as u32,
-        lock_phase_error_ns: v
-            .get("lock_phase_error_ns")
-            .and_then(Value::as_i64)
-            .unwrap_or(0) as i32,
-        lock_lead_ns: u(v, "lock_lead_ns"),
-        lock_losses: u(v, "lock_losses"),
-    })
+    match decode(ControlStatus::TOPIC, v)? {
+        logger::Sample::ControlStatus(s) => Some(s),
+        _ => None,
+    }
 }
 
 /// A `heartbeat` sample from its JSON.
 pub fn decode_heartbeat(v: &Value) -> Option<Heartbeat> {
-    Some(Heartbeat {
-        header: header(v),
-        process: fixed_str(v.get("process")?.as_str()?),
-        pid: u(v, "pid") as u32,
-        state: u(v, "state") as u32,
-        started_ns: u(v, "started_ns"),
-        errors: u(v, "errors"),
-    })
+    match decode(Heartbeat::TOPIC, v)? {
+        logger::Sample::Heartbeat(h) => Some(h),
+        _ => None,
+    }
 }
 
 // --- apf monitor --remote -------------------------------------------------------------------
@@ -856,6 +811,10 @@ mod tests {
             estop_latched: 1,
             operator_commands: 7,
             state_since_ns: 99,
+            lock_state: shm_types::lock_states::SLEWING,
+            lock_phase_error_ns: -4200,
+            lock_lead_ns: 150_000,
+            lock_losses: 2,
             ..Default::default()
         };
         let mut json = Vec::new();
@@ -880,5 +839,17 @@ mod tests {
         let v: Value = serde_json::from_slice(&json).unwrap();
         assert_eq!(decode_latency(&v), Some(l));
         assert_eq!(decode_latency(&Value::Null), None);
+        let h = Heartbeat {
+            process: fixed_str("control"),
+            pid: 4242,
+            started_ns: 77,
+            ..Default::default()
+        };
+        json.clear();
+        logger::Sample::Heartbeat(h).write_json(&mut json).unwrap();
+        let v: Value = serde_json::from_slice(&json).unwrap();
+        assert_eq!(decode_heartbeat(&v), Some(h));
+        // Another topic's JSON is not a status.
+        assert_eq!(decode_status(&v), None);
     }
 }
