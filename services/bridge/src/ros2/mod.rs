@@ -23,7 +23,7 @@ use logger::Sample;
 use serde::Serialize;
 use shm_types::{
     ControlStatus, Heartbeat, ImuSample, JOINT_COUNT, JOINT_NAMES, JointCommand, JointState,
-    JoystickState, LatencySnapshot, PolicyAction, SafetyState, StateReason,
+    JoystickState, LatencySnapshot, PolicyAction, SafetyState, StateReason, lock_states,
 };
 
 /// A ROS 2 message type.
@@ -134,7 +134,7 @@ pub mod apf_msgs {
     /// `apf_msgs/msg/ControlStatus`.
     pub const CONTROL_STATUS: RosType = RosType {
         name: "apf_msgs/msg/ControlStatus",
-        hash: "RIHS01_11509e0b55c3b21659c52a835b0a03cf9d742864eeb402ff8d368ee857820166",
+        hash: "RIHS01_b5e5af1c10a6a885151c08f1506ca3e6901c459b5eae16b7cc774db81c9541a5",
         msg: include_str!("../../msg/apf_msgs/msg/ControlStatus.msg"),
         depends: &[&HEADER, &TIME, &BUS_HEADER],
     };
@@ -488,6 +488,7 @@ fn policy_action<'a>(m: &PolicyAction, clock: &WallClock) -> PolicyActionMsg<'a>
     }
 }
 
+/// `apf_msgs/msg/ControlStatus`, its fields in the `.msg` file's order (CDR has no names).
 #[derive(Serialize)]
 struct ControlStatusMsg<'a> {
     header: StdHeader<'a>,
@@ -514,34 +515,74 @@ struct ControlStatusMsg<'a> {
     foreign_samples: u64,
     link_reopens: u64,
     unchecked_actions: u64,
+    lock_state: u32,
+    lock_state_name: &'static str,
+    lock_phase_error_ns: i32,
+    lock_lead_ns: u64,
+    lock_losses: u64,
 }
 
 fn control_status<'a>(m: &ControlStatus, clock: &WallClock) -> ControlStatusMsg<'a> {
+    // Taken apart without `..`: a field added to `ControlStatus` stops this compiling until
+    // the message carries it (and the `.msg` file, which a test compares with the logger's
+    // JSON).
+    let ControlStatus {
+        header: h,
+        state,
+        reason,
+        fault_flags,
+        active_policy_id,
+        state_since_ns,
+        ticks,
+        missed_ticks,
+        overrun_ticks,
+        late_wakeup_ticks,
+        stale_actions,
+        invalid_actions,
+        policy_swaps,
+        estop_latched,
+        enable_source,
+        operator_commands,
+        rejected_commands,
+        send_failures,
+        foreign_samples,
+        link_reopens,
+        unchecked_actions,
+        lock_state,
+        lock_phase_error_ns,
+        lock_lead_ns,
+        lock_losses,
+    } = *m;
     ControlStatusMsg {
-        header: header(&m.header, clock, ""),
-        bus: (&m.header).into(),
-        state: m.state,
-        state_name: SafetyState::from_u32(m.state).name(),
-        reason: m.reason,
-        reason_name: StateReason::from_u32(m.reason).name(),
-        fault_flags: m.fault_flags,
-        active_policy_id: m.active_policy_id,
-        state_since_ns: m.state_since_ns,
-        ticks: m.ticks,
-        missed_ticks: m.missed_ticks,
-        overrun_ticks: m.overrun_ticks,
-        late_wakeup_ticks: m.late_wakeup_ticks,
-        stale_actions: m.stale_actions,
-        invalid_actions: m.invalid_actions,
-        policy_swaps: m.policy_swaps,
-        estop_latched: m.estop_latched,
-        enable_source: m.enable_source,
-        operator_commands: m.operator_commands,
-        rejected_commands: m.rejected_commands,
-        send_failures: m.send_failures,
-        foreign_samples: m.foreign_samples,
-        link_reopens: m.link_reopens,
-        unchecked_actions: m.unchecked_actions,
+        header: header(&h, clock, ""),
+        bus: (&h).into(),
+        state,
+        state_name: SafetyState::from_u32(state).name(),
+        reason,
+        reason_name: StateReason::from_u32(reason).name(),
+        fault_flags,
+        active_policy_id,
+        state_since_ns,
+        ticks,
+        missed_ticks,
+        overrun_ticks,
+        late_wakeup_ticks,
+        stale_actions,
+        invalid_actions,
+        policy_swaps,
+        estop_latched,
+        enable_source,
+        operator_commands,
+        rejected_commands,
+        send_failures,
+        foreign_samples,
+        link_reopens,
+        unchecked_actions,
+        lock_state,
+        lock_state_name: lock_states::name(lock_state),
+        lock_phase_error_ns,
+        lock_lead_ns,
+        lock_losses,
     }
 }
 
@@ -600,5 +641,59 @@ fn heartbeat<'a>(m: &'a Heartbeat, clock: &WallClock) -> HeartbeatMsg<'a> {
         state: m.state,
         started_ns: m.started_ns,
         errors: m.errors,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The field names of a `.msg` definition, in order (comments and blank lines left out).
+    fn msg_fields(msg: &str) -> Vec<&str> {
+        msg.lines()
+            .map(|l| l.split('#').next().unwrap_or("").trim())
+            .filter(|l| !l.is_empty())
+            .map(|l| l.split_whitespace().nth(1).expect("type and name"))
+            .collect()
+    }
+
+    #[test]
+    fn the_control_status_message_has_every_field_of_the_loggers_json_in_its_own_order() {
+        let m = ControlStatus {
+            lock_state: lock_states::LOCKED,
+            lock_phase_error_ns: -7,
+            ..Default::default()
+        };
+        let fields = msg_fields(apf_msgs::CONTROL_STATUS.msg);
+        assert_eq!(fields[..2], ["header", "bus"]);
+        // The same names as the logger's JSON (which a logger test holds to every field of
+        // `ControlStatus`): the ROS 2 message leaves none out and adds none.
+        let mut json = Vec::new();
+        Sample::ControlStatus(m).write_json(&mut json).unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&json).unwrap();
+        let mut from_json: Vec<&str> = v
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .filter(|k| *k != "header")
+            .collect();
+        let mut from_msg = fields[2..].to_vec();
+        from_json.sort_unstable();
+        from_msg.sort_unstable();
+        assert_eq!(from_msg, from_json);
+        // The CDR encoder writes them in the `.msg` order (CDR carries no names): its struct,
+        // serialised with names, lists them in that order after the two headers.
+        let named =
+            serde_json::to_string(&control_status(&m, &WallClock { offset_ns: 0 })).unwrap();
+        let body = &named[named.find("\"bus\":").unwrap()..];
+        let at: Vec<usize> = fields[2..]
+            .iter()
+            .map(|f| {
+                body.find(&format!("\"{f}\":"))
+                    .unwrap_or_else(|| panic!("the CDR encoder lacks {f}: {named}"))
+            })
+            .collect();
+        assert!(at.is_sorted(), "not in the .msg order: {named}");
     }
 }

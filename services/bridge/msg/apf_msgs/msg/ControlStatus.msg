@@ -23,3 +23,8 @@ uint64 send_failures
 uint64 foreign_samples
 uint64 link_reopens
 uint64 unchecked_actions
+uint32 lock_state           # shm_types::lock_states: 0 free, 1 slewing, 2 locked
+string lock_state_name
+int32 lock_phase_error_ns   # the tick's filtered offset from where the IMU lock wants it; positive: later
+uint64 lock_lead_ns         # how long after an IMU sample's arrival the lock places the tick
+uint64 lock_losses          # falls back to the free grid because the IMU went quiet
