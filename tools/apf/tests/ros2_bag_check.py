@@ -12,6 +12,8 @@ Usage: ros2_bag_check.py BAG_DIR RECORDING.mcap APF_MSGS_DIR JOINT_NAMES_JSON
   messages as the recording, and each one's values equal the recorded sample's (floats as
   the f32 they were), its header stamp is the sample time moved to the UNIX clock by the
   recording's opening clocks, and its bag time is the recorded log time moved the same way.
+- An apf_msgs message has a field for every key of the recorded sample (the names derived
+  from codes aside): the .msg files leave nothing of the recording out.
 
 Prints a JSON summary on stdout; any mismatch is an AssertionError (exit 1) naming the topic.
 """
@@ -81,6 +83,11 @@ def same(topic, path, bag_value, json_value):
         assert (math.isnan(b) and math.isnan(j)) or b == j, f"{topic} {path}: {b} vs {j}"
 
 
+# The recording's keys that are not fields of an apf_msgs message: the bus header (compared
+# with BusHeader), per-joint objects (flattened for JointCommand), names derived from codes.
+DERIVED = ("header", "joints", "mode_name", "valid")
+
+
 def stamp_ns(stamp):
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
@@ -121,6 +128,14 @@ def check_values(topic, msgtype, msg, rec):
                 same(topic, f, getattr(msg, f), [j[f] for j in rec["joints"]])
             else:
                 raise AssertionError(f"{topic}: field {f} is not in the recording")
+        # And the other way: every recorded key is a field of the message (the bus header,
+        # the per-joint objects and names derived from codes aside).
+        joint_keys = set(rec["joints"][0]) if "joints" in rec else set()
+        for k in rec:
+            if k not in DERIVED:
+                assert k in fields, f"{topic}: the recording's {k} is not a field of {msgtype}"
+        for k in joint_keys:
+            assert k in fields, f"{topic}: the recording's joints[].{k} is not a field of {msgtype}"
 
 
 out = {"topics": {}, "profile": header_profile}
