@@ -3,7 +3,8 @@
 //! Runtime and tract, against TorchScript (the paper's LibTorch path through `torch.jit` in
 //! Python, one thread, models only) in the same run.
 //!
-//! `cargo bench -p inference --bench inference_latency [-- --iterations N]`
+//! `cargo bench -p inference --features tract --bench inference_latency [-- --iterations N]`
+//! (tract is a feature of the crate, off in a plain build)
 //!
 //! Goal for the encoder + actor pair, observation building included: p99 ≤ 50 µs and
 //! at least 5× faster than TorchScript. The verdicts are printed, not asserted: speed is a

@@ -1,7 +1,8 @@
 //! The inference backends behind one trait: ONNX Runtime (through `ort`, loaded at run time),
-//! tract (pure Rust, for machines where no runtime can be installed) and mlp (a built-in engine
-//! for multi-layer-perceptron graphs, the fastest at batch 1: [`MlpBackend`]). Which one runs
-//! a policy: [`crate::select`].
+//! tract (pure Rust, for machines where no runtime can be installed; only with the crate's
+//! `tract` feature, see [`BackendKind::is_built`]) and mlp (a built-in engine for
+//! multi-layer-perceptron graphs, the fastest at batch 1: [`MlpBackend`]). Which one runs a
+//! policy: [`crate::select`].
 //!
 //! A backend owns its input and output buffers: the caller writes inputs in place, calls
 //! [`Backend::run`], and reads outputs in place. Every input and output is `f32`; dynamic
@@ -11,13 +12,20 @@ use std::path::{Path, PathBuf};
 
 mod mlp;
 mod onnx_runtime;
+#[cfg(feature = "tract")]
 mod tract;
 
 pub use mlp::{KERNEL_ENV, Kernel, MlpBackend, UnknownKernel};
 pub use onnx_runtime::{
     OrtBackend, RUNTIME_ENV, find_onnxruntime, onnxruntime_libraries_in, onnxruntime_library,
 };
+#[cfg(feature = "tract")]
 pub use tract::TractBackend;
+
+/// How to get tract into a build that leaves it out, for its refusal.
+pub const TRACT_REBUILD: &str = "rebuild with the `tract` feature: `cargo run --release -p apf \
+     --features tract -- ...` (apf-inference alone: `cargo build --release -p inference \
+     --features tract`)";
 
 /// Which engine runs a model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -34,6 +42,28 @@ pub enum BackendKind {
 impl BackendKind {
     /// Every kind.
     pub const ALL: [BackendKind; 3] = [BackendKind::Ort, BackendKind::Tract, BackendKind::Mlp];
+
+    /// In this build: tract only with the crate's `tract` feature, the others always.
+    pub fn is_built(self) -> bool {
+        match self {
+            BackendKind::Tract => cfg!(feature = "tract"),
+            BackendKind::Ort | BackendKind::Mlp => true,
+        }
+    }
+
+    /// `Ok` when [`BackendKind::is_built`], else the refusal saying how to rebuild.
+    pub fn check_built(self) -> Result<(), NotBuilt> {
+        if self.is_built() {
+            Ok(())
+        } else {
+            Err(NotBuilt(self))
+        }
+    }
+
+    /// The kinds in this build, in [`BackendKind::ALL`]'s order.
+    pub fn built() -> impl Iterator<Item = BackendKind> {
+        BackendKind::ALL.into_iter().filter(|k| k.is_built())
+    }
 
     /// Name used on the command line and in reports.
     pub fn name(self) -> &'static str {
@@ -64,6 +94,11 @@ impl std::fmt::Display for BackendKind {
         f.write_str(self.name())
     }
 }
+
+/// An engine this build leaves out was asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("backend {0} is not in this build: {rebuild}", rebuild = TRACT_REBUILD)]
+pub struct NotBuilt(pub BackendKind);
 
 /// Name and shape of one model input or output.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -116,6 +151,14 @@ pub enum ModelLoadError {
         /// The engine's message.
         detail: String,
     },
+    /// The engine is not in this build.
+    #[error("model {file}: {reason}")]
+    NotBuilt {
+        /// Model file.
+        file: PathBuf,
+        /// Which engine, and how to rebuild.
+        reason: NotBuilt,
+    },
     /// An input or output is not a float32 tensor of known rank.
     #[error("model {file}: {what} '{name}' is {found}; only float32 tensors are supported")]
     Unsupported {
@@ -158,11 +201,20 @@ impl std::fmt::Debug for dyn Backend {
     }
 }
 
-/// Loads `file` with the chosen engine (one intra-op thread).
+/// Loads `file` with the chosen engine (one intra-op thread); an engine this build leaves out
+/// is [`ModelLoadError::NotBuilt`].
 pub fn load_model(kind: BackendKind, file: &Path) -> Result<Box<dyn Backend>, ModelLoadError> {
     Ok(match kind {
         BackendKind::Ort => Box::new(OrtBackend::load(file)?),
+        #[cfg(feature = "tract")]
         BackendKind::Tract => Box::new(TractBackend::load(file)?),
+        #[cfg(not(feature = "tract"))]
+        BackendKind::Tract => {
+            return Err(ModelLoadError::NotBuilt {
+                file: file.to_path_buf(),
+                reason: NotBuilt(kind),
+            });
+        }
         BackendKind::Mlp => Box::new(MlpBackend::load(file)?),
     })
 }

@@ -26,10 +26,11 @@ struct Cli {
     #[arg(long)]
     profile: Option<PathBuf>,
     /// Inference engine: auto (mlp where it runs the graph and its actions match ONNX
-    /// Runtime's to 1e-5 on the check frames, else ort), ort (ONNX Runtime), tract (pure Rust)
-    /// or mlp (built-in engine for multi-layer-perceptron graphs, the fastest at batch 1;
-    /// refused unless it passes the same check).
-    #[arg(long, default_value = "auto")]
+    /// Runtime's to 1e-5 on the check frames, else ort), ort (ONNX Runtime), tract (pure Rust;
+    /// only in a build with the `tract` feature) or mlp (built-in engine for
+    /// multi-layer-perceptron graphs, the fastest at batch 1; refused unless it passes the same
+    /// check).
+    #[arg(long, default_value = "auto", value_parser = backend_in_build)]
     backend: BackendRequest,
     /// Instance number (two inference processes run during a hot-swap).
     #[arg(long, default_value_t = 0)]
@@ -79,6 +80,25 @@ struct Cli {
     /// Load and check the config and models, run one step on a neutral frame, and exit.
     #[arg(long)]
     check: bool,
+}
+
+/// `--backend`: a request this build can serve (tract is refused without the `tract` feature,
+/// naming the command that builds it in).
+fn backend_in_build(s: &str) -> Result<BackendRequest, String> {
+    let request: BackendRequest = s.parse()?;
+    if let BackendRequest::Forced(kind) = request {
+        kind.check_built().map_err(|e| e.to_string())?;
+    }
+    Ok(request)
+}
+
+/// Parses the process's arguments (without a program name) as the process will, so a launcher
+/// refuses what the process would before starting it (an unknown flag, an engine this build
+/// leaves out).
+pub fn check_args(args: &[String]) -> anyhow::Result<()> {
+    let argv = std::iter::once("apf-inference".to_string()).chain(args.iter().cloned());
+    Cli::try_parse_from(argv)?;
+    Ok(())
 }
 
 /// Runs the inference process from its command line (`args[0]` is the program name), as the

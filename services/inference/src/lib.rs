@@ -1,18 +1,23 @@
 //! Policy inference for Agile-PF: loads an ONNX policy described by a TOML config, builds its
-//! observation from the bus, runs it on ONNX Runtime (`ort`) or tract, and publishes
-//! [`shm_types::PolicyAction`]s at the policy rate, aligned to control's ticks.
+//! observation from the bus, runs it on the built-in MLP engine, ONNX Runtime (`ort`) or tract,
+//! and publishes [`shm_types::PolicyAction`]s at the policy rate, aligned to control's ticks.
 //!
 //! What it is for:
 //! - [`config`]: the policy config (observation terms and scales, history, model graph,
 //!   action scale / clip / torque-aware clamp), validated key by key;
 //! - [`observation`]: the observation builder, allocation-free after start-up;
 //! - [`backend`]: the [`backend::Backend`] trait with ONNX Runtime, tract and the built-in MLP
-//!   engine behind it, and [`select`], which of them runs a policy;
+//!   engine behind it, and [`select`], which of them runs a policy; [`onnx_proto`], ONNX's
+//!   messages the built-in engine reads a model with;
 //! - [`policy`]: config + models checked against each other, one [`policy::Policy::step`]
 //!   per tick, invalid outputs flagged and counted, never published as valid;
 //! - [`service`]: the process loop (binary `apf-inference`), latency snapshots, heartbeats
 //!   and the 12 ms inference budget gate;
 //! - [`cli`]: the command line, [`main_from_args`] (also `apf service inference ...`).
+//!
+//! Features: `tract` builds the tract engine (`--backend tract`; off by default, as the main
+//! job runs the built-in engine checked against ONNX Runtime). Without it a request for tract is
+//! refused with [`backend::TRACT_REBUILD`], the command that builds it in.
 //!
 //! What it must never do: publish a NaN, infinite or out-of-range action as valid; allocate,
 //! lock or log in the observation builder; guess at a config key it does not know.
@@ -34,6 +39,7 @@ pub mod backend;
 pub mod cli;
 pub mod config;
 pub mod observation;
+pub mod onnx_proto;
 pub mod policy;
 pub mod schedule;
 pub mod select;
@@ -41,11 +47,13 @@ pub mod service;
 
 // The face other crates use (the tools, the MuJoCo walk test): the process entry, the
 // config it loads, and the engines.
+#[cfg(feature = "tract")]
+pub use backend::TractBackend;
 pub use backend::{
-    Backend, BackendKind, Kernel, MlpBackend, TractBackend, find_onnxruntime,
+    Backend, BackendKind, Kernel, MlpBackend, TRACT_REBUILD, find_onnxruntime,
     onnxruntime_libraries_in,
 };
-pub use cli::main_from_args;
+pub use cli::{check_args, main_from_args};
 pub use config::{LoadedConfig, PolicyConfig, expand_scale};
 pub use observation::SensorFrame;
 pub use policy::{ActionOutput, Policy};

@@ -1,6 +1,7 @@
 //! Which engine runs a policy. Without `--backend`: the built-in MLP engine where it runs the
-//! graph and its actions match the reference engine's (ONNX Runtime; tract where no runtime
-//! loads) to [`MLP_TOLERANCE`] on the check frames, ONNX Runtime otherwise. `--backend`
+//! graph and its actions match the reference engine's (ONNX Runtime; with the `tract` feature,
+//! tract where no runtime loads) to [`MLP_TOLERANCE`] on the check frames, ONNX Runtime
+//! otherwise. `--backend`
 //! forces one; a forced `mlp` is checked the same way and refused when it fails.
 //!
 //! The check frames are recorded sensor frames the policy config names
@@ -311,15 +312,16 @@ pub fn choose(
     }
 }
 
-/// The engine the MLP engine is checked against: ONNX Runtime, or tract where the runtime does
-/// not load (its error is returned when neither does).
+/// The engine the MLP engine is checked against: ONNX Runtime, or with the `tract` feature
+/// tract where the runtime does not load (the runtime's error is returned when neither does).
 fn load_reference(loaded: &LoadedConfig) -> Result<Policy, PolicyLoadError> {
     match Policy::from_loaded(loaded.clone(), BackendKind::Ort) {
         Ok(p) => Ok(p),
-        Err(ort) => {
+        Err(ort) if BackendKind::Tract.is_built() => {
             tracing::warn!("{ort}: the built-in MLP engine is checked against tract instead");
             Policy::from_loaded(loaded.clone(), BackendKind::Tract).map_err(|_| ort)
         }
+        Err(ort) => Err(ort),
     }
 }
 

@@ -1,17 +1,17 @@
 //! Which engine runs a policy when `--backend` is not given, and why: the built-in MLP engine on
 //! a graph it runs and reproduces (checked against ONNX Runtime at load), ONNX Runtime on a graph
 //! it cannot run or whose actions it does not reproduce to 1e-5; a forced `mlp` on either is an
-//! error naming the policy config. Real ONNX files, written here with tract's protobuf types.
+//! error naming the policy config. Real ONNX files, written here with ONNX's protobuf messages ([`inference::onnx_proto`]).
 
 mod common;
 
 use common::*;
 use inference::backend::BackendKind;
 use inference::config::PolicyConfig;
+use inference::onnx_proto as pb;
 use inference::select::{self, BackendRequest, ChoiceReason, FrameSource, MLP_TOLERANCE};
 use prost::Message as _;
 use std::path::{Path, PathBuf};
-use tract_onnx::pb;
 
 /// The shipped Agile-PF config with absolute model paths, the actor replaced by `actor` when
 /// given, and `extra` appended; written into `dir`.

@@ -147,7 +147,7 @@ fn replay(config: &Path, reference: &Value, kind: BackendKind) {
 
 fn history_check(config: &Path, reference: &Value, order_newest_first: bool) {
     // Independent of the reference's model inputs: the encoder input's newest block is o_t.
-    let mut policy = Policy::load(config, BackendKind::Tract).unwrap();
+    let mut policy = Policy::load(config, BackendKind::Ort).unwrap();
     let n = policy.observation().observation_size();
     let steps = reference["steps"].as_array().unwrap();
     let mut seen: Vec<Vec<f32>> = Vec::new();
@@ -186,7 +186,7 @@ fn history_check(config: &Path, reference: &Value, order_newest_first: bool) {
 fn agile_pf_reference_models_match_the_numpy_reference_on_every_backend() {
     let config = policies().join("agile_pf.toml");
     let reference = load_reference("reference_agile_pf.json");
-    for kind in BackendKind::ALL {
+    for kind in BackendKind::built() {
         replay(&config, &reference, kind);
     }
     history_check(&config, &reference, true);
@@ -197,7 +197,7 @@ fn tron1_layout_with_stand_in_models_matches_the_numpy_reference_on_every_backen
     let dir = tempfile::tempdir().unwrap();
     let config = tron1_layout_config(dir.path());
     let reference = load_reference("reference_tron1_layout.json");
-    for kind in BackendKind::ALL {
+    for kind in BackendKind::built() {
         replay(&config, &reference, kind);
     }
     history_check(&config, &reference, false);
@@ -210,7 +210,7 @@ fn the_vendor_tron1_policy_matches_its_reference_on_every_backend() {
     };
     let config = policies().join("tron1.toml");
     let reference = load_reference("reference_tron1_vendor.json");
-    for kind in BackendKind::ALL {
+    for kind in BackendKind::built() {
         replay(&config, &reference, kind);
     }
 }

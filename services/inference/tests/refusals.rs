@@ -1,5 +1,6 @@
 //! What the service refuses, and how it says so: config keys unknown or out of range, models
-//! whose inputs or outputs disagree with the config, a missing ONNX Runtime library; and at run
+//! whose inputs or outputs disagree with the config, a missing ONNX Runtime library, an engine
+//! the build leaves out; and at run
 //! time, NaN / infinite / out-of-range actions flagged and counted, never marked valid.
 
 mod common;
@@ -45,7 +46,7 @@ fn an_unknown_config_key_is_refused_naming_the_key_and_file() {
     let config = agile_pf_edited(dir.path(), |t| {
         t.replace("[history]\n", "[history]\nlenght = 5\n")
     });
-    let msg = load_err(&config, BackendKind::Tract);
+    let msg = load_err(&config, BackendKind::Mlp);
     assert_mentions(&msg, &["policy.toml", "lenght"]);
 }
 
@@ -84,7 +85,7 @@ fn out_of_range_values_are_refused_naming_the_key() {
             assert!(t.contains(from), "agile_pf.toml contains '{from}'");
             t.replacen(from, to, 1)
         });
-        let msg = load_err(&config, BackendKind::Tract);
+        let msg = load_err(&config, BackendKind::Mlp);
         assert_mentions(&msg, &["policy.toml", key, why]);
     }
 }
@@ -114,7 +115,7 @@ fn model_inputs_and_outputs_that_disagree_with_the_config_are_refused_on_every_b
             &["actor", "act", "actions"],
         ),
     ];
-    for kind in BackendKind::ALL {
+    for kind in BackendKind::built() {
         for (from, to, needles) in cases {
             let dir = tempfile::tempdir().unwrap();
             let config = agile_pf_edited(dir.path(), |t| {
@@ -174,22 +175,80 @@ fn a_missing_or_broken_onnx_runtime_is_a_clear_error_not_a_crash() {
     assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
     assert_mentions(&stderr, &["cannot load ONNX Runtime", "agile_pf.toml"]);
 
-    // And tract needs no runtime at all.
+    // And tract needs no runtime at all (in a build with it).
     let out = Command::new(env!("CARGO_BIN_EXE_apf-inference"))
         .args(["--check", "--backend", "tract", "--config"])
         .arg(policies().join("agile_pf.toml"))
         .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "tract --check: {}",
-        String::from_utf8_lossy(&out.stderr)
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if cfg!(feature = "tract") {
+        assert!(out.status.success(), "tract --check: {stderr}");
+    } else {
+        assert!(
+            !out.status.success(),
+            "tract --check without tract: {stderr}"
+        );
+        assert_mentions(&stderr, &[TRACT_REFUSAL[0], TRACT_REFUSAL[1]]);
+    }
+}
+
+/// What a refused `--backend tract` says in a build without the `tract` feature: the feature,
+/// and the command that builds it in.
+const TRACT_REFUSAL: [&str; 2] = [
+    "the `tract` feature",
+    "cargo run --release -p apf --features tract",
+];
+
+#[test]
+fn tract_is_refused_naming_the_feature_in_a_build_without_it() {
+    if cfg!(feature = "tract") {
+        // Built in: nothing to refuse (the other tests run it).
+        assert!(BackendKind::Tract.is_built());
+        return;
+    }
+    assert!(!BackendKind::Tract.is_built());
+    assert_eq!(
+        BackendKind::built().collect::<Vec<_>>(),
+        [BackendKind::Ort, BackendKind::Mlp]
     );
+    // The library: loading a policy on tract.
+    let msg = load_err(&policies().join("agile_pf.toml"), BackendKind::Tract);
+    assert_mentions(
+        &msg,
+        &[
+            "agile_pf.toml",
+            "encoder",
+            "tract",
+            TRACT_REFUSAL[0],
+            TRACT_REFUSAL[1],
+        ],
+    );
+    // The command line refuses it while parsing, before any model loads, and so does the
+    // check a launcher makes first.
+    let args = ["--config=/nonexistent/policy.toml", "--backend", "tract"].map(String::from);
+    let msg = format!("{:#}", inference::check_args(&args).unwrap_err());
+    assert_mentions(
+        &msg,
+        &["--backend", "tract", TRACT_REFUSAL[0], TRACT_REFUSAL[1]],
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_apf-inference"))
+        .args(&args)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "clap's usage error: {stderr}");
+    assert_mentions(&stderr, &TRACT_REFUSAL);
+    // Auto and the built-in engines still parse.
+    for ok in ["auto", "ort", "mlp"] {
+        let args = ["--config=x.toml", "--backend", ok].map(String::from);
+        assert!(inference::check_args(&args).is_ok(), "{ok}");
+    }
 }
 
 #[test]
-fn the_mlp_backend_needs_no_runtime_and_names_a_bad_kernel_choice() {
+fn the_mlp_backend_needs_no_runtime_beside_tract_and_names_a_bad_kernel_choice() {
     let check = |kernel: Option<&str>| {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_apf-inference"));
         cmd.args(["--check", "--backend", "mlp", "--config"])
@@ -203,11 +262,22 @@ fn the_mlp_backend_needs_no_runtime_and_names_a_bad_kernel_choice() {
     };
     for kernel in [None, Some("portable")] {
         let out = check(kernel);
-        assert!(
-            out.status.success(),
-            "mlp --check ({kernel:?}): {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        if cfg!(feature = "tract") {
+            // Checked against tract instead of the runtime.
+            assert!(out.status.success(), "mlp --check ({kernel:?}): {stderr}");
+        } else {
+            // Nothing to check it against: refused, naming the runtime and the way to tract.
+            assert_eq!(
+                out.status.code(),
+                Some(1),
+                "mlp --check ({kernel:?}): {stderr}"
+            );
+            assert_mentions(
+                &stderr,
+                &["ORT_DYLIB_PATH", TRACT_REFUSAL[0], TRACT_REFUSAL[1]],
+            );
+        }
     }
     let out = check(Some("sse9"));
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -253,7 +323,7 @@ clip = 1.0
 fn nan_inf_and_out_of_range_actions_are_flagged_counted_and_never_valid_on_every_backend() {
     let dir = tempfile::tempdir().unwrap();
     let config = sqrt_config(dir.path());
-    for kind in BackendKind::ALL {
+    for kind in BackendKind::built() {
         let mut p = Policy::load(&config, kind).unwrap();
         let frame = |q: f32| inference::observation::SensorFrame {
             quat_wxyz: [1.0, 0.0, 0.0, 0.0],

@@ -36,11 +36,17 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
     let actions = bus.policy_action().unwrap().subscriber(512).unwrap();
     let latency = bus.latency().unwrap().subscriber(512).unwrap();
 
-    // tract: runs without the ONNX Runtime library, so the test does not depend on setup.sh.
+    // tract where it is built in (it needs no ONNX Runtime library), else ONNX Runtime (from
+    // setup.sh): a forced engine, so the run does not wait on the engine check.
+    let backend = if cfg!(feature = "tract") {
+        "tract"
+    } else {
+        "ort"
+    };
     // No --duration: the phases below are counted in actions, not time (a slow start, as
     // under qemu, must not eat the sane phase), and the test stops the child with SIGTERM.
     let mut child = Command::new(env!("CARGO_BIN_EXE_apf-inference"))
-        .args(["--backend", "tract", "--config"])
+        .args(["--backend", backend, "--config"])
         .arg(policies().join("agile_pf.toml"))
         .arg("--report")
         .arg(&report_path)

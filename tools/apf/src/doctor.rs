@@ -207,7 +207,13 @@ fn grants() -> anyhow::Result<()> {
         Ok(p) => println!("inference ort: ONNX Runtime {}", p.display()),
         Err(e) => println!("inference ort: not available ({e})"),
     }
-    println!("inference tract: built in");
+    match inference::BackendKind::Tract.check_built() {
+        Ok(()) => println!("inference tract: built in"),
+        Err(_) => println!(
+            "inference tract: not in this build ({})",
+            inference::TRACT_REBUILD
+        ),
+    }
     match inference::Kernel::chosen() {
         Ok(k) => println!(
             "inference mlp: built in, {} kernel{}",

@@ -43,6 +43,8 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
         // without an operator (`auto_enable`/`auto_recover` on a robot's profile).
         "control" => control::check_args(args)?,
         "inference" => {
+            // Its command line as the service parses it (an engine this build leaves out).
+            inference::check_args(args)?;
             if let Some(path) = &config {
                 let loaded = inference::PolicyConfig::load(path)?;
                 if let Some(p) = &profile {

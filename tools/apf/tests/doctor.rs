@@ -38,7 +38,15 @@ fn doctor_reports_the_real_time_grants_and_every_inference_engine() {
             "{l}"
         );
     }
-    assert_eq!(line(&r, "inference tract: "), "inference tract: built in");
+    let tract = line(&r, "inference tract: ");
+    if cfg!(feature = "tract") {
+        assert_eq!(tract, "inference tract: built in");
+    } else {
+        assert!(
+            tract.contains("not in this build") && tract.contains("--features tract"),
+            "{tract}"
+        );
+    }
     let mlp = line(&r, "inference mlp: ");
     assert!(
         mlp.contains("avx2 kernel") || mlp.contains("portable kernel"),
@@ -105,7 +113,7 @@ fn with_a_manifest_doctor_checks_each_file_policy_device_and_core_of_the_set() {
 
     // The policy's engine, forced to ONNX Runtime, fails to load (none there): the service's
     // own check says so and the doctor fails with it. (Unforced, the built-in engine is
-    // checked against tract instead, and the check passes.)
+    // checked against tract instead where apf has the `tract` feature.)
     let forced = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(&robot).unwrap();
     let with_ort = text.replace(

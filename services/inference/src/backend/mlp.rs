@@ -20,7 +20,7 @@
 //!
 //! The parts: `kernel` (the dense layer, its packing and the portable kernel, and which kernel
 //! runs), `avx2` and `neon` (the intrinsics kernels), `onnx` (reading constants and attributes
-//! out of the protobuf), `plan` (turning the graph into steps over one arena, fusing bias and
+//! out of [`crate::onnx_proto`]'s messages), `plan` (turning the graph into steps over one arena, fusing bias and
 //! activation into the dense layer before them).
 
 #[cfg(target_arch = "x86_64")]
@@ -37,8 +37,8 @@ pub use kernel::{KERNEL_ENV, Kernel, UnknownKernel};
 
 use super::{Backend, BackendKind, ModelLoadError, TensorSpec};
 use plan::{Builder, Op, Slot, Step};
+use prost::Message as _;
 use std::path::Path;
-use tract_onnx::prelude::Framework;
 
 /// A model run by the built-in MLP engine.
 pub struct MlpBackend {
@@ -88,9 +88,10 @@ impl MlpBackend {
                 format!("this CPU cannot run the {} kernel", kernel.name()),
             ));
         }
-        let model = tract_onnx::onnx()
-            .proto_model_for_path(file)
-            .map_err(|e| engine_error(file, format!("{e:#}")))?;
+        let bytes =
+            std::fs::read(file).map_err(|e| engine_error(file, format!("cannot read it: {e}")))?;
+        let model = crate::onnx_proto::ModelProto::decode(bytes.as_slice())
+            .map_err(|e| engine_error(file, format!("not an ONNX model: {e}")))?;
         let graph = model
             .graph
             .as_ref()

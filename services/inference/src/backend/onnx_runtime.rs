@@ -12,6 +12,15 @@ use std::sync::OnceLock;
 /// Environment variable naming the ONNX Runtime library (`libonnxruntime.so.1.xx`).
 pub const RUNTIME_ENV: &str = "ORT_DYLIB_PATH";
 
+/// The way on without ONNX Runtime, ending its errors: tract, which needs no library (in a
+/// build without it, the command that builds it in).
+#[cfg(feature = "tract")]
+const WITHOUT_RUNTIME: &str = "use the tract backend (--backend tract)";
+#[cfg(not(feature = "tract"))]
+const WITHOUT_RUNTIME: &str = "use the tract backend (--backend tract), which this build leaves \
+     out: build it in with the `tract` feature (`cargo run --release -p apf --features tract -- \
+     ...`)";
+
 /// Finds the ONNX Runtime library: `$ORT_DYLIB_PATH` if set, else one beside the running
 /// binary in `../lib/` (an install from `apf bundle`: `<prefix>/bin/apf`,
 /// `<prefix>/lib/libonnxruntime.so.*`), else the one the PyPI wheel put into `<workspace>/.venv`
@@ -24,8 +33,8 @@ pub fn find_onnxruntime() -> Result<PathBuf, String> {
         } else {
             Err(format!(
                 "{RUNTIME_ENV}={} does not name a file: point it at libonnxruntime.so (ONNX \
-                 Runtime >= 1.31), unset it to use the one tools/scripts/setup.sh installs, or use \
-                 the tract backend (--backend tract)",
+                 Runtime >= 1.31), unset it to use the one tools/scripts/setup.sh installs, or \
+                 {WITHOUT_RUNTIME}",
                 p.display()
             ))
         };
@@ -43,8 +52,7 @@ pub fn find_onnxruntime() -> Result<PathBuf, String> {
         format!(
             "ONNX Runtime not found: no {RUNTIME_ENV} and no libonnxruntime.so* under {}/lib/\
              python3*/site-packages/onnxruntime/capi. Run tools/scripts/setup.sh (it installs \
-             the onnxruntime wheel there), set {RUNTIME_ENV}, or use the tract backend \
-             (--backend tract)",
+             the onnxruntime wheel there), set {RUNTIME_ENV}, or {WITHOUT_RUNTIME}",
             venv.display()
         )
     })
@@ -97,7 +105,7 @@ fn environment() -> Result<&'static Environment, ModelLoadError> {
             let builder = ort::init_from(&path).map_err(|e| {
                 format!(
                     "cannot load ONNX Runtime from {}: {e} (run tools/scripts/setup.sh, set \
-                     {RUNTIME_ENV} to an ONNX Runtime >= 1.31, or use --backend tract)",
+                     {RUNTIME_ENV} to an ONNX Runtime >= 1.31, or {WITHOUT_RUNTIME})",
                     path.display()
                 )
             })?;

@@ -2,8 +2,8 @@
 
 use super::engine_error;
 use crate::backend::ModelLoadError;
+use crate::onnx_proto as pb;
 use std::path::Path;
-use tract_onnx::pb;
 
 /// ONNX's FLOAT element type.
 pub(super) const ONNX_FLOAT: i32 = 1;

@@ -6,9 +6,9 @@ use super::engine_error;
 use super::kernel::{Act, Dense, Kernel, LANES};
 use super::onnx::{Constant, ONNX_FLOAT, attr_f, attr_i, constant};
 use crate::backend::{ModelLoadError, TensorSpec};
+use crate::onnx_proto as pb;
 use std::collections::HashMap;
 use std::path::Path;
-use tract_onnx::pb;
 
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Slot {

@@ -1,4 +1,5 @@
-//! Whole graphs through the engine: written as ONNX, loaded, run against tract, or refused.
+//! Whole graphs through the engine: written as ONNX, loaded, run against the other engines in
+//! the build (ONNX Runtime, and tract with the `tract` feature), or refused.
 
 use super::*;
 
@@ -17,9 +18,9 @@ pub(super) fn values(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// Small ONNX graphs written with tract's protobuf types.
+/// Small ONNX graphs written with ONNX's protobuf messages.
 mod onnx {
-    use tract_onnx::pb;
+    use crate::onnx_proto as pb;
 
     pub fn tensor(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
         pb::TensorProto {
@@ -118,7 +119,7 @@ mod onnx {
 }
 
 #[test]
-fn gemm_graphs_with_every_activation_run_like_tract() {
+fn gemm_graphs_with_every_activation_run_like_the_other_engines() {
     use onnx::Attr::{F, I};
     let dir = tempfile::tempdir().unwrap();
     // x[1,20] -> Gemm(transB, alpha, beta) -> LeakyRelu -> MatMul -> Add -> Tanh
@@ -155,27 +156,33 @@ fn gemm_graphs_with_every_activation_run_like_tract() {
         vec![onnx::value("x", &[1, 20])],
         vec![onnx::value("a", &[1, 5]), onnx::value("b", &[1, 33])],
     );
-    let mut tract = crate::backend::TractBackend::load(&path).unwrap();
+    let references: Vec<_> = BackendKind::built()
+        .filter(|k| *k != BackendKind::Mlp)
+        .collect();
+    assert!(references.contains(&BackendKind::Ort), "{references:?}");
     let mut kernels = vec![Kernel::Portable];
     if Kernel::detect() == Kernel::Avx2Fma {
         kernels.push(Kernel::Avx2Fma);
     }
-    for kernel in kernels {
-        let mut mlp = MlpBackend::load_with(&path, kernel).unwrap();
-        assert_eq!(mlp.inputs(), tract.inputs());
-        assert_eq!(mlp.outputs(), tract.outputs());
-        for seed in 0..5 {
-            let x: Vec<f32> = values(20, 100 + seed).iter().map(|v| v * 4.0).collect();
-            mlp.input_mut(0).copy_from_slice(&x);
-            tract.input_mut(0).copy_from_slice(&x);
-            mlp.run().unwrap();
-            tract.run().unwrap();
-            for o in 0..2 {
-                for (got, want) in mlp.output(o).iter().zip(tract.output(o)) {
-                    assert!(
-                        (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
-                        "{kernel:?} output {o}: {got} vs {want}"
-                    );
+    for reference in references {
+        let mut want = crate::backend::load_model(reference, &path).unwrap();
+        for kernel in &kernels {
+            let mut mlp = MlpBackend::load_with(&path, *kernel).unwrap();
+            assert_eq!(mlp.inputs(), want.inputs());
+            assert_eq!(mlp.outputs(), want.outputs());
+            for seed in 0..5 {
+                let x: Vec<f32> = values(20, 100 + seed).iter().map(|v| v * 4.0).collect();
+                mlp.input_mut(0).copy_from_slice(&x);
+                want.input_mut(0).copy_from_slice(&x);
+                mlp.run().unwrap();
+                want.run().unwrap();
+                for o in 0..2 {
+                    for (got, w) in mlp.output(o).iter().zip(want.output(o)) {
+                        assert!(
+                            (got - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                            "{kernel:?} against {reference} output {o}: {got} vs {w}"
+                        );
+                    }
                 }
             }
         }
