@@ -144,6 +144,11 @@ pub struct ControlConfig {
     /// The largest step the lock moves the grid by in one tick while slewing to the IMU's
     /// phase, µs (one tick's interval is the period ± this; 20 µs at 500 Hz: 1 %).
     pub lock_max_step_us: u32,
+    /// The tick on which a policy step's action is due and not yet there waits for it, at
+    /// most this long, µs (`control::wait`; 0: never waits, the action goes out on the next
+    /// tick). At most a quarter of the loop period, so the next tick keeps its time; absent:
+    /// 500 µs, or a quarter of the period if that is less.
+    pub action_wait_us: Option<u32>,
 }
 
 /// Paper limits: hip ab/ad ±30°, hip flexion ±122°, knee 0–146°; EC-A8112: 90 N·m, 15 rad/s.
@@ -204,6 +209,7 @@ impl Default for ControlConfig {
             lock_to_imu: true,
             lock_margin_us: 50,
             lock_max_step_us: 20,
+            action_wait_us: None,
         }
     }
 }
@@ -587,7 +593,8 @@ impl ControlConfig {
         Ok(())
     }
 
-    /// The lock's keys: a margin below half the period, a step within 1 µs..period/20.
+    /// The lock's keys: a margin below half the period, a step within 1 µs..period/20; the
+    /// action wait at most a quarter of the period.
     fn validate_lock(&self, origin: &str) -> Result<(), ConfigError> {
         let period_us = self.period_ns() / 1_000;
         let bad = |key: &str, what: String| ConfigError::Range {
@@ -602,6 +609,14 @@ impl ControlConfig {
                     "{} µs is not below half the loop period",
                     self.lock_margin_us
                 ),
+            ));
+        }
+        if let Some(wait) = self.action_wait_us
+            && u64::from(wait) * 4 > period_us
+        {
+            return Err(bad(
+                "action_wait_us",
+                format!("{wait} µs is more than a quarter of the loop period"),
             ));
         }
         let step = u64::from(self.lock_max_step_us);
@@ -620,6 +635,14 @@ impl ControlConfig {
             enabled: self.lock_to_imu,
             margin_ns: u64::from(self.lock_margin_us) * 1_000,
             max_step_ns: u64::from(self.lock_max_step_us) * 1_000,
+        }
+    }
+
+    /// How long the tick waits for a due action, ns (see `action_wait_us`).
+    pub fn action_wait_ns(&self) -> u64 {
+        match self.action_wait_us {
+            Some(us) => u64::from(us) * 1_000,
+            None => (self.period_ns() / 4).min(500_000),
         }
     }
 
@@ -739,6 +762,11 @@ lock_margin_us = 80
         .unwrap();
         assert!(!c.lock().enabled);
         assert_eq!(c.lock().margin_ns, 80_000);
+        assert_eq!(d.action_wait_ns(), 500_000);
+        let off = ControlConfig::parse("action_wait_us = 0\n", "c.toml").unwrap();
+        assert_eq!(off.action_wait_ns(), 0);
+        let fast = ControlConfig::parse("rate_hz = 1000\n", "c.toml").unwrap();
+        assert_eq!(fast.action_wait_ns(), 250_000, "a quarter of a 1 ms period");
         for (bad, key) in [
             (
                 "lock_margin_us = 1000
@@ -754,6 +782,11 @@ lock_margin_us = 80
                 "lock_max_step_us = 150
 ",
                 "lock_max_step_us",
+            ),
+            (
+                "action_wait_us = 600
+",
+                "action_wait_us",
             ),
         ] {
             let m = ControlConfig::parse(bad, "cfg/control.toml")

@@ -6,6 +6,7 @@
 //!   its watchdogs.
 //! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
 //! - [`lock`]: the tick grid's phase-locked loop to the IMU's own clock.
+//! - [`wait`]: the policy tick's bounded wait for the action of its step.
 //! - [`report`]: missed-tick reports and latency snapshots, published off the tick.
 //! - [`operator`]: operator commands (enable, e-stop) off the tick, and the e-stop latch file.
 //! - [`contract`]: which policies control follows: those whose published contract matches the
@@ -42,6 +43,7 @@ pub mod report;
 pub mod safety;
 pub mod service;
 pub mod swap;
+pub mod wait;
 
 // The face other crates use (the tools): the process entry and the config it loads.
 pub use config::ControlConfig;

@@ -4,8 +4,9 @@
 //! ppm) and start at whatever phase the sensor powered up with. The policy step starts on a
 //! sample's arrival (inference's `locked` schedule); the shortest chain sample → action →
 //! command is a tick placed just after that step's action: `lead` after the sample's arrival,
-//! where `lead` is the measured sample → action cost (the second largest of the last
-//! [`COST_WINDOW`] actions, their 99th percentile) plus a margin.
+//! where `lead` is the measured sample → action cost (the [`LEAD_PERCENTILE`] of the last
+//! [`COST_WINDOW`] actions) plus a margin; the tick waits a bounded time for an action later
+//! than that (`crate::wait`).
 //!
 //! Every tick that sees a new IMU sample measures the phase error `e = (tick deadline − sample
 //! arrival) − lead`, wrapped into one period, and moves the next deadlines by a bounded step
@@ -28,6 +29,11 @@
 
 /// Actions whose sample → publish cost sets the lead.
 pub const COST_WINDOW: usize = 100;
+/// The percentile of the recent costs the lead covers. The rest of the actions are waited
+/// for by their tick (`crate::wait`), which costs them a wake-up; a higher percentile makes
+/// every action wait for the slowest (measured on the simulated set: with the 99th, two
+/// preempted steps in a window held the lead at its 1 ms bound for two seconds).
+pub const LEAD_PERCENTILE: usize = 90;
 /// The cost assumed before [`MIN_COSTS`] actions were measured, ns (the ONNX Runtime
 /// backend's step with room to spare).
 pub const INITIAL_COST_NS: u64 = 400_000;
@@ -155,30 +161,18 @@ impl TickLock {
     }
 
     /// A new action was published `cost_ns` after its observation's sample arrived: the
-    /// lead becomes the margin plus the 99th percentile of the last [`COST_WINDOW`] costs.
+    /// lead becomes the margin plus the [`LEAD_PERCENTILE`] of the last [`COST_WINDOW`] costs.
     pub fn action_cost(&mut self, cost_ns: u64) {
         self.costs[self.n_costs % COST_WINDOW] = cost_ns;
         self.n_costs += 1;
         if self.n_costs < MIN_COSTS {
             return;
         }
-        let recent = &self.costs[..self.n_costs.min(COST_WINDOW)];
-        // The second largest: one outlier in the window does not set the lead.
-        let (mut first, mut second) = (0, 0);
-        for &c in recent {
-            if c > first {
-                second = first;
-                first = c;
-            } else if c > second {
-                second = c;
-            }
-        }
-        let cost = if recent.len() >= COST_WINDOW / 2 {
-            second
-        } else {
-            first
-        };
-        self.lead_ns = self.lead_for(cost);
+        let n = self.n_costs.min(COST_WINDOW);
+        let mut recent = self.costs;
+        let rank = (n * LEAD_PERCENTILE).div_ceil(100).saturating_sub(1);
+        let (_, cost, _) = recent[..n].select_nth_unstable(rank);
+        self.lead_ns = self.lead_for(*cost);
     }
 
     /// The tick due at `deadline_ns` runs, with the newest IMU sample (sequence number,
@@ -423,19 +417,20 @@ mod tests {
     }
 
     #[test]
-    fn the_lead_is_the_margin_plus_the_costs_99th_percentile() {
+    fn the_lead_is_the_margin_plus_the_costs_90th_percentile() {
         let mut lock = TickLock::new(cfg(), P);
         assert_eq!(lock.lead_ns(), INITIAL_COST_NS + 50_000);
         for k in 0..COST_WINDOW {
-            // One preempted step (900 µs) in the window does not set the lead; the next
-            // largest does.
-            lock.action_cost(match k {
-                10 => 900_000,
-                20 => 120_000,
+            // Five preempted steps (900 µs) and five slow ones in the window do not set the
+            // lead: the 90th percentile does.
+            lock.action_cost(match k % 20 {
+                3 => 900_000,
+                7 => 120_000,
+                11 => 100_000,
                 _ => 70_000,
             });
         }
-        assert_eq!(lock.lead_ns(), 170_000);
+        assert_eq!(lock.lead_ns(), 150_000);
         for _ in 0..COST_WINDOW {
             lock.action_cost(60_000);
         }

@@ -350,6 +350,9 @@ pub mod stages {
     pub const TICK_LOCK_ERROR: &str = "tick_lock_error";
     /// Age of the joint state at the tick.
     pub const JOINT_STATE_AGE: &str = "joint_state_age";
+    /// A policy tick's wait for its due action, wake-up → the action read or the bound
+    /// (`crate::wait`; only ticks that waited).
+    pub const ACTION_WAIT: &str = "action_wait";
 }
 
 /// How a [`run`] goes besides its config.
@@ -470,6 +473,7 @@ pub fn run<A: Actuators>(
     let mut rec_compute = agg.stage(stages::CONTROL_COMPUTE, 4096);
     let mut rec_js_age = agg.stage(stages::JOINT_STATE_AGE, 4096);
     let mut rec_lock = agg.stage(stages::TICK_LOCK_ERROR, 4096);
+    let mut rec_wait = agg.stage(stages::ACTION_WAIT, 1024);
     let reporter_stop = Arc::new(AtomicBool::new(false));
     // Missed-tick reports leave the tick through a wait-free ring; the reporter thread logs
     // them (a log write can block, and a blocked tick would overrun the next one).
@@ -551,8 +555,10 @@ pub fn run<A: Actuators>(
             compute: &mut rec_compute,
             js_age: &mut rec_js_age,
             lock: &mut rec_lock,
+            wait: &mut rec_wait,
         },
         lock: crate::lock::TickLock::new(cfg.lock(), period),
+        wait: crate::wait::ActionWait::new(cfg.action_wait_ns(), period),
         stale_action_ns,
         swap_seen: 0,
         refused_swaps: 0,
@@ -660,6 +666,15 @@ pub fn run<A: Actuators>(
         lock.lead_ns() / 1_000,
         lock.losses()
     );
+    let waits = tick_state.wait.counts();
+    tracing::info!(
+        "action wait {} µs at most: {} policy ticks waited for their action, {} found it, {} \
+         went on without",
+        cfg.action_wait_ns() / 1_000,
+        waits.waits,
+        waits.found,
+        waits.timeouts
+    );
     reporter_stop.store(true, Ordering::Relaxed);
     let _ = reporter.join();
     // Sends what is still queued (the last status: damping at the shutdown), then joins.
@@ -700,6 +715,8 @@ struct Recorders<'a> {
     compute: &'a mut rt::latency::StageRecorder,
     js_age: &'a mut rt::latency::StageRecorder,
     lock: &'a mut rt::latency::StageRecorder,
+    /// How long a policy tick waited for its due action (`crate::wait`).
+    wait: &'a mut rt::latency::StageRecorder,
 }
 
 /// What one tick reads and writes, and what it carries to the next: the ports, the safety
@@ -724,6 +741,8 @@ struct TickState<'a, A: Actuators> {
     rec: Recorders<'a>,
     /// The tick grid's lock to the IMU.
     lock: crate::lock::TickLock,
+    /// When a policy tick waits for its action.
+    wait: crate::wait::ActionWait,
     stale_action_ns: u64,
     swap_seen: u32,
     /// Swap requests naming a policy control is not receiving (counted with the refused
@@ -789,21 +808,8 @@ impl<A: Actuators> TickState<'_, A> {
                 }
             }
         }
-        while let Ok(Some(a)) = self.actions.recv() {
-            if self.excite.is_none()
-                && let Some(a) = self.filter.offer(a)
-            {
-                if self.contract_ok(a.policy_id) {
-                    // Its sample → publish cost places the locked tick.
-                    let (sampled, published) = (a.header.sample_time_ns, a.header.publish_time_ns);
-                    if sampled > 0 && published >= sampled {
-                        self.lock.action_cost(published - sampled);
-                    }
-                    self.action = Some(a);
-                } else {
-                    self.status.unchecked_actions += 1;
-                }
-            }
+        if !self.take_actions() {
+            self.await_due_action(now);
         }
         self.excite_action(now);
         phases.mark(Phase::Actions);
@@ -828,6 +834,55 @@ impl<A: Actuators> TickState<'_, A> {
             send_failures_in_row: self.send_failures_in_row,
             shutdown: stopping,
         }
+    }
+
+    /// Reads every policy action that arrived; returns whether a new one was taken.
+    fn take_actions(&mut self) -> bool {
+        let mut taken = false;
+        while let Ok(Some(a)) = self.actions.recv() {
+            if self.excite.is_none()
+                && let Some(a) = self.filter.offer(a)
+            {
+                if self.contract_ok(a.policy_id) {
+                    // Its sample → publish cost places the locked tick.
+                    let (sampled, published) = (a.header.sample_time_ns, a.header.publish_time_ns);
+                    if sampled > 0 && published >= sampled {
+                        self.lock.action_cost(published - sampled);
+                    }
+                    self.wait.took(a.policy_id, a.header.seq, sampled);
+                    self.action = Some(a);
+                    taken = true;
+                } else {
+                    self.status.unchecked_actions += 1;
+                }
+            }
+        }
+        taken
+    }
+
+    /// A policy tick whose action is due and not yet there waits for it, sleeping between
+    /// reads, a bounded time (`crate::wait`).
+    fn await_due_action(&mut self, now: u64) {
+        if self.excite.is_some() || self.machine.state() != SafetyState::Policy {
+            return;
+        }
+        let Some(until) = self.wait.due(now) else {
+            return;
+        };
+        let clock = MonotonicClock;
+        let mut t = clock.now_ns();
+        let found = loop {
+            if self.take_actions() {
+                break true;
+            }
+            if t >= until {
+                break false;
+            }
+            clock.sleep_until((t + crate::wait::POLL_NS).min(until));
+            t = clock.now_ns();
+        };
+        self.wait.ended(found);
+        self.rec.wait.record(clock.now_ns().saturating_sub(now));
     }
 
     /// The lock's step for the IMU sample this tick read (see `crate::lock`): how far to move
@@ -928,6 +983,9 @@ impl<A: Actuators> TickState<'_, A> {
         };
         phases.mark(Phase::Send);
         if let Some(a) = decision.new_action {
+            // The tick's wake-up, or the action's publication if the tick waited for it: the
+            // parts still add up to the delay (action → tick, then tick → write, from here).
+            let taken_at = now.max(a.header.publish_time_ns);
             if written > 0 {
                 self.rec
                     .delay
@@ -945,12 +1003,12 @@ impl<A: Actuators> TickState<'_, A> {
                     for k in 0..4 {
                         self.rec.parts[k].record(stamps[k + 1] - stamps[k]);
                     }
-                    self.rec.parts[4].record(written.saturating_sub(now));
+                    self.rec.parts[4].record(written.saturating_sub(taken_at));
                 }
             }
             self.rec
                 .a2t
-                .record(now.saturating_sub(a.header.publish_time_ns));
+                .record(taken_at.saturating_sub(a.header.publish_time_ns));
             if self.last_policy != 0 && a.policy_id != self.last_policy {
                 self.swaps += 1;
             }

@@ -19,11 +19,21 @@
 //!   `period`-th IMU sample, whatever the sensor's phase and drift, and control's tick grid
 //!   locks to the same samples (`control::lock`: the tick comes the measured sample → action
 //!   cost plus a margin after the sample), so nothing here aims at a tick. The sample is
-//!   awaited in a window centred on the previous trigger plus one period (the IMU's own
-//!   clock, tens of ppm off, moves it < 1 µs a step), polled by sleeping until
-//!   [`SPIN_NS`] before it is due and spinning from there. Without one in the window the
-//!   step runs at the window's end with what there is (counted), and the next window keeps
-//!   the period.
+//!   awaited in a window from half a `window` before it is due to a whole `window` after (a
+//!   sample held up on its way still starts its step; one never comes early by more than the
+//!   jitter of the due time). The due time follows the triggers like a phase-locked loop: a
+//!   [`DUE_GAIN`] share of each trigger's offset, offsets past [`DUE_GATE_NS`] (a late
+//!   sample) not followed unless [`DUE_OUTLIERS`] come in a row (the IMU's phase moved), so
+//!   one late sample does not move the next window past its sample. The IMU's own clock,
+//!   tens of ppm off, moves the due time < 2 µs a step. The window is polled by sleeping
+//!   [`POLL_NS`] between reads, never by spinning: this loop shares its core with the
+//!   kernel's workers that carry the serial port's bytes to sensing, and a spinning FIFO
+//!   thread holds them off (measured on the simulated set: 44 of 131 samples more than
+//!   200 µs late were the trigger samples, and the sensor age's p99 was 1.5 ms; polling by
+//!   sleep: no trigger sample more often late than the others, p99 85 µs). Without a
+//!   sample in the window the step runs at the window's end with what there is (counted),
+//!   and the next window keeps the period; [`LOST_AFTER`] of those in a row and the next
+//!   step waits for any sample again, up to a period.
 //!
 //! A step whose action is published after its target tick was late: control applies it at the
 //! next tick (its stale checks unchanged); [`Counters::late_steps`] counts them. A wake-up so
@@ -37,12 +47,16 @@ pub const COST_WINDOW: usize = 50;
 pub const INITIAL_COST_NS: u64 = 1_000_000;
 /// How often the sample trigger polls while waiting, ns.
 pub const POLL_NS: u64 = 20_000;
-/// [`Schedule::Locked`]: how long before the sample is due the trigger stops sleeping and
-/// spins (a wake-up from `clock_nanosleep` costs tens of µs on a VM; the spin costs about
-/// this share of a policy period, 0.5 % at 50 Hz).
-pub const SPIN_NS: u64 = 100_000;
-/// [`Schedule::Locked`]: the spinning trigger's poll interval, ns.
-pub const SPIN_POLL_NS: u64 = 1_000;
+/// [`Schedule::Locked`]: the share of a trigger's offset from its due time that moves the next
+/// due time.
+pub const DUE_GAIN: i64 = 4;
+/// [`Schedule::Locked`]: a trigger further than this from its due time is an outlier, ns.
+pub const DUE_GATE_NS: i64 = 200_000;
+/// [`Schedule::Locked`]: outliers in a row that the due time follows whole.
+pub const DUE_OUTLIERS: u32 = 3;
+/// [`Schedule::Locked`]: steps in a row without their sample after which the next one waits
+/// for any sample.
+pub const LOST_AFTER: u32 = 3;
 
 /// How the policy loop is scheduled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
@@ -76,7 +90,8 @@ pub struct Timing {
     /// How long before the start a sample trigger watches, ns. Keep it shorter than the
     /// trigger's period (2 ms for a 500 Hz IMU), or an older sample can start the step, and
     /// shorter than the control period minus the lead, or the step serves an earlier tick.
-    /// [`Schedule::Locked`]: the window is centred on when the sample is due.
+    /// [`Schedule::Locked`]: the window opens half of this before the sample is due and
+    /// closes this after.
     pub window_ns: u64,
 }
 
@@ -128,8 +143,13 @@ pub struct Scheduler<C: Clock> {
     costs: [u64; COST_WINDOW],
     n_costs: usize,
     counters: Counters,
-    /// [`Schedule::Locked`]: when the next trigger sample is due (`None`: before the first).
+    /// [`Schedule::Locked`]: when the next trigger sample is due (`None`: before the first,
+    /// or after [`LOST_AFTER`] steps without their sample).
     due_ns: Option<u64>,
+    /// [`Schedule::Locked`]: triggers in a row past [`DUE_GATE_NS`].
+    outliers_in_row: u32,
+    /// [`Schedule::Locked`]: steps in a row without their sample.
+    missed_in_row: u32,
 }
 
 impl<C: Clock> Scheduler<C> {
@@ -147,6 +167,8 @@ impl<C: Clock> Scheduler<C> {
             n_costs: 0,
             counters: Counters::default(),
             due_ns: None,
+            outliers_in_row: 0,
+            missed_in_row: 0,
         };
         s.target_ns = match timing.schedule {
             Schedule::Grid => {
@@ -267,18 +289,18 @@ impl<C: Clock> Scheduler<C> {
     /// window around the next one due. The wake's target is the window's end (the tick that
     /// applies the action is control's to place).
     fn wait_locked(&mut self, mut fresh: impl FnMut() -> bool) -> Wake {
-        let half = self.timing.window_ns / 2;
+        let (before, after) = (self.timing.window_ns / 2, self.timing.window_ns);
         let now = self.clock.now_ns();
         let (opens, due, closes) = match self.due_ns {
-            None => (now, now + self.period_ns, now + self.period_ns),
+            None => (now, None, now + self.period_ns),
             Some(mut due) => {
-                if due + half < now {
+                if due + after < now {
                     // The last step ran past this window: the next one still ahead.
-                    let behind = (now - due - half).div_ceil(self.period_ns);
+                    let behind = (now - due - after).div_ceil(self.period_ns);
                     self.counters.skipped_targets += behind;
                     due += behind * self.period_ns;
                 }
-                (due.saturating_sub(half), due, due + half)
+                (due.saturating_sub(before), Some(due), due + after)
             }
         };
         self.clock.sleep_until(opens);
@@ -292,27 +314,54 @@ impl<C: Clock> Scheduler<C> {
                 triggered = true;
                 break;
             }
-            if now + SPIN_NS < due {
-                self.clock
-                    .sleep_until((now + POLL_NS).min(due - SPIN_NS).min(closes));
-            } else {
-                self.clock.spin_until((now + SPIN_POLL_NS).min(closes));
-            }
+            self.clock.sleep_until((now + POLL_NS).min(closes));
             now = self.clock.now_ns();
         }
         let start = now.min(closes);
-        if triggered {
-            self.counters.triggered += 1;
-            self.due_ns = Some(start + self.period_ns);
-        } else {
-            self.counters.untriggered += 1;
-            self.due_ns = Some(due + self.period_ns);
-        }
+        self.next_due(due, triggered.then_some(start));
         Wake {
             deadline_ns: start,
             lateness_ns: woke.saturating_sub(opens),
             target_ns: closes,
         }
+    }
+
+    /// [`Schedule::Locked`]: the next due time after a step that was due at `due` (`None`:
+    /// the first) and started on a sample at `triggered` (`None`: without one).
+    fn next_due(&mut self, due: Option<u64>, triggered: Option<u64>) {
+        let period = self.period_ns;
+        if triggered.is_some() {
+            self.counters.triggered += 1;
+            self.missed_in_row = 0;
+        } else {
+            self.counters.untriggered += 1;
+            self.missed_in_row += 1;
+        }
+        self.due_ns = match (due, triggered) {
+            (None, None) => None,
+            (None, Some(at)) => Some(at + period),
+            (Some(due), Some(at)) => {
+                let offset = at as i64 - due as i64;
+                let step = if offset.abs() <= DUE_GATE_NS {
+                    self.outliers_in_row = 0;
+                    offset / DUE_GAIN
+                } else {
+                    self.outliers_in_row += 1;
+                    if self.outliers_in_row >= DUE_OUTLIERS {
+                        self.outliers_in_row = 0;
+                        offset
+                    } else {
+                        0
+                    }
+                };
+                Some(due.saturating_add_signed(step) + period)
+            }
+            (Some(_), None) if self.missed_in_row >= LOST_AFTER => {
+                self.missed_in_row = 0;
+                None
+            }
+            (Some(due), None) => Some(due + period),
+        };
     }
 
     /// The step that woke at `wake` began at `began_ns` and published at `published_ns`:
@@ -464,13 +513,12 @@ mod tests {
         for step in 0..200u64 {
             let c = clock.clone();
             let w = s.wait(|| fresh(&c));
-            // Started on the arrival of sample 10·step (to the spinning poll's µs), the
-            // first one on the first sample after the start.
+            // Started on the arrival of sample 10·step (to the poll's interval), the first
+            // one on the first sample after the start.
             let k = 10 * step;
             let at = imu_arrival(phase, k);
-            let poll = if step == 0 { POLL_NS } else { SPIN_POLL_NS };
             assert!(
-                w.deadline_ns >= at && w.deadline_ns <= at + poll,
+                w.deadline_ns >= at && w.deadline_ns <= at + POLL_NS,
                 "step {step}: started {} against the sample at {at}",
                 w.deadline_ns
             );
@@ -493,17 +541,75 @@ mod tests {
         let w = s.wait(|| c.now_ns() >= 3 * MS);
         assert!(w.deadline_ns >= 3 * MS && w.deadline_ns < 3 * MS + POLL_NS);
         let started = w.deadline_ns;
-        // The IMU goes quiet: the step starts half a window after it was due, and the next
+        // The IMU goes quiet: the step starts a window after it was due, and the next
         // window stays on the period.
         let w = s.wait(|| false);
-        assert_eq!(w.deadline_ns, started + 20 * MS + MS / 2);
+        assert_eq!(w.deadline_ns, started + 21 * MS);
         let w = s.wait(|| false);
-        assert_eq!(w.deadline_ns, started + 40 * MS + MS / 2);
+        assert_eq!(w.deadline_ns, started + 41 * MS);
         assert_eq!(s.counters().untriggered, 2);
         // A step that ran past the next window: that one is skipped.
-        clock.set(started + 61 * MS);
+        clock.set(started + 62 * MS);
         let w = s.wait(|| false);
-        assert_eq!(w.deadline_ns, started + 80 * MS + MS / 2);
+        assert_eq!(w.deadline_ns, started + 81 * MS);
         assert_eq!(s.counters().skipped_targets, 1);
+        // Three in a row without a sample: the next step takes the first sample there is,
+        // whatever its phase.
+        let c = clock.clone();
+        let back = started + 87 * MS;
+        let w = s.wait(|| c.now_ns() >= back);
+        assert!(w.deadline_ns >= back && w.deadline_ns < back + POLL_NS);
+        assert_eq!(s.counters().triggered, 2);
+    }
+
+    /// Runs `steps` locked steps on samples at `arrival(step)`; returns the starts.
+    fn run_locked(steps: u64, arrival: impl Fn(u64) -> u64) -> (Vec<u64>, Counters) {
+        let clock = MockClock::new(0);
+        let mut s = Scheduler::new(clock.clone(), Timing::default(), 20 * MS);
+        let mut starts = Vec::new();
+        for step in 0..steps {
+            let c = clock.clone();
+            let at = arrival(step);
+            let mut seen = false;
+            let w = s.wait(|| {
+                let new = !seen && c.now_ns() >= at;
+                seen |= new;
+                new
+            });
+            starts.push(w.deadline_ns);
+            s.finished(&w, w.deadline_ns, w.deadline_ns + 30_000);
+            clock.advance(30_000);
+        }
+        (starts, s.counters())
+    }
+
+    #[test]
+    fn a_late_sample_starts_its_step_and_does_not_move_the_next_window() {
+        // Every sample on time at 5 ms + k·20 ms, but the fifth 0.7 ms late.
+        let on_time = |k: u64| 5 * MS + k * 20 * MS;
+        let arrival = |k: u64| on_time(k) + if k == 5 { 700_000 } else { 0 };
+        let (starts, counts) = run_locked(10, arrival);
+        for (k, &start) in starts.iter().enumerate() {
+            let at = arrival(k as u64);
+            assert!(
+                start >= at && start <= at + POLL_NS,
+                "step {k} started at {start}, its sample at {at}"
+            );
+        }
+        assert_eq!(counts.triggered, 10);
+        assert_eq!(counts.untriggered, 0);
+    }
+
+    #[test]
+    fn a_lasting_jump_of_the_imus_phase_is_followed() {
+        // From step 5 on every sample comes 0.4 ms later (the IMU's phase moved): the first
+        // ones are outliers, then the due time follows, and every step starts on its sample.
+        let arrival = |k: u64| 5 * MS + k * 20 * MS + if k >= 5 { 400_000 } else { 0 };
+        let (starts, counts) = run_locked(30, arrival);
+        for (k, &start) in starts.iter().enumerate() {
+            let at = arrival(k as u64);
+            assert!(start >= at && start <= at + POLL_NS, "step {k}");
+        }
+        assert_eq!(counts.untriggered, 0);
     }
 }

@@ -103,7 +103,9 @@ pub fn describe(s: &ControlStatus) -> String {
     )
 }
 
-/// Did control do what `cmd` asked, given its status after taking it?
+/// Did control do what `cmd` asked, given its status after taking it? (The remote operator's
+/// check, so only built with the `bridge` feature.)
+#[cfg(any(feature = "bridge", test))]
 pub fn done(cmd: Command, s: &ControlStatus) -> bool {
     s.shows(cmd.code())
 }
