@@ -76,6 +76,16 @@ impl<'a> Obj<'a> {
         self.child(key, self.get(key)?)
     }
 
+    /// `read(key)`, or the type's default where `key` is absent (a field older recordings
+    /// lack).
+    fn absent_as_zero<T: Default>(&self, key: &str, read: impl Fn(&Self, &str) -> R<T>) -> R<T> {
+        if self.v.get(key).is_none() {
+            Ok(T::default())
+        } else {
+            read(self, key)
+        }
+    }
+
     fn u64(&self, key: &str) -> R<u64> {
         match self.get(key)?.as_u64() {
             Some(n) => Ok(n),
@@ -303,10 +313,12 @@ fn control_status(o: &Obj<'_>) -> R<ControlStatus> {
         foreign_samples: o.u64("foreign_samples")?,
         link_reopens: o.u64("link_reopens")?,
         unchecked_actions: o.u64("unchecked_actions")?,
-        lock_state: o.u32("lock_state")?,
-        lock_phase_error_ns: o.i32("lock_phase_error_ns")?,
-        lock_lead_ns: o.u64("lock_lead_ns")?,
-        lock_losses: o.u64("lock_losses")?,
+        // The lock's fields came to the log after the lock: a recording without them reads
+        // as free, 0 (anything else missing is still an error).
+        lock_state: o.absent_as_zero("lock_state", Obj::u32)?,
+        lock_phase_error_ns: o.absent_as_zero("lock_phase_error_ns", Obj::i32)?,
+        lock_lead_ns: o.absent_as_zero("lock_lead_ns", Obj::u64)?,
+        lock_losses: o.absent_as_zero("lock_losses", Obj::u64)?,
     })
 }
 
@@ -616,8 +628,37 @@ mod tests {
             "control_status: lock_phase_error_ns: beyond 32 bits"
         );
         v["lock_phase_error_ns"] = Value::from(-5);
-        v.as_object_mut().unwrap().remove("lock_losses");
+        v.as_object_mut().unwrap().remove("ticks");
         let e = Sample::from_json(5, &v).unwrap_err();
-        assert_eq!(e.to_string(), "control_status: lock_losses: missing");
+        assert_eq!(e.to_string(), "control_status: ticks: missing");
+    }
+
+    #[test]
+    fn a_recording_from_before_the_lock_fields_reads_them_as_free() {
+        let mut v: Value = serde_json::from_slice(&json(&busy_samples()[5])).unwrap();
+        for key in [
+            "lock_state",
+            "lock_state_name",
+            "lock_phase_error_ns",
+            "lock_lead_ns",
+            "lock_losses",
+        ] {
+            v.as_object_mut().unwrap().remove(key);
+        }
+        let Sample::ControlStatus(s) = Sample::from_json(5, &v).unwrap() else {
+            panic!("not a control status");
+        };
+        assert_eq!(
+            (
+                s.lock_state,
+                s.lock_phase_error_ns,
+                s.lock_lead_ns,
+                s.lock_losses
+            ),
+            (shm_types::lock_states::FREE, 0, 0, 0)
+        );
+        // Present but wrong is still refused.
+        v["lock_losses"] = Value::from(-1);
+        assert!(Sample::from_json(5, &v).is_err());
     }
 }
