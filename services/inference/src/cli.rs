@@ -97,7 +97,13 @@ fn backend_in_build(s: &str) -> Result<BackendRequest, String> {
 /// leaves out).
 pub fn check_args(args: &[String]) -> anyhow::Result<()> {
     let argv = std::iter::once("apf-inference".to_string()).chain(args.iter().cloned());
-    Cli::try_parse_from(argv)?;
+    // clap's first line, once (its source would repeat the reason; its help hint is for a
+    // terminal).
+    Cli::try_parse_from(argv).map_err(|e| {
+        let text = e.to_string();
+        let first = text.lines().next().unwrap_or_default();
+        anyhow::anyhow!("{}", first.trim_start_matches("error: "))
+    })?;
     Ok(())
 }
 
