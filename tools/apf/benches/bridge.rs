@@ -6,7 +6,9 @@
 //!    in this process on `apf/<robot>/<bus>/**`;
 //! 3. **bridge, netns**: the set in a "robot" network namespace, the subscriber (this bench
 //!    re-run as `--laptop`) in a "laptop" namespace joined by a veth pair (skipped, with the
-//!    reason, where namespaces cannot be made);
+//!    reason, where namespaces cannot be made); off loopback the bridge listens only on TLS
+//!    with logins, so this case runs over `tls/` with a test CA and a usrpwd user, as a
+//!    laptop off the robot would;
 //! 4. **ros2**: as 2, the bridge also publishing every topic to ROS 2 (`--bridge-ros2`: CDR
 //!    on rmw_zenoh's keys beside the JSON; its CDR bytes a second in their own column).
 //!
@@ -26,6 +28,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 use zenoh::Wait as _;
+
+#[path = "../tests/common/tls.rs"]
+mod tls;
 
 const APF: &str = env!("CARGO_BIN_EXE_apf");
 
@@ -62,6 +67,22 @@ struct Net {
     robot: String,
     laptop: String,
     robot_ip: String,
+}
+
+/// The Zenoh configs of the netns case: the robot's (TLS, logins) and the laptop's.
+struct TlsConfigs {
+    robot: PathBuf,
+    laptop: PathBuf,
+}
+
+impl TlsConfigs {
+    fn write(dir: &Path, robot_ip: &str) -> TlsConfigs {
+        let files = tls::files(dir, &[robot_ip], &[("laptop", "bench-only")]);
+        TlsConfigs {
+            robot: tls::robot_config(dir, &files),
+            laptop: tls::laptop_config(dir, &files, "laptop", "bench-only"),
+        }
+    }
 }
 
 impl Net {
@@ -121,9 +142,13 @@ struct Received {
 }
 
 /// Subscribes to `apf/**` at `endpoint` for `seconds` (after waiting for the bridge), and
-/// records each sample's latency from its publish on the bus.
-fn laptop(endpoint: &str, seconds: f64) -> Received {
-    let mut config = zenoh::Config::default();
+/// records each sample's latency from its publish on the bus; `config`: a Zenoh config file
+/// (the CA and a login, for `tls/`).
+fn laptop(endpoint: &str, seconds: f64, config: Option<&Path>) -> Received {
+    let mut config = match config {
+        Some(p) => zenoh::Config::from_file(p).unwrap(),
+        None => zenoh::Config::default(),
+    };
     config.insert_json5("mode", "\"peer\"").unwrap();
     config
         .insert_json5("scouting/multicast/enabled", "false")
@@ -224,24 +249,25 @@ fn bridge_pid(run_dir: &Path) -> Option<u32> {
 enum Place<'a> {
     None,
     Loopback,
-    Netns(&'a Net),
+    Netns(&'a Net, &'a TlsConfigs),
     /// Loopback, the bridge also publishing to ROS 2 (`--bridge-ros2`, rmw_zenoh's keys).
     LoopbackRos2,
 }
 
 fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
+    let loadavg = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let bus = format!("apf-bench-bridge-{name}-{}", std::process::id());
     let run_dir = dir.join(format!("run-{name}"));
     let report = dir.join(format!("report-{name}.json"));
     let port = free_port();
     let endpoint = match &place {
-        Place::Netns(n) => format!("tcp/{}:{port}", n.robot_ip),
+        Place::Netns(n, _) => format!("tls/{}:{port}", n.robot_ip),
         _ => format!("tcp/127.0.0.1:{port}"),
     };
     // Start-up (about 3 s to the policy) plus the measured window plus a margin.
     let duration = seconds + 6.0;
     let mut up = match &place {
-        Place::Netns(n) => {
+        Place::Netns(n, _) => {
             let mut c = Command::new("ip");
             c.args(["netns", "exec", &n.robot, APF]);
             c
@@ -260,6 +286,9 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
     }
     if matches!(place, Place::LoopbackRos2) {
         up.arg("--bridge-ros2");
+    }
+    if let Place::Netns(_, configs) = &place {
+        up.arg("--bridge-zenoh-config").arg(&configs.robot);
     }
     let mut child = up.spawn().unwrap();
     // The bridge's CPU over the subscriber's window.
@@ -284,11 +313,11 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
         Place::Loopback | Place::LoopbackRos2 => {
             std::thread::sleep(Duration::from_secs(3));
             let before = pid_and_ticks(true);
-            let r = laptop(&endpoint, seconds);
+            let r = laptop(&endpoint, seconds, None);
             bridge_cpu_pct = cpu_pct_since(before);
             received = received_json(&r);
         }
-        Place::Netns(n) => {
+        Place::Netns(n, configs) => {
             std::thread::sleep(Duration::from_secs(3));
             let before = pid_and_ticks(true);
             let out_file = dir.join(format!("laptop-{name}.json"));
@@ -297,6 +326,8 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
                 .args(["netns", "exec", &n.laptop])
                 .arg(&exe)
                 .args(["--laptop", &endpoint, "--seconds", &seconds.to_string()])
+                .arg("--zenoh-config")
+                .arg(&configs.laptop)
                 .arg("--json")
                 .arg(&out_file)
                 .status()
@@ -333,6 +364,7 @@ fn run_case(place: Place<'_>, seconds: f64, dir: &Path, name: &str) -> Value {
         "missed_ticks": r["counters"]["missed_ticks"],
         "late_wakeup_ticks": r["counters"]["late_wakeup_ticks"],
         "contention": r["contention"],
+        "loadavg_at_start": loadavg.split_whitespace().take(3).collect::<Vec<_>>().join(" "),
         "bridge_cpu_pct": bridge_cpu_pct,
         "bridge_bytes_per_s": bytes_per_s,
         "telemetry_latency": received,
@@ -360,7 +392,8 @@ fn main() {
     let seconds: f64 = flag("--seconds").map_or(10.0, |s| s.parse().expect("--seconds S"));
     // Re-run inside the laptop namespace: subscribe, write what was measured, exit.
     if let Some(endpoint) = flag("--laptop") {
-        let r = laptop(&endpoint, seconds);
+        let config = flag("--zenoh-config").map(PathBuf::from);
+        let r = laptop(&endpoint, seconds, config.as_deref());
         let out = flag("--json").expect("--laptop needs --json FILE");
         std::fs::write(out, serde_json::to_string(&received_json(&r)).unwrap()).unwrap();
         return;
@@ -375,12 +408,16 @@ fn main() {
         run_case(Place::LoopbackRos2, seconds, dir.path(), "ros2"),
     ];
     match Net::create() {
-        Ok(net) => cases.push(run_case(Place::Netns(&net), seconds, dir.path(), "netns")),
+        Ok(net) => {
+            let configs = TlsConfigs::write(dir.path(), &net.robot_ip);
+            let place = Place::Netns(&net, &configs);
+            cases.push(run_case(place, seconds, dir.path(), "netns"));
+        }
         Err(why) => println!("bridge, netns: skipped: cannot make network namespaces here ({why})"),
     }
     println!();
     println!(
-        "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10} {:>10}",
+        "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10} {:>10} {:>6} {:>8}  {:<9} load at start",
         "case",
         "jitter p50",
         "p99",
@@ -389,12 +426,18 @@ fn main() {
         "missed",
         "bridge %",
         "JSON kB/s",
-        "CDR kB/s"
+        "CDR kB/s",
+        rt::host::CELL_HEADERS[0],
+        rt::host::CELL_HEADERS[1],
+        rt::host::CELL_HEADERS[2],
     );
     for c in &cases {
         let j = &c["control_jitter"];
+        let contention: Option<rt::host::Contention> =
+            serde_json::from_value(c["contention"].clone()).ok();
+        let [steal, outside, machine] = rt::host::contention_cells(contention.as_ref());
         println!(
-            "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10} {:>10}",
+            "{:<11} {:>10} {:>10} {:>10} {:>10} {:>7} {:>9} {:>10} {:>10} {steal:>6} {outside:>8}  {machine:<9} {}",
             c["case"].as_str().unwrap_or(""),
             ns_us(j, "p50_ns"),
             ns_us(j, "p99_ns"),
@@ -411,7 +454,15 @@ fn main() {
                 .as_f64()
                 .filter(|x| *x > 0.0)
                 .map_or("-".into(), |x| format!("{:.1}", x / 1e3)),
+            c["loadavg_at_start"].as_str().unwrap_or("-"),
         );
+    }
+    println!(
+        "steal%/outside%: CPU stolen by the hypervisor / used outside the set over each case's \
+         `apf up` run (its report), percent of the machine"
+    );
+    if cases.iter().any(|c| c["contention"]["contended"] == true) {
+        println!("{}", rt::host::CONTENDED_NOTE);
     }
     println!();
     println!(
