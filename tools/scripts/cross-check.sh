@@ -4,9 +4,10 @@
 #          info; no MuJoCo: --no-default-features; the telemetry bridge: --features
 #          apf/bridge), what the robot runs, and in the same
 #          cargo invocation the aarch64 test binaries,
-#   test   the unit and integration tests of shm_types, rt, devices, inference (every engine's
-#          reference outputs, the NEON kernel's included), control and bridge, gap's unit and CLI
-#          tests and apf's unit tests, under qemu,
+#   test   the unit and integration tests of shm_types, rt, devices, inference (the reference
+#          outputs of every engine in the robot's build: ONNX Runtime and the built-in one, its
+#          NEON kernel included; tract is a feature the robot's apf leaves out), control and
+#          bridge, gap's unit and CLI tests and apf's unit tests, under qemu,
 #   up     `apf up --duration 20` on the built-in simulator set with every process of the robot
 #          an aarch64 binary (the simulator, the robot's hardware, native): it must reach the
 #          policy state, stop in order with control damping, and leave an MCAP log that the
