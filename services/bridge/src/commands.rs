@@ -285,99 +285,114 @@ impl Commands {
         let prefix = format!("apf/{}/{}/command/", self.me.robot, self.me.bus);
         let name = key.strip_prefix(&prefix).unwrap_or("").to_string();
         let nonce = query.payload().and_then(|p| parse_nonce(&p.to_bytes()));
-        let me = self.me.clone();
-        let refuse = |why: String| {
-            tracing::warn!("remote command `{key}` refused: {why}");
-            let body = serde_json::json!({
-                "robot": me.robot, "bus": me.bus, "nonce": nonce,
-                "command": name, "accepted": false, "reason": why,
-            });
-            let _ = query.reply_err(body.to_string()).wait();
-        };
         if name == HOLD_NAME {
-            let now = monotonic_ns();
-            let held = match &nonce {
-                Some(n) => self.hold_beat(n, now),
-                None => false,
-            };
-            let body = serde_json::json!({
-                "robot": me.robot, "bus": me.bus, "nonce": nonce,
-                "command": HOLD_NAME, "held": held,
-            });
-            let _ = query
-                .reply(query.key_expr().clone(), body.to_string())
-                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-                .wait();
+            self.reply_hold(&query, nonce);
             return;
         }
+        let forwarded = self
+            .check(&name, &prefix, nonce.as_deref())
+            .and_then(|(code, nonce)| self.forward(&name, code, nonce.to_string()));
+        match forwarded {
+            Ok((code, nonce, now)) => self.in_flight.push(InFlight {
+                query,
+                nonce,
+                code,
+                taken_before: status.map_or(0, |s| s.operator_commands),
+                deadline_ns: now + COMMAND_WAIT.as_nanos() as u64,
+            }),
+            Err(why) => {
+                self.count.refused += 1;
+                tracing::warn!("remote command `{key}` refused: {why}");
+                let body = serde_json::json!({
+                    "robot": self.me.robot, "bus": self.me.bus, "nonce": nonce,
+                    "command": name, "accepted": false, "reason": why,
+                });
+                let _ = query.reply_err(body.to_string()).wait();
+            }
+        }
+    }
+
+    /// A deadman request: refreshes the hold when it carries the held enable's nonce, and
+    /// says whether it did.
+    fn reply_hold(&mut self, query: &zenoh::query::Query, nonce: Option<String>) {
+        let now = monotonic_ns();
+        let held = match &nonce {
+            Some(n) => self.hold_beat(n, now),
+            None => false,
+        };
+        let body = serde_json::json!({
+            "robot": self.me.robot, "bus": self.me.bus, "nonce": nonce,
+            "command": HOLD_NAME, "held": held,
+        });
+        let _ = query
+            .reply(query.key_expr().clone(), body.to_string())
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .wait();
+    }
+
+    /// A command request's code and nonce, or why it is refused: not a command key, no
+    /// nonce, not allowed here, or too many in flight.
+    fn check<'n>(
+        &self,
+        name: &str,
+        prefix: &str,
+        nonce: Option<&'n str>,
+    ) -> Result<(u32, &'n str), String> {
         let code = COMMAND_NAMES
             .iter()
             .find(|(n, _)| *n == name)
-            .map(|(_, c)| *c);
-        let Some(code) = code else {
-            self.count.refused += 1;
-            refuse(format!(
-                "not a command key: {prefix}<estop|estop_release|enable>, no wildcard"
-            ));
-            return;
-        };
-        let Some(nonce) = nonce.clone() else {
-            self.count.refused += 1;
-            refuse(
-                "no nonce: the payload must be {\"nonce\": \"<1 to 64 of A-Z a-z 0-9 _ ->\"}"
-                    .into(),
-            );
-            return;
-        };
-        let Some(publisher) = self
-            .publisher
-            .as_mut()
-            .filter(|_| self.allowed.contains(&code))
-        else {
-            self.count.refused += 1;
-            refuse(if self.allowed.is_empty() {
+            .map(|(_, c)| *c)
+            .ok_or_else(|| {
+                format!("not a command key: {prefix}<estop|estop_release|enable>, no wildcard")
+            })?;
+        let nonce = nonce.ok_or_else(|| {
+            "no nonce: the payload must be {\"nonce\": \"<1 to 64 of A-Z a-z 0-9 _ ->\"}"
+                .to_string()
+        })?;
+        if self.publisher.is_none() || !self.allowed.contains(&code) {
+            return Err(if self.allowed.is_empty() {
                 "remote commands are off on this bridge (the manifest enables them with \
                  --remote-commands)"
                     .into()
             } else {
                 format!(
                     "not allowed here (allowed: {})",
-                    self.allowed
-                        .iter()
-                        .filter_map(|c| command_name(*c))
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    self.allowed_names().join(", ")
                 )
             });
-            return;
-        };
-        if self.in_flight.len() >= MAX_IN_FLIGHT {
-            self.count.refused += 1;
-            refuse(format!("{MAX_IN_FLIGHT} commands already wait for control"));
-            return;
         }
+        if self.in_flight.len() >= MAX_IN_FLIGHT {
+            return Err(format!("{MAX_IN_FLIGHT} commands already wait for control"));
+        }
+        Ok((code, nonce))
+    }
+
+    /// Publishes an allowed command on the bus (an enable starts a hold); its code, nonce and
+    /// when it was published, or why it could not be.
+    fn forward(
+        &mut self,
+        name: &str,
+        code: u32,
+        nonce: String,
+    ) -> Result<(u32, String, u64), String> {
+        let publisher = self
+            .publisher
+            .as_mut()
+            .ok_or_else(|| "no command publisher".to_string())?;
         let now = monotonic_ns();
         let cmd = OperatorCommand {
             command: code,
             ..Default::default()
         };
-        if let Err(e) = publisher.publish(cmd, now) {
-            self.count.refused += 1;
-            refuse(format!("cannot publish it on the bus: {e:?}"));
-            return;
-        }
+        publisher
+            .publish(cmd, now)
+            .map_err(|e| format!("cannot publish it on the bus: {e:?}"))?;
         self.count.forwarded += 1;
         tracing::info!("remote command `{name}` published on the bus");
         if code == operator_commands::ENABLE {
             self.start_hold(&nonce, now);
         }
-        self.in_flight.push(InFlight {
-            query,
-            nonce,
-            code,
-            taken_before: status.map_or(0, |s| s.operator_commands),
-            deadline_ns: now + COMMAND_WAIT.as_nanos() as u64,
-        });
+        Ok((code, nonce, now))
     }
 
     /// Replies to the requests control has carried out, or whose wait is over.

@@ -51,10 +51,12 @@ impl FoxgloveFront {
         let addr = listener.local_addr()?;
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("foxglove-front".into())
-            .spawn(move || accept_loop(&listener, backend, &flag))
-            .context("starting the Foxglove front thread")?;
+        // Helpers (normal priority, off the forward's core when it is pinned), as every
+        // thread below.
+        let thread = rt::thread::spawn_helper("foxglove-front", move || {
+            accept_loop(&listener, backend, &flag)
+        })
+        .context("starting the Foxglove front thread")?;
         Ok(FoxgloveFront {
             addr,
             stop,
@@ -92,15 +94,13 @@ fn accept_loop(listener: &TcpListener, backend: SocketAddr, stop: &AtomicBool) {
         }
         open.fetch_add(1, Ordering::Relaxed);
         let count = open.clone();
-        let spawned = std::thread::Builder::new()
-            .name("foxglove-client".into())
-            .spawn(move || {
-                let peer = client.peer_addr().ok();
-                if let Err(e) = serve(client, backend) {
-                    tracing::debug!("Foxglove client {peer:?}: {e:#}");
-                }
-                count.fetch_sub(1, Ordering::Relaxed);
-            });
+        let spawned = rt::thread::spawn_helper("foxglove-client", move || {
+            let peer = client.peer_addr().ok();
+            if let Err(e) = serve(client, backend) {
+                tracing::debug!("Foxglove client {peer:?}: {e:#}");
+            }
+            count.fetch_sub(1, Ordering::Relaxed);
+        });
         if spawned.is_err() {
             open.fetch_sub(1, Ordering::Relaxed);
         }
@@ -227,13 +227,11 @@ fn serve(mut client: TcpStream, backend: SocketAddr) -> anyhow::Result<()> {
     client.set_read_timeout(None)?;
     sdk.set_read_timeout(None)?;
     let (mut sdk_r, mut client_w) = (sdk.try_clone()?, client.try_clone()?);
-    let down = std::thread::Builder::new()
-        .name("foxglove-down".into())
-        .spawn(move || {
-            let _ = std::io::copy(&mut sdk_r, &mut client_w);
-            let _ = client_w.shutdown(Shutdown::Both);
-            let _ = sdk_r.shutdown(Shutdown::Both);
-        })?;
+    let down = rt::thread::spawn_helper("foxglove-down", move || {
+        let _ = std::io::copy(&mut sdk_r, &mut client_w);
+        let _ = client_w.shutdown(Shutdown::Both);
+        let _ = sdk_r.shutdown(Shutdown::Both);
+    })?;
     let _ = std::io::copy(&mut client, &mut sdk);
     let _ = sdk.shutdown(Shutdown::Both);
     let _ = client.shutdown(Shutdown::Both);

@@ -24,6 +24,7 @@
 
 pub mod access;
 pub mod commands;
+mod forward;
 mod foxglove_front;
 pub mod ros2;
 pub mod service;

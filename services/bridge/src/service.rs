@@ -1,20 +1,25 @@
-//! The bridge process: drain the bus (the logger's recorder), keep each allow-listed topic's
-//! newest sample, put it on Zenoh at most at the topic's rate.
+//! The bridge process: its command line and checks, and the set-up around its forward (the
+//! bus side, the Zenoh session with its publishers and queryables, the Foxglove view), which
+//! `forward` (its module) runs as a stage: drain the bus (the logger's recorder), keep each
+//! allow-listed topic's newest sample, put it on Zenoh at most at the topic's rate.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use crate::commands::{CommandCount, Commands};
+use crate::forward::{BusSide, Channel, Forward, Names, Requests};
 use anyhow::{Context as _, bail};
 use clap::Parser;
-use logger::{BUS_TOPICS, Counters, Recorder, Sample};
+use logger::{BUS_TOPICS, Recorder};
+use rt::clock::MonotonicClock;
+use rt::node::RealTime;
+use rt::periodic::PeriodicLoop;
+use rt::stage::Driver;
 use rt::thread::RtSetup;
-use shm_types::{
-    Bus, ControlStatus, Heartbeat, PublisherId, fixed_str, heartbeat_states, monotonic_ns,
-};
+use shm_types::{Bus, PublisherId};
 use zenoh::Wait as _;
 
 /// Publishes allow-listed bus topics on Zenoh (read-only, loopback by default).
@@ -197,24 +202,6 @@ pub struct BridgeInfo<'a> {
     pub summary: BridgeSummary,
 }
 
-/// Samples the queue between the bus and the publisher holds.
-const QUEUE_CAPACITY: usize = 4096;
-
-struct Channel {
-    name: &'static str,
-    max_hz: Option<f64>,
-    publisher: zenoh::pubsub::Publisher<'static>,
-    /// The same samples to Foxglove clients (`--foxglove`).
-    foxglove: Option<Arc<foxglove::RawChannel>>,
-    /// The same samples to ROS 2 (`--ros2`), for topics that have a ROS 2 type.
-    ros2: Option<crate::ros2::rmw::Ros2Topic>,
-    pending: Option<Sample>,
-    /// When a rate-limited topic may put next: deadlines a period apart (not "a period after
-    /// the last put", which the poll's lateness would stretch: 46.8 Hz for 50 in a test).
-    next_put_ns: u64,
-    count: TopicCount,
-}
-
 /// The Zenoh session's configuration from the arguments, checked for access (endpoints off
 /// loopback need TLS and authentication, remote commands named operators), with the
 /// generated `access_control` section; and the operators.
@@ -328,22 +315,62 @@ fn foxglove_channel(
         .map_err(|e| anyhow::anyhow!("Foxglove channel {topic}: {e}"))
 }
 
-/// Runs the bridge until `stop` is set or the duration passes.
+/// Runs the bridge until `stop` is set or the duration passes: sets up the bus side, the Zenoh
+/// session with its publishers and queryables, and the Foxglove view, then ticks the
+/// forward stage every `--poll-ms` on this thread.
 pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> {
     let (topics, allowed, duration) = check_args(args)?;
     let foxglove_addr = args.foxglove.as_deref().map(parse_host_port).transpose()?;
-    // Pinned before Zenoh starts its threads: they inherit the core.
-    RtSetup {
+    // Pinned before Zenoh starts its threads: they inherit the core. The forward runs on this
+    // thread; the Foxglove front's threads are helpers, off this core.
+    let real_time = RealTime::enter(&RtSetup {
         cpu: args.common.cpu,
         fifo_priority: args.common.priority,
         lock_memory: false,
         prefault_stack_bytes: 0,
-    }
-    .apply();
+    });
     let bus = Bus::from_env("bridge").context("opening the bus as 'bridge'")?;
-    let bus_name = bus.root().to_string();
-    check_chunk("the bus name", &bus_name)?;
-    let mut recorder = Recorder::new(&bus).context("subscribing to the topics")?;
+    let names = Names {
+        robot: args.robot.clone(),
+        bus: bus.root().to_string(),
+    };
+    check_chunk("the bus name", &names.bus)?;
+    let (bus_side, watch) = open_bus_side(&bus)?;
+    let commands = remote_commands(args, &bus, allowed, &names, watch.as_ref())?;
+    let (config, operators) = zenoh_config(args)?;
+    let session = zenoh::open(config)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
+    let live = foxglove_addr
+        .map(|(host, port)| LiveView::start(&names, &host, port))
+        .transpose()?;
+    let ros2_node = args
+        .ros2
+        .then(|| crate::ros2::rmw::Ros2Node::declare(&session, args.ros2_domain, &args.robot))
+        .transpose()?;
+    let channels = declare_channels(&session, &names, &topics, live.as_ref(), ros2_node.as_ref())?;
+    let _schemas = schema_queryable(&session, &names, &topics)?;
+    let _set = set_queryable(&session, &names, watch.as_ref())?;
+    let requests = declare_requests(&session, &names)?;
+    log_start(args, &names, &topics, &commands, &operators);
+
+    let mut forward = Forward::new(names, bus_side, channels, commands, requests, duration);
+    let poll_ns = Duration::from_millis(args.poll_ms).as_nanos() as u64;
+    Driver::periodic(PeriodicLoop::new(MonotonicClock, poll_ns)).run(&mut forward, &stop)?;
+    drop(real_time);
+    let s = forward.summary();
+    drop(forward);
+    if let Some(live) = live {
+        live.stop();
+    }
+    let _ = session.close().wait();
+    Ok(s)
+}
+
+/// The recorder on every topic (trusting only the set's processes when there is a run
+/// folder) and the heartbeat publisher; the run folder's registry.
+fn open_bus_side(bus: &Bus) -> anyhow::Result<(BusSide, Option<shm_types::PeerWatch>)> {
+    let mut recorder = Recorder::new(bus).context("subscribing to the topics")?;
     // Only the set's processes go off the robot: a sample from anyone else on the bus is
     // dropped (and counted by the subscriber), as control does.
     let watch =
@@ -362,12 +389,29 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
             shm_types::trust::RUN_DIR_ENV
         ),
     }
-    let mut heartbeat = bus
+    let heartbeat = bus
         .heartbeat()
         .and_then(|s| s.publisher(PublisherId::BRIDGE))
         .context("creating the heartbeat publisher")?;
-    // The operator command publisher exists only when remote commands are on.
-    let command_publisher = if allowed.is_empty() {
+    Ok((
+        BusSide {
+            recorder,
+            heartbeat,
+        },
+        watch,
+    ))
+}
+
+/// The remote command side: its bus publisher only when commands are on; an orphaned hold
+/// (a bridge that died while a remote enable was held) is damped at once.
+fn remote_commands(
+    args: &Args,
+    bus: &Bus,
+    allowed: Vec<u32>,
+    names: &Names,
+    watch: Option<&shm_types::PeerWatch>,
+) -> anyhow::Result<Commands> {
+    let publisher = if allowed.is_empty() {
         None
     } else {
         Some(
@@ -376,95 +420,107 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
                 .context("creating the operator command publisher (--remote-commands)")?,
         )
     };
-    let (config, operators) = zenoh_config(args)?;
     let mut commands = Commands::new(
         allowed,
-        command_publisher,
+        publisher,
         crate::commands::Identity {
-            robot: args.robot.clone(),
-            bus: bus_name.clone(),
+            robot: names.robot.clone(),
+            bus: names.bus.clone(),
         },
         Duration::from_millis(args.deadman_ms),
-        watch
-            .as_ref()
-            .map(|w| w.run_dir().join(crate::commands::HOLD_FILE)),
+        watch.map(|w| w.run_dir().join(crate::commands::HOLD_FILE)),
     );
     // A bridge that died while a remote enable was held: nobody holds it now.
     commands.damp_orphaned_hold();
-    let session = zenoh::open(config)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
-    // The Foxglove live view: its own context, so only the bridge's channels are served.
-    let live = match &foxglove_addr {
-        Some((host, port)) => {
-            let ctx = foxglove::Context::new();
-            // The SDK's server on an ephemeral loopback port behind the front, which also
-            // takes the protocol's older subprotocol name (crate::foxglove_front).
-            let server = foxglove::WebSocketServer::new()
-                .name(format!("apf bridge {}/{bus_name}", args.robot))
-                .bind("127.0.0.1", 0)
-                .context(&ctx)
-                .start_blocking()
-                .map_err(|e| anyhow::anyhow!("--foxglove {host}:{port}: {e}"))?;
-            let backend = std::net::SocketAddr::from(([127, 0, 0, 1], server.port()));
-            let front = crate::foxglove_front::FoxgloveFront::start(host, *port, backend)
-                .with_context(|| format!("--foxglove {host}:{port}"))?;
-            tracing::info!(
-                "Foxglove live view on ws://{host}:{} (the app: Open connection, Foxglove WebSocket)",
-                front.port()
-            );
-            Some((ctx, (server, front)))
-        }
-        None => None,
-    };
-    let ros2_node = args
-        .ros2
-        .then(|| crate::ros2::rmw::Ros2Node::declare(&session, args.ros2_domain, &args.robot))
-        .transpose()?;
+    Ok(commands)
+}
+
+/// The Foxglove live view: its own context, so only the bridge's channels are served.
+struct LiveView {
+    ctx: Arc<foxglove::Context>,
+    server: foxglove::WebSocketServerHandle,
+    front: crate::foxglove_front::FoxgloveFront,
+}
+
+impl LiveView {
+    fn start(names: &Names, host: &str, port: u16) -> anyhow::Result<LiveView> {
+        let ctx = foxglove::Context::new();
+        // The SDK's server on an ephemeral loopback port behind the front, which also takes
+        // the protocol's older subprotocol name (crate::foxglove_front).
+        let server = foxglove::WebSocketServer::new()
+            .name(format!("apf bridge {}/{}", names.robot, names.bus))
+            .bind("127.0.0.1", 0)
+            .context(&ctx)
+            .start_blocking()
+            .map_err(|e| anyhow::anyhow!("--foxglove {host}:{port}: {e}"))?;
+        let backend = std::net::SocketAddr::from(([127, 0, 0, 1], server.port()));
+        let front = crate::foxglove_front::FoxgloveFront::start(host, port, backend)
+            .with_context(|| format!("--foxglove {host}:{port}"))?;
+        tracing::info!(
+            "Foxglove live view on ws://{host}:{} (the app: Open connection, Foxglove WebSocket)",
+            front.port()
+        );
+        Ok(LiveView { ctx, server, front })
+    }
+
+    fn stop(self) {
+        drop(self.front);
+        self.server.stop().wait_blocking();
+    }
+}
+
+/// Per allow-listed topic, its bus topic index and channel: a Zenoh publisher on
+/// `apf/<robot>/<bus>/<topic>` (JSON, dropped under congestion), its Foxglove channel and
+/// ROS 2 publisher when those are on.
+fn declare_channels(
+    session: &zenoh::Session,
+    names: &Names,
+    topics: &[TopicRate],
+    live: Option<&LiveView>,
+    ros2: Option<&crate::ros2::rmw::Ros2Node>,
+) -> anyhow::Result<Vec<(usize, Channel)>> {
     let mut channels = Vec::new();
-    for t in &topics {
+    for t in topics {
         let name = BUS_TOPICS[t.index];
-        let key = key_expr(&args.robot, &bus_name, name);
+        let key = key_expr(&names.robot, &names.bus, name);
         let publisher = session
             .declare_publisher(key.clone())
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
             .congestion_control(zenoh::qos::CongestionControl::Drop)
             .wait()
             .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
-        channels.push(Channel {
-            name,
-            max_hz: t.max_hz,
-            publisher,
-            foxglove: match &live {
-                Some((ctx, _)) => Some(foxglove_channel(ctx, t.index)?),
-                None => None,
-            },
-            ros2: match &ros2_node {
-                Some(node) => node.topic(&session, t.index, channels.len())?,
-                None => None,
-            },
-            pending: None,
-            next_put_ns: 0,
-            count: TopicCount::default(),
-        });
+        let foxglove = live
+            .map(|l| foxglove_channel(&l.ctx, t.index))
+            .transpose()?;
+        let ros2 = match ros2 {
+            Some(node) => node.topic(session, t.index, channels.len())?,
+            None => None,
+        };
+        let channel = Channel::new(name, t.max_hz, publisher, foxglove, ros2);
+        channels.push((t.index, channel));
     }
-    // Each topic's JSON schema, on request.
+    Ok(channels)
+}
+
+/// Each topic's JSON schema, on request (`apf/<robot>/<bus>/<topic>/schema`).
+fn schema_queryable(
+    session: &zenoh::Session,
+    names: &Names,
+    topics: &[TopicRate],
+) -> anyhow::Result<zenoh::query::Queryable<()>> {
     let schemas: BTreeMap<String, String> = topics
         .iter()
         .map(|t| {
             let (_, schema) = logger::schema(t.index);
+            let topic = format!("{}/schema", BUS_TOPICS[t.index]);
             (
-                key_expr(
-                    &args.robot,
-                    &bus_name,
-                    &format!("{}/schema", BUS_TOPICS[t.index]),
-                ),
+                key_expr(&names.robot, &names.bus, &topic),
                 schema.to_string(),
             )
         })
         .collect();
-    let _schema_queryable = session
-        .declare_queryable(key_expr(&args.robot, &bus_name, "*/schema"))
+    session
+        .declare_queryable(key_expr(&names.robot, &names.bus, "*/schema"))
         .callback(move |query| {
             for (key, schema) in &schemas {
                 if query
@@ -479,12 +535,19 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
             }
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the schema queryable: {e}"))?;
-    // What the set is (budgets, policy), as `apf up` wrote it in the run folder: for a remote
-    // `apf monitor`. Read at each request.
-    let set_file = watch.as_ref().map(|w| w.run_dir().join("set.json"));
-    let _set_queryable = session
-        .declare_queryable(key_expr(&args.robot, &bus_name, "set"))
+        .map_err(|e| anyhow::anyhow!("declaring the schema queryable: {e}"))
+}
+
+/// What the set is (budgets, policy), as `apf up` wrote it in the run folder, for a remote
+/// `apf monitor` (`apf/<robot>/<bus>/set`). Read at each request.
+fn set_queryable(
+    session: &zenoh::Session,
+    names: &Names,
+    watch: Option<&shm_types::PeerWatch>,
+) -> anyhow::Result<zenoh::query::Queryable<()>> {
+    let set_file = watch.map(|w| w.run_dir().join("set.json"));
+    session
+        .declare_queryable(key_expr(&names.robot, &names.bus, "set"))
         .callback(move |query| {
             let reply = match &set_file {
                 None => Err("the bridge runs outside a set (no run folder)".to_string()),
@@ -499,209 +562,75 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
             };
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the set queryable: {e}"))?;
-    // Remote commands and the bridge's own state: answered in the loop below, which holds
-    // control's status and the counters.
-    let command_queryable = session
-        .declare_queryable(key_expr(&args.robot, &bus_name, "command/*"))
+        .map_err(|e| anyhow::anyhow!("declaring the set queryable: {e}"))
+}
+
+/// Remote commands and the bridge's own state: answered by the forward, which holds
+/// control's status and the counters.
+pub(crate) fn declare_requests(
+    session: &zenoh::Session,
+    names: &Names,
+) -> anyhow::Result<Requests> {
+    let commands = session
+        .declare_queryable(key_expr(&names.robot, &names.bus, "command/*"))
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the command queryable: {e}"))?;
-    let stats_key = key_expr(&args.robot, &bus_name, "bridge");
-    let info_queryable = session
+    let stats_key = key_expr(&names.robot, &names.bus, "bridge");
+    let info = session
         .declare_queryable(stats_key.clone())
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring {stats_key}: {e}"))?;
-    let stats_publisher = session
+    let stats = session
         .declare_publisher(stats_key.clone())
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .congestion_control(zenoh::qos::CongestionControl::Drop)
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring {stats_key}: {e}"))?;
+    Ok(Requests {
+        commands,
+        info,
+        stats_key,
+        stats,
+    })
+}
+
+/// The start line: where it publishes, what, and whether remote commands are on.
+fn log_start(
+    args: &Args,
+    names: &Names,
+    topics: &[TopicRate],
+    commands: &Commands,
+    operators: &[String],
+) {
+    let remote = if commands.allowed_names().is_empty() {
+        "off (read-only)".to_string()
+    } else {
+        format!(
+            "{} from {} (deadman {} ms)",
+            commands.allowed_names().join(","),
+            operators.join(","),
+            args.deadman_ms
+        )
+    };
+    let topics = topics
+        .iter()
+        .map(|t| match t.max_hz {
+            Some(h) => format!("{}={h}", BUS_TOPICS[t.index]),
+            None => BUS_TOPICS[t.index].to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join(",");
     tracing::info!(
-        robot = %args.robot,
-        bus = %bus_name,
+        robot = %names.robot,
+        bus = %names.bus,
         listen = ?args.listen,
         connect = ?args.connect,
-        remote_commands = %if commands.allowed_names().is_empty() {
-            "off (read-only)".to_string()
-        } else {
-            format!(
-                "{} from {} (deadman {} ms)",
-                commands.allowed_names().join(","),
-                operators.join(","),
-                args.deadman_ms
-            )
-        },
-        topics = %topics
-            .iter()
-            .map(|t| match t.max_hz {
-                Some(h) => format!("{}={h}", BUS_TOPICS[t.index]),
-                None => BUS_TOPICS[t.index].to_string(),
-            })
-            .collect::<Vec<_>>()
-            .join(","),
-        "bridge publishing on apf/{}/{bus_name}/<topic>",
-        args.robot
+        remote_commands = %remote,
+        topics = %topics,
+        "bridge publishing on apf/{}/{}/<topic>",
+        names.robot,
+        names.bus
     );
-
-    let counters = Counters::default();
-    let (mut producer, mut consumer) = rtrb::RingBuffer::<Sample>::new(QUEUE_CAPACITY);
-    let by_index: Vec<Option<usize>> = (0..BUS_TOPICS.len())
-        .map(|i| topics.iter().position(|t| t.index == i))
-        .collect();
-    let started = monotonic_ns();
-    let end = duration.map(|d| started.saturating_add(d.as_nanos() as u64));
-    let poll = Duration::from_millis(args.poll_ms);
-    let (mut next_heartbeat, mut next_stats) = (0u64, started + 1_000_000_000);
-    let mut bytes = 0u64;
-    let mut json = Vec::with_capacity(4096);
-    let process = fixed_str("bridge");
-    let rates: BTreeMap<&'static str, Option<f64>> =
-        channels.iter().map(|c| (c.name, c.max_hz)).collect();
-    let info = |channels: &[Channel], commands: &Commands, bytes: u64| {
-        let i = BridgeInfo {
-            robot: &args.robot,
-            bus: &bus_name,
-            uptime_s: monotonic_ns().saturating_sub(started) as f64 / 1e9,
-            rates: rates.clone(),
-            remote_commands: commands.allowed_names(),
-            summary: summary(channels, &counters, bytes, commands),
-        };
-        serde_json::to_string(&i).unwrap_or_default()
-    };
-    let mut last_status: Option<ControlStatus> = None;
-    while !stop.load(Ordering::Relaxed) && end.is_none_or(|e| monotonic_ns() < e) {
-        recorder.drain(&mut producer, &counters);
-        while let Ok(sample) = consumer.pop() {
-            if let Sample::ControlStatus(s) = &sample {
-                last_status = Some(*s);
-            }
-            let Some(c) = by_index[sample.topic_index()] else {
-                continue;
-            };
-            let ch = &mut channels[c];
-            if ch.pending.replace(sample).is_some() {
-                ch.count.decimated += 1;
-            }
-            if ch.max_hz.is_none() {
-                bytes += put(ch, &mut json);
-            }
-        }
-        let now = monotonic_ns();
-        for ch in &mut channels {
-            if let Some(hz) = ch.max_hz
-                && ch.pending.is_some()
-                && now >= ch.next_put_ns
-            {
-                bytes += put(ch, &mut json);
-                let period = (1e9 / hz) as u64;
-                // A period after the last deadline; after a stall longer than a period, from now.
-                ch.next_put_ns = if now > ch.next_put_ns + period {
-                    now + period
-                } else {
-                    ch.next_put_ns + period
-                };
-            }
-        }
-        // Requests first: a deadman queued while this loop was held up (a busy host) is the
-        // operator's, and counts before the limit is checked.
-        while let Ok(Some(query)) = command_queryable.try_recv() {
-            commands.request(query, last_status.as_ref());
-        }
-        commands.check_deadman(monotonic_ns());
-        commands.settle(last_status.as_ref(), now);
-        while let Ok(Some(query)) = info_queryable.try_recv() {
-            let _ = query
-                .reply(stats_key.as_str(), info(&channels, &commands, bytes))
-                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-                .wait();
-        }
-        if now >= next_heartbeat {
-            next_heartbeat = now + 100_000_000;
-            let hb = Heartbeat {
-                process,
-                pid: std::process::id(),
-                state: heartbeat_states::RUNNING,
-                started_ns: started,
-                ..Default::default()
-            };
-            let _ = heartbeat.publish(hb, now);
-        }
-        if now >= next_stats {
-            next_stats = now + 1_000_000_000;
-            let _ = stats_publisher
-                .put(info(&channels, &commands, bytes))
-                .wait();
-        }
-        std::thread::sleep(poll);
-    }
-    // Nobody watches a held remote enable once the bridge has gone.
-    commands.damp_held(monotonic_ns(), "the bridge stops");
-    let s = summary(&channels, &counters, bytes, &commands);
-    drop(channels);
-    if let Some((_, (server, front))) = live {
-        drop(front);
-        server.stop().wait_blocking();
-    }
-    let _ = session.close().wait();
-    Ok(s)
-}
-
-/// Puts the channel's pending sample; the JSON bytes put.
-fn put(ch: &mut Channel, json: &mut Vec<u8>) -> u64 {
-    let Some(sample) = ch.pending.take() else {
-        return 0;
-    };
-    json.clear();
-    if sample.write_json(json).is_err() {
-        ch.count.failed += 1;
-        return 0;
-    }
-    if let Some(f) = &ch.foxglove {
-        // The recording's log time (the logger's): the sample's publish time.
-        f.log_with_meta(
-            json,
-            foxglove::PartialMetadata {
-                log_time: Some(sample.header().publish_time_ns),
-            },
-        );
-    }
-    if let Some(r) = &mut ch.ros2 {
-        // Its own buffer: the JSON is still needed below.
-        r.put(&sample);
-    }
-    match ch.publisher.put(json.as_slice()).wait() {
-        Ok(()) => {
-            ch.count.published += 1;
-            json.len() as u64
-        }
-        Err(_) => {
-            ch.count.failed += 1;
-            0
-        }
-    }
-}
-
-fn summary(
-    channels: &[Channel],
-    counters: &Counters,
-    bytes: u64,
-    commands: &Commands,
-) -> BridgeSummary {
-    BridgeSummary {
-        topics: channels
-            .iter()
-            .map(|c| (c.name.to_string(), c.count))
-            .collect(),
-        bus_drops: counters.drops(),
-        bytes,
-        ros2_bytes: channels
-            .iter()
-            .filter_map(|c| c.ros2.as_ref())
-            .map(|r| r.bytes)
-            .sum(),
-        commands: commands.count,
-    }
 }
 
 /// Runs the bridge from its command line (`args[0]` is the program name), as `apf-bridge`
