@@ -29,6 +29,7 @@ mod doctor;
 #[cfg(feature = "bridge")]
 mod foxglove_plot;
 mod inputs;
+mod lock_trace;
 mod manifest;
 mod monitor;
 mod operator;

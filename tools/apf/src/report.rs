@@ -129,6 +129,9 @@ pub struct Report {
     /// process stated them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy_engine: Option<PolicyEngine>,
+    /// Control's tick lock over the run, window by window (`crate::lock_trace`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lock: Option<crate::lock_trace::LockSummary>,
 }
 
 /// The schedule and engine a policy runs on, from the contract its inference process
@@ -422,6 +425,7 @@ pub struct Collector {
     start_ns: u64,
     snapshots: BTreeMap<String, LatencySnapshot>,
     last_status: Option<ControlStatus>,
+    lock: crate::lock_trace::LockTrace,
     states: Vec<StateEntry>,
     imu_crc: u64,
     joint_crc: u64,
@@ -467,6 +471,7 @@ impl Collector {
             start_ns,
             snapshots: BTreeMap::new(),
             last_status: None,
+            lock: Default::default(),
             states: Vec::new(),
             imu_crc: 0,
             joint_crc: 0,
@@ -503,6 +508,8 @@ impl Collector {
                     reason: s.reason().name().to_string(),
                 });
             }
+            self.lock
+                .observe(&s, s.header.publish_time_ns.saturating_sub(self.start_ns));
             self.last_status = Some(s);
         }
         while let Ok(Some(h)) = self.heartbeats.recv() {
@@ -556,6 +563,7 @@ impl Collector {
             duration_s,
             delay_parts: DelayParts::of(&stages),
             policy_engine: self.policy_engine(),
+            lock: self.lock.summary(),
             stages,
             profile: None,
             trained_delay: None,
@@ -657,6 +665,9 @@ pub fn table(r: &Report) -> String {
         None => out.push_str("policy schedule and backend: not stated (no policy contract seen)"),
     }
     out.push('\n');
+    if let Some(l) = &r.lock {
+        out.push_str(&l.lines());
+    }
     let c = &r.counters;
     out.push_str(&format!(
         "\nticks {}  missed {} (overrun {}, late wake-up {})  stale actions {}  invalid actions {}  \

@@ -616,6 +616,9 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
             .matches("no deadman from the operator")
             .count()
     };
+    // Each retry adds control commands of its own (its enable, maybe the deadman's e-stop,
+    // the e-stop and release before the next try): counted for the total at the end.
+    let retries = std::cell::Cell::new(0u64);
     let hold_to_policy = || {
         for attempt in 0.. {
             let losses = deadman_losses();
@@ -628,6 +631,7 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
                     );
                     obeyed(&["estop"], "damping");
                     obeyed(&["estop", "--release"], "damping");
+                    retries.set(retries.get() + 1);
                 }
                 Err(why) => panic!("{why}"),
             }
@@ -697,11 +701,14 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
         "no damping for the e-stop command in {states:?}"
     );
     // alice's e-stop, release, enable, the deadman's e-stop, release, enable, the restarted
-    // bridge's e-stop; none of mallory's.
-    assert_eq!(
-        r["counters"]["operator_commands"].as_u64(),
-        Some(7),
-        "{}",
+    // bridge's e-stop; none of mallory's (checked where she sent them); and what each retry
+    // sent: its enable, the e-stop and release after it, and the deadman's e-stop if it was
+    // a deadman that was lost.
+    let commands = r["counters"]["operator_commands"].as_u64().unwrap_or(0);
+    let extra = retries.get();
+    assert!(
+        (7 + 3 * extra..=7 + 4 * extra).contains(&commands),
+        "{commands} operator commands after {extra} retries: {}",
         r["counters"]
     );
 }
