@@ -76,8 +76,21 @@ fn frame(k: usize, default_q: &[f32]) -> SensorFrame {
     f
 }
 
+/// The robot a shipped policy runs on, `rt/robots/<its file's name>.toml`: its clamp takes
+/// the profile's torque limits.
+fn robot_of(config: &Path) -> Result<robots::RobotProfile, String> {
+    let name = config
+        .file_stem()
+        .and_then(|n| n.to_str())
+        .unwrap_or_default();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../rt/robots/{name}.toml"));
+    robots::RobotProfile::load(&path).map_err(|e| e.to_string())
+}
+
 fn bench_rust(config: &Path, kind: BackendKind, iterations: usize) -> Result<Percentiles, String> {
-    let mut policy = Policy::load(config, kind).map_err(|e| e.to_string())?;
+    let robot = robot_of(config)?;
+    let mut policy =
+        Policy::load_for_robot(config, Some(&robot), kind).map_err(|e| e.to_string())?;
     let q0 = policy.config().config.robot.default_joint_pos_rad.clone();
     for k in 0..iterations / 10 {
         policy.step(&frame(k, &q0));

@@ -344,8 +344,11 @@ pub struct TorqueLimit {
     /// Velocity gain, N·m·s/rad: one, or one per joint. Absent: `robot.kd_nm_s_rad`.
     #[serde(default)]
     pub kd_nm_s_rad: Option<Scale>,
-    /// Torque limit, N·m: one, or one per joint.
-    pub max_torque_nm: Scale,
+    /// Torque limit, N·m: one, or one per joint; the one the policy was trained with. Absent:
+    /// the robot profile's `[[limits]] torque_nm` per joint ([`PolicyConfig::take_robot_limits`]),
+    /// so the actuators' limit is written once, in the profile.
+    #[serde(default)]
+    pub max_torque_nm: Option<Scale>,
 }
 
 /// The torque-aware clamp, per joint (see [`PolicyConfig::torque_limit`]).
@@ -437,6 +440,28 @@ pub struct LoadedConfig {
     pub check_frames: Option<PathBuf>,
 }
 
+impl LoadedConfig {
+    /// The config as it runs on `profile`'s robot: the clamp's torque limit taken from the
+    /// profile where the config states none ([`PolicyConfig::take_robot_limits`]). Without a
+    /// profile the config is returned as it is (a clamp without its limit is then refused when
+    /// the policy is built).
+    pub fn for_robot(
+        mut self,
+        profile: Option<&robots::RobotProfile>,
+    ) -> Result<LoadedConfig, ConfigLoadError> {
+        if let Some(p) = profile {
+            self.config
+                .take_robot_limits(p)
+                .map_err(|(key, reason)| ConfigLoadError::Invalid {
+                    path: self.path.clone(),
+                    key,
+                    reason,
+                })?;
+        }
+        Ok(self)
+    }
+}
+
 impl PolicyConfig {
     /// Parses TOML text (no file access, no validation).
     pub fn from_toml(text: &str) -> Result<PolicyConfig, String> {
@@ -514,21 +539,78 @@ impl PolicyConfig {
         }
     }
 
-    /// The torque-aware clamp's gains and limit per joint, if the config has the clamp.
-    pub fn torque_limit(&self) -> Option<TorqueClamp> {
-        let t = self.action.torque_limit.as_ref()?;
+    /// The torque-aware clamp's gains and limit per joint: `Ok(None)` without the clamp, an
+    /// error (dotted key, reason) when the clamp has no torque limit yet: neither the config
+    /// states one nor [`PolicyConfig::take_robot_limits`] took the profile's.
+    pub fn torque_limit(&self) -> Result<Option<TorqueClamp>, (String, String)> {
+        let Some(t) = self.action.torque_limit.as_ref() else {
+            return Ok(None);
+        };
         let six = |g: &Scale| -> [f32; JOINT_COUNT] {
             let mut out = [0.0; JOINT_COUNT];
             out.copy_from_slice(&expand_scale(Some(g), JOINT_COUNT));
             out
         };
-        let kp = t.kp_nm_rad.as_ref().or(self.robot.kp_nm_rad.as_ref())?;
-        let kd = t.kd_nm_s_rad.as_ref().or(self.robot.kd_nm_s_rad.as_ref())?;
-        Some(TorqueClamp {
+        let max = t.max_torque_nm.as_ref().ok_or_else(|| {
+            (
+                "action.torque_limit.max_torque_nm".to_string(),
+                "missing, and no robot profile (--profile) to take the actuators' \
+                 [[limits]] torque_nm from: give one or the other"
+                    .to_string(),
+            )
+        })?;
+        // Validated: each gain is given here or in [robot], exactly once.
+        let (Some(kp), Some(kd)) = (
+            t.kp_nm_rad.as_ref().or(self.robot.kp_nm_rad.as_ref()),
+            t.kd_nm_s_rad.as_ref().or(self.robot.kd_nm_s_rad.as_ref()),
+        ) else {
+            return Ok(None);
+        };
+        Ok(Some(TorqueClamp {
             kp: six(kp),
             kd: six(kd),
-            max_torque_nm: six(&t.max_torque_nm),
-        })
+            max_torque_nm: six(max),
+        }))
+    }
+
+    /// Fills the torque-aware clamp's limit from the robot profile's per-joint
+    /// `[[limits]] torque_nm` when the config states none.
+    ///
+    /// A config that states its own `max_torque_nm` (the limit it was trained with) keeps it,
+    /// but one above the profile's limit at any joint is refused, not clamped to the profile:
+    /// the policy was trained expecting torques the actuators cannot give, so its clamp and
+    /// its `last_action = "applied"` feedback would silently differ from training; like any
+    /// other contract difference, that is the operator's decision to make in the file.
+    /// On error returns (dotted key, reason), the reason naming the profile's value.
+    pub fn take_robot_limits(
+        &mut self,
+        profile: &robots::RobotProfile,
+    ) -> Result<(), (String, String)> {
+        let Some(t) = self.action.torque_limit.as_mut() else {
+            return Ok(());
+        };
+        let robot: Vec<f32> = profile.limits.iter().map(|l| l.torque_nm).collect();
+        let Some(own) = &t.max_torque_nm else {
+            t.max_torque_nm = Some(Scale::PerElement(robot));
+            return Ok(());
+        };
+        let own = expand_scale(Some(own), JOINT_COUNT);
+        for (i, (&mine, &limit)) in own.iter().zip(&robot).enumerate() {
+            if mine > limit {
+                return Err((
+                    "action.torque_limit.max_torque_nm".to_string(),
+                    format!(
+                        "{mine} N·m at joint {i} ({}) is above robot profile '{}''s limit \
+                         {limit} N·m ({}: [[limits]] torque_nm): lower it, or leave the key out \
+                         to use the profile's",
+                        profile.joints[i],
+                        profile.name,
+                        profile.origin()
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Checks every range and cross-reference. On error returns (dotted key, reason).
@@ -684,7 +766,9 @@ impl PolicyConfig {
                     (None, Some(_)) => {}
                 }
             }
-            check_positive_scale("action.torque_limit.max_torque_nm", &t.max_torque_nm, false)?;
+            if let Some(max) = &t.max_torque_nm {
+                check_positive_scale("action.torque_limit.max_torque_nm", max, false)?;
+            }
         } else if a.last_action == LastActionSource::Applied {
             // Harmless, but almost certainly a mistake: "applied" only differs with a clamp.
             return err(

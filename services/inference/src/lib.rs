@@ -27,7 +27,10 @@
 //! use inference::observation::SensorFrame;
 //! use inference::policy::Policy;
 //!
-//! let mut policy = Policy::load("services/inference/policies/agile_pf.toml".as_ref(), BackendKind::Ort)?;
+//! // The robot it runs on: the torque-aware clamp takes the profile's per-joint torque limits.
+//! let robot = robots::RobotProfile::load("rt/robots/agile_pf.toml".as_ref())?;
+//! let config = "services/inference/policies/agile_pf.toml".as_ref();
+//! let mut policy = Policy::load_for_robot(config, Some(&robot), BackendKind::Ort)?;
 //! let frame = SensorFrame { quat_wxyz: [1.0, 0.0, 0.0, 0.0], ..Default::default() };
 //! let action = policy.step(&frame);
 //! assert!(action.is_valid());

@@ -138,9 +138,21 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Loads a config and its models with `kind`, checking that they agree.
+    /// Loads a config and its models with `kind`, checking that they agree. Without a robot
+    /// profile, a torque-aware clamp needs its own `max_torque_nm` ([`Policy::load_for_robot`]).
     pub fn load(config_path: &Path, kind: BackendKind) -> Result<Policy, PolicyLoadError> {
         let loaded = PolicyConfig::load(config_path)?;
+        Policy::from_loaded(loaded, kind)
+    }
+
+    /// Like [`Policy::load`], on `profile`'s robot: a torque-aware clamp without its own limit
+    /// takes the profile's ([`LoadedConfig::for_robot`]).
+    pub fn load_for_robot(
+        config_path: &Path,
+        profile: Option<&robots::RobotProfile>,
+        kind: BackendKind,
+    ) -> Result<Policy, PolicyLoadError> {
+        let loaded = PolicyConfig::load(config_path)?.for_robot(profile)?;
         Policy::from_loaded(loaded, kind)
     }
 
@@ -251,7 +263,14 @@ impl Policy {
         };
         let mut default_q = [0.0; JOINT_COUNT];
         default_q.copy_from_slice(&cfg.robot.default_joint_pos_rad);
-        let torque = cfg.torque_limit().map(|t| (t.kp, t.kd, t.max_torque_nm));
+        let torque = cfg
+            .torque_limit()
+            .map_err(|(key, reason)| ConfigLoadError::Invalid {
+                path: loaded.path.clone(),
+                key,
+                reason,
+            })?
+            .map(|t| (t.kp, t.kd, t.max_torque_nm));
         let action = ActionPlan {
             model,
             output,

@@ -230,6 +230,7 @@ pub fn load_policy(
 ) -> anyhow::Result<(Policy, Option<robots::RobotProfile>, BackendChoice)> {
     let profile = profile.map(robots::RobotProfile::load).transpose()?;
     let loaded = crate::config::PolicyConfig::load(config)
+        .and_then(|l| l.for_robot(profile.as_ref()))
         .map_err(crate::policy::PolicyLoadError::from)
         .with_context(|| format!("loading policy {}", config.display()))?;
     if let Some(p) = &profile {

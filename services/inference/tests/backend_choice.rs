@@ -7,7 +7,6 @@ mod common;
 
 use common::*;
 use inference::backend::BackendKind;
-use inference::config::PolicyConfig;
 use inference::onnx_proto as pb;
 use inference::select::{self, BackendRequest, ChoiceReason, FrameSource, MLP_TOLERANCE};
 use prost::Message as _;
@@ -103,7 +102,7 @@ fn profile() -> robots::RobotProfile {
 
 #[test]
 fn a_graph_the_mlp_engine_runs_and_reproduces_runs_on_it() {
-    let loaded = PolicyConfig::load(&policies().join("agile_pf.toml")).unwrap();
+    let loaded = load_on(&policies().join("agile_pf.toml"), "agile_pf");
     let p = profile();
     let (policy, choice) = select::choose(&loaded, BackendRequest::Auto, Some(&p)).unwrap();
     assert_eq!(policy.backend(), BackendKind::Mlp);
@@ -149,7 +148,7 @@ fn recorded_check_frames_named_by_the_config_are_used_and_bad_ones_refused() {
         None,
         &format!("\n[backend]\ncheck_frames = \"{}\"\n", frames.display()),
     );
-    let loaded = PolicyConfig::load(&config).unwrap();
+    let loaded = load_on(&config, "agile_pf");
     let (_, choice) = select::choose(&loaded, BackendRequest::Auto, None).unwrap();
     assert_eq!(choice.kind, BackendKind::Mlp);
     let c = choice.check.unwrap();
@@ -168,7 +167,7 @@ fn recorded_check_frames_named_by_the_config_are_used_and_bad_ones_refused() {
         None,
         &format!("\n[backend]\ncheck_frames = \"{}\"\n", bad.display()),
     );
-    let loaded = PolicyConfig::load(&config).unwrap();
+    let loaded = load_on(&config, "agile_pf");
     let e = select::choose(&loaded, BackendRequest::Auto, None)
         .unwrap_err()
         .to_string();
@@ -182,7 +181,7 @@ fn a_graph_the_mlp_engine_cannot_run_runs_on_ort_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();
     let actor = actor_with_softplus(dir.path());
     let config = agile_pf_with(dir.path(), Some(&actor), "");
-    let loaded = PolicyConfig::load(&config).unwrap();
+    let loaded = load_on(&config, "agile_pf");
     let (policy, choice) = select::choose(&loaded, BackendRequest::Auto, None).unwrap();
     assert_eq!(policy.backend(), BackendKind::Ort);
     assert_eq!(choice.reason, ChoiceReason::MlpCannotRun);
@@ -208,10 +207,10 @@ fn a_graph_the_mlp_engine_cannot_run_runs_on_ort_with_the_reason() {
 fn a_tampered_weight_fails_the_check_against_the_untampered_policy() {
     let dir = tempfile::tempdir().unwrap();
     let tampered = actor_with_last_weights(dir.path(), "tampered.onnx", |w| w[7] += 1e-2);
-    let shipped = PolicyConfig::load(&policies().join("agile_pf.toml")).unwrap();
+    let shipped = load_on(&policies().join("agile_pf.toml"), "agile_pf");
     let sub = dir.path().join("t");
     std::fs::create_dir(&sub).unwrap();
-    let loaded = PolicyConfig::load(&agile_pf_with(&sub, Some(&tampered), "")).unwrap();
+    let loaded = load_on(&agile_pf_with(&sub, Some(&tampered), ""), "agile_pf");
     let frames = select::check_frames(&shipped, None).unwrap();
     let mut candidate = inference::Policy::from_loaded(loaded, BackendKind::Mlp).unwrap();
     let mut reference = inference::Policy::from_loaded(shipped.clone(), BackendKind::Ort).unwrap();
@@ -233,7 +232,7 @@ fn weights_the_engines_round_differently_beyond_the_tolerance_are_refused_for_ml
         w.iter_mut().for_each(|x| *x *= 1e4)
     });
     let config = agile_pf_with(dir.path(), Some(&actor), "");
-    let loaded = PolicyConfig::load(&config).unwrap();
+    let loaded = load_on(&config, "agile_pf");
     let (policy, choice) = select::choose(&loaded, BackendRequest::Auto, None).unwrap();
     assert_eq!(policy.backend(), BackendKind::Ort);
     assert_eq!(choice.reason, ChoiceReason::MlpDiffers);

@@ -16,8 +16,15 @@ const OBS_ABS: f32 = 2e-5;
 const NET_ABS: f32 = 2e-4;
 const NET_REL: f32 = 2e-4;
 
+/// The robot a reference was computed for: its config's name (`policies/tron1.toml` runs on
+/// `rt/robots/tron1.toml`), whose torque limits the clamp takes.
+fn robot_of(reference: &Value) -> robots::RobotProfile {
+    let config = Path::new(reference["config"].as_str().unwrap());
+    robot(config.file_stem().unwrap().to_str().unwrap())
+}
+
 fn replay(config: &Path, reference: &Value, kind: BackendKind) {
-    let mut policy = Policy::load(config, kind)
+    let mut policy = Policy::load_for_robot(config, Some(&robot_of(reference)), kind)
         .unwrap_or_else(|e| panic!("{kind}: loading {}: {e}", config.display()));
     let layout = policy.observation().observation_layout();
     let steps = reference["steps"].as_array().unwrap();
@@ -147,7 +154,8 @@ fn replay(config: &Path, reference: &Value, kind: BackendKind) {
 
 fn history_check(config: &Path, reference: &Value, order_newest_first: bool) {
     // Independent of the reference's model inputs: the encoder input's newest block is o_t.
-    let mut policy = Policy::load(config, BackendKind::Ort).unwrap();
+    let mut policy =
+        Policy::load_for_robot(config, Some(&robot_of(reference)), BackendKind::Ort).unwrap();
     let n = policy.observation().observation_size();
     let steps = reference["steps"].as_array().unwrap();
     let mut seen: Vec<Vec<f32>> = Vec::new();

@@ -73,8 +73,8 @@ fn out_of_range_values_are_refused_naming_the_key() {
             "3 elements, 6 expected",
         ),
         (
-            "max_torque_nm = 90.0",
-            "max_torque_nm = 0.0",
+            "[action.torque_limit]\n",
+            "[action.torque_limit]\nmax_torque_nm = 0.0\n",
             "action.torque_limit.max_torque_nm",
             "> 0",
         ),
@@ -88,6 +88,72 @@ fn out_of_range_values_are_refused_naming_the_key() {
         let msg = load_err(&config, BackendKind::Mlp);
         assert_mentions(&msg, &["policy.toml", key, why]);
     }
+}
+
+/// The torque-aware clamp of `config` loaded on `robot` (None: without a profile).
+fn clamp_on(config: &Path, robot: Option<&robots::RobotProfile>) -> Result<[f32; 6], String> {
+    let loaded = inference::PolicyConfig::load(config)
+        .and_then(|l| l.for_robot(robot))
+        .map_err(|e| e.to_string())?;
+    let clamp = loaded
+        .config
+        .torque_limit()
+        .map_err(|(k, r)| format!("{k}: {r}"))?;
+    Ok(clamp.expect("agile_pf.toml has the clamp").max_torque_nm)
+}
+
+#[test]
+fn the_clamp_takes_the_profiles_torque_limits_unless_the_policy_states_a_lower_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = policies().join("agile_pf.toml");
+    let mut profile = robot("agile_pf");
+    profile.limits[2].torque_nm = 60.0;
+    assert_eq!(
+        clamp_on(&shipped, Some(&profile)).unwrap(),
+        [90.0, 90.0, 60.0, 90.0, 90.0, 90.0],
+        "the profile's limit, per joint"
+    );
+    // The limit the policy was trained with, below the actuators': kept.
+    let own = |v: &str| {
+        agile_pf_edited(dir.path(), |t| {
+            t.replace(
+                "[action.torque_limit]\n",
+                &format!("[action.torque_limit]\nmax_torque_nm = {v}\n"),
+            )
+        })
+    };
+    assert_eq!(clamp_on(&own("50.0"), Some(&profile)).unwrap(), [50.0; 6]);
+    // Above the actuators' at one joint: refused, naming the file, key, joint and the
+    // profile's value.
+    let msg = clamp_on(&own("80.0"), Some(&profile)).unwrap_err();
+    assert_mentions(
+        &msg,
+        &[
+            "policy.toml",
+            "action.torque_limit.max_torque_nm",
+            "80 N·m at joint 2 (l_knee)",
+            "'agile_pf'",
+            "60 N·m",
+            "torque_nm",
+        ],
+    );
+    // Without a profile, the policy's own limit is all there is ...
+    assert_eq!(clamp_on(&own("80.0"), None).unwrap(), [80.0; 6]);
+    // ... and without either, the policy is refused naming the key.
+    let msg = clamp_on(&shipped, None).unwrap_err();
+    assert_mentions(
+        &msg,
+        &["action.torque_limit.max_torque_nm", "missing", "--profile"],
+    );
+    let msg = load_err(&shipped, BackendKind::Mlp);
+    assert_mentions(
+        &msg,
+        &[
+            "agile_pf.toml",
+            "action.torque_limit.max_torque_nm",
+            "--profile",
+        ],
+    );
 }
 
 #[test]
@@ -153,6 +219,8 @@ fn check_with_runtime(lib: &Path) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_apf-inference"))
         .args(["--check", "--backend", "ort", "--config"])
         .arg(policies().join("agile_pf.toml"))
+        .arg("--profile")
+        .arg(crate_dir().join("../../rt/robots/agile_pf_sim.toml"))
         .env("ORT_DYLIB_PATH", lib)
         .output()
         .unwrap()
@@ -179,6 +247,8 @@ fn a_missing_or_broken_onnx_runtime_is_a_clear_error_not_a_crash() {
     let out = Command::new(env!("CARGO_BIN_EXE_apf-inference"))
         .args(["--check", "--backend", "tract", "--config"])
         .arg(policies().join("agile_pf.toml"))
+        .arg("--profile")
+        .arg(crate_dir().join("../../rt/robots/agile_pf_sim.toml"))
         .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
         .output()
         .unwrap();
@@ -253,6 +323,8 @@ fn the_mlp_backend_needs_no_runtime_beside_tract_and_names_a_bad_kernel_choice()
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_apf-inference"));
         cmd.args(["--check", "--backend", "mlp", "--config"])
             .arg(policies().join("agile_pf.toml"))
+            .arg("--profile")
+            .arg(crate_dir().join("../../rt/robots/agile_pf_sim.toml"))
             .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so");
         match kernel {
             Some(k) => cmd.env(inference::backend::KERNEL_ENV, k),

@@ -48,6 +48,8 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
     let mut child = Command::new(env!("CARGO_BIN_EXE_apf-inference"))
         .args(["--backend", backend, "--config"])
         .arg(policies().join("agile_pf.toml"))
+        .arg("--profile")
+        .arg(crate_dir().join("../../rt/robots/agile_pf_sim.toml"))
         .arg("--report")
         .arg(&report_path)
         .env("APF_BUS", &root)
@@ -139,7 +141,7 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
         "an 'inference' latency snapshot was published"
     );
 
-    // The report holds the 12 ms gate's verdict, and the run printed it.
+    // The report holds the profile's 12 ms gate's verdict (at p99), and the run printed it.
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
     let gate = &report["budgets"][0];
@@ -152,7 +154,7 @@ fn the_service_publishes_stamped_actions_flags_nan_and_reports_the_budget_gate()
         "{report}"
     );
     assert!(
-        stdout.contains("budget inference p99.9 <= 12.000 ms"),
+        stdout.contains("budget inference p99 <= 12.000 ms"),
         "{stdout}"
     );
 }

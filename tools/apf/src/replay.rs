@@ -653,7 +653,14 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
     let rec = read(&args.files, args.caps)?;
     let run = run_manifest(&args.files[0]);
     let policy_path = policy_path(args, run.as_ref())?;
-    let mut policy = Policy::load(&policy_path, args.backend)
+    let profile = match (&args.profile, &run) {
+        (Some(p), _) => Some(robots::RobotProfile::load(p)?),
+        (None, Some((m, _, _))) => m.profile.clone(),
+        (None, None) => None,
+    };
+    // On the robot's profile as inference ran it: a clamp without its own limit takes the
+    // profile's.
+    let mut policy = Policy::load_for_robot(&policy_path, profile.as_ref(), args.backend)
         .with_context(|| format!("loading policy {}", policy_path.display()))?;
     let recorded_id = recorded_policy(args, &rec)?;
     let actions: Vec<&Action> = rec
@@ -666,11 +673,6 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
         "the recording holds no action of policy {recorded_id:#010x}"
     );
     let reproduce = policy.id() == recorded_id;
-    let profile = match (&args.profile, &run) {
-        (Some(p), _) => Some(robots::RobotProfile::load(p)?),
-        (None, Some((m, _, _))) => m.profile.clone(),
-        (None, None) => None,
-    };
     if !reproduce && profile.is_none() {
         bail!("a candidate is judged against the robot's limits: give --profile");
     }

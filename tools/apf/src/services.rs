@@ -46,7 +46,12 @@ pub fn check_config(service: &str, args: &[String]) -> anyhow::Result<()> {
             // Its command line as the service parses it (an engine this build leaves out).
             inference::check_args(args)?;
             if let Some(path) = &config {
-                let loaded = inference::PolicyConfig::load(path)?;
+                // Its torque-aware clamp on this robot (a limit above the profile's, or none
+                // at all without a profile, is refused).
+                let loaded = inference::PolicyConfig::load(path)?.for_robot(profile.as_ref())?;
+                if let Err((key, reason)) = loaded.config.torque_limit() {
+                    anyhow::bail!("policy config {}: key '{key}': {reason}", path.display());
+                }
                 if let Some(p) = &profile {
                     // The check the inference service makes at start, so `apf up` refuses
                     // what inference would.

@@ -110,3 +110,17 @@ pub fn assert_close(what: &str, actual: &[f32], expected: &[f32], abs: f32, rel:
         );
     }
 }
+
+/// The robot profile `rt/robots/<name>.toml`.
+pub fn robot(name: &str) -> robots::RobotProfile {
+    let path = crate_dir().join(format!("../../rt/robots/{name}.toml"));
+    robots::RobotProfile::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// `config` loaded as it runs on robot `name`: its torque-aware clamp takes the profile's
+/// limits where the config states none, as inference started with `--profile` does.
+pub fn load_on(config: &Path, name: &str) -> inference::config::LoadedConfig {
+    inference::PolicyConfig::load(config)
+        .and_then(|l| l.for_robot(Some(&robot(name))))
+        .unwrap_or_else(|e| panic!("{}: {e}", config.display()))
+}
