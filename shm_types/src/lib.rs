@@ -40,18 +40,10 @@ pub use trust::{PeerWatch, Peers};
 /// their order or their meaning: processes with different versions refuse to connect.
 pub const LAYOUT_VERSION: u32 = 13;
 
-/// Number of actuated joints on Agile-PF.
+/// Number of actuated joints. Every array of six in this crate is in the robot profile's joint
+/// order (`robots::RobotProfile::joints`, `rt/robots/*.toml`): the names are the profile's,
+/// not the wire's.
 pub const JOINT_COUNT: usize = 6;
-
-/// Joint names in the order used in every array of six in this crate.
-pub const JOINT_NAMES: [&str; JOINT_COUNT] = [
-    "l_hip_abad",
-    "l_hip_pitch",
-    "l_knee",
-    "r_hip_abad",
-    "r_hip_pitch",
-    "r_knee",
-];
 
 /// The project's one time base: `CLOCK_MONOTONIC` in nanoseconds (from `apf-clock`). Every
 /// stamp in every header is on this clock, so stamps from different processes on one machine

@@ -267,7 +267,7 @@ pub struct JointSample {
     pub error_code: u32,
 }
 
-/// Measured state of the six joints, in [`crate::JOINT_NAMES`] order.
+/// Measured state of the six joints, in the robot profile's joint order.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("apf::JointState")]

@@ -23,6 +23,27 @@ use shm_types::JOINT_COUNT;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+/// The shipped Agile-PF profile (`rt/robots/agile_pf.toml`, built into the binary), for what
+/// has no profile of its own at hand: a config parsed alone (control's, the simulator's), the
+/// simulators that stand in for Agile-PF, the logger's and bridge's labels of a wire array.
+/// Code that has a profile uses that one.
+pub fn agile_pf() -> &'static RobotProfile {
+    static PROFILE: std::sync::LazyLock<RobotProfile> = std::sync::LazyLock::new(|| {
+        let origin = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/agile_pf.toml"));
+        RobotProfile::parse(include_str!("../agile_pf.toml"), origin).expect(
+            "the shipped agile_pf.toml parses (tested: the_built_in_agile_pf_profile_parses)",
+        )
+    });
+    &PROFILE
+}
+
+/// The joint names of [`agile_pf`], in wire order (every array of six on the bus is in its
+/// profile's joint order): labels where no profile is at hand.
+pub fn agile_pf_joint_names() -> [&'static str; JOINT_COUNT] {
+    let joints = &agile_pf().joints;
+    std::array::from_fn(|j| joints[j].as_str())
+}
+
 /// Longest chain of `base` profiles (a profile over a profile over ...).
 pub const MAX_BASE_DEPTH: usize = 4;
 
@@ -990,6 +1011,16 @@ impl Contract {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_built_in_agile_pf_profile_parses() {
+        let p = agile_pf();
+        assert_eq!(p.name, "agile_pf");
+        let from_file =
+            RobotProfile::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("agile_pf.toml"))
+                .unwrap();
+        assert_eq!(agile_pf_joint_names().map(String::from), from_file.joints);
+    }
 
     /// A complete profile (joints a-f; abad, hip, knee limits for each leg).
     fn agile() -> String {

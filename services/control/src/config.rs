@@ -146,8 +146,8 @@ pub struct ControlConfig {
     pub lock_max_step_us: u32,
     /// The tick on which a policy step's action is due and not yet there waits for it, at
     /// most this long, µs (`control::wait`; 0: never waits, the action goes out on the next
-    /// tick). At most a quarter of the loop period, so the next tick keeps its time; absent:
-    /// 500 µs, or a quarter of the period if that is less.
+    /// tick). At most half the loop period, so the next tick keeps its time; absent: 45 % of
+    /// the period (900 µs at 500 Hz: past it the next tick is nearly as soon).
     pub action_wait_us: Option<u32>,
 }
 
@@ -548,7 +548,7 @@ impl ControlConfig {
         }
         self.validate_lock(origin)?;
         for (j, l) in self.limits.iter().enumerate() {
-            let key = format!("limits[{j}] ({})", shm_types::JOINT_NAMES[j]);
+            let key = format!("limits[{j}] ({})", robots::agile_pf_joint_names()[j]);
             if !(l.q_min_rad.is_finite() && l.q_max_rad.is_finite() && l.q_min_rad < l.q_max_rad) {
                 return Err(err(&key, "q_min_rad must be < q_max_rad".into()));
             }
@@ -594,7 +594,7 @@ impl ControlConfig {
     }
 
     /// The lock's keys: a margin below half the period, a step within 1 µs..period/20; the
-    /// action wait at most a quarter of the period.
+    /// action wait at most half the period.
     fn validate_lock(&self, origin: &str) -> Result<(), ConfigError> {
         let period_us = self.period_ns() / 1_000;
         let bad = |key: &str, what: String| ConfigError::Range {
@@ -612,11 +612,11 @@ impl ControlConfig {
             ));
         }
         if let Some(wait) = self.action_wait_us
-            && u64::from(wait) * 4 > period_us
+            && u64::from(wait) * 2 > period_us
         {
             return Err(bad(
                 "action_wait_us",
-                format!("{wait} µs is more than a quarter of the loop period"),
+                format!("{wait} µs is more than half the loop period"),
             ));
         }
         let step = u64::from(self.lock_max_step_us);
@@ -642,7 +642,7 @@ impl ControlConfig {
     pub fn action_wait_ns(&self) -> u64 {
         match self.action_wait_us {
             Some(us) => u64::from(us) * 1_000,
-            None => (self.period_ns() / 4).min(500_000),
+            None => self.period_ns() * 45 / 100,
         }
     }
 
@@ -762,11 +762,11 @@ lock_margin_us = 80
         .unwrap();
         assert!(!c.lock().enabled);
         assert_eq!(c.lock().margin_ns, 80_000);
-        assert_eq!(d.action_wait_ns(), 500_000);
+        assert_eq!(d.action_wait_ns(), 900_000);
         let off = ControlConfig::parse("action_wait_us = 0\n", "c.toml").unwrap();
         assert_eq!(off.action_wait_ns(), 0);
         let fast = ControlConfig::parse("rate_hz = 1000\n", "c.toml").unwrap();
-        assert_eq!(fast.action_wait_ns(), 250_000, "a quarter of a 1 ms period");
+        assert_eq!(fast.action_wait_ns(), 450_000, "45 % of a 1 ms period");
         for (bad, key) in [
             (
                 "lock_margin_us = 1000
@@ -784,7 +784,7 @@ lock_margin_us = 80
                 "lock_max_step_us",
             ),
             (
-                "action_wait_us = 600
+                "action_wait_us = 1001
 ",
                 "action_wait_us",
             ),

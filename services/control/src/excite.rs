@@ -13,7 +13,7 @@
 //! builder's torque and speed limits shape the motion.
 
 use crate::config::ControlConfig;
-use shm_types::{JOINT_COUNT, JOINT_NAMES};
+use shm_types::JOINT_COUNT;
 use std::path::Path;
 
 /// Largest change of a target between two rows, rad. Steps are part of an excitation (the PD
@@ -50,7 +50,7 @@ pub enum TrajectoryError {
 pub struct Trajectory {
     /// Sample times, s, strictly increasing from the first.
     pub t_s: Vec<f64>,
-    /// Targets per sample, rad, in `JOINT_NAMES` order.
+    /// Targets per sample, rad, in the robot profile's joint order.
     pub q_rad: Vec<[f32; JOINT_COUNT]>,
 }
 
@@ -88,14 +88,14 @@ impl Trajectory {
             .iter()
             .position(|h| *h == "t")
             .ok_or("no `t` column")?;
-        let cols: Vec<Option<usize>> = JOINT_NAMES
+        let cols: Vec<Option<usize>> = robots::agile_pf_joint_names()
             .iter()
             .map(|j| header.iter().position(|h| *h == format!("{j}.q_des")))
             .collect();
         if cols.iter().all(Option::is_none) {
             return Err(format!(
                 "no `<joint>.q_des` column for any of {}",
-                JOINT_NAMES.join(", ")
+                robots::agile_pf_joint_names().join(", ")
             ));
         }
         let limits = &cfg.limits;
@@ -128,7 +128,7 @@ impl Trajectory {
             let mut q = hold_rad;
             for j in 0..JOINT_COUNT {
                 if let Some(c) = cols[j] {
-                    let name = format!("{}.q_des", JOINT_NAMES[j]);
+                    let name = format!("{}.q_des", robots::agile_pf_joint_names()[j]);
                     let v = num(c, &name)? as f32;
                     let lim = &limits[j];
                     if v < lim.q_min_rad || v > lim.q_max_rad {
@@ -146,7 +146,7 @@ impl Trajectory {
                     if jump > MAX_JUMP_RAD {
                         return Err(format!(
                             "row {row}: `{}.q_des` jumps {jump:.2} rad from the previous row (at most {MAX_JUMP_RAD})",
-                            JOINT_NAMES[j]
+                            robots::agile_pf_joint_names()[j]
                         ));
                     }
                 }

@@ -17,7 +17,7 @@ pub struct SensorFrame {
     pub quat_wxyz: [f32; 4],
     /// Gyro, body frame, rad/s.
     pub gyro_rad_s: [f32; 3],
-    /// Joint positions, rad, `shm_types::JOINT_NAMES` order.
+    /// Joint positions, rad, the robot profile's joint order.
     pub q_rad: [f32; JOINT_COUNT],
     /// Joint velocities, rad/s.
     pub dq_rad_s: [f32; JOINT_COUNT],

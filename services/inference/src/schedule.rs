@@ -19,9 +19,10 @@
 //!   `period`-th IMU sample, whatever the sensor's phase and drift, and control's tick grid
 //!   locks to the same samples (`control::lock`: the tick comes the measured sample → action
 //!   cost plus a margin after the sample), so nothing here aims at a tick. The sample is
-//!   awaited in a window from half a `window` before it is due to a whole `window` after (a
-//!   sample held up on its way still starts its step; one never comes early by more than the
-//!   jitter of the due time). The due time follows the triggers like a phase-locked loop: a
+//!   awaited in a window from half a `window` before it is due to one and a half after (a
+//!   sample held up on its way, up to 1.5 ms with the default 1 ms, still starts its step,
+//!   and the next sample of a 500 Hz IMU is still 0.5 ms away; one never comes early by more
+//!   than the jitter of the due time). The due time follows the triggers like a phase-locked loop: a
 //!   [`DUE_GAIN`] share of each trigger's offset, offsets past [`DUE_GATE_NS`] (a late
 //!   sample) not followed unless [`DUE_OUTLIERS`] come in a row (the IMU's phase moved), so
 //!   one late sample does not move the next window past its sample. The IMU's own clock,
@@ -91,7 +92,7 @@ pub struct Timing {
     /// trigger's period (2 ms for a 500 Hz IMU), or an older sample can start the step, and
     /// shorter than the control period minus the lead, or the step serves an earlier tick.
     /// [`Schedule::Locked`]: the window opens half of this before the sample is due and
-    /// closes this after.
+    /// closes one and a half of it after.
     pub window_ns: u64,
 }
 
@@ -289,7 +290,7 @@ impl<C: Clock> Scheduler<C> {
     /// window around the next one due. The wake's target is the window's end (the tick that
     /// applies the action is control's to place).
     fn wait_locked(&mut self, mut fresh: impl FnMut() -> bool) -> Wake {
-        let (before, after) = (self.timing.window_ns / 2, self.timing.window_ns);
+        let (before, after) = (self.timing.window_ns / 2, self.timing.window_ns * 3 / 2);
         let now = self.clock.now_ns();
         let (opens, due, closes) = match self.due_ns {
             None => (now, None, now + self.period_ns),
@@ -541,17 +542,17 @@ mod tests {
         let w = s.wait(|| c.now_ns() >= 3 * MS);
         assert!(w.deadline_ns >= 3 * MS && w.deadline_ns < 3 * MS + POLL_NS);
         let started = w.deadline_ns;
-        // The IMU goes quiet: the step starts a window after it was due, and the next
-        // window stays on the period.
+        // The IMU goes quiet: the step starts a window and a half after it was due, and the
+        // next window stays on the period.
         let w = s.wait(|| false);
-        assert_eq!(w.deadline_ns, started + 21 * MS);
+        assert_eq!(w.deadline_ns, started + 21 * MS + MS / 2);
         let w = s.wait(|| false);
-        assert_eq!(w.deadline_ns, started + 41 * MS);
+        assert_eq!(w.deadline_ns, started + 41 * MS + MS / 2);
         assert_eq!(s.counters().untriggered, 2);
         // A step that ran past the next window: that one is skipped.
         clock.set(started + 62 * MS);
         let w = s.wait(|| false);
-        assert_eq!(w.deadline_ns, started + 81 * MS);
+        assert_eq!(w.deadline_ns, started + 81 * MS + MS / 2);
         assert_eq!(s.counters().skipped_targets, 1);
         // Three in a row without a sample: the next step takes the first sample there is,
         // whatever its phase.
@@ -585,9 +586,9 @@ mod tests {
 
     #[test]
     fn a_late_sample_starts_its_step_and_does_not_move_the_next_window() {
-        // Every sample on time at 5 ms + k·20 ms, but the fifth 0.7 ms late.
+        // Every sample on time at 5 ms + k·20 ms, but the fifth 1.3 ms late.
         let on_time = |k: u64| 5 * MS + k * 20 * MS;
-        let arrival = |k: u64| on_time(k) + if k == 5 { 700_000 } else { 0 };
+        let arrival = |k: u64| on_time(k) + if k == 5 { 1_300_000 } else { 0 };
         let (starts, counts) = run_locked(10, arrival);
         for (k, &start) in starts.iter().enumerate() {
             let at = arrival(k as u64);

@@ -1,7 +1,7 @@
 //! `apf log export FILE --topics ... --out X.csv`: selected topics as one CSV table, in the
 //! format the gap-diagnosis tool reads (`tools/gap/README.md`): column `t` (seconds from the first row),
 //! then per joint `<joint>.q_des`, `<joint>.q`, `<joint>.dq`, `<joint>.tau` (commanded),
-//! joint names from `shm_types::JOINT_NAMES`.
+//! joint names from `robots::agile_pf_joint_names`.
 //!
 //! One row per message of the base topic (`joint_state` when selected, else the first topic),
 //! at its header sample time. Every other topic is sample-and-hold: its newest message
@@ -13,7 +13,7 @@
 use crate::topics::{BUS_TOPICS, TOPIC_PREFIX};
 use anyhow::Context as _;
 use serde_json::Value;
-use shm_types::{JOINT_COUNT, JOINT_NAMES};
+use shm_types::JOINT_COUNT;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -200,7 +200,7 @@ fn export_to<W: std::io::Write>(
                 current.get("joint_command").copied()
             };
             for j in 0..JOINT_COUNT {
-                let name = JOINT_NAMES[j];
+                let name = robots::agile_pf_joint_names()[j];
                 let s = state.map(|s| &s["joints"][j]);
                 let c = cmd.map(|c| &c["joints"][j]);
                 if let Some(c) = c {

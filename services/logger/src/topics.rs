@@ -10,9 +10,9 @@
 use serde::Serialize;
 use serde_json::{Value, json};
 use shm_types::{
-    CommandMode, ControlStatus, Header, Heartbeat, ImuSample, JOINT_COUNT, JOINT_NAMES,
-    JointCommand, JointState, JoystickState, LatencySnapshot, Message, OperatorCommand,
-    PolicyAction, SafetyState, StateReason, SwapRequest, lock_states, operator_commands,
+    CommandMode, ControlStatus, Header, Heartbeat, ImuSample, JOINT_COUNT, JointCommand,
+    JointState, JoystickState, LatencySnapshot, Message, OperatorCommand, PolicyAction,
+    SafetyState, StateReason, SwapRequest, lock_states, operator_commands,
 };
 
 /// Prefix of every channel topic in the file.
@@ -308,7 +308,10 @@ pub fn stats_schema() -> Value {
 /// layout version.
 pub fn channel_metadata() -> std::collections::BTreeMap<String, String> {
     let mut m = std::collections::BTreeMap::new();
-    m.insert("joint_names".into(), JOINT_NAMES.join(","));
+    m.insert(
+        "joint_names".into(),
+        robots::agile_pf_joint_names().join(","),
+    );
     m.insert(
         "layout_version".into(),
         shm_types::LAYOUT_VERSION.to_string(),
@@ -344,7 +347,7 @@ fn floats(n: usize, d: &str) -> Value {
 fn joints_schema(item: Value) -> Value {
     json!({"type": "array", "items": object(item), "minItems": JOINT_COUNT,
            "maxItems": JOINT_COUNT,
-           "description": format!("per joint: {}", JOINT_NAMES.join(", "))})
+           "description": format!("per joint: {}", robots::agile_pf_joint_names().join(", "))})
 }
 
 fn header_schema() -> Value {

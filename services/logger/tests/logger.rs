@@ -8,7 +8,6 @@ mod traffic;
 
 use logger::topics::{BUS_TOPICS, STATS_TOPIC, channel_topic};
 use serde_json::Value;
-use shm_types::JOINT_NAMES;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -177,7 +176,7 @@ fn full_rate_traffic_is_recorded_completely_and_reads_in_python_check_and_export
     let s = logger::export::export(&file, &[], &csv).unwrap();
     assert!(!s.truncated);
     let mut expected_cols = vec!["t".to_string()];
-    for j in JOINT_NAMES {
+    for j in robots::agile_pf_joint_names() {
         for c in ["q_des", "q", "dq", "tau"] {
             expected_cols.push(format!("{j}.{c}"));
         }

@@ -18,7 +18,6 @@ use devices::lower_board::{
 };
 use devices::serial::{NoWaitTty, TTYPort, open_serial};
 use serde::Serialize;
-use shm_types::JOINT_NAMES;
 
 use crate::UsageError;
 
@@ -89,13 +88,16 @@ fn open(device: &str) -> anyhow::Result<Host> {
 }
 
 fn joint_index(name: &str) -> anyhow::Result<usize> {
-    JOINT_NAMES.iter().position(|n| *n == name).ok_or_else(|| {
-        UsageError(format!(
-            "no joint `{name}`: the joints are {}",
-            JOINT_NAMES.join(", ")
-        ))
-        .into()
-    })
+    robots::agile_pf_joint_names()
+        .iter()
+        .position(|n| *n == name)
+        .ok_or_else(|| {
+            UsageError(format!(
+                "no joint `{name}`: the joints are {}",
+                robots::agile_pf_joint_names().join(", ")
+            ))
+            .into()
+        })
 }
 
 /// The status bits by name.
@@ -161,7 +163,7 @@ fn feedback_report(f: &JointFeedbackFrame) -> FeedbackReport {
             .map(|j| {
                 let r = &f.joints[j];
                 JointReport {
-                    name: JOINT_NAMES[j],
+                    name: robots::agile_pf_joint_names()[j],
                     mode: mode_name(r.mode),
                     q_rad: r.q_rad,
                     dq_rad_s: r.dq_rad_s,
@@ -378,7 +380,7 @@ fn hold(device: &str, joint: &str, kp: f32, kd: f32, seconds: f64) -> anyhow::Re
         .map(|r| r.feedback.joints[j].q_rad)
         .collect();
     Ok(HoldReport {
-        joint: JOINT_NAMES[j],
+        joint: robots::agile_pf_joint_names()[j],
         kp_nm_rad: kp,
         kd_nm_s_rad: kd,
         seconds,
@@ -446,7 +448,7 @@ fn zero(device: &str, joints: &str) -> anyhow::Result<ZeroReport> {
     let names = |m: u8| -> Vec<&'static str> {
         (0..JOINT_COUNT)
             .filter(|j| m & (1 << j) != 0)
-            .map(|j| JOINT_NAMES[j])
+            .map(|j| robots::agile_pf_joint_names()[j])
             .collect()
     };
     Ok(ZeroReport {

@@ -679,7 +679,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
     let t0 = actions[0].header.publish_time_ns;
     let names: Vec<String> = match &profile {
         Some(p) => p.joints.to_vec(),
-        None => shm_types::JOINT_NAMES
+        None => robots::agile_pf_joint_names()
             .iter()
             .map(|s| s.to_string())
             .collect(),

@@ -4,8 +4,8 @@
 use rt::budget::{Budget, Verdict, gate_snapshots};
 use serde::{Deserialize, Serialize};
 use shm_types::{
-    Bus, ControlStatus, Heartbeat, ImuSample, JOINT_NAMES, JointState, LatencySnapshot,
-    PolicyContract, SafetyState, Subscriber, heartbeat_states,
+    Bus, ControlStatus, Heartbeat, ImuSample, JointState, LatencySnapshot, PolicyContract,
+    SafetyState, Subscriber, heartbeat_states,
 };
 use std::collections::BTreeMap;
 
@@ -594,7 +594,7 @@ impl Collector {
                 .stand_up_joints
                 .or(self.standing_joints)
                 .map(|js| {
-                    JOINT_NAMES
+                    robots::agile_pf_joint_names()
                         .iter()
                         .zip(js.joints.iter())
                         .map(|(n, j)| (n.to_string(), j.q_rad))

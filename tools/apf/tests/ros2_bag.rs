@@ -39,7 +39,7 @@ fn python() -> Option<PathBuf> {
 }
 
 fn check(py: &Path, bag: &Path, recording: &Path) -> Output {
-    let names: Vec<&str> = shm_types::JOINT_NAMES.to_vec();
+    let names: Vec<&str> = robots::agile_pf_joint_names().to_vec();
     Command::new(py)
         .arg(repo().join("tools/apf/tests/ros2_bag_check.py"))
         .arg(bag)

@@ -220,7 +220,7 @@ fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
     // Stand-up brought the joints to the stand pose before the (untrained) policy took over.
     let cfg = control::ControlConfig::load(&repo().join("services/control/control.toml")).unwrap();
     let q = &r["stand_up_q_rad"];
-    for (j, name) in shm_types::JOINT_NAMES.iter().enumerate() {
+    for (j, name) in robots::agile_pf_joint_names().iter().enumerate() {
         let got = q[name].as_f64().unwrap_or(f64::NAN);
         let want = f64::from(cfg.stand_pose_rad[j]);
         assert!(

@@ -431,7 +431,10 @@ pub fn export_sim_config(
         if list.is_empty() {
             continue;
         }
-        let Some(i) = shm_types::JOINT_NAMES.iter().position(|n| *n == joint) else {
+        let Some(i) = robots::agile_pf_joint_names()
+            .iter()
+            .position(|n| *n == joint)
+        else {
             not_applied.push(format!("{joint}: not a joint of the robot's sim config"));
             continue;
         };

@@ -45,10 +45,13 @@ pub fn replay(
     }
     let mut index = Vec::new();
     for (name, _) in models {
-        let Some(i) = shm_types::JOINT_NAMES.iter().position(|n| n == name) else {
+        let Some(i) = robots::agile_pf_joint_names()
+            .iter()
+            .position(|n| n == name)
+        else {
             bail!(
                 "joint `{name}` is not one of the robot's ({}): the MuJoCo replay drives those",
-                shm_types::JOINT_NAMES.join(", ")
+                robots::agile_pf_joint_names().join(", ")
             );
         };
         index.push(i);

@@ -12,14 +12,16 @@ use crate::plant::{
 use crate::rng::Rng;
 
 /// The robot's joints, in the project's order (the names the logger's CSV export uses).
-pub const ROBOT_JOINTS: [&str; 6] = shm_types::JOINT_NAMES;
+pub fn robot_joints() -> [&'static str; 6] {
+    robots::agile_pf_joint_names()
+}
 
 /// Size of the generated data.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SelftestConfig {
     /// Fit recording length, s.
     pub duration_s: f64,
-    /// Number of joints (first of [`ROBOT_JOINTS`]).
+    /// Number of joints (first of [`robot_joints`]).
     pub joints: usize,
     /// Sample rate, Hz.
     pub rate_hz: f64,
@@ -329,8 +331,8 @@ pub fn make_case_with(
     let tag = hidden.map_or(99, |e| e as u64);
     let mut rng = Rng::new(seed.wrapping_mul(1_000_003).wrapping_add(tag));
     let (kp, kd, rate) = (30.0, 1.5, 500.0);
-    let n = cfg.joints.clamp(1, ROBOT_JOINTS.len());
-    let names: Vec<String> = ROBOT_JOINTS[..n].iter().map(|s| s.to_string()).collect();
+    let n = cfg.joints.clamp(1, robot_joints().len());
+    let names: Vec<String> = robot_joints()[..n].iter().map(|s| s.to_string()).collect();
     let ranged = rng.unit() < 0.5;
     let mut specs = Vec::new();
     let mut base = Vec::new();

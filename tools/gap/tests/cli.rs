@@ -489,7 +489,7 @@ fn write_mcap(path: &Path, r: &gap::data::Recording, kp: f64, kd: f64) {
             ..JointState::default()
         };
         for series in &r.joints {
-            let j = shm_types::JOINT_NAMES
+            let j = robots::agile_pf_joint_names()
                 .iter()
                 .position(|n| *n == series.name)
                 .unwrap();
@@ -664,7 +664,7 @@ fn export_writes_the_findings_and_names_what_it_cannot_use() {
     let config = sim::config::SimConfig::load(&toml).unwrap();
     let text = std::fs::read_to_string(&xml).unwrap();
     assert!(text.contains("<!-- apf gap export"), "{text}");
-    for (i, name) in gap::selftest::ROBOT_JOINTS.iter().take(2).enumerate() {
+    for (i, name) in gap::selftest::robot_joints().iter().take(2).enumerate() {
         let m = &report["models"][name];
         let delta =
             m["corrected"]["damping"].as_f64().unwrap() - m["nominal"]["damping"].as_f64().unwrap();

@@ -35,14 +35,14 @@ fn bin() -> Command {
 /// Six hinges on a fixed base, each a pendulum (rotor inertia `armature`), one motor each.
 fn rig(armature: f64) -> String {
     let mut bodies = String::new();
-    for (i, name) in shm_types::JOINT_NAMES.iter().enumerate() {
+    for (i, name) in robots::agile_pf_joint_names().iter().enumerate() {
         bodies.push_str(&format!(
             "    <body name=\"b{i}\" pos=\"{i} 0 0\">\n      <joint name=\"{name}\"/>\n      \
              <inertial pos=\"0 0 -{ARM_M}\" mass=\"{BOB_KG}\" diaginertia=\"1e-9 1e-9 1e-9\"/>\n    \
              </body>\n"
         ));
     }
-    let motors: String = shm_types::JOINT_NAMES
+    let motors: String = robots::agile_pf_joint_names()
         .iter()
         .map(|n| format!("    <motor name=\"{n}\" joint=\"{n}\"/>\n"))
         .collect();

@@ -236,7 +236,7 @@ impl SimConfig {
     pub fn joint_overrides(&self) -> [JointOverride; shm_types::JOINT_COUNT] {
         std::array::from_fn(|i| {
             self.joints
-                .get(shm_types::JOINT_NAMES[i])
+                .get(robots::agile_pf_joint_names()[i])
                 .copied()
                 .unwrap_or_default()
         })
@@ -257,13 +257,13 @@ impl SimConfig {
         if let Some(name) = self
             .joints
             .keys()
-            .find(|n| !shm_types::JOINT_NAMES.contains(&n.as_str()))
+            .find(|n| !robots::agile_pf_joint_names().contains(&n.as_str()))
         {
             return Err((
                 format!("joints.{name}"),
                 format!(
                     "is no joint: the joints are {}",
-                    shm_types::JOINT_NAMES.join(", ")
+                    robots::agile_pf_joint_names().join(", ")
                 ),
             ));
         }

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use crate::joint::{ActuatorCommand, Joint, JointLoad, JointOverride, JointParams, JointState};
 use crate::leg::{Leg, LegParams, Side};
 
-/// Joints on the robot, in the project's order (`shm_types::JOINT_NAMES`).
+/// Joints on the robot, in the project's order (the robot profile's, `robots::agile_pf_joint_names`).
 pub const JOINT_COUNT: usize = 6;
 /// Joints per leg: ab/ad, hip pitch, knee.
 pub const JOINTS_PER_LEG: usize = 3;
@@ -129,7 +129,7 @@ pub struct RobotParams {
     pub leg: LegParams,
     /// The actuator at every joint.
     pub actuator: JointParams,
-    /// Per joint (in [`shm_types::JOINT_NAMES`] order), the keys that differ from `actuator`
+    /// Per joint (in the robot profile's joint order), the keys that differ from `actuator`
     /// (sim.toml's `[joints.<name>]`).
     pub joints: [JointOverride; JOINT_COUNT],
     /// Ranges and end stops.

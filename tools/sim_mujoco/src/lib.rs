@@ -36,5 +36,5 @@ pub use model::{MjRobot, ModelLoadError, ModelNames};
 pub use replay::{ReplayJoint, ReplaySetup, replay_block};
 pub use service::main_from_args;
 
-/// Joints on the robot, in `shm_types::JOINT_NAMES` order.
+/// Joints on the robot, in the robot profile's joint order.
 pub const JOINT_COUNT: usize = shm_types::JOINT_COUNT;

@@ -75,7 +75,7 @@ pub struct MjRobot {
 #[derive(Debug, Clone, PartialEq, Eq, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelNames {
-    /// Hinge joints, `shm_types::JOINT_NAMES` order.
+    /// Hinge joints, the robot profile's joint order.
     pub joints: [String; JOINT_COUNT],
     /// Their torque motors, same order.
     pub actuators: [String; JOINT_COUNT],
@@ -91,8 +91,8 @@ impl Default for ModelNames {
     /// The names in `models/agile_pf.xml`.
     fn default() -> Self {
         ModelNames {
-            joints: shm_types::JOINT_NAMES.map(str::to_owned),
-            actuators: shm_types::JOINT_NAMES.map(str::to_owned),
+            joints: robots::agile_pf_joint_names().map(str::to_owned),
+            actuators: robots::agile_pf_joint_names().map(str::to_owned),
             gyro: "imu_gyro".to_owned(),
             accelerometer: "imu_accel".to_owned(),
             orientation: "imu_quat".to_owned(),
@@ -498,7 +498,7 @@ mod tests {
         let m = r.model();
         let deg = |a: f64, b: f64| [a.to_radians(), b.to_radians()];
         let expected = [deg(-30.0, 30.0), deg(-122.0, 122.0), deg(0.0, 146.0)];
-        for (i, name) in shm_types::JOINT_NAMES.iter().enumerate() {
+        for (i, name) in robots::agile_pf_joint_names().iter().enumerate() {
             let j = m.name_to_id(MjtObjBase::mjOBJ_JOINT, name).unwrap();
             assert!(m.jnt_limited()[j], "{name} unlimited");
             let got = m.jnt_range()[j];

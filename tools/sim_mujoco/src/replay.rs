@@ -23,7 +23,7 @@ use crate::model::MjRobot;
 /// One joint of a recording.
 #[derive(Debug, Clone, Copy)]
 pub struct ReplayJoint<'a> {
-    /// Its index in `shm_types::JOINT_NAMES`.
+    /// Its index in `robots::agile_pf_joint_names`.
     pub index: usize,
     /// Desired angle per sample, rad.
     pub q_des_rad: &'a [f64],
@@ -155,14 +155,14 @@ mod tests {
     /// plus m·l², gravity amplitude m·g·l.
     fn rig(armature: f64, damping: f64) -> String {
         let mut bodies = String::new();
-        for (i, name) in shm_types::JOINT_NAMES.iter().enumerate() {
+        for (i, name) in robots::agile_pf_joint_names().iter().enumerate() {
             bodies.push_str(&format!(
                 r#"<body name="b{i}" pos="{} 0 0"><joint name="{name}" type="hinge" axis="0 1 0" armature="{armature}" damping="{damping}"/>
                  <inertial pos="0 0 -0.1" mass="0.5" diaginertia="1e-9 1e-9 1e-9"/></body>"#,
                 i as f64
             ));
         }
-        let motors: String = shm_types::JOINT_NAMES
+        let motors: String = robots::agile_pf_joint_names()
             .iter()
             .map(|n| format!(r#"<motor name="{n}" joint="{n}"/>"#))
             .collect();

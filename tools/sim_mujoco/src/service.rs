@@ -563,7 +563,7 @@ fn warn_where_the_model_differs(robot: &MjRobot, params: &[sim::joint::JointPara
             tracing::warn!(
                 "joint {}: the model's motor has gear {}, the sim config's torque_gain is {}: \
                  the sim config's runs (the torques go in as torque / gear)",
-                shm_types::JOINT_NAMES[i],
+                robots::agile_pf_joint_names()[i],
                 gears[i],
                 p.torque_gain
             );
@@ -572,7 +572,7 @@ fn warn_where_the_model_differs(robot: &MjRobot, params: &[sim::joint::JointPara
             tracing::warn!(
                 "joint {}: gravity_nm {} in the sim config is the gantry's; MuJoCo takes gravity \
                  from the bodies and does not apply it",
-                shm_types::JOINT_NAMES[i],
+                robots::agile_pf_joint_names()[i],
                 p.gravity_nm
             );
         }
@@ -585,7 +585,7 @@ fn warn_where_the_model_differs(robot: &MjRobot, params: &[sim::joint::JointPara
                 tracing::warn!(
                     "joint {}: the model's {key} is {model}, the sim config says {config}: \
                      MuJoCo applies the model's",
-                    shm_types::JOINT_NAMES[i]
+                    robots::agile_pf_joint_names()[i]
                 );
             }
         }
@@ -662,7 +662,7 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
         |(i, e)| {
             anyhow::anyhow!(
                 "sim config: `joints.{}.{}` (or `actuator.{}`) {}",
-                shm_types::JOINT_NAMES[i],
+                robots::agile_pf_joint_names()[i],
                 e.key,
                 e.key,
                 e.why

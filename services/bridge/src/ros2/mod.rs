@@ -22,8 +22,8 @@ pub mod rmw;
 use logger::Sample;
 use serde::Serialize;
 use shm_types::{
-    ControlStatus, Heartbeat, ImuSample, JOINT_COUNT, JOINT_NAMES, JointCommand, JointState,
-    JoystickState, LatencySnapshot, PolicyAction, SafetyState, StateReason, lock_states,
+    ControlStatus, Heartbeat, ImuSample, JOINT_COUNT, JointCommand, JointState, JoystickState,
+    LatencySnapshot, PolicyAction, SafetyState, StateReason, lock_states,
 };
 
 /// A ROS 2 message type.
@@ -300,7 +300,7 @@ pub fn encode(sample: &Sample, clock: &WallClock, out: &mut Vec<u8>) -> Result<(
                 out,
                 &JointStateMsg {
                     header: header(&m.header, clock, ""),
-                    name: &JOINT_NAMES,
+                    name: &robots::agile_pf_joint_names(),
                     position: &position,
                     velocity: &velocity,
                     effort: &effort,
