@@ -10,9 +10,11 @@
 //! that bound, and the tick goes on with what it has (the action then goes out on the next
 //! tick, as before).
 //!
-//! An action is due `period` after the sample of the last one, `period` being the least of
+//! An action is due `period` after the sample of the last one, `period` being the median of
 //! the last [`PERIOD_WINDOW`] intervals between the samples of successive actions (the
-//! policy's own rate, whatever it is; a skipped step does not double it). A tick waits once
+//! policy's own rate, whatever it is: a skipped step does not double it, and a sample that
+//! came late, which makes one interval long and the next short, does not move it; with the
+//! least interval it did, and the tick before the right one waited in vain). A tick waits once
 //! per action at most, from [`EARLY_FRACTION`] of a control period before the due time on (a
 //! sample stamped a little late moves the due time after the locked tick), so a policy that
 //! stops costs one bounded wait, not one a tick. The wait sleeps, never spins: the control
@@ -26,7 +28,7 @@
 /// How long the waiting tick sleeps between two reads of the action topic, ns.
 pub const POLL_NS: u64 = 10_000;
 /// Intervals between successive actions' samples that give the policy's period.
-pub const PERIOD_WINDOW: usize = 4;
+pub const PERIOD_WINDOW: usize = 5;
 /// How long before an action is due the tick already waits for it, in control periods.
 pub const EARLY_FRACTION: f64 = 0.25;
 
@@ -74,10 +76,16 @@ impl ActionWait {
         self.counts
     }
 
-    /// The policy's period as measured, ns (`None` before two actions of one policy).
+    /// The policy's period as measured, ns (`None` before two actions of one policy): the
+    /// median of the recent intervals (the lower middle of an even count).
     pub fn policy_period_ns(&self) -> Option<u64> {
         let n = self.n_intervals.min(PERIOD_WINDOW);
-        self.intervals[..n].iter().copied().min()
+        if n == 0 {
+            return None;
+        }
+        let mut recent = self.intervals;
+        let (_, median, _) = recent[..n].select_nth_unstable((n - 1) / 2);
+        Some(*median)
     }
 
     /// Control took an action of `policy_id` with sequence number `seq`, whose observation's
@@ -200,17 +208,24 @@ mod tests {
     }
 
     #[test]
-    fn the_period_is_the_least_recent_interval_and_a_swap_measures_afresh() {
+    fn the_period_is_the_median_recent_interval_and_a_swap_measures_afresh() {
         let mut w = ActionWait::new(500 * US, 2 * MS);
-        flowing(&mut w, 3);
+        flowing(&mut w, 4);
         // A skipped step: 40 ms between two actions does not make the period 40 ms.
-        w.took(7, 5, 80 * MS + 300 * US);
+        w.took(7, 6, 100 * MS + 300 * US);
         assert_eq!(w.policy_period_ns(), Some(20 * MS));
+        // A sample 1.3 ms late (one interval 21.3 ms, the next 18.7 ms) does not move it,
+        // so the tick 2 ms before the next step's does not wait.
+        w.took(7, 7, 121_600 * US);
+        w.took(7, 8, 140_300 * US);
+        assert_eq!(w.policy_period_ns(), Some(20 * MS));
+        assert_eq!(w.due(158_500 * US), None);
+        assert!(w.due(160_500 * US).is_some());
         // Another policy: no period until two of its actions.
-        w.took(9, 1, 100 * MS);
+        w.took(9, 1, 200 * MS);
         assert_eq!(w.policy_period_ns(), None);
-        assert_eq!(w.due(120 * MS + 200 * US), None);
-        w.took(9, 2, 110 * MS);
+        assert_eq!(w.due(220 * MS + 200 * US), None);
+        w.took(9, 2, 210 * MS);
         assert_eq!(w.policy_period_ns(), Some(10 * MS));
     }
 
