@@ -4,7 +4,7 @@
 //! bridge's counters) and beats. A [`rt::stage::Driver`] ticks it every `--poll-ms`.
 
 use crate::commands::Commands;
-use crate::service::{BridgeInfo, BridgeSummary, TopicCount};
+use crate::counts::{BridgeInfo, BridgeSummary, TopicCount, key_expr};
 use logger::{Counters, Recorder, Sample};
 use rt::clock::Clock;
 use rt::stage::{Flow, Stage, StageReport, Tick};
@@ -343,6 +343,35 @@ impl<C: Clock> Stage<C> for Forward {
     }
 }
 
+/// Remote commands and the bridge's own state: answered by the forward, which holds
+/// control's status and the counters.
+pub(crate) fn declare_requests(
+    session: &zenoh::Session,
+    names: &Names,
+) -> anyhow::Result<Requests> {
+    let commands = session
+        .declare_queryable(key_expr(&names.robot, &names.bus, "command/*"))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the command queryable: {e}"))?;
+    let stats_key = key_expr(&names.robot, &names.bus, "bridge");
+    let info = session
+        .declare_queryable(stats_key.clone())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring {stats_key}: {e}"))?;
+    let stats = session
+        .declare_publisher(stats_key.clone())
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring {stats_key}: {e}"))?;
+    Ok(Requests {
+        commands,
+        info,
+        stats_key,
+        stats,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -427,7 +456,7 @@ mod tests {
             .into_iter()
             .map(|(name, hz)| {
                 let index = logger::BUS_TOPICS.iter().position(|t| *t == name).unwrap();
-                let key = crate::service::key_expr("r", &root, name);
+                let key = crate::counts::key_expr("r", &root, name);
                 let publisher = session.declare_publisher(key).wait().unwrap();
                 (index, Channel::new(name, hz, publisher, None, None))
             })
@@ -442,7 +471,7 @@ mod tests {
             Duration::from_millis(200),
             None,
         );
-        let requests = crate::service::declare_requests(&session, &names).unwrap();
+        let requests = declare_requests(&session, &names).unwrap();
         let mut forward = Forward::new(
             names,
             bus_side,

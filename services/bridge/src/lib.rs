@@ -24,6 +24,7 @@
 
 pub mod access;
 pub mod commands;
+mod counts;
 mod forward;
 mod foxglove_front;
 pub mod ros2;
@@ -36,10 +37,8 @@ pub use commands::{
     COMMAND_NAMES, COMMAND_WAIT, CommandCount, DEADMAN_MS, HOLD_KEY, Identity, command_name,
     parse_remote_commands,
 };
+pub use counts::{BridgeInfo, BridgeSummary, TopicCount, key_expr};
 pub use ros2::{
     CDR_LE_HEADER, EncodeError, RosType, WallClock, apf_msgs, encode, ros_type, std_types,
 };
-pub use service::{
-    Args, BridgeInfo, BridgeSummary, TopicRate, check_args, default_topics, key_expr,
-    main_from_args, run,
-};
+pub use service::{Args, TopicRate, check_args, default_topics, main_from_args, run};

@@ -9,8 +9,9 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use crate::commands::{CommandCount, Commands};
-use crate::forward::{BusSide, Channel, Forward, Names, Requests};
+use crate::commands::Commands;
+use crate::counts::{BridgeSummary, key_expr};
+use crate::forward::{BusSide, Channel, Forward, Names, declare_requests};
 use anyhow::{Context as _, bail};
 use clap::Parser;
 use logger::{BUS_TOPICS, Recorder};
@@ -141,11 +142,6 @@ pub fn parse_topics(values: &[String]) -> anyhow::Result<Vec<TopicRate>> {
     Ok(out)
 }
 
-/// `apf/<robot>/<bus>/<topic>`.
-pub fn key_expr(robot: &str, bus: &str, topic: &str) -> String {
-    format!("apf/{robot}/{bus}/{topic}")
-}
-
 fn check_chunk(what: &str, s: &str) -> anyhow::Result<()> {
     if s.is_empty()
         || !s
@@ -155,51 +151,6 @@ fn check_chunk(what: &str, s: &str) -> anyhow::Result<()> {
         bail!("{what} `{s}`: letters, digits, '_' or '-' only (it is a key-expression chunk)");
     }
     Ok(())
-}
-
-/// Per topic: what the bridge did with its samples.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
-pub struct TopicCount {
-    /// Put on Zenoh.
-    pub published: u64,
-    /// Replaced by a newer sample before their turn (decimation).
-    pub decimated: u64,
-    /// Refused by Zenoh (a put that failed).
-    pub failed: u64,
-}
-
-/// What a run did.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
-pub struct BridgeSummary {
-    /// Per allow-listed topic.
-    pub topics: BTreeMap<String, TopicCount>,
-    /// Samples lost before the bridge read them (sequence gaps) or for lack of queue room.
-    pub bus_drops: u64,
-    /// JSON bytes put on Zenoh.
-    pub bytes: u64,
-    /// CDR bytes put on Zenoh for ROS 2 (`--ros2`).
-    pub ros2_bytes: u64,
-    /// Remote command requests.
-    pub commands: CommandCount,
-}
-
-/// What a `get` on `apf/<robot>/<bus>/bridge` answers (and the bridge puts there each
-/// second): who it is and what it did.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct BridgeInfo<'a> {
-    /// `--robot`.
-    pub robot: &'a str,
-    /// The bus root.
-    pub bus: &'a str,
-    /// Seconds since the bridge started.
-    pub uptime_s: f64,
-    /// The allow-listed topics and their rates (`null`: every sample).
-    pub rates: BTreeMap<&'static str, Option<f64>>,
-    /// The remote commands it forwards (empty: read-only).
-    pub remote_commands: Vec<&'static str>,
-    /// Its counters.
-    #[serde(flatten)]
-    pub summary: BridgeSummary,
 }
 
 /// The Zenoh session's configuration from the arguments, checked for access (endpoints off
@@ -563,35 +514,6 @@ fn set_queryable(
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the set queryable: {e}"))
-}
-
-/// Remote commands and the bridge's own state: answered by the forward, which holds
-/// control's status and the counters.
-pub(crate) fn declare_requests(
-    session: &zenoh::Session,
-    names: &Names,
-) -> anyhow::Result<Requests> {
-    let commands = session
-        .declare_queryable(key_expr(&names.robot, &names.bus, "command/*"))
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the command queryable: {e}"))?;
-    let stats_key = key_expr(&names.robot, &names.bus, "bridge");
-    let info = session
-        .declare_queryable(stats_key.clone())
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring {stats_key}: {e}"))?;
-    let stats = session
-        .declare_publisher(stats_key.clone())
-        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-        .congestion_control(zenoh::qos::CongestionControl::Drop)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring {stats_key}: {e}"))?;
-    Ok(Requests {
-        commands,
-        info,
-        stats_key,
-        stats,
-    })
 }
 
 /// The start line: where it publishes, what, and whether remote commands are on.
