@@ -224,9 +224,9 @@ impl<C: Clock> Scheduler<C> {
     }
 
     /// Sleeps until the next step is due. For a sample trigger, `fresh` is polled from the
-    /// window's opening on: it reads the trigger's subscription and says whether a new sample
-    /// arrived; the step starts on the first `true`.
-    pub fn wait(&mut self, mut fresh: impl FnMut() -> bool) -> Wake {
+    /// window's opening on: it reads the trigger's subscription and returns a new sample's
+    /// stamp (when it arrived), `None` without one; the step starts on the first.
+    pub fn wait(&mut self, mut fresh: impl FnMut() -> Option<u64>) -> Wake {
         if self.timing.schedule == Schedule::Locked {
             return self.wait_locked(fresh);
         }
@@ -265,7 +265,7 @@ impl<C: Clock> Scheduler<C> {
             let mut triggered = false;
             now = woke;
             while now < start {
-                if fresh() {
+                if fresh().is_some() {
                     triggered = true;
                     break;
                 }
@@ -289,7 +289,7 @@ impl<C: Clock> Scheduler<C> {
     /// [`Schedule::Locked`]'s wait: for the first sample (at most a period), or in the
     /// window around the next one due. The wake's target is the window's end (the tick that
     /// applies the action is control's to place).
-    fn wait_locked(&mut self, mut fresh: impl FnMut() -> bool) -> Wake {
+    fn wait_locked(&mut self, mut fresh: impl FnMut() -> Option<u64>) -> Wake {
         let (before, after) = (self.timing.window_ns / 2, self.timing.window_ns * 3 / 2);
         let now = self.clock.now_ns();
         let (opens, due, closes) = match self.due_ns {
@@ -306,20 +306,18 @@ impl<C: Clock> Scheduler<C> {
         };
         self.clock.sleep_until(opens);
         let woke = self.clock.now_ns();
-        // Samples that arrived before the window opened are old news.
-        fresh();
+        // A sample that arrived before the window opened is old news; one stamped inside it
+        // (this loop woke late) is the trigger.
+        let mut arrived = fresh().filter(|&at| at >= opens);
         let mut now = woke;
-        let mut triggered = false;
-        while now < closes {
-            if fresh() {
-                triggered = true;
-                break;
-            }
+        while arrived.is_none() && now < closes {
             self.clock.sleep_until((now + POLL_NS).min(closes));
             now = self.clock.now_ns();
+            arrived = fresh();
         }
-        let start = now.min(closes);
-        self.next_due(due, triggered.then_some(start));
+        let start = now.min(closes.max(woke));
+        // The due time follows the sample's own stamp (no later than its detection).
+        self.next_due(due, arrived.map(|at| at.min(now)));
         Wake {
             deadline_ns: start,
             lateness_ns: woke.saturating_sub(opens),
@@ -404,32 +402,32 @@ mod tests {
             ..Timing::default()
         };
         let mut s = Scheduler::new(clock.clone(), grid, 20 * MS);
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(w.deadline_ns, 21 * MS);
         assert_eq!(clock.now_ns(), 21 * MS);
         set(&clock, 85 * MS);
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(w.deadline_ns, 41 * MS);
         assert_eq!(w.lateness_ns, 44 * MS);
         assert_eq!(s.counters().skipped_targets, 2);
-        assert_eq!(s.wait(|| false).deadline_ns, 101 * MS);
+        assert_eq!(s.wait(|| None).deadline_ns, 101 * MS);
     }
 
     #[test]
     fn before_tick_starts_a_lead_before_each_policy_tick() {
         let clock = MockClock::new(5 * MS);
         let mut s = Scheduler::new(clock.clone(), timing(Schedule::BeforeTick), 20 * MS);
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!((w.target_ns, w.deadline_ns), (20 * MS, 20 * MS - 300_000));
         s.finished(&w, w.deadline_ns, w.deadline_ns + 50_000);
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(w.target_ns, 40 * MS);
         // Published after its target: late.
         s.finished(&w, w.deadline_ns, 40 * MS + 1);
         assert_eq!(s.counters().late_steps, 1);
         // A step that ran into the next start: that target is skipped.
         set(&clock, 60 * MS - 100_000);
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(w.target_ns, 80 * MS);
         assert_eq!(s.counters().skipped_targets, 1);
     }
@@ -446,7 +444,7 @@ mod tests {
         // Two steps in fifty preempted (400 µs): the lead ignores them; ten slow ones
         // (90 µs) set it.
         for k in 0..COST_WINDOW as u64 {
-            let w = s.wait(|| false);
+            let w = s.wait(|| None);
             let cost = match k {
                 7 | 30 => 400_000,
                 10..20 => 90_000,
@@ -457,7 +455,7 @@ mod tests {
         assert_eq!(s.lead_ns(), t.margin_ns + 90_000);
         // The slow steps leave the window.
         for _ in 0..COST_WINDOW {
-            let w = s.wait(|| false);
+            let w = s.wait(|| None);
             s.finished(&w, w.deadline_ns, w.deadline_ns + 30_000);
         }
         assert_eq!(s.lead_ns(), t.margin_ns + 30_000);
@@ -473,14 +471,14 @@ mod tests {
         let mut polls = 0;
         let w = s.wait(|| {
             polls += 1;
-            polls > 1 && c.now_ns() >= opens + MS / 2
+            (polls > 1 && c.now_ns() >= opens + MS / 2).then(|| c.now_ns())
         });
         assert_eq!(w.target_ns, 20 * MS);
         let t = clock.now_ns();
         assert!(t >= opens + MS / 2 && t < opens + MS / 2 + POLL_NS, "{t}");
         assert_eq!(s.counters().triggered, 1);
         // None arrives: the step starts at the deadline.
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(clock.now_ns(), w.deadline_ns);
         assert_eq!(w.deadline_ns, 40 * MS - 300_000);
         assert_eq!(s.counters().untriggered, 1);
@@ -506,9 +504,9 @@ mod tests {
             match newest {
                 Some(k) if k + 1 > seen => {
                     seen = k + 1;
-                    true
+                    Some(imu_arrival(phase, k))
                 }
-                _ => false,
+                _ => None,
             }
         };
         for step in 0..200u64 {
@@ -539,26 +537,26 @@ mod tests {
         let mut s = Scheduler::new(clock.clone(), Timing::default(), 20 * MS);
         // The first sample arrives at 3 ms.
         let c = clock.clone();
-        let w = s.wait(|| c.now_ns() >= 3 * MS);
+        let w = s.wait(|| (c.now_ns() >= 3 * MS).then_some(3 * MS));
         assert!(w.deadline_ns >= 3 * MS && w.deadline_ns < 3 * MS + POLL_NS);
         let started = w.deadline_ns;
         // The IMU goes quiet: the step starts a window and a half after it was due, and the
         // next window stays on the period.
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(w.deadline_ns, started + 21 * MS + MS / 2);
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(w.deadline_ns, started + 41 * MS + MS / 2);
         assert_eq!(s.counters().untriggered, 2);
         // A step that ran past the next window: that one is skipped.
         clock.set(started + 62 * MS);
-        let w = s.wait(|| false);
+        let w = s.wait(|| None);
         assert_eq!(w.deadline_ns, started + 81 * MS + MS / 2);
         assert_eq!(s.counters().skipped_targets, 1);
         // Three in a row without a sample: the next step takes the first sample there is,
         // whatever its phase.
         let c = clock.clone();
         let back = started + 87 * MS;
-        let w = s.wait(|| c.now_ns() >= back);
+        let w = s.wait(|| (c.now_ns() >= back).then_some(back));
         assert!(w.deadline_ns >= back && w.deadline_ns < back + POLL_NS);
         assert_eq!(s.counters().triggered, 2);
     }
@@ -575,7 +573,7 @@ mod tests {
             let w = s.wait(|| {
                 let new = !seen && c.now_ns() >= at;
                 seen |= new;
-                new
+                new.then_some(at)
             });
             starts.push(w.deadline_ns);
             s.finished(&w, w.deadline_ns, w.deadline_ns + 30_000);
@@ -599,6 +597,28 @@ mod tests {
         }
         assert_eq!(counts.triggered, 10);
         assert_eq!(counts.untriggered, 0);
+    }
+
+    #[test]
+    fn a_loop_that_wakes_after_its_sample_arrived_in_the_window_starts_on_it() {
+        let clock = MockClock::new(0);
+        let mut s = Scheduler::new(clock.clone(), Timing::default(), 20 * MS);
+        let c = clock.clone();
+        let w = s.wait(|| (c.now_ns() >= 5 * MS).then_some(5 * MS));
+        let first = w.deadline_ns;
+        // The loop is held up past the next sample's arrival (at first + 20 ms, inside the
+        // window): the sample is the trigger, not old news.
+        let at = first + 20 * MS;
+        clock.set(at + 300_000);
+        let w = s.wait(|| Some(at));
+        assert_eq!(w.deadline_ns, at + 300_000);
+        assert_eq!(s.counters().triggered, 2);
+        assert_eq!(s.counters().untriggered, 0);
+        // And the next window is still on the sample's own time, not on the late start.
+        let next = at + 20 * MS;
+        let c = clock.clone();
+        let w = s.wait(|| (c.now_ns() >= next).then_some(next));
+        assert!(w.deadline_ns >= next && w.deadline_ns <= next + POLL_NS);
     }
 
     #[test]

@@ -206,17 +206,22 @@ pub fn check_contract(
     }
 }
 
-/// Reads `sub`'s newest sample into `slot`; whether it is a new one (another `seq`).
-fn take_newer<M: shm_types::Message>(sub: &shm_types::Subscriber<M>, slot: &mut Option<M>) -> bool {
+/// Reads `sub`'s newest sample into `slot`; if it is a new one (another `seq`), its sample
+/// stamp (for sensing's topics: when the frame arrived).
+fn take_newer<M: shm_types::Message>(
+    sub: &shm_types::Subscriber<M>,
+    slot: &mut Option<M>,
+) -> Option<u64> {
     match sub.latest() {
         Ok(Some(s)) => {
             let new = slot
                 .as_ref()
                 .is_none_or(|o| o.header().seq != s.header().seq);
+            let at = s.header().sample_time_ns;
             *slot = Some(s);
-            new
+            new.then_some(at)
         }
-        _ => false,
+        _ => None,
     }
 }
 
@@ -354,7 +359,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         let wake = match opts.timing.schedule {
             Schedule::OnImu | Schedule::Locked => sched.wait(|| take_newer(&imu_sub, &mut imu)),
             Schedule::OnJoints => sched.wait(|| take_newer(&joint_sub, &mut joints)),
-            Schedule::Grid | Schedule::BeforeTick => sched.wait(|| false),
+            Schedule::Grid | Schedule::BeforeTick => sched.wait(|| None),
         };
         let began = monotonic_ns();
         counts.ticks += 1;
