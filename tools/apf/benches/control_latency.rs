@@ -14,8 +14,10 @@
 //! `fixed-phase` (`--schedule on-imu` with the IMU's first sample set by hand, `[imu]
 //! phase_us` 1600, where it suits this machine at 0 ppm: the way the fast figure used to be
 //! had; the drift walks it away), and `locked`, the default (inference started by the IMU
-//! sample, control's ticks locked to the same samples, `control::lock`). A table splits each
-//! one's action delay into its parts and gives the lock's state at the end.
+//! sample, control's ticks locked to the same samples, `control::lock`, and its tick's wait
+//! for a late action, `control::wait`; the other two run without that wait, as they did).
+//! All three run control as shipped (`wake_spin_us = 50`, `cpu_latency_us = 0`). A table
+//! splits each one's action delay into its parts and gives the lock's state at the end.
 //!
 //! `cargo bench -p apf --bench control_latency -- [--seconds S] [--json FILE] [--cases A,B]`
 //!
@@ -119,11 +121,17 @@ fn control_config(dir: &Path, k: usize, c: &Case) -> std::path::PathBuf {
     }
     let lock = c.policy.is_none_or(|p| p.lock);
     out.push_str(&format!("lock_to_imu = {lock}\n"));
+    // The old schedules ran without the tick's wait for a late action (control::wait).
+    let wait = c.policy.is_some() && !lock;
+    if wait {
+        out.push_str("action_wait_us = 0\n");
+    }
     for l in text.lines().filter(|l| {
         let l = l.trim_start();
         !l.starts_with("cpu_latency_us")
             && !l.starts_with("wake_spin_us")
             && !l.starts_with("lock_to_imu")
+            && !(wait && l.starts_with("action_wait_us"))
     }) {
         out.push_str(l);
         out.push('\n');
@@ -260,7 +268,8 @@ fn main() {
             imu_phase_us,
             imu_ppm,
         }),
-        ..case(name, true, None, None, None)
+        // Control as shipped (control.toml: cpu_latency_us = 0, wake_spin_us = 50).
+        ..case(name, true, None, Some(QOS_US), Some(SPIN_US))
     };
 
     // Each "+ qos" and "+ spin" case runs right after its baseline, so all see the same
