@@ -126,12 +126,13 @@ fn control_config(dir: &Path, k: usize, c: &Case) -> std::path::PathBuf {
     if wait {
         out.push_str("action_wait_us = 0\n");
     }
+    let mut replaced = vec!["cpu_latency_us", "wake_spin_us", "lock_to_imu"];
+    if wait {
+        replaced.push("action_wait_us");
+    }
     for l in text.lines().filter(|l| {
         let l = l.trim_start();
-        !l.starts_with("cpu_latency_us")
-            && !l.starts_with("wake_spin_us")
-            && !l.starts_with("lock_to_imu")
-            && !(wait && l.starts_with("action_wait_us"))
+        !replaced.iter().any(|key| l.starts_with(key))
     }) {
         out.push_str(l);
         out.push('\n');
