@@ -784,16 +784,6 @@ impl<A: Actuators> TickState<'_, A> {
                 self.joystick_seen_ns = Some(j.header.publish_time_ns);
             }
         }
-        let (mut enable_command, mut estop_command, mut estop_release) = (false, false, false);
-        while let Ok(code) = self.operator_rx.pop() {
-            match code {
-                operator_commands::ENABLE => enable_command = true,
-                operator_commands::ESTOP => estop_command = true,
-                operator_commands::ESTOP_RELEASE => estop_release = true,
-                _ => continue,
-            }
-            self.status.operator_commands += 1;
-        }
         phases.mark(Phase::Sensors);
         // Swap requests first: the switch happens at this tick boundary (crate::swap).
         if let Some(policy_id) = self.swap_listener.mailbox().take(&mut self.swap_seen) {
@@ -810,6 +800,18 @@ impl<A: Actuators> TickState<'_, A> {
         }
         if !self.take_actions() {
             self.await_due_action(now);
+        }
+        // Operator commands after the actions: an e-stop sent while the tick waited for one
+        // is taken by this tick.
+        let (mut enable_command, mut estop_command, mut estop_release) = (false, false, false);
+        while let Ok(code) = self.operator_rx.pop() {
+            match code {
+                operator_commands::ENABLE => enable_command = true,
+                operator_commands::ESTOP => estop_command = true,
+                operator_commands::ESTOP_RELEASE => estop_release = true,
+                _ => continue,
+            }
+            self.status.operator_commands += 1;
         }
         self.excite_action(now);
         phases.mark(Phase::Actions);
