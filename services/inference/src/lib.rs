@@ -11,8 +11,9 @@
 //!   messages the built-in engine reads a model with;
 //! - [`policy`]: config + models checked against each other, one [`policy::Policy::step`]
 //!   per tick, invalid outputs flagged and counted, never published as valid;
-//! - [`service`]: the process loop (binary `apf-inference`), latency snapshots, heartbeats
-//!   and the 12 ms inference budget gate;
+//! - [`service`]: the process (binary `apf-inference`): set-up, the 12 ms inference budget
+//!   gate; [`step`], its loop as a stage of the `rt` harness (trigger, observation, models,
+//!   action, stage recording); latency snapshots and heartbeats from a helper thread;
 //! - [`cli`]: the command line, [`main_from_args`] (also `apf service inference ...`).
 //!
 //! Features: `tract` builds the tract engine (`--backend tract`; off by default, as the main
@@ -47,6 +48,8 @@ pub mod policy;
 pub mod schedule;
 pub mod select;
 pub mod service;
+mod stats;
+pub mod step;
 
 // The face other crates use (the tools, the MuJoCo walk test): the process entry, the
 // config it loads, and the engines.

@@ -4,27 +4,27 @@
 //! [`crate::schedule::Schedule`]: fixed deadlines `k·period + phase_offset`, or aligned to the
 //! control tick that will apply the action (optionally started by the arrival of the IMU
 //! sample or joint state it needs). Each step reads the newest IMU, joint state, joystick and
-//! control status, and publishes one [`PolicyAction`] stamped with the newest sensor sample
-//! time. Latency snapshots and
-//! heartbeats go out from a second, non-real-time thread about every 100 ms.
+//! control status, and publishes one [`shm_types::PolicyAction`] stamped with the newest sensor
+//! sample time: [`crate::step::StepStage`], a stage of the `rt` harness. Latency snapshots and
+//! heartbeats go out from a helper thread about every 100 ms ([`crate::stats`]).
 
 use crate::backend::BackendKind;
-use crate::observation::SensorFrame;
 use crate::policy::{Policy, StepCounters};
 use crate::schedule::{Schedule, Scheduler};
 use crate::select::{BackendChoice, BackendRequest};
+use crate::step::{Inputs, Limits, Recorders, Shared, StepStage};
 use anyhow::Context as _;
 use rt::budget::{Budget, Verdict, all_ok, gate};
 use rt::clock::MonotonicClock;
 use rt::latency::{LatencyAggregator, snapshot_of};
+use rt::stage::Driver;
 use rt::thread::RtSetup;
 use shm_types::{
-    Bus, Heartbeat, ImuSample, JointState, JoystickState, PolicyAction, PolicyContract,
-    PublisherId, SafetyState, action_flags, fixed_str, monotonic_ns,
+    Bus, JoystickState, PolicyContract, PublisherId, action_flags, fixed_str, monotonic_ns,
 };
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 /// The inference budget from the paper: LibTorch on the RDKX5 took 12 ms per inference.
@@ -206,25 +206,6 @@ pub fn check_contract(
     }
 }
 
-/// Reads `sub`'s newest sample into `slot`; if it is a new one (another `seq`), its sample
-/// stamp (for sensing's topics: when the frame arrived).
-fn take_newer<M: shm_types::Message>(
-    sub: &shm_types::Subscriber<M>,
-    slot: &mut Option<M>,
-) -> Option<u64> {
-    match sub.latest() {
-        Ok(Some(s)) => {
-            let new = slot
-                .as_ref()
-                .is_none_or(|o| o.header().seq != s.header().seq);
-            let at = s.header().sample_time_ns;
-            *slot = Some(s);
-            new.then_some(at)
-        }
-        _ => None,
-    }
-}
-
 /// Loads the robot profile and the policy config, checks the contract, and loads the policy on
 /// the engine `request` asks for (chosen per policy for [`BackendRequest::Auto`]), logging the
 /// choice and why.
@@ -256,14 +237,76 @@ pub fn load_policy(
     Ok((policy, profile, choice))
 }
 
-/// Runs the service until `stop` is set (SIGINT/SIGTERM) or the duration passes.
+/// Runs the service until `stop` is set (SIGINT/SIGTERM) or the duration passes: the policy
+/// loop ([`StepStage`]) on the calling thread under the `--cpu` / `--priority` set-up, driven
+/// free-running (its [`Scheduler`] paces it), the statistics thread a helper beside it.
 pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunReport> {
-    let (mut policy, profile, backend_choice) =
+    let (policy, profile, backend_choice) =
         load_policy(&opts.config, opts.profile.as_deref(), opts.backend)?;
     let node = format!("inference-{}", opts.instance);
     let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
-    // Observations are built only from the set's processes (shm_types::trust): a stray
-    // publisher of IMU or joint samples must not steer the policy.
+    let inputs = subscribe(&bus)?;
+    let publisher_id = PublisherId::INFERENCE.instance(opts.instance);
+    let action_pub = bus
+        .policy_action()
+        .and_then(|s| s.publisher(publisher_id))
+        .context("creating the policy action publisher")?;
+    // The contract, published off the loop by the statistics thread: control follows no
+    // policy whose contract it has not checked.
+    let contract_msg = contract_message(&policy, &backend_choice, opts.timing.schedule);
+
+    let mut agg = LatencyAggregator::new();
+    let recorders = Recorders::new(&mut agg);
+    let shared = Arc::new(Shared::default());
+    shared
+        .state
+        .store(heartbeat_state::WAITING_FOR_INPUTS, Ordering::Relaxed);
+    log_start(&policy, opts);
+    let real_time = rt::node::RealTime::enter(&RtSetup::loop_thread(opts.cpu, opts.priority));
+    // Spawned after this thread pinned itself, so the helper knows to keep off its core.
+    let stats = crate::stats::spawn(
+        agg,
+        format!("inference-{}-stats", opts.instance),
+        publisher_id,
+        contract_msg,
+        shared.clone(),
+        stop.clone(),
+    )
+    .context("starting the statistics thread")?;
+
+    let sched = Scheduler::new(MonotonicClock, opts.timing, policy.period_ns());
+    let limits = Limits {
+        max_sensor_age_ns: opts.max_sensor_age_ns,
+        command_timeout_ns: opts.command_timeout_ns,
+        end_ns: opts
+            .duration
+            .map(|d| monotonic_ns().saturating_add(d.as_nanos() as u64)),
+    };
+    let mut stage = StepStage::new(
+        policy,
+        sched,
+        inputs,
+        action_pub,
+        recorders,
+        shared,
+        limits,
+        opts.shadow,
+    );
+    let ran = Driver::free_running(MonotonicClock).run(&mut stage, &stop);
+    // Teardown at normal priority (an early return leaves it the same way).
+    drop(real_time);
+
+    stop.store(true, Ordering::Relaxed);
+    let agg = stats
+        .join()
+        .map_err(|_| anyhow::anyhow!("the statistics thread panicked"))?;
+    ran?;
+    report(&stage, agg, profile.as_ref(), backend_choice)
+}
+
+/// The step's four subscriptions. Observations are built only from the set's processes
+/// (shm_types::trust): a stray publisher of IMU or joint samples must not steer the policy.
+fn subscribe(bus: &Bus) -> anyhow::Result<Inputs> {
     let watch = shm_types::PeerWatch::from_env().context("reading the run folder's registry")?;
     let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
     if peers.is_none() {
@@ -292,177 +335,48 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         .and_then(|s| s.subscriber(1))
         .context("subscribing to control status")?
         .trusting(peers);
-    let publisher_id = PublisherId::INFERENCE.instance(opts.instance);
-    let mut action_pub = bus
-        .policy_action()
-        .and_then(|s| s.publisher(publisher_id))
-        .context("creating the policy action publisher")?;
-    // The contract, published off the loop by the statistics thread: control follows no
-    // policy whose contract it has not checked.
+    Ok(Inputs::new(imu_sub, joint_sub, joy_sub, status_sub))
+}
+
+/// The policy contract as published: the config's, with the policy's id, the engine chosen
+/// and the schedule.
+fn contract_message(
+    policy: &Policy,
+    backend_choice: &BackendChoice,
+    schedule: Schedule,
+) -> PolicyContract {
     let contract = policy.config().config.contract();
-    let mut contract_msg = contract.to_wire();
-    contract_msg.policy_id = policy.id();
-    contract_msg.digest = contract.digest();
-    backend_choice.write_wire(&mut contract_msg);
-    contract_msg.schedule = fixed_str(&schedule_name(opts.timing.schedule));
+    let mut msg = contract.to_wire();
+    msg.policy_id = policy.id();
+    msg.digest = contract.digest();
+    backend_choice.write_wire(&mut msg);
+    msg.schedule = fixed_str(&schedule_name(schedule));
+    msg
+}
 
-    let mut agg = LatencyAggregator::new();
-    // 100 ms between drains at 50 Hz is 5 samples; the rings hold far more.
-    let mut obs_rec = agg.stage(stages::OBSERVATION, 1024);
-    let mut inf_rec = agg.stage(stages::INFERENCE, 1024);
-    let mut age_rec = agg.stage(stages::SENSOR_AGE, 1024);
-    let mut wake_rec = agg.stage(stages::WAKEUP, 1024);
-
-    let shared = Arc::new(Shared::default());
-    shared
-        .state
-        .store(heartbeat_state::WAITING_FOR_INPUTS, Ordering::Relaxed);
-    let stats = {
-        let shared = shared.clone();
-        let stop = stop.clone();
-        let node = format!("inference-{}-stats", opts.instance);
-        std::thread::Builder::new()
-            .name("inference-stats".into())
-            .spawn(move || stats_thread(agg, &node, publisher_id, contract_msg, &shared, &stop))
-            .context("starting the statistics thread")?
-    };
-
-    let period_ns = policy.period_ns();
+fn log_start(policy: &Policy, opts: &ServiceOptions) {
     tracing::info!(
         policy = %policy.config().config.policy.name,
         policy_id = format_args!("{:#010x}", policy.id()),
         backend = %policy.backend(),
-        period_ms = period_ns as f64 / 1e6,
+        period_ms = policy.period_ns() as f64 / 1e6,
         schedule = ?opts.timing.schedule,
         phase_offset_ms = opts.timing.phase_offset_ns as f64 / 1e6,
         shadow = opts.shadow,
         "inference running; waiting for fresh IMU and joint state"
     );
-    let real_time = rt::node::RealTime::enter(&RtSetup::loop_thread(opts.cpu, opts.priority));
+}
 
-    let mut sched = Scheduler::new(MonotonicClock, opts.timing, period_ns);
-    let end_ns = opts
-        .duration
-        .map(|d| monotonic_ns().saturating_add(d.as_nanos() as u64));
-    let mut imu: Option<ImuSample> = None;
-    let mut joints: Option<JointState> = None;
-    let mut joy = None;
-    let mut status = None;
-    let mut was_fresh = false;
-    let mut counts = LoopCounts::default();
-    let policy_id = policy.id();
-    let mut role = ShadowRole::new(opts.shadow, policy_id);
-    // Steps since the episode began (0: the next step starts one).
-    let mut episode_step: u32 = 0;
-
-    while !stop.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
-        let wake = match opts.timing.schedule {
-            Schedule::OnImu | Schedule::Locked => sched.wait(|| take_newer(&imu_sub, &mut imu)),
-            Schedule::OnJoints => sched.wait(|| take_newer(&joint_sub, &mut joints)),
-            Schedule::Grid | Schedule::BeforeTick => sched.wait(|| None),
-        };
-        let began = monotonic_ns();
-        counts.ticks += 1;
-        wake_rec.record(wake.lateness_ns);
-        // Receive errors keep the last good value; staleness handles a dead connection.
-        if let Ok(Some(s)) = imu_sub.latest() {
-            imu = Some(s);
-        }
-        if let Ok(Some(s)) = joint_sub.latest() {
-            joints = Some(s);
-        }
-        if let Ok(Some(s)) = joy_sub.latest() {
-            joy = Some(s);
-        }
-        if let Ok(Some(s)) = status_sub.latest() {
-            if role.observe(&s) {
-                shared.promoted.store(true, Ordering::Relaxed);
-            }
-            status = Some(s);
-        }
-        let now = monotonic_ns();
-        // A stamp from the future is never fresh (shm_types::stamp_age_ns).
-        let fresh = |t: u64| shm_types::stamp_fresh(now, t, opts.max_sensor_age_ns);
-        let (Some(i), Some(j)) = (imu.as_ref(), joints.as_ref()) else {
-            counts.stale_ticks += 1;
-            continue;
-        };
-        if !(fresh(i.header.sample_time_ns) && fresh(j.header.sample_time_ns)) {
-            counts.stale_ticks += 1;
-            if was_fresh {
-                // The next action after the inputs come back starts a new episode.
-                was_fresh = false;
-                policy.reset();
-                episode_step = 0;
-                shared
-                    .state
-                    .store(heartbeat_state::STALE_INPUTS, Ordering::Relaxed);
-            }
-            continue;
-        }
-        if !was_fresh {
-            was_fresh = true;
-            shared
-                .state
-                .store(heartbeat_state::RUNNING, Ordering::Relaxed);
-        }
-        // Control not applying policy actions: every tick starts an episode, so the first
-        // action control does apply comes from a freshly initialised history.
-        if let Some(s) = status.as_ref()
-            && shm_types::stamp_fresh(now, s.header.sample_time_ns, opts.command_timeout_ns)
-            && s.state() != SafetyState::Policy
-        {
-            policy.reset();
-            episode_step = 0;
-        }
-        let command = joystick_command(joy.as_ref(), now, opts.command_timeout_ns);
-        let mut frame = SensorFrame {
-            quat_wxyz: i.quat_wxyz,
-            gyro_rad_s: i.gyro_rad_s,
-            command,
-            ..Default::default()
-        };
-        for (k, s) in j.joints.iter().enumerate() {
-            frame.q_rad[k] = s.q_rad;
-            frame.dq_rad_s[k] = s.dq_rad_s;
-        }
-        let sample_time = i.header.sample_time_ns.max(j.header.sample_time_ns);
-        let (out, t) = policy.step_timed(&frame, monotonic_ns);
-        obs_rec.record(t.obs_built_ns.saturating_sub(t.obs_start_ns));
-        inf_rec.record(t.inference_end_ns.saturating_sub(t.inference_start_ns));
-        age_rec.record(t.obs_start_ns.saturating_sub(sample_time));
-        let action = PolicyAction {
-            raw: out.raw,
-            q_target_rad: out.q_target_rad,
-            policy_id,
-            flags: out.flags | role.flags(),
-            obs_start_ns: t.obs_start_ns,
-            obs_built_ns: t.obs_built_ns,
-            inference_start_ns: t.inference_start_ns,
-            inference_end_ns: t.inference_end_ns,
-            imu_seq: i.header.seq,
-            joint_seq: j.header.seq,
-            command,
-            episode_step,
-            ..Default::default()
-        };
-        episode_step = episode_step.saturating_add(1);
-        match action_pub.publish(action, sample_time) {
-            Ok(_) => counts.published += 1,
-            Err(_) => counts.publish_errors += 1,
-        }
-        sched.finished(&wake, began, monotonic_ns());
-        shared.published.store(counts.published, Ordering::Relaxed);
-    }
-    // Teardown at normal priority (an early return leaves it the same way).
-    drop(real_time);
-
-    stop.store(true, Ordering::Relaxed);
-    let mut agg = stats
-        .join()
-        .map_err(|_| anyhow::anyhow!("the statistics thread panicked"))?;
+/// What the run did: the loop's and the scheduler's counts, the stages' percentiles and the
+/// budget verdicts (the last latency samples drained first).
+fn report(
+    stage: &StepStage,
+    mut agg: LatencyAggregator,
+    profile: Option<&robots::RobotProfile>,
+    backend_choice: BackendChoice,
+) -> anyhow::Result<RunReport> {
     agg.drain();
-    let budgets = budgets(profile.as_ref());
+    let budgets = budgets(profile);
     let verdicts = gate(&budgets, |s| agg.histogram(s)).context("judging the budgets")?;
     let stage_summaries = agg
         .stage_names()
@@ -477,9 +391,10 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
             }
         })
         .collect();
+    let (policy, sched, counts) = (stage.policy(), stage.scheduler(), stage.counts());
     Ok(RunReport {
         policy: policy.config().config.policy.name.clone(),
-        policy_id,
+        policy_id: policy.id(),
         backend: policy.backend(),
         backend_choice,
         ticks: counts.ticks,
@@ -502,22 +417,6 @@ fn schedule_name(s: Schedule) -> String {
     use clap::ValueEnum as _;
     s.to_possible_value()
         .map_or_else(|| format!("{s:?}"), |v| v.get_name().to_string())
-}
-
-#[derive(Debug, Default)]
-struct LoopCounts {
-    ticks: u64,
-    stale_ticks: u64,
-    published: u64,
-    publish_errors: u64,
-}
-
-#[derive(Debug, Default)]
-struct Shared {
-    state: AtomicU32,
-    published: AtomicU64,
-    /// A shadow process was promoted (the statistics thread logs it once).
-    promoted: AtomicBool,
 }
 
 /// Whether this process's actions carry [`action_flags::SHADOW`].
@@ -561,95 +460,6 @@ impl ShadowRole {
     pub fn flags(&self) -> u32 {
         if self.shadow { action_flags::SHADOW } else { 0 }
     }
-}
-
-/// Publishes latency snapshots and heartbeats every 100 ms and logs state changes, so the
-/// loop thread never logs or touches a histogram. Returns the aggregator for the final gate.
-fn stats_thread(
-    mut agg: LatencyAggregator,
-    node: &str,
-    id: PublisherId,
-    contract: PolicyContract,
-    shared: &Shared,
-    stop: &AtomicBool,
-) -> LatencyAggregator {
-    let started = monotonic_ns();
-    let bus = match Bus::from_env(node) {
-        Ok(b) => b,
-        Err(e) => {
-            tracing::error!("statistics thread: {e}; no latency snapshots or heartbeats");
-            while !stop.load(Ordering::Relaxed) {
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            return agg;
-        }
-    };
-    let mut lat_pub = bus.latency().and_then(|s| s.publisher(id));
-    let mut hb_pub = bus.heartbeat().and_then(|s| s.publisher(id));
-    let mut contract_pub = bus.policy_contract().and_then(|s| s.publisher(id));
-    if let Err(e) = lat_pub
-        .as_ref()
-        .and(hb_pub.as_ref())
-        .and(contract_pub.as_ref())
-    {
-        tracing::error!("statistics thread: {e}");
-    }
-    let mut last_state = u32::MAX;
-    let mut last_contract_ns = 0;
-    let mut publish = |agg: &mut LatencyAggregator, last_state: &mut u32| {
-        let now = monotonic_ns();
-        // Kept by the topic for a control that starts later, and sent again every second.
-        if let Ok(p) = contract_pub.as_mut() {
-            if (last_contract_ns == 0 || now.saturating_sub(last_contract_ns) >= CONTRACT_EVERY_NS)
-                && p.publish(contract, now).is_ok()
-            {
-                last_contract_ns = now;
-            } else {
-                // A subscriber that came since gets the kept contract now, not at the next
-                // publish (iceoryx2 hands history over when the publisher connects).
-                let _ = p.connect();
-            }
-        }
-        if let Ok(p) = lat_pub.as_mut() {
-            for snap in agg.snapshots(now) {
-                let _ = p.publish(snap, now);
-            }
-        }
-        if shared.promoted.swap(false, Ordering::Relaxed) {
-            tracing::info!(
-                "promoted: control applies this policy's actions; they are no longer SHADOW"
-            );
-        }
-        let state = shared.state.load(Ordering::Relaxed);
-        if state != *last_state {
-            match state {
-                heartbeat_state::RUNNING => {
-                    tracing::info!("fresh IMU and joint state: publishing actions")
-                }
-                heartbeat_state::STALE_INPUTS => {
-                    tracing::warn!("IMU or joint state went stale: not publishing actions")
-                }
-                _ => {}
-            }
-            *last_state = state;
-        }
-        if let Ok(p) = hb_pub.as_mut() {
-            let hb = Heartbeat {
-                process: fixed_str(node.trim_end_matches("-stats")),
-                pid: std::process::id(),
-                state,
-                started_ns: started,
-                ..Default::default()
-            };
-            let _ = p.publish(hb, now);
-        }
-    };
-    while !stop.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(100));
-        publish(&mut agg, &mut last_state);
-    }
-    publish(&mut agg, &mut last_state);
-    agg
 }
 
 /// The velocity command from the newest joystick message at `now`: zero when there is none,
