@@ -653,62 +653,75 @@ impl PolicyConfig {
             return err("models", "at least one model is needed".into());
         }
         for (i, m) in self.models.iter().enumerate() {
-            let key = format!("models[{i}]");
-            if !is_identifier(&m.name) || RESERVED_NAMES.contains(&m.name.as_str()) {
+            self.validate_model(i, m)?;
+        }
+        self.validate_action()
+    }
+
+    /// Checks model `i` of the graph (its name, inputs and outputs).
+    fn validate_model(&self, i: usize, m: &ModelSection) -> Result<(), (String, String)> {
+        let err = |key: &str, reason: String| Err((key.to_string(), reason));
+        let key = format!("models[{i}]");
+        if !is_identifier(&m.name) || RESERVED_NAMES.contains(&m.name.as_str()) {
+            return err(
+                &format!("{key}.name"),
+                format!(
+                    "'{}' is not a usable model name (letters, digits, '_'; not one of {:?})",
+                    m.name, RESERVED_NAMES
+                ),
+            );
+        }
+        if self.models[..i].iter().any(|o| o.name == m.name) {
+            return err(
+                &format!("{key}.name"),
+                format!("'{}' is used twice", m.name),
+            );
+        }
+        if m.inputs.is_empty() || m.inputs.len() > MAX_MODEL_INPUTS {
+            return err(
+                &format!("{key}.inputs"),
+                format!(
+                    "{} inputs; 1..={MAX_MODEL_INPUTS} supported",
+                    m.inputs.len()
+                ),
+            );
+        }
+        for (j, input) in m.inputs.iter().enumerate() {
+            if input.parts.is_empty() {
                 return err(
-                    &format!("{key}.name"),
-                    format!(
-                        "'{}' is not a usable model name (letters, digits, '_'; not one of {:?})",
-                        m.name, RESERVED_NAMES
-                    ),
+                    &format!("{key}.inputs[{j}].parts"),
+                    "an input needs at least one part".into(),
                 );
             }
-            if self.models[..i].iter().any(|o| o.name == m.name) {
-                return err(
-                    &format!("{key}.name"),
-                    format!("'{}' is used twice", m.name),
-                );
-            }
-            if m.inputs.is_empty() || m.inputs.len() > MAX_MODEL_INPUTS {
-                return err(
-                    &format!("{key}.inputs"),
-                    format!(
-                        "{} inputs; 1..={MAX_MODEL_INPUTS} supported",
-                        m.inputs.len()
-                    ),
-                );
-            }
-            for (j, input) in m.inputs.iter().enumerate() {
-                if input.parts.is_empty() {
-                    return err(
-                        &format!("{key}.inputs[{j}].parts"),
-                        "an input needs at least one part".into(),
-                    );
-                }
-                for (k, part) in input.parts.iter().enumerate() {
-                    if let Err(reason) = self.resolve_part_before(part, i) {
-                        return err(&format!("{key}.inputs[{j}].parts[{k}]"), reason);
-                    }
-                }
-            }
-            if m.outputs.is_empty() {
-                return err(
-                    &format!("{key}.outputs"),
-                    "at least one output is needed".into(),
-                );
-            }
-            for (j, o) in m.outputs.iter().enumerate() {
-                if o.size == 0 {
-                    return err(&format!("{key}.outputs[{j}].size"), "must be > 0".into());
-                }
-                if m.outputs[..j].iter().any(|p| p.name == o.name) {
-                    return err(
-                        &format!("{key}.outputs[{j}].name"),
-                        format!("'{}' is listed twice", o.name),
-                    );
+            for (k, part) in input.parts.iter().enumerate() {
+                if let Err(reason) = self.resolve_part_before(part, i) {
+                    return err(&format!("{key}.inputs[{j}].parts[{k}]"), reason);
                 }
             }
         }
+        if m.outputs.is_empty() {
+            return err(
+                &format!("{key}.outputs"),
+                "at least one output is needed".into(),
+            );
+        }
+        for (j, o) in m.outputs.iter().enumerate() {
+            if o.size == 0 {
+                return err(&format!("{key}.outputs[{j}].size"), "must be > 0".into());
+            }
+            if m.outputs[..j].iter().any(|p| p.name == o.name) {
+                return err(
+                    &format!("{key}.outputs[{j}].name"),
+                    format!("'{}' is listed twice", o.name),
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the action: its source, scale, clip, the gains and the torque-aware clamp.
+    fn validate_action(&self) -> Result<(), (String, String)> {
+        let err = |key: &str, reason: String| Err((key.to_string(), reason));
         let a = &self.action;
         match self.resolve_part_before(&a.source, self.models.len()) {
             Ok(PartRef::ModelOutput { model, output }) => {
@@ -743,6 +756,14 @@ impl PolicyConfig {
                 check_positive_scale(key, g, zero_ok)?;
             }
         }
+        self.validate_torque_limit()
+    }
+
+    /// Checks `[action.torque_limit]`: the gains given once, the torque limits positive; without
+    /// it, no `last_action = "applied"`.
+    fn validate_torque_limit(&self) -> Result<(), (String, String)> {
+        let err = |key: &str, reason: String| Err((key.to_string(), reason));
+        let a = &self.action;
         if let Some(t) = &a.torque_limit {
             for (key, own, robot, zero_ok) in [
                 ("kp_nm_rad", &t.kp_nm_rad, &self.robot.kp_nm_rad, false),
@@ -789,81 +810,86 @@ impl PolicyConfig {
             return Err((format!("{key}.clip"), format!("{c} must be finite and > 0")));
         }
         for (i, t) in g.terms.iter().enumerate() {
-            let tk = format!("{key}.terms[{i}]");
-            let size = match t.kind {
-                TermKind::Constant => match &t.values {
-                    Some(v) if !v.is_empty() => {
-                        check_vec(&format!("{tk}.values"), v, v.len())?;
-                        v.len()
-                    }
-                    _ => {
-                        return Err((
-                            format!("{tk}.values"),
-                            "a constant term needs a non-empty 'values' list".into(),
-                        ));
-                    }
-                },
-                kind => {
-                    if t.values.is_some() {
-                        return Err((
-                            format!("{tk}.values"),
-                            format!("only 'constant' terms take values, not '{}'", kind.name()),
-                        ));
-                    }
-                    kind.fixed_size().unwrap_or(0)
+            self.validate_term(&format!("{key}.terms[{i}]"), t)?;
+        }
+        Ok(())
+    }
+
+    /// Checks one observation term, `tk` its dotted key.
+    fn validate_term(&self, tk: &str, t: &TermConfig) -> Result<(), (String, String)> {
+        let size = match t.kind {
+            TermKind::Constant => match &t.values {
+                Some(v) if !v.is_empty() => {
+                    check_vec(&format!("{tk}.values"), v, v.len())?;
+                    v.len()
                 }
-            };
-            match (t.kind, t.frequency_hz) {
-                (TermKind::GaitClock, Some(f)) => {
-                    let nyquist = self.policy.rate_hz / 2.0;
-                    if !(f.is_finite() && f > 0.0 && f < nyquist) {
-                        return Err((
-                            format!("{tk}.frequency_hz"),
-                            format!("{f} is outside (0, {nyquist}) (half the policy rate)"),
-                        ));
-                    }
-                }
-                (TermKind::GaitClock, None) => {
+                _ => {
                     return Err((
-                        format!("{tk}.frequency_hz"),
-                        "a gait_clock term needs frequency_hz".into(),
+                        format!("{tk}.values"),
+                        "a constant term needs a non-empty 'values' list".into(),
                     ));
                 }
-                (kind, Some(_)) => {
+            },
+            kind => {
+                if t.values.is_some() {
                     return Err((
-                        format!("{tk}.frequency_hz"),
-                        format!(
-                            "only gait_clock terms take a frequency, not '{}'",
-                            kind.name()
-                        ),
+                        format!("{tk}.values"),
+                        format!("only 'constant' terms take values, not '{}'", kind.name()),
                     ));
                 }
-                _ => {}
+                kind.fixed_size().unwrap_or(0)
             }
-            if t.wrap.is_some() && t.kind != TermKind::GaitClock {
+        };
+        match (t.kind, t.frequency_hz) {
+            (TermKind::GaitClock, Some(f)) => {
+                let nyquist = self.policy.rate_hz / 2.0;
+                if !(f.is_finite() && f > 0.0 && f < nyquist) {
+                    return Err((
+                        format!("{tk}.frequency_hz"),
+                        format!("{f} is outside (0, {nyquist}) (half the policy rate)"),
+                    ));
+                }
+            }
+            (TermKind::GaitClock, None) => {
                 return Err((
-                    format!("{tk}.wrap"),
-                    format!("only gait_clock terms take 'wrap', not '{}'", t.kind.name()),
+                    format!("{tk}.frequency_hz"),
+                    "a gait_clock term needs frequency_hz".into(),
                 ));
             }
-            if let Some(s) = &t.scale {
-                match s {
-                    Scale::Scalar(v) if !v.is_finite() => {
-                        return Err((format!("{tk}.scale"), format!("{v} is not finite")));
-                    }
-                    Scale::PerElement(v) => check_vec(&format!("{tk}.scale"), v, size)?,
-                    _ => {}
-                }
+            (kind, Some(_)) => {
+                return Err((
+                    format!("{tk}.frequency_hz"),
+                    format!(
+                        "only gait_clock terms take a frequency, not '{}'",
+                        kind.name()
+                    ),
+                ));
             }
-            for (name, clip) in [("input_clip", t.input_clip), ("clip", t.clip)] {
-                if let Some(c) = clip {
-                    let (lo, hi) = c.bounds();
-                    if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                        return Err((
-                            format!("{tk}.{name}"),
-                            format!("[{lo}, {hi}] is not a finite range with lo < hi"),
-                        ));
-                    }
+            _ => {}
+        }
+        if t.wrap.is_some() && t.kind != TermKind::GaitClock {
+            return Err((
+                format!("{tk}.wrap"),
+                format!("only gait_clock terms take 'wrap', not '{}'", t.kind.name()),
+            ));
+        }
+        if let Some(s) = &t.scale {
+            match s {
+                Scale::Scalar(v) if !v.is_finite() => {
+                    return Err((format!("{tk}.scale"), format!("{v} is not finite")));
+                }
+                Scale::PerElement(v) => check_vec(&format!("{tk}.scale"), v, size)?,
+                _ => {}
+            }
+        }
+        for (name, clip) in [("input_clip", t.input_clip), ("clip", t.clip)] {
+            if let Some(c) = clip {
+                let (lo, hi) = c.bounds();
+                if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                    return Err((
+                        format!("{tk}.{name}"),
+                        format!("[{lo}, {hi}] is not a finite range with lo < hi"),
+                    ));
                 }
             }
         }
