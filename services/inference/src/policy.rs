@@ -6,7 +6,9 @@
 //! without saying so in its flags.
 
 use crate::backend::{Backend, BackendKind, ModelLoadError, RunError, load_model};
-use crate::config::{ConfigLoadError, LastActionSource, LoadedConfig, PartRef, PolicyConfig};
+use crate::config::{
+    ConfigLoadError, LastActionSource, LoadedConfig, ModelSection, PartRef, PolicyConfig,
+};
 use crate::observation::{NonFiniteObservation, ObservationBuilder, SensorFrame};
 use shm_types::{JOINT_COUNT, action_flags};
 use std::ops::Range;
@@ -62,8 +64,11 @@ struct Stage {
     name: String,
     backend: Box<dyn Backend>,
     /// Per backend input: the parts and where they go.
-    feeds: Vec<Vec<(Source, Range<usize>)>>,
+    feeds: Vec<Feed>,
 }
+
+/// One engine input's parts: where each comes from and where in the input it goes.
+type Feed = Vec<(Source, Range<usize>)>;
 
 /// Which of model `model`'s engine outputs is the config's output `output` (every config
 /// output was matched to one when that model was loaded).
@@ -75,6 +80,171 @@ fn backend_output(stages: &[Stage], cfg: &PolicyConfig, model: usize, output: us
         .iter()
         .position(|s| &s.name == name)
         .expect("matched when that model was loaded")
+}
+
+/// Loads model `mi` of `loaded`'s graph with `kind` and checks it against the config: every
+/// engine input fed, every config input and output found with its size. `stages` are the
+/// models loaded before it (whose outputs it may read).
+fn load_stage(
+    loaded: &LoadedConfig,
+    kind: BackendKind,
+    builder: &ObservationBuilder,
+    stages: &[Stage],
+    mi: usize,
+) -> Result<Stage, PolicyLoadError> {
+    let m = &loaded.config.models[mi];
+    let file = &loaded.model_files[mi];
+    let backend = load_model(kind, file).map_err(|error| PolicyLoadError::Model {
+        config: loaded.path.clone(),
+        model: m.name.clone(),
+        error: Box::new(error),
+    })?;
+    let mismatch = |detail: String| PolicyLoadError::Mismatch {
+        config: loaded.path.clone(),
+        model: m.name.clone(),
+        file: file.clone(),
+        detail,
+    };
+    for spec in backend.inputs() {
+        if !m.inputs.iter().any(|i| i.name == spec.name) {
+            return Err(mismatch(format!(
+                "the model has input '{}' {:?} that the config does not feed (config \
+                 inputs: {:?})",
+                spec.name,
+                spec.shape,
+                m.inputs.iter().map(|i| &i.name).collect::<Vec<_>>()
+            )));
+        }
+    }
+    let feeds = feeds_of(
+        &loaded.config,
+        builder,
+        stages,
+        mi,
+        backend.as_ref(),
+        &mismatch,
+    )?;
+    check_outputs(m, backend.as_ref(), &mismatch)?;
+    Ok(Stage {
+        name: m.name.clone(),
+        backend,
+        feeds,
+    })
+}
+
+/// Per engine input of model `mi`: the config's parts that fill it and where each goes.
+fn feeds_of(
+    cfg: &PolicyConfig,
+    builder: &ObservationBuilder,
+    stages: &[Stage],
+    mi: usize,
+    backend: &dyn Backend,
+    mismatch: &dyn Fn(String) -> PolicyLoadError,
+) -> Result<Vec<Feed>, PolicyLoadError> {
+    let m = &cfg.models[mi];
+    let model_inputs: Vec<String> = backend.inputs().iter().map(|s| s.name.clone()).collect();
+    let mut feeds = vec![Vec::new(); backend.inputs().len()];
+    for input in &m.inputs {
+        let Some(bi) = backend.inputs().iter().position(|s| s.name == input.name) else {
+            return Err(mismatch(format!(
+                "the config names input '{}' but the model's inputs are {model_inputs:?}",
+                input.name
+            )));
+        };
+        let mut offset = 0;
+        for part in &input.parts {
+            let r = cfg
+                .resolve_part_before(part, mi)
+                .map_err(|e| mismatch(format!("input '{}': {e}", input.name)))?;
+            let n = cfg.part_size(&r);
+            let source = match r {
+                PartRef::Observation => Source::Observation,
+                PartRef::History => Source::History,
+                PartRef::Group(g) => {
+                    Source::Group(builder.group_index(&g).expect("validated group reference"))
+                }
+                PartRef::ModelOutput { model, output } => Source::ModelOutput {
+                    model,
+                    output: backend_output(stages, cfg, model, output),
+                },
+            };
+            feeds[bi].push((source, offset..offset + n));
+            offset += n;
+        }
+        let spec = &backend.inputs()[bi];
+        if offset != spec.len() {
+            return Err(mismatch(format!(
+                "input '{}': the config's parts {:?} give {offset} elements, the model \
+                 expects shape {:?} = {} elements",
+                input.name,
+                input.parts,
+                spec.shape,
+                spec.len()
+            )));
+        }
+    }
+    Ok(feeds)
+}
+
+/// Every output the config names is one of the model's, of the config's size.
+fn check_outputs(
+    m: &ModelSection,
+    backend: &dyn Backend,
+    mismatch: &dyn Fn(String) -> PolicyLoadError,
+) -> Result<(), PolicyLoadError> {
+    let model_outputs: Vec<String> = backend.outputs().iter().map(|s| s.name.clone()).collect();
+    for out in &m.outputs {
+        let Some(spec) = backend.outputs().iter().find(|s| s.name == out.name) else {
+            return Err(mismatch(format!(
+                "the config names output '{}' but the model's outputs are \
+                 {model_outputs:?}",
+                out.name
+            )));
+        };
+        if spec.len() != out.size {
+            return Err(mismatch(format!(
+                "output '{}': the config says {} elements, the model gives shape {:?} \
+                 = {} elements",
+                out.name,
+                out.size,
+                spec.shape,
+                spec.len()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The action's plan: which model output it is, its scale, clip, default pose and the
+/// torque-aware clamp's gains and limits.
+fn action_plan(loaded: &LoadedConfig, stages: &[Stage]) -> Result<ActionPlan, PolicyLoadError> {
+    let cfg = &loaded.config;
+    let a = &cfg.action;
+    let (model, output) = match cfg.resolve_part_before(&a.source, cfg.models.len()) {
+        Ok(PartRef::ModelOutput { model, output }) => {
+            (model, backend_output(stages, cfg, model, output))
+        }
+        _ => unreachable!("validated: action.source names a model output"),
+    };
+    let mut default_q = [0.0; JOINT_COUNT];
+    default_q.copy_from_slice(&cfg.robot.default_joint_pos_rad);
+    let torque = cfg
+        .torque_limit()
+        .map_err(|(key, reason)| ConfigLoadError::Invalid {
+            path: loaded.path.clone(),
+            key,
+            reason,
+        })?
+        .map(|t| (t.kp, t.kd, t.max_torque_nm));
+    Ok(ActionPlan {
+        model,
+        output,
+        scale: a.scale,
+        clip: a.clip,
+        default_q,
+        torque,
+        last_action: a.last_action,
+    })
 }
 
 #[derive(Debug)]
@@ -161,125 +331,11 @@ impl Policy {
         let cfg = &loaded.config;
         let builder = ObservationBuilder::new(cfg);
         let mut stages: Vec<Stage> = Vec::with_capacity(cfg.models.len());
-        for (mi, m) in cfg.models.iter().enumerate() {
-            let file = &loaded.model_files[mi];
-            let backend = load_model(kind, file).map_err(|error| PolicyLoadError::Model {
-                config: loaded.path.clone(),
-                model: m.name.clone(),
-                error: Box::new(error),
-            })?;
-            let mismatch = |detail: String| PolicyLoadError::Mismatch {
-                config: loaded.path.clone(),
-                model: m.name.clone(),
-                file: file.clone(),
-                detail,
-            };
-            let model_inputs: Vec<String> =
-                backend.inputs().iter().map(|s| s.name.clone()).collect();
-            let model_outputs: Vec<String> =
-                backend.outputs().iter().map(|s| s.name.clone()).collect();
-            for spec in backend.inputs() {
-                if !m.inputs.iter().any(|i| i.name == spec.name) {
-                    return Err(mismatch(format!(
-                        "the model has input '{}' {:?} that the config does not feed (config \
-                         inputs: {:?})",
-                        spec.name,
-                        spec.shape,
-                        m.inputs.iter().map(|i| &i.name).collect::<Vec<_>>()
-                    )));
-                }
-            }
-            let mut feeds = vec![Vec::new(); backend.inputs().len()];
-            for input in &m.inputs {
-                let Some(bi) = backend.inputs().iter().position(|s| s.name == input.name) else {
-                    return Err(mismatch(format!(
-                        "the config names input '{}' but the model's inputs are {model_inputs:?}",
-                        input.name
-                    )));
-                };
-                let mut offset = 0;
-                for part in &input.parts {
-                    let r = cfg
-                        .resolve_part_before(part, mi)
-                        .map_err(|e| mismatch(format!("input '{}': {e}", input.name)))?;
-                    let n = cfg.part_size(&r);
-                    let source = match r {
-                        PartRef::Observation => Source::Observation,
-                        PartRef::History => Source::History,
-                        PartRef::Group(g) => Source::Group(
-                            builder.group_index(&g).expect("validated group reference"),
-                        ),
-                        PartRef::ModelOutput { model, output } => Source::ModelOutput {
-                            model,
-                            output: backend_output(&stages, cfg, model, output),
-                        },
-                    };
-                    feeds[bi].push((source, offset..offset + n));
-                    offset += n;
-                }
-                let spec = &backend.inputs()[bi];
-                if offset != spec.len() {
-                    return Err(mismatch(format!(
-                        "input '{}': the config's parts {:?} give {offset} elements, the model \
-                         expects shape {:?} = {} elements",
-                        input.name,
-                        input.parts,
-                        spec.shape,
-                        spec.len()
-                    )));
-                }
-            }
-            for out in &m.outputs {
-                let Some(spec) = backend.outputs().iter().find(|s| s.name == out.name) else {
-                    return Err(mismatch(format!(
-                        "the config names output '{}' but the model's outputs are \
-                         {model_outputs:?}",
-                        out.name
-                    )));
-                };
-                if spec.len() != out.size {
-                    return Err(mismatch(format!(
-                        "output '{}': the config says {} elements, the model gives shape {:?} \
-                         = {} elements",
-                        out.name,
-                        out.size,
-                        spec.shape,
-                        spec.len()
-                    )));
-                }
-            }
-            stages.push(Stage {
-                name: m.name.clone(),
-                backend,
-                feeds,
-            });
+        for mi in 0..cfg.models.len() {
+            let stage = load_stage(&loaded, kind, &builder, &stages, mi)?;
+            stages.push(stage);
         }
-        let a = &cfg.action;
-        let (model, output) = match cfg.resolve_part_before(&a.source, cfg.models.len()) {
-            Ok(PartRef::ModelOutput { model, output }) => {
-                (model, backend_output(&stages, cfg, model, output))
-            }
-            _ => unreachable!("validated: action.source names a model output"),
-        };
-        let mut default_q = [0.0; JOINT_COUNT];
-        default_q.copy_from_slice(&cfg.robot.default_joint_pos_rad);
-        let torque = cfg
-            .torque_limit()
-            .map_err(|(key, reason)| ConfigLoadError::Invalid {
-                path: loaded.path.clone(),
-                key,
-                reason,
-            })?
-            .map(|t| (t.kp, t.kd, t.max_torque_nm));
-        let action = ActionPlan {
-            model,
-            output,
-            scale: a.scale,
-            clip: a.clip,
-            default_q,
-            torque,
-            last_action: a.last_action,
-        };
+        let action = action_plan(&loaded, &stages)?;
         Ok(Policy {
             config: loaded,
             kind,
