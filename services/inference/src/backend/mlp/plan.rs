@@ -74,6 +74,36 @@ pub(super) struct Builder<'a> {
     input_specs: Vec<TensorSpec>,
 }
 
+/// A graph input's shape: it must be a float tensor of known rank; a symbolic dimension is
+/// the batch axis of exported policies, one sample.
+fn input_shape(file: &Path, input: &pb::ValueInfoProto) -> Result<Vec<usize>, ModelLoadError> {
+    let unsupported = |found: String| ModelLoadError::Unsupported {
+        file: file.to_path_buf(),
+        what: "input",
+        name: input.name.clone(),
+        found,
+    };
+    let Some(pb::type_proto::Value::TensorType(t)) =
+        input.r#type.as_ref().and_then(|t| t.value.as_ref())
+    else {
+        return Err(unsupported("not a tensor".into()));
+    };
+    if t.elem_type != ONNX_FLOAT {
+        return Err(unsupported(format!("of ONNX type {}", t.elem_type)));
+    }
+    let Some(shape) = t.shape.as_ref() else {
+        return Err(unsupported("of unknown rank".into()));
+    };
+    Ok(shape
+        .dim
+        .iter()
+        .map(|d| match d.value {
+            Some(pb::tensor_shape_proto::dimension::Value::DimValue(v)) if v > 0 => v as usize,
+            _ => 1,
+        })
+        .collect())
+}
+
 impl<'a> Builder<'a> {
     pub(super) fn new(
         file: &'a Path,
@@ -107,48 +137,7 @@ impl<'a> Builder<'a> {
             .filter(|i| !b.constants.contains_key(i.name.as_str()))
             .collect();
         for input in runtime_inputs {
-            let unsupported = |found: String| ModelLoadError::Unsupported {
-                file: file.to_path_buf(),
-                what: "input",
-                name: input.name.clone(),
-                found,
-            };
-            let Some(pb::type_proto::Value::TensorType(t)) =
-                input.r#type.as_ref().and_then(|t| t.value.as_ref())
-            else {
-                return Err(unsupported("not a tensor".into()));
-            };
-            if t.elem_type != ONNX_FLOAT {
-                return Err(unsupported(format!("of ONNX type {}", t.elem_type)));
-            }
-            let Some(shape) = t.shape.as_ref() else {
-                return Err(unsupported("of unknown rank".into()));
-            };
-            // A symbolic dimension is the batch axis of exported policies: one sample.
-            let shape: Vec<usize> = shape
-                .dim
-                .iter()
-                .map(|d| match d.value {
-                    Some(pb::tensor_shape_proto::dimension::Value::DimValue(v)) if v > 0 => {
-                        v as usize
-                    }
-                    _ => 1,
-                })
-                .collect();
-            let slot = b.alloc(shape.iter().product());
-            b.input_slots.push(slot);
-            b.input_specs.push(TensorSpec {
-                name: input.name.clone(),
-                shape: shape.clone(),
-            });
-            b.values.insert(
-                input.name.clone(),
-                Value {
-                    slot,
-                    shape,
-                    dense_step: None,
-                },
-            );
+            b.add_input(input)?;
         }
         let n = b.input_specs.len();
         if n == 0 || n > crate::config::MAX_MODEL_INPUTS {
@@ -161,6 +150,26 @@ impl<'a> Builder<'a> {
             ));
         }
         Ok(b)
+    }
+
+    /// A runtime input of the graph: a float tensor of known rank, given its slot.
+    fn add_input(&mut self, input: &pb::ValueInfoProto) -> Result<(), ModelLoadError> {
+        let shape = input_shape(self.file, input)?;
+        let slot = self.alloc(shape.iter().product());
+        self.input_slots.push(slot);
+        self.input_specs.push(TensorSpec {
+            name: input.name.clone(),
+            shape: shape.clone(),
+        });
+        self.values.insert(
+            input.name.clone(),
+            Value {
+                slot,
+                shape,
+                dense_step: None,
+            },
+        );
+        Ok(())
     }
 
     fn alloc(&mut self, len: usize) -> Slot {
@@ -284,119 +293,130 @@ impl<'a> Builder<'a> {
             return Err(self.refuse(node, &format!("domain '{}'", node.domain)));
         }
         match node.op_type.as_str() {
-            "MatMul" => {
-                let (x, w, _) = self.split(node)?;
-                let [n_in, n_out] = w.dims[..] else {
-                    return Err(self.refuse(node, "weights are not a matrix"));
-                };
-                let w = w.data.clone();
-                self.dense(node, x, n_in, n_out, &w, None)
-            }
-            "Gemm" => {
-                if attr_i(node, "transA", 0) != 0 {
-                    return Err(self.refuse(node, "transA = 1"));
-                }
-                let (alpha, beta) = (attr_f(node, "alpha", 1.0), attr_f(node, "beta", 1.0));
-                let (a, b) = match node.input.as_slice() {
-                    [a, b] | [a, b, _] => (a, b),
-                    _ => return Err(self.refuse(node, "expects two or three operands")),
-                };
-                let (Some(x), Some(w)) =
-                    (self.values.get(a).cloned(), self.constants.get(b.as_str()))
-                else {
-                    return Err(self.refuse(node, "needs a runtime A and constant B"));
-                };
-                let [r, c] = w.dims[..] else {
-                    return Err(self.refuse(node, "B is not a matrix"));
-                };
-                let (n_in, n_out) = if attr_i(node, "transB", 0) != 0 {
-                    (c, r)
+            "MatMul" => self.matmul(node),
+            "Gemm" => self.gemm(node),
+            "Add" => self.add(node),
+            _ => self.activation(node),
+        }
+    }
+
+    /// `MatMul` by a constant matrix: a dense layer.
+    fn matmul(&mut self, node: &'a pb::NodeProto) -> Result<(), ModelLoadError> {
+        let (x, w, _) = self.split(node)?;
+        let [n_in, n_out] = w.dims[..] else {
+            return Err(self.refuse(node, "weights are not a matrix"));
+        };
+        let w = w.data.clone();
+        self.dense(node, x, n_in, n_out, &w, None)
+    }
+
+    /// `Gemm` with a constant B (and C): a dense layer, `alpha` and `beta` folded in.
+    fn gemm(&mut self, node: &'a pb::NodeProto) -> Result<(), ModelLoadError> {
+        if attr_i(node, "transA", 0) != 0 {
+            return Err(self.refuse(node, "transA = 1"));
+        }
+        let (alpha, beta) = (attr_f(node, "alpha", 1.0), attr_f(node, "beta", 1.0));
+        let (a, b) = match node.input.as_slice() {
+            [a, b] | [a, b, _] => (a, b),
+            _ => return Err(self.refuse(node, "expects two or three operands")),
+        };
+        let (Some(x), Some(w)) = (self.values.get(a).cloned(), self.constants.get(b.as_str()))
+        else {
+            return Err(self.refuse(node, "needs a runtime A and constant B"));
+        };
+        let [r, c] = w.dims[..] else {
+            return Err(self.refuse(node, "B is not a matrix"));
+        };
+        let (n_in, n_out) = if attr_i(node, "transB", 0) != 0 {
+            (c, r)
+        } else {
+            (r, c)
+        };
+        let mut wt = vec![0f32; n_in * n_out];
+        for k in 0..n_in {
+            for j in 0..n_out {
+                let v = if attr_i(node, "transB", 0) != 0 {
+                    w.data[j * n_in + k]
                 } else {
-                    (r, c)
+                    w.data[k * n_out + j]
                 };
-                let mut wt = vec![0f32; n_in * n_out];
-                for k in 0..n_in {
-                    for j in 0..n_out {
-                        let v = if attr_i(node, "transB", 0) != 0 {
-                            w.data[j * n_in + k]
-                        } else {
-                            w.data[k * n_out + j]
-                        };
-                        wt[k * n_out + j] = alpha * v;
-                    }
-                }
-                let bias = match node.input.get(2).filter(|c| !c.is_empty()) {
-                    None => None,
-                    Some(c) => {
-                        let Some(c) = self.constants.get(c.as_str()) else {
-                            return Err(self.refuse(node, "C is not a constant"));
-                        };
-                        if c.data.len() != n_out {
-                            return Err(self.refuse(node, "C is not one bias per output"));
-                        }
-                        Some(c.data.iter().map(|v| beta * v).collect::<Vec<f32>>())
-                    }
-                };
-                self.dense(node, x, n_in, n_out, &wt, bias.as_deref())
-            }
-            "Add" => {
-                let (x, c, name) = self.split(node)?;
-                // Broadcasting only where it is element-wise: the shapes agree once leading
-                // 1s are dropped (a bias [N] or [1, N] on a [1, N] value).
-                let Some(shape) = same_but_leading_ones(&x.shape, &c.dims) else {
-                    return Err(self.refuse(
-                        node,
-                        &format!(
-                            "adds a constant of shape {:?} to a value of shape {:?}",
-                            c.dims, x.shape
-                        ),
-                    ));
-                };
-                let c = c.data.clone();
-                if let Some(i) = self.fusable(name, &x)
-                    && let Op::Dense(d) = &mut self.steps[i].op
-                    && d.act == Act::Identity
-                {
-                    d.add_bias(&c);
-                    return self.output(node, Value { shape, ..x });
-                }
-                self.elementwise(node, x, shape, Op::AddConst(c))
-            }
-            op => {
-                let act = match op {
-                    "Identity" => Act::Identity,
-                    "Relu" => Act::Relu,
-                    "Elu" => Act::Elu(attr_f(node, "alpha", 1.0)),
-                    "LeakyRelu" => Act::LeakyRelu(attr_f(node, "alpha", 0.01)),
-                    "Tanh" => Act::Tanh,
-                    "Sigmoid" => Act::Sigmoid,
-                    "Sqrt" => Act::Sqrt,
-                    _ => return Err(self.refuse(node, "unsupported op")),
-                };
-                let [name] = node.input.as_slice() else {
-                    return Err(self.refuse(node, "expects one operand"));
-                };
-                let Some(x) = self.values.get(name).cloned() else {
-                    return Err(self.refuse(node, &format!("operand '{name}' is not computed")));
-                };
-                if let Some(i) = self.fusable(name, &x)
-                    && let Op::Dense(d) = &mut self.steps[i].op
-                    && d.act == Act::Identity
-                {
-                    d.act = act;
-                    // Nothing may be fused after an activation.
-                    return self.output(
-                        node,
-                        Value {
-                            dense_step: None,
-                            ..x
-                        },
-                    );
-                }
-                let shape = x.shape.clone();
-                self.elementwise(node, x, shape, Op::Unary(act))
+                wt[k * n_out + j] = alpha * v;
             }
         }
+        let bias = match node.input.get(2).filter(|c| !c.is_empty()) {
+            None => None,
+            Some(c) => {
+                let Some(c) = self.constants.get(c.as_str()) else {
+                    return Err(self.refuse(node, "C is not a constant"));
+                };
+                if c.data.len() != n_out {
+                    return Err(self.refuse(node, "C is not one bias per output"));
+                }
+                Some(c.data.iter().map(|v| beta * v).collect::<Vec<f32>>())
+            }
+        };
+        self.dense(node, x, n_in, n_out, &wt, bias.as_deref())
+    }
+
+    /// `Add` of a constant: into the dense layer before it as its bias, when it can be.
+    fn add(&mut self, node: &'a pb::NodeProto) -> Result<(), ModelLoadError> {
+        let (x, c, name) = self.split(node)?;
+        // Broadcasting only where it is element-wise: the shapes agree once leading
+        // 1s are dropped (a bias [N] or [1, N] on a [1, N] value).
+        let Some(shape) = same_but_leading_ones(&x.shape, &c.dims) else {
+            return Err(self.refuse(
+                node,
+                &format!(
+                    "adds a constant of shape {:?} to a value of shape {:?}",
+                    c.dims, x.shape
+                ),
+            ));
+        };
+        let c = c.data.clone();
+        if let Some(i) = self.fusable(name, &x)
+            && let Op::Dense(d) = &mut self.steps[i].op
+            && d.act == Act::Identity
+        {
+            d.add_bias(&c);
+            return self.output(node, Value { shape, ..x });
+        }
+        self.elementwise(node, x, shape, Op::AddConst(c))
+    }
+
+    /// An element-wise activation: into the dense layer before it, when it can be.
+    fn activation(&mut self, node: &'a pb::NodeProto) -> Result<(), ModelLoadError> {
+        let act = match node.op_type.as_str() {
+            "Identity" => Act::Identity,
+            "Relu" => Act::Relu,
+            "Elu" => Act::Elu(attr_f(node, "alpha", 1.0)),
+            "LeakyRelu" => Act::LeakyRelu(attr_f(node, "alpha", 0.01)),
+            "Tanh" => Act::Tanh,
+            "Sigmoid" => Act::Sigmoid,
+            "Sqrt" => Act::Sqrt,
+            _ => return Err(self.refuse(node, "unsupported op")),
+        };
+        let [name] = node.input.as_slice() else {
+            return Err(self.refuse(node, "expects one operand"));
+        };
+        let Some(x) = self.values.get(name).cloned() else {
+            return Err(self.refuse(node, &format!("operand '{name}' is not computed")));
+        };
+        if let Some(i) = self.fusable(name, &x)
+            && let Op::Dense(d) = &mut self.steps[i].op
+            && d.act == Act::Identity
+        {
+            d.act = act;
+            // Nothing may be fused after an activation.
+            return self.output(
+                node,
+                Value {
+                    dense_step: None,
+                    ..x
+                },
+            );
+        }
+        let shape = x.shape.clone();
+        self.elementwise(node, x, shape, Op::Unary(act))
     }
 
     pub(super) fn finish(self, kernel: Kernel) -> Result<MlpBackend, ModelLoadError> {
