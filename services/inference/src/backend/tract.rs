@@ -52,34 +52,7 @@ impl TractBackend {
                 ),
             ));
         }
-        let mut input_specs = Vec::with_capacity(n_inputs);
-        for i in 0..n_inputs {
-            let outlet = model.inputs[i];
-            let name = model.node(outlet.node).name.clone();
-            let fact = model
-                .input_fact(i)
-                .map_err(|e| engine_error(file, e))?
-                .clone();
-            let unsupported = |found: String| ModelLoadError::Unsupported {
-                file: file.to_path_buf(),
-                what: "input",
-                name: name.clone(),
-                found,
-            };
-            match fact.datum_type.concretize() {
-                Some(DatumType::F32) => {}
-                other => return Err(unsupported(format!("of type {other:?}"))),
-            }
-            let Some(dims) = fact.shape.concretize() else {
-                return Err(unsupported("of unknown rank".to_string()));
-            };
-            // A symbolic dimension is the batch axis of exported policies: one sample.
-            let shape: Vec<usize> = dims.iter().map(|d| d.to_usize().unwrap_or(1)).collect();
-            model
-                .set_input_fact(i, f32::fact(&shape).into())
-                .map_err(|e| engine_error(file, e))?;
-            input_specs.push(TensorSpec { name, shape });
-        }
+        let input_specs = fix_inputs(file, &mut model)?;
         let output_names: Vec<String> = model
             .outputs
             .iter()
@@ -91,24 +64,7 @@ impl TractBackend {
             })
             .collect();
         let typed = model.into_optimized().map_err(|e| engine_error(file, e))?;
-        let mut output_specs = Vec::with_capacity(output_names.len());
-        for (i, name) in output_names.into_iter().enumerate() {
-            let fact = typed.output_fact(i).map_err(|e| engine_error(file, e))?;
-            if fact.datum_type != DatumType::F32 {
-                return Err(ModelLoadError::Unsupported {
-                    file: file.to_path_buf(),
-                    what: "output",
-                    name,
-                    found: format!("of type {:?}", fact.datum_type),
-                });
-            }
-            let shape: Vec<usize> = fact
-                .shape
-                .iter()
-                .map(|d| d.to_usize().unwrap_or(1))
-                .collect();
-            output_specs.push(TensorSpec { name, shape });
-        }
+        let output_specs = output_specs(file, &typed, output_names)?;
         let plan = typed.into_runnable().map_err(|e| engine_error(file, e))?;
         let state = SimpleState::new(&plan).map_err(|e| engine_error(file, e))?;
         let inputs = input_specs.iter().map(|s| vec![0.0; s.len()]).collect();
@@ -122,6 +78,67 @@ impl TractBackend {
             outputs,
         })
     }
+}
+
+/// Each input must be a float tensor of known rank; its shape is fixed (a symbolic dimension
+/// to 1) so that tract can type the model. Returns the inputs' specs.
+fn fix_inputs(file: &Path, model: &mut InferenceModel) -> Result<Vec<TensorSpec>, ModelLoadError> {
+    let mut input_specs = Vec::with_capacity(model.inputs.len());
+    for i in 0..model.inputs.len() {
+        let outlet = model.inputs[i];
+        let name = model.node(outlet.node).name.clone();
+        let fact = model
+            .input_fact(i)
+            .map_err(|e| engine_error(file, e))?
+            .clone();
+        let unsupported = |found: String| ModelLoadError::Unsupported {
+            file: file.to_path_buf(),
+            what: "input",
+            name: name.clone(),
+            found,
+        };
+        match fact.datum_type.concretize() {
+            Some(DatumType::F32) => {}
+            other => return Err(unsupported(format!("of type {other:?}"))),
+        }
+        let Some(dims) = fact.shape.concretize() else {
+            return Err(unsupported("of unknown rank".to_string()));
+        };
+        // A symbolic dimension is the batch axis of exported policies: one sample.
+        let shape: Vec<usize> = dims.iter().map(|d| d.to_usize().unwrap_or(1)).collect();
+        model
+            .set_input_fact(i, f32::fact(&shape).into())
+            .map_err(|e| engine_error(file, e))?;
+        input_specs.push(TensorSpec { name, shape });
+    }
+    Ok(input_specs)
+}
+
+/// The typed model's outputs, which must be float tensors, named `names`.
+fn output_specs(
+    file: &Path,
+    typed: &TypedModel,
+    names: Vec<String>,
+) -> Result<Vec<TensorSpec>, ModelLoadError> {
+    let mut output_specs = Vec::with_capacity(names.len());
+    for (i, name) in names.into_iter().enumerate() {
+        let fact = typed.output_fact(i).map_err(|e| engine_error(file, e))?;
+        if fact.datum_type != DatumType::F32 {
+            return Err(ModelLoadError::Unsupported {
+                file: file.to_path_buf(),
+                what: "output",
+                name,
+                found: format!("of type {:?}", fact.datum_type),
+            });
+        }
+        let shape: Vec<usize> = fact
+            .shape
+            .iter()
+            .map(|d| d.to_usize().unwrap_or(1))
+            .collect();
+        output_specs.push(TensorSpec { name, shape });
+    }
+    Ok(output_specs)
 }
 
 // The accessors read alike in the three engines (mlp.rs, onnx_runtime.rs, tract.rs): each keeps
