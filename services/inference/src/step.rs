@@ -371,3 +371,204 @@ impl Stage<MonotonicClock> for StepStage {
         Flow::Continue
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::BackendKind;
+    use crate::schedule::Timing;
+    use shm_types::{Bus, PublisherId, action_flags};
+    use std::path::Path;
+
+    /// The stage over a real bus, the reference policy on the built-in engine, the grid
+    /// schedule; the sensor publishers and the action subscriber for the test.
+    struct Rig {
+        stage: StepStage,
+        shared: Arc<Shared>,
+        agg: LatencyAggregator,
+        imu_pub: Publisher<ImuSample>,
+        joint_pub: Publisher<JointState>,
+        actions: Subscriber<PolicyAction>,
+        _bus: Bus,
+    }
+
+    fn rig(tag: &str) -> Rig {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let robot =
+            robots::RobotProfile::load(&dir.join("../../rt/robots/agile_pf_sim.toml")).unwrap();
+        let policy = Policy::load_for_robot(
+            &dir.join("policies/agile_pf.toml"),
+            Some(&robot),
+            BackendKind::Mlp,
+        )
+        .unwrap();
+        let bus = Bus::new(&format!("apf-test-step-{tag}-{}", std::process::id()), "t").unwrap();
+        let sub = |b: &Bus| {
+            Inputs::new(
+                b.imu().unwrap().subscriber(1).unwrap(),
+                b.joint_state().unwrap().subscriber(1).unwrap(),
+                b.joystick().unwrap().subscriber(1).unwrap(),
+                b.control_status().unwrap().subscriber(1).unwrap(),
+            )
+        };
+        let inputs = sub(&bus);
+        let action_pub = bus
+            .policy_action()
+            .unwrap()
+            .publisher(PublisherId::INFERENCE)
+            .unwrap();
+        let mut agg = LatencyAggregator::new();
+        let recorders = Recorders::new(&mut agg);
+        let shared = Arc::new(Shared::default());
+        let timing = Timing {
+            schedule: Schedule::Grid,
+            ..Timing::default()
+        };
+        let sched = Scheduler::new(MonotonicClock, timing, policy.period_ns());
+        let limits = Limits {
+            max_sensor_age_ns: 1_000_000_000,
+            command_timeout_ns: 500_000_000,
+            end_ns: None,
+        };
+        let stage = StepStage::new(
+            policy,
+            sched,
+            inputs,
+            action_pub,
+            recorders,
+            shared.clone(),
+            limits,
+            false,
+        );
+        Rig {
+            stage,
+            shared,
+            agg,
+            imu_pub: bus
+                .imu()
+                .unwrap()
+                .publisher(PublisherId::TOOL.instance(1))
+                .unwrap(),
+            joint_pub: bus
+                .joint_state()
+                .unwrap()
+                .publisher(PublisherId::TOOL.instance(2))
+                .unwrap(),
+            actions: bus.policy_action().unwrap().subscriber(16).unwrap(),
+            _bus: bus,
+        }
+    }
+
+    impl Rig {
+        /// One tick as the free-running driver gives it.
+        fn tick(&mut self, stop_requested: bool) -> Flow {
+            let now = monotonic_ns();
+            self.stage.process(&Tick {
+                index: self.stage.counts().ticks + 1,
+                deadline_ns: now,
+                woke_ns: now,
+                lateness_ns: 0,
+                missed: 0,
+                cause: None,
+                last_work: None,
+                stop_requested,
+                clock: &MonotonicClock,
+            })
+        }
+
+        /// Publishes an IMU sample and a joint state sampled at `at`; their sequence numbers.
+        fn sense(&mut self, at: u64) -> (u64, u64) {
+            let imu = ImuSample {
+                quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+                ..Default::default()
+            };
+            let mut js = JointState::default();
+            for j in &mut js.joints {
+                j.q_rad = 0.3;
+            }
+            let i = self.imu_pub.publish(imu, at).unwrap();
+            let j = self.joint_pub.publish(js, at).unwrap();
+            (i.seq, j.seq)
+        }
+
+        fn actions(&self) -> Vec<PolicyAction> {
+            std::iter::from_fn(|| self.actions.recv().unwrap()).collect()
+        }
+
+        fn state(&self) -> u32 {
+            self.shared.state.load(Ordering::Relaxed)
+        }
+    }
+
+    #[test]
+    fn a_tick_publishes_one_action_from_fresh_inputs_none_from_stale_and_restarts_the_episode() {
+        let mut r = rig("episode");
+        // Nothing sensed yet: a stale tick, no action.
+        assert_eq!(r.tick(false), Flow::Continue);
+        assert!(r.actions().is_empty());
+        assert_eq!(
+            (r.stage.counts().ticks, r.stage.counts().stale_ticks),
+            (1, 1)
+        );
+
+        // Fresh inputs: one valid action per tick, stamped with their sequence numbers and
+        // sample time, counting the episode's steps.
+        let at = monotonic_ns();
+        let (imu_seq, joint_seq) = r.sense(at);
+        assert_eq!(r.tick(false), Flow::Continue);
+        assert_eq!(r.tick(false), Flow::Continue);
+        let got = r.actions();
+        assert_eq!(got.len(), 2, "{got:?}");
+        for (k, a) in got.iter().enumerate() {
+            assert!(a.is_valid(), "{a:?}");
+            assert_eq!(a.flags & action_flags::SHADOW, 0);
+            assert_eq!((a.imu_seq, a.joint_seq), (imu_seq, joint_seq));
+            assert_eq!(a.header.sample_time_ns, at);
+            assert_eq!(a.policy_id, r.stage.policy().id());
+            assert_eq!(a.episode_step, k as u32);
+            assert!(a.obs_start_ns <= a.obs_built_ns && a.inference_start_ns <= a.inference_end_ns);
+        }
+        assert_eq!(r.state(), heartbeat_state::RUNNING);
+        assert_eq!(r.shared.published.load(Ordering::Relaxed), 2);
+
+        // Inputs 5 s old: stale, no action, the episode ends.
+        r.sense(monotonic_ns() - 5_000_000_000);
+        assert_eq!(r.tick(false), Flow::Continue);
+        assert!(r.actions().is_empty());
+        assert_eq!(r.state(), heartbeat_state::STALE_INPUTS);
+        assert_eq!(r.stage.counts().stale_ticks, 2);
+
+        // Fresh again: the next action starts a new episode.
+        r.sense(monotonic_ns());
+        assert_eq!(r.tick(false), Flow::Continue);
+        let got = r.actions();
+        assert_eq!(got.iter().map(|a| a.episode_step).collect::<Vec<_>>(), [0]);
+        assert_eq!(r.state(), heartbeat_state::RUNNING);
+
+        // A stop request ends the stage before another wait.
+        assert_eq!(r.tick(true), Flow::Stop);
+        let c = r.stage.counts();
+        assert_eq!((c.ticks, c.published, c.publish_errors), (5, 3, 0));
+
+        // Every step that published recorded its stages; every tick its wake-up.
+        r.agg.drain();
+        let n = |s: &str| r.agg.histogram(s).map_or(0, |h| h.len());
+        assert_eq!(n(stages::INFERENCE), 3);
+        assert_eq!(n(stages::OBSERVATION), 3);
+        assert_eq!(n(stages::SENSOR_AGE), 3);
+        assert_eq!(n(stages::WAKEUP), 5);
+    }
+
+    #[test]
+    fn the_stage_ends_at_its_end_time_and_under_the_driver() {
+        let mut r = rig("end");
+        r.stage.limits.end_ns = Some(monotonic_ns());
+        let report = rt::stage::Driver::free_running(MonotonicClock)
+            .run(&mut r.stage, &AtomicBool::new(false))
+            .unwrap();
+        // The driver counts the tick that answered Stop; the stage ran no step.
+        assert_eq!(report.ticks, 1);
+        assert_eq!(r.stage.counts().ticks, 0);
+        assert!(r.actions().is_empty());
+    }
+}
