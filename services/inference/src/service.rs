@@ -6,7 +6,7 @@
 //! sample or joint state it needs). Each step reads the newest IMU, joint state, joystick and
 //! control status, and publishes one [`shm_types::PolicyAction`] stamped with the newest sensor
 //! sample time: [`crate::step::StepStage`], a stage of the `rt` harness. Latency snapshots and
-//! heartbeats go out from a helper thread about every 100 ms ([`crate::stats`]).
+//! heartbeats go out from a helper thread about every 100 ms (`stats.rs`).
 
 use crate::backend::BackendKind;
 use crate::policy::{Policy, StepCounters};
