@@ -41,4 +41,4 @@ pub use counts::{BridgeInfo, BridgeSummary, TopicCount, key_expr};
 pub use ros2::{
     CDR_LE_HEADER, EncodeError, RosType, WallClock, apf_msgs, encode, ros_type, std_types,
 };
-pub use service::{Args, TopicRate, check_args, default_topics, main_from_args, run};
+pub use service::{Args, Checked, TopicRate, check_args, default_topics, main_from_args, run};

@@ -82,6 +82,24 @@ pub struct Args {
     /// With `--ros2`: the ROS domain id (`ROS_DOMAIN_ID` on the laptop).
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub ros2_domain: u32,
+    /// Robot profile (TOML, `rt/robots/*.toml`) whose joint names label the forwarded joint
+    /// arrays (the JSON schemas, Foxglove's channels, ROS 2 `JointState.name`). Without it
+    /// the joints are labelled with the Agile-PF names.
+    #[arg(long, value_name = "FILE")]
+    pub profile: Option<PathBuf>,
+}
+
+/// The arguments checked: what they mean.
+#[derive(Debug, Clone)]
+pub struct Checked {
+    /// The allow-listed topics with their rates.
+    pub topics: Vec<TopicRate>,
+    /// The remote commands allowed (`shm_types::operator_commands` codes).
+    pub allowed: Vec<u32>,
+    /// `--duration`.
+    pub duration: Option<Duration>,
+    /// The joint names of `--profile` (the Agile-PF names without one).
+    pub joint_names: logger::JointNames,
 }
 
 /// One allow-listed topic and its rate.
@@ -196,8 +214,9 @@ fn zenoh_config(args: &Args) -> anyhow::Result<(zenoh::Config, Vec<String>)> {
 }
 
 /// What the arguments mean, checked: the topics with their rates, the remote commands, the
-/// duration. Every bad value is an error naming its flag.
-pub fn check_args(args: &Args) -> anyhow::Result<(Vec<TopicRate>, Vec<u32>, Option<Duration>)> {
+/// duration, the profile's joint names. Every bad value is an error naming its flag (and a
+/// profile's, its file and key).
+pub fn check_args(args: &Args) -> anyhow::Result<Checked> {
     check_chunk("--robot", &args.robot)?;
     anyhow::ensure!(
         (1..=1000).contains(&args.poll_ms),
@@ -232,7 +251,13 @@ pub fn check_args(args: &Args) -> anyhow::Result<(Vec<TopicRate>, Vec<u32>, Opti
         let (host, port) = parse_host_port(a)?;
         crate::access::check_foxglove_host(a, &host, port)?;
     }
-    Ok((topics, allowed, duration))
+    let joint_names = logger::joint_names(args.profile.as_deref()).context("--profile")?;
+    Ok(Checked {
+        topics,
+        allowed,
+        duration,
+        joint_names,
+    })
 }
 
 /// `--foxglove HOST:PORT` (`[::1]:8765` for IPv6).
@@ -251,8 +276,9 @@ fn parse_host_port(s: &str) -> anyhow::Result<(String, u16)> {
 fn foxglove_channel(
     ctx: &Arc<foxglove::Context>,
     topic_index: usize,
+    joints: &logger::JointNames,
 ) -> anyhow::Result<Arc<foxglove::RawChannel>> {
-    let (name, schema) = logger::schema(topic_index);
+    let (name, schema) = logger::schema(topic_index, joints);
     let topic = logger::channel_topic(BUS_TOPICS[topic_index]);
     foxglove::ChannelBuilder::new(topic.clone())
         .message_encoding(logger::MESSAGE_ENCODING)
@@ -270,7 +296,12 @@ fn foxglove_channel(
 /// session with its publishers and queryables, and the Foxglove view, then ticks the
 /// forward stage every `--poll-ms` on this thread.
 pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> {
-    let (topics, allowed, duration) = check_args(args)?;
+    let Checked {
+        topics,
+        allowed,
+        duration,
+        joint_names,
+    } = check_args(args)?;
     let foxglove_addr = args.foxglove.as_deref().map(parse_host_port).transpose()?;
     // Pinned before Zenoh starts its threads: they inherit the core. The forward runs on this
     // thread; the Foxglove front's threads are helpers, off this core.
@@ -297,10 +328,18 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<BridgeSummary> 
         .transpose()?;
     let ros2_node = args
         .ros2
-        .then(|| crate::ros2::rmw::Ros2Node::declare(&session, args.ros2_domain, &args.robot))
+        .then(|| {
+            let (domain, robot) = (args.ros2_domain, &args.robot);
+            crate::ros2::rmw::Ros2Node::declare(&session, domain, robot, joint_names.clone())
+        })
         .transpose()?;
-    let channels = declare_channels(&session, &names, &topics, live.as_ref(), ros2_node.as_ref())?;
-    let _schemas = schema_queryable(&session, &names, &topics)?;
+    let outputs = Outputs {
+        live: live.as_ref(),
+        ros2: ros2_node.as_ref(),
+        joints: &joint_names,
+    };
+    let channels = declare_channels(&session, &names, &topics, &outputs)?;
+    let _schemas = schema_queryable(&session, &names, &topics, &joint_names)?;
     let _set = set_queryable(&session, &names, watch.as_ref())?;
     let requests = declare_requests(&session, &names)?;
     log_start(args, &names, &topics, &commands, &operators);
@@ -420,6 +459,13 @@ impl LiveView {
     }
 }
 
+/// Where the forwarded topics go besides Zenoh, and the joint names their schemas state.
+struct Outputs<'a> {
+    live: Option<&'a LiveView>,
+    ros2: Option<&'a crate::ros2::rmw::Ros2Node>,
+    joints: &'a logger::JointNames,
+}
+
 /// Per allow-listed topic, its bus topic index and channel: a Zenoh publisher on
 /// `apf/<robot>/<bus>/<topic>` (JSON, dropped under congestion), its Foxglove channel and
 /// ROS 2 publisher when those are on.
@@ -427,8 +473,7 @@ fn declare_channels(
     session: &zenoh::Session,
     names: &Names,
     topics: &[TopicRate],
-    live: Option<&LiveView>,
-    ros2: Option<&crate::ros2::rmw::Ros2Node>,
+    outputs: &Outputs<'_>,
 ) -> anyhow::Result<Vec<(usize, Channel)>> {
     let mut channels = Vec::new();
     for t in topics {
@@ -440,10 +485,11 @@ fn declare_channels(
             .congestion_control(zenoh::qos::CongestionControl::Drop)
             .wait()
             .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
-        let foxglove = live
-            .map(|l| foxglove_channel(&l.ctx, t.index))
+        let foxglove = outputs
+            .live
+            .map(|l| foxglove_channel(&l.ctx, t.index, outputs.joints))
             .transpose()?;
-        let ros2 = match ros2 {
+        let ros2 = match outputs.ros2 {
             Some(node) => node.topic(session, t.index, channels.len())?,
             None => None,
         };
@@ -458,11 +504,12 @@ fn schema_queryable(
     session: &zenoh::Session,
     names: &Names,
     topics: &[TopicRate],
+    joints: &logger::JointNames,
 ) -> anyhow::Result<zenoh::query::Queryable<()>> {
     let schemas: BTreeMap<String, String> = topics
         .iter()
         .map(|t| {
-            let (_, schema) = logger::schema(t.index);
+            let (_, schema) = logger::schema(t.index, joints);
             let topic = format!("{}/schema", BUS_TOPICS[t.index]);
             (
                 key_expr(&names.robot, &names.bus, &topic),
@@ -599,6 +646,27 @@ mod tests {
             .to_string();
         assert!(e.contains("twice"), "{e}");
         assert!(parse_topics(&default_topics()).is_ok());
+    }
+
+    #[test]
+    fn the_profile_names_the_joints_and_a_bad_one_is_refused_naming_its_file() {
+        let parse = |extra: &[&str]| {
+            let argv = ["apf-bridge"].iter().chain(extra).map(|s| s.to_string());
+            check_args(&Args::try_parse_from(argv).unwrap())
+        };
+        let agile_pf = robots::agile_pf_joint_names().map(String::from);
+        assert_eq!(parse(&[]).unwrap().joint_names, agile_pf);
+        let tron1 = concat!(env!("CARGO_MANIFEST_DIR"), "/../../rt/robots/tron1.toml");
+        let names = parse(&["--profile", tron1]).unwrap().joint_names;
+        assert_eq!(names[0], "abad_L_Joint");
+        let e = format!(
+            "{:#}",
+            parse(&["--profile", "/nonexistent/robot.toml"]).unwrap_err()
+        );
+        assert!(
+            e.contains("--profile") && e.contains("/nonexistent/robot.toml"),
+            "{e}"
+        );
     }
 
     #[test]

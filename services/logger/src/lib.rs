@@ -43,16 +43,27 @@ pub use export::{export, export_csv};
 pub use recorder::{Counters, Recorder};
 pub use service::main_from_args;
 pub use topics::{
-    BUS_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING, Sample, TOPIC_PREFIX, channel_topic, schema,
+    BUS_TOPICS, JOINT_NAMES_KEY, JointNames, MESSAGE_ENCODING, SCHEMA_ENCODING, Sample,
+    TOPIC_PREFIX, channel_topic, joint_names, recorded_joint_names, schema,
 };
 pub use writer::{METADATA_NAME, MONOTONIC_AT_OPEN_KEY, UNIX_AT_OPEN_KEY};
 
 /// Writes `samples` into the MCAP file `path` as the logger service writes a recording (its
 /// channels, schemas, chunks and summary, by the same writer), without a bus: for tools and
-/// tests that make recordings offline. The samples go in the order given.
+/// tests that make recordings offline. The samples go in the order given; the joints are
+/// labelled with the Agile-PF names, as the logger without `--profile` labels them.
 pub fn write_recording(
     path: &std::path::Path,
     samples: Vec<Sample>,
+) -> anyhow::Result<writer::WriterSummary> {
+    write_recording_with(path, samples, topics::joint_names(None)?)
+}
+
+/// [`write_recording`] with the joints labelled `joint_names` (a robot profile's).
+pub fn write_recording_with(
+    path: &std::path::Path,
+    samples: Vec<Sample>,
+    joint_names: JointNames,
 ) -> anyhow::Result<writer::WriterSummary> {
     let (mut producer, consumer) = rtrb::RingBuffer::new(samples.len().max(1));
     for s in samples {
@@ -68,6 +79,7 @@ pub fn write_recording(
         rotation: writer::Rotation::default(),
         flush_interval: std::time::Duration::from_secs(1),
         zstd_level: 0,
+        joint_names,
     };
     let summary = writer::run(&opts, consumer, &counters, &stop);
     if summary.write_errors > 0 || summary.files.is_empty() {

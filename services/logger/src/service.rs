@@ -40,6 +40,11 @@ pub struct Args {
     /// How often the recorder drains the subscribers, ms (each holds 512 samples: 1 s at 500 Hz).
     #[arg(long, default_value_t = 2)]
     pub poll_ms: u64,
+    /// Robot profile (TOML, `rt/robots/*.toml`) whose joint names label the recorded joint
+    /// arrays (schemas and channel metadata; `apf log export` takes its CSV columns from
+    /// them). Without it the joints are labelled with the Agile-PF names.
+    #[arg(long)]
+    pub profile: Option<PathBuf>,
     /// Instance number (heartbeat publisher id).
     #[arg(long, default_value_t = 0)]
     pub instance: u16,
@@ -61,6 +66,61 @@ pub struct RunSummary {
 
 /// Runs the logger with parsed arguments until `stop` is set or the duration passes.
 pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
+    let (duration, opts) = checked_options(args)?;
+    let node = format!("logger-{}", args.instance);
+    let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
+    let mut recorder = Recorder::new(&bus).context("subscribing to every topic")?;
+    let id = PublisherId::LOGGER.instance(args.instance);
+    let mut heartbeat = bus
+        .heartbeat()
+        .and_then(|s| s.publisher(id))
+        .context("creating the heartbeat publisher")?;
+    let counters = Arc::new(Counters::default());
+    let (mut producer, consumer) = rtrb::RingBuffer::<Sample>::new(QUEUE_CAPACITY);
+    let (writer, stop_writer) = spawn_writer(opts, consumer, counters.clone(), args.common.cpu)?;
+
+    RtSetup {
+        cpu: args.common.cpu,
+        fifo_priority: args.common.priority,
+        lock_memory: args.common.priority.is_some(),
+        prefault_stack_bytes: 64 * 1024,
+    }
+    .apply();
+    let started = monotonic_ns();
+    let end = duration.map(|d| started.saturating_add(d.as_nanos() as u64));
+    let poll = Duration::from_millis(args.poll_ms);
+    let mut next_heartbeat = 0u64;
+    // The writer never stops on its own (a write error is an alarm it recovers from); if it
+    // died (a panic), stop recording.
+    while !stop.load(Ordering::Relaxed)
+        && !writer.is_finished()
+        && end.is_none_or(|e| monotonic_ns() < e)
+    {
+        recorder.drain(&mut producer, &counters);
+        let now = monotonic_ns();
+        if now >= next_heartbeat {
+            next_heartbeat = now + 100_000_000;
+            // A failed heartbeat is not worth stopping the recording for.
+            let _ = heartbeat.publish(heartbeat_of(&counters, started), now);
+        }
+        std::thread::sleep(poll);
+    }
+    // What arrived up to the stop is still written.
+    recorder.drain(&mut producer, &counters);
+    stop_writer.store(true, Ordering::Relaxed);
+    let summary = writer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
+    Ok(RunSummary {
+        writer: summary,
+        topics: topic_counts(&counters),
+        drops: counters.drops(),
+    })
+}
+
+/// The arguments checked (every bad value an error naming its flag or file): the duration
+/// and the writer's options, the joint names from `--profile` among them.
+fn checked_options(args: &Args) -> anyhow::Result<(Option<Duration>, WriterOptions)> {
     let positive = |v: Option<f64>, flag: &str| -> anyhow::Result<Option<f64>> {
         match v {
             Some(x) if !(x.is_finite() && x > 0.0) => {
@@ -80,95 +140,66 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
         "--poll-ms must be in 1..=1000 (got {})",
         args.poll_ms
     );
+    let joint_names = crate::topics::joint_names(args.profile.as_deref()).context("--profile")?;
     let opts = WriterOptions {
         output: Output::parse(&args.out),
         rotation,
         flush_interval: Duration::from_millis(args.flush_ms),
         zstd_level: args.zstd_level,
+        joint_names,
     };
-    let node = format!("logger-{}", args.instance);
-    let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
-    let mut recorder = Recorder::new(&bus).context("subscribing to every topic")?;
-    let id = PublisherId::LOGGER.instance(args.instance);
-    let mut heartbeat = bus
-        .heartbeat()
-        .and_then(|s| s.publisher(id))
-        .context("creating the heartbeat publisher")?;
-    let counters = Arc::new(Counters::default());
-    let (mut producer, consumer) = rtrb::RingBuffer::<Sample>::new(QUEUE_CAPACITY);
+    Ok((duration, opts))
+}
 
-    let writer = {
-        let counters = counters.clone();
-        let stop_writer = Arc::new(AtomicBool::new(false));
-        let flag = stop_writer.clone();
-        let cpu = args.common.cpu;
-        let handle = std::thread::Builder::new()
-            .name("logger-writer".into())
-            .spawn(move || {
-                if cpu.is_some() {
-                    RtSetup {
-                        cpu,
-                        fifo_priority: None,
-                        lock_memory: false,
-                        prefault_stack_bytes: 0,
-                    }
-                    .apply();
+/// Starts the writer thread (on the logger's core, without a real-time priority); its handle
+/// and the flag that stops it.
+fn spawn_writer(
+    opts: WriterOptions,
+    consumer: rtrb::Consumer<Sample>,
+    counters: Arc<Counters>,
+    cpu: Option<usize>,
+) -> anyhow::Result<(std::thread::JoinHandle<WriterSummary>, Arc<AtomicBool>)> {
+    let stop_writer = Arc::new(AtomicBool::new(false));
+    let flag = stop_writer.clone();
+    let handle = std::thread::Builder::new()
+        .name("logger-writer".into())
+        .spawn(move || {
+            if cpu.is_some() {
+                RtSetup {
+                    cpu,
+                    fifo_priority: None,
+                    lock_memory: false,
+                    prefault_stack_bytes: 0,
                 }
-                writer::run(&opts, consumer, &counters, &flag)
-            })
-            .context("starting the writer thread")?;
-        (handle, stop_writer)
-    };
+                .apply();
+            }
+            writer::run(&opts, consumer, &counters, &flag)
+        })
+        .context("starting the writer thread")?;
+    Ok((handle, stop_writer))
+}
 
-    RtSetup {
-        cpu: args.common.cpu,
-        fifo_priority: args.common.priority,
-        lock_memory: args.common.priority.is_some(),
-        prefault_stack_bytes: 64 * 1024,
+/// The logger's heartbeat. Its alarm: no file takes writes now (`FAILING`); the error count
+/// stays after a recovery.
+fn heartbeat_of(counters: &Counters, started: u64) -> Heartbeat {
+    let failing = counters.failing.load(Ordering::Relaxed);
+    Heartbeat {
+        process: fixed_str("logger"),
+        pid: std::process::id(),
+        state: if failing {
+            heartbeat_states::FAILING
+        } else {
+            heartbeat_states::RUNNING
+        },
+        started_ns: started,
+        errors: counters.write_errors.load(Ordering::Relaxed),
+        ..Default::default()
     }
-    .apply();
-    let started = monotonic_ns();
-    let end = duration.map(|d| started.saturating_add(d.as_nanos() as u64));
-    let poll = Duration::from_millis(args.poll_ms);
-    let mut next_heartbeat = 0u64;
-    let process = fixed_str("logger");
-    // The writer never stops on its own (a write error is an alarm it recovers from); if it
-    // died (a panic), stop recording.
-    while !stop.load(Ordering::Relaxed)
-        && !writer.0.is_finished()
-        && end.is_none_or(|e| monotonic_ns() < e)
-    {
-        recorder.drain(&mut producer, &counters);
-        let now = monotonic_ns();
-        if now >= next_heartbeat {
-            next_heartbeat = now + 100_000_000;
-            // The alarm: no file takes writes now. The error count stays after a recovery.
-            let failing = counters.failing.load(Ordering::Relaxed);
-            let hb = Heartbeat {
-                process,
-                pid: std::process::id(),
-                state: if failing {
-                    heartbeat_states::FAILING
-                } else {
-                    heartbeat_states::RUNNING
-                },
-                started_ns: started,
-                errors: counters.write_errors.load(Ordering::Relaxed),
-                ..Default::default()
-            };
-            // A failed heartbeat is not worth stopping the recording for.
-            let _ = heartbeat.publish(hb, now);
-        }
-        std::thread::sleep(poll);
-    }
-    // What arrived up to the stop is still written.
-    recorder.drain(&mut producer, &counters);
-    let (handle, stop_writer) = writer;
-    stop_writer.store(true, Ordering::Relaxed);
-    let summary = handle
-        .join()
-        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
-    let topics = BUS_TOPICS
+}
+
+/// Per topic: received, gaps, queue drops, written.
+fn topic_counts(counters: &Counters) -> Vec<(String, [u64; 4])> {
+    BUS_TOPICS
         .iter()
         .zip(&counters.topics)
         .map(|(t, c)| {
@@ -182,12 +213,7 @@ pub fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
                 ],
             )
         })
-        .collect();
-    Ok(RunSummary {
-        writer: summary,
-        topics,
-        drops: counters.drops(),
-    })
+        .collect()
 }
 
 /// Runs the logger from its command line (`args[0]` is the program name), as the

@@ -38,6 +38,43 @@ pub const BUS_TOPICS: [&str; 10] = [
     OperatorCommand::TOPIC,
 ];
 
+/// The joint names of a run, in wire order (every array of six on the bus is in its robot
+/// profile's joint order): the labels of the recorded and forwarded joint arrays.
+pub type JointNames = [String; JOINT_COUNT];
+
+/// The joint names of the robot profile `profile` (`--profile`), or without one the Agile-PF
+/// names (`robots::agile_pf_joint_names`). A profile that cannot be used is an error naming
+/// its file and key.
+pub fn joint_names(profile: Option<&std::path::Path>) -> Result<JointNames, robots::ProfileError> {
+    match profile {
+        Some(path) => Ok(robots::RobotProfile::load(path)?.joints),
+        None => Ok(robots::agile_pf_joint_names().map(String::from)),
+    }
+}
+
+/// The joint names a recorded channel states in its metadata ([`JOINT_NAMES_KEY`]); `None`
+/// when it states none (a file written before the logger recorded them: read as Agile-PF's).
+/// A value that is not [`JOINT_COUNT`] non-empty names is an error saying what it holds.
+pub fn recorded_joint_names(
+    metadata: &std::collections::BTreeMap<String, String>,
+) -> Result<Option<JointNames>, String> {
+    let Some(v) = metadata.get(JOINT_NAMES_KEY) else {
+        return Ok(None);
+    };
+    let names: Vec<String> = v.split(',').map(|n| n.trim().to_string()).collect();
+    if names.iter().any(String::is_empty) {
+        return Err(format!(
+            "channel metadata '{JOINT_NAMES_KEY}' = '{v}': an empty name"
+        ));
+    }
+    let count = names.len();
+    names.try_into().map(Some).map_err(|_| {
+        format!(
+            "channel metadata '{JOINT_NAMES_KEY}' = '{v}': {count} names, the bus has {JOINT_COUNT} joints"
+        )
+    })
+}
+
 /// MCAP topic of a bus topic: `/apf/<topic>`.
 pub fn channel_topic(bus_topic: &str) -> String {
     format!("{TOPIC_PREFIX}{bus_topic}")
@@ -118,167 +155,188 @@ impl Sample {
     }
 }
 
-/// Schema name (the `shm_types` type name) and JSON schema of a bus topic's channel.
-pub fn schema(topic_index: usize) -> (&'static str, Value) {
+/// Schema name (the `shm_types` type name) and JSON schema of a bus topic's channel; `joints`
+/// names the entries of its per-joint arrays (the run's robot profile's joint order).
+pub fn schema(topic_index: usize, joints: &JointNames) -> (&'static str, Value) {
     let header = header_schema();
     let (name, props) = match topic_index {
-        0 => (
-            "apf.ImuSample",
-            json!({
-                "header": header,
-                "quat_wxyz": floats(4, "orientation, world from body, [w, x, y, z]"),
-                "gyro_rad_s": floats(3, "angular velocity, body frame, rad/s"),
-                "accel_m_s2": floats(3, "specific force, m/s²"),
-                "device_time_us": int("the IMU's own timestamp, µs"),
-                "crc_errors": int("frames dropped so far for a bad CRC"),
-                "framing_errors": int("frames dropped so far for bad framing"),
-            }),
-        ),
-        1 => (
-            "apf.JoystickState",
-            json!({
-                "header": header,
-                "vx_m_s": float("forward velocity command, m/s"),
-                "vy_m_s": float("sideways velocity command, m/s"),
-                "yaw_rate_rad_s": float("yaw-rate command, rad/s"),
-                "buttons": int("shm_types::buttons flags held"),
-                "connected": int("1 while the device is connected"),
-            }),
-        ),
-        2 => (
-            "apf.JointState",
-            json!({
-                "header": header,
-                "joints": joints_schema(json!({
-                    "q_rad": float("position, rad"),
-                    "dq_rad_s": float("velocity, rad/s"),
-                    "torque_nm": float("measured torque, N·m"),
-                    "temperature_c": float("motor temperature, °C"),
-                    "status": int("shm_types::joint_status flags"),
-                    "error_code": int("motor error code (0 = none)"),
-                })),
-                "board_time_us": int("the lower board's clock, µs"),
-                "crc_errors": int("feedback frames dropped for a bad CRC"),
-                "framing_errors": int("feedback frames dropped for bad framing"),
-            }),
-        ),
-        3 => (
-            "apf.JointCommand",
-            json!({
-                "header": header,
-                "joints": joints_schema(json!({
-                    "q_des_rad": float("desired position, rad"),
-                    "dq_des_rad_s": float("desired velocity, rad/s"),
-                    "kp_nm_rad": float("position gain, N·m/rad"),
-                    "kd_nm_s_rad": float("velocity gain, N·m·s/rad"),
-                    "tau_ff_nm": float("feed-forward torque, N·m"),
-                })),
-                "mode": int("shm_types::CommandMode code"),
-                "mode_name": string("disabled, damping, position_pd or torque"),
-                "policy_id": int("policy behind the action (0 = none)"),
-                "action_seq": int("sequence number of that action (0 = none)"),
-                "tick": int("control tick that built this command"),
-            }),
-        ),
-        4 => (
-            "apf.PolicyAction",
-            json!({
-                "header": header,
-                "raw": floats(JOINT_COUNT, "model outputs after clipping"),
-                "q_target_rad": floats(JOINT_COUNT, "joint targets, rad"),
-                "policy_id": int("policy (hash of its config)"),
-                "flags": int("shm_types::action_flags"),
-                "valid": {"type": "boolean", "description": "PolicyAction::is_valid()"},
-                "obs_start_ns": int("policy step began building the observation, ns"),
-                "obs_built_ns": int("observation built, ns"),
-                "inference_start_ns": int("inference start, ns"),
-                "inference_end_ns": int("inference end, ns"),
-                "imu_seq": int("header.seq of the IMU sample the observation was built from"),
-                "joint_seq": int("header.seq of the joint state the observation was built from"),
-                "command": floats(3, "velocity command the observation used: vx m/s, vy m/s, yaw rate rad/s"),
-                "episode_step": int("policy steps since the episode began (0: this step started one)"),
-            }),
-        ),
-        5 => (
-            "apf.ControlStatus",
-            json!({
-                "header": header,
-                "state": int("shm_types::SafetyState code"),
-                "state_name": string("passive, stand_up, policy or damping"),
-                "reason": int("shm_types::StateReason code"),
-                "reason_name": string("why the state was entered"),
-                "fault_flags": int("shm_types::fault_flags active now"),
-                "active_policy_id": int("policy whose actions are applied (0 = none)"),
-                "state_since_ns": int("when the current state was entered, ns"),
-                "ticks": int("control ticks so far"),
-                "missed_ticks": int("ticks whose deadline passed"),
-                "overrun_ticks": int("missed ticks through control's own work (an overrun)"),
-                "late_wakeup_ticks": int("missed ticks with the work inside its budget (woken late)"),
-                "stale_actions": int("actions dropped as stale"),
-                "invalid_actions": int("actions dropped as invalid"),
-                "policy_swaps": int("policy switches at a tick boundary"),
-                "estop_latched": int("1 while a software e-stop is latched"),
-                "enable_source": int("shm_types::enable_sources code: 0 none, 1 joystick, 2 command, 3 auto"),
-                "operator_commands": int("operator commands accepted"),
-                "rejected_commands": int("operator commands refused"),
-                "send_failures": int("command writes to the actuators that failed"),
-                "foreign_samples": int("bus samples control dropped: sent by a process outside the set, or of another layout"),
-                "link_reopens": int("times the actuator link was reopened after it dropped"),
-                "unchecked_actions": int("actions dropped because their policy's contract was not checked against the robot profile or was refused"),
-                "lock_state": int("shm_types::lock_states code: 0 free, 1 slewing, 2 locked"),
-                "lock_state_name": string("free, slewing or locked"),
-                "lock_phase_error_ns": int("the tick's filtered offset from where the IMU lock wants it, ns (positive: later; 0 while free)"),
-                "lock_lead_ns": int("how long after an IMU sample's arrival the lock places the tick, ns"),
-                "lock_losses": int("times the lock fell back to the free grid because the IMU went quiet"),
-            }),
-        ),
-        6 => (
-            "apf.LatencySnapshot",
-            json!({
-                "header": header,
-                "stage": string("stage name"),
-                "count": int("samples recorded"),
-                "min_ns": int("minimum, ns"),
-                "p50_ns": int("median, ns"),
-                "p90_ns": int("90th percentile, ns"),
-                "p99_ns": int("99th percentile, ns"),
-                "p999_ns": int("99.9th percentile, ns"),
-                "max_ns": int("maximum, ns"),
-                "mean_ns": int("mean, ns"),
-                "interval_count": int("samples in the last interval"),
-                "interval_ns": int("length of that interval, ns"),
-            }),
-        ),
-        7 => (
-            "apf.Heartbeat",
-            json!({
-                "header": header,
-                "process": string("process name"),
-                "pid": int("OS process id"),
-                "state": int("0 = running normally, 1 = failing at its job (the logger cannot write)"),
-                "started_ns": int("when the process started, ns"),
-                "errors": int("errors the process counted against its own job (the logger: failed writes)"),
-            }),
-        ),
-        8 => (
-            "apf.SwapRequest",
-            json!({
-                "header": header,
-                "policy_id": int("policy control is asked to follow (0 = the start-up rule)"),
-                "from_policy_id": int("policy the requester saw driving (0 = none)"),
-            }),
-        ),
+        0 => ("apf.ImuSample", imu_props(header)),
+        1 => ("apf.JoystickState", joystick_props(header)),
+        2 => ("apf.JointState", joint_state_props(header, joints)),
+        3 => ("apf.JointCommand", joint_command_props(header, joints)),
+        4 => ("apf.PolicyAction", policy_action_props(header)),
+        5 => ("apf.ControlStatus", control_status_props(header)),
+        6 => ("apf.LatencySnapshot", latency_props(header)),
+        7 => ("apf.Heartbeat", heartbeat_props(header)),
+        8 => ("apf.SwapRequest", swap_request_props(header)),
         // 9, the last topic.
-        _ => (
-            "apf.OperatorCommand",
-            json!({
-                "header": header,
-                "command": int("shm_types::operator_commands code: 1 enable, 2 e-stop, 3 e-stop release"),
-                "command_name": string("enable, estop or estop_release"),
-            }),
-        ),
+        _ => ("apf.OperatorCommand", operator_command_props(header)),
     };
     (name, object(props))
+}
+
+/// Properties of `apf.ImuSample`.
+fn imu_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "quat_wxyz": floats(4, "orientation, world from body, [w, x, y, z]"),
+        "gyro_rad_s": floats(3, "angular velocity, body frame, rad/s"),
+        "accel_m_s2": floats(3, "specific force, m/s²"),
+        "device_time_us": int("the IMU's own timestamp, µs"),
+        "crc_errors": int("frames dropped so far for a bad CRC"),
+        "framing_errors": int("frames dropped so far for bad framing"),
+    })
+}
+
+/// Properties of `apf.JoystickState`.
+fn joystick_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "vx_m_s": float("forward velocity command, m/s"),
+        "vy_m_s": float("sideways velocity command, m/s"),
+        "yaw_rate_rad_s": float("yaw-rate command, rad/s"),
+        "buttons": int("shm_types::buttons flags held"),
+        "connected": int("1 while the device is connected"),
+    })
+}
+
+/// Properties of `apf.JointState`.
+fn joint_state_props(header: Value, joints: &JointNames) -> Value {
+    json!({
+        "header": header,
+        "joints": joints_schema(joints, json!({
+            "q_rad": float("position, rad"),
+            "dq_rad_s": float("velocity, rad/s"),
+            "torque_nm": float("measured torque, N·m"),
+            "temperature_c": float("motor temperature, °C"),
+            "status": int("shm_types::joint_status flags"),
+            "error_code": int("motor error code (0 = none)"),
+        })),
+        "board_time_us": int("the lower board's clock, µs"),
+        "crc_errors": int("feedback frames dropped for a bad CRC"),
+        "framing_errors": int("feedback frames dropped for bad framing"),
+    })
+}
+
+/// Properties of `apf.JointCommand`.
+fn joint_command_props(header: Value, joints: &JointNames) -> Value {
+    json!({
+        "header": header,
+        "joints": joints_schema(joints, json!({
+            "q_des_rad": float("desired position, rad"),
+            "dq_des_rad_s": float("desired velocity, rad/s"),
+            "kp_nm_rad": float("position gain, N·m/rad"),
+            "kd_nm_s_rad": float("velocity gain, N·m·s/rad"),
+            "tau_ff_nm": float("feed-forward torque, N·m"),
+        })),
+        "mode": int("shm_types::CommandMode code"),
+        "mode_name": string("disabled, damping, position_pd or torque"),
+        "policy_id": int("policy behind the action (0 = none)"),
+        "action_seq": int("sequence number of that action (0 = none)"),
+        "tick": int("control tick that built this command"),
+    })
+}
+
+/// Properties of `apf.PolicyAction`.
+fn policy_action_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "raw": floats(JOINT_COUNT, "model outputs after clipping"),
+        "q_target_rad": floats(JOINT_COUNT, "joint targets, rad"),
+        "policy_id": int("policy (hash of its config)"),
+        "flags": int("shm_types::action_flags"),
+        "valid": {"type": "boolean", "description": "PolicyAction::is_valid()"},
+        "obs_start_ns": int("policy step began building the observation, ns"),
+        "obs_built_ns": int("observation built, ns"),
+        "inference_start_ns": int("inference start, ns"),
+        "inference_end_ns": int("inference end, ns"),
+        "imu_seq": int("header.seq of the IMU sample the observation was built from"),
+        "joint_seq": int("header.seq of the joint state the observation was built from"),
+        "command": floats(3, "velocity command the observation used: vx m/s, vy m/s, yaw rate rad/s"),
+        "episode_step": int("policy steps since the episode began (0: this step started one)"),
+    })
+}
+
+/// Properties of `apf.ControlStatus`.
+fn control_status_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "state": int("shm_types::SafetyState code"),
+        "state_name": string("passive, stand_up, policy or damping"),
+        "reason": int("shm_types::StateReason code"),
+        "reason_name": string("why the state was entered"),
+        "fault_flags": int("shm_types::fault_flags active now"),
+        "active_policy_id": int("policy whose actions are applied (0 = none)"),
+        "state_since_ns": int("when the current state was entered, ns"),
+        "ticks": int("control ticks so far"),
+        "missed_ticks": int("ticks whose deadline passed"),
+        "overrun_ticks": int("missed ticks through control's own work (an overrun)"),
+        "late_wakeup_ticks": int("missed ticks with the work inside its budget (woken late)"),
+        "stale_actions": int("actions dropped as stale"),
+        "invalid_actions": int("actions dropped as invalid"),
+        "policy_swaps": int("policy switches at a tick boundary"),
+        "estop_latched": int("1 while a software e-stop is latched"),
+        "enable_source": int("shm_types::enable_sources code: 0 none, 1 joystick, 2 command, 3 auto"),
+        "operator_commands": int("operator commands accepted"),
+        "rejected_commands": int("operator commands refused"),
+        "send_failures": int("command writes to the actuators that failed"),
+        "foreign_samples": int("bus samples control dropped: sent by a process outside the set, or of another layout"),
+        "link_reopens": int("times the actuator link was reopened after it dropped"),
+        "unchecked_actions": int("actions dropped because their policy's contract was not checked against the robot profile or was refused"),
+        "lock_state": int("shm_types::lock_states code: 0 free, 1 slewing, 2 locked"),
+        "lock_state_name": string("free, slewing or locked"),
+        "lock_phase_error_ns": int("the tick's filtered offset from where the IMU lock wants it, ns (positive: later; 0 while free)"),
+        "lock_lead_ns": int("how long after an IMU sample's arrival the lock places the tick, ns"),
+        "lock_losses": int("times the lock fell back to the free grid because the IMU went quiet"),
+    })
+}
+
+/// Properties of `apf.LatencySnapshot`.
+fn latency_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "stage": string("stage name"),
+        "count": int("samples recorded"),
+        "min_ns": int("minimum, ns"),
+        "p50_ns": int("median, ns"),
+        "p90_ns": int("90th percentile, ns"),
+        "p99_ns": int("99th percentile, ns"),
+        "p999_ns": int("99.9th percentile, ns"),
+        "max_ns": int("maximum, ns"),
+        "mean_ns": int("mean, ns"),
+        "interval_count": int("samples in the last interval"),
+        "interval_ns": int("length of that interval, ns"),
+    })
+}
+
+/// Properties of `apf.Heartbeat`.
+fn heartbeat_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "process": string("process name"),
+        "pid": int("OS process id"),
+        "state": int("0 = running normally, 1 = failing at its job (the logger cannot write)"),
+        "started_ns": int("when the process started, ns"),
+        "errors": int("errors the process counted against its own job (the logger: failed writes)"),
+    })
+}
+
+/// Properties of `apf.SwapRequest`.
+fn swap_request_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "policy_id": int("policy control is asked to follow (0 = the start-up rule)"),
+        "from_policy_id": int("policy the requester saw driving (0 = none)"),
+    })
+}
+
+/// Properties of `apf.OperatorCommand`.
+fn operator_command_props(header: Value) -> Value {
+    json!({
+        "header": header,
+        "command": int("shm_types::operator_commands code: 1 enable, 2 e-stop, 3 e-stop release"),
+        "command_name": string("enable, estop or estop_release"),
+    })
 }
 
 /// Schema of the `/apf/logger_stats` channel.
@@ -304,14 +362,14 @@ pub fn stats_schema() -> Value {
     }))
 }
 
+/// The channel metadata key of the joint names (comma separated, in wire order).
+pub const JOINT_NAMES_KEY: &str = "joint_names";
+
 /// Metadata of every channel: joint names (the `joints` arrays are in this order) and the
 /// layout version.
-pub fn channel_metadata() -> std::collections::BTreeMap<String, String> {
+pub fn channel_metadata(joints: &JointNames) -> std::collections::BTreeMap<String, String> {
     let mut m = std::collections::BTreeMap::new();
-    m.insert(
-        "joint_names".into(),
-        robots::agile_pf_joint_names().join(","),
-    );
+    m.insert(JOINT_NAMES_KEY.into(), joints.join(","));
     m.insert(
         "layout_version".into(),
         shm_types::LAYOUT_VERSION.to_string(),
@@ -344,10 +402,10 @@ fn floats(n: usize, d: &str) -> Value {
            "maxItems": n, "description": d})
 }
 
-fn joints_schema(item: Value) -> Value {
+fn joints_schema(joints: &JointNames, item: Value) -> Value {
     json!({"type": "array", "items": object(item), "minItems": JOINT_COUNT,
            "maxItems": JOINT_COUNT,
-           "description": format!("per joint: {}", robots::agile_pf_joint_names().join(", "))})
+           "description": format!("per joint: {}", joints.join(", "))})
 }
 
 fn header_schema() -> Value {
@@ -831,7 +889,7 @@ mod tests {
             let mut buf = Vec::new();
             s.write_json(&mut buf).unwrap();
             let v: Value = serde_json::from_slice(&buf).unwrap();
-            let (name, schema) = schema(i);
+            let (name, schema) = schema(i, &joint_names(None).unwrap());
             conforms(name, &v, &schema);
         }
     }
@@ -859,10 +917,25 @@ mod tests {
     }
 
     #[test]
+    fn recorded_joint_names_are_read_back_and_a_wrong_count_is_refused() {
+        let names = joint_names(None).unwrap();
+        let meta = channel_metadata(&names);
+        assert_eq!(recorded_joint_names(&meta), Ok(Some(names)));
+        assert_eq!(recorded_joint_names(&Default::default()), Ok(None));
+        let mut five = meta.clone();
+        five.insert(JOINT_NAMES_KEY.into(), "a,b,c,d,e".into());
+        let e = recorded_joint_names(&five).unwrap_err();
+        assert!(e.contains("5 names") && e.contains(JOINT_NAMES_KEY), "{e}");
+        let mut empty = meta;
+        empty.insert(JOINT_NAMES_KEY.into(), "a,,c,d,e,f".into());
+        assert!(recorded_joint_names(&empty).unwrap_err().contains("empty"));
+    }
+
+    #[test]
     fn the_swap_requests_are_a_recorded_topic() {
         let i = BUS_TOPICS.iter().position(|t| *t == "swap_request");
         assert_eq!(i, Some(8));
-        assert_eq!(schema(8).0, "apf.SwapRequest");
+        assert_eq!(schema(8, &joint_names(None).unwrap()).0, "apf.SwapRequest");
     }
 
     #[test]

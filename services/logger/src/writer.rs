@@ -5,8 +5,8 @@
 
 use crate::recorder::Counters;
 use crate::topics::{
-    self, BUS_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING, STATS_TOPIC, Sample, channel_metadata,
-    channel_topic,
+    self, BUS_TOPICS, JointNames, MESSAGE_ENCODING, SCHEMA_ENCODING, STATS_TOPIC, Sample,
+    channel_metadata, channel_topic,
 };
 use anyhow::Context as _;
 use shm_types::monotonic_ns;
@@ -80,6 +80,9 @@ pub struct WriterOptions {
     pub flush_interval: Duration,
     /// zstd level (0 = zstd's default, 3).
     pub zstd_level: u32,
+    /// The run's joint names (its robot profile's), written into every channel's schema and
+    /// metadata.
+    pub joint_names: JointNames,
 }
 
 /// What the writer did.
@@ -111,14 +114,14 @@ impl McapFile {
     /// logger restarted in the same second), the next free number: an earlier recording is
     /// never truncated, and a symlink planted at the name is never followed (`O_EXCL`).
     fn create_free(
-        output: &Output,
+        opts: &WriterOptions,
         index: u32,
         unix_s: u64,
-        zstd_level: u32,
     ) -> anyhow::Result<(McapFile, PathBuf, u32)> {
+        let output = &opts.output;
         for i in index..index.saturating_add(10_000) {
             let path = output.path(i, unix_s);
-            match McapFile::create(&path, i, zstd_level) {
+            match McapFile::create(&path, i, opts) {
                 Ok(f) => return Ok((f, path, i)),
                 Err(e)
                     if e.downcast_ref::<std::io::Error>()
@@ -135,7 +138,7 @@ impl McapFile {
         )
     }
 
-    fn create(path: &Path, index: u32, zstd_level: u32) -> anyhow::Result<McapFile> {
+    fn create(path: &Path, index: u32, opts: &WriterOptions) -> anyhow::Result<McapFile> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("creating the log folder {}", dir.display()))?;
@@ -148,26 +151,26 @@ impl McapFile {
             .open(path)?;
         // The file is ours (create_new): if its header cannot be written (a full disk), it
         // is removed rather than left as an empty file per retry.
-        Self::init(file, path, index, zstd_level).inspect_err(|_| {
+        Self::init(file, path, index, opts).inspect_err(|_| {
             let _ = std::fs::remove_file(path);
         })
     }
 
-    fn init(file: File, path: &Path, index: u32, zstd_level: u32) -> anyhow::Result<McapFile> {
+    fn init(file: File, path: &Path, index: u32, opts: &WriterOptions) -> anyhow::Result<McapFile> {
         let ctx = || format!("writing MCAP header records to {}", path.display());
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
-            .compression_level(zstd_level)
+            .compression_level(opts.zstd_level)
             // Compress on this thread: the machine has two cores and control owns one.
             .compression_threads(0)
             .chunk_size(Some(CHUNK_BYTES))
             .library(concat!("apf-logger ", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::with_capacity(256 * 1024, file))
             .with_context(ctx)?;
-        let meta = channel_metadata();
+        let meta = channel_metadata(&opts.joint_names);
         let mut channels = [0u16; BUS_TOPICS.len()];
         for (i, topic) in BUS_TOPICS.iter().enumerate() {
-            let (name, schema) = topics::schema(i);
+            let (name, schema) = topics::schema(i, &opts.joint_names);
             let schema_id = writer
                 .add_schema(name, SCHEMA_ENCODING, schema.to_string().as_bytes())
                 .with_context(ctx)?;
@@ -310,12 +313,7 @@ impl Sink<'_> {
         if now < self.retry_at_ns {
             return false;
         }
-        match McapFile::create_free(
-            &self.opts.output,
-            self.next_index,
-            self.unix_s,
-            self.opts.zstd_level,
-        ) {
+        match McapFile::create_free(self.opts, self.next_index, self.unix_s) {
             Ok((f, path, i)) => {
                 if self.episode_errors > 0 {
                     tracing::info!(
@@ -394,23 +392,68 @@ pub fn run(
         let stopping = stop.load(Ordering::Relaxed);
         let now = monotonic_ns();
         let open = sink.ensure_open(now, &mut summary);
+        let wrote = sink.write_queued(&mut queue, &mut buf, &mut summary, last_flush, flush_ns);
+        let now = monotonic_ns();
+        if stopping && (queue.is_empty() || !open) {
+            sink.finish_last(now, &mut summary);
+            break;
+        }
+        if now.saturating_sub(last_flush) >= flush_ns {
+            last_flush = now;
+            reported_drops = report_drops(counters, reported_drops);
+            sink.flush_and_rotate(now, &mut summary);
+        }
+        if wrote == 0 {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    summary.write_errors = counters.write_errors.load(Ordering::Relaxed);
+    summary
+}
+
+/// Warns when samples were lost since the last report; the drops reported so far.
+fn report_drops(counters: &Counters, reported: u64) -> u64 {
+    let drops = counters.drops();
+    if drops > reported {
+        tracing::warn!(
+            drops,
+            new = drops - reported,
+            "samples lost (sequence gaps or a full writer queue); counted in {STATS_TOPIC}"
+        );
+    }
+    drops.max(reported)
+}
+
+impl Sink<'_> {
+    /// Writes queued samples into the open file until the queue is empty, a write fails, or
+    /// (under a sustained backlog) the flush is due; the samples written. Without a file the
+    /// samples wait in the queue; when it is full the recorder drops and counts them
+    /// (queue_drops).
+    fn write_queued(
+        &mut self,
+        queue: &mut rtrb::Consumer<Sample>,
+        buf: &mut Vec<u8>,
+        summary: &mut WriterSummary,
+        last_flush: u64,
+        flush_ns: u64,
+    ) -> usize {
         let mut wrote = 0usize;
-        // Without a file the samples wait in the queue; when it is full the recorder drops and
-        // counts them (queue_drops).
-        while let Some(f) = sink.file.as_mut()
+        while let Some(f) = self.file.as_mut()
             && let Ok(sample) = queue.pop()
         {
             buf.clear();
-            if let Err(e) = sample.write_json(&mut buf) {
+            if let Err(e) = sample.write_json(buf) {
                 tracing::warn!("a sample could not be serialised, skipped: {e}");
                 continue;
             }
             let i = sample.topic_index();
-            if let Err(e) = f.write(f.channels[i], sample.header().publish_time_ns, &buf) {
-                sink.failed(monotonic_ns(), &e);
+            if let Err(e) = f.write(f.channels[i], sample.header().publish_time_ns, buf) {
+                self.failed(monotonic_ns(), &e);
                 break;
             }
-            counters.topics[i].written.fetch_add(1, Ordering::Relaxed);
+            self.counters.topics[i]
+                .written
+                .fetch_add(1, Ordering::Relaxed);
             summary.messages += 1;
             summary.json_bytes += buf.len() as u64;
             wrote += 1;
@@ -419,65 +462,61 @@ pub fn run(
                 break;
             }
         }
-        let now = monotonic_ns();
-        if stopping && (queue.is_empty() || !open) {
-            if let Some(mut f) = sink.file.take() {
-                let stats = stats_json(counters, sink.next_index - 1, summary.json_bytes, 0, true);
-                match f
-                    .write(f.stats_channel, now, &stats)
-                    .and_then(|()| f.finish())
-                {
-                    Ok(bytes) => summary.file_bytes += bytes,
-                    Err(e) => sink.failed(now, &e),
-                }
+        wrote
+    }
+
+    /// At the stop: the final stats record, then the file's summary.
+    fn finish_last(&mut self, now: u64, summary: &mut WriterSummary) {
+        if let Some(mut f) = self.file.take() {
+            let stats = stats_json(
+                self.counters,
+                self.next_index - 1,
+                summary.json_bytes,
+                0,
+                true,
+            );
+            match f
+                .write(f.stats_channel, now, &stats)
+                .and_then(|()| f.finish())
+            {
+                Ok(bytes) => summary.file_bytes += bytes,
+                Err(e) => self.failed(now, &e),
             }
-            break;
-        }
-        if now.saturating_sub(last_flush) >= flush_ns {
-            last_flush = now;
-            let drops = counters.drops();
-            if drops > reported_drops {
-                tracing::warn!(
-                    drops,
-                    new = drops - reported_drops,
-                    "samples lost (sequence gaps or a full writer queue); counted in {STATS_TOPIC}"
-                );
-                reported_drops = drops;
-            }
-            if let Some(f) = sink.file.as_mut() {
-                // The stats record goes into the chunk being closed, so a killed file's last
-                // complete chunk carries the counts up to it.
-                let size_before = std::fs::metadata(&f.path).map_or(0, |m| m.len());
-                let index = sink.next_index - 1;
-                let stats = stats_json(counters, index, summary.json_bytes, size_before, false);
-                match f
-                    .write(f.stats_channel, now, &stats)
-                    .and_then(|()| f.flush())
-                {
-                    Err(e) => sink.failed(now, &e),
-                    Ok(size) => {
-                        let too_big = opts.rotation.max_bytes.is_some_and(|m| size >= m);
-                        let too_old = opts.rotation.max_age.is_some_and(|a| {
-                            now.saturating_sub(f.opened_ns) >= a.as_nanos() as u64
-                        });
-                        if too_big || too_old {
-                            let f = sink.file.take().expect("open");
-                            match f.finish() {
-                                Ok(bytes) => summary.file_bytes += bytes,
-                                Err(e) => sink.failed(now, &e),
-                            }
-                            tracing::info!("rotating");
-                        }
-                    }
-                }
-            }
-        }
-        if wrote == 0 {
-            std::thread::sleep(Duration::from_millis(2));
         }
     }
-    summary.write_errors = counters.write_errors.load(Ordering::Relaxed);
-    summary
+
+    /// The periodic flush: a stats record into the chunk being closed (so a killed file's
+    /// last complete chunk carries the counts up to it), the flush, and a rotation when the
+    /// file is too big or too old.
+    fn flush_and_rotate(&mut self, now: u64, summary: &mut WriterSummary) {
+        let Some(f) = self.file.as_mut() else {
+            return;
+        };
+        let size_before = std::fs::metadata(&f.path).map_or(0, |m| m.len());
+        let index = self.next_index - 1;
+        let stats = stats_json(self.counters, index, summary.json_bytes, size_before, false);
+        match f
+            .write(f.stats_channel, now, &stats)
+            .and_then(|()| f.flush())
+        {
+            Err(e) => self.failed(now, &e),
+            Ok(size) => {
+                let rotation = &self.opts.rotation;
+                let too_big = rotation.max_bytes.is_some_and(|m| size >= m);
+                let too_old = rotation
+                    .max_age
+                    .is_some_and(|a| now.saturating_sub(f.opened_ns) >= a.as_nanos() as u64);
+                if too_big || too_old {
+                    let f = self.file.take().expect("open");
+                    match f.finish() {
+                        Ok(bytes) => summary.file_bytes += bytes,
+                        Err(e) => self.failed(now, &e),
+                    }
+                    tracing::info!("rotating");
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -503,7 +542,14 @@ mod tests {
         let target = dir.path().join("precious");
         std::fs::write(&target, b"keep").unwrap();
         std::os::unix::fs::symlink(&target, dir.path().join("run-001.mcap")).unwrap();
-        let (file, path, index) = McapFile::create_free(&out, 0, 7, 0).unwrap();
+        let opts = WriterOptions {
+            output: out,
+            rotation: Rotation::default(),
+            flush_interval: Duration::from_secs(1),
+            zstd_level: 0,
+            joint_names: topics::joint_names(None).unwrap(),
+        };
+        let (file, path, index) = McapFile::create_free(&opts, 0, 7).unwrap();
         assert_eq!((path.clone(), index), (dir.path().join("run-002.mcap"), 2));
         file.finish().unwrap();
         assert_eq!(

@@ -359,3 +359,97 @@ fn bad_arguments_are_refused_naming_the_flag() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("--rotate-mb"), "{stderr}");
 }
+
+/// A run of another robot is labelled with its profile's joint names, not Agile-PF's: the
+/// schemas, the channel metadata and the exported CSV columns.
+#[test]
+fn a_tron1_run_is_labelled_with_the_tron1_profiles_joint_names() {
+    let profile = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots/tron1.toml");
+    let tron1 = robots::RobotProfile::load(&profile).unwrap().joints;
+    let agile_pf = robots::agile_pf_joint_names();
+    assert!(tron1.iter().all(|n| !agile_pf.contains(&n.as_str())));
+    let root = unique_root("profile");
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("tron1.mcap");
+    let mut logger = Logger::start(
+        &root,
+        &[
+            "--out",
+            file.to_str().unwrap(),
+            "--profile",
+            profile.to_str().unwrap(),
+        ],
+    );
+    traffic::publish_full_rate(&root, Duration::from_millis(300));
+    std::thread::sleep(Duration::from_millis(50));
+    logger.signal(libc::SIGTERM);
+    let (status, stderr) = logger.wait();
+    assert!(status.success(), "apf-logger: {stderr}");
+
+    // The file as written: every joint channel's metadata and schema name TRON1's joints.
+    let buf = std::fs::read(&file).unwrap();
+    let summary = mcap::Summary::read(&buf).unwrap().expect("a summary");
+    for topic in ["joint_state", "joint_command"] {
+        let ch = summary
+            .channels
+            .values()
+            .find(|c| c.topic == channel_topic(topic))
+            .unwrap();
+        assert_eq!(ch.metadata[logger::JOINT_NAMES_KEY], tron1.join(","));
+        let schema: Value = serde_json::from_slice(&ch.schema.as_ref().unwrap().data).unwrap();
+        let described = schema["properties"]["joints"]["description"]
+            .as_str()
+            .unwrap();
+        assert_eq!(described, format!("per joint: {}", tron1.join(", ")));
+    }
+    // The export's columns.
+    let (csv, s) = logger::export_csv(&file, &[]).unwrap();
+    let mut expected = vec!["t".to_string()];
+    for j in &tron1 {
+        for c in ["q_des", "q", "dq", "tau"] {
+            expected.push(format!("{j}.{c}"));
+        }
+    }
+    assert_eq!(s.columns, expected);
+    assert_eq!(csv.lines().next().unwrap(), expected.join(","));
+}
+
+#[test]
+fn a_profile_that_cannot_be_used_is_refused_naming_the_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("five_joints.toml");
+    let agile_pf = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots/agile_pf.toml"),
+    )
+    .unwrap();
+    let joints = agile_pf
+        .lines()
+        .find(|l| l.starts_with("joints"))
+        .expect("agile_pf.toml states its joints");
+    std::fs::write(
+        &bad,
+        agile_pf.replace(joints, r#"joints = ["a", "b", "c", "d", "e"]"#),
+    )
+    .unwrap();
+    for (profile, expect) in [
+        (dir.path().join("missing.toml"), "missing.toml"),
+        (bad.clone(), "five_joints.toml"),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_apf-logger"))
+            .args(["--out", dir.path().join("x.mcap").to_str().unwrap()])
+            .args(["--profile", profile.to_str().unwrap()])
+            .env("APF_BUS", unique_root("badprofile"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            stderr.contains("--profile") && stderr.contains(expect),
+            "{stderr}"
+        );
+        if profile == bad {
+            assert!(stderr.contains("robot.joints"), "{stderr}");
+        }
+    }
+    assert!(!dir.path().join("x.mcap").exists());
+}

@@ -474,7 +474,8 @@ fn up(args: UpArgs) -> anyhow::Result<bool> {
             .into());
         }
         // Last: started after the others, stopped first (the stop runs in reverse).
-        m.processes.push(bridge_process(&args, endpoint));
+        let profile = m.profile.as_ref().map(|p| p.path.as_path());
+        m.processes.push(bridge_process(&args, endpoint, profile));
     }
     if let Some(d) = args.duration
         && !(d.is_finite() && d > 0.0 && d <= 1e7)
@@ -530,9 +531,17 @@ impl Drop for Registered<'_> {
 }
 
 /// The process `apf up --bridge ENDPOINT` adds: the telemetry bridge, with its --bridge-*
-/// options.
-fn bridge_process(args: &UpArgs, endpoint: &str) -> manifest::ProcessSpec {
+/// options and the set's robot profile (its joint names label the forwarded joints).
+fn bridge_process(
+    args: &UpArgs,
+    endpoint: &str,
+    profile: Option<&std::path::Path>,
+) -> manifest::ProcessSpec {
     let mut a = vec!["--listen".to_string(), endpoint.to_string()];
+    if let Some(p) = profile {
+        a.push("--profile".into());
+        a.push(p.display().to_string());
+    }
     if !args.bridge_commands.is_empty() {
         a.push("--remote-commands".into());
         a.push(args.bridge_commands.join(","));

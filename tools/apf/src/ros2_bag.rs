@@ -196,6 +196,8 @@ fn read_cdr(file: &Path, buf: &[u8], clock: &WallClock) -> anyhow::Result<(Vec<C
             .with_context(|| format!("{} is not an MCAP file", file.display()))?;
     let (mut out, mut left_out, mut truncated) = (Vec::new(), 0u64, false);
     let mut scratch = Vec::new();
+    // Per channel, the joint names it states (the logger's `--profile`; Agile-PF's if none).
+    let mut joints: BTreeMap<u16, logger::JointNames> = BTreeMap::new();
     for m in stream {
         let Ok(m) = m else {
             truncated = true;
@@ -222,7 +224,18 @@ fn read_cdr(file: &Path, buf: &[u8], clock: &WallClock) -> anyhow::Result<(Vec<C
         let value: serde_json::Value =
             serde_json::from_slice(&m.data).with_context(|| format!("{}: not JSON", what()))?;
         let sample = Sample::from_json(index, &value).with_context(what)?;
-        bridge::encode(&sample, clock, &mut scratch).with_context(what)?;
+        let names = match joints.entry(m.channel.id) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                let stated = logger::recorded_joint_names(&m.channel.metadata)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", what()))?;
+                e.insert(match stated {
+                    Some(n) => n,
+                    None => logger::joint_names(None)?,
+                })
+            }
+        };
+        bridge::encode(&sample, clock, names, &mut scratch).with_context(what)?;
         out.push(Cdr {
             time_ns: u64::try_from(clock.wall_ns(m.log_time)).unwrap_or(0),
             topic: index,
@@ -457,7 +470,7 @@ mod tests {
         for (seq, s) in samples.iter().enumerate() {
             let i = s.topic_index();
             let id = *ids.entry(i).or_insert_with(|| {
-                let (name, schema) = logger::schema(i);
+                let (name, schema) = logger::schema(i, &logger::joint_names(None).unwrap());
                 let sid = w
                     .add_schema(name, "jsonschema", schema.to_string().as_bytes())
                     .unwrap();

@@ -41,7 +41,7 @@ fn manifest(dir: &Path, endpoint: &str, foxglove: &str) -> PathBuf {
     let text = format!(
         "{}\n# Telemetry over Zenoh, read-only, loopback.\n[[process]]\nname = \"bridge\"\n\
          command = \"apf:bridge\"\nargs = [\"--listen\", \"{endpoint}\", \"--foxglove\", \
-         \"{foxglove}\"]\ncpu = 0\n",
+         \"{foxglove}\", \"--profile\", \"{{repo}}/rt/robots/agile_pf_sim.toml\"]\ncpu = 0\n",
         include_str!("../manifests/sim.toml")
     );
     let path = dir.join("bridge.toml");
@@ -400,7 +400,8 @@ fn a_laptop_on_loopback_receives_every_allow_listed_topic_at_its_rate() {
             fox.channels
         );
         if let Some(ch) = ch {
-            let (schema_name, schema) = logger::schema(i);
+            let profile = robots::RobotProfile::load(&repo().join("rt/robots/agile_pf_sim.toml"));
+            let (schema_name, schema) = logger::schema(i, &profile.unwrap().joints);
             assert_eq!(ch["encoding"], "json", "{ch}");
             assert_eq!(ch["schemaEncoding"], "jsonschema", "{ch}");
             assert_eq!(ch["schemaName"], schema_name, "{ch}");

@@ -277,8 +277,14 @@ pub enum EncodeError {
 pub const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 
 /// Writes `sample` as its ROS 2 type's CDR payload (encapsulation header included) into
-/// `out`, which is cleared first.
-pub fn encode(sample: &Sample, clock: &WallClock, out: &mut Vec<u8>) -> Result<(), EncodeError> {
+/// `out`, which is cleared first; a joint state's `name` is `joints` (the run's robot
+/// profile's joint names).
+pub fn encode(
+    sample: &Sample,
+    clock: &WallClock,
+    joints: &logger::JointNames,
+    out: &mut Vec<u8>,
+) -> Result<(), EncodeError> {
     out.clear();
     out.extend_from_slice(&CDR_LE_HEADER);
     match sample {
@@ -300,7 +306,7 @@ pub fn encode(sample: &Sample, clock: &WallClock, out: &mut Vec<u8>) -> Result<(
                 out,
                 &JointStateMsg {
                     header: header(&m.header, clock, ""),
-                    name: &robots::agile_pf_joint_names(),
+                    name: joints,
                     position: &position,
                     velocity: &velocity,
                     effort: &effort,
@@ -333,7 +339,7 @@ fn header<'a>(h: &shm_types::Header, clock: &WallClock, frame_id: &'a str) -> St
 #[derive(Serialize)]
 struct JointStateMsg<'a> {
     header: StdHeader<'a>,
-    name: &'a [&'a str],
+    name: &'a [String],
     position: &'a [f64],
     velocity: &'a [f64],
     effort: &'a [f64],
@@ -655,6 +661,36 @@ mod tests {
             .filter(|l| !l.is_empty())
             .map(|l| l.split_whitespace().nth(1).expect("type and name"))
             .collect()
+    }
+
+    /// A TRON1 run's joint states carry TRON1's joint names (the bridge's `--profile`), not
+    /// Agile-PF's.
+    #[test]
+    fn a_joint_state_is_named_with_the_profiles_joints() {
+        let profile =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt/robots/tron1.toml");
+        let tron1 = logger::joint_names(Some(&profile)).unwrap();
+        let mut out = Vec::new();
+        let sample = Sample::JointState(JointState::default());
+        encode(&sample, &WallClock { offset_ns: 0 }, &tron1, &mut out).unwrap();
+        // CDR strings: a u32 length (with the NUL), the bytes, the NUL; in joint order.
+        let mut from = 0;
+        for name in &tron1 {
+            let mut cdr = ((name.len() + 1) as u32).to_le_bytes().to_vec();
+            cdr.extend_from_slice(name.as_bytes());
+            cdr.push(0);
+            let at = out[from..]
+                .windows(cdr.len())
+                .position(|w| w == cdr.as_slice())
+                .unwrap_or_else(|| panic!("{name} is not in the joint state, in order"));
+            from += at + cdr.len();
+        }
+        for name in robots::agile_pf_joint_names() {
+            assert!(
+                !out.windows(name.len()).any(|w| w == name.as_bytes()),
+                "{name}"
+            );
+        }
     }
 
     #[test]

@@ -130,12 +130,18 @@ pub struct Ros2Node {
     info: NodeInfo,
     robot: String,
     clock: WallClock,
+    joints: logger::JointNames,
     _token: zenoh::liveliness::LivelinessToken,
 }
 
 impl Ros2Node {
-    /// Declares the node `/<robot>/apf_bridge` in `domain`.
-    pub fn declare(session: &zenoh::Session, domain: u32, robot: &str) -> anyhow::Result<Self> {
+    /// Declares the node `/<robot>/apf_bridge` in `domain`; its joint states name `joints`.
+    pub fn declare(
+        session: &zenoh::Session,
+        domain: u32,
+        robot: &str,
+        joints: logger::JointNames,
+    ) -> anyhow::Result<Self> {
         use zenoh::Wait as _;
         let info = NodeInfo {
             domain,
@@ -155,6 +161,7 @@ impl Ros2Node {
             info,
             robot: robot.to_string(),
             clock: WallClock::now(),
+            joints,
             _token: token,
         })
     }
@@ -171,7 +178,8 @@ impl Ros2Node {
             return Ok(None);
         };
         let topic = format!("/{}/{}", self.robot, logger::BUS_TOPICS[topic_index]);
-        Ros2Topic::declare(session, &self.info, 1 + n as u32, &topic, ty, self.clock).map(Some)
+        let (id, clock, joints) = (1 + n as u32, self.clock, self.joints.clone());
+        Ros2Topic::declare(session, &self.info, id, &topic, ty, clock, joints).map(Some)
     }
 }
 
@@ -183,6 +191,7 @@ pub struct Ros2Topic {
     gid: [u8; 16],
     seq: i64,
     clock: WallClock,
+    joints: logger::JointNames,
     buf: Vec<u8>,
     /// Payload bytes put.
     pub bytes: u64,
@@ -191,7 +200,7 @@ pub struct Ros2Topic {
 }
 
 impl Ros2Topic {
-    /// Declares the publisher and its liveliness token.
+    /// Declares the publisher and its liveliness token; its joint states name `joints`.
     pub fn declare(
         session: &zenoh::Session,
         node: &NodeInfo,
@@ -199,6 +208,7 @@ impl Ros2Topic {
         topic: &str,
         ty: &'static RosType,
         clock: WallClock,
+        joints: logger::JointNames,
     ) -> anyhow::Result<Ros2Topic> {
         use zenoh::Wait as _;
         let key = data_key(node.domain, topic, ty);
@@ -219,6 +229,7 @@ impl Ros2Topic {
             gid: gid(&token_key),
             seq: 0,
             clock,
+            joints,
             buf: Vec::with_capacity(1024),
             bytes: 0,
             failed: 0,
@@ -229,7 +240,7 @@ impl Ros2Topic {
     pub fn put(&mut self, sample: &Sample) -> u64 {
         use zenoh::Wait as _;
         let buf = &mut self.buf;
-        if super::encode(sample, &self.clock, buf).is_err() {
+        if super::encode(sample, &self.clock, &self.joints, buf).is_err() {
             self.failed += 1;
             return 0;
         }
