@@ -245,42 +245,67 @@ impl OutboxBuilder {
         node_name: &str,
         rt_cpu: Option<usize>,
     ) -> anyhow::Result<OutboxThread> {
+        self.start(root, node_name, Placement::OffCpu(rt_cpu))
+    }
+
+    /// [`OutboxBuilder::spawn`] as a helper thread ([`crate::thread::spawn_helper`]): normal
+    /// scheduling, off every core a real-time thread of this process was pinned to, with no
+    /// CPU number given. Spawn it after the real-time thread pinned itself, so its core is
+    /// known.
+    pub fn spawn_helper(self, root: &str, node_name: &str) -> anyhow::Result<OutboxThread> {
+        self.start(root, node_name, Placement::Helper)
+    }
+
+    fn start(
+        self,
+        root: &str,
+        node_name: &str,
+        placement: Placement,
+    ) -> anyhow::Result<OutboxThread> {
         let OutboxBuilder { topics, waker } = self;
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
         let root = root.to_string();
         let name = node_name.to_string();
-        let handle = {
-            let stop = stop.clone();
-            std::thread::Builder::new()
-                .name(name.clone())
-                .spawn(move || {
-                    crate::thread::keep_off_cpu(rt_cpu);
-                    let bus = match Bus::new(&root, &name) {
-                        Ok(b) => b,
+        let body = {
+            let (stop, name) = (stop.clone(), name.clone());
+            move || {
+                let bus = match Bus::new(&root, &name) {
+                    Ok(b) => b,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(format!("cannot open the bus: {e}")));
+                        return;
+                    }
+                };
+                let mut drains = Vec::with_capacity(topics.len());
+                for (topic, open) in topics {
+                    match open(&bus) {
+                        Ok(d) => drains.push(d),
                         Err(e) => {
-                            let _ = ready_tx.send(Err(format!("cannot open the bus: {e}")));
+                            let _ = ready_tx.send(Err(format!("topic {topic}: {e}")));
                             return;
                         }
-                    };
-                    let mut drains = Vec::with_capacity(topics.len());
-                    for (topic, open) in topics {
-                        match open(&bus) {
-                            Ok(d) => drains.push(d),
-                            Err(e) => {
-                                let _ = ready_tx.send(Err(format!("topic {topic}: {e}")));
-                                return;
-                            }
-                        }
                     }
-                    for d in &drains {
-                        if let Err(e) = d.connect() {
-                            tracing::warn!("{}: {e}; the first send will try again", d.topic());
-                        }
+                }
+                for d in &drains {
+                    if let Err(e) = d.connect() {
+                        tracing::warn!("{}: {e}; the first send will try again", d.topic());
                     }
-                    let _ = ready_tx.send(Ok(()));
-                    run(&mut drains, &stop, &name);
-                })?
+                }
+                let _ = ready_tx.send(Ok(()));
+                run(&mut drains, &stop, &name);
+            }
+        };
+        let handle = match placement {
+            Placement::OffCpu(rt_cpu) => {
+                std::thread::Builder::new()
+                    .name(name.clone())
+                    .spawn(move || {
+                        crate::thread::keep_off_cpu(rt_cpu);
+                        body()
+                    })?
+            }
+            Placement::Helper => crate::thread::spawn_helper(&name, body)?,
         };
         let _ = waker.set(handle.thread().clone());
         match ready_rx.recv() {
@@ -298,6 +323,14 @@ impl OutboxBuilder {
             }
         }
     }
+}
+
+/// Where an outbox thread runs ([`OutboxBuilder::spawn`], [`OutboxBuilder::spawn_helper`]).
+enum Placement {
+    /// Off this core, at the caller's scheduling.
+    OffCpu(Option<usize>),
+    /// A helper: off every real-time core, at normal priority.
+    Helper,
 }
 
 /// The loop of the outbox thread: send what arrives, warn (at most once a second per topic)
@@ -491,7 +524,9 @@ mod tests {
         let mut out = builder.topic::<ControlStatus>(PublisherId::CONTROL, 64, |b, id| {
             b.control_status()?.publisher(id)
         });
-        let thread = builder.spawn(bus.root(), "outbox-test-stop", None).unwrap();
+        let thread = builder
+            .spawn_helper(bus.root(), "outbox-test-stop")
+            .unwrap();
         for t in 1..=30u64 {
             out.publish(
                 ControlStatus {

@@ -8,6 +8,10 @@
 //! does). Both take a [`Clock`], so a stage runs under a [`crate::clock::MockClock`] in a
 //! test, tick by tick, with no thread and no real time passing.
 //!
+//! A periodic stage may move its grid: after each tick the driver asks
+//! [`Stage::deadline_shift_ns`] how far to move the deadlines from the next one on (control
+//! locks its tick to the IMU's clock that way).
+//!
 //! A stop request (the service's stop flag) does not end the loop by itself: the tick says so
 //! ([`Tick::stop_requested`]) and the stage answers [`Flow::Stop`] when it is done (control
 //! damps for a while first). [`crate::node::spawn_stage`] runs a stage on a thread of its own
@@ -88,6 +92,16 @@ pub trait Stage<C: Clock> {
     /// One step.
     fn process(&mut self, tick: &Tick<'_, C>) -> Flow;
 
+    /// After each tick of a periodic driver ([`Driver::periodic`]): how far to move every
+    /// deadline from the next one on ([`PeriodicLoop::shift_ns`]: negative is earlier, the
+    /// period is kept), a phase-locked loop's correction; control's tick follows the IMU's
+    /// clock this way. 0, the default, keeps the grid. The driver asks after
+    /// [`Stage::process`] and before it measures the tick's end; a free-running driver never
+    /// asks. The step must stay below half the period (`shift_ns` panics otherwise).
+    fn deadline_shift_ns(&mut self) -> i64 {
+        0
+    }
+
     /// Once, after the tick that answered [`Flow::Stop`], still at the stage's priority;
     /// teardown belongs in `Drop`, which [`crate::node::spawn_stage`] runs at normal priority.
     fn stop(&mut self, report: &StageReport) {
@@ -157,6 +171,13 @@ impl<C: Clock> Driver<C> {
         }
     }
 
+    /// What the last tick's work cost, when the driver measures it
+    /// ([`Driver::measuring_work`]): the cost no later tick was handed, for a caller that
+    /// accounts every tick once the driver returned.
+    pub fn last_work(&self) -> Option<WorkCost> {
+        self.last_work
+    }
+
     /// What was counted so far.
     pub fn report(&self) -> StageReport {
         match &self.pace {
@@ -183,11 +204,11 @@ impl<C: Clock> Driver<C> {
         Ok(self.run_started(stage, stop))
     }
 
-    /// Ticks `stage` until it answers [`Flow::Stop`] (each tick saying whether `stop` is
-    /// set), then calls [`Stage::stop`] with the counts. For a stage already started.
+    /// Ticks `stage` until it answers [`Flow::Stop`] (each tick saying whether `stop` was set
+    /// when it woke), then calls [`Stage::stop`] with the counts. For a stage already started.
     pub fn run_started<S: Stage<C>>(&mut self, stage: &mut S, stop: &AtomicBool) -> StageReport {
         loop {
-            let flow = self.tick(stage, stop.load(Ordering::Relaxed));
+            let flow = self.tick(stage, stop);
             if flow == Flow::Stop {
                 break;
             }
@@ -197,8 +218,9 @@ impl<C: Clock> Driver<C> {
         report
     }
 
-    /// Waits for the next tick, runs it, measures it.
-    fn tick<S: Stage<C>>(&mut self, stage: &mut S, stop_requested: bool) -> Flow {
+    /// Waits for the next tick, runs it (saying whether `stop` was set when it woke), measures
+    /// it.
+    fn tick<S: Stage<C>>(&mut self, stage: &mut S, stop: &AtomicBool) -> Flow {
         let last_work = self.last_work;
         let (clock, t) = match &mut self.pace {
             Pace::Periodic(lp) => {
@@ -220,6 +242,7 @@ impl<C: Clock> Driver<C> {
                 (&*clock, t)
             }
         };
+        let stop_requested = stop.load(Ordering::Relaxed);
         if let Some(m) = self.meter.as_mut() {
             m.begin(t.woke_ns);
         }
@@ -234,6 +257,10 @@ impl<C: Clock> Driver<C> {
             stop_requested,
             clock,
         });
+        if let Pace::Periodic(lp) = &mut self.pace {
+            lp.shift_ns(stage.deadline_shift_ns());
+        }
+        let clock = self.clock();
         if let Some(m) = &self.meter {
             let cost = m.end(clock.now_ns());
             self.last_work = Some(cost);
@@ -381,6 +408,75 @@ mod tests {
         assert_eq!(stage.work[1].map(|w| w.wall_ns), Some(10));
         assert_eq!(stage.work[2].map(|w| w.wall_ns), Some(5 * P));
         assert_eq!(clock.now_ns(), 117 + 5 * P);
+    }
+
+    /// Moves the grid by its script's step after each tick (a phase lock's corrections).
+    struct Shifter {
+        steps: Vec<i64>,
+        deadlines: Vec<u64>,
+        asked: usize,
+    }
+
+    impl Stage<MockClock> for Shifter {
+        fn process(&mut self, tick: &Tick<'_, MockClock>) -> Flow {
+            self.deadlines.push(tick.deadline_ns);
+            if self.deadlines.len() == self.steps.len() {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            }
+        }
+
+        fn deadline_shift_ns(&mut self) -> i64 {
+            self.asked += 1;
+            self.steps[self.deadlines.len() - 1]
+        }
+    }
+
+    #[test]
+    fn a_periodic_stage_moves_its_next_deadlines_and_a_free_running_one_is_not_asked() {
+        let clock = MockClock::new(0);
+        let mut driver = Driver::periodic(PeriodicLoop::starting_at(clock.clone(), P, 0));
+        let mut stage = Shifter {
+            steps: vec![0, 20_000, -5_000, 0, 0],
+            deadlines: Vec::new(),
+            asked: 0,
+        };
+        let report = driver.run(&mut stage, &AtomicBool::new(false)).unwrap();
+        // Each shift moves every later deadline, the period kept; nothing is missed.
+        assert_eq!(
+            stage.deadlines,
+            [P, 2 * P, 3 * P + 20_000, 4 * P + 15_000, 5 * P + 15_000]
+        );
+        assert_eq!((report.ticks, report.missed), (5, 0));
+        assert_eq!(
+            stage.asked, 5,
+            "asked once after every tick, the last one too"
+        );
+
+        let mut free = Driver::free_running(MockClock::new(0));
+        let mut stage = Shifter {
+            steps: vec![20_000, 20_000],
+            deadlines: Vec::new(),
+            asked: 0,
+        };
+        free.run(&mut stage, &AtomicBool::new(false)).unwrap();
+        assert_eq!(stage.asked, 0);
+    }
+
+    #[test]
+    fn the_last_ticks_work_is_there_after_the_run() {
+        let clock = MockClock::new(0);
+        let mut driver =
+            Driver::periodic(PeriodicLoop::starting_at(clock.clone(), P, 0)).measuring_work();
+        assert_eq!(driver.last_work(), None);
+        let mut stage = Recorder {
+            busy_ns: vec![10, 300],
+            ..Recorder::default()
+        };
+        driver.run(&mut stage, &AtomicBool::new(false)).unwrap();
+        assert_eq!(stage.work[1].map(|w| w.wall_ns), Some(10));
+        assert_eq!(driver.last_work().map(|w| w.wall_ns), Some(300));
     }
 
     #[test]
