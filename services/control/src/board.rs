@@ -292,10 +292,12 @@ impl Reopener {
         let (fresh_tx, fresh) = sync_channel::<Host>(1);
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("board-reopen".into())
-            .spawn(move || reopen_loop(&path, &dead_rx, &fresh_tx, &flag, &last_resort))
-            .context("starting the board reopen thread")?;
+        // A helper: off the tick's core, which `crate::service::run` pinned before it opened
+        // the board.
+        let thread = rt::thread::spawn_helper("board-reopen", move || {
+            reopen_loop(&path, &dead_rx, &fresh_tx, &flag, &last_resort)
+        })
+        .context("starting the board reopen thread")?;
         Ok(Reopener {
             dead,
             fresh,

@@ -126,12 +126,12 @@ pub struct Listener {
 }
 
 impl Listener {
-    /// Starts the listener with its own bus node on `root`, off `control_cpu`, believing only
-    /// `peers` (the set's processes; `None`: everyone); returns once it subscribed and judged
-    /// the contracts the topic kept. Spawn it before the real-time set-up.
+    /// Starts the listener with its own bus node on `root`, a helper thread off the tick's
+    /// core (`crate::listener::spawn_helper`), believing only `peers` (the set's processes;
+    /// `None`: everyone); returns once it subscribed and judged the contracts the topic kept.
+    /// Spawn it after the tick's thread was pinned.
     pub fn spawn(
         root: &str,
-        control_cpu: Option<usize>,
         profile: RobotProfile,
         peers: Option<Arc<Peers>>,
     ) -> anyhow::Result<Listener> {
@@ -147,7 +147,6 @@ impl Listener {
                 poll: LISTENER_POLL,
             },
             root,
-            control_cpu,
             move |bus| Ok(bus.policy_contract()?.subscriber(16)?.trusting(peers)),
             move |sub| {
                 while let Ok(Some(msg)) = sub.recv() {

@@ -4,7 +4,8 @@
 //! - [`safety`]: the safety state machine (passive → stand-up → policy; damping from
 //!   anywhere, latched or, for stale inputs with `auto_recover`, left through stand-up) with
 //!   its watchdogs.
-//! - [`service`]: the process: the 500 Hz loop, latency accounting, status.
+//! - [`service`]: the process: command line, configuration, helper threads, the driver.
+//! - [`stage`]: the 500 Hz tick as a stage (inputs, safety, command, write, latency, status).
 //! - [`lock`]: the tick grid's phase-locked loop to the IMU's own clock.
 //! - [`wait`]: the policy tick's bounded wait for the action of its step.
 //! - [`report`]: missed-tick reports and latency snapshots, published off the tick.
@@ -42,6 +43,7 @@ pub mod operator_socket;
 pub mod report;
 pub mod safety;
 pub mod service;
+pub mod stage;
 pub mod swap;
 pub mod wait;
 

@@ -1,6 +1,7 @@
-//! The bus listener threads beside control's tick (swap requests, policy contracts): each has
-//! its own bus node and subscriber off the control core, drains what the topic kept before
-//! control's first tick, then drains on a poll period until dropped.
+//! Control's helper threads ([`spawn_helper`]), and the bus listeners among them (swap
+//! requests, policy contracts): each has its own bus node and subscriber off the control core,
+//! drains what the topic kept before control's first tick, then drains on a poll period until
+//! dropped.
 
 use anyhow::Context as _;
 use shm_types::{Background, Bus};
@@ -18,14 +19,26 @@ pub(crate) struct Spec {
     pub poll: Duration,
 }
 
-/// Starts the listener `spec` on `root`, off `control_cpu` (see [`rt::thread::keep_off_cpu`]):
-/// it subscribes with `subscribe` on its own node, drains once, and this returns when that is
+/// A helper thread of control ([`Background`]: stopped and joined when dropped) that runs
+/// `body` after [`rt::thread::become_helper`], as [`rt::thread::spawn_helper`] does: normal
+/// scheduling, off every core a real-time thread of the process was pinned to, no CPU number
+/// given. Spawn it after the tick's thread was pinned (`crate::service::run`).
+pub(crate) fn spawn_helper(
+    name: &str,
+    body: impl FnOnce(&std::sync::atomic::AtomicBool) + Send + 'static,
+) -> std::io::Result<Background> {
+    Background::spawn(name, move |stop| {
+        rt::thread::become_helper();
+        body(stop)
+    })
+}
+
+/// Starts the listener `spec` on `root`, a helper thread ([`spawn_helper`]): it subscribes with `subscribe` on its own node, drains once, and this returns when that is
 /// done (or with the reason it could not subscribe); after that it drains every `spec.poll`
 /// until the returned thread is dropped.
 pub(crate) fn spawn<S: 'static>(
     spec: Spec,
     root: &str,
-    control_cpu: Option<usize>,
     subscribe: impl FnOnce(&Bus) -> anyhow::Result<S> + Send + 'static,
     mut drain: impl FnMut(&S) + Send + 'static,
 ) -> anyhow::Result<Background> {
@@ -37,8 +50,7 @@ pub(crate) fn spawn<S: 'static>(
         what,
         poll,
     } = spec;
-    let handle = Background::spawn(thread, move |stop| {
-        rt::thread::keep_off_cpu(control_cpu);
+    let handle = spawn_helper(thread, move |stop| {
         let subscribed = Bus::new(&root, node)
             .map_err(anyhow::Error::from)
             .and_then(|bus| Ok((subscribe(&bus)?, bus)));

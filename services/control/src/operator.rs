@@ -123,14 +123,13 @@ pub struct Listener {
 }
 
 impl Listener {
-    /// Starts the listener with its own bus node on `root`, off `control_cpu`, and returns
-    /// with the consumer end the tick drains once it has subscribed. `max_age_ns` is the
-    /// command age limit; `latch_file` the e-stop latch file, if any; `peers` the processes
-    /// whose commands are believed (`None`: every publisher's). Spawn it before the
-    /// real-time set-up, so it keeps normal scheduling.
+    /// Starts the listener with its own bus node on `root`, a helper thread off the tick's
+    /// core (`crate::listener::spawn_helper`), and returns with the consumer end the tick
+    /// drains once it has subscribed. `max_age_ns` is the command age limit; `latch_file` the
+    /// e-stop latch file, if any; `peers` the processes whose commands are believed (`None`:
+    /// every publisher's). Spawn it after the tick's thread was pinned, so its core is known.
     pub fn spawn(
         root: &str,
-        control_cpu: Option<usize>,
         max_age_ns: u64,
         latch_file: Option<PathBuf>,
         latched_at_start: bool,
@@ -142,8 +141,7 @@ impl Listener {
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
         let thread = {
             let (shared, root) = (shared.clone(), root.to_string());
-            Background::spawn("operator-listener", move |stop| {
-                rt::thread::keep_off_cpu(control_cpu);
+            crate::listener::spawn_helper("operator-listener", move |stop| {
                 let (sub, _bus) = match Bus::new(&root, "control-operator").and_then(|bus| {
                     Ok((bus.operator_command()?.subscriber(16)?.trusting(peers), bus))
                 }) {

@@ -17,7 +17,7 @@
 //! (or the client's timeout); for a swap request, it says when the request went out, and the
 //! swap tool watches the status itself (it is on the bus anyway).
 //!
-//! Off the tick: a thread of its own (normal scheduling, off the control CPU) with its own
+//! Off the tick: a helper thread of its own (normal scheduling, off the control CPU) with its own
 //! bus node serves every client, non-blocking, so an e-stop never queues behind an enable
 //! waiting for its result.
 
@@ -457,14 +457,13 @@ pub struct Server {
 
 impl Server {
     /// Serves `{run_dir}/operator.sock` (replacing a socket a previous control left) from a
-    /// thread with its own node on bus `root`, off `control_cpu`. Returns once the socket is
-    /// in place. Refused clients (not admitted, or an unreadable request) are counted in
-    /// `counts.rejected`, with the refused commands. Spawn it before the real-time set-up, so
-    /// it keeps normal scheduling.
+    /// helper thread with its own node on bus `root`, off the tick's core
+    /// (`crate::listener::spawn_helper`). Returns once the socket is in place. Refused clients
+    /// (not admitted, or an unreadable request) are counted in `counts.rejected`, with the
+    /// refused commands. Spawn it after the tick's thread was pinned, so its core is known.
     pub fn spawn(
         run_dir: &Path,
         root: &str,
-        control_cpu: Option<usize>,
         counts: Arc<crate::operator::Shared>,
     ) -> anyhow::Result<Server> {
         let path = socket_path(run_dir);
@@ -475,8 +474,7 @@ impl Server {
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
         let thread = {
             let root = root.to_string();
-            Background::spawn("operator-socket", move |stop| {
-                rt::thread::keep_off_cpu(control_cpu);
+            crate::listener::spawn_helper("operator-socket", move |stop| {
                 let opened = Bus::new(&root, "control-operator-socket")
                     .and_then(|bus| Ok((bus.control_status()?.subscriber(1)?, bus)));
                 let (status, bus) = match opened {

@@ -131,53 +131,49 @@ impl core::fmt::Display for TickPhases {
 }
 
 /// Publishes the latency snapshots and logs the missed-tick reports every 100 ms (and once
-/// more at exit) from its own thread, with its own bus node, off `control_cpu` (see
-/// [`rt::thread::keep_off_cpu`]).
+/// more at exit) from its own helper thread ([`rt::thread::spawn_helper`]: off the tick's core,
+/// spawned after it was pinned), with its own bus node.
 pub fn spawn_reporter(
     mut agg: LatencyAggregator,
     mut misses: rtrb::Consumer<MissReport>,
     stop: Arc<AtomicBool>,
     root: String,
-    control_cpu: Option<usize>,
 ) -> anyhow::Result<std::thread::JoinHandle<()>> {
     // The thread says when its node and publisher exist: their set-up maps memory, and done
     // beside the first ticks it could hold the process's memory map lock while the other
     // CPU's real-time services starve it, blocking the control thread's own first mappings.
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<()>();
-    let handle = std::thread::Builder::new()
-        .name("latency-reporter".into())
-        .spawn(move || {
-            rt::thread::keep_off_cpu(control_cpu);
-            let bus = match Bus::new(&root, "control-reporter") {
-                Ok(b) => b,
-                Err(e) => {
-                    tracing::error!("latency reporter cannot open the bus: {e}");
-                    return;
-                }
-            };
-            let Ok(mut publisher) = bus
-                .latency()
-                .and_then(|s| s.publisher(PublisherId::CONTROL.instance(1)))
-            else {
-                tracing::error!("latency reporter cannot open the latency service");
+    let handle = rt::thread::spawn_helper("latency-reporter", move || {
+        let bus = match Bus::new(&root, "control-reporter") {
+            Ok(b) => b,
+            Err(e) => {
+                tracing::error!("latency reporter cannot open the bus: {e}");
                 return;
-            };
-            let _ = ready_tx.send(());
-            loop {
-                let done = stop.load(Ordering::Relaxed);
-                while let Ok(m) = misses.pop() {
-                    tracing::warn!("{m}");
-                }
-                let now = monotonic_ns();
-                for s in agg.snapshots(now) {
-                    let _ = publisher.publish(s, now);
-                }
-                if done {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(100));
             }
-        })?;
+        };
+        let Ok(mut publisher) = bus
+            .latency()
+            .and_then(|s| s.publisher(PublisherId::CONTROL.instance(1)))
+        else {
+            tracing::error!("latency reporter cannot open the latency service");
+            return;
+        };
+        let _ = ready_tx.send(());
+        loop {
+            let done = stop.load(Ordering::Relaxed);
+            while let Ok(m) = misses.pop() {
+                tracing::warn!("{m}");
+            }
+            let now = monotonic_ns();
+            for s in agg.snapshots(now) {
+                let _ = publisher.publish(s, now);
+            }
+            if done {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    })?;
     // An error was logged by the thread; control runs on without latency snapshots.
     let _ = ready_rx.recv();
     Ok(handle)

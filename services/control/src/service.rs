@@ -1,4 +1,6 @@
-//! The control process: a periodic loop on a pinned real-time thread.
+//! The control process: its command line and configuration, its helper threads, and its tick
+//! ([`crate::stage::ControlStage`]) ticked by a periodic [`rt::stage::Driver`] on this, the
+//! main, thread, pinned and SCHED_FIFO.
 //!
 //! Every tick: read the newest joint state, IMU sample, joystick state and policy action;
 //! step the safety machine; build the command; write it to the actuators; account latency;
@@ -8,14 +10,15 @@
 use crate::actuators::Actuators;
 use crate::command::{self, Demand};
 use crate::config::ControlConfig;
-use crate::report::{MissReport, Phase, TickPhases, clock_now, spawn_reporter};
-use crate::safety::{Decision, Inputs, SafetyMachine};
-use crate::swap::{ActionFilter, Listener};
+use crate::report::{MissReport, spawn_reporter};
+use crate::stage::{ControlStage, Links, Plan, Ports, Recorders};
+use crate::swap::Listener;
 use anyhow::Context;
 use clap::Parser;
 use rt::clock::{Clock, MonotonicClock};
 use rt::latency::LatencyAggregator;
 use rt::periodic::PeriodicLoop;
+use rt::stage::Driver;
 use shm_types::*;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -134,7 +137,8 @@ fn parse_panic_injection(s: &str) -> Result<PanicInjection, String> {
 }
 
 /// The set's processes, from the run folder `apf up`, a swap or a systemd unit names in
-/// `APF_RUN_DIR` (`shm_types::trust`), kept up to date by a thread off `control_cpu`. Without
+/// `APF_RUN_DIR` (`shm_types::trust`), kept up to date by a helper thread off the tick's core
+/// ([`rt::thread::become_helper`]). Without
 /// a run folder control believes every publisher of the bus, and says so.
 #[derive(Debug)]
 pub struct TrustedPeers(Option<shm_types::PeerWatch>);
@@ -151,9 +155,9 @@ impl TrustedPeers {
     }
 }
 
-fn trusted_peers(control_cpu: Option<usize>) -> anyhow::Result<TrustedPeers> {
-    let watch = shm_types::PeerWatch::from_env_with(move || {
-        rt::thread::keep_off_cpu(control_cpu);
+fn trusted_peers() -> anyhow::Result<TrustedPeers> {
+    let watch = shm_types::PeerWatch::from_env_with(|| {
+        rt::thread::become_helper();
     })
     .context("reading the run folder's process registry")?;
     match &watch {
@@ -230,9 +234,10 @@ pub fn main_from_args(args: Vec<String>) -> anyhow::Result<()> {
         args.board_wait_s
     );
     let wait = Duration::from_secs_f64(args.board_wait_s);
-    let mut outbox = rt::outbox::OutboxBuilder::new();
-    let actuators = crate::board::BoardActuators::open(&mut outbox, &args.board, wait)?;
-    run(cfg, &bus, actuators, outbox, stop, opts)
+    let board = |outbox: &mut rt::outbox::OutboxBuilder| {
+        crate::board::BoardActuators::open(outbox, &args.board, wait)
+    };
+    run(cfg, &bus, board, stop, opts)
 }
 
 /// The configuration control runs with: its config file over the robot profile, then the
@@ -375,121 +380,69 @@ pub struct RunOptions {
     pub profile: Option<robots::RobotProfile>,
 }
 
-/// Runs the loop until `stop` (then damping for a moment) or `opts.duration`. `outbox` holds
-/// the actuators' bus topics; control's status joins them, and one thread sends them all.
-pub fn run<A: Actuators>(
+/// Runs the loop until `stop` (then damping for a moment) or `opts.duration`.
+/// `open_actuators` opens what the tick drives, given the outbox its bus topics join
+/// (control's status joins them too, and one thread sends them all).
+///
+/// The order keeps the helper threads off control's core without a CPU number: this thread,
+/// the tick's, is pinned first ([`pin_tick_thread`]), so every helper spawned after it
+/// through [`rt::thread::spawn_helper`] (the board's reopen thread, the peer watch, the
+/// listeners, the operator socket, the outbox, the reporter) runs on the other cores at
+/// normal priority. SCHED_FIFO and the memory lock come last, just before the first tick.
+pub fn run<A, F>(
     cfg: ControlConfig,
     bus: &Bus,
-    mut actuators: A,
-    mut outbox: rt::outbox::OutboxBuilder,
+    open_actuators: F,
     stop: Arc<AtomicBool>,
     opts: RunOptions,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<()>
+where
+    A: Actuators,
+    F: FnOnce(&mut rt::outbox::OutboxBuilder) -> anyhow::Result<A>,
+{
     let RunOptions {
         duration,
-        mut excite,
+        excite,
         inject,
         inject_panic,
         estop_file,
         estop_latched,
         profile,
     } = opts;
+    // Before any helper thread starts (see above).
+    let pinned = pin_tick_thread(cfg.cpu);
+    let mut outbox = rt::outbox::OutboxBuilder::new();
+    let mut actuators = open_actuators(&mut outbox)?;
     // From here on a panic in any thread (the tick's included) first sends the board what
     // damping mode sends, through the node harness's panic hook (rt::node::exit_on_panic).
-    let damping = command::build(&cfg, Demand::Damping, &JointState::default());
-    let _damp_on_panic = match actuators.damp_on_panic(&damping) {
-        Ok(action) => Some(action),
-        Err(e) => {
-            tracing::warn!("{e:#}; a panic leaves the damping to the board's command timeout");
-            None
-        }
-    };
-    let peers = trusted_peers(cfg.cpu)?;
-    let contracts = match profile {
-        Some(p) => Some(crate::contract::Listener::spawn(
-            bus.root(),
-            cfg.cpu,
-            p,
-            peers.peers(),
-        )?),
-        None => {
-            tracing::warn!(
-                "no robot profile: control follows every policy without checking its contract"
-            );
-            None
-        }
-    };
+    let _damp_on_panic = damp_on_panic(&cfg, &mut actuators);
+    let peers = trusted_peers()?;
+    let (helpers, operator_rx) =
+        Helpers::spawn(&cfg, bus, &peers, profile, estop_file, estop_latched)?;
     let imu = bus.imu()?.subscriber(1)?.trusting(peers.peers());
     let joystick = bus.joystick()?.subscriber(1)?.trusting(peers.peers());
     let actions = bus.policy_action()?.subscriber(8)?.trusting(peers.peers());
     actuators.trust(peers.peers());
-    // Its own thread owns the swap request subscriber, so the swap tool's coming and going
-    // costs the tick no IPC set-up (crate::swap).
-    let swap_listener = Listener::spawn(bus.root(), cfg.cpu, peers.peers())?;
-    let stale_action_ns = (cfg.stale_action_ms * 1e6) as u64;
-    // Operator commands, checked off the tick (crate::operator).
-    let (operator, mut operator_rx) = crate::operator::Listener::spawn(
-        bus.root(),
-        cfg.cpu,
-        (cfg.command_max_age_ms * 1e6) as u64,
-        estop_file,
-        estop_latched,
-        peers.peers(),
-    )?;
-    // The operator's commands and swap requests come through the run folder's socket, which
-    // checks who asks (crate::operator_socket); without a run folder there is none, and the
-    // bus believes every publisher anyway.
-    let _operator_socket = match peers.run_dir() {
-        Some(dir) => Some(crate::operator_socket::Server::spawn(
-            dir,
-            bus.root(),
-            cfg.cpu,
-            operator.counts(),
-        )?),
-        None => None,
-    };
-    let mut filter = ActionFilter::default();
     // Every topic the tick publishes goes out through one outbox thread (rt::outbox): a
     // subscriber that arrives later (`apf monitor`, a swapped policy, an operator tool) is
-    // connected there, never inside a tick. Spawned here, before the real-time set-up, so it
-    // keeps normal scheduling; it returns once its publishers are connected.
-    let mut status_pub = outbox.topic(PublisherId::CONTROL, 256, |bus, id| {
+    // connected there, never inside a tick. It returns once its publishers are connected.
+    let status = outbox.topic(PublisherId::CONTROL, 256, |bus, id| {
         bus.control_status()?.publisher(id)
     });
-    let outbox_thread = outbox.spawn(bus.root(), "control-outbox", cfg.cpu)?;
-
+    let outbox_thread = outbox.spawn_helper(bus.root(), "control-outbox")?;
     let mut agg = LatencyAggregator::new();
-    let mut rec_jitter = agg.stage(stages::CONTROL_JITTER, 4096);
-    let mut rec_delay = agg.stage(stages::ACTION_DELAY, 1024);
-    let mut rec_a2t = agg.stage(stages::ACTION_TO_TICK, 1024);
-    let mut rec_parts = [
-        stages::DELAY_SENSOR_AGE,
-        stages::DELAY_OBSERVATION,
-        stages::DELAY_INFERENCE,
-        stages::DELAY_PUBLISH,
-        stages::TICK_TO_WRITE,
-    ]
-    .map(|name| agg.stage(name, 1024));
-    let mut rec_compute = agg.stage(stages::CONTROL_COMPUTE, 4096);
-    let mut rec_js_age = agg.stage(stages::JOINT_STATE_AGE, 4096);
-    let mut rec_lock = agg.stage(stages::TICK_LOCK_ERROR, 4096);
-    let mut rec_wait = agg.stage(stages::ACTION_WAIT, 1024);
-    let reporter_stop = Arc::new(AtomicBool::new(false));
+    let rec = Recorders::register(&mut agg);
     // Missed-tick reports leave the tick through a wait-free ring; the reporter thread logs
     // them (a log write can block, and a blocked tick would overrun the next one).
-    let (mut miss_tx, miss_rx) = rtrb::RingBuffer::<MissReport>::new(64);
-    let reporter = spawn_reporter(
-        agg,
-        miss_rx,
-        reporter_stop.clone(),
-        bus.root().to_string(),
-        cfg.cpu,
-    )?;
+    let (misses, miss_rx) = rtrb::RingBuffer::<MissReport>::new(64);
+    let reporter_stop = Arc::new(AtomicBool::new(false));
+    let reporter = spawn_reporter(agg, miss_rx, reporter_stop.clone(), bus.root().to_string())?;
 
-    // The loop thread is this one: real-time setup after the reporter thread was spawned, so
-    // the reporter keeps normal scheduling.
-    let real_time =
-        rt::node::RealTime::enter(&rt::thread::RtSetup::loop_thread(cfg.cpu, cfg.priority));
+    // The loop thread is this one, pinned already (when the OS granted it): now SCHED_FIFO.
+    let real_time = rt::node::RealTime::enter(&rt::thread::RtSetup {
+        cpu: pinned.pinned_cpu,
+        ..rt::thread::RtSetup::loop_thread(cfg.cpu, cfg.priority)
+    });
     let outcome = real_time.outcome();
     tracing::info!(
         "control at {} Hz, {:?}, pinned {:?}, FIFO {:?}",
@@ -498,188 +451,42 @@ pub fn run<A: Actuators>(
         outcome.pinned_cpu,
         outcome.fifo_priority
     );
-
-    // Connect to every peer there is now, off the clock: the first receive or publish of a
-    // port maps the peers' memory, and may wait for a peer still setting up its own (a
-    // clean-clone CI run had a first tick blocked 16 ms in this, 7 ticks missed). Publishers
-    // that come later (a restarted or swapped policy) are connected by the tick that meets
-    // them; subscribers that come later, by the outbox thread.
-    let connected = [
-        ("imu", imu.connect()),
-        ("joystick", joystick.connect()),
-        ("policy_action", actions.connect()),
-    ];
-    for (topic, r) in connected {
-        if let Err(e) = r {
-            tracing::warn!("{topic}: {e}; the first ticks will try again");
-        }
-    }
-
-    let clock = MonotonicClock;
-    let period = cfg.period_ns();
-    // Align ticks to multiples of the period on the monotonic clock, so inference can run on
-    // the same grid and its action is consumed at the very next tick.
-    let now = clock.now_ns();
-    let start = now - now % period;
-    let mut lp = PeriodicLoop::starting_at(clock, period, start)
-        .with_spin_ns(u64::from(cfg.wake_spin_us) * 1_000);
-    let mut machine = SafetyMachine::new(cfg.clone(), now).with_estop_latched(estop_latched);
-    let end_ns = duration.map(|d| now + (d * 1e9) as u64);
-
-    // The first status says where the machine starts (passive), before any input arrives.
-    let status = ControlStatus {
-        state: machine.state() as u32,
-        reason: machine.reason() as u32,
-        state_since_ns: machine.since_ns(),
-        ..Default::default()
-    };
-    status_pub.publish(status, now);
-    let mut tick_state = TickState {
-        cfg: &cfg,
-        imu: &imu,
-        joystick: &joystick,
-        actions: &actions,
-        actuators: &mut actuators,
-        swap_listener: &swap_listener,
-        contracts: contracts.as_ref().map(crate::contract::Listener::book),
-        operator: &operator,
-        operator_rx: &mut operator_rx,
-        status_pub: &mut status_pub,
-        filter: &mut filter,
-        excite: excite.as_mut(),
-        machine: &mut machine,
-        rec: Recorders {
-            delay: &mut rec_delay,
-            a2t: &mut rec_a2t,
-            parts: &mut rec_parts,
-            compute: &mut rec_compute,
-            js_age: &mut rec_js_age,
-            lock: &mut rec_lock,
-            wait: &mut rec_wait,
-        },
-        lock: crate::lock::TickLock::new(cfg.lock(), period),
-        wait: crate::wait::ActionWait::new(cfg.action_wait_ns(), period),
-        stale_action_ns,
-        swap_seen: 0,
-        refused_swaps: 0,
-        joint_state: None,
-        imu_sample: None,
-        joy: JoystickState::default(),
-        joystick_seen_ns: None,
-        send_failures_in_row: 0,
-        action: None,
-        last_policy: 0,
-        swaps: 0,
-        excite_seq: 0,
+    connect_inputs(&imu, &joystick, &actions);
+    let ports = Ports {
+        imu,
+        joystick,
+        actions,
+        actuators,
         status,
     };
-    let mut shutdown_since: Option<u64> = None;
-
-    let mut last_work = rt::periodic::WorkCost::default();
-    // Where the previous tick's time went, for the missed-tick warning (see `TickPhases`).
-    let mut last_phases = TickPhases::default();
-    let mut phases = TickPhases::default();
-    let mut meter = rt::thread::WorkMeter::default();
-    // For the end-of-run line: ticks that blocked, and the costliest tick with its phases.
-    let mut blocked_ticks = 0u64;
-    let mut worst: Option<(u64, rt::periodic::WorkCost, TickPhases)> = None;
-    let panic_tick = match inject_panic {
-        Some(PanicInjection::Tick(n)) => Some(n),
-        _ => None,
+    let (mut driver, now, start) = tick_grid(&cfg);
+    let plan = Plan {
+        now_ns: now,
+        grid_start_ns: start,
+        end_ns: duration.map(|d| now + (d * 1e9) as u64),
+        estop_latched,
+        excite,
+        inject,
+        panic_tick: match inject_panic {
+            Some(PanicInjection::Tick(n)) => Some(n),
+            _ => None,
+        },
     };
+    let links = helpers.links(operator_rx, misses);
+    let mut stage = ControlStage::new(&cfg, ports, links, rec, plan);
     let _panicking_helper = match inject_panic {
         Some(PanicInjection::Helper(ms)) => Some(spawn_panicking_helper(ms)?),
         _ => None,
     };
-    loop {
-        let tick = lp.wait_next();
-        if panic_tick == Some(tick.index) {
-            panic!("--inject-panic: tick {} panics on purpose", tick.index);
-        }
-        rec_jitter.record(tick.lateness_ns);
-        let now = tick.woke_ns;
-        meter.begin(now);
-        if let Some(cause) = tick.cause {
-            // Logged by the reporter thread; a full ring drops the report, not the tick.
-            let _ = miss_tx.push(MissReport {
-                missed: tick.missed,
-                index: tick.index,
-                since_start_ns: now.saturating_sub(start),
-                cause,
-                last_work,
-                last_phases,
-                lateness_ns: tick.lateness_ns,
-            });
-        }
-        phases.start(now);
-        let stopping = stop.load(Ordering::Relaxed) || end_ns.is_some_and(|e| now >= e);
-        if stopping && shutdown_since.is_none() {
-            shutdown_since = Some(now);
-        }
-        // The four stages of a tick: inputs, safety, command, output.
-        let inputs = tick_state.gather_inputs(now, stopping, &mut phases);
-        lp.shift_ns(tick_state.follow_imu(tick.deadline_ns));
-        let decision = tick_state.machine.step(&inputs);
-        let cmd = tick_state.build_command(now, tick.index, &decision);
-        phases.mark(Phase::Decide);
-        tick_state.emit(now, &cmd, &decision, &lp, &mut phases);
-        if let Some(inj) = inject
-            && tick.index.is_multiple_of(inj.every_ticks)
-        {
-            let until = clock_now() + inj.busy_us * 1_000;
-            while clock_now() < until {
-                core::hint::spin_loop();
-            }
-        }
-        last_work = meter.end(clock_now());
-        lp.report_work(last_work);
-        last_phases = phases;
-        blocked_ticks += u64::from(last_work.blocked);
-        if worst.is_none_or(|(_, w, _)| last_work.own_ns() > w.own_ns()) {
-            worst = Some((tick.index, last_work, phases));
-        }
-
-        // After a stop request, keep damping for 100 ms so the motors are safe, then leave.
-        if shutdown_since.is_some_and(|t| now.saturating_sub(t) > 100_000_000) {
-            break;
-        }
-    }
+    let report = driver.run(&mut stage, &stop)?;
     // Teardown at normal priority (an early return leaves it the same way).
     drop(real_time);
-    if let Some((index, w, p)) = worst {
-        tracing::info!(
-            "{} ticks, {} of them blocked in a system call; the costliest was tick {index}: \
-             {} µs wall, {} µs CPU{} ({p})",
-            lp.ticks(),
-            blocked_ticks,
-            w.wall_ns / 1_000,
-            w.cpu_ns / 1_000,
-            if w.blocked { ", blocked" } else { "" },
-        );
-    }
-    let lock = &tick_state.lock;
-    tracing::info!(
-        "tick lock {}: {}, phase error {} µs, lead {} µs, {} losses of the IMU",
-        if cfg.lock_to_imu { "on" } else { "off" },
-        lock_states::name(lock.state().code()),
-        lock.phase_error_ns() / 1_000,
-        lock.lead_ns() / 1_000,
-        lock.losses()
-    );
-    let waits = tick_state.wait.counts();
-    tracing::info!(
-        "action wait {} µs at most: {} policy ticks waited for their action, {} found it, {} \
-         went on without",
-        cfg.action_wait_ns() / 1_000,
-        waits.waits,
-        waits.found,
-        waits.timeouts
-    );
+    stage.log_end(driver.last_work(), &report);
     reporter_stop.store(true, Ordering::Relaxed);
     let _ = reporter.join();
     // Sends what is still queued (the last status: damping at the shutdown), then joins.
     drop(outbox_thread);
-    let sent = status_pub.stats();
+    let sent = stage.status_stats();
     if sent.dropped + sent.failed > 0 {
         tracing::warn!(
             "control status: {} sent, {} dropped (the outbox thread was starved), {} failed",
@@ -691,9 +498,154 @@ pub fn run<A: Actuators>(
     Ok(())
 }
 
+/// Pins the calling thread, the tick's, to control's CPU (`--cpu`; scheduling stays normal)
+/// before any helper thread starts: [`rt::thread::RtSetup::apply`] records the core, so every
+/// helper spawned afterwards through [`rt::thread::spawn_helper`] keeps off it without being
+/// told. What the OS refuses is one warning.
+fn pin_tick_thread(cpu: Option<usize>) -> rt::thread::RtOutcome {
+    rt::thread::RtSetup {
+        cpu,
+        ..rt::thread::RtSetup::default()
+    }
+    .apply()
+}
+
+/// Registers the damping command with the panic hook (see [`Actuators::damp_on_panic`]).
+fn damp_on_panic<A: Actuators>(
+    cfg: &ControlConfig,
+    actuators: &mut A,
+) -> Option<rt::node::PanicAction> {
+    let damping = command::build(cfg, Demand::Damping, &JointState::default());
+    match actuators.damp_on_panic(&damping) {
+        Ok(action) => Some(action),
+        Err(e) => {
+            tracing::warn!("{e:#}; a panic leaves the damping to the board's command timeout");
+            None
+        }
+    }
+}
+
+/// Connects to every peer there is now, off the clock: the first receive or publish of a
+/// port maps the peers' memory, and may wait for a peer still setting up its own (a
+/// clean-clone CI run had a first tick blocked 16 ms in this, 7 ticks missed). Publishers that
+/// come later (a restarted or swapped policy) are connected by the tick that meets them;
+/// subscribers that come later, by the outbox thread.
+fn connect_inputs(
+    imu: &Subscriber<ImuSample>,
+    joystick: &Subscriber<JoystickState>,
+    actions: &Subscriber<PolicyAction>,
+) {
+    let connected = [
+        ("imu", imu.connect()),
+        ("joystick", joystick.connect()),
+        ("policy_action", actions.connect()),
+    ];
+    for (topic, r) in connected {
+        if let Err(e) = r {
+            tracing::warn!("{topic}: {e}; the first ticks will try again");
+        }
+    }
+}
+
+/// The tick's driver: periodic on `cfg`'s period, its work measured (so a missed deadline is
+/// told an overrun or a late wake-up), waking `wake_spin_us` early to spin. Ticks are aligned
+/// to multiples of the period on the monotonic clock, so inference can run on the same grid
+/// and its action is consumed at the very next tick. Returns the driver, now and the grid's
+/// start.
+fn tick_grid(cfg: &ControlConfig) -> (Driver<MonotonicClock>, u64, u64) {
+    let clock = MonotonicClock;
+    let period = cfg.period_ns();
+    let now = clock.now_ns();
+    let start = now - now % period;
+    let lp = PeriodicLoop::starting_at(clock, period, start)
+        .with_spin_ns(u64::from(cfg.wake_spin_us) * 1_000);
+    (Driver::periodic(lp).measuring_work(), now, start)
+}
+
+/// Control's helper threads that the tick reads from, each with its own bus node, spawned
+/// after the tick's thread was pinned (see [`run`]); each stops when dropped.
+struct Helpers {
+    /// Judges the policies' contracts (`None`: no profile).
+    contracts: Option<crate::contract::Listener>,
+    /// Owns the swap request subscriber, so the swap tool's coming and going costs the tick
+    /// no IPC set-up (`crate::swap`).
+    swap: Listener,
+    /// Checks operator commands off the tick (`crate::operator`).
+    operator: crate::operator::Listener,
+    /// The run folder's operator socket (`None`: no run folder).
+    _socket: Option<crate::operator_socket::Server>,
+}
+
+impl Helpers {
+    /// Starts them; returns them with the queue of checked operator commands.
+    fn spawn(
+        cfg: &ControlConfig,
+        bus: &Bus,
+        peers: &TrustedPeers,
+        profile: Option<robots::RobotProfile>,
+        estop_file: Option<PathBuf>,
+        estop_latched: bool,
+    ) -> anyhow::Result<(Helpers, rtrb::Consumer<u32>)> {
+        let contracts = match profile {
+            Some(p) => Some(crate::contract::Listener::spawn(
+                bus.root(),
+                p,
+                peers.peers(),
+            )?),
+            None => {
+                tracing::warn!(
+                    "no robot profile: control follows every policy without checking its contract"
+                );
+                None
+            }
+        };
+        let swap = Listener::spawn(bus.root(), peers.peers())?;
+        let (operator, operator_rx) = crate::operator::Listener::spawn(
+            bus.root(),
+            (cfg.command_max_age_ms * 1e6) as u64,
+            estop_file,
+            estop_latched,
+            peers.peers(),
+        )?;
+        // The operator's commands and swap requests come through the run folder's socket,
+        // which checks who asks (crate::operator_socket); without a run folder there is none,
+        // and the bus believes every publisher anyway.
+        let socket = match peers.run_dir() {
+            Some(dir) => Some(crate::operator_socket::Server::spawn(
+                dir,
+                bus.root(),
+                operator.counts(),
+            )?),
+            None => None,
+        };
+        let helpers = Helpers {
+            contracts,
+            swap,
+            operator,
+            _socket: socket,
+        };
+        Ok((helpers, operator_rx))
+    }
+
+    /// What the tick reads from them.
+    fn links(
+        &self,
+        operator_rx: rtrb::Consumer<u32>,
+        misses: rtrb::Producer<MissReport>,
+    ) -> Links<'_> {
+        Links {
+            swap: &self.swap,
+            contracts: self.contracts.as_ref().map(crate::contract::Listener::book),
+            operator: &self.operator,
+            operator_rx,
+            misses,
+        }
+    }
+}
+
 /// `--inject-panic helper:MS`: a helper thread that panics after `ms` (unless stopped first).
 fn spawn_panicking_helper(ms: u64) -> anyhow::Result<Background> {
-    Background::spawn("control-inject-panic", move |stop| {
+    crate::listener::spawn_helper("control-inject-panic", move |stop| {
         let until = std::time::Instant::now() + Duration::from_millis(ms);
         while !Background::stopping(stop) {
             if std::time::Instant::now() >= until {
@@ -703,364 +655,6 @@ fn spawn_panicking_helper(ms: u64) -> anyhow::Result<Background> {
         }
     })
     .context("starting the --inject-panic helper")
-}
-
-/// The latency stages the tick records (besides the jitter, recorded at the wake-up).
-struct Recorders<'a> {
-    delay: &'a mut rt::latency::StageRecorder,
-    a2t: &'a mut rt::latency::StageRecorder,
-    /// The action delay's own parts besides `a2t`: sensor age, observation, inference,
-    /// publish, tick → write.
-    parts: &'a mut [rt::latency::StageRecorder; 5],
-    compute: &'a mut rt::latency::StageRecorder,
-    js_age: &'a mut rt::latency::StageRecorder,
-    lock: &'a mut rt::latency::StageRecorder,
-    /// How long a policy tick waited for its due action (`crate::wait`).
-    wait: &'a mut rt::latency::StageRecorder,
-}
-
-/// What one tick reads and writes, and what it carries to the next: the ports, the safety
-/// machine, the newest inputs and the status. [`run`] calls the stages in order on every tick:
-/// [`TickState::gather_inputs`] → [`SafetyMachine::step`] → [`TickState::build_command`] →
-/// [`TickState::emit`]. None of them logs, allocates or takes a lock.
-struct TickState<'a, A: Actuators> {
-    cfg: &'a ControlConfig,
-    imu: &'a Subscriber<ImuSample>,
-    joystick: &'a Subscriber<JoystickState>,
-    actions: &'a Subscriber<PolicyAction>,
-    actuators: &'a mut A,
-    swap_listener: &'a Listener,
-    /// The contract verdicts (`None`: no profile, every policy counts).
-    contracts: Option<&'a crate::contract::ContractBook>,
-    operator: &'a crate::operator::Listener,
-    operator_rx: &'a mut rtrb::Consumer<u32>,
-    status_pub: &'a mut rt::outbox::Outbox<ControlStatus>,
-    filter: &'a mut ActionFilter,
-    excite: Option<&'a mut crate::excite::Player>,
-    machine: &'a mut SafetyMachine,
-    rec: Recorders<'a>,
-    /// The tick grid's lock to the IMU.
-    lock: crate::lock::TickLock,
-    /// When a policy tick waits for its action.
-    wait: crate::wait::ActionWait,
-    stale_action_ns: u64,
-    swap_seen: u32,
-    /// Swap requests naming a policy control is not receiving (counted with the refused
-    /// operator commands); a swap follows only a policy whose actions are arriving.
-    refused_swaps: u64,
-    joint_state: Option<JointState>,
-    imu_sample: Option<ImuSample>,
-    joy: JoystickState,
-    joystick_seen_ns: Option<u64>,
-    send_failures_in_row: u32,
-    action: Option<PolicyAction>,
-    last_policy: u32,
-    swaps: u64,
-    excite_seq: u64,
-    status: ControlStatus,
-}
-
-impl<A: Actuators> TickState<'_, A> {
-    /// Whether control may follow `policy_id`: its contract matches the robot profile, or
-    /// there is no profile.
-    fn contract_ok(&self, policy_id: u32) -> bool {
-        self.contracts
-            .is_none_or(|b| b.verdict(policy_id) == crate::contract::Verdict::Matches)
-    }
-
-    /// Stage 1: the newest of every input (feedback, IMU, joystick, operator commands, a swap
-    /// request, policy actions or the excitation player), as the safety machine's inputs.
-    fn gather_inputs(&mut self, now: u64, stopping: bool, phases: &mut TickPhases) -> Inputs {
-        if let Some(js) = self.actuators.poll() {
-            self.joint_state = Some(js);
-        }
-        phases.mark(Phase::Feedback);
-        if let Ok(Some(s)) = self.imu.latest() {
-            self.imu_sample = Some(s);
-        }
-        if let Ok(Some(j)) = self.joystick.latest() {
-            self.joy = j;
-            if j.connected != 0 {
-                self.joystick_seen_ns = Some(j.header.publish_time_ns);
-            }
-        }
-        phases.mark(Phase::Sensors);
-        // Swap requests first: the switch happens at this tick boundary (crate::swap).
-        if let Some(policy_id) = self.swap_listener.mailbox().take(&mut self.swap_seen) {
-            if policy_id != 0 && !self.contract_ok(policy_id) {
-                // Never switch to a policy whose contract was not checked or was refused.
-                self.refused_swaps += 1;
-            } else {
-                match self.filter.request(policy_id, now, self.stale_action_ns) {
-                    crate::swap::Requested::Switched(Some(a)) => self.action = Some(a),
-                    crate::swap::Requested::Switched(None) => {}
-                    crate::swap::Requested::Refused => self.refused_swaps += 1,
-                }
-            }
-        }
-        if !self.take_actions() {
-            self.await_due_action(now);
-        }
-        // Operator commands after the actions: an e-stop sent while the tick waited for one
-        // is taken by this tick.
-        let (mut enable_command, mut estop_command, mut estop_release) = (false, false, false);
-        while let Ok(code) = self.operator_rx.pop() {
-            match code {
-                operator_commands::ENABLE => enable_command = true,
-                operator_commands::ESTOP => estop_command = true,
-                operator_commands::ESTOP_RELEASE => estop_release = true,
-                _ => continue,
-            }
-            self.status.operator_commands += 1;
-        }
-        self.excite_action(now);
-        phases.mark(Phase::Actions);
-        Inputs {
-            now_ns: now,
-            read_ns: clock_now(),
-            joint_state: self.joint_state,
-            imu_sample_ns: self.imu_sample.map(|s| s.header.sample_time_ns),
-            gravity_body: self
-                .imu_sample
-                .map_or([f32::NAN; 3], |s| s.projected_gravity()),
-            action: self.action,
-            buttons: if self.joy.connected != 0 {
-                self.joy.buttons
-            } else {
-                0
-            },
-            estop_command,
-            estop_release,
-            enable_command,
-            joystick_seen_ns: self.joystick_seen_ns,
-            send_failures_in_row: self.send_failures_in_row,
-            shutdown: stopping,
-        }
-    }
-
-    /// Reads every policy action that arrived; returns whether a new one was taken.
-    fn take_actions(&mut self) -> bool {
-        let mut taken = false;
-        while let Ok(Some(a)) = self.actions.recv() {
-            if self.excite.is_none()
-                && let Some(a) = self.filter.offer(a)
-            {
-                if self.contract_ok(a.policy_id) {
-                    // Its sample → publish cost places the locked tick.
-                    let (sampled, published) = (a.header.sample_time_ns, a.header.publish_time_ns);
-                    if sampled > 0 && published >= sampled {
-                        self.lock.action_cost(published - sampled);
-                    }
-                    self.wait.took(a.policy_id, a.header.seq, sampled);
-                    self.action = Some(a);
-                    taken = true;
-                } else {
-                    self.status.unchecked_actions += 1;
-                }
-            }
-        }
-        taken
-    }
-
-    /// A policy tick whose action is due and not yet there waits for it, sleeping between
-    /// reads, a bounded time (`crate::wait`).
-    fn await_due_action(&mut self, now: u64) {
-        if self.excite.is_some() || self.machine.state() != SafetyState::Policy {
-            return;
-        }
-        let Some(until) = self.wait.due(now) else {
-            return;
-        };
-        let clock = MonotonicClock;
-        let mut t = clock.now_ns();
-        let found = loop {
-            if self.take_actions() {
-                break true;
-            }
-            if t >= until {
-                break false;
-            }
-            clock.sleep_until((t + crate::wait::POLL_NS).min(until));
-            t = clock.now_ns();
-        };
-        self.wait.ended(found);
-        self.rec.wait.record(clock.now_ns().saturating_sub(now));
-    }
-
-    /// The lock's step for the IMU sample this tick read (see `crate::lock`): how far to move
-    /// the next deadlines.
-    fn follow_imu(&mut self, deadline_ns: u64) -> i64 {
-        let sample = self
-            .imu_sample
-            .map(|s| (s.header.seq, s.header.sample_time_ns));
-        let shift = self.lock.on_tick(deadline_ns, sample);
-        if self.lock.tracked() {
-            self.rec
-                .lock
-                .record(self.lock.phase_error_ns().unsigned_abs());
-        }
-        shift
-    }
-
-    /// The excitation player's action in place of a policy's (see `crate::excite`).
-    fn excite_action(&mut self, now: u64) {
-        let Some(player) = self.excite.as_mut() else {
-            return;
-        };
-        // A fresh, valid action each tick once stand-up is done; the machine and the
-        // command builder judge and clamp it like any policy's. In damping too, with the
-        // stand pose (never applied there): the player is always ready, and an automatic
-        // recovery from a starved input waits for a fresh action, as it would for a
-        // policy's. The recovery stands up again and the player starts over, ramp first.
-        let machine = &self.machine;
-        let damping = machine.state() == SafetyState::Damping;
-        if damping {
-            player.restart();
-        }
-        let standing = damping
-            || machine.state() == SafetyState::Policy
-            || (machine.state() == SafetyState::StandUp
-                && now.saturating_sub(machine.since_ns()) as f64 / 1e9 >= self.cfg.stand_up_s);
-        if standing {
-            self.excite_seq += 1;
-            let mut a = PolicyAction {
-                policy_id: crate::excite::EXCITE_POLICY_ID,
-                flags: action_flags::VALID,
-                q_target_rad: if damping {
-                    self.cfg.stand_pose_rad
-                } else {
-                    player.targets(now)
-                },
-                ..Default::default()
-            };
-            a.header.seq = self.excite_seq;
-            a.header.sample_time_ns = now;
-            a.header.publish_time_ns = now;
-            self.action = Some(a);
-        }
-    }
-
-    /// Stage 3: the joint command for the machine's decision, stamped with the action it
-    /// carries out (or the tick).
-    fn build_command(&mut self, now: u64, index: u64, decision: &Decision) -> JointCommand {
-        self.operator
-            .shared()
-            .latched
-            .store(self.machine.estop_latched(), Ordering::Relaxed);
-        let state = self.joint_state.unwrap_or_default();
-        let mut cmd = command::build(self.cfg, decision.demand, &state);
-        cmd.tick = index;
-        if let (Demand::Track(_), Some(a)) = (decision.demand, self.action)
-            && self.machine.state() == SafetyState::Policy
-        {
-            cmd.policy_id = a.policy_id;
-            cmd.action_seq = a.header.seq;
-            cmd.header.sample_time_ns = a.header.sample_time_ns;
-        } else {
-            cmd.header.sample_time_ns = now;
-        }
-        cmd
-    }
-
-    /// Stage 4: the command to the actuators, the latency records, the status.
-    fn emit(
-        &mut self,
-        now: u64,
-        cmd: &JointCommand,
-        decision: &Decision,
-        lp: &PeriodicLoop<MonotonicClock>,
-        phases: &mut TickPhases,
-    ) {
-        let written = match self.actuators.send(cmd) {
-            Ok(t) => {
-                self.send_failures_in_row = 0;
-                t
-            }
-            Err(_) => {
-                // Counted and published; a run of them is a fault on the next tick.
-                self.send_failures_in_row = self.send_failures_in_row.saturating_add(1);
-                self.status.send_failures += 1;
-                0
-            }
-        };
-        phases.mark(Phase::Send);
-        if let Some(a) = decision.new_action {
-            // The tick's wake-up, or the action's publication if the tick waited for it: the
-            // parts still add up to the delay (action → tick, then tick → write, from here).
-            let taken_at = now.max(a.header.publish_time_ns);
-            if written > 0 {
-                self.rec
-                    .delay
-                    .record(written.saturating_sub(a.header.sample_time_ns));
-                // The parts, from the action's own stamps (an action from an older policy
-                // process without them, or with stamps out of order, is left out).
-                let stamps = [
-                    a.header.sample_time_ns,
-                    a.obs_start_ns,
-                    a.obs_built_ns,
-                    a.inference_end_ns,
-                    a.header.publish_time_ns,
-                ];
-                if stamps[0] > 0 && stamps.windows(2).all(|w| w[0] <= w[1]) {
-                    for k in 0..4 {
-                        self.rec.parts[k].record(stamps[k + 1] - stamps[k]);
-                    }
-                    self.rec.parts[4].record(written.saturating_sub(taken_at));
-                }
-            }
-            self.rec
-                .a2t
-                .record(taken_at.saturating_sub(a.header.publish_time_ns));
-            if self.last_policy != 0 && a.policy_id != self.last_policy {
-                self.swaps += 1;
-            }
-            self.last_policy = a.policy_id;
-        }
-        if let Some(js) = &self.joint_state {
-            self.rec
-                .js_age
-                .record(now.saturating_sub(js.header.sample_time_ns));
-        }
-        let work_ns = clock_now().saturating_sub(now);
-        self.rec.compute.record(work_ns);
-
-        let machine = &self.machine;
-        let c = machine.counters();
-        let status = &mut self.status;
-        status.state = machine.state() as u32;
-        status.reason = machine.reason() as u32;
-        status.fault_flags = decision.faults;
-        status.active_policy_id = self.last_policy;
-        status.state_since_ns = machine.since_ns();
-        status.ticks = lp.ticks();
-        status.missed_ticks = lp.missed();
-        status.overrun_ticks = lp.overrun_misses();
-        status.late_wakeup_ticks = lp.late_wakeup_misses();
-        status.estop_latched = u32::from(machine.estop_latched());
-        status.enable_source = machine.enable_source();
-        let commands = self.operator.shared();
-        status.rejected_commands = commands.rejected.load(Ordering::Relaxed)
-            + commands.dropped.load(Ordering::Relaxed)
-            + self.swap_listener.dropped()
-            + self.refused_swaps;
-        status.stale_actions = c.stale_actions + c.too_old_actions;
-        status.invalid_actions = c.invalid_actions;
-        status.policy_swaps = self.swaps;
-        status.link_reopens = self.actuators.link_reopens();
-        status.lock_state = self.lock.state().code();
-        status.lock_phase_error_ns =
-            self.lock
-                .phase_error_ns()
-                .clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32;
-        status.lock_lead_ns = self.lock.lead_ns();
-        status.lock_losses = self.lock.losses();
-        status.foreign_samples = self.imu.rejected().total()
-            + self.joystick.rejected().total()
-            + self.actions.rejected().total()
-            + self.actuators.rejected();
-        self.status_pub.publish(*status, now);
-        phases.mark(Phase::Status);
-    }
 }
 
 #[cfg(test)]

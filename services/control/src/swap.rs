@@ -86,17 +86,13 @@ pub struct Listener {
 }
 
 impl Listener {
-    /// Starts the listener with its own bus node on `root`, off `control_cpu` (see
-    /// [`rt::thread::keep_off_cpu`]), and returns once it subscribed and posted the
+    /// Starts the listener with its own bus node on `root`, a helper thread off the tick's
+    /// core (`crate::listener::spawn_helper`), and returns once it subscribed and posted the
     /// request the topic kept (history 1), so the first tick already follows a policy
-    /// promoted before control (re)started. Spawn it before the real-time set-up, so it keeps
-    /// normal scheduling. `peers`: the processes whose requests are believed (`None`: every
+    /// promoted before control (re)started. Spawn it after the tick's thread was pinned, so
+    /// its core is known. `peers`: the processes whose requests are believed (`None`: every
     /// publisher's).
-    pub fn spawn(
-        root: &str,
-        control_cpu: Option<usize>,
-        peers: Option<Arc<Peers>>,
-    ) -> anyhow::Result<Listener> {
+    pub fn spawn(root: &str, peers: Option<Arc<Peers>>) -> anyhow::Result<Listener> {
         let mailbox = Arc::new(SwapMailbox::default());
         let posted = mailbox.clone();
         let dropped = Arc::new(AtomicU64::new(0));
@@ -109,7 +105,6 @@ impl Listener {
                 poll: LISTENER_POLL,
             },
             root,
-            control_cpu,
             |bus| Ok(bus.swap_request()?.subscriber(8)?.trusting(peers)),
             move |sub| {
                 let mut newest = None;
