@@ -245,7 +245,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         load_policy(&opts.config, opts.profile.as_deref(), opts.backend)?;
     let node = format!("inference-{}", opts.instance);
     let bus = Bus::from_env(&node).with_context(|| format!("opening the bus as '{node}'"))?;
-    let inputs = subscribe(&bus)?;
+    let mut trust = Trust::from_env()?;
+    let inputs = subscribe(&bus, trust.peers())?;
     let publisher_id = PublisherId::INFERENCE.instance(opts.instance);
     let action_pub = bus
         .policy_action()
@@ -263,7 +264,8 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         .store(heartbeat_state::WAITING_FOR_INPUTS, Ordering::Relaxed);
     log_start(&policy, opts);
     let real_time = rt::node::RealTime::enter(&RtSetup::loop_thread(opts.cpu, opts.priority));
-    // Spawned after this thread pinned itself, so the helper knows to keep off its core.
+    // Helpers told or spawned after this thread pinned itself know to keep off its core.
+    trust.loop_pinned();
     let stats = crate::stats::spawn(
         agg,
         format!("inference-{}-stats", opts.instance),
@@ -304,17 +306,55 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
     report(&stage, agg, profile.as_ref(), backend_choice)
 }
 
-/// The step's four subscriptions. Observations are built only from the set's processes
-/// (shm_types::trust): a stray publisher of IMU or joint samples must not steer the policy.
-fn subscribe(bus: &Bus) -> anyhow::Result<Inputs> {
-    let watch = shm_types::PeerWatch::from_env().context("reading the run folder's registry")?;
-    let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
-    if peers.is_none() {
-        tracing::warn!(
-            "no run folder ({} unset): every publisher of the bus is believed",
-            shm_types::trust::RUN_DIR_ENV
-        );
+/// The run folder's trust table ([`shm_types::trust`]): observations are built only from the
+/// set's processes, a stray publisher of IMU or joint samples must not steer the policy. The
+/// watch's thread reads the folder at normal priority before the loop thread is pinned and
+/// keeps the table up to date for the whole run; once told the loop thread pinned itself
+/// ([`Trust::loop_pinned`]) it moves off that core ([`rt::thread::become_helper`]).
+#[derive(Debug)]
+struct Trust {
+    // Fields drop in order: the sender first, so that the watch's thread, which may still
+    // wait on it, can end when the watch is dropped.
+    pinned: Option<std::sync::mpsc::Sender<()>>,
+    watch: Option<shm_types::PeerWatch>,
+}
+
+impl Trust {
+    /// From the run folder in `APF_RUN_DIR`; without one every publisher is believed (with a
+    /// warning).
+    fn from_env() -> anyhow::Result<Trust> {
+        let (pinned, wait) = std::sync::mpsc::channel::<()>();
+        let watch = shm_types::PeerWatch::from_env_with(move || {
+            // Returns when the loop thread was pinned, or set-up ended without it.
+            let _ = wait.recv();
+            rt::thread::become_helper();
+        })
+        .context("reading the run folder's registry")?;
+        if watch.is_none() {
+            tracing::warn!(
+                "no run folder ({} unset): every publisher of the bus is believed",
+                shm_types::trust::RUN_DIR_ENV
+            );
+        }
+        Ok(Trust {
+            pinned: Some(pinned),
+            watch,
+        })
     }
+
+    /// The table for `Subscriber::trusting` (`None`: believe everyone).
+    fn peers(&self) -> Option<Arc<shm_types::Peers>> {
+        self.watch.as_ref().map(shm_types::PeerWatch::peers)
+    }
+
+    /// The loop thread has pinned itself: the watch's thread moves off its core.
+    fn loop_pinned(&mut self) {
+        self.pinned.take();
+    }
+}
+
+/// The step's four subscriptions, believing only `peers` (`None`: everyone).
+fn subscribe(bus: &Bus, peers: Option<Arc<shm_types::Peers>>) -> anyhow::Result<Inputs> {
     let imu_sub = bus
         .imu()
         .and_then(|s| s.subscriber(1))
