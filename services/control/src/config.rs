@@ -296,6 +296,37 @@ pub fn check_operator_rule(
     }
 }
 
+/// The range checks of one file: each error names the file and the key.
+struct Check<'a> {
+    origin: &'a str,
+}
+
+impl Check<'_> {
+    fn err(&self, key: &str, message: String) -> ConfigError {
+        ConfigError::Range {
+            path: self.origin.to_string(),
+            key: key.to_string(),
+            message,
+        }
+    }
+
+    fn positive(&self, key: &str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(self.err(key, format!("must be a finite number > 0, got {v}")))
+        }
+    }
+
+    fn at_most(&self, key: &str, v: f64, max: f64, why: &str) -> Result<(), ConfigError> {
+        if v <= max {
+            Ok(())
+        } else {
+            Err(self.err(key, format!("{v} is above {max}: {why}")))
+        }
+    }
+}
+
 impl ControlConfig {
     /// Loads and validates a TOML file.
     pub fn load(path: &Path) -> Result<ControlConfig, ConfigError> {
@@ -387,42 +418,39 @@ impl ControlConfig {
         self.action_delay_budget_ms = p.action_delay_budget_ms;
     }
 
-    /// Checks every value's range.
+    /// Checks every value's range; the first value out of range is the error, naming the
+    /// file (`origin`) and the key.
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
-        let err = |key: &str, message: String| ConfigError::Range {
-            path: origin.to_string(),
-            key: key.to_string(),
-            message,
-        };
-        let positive = |key: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(err(key, format!("must be a finite number > 0, got {v}")))
-            }
-        };
-        positive("rate_hz", self.rate_hz)?;
+        let c = Check { origin };
+        self.validate_positive(&c)?;
+        self.validate_upper_bounds(&c)?;
+        self.validate_scheduling(&c)?;
+        self.validate_lock(origin)?;
+        self.validate_limits(&c)
+    }
+
+    /// Rates, gains, times and counts that must be above 0 (the rate also at most 10 kHz, the
+    /// write margin below the delay budget).
+    fn validate_positive(&self, c: &Check<'_>) -> Result<(), ConfigError> {
+        c.positive("rate_hz", self.rate_hz)?;
         if self.rate_hz > 10_000.0 {
-            return Err(err(
-                "rate_hz",
-                format!("{} Hz is above 10 kHz", self.rate_hz),
-            ));
+            return Err(c.err("rate_hz", format!("{} Hz is above 10 kHz", self.rate_hz)));
         }
         for (key, gains) in [("kp", self.kp.values()), ("kd", self.kd.values())] {
             for g in gains {
-                positive(key, f64::from(g))?;
+                c.positive(key, f64::from(g))?;
             }
         }
-        positive("damping_kd", self.damping_kd as f64)?;
-        positive("stand_up_s", self.stand_up_s)?;
-        positive("stale_action_ms", self.stale_action_ms)?;
-        positive("stale_joint_state_ms", self.stale_joint_state_ms)?;
-        positive("stale_imu_ms", self.stale_imu_ms)?;
-        positive("tilt_limit_deg", self.tilt_limit_deg as f64)?;
-        positive("action_delay_budget_ms", self.action_delay_budget_ms)?;
-        positive("action_write_margin_ms", self.action_write_margin_ms)?;
+        c.positive("damping_kd", self.damping_kd as f64)?;
+        c.positive("stand_up_s", self.stand_up_s)?;
+        c.positive("stale_action_ms", self.stale_action_ms)?;
+        c.positive("stale_joint_state_ms", self.stale_joint_state_ms)?;
+        c.positive("stale_imu_ms", self.stale_imu_ms)?;
+        c.positive("tilt_limit_deg", self.tilt_limit_deg as f64)?;
+        c.positive("action_delay_budget_ms", self.action_delay_budget_ms)?;
+        c.positive("action_write_margin_ms", self.action_write_margin_ms)?;
         if self.action_write_margin_ms >= self.action_delay_budget_ms {
-            return Err(err(
+            return Err(c.err(
                 "action_write_margin_ms",
                 format!(
                     "must be below action_delay_budget_ms ({})",
@@ -430,26 +458,23 @@ impl ControlConfig {
                 ),
             ));
         }
-        positive("recover_hold_s", self.recover_hold_s)?;
-        positive("joystick_timeout_ms", self.joystick_timeout_ms)?;
-        positive("command_max_age_ms", self.command_max_age_ms)?;
+        c.positive("recover_hold_s", self.recover_hold_s)?;
+        c.positive("joystick_timeout_ms", self.joystick_timeout_ms)?;
+        c.positive("command_max_age_ms", self.command_max_age_ms)?;
         if self.motor_silent_frames == 0 {
-            return Err(err("motor_silent_frames", "must be at least 1".into()));
+            return Err(c.err("motor_silent_frames", "must be at least 1".into()));
         }
         if !(1..=1_000).contains(&self.max_send_failures) {
-            return Err(err("max_send_failures", "must be within 1..=1000".into()));
+            return Err(c.err("max_send_failures", "must be within 1..=1000".into()));
         }
-        // Upper bounds: a value past them is a typo or a unit mistake that would disarm a
-        // watchdog or make a command violent, never a tuning choice.
-        let at_most = |key: &str, v: f64, max: f64, why: &str| {
-            if v <= max {
-                Ok(())
-            } else {
-                Err(err(key, format!("{v} is above {max}: {why}")))
-            }
-        };
+        Ok(())
+    }
+
+    /// Upper bounds: a value past them is a typo or a unit mistake that would disarm a
+    /// watchdog or make a command violent, never a tuning choice.
+    fn validate_upper_bounds(&self, c: &Check<'_>) -> Result<(), ConfigError> {
         let budget = self.action_delay_budget_ms;
-        at_most(
+        c.at_most(
             "action_delay_budget_ms",
             budget,
             1_000.0,
@@ -464,69 +489,71 @@ impl ControlConfig {
             ("stale_imu_ms", self.stale_imu_ms),
             ("stale_action_ms", self.stale_action_ms),
         ] {
-            at_most(
+            c.at_most(
                 key,
                 v,
                 stale_max,
                 "a stale limit is at most 2.5 action-delay budgets (action_delay_budget_ms)",
             )?;
         }
-        at_most(
+        c.at_most(
             "tilt_limit_deg",
             self.tilt_limit_deg as f64,
             90.0,
             "a base tilted past 90° is lying down",
         )?;
         for g in self.kp.values() {
-            at_most("kp", f64::from(g), 500.0, "N·m/rad; the paper uses 30")?;
+            c.at_most("kp", f64::from(g), 500.0, "N·m/rad; the paper uses 30")?;
         }
         for g in self.kd.values() {
-            at_most("kd", f64::from(g), 50.0, "N·m·s/rad; the paper uses 1.5")?;
+            c.at_most("kd", f64::from(g), 50.0, "N·m·s/rad; the paper uses 1.5")?;
         }
-        at_most(
+        c.at_most(
             "damping_kd",
             self.damping_kd as f64,
             50.0,
             "N·m·s/rad; damping needs a few",
         )?;
-        at_most(
+        c.at_most(
             "stand_up_s",
             self.stand_up_s,
             30.0,
             "s; a stand-up takes a few seconds",
         )?;
-        at_most("recover_hold_s", self.recover_hold_s, 60.0, "s")?;
+        c.at_most("recover_hold_s", self.recover_hold_s, 60.0, "s")?;
         if !(self.auto_enable_hold_s.is_finite() && self.auto_enable_hold_s >= 0.0) {
-            return Err(err(
+            return Err(c.err(
                 "auto_enable_hold_s",
                 format!("must be 0 or more, got {}", self.auto_enable_hold_s),
             ));
         }
-        at_most("auto_enable_hold_s", self.auto_enable_hold_s, 60.0, "s")?;
-        at_most(
+        c.at_most("auto_enable_hold_s", self.auto_enable_hold_s, 60.0, "s")?;
+        c.at_most(
             "joystick_timeout_ms",
             self.joystick_timeout_ms,
             5_000.0,
             "a robot that keeps walking five seconds after its operator's joystick died",
         )?;
-        at_most(
+        c.at_most(
             "command_max_age_ms",
             self.command_max_age_ms,
             10_000.0,
             "an enable ten seconds old is not the operator's intent now",
         )?;
+        Ok(())
+    }
+
+    /// The FIFO priority, and the idle-exit latency and the wake spin below the period.
+    fn validate_scheduling(&self, c: &Check<'_>) -> Result<(), ConfigError> {
         if let Some(p) = self.priority
             && !(1..=99).contains(&p)
         {
-            return Err(err(
-                "priority",
-                format!("SCHED_FIFO priority {p} not in 1..=99"),
-            ));
+            return Err(c.err("priority", format!("SCHED_FIFO priority {p} not in 1..=99")));
         }
         if let Some(us) = self.cpu_latency_us
             && u64::from(us) * 1_000 >= self.period_ns()
         {
-            return Err(err(
+            return Err(c.err(
                 "cpu_latency_us",
                 format!(
                     "{us} µs is not below the loop period ({} µs at {} Hz)",
@@ -536,7 +563,7 @@ impl ControlConfig {
             ));
         }
         if u64::from(self.wake_spin_us) * 1_000 >= self.period_ns() {
-            return Err(err(
+            return Err(c.err(
                 "wake_spin_us",
                 format!(
                     "{} µs is not below the loop period ({} µs at {} Hz)",
@@ -546,29 +573,34 @@ impl ControlConfig {
                 ),
             ));
         }
-        self.validate_lock(origin)?;
+        Ok(())
+    }
+
+    /// Each joint's limits (in radians, in order, with a positive torque and velocity within
+    /// the motor's reach) and the stand pose inside them.
+    fn validate_limits(&self, c: &Check<'_>) -> Result<(), ConfigError> {
         for (j, l) in self.limits.iter().enumerate() {
             let key = format!("limits[{j}] ({})", robots::agile_pf_joint_names()[j]);
             if !(l.q_min_rad.is_finite() && l.q_max_rad.is_finite() && l.q_min_rad < l.q_max_rad) {
-                return Err(err(&key, "q_min_rad must be < q_max_rad".into()));
+                return Err(c.err(&key, "q_min_rad must be < q_max_rad".into()));
             }
             for (name, v) in [("q_min_rad", l.q_min_rad), ("q_max_rad", l.q_max_rad)] {
                 if v.abs() > std::f32::consts::TAU {
-                    return Err(err(
+                    return Err(c.err(
                         &format!("{key}.{name}"),
                         format!("{v} looks like degrees: joint angles are in radians"),
                     ));
                 }
             }
-            positive(&format!("{key}.torque_nm"), l.torque_nm as f64)?;
-            positive(&format!("{key}.velocity_rad_s"), l.velocity_rad_s as f64)?;
-            at_most(
+            c.positive(&format!("{key}.torque_nm"), l.torque_nm as f64)?;
+            c.positive(&format!("{key}.velocity_rad_s"), l.velocity_rad_s as f64)?;
+            c.at_most(
                 &format!("{key}.torque_nm"),
                 l.torque_nm as f64,
                 500.0,
                 "N·m; the EC-A8112 gives 90",
             )?;
-            at_most(
+            c.at_most(
                 &format!("{key}.velocity_rad_s"),
                 l.velocity_rad_s as f64,
                 100.0,
@@ -581,7 +613,7 @@ impl ControlConfig {
                 } else {
                     ""
                 };
-                return Err(err(
+                return Err(c.err(
                     &format!("stand_pose_rad[{j}]"),
                     format!(
                         "{q} rad is outside the joint's limits [{}, {}]{hint}",

@@ -78,27 +78,7 @@ impl Trajectory {
         hold_rad: [f32; JOINT_COUNT],
     ) -> Result<Trajectory, String> {
         let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-        let header: Vec<&str> = lines
-            .next()
-            .ok_or("empty file")?
-            .split(',')
-            .map(str::trim)
-            .collect();
-        let t_col = header
-            .iter()
-            .position(|h| *h == "t")
-            .ok_or("no `t` column")?;
-        let cols: Vec<Option<usize>> = robots::agile_pf_joint_names()
-            .iter()
-            .map(|j| header.iter().position(|h| *h == format!("{j}.q_des")))
-            .collect();
-        if cols.iter().all(Option::is_none) {
-            return Err(format!(
-                "no `<joint>.q_des` column for any of {}",
-                robots::agile_pf_joint_names().join(", ")
-            ));
-        }
-        let limits = &cfg.limits;
+        let (t_col, cols) = columns(lines.next().ok_or("empty file")?)?;
         let mut traj = Trajectory {
             t_s: Vec::new(),
             q_rad: Vec::new(),
@@ -106,50 +86,15 @@ impl Trajectory {
         for (row, line) in lines.enumerate() {
             let row = row + 2; // 1-based, after the header
             let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-            let num = |i: usize, what: &str| -> Result<f64, String> {
-                let f = fields
-                    .get(i)
-                    .ok_or_else(|| format!("row {row}: no `{what}` value"))?;
-                let v: f64 = f
-                    .parse()
-                    .map_err(|_| format!("row {row}: `{what}` = `{f}` is not a number"))?;
-                if v.is_finite() {
-                    Ok(v)
-                } else {
-                    Err(format!("row {row}: `{what}` is not finite"))
-                }
-            };
-            let t = num(t_col, "t")?;
+            let t = number(&fields, row, t_col, "t")?;
             if let Some(&prev) = traj.t_s.last()
                 && t <= prev
             {
                 return Err(format!("row {row}: t = {t} does not increase"));
             }
-            let mut q = hold_rad;
-            for j in 0..JOINT_COUNT {
-                if let Some(c) = cols[j] {
-                    let name = format!("{}.q_des", robots::agile_pf_joint_names()[j]);
-                    let v = num(c, &name)? as f32;
-                    let lim = &limits[j];
-                    if v < lim.q_min_rad || v > lim.q_max_rad {
-                        return Err(format!(
-                            "row {row}: `{name}` = {v} rad is outside the joint limits [{}, {}]",
-                            lim.q_min_rad, lim.q_max_rad
-                        ));
-                    }
-                    q[j] = v;
-                }
-            }
+            let q = targets(&fields, row, &cols, &cfg.limits, hold_rad)?;
             if let Some(qp) = traj.q_rad.last() {
-                for j in 0..JOINT_COUNT {
-                    let jump = (q[j] - qp[j]).abs();
-                    if jump > MAX_JUMP_RAD {
-                        return Err(format!(
-                            "row {row}: `{}.q_des` jumps {jump:.2} rad from the previous row (at most {MAX_JUMP_RAD})",
-                            robots::agile_pf_joint_names()[j]
-                        ));
-                    }
-                }
+                check_jump(row, qp, &q)?;
             }
             traj.t_s.push(t);
             traj.q_rad.push(q);
@@ -235,6 +180,82 @@ impl Player {
             now_ns.saturating_sub(s) as f64 / 1e9 >= self.ramp_s + self.traj.duration_s()
         })
     }
+}
+
+/// The header's `t` column and each joint's `<joint>.q_des` column (`None`: not given).
+fn columns(header: &str) -> Result<(usize, Vec<Option<usize>>), String> {
+    let header: Vec<&str> = header.split(',').map(str::trim).collect();
+    let t_col = header
+        .iter()
+        .position(|h| *h == "t")
+        .ok_or("no `t` column")?;
+    let cols: Vec<Option<usize>> = robots::agile_pf_joint_names()
+        .iter()
+        .map(|j| header.iter().position(|h| *h == format!("{j}.q_des")))
+        .collect();
+    if cols.iter().all(Option::is_none) {
+        return Err(format!(
+            "no `<joint>.q_des` column for any of {}",
+            robots::agile_pf_joint_names().join(", ")
+        ));
+    }
+    Ok((t_col, cols))
+}
+
+/// Field `i` of row `row`, a finite number (`what` names it in the error).
+fn number(fields: &[&str], row: usize, i: usize, what: &str) -> Result<f64, String> {
+    let f = fields
+        .get(i)
+        .ok_or_else(|| format!("row {row}: no `{what}` value"))?;
+    let v: f64 = f
+        .parse()
+        .map_err(|_| format!("row {row}: `{what}` = `{f}` is not a number"))?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("row {row}: `{what}` is not finite"))
+    }
+}
+
+/// The row's joint targets inside the joint limits; a joint without a column holds
+/// `hold_rad`.
+fn targets(
+    fields: &[&str],
+    row: usize,
+    cols: &[Option<usize>],
+    limits: &[crate::config::JointLimits; JOINT_COUNT],
+    hold_rad: [f32; JOINT_COUNT],
+) -> Result<[f32; JOINT_COUNT], String> {
+    let mut q = hold_rad;
+    for j in 0..JOINT_COUNT {
+        if let Some(c) = cols[j] {
+            let name = format!("{}.q_des", robots::agile_pf_joint_names()[j]);
+            let v = number(fields, row, c, &name)? as f32;
+            let lim = &limits[j];
+            if v < lim.q_min_rad || v > lim.q_max_rad {
+                return Err(format!(
+                    "row {row}: `{name}` = {v} rad is outside the joint limits [{}, {}]",
+                    lim.q_min_rad, lim.q_max_rad
+                ));
+            }
+            q[j] = v;
+        }
+    }
+    Ok(q)
+}
+
+/// No joint moves more than [`MAX_JUMP_RAD`] from the previous row.
+fn check_jump(row: usize, prev: &[f32; JOINT_COUNT], q: &[f32; JOINT_COUNT]) -> Result<(), String> {
+    for j in 0..JOINT_COUNT {
+        let jump = (q[j] - prev[j]).abs();
+        if jump > MAX_JUMP_RAD {
+            return Err(format!(
+                "row {row}: `{}.q_des` jumps {jump:.2} rad from the previous row (at most {MAX_JUMP_RAD})",
+                robots::agile_pf_joint_names()[j]
+            ));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -115,6 +115,65 @@ pub fn write_latch_file(path: &Path, latched: bool) -> std::io::Result<()> {
     }
 }
 
+/// Judges `cmd` and hands an accepted one to the tick through `tx`; a refused one, or one
+/// the full queue drops, is counted in `shared.rejected`. Logs either way.
+fn pass_on(cmd: &OperatorCommand, max_age_ns: u64, tx: &mut rtrb::Producer<u32>, shared: &Shared) {
+    match judge(cmd, monotonic_ns(), max_age_ns) {
+        Ok(code) => {
+            if tx.push(code).is_err() {
+                // The tick drains every 2 ms; 64 queued means it is
+                // not running. Counted and logged.
+                shared.rejected.fetch_add(1, Ordering::Relaxed);
+                tracing::error!(
+                    "operator command {code} dropped: the tick is not \
+                         draining its queue"
+                );
+            } else {
+                tracing::info!(
+                    "operator command {} from publisher {:#x}",
+                    operator_commands::name(code),
+                    cmd.header.publisher.0
+                );
+            }
+        }
+        Err(why) => {
+            shared.rejected.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                "operator command refused ({why:?}) from publisher \
+                     {:#x}",
+                cmd.header.publisher.0
+            );
+        }
+    }
+}
+
+/// The e-stop latch file (if any) and what was last written to it.
+struct LatchFile {
+    path: Option<PathBuf>,
+    written: bool,
+}
+
+impl LatchFile {
+    /// Writes `latched` to the file when it changed (retried on the next call if it failed).
+    fn follow(&mut self, latched: bool) {
+        if let Some(path) = &self.path
+            && latched != self.written
+        {
+            match write_latch_file(path, latched) {
+                Ok(()) => {
+                    self.written = latched;
+                    tracing::info!(
+                        "e-stop {} ({})",
+                        if latched { "latched" } else { "released" },
+                        path.display()
+                    );
+                }
+                Err(e) => tracing::error!("e-stop latch file {}: {e} (retrying)", path.display()),
+            }
+        }
+    }
+}
+
 /// The thread that owns the operator command subscriber; stops when dropped.
 #[derive(Debug)]
 pub struct Listener {
@@ -152,36 +211,13 @@ impl Listener {
                     }
                 };
                 let _ = ready_tx.send(Ok(()));
-                let mut file_latched = latched_at_start;
+                let mut latch = LatchFile {
+                    path: latch_file,
+                    written: latched_at_start,
+                };
                 while !Background::stopping(stop) {
                     while let Ok(Some(cmd)) = sub.recv() {
-                        match judge(&cmd, monotonic_ns(), max_age_ns) {
-                            Ok(code) => {
-                                if tx.push(code).is_err() {
-                                    // The tick drains every 2 ms; 64 queued means it is
-                                    // not running. Counted and logged.
-                                    shared.rejected.fetch_add(1, Ordering::Relaxed);
-                                    tracing::error!(
-                                        "operator command {code} dropped: the tick is not \
-                                             draining its queue"
-                                    );
-                                } else {
-                                    tracing::info!(
-                                        "operator command {} from publisher {:#x}",
-                                        operator_commands::name(code),
-                                        cmd.header.publisher.0
-                                    );
-                                }
-                            }
-                            Err(why) => {
-                                shared.rejected.fetch_add(1, Ordering::Relaxed);
-                                tracing::warn!(
-                                    "operator command refused ({why:?}) from publisher \
-                                         {:#x}",
-                                    cmd.header.publisher.0
-                                );
-                            }
-                        }
+                        pass_on(&cmd, max_age_ns, &mut tx, &shared);
                     }
                     let dropped = sub.rejected().total();
                     if dropped != shared.dropped.swap(dropped, Ordering::Relaxed) {
@@ -190,25 +226,7 @@ impl Listener {
                              outside the set, in another layout, or replayed)"
                         );
                     }
-                    let latched = shared.latched.load(Ordering::Relaxed);
-                    if let Some(path) = &latch_file
-                        && latched != file_latched
-                    {
-                        match write_latch_file(path, latched) {
-                            Ok(()) => {
-                                file_latched = latched;
-                                tracing::info!(
-                                    "e-stop {} ({})",
-                                    if latched { "latched" } else { "released" },
-                                    path.display()
-                                );
-                            }
-                            Err(e) => tracing::error!(
-                                "e-stop latch file {}: {e} (retrying)",
-                                path.display()
-                            ),
-                        }
-                    }
+                    latch.follow(shared.latched.load(Ordering::Relaxed));
                     std::thread::sleep(LISTENER_POLL);
                 }
             })

@@ -485,89 +485,18 @@ impl Server {
                     }
                 };
                 let _ = ready_tx.send(Ok(()));
-                // SAFETY: geteuid has no preconditions.
-                let owner = unsafe { libc::geteuid() };
-                let mut clients: Vec<Client> = Vec::new();
-                let mut latest: Option<ControlStatus> = None;
-                let mut ports = Ports::default();
-                while !Background::stopping(stop) {
-                    while clients.len() < MAX_CLIENTS {
-                        let Ok((sock, _)) = listener.accept() else {
-                            break;
-                        };
-                        let peer = match sock.set_nonblocking(true).and_then(|()| peer_cred(&sock))
-                        {
-                            Ok(p) => p,
-                            Err(e) => {
-                                tracing::warn!("operator socket: a client's credentials: {e}");
-                                continue;
-                            }
-                        };
-                        clients.push(Client {
-                            sock,
-                            peer,
-                            line: Vec::new(),
-                            since: Instant::now(),
-                            waiting: None,
-                        });
-                    }
-                    if let Ok(Some(s)) = status.latest() {
-                        latest = Some(s);
-                    }
-                    clients.retain_mut(|c| {
-                        let reply = match c.waiting {
-                            Some(w) => wait_reply(w, latest.as_ref()),
-                            None => match read_line(c) {
-                                Err(why) => Some(Reply::Refused(why)),
-                                Ok(None) => None,
-                                Ok(Some(line)) => {
-                                    let operators = group_id(OPERATORS_GROUP);
-                                    match admit(&c.peer, owner, operators)
-                                        .and_then(|who| Request::parse(&line).map(|r| (who, r)))
-                                    {
-                                        Err(why) => {
-                                            counts.rejected.fetch_add(1, Ordering::Relaxed);
-                                            tracing::warn!(
-                                                "operator socket: refused '{}' from uid {} (pid \
-                                                 {}): {why}",
-                                                line.trim(),
-                                                c.peer.uid,
-                                                c.peer.pid
-                                            );
-                                            Some(Reply::Refused(why))
-                                        }
-                                        Ok((who, req)) => {
-                                            tracing::info!(
-                                                "operator socket: '{}' from uid {} ({who}, pid {})",
-                                                line.trim(),
-                                                c.peer.uid,
-                                                c.peer.pid
-                                            );
-                                            serve(
-                                                req,
-                                                latest.as_ref(),
-                                                &bus,
-                                                &mut ports,
-                                                &mut c.waiting,
-                                            )
-                                        }
-                                    }
-                                }
-                            },
-                        };
-                        match reply {
-                            Some(r) => {
-                                let _ = c.sock.set_nonblocking(false);
-                                let _ = c.sock.set_write_timeout(Some(Duration::from_millis(100)));
-                                let _ = c.sock.write_all(format!("{}\n", r.to_line()).as_bytes());
-                                false
-                            }
-                            None => true,
-                        }
-                    });
-                    ports.release_idle(clients.iter().any(|c| c.waiting.is_some()));
-                    std::thread::sleep(POLL);
+                Serving {
+                    ports: Ports::default(),
+                    latest: None,
+                    clients: Vec::new(),
+                    // SAFETY: geteuid has no preconditions.
+                    owner: unsafe { libc::geteuid() },
+                    counts,
+                    bus,
+                    status,
+                    listener,
                 }
+                .run(stop);
             })
             .context("starting the operator socket thread")?
         };
@@ -593,6 +522,115 @@ impl Server {
     /// The socket's path.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+}
+
+/// The socket thread's state: the listening socket, its bus ports and its clients (fields in
+/// the order they are dropped: the publishers before the node).
+struct Serving {
+    ports: Ports,
+    latest: Option<ControlStatus>,
+    clients: Vec<Client>,
+    /// The set's user.
+    owner: u32,
+    counts: Arc<crate::operator::Shared>,
+    bus: Bus,
+    /// Control's status, for the replies that wait for a command's effect.
+    status: shm_types::Subscriber<ControlStatus>,
+    listener: UnixListener,
+}
+
+impl Serving {
+    /// Serves until `stop`: accepts clients, reads the status, answers each client whose
+    /// request (or wait) is done, every [`POLL`].
+    fn run(mut self, stop: &std::sync::atomic::AtomicBool) {
+        while !Background::stopping(stop) {
+            self.accept();
+            if let Ok(Some(s)) = self.status.latest() {
+                self.latest = Some(s);
+            }
+            let mut clients = std::mem::take(&mut self.clients);
+            clients.retain_mut(|c| match self.answer(c) {
+                Some(r) => {
+                    let _ = c.sock.set_nonblocking(false);
+                    let _ = c.sock.set_write_timeout(Some(Duration::from_millis(100)));
+                    let _ = c.sock.write_all(format!("{}\n", r.to_line()).as_bytes());
+                    false
+                }
+                None => true,
+            });
+            self.clients = clients;
+            self.ports
+                .release_idle(self.clients.iter().any(|c| c.waiting.is_some()));
+            std::thread::sleep(POLL);
+        }
+    }
+
+    /// Takes the clients waiting in the backlog, up to [`MAX_CLIENTS`] served at once.
+    fn accept(&mut self) {
+        while self.clients.len() < MAX_CLIENTS {
+            let Ok((sock, _)) = self.listener.accept() else {
+                break;
+            };
+            let peer = match sock.set_nonblocking(true).and_then(|()| peer_cred(&sock)) {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::warn!("operator socket: a client's credentials: {e}");
+                    continue;
+                }
+            };
+            self.clients.push(Client {
+                sock,
+                peer,
+                line: Vec::new(),
+                since: Instant::now(),
+                waiting: None,
+            });
+        }
+    }
+
+    /// The reply client `c` is due, if any yet: to its command's wait, or to its request
+    /// line once complete (refused, and counted, when the peer is not admitted or the line
+    /// is not a request).
+    fn answer(&mut self, c: &mut Client) -> Option<Reply> {
+        if let Some(w) = c.waiting {
+            return wait_reply(w, self.latest.as_ref());
+        }
+        let line = match read_line(c) {
+            Err(why) => return Some(Reply::Refused(why)),
+            Ok(None) => return None,
+            Ok(Some(line)) => line,
+        };
+        let operators = group_id(OPERATORS_GROUP);
+        match admit(&c.peer, self.owner, operators)
+            .and_then(|who| Request::parse(&line).map(|r| (who, r)))
+        {
+            Err(why) => {
+                self.counts.rejected.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    "operator socket: refused '{}' from uid {} (pid {}): {why}",
+                    line.trim(),
+                    c.peer.uid,
+                    c.peer.pid
+                );
+                Some(Reply::Refused(why))
+            }
+            Ok((who, req)) => {
+                tracing::info!(
+                    "operator socket: '{}' from uid {} ({who}, pid {})",
+                    line.trim(),
+                    c.peer.uid,
+                    c.peer.pid
+                );
+                serve(
+                    req,
+                    self.latest.as_ref(),
+                    &self.bus,
+                    &mut self.ports,
+                    &mut c.waiting,
+                )
+            }
+        }
     }
 }
 

@@ -315,11 +315,35 @@ impl SafetyMachine {
         (flags, first)
     }
 
-    /// Runs one tick.
+    /// Runs one tick: the faults, the transitions that win from every state, then the state's
+    /// own step, and the e-stop's safe mode over what it demands.
     pub fn step(&mut self, inp: &Inputs) -> Decision {
         let now = inp.now_ns;
         let pressed = inp.buttons & !self.prev_buttons;
         self.prev_buttons = inp.buttons;
+        let (mut faults, sensor_reason) = self.faults(inp);
+        self.overriding_transitions(inp, faults, now);
+        let mut new_action = None;
+        let demand = match self.state {
+            SafetyState::Passive => self.passive_step(inp, pressed, faults, now),
+            SafetyState::StandUp | SafetyState::Policy => {
+                let (demand, applied) = self.driving_step(inp, &mut faults, sensor_reason, now);
+                new_action = applied;
+                demand
+            }
+            SafetyState::Damping => self.damping_step(inp, pressed, faults, now),
+        };
+        Decision {
+            demand: self.in_safe_mode(demand),
+            new_action,
+            faults,
+        }
+    }
+
+    /// This tick's fault flags and the reason the first of them gives: the inputs' (stale,
+    /// tilted, a motor's fault), an e-stop (the joystick's, or latched by a command, which
+    /// this also latches or releases), a lost actuator link, a lost joystick that enabled.
+    fn faults(&mut self, inp: &Inputs) -> (u32, StateReason) {
         let (mut faults, mut sensor_reason) = self.sensor_faults(inp);
         // A release and an e-stop on one tick: the e-stop wins.
         if inp.estop_release {
@@ -357,7 +381,12 @@ impl SafetyMachine {
                 sensor_reason = StateReason::JoystickLost;
             }
         }
+        (faults, sensor_reason)
+    }
 
+    /// What moves to damping from every state: a shutdown, the joystick's e-stop, a latched
+    /// e-stop; and a damping on a stale input that the failing writes make a lost link.
+    fn overriding_transitions(&mut self, inp: &Inputs, faults: u32, now: u64) {
         // E-stop and shutdown win from every state.
         if inp.shutdown && self.state != SafetyState::Passive {
             self.enter(SafetyState::Damping, StateReason::Shutdown, now);
@@ -384,143 +413,150 @@ impl SafetyMachine {
         {
             self.enter(SafetyState::Damping, StateReason::ActuatorLink, now);
         }
+    }
 
-        let mut new_action = None;
-        let demand = match self.state {
-            SafetyState::Passive => {
-                let source = if pressed & buttons::ENABLE != 0 {
-                    enable_sources::JOYSTICK
-                } else if inp.enable_command {
-                    enable_sources::COMMAND
-                } else if self.cfg.auto_enable {
-                    enable_sources::AUTO
-                } else {
-                    enable_sources::NONE
-                };
-                // An automatic enable, like an automatic recovery, waits until every input
-                // has been fresh for a while (`auto_enable_hold_s`): the first ticks of a starting set
-                // meet feedback delayed while its processes start (a CI run and 1 of 8 local
-                // start-ups damped on a stale joint state 30-50 ms into a stand-up entered on
-                // control's first tick). An operator's enable acts at once.
-                let settled = source != enable_sources::AUTO || {
-                    if faults == 0 && inp.joint_state.is_some() {
-                        let since = *self.fresh_since_ns.get_or_insert(now);
-                        Self::age_ms(now, since) >= self.cfg.auto_enable_hold_s * 1e3
-                    } else {
-                        self.fresh_since_ns = None;
-                        false
-                    }
-                };
-                if source != enable_sources::NONE && faults == 0 && !inp.shutdown && settled {
-                    if let Some(js) = &inp.joint_state {
-                        for j in 0..JOINT_COUNT {
-                            self.stand_from[j] = js.joints[j].q_rad;
-                        }
-                        let reason = if source == enable_sources::AUTO {
-                            StateReason::None
-                        } else {
-                            StateReason::Operator
-                        };
-                        self.enter(SafetyState::StandUp, reason, now);
-                        self.enable_source = source;
-                        self.stand_up_demand(now)
-                    } else {
-                        Demand::Passive
-                    }
-                } else {
-                    Demand::Passive
-                }
-            }
-            SafetyState::StandUp | SafetyState::Policy => {
-                if faults != 0 {
-                    self.enter(SafetyState::Damping, sensor_reason, now);
-                    Demand::Damping
-                } else if self.state == SafetyState::StandUp {
-                    let demand = self.stand_up_demand(now);
-                    let done = Self::age_ms(now, self.since_ns) >= self.cfg.stand_up_s * 1e3;
-                    if done {
-                        // Enter policy once a fresh, valid action is there; hold the pose
-                        // until then. Actions computed during stand-up and now too old to
-                        // apply are passed over without counting: nobody was waiting on them.
-                        if let Some(a) = inp.action
-                            && Self::input_age_ms(inp, a.header.sample_time_ns)
-                                + self.cfg.action_write_margin_ms
-                                > self.cfg.action_delay_budget_ms
-                        {
-                            self.last_action_seq = (a.policy_id, a.header.seq);
-                        }
-                        match self.judge_action(inp, &mut faults) {
-                            ActionVerdict::Apply(a) => {
-                                self.enter(SafetyState::Policy, StateReason::StandUpDone, now);
-                                new_action = Some(a);
-                                Demand::Track(self.held_targets)
-                            }
-                            _ => demand,
-                        }
-                    } else {
-                        demand
-                    }
-                } else {
-                    match self.judge_action(inp, &mut faults) {
-                        ActionVerdict::Apply(a) => {
-                            new_action = Some(a);
-                            Demand::Track(self.held_targets)
-                        }
-                        ActionVerdict::Hold => Demand::Track(self.held_targets),
-                        ActionVerdict::Fault(reason) => {
-                            self.enter(SafetyState::Damping, reason, now);
-                            Demand::Damping
-                        }
-                    }
-                }
-            }
-            SafetyState::Damping => {
-                // Latched. The mode button resets to passive once nothing is faulted; an enable
-                // command stands up from where the joints are (the reset and the enable in one
-                // operator act).
-                if pressed & buttons::MODE != 0 && faults == 0 && !inp.shutdown {
-                    self.enter(SafetyState::Passive, StateReason::Operator, now);
-                    Demand::Passive
-                } else if inp.enable_command
-                    && faults == 0
-                    && !inp.shutdown
-                    && let Some(js) = &inp.joint_state
-                {
-                    for j in 0..JOINT_COUNT {
-                        self.stand_from[j] = js.joints[j].q_rad;
-                    }
-                    self.last_applied_publish_ns = 0;
-                    self.enter(SafetyState::StandUp, StateReason::Operator, now);
-                    self.enable_source = enable_sources::COMMAND;
-                    self.stand_up_demand(now)
-                } else if self.cfg.auto_recover
-                    && Self::recoverable(self.reason)
-                    && faults == 0
-                    && !inp.shutdown
-                    && self.action_fresh(inp)
-                    && let Some(js) = &inp.joint_state
-                {
-                    let since = *self.fresh_since_ns.get_or_insert(now);
-                    if Self::age_ms(now, since) >= self.cfg.recover_hold_s * 1e3 {
-                        for j in 0..JOINT_COUNT {
-                            self.stand_from[j] = js.joints[j].q_rad;
-                        }
-                        // The last applied action belongs to the time before the fault.
-                        self.last_applied_publish_ns = 0;
-                        self.enter(SafetyState::StandUp, StateReason::None, now);
-                        self.stand_up_demand(now)
-                    } else {
-                        Demand::Damping
-                    }
-                } else {
-                    self.fresh_since_ns = None;
-                    Demand::Damping
-                }
+    /// Passive: stands up on an enable (the joystick's button, a command, or the automatic
+    /// one once the inputs have settled) when nothing is faulted.
+    fn passive_step(&mut self, inp: &Inputs, pressed: u32, faults: u32, now: u64) -> Demand {
+        let source = if pressed & buttons::ENABLE != 0 {
+            enable_sources::JOYSTICK
+        } else if inp.enable_command {
+            enable_sources::COMMAND
+        } else if self.cfg.auto_enable {
+            enable_sources::AUTO
+        } else {
+            enable_sources::NONE
+        };
+        // An automatic enable, like an automatic recovery, waits until every input
+        // has been fresh for a while (`auto_enable_hold_s`): the first ticks of a starting set
+        // meet feedback delayed while its processes start (a CI run and 1 of 8 local
+        // start-ups damped on a stale joint state 30-50 ms into a stand-up entered on
+        // control's first tick). An operator's enable acts at once.
+        let settled = source != enable_sources::AUTO || {
+            if faults == 0 && inp.joint_state.is_some() {
+                let since = *self.fresh_since_ns.get_or_insert(now);
+                Self::age_ms(now, since) >= self.cfg.auto_enable_hold_s * 1e3
+            } else {
+                self.fresh_since_ns = None;
+                false
             }
         };
-        // An e-stop holds the motors in the configured safe mode (also after its release,
-        // until the enable).
-        let demand = if self.state == SafetyState::Damping
+        if source == enable_sources::NONE || faults != 0 || inp.shutdown || !settled {
+            return Demand::Passive;
+        }
+        let Some(js) = &inp.joint_state else {
+            return Demand::Passive;
+        };
+        for j in 0..JOINT_COUNT {
+            self.stand_from[j] = js.joints[j].q_rad;
+        }
+        let reason = if source == enable_sources::AUTO {
+            StateReason::None
+        } else {
+            StateReason::Operator
+        };
+        self.enter(SafetyState::StandUp, reason, now);
+        self.enable_source = source;
+        self.stand_up_demand(now)
+    }
+
+    /// Stand-up and policy: a fault damps (with `sensor_reason`); stand-up interpolates to
+    /// the pose, then enters policy on a fresh, valid action; policy tracks its actions.
+    /// Returns the demand and the action first applied on this tick.
+    fn driving_step(
+        &mut self,
+        inp: &Inputs,
+        faults: &mut u32,
+        sensor_reason: StateReason,
+        now: u64,
+    ) -> (Demand, Option<PolicyAction>) {
+        if *faults != 0 {
+            self.enter(SafetyState::Damping, sensor_reason, now);
+            return (Demand::Damping, None);
+        }
+        if self.state == SafetyState::StandUp {
+            let demand = self.stand_up_demand(now);
+            let done = Self::age_ms(now, self.since_ns) >= self.cfg.stand_up_s * 1e3;
+            if !done {
+                return (demand, None);
+            }
+            // Enter policy once a fresh, valid action is there; hold the pose
+            // until then. Actions computed during stand-up and now too old to
+            // apply are passed over without counting: nobody was waiting on them.
+            if let Some(a) = inp.action
+                && Self::input_age_ms(inp, a.header.sample_time_ns)
+                    + self.cfg.action_write_margin_ms
+                    > self.cfg.action_delay_budget_ms
+            {
+                self.last_action_seq = (a.policy_id, a.header.seq);
+            }
+            return match self.judge_action(inp, faults) {
+                ActionVerdict::Apply(a) => {
+                    self.enter(SafetyState::Policy, StateReason::StandUpDone, now);
+                    (Demand::Track(self.held_targets), Some(a))
+                }
+                _ => (demand, None),
+            };
+        }
+        match self.judge_action(inp, faults) {
+            ActionVerdict::Apply(a) => (Demand::Track(self.held_targets), Some(a)),
+            ActionVerdict::Hold => (Demand::Track(self.held_targets), None),
+            ActionVerdict::Fault(reason) => {
+                self.enter(SafetyState::Damping, reason, now);
+                (Demand::Damping, None)
+            }
+        }
+    }
+
+    /// Damping, latched: the mode button resets to passive once nothing is faulted; an enable
+    /// command stands up from where the joints are (the reset and the enable in one operator
+    /// act); with `auto_recover`, a damping on a stale input stands up again once every input
+    /// has been fresh for `recover_hold_s`.
+    fn damping_step(&mut self, inp: &Inputs, pressed: u32, faults: u32, now: u64) -> Demand {
+        if pressed & buttons::MODE != 0 && faults == 0 && !inp.shutdown {
+            self.enter(SafetyState::Passive, StateReason::Operator, now);
+            Demand::Passive
+        } else if inp.enable_command
+            && faults == 0
+            && !inp.shutdown
+            && let Some(js) = &inp.joint_state
+        {
+            for j in 0..JOINT_COUNT {
+                self.stand_from[j] = js.joints[j].q_rad;
+            }
+            self.last_applied_publish_ns = 0;
+            self.enter(SafetyState::StandUp, StateReason::Operator, now);
+            self.enable_source = enable_sources::COMMAND;
+            self.stand_up_demand(now)
+        } else if self.cfg.auto_recover
+            && Self::recoverable(self.reason)
+            && faults == 0
+            && !inp.shutdown
+            && self.action_fresh(inp)
+            && let Some(js) = &inp.joint_state
+        {
+            let since = *self.fresh_since_ns.get_or_insert(now);
+            if Self::age_ms(now, since) >= self.cfg.recover_hold_s * 1e3 {
+                for j in 0..JOINT_COUNT {
+                    self.stand_from[j] = js.joints[j].q_rad;
+                }
+                // The last applied action belongs to the time before the fault.
+                self.last_applied_publish_ns = 0;
+                self.enter(SafetyState::StandUp, StateReason::None, now);
+                self.stand_up_demand(now)
+            } else {
+                Demand::Damping
+            }
+        } else {
+            self.fresh_since_ns = None;
+            Demand::Damping
+        }
+    }
+
+    /// An e-stop holds the motors in the configured safe mode (also after its release, until
+    /// the enable).
+    fn in_safe_mode(&self, demand: Demand) -> Demand {
+        if self.state == SafetyState::Damping
             && matches!(
                 self.reason,
                 StateReason::EStopCommand | StateReason::EStopJoystick
@@ -530,11 +566,6 @@ impl SafetyMachine {
             Demand::Passive
         } else {
             demand
-        };
-        Decision {
-            demand,
-            new_action,
-            faults,
         }
     }
 

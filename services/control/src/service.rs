@@ -380,6 +380,24 @@ pub struct RunOptions {
     pub profile: Option<robots::RobotProfile>,
 }
 
+impl RunOptions {
+    /// The stage's plan, for a grid starting at `start_ns`, built at `now_ns`.
+    fn plan(self, now_ns: u64, start_ns: u64) -> Plan {
+        Plan {
+            now_ns,
+            grid_start_ns: start_ns,
+            end_ns: self.duration.map(|d| now_ns + (d * 1e9) as u64),
+            estop_latched: self.estop_latched,
+            excite: self.excite,
+            inject: self.inject,
+            panic_tick: match self.inject_panic {
+                Some(PanicInjection::Tick(n)) => Some(n),
+                _ => None,
+            },
+        }
+    }
+}
+
 /// Runs the loop until `stop` (then damping for a moment) or `opts.duration`.
 /// `open_actuators` opens what the tick drives, given the outbox its bus topics join
 /// (control's status joins them too, and one thread sends them all).
@@ -394,21 +412,12 @@ pub fn run<A, F>(
     bus: &Bus,
     open_actuators: F,
     stop: Arc<AtomicBool>,
-    opts: RunOptions,
+    mut opts: RunOptions,
 ) -> anyhow::Result<()>
 where
     A: Actuators,
     F: FnOnce(&mut rt::outbox::OutboxBuilder) -> anyhow::Result<A>,
 {
-    let RunOptions {
-        duration,
-        excite,
-        inject,
-        inject_panic,
-        estop_file,
-        estop_latched,
-        profile,
-    } = opts;
     // Before any helper thread starts (see above).
     let pinned = pin_tick_thread(cfg.cpu);
     let mut outbox = rt::outbox::OutboxBuilder::new();
@@ -417,26 +426,12 @@ where
     // damping mode sends, through the node harness's panic hook (rt::node::exit_on_panic).
     let _damp_on_panic = damp_on_panic(&cfg, &mut actuators);
     let peers = trusted_peers()?;
-    let (helpers, operator_rx) =
-        Helpers::spawn(&cfg, bus, &peers, profile, estop_file, estop_latched)?;
+    let (helpers, operator_rx) = Helpers::spawn(&cfg, bus, &peers, &mut opts)?;
     let imu = bus.imu()?.subscriber(1)?.trusting(peers.peers());
     let joystick = bus.joystick()?.subscriber(1)?.trusting(peers.peers());
     let actions = bus.policy_action()?.subscriber(8)?.trusting(peers.peers());
     actuators.trust(peers.peers());
-    // Every topic the tick publishes goes out through one outbox thread (rt::outbox): a
-    // subscriber that arrives later (`apf monitor`, a swapped policy, an operator tool) is
-    // connected there, never inside a tick. It returns once its publishers are connected.
-    let status = outbox.topic(PublisherId::CONTROL, 256, |bus, id| {
-        bus.control_status()?.publisher(id)
-    });
-    let outbox_thread = outbox.spawn_helper(bus.root(), "control-outbox")?;
-    let mut agg = LatencyAggregator::new();
-    let rec = Recorders::register(&mut agg);
-    // Missed-tick reports leave the tick through a wait-free ring; the reporter thread logs
-    // them (a log write can block, and a blocked tick would overrun the next one).
-    let (misses, miss_rx) = rtrb::RingBuffer::<MissReport>::new(64);
-    let reporter_stop = Arc::new(AtomicBool::new(false));
-    let reporter = spawn_reporter(agg, miss_rx, reporter_stop.clone(), bus.root().to_string())?;
+    let (outputs, status, rec, misses) = Outputs::spawn(bus, outbox)?;
 
     // The loop thread is this one, pinned already (when the OS granted it): now SCHED_FIFO.
     let real_time = rt::node::RealTime::enter(&rt::thread::RtSetup {
@@ -460,42 +455,85 @@ where
         status,
     };
     let (mut driver, now, start) = tick_grid(&cfg);
-    let plan = Plan {
-        now_ns: now,
-        grid_start_ns: start,
-        end_ns: duration.map(|d| now + (d * 1e9) as u64),
-        estop_latched,
-        excite,
-        inject,
-        panic_tick: match inject_panic {
-            Some(PanicInjection::Tick(n)) => Some(n),
-            _ => None,
-        },
+    let panic_helper_ms = match opts.inject_panic {
+        Some(PanicInjection::Helper(ms)) => Some(ms),
+        _ => None,
     };
     let links = helpers.links(operator_rx, misses);
-    let mut stage = ControlStage::new(&cfg, ports, links, rec, plan);
-    let _panicking_helper = match inject_panic {
-        Some(PanicInjection::Helper(ms)) => Some(spawn_panicking_helper(ms)?),
-        _ => None,
+    let mut stage = ControlStage::new(&cfg, ports, links, rec, opts.plan(now, start));
+    let _panicking_helper = match panic_helper_ms {
+        Some(ms) => Some(spawn_panicking_helper(ms)?),
+        None => None,
     };
     let report = driver.run(&mut stage, &stop)?;
     // Teardown at normal priority (an early return leaves it the same way).
     drop(real_time);
     stage.log_end(driver.last_work(), &report);
-    reporter_stop.store(true, Ordering::Relaxed);
-    let _ = reporter.join();
-    // Sends what is still queued (the last status: damping at the shutdown), then joins.
-    drop(outbox_thread);
-    let sent = stage.status_stats();
-    if sent.dropped + sent.failed > 0 {
-        tracing::warn!(
-            "control status: {} sent, {} dropped (the outbox thread was starved), {} failed",
-            sent.sent,
-            sent.dropped,
-            sent.failed
-        );
-    }
+    outputs.finish(|| stage.status_stats());
     Ok(())
+}
+
+/// The threads that carry the tick's outputs: the outbox (every topic the tick publishes)
+/// and the latency reporter.
+struct Outputs {
+    outbox: rt::outbox::OutboxThread,
+    reporter: std::thread::JoinHandle<()>,
+    reporter_stop: Arc<AtomicBool>,
+}
+
+impl Outputs {
+    /// Starts both (as helpers: after the tick's thread was pinned), the outbox with
+    /// control's status beside the actuators' topics; returns them with the status's outbox,
+    /// the latency recorders and the missed-tick ring the tick writes to.
+    fn spawn(
+        bus: &Bus,
+        mut outbox: rt::outbox::OutboxBuilder,
+    ) -> anyhow::Result<(
+        Outputs,
+        rt::outbox::Outbox<ControlStatus>,
+        Recorders,
+        rtrb::Producer<MissReport>,
+    )> {
+        // Every topic the tick publishes goes out through one outbox thread (rt::outbox): a
+        // subscriber that arrives later (`apf monitor`, a swapped policy, an operator tool)
+        // is connected there, never inside a tick. It returns once its publishers are
+        // connected.
+        let status = outbox.topic(PublisherId::CONTROL, 256, |bus, id| {
+            bus.control_status()?.publisher(id)
+        });
+        let outbox = outbox.spawn_helper(bus.root(), "control-outbox")?;
+        let mut agg = LatencyAggregator::new();
+        let rec = Recorders::register(&mut agg);
+        // Missed-tick reports leave the tick through a wait-free ring; the reporter thread
+        // logs them (a log write can block, and a blocked tick would overrun the next one).
+        let (misses, miss_rx) = rtrb::RingBuffer::<MissReport>::new(64);
+        let reporter_stop = Arc::new(AtomicBool::new(false));
+        let reporter = spawn_reporter(agg, miss_rx, reporter_stop.clone(), bus.root().to_string())?;
+        let outputs = Outputs {
+            outbox,
+            reporter,
+            reporter_stop,
+        };
+        Ok((outputs, status, rec, misses))
+    }
+
+    /// Stops the reporter (after its last snapshot), then the outbox, which sends what is
+    /// still queued (the last status: damping at the shutdown); warns if statuses were lost
+    /// (`status_stats`, read once the outbox thread ended).
+    fn finish(self, status_stats: impl FnOnce() -> rt::outbox::OutboxStats) {
+        self.reporter_stop.store(true, Ordering::Relaxed);
+        let _ = self.reporter.join();
+        drop(self.outbox);
+        let sent = status_stats();
+        if sent.dropped + sent.failed > 0 {
+            tracing::warn!(
+                "control status: {} sent, {} dropped (the outbox thread was starved), {} failed",
+                sent.sent,
+                sent.dropped,
+                sent.failed
+            );
+        }
+    }
 }
 
 /// Pins the calling thread, the tick's, to control's CPU (`--cpu`; scheduling stays normal)
@@ -577,16 +615,15 @@ struct Helpers {
 }
 
 impl Helpers {
-    /// Starts them; returns them with the queue of checked operator commands.
+    /// Starts them (taking the profile and the latch file from `opts`); returns them with
+    /// the queue of checked operator commands.
     fn spawn(
         cfg: &ControlConfig,
         bus: &Bus,
         peers: &TrustedPeers,
-        profile: Option<robots::RobotProfile>,
-        estop_file: Option<PathBuf>,
-        estop_latched: bool,
+        opts: &mut RunOptions,
     ) -> anyhow::Result<(Helpers, rtrb::Consumer<u32>)> {
-        let contracts = match profile {
+        let contracts = match opts.profile.take() {
             Some(p) => Some(crate::contract::Listener::spawn(
                 bus.root(),
                 p,
@@ -603,8 +640,8 @@ impl Helpers {
         let (operator, operator_rx) = crate::operator::Listener::spawn(
             bus.root(),
             (cfg.command_max_age_ms * 1e6) as u64,
-            estop_file,
-            estop_latched,
+            opts.estop_file.take(),
+            opts.estop_latched,
             peers.peers(),
         )?;
         // The operator's commands and swap requests come through the run folder's socket,
