@@ -5,8 +5,9 @@
 #   benches/peers/run.sh --seconds 60 [--impls ours,bare,dora,copper]
 #
 # Builds into $CARGO_TARGET_DIR (default ~/.cache/apf-peers/target, apart from the main build);
-# the dora CLI comes from crates.io (`cargo install dora-cli`) into benches/peers/.tools. A peer
-# that does not build gets a row saying what failed.
+# the dora CLI comes from crates.io (`cargo install dora-cli`) into benches/peers/.tools, built in
+# $DORA_CLI_TARGET (default ~/.cache/apf-peers/cli-target). A peer that does not build gets a row
+# saying what failed.
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 seconds=60
@@ -38,16 +39,15 @@ try_build() {
 case ",$impls," in *,dora,*)
     try_build dora cargo build --release --manifest-path "$here/Cargo.toml" -p peers-dora
     if [ ! -x "$here/.tools/bin/dora" ]; then
-        try_build dora cargo install dora-cli --version 1.1.0 --locked --root "$here/.tools"
+        # Its own target folder: the CLI's ~700 crates never share a lock with the loop's build,
+        # and a build cut short resumes where it stopped.
+        try_build dora env CARGO_TARGET_DIR="${DORA_CLI_TARGET:-$HOME/.cache/apf-peers/cli-target}" \
+            cargo install dora-cli --version 1.1.0 --locked --root "$here/.tools"
     fi
     [ -x "$here/.tools/bin/dora" ] && ln -sf "$here/.tools/bin/dora" "$bin/dora"
 esac
 case ",$impls," in *,copper,*)
-    if [ -f "$here/copper/Cargo.toml" ]; then
-        try_build copper cargo build --release --manifest-path "$here/Cargo.toml" -p peers-copper
-    else
-        echo "no copper task graph in benches/peers yet: cu29 1.3.1 resolves from crates.io beside dora-node-api 1.1 (cargo add cu29@1.3 in a scratch crate), the graph (tasks, copperconfig.ron, its logger) is not written" > "$bin/copper.unavailable"
-    fi
+    try_build copper cargo build --release --manifest-path "$here/Cargo.toml" -p peers-copper
 esac
 
 for load in quiet hog; do

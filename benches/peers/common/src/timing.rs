@@ -52,3 +52,47 @@ impl Ticker {
         late
     }
 }
+
+/// The deadline grid of a tick source this code does not own (dora's timer, copper's rate
+/// limiter): first deadline one period after the first tick seen, then `k·period`, a tick later
+/// than whole periods skipping them as both runtimes skip them. Lateness is measured against it
+/// on the clock the runtime schedules by.
+#[derive(Debug, Default)]
+pub struct Grid {
+    next_ns: u64,
+    /// Deadlines skipped.
+    pub missed: u64,
+}
+
+impl Grid {
+    /// A tick seen at `now_ns`: its lateness, ns; `None` for the first tick (it sets the grid).
+    pub fn tick(&mut self, now_ns: u64, period_ns: u64) -> Option<u64> {
+        if self.next_ns == 0 {
+            self.next_ns = now_ns + period_ns;
+            return None;
+        }
+        let late = now_ns.saturating_sub(self.next_ns);
+        let skipped = late / period_ns;
+        self.missed += skipped;
+        self.next_ns += (skipped + 1) * period_ns;
+        Some(late)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Grid;
+
+    #[test]
+    fn the_grid_keeps_its_phase_and_counts_skipped_deadlines() {
+        let mut g = Grid::default();
+        assert_eq!(g.tick(1_000, 100), None);
+        assert_eq!(g.tick(1_105, 100), Some(5));
+        assert_eq!(g.tick(1_200, 100), Some(0));
+        // 250 µs past the 1300 deadline: this tick serves one of 1300, 1400, 1500, two are
+        // skipped, the next deadline is 1600.
+        assert_eq!(g.tick(1_550, 100), Some(250));
+        assert_eq!(g.missed, 2);
+        assert_eq!(g.tick(1_590, 100), Some(0));
+    }
+}

@@ -1,12 +1,16 @@
 //! The peer loop as a dora dataflow: `peers-dora <stage>` is one node (the harness writes the
-//! dataflow file). The sensor ticks on dora's own 2 ms timer; messages go as raw bytes of the
-//! same `#[repr(C)]` layouts (`send_output_bytes`), the origin stamp inside the payload.
+//! dataflow file). The sensor ticks on dora's own 2 ms timer (the daemon's tokio interval); its
+//! wake lateness is taken against that timer's grid of deadlines as the node sees the ticks
+//! arrive ([`Grid`]). Messages go as raw bytes of the same `#[repr(C)]` layouts
+//! (`send_output_bytes`), the origin stamp inside the payload.
 
 use dora_node_api::{DoraNode, Event, MetadataParameters, dora_core::config::DataId};
 use peers_common::pod::{as_bytes, from_bytes};
 use peers_common::stages::{ControlStage, PolicyStage, SensorStage, SinkStage};
-use peers_common::timing::monotonic_ns;
-use peers_common::{ImuSample, JointCommand, PolicyAction, StageKind, Window, rtprio};
+use peers_common::timing::{Grid, monotonic_ns};
+use peers_common::{
+    ImuSample, JointCommand, PolicyAction, SENSOR_PERIOD_NS, StageKind, Window, rtprio,
+};
 
 fn send<T: peers_common::pod::Pod>(node: &mut DoraNode, id: &str, msg: &T) -> anyhow::Result<()> {
     let bytes = as_bytes(msg);
@@ -34,6 +38,7 @@ fn run(kind: StageKind, window: Window) -> anyhow::Result<()> {
     };
     let mut control = ControlStage::new(window);
     let mut sink = SinkStage::new(window);
+    let mut grid = Grid::default();
     while let Some(event) = events.recv() {
         let Event::Input { id, data, .. } = event else {
             match event {
@@ -44,6 +49,9 @@ fn run(kind: StageKind, window: Window) -> anyhow::Result<()> {
         let now = monotonic_ns();
         match (kind, id.as_str()) {
             (StageKind::Sensor, _) => {
+                if let Some(late) = grid.tick(now, SENSOR_PERIOD_NS) {
+                    sensor.woke(late);
+                }
                 let Some(imu) = sensor.sample() else { break };
                 send(&mut node, "imu", &imu)?;
                 if SensorStage::for_policy(&imu) {
@@ -88,6 +96,7 @@ fn run(kind: StageKind, window: Window) -> anyhow::Result<()> {
             }
         }
     }
+    sensor.results.set("missed_ticks", grid.missed);
     let results = match kind {
         StageKind::Sensor => &mut sensor.results,
         StageKind::Policy => &mut policy.as_mut().expect("policy stage").results,
