@@ -3,8 +3,9 @@
 # (tools/apf/manifests/agile_pf_rdkx5.toml: its control config, policy and schedule, no
 # auto-enable) with the simulator started first and a profile over the robot's that changes
 # only [devices] (the simulator's pseudo-terminals), [cpus] (this machine's 2 cores) and the
-# simulated set's stale limits. Nothing stands it up but the operator's enable, which this
-# script sends once control runs; the latency table is the one `apf up` prints.
+# simulated set's stale limits (rt/robots/agile_pf_on_sim_devices.toml, which the test uses
+# too). Nothing stands it up but the operator's enable, which this script sends once control
+# runs; the latency table is the one `apf up` prints.
 #
 #   tools/scripts/robot_on_sim.sh [SECONDS] [APF_UP_ARGS...]     # default 30 s
 #
@@ -20,26 +21,8 @@ apf="${CARGO_TARGET_DIR:-$repo/target}/release/apf"
 
 work=$(mktemp -d /tmp/apf-robot-on-sim.XXXXXX)
 bus="apf_robot_on_sim_$$"
-profile="$work/agile_pf_on_sim_devices.toml"
-cat > "$profile" <<EOF
-base = "$repo/rt/robots/agile_pf.toml"
-[robot]
-name = "agile_pf_on_sim_devices"
-note = "the robot's profile with the simulator's ptys in place of its USB devices"
-[stale]
-joint_state_ms = 20.0
-imu_ms = 50.0
-[devices]
-imu = "{run_dir}/dev/imu"
-joystick = "{run_dir}/dev/joystick"
-board = "{run_dir}/dev/board"
-[cpus]
-logger = 0
-sim = 0
-sensing = 0
-inference = 0
-control = 1
-EOF
+# The robot's profile with the simulator's devices and cores (shared with the test).
+profile="$repo/rt/robots/agile_pf_on_sim_devices.toml"
 
 manifest="$work/robot_on_sim.toml"
 python3 - "$repo/tools/apf/manifests/agile_pf_rdkx5.toml" "$profile" "$manifest" <<'EOF'

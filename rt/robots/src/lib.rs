@@ -1022,6 +1022,34 @@ mod tests {
         assert_eq!(agile_pf_joint_names().map(String::from), from_file.joints);
     }
 
+    /// The robot's set on the simulator's devices runs the robot's profile with only the
+    /// devices, the cores, the stale limits and the name changed: still a robot's profile.
+    #[test]
+    fn the_profile_for_the_simulators_devices_is_the_robots_but_its_devices() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let on_sim = RobotProfile::load(&dir.join("agile_pf_on_sim_devices.toml")).unwrap();
+        assert_eq!(on_sim.bases, vec![dir.join("agile_pf.toml")]);
+        assert!(!on_sim.simulated, "nothing may stand it up without an operator");
+        assert_eq!(on_sim.devices["board"], "{run_dir}/dev/board");
+        assert_eq!(on_sim.cpus["control"], 1);
+        let sim = RobotProfile::load(&dir.join("agile_pf_sim.toml")).unwrap();
+        assert_eq!(on_sim.stale_joint_state_ms, sim.stale_joint_state_ms);
+        assert_eq!(on_sim.stale_imu_ms, sim.stale_imu_ms);
+        let robot = agile_pf();
+        let as_robot = RobotProfile {
+            path: robot.path.clone(),
+            bases: robot.bases.clone(),
+            name: robot.name.clone(),
+            note: robot.note.clone(),
+            stale_joint_state_ms: robot.stale_joint_state_ms,
+            stale_imu_ms: robot.stale_imu_ms,
+            devices: robot.devices.clone(),
+            cpus: robot.cpus.clone(),
+            ..on_sim
+        };
+        assert_eq!(&as_robot, robot);
+    }
+
     /// A complete profile (joints a-f; abad, hip, knee limits for each leg).
     fn agile() -> String {
         let mut text = String::from(

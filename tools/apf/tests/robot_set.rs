@@ -31,35 +31,10 @@ fn repo() -> PathBuf {
 }
 
 /// The robot manifest with the simulator in front of it and the robot's profile laid under
-/// one with the simulator's devices, in `dir`.
+/// one with the simulator's devices (`rt/robots/agile_pf_on_sim_devices.toml`, which
+/// `tools/scripts/robot_on_sim.sh` runs too), in `dir`.
 fn robot_manifest_on_sim_devices(dir: &Path) -> PathBuf {
-    let robots = repo().join("rt/robots");
-    let profile = dir.join("agile_pf_on_sim_devices.toml");
-    std::fs::write(
-        &profile,
-        format!(
-            r#"base = "{}"
-[robot]
-name = "agile_pf_on_sim_devices"
-note = "the robot's profile with the simulator's ptys in place of its USB devices"
-[stale]
-joint_state_ms = 20.0
-imu_ms = 50.0
-[devices]
-imu = "{{run_dir}}/dev/imu"
-joystick = "{{run_dir}}/dev/joystick"
-board = "{{run_dir}}/dev/board"
-[cpus]
-logger = 0
-sim = 0
-sensing = 0
-inference = 0
-control = 1
-"#,
-            robots.join("agile_pf.toml").display()
-        ),
-    )
-    .unwrap();
+    let profile = repo().join("rt/robots/agile_pf_on_sim_devices.toml");
     let text = include_str!("../manifests/agile_pf_rdkx5.toml");
     let anchor = "\n# The HI14M0";
     assert!(
