@@ -1029,7 +1029,10 @@ mod tests {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
         let on_sim = RobotProfile::load(&dir.join("agile_pf_on_sim_devices.toml")).unwrap();
         assert_eq!(on_sim.bases, vec![dir.join("agile_pf.toml")]);
-        assert!(!on_sim.simulated, "nothing may stand it up without an operator");
+        assert!(
+            !on_sim.simulated,
+            "nothing may stand it up without an operator"
+        );
         assert_eq!(on_sim.devices["board"], "{run_dir}/dev/board");
         assert_eq!(on_sim.cpus["control"], 1);
         let sim = RobotProfile::load(&dir.join("agile_pf_sim.toml")).unwrap();
