@@ -27,6 +27,8 @@
 //!   subscribers' connections.
 //! - [`host`]: the machine a figure was measured on and how contended it was (steal, CPU
 //!   time outside the measured processes).
+//! - [`floor`]: the machine's own wake-up floor per core (a thread that only sleeps to a
+//!   grid), the tail no loop on that core can beat.
 //!
 //! What it must never do: allocate, lock or log on the real-time path after start-up.
 //!
@@ -43,6 +45,7 @@
 
 pub mod budget;
 pub mod clock;
+pub mod floor;
 pub mod host;
 pub mod latency;
 pub mod node;

@@ -19,6 +19,10 @@
 //! All three run control as shipped (`wake_spin_us = 50`, `cpu_latency_us = 0`). A table
 //! splits each one's action delay into its parts and gives the lock's state at the end.
 //!
+//! Before the cases, the machine's own wake-up floor (`rt::floor`: one SCHED_FIFO thread per
+//! core that only sleeps to a 1 kHz grid, for S seconds, at most 10): every stage of the set
+//! wakes at least once per step, so no case's tail can be read below it.
+//!
 //! `cargo bench -p apf --bench control_latency -- [--seconds S] [--json FILE] [--cases A,B]`
 //!
 //! Each case is a real `apf up` of the built-in manifest for S seconds (default 10); the numbers
@@ -221,7 +225,7 @@ fn stage(r: &Value, name: &str, key: &str) -> f64 {
 }
 
 fn main() {
-    let mut seconds = 10.0;
+    let mut seconds: f64 = 10.0;
     let mut json_out = None;
     let mut only: Option<Vec<String>> = None;
     let mut args = std::env::args().skip(1);
@@ -326,6 +330,24 @@ fn main() {
     let machine = Machine::describe();
     println!("machine: {machine}");
     println!("load average at start: {}", machine.loadavg_at_start);
+    let floor_opts = rt::floor::FloorOptions::all_cores(Duration::from_secs_f64(seconds.min(10.0)));
+    println!(
+        "wake-up floor ({} s, SCHED_FIFO {} thread per core sleeping to a 1 kHz grid, nothing else of ours running):",
+        floor_opts.duration.as_secs_f64(),
+        floor_opts.fifo_priority.unwrap_or(0)
+    );
+    let floor: Vec<Value> = rt::floor::measure(&floor_opts)
+        .iter()
+        .map(|core| {
+            println!("  {}", core.line(floor_opts.duration));
+            let us = |q: f64| core.lateness.value_at_quantile(q) as f64 / 1e3;
+            serde_json::json!({
+                "cpu": core.cpu, "pinned": core.pinned, "fifo": core.fifo, "wakeups": core.ticks,
+                "p50_us": us(0.5), "p99_us": us(0.99), "p999_us": us(0.999),
+                "max_us": core.lateness.max() as f64 / 1e3, "stalls_ge_1ms": core.stalls,
+            })
+        })
+        .collect();
     let no_figures = |e: std::io::Error| eprintln!("warning: no contention figures ({e})");
     for (k, c) in cases.iter().enumerate() {
         // The case's window: its hogs and its `apf up` (reaped by `status()`), whole.
@@ -531,7 +553,7 @@ fn main() {
         println!("{}", rt::host::CONTENDED_NOTE);
     }
     if let Some(path) = json_out {
-        let all: Vec<Value> = results
+        let cases: Vec<Value> = results
             .iter()
             .map(|(c, r, contention)| {
                 serde_json::json!({
@@ -543,6 +565,7 @@ fn main() {
                 })
             })
             .collect();
+        let all = serde_json::json!({ "wake_floor": floor, "cases": cases });
         std::fs::write(&path, serde_json::to_string_pretty(&all).unwrap()).unwrap();
         println!("reports written to {path}");
     }

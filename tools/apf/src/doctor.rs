@@ -18,11 +18,20 @@ pub struct DoctorArgs {
     /// Also check this manifest's files, configs, policies and devices.
     #[arg(long)]
     pub manifest: Option<PathBuf>,
+    /// Also measure this machine's wake-up floor for SECONDS: one SCHED_FIFO thread per core
+    /// sleeping to a 1 kHz grid, how late each wakes (p50 … max) and how often a core is held
+    /// for a millisecond or more. Run it with the set stopped.
+    #[arg(long, value_name = "SECONDS")]
+    pub wakeup: Option<f64>,
 }
 
 /// `apf doctor`: `Ok(false)` when the manifest check found a problem.
 pub fn run(args: &DoctorArgs) -> anyhow::Result<bool> {
+    let wakeup = args.wakeup.map(wake_seconds).transpose()?;
     grants()?;
+    if let Some(duration) = wakeup {
+        wake_floor(duration);
+    }
     match &args.manifest {
         Some(m) => check_manifest(m),
         None => Ok(true),
@@ -158,6 +167,38 @@ fn check_board(process: &str, args: &[String]) -> bool {
             println!("  {process} board {device}: FAILED: {e:#}");
             false
         }
+    }
+}
+
+/// `--wakeup SECONDS` checked: more than 0, at most an hour.
+fn wake_seconds(seconds: f64) -> anyhow::Result<std::time::Duration> {
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 3600.0) {
+        anyhow::bail!(
+            "--wakeup {seconds}: give the seconds to measure, more than 0 and at most 3600"
+        );
+    }
+    Ok(std::time::Duration::from_secs_f64(seconds))
+}
+
+/// The machine's wake-up floor on every core at once (`rt::floor`).
+fn wake_floor(duration: std::time::Duration) {
+    let seconds = duration.as_secs_f64();
+    let opts = rt::floor::FloorOptions::all_cores(duration);
+    let before = rt::host::CpuTimes::read().ok();
+    println!(
+        "wake-up floor: one SCHED_FIFO {} thread per core sleeping to a {} µs grid for {seconds} s",
+        opts.fifo_priority.unwrap_or(0),
+        opts.period_ns / 1_000
+    );
+    for core in rt::floor::measure(&opts) {
+        println!("  {}", core.line(opts.duration));
+    }
+    if let (Some(b), Ok(a)) = (before, rt::host::CpuTimes::read()) {
+        let d = a.since(&b);
+        println!(
+            "  steal {:.1} % of the CPU time meanwhile",
+            100.0 * d.steal as f64 / d.total().max(1) as f64
+        );
     }
 }
 

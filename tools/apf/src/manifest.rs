@@ -402,12 +402,30 @@ impl Manifest {
     }
 }
 
-/// The source tree this binary was built from.
+/// The source tree this binary was built from; when that tree is gone (moved or renamed
+/// after the build: cargo does not rebuild for a new path), the one the binary lies in
+/// (`<tree>/target/release/apf`), else the one the working directory is in.
 pub fn repo_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
-        .canonicalize()
-        .unwrap_or_else(|_| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../..")))
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    if let Ok(dir) = built.canonicalize()
+        && is_source_tree(&dir)
+    {
+        return dir;
+    }
+    let exe = std::env::current_exe().ok();
+    let cwd = std::env::current_dir().ok();
+    exe.iter()
+        .chain(cwd.iter())
+        .flat_map(|start| start.ancestors())
+        .find(|dir| is_source_tree(dir))
+        .map(Path::to_path_buf)
+        .unwrap_or(built)
+}
+
+/// `dir` holds this project's robot profiles and built-in manifest.
+fn is_source_tree(dir: &Path) -> bool {
+    dir.join("rt/robots/agile_pf.toml").is_file()
+        && dir.join("tools/apf/manifests/sim.toml").is_file()
 }
 
 /// Replaces `{run_dir}`, `{repo}` and `{manifest_dir}` in `s`.
@@ -482,6 +500,21 @@ pub fn check_services(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_source_tree_is_the_one_with_the_profiles_and_the_builtin_manifest() {
+        let repo = repo_dir();
+        assert!(is_source_tree(&repo), "{}", repo.display());
+        assert!(!is_source_tree(&repo.join("rt")));
+        let elsewhere = tempfile::tempdir().unwrap();
+        assert!(!is_source_tree(elsewhere.path()));
+        std::fs::create_dir_all(elsewhere.path().join("rt/robots")).unwrap();
+        std::fs::create_dir_all(elsewhere.path().join("tools/apf/manifests")).unwrap();
+        std::fs::write(elsewhere.path().join("rt/robots/agile_pf.toml"), "").unwrap();
+        assert!(!is_source_tree(elsewhere.path()), "the manifest is missing");
+        std::fs::write(elsewhere.path().join("tools/apf/manifests/sim.toml"), "").unwrap();
+        assert!(is_source_tree(elsewhere.path()));
+    }
 
     #[test]
     fn the_builtin_manifest_parses() {

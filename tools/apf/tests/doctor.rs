@@ -162,3 +162,36 @@ fn with_a_manifest_doctor_checks_each_file_policy_device_and_core_of_the_set() {
         "{l}"
     );
 }
+
+#[test]
+fn doctor_measures_each_cores_wake_up_floor_and_refuses_a_bad_duration() {
+    let out = Command::new(APF)
+        .args(["doctor", "--wakeup", "0.2"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    let header = line(&stdout, "wake-up floor:");
+    assert!(header.contains("sleeping to a 1000 µs grid"), "{header}");
+    let cores = std::thread::available_parallelism().unwrap().get();
+    for cpu in 0..cores {
+        let l = line(&stdout, &format!("  core {cpu} ("));
+        // 200 deadlines at 1 kHz (a stall skips some, counted with it).
+        assert!(
+            l.contains("wake-ups late p50") && l.contains("stalls >= 1 ms"),
+            "{l}"
+        );
+    }
+    assert!(
+        stdout.lines().any(|l| l.starts_with("  steal ")),
+        "{stdout}"
+    );
+
+    let bad = Command::new(APF)
+        .args(["doctor", "--wakeup", "0"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--wakeup 0: give the seconds"), "{err}");
+}
