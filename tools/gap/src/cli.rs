@@ -550,66 +550,14 @@ fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
     let models = crate::report::models_from_json(&report)
         .with_context(|| format!("report {}", a.report.display()))?;
     let h = &report["heldout"];
-    let source = h["source"].as_str().unwrap_or("");
-    match (source, !loaded.heldout.is_empty()) {
-        ("file", false) => tracing::warn!(
-            report = %a.report.display(),
-            "the report's held-out data was a separate file: pass it with --heldout to \
-             reproduce the report's held-out figures"
-        ),
-        ("split", true) => tracing::warn!(
-            report = %a.report.display(),
-            "the report held out blocks of its fit file, not a separate file: its held-out \
-             figures will not be reproduced with --heldout"
-        ),
-        _ => {}
-    }
-    let defaults = DiagnoseOptions::default();
-    let block_s = h["block_s"]
-        .as_f64()
-        .filter(|b| b.is_finite() && *b > 0.0)
-        .with_context(|| {
-            format!(
-                "report {}: `heldout.block_s` missing or not a positive number",
-                a.report.display()
-            )
-        })?;
-    let opts = DiagnoseOptions {
-        block_s,
-        heldout_every: h["every"]
-            .as_u64()
-            .map_or(defaults.heldout_every, |e| e as usize),
-        ..defaults
-    };
+    warn_heldout_differs(&a.report, h, !loaded.heldout.is_empty());
+    let opts = report_options(&a.report, h)?;
     let recordings = loaded.recordings();
     let sim =
         crate::diagnose::simulate_models(&loaded.plant, &recordings, &opts, &models, a.free_run)
             .with_context(|| format!("simulating {}", names(&a.data)))?;
     #[cfg(feature = "mujoco")]
-    let mujoco = match &a.mjcf {
-        Some(_) if loaded.plant.input == Input::Torque => bail!(
-            "--mjcf: the plant {} is driven by the logged torque (control.input = \"torque\"); \
-             the MuJoCo replay drives the position PD alone: compare in the gap tool's own \
-             plant (`apf gap simulate` without --mjcf)",
-            a.plant[0].display()
-        ),
-        Some(mjcf) => {
-            let config = match &a.sim_config {
-                Some(p) => sim::config::SimConfig::load(p)?,
-                None => sim::config::SimConfig::shipped(),
-            };
-            Some(crate::mujoco::replay(
-                mjcf,
-                &config,
-                &loaded.plant,
-                &recordings,
-                &models,
-                &sim,
-                a.free_run,
-            )?)
-        }
-        None => None,
-    };
+    let mujoco = mujoco_replay(&a, &loaded, &recordings, &models, &sim)?;
     #[cfg(feature = "mujoco")]
     let extra = mujoco.as_ref().map(|m| m.q.as_slice());
     #[cfg(not(feature = "mujoco"))]
@@ -619,35 +567,15 @@ fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
         &simulated_csv(&sim, &models, &recordings.data(), extra),
     )?;
     let mode = if a.free_run { "free-run" } else { "block-wise" };
-    let suffix = if a.free_run { "_free_run" } else { "" };
     eprintln!(
         "wrote {} ({mode}; {} joints)",
         a.out.display(),
         models.len()
     );
-    eprintln!(
-        "{:<20} {:<10} {:>14} {:>14} {:>10}",
-        "joint", "model", "held-out rms", "report", "|diff|"
-    );
-    let mut worst: f64 = 0.0;
-    for ((name, _), rms) in models.iter().zip(&sim.heldout_rms) {
-        for (mi, model) in crate::diagnose::ModelSet::NAMES.iter().enumerate() {
-            let reported = report["joints"][name][format!("rms_{model}{suffix}")].as_f64();
-            let diff = reported.map(|r| (r - rms[mi]).abs());
-            if let Some(d) = diff {
-                worst = worst.max(d);
-            }
-            eprintln!(
-                "{name:<20} {model:<10} {:>14.9} {:>14} {:>10}",
-                rms[mi],
-                reported.map_or("-".into(), |r| format!("{r:.9}")),
-                diff.map_or("-".into(), |d| format!("{d:.2e}"))
-            );
-        }
-    }
-    eprintln!("largest difference from the report's {mode} held-out figures: {worst:.2e} rad");
+    print_against_report(&report, &models, &sim.heldout_rms, a.free_run);
     #[cfg(feature = "mujoco")]
     if let (Some(m), Some(mjcf)) = (&mujoco, &a.mjcf) {
+        let suffix = if a.free_run { "_free_run" } else { "" };
         eprintln!("in MuJoCo ({}), {mode}:", mjcf.display());
         eprintln!(
             "{:<20} {:>14} {:>18} {:>8}",
@@ -663,6 +591,113 @@ fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Warns when the held-out data given is not the kind the report held out (`h`: its
+/// `heldout` object): its figures will not be reproduced.
+fn warn_heldout_differs(report: &Path, h: &serde_json::Value, heldout_given: bool) {
+    match (h["source"].as_str().unwrap_or(""), heldout_given) {
+        ("file", false) => tracing::warn!(
+            report = %report.display(),
+            "the report's held-out data was a separate file: pass it with --heldout to \
+             reproduce the report's held-out figures"
+        ),
+        ("split", true) => tracing::warn!(
+            report = %report.display(),
+            "the report held out blocks of its fit file, not a separate file: its held-out \
+             figures will not be reproduced with --heldout"
+        ),
+        _ => {}
+    }
+}
+
+/// The diagnosis options the report's blocks were made with (`h`: its `heldout` object).
+fn report_options(report: &Path, h: &serde_json::Value) -> anyhow::Result<DiagnoseOptions> {
+    let defaults = DiagnoseOptions::default();
+    let block_s = h["block_s"]
+        .as_f64()
+        .filter(|b| b.is_finite() && *b > 0.0)
+        .with_context(|| {
+            format!(
+                "report {}: `heldout.block_s` missing or not a positive number",
+                report.display()
+            )
+        })?;
+    Ok(DiagnoseOptions {
+        block_s,
+        heldout_every: h["every"]
+            .as_u64()
+            .map_or(defaults.heldout_every, |e| e as usize),
+        ..defaults
+    })
+}
+
+/// `--mjcf`: the report's models replayed in MuJoCo (refused for a torque-driven plant).
+#[cfg(feature = "mujoco")]
+fn mujoco_replay(
+    a: &SimulateArgs,
+    loaded: &Loaded,
+    recordings: &crate::diagnose::Recordings<'_>,
+    models: &[(String, crate::diagnose::ModelSet)],
+    sim: &crate::diagnose::Simulated,
+) -> anyhow::Result<Option<crate::mujoco::MujocoRun>> {
+    match &a.mjcf {
+        Some(_) if loaded.plant.input == Input::Torque => bail!(
+            "--mjcf: the plant {} is driven by the logged torque (control.input = \"torque\"); \
+             the MuJoCo replay drives the position PD alone: compare in the gap tool's own \
+             plant (`apf gap simulate` without --mjcf)",
+            a.plant[0].display()
+        ),
+        Some(mjcf) => {
+            let config = match &a.sim_config {
+                Some(p) => sim::config::SimConfig::load(p)?,
+                None => sim::config::SimConfig::shipped(),
+            };
+            Ok(Some(crate::mujoco::replay(
+                mjcf,
+                &config,
+                &loaded.plant,
+                recordings,
+                models,
+                sim,
+                a.free_run,
+            )?))
+        }
+        None => Ok(None),
+    }
+}
+
+/// The simulated held-out RMS per joint and model beside the report's, and the largest
+/// difference.
+fn print_against_report(
+    report: &serde_json::Value,
+    models: &[(String, crate::diagnose::ModelSet)],
+    heldout_rms: &[[f64; 3]],
+    free_run: bool,
+) {
+    let mode = if free_run { "free-run" } else { "block-wise" };
+    let suffix = if free_run { "_free_run" } else { "" };
+    eprintln!(
+        "{:<20} {:<10} {:>14} {:>14} {:>10}",
+        "joint", "model", "held-out rms", "report", "|diff|"
+    );
+    let mut worst: f64 = 0.0;
+    for ((name, _), rms) in models.iter().zip(heldout_rms) {
+        for (mi, model) in crate::diagnose::ModelSet::NAMES.iter().enumerate() {
+            let reported = report["joints"][name][format!("rms_{model}{suffix}")].as_f64();
+            let diff = reported.map(|r| (r - rms[mi]).abs());
+            if let Some(d) = diff {
+                worst = worst.max(d);
+            }
+            eprintln!(
+                "{name:<20} {model:<10} {:>14.9} {:>14} {:>10}",
+                rms[mi],
+                reported.map_or("-".into(), |r| format!("{r:.9}")),
+                diff.map_or("-".into(), |d| format!("{d:.2e}"))
+            );
+        }
+    }
+    eprintln!("largest difference from the report's {mode} held-out figures: {worst:.2e} rad");
 }
 
 /// The CSV of [`run_simulate`]: one row per sample of each recording.
@@ -718,33 +753,7 @@ fn simulated_csv(
 }
 
 fn run_selftest(a: SelftestArgs) -> anyhow::Result<bool> {
-    let mut hidden: Vec<(Option<Effect>, Integrator, &str)> = Vec::new();
-    for name in &a.effect {
-        match name.as_str() {
-            "all" => {
-                hidden.extend(
-                    Effect::ALL
-                        .iter()
-                        .map(|e| (Some(*e), Integrator::Own, e.name())),
-                );
-                hidden.push((None, Integrator::Own, "none"));
-                hidden.extend(Integrator::CLEAN.iter().map(|(n, i)| (None, *i, *n)));
-            }
-            "none" => hidden.push((None, Integrator::Own, "none")),
-            n => match Integrator::CLEAN.iter().find(|(c, _)| *c == n) {
-                Some((c, i)) => hidden.push((None, *i, c)),
-                None => {
-                    let e = Effect::parse(n).with_context(|| {
-                        format!(
-                            "--effect: unknown effect `{n}` (all, none, clean-euler4k, \
-                             clean-euler1k or an effect name)"
-                        )
-                    })?;
-                    hidden.push((Some(e), Integrator::Own, e.name()));
-                }
-            },
-        }
-    }
+    let hidden = selftest_cases(&a.effect)?;
     let cfg = SelftestConfig {
         duration_s: a.duration,
         joints: a.joints,
@@ -793,28 +802,7 @@ fn run_selftest(a: SelftestArgs) -> anyhow::Result<bool> {
                 s.found
             );
             if let Some(k) = &a.keep {
-                let dir = k.join(format!("{name}-{seed}"));
-                std::fs::create_dir_all(&dir)
-                    .with_context(|| format!("creating {}", dir.display()))?;
-                write(
-                    &dir.join("plant.toml"),
-                    &case.plant.to_toml_string(case.control.0, case.control.1),
-                )?;
-                write(&dir.join("fit.csv"), &case.fit.to_csv())?;
-                if let Some(hd) = &case.heldout {
-                    write(&dir.join("heldout.csv"), &hd.to_csv())?;
-                }
-                write(&dir.join("answer.txt"), &format!("{truth}\n"))?;
-                write(&dir.join("out.json"), &Report::from_diagnosis(&d).to_json())?;
-                write(
-                    &dir.join("report.html"),
-                    &crate::html::render(
-                        &d,
-                        &std::iter::once(&case.fit)
-                            .chain(case.heldout.as_ref())
-                            .collect::<Vec<_>>(),
-                    ),
-                )?;
+                keep_case(&k.join(format!("{name}-{seed}")), &case, &d, &truth)?;
             }
             rows.push(serde_json::json!({
                 "hidden": name, "seed": seed, "truth": truth,
@@ -830,6 +818,70 @@ fn run_selftest(a: SelftestArgs) -> anyhow::Result<bool> {
         write(p, &serde_json::to_string_pretty(&rows).unwrap_or_default())?;
     }
     Ok(failed == 0)
+}
+
+/// `--effect`'s names as the cases to make: the hidden effect (if any), the integrator that
+/// makes the data, the case's name. `all` is every effect, `none` and the clean cases.
+fn selftest_cases(effects: &[String]) -> anyhow::Result<Vec<(Option<Effect>, Integrator, &str)>> {
+    let mut hidden: Vec<(Option<Effect>, Integrator, &str)> = Vec::new();
+    for name in effects {
+        match name.as_str() {
+            "all" => {
+                hidden.extend(
+                    Effect::ALL
+                        .iter()
+                        .map(|e| (Some(*e), Integrator::Own, e.name())),
+                );
+                hidden.push((None, Integrator::Own, "none"));
+                hidden.extend(Integrator::CLEAN.iter().map(|(n, i)| (None, *i, *n)));
+            }
+            "none" => hidden.push((None, Integrator::Own, "none")),
+            n => match Integrator::CLEAN.iter().find(|(c, _)| *c == n) {
+                Some((c, i)) => hidden.push((None, *i, c)),
+                None => {
+                    let e = Effect::parse(n).with_context(|| {
+                        format!(
+                            "--effect: unknown effect `{n}` (all, none, clean-euler4k, \
+                             clean-euler1k or an effect name)"
+                        )
+                    })?;
+                    hidden.push((Some(e), Integrator::Own, e.name()));
+                }
+            },
+        }
+    }
+    Ok(hidden)
+}
+
+/// Writes a case and its diagnosis into `dir`: the plant file, the recordings, the answer,
+/// the report and its HTML (`selftest --keep`).
+fn keep_case(
+    dir: &std::path::Path,
+    case: &crate::selftest::Case,
+    d: &crate::diagnose::Diagnosis,
+    truth: &str,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    write(
+        &dir.join("plant.toml"),
+        &case.plant.to_toml_string(case.control.0, case.control.1),
+    )?;
+    write(&dir.join("fit.csv"), &case.fit.to_csv())?;
+    if let Some(hd) = &case.heldout {
+        write(&dir.join("heldout.csv"), &hd.to_csv())?;
+    }
+    write(&dir.join("answer.txt"), &format!("{truth}\n"))?;
+    write(&dir.join("out.json"), &Report::from_diagnosis(d).to_json())?;
+    write(
+        &dir.join("report.html"),
+        &crate::html::render(
+            d,
+            &std::iter::once(&case.fit)
+                .chain(case.heldout.as_ref())
+                .collect::<Vec<_>>(),
+        ),
+    )?;
+    Ok(())
 }
 
 fn run_excite(a: ExciteArgs) -> anyhow::Result<()> {

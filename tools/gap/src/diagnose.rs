@@ -919,53 +919,31 @@ pub fn diagnose(
     diagnose_recordings(plant, &Recordings::single(fit, heldout), opts, progress)
 }
 
-/// Run the diagnosis on several recordings: the joints are those of the first fit recording.
-pub fn diagnose_recordings(
-    plant: &Plant,
-    recordings: &Recordings<'_>,
-    opts: &DiagnoseOptions,
-    progress: ProgressFn<'_>,
-) -> Result<Diagnosis, DiagnoseError> {
-    let fit = recordings
-        .first()
-        .ok_or_else(|| DiagnoseError::TooShort("no fit recording".into()))?;
-    let names: Vec<String> = fit.joints.iter().map(|j| j.name.clone()).collect();
-    recordings.check(plant, &names)?;
-    let fit::Split {
-        fit: fit_blocks,
-        valid: valid_blocks,
-        held: held_blocks,
-        source,
-    } = recordings.split(opts);
-    if fit_blocks.is_empty()
-        || valid_blocks.is_empty()
-        || held_blocks.is_empty()
-        || count(&fit_blocks) < 50
-    {
+/// Refuses a split with an empty set or fewer than 50 fit samples.
+fn enough_data(fit: &[Block], valid: &[Block], held: &[Block]) -> Result<(), DiagnoseError> {
+    if fit.is_empty() || valid.is_empty() || held.is_empty() || count(fit) < 50 {
         return Err(DiagnoseError::TooShort(format!(
             "too little data: {} fit, {} validation and {} held-out samples",
-            count(&fit_blocks),
-            count(&valid_blocks),
-            count(&held_blocks)
+            count(fit),
+            count(valid),
+            count(held)
         )));
     }
-    // Screening sees all fit data: effects such as a torque limit only show in a few blocks.
-    let screen_blocks: Vec<Block> = fit_blocks.clone();
-    let ctxs: Vec<JointCtx<'_>> = names
-        .iter()
-        .map(|n| joint_ctx(plant, recordings, n, opts))
-        .collect();
-    let specs: Vec<&JointSpec> = fit
-        .joints
-        .iter()
-        .filter_map(|j| plant.joint(&j.name))
-        .collect();
-    let sets = Sets {
-        fit: &fit_blocks,
-        screen: &screen_blocks,
-        valid: &valid_blocks,
-        held: &held_blocks,
-    };
+    Ok(())
+}
+
+/// Diagnoses every joint alone ([`diagnose_joint`]), on `opts.threads` threads (0: one per
+/// core) taking the next joint as each finishes; the progress is 0.9 of the whole, shared
+/// equally by the joints. The outcomes in joint order.
+fn diagnose_joints(
+    fit: &Recording,
+    ctxs: &[JointCtx<'_>],
+    specs: &[&JointSpec],
+    tolerance: &crate::tolerance::Tolerances,
+    sets: &Sets<'_>,
+    opts: &DiagnoseOptions,
+    progress: ProgressFn<'_>,
+) -> Vec<Outcome> {
     let nj = ctxs.len();
     let fractions = Mutex::new(vec![0.0; nj]);
     let report = |j: usize, f: f64, what: &str| {
@@ -1001,14 +979,9 @@ pub fn diagnose_recordings(
                         break;
                     }
                     let t0 = std::time::Instant::now();
-                    let o = diagnose_joint(
-                        &ctxs[j],
-                        specs[j],
-                        &plant.tolerance,
-                        &sets,
-                        opts,
-                        &|f, w| report(j, f, w),
-                    );
+                    let o = diagnose_joint(&ctxs[j], specs[j], tolerance, sets, opts, &|f, w| {
+                        report(j, f, w)
+                    });
                     tracing::debug!(
                         joint = %specs[j].name,
                         seconds = t0.elapsed().as_secs_f64(),
@@ -1022,12 +995,52 @@ pub fn diagnose_recordings(
             });
         }
     });
-    let mut outcomes: Vec<Outcome> = outcomes
+    outcomes
         .into_inner()
         .unwrap_or_else(|e| e.into_inner())
         .into_iter()
         .map(|o| o.expect("every joint was diagnosed"))
+        .collect()
+}
+
+/// Run the diagnosis on several recordings: the joints are those of the first fit recording.
+pub fn diagnose_recordings(
+    plant: &Plant,
+    recordings: &Recordings<'_>,
+    opts: &DiagnoseOptions,
+    progress: ProgressFn<'_>,
+) -> Result<Diagnosis, DiagnoseError> {
+    let fit = recordings
+        .first()
+        .ok_or_else(|| DiagnoseError::TooShort("no fit recording".into()))?;
+    let names: Vec<String> = fit.joints.iter().map(|j| j.name.clone()).collect();
+    recordings.check(plant, &names)?;
+    let fit::Split {
+        fit: fit_blocks,
+        valid: valid_blocks,
+        held: held_blocks,
+        source,
+    } = recordings.split(opts);
+    enough_data(&fit_blocks, &valid_blocks, &held_blocks)?;
+    // Screening sees all fit data: effects such as a torque limit only show in a few blocks.
+    let screen_blocks: Vec<Block> = fit_blocks.clone();
+    let ctxs: Vec<JointCtx<'_>> = names
+        .iter()
+        .map(|n| joint_ctx(plant, recordings, n, opts))
         .collect();
+    let specs: Vec<&JointSpec> = fit
+        .joints
+        .iter()
+        .filter_map(|j| plant.joint(&j.name))
+        .collect();
+    let sets = Sets {
+        fit: &fit_blocks,
+        screen: &screen_blocks,
+        valid: &valid_blocks,
+        held: &held_blocks,
+    };
+    let tolerance = &plant.tolerance;
+    let mut outcomes = diagnose_joints(fit, &ctxs, &specs, tolerance, &sets, opts, progress);
     progress(0.9, "sharing values across joints");
     share_values(&ctxs, &mut outcomes, &sets);
     // The keep rule once more on the final models: sharing or a later refit may have taken

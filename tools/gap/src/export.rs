@@ -136,140 +136,232 @@ pub fn export_mjcf(
             root.tag_name().name()
         )));
     }
-    let defaults = Defaults::of(root);
-    let in_default = |n: roxmltree::Node<'_, '_>| n.ancestors().any(|a| a.has_tag_name("default"));
-    let joints: Vec<roxmltree::Node<'_, '_>> = root
-        .descendants()
-        .filter(|n| n.has_tag_name("joint") && !in_default(*n) && n.attribute("name").is_some())
-        .collect();
-    let motors: Vec<roxmltree::Node<'_, '_>> = root
-        .descendants()
-        .filter(|n| {
-            (n.has_tag_name("motor") || n.has_tag_name("general"))
-                && n.parent().is_some_and(|p| p.has_tag_name("actuator"))
-        })
-        .collect();
+    let model = Mjcf::of(root);
     let mut edits: Vec<(Range<usize>, String)> = Vec::new();
     let mut out = MjcfExport::default();
     for (joint, list) in changes(models) {
         if list.is_empty() {
             continue;
         }
-        let get = |k: ParamKey| list.iter().find(|c| c.key == k);
-        let node = joints
+        let node = model
+            .joints
             .iter()
             .find(|n| n.attribute("name") == Some(joint.as_str()))
             .ok_or_else(|| {
-                let names: Vec<&str> = joints.iter().filter_map(|n| n.attribute("name")).collect();
+                let names: Vec<&str> = model
+                    .joints
+                    .iter()
+                    .filter_map(|n| n.attribute("name"))
+                    .collect();
                 err(format!(
                     "the report changes joint `{joint}`, which the model does not have (its \
                      joints: {})",
                     names.join(", ")
                 ))
             })?;
-        for (key, attr) in [
-            (ParamKey::Inertia, "armature"),
-            (ParamKey::Damping, "damping"),
-            (ParamKey::Friction, "frictionloss"),
-        ] {
-            let Some(c) = get(key) else { continue };
-            let was = defaults
-                .value(*node, "joint", attr)
-                .map(|v| parse_num(v, &joint, attr).map_err(&err))
-                .transpose()?
-                .unwrap_or(0.0);
-            let now = was + c.delta();
-            if now < 0.0 {
-                return Err(err(format!(
-                    "joint `{joint}`: {attr} would be {} (the model's {} plus the diagnosis's \
-                     {} {:+}): the model and the plant file disagree on the nominal",
-                    num(now),
-                    num(was),
-                    key.as_str(),
-                    c.delta()
-                )));
-            }
-            edits.push(set_attr(*node, attr, &num(now)));
-            out.written
-                .push(format!("{joint} {attr} {} -> {}", num(was), num(now)));
-            if key == ParamKey::Friction {
-                out.written.push(format!(
-                    "{joint} (frictionloss is MuJoCo's dry-friction constraint; the diagnosis's \
-                     Coulomb friction is smoothed by tanh over {} rad/s: near standstill the two \
-                     differ)",
-                    sim::joint::FRICTION_SMOOTHING_RAD_S
-                ));
-            }
+        let changed = JointChanges {
+            joint: &joint,
+            list: &list,
+        };
+        joint_edits(&model, *node, &changed, &mut edits, &mut out).map_err(err)?;
+        motor_edits(&model, &changed, &mut edits, &mut out).map_err(err)?;
+        out.not_in_mjcf.extend(not_in_mjcf(&joint, &list));
+    }
+    let at = start_tag_end(xml, root.range().start)
+        .ok_or_else(|| err("the <mujoco> start tag does not end".into()))?;
+    edits.push((at..at, export_note(report_name, &out)));
+    edits.sort_by_key(|(r, _)| std::cmp::Reverse(r.start));
+    let mut text = xml.to_string();
+    for (r, s) in edits {
+        text.replace_range(r, &s);
+    }
+    roxmltree::Document::parse(&text).map_err(|e| err(format!("the edited model: {e}")))?;
+    out.xml = text;
+    Ok(out)
+}
+
+/// What the export reads of a model: its default classes, its joints (outside `<default>`,
+/// named) and its motors (`<motor>` or `<general>` in `<actuator>`).
+struct Mjcf<'a, 'i> {
+    defaults: Defaults<'a, 'i>,
+    joints: Vec<NodeRef<'a, 'i>>,
+    motors: Vec<NodeRef<'a, 'i>>,
+}
+
+impl<'a, 'i> Mjcf<'a, 'i> {
+    fn of(root: NodeRef<'a, 'i>) -> Self {
+        let in_default = |n: NodeRef<'_, '_>| n.ancestors().any(|a| a.has_tag_name("default"));
+        let joints = root
+            .descendants()
+            .filter(|n| n.has_tag_name("joint") && !in_default(*n) && n.attribute("name").is_some())
+            .collect();
+        let motors = root
+            .descendants()
+            .filter(|n| {
+                (n.has_tag_name("motor") || n.has_tag_name("general"))
+                    && n.parent().is_some_and(|p| p.has_tag_name("actuator"))
+            })
+            .collect();
+        Mjcf {
+            defaults: Defaults::of(root),
+            joints,
+            motors,
         }
-        let gain = get(ParamKey::Gain);
-        let limit = get(ParamKey::TorqueLimit);
-        if gain.is_some() || limit.is_some() {
-            let motor = motors
-                .iter()
-                .find(|n| n.attribute("joint") == Some(joint.as_str()))
-                .ok_or_else(|| {
-                    err(format!(
-                        "joint `{joint}`: the report changes its torque gain or limit, and no \
-                         <motor> or <general> in <actuator> drives it"
-                    ))
-                })?;
-            let kind = motor.tag_name().name();
-            if let Some(g) = gain {
-                let was = match defaults.value(*motor, kind, "gear") {
-                    Some(v) => {
-                        let first = v.split_whitespace().next().unwrap_or("");
-                        parse_num(first, &joint, "gear").map_err(&err)?
-                    }
-                    None => 1.0,
-                };
-                let now = was * g.ratio();
-                edits.push(set_attr(*motor, "gear", &num(now)));
-                out.written
-                    .push(format!("{joint} motor gear {} -> {}", num(was), num(now)));
-            }
-            if let Some(l) = limit {
-                let was = defaults
-                    .value(*motor, kind, "forcerange")
-                    .filter(|_| defaults.value(*motor, kind, "forcelimited") != Some("false"))
-                    .map(|v| {
-                        v.split_whitespace()
-                            .filter_map(|x| x.parse::<f64>().ok())
-                            .fold(0.0_f64, |a, x| a.max(x.abs()))
-                    })
-                    .filter(|v| *v > 0.0);
-                let now = was.map_or(l.corrected, |w| w * l.ratio());
-                let text = format!("{} {}", num(-now), num(now));
-                edits.push(set_attr(*motor, "forcerange", &text));
-                edits.push(set_attr(*motor, "forcelimited", "true"));
-                out.written.push(format!(
-                    "{joint} motor forcerange {} -> ±{}",
-                    was.map_or("none".into(), |w| format!("±{}", num(w))),
-                    num(now)
-                ));
-            }
+    }
+}
+
+/// One joint's changes.
+struct JointChanges<'c> {
+    joint: &'c str,
+    list: &'c [ParamChange],
+}
+
+impl JointChanges<'_> {
+    fn get(&self, k: ParamKey) -> Option<&ParamChange> {
+        self.list.iter().find(|c| c.key == k)
+    }
+}
+
+/// The joint element's edits: armature, damping and frictionloss with the differences added
+/// (a negative result is an error: the model and the plant file disagree on the nominal).
+fn joint_edits(
+    model: &Mjcf<'_, '_>,
+    node: NodeRef<'_, '_>,
+    changed: &JointChanges<'_>,
+    edits: &mut Vec<(Range<usize>, String)>,
+    out: &mut MjcfExport,
+) -> Result<(), String> {
+    let joint = changed.joint;
+    for (key, attr) in [
+        (ParamKey::Inertia, "armature"),
+        (ParamKey::Damping, "damping"),
+        (ParamKey::Friction, "frictionloss"),
+    ] {
+        let Some(c) = changed.get(key) else { continue };
+        let was = model
+            .defaults
+            .value(node, "joint", attr)
+            .map(|v| parse_num(v, joint, attr))
+            .transpose()?
+            .unwrap_or(0.0);
+        let now = was + c.delta();
+        if now < 0.0 {
+            return Err(format!(
+                "joint `{joint}`: {attr} would be {} (the model's {} plus the diagnosis's \
+                 {} {:+}): the model and the plant file disagree on the nominal",
+                num(now),
+                num(was),
+                key.as_str(),
+                c.delta()
+            ));
         }
-        for c in &list {
-            if matches!(
+        edits.push(set_attr(node, attr, &num(now)));
+        out.written
+            .push(format!("{joint} {attr} {} -> {}", num(was), num(now)));
+        if key == ParamKey::Friction {
+            out.written.push(format!(
+                "{joint} (frictionloss is MuJoCo's dry-friction constraint; the diagnosis's \
+                 Coulomb friction is smoothed by tanh over {} rad/s: near standstill the two \
+                 differ)",
+                sim::joint::FRICTION_SMOOTHING_RAD_S
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The joint's motor's edits: its gear scaled by the torque gain, its force range by the
+/// torque limit (or set to it when the model has none). A change with no motor driving the
+/// joint is an error.
+fn motor_edits(
+    model: &Mjcf<'_, '_>,
+    changed: &JointChanges<'_>,
+    edits: &mut Vec<(Range<usize>, String)>,
+    out: &mut MjcfExport,
+) -> Result<(), String> {
+    let joint = changed.joint;
+    let gain = changed.get(ParamKey::Gain);
+    let limit = changed.get(ParamKey::TorqueLimit);
+    if gain.is_none() && limit.is_none() {
+        return Ok(());
+    }
+    let motor = model
+        .motors
+        .iter()
+        .find(|n| n.attribute("joint") == Some(joint))
+        .ok_or_else(|| {
+            format!(
+                "joint `{joint}`: the report changes its torque gain or limit, and no \
+                 <motor> or <general> in <actuator> drives it"
+            )
+        })?;
+    let kind = motor.tag_name().name();
+    let defaults = &model.defaults;
+    if let Some(g) = gain {
+        let was = match defaults.value(*motor, kind, "gear") {
+            Some(v) => {
+                let first = v.split_whitespace().next().unwrap_or("");
+                parse_num(first, joint, "gear")?
+            }
+            None => 1.0,
+        };
+        let now = was * g.ratio();
+        edits.push(set_attr(*motor, "gear", &num(now)));
+        out.written
+            .push(format!("{joint} motor gear {} -> {}", num(was), num(now)));
+    }
+    if let Some(l) = limit {
+        let was = defaults
+            .value(*motor, kind, "forcerange")
+            .filter(|_| defaults.value(*motor, kind, "forcelimited") != Some("false"))
+            .map(|v| {
+                v.split_whitespace()
+                    .filter_map(|x| x.parse::<f64>().ok())
+                    .fold(0.0_f64, |a, x| a.max(x.abs()))
+            })
+            .filter(|v| *v > 0.0);
+        let now = was.map_or(l.corrected, |w| w * l.ratio());
+        let text = format!("{} {}", num(-now), num(now));
+        edits.push(set_attr(*motor, "forcerange", &text));
+        edits.push(set_attr(*motor, "forcelimited", "true"));
+        out.written.push(format!(
+            "{joint} motor forcerange {} -> ±{}",
+            was.map_or("none".into(), |w| format!("±{}", num(w))),
+            num(now)
+        ));
+    }
+    Ok(())
+}
+
+/// The changes of `joint` MJCF cannot hold, one line each.
+fn not_in_mjcf(joint: &str, list: &[ParamChange]) -> Vec<String> {
+    list.iter()
+        .filter(|c| {
+            !matches!(
                 c.key,
                 ParamKey::Inertia
                     | ParamKey::Damping
                     | ParamKey::Friction
                     | ParamKey::Gain
                     | ParamKey::TorqueLimit
-            ) {
-                continue;
-            }
-            out.not_in_mjcf.push(format!(
+            )
+        })
+        .map(|c| {
+            format!(
                 "{joint} {} {} -> {} {} ({:+})",
                 c.key.as_str(),
                 num(c.nominal),
                 num(c.corrected),
                 c.key.unit(),
                 c.delta()
-            ));
-        }
-    }
-    // The comment block right after the <mujoco ...> start tag.
+            )
+        })
+        .collect()
+}
+
+/// The comment block right after the `<mujoco ...>` start tag: what was written, and what
+/// MJCF cannot hold.
+fn export_note(report_name: &str, out: &MjcfExport) -> String {
     let mut note = format!(
         "\n  <!-- apf gap export: the corrected joint models of {} written over this model \
          (differences from the nominal added).",
@@ -289,17 +381,7 @@ pub fn export_mjcf(
         }
     }
     note.push_str(" -->");
-    let at = start_tag_end(xml, root.range().start)
-        .ok_or_else(|| err("the <mujoco> start tag does not end".into()))?;
-    edits.push((at..at, note));
-    edits.sort_by_key(|(r, _)| std::cmp::Reverse(r.start));
-    let mut text = xml.to_string();
-    for (r, s) in edits {
-        text.replace_range(r, &s);
-    }
-    roxmltree::Document::parse(&text).map_err(|e| err(format!("the edited model: {e}")))?;
-    out.xml = text;
-    Ok(out)
+    note
 }
 
 fn parse_num(v: &str, joint: &str, attr: &str) -> Result<f64, String> {
@@ -441,129 +523,11 @@ pub fn export_sim_config(
         let was = base.actuator_of(i);
         let offset_was = base.encoder_offsets_rad()[i];
         let (now, offset) = apply(&was, offset_was, &list);
-        for c in &list {
-            if c.key == ParamKey::Backlash {
-                not_applied.push(format!(
-                    "{joint} backlash {} rad: neither simulator models a dead band",
-                    num(c.corrected)
-                ));
-            }
-            if c.key == ParamKey::Gravity {
-                not_applied.push(format!(
-                    "{joint} gravity {:+} N·m: apf-sim adds it as gravity_nm; MuJoCo takes gravity \
-                     from the bodies (change the link masses there)",
-                    c.delta()
-                ));
-            }
-        }
+        not_applied.extend(unapplied(&joint, &list));
         let o = overrides.entry(joint.clone()).or_default();
-        let mut put = |key: &str, from: f64, to: f64, slot: &mut Option<f64>| {
-            if to != from || slot.is_some() {
-                *slot = Some(to);
-            }
-            if to != from {
-                written.push(format!("{joint} {key} {} -> {}", num(from), num(to)));
-            }
-        };
-        put(
-            "armature_kgm2",
-            was.armature_kgm2,
-            now.armature_kgm2,
-            &mut o.armature_kgm2,
-        );
-        put(
-            "damping_nms_per_rad",
-            was.damping_nms_per_rad,
-            now.damping_nms_per_rad,
-            &mut o.damping_nms_per_rad,
-        );
-        put(
-            "friction_nm",
-            was.friction_nm,
-            now.friction_nm,
-            &mut o.friction_nm,
-        );
-        put(
-            "gravity_nm",
-            was.gravity_nm,
-            now.gravity_nm,
-            &mut o.gravity_nm,
-        );
-        put(
-            "torque_limit_nm",
-            was.torque_limit_nm,
-            now.torque_limit_nm,
-            &mut o.torque_limit_nm,
-        );
-        put(
-            "no_load_speed_rad_s",
-            was.no_load_speed_rad_s,
-            now.no_load_speed_rad_s,
-            &mut o.no_load_speed_rad_s,
-        );
-        put(
-            "velocity_limit_rad_s",
-            was.velocity_limit_rad_s,
-            now.velocity_limit_rad_s,
-            &mut o.velocity_limit_rad_s,
-        );
-        put(
-            "torque_gain",
-            was.torque_gain,
-            now.torque_gain,
-            &mut o.torque_gain,
-        );
-        put("delay_s", was.delay_s, now.delay_s, &mut o.delay_s);
-        put(
-            "stribeck_nm",
-            was.stribeck_nm,
-            now.stribeck_nm,
-            &mut o.stribeck_nm,
-        );
-        put(
-            "stribeck_velocity_rad_s",
-            was.stribeck_velocity_rad_s,
-            now.stribeck_velocity_rad_s,
-            &mut o.stribeck_velocity_rad_s,
-        );
-        put(
-            "load_friction",
-            was.load_friction,
-            now.load_friction,
-            &mut o.load_friction,
-        );
-        put(
-            "back_emf_nms_per_rad",
-            was.back_emf_nms_per_rad,
-            now.back_emf_nms_per_rad,
-            &mut o.back_emf_nms_per_rad,
-        );
-        put("offset_rad", offset_was, offset, &mut o.offset_rad);
+        put_changed(&joint, (&was, offset_was), (&now, offset), o, &mut written);
     }
-    // The base text with its own `[joints.*]` tables replaced by the merged ones.
-    let mut doc: toml_edit::DocumentMut = base_text
-        .parse()
-        .map_err(|e: toml_edit::TomlError| err(base_name, e.to_string()))?;
-    let mut joints = toml_edit::Table::new();
-    joints.set_implicit(true);
-    for (name, o) in &overrides {
-        let mut t = toml_edit::Table::new();
-        let v = toml::Value::try_from(o).map_err(|e| err(base_name, e.to_string()))?;
-        if let toml::Value::Table(kv) = v {
-            for (k, v) in kv {
-                if let toml::Value::Float(x) = v {
-                    t.insert(&k, toml_edit::value(x));
-                }
-            }
-        }
-        if !t.is_empty() {
-            joints.insert(name, toml_edit::Item::Table(t));
-        }
-    }
-    doc.remove("joints");
-    if !joints.is_empty() {
-        doc.insert("joints", toml_edit::Item::Table(joints));
-    }
+    let doc = with_joint_tables(base_text, &overrides).map_err(|e| err(base_name, e))?;
     let mut header = format!(
         "# apf gap export: the corrected joint models of {report_name} over {base_name}: per \
          joint the\n# [actuator] keys that differ ([joints.<name>], differences from the \
@@ -583,6 +547,138 @@ pub fn export_sim_config(
         written,
         not_applied,
     })
+}
+
+/// The changes of `joint` the simulators do not apply, one line each.
+fn unapplied(joint: &str, list: &[ParamChange]) -> Vec<String> {
+    let mut out = Vec::new();
+    for c in list {
+        if c.key == ParamKey::Backlash {
+            out.push(format!(
+                "{joint} backlash {} rad: neither simulator models a dead band",
+                num(c.corrected)
+            ));
+        }
+        if c.key == ParamKey::Gravity {
+            out.push(format!(
+                "{joint} gravity {:+} N·m: apf-sim adds it as gravity_nm; MuJoCo takes gravity \
+                 from the bodies (change the link masses there)",
+                c.delta()
+            ));
+        }
+    }
+    out
+}
+
+/// A joint parameter of the sim config: its key, its value, its override slot.
+type ActuatorKey = (
+    &'static str,
+    fn(&JointParams) -> f64,
+    fn(&mut sim::joint::JointOverride) -> &mut Option<f64>,
+);
+
+/// Every `[actuator]` key of a joint, in the order the lines are written.
+const ACTUATOR_KEYS: [ActuatorKey; 13] = [
+    (
+        "armature_kgm2",
+        |p| p.armature_kgm2,
+        |o| &mut o.armature_kgm2,
+    ),
+    (
+        "damping_nms_per_rad",
+        |p| p.damping_nms_per_rad,
+        |o| &mut o.damping_nms_per_rad,
+    ),
+    ("friction_nm", |p| p.friction_nm, |o| &mut o.friction_nm),
+    ("gravity_nm", |p| p.gravity_nm, |o| &mut o.gravity_nm),
+    (
+        "torque_limit_nm",
+        |p| p.torque_limit_nm,
+        |o| &mut o.torque_limit_nm,
+    ),
+    (
+        "no_load_speed_rad_s",
+        |p| p.no_load_speed_rad_s,
+        |o| &mut o.no_load_speed_rad_s,
+    ),
+    (
+        "velocity_limit_rad_s",
+        |p| p.velocity_limit_rad_s,
+        |o| &mut o.velocity_limit_rad_s,
+    ),
+    ("torque_gain", |p| p.torque_gain, |o| &mut o.torque_gain),
+    ("delay_s", |p| p.delay_s, |o| &mut o.delay_s),
+    ("stribeck_nm", |p| p.stribeck_nm, |o| &mut o.stribeck_nm),
+    (
+        "stribeck_velocity_rad_s",
+        |p| p.stribeck_velocity_rad_s,
+        |o| &mut o.stribeck_velocity_rad_s,
+    ),
+    (
+        "load_friction",
+        |p| p.load_friction,
+        |o| &mut o.load_friction,
+    ),
+    (
+        "back_emf_nms_per_rad",
+        |p| p.back_emf_nms_per_rad,
+        |o| &mut o.back_emf_nms_per_rad,
+    ),
+];
+
+/// Sets each key of `o` whose value changed from `was` to `now` (or that `o` already states),
+/// with a line in `written` for each change. `(params, encoder offset)` both.
+fn put_changed(
+    joint: &str,
+    (was, offset_was): (&JointParams, f64),
+    (now, offset): (&JointParams, f64),
+    o: &mut sim::joint::JointOverride,
+    written: &mut Vec<String>,
+) {
+    let mut put = |key: &str, from: f64, to: f64, slot: &mut Option<f64>| {
+        if to != from || slot.is_some() {
+            *slot = Some(to);
+        }
+        if to != from {
+            written.push(format!("{joint} {key} {} -> {}", num(from), num(to)));
+        }
+    };
+    for (key, value, slot) in ACTUATOR_KEYS {
+        put(key, value(was), value(now), slot(o));
+    }
+    put("offset_rad", offset_was, offset, &mut o.offset_rad);
+}
+
+/// The base text with its own `[joints.*]` tables replaced by `overrides` (the keys each
+/// states); an error says why.
+fn with_joint_tables(
+    base_text: &str,
+    overrides: &std::collections::BTreeMap<String, sim::joint::JointOverride>,
+) -> Result<toml_edit::DocumentMut, String> {
+    let mut doc: toml_edit::DocumentMut = base_text
+        .parse()
+        .map_err(|e: toml_edit::TomlError| e.to_string())?;
+    let mut joints = toml_edit::Table::new();
+    joints.set_implicit(true);
+    for (name, o) in overrides {
+        let mut t = toml_edit::Table::new();
+        let v = toml::Value::try_from(o).map_err(|e| e.to_string())?;
+        if let toml::Value::Table(kv) = v {
+            for (k, v) in kv {
+                if let toml::Value::Float(x) = v {
+                    t.insert(&k, toml_edit::value(x));
+                }
+            }
+        }
+        if !t.is_empty() {
+            joints.insert(name, toml_edit::Item::Table(t));
+        }
+    }
+    doc.remove("joints");
+    if !joints.is_empty() {
+        doc.insert("joints", toml_edit::Item::Table(joints));
+    }
+    Ok(doc)
 }
 
 /// `was` (and its encoder offset) with the changes applied: differences added, gain and

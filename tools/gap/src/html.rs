@@ -101,8 +101,18 @@ impl Axes {
             logx,
             svg: String::new(),
         };
+        a.frame(title);
+        a.x_ticks(xl);
+        a.y_ticks();
+        a.axis_labels(xl, yl);
+        a
+    }
+
+    /// The white page, the title and the plot's frame.
+    fn frame(&mut self, title: &str) {
+        let (w, h) = (self.w, self.h);
         let _ = write!(
-            a.svg,
+            self.svg,
             "<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='{h}' viewBox='0 0 {w} {h}' \
              font-family='sans-serif' font-size='11'><rect width='{w}' height='{h}' fill='white'/>\
              <text x='{}' y='14' text-anchor='middle' font-size='12' font-weight='bold'>{}</text>",
@@ -111,20 +121,26 @@ impl Axes {
         );
         let (px0, px1, py0, py1) = (ML, w - MR, h - MB, MT);
         let _ = write!(
-            a.svg,
+            self.svg,
             "<rect x='{px0}' y='{py1}' width='{}' height='{}' fill='none' stroke='#444'/>",
             px1 - px0,
             py0 - py1
         );
+    }
+
+    /// The x grid lines and tick labels (none without an x label; fixed ticks on a log axis).
+    fn x_ticks(&mut self, xl: &str) {
+        let logx = self.logx;
+        let (py0, py1) = (self.h - MB, MT);
         let xt: Vec<f64> = if xl.is_empty() {
             Vec::new()
         } else if logx {
             [0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 7.0, 10.0]
                 .into_iter()
-                .filter(|v| *v >= a.x0 && *v <= a.x1)
+                .filter(|v| *v >= self.x0 && *v <= self.x1)
                 .collect()
         } else {
-            nice_ticks(a.x0, a.x1, 6)
+            nice_ticks(self.x0, self.x1, 6)
         };
         let labels = if logx {
             // Log ticks each take their own fewest decimals: 0.3, 0.5, 1, 2.
@@ -133,20 +149,25 @@ impl Axes {
             fmt_ticks(&xt)
         };
         for (t, label) in xt.into_iter().zip(labels) {
-            let x = a.px(t);
+            let x = self.px(t);
             let _ = write!(
-                a.svg,
+                self.svg,
                 "<line x1='{x:.1}' y1='{py0}' x2='{x:.1}' y2='{py1}' stroke='#eee'/>\
                  <text x='{x:.1}' y='{}' text-anchor='middle'>{}</text>",
                 py0 + 14.0,
                 label
             );
         }
-        let yt = nice_ticks(a.y0, a.y1, 5);
+    }
+
+    /// The y grid lines and tick labels.
+    fn y_ticks(&mut self) {
+        let (px0, px1) = (ML, self.w - MR);
+        let yt = nice_ticks(self.y0, self.y1, 5);
         for (t, label) in yt.iter().zip(fmt_ticks(&yt)) {
-            let y = a.py(*t);
+            let y = self.py(*t);
             let _ = write!(
-                a.svg,
+                self.svg,
                 "<line x1='{px0}' y1='{y:.1}' x2='{px1}' y2='{y:.1}' stroke='#eee'/>\
                  <text x='{}' y='{:.1}' text-anchor='end'>{}</text>",
                 px0 - 4.0,
@@ -154,8 +175,14 @@ impl Axes {
                 label
             );
         }
+    }
+
+    /// The axes' labels, under the x axis and along the y axis.
+    fn axis_labels(&mut self, xl: &str, yl: &str) {
+        let h = self.h;
+        let (px0, px1, py0, py1) = (ML, self.w - MR, self.h - MB, MT);
         let _ = write!(
-            a.svg,
+            self.svg,
             "<text x='{}' y='{}' text-anchor='middle'>{}</text>\
              <text x='12' y='{}' text-anchor='middle' transform='rotate(-90 12 {})'>{}</text>",
             (px0 + px1) / 2.0,
@@ -165,7 +192,6 @@ impl Axes {
             (py0 + py1) / 2.0,
             esc(yl)
         );
-        a
     }
 
     fn px(&self, x: f64) -> f64 {
@@ -509,6 +535,20 @@ fn regimes(j: &JointDiagnosis) -> String {
 /// Render the whole report.
 pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
     let mut h = String::new();
+    head(&mut h, d);
+    progression_table(&mut h, d);
+    effects_table(&mut h, d);
+    aligned_table(&mut h, d);
+    joints_table(&mut h, d);
+    for (ji, j) in d.joints.iter().enumerate() {
+        joint_section(&mut h, j, ji, recs, d);
+    }
+    h.push_str("</body></html>");
+    h
+}
+
+/// The page head and style, the title and the summary line.
+fn head(h: &mut String, d: &Diagnosis) {
     h.push_str(
         "<!doctype html><html><head><meta charset='utf-8'><title>Sim-to-real gap report</title>\
          <style>body{font-family:sans-serif;max-width:1300px;margin:1em auto;color:#222}\
@@ -527,6 +567,10 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
         d.heldout_rms.after,
         100.0 * d.heldout_rms.reduction()
     );
+}
+
+/// The held-out RMS over all joints, stage by stage.
+fn progression_table(h: &mut String, d: &Diagnosis) {
     h.push_str(
         "<h2>Held-out rms over all joints, step by step</h2><table><tr><th>model</th>\
          <th>joints</th><th>block-wise [rad]</th><th>free-run [rad]</th></tr>",
@@ -549,6 +593,10 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
          model with the effects below it taken out. The report's <code>models</code> lists \
          every model a row scores.</p>",
     );
+}
+
+/// The effects found, main cause first.
+fn effects_table(h: &mut String, d: &Diagnosis) {
     h.push_str("<h2>Effects (main cause first)</h2>");
     if d.effects.is_empty() {
         h.push_str("<p>No effect in the library explains the gap meaningfully.</p>");
@@ -583,6 +631,10 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
         }
         h.push_str("</table>");
     }
+}
+
+/// The ranged parameters as aligned (none given: nothing).
+fn aligned_table(h: &mut String, d: &Diagnosis) {
     if !d.aligned.is_empty() {
         h.push_str("<h2>Aligned (parameters given as ranges)</h2><table><tr><th>joint</th><th>parameter</th><th>value</th><th>range</th><th></th></tr>");
         for a in &d.aligned {
@@ -600,6 +652,10 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
         }
         h.push_str("</table>");
     }
+}
+
+/// One row per joint: its held-out figures, noise, worst band and regime, lag.
+fn joints_table(h: &mut String, d: &Diagnosis) {
     h.push_str("<h2>Joints</h2><table><tr><th>joint</th><th>held-out rms nominal</th><th>aligned</th><th>corrected</th><th>free-run nominal / aligned / corrected</th><th>noise</th><th>worst band</th><th>worst regime</th><th>lag</th></tr>");
     for j in &d.joints {
         let band = worst_band(&j.bands)
@@ -624,58 +680,64 @@ pub fn render(d: &Diagnosis, recs: &[&Recording]) -> String {
         );
     }
     h.push_str("</table>");
-    for (ji, j) in d.joints.iter().enumerate() {
+}
+
+/// One joint's section: where its gap lies, its plots, its screening and its search.
+fn joint_section(
+    h: &mut String,
+    j: &JointDiagnosis,
+    ji: usize,
+    recs: &[&Recording],
+    d: &Diagnosis,
+) {
+    let _ = write!(
+        h,
+        "<div class='joint'><h2>{}</h2><p>{}</p>",
+        esc(&j.name),
+        esc(&j.where_text())
+    );
+    h.push_str(&overlay(j, ji, recs, d));
+    h.push_str(&regimes(j));
+    h.push_str("<br>");
+    h.push_str(&bode(j));
+    h.push_str("<br>");
+    h.push_str(&error_strip(j, ji, recs, d));
+    h.push_str("<h3>Each effect alone (first screening round, fit data)</h3><table><tr><th>effect</th><th>best value</th><th>rms [rad]</th></tr>");
+    for s in &j.screen {
         let _ = write!(
             h,
-            "<div class='joint'><h2>{}</h2><p>{}</p>",
-            esc(&j.name),
-            esc(&j.where_text())
+            "<tr><td>{}</td><td>{} = {:.5}</td><td>{:.5}</td></tr>",
+            s.effect.name(),
+            s.effect.key().as_str(),
+            s.value,
+            s.rms
         );
-        h.push_str(&overlay(j, ji, recs, d));
-        h.push_str(&regimes(j));
-        h.push_str("<br>");
-        h.push_str(&bode(j));
-        h.push_str("<br>");
-        h.push_str(&error_strip(j, ji, recs, d));
-        h.push_str("<h3>Each effect alone (first screening round, fit data)</h3><table><tr><th>effect</th><th>best value</th><th>rms [rad]</th></tr>");
-        for s in &j.screen {
-            let _ = write!(
-                h,
-                "<tr><td>{}</td><td>{} = {:.5}</td><td>{:.5}</td></tr>",
-                s.effect.name(),
-                s.effect.key().as_str(),
-                s.value,
-                s.rms
-            );
-        }
-        h.push_str("</table><h3>Search</h3><table><tr><th>effect</th><th>value</th><th>fit rms</th><th>validation rms</th><th>kept</th></tr>");
-        for s in &j.steps {
-            let _ = write!(
-                h,
-                "<tr><td>{}</td><td>{:.5}</td><td>{:.5} → {:.5}</td><td>{:.5} → {:.5}</td><td>{}</td></tr>",
-                s.effect.name(),
-                s.value,
-                s.fit_rms.before,
-                s.fit_rms.after,
-                s.validation_rms.before,
-                s.validation_rms.after,
-                if s.accepted {
-                    "yes"
-                } else {
-                    "no: validation error did not fall enough"
-                }
-            );
-        }
-        if j.steps.is_empty() {
-            h.push_str(if j.screen.is_empty() {
-                "<tr><td colspan='5'>none: the fit error is already at the noise floor</td></tr>"
-            } else {
-                "<tr><td colspan='5'>none: no effect alone lowered the fit error meaningfully, \
-                 so none was tried on held-out data</td></tr>"
-            });
-        }
-        h.push_str("</table></div>");
     }
-    h.push_str("</body></html>");
-    h
+    h.push_str("</table><h3>Search</h3><table><tr><th>effect</th><th>value</th><th>fit rms</th><th>validation rms</th><th>kept</th></tr>");
+    for s in &j.steps {
+        let _ = write!(
+            h,
+            "<tr><td>{}</td><td>{:.5}</td><td>{:.5} → {:.5}</td><td>{:.5} → {:.5}</td><td>{}</td></tr>",
+            s.effect.name(),
+            s.value,
+            s.fit_rms.before,
+            s.fit_rms.after,
+            s.validation_rms.before,
+            s.validation_rms.after,
+            if s.accepted {
+                "yes"
+            } else {
+                "no: validation error did not fall enough"
+            }
+        );
+    }
+    if j.steps.is_empty() {
+        h.push_str(if j.screen.is_empty() {
+            "<tr><td colspan='5'>none: the fit error is already at the noise floor</td></tr>"
+        } else {
+            "<tr><td colspan='5'>none: no effect alone lowered the fit error meaningfully, \
+             so none was tried on held-out data</td></tr>"
+        });
+    }
+    h.push_str("</table></div>");
 }

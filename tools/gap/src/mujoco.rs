@@ -43,43 +43,16 @@ pub fn replay(
             mjcf.display()
         );
     }
-    let mut index = Vec::new();
-    for (name, _) in models {
-        let Some(i) = robots::agile_pf_joint_names()
-            .iter()
-            .position(|n| n == name)
-        else {
-            bail!(
-                "joint `{name}` is not one of the robot's ({}): the MuJoCo replay drives those",
-                robots::agile_pf_joint_names().join(", ")
-            );
-        };
-        index.push(i);
-    }
+    let index = robot_indices(models)?;
     let params = std::array::from_fn(|i| sim.actuator_of(i));
     let offsets_rad = sim.encoder_offsets_rad();
-    let all = recordings.all();
     let mut q = Vec::new();
     let mut sse = vec![0.0; models.len()];
     let mut n_held = 0usize;
-    for (ri, input) in all.iter().enumerate() {
+    for (ri, input) in recordings.all().iter().enumerate() {
         let r = input.data;
         let pd = input.pd.unwrap_or(plant);
-        let series: Vec<_> = models
-            .iter()
-            .map(|(n, _)| r.joint(n).expect("checked by simulate_models"))
-            .collect();
-        if let Some(s) = series
-            .iter()
-            .find(|s| s.dq_des_rad_s.is_some() || s.tau_ff_nm.is_some())
-        {
-            bail!(
-                "joint `{}`: the recording commands a desired velocity or a feed-forward torque \
-                 (`{0}.dq_des`, `{0}.tau_ff`); the MuJoCo replay drives the position PD alone: \
-                 compare in the gap tool's own plant (`apf gap simulate` without --mjcf)",
-                s.name
-            );
-        }
+        let series = driven_series(r, models)?;
         let dq: Vec<Vec<f64>> = series.iter().map(|s| s.velocity(&r.t_s)).collect();
         let joints: Vec<sim_mujoco::ReplayJoint<'_>> = series
             .iter()
@@ -121,20 +94,7 @@ pub fn replay(
                 out[k][range.clone()].copy_from_slice(&traj);
             }
         }
-        // The held-out samples: those of the held-out blocks, as the report scores them.
-        for u in blocks
-            .blocks
-            .iter()
-            .filter(|u| u.block.rec == ri && u.heldout)
-        {
-            let b = &u.block;
-            n_held += b.end - b.start;
-            for (k, s) in series.iter().enumerate() {
-                sse[k] += (b.start..b.end)
-                    .map(|i| (out[k][i] - s.q_rad[i]).powi(2))
-                    .sum::<f64>();
-            }
-        }
+        n_held += add_heldout_sse(blocks, ri, &series, &out, &mut sse);
         q.push(out);
     }
     let heldout_rms = sse
@@ -142,4 +102,72 @@ pub fn replay(
         .map(|s| (s / n_held.max(1) as f64).sqrt())
         .collect();
     Ok(MujocoRun { q, heldout_rms })
+}
+
+/// Each model joint's index among the robot's joints (the replay drives those).
+fn robot_indices(models: &[(String, ModelSet)]) -> anyhow::Result<Vec<usize>> {
+    let mut index = Vec::new();
+    for (name, _) in models {
+        let Some(i) = robots::agile_pf_joint_names()
+            .iter()
+            .position(|n| n == name)
+        else {
+            bail!(
+                "joint `{name}` is not one of the robot's ({}): the MuJoCo replay drives those",
+                robots::agile_pf_joint_names().join(", ")
+            );
+        };
+        index.push(i);
+    }
+    Ok(index)
+}
+
+/// The recording's series of the models' joints; one that commands a desired velocity or a
+/// feed-forward torque is refused (the replay drives the position PD alone).
+fn driven_series<'r>(
+    r: &'r crate::data::Recording,
+    models: &[(String, ModelSet)],
+) -> anyhow::Result<Vec<&'r crate::data::JointSeries>> {
+    let series: Vec<_> = models
+        .iter()
+        .map(|(n, _)| r.joint(n).expect("checked by simulate_models"))
+        .collect();
+    if let Some(s) = series
+        .iter()
+        .find(|s| s.dq_des_rad_s.is_some() || s.tau_ff_nm.is_some())
+    {
+        bail!(
+            "joint `{}`: the recording commands a desired velocity or a feed-forward torque \
+             (`{0}.dq_des`, `{0}.tau_ff`); the MuJoCo replay drives the position PD alone: \
+             compare in the gap tool's own plant (`apf gap simulate` without --mjcf)",
+            s.name
+        );
+    }
+    Ok(series)
+}
+
+/// Adds recording `ri`'s held-out squared errors (those of the held-out blocks, as the
+/// report scores them) per joint into `sse`; the held-out samples counted.
+fn add_heldout_sse(
+    blocks: &Simulated,
+    ri: usize,
+    series: &[&crate::data::JointSeries],
+    out: &[Vec<f64>],
+    sse: &mut [f64],
+) -> usize {
+    let mut n = 0;
+    for u in blocks
+        .blocks
+        .iter()
+        .filter(|u| u.block.rec == ri && u.heldout)
+    {
+        let b = &u.block;
+        n += b.end - b.start;
+        for (k, s) in series.iter().enumerate() {
+            sse[k] += (b.start..b.end)
+                .map(|i| (out[k][i] - s.q_rad[i]).powi(2))
+                .sum::<f64>();
+        }
+    }
+    n
 }

@@ -373,154 +373,184 @@ pub struct Report {
     pub models: Ordered<Ordered<Ordered<f64>>>,
 }
 
+/// Per joint: its held-out figures and where its gap lies.
+fn joints_of(d: &Diagnosis) -> Ordered<JointReport> {
+    Ordered(
+        d.joints
+            .iter()
+            .map(|j| {
+                (
+                    j.name.clone(),
+                    JointReport {
+                        rms_nominal: j.heldout_rms.nominal,
+                        rms_corrected: j.heldout_rms.corrected,
+                        where_: j.where_text(),
+                        rms_aligned: j.heldout_rms.aligned,
+                        noise_rad: j.noise_rad,
+                        no_meaningful_gap: j.no_meaningful_gap,
+                        rms_nominal_free_run: j.heldout_free_run.nominal,
+                        rms_aligned_free_run: j.heldout_free_run.aligned,
+                        rms_corrected_free_run: j.heldout_free_run.corrected,
+                        unexercised: j.unexercised.iter().map(UnexercisedReport::of).collect(),
+                    },
+                )
+            })
+            .collect(),
+    )
+}
+
+/// Per joint, the aligned values of its ranged parameters.
+fn aligned_of(d: &Diagnosis) -> Ordered<Ordered<f64>> {
+    let mut aligned: Vec<(String, Ordered<f64>)> = Vec::new();
+    for a in &d.aligned {
+        let entry = (a.key.as_str().to_string(), a.value);
+        match aligned.iter_mut().find(|(n, _)| *n == a.joint) {
+            Some((_, o)) => o.0.push(entry),
+            None => aligned.push((a.joint.clone(), Ordered(vec![entry]))),
+        }
+    }
+    Ordered(aligned)
+}
+
+/// Per joint, every model a figure is scored on, with every parameter.
+fn models_of(d: &Diagnosis) -> Ordered<Ordered<Ordered<f64>>> {
+    Ordered(
+        d.joints
+            .iter()
+            .map(|j| {
+                let set = ModelSet {
+                    nominal: j.nominal,
+                    aligned: j.aligned,
+                    corrected: j.corrected,
+                };
+                let mut table = models_table(&set);
+                for (name, m) in &j.variants {
+                    table.0.push((name.clone(), model_table(m)));
+                }
+                (j.name.clone(), table)
+            })
+            .collect(),
+    )
+}
+
+impl EffectReport {
+    fn of(e: &crate::diagnose::EffectEntry) -> Self {
+        EffectReport {
+            name: e.effect.name().to_string(),
+            joints: e.joints.clone(),
+            params: Ordered(vec![(e.effect.key().as_str().to_string(), e.value)]),
+            fit_rms_before: e.fit_rms.before,
+            fit_rms_after: e.fit_rms.after,
+            heldout_rms_before: e.heldout_rms.before,
+            heldout_rms_after: e.heldout_rms.after,
+            interval95: [e.interval95.0, e.interval95.1],
+            tolerance: ToleranceReport {
+                interval: [e.tolerance_interval.0, e.tolerance_interval.1],
+                rule: e.tolerance_rule.clone(),
+            },
+            heldout_gap_share: e.gap_share,
+            why: why_text(e),
+            alternatives: e
+                .alternatives
+                .iter()
+                .map(|a| a.name().to_string())
+                .collect(),
+            model_before: Ordered(e.model_before.clone()),
+            model_after: Ordered(
+                e.joints
+                    .iter()
+                    .map(|j| (j.clone(), "corrected".to_string()))
+                    .collect(),
+            ),
+        }
+    }
+}
+
+impl AlignmentReport {
+    fn of(a: &crate::diagnose::AlignedValue) -> Self {
+        AlignmentReport {
+            joint: a.joint.clone(),
+            param: a.key.as_str().to_string(),
+            value: a.value,
+            value_corrected: a.corrected_value,
+            range: [a.range.0, a.range.1],
+            at_bound: a.at_bound.is_some(),
+            bound: a.at_bound.map(|b| b.name().to_string()),
+            note: crate::diagnose::at_bound_text(a),
+        }
+    }
+}
+
+impl HeldoutReport {
+    fn of(d: &Diagnosis) -> Self {
+        HeldoutReport {
+            source: match d.heldout {
+                HeldoutSource::File => "file".into(),
+                HeldoutSource::Split { .. } => "split".into(),
+            },
+            rms_nominal: d.heldout_rms.before,
+            rms_corrected: d.heldout_rms.after,
+            rms_aligned: stage(d, 1).0,
+            rms_nominal_free_run: stage(d, 0).1,
+            rms_aligned_free_run: stage(d, 1).1,
+            rms_corrected_free_run: d
+                .progression
+                .last()
+                .map_or(f64::NAN, |s| s.heldout_rms_free_run),
+            block_s: d.block_s,
+            every: match d.heldout {
+                HeldoutSource::File => None,
+                HeldoutSource::Split { every, .. } => Some(every),
+            },
+            fit_samples: samples(d, |u| !u.heldout && !u.validation),
+            validation_samples: samples(d, |u| u.validation),
+            heldout_samples: samples(d, |u| u.heldout),
+            roles: crate::diagnose::roles_text(&d.blocks),
+        }
+    }
+}
+
+impl RemainingReport {
+    fn of(r: &crate::diagnose::Remaining) -> Self {
+        RemainingReport {
+            joint: r.joint.clone(),
+            rms_corrected: r.rms,
+            rms_corrected_free_run: r.rms_free_run,
+            noise_rad: r.noise_rad,
+            no_meaningful_gap: r.no_meaningful_gap,
+            band_hz: r.band.as_ref().map(|b| [b.lo_hz, b.hi_hz]),
+            regime: r.regime.map(|g| g.regime.label().to_string()),
+            regime_rms: r.regime.map(|g| g.corrected),
+        }
+    }
+}
+
+impl StageReport {
+    fn of(s: &crate::diagnose::Stage) -> Self {
+        StageReport {
+            model: s.label.clone(),
+            joints: s.joints.clone(),
+            heldout_rms: s.heldout_rms,
+            heldout_rms_free_run: s.heldout_rms_free_run,
+            models: Ordered(s.models.clone()),
+        }
+    }
+}
+
 impl Report {
     /// Summarise a diagnosis.
     pub fn from_diagnosis(d: &Diagnosis) -> Self {
-        let joints = Ordered(
-            d.joints
-                .iter()
-                .map(|j| {
-                    (
-                        j.name.clone(),
-                        JointReport {
-                            rms_nominal: j.heldout_rms.nominal,
-                            rms_corrected: j.heldout_rms.corrected,
-                            where_: j.where_text(),
-                            rms_aligned: j.heldout_rms.aligned,
-                            noise_rad: j.noise_rad,
-                            no_meaningful_gap: j.no_meaningful_gap,
-                            rms_nominal_free_run: j.heldout_free_run.nominal,
-                            rms_aligned_free_run: j.heldout_free_run.aligned,
-                            rms_corrected_free_run: j.heldout_free_run.corrected,
-                            unexercised: j.unexercised.iter().map(UnexercisedReport::of).collect(),
-                        },
-                    )
-                })
-                .collect(),
-        );
-        let mut aligned: Vec<(String, Ordered<f64>)> = Vec::new();
-        for a in &d.aligned {
-            let entry = (a.key.as_str().to_string(), a.value);
-            match aligned.iter_mut().find(|(n, _)| *n == a.joint) {
-                Some((_, o)) => o.0.push(entry),
-                None => aligned.push((a.joint.clone(), Ordered(vec![entry]))),
-            }
-        }
-        let effects = d
-            .effects
-            .iter()
-            .map(|e| EffectReport {
-                name: e.effect.name().to_string(),
-                joints: e.joints.clone(),
-                params: Ordered(vec![(e.effect.key().as_str().to_string(), e.value)]),
-                fit_rms_before: e.fit_rms.before,
-                fit_rms_after: e.fit_rms.after,
-                heldout_rms_before: e.heldout_rms.before,
-                heldout_rms_after: e.heldout_rms.after,
-                interval95: [e.interval95.0, e.interval95.1],
-                tolerance: ToleranceReport {
-                    interval: [e.tolerance_interval.0, e.tolerance_interval.1],
-                    rule: e.tolerance_rule.clone(),
-                },
-                heldout_gap_share: e.gap_share,
-                why: why_text(e),
-                alternatives: e
-                    .alternatives
-                    .iter()
-                    .map(|a| a.name().to_string())
-                    .collect(),
-                model_before: Ordered(e.model_before.clone()),
-                model_after: Ordered(
-                    e.joints
-                        .iter()
-                        .map(|j| (j.clone(), "corrected".to_string()))
-                        .collect(),
-                ),
-            })
-            .collect();
-        let alignment = d
-            .aligned
-            .iter()
-            .map(|a| AlignmentReport {
-                joint: a.joint.clone(),
-                param: a.key.as_str().to_string(),
-                value: a.value,
-                value_corrected: a.corrected_value,
-                range: [a.range.0, a.range.1],
-                at_bound: a.at_bound.is_some(),
-                bound: a.at_bound.map(|b| b.name().to_string()),
-                note: crate::diagnose::at_bound_text(a),
-            })
-            .collect();
         Report {
             input: d.input.as_str().to_string(),
-            joints,
-            aligned: Ordered(aligned),
-            effects,
-            alignment,
-            heldout: HeldoutReport {
-                source: match d.heldout {
-                    HeldoutSource::File => "file".into(),
-                    HeldoutSource::Split { .. } => "split".into(),
-                },
-                rms_nominal: d.heldout_rms.before,
-                rms_corrected: d.heldout_rms.after,
-                rms_aligned: stage(d, 1).0,
-                rms_nominal_free_run: stage(d, 0).1,
-                rms_aligned_free_run: stage(d, 1).1,
-                rms_corrected_free_run: d
-                    .progression
-                    .last()
-                    .map_or(f64::NAN, |s| s.heldout_rms_free_run),
-                block_s: d.block_s,
-                every: match d.heldout {
-                    HeldoutSource::File => None,
-                    HeldoutSource::Split { every, .. } => Some(every),
-                },
-                fit_samples: samples(d, |u| !u.heldout && !u.validation),
-                validation_samples: samples(d, |u| u.validation),
-                heldout_samples: samples(d, |u| u.heldout),
-                roles: crate::diagnose::roles_text(&d.blocks),
-            },
+            joints: joints_of(d),
+            aligned: aligned_of(d),
+            effects: d.effects.iter().map(EffectReport::of).collect(),
+            alignment: d.aligned.iter().map(AlignmentReport::of).collect(),
+            heldout: HeldoutReport::of(d),
             summary: d.summary(),
-            remaining: d.remaining.as_ref().map(|r| RemainingReport {
-                joint: r.joint.clone(),
-                rms_corrected: r.rms,
-                rms_corrected_free_run: r.rms_free_run,
-                noise_rad: r.noise_rad,
-                no_meaningful_gap: r.no_meaningful_gap,
-                band_hz: r.band.as_ref().map(|b| [b.lo_hz, b.hi_hz]),
-                regime: r.regime.map(|g| g.regime.label().to_string()),
-                regime_rms: r.regime.map(|g| g.corrected),
-            }),
-            progression: d
-                .progression
-                .iter()
-                .map(|s| StageReport {
-                    model: s.label.clone(),
-                    joints: s.joints.clone(),
-                    heldout_rms: s.heldout_rms,
-                    heldout_rms_free_run: s.heldout_rms_free_run,
-                    models: Ordered(s.models.clone()),
-                })
-                .collect(),
-            models: Ordered(
-                d.joints
-                    .iter()
-                    .map(|j| {
-                        let set = ModelSet {
-                            nominal: j.nominal,
-                            aligned: j.aligned,
-                            corrected: j.corrected,
-                        };
-                        let mut table = models_table(&set);
-                        for (name, m) in &j.variants {
-                            table.0.push((name.clone(), model_table(m)));
-                        }
-                        (j.name.clone(), table)
-                    })
-                    .collect(),
-            ),
+            remaining: d.remaining.as_ref().map(RemainingReport::of),
+            progression: d.progression.iter().map(StageReport::of).collect(),
+            models: models_of(d),
         }
     }
 

@@ -334,61 +334,12 @@ pub fn make_case_with(
     let n = cfg.joints.clamp(1, robot_joints().len());
     let names: Vec<String> = robot_joints()[..n].iter().map(|s| s.to_string()).collect();
     let ranged = rng.unit() < 0.5;
-    let mut specs = Vec::new();
-    let mut base = Vec::new();
-    let mut ranges = Vec::new();
+    let (mut specs, mut base, mut ranges) = (Vec::new(), Vec::new(), Vec::new());
     for name in &names {
-        let mut params = std::collections::BTreeMap::new();
-        let mut truth = JointModel {
-            inertia_kgm2: rng.uniform(0.04, 0.1),
-            damping_nms_per_rad: rng.uniform(0.05, 0.2),
-            friction_nm: rng.uniform(0.1, 0.4),
-            gravity_nm: rng.uniform(0.2, 1.0),
-            torque_limit_nm: 90.0,
-            velocity_limit_rad_s: 15.0,
-            kp_nm_per_rad: kp,
-            kd_nms_per_rad: kd,
-            delay_s: 0.0,
-            gain: 1.0,
-            offset_rad: 0.0,
-            backlash_rad: 0.0,
-            torque_speed_s_per_rad: 0.0,
-            stribeck_nm: 0.0,
-            stribeck_velocity_rad_s: sim::joint::DEFAULT_STRIBECK_VELOCITY_RAD_S,
-            saturation_nms_per_rad: 0.0,
-            load_friction: 0.0,
-        };
-        for &k in ParamKey::physical() {
-            let c = truth.get(k);
-            let spec = if ranged
-                && matches!(
-                    k,
-                    ParamKey::Inertia | ParamKey::Damping | ParamKey::Friction
-                ) {
-                let (lo, hi) = (0.85 * c, 1.15 * c);
-                // The truth lies somewhere in the range, not at its midpoint.
-                truth.set(k, rng.uniform(lo, hi));
-                Spec::Range { lo, hi }
-            } else {
-                Spec::Fixed(c)
-            };
-            params.insert(k, spec);
-        }
-        crate::plant::gains_without_effects(&mut params, kp, kd);
-        let home = rng.uniform(-0.4, 0.4);
-        ranges.push(JointRange {
-            home_rad: home,
-            lo_rad: home - 0.6,
-            hi_rad: home + 0.6,
-            velocity_limit_rad_s: 15.0,
-        });
-        specs.push(JointSpec {
-            name: name.clone(),
-            params,
-            limits_rad: Some((home - 0.6, home + 0.6)),
-            home_rad: Some(home),
-        });
+        let (spec, truth, range) = random_joint(name, ranged, (kp, kd), &mut rng);
+        specs.push(spec);
         base.push(truth);
+        ranges.push(range);
     }
     let mut plant = Plant {
         input: crate::plant::Input::Position,
@@ -404,91 +355,23 @@ pub fn make_case_with(
     };
     let (t, cols) = excitation(&excite, &ranges).unwrap_or_default();
     let mut truth = base.clone();
-    let mut hidden_joints = Vec::new();
-    let mut shared = false;
-    if let Some(e) = hidden {
-        let chosen: Vec<usize> = if rng.unit() < 0.4 {
-            (0..n).collect()
-        } else {
-            let mut c: Vec<usize> = (0..n).filter(|_| rng.unit() < 0.5).collect();
-            if c.is_empty() {
-                c.push(rng.below(n));
-            }
-            c
-        };
-        // Extra inertia is a multiple of each joint's own, a speed effect depends on each
-        // joint's limit and speed: never one shared value.
-        let speed_effect = matches!(e, Effect::TorqueSpeed | Effect::Saturation);
-        shared = chosen.len() > 1 && rng.unit() < 0.5 && e != Effect::Armature && !speed_effect;
-        let demands: Vec<Demand> = chosen
-            .iter()
-            .map(|&j| {
-                let (q, tau) = truth_run(&base[j], rate, &t, &cols[j]);
-                let mut speed: Vec<f64> = smoothed_derivative(&t, &q)
-                    .into_iter()
-                    .map(f64::abs)
-                    .collect();
-                speed.sort_by(f64::total_cmp);
-                Demand {
-                    peak_tau: tau.iter().map(|x| x.abs()).fold(0.0, f64::max),
-                    peak_speed: speed[(speed.len() as f64 * 0.99) as usize % speed.len()],
-                }
-            })
-            .collect();
-        if speed_effect {
-            // The plant states a limit near the demand (the same in the truth): see
-            // SPEED_CASE_LIMIT.
-            for (i, &j) in chosen.iter().enumerate() {
-                let lim = SPEED_CASE_LIMIT * demands[i].peak_tau;
-                base[j].torque_limit_nm = lim;
-                truth[j].torque_limit_nm = lim;
-                plant.joints[j]
-                    .params
-                    .insert(ParamKey::TorqueLimit, Spec::Fixed(lim));
-            }
-        }
-        let weakest = Demand {
-            peak_tau: demands
-                .iter()
-                .map(|d| d.peak_tau)
-                .fold(f64::INFINITY, f64::min),
-            peak_speed: demands
-                .iter()
-                .map(|d| d.peak_speed)
-                .fold(f64::INFINITY, f64::min),
-        };
-        let shared_value = hidden_value(e, &base[chosen[0]], weakest, &mut rng);
-        for (i, &j) in chosen.iter().enumerate() {
-            let v = if shared {
-                shared_value
-            } else {
-                hidden_value(e, &base[j], demands[i], &mut rng)
+    let (hidden_joints, shared) = match hidden {
+        Some(e) => {
+            let mut models = Models {
+                base: &mut base,
+                truth: &mut truth,
+                plant: &mut plant,
             };
-            truth[j].set(e.key(), v);
-            hidden_joints.push(names[j].clone());
+            hide_effect(e, &names, &mut models, (rate, &t, &cols), &mut rng)
         }
-    }
-    let noise = (
-        rng.uniform(0.0002, 0.0008),
-        std::f64::consts::TAU / f64::from(1u32 << (14 + rng.below(4))),
-    );
-    let noise = match integrator {
-        Integrator::Own => noise,
-        Integrator::SemiImplicitEuler { .. } => (0.0002, std::f64::consts::TAU / 65536.0),
+        None => (Vec::new(), false),
     };
+    let noise = sensor_noise(integrator, &mut rng);
     let with_dq = rng.unit() < 0.5;
     let with_tau = rng.unit() < 0.5;
     let separate = rng.unit() < 0.5;
     let heldout = separate.then(|| {
-        let cfg_h = ExciteConfig {
-            amplitude_rad: 0.8 * excite.amplitude_rad,
-            ..ExciteConfig::short(cfg.duration_s * 0.5)
-        };
-        let cfg_h = ExciteConfig {
-            rate_hz: cfg.rate_hz,
-            ..cfg_h
-        };
-        let (th, ch) = excitation(&cfg_h, &ranges).unwrap_or_default();
+        let (th, ch) = excitation(&heldout_excitation(cfg, &excite), &ranges).unwrap_or_default();
         record(
             integrator, &names, &truth, rate, th, ch, noise, with_dq, with_tau, &mut rng,
         )
@@ -511,25 +394,184 @@ pub fn make_case_with(
     }
 }
 
+/// The sensor noise σ, rad, and quantisation step, rad: drawn from `rng` (always, so the
+/// draws after it do not depend on the integrator), or fixed for another integrator.
+fn sensor_noise(integrator: Integrator, rng: &mut Rng) -> (f64, f64) {
+    let noise = (
+        rng.uniform(0.0002, 0.0008),
+        std::f64::consts::TAU / f64::from(1u32 << (14 + rng.below(4))),
+    );
+    match integrator {
+        Integrator::Own => noise,
+        Integrator::SemiImplicitEuler { .. } => (0.0002, std::f64::consts::TAU / 65536.0),
+    }
+}
+
+/// The held-out recording's excitation: half as long as the fit's, at 0.8 of its amplitude.
+fn heldout_excitation(cfg: &SelftestConfig, excite: &ExciteConfig) -> ExciteConfig {
+    let cfg_h = ExciteConfig {
+        amplitude_rad: 0.8 * excite.amplitude_rad,
+        ..ExciteConfig::short(cfg.duration_s * 0.5)
+    };
+    ExciteConfig {
+        rate_hz: cfg.rate_hz,
+        ..cfg_h
+    }
+}
+
+/// One joint of a case, drawn from `rng`: its plant spec (every physical key fixed, or with
+/// `ranged` inertia, damping and friction as a ±15 % range the truth lies somewhere in), its
+/// true model and its excitation range around a random home.
+fn random_joint(
+    name: &str,
+    ranged: bool,
+    (kp, kd): (f64, f64),
+    rng: &mut Rng,
+) -> (JointSpec, JointModel, JointRange) {
+    let mut params = std::collections::BTreeMap::new();
+    let mut truth = JointModel {
+        inertia_kgm2: rng.uniform(0.04, 0.1),
+        damping_nms_per_rad: rng.uniform(0.05, 0.2),
+        friction_nm: rng.uniform(0.1, 0.4),
+        gravity_nm: rng.uniform(0.2, 1.0),
+        torque_limit_nm: 90.0,
+        velocity_limit_rad_s: 15.0,
+        kp_nm_per_rad: kp,
+        kd_nms_per_rad: kd,
+        delay_s: 0.0,
+        gain: 1.0,
+        offset_rad: 0.0,
+        backlash_rad: 0.0,
+        torque_speed_s_per_rad: 0.0,
+        stribeck_nm: 0.0,
+        stribeck_velocity_rad_s: sim::joint::DEFAULT_STRIBECK_VELOCITY_RAD_S,
+        saturation_nms_per_rad: 0.0,
+        load_friction: 0.0,
+    };
+    for &k in ParamKey::physical() {
+        let c = truth.get(k);
+        let spec = if ranged
+            && matches!(
+                k,
+                ParamKey::Inertia | ParamKey::Damping | ParamKey::Friction
+            ) {
+            let (lo, hi) = (0.85 * c, 1.15 * c);
+            // The truth lies somewhere in the range, not at its midpoint.
+            truth.set(k, rng.uniform(lo, hi));
+            Spec::Range { lo, hi }
+        } else {
+            Spec::Fixed(c)
+        };
+        params.insert(k, spec);
+    }
+    crate::plant::gains_without_effects(&mut params, kp, kd);
+    let home = rng.uniform(-0.4, 0.4);
+    let range = JointRange {
+        home_rad: home,
+        lo_rad: home - 0.6,
+        hi_rad: home + 0.6,
+        velocity_limit_rad_s: 15.0,
+    };
+    let spec = JointSpec {
+        name: name.to_string(),
+        params,
+        limits_rad: Some((home - 0.6, home + 0.6)),
+        home_rad: Some(home),
+    };
+    (spec, truth, range)
+}
+
+/// The models a hidden effect changes: the nominal per joint, the truth, the plant file.
+struct Models<'a> {
+    base: &'a mut Vec<JointModel>,
+    truth: &'a mut Vec<JointModel>,
+    plant: &'a mut Plant,
+}
+
+/// Hides effect `e` in the truth of some joints drawn from `rng` (all of them 40 % of the
+/// time), with one shared value or one per joint; a speed effect also states a torque limit
+/// near each chosen joint's demand ([`SPEED_CASE_LIMIT`]). `run`: the control rate and the
+/// excitation's times and per-joint targets. The joints that carry it, and whether shared.
+fn hide_effect(
+    e: Effect,
+    names: &[String],
+    m: &mut Models<'_>,
+    (rate, t, cols): (f64, &[f64], &[Vec<f64>]),
+    rng: &mut Rng,
+) -> (Vec<String>, bool) {
+    let n = names.len();
+    let chosen: Vec<usize> = if rng.unit() < 0.4 {
+        (0..n).collect()
+    } else {
+        let mut c: Vec<usize> = (0..n).filter(|_| rng.unit() < 0.5).collect();
+        if c.is_empty() {
+            c.push(rng.below(n));
+        }
+        c
+    };
+    // Extra inertia is a multiple of each joint's own, a speed effect depends on each
+    // joint's limit and speed: never one shared value.
+    let speed_effect = matches!(e, Effect::TorqueSpeed | Effect::Saturation);
+    let shared = chosen.len() > 1 && rng.unit() < 0.5 && e != Effect::Armature && !speed_effect;
+    let demands: Vec<Demand> = chosen
+        .iter()
+        .map(|&j| demand_of(&m.base[j], rate, t, &cols[j]))
+        .collect();
+    if speed_effect {
+        // The plant states a limit near the demand (the same in the truth): see
+        // SPEED_CASE_LIMIT.
+        for (i, &j) in chosen.iter().enumerate() {
+            let lim = SPEED_CASE_LIMIT * demands[i].peak_tau;
+            m.base[j].torque_limit_nm = lim;
+            m.truth[j].torque_limit_nm = lim;
+            m.plant.joints[j]
+                .params
+                .insert(ParamKey::TorqueLimit, Spec::Fixed(lim));
+        }
+    }
+    let weakest = Demand {
+        peak_tau: demands
+            .iter()
+            .map(|d| d.peak_tau)
+            .fold(f64::INFINITY, f64::min),
+        peak_speed: demands
+            .iter()
+            .map(|d| d.peak_speed)
+            .fold(f64::INFINITY, f64::min),
+    };
+    let shared_value = hidden_value(e, &m.base[chosen[0]], weakest, rng);
+    let mut hidden_joints = Vec::new();
+    for (i, &j) in chosen.iter().enumerate() {
+        let v = if shared {
+            shared_value
+        } else {
+            hidden_value(e, &m.base[j], demands[i], rng)
+        };
+        m.truth[j].set(e.key(), v);
+        hidden_joints.push(names[j].clone());
+    }
+    (hidden_joints, shared)
+}
+
+/// What the nominal joint `m` is asked for over the excitation `qd`: its peak torque and its
+/// 99th-percentile speed.
+fn demand_of(m: &JointModel, rate: f64, t: &[f64], qd: &[f64]) -> Demand {
+    let (q, tau) = truth_run(m, rate, t, qd);
+    let mut speed: Vec<f64> = smoothed_derivative(t, &q)
+        .into_iter()
+        .map(f64::abs)
+        .collect();
+    speed.sort_by(f64::total_cmp);
+    Demand {
+        peak_tau: tau.iter().map(|x| x.abs()).fold(0.0, f64::max),
+        peak_speed: speed[(speed.len() as f64 * 0.99) as usize % speed.len()],
+    }
+}
+
 /// Score a diagnosis of a case.
 pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
     let names: Vec<&str> = d.effects.iter().map(|e| e.effect.name()).collect();
-    let found = if d.effects.is_empty() {
-        "no effect".to_string()
-    } else {
-        d.effects
-            .iter()
-            .map(|e| {
-                format!(
-                    "{}={:.4} on [{}]",
-                    e.effect.name(),
-                    e.value,
-                    e.joints.join(",")
-                )
-            })
-            .collect::<Vec<_>>()
-            .join("; ")
-    };
+    let found = found_text(d);
     let truth_rms = heldout_rms_of(
         &case.plant,
         &case.fit,
@@ -566,12 +608,49 @@ pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
         .flat_map(|x| x.joints.clone())
         .collect();
     named.sort();
-    // A hidden joint must be named when its effect shows on the held-out data: taking the
-    // effect out of the truth would fail the keep rule there, and no model without it fits
-    // within the no-gap bound (the diagnosis's aligned model is one such model: when it
-    // fits within `no_gap_noise_multiple` noise σ, the held-out data does not need the
-    // effect). One whose held-out data does not show it (a torque limit the smaller held-out
-    // motion barely reaches, which alignment absorbs) may go unnamed.
+    let observable = observable_joints(case, d, opts);
+    let joints_ok = named.iter().all(|n| case.hidden_joints.contains(n))
+        && observable.iter().all(|n| named.contains(n));
+    let effect_ok = effect_ok || (observable.is_empty() && names.is_empty());
+    let param_err = param_error(case, d, e, &named);
+    let passed = effect_ok && joints_ok && param_err <= 0.25 && gap_reduction >= 0.6;
+    Score {
+        effect_ok,
+        joints_ok,
+        param_err,
+        gap_reduction,
+        passed,
+        found,
+    }
+}
+
+/// What the diagnosis found, for the table: `effect=value on [joints]; ...` or `no effect`.
+fn found_text(d: &Diagnosis) -> String {
+    if d.effects.is_empty() {
+        "no effect".to_string()
+    } else {
+        d.effects
+            .iter()
+            .map(|e| {
+                format!(
+                    "{}={:.4} on [{}]",
+                    e.effect.name(),
+                    e.value,
+                    e.joints.join(",")
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("; ")
+    }
+}
+
+/// The hidden joints that must be named: those whose effect shows on the held-out data.
+/// Taking the effect out of the truth would fail the keep rule there, and no model without
+/// it fits within the no-gap bound (the diagnosis's aligned model is one such model: when it
+/// fits within `no_gap_noise_multiple` noise σ, the held-out data does not need the effect).
+/// One whose held-out data does not show it (a torque limit the smaller held-out motion
+/// barely reaches, which alignment absorbs) may go unnamed.
+fn observable_joints(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Vec<String> {
     let with = heldout_rms_per_joint(
         &case.plant,
         &case.fit,
@@ -587,29 +666,31 @@ pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
         &case.base,
     );
     let names_in_data: Vec<&String> = case.fit.joints.iter().map(|s| &s.name).collect();
-    let observable: Vec<String> =
-        case.hidden_joints
-            .iter()
-            .filter(|name| {
-                let j = names_in_data.iter().position(|n| n == name).unwrap_or(0);
-                let noise = d.joints.get(j).map_or(case.noise.0, |x| x.noise_rad);
-                let needed = d.joints.get(j).is_none_or(|x| {
-                    x.heldout_rms.aligned > opts.no_gap_noise_multiple * x.noise_rad
-                });
-                needed
-                    && opts.keeps(
-                        noise,
-                        Change {
-                            before: without[j],
-                            after: with[j],
-                        },
-                    )
-            })
-            .cloned()
-            .collect();
-    let joints_ok = named.iter().all(|n| case.hidden_joints.contains(n))
-        && observable.iter().all(|n| named.contains(n));
-    let effect_ok = effect_ok || (observable.is_empty() && names.is_empty());
+    case.hidden_joints
+        .iter()
+        .filter(|name| {
+            let j = names_in_data.iter().position(|n| n == name).unwrap_or(0);
+            let noise = d.joints.get(j).map_or(case.noise.0, |x| x.noise_rad);
+            let needed = d
+                .joints
+                .get(j)
+                .is_none_or(|x| x.heldout_rms.aligned > opts.no_gap_noise_multiple * x.noise_rad);
+            needed
+                && opts.keeps(
+                    noise,
+                    Change {
+                        before: without[j],
+                        after: with[j],
+                    },
+                )
+        })
+        .cloned()
+        .collect()
+}
+
+/// The largest relative error of the hidden effect's value over the named joints whose
+/// value is the hidden effect's own (one named through an alternative is not comparable).
+fn param_error(case: &Case, d: &Diagnosis, e: Effect, named: &[String]) -> f64 {
     let mut param_err: f64 = 0.0;
     for (j, name) in case.fit.joints.iter().map(|s| &s.name).enumerate() {
         if !named.contains(name) {
@@ -627,15 +708,7 @@ pub fn score(case: &Case, d: &Diagnosis, opts: &DiagnoseOptions) -> Score {
         };
         param_err = param_err.max((v - truth).abs() / truth.abs().max(1e-12));
     }
-    let passed = effect_ok && joints_ok && param_err <= 0.25 && gap_reduction >= 0.6;
-    Score {
-        effect_ok,
-        joints_ok,
-        param_err,
-        gap_reduction,
-        passed,
-        found,
-    }
+    param_err
 }
 
 /// Describe the case's answer, for the table.

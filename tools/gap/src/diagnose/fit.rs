@@ -969,30 +969,7 @@ pub(super) fn effect_sd(
     if n <= p + 1 {
         return Vec::new();
     }
-    let mut cols: Vec<Vec<f64>> = Vec::with_capacity(p);
-    let (mut rp, mut rm) = (Vec::new(), Vec::new());
-    for &(k, scale) in &keys {
-        let h = 1e-3 * scale;
-        let x = m.get(k);
-        // Central differences, one-sided at zero for the parameters that cannot go below it.
-        let below = if k == ParamKey::Offset {
-            x - h
-        } else {
-            (x - h).max(0.0)
-        };
-        ctx.residuals(&m.with(k, x + h), sets.fit, &mut rp);
-        ctx.residuals(&m.with(k, below), sets.fit, &mut rm);
-        let dx = x + h - below;
-        cols.push(rp.iter().zip(&rm).map(|(a, b)| (a - b) / dx).collect());
-    }
-    let mut jtj = vec![vec![0.0; p]; p];
-    for i in 0..p {
-        for k in i..p {
-            let s: f64 = cols[i].iter().zip(&cols[k]).map(|(a, b)| a * b).sum();
-            jtj[i][k] = s;
-            jtj[k][i] = s;
-        }
-    }
+    let jtj = normal_matrix(&jacobian(ctx, &m, &keys, sets.fit));
     let sse: f64 = r0.iter().map(|v| v * v).sum();
     let sigma2 = sse / (n - p) as f64;
     let tau = integrated_autocorrelation(&r0, sets.fit);
@@ -1020,47 +997,102 @@ pub(super) fn effect_sd(
             x
         };
         let grown = |t: f64| ctx.sse(&at(t), sets.fit) - sse >= rise;
-        let (lo, hi) = physical_range(e.key());
         let v = m.get(e.key());
-        let side = |dir: f64| -> f64 {
-            // Room to the physical bound on this side.
-            let room = if dir > 0.0 { hi - v } else { v - lo };
-            if room <= 0.0 {
-                return v;
-            }
-            let (mut inside, mut t) = (0.0, (1.96 * sd).min(room));
-            // Widen until the error has grown by the threshold, or the bound is reached.
-            let mut reached = false;
-            for _ in 0..8 {
-                if grown(dir * t) {
-                    reached = true;
-                    break;
-                }
-                inside = t;
-                if t >= room {
-                    break;
-                }
-                t = (2.0 * t).min(room);
-            }
-            if !reached {
-                return v + dir * inside;
-            }
-            // Bisect between the last point inside and the first beyond.
-            let mut outside = t;
-            for _ in 0..6 {
-                let mid = 0.5 * (inside + outside);
-                if grown(dir * mid) {
-                    outside = mid;
-                } else {
-                    inside = mid;
-                }
-            }
-            v + dir * 0.5 * (inside + outside)
-        };
-        let interval = (side(-1.0), side(1.0));
+        let range = physical_range(e.key());
+        let interval = (
+            profile_side(v, range, sd, -1.0, &grown),
+            profile_side(v, range, sd, 1.0, &grown),
+        );
         out.push((*e, sd, interval));
     }
     out
+}
+
+/// The residuals' derivatives by each of `keys` (a parameter and its scale) at `m`, one
+/// column per key: central differences of step `1e-3 · scale`, one-sided at zero for the
+/// parameters that cannot go below it.
+fn jacobian(
+    ctx: &JointCtx<'_>,
+    m: &JointModel,
+    keys: &[(ParamKey, f64)],
+    fit: &[Block],
+) -> Vec<Vec<f64>> {
+    let mut cols: Vec<Vec<f64>> = Vec::with_capacity(keys.len());
+    let (mut rp, mut rm) = (Vec::new(), Vec::new());
+    for &(k, scale) in keys {
+        let h = 1e-3 * scale;
+        let x = m.get(k);
+        let below = if k == ParamKey::Offset {
+            x - h
+        } else {
+            (x - h).max(0.0)
+        };
+        ctx.residuals(&m.with(k, x + h), fit, &mut rp);
+        ctx.residuals(&m.with(k, below), fit, &mut rm);
+        let dx = x + h - below;
+        cols.push(rp.iter().zip(&rm).map(|(a, b)| (a - b) / dx).collect());
+    }
+    cols
+}
+
+/// `JᵀJ` of the Jacobian's columns `cols`.
+fn normal_matrix(cols: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let p = cols.len();
+    let mut jtj = vec![vec![0.0; p]; p];
+    for i in 0..p {
+        for k in i..p {
+            let s: f64 = cols[i].iter().zip(&cols[k]).map(|(a, b)| a * b).sum();
+            jtj[i][k] = s;
+            jtj[k][i] = s;
+        }
+    }
+    jtj
+}
+
+/// One end of a profile interval of the value `v` (physical range `(lo, hi)`, standard
+/// deviation `sd`) on the side `dir` (±1): where `grown(t)` (the fit's error has grown by the
+/// threshold at `v + t`) first holds, widened from `1.96·sd` by doubling up to eight times,
+/// then bisected six times; the bound when the error never grows that far before it.
+fn profile_side(
+    v: f64,
+    (lo, hi): (f64, f64),
+    sd: f64,
+    dir: f64,
+    grown: &dyn Fn(f64) -> bool,
+) -> f64 {
+    // Room to the physical bound on this side.
+    let room = if dir > 0.0 { hi - v } else { v - lo };
+    if room <= 0.0 {
+        return v;
+    }
+    let (mut inside, mut t) = (0.0, (1.96 * sd).min(room));
+    // Widen until the error has grown by the threshold, or the bound is reached.
+    let mut reached = false;
+    for _ in 0..8 {
+        if grown(dir * t) {
+            reached = true;
+            break;
+        }
+        inside = t;
+        if t >= room {
+            break;
+        }
+        t = (2.0 * t).min(room);
+    }
+    if !reached {
+        return v + dir * inside;
+    }
+    // Bisect between the last point inside and the first beyond.
+    let mut outside = t;
+    for _ in 0..6 {
+        let mid = 0.5 * (inside + outside);
+        if grown(dir * mid) {
+            outside = mid;
+        } else {
+            inside = mid;
+        }
+    }
+    v + dir * 0.5 * (inside + outside)
 }
 
 /// Integrated autocorrelation time of residuals laid out block after block, in samples:

@@ -410,79 +410,38 @@ fn progression(
     n_held: usize,
     over_joints: &dyn Fn(&[f64]) -> f64,
 ) -> Vec<Stage> {
-    let mut out = Vec::new();
-    // One stage: each joint's named model, scored block-wise and free-run.
-    let mut push = |joints: &[JointDiagnosis],
-                    label: String,
-                    effect: Option<Effect>,
-                    on: Vec<String>,
-                    models: Vec<(String, String)>| {
-        let (mut block, mut free) = (Vec::new(), Vec::new());
-        for ((j, c), (_, name)) in joints.iter().zip(ctxs).zip(&models) {
-            let m = j.model(name).expect("stage models are recorded");
-            let (b, f) = match name.as_str() {
-                // Already computed for the joint's own figures.
-                "nominal" => (j.heldout_rms.nominal, j.heldout_free_run.nominal),
-                "aligned" => (j.heldout_rms.aligned, j.heldout_free_run.aligned),
-                "corrected" => (j.heldout_rms.corrected, j.heldout_free_run.corrected),
-                _ => (
-                    rms(c.sse(&m, sets.held), n_held),
-                    rms(c.free_run_sse(&m, sets.held), n_held),
-                ),
-            };
-            block.push(b);
-            free.push(f);
-        }
-        out.push(Stage {
-            label,
-            effect,
-            joints: on,
-            models,
-            heldout_rms: over_joints(&block),
-            heldout_rms_free_run: over_joints(&free),
-        });
+    let scorer = StageScorer {
+        ctxs,
+        sets,
+        n_held,
+        over_joints,
     };
-    let every = |joints: &[JointDiagnosis], name: &str| -> Vec<(String, String)> {
-        joints
-            .iter()
-            .map(|j| (j.name.clone(), name.to_string()))
-            .collect()
-    };
-    push(
-        joints,
-        "nominal".into(),
-        None,
-        Vec::new(),
-        every(joints, "nominal"),
-    );
-    push(
-        joints,
-        "aligned".into(),
-        None,
-        Vec::new(),
-        every(joints, "aligned"),
-    );
+    let mut out = vec![
+        scorer.stage(
+            joints,
+            "nominal",
+            None,
+            Vec::new(),
+            every(joints, "nominal"),
+        ),
+        scorer.stage(
+            joints,
+            "aligned",
+            None,
+            Vec::new(),
+            every(joints, "aligned"),
+        ),
+    ];
     // The ranged parameters as the effects' refit left them, every effect out: what the
     // alignment would have been worth had it landed there; the effect rows below then show
     // what the effects alone buy.
-    let refit: Vec<(String, String)> = joints
-        .iter_mut()
-        .map(|j| {
-            let all = j.effects.clone();
-            let name = if all.is_empty() {
-                "aligned".to_string()
-            } else {
-                j.without(&all)
-            };
-            (j.name.clone(), name)
-        })
-        .collect();
+    let refit = refit_models(joints);
     let differs = joints
         .iter()
         .zip(&refit)
         .any(|(j, (_, n))| j.model(n) != Some(j.aligned));
     if differs {
-        push(joints, "aligned (refit)".into(), None, Vec::new(), refit);
+        out.push(scorer.stage(joints, "aligned (refit)", None, Vec::new(), refit));
     }
     for k in 0..effects.len() {
         let models: Vec<(String, String)> = joints
@@ -497,15 +456,80 @@ fn progression(
             })
             .collect();
         let e = &effects[k];
-        push(
-            joints,
-            format!("+ {}", e.effect.name()),
-            Some(e.effect),
-            e.joints.clone(),
-            models,
-        );
+        let label = format!("+ {}", e.effect.name());
+        out.push(scorer.stage(joints, &label, Some(e.effect), e.joints.clone(), models));
     }
     out
+}
+
+/// Every joint with the model named `name`.
+fn every(joints: &[JointDiagnosis], name: &str) -> Vec<(String, String)> {
+    joints
+        .iter()
+        .map(|j| (j.name.clone(), name.to_string()))
+        .collect()
+}
+
+/// Per joint, the model with every effect taken out after the refit (recorded among its
+/// variants), or the aligned one for a joint without effects.
+fn refit_models(joints: &mut [JointDiagnosis]) -> Vec<(String, String)> {
+    joints
+        .iter_mut()
+        .map(|j| {
+            let all = j.effects.clone();
+            let name = if all.is_empty() {
+                "aligned".to_string()
+            } else {
+                j.without(&all)
+            };
+            (j.name.clone(), name)
+        })
+        .collect()
+}
+
+/// Scores the stages of the progression on the held-out blocks.
+struct StageScorer<'s, 'c> {
+    ctxs: &'s [JointCtx<'c>],
+    sets: &'s Sets<'s>,
+    n_held: usize,
+    over_joints: &'s dyn Fn(&[f64]) -> f64,
+}
+
+impl StageScorer<'_, '_> {
+    /// One stage: each joint's named model (`models`), scored block-wise and free-run.
+    fn stage(
+        &self,
+        joints: &[JointDiagnosis],
+        label: &str,
+        effect: Option<Effect>,
+        on: Vec<String>,
+        models: Vec<(String, String)>,
+    ) -> Stage {
+        let (mut block, mut free) = (Vec::new(), Vec::new());
+        for ((j, c), (_, name)) in joints.iter().zip(self.ctxs).zip(&models) {
+            let m = j.model(name).expect("stage models are recorded");
+            let (b, f) = match name.as_str() {
+                // Already computed for the joint's own figures.
+                "nominal" => (j.heldout_rms.nominal, j.heldout_free_run.nominal),
+                "aligned" => (j.heldout_rms.aligned, j.heldout_free_run.aligned),
+                "corrected" => (j.heldout_rms.corrected, j.heldout_free_run.corrected),
+                _ => (
+                    rms(c.sse(&m, self.sets.held), self.n_held),
+                    rms(c.free_run_sse(&m, self.sets.held), self.n_held),
+                ),
+            };
+            block.push(b);
+            free.push(f);
+        }
+        Stage {
+            label: label.to_string(),
+            effect,
+            joints: on,
+            models,
+            heldout_rms: (self.over_joints)(&block),
+            heldout_rms_free_run: (self.over_joints)(&free),
+        }
+    }
 }
 
 /// The joint whose corrected model still fits worst on held-out data, and where.
