@@ -144,6 +144,39 @@ fn dominant_frequency(x: &[f64], dt: f64) -> Option<f64> {
     Some(best.0 + shift.clamp(-0.5, 0.5) * step)
 }
 
+/// The mean square of `x` (zero-mean) that the least-squares sinusoid with the `phasors`
+/// (`(sin, cos)` of its phase per sample) explains; `None` when the fit is degenerate.
+fn explained_by_sinusoid(x: &[f64], phasors: &[(f64, f64)]) -> Option<f64> {
+    let (mut cc, mut ss, mut cs, mut xc, mut xs) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (i, &(s, c)) in phasors.iter().enumerate() {
+        cc += c * c;
+        ss += s * s;
+        cs += c * s;
+        xc += x[i] * c;
+        xs += x[i] * s;
+    }
+    let det = cc * ss - cs * cs;
+    if det.abs() < 1e-12 {
+        return None;
+    }
+    let ac = (xc * ss - xs * cs) / det;
+    let as_ = (xs * cc - xc * cs) / det;
+    Some((ac * xc + as_ * xs) / x.len() as f64)
+}
+
+/// The Hann-windowed DFT of `v` (mean removed) at the frequency of `phasors`.
+fn windowed_dft(v: &[f64], phasors: &[(f64, f64)], hann: &[f64]) -> C64 {
+    let n = hann.len();
+    let m = v.iter().sum::<f64>() / n as f64;
+    let mut z = C64::default();
+    for i in 0..n {
+        let (s, c) = phasors[i];
+        z.re += hann[i] * (v[i] - m) * c;
+        z.im -= hann[i] * (v[i] - m) * s;
+    }
+    z
+}
+
 /// Per-band response of each of `series` to `q_des`, from windows where the desired angle
 /// is close to one sinusoid (a sine segment, or a chirp seen over a short window).
 pub fn band_responses(
@@ -176,38 +209,17 @@ pub fn band_responses(
         };
         // Least-squares sinusoid at f: how much of the motion is that one frequency?
         let w = TAU * f;
-        let (mut cc, mut ss, mut cs, mut xc, mut xs) = (0.0, 0.0, 0.0, 0.0, 0.0);
         let phasors: Vec<(f64, f64)> = ts.iter().map(|&t| (w * (t - ts[0])).sin_cos()).collect();
-        for (i, &(s, c)) in phasors.iter().enumerate() {
-            cc += c * c;
-            ss += s * s;
-            cs += c * s;
-            xc += x[i] * c;
-            xs += x[i] * s;
-        }
-        let det = cc * ss - cs * cs;
-        if det.abs() < 1e-12 {
+        let Some(explained) = explained_by_sinusoid(&x, &phasors) else {
             continue;
-        }
-        let ac = (xc * ss - xs * cs) / det;
-        let as_ = (xs * cc - xc * cs) / det;
-        let explained = (ac * xc + as_ * xs) / n as f64;
+        };
         if explained < 0.8 * var {
             continue;
         }
         let hann: Vec<f64> = (0..n)
             .map(|i| 0.5 - 0.5 * (TAU * i as f64 / (n - 1) as f64).cos())
             .collect();
-        let dft = |v: &[f64]| {
-            let m = v.iter().sum::<f64>() / n as f64;
-            let mut z = C64::default();
-            for i in 0..n {
-                let (s, c) = phasors[i];
-                z.re += hann[i] * (v[i] - m) * c;
-                z.im -= hann[i] * (v[i] - m) * s;
-            }
-            z
-        };
+        let dft = |v: &[f64]| windowed_dft(v, &phasors, &hann);
         let qd = dft(&q_des[a..b]);
         let p = qd.abs().powi(2);
         for (k, s) in series.iter().enumerate() {

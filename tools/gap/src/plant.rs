@@ -462,6 +462,68 @@ fn check_no_pd(input: Input, key: ParamKey, spec: Spec, path: &str) -> Result<()
     Ok(())
 }
 
+/// One `[joints.<name>]` table: its parameters (every physical one required; the gains
+/// from `[control]` unless it states its own), its limits and home; a key that is no
+/// parameter goes into `ignored`.
+fn parse_joint(
+    name: &str,
+    jt: &toml::Table,
+    input: Input,
+    (kp, kd): (f64, f64),
+    ignored: &mut Vec<String>,
+) -> Result<JointSpec, PlantParseError> {
+    let mut params = BTreeMap::new();
+    gains_without_effects(&mut params, kp, kd);
+    let mut q_min = None;
+    let mut q_max = None;
+    let mut home_rad = None;
+    for (k, v) in jt {
+        let path = format!("joints.{name}.{k}");
+        match k.as_str() {
+            "q_min" => q_min = Some(as_number(v, &path)?),
+            "q_max" => q_max = Some(as_number(v, &path)?),
+            "q_home" => home_rad = Some(as_number(v, &path)?),
+            _ => {}
+        }
+        if ["q_min", "q_max", "q_home"].contains(&k.as_str()) {
+            continue;
+        }
+        match ParamKey::parse(k) {
+            Some(key) => {
+                let spec = as_spec(v, &path)?;
+                check_value(key, spec, &path)?;
+                check_no_pd(input, key, spec, &path)?;
+                params.insert(key, spec);
+            }
+            None => ignored.push(path),
+        }
+    }
+    for &key in ParamKey::physical() {
+        if !params.contains_key(&key) {
+            return Err(PlantParseError::Missing(format!(
+                "joints.{name}.{}",
+                key.as_str()
+            )));
+        }
+    }
+    let limits_rad = match (q_min, q_max) {
+        (Some(lo), Some(hi)) if lo < hi => Some((lo, hi)),
+        (None, None) => None,
+        _ => {
+            return Err(invalid(
+                &format!("joints.{name}.q_min"),
+                "q_min and q_max go together, with q_min < q_max",
+            ));
+        }
+    };
+    Ok(JointSpec {
+        name: name.to_string(),
+        params,
+        limits_rad,
+        home_rad,
+    })
+}
+
 impl Plant {
     /// Parse `PLANT.toml` text.
     pub fn from_toml_str(text: &str) -> Result<Self, PlantParseError> {
@@ -513,56 +575,7 @@ impl Plant {
             let jt = jt
                 .as_table()
                 .ok_or_else(|| invalid(&format!("joints.{name}"), "expected a table"))?;
-            let mut params = BTreeMap::new();
-            gains_without_effects(&mut params, kp, kd);
-            let mut q_min = None;
-            let mut q_max = None;
-            let mut home_rad = None;
-            for (k, v) in jt {
-                let path = format!("joints.{name}.{k}");
-                match k.as_str() {
-                    "q_min" => q_min = Some(as_number(v, &path)?),
-                    "q_max" => q_max = Some(as_number(v, &path)?),
-                    "q_home" => home_rad = Some(as_number(v, &path)?),
-                    _ => {}
-                }
-                if ["q_min", "q_max", "q_home"].contains(&k.as_str()) {
-                    continue;
-                }
-                match ParamKey::parse(k) {
-                    Some(key) => {
-                        let spec = as_spec(v, &path)?;
-                        check_value(key, spec, &path)?;
-                        check_no_pd(input, key, spec, &path)?;
-                        params.insert(key, spec);
-                    }
-                    None => ignored.push(path),
-                }
-            }
-            for &key in ParamKey::physical() {
-                if !params.contains_key(&key) {
-                    return Err(PlantParseError::Missing(format!(
-                        "joints.{name}.{}",
-                        key.as_str()
-                    )));
-                }
-            }
-            let limits_rad = match (q_min, q_max) {
-                (Some(lo), Some(hi)) if lo < hi => Some((lo, hi)),
-                (None, None) => None,
-                _ => {
-                    return Err(invalid(
-                        &format!("joints.{name}.q_min"),
-                        "q_min and q_max go together, with q_min < q_max",
-                    ));
-                }
-            };
-            joints.push(JointSpec {
-                name: name.clone(),
-                params,
-                limits_rad,
-                home_rad,
-            });
+            joints.push(parse_joint(name, jt, input, (kp, kd), &mut ignored)?);
         }
         if joints.is_empty() {
             return Err(invalid("joints", "no joint tables"));
