@@ -102,6 +102,10 @@ pub struct SafetyMachine {
     stand_from: [f32; JOINT_COUNT],
     held_targets: [f32; JOINT_COUNT],
     last_action_seq: (u32, u64),
+    /// The action stand-up's previous tick saw: at the end of stand-up, one that was already
+    /// there waited for the pose and is passed over, so the first action of the policy state
+    /// is one that arrived on that tick, not one that sat for up to a policy period.
+    stand_up_seen: (u32, u64),
     last_applied_publish_ns: u64,
     silent_frames: [u32; JOINT_COUNT],
     last_joint_seq: u64,
@@ -160,6 +164,7 @@ impl SafetyMachine {
             stand_from: stand,
             held_targets: stand,
             last_action_seq: (0, 0),
+            stand_up_seen: (0, 0),
             last_applied_publish_ns: 0,
             silent_frames: [0; JOINT_COUNT],
             last_joint_seq: 0,
@@ -477,16 +482,21 @@ impl SafetyMachine {
         if self.state == SafetyState::StandUp {
             let demand = self.stand_up_demand(now);
             let done = Self::age_ms(now, self.since_ns) >= self.cfg.stand_up_s * 1e3;
+            let seen = inp.action.map(|a| (a.policy_id, a.header.seq));
+            let waited = seen.is_some_and(|k| k == self.stand_up_seen);
+            self.stand_up_seen = seen.unwrap_or_default();
             if !done {
                 return (demand, None);
             }
-            // Enter policy once a fresh, valid action is there; hold the pose
-            // until then. Actions computed during stand-up and now too old to
-            // apply are passed over without counting: nobody was waiting on them.
+            // Enter policy on a new, valid action: one that came since the previous tick;
+            // hold the pose until then. Actions computed during stand-up (the one that sat
+            // there since an earlier tick, or any too old to apply) are passed over without
+            // counting: nobody was waiting on them.
             if let Some(a) = inp.action
-                && Self::input_age_ms(inp, a.header.sample_time_ns)
-                    + self.cfg.action_write_margin_ms
-                    > self.cfg.action_delay_budget_ms
+                && (waited
+                    || Self::input_age_ms(inp, a.header.sample_time_ns)
+                        + self.cfg.action_write_margin_ms
+                        > self.cfg.action_delay_budget_ms)
             {
                 self.last_action_seq = (a.policy_id, a.header.seq);
             }
@@ -810,6 +820,63 @@ mod tests {
                 SafetyState::StandUp,
                 SafetyState::Policy
             ]
+        );
+    }
+
+    #[test]
+    fn the_policy_starts_on_an_action_that_came_since_the_last_tick_not_one_that_waited() {
+        let mut s = Sim::new();
+        s.run(4, false, |_| {});
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        let stand_up_ms = (ControlConfig::default().stand_up_s * 1e3) as u64;
+        // Actions every 20 ms through the stand-up; it ends 10 ms after the last one came.
+        let mut seq = 0;
+        while s.now + 2 * MS < s.m.since_ns() + stand_up_ms * MS {
+            s.now += 2 * MS;
+            let mut inp = s.inputs();
+            let k = s.now / (20 * MS);
+            seq = k;
+            inp.action = Some(action(
+                k,
+                (k * 20 * MS).saturating_sub(MS),
+                k * 20 * MS,
+                [0.1; 6],
+            ));
+            s.m.step(&inp);
+        }
+        assert_eq!(s.m.state(), SafetyState::StandUp);
+        // Done now, and the newest action has sat there for ticks: passed over, the pose held.
+        let waited = action(
+            seq,
+            (seq * 20 * MS).saturating_sub(MS),
+            seq * 20 * MS,
+            [0.1; 6],
+        );
+        for _ in 0..3 {
+            s.now += 2 * MS;
+            let mut inp = s.inputs();
+            inp.action = Some(waited);
+            let d = s.m.step(&inp);
+            assert_eq!(s.m.state(), SafetyState::StandUp);
+            assert_eq!(d.new_action, None);
+            assert_eq!(
+                d.demand,
+                Demand::Track(ControlConfig::default().stand_pose_rad)
+            );
+        }
+        // The next one comes: policy, on it.
+        s.now += 2 * MS;
+        let mut inp = s.inputs();
+        let next = action(seq + 1, s.now - MS, s.now - MS / 2, [0.2; 6]);
+        inp.action = Some(next);
+        let d = s.m.step(&inp);
+        assert_eq!(s.m.state(), SafetyState::Policy);
+        assert_eq!(d.new_action.map(|a| a.header.seq), Some(seq + 1));
+        assert_eq!(d.demand, Demand::Track([0.2; 6]));
+        assert_eq!(
+            s.m.counters().too_old_actions,
+            0,
+            "passed over, not counted"
         );
     }
 
