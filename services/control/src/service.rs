@@ -85,14 +85,7 @@ pub struct Args {
     pub estop_file: Option<PathBuf>,
 }
 
-/// `--inject-overrun EVERY:MICROS`: a deliberately slow tick.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct OverrunInjection {
-    /// Every this many ticks (>= 1).
-    pub every_ticks: u64,
-    /// Busy-wait this long, µs (1..=1 000 000).
-    pub busy_us: u64,
-}
+pub use crate::stage::{OverrunInjection, stages};
 
 fn parse_injection(s: &str) -> Result<OverrunInjection, String> {
     let (every, us) = s
@@ -318,46 +311,6 @@ fn hold_cpu_latency(max_us: u32) -> Option<rt::thread::CpuLatencyGuard> {
             None
         }
     }
-}
-
-/// Stage names this process publishes.
-pub mod stages {
-    /// Wake-up lateness of the control tick.
-    pub const CONTROL_JITTER: &str = "control_jitter";
-    /// Command written − sample time of the observation behind the action (first use).
-    pub const ACTION_DELAY: &str = "action_delay";
-    /// Action published → control tick that consumed it.
-    pub const ACTION_TO_TICK: &str = "action_to_tick";
-    /// Action delay, part 1: the newest sensor sample → the policy step began.
-    pub const DELAY_SENSOR_AGE: &str = "delay_sensor_age";
-    /// Part 2: building the observation.
-    pub const DELAY_OBSERVATION: &str = "delay_observation";
-    /// Part 3: the models.
-    pub const DELAY_INFERENCE: &str = "delay_inference";
-    /// Part 4: inference end → the action published.
-    pub const DELAY_PUBLISH: &str = "delay_publish";
-    /// Part 6 (part 5 is [`ACTION_TO_TICK`]): the consuming tick's wake-up → its command
-    /// written.
-    pub const TICK_TO_WRITE: &str = "tick_to_write";
-    /// The parts of [`ACTION_DELAY`] in order: for every applied action they add up to it
-    /// exactly (each from the action's own stamps and the tick's).
-    pub const ACTION_DELAY_PARTS: [&str; 6] = [
-        DELAY_SENSOR_AGE,
-        DELAY_OBSERVATION,
-        DELAY_INFERENCE,
-        DELAY_PUBLISH,
-        ACTION_TO_TICK,
-        TICK_TO_WRITE,
-    ];
-    /// Work of one tick (wake-up → command written).
-    pub const CONTROL_COMPUTE: &str = "control_compute";
-    /// The tick lock's phase error, absolute, per IMU sample while locked (`crate::lock`).
-    pub const TICK_LOCK_ERROR: &str = "tick_lock_error";
-    /// Age of the joint state at the tick.
-    pub const JOINT_STATE_AGE: &str = "joint_state_age";
-    /// A policy tick's wait for its due action, wake-up → the action read or the bound
-    /// (`crate::wait`; only ticks that waited).
-    pub const ACTION_WAIT: &str = "action_wait";
 }
 
 /// How a [`run`] goes besides its config.

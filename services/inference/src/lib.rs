@@ -45,6 +45,7 @@ pub mod config;
 pub mod observation;
 pub mod onnx_proto;
 pub mod policy;
+mod protocol;
 pub mod schedule;
 pub mod select;
 pub mod service;

@@ -3,7 +3,7 @@
 //! heartbeat and (every [`CONTRACT_EVERY_NS`]) the policy contract, and logs the loop's state
 //! changes, so the loop thread never logs or touches a histogram.
 
-use crate::service::{CONTRACT_EVERY_NS, heartbeat_state};
+use crate::protocol::{CONTRACT_EVERY_NS, heartbeat_state};
 use crate::step::Shared;
 use rt::latency::LatencyAggregator;
 use shm_types::{

@@ -9,8 +9,8 @@
 
 use crate::observation::SensorFrame;
 use crate::policy::{ActionOutput, Policy, StepTimes};
+use crate::protocol::{ShadowRole, heartbeat_state, joystick_command, stages};
 use crate::schedule::{Schedule, Scheduler, Wake};
-use crate::service::{ShadowRole, heartbeat_state, joystick_command, stages};
 use rt::clock::MonotonicClock;
 use rt::latency::{LatencyAggregator, StageRecorder};
 use rt::stage::{Flow, Stage, Tick};
