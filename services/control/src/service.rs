@@ -356,7 +356,7 @@ impl RunOptions {
 /// (control's status joins them too, and one thread sends them all).
 ///
 /// The order keeps the helper threads off control's core without a CPU number: this thread,
-/// the tick's, is pinned first ([`pin_tick_thread`]), so every helper spawned after it
+/// the tick's, is pinned first (`pin_tick_thread`), so every helper spawned after it
 /// through [`rt::thread::spawn_helper`] (the board's reopen thread, the peer watch, the
 /// listeners, the operator socket, the outbox, the reporter) runs on the other cores at
 /// normal priority. SCHED_FIFO and the memory lock come last, just before the first tick.
