@@ -295,7 +295,8 @@ fn update(pid: u32, now: Instant, seen: &mut BTreeMap<u32, Seen>) {
         })
         .unwrap_or(0);
     let s = seen.entry(pid).or_default();
-    if s.name.is_empty() {
+    // A process seen between fork and exec has no command line yet: ask again next time.
+    if s.name.is_empty() || s.name == format!("pid{pid}") {
         s.name = process_name(pid);
     }
     s.first.get_or_insert(now);
