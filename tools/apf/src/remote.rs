@@ -625,62 +625,82 @@ pub fn command(
     result
 }
 
-fn command_on(
-    session: &zenoh::Session,
-    args: &RemoteArgs,
-    bus: Option<&str>,
-    cmd: crate::operator::Command,
-    timeout: Duration,
-) -> anyhow::Result<()> {
-    let (robot, bus) = pick(session, args.robot.as_deref(), bus)?;
-    let name = bridge::command_name(cmd.code()).expect("every command has a name");
-    let key = format!("apf/{robot}/{bus}/command/{name}");
-    let nonce = new_nonce()?;
-    let status_key = format!("apf/{robot}/{bus}/control_status");
-    let statuses = session
-        .declare_subscriber(&status_key)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscribe {status_key}: {e}"))?;
-    // An enable's deadman starts before the request: the bridge's hold begins when it
-    // forwards the enable, and must hear from us within its limit whatever the reply waits.
-    let enable = cmd == crate::operator::Command::Enable;
-    let stop = if enable {
-        rt::node::stop_flag()?
-    } else {
-        std::sync::Arc::default()
-    };
-    let hold = if enable {
-        Some(deadman(
+/// Where a remote command goes: the robot and bus picked, and the request's nonce.
+struct Target {
+    robot: String,
+    bus: String,
+    nonce: String,
+}
+
+/// A remote enable's deadman thread; dropping it (any early return) stops the deadman, so
+/// the bridge damps the robot within its limit.
+struct Hold {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Hold {
+    /// Starts the deadman for `target`'s enable, or nothing for another command.
+    fn start(session: &zenoh::Session, target: &Target, enable: bool) -> anyhow::Result<Self> {
+        if !enable {
+            return Ok(Self {
+                stop: std::sync::Arc::default(),
+                thread: None,
+            });
+        }
+        let stop = rt::node::stop_flag()?;
+        let thread = deadman(
             session,
-            format!("apf/{robot}/{bus}/{}", bridge::HOLD_KEY),
-            &nonce,
+            format!("apf/{}/{}/{}", target.robot, target.bus, bridge::HOLD_KEY),
+            &target.nonce,
             stop.clone(),
-        )?)
-    } else {
-        None
-    };
-    let release = |hold: Option<std::thread::JoinHandle<()>>| {
-        stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        if let Some(h) = hold {
-            let _ = h.join();
+        )?;
+        Ok(Self {
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// Ctrl-C (SIGINT or SIGTERM) came.
+    fn stopped(&self) -> bool {
+        self.stop.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+impl Drop for Hold {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
         }
-    };
-    let wait = timeout.max(bridge::COMMAND_WAIT + Duration::from_secs(1));
-    let deadline = Instant::now() + wait;
-    let replies = match session
+    }
+}
+
+/// A control status from a sample of `apf/<robot>/<bus>/control_status`.
+fn status_of(sample: &zenoh::sample::Sample) -> Option<ControlStatus> {
+    serde_json::from_slice::<Value>(&sample.payload().to_bytes())
+        .ok()
+        .as_ref()
+        .and_then(decode_status)
+}
+
+/// One request for `cmd` and the bridge's reply to it (`true` for a plain reply, `false` for
+/// an error reply), or `None` when none of ours came by `deadline`.
+fn ask(
+    session: &zenoh::Session,
+    target: &Target,
+    cmd: crate::operator::Command,
+    deadline: Instant,
+) -> anyhow::Result<Option<(bool, Value)>> {
+    let name = bridge::command_name(cmd.code()).expect("every command has a name");
+    let key = format!("apf/{}/{}/command/{name}", target.robot, target.bus);
+    let replies = session
         .get(&key)
-        .payload(serde_json::json!({ "nonce": nonce }).to_string())
+        .payload(serde_json::json!({ "nonce": target.nonce }).to_string())
         .consolidation(zenoh::query::ConsolidationMode::None)
-        .timeout(wait)
+        .timeout(deadline.saturating_duration_since(Instant::now()))
         .wait()
-    {
-        Ok(r) => r,
-        Err(e) => {
-            release(hold);
-            bail!("get {key}: {e}");
-        }
-    };
-    let mut reply = None;
+        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
     while let Some(left) = deadline.checked_duration_since(Instant::now()) {
         let Ok(Some(r)) = replies.recv_timeout(left) else {
             break;
@@ -689,23 +709,63 @@ fn command_on(
             Ok(s) => (true, s.payload().to_bytes().into_owned()),
             Err(e) => (false, e.payload().to_bytes().into_owned()),
         };
-        match our_reply(&body, &robot, &bus, &nonce) {
-            Ok(v) => {
-                reply = Some((ok, v));
-                break;
-            }
+        match our_reply(&body, &target.robot, &target.bus, &target.nonce) {
+            Ok(v) => return Ok(Some((ok, v))),
             Err(why) => eprintln!("apf {}: ignored a reply {why}", cmd.name()),
         }
     }
-    let Some((ok, v)) = reply else {
-        release(hold);
-        bail!(
-            "no reply from the bridge of {robot}/{bus} to the {} (not an operator it lets              through, or it is gone)",
-            cmd.name()
-        );
-    };
+    Ok(None)
+}
+
+/// The bridge's reply to `cmd`, asked twice at most: a request or its reply lost on the way
+/// (the link, or a host that held either side past the wait) is asked again with the same
+/// nonce, which is safe for every command (a second e-stop, release or enable changes
+/// nothing the first did not).
+fn ask_twice(
+    session: &zenoh::Session,
+    target: &Target,
+    cmd: crate::operator::Command,
+    wait: Duration,
+) -> anyhow::Result<(bool, Value)> {
+    for attempt in 1..=2 {
+        let asked = Instant::now();
+        if let Some(reply) = ask(session, target, cmd, asked + wait)? {
+            return Ok(reply);
+        }
+        if attempt == 1 {
+            eprintln!(
+                "apf {} (remote): no reply from the bridge of {}/{} within {:.1} s; asking again",
+                cmd.name(),
+                target.robot,
+                target.bus,
+                asked.elapsed().as_secs_f64()
+            );
+        }
+    }
+    bail!(
+        "no reply from the bridge of {}/{} to the {}, asked twice {:.1} s each (not an \
+         operator it lets through, or it is gone)",
+        target.robot,
+        target.bus,
+        cmd.name(),
+        wait.as_secs_f64()
+    )
+}
+
+/// What control did with `cmd` as the bridge's reply shows it, watching control's status
+/// until `deadline` when the reply does not yet show it carried out; the status that shows
+/// it, or what happened instead.
+fn outcome(
+    target: &Target,
+    cmd: crate::operator::Command,
+    (ok, v): (bool, Value),
+    statuses: &zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >,
+    deadline: Instant,
+) -> anyhow::Result<ControlStatus> {
+    let (robot, bus) = (&target.robot, &target.bus);
     if !ok {
-        release(hold);
         bail!(
             "the bridge of {robot}/{bus} refused the {}: {}",
             cmd.name(),
@@ -722,67 +782,56 @@ fn command_on(
             break;
         };
         if let Ok(Some(sample)) = statuses.recv_timeout(left)
-            && let Some(s) = serde_json::from_slice::<Value>(&sample.payload().to_bytes())
-                .ok()
-                .as_ref()
-                .and_then(decode_status)
+            && let Some(s) = status_of(&sample)
         {
             status = Some(s);
         }
     }
-    let outcome = match status {
+    match status {
         Some(s) if taken && crate::operator::done(cmd, &s) => Ok(s),
-        Some(s) if taken => Err(anyhow::anyhow!(
+        Some(s) if taken => bail!(
             "control on {robot}/{bus} took the {} but is {}",
             cmd.name(),
             crate::operator::describe(&s)
-        )),
-        Some(s) => Err(anyhow::anyhow!(
+        ),
+        Some(s) => bail!(
             "the bridge of {robot}/{bus} published the {} but control did not take it within \
              {:?} (it is {})",
             cmd.name(),
             bridge::COMMAND_WAIT,
             crate::operator::describe(&s)
-        )),
-        None => Err(anyhow::anyhow!(
+        ),
+        None => bail!(
             "the bridge of {robot}/{bus} published the {} but has seen no control status",
             cmd.name()
-        )),
-    };
-    let s = match outcome {
-        Ok(s) => s,
-        Err(e) => {
-            release(hold);
-            return Err(e);
-        }
-    };
-    println!(
-        "apf {} (remote): robot {robot} bus {bus} answered: control took it: {}",
-        cmd.name(),
-        crate::operator::describe(&s)
-    );
-    if !enable {
-        return Ok(());
+        ),
     }
+}
+
+/// A remote enable after control took it: the deadman goes on until Ctrl-C, or until
+/// control leaves the enabled states on its own (an error then).
+fn keep_holding(
+    target: &Target,
+    hold: Hold,
+    statuses: &zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >,
+    mut last: ControlStatus,
+) -> anyhow::Result<()> {
+    let (robot, bus) = (&target.robot, &target.bus);
     println!(
         "holding: the deadman goes to {robot}/{bus} every {} ms until Ctrl-C; the robot \
          damps when it stops",
         DEADMAN_PERIOD.as_millis()
     );
-    // Until Ctrl-C, or until control leaves the enabled states on its own.
-    let mut last = s;
-    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+    while !hold.stopped() {
         if let Ok(Some(sample)) = statuses.recv_timeout(DEADMAN_PERIOD)
-            && let Some(s) = serde_json::from_slice::<Value>(&sample.payload().to_bytes())
-                .ok()
-                .as_ref()
-                .and_then(decode_status)
+            && let Some(s) = status_of(&sample)
             // Queued before the reply's: not news.
             && s.header.publish_time_ns > last.header.publish_time_ns
         {
             last = s;
             if !s.shows(shm_types::operator_commands::ENABLE) {
-                release(hold);
                 bail!(
                     "control on {robot}/{bus} is {}: the enable no longer holds",
                     crate::operator::describe(&s)
@@ -790,12 +839,50 @@ fn command_on(
             }
         }
     }
-    release(hold);
+    drop(hold);
     println!(
         "deadman released: the bridge of {robot}/{bus} e-stops the robot (it was {})",
         crate::operator::describe(&last)
     );
     Ok(())
+}
+
+fn command_on(
+    session: &zenoh::Session,
+    args: &RemoteArgs,
+    bus: Option<&str>,
+    cmd: crate::operator::Command,
+    timeout: Duration,
+) -> anyhow::Result<()> {
+    let (robot, bus) = pick(session, args.robot.as_deref(), bus)?;
+    let target = Target {
+        robot,
+        bus,
+        nonce: new_nonce()?,
+    };
+    let status_key = format!("apf/{}/{}/control_status", target.robot, target.bus);
+    let statuses = session
+        .declare_subscriber(&status_key)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribe {status_key}: {e}"))?;
+    // An enable's deadman starts before the request: the bridge's hold begins when it
+    // forwards the enable, and must hear from us within its limit whatever the reply waits.
+    let enable = cmd == crate::operator::Command::Enable;
+    let hold = Hold::start(session, &target, enable)?;
+    let wait = timeout.max(bridge::COMMAND_WAIT + Duration::from_secs(1));
+    let reply = ask_twice(session, &target, cmd, wait)?;
+    let s = outcome(&target, cmd, reply, &statuses, Instant::now() + wait)?;
+    println!(
+        "apf {} (remote): robot {} bus {} answered: control took it: {}",
+        cmd.name(),
+        target.robot,
+        target.bus,
+        crate::operator::describe(&s)
+    );
+    if !enable {
+        return Ok(());
+    }
+    keep_holding(&target, hold, &statuses, s)
 }
 
 #[cfg(test)]

@@ -545,7 +545,12 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
     let obeyed = |args: &[&str], says: &str| {
         let out = place.remote("alice", args, &set.endpoint).output().unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(out.status.success(), "alice's {args:?}: {}", text(&out));
+        assert!(
+            out.status.success(),
+            "alice's {args:?}: {}\n{}",
+            text(&out),
+            common::logs_of(&set.run_dir)
+        );
         assert!(
             stdout.contains(&format!("robot agile_pf bus {} answered", set.bus))
                 && stdout.contains(says),
@@ -633,7 +638,7 @@ fn only_a_named_operator_commands_and_a_remote_enable_lasts_as_long_as_its_deadm
                     obeyed(&["estop", "--release"], "damping");
                     retries.set(retries.get() + 1);
                 }
-                Err(why) => panic!("{why}"),
+                Err(why) => panic!("{why}\n{}", common::logs_of(&set.run_dir)),
             }
         }
         unreachable!()
