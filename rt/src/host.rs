@@ -103,6 +103,11 @@ impl CpuTimes {
         self.busy() + self.idle + self.iowait + self.steal
     }
 
+    /// Stolen time as a percentage of all time accounted (0 when nothing was).
+    pub fn steal_pct(&self) -> f64 {
+        100.0 * self.steal as f64 / self.total().max(1) as f64
+    }
+
     /// Counters accumulated since `earlier` (saturating: a counter never goes backwards, but a
     /// hot-plugged CPU can make the sum dip).
     pub fn since(&self, earlier: &CpuTimes) -> CpuTimes {
@@ -291,7 +296,7 @@ impl Contention {
         let total = d.total().max(1) as f64;
         let pct = |t: u64| 100.0 * t as f64 / total;
         let busy = d.busy();
-        let steal_pct = pct(d.steal);
+        let steal_pct = d.steal_pct();
         let own = own_ticks.min(busy);
         let (outside, unattributed) = match tasks_ticks {
             // Tick rounding can put the tasks' sum a little above the machine's busy time.

@@ -79,6 +79,25 @@ pub struct Tick<'a, C> {
     pub clock: &'a C,
 }
 
+impl<'a, C: Clock> Tick<'a, C> {
+    /// Tick `index` starting now on `clock`, on time, nothing missed and no work measured:
+    /// what the free-running driver hands a stage, and what a test drives one with.
+    pub fn on_time(index: u64, clock: &'a C, stop_requested: bool) -> Self {
+        let now = clock.now_ns();
+        Tick {
+            index,
+            deadline_ns: now,
+            woke_ns: now,
+            lateness_ns: 0,
+            missed: 0,
+            cause: None,
+            last_work: None,
+            stop_requested,
+            clock,
+        }
+    }
+}
+
 /// One thread's work as its steps. Only [`Stage::process`] runs on the real-time path; it
 /// must not allocate, lock or log there. `start` and `stop` may.
 pub trait Stage<C: Clock> {

@@ -382,18 +382,7 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn tick(clock: &MockClock, index: u64, stop_requested: bool) -> Tick<'_, MockClock> {
-        let now = clock.now_ns();
-        Tick {
-            index,
-            deadline_ns: now,
-            woke_ns: now,
-            lateness_ns: 0,
-            missed: 0,
-            cause: None,
-            last_work: None,
-            stop_requested,
-            clock,
-        }
+        Tick::on_time(index, clock, stop_requested)
     }
 
     /// Samples a subscriber got within 300 ms of the last: (topic, the JSON).

@@ -462,18 +462,9 @@ mod tests {
     impl Rig {
         /// One tick as the free-running driver gives it.
         fn tick(&mut self, stop_requested: bool) -> Flow {
-            let now = monotonic_ns();
-            self.stage.process(&Tick {
-                index: self.stage.counts().ticks + 1,
-                deadline_ns: now,
-                woke_ns: now,
-                lateness_ns: 0,
-                missed: 0,
-                cause: None,
-                last_work: None,
-                stop_requested,
-                clock: &MonotonicClock,
-            })
+            let index = self.stage.counts().ticks + 1;
+            self.stage
+                .process(&Tick::on_time(index, &MonotonicClock, stop_requested))
         }
 
         /// Publishes an IMU sample and a joint state sampled at `at`; their sequence numbers.

@@ -194,10 +194,9 @@ fn wake_floor(duration: std::time::Duration) {
         println!("  {}", core.line(opts.duration));
     }
     if let (Some(b), Ok(a)) = (before, rt::host::CpuTimes::read()) {
-        let d = a.since(&b);
         println!(
             "  steal {:.1} % of the CPU time meanwhile",
-            100.0 * d.steal as f64 / d.total().max(1) as f64
+            a.since(&b).steal_pct()
         );
     }
 }

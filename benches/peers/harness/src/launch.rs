@@ -108,7 +108,7 @@ pub fn run_one(imp: &Impl, load: &str, seconds: u64, dir: &Path) -> Row {
     row.wall_s = start.elapsed().as_secs_f64();
     if let (Some(b), Ok(a)) = (before, rt::host::CpuTimes::read()) {
         let d = a.since(&b);
-        row.steal_pct = 100.0 * d.steal as f64 / d.total().max(1) as f64;
+        row.steal_pct = d.steal_pct();
     }
     for stage in ["sensor", "policy", "control", "sink"] {
         let path = dir.join(format!("{stage}.json"));
