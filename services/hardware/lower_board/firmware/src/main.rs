@@ -8,12 +8,13 @@
 //! Tasks (one thread-mode executor, no priorities needed at these rates):
 //!
 //! - `usb_device`: the USB stack.
-//! - `usb_rx`: host packets (≤ 64 bytes) into [`HOST_RX`]; `usb_tx`: [`HOST_TX`] to the host in
+//! - `usb_io`: host packets (≤ 64 bytes) into [`HOST_RX`], and [`HOST_TX`] to the host in
 //!   64-byte packets, a zero-length packet after a transfer that fills its last packet.
 //! - `can_rx` (one per bus): received frames and bus errors into [`CAN_RX`].
-//! - `main`, the board loop: waits for host bytes, a CAN frame or the board's next deadline
-//!   (at most [`config::MAX_SLEEP_US`]), feeds the board, polls it, pets the watchdog and
-//!   shows the board's state on the LED.
+//! - `main`: brings up the clocks, outputs, LED, USB and CAN in turn, starts the tasks and
+//!   the watchdog, then runs the board loop (`board_loop`): waits for host bytes, a CAN
+//!   frame or the board's next deadline (at most [`config::MAX_SLEEP_US`]), feeds the board,
+//!   polls it, pets the watchdog and shows the board's state on the LED.
 //!
 //! Board facts (CubeMX projects for the DM-MC02, see README): HSE 24 MHz, SYSCLK 480 MHz;
 //! USB_OTG_HS with its embedded full-speed PHY on PA11/PA12, no VBUS sense; FDCAN1 RX PD0 /
@@ -31,13 +32,13 @@ use embassy_futures::join::join;
 use embassy_futures::select::{Either3, select3};
 use embassy_stm32::can::config::TxBufferMode;
 use embassy_stm32::can::{
-    self, BufferedCanReceiver, BufferedCanSender, CanConfigurator, Frame, RxBuf, TxBuf,
+    self, BufferedCan, BufferedCanReceiver, BufferedCanSender, CanConfigurator, Frame, RxBuf, TxBuf,
 };
 use embassy_stm32::gpio::{Level, Output, Speed};
 use embassy_stm32::time::Hertz;
 use embassy_stm32::usb::{self, Driver};
 use embassy_stm32::wdg::IndependentWatchdog;
-use embassy_stm32::{bind_interrupts, peripherals, spi};
+use embassy_stm32::{Peri, bind_interrupts, peripherals, spi};
 use embassy_sync::blocking_mutex::raw::CriticalSectionRawMutex;
 use embassy_sync::channel::Channel;
 use embassy_time::{Instant, Timer};
@@ -162,45 +163,94 @@ fn rcc_config() -> embassy_stm32::Config {
 #[embassy_executor::main]
 async fn main(spawner: Spawner) {
     let p = embassy_stm32::init(rcc_config());
+    let mut board = boot_board();
+    // Held for the life of the firmware: dropping an output would float its pin.
+    let _power = PowerOutputs::on(p.PC14, p.PC13, p.PC15);
+    let mut led = status_led(p.SPI6, p.PA5, p.PA7);
+    let (usb, class) = usb_cdc_acm(p.USB_OTG_HS, p.PA12, p.PA11);
+    let [can1, can2] = can_buses(p.FDCAN1, p.PD0, p.PD1, p.FDCAN2, p.PB5, p.PB6);
+    let mut senders = [can1.writer(), can2.writer()];
+
+    spawner.spawn(usb_device(usb).unwrap());
+    spawner.spawn(usb_io(class).unwrap());
+    spawner.spawn(can_rx(0, can1.reader()).unwrap());
+    spawner.spawn(can_rx(1, can2.reader()).unwrap());
+
+    let mut watchdog = IndependentWatchdog::new(p.IWDG1, config::WATCHDOG_US);
+    watchdog.unleash();
+    // By reference: values moved into the loop's future would also stay in this one's.
+    board_loop(&mut board, &mut senders, &mut watchdog, &mut led).await
+}
+
+/// The board logic for [`config::BOARD`], or, if it refuses that wiring table, a halt.
+fn boot_board() -> Board {
     // The board boots in damping, motor mode entered at its first cycle (PROTOCOL.md 8.2).
-    let mut board = match Board::new(config::BOARD, now_us()) {
+    match Board::new(config::BOARD, now_us()) {
         Ok(b) => b,
         // A wiring table the board logic refuses is a build mistake: stop here, LED dark,
         // nothing on CAN (the watchdog is not started yet).
         Err(_) => loop {
             cortex_m::asm::wfi();
         },
-    };
+    }
+}
 
-    let level = if config::POWER_24V_AT_BOOT {
-        Level::High
-    } else {
-        Level::Low
-    };
-    let _power_24v_1 = Output::new(p.PC14, level, Speed::Low);
-    let _power_24v_2 = Output::new(p.PC13, level, Speed::Low);
-    // The 5 V output feeds accessories (the WS2812 on some revisions); on.
-    let _power_5v = Output::new(p.PC15, Level::High, Speed::Low);
+/// The board's power outputs, held so they stay driven.
+struct PowerOutputs {
+    _power_24v_1: Output<'static>,
+    _power_24v_2: Output<'static>,
+    _power_5v: Output<'static>,
+}
 
-    // LED: SPI6 on PA7 (MOSI), PA5 (SCK, unconnected).
+impl PowerOutputs {
+    /// The two 24 V outputs as [`config::POWER_24V_AT_BOOT`] says, the 5 V output on.
+    fn on(
+        pc14: Peri<'static, peripherals::PC14>,
+        pc13: Peri<'static, peripherals::PC13>,
+        pc15: Peri<'static, peripherals::PC15>,
+    ) -> PowerOutputs {
+        let level = if config::POWER_24V_AT_BOOT {
+            Level::High
+        } else {
+            Level::Low
+        };
+        let _power_24v_1 = Output::new(pc14, level, Speed::Low);
+        let _power_24v_2 = Output::new(pc13, level, Speed::Low);
+        // The 5 V output feeds accessories (the WS2812 on some revisions); on.
+        let _power_5v = Output::new(pc15, Level::High, Speed::Low);
+        PowerOutputs {
+            _power_24v_1,
+            _power_24v_2,
+            _power_5v,
+        }
+    }
+}
+
+/// The status LED: SPI6 on PA7 (MOSI), PA5 (SCK, unconnected).
+fn status_led(
+    spi6: Peri<'static, peripherals::SPI6>,
+    pa5: Peri<'static, peripherals::PA5>,
+    pa7: Peri<'static, peripherals::PA7>,
+) -> led::Ws2812 {
     let mut spi_config = spi::Config::default();
     spi_config.frequency = Hertz(led::SPI_HZ);
-    let mut led = led::Ws2812::new(spi::Spi::new_blocking_txonly(
-        p.SPI6, p.PA5, p.PA7, spi_config,
-    ));
+    led::Ws2812::new(spi::Spi::new_blocking_txonly(spi6, pa5, pa7, spi_config))
+}
 
-    // USB CDC-ACM on OTG_HS with its internal full-speed PHY.
+/// USB CDC-ACM on OTG_HS with its internal full-speed PHY: the device to run and the class
+/// to talk through.
+fn usb_cdc_acm(
+    otg: Peri<'static, peripherals::USB_OTG_HS>,
+    dp: Peri<'static, peripherals::PA12>,
+    dm: Peri<'static, peripherals::PA11>,
+) -> (
+    UsbDevice<'static, UsbDriver>,
+    CdcAcmClass<'static, UsbDriver>,
+) {
     static EP_OUT_BUF: StaticCell<[u8; 256]> = StaticCell::new();
     let mut usb_config = usb::Config::default();
     usb_config.vbus_detection = false;
-    let driver = Driver::new_fs(
-        p.USB_OTG_HS,
-        Irqs,
-        p.PA12,
-        p.PA11,
-        EP_OUT_BUF.init([0; 256]),
-        usb_config,
-    );
+    let driver = Driver::new_fs(otg, Irqs, dp, dm, EP_OUT_BUF.init([0; 256]), usb_config);
     let mut device = embassy_usb::Config::new(0x1209, 0x0001);
     device.manufacturer = Some("apf");
     device.product = Some("DM-MC02 apf lower board");
@@ -225,65 +275,85 @@ async fn main(spawner: Spawner) {
         CDC_STATE.init(cdc_acm::State::new()),
         USB_MPS as u16,
     );
-    let usb = builder.build();
+    (builder.build(), class)
+}
 
-    // FDCAN1 and FDCAN2, classic frames at 1 Mbit/s, buffered: the interrupt moves frames
-    // between the three-deep hardware FIFOs and these queues.
+/// One buffered CAN bus: queued frames on each side of the hardware FIFOs.
+type CanBus = BufferedCan<'static, 8, 16>;
+
+/// FDCAN1 (RX PD0, TX PD1) and FDCAN2 (RX PB5, TX PB6), classic frames at 1 Mbit/s,
+/// buffered: the interrupt moves frames between the three-deep hardware FIFOs and these
+/// queues.
+fn can_buses(
+    fdcan1: Peri<'static, peripherals::FDCAN1>,
+    pd0: Peri<'static, peripherals::PD0>,
+    pd1: Peri<'static, peripherals::PD1>,
+    fdcan2: Peri<'static, peripherals::FDCAN2>,
+    pb5: Peri<'static, peripherals::PB5>,
+    pb6: Peri<'static, peripherals::PB6>,
+) -> [CanBus; 2] {
     static TX1: StaticCell<TxBuf<8>> = StaticCell::new();
     static RX1: StaticCell<RxBuf<16>> = StaticCell::new();
     static TX2: StaticCell<TxBuf<8>> = StaticCell::new();
     static RX2: StaticCell<RxBuf<16>> = StaticCell::new();
-    let mut can1 = CanConfigurator::new(p.FDCAN1, p.PD0, p.PD1, Irqs);
-    can1.set_bitrate(1_000_000);
-    let c = can1.config().set_tx_buffer_mode(TxBufferMode::Fifo);
-    can1.set_config(c);
-    let can1 = can1
-        .into_normal_mode()
-        .buffered(TX1.init(TxBuf::new()), RX1.init(RxBuf::new()));
-    let mut can2 = CanConfigurator::new(p.FDCAN2, p.PB5, p.PB6, Irqs);
-    can2.set_bitrate(1_000_000);
-    let c = can2.config().set_tx_buffer_mode(TxBufferMode::Fifo);
-    can2.set_config(c);
-    let can2 = can2
-        .into_normal_mode()
-        .buffered(TX2.init(TxBuf::new()), RX2.init(RxBuf::new()));
-    let mut senders = [can1.writer(), can2.writer()];
+    let can1 = buffered_1mbit(CanConfigurator::new(fdcan1, pd0, pd1, Irqs), &TX1, &RX1);
+    let can2 = buffered_1mbit(CanConfigurator::new(fdcan2, pb5, pb6, Irqs), &TX2, &RX2);
+    [can1, can2]
+}
 
-    spawner.spawn(usb_device(usb).unwrap());
-    spawner.spawn(usb_io(class).unwrap());
-    spawner.spawn(can_rx(0, can1.reader()).unwrap());
-    spawner.spawn(can_rx(1, can2.reader()).unwrap());
+/// `can` at 1 Mbit/s with a FIFO transmit buffer, in normal mode, over the queues in `tx`
+/// and `rx` (each taken once).
+fn buffered_1mbit(
+    mut can: CanConfigurator<'static>,
+    tx: &'static StaticCell<TxBuf<8>>,
+    rx: &'static StaticCell<RxBuf<16>>,
+) -> CanBus {
+    can.set_bitrate(1_000_000);
+    let c = can.config().set_tx_buffer_mode(TxBufferMode::Fifo);
+    can.set_config(c);
+    can.into_normal_mode()
+        .buffered(tx.init(TxBuf::new()), rx.init(RxBuf::new()))
+}
 
-    let mut watchdog = IndependentWatchdog::new(p.IWDG1, config::WATCHDOG_US);
-    watchdog.unleash();
-
+/// The board loop: waits for host bytes, a CAN frame or the board's next deadline, feeds the
+/// board, polls it, pets the watchdog and refreshes the LED every [`led::PERIOD_US`].
+async fn board_loop(
+    board: &mut Board,
+    senders: &mut [BufferedCanSender; 2],
+    watchdog: &mut IndependentWatchdog<'static, peripherals::IWDG1>,
+    led: &mut led::Ws2812,
+) -> ! {
     let mut next_led_us = 0u64;
     loop {
-        let deadline = board
-            .next_deadline_us()
-            .min(now_us() + config::MAX_SLEEP_US);
-        let wake = Timer::at(Instant::from_micros(deadline));
-        match select3(HOST_RX.receive(), CAN_RX.receive(), wake).await {
-            Either3::First(packet) => {
-                board.on_host_bytes(&packet.data[..packet.len.into()], now_us())
-            }
-            Either3::Second(event) => feed_can(&mut board, event),
-            Either3::Third(()) => {}
-        }
-        // Whatever else arrived meanwhile, without waiting.
-        while let Ok(packet) = HOST_RX.try_receive() {
-            board.on_host_bytes(&packet.data[..packet.len.into()], now_us());
-        }
-        while let Ok(event) = CAN_RX.try_receive() {
-            feed_can(&mut board, event);
-        }
+        wait_and_feed(board).await;
         let now = now_us();
-        board.poll(now, &mut Io { can: &mut senders });
+        board.poll(now, &mut Io { can: senders });
         watchdog.pet();
         if now >= next_led_us {
             led.show(board.led(now), now);
             next_led_us = now + led::PERIOD_US;
         }
+    }
+}
+
+/// Waits for host bytes, a CAN event or the board's next deadline (at most
+/// [`config::MAX_SLEEP_US`] away), then feeds the board that and whatever else is queued.
+async fn wait_and_feed(board: &mut Board) {
+    let deadline = board
+        .next_deadline_us()
+        .min(now_us() + config::MAX_SLEEP_US);
+    let wake = Timer::at(Instant::from_micros(deadline));
+    match select3(HOST_RX.receive(), CAN_RX.receive(), wake).await {
+        Either3::First(packet) => board.on_host_bytes(&packet.data[..packet.len.into()], now_us()),
+        Either3::Second(event) => feed_can(board, event),
+        Either3::Third(()) => {}
+    }
+    // Whatever else arrived meanwhile, without waiting.
+    while let Ok(packet) = HOST_RX.try_receive() {
+        board.on_host_bytes(&packet.data[..packet.len.into()], now_us());
+    }
+    while let Ok(event) = CAN_RX.try_receive() {
+        feed_can(board, event);
     }
 }
 
