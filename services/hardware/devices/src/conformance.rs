@@ -235,7 +235,15 @@ pub fn test_feedback(k: u32) -> JointFeedbackFrame {
 /// reach the board (nor use up a sequence number), skip and count corrupt feedback, time out
 /// on a silent board and recover, and report a hang-up as a sticky disconnection.
 pub fn joint_bus_suite<R: JointBusRig>(rig: &mut R) {
-    // 1. The control loop.
+    joint_bus_control_loop(rig);
+    joint_bus_invalid_commands(rig);
+    joint_bus_corrupt_and_silent(rig);
+    joint_bus_hangup(rig);
+}
+
+/// The control loop: ten commands with consecutive sequence numbers, each answered by its
+/// feedback with the number echoed and a host time within the call.
+fn joint_bus_control_loop<R: JointBusRig>(rig: &mut R) {
     let mut script = Vec::new();
     for k in 0..10 {
         script.push(BoardStep::ExpectCommand(test_command(k)));
@@ -269,8 +277,11 @@ pub fn joint_bus_suite<R: JointBusRig>(rig: &mut R) {
         "{s:?}"
     );
     rig.finish(bus);
+}
 
-    // 2. Invalid commands never leave the host.
+/// Invalid commands (NaN, infinity, negative gain) never leave the host nor use up a
+/// sequence number.
+fn joint_bus_invalid_commands<R: JointBusRig>(rig: &mut R) {
     let mut bus = rig.start(vec![
         BoardStep::ExpectCommand(test_command(1)),
         BoardStep::Feedback(test_feedback(1)),
@@ -307,8 +318,10 @@ pub fn joint_bus_suite<R: JointBusRig>(rig: &mut R) {
         seq
     );
     rig.finish(bus);
+}
 
-    // 3. Corrupt feedback is dropped and counted; silence is a timeout.
+/// Corrupt feedback is dropped and counted; silence is a timeout, and the bus recovers.
+fn joint_bus_corrupt_and_silent<R: JointBusRig>(rig: &mut R) {
     let mut bus = rig.start(vec![
         BoardStep::ExpectCommand(test_command(2)),
         BoardStep::CorruptFeedback(test_feedback(2)),
@@ -340,8 +353,10 @@ pub fn joint_bus_suite<R: JointBusRig>(rig: &mut R) {
         seq
     );
     rig.finish(bus);
+}
 
-    // 4. Hang-up.
+/// Hang-up: a sticky disconnection for both receiving and sending.
+fn joint_bus_hangup<R: JointBusRig>(rig: &mut R) {
     let mut bus = rig.start(vec![
         BoardStep::Feedback(test_feedback(9)),
         BoardStep::Hangup,
