@@ -23,6 +23,7 @@ use crate::joystick::{JoystickMapping, JoystickState, JsEvent, JsEventKind, Linu
 use crate::lower_board::{self, MAX_FRAME_LEN, Message};
 use rand::{Rng as _, SeedableRng as _};
 use rand_xoshiro::SplitMix64;
+use std::collections::VecDeque;
 use std::time::Duration;
 
 /// A decoder the harness drives.
@@ -168,44 +169,96 @@ fn random_hi91(rng: &mut Rng) -> Hi91 {
 }
 
 fn hipnuc_run(rng: &mut Rng, frames: u64) -> Result<Report, String> {
-    let mut r = Report::default();
-    let mut d = hipnuc::Decoder::new();
-    // Payloads of the valid frames not yet decoded, oldest first; the decoder must return
-    // each (possibly after packets from damaged frames that still passed).
-    let mut expected: std::collections::VecDeque<[u8; hipnuc::HI91_LEN]> = Default::default();
-    let mut since_garbage: Option<u64> = None;
-    let mut frame = Vec::with_capacity(2 * hipnuc::MAX_FRAME_LEN);
-    let mut mutated_payloads: std::collections::VecDeque<[u8; hipnuc::HI91_LEN]> =
-        Default::default();
+    let mut run = HipnucRun::new();
     for _ in 0..frames {
-        r.frames += 1;
-        frame.clear();
+        run.case(rng)?;
+    }
+    run.flush(rng)?;
+    run.finish()
+}
+
+/// The HiPNUC target's state from case to case.
+struct HipnucRun {
+    r: Report,
+    d: hipnuc::Decoder,
+    /// Payloads of the valid frames not yet decoded, oldest first; the decoder must return
+    /// each (possibly after packets from damaged frames that still passed).
+    expected: VecDeque<[u8; hipnuc::HI91_LEN]>,
+    /// Bytes fed since the last garbage block, until a packet is decoded.
+    since_garbage: Option<u64>,
+    /// The current case's bytes.
+    frame: Vec<u8>,
+}
+
+impl HipnucRun {
+    /// Nothing fed yet.
+    fn new() -> HipnucRun {
+        HipnucRun {
+            r: Report::default(),
+            d: hipnuc::Decoder::new(),
+            expected: VecDeque::new(),
+            since_garbage: None,
+            frame: Vec::with_capacity(2 * hipnuc::MAX_FRAME_LEN),
+        }
+    }
+
+    /// Draws one case, feeds it and checks that no undamaged frame is overdue.
+    fn case(&mut self, rng: &mut Rng) -> Result<(), String> {
+        self.r.frames += 1;
+        let case = self.draw(rng);
+        self.r.bytes += self.frame.len() as u64;
+        self.decode_frame();
+        if let Some(n) = self.since_garbage.as_mut()
+            && case != Case::Garbage
+        {
+            *n += self.frame.len() as u64;
+        }
+        // Every undamaged frame comes out within two maximum frames of bytes after it.
+        if self.expected.len() > 8 {
+            return Err(format!(
+                "{} valid frames are still undecoded at case {} (pending {} bytes)",
+                self.expected.len(),
+                self.r.frames,
+                self.d.pending()
+            ));
+        }
+        Ok(())
+    }
+
+    /// Puts the next case's bytes in `frame` and counts it; a valid frame's payload joins
+    /// `expected`.
+    fn draw(&mut self, rng: &mut Rng) -> Case {
+        self.frame.clear();
         let case = pick(rng);
         match case {
             Case::Valid | Case::Mutated => {
                 let p = random_hi91(rng);
-                frame.extend_from_slice(&hipnuc::encode_hi91_frame(&p));
+                self.frame.extend_from_slice(&hipnuc::encode_hi91_frame(&p));
                 if case == Case::Valid {
-                    r.valid += 1;
-                    expected.push_back(p.to_payload());
+                    self.r.valid += 1;
+                    self.expected.push_back(p.to_payload());
                 } else {
-                    r.mutated += 1;
-                    mutate(rng, &mut frame);
-                    mutated_payloads.push_back(p.to_payload());
-                    if mutated_payloads.len() > 64 {
-                        mutated_payloads.pop_front();
-                    }
+                    self.r.mutated += 1;
+                    mutate(rng, &mut self.frame);
                 }
             }
             Case::Garbage => {
-                r.garbage += 1;
-                frame.resize(1 + rng.below(2 * hipnuc::MAX_FRAME_LEN as u64) as usize, 0);
-                rng.fill(&mut frame);
-                since_garbage = Some(0);
+                self.r.garbage += 1;
+                self.frame
+                    .resize(1 + rng.below(2 * hipnuc::MAX_FRAME_LEN as u64) as usize, 0);
+                rng.fill(&mut self.frame);
+                self.since_garbage = Some(0);
             }
         }
-        r.bytes += frame.len() as u64;
-        d.decode(&frame, |packet| {
+        case
+    }
+
+    /// Feeds `frame`, matching what comes out against `expected`.
+    fn decode_frame(&mut self) {
+        let r = &mut self.r;
+        let expected = &mut self.expected;
+        let since_garbage = &mut self.since_garbage;
+        self.d.decode(&self.frame, |packet| {
             let hipnuc::Packet::Hi91(h) = packet;
             let got = h.to_payload();
             r.decoded += 1;
@@ -221,59 +274,58 @@ fn hipnuc_run(rng: &mut Rng, frames: u64) -> Result<Report, String> {
                 r.mutated_accepted += 1;
             }
         });
-        if let Some(n) = since_garbage.as_mut()
-            && case != Case::Garbage
-        {
-            *n += frame.len() as u64;
+    }
+
+    /// Flush: valid frames until the expected ones came out.
+    fn flush(&mut self, rng: &mut Rng) -> Result<(), String> {
+        for _ in 0..16 {
+            if self.expected.is_empty() {
+                break;
+            }
+            let p = random_hi91(rng);
+            let f = hipnuc::encode_hi91_frame(&p);
+            self.expected.push_back(p.to_payload());
+            let expected = &mut self.expected;
+            self.d.decode(&f, |hipnuc::Packet::Hi91(h)| {
+                if expected.front() == Some(&h.to_payload()) {
+                    expected.pop_front();
+                }
+            });
         }
-        // Every undamaged frame comes out within two maximum frames of bytes after it.
-        if expected.len() > 8 {
+        if !self.expected.is_empty() {
             return Err(format!(
-                "{} valid frames are still undecoded at case {} (pending {} bytes)",
-                expected.len(),
-                r.frames,
-                d.pending()
+                "{} valid frames never decoded",
+                self.expected.len()
             ));
         }
+        Ok(())
     }
-    // Flush: valid frames until the expected ones came out.
-    for _ in 0..16 {
-        if expected.is_empty() {
-            break;
+
+    /// The run's totals checked against the decoder's counters.
+    fn finish(mut self) -> Result<Report, String> {
+        let r = &mut self.r;
+        // A CRC-16 passes one damaged header in 65 536; each such pass may swallow a neighbour.
+        // Far more losses than that would be the decoder's own.
+        let damaged = r.mutated + r.garbage;
+        if r.valid_lost > 8 + 8 * damaged / 65_536 {
+            return Err(format!(
+                "{} valid frames lost among {damaged} damaged cases: more than CRC-16 collisions explain",
+                r.valid_lost
+            ));
         }
-        let p = random_hi91(rng);
-        let f = hipnuc::encode_hi91_frame(&p);
-        expected.push_back(p.to_payload());
-        d.decode(&f, |hipnuc::Packet::Hi91(h)| {
-            if expected.front() == Some(&h.to_payload()) {
-                expected.pop_front();
-            }
-        });
+        let s = self.d.stats();
+        r.rejected = s.crc_errors + s.framing_errors + s.unknown_packets;
+        if s.packets < r.decoded {
+            return Err(format!(
+                "the decoder counted {} packets but returned {}",
+                s.packets, r.decoded
+            ));
+        }
+        if r.mutated > 0 && r.rejected == 0 {
+            return Err("no damaged frame was ever counted".into());
+        }
+        Ok(self.r)
     }
-    if !expected.is_empty() {
-        return Err(format!("{} valid frames never decoded", expected.len()));
-    }
-    // A CRC-16 passes one damaged header in 65 536; each such pass may swallow a neighbour.
-    // Far more losses than that would be the decoder's own.
-    let damaged = r.mutated + r.garbage;
-    if r.valid_lost > 8 + 8 * damaged / 65_536 {
-        return Err(format!(
-            "{} valid frames lost among {damaged} damaged cases: more than CRC-16 collisions explain",
-            r.valid_lost
-        ));
-    }
-    let s = d.stats();
-    r.rejected = s.crc_errors + s.framing_errors + s.unknown_packets;
-    if s.packets < r.decoded {
-        return Err(format!(
-            "the decoder counted {} packets but returned {}",
-            s.packets, r.decoded
-        ));
-    }
-    if r.mutated > 0 && r.rejected == 0 {
-        return Err("no damaged frame was ever counted".into());
-    }
-    Ok(r)
 }
 
 fn random_board_message(rng: &mut Rng) -> Message {
@@ -321,71 +373,65 @@ fn random_board_message(rng: &mut Rng) -> Message {
 }
 
 fn lower_board_run(rng: &mut Rng, frames: u64) -> Result<Report, String> {
-    let mut r = Report::default();
-    let mut d = lower_board::Decoder::new();
-    let mut enc = lower_board::Encoder::new();
-    let mut out = [0u8; MAX_FRAME_LEN];
-    let mut frame = Vec::with_capacity(2 * MAX_FRAME_LEN);
-    // Whether the bytes fed so far end on a delimiter (a frame boundary).
-    let mut at_boundary = true;
-    // Delimited, non-empty chunks fed: each is a frame or one counted error.
-    let mut chunks = 0u64;
-    let mut chunk_len = 0usize;
-    let mut since_garbage: Option<u64> = None;
+    let mut run = LowerBoardRun::new();
     for _ in 0..frames {
-        r.frames += 1;
-        frame.clear();
-        let case = pick(rng);
-        let mut sent = None;
-        match case {
-            Case::Valid | Case::Mutated => {
-                let msg = random_board_message(rng);
-                let (seq, n) = enc
-                    .encode(&msg, &mut out)
-                    .map_err(|e| format!("the encoder refused a valid message: {e}"))?;
-                frame.extend_from_slice(&out[..n]);
-                if case == Case::Valid {
-                    r.valid += 1;
-                    sent = Some((seq, msg));
-                } else {
-                    r.mutated += 1;
-                    mutate(rng, &mut frame);
-                }
-            }
-            Case::Garbage => {
-                r.garbage += 1;
-                frame.resize(1 + rng.below(2 * MAX_FRAME_LEN as u64) as usize, 0);
-                rng.fill(&mut frame);
-                since_garbage = Some(0);
-            }
+        run.case(rng)?;
+    }
+    run.finish()
+}
+
+/// The lower-board target's state from case to case.
+struct LowerBoardRun {
+    r: Report,
+    d: lower_board::Decoder,
+    enc: lower_board::Encoder,
+    out: [u8; MAX_FRAME_LEN],
+    /// The current case's bytes.
+    frame: Vec<u8>,
+    /// Whether the bytes fed so far end on a delimiter (a frame boundary).
+    at_boundary: bool,
+    /// Delimited, non-empty chunks fed: each is a frame or one counted error.
+    chunks: u64,
+    /// Bytes of the chunk being fed so far.
+    chunk_len: usize,
+    /// Bytes fed since the last garbage block, until a frame is decoded.
+    since_garbage: Option<u64>,
+}
+
+impl LowerBoardRun {
+    /// Nothing fed yet.
+    fn new() -> LowerBoardRun {
+        LowerBoardRun {
+            r: Report::default(),
+            d: lower_board::Decoder::new(),
+            enc: lower_board::Encoder::new(),
+            out: [0u8; MAX_FRAME_LEN],
+            frame: Vec::with_capacity(2 * MAX_FRAME_LEN),
+            at_boundary: true,
+            chunks: 0,
+            chunk_len: 0,
+            since_garbage: None,
         }
-        r.bytes += frame.len() as u64;
-        let boundary_before = at_boundary;
-        let mut got = None;
-        for &b in &frame {
-            if b == 0 {
-                if chunk_len > 0 {
-                    chunks += 1;
-                }
-                chunk_len = 0;
-            } else {
-                chunk_len += 1;
-            }
-            if let Some(f) = d.push(b) {
-                r.decoded += 1;
-                got = Some(f);
-            }
-        }
-        at_boundary = frame.last() == Some(&0);
-        if let Some(n) = since_garbage.as_mut()
+    }
+
+    /// Draws one case, feeds it and checks that a valid frame after a delimiter came out as
+    /// sent.
+    fn case(&mut self, rng: &mut Rng) -> Result<(), String> {
+        self.r.frames += 1;
+        let (case, sent) = self.draw(rng)?;
+        self.r.bytes += self.frame.len() as u64;
+        let boundary_before = self.at_boundary;
+        let got = self.feed();
+        self.at_boundary = self.frame.last() == Some(&0);
+        if let Some(n) = self.since_garbage.as_mut()
             && case != Case::Garbage
         {
-            *n += frame.len() as u64;
+            *n += self.frame.len() as u64;
         }
         if got.is_some()
-            && let Some(n) = since_garbage.take()
+            && let Some(n) = self.since_garbage.take()
         {
-            r.max_resync_bytes = r.max_resync_bytes.max(n);
+            self.r.max_resync_bytes = self.r.max_resync_bytes.max(n);
         }
         match (case, sent, got) {
             (Case::Valid, Some((seq, msg)), got) if boundary_before => match got {
@@ -393,37 +439,99 @@ fn lower_board_run(rng: &mut Rng, frames: u64) -> Result<Report, String> {
                 Some(f) => {
                     return Err(format!(
                         "case {}: sent seq {seq} {msg:?}, decoded seq {} {:?}",
-                        r.frames, f.seq, f.message
+                        self.r.frames, f.seq, f.message
                     ));
                 }
                 None => {
                     return Err(format!(
                         "case {}: a valid frame after a delimiter was not decoded ({:?})",
-                        r.frames,
-                        d.stats()
+                        self.r.frames,
+                        self.d.stats()
                     ));
                 }
             },
-            (Case::Mutated, _, Some(_)) => r.mutated_accepted += 1,
+            (Case::Mutated, _, Some(_)) => self.r.mutated_accepted += 1,
             _ => {}
         }
+        Ok(())
     }
-    let s = d.stats();
-    r.rejected =
-        s.crc_errors + s.framing_errors + s.version_errors + s.unknown_messages + s.invalid_values;
-    if s.frames != r.decoded {
-        return Err(format!(
-            "counted {} frames, returned {}",
-            s.frames, r.decoded
-        ));
+
+    /// Puts the next case's bytes in `frame` and counts it; returns it with, for a valid
+    /// frame, the sequence number and message it carries.
+    fn draw(&mut self, rng: &mut Rng) -> Result<(Case, Option<(u16, Message)>), String> {
+        self.frame.clear();
+        let case = pick(rng);
+        let mut sent = None;
+        match case {
+            Case::Valid | Case::Mutated => {
+                let msg = random_board_message(rng);
+                let (seq, n) = self
+                    .enc
+                    .encode(&msg, &mut self.out)
+                    .map_err(|e| format!("the encoder refused a valid message: {e}"))?;
+                self.frame.extend_from_slice(&self.out[..n]);
+                if case == Case::Valid {
+                    self.r.valid += 1;
+                    sent = Some((seq, msg));
+                } else {
+                    self.r.mutated += 1;
+                    mutate(rng, &mut self.frame);
+                }
+            }
+            Case::Garbage => {
+                self.r.garbage += 1;
+                self.frame
+                    .resize(1 + rng.below(2 * MAX_FRAME_LEN as u64) as usize, 0);
+                rng.fill(&mut self.frame);
+                self.since_garbage = Some(0);
+            }
+        }
+        Ok((case, sent))
     }
-    if s.frames + r.rejected != chunks {
-        return Err(format!(
-            "{chunks} delimited chunks fed, but {} decoded + {} counted as bad ({s:?})",
-            s.frames, r.rejected
-        ));
+
+    /// Feeds `frame` byte by byte, counting delimited chunks; returns the last frame decoded.
+    fn feed(&mut self) -> Option<lower_board::Frame> {
+        let mut got = None;
+        for &b in &self.frame {
+            if b == 0 {
+                if self.chunk_len > 0 {
+                    self.chunks += 1;
+                }
+                self.chunk_len = 0;
+            } else {
+                self.chunk_len += 1;
+            }
+            if let Some(f) = self.d.push(b) {
+                self.r.decoded += 1;
+                got = Some(f);
+            }
+        }
+        got
     }
-    Ok(r)
+
+    /// The run's totals checked against the decoder's counters: every chunk is a frame or
+    /// one counted error.
+    fn finish(mut self) -> Result<Report, String> {
+        let s = self.d.stats();
+        self.r.rejected = s.crc_errors
+            + s.framing_errors
+            + s.version_errors
+            + s.unknown_messages
+            + s.invalid_values;
+        if s.frames != self.r.decoded {
+            return Err(format!(
+                "counted {} frames, returned {}",
+                s.frames, self.r.decoded
+            ));
+        }
+        if s.frames + self.r.rejected != self.chunks {
+            return Err(format!(
+                "{} delimited chunks fed, but {} decoded + {} counted as bad ({s:?})",
+                self.chunks, s.frames, self.r.rejected
+            ));
+        }
+        Ok(self.r)
+    }
 }
 
 fn mit_run(rng: &mut Rng, frames: u64) -> Result<Report, String> {
@@ -538,83 +646,110 @@ fn joystick_run(rng: &mut Rng, frames: u64) -> Result<Report, String> {
         stream.clear();
         sent.clear();
         for _ in 0..batch.min(frames - done) {
-            r.frames += 1;
-            let mut b = [0u8; JS_EVENT_LEN];
-            match pick(rng) {
-                Case::Valid => {
-                    r.valid += 1;
-                    let e = JsEvent {
-                        time_ms: rng.next() as u32,
-                        value: rng.next() as i16,
-                        kind: if rng.below(2) == 0 {
-                            JsEventKind::Button
-                        } else {
-                            JsEventKind::Axis
-                        },
-                        init: rng.below(8) == 0,
-                        number: rng.byte() % 16,
-                    };
-                    b = e.to_bytes();
-                }
-                Case::Mutated => {
-                    r.mutated += 1;
-                    rng.fill(&mut b);
-                }
-                Case::Garbage => {
-                    r.garbage += 1;
-                    rng.fill(&mut b);
-                }
-            }
+            let b = joystick_record(rng, &mut r);
             sent.push(JsEvent::parse(&b).ok());
             stream.extend_from_slice(&b);
         }
         done += sent.len() as u64;
         r.bytes += stream.len() as u64;
-        let mut drv = LinuxJoystick::new(
-            Pieces {
-                rng: &mut *rng,
-                bytes: &stream,
-            },
-            // Never reached: every read returns data or the end at once.
-            Duration::from_secs(60),
-        );
-        let mut got = Vec::with_capacity(sent.len());
-        while let Ok(e) = drv.read_event() {
-            got.push(e);
-        }
-        let stats = drv.link_stats();
-        let want: Vec<JsEvent> = sent.iter().flatten().copied().collect();
-        if got != want {
-            return Err(format!(
-                "events read back in pieces differ: {} sent valid, {} read",
-                want.len(),
-                got.len()
-            ));
-        }
-        if stats.frames + stats.rejected != sent.len() as u64 {
-            return Err(format!(
-                "{} records fed, {} events + {} rejected counted",
-                sent.len(),
-                stats.frames,
-                stats.rejected
-            ));
-        }
-        r.decoded += stats.frames;
-        r.rejected += stats.rejected;
-        for e in &got {
-            state.apply(e);
-            let c = state.command();
-            for v in [c.vx_mps, c.vy_mps, c.yaw_rate_radps] {
-                if !v.is_finite() {
-                    return Err(format!("a joystick command went non-finite: {c:?}"));
-                }
-            }
-            if c.mode >= mapping.buttons.mode_count.max(1) {
-                return Err(format!("mode {} out of range", c.mode));
-            }
-        }
+        let got = joystick_read_back(rng, &stream, &sent, &mut r)?;
+        joystick_check_commands(&mut state, &got, &mapping)?;
     }
     Ok(r)
+}
+
+/// One drawn 8-byte record (a valid event, or random bytes for a mutated or garbage case),
+/// counted in `r`.
+fn joystick_record(rng: &mut Rng, r: &mut Report) -> [u8; JS_EVENT_LEN] {
+    r.frames += 1;
+    let mut b = [0u8; JS_EVENT_LEN];
+    match pick(rng) {
+        Case::Valid => {
+            r.valid += 1;
+            let e = JsEvent {
+                time_ms: rng.next() as u32,
+                value: rng.next() as i16,
+                kind: if rng.below(2) == 0 {
+                    JsEventKind::Button
+                } else {
+                    JsEventKind::Axis
+                },
+                init: rng.below(8) == 0,
+                number: rng.byte() % 16,
+            };
+            b = e.to_bytes();
+        }
+        Case::Mutated => {
+            r.mutated += 1;
+            rng.fill(&mut b);
+        }
+        Case::Garbage => {
+            r.garbage += 1;
+            rng.fill(&mut b);
+        }
+    }
+    b
+}
+
+/// Reads `stream` back through a [`LinuxJoystick`] that gets it in random pieces; the events
+/// must be the valid ones of `sent`, in order, and every record an event or a counted
+/// rejection. Adds the driver's counts to `r`.
+fn joystick_read_back(
+    rng: &mut Rng,
+    stream: &[u8],
+    sent: &[Option<JsEvent>],
+    r: &mut Report,
+) -> Result<Vec<JsEvent>, String> {
+    let mut drv = LinuxJoystick::new(
+        Pieces { rng, bytes: stream },
+        // Never reached: every read returns data or the end at once.
+        Duration::from_secs(60),
+    );
+    let mut got = Vec::with_capacity(sent.len());
+    while let Ok(e) = drv.read_event() {
+        got.push(e);
+    }
+    let stats = drv.link_stats();
+    let want: Vec<JsEvent> = sent.iter().flatten().copied().collect();
+    if got != want {
+        return Err(format!(
+            "events read back in pieces differ: {} sent valid, {} read",
+            want.len(),
+            got.len()
+        ));
+    }
+    if stats.frames + stats.rejected != sent.len() as u64 {
+        return Err(format!(
+            "{} records fed, {} events + {} rejected counted",
+            sent.len(),
+            stats.frames,
+            stats.rejected
+        ));
+    }
+    r.decoded += stats.frames;
+    r.rejected += stats.rejected;
+    Ok(got)
+}
+
+/// Applies `events` to `state`: every command it gives stays finite and in a known mode.
+fn joystick_check_commands(
+    state: &mut JoystickState,
+    events: &[JsEvent],
+    mapping: &JoystickMapping,
+) -> Result<(), String> {
+    for e in events {
+        state.apply(e);
+        let c = state.command();
+        for v in [c.vx_mps, c.vy_mps, c.yaw_rate_radps] {
+            if !v.is_finite() {
+                return Err(format!("a joystick command went non-finite: {c:?}"));
+            }
+        }
+        if c.mode >= mapping.buttons.mode_count.max(1) {
+            return Err(format!("mode {} out of range", c.mode));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
