@@ -806,72 +806,179 @@ pub fn simulate(
     let m = model;
     let n_sub = m.substeps(rate_hz, max_step_s);
     let h = 1.0 / (rate_hz * n_sub as f64);
-    let half_w = 0.5 * m.backlash_rad.max(0.0);
-    let vlim = m.velocity_limit_rad_s;
-    let t0 = t_s[range.start];
-    let mut y = init.recorded_q_rad - m.offset_rad;
-    let start = JointState {
-        q_rad: y + half_w * init.direction.clamp(-1.0, 1.0),
-        dq_rad_s: init.dq_rad_s.clamp(-vlim, vlim),
-        ..JointState::default()
-    };
-    let Ok(mut joint) = Joint::new(actuator_params(m, rate_hz, h), start) else {
+    let Some(mut run) = SegmentRun::start(m, rate_hz, h, &t_s[range], init) else {
         out_q_rad[..n_out].fill(f64::INFINITY);
         return;
     };
-    let mut desired = Cursor::new(t_s, setpoints.q_des_rad);
-    let mut desired_velocity = setpoints.dq_des_rad_s.map(|x| Cursor::new(t_s, x));
-    let mut feed_forward = setpoints.tau_ff_nm.map(|x| Cursor::new(t_s, x));
-    out_q_rad[0] = y + m.offset_rad;
-    let mut next = 1usize;
-    let mut step: u64 = 0;
-    let mut time = t0;
+    let mut commands = Commands::new(t_s, setpoints);
+    out_q_rad[0] = run.y + m.offset_rad;
     let max_steps = (n_out as u64)
         .saturating_mul(MAX_TICKS_PER_ROW)
         .saturating_mul(n_sub as u64);
-    while next < n_out {
-        if step >= max_steps {
-            out_q_rad[next..n_out].fill(f64::INFINITY);
+    while run.next < n_out {
+        if run.step >= max_steps {
+            out_q_rad[run.next..n_out].fill(f64::INFINITY);
             return;
         }
         // The command reaching the actuator at this PD tick; the joint's PD samples it at the
         // first substep and holds its torque over the tick.
-        let at = time - m.delay_s;
-        let command = ActuatorCommand {
-            dq_des_rad_s: desired_velocity.as_mut().map_or(0.0, |d| d.lerp(at)),
-            tau_ff_nm: feed_forward.as_mut().map_or(0.0, |f| f.hold(at)),
-            ..ActuatorCommand::pd(desired.lerp(at), m.kp_nm_per_rad, m.kd_nms_per_rad)
+        let command = commands.at(run.time - m.delay_s, m);
+        run.pd_tick(
+            n_sub,
+            &command,
+            &mut out_q_rad[..n_out],
+            out_tau_nm.as_deref_mut(),
+        );
+    }
+}
+
+/// A recording's setpoints read at the (delayed) times a simulation asks for them.
+struct Commands<'a> {
+    desired: Cursor<'a>,
+    desired_velocity: Option<Cursor<'a>>,
+    feed_forward: Option<Cursor<'a>>,
+}
+
+impl<'a> Commands<'a> {
+    /// Cursors over `setpoints` on the recording's time axis `t_s`.
+    fn new(t_s: &'a [f64], setpoints: Setpoints<'a>) -> Self {
+        Commands {
+            desired: Cursor::new(t_s, setpoints.q_des_rad),
+            desired_velocity: setpoints.dq_des_rad_s.map(|x| Cursor::new(t_s, x)),
+            feed_forward: setpoints.tau_ff_nm.map(|x| Cursor::new(t_s, x)),
+        }
+    }
+
+    /// The command at time `at`: the desired angle and velocity interpolated, the
+    /// feed-forward torque held, with the PD gains of `m`.
+    #[inline]
+    fn at(&mut self, at: f64, m: &JointModel) -> ActuatorCommand {
+        ActuatorCommand {
+            dq_des_rad_s: self.desired_velocity.as_mut().map_or(0.0, |d| d.lerp(at)),
+            tau_ff_nm: self.feed_forward.as_mut().map_or(0.0, |f| f.hold(at)),
+            ..ActuatorCommand::pd(self.desired.lerp(at), m.kp_nm_per_rad, m.kd_nms_per_rad)
+        }
+    }
+}
+
+/// One segment of [`simulate`] under way: the actuator, the recorded angle trailing it through
+/// the backlash, the substep clock and the next output sample.
+struct SegmentRun<'a> {
+    joint: Joint,
+    /// The recorded angle without the offset, rad.
+    y: f64,
+    /// Half the backlash dead band, rad.
+    half_w: f64,
+    /// The calibration offset added to every output sample, rad.
+    offset_rad: f64,
+    /// The segment's sample times, s.
+    t: &'a [f64],
+    /// The segment's first sample time, s.
+    t0: f64,
+    /// The substep, s.
+    h: f64,
+    /// Substeps taken.
+    step: u64,
+    /// The time after `step` substeps, s.
+    time: f64,
+    /// The next output sample to write.
+    next: usize,
+}
+
+impl<'a> SegmentRun<'a> {
+    /// The actuator of `m` at the segment's first sample `t[0]` from `init`; `None` when the
+    /// actuator refuses the model.
+    fn start(
+        m: &JointModel,
+        rate_hz: f64,
+        h: f64,
+        t: &'a [f64],
+        init: InitialState,
+    ) -> Option<Self> {
+        let half_w = 0.5 * m.backlash_rad.max(0.0);
+        let vlim = m.velocity_limit_rad_s;
+        let t0 = t[0];
+        let y = init.recorded_q_rad - m.offset_rad;
+        let start = JointState {
+            q_rad: y + half_w * init.direction.clamp(-1.0, 1.0),
+            dq_rad_s: init.dq_rad_s.clamp(-vlim, vlim),
+            ..JointState::default()
         };
+        let joint = Joint::new(actuator_params(m, rate_hz, h), start).ok()?;
+        Some(SegmentRun {
+            joint,
+            y,
+            half_w,
+            offset_rad: m.offset_rad,
+            t,
+            t0,
+            h,
+            step: 0,
+            time: t0,
+            next: 1,
+        })
+    }
+
+    /// One PD tick of `n_sub` substeps under `command`, writing the output samples it passes
+    /// (all of `out_q_rad` written: it stops early).
+    #[inline]
+    fn pd_tick(
+        &mut self,
+        n_sub: usize,
+        command: &ActuatorCommand,
+        out_q_rad: &mut [f64],
+        mut out_tau_nm: Option<&mut [f64]>,
+    ) {
         for _ in 0..n_sub {
-            let (y_prev, t_prev) = (y, time);
-            joint.step(h, &command);
-            let q = joint.state().q_rad;
-            if q - y > half_w {
-                y = q - half_w;
-            } else if y - q > half_w {
-                y = q + half_w;
-            }
-            if step == 0
+            let (y_prev, t_prev) = (self.y, self.time);
+            self.joint.step(self.h, command);
+            self.follow(self.joint.state().q_rad);
+            if self.step == 0
                 && let Some(tau) = out_tau_nm.as_deref_mut()
                 && !tau.is_empty()
             {
-                tau[0] = joint.state().tau_cmd_nm;
+                tau[0] = self.joint.state().tau_cmd_nm;
             }
-            step += 1;
-            time = t0 + step as f64 * h;
-            while next < n_out && t_s[range.start + next] <= time {
-                let a = (t_s[range.start + next] - t_prev) / h;
-                out_q_rad[next] = y_prev + a * (y - y_prev) + m.offset_rad;
-                if let Some(tau) = out_tau_nm.as_deref_mut()
-                    && next < tau.len()
-                {
-                    tau[next] = joint.state().tau_cmd_nm;
-                }
-                next += 1;
-            }
-            if next >= n_out {
+            self.step += 1;
+            self.time = self.t0 + self.step as f64 * self.h;
+            self.write_samples(y_prev, t_prev, out_q_rad, out_tau_nm.as_deref_mut());
+            if self.next >= out_q_rad.len() {
                 break;
             }
+        }
+    }
+
+    /// The backlash play: the recorded angle moves only once the actuator angle `q` is more
+    /// than half the dead band away from it.
+    #[inline]
+    fn follow(&mut self, q: f64) {
+        if q - self.y > self.half_w {
+            self.y = q - self.half_w;
+        } else if self.y - q > self.half_w {
+            self.y = q + self.half_w;
+        }
+    }
+
+    /// Writes the output samples up to the current time, the recorded angle interpolated
+    /// linearly over the last substep (from `y_prev` at `t_prev`), the torque command held.
+    #[inline]
+    fn write_samples(
+        &mut self,
+        y_prev: f64,
+        t_prev: f64,
+        out_q_rad: &mut [f64],
+        mut out_tau_nm: Option<&mut [f64]>,
+    ) {
+        let n_out = out_q_rad.len();
+        while self.next < n_out && self.t[self.next] <= self.time {
+            let a = (self.t[self.next] - t_prev) / self.h;
+            out_q_rad[self.next] = y_prev + a * (self.y - y_prev) + self.offset_rad;
+            if let Some(tau) = out_tau_nm.as_deref_mut()
+                && self.next < tau.len()
+            {
+                tau[self.next] = self.joint.state().tau_cmd_nm;
+            }
+            self.next += 1;
         }
     }
 }
