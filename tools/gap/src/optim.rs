@@ -97,85 +97,139 @@ pub fn levenberg_marquardt(
     mut residuals: impl FnMut(&[f64], &mut Vec<f64>),
 ) -> (Vec<f64>, f64) {
     let p = x0.len();
-    let clamp = |x: &mut [f64]| {
-        for i in 0..p {
-            x[i] = x[i].clamp(bounds.lo[i], bounds.hi[i]);
-        }
-    };
     let mut x = x0.to_vec();
-    clamp(&mut x);
+    clamp_to(bounds, &mut x);
     let mut r = Vec::new();
     residuals(&x, &mut r);
-    let mut evals = 1;
-    let mut sse: f64 = r.iter().map(|v| v * v).sum();
+    let sse: f64 = r.iter().map(|v| v * v).sum();
     if p == 0 {
         return (x, sse);
     }
-    let mut lambda = 1e-2;
+    let mut lm = LmState {
+        x,
+        r,
+        sse,
+        lambda: 1e-2,
+        evals: 1,
+        trial: Vec::new(),
+    };
     let mut cols: Vec<Vec<f64>> = vec![Vec::new(); p];
-    let mut trial = Vec::new();
-    while evals + p < budget {
-        for i in 0..p {
-            let mut h = 1e-3 * bounds.scale[i];
-            let mut xp = x.clone();
-            if xp[i] + h > bounds.hi[i] {
-                h = -h;
-            }
-            xp[i] += h;
-            residuals(&xp, &mut cols[i]);
-            evals += 1;
-            for (c, r0) in cols[i].iter_mut().zip(&r) {
-                *c = (*c - r0) / h;
-            }
-        }
-        let mut jtj = vec![vec![0.0; p]; p];
-        let mut jtr = vec![0.0; p];
-        for i in 0..p {
-            for k in i..p {
-                let s: f64 = cols[i].iter().zip(&cols[k]).map(|(a, b)| a * b).sum();
-                jtj[i][k] = s;
-                jtj[k][i] = s;
-            }
-            jtr[i] = cols[i].iter().zip(&r).map(|(a, b)| a * b).sum();
-        }
-        let mut improved = false;
-        let mut tries = 0;
-        while tries < 6 && evals < budget {
-            tries += 1;
-            let mut a = jtj.clone();
-            for i in 0..p {
-                a[i][i] += lambda * jtj[i][i].max(1e-12) + 1e-15;
-            }
-            let Some(delta) = solve(a, jtr.iter().map(|v| -v).collect()) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let mut xn: Vec<f64> = x.iter().zip(&delta).map(|(a, b)| a + b).collect();
-            clamp(&mut xn);
-            residuals(&xn, &mut trial);
-            evals += 1;
-            let s: f64 = trial.iter().map(|v| v * v).sum();
-            if s < sse {
-                let rel = (sse - s) / sse.max(1e-300);
-                let moved = xn
-                    .iter()
-                    .zip(&x)
-                    .zip(&bounds.scale)
-                    .any(|((a, b), sc)| (a - b).abs() > 1e-5 * sc);
-                x = xn;
-                std::mem::swap(&mut r, &mut trial);
-                sse = s;
-                lambda = (lambda / 4.0).max(1e-9);
-                improved = rel > 1e-7 && moved;
-                break;
-            }
-            lambda *= 8.0;
-        }
-        if !improved {
+    while lm.evals + p < budget {
+        lm.evals += jacobian(&lm.x, &lm.r, bounds, &mut residuals, &mut cols);
+        let (jtj, jtr) = normal_equations(&cols, &lm.r);
+        if !lm.damped_step(&jtj, &jtr, bounds, budget, &mut residuals) {
             break;
         }
     }
-    (x, sse)
+    (lm.x, lm.sse)
+}
+
+/// Clamps each of `x` into its box.
+fn clamp_to(bounds: &Boxed, x: &mut [f64]) {
+    for i in 0..x.len() {
+        x[i] = x[i].clamp(bounds.lo[i], bounds.hi[i]);
+    }
+}
+
+/// The Jacobian of the residuals at `x` (residuals `r`) by forward differences, a step of
+/// 1e-3 of each parameter's scale (backwards where forwards leaves the box), column by column
+/// into `cols`. Returns the residual evaluations it made.
+fn jacobian(
+    x: &[f64],
+    r: &[f64],
+    bounds: &Boxed,
+    residuals: &mut impl FnMut(&[f64], &mut Vec<f64>),
+    cols: &mut [Vec<f64>],
+) -> usize {
+    for i in 0..x.len() {
+        let mut h = 1e-3 * bounds.scale[i];
+        let mut xp = x.to_vec();
+        if xp[i] + h > bounds.hi[i] {
+            h = -h;
+        }
+        xp[i] += h;
+        residuals(&xp, &mut cols[i]);
+        for (c, r0) in cols[i].iter_mut().zip(r) {
+            *c = (*c - r0) / h;
+        }
+    }
+    x.len()
+}
+
+/// `(JᵀJ, Jᵀr)` from the Jacobian's columns `cols` and the residuals `r`.
+fn normal_equations(cols: &[Vec<f64>], r: &[f64]) -> (Vec<Vec<f64>>, Vec<f64>) {
+    let p = cols.len();
+    let mut jtj = vec![vec![0.0; p]; p];
+    let mut jtr = vec![0.0; p];
+    for i in 0..p {
+        for k in i..p {
+            let s: f64 = cols[i].iter().zip(&cols[k]).map(|(a, b)| a * b).sum();
+            jtj[i][k] = s;
+            jtj[k][i] = s;
+        }
+        jtr[i] = cols[i].iter().zip(r).map(|(a, b)| a * b).sum();
+    }
+    (jtj, jtr)
+}
+
+/// Where [`levenberg_marquardt`] stands: the point, its residuals and their sum of squares,
+/// the damping, the evaluations spent, and a buffer for a trial point's residuals.
+struct LmState {
+    x: Vec<f64>,
+    r: Vec<f64>,
+    sse: f64,
+    lambda: f64,
+    evals: usize,
+    trial: Vec<f64>,
+}
+
+impl LmState {
+    /// Up to six damped Gauss–Newton steps from the normal equations `jtj`, `jtr`, the damping
+    /// raised after each that does not lower the sum of squares; the first that does is taken
+    /// and the damping lowered. True when it was taken and still made progress (a relative
+    /// gain over 1e-7 and a move over 1e-5 of some parameter's scale).
+    fn damped_step(
+        &mut self,
+        jtj: &[Vec<f64>],
+        jtr: &[f64],
+        bounds: &Boxed,
+        budget: usize,
+        residuals: &mut impl FnMut(&[f64], &mut Vec<f64>),
+    ) -> bool {
+        let p = jtr.len();
+        let mut tries = 0;
+        while tries < 6 && self.evals < budget {
+            tries += 1;
+            let mut a = jtj.to_vec();
+            for i in 0..p {
+                a[i][i] += self.lambda * jtj[i][i].max(1e-12) + 1e-15;
+            }
+            let Some(delta) = solve(a, jtr.iter().map(|v| -v).collect()) else {
+                self.lambda *= 10.0;
+                continue;
+            };
+            let mut xn: Vec<f64> = self.x.iter().zip(&delta).map(|(a, b)| a + b).collect();
+            clamp_to(bounds, &mut xn);
+            residuals(&xn, &mut self.trial);
+            self.evals += 1;
+            let s: f64 = self.trial.iter().map(|v| v * v).sum();
+            if s < self.sse {
+                let rel = (self.sse - s) / self.sse.max(1e-300);
+                let moved = xn
+                    .iter()
+                    .zip(&self.x)
+                    .zip(&bounds.scale)
+                    .any(|((a, b), sc)| (a - b).abs() > 1e-5 * sc);
+                self.x = xn;
+                std::mem::swap(&mut self.r, &mut self.trial);
+                self.sse = s;
+                self.lambda = (self.lambda / 4.0).max(1e-9);
+                return rel > 1e-7 && moved;
+            }
+            self.lambda *= 8.0;
+        }
+        false
+    }
 }
 
 #[cfg(test)]
