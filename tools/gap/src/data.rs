@@ -349,6 +349,97 @@ impl<'a> Rows<'a> {
     }
 }
 
+/// The header row's column names, each once.
+fn read_header(rows: &mut Rows<'_>) -> Result<Vec<String>, CsvReadError> {
+    let cols: Vec<String> = match rows.next_row()? {
+        Some((_, header)) => header.iter().map(str::to_string).collect(),
+        None => return Err(CsvReadError::Empty),
+    };
+    for (i, c) in cols.iter().enumerate() {
+        if cols[..i].contains(c) {
+            return Err(CsvReadError::DuplicateColumn(c.clone()));
+        }
+    }
+    Ok(cols)
+}
+
+/// One data row of a recording, its fields named by the header's columns.
+struct Row<'r> {
+    line: usize,
+    fields: &'r csv::StringRecord,
+    cols: &'r [String],
+}
+
+impl<'r> Row<'r> {
+    /// The row at editor line `line`, refused unless it has a field per column.
+    fn new(
+        line: usize,
+        fields: &'r csv::StringRecord,
+        cols: &'r [String],
+    ) -> Result<Self, CsvReadError> {
+        if fields.len() != cols.len() {
+            return Err(CsvReadError::FieldCount {
+                line,
+                expected: cols.len(),
+                found: fields.len(),
+            });
+        }
+        Ok(Row { line, fields, cols })
+    }
+
+    /// Field `i` as a finite number.
+    fn num(&self, i: usize) -> Result<f64, CsvReadError> {
+        let text = &self.fields[i];
+        text.parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| CsvReadError::BadNumber {
+                line: self.line,
+                column: self.cols[i].clone(),
+                text: text.chars().take(40).collect(),
+            })
+    }
+
+    /// The time in column `t_col`: within [`MAX_TIME_S`] and after the `previous` row's.
+    fn time(&self, t_col: usize, previous: Option<f64>) -> Result<f64, CsvReadError> {
+        let t = self.num(t_col)?;
+        if t.abs() > MAX_TIME_S {
+            return Err(CsvReadError::TimeOutOfRange { line: self.line, t });
+        }
+        if let Some(last) = previous
+            && t <= last
+        {
+            return Err(CsvReadError::TimeNotIncreasing {
+                line: self.line,
+                t,
+                previous: last,
+            });
+        }
+        Ok(t)
+    }
+
+    /// Appends each joint's samples of this row (columns `jcols`) to its series in `joints`.
+    fn push_joints(&self, jcols: &[Cols], joints: &mut [JointSeries]) -> Result<(), CsvReadError> {
+        let num = |i: usize| self.num(i);
+        for (c, j) in jcols.iter().zip(joints.iter_mut()) {
+            let q = num(c.q)?;
+            j.q_des_rad.push(c.q_des.map_or(Ok(q), num)?);
+            j.q_rad.push(q);
+            for (col, v) in [
+                (c.dq, j.dq_rad_s.as_mut()),
+                (c.tau, j.tau_nm.as_mut()),
+                (c.dq_des, j.dq_des_rad_s.as_mut()),
+                (c.tau_ff, j.tau_ff_nm.as_mut()),
+            ] {
+                if let (Some(i), Some(v)) = (col, v) {
+                    v.push(num(i)?);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Recording {
     /// Parse CSV text, at most [`DEFAULT_MAX_ROWS`] data rows. Never panics.
     pub fn parse_csv(text: &str) -> Result<Self, CsvReadError> {
@@ -369,15 +460,7 @@ impl Recording {
         by: JointColumns,
     ) -> Result<Self, CsvReadError> {
         let mut rows = Rows::new(text);
-        let cols: Vec<String> = match rows.next_row()? {
-            Some((_, header)) => header.iter().map(str::to_string).collect(),
-            None => return Err(CsvReadError::Empty),
-        };
-        for (i, c) in cols.iter().enumerate() {
-            if cols[..i].contains(c) {
-                return Err(CsvReadError::DuplicateColumn(c.clone()));
-            }
-        }
+        let cols = read_header(&mut rows)?;
         let t_col = cols
             .iter()
             .position(|c| c == "t")
@@ -392,53 +475,10 @@ impl Recording {
                     max_rows,
                 });
             }
-            if fields.len() != cols.len() {
-                return Err(CsvReadError::FieldCount {
-                    line: line_no,
-                    expected: cols.len(),
-                    found: fields.len(),
-                });
-            }
-            let num = |i: usize| -> Result<f64, CsvReadError> {
-                let text = &fields[i];
-                text.parse::<f64>()
-                    .ok()
-                    .filter(|x| x.is_finite())
-                    .ok_or_else(|| CsvReadError::BadNumber {
-                        line: line_no,
-                        column: cols[i].clone(),
-                        text: text.chars().take(40).collect(),
-                    })
-            };
-            let t = num(t_col)?;
-            if t.abs() > MAX_TIME_S {
-                return Err(CsvReadError::TimeOutOfRange { line: line_no, t });
-            }
-            if let Some(&last) = t_s.last()
-                && t <= last
-            {
-                return Err(CsvReadError::TimeNotIncreasing {
-                    line: line_no,
-                    t,
-                    previous: last,
-                });
-            }
+            let row = Row::new(line_no, fields, &cols)?;
+            let t = row.time(t_col, t_s.last().copied())?;
             t_s.push(t);
-            for (c, j) in jcols.iter().zip(joints.iter_mut()) {
-                let q = num(c.q)?;
-                j.q_des_rad.push(c.q_des.map_or(Ok(q), num)?);
-                j.q_rad.push(q);
-                for (col, v) in [
-                    (c.dq, j.dq_rad_s.as_mut()),
-                    (c.tau, j.tau_nm.as_mut()),
-                    (c.dq_des, j.dq_des_rad_s.as_mut()),
-                    (c.tau_ff, j.tau_ff_nm.as_mut()),
-                ] {
-                    if let (Some(i), Some(v)) = (col, v) {
-                        v.push(num(i)?);
-                    }
-                }
-            }
+            row.push_joints(&jcols, &mut joints)?;
         }
         if t_s.len() < 2 {
             return Err(CsvReadError::TooShort);
