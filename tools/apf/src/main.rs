@@ -43,6 +43,7 @@ mod report;
 #[cfg(feature = "bridge")]
 mod ros2_bag;
 mod services;
+mod slow_actions;
 mod status;
 mod supervisor;
 mod swap;
@@ -162,6 +163,9 @@ enum Cmd {
     /// reproduce every recorded action; a candidate is compared with them (exit 3: not
     /// reproduced, or the candidate fails its limits).
     Replay(replay::ReplayArgs),
+    /// Where a recorded run's slowest actions lost their time: sample late on its way, the
+    /// policy step, control's tick woken late, or waiting for a tick (from the run's MCAP).
+    SlowActions(slow_actions::SlowArgs),
     /// Write systemd units (one per process, plus apf.target) for a deploy manifest.
     Systemd(systemd::SystemdArgs),
     /// Pack the robot's install bundle: binary, manifest, configs, models, ONNX Runtime,
@@ -300,6 +304,7 @@ fn main() -> std::process::ExitCode {
         ),
         Cmd::SwapPolicy(args) => swap::run(args).map(|_| true),
         Cmd::Replay(args) => replay::run(&args),
+        Cmd::SlowActions(args) => slow_actions::run(&args).map(|_| true),
         Cmd::Policy(cmd) => policy_import::run(&cmd),
         Cmd::Systemd(args) => systemd::run(args).map(|_| true),
         Cmd::Bundle(args) => bundle::run(args).map(|_| true),

@@ -256,10 +256,65 @@ fn the_sim_set_stands_up_under_the_policy_and_judges_every_budget() {
     assert_eq!(c["invalid_actions"], 0, "{c}");
     common::assert_no_overruns(r, "the nominal sim set");
     assert_delay_parts_add_up(r);
+    assert_slow_actions_read_the_recording(&run);
     assert!(
         run.stdout_table.contains("machine: steal"),
         "the latency table does not say how contended the machine was:\n{}",
         run.stdout_table
+    );
+}
+
+/// `apf slow-actions` on the run's recording: with no threshold every action taken is split,
+/// each into parts that add up to its delay, each named by one cause; the recording's actions
+/// and their mean sample → take time are the report's (its delay parts before the write), so
+/// the recording's commands, statuses and actions were joined tick for tick.
+fn assert_slow_actions_read_the_recording(run: &Run) {
+    let out = Command::new(APF)
+        .args(["slow-actions", "--json", "--over-us", "0"])
+        .arg(&run.run_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "apf slow-actions: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let n = s["actions"].as_u64().unwrap();
+    let slow = s["slow"].as_array().unwrap();
+    assert!(
+        n > 50 && slow.len() as u64 == n,
+        "{n} actions, {} split",
+        slow.len()
+    );
+    let named: u64 = s["causes"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(named, n, "{}", s["causes"]);
+    for p in slow {
+        let f = |k: &str| p[k].as_f64().unwrap();
+        let sum = f("step_us") + f("tick_late_us") + f("waited_us");
+        assert!((sum - f("delay_us")).abs() < 0.01, "{p}");
+    }
+    let r = &run.report;
+    let written = r["stages"]["action_delay"]["count"].as_u64().unwrap();
+    assert!(
+        n.abs_diff(written) <= 3 + written / 100,
+        "{n} in the recording, {written} in the report"
+    );
+    let parts = r["delay_parts"]["parts"].as_array().unwrap();
+    let to_take: f64 = parts
+        .iter()
+        .filter(|p| p["stage"] != "tick_to_write")
+        .map(|p| p["mean_us"].as_f64().unwrap())
+        .sum();
+    let mean = s["mean_us"].as_f64().unwrap();
+    assert!(
+        (mean - to_take).abs() <= 0.05 * to_take + 5.0,
+        "sample → take: mean {mean} µs in the recording, {to_take} µs in the report's parts"
     );
 }
 
