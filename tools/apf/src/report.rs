@@ -614,12 +614,26 @@ fn us(ns: u64) -> String {
 
 /// The latency table, counters and verdicts, for a terminal.
 pub fn table(r: &Report) -> String {
-    let mut out = String::new();
-    out.push_str(&format!(
+    let mut out = stage_rows(&r.stages);
+    out.push('\n');
+    out.push_str(&budget_lines(&r.budgets));
+    out.push_str(&delay_and_engine_lines(r));
+    out.push_str(&counter_lines(&r.counters));
+    out.push_str(&machine_lines(r.contention.as_ref()));
+    out.push_str(&states_line(&r.states));
+    if let Some(sim) = &r.sim {
+        out.push_str(&sim_line(sim));
+    }
+    out
+}
+
+/// The table's head and one row per stage: count, p50, p99, p99.9 and max in µs.
+fn stage_rows(stages: &BTreeMap<String, StageStats>) -> String {
+    let mut out = format!(
         "{:<22} {:>9} {:>10} {:>10} {:>10} {:>10}\n",
         "stage", "count", "p50 µs", "p99 µs", "p99.9 µs", "max µs"
-    ));
-    for (name, s) in &r.stages {
+    );
+    for (name, s) in stages {
         out.push_str(&format!(
             "{:<22} {:>9} {:>10} {:>10} {:>10} {:>10}\n",
             name,
@@ -630,8 +644,13 @@ pub fn table(r: &Report) -> String {
             us(s.max_ns)
         ));
     }
-    out.push('\n');
-    for v in &r.budgets {
+    out
+}
+
+/// One line per budget: its percentile, limit, observation and verdict.
+fn budget_lines(budgets: &[Verdict]) -> String {
+    let mut out = String::new();
+    for v in budgets {
         let p = if v.percentile >= 100.0 {
             "max".to_string()
         } else {
@@ -652,6 +671,13 @@ pub fn table(r: &Report) -> String {
             }
         ));
     }
+    out
+}
+
+/// The action delay against the trained range and by its parts (each when known), the
+/// policy's schedule and engine, and the tick lock over the run (when traced).
+fn delay_and_engine_lines(r: &Report) -> String {
+    let mut out = String::new();
     if let Some(t) = &r.trained_delay {
         out.push_str(&t.line());
         out.push('\n');
@@ -668,8 +694,14 @@ pub fn table(r: &Report) -> String {
     if let Some(l) = &r.lock {
         out.push_str(&l.lines());
     }
-    let c = &r.counters;
-    out.push_str(&format!(
+    out
+}
+
+/// The tick and action counters (after a blank line), then a line for each fault or alarm
+/// that happened: failed writes and reopened links, foreign samples, unchecked actions, the
+/// logger's failures, operator commands and a latched e-stop.
+fn counter_lines(c: &Counters) -> String {
+    let mut out = format!(
         "\nticks {}  missed {} (overrun {}, late wake-up {})  stale actions {}  invalid actions {}  \
          crc errors {}  policy swaps {}\n",
         c.control_ticks,
@@ -680,7 +712,7 @@ pub fn table(r: &Report) -> String {
         c.invalid_actions,
         c.crc_errors,
         c.policy_swaps
-    ));
+    );
     if c.send_failures > 0 || c.link_reopens > 0 {
         out.push_str(&format!(
             "command writes failed {}  actuator link reopened {} time(s)\n",
@@ -701,6 +733,14 @@ pub fn table(r: &Report) -> String {
             c.unchecked_actions
         ));
     }
+    out.push_str(&alarm_and_operator_lines(c));
+    out
+}
+
+/// The logger's alarm (when it failed writes) and the operator commands (when any came or an
+/// e-stop is latched).
+fn alarm_and_operator_lines(c: &Counters) -> String {
+    let mut out = String::new();
     if c.log_errors > 0 {
         out.push_str(&format!(
             "ALARM: the logger failed {} writes (a full disk?){}; see logs/logger.log\n",
@@ -724,20 +764,29 @@ pub fn table(r: &Report) -> String {
             }
         ));
     }
-    match &r.contention {
+    out
+}
+
+/// How contended the machine was, with a note when the figures were taken on a busy one.
+fn machine_lines(contention: Option<&rt::host::Contention>) -> String {
+    match contention {
         Some(h) => {
-            out.push_str(&format!("machine: {h}\n"));
+            let mut out = format!("machine: {h}\n");
             if h.contended {
                 out.push_str(
                     "note: measured on a CONTENDED machine: the latencies and late wake-ups \
                      above include time other work took\n",
                 );
             }
+            out
         }
-        None => out.push_str("machine: contention unknown (/proc/stat unreadable)\n"),
+        None => "machine: contention unknown (/proc/stat unreadable)\n".to_string(),
     }
-    let states: Vec<String> = r
-        .states
+}
+
+/// The safety states in order, each with its time and reason (when it has one).
+fn states_line(states: &[StateEntry]) -> String {
+    let states: Vec<String> = states
         .iter()
         .map(|s| {
             if s.reason.is_empty() {
@@ -747,20 +796,21 @@ pub fn table(r: &Report) -> String {
             }
         })
         .collect();
-    out.push_str(&format!("states: {}\n", states.join(" → ")));
-    if let Some(sim) = &r.sim {
-        let opt =
-            |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.3} {unit}"));
-        out.push_str(&format!(
-            "sim: {}  distance {:.2} m (commanded {})  vx tracking rms {}  pushes {}\n",
-            if sim.fell { "FELL" } else { "stayed up" },
-            sim.distance_m,
-            opt(sim.commanded_distance_m, "m"),
-            opt(sim.vx_tracking_rms, "m/s"),
-            sim.pushes_applied
-        ));
-    }
-    out
+    format!("states: {}\n", states.join(" → "))
+}
+
+/// What the simulator saw: fell or stayed up, the distance against the commanded one, the
+/// forward-velocity tracking and the pushes.
+fn sim_line(sim: &SimOutcome) -> String {
+    let opt = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.3} {unit}"));
+    format!(
+        "sim: {}  distance {:.2} m (commanded {})  vx tracking rms {}  pushes {}\n",
+        if sim.fell { "FELL" } else { "stayed up" },
+        sim.distance_m,
+        opt(sim.commanded_distance_m, "m"),
+        opt(sim.vx_tracking_rms, "m/s"),
+        sim.pushes_applied
+    )
 }
 
 #[cfg(test)]
@@ -863,5 +913,188 @@ mod tests {
         let v: serde_json::Value = serde_json::to_value(&r).unwrap();
         assert_eq!(v["contention"]["contended"], true);
         assert_eq!(v["contention"]["steal_pct"], 10.0);
+    }
+
+    /// Two reports that between them take every branch of `table`: one with every optional
+    /// line present (failing budgets, a lock trace, alarms, a contended machine, a simulator
+    /// outcome), one with none.
+    fn table_reports() -> [Report; 2] {
+        let stage = |n: u64| StageStats {
+            count: 10 * n,
+            min_ns: 100 * n,
+            p50_ns: 1_000 * n,
+            p99_ns: 2_500 * n,
+            p999_ns: 3_050 * n,
+            max_ns: 4_000 * n,
+            mean_ns: 1_200 * n,
+        };
+        let mut full = Report {
+            duration_s: 30.0,
+            ..Default::default()
+        };
+        full.stages.insert("action_delay".into(), stage(100));
+        for (i, name) in control::ACTION_DELAY_PARTS.iter().enumerate() {
+            full.stages.insert(name.to_string(), stage(i as u64 + 1));
+        }
+        full.stages.insert("inference".into(), stage(7));
+        let verdict = |name: &str, percentile: f64, samples: u64, ok: bool| Verdict {
+            name: name.into(),
+            percentile,
+            limit_ns: 2_000_000,
+            observed_ns: 1_234_567,
+            samples,
+            ok,
+        };
+        full.budgets = vec![
+            verdict("inference", 99.0, 10, true),
+            verdict("action_delay", 100.0, 10, false),
+            verdict("control_jitter", 99.9, 0, false),
+        ];
+        full.trained_delay = TrainedDelay::judge(&full, "walk", Some([0.5, 20.0]));
+        full.delay_parts = DelayParts::of(&full.stages);
+        full.policy_engine = Some(PolicyEngine {
+            policy_id: 0xabcd,
+            schedule: "grid".into(),
+            backend: "mlp".into(),
+            reason: "mlp_matches".into(),
+            max_abs_delta: Some(1e-7),
+            check_frames: 64,
+        });
+        full.lock = Some(crate::lock_trace::LockSummary {
+            windows: vec![crate::lock_trace::LockWindow {
+                from_s: 0.0,
+                to_s: 30.0,
+                locked_share: 0.98,
+                error_min_us: -3.5,
+                error_mean_us: 0.25,
+                error_max_us: 4.0,
+                lead_min_us: 80.0,
+                lead_max_us: 120.0,
+            }],
+            losses: 1,
+            final_state: "locked".into(),
+        });
+        full.counters = Counters {
+            control_ticks: 15_000,
+            missed_ticks: 3,
+            overrun_ticks: 1,
+            late_wakeup_ticks: 2,
+            stale_actions: 4,
+            invalid_actions: 5,
+            crc_errors: 6,
+            policy_swaps: 7,
+            operator_commands: 8,
+            rejected_commands: 9,
+            estop_latched: true,
+            send_failures: 10,
+            foreign_samples: 11,
+            link_reopens: 12,
+            unchecked_actions: 13,
+            log_errors: 14,
+            log_failing: true,
+        };
+        let after = rt::host::CpuTimes {
+            user: 600,
+            idle: 300,
+            steal: 100,
+            ..Default::default()
+        };
+        full.contention = Some(rt::host::Contention::between(
+            &rt::host::CpuTimes::default(),
+            &after,
+            100,
+            30.0,
+        ));
+        full.states = vec![
+            StateEntry {
+                t_s: 0.0,
+                state: "passive".into(),
+                reason: "".into(),
+            },
+            StateEntry {
+                t_s: 1.5,
+                state: "fault".into(),
+                reason: "stale_imu".into(),
+            },
+        ];
+        full.sim = Some(SimOutcome {
+            fell: true,
+            distance_m: 1.234,
+            commanded_distance_m: Some(2.0),
+            vx_tracking_rms: None,
+            pushes_applied: 2,
+            ..Default::default()
+        });
+        let mut bare = Report::default();
+        bare.counters.log_errors = 1;
+        bare.counters.rejected_commands = 1;
+        bare.contention = Some(rt::host::Contention {
+            contended: false,
+            ..full.contention.unwrap()
+        });
+        [full, bare]
+    }
+
+    #[test]
+    fn the_table_prints_each_line_in_order_and_leaves_out_what_did_not_happen() {
+        let [full, bare] = table_reports();
+        let head = "stage                      count     p50 µs     p99 µs   p99.9 µs     max µs\n";
+        // The lines other types write are taken from them: this checks the table's own text
+        // and the order of everything.
+        let expected = format!(
+            "{head}\
+             action_delay                1000      100.0      250.0      305.0      400.0\n\
+             action_to_tick                50        5.0       12.5       15.2       20.0\n\
+             delay_inference               30        3.0        7.5        9.2       12.0\n\
+             delay_observation             20        2.0        5.0        6.1        8.0\n\
+             delay_publish                 40        4.0       10.0       12.2       16.0\n\
+             delay_sensor_age              10        1.0        2.5        3.0        4.0\n\
+             inference                     70        7.0       17.5       21.4       28.0\n\
+             tick_to_write                 60        6.0       15.0       18.3       24.0\n\
+             \n\
+             budget inference           p99 <=    2000.0 µs:    1234.6 µs  PASS\n\
+             budget action_delay        max <=    2000.0 µs:    1234.6 µs  FAIL\n\
+             budget control_jitter    p99.9 <=    2000.0 µs:    1234.6 µs  FAIL (no samples)\n\
+             {}\n{}\n{}\n{}\
+             \n\
+             ticks 15000  missed 3 (overrun 1, late wake-up 2)  stale actions 4  invalid actions 5  \
+             crc errors 6  policy swaps 7\n\
+             command writes failed 10  actuator link reopened 12 time(s)\n\
+             foreign samples dropped by control 11 (sent by a process outside the set)\n\
+             actions control did not use for their policy's contract 13 (not yet checked against \
+             the robot profile: a few at start, before the contract arrives; or refused: see \
+             logs/control.log)\n\
+             ALARM: the logger failed 14 writes (a full disk?), and could not write at the end; \
+             see logs/logger.log\n\
+             operator commands 8 (refused 9)  E-STOP LATCHED at the end\n\
+             machine: {}\n\
+             note: measured on a CONTENDED machine: the latencies and late wake-ups above \
+             include time other work took\n\
+             states: 0.00s passive → 1.50s fault (stale_imu)\n\
+             sim: FELL  distance 1.23 m (commanded 2.000 m)  vx tracking rms -  pushes 2\n",
+            full.trained_delay.as_ref().unwrap().line(),
+            full.delay_parts.as_ref().unwrap().line(),
+            full.policy_engine.as_ref().unwrap().line(),
+            full.lock.as_ref().unwrap().lines(),
+            full.contention.unwrap(),
+        );
+        assert_eq!(table(&full), expected);
+        let expected = format!(
+            "{head}\n\
+             policy schedule and backend: not stated (no policy contract seen)\n\
+             \n\
+             ticks 0  missed 0 (overrun 0, late wake-up 0)  stale actions 0  invalid actions 0  \
+             crc errors 0  policy swaps 0\n\
+             ALARM: the logger failed 1 writes (a full disk?), then wrote again; see \
+             logs/logger.log\n\
+             operator commands 0 (refused 1)\n\
+             machine: {}\n\
+             states: \n",
+            bare.contention.unwrap(),
+        );
+        assert_eq!(table(&bare), expected);
+        assert!(table(&Report::default()).ends_with(
+            "policy swaps 0\nmachine: contention unknown (/proc/stat unreadable)\nstates: \n"
+        ));
     }
 }
