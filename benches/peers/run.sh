@@ -2,7 +2,7 @@
 # The same sensor → policy → control loop through this project's bus, bare iceoryx2, dora-rs and
 # copper-rs, quiet and beside a CPU hog, in one run; prints the table (also in the results folder).
 #
-#   benches/peers/run.sh --seconds 60 [--impls ours,bare,dora,copper]
+#   benches/peers/run.sh --seconds 60 [--impls ours,bare,dora,copper,copper-mp]
 #
 # Builds into $CARGO_TARGET_DIR (default ~/.cache/apf-peers/target, apart from the main build);
 # the dora CLI comes from crates.io (`cargo install dora-cli`) into benches/peers/.tools, built in
@@ -11,12 +11,12 @@
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 seconds=60
-impls=ours,bare,dora,copper
+impls=ours,bare,dora,copper,copper-mp
 while [ $# -gt 0 ]; do
     case "$1" in
         --seconds) seconds=$2; shift 2 ;;
         --impls) impls=$2; shift 2 ;;
-        *) echo "usage: $0 [--seconds N] [--impls ours,bare,dora,copper]" >&2; exit 2 ;;
+        *) echo "usage: $0 [--seconds N] [--impls ours,bare,dora,copper,copper-mp]" >&2; exit 2 ;;
     esac
 done
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$HOME/.cache/apf-peers/target}
@@ -48,6 +48,10 @@ case ",$impls," in *,dora,*)
 esac
 case ",$impls," in *,copper,*)
     try_build copper cargo build --release --manifest-path "$here/Cargo.toml" -p peers-copper
+esac
+case ",$impls," in *,copper-mp,*)
+    # Copper split into two processes over its iceoryx2 bridge (its own iceoryx2, 0.9).
+    try_build copper-mp cargo build --release --manifest-path "$here/Cargo.toml" -p peers-copper-mp
 esac
 
 for load in quiet hog; do

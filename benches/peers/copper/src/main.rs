@@ -6,37 +6,16 @@
 //! SIGINT, copper's own way to stop (its Ctrl-C handler ends the loop and stops the tasks, and
 //! each task writes its result file then).
 
-mod tasks;
-
 use cu29::prelude::*;
 use peers_common::{StageKind, rtprio};
-use std::sync::{Arc, Mutex};
+use peers_copper::{tasks, unified_logger};
 
 #[copper_runtime(config = "copperconfig.ron")]
 struct PeerLoop {}
 
-/// Copper's unified log in `$PEERS_OUT` (the current folder without it), 16 MiB slabs that
-/// grow as needed.
-fn unified_logger() -> anyhow::Result<Arc<Mutex<UnifiedLoggerWrite>>> {
-    let dir = std::env::var_os(peers_common::OUT_ENV)
-        .map_or_else(|| std::path::PathBuf::from("."), std::path::PathBuf::from);
-    let path = dir.join("copper.copper");
-    let logger = UnifiedLoggerBuilder::new()
-        .file_base_name(&path)
-        .preallocated_size(16 * 1024 * 1024)
-        .write(true)
-        .create(true)
-        .build()
-        .map_err(|e| anyhow::anyhow!("copper log {}: {e}", path.display()))?;
-    let UnifiedLogger::Write(logger) = logger else {
-        anyhow::bail!("copper log {}: opened for reading", path.display());
-    };
-    Ok(Arc::new(Mutex::new(logger)))
-}
-
 fn main() -> anyhow::Result<()> {
     tasks::set_warnings(rtprio::apply(StageKind::Control.settings()));
-    let logger = unified_logger()?;
+    let logger = unified_logger("copper.copper")?;
     let app = PeerLoop::builder()
         .with_logger::<memmap::MmapSectionStorage, UnifiedLoggerWrite>(logger.clone())
         .build()

@@ -1,4 +1,5 @@
-//! The four stages as copper tasks, and the messages as copper payloads.
+//! The four stages as copper tasks, and the messages as copper payloads. The graphs name them
+//! by path (`tasks::Sensor` in one process, `peers_copper::tasks::Sensor` split).
 
 use cu29::bincode::de::{Decoder, read::Reader};
 use cu29::bincode::enc::{Encoder, write::Writer};
@@ -26,6 +27,23 @@ fn cu(e: impl std::fmt::Display) -> CuError {
 fn window() -> CuResult<Window> {
     Window::from_env().map_err(cu)
 }
+
+/// Stops the loop the way copper's own Ctrl-C handler does (it ends the loop after this
+/// CopperList and stops every task, which writes its result file then).
+fn stop_loop() {
+    // SAFETY: raising a signal on this process; copper's handler for it is installed.
+    unsafe { libc::raise(libc::SIGINT) };
+}
+
+/// How long the sensor keeps its loop running after its last sample (1 s of ticks): in a graph
+/// split into processes its process has no sink to stop it, and the linger leaves the other
+/// process time to take the last samples before the bridge's publisher goes away. In one
+/// process the sink stops the loop first.
+const SENSOR_LINGER_TICKS: u32 = 500;
+
+/// How long the sink waits for a command once commands came (2 s): the producer has stopped
+/// (in a split graph, a lost last sample must not hold the loop forever).
+const SINK_IDLE_NS: u64 = 2_000_000_000;
 
 fn write(results: &mut Results) -> CuResult<()> {
     results.warn(WARNINGS.get().cloned().unwrap_or_default());
@@ -101,6 +119,7 @@ pub struct Sensor {
     stage: SensorStage,
     #[reflect(ignore)]
     grid: Grid,
+    after_last: u32,
 }
 
 impl Freezable for Sensor {}
@@ -113,6 +132,7 @@ impl CuSrcTask for Sensor {
         Ok(Sensor {
             stage: SensorStage::new(window()?),
             grid: Grid::default(),
+            after_last: 0,
         })
     }
 
@@ -122,7 +142,13 @@ impl CuSrcTask for Sensor {
         }
         match self.stage.sample() {
             Some(imu) => output.set_payload(Imu(imu)),
-            None => output.clear_payload(),
+            None => {
+                output.clear_payload();
+                self.after_last += 1;
+                if self.after_last == SENSOR_LINGER_TICKS {
+                    stop_loop();
+                }
+            }
         }
         Ok(())
     }
@@ -221,12 +247,14 @@ impl CuTask for Control {
     }
 }
 
-/// The recorder; once it has the command for the sensor's last sample it stops the loop.
+/// The recorder; once it has the command for the sensor's last sample, or nothing came for
+/// 2 s after the first command, it stops the loop.
 #[derive(Reflect)]
 pub struct Sink {
     #[reflect(ignore)]
     stage: SinkStage,
     stopping: bool,
+    last_ns: u64,
 }
 
 impl Freezable for Sink {}
@@ -239,6 +267,7 @@ impl CuSinkTask for Sink {
         Ok(Sink {
             stage: SinkStage::new(window()?),
             stopping: false,
+            last_ns: 0,
         })
     }
 
@@ -246,11 +275,12 @@ impl CuSinkTask for Sink {
         let now = monotonic_ns();
         if let Some(cmd) = input.payload() {
             self.stage.on_command(&cmd.0, now);
+            self.last_ns = now;
         }
-        if self.stage.done && !self.stopping {
+        let idle = self.last_ns != 0 && now - self.last_ns > SINK_IDLE_NS;
+        if (self.stage.done || idle) && !self.stopping {
             self.stopping = true;
-            // SAFETY: raising a signal on this process; copper's handler for it is installed.
-            unsafe { libc::raise(libc::SIGINT) };
+            stop_loop();
         }
         Ok(())
     }

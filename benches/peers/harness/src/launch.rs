@@ -36,6 +36,11 @@ impl Impl {
             "ours" => stages("peers-ours"),
             "dora" => vec![vec![b("dora"), "run".into(), "{dir}/dataflow.yml".into()]],
             "copper" => vec![vec![b("peers-copper")]],
+            // The receiving process first, as every row starts its consumers first.
+            "copper-mp" => ["back", "front"]
+                .iter()
+                .map(|r| vec![b("peers-copper-mp"), (*r).to_string()])
+                .collect(),
             _ => anyhow::bail!("unknown implementation '{name}'"),
         };
         let note = bin.join(format!("{name}.unavailable"));

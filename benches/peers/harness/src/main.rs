@@ -1,6 +1,6 @@
 //! Runs each implementation of the peer loop in turn and prints one table.
 //!
-//! `peers run --seconds 60 --load quiet|hog --out DIR --bin BINDIR [--impls bare,ours,dora,copper]`
+//! `peers run --seconds 60 --load quiet|hog --out DIR --bin BINDIR [--impls bare,ours,dora,copper,copper-mp]`
 //! launches each implementation, samples its whole process tree from `/proc` (CPU time, peak
 //! RSS) and the host's steal time over its window, and writes `DIR/<load>/<impl>/row.json` beside
 //! the stages' own result files. `peers table DIR` prints the markdown table of every row.
@@ -30,7 +30,7 @@ fn run(args: &[String]) -> anyhow::Result<()> {
     );
     let out = PathBuf::from(flag(args, "--out").context("--out DIR is required")?);
     let bin = PathBuf::from(flag(args, "--bin").context("--bin DIR is required")?);
-    let impls = flag(args, "--impls").unwrap_or_else(|| "bare,ours,dora,copper".into());
+    let impls = flag(args, "--impls").unwrap_or_else(|| "bare,ours,dora,copper,copper-mp".into());
     let hog = if load == "hog" {
         Some(launch::Hog::start()?)
     } else {

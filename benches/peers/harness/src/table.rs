@@ -5,7 +5,7 @@ use peers_common::record::Summary;
 use std::fmt::Write;
 use std::path::Path;
 
-const ORDER: [&str; 4] = ["ours", "bare", "dora", "copper"];
+const ORDER: [&str; 5] = ["ours", "bare", "dora", "copper", "copper-mp"];
 
 fn us(ns: u64) -> String {
     let v = ns as f64 / 1000.0;
