@@ -254,6 +254,30 @@ impl SimConfig {
 
     /// Checks every value; `Err((table.key, why))`.
     pub fn validate(&self) -> Result<(), (String, String)> {
+        self.validate_joint_names()?;
+        self.robot()
+            .validate()
+            .map_err(|e| (format!("{}.{}", e.section, e.key), e.why.to_owned()))?;
+        self.motor.validate().map_err(|e| {
+            (
+                format!("motor.{}", e.field),
+                "must be finite and > 0".to_owned(),
+            )
+        })?;
+        self.imu.validate()?;
+        let mut ids = self.board.motor_ids;
+        ids.sort_unstable();
+        if ids.windows(2).any(|w| w[0] == w[1]) {
+            return Err(("board.motor_ids".into(), "must be distinct".into()));
+        }
+        self.joystick.validate()?;
+        self.faults
+            .validate()
+            .map_err(|(k, why)| (format!("faults.{k}"), why.to_owned()))
+    }
+
+    /// Every `[joints.<name>]` names one of the robot's joints.
+    fn validate_joint_names(&self) -> Result<(), (String, String)> {
         if let Some(name) = self
             .joints
             .keys()
@@ -267,16 +291,15 @@ impl SimConfig {
                 ),
             ));
         }
-        self.robot()
-            .validate()
-            .map_err(|e| (format!("{}.{}", e.section, e.key), e.why.to_owned()))?;
-        self.motor.validate().map_err(|e| {
-            (
-                format!("motor.{}", e.field),
-                "must be finite and > 0".to_owned(),
-            )
-        })?;
-        let i = &self.imu;
+        Ok(())
+    }
+}
+
+impl ImuParams {
+    /// Checks the `[imu]` values: the rate, the phase within a period, the clock's error and
+    /// wander, the noise levels, and every other value finite.
+    fn validate(&self) -> Result<(), (String, String)> {
+        let i = self;
         if !(i.rate_hz.is_finite() && i.rate_hz > 0.0 && i.rate_hz <= 1000.0) {
             return Err(("imu.rate_hz".into(), "must be in (0, 1000]".into()));
         }
@@ -312,13 +335,16 @@ impl SimConfig {
         if !finite {
             return Err(("imu".into(), "every value must be finite".into()));
         }
-        let mut ids = self.board.motor_ids;
-        ids.sort_unstable();
-        if ids.windows(2).any(|w| w[0] == w[1]) {
-            return Err(("board.motor_ids".into(), "must be distinct".into()));
-        }
+        Ok(())
+    }
+}
+
+impl JoystickParams {
+    /// Checks the `[joystick]` script: event times finite, non-negative and in order, button
+    /// values 0 or 1.
+    fn validate(&self) -> Result<(), (String, String)> {
         let mut last = 0.0;
-        for (k, e) in self.joystick.events.iter().enumerate() {
+        for (k, e) in self.events.iter().enumerate() {
             if !(e.t_s.is_finite() && e.t_s >= last) {
                 return Err((
                     format!("joystick.events[{k}].t_s"),
@@ -333,9 +359,7 @@ impl SimConfig {
             }
             last = e.t_s;
         }
-        self.faults
-            .validate()
-            .map_err(|(k, why)| (format!("faults.{k}"), why.to_owned()))
+        Ok(())
     }
 }
 
