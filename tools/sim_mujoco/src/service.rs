@@ -592,72 +592,15 @@ fn warn_where_the_model_differs(robot: &MjRobot, params: &[sim::joint::JointPara
     }
 }
 
+/// The process: the sim config and the MuJoCo config read, the model loaded and placed, the
+/// hoist's bus watch, the actuators, then the device loop; its summary and trace written.
 fn run(args: &MujocoArgs) -> anyhow::Result<()> {
-    let mut config = args.sim.resolve_config()?;
-    if let Some(ms) = args.actuator_delay_ms {
-        if !(ms.is_finite() && ms >= 0.0) {
-            bail!("--actuator-delay-ms {ms}: must be >= 0");
-        }
-        config.actuator.delay_s = ms * 1e-3;
-        for o in config.joints.values_mut() {
-            o.delay_s = None;
-        }
-    }
+    let config = sim_config(args)?;
     let mj = args.resolve_mujoco_config()?;
-    // The walk script's stick events, on the script's clock (no initial-state events: the
-    // sim.toml's joystick sends those).
-    let command_pad = match &mj.command {
-        Some(cmd) => {
-            if !config.joystick.enabled {
-                bail!(
-                    "sim_mujoco config `command` plays on the joystick pty: set [joystick] enabled = true in the sim config"
-                );
-            }
-            let mapping = if cmd.mapping.is_empty() {
-                JoystickMapping::default()
-            } else {
-                let text = std::fs::read_to_string(&cmd.mapping)
-                    .with_context(|| format!("cannot read command.mapping {}", cmd.mapping))?;
-                JoystickMapping::from_toml(&text)
-                    .with_context(|| format!("command.mapping {}", cmd.mapping))?
-            };
-            Some(JoystickParams {
-                enabled: true,
-                buttons: 0,
-                axes: 0,
-                events: command_events(cmd, &mapping)?,
-            })
-        }
-        None => None,
-    };
-    let mut robot = match mj.model_path() {
-        Some(p) => MjRobot::from_xml_file(&p, &mj.names)?,
-        None => MjRobot::agile_pf()?,
-    };
-    if !robot.is_floating() {
-        bail!("the MJCF has no free joint on the base: apf-sim is the fixed-base simulator");
-    }
-    robot.place(mj.initial.base_m, &mj.initial.q_rad);
-    robot.set_hoist(true);
+    let command_pad = command_pad(&mj, &config)?;
+    let robot = load_robot(&mj)?;
     let dt_s = robot.timestep_s();
-    // With release_on_policy the hoist waits for control's status on the bus.
-    let (status, watch) = if mj.hoist.release_on_policy {
-        let bus = Bus::from_env("sim-mujoco").context("apf-sim-mujoco cannot open the bus")?;
-        // Only the set's control may release the hoist (shm_types::trust).
-        let watch =
-            shm_types::PeerWatch::from_env().context("reading the run folder's registry")?;
-        let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
-        let sub = bus
-            .control_status()
-            .context("control_status")?
-            .subscriber(1)
-            .context("control_status subscriber")?
-            .trusting(peers);
-        (Some(sub), watch)
-    } else {
-        (None, None)
-    };
-
+    let (status, watch) = hoist_status(&mj)?;
     let actuators = Actuators::new(std::array::from_fn(|i| config.actuator_of(i)), dt_s).map_err(
         |(i, e)| {
             anyhow::anyhow!(
@@ -703,8 +646,99 @@ fn run(args: &MujocoArgs) -> anyhow::Result<()> {
     )?;
     // Kept to the end: the registry watch behind the status subscriber.
     drop(watch);
+    write_outputs(args, &plant, stats.overruns)
+}
 
-    let summary = plant.script.summary(&plant.robot, stats.overruns);
+/// The sim config of the command line, `--actuator-delay-ms` (when given) replacing every
+/// joint's delay.
+fn sim_config(args: &MujocoArgs) -> anyhow::Result<sim::config::SimConfig> {
+    let mut config = args.sim.resolve_config()?;
+    if let Some(ms) = args.actuator_delay_ms {
+        if !(ms.is_finite() && ms >= 0.0) {
+            bail!("--actuator-delay-ms {ms}: must be >= 0");
+        }
+        config.actuator.delay_s = ms * 1e-3;
+        for o in config.joints.values_mut() {
+            o.delay_s = None;
+        }
+    }
+    Ok(config)
+}
+
+/// The walk script's stick events, on the script's clock (no initial-state events: the
+/// sim.toml's joystick sends those); `None` without a `command` script.
+fn command_pad(
+    mj: &MujocoConfig,
+    config: &sim::config::SimConfig,
+) -> anyhow::Result<Option<JoystickParams>> {
+    let Some(cmd) = &mj.command else {
+        return Ok(None);
+    };
+    if !config.joystick.enabled {
+        bail!(
+            "sim_mujoco config `command` plays on the joystick pty: set [joystick] enabled = true in the sim config"
+        );
+    }
+    let mapping = if cmd.mapping.is_empty() {
+        JoystickMapping::default()
+    } else {
+        let text = std::fs::read_to_string(&cmd.mapping)
+            .with_context(|| format!("cannot read command.mapping {}", cmd.mapping))?;
+        JoystickMapping::from_toml(&text)
+            .with_context(|| format!("command.mapping {}", cmd.mapping))?
+    };
+    Ok(Some(JoystickParams {
+        enabled: true,
+        buttons: 0,
+        axes: 0,
+        events: command_events(cmd, &mapping)?,
+    }))
+}
+
+/// The config's model (the shipped Agile-PF without one), refused without a floating base,
+/// placed at the initial pose and hung on the hoist.
+fn load_robot(mj: &MujocoConfig) -> anyhow::Result<MjRobot> {
+    let mut robot = match mj.model_path() {
+        Some(p) => MjRobot::from_xml_file(&p, &mj.names)?,
+        None => MjRobot::agile_pf()?,
+    };
+    if !robot.is_floating() {
+        bail!("the MJCF has no free joint on the base: apf-sim is the fixed-base simulator");
+    }
+    robot.place(mj.initial.base_m, &mj.initial.q_rad);
+    robot.set_hoist(true);
+    Ok(robot)
+}
+
+/// With `release_on_policy`, the hoist waits for control's status on the bus: its subscriber
+/// (trusting only the set's control, `shm_types::trust`) and the registry watch behind it.
+type HoistStatus = (
+    Option<shm_types::Subscriber<ControlStatus>>,
+    Option<shm_types::PeerWatch>,
+);
+
+/// The bus subscription [`HoistStatus`] says, none without `release_on_policy`.
+fn hoist_status(mj: &MujocoConfig) -> anyhow::Result<HoistStatus> {
+    if !mj.hoist.release_on_policy {
+        return Ok((None, None));
+    }
+    let bus = Bus::from_env("sim-mujoco").context("apf-sim-mujoco cannot open the bus")?;
+    // Only the set's control may release the hoist (shm_types::trust).
+    let watch = shm_types::PeerWatch::from_env().context("reading the run folder's registry")?;
+    let peers = watch.as_ref().map(shm_types::PeerWatch::peers);
+    let sub = bus
+        .control_status()
+        .context("control_status")?
+        .subscriber(1)
+        .context("control_status subscriber")?
+        .trusting(peers);
+    Ok((Some(sub), watch))
+}
+
+/// Logs the run's summary (`overruns` loop ticks late) and writes it and the trace where the
+/// command line asks, their folders created.
+fn write_outputs(args: &MujocoArgs, plant: &MjPlant, overruns: u64) -> anyhow::Result<()> {
+    let summary = plant.script.summary(&plant.robot, overruns);
     let json = serde_json::to_string(&summary).context("summary")?;
     tracing::info!("apf-sim-mujoco summary {json}");
     for p in [&args.trace, &args.summary].into_iter().flatten() {
