@@ -105,6 +105,108 @@ pub const HOIST_WELD: &str = "hoist";
 /// See [`HOIST_WELD`].
 pub const HOIST_ANCHOR: &str = "hoist_anchor";
 
+/// The id of the `kind` object `name` of type `obj` in `model` (`path` names it in the error).
+fn model_id(
+    model: &MjModel,
+    path: &str,
+    kind: &'static str,
+    obj: MjtObjBase,
+    name: &str,
+) -> Result<usize, ModelLoadError> {
+    model
+        .name_to_id(obj, name)
+        .ok_or_else(|| ModelLoadError::Missing {
+            path: path.to_owned(),
+            kind,
+            name: name.to_owned(),
+        })
+}
+
+/// Where each joint of the project's order lives in a model: its `qpos` and `dof` addresses,
+/// its actuator and the actuator's gear.
+struct JointIds {
+    qpos_adr: [usize; JOINT_COUNT],
+    dof_adr: [usize; JOINT_COUNT],
+    actuator: [usize; JOINT_COUNT],
+    gear: [f64; JOINT_COUNT],
+}
+
+impl JointIds {
+    /// The joints and actuators `names` gives, each joint a hinge, each gear finite and
+    /// non-zero.
+    fn find(model: &MjModel, path: &str, names: &ModelNames) -> Result<Self, ModelLoadError> {
+        let id = |kind: &'static str, obj: MjtObjBase, name: &str| {
+            model_id(model, path, kind, obj, name)
+        };
+        let mut qpos_adr = [0; JOINT_COUNT];
+        let mut dof_adr = [0; JOINT_COUNT];
+        let mut actuator = [0; JOINT_COUNT];
+        let mut gear = [1.0; JOINT_COUNT];
+        for i in 0..JOINT_COUNT {
+            let name = &names.joints[i];
+            let j = id("joint", MjtObjBase::mjOBJ_JOINT, name)?;
+            if model.jnt_type()[j] != MjtJoint::mjJNT_HINGE {
+                return Err(ModelLoadError::Shape {
+                    path: path.to_owned(),
+                    what: format!("joint `{name}` must be a hinge"),
+                });
+            }
+            qpos_adr[i] = model.jnt_qposadr()[j] as usize;
+            dof_adr[i] = model.jnt_dofadr()[j] as usize;
+            actuator[i] = id("actuator", MjtObjBase::mjOBJ_ACTUATOR, &names.actuators[i])?;
+            gear[i] = model.actuator_gear()[actuator[i]][0];
+            if !(gear[i].is_finite() && gear[i] != 0.0) {
+                return Err(ModelLoadError::Shape {
+                    path: path.to_owned(),
+                    what: format!(
+                        "actuator `{}` has gear {}: must be finite and non-zero",
+                        names.actuators[i], gear[i]
+                    ),
+                });
+            }
+        }
+        Ok(JointIds {
+            qpos_adr,
+            dof_adr,
+            actuator,
+            gear,
+        })
+    }
+}
+
+/// The address of sensor `name` in the sensor data, refused unless it has `dim` values.
+fn sensor_adr(model: &MjModel, path: &str, name: &str, dim: i32) -> Result<usize, ModelLoadError> {
+    let s = model_id(model, path, "sensor", MjtObjBase::mjOBJ_SENSOR, name)?;
+    if model.sensor_dim()[s] != dim {
+        return Err(ModelLoadError::Shape {
+            path: path.to_owned(),
+            what: format!("sensor `{name}` must have {dim} values"),
+        });
+    }
+    Ok(model.sensor_adr()[s] as usize)
+}
+
+/// The hoist's weld and its anchor's mocap index, when the model has both ([`HOIST_WELD`],
+/// [`HOIST_ANCHOR`]); the anchor must be a mocap body.
+fn hoist_ids(model: &MjModel, path: &str) -> Result<Option<(usize, usize)>, ModelLoadError> {
+    match (
+        model.name_to_id(MjtObjBase::mjOBJ_EQUALITY, HOIST_WELD),
+        model.name_to_id(MjtObjBase::mjOBJ_BODY, HOIST_ANCHOR),
+    ) {
+        (Some(eq), Some(body)) => {
+            let m = model.body_mocapid()[body];
+            if m < 0 {
+                return Err(ModelLoadError::Shape {
+                    path: path.to_owned(),
+                    what: format!("body `{HOIST_ANCHOR}` must be a mocap body"),
+                });
+            }
+            Ok(Some((eq, m as usize)))
+        }
+        _ => Ok(None),
+    }
+}
+
 impl MjRobot {
     /// The committed Agile-PF model.
     pub fn agile_pf() -> Result<MjRobot, ModelLoadError> {
@@ -178,57 +280,16 @@ impl MjRobot {
         MjRobot::from_model(Box::new(model), &name, names)
     }
 
+    /// The robot of a loaded `model` (`path` names it in errors): its joints, actuators and
+    /// sensors found through `names`, the free joint and the hoist when there, the state
+    /// computed once.
     fn from_model(
         model: Box<MjModel>,
         path: &str,
         names: &ModelNames,
     ) -> Result<MjRobot, ModelLoadError> {
-        let id = |kind: &'static str, obj: MjtObjBase, name: &str| {
-            model
-                .name_to_id(obj, name)
-                .ok_or_else(|| ModelLoadError::Missing {
-                    path: path.to_owned(),
-                    kind,
-                    name: name.to_owned(),
-                })
-        };
-        let mut qpos_adr = [0; JOINT_COUNT];
-        let mut dof_adr = [0; JOINT_COUNT];
-        let mut actuator = [0; JOINT_COUNT];
-        let mut gear = [1.0; JOINT_COUNT];
-        for i in 0..JOINT_COUNT {
-            let name = &names.joints[i];
-            let j = id("joint", MjtObjBase::mjOBJ_JOINT, name)?;
-            if model.jnt_type()[j] != MjtJoint::mjJNT_HINGE {
-                return Err(ModelLoadError::Shape {
-                    path: path.to_owned(),
-                    what: format!("joint `{name}` must be a hinge"),
-                });
-            }
-            qpos_adr[i] = model.jnt_qposadr()[j] as usize;
-            dof_adr[i] = model.jnt_dofadr()[j] as usize;
-            actuator[i] = id("actuator", MjtObjBase::mjOBJ_ACTUATOR, &names.actuators[i])?;
-            gear[i] = model.actuator_gear()[actuator[i]][0];
-            if !(gear[i].is_finite() && gear[i] != 0.0) {
-                return Err(ModelLoadError::Shape {
-                    path: path.to_owned(),
-                    what: format!(
-                        "actuator `{}` has gear {}: must be finite and non-zero",
-                        names.actuators[i], gear[i]
-                    ),
-                });
-            }
-        }
-        let sensor = |name: &str, dim: i32| -> Result<usize, ModelLoadError> {
-            let s = id("sensor", MjtObjBase::mjOBJ_SENSOR, name)?;
-            if model.sensor_dim()[s] != dim {
-                return Err(ModelLoadError::Shape {
-                    path: path.to_owned(),
-                    what: format!("sensor `{name}` must have {dim} values"),
-                });
-            }
-            Ok(model.sensor_adr()[s] as usize)
-        };
+        let joints = JointIds::find(&model, path, names)?;
+        let sensor = |name: &str, dim: i32| sensor_adr(&model, path, name, dim);
         let gyro_adr = sensor(&names.gyro, 3)?;
         let accel_adr = sensor(&names.accelerometer, 3)?;
         let quat_adr = sensor(&names.orientation, 4)?;
@@ -240,30 +301,15 @@ impl MjRobot {
                     model.jnt_dofadr()[j] as usize,
                 )
             });
-        let hoist = match (
-            model.name_to_id(MjtObjBase::mjOBJ_EQUALITY, HOIST_WELD),
-            model.name_to_id(MjtObjBase::mjOBJ_BODY, HOIST_ANCHOR),
-        ) {
-            (Some(eq), Some(body)) => {
-                let m = model.body_mocapid()[body];
-                if m < 0 {
-                    return Err(ModelLoadError::Shape {
-                        path: path.to_owned(),
-                        what: format!("body `{HOIST_ANCHOR}` must be a mocap body"),
-                    });
-                }
-                Some((eq, m as usize))
-            }
-            _ => None,
-        };
+        let hoist = hoist_ids(&model, path)?;
         let mut data = MjData::new(model);
         data.forward();
         Ok(MjRobot {
             data,
-            qpos_adr,
-            dof_adr,
-            actuator,
-            gear,
+            qpos_adr: joints.qpos_adr,
+            dof_adr: joints.dof_adr,
+            actuator: joints.actuator,
+            gear: joints.gear,
             gyro_adr,
             accel_adr,
             quat_adr,
