@@ -209,6 +209,65 @@ pub enum MujocoConfigError {
     },
 }
 
+/// Whether every value is finite.
+fn finite(v: &[f64]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+impl CommandScript {
+    /// Checks `[command]`: the settle time, the end after the last segment, the segments in
+    /// time order with finite velocities.
+    fn validate(&self) -> Result<(), (String, &'static str)> {
+        let c = self;
+        if !(c.settle_s.is_finite() && c.settle_s >= 0.0) {
+            return Err(("command.settle_s".into(), "must be >= 0 s"));
+        }
+        if let Some(e) = c.end_s
+            && !(e.is_finite() && c.segments.last().is_none_or(|l| e >= l.t_s))
+        {
+            return Err((
+                "command.end_s".into(),
+                "must be finite and not before the last segment",
+            ));
+        }
+        let mut last = 0.0;
+        for (i, s) in c.segments.iter().enumerate() {
+            if !(s.t_s.is_finite() && s.t_s >= last) {
+                return Err((
+                    format!("command.segments[{i}].t_s"),
+                    "must be finite, >= 0 and in time order",
+                ));
+            }
+            if !finite(&[s.vx_mps, s.vy_mps, s.yaw_rate_radps]) {
+                return Err((
+                    format!("command.segments[{i}]"),
+                    "velocities must be finite",
+                ));
+            }
+            last = s.t_s;
+        }
+        Ok(())
+    }
+}
+
+/// Checks `[[pushes]]`: in time order, finite velocity changes.
+fn validate_pushes(pushes: &[Push]) -> Result<(), (String, &'static str)> {
+    let mut last = 0.0;
+    for (i, p) in pushes.iter().enumerate() {
+        if !(p.t_s.is_finite() && p.t_s >= last) {
+            return Err((
+                format!("pushes[{i}].t_s"),
+                "must be finite, >= 0 and in time order",
+            ));
+        }
+        if !finite(&p.dv_mps) {
+            return Err((format!("pushes[{i}].dv_mps"), "must be finite"));
+        }
+        last = p.t_s;
+    }
+    Ok(())
+}
+
 impl MujocoConfig {
     /// The shipped configuration.
     pub fn shipped() -> MujocoConfig {
@@ -253,13 +312,29 @@ impl MujocoConfig {
 
     /// Checks every value; the error names the key.
     pub fn validate(&self) -> Result<(), (String, &'static str)> {
-        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
         if !finite(&self.initial.base_m) {
             return Err(("initial.base_m".into(), "must be finite"));
         }
         if !finite(&self.initial.q_rad) {
             return Err(("initial.q_rad".into(), "must be finite"));
         }
+        self.validate_hoist()?;
+        if let Some(c) = &self.command {
+            c.validate()?;
+        }
+        validate_pushes(&self.pushes)?;
+        if !(self.fall.min_base_height_m.is_finite()) {
+            return Err(("fall.min_base_height_m".into(), "must be finite"));
+        }
+        if !(self.fall.max_tilt_rad.is_finite() && self.fall.max_tilt_rad > 0.0) {
+            return Err(("fall.max_tilt_rad".into(), "must be finite and > 0"));
+        }
+        Ok(())
+    }
+
+    /// Checks `[hoist]`: one way to let go, times >= 0, and a hoist that lets go when the
+    /// script's clock starts at the release.
+    fn validate_hoist(&self) -> Result<(), (String, &'static str)> {
         if let Some(t) = self.hoist.release_s
             && !(t.is_finite() && t >= 0.0)
         {
@@ -282,54 +357,6 @@ impl MujocoConfig {
                 "script_time".into(),
                 "is \"release\" but the hoist never lets go (set hoist.release_s or release_on_policy)",
             ));
-        }
-        if let Some(c) = &self.command {
-            if !(c.settle_s.is_finite() && c.settle_s >= 0.0) {
-                return Err(("command.settle_s".into(), "must be >= 0 s"));
-            }
-            if let Some(e) = c.end_s
-                && !(e.is_finite() && c.segments.last().is_none_or(|l| e >= l.t_s))
-            {
-                return Err((
-                    "command.end_s".into(),
-                    "must be finite and not before the last segment",
-                ));
-            }
-            let mut last = 0.0;
-            for (i, s) in c.segments.iter().enumerate() {
-                if !(s.t_s.is_finite() && s.t_s >= last) {
-                    return Err((
-                        format!("command.segments[{i}].t_s"),
-                        "must be finite, >= 0 and in time order",
-                    ));
-                }
-                if !finite(&[s.vx_mps, s.vy_mps, s.yaw_rate_radps]) {
-                    return Err((
-                        format!("command.segments[{i}]"),
-                        "velocities must be finite",
-                    ));
-                }
-                last = s.t_s;
-            }
-        }
-        let mut last = 0.0;
-        for (i, p) in self.pushes.iter().enumerate() {
-            if !(p.t_s.is_finite() && p.t_s >= last) {
-                return Err((
-                    format!("pushes[{i}].t_s"),
-                    "must be finite, >= 0 and in time order",
-                ));
-            }
-            if !finite(&p.dv_mps) {
-                return Err((format!("pushes[{i}].dv_mps"), "must be finite"));
-            }
-            last = p.t_s;
-        }
-        if !(self.fall.min_base_height_m.is_finite()) {
-            return Err(("fall.min_base_height_m".into(), "must be finite"));
-        }
-        if !(self.fall.max_tilt_rad.is_finite() && self.fall.max_tilt_rad > 0.0) {
-            return Err(("fall.max_tilt_rad".into(), "must be finite and > 0"));
         }
         Ok(())
     }
