@@ -251,27 +251,6 @@ impl View {
 
     /// The screen, at `now_ns` on the set's clock; `up_alive`: whether the set still runs.
     pub fn snapshot(&self, now_ns: u64, up_alive: bool) -> Snapshot {
-        let stages = self
-            .snapshots
-            .iter()
-            .map(|(k, s)| {
-                (
-                    k.clone(),
-                    StageView {
-                        count: s.count,
-                        p50_ns: s.p50_ns,
-                        p99_ns: s.p99_ns,
-                        p999_ns: s.p999_ns,
-                        max_ns: s.max_ns,
-                        rate_hz: if s.interval_ns > 0 {
-                            s.interval_count as f64 * 1e9 / s.interval_ns as f64
-                        } else {
-                            0.0
-                        },
-                    },
-                )
-            })
-            .collect();
         let budgets = gate_snapshots(&self.set.budgets, |stage| self.snapshots.get(stage))
             .unwrap_or_default();
         let st = self.last_status;
@@ -279,44 +258,13 @@ impl View {
             bus: self.set.bus.clone(),
             run_dir: self.set.run_dir.clone(),
             up_alive,
-            stages,
+            stages: self.stage_views(),
             budgets,
-            counters: MonitorCounters {
-                control_ticks: st.map_or(0, |s| s.ticks),
-                missed_ticks: st.map_or(0, |s| s.missed_ticks),
-                overrun_ticks: st.map_or(0, |s| s.overrun_ticks),
-                late_wakeup_ticks: st.map_or(0, |s| s.late_wakeup_ticks),
-                stale_actions: st.map_or(0, |s| s.stale_actions),
-                invalid_actions: st.map_or(0, |s| s.invalid_actions),
-                crc_errors: self.imu_errors.0 + self.joint_errors.0,
-                framing_errors: self.imu_errors.1 + self.joint_errors.1,
-                policy_swaps: st.map_or(0, |s| s.policy_swaps),
-                log_errors: self.log.0,
-                log_failing: self.log.1,
-            },
-            safety: st.map(|s| SafetyView {
-                state: s.state().name().to_string(),
-                reason: s.reason().name().to_string(),
-                for_s: now_ns.saturating_sub(s.state_since_ns) as f64 / 1e9,
-                since_ns: s.state_since_ns,
-                estop_latched: s.estop_latched != 0,
-                enable_source: crate::operator::enable_source_name(s.enable_source).to_string(),
-                operator_commands: s.operator_commands,
-                rejected_commands: s.rejected_commands,
-                send_failures: s.send_failures,
-                foreign_samples: s.foreign_samples,
-                link_reopens: s.link_reopens,
-            }),
+            counters: self.counters(),
+            safety: st.map(|s| safety_view(&s, now_ns)),
             processes: self.rows.clone(),
             contention: self.contention,
-            trained_delay: self.set.policy.as_ref().and_then(|policy| {
-                let s = self.snapshots.get("action_delay")?;
-                crate::report::TrainedDelay::of(
-                    &rt::latency::StageStats::from(s),
-                    policy,
-                    self.set.trained_action_delay_ms,
-                )
-            }),
+            trained_delay: self.trained_delay(),
             delay_parts: crate::report::DelayParts::of(
                 &self
                     .snapshots
@@ -339,6 +287,80 @@ impl View {
                 st.map(|s| s.active_policy_id).filter(|id| *id != 0),
             ),
         }
+    }
+
+    /// Each stage's newest snapshot as a row: its percentiles and its rate over the
+    /// snapshot's interval (0 for an empty interval).
+    fn stage_views(&self) -> BTreeMap<String, StageView> {
+        self.snapshots
+            .iter()
+            .map(|(k, s)| {
+                (
+                    k.clone(),
+                    StageView {
+                        count: s.count,
+                        p50_ns: s.p50_ns,
+                        p99_ns: s.p99_ns,
+                        p999_ns: s.p999_ns,
+                        max_ns: s.max_ns,
+                        rate_hz: if s.interval_ns > 0 {
+                            s.interval_count as f64 * 1e9 / s.interval_ns as f64
+                        } else {
+                            0.0
+                        },
+                    },
+                )
+            })
+            .collect()
+    }
+
+    /// Control's counters from its last status (zero before one came), the device links'
+    /// error counters and the logger's.
+    fn counters(&self) -> MonitorCounters {
+        let st = self.last_status;
+        MonitorCounters {
+            control_ticks: st.map_or(0, |s| s.ticks),
+            missed_ticks: st.map_or(0, |s| s.missed_ticks),
+            overrun_ticks: st.map_or(0, |s| s.overrun_ticks),
+            late_wakeup_ticks: st.map_or(0, |s| s.late_wakeup_ticks),
+            stale_actions: st.map_or(0, |s| s.stale_actions),
+            invalid_actions: st.map_or(0, |s| s.invalid_actions),
+            crc_errors: self.imu_errors.0 + self.joint_errors.0,
+            framing_errors: self.imu_errors.1 + self.joint_errors.1,
+            policy_swaps: st.map_or(0, |s| s.policy_swaps),
+            log_errors: self.log.0,
+            log_failing: self.log.1,
+        }
+    }
+
+    /// The action delay against the range the set's policy was trained with (`None` without
+    /// a policy or an `action_delay` snapshot with samples).
+    fn trained_delay(&self) -> Option<crate::report::TrainedDelay> {
+        let policy = self.set.policy.as_ref()?;
+        let s = self.snapshots.get("action_delay")?;
+        crate::report::TrainedDelay::of(
+            &rt::latency::StageStats::from(s),
+            policy,
+            self.set.trained_action_delay_ms,
+        )
+    }
+}
+
+/// The safety state in control's status `s`, how long it has held at `now_ns`, and the
+/// operator and link counters beside it.
+fn safety_view(s: &ControlStatus, now_ns: u64) -> SafetyView {
+    SafetyView {
+        state: s.state().name().to_string(),
+        reason: s.reason().name().to_string(),
+        for_s: now_ns.saturating_sub(s.state_since_ns) as f64 / 1e9,
+        since_ns: s.state_since_ns,
+        estop_latched: s.estop_latched != 0,
+        enable_source: crate::operator::enable_source_name(s.enable_source).to_string(),
+        operator_commands: s.operator_commands,
+        rejected_commands: s.rejected_commands,
+        send_failures: s.send_failures,
+        foreign_samples: s.foreign_samples,
+        link_reopens: s.link_reopens,
     }
 }
 
