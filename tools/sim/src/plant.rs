@@ -18,17 +18,19 @@
 //! path allocates, locks or logs.
 
 use std::path::Path;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use devices::hipnuc::HI91_FRAME_LEN;
+use rt::clock::MonotonicClock;
 use rt::node::CommonArgs;
+use rt::periodic::{PeriodicLoop, Tick};
 
 use crate::board::{MotorStats, SimBoard};
 use crate::config::SimConfig;
 use crate::imu::{ImuClock, ImuModel};
 use crate::joint::{ActuatorCommand, JointState};
 use crate::pad::PadScript;
-use crate::ports::{DevicePlug, SimDevices};
+use crate::ports::{DevicePlug, Link, SimDevices};
 use crate::pty::PtyDevice;
 use crate::robot::Robot;
 use lower_board::board::BoardStats;
@@ -186,118 +188,197 @@ pub fn run(
 
     let clock = rt::clock::MonotonicClock;
     let start_ns = rt::clock::Clock::now_ns(&clock);
-    let mut imu = ImuEmitter {
-        clock: ImuClock::new(&config.imu, start_ns),
-        frames: 0,
-        silenced: 0,
-    };
-    tracing::info!(
-        "{program}: IMU clock {:+.1} ppm (wander {} ppm), first sample {} µs after the start \
-         (imu.clock_seed = {})",
-        config.imu.rate_error_ppm,
-        config.imu.rate_wander_ppm,
-        (imu.clock.next_ns() - start_ns) / 1_000,
-        imu.clock.seed()
-    );
-    let mut board = SimBoard::new(config.board, config.motor, faults.dead_motor, start_ns)?
+    let imu = ImuEmitter::start(program, config, start_ns);
+    let board = SimBoard::new(config.board, config.motor, faults.dead_motor, start_ns)?
         .with_encoder_offsets(config.encoder_offsets_rad());
     let mut lp = rt::periodic::PeriodicLoop::starting_at(clock, 1_000_000, start_ns);
-    let mut pad_script = PadScript::default();
-    let mut sim_ticks = 0u64;
-    let mut rx = [0u8; 512];
-    let mut plug = DevicePlug::new("board", faults.board_unplug, dev_dir);
-    let mut pad_plug = DevicePlug::new("joystick", faults.joystick_unplug, dev_dir);
+    let mut devices = DeviceLoop {
+        config,
+        plant,
+        imu_link,
+        board_link,
+        pad,
+        stop,
+        imu,
+        board,
+        pad_script: PadScript::default(),
+        sim_ticks: 0,
+        rx: [0u8; 512],
+        plug: DevicePlug::new("board", faults.board_unplug, dev_dir),
+        pad_plug: DevicePlug::new("joystick", faults.joystick_unplug, dev_dir),
+    };
 
-    while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| sim_ticks < l) {
+    while !stop.load(Ordering::Relaxed) && limit_ticks.is_none_or(|l| devices.sim_ticks < l) {
         let tick = lp.wait_next();
-        let t_s = plant.time_s();
-        imu.emit_due(tick.woke_ns + IMU_AHEAD_NS, t_s, &faults, plant, imu_link);
-        let now_ns = rt::clock::Clock::now_ns(&clock);
-        let plugged = plug.plugged(t_s, board_link);
-        // Host → board (nothing while unplugged).
-        if plugged {
-            loop {
-                match board_link.pty.read(&mut rx) {
-                    Ok(0) => break,
-                    Ok(n) => board.receive(&rx[..n], now_ns),
-                    // A broken master fd is not recoverable; stop cleanly.
-                    Err(_) => {
-                        stop.store(true, Ordering::Relaxed);
-                        break;
-                    }
-                }
-            }
-        }
-        board.command(now_ns, t_s, |f| {
-            if plugged {
-                board_link.send(f, now_ns)
-            }
-        });
-        let commands = board.motor_commands();
-        plant.before_tick(t_s);
-        // Catch up on missed ticks so simulated time follows the wall clock.
-        sim_ticks += 1 + tick.missed;
-        plant.advance(sim_ticks as f64 * 1e-3, &commands);
-        let t_s = plant.time_s();
-        let state = plant.joint_state();
-        board.answer(&state, now_ns, t_s, |f| {
-            if plugged {
-                board_link.send(f, now_ns)
-            }
-        });
-
-        let mut pad_now = match pad.as_mut() {
-            Some(p) => pad_plug.plugged(t_s, p).then_some(p),
-            None => None,
-        };
-        if let Some(p) = pad_now.as_deref_mut() {
-            pad_script.pump(p, &config.joystick, t_s);
-        }
-        plant.after_tick(t_s, pad_now);
-        imu_link.flush(now_ns);
-        if plugged {
-            board_link.flush(now_ns);
-        }
-        imu.emit_due(lp.next_deadline_ns(), t_s, &faults, plant, imu_link);
+        devices.tick(&tick, &lp);
     }
     // Teardown at normal priority (an early return leaves it the same way).
     drop(real_time);
 
-    let (imu_frames, imu_silenced) = (imu.frames, imu.silenced);
-    let stats = LoopStats {
-        overruns: lp.missed(),
-        imu_frames,
-        imu_silenced,
-        board: board.stats(),
-        motors: board.motor_stats(),
-        board_rx_errors: (board.rx_stats().crc_errors, board.rx_stats().framing_errors),
-    };
-    let b = stats.board;
-    tracing::info!(
-        "{program}: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback ({} heartbeats), {} timeouts, {} cycles ({} incomplete), {} CAN frames ({} ignored by a dead motor), rx crc {} framing {}",
-        plant.time_s(),
-        stats.overruns,
-        imu_frames,
-        imu_silenced,
-        b.commands,
-        b.feedback_sent,
-        b.heartbeats,
-        b.timeouts,
-        b.cycles,
-        b.incomplete_cycles,
-        b.can_sent,
-        stats.motors.ignored_frames,
-        stats.board_rx_errors.0,
-        stats.board_rx_errors.1
-    );
-    imu_link.report("imu link");
-    board_link.report("board link");
-    for p in [&plug, &pad_plug] {
-        if p.unplugs > 0 {
-            tracing::info!("{} unplugged {} time(s)", p.name, p.unplugs);
+    let stats = devices.stats(lp.missed());
+    devices.report(program, &stats);
+    Ok(stats)
+}
+
+impl ImuEmitter {
+    /// The IMU's clock of `config` from `start_ns`, its rate error and first sample logged.
+    fn start(program: &str, config: &SimConfig, start_ns: u64) -> ImuEmitter {
+        let imu = ImuEmitter {
+            clock: ImuClock::new(&config.imu, start_ns),
+            frames: 0,
+            silenced: 0,
+        };
+        tracing::info!(
+            "{program}: IMU clock {:+.1} ppm (wander {} ppm), first sample {} µs after the start \
+             (imu.clock_seed = {})",
+            config.imu.rate_error_ppm,
+            config.imu.rate_wander_ppm,
+            (imu.clock.next_ns() - start_ns) / 1_000,
+            imu.clock.seed()
+        );
+        imu
+    }
+}
+
+/// The state of [`run`]'s loop: the plant, the device links, the board's firmware, the IMU's
+/// emitter, the joystick's script and the plugs, stepped a tick at a time.
+struct DeviceLoop<'a, P: Plant> {
+    config: &'a SimConfig,
+    plant: &'a mut P,
+    imu_link: &'a mut Link,
+    board_link: &'a mut Link,
+    pad: &'a mut Option<PtyDevice>,
+    /// Set by SIGINT or SIGTERM, or by a broken board pty.
+    stop: &'a AtomicBool,
+    imu: ImuEmitter,
+    board: SimBoard,
+    pad_script: PadScript,
+    /// Simulated 1 ms ticks so far, missed ones included.
+    sim_ticks: u64,
+    /// The board pty's read buffer.
+    rx: [u8; 512],
+    plug: DevicePlug,
+    pad_plug: DevicePlug,
+}
+
+impl<P: Plant> DeviceLoop<'_, P> {
+    /// One loop tick woken at `tick`: the IMU samples due, the host's commands to the board,
+    /// the physics caught up with the wall clock, the board's answer, the joystick, the ptys
+    /// flushed, and the IMU samples due before `lp`'s next deadline.
+    fn tick(&mut self, tick: &Tick, lp: &PeriodicLoop<MonotonicClock>) {
+        let faults = &self.config.faults;
+        let t_s = self.plant.time_s();
+        self.imu.emit_due(
+            tick.woke_ns + IMU_AHEAD_NS,
+            t_s,
+            faults,
+            self.plant,
+            self.imu_link,
+        );
+        let now_ns = rt::clock::Clock::now_ns(&MonotonicClock);
+        let plugged = self.plug.plugged(t_s, self.board_link);
+        // Host → board (nothing while unplugged).
+        if plugged {
+            self.receive_host(now_ns);
+        }
+        let board_link = &mut *self.board_link;
+        self.board.command(now_ns, t_s, |f| {
+            if plugged {
+                board_link.send(f, now_ns)
+            }
+        });
+        let commands = self.board.motor_commands();
+        self.plant.before_tick(t_s);
+        // Catch up on missed ticks so simulated time follows the wall clock.
+        self.sim_ticks += 1 + tick.missed;
+        self.plant.advance(self.sim_ticks as f64 * 1e-3, &commands);
+        let t_s = self.plant.time_s();
+        let state = self.plant.joint_state();
+        self.board.answer(&state, now_ns, t_s, |f| {
+            if plugged {
+                board_link.send(f, now_ns)
+            }
+        });
+
+        let mut pad_now = match self.pad.as_mut() {
+            Some(p) => self.pad_plug.plugged(t_s, p).then_some(p),
+            None => None,
+        };
+        if let Some(p) = pad_now.as_deref_mut() {
+            self.pad_script.pump(p, &self.config.joystick, t_s);
+        }
+        self.plant.after_tick(t_s, pad_now);
+        self.imu_link.flush(now_ns);
+        if plugged {
+            self.board_link.flush(now_ns);
+        }
+        self.imu.emit_due(
+            lp.next_deadline_ns(),
+            t_s,
+            faults,
+            self.plant,
+            self.imu_link,
+        );
+    }
+
+    /// Passes everything the host wrote to the board pty to the board; a broken master fd is
+    /// not recoverable: it sets `stop` so the loop ends cleanly.
+    fn receive_host(&mut self, now_ns: u64) {
+        loop {
+            match self.board_link.pty.read(&mut self.rx) {
+                Ok(0) => break,
+                Ok(n) => self.board.receive(&self.rx[..n], now_ns),
+                Err(_) => {
+                    self.stop.store(true, Ordering::Relaxed);
+                    break;
+                }
+            }
         }
     }
-    Ok(stats)
+
+    /// What the run did, with `overruns` loop ticks that missed their deadline.
+    fn stats(&self, overruns: u64) -> LoopStats {
+        LoopStats {
+            overruns,
+            imu_frames: self.imu.frames,
+            imu_silenced: self.imu.silenced,
+            board: self.board.stats(),
+            motors: self.board.motor_stats(),
+            board_rx_errors: (
+                self.board.rx_stats().crc_errors,
+                self.board.rx_stats().framing_errors,
+            ),
+        }
+    }
+
+    /// Logs the run's `stats`, the links' fault counts and the unplugs.
+    fn report(&self, program: &str, stats: &LoopStats) {
+        let b = stats.board;
+        tracing::info!(
+            "{program}: stopped after {:.3} s simulated, {} loop overruns; imu {} frames ({} silenced by dropout); board {} commands, {} feedback ({} heartbeats), {} timeouts, {} cycles ({} incomplete), {} CAN frames ({} ignored by a dead motor), rx crc {} framing {}",
+            self.plant.time_s(),
+            stats.overruns,
+            stats.imu_frames,
+            stats.imu_silenced,
+            b.commands,
+            b.feedback_sent,
+            b.heartbeats,
+            b.timeouts,
+            b.cycles,
+            b.incomplete_cycles,
+            b.can_sent,
+            stats.motors.ignored_frames,
+            stats.board_rx_errors.0,
+            stats.board_rx_errors.1
+        );
+        self.imu_link.report("imu link");
+        self.board_link.report("board link");
+        for p in [&self.plug, &self.pad_plug] {
+            if p.unplugs > 0 {
+                tracing::info!("{} unplugged {} time(s)", p.name, p.unplugs);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
