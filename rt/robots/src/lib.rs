@@ -315,91 +315,41 @@ impl RobotProfile {
         Self::complete(origin, Vec::new(), file)
     }
 
+    /// The profile from its file laid over its bases: every key present, the joint arrays one
+    /// per joint, every value in range; the first key that is not names the error.
     fn complete(
         path: &Path,
         bases: Vec<PathBuf>,
         f: ProfileFile,
     ) -> Result<RobotProfile, ProfileError> {
-        let missing = |key: &str| {
-            let mut reason = "missing".to_string();
-            if !bases.is_empty() {
-                reason.push_str(" (in this profile and in its bases)");
-            }
-            invalid(path, key, &reason)
+        let need = Need {
+            path,
+            over_bases: !bases.is_empty(),
         };
-        let joints_vec = f.robot.joints.ok_or_else(|| missing("robot.joints"))?;
-        let joints: [String; JOINT_COUNT] = joints_vec.clone().try_into().map_err(|_| {
-            invalid(
-                path,
-                "robot.joints",
-                &format!(
-                    "{} names; the bus has {JOINT_COUNT} joints",
-                    joints_vec.len()
-                ),
-            )
-        })?;
-        let pose = f
-            .robot
-            .stand_pose_rad
-            .ok_or_else(|| missing("robot.stand_pose_rad"))?;
-        let stand_pose_rad: [f32; JOINT_COUNT] = pose.clone().try_into().map_err(|_| {
-            invalid(
-                path,
-                "robot.stand_pose_rad",
-                &format!("{} values; one per joint ({JOINT_COUNT})", pose.len()),
-            )
-        })?;
-        let limits_vec = f.limits.ok_or_else(|| missing("limits"))?;
-        let limits: [JointLimit; JOINT_COUNT] = limits_vec.clone().try_into().map_err(|_| {
-            invalid(
-                path,
-                "limits",
-                &format!(
-                    "{} [[limits]] tables; one per joint ({JOINT_COUNT})",
-                    limits_vec.len()
-                ),
-            )
-        })?;
+        let (joints, stand_pose_rad) =
+            need.joints_and_pose(f.robot.joints, f.robot.stand_pose_rad)?;
+        let limits = need.limits(f.limits)?;
         let p = RobotProfile {
             path: path.to_path_buf(),
-            name: f.robot.name.ok_or_else(|| missing("robot.name"))?,
+            name: need.key(f.robot.name, "robot.name")?,
             note: f.robot.note.unwrap_or_default(),
             simulated: f.robot.simulated.unwrap_or(false),
             joints,
             stand_pose_rad,
-            control_rate_hz: f
-                .rates
-                .control_hz
-                .ok_or_else(|| missing("rates.control_hz"))?,
-            policy_rate_hz: f
-                .rates
-                .policy_hz
-                .ok_or_else(|| missing("rates.policy_hz"))?,
-            kp: f.gains.kp.ok_or_else(|| missing("gains.kp"))?.values(),
-            kd: f.gains.kd.ok_or_else(|| missing("gains.kd"))?.values(),
-            action_scale: f.action.scale.ok_or_else(|| missing("action.scale"))?,
-            action_clip: f.action.clip.ok_or_else(|| missing("action.clip"))?,
-            inference_budget_ms: f
-                .budgets
-                .inference_ms
-                .ok_or_else(|| missing("budgets.inference_ms"))?,
-            action_delay_budget_ms: f
-                .budgets
-                .action_delay_ms
-                .ok_or_else(|| missing("budgets.action_delay_ms"))?,
-            control_jitter_budget_ms: f
-                .budgets
-                .control_jitter_ms
-                .ok_or_else(|| missing("budgets.control_jitter_ms"))?,
-            stale_action_ms: f
-                .stale
-                .action_ms
-                .ok_or_else(|| missing("stale.action_ms"))?,
-            stale_joint_state_ms: f
-                .stale
-                .joint_state_ms
-                .ok_or_else(|| missing("stale.joint_state_ms"))?,
-            stale_imu_ms: f.stale.imu_ms.ok_or_else(|| missing("stale.imu_ms"))?,
+            control_rate_hz: need.key(f.rates.control_hz, "rates.control_hz")?,
+            policy_rate_hz: need.key(f.rates.policy_hz, "rates.policy_hz")?,
+            kp: need.key(f.gains.kp, "gains.kp")?.values(),
+            kd: need.key(f.gains.kd, "gains.kd")?.values(),
+            action_scale: need.key(f.action.scale, "action.scale")?,
+            action_clip: need.key(f.action.clip, "action.clip")?,
+            inference_budget_ms: need.key(f.budgets.inference_ms, "budgets.inference_ms")?,
+            action_delay_budget_ms: need
+                .key(f.budgets.action_delay_ms, "budgets.action_delay_ms")?,
+            control_jitter_budget_ms: need
+                .key(f.budgets.control_jitter_ms, "budgets.control_jitter_ms")?,
+            stale_action_ms: need.key(f.stale.action_ms, "stale.action_ms")?,
+            stale_joint_state_ms: need.key(f.stale.joint_state_ms, "stale.joint_state_ms")?,
+            stale_imu_ms: need.key(f.stale.imu_ms, "stale.imu_ms")?,
             limits,
             devices: f.devices,
             cpus: f.cpus,
@@ -412,6 +362,16 @@ impl RobotProfile {
 
     /// Range checks; the error names the dotted key.
     fn validate(&self) -> Result<(), (&'static str, String)> {
+        self.validate_names()?;
+        self.validate_rates_gains_and_action()?;
+        self.validate_budgets_and_stale()?;
+        self.validate_devices_and_cpus()?;
+        self.validate_limits_and_pose()
+    }
+
+    /// The profile's name is not blank; each joint's name has 1 to `CONTRACT_NAME_LEN`
+    /// bytes and is named once.
+    fn validate_names(&self) -> Result<(), (&'static str, String)> {
         if self.name.trim().is_empty() {
             return Err(("robot.name", "must not be empty".into()));
         }
@@ -426,6 +386,12 @@ impl RobotProfile {
                 return Err(("robot.joints", format!("{n:?} is named twice")));
             }
         }
+        Ok(())
+    }
+
+    /// The control rate is at most 10 kHz and the policy's at most control's; the gains are
+    /// positive and bounded, the action's scale and clip positive.
+    fn validate_rates_gains_and_action(&self) -> Result<(), (&'static str, String)> {
         let rate = |key, v: f64, max: f64| {
             if v.is_finite() && v > 0.0 && v <= max {
                 Ok(())
@@ -451,6 +417,12 @@ impl RobotProfile {
                 return Err((key, format!("{v} must be a positive number")));
             }
         }
+        Ok(())
+    }
+
+    /// Every budget and stale limit lies in (0, 10 s]; joint state is not stale sooner than
+    /// one control period.
+    fn validate_budgets_and_stale(&self) -> Result<(), (&'static str, String)> {
         let period_ms = 1e3 / self.control_rate_hz;
         for (key, v) in [
             ("budgets.inference_ms", self.inference_budget_ms),
@@ -470,6 +442,12 @@ impl RobotProfile {
                 format!("shorter than one control period ({period_ms} ms)"),
             ));
         }
+        Ok(())
+    }
+
+    /// Devices are named with `[A-Za-z0-9_-]` and have a path; processes' cores are below
+    /// 4096.
+    fn validate_devices_and_cpus(&self) -> Result<(), (&'static str, String)> {
         let name_ok = |n: &str| {
             !n.is_empty()
                 && n.chars()
@@ -491,6 +469,12 @@ impl RobotProfile {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// Each joint's limits are finite with a range and positive torque and speed, and its
+    /// stand pose lies inside them (checked joint by joint, limits first).
+    fn validate_limits_and_pose(&self) -> Result<(), (&'static str, String)> {
         for (i, l) in self.limits.iter().enumerate() {
             let ok = l.q_min_rad.is_finite()
                 && l.q_max_rad.is_finite()
@@ -534,6 +518,73 @@ impl RobotProfile {
             s.push_str(&format!(" over {}", b.display()));
         }
         s
+    }
+}
+
+/// The keys a complete profile must state, for one profile file and its bases.
+struct Need<'a> {
+    /// The profile asked for.
+    path: &'a Path,
+    /// It was laid over bases (a missing key is missing in all of them).
+    over_bases: bool,
+}
+
+impl Need<'_> {
+    /// `value`, or the error that `key` is missing.
+    fn key<T>(&self, value: Option<T>, key: &str) -> Result<T, ProfileError> {
+        value.ok_or_else(|| {
+            let mut reason = "missing".to_string();
+            if self.over_bases {
+                reason.push_str(" (in this profile and in its bases)");
+            }
+            invalid(self.path, key, &reason)
+        })
+    }
+
+    /// The joint names and the stand pose, each present and one per joint.
+    fn joints_and_pose(
+        &self,
+        joints: Option<Vec<String>>,
+        pose: Option<Vec<f32>>,
+    ) -> Result<([String; JOINT_COUNT], [f32; JOINT_COUNT]), ProfileError> {
+        let joints_vec = self.key(joints, "robot.joints")?;
+        let joints: [String; JOINT_COUNT] = joints_vec.clone().try_into().map_err(|_| {
+            invalid(
+                self.path,
+                "robot.joints",
+                &format!(
+                    "{} names; the bus has {JOINT_COUNT} joints",
+                    joints_vec.len()
+                ),
+            )
+        })?;
+        let pose = self.key(pose, "robot.stand_pose_rad")?;
+        let stand_pose_rad: [f32; JOINT_COUNT] = pose.clone().try_into().map_err(|_| {
+            invalid(
+                self.path,
+                "robot.stand_pose_rad",
+                &format!("{} values; one per joint ({JOINT_COUNT})", pose.len()),
+            )
+        })?;
+        Ok((joints, stand_pose_rad))
+    }
+
+    /// The `[[limits]]` tables, present and one per joint.
+    fn limits(
+        &self,
+        limits: Option<Vec<JointLimit>>,
+    ) -> Result<[JointLimit; JOINT_COUNT], ProfileError> {
+        let limits_vec = self.key(limits, "limits")?;
+        limits_vec.clone().try_into().map_err(|_| {
+            invalid(
+                self.path,
+                "limits",
+                &format!(
+                    "{} [[limits]] tables; one per joint ({JOINT_COUNT})",
+                    limits_vec.len()
+                ),
+            )
+        })
     }
 }
 
@@ -702,26 +753,52 @@ fn fmt_joints(v: &[f32; JOINT_COUNT]) -> String {
 /// Compares a contract with a robot profile. Pure: the same inputs give the same answer in
 /// inference (at load), in control (at start and at every swap) and in `apf swap-policy`.
 pub fn check(contract: &Contract, robot: &RobotProfile) -> ContractCheck {
-    let mut out = Vec::new();
-    let mut differ = |key: &'static str, policy: String, robot: String, detail: String| {
-        out.push(Difference {
-            key,
-            policy,
-            robot,
-            detail,
-            allowed: None,
-        });
-    };
-    // Joint order.
+    let mut out: Vec<Difference> = [
+        joints_difference(contract, robot),
+        pose_difference(contract, robot),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    out.extend(gain_differences(contract, robot));
+    out.extend(scale_and_rate_differences(contract, robot));
+    out.extend(delay_difference(contract, robot));
+    for d in &mut out {
+        d.allowed = contract
+            .allowed
+            .iter()
+            .find(|a| a.key == d.key)
+            .map(|a| a.reason.clone());
+    }
+    ContractCheck {
+        profile: robot.name.clone(),
+        differences: out,
+    }
+}
+
+/// A difference at `key`, not (yet) allowed.
+fn differ(key: &'static str, policy: String, robot: String, detail: String) -> Difference {
+    Difference {
+        key,
+        policy,
+        robot,
+        detail,
+        allowed: None,
+    }
+}
+
+/// Joint order: unstated, other names, or the same names in another order (the first
+/// position where they part).
+fn joints_difference(contract: &Contract, robot: &RobotProfile) -> Option<Difference> {
     match &contract.joints {
-        None => differ(
+        None => Some(differ(
             "joints",
             "(not stated)".into(),
             format!("{:?}", robot.joints),
             "the policy config states no joint order, so nothing shows its arrays are in the \
              robot's"
                 .into(),
-        ),
+        )),
         Some(names) if names.as_slice() != robot.joints.as_slice() => {
             let mut sorted_p = names.clone();
             let mut sorted_r = robot.joints.to_vec();
@@ -741,97 +818,102 @@ pub fn check(contract: &Contract, robot: &RobotProfile) -> ContractCheck {
             } else {
                 "other joint names".into()
             };
-            differ(
+            Some(differ(
                 "joints",
                 format!("{names:?}"),
                 format!("{:?}", robot.joints),
                 detail,
-            );
+            ))
         }
-        Some(_) => {}
+        Some(_) => None,
     }
-    // Default pose.
+}
+
+/// Default pose: the first joint whose angle differs from the robot's stand pose by more
+/// than `POS_TOL_RAD`.
+fn pose_difference(contract: &Contract, robot: &RobotProfile) -> Option<Difference> {
     let pose = &contract.default_joint_pos_rad;
-    if let Some(i) =
-        (0..JOINT_COUNT).find(|&i| (pose[i] - robot.stand_pose_rad[i]).abs() > POS_TOL_RAD)
-    {
-        differ(
-            "default_joint_pos_rad",
-            fmt_joints(pose),
-            fmt_joints(&robot.stand_pose_rad),
-            format!(
-                "joint {i} ({}) differs by {:.4} rad",
-                robot.joints[i],
-                pose[i] - robot.stand_pose_rad[i]
-            ),
-        );
-    }
-    // Gains.
+    let i = (0..JOINT_COUNT).find(|&i| (pose[i] - robot.stand_pose_rad[i]).abs() > POS_TOL_RAD)?;
+    Some(differ(
+        "default_joint_pos_rad",
+        fmt_joints(pose),
+        fmt_joints(&robot.stand_pose_rad),
+        format!(
+            "joint {i} ({}) differs by {:.4} rad",
+            robot.joints[i],
+            pose[i] - robot.stand_pose_rad[i]
+        ),
+    ))
+}
+
+/// Gains, `kp` then `kd`: unstated, or the first joint where they differ.
+fn gain_differences(contract: &Contract, robot: &RobotProfile) -> Vec<Difference> {
+    let mut out = Vec::new();
     for (key, policy, robot_v) in [("kp", contract.kp, robot.kp), ("kd", contract.kd, robot.kd)] {
         match policy {
-            None => differ(
+            None => out.push(differ(
                 key,
                 "(not stated)".into(),
                 fmt_joints(&robot_v),
                 String::new(),
-            ),
+            )),
             Some(p) => {
                 if let Some(i) =
                     (0..JOINT_COUNT).find(|&i| !close(f64::from(p[i]), f64::from(robot_v[i])))
                 {
-                    differ(
+                    out.push(differ(
                         key,
                         fmt_joints(&p),
                         fmt_joints(&robot_v),
                         format!("first at joint {i} ({})", robot.joints[i]),
-                    );
+                    ));
                 }
             }
         }
     }
+    out
+}
+
+/// The action's scale and clip, then the policy rate, each beyond rounding.
+fn scale_and_rate_differences(contract: &Contract, robot: &RobotProfile) -> Vec<Difference> {
+    let mut out = Vec::new();
     for (key, p, r) in [
         ("action_scale", contract.action_scale, robot.action_scale),
         ("action_clip", contract.action_clip, robot.action_clip),
     ] {
         if !close(f64::from(p), f64::from(r)) {
-            differ(key, format!("{p}"), format!("{r}"), String::new());
+            out.push(differ(key, format!("{p}"), format!("{r}"), String::new()));
         }
     }
     if !close(contract.policy_rate_hz, robot.policy_rate_hz) {
-        differ(
+        out.push(differ(
             "policy_rate_hz",
             format!("{} Hz", contract.policy_rate_hz),
             format!("{} Hz", robot.policy_rate_hz),
             String::new(),
-        );
+        ));
     }
-    // The delay the robot allows must be inside what the policy was trained with.
+    out
+}
+
+/// The delay the robot allows must be inside what the policy was trained with: unstated, or
+/// a budget past the trained range's end.
+fn delay_difference(contract: &Contract, robot: &RobotProfile) -> Option<Difference> {
     let budget = robot.action_delay_budget_ms;
     match contract.action_delay_ms {
-        None => differ(
+        None => Some(differ(
             "action_delay_ms",
             "(not stated)".into(),
             format!("up to {budget} ms"),
             "the policy config states no trained delay range".into(),
-        ),
-        Some([lo, hi]) if budget > hi + 1e-9 => differ(
+        )),
+        Some([lo, hi]) if budget > hi + 1e-9 => Some(differ(
             "action_delay_ms",
             format!("[{lo}, {hi}] ms"),
             format!("up to {budget} ms"),
             "the robot applies actions older than any the policy was trained with".into(),
-        ),
-        Some(_) => {}
-    }
-    for d in &mut out {
-        d.allowed = contract
-            .allowed
-            .iter()
-            .find(|a| a.key == d.key)
-            .map(|a| a.reason.clone());
-    }
-    ContractCheck {
-        profile: robot.name.clone(),
-        differences: out,
+        )),
+        Some(_) => None,
     }
 }
 
