@@ -86,6 +86,36 @@ pub fn collect(
     fields: &[String],
     seconds: f64,
 ) -> anyhow::Result<(Series, String)> {
+    let mut ws = connect(url)?;
+    let mut collection = Collection {
+        topic,
+        fields,
+        series: Series::new(),
+        schema_name: None,
+        first_ns: None,
+    };
+    let start = Instant::now();
+    let until = start + Duration::from_secs_f64(seconds);
+    while Instant::now() < until {
+        let Some(msg) = read(&mut ws, url)? else {
+            continue;
+        };
+        match msg {
+            tungstenite::Message::Text(t) => collection.advertised(&mut ws, url, t.as_str())?,
+            tungstenite::Message::Binary(b) => collection.data(&b),
+            _ => {}
+        }
+    }
+    let _ = ws.close(None);
+    collection.finish(url, seconds)
+}
+
+/// A client's connection to the live view.
+type Socket = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<std::net::TcpStream>>;
+
+/// Opens the WebSocket to `url`, offering both Foxglove subprotocol names, with a short read
+/// timeout so the collection loop sees its deadline.
+fn connect(url: &str) -> anyhow::Result<Socket> {
     let mut request = url
         .into_client_request()
         .with_context(|| format!("{url}: not a WebSocket URL"))?;
@@ -101,70 +131,92 @@ pub fn collect(
     if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
         s.set_read_timeout(Some(Duration::from_millis(200)))?;
     }
-    let mut series = Series::new();
-    let mut schema_name = None;
-    let mut first_ns = None;
-    let start = Instant::now();
-    let until = start + Duration::from_secs_f64(seconds);
-    while Instant::now() < until {
-        let msg = match ws.read() {
-            Ok(m) => m,
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                continue;
-            }
-            Err(e) => bail!("{url}: {e}"),
+    Ok(ws)
+}
+
+/// The next message, `None` when the read timed out before one came.
+fn read(ws: &mut Socket, url: &str) -> anyhow::Result<Option<tungstenite::Message>> {
+    match ws.read() {
+        Ok(m) => Ok(Some(m)),
+        Err(tungstenite::Error::Io(e))
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            ) =>
+        {
+            Ok(None)
+        }
+        Err(e) => bail!("{url}: {e}"),
+    }
+}
+
+/// What one collection has gathered so far.
+struct Collection<'a> {
+    /// The channel's topic.
+    topic: &'a str,
+    /// The field paths to take from each message.
+    fields: &'a [String],
+    /// The values so far.
+    series: Series,
+    /// The channel's schema name, once it was advertised (and subscribed to).
+    schema_name: Option<String>,
+    /// The first message's log time, ns: the series' zero.
+    first_ns: Option<u64>,
+}
+
+impl Collection<'_> {
+    /// A text frame: on the first advertisement of the topic's channel, subscribes to it.
+    fn advertised(&mut self, ws: &mut Socket, url: &str, text: &str) -> anyhow::Result<()> {
+        let v: Value = serde_json::from_str(text)
+            .with_context(|| format!("{url}: a text frame that is not JSON"))?;
+        if v["op"] != "advertise" || self.schema_name.is_some() {
+            return Ok(());
+        }
+        let channels = v["channels"].as_array().cloned().unwrap_or_default();
+        if let Some(ch) = channels.iter().find(|c| c["topic"] == self.topic) {
+            self.schema_name = Some(ch["schemaName"].as_str().unwrap_or("").to_string());
+            let sub = serde_json::json!({"op": "subscribe",
+                "subscriptions": [{"id": 1, "channelId": ch["id"]}]});
+            ws.send(tungstenite::Message::Text(sub.to_string().into()))?;
+        }
+        Ok(())
+    }
+
+    /// A binary frame: a message's fields, at its log time since the first message's; frames
+    /// that are not message data with a JSON payload are skipped.
+    fn data(&mut self, b: &[u8]) {
+        // MessageData: opcode 1, u32 subscription id, u64 log time (ns), payload.
+        if b.len() < 13 || b[0] != 1 {
+            return;
+        }
+        let t_ns = u64::from_le_bytes(b[5..13].try_into().expect("8 bytes"));
+        let Ok(v) = serde_json::from_slice::<Value>(&b[13..]) else {
+            return;
         };
-        match msg {
-            tungstenite::Message::Text(t) => {
-                let v: Value = serde_json::from_str(t.as_str())
-                    .with_context(|| format!("{url}: a text frame that is not JSON"))?;
-                if v["op"] != "advertise" || schema_name.is_some() {
-                    continue;
-                }
-                let channels = v["channels"].as_array().cloned().unwrap_or_default();
-                if let Some(ch) = channels.iter().find(|c| c["topic"] == topic) {
-                    schema_name = Some(ch["schemaName"].as_str().unwrap_or("").to_string());
-                    let sub = serde_json::json!({"op": "subscribe",
-                        "subscriptions": [{"id": 1, "channelId": ch["id"]}]});
-                    ws.send(tungstenite::Message::Text(sub.to_string().into()))?;
-                }
+        let t0 = *self.first_ns.get_or_insert(t_ns);
+        let t = t_ns.saturating_sub(t0) as f64 / 1e9;
+        for f in self.fields {
+            for (name, x) in select(&v, f) {
+                self.series.entry(name).or_default().push((t, x));
             }
-            tungstenite::Message::Binary(b) => {
-                // MessageData: opcode 1, u32 subscription id, u64 log time (ns), payload.
-                if b.len() < 13 || b[0] != 1 {
-                    continue;
-                }
-                let t_ns = u64::from_le_bytes(b[5..13].try_into().expect("8 bytes"));
-                let Ok(v) = serde_json::from_slice::<Value>(&b[13..]) else {
-                    continue;
-                };
-                let t0 = *first_ns.get_or_insert(t_ns);
-                let t = t_ns.saturating_sub(t0) as f64 / 1e9;
-                for f in fields {
-                    for (name, x) in select(&v, f) {
-                        series.entry(name).or_default().push((t, x));
-                    }
-                }
-            }
-            _ => {}
         }
     }
-    let _ = ws.close(None);
-    let Some(schema_name) = schema_name else {
-        bail!("{url} advertised no channel {topic} within {seconds} s");
-    };
-    if series.is_empty() {
-        bail!(
-            "{topic} ({schema_name}): no message with {} within {seconds} s",
-            fields.join(", ")
-        );
+
+    /// The series and the schema name; an error when the channel was never advertised or no
+    /// message had the fields.
+    fn finish(self, url: &str, seconds: f64) -> anyhow::Result<(Series, String)> {
+        let (topic, fields) = (self.topic, self.fields);
+        let Some(schema_name) = self.schema_name else {
+            bail!("{url} advertised no channel {topic} within {seconds} s");
+        };
+        if self.series.is_empty() {
+            bail!(
+                "{topic} ({schema_name}): no message with {} within {seconds} s",
+                fields.join(", ")
+            );
+        }
+        Ok((self.series, schema_name))
     }
-    Ok((series, schema_name))
 }
 
 /// `apf foxglove-plot`.
