@@ -23,6 +23,7 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod arrival;
 pub mod background;
 mod bus;
 mod error;
@@ -30,6 +31,7 @@ mod messages;
 pub mod place;
 pub mod trust;
 
+pub use arrival::{ArrivalListener, ArrivalNotifier};
 pub use background::Background;
 pub use bus::{Bus, BusError, PubSub, PublishError, Publisher, Rejected, Subscriber};
 pub use messages::*;

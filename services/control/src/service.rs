@@ -383,6 +383,7 @@ where
     let imu = bus.imu()?.subscriber(1)?.trusting(peers.peers());
     let joystick = bus.joystick()?.subscriber(1)?.trusting(peers.peers());
     let actions = bus.policy_action()?.subscriber(8)?.trusting(peers.peers());
+    let action_arrivals = Some(bus.arrival_listener(PolicyAction::TOPIC)?);
     actuators.trust(peers.peers());
     let (outputs, status, rec, misses) = Outputs::spawn(bus, outbox)?;
 
@@ -404,6 +405,7 @@ where
         imu,
         joystick,
         actions,
+        action_arrivals,
         actuators,
         status,
     };

@@ -35,6 +35,9 @@ pub struct Ports<A> {
     pub joystick: Subscriber<JoystickState>,
     /// The policies' actions.
     pub actions: Subscriber<PolicyAction>,
+    /// Their arrival signal (`shm_types::arrival`), which a tick waiting for its action
+    /// sleeps on; `None`: the wait polls the topic on the stage's clock.
+    pub action_arrivals: Option<shm_types::ArrivalListener>,
     /// Where commands go and feedback comes from.
     pub actuators: A,
     /// Control's status, through the outbox thread.
@@ -478,6 +481,10 @@ impl<'a, A: Actuators> ControlStage<'a, A> {
         let Some(until) = self.wait.due(now) else {
             return;
         };
+        // Signals of actions already read would only end the first sleep early.
+        if let Some(l) = &self.ports.action_arrivals {
+            l.clear();
+        }
         let mut t = clock.now_ns();
         let found = loop {
             if self.take_actions() {
@@ -486,7 +493,16 @@ impl<'a, A: Actuators> ControlStage<'a, A> {
             if t >= until {
                 break false;
             }
-            clock.sleep_until((t + crate::wait::POLL_NS).min(until));
+            match &self.ports.action_arrivals {
+                // Until the signal, looking at the topic every `RECHECK_NS` still (a policy
+                // process that never signals is then later, not missed).
+                Some(l) => {
+                    let _ = l.wait(std::time::Duration::from_nanos(
+                        (until - t).min(crate::wait::RECHECK_NS),
+                    ));
+                }
+                None => clock.sleep_until((t + crate::wait::POLL_NS).min(until)),
+            }
             t = clock.now_ns();
         };
         self.wait.ended(found);
@@ -912,6 +928,7 @@ mod tests {
             imu: bus.imu().unwrap().subscriber(1).unwrap(),
             joystick: bus.joystick().unwrap().subscriber(1).unwrap(),
             actions: bus.policy_action().unwrap().subscriber(8).unwrap(),
+            action_arrivals: None,
             actuators: Fake {
                 clock: clock.clone(),
                 sent: sent.clone(),

@@ -5,10 +5,14 @@
 //! other percent of actions (a step preempted on the shared core, a sample held up on its way)
 //! would be published just after that tick and wait a whole control period for the next one:
 //! on the simulated set that was the action delay's p99 (1.7–2.0 ms against a p50 of 0.25 ms).
-//! So the tick on which a step's action is *due* and not yet there polls for it, sleeping
-//! [`POLL_NS`] between reads, for at most `action_wait_us`; the wait ends on the action or at
-//! that bound, and the tick goes on with what it has (the action then goes out on the next
-//! tick, as before).
+//! So the tick on which a step's action is *due* and not yet there waits for it, for at most
+//! `action_wait_us`, asleep on the actions' arrival signal (`shm_types::arrival`, raised by
+//! inference after each publish) and reading the topic when woken, or every [`RECHECK_NS`]
+//! without a signal; the wait ends on the action or at that bound, and the tick goes on with
+//! what it has (the action then goes out on the next tick, as before). Polling instead, as
+//! this wait first did every 10 µs, held the pseudo-terminal worker off the control core
+//! while it carried the very IMU frame the action needed (traced: that frame came about a
+//! millisecond late).
 //!
 //! An action is due `period` after the sample of the last one, `period` being the median of
 //! the last [`PERIOD_WINDOW`] intervals between the samples of successive actions (the
@@ -25,8 +29,12 @@
 //! waiting shows in `tick_to_write` and in its own stage, `action_wait`. Nothing here
 //! allocates.
 
-/// How long the waiting tick sleeps between two reads of the action topic, ns.
+/// How long the waiting tick sleeps between two reads of the action topic when it has no
+/// arrival signal to sleep on (a stage on a mock clock), ns.
 pub const POLL_NS: u64 = 10_000;
+/// With the arrival signal: the longest sleep before the topic is read again though no
+/// signal came, ns.
+pub const RECHECK_NS: u64 = 200_000;
 /// Intervals between successive actions' samples that give the policy's period.
 pub const PERIOD_WINDOW: usize = 5;
 /// How long before an action is due the tick already waits for it, in control periods.

@@ -19,7 +19,9 @@ use rt::clock::MonotonicClock;
 use rt::latency::{LatencyAggregator, snapshot_of};
 use rt::stage::Driver;
 use rt::thread::RtSetup;
-use shm_types::{Bus, PolicyContract, PublisherId, fixed_str, monotonic_ns};
+use shm_types::{
+    Bus, Message as _, PolicyAction, PolicyContract, PublisherId, fixed_str, monotonic_ns,
+};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -271,6 +273,7 @@ pub fn run(opts: &ServiceOptions, stop: Arc<AtomicBool>) -> anyhow::Result<RunRe
         limits,
         opts.shadow,
     );
+    stage.signal_arrivals(bus.arrival_notifier(PolicyAction::TOPIC)?);
     let ran = Driver::free_running(MonotonicClock).run(&mut stage, &stop);
     // Teardown at normal priority (an early return leaves it the same way).
     drop(real_time);

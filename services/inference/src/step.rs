@@ -15,8 +15,8 @@ use rt::clock::MonotonicClock;
 use rt::latency::{LatencyAggregator, StageRecorder};
 use rt::stage::{Flow, Stage, Tick};
 use shm_types::{
-    ControlStatus, ImuSample, JointState, JoystickState, PolicyAction, Publisher, SafetyState,
-    Subscriber, monotonic_ns,
+    ArrivalNotifier, ControlStatus, ImuSample, JointState, JoystickState, PolicyAction, Publisher,
+    SafetyState, Subscriber, monotonic_ns,
 };
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -180,6 +180,8 @@ pub struct StepStage {
     counts: LoopCounts,
     inputs: Inputs,
     action_pub: Publisher<PolicyAction>,
+    /// Raised after each action published, for control's wait (`shm_types::arrival`).
+    action_arrivals: Option<ArrivalNotifier>,
     recorders: Recorders,
     shared: Arc<Shared>,
     limits: Limits,
@@ -210,6 +212,7 @@ impl StepStage {
             counts: LoopCounts::default(),
             inputs,
             action_pub,
+            action_arrivals: None,
             recorders,
             shared,
             limits,
@@ -217,6 +220,12 @@ impl StepStage {
             was_fresh: false,
             episode_step: 0,
         }
+    }
+
+    /// Raises `notifier` after each action published: control's tick waiting for its action
+    /// sleeps on it instead of polling the topic.
+    pub fn signal_arrivals(&mut self, notifier: ArrivalNotifier) {
+        self.action_arrivals = Some(notifier);
     }
 
     /// The policy it steps.
@@ -332,7 +341,12 @@ impl StepStage {
         };
         self.episode_step = self.episode_step.saturating_add(1);
         match self.action_pub.publish(action, f.sample_time_ns) {
-            Ok(_) => self.counts.published += 1,
+            Ok(_) => {
+                self.counts.published += 1;
+                if let Some(n) = self.action_arrivals.as_mut() {
+                    n.notify();
+                }
+            }
             Err(_) => self.counts.publish_errors += 1,
         }
     }
