@@ -130,8 +130,42 @@ pub struct Split {
     pub over_us: f64,
     /// The slow ones' count by cause.
     pub causes: BTreeMap<&'static str, usize>,
+    /// IMU frames late by more than `over_us` against their neighbours: of all frames, and
+    /// of the frames whose sample an action used (frames that started a policy step).
+    pub imu_late: ImuLate,
     /// The slow ones, slowest first.
     pub slow: Vec<Parts>,
+}
+
+/// How many IMU frames came late, by the IMU's own grid.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct ImuLate {
+    /// Frames late, of `frames`.
+    pub late: usize,
+    pub frames: usize,
+    /// Of them, frames an action used, late, of `trigger_frames`.
+    pub trigger_late: usize,
+    pub trigger_frames: usize,
+}
+
+/// Counts `rec`'s IMU frames late by more than `over_ns` (see [`lateness`]).
+fn imu_late(rec: &Recording, over_ns: u64) -> ImuLate {
+    let Some(period) = period(&rec.imu) else {
+        return ImuLate::default();
+    };
+    let late = |k: u64| lateness(&rec.imu, k, period) > over_ns;
+    let triggers: std::collections::BTreeSet<u64> = rec
+        .actions
+        .iter()
+        .map(|a| a.imu_seq)
+        .filter(|k| rec.imu.contains_key(k))
+        .collect();
+    ImuLate {
+        late: rec.imu.keys().filter(|&&k| late(k)).count(),
+        frames: rec.imu.len(),
+        trigger_late: triggers.iter().filter(|&&k| late(k)).count(),
+        trigger_frames: triggers.len(),
+    }
 }
 
 /// The recording of `run`: the file itself, or the one MCAP in its `log/` folder.
@@ -314,6 +348,7 @@ pub fn analyse(run: &Path, over_us: f64, max_bytes: u64) -> anyhow::Result<Split
         *causes.entry(p.cause()).or_default() += 1;
     }
     Ok(Split {
+        imu_late: imu_late(&rec, (over_us * 1e3) as u64),
         file,
         actions: taken.n,
         mean_us: taken.mean_us,
@@ -348,6 +383,19 @@ pub fn run(args: &SlowArgs) -> anyhow::Result<()> {
             pct(s.causes[c])
         );
     }
+    let l = s.imu_late;
+    let of = |k: usize, n: usize| 100.0 * k as f64 / n.max(1) as f64;
+    println!(
+        "IMU frames late by more than {} µs: {} of {} ({:.2} %); of the {} that started a step, {} \
+         ({:.2} %)",
+        s.over_us,
+        l.late,
+        l.frames,
+        of(l.late, l.frames),
+        l.trigger_frames,
+        l.trigger_late,
+        of(l.trigger_late, l.trigger_frames)
+    );
     if s.slow.is_empty() {
         return Ok(());
     }
@@ -444,6 +492,16 @@ mod tests {
         }
         let late = slow.iter().find(|p| p.action_seq == 6).unwrap();
         assert!((late.tick_late_us - 700.0).abs() < 1e-6, "{late:?}");
+        // Only action 3's frame was late, and an action used it.
+        assert_eq!(
+            imu_late(&rec, 300 * US),
+            ImuLate {
+                late: 1,
+                frames: 200,
+                trigger_late: 1,
+                trigger_frames: 20
+            }
+        );
     }
 
     #[test]
