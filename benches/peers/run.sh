@@ -5,8 +5,9 @@
 #   benches/peers/run.sh --seconds 60 [--impls ours,bare,dora,copper,copper-mp]
 #
 # Builds into $CARGO_TARGET_DIR (default ~/.cache/apf-peers/target, apart from the main build);
-# the dora CLI comes from crates.io (`cargo install dora-cli`) into benches/peers/.tools, built in
-# $DORA_CLI_TARGET (default ~/.cache/apf-peers/cli-target). A peer that does not build gets a row
+# the dora CLI comes from PyPI (the `dora-rs-cli` wheel, into a venv in benches/peers/.tools),
+# or, where pip cannot reach it, from crates.io (`cargo install dora-cli`, built in
+# $DORA_CLI_TARGET, default ~/.cache/apf-peers/cli-target). A peer that does not build gets a row
 # saying what failed.
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
@@ -39,10 +40,17 @@ try_build() {
 case ",$impls," in *,dora,*)
     try_build dora cargo build --release --manifest-path "$here/Cargo.toml" -p peers-dora
     if [ ! -x "$here/.tools/bin/dora" ]; then
-        # Its own target folder: the CLI's ~700 crates never share a lock with the loop's build,
-        # and a build cut short resumes where it stopped.
-        try_build dora env CARGO_TARGET_DIR="${DORA_CLI_TARGET:-$HOME/.cache/apf-peers/cli-target}" \
-            cargo install dora-cli --version 1.1.0 --locked --root "$here/.tools"
+        # dora publishes its CLI built, as the PyPI wheel `dora-rs-cli` (seconds to install,
+        # where building it from crates.io took hours on this machine): into a venv of its own.
+        if python3 -m venv "$here/.tools/venv" > "$out/build-dora-cli.log" 2>&1 \
+            && "$here/.tools/venv/bin/pip" install --quiet dora-rs-cli==1.1.0 >> "$out/build-dora-cli.log" 2>&1; then
+            mkdir -p "$here/.tools/bin" && ln -sf "$here/.tools/venv/bin/dora" "$here/.tools/bin/dora"
+        else
+            # From source otherwise. Its own target folder: the CLI's ~700 crates never share a
+            # lock with the loop's build, and a build cut short resumes where it stopped.
+            try_build dora env CARGO_TARGET_DIR="${DORA_CLI_TARGET:-$HOME/.cache/apf-peers/cli-target}" \
+                cargo install dora-cli --version 1.1.0 --locked --root "$here/.tools"
+        fi
     fi
     [ -x "$here/.tools/bin/dora" ] && ln -sf "$here/.tools/bin/dora" "$bin/dora"
 esac

@@ -9,15 +9,20 @@
 #
 #   tools/scripts/robot_on_sim.sh [SECONDS] [APF_UP_ARGS...]     # default 30 s
 #
-# Builds apf in release first (`cargo build --release -p apf`). The same set is what
+# Builds apf in release first (`cargo build --release -p apf`), or runs the binary named by
+# the environment's APF (e.g. to compare two builds). The same set is what
 # tools/apf/tests/robot_set.rs faults and checks.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 repo=$(pwd)
 seconds=${1:-30}
 shift || true
-cargo build --release -p apf
-apf="${CARGO_TARGET_DIR:-$repo/target}/release/apf"
+if [[ -n "${APF:-}" ]]; then
+    apf=$APF
+else
+    cargo build --release -p apf
+    apf="${CARGO_TARGET_DIR:-$repo/target}/release/apf"
+fi
 
 work=$(mktemp -d /tmp/apf-robot-on-sim.XXXXXX)
 bus="apf_robot_on_sim_$$"

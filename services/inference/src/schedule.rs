@@ -47,6 +47,15 @@ pub const COST_WINDOW: usize = 50;
 /// The adapted lead before [`COST_WINDOW`] / 5 steps have been measured, on top of the margin.
 pub const INITIAL_COST_NS: u64 = 1_000_000;
 /// How often the sample trigger polls while waiting, ns.
+///
+/// Polled, not woken by an arrival signal from sensing (`shm_types::arrival`, as control's
+/// wait for its action is): tried on the simulated set (README's command, 30 s, three runs
+/// each, interleaved with the polling build, quiet), sleeping on the IMU topic's signal
+/// raised the sensor age p50 from 17–28 µs to 51–64 µs and the action delay p50 from
+/// 154–194 to 212–236 µs, its p99 no better (276–350 against 293–337 µs), and left the
+/// trigger frames late as often (0.4–0.8 %). On this VM a wake-up by another core's signal
+/// costs more than a poll's sleep on the waiting core, and a 20 µs poll at FIFO 50 did not
+/// hold the frames up the way control's 10 µs poll at FIFO 80 did.
 pub const POLL_NS: u64 = 20_000;
 /// [`Schedule::Locked`]: the share of a trigger's offset from its due time that moves the next
 /// due time.
